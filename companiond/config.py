@@ -1,0 +1,234 @@
+"""The daemon's configuration: one TOML file, overridable by COMPANIOND_<SECTION>__<KEY>."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
+
+ControlMode = Literal["off", "reactive", "predictive"]
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that cannot be used; the message names each key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class VehicleConfig(_Section):
+    """The autopilot link."""
+
+    connection: str = "udpin://127.0.0.1:14540"
+    connect_timeout_s: PositiveFloat = 10.0
+    health_timeout_s: PositiveFloat = 15.0
+    # How late the control loop may be before the daemon stops offboard itself,
+    # since MAVSDK's own 20 Hz resend hides a stalled loop from PX4's failsafe.
+    watchdog_margin_s: PositiveFloat = 0.5
+    heartbeat_timeout_s: PositiveFloat = 3.0
+
+    @field_validator("connection")
+    @classmethod
+    def _known_scheme(cls, v: str) -> str:
+        schemes = (
+            "udpin://",
+            "udpout://",
+            "udp://",
+            "tcpin://",
+            "tcpout://",
+            "tcp://",
+            "serial://",
+        )
+        if not v.startswith(schemes):
+            raise ValueError(f"expected a MAVSDK connection URL starting with one of {schemes}")
+        if v.startswith("udpin://:"):
+            raise ValueError("udpin:// needs a host, for example udpin://0.0.0.0:14540")
+        return v
+
+
+class SensorConfig(_Section):
+    """One serial port carrying NMEA 0183."""
+
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    port: str = Field(min_length=1, description="a device path or a pyserial URL")
+    baudrate: int = Field(default=4800, gt=0)
+    # A reading older than this counts as absent.
+    max_age_s: PositiveFloat = 3.0
+    reconnect_min_s: PositiveFloat = 0.5
+    reconnect_max_s: PositiveFloat = 10.0
+
+
+class TlsConfig(_Section):
+    """TLS for the broker connection."""
+
+    ca_certs: Path | None = None
+    certfile: Path | None = None
+    keyfile: Path | None = None
+    insecure: bool = False
+
+
+class MqttConfig(_Section):
+    """The broker, the topics and the telemetry rate."""
+
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = Field(default=1883, gt=0, lt=65536)
+    vehicle_id: str = Field(default="jetyak1", min_length=1, pattern=r"^[^/#+\s]+$")
+    topic_root: str = Field(default="companiond", min_length=1, pattern=r"^[^#+\s]+$")
+    username: str | None = None
+    # SecretStr keeps the password out of reprs and logs.
+    password: SecretStr | None = None
+    tls: TlsConfig | None = None
+    protocol: Literal["3.1.1", "5"] = "5"
+    keepalive_s: int = Field(default=15, gt=0)
+    telemetry_hz: PositiveFloat = 5.0
+    max_payload_bytes: int = Field(default=256 * 1024, gt=0)
+    reconnect_min_s: PositiveFloat = 0.5
+    reconnect_max_s: PositiveFloat = 30.0
+    homeassistant_discovery: bool = False
+    homeassistant_prefix: str = "homeassistant"
+
+    @property
+    def prefix(self) -> str:
+        """The topic prefix `<root>/<vehicle_id>`."""
+        return f"{self.topic_root}/{self.vehicle_id}"
+
+
+class ControlConfig(_Section):
+    """The fixed-rate loop and the feed-forward correction."""
+
+    mode: ControlMode = "reactive"
+    rate_hz: float = Field(default=10.0, gt=0, le=50, allow_inf_nan=False)
+    effect_model: Path | None = None
+    forcemap: Path | None = None
+    # Time constant of the force estimate's low-pass filter.
+    force_tau_s: PositiveFloat = 5.0
+    cruise_speed_m_s: PositiveFloat = 3.0
+    min_speed_m_s: PositiveFloat = 0.5
+    max_speed_m_s: PositiveFloat = 5.0
+    max_offset_m: PositiveFloat = 15.0
+    lookahead_m: PositiveFloat = 10.0
+    acceptance_radius_m: PositiveFloat = 3.0
+
+    @model_validator(mode="after")
+    def _speeds_ordered(self) -> ControlConfig:
+        if not self.min_speed_m_s <= self.cruise_speed_m_s <= self.max_speed_m_s:
+            raise ValueError("expected min_speed_m_s <= cruise_speed_m_s <= max_speed_m_s")
+        return self
+
+
+class MissionConfig(_Section):
+    """What a mission may be."""
+
+    max_waypoints: int = Field(default=500, ge=2)
+    min_leg_m: PositiveFloat = 0.5
+    # Polygon of [lat, lon] vertices; missions must stay inside. Empty means no fence.
+    geofence: list[tuple[float, float]] = Field(default_factory=list)
+
+    @field_validator("geofence")
+    @classmethod
+    def _fence_ok(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if v and len(v) < 3:
+            raise ValueError("a geofence needs at least 3 [lat, lon] vertices")
+        for lat, lon in v:
+            if not (math.isfinite(lat) and math.isfinite(lon)):
+                raise ValueError("geofence vertices must be finite")
+            if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+                raise ValueError(f"geofence vertex [{lat}, {lon}] is out of range")
+        return v
+
+
+class RecorderConfig(_Section):
+    """The sample log."""
+
+    enabled: bool = True
+    dir: Path = Path("/var/lib/companiond/logs")
+    rotate_bytes: int = Field(default=64 * 1024 * 1024, gt=1024)
+    flush_interval_s: float = Field(default=1.0, gt=0, le=1.0)
+
+
+class Settings(BaseSettings):
+    """Every section of the configuration."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="COMPANIOND_",
+        env_nested_delimiter="__",
+        extra="forbid",
+        frozen=True,
+    )
+
+    vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
+    sensors: list[SensorConfig] = Field(default_factory=list)
+    mqtt: MqttConfig = Field(default_factory=MqttConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    mission: MissionConfig = Field(default_factory=MissionConfig)
+    recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+
+    @field_validator("sensors")
+    @classmethod
+    def _unique_names(cls, v: list[SensorConfig]) -> list[SensorConfig]:
+        names = [s.name for s in v]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"sensor names must be unique; repeated: {', '.join(dupes)}")
+        return v
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # The environment wins over the file, which arrives as init kwargs.
+        return (env_settings, init_settings)
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    lines = [f"{source}: {err.error_count()} problem(s) in the configuration:"]
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (check its spelling and its section)"
+        lines.append(f"  {path}: {msg}")
+    return "\n".join(lines)
+
+
+def load_settings(path: Path | None = None, **overrides: Any) -> Settings:
+    """Read the TOML file (if any), apply env overrides, validate; raise ConfigError."""
+    data: dict[str, Any] = {}
+    source = str(path) if path is not None else "built-in defaults"
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError as exc:
+            raise ConfigError(f"{path}: no such file") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    data.update(overrides)
+    try:
+        return Settings(**data)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(exc, source)) from exc

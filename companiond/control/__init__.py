@@ -1,0 +1,1 @@
+"""The control side: force estimate, effect model, guidance, missions and the loop."""

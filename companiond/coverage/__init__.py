@@ -1,0 +1,1 @@
+"""Offline survey planning: lake and river coverage, multi-boat splits, plan I/O."""

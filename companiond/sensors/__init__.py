@@ -1,0 +1,1 @@
+"""Serial NMEA 0183 instruments: line sources, parsing into typed readings, replay."""

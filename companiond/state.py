@@ -1,0 +1,27 @@
+"""Snapshots shared across rooms: the vehicle's latest state."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """The latest known state of the vehicle, as the loop and the telemetry see it."""
+
+    t: float  # time.monotonic() when this snapshot was made
+    lat: float
+    lon: float
+    v_north_m_s: float
+    v_east_m_s: float
+    heading_rad: float  # clockwise from true north
+    flight_mode: str  # PX4 mode name: MANUAL, HOLD, MISSION, OFFBOARD, ...
+    armed: bool
+    battery_remaining: float | None = None  # 0..1, None when unknown
+    connected: bool = True
+    position_t: float = 0.0  # time.monotonic() of the position sample itself
+
+    @property
+    def sog_m_s(self) -> float:
+        """Speed over ground."""
+        return float((self.v_north_m_s**2 + self.v_east_m_s**2) ** 0.5)
