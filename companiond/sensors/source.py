@@ -1,0 +1,274 @@
+"""One serial port of NMEA 0183: open, read, frame, parse, count, and reconnect forever.
+
+`SerialLineSource` owns one configured port (`SensorConfig`): a device path such as
+`/dev/ttyUSB0` or any pyserial URL (`socket://host:port`, `rfc2217://host:port`). It runs one
+background task that opens the port with `serial_asyncio_fast`, feeds every read through a
+`LineFramer` and `parse_sentence`, hands each reading to a callback, and when the device goes
+away (unplugged, rebooted, TCP peer closed, open failed) waits with exponential backoff
+between `reconnect_min_s` and `reconnect_max_s` and opens it again. Nothing it meets escapes
+the task: every failure is logged with the port's name and counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Self
+
+import serial_asyncio_fast
+
+from companiond.config import SensorConfig
+from companiond.sensors.nmea import ErrorKind, LineFramer, NmeaError, parse_sentence
+from companiond.sensors.readings import Reading
+
+log = logging.getLogger(__name__)
+
+ReadingSink = Callable[[Reading], None]
+"""Receives each parsed reading, on the event loop, synchronously: it must not block."""
+
+LineSink = Callable[[float, bytes], None]
+"""Receives each framed line with its Unix receive time (for recording field data)."""
+
+_KIND_FIELD: dict[ErrorKind, str] = {
+    "checksum": "bad_checksum",
+    "unknown": "unknown_sentence",
+    "overlong": "overlong",
+    "non_ascii": "non_ascii",
+    "malformed": "malformed",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class PortCounters:
+    """A snapshot of one port's counters (times are time.monotonic())."""
+
+    lines: int = 0  # framed lines, good or bad (overlong ones are not framed)
+    parsed: int = 0  # readings delivered
+    bad_checksum: int = 0  # wrong, missing or unreadable checksum
+    unknown_sentence: int = 0  # valid sentences companiond does not read
+    overlong: int = 0
+    non_ascii: int = 0
+    malformed: int = 0
+    reconnects: int = 0  # successful re-opens after the first open
+    last_seen: float | None = None  # last framed line
+    connected: bool = False
+    no_data: int = 0  # valid sentences the instrument marked void or left empty
+    open_failures: int = 0
+    last_error: str | None = None  # the latest open or read failure, for people
+    last_reading: float | None = None  # last delivered reading
+
+    def as_dict(self) -> dict[str, Any]:
+        """The counters as a JSON-ready dict."""
+        return dataclasses.asdict(self)
+
+
+class LineCounter:
+    """Parses framed lines for one port and keeps its counters; shared by live and replay."""
+
+    def __init__(self, port: str, sink: ReadingSink | None) -> None:
+        self.port = port
+        self.sink = sink
+        self.lines = 0
+        self.parsed = 0
+        self.no_data = 0
+        self.errors: dict[str, int] = dict.fromkeys(_KIND_FIELD.values(), 0)
+        self.last_seen: float | None = None
+        self.last_reading: float | None = None
+        self._warned: set[str] = set()
+        self._sink_failed = False
+
+    def handle(self, lines: list[bytes], t: float) -> None:
+        """Parse lines received at monotonic time t; deliver readings, count the rest."""
+        if not lines:
+            return
+        self.lines += len(lines)
+        self.last_seen = t
+        for line in lines:
+            try:
+                reading = parse_sentence(line, t, self.port)
+            except NmeaError as exc:
+                self.count_error(exc.kind, str(exc), line)
+                continue
+            if reading is None:
+                self.no_data += 1
+                continue
+            self.parsed += 1
+            self.last_reading = t
+            self._deliver(reading)
+
+    def count_error(self, kind: ErrorKind, message: str, line: bytes = b"") -> None:
+        """Count one bad line; the first of each kind per port is logged as a warning."""
+        field = _KIND_FIELD[kind]
+        self.errors[field] += 1
+        if field not in self._warned:
+            self._warned.add(field)
+            log.warning(
+                "%s: dropped a line (%s): %s: %r (further ones are only counted)",
+                self.port,
+                kind,
+                message,
+                line[:80],
+            )
+        else:
+            log.debug("%s: dropped a line (%s): %s", self.port, kind, message)
+
+    def _deliver(self, reading: Reading) -> None:
+        if self.sink is None:
+            return
+        try:
+            self.sink(reading)
+        except Exception:
+            # A consumer's bug must not stop the instrument; say so once, loudly.
+            if not self._sink_failed:
+                self._sink_failed = True
+                log.exception("%s: the reading consumer failed (logged once)", self.port)
+
+
+class _Protocol(asyncio.Protocol):
+    """Bridges the transport's callbacks to the framer and counter."""
+
+    def __init__(self, source: SerialLineSource) -> None:
+        self._source = source
+        self.lost: asyncio.Future[Exception | None] = asyncio.get_running_loop().create_future()
+
+    def data_received(self, data: bytes) -> None:
+        src = self._source
+        lines = src._framer.feed(data)
+        if lines:
+            src._counter.handle(lines, time.monotonic())
+            if src._on_line is not None:
+                now = time.time()
+                for line in lines:
+                    src._on_line(now, line)
+
+    def eof_received(self) -> bool | None:
+        return None  # close the transport: a TCP instrument hung up
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(exc)
+
+
+class SerialLineSource:
+    """Reads one NMEA port forever, reconnecting with backoff; see the module docstring."""
+
+    def __init__(
+        self,
+        config: SensorConfig,
+        sink: ReadingSink | None = None,
+        on_line: LineSink | None = None,
+    ) -> None:
+        self.config = config
+        self._on_line = on_line
+        self._counter = LineCounter(config.name, sink)
+        self._framer = LineFramer(on_overlong=self._overlong)
+        self._connected = False
+        self._opens = 0
+        self._open_failures = 0
+        self._outage_failures = 0  # failed opens since the last good one
+        self._last_error: str | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    @property
+    def name(self) -> str:
+        """The configured port name."""
+        return self.config.name
+
+    def counters(self) -> PortCounters:
+        """A frozen snapshot of this port's counters."""
+        c = self._counter
+        return PortCounters(
+            lines=c.lines,
+            parsed=c.parsed,
+            reconnects=max(0, self._opens - 1),
+            last_seen=c.last_seen,
+            connected=self._connected,
+            no_data=c.no_data,
+            open_failures=self._open_failures,
+            last_error=self._last_error,
+            last_reading=c.last_reading,
+            **c.errors,
+        )
+
+    def _overlong(self, n: int) -> None:
+        self._counter.count_error("overlong", f"a line of more than {n} bytes without an end")
+
+    async def __aenter__(self) -> Self:
+        self._task = asyncio.create_task(self.run(), name=f"nmea-{self.name}")
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    async def run(self) -> None:
+        """Open, read and reopen until cancelled; never raises anything else."""
+        cfg = self.config
+        delay = cfg.reconnect_min_s
+        while True:
+            got_lines_before = self._counter.lines
+            try:
+                await self._session()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                self._note_failure(exc)
+            self._connected = False
+            if self._counter.lines > got_lines_before:
+                # It worked for a while: the next outage starts again from the short wait.
+                delay = cfg.reconnect_min_s
+            level = logging.INFO if self._outage_failures <= 1 else logging.DEBUG
+            log.log(level, "%s: reopening %s in %.1f s", cfg.name, cfg.port, delay)
+            await asyncio.sleep(delay)
+            delay = min(delay * 2.0, cfg.reconnect_max_s)
+
+    def _note_failure(self, exc: BaseException) -> None:
+        self._last_error = f"{type(exc).__name__}: {exc}"
+        if self._connected:
+            log.warning("%s: %s lost: %s", self.name, self.config.port, self._last_error)
+        else:
+            self._open_failures += 1
+            self._outage_failures += 1
+            # Repeated failures of a missing device would flood the log; the first says it all.
+            level = logging.WARNING if self._outage_failures == 1 else logging.DEBUG
+            log.log(level, "%s: cannot open %s: %s", self.name, self.config.port, exc)
+
+    async def _session(self) -> None:
+        """One connection: open, read until the device goes away, close."""
+        loop = asyncio.get_running_loop()
+        cfg = self.config
+        protocol = _Protocol(self)
+        transport, _ = await serial_asyncio_fast.create_serial_connection(
+            loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
+        )
+        self._framer.reset()
+        self._opens += 1
+        self._outage_failures = 0
+        self._connected = True
+        if self._opens == 1:
+            log.info("%s: reading %s at %d baud", cfg.name, cfg.port, cfg.baudrate)
+        else:
+            log.info("%s: %s is back (reconnect %d)", cfg.name, cfg.port, self._opens - 1)
+        try:
+            exc = await asyncio.shield(protocol.lost)
+        finally:
+            if not protocol.lost.done():
+                transport.close()
+                # Let the transport release the fd even when we are being cancelled.
+                with contextlib.suppress(Exception, asyncio.CancelledError):
+                    await asyncio.wait_for(asyncio.shield(protocol.lost), 2.0)
+        raise ConnectionError(str(exc) if exc else "the device closed the connection")
