@@ -1,0 +1,431 @@
+"""The linear effect model: from wind and current to the displacement they cause.
+
+The target is the *displacement rate* (m/s, NED): the velocity over ground minus what the
+autopilot was asked to do, a commanded speed along the heading::
+
+    drift = v_og - speed_cmd * (cos heading, sin heading)
+
+It is current + leeway + the autopilot's speed error, and it is exactly what guidance must
+cancel. The features are, in this order and with these names::
+
+    wind_n, wind_e        true wind, air-motion vector (m/s)
+    current_n, current_e  water-motion vector (m/s)
+    speed_cmd             commanded speed through the water (m/s)
+
+Until a model is trained, `DefaultEffectModel` flies: drift = current + leeway_coeff × wind,
+the textbook first guess for a small hull. `fit_effect_model` fits a scikit-learn linear
+model on logs recorded with control off, reports cross-validated R² and RMSE, and the result
+is saved as a skops file (`skops.io`, no pickle) with its metadata inside. Loading refuses
+any file whose types are not on an explicit allow-list, and any file whose feature names do
+not match, with an `EffectModelError` that says why.
+
+Cross-validation uses contiguous folds (`KFold(shuffle=False)`), or `GroupKFold` by run when
+groups are given: neighbouring samples of one run are nearly identical, so shuffled folds
+would leak them into the test fold and flatter the score.
+"""
+
+# X and Y are the scikit-learn names for features and targets; kept on purpose.
+# ruff: noqa: N803, N806
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import logging
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from companiond import __version__
+from companiond.control.forces import ForceEstimate
+
+log = logging.getLogger(__name__)
+
+FEATURES: tuple[str, ...] = ("wind_n", "wind_e", "current_n", "current_e", "speed_cmd")
+TARGETS: tuple[str, ...] = ("drift_n", "drift_e")
+FORMAT = "companiond.effect/1"
+
+# Types a model file may contain beyond skops' own defaults. scikit-learn's linear models,
+# Pipeline and StandardScaler are trusted by skops already; anything skops reports as
+# untrusted must be named here or the file is refused.
+TRUSTED_EXTRA_TYPES: frozenset[str] = frozenset()
+# What the loaded estimator's steps may be: a second line of defence after skops.
+ALLOWED_STEPS: frozenset[str] = frozenset(
+    {
+        "sklearn.pipeline.Pipeline",
+        "sklearn.preprocessing._data.StandardScaler",
+        "sklearn.linear_model._base.LinearRegression",
+        "sklearn.linear_model._ridge.Ridge",
+    }
+)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class EffectModelError(ValueError):
+    """A model file or training set that cannot be used; the message says why."""
+
+
+class EffectModel(ABC):
+    """Predicts the displacement rate (N, E, m/s) from a force estimate and commanded speed."""
+
+    name: str
+
+    @abstractmethod
+    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
+        """The predicted displacement rate (north, east) in m/s."""
+
+    @abstractmethod
+    def describe(self) -> dict[str, Any]:
+        """A JSON-ready description for the state: which model flies and what it is."""
+
+
+def _force_features(force: ForceEstimate, speed_cmd: float) -> list[float]:
+    # An absent part contributes nothing: zero its features rather than guess.
+    wn = force.wind_n if force.wind_valid and force.wind_n is not None else 0.0
+    we = force.wind_e if force.wind_valid and force.wind_e is not None else 0.0
+    cn = force.current_n if force.current_valid and force.current_n is not None else 0.0
+    ce = force.current_e if force.current_valid and force.current_e is not None else 0.0
+    return [wn, we, cn, ce, speed_cmd]
+
+
+def _checked(pred: tuple[float, float], model: str) -> tuple[float, float]:
+    if not (math.isfinite(pred[0]) and math.isfinite(pred[1])):
+        raise EffectModelError(f"{model} predicted a non-finite drift {pred}")
+    return pred
+
+
+class DefaultEffectModel(EffectModel):
+    """drift = current + leeway_coeff × wind; absent parts count as nothing."""
+
+    name = "default"
+
+    def __init__(self, leeway_coeff: float = 0.03) -> None:
+        if not (math.isfinite(leeway_coeff) and 0.0 <= leeway_coeff < 1.0):
+            raise ValueError(f"leeway_coeff must be in [0, 1), got {leeway_coeff}")
+        self.leeway_coeff = leeway_coeff
+
+    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
+        """current + leeway × wind, using whichever of the two is present."""
+        wn, we, cn, ce, _ = _force_features(force, speed_cmd)
+        return _checked((cn + self.leeway_coeff * wn, ce + self.leeway_coeff * we), self.name)
+
+    def describe(self) -> dict[str, Any]:
+        """Name and leeway coefficient."""
+        return {"name": self.name, "leeway_coeff": self.leeway_coeff}
+
+
+@dataclass(frozen=True, slots=True)
+class FitReport:
+    """How well a fitted model explains held-out data."""
+
+    n_samples: int
+    n_splits: int
+    cv_r2: float  # mean over folds, uniform over the two targets
+    cv_rmse_m_s: float  # root of the mean squared error over folds and both targets
+    cv_r2_folds: tuple[float, ...]
+    grouped: bool  # folds were whole runs
+    train_r2: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        d = asdict(self)
+        d["cv_r2_folds"] = list(self.cv_r2_folds)
+        return d
+
+
+@dataclass(slots=True)
+class TrainingSet:
+    """Features X (n×5), targets Y (n×2), the run each row came from, and what was skipped."""
+
+    X: FloatArray
+    Y: FloatArray
+    groups: npt.NDArray[np.int64]
+    skipped: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_samples(self) -> int:
+        """Rows kept."""
+        return int(self.X.shape[0])
+
+
+class LinearEffectModel(EffectModel):
+    """A fitted scikit-learn linear Pipeline over `FEATURES`, with its metadata."""
+
+    name = "linear"
+
+    def __init__(self, pipeline: Any, metadata: Mapping[str, Any]) -> None:
+        self.pipeline = pipeline
+        self.metadata: dict[str, Any] = dict(metadata)
+
+    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
+        """The pipeline's prediction for one force estimate; absent parts enter as zero."""
+        x = np.asarray([_force_features(force, speed_cmd)], dtype=np.float64)
+        y = np.asarray(self.pipeline.predict(x), dtype=np.float64).reshape(-1)
+        return _checked((float(y[0]), float(y[1])), self.name)
+
+    def predict_many(self, X: FloatArray) -> FloatArray:
+        """Vectorised prediction for an n×5 feature array."""
+        return np.asarray(self.pipeline.predict(np.asarray(X, dtype=np.float64)), np.float64)
+
+    @property
+    def coefficients(self) -> tuple[FloatArray, FloatArray]:
+        """(coef 2×5, intercept 2) in the units of the raw features (scaling undone)."""
+        reg = self.pipeline[-1]
+        coef = np.asarray(reg.coef_, dtype=np.float64)
+        intercept = np.asarray(reg.intercept_, dtype=np.float64)
+        if len(self.pipeline) > 1:
+            scaler = self.pipeline[0]
+            scale = np.asarray(scaler.scale_, dtype=np.float64)
+            mean = np.asarray(scaler.mean_, dtype=np.float64)
+            coef = coef / scale
+            intercept = intercept - coef @ mean
+        return coef, intercept
+
+    def describe(self) -> dict[str, Any]:
+        """Name, fit quality, data hash and creation time."""
+        keep = ("created", "data_sha256", "n_samples", "cv_r2", "cv_rmse_m_s", "source")
+        return {"name": self.name, **{k: self.metadata[k] for k in keep if k in self.metadata}}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model and its metadata to a skops file; return the path."""
+        import skops.io as sio
+
+        path = Path(path)
+        payload = {"format": FORMAT, "model": self.pipeline, "metadata": json.dumps(self.metadata)}
+        tmp = path.with_name(path.name + ".tmp")
+        sio.dump(payload, tmp)
+        # Atomic replace: a crash mid-write never leaves a half model where the daemon looks.
+        tmp.replace(path)
+        return path
+
+
+def data_sha256(X: FloatArray, Y: FloatArray) -> str:
+    """A hash of the training data, to tell which logs a model came from."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(X, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(Y, dtype="<f8").tobytes())
+    return h.hexdigest()
+
+
+def _check_xy(X: Any, Y: Any) -> tuple[FloatArray, FloatArray]:
+    Xa = np.asarray(X, dtype=np.float64)
+    Ya = np.asarray(Y, dtype=np.float64)
+    if Xa.ndim != 2 or Xa.shape[1] != len(FEATURES):
+        raise EffectModelError(f"X must be n×{len(FEATURES)} ({', '.join(FEATURES)})")
+    if Ya.ndim != 2 or Ya.shape[1] != len(TARGETS) or Ya.shape[0] != Xa.shape[0]:
+        raise EffectModelError(f"Y must be n×{len(TARGETS)} with as many rows as X")
+    if not (np.isfinite(Xa).all() and np.isfinite(Ya).all()):
+        raise EffectModelError("training data contains non-finite values")
+    return Xa, Ya
+
+
+def fit_effect_model(
+    X: Any,
+    Y: Any,
+    *,
+    groups: Sequence[int] | npt.NDArray[np.int64] | None = None,
+    ridge_alpha: float = 0.0,
+    n_splits: int = 5,
+    min_samples: int = 20,
+    source: str | None = None,
+) -> tuple[LinearEffectModel, FitReport]:
+    """Fit the linear effect model (Ridge when ridge_alpha > 0) with a cross-validated report."""
+    from sklearn import __version__ as sklearn_version
+    from sklearn.linear_model import LinearRegression, Ridge
+    from sklearn.metrics import mean_squared_error, r2_score
+    from sklearn.model_selection import GroupKFold, KFold
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    Xa, Ya = _check_xy(X, Y)
+    n = Xa.shape[0]
+    if n < min_samples:
+        raise EffectModelError(f"only {n} usable samples; need at least {min_samples}")
+
+    def make() -> Any:
+        reg = Ridge(alpha=ridge_alpha) if ridge_alpha > 0 else LinearRegression()
+        return Pipeline([("scale", StandardScaler()), ("reg", reg)])
+
+    g = None if groups is None else np.asarray(groups)
+    grouped = g is not None and len(np.unique(g)) >= 2
+    if grouped and g is not None:
+        k = min(n_splits, len(np.unique(g)))
+        splits = list(GroupKFold(n_splits=k).split(Xa, Ya, g))
+    else:
+        k = min(n_splits, n // 2)
+        splits = list(KFold(n_splits=k, shuffle=False).split(Xa))
+    r2s: list[float] = []
+    sq_err = 0.0
+    count = 0
+    for train_idx, test_idx in splits:
+        m = make().fit(Xa[train_idx], Ya[train_idx])
+        pred = m.predict(Xa[test_idx])
+        r2s.append(float(r2_score(Ya[test_idx], pred)))
+        sq_err += float(mean_squared_error(Ya[test_idx], pred)) * len(test_idx)
+        count += len(test_idx)
+    pipeline = make().fit(Xa, Ya)
+    report = FitReport(
+        n_samples=n,
+        n_splits=len(splits),
+        cv_r2=float(np.mean(r2s)),
+        cv_rmse_m_s=math.sqrt(sq_err / count),
+        cv_r2_folds=tuple(r2s),
+        grouped=grouped,
+        train_r2=float(r2_score(Ya, pipeline.predict(Xa))),
+    )
+    metadata = {
+        "format": FORMAT,
+        "features": list(FEATURES),
+        "targets": list(TARGETS),
+        "sklearn_version": sklearn_version,
+        "companiond_version": __version__,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "data_sha256": data_sha256(Xa, Ya),
+        "n_samples": n,
+        "cv_r2": report.cv_r2,
+        "cv_rmse_m_s": report.cv_rmse_m_s,
+        "ridge_alpha": ridge_alpha,
+        "source": source,
+    }
+    return LinearEffectModel(pipeline, metadata), report
+
+
+def _type_name(obj: Any) -> str:
+    t = type(obj)
+    return f"{t.__module__}.{t.__qualname__}"
+
+
+def load_effect_model(path: str | Path) -> LinearEffectModel:
+    """Load a skops model file, refusing untrusted types, wrong features or corruption."""
+    import skops.io as sio
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise EffectModelError(f"{path}: cannot read the model file: {exc}") from exc
+    try:
+        untrusted = sio.get_untrusted_types(data=data)
+    except Exception as exc:
+        # skops raises zipfile/JSON/key errors on garbage; all mean the same to the operator.
+        raise EffectModelError(f"{path}: not a readable skops file ({exc})") from exc
+    refused = sorted(set(untrusted) - TRUSTED_EXTRA_TYPES)
+    if refused:
+        raise EffectModelError(
+            f"{path}: refusing a model file with untrusted types: {', '.join(refused)}"
+        )
+    try:
+        payload = sio.loads(data, trusted=sorted(TRUSTED_EXTRA_TYPES) or None)
+    except Exception as exc:
+        raise EffectModelError(f"{path}: the model file is corrupt ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise EffectModelError(f"{path}: not a companiond effect model ({FORMAT})")
+    try:
+        metadata = json.loads(payload["metadata"])
+    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise EffectModelError(f"{path}: the model's metadata is missing or corrupt") from exc
+    if not isinstance(metadata, dict):
+        raise EffectModelError(f"{path}: the model's metadata is not an object")
+    if metadata.get("features") != list(FEATURES):
+        raise EffectModelError(
+            f"{path}: feature names {metadata.get('features')} do not match {list(FEATURES)}"
+        )
+    if metadata.get("targets") != list(TARGETS):
+        raise EffectModelError(
+            f"{path}: target names {metadata.get('targets')} do not match {list(TARGETS)}"
+        )
+    pipeline = payload.get("model")
+    steps = getattr(pipeline, "steps", None)
+    if _type_name(pipeline) != "sklearn.pipeline.Pipeline" or not steps:
+        raise EffectModelError(f"{path}: the model is a {_type_name(pipeline)}, not a Pipeline")
+    for _, step in steps:
+        if _type_name(step) not in ALLOWED_STEPS:
+            raise EffectModelError(f"{path}: unexpected model step {_type_name(step)}")
+    n_in = getattr(steps[-1][1], "n_features_in_", None)
+    if n_in != len(FEATURES):
+        raise EffectModelError(f"{path}: the model takes {n_in} features, not {len(FEATURES)}")
+    model = LinearEffectModel(pipeline, metadata)
+    try:
+        model.predict_many(np.zeros((1, len(FEATURES))))
+    except Exception as exc:
+        raise EffectModelError(f"{path}: the model does not predict ({exc})") from exc
+    log.info(
+        "loaded effect model %s (%s samples, R² %s)",
+        path,
+        metadata.get("n_samples"),
+        metadata.get("cv_r2"),
+    )
+    return model
+
+
+def _num(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+TRAINING_MODES: frozenset[str] = frozenset({"OFFBOARD", "MISSION"})
+
+
+def training_row(
+    sample: Mapping[str, Any], *, min_sog_m_s: float = 0.5
+) -> tuple[list[float], list[float]] | str:
+    """One recorder sample as (features, targets), or the reason it is skipped."""
+    mode = sample.get("flight_mode")
+    if not isinstance(mode, str) or mode.upper() not in TRAINING_MODES:
+        return "not_offboard_or_mission"
+    force = sample.get("force")
+    if not isinstance(force, Mapping):
+        return "no_force"
+    setpoint = sample.get("setpoint")
+    speed = _num(setpoint.get("speed_m_s")) if isinstance(setpoint, Mapping) else None
+    if speed is None:
+        return "no_commanded_speed"
+    vn, ve, h = _num(sample.get("vn")), _num(sample.get("ve")), _num(sample.get("heading_rad"))
+    if vn is None or ve is None or h is None:
+        return "no_velocity_or_heading"
+    if math.hypot(vn, ve) < min_sog_m_s:
+        return "not_moving"
+    wn, we = _num(force.get("wind_n")), _num(force.get("wind_e"))
+    cn, ce = _num(force.get("current_n")), _num(force.get("current_e"))
+    if not force.get("wind_valid") or wn is None or we is None:
+        return "no_wind"
+    if not force.get("current_valid") or force.get("current_partial") or cn is None or ce is None:
+        return "no_full_current"
+    drift = [vn - speed * math.cos(h), ve - speed * math.sin(h)]
+    return [wn, we, cn, ce, speed], drift
+
+
+def training_set_from_samples(
+    samples: Iterable[Mapping[str, Any]],
+    *,
+    min_sog_m_s: float = 0.5,
+    group_key: str | None = "run",
+) -> TrainingSet:
+    """Build X/Y from recorder samples, skipping unusable ones (counted by reason)."""
+    xs: list[list[float]] = []
+    ys: list[list[float]] = []
+    groups: list[int] = []
+    group_ids: dict[Any, int] = {}
+    skipped: dict[str, int] = {}
+    for sample in samples:
+        row = training_row(sample, min_sog_m_s=min_sog_m_s)
+        if isinstance(row, str):
+            skipped[row] = skipped.get(row, 0) + 1
+            continue
+        xs.append(row[0])
+        ys.append(row[1])
+        key = sample.get(group_key) if group_key else None
+        groups.append(group_ids.setdefault(key, len(group_ids)))
+    X = np.asarray(xs, dtype=np.float64).reshape(-1, len(FEATURES))
+    Y = np.asarray(ys, dtype=np.float64).reshape(-1, len(TARGETS))
+    return TrainingSet(X=X, Y=Y, groups=np.asarray(groups, dtype=np.int64), skipped=skipped)

@@ -1,0 +1,409 @@
+"""The running force estimate: true wind and water current from the instruments.
+
+Pure: the caller hands in each reading together with the vehicle's velocity over ground and
+heading at that moment, and asks for the estimate at a given monotonic time. No I/O here.
+
+Vector triangles (all vectors are motion vectors in NED, m/s; see `companiond.geo`):
+
+* Wind. MWV ``R`` gives the apparent wind: the angle clockwise from the bow the air comes
+  *from*, and its speed, as felt on the moving boat. The air's motion relative to the boat
+  points the other way, ``-(cos a, sin a)`` in the hull frame; rotated to NED and added to
+  the boat's velocity over ground it is the true air motion::
+
+      true_air = body_to_ned(-S cos a, -S sin a, heading) + v_og
+
+  MWV ``T`` ("theoretical": true wind, angle still relative to the bow) skips the addition.
+* Current. VBW gives the hull's velocity through the water (forward, starboard). The water
+  moves at ``current = v_og - body_to_ned(forward, starboard, heading)``. VHW gives only the
+  forward part, so only the along-hull component of the current is observable:
+  ``current = ((v_og . h) - forward) h`` with ``h`` the hull's unit vector, and the estimate
+  is marked partial.
+
+Filtering is a normalised exponential moving average of the *vectors* (never of angles), with
+weights ``exp(-age / tau)`` so irregular sampling is handled exactly and the first samples are
+not biased towards zero. Outliers are gated on the innovation at ``gate_k`` robust sigmas; a
+run of ``reinit_after`` consecutive rejections means the world changed (or the filter was
+wrong), so the filter restarts from the new readings rather than rejecting them forever.
+The uncertainty is the robust spread of the innovations over the square root of the filter's
+effective sample count. An input silent (or rejected) for ``max_age_s`` makes that part of
+the estimate absent, with a reason: never a silent zero.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from companiond import geo
+from companiond.sensors.readings import WaterSpeed, Wind
+
+log = logging.getLogger(__name__)
+
+# Mean of a Rayleigh variable over its per-axis sigma: turns mean |innovation| (2-D) into sigma.
+_RAYLEIGH_MEAN = math.sqrt(math.pi / 2.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ForceParams:
+    """Every knob of the force estimator, named, documented and defaulted in one place."""
+
+    # Time constant of the exponential low-pass filter (s); config `control.force_tau_s`.
+    tau_s: float = 5.0
+    # An input with no accepted reading for this long is absent (s).
+    max_age_s: float = 3.0
+    # Innovation gate: reject a reading further than gate_k robust sigmas from the estimate.
+    gate_k: float = 4.0
+    # Floors on the gating sigma, so a very steady signal does not gate out normal noise (m/s).
+    wind_sigma_floor_m_s: float = 0.5
+    current_sigma_floor_m_s: float = 0.1
+    # Readings accepted unconditionally after a (re)start, while the spread is learnt.
+    warmup_samples: int = 5
+    # After this many consecutive rejections the filter restarts from the new readings.
+    reinit_after: int = 5
+    # Time constant of the robust spread estimate (s); longer than tau so gusts widen the gate.
+    sigma_tau_s: float = 20.0
+    # Physically impossible readings are refused outright (m/s).
+    max_wind_m_s: float = 60.0
+    max_water_m_s: float = 15.0
+
+    def __post_init__(self) -> None:
+        for name in ("tau_s", "max_age_s", "gate_k", "sigma_tau_s", "max_wind_m_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"ForceParams.{name} must be finite and positive, got {value}")
+        if self.reinit_after < 1 or self.warmup_samples < 1:
+            raise ValueError("ForceParams.reinit_after and warmup_samples must be at least 1")
+
+
+@dataclass(frozen=True, slots=True)
+class ForceEstimate:
+    """The latest true wind and current; absent parts are None with a reason, never zero."""
+
+    t: float  # time.monotonic() the estimate is for
+    wind_n: float | None  # true air motion, m/s NED
+    wind_e: float | None
+    current_n: float | None  # water motion, m/s NED
+    current_e: float | None
+    wind_valid: bool
+    current_valid: bool
+    current_partial: bool  # only the along-hull component is known (VHW)
+    wind_sigma_m_s: float | None  # 1-sigma per-axis uncertainty of the filtered vector
+    current_sigma_m_s: float | None
+    reason: str | None  # why something is absent, None when all is present
+
+    @property
+    def wind_speed_m_s(self) -> float | None:
+        """True wind speed, or None when absent."""
+        if self.wind_n is None or self.wind_e is None:
+            return None
+        return math.hypot(self.wind_n, self.wind_e)
+
+    @property
+    def wind_from_deg(self) -> float | None:
+        """Where the true wind blows from (degrees, 0-360), or None when absent."""
+        if self.wind_n is None or self.wind_e is None:
+            return None
+        return geo.wind_from_deg(self.wind_n, self.wind_e)
+
+    @property
+    def current_speed_m_s(self) -> float | None:
+        """Current speed, or None when absent."""
+        if self.current_n is None or self.current_e is None:
+            return None
+        return math.hypot(self.current_n, self.current_e)
+
+    @property
+    def current_to_deg(self) -> float | None:
+        """Where the current flows to (degrees, 0-360), or None when absent."""
+        if self.current_n is None or self.current_e is None:
+            return None
+        return geo.current_to_deg(self.current_n, self.current_e)
+
+    @property
+    def any_valid(self) -> bool:
+        """True when at least one of wind and current is known."""
+        return self.wind_valid or self.current_valid
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict for telemetry and the recorder (None stays null)."""
+        return {
+            "t": self.t,
+            "wind_n": self.wind_n,
+            "wind_e": self.wind_e,
+            "current_n": self.current_n,
+            "current_e": self.current_e,
+            "wind_valid": self.wind_valid,
+            "current_valid": self.current_valid,
+            "current_partial": self.current_partial,
+            "wind_sigma_m_s": self.wind_sigma_m_s,
+            "current_sigma_m_s": self.current_sigma_m_s,
+            "reason": self.reason,
+            "wind_speed_m_s": self.wind_speed_m_s,
+            "wind_from_deg": self.wind_from_deg,
+            "current_speed_m_s": self.current_speed_m_s,
+            "current_to_deg": self.current_to_deg,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ForceEstimate:
+        """Rebuild an estimate from `as_dict()` output (e.g. a recorded sample)."""
+
+        def opt(key: str) -> float | None:
+            v = d.get(key)
+            return None if v is None else float(v)
+
+        return cls(
+            t=float(d.get("t") or 0.0),
+            wind_n=opt("wind_n"),
+            wind_e=opt("wind_e"),
+            current_n=opt("current_n"),
+            current_e=opt("current_e"),
+            wind_valid=bool(d.get("wind_valid")) and d.get("wind_n") is not None,
+            current_valid=bool(d.get("current_valid")) and d.get("current_n") is not None,
+            current_partial=bool(d.get("current_partial")),
+            wind_sigma_m_s=opt("wind_sigma_m_s"),
+            current_sigma_m_s=opt("current_sigma_m_s"),
+            reason=d.get("reason"),
+        )
+
+
+def true_wind(reading: Wind, vel_n: float, vel_e: float, heading_rad: float) -> tuple[float, float]:
+    """The true air-motion vector (N, E) of an MWV reading on a boat moving at (vel_n, vel_e)."""
+    # The angle is where the air comes FROM, so its motion relative to the hull points back.
+    rel_n, rel_e = geo.body_to_ned(
+        -reading.speed_m_s * math.cos(reading.angle_rad),
+        -reading.speed_m_s * math.sin(reading.angle_rad),
+        heading_rad,
+    )
+    if reading.reference == "T":
+        return rel_n, rel_e
+    return rel_n + vel_n, rel_e + vel_e
+
+
+def water_current(
+    reading: WaterSpeed, vel_n: float, vel_e: float, heading_rad: float
+) -> tuple[tuple[float, float], bool]:
+    """The current vector (N, E) and whether it is partial (along-hull only, from VHW)."""
+    if reading.transverse_m_s is None:
+        hn, he = math.cos(heading_rad), math.sin(heading_rad)
+        along = vel_n * hn + vel_e * he - reading.longitudinal_m_s
+        return (along * hn, along * he), True
+    wn, we = geo.body_to_ned(reading.longitudinal_m_s, reading.transverse_m_s, heading_rad)
+    return (vel_n - wn, vel_e - we), False
+
+
+@dataclass(slots=True)
+class VectorFilter:
+    """A gated, normalised exponential average of 2-D vectors sampled at irregular times."""
+
+    tau_s: float
+    sigma_tau_s: float
+    gate_k: float
+    sigma_floor: float
+    warmup: int
+    reinit_after: int
+    n: float = 0.0
+    e: float = 0.0
+    # Sums of weights and squared weights: their ratio is the effective sample count.
+    w1: float = 0.0
+    w2: float = 0.0
+    # Robust spread: a normalised average of |innovation|, with its own weight sum.
+    abs_dev: float = 0.0
+    abs_w: float = 0.0
+    t: float | None = None
+    accepted: int = 0
+    rejected_run: int = 0
+    total_rejected: int = field(default=0)
+
+    def reset(self) -> None:
+        """Forget everything; the next sample starts afresh."""
+        self.n = self.e = self.w1 = self.w2 = self.abs_dev = self.abs_w = 0.0
+        self.t = None
+        self.accepted = 0
+        self.rejected_run = 0
+
+    @property
+    def spread(self) -> float:
+        """The per-axis sigma of single samples about the estimate (m/s), floored."""
+        if self.abs_w <= 0.0:
+            return self.sigma_floor
+        return max(self.abs_dev / _RAYLEIGH_MEAN, self.sigma_floor)
+
+    @property
+    def sigma(self) -> float:
+        """The per-axis 1-sigma uncertainty of the estimate itself (m/s)."""
+        if self.w2 <= 0.0:
+            return math.inf
+        n_eff = self.w1 * self.w1 / self.w2
+        return self.spread / math.sqrt(max(n_eff, 1.0))
+
+    def update(self, t: float, vn: float, ve: float) -> bool:
+        """Offer a sample at monotonic time t; return True when it was accepted."""
+        if self.t is not None and t < self.t:
+            # Out-of-order readings (two ports, one late) are folded in as if simultaneous.
+            t = self.t
+        innovation = math.hypot(vn - self.n, ve - self.e) if self.accepted else 0.0
+        gated = self.accepted >= self.warmup and innovation > self.gate_k * self.spread
+        if gated:
+            self.rejected_run += 1
+            self.total_rejected += 1
+            if self.rejected_run < self.reinit_after:
+                return False
+            log.info(
+                "force filter restarting after %d consecutive outliers (last %.2f m/s off)",
+                self.rejected_run,
+                innovation,
+            )
+            self.reset()
+            innovation = 0.0
+        dt = 0.0 if self.t is None else t - self.t
+        decay = math.exp(-dt / self.tau_s)
+        self.w1 = self.w1 * decay + 1.0
+        self.w2 = self.w2 * decay * decay + 1.0
+        gain = 1.0 / self.w1
+        self.n += gain * (vn - self.n)
+        self.e += gain * (ve - self.e)
+        if self.accepted:
+            sdecay = math.exp(-dt / self.sigma_tau_s)
+            self.abs_w = self.abs_w * sdecay + 1.0
+            self.abs_dev += (innovation - self.abs_dev) / self.abs_w
+        self.t = t
+        self.accepted += 1
+        self.rejected_run = 0
+        return True
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class ForceEstimator:
+    """Turns wind and water-speed readings into a filtered `ForceEstimate`."""
+
+    def __init__(self, params: ForceParams | None = None) -> None:
+        self.params = params or ForceParams()
+        self._wind = self._new_filter(self.params.wind_sigma_floor_m_s)
+        self._water_full = self._new_filter(self.params.current_sigma_floor_m_s)
+        self._water_along = self._new_filter(self.params.current_sigma_floor_m_s)
+        self._wind_seen: float | None = None
+        self._water_seen: float | None = None
+        self._wind_problem: str | None = None
+        self._water_problem: str | None = None
+
+    def _new_filter(self, floor: float) -> VectorFilter:
+        p = self.params
+        return VectorFilter(
+            tau_s=p.tau_s,
+            sigma_tau_s=p.sigma_tau_s,
+            gate_k=p.gate_k,
+            sigma_floor=floor,
+            warmup=p.warmup_samples,
+            reinit_after=p.reinit_after,
+        )
+
+    @property
+    def rejected_counts(self) -> dict[str, int]:
+        """How many readings each filter has gated out so far (for health reporting)."""
+        return {
+            "wind": self._wind.total_rejected,
+            "water": self._water_full.total_rejected + self._water_along.total_rejected,
+        }
+
+    def update_wind(self, reading: Wind, vel_n: float, vel_e: float, heading_rad: float) -> bool:
+        """Fold in one MWV reading; return True when accepted."""
+        self._wind_seen = reading.t
+        if not _finite(reading.angle_rad, reading.speed_m_s, reading.t):
+            self._wind_problem = "wind reading not finite"
+            return False
+        if not 0.0 <= reading.speed_m_s <= self.params.max_wind_m_s:
+            self._wind_problem = f"wind speed {reading.speed_m_s:.1f} m/s out of range"
+            return False
+        if reading.reference == "R" and not _finite(vel_n, vel_e, heading_rad):
+            self._wind_problem = "vehicle velocity or heading unknown"
+            return False
+        if reading.reference == "T" and not math.isfinite(heading_rad):
+            self._wind_problem = "vehicle heading unknown"
+            return False
+        wn, we = true_wind(reading, vel_n, vel_e, heading_rad)
+        if self._wind.update(reading.t, wn, we):
+            self._wind_problem = None
+            return True
+        self._wind_problem = "wind readings rejected as outliers"
+        return False
+
+    def update_water(
+        self, reading: WaterSpeed, vel_n: float, vel_e: float, heading_rad: float
+    ) -> bool:
+        """Fold in one VBW/VHW reading; return True when accepted."""
+        self._water_seen = reading.t
+        values = [reading.longitudinal_m_s, reading.t]
+        if reading.transverse_m_s is not None:
+            values.append(reading.transverse_m_s)
+        if not _finite(*values):
+            self._water_problem = "water-speed reading not finite"
+            return False
+        if max(abs(v) for v in values[:1] + values[2:]) > self.params.max_water_m_s:
+            self._water_problem = "water speed out of range"
+            return False
+        if not _finite(vel_n, vel_e, heading_rad):
+            self._water_problem = "vehicle velocity or heading unknown"
+            return False
+        (cn, ce), partial = water_current(reading, vel_n, vel_e, heading_rad)
+        filt = self._water_along if partial else self._water_full
+        if filt.update(reading.t, cn, ce):
+            self._water_problem = None
+            return True
+        self._water_problem = "water-speed readings rejected as outliers"
+        return False
+
+    def _fresh(self, filt: VectorFilter, now: float) -> bool:
+        return filt.t is not None and now - filt.t <= self.params.max_age_s
+
+    def _absent_reason(
+        self, what: str, instrument: str, seen: float | None, problem: str | None, now: float
+    ) -> str:
+        if seen is None:
+            return f"no {what} reading yet"
+        if now - seen > self.params.max_age_s:
+            return f"{instrument} silent for {now - seen:.1f} s"
+        return problem or f"{what} readings not usable"
+
+    def estimate(self, now: float) -> ForceEstimate:
+        """The estimate at monotonic time `now`; stale parts are absent with a reason."""
+        reasons: list[str] = []
+        wind_ok = self._fresh(self._wind, now)
+        if not wind_ok:
+            reasons.append(
+                self._absent_reason(
+                    "wind", "wind instrument", self._wind_seen, self._wind_problem, now
+                )
+            )
+        full_ok = self._fresh(self._water_full, now)
+        along_ok = not full_ok and self._fresh(self._water_along, now)
+        current_filter = self._water_full if full_ok else self._water_along
+        current_ok = full_ok or along_ok
+        if not current_ok:
+            reasons.append(
+                self._absent_reason(
+                    "water-speed",
+                    "water-speed instrument",
+                    self._water_seen,
+                    self._water_problem,
+                    now,
+                )
+            )
+        return ForceEstimate(
+            t=now,
+            wind_n=self._wind.n if wind_ok else None,
+            wind_e=self._wind.e if wind_ok else None,
+            current_n=current_filter.n if current_ok else None,
+            current_e=current_filter.e if current_ok else None,
+            wind_valid=wind_ok,
+            current_valid=current_ok,
+            current_partial=along_ok,
+            wind_sigma_m_s=self._wind.sigma if wind_ok else None,
+            current_sigma_m_s=current_filter.sigma if current_ok else None,
+            reason="; ".join(reasons) if reasons else None,
+        )

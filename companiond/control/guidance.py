@@ -1,0 +1,217 @@
+"""Guidance: the intermediate waypoint (the "carrot") and speed for one leg, as pure math.
+
+The autopilot flies pure pursuit toward whatever point it is sent, so the carrot is a point
+on the leg `lookahead_m` ahead of the boat's projection, re-sent every tick. A lookahead
+controller alone settles at a steady cross-track offset of about L·v_c/U in a cross drift
+v_c; the feed-forward cancels it by shifting the carrot *upstream*, against the predicted
+drift, so the boat's heading carries the crab angle it needs and the drift brings it back
+onto the line.
+
+With the drift split into an along-track part d_a and a cross-track part d_x (positive to
+the right of A→B), and U the cruise speed:
+
+* speed through the water V = hypot(U - d_a, d_x), clamped to [min_speed, max_speed], so
+  the speed made good along the leg stays at cruise;
+* the water-relative velocity must have a cross component -d_x; pointed at a carrot L ahead
+  that needs a cross shift of L · d_x / sqrt(V² - d_x²). With no along drift and no clamp
+  this is d_x · L / U: the drift over the time it takes to reach the carrot;
+* the shift is clamped to `max_offset_m`.
+
+Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
+kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
+It is a deliberate, clamped addition in the spirit of MOOS-IvP's BHV_Waypoint lead/slip
+parameters: frozen while the boat is far off the line (turns, run-in) so it cannot wind up.
+
+Sign conventions: NED metres; cross-track error positive right of A→B (`geo.cross_track`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from companiond import geo
+
+Point = tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class GuidanceParams:
+    """Every guidance parameter, named, documented and defaulted in one place."""
+
+    # Distance of the carrot ahead of the boat's projection on the leg (m). Longer is
+    # smoother and slower to correct; it must exceed the autopilot's braking distance.
+    lookahead_m: float = 10.0
+    # Largest sideways shift of the carrot off the line (m).
+    max_offset_m: float = 15.0
+    # Limits of the commanded speed through the water (m/s).
+    min_speed_m_s: float = 0.5
+    max_speed_m_s: float = 5.0
+    # Integral ("slip") term on the residual cross-track error.
+    slip_enabled: bool = True
+    # Integral gain (1/s): slip grows by gain × xte per second. About U/(4L) or less keeps the
+    # lookahead loop plus integrator critically damped or slower (0.075/s at 3 m/s, 10 m).
+    slip_gain_per_s: float = 0.04
+    # Largest integral shift (m); a deliberate, small authority.
+    slip_max_m: float = 4.0
+    # The integrator only runs while |xte| is below this (m): no wind-up in turns or run-ins.
+    slip_radius_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "lookahead_m",
+            "max_offset_m",
+            "min_speed_m_s",
+            "max_speed_m_s",
+            "slip_gain_per_s",
+            "slip_max_m",
+            "slip_radius_m",
+        ):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0 or (v == 0 and name == "lookahead_m"):
+                raise ValueError(f"GuidanceParams.{name} must be finite and positive, got {v}")
+        if self.min_speed_m_s > self.max_speed_m_s:
+            raise ValueError("GuidanceParams: min_speed_m_s must not exceed max_speed_m_s")
+
+
+@dataclass(frozen=True, slots=True)
+class GuidanceResult:
+    """The setpoint for this tick and how it was made."""
+
+    target_n: float
+    target_e: float
+    speed_m_s: float
+    offset_n: float  # the applied shift from the plain carrot on the line (m)
+    offset_e: float
+    offset_clamped: bool
+    along_m: float  # the boat's projection distance along the leg from A (m)
+    xte_m: float  # signed cross-track error, + right of A→B (m)
+    lookahead_m: float = 0.0  # the lookahead actually used (shrinks near B)
+    speed_clamped: bool = False
+    slip_m: float = 0.0  # the integral part of the shift included above (m, + = to the left)
+
+
+def _require_finite(**values: float) -> None:
+    bad = [f"{k}={v}" for k, v in values.items() if not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"guidance refuses non-finite input: {', '.join(bad)}")
+
+
+def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
+    a: Point,
+    b: Point,
+    pos: Point,
+    drift: Point,
+    cruise_m_s: float,
+    params: GuidanceParams,
+    *,
+    final_leg: bool = True,
+    slip_m: float = 0.0,
+) -> GuidanceResult:
+    """The carrot for leg A→B: lookahead on the line, shifted against the predicted drift.
+
+    `drift` is the predicted displacement rate (N, E, m/s); zero gives the plain carrot.
+    On the final leg the lookahead shrinks so the carrot lands on B; on other legs it may
+    run past B on the line's extension, so the autopilot does not brake before the turn
+    (the mission switches legs at its acceptance radius). `slip_m` is the integral shift
+    from `SlipIntegrator` (positive moves the carrot to the left of A→B); it is ignored
+    when `params.slip_enabled` is False. Raises ValueError for non-finite input.
+    """
+    _require_finite(
+        a_n=a[0],
+        a_e=a[1],
+        b_n=b[0],
+        b_e=b[1],
+        pos_n=pos[0],
+        pos_e=pos[1],
+        drift_n=drift[0],
+        drift_e=drift[1],
+        cruise_m_s=cruise_m_s,
+        slip_m=slip_m,
+    )
+    if cruise_m_s <= 0:
+        raise ValueError(f"cruise speed must be positive, got {cruise_m_s}")
+    xte, along = geo.cross_track(a, b, pos)  # raises on a zero-length leg
+    length = math.hypot(b[0] - a[0], b[1] - a[1])
+    un, ue = (b[0] - a[0]) / length, (b[1] - a[1]) / length
+    # Right of track, the leg's unit vector turned 90° clockwise.
+    rn, re = -ue, un
+
+    s = min(max(along, 0.0), length)
+    s_target = min(s + params.lookahead_m, length) if final_leg else s + params.lookahead_m
+    ahead = s_target - s
+
+    d_along = drift[0] * un + drift[1] * ue
+    d_cross = drift[0] * rn + drift[1] * re
+
+    wanted = math.hypot(cruise_m_s - d_along, d_cross)
+    speed = min(max(wanted, params.min_speed_m_s), params.max_speed_m_s)
+    speed_clamped = speed != wanted
+
+    # Shift to the left (against a rightward drift) by the crab angle's tangent times `ahead`.
+    clamp = params.max_offset_m
+    if abs(d_cross) < speed:
+        shift = ahead * d_cross / math.sqrt(speed * speed - d_cross * d_cross)
+    else:
+        # The drift across is faster than the boat can go: push as hard as allowed.
+        shift = math.copysign(clamp, d_cross) if d_cross else 0.0
+    slip = slip_m if params.slip_enabled else 0.0
+    total = shift + slip
+    clamped = abs(total) > clamp
+    if clamped:
+        total = math.copysign(clamp, total)
+
+    off_n, off_e = -total * rn, -total * re
+    target_n = a[0] + un * s_target + off_n
+    target_e = a[1] + ue * s_target + off_e
+    _require_finite(target_n=target_n, target_e=target_e, speed=speed)
+    return GuidanceResult(
+        target_n=target_n,
+        target_e=target_e,
+        speed_m_s=speed,
+        offset_n=off_n,
+        offset_e=off_e,
+        offset_clamped=clamped,
+        along_m=along,
+        xte_m=xte,
+        lookahead_m=ahead,
+        speed_clamped=speed_clamped,
+        slip_m=slip,
+    )
+
+
+def plain_carrot(
+    a: Point, b: Point, pos: Point, cruise_m_s: float, params: GuidanceParams, **kw: bool
+) -> GuidanceResult:
+    """The carrot with no feed-forward and no integral: what control mode `off` flies."""
+    return carrot(a, b, pos, (0.0, 0.0), cruise_m_s, params, slip_m=0.0, **kw)
+
+
+class SlipIntegrator:
+    """The bounded integral of cross-track error that feeds `carrot(slip_m=...)`.
+
+    The loop owns one, calls `update` every tick with the leg's cross-track error and the
+    tick's duration, and `reset` on every leg change, mode change or pause.
+    """
+
+    def __init__(self, params: GuidanceParams) -> None:
+        self.params = params
+        self.slip_m = 0.0
+
+    def reset(self) -> None:
+        """Forget the accumulated shift."""
+        self.slip_m = 0.0
+
+    def update(self, xte_m: float, dt_s: float) -> float:
+        """Integrate one tick and return the new shift (m, + = to the left of A→B)."""
+        p = self.params
+        if not p.slip_enabled:
+            self.slip_m = 0.0
+            return 0.0
+        if not (math.isfinite(xte_m) and math.isfinite(dt_s)) or dt_s <= 0:
+            return self.slip_m
+        if abs(xte_m) <= p.slip_radius_m:
+            # Right of the line (xte > 0) means the carrot must move further left.
+            self.slip_m += p.slip_gain_per_s * xte_m * min(dt_s, 1.0)
+            self.slip_m = max(-p.slip_max_m, min(p.slip_max_m, self.slip_m))
+        return self.slip_m

@@ -1,0 +1,326 @@
+"""Missions: validated legs in local NED, progress along them, and their life cycle.
+
+States: ``idle → running → paused ↔ running → done | aborted``. A mission is built with
+`Mission.from_waypoints`, which refuses a bad one with a `MissionError` carrying a slug
+`code` and a message for a person. `update(n, e)` tracks the active leg and switches to
+the next one at the acceptance radius or when the boat has passed the leg's end.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from companiond import geo
+
+
+class MissionError(ValueError):
+    """A mission that cannot be flown, or a command that is illegal now; `code` is a slug."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+    def as_dict(self) -> dict[str, str]:
+        """The `error` object of a command result."""
+        return {"code": self.code, "message": self.message}
+
+
+class MissionState(StrEnum):
+    """Where a mission is in its life cycle."""
+
+    IDLE = "idle"
+    RUNNING = "running"
+    PAUSED = "paused"
+    DONE = "done"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A WGS84 waypoint, decimal degrees."""
+
+    lat: float
+    lon: float
+
+
+@dataclass(frozen=True, slots=True)
+class Leg:
+    """One straight leg A→B in local NED metres."""
+
+    a_n: float
+    a_e: float
+    b_n: float
+    b_e: float
+    length: float
+
+    @property
+    def a(self) -> tuple[float, float]:
+        """The start (N, E)."""
+        return self.a_n, self.a_e
+
+    @property
+    def b(self) -> tuple[float, float]:
+        """The end (N, E)."""
+        return self.b_n, self.b_e
+
+
+@dataclass(frozen=True, slots=True)
+class MissionProgress:
+    """Where the boat is relative to the active leg."""
+
+    leg: int  # index of the leg reported (the last one once done)
+    a_n: float
+    a_e: float
+    b_n: float
+    b_e: float
+    along_m: float  # projection distance from A along the leg
+    progress: float  # along / length, clamped to 0..1
+    xte_m: float  # signed, + right of A→B
+    distance_to_end_m: float  # straight-line distance to B
+    leg_changed: bool  # this update switched to a new leg (or finished the last)
+    state: MissionState
+    final_leg: bool
+
+    @property
+    def a(self) -> tuple[float, float]:
+        """The leg's start (N, E)."""
+        return self.a_n, self.a_e
+
+    @property
+    def b(self) -> tuple[float, float]:
+        """The leg's end (N, E)."""
+        return self.b_n, self.b_e
+
+
+def _as_waypoint(w: Any, i: int) -> Waypoint:
+    if isinstance(w, Waypoint):
+        lat, lon = w.lat, w.lon
+    else:
+        try:
+            lat, lon = (float(v) for v in w)
+        except (TypeError, ValueError) as exc:
+            raise MissionError(
+                "invalid_coordinate", f"waypoint {i} is not a (lat, lon) pair: {w!r}"
+            ) from exc
+    if not isinstance(lat, int | float) or not isinstance(lon, int | float):
+        raise MissionError("invalid_coordinate", f"waypoint {i} has non-numeric coordinates")
+    if not geo.valid_lat_lon(float(lat), float(lon)):
+        raise MissionError(
+            "invalid_coordinate",
+            f"waypoint {i} ({lat}, {lon}) is not a finite lat/lon in range",
+        )
+    return Waypoint(float(lat), float(lon))
+
+
+def _check_fence(fence: Sequence[tuple[float, float]], waypoints: Sequence[Waypoint]) -> None:
+    from shapely.geometry import LineString, Point, Polygon
+
+    if len(fence) < 3:
+        raise MissionError("invalid_geofence", "a geofence needs at least 3 vertices")
+    for i, (lat, lon) in enumerate(fence):
+        if not geo.valid_lat_lon(lat, lon):
+            raise MissionError("invalid_geofence", f"geofence vertex {i} ({lat}, {lon}) is invalid")
+    # shapely works in (x, y) = (lon, lat); small fences make the planar test exact enough.
+    poly = Polygon([(lon, lat) for lat, lon in fence])
+    if not poly.is_valid or poly.area == 0.0:
+        from shapely.validation import explain_validity
+
+        raise MissionError(
+            "invalid_geofence", f"the geofence is not a simple polygon: {explain_validity(poly)}"
+        )
+    for i, w in enumerate(waypoints):
+        if not poly.covers(Point(w.lon, w.lat)):
+            raise MissionError(
+                "outside_geofence", f"waypoint {i} ({w.lat}, {w.lon}) is outside the geofence"
+            )
+    for i in range(len(waypoints) - 1):
+        a, b = waypoints[i], waypoints[i + 1]
+        if not poly.covers(LineString([(a.lon, a.lat), (b.lon, b.lat)])):
+            raise MissionError("outside_geofence", f"leg {i} leaves the geofence")
+
+
+class Mission:
+    """An ordered list of legs with its progress and life cycle; pure, no I/O."""
+
+    def __init__(
+        self,
+        waypoints: Sequence[Waypoint],
+        legs: Sequence[Leg],
+        origin: geo.Origin,
+        speed_m_s: float,
+        acceptance_radius_m: float,
+    ) -> None:
+        self.waypoints: tuple[Waypoint, ...] = tuple(waypoints)
+        self.legs: list[Leg] = list(legs)
+        self.origin = origin
+        self.speed_m_s = speed_m_s
+        self.acceptance_radius_m = acceptance_radius_m
+        self._state = MissionState.IDLE
+        self._leg = 0
+        self._last: MissionProgress | None = None
+
+    @classmethod
+    def from_waypoints(
+        cls,
+        waypoints: Sequence[tuple[float, float]] | Sequence[Waypoint],
+        *,
+        speed_m_s: float,
+        max_waypoints: int,
+        min_leg_m: float = 0.5,
+        geofence: Sequence[tuple[float, float]] = (),
+        acceptance_radius_m: float = 3.0,
+        origin: geo.Origin | None = None,
+    ) -> Mission:
+        """Validate waypoints and build the mission; raise MissionError with a reason."""
+        if isinstance(speed_m_s, bool) or not isinstance(speed_m_s, int | float):
+            raise MissionError("invalid_speed", f"speed must be a number, got {speed_m_s!r}")
+        if not (math.isfinite(speed_m_s) and speed_m_s > 0):
+            raise MissionError("invalid_speed", f"speed must be finite and positive: {speed_m_s}")
+        if not (math.isfinite(acceptance_radius_m) and acceptance_radius_m > 0):
+            raise MissionError(
+                "invalid_acceptance_radius",
+                f"acceptance radius must be finite and positive: {acceptance_radius_m}",
+            )
+        if len(waypoints) < 2:
+            raise MissionError(
+                "too_few_waypoints", f"a mission needs at least 2 waypoints, got {len(waypoints)}"
+            )
+        if len(waypoints) > max_waypoints:
+            raise MissionError(
+                "too_many_waypoints",
+                f"{len(waypoints)} waypoints is more than the maximum of {max_waypoints}",
+            )
+        wps = [_as_waypoint(w, i) for i, w in enumerate(waypoints)]
+        if geofence:
+            _check_fence(geofence, wps)
+        org = origin if origin is not None else geo.Origin(wps[0].lat, wps[0].lon)
+        points = [org.to_ned(w.lat, w.lon) for w in wps]
+        legs: list[Leg] = []
+        for i in range(len(points) - 1):
+            (an, ae), (bn, be) = points[i], points[i + 1]
+            length = math.hypot(bn - an, be - ae)
+            if not length >= min_leg_m:
+                raise MissionError(
+                    "zero_length_leg",
+                    f"leg {i} (waypoint {i} to {i + 1}) is {length:.2f} m long; "
+                    f"the minimum is {min_leg_m} m",
+                )
+            legs.append(Leg(an, ae, bn, be, length))
+        return cls(wps, legs, org, float(speed_m_s), acceptance_radius_m)
+
+    # -- life cycle -------------------------------------------------------------------
+
+    @property
+    def state(self) -> MissionState:
+        """The current life-cycle state."""
+        return self._state
+
+    @property
+    def active_leg(self) -> int | None:
+        """Index of the leg being flown (or paused on); None when idle, done or aborted."""
+        if self._state in (MissionState.RUNNING, MissionState.PAUSED):
+            return self._leg
+        return None
+
+    @property
+    def finished(self) -> bool:
+        """True once done or aborted."""
+        return self._state in (MissionState.DONE, MissionState.ABORTED)
+
+    def _transition(self, allowed: tuple[MissionState, ...], to: MissionState, verb: str) -> None:
+        if self._state not in allowed:
+            raise MissionError("invalid_state", f"cannot {verb} a mission that is {self._state}")
+        self._state = to
+
+    def start(self) -> None:
+        """idle → running, on the first leg."""
+        self._transition((MissionState.IDLE,), MissionState.RUNNING, "start")
+        self._leg = 0
+
+    def pause(self) -> None:
+        """running → paused."""
+        self._transition((MissionState.RUNNING,), MissionState.PAUSED, "pause")
+
+    def resume(self) -> None:
+        """paused → running, on the same leg."""
+        self._transition((MissionState.PAUSED,), MissionState.RUNNING, "resume")
+
+    def abort(self) -> None:
+        """idle, running or paused → aborted."""
+        self._transition(
+            (MissionState.IDLE, MissionState.RUNNING, MissionState.PAUSED),
+            MissionState.ABORTED,
+            "abort",
+        )
+
+    # -- tracking ---------------------------------------------------------------------
+
+    def _progress(self, i: int, n: float, e: float, changed: bool) -> MissionProgress:
+        leg = self.legs[i]
+        xte, along = geo.cross_track(leg.a, leg.b, (n, e))
+        return MissionProgress(
+            leg=i,
+            a_n=leg.a_n,
+            a_e=leg.a_e,
+            b_n=leg.b_n,
+            b_e=leg.b_e,
+            along_m=along,
+            progress=min(max(along / leg.length, 0.0), 1.0),
+            xte_m=xte,
+            distance_to_end_m=math.hypot(leg.b_n - n, leg.b_e - e),
+            leg_changed=changed,
+            state=self._state,
+            final_leg=i == len(self.legs) - 1,
+        )
+
+    def _leg_complete(self, i: int, n: float, e: float) -> bool:
+        leg = self.legs[i]
+        if math.hypot(leg.b_n - n, leg.b_e - e) <= self.acceptance_radius_m:
+            return True
+        _, along = geo.cross_track(leg.a, leg.b, (n, e))
+        return along > leg.length
+
+    def update(self, n: float, e: float) -> MissionProgress:
+        """Track the boat at (n, e) NED; switch legs only while running."""
+        if not (math.isfinite(n) and math.isfinite(e)):
+            raise ValueError(f"mission update refuses a non-finite position ({n}, {e})")
+        changed = False
+        if self._state is MissionState.RUNNING:
+            # A fast boat or a short leg may complete more than one leg in one tick.
+            while self._leg_complete(self._leg, n, e):
+                changed = True
+                if self._leg == len(self.legs) - 1:
+                    self._state = MissionState.DONE
+                    break
+                self._leg += 1
+        self._last = self._progress(self._leg, n, e, changed)
+        return self._last
+
+    @property
+    def last_progress(self) -> MissionProgress | None:
+        """The latest `update` result, or None before the first."""
+        return self._last
+
+    def leg_to_geodetic(self, i: int) -> tuple[Waypoint, Waypoint]:
+        """Leg i's ends as WGS84 waypoints."""
+        return self.waypoints[i], self.waypoints[i + 1]
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready snapshot for the MQTT state topic."""
+        last = self._last
+        return {
+            "state": str(self._state),
+            "leg": self.active_leg,
+            "n_legs": len(self.legs),
+            "speed_m_s": self.speed_m_s,
+            "acceptance_radius_m": self.acceptance_radius_m,
+            "origin": {"lat": self.origin.lat, "lon": self.origin.lon},
+            "waypoints": [{"lat": w.lat, "lon": w.lon} for w in self.waypoints],
+            "progress": None if last is None else round(last.progress, 4),
+            "xte_m": None if last is None or self.active_leg is None else last.xte_m,
+        }
