@@ -1,0 +1,918 @@
+"""The autopilot link on MAVSDK 4.x: connect, telemetry, offboard, hold, and its own watchdog.
+
+`Vehicle` is the one place that talks to PX4. It is an async context manager: entering it
+connects (a MAVSDK connection URL), waits for the autopilot, fetches PX4's GPS global origin
+(the origin of PX4's local NED frame) and starts the telemetry streams in one TaskGroup;
+leaving it puts the boat in HOLD if it was in OFFBOARD, whatever the reason for leaving.
+
+Why a watchdog of our own: MAVSDK re-sends the last offboard setpoint by itself at 20 Hz, so
+PX4's own offboard-loss failsafe (COM_OF_LOSS_T) never sees a daemon whose control loop has
+stalled. The control loop calls `kick()` every tick; when no kick arrives for
+``1/rate_hz + watchdog_margin_s`` while offboard is active, the watchdog stops offboard, which
+makes PX4 switch to HOLD. The check runs in its own thread, not in an asyncio task, because
+the most likely stall is code that blocks the event loop itself (a `time.sleep`, a blocking
+read, a long computation) and an asyncio task would be stalled with it. The thread calls the
+synchronous MAVSDK plugin directly: the native binding is thread-safe C, and ctypes releases
+the GIL for the call, so a stalled event loop cannot hold it up. If that stop fails (the link
+is down, PX4 refuses) the thread keeps retrying until a stop succeeds or `hold()` and
+`start_offboard()` take over.
+
+Link loss: the link counts as up while MAVSDK reports the system connected and telemetry has
+arrived within ``heartbeat_timeout_s``. Transitions are logged and reported as events; while
+the link is down nothing is sent (`send_setpoint` raises `VehicleError`). MAVSDK picks the
+vehicle up again by itself when its messages return; for serial and TCP links, where the
+device or socket may have gone, the connection is also re-added after a while. On recovery
+the origin is fetched again, because a PX4 that rebooted may have a new one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import logging
+import math
+import threading
+import time
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Final, Literal, Self
+
+from companiond.config import VehicleConfig
+from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
+from companiond.state import VehicleState
+
+log = logging.getLogger(__name__)
+
+EventKind = Literal["link_lost", "link_restored", "watchdog", "mode"]
+EventCallback = Callable[[str, str], None]
+
+# A setpoint further than this from PX4's origin is a bug, not a survey line: the local
+# tangent plane is also no longer accurate out there.
+MAX_SETPOINT_RANGE_M: Final = 50_000.0
+MAX_SPEED_M_S: Final = 20.0
+# How long PX4 gets to show a mode or arming change in its heartbeat.
+CONFIRM_TIMEOUT_S: Final = 3.0
+# Telemetry rates asked of PX4.
+POSITION_RATE_HZ: Final = 10.0
+SLOW_RATE_HZ: Final = 2.0
+ORIGIN_TIMEOUT_S: Final = 5.0
+ORIGIN_RETRY_S: Final = 5.0
+# After this long without a link, serial and TCP connections are added again.
+READD_AFTER_S: Final = 5.0
+LINK_POLL_S: Final = 0.1
+_STREAM_BACKOFF_MIN_S: Final = 0.5
+_STREAM_BACKOFF_MAX_S: Final = 5.0
+
+# MAVLink numbers used for the raw mission (the autopilot-alone baseline).
+_MAV_FRAME_MISSION: Final = 2
+_MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: Final = 6
+_MAV_CMD_NAV_WAYPOINT: Final = 16
+_MAV_CMD_DO_CHANGE_SPEED: Final = 178
+_SPEED_TYPE_GROUND: Final = 1
+
+
+class VehicleError(RuntimeError):
+    """The autopilot could not be reached or refused a command; the message says which."""
+
+
+def _mode_name(mode: Any) -> str:
+    """A MAVSDK FlightMode enum as PX4's name for it."""
+    name = str(getattr(mode, "name", mode))
+    return "RTL" if name == "RETURN_TO_LAUNCH" else name
+
+
+def validate_setpoint(lat: float, lon: float, speed_m_s: float | None) -> None:
+    """Raise ValueError for a setpoint that must never reach the autopilot."""
+    if not valid_lat_lon(lat, lon):
+        raise ValueError(f"setpoint ({lat}, {lon}) is not a finite, in-range lat/lon")
+    if speed_m_s is not None and not (math.isfinite(speed_m_s) and speed_m_s >= 0.0):
+        raise ValueError(f"setpoint speed {speed_m_s} m/s is not a finite, non-negative number")
+    if speed_m_s is not None and speed_m_s > MAX_SPEED_M_S:
+        raise ValueError(f"setpoint speed {speed_m_s} m/s exceeds {MAX_SPEED_M_S} m/s")
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """What was last sent to the autopilot, in both frames when the origin is known."""
+
+    lat: float
+    lon: float
+    north_m: float | None
+    east_m: float | None
+    yaw_deg: float
+    speed_m_s: float | None
+    t: float
+
+
+class Watchdog:
+    """Trips from its own thread when `kick()` stops arriving while it is armed.
+
+    `on_trip(late_s)` runs in the watchdog thread and returns True once the vehicle is
+    safe; on False it is called again every `retry_s` until it succeeds or `disarm()`.
+    """
+
+    def __init__(
+        self,
+        timeout_s: float,
+        on_trip: Callable[[float], bool],
+        *,
+        poll_s: float = 0.02,
+        retry_s: float = 0.5,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "companiond-watchdog",
+    ) -> None:
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"watchdog timeout {timeout_s} s must be positive")
+        self.timeout_s = timeout_s
+        self._on_trip = on_trip
+        self._poll_s = poll_s
+        self._retry_s = retry_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._armed = False
+        self._last_kick = clock()
+        self._tripped = False
+        self._pending = False
+        self._next_retry = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        """Start the checking thread."""
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the checking thread and wait for it (a trip in progress finishes first)."""
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=10.0)
+
+    def arm(self) -> None:
+        """Guard from now on; counts as a kick and clears an earlier trip."""
+        with self._lock:
+            self._armed = True
+            self._tripped = False
+            self._pending = False
+            self._last_kick = self._clock()
+
+    def disarm(self) -> None:
+        """Stop guarding (offboard ended by other means); also ends any retrying."""
+        with self._lock:
+            self._armed = False
+            self._pending = False
+
+    def kick(self) -> None:
+        """The control loop is alive."""
+        # A plain float store is atomic under the GIL; no lock on the hot path.
+        self._last_kick = self._clock()
+
+    @property
+    def armed(self) -> bool:
+        """True while guarding."""
+        return self._armed
+
+    @property
+    def tripped(self) -> bool:
+        """True after a trip, until the next `arm()`."""
+        return self._tripped
+
+    def due(self, now: float) -> float | None:
+        """How late the loop is if the trip action must run now, else None (the decision)."""
+        with self._lock:
+            late = now - self._last_kick
+            if self._armed and late > self.timeout_s:
+                self._armed = False
+                self._tripped = True
+                self._pending = True
+                self._next_retry = now
+            if self._pending and now >= self._next_retry:
+                self._next_retry = now + self._retry_s
+                return late
+            return None
+
+    def _settle(self, ok: bool) -> None:
+        with self._lock:
+            if ok:
+                self._pending = False
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._poll_s):
+            late = self.due(self._clock())
+            if late is None:
+                continue
+            try:
+                ok = self._on_trip(late)
+            except Exception:
+                log.exception("watchdog trip action failed; retrying")
+                ok = False
+            self._settle(ok)
+
+
+class Vehicle:
+    """The PX4 link through MAVSDK: telemetry snapshot, offboard setpoints, HOLD, watchdog."""
+
+    def __init__(self, cfg: VehicleConfig, *, rate_hz: float = 10.0) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz {rate_hz} must be positive")
+        self._cfg = cfg
+        self._rate_hz = rate_hz
+        self._callbacks: list[EventCallback] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._mavsdk: Any = None
+        self._conn_handle: Any = None
+        self._system: Any = None
+        self._telemetry: Any = None
+        self._action: Any = None
+        self._offboard: Any = None
+        self._offboard_sync: Any = None
+        self._mission: Any = None
+        self._runner: asyncio.Task[None] | None = None
+        self._watchdog = Watchdog(1.0 / rate_hz + cfg.watchdog_margin_s, self._watchdog_trip)
+        self._origin: Origin | None = None
+        self._link_up = False
+        self._last_rx = -math.inf
+        self._down_since: float | None = None
+        self._setpoint: Setpoint | None = None
+        self._offboard_wanted = False
+        self._speed_warned = False
+        # Latest telemetry parts; the snapshot is assembled from them on demand.
+        self._lat = math.nan
+        self._lon = math.nan
+        self._position_t: float | None = None
+        self._v_north = 0.0
+        self._v_east = 0.0
+        self._heading: float | None = None
+        self._flight_mode = "UNKNOWN"
+        self._armed = False
+        self._battery: float | None = None
+        self._health: Any = None
+        self._changed = asyncio.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def __aenter__(self) -> Self:
+        """Connect, wait for the autopilot, fetch the origin, start telemetry and watchdog."""
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        self._loop = asyncio.get_running_loop()
+        _route_mavsdk_logs()
+        self._mavsdk = Mavsdk(
+            Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        )
+        try:
+            await self._connect()
+        except BaseException:
+            self._mavsdk.destroy()
+            self._mavsdk = None
+            raise
+        self._watchdog.start()
+        self._runner = asyncio.create_task(self._run(), name="vehicle")
+        return self
+
+    async def _connect(self) -> None:
+        from mavsdk.asyncio import MavsdkConnectionError
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        url = self._cfg.connection
+        try:
+            self._conn_handle = await self._mavsdk.add_any_connection(url)
+        except MavsdkConnectionError as exc:
+            raise VehicleError(f"cannot open the autopilot connection {url}: {exc}") from exc
+        log.info("waiting up to %.1f s for an autopilot on %s", self._cfg.connect_timeout_s, url)
+        system = await self._mavsdk.first_autopilot(timeout_s=self._cfg.connect_timeout_s)
+        if system is None:
+            raise VehicleError(
+                f"no autopilot heartbeat on {url} within {self._cfg.connect_timeout_s:.1f} s "
+                "(check the connection URL, the cable or radio, and that PX4 is running)"
+            )
+        self._system = system
+        self._telemetry = TelemetryAsync(system)
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        # The watchdog thread calls the synchronous plugin under the async wrapper: the
+        # same MAVSDK object, so its stop also ends MAVSDK's own 20 Hz setpoint stream.
+        self._offboard_sync = self._offboard._plugin
+        self._mission = MissionRawAsync(system)
+        self._link_up = True
+        self._last_rx = time.monotonic()
+        log.info("autopilot found on %s (system id %d)", url, await system.get_system_id())
+        await self._set_rates()
+        await self._fetch_origin()
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Leave the boat in HOLD if it was in OFFBOARD, then tear MAVSDK down."""
+        self._watchdog.disarm()
+        cancelled = False
+        try:
+            if self._offboard_wanted or self._flight_mode == "OFFBOARD":
+                cancelled = await _finish_despite_cancel(self._exit_hold())
+        finally:
+            self._watchdog.close()
+            if self._runner is not None:
+                self._runner.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._runner
+                self._runner = None
+            if self._mavsdk is not None:
+                self._mavsdk.destroy()
+                self._mavsdk = None
+        if cancelled:
+            raise asyncio.CancelledError
+
+    async def _exit_hold(self) -> None:
+        """Stop offboard on the way out; fall back to a plain HOLD command."""
+        log.info("leaving: stopping offboard so the boat holds")
+        try:
+            await self._stop_offboard_or_hold()
+        except VehicleError:
+            log.exception("could not put the boat in HOLD on exit")
+        else:
+            if not await self._wait_mode(lambda m: m != "OFFBOARD", CONFIRM_TIMEOUT_S):
+                log.error("the boat still reports OFFBOARD after the stop on exit")
+
+    async def _run(self) -> None:
+        telemetry = self._telemetry
+        async with asyncio.TaskGroup() as tg:
+            streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
+                ("position", telemetry.subscribe_position, self._on_position),
+                ("velocity", telemetry.subscribe_velocity_ned, self._on_velocity),
+                ("heading", telemetry.subscribe_heading, self._on_heading),
+                ("flight mode", telemetry.subscribe_flight_mode, self._on_flight_mode),
+                ("armed", telemetry.subscribe_armed, self._on_armed),
+                ("battery", telemetry.subscribe_battery, self._on_battery),
+                ("health", telemetry.subscribe_health, self._on_health),
+            ]
+            for name, subscribe, handle in streams:
+                tg.create_task(self._stream(name, subscribe, handle), name=f"vehicle {name}")
+            tg.create_task(self._watch_link(), name="vehicle link")
+            if self._origin is None:
+                tg.create_task(self._origin_until_known(), name="vehicle origin")
+
+    # ------------------------------------------------------------------ public API
+
+    def on_event(self, cb: EventCallback) -> None:
+        """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode."""
+        self._callbacks.append(cb)
+
+    def snapshot(self) -> VehicleState | None:
+        """The latest vehicle state; None before the first position arrives."""
+        if self._position_t is None:
+            return None
+        heading = self._heading
+        if heading is None:
+            # No heading yet: the course over ground is the best a boat has.
+            heading = bearing_of(self._v_north, self._v_east)
+        return VehicleState(
+            t=time.monotonic(),
+            lat=self._lat,
+            lon=self._lon,
+            v_north_m_s=self._v_north,
+            v_east_m_s=self._v_east,
+            heading_rad=heading,
+            flight_mode=self._flight_mode,
+            armed=self._armed,
+            battery_remaining=self._battery,
+            connected=self.connected,
+            position_t=self._position_t,
+        )
+
+    @property
+    def connected(self) -> bool:
+        """True while MAVSDK sees the autopilot and telemetry arrived within the timeout."""
+        if self._system is None:
+            return False
+        fresh = time.monotonic() - self._last_rx < self._cfg.heartbeat_timeout_s
+        return fresh and bool(self._system._system.is_connected())
+
+    @property
+    def origin(self) -> Origin | None:
+        """PX4's local NED origin (its GPS global origin), once known."""
+        return self._origin
+
+    @property
+    def flight_mode(self) -> str:
+        """PX4's current flight mode name as last reported."""
+        return self._flight_mode
+
+    @property
+    def last_setpoint(self) -> Setpoint | None:
+        """The last setpoint sent."""
+        return self._setpoint
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        """True once the watchdog stopped offboard, until the next `start_offboard()`."""
+        return self._watchdog.tripped
+
+    @property
+    def watchdog_timeout_s(self) -> float:
+        """How long without a kick trips the watchdog."""
+        return self._watchdog.timeout_s
+
+    def kick(self) -> None:
+        """Tell the watchdog the control loop is alive; call it every tick."""
+        self._watchdog.kick()
+
+    async def wait_healthy(self, timeout_s: float | None = None) -> None:
+        """Wait until PX4 reports a global position and a home; raise VehicleError on timeout."""
+        limit = self._cfg.health_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + limit
+        while True:
+            missing = self._health_missing()
+            if not missing:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise VehicleError(
+                    f"autopilot not healthy after {limit:.1f} s: {', '.join(missing)}"
+                )
+            await self._wait_change(left)
+
+    async def arm(self) -> None:
+        """Arm; raise VehicleError if PX4 refuses or does not report armed."""
+        from mavsdk.exceptions import MavsdkError
+
+        self._require_link("arm")
+        try:
+            await self._action.arm()
+        except MavsdkError as exc:
+            raise VehicleError(f"arming refused: {exc}") from exc
+        if not await self._wait_for(lambda: self._armed, CONFIRM_TIMEOUT_S):
+            raise VehicleError(f"PX4 accepted arming but is not armed after {CONFIRM_TIMEOUT_S} s")
+        log.info("armed")
+
+    async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
+        """Send a position target (with its speed as a velocity feed-forward, when given).
+
+        Raises ValueError for a bad target before anything is sent, VehicleError when the
+        link is down or MAVSDK refuses. Yaw points from the boat to the target.
+        """
+        from mavsdk.asyncio.plugins.offboard import (
+            PositionGlobalYaw,
+            PositionNedYaw,
+            VelocityNedYaw,
+        )
+        from mavsdk.exceptions import MavsdkError
+
+        validate_setpoint(lat, lon, speed_m_s)
+        origin = self._origin
+        north = east = None
+        if origin is not None:
+            north, east = origin.to_ned(lat, lon)
+            if math.hypot(north, east) > MAX_SETPOINT_RANGE_M:
+                raise ValueError(
+                    f"setpoint ({lat}, {lon}) is {math.hypot(north, east) / 1000:.1f} km from "
+                    f"PX4's origin; the limit is {MAX_SETPOINT_RANGE_M / 1000:.0f} km"
+                )
+        self._require_link("send a setpoint")
+        bearing = self._bearing_to(lat, lon)
+        yaw_deg = heading_deg(bearing)
+        try:
+            if north is not None and east is not None:
+                position = PositionNedYaw(north, east, 0.0, yaw_deg)
+                if speed_m_s is None:
+                    await self._offboard.set_position_ned(position)
+                else:
+                    vn, ve = vector_from_bearing(speed_m_s, bearing)
+                    velocity = VelocityNedYaw(vn, ve, 0.0, yaw_deg)
+                    await self._offboard.set_position_velocity_ned(position, velocity)
+            else:
+                if speed_m_s is not None and not self._speed_warned:
+                    self._speed_warned = True
+                    log.warning(
+                        "no PX4 origin yet: setpoints go as global positions, without speed"
+                    )
+                await self._offboard.set_position_global(
+                    PositionGlobalYaw(
+                        lat, lon, 0.0, yaw_deg, PositionGlobalYaw.AltitudeType.REL_HOME
+                    )
+                )
+        except MavsdkError as exc:
+            raise VehicleError(f"setpoint refused by MAVSDK: {exc}") from exc
+        self._setpoint = Setpoint(lat, lon, north, east, yaw_deg, speed_m_s, time.monotonic())
+
+    async def start_offboard(self) -> None:
+        """Enter OFFBOARD (a setpoint must have been sent); confirm it from telemetry."""
+        from mavsdk.exceptions import MavsdkError
+
+        if self._setpoint is None:
+            raise VehicleError("send a setpoint before starting offboard (PX4 requires one)")
+        self._require_link("start offboard")
+        # Guard from the moment PX4 may switch; the confirmation wait below kicks it itself.
+        self._watchdog.arm()
+        self._offboard_wanted = True
+        try:
+            await self._offboard.start()
+        except MavsdkError as exc:
+            self._watchdog.disarm()
+            self._offboard_wanted = False
+            raise VehicleError(f"offboard start refused: {exc}") from exc
+
+        def in_offboard() -> bool:
+            self._watchdog.kick()
+            return self._flight_mode == "OFFBOARD"
+
+        if not await self._wait_for(in_offboard, CONFIRM_TIMEOUT_S):
+            mode = self._flight_mode
+            await self.hold()
+            raise VehicleError(
+                f"PX4 did not enter OFFBOARD within {CONFIRM_TIMEOUT_S:.0f} s (mode {mode})"
+            )
+        self._watchdog.kick()
+        log.info("offboard started")
+
+    async def hold(self) -> None:
+        """Stop offboard (PX4 then holds) or command HOLD; idempotent; confirm from telemetry."""
+        self._watchdog.disarm()
+        if not self._offboard_wanted and self._flight_mode == "HOLD":
+            return
+        self._require_link("hold")
+        await self._stop_offboard_or_hold()
+        if not await self._wait_mode(lambda m: m == "HOLD", CONFIRM_TIMEOUT_S):
+            raise VehicleError(
+                f"PX4 did not report HOLD within {CONFIRM_TIMEOUT_S:.0f} s "
+                f"(mode {self._flight_mode})"
+            )
+        log.info("holding")
+
+    async def start_mission_mode(
+        self,
+        waypoints: Sequence[tuple[float, float]],
+        speed_m_s: float,
+        *,
+        acceptance_radius_m: float = 3.0,
+    ) -> None:
+        """Upload lat/lon waypoints with a speed as a PX4 mission and fly it in MISSION mode."""
+        from mavsdk.asyncio.plugins.mission_raw import MissionItem
+        from mavsdk.exceptions import MavsdkError
+
+        if len(waypoints) < 1:
+            raise ValueError("a mission needs at least one waypoint")
+        for lat, lon in waypoints:
+            validate_setpoint(lat, lon, speed_m_s)
+        self._require_link("start a mission")
+        if self._offboard_wanted:
+            await self.hold()
+        # The speed goes first as DO_CHANGE_SPEED, then one NAV_WAYPOINT per point.
+        items = [
+            MissionItem(
+                seq=0,
+                frame=_MAV_FRAME_MISSION,
+                command=_MAV_CMD_DO_CHANGE_SPEED,
+                current=1,
+                autocontinue=1,
+                param1=float(_SPEED_TYPE_GROUND),
+                param2=float(speed_m_s),
+                param3=-1.0,
+            )
+        ]
+        items += [
+            MissionItem(
+                seq=i,
+                frame=_MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                command=_MAV_CMD_NAV_WAYPOINT,
+                autocontinue=1,
+                param2=float(acceptance_radius_m),
+                param4=math.nan,  # yaw: PX4 chooses
+                x=round(lat * 1e7),
+                y=round(lon * 1e7),
+            )
+            for i, (lat, lon) in enumerate(waypoints, start=1)
+        ]
+        try:
+            await self._mission.upload_mission(items)
+            await self._mission.start_mission()
+        except MavsdkError as exc:
+            raise VehicleError(f"mission refused: {exc}") from exc
+        if not await self._wait_mode(lambda m: m == "MISSION", CONFIRM_TIMEOUT_S):
+            raise VehicleError(
+                f"PX4 did not enter MISSION within {CONFIRM_TIMEOUT_S:.0f} s "
+                f"(mode {self._flight_mode})"
+            )
+        log.info("mission of %d waypoints started at %.1f m/s", len(waypoints), speed_m_s)
+
+    async def mission_finished(self) -> bool:
+        """True when PX4 reports the uploaded mission finished."""
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            return bool(await self._mission.is_mission_finished())
+        except MavsdkError as exc:
+            raise VehicleError(f"mission progress unavailable: {exc}") from exc
+
+    # ------------------------------------------------------------------ internals
+
+    def _require_link(self, what: str) -> None:
+        if self._system is None:
+            raise VehicleError(f"cannot {what}: the vehicle is not connected (use `async with`)")
+        if not self.connected:
+            raise VehicleError(f"cannot {what}: the link to the autopilot is down")
+
+    def _bearing_to(self, lat: float, lon: float) -> float:
+        """Bearing from the boat to the target (the current heading when on top of it)."""
+        if self._position_t is None or not valid_lat_lon(self._lat, self._lon):
+            return self._heading or 0.0
+        north, east = Origin(self._lat, self._lon).to_ned(lat, lon)
+        if math.hypot(north, east) < 0.1:
+            return self._heading or 0.0
+        return bearing_of(north, east)
+
+    def _health_missing(self) -> list[str]:
+        h = self._health
+        if h is None:
+            return ["no health report yet"]
+        missing = []
+        if not h.is_global_position_ok:
+            missing.append("no global position")
+        if not h.is_home_position_ok:
+            missing.append("no home position")
+        return missing
+
+    async def _stop_offboard_or_hold(self) -> None:
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            if self._offboard_wanted or self._flight_mode == "OFFBOARD":
+                await self._offboard.stop()
+            else:
+                await self._action.hold()
+        except MavsdkError as first:
+            log.warning("offboard stop/hold failed (%s); sending HOLD", first)
+            try:
+                await self._action.hold()
+            except MavsdkError as exc:
+                raise VehicleError(f"PX4 refused HOLD: {exc}") from exc
+        self._offboard_wanted = False
+
+    def _watchdog_trip(self, late_s: float) -> bool:
+        """Runs in the watchdog thread: stop offboard without the event loop."""
+        text = (
+            f"control loop silent for {late_s:.2f} s (limit {self._watchdog.timeout_s:.2f} s): "
+            "stopping offboard so the boat holds"
+        )
+        log.error("watchdog: %s", text)
+        try:
+            self._offboard_sync.stop()
+        except Exception as exc:
+            log.exception("watchdog: offboard stop failed; will retry")
+            self._emit_threadsafe("watchdog", f"{text}; the stop failed ({exc}), retrying")
+            return False
+        self._offboard_wanted = False
+        self._emit_threadsafe("watchdog", text)
+        return True
+
+    def _emit_threadsafe(self, kind: EventKind, text: str) -> None:
+        loop = self._loop
+        if loop is None:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody to tell
+            loop.call_soon_threadsafe(self._emit, kind, text)
+
+    def _emit(self, kind: EventKind, text: str) -> None:
+        for cb in list(self._callbacks):
+            try:
+                cb(kind, text)
+            except Exception:
+                log.exception("vehicle event callback %r failed", cb)
+
+    def _touch(self) -> None:
+        self._last_rx = time.monotonic()
+        self._changed.set()
+
+    async def _wait_change(self, timeout_s: float) -> None:
+        self._changed.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._changed.wait(), timeout=min(timeout_s, 0.5))
+
+    async def _wait_for(self, cond: Callable[[], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            await self._wait_change(min(left, 0.1))
+        return True
+
+    async def _wait_mode(self, cond: Callable[[str], bool], timeout_s: float) -> bool:
+        return await self._wait_for(lambda: cond(self._flight_mode), timeout_s)
+
+    async def _stream(
+        self,
+        name: str,
+        subscribe: Callable[[], AsyncIterator[Any]],
+        handle: Callable[[Any], None],
+    ) -> None:
+        """Run one telemetry stream forever; log and restart it when it fails or ends."""
+        backoff = _STREAM_BACKOFF_MIN_S
+        while True:
+            try:
+                async with contextlib.aclosing(subscribe()) as items:  # type: ignore[type-var]
+                    async for item in items:
+                        handle(item)
+                        backoff = _STREAM_BACKOFF_MIN_S
+                log.warning("telemetry stream %s ended; restarting it", name)
+            except Exception:
+                log.exception("telemetry stream %s failed; restarting in %.1f s", name, backoff)
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2.0, _STREAM_BACKOFF_MAX_S)
+
+    def _on_position(self, p: Any) -> None:
+        lat, lon = float(p.latitude_deg), float(p.longitude_deg)
+        self._touch()
+        if not valid_lat_lon(lat, lon):
+            log.debug("ignoring position without a fix: (%s, %s)", lat, lon)
+            return
+        self._lat, self._lon = lat, lon
+        self._position_t = time.monotonic()
+
+    def _on_velocity(self, v: Any) -> None:
+        vn, ve = float(v.north_m_s), float(v.east_m_s)
+        self._touch()
+        if math.isfinite(vn) and math.isfinite(ve):
+            self._v_north, self._v_east = vn, ve
+
+    def _on_heading(self, h: Any) -> None:
+        deg = float(h.heading_deg)
+        self._touch()
+        if math.isfinite(deg):
+            self._heading = math.radians(deg) % (2.0 * math.pi)
+
+    def _on_flight_mode(self, mode: Any) -> None:
+        name = _mode_name(mode)
+        self._touch()
+        if name != self._flight_mode:
+            old, self._flight_mode = self._flight_mode, name
+            log.info("flight mode %s -> %s", old, name)
+            self._emit("mode", f"flight mode {old} -> {name}")
+            if old == "OFFBOARD" and self._offboard_wanted and not self._watchdog.tripped:
+                # PX4 left OFFBOARD by itself (failsafe, RC, another client).
+                log.warning("PX4 left OFFBOARD for %s without being asked", name)
+                self._offboard_wanted = False
+                self._watchdog.disarm()
+
+    def _on_armed(self, armed: Any) -> None:
+        self._touch()
+        self._armed = bool(armed)
+
+    def _on_battery(self, b: Any) -> None:
+        pct = float(b.remaining_percent)
+        self._touch()
+        self._battery = min(max(pct / 100.0, 0.0), 1.0) if math.isfinite(pct) else None
+
+    def _on_health(self, h: Any) -> None:
+        self._touch()
+        self._health = h
+
+    async def _set_rates(self) -> None:
+        """Ask PX4 for telemetry rates; a refusal is logged, the defaults still work."""
+        from mavsdk.exceptions import MavsdkError
+
+        t = self._telemetry
+        rates = [
+            ("position", t.set_rate_position, POSITION_RATE_HZ),
+            ("velocity", t.set_rate_velocity_ned, POSITION_RATE_HZ),
+            ("battery", t.set_rate_battery, SLOW_RATE_HZ),
+        ]
+        for name, setter, hz in rates:
+            try:
+                await setter(hz)
+            except MavsdkError as exc:
+                log.warning("PX4 refused %s telemetry at %.0f Hz: %s", name, hz, exc)
+
+    async def _fetch_origin(self) -> bool:
+        """Ask PX4 for its GPS global origin; True when known."""
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            o = await asyncio.wait_for(
+                self._telemetry.get_gps_global_origin(), timeout=ORIGIN_TIMEOUT_S
+            )
+            origin = Origin(float(o.latitude_deg), float(o.longitude_deg), _finite_or_zero(o))
+        except (MavsdkError, TimeoutError, ValueError) as exc:
+            log.warning(
+                "PX4 did not give its GPS global origin (%s); sending global setpoints until "
+                "it does",
+                exc or "timeout",
+            )
+            return False
+        if self._origin is not None and (self._origin.lat, self._origin.lon) != (
+            origin.lat,
+            origin.lon,
+        ):
+            log.warning("PX4's origin moved from %s to %s (did PX4 restart?)", self._origin, origin)
+        self._origin = origin
+        log.info("PX4 local origin: %.7f, %.7f", origin.lat, origin.lon)
+        return True
+
+    async def _origin_until_known(self) -> None:
+        for attempt in itertools.count(1):
+            if await self._fetch_origin():
+                return
+            log.debug("origin attempt %d failed; next in %.0f s", attempt, ORIGIN_RETRY_S)
+            await asyncio.sleep(ORIGIN_RETRY_S)
+
+    async def _watch_link(self) -> None:
+        """Turn heartbeat/telemetry silence into link_lost and its return into link_restored."""
+        refetch: asyncio.Task[None] | None = None
+        while True:
+            await asyncio.sleep(LINK_POLL_S)
+            up = self.connected
+            now = time.monotonic()
+            if up == self._link_up:
+                if not up and self._down_since is not None:
+                    await self._maybe_readd(now)
+                continue
+            self._link_up = up
+            if not up:
+                self._down_since = now
+                text = (
+                    f"no telemetry from the autopilot for {self._cfg.heartbeat_timeout_s:.1f} s; "
+                    "sending nothing until it returns"
+                )
+                log.error("link lost: %s", text)
+                self._emit("link_lost", text)
+            else:
+                down_for = now - (self._down_since or now)
+                self._down_since = None
+                text = f"autopilot link back after {down_for:.1f} s (mode {self._flight_mode})"
+                log.warning("link restored: %s", text)
+                self._emit("link_restored", text)
+                if refetch is None or refetch.done():
+                    refetch = asyncio.create_task(self._after_restore(), name="vehicle restore")
+
+    async def _after_restore(self) -> None:
+        await self._set_rates()
+        if not await self._fetch_origin():
+            await self._origin_until_known()
+
+    async def _maybe_readd(self, now: float) -> None:
+        """For serial and TCP links, re-add the connection after a while without a link."""
+        url = self._cfg.connection
+        if not url.startswith(("serial://", "tcp://", "tcpout://", "tcpin://")):
+            return
+        if self._down_since is None or now - self._down_since < READD_AFTER_S:
+            return
+        self._down_since = now  # next attempt after another READD_AFTER_S
+        log.warning("re-adding the autopilot connection %s", url)
+        try:
+            if self._conn_handle is not None:
+                await self._mavsdk.remove_connection(self._conn_handle)
+            self._conn_handle = await self._mavsdk.add_any_connection(url)
+        except Exception as exc:
+            self._conn_handle = None
+            log.warning("re-adding %s failed: %s; trying again later", url, exc)
+
+
+def _finite_or_zero(o: Any) -> float:
+    alt = float(getattr(o, "altitude_m", 0.0))
+    return alt if math.isfinite(alt) else 0.0
+
+
+async def _finish_despite_cancel(coro: Any) -> bool:
+    """Run `coro` to the end even if we are cancelled meanwhile; True if we were."""
+    task: asyncio.Task[None] = asyncio.ensure_future(coro)
+    cancelled = False
+    while not task.done():
+        try:
+            await asyncio.shield(task)
+        except asyncio.CancelledError:
+            cancelled = True
+    task.result()
+    return cancelled
+
+
+_logs_routed = False
+
+
+def _route_mavsdk_logs() -> None:
+    """Send MAVSDK's own log lines to Python logging (once per process)."""
+    global _logs_routed  # noqa: PLW0603 - MAVSDK's log hook is process-wide itself
+    if _logs_routed:
+        return
+    from mavsdk import log_subscribe
+    from mavsdk.logging import LogLevel
+
+    mlog = logging.getLogger("mavsdk")
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.INFO,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
+
+    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
+        mlog.log(levels.get(level, logging.INFO), "%s", message)
+        return True
+
+    log_subscribe(handler)
+    _logs_routed = True
