@@ -50,6 +50,50 @@ def _add_config(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     check.set_defaults(handler=_cmd_config_check)
 
 
+def _cmd_train_effect(args: argparse.Namespace) -> int:
+    import json
+
+    from companiond.control.effect import EffectModelError, train_from_logs
+    from companiond.recorder import RecorderError
+
+    def progress(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    try:
+        model, report, _ = train_from_logs(
+            args.logs,
+            args.output,
+            min_sog_m_s=args.min_sog,
+            ridge_alpha=args.ridge_alpha,
+            progress=progress,
+        )
+    except (EffectModelError, RecorderError) as exc:
+        print(f"train effect: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"report": report.as_dict(), "model": model.describe()}))
+    else:
+        grouped = "by run" if report.grouped else "contiguous folds"
+        print(
+            f"{report.n_samples} samples, {report.n_splits}-fold CV ({grouped}): "
+            f"R² {report.cv_r2:.3f}, RMSE {report.cv_rmse_m_s:.3f} m/s "
+            f"(train R² {report.train_r2:.3f}) -> {args.output}"
+        )
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("train", help="fit models from recorded runs")
+    tsub = p.add_subparsers(dest="train_cmd", required=True)
+    eff = tsub.add_parser("effect", help="fit the linear effect model from control-off logs")
+    eff.add_argument("logs", nargs="+", type=Path, help="recorder log files or directories")
+    eff.add_argument("-o", "--output", type=Path, required=True, help="the .skops file to write")
+    eff.add_argument("--min-sog", type=float, default=0.5, help="skip samples slower (m/s)")
+    eff.add_argument("--ridge-alpha", type=float, default=0.0, help="Ridge penalty; 0 = OLS")
+    eff.add_argument("--json", action="store_true", help="machine-readable report")
+    eff.set_defaults(handler=_cmd_train_effect)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -61,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_config(sub)
+    _add_train(sub)
     return parser
 
 

@@ -35,7 +35,7 @@ import json
 import logging
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -409,9 +409,12 @@ def training_set_from_samples(
     samples: Iterable[Mapping[str, Any]],
     *,
     min_sog_m_s: float = 0.5,
-    group_key: str | None = "run",
+    group_key: str | None = "mission",
 ) -> TrainingSet:
-    """Build X/Y from recorder samples, skipping unusable ones (counted by reason)."""
+    """Build X/Y from recorder samples, skipping unusable ones (counted by reason).
+
+    Rows are grouped by `group_key` (the recorder's mission id) for grouped cross-validation.
+    """
     xs: list[list[float]] = []
     ys: list[list[float]] = []
     groups: list[int] = []
@@ -429,3 +432,49 @@ def training_set_from_samples(
     X = np.asarray(xs, dtype=np.float64).reshape(-1, len(FEATURES))
     Y = np.asarray(ys, dtype=np.float64).reshape(-1, len(TARGETS))
     return TrainingSet(X=X, Y=Y, groups=np.asarray(groups, dtype=np.int64), skipped=skipped)
+
+
+def train_from_logs(
+    paths: Sequence[str | Path],
+    output: str | Path,
+    *,
+    min_sog_m_s: float = 0.5,
+    ridge_alpha: float = 0.0,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[LinearEffectModel, FitReport, TrainingSet]:
+    """Read recorder logs, fit the effect model, save it to `output`; report progress."""
+    from companiond.recorder import log_files, read_samples
+
+    say = progress or (lambda _msg: None)
+    files = log_files(paths)
+    if not files:
+        raise EffectModelError("no log files found in the given paths")
+    sets: list[TrainingSet] = []
+    for i, path in enumerate(files, 1):
+        ts = training_set_from_samples(read_samples([path]), min_sog_m_s=min_sog_m_s)
+        # Runs are kept apart across files even if two logs reuse a mission id.
+        ts.groups = ts.groups + sum(len(np.unique(s.groups)) for s in sets)
+        sets.append(ts)
+        dropped = sum(ts.skipped.values())
+        say(f"[{i}/{len(files)}] {path}: {ts.n_samples} samples kept, {dropped} skipped")
+    X = np.concatenate([s.X for s in sets])
+    Y = np.concatenate([s.Y for s in sets])
+    groups = np.concatenate([s.groups for s in sets])
+    skipped: dict[str, int] = {}
+    for s in sets:
+        for k, v in s.skipped.items():
+            skipped[k] = skipped.get(k, 0) + v
+    total = TrainingSet(X=X, Y=Y, groups=groups, skipped=skipped)
+    if skipped:
+        say("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(skipped.items())))
+    say(f"fitting on {total.n_samples} samples from {len(files)} file(s)")
+    model, report = fit_effect_model(
+        X,
+        Y,
+        groups=groups,
+        ridge_alpha=ridge_alpha,
+        source=", ".join(str(f) for f in files),
+    )
+    model.save(output)
+    say(f"saved {output}")
+    return model, report, total
