@@ -50,6 +50,30 @@ def _add_config(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     check.set_defaults(handler=_cmd_config_check)
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from companiond.evaluate import run_command
+
+    return run_command(
+        args.logs,
+        truth=args.truth,
+        plot=args.plot,
+        as_json=args.json,
+        skip_m=args.skip_m,
+        threshold_m=args.threshold_m,
+    )
+
+
+def _add_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("evaluate", help="cross-track figures of recorded missions")
+    p.add_argument("logs", nargs="+", type=Path, help="recorder log files or directories")
+    p.add_argument("--truth", type=Path, help="score the sim's ground-truth file instead")
+    p.add_argument("--plot", type=Path, help="draw the track against the plan into a PNG")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--skip-m", type=float, default=0.0, help="skip N m after each turn")
+    p.add_argument("--threshold-m", type=float, default=1.0, help="the 'off the line' limit")
+    p.set_defaults(handler=_cmd_evaluate)
+
+
 def _cmd_train_effect(args: argparse.Namespace) -> int:
     import json
 
@@ -105,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_config(sub)
+    _add_evaluate(sub)
     _add_train(sub)
     return parser
 

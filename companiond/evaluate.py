@@ -1,0 +1,434 @@
+"""Cross-track metrics and plots of a flown mission, from a recorder log or the sim's truth.
+
+What is measured, per leg and overall:
+- ``max``, ``mean`` and ``p95`` of the absolute cross-track error, over the samples;
+- the fraction of the *path* (by distance travelled, with the error interpolated linearly
+  between samples) that lies more than ``threshold_m`` (default 1 m) off the line;
+- the path length and the duration of the samples counted.
+
+Which samples count: those of a running mission whose along-track distance from the start
+of their leg is at least ``skip_m`` (default 0, which counts every sample, even one just
+behind the leg's start; the tracking benchmark uses 10 m): every leg
+starts after a turn (or the run-in of the first leg), and survey lines start after it. The
+same rule applies to every mode alike. Segments are only counted between consecutive samples
+of the same leg, so a skipped stretch adds neither length nor time.
+
+A sample's leg comes from the log (the mission's own leg index). For a ground-truth file (the
+simulated boat's ``--truth`` JSON Lines, which knows nothing of legs) the leg of each truth
+point is that of the latest log sample at or before it (both stamp Unix time), and only
+truth points inside the log's running stretch count; positions are converted from lat/lon
+into the mission's NED frame. GPS noise is not tracking error, so benchmarks score the truth.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companiond.geo import Origin, cross_track
+from companiond.recorder import read_records
+
+Point = tuple[float, float]
+
+
+class EvaluateError(ValueError):
+    """A log or truth file that cannot be evaluated; the message says why."""
+
+
+@dataclass(frozen=True, slots=True)
+class TrackStats:
+    """Cross-track figures of one leg (``leg`` set) or of the whole mission (``leg`` None)."""
+
+    leg: int | None
+    samples: int
+    max_abs_xte_m: float
+    mean_abs_xte_m: float
+    p95_abs_xte_m: float
+    frac_over: float  # fraction of the path more than threshold_m off the line
+    path_m: float
+    duration_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict."""
+        return {
+            "leg": self.leg,
+            "samples": self.samples,
+            "max_abs_xte_m": self.max_abs_xte_m,
+            "mean_abs_xte_m": self.mean_abs_xte_m,
+            "p95_abs_xte_m": self.p95_abs_xte_m,
+            "frac_over": self.frac_over,
+            "path_m": self.path_m,
+            "duration_s": self.duration_s,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class Evaluation:
+    """Per-leg and overall figures of one mission."""
+
+    legs: tuple[TrackStats, ...]
+    overall: TrackStats
+    skip_m: float
+    threshold_m: float
+    mission: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict."""
+        return {
+            "mission": self.mission,
+            "skip_m": self.skip_m,
+            "threshold_m": self.threshold_m,
+            "overall": self.overall.as_dict(),
+            "legs": [leg.as_dict() for leg in self.legs],
+        }
+
+    def table(self) -> str:
+        """A fixed-width table for people."""
+        thr = f">{self.threshold_m:g} m"
+        head = (
+            f"{'leg':>7} {'n':>6} {'max m':>7} {'mean m':>7} {'p95 m':>7} "
+            f"{thr:>7} {'path m':>8} {'time s':>7}"
+        )
+        rows = [head]
+        for s in (*self.legs, self.overall):
+            name = "all" if s.leg is None else str(s.leg)
+            rows.append(
+                f"{name:>7} {s.samples:>6d} {s.max_abs_xte_m:>7.2f} {s.mean_abs_xte_m:>7.2f} "
+                f"{s.p95_abs_xte_m:>7.2f} {100 * s.frac_over:>6.1f}% {s.path_m:>8.1f} "
+                f"{s.duration_s:>7.1f}"
+            )
+        return "\n".join(rows)
+
+
+@dataclass(slots=True)
+class Track:
+    """A flown track in mission NED with the leg of each point; the input of ``evaluate``."""
+
+    legs: dict[int, tuple[Point, Point]] = field(default_factory=dict)
+    t: list[float] = field(default_factory=list)
+    n: list[float] = field(default_factory=list)
+    e: list[float] = field(default_factory=list)
+    leg: list[int] = field(default_factory=list)
+    mission: str | None = None
+
+    def add(self, t: float, n: float, e: float, *, leg: int, a: Point, b: Point) -> None:
+        """Append one point of leg ``leg`` (A→B in mission NED); non-finite points are ignored."""
+        if not all(math.isfinite(v) for v in (t, n, e, *a, *b)):
+            return
+        self.legs.setdefault(leg, (a, b))
+        self.t.append(t)
+        self.n.append(n)
+        self.e.append(e)
+        self.leg.append(leg)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def evaluate(self, *, skip_m: float = 0.0, threshold_m: float = 1.0) -> Evaluation:
+        """Per-leg and overall cross-track figures; see the module docstring for the rules."""
+        return evaluate_track(self, skip_m=skip_m, threshold_m=threshold_m)
+
+
+def _frac_over(x0: float, x1: float, thr: float) -> float:
+    """Fraction of a segment over which a linearly varying signed error has |x| > thr."""
+    if x0 == x1:
+        return 1.0 if abs(x0) > thr else 0.0
+    # x(s) = x0 + s (x1 - x0) on s in [0, 1]; measure where x > thr and where x < -thr.
+    lo, hi = min(x0, x1), max(x0, x1)
+    span = hi - lo
+    over = max(0.0, hi - max(lo, thr)) + max(0.0, min(hi, -thr) - lo)
+    return min(1.0, over / span)
+
+
+def _stats(
+    leg: int | None,
+    xte: np.ndarray,
+    seg_len: np.ndarray,
+    seg_over: np.ndarray,
+    seg_dt: np.ndarray,
+) -> TrackStats:
+    if xte.size == 0:
+        nan = math.nan
+        return TrackStats(leg, 0, nan, nan, nan, nan, 0.0, 0.0)
+    ax = np.abs(xte)
+    path = float(seg_len.sum())
+    return TrackStats(
+        leg=leg,
+        samples=int(xte.size),
+        max_abs_xte_m=float(ax.max()),
+        mean_abs_xte_m=float(ax.mean()),
+        p95_abs_xte_m=float(np.percentile(ax, 95)),
+        frac_over=float(seg_over.sum() / path) if path > 0 else 0.0,
+        path_m=path,
+        duration_s=float(seg_dt.sum()),
+    )
+
+
+def evaluate_track(track: Track, *, skip_m: float = 0.0, threshold_m: float = 1.0) -> Evaluation:
+    """Per-leg and overall cross-track figures of a track."""
+    if not (math.isfinite(skip_m) and skip_m >= 0):
+        raise ValueError("skip_m must be finite and >= 0")
+    if not (math.isfinite(threshold_m) and threshold_m > 0):
+        raise ValueError("threshold_m must be finite and > 0")
+    per_leg: dict[int, list[tuple[float, float, float, float]]] = {}  # (t, n, e, xte)
+    for t, n, e, leg in zip(track.t, track.n, track.e, track.leg, strict=True):
+        a, b = track.legs[leg]
+        x, along = cross_track(a, b, (n, e))
+        if skip_m > 0 and along < skip_m:
+            continue
+        per_leg.setdefault(leg, []).append((t, n, e, x))
+    all_x: list[np.ndarray] = []
+    all_len: list[np.ndarray] = []
+    all_over: list[np.ndarray] = []
+    all_dt: list[np.ndarray] = []
+    legs_out: list[TrackStats] = []
+    for leg in sorted(track.legs):
+        pts = per_leg.get(leg, [])
+        arr = np.asarray(pts, dtype=float).reshape(-1, 4)
+        xte = arr[:, 3]
+        if len(arr) >= 2:
+            dn, de = np.diff(arr[:, 1]), np.diff(arr[:, 2])
+            seg_len = np.hypot(dn, de)
+            seg_dt = np.diff(arr[:, 0])
+            frac = np.array([_frac_over(x0, x1, threshold_m) for x0, x1 in itertools.pairwise(xte)])
+            seg_over = seg_len * frac
+        else:
+            seg_len = seg_dt = seg_over = np.zeros(0)
+        legs_out.append(_stats(leg, xte, seg_len, seg_over, seg_dt))
+        all_x.append(xte)
+        all_len.append(seg_len)
+        all_over.append(seg_over)
+        all_dt.append(seg_dt)
+
+    def cat(parts: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    overall = _stats(None, cat(all_x), cat(all_len), cat(all_over), cat(all_dt))
+    return Evaluation(tuple(legs_out), overall, skip_m, threshold_m, track.mission)
+
+
+# -- from logs --------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class LoggedMission:
+    """One mission as the recorder saw it: its plan, origin and running samples."""
+
+    mission: str | None
+    origin: Origin | None
+    track: Track
+    # (unix t, leg) of each running sample, for joining a truth file.
+    timeline: list[tuple[float, int]] = field(default_factory=list)
+
+
+def _point(v: Any) -> Point | None:
+    if isinstance(v, list | tuple) and len(v) == 2 and all(isinstance(x, int | float) for x in v):
+        return float(v[0]), float(v[1])
+    return None
+
+
+def _num(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+
+def missions_from_records(records: Iterable[Mapping[str, Any]]) -> list[LoggedMission]:
+    """Group the running samples of a log by mission, in the order the missions started."""
+    out: dict[str | None, LoggedMission] = {}
+    for rec in records:
+        kind = rec.get("type", "sample")
+        mid = rec.get("mission")
+        mid = str(mid) if mid is not None else None
+        if kind == "mission":
+            o = _point(rec.get("origin"))
+            m = out.setdefault(mid, LoggedMission(mid, None, Track(mission=mid)))
+            if o is not None:
+                m.origin = Origin(*o)
+            for i, leg in enumerate(rec.get("legs") or []):
+                if isinstance(leg, list) and len(leg) == 4:
+                    m.track.legs.setdefault(
+                        i, ((float(leg[0]), float(leg[1])), (float(leg[2]), float(leg[3])))
+                    )
+            continue
+        if kind != "sample":
+            continue
+        state = rec.get("mission_state")
+        leg = rec.get("leg")
+        a, b = _point(rec.get("leg_a")), _point(rec.get("leg_b"))
+        t, n, e = _num(rec.get("t")), _num(rec.get("n")), _num(rec.get("e"))
+        if not isinstance(leg, int) or a is None or b is None or t is None:
+            continue
+        if state is not None and state != "running":
+            continue
+        m = out.setdefault(mid, LoggedMission(mid, None, Track(mission=mid)))
+        if m.origin is None and (o := _point(rec.get("origin"))) is not None:
+            m.origin = Origin(*o)
+        m.timeline.append((t, leg))
+        if n is not None and e is not None:
+            m.track.add(t, n, e, leg=leg, a=a, b=b)
+    return [m for m in out.values() if m.timeline]
+
+
+def evaluate_log(
+    paths: Iterable[Path | str], *, skip_m: float = 0.0, threshold_m: float = 1.0
+) -> list[Evaluation]:
+    """Evaluate every mission of a recorder log (files or directories), in order."""
+    missions = missions_from_records(read_records(paths))
+    if not missions:
+        raise EvaluateError("no running mission samples in the log")
+    return [m.track.evaluate(skip_m=skip_m, threshold_m=threshold_m) for m in missions]
+
+
+def read_truth(path: Path | str) -> list[dict[str, Any]]:
+    """The records of a sim ground-truth JSON Lines file (a torn last line is skipped)."""
+    out: list[dict[str, Any]] = []
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except OSError as exc:
+        raise EvaluateError(f"{path}: cannot read the truth file: {exc.strerror or exc}") from exc
+    for i, line in enumerate(lines):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                continue
+            raise EvaluateError(f"{path}:{i + 1}: not a JSON record") from None
+        if isinstance(rec, dict) and "lat" in rec and "lon" in rec and "t" in rec:
+            out.append(rec)
+    return out
+
+
+def truth_track(mission: LoggedMission, truth: Sequence[Mapping[str, Any]]) -> Track:
+    """The truth positions during the mission's running stretch, in its NED, with its legs."""
+    if mission.origin is None:
+        raise EvaluateError("the log has no mission origin to place the truth in")
+    if not mission.timeline:
+        raise EvaluateError("the log has no running samples")
+    times = [t for t, _ in mission.timeline]
+    t0, t1 = times[0], times[-1]
+    rows = [r for r in truth if t0 <= float(r["t"]) <= t1]
+    track = Track(legs=dict(mission.track.legs), mission=mission.mission)
+    if not rows:
+        return track
+    n_arr, e_arr = mission.origin.to_ned_many(
+        np.array([float(r["lat"]) for r in rows]), np.array([float(r["lon"]) for r in rows])
+    )
+    for r, n, e in zip(rows, n_arr, e_arr, strict=True):
+        t = float(r["t"])
+        leg = mission.timeline[bisect.bisect_right(times, t) - 1][1]
+        a, b = track.legs[leg]
+        track.add(t, float(n), float(e), leg=leg, a=a, b=b)
+    return track
+
+
+def evaluate_truth(
+    truth_path: Path | str,
+    log_paths: Iterable[Path | str],
+    *,
+    skip_m: float = 0.0,
+    threshold_m: float = 1.0,
+) -> list[Evaluation]:
+    """Evaluate the sim's ground truth against the plan and timeline of each logged mission."""
+    missions = missions_from_records(read_records(log_paths))
+    if not missions:
+        raise EvaluateError("no running mission samples in the log")
+    truth = read_truth(truth_path)
+    return [
+        truth_track(m, truth).evaluate(skip_m=skip_m, threshold_m=threshold_m) for m in missions
+    ]
+
+
+# -- plot -------------------------------------------------------------------------------
+
+
+def plot_track(track: Track, evaluation: Evaluation, out: Path | str, *, title: str = "") -> None:
+    """Draw the trajectory against the plan, and |xte| along the path, into a PNG."""
+    from matplotlib.figure import Figure  # the object API: no pyplot state, Agg on savefig
+
+    fig = Figure(figsize=(11, 5.5), layout="constrained")
+    ax_map, ax_err = fig.subplots(1, 2, width_ratios=[1.3, 1])
+    for i, (a, b) in sorted(track.legs.items()):
+        ax_map.plot([a[1], b[1]], [a[0], b[0]], "k--", lw=1, label="plan" if i == 0 else None)
+        ax_map.annotate(str(i), ((a[1] + b[1]) / 2, (a[0] + b[0]) / 2), color="0.4")
+    ax_map.plot(track.e, track.n, "-", color="tab:blue", lw=1.2, label="track")
+    ax_map.set_xlabel("east (m)")
+    ax_map.set_ylabel("north (m)")
+    ax_map.set_aspect("equal", adjustable="datalim")
+    ax_map.legend(loc="best")
+    ax_map.grid(alpha=0.3)
+    t0 = track.t[0] if track.t else 0.0
+    for leg, (a, b) in sorted(track.legs.items()):
+        ts = [t - t0 for t, lg in zip(track.t, track.leg, strict=True) if lg == leg]
+        xs = [
+            cross_track(a, b, (n, e))[0]
+            for n, e, lg in zip(track.n, track.e, track.leg, strict=True)
+            if lg == leg
+        ]
+        ax_err.plot(ts, xs, lw=1, label=f"leg {leg}")
+    thr = evaluation.threshold_m
+    ax_err.axhline(thr, color="r", lw=0.8, ls=":")
+    ax_err.axhline(-thr, color="r", lw=0.8, ls=":")
+    ax_err.set_xlabel("time (s)")
+    ax_err.set_ylabel("cross-track error (m, + right)")
+    ax_err.grid(alpha=0.3)
+    o = evaluation.overall
+    fig.suptitle(
+        f"{title}  max {o.max_abs_xte_m:.2f} m, mean {o.mean_abs_xte_m:.2f} m, "
+        f"{100 * o.frac_over:.1f}% > {thr:g} m (skip {evaluation.skip_m:g} m)".strip()
+    )
+    fig.savefig(out, dpi=110)
+
+
+# -- the command ------------------------------------------------------------------------
+
+
+def _tracks_for(logs: Sequence[Path], truth: Path | None) -> list[Track]:
+    missions = missions_from_records(read_records(logs))
+    if not missions:
+        raise EvaluateError("no running mission samples in the log")
+    if truth is None:
+        return [m.track for m in missions]
+    rows = read_truth(truth)
+    return [truth_track(m, rows) for m in missions]
+
+
+def run_command(
+    logs: Sequence[Path],
+    *,
+    truth: Path | None = None,
+    plot: Path | None = None,
+    as_json: bool = False,
+    skip_m: float = 0.0,
+    threshold_m: float = 1.0,
+) -> int:
+    """`companiond evaluate`: print the figures of each mission in the logs; 0 on success."""
+    import sys
+
+    from companiond.recorder import RecorderError
+
+    try:
+        tracks = _tracks_for(logs, truth)
+        results = [tr.evaluate(skip_m=skip_m, threshold_m=threshold_m) for tr in tracks]
+    except (EvaluateError, RecorderError, ValueError) as exc:
+        print(f"evaluate: {exc}", file=sys.stderr)
+        return 2
+    if as_json:
+        print(json.dumps([r.as_dict() for r in results], indent=2, allow_nan=False, default=str))
+    else:
+        for r in results:
+            source = "truth" if truth is not None else "log"
+            print(f"mission {r.mission or '-'} ({source}, skipping {skip_m:g} m after turns)")
+            print(r.table())
+    if plot is not None:
+        for i, (tr, r) in enumerate(zip(tracks, results, strict=True)):
+            out = plot if len(results) == 1 else plot.with_stem(f"{plot.stem}-{i}")
+            plot_track(tr, r, out, title=f"mission {r.mission or '-'}")
+            print(f"plot: {out}", file=sys.stderr)
+    return 0
