@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Self, get_args
 
 import serial_asyncio_fast
 
@@ -34,14 +34,6 @@ ReadingSink = Callable[[Reading], None]
 
 LineSink = Callable[[float, bytes], None]
 """Receives each framed line with its Unix receive time (for recording field data)."""
-
-_KIND_FIELD: dict[ErrorKind, str] = {
-    "checksum": "bad_checksum",
-    "unknown": "unknown_sentence",
-    "overlong": "overlong",
-    "non_ascii": "non_ascii",
-    "malformed": "malformed",
-}
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,10 +69,10 @@ class LineCounter:
         self.lines = 0
         self.parsed = 0
         self.no_data = 0
-        self.errors: dict[str, int] = dict.fromkeys(_KIND_FIELD.values(), 0)
+        self.errors: dict[ErrorKind, int] = dict.fromkeys(get_args(ErrorKind), 0)
         self.last_seen: float | None = None
         self.last_reading: float | None = None
-        self._warned: set[str] = set()
+        self._warned: set[ErrorKind] = set()
         self._sink_failed = False
 
     def handle(self, lines: list[bytes], t: float) -> None:
@@ -104,10 +96,9 @@ class LineCounter:
 
     def count_error(self, kind: ErrorKind, message: str, line: bytes = b"") -> None:
         """Count one bad line; the first of each kind per port is logged as a warning."""
-        field = _KIND_FIELD[kind]
-        self.errors[field] += 1
-        if field not in self._warned:
-            self._warned.add(field)
+        self.errors[kind] += 1
+        if kind not in self._warned:
+            self._warned.add(kind)
             log.warning(
                 "%s: dropped a line (%s): %s: %r (further ones are only counted)",
                 self.port,
@@ -117,6 +108,33 @@ class LineCounter:
             )
         else:
             log.debug("%s: dropped a line (%s): %s", self.port, kind, message)
+
+    def snapshot(
+        self,
+        *,
+        connected: bool,
+        reconnects: int = 0,
+        open_failures: int = 0,
+        last_error: str | None = None,
+    ) -> PortCounters:
+        """These counters, plus the connection's, as a frozen PortCounters."""
+        e = self.errors
+        return PortCounters(
+            lines=self.lines,
+            parsed=self.parsed,
+            bad_checksum=e["checksum"],
+            unknown_sentence=e["unknown"],
+            overlong=e["overlong"],
+            non_ascii=e["non_ascii"],
+            malformed=e["malformed"],
+            reconnects=reconnects,
+            last_seen=self.last_seen,
+            connected=connected,
+            no_data=self.no_data,
+            open_failures=open_failures,
+            last_error=last_error,
+            last_reading=self.last_reading,
+        )
 
     def _deliver(self, reading: Reading) -> None:
         if self.sink is None:
@@ -182,18 +200,11 @@ class SerialLineSource:
 
     def counters(self) -> PortCounters:
         """A frozen snapshot of this port's counters."""
-        c = self._counter
-        return PortCounters(
-            lines=c.lines,
-            parsed=c.parsed,
-            reconnects=max(0, self._opens - 1),
-            last_seen=c.last_seen,
+        return self._counter.snapshot(
             connected=self._connected,
-            no_data=c.no_data,
+            reconnects=max(0, self._opens - 1),
             open_failures=self._open_failures,
             last_error=self._last_error,
-            last_reading=c.last_reading,
-            **c.errors,
         )
 
     def _overlong(self, n: int) -> None:
