@@ -318,16 +318,26 @@ class Vehicle:
                 cancelled = await _finish_despite_cancel(self._exit_hold())
         finally:
             self._watchdog.close()
-            if self._runner is not None:
-                self._runner.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await self._runner
-                self._runner = None
-            if self._mavsdk is not None:
-                self._mavsdk.destroy()
-                self._mavsdk = None
+            try:
+                await self._stop_runner()
+            finally:
+                if self._mavsdk is not None:
+                    # Ends MAVSDK's own setpoint stream too: PX4's COM_OF_LOSS_T then
+                    # applies should the HOLD above not have got through.
+                    self._mavsdk.destroy()
+                    self._mavsdk = None
         if cancelled:
             raise asyncio.CancelledError
+
+    async def _stop_runner(self) -> None:
+        runner, self._runner = self._runner, None
+        if runner is None:
+            return
+        runner.cancel()
+        # wait() rather than await: a cancellation of *our* caller must still propagate.
+        await asyncio.wait({runner})
+        if not runner.cancelled() and runner.exception() is not None:
+            log.error("vehicle tasks ended with an error", exc_info=runner.exception())
 
     async def _exit_hold(self) -> None:
         """Stop offboard on the way out; fall back to a plain HOLD command."""
@@ -532,12 +542,19 @@ class Vehicle:
         log.info("offboard started")
 
     async def hold(self) -> None:
-        """Stop offboard (PX4 then holds) or command HOLD; idempotent; confirm from telemetry."""
-        self._watchdog.disarm()
+        """Stop offboard (PX4 then holds) or command HOLD; idempotent; confirm from telemetry.
+
+        Raises VehicleError when the link is down or PX4 refuses; the watchdog then keeps
+        guarding, so a loop that stops kicking still ends offboard.
+        """
         if not self._offboard_wanted and self._flight_mode == "HOLD":
+            self._watchdog.disarm()
             return
         self._require_link("hold")
+        # The caller may be the control loop itself, which does not kick while it waits here.
+        self._watchdog.kick()
         await self._stop_offboard_or_hold()
+        self._watchdog.disarm()
         if not await self._wait_mode(lambda m: m == "HOLD", CONFIRM_TIMEOUT_S):
             raise VehicleError(
                 f"PX4 did not report HOLD within {CONFIRM_TIMEOUT_S:.0f} s "
