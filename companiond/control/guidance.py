@@ -152,9 +152,12 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     clamp = params.max_offset_m
     if abs(d_cross) < speed:
         shift = ahead * d_cross / math.sqrt(speed * speed - d_cross * d_cross)
+    elif d_cross == 0.0:
+        shift = 0.0  # only possible with a zero speed floor and nothing to cancel
     else:
-        # The drift across is faster than the boat can go: push as hard as allowed.
-        shift = math.copysign(clamp, d_cross) if d_cross else 0.0
+        # The drift across is as fast as the boat can go: no crab angle cancels it, so
+        # push as hard as allowed (the clamp below).
+        shift = math.copysign(math.inf, d_cross)
     slip = slip_m if params.slip_enabled else 0.0
     total = shift + slip
     clamped = abs(total) > clamp

@@ -1,0 +1,1 @@
+"""Tests of the control math: forces, effect model, guidance, missions."""

@@ -1,0 +1,274 @@
+"""Guidance geometry: the plain carrot, the upstream shift, the clamp, speed, leg ends."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
+
+from companiond import geo
+from companiond.control.guidance import (
+    GuidanceParams,
+    GuidanceResult,
+    SlipIntegrator,
+    carrot,
+    plain_carrot,
+)
+
+P = GuidanceParams(lookahead_m=10.0, max_offset_m=15.0, min_speed_m_s=0.5, max_speed_m_s=5.0)
+A, B = (0.0, 0.0), (100.0, 0.0)  # a leg due north
+
+
+def test_zero_drift_gives_the_plain_carrot() -> None:
+    r = carrot(A, B, (30.0, 2.0), (0.0, 0.0), 3.0, P)
+    assert (r.target_n, r.target_e) == pytest.approx((40.0, 0.0))
+    assert (r.offset_n, r.offset_e) == (0.0, 0.0)
+    assert not r.offset_clamped
+    assert r.speed_m_s == pytest.approx(3.0)
+    assert r.along_m == pytest.approx(30.0)
+    assert r.xte_m == pytest.approx(2.0)  # east of a northbound leg is to the right
+    assert r == plain_carrot(A, B, (30.0, 2.0), 3.0, P)
+
+
+def test_pure_cross_drift_shifts_upstream_by_drift_times_time_to_reach() -> None:
+    # 0.5 m/s pushing east (right of the leg). Reaching the carrot 10 m ahead at 3 m/s takes
+    # 10/3 s, over which the drift moves the boat 0.5 × 10/3 = 1.667 m east: the carrot
+    # moves that far west, and the speed through the water grows to hypot(3, 0.5).
+    r = carrot(A, B, (30.0, 0.0), (0.0, 0.5), 3.0, P)
+    assert r.offset_n == pytest.approx(0.0, abs=1e-12)
+    assert r.offset_e == pytest.approx(-0.5 * 10.0 / 3.0)
+    assert (r.target_n, r.target_e) == pytest.approx((40.0, -5.0 / 3.0))
+    assert r.speed_m_s == pytest.approx(math.hypot(3.0, 0.5))
+    assert not r.offset_clamped
+
+
+def test_cross_drift_on_a_diagonal_leg() -> None:
+    # Leg to the north-east; a drift to its left (north-west) gives a shift to its right.
+    a, b = (0.0, 0.0), (100.0, 100.0)
+    d = 0.6
+    drift = (d * math.sqrt(0.5), -d * math.sqrt(0.5))
+    r = carrot(a, b, (20.0, 20.0), drift, 2.0, P)
+    shift = d * 10.0 / 2.0
+    assert math.hypot(r.offset_n, r.offset_e) == pytest.approx(shift)
+    # The shifted carrot lies to the right of the leg, against the leftward drift.
+    xte, _ = geo.cross_track(a, b, (r.target_n, r.target_e))
+    assert xte == pytest.approx(shift)
+
+
+def test_the_offset_clamp_holds() -> None:
+    r = carrot(A, B, (30.0, 0.0), (0.0, 4.5), 3.0, P)
+    assert r.offset_clamped
+    assert r.offset_e == pytest.approx(-P.max_offset_m)
+    # A cross drift faster than the boat: still clamped, still finite.
+    r = carrot(A, B, (30.0, 0.0), (0.0, -9.0), 3.0, P)
+    assert r.offset_clamped
+    assert r.offset_e == pytest.approx(P.max_offset_m)
+    assert r.speed_m_s == P.max_speed_m_s
+
+
+@pytest.mark.parametrize(
+    ("along_drift", "speed", "clamped"),
+    [
+        (-0.5, 3.5, False),  # head current: go faster through the water
+        (1.0, 2.0, False),  # following current: slower
+        (-3.0, 5.0, True),  # strong head current: capped at max
+        (2.8, 0.5, True),  # strong following current: floored at min
+    ],
+)
+def test_speed_keeps_speed_made_good_at_cruise(
+    along_drift: float, speed: float, clamped: bool
+) -> None:
+    r = carrot(A, B, (30.0, 0.0), (along_drift, 0.0), 3.0, P)
+    assert r.speed_m_s == pytest.approx(speed)
+    assert r.speed_clamped is clamped
+    # Along-track drift goes into speed, not into a shift.
+    assert (r.offset_n, r.offset_e) == pytest.approx((0.0, 0.0))
+
+
+def test_the_final_leg_lands_on_b() -> None:
+    r = carrot(A, B, (95.0, 1.0), (0.0, 0.0), 3.0, P)
+    assert (r.target_n, r.target_e) == pytest.approx(B)
+    assert r.lookahead_m == pytest.approx(5.0)
+    # Past B the carrot stays on B.
+    r = carrot(A, B, (103.0, 0.0), (0.0, 0.0), 3.0, P)
+    assert (r.target_n, r.target_e) == pytest.approx(B)
+    # With a cross drift the shift shrinks with the lookahead, to nothing at B itself.
+    r = carrot(A, B, (100.0, 0.0), (0.0, 0.5), 3.0, P)
+    assert (r.target_n, r.target_e) == pytest.approx(B)
+
+
+def test_an_intermediate_leg_keeps_the_carrot_ahead() -> None:
+    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False)
+    assert (r.target_n, r.target_e) == pytest.approx((105.0, 0.0))
+    assert r.lookahead_m == pytest.approx(10.0)
+
+
+def test_behind_a_aims_at_the_line_ahead_of_a() -> None:
+    r = carrot(A, B, (-20.0, 5.0), (0.0, 0.0), 3.0, P)
+    assert (r.target_n, r.target_e) == pytest.approx((10.0, 0.0))
+    assert r.along_m == pytest.approx(-20.0)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"pos": (math.nan, 0.0)},
+        {"drift": (0.0, math.inf)},
+        {"a": (math.nan, 0.0)},
+        {"cruise": math.nan},
+        {"cruise": 0.0},
+        {"b": (0.0, 0.0)},  # zero-length leg
+    ],
+)
+def test_bad_input_raises(bad: dict[str, object]) -> None:
+    args: dict[str, object] = {
+        "a": A,
+        "b": B,
+        "pos": (1.0, 1.0),
+        "drift": (0.1, 0.1),
+        "cruise": 3.0,
+    } | bad
+    with pytest.raises(ValueError):
+        carrot(
+            args["a"],  # type: ignore[arg-type]
+            args["b"],  # type: ignore[arg-type]
+            args["pos"],  # type: ignore[arg-type]
+            args["drift"],  # type: ignore[arg-type]
+            args["cruise"],  # type: ignore[arg-type]
+            P,
+        )
+
+
+def test_params_are_validated() -> None:
+    with pytest.raises(ValueError, match="lookahead_m"):
+        GuidanceParams(lookahead_m=0.0)
+    with pytest.raises(ValueError, match="min_speed_m_s"):
+        GuidanceParams(min_speed_m_s=6.0, max_speed_m_s=5.0)
+    with pytest.raises(ValueError, match="max_offset_m"):
+        GuidanceParams(max_offset_m=math.nan)
+
+
+coord = st.floats(-500, 500, allow_nan=False)
+small = st.floats(-1.5, 1.5, allow_nan=False)
+
+
+@given(coord, coord, coord, coord, coord, small, small, st.floats(1.0, 4.0))
+def test_the_commanded_velocity_cancels_the_drift(
+    an: float,
+    ae: float,
+    bn: float,
+    be: float,
+    s: float,
+    dn: float,
+    de: float,
+    cruise: float,
+) -> None:
+    # A boat on the line heading straight for the carrot at the commanded speed, plus the
+    # drift, makes good `cruise` along the leg and nothing across (unless clamped).
+    length = math.hypot(bn - an, be - ae)
+    assume(length > 20.0)
+    frac = (abs(s) % length) / length * 0.5
+    pos = (an + (bn - an) * frac, ae + (be - ae) * frac)
+    r = carrot((an, ae), (bn, be), pos, (dn, de), cruise, P)
+    assume(not r.offset_clamped and not r.speed_clamped)
+    to_n, to_e = r.target_n - pos[0], r.target_e - pos[1]
+    dist = math.hypot(to_n, to_e)
+    vn = r.speed_m_s * to_n / dist + dn
+    ve = r.speed_m_s * to_e / dist + de
+    un, ue = (bn - an) / length, (be - ae) / length
+    assert vn * un + ve * ue == pytest.approx(cruise, abs=1e-6)
+    assert -vn * ue + ve * un == pytest.approx(0.0, abs=1e-6)
+
+
+@given(coord, coord, coord, coord, st.floats(-2000, 2000), st.floats(-2000, 2000), small, small)
+def test_results_are_finite_and_bounded(
+    an: float, ae: float, bn: float, be: float, pn: float, pe: float, dn: float, de: float
+) -> None:
+    assume(math.hypot(bn - an, be - ae) > 1.0)
+    r = carrot((an, ae), (bn, be), (pn, pe), (dn * 5, de * 5), 3.0, P, slip_m=dn * 3)
+    assert all(math.isfinite(v) for v in (r.target_n, r.target_e, r.speed_m_s))
+    assert math.hypot(r.offset_n, r.offset_e) <= P.max_offset_m + 1e-9
+    assert P.min_speed_m_s <= r.speed_m_s <= P.max_speed_m_s
+    xte, along = geo.cross_track((an, ae), (bn, be), (pn, pe))
+    assert r.xte_m == pytest.approx(xte)
+    assert r.along_m == pytest.approx(along)
+
+
+# -- closed loop on a kinematic pure-pursuit boat ---------------------------------------
+
+
+def fly(
+    true_drift: tuple[float, float],
+    predicted: tuple[float, float],
+    params: GuidanceParams,
+    *,
+    seconds: float = 120.0,
+    slip: bool = False,
+) -> list[float]:
+    """A point boat that goes straight for the carrot at the commanded speed, plus drift."""
+    a, b = (0.0, 0.0), (10_000.0, 0.0)
+    n, e = 0.0, 0.0
+    dt = 0.1
+    integ = SlipIntegrator(params)
+    xtes: list[float] = []
+    for _ in range(int(seconds / dt)):
+        r: GuidanceResult = carrot(a, b, (n, e), predicted, 3.0, params, slip_m=integ.slip_m)
+        if slip:
+            integ.update(r.xte_m, dt)
+        to_n, to_e = r.target_n - n, r.target_e - e
+        dist = math.hypot(to_n, to_e)
+        n += (r.speed_m_s * to_n / dist + true_drift[0]) * dt
+        e += (r.speed_m_s * to_e / dist + true_drift[1]) * dt
+        xtes.append(r.xte_m)
+    return xtes
+
+
+def test_without_feed_forward_the_lookahead_settles_off_the_line() -> None:
+    # The textbook residual of a lookahead controller: about L·v_c/U.
+    params = GuidanceParams(slip_enabled=False)
+    xtes = fly((0.0, 0.5), (0.0, 0.0), params)
+    assert xtes[-1] == pytest.approx(10.0 * 0.5 / 3.0, rel=0.05)
+
+
+def test_feed_forward_cancels_the_steady_offset() -> None:
+    params = GuidanceParams(slip_enabled=False)
+    xtes = fly((0.0, 0.5), (0.0, 0.5), params)
+    assert max(abs(x) for x in xtes) < 1e-6
+
+
+def test_slip_takes_out_model_error_and_stays_bounded() -> None:
+    params = GuidanceParams(slip_enabled=True)
+    # The model predicts 0.3 m/s of a real 0.5 m/s: feed-forward alone leaves ~0.67 m.
+    without = fly((0.0, 0.5), (0.0, 0.3), GuidanceParams(slip_enabled=False))
+    assert without[-1] == pytest.approx(10.0 * 0.2 / 3.0, rel=0.05)
+    with_slip = fly((0.0, 0.5), (0.0, 0.3), params, seconds=240.0, slip=True)
+    assert abs(with_slip[-1]) < 0.05
+    # Overshoot stays small: the integrator is slow and damped.
+    assert min(with_slip) > -0.2
+
+
+def test_slip_integrator_is_clamped_frozen_far_off_and_resettable() -> None:
+    params = GuidanceParams(slip_gain_per_s=0.1, slip_max_m=2.0, slip_radius_m=5.0)
+    integ = SlipIntegrator(params)
+    assert integ.update(1.0, 1.0) == pytest.approx(0.1)
+    for _ in range(100):
+        integ.update(4.0, 1.0)
+    assert integ.slip_m == pytest.approx(2.0)
+    integ.reset()
+    assert integ.slip_m == 0.0
+    # Far off the line (a turn, a run-in) it does not integrate.
+    assert integ.update(8.0, 1.0) == 0.0
+    assert integ.update(math.nan, 0.1) == 0.0
+    assert integ.update(-2.0, 0.5) == pytest.approx(-0.1)
+    off = SlipIntegrator(GuidanceParams(slip_enabled=False))
+    assert off.update(3.0, 1.0) == 0.0
+
+
+def test_disabled_slip_is_ignored_by_carrot() -> None:
+    r = carrot(A, B, (30.0, 0.0), (0.0, 0.0), 3.0, GuidanceParams(slip_enabled=False), slip_m=2)
+    assert r.offset_e == 0.0
+    r = carrot(A, B, (30.0, 0.0), (0.0, 0.0), 3.0, GuidanceParams(slip_enabled=True), slip_m=2)
+    assert r.offset_e == pytest.approx(-2.0)
+    assert r.slip_m == 2.0
