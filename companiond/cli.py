@@ -118,6 +118,47 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     eff.set_defaults(handler=_cmd_train_effect)
 
 
+def _cmd_vehicle(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from pydantic import ValidationError
+
+    from companiond.config import ConfigError, VehicleConfig, load_settings
+    from companiond.geo import heading_deg
+    from companiond.vehicle import VehicleError, probe
+
+    try:
+        cfg = load_settings(args.config).vehicle
+        if args.connection:
+            cfg = VehicleConfig(**{**cfg.model_dump(), "connection": args.connection})
+    except (ConfigError, ValidationError) as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    try:
+        report = asyncio.run(probe(cfg, health_timeout_s=args.timeout))
+    except VehicleError as exc:
+        print(f"{cfg.connection}: {exc}", file=sys.stderr)
+        return 2
+    o, s = report.origin, report.state
+    print(f"origin: {f'{o.lat:.7f}, {o.lon:.7f}' if o else 'not reported'}")
+    if s is not None:
+        print(
+            f"state: {s.lat:.7f}, {s.lon:.7f} heading {heading_deg(s.heading_rad):.0f}° "
+            f"sog {s.sog_m_s:.1f} m/s mode {s.flight_mode} armed {s.armed} "
+            f"battery {'?' if s.battery_remaining is None else f'{s.battery_remaining:.0%}'}"
+        )
+    print(f"health: {report.unhealthy or 'OK (global position and home)'}")
+    return 1 if report.unhealthy else 0
+
+
+def _add_vehicle(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("vehicle", help="connect to the autopilot once and report its state")
+    p.add_argument("--config", type=Path, help="config file (its [vehicle] section is used)")
+    p.add_argument("--connection", help="MAVSDK connection URL, overriding the config")
+    p.add_argument("--timeout", type=float, default=None, help="seconds to wait for health")
+    p.set_defaults(handler=_cmd_vehicle)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -131,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(sub)
     _add_evaluate(sub)
     _add_train(sub)
+    _add_vehicle(sub)
     return parser
 
 

@@ -933,3 +933,25 @@ def _route_mavsdk_logs() -> None:
 
     log_subscribe(handler)
     _logs_routed = True
+
+
+@dataclass(frozen=True, slots=True)
+class ProbeReport:
+    """What one look at the autopilot found: its origin, its state, what keeps it unhealthy."""
+
+    origin: Origin | None
+    state: VehicleState | None
+    unhealthy: str | None  # None when global position and home are OK
+
+
+async def probe(cfg: VehicleConfig, *, health_timeout_s: float | None = None) -> ProbeReport:
+    """Connect, wait for health (bounded), and report; raises VehicleError if unreachable."""
+    async with Vehicle(cfg) as v:
+        unhealthy = None
+        try:
+            await v.wait_healthy(health_timeout_s)
+        except VehicleError as exc:
+            unhealthy = str(exc)
+        # One more position after health, so the state is a fresh one.
+        await v._wait_for(lambda: v.snapshot() is not None, 2.0)
+        return ProbeReport(v.origin, v.snapshot(), unhealthy)
