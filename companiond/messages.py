@@ -1,0 +1,484 @@
+"""MQTT payloads: commands and their results, telemetry and state, as pydantic v2 models.
+
+The shapes follow `docs/interfaces.md` (the MQTT contract). A command is one JSON object
+`{"id": "<client chosen>", "command": "<name>", ...}` whose other keys depend on the name:
+
+- `mission.start`: `mission` is `{"waypoints": [{"lat", "lon"}, ...], "speed_m_s"?,
+  "control"?}` or `{"plan": <a QGroundControl .plan object>, "speed_m_s"?, "control"?}`;
+  speed defaults to `control.cruise_speed_m_s`, control to `control.mode`.
+- `mission.pause`, `mission.resume`, `mission.abort`, `ping`: no other keys.
+- `control.mode`: `mode` is `off`, `reactive` or `predictive`.
+
+Unknown keys are refused (a typo must not pass silently). Every command is answered with
+one `Result`: `{"id", "ok": true, "command", ...}` or `{"id", "ok": false, "error":
+{"code", "message"}}`; the codes are the slugs in `ErrorCode`.
+
+Of a QGroundControl plan, the `SimpleItem`s with command 16 (NAV_WAYPOINT, `params[4]`
+latitude, `params[5]` longitude) become the waypoints. DO_/CONDITION_ items (command
+>= 112) and NAV_RETURN_TO_LAUNCH (20) are skipped and listed in the result's `notes`
+(the daemon always ends a mission in HOLD). Complex items (surveys, corridor scans,
+structure scans) and other NAV_ commands are refused with `unsupported_plan_item`: export
+the plan with its survey converted to waypoints ("Convert to simple items"), or send
+waypoints.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    TypeAdapter,
+    ValidationError,
+)
+
+from companiond.config import ControlConfig, ControlMode
+from companiond.geo import valid_lat_lon
+
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+# MAVLink numbers NAV_ commands below 112 (MAV_CMD_NAV_LAST = 95); 112+ are CONDITION_/DO_.
+_FIRST_NON_NAV_COMMAND = 112
+
+MAX_ID_LENGTH = 128
+
+
+class ErrorCode(StrEnum):
+    """The error slugs a result may carry."""
+
+    INVALID_JSON = "invalid_json"
+    INVALID_PARAMS = "invalid_params"
+    UNKNOWN_COMMAND = "unknown_command"
+    PAYLOAD_TOO_LARGE = "payload_too_large"
+    RETAINED_COMMAND = "retained_command"
+    BUSY = "busy"
+    INTERNAL_ERROR = "internal_error"
+    INVALID_SPEED = "invalid_speed"
+    INVALID_COORDINATE = "invalid_coordinate"
+    INVALID_PLAN = "invalid_plan"
+    UNSUPPORTED_PLAN_ITEM = "unsupported_plan_item"
+    OUTSIDE_GEOFENCE = "outside_geofence"
+    TOO_MANY_WAYPOINTS = "too_many_waypoints"
+    TOO_FEW_WAYPOINTS = "too_few_waypoints"
+    ZERO_LENGTH_LEG = "zero_length_leg"
+    INVALID_STATE = "invalid_state"
+    NO_MISSION = "no_mission"
+    VEHICLE_UNAVAILABLE = "vehicle_unavailable"
+
+
+class CommandError(Exception):
+    """A command that cannot be carried out; `code` is a slug, `message` is for a person."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False)]
+Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)]
+Speed = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+CommandId = Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
+
+
+class WaypointIn(_Model):
+    """One waypoint of a mission command."""
+
+    lat: Latitude
+    lon: Longitude
+
+
+class WaypointMission(_Model):
+    """A mission given as a list of waypoints."""
+
+    waypoints: list[WaypointIn] = Field(min_length=1)
+    speed_m_s: Speed | None = None
+    control: ControlMode | None = None
+
+
+class PlanMission(_Model):
+    """A mission given as a QGroundControl `.plan` object."""
+
+    plan: dict[str, Any]
+    speed_m_s: Speed | None = None
+    control: ControlMode | None = None
+
+
+def _mission_kind(v: Any) -> str | None:
+    if isinstance(v, dict):
+        return "plan" if "plan" in v else "waypoints"
+    if isinstance(v, WaypointMission | PlanMission):
+        return "plan" if isinstance(v, PlanMission) else "waypoints"
+    return None
+
+
+MissionSpec = Annotated[
+    Annotated[WaypointMission, Tag("waypoints")] | Annotated[PlanMission, Tag("plan")],
+    Discriminator(
+        _mission_kind,
+        custom_error_type="invalid_mission",
+        custom_error_message="mission must be an object with 'waypoints' or 'plan'",
+    ),
+]
+
+
+class _Command(_Model):
+    id: CommandId
+
+
+class MissionStart(_Command):
+    """Start a mission, replacing none: a running mission must be aborted first."""
+
+    command: Literal["mission.start"]
+    mission: MissionSpec
+
+
+class MissionPause(_Command):
+    """Pause the running mission: the boat holds where it is."""
+
+    command: Literal["mission.pause"]
+
+
+class MissionResume(_Command):
+    """Resume a paused mission."""
+
+    command: Literal["mission.resume"]
+
+
+class MissionAbort(_Command):
+    """Abort the mission: the boat leaves offboard for HOLD."""
+
+    command: Literal["mission.abort"]
+
+
+class ControlModeCommand(_Command):
+    """Switch the drift correction live."""
+
+    command: Literal["control.mode"]
+    mode: ControlMode
+
+
+class Ping(_Command):
+    """Answered with `pong`; checks the command path end to end."""
+
+    command: Literal["ping"]
+
+
+Command = Annotated[
+    MissionStart | MissionPause | MissionResume | MissionAbort | ControlModeCommand | Ping,
+    Field(discriminator="command"),
+]
+COMMAND_NAMES: tuple[str, ...] = (
+    "mission.start",
+    "mission.pause",
+    "mission.resume",
+    "mission.abort",
+    "control.mode",
+    "ping",
+)
+_COMMAND_ADAPTER: TypeAdapter[Command] = TypeAdapter(Command)
+
+
+class ErrorInfo(_Model):
+    """Why a command failed."""
+
+    code: str
+    message: str
+
+
+class Result(BaseModel):
+    """The one answer to a command; extra keys carry what a successful command reports."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    id: str | None
+    ok: bool
+    command: str | None = None
+    error: ErrorInfo | None = None
+
+    @classmethod
+    def success(cls, cmd_id: str, command: str, **data: Any) -> Result:
+        """A successful result with optional extra keys."""
+        return cls(id=cmd_id, ok=True, command=command, **data)
+
+    @classmethod
+    def failure(
+        cls, cmd_id: str | None, code: str, message: str, command: str | None = None
+    ) -> Result:
+        """A failed result with an error slug and a message for a person."""
+        return cls(
+            id=cmd_id, ok=False, command=command, error=ErrorInfo(code=code, message=message)
+        )
+
+    def to_json(self) -> bytes:
+        """The UTF-8 JSON payload; `id` is always there (null when the command had none)."""
+        body = self.model_dump(mode="json", exclude_none=True)
+        return json.dumps({"id": self.id, **body}).encode()
+
+
+def _format_loc(loc: Sequence[int | str]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def _describe(err: ValidationError) -> str:
+    parts: list[str] = []
+    for e in err.errors()[:5]:
+        loc = list(e["loc"])
+        # Tagged unions put their tag in the location: the command name first, and the
+        # mission kind right after "mission"; neither is a key the sender wrote.
+        if loc and loc[0] in COMMAND_NAMES:
+            loc = loc[1:]
+        if len(loc) >= 2 and loc[0] == "mission" and loc[1] in ("waypoints", "plan"):
+            loc = [loc[0], *loc[2:]]
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (check its spelling)"
+        elif e["type"] == "missing":
+            msg = "required key is missing"
+        where = _format_loc(loc)
+        parts.append(f"{where}: {msg}" if where else msg)
+    more = err.error_count() - len(parts)
+    if more > 0:
+        parts.append(f"and {more} more problem(s)")
+    return "; ".join(parts)
+
+
+def peek_id(payload: bytes) -> str | None:
+    """Best-effort `id` of a payload that is not a valid command (None when unreadable)."""
+    try:
+        data = json.loads(payload)
+    except (ValueError, RecursionError):
+        return None
+    if isinstance(data, dict):
+        value = data.get("id")
+        if isinstance(value, str) and 0 < len(value) <= MAX_ID_LENGTH:
+            return value
+    return None
+
+
+def parse_command(payload: bytes) -> Command:
+    """Validate one command payload; raise CommandError with the code and what to fix."""
+    try:
+        payload.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CommandError(
+            ErrorCode.INVALID_JSON, f"the payload is not UTF-8 text (byte {exc.start})"
+        ) from None
+    try:
+        return _COMMAND_ADAPTER.validate_json(payload)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        kind = first["type"]
+        if kind == "json_invalid":
+            raise CommandError(
+                ErrorCode.INVALID_JSON, f"the payload is not valid JSON ({first['msg']})"
+            ) from None
+        if kind in ("dict_type", "model_type", "model_attributes_type"):
+            raise CommandError(
+                ErrorCode.INVALID_JSON, "a command must be one JSON object"
+            ) from None
+        if kind == "union_tag_not_found":
+            raise CommandError(
+                ErrorCode.INVALID_PARAMS,
+                "command: required key is missing; expected one of " + ", ".join(COMMAND_NAMES),
+            ) from None
+        if kind == "union_tag_invalid":
+            try:
+                data = json.loads(payload)
+            except ValueError:
+                data = None
+            name = data.get("command") if isinstance(data, dict) else None
+            raise CommandError(
+                ErrorCode.UNKNOWN_COMMAND,
+                f"unknown command {name!r}; expected one of " + ", ".join(COMMAND_NAMES),
+            ) from None
+        raise CommandError(ErrorCode.INVALID_PARAMS, _describe(exc)) from None
+
+
+# --- mission.start: from a request to the validated inputs of Mission.from_waypoints --------
+
+
+@dataclass(frozen=True, slots=True)
+class MissionRequest:
+    """What a `mission.start` asks for, checked against the configured limits."""
+
+    waypoints: list[tuple[float, float]]
+    speed_m_s: float
+    control_mode: ControlMode
+    notes: list[str] = field(default_factory=list)
+
+
+def plan_waypoints(plan: dict[str, Any]) -> tuple[list[tuple[float, float]], list[str]]:
+    """The NAV_WAYPOINT (lat, lon) of a QGroundControl plan, and notes on skipped items."""
+    mission = plan.get("mission")
+    if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
+        raise CommandError(
+            ErrorCode.INVALID_PLAN,
+            "a QGroundControl plan needs 'mission': {'items': [...]} (is this a .plan file?)",
+        )
+    if plan.get("fileType", "Plan") != "Plan":
+        raise CommandError(
+            ErrorCode.INVALID_PLAN, f"fileType is {plan.get('fileType')!r}, expected 'Plan'"
+        )
+    waypoints: list[tuple[float, float]] = []
+    notes: list[str] = []
+    for i, item in enumerate(mission["items"]):
+        where = f"plan item {i}"
+        if not isinstance(item, dict):
+            raise CommandError(ErrorCode.INVALID_PLAN, f"{where} is not an object")
+        kind = item.get("type")
+        if kind == "ComplexItem":
+            raise CommandError(
+                ErrorCode.UNSUPPORTED_PLAN_ITEM,
+                f"{where} is a complex item ({item.get('complexItemType', 'unknown')}); "
+                "convert it to simple items in QGroundControl or send waypoints",
+            )
+        if kind != "SimpleItem":
+            raise CommandError(ErrorCode.INVALID_PLAN, f"{where} has unknown type {kind!r}")
+        command = item.get("command")
+        if not isinstance(command, int) or isinstance(command, bool):
+            raise CommandError(ErrorCode.INVALID_PLAN, f"{where} has no integer 'command'")
+        if command == MAV_CMD_NAV_WAYPOINT:
+            params = item.get("params")
+            if not isinstance(params, list) or len(params) < 6:
+                raise CommandError(ErrorCode.INVALID_PLAN, f"{where} needs 7 params")
+            lat, lon = params[4], params[5]
+            if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (lat, lon)):
+                raise CommandError(
+                    ErrorCode.INVALID_COORDINATE,
+                    f"{where} (NAV_WAYPOINT) has no numeric latitude/longitude in params[4..5]",
+                )
+            if not valid_lat_lon(float(lat), float(lon)):
+                raise CommandError(
+                    ErrorCode.INVALID_COORDINATE,
+                    f"{where} (NAV_WAYPOINT) has latitude {lat}, longitude {lon}: "
+                    "expected -90..90 and -180..180",
+                )
+            waypoints.append((float(lat), float(lon)))
+        elif command == MAV_CMD_NAV_RETURN_TO_LAUNCH or command >= _FIRST_NON_NAV_COMMAND:
+            notes.append(f"{where}: MAV_CMD {command} skipped (the mission ends in HOLD)")
+        else:
+            raise CommandError(
+                ErrorCode.UNSUPPORTED_PLAN_ITEM,
+                f"{where} is NAV command {command}; only NAV_WAYPOINT (16) is flown",
+            )
+    return waypoints, notes
+
+
+def resolve_mission(spec: WaypointMission | PlanMission, control: ControlConfig) -> MissionRequest:
+    """Waypoints, speed and control mode of a mission request, checked against the config."""
+    notes: list[str] = []
+    if isinstance(spec, PlanMission):
+        waypoints, notes = plan_waypoints(spec.plan)
+    else:
+        waypoints = [(w.lat, w.lon) for w in spec.waypoints]
+    speed = spec.speed_m_s if spec.speed_m_s is not None else control.cruise_speed_m_s
+    if not control.min_speed_m_s <= speed <= control.max_speed_m_s:
+        raise CommandError(
+            ErrorCode.INVALID_SPEED,
+            f"speed_m_s {speed} is outside the configured limits "
+            f"[{control.min_speed_m_s}, {control.max_speed_m_s}]",
+        )
+    mode: ControlMode = spec.control if spec.control is not None else control.mode
+    return MissionRequest(waypoints=waypoints, speed_m_s=speed, control_mode=mode, notes=notes)
+
+
+# --- telemetry and state ----------------------------------------------------------------
+
+
+class WindOut(_Model):
+    """True wind: speed and where it blows from."""
+
+    speed_m_s: float
+    from_deg: float
+
+
+class CurrentOut(_Model):
+    """Water current: speed and where it flows to."""
+
+    speed_m_s: float
+    to_deg: float
+
+
+class LatLon(_Model):
+    """A geographic position."""
+
+    lat: float
+    lon: float
+
+
+class Telemetry(_Model):
+    """One telemetry message; fields are null where the value is absent."""
+
+    t: float  # Unix seconds of the vehicle sample this describes
+    lat: float | None = None
+    lon: float | None = None
+    heading_deg: float | None = None
+    sog_m_s: float | None = None
+    cog_deg: float | None = None
+    armed: bool | None = None
+    flight_mode: str | None = None
+    connected: bool = False
+    control_mode: ControlMode = "off"  # the mode in effect (a fallback shows here)
+    control_mode_requested: ControlMode | None = None
+    wind: WindOut | None = None
+    current: CurrentOut | None = None
+    setpoint: LatLon | None = None
+    leg: int | None = None
+    xte_m: float | None = None
+    mission_state: str | None = None
+    battery_pct: float | None = None
+    depth_m: float | None = None
+
+    def to_json(self) -> bytes:
+        """UTF-8 JSON; null stands for absent values (non-finite floats become null too)."""
+        return self.model_dump_json().encode()
+
+
+class MissionInfo(_Model):
+    """The mission part of the state."""
+
+    state: str = "idle"  # idle, running, paused, done, aborted
+    command_id: str | None = None
+    waypoints: int | None = None
+    legs: int | None = None
+    leg: int | None = None
+    speed_m_s: float | None = None
+
+
+class ControlInfo(_Model):
+    """The control part of the state."""
+
+    requested: ControlMode = "off"
+    active: ControlMode = "off"
+    fallback_reason: str | None = None
+
+
+class State(_Model):
+    """The retained state: mission, control mode and health; published on change."""
+
+    mission: MissionInfo = Field(default_factory=MissionInfo)
+    control: ControlInfo = Field(default_factory=ControlInfo)
+    health: dict[str, Any] = Field(default_factory=dict)
+
+    def to_json(self) -> bytes:
+        """UTF-8 JSON with sorted keys, so equal states give equal bytes."""
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()

@@ -1,0 +1,664 @@
+"""The MQTT side of the daemon: status, telemetry, state, commands and their results.
+
+Topics under `<prefix>` = `<topic_root>/<vehicle_id>` (see `docs/interfaces.md`):
+
+- `status`: `online` (retained, QoS 1) on every connect; `offline` as the Last Will and
+  on an orderly stop.
+- `telemetry`: one `Telemetry` JSON object at `mqtt.telemetry_hz`, QoS 0. While the broker
+  is away nothing is queued: telemetry of that time is dropped and counted.
+- `state`: the `State` JSON, retained QoS 1, when it changes and after every reconnect.
+- `cmd` (subscribed QoS 1) and `cmd/result` (QoS 1): every command gets exactly one result.
+  Results wait in a bounded outbox while the broker is away, so a command finished during
+  an outage is still answered. An MQTT 5 command with a response topic gets its result
+  there as well, with its correlation data.
+
+Commands run one at a time, in arrival order, through a `CommandHandler`; this module
+never touches the vehicle. A retained command is never acted on: it is answered with
+`retained_command` so that the sender learns why nothing happened (clear it by publishing
+an empty retained payload to `cmd`). With MQTT 5 the daemon subscribes with
+retain-as-published, which flags a retained publish even to a live subscriber; MQTT 3.1.1
+brokers clear that flag for live subscribers, so only the retained copy that arrives on
+(re)subscribing can be recognised. A repeated `id` (also a QoS 1 redelivery) is answered
+with the first result and executed once; the last `ID_CACHE_SIZE` ids are remembered.
+The session is clean: commands sent while the daemon was away are not run late.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import json
+import logging
+import random
+import re
+import ssl
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import aiomqtt
+from aiomqtt import MqttCodeError, MqttError
+from paho.mqtt import client as paho
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+from paho.mqtt.subscribeoptions import SubscribeOptions
+
+from companiond import __version__
+from companiond.config import MqttConfig
+from companiond.messages import (
+    Command,
+    CommandError,
+    ErrorCode,
+    Result,
+    State,
+    Telemetry,
+    parse_command,
+    peek_id,
+)
+
+log = logging.getLogger(__name__)
+
+ID_CACHE_SIZE = 1024
+COMMAND_QUEUE_SIZE = 32
+OUTBOX_SIZE = 256
+# paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
+MAX_QUEUED_OUTGOING = 100
+MAX_QUEUED_INCOMING = 256
+STATE_POLL_S = 0.25
+_ID_IN_HEAD = re.compile(rb'"id"\s*:\s*"([^"\\]{1,128})"')
+
+
+class CommandHandler(Protocol):
+    """Carries out one validated command; raise CommandError for a refusal."""
+
+    async def handle(self, command: Command) -> Result:
+        """Run the command and return its result."""
+        ...
+
+
+class Provider(Protocol):
+    """What the MQTT side publishes: the latest telemetry and the current state."""
+
+    def telemetry(self) -> Telemetry | None:
+        """The latest telemetry, or None when there is nothing to say yet."""
+        ...
+
+    def state(self) -> State:
+        """The current state (mission, control, health)."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class Topics:
+    """The topic names of one vehicle."""
+
+    prefix: str
+
+    @property
+    def status(self) -> str:
+        """`online` / `offline`."""
+        return f"{self.prefix}/status"
+
+    @property
+    def telemetry(self) -> str:
+        """The telemetry stream."""
+        return f"{self.prefix}/telemetry"
+
+    @property
+    def state(self) -> str:
+        """The retained state."""
+        return f"{self.prefix}/state"
+
+    @property
+    def cmd(self) -> str:
+        """Incoming commands."""
+        return f"{self.prefix}/cmd"
+
+    @property
+    def result(self) -> str:
+        """Command results."""
+        return f"{self.prefix}/cmd/result"
+
+
+@dataclass(slots=True)
+class MqttStats:
+    """Counters for the state's health section and for tests."""
+
+    connects: int = 0
+    disconnects: int = 0
+    telemetry_sent: int = 0
+    telemetry_dropped: int = 0
+    commands: int = 0
+    duplicates: int = 0
+    rejected: int = 0
+    results_sent: int = 0
+    results_dropped: int = 0
+    state_sent: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters as a plain dict."""
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+@dataclass(slots=True)
+class _Reply:
+    result: Result
+    response_topic: str | None = None
+    correlation: bytes | None = None
+    sent_main: bool = False
+
+
+@dataclass(slots=True)
+class _Seen:
+    digest: bytes
+    future: asyncio.Future[Result]
+    command: str = ""
+    waiters: list[tuple[str | None, bytes | None]] = field(default_factory=list)
+
+
+class MqttLink:
+    """One broker connection, kept up with backoff; run with `run()` and end with `stop()`."""
+
+    def __init__(
+        self,
+        cfg: MqttConfig,
+        handler: CommandHandler,
+        provider: Provider,
+        *,
+        client_id: str | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.topics = Topics(cfg.prefix)
+        self.stats = MqttStats()
+        self._handler = handler
+        self._provider = provider
+        self._client_id = client_id or f"companiond-{cfg.vehicle_id}"
+        self._v5 = cfg.protocol == "5"
+        self._queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]] = asyncio.Queue(
+            COMMAND_QUEUE_SIZE
+        )
+        self._seen: OrderedDict[str, _Seen] = OrderedDict()
+        self._outbox: deque[_Reply] = deque()
+        self._outbox_event = asyncio.Event()
+        self._state_event = asyncio.Event()
+        self._sample_event = asyncio.Event()
+        self._stop = asyncio.Event()
+        self._connected = asyncio.Event()
+        self._last_state: bytes | None = None
+
+    # --- public ---------------------------------------------------------------------
+
+    @property
+    def connected(self) -> bool:
+        """True while a broker connection is up."""
+        return self._connected.is_set()
+
+    async def wait_connected(self) -> None:
+        """Return once the broker connection is up."""
+        await self._connected.wait()
+
+    def sample_ready(self) -> None:
+        """Tell the link a fresh vehicle sample exists: telemetry goes out now if it is due."""
+        self._sample_event.set()
+
+    def state_changed(self) -> None:
+        """Ask for the state to be compared and, if changed, published now."""
+        self._state_event.set()
+
+    async def stop(self) -> None:
+        """Publish `offline` (if connected), disconnect cleanly and let `run()` return."""
+        self._stop.set()
+
+    async def run(self) -> None:
+        """Connect, reconnect with backoff, serve until `stop()`; cancellation-safe."""
+        worker = asyncio.create_task(self._command_worker(), name="mqtt-commands")
+        try:
+            await self._connection_loop()
+        finally:
+            worker.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await worker
+            for seen in self._seen.values():
+                seen.future.cancel()
+
+    # --- connection -----------------------------------------------------------------
+
+    def _client(self) -> aiomqtt.Client:
+        cfg = self.cfg
+        tls_params = None
+        if cfg.tls is not None:
+            tls_params = aiomqtt.TLSParameters(
+                ca_certs=str(cfg.tls.ca_certs) if cfg.tls.ca_certs else None,
+                certfile=str(cfg.tls.certfile) if cfg.tls.certfile else None,
+                keyfile=str(cfg.tls.keyfile) if cfg.tls.keyfile else None,
+                cert_reqs=ssl.CERT_REQUIRED,
+            )
+        return aiomqtt.Client(
+            cfg.host,
+            cfg.port,
+            username=cfg.username,
+            password=cfg.password.get_secret_value() if cfg.password is not None else None,
+            identifier=self._client_id,
+            protocol=aiomqtt.ProtocolVersion.V5 if self._v5 else aiomqtt.ProtocolVersion.V311,
+            will=aiomqtt.Will(self.topics.status, b"offline", qos=1, retain=True),
+            clean_session=None if self._v5 else True,
+            keepalive=cfg.keepalive_s,
+            timeout=10.0,
+            max_queued_incoming_messages=MAX_QUEUED_INCOMING,
+            max_queued_outgoing_messages=MAX_QUEUED_OUTGOING,
+            tls_params=tls_params,
+            tls_insecure=cfg.tls.insecure if cfg.tls is not None else None,
+            logger=logging.getLogger(f"{__name__}.paho"),
+        )
+
+    async def _connection_loop(self) -> None:
+        delay = self.cfg.reconnect_min_s
+        where = f"{self.cfg.host}:{self.cfg.port}"
+        who = f" as {self.cfg.username!r}" if self.cfg.username else ""
+        tls = " over TLS" if self.cfg.tls is not None else ""
+        while not self._stop.is_set():
+            try:
+                async with self._client() as client:
+                    self.stats.connects += 1
+                    log.info(
+                        "MQTT connected to %s%s%s (prefix %s)", where, who, tls, self.topics.prefix
+                    )
+                    delay = self.cfg.reconnect_min_s
+                    await self._serve(client)
+            except* MqttError as group:
+                self.stats.disconnects += 1
+                log.warning(
+                    "MQTT broker %s unavailable (%s); retrying in %.1f s",
+                    where,
+                    group.exceptions[0],
+                    delay,
+                )
+            except* Exception:
+                # A bug must not end telemetry for good: log it, reconnect, carry on.
+                self.stats.disconnects += 1
+                log.exception("MQTT link failed; reconnecting in %.1f s", delay)
+            finally:
+                self._connected.clear()
+            if self._stop.is_set():
+                return
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._stop.wait(), delay * random.uniform(0.8, 1.0))
+            delay = min(delay * 2.0, self.cfg.reconnect_max_s)
+
+    async def _serve(self, client: aiomqtt.Client) -> None:
+        topics = self.topics
+        await client.publish(topics.status, b"online", qos=1, retain=True)
+        if self._v5:
+            # retain-as-published lets a live retained publish be recognised and refused.
+            options = SubscribeOptions(qos=1, retainAsPublished=True)
+            await client.subscribe(topics.cmd, options=options)
+        else:
+            await client.subscribe(topics.cmd, qos=1)
+        if self.cfg.homeassistant_discovery:
+            await client.subscribe(f"{self.cfg.homeassistant_prefix}/status", qos=1)
+            await self._publish_discovery(client)
+        self._last_state = None  # republish the state on every (re)connect
+        await self._publish_state(client)
+        self._connected.set()
+        async with asyncio.TaskGroup() as tg:
+            tasks = [
+                tg.create_task(self._reader(client), name="mqtt-reader"),
+                tg.create_task(self._telemetry_loop(client), name="mqtt-telemetry"),
+                tg.create_task(self._state_loop(client), name="mqtt-state"),
+                tg.create_task(self._result_sender(client), name="mqtt-results"),
+            ]
+            await self._stop.wait()
+            # An orderly stop: say so, since a clean disconnect never fires the Last Will.
+            self._connected.clear()
+            for task in tasks:
+                task.cancel()
+            try:
+                await client.publish(topics.status, b"offline", qos=1, retain=True, timeout=2.0)
+            except MqttError as exc:
+                log.warning("could not publish offline: %s", exc)
+
+    # --- incoming -------------------------------------------------------------------
+
+    async def _reader(self, client: aiomqtt.Client) -> None:
+        ha_status = f"{self.cfg.homeassistant_prefix}/status"
+        async for msg in client.messages:
+            payload = _as_bytes(msg.payload)
+            if msg.topic.matches(self.topics.cmd):
+                self._on_command(payload, msg.retain, msg.properties)
+            elif (
+                self.cfg.homeassistant_discovery
+                and msg.topic.matches(ha_status)
+                and payload == b"online"
+            ):
+                await self._publish_discovery(client)
+
+    def _on_command(self, payload: bytes, retain: bool, props: Properties | None) -> None:
+        reply_topic, correlation = _reply_to(props)
+        limit = self.cfg.max_payload_bytes
+        if len(payload) > limit:
+            m = _ID_IN_HEAD.search(payload[:2048])
+            cmd_id = m.group(1).decode("utf-8", "replace") if m else None
+            log.warning("refused a %d-byte command (limit %d)", len(payload), limit)
+            self._reject(
+                cmd_id,
+                ErrorCode.PAYLOAD_TOO_LARGE,
+                f"the command is {len(payload)} bytes; the limit is {limit} bytes "
+                "(mqtt.max_payload_bytes)",
+                reply_topic,
+                correlation,
+            )
+            return
+        if retain:
+            if not payload:
+                log.debug("retained command cleared")
+                return
+            cmd_id = peek_id(payload)
+            log.warning("ignored a retained command (id %r): commands are never retained", cmd_id)
+            self._reject(
+                cmd_id,
+                ErrorCode.RETAINED_COMMAND,
+                "retained commands are never acted on; publish commands without the retain "
+                "flag, and clear this one by publishing an empty retained message to "
+                f"{self.topics.cmd}",
+                reply_topic,
+                correlation,
+            )
+            return
+        try:
+            command = parse_command(payload)
+        except CommandError as exc:
+            cmd_id = peek_id(payload)
+            log.warning("refused command %r: %s", cmd_id, exc)
+            self._reject(cmd_id, exc.code, exc.message, reply_topic, correlation)
+            return
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        seen = self._seen.get(command.id)
+        if seen is not None:
+            self._seen.move_to_end(command.id)
+            self.stats.duplicates += 1
+            if seen.digest != digest:
+                log.warning(
+                    "command id %r reused with a different payload; answering with the "
+                    "first result, not running it",
+                    command.id,
+                )
+            else:
+                log.info("duplicate command id %r: answering again, not running it", command.id)
+            self._answer_when_done(seen.future, reply_topic, correlation)
+            return
+        future: asyncio.Future[Result] = asyncio.get_running_loop().create_future()
+        try:
+            self._queue.put_nowait((command, future))
+        except asyncio.QueueFull:
+            self._reject(
+                command.id,
+                ErrorCode.BUSY,
+                f"{COMMAND_QUEUE_SIZE} commands are already waiting; try again shortly",
+                reply_topic,
+                correlation,
+            )
+            return
+        self.stats.commands += 1
+        self._seen[command.id] = _Seen(digest, future, command.command)
+        while len(self._seen) > ID_CACHE_SIZE:
+            _, oldest = self._seen.popitem(last=False)
+            # Still pending is impossible here (the queue is far shorter than the cache).
+            if not oldest.future.done():  # pragma: no cover
+                oldest.future.cancel()
+        log.info("command %s %r queued", command.command, command.id)
+        self._answer_when_done(future, reply_topic, correlation)
+
+    def _reject(
+        self,
+        cmd_id: str | None,
+        code: str,
+        message: str,
+        reply_topic: str | None,
+        correlation: bytes | None,
+    ) -> None:
+        self.stats.rejected += 1
+        self._send(Result.failure(cmd_id, code, message), reply_topic, correlation)
+
+    def _answer_when_done(
+        self, future: asyncio.Future[Result], reply_topic: str | None, correlation: bytes | None
+    ) -> None:
+        def done(f: asyncio.Future[Result]) -> None:
+            if not f.cancelled():
+                self._send(f.result(), reply_topic, correlation)
+
+        future.add_done_callback(done)
+
+    def _send(self, result: Result, reply_topic: str | None, correlation: bytes | None) -> None:
+        if len(self._outbox) >= OUTBOX_SIZE:
+            dropped = self._outbox.popleft()
+            self.stats.results_dropped += 1
+            log.warning("result outbox full: dropped the result of %r", dropped.result.id)
+        self._outbox.append(_Reply(result, reply_topic, correlation))
+        self._outbox_event.set()
+
+    async def _command_worker(self) -> None:
+        while True:
+            command, future = await self._queue.get()
+            try:
+                result = await self._handler.handle(command)
+            except CommandError as exc:
+                result = Result.failure(command.id, exc.code, exc.message, command.command)
+            except Exception:
+                log.exception("command %s %r failed", command.command, command.id)
+                result = Result.failure(
+                    command.id,
+                    ErrorCode.INTERNAL_ERROR,
+                    "the daemon failed to carry out the command; see its log",
+                    command.command,
+                )
+            if result.ok:
+                log.info("command %s %r done", command.command, command.id)
+            else:
+                err = result.error
+                log.warning(
+                    "command %s %r refused: %s",
+                    command.command,
+                    command.id,
+                    f"{err.code}: {err.message}" if err else "?",
+                )
+            if not future.done():
+                future.set_result(result)
+            self._state_event.set()
+
+    # --- outgoing -------------------------------------------------------------------
+
+    async def _result_sender(self, client: aiomqtt.Client) -> None:
+        while True:
+            await self._outbox_event.wait()
+            self._outbox_event.clear()
+            while self._outbox:
+                reply = self._outbox[0]
+                payload = reply.result.to_json()
+                props = None
+                if self._v5 and reply.correlation is not None:
+                    props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
+                    props.CorrelationData = reply.correlation
+                if not reply.sent_main:
+                    await client.publish(self.topics.result, payload, qos=1, properties=props)
+                    reply.sent_main = True
+                if reply.response_topic is not None:
+                    try:
+                        await client.publish(reply.response_topic, payload, qos=1, properties=props)
+                    except (ValueError, MqttCodeError) as exc:
+                        log.warning(
+                            "cannot answer on response topic %r: %s", reply.response_topic, exc
+                        )
+                self._outbox.popleft()
+                self.stats.results_sent += 1
+
+    async def _telemetry_loop(self, client: aiomqtt.Client) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.cfg.telemetry_hz
+        last = -float("inf")
+        deadline = loop.time() + period
+        while True:
+            nudged = False
+            timeout = max(0.0, deadline - loop.time())
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._sample_event.wait(), timeout)
+                nudged = True
+            self._sample_event.clear()
+            now = loop.time()
+            if nudged:
+                if now - last < 0.9 * period:
+                    continue
+                # Driven by samples: the timer only covers a pause in them.
+                deadline = now + 1.5 * period
+            else:
+                deadline += period
+                if deadline <= now:  # fell behind: skip the missed slots, do not burst
+                    deadline = now + period
+            telemetry = self._provider.telemetry()
+            if telemetry is None:
+                continue
+            last = now
+            try:
+                await client.publish(
+                    self.topics.telemetry, telemetry.to_json(), qos=0, timeout=period
+                )
+                self.stats.telemetry_sent += 1
+            except MqttCodeError as exc:
+                if exc.rc in (paho.MQTT_ERR_NO_CONN, paho.MQTT_ERR_CONN_LOST):
+                    raise
+                self.stats.telemetry_dropped += 1
+            except MqttError:
+                # A slow socket: this sample is dropped, the next one is fresher anyway.
+                self.stats.telemetry_dropped += 1
+
+    async def _state_loop(self, client: aiomqtt.Client) -> None:
+        while True:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._state_event.wait(), STATE_POLL_S)
+            self._state_event.clear()
+            await self._publish_state(client)
+
+    async def _publish_state(self, client: aiomqtt.Client) -> None:
+        state = self._provider.state()
+        payload = state.to_json()
+        if payload == self._last_state:
+            return
+        await client.publish(self.topics.state, payload, qos=1, retain=True)
+        self._last_state = payload
+        self.stats.state_sent += 1
+
+    async def _publish_discovery(self, client: aiomqtt.Client) -> None:
+        for topic, config in homeassistant_configs(self.cfg).items():
+            await client.publish(topic, json.dumps(config).encode(), qos=1, retain=True)
+        log.info("published Home Assistant discovery under %s/", self.cfg.homeassistant_prefix)
+
+
+def _as_bytes(payload: Any) -> bytes:
+    if isinstance(payload, bytes):
+        return payload
+    if isinstance(payload, bytearray):
+        return bytes(payload)
+    if payload is None:
+        return b""
+    return str(payload).encode()
+
+
+def _reply_to(props: Properties | None) -> tuple[str | None, bytes | None]:
+    if props is None:
+        return None, None
+    topic = getattr(props, "ResponseTopic", None)
+    correlation = getattr(props, "CorrelationData", None)
+    if isinstance(topic, str) and (not topic or any(c in topic for c in "+#")):
+        log.warning("ignored response topic %r: wildcards are not allowed", topic)
+        topic = None
+    return (
+        topic if isinstance(topic, str) else None,
+        bytes(correlation) if isinstance(correlation, bytes | bytearray) else None,
+    )
+
+
+def homeassistant_configs(cfg: MqttConfig) -> dict[str, dict[str, Any]]:
+    """Home Assistant MQTT discovery configs (topic → payload) for the telemetry entities."""
+    topics = Topics(cfg.prefix)
+    node = f"companiond_{re.sub(r'[^A-Za-z0-9_-]', '_', cfg.vehicle_id)}"
+    device = {
+        "identifiers": [node],
+        "name": f"companiond {cfg.vehicle_id}",
+        "manufacturer": "companiond",
+        "model": "surface vehicle companion",
+        "sw_version": __version__,
+    }
+
+    def field_of(path: str) -> str:
+        # Absent values are null in the telemetry; None renders as "unknown" in HA.
+        head, _, tail = path.partition(".")
+        if tail:
+            return f"{{{{ value_json.{head}.{tail} if value_json.{head} is not none else none }}}}"
+        return f"{{{{ value_json.{head} }}}}"
+
+    entities: list[tuple[str, str, str, dict[str, Any]]] = [
+        (
+            "wind_speed",
+            "Wind speed",
+            "wind.speed_m_s",
+            {
+                "unit_of_measurement": "m/s",
+                "device_class": "wind_speed",
+                "state_class": "measurement",
+            },
+        ),
+        (
+            "wind_from",
+            "Wind direction (from)",
+            "wind.from_deg",
+            {"unit_of_measurement": "°", "icon": "mdi:weather-windy"},
+        ),
+        (
+            "current_speed",
+            "Current speed",
+            "current.speed_m_s",
+            {"unit_of_measurement": "m/s", "device_class": "speed", "state_class": "measurement"},
+        ),
+        (
+            "current_to",
+            "Current direction (to)",
+            "current.to_deg",
+            {"unit_of_measurement": "°", "icon": "mdi:waves-arrow-right"},
+        ),
+        (
+            "xte",
+            "Cross-track error",
+            "xte_m",
+            {"unit_of_measurement": "m", "device_class": "distance", "state_class": "measurement"},
+        ),
+        (
+            "battery",
+            "Battery",
+            "battery_pct",
+            {"unit_of_measurement": "%", "device_class": "battery", "state_class": "measurement"},
+        ),
+        ("flight_mode", "Flight mode", "flight_mode", {"icon": "mdi:steering"}),
+        ("control_mode", "Control mode", "control_mode", {"icon": "mdi:tune"}),
+    ]
+    out: dict[str, dict[str, Any]] = {}
+    for key, name, path, extra in entities:
+        out[f"{cfg.homeassistant_prefix}/sensor/{node}/{key}/config"] = {
+            "name": name,
+            "unique_id": f"{node}_{key}",
+            "object_id": f"{node}_{key}",
+            "state_topic": topics.telemetry,
+            "value_template": field_of(path),
+            "availability_topic": topics.status,
+            "payload_available": "online",
+            "payload_not_available": "offline",
+            "expire_after": 30,
+            "device": device,
+            **extra,
+        }
+    return out
+
+
+def now_unix() -> float:
+    """Wall-clock Unix seconds (telemetry's `t`)."""
+    return time.time()

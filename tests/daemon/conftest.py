@@ -1,0 +1,73 @@
+"""Fixtures: a real mosquitto per test, and an MqttLink served by a fake Flight."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companiond.config import MqttConfig
+from companiond.mqtt import MqttLink
+from tests.daemon.broker import ACL, Broker, running_broker
+from tests.daemon.fakes import FakeFlight
+
+USERS = {"companiond": "boat-secret", "operator": "op-secret", "dashboard": "dash-secret"}
+
+
+@pytest.fixture
+async def broker(tmp_path: Path) -> AsyncIterator[Broker]:
+    """An anonymous mosquitto on a free loopback port."""
+    async with running_broker(tmp_path) as b:
+        yield b
+
+
+@pytest.fixture
+async def auth_broker(tmp_path: Path) -> AsyncIterator[Broker]:
+    """A mosquitto with a password file and the shipped ACL (anonymous may connect)."""
+    async with running_broker(tmp_path, users=USERS, acl=ACL) as b:
+        yield b
+
+
+@dataclass
+class Served:
+    """A running MqttLink and the fake behind it."""
+
+    link: MqttLink
+    flight: FakeFlight
+    cfg: MqttConfig
+    task: asyncio.Task[None]
+
+
+@contextlib.asynccontextmanager
+async def serve(port: int, **cfg: Any) -> AsyncIterator[Served]:
+    """Run an MqttLink against the broker on `port` until the block ends."""
+    options: dict[str, Any] = {
+        "host": "127.0.0.1",
+        "port": port,
+        "vehicle_id": "t1",
+        "reconnect_min_s": 0.1,
+        "reconnect_max_s": 0.5,
+    }
+    options.update(cfg)
+    config = MqttConfig(**options)
+    flight = FakeFlight()
+    link = MqttLink(config, flight, flight)
+    task = asyncio.create_task(link.run())
+    try:
+        async with asyncio.timeout(10):
+            await link.wait_connected()
+        yield Served(link, flight, config, task)
+    finally:
+        await link.stop()
+        try:
+            async with asyncio.timeout(5):
+                await task
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task

@@ -1,0 +1,65 @@
+"""A command handler and a provider that stand in for Flight in MQTT-only tests."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from companiond.messages import (
+    Command,
+    CommandError,
+    ControlInfo,
+    ErrorCode,
+    MissionInfo,
+    MissionStart,
+    Result,
+    State,
+    Telemetry,
+    WindOut,
+)
+
+
+class FakeFlight:
+    """Records each command it runs; answers like a real handler would."""
+
+    def __init__(self) -> None:
+        self.calls: list[Command] = []
+        self.mission_state = "idle"
+        self.delay_s = 0.0
+
+    async def handle(self, command: Command) -> Result:
+        """Run (record) one command."""
+        self.calls.append(command)
+        if self.delay_s:
+            await asyncio.sleep(self.delay_s)
+        if isinstance(command, MissionStart):
+            if self.mission_state == "running":
+                raise CommandError(ErrorCode.INVALID_STATE, "a mission is running")
+            self.mission_state = "running"
+            return Result.success(command.id, command.command, legs=1)
+        if command.command == "mission.abort":
+            self.mission_state = "aborted"
+        return Result.success(command.id, command.command)
+
+    def telemetry(self) -> Telemetry:
+        """A plausible telemetry sample stamped now."""
+        return Telemetry(
+            t=time.time(),
+            lat=47.0,
+            lon=8.0,
+            heading_deg=90.0,
+            sog_m_s=1.5,
+            cog_deg=91.0,
+            armed=True,
+            flight_mode="OFFBOARD",
+            connected=True,
+            control_mode="reactive",
+            wind=WindOut(speed_m_s=5.0, from_deg=45.0),
+        )
+
+    def state(self) -> State:
+        """The mission state as the handler left it."""
+        return State(
+            mission=MissionInfo(state=self.mission_state),
+            control=ControlInfo(requested="reactive", active="reactive"),
+        )

@@ -1,0 +1,163 @@
+"""Command parsing and mission-request validation, without a broker."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+
+from companiond.config import ControlConfig
+from companiond.messages import (
+    CommandError,
+    ControlModeCommand,
+    MissionStart,
+    PlanMission,
+    Result,
+    Telemetry,
+    WaypointMission,
+    parse_command,
+    peek_id,
+    plan_waypoints,
+    resolve_mission,
+)
+
+CONTRACT_FIELDS = {
+    "t", "lat", "lon", "heading_deg", "sog_m_s", "cog_deg", "armed", "flight_mode",
+    "control_mode", "wind", "current", "setpoint", "leg", "xte_m",
+}  # fmt: skip
+
+
+def _err(payload: bytes) -> CommandError:
+    with pytest.raises(CommandError) as info:
+        parse_command(payload)
+    return info.value
+
+
+@pytest.mark.parametrize(
+    ("payload", "code", "hint"),
+    [
+        (b"{not json", "invalid_json", "not valid JSON"),
+        (b"\xff\xfe{}", "invalid_json", "UTF-8"),
+        (b"[1, 2]", "invalid_json", "one JSON object"),
+        (b'{"id": "a", "command": "fly"}', "unknown_command", "'fly'"),
+        (b'{"id": "a"}', "invalid_params", "command"),
+        (b'{"command": "ping"}', "invalid_params", "id: required"),
+        (b'{"id": "a", "command": "mission.start"}', "invalid_params", "mission: required"),
+        (b'{"id": "a", "command": "ping", "extra": 1}', "invalid_params", "extra: unknown key"),
+        (b'{"id": "a", "command": "control.mode", "mode": "turbo"}', "invalid_params", "mode"),
+        (
+            b'{"id": "a", "command": "mission.start", "mission": '
+            b'{"waypoints": [{"lat": NaN, "lon": 8}]}}',
+            "invalid_params",
+            "mission.waypoints[0].lat: Input should be a finite number",
+        ),
+        (
+            b'{"id": "a", "command": "mission.start", "mission": '
+            b'{"waypoints": [{"lat": 47, "lon": 8}, {"lat": 91, "lon": 8}]}}',
+            "invalid_params",
+            "mission.waypoints[1].lat: Input should be less than or equal to 90",
+        ),
+        (
+            b'{"id": "a", "command": "mission.start", "mission": {"waypoints": '
+            b'[{"lat": 47, "lon": 8}], "speed_m_s": -1}}',
+            "invalid_params",
+            "speed_m_s",
+        ),
+    ],
+)
+def test_bad_commands_are_refused_with_a_code_and_a_reason(
+    payload: bytes, code: str, hint: str
+) -> None:
+    err = _err(payload)
+    assert err.code == code
+    assert hint in err.message
+
+
+def test_good_commands_parse() -> None:
+    cmd = parse_command(b'{"id": "m1", "command": "control.mode", "mode": "off"}')
+    assert isinstance(cmd, ControlModeCommand)
+    assert cmd.mode == "off"
+    start = parse_command(
+        json.dumps(
+            {
+                "id": "s1",
+                "command": "mission.start",
+                "mission": {"waypoints": [{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}]},
+            }
+        ).encode()
+    )
+    assert isinstance(start, MissionStart)
+    assert isinstance(start.mission, WaypointMission)
+    plan = parse_command(b'{"id": "p", "command": "mission.start", "mission": {"plan": {}}}')
+    assert isinstance(plan, MissionStart)
+    assert isinstance(plan.mission, PlanMission)
+
+
+def test_peek_id_reads_ids_of_bad_commands_only_when_present() -> None:
+    assert peek_id(b'{"id": "x7", "command": "nope"}') == "x7"
+    assert peek_id(b'{"id": 5}') is None
+    assert peek_id(b"garbage") is None
+
+
+def _plan(items: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"fileType": "Plan", "version": 1, "mission": {"items": items, "version": 2}}
+
+
+def _wp(lat: float, lon: float) -> dict[str, Any]:
+    return {"type": "SimpleItem", "command": 16, "params": [0, 0, 0, None, lat, lon, 0]}
+
+
+def test_qgc_plan_waypoints_are_extracted_and_other_items_noted() -> None:
+    items = [
+        _wp(47.0, 8.0),
+        {"type": "SimpleItem", "command": 178, "params": [1, 2.0, -1, 0, 0, 0, 0]},
+        _wp(47.001, 8.0),
+        {"type": "SimpleItem", "command": 20, "params": [0, 0, 0, 0, 0, 0, 0]},
+    ]
+    waypoints, notes = plan_waypoints(_plan(items))
+    assert waypoints == [(47.0, 8.0), (47.001, 8.0)]
+    assert len(notes) == 2
+    assert "178" in notes[0]
+
+
+@pytest.mark.parametrize(
+    ("plan", "code"),
+    [
+        ({"nothing": 1}, "invalid_plan"),
+        (_plan([{"type": "ComplexItem", "complexItemType": "survey"}]), "unsupported_plan_item"),
+        (_plan([{"type": "SimpleItem", "command": 22, "params": [0] * 7}]),
+         "unsupported_plan_item"),
+        (_plan([_wp(91.0, 8.0)]), "invalid_coordinate"),
+        (_plan([{"type": "SimpleItem", "command": 16, "params": [0, 0, 0, 0, None, 8, 0]}]),
+         "invalid_coordinate"),
+    ],
+)  # fmt: skip
+def test_bad_plans_are_refused(plan: dict[str, Any], code: str) -> None:
+    with pytest.raises(CommandError) as info:
+        plan_waypoints(plan)
+    assert info.value.code == code
+
+
+def test_speed_limits_and_defaults_come_from_the_config() -> None:
+    control = ControlConfig(min_speed_m_s=1.0, cruise_speed_m_s=2.0, max_speed_m_s=3.0)
+    wps = [{"lat": 47.0, "lon": 8.0}, {"lat": 47.001, "lon": 8.0}]
+    req = resolve_mission(WaypointMission.model_validate({"waypoints": wps}), control)
+    assert req.speed_m_s == 2.0
+    assert req.control_mode == control.mode
+    fast = WaypointMission.model_validate({"waypoints": wps, "speed_m_s": 4.0, "control": "off"})
+    with pytest.raises(CommandError) as info:
+        resolve_mission(fast, control)
+    assert info.value.code == "invalid_speed"
+    assert "[1.0, 3.0]" in info.value.message
+
+
+def test_results_and_telemetry_serialise_to_the_contract() -> None:
+    ok = json.loads(Result.success("a", "ping", pong=True).to_json())
+    assert ok == {"id": "a", "ok": True, "command": "ping", "pong": True}
+    bad = json.loads(Result.failure(None, "invalid_json", "nope").to_json())
+    assert bad == {"id": None, "ok": False, "error": {"code": "invalid_json", "message": "nope"}}
+    tel = json.loads(Telemetry(t=1.0, xte_m=float("nan")).to_json())
+    assert tel.keys() >= CONTRACT_FIELDS
+    assert tel["xte_m"] is None  # NaN never reaches JSON
+    assert tel["wind"] is None
