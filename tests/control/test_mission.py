@@ -1,0 +1,239 @@
+"""Missions: every refusal code, leg switching, and the life cycle."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
+
+from companiond import geo
+from companiond.control.mission import (
+    Mission,
+    MissionError,
+    MissionState,
+    Waypoint,
+)
+
+LAT, LON = 47.0, 8.0
+ORIGIN = geo.Origin(LAT, LON)
+
+
+def wp(n: float, e: float) -> tuple[float, float]:
+    """A waypoint n metres north and e metres east of the origin."""
+    return ORIGIN.to_geodetic(n, e)
+
+
+SQUARE = [wp(0, 0), wp(100, 0), wp(100, 100), wp(0, 100)]
+
+
+def build(waypoints: object = SQUARE, **kw: object) -> Mission:
+    args: dict[str, object] = {"speed_m_s": 3.0, "max_waypoints": 10} | kw
+    return Mission.from_waypoints(waypoints, **args)  # type: ignore[arg-type]
+
+
+def code_of(waypoints: object = SQUARE, **kw: object) -> str:
+    with pytest.raises(MissionError) as info:
+        build(waypoints, **kw)
+    assert info.value.message
+    assert info.value.as_dict()["code"] == info.value.code
+    return info.value.code
+
+
+def test_a_good_mission_has_legs_in_local_ned() -> None:
+    m = build()
+    assert len(m.legs) == 3
+    assert m.origin == ORIGIN  # defaults to the first waypoint
+    leg = m.legs[1]
+    assert (leg.a_n, leg.a_e, leg.b_n, leg.b_e) == pytest.approx((100, 0, 100, 100), abs=1e-6)
+    assert leg.length == pytest.approx(100.0)
+    assert m.waypoints[0] == Waypoint(*SQUARE[0])
+    assert m.state is MissionState.IDLE
+    assert m.active_leg is None
+    # Waypoint objects work as well as tuples, and a given origin is kept.
+    other = geo.Origin(LAT - 0.001, LON)
+    m2 = build([Waypoint(*w) for w in SQUARE], origin=other)
+    assert m2.origin == other
+    assert m2.legs[0].a_n == pytest.approx(111.2, abs=0.5)
+
+
+@pytest.mark.parametrize(
+    ("waypoints", "kw", "code"),
+    [
+        ([wp(0, 0)], {}, "too_few_waypoints"),
+        ([], {}, "too_few_waypoints"),
+        ([wp(0, 0), (math.nan, LON)], {}, "invalid_coordinate"),
+        ([wp(0, 0), (LAT, math.inf)], {}, "invalid_coordinate"),
+        ([wp(0, 0), (91.0, LON)], {}, "invalid_coordinate"),
+        ([wp(0, 0), (LAT, -180.5)], {}, "invalid_coordinate"),
+        ([wp(0, 0), ("47", "x")], {}, "invalid_coordinate"),
+        ([wp(0, 0), (LAT, LON, 3.0)], {}, "invalid_coordinate"),
+        ([wp(0, 0), wp(50, 0), wp(50, 0.2)], {}, "zero_length_leg"),
+        ([wp(0, 0), wp(0, 0)], {}, "zero_length_leg"),
+        ([wp(0, 0), wp(0, 5)], {"min_leg_m": 10.0}, "zero_length_leg"),
+        ([wp(i * 10, 0) for i in range(11)], {}, "too_many_waypoints"),
+        (SQUARE, {"speed_m_s": 0.0}, "invalid_speed"),
+        (SQUARE, {"speed_m_s": -1.0}, "invalid_speed"),
+        (SQUARE, {"speed_m_s": math.nan}, "invalid_speed"),
+        (SQUARE, {"speed_m_s": math.inf}, "invalid_speed"),
+        (SQUARE, {"speed_m_s": "3"}, "invalid_speed"),
+    ],
+)
+def test_each_refusal_has_its_code(waypoints: object, kw: dict[str, object], code: str) -> None:
+    assert code_of(waypoints, **kw) == code
+
+
+FENCE = [wp(-10, -10), wp(110, -10), wp(110, 110), wp(-10, 110)]
+# A U-shaped fence: the notch between its arms (east 40..60, north 30..120) is outside.
+U_FENCE = [
+    wp(-10, -10),
+    wp(-10, 110),
+    wp(120, 110),
+    wp(120, 60),
+    wp(30, 60),
+    wp(30, 40),
+    wp(120, 40),
+    wp(120, -10),
+]
+
+
+def test_geofence_keeps_waypoints_and_legs_inside() -> None:
+    assert len(build(geofence=FENCE).legs) == 3
+    assert code_of([*SQUARE, wp(200, 0)], geofence=FENCE, max_waypoints=10) == "outside_geofence"
+    # Both ends inside the U, but the leg crosses the notch.
+    assert code_of([wp(100, 0), wp(100, 100)], geofence=U_FENCE) == "outside_geofence"
+    assert len(build([wp(0, 0), wp(100, 0)], geofence=U_FENCE).legs) == 1
+
+
+def test_a_bad_geofence_is_refused() -> None:
+    bow_tie = [wp(0, 0), wp(100, 100), wp(100, 0), wp(0, 100)]
+    assert code_of(geofence=bow_tie) == "invalid_geofence"
+    assert code_of(geofence=[wp(0, 0), wp(1, 1)]) == "invalid_geofence"
+    assert code_of(geofence=[wp(0, 0), (math.nan, LON), wp(1, 1)]) == "invalid_geofence"
+
+
+def test_leg_switches_at_the_acceptance_radius() -> None:
+    m = build(acceptance_radius_m=3.0)
+    m.start()
+    assert m.state is MissionState.RUNNING
+    assert m.active_leg == 0
+    p = m.update(50.0, 1.0)
+    assert p.leg == 0
+    assert not p.leg_changed
+    assert p.progress == pytest.approx(0.5)
+    assert p.xte_m == pytest.approx(1.0, abs=1e-6)
+    assert p.distance_to_end_m == pytest.approx(math.hypot(50, 1), abs=1e-6)
+    assert not p.final_leg
+    p = m.update(97.5, 1.0)  # 2.7 m from B
+    assert p.leg_changed
+    assert p.leg == 1
+    assert m.active_leg == 1
+    assert (p.a_n, p.a_e, p.b_n, p.b_e) == pytest.approx((100, 0, 100, 100), abs=1e-6)
+    # Leg 1 runs east: a boat 2.5 m south of it is to its right.
+    assert p.xte_m == pytest.approx(2.5, abs=1e-6)
+    assert not m.update(99.0, 5.0).leg_changed
+
+
+def test_leg_switches_when_the_boat_passes_the_end() -> None:
+    m = build(acceptance_radius_m=3.0)
+    m.start()
+    p = m.update(101.0, -8.0)  # wide of B, but past it along the leg
+    assert p.leg_changed
+    assert p.leg == 1
+
+
+def test_several_legs_in_one_update_and_done_at_the_end() -> None:
+    m = build(acceptance_radius_m=3.0)
+    m.start()
+    p = m.update(101.0, 101.0)  # past the ends of legs 0 and 1 at once
+    assert p.leg == 2
+    assert p.final_leg
+    p = m.update(1.0, 100.5)
+    assert p.leg_changed
+    assert m.state is MissionState.DONE
+    assert p.state is MissionState.DONE
+    assert m.active_leg is None
+    assert m.finished
+    assert not m.update(0.0, 100.0).leg_changed
+
+
+def test_paused_missions_do_not_switch_legs() -> None:
+    m = build()
+    m.start()
+    m.pause()
+    assert m.state is MissionState.PAUSED
+    assert m.active_leg == 0
+    p = m.update(100.0, 0.0)
+    assert not p.leg_changed
+    assert p.leg == 0
+    m.resume()
+    assert m.update(100.0, 0.0).leg_changed
+
+
+def test_transitions() -> None:
+    m = build()
+    for illegal in (m.pause, m.resume):
+        with pytest.raises(MissionError) as info:
+            illegal()
+        assert info.value.code == "invalid_state"
+    m.start()
+    with pytest.raises(MissionError, match="invalid_state"):
+        m.start()
+    with pytest.raises(MissionError, match="invalid_state"):
+        m.resume()
+    m.pause()
+    with pytest.raises(MissionError, match="invalid_state"):
+        m.pause()
+    m.resume()
+    m.abort()
+    assert m.state is MissionState.ABORTED
+    assert m.finished
+    for illegal in (m.start, m.pause, m.resume, m.abort):
+        with pytest.raises(MissionError, match="invalid_state"):
+            illegal()
+    idle = build()
+    idle.abort()
+    assert idle.state is MissionState.ABORTED
+
+
+def test_update_refuses_non_finite_positions() -> None:
+    m = build()
+    m.start()
+    with pytest.raises(ValueError, match="non-finite"):
+        m.update(math.nan, 0.0)
+
+
+def test_as_dict_is_json() -> None:
+    m = build()
+    assert m.as_dict()["progress"] is None
+    m.start()
+    m.update(25.0, -1.0)
+    d = json.loads(json.dumps(m.as_dict()))
+    assert d["state"] == "running"
+    assert d["leg"] == 0
+    assert d["n_legs"] == 3
+    assert d["progress"] == pytest.approx(0.25)
+    assert d["xte_m"] == pytest.approx(-1.0, abs=1e-6)
+    assert d["waypoints"][1] == {"lat": SQUARE[1][0], "lon": SQUARE[1][1]}
+
+
+@given(st.lists(st.tuples(st.floats(-500, 500), st.floats(-500, 500)), min_size=2, max_size=8))
+def test_any_polyline_is_either_refused_with_a_code_or_flyable(
+    points: list[tuple[float, float]],
+) -> None:
+    lengths = [math.dist(p, q) for p, q in itertools.pairwise(points)]
+    # Away from the 0.5 m minimum, where the lat/lon round trip could tip either way.
+    assume(not 0.49 < min(lengths) < 0.51)
+    if min(lengths) < 0.5:
+        with pytest.raises(MissionError, match="zero_length_leg"):
+            build([wp(n, e) for n, e in points], origin=ORIGIN)
+        return
+    m = build([wp(n, e) for n, e in points], origin=ORIGIN)
+    m.start()
+    # Flying through every waypoint in order finishes the mission.
+    for n, e in points[1:]:
+        m.update(n, e)
+    assert m.state is MissionState.DONE
