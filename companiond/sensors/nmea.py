@@ -190,6 +190,9 @@ def parse_sentence(line: bytes | str, t: float, port: str) -> Reading | None:
     handler = _HANDLERS.get(address[2:])
     if handler is None:
         raise NmeaError("unknown", f"sentence {address!r} is not one companiond reads")
+    if not any(fields[1:]):
+        # Instruments without a fix send every field empty, e.g. `$IIMWV,,,,*4C`.
+        return None
     return handler(fields, t, port)
 
 

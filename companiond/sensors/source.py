@@ -228,6 +228,12 @@ class SerialLineSource:
 
     async def run(self) -> None:
         """Open, read and reopen until cancelled; never raises anything else."""
+        try:
+            await self._reconnect_forever()
+        finally:
+            self._connected = False
+
+    async def _reconnect_forever(self) -> None:
         cfg = self.config
         delay = cfg.reconnect_min_s
         while True:

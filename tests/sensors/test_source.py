@@ -1,0 +1,211 @@
+"""SerialLineSource over real pseudo-terminals and a real TCP socket."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from companiond.config import SensorConfig
+from companiond.sensors.nmea import with_checksum
+from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
+from companiond.sensors.source import SerialLineSource
+from tests.sensors.conftest import Pty, wait_for
+
+MWV = with_checksum("WIMWV,214.8,R,10.0,N,A") + "\r\n"
+VBW = with_checksum("VWVBW,2.50,-0.30,A,,,V") + "\r\n"
+DPT = with_checksum("SDDPT,4.5,0.3") + "\r\n"
+
+
+def _cfg(port: str, **kw: Any) -> SensorConfig:
+    kw.setdefault("reconnect_min_s", 0.05)
+    kw.setdefault("reconnect_max_s", 0.2)
+    return SensorConfig(name="weathershield", port=port, baudrate=4800, **kw)
+
+
+def _repoint(link: Path, target: str) -> None:
+    """Atomically re-point a symlink, as udev does when a USB adapter comes back."""
+    tmp = link.with_suffix(".new")
+    os.symlink(target, tmp)
+    os.replace(tmp, link)
+
+
+async def test_realistic_rates_arrive_as_readings(
+    ptys: Callable[[], Pty], loop_errors: list[dict[str, Any]]
+) -> None:
+    pty = ptys()
+    got: list[Reading] = []
+    async with SerialLineSource(_cfg(pty.path), got.append) as src:
+        await wait_for(lambda: src.counters().connected, "the port to open")
+        # 2 s of a weather station and paddle wheels: MWV 4 Hz, VBW 2 Hz, DPT 1 Hz.
+        for tick in range(8):
+            pty.write(MWV)
+            if tick % 2 == 0:
+                pty.write(VBW)
+            if tick % 4 == 0:
+                pty.write(DPT)
+            await asyncio.sleep(0.25)
+        await wait_for(lambda: len(got) == 14, "14 readings")
+        c = src.counters()
+    assert not src.counters().connected
+    winds = [r for r in got if isinstance(r, Wind)]
+    waters = [r for r in got if isinstance(r, WaterSpeed)]
+    depths = [r for r in got if isinstance(r, Depth)]
+    assert (len(winds), len(waters), len(depths)) == (8, 4, 2)
+    assert winds[0].speed_m_s == 10.0 * 1852 / 3600
+    assert waters[0].transverse_m_s is not None
+    assert waters[0].transverse_m_s < 0  # to port
+    assert depths[0].depth_m == 4.5
+    assert all(r.port == "weathershield" for r in got)
+    times = [r.t for r in got]
+    assert times == sorted(times)
+    assert (c.lines, c.parsed, c.bad_checksum, c.reconnects) == (14, 14, 0, 0)
+    assert c.last_seen is not None
+    assert c.last_seen == c.last_reading
+    assert loop_errors == []
+
+
+async def test_bytes_split_across_reads_and_bad_lines_counted(ptys: Callable[[], Pty]) -> None:
+    pty = ptys()
+    got: list[Reading] = []
+    async with SerialLineSource(_cfg(pty.path), got.append) as src:
+        await wait_for(lambda: src.counters().connected, "the port to open")
+        for i in range(0, len(MWV), 3):
+            pty.write(MWV[i : i + 3])
+            await asyncio.sleep(0.005)
+        pty.write("noise$WIMWV,214.8,R,0.1,K,A*29\r\n")  # bad checksum
+        pty.write(with_checksum("GPGGA,1,2") + "\r\n")  # unknown
+        pty.write(b"$WIMWV,\xff\xfe,R*00\r\n")  # salt water in the connector
+        pty.write("$" + "X" * 400 + "\r\n")  # overlong
+        pty.write(with_checksum("WIMWV,999,R,1,N,A") + "\r\n")  # malformed
+        pty.write(with_checksum("WIMWV,1,R,1,N,V") + "\r\n")  # void
+        pty.write(DPT)
+        await wait_for(lambda: src.counters().lines == 7, "7 framed lines")
+        c = src.counters()
+    assert [type(r) for r in got] == [Wind, Depth]
+    assert c.parsed == 2
+    assert (c.bad_checksum, c.unknown_sentence, c.non_ascii, c.overlong, c.malformed) == (
+        1,
+        1,
+        1,
+        1,
+        1,
+    )
+    assert c.no_data == 1
+    d = c.as_dict()
+    assert d["overlong"] == 1
+    assert d["connected"] is True
+
+
+async def test_device_replaced_at_same_path_reconnects_and_resumes(
+    ptys: Callable[[], Pty], tmp_path: Path, loop_errors: list[dict[str, Any]]
+) -> None:
+    link = tmp_path / "ttyWeather"
+    first = ptys()
+    os.symlink(first.path, link)
+    got: list[Reading] = []
+    async with SerialLineSource(_cfg(str(link)), got.append) as src:
+        await wait_for(lambda: src.counters().connected, "the first open")
+        for _ in range(3):
+            first.write(MWV)
+        await wait_for(lambda: len(got) == 3, "3 readings from the first device")
+
+        first.write("$WIMWV,214.8,R,1")  # the cable comes out mid-sentence
+        await asyncio.sleep(0.05)
+        first.close()
+        await wait_for(lambda: not src.counters().connected, "the loss to be noticed")
+        assert src.counters().last_error is not None
+
+        second = ptys()
+        _repoint(link, second.path)
+        await wait_for(lambda: src.counters().reconnects == 1, "the reconnect")
+        await wait_for(lambda: src.counters().connected, "connected again")
+        for _ in range(3):
+            second.write(DPT)
+        await wait_for(lambda: len(got) == 6, "3 readings from the new device")
+        task = src._task
+        assert task is not None
+        assert not task.done()  # nothing escaped the reader
+        c = src.counters()
+    assert [type(r) for r in got] == [Wind] * 3 + [Depth] * 3
+    assert c.reconnects == 1
+    assert c.bad_checksum == 0  # the half sentence was not glued to the new device's first line
+    assert c.malformed == 0
+    assert loop_errors == []
+
+
+async def test_missing_device_is_retried_until_it_appears(
+    ptys: Callable[[], Pty], tmp_path: Path
+) -> None:
+    link = tmp_path / "ttyUSB7"
+    got: list[Reading] = []
+    async with SerialLineSource(_cfg(str(link)), got.append) as src:
+        await wait_for(lambda: src.counters().open_failures >= 3, "repeated open attempts")
+        c = src.counters()
+        assert not c.connected
+        assert c.last_error is not None
+        assert "ttyUSB7" in c.last_error
+        pty = ptys()
+        os.symlink(pty.path, link)
+        await wait_for(lambda: src.counters().connected, "the device to be found")
+        pty.write(MWV)
+        await wait_for(lambda: len(got) == 1, "a reading")
+    assert src.counters().reconnects == 0  # the first successful open is not a reconnect
+
+
+async def test_socket_url_source_reads_and_reconnects(
+    loop_errors: list[dict[str, Any]],
+) -> None:
+    """A `socket://` pyserial URL (a serial-to-TCP bridge) behaves like a serial port."""
+    writers: list[asyncio.StreamWriter] = []
+
+    async def instrument(_r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        writers.append(w)
+        w.write((MWV + VBW).encode())
+        await w.drain()
+
+    server = await asyncio.start_server(instrument, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    got: list[Reading] = []
+    try:
+        async with SerialLineSource(_cfg(f"socket://127.0.0.1:{port}"), got.append) as src:
+            await wait_for(lambda: len(got) == 2, "2 readings over TCP")
+            writers[0].close()  # the bridge drops the connection
+            await wait_for(lambda: src.counters().reconnects == 1, "the TCP reconnect")
+            await wait_for(lambda: len(got) == 4, "readings after reconnecting")
+    finally:
+        for w in writers:
+            w.close()
+        server.close()
+        await server.wait_closed()
+    assert [type(r) for r in got] == [Wind, WaterSpeed, Wind, WaterSpeed]
+    assert loop_errors == []
+
+
+async def test_refused_socket_is_retried_with_backoff() -> None:
+    from tests.support.net import free_tcp_port
+
+    src = SerialLineSource(_cfg(f"socket://127.0.0.1:{free_tcp_port()}", reconnect_max_s=0.1))
+    async with src:
+        await wait_for(lambda: src.counters().open_failures >= 3, "retries")
+    c = src.counters()
+    assert not c.connected
+    assert c.last_error is not None
+    assert "refused" in c.last_error.lower()
+
+
+async def test_a_failing_consumer_does_not_stop_the_reader(ptys: Callable[[], Pty]) -> None:
+    pty = ptys()
+    calls: list[Reading] = []
+
+    def broken(r: Reading) -> None:
+        calls.append(r)
+        raise RuntimeError("consumer bug")
+
+    async with SerialLineSource(_cfg(pty.path), broken) as src:
+        await wait_for(lambda: src.counters().connected, "the port to open")
+        pty.write(MWV + MWV + MWV)
+        await wait_for(lambda: len(calls) == 3, "3 deliveries")
+        assert src.counters().parsed == 3
