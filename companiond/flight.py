@@ -1,0 +1,500 @@
+"""Flight: the vehicle, the instruments, the force estimate, the recorder and the control loop.
+
+`Flight` supervises everything that flies a mission, in ONE `asyncio.TaskGroup`: the
+instruments (`SensorHub.run`), the recorder's flush task and the control loop run as its
+tasks; the `Vehicle` link (with its own telemetry tasks and watchdog thread) is entered
+before them and left after them. Leaving `Flight` — normally, by an exception or by
+cancellation — stops the loop first, then leaves the vehicle (which puts the boat in HOLD if
+it was in OFFBOARD), then flushes and closes the recorder. If one of the tasks fails, the
+TaskGroup cancels the code inside ``async with Flight(...)`` and the error comes out of it.
+
+Commands (`start_mission`, `pause`, `resume`, `abort`, `set_control_mode`) are serialised
+by a lock; `snapshot()` is a cheap, typed picture of everything for telemetry and state.
+Flight knows nothing of MQTT: the daemon builds on it.
+
+Offboard protocol: a mission starts with one setpoint sent, then OFFBOARD (PX4 requires
+setpoints before the switch), and only then does the loop take over. If the vehicle leaves
+OFFBOARD by itself (PX4's link-loss failsafe, the vehicle watchdog, an operator), the loop
+pauses the mission and says why; `resume()` re-enters OFFBOARD. Nothing is resumed
+automatically: a human or the mission logic decides.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Self
+
+from companiond import geo
+from companiond.config import ControlMode, Settings
+from companiond.control.effect import DefaultEffectModel, EffectModel, EffectModelError
+from companiond.control.forces import ForceEstimate, ForceEstimator, ForceParams
+from companiond.control.guidance import GuidanceParams
+from companiond.control.loop import ControlLoop, LoopStats, SetpointInfo
+from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
+from companiond.control.reactive import ReactiveCorrector
+from companiond.evaluate import Evaluation
+from companiond.recorder import Recorder, RecorderStats
+from companiond.sensors.hub import SensorHub
+from companiond.sensors.source import PortCounters
+from companiond.state import VehicleState
+from companiond.vehicle import Vehicle, VehicleError
+
+log = logging.getLogger(__name__)
+
+EventCallback = Callable[[str, str], None]
+_ids = itertools.count(1)
+
+
+def guidance_params(settings: Settings, **overrides: Any) -> GuidanceParams:
+    """Guidance parameters from the `[control]` section, with keyword overrides."""
+    c = settings.control
+    base: dict[str, Any] = {
+        "lookahead_m": c.lookahead_m,
+        "max_offset_m": c.max_offset_m,
+        "min_speed_m_s": c.min_speed_m_s,
+        "max_speed_m_s": c.max_speed_m_s,
+    }
+    base.update(overrides)
+    return GuidanceParams(**base)
+
+
+@dataclass(frozen=True, slots=True)
+class FlightSnapshot:
+    """Everything telemetry and the state topic need, at one moment."""
+
+    t: float  # Unix seconds
+    vehicle: VehicleState | None
+    connected: bool
+    watchdog_tripped: bool
+    control_mode: str  # requested
+    control_mode_active: str | None  # what flies this tick (None with no mission)
+    fallback_reason: str | None
+    note: str | None
+    mission: dict[str, Any] | None  # Mission.as_dict() of the current or last mission
+    mission_id: str | None
+    mission_state: str | None
+    interrupted: str | None  # why the mission paused by itself
+    leg: int | None
+    xte_m: float | None
+    setpoint: SetpointInfo | None
+    force: ForceEstimate | None
+    drift: tuple[float, float] | None
+    effect_model: dict[str, Any]
+    sensors: dict[str, PortCounters]
+    sensor_status: dict[str, str]
+    loop: LoopStats
+    recorder: RecorderStats | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict; its top-level keys follow the MQTT telemetry contract."""
+        v = self.vehicle
+        f = self.force
+        wind = None
+        if f is not None and f.wind_valid and f.wind_speed_m_s is not None:
+            wind = {"speed_m_s": f.wind_speed_m_s, "from_deg": f.wind_from_deg}
+        current = None
+        if f is not None and f.current_valid and f.current_speed_m_s is not None:
+            current = {
+                "speed_m_s": f.current_speed_m_s,
+                "to_deg": f.current_to_deg,
+                "partial": f.current_partial,
+            }
+        return {
+            "t": self.t,
+            "lat": v.lat if v else None,
+            "lon": v.lon if v else None,
+            "heading_deg": geo.heading_deg(v.heading_rad) if v else None,
+            "sog_m_s": v.sog_m_s if v else None,
+            "cog_deg": (
+                geo.heading_deg(geo.bearing_of(v.v_north_m_s, v.v_east_m_s))
+                if v and v.sog_m_s > 0.05
+                else None
+            ),
+            "armed": v.armed if v else None,
+            "flight_mode": v.flight_mode if v else None,
+            "battery": v.battery_remaining if v else None,
+            "connected": self.connected,
+            "watchdog_tripped": self.watchdog_tripped,
+            "control_mode": self.control_mode_active or self.control_mode,
+            "control_mode_requested": self.control_mode,
+            "fallback_reason": self.fallback_reason,
+            "note": self.note,
+            "wind": wind,
+            "current": current,
+            "setpoint": (
+                None
+                if self.setpoint is None
+                else {
+                    "lat": self.setpoint.lat,
+                    "lon": self.setpoint.lon,
+                    "speed_m_s": self.setpoint.speed_m_s,
+                }
+            ),
+            "leg": self.leg,
+            "xte_m": self.xte_m,
+            "mission_id": self.mission_id,
+            "mission_state": self.mission_state,
+            "interrupted": self.interrupted,
+            "drift": None if self.drift is None else list(self.drift),
+            "effect_model": self.effect_model,
+            "sensors": {k: c.as_dict() for k, c in self.sensors.items()},
+            "sensor_status": self.sensor_status,
+            "loop": self.loop.as_dict(),
+            "recorder": None if self.recorder is None else self.recorder.as_dict(),
+        }
+
+
+def _load_model(settings: Settings) -> tuple[EffectModel, str | None]:
+    path = settings.control.effect_model
+    if path is None:
+        return DefaultEffectModel(), None
+    from companiond.control.effect import load_effect_model
+
+    try:
+        return load_effect_model(path), None
+    except EffectModelError as exc:
+        # A bad model file must not ground the boat: fly the physical default, say so loudly.
+        log.error("effect model %s refused (%s); flying the default model", path, exc)  # noqa: TRY400
+        return DefaultEffectModel(), str(exc)
+
+
+class Flight:
+    """Supervises Vehicle + SensorHub + force estimate + Recorder + ControlLoop."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        effect_model: EffectModel | None = None,
+        guidance: GuidanceParams | None = None,
+        vehicle: Vehicle | None = None,
+        hub: SensorHub | None = None,
+    ) -> None:
+        self.settings = settings
+        c = settings.control
+        if effect_model is not None:
+            self._model, self._model_error = effect_model, None
+        else:
+            self._model, self._model_error = _load_model(settings)
+        self.vehicle = vehicle or Vehicle(settings.vehicle, rate_hz=c.rate_hz)
+        self.hub = hub or SensorHub(settings.sensors)
+        self.reactive = ReactiveCorrector(
+            ForceEstimator(ForceParams(tau_s=c.force_tau_s)),
+            self._model,
+            vehicle_state=self.vehicle.snapshot,
+        )
+        self.hub.add_listener(self.reactive.on_reading)
+        r = settings.recorder
+        self.recorder: Recorder | None = (
+            Recorder(
+                r.dir,
+                rotate_bytes=r.rotate_bytes,
+                flush_interval_s=r.flush_interval_s,
+                metadata={
+                    "rate_hz": c.rate_hz,
+                    "vehicle": settings.vehicle.connection,
+                    "sensors": [s.name for s in settings.sensors],
+                },
+            )
+            if r.enabled
+            else None
+        )
+        self.loop = ControlLoop(
+            self.vehicle,
+            rate_hz=c.rate_hz,
+            mode=c.mode,
+            guidance=guidance or guidance_params(settings),
+            reactive=self.reactive,
+            readings=self.hub,
+            recorder=self.recorder,
+        )
+        self._lock = asyncio.Lock()
+        self._stack: contextlib.AsyncExitStack | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._mission: Mission | None = None
+        self._event_cbs: list[EventCallback] = []
+        self.vehicle.on_event(self._relay)
+        self.loop.on_event(self._relay)
+
+    # -- life cycle -------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Self:
+        """Connect the vehicle, then start the instruments, the recorder and the loop."""
+        stack = contextlib.AsyncExitStack()
+        await stack.__aenter__()
+        try:
+            if self.recorder is not None:
+                # Registered first, so it closes last: the final samples include the HOLD.
+                stack.push_async_callback(self.recorder.close)
+            await stack.enter_async_context(self.vehicle)
+            tg = await stack.enter_async_context(asyncio.TaskGroup())
+            stack.push_async_callback(self._stop_tasks)
+            self._tasks = [tg.create_task(self.hub.run(), name="flight sensors")]
+            if self.recorder is not None:
+                self._tasks.append(tg.create_task(self.recorder.run(), name="flight recorder"))
+            self._tasks.append(tg.create_task(self.loop.run(), name="flight loop"))
+        except BaseException:
+            await stack.aclose()
+            raise
+        self._stack = stack
+        log.info(
+            "flight ready: control %s at %.0f Hz, model %s, recorder %s",
+            self.loop.mode,
+            self.loop.rate_hz,
+            self._model.name,
+            self.recorder.directory if self.recorder is not None else "off",
+        )
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> bool | None:
+        """Stop the loop, leave the vehicle in HOLD, flush the recorder."""
+        stack, self._stack = self._stack, None
+        if stack is None:
+            return None
+        return await stack.__aexit__(exc_type, exc, tb)
+
+    async def _stop_tasks(self) -> None:
+        # The loop goes first so no setpoint follows the HOLD that the vehicle's exit sends.
+        for task in reversed(self._tasks):
+            task.cancel()
+
+    # -- events -----------------------------------------------------------------------------
+
+    def on_event(self, cb: EventCallback) -> None:
+        """Call ``cb(kind, text)`` for vehicle events (link_lost, link_restored, watchdog,
+        mode) and loop events (fallback, mode, mission, refused, interrupted)."""
+        self._event_cbs.append(cb)
+
+    def on_tick(self, cb: Callable[[], None]) -> None:
+        """Call ``cb()`` after every control-loop tick (liveness, e.g. systemd WATCHDOG=1)."""
+        self.loop.on_tick(cb)
+
+    def _relay(self, kind: str, text: str) -> None:
+        for cb in list(self._event_cbs):
+            try:
+                cb(kind, text)
+            except Exception:
+                log.exception("flight event callback %r failed", cb)
+
+    # -- missions ---------------------------------------------------------------------------
+
+    def build_mission(
+        self,
+        waypoints: Sequence[tuple[float, float]] | Sequence[Waypoint],
+        *,
+        speed_m_s: float | None = None,
+    ) -> Mission:
+        """A validated mission under this configuration's limits; raises MissionError."""
+        s = self.settings
+        speed = s.control.cruise_speed_m_s if speed_m_s is None else speed_m_s
+        if not (
+            isinstance(speed, int | float)
+            and math.isfinite(speed)
+            and s.control.min_speed_m_s <= speed <= s.control.max_speed_m_s
+        ):
+            raise MissionError(
+                "invalid_speed",
+                f"speed {speed} m/s is outside [{s.control.min_speed_m_s}, "
+                f"{s.control.max_speed_m_s}] m/s",
+            )
+        return Mission.from_waypoints(
+            waypoints,
+            speed_m_s=float(speed),
+            max_waypoints=s.mission.max_waypoints,
+            min_leg_m=s.mission.min_leg_m,
+            geofence=s.mission.geofence,
+            acceptance_radius_m=s.control.acceptance_radius_m,
+        )
+
+    def _require_started(self) -> None:
+        if self._stack is None:
+            raise RuntimeError("Flight is not running: use `async with Flight(settings)`")
+
+    async def _engage(self, mission: Mission) -> None:
+        """Send the active leg's end as the first setpoint, then enter OFFBOARD."""
+        v = self.vehicle
+        leg = mission.active_leg if mission.active_leg is not None else 0
+        wp = mission.waypoints[leg + 1]
+        await v.send_setpoint(wp.lat, wp.lon, mission.speed_m_s)
+        await v.start_offboard()
+
+    async def start_mission(self, mission: Mission, control_mode: ControlMode | None = None) -> str:
+        """Arm if needed, enter OFFBOARD and fly `mission`; return its id.
+
+        Raises MissionError("busy") when a mission is running or paused, VehicleError when
+        the vehicle is not ready or refuses; the mission is then aborted and the boat holds.
+        """
+        self._require_started()
+        async with self._lock:
+            current = self._mission
+            if current is not None and not current.finished:
+                raise MissionError(
+                    "busy", f"mission {self.loop.status().mission_id} is {current.state}; abort it"
+                )
+            if mission.state is not MissionState.IDLE:
+                raise MissionError("invalid_state", f"the mission is {mission.state}, not idle")
+            v = self.vehicle
+            if not v.connected:
+                raise VehicleError("cannot start a mission: the autopilot link is down")
+            await v.wait_healthy()
+            snap = v.snapshot()
+            if snap is None:
+                raise VehicleError("cannot start a mission: no position from the vehicle yet")
+            if control_mode is not None:
+                self.loop.set_mode(control_mode)
+            mission_id = f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{next(_ids)}"
+            mission.start()
+            self._mission = mission
+            try:
+                if not snap.armed:
+                    await v.arm()
+                await self._engage(mission)
+            except BaseException:
+                mission.abort()
+                with contextlib.suppress(VehicleError):
+                    await v.hold()
+                raise
+            if self.recorder is not None:
+                self.recorder.write(
+                    {
+                        "type": "mission",
+                        "mission": mission_id,
+                        "t": time.time(),
+                        "mono": time.monotonic(),
+                        "origin": [mission.origin.lat, mission.origin.lon],
+                        "legs": [[g.a_n, g.a_e, g.b_n, g.b_e] for g in mission.legs],
+                        "waypoints": [[w.lat, w.lon] for w in mission.waypoints],
+                        "speed_m_s": mission.speed_m_s,
+                        "control_mode": self.loop.mode,
+                    }
+                )
+            self.loop.attach(mission, mission_id)
+            log.info(
+                "mission %s started: %d legs at %.1f m/s, control %s",
+                mission_id,
+                len(mission.legs),
+                mission.speed_m_s,
+                self.loop.mode,
+            )
+            self._relay("mission", f"mission {mission_id} started")
+            return mission_id
+
+    def _active(self, verb: str) -> Mission:
+        m = self._mission
+        if m is None or m.finished:
+            raise MissionError("no_mission", f"there is no mission to {verb}")
+        return m
+
+    async def pause(self) -> None:
+        """Pause the mission and hold; raises MissionError if it is not running."""
+        self._require_started()
+        async with self._lock:
+            m = self._active("pause")
+            m.pause()
+            self.loop.notify_paused()
+            await self.vehicle.hold()
+            self._relay("mission", "mission paused")
+
+    async def resume(self) -> None:
+        """Re-enter OFFBOARD and fly on from the active leg; raises MissionError if not paused."""
+        self._require_started()
+        async with self._lock:
+            m = self._active("resume")
+            if m.state is not MissionState.PAUSED:
+                raise MissionError("invalid_state", f"cannot resume a mission that is {m.state}")
+            if not self.vehicle.connected:
+                raise VehicleError("cannot resume: the autopilot link is down")
+            # OFFBOARD first, RUNNING after: the loop pauses a running mission not in OFFBOARD.
+            await self._engage(m)
+            m.resume()
+            self.loop.notify_resumed()
+            self._relay("mission", "mission resumed")
+
+    async def abort(self) -> None:
+        """Abort the mission and hold; raises MissionError if there is none."""
+        self._require_started()
+        async with self._lock:
+            m = self._active("abort")
+            m.abort()
+            self._relay("mission", "mission aborted")
+            await self.vehicle.hold()
+
+    def set_control_mode(self, mode: ControlMode) -> None:
+        """Switch the control mode live (off, reactive, predictive)."""
+        self.loop.set_mode(mode)
+
+    async def wait_mission_end(
+        self, *, or_interrupted: bool = False, timeout_s: float | None = None
+    ) -> MissionState | None:
+        """Wait for the mission to be done or aborted (or paused by itself, if asked).
+
+        Returns the mission's state then (None with no mission); TimeoutError on timeout.
+        """
+        if self._mission is None:
+            return None
+        return await asyncio.wait_for(
+            self.loop.wait_ended(or_interrupted=or_interrupted), timeout=timeout_s
+        )
+
+    def mission_report(self, *, skip_m: float = 0.0, threshold_m: float = 1.0) -> Evaluation | None:
+        """Cross-track figures of the current or last mission, from the live track."""
+        track = self.loop.track
+        if track is None:
+            return None
+        return track.evaluate(skip_m=skip_m, threshold_m=threshold_m)
+
+    # -- snapshot ---------------------------------------------------------------------------
+
+    def effect_model_info(self) -> dict[str, Any]:
+        """Which effect model flies, and why, for the state."""
+        info = dict(self._model.describe())
+        if self._model_error is not None:
+            info["load_error"] = self._model_error
+        return info
+
+    def snapshot(self) -> FlightSnapshot:
+        """A typed picture of the vehicle, the mission, the control and the instruments."""
+        st = self.loop.status()
+        m = self._mission
+        force: ForceEstimate | None
+        try:
+            force = self.reactive.estimate()
+        except Exception:
+            force = None
+        return FlightSnapshot(
+            t=time.time(),
+            vehicle=self.vehicle.snapshot(),
+            connected=self.vehicle.connected,
+            watchdog_tripped=self.vehicle.watchdog_tripped,
+            control_mode=st.mode_requested,
+            control_mode_active=st.mode_active,
+            fallback_reason=st.fallback_reason,
+            note=st.note,
+            mission=m.as_dict() if m is not None else None,
+            mission_id=st.mission_id,
+            mission_state=st.mission_state,
+            interrupted=st.interrupted,
+            leg=st.leg,
+            xte_m=st.xte_m,
+            setpoint=st.setpoint,
+            force=force,
+            drift=st.drift,
+            effect_model=self.effect_model_info(),
+            sensors=self.hub.counters(),
+            sensor_status={k: str(v) for k, v in self.hub.port_status().items()},
+            loop=st.stats,
+            recorder=self.recorder.stats() if self.recorder is not None else None,
+        )

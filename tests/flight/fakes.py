@@ -1,0 +1,103 @@
+"""A fake clock and a kinematic fake vehicle for unit tests of the loop (no MAVSDK)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+from companiond.geo import Origin
+from companiond.state import VehicleState
+
+ORIGIN = Origin(34.05, -81.21)
+
+
+class FakeTime:
+    """A clock that only moves when the code under test sleeps (or a fake takes time)."""
+
+    def __init__(self, start: float = 1000.0) -> None:
+        self.now = start
+        self.sleeps: list[float] = []
+
+    def clock(self) -> float:
+        """The fake time."""
+        return self.now
+
+    async def sleep(self, delay: float) -> None:
+        """Advance the fake time by `delay` and let other tasks run."""
+        self.sleeps.append(delay)
+        self.now += max(0.0, delay)
+        await asyncio.sleep(0)
+
+
+class FakeVehicle:
+    """Moves toward each setpoint at its speed for one tick, optionally with a drift."""
+
+    def __init__(
+        self,
+        clock: FakeTime,
+        *,
+        period_s: float = 0.1,
+        drift: tuple[float, float] = (0.0, 0.0),
+        start: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        self.time = clock
+        self.period_s = period_s
+        self.drift = drift
+        self.n, self.e = start
+        self.vn = self.ve = 0.0
+        self.heading = 0.0
+        self.flight_mode = "OFFBOARD"
+        self.connected = True
+        self.sent: list[tuple[float, float, float | None]] = []
+        self.send_times: list[float] = []
+        self.holds = 0
+        self.kicks = 0
+        self.send_cost_s = 0.0  # fake time a send takes
+        self.cost_at: dict[int, float] = {}  # extra fake time taken by the n-th send
+        self.refuse_next = False
+
+    def snapshot(self) -> VehicleState:
+        """The current state, as of now."""
+        lat, lon = ORIGIN.to_geodetic(self.n, self.e)
+        now = self.time.clock()
+        return VehicleState(
+            t=now,
+            lat=lat,
+            lon=lon,
+            v_north_m_s=self.vn,
+            v_east_m_s=self.ve,
+            heading_rad=self.heading,
+            flight_mode=self.flight_mode,
+            armed=True,
+            connected=self.connected,
+            position_t=now,
+        )
+
+    async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
+        """Record it and move one tick toward it."""
+        if self.refuse_next:
+            self.refuse_next = False
+            raise ValueError("setpoint refused by the fake")
+        self.sent.append((lat, lon, speed_m_s))
+        self.send_times.append(self.time.clock())
+        tn, te = ORIGIN.to_ned(lat, lon)
+        dn, de = tn - self.n, te - self.e
+        dist = math.hypot(dn, de)
+        speed = speed_m_s or 3.0
+        step = min(dist, speed * self.period_s)
+        self.heading = math.atan2(de, dn) if dist > 0 else self.heading
+        wn = step * math.cos(self.heading) / self.period_s + self.drift[0]
+        we = step * math.sin(self.heading) / self.period_s + self.drift[1]
+        self.vn, self.ve = wn, we
+        self.n += wn * self.period_s
+        self.e += we * self.period_s
+        self.time.now += self.send_cost_s + self.cost_at.get(len(self.sent) - 1, 0.0)
+
+    async def hold(self) -> None:
+        """Count it."""
+        self.holds += 1
+        self.flight_mode = "HOLD"
+
+    def kick(self) -> None:
+        """Count it."""
+        self.kicks += 1

@@ -1,0 +1,284 @@
+"""The control loop on a fake clock and a kinematic fake vehicle: scheduling, modes, safety."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import AsyncIterator, Callable
+
+import pytest
+
+from companiond.control.forces import ForceEstimator
+from companiond.control.loop import ControlLoop, Scheduler
+from companiond.control.mission import Mission, MissionState
+from companiond.control.reactive import ReactiveCorrector
+from companiond.sensors.readings import WaterSpeed, Wind
+from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle
+
+
+def test_scheduler_deadlines_are_absolute_and_overruns_skip() -> None:
+    s = Scheduler(0.1, 100.0)
+    deadlines = []
+    for _ in range(5):
+        deadlines.append(s.deadline)
+        # Each tick takes 30 ms: the next deadline must not drift by it.
+        assert s.advance(s.deadline + 0.03) == 0
+    assert deadlines == pytest.approx([100.0 + 0.1 * k for k in range(5)], abs=1e-12)
+    assert s.deadline == pytest.approx(100.5)
+    # A 350 ms tick: 100.6 and 100.7 are skipped, 100.8 (50 ms late) runs at once.
+    assert s.advance(100.5 + 0.35) == 2
+    assert s.deadline == pytest.approx(100.8)
+    assert s.missed == 2
+    # A tick a little late (less than a period) is not skipped.
+    assert s.advance(100.8 + 0.15) == 0
+    assert s.deadline == pytest.approx(100.9)
+    # After a thousand ticks the grid is still exact: no accumulated error.
+    for _ in range(1000):
+        s.advance(s.deadline + 0.001)
+    assert s.deadline == pytest.approx(100.0 + 0.1 * (s.index), abs=1e-9)
+    with pytest.raises(ValueError, match="positive"):
+        Scheduler(0.0, 0.0)
+
+
+def _mission(*points_ne: tuple[float, float], speed: float = 3.0) -> Mission:
+    wps = [ORIGIN.to_geodetic(n, e) for n, e in points_ne]
+    m = Mission.from_waypoints(wps, speed_m_s=speed, max_waypoints=100, origin=ORIGIN)
+    m.start()
+    return m
+
+
+@contextlib.asynccontextmanager
+async def _running(loop: ControlLoop) -> AsyncIterator[asyncio.Task[None]]:
+    task = asyncio.create_task(loop.run())
+    try:
+        yield task
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+async def _ticks(loop: ControlLoop, n: int) -> None:
+    done = asyncio.Event()
+    target = loop.stats().ticks + n
+
+    def check() -> None:
+        if loop.stats().ticks >= target:
+            done.set()
+
+    loop.on_tick(check)
+    await done.wait()
+
+
+def _loop(
+    ft: FakeTime, veh: FakeVehicle, *, mode: str = "off", reactive: ReactiveCorrector | None = None
+) -> ControlLoop:
+    return ControlLoop(
+        veh,
+        rate_hz=10.0,
+        mode=mode,  # type: ignore[arg-type]
+        reactive=reactive,
+        clock=ft.clock,
+        sleep=ft.sleep,
+    )
+
+
+async def test_ticks_land_on_absolute_deadlines_and_overruns_are_counted() -> None:
+    ft = FakeTime(1000.0)
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    loop.attach(_mission((0, 0), (2000, 0)), "m")
+    veh.cost_at[20] = 0.25  # one slow tick
+    async with _running(loop):
+        await _ticks(loop, 41)
+    times = veh.send_times
+    # The first 21 ticks sit exactly on the 10 Hz grid from the start.
+    assert times[:21] == pytest.approx([1000.0 + 0.1 * k for k in range(21)], abs=1e-9)
+    # The slow tick (at 1002.0) ended at 1002.25: 1002.1 was skipped, 1002.2 ran late at
+    # once, and from 1002.3 on the ticks are back on the same grid.
+    assert times[21] == pytest.approx(1002.25, abs=1e-9)
+    assert times[22:30] == pytest.approx([1002.3 + 0.1 * k for k in range(8)], abs=1e-9)
+    stats = loop.stats()
+    assert stats.missed_ticks == 1
+    assert stats.ticks >= 41
+    assert veh.kicks == stats.ticks
+    assert stats.period_error_p50_s == pytest.approx(0.0, abs=1e-9)
+
+
+async def test_off_flies_to_the_leg_end_and_holds_when_done() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    m = _mission((0, 0), (20, 0), (20, 20))
+    loop.attach(m, "m")
+    async with _running(loop):
+        end = await asyncio.wait_for(loop.wait_ended(), 5)
+        await asyncio.sleep(0)
+    assert end is MissionState.DONE
+    assert veh.holds == 1
+    b0 = ORIGIN.to_geodetic(20, 0)
+    assert veh.sent[0][:2] == pytest.approx(b0)
+    assert veh.sent[0][2] == 3.0
+    assert veh.sent[-1][:2] == pytest.approx(ORIGIN.to_geodetic(20, 20))
+    ev = loop.track.evaluate() if loop.track is not None else None
+    assert ev is not None
+    assert [leg.leg for leg in ev.legs] == [0, 1]
+
+
+def _feed(ft: FakeTime, veh: FakeVehicle, est: ReactiveCorrector) -> Callable[[], None]:
+    """Instruments that see the fake vehicle's true motion in a current of `veh.drift`."""
+
+    def on_tick() -> None:
+        if not feeding[0]:
+            return
+        t = ft.clock()
+        h = veh.heading
+        # Water-relative velocity = ground velocity minus the current, in the hull frame.
+        wn, we = veh.vn - veh.drift[0], veh.ve - veh.drift[1]
+        fwd = wn * math.cos(h) + we * math.sin(h)
+        stb = -wn * math.sin(h) + we * math.cos(h)
+        est.on_reading(WaterSpeed(fwd, stb, t, "fake"))
+        # Calm air: the apparent wind is the boat's own motion through still air, from ahead.
+        sog = math.hypot(veh.vn, veh.ve)
+        rel = math.atan2(veh.ve, veh.vn) - h
+        est.on_reading(Wind(rel % (2 * math.pi), sog, "R", t, "fake"))
+
+    feeding = [True]
+    on_tick.feeding = feeding  # type: ignore[attr-defined]
+    return on_tick
+
+
+async def test_reactive_falls_back_to_off_without_an_estimate_and_back() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft, drift=(0.0, 0.5))
+    reactive = ReactiveCorrector(ForceEstimator(), vehicle_state=veh.snapshot, clock=ft.clock)
+    loop = _loop(ft, veh, mode="reactive", reactive=reactive)
+    events: list[tuple[str, str]] = []
+    loop.on_event(lambda k, t: events.append((k, t)))
+    loop.attach(_mission((0, 0), (3000, 0)), "m")
+    async with _running(loop):
+        await _ticks(loop, 3)
+        st = loop.status()
+        assert st.mode_requested == "reactive"
+        assert st.mode_active == "off"
+        assert st.fallback_reason is not None
+        assert "current estimate absent" in st.fallback_reason
+        # Off flies the plain waypoint.
+        assert veh.sent[-1][:2] == pytest.approx(ORIGIN.to_geodetic(3000, 0))
+        feed = _feed(ft, veh, reactive)
+        loop.on_tick(feed)
+        await _ticks(loop, 100)
+        st = loop.status()
+        assert st.mode_active == "reactive", st.fallback_reason
+        assert st.fallback_reason is None
+        assert st.drift is not None
+        assert st.drift[1] == pytest.approx(0.5, abs=0.1)
+        # The carrot sits upstream (west) of the line against the eastward drift.
+        assert st.setpoint is not None
+        assert st.setpoint.e < -1.0
+        assert abs(st.xte_m or 0.0) < 1.0
+        # The instruments fall silent: after max_age the estimate is absent again.
+        feed.feeding[0] = False  # type: ignore[attr-defined]
+        await _ticks(loop, 40)
+        st = loop.status()
+        assert st.mode_active == "off"
+        assert st.fallback_reason is not None
+        assert "silent" in st.fallback_reason
+    kinds = [k for k, _ in events]
+    assert kinds.count("fallback") >= 3
+
+
+async def test_reactive_holds_the_line_better_than_off_in_a_cross_drift() -> None:
+    results = {}
+    for mode in ("off", "reactive"):
+        ft = FakeTime()
+        veh = FakeVehicle(ft, drift=(0.0, 0.5))
+        reactive = ReactiveCorrector(ForceEstimator(), vehicle_state=veh.snapshot, clock=ft.clock)
+        loop = _loop(ft, veh, mode=mode, reactive=reactive)
+        loop.on_tick(_feed(ft, veh, reactive))
+        loop.attach(_mission((0, 0), (150, 0)), mode)
+        async with _running(loop):
+            await asyncio.wait_for(loop.wait_ended(), 10)
+        assert loop.track is not None
+        results[mode] = loop.track.evaluate(skip_m=10.0).overall.max_abs_xte_m
+    assert results["reactive"] < 0.4 * results["off"]
+
+
+async def test_leaving_offboard_pauses_the_mission_without_commanding() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    events: list[tuple[str, str]] = []
+    loop.on_event(lambda k, t: events.append((k, t)))
+    m = _mission((0, 0), (500, 0))
+    loop.attach(m, "m")
+    async with _running(loop):
+        await _ticks(loop, 5)
+        veh.flight_mode = "MANUAL"  # an operator took over
+        sent = len(veh.sent)
+        state = await asyncio.wait_for(loop.wait_ended(or_interrupted=True), 5)
+        await _ticks(loop, 5)
+    assert state is MissionState.PAUSED
+    assert len(veh.sent) == sent
+    assert veh.holds == 0
+    st = loop.status()
+    assert st.interrupted == "the vehicle left OFFBOARD for MANUAL"
+    assert ("interrupted", "the vehicle left OFFBOARD for MANUAL") in events
+
+
+async def test_link_down_sends_nothing_and_keeps_the_mission() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    m = _mission((0, 0), (500, 0))
+    loop.attach(m, "m")
+    async with _running(loop):
+        await _ticks(loop, 3)
+        veh.connected = False
+        sent = len(veh.sent)
+        await _ticks(loop, 10)
+        assert len(veh.sent) == sent
+        assert m.state is MissionState.RUNNING
+        veh.connected = True
+        await _ticks(loop, 3)
+    assert len(veh.sent) > sent
+
+
+async def test_a_refused_setpoint_pauses_and_holds() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    m = _mission((0, 0), (500, 0))
+    loop.attach(m, "m")
+    async with _running(loop):
+        await _ticks(loop, 3)
+        veh.refuse_next = True
+        await asyncio.wait_for(loop.wait_ended(or_interrupted=True), 5)
+        await _ticks(loop, 2)
+    assert m.state is MissionState.PAUSED
+    assert veh.holds == 1
+    assert loop.stats().refused_setpoints == 1
+    assert (loop.status().interrupted or "").startswith("setpoint refused")
+
+
+async def test_predictive_flies_reactive_and_says_so() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    reactive = ReactiveCorrector(ForceEstimator(), vehicle_state=veh.snapshot, clock=ft.clock)
+    loop = _loop(ft, veh, mode="reactive", reactive=reactive)
+    loop.on_tick(_feed(ft, veh, reactive))
+    loop.attach(_mission((0, 0), (3000, 0)), "m")
+    async with _running(loop):
+        await _ticks(loop, 60)
+        loop.set_mode("predictive")
+        await _ticks(loop, 2)
+        st = loop.status()
+        assert st.mode_active == "reactive"
+        assert "predictive" in (st.fallback_reason or "")
+        loop.set_mode("off")
+        await _ticks(loop, 2)
+        assert loop.status().mode_active == "off"
+        assert loop.status().fallback_reason is None
+    with pytest.raises(ValueError, match="unknown control mode"):
+        loop.set_mode("sideways")  # type: ignore[arg-type]
