@@ -1,21 +1,34 @@
 """Guidance: the intermediate waypoint (the "carrot") and speed for one leg, as pure math.
 
 The autopilot flies pure pursuit toward whatever point it is sent, so the carrot is a point
-on the leg `lookahead_m` ahead of the boat's projection, re-sent every tick. A lookahead
-controller alone settles at a steady cross-track offset of about L·v_c/U in a cross drift
-v_c; the feed-forward cancels it by shifting the carrot *upstream*, against the predicted
-drift, so the boat's heading carries the crab angle it needs and the drift brings it back
-onto the line.
+on the leg a lookahead distance ahead of the boat's projection, re-sent every tick. A
+lookahead controller alone settles at a steady cross-track offset of about L·v_c/U in a
+cross drift v_c; the feed-forward cancels it by shifting the carrot *upstream*, against the
+predicted drift, so the boat's heading carries the crab angle it needs and the drift brings
+it back onto the line.
 
 With the drift split into an along-track part d_a and a cross-track part d_x (positive to
-the right of A→B), and U the cruise speed:
+the right of A→B), and U the cruise speed, the boat must move through the water along
+w = U·û − d, i.e. (U − d_a) along and −d_x across. Pointing at a carrot `ahead` metres down
+the line needs a sideways shift of ``ahead · d_x / (U − d_a)`` (the crab angle's tangent).
+With no along drift this is d_x · ahead / U: the drift over the time it takes to reach the
+carrot. The shift is clamped to `max_offset_m`.
 
-* speed through the water V = hypot(U - d_a, d_x), clamped to [min_speed, max_speed], so
-  the speed made good along the leg stays at cruise;
-* the water-relative velocity must have a cross component -d_x; pointed at a carrot L ahead
-  that needs a cross shift of L · d_x / sqrt(V² - d_x²). With no along drift and no clamp
-  this is d_x · L / U: the drift over the time it takes to reach the carrot;
-* the shift is clamped to `max_offset_m`.
+The speed depends on what the autopilot's speed loop holds (`speed_over_ground`):
+
+* over ground along the heading (PX4 rover's speed controller, and the simulated boat): the
+  speed loop already absorbs along-track drift, so the command is U·cos(crab) =
+  U·(U − d_a)/|w|, and the speed made good along the leg stays U;
+* through the water (an autopilot with a paddle-wheel speed loop): the command is |w| =
+  hypot(U − d_a, d_x), more into a head current, less with a following one.
+
+Either way it is clamped to [min_speed, max_speed].
+
+The autopilot brakes to stop at the point it is sent (PX4 rover decelerates on approach),
+so the carrot must stay beyond the braking distance at the commanded speed: the lookahead is
+at least ``V² / (2·autopilot_decel) + brake_margin``. On the final leg it shrinks so the
+carrot lands on B (and the boat stops there); on other legs it may run past B on the line's
+extension, and the mission switches legs at its acceptance radius.
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
@@ -39,14 +52,22 @@ Point = tuple[float, float]
 class GuidanceParams:
     """Every guidance parameter, named, documented and defaulted in one place."""
 
-    # Distance of the carrot ahead of the boat's projection on the leg (m). Longer is
-    # smoother and slower to correct; it must exceed the autopilot's braking distance.
+    # Distance of the carrot ahead of the boat's projection on the leg (m), at least; it is
+    # lengthened to the braking distance below. Longer is smoother and slower to correct.
     lookahead_m: float = 10.0
     # Largest sideways shift of the carrot off the line (m).
     max_offset_m: float = 15.0
-    # Limits of the commanded speed through the water (m/s).
+    # Limits of the commanded speed (m/s).
     min_speed_m_s: float = 0.5
     max_speed_m_s: float = 5.0
+    # True when the autopilot's speed loop holds speed over ground along the heading (PX4
+    # rover, the simulator); False when it holds speed through the water. See the module doc.
+    speed_over_ground: bool = True
+    # The autopilot's planned deceleration towards a position target (m/s²); the carrot is
+    # kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
+    autopilot_decel_m_s2: float = 0.4
+    # Added to the braking distance (m): the autopilot's arrival tolerance and a little more.
+    brake_margin_m: float = 1.5
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
     # Integral gain (1/s): slip grows by gain × xte per second. About U/(4L) or less keeps the
@@ -63,6 +84,8 @@ class GuidanceParams:
             "max_offset_m",
             "min_speed_m_s",
             "max_speed_m_s",
+            "autopilot_decel_m_s2",
+            "brake_margin_m",
             "slip_gain_per_s",
             "slip_max_m",
             "slip_radius_m",
@@ -137,21 +160,34 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     # Right of track, the leg's unit vector turned 90° clockwise.
     rn, re = -ue, un
 
-    s = min(max(along, 0.0), length)
-    s_target = min(s + params.lookahead_m, length) if final_leg else s + params.lookahead_m
-    ahead = s_target - s
-
     d_along = drift[0] * un + drift[1] * ue
     d_cross = drift[0] * rn + drift[1] * re
 
-    wanted = math.hypot(cruise_m_s - d_along, d_cross)
+    # The water-relative velocity that cancels the drift: (U − d_a) along, −d_x across. A
+    # following drift faster than cruise cannot be cancelled; keep pointing down the leg.
+    w_along = max(cruise_m_s - d_along, 1e-3)
+    if params.speed_over_ground:
+        # The heading must keep a forward component the speed loop can hold.
+        w_along = max(w_along, params.min_speed_m_s)
+    w = math.hypot(w_along, d_cross)
+    wanted = cruise_m_s * w_along / w if params.speed_over_ground else w
     speed = min(max(wanted, params.min_speed_m_s), params.max_speed_m_s)
-    speed_clamped = speed != wanted
+    speed_clamped = abs(speed - wanted) > 1e-12
 
-    # Shift to the left (against a rightward drift) by the crab angle's tangent times `ahead`.
+    lookahead = params.lookahead_m
+    if params.autopilot_decel_m_s2 > 0:
+        brake = speed * speed / (2.0 * params.autopilot_decel_m_s2) + params.brake_margin_m
+        lookahead = max(lookahead, brake)
+    s = min(max(along, 0.0), length)
+    s_target = min(s + lookahead, length) if final_leg else s + lookahead
+    ahead = s_target - s
+
+    # Shift to the left (against a rightward drift) by the crab angle's tangent × `ahead`.
     clamp = params.max_offset_m
-    if abs(d_cross) < speed:
-        shift = ahead * d_cross / math.sqrt(speed * speed - d_cross * d_cross)
+    if params.speed_over_ground or abs(d_cross) < speed:
+        # Through the water at a clamped speed V, the along part is sqrt(V² − d_x²).
+        along_w = w_along if params.speed_over_ground else math.sqrt(speed**2 - d_cross**2)
+        shift = ahead * d_cross / along_w
     elif d_cross == 0.0:
         shift = 0.0  # only possible with a zero speed floor and nothing to cancel
     else:

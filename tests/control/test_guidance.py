@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 from hypothesis import assume, given
@@ -17,7 +18,15 @@ from companiond.control.guidance import (
     plain_carrot,
 )
 
-P = GuidanceParams(lookahead_m=10.0, max_offset_m=15.0, min_speed_m_s=0.5, max_speed_m_s=5.0)
+# The geometry in its plainest form: a fixed 10 m lookahead, speed through the water.
+P = GuidanceParams(
+    lookahead_m=10.0,
+    max_offset_m=15.0,
+    min_speed_m_s=0.5,
+    max_speed_m_s=5.0,
+    speed_over_ground=False,
+    autopilot_decel_m_s2=0.0,
+)
 A, B = (0.0, 0.0), (100.0, 0.0)  # a leg due north
 
 
@@ -154,7 +163,7 @@ coord = st.floats(-500, 500, allow_nan=False)
 small = st.floats(-1.5, 1.5, allow_nan=False)
 
 
-@given(coord, coord, coord, coord, coord, small, small, st.floats(1.0, 4.0))
+@given(coord, coord, coord, coord, coord, small, small, st.floats(1.0, 4.0), st.booleans())
 def test_the_commanded_velocity_cancels_the_drift(
     an: float,
     ae: float,
@@ -164,19 +173,26 @@ def test_the_commanded_velocity_cancels_the_drift(
     dn: float,
     de: float,
     cruise: float,
+    over_ground: bool,
 ) -> None:
     # A boat on the line heading straight for the carrot at the commanded speed, plus the
-    # drift, makes good `cruise` along the leg and nothing across (unless clamped).
+    # drift, makes good `cruise` along the leg and nothing across (unless clamped), whichever
+    # speed the autopilot holds.
     length = math.hypot(bn - an, be - ae)
     assume(length > 20.0)
     frac = (abs(s) % length) / length * 0.5
     pos = (an + (bn - an) * frac, ae + (be - ae) * frac)
-    r = carrot((an, ae), (bn, be), pos, (dn, de), cruise, P)
+    params = replace(P, speed_over_ground=over_ground)
+    r = carrot((an, ae), (bn, be), pos, (dn, de), cruise, params)
     assume(not r.offset_clamped and not r.speed_clamped)
     to_n, to_e = r.target_n - pos[0], r.target_e - pos[1]
     dist = math.hypot(to_n, to_e)
-    vn = r.speed_m_s * to_n / dist + dn
-    ve = r.speed_m_s * to_e / dist + de
+    hn, he = to_n / dist, to_e / dist
+    # Speed through the water along the heading: the command itself, or what makes the
+    # ground velocity's component along the heading equal the command.
+    w = r.speed_m_s - (dn * hn + de * he) if over_ground else r.speed_m_s
+    vn = w * hn + dn
+    ve = w * he + de
     un, ue = (bn - an) / length, (be - ae) / length
     assert vn * un + ve * ue == pytest.approx(cruise, abs=1e-6)
     assert -vn * ue + ve * un == pytest.approx(0.0, abs=1e-6)
@@ -227,21 +243,21 @@ def fly(
 
 def test_without_feed_forward_the_lookahead_settles_off_the_line() -> None:
     # The textbook residual of a lookahead controller: about L·v_c/U.
-    params = GuidanceParams(slip_enabled=False)
+    params = replace(P, slip_enabled=False)
     xtes = fly((0.0, 0.5), (0.0, 0.0), params)
     assert xtes[-1] == pytest.approx(10.0 * 0.5 / 3.0, rel=0.05)
 
 
 def test_feed_forward_cancels_the_steady_offset() -> None:
-    params = GuidanceParams(slip_enabled=False)
+    params = replace(P, slip_enabled=False)
     xtes = fly((0.0, 0.5), (0.0, 0.5), params)
     assert max(abs(x) for x in xtes) < 1e-6
 
 
 def test_slip_takes_out_model_error_and_stays_bounded() -> None:
-    params = GuidanceParams(slip_enabled=True)
+    params = replace(P, slip_enabled=True)
     # The model predicts 0.3 m/s of a real 0.5 m/s: feed-forward alone leaves ~0.67 m.
-    without = fly((0.0, 0.5), (0.0, 0.3), GuidanceParams(slip_enabled=False))
+    without = fly((0.0, 0.5), (0.0, 0.3), replace(P, slip_enabled=False))
     assert without[-1] == pytest.approx(10.0 * 0.2 / 3.0, rel=0.05)
     with_slip = fly((0.0, 0.5), (0.0, 0.3), params, seconds=240.0, slip=True)
     assert abs(with_slip[-1]) < 0.05
@@ -272,3 +288,49 @@ def test_disabled_slip_is_ignored_by_carrot() -> None:
     r = carrot(A, B, (30.0, 0.0), (0.0, 0.0), 3.0, GuidanceParams(slip_enabled=True), slip_m=2)
     assert r.offset_e == pytest.approx(-2.0)
     assert r.slip_m == 2.0
+
+
+# -- the autopilot's speed semantics and braking ----------------------------------------
+
+G = replace(P, speed_over_ground=True)
+
+
+def test_over_ground_speed_ignores_along_drift() -> None:
+    # PX4's rover speed loop holds ground speed along the heading, so it absorbs a head or
+    # following current itself: the command stays at cruise.
+    for d_along in (-1.0, 0.5):
+        r = carrot(A, B, (30.0, 0.0), (d_along, 0.0), 3.0, G)
+        assert r.speed_m_s == pytest.approx(3.0)
+        assert (r.offset_n, r.offset_e) == pytest.approx((0.0, 0.0))
+
+
+def test_over_ground_speed_and_shift_in_a_cross_and_head_drift() -> None:
+    # Drift (-0.5 along, +0.6 across) on a 3 m/s leg: through the water (3.5 along, -0.6
+    # across); heading tangent 0.6/3.5; over ground along the heading 3·3.5/hypot(3.5, 0.6).
+    r = carrot(A, B, (30.0, 0.0), (-0.5, 0.6), 3.0, G)
+    assert r.offset_e == pytest.approx(-10.0 * 0.6 / 3.5)
+    assert r.speed_m_s == pytest.approx(3.0 * 3.5 / math.hypot(3.5, 0.6))
+    # The ground velocity of a boat on that heading holding that speed along it, plus the
+    # drift... is the drift-free motion along the leg at cruise.
+    hn, he = 10.0, r.offset_e
+    norm = math.hypot(hn, he)
+    hn, he = hn / norm, he / norm
+    # Water velocity w along the heading with |w| such that (w + d)·h = speed.
+    d = (-0.5, 0.6)
+    w_mag = r.speed_m_s - (d[0] * hn + d[1] * he)
+    vn, ve = w_mag * hn + d[0], w_mag * he + d[1]
+    assert (vn, ve) == pytest.approx((3.0, 0.0), abs=1e-9)
+
+
+def test_the_lookahead_stays_beyond_the_braking_distance() -> None:
+    params = replace(G, lookahead_m=10.0, autopilot_decel_m_s2=0.4, brake_margin_m=1.5)
+    r = carrot(A, B, (30.0, 0.0), (0.0, 0.0), 3.0, params)
+    # 3² / (2 × 0.4) + 1.5 = 12.75 m: the autopilot's ramp allows 3 m/s from there.
+    assert r.lookahead_m == pytest.approx(12.75)
+    assert r.target_n == pytest.approx(42.75)
+    assert math.sqrt(2 * 0.4 * (r.lookahead_m - 0.5)) >= 3.0
+    # A slow leg needs no more than the configured lookahead.
+    assert carrot(A, B, (30.0, 0.0), (0.0, 0.0), 1.0, params).lookahead_m == pytest.approx(10.0)
+    # The final leg still lands on B.
+    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, params)
+    assert (r.target_n, r.target_e) == pytest.approx(B)
