@@ -403,6 +403,11 @@ class ControlLoop:
 
     # -- status -----------------------------------------------------------------------------
 
+    @property
+    def ticks(self) -> int:
+        """Ticks run so far (cheap; `stats()` computes percentiles)."""
+        return self._ticks
+
     def stats(self) -> LoopStats:
         """Jitter, latency and counters."""
         sched = self._sched

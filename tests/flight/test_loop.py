@@ -61,10 +61,10 @@ async def _running(loop: ControlLoop) -> AsyncIterator[asyncio.Task[None]]:
 
 async def _ticks(loop: ControlLoop, n: int) -> None:
     done = asyncio.Event()
-    target = loop.stats().ticks + n
+    target = loop.ticks + n
 
     def check() -> None:
-        if loop.stats().ticks >= target:
+        if loop.ticks >= target:
             done.set()
 
     loop.on_tick(check)
