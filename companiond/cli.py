@@ -159,6 +159,36 @@ def _add_vehicle(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.set_defaults(handler=_cmd_vehicle)
 
 
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from companiond.flight import run_fly_command
+
+    return run_fly_command(
+        args.config,
+        args.waypoints,
+        mode=args.mode,
+        speed_m_s=args.speed,
+        timeout_s=args.timeout,
+        skip_m=args.skip_m,
+    )
+
+
+def _add_fly(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("fly", help="fly one mission from a waypoint file, then hold")
+    p.add_argument("--config", type=Path, required=True, help="the TOML configuration")
+    p.add_argument(
+        "--waypoints",
+        type=Path,
+        required=True,
+        help='JSON: [[lat, lon], ...], [{"lat":…, "lon":…}, ...] or {"waypoints": […], '
+        '"speed_m_s": 3}',
+    )
+    p.add_argument("--mode", choices=["off", "reactive", "predictive"], help="control mode")
+    p.add_argument("--speed", type=float, help="cruise speed, m/s (default from config/file)")
+    p.add_argument("--timeout", type=float, help="abort (and hold) after this many seconds")
+    p.add_argument("--skip-m", type=float, default=0.0, help="skip N m after turns in the report")
+    p.set_defaults(handler=_cmd_fly)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -171,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_config(sub)
     _add_evaluate(sub)
+    _add_fly(sub)
     _add_train(sub)
     _add_vehicle(sub)
     return parser
