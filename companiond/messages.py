@@ -457,11 +457,13 @@ class MissionInfo(_Model):
     """The mission part of the state."""
 
     state: str = "idle"  # idle, running, paused, done, aborted
-    command_id: str | None = None
+    id: str | None = None  # the daemon's mission id
+    command_id: str | None = None  # the id of the mission.start that began it
     waypoints: int | None = None
     legs: int | None = None
     leg: int | None = None
     speed_m_s: float | None = None
+    interrupted: str | None = None  # why the mission paused by itself, if it did
 
 
 class ControlInfo(_Model):

@@ -302,6 +302,19 @@ class MqttLink:
         self._last_state = None  # republish the state on every (re)connect
         await self._publish_state(client)
         self._connected.set()
+        try:
+            await self._serve_tasks(client)
+        except asyncio.CancelledError:
+            # Cancelled from outside (not an orderly stop): a clean disconnect follows, which
+            # never fires the Last Will, so say `offline` here while the socket is up.
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(
+                    client.publish(topics.status, b"offline", qos=1, retain=True), 1.0
+                )
+            raise
+
+    async def _serve_tasks(self, client: aiomqtt.Client) -> None:
+        topics = self.topics
         async with asyncio.TaskGroup() as tg:
             tasks = [
                 tg.create_task(self._reader(client), name="mqtt-reader"),

@@ -1,0 +1,390 @@
+"""The supervisor: `companiond run --config FILE`.
+
+One `asyncio.TaskGroup` runs the flight (vehicle, instruments, force estimate, recorder and
+control loop, all inside `Flight`) and the MQTT link. They meet only here, through
+`FlightAdapter`, which turns commands into Flight calls and Flight snapshots into telemetry
+and state. The daemon computes nothing itself.
+
+systemd (see `systemd/companiond.service`):
+- `READY=1` once the autopilot link and the instrument ports are up; MQTT may come later.
+  Until then the daemon retries the autopilot with backoff and says why in `STATUS=`.
+- `WATCHDOG=1` from the control loop's tick, so a stalled loop stops the pings and systemd
+  restarts the service (the vehicle's own watchdog has put the boat in HOLD long before).
+- `STOPPING=1` on SIGTERM/SIGINT, then: abort the mission and leave offboard for HOLD,
+  stop the flight (the recorder is flushed last), publish `offline`, exit 0; all within
+  `STOP_BUDGET_S`.
+
+A missing or silent instrument never stops the daemon: the sensors report it, control
+falls back to `off`, and the boat still flies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from typing import TYPE_CHECKING, Any, cast
+
+from companiond import __version__
+from companiond.config import ControlMode, Settings
+from companiond.messages import (
+    Command,
+    CommandError,
+    ControlInfo,
+    ControlModeCommand,
+    CurrentOut,
+    ErrorCode,
+    LatLon,
+    MissionAbort,
+    MissionInfo,
+    MissionPause,
+    MissionResume,
+    MissionStart,
+    Ping,
+    Result,
+    State,
+    Telemetry,
+    WindOut,
+    resolve_mission,
+)
+from companiond.notify import Notifier
+
+if TYPE_CHECKING:
+    from companiond.flight import Flight
+    from companiond.mqtt import MqttLink
+
+log = logging.getLogger(__name__)
+
+STOP_BUDGET_S = 4.5  # SIGTERM to exit; systemd's TimeoutStopSec is larger
+HOLD_BUDGET_S = 2.0
+RETRY_MIN_S = 1.0
+RETRY_MAX_S = 15.0
+SAMPLE_POLL_S = 0.02  # how often telemetry looks for a fresh vehicle sample
+_CONTROL_MODES = ("off", "reactive", "predictive")
+
+
+def _mode(value: str | None, default: ControlMode = "off") -> ControlMode:
+    return cast(ControlMode, value) if value in _CONTROL_MODES else default
+
+
+class FlightAdapter:
+    """The MQTT side's view of the flight: a command handler and a telemetry/state provider."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.flight: Flight | None = None  # while the vehicle is up
+        self.status_text = "starting"
+        self.mqtt_stats: dict[str, int] = {}
+        self._mission_commands: dict[str, str] = {}  # mission id → the command id that started it
+
+    # -- commands -----------------------------------------------------------------------
+
+    def _require_flight(self, what: str) -> Flight:
+        if self.flight is None:
+            raise CommandError(
+                ErrorCode.VEHICLE_UNAVAILABLE,
+                f"cannot {what}: the autopilot is not connected yet ({self.status_text})",
+            )
+        return self.flight
+
+    async def handle(self, command: Command) -> Result:
+        """Carry out one command through Flight; refusals raise CommandError."""
+        from companiond.control.mission import MissionError
+        from companiond.vehicle import VehicleError
+
+        try:
+            return await self._handle(command)
+        except MissionError as exc:
+            raise CommandError(exc.code, exc.message) from None
+        except VehicleError as exc:
+            raise CommandError(ErrorCode.VEHICLE_UNAVAILABLE, str(exc)) from None
+
+    async def _handle(self, command: Command) -> Result:
+        if isinstance(command, Ping):
+            return Result.success(
+                command.id, command.command, pong=True, t=time.time(), version=__version__
+            )
+        if isinstance(command, MissionStart):
+            request = resolve_mission(command.mission, self.settings.control)
+            flight = self._require_flight("start a mission")
+            mission = flight.build_mission(request.waypoints, speed_m_s=request.speed_m_s)
+            mission_id = await flight.start_mission(mission, request.control_mode)
+            self._mission_commands[mission_id] = command.id
+            return Result.success(
+                command.id,
+                command.command,
+                mission_id=mission_id,
+                waypoints=len(request.waypoints),
+                legs=len(mission.legs),
+                speed_m_s=request.speed_m_s,
+                control=request.control_mode,
+                **({"notes": request.notes} if request.notes else {}),
+            )
+        if isinstance(command, MissionPause):
+            await self._require_flight("pause").pause()
+        elif isinstance(command, MissionResume):
+            await self._require_flight("resume").resume()
+        elif isinstance(command, MissionAbort):
+            await self._require_flight("abort").abort()
+        elif isinstance(command, ControlModeCommand):
+            self._require_flight("change the control mode").set_control_mode(command.mode)
+            return Result.success(command.id, command.command, mode=command.mode)
+        return Result.success(command.id, command.command)
+
+    # -- telemetry and state ------------------------------------------------------------
+
+    def sample_time(self) -> float | None:
+        """Monotonic time of the latest vehicle position sample (None before the first)."""
+        if self.flight is None:
+            return None
+        v = self.flight.vehicle.snapshot()
+        return None if v is None else float(v.position_t)
+
+    def telemetry(self) -> Telemetry | None:
+        """The latest telemetry; None while there is no vehicle position."""
+        if self.flight is None:
+            return None
+        snap = self.flight.snapshot()
+        v = snap.vehicle
+        if v is None:
+            return None
+        d = snap.as_dict()
+        # `t` is when the vehicle sampled its position, on the wall clock.
+        t = time.time() - (time.monotonic() - v.position_t) if v.position_t else snap.t
+        wind = d.get("wind")
+        current = d.get("current")
+        setpoint = d.get("setpoint")
+        battery = d.get("battery")
+        return Telemetry(
+            t=t,
+            lat=d["lat"],
+            lon=d["lon"],
+            heading_deg=d["heading_deg"],
+            sog_m_s=d["sog_m_s"],
+            cog_deg=d["cog_deg"],
+            armed=d["armed"],
+            flight_mode=d["flight_mode"],
+            connected=bool(d["connected"]),
+            control_mode=_mode(d["control_mode"]),
+            control_mode_requested=_mode(d["control_mode_requested"]),
+            wind=None if wind is None else WindOut(**wind),
+            current=(
+                None
+                if current is None
+                else CurrentOut(speed_m_s=current["speed_m_s"], to_deg=current["to_deg"])
+            ),
+            setpoint=None if setpoint is None else LatLon(lat=setpoint["lat"], lon=setpoint["lon"]),
+            leg=d["leg"],
+            xte_m=d["xte_m"],
+            mission_state=d["mission_state"],
+            battery_pct=None if battery is None else 100.0 * battery,
+        )
+
+    def state(self) -> State:
+        """Mission, control and health, built only from slowly changing values."""
+        health: dict[str, Any] = {"status": self.status_text, "version": __version__}
+        if self.flight is None:
+            health["vehicle_connected"] = False
+            return State(
+                control=ControlInfo(requested=self.settings.control.mode, active="off"),
+                health=health,
+            )
+        snap = self.flight.snapshot()
+        mission = snap.mission or {}
+        health.update(
+            vehicle_connected=snap.connected,
+            flight_mode=snap.vehicle.flight_mode if snap.vehicle is not None else None,
+            armed=snap.vehicle.armed if snap.vehicle is not None else None,
+            watchdog_tripped=snap.watchdog_tripped,
+            sensors=dict(snap.sensor_status),
+            recorder_error=snap.recorder.error if snap.recorder is not None else None,
+            effect_model=snap.effect_model.get("name"),
+        )
+        legs = mission.get("legs")
+        waypoints = mission.get("waypoints")
+        return State(
+            mission=MissionInfo(
+                state=snap.mission_state or "idle",
+                id=snap.mission_id,
+                command_id=self._mission_commands.get(snap.mission_id or ""),
+                waypoints=len(waypoints) if isinstance(waypoints, list) else None,
+                legs=len(legs) if isinstance(legs, list) else None,
+                leg=snap.leg,
+                speed_m_s=mission.get("speed_m_s"),
+                interrupted=snap.interrupted,
+            ),
+            control=ControlInfo(
+                requested=_mode(snap.control_mode),
+                active=_mode(snap.control_mode_active),
+                fallback_reason=snap.fallback_reason,
+            ),
+            health=health,
+        )
+
+
+class Daemon:
+    """Runs Flight and the MQTT link under one TaskGroup until SIGTERM/SIGINT or `stop()`."""
+
+    def __init__(self, settings: Settings, *, notifier: Notifier | None = None) -> None:
+        self.settings = settings
+        self.notifier = notifier or Notifier()
+        self.adapter = FlightAdapter(settings)
+        self.link: MqttLink | None = None
+        self.exit_code = 0
+        self._stop = asyncio.Event()
+        self._ready = asyncio.Event()
+        self._ticks = 0
+        self._last_watchdog = 0.0
+        self._watchdog_every = (self.notifier.watchdog_s or 0.0) / 4.0
+
+    def stop(self) -> None:
+        """Begin an orderly stop (what SIGTERM does)."""
+        self._stop.set()
+
+    async def wait_ready(self) -> None:
+        """Return once the vehicle and the instruments are up."""
+        await self._ready.wait()
+
+    def _status(self, text: str) -> None:
+        self.adapter.status_text = text
+        self.notifier.status(text)
+        if self.link is not None:
+            self.link.state_changed()
+
+    async def run(self) -> int:
+        """Run until stopped; return the exit code (0 after an orderly stop)."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._on_signal, sig)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                mqtt_task = watcher = None
+                if self.settings.mqtt.enabled:
+                    from companiond.mqtt import MqttLink
+
+                    self.link = MqttLink(self.settings.mqtt, self.adapter, self.adapter)
+                    mqtt_task = tg.create_task(self.link.run(), name="mqtt")
+                    watcher = tg.create_task(self._sample_watch(self.link), name="samples")
+                flight_task = tg.create_task(self._fly_guarded(), name="flight")
+                await self._stop.wait()
+                if watcher is not None:
+                    watcher.cancel()
+                await self._shutdown(flight_task, mqtt_task)
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(sig)
+            self.notifier.close()
+        log.info("companiond stopped (exit %d)", self.exit_code)
+        return self.exit_code
+
+    def _on_signal(self, sig: signal.Signals) -> None:
+        if not self._stop.is_set():
+            log.info("%s: stopping (HOLD, offline, flush)", sig.name)
+        self._stop.set()
+
+    async def _shutdown(
+        self, flight_task: asyncio.Task[None], mqtt_task: asyncio.Task[None] | None
+    ) -> None:
+        self.notifier.stopping("stopping: HOLD, offline, flush")
+        deadline = asyncio.get_running_loop().time() + STOP_BUDGET_S
+        flight = self.adapter.flight
+        if flight is not None:
+            # Abort first so the state says so and the loop sends no further setpoint.
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(HOLD_BUDGET_S):
+                    snap = flight.snapshot()
+                    if snap.mission_state in ("running", "paused"):
+                        await flight.abort()
+                    else:
+                        await flight.vehicle.hold()
+        self.adapter.status_text = "stopped"
+        if self.link is not None:
+            self.link.state_changed()
+            await asyncio.sleep(0)
+        # Leaving Flight stops the loop, holds, then flushes and closes the recorder.
+        flight_task.cancel()
+        remaining = max(0.5, deadline - asyncio.get_running_loop().time() - 0.7)
+        with contextlib.suppress(asyncio.CancelledError, TimeoutError, Exception):
+            await asyncio.wait_for(asyncio.shield(flight_task), remaining)
+        if mqtt_task is not None and self.link is not None:
+            await self.link.stop()
+            remaining = max(0.3, deadline - asyncio.get_running_loop().time())
+            try:
+                await asyncio.wait_for(asyncio.shield(mqtt_task), remaining)
+            except TimeoutError:
+                log.warning("MQTT did not stop in time; leaving it to the Last Will")
+                mqtt_task.cancel()
+
+    def _on_tick(self) -> None:
+        self._ticks += 1
+        # WATCHDOG=1 comes from the loop itself: no tick, no ping, systemd restarts us.
+        if self._watchdog_every > 0.0:
+            now = time.monotonic()
+            if now - self._last_watchdog >= self._watchdog_every:
+                self._last_watchdog = now
+                self.notifier.watchdog()
+
+    def _on_event(self, kind: str, text: str) -> None:
+        log.info("flight event %s: %s", kind, text)
+        if self.link is not None:
+            self.link.state_changed()
+
+    async def _sample_watch(self, link: MqttLink) -> None:
+        # Telemetry leaves as soon as a fresh vehicle sample exists (rate-limited by the link).
+        last: float | None = None
+        while True:
+            await asyncio.sleep(SAMPLE_POLL_S)
+            t = self.adapter.sample_time()
+            if t is not None and t != last:
+                last = t
+                link.sample_ready()
+
+    async def _fly_guarded(self) -> None:
+        try:
+            await self._fly()
+        except Exception:
+            # Not a link problem: a bug or a broken part. Stop in order (HOLD, offline) and
+            # exit non-zero so that systemd restarts the service.
+            log.exception("flight failed; stopping")
+            self.exit_code = 1
+            self._status("failed: see the log")
+            self._stop.set()
+
+    async def _fly(self) -> None:
+        from companiond.flight import Flight
+        from companiond.vehicle import VehicleError
+
+        delay = RETRY_MIN_S
+        while True:
+            self._status(f"connecting to the autopilot on {self.settings.vehicle.connection}")
+            try:
+                async with Flight(self.settings) as flight:
+                    flight.on_tick(self._on_tick)
+                    flight.on_event(self._on_event)
+                    self.adapter.flight = flight
+                    delay = RETRY_MIN_S
+                    text = (
+                        f"flying: autopilot up, {len(self.settings.sensors)} instrument "
+                        f"port(s), control {flight.loop.mode}"
+                    )
+                    self.notifier.ready(text)
+                    self._status(text)
+                    self._ready.set()
+                    log.info("companiond %s ready", __version__)
+                    try:
+                        await asyncio.Event().wait()  # until the shutdown cancels us
+                    finally:
+                        self.adapter.flight = None
+            except* VehicleError as group:
+                exc = group.exceptions[0]
+                self._status(f"autopilot unavailable: {exc}; retrying in {delay:.0f} s")
+                log.warning("autopilot unavailable (%s); retrying in %.0f s", exc, delay)
+            await asyncio.sleep(delay)
+            delay = min(delay * 2.0, RETRY_MAX_S)
+
+
+def run(settings: Settings) -> int:
+    """Run the daemon in a fresh event loop; the exit code for the process."""
+    return asyncio.run(Daemon(settings).run())
