@@ -189,6 +189,29 @@ def _add_fly(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(handler=_cmd_fly)
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companiond.config import ConfigError, load_settings
+    from companiond.daemon import run
+
+    try:
+        settings = load_settings(args.config)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    return run(settings)
+
+
+def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the daemon: fly missions commanded over MQTT (systemd Type=notify)",
+        description="Run companiond on the boat: vehicle, instruments, control loop, recorder "
+        "and MQTT. SIGTERM/SIGINT leave offboard for HOLD, publish offline, flush and exit 0.",
+    )
+    p.add_argument("--config", type=Path, required=True, help="the TOML configuration file")
+    p.set_defaults(handler=_cmd_run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -204,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fly(sub)
     _add_train(sub)
     _add_vehicle(sub)
+    _add_run(sub)
     return parser
 
 
