@@ -24,11 +24,14 @@ The speed depends on what the autopilot's speed loop holds (`speed_over_ground`)
 
 Either way it is clamped to [min_speed, max_speed].
 
-The autopilot brakes to stop at the point it is sent (PX4 rover decelerates on approach),
-so the carrot must stay beyond the braking distance at the commanded speed: the lookahead is
-at least ``V² / (2·autopilot_decel) + brake_margin``. On the final leg it shrinks so the
-carrot lands on B (and the boat stops there); on other legs it may run past B on the line's
-extension, and the mission switches legs at its acceptance radius.
+The lookahead sets the heading, and so the gain of the correction (U/L per second). On the
+final leg it shrinks so the carrot lands on B; on other legs it may run past B on the line's
+extension, and the mission switches legs at its acceptance radius. The autopilot, though,
+brakes to stop at the point it is sent (PX4 rover decelerates on approach), so the point
+actually sent is pushed out along the same bearing from the boat to at least the braking
+distance at the commanded speed, ``V² / (2·autopilot_decel) + brake_margin``: the same
+heading, no slowing down. Only within that distance of the end of the final leg is it left
+alone, so the boat stops at B.
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
@@ -104,12 +107,14 @@ class GuidanceResult:
     target_n: float
     target_e: float
     speed_m_s: float
-    offset_n: float  # the applied shift from the plain carrot on the line (m)
+    # The applied shift of the guidance carrot from the line (m); the target itself may lie
+    # further out on the same bearing from the boat (beyond the autopilot's braking distance).
+    offset_n: float
     offset_e: float
     offset_clamped: bool
     along_m: float  # the boat's projection distance along the leg from A (m)
     xte_m: float  # signed cross-track error, + right of A→B (m)
-    lookahead_m: float = 0.0  # the lookahead actually used (shrinks near B)
+    lookahead_m: float = 0.0  # the guidance lookahead actually used (shrinks near B)
     speed_clamped: bool = False
     slip_m: float = 0.0  # the integral part of the shift included above (m, + = to the left)
 
@@ -166,20 +171,18 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     # The water-relative velocity that cancels the drift: (U − d_a) along, −d_x across. A
     # following drift faster than cruise cannot be cancelled; keep pointing down the leg.
     w_along = max(cruise_m_s - d_along, 1e-3)
-    if params.speed_over_ground:
+    floored = False
+    if params.speed_over_ground and w_along < params.min_speed_m_s:
         # The heading must keep a forward component the speed loop can hold.
-        w_along = max(w_along, params.min_speed_m_s)
+        w_along = params.min_speed_m_s
+        floored = True
     w = math.hypot(w_along, d_cross)
     wanted = cruise_m_s * w_along / w if params.speed_over_ground else w
     speed = min(max(wanted, params.min_speed_m_s), params.max_speed_m_s)
-    speed_clamped = abs(speed - wanted) > 1e-12
+    speed_clamped = floored or abs(speed - wanted) > 1e-12
 
-    lookahead = params.lookahead_m
-    if params.autopilot_decel_m_s2 > 0:
-        brake = speed * speed / (2.0 * params.autopilot_decel_m_s2) + params.brake_margin_m
-        lookahead = max(lookahead, brake)
     s = min(max(along, 0.0), length)
-    s_target = min(s + lookahead, length) if final_leg else s + lookahead
+    s_target = min(s + params.lookahead_m, length) if final_leg else s + params.lookahead_m
     ahead = s_target - s
 
     # Shift to the left (against a rightward drift) by the crab angle's tangent × `ahead`.
@@ -203,6 +206,18 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     off_n, off_e = -total * rn, -total * re
     target_n = a[0] + un * s_target + off_n
     target_e = a[1] + ue * s_target + off_e
+
+    # Keep the point sent beyond the autopilot's braking distance, on the same bearing from
+    # the boat so the heading (and the guidance gain U/L) is unchanged; except when the boat
+    # should be braking anyway, within that distance of the end of the final leg.
+    if params.autopilot_decel_m_s2 > 0:
+        brake = speed * speed / (2.0 * params.autopilot_decel_m_s2) + params.brake_margin_m
+        dist = math.hypot(target_n - pos[0], target_e - pos[1])
+        stopping = final_leg and length - s <= brake
+        if not stopping and 1e-6 < dist < brake:
+            k = brake / dist
+            target_n = pos[0] + (target_n - pos[0]) * k
+            target_e = pos[1] + (target_e - pos[1]) * k
     _require_finite(target_n=target_n, target_e=target_e, speed=speed)
     return GuidanceResult(
         target_n=target_n,

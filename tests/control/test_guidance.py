@@ -322,15 +322,26 @@ def test_over_ground_speed_and_shift_in_a_cross_and_head_drift() -> None:
     assert (vn, ve) == pytest.approx((3.0, 0.0), abs=1e-9)
 
 
-def test_the_lookahead_stays_beyond_the_braking_distance() -> None:
+def test_the_target_stays_beyond_the_braking_distance_on_the_same_bearing() -> None:
     params = replace(G, lookahead_m=10.0, autopilot_decel_m_s2=0.4, brake_margin_m=1.5)
-    r = carrot(A, B, (30.0, 0.0), (0.0, 0.0), 3.0, params)
-    # 3² / (2 × 0.4) + 1.5 = 12.75 m: the autopilot's ramp allows 3 m/s from there.
-    assert r.lookahead_m == pytest.approx(12.75)
-    assert r.target_n == pytest.approx(42.75)
-    assert math.sqrt(2 * 0.4 * (r.lookahead_m - 0.5)) >= 3.0
-    # A slow leg needs no more than the configured lookahead.
-    assert carrot(A, B, (30.0, 0.0), (0.0, 0.0), 1.0, params).lookahead_m == pytest.approx(10.0)
-    # The final leg still lands on B.
-    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, params)
+    plain = carrot(A, B, (30.0, 1.0), (0.0, 0.5), 3.0, replace(params, autopilot_decel_m_s2=0))
+    r = carrot(A, B, (30.0, 1.0), (0.0, 0.5), 3.0, params)
+    # V² / (2 × 0.4) + 1.5 (12.45 m at 2.96 m/s): the autopilot's ramp allows V from there.
+    dist = math.hypot(r.target_n - 30.0, r.target_e - 1.0)
+    assert dist == pytest.approx(r.speed_m_s**2 / 0.8 + 1.5)
+    assert dist > 12.0
+    assert math.sqrt(2 * 0.4 * (dist - 0.5)) >= r.speed_m_s
+    # The same bearing as the 10 m guidance carrot, so the same heading and the same shift.
+    bearing = math.atan2(r.target_e - 1.0, r.target_n - 30.0)
+    assert bearing == pytest.approx(math.atan2(plain.target_e - 1.0, plain.target_n - 30.0))
+    assert (r.offset_n, r.offset_e) == (plain.offset_n, plain.offset_e)
+    assert r.lookahead_m == pytest.approx(10.0)
+    # A slow leg needs no more than the lookahead.
+    slow = carrot(A, B, (30.0, 0.0), (0.0, 0.0), 1.0, params)
+    assert slow.target_n == pytest.approx(40.0)
+    # Within braking distance of the end of the final leg, the boat is sent to B to stop.
+    r = carrot(A, B, (90.0, 0.0), (0.0, 0.0), 3.0, params)
     assert (r.target_n, r.target_e) == pytest.approx(B)
+    # On an intermediate leg it keeps going past B instead.
+    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, params, final_leg=False)
+    assert r.target_n == pytest.approx(95.0 + 12.75)
