@@ -159,6 +159,94 @@ def _add_vehicle(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.set_defaults(handler=_cmd_vehicle)
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from companiond.sim.runner import SimOptions, run_cli
+
+    try:
+        options = SimOptions(
+            mavlink=args.mavlink,
+            origin=args.origin,
+            heading_deg=args.heading,
+            wind_m_s=args.wind,
+            wind_from_deg=args.wind_from,
+            current_m_s=args.current,
+            current_to_deg=args.current_to,
+            gusts=not args.no_gusts,
+            uniform_current=args.uniform_current,
+            seed=args.seed,
+            rate_hz=args.rate,
+            serial_link=args.serial_link,
+            truth=args.truth,
+            corrupt_rate=args.corrupt_rate,
+            dropout_every_s=args.dropout_every,
+            dropout_s=args.dropout_s,
+            gps_sigma_m=args.gps_sigma,
+        )
+    except ValueError as exc:
+        print(f"companiond sim: {exc}", file=sys.stderr)
+        return 2
+    return run_cli(options)
+
+
+def _lat_lon(text: str) -> tuple[float, float]:
+    try:
+        lat_s, lon_s = text.split(",")
+        return float(lat_s), float(lon_s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees, got {text!r}") from None
+
+
+def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="run the PX4-like simulated boat (MAVLink + NMEA instruments)",
+        description="A simulated jet-kayak with a PX4-like autopilot. Prints 'MAVLink: ADDR', "
+        "'NMEA serial: PATH' and 'ready'. SIGINT/SIGTERM stop it; SIGUSR1 toggles the "
+        "MAVLink link off/on (simulated radio loss).",
+    )
+    p.add_argument("--mavlink", default="udpout:127.0.0.1:14540", help="pymavlink address")
+    p.add_argument("--origin", type=_lat_lon, default=(34.05, -81.21), help="LAT,LON of start")
+    p.add_argument("--heading", type=float, default=0.0, help="initial heading, degrees")
+    p.add_argument("--wind", type=float, default=0.0, help="mean wind speed, m/s")
+    p.add_argument("--wind-from", type=float, default=0.0, help="wind direction (from), deg")
+    p.add_argument("--current", type=float, default=0.0, help="mean current speed, m/s")
+    p.add_argument("--current-to", type=float, default=0.0, help="current set (to), degrees")
+    p.add_argument("--no-gusts", action="store_true", help="a steady wind")
+    p.add_argument("--uniform-current", action="store_true", help="no spatial/time variation")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random process")
+    p.add_argument("--rate", type=float, default=50.0, help="integration rate, Hz (>= 50)")
+    p.add_argument("--serial-link", type=Path, help="also make a symlink to the NMEA pty here")
+    p.add_argument("--truth", type=Path, help="append ground truth (JSON lines) to this file")
+    p.add_argument("--corrupt-rate", type=float, default=0.0, help="fraction of bad NMEA lines")
+    p.add_argument("--dropout-every", type=float, default=0.0, help="instrument silence period")
+    p.add_argument("--dropout-s", type=float, default=0.0, help="length of each silence, s")
+    p.add_argument("--gps-sigma", type=float, default=0.3, help="GPS error (random walk), m")
+    p.set_defaults(handler=_cmd_sim)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companiond.config import ConfigError, load_settings
+    from companiond.daemon import run
+
+    try:
+        settings = load_settings(args.config)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    return run(settings)
+
+
+def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the daemon: fly missions commanded over MQTT (systemd Type=notify)",
+        description="Run companiond on the boat: vehicle, instruments, control loop, recorder "
+        "and MQTT. SIGTERM/SIGINT leave offboard for HOLD, publish offline, flush and exit 0.",
+    )
+    p.add_argument("--config", type=Path, required=True, help="the TOML configuration file")
+    p.set_defaults(handler=_cmd_run)
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     from companiond.flight import run_fly_command
 
@@ -189,29 +277,6 @@ def _add_fly(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(handler=_cmd_fly)
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    from companiond.config import ConfigError, load_settings
-    from companiond.daemon import run
-
-    try:
-        settings = load_settings(args.config)
-    except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    return run(settings)
-
-
-def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
-        "run",
-        help="run the daemon: fly missions commanded over MQTT (systemd Type=notify)",
-        description="Run companiond on the boat: vehicle, instruments, control loop, recorder "
-        "and MQTT. SIGTERM/SIGINT leave offboard for HOLD, publish offline, flush and exit 0.",
-    )
-    p.add_argument("--config", type=Path, required=True, help="the TOML configuration file")
-    p.set_defaults(handler=_cmd_run)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -227,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fly(sub)
     _add_train(sub)
     _add_vehicle(sub)
+    _add_sim(sub)
     _add_run(sub)
     return parser
 

@@ -1,0 +1,488 @@
+"""A PX4-like rover/boat autopilot: modes, arming, offboard, missions, and its control loops.
+
+The guidance is PX4's rover position control in spirit: pure pursuit on a straight track
+(lookahead = PP_LOOKAHD_GAIN × speed, clamped to [PP_LOOKAHD_MIN, PP_LOOKAHD_MAX]), a heading
+loop that asks for a limited yaw rate, a yaw-rate loop on the nozzle, and a speed loop on the
+jet with a feed-forward from the hull's thrust/speed map. MISSION follows the legs between
+waypoints with no integral on the cross-track error and no current compensation: this is
+"the autopilot alone", the baseline the daemon's corrections are measured against.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+
+from companiond import geo
+from companiond.sim.physics import Actuation, HullParams, clamp, steady_thrust
+
+log = logging.getLogger(__name__)
+
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_NAV_LOITER_TURNS = 18
+MAV_CMD_NAV_LOITER_TIME = 19
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_CHANGE_SPEED = 178
+NAV_POSITION_COMMANDS = frozenset(
+    {
+        MAV_CMD_NAV_WAYPOINT,
+        MAV_CMD_NAV_LOITER_UNLIM,
+        MAV_CMD_NAV_LOITER_TURNS,
+        MAV_CMD_NAV_LOITER_TIME,
+        MAV_CMD_NAV_LAND,
+        MAV_CMD_NAV_TAKEOFF,
+    }
+)
+
+
+class Mode(enum.Enum):
+    """The PX4 modes the sim flies, valued by their PX4 custom_mode (main<<16 | sub<<24)."""
+
+    MANUAL = 1 << 16
+    HOLD = 4 << 16 | 3 << 24
+    MISSION = 4 << 16 | 4 << 24
+    OFFBOARD = 6 << 16
+
+    @classmethod
+    def from_px4(cls, main: int, sub: int) -> Mode | None:
+        """The mode for a PX4 (main, sub) pair, or None if the sim does not fly it."""
+        if main in (1, 6):
+            return cls(main << 16)
+        if main == 4 and sub in (3, 4):
+            return cls(main << 16 | sub << 24)
+        return None
+
+
+class Result(enum.IntEnum):
+    """MAV_RESULT values the autopilot answers with."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotParams:
+    """Tuning, named like PX4's parameters where there is one."""
+
+    cruise_speed: float = 3.0  # m/s
+    lookahead_gain: float = 1.0  # PP_LOOKAHD_GAIN, s
+    lookahead_min: float = 1.0  # PP_LOOKAHD_MIN, m
+    lookahead_max: float = 10.0  # PP_LOOKAHD_MAX, m
+    offboard_accept_m: float = 1.0  # arrived at an offboard target
+    offboard_rearm_m: float = 2.5  # drive again when pushed this far from it
+    nav_acc_rad: float = 2.0  # NAV_ACC_RAD, mission waypoint acceptance
+    decel: float = 0.4  # m/s², planned deceleration to stop at a target
+    min_corner_speed: float = 1.0  # m/s at a mission corner
+    heading_gain: float = 1.5  # yaw-rate setpoint per rad of heading error
+    yaw_rate_max: float = 0.5  # rad/s, about 29°/s: a turning circle of ~12 m at cruise
+    yaw_rate_kp: float = 1.5  # rad of nozzle per rad/s of yaw-rate error
+    yaw_rate_ff: float = 1.2  # rad of nozzle per rad/s of yaw-rate setpoint at cruise
+    yaw_rate_ki: float = 0.4
+    speed_kp: float = 150.0  # N per m/s of speed error
+    speed_ki: float = 15.0
+    speed_i_max: float = 60.0  # N
+    steer_thrust_min: float = 60.0  # N, kept while driving so that the nozzle can steer
+    offboard_entry_s: float = 0.5  # a setpoint this recent is needed to enter OFFBOARD
+    offboard_loss_s: float = 1.0  # COM_OF_LOSS_T
+
+
+@dataclass(frozen=True, slots=True)
+class Nav:
+    """What the autopilot knows of itself (the EKF estimate, not the truth)."""
+
+    n: float
+    e: float
+    vn: float
+    ve: float
+    psi: float
+    r: float
+
+
+@dataclass(frozen=True, slots=True)
+class MissionItem:
+    """One MISSION_ITEM_INT as uploaded, with its position already in local NED."""
+
+    seq: int
+    frame: int
+    command: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int  # lat × 1e7 (or local x for local frames)
+    y: int
+    z: float
+    autocontinue: int = 1
+    n: float = 0.0
+    e: float = 0.0
+
+
+@dataclass(slots=True)
+class _Track:
+    """A straight track from a start to a target, with the speed to go at and stop speed."""
+
+    start: tuple[float, float]
+    target: tuple[float, float]
+    speed: float | None  # None: cruise
+    end_speed: float = 0.0
+
+
+@dataclass(slots=True)
+class Autopilot:
+    """Mode logic and control loops; call `update` at the integration rate."""
+
+    hull: HullParams = field(default_factory=HullParams)
+    params: AutopilotParams = field(default_factory=AutopilotParams)
+    mode: Mode = Mode.HOLD
+    armed: bool = False
+    mission: list[MissionItem] = field(default_factory=list)
+    mission_current: int = 0
+    mission_finished: bool = False
+    events: list[tuple[str, int]] = field(default_factory=list)  # ("current"|"reached", seq)
+    _sp_t: float = -math.inf
+    _sp_target: tuple[float, float] | None = None
+    _sp_velocity: tuple[float, float] | None = None
+    _sp_speed: float | None = None
+    _track: _Track | None = None
+    _arrived: bool = False
+    _mission_speed: float | None = None
+    _reposition: _Track | None = None
+    _i_speed: float = 0.0
+    _i_rate: float = 0.0
+    _nav: Nav | None = None
+    _now: float = 0.0
+
+    # -- commands ------------------------------------------------------------------------
+
+    def arm(self, arm: bool) -> Result:
+        """Arm or disarm; arming needs a position estimate."""
+        if arm and self._nav is None:
+            return Result.TEMPORARILY_REJECTED
+        if arm != self.armed:
+            log.info("%s", "armed" if arm else "disarmed")
+        self.armed = arm
+        return Result.ACCEPTED
+
+    def set_mode(self, mode: Mode, now: float) -> Result:
+        """Switch mode with PX4's rules: OFFBOARD needs a fresh setpoint, MISSION a mission."""
+        if mode is Mode.OFFBOARD and now - self._sp_t > self.params.offboard_entry_s:
+            log.warning(
+                "OFFBOARD refused: no setpoint in the last %.1f s", self.params.offboard_entry_s
+            )
+            return Result.TEMPORARILY_REJECTED
+        if mode is Mode.MISSION:
+            return self.start_mission(now, from_mode_switch=True)
+        self._enter(mode)
+        return Result.ACCEPTED
+
+    def _enter(self, mode: Mode) -> None:
+        if mode is not self.mode:
+            log.info("mode %s -> %s", self.mode.name, mode.name)
+        if mode is Mode.OFFBOARD and self.mode is not Mode.OFFBOARD:
+            self._track = None
+            self._arrived = False
+        if mode is not Mode.HOLD:
+            self._reposition = None
+        self.mode = mode
+        self._i_speed = self._i_rate = 0.0
+
+    def set_position_target(self, n: float, e: float, speed: float | None, now: float) -> bool:
+        """An offboard position setpoint (local NED); refused if not finite."""
+        if not (math.isfinite(n) and math.isfinite(e)) or (
+            speed is not None and not (math.isfinite(speed) and speed >= 0.0)
+        ):
+            log.warning("offboard setpoint refused: not finite (n=%r e=%r speed=%r)", n, e, speed)
+            return False
+        self._sp_t = now
+        self._sp_velocity = None
+        self._sp_speed = speed
+        if self._sp_target is None or math.dist(self._sp_target, (n, e)) > 0.05:
+            # A new target restarts the track from where the boat is (PX4 rover offboard).
+            self._sp_target = (n, e)
+            self._track = None
+            self._arrived = False
+        return True
+
+    def set_velocity_target(self, vn: float, ve: float, now: float) -> bool:
+        """An offboard velocity-only setpoint (NED); refused if not finite."""
+        if not (math.isfinite(vn) and math.isfinite(ve)):
+            log.warning("offboard velocity refused: not finite (vn=%r ve=%r)", vn, ve)
+            return False
+        self._sp_t = now
+        self._sp_target = None
+        self._track = None
+        self._sp_velocity = (vn, ve)
+        return True
+
+    def reposition(self, n: float, e: float, speed: float | None) -> Result:
+        """DO_REPOSITION: go to a point in HOLD and stop there."""
+        if not (math.isfinite(n) and math.isfinite(e)):
+            return Result.DENIED
+        if self._nav is None:
+            return Result.TEMPORARILY_REJECTED
+        self._enter(Mode.HOLD)
+        self._reposition = _Track((self._nav.n, self._nav.e), (n, e), speed)
+        self._arrived = False
+        return Result.ACCEPTED
+
+    def change_speed(self, speed: float) -> Result:
+        """DO_CHANGE_SPEED as a command: the cruise speed of the current mission/track."""
+        if not math.isfinite(speed) or speed < 0.0:
+            return Result.DENIED
+        self._mission_speed = speed if speed > 0.0 else None
+        return Result.ACCEPTED
+
+    def set_mission(self, items: list[MissionItem]) -> None:
+        """Replace the mission; a mission in progress falls to HOLD."""
+        if self.mode is Mode.MISSION:
+            self._enter(Mode.HOLD)
+        self.mission = items
+        self.mission_current = 0
+        self.mission_finished = False
+        self._mission_speed = None
+        self._track = None
+        self.events.append(("current", 0))
+
+    def set_mission_current(self, seq: int) -> bool:
+        """Jump to mission item `seq`."""
+        if not 0 <= seq < len(self.mission):
+            return False
+        self.mission_current = seq
+        self.mission_finished = False
+        self._track = None
+        self.events.append(("current", seq))
+        return True
+
+    def start_mission(self, now: float, *, from_mode_switch: bool = False) -> Result:
+        """MISSION_START or a switch to MISSION: run from the current item (or 0 if done)."""
+        del now, from_mode_switch
+        if not any(it.command in NAV_POSITION_COMMANDS for it in self.mission):
+            log.warning("MISSION refused: no mission with waypoints")
+            return Result.DENIED
+        if self.mission_finished or self.mission_current >= len(self.mission):
+            self.mission_current = 0
+            self.mission_finished = False
+            self._mission_speed = None
+            self.events.append(("current", 0))
+        self._enter(Mode.MISSION)
+        self._track = None
+        return Result.ACCEPTED
+
+    @property
+    def setpoint_age(self) -> float:
+        """Seconds since the last offboard setpoint."""
+        return self._now - self._sp_t
+
+    # -- control -------------------------------------------------------------------------
+
+    def update(self, now: float, nav: Nav, dt: float) -> Actuation:
+        """One control step: mode supervision, guidance, and the heading and speed loops."""
+        self._now = now
+        self._nav = nav
+        if self.mode is Mode.OFFBOARD and now - self._sp_t > self.params.offboard_loss_s:
+            log.warning(
+                "offboard setpoints lost for %.1f s (COM_OF_LOSS_T): HOLD", now - self._sp_t
+            )
+            self._enter(Mode.HOLD)
+        if not self.armed:
+            self._i_speed = self._i_rate = 0.0
+            return Actuation()
+        if self.mode is Mode.OFFBOARD:
+            return self._offboard(nav, dt)
+        if self.mode is Mode.MISSION:
+            return self._mission(nav, dt)
+        if self.mode is Mode.HOLD and self._reposition is not None:
+            return self._goto(self._reposition, nav, dt)
+        # HOLD with no target and MANUAL with no sticks: the engine idles, the boat drifts.
+        self._i_speed = self._i_rate = 0.0
+        return Actuation()
+
+    def _offboard(self, nav: Nav, dt: float) -> Actuation:
+        if self._sp_velocity is not None:
+            vn, ve = self._sp_velocity
+            speed = math.hypot(vn, ve)
+            if speed < 0.05:
+                return self._coast(nav, dt)
+            return self._drive(nav, geo.bearing_of(vn, ve), speed, dt)
+        if self._sp_target is None:
+            return self._coast(nav, dt)
+        if self._track is None:
+            self._track = _Track((nav.n, nav.e), self._sp_target, self._sp_speed)
+        self._track.speed = self._sp_speed
+        return self._goto(self._track, nav, dt)
+
+    def _goto(self, track: _Track, nav: Nav, dt: float) -> Actuation:
+        """Drive along a track to its target and stop there, with hysteresis against orbits."""
+        p = self.params
+        d = math.dist((nav.n, nav.e), track.target)
+        if self._arrived:
+            if d < p.offboard_rearm_m:
+                return self._coast(nav, dt)
+            # Pushed off the target: a fresh track from here.
+            self._arrived = False
+            track.start = (nav.n, nav.e)
+        if d < p.offboard_accept_m:
+            self._arrived = True
+            return self._coast(nav, dt)
+        cruise = p.cruise_speed if track.speed is None else track.speed
+        return self._follow((track.start, track.target), cruise, 0.0, nav, dt)
+
+    def _follow(
+        self,
+        leg: tuple[tuple[float, float], tuple[float, float]],
+        cruise: float,
+        end_speed: float,
+        nav: Nav,
+        dt: float,
+    ) -> Actuation:
+        """Pure pursuit along leg A→B at `cruise`, slowing to `end_speed` at B."""
+        a, b = leg
+        p = self.params
+        sog = math.hypot(nav.vn, nav.ve)
+        lookahead = clamp(p.lookahead_gain * sog, p.lookahead_min, p.lookahead_max)
+        aim = pure_pursuit_aim(a, b, (nav.n, nav.e), lookahead)
+        bearing = geo.bearing_of(aim[0] - nav.n, aim[1] - nav.e)
+        d = math.dist((nav.n, nav.e), b)
+        speed = min(cruise, math.sqrt(end_speed**2 + 2.0 * p.decel * max(0.0, d - 0.5)))
+        return self._drive(nav, bearing, speed, dt)
+
+    def _drive(self, nav: Nav, bearing: float, speed: float, dt: float) -> Actuation:
+        """Heading and speed loops: nozzle from the yaw-rate loop, thrust from the speed loop."""
+        p = self.params
+        err = geo.wrap_pi(bearing - nav.psi)
+        # Slow down for big heading errors but keep steerage way: a jet steers with thrust.
+        speed = max(speed * clamp(1.5 * math.cos(err), 0.3, 1.0), min(speed, 0.8))
+        r_sp = clamp(p.heading_gain * err, -p.yaw_rate_max, p.yaw_rate_max)
+        # Brake with the reverse bucket only when roughly on course: reversed, the jet steers
+        # the wrong way; off course, a floor of thrust keeps steerage (a jet turns only while
+        # it pushes water).
+        floor = -self.hull.thrust_reverse_max if abs(err) < 0.4 else p.steer_thrust_min
+        thrust = self._speed_loop(nav, speed, dt, floor)
+        return Actuation(thrust, self._rate_loop(nav, r_sp, dt))
+
+    def _coast(self, nav: Nav, dt: float) -> Actuation:
+        """Brake to a stop with the reverse bucket, then idle."""
+        along = nav.vn * math.cos(nav.psi) + nav.ve * math.sin(nav.psi)
+        self._i_rate = 0.0
+        if along > 0.15:
+            self._i_speed = 0.0
+            return Actuation(
+                clamp(-self.params.speed_kp * along, -self.hull.thrust_reverse_max, 0.0)
+            )
+        self._i_speed = 0.0
+        return Actuation()
+
+    def _speed_loop(self, nav: Nav, speed: float, dt: float, floor: float) -> float:
+        p = self.params
+        along = nav.vn * math.cos(nav.psi) + nav.ve * math.sin(nav.psi)
+        err = speed - along
+        self._i_speed = clamp(self._i_speed + p.speed_ki * err * dt, -p.speed_i_max, p.speed_i_max)
+        thrust = steady_thrust(self.hull, speed) + p.speed_kp * err + self._i_speed
+        return clamp(thrust, floor, self.hull.thrust_max)
+
+    def _rate_loop(self, nav: Nav, r_sp: float, dt: float) -> float:
+        p = self.params
+        err = r_sp - nav.r
+        lim = self.hull.steer_max
+        self._i_rate = clamp(self._i_rate + p.yaw_rate_ki * err * dt, -0.5 * lim, 0.5 * lim)
+        return clamp(p.yaw_rate_ff * r_sp + p.yaw_rate_kp * err + self._i_rate, -lim, lim)
+
+    def _mission(self, nav: Nav, dt: float) -> Actuation:
+        p = self.params
+        # Skip over non-position items, applying the ones we understand.
+        while self.mission_current < len(self.mission):
+            item = self.mission[self.mission_current]
+            if item.command in NAV_POSITION_COMMANDS:
+                break
+            if item.command == MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0.0:
+                self._mission_speed = item.param2
+            elif item.command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                log.info("mission item %d: RTL is not flown by the sim; skipped", item.seq)
+            self._advance()
+        if self.mission_current >= len(self.mission):
+            self._finish()
+            return Actuation()
+        item = self.mission[self.mission_current]
+        target = (item.n, item.e)
+        if self._track is None:
+            prev = self._previous_waypoint()
+            self._track = _Track(prev if prev is not None else (nav.n, nav.e), target, None)
+        a, b = self._track.start, self._track.target
+        acc = item.param2 if item.param2 > 0.0 else p.nav_acc_rad
+        d = math.dist((nav.n, nav.e), b)
+        leg = math.dist(a, b)
+        passed = leg > 0.0 and geo.cross_track(a, b, (nav.n, nav.e))[1] > leg
+        if d < acc or passed:
+            self.events.append(("reached", item.seq))
+            self._advance()
+            self._track = None
+            nxt = self._next_waypoint()
+            if nxt is None:
+                self._finish()
+                return self._coast(nav, dt)
+            return self._mission(nav, dt)
+        cruise = self._mission_speed if self._mission_speed is not None else p.cruise_speed
+        nxt_wp = self._next_waypoint(after=self.mission_current)
+        if nxt_wp is None:
+            end_speed = 0.0
+        else:
+            turn = abs(
+                geo.wrap_pi(
+                    geo.bearing_of(nxt_wp[0] - b[0], nxt_wp[1] - b[1])
+                    - geo.bearing_of(b[0] - a[0], b[1] - a[1])
+                )
+            )
+            end_speed = max(p.min_corner_speed, cruise * (1.0 - turn / math.pi))
+        return self._follow((a, b), cruise, min(end_speed, cruise), nav, dt)
+
+    def _advance(self) -> None:
+        self.mission_current += 1
+        if self.mission_current < len(self.mission):
+            self.events.append(("current", self.mission_current))
+
+    def _finish(self) -> None:
+        log.info("mission complete: HOLD")
+        self.mission_finished = True
+        self.mission_current = max(0, len(self.mission) - 1)
+        self._enter(Mode.HOLD)
+
+    def _previous_waypoint(self) -> tuple[float, float] | None:
+        for it in reversed(self.mission[: self.mission_current]):
+            if it.command in NAV_POSITION_COMMANDS:
+                return it.n, it.e
+        return None
+
+    def _next_waypoint(self, after: int | None = None) -> tuple[float, float] | None:
+        start = self.mission_current if after is None else after + 1
+        for it in self.mission[start:]:
+            if it.command in NAV_POSITION_COMMANDS:
+                return it.n, it.e
+        return None
+
+
+def pure_pursuit_aim(
+    a: tuple[float, float], b: tuple[float, float], p: tuple[float, float], lookahead: float
+) -> tuple[float, float]:
+    """The point to steer at on track A→B from P with a lookahead distance.
+
+    Within the lookahead of B: B. Otherwise the point one lookahead ahead of P's projection
+    on the line (line-of-sight guidance): on the line this is pure pursuit, and far off it the
+    boat closes the line at a bounded angle instead of crossing it square and snaking.
+    """
+    if math.dist(p, b) <= lookahead:
+        return b
+    length = math.dist(a, b)
+    if length < 1e-6:
+        return b
+    _, along = geo.cross_track(a, b, p)
+    un, ue = (b[0] - a[0]) / length, (b[1] - a[1]) / length
+    s = clamp(along + lookahead, 0.0, length)
+    return a[0] + s * un, a[1] + s * ue

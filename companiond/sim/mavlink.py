@@ -1,0 +1,696 @@
+"""The sim's MAVLink 2 face: PX4-like telemetry, commands and the mission protocol (pymavlink).
+
+The link is polled from the sim's own loop (non-blocking), so it never needs a thread. All
+position and velocity telemetry comes from the noisy estimate, never from the truth.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companiond import geo
+from companiond.sim.autopilot import NAV_POSITION_COMMANDS, MissionItem, Mode, Result
+from companiond.sim.world import World
+
+log = logging.getLogger(__name__)
+
+SYSTEM_ID = 1
+COMPONENT_ID = 1  # MAVSDK only sees an autopilot on component 1
+
+MAV_CMD_DO_REPOSITION = 192
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_CHANGE_SPEED = 178
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_MISSION_START = 300
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+MAV_CMD_DO_SET_MISSION_CURRENT = 224
+
+# SYS_STATUS sensor bits: what MAVSDK's health needs (GPS included for global position).
+_SENSORS = (
+    mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink2.MAV_SYS_STATUS_AHRS
+    | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+# Position bits of SET_POSITION_TARGET_*'s type_mask (set = ignore).
+_IGNORE_POS = 0b111
+_IGNORE_VEL = 0b111000
+
+_FRAMES_GLOBAL = (
+    mavlink2.MAV_FRAME_GLOBAL,
+    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink2.MAV_FRAME_GLOBAL_INT,
+    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+)
+_FRAMES_GLOBAL_INT = (
+    mavlink2.MAV_FRAME_GLOBAL_INT,
+    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+)
+
+
+def open_link(address: str) -> Any:
+    """A pymavlink connection on any pymavlink address, speaking MAVLink 2 as system 1/1."""
+    conn = mavutil.mavlink_connection(
+        address, source_system=SYSTEM_ID, source_component=COMPONENT_ID, autoreconnect=True
+    )
+    # Force MAVLink 2 whatever dialect mavutil picked for the process.
+    conn.mav = mavlink2.MAVLink(conn, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    return conn
+
+
+@dataclass(slots=True)
+class _Upload:
+    """An incoming mission upload in progress."""
+
+    count: int
+    src: tuple[int, int]
+    items: list[MissionItem] = field(default_factory=list)
+    last_request_t: float = 0.0
+    retries: int = 0
+
+
+# Default stream intervals (s), keyed by message id, at rates MAVSDK expects.
+_DEFAULT_INTERVALS: dict[int, float] = {
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 0.5,
+    mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 0.1,
+    mavlink2.MAVLINK_MSG_ID_VFR_HUD: 0.25,
+    mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT: 0.2,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 2.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 5.0,
+}
+
+
+class MavlinkEndpoint:
+    """Serves one MAVLink link for a World: call `poll(now)` often, `send_due(now)` each step."""
+
+    def __init__(self, address: str, world: World) -> None:
+        self.address = address
+        self.world = world
+        self.conn: Any = open_link(address)
+        self.link_up = True
+        self.intervals = dict(_DEFAULT_INTERVALS)
+        self._next_send: dict[int, float] = {}
+        self._upload: _Upload | None = None
+        self._boot = time.monotonic()
+        self._home = (0.0, 0.0)  # home in local NED: where the boat started
+        self._senders: dict[int, Callable[[], None]] = {
+            mavlink2.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            mavlink2.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink2.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
+            mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw,
+            mavlink2.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery,
+            mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+            mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_origin,
+            mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+        }
+        self.rejected = 0  # malformed or refused inputs, for tests and logs
+
+    def close(self) -> None:
+        """Close the link."""
+        with contextlib.suppress(OSError):
+            self.conn.close()
+
+    # -- time -----------------------------------------------------------------------------
+
+    def _ms(self) -> int:
+        return int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
+
+    # -- outgoing -------------------------------------------------------------------------
+
+    def send_due(self, now: float) -> None:
+        """Send every stream whose interval has elapsed, and the autopilot's mission events."""
+        ap = self.world.autopilot
+        events, ap.events = ap.events, []
+        if not self.link_up:
+            return
+        for kind, seq in events:
+            if kind == "reached":
+                self.conn.mav.mission_item_reached_send(seq)
+            self._mission_current()
+        for msg_id, interval in self.intervals.items():
+            if interval <= 0.0:
+                continue
+            due = self._next_send.get(msg_id, 0.0)
+            if now >= due:
+                self._senders[msg_id]()
+                # Catch up without bursts after a stall.
+                self._next_send[msg_id] = max(due + interval, now)
+
+    def _heartbeat(self) -> None:
+        ap = self.world.autopilot
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if ap.armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        if ap.mode in (Mode.MISSION, Mode.OFFBOARD, Mode.HOLD):
+            base |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        base |= mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+        status = mavlink2.MAV_STATE_ACTIVE if ap.armed else mavlink2.MAV_STATE_STANDBY
+        self.conn.mav.heartbeat_send(
+            mavlink2.MAV_TYPE_SURFACE_BOAT, mavlink2.MAV_AUTOPILOT_PX4, base, ap.mode.value, status
+        )
+
+    def _sys_status(self) -> None:
+        self.conn.mav.sys_status_send(
+            _SENSORS, _SENSORS, _SENSORS, 150, 16000, 800, self._battery_pct(), 0, 0, 0, 0, 0, 0
+        )
+
+    def _battery_pct(self) -> int:
+        # A long-endurance pack: 1 % per 5 minutes.
+        return max(5, 100 - int(self.world.t / 300.0))
+
+    def _latlon_int(self) -> tuple[int, int]:
+        lat, lon = self.world.origin.to_geodetic(self.world.nav.n, self.world.nav.e)
+        return round(lat * 1e7), round(lon * 1e7)
+
+    def _global_position(self) -> None:
+        nav = self.world.nav
+        lat, lon = self._latlon_int()
+        hdg = round(geo.heading_deg(nav.psi) * 100) % 36000
+        alt = round(self.world.origin.alt * 1000)
+        self.conn.mav.global_position_int_send(
+            self._ms(), lat, lon, alt, 0, round(nav.vn * 100), round(nav.ve * 100), 0, hdg
+        )
+
+    def _local_position(self) -> None:
+        nav = self.world.nav
+        self.conn.mav.local_position_ned_send(self._ms(), nav.n, nav.e, 0.0, nav.vn, nav.ve, 0.0)
+
+    def _attitude(self) -> None:
+        nav = self.world.nav
+        self.conn.mav.attitude_send(self._ms(), 0.0, 0.0, geo.wrap_pi(nav.psi), 0.0, 0.0, nav.r)
+
+    def _vfr_hud(self) -> None:
+        nav, s = self.world.nav, self.world.state
+        throttle = round(100 * max(0.0, s.thrust) / self.world.hull.thrust_max)
+        self.conn.mav.vfr_hud_send(
+            0.0,
+            math.hypot(nav.vn, nav.ve),
+            round(geo.heading_deg(nav.psi)) % 360,
+            throttle,
+            self.world.origin.alt,
+            0.0,
+        )
+
+    def _gps_raw(self) -> None:
+        nav = self.world.nav
+        lat, lon = self._latlon_int()
+        sog = math.hypot(nav.vn, nav.ve)
+        cog = (
+            round(math.degrees(geo.bearing_of(nav.vn, nav.ve)) * 100) % 36000
+            if sog > 0.2
+            else 65535
+        )
+        self.conn.mav.gps_raw_int_send(
+            int(time.time() * 1e6),
+            3,  # 3D fix
+            lat,
+            lon,
+            round(self.world.origin.alt * 1000),
+            80,  # HDOP × 100
+            120,
+            round(sog * 100),
+            cog,
+            14,
+            h_acc=round(self.world.gps.sigma_m * 1000),
+            v_acc=500,
+            vel_acc=50,
+        )
+
+    def _home_position(self) -> None:
+        lat, lon = self.world.origin.to_geodetic(*self._home)
+        alt = round(self.world.origin.alt * 1000)
+        self.conn.mav.home_position_send(
+            round(lat * 1e7),
+            round(lon * 1e7),
+            alt,
+            self._home[0],
+            self._home[1],
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            int(time.time() * 1e6),
+        )
+
+    def _gps_origin(self) -> None:
+        o = self.world.origin
+        self.conn.mav.gps_global_origin_send(
+            round(o.lat * 1e7), round(o.lon * 1e7), round(o.alt * 1000), int(time.time() * 1e6)
+        )
+
+    def _extended_sys_state(self) -> None:
+        landed = (
+            mavlink2.MAV_LANDED_STATE_ON_GROUND
+            if not self.world.autopilot.armed
+            else mavlink2.MAV_LANDED_STATE_IN_AIR
+        )
+        self.conn.mav.extended_sys_state_send(mavlink2.MAV_VTOL_STATE_UNDEFINED, landed)
+
+    def _battery(self) -> None:
+        cells = [4000] * 4 + [65535] * 6
+        self.conn.mav.battery_status_send(
+            0,
+            mavlink2.MAV_BATTERY_FUNCTION_ALL,
+            mavlink2.MAV_BATTERY_TYPE_LION,
+            2500,
+            cells,
+            800,
+            -1,
+            -1,
+            self._battery_pct(),
+        )
+
+    def _mission_current(self) -> None:
+        ap = self.world.autopilot
+        total = len(ap.mission)
+        if total == 0:
+            state = mavlink2.MISSION_STATE_NO_MISSION
+        elif ap.mission_finished:
+            state = mavlink2.MISSION_STATE_COMPLETE
+        elif ap.mode is Mode.MISSION:
+            state = mavlink2.MISSION_STATE_ACTIVE
+        else:
+            state = mavlink2.MISSION_STATE_NOT_STARTED
+        seq = min(ap.mission_current, max(0, total - 1))
+        mode = 1 if ap.mode is Mode.MISSION else 0
+        self.conn.mav.mission_current_send(seq, total, state, mode)
+
+    def _autopilot_version(self) -> None:
+        caps = (
+            mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )
+        # flight_sw_version encodes 1.15.0 release as PX4 does (major<<24|minor<<16|patch<<8|type).
+        version = 1 << 24 | 15 << 16 | 0 << 8 | 255
+        self.conn.mav.autopilot_version_send(
+            caps,
+            version,
+            version,
+            0,
+            0,
+            [0] * 8,
+            [0] * 8,
+            [0] * 8,
+            0x1234,
+            0x5678,
+            0x53494D424F4154,
+        )
+
+    # -- incoming -------------------------------------------------------------------------
+
+    def poll(self, now: float) -> int:
+        """Handle every message waiting on the link; returns how many were read."""
+        count = 0
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ValueError) as exc:
+                log.warning("MAVLink read failed: %s", exc)
+                break
+            if msg is None:
+                break
+            count += 1
+            if not self.link_up:
+                continue  # the simulated radio is down: nothing gets through
+            try:
+                self._handle(msg, now)
+            except Exception:
+                # One bad message must never stop the boat's own loop.
+                log.exception("MAVLink message %s could not be handled", msg.get_type())
+                self.rejected += 1
+        self._mission_upload_timeout(now)
+        return count
+
+    def _for_us(self, msg: Any) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, SYSTEM_ID) and tc in (0, COMPONENT_ID)
+
+    def _handle(self, msg: Any, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            return
+        if not self._for_us(msg):
+            return
+        handler = {
+            "COMMAND_LONG": self._command_long,
+            "COMMAND_INT": self._command_int,
+            "SET_POSITION_TARGET_LOCAL_NED": self._sp_local,
+            "SET_POSITION_TARGET_GLOBAL_INT": self._sp_global,
+            "MISSION_COUNT": self._mission_count,
+            "MISSION_ITEM_INT": self._mission_item_int,
+            "MISSION_REQUEST_LIST": self._mission_request_list,
+            "MISSION_REQUEST_INT": self._mission_request_int,
+            "MISSION_REQUEST": self._mission_request_int,
+            "MISSION_CLEAR_ALL": self._mission_clear_all,
+            "MISSION_SET_CURRENT": self._mission_set_current,
+        }.get(kind)
+        if handler is not None:
+            handler(msg, now)
+
+    def _ack(self, msg: Any, command: int, result: int) -> None:
+        self.conn.mav.command_ack_send(
+            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+
+    def _command_long(self, msg: Any, now: float) -> None:
+        params = (
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+        )
+        self._command(msg, msg.command, params, None, now)
+
+    def _command_int(self, msg: Any, now: float) -> None:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        self._command(msg, msg.command, params, msg.frame, now)
+
+    def _command(
+        self,
+        msg: Any,
+        command: int,
+        p: tuple[float, ...],
+        frame: int | None,
+        now: float,
+    ) -> None:
+        ap = self.world.autopilot
+        result: int
+        if command == MAV_CMD_COMPONENT_ARM_DISARM:
+            result = Result.DENIED if p[0] not in (0.0, 1.0) else ap.arm(p[0] == 1.0)
+        elif command == MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(p, now)
+        elif command == MAV_CMD_MISSION_START:
+            result = ap.start_mission(now)
+        elif command == MAV_CMD_DO_REPOSITION:
+            result = self._reposition(p, frame)
+        elif command == MAV_CMD_DO_CHANGE_SPEED:
+            result = ap.change_speed(p[1])
+        elif command == MAV_CMD_DO_SET_MISSION_CURRENT:
+            result = Result.ACCEPTED if ap.set_mission_current(int(p[0])) else Result.DENIED
+        elif command == MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(p[0]), p[1])
+        elif command == MAV_CMD_REQUEST_MESSAGE:
+            self._request_message(msg, int(p[0]))
+            return
+        elif command == MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(msg, command, Result.ACCEPTED)
+            self._autopilot_version()
+            return
+        else:
+            log.info("command %d not supported: UNSUPPORTED", command)
+            result = Result.UNSUPPORTED
+        if result != Result.ACCEPTED:
+            self.rejected += 1
+        self._ack(msg, command, int(result))
+
+    def _set_mode(self, p: tuple[float, ...], now: float) -> Result:
+        base, main, sub = p[0], p[1], p[2]
+        if not all(math.isfinite(x) for x in (base, main, sub)):
+            return Result.DENIED
+        if not int(base) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            log.warning("DO_SET_MODE without the custom-mode flag (base %s): DENIED", base)
+            return Result.DENIED
+        mode = Mode.from_px4(int(main), int(sub))
+        if mode is None:
+            log.warning("PX4 mode main=%d sub=%d not flown by the sim: UNSUPPORTED", main, sub)
+            return Result.UNSUPPORTED
+        return self.world.autopilot.set_mode(mode, now)
+
+    def _reposition(self, p: tuple[float, ...], frame: int | None) -> Result:
+        if frame is None:
+            lat, lon = p[4], p[5]
+        elif frame in _FRAMES_GLOBAL_INT:
+            lat, lon = p[4] / 1e7, p[5] / 1e7
+        else:
+            return Result.UNSUPPORTED
+        if not geo.valid_lat_lon(lat, lon):
+            log.warning("DO_REPOSITION to an invalid position (%r, %r): DENIED", lat, lon)
+            return Result.DENIED
+        n, e = self.world.origin.to_ned(lat, lon)
+        speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
+        return self.world.autopilot.reposition(n, e, speed)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> Result:
+        if msg_id not in self._senders:
+            return Result.UNSUPPORTED
+        if not math.isfinite(interval_us):
+            return Result.DENIED
+        if interval_us == -1:
+            self.intervals[msg_id] = 0.0
+        elif interval_us == 0:
+            default = _DEFAULT_INTERVALS.get(msg_id)
+            if default is None:
+                self.intervals.pop(msg_id, None)
+            else:
+                self.intervals[msg_id] = default
+        elif interval_us > 0:
+            # PX4 caps stream rates; so does the sim (50 Hz, its integration rate).
+            self.intervals[msg_id] = max(0.02, interval_us / 1e6)
+        else:
+            return Result.DENIED
+        return Result.ACCEPTED
+
+    def _request_message(self, msg: Any, msg_id: int) -> None:
+        sender = self._senders.get(msg_id)
+        if sender is None:
+            self._ack(msg, MAV_CMD_REQUEST_MESSAGE, Result.UNSUPPORTED)
+            return
+        self._ack(msg, MAV_CMD_REQUEST_MESSAGE, Result.ACCEPTED)
+        sender()
+
+    def _sp_local(self, msg: Any, now: float) -> None:
+        if msg.coordinate_frame != mavlink2.MAV_FRAME_LOCAL_NED:
+            log.warning(
+                "SET_POSITION_TARGET_LOCAL_NED in frame %d refused (only LOCAL_NED, 1)",
+                msg.coordinate_frame,
+            )
+            self.rejected += 1
+            return
+        self._setpoint(msg, msg.x, msg.y, now)
+
+    def _sp_global(self, msg: Any, now: float) -> None:
+        if msg.coordinate_frame not in _FRAMES_GLOBAL:
+            log.warning("SET_POSITION_TARGET_GLOBAL_INT in frame %d refused", msg.coordinate_frame)
+            self.rejected += 1
+            return
+        lat, lon = msg.lat_int / 1e7, msg.lon_int / 1e7
+        if msg.type_mask & _IGNORE_POS == _IGNORE_POS:
+            self._setpoint(msg, math.nan, math.nan, now)
+            return
+        if not geo.valid_lat_lon(lat, lon):
+            log.warning("global setpoint (%r, %r) out of range: refused", lat, lon)
+            self.rejected += 1
+            return
+        n, e = self.world.origin.to_ned(lat, lon)
+        self._setpoint(msg, n, e, now)
+
+    def _setpoint(self, msg: Any, n: float, e: float, now: float) -> None:
+        ap = self.world.autopilot
+        pos = msg.type_mask & _IGNORE_POS != _IGNORE_POS
+        vel = msg.type_mask & _IGNORE_VEL != _IGNORE_VEL
+        if pos:
+            speed = math.hypot(msg.vx, msg.vy) if vel else None
+            ok = ap.set_position_target(n, e, speed, now)
+        elif vel:
+            ok = ap.set_velocity_target(msg.vx, msg.vy, now)
+        else:
+            log.warning(
+                "setpoint with neither position nor velocity (type_mask %d) refused", msg.type_mask
+            )
+            ok = False
+        if not ok:
+            self.rejected += 1
+
+    # -- mission protocol -----------------------------------------------------------------
+
+    def _mission_ack(self, dst: tuple[int, int], result: int, mission_type: int = 0) -> None:
+        self.conn.mav.mission_ack_send(dst[0], dst[1], result, mission_type)
+
+    def _mission_count(self, msg: Any, now: float) -> None:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.mission_type != mavlink2.MAV_MISSION_TYPE_MISSION:
+            # Geofence and rally points are not simulated; an empty upload is harmless.
+            code = (
+                mavlink2.MAV_MISSION_ACCEPTED
+                if msg.count == 0
+                else mavlink2.MAV_MISSION_UNSUPPORTED
+            )
+            self._mission_ack(src, code, msg.mission_type)
+            return
+        if msg.count == 0:
+            self.world.autopilot.set_mission([])
+            self._mission_ack(src, mavlink2.MAV_MISSION_ACCEPTED)
+            return
+        if msg.count > 1000:
+            self._mission_ack(src, mavlink2.MAV_MISSION_NO_SPACE)
+            return
+        self._upload = _Upload(count=msg.count, src=src)
+        self._request_item(now)
+
+    def _request_item(self, now: float) -> None:
+        up = self._upload
+        if up is None:
+            return
+        up.last_request_t = now
+        self.conn.mav.mission_request_int_send(up.src[0], up.src[1], len(up.items), 0)
+
+    def _mission_upload_timeout(self, now: float) -> None:
+        up = self._upload
+        if up is None or now - up.last_request_t < 0.5:
+            return
+        if up.retries >= 5:
+            log.warning("mission upload timed out at item %d of %d", len(up.items), up.count)
+            self._mission_ack(up.src, mavlink2.MAV_MISSION_OPERATION_CANCELLED)
+            self._upload = None
+            return
+        up.retries += 1
+        self._request_item(now)
+
+    def _mission_item_int(self, msg: Any, now: float) -> None:
+        up = self._upload
+        if up is None or msg.mission_type != mavlink2.MAV_MISSION_TYPE_MISSION:
+            return
+        if msg.seq != len(up.items):
+            # A duplicate or out-of-order item: ask again for the one we want.
+            self._request_item(now)
+            return
+        item, error = self._to_item(msg)
+        if item is None:
+            log.warning("mission item %d refused: %s", msg.seq, error)
+            self._mission_ack(up.src, error_code(error))
+            self._upload = None
+            self.rejected += 1
+            return
+        up.items.append(item)
+        up.retries = 0
+        if len(up.items) < up.count:
+            self._request_item(now)
+            return
+        self.world.autopilot.set_mission(up.items)
+        log.info("mission of %d items accepted", up.count)
+        self._mission_ack(up.src, mavlink2.MAV_MISSION_ACCEPTED)
+        self._upload = None
+
+    def _to_item(self, msg: Any) -> tuple[MissionItem | None, str]:
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.z)
+        n = e = 0.0
+        if msg.command in NAV_POSITION_COMMANDS:
+            if msg.frame not in _FRAMES_GLOBAL:
+                return None, "frame"
+            lat, lon = msg.x / 1e7, msg.y / 1e7
+            if not geo.valid_lat_lon(lat, lon) or (msg.x == 0 and msg.y == 0):
+                return None, "x"
+            n, e = self.world.origin.to_ned(lat, lon)
+            if math.hypot(n, e) > 50_000.0:
+                return None, "x"
+        if not all(math.isfinite(x) for x in params[1:2]):
+            return None, "param2"
+        item = MissionItem(
+            seq=msg.seq,
+            frame=msg.frame,
+            command=msg.command,
+            param1=msg.param1,
+            param2=msg.param2 if math.isfinite(msg.param2) else 0.0,
+            param3=msg.param3,
+            param4=msg.param4,
+            x=msg.x,
+            y=msg.y,
+            z=msg.z,
+            autocontinue=msg.autocontinue,
+            n=n,
+            e=e,
+        )
+        return item, ""
+
+    def _mission_request_list(self, msg: Any, now: float) -> None:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        count = len(self.world.autopilot.mission) if msg.mission_type == 0 else 0
+        self.conn.mav.mission_count_send(src[0], src[1], count, msg.mission_type)
+
+    def _mission_request_int(self, msg: Any, now: float) -> None:
+        if self._upload is not None:
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        mission = self.world.autopilot.mission
+        if msg.mission_type != 0 or not 0 <= msg.seq < len(mission):
+            self._mission_ack(src, mavlink2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
+            return
+        it = mission[msg.seq]
+        self.conn.mav.mission_item_int_send(
+            src[0],
+            src[1],
+            it.seq,
+            it.frame,
+            it.command,
+            int(it.seq == self.world.autopilot.mission_current),
+            it.autocontinue,
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+            it.x,
+            it.y,
+            it.z,
+            0,
+        )
+
+    def _mission_clear_all(self, msg: Any, now: float) -> None:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.mission_type == 0:
+            self.world.autopilot.set_mission([])
+        self._mission_ack(src, mavlink2.MAV_MISSION_ACCEPTED, msg.mission_type)
+
+    def _mission_set_current(self, msg: Any, now: float) -> None:
+        if not self.world.autopilot.set_mission_current(msg.seq):
+            log.warning("MISSION_SET_CURRENT %d out of range", msg.seq)
+            self.rejected += 1
+
+
+def error_code(field_name: str) -> int:
+    """The MAV_MISSION_RESULT for an item refused because of `field_name`."""
+    codes: dict[str, int] = {
+        "frame": mavlink2.MAV_MISSION_UNSUPPORTED_FRAME,
+        "x": mavlink2.MAV_MISSION_INVALID_PARAM5_X,
+        "param2": mavlink2.MAV_MISSION_INVALID_PARAM2,
+    }
+    return codes.get(field_name, int(mavlink2.MAV_MISSION_ERROR))
