@@ -277,6 +277,38 @@ def _add_fly(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(handler=_cmd_fly)
 
 
+def _cmd_nmea_record(args: argparse.Namespace) -> int:
+    from companiond.sensors.tool import cmd_record
+
+    return cmd_record(args)
+
+
+def _cmd_nmea_replay(args: argparse.Namespace) -> int:
+    from companiond.sensors.tool import cmd_replay
+
+    return cmd_replay(args)
+
+
+def _add_nmea(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("nmea", help="record NMEA instruments to a log, or replay a log")
+    nsub = p.add_subparsers(dest="nmea_cmd", required=True)
+    rec = nsub.add_parser("record", help="record every line of the instrument ports")
+    rec.add_argument("--config", type=Path, help="config file (its [[sensors]] are recorded)")
+    rec.add_argument("--port", help="a device path or pyserial URL, instead of or besides --config")
+    rec.add_argument("--name", default="nmea", help="port name for --port (default: nmea)")
+    rec.add_argument("--baudrate", type=int, default=4800, help="baud rate for --port")
+    rec.add_argument("--out", type=Path, required=True, help="log file to append to")
+    rec.add_argument("--seconds", type=float, default=None, help="stop after this long")
+    rec.add_argument("--print", action="store_true", help="also print readings as JSON lines")
+    rec.set_defaults(handler=_cmd_nmea_record)
+    rep = nsub.add_parser("replay", help="parse a recorded log and print readings as JSON")
+    rep.add_argument("log", type=Path)
+    rep.add_argument("--speed", type=float, default=1.0, help="× real time (default 1)")
+    rep.add_argument("--fast", action="store_true", help="as fast as possible")
+    rep.add_argument("--repeat", action="store_true", help="loop forever")
+    rep.set_defaults(handler=_cmd_nmea_replay)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -294,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_vehicle(sub)
     _add_sim(sub)
     _add_run(sub)
+    _add_nmea(sub)
     return parser
 
 

@@ -269,9 +269,19 @@ class SerialLineSource:
         loop = asyncio.get_running_loop()
         cfg = self.config
         protocol = _Protocol(self)
-        transport, _ = await serial_asyncio_fast.create_serial_connection(
-            loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
+        opening: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]
+        opening = asyncio.ensure_future(
+            serial_asyncio_fast.create_serial_connection(
+                loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
+            )
         )
+        try:
+            # The open runs in a worker thread and cannot be interrupted; shield it so a
+            # stop during a slow open still gets the port back and closes it.
+            transport, _ = await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            opening.add_done_callback(_close_when_open)
+            raise
         self._framer.reset()
         self._opens += 1
         self._outage_failures = 0
@@ -289,3 +299,8 @@ class SerialLineSource:
                 with contextlib.suppress(Exception, asyncio.CancelledError):
                     await asyncio.wait_for(asyncio.shield(protocol.lost), 2.0)
         raise ConnectionError(str(exc) if exc else "the device closed the connection")
+
+
+def _close_when_open(fut: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]) -> None:
+    if not fut.cancelled() and fut.exception() is None:
+        fut.result()[0].close()

@@ -209,3 +209,12 @@ async def test_a_failing_consumer_does_not_stop_the_reader(ptys: Callable[[], Pt
         pty.write(MWV + MWV + MWV)
         await wait_for(lambda: len(calls) == 3, "3 deliveries")
         assert src.counters().parsed == 3
+
+
+async def test_stopping_during_open_leaks_no_file_descriptor(ptys: Callable[[], Pty]) -> None:
+    pty = ptys()
+    before = len(os.listdir("/proc/self/fd"))
+    for _ in range(20):
+        async with SerialLineSource(_cfg(pty.path)):
+            await asyncio.sleep(0)  # stop while the open is still in its worker thread
+    await wait_for(lambda: len(os.listdir("/proc/self/fd")) <= before, "every port closed")
