@@ -341,11 +341,19 @@ class Vehicle:
 
     async def _exit_hold(self) -> None:
         """Stop offboard on the way out; fall back to a plain HOLD command."""
+        if not self.connected:
+            # Commands would only time out. Tearing MAVSDK down ends its setpoint stream,
+            # so PX4's offboard-loss failsafe (COM_OF_LOSS_T, then COM_OBL_RC_ACT) applies.
+            log.warning(
+                "leaving in OFFBOARD with the link down: no HOLD command possible; PX4's "
+                "offboard-loss failsafe takes over once the setpoint stream stops"
+            )
+            return
         log.info("leaving: stopping offboard so the boat holds")
         try:
             await self._stop_offboard_or_hold()
-        except VehicleError:
-            log.exception("could not put the boat in HOLD on exit")
+        except VehicleError as exc:
+            log.error("could not put the boat in HOLD on exit: %s", exc)  # noqa: TRY400
         else:
             if not await self._wait_mode(lambda m: m != "OFFBOARD", CONFIRM_TIMEOUT_S):
                 log.error("the boat still reports OFFBOARD after the stop on exit")
