@@ -202,7 +202,7 @@ class FlightAdapter:
             recorder_error=snap.recorder.error if snap.recorder is not None else None,
             effect_model=snap.effect_model.get("name"),
         )
-        legs = mission.get("legs")
+        legs = mission.get("n_legs")
         waypoints = mission.get("waypoints")
         return State(
             mission=MissionInfo(
@@ -210,7 +210,7 @@ class FlightAdapter:
                 id=snap.mission_id,
                 command_id=self._mission_commands.get(snap.mission_id or ""),
                 waypoints=len(waypoints) if isinstance(waypoints, list) else None,
-                legs=len(legs) if isinstance(legs, list) else None,
+                legs=legs if isinstance(legs, int) else None,
                 leg=snap.leg,
                 speed_m_s=mission.get("speed_m_s"),
                 interrupted=snap.interrupted,
