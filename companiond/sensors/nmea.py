@@ -26,7 +26,7 @@ Why not pynmeagps: it parses these sentences correctly (the tests use it as an i
 oracle on the corpus), but measured on the target class of machine it manages about
 18 000 sentences/s for the bare parse, before any unit conversion, under the 20 000/s goal
 (see `bench/nmea.py`). These five sentences have few fields, so checking the checksum and
-splitting here is short and ~10x faster.
+splitting here is short and about 5x faster (100 000/s).
 """
 
 from __future__ import annotations

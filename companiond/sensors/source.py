@@ -7,6 +7,12 @@ background task that opens the port with `serial_asyncio_fast`, feeds every read
 away (unplugged, rebooted, TCP peer closed, open failed) waits with exponential backoff
 between `reconnect_min_s` and `reconnect_max_s` and opens it again. Nothing it meets escapes
 the task: every failure is logged with the port's name and counted.
+
+Device paths and `socket://` are read by the event loop itself (`serial_asyncio_fast` polls
+their file descriptor). Other pyserial URLs (`rfc2217://`, ...) have no descriptor, so
+`serial_asyncio_fast` cannot read them at all; for those one small thread per port blocks
+on `read()` and hands the bytes to the loop. Both paths share framing, parsing, counters
+and reconnection.
 """
 
 from __future__ import annotations
@@ -14,13 +20,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import functools
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self, get_args
 
+import serial
 import serial_asyncio_fast
 
 from companiond.config import SensorConfig
@@ -28,6 +37,9 @@ from companiond.sensors.nmea import ErrorKind, LineFramer, NmeaError, parse_sent
 from companiond.sensors.readings import Reading
 
 log = logging.getLogger(__name__)
+
+# How long the reader thread of an fd-less port blocks per read; bounds the time to stop.
+_THREAD_READ_S = 0.2
 
 ReadingSink = Callable[[Reading], None]
 """Receives each parsed reading, on the event loop, synchronously: it must not block."""
@@ -156,14 +168,7 @@ class _Protocol(asyncio.Protocol):
         self.lost: asyncio.Future[Exception | None] = asyncio.get_running_loop().create_future()
 
     def data_received(self, data: bytes) -> None:
-        src = self._source
-        lines = src._framer.feed(data)
-        if lines:
-            src._counter.handle(lines, time.monotonic())
-            if src._on_line is not None:
-                now = time.time()
-                for line in lines:
-                    src._on_line(now, line)
+        self._source._on_data(data)
 
     def eof_received(self) -> bool | None:
         return None  # close the transport: a TCP instrument hung up
@@ -264,8 +269,32 @@ class SerialLineSource:
             level = logging.WARNING if self._outage_failures == 1 else logging.DEBUG
             log.log(level, "%s: cannot open %s: %s", self.name, self.config.port, exc)
 
+    def _on_data(self, data: bytes) -> None:
+        """Bytes from the port, on the event loop: frame, parse, count, deliver."""
+        lines = self._framer.feed(data)
+        if lines:
+            self._counter.handle(lines, time.monotonic())
+            if self._on_line is not None:
+                now = time.time()
+                for line in lines:
+                    self._on_line(now, line)
+
+    def _opened(self) -> None:
+        cfg = self.config
+        self._framer.reset()
+        self._opens += 1
+        self._outage_failures = 0
+        self._connected = True
+        if self._opens == 1:
+            log.info("%s: reading %s at %d baud", cfg.name, cfg.port, cfg.baudrate)
+        else:
+            log.info("%s: %s is back (reconnect %d)", cfg.name, cfg.port, self._opens - 1)
+
     async def _session(self) -> None:
         """One connection: open, read until the device goes away, close."""
+        if _has_no_fd(self.config.port):
+            await self._threaded_session()
+            return
         loop = asyncio.get_running_loop()
         cfg = self.config
         protocol = _Protocol(self)
@@ -282,14 +311,7 @@ class SerialLineSource:
         except asyncio.CancelledError:
             opening.add_done_callback(_close_when_open)
             raise
-        self._framer.reset()
-        self._opens += 1
-        self._outage_failures = 0
-        self._connected = True
-        if self._opens == 1:
-            log.info("%s: reading %s at %d baud", cfg.name, cfg.port, cfg.baudrate)
-        else:
-            log.info("%s: %s is back (reconnect %d)", cfg.name, cfg.port, self._opens - 1)
+        self._opened()
         try:
             exc = await asyncio.shield(protocol.lost)
         finally:
@@ -300,7 +322,70 @@ class SerialLineSource:
                     await asyncio.wait_for(asyncio.shield(protocol.lost), 2.0)
         raise ConnectionError(str(exc) if exc else "the device closed the connection")
 
+    async def _threaded_session(self) -> None:
+        """One connection to a pyserial URL without a file descriptor (rfc2217://, ...).
+
+        serial_asyncio_fast needs a pollable fd, which pyserial's network-protocol ports do
+        not have: their own thread reads the socket. A small reader thread blocks on
+        `read()` with a short timeout and hands the bytes to the loop.
+        """
+        loop = asyncio.get_running_loop()
+        cfg = self.config
+        opening = loop.run_in_executor(
+            None,
+            functools.partial(
+                serial.serial_for_url, cfg.port, baudrate=cfg.baudrate, timeout=_THREAD_READ_S
+            ),
+        )
+        try:
+            port: serial.SerialBase = await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            opening.add_done_callback(_close_serial_when_open)
+            raise
+        lost: asyncio.Future[Exception | None] = loop.create_future()
+        stop = threading.Event()
+
+        def finish(exc: Exception | None) -> None:
+            if not lost.done():
+                lost.set_result(exc)
+
+        def reader() -> None:
+            result: Exception | None = None
+            try:
+                while not stop.is_set():
+                    data = port.read(port.in_waiting or 1)
+                    if data:
+                        loop.call_soon_threadsafe(self._on_data, data)
+            except Exception as exc:
+                result = exc
+            with contextlib.suppress(RuntimeError):  # the loop already closed
+                loop.call_soon_threadsafe(finish, result)
+
+        thread = threading.Thread(target=reader, name=f"nmea-{cfg.name}", daemon=True)
+        self._opened()
+        thread.start()
+        try:
+            exc = await asyncio.shield(lost)
+        finally:
+            stop.set()
+            with contextlib.suppress(Exception, asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.to_thread(thread.join, 2.0), 3.0)
+            with contextlib.suppress(Exception, asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.to_thread(port.close), 3.0)
+        raise ConnectionError(str(exc) if exc else "the reader stopped")
+
 
 def _close_when_open(fut: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]) -> None:
     if not fut.cancelled() and fut.exception() is None:
         fut.result()[0].close()
+
+
+def _close_serial_when_open(fut: asyncio.Future[serial.SerialBase]) -> None:
+    if not fut.cancelled() and fut.exception() is None:
+        fut.result().close()
+
+
+def _has_no_fd(port: str) -> bool:
+    """True for pyserial URLs whose ports cannot be polled by the event loop."""
+    scheme, sep, _ = port.partition("://")
+    return bool(sep) and scheme.lower() not in ("socket",)

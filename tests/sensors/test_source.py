@@ -8,6 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from companiond.config import SensorConfig
 from companiond.sensors.nmea import with_checksum
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
@@ -218,3 +220,31 @@ async def test_stopping_during_open_leaks_no_file_descriptor(ptys: Callable[[], 
         async with SerialLineSource(_cfg(pty.path)):
             await asyncio.sleep(0)  # stop while the open is still in its worker thread
     await wait_for(lambda: len(os.listdir("/proc/self/fd")) <= before, "every port closed")
+
+
+# pyserial's own RFC 2217 client still calls Thread.setDaemon/setName.
+@pytest.mark.filterwarnings("ignore:set(Daemon|Name)\\(\\) is deprecated:DeprecationWarning")
+async def test_rfc2217_url_source_reads_and_reconnects(
+    ptys: Callable[[], Pty], loop_errors: list[dict[str, Any]]
+) -> None:
+    """An `rfc2217://` port (a networked serial server) is read, and survives a hang-up."""
+    from tests.sensors.rfc2217 import Rfc2217Server
+
+    pty = ptys()
+    server = Rfc2217Server(pty.path)
+    got: list[Reading] = []
+    try:
+        async with SerialLineSource(_cfg(f"rfc2217://127.0.0.1:{server.port}"), got.append) as src:
+            await wait_for(lambda: src.counters().connected, "the RFC 2217 negotiation")
+            await asyncio.sleep(0.2)  # the server opens its side of the pty
+            pty.write(MWV + DPT)
+            await wait_for(lambda: len(got) == 2, "2 readings over RFC 2217")
+            await asyncio.to_thread(server.drop_clients)
+            await wait_for(lambda: src.counters().reconnects == 1, "the RFC 2217 reconnect")
+            await asyncio.sleep(0.2)
+            pty.write(VBW)
+            await wait_for(lambda: len(got) == 3, "a reading after reconnecting")
+    finally:
+        await asyncio.to_thread(server.close)
+    assert [type(r) for r in got] == [Wind, Depth, WaterSpeed]
+    assert loop_errors == []
