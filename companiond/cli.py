@@ -89,6 +89,7 @@ def _cmd_train_effect(args: argparse.Namespace) -> int:
             args.output,
             min_sog_m_s=args.min_sog,
             ridge_alpha=args.ridge_alpha,
+            reference=args.reference,
             progress=progress,
         )
     except (EffectModelError, RecorderError) as exc:
@@ -101,7 +102,8 @@ def _cmd_train_effect(args: argparse.Namespace) -> int:
         print(
             f"{report.n_samples} samples, {report.n_splits}-fold CV ({grouped}): "
             f"R² {report.cv_r2:.3f}, RMSE {report.cv_rmse_m_s:.3f} m/s "
-            f"(train R² {report.train_r2:.3f}) -> {args.output}"
+            f"(train R² {report.train_r2:.3f}), drift vs {model.metadata['target_reference']} "
+            f"speed -> {args.output}"
         )
     return 0
 
@@ -114,6 +116,12 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     eff.add_argument("-o", "--output", type=Path, required=True, help="the .skops file to write")
     eff.add_argument("--min-sog", type=float, default=0.5, help="skip samples slower (m/s)")
     eff.add_argument("--ridge-alpha", type=float, default=0.0, help="Ridge penalty; 0 = OLS")
+    eff.add_argument(
+        "--reference",
+        choices=("auto", "commanded", "water"),
+        default="auto",
+        help="the speed the drift target is taken against (see companiond.control.effect)",
+    )
     eff.add_argument("--json", action="store_true", help="machine-readable report")
     eff.set_defaults(handler=_cmd_train_effect)
 

@@ -10,7 +10,18 @@ cancel. The features are, in this order and with these names::
 
     wind_n, wind_e        true wind, air-motion vector (m/s)
     current_n, current_e  water-motion vector (m/s)
-    speed_cmd             commanded speed through the water (m/s)
+    speed_cmd             commanded speed (m/s)
+
+One caveat decides how training logs are read. PX4's rover speed loop (and the simulated
+boat's) holds speed *over ground* along the heading, so it absorbs the along-heading part of
+the current itself, and the drift above keeps only the cross-heading part. That depends on
+the heading, which is not a feature: a linear model cannot learn it across legs. When the
+log has the hull's speed through the water (VBW/VHW longitudinal), the training target
+takes that speed instead of the commanded one, ``v_og - u_water * (cos h, sin h)``: current
+plus leeway, the same on every heading, which is what guidance's crab geometry needs (and
+the default model's form). `training_set_from_samples(reference=...)` chooses
+``"commanded"`` (the definition above), ``"water"``, or ``"auto"`` (water when at least 90 %
+of the usable samples have a fresh water-speed reading); the model's metadata records which.
 
 Until a model is trained, `DefaultEffectModel` flies: drift = current + leeway_coeff × wind,
 the textbook first guess for a small hull. `fit_effect_model` fits a scikit-learn linear
@@ -38,7 +49,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -149,6 +160,7 @@ class TrainingSet:
     Y: FloatArray
     groups: npt.NDArray[np.int64]
     skipped: dict[str, int] = field(default_factory=dict)
+    reference: str = "commanded"  # which speed the drift targets are referenced to
 
     @property
     def n_samples(self) -> int:
@@ -191,7 +203,15 @@ class LinearEffectModel(EffectModel):
 
     def describe(self) -> dict[str, Any]:
         """Name, fit quality, data hash and creation time."""
-        keep = ("created", "data_sha256", "n_samples", "cv_r2", "cv_rmse_m_s", "source")
+        keep = (
+            "created",
+            "data_sha256",
+            "n_samples",
+            "cv_r2",
+            "cv_rmse_m_s",
+            "target_reference",
+            "source",
+        )
         return {"name": self.name, **{k: self.metadata[k] for k in keep if k in self.metadata}}
 
     def save(self, path: str | Path) -> Path:
@@ -236,6 +256,7 @@ def fit_effect_model(
     n_splits: int = 5,
     min_samples: int = 20,
     source: str | None = None,
+    reference: str = "commanded",
 ) -> tuple[LinearEffectModel, FitReport]:
     """Fit the linear effect model (Ridge when ridge_alpha > 0) with a cross-validated report."""
     from sklearn import __version__ as sklearn_version
@@ -294,6 +315,7 @@ def fit_effect_model(
         "cv_rmse_m_s": report.cv_rmse_m_s,
         "ridge_alpha": ridge_alpha,
         "source": source,
+        "target_reference": reference,
     }
     return LinearEffectModel(pipeline, metadata), report
 
@@ -374,12 +396,25 @@ def _num(v: Any) -> float | None:
 
 
 TRAINING_MODES: frozenset[str] = frozenset({"OFFBOARD", "MISSION"})
+# A water-speed reading older than this does not describe the sample's motion (s).
+MAX_WATER_AGE_S = 2.0
+# `auto` picks the water reference when at least this share of usable samples has one.
+AUTO_WATER_SHARE = 0.9
+
+Reference = Literal["commanded", "water", "auto"]
 
 
-def training_row(
-    sample: Mapping[str, Any], *, min_sog_m_s: float = 0.5
-) -> tuple[list[float], list[float]] | str:
-    """One recorder sample as (features, targets), or the reason it is skipped."""
+@dataclass(frozen=True, slots=True)
+class TrainingRow:
+    """One usable sample: features, the drift by both references (water may be absent)."""
+
+    x: tuple[float, float, float, float, float]
+    drift_commanded: tuple[float, float]
+    drift_water: tuple[float, float] | None
+
+
+def training_row(sample: Mapping[str, Any], *, min_sog_m_s: float = 0.5) -> TrainingRow | str:
+    """One recorder sample as a `TrainingRow`, or the reason it is skipped."""
     mode = sample.get("flight_mode")
     if not isinstance(mode, str) or mode.upper() not in TRAINING_MODES:
         return "not_offboard_or_mission"
@@ -401,8 +436,64 @@ def training_row(
         return "no_wind"
     if not force.get("current_valid") or force.get("current_partial") or cn is None or ce is None:
         return "no_full_current"
-    drift = [vn - speed * math.cos(h), ve - speed * math.sin(h)]
-    return [wn, we, cn, ce, speed], drift
+    ch, sh = math.cos(h), math.sin(h)
+    water = sample.get("water")
+    drift_water = None
+    if isinstance(water, Mapping):
+        u = _num(water.get("longitudinal_m_s"))
+        age = _num(water.get("age_s"))
+        if u is not None and (age is None or age <= MAX_WATER_AGE_S):
+            drift_water = (vn - u * ch, ve - u * sh)
+    return TrainingRow((wn, we, cn, ce, speed), (vn - speed * ch, ve - speed * sh), drift_water)
+
+
+class TrainingSetBuilder:
+    """Accumulates rows from samples (several files, several runs) into one `TrainingSet`."""
+
+    def __init__(self, *, min_sog_m_s: float = 0.5, group_key: str | None = "mission") -> None:
+        self.min_sog_m_s = min_sog_m_s
+        self.group_key = group_key
+        self.rows: list[TrainingRow] = []
+        self.groups: list[int] = []
+        self.skipped: dict[str, int] = {}
+        self._group_ids: dict[Any, int] = {}
+
+    def add(self, sample: Mapping[str, Any], run: Any = None) -> bool:
+        """Add one sample (from run `run`, e.g. its file); return True when it was usable."""
+        row = training_row(sample, min_sog_m_s=self.min_sog_m_s)
+        if isinstance(row, str):
+            self.skipped[row] = self.skipped.get(row, 0) + 1
+            return False
+        key = (run, sample.get(self.group_key) if self.group_key else None)
+        self.rows.append(row)
+        self.groups.append(self._group_ids.setdefault(key, len(self._group_ids)))
+        return True
+
+    def build(self, reference: Reference = "auto") -> TrainingSet:
+        """The feature and target arrays, with targets by `reference` (see the module doc)."""
+        n_water = sum(r.drift_water is not None for r in self.rows)
+        if reference == "auto":
+            enough = self.rows and n_water >= AUTO_WATER_SHARE * len(self.rows)
+            reference = "water" if enough else "commanded"
+        skipped = dict(self.skipped)
+        xs: list[tuple[float, ...]] = []
+        ys: list[tuple[float, float]] = []
+        groups: list[int] = []
+        for row, g in zip(self.rows, self.groups, strict=True):
+            y = row.drift_water if reference == "water" else row.drift_commanded
+            if y is None:
+                skipped["no_water_speed"] = skipped.get("no_water_speed", 0) + 1
+                continue
+            xs.append(row.x)
+            ys.append(y)
+            groups.append(g)
+        return TrainingSet(
+            X=np.asarray(xs, dtype=np.float64).reshape(-1, len(FEATURES)),
+            Y=np.asarray(ys, dtype=np.float64).reshape(-1, len(TARGETS)),
+            groups=np.asarray(groups, dtype=np.int64),
+            skipped=skipped,
+            reference=reference,
+        )
 
 
 def training_set_from_samples(
@@ -410,28 +501,22 @@ def training_set_from_samples(
     *,
     min_sog_m_s: float = 0.5,
     group_key: str | None = "mission",
+    reference: Reference = "auto",
 ) -> TrainingSet:
     """Build X/Y from recorder samples, skipping unusable ones (counted by reason).
 
     Rows are grouped by `group_key` (the recorder's mission id) for grouped cross-validation.
     """
-    xs: list[list[float]] = []
-    ys: list[list[float]] = []
-    groups: list[int] = []
-    group_ids: dict[Any, int] = {}
-    skipped: dict[str, int] = {}
+    builder = TrainingSetBuilder(min_sog_m_s=min_sog_m_s, group_key=group_key)
     for sample in samples:
-        row = training_row(sample, min_sog_m_s=min_sog_m_s)
-        if isinstance(row, str):
-            skipped[row] = skipped.get(row, 0) + 1
-            continue
-        xs.append(row[0])
-        ys.append(row[1])
-        key = sample.get(group_key) if group_key else None
-        groups.append(group_ids.setdefault(key, len(group_ids)))
-    X = np.asarray(xs, dtype=np.float64).reshape(-1, len(FEATURES))
-    Y = np.asarray(ys, dtype=np.float64).reshape(-1, len(TARGETS))
-    return TrainingSet(X=X, Y=Y, groups=np.asarray(groups, dtype=np.int64), skipped=skipped)
+        builder.add(sample)
+    return builder.build(reference)
+
+
+def _recording_name(path: Path) -> str:
+    # The recorder names its files <name>-<part>.jsonl; the parts of one name are one run.
+    head, sep, part = path.stem.rpartition("-")
+    return head if sep and part.isdigit() else path.stem
 
 
 def train_from_logs(
@@ -440,6 +525,7 @@ def train_from_logs(
     *,
     min_sog_m_s: float = 0.5,
     ridge_alpha: float = 0.0,
+    reference: Reference = "auto",
     progress: Callable[[str], None] | None = None,
 ) -> tuple[LinearEffectModel, FitReport, TrainingSet]:
     """Read recorder logs, fit the effect model, save it to `output`; report progress."""
@@ -449,31 +535,30 @@ def train_from_logs(
     files = log_files(paths)
     if not files:
         raise EffectModelError("no log files found in the given paths")
-    sets: list[TrainingSet] = []
+    builder = TrainingSetBuilder(min_sog_m_s=min_sog_m_s)
     for i, path in enumerate(files, 1):
-        ts = training_set_from_samples(read_samples([path]), min_sog_m_s=min_sog_m_s)
-        # Runs are kept apart across files even if two logs reuse a mission id.
-        ts.groups = ts.groups + sum(len(np.unique(s.groups)) for s in sets)
-        sets.append(ts)
-        dropped = sum(ts.skipped.values())
-        say(f"[{i}/{len(files)}] {path}: {ts.n_samples} samples kept, {dropped} skipped")
-    X = np.concatenate([s.X for s in sets])
-    Y = np.concatenate([s.Y for s in sets])
-    groups = np.concatenate([s.groups for s in sets])
-    skipped: dict[str, int] = {}
-    for s in sets:
-        for k, v in s.skipped.items():
-            skipped[k] = skipped.get(k, 0) + v
-    total = TrainingSet(X=X, Y=Y, groups=groups, skipped=skipped)
-    if skipped:
-        say("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(skipped.items())))
-    say(f"fitting on {total.n_samples} samples from {len(files)} file(s)")
+        kept = dropped = 0
+        for sample in read_samples([path]):
+            # Runs are kept apart across files even if two logs reuse a mission id.
+            if builder.add(sample, run=_recording_name(path)):
+                kept += 1
+            else:
+                dropped += 1
+        say(f"[{i}/{len(files)}] {path}: {kept} samples kept, {dropped} skipped")
+    total = builder.build(reference)
+    if total.skipped:
+        say("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(total.skipped.items())))
+    say(
+        f"fitting on {total.n_samples} samples from {len(files)} file(s), "
+        f"drift referenced to the {total.reference} speed"
+    )
     model, report = fit_effect_model(
-        X,
-        Y,
-        groups=groups,
+        total.X,
+        total.Y,
+        groups=total.groups,
         ridge_alpha=ridge_alpha,
         source=", ".join(str(f) for f in files),
+        reference=total.reference,
     )
     model.save(output)
     say(f"saved {output}")

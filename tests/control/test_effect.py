@@ -247,9 +247,15 @@ def sample(
     mode: str = "OFFBOARD",
     f: ForceEstimate | None = None,
     mission: str = "m1",
+    water_u: float | None = None,
+    water_age: float = 0.2,
 ) -> dict[str, Any]:
     f = f if f is not None else force((2.0, 6.0), (0.0, 0.5))
+    water = None
+    if water_u is not None:
+        water = {"longitudinal_m_s": water_u, "transverse_m_s": 0.0, "age_s": water_age}
     return {
+        "water": water,
         "type": "sample",
         "t": 1.7e9,
         "mono": 10.0,
@@ -272,9 +278,34 @@ def test_training_row_computes_the_displacement_rate() -> None:
     # drift = v_og - 2.5 (cos 30°, sin 30°) = (2.4 - 2.1651, 1.9 - 1.25) = (0.2349, 0.65).
     row = training_row(sample(vn=2.4, ve=1.9, heading=math.radians(30), speed=2.5))
     assert not isinstance(row, str)
-    x, y = row
-    assert x == pytest.approx([2.0, 6.0, 0.0, 0.5, 2.5])
-    assert y == pytest.approx([0.2349, 0.65], abs=1e-4)
+    assert row.x == pytest.approx((2.0, 6.0, 0.0, 0.5, 2.5))
+    assert row.drift_commanded == pytest.approx((0.2349, 0.65), abs=1e-4)
+    assert row.drift_water is None
+    # Against the water speed instead (2.2 m/s through the water along the hull):
+    # (2.4 - 2.2 cos 30°, 1.9 - 2.2 sin 30°) = (0.4947, 0.8).
+    row = training_row(sample(vn=2.4, ve=1.9, heading=math.radians(30), speed=2.5, water_u=2.2))
+    assert not isinstance(row, str)
+    assert row.drift_water == pytest.approx((0.4947, 0.8), abs=1e-4)
+    # A stale water reading does not count.
+    stale = training_row(sample(water_u=2.2, water_age=5.0))
+    assert not isinstance(stale, str)
+    assert stale.drift_water is None
+
+
+def test_reference_auto_picks_water_when_the_log_has_it() -> None:
+    with_water = [sample(water_u=2.8) for _ in range(10)]
+    ts = training_set_from_samples(with_water)
+    assert ts.reference == "water"
+    assert ts.Y[0] == pytest.approx([3.0 - 2.8, 0.5])
+    # Mostly without: commanded, for every row.
+    mixed = [*with_water[:2], *(sample() for _ in range(8))]
+    ts = training_set_from_samples(mixed)
+    assert ts.reference == "commanded"
+    assert ts.n_samples == 10
+    # Forced to water: the rows without are skipped and counted.
+    ts = training_set_from_samples(mixed, reference="water")
+    assert ts.n_samples == 2
+    assert ts.skipped == {"no_water_speed": 8}
 
 
 def test_training_set_skips_unusable_samples_by_reason() -> None:
@@ -290,6 +321,7 @@ def test_training_set_skips_unusable_samples_by_reason() -> None:
         sample(mission="m2"),
     ]
     ts = training_set_from_samples(samples)
+    assert ts.reference == "commanded"
     assert ts.n_samples == 2
     assert ts.skipped == {
         "not_offboard_or_mission": 1,
