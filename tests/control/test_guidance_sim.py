@@ -1,0 +1,104 @@
+"""Closed loop on the simulated hull (physics, PX4-like autopilot, noisy navigation).
+
+No MAVSDK here: the world is stepped in-process at its 50 Hz and sent a position target at
+10 Hz, as the control loop does over MAVLink, so the guidance and the force estimate are
+tested against the real hull dynamics and the real autopilot logic in a second or two.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companiond import geo
+from companiond.control.effect import DefaultEffectModel
+from companiond.control.forces import ForceEstimator
+from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
+from companiond.sensors.readings import WaterSpeed, Wind
+from companiond.sim.autopilot import Mode
+from companiond.sim.environment import Bathymetry, CurrentField
+from companiond.sim.environment import Wind as WindField
+from companiond.sim.physics import HullState
+from companiond.sim.world import GpsNoise, World
+
+DT = 0.02
+CRUISE = 3.0
+A, B = (0.0, 0.0), (0.0, 120.0)  # a leg due east
+
+
+def fly(mode: str, *, current_m_s: float = 0.5, wind_m_s: float = 0.0) -> dict[str, float]:
+    """Fly A→B (after a 25 m run-in) with a steady current from the south; xte figures."""
+    world = World(
+        origin=geo.Origin(47.0, 8.0),
+        current=CurrentField(current_m_s, 0.0, uniform=True),  # flowing north: to the left
+        wind=WindField(wind_m_s, 180.0, gusts=False),  # from the south: also to the left
+        bathymetry=Bathymetry(),
+        gps=GpsNoise(seed=3),
+        state=HullState(n=0.0, e=-25.0, psi=math.pi / 2, u=CRUISE),
+    )
+    world.advance(DT)
+    ap = world.autopilot
+    ap.arm(True)
+    ap.set_position_target(B[0], B[1], CRUISE, world.t)
+    assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
+    est = ForceEstimator()
+    params = GuidanceParams()
+    slip = SlipIntegrator(params)
+    model = DefaultEffectModel()
+    rng = np.random.default_rng(1)
+    xte: list[float] = []
+    speeds: list[float] = []
+    for step in range(int(90 / DT)):
+        nav = world.nav
+        if step % 12 == 0:  # MWV at ~4 Hz
+            fwd, stbd = world.apparent_wind_body()
+            angle = math.atan2(-stbd, -fwd) + rng.normal(0, 0.03)
+            speed = math.hypot(fwd, stbd) + rng.normal(0, 0.2)
+            est.update_wind(
+                Wind(angle, max(speed, 0.0), "R", world.t, "sim"), nav.vn, nav.ve, nav.psi
+            )
+        if step % 25 == 0:  # VBW at 2 Hz
+            s = world.state
+            reading = WaterSpeed(
+                s.u + rng.normal(0, 0.03), s.v + rng.normal(0, 0.03), world.t, "sim"
+            )
+            est.update_water(reading, nav.vn, nav.ve, nav.psi)
+        if step % 5 == 0:  # the 10 Hz control loop
+            pos = (nav.n, nav.e)
+            x, along = geo.cross_track(A, B, pos)
+            if along > 117.0:
+                break
+            if mode == "waypoint":
+                ap.set_position_target(B[0], B[1], CRUISE, world.t)
+            else:
+                force = est.estimate(world.t)
+                drift = model.predict(force, CRUISE) if force.current_valid else (0.0, 0.0)
+                g = carrot(A, B, pos, drift, CRUISE, params, slip_m=slip.update(x, 0.1))
+                ap.set_position_target(g.target_n, g.target_e, g.speed_m_s, world.t)
+        world.advance(DT)
+        s = world.state
+        tx, talong = geo.cross_track(A, B, (s.n, s.e))
+        if 10.0 <= talong <= 110.0:
+            xte.append(abs(tx))
+            truth = world.truth()
+            speeds.append(math.hypot(truth.vn, truth.ve))
+    assert len(xte) > 100, "the boat never flew the measured part of the leg"
+    return {"max": max(xte), "mean": float(np.mean(xte)), "sog": float(np.mean(speeds))}
+
+
+def test_reactive_guidance_cuts_cross_track_error_in_a_cross_current() -> None:
+    off = fly("waypoint")
+    reactive = fly("reactive")
+    # The issue's bar, met here at the guidance level: at least 60 % lower max error.
+    assert reactive["max"] <= 0.4 * off["max"], (off, reactive)
+    assert reactive["mean"] < 0.4 * off["mean"], (off, reactive)
+    # And the boat does not slow down to get there: the carrot stays beyond braking distance.
+    assert reactive["sog"] == pytest.approx(CRUISE, abs=0.25)
+
+
+def test_reactive_guidance_with_wind_and_current() -> None:
+    off = fly("waypoint", wind_m_s=7.0)
+    reactive = fly("reactive", wind_m_s=7.0)
+    assert reactive["max"] <= 0.4 * off["max"], (off, reactive)
