@@ -28,7 +28,7 @@ from typing import Literal, Self, TypeVar
 
 from companiond.config import SensorConfig
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
-from companiond.sensors.source import PortCounters, SerialLineSource
+from companiond.sensors.source import PortCounters, SerialLineSource, stop_task
 
 log = logging.getLogger(__name__)
 
@@ -192,9 +192,7 @@ class SensorHub:
     ) -> None:
         task, self._task = self._task, None
         if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await stop_task(task)
 
     async def _watch(self) -> None:
         """Log each port's status changes, so a silent instrument is reported, once."""

@@ -111,7 +111,10 @@ class LineCounter:
         self.errors[kind] += 1
         if kind not in self._warned:
             self._warned.add(kind)
-            log.warning(
+            # Other talkers on the same bus (a GPS, an AIS) are normal, not a fault.
+            level = logging.INFO if kind == "unknown" else logging.WARNING
+            log.log(
+                level,
                 "%s: dropped a line (%s): %s: %r (further ones are only counted)",
                 self.port,
                 kind,
@@ -196,6 +199,7 @@ class SerialLineSource:
         self._open_failures = 0
         self._outage_failures = 0  # failed opens since the last good one
         self._last_error: str | None = None
+        self._record_failed = False
         self._task: asyncio.Task[None] | None = None
 
     @property
@@ -227,9 +231,7 @@ class SerialLineSource:
     ) -> None:
         task, self._task = self._task, None
         if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await stop_task(task)
 
     async def run(self) -> None:
         """Open, read and reopen until cancelled; never raises anything else."""
@@ -270,14 +272,26 @@ class SerialLineSource:
             log.log(level, "%s: cannot open %s: %s", self.name, self.config.port, exc)
 
     def _on_data(self, data: bytes) -> None:
-        """Bytes from the port, on the event loop: frame, parse, count, deliver."""
+        """Bytes from the port, on the event loop: frame, record, parse, count, deliver."""
         lines = self._framer.feed(data)
-        if lines:
-            self._counter.handle(lines, time.monotonic())
-            if self._on_line is not None:
-                now = time.time()
-                for line in lines:
-                    self._on_line(now, line)
+        if not lines:
+            return
+        t = time.monotonic()
+        if self._on_line is not None:
+            self._record(lines)
+        self._counter.handle(lines, t)
+
+    def _record(self, lines: list[bytes]) -> None:
+        assert self._on_line is not None
+        now = time.time()
+        try:
+            for line in lines:
+                self._on_line(now, line)
+        except Exception:
+            # A full disk must not stop the readings the boat steers by; say so once.
+            if not self._record_failed:
+                self._record_failed = True
+                log.exception("%s: recording a line failed (logged once)", self.name)
 
     def _opened(self) -> None:
         cfg = self.config
@@ -389,3 +403,14 @@ def _has_no_fd(port: str) -> bool:
     """True for pyserial URLs whose ports cannot be polled by the event loop."""
     scheme, sep, _ = port.partition("://")
     return bool(sep) and scheme.lower() not in ("socket",)
+
+
+async def stop_task(task: asyncio.Task[Any]) -> None:
+    """Cancel `task` and wait for it, without swallowing a cancellation of the caller."""
+    task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        me = asyncio.current_task()
+        if me is not None and me.cancelling():
+            raise

@@ -248,3 +248,21 @@ async def test_rfc2217_url_source_reads_and_reconnects(
         await asyncio.to_thread(server.close)
     assert [type(r) for r in got] == [Wind, Depth, WaterSpeed]
     assert loop_errors == []
+
+
+async def test_a_failing_recorder_does_not_stop_the_readings(
+    ptys: Callable[[], Pty], caplog: pytest.LogCaptureFixture
+) -> None:
+    pty = ptys()
+    got: list[Reading] = []
+
+    def disk_full(_t: float, _line: bytes) -> None:
+        raise OSError(28, "No space left on device")
+
+    async with SerialLineSource(_cfg(pty.path), got.append, on_line=disk_full) as src:
+        await wait_for(lambda: src.counters().connected, "the port to open")
+        for _ in range(3):
+            pty.write(MWV)
+            await asyncio.sleep(0.02)
+        await wait_for(lambda: len(got) == 3, "3 readings despite the recorder")
+    assert sum("recording a line failed" in r.message for r in caplog.records) == 1
