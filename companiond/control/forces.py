@@ -225,19 +225,29 @@ class VectorFilter:
         self.rejected_run = 0
 
     @property
+    def raw_spread(self) -> float:
+        """The robust per-axis sigma of single samples about the estimate (m/s)."""
+        return self.abs_dev / _RAYLEIGH_MEAN
+
+    @property
     def spread(self) -> float:
-        """The per-axis sigma of single samples about the estimate (m/s), floored."""
-        if self.abs_w <= 0.0:
-            return self.sigma_floor
-        return max(self.abs_dev / _RAYLEIGH_MEAN, self.sigma_floor)
+        """The gating sigma: the robust spread, floored so a steady signal keeps a gate."""
+        return max(self.raw_spread, self.sigma_floor)
+
+    @property
+    def n_eff(self) -> float:
+        """The filter's effective number of samples, (Σw)² / Σw²."""
+        return self.w1 * self.w1 / self.w2 if self.w2 > 0.0 else 0.0
 
     @property
     def sigma(self) -> float:
         """The per-axis 1-sigma uncertainty of the estimate itself (m/s)."""
         if self.w2 <= 0.0:
             return math.inf
-        n_eff = self.w1 * self.w1 / self.w2
-        return self.spread / math.sqrt(max(n_eff, 1.0))
+        if self.abs_w <= 0.0:
+            # One sample: nothing is known of the noise yet; say so with the gating floor.
+            return self.sigma_floor
+        return self.raw_spread / math.sqrt(max(self.n_eff, 1.0))
 
     def update(self, t: float, vn: float, ve: float) -> bool:
         """Offer a sample at monotonic time t; return True when it was accepted."""

@@ -291,3 +291,22 @@ def test_params_are_validated() -> None:
         ForceParams(tau_s=0.0)
     with pytest.raises(ValueError, match="max_age_s"):
         ForceParams(max_age_s=math.nan)
+
+
+def test_the_reported_sigma_is_calibrated() -> None:
+    # Over many independent noisy runs, the estimate's error divided by its reported sigma
+    # (per axis) should have a standard deviation near 1.
+    rng = random.Random(11)
+    z: list[float] = []
+    for _ in range(200):
+        est = ForceEstimator(ForceParams(tau_s=3.0))
+        t = 0.0
+        while t < 20.0:
+            feed_true_wind(est, 5.0, 2.0, t, noise=0.6, rng=rng)
+            t += rng.uniform(0.1, 0.4)
+        f = est.estimate(t)
+        assert f.wind_n is not None
+        assert f.wind_sigma_m_s is not None
+        z.append((f.wind_n - 5.0) / f.wind_sigma_m_s)
+    spread = math.sqrt(sum(v * v for v in z) / len(z))
+    assert 0.7 < spread < 1.4
