@@ -61,7 +61,7 @@ def test_record_a_port_for_a_while(
                 "--out",
                 str(out),
                 "--seconds",
-                "1.0",
+                "2.0",
                 "--print",
             ]
         )
