@@ -257,7 +257,10 @@ class _Flying:
     track: Track
     slip: SlipIntegrator
     interrupted: str | None = None
+    # Set once the mission is over and the hold was commanded; never cleared.
     ended: asyncio.Event = field(default_factory=asyncio.Event)
+    # Set while the loop has paused the mission by itself; cleared on resume.
+    interrupted_evt: asyncio.Event = field(default_factory=asyncio.Event)
 
 
 class ControlLoop:
@@ -369,6 +372,7 @@ class ControlLoop:
         """The mission was resumed (vehicle back in OFFBOARD): clear the interruption."""
         if self._flying is not None:
             self._flying.interrupted = None
+            self._flying.interrupted_evt.clear()
             self._flying.slip.reset()
 
     def notify_paused(self) -> None:
@@ -388,17 +392,19 @@ class ControlLoop:
         return f.track if f is not None else None
 
     async def wait_ended(self, *, or_interrupted: bool = False) -> MissionState | None:
-        """Wait until the attached mission is done or aborted (or interrupted, if asked)."""
-        f = self._flying
+        """Wait until the mission is done or aborted and the boat told to hold (or until the
+        loop paused it by itself, if asked); return its state. None with no mission."""
+        f = self._flying or self._last_flown
         if f is None:
             return None
-        while not f.mission.finished:
-            if or_interrupted and f.interrupted is not None:
-                break
-            try:
-                await asyncio.wait_for(f.ended.wait(), timeout=0.5)
-            except TimeoutError:
-                continue
+        waits = [asyncio.ensure_future(f.ended.wait())]
+        if or_interrupted:
+            waits.append(asyncio.ensure_future(f.interrupted_evt.wait()))
+        try:
+            await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waits:
+                w.cancel()
         return f.mission.state
 
     # -- status -----------------------------------------------------------------------------
@@ -532,13 +538,20 @@ class ControlLoop:
             f.interrupted = reason
             log.error("mission %s paused: %s", f.mission_id, reason)
             self._emit("interrupted", reason)
-        f.ended.set()
+        f.interrupted_evt.set()
 
     def _finish(self, f: _Flying) -> None:
         log.info("mission %s %s; holding", f.mission_id, f.mission.state)
         self._emit("mission", f"mission {f.mission_id} {f.mission.state}")
-        self._spawn(self.vehicle.hold(), "hold at mission end")
-        f.ended.set()
+
+        async def hold_then_tell() -> None:
+            # Whoever waits for the end gets it once the boat holds (or the hold failed).
+            try:
+                await self.vehicle.hold()
+            finally:
+                f.ended.set()
+
+        self._spawn(hold_then_tell(), "hold at mission end")
         self._flying = None
         self._active = None
 
@@ -549,7 +562,7 @@ class ControlLoop:
         if f.mission.state is MissionState.RUNNING:
             f.mission.pause()
         f.interrupted = f"setpoint refused: {why}"
-        f.ended.set()
+        f.interrupted_evt.set()
         self._spawn(self.vehicle.hold(), "hold after a refused setpoint")
 
     def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
