@@ -67,9 +67,19 @@ class ForceParams:
     # Physically impossible readings are refused outright (m/s).
     max_wind_m_s: float = 60.0
     max_water_m_s: float = 15.0
+    # A vehicle velocity over ground beyond this is a broken estimate, not a boat (m/s).
+    max_ground_speed_m_s: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("tau_s", "max_age_s", "gate_k", "sigma_tau_s", "max_wind_m_s"):
+        for name in (
+            "tau_s",
+            "max_age_s",
+            "gate_k",
+            "sigma_tau_s",
+            "max_wind_m_s",
+            "max_water_m_s",
+            "max_ground_speed_m_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ForceParams.{name} must be finite and positive, got {value}")
@@ -313,6 +323,11 @@ class ForceEstimator:
             reinit_after=p.reinit_after,
         )
 
+    def _motion_ok(self, vel_n: float, vel_e: float, heading_rad: float) -> bool:
+        if not _finite(vel_n, vel_e, heading_rad):
+            return False
+        return math.hypot(vel_n, vel_e) <= self.params.max_ground_speed_m_s
+
     @property
     def rejected_counts(self) -> dict[str, int]:
         """How many readings each filter has gated out so far (for health reporting)."""
@@ -330,7 +345,7 @@ class ForceEstimator:
         if not 0.0 <= reading.speed_m_s <= self.params.max_wind_m_s:
             self._wind_problem = f"wind speed {reading.speed_m_s:.1f} m/s out of range"
             return False
-        if reading.reference == "R" and not _finite(vel_n, vel_e, heading_rad):
+        if reading.reference == "R" and not self._motion_ok(vel_n, vel_e, heading_rad):
             self._wind_problem = "vehicle velocity or heading unknown"
             return False
         if reading.reference == "T" and not math.isfinite(heading_rad):
@@ -357,7 +372,7 @@ class ForceEstimator:
         if max(abs(v) for v in values[:1] + values[2:]) > self.params.max_water_m_s:
             self._water_problem = "water speed out of range"
             return False
-        if not _finite(vel_n, vel_e, heading_rad):
+        if not self._motion_ok(vel_n, vel_e, heading_rad):
             self._water_problem = "vehicle velocity or heading unknown"
             return False
         (cn, ce), partial = water_current(reading, vel_n, vel_e, heading_rad)

@@ -244,6 +244,8 @@ def test_non_finite_readings_are_refused_with_reason() -> None:
     assert not est.update_wind(Wind(0.3, 3.0, "R", 0.0, "p"), math.nan, 0, 0)
     assert not est.update_water(vbw(math.inf, 0.0, 0.0), 0, 0, 0)
     assert not est.update_water(vbw(2.0, 0.0, 0.0), 0, 0, math.nan)
+    assert not est.update_water(vbw(2.0, 0.0, 0.0), 1e300, 0, 0.0)
+    assert not est.update_wind(Wind(0.3, 3.0, "R", 0.0, "p"), 0, -1e300, 0)
     f = est.estimate(0.5)
     assert not f.wind_valid
     assert not f.current_valid
@@ -310,3 +312,38 @@ def test_the_reported_sigma_is_calibrated() -> None:
         z.append((f.wind_n - 5.0) / f.wind_sigma_m_s)
     spread = math.sqrt(sum(v * v for v in z) / len(z))
     assert 0.7 < spread < 1.4
+
+
+# Huge finite values included: a velocity of 1e308 must not overflow the filter.
+any_float = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([1e308, -1e308, 1e200])
+)
+reading_st = st.tuples(
+    st.sampled_from(["R", "T", "VBW", "VHW"]),
+    any_float,
+    any_float,
+    st.floats(0.0, 2.0),
+    st.tuples(any_float, any_float, any_float),
+)
+
+
+@given(st.lists(reading_st, max_size=60))
+def test_any_input_gives_a_consistent_estimate_and_never_raises(
+    seq: list[tuple[str, float, float, float, tuple[float, float, float]]],
+) -> None:
+    est = ForceEstimator()
+    t = 0.0
+    for kind, x, y, dt, (vn, ve, h) in seq:
+        t += dt
+        if kind in ("R", "T"):
+            est.update_wind(Wind(x, y, kind, t, "p"), vn, ve, h)  # type: ignore[arg-type]
+        else:
+            est.update_water(WaterSpeed(x, y if kind == "VBW" else None, t, "p"), vn, ve, h)
+        f = est.estimate(t)
+        values = (f.wind_n, f.wind_e, f.wind_sigma_m_s)
+        assert all((v is not None) == f.wind_valid for v in values)
+        assert all(v is None or math.isfinite(v) for v in values)
+        cvalues = (f.current_n, f.current_e, f.current_sigma_m_s)
+        assert all((v is not None) == f.current_valid for v in cvalues)
+        assert all(v is None or math.isfinite(v) for v in cvalues)
+        assert (f.reason is None) == (f.wind_valid and f.current_valid)
