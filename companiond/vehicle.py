@@ -53,6 +53,7 @@ EventCallback = Callable[[str, str], None]
 MAX_SETPOINT_RANGE_M: Final = 50_000.0
 MAX_SPEED_M_S: Final = 20.0
 # How long PX4 gets to show a mode or arming change in its heartbeat.
+STREAM_BEFORE_OFFBOARD_S: Final = 1.0  # PX4: setpoints streaming for a second before OFFBOARD
 CONFIRM_TIMEOUT_S: Final = 3.0
 # Telemetry rates asked of PX4.
 POSITION_RATE_HZ: Final = 10.0
@@ -235,6 +236,8 @@ class Vehicle:
         self._last_rx = -math.inf
         self._down_since: float | None = None
         self._setpoint: Setpoint | None = None
+        # When MAVSDK's setpoint stream began (the first setpoint since the last stop).
+        self._stream_since: float | None = None
         self._offboard_wanted = False
         self._speed_warned = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.
@@ -518,17 +521,33 @@ class Vehicle:
         except MavsdkError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc}") from exc
         self._setpoint = Setpoint(lat, lon, north, east, yaw_deg, speed_m_s, time.monotonic())
+        if self._stream_since is None:
+            self._stream_since = self._setpoint.t
 
     async def start_offboard(self) -> None:
-        """Enter OFFBOARD (a setpoint must have been sent); confirm it from telemetry."""
+        """Enter OFFBOARD (a setpoint must have been sent); confirm it from telemetry.
+
+        PX4 wants the setpoint stream running for a while before the switch, so this waits
+        until MAVSDK has streamed for STREAM_BEFORE_OFFBOARD_S since the first setpoint.
+        """
         from mavsdk.exceptions import MavsdkError
 
-        if self._setpoint is None:
-            raise VehicleError("send a setpoint before starting offboard (PX4 requires one)")
+        since = self._stream_since
+        if since is None:
+            raise VehicleError(
+                "send a setpoint before starting offboard (PX4 requires a setpoint stream; "
+                "a stop or HOLD ends it)"
+            )
         self._require_link("start offboard")
-        # Guard from the moment PX4 may switch; the confirmation wait below kicks it itself.
+        # Guard from the moment PX4 may switch; the waits below kick it themselves.
         self._watchdog.arm()
         self._offboard_wanted = True
+
+        def streamed_enough() -> bool:
+            self._watchdog.kick()
+            return time.monotonic() - since >= STREAM_BEFORE_OFFBOARD_S
+
+        await self._wait_for(streamed_enough, STREAM_BEFORE_OFFBOARD_S + 0.5)
         try:
             await self._offboard.start()
         except MavsdkError as exc:
@@ -666,6 +685,8 @@ class Vehicle:
     async def _stop_offboard_or_hold(self) -> None:
         from mavsdk.exceptions import MavsdkError
 
+        # MAVSDK ends its setpoint stream on stop; the next OFFBOARD needs a fresh one.
+        self._stream_since = None
         try:
             if self._offboard_wanted or self._flight_mode == "OFFBOARD":
                 await self._offboard.stop()
@@ -686,10 +707,11 @@ class Vehicle:
             "stopping offboard so the boat holds"
         )
         log.error("watchdog: %s", text)
+        self._stream_since = None
         try:
             self._offboard_sync.stop()
         except Exception as exc:
-            log.exception("watchdog: offboard stop failed; will retry")
+            log.error("watchdog: offboard stop failed (%s); retrying", exc)  # noqa: TRY400
             self._emit_threadsafe("watchdog", f"{text}; the stop failed ({exc}), retrying")
             return False
         self._offboard_wanted = False

@@ -87,7 +87,7 @@ async def test_offboard_reaches_a_point_then_holds(sim: SimProcess) -> None:
     events = Events()
     async with Vehicle(vehicle_config(sim)) as v:
         v.on_event(events)
-        flyer = await start_flying(v, 25.0, 15.0, speed=2.5)
+        flyer = await start_flying(v, 15.0, 10.0, speed=3.0)
         assert v.flight_mode == "OFFBOARD"
         assert v.origin is not None
         await wait_until(
@@ -101,8 +101,8 @@ async def test_offboard_reaches_a_point_then_holds(sim: SimProcess) -> None:
         # The setpoint was sent in PX4's local frame with the speed as a velocity.
         sp = v.last_setpoint
         assert sp is not None
-        assert sp.north_m == pytest.approx(25.0, abs=0.01)
-        assert sp.east_m == pytest.approx(15.0, abs=0.01)
+        assert sp.north_m == pytest.approx(15.0, abs=0.01)
+        assert sp.east_m == pytest.approx(10.0, abs=0.01)
         await flyer.stop()
         await v.hold()
         assert v.flight_mode == "HOLD"
@@ -232,13 +232,15 @@ async def test_mission_mode_flies_the_legs(sim: SimProcess) -> None:
         assert v.origin is not None
         await v.wait_healthy(10.0)
         await v.arm()
-        wps = [v.origin.to_geodetic(15.0, 0.0), v.origin.to_geodetic(15.0, 15.0)]
-        await v.start_mission_mode(wps, 2.0)
+        wps = [v.origin.to_geodetic(8.0, 0.0), v.origin.to_geodetic(16.0, 0.0)]
+        started = time.time()
+        await v.start_mission_mode(wps, 3.0)
         assert v.flight_mode == "MISSION"
-        await wait_until(
-            lambda: boat_distance(v, wps[-1]) < 4.0,
-            40.0,
-            "the boat to reach the last waypoint",
-        )
+        assert not await v.mission_finished()
+        await wait_until(lambda: v.flight_mode != "MISSION", 30.0, "the mission to end")
+        assert await v.mission_finished()
+        assert v.flight_mode == "HOLD"  # PX4 holds at the end of a mission
+        truth = await truth_after(sim, started)
+        assert "MISSION" in {r["mode"] for r in truth}
+        assert max(float(r["n"]) for r in truth) > 12.5  # within the 3 m acceptance radius
         await v.hold()
-        assert await truth_mode_now(sim) == "HOLD"

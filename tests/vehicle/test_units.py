@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import math
 import threading
 import time
+from collections.abc import AsyncIterator
 
 import pytest
 
@@ -151,3 +154,35 @@ def test_watchdog_kicked_never_fires() -> None:
         assert not wd.tripped
     finally:
         wd.close()
+
+
+async def test_a_failing_stream_is_logged_and_restarted(caplog: pytest.LogCaptureFixture) -> None:
+    v = Vehicle(VehicleConfig())
+    calls = 0
+    got: list[int] = []
+
+    async def subscribe() -> AsyncIterator[int]:
+        nonlocal calls
+        calls += 1
+        if calls == 1:
+            raise RuntimeError("stream broke")
+        yield calls
+        # ...and then the stream simply ends, which is just as bad.
+
+    two = asyncio.Event()
+
+    def handle(item: int) -> None:
+        got.append(item)
+        if len(got) >= 2:
+            two.set()
+
+    task = asyncio.create_task(v._stream("test", subscribe, handle))
+    try:
+        await asyncio.wait_for(two.wait(), 10.0)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    assert got[:2] == [2, 3]
+    assert "telemetry stream test failed" in caplog.text
+    assert "telemetry stream test ended" in caplog.text
