@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companiond import geo
-from companiond.sim.autopilot import NAV_POSITION_COMMANDS, MissionItem, Mode, Result
+from companiond.sim.autopilot import NAV_POSITION_COMMANDS, MissionItem, Mode, Nav, Result
 from companiond.sim.world import World
 
 log = logging.getLogger(__name__)
@@ -136,6 +136,7 @@ class MavlinkEndpoint:
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
         self.rejected = 0  # malformed or refused inputs, for tests and logs
+        self._ll_cache: tuple[Nav, tuple[int, int]] | None = None
 
     def close(self) -> None:
         """Close the link."""
@@ -191,8 +192,12 @@ class MavlinkEndpoint:
         return max(5, 100 - int(self.world.t / 300.0))
 
     def _latlon_int(self) -> tuple[int, int]:
-        lat, lon = self.world.origin.to_geodetic(self.world.nav.n, self.world.nav.e)
-        return round(lat * 1e7), round(lon * 1e7)
+        # The geodetic conversion is the costliest thing the sim does: once per estimate.
+        nav = self.world.nav
+        if self._ll_cache is None or self._ll_cache[0] is not nav:
+            lat, lon = self.world.origin.to_geodetic(nav.n, nav.e)
+            self._ll_cache = (nav, (round(lat * 1e7), round(lon * 1e7)))
+        return self._ll_cache[1]
 
     def _global_position(self) -> None:
         nav = self.world.nav
