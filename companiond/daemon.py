@@ -52,7 +52,7 @@ from companiond.messages import (
 from companiond.notify import Notifier
 
 if TYPE_CHECKING:
-    from companiond.flight import Flight
+    from companiond.flight import Flight, FlightSnapshot
     from companiond.mqtt import MqttLink
 
 log = logging.getLogger(__name__)
@@ -78,6 +78,19 @@ class FlightAdapter:
         self.status_text = "starting"
         self.mqtt_stats: dict[str, int] = {}
         self._mission_commands: dict[str, str] = {}  # mission id → the command id that started it
+        self._snap: FlightSnapshot | None = None
+        self._snap_mono = 0.0
+
+    def _snapshot(self, flight: Flight, max_age_s: float = 0.0) -> FlightSnapshot:
+        # A snapshot costs ~0.5 ms (loop statistics); the state reuses telemetry's.
+        now = time.monotonic()
+        if self._snap is None or max_age_s <= 0.0 or now - self._snap_mono > max_age_s:
+            self._snap, self._snap_mono = flight.snapshot(), now
+        return self._snap
+
+    def invalidate(self) -> None:
+        """Forget the cached snapshot (after a command or a flight event)."""
+        self._snap = None
 
     # -- commands -----------------------------------------------------------------------
 
@@ -100,6 +113,8 @@ class FlightAdapter:
             raise CommandError(exc.code, exc.message) from None
         except VehicleError as exc:
             raise CommandError(ErrorCode.VEHICLE_UNAVAILABLE, str(exc)) from None
+        finally:
+            self.invalidate()
 
     async def _handle(self, command: Command) -> Result:
         if isinstance(command, Ping):
@@ -146,7 +161,7 @@ class FlightAdapter:
         """The latest telemetry; None while there is no vehicle position."""
         if self.flight is None:
             return None
-        snap = self.flight.snapshot()
+        snap = self._snapshot(self.flight)
         v = snap.vehicle
         if v is None:
             return None
@@ -191,7 +206,7 @@ class FlightAdapter:
                 control=ControlInfo(requested=self.settings.control.mode, active="off"),
                 health=health,
             )
-        snap = self.flight.snapshot()
+        snap = self._snapshot(self.flight, max_age_s=0.5)
         mission = snap.mission or {}
         health.update(
             vehicle_connected=snap.connected,
@@ -327,7 +342,8 @@ class Daemon:
                 self.notifier.watchdog()
 
     def _on_event(self, kind: str, text: str) -> None:
-        log.info("flight event %s: %s", kind, text)
+        log.debug("flight event %s: %s", kind, text)
+        self.adapter.invalidate()
         if self.link is not None:
             self.link.state_changed()
 

@@ -65,8 +65,9 @@ async def serve(port: int, **cfg: Any) -> AsyncIterator[Served]:
     finally:
         await link.stop()
         try:
-            async with asyncio.timeout(5):
-                await task
+            if not task.done():
+                async with asyncio.timeout(5):
+                    await task
         finally:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):

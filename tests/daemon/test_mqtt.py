@@ -294,3 +294,16 @@ async def test_homeassistant_discovery(broker: Broker) -> None:
         # Home Assistant restarting announces itself; the daemon re-sends its configs.
         await sub.client.publish("homeassistant/status", b"online", qos=1)
         await sub.wait_for("homeassistant/sensor/#", count=2 * len(configs))
+
+
+async def test_cancelled_link_still_says_offline(broker: Broker) -> None:
+    async with collector(broker.port, [f"{P}/status"]) as sub:
+        async with serve(broker.port) as served:
+            await sub.wait_for(f"{P}/status", where=lambda m: m.payload == b"online")
+            # A supervisor that cancels instead of calling stop(): the disconnect is clean,
+            # so the broker will not send the Last Will; the link says offline itself.
+            served.task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await served.task
+        offline = await sub.wait_for(f"{P}/status", where=lambda m: m.payload == b"offline")
+        assert offline[-1].qos == 1

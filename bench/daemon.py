@@ -1,0 +1,225 @@
+"""The daemon under nominal load: CPU share and telemetry latency, in one run.
+
+    python bench/daemon.py [--seconds 20]
+
+Starts mosquitto on a free loopback port, the simulated boat (`companiond sim`), two more
+pseudo-terminal instruments (depth sounders at 10 Hz each, so three ports in all), and
+`companiond run` as a subprocess with a 10 Hz control loop and 5 Hz telemetry. Then:
+
+1. idle (the baseline): the same daemon process with everything live but no mission, for
+   `--seconds`; CPU seconds per wall second from /proc/PID/stat (all threads: MAVSDK's
+   native threads included).
+2. flying: a long mission in `reactive` mode for `--seconds`; the same figure, and the
+   ratio against idle.
+3. telemetry latency while flying: from the vehicle sample the message describes (the
+   moment MAVSDK handed the daemon that position, on the wall clock: telemetry's `t`) to
+   its arrival at a subscriber on the same machine.
+
+Targets: flying CPU <= 5 % of one core; latency p99 <= 100 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import aiomqtt
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from companiond import geo  # noqa: E402
+from companiond.sensors.nmea import with_checksum  # noqa: E402
+from tests.support.net import free_tcp_port  # noqa: E402
+from tests.support.sim import sim_process  # noqa: E402
+
+PREFIX = "companiond/bench"
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (all its threads), in seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+@contextlib.asynccontextmanager
+async def mosquitto(workdir: Path) -> AsyncIterator[int]:
+    """A throwaway broker on a free 127.0.0.1 port."""
+    port = free_tcp_port()
+    conf = workdir / "mosquitto.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+    proc = await asyncio.create_subprocess_exec(
+        shutil.which("mosquitto") or "/usr/sbin/mosquitto",
+        "-c",
+        str(conf),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        for _ in range(250):
+            try:
+                _, w = await asyncio.open_connection("127.0.0.1", port)
+            except OSError:
+                await asyncio.sleep(0.02)
+                continue
+            w.close()
+            break
+        yield port
+    finally:
+        proc.terminate()
+        await proc.wait()
+
+
+async def depth_sounder(fd: int, talker: str) -> None:
+    """Write DPT and DBT at 10 Hz to a pty master, as a depth sounder would."""
+    while True:
+        for body in (f"{talker}DPT,4.5,0.3", f"{talker}DBT,14.8,f,4.5,M,2.5,F"):
+            with contextlib.suppress(BlockingIOError):
+                os.write(fd, with_checksum(body).encode())
+        await asyncio.sleep(0.1)
+
+
+def _pty() -> tuple[int, str]:
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    path = os.ttyname(slave)
+    return master, path
+
+
+async def measure(pid: int, seconds: float) -> float:
+    """CPU seconds per wall second of `pid` over `seconds`."""
+    c0, t0 = cpu_seconds(pid), time.monotonic()
+    await asyncio.sleep(seconds)
+    return (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
+
+
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+async def main(seconds: float) -> int:
+    """Run the benchmark and print the table; 0 when both targets are met."""
+    workdir = Path(tempfile.mkdtemp(prefix="companiond-bench-"))
+    extra = [_pty(), _pty()]
+    try:
+        async with mosquitto(workdir) as port, sim_process(no_gusts=True, wind=5.0) as sim:
+            sensors = [("sim", sim.pty_path), ("depth1", extra[0][1]), ("depth2", extra[1][1])]
+            config = workdir / "bench.toml"
+            config.write_text(
+                f'[vehicle]\nconnection = "{sim.mavsdk_url}"\n\n'
+                + "".join(
+                    f'[[sensors]]\nname = "{n}"\nport = "{p}"\nbaudrate = 115200\n\n'
+                    for n, p in sensors
+                )
+                + f'[mqtt]\nport = {port}\nvehicle_id = "bench"\ntelemetry_hz = 5\n\n'
+                '[control]\nmode = "reactive"\nrate_hz = 10\n\n'
+                f'[recorder]\ndir = "{workdir / "logs"}"\n'
+            )
+            feeders = [
+                asyncio.create_task(depth_sounder(fd, t))
+                for (fd, _), t in zip(extra, ("SD", "YD"), strict=True)
+            ]
+            log = (workdir / "daemon.log").open("wb")
+            daemon = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "companiond", "run", "--config", str(config),
+                cwd=REPO, stdout=log, stderr=log,
+            )  # fmt: skip
+            latencies: list[float] = []
+            flying = asyncio.Event()
+            try:
+                async with aiomqtt.Client("127.0.0.1", port) as client:
+                    await client.subscribe(f"{PREFIX}/#", qos=1)
+                    first: dict[str, float] = {}
+                    started = asyncio.Event()
+
+                    async def collect() -> None:
+                        async for msg in client.messages:
+                            now = time.time()
+                            if not msg.topic.matches(f"{PREFIX}/telemetry"):
+                                continue
+                            assert isinstance(msg.payload, bytes)
+                            body = json.loads(msg.payload)
+                            first.setdefault("lat", body["lat"])
+                            first.setdefault("lon", body["lon"])
+                            started.set()
+                            if flying.is_set():
+                                latencies.append(now - body["t"])
+
+                    reader = asyncio.create_task(collect())
+                    print("waiting for the daemon ...", flush=True)
+                    await asyncio.wait_for(started.wait(), 60)
+                    await asyncio.sleep(2.0)  # let start-up work settle
+                    print(f"idle for {seconds:.0f} s ...", flush=True)
+                    idle = await measure(daemon.pid, seconds)
+
+                    origin = geo.Origin(first["lat"], first["lon"])
+                    far = origin.to_geodetic(seconds * 3.0 + 200.0, 0.0)
+                    await client.publish(
+                        f"{PREFIX}/cmd",
+                        json.dumps({
+                            "id": "bench", "command": "mission.start",
+                            "mission": {"waypoints": [first, {"lat": far[0], "lon": far[1]}],
+                                        "speed_m_s": 3.0},
+                        }).encode(),
+                        qos=1,
+                    )  # fmt: skip
+                    await asyncio.sleep(4.0)  # arm, OFFBOARD, up to speed
+                    flying.set()
+                    print(f"flying for {seconds:.0f} s ...", flush=True)
+                    busy = await measure(daemon.pid, seconds)
+                    flying.clear()
+                    reader.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await reader
+            finally:
+                for f in feeders:
+                    f.cancel()
+                daemon.terminate()
+                await daemon.wait()
+                log.close()
+    finally:
+        for fd, _ in extra:
+            os.close(fd)
+        shutil.rmtree(workdir, ignore_errors=True)
+
+    if not latencies:
+        print("no telemetry while flying: see the daemon log")
+        return 1
+    ms = [x * 1000 for x in latencies]
+    p99 = _pct(ms, 99)
+    rate = len(ms) / seconds
+    print()
+    print("daemon at nominal load: 10 Hz loop, 5 Hz telemetry, 3 instrument ports")
+    print(f"{'':32}{'value':>12}{'target':>12}")
+    print(f"{'CPU idle (baseline), % core':32}{idle * 100:12.2f}{'':>12}")
+    print(f"{'CPU flying, % core':32}{busy * 100:12.2f}{'<= 5.00':>12}")
+    print(f"{'flying / idle':32}{busy / idle if idle else float('nan'):12.2f}{'':>12}")
+    print(f"{'telemetry rate, Hz':32}{rate:12.2f}{'5':>12}")
+    print(f"{'latency p50, ms':32}{statistics.median(ms):12.1f}{'':>12}")
+    print(f"{'latency p99, ms':32}{p99:12.1f}{'<= 100':>12}")
+    print(f"{'latency max, ms':32}{max(ms):12.1f}{'':>12}")
+    ok = busy <= 0.05 and p99 <= 100.0
+    print("targets met" if ok else "TARGETS MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
+    sys.exit(asyncio.run(main(parser.parse_args().seconds)))
