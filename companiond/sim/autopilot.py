@@ -17,8 +17,10 @@ from dataclasses import dataclass, field
 
 from companiond import geo
 from companiond.sim.physics import Actuation, HullParams, clamp, steady_thrust
+from companiond.sim.throttle import ThrottledLog
 
 log = logging.getLogger(__name__)
+warn = ThrottledLog(log)
 
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_LOITER_UNLIM = 17
@@ -199,7 +201,9 @@ class Autopilot:
         if not (math.isfinite(n) and math.isfinite(e)) or (
             speed is not None and not (math.isfinite(speed) and speed >= 0.0)
         ):
-            log.warning("offboard setpoint refused: not finite (n=%r e=%r speed=%r)", n, e, speed)
+            warn.warning(
+                "sp", "offboard setpoint refused: not finite (n=%r e=%r speed=%r)", n, e, speed
+            )
             return False
         self._sp_t = now
         self._sp_velocity = None
@@ -214,7 +218,7 @@ class Autopilot:
     def set_velocity_target(self, vn: float, ve: float, now: float) -> bool:
         """An offboard velocity-only setpoint (NED); refused if not finite."""
         if not (math.isfinite(vn) and math.isfinite(ve)):
-            log.warning("offboard velocity refused: not finite (vn=%r ve=%r)", vn, ve)
+            warn.warning("vel", "offboard velocity refused: not finite (vn=%r ve=%r)", vn, ve)
             return False
         self._sp_t = now
         self._sp_target = None

@@ -19,9 +19,11 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from companiond import geo
 from companiond.sim.autopilot import NAV_POSITION_COMMANDS, MissionItem, Mode, Nav, Result
+from companiond.sim.throttle import ThrottledLog
 from companiond.sim.world import World
 
 log = logging.getLogger(__name__)
+warn = ThrottledLog(log)
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1  # MAVSDK only sees an autopilot on component 1
@@ -346,7 +348,7 @@ class MavlinkEndpoint:
             try:
                 msg = self.conn.recv_msg()
             except (OSError, ValueError) as exc:
-                log.warning("MAVLink read failed: %s", exc)
+                warn.warning("read", "MAVLink read failed: %s", exc)
                 break
             if msg is None:
                 break
@@ -505,7 +507,8 @@ class MavlinkEndpoint:
 
     def _sp_local(self, msg: Any, now: float) -> None:
         if msg.coordinate_frame != mavlink2.MAV_FRAME_LOCAL_NED:
-            log.warning(
+            warn.warning(
+                "frame",
                 "SET_POSITION_TARGET_LOCAL_NED in frame %d refused (only LOCAL_NED, 1)",
                 msg.coordinate_frame,
             )
@@ -515,7 +518,9 @@ class MavlinkEndpoint:
 
     def _sp_global(self, msg: Any, now: float) -> None:
         if msg.coordinate_frame not in _FRAMES_GLOBAL:
-            log.warning("SET_POSITION_TARGET_GLOBAL_INT in frame %d refused", msg.coordinate_frame)
+            warn.warning(
+                "gframe", "SET_POSITION_TARGET_GLOBAL_INT in frame %d refused", msg.coordinate_frame
+            )
             self.rejected += 1
             return
         lat, lon = msg.lat_int / 1e7, msg.lon_int / 1e7
@@ -523,7 +528,7 @@ class MavlinkEndpoint:
             self._setpoint(msg, math.nan, math.nan, now)
             return
         if not geo.valid_lat_lon(lat, lon):
-            log.warning("global setpoint (%r, %r) out of range: refused", lat, lon)
+            warn.warning("range", "global setpoint (%r, %r) out of range: refused", lat, lon)
             self.rejected += 1
             return
         n, e = self.world.origin.to_ned(lat, lon)
@@ -539,8 +544,10 @@ class MavlinkEndpoint:
         elif vel:
             ok = ap.set_velocity_target(msg.vx, msg.vy, now)
         else:
-            log.warning(
-                "setpoint with neither position nor velocity (type_mask %d) refused", msg.type_mask
+            warn.warning(
+                "mask",
+                "setpoint with neither position nor velocity (type_mask %d) refused",
+                msg.type_mask,
             )
             ok = False
         if not ok:

@@ -24,9 +24,11 @@ import numpy as np
 
 from companiond import geo
 from companiond.sim.physics import ground_velocity
+from companiond.sim.throttle import ThrottledLog
 from companiond.sim.world import World
 
 log = logging.getLogger(__name__)
+warn = ThrottledLog(log)
 
 # Unread bytes beyond this are dropped, as a real serial line loses what nobody reads.
 MAX_PENDING = 512
@@ -205,5 +207,5 @@ class Instruments:
             self.lines_written += 1
         except OSError as exc:
             if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EIO):
-                log.warning("NMEA pty write failed: %s", exc)
+                warn.warning("write", "NMEA pty write failed: %s", exc)
             self.lines_dropped += 1
