@@ -62,11 +62,6 @@ _FRAMES_GLOBAL = (
     mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT,
     mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
 )
-_FRAMES_GLOBAL_INT = (
-    mavlink2.MAV_FRAME_GLOBAL_INT,
-    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-    mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
-)
 
 
 def open_link(address: str) -> Any:
@@ -466,7 +461,8 @@ class MavlinkEndpoint:
     def _reposition(self, p: tuple[float, ...], frame: int | None) -> Result:
         if frame is None:
             lat, lon = p[4], p[5]
-        elif frame in _FRAMES_GLOBAL_INT:
+        elif frame in _FRAMES_GLOBAL:
+            # In COMMAND_INT every global frame carries degrees × 1e7.
             lat, lon = p[4] / 1e7, p[5] / 1e7
         else:
             return Result.UNSUPPORTED

@@ -26,7 +26,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Self
+from typing import IO, Any, Self
 
 from companiond import geo
 from companiond.sim.autopilot import Autopilot
@@ -207,11 +207,11 @@ class SimBoat:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        self._close()
+        try:
+            if self._task is not None:
+                await _cancel_and_wait(self._task)
+        finally:
+            self._close()
 
     async def wait(self) -> None:
         """Wait until the sim loop ends (it only ends by cancellation or an error)."""
@@ -263,6 +263,17 @@ class SimBoat:
         self.steps += 1
 
 
+async def _cancel_and_wait(task: asyncio.Task[Any]) -> None:
+    """Cancel a task and wait for it, without swallowing a cancellation of our own."""
+    task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        current = asyncio.current_task()
+        if current is not None and current.cancelling():
+            raise
+
+
 async def _serve(options: SimOptions) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -276,13 +287,11 @@ async def _serve(options: SimOptions) -> int:
         stop_wait = asyncio.create_task(stop.wait())
         sim_task = asyncio.create_task(boat.wait())
         done, _ = await asyncio.wait({stop_wait, sim_task}, return_when=asyncio.FIRST_COMPLETED)
-        stop_wait.cancel()
+        await _cancel_and_wait(stop_wait)
         if sim_task in done:
             sim_task.result()  # re-raise the loop's error
         else:
-            sim_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sim_task
+            await _cancel_and_wait(sim_task)
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
             loop.remove_signal_handler(sig)
     log.info("sim stopped")
