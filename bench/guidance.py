@@ -256,7 +256,8 @@ def main() -> None:
     )
     print(
         f"trained model: {ts.n_samples} samples, CV R² {report.cv_r2:.3f}, "
-        f"RMSE {report.cv_rmse_m_s:.3f} m/s"
+        f"RMSE {report.cv_rmse_m_s:.3f} m/s (default model {report.default_rmse_m_s:.3f} m/s), "
+        f"drift vs {ts.reference} speed"
     )
     print(
         f"{'mode':10} {'max m':>7} {'mean m':>7} {'p95 m':>7} {'>1 m':>6} {'SMG':>5}"

@@ -102,7 +102,8 @@ def _cmd_train_effect(args: argparse.Namespace) -> int:
         print(
             f"{report.n_samples} samples, {report.n_splits}-fold CV ({grouped}): "
             f"R² {report.cv_r2:.3f}, RMSE {report.cv_rmse_m_s:.3f} m/s "
-            f"(train R² {report.train_r2:.3f}), drift vs {model.metadata['target_reference']} "
+            f"(train R² {report.train_r2:.3f}; default model RMSE "
+            f"{report.default_rmse_m_s:.3f} m/s), drift vs {model.metadata['target_reference']} "
             f"speed -> {args.output}"
         )
     return 0
@@ -115,7 +116,12 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     eff.add_argument("logs", nargs="+", type=Path, help="recorder log files or directories")
     eff.add_argument("-o", "--output", type=Path, required=True, help="the .skops file to write")
     eff.add_argument("--min-sog", type=float, default=0.5, help="skip samples slower (m/s)")
-    eff.add_argument("--ridge-alpha", type=float, default=0.0, help="Ridge penalty; 0 = OLS")
+    eff.add_argument(
+        "--ridge-alpha",
+        type=float,
+        default=10.0,
+        help="ridge penalty towards the default model (samples × (m/s)²); 0 = least squares",
+    )
     eff.add_argument(
         "--reference",
         choices=("auto", "commanded", "water"),

@@ -24,8 +24,10 @@ the default model's form). `training_set_from_samples(reference=...)` chooses
 of the usable samples have a fresh water-speed reading); the model's metadata records which.
 
 Until a model is trained, `DefaultEffectModel` flies: drift = current + leeway_coeff × wind,
-the textbook first guess for a small hull. `fit_effect_model` fits a scikit-learn linear
-model on logs recorded with control off, reports cross-validated R² and RMSE, and the result
+the textbook first guess for a small hull. `fit_effect_model` fits a scikit-learn ridge
+regression on logs recorded with control off, shrunk towards that default (so forces that
+hardly varied keep their physical coefficients), reports cross-validated R² and RMSE next to
+the default model's RMSE on the same data, and the result
 is saved as a skops file (`skops.io`, no pickle) with its metadata inside. Loading refuses
 any file whose types are not on an explicit allow-list, and any file whose feature names do
 not match, with an `EffectModelError` that says why.
@@ -144,6 +146,8 @@ class FitReport:
     cv_r2_folds: tuple[float, ...]
     grouped: bool  # folds were whole runs
     train_r2: float
+    # The default model's RMSE on the same data: what training has to beat.
+    default_rmse_m_s: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -247,33 +251,59 @@ def _check_xy(X: Any, Y: Any) -> tuple[FloatArray, FloatArray]:
     return Xa, Ya
 
 
+def prior_coefficients(leeway_coeff: float | None) -> FloatArray:
+    """The default model as a 2×5 coefficient matrix (zeros for None): the fit's prior."""
+    c = np.zeros((len(TARGETS), len(FEATURES)), dtype=np.float64)
+    if leeway_coeff is not None:
+        c[0, 0] = c[1, 1] = leeway_coeff
+        c[0, 2] = c[1, 3] = 1.0
+    return c
+
+
+def _fit_pipeline(X: FloatArray, Y: FloatArray, alpha: float, prior: FloatArray) -> Any:
+    from sklearn.linear_model import LinearRegression, Ridge
+    from sklearn.pipeline import Pipeline
+
+    reg = Ridge(alpha=alpha) if alpha > 0 else LinearRegression()
+    # Fit what the prior does not explain, then fold the prior back into the coefficients:
+    # the ridge penalty then pulls towards the physics, not towards zero, and the saved
+    # model is one plain linear map.
+    reg.fit(X, Y - X @ prior.T)
+    reg.coef_ = np.asarray(reg.coef_, dtype=np.float64) + prior
+    return Pipeline([("reg", reg)])
+
+
 def fit_effect_model(
     X: Any,
     Y: Any,
     *,
     groups: Sequence[int] | npt.NDArray[np.int64] | None = None,
-    ridge_alpha: float = 0.0,
+    ridge_alpha: float = 10.0,
+    prior_leeway: float | None = 0.03,
     n_splits: int = 5,
     min_samples: int = 20,
     source: str | None = None,
     reference: str = "commanded",
 ) -> tuple[LinearEffectModel, FitReport]:
-    """Fit the linear effect model (Ridge when ridge_alpha > 0) with a cross-validated report."""
+    """Fit the linear effect model with a cross-validated report.
+
+    A ridge regression on the raw features (all in m/s, so no scaling), shrunk towards the
+    default model (current + `prior_leeway` × wind; None shrinks towards zero) rather than
+    towards zero: a force that hardly varied in the logs keeps its physical coefficient
+    instead of an arbitrary one. `ridge_alpha` is in samples × (m/s)²: a feature whose
+    variance × n is well above it is fitted freely; 0 gives ordinary least squares.
+    """
     from sklearn import __version__ as sklearn_version
-    from sklearn.linear_model import LinearRegression, Ridge
     from sklearn.metrics import mean_squared_error, r2_score
     from sklearn.model_selection import GroupKFold, KFold
-    from sklearn.pipeline import Pipeline
-    from sklearn.preprocessing import StandardScaler
 
+    if not (math.isfinite(ridge_alpha) and ridge_alpha >= 0):
+        raise EffectModelError(f"ridge_alpha must be finite and non-negative, got {ridge_alpha}")
     Xa, Ya = _check_xy(X, Y)
     n = Xa.shape[0]
     if n < min_samples:
         raise EffectModelError(f"only {n} usable samples; need at least {min_samples}")
-
-    def make() -> Any:
-        reg = Ridge(alpha=ridge_alpha) if ridge_alpha > 0 else LinearRegression()
-        return Pipeline([("scale", StandardScaler()), ("reg", reg)])
+    prior = prior_coefficients(prior_leeway)
 
     g = None if groups is None else np.asarray(groups)
     grouped = g is not None and len(np.unique(g)) >= 2
@@ -287,12 +317,13 @@ def fit_effect_model(
     sq_err = 0.0
     count = 0
     for train_idx, test_idx in splits:
-        m = make().fit(Xa[train_idx], Ya[train_idx])
+        m = _fit_pipeline(Xa[train_idx], Ya[train_idx], ridge_alpha, prior)
         pred = m.predict(Xa[test_idx])
         r2s.append(float(r2_score(Ya[test_idx], pred)))
         sq_err += float(mean_squared_error(Ya[test_idx], pred)) * len(test_idx)
         count += len(test_idx)
-    pipeline = make().fit(Xa, Ya)
+    pipeline = _fit_pipeline(Xa, Ya, ridge_alpha, prior)
+    default = Xa @ prior_coefficients(0.03).T
     report = FitReport(
         n_samples=n,
         n_splits=len(splits),
@@ -301,6 +332,7 @@ def fit_effect_model(
         cv_r2_folds=tuple(r2s),
         grouped=grouped,
         train_r2=float(r2_score(Ya, pipeline.predict(Xa))),
+        default_rmse_m_s=float(np.sqrt(mean_squared_error(Ya, default))),
     )
     metadata = {
         "format": FORMAT,
@@ -313,7 +345,9 @@ def fit_effect_model(
         "n_samples": n,
         "cv_r2": report.cv_r2,
         "cv_rmse_m_s": report.cv_rmse_m_s,
+        "default_rmse_m_s": report.default_rmse_m_s,
         "ridge_alpha": ridge_alpha,
+        "prior_leeway": prior_leeway,
         "source": source,
         "target_reference": reference,
     }
@@ -524,7 +558,7 @@ def train_from_logs(
     output: str | Path,
     *,
     min_sog_m_s: float = 0.5,
-    ridge_alpha: float = 0.0,
+    ridge_alpha: float = 10.0,
     reference: Reference = "auto",
     progress: Callable[[str], None] | None = None,
 ) -> tuple[LinearEffectModel, FitReport, TrainingSet]:
@@ -540,7 +574,7 @@ def train_from_logs(
         kept = dropped = 0
         for sample in read_samples([path]):
             # Runs are kept apart across files even if two logs reuse a mission id.
-            if builder.add(sample, run=_recording_name(path)):
+            if builder.add(sample, run=(str(path.parent), _recording_name(path))):
                 kept += 1
             else:
                 dropped += 1

@@ -102,6 +102,34 @@ def test_fit_recovers_the_coefficients() -> None:
     assert model.predict(f, 3.0) == pytest.approx(tuple(C_TRUE @ x + B_TRUE), abs=0.02)
 
 
+def test_a_force_that_never_varied_keeps_its_physical_coefficient() -> None:
+    # One run in a steady current: the current columns are constant (plus instrument noise),
+    # so the data cannot tell their coefficients from the intercept. Least squares makes
+    # something up; the ridge towards the default keeps drift ≈ current.
+    rng = np.random.default_rng(8)
+    n = 400
+    X = np.column_stack(
+        [
+            rng.normal(0, 5, n),
+            rng.normal(0, 5, n),
+            0.4 + rng.normal(0, 0.005, n),
+            -0.2 + rng.normal(0, 0.005, n),
+            np.full(n, 3.0),
+        ]
+    )
+    Y = X @ C_TRUE.T + B_TRUE + rng.normal(0, 0.05, (n, 2))
+    model, report = fit_effect_model(X, Y)
+    coef, _ = model.coefficients
+    assert coef[0, 2] == pytest.approx(1.0, abs=0.1)
+    assert coef[1, 3] == pytest.approx(1.0, abs=0.1)
+    # The wind, which did vary, is still learnt.
+    assert coef[0, 0] == pytest.approx(C_TRUE[0, 0], abs=0.005)
+    assert report.default_rmse_m_s > report.cv_rmse_m_s
+    # In a different current the prediction stays physical: about current + wind leeway.
+    pred = model.predict(force((0.0, 0.0), (-0.5, 0.5)), 3.0)
+    assert pred == pytest.approx((-0.5, 0.5), abs=0.15)
+
+
 def test_fit_reports_a_poor_fit_honestly() -> None:
     rng = np.random.default_rng(5)
     X = rng.normal(size=(200, 5))
