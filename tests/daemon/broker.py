@@ -29,6 +29,7 @@ class Broker:
     users: dict[str, str] = field(default_factory=dict)
     allow_anonymous: bool = True
     acl: Path | None = None
+    extra: list[str] = field(default_factory=list)  # more config lines (e.g. a TLS listener)
     proc: asyncio.subprocess.Process | None = None
 
     def _write_config(self) -> Path:
@@ -54,6 +55,7 @@ class Broker:
             lines.append(f"password_file {pw}")
         if self.acl is not None:
             lines.append(f"acl_file {self.acl}")
+        lines += self.extra
         conf = self.workdir / "mosquitto.conf"
         conf.write_text("\n".join(lines) + "\n")
         return conf

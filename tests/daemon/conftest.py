@@ -44,8 +44,8 @@ class Served:
 
 
 @contextlib.asynccontextmanager
-async def serve(port: int, **cfg: Any) -> AsyncIterator[Served]:
-    """Run an MqttLink against the broker on `port` until the block ends."""
+async def serve(port: int, *, wait: bool = True, **cfg: Any) -> AsyncIterator[Served]:
+    """Run an MqttLink against the broker on `port` (connected, if `wait`) until the block ends."""
     options: dict[str, Any] = {
         "host": "127.0.0.1",
         "port": port,
@@ -59,8 +59,9 @@ async def serve(port: int, **cfg: Any) -> AsyncIterator[Served]:
     link = MqttLink(config, flight, flight)
     task = asyncio.create_task(link.run())
     try:
-        async with asyncio.timeout(10):
-            await link.wait_connected()
+        if wait:
+            async with asyncio.timeout(10):
+                await link.wait_connected()
         yield Served(link, flight, config, task)
     finally:
         await link.stop()

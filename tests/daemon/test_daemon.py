@@ -42,6 +42,7 @@ def _config(path: Path, sim: SimProcess | None, broker_port: int, logs: Path, **
     sensors = ""
     if sim is not None:
         sensors = f'[[sensors]]\nname = "sim"\nport = "{sim.pty_path}"\nbaudrate = 115200\n'
+    sensors += extra.get("sensors", "")
     vehicle_extra = extra.get("vehicle", "")
     path.write_text(
         f"""
@@ -257,7 +258,9 @@ async def test_sigterm_mid_mission_holds_says_offline_and_exits_0(
     broker: Broker, tmp_path: Path
 ) -> None:
     async with sim_process(no_gusts=True, seed=4) as sim:
-        config = _config(tmp_path / "c.toml", sim, broker.port, tmp_path / "logs")
+        # An instrument that is not plugged in must not keep the boat from flying.
+        missing = '[[sensors]]\nname = "gone"\nport = "/dev/ttyUSB-companiond-missing"\n'
+        config = _config(tmp_path / "c.toml", sim, broker.port, tmp_path / "logs", sensors=missing)
         async with (
             daemon_process(config, {}) as proc,
             collector(broker.port, [f"{P}/#"]) as sub,
@@ -269,6 +272,8 @@ async def test_sigterm_mid_mission_holds_says_offline_and_exits_0(
             })  # fmt: skip
             assert ok["ok"] is True, ok
             await _until(lambda: (sim.last_truth() or {}).get("mode") == "OFFBOARD", 10, "OFF")
+            health = _json(sub.on(f"{P}/state")[-1])["health"]
+            assert health["sensors"]["gone"] == "disconnected"
             loop = asyncio.get_running_loop()
             t0 = loop.time()
             proc.send_signal(signal.SIGTERM)
