@@ -55,8 +55,8 @@ Point = tuple[float, float]
 class GuidanceParams:
     """Every guidance parameter, named, documented and defaulted in one place."""
 
-    # Distance of the carrot ahead of the boat's projection on the leg (m), at least; it is
-    # lengthened to the braking distance below. Longer is smoother and slower to correct.
+    # Distance of the carrot ahead of the boat's projection on the leg (m). It sets the
+    # heading and so the correction's gain (U/L): longer is smoother and slower to correct.
     lookahead_m: float = 10.0
     # Largest sideways shift of the carrot off the line (m).
     max_offset_m: float = 15.0
@@ -66,8 +66,8 @@ class GuidanceParams:
     # True when the autopilot's speed loop holds speed over ground along the heading (PX4
     # rover, the simulator); False when it holds speed through the water. See the module doc.
     speed_over_ground: bool = True
-    # The autopilot's planned deceleration towards a position target (m/s²); the carrot is
-    # kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
+    # The autopilot's planned deceleration towards a position target (m/s²); the point sent
+    # is kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
     autopilot_decel_m_s2: float = 0.4
     # Added to the braking distance (m): the autopilot's arrival tolerance and a little more.
     brake_margin_m: float = 1.5
@@ -95,7 +95,10 @@ class GuidanceParams:
         ):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0 or (v == 0 and name == "lookahead_m"):
-                raise ValueError(f"GuidanceParams.{name} must be finite and positive, got {v}")
+                raise ValueError(
+                    f"GuidanceParams.{name} must be finite and not negative (lookahead_m "
+                    f"positive), got {v}"
+                )
         if self.min_speed_m_s > self.max_speed_m_s:
             raise ValueError("GuidanceParams: min_speed_m_s must not exceed max_speed_m_s")
 
@@ -141,7 +144,9 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     `drift` is the predicted displacement rate (N, E, m/s); zero gives the plain carrot.
     On the final leg the lookahead shrinks so the carrot lands on B; on other legs it may
     run past B on the line's extension, so the autopilot does not brake before the turn
-    (the mission switches legs at its acceptance radius). `slip_m` is the integral shift
+    (the mission switches legs at its acceptance radius). The target returned may lie
+    further out on the carrot's bearing, beyond the autopilot's braking distance (see the
+    module doc). `slip_m` is the integral shift
     from `SlipIntegrator` (positive moves the carrot to the left of A→B); it is ignored
     when `params.slip_enabled` is False. Raises ValueError for non-finite input.
     """
