@@ -20,9 +20,21 @@ is down, PX4 refuses) the thread keeps retrying until a stop succeeds or `hold()
 Link loss: the link counts as up while MAVSDK reports the system connected and telemetry has
 arrived within ``heartbeat_timeout_s``. Transitions are logged and reported as events; while
 the link is down nothing is sent (`send_setpoint` raises `VehicleError`). MAVSDK picks the
-vehicle up again by itself when its messages return; for serial and TCP links, where the
-device or socket may have gone, the connection is also re-added after a while. On recovery
-the origin is fetched again, because a PX4 that rebooted may have a new one.
+vehicle up again by itself when its messages return (UDP), and reconnects TCP itself; for a
+serial link, whose device may have gone and come back, the connection is re-added after a
+while. On recovery the origin is fetched again, because a PX4 that rebooted may have a new one.
+
+Use (the control loop's side)::
+
+    async with Vehicle(settings.vehicle, rate_hz=settings.control.rate_hz) as v:
+        await v.wait_healthy()
+        await v.arm()
+        await v.send_setpoint(lat, lon, 3.0)   # PX4 needs a setpoint stream first
+        await v.start_offboard()
+        while flying:                          # every tick:
+            v.kick()
+            await v.send_setpoint(lat, lon, speed)
+    # leaving the block, however it happens, leaves the boat in HOLD
 """
 
 from __future__ import annotations
@@ -60,7 +72,8 @@ POSITION_RATE_HZ: Final = 10.0
 SLOW_RATE_HZ: Final = 2.0
 ORIGIN_TIMEOUT_S: Final = 5.0
 ORIGIN_RETRY_S: Final = 5.0
-# After this long without a link, serial and TCP connections are added again.
+# After this long without a link, a serial connection is added again (a USB adapter
+# that was unplugged comes back as a new device).
 READD_AFTER_S: Final = 5.0
 LINK_POLL_S: Final = 0.1
 _STREAM_BACKOFF_MIN_S: Final = 0.5
@@ -903,9 +916,9 @@ class Vehicle:
             await self._origin_until_known()
 
     async def _maybe_readd(self, now: float) -> None:
-        """For serial and TCP links, re-add the connection after a while without a link."""
+        """For a serial link, re-add the connection after a while without a link."""
         url = self._cfg.connection
-        if not url.startswith(("serial://", "tcp://", "tcpout://", "tcpin://")):
+        if not url.startswith("serial://"):
             return
         if self._down_since is None or now - self._down_since < READD_AFTER_S:
             return

@@ -244,3 +244,29 @@ async def test_mission_mode_flies_the_legs(sim: SimProcess) -> None:
         assert "MISSION" in {r["mode"] for r in truth}
         assert max(float(r["n"]) for r in truth) > 12.5  # within the 3 m acceptance radius
         await v.hold()
+
+
+async def test_autopilot_restart_is_picked_up_with_its_new_origin() -> None:
+    events = Events()
+    async with sim_process(origin=(34.05, -81.21)) as first:
+        port = first.port
+        async with Vehicle(vehicle_config(first)) as v:
+            v.on_event(events)
+            await v.wait_healthy(10.0)
+            assert v.origin is not None
+            assert (v.origin.lat, v.origin.lon) == pytest.approx((34.05, -81.21))
+            # PX4 reboots: this process goes, another starts on the same port elsewhere.
+            first.process.terminate()
+            await first.process.wait()
+            await events.wait_for("link_lost", 8.0)
+            async with sim_process(origin=(34.06, -81.20), mavlink=f"udpout:127.0.0.1:{port}"):
+                await events.wait_for("link_restored", 10.0)
+                await wait_until(
+                    lambda: v.origin is not None and v.origin.lat == pytest.approx(34.06),
+                    10.0,
+                    "the new origin",
+                )
+                await v.wait_healthy(10.0)
+                s = v.snapshot()
+                assert s is not None
+                assert distance_m(v.origin, (s.lat, s.lon), (34.06, -81.20)) < 5.0
