@@ -79,6 +79,8 @@ class FlightAdapter:
         self.mqtt_stats: dict[str, int] = {}
         self._mission_commands: dict[str, str] = {}  # mission id → the command id that started it
         self._snap: FlightSnapshot | None = None
+        self._last_state: State | None = None
+        self.stopping = False  # once set, the state keeps the flight's last picture
         self._snap_mono = 0.0
 
     def _snapshot(self, flight: Flight, max_age_s: float = 0.0) -> FlightSnapshot:
@@ -200,6 +202,9 @@ class FlightAdapter:
     def state(self) -> State:
         """Mission, control and health, built only from slowly changing values."""
         health: dict[str, Any] = {"status": self.status_text, "version": __version__}
+        if self.flight is None and self.stopping and self._last_state is not None:
+            last = self._last_state
+            return last.model_copy(update={"health": {**last.health, **health}})
         if self.flight is None:
             health["vehicle_connected"] = False
             return State(
@@ -219,7 +224,7 @@ class FlightAdapter:
         )
         legs = mission.get("n_legs")
         waypoints = mission.get("waypoints")
-        return State(
+        self._last_state = State(
             mission=MissionInfo(
                 state=snap.mission_state or "idle",
                 id=snap.mission_id,
@@ -237,6 +242,7 @@ class FlightAdapter:
             ),
             health=health,
         )
+        return self._last_state
 
 
 class Daemon:
@@ -305,15 +311,16 @@ class Daemon:
         self.notifier.stopping("stopping: HOLD, offline, flush")
         deadline = asyncio.get_running_loop().time() + STOP_BUDGET_S
         flight = self.adapter.flight
-        if flight is not None:
-            # Abort first so the state says so and the loop sends no further setpoint.
-            with contextlib.suppress(Exception):
+        if flight is not None and flight.snapshot().mission_state in ("running", "paused"):
+            # Abort first so the state says so and no setpoint follows the HOLD. Without a
+            # mission nothing is commanded: leaving Flight holds only if in OFFBOARD, so an
+            # operator driving in MANUAL keeps the boat.
+            try:
                 async with asyncio.timeout(HOLD_BUDGET_S):
-                    snap = flight.snapshot()
-                    if snap.mission_state in ("running", "paused"):
-                        await flight.abort()
-                    else:
-                        await flight.vehicle.hold()
+                    await flight.abort()
+            except Exception as exc:
+                log.warning("abort on stop failed (%s); leaving Flight holds", exc)
+        self.adapter.stopping = True
         self.adapter.status_text = "stopped"
         if self.link is not None:
             self.link.state_changed()

@@ -71,6 +71,7 @@ class ErrorCode(StrEnum):
     ZERO_LENGTH_LEG = "zero_length_leg"
     INVALID_STATE = "invalid_state"
     NO_MISSION = "no_mission"
+    TIMEOUT = "timeout"
     VEHICLE_UNAVAILABLE = "vehicle_unavailable"
 
 
@@ -446,7 +447,6 @@ class Telemetry(_Model):
     xte_m: float | None = None
     mission_state: str | None = None
     battery_pct: float | None = None
-    depth_m: float | None = None
 
     def to_json(self) -> bytes:
         """UTF-8 JSON; null stands for absent values (non-finite floats become null too)."""

@@ -67,6 +67,8 @@ OUTBOX_SIZE = 256
 MAX_QUEUED_OUTGOING = 100
 MAX_QUEUED_INCOMING = 256
 STATE_POLL_S = 0.25
+# A command that takes longer is abandoned (Flight aborts and holds on cancellation).
+COMMAND_TIMEOUT_S = 60.0
 _ID_IN_HEAD = re.compile(rb'"id"\s*:\s*"([^"\\]{1,128})"')
 
 
@@ -168,8 +170,10 @@ class MqttLink:
         provider: Provider,
         *,
         client_id: str | None = None,
+        command_timeout_s: float = COMMAND_TIMEOUT_S,
     ) -> None:
         self.cfg = cfg
+        self.command_timeout_s = command_timeout_s
         self.topics = Topics(cfg.prefix)
         self.stats = MqttStats()
         self._handler = handler
@@ -455,7 +459,17 @@ class MqttLink:
         while True:
             command, future = await self._queue.get()
             try:
-                result = await self._handler.handle(command)
+                async with asyncio.timeout(self.command_timeout_s):
+                    result = await self._handler.handle(command)
+            except TimeoutError:
+                log.error("command %s %r timed out", command.command, command.id)  # noqa: TRY400
+                result = Result.failure(
+                    command.id,
+                    ErrorCode.TIMEOUT,
+                    f"the command did not finish within {self.command_timeout_s:g} s; "
+                    "check the vehicle and the state topic before retrying",
+                    command.command,
+                )
             except CommandError as exc:
                 result = Result.failure(command.id, exc.code, exc.message, command.command)
             except Exception:

@@ -44,7 +44,9 @@ class Served:
 
 
 @contextlib.asynccontextmanager
-async def serve(port: int, *, wait: bool = True, **cfg: Any) -> AsyncIterator[Served]:
+async def serve(
+    port: int, *, wait: bool = True, command_timeout_s: float = 60.0, **cfg: Any
+) -> AsyncIterator[Served]:
     """Run an MqttLink against the broker on `port` (connected, if `wait`) until the block ends."""
     options: dict[str, Any] = {
         "host": "127.0.0.1",
@@ -56,7 +58,7 @@ async def serve(port: int, *, wait: bool = True, **cfg: Any) -> AsyncIterator[Se
     options.update(cfg)
     config = MqttConfig(**options)
     flight = FakeFlight()
-    link = MqttLink(config, flight, flight)
+    link = MqttLink(config, flight, flight, command_timeout_s=command_timeout_s)
     task = asyncio.create_task(link.run())
     try:
         if wait:

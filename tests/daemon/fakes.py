@@ -26,10 +26,13 @@ class FakeFlight:
         self.calls: list[Command] = []
         self.mission_state = "idle"
         self.delay_s = 0.0
+        self.hang_ids: set[str] = set()  # commands that never finish
 
     async def handle(self, command: Command) -> Result:
         """Run (record) one command."""
         self.calls.append(command)
+        if command.id in self.hang_ids:
+            await asyncio.Event().wait()
         if self.delay_s:
             await asyncio.sleep(self.delay_s)
         if isinstance(command, MissionStart):

@@ -307,3 +307,17 @@ async def test_cancelled_link_still_says_offline(broker: Broker) -> None:
                 await served.task
         offline = await sub.wait_for(f"{P}/status", where=lambda m: m.payload == b"offline")
         assert offline[-1].qos == 1
+
+
+async def test_a_command_that_hangs_gets_a_timeout_result(broker: Broker) -> None:
+    async with (
+        serve(broker.port, command_timeout_s=0.3) as served,
+        collector(broker.port, [f"{P}/cmd/result"]) as sub,
+    ):
+        served.flight.hang_ids.add("slow")
+        await _command(sub.client, {"id": "slow", "command": "mission.pause"})
+        await _command(sub.client, {"id": "next", "command": "ping"})
+        results = [_json(m) for m in await sub.wait_for(f"{P}/cmd/result", count=2)]
+        assert results[0]["id"] == "slow"
+        assert results[0]["error"]["code"] == "timeout"
+        assert results[1] == {"id": "next", "ok": True, "command": "ping"}
