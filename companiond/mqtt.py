@@ -35,7 +35,7 @@ import re
 import ssl
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import aiomqtt
@@ -67,6 +67,7 @@ OUTBOX_SIZE = 256
 MAX_QUEUED_OUTGOING = 100
 MAX_QUEUED_INCOMING = 256
 STATE_POLL_S = 0.25
+STABLE_CONNECTION_S = 10.0
 # A command that takes longer is abandoned (Flight aborts and holds on cancellation).
 COMMAND_TIMEOUT_S = 60.0
 _ID_IN_HEAD = re.compile(rb'"id"\s*:\s*"([^"\\]{1,128})"')
@@ -156,8 +157,6 @@ class _Reply:
 class _Seen:
     digest: bytes
     future: asyncio.Future[Result]
-    command: str = ""
-    waiters: list[tuple[str | None, bytes | None]] = field(default_factory=list)
 
 
 class MqttLink:
@@ -262,14 +261,16 @@ class MqttLink:
         where = f"{self.cfg.host}:{self.cfg.port}"
         who = f" as {self.cfg.username!r}" if self.cfg.username else ""
         tls = " over TLS" if self.cfg.tls is not None else ""
+        loop = asyncio.get_running_loop()
         while not self._stop.is_set():
+            connected_at: float | None = None
             try:
                 async with self._client() as client:
+                    connected_at = loop.time()
                     self.stats.connects += 1
                     log.info(
                         "MQTT connected to %s%s%s (prefix %s)", where, who, tls, self.topics.prefix
                     )
-                    delay = self.cfg.reconnect_min_s
                     await self._serve(client)
             except* MqttError as group:
                 self.stats.disconnects += 1
@@ -287,6 +288,10 @@ class MqttLink:
                 self._connected.clear()
             if self._stop.is_set():
                 return
+            # Only a connection that lasted resets the backoff: one dropped at once (a
+            # session taken over by a second daemon with the same id) must not spin.
+            if connected_at is not None and loop.time() - connected_at > STABLE_CONNECTION_S:
+                delay = self.cfg.reconnect_min_s
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), delay * random.uniform(0.8, 1.0))
             delay = min(delay * 2.0, self.cfg.reconnect_max_s)
@@ -297,9 +302,17 @@ class MqttLink:
         if self._v5:
             # retain-as-published lets a live retained publish be recognised and refused.
             options = SubscribeOptions(qos=1, retainAsPublished=True)
-            await client.subscribe(topics.cmd, options=options)
+            granted = await client.subscribe(topics.cmd, options=options)
         else:
-            await client.subscribe(topics.cmd, qos=1)
+            granted = await client.subscribe(topics.cmd, qos=1)
+        if _refused(granted):
+            # Telemetry still flows, so stay connected, but say loudly why commands cannot.
+            log.error(
+                "the broker refused the subscription to %s (%s): no command will arrive; "
+                "check the broker's ACL for this account",
+                topics.cmd,
+                granted,
+            )
         if self.cfg.homeassistant_discovery:
             await client.subscribe(f"{self.cfg.homeassistant_prefix}/status", qos=1)
             await self._publish_discovery(client)
@@ -418,7 +431,7 @@ class MqttLink:
             )
             return
         self.stats.commands += 1
-        self._seen[command.id] = _Seen(digest, future, command.command)
+        self._seen[command.id] = _Seen(digest, future)
         while len(self._seen) > ID_CACHE_SIZE:
             _, oldest = self._seen.popitem(last=False)
             # Still pending is impossible here (the queue is far shorter than the cache).
@@ -579,6 +592,15 @@ class MqttLink:
         for topic, config in homeassistant_configs(self.cfg).items():
             await client.publish(topic, json.dumps(config).encode(), qos=1, retain=True)
         log.info("published Home Assistant discovery under %s/", self.cfg.homeassistant_prefix)
+
+
+def _refused(granted: Any) -> bool:
+    """True when a SUBACK refused the subscription (MQTT 3.1.1: 0x80; MQTT 5: codes >= 0x80)."""
+    for code in granted if isinstance(granted, list | tuple) else ():
+        value = getattr(code, "value", code)
+        if isinstance(value, int) and value >= 0x80:
+            return True
+    return False
 
 
 def _as_bytes(payload: Any) -> bytes:

@@ -16,7 +16,11 @@ from companiond.mqtt import MqttLink
 from tests.daemon.broker import ACL, Broker, running_broker
 from tests.daemon.fakes import FakeFlight
 
-USERS = {"companiond": "boat-secret", "operator": "op-secret", "dashboard": "dash-secret"}
+USERS = {
+    "companiond": "boat-secret",
+    "operator": "op-secret",
+    "dashboard": "dash-secret",
+}
 
 
 @pytest.fixture

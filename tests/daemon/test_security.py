@@ -91,3 +91,17 @@ async def test_password_never_reaches_the_logs(
     assert "companiond" in text  # the user name is fine to log
     assert USERS["companiond"] not in text
     assert "wrong-password-xyz" not in text
+
+
+def test_refused_subscriptions_are_recognised() -> None:
+    # mosquitto 2.0 grants a subscription its ACL denies (and filters delivery instead);
+    # other brokers refuse in the SUBACK, which the link reports.
+    from paho.mqtt.packettypes import PacketTypes
+    from paho.mqtt.reasoncodes import ReasonCode
+
+    from companiond.mqtt import _refused
+
+    assert _refused((128,))
+    assert not _refused((1,))
+    assert _refused([ReasonCode(PacketTypes.SUBACK, identifier=0x87)])
+    assert not _refused([ReasonCode(PacketTypes.SUBACK, identifier=1)])
