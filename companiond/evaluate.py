@@ -328,6 +328,37 @@ def truth_track(mission: LoggedMission, truth: Sequence[Mapping[str, Any]]) -> T
     return track
 
 
+def sequential_track(
+    legs: Sequence[tuple[Point, Point]],
+    points: Iterable[tuple[float, float, float]],
+    *,
+    acceptance_radius_m: float = 3.0,
+    mission: str | None = None,
+) -> Track:
+    """Assign (t, n, e) points to legs in order, as a mission would; for runs with no log.
+
+    Leg k is active until a point comes within the acceptance radius of its end or passes
+    it (along-track beyond its length), then k + 1; points after the last leg are dropped.
+    Used to score every mode of a benchmark alike, including the autopilot's own missions.
+    """
+    track = Track(legs=dict(enumerate(legs)), mission=mission)
+    k = 0
+    for t, n, e in points:
+        while k < len(legs):
+            a, b = legs[k]
+            _, along = cross_track(a, b, (n, e))
+            length = math.hypot(b[0] - a[0], b[1] - a[1])
+            if math.hypot(b[0] - n, b[1] - e) <= acceptance_radius_m or along > length:
+                k += 1
+                continue
+            break
+        if k >= len(legs):
+            break
+        a, b = legs[k]
+        track.add(t, n, e, leg=k, a=a, b=b)
+    return track
+
+
 def evaluate_truth(
     truth_path: Path | str,
     log_paths: Iterable[Path | str],

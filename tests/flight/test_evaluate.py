@@ -15,6 +15,7 @@ from companiond.evaluate import (
     _frac_over,
     evaluate_log,
     evaluate_truth,
+    sequential_track,
 )
 from companiond.geo import Origin
 from companiond.recorder import Recorder
@@ -178,3 +179,18 @@ def test_command_prints_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFix
     assert "all" in capsys.readouterr().out
     assert main(["evaluate", str(tmp_path / "missing.jsonl")]) == 2
     assert "cannot open" in capsys.readouterr().err
+
+
+def test_sequential_assignment_follows_the_mission_rule() -> None:
+    legs = [(A, B), (B, C)]
+    pts = [(float(k), float(k), 0.5) for k in range(0, 99)]  # up leg 0, 1 m off
+    pts += [(100.0 + k, 99.0, float(k)) for k in range(0, 100)]  # along leg 1, 1 m off
+    pts += [(300.0, 150.0, 150.0)]  # after the end: dropped
+    tr = sequential_track(legs, pts, acceptance_radius_m=3.0)
+    # Leg 0 ends at the first point within 3 m of B, (98, 0.5); leg 1 at (99, 98), and
+    # everything after the last leg is dropped.
+    assert tr.leg.count(0) == 98
+    assert tr.leg[98] == 1
+    assert len(tr) == 98 + 1 + 98
+    ev = tr.evaluate(skip_m=10.0)
+    assert ev.legs[1].max_abs_xte_m == pytest.approx(1.0)

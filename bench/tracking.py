@@ -1,0 +1,400 @@
+"""Tracking benchmark: the paper's test pattern flown end to end through MAVSDK in the sim.
+
+Every mode flies the same plan in its own simulated boat (`companiond sim` subprocess, its own
+loopback port), with the same seed and forces, through the real daemon code (`Flight`: the
+vehicle link on MAVSDK, the instruments over the sim's pty, the force estimate, the control
+loop at 10 Hz and the recorder) — or, for the autopilot baselines, the PX4-like MISSION mode
+of the sim uploaded through MAVSDK's MissionRaw.
+
+The pattern: an octagon of straight legs (120 m; 50 m with --quick) whose headings step by
+45° relative to the predominant force, at 3 m/s. The forces: wind 7 m/s from 45° with gusts,
+and a 0.5 m/s current setting to 225° (downwind, so wind and current push the same way);
+the current varies in space and time as the sim makes it. Scores use the sim's ground truth
+(GPS noise is not tracking error), assign legs by the mission's own rule (acceptance radius
+or passing the end) for every mode alike, and skip the first 10 m after each turn.
+
+Modes:
+  (a) mission    the autopilot alone: PX4-like MISSION line following (baseline)
+  (b) off        plain offboard waypoints: point-to-point to each leg's end (baseline)
+  (c) reactive   carrot + feed-forward from the live estimate, default effect model
+  (d) trained    as (c), with an effect model trained on (b)'s recorder log
+  (f) floor      the autopilot alone in calm water: the floor navigation noise sets
+
+Run:  .venv/bin/python bench/tracking.py [--quick] [--seed N] [--jobs N]
+                 [--guidance lookahead_m=12 --guidance slip_gain_per_s=0.05 ...]
+Phase 1 runs (a), (b), (c), (f) concurrently (--jobs limits it); phase 2 trains on (b)'s
+log and runs (d). It prints progress, one table, the ratios and the issue-6 targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # for tests.support.sim, the sim launcher the tests use
+
+from companiond.evaluate import Evaluation, read_truth, sequential_track  # noqa: E402
+from companiond.geo import Origin  # noqa: E402
+
+SELF = str(Path(__file__).resolve())
+ORIGIN = Origin(34.05, -81.21)  # the sim's default start point and local origin
+SPEED_M_S = 3.0
+ACCEPTANCE_M = 3.0
+SKIP_M = 10.0
+WIND = {"wind": 7.0, "wind_from": 45.0}
+CURRENT = {"current": 0.5, "current_to": 225.0}
+FORCE_BEARING_DEG = 225.0  # where the predominant force pushes
+SETTLE_S = 6.0  # every mode waits as long after connecting, so the estimate is warm
+MODES: dict[str, str] = {
+    "a": "mission",
+    "b": "off",
+    "c": "reactive",
+    "d": "trained",
+    "f": "floor",
+}
+
+
+def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
+    """Octagon vertices (N, E) from the origin; leg k heads FORCE + 45°·k."""
+    pts = [(0.0, 0.0)]
+    for k in range(legs):
+        h = math.radians(FORCE_BEARING_DEG + 45.0 * k)
+        n, e = pts[-1]
+        pts.append((n + leg_m * math.cos(h), e + leg_m * math.sin(h)))
+    return pts
+
+
+# -- worker side: one mode in one process -----------------------------------------------
+
+
+def _say(**msg: Any) -> None:
+    print(json.dumps(msg), flush=True)
+
+
+async def _worker(job: dict[str, Any]) -> dict[str, Any]:
+    from tests.support.sim import sim_process
+
+    out = Path(job["out"])
+    await asyncio.to_thread(out.mkdir, parents=True, exist_ok=True)
+    truth = out / "truth.jsonl"
+    wps = [ORIGIN.to_geodetic(n, e) for n, e in job["plan"]]
+    async with sim_process(truth=truth, **job["sim"]) as sim:
+        if job["kind"] == "mission":
+            t0, t1, state, stats = await _fly_mission(sim.mavsdk_url, wps, job)
+        else:
+            t0, t1, state, stats = await _fly_offboard(sim.mavsdk_url, sim.pty_path, wps, out, job)
+        await asyncio.sleep(1.5)  # the truth log flushes about once a second
+    return {"t0": t0, "t1": t1, "state": state, "truth": str(truth), "loop": stats}
+
+
+async def _fly_mission(
+    url: str, wps: list[tuple[float, float]], job: dict[str, Any]
+) -> tuple[float, float, str, dict[str, Any] | None]:
+    from companiond.config import VehicleConfig
+    from companiond.vehicle import Vehicle
+
+    async with Vehicle(VehicleConfig(connection=url, connect_timeout_s=20.0)) as v:
+        await v.wait_healthy()
+        await asyncio.sleep(SETTLE_S)
+        await v.arm()
+        t0 = time.time()
+        await v.start_mission_mode(wps, SPEED_M_S, acceptance_radius_m=ACCEPTANCE_M)
+        deadline = time.monotonic() + job["timeout_s"]
+        state = "timeout"
+        while time.monotonic() < deadline:
+            await asyncio.sleep(0.5)
+            if await v.mission_finished():
+                state = "done"
+                break
+        t1 = time.time()
+        await v.hold()
+    return t0, t1, state, None
+
+
+async def _fly_offboard(
+    url: str, pty: str, wps: list[tuple[float, float]], out: Path, job: dict[str, Any]
+) -> tuple[float, float, str, dict[str, Any] | None]:
+    from companiond.config import load_settings
+    from companiond.flight import Flight, guidance_params
+
+    control: dict[str, Any] = {"mode": job["control"]}
+    if job.get("model"):
+        control["effect_model"] = job["model"]
+    settings = load_settings(
+        None,
+        vehicle={"connection": url, "connect_timeout_s": 20.0},
+        sensors=[{"name": "sim", "port": pty, "baudrate": 38400}],
+        recorder={"dir": str(out / "logs")},
+        control=control,
+        mqtt={"enabled": False},
+    )
+    flight = Flight(settings, guidance=guidance_params(settings, **job.get("guidance", {})))
+    legs = len(wps) - 1
+    flight.on_event(
+        lambda kind, text: _say(progress=text, legs=legs) if kind == "mission" else None
+    )
+    async with flight:
+        await flight.vehicle.wait_healthy()
+        await asyncio.sleep(SETTLE_S)
+        flight.loop.reset_stats()
+        mission = flight.build_mission(wps, speed_m_s=SPEED_M_S)
+        t0 = time.time()
+        await flight.start_mission(mission)
+        try:
+            end = await flight.wait_mission_end(or_interrupted=True, timeout_s=job["timeout_s"])
+            state = str(end)
+        except TimeoutError:
+            state = "timeout"
+        t1 = time.time()
+        snap = flight.snapshot()
+        if not mission.finished:
+            await flight.abort()
+    stats = snap.loop.as_dict()
+    stats["fallback_reason"] = snap.fallback_reason
+    stats["effect_model"] = snap.effect_model
+    return t0, t1, state, stats
+
+
+# -- parent side -------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    """One mode's outcome."""
+
+    key: str
+    name: str
+    result: dict[str, Any] | None = None
+    evaluation: Evaluation | None = None
+    error: str | None = None
+
+
+def score(result: dict[str, Any], pts: list[tuple[float, float]]) -> Evaluation:
+    """Cross-track figures of one run, from its truth, by the common rule."""
+    rows = [r for r in read_truth(result["truth"]) if result["t0"] <= float(r["t"]) <= result["t1"]]
+    legs = [(pts[i], pts[i + 1]) for i in range(len(pts) - 1)]
+    pos = [(float(r["t"]), *ORIGIN.to_ned(float(r["lat"]), float(r["lon"]))) for r in rows]
+    track = sequential_track(legs, pos, acceptance_radius_m=ACCEPTANCE_M)
+    return track.evaluate(skip_m=SKIP_M, threshold_m=1.0)
+
+
+async def run_worker(run: Run, job: dict[str, Any], sem: asyncio.Semaphore) -> None:
+    """Run one mode in a subprocess, relaying its progress."""
+    async with sem:
+        started = time.monotonic()
+        print(f"  ({run.key}) {run.name}: starting", flush=True)
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            SELF,
+            "--worker",
+            json.dumps(job),
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        assert proc.stdout is not None
+        assert proc.stderr is not None
+        err_task = asyncio.create_task(proc.stderr.read())
+        async for raw in proc.stdout:
+            with contextlib.suppress(json.JSONDecodeError):
+                msg = json.loads(raw)
+                if "progress" in msg:
+                    el = time.monotonic() - started
+                    print(f"  ({run.key}) {run.name}: {msg['progress']} [{el:.0f} s]", flush=True)
+                elif "result" in msg:
+                    run.result = msg["result"]
+                elif "error" in msg:
+                    run.error = msg["error"]
+        await proc.wait()
+        stderr = (await err_task).decode(errors="replace")
+        if run.result is None and run.error is None:
+            run.error = f"worker exited {proc.returncode}: {stderr[-1500:]}"
+        el = time.monotonic() - started
+        print(f"  ({run.key}) {run.name}: finished in {el:.0f} s", flush=True)
+
+
+def _fmt(v: float | None, spec: str = ".2f") -> str:
+    return "-" if v is None or not math.isfinite(v) else format(v, spec)
+
+
+def _cut(x: float, base: float) -> float | None:
+    return None if not (math.isfinite(x) and math.isfinite(base) and base > 0) else 1 - x / base
+
+
+def report(runs: dict[str, Run]) -> bool:
+    """Print the table, the ratios and the targets; True when every target holds."""
+    print()
+    head = (
+        f"{'mode':<14} {'max m':>7} {'mean m':>7} {'p95 m':>7} {'>1 m':>6} {'path m':>7} "
+        f"{'max/b':>6} {'max/a':>6} {'max/f':>6} {'mean/b':>7} {'jit p99':>8}"
+    )
+    print(head)
+    print("-" * len(head))
+    ev = {k: r.evaluation for k, r in runs.items()}
+
+    def mx(k: str) -> float:
+        e = ev.get(k)
+        return e.overall.max_abs_xte_m if e is not None else math.nan
+
+    def mean(k: str) -> float:
+        e = ev.get(k)
+        return e.overall.mean_abs_xte_m if e is not None else math.nan
+
+    for k, r in runs.items():
+        label = f"({k}) {r.name}"
+        e = r.evaluation
+        if e is None:
+            print(f"{label:<14} failed: {r.error or (r.result or {}).get('state')}")
+            continue
+        o = e.overall
+        loop = (r.result or {}).get("loop") or {}
+        jit = loop.get("period_error_p99_frac")
+        print(
+            f"{label:<14} {_fmt(o.max_abs_xte_m):>7} {_fmt(o.mean_abs_xte_m):>7} "
+            f"{_fmt(o.p95_abs_xte_m):>7} {_fmt(100 * o.frac_over, '.1f'):>5}% "
+            f"{_fmt(o.path_m, '.0f'):>7} {_fmt(o.max_abs_xte_m / mx('b')):>6} "
+            f"{_fmt(o.max_abs_xte_m / mx('a')):>6} {_fmt(o.max_abs_xte_m / mx('f')):>6} "
+            f"{_fmt(o.mean_abs_xte_m / mean('b')):>7} "
+            f"{(_fmt(100 * jit, '.1f') + '%') if jit is not None else '-':>8}"
+        )
+    print()
+    for k in ("c", "d"):
+        rk = runs.get(k)
+        loop = ((rk.result if rk else None) or {}).get("loop") or {}
+        if loop:
+            print(
+                f"({k}) loop: p50 period error {_fmt(1000 * (loop['period_error_p50_s'] or 0))} "
+                f"ms, p99 {_fmt(1000 * (loop['period_error_p99_s'] or 0))} ms, missed "
+                f"{loop['missed_ticks']}, latency p50/p99 "
+                f"{_fmt(1000 * (loop['latency_p50_s'] or 0), '.0f')}/"
+                f"{_fmt(1000 * (loop['latency_p99_s'] or 0), '.0f')} ms, model "
+                f"{loop.get('effect_model', {}).get('name')}"
+            )
+    ok = True
+    print("\ntargets (issue 6), same seed, same run:")
+    for k in ("c", "d"):
+        e = ev.get(k)
+        if e is None:
+            continue
+        checks = [
+            ("max cut vs (b) >= 80%", _cut(mx(k), mx("b")), 0.80, True),
+            ("max cut vs (a) >= 40%", _cut(mx(k), mx("a")), 0.40, True),
+            ("path > 1 m <= 2%", e.overall.frac_over, 0.02, False),
+            ("max <= 1.25 x floor (f)", mx(k) / mx("f") if mx("f") > 0 else None, 1.25, False),
+        ]
+        loop = ((runs[k].result or {}).get("loop")) or {}
+        checks.append(
+            ("loop p99 period error <= 5%", loop.get("period_error_p99_frac"), 0.05, False)
+        )
+        for name, value, target, at_least in checks:
+            good = value is not None and (value >= target if at_least else value <= target)
+            ok &= good
+            shown = (
+                "-" if value is None else f"{100 * value:.1f}%" if "%" in name else f"{value:.2f}"
+            )
+            print(f"  ({k}) {name:<30} {shown:>8}  {'PASS' if good else 'MISS'}")
+    return ok
+
+
+async def main(args: argparse.Namespace) -> int:
+    """Run every mode, score them and print the table."""
+    leg_m = 50.0 if args.quick else 120.0
+    pts = plan(leg_m)
+    guidance = dict(kv.split("=", 1) for kv in args.guidance)
+    gparams: dict[str, Any] = {
+        k: (v.lower() == "true") if v.lower() in ("true", "false") else float(v)
+        for k, v in guidance.items()
+    }
+    base = Path(args.out or tempfile.mkdtemp(prefix="companiond-tracking-"))
+    timeout_s = 8 * leg_m / SPEED_M_S * 2.5 + 60
+    sim_forces = {**WIND, **CURRENT, "seed": args.seed}
+    calm = {"seed": args.seed}
+    jobs: dict[str, dict[str, Any]] = {
+        "a": {"kind": "mission", "sim": sim_forces},
+        "b": {"kind": "offboard", "control": "off", "sim": sim_forces},
+        "c": {"kind": "offboard", "control": "reactive", "sim": sim_forces},
+        "f": {"kind": "mission", "sim": calm},
+    }
+    for k, job in jobs.items():
+        job.update(plan=pts, out=str(base / k), timeout_s=timeout_s, guidance=gparams)
+    runs = {k: Run(k, MODES[k]) for k in ("a", "b", "c", "d", "f")}
+    print(
+        f"tracking benchmark: octagon of {leg_m:.0f} m legs at {SPEED_M_S} m/s, wind "
+        f"{WIND['wind']} m/s from {WIND['wind_from']}°, current {CURRENT['current']} m/s to "
+        f"{CURRENT['current_to']}°, seed {args.seed}; skipping {SKIP_M:.0f} m after turns\n"
+        f"output in {base}\nphase 1: (a) (b) (c) (f)",
+        flush=True,
+    )
+    started = time.monotonic()
+    sem = asyncio.Semaphore(args.jobs)
+    await asyncio.gather(*(run_worker(runs[k], jobs[k], sem) for k in jobs))
+    for k in jobs:
+        if runs[k].result is not None:
+            runs[k].evaluation = score(runs[k].result or {}, pts)
+    print("phase 2: train on (b)'s log, then (d)", flush=True)
+    model_path = base / "effect.skops"
+    try:
+        from companiond.control.effect import train_from_logs
+
+        _, fit, _ = train_from_logs(
+            [base / "b" / "logs"], model_path, progress=lambda m: print(f"  train: {m}")
+        )
+        print(f"  train: {json.dumps(fit.as_dict(), default=str)[:400]}")
+        job = {
+            "kind": "offboard",
+            "control": "reactive",
+            "model": str(model_path),
+            "sim": sim_forces,
+            "plan": pts,
+            "out": str(base / "d"),
+            "timeout_s": timeout_s,
+            "guidance": gparams,
+        }
+        await run_worker(runs["d"], job, sem)
+        if runs["d"].result is not None:
+            runs["d"].evaluation = score(runs["d"].result or {}, pts)
+    except Exception as exc:
+        runs["d"].error = f"training failed: {exc}"
+    runs = {k: runs[k] for k in ("a", "b", "c", "d", "f")}
+    ok = report(runs)
+    print(f"\n{time.monotonic() - started:.0f} s in all")
+    return 0 if ok else 1
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="50 m legs instead of 120 m")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--jobs", type=int, default=4, help="modes flown at once (default 4)")
+    p.add_argument("--out", help="keep logs and truth here (default: a temp directory)")
+    p.add_argument(
+        "--guidance", action="append", default=[], help="GuidanceParams override, key=value"
+    )
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+if __name__ == "__main__":
+    ns = parse()
+    if ns.worker:
+        logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+        try:
+            res = asyncio.run(_worker(json.loads(ns.worker)))
+        except Exception as exc:
+            _say(error=f"{type(exc).__name__}: {exc}")
+            raise SystemExit(1) from exc
+        _say(result=res)
+        raise SystemExit(0)
+    raise SystemExit(asyncio.run(main(ns)))
