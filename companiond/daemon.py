@@ -76,7 +76,6 @@ class FlightAdapter:
         self.settings = settings
         self.flight: Flight | None = None  # while the vehicle is up
         self.status_text = "starting"
-        self.mqtt_stats: dict[str, int] = {}
         self._mission_commands: dict[str, str] = {}  # mission id → the command id that started it
         self._snap: FlightSnapshot | None = None
         self._last_state: State | None = None
@@ -256,7 +255,6 @@ class Daemon:
         self.exit_code = 0
         self._stop = asyncio.Event()
         self._ready = asyncio.Event()
-        self._ticks = 0
         self._last_watchdog = 0.0
         self._watchdog_every = (self.notifier.watchdog_s or 0.0) / 4.0
 
@@ -289,7 +287,9 @@ class Daemon:
                     mqtt_task = tg.create_task(self.link.run(), name="mqtt")
                     watcher = tg.create_task(self._sample_watch(self.link), name="samples")
                 flight_task = tg.create_task(self._fly_guarded(), name="flight")
+                idle = tg.create_task(self._idle_watchdog(), name="idle watchdog")
                 await self._stop.wait()
+                idle.cancel()
                 if watcher is not None:
                     watcher.cancel()
                 await self._shutdown(flight_task, mqtt_task)
@@ -340,12 +340,21 @@ class Daemon:
                 mqtt_task.cancel()
 
     def _on_tick(self) -> None:
-        self._ticks += 1
         # WATCHDOG=1 comes from the loop itself: no tick, no ping, systemd restarts us.
         if self._watchdog_every > 0.0:
             now = time.monotonic()
             if now - self._last_watchdog >= self._watchdog_every:
                 self._last_watchdog = now
+                self.notifier.watchdog()
+
+    async def _idle_watchdog(self) -> None:
+        # While there is no control loop (the autopilot is being retried after a loss), the
+        # event loop itself is what systemd watches; the loop's tick takes over once it runs.
+        if self._watchdog_every <= 0.0:
+            return
+        while True:
+            await asyncio.sleep(self._watchdog_every)
+            if self.adapter.flight is None:
                 self.notifier.watchdog()
 
     def _on_event(self, kind: str, text: str) -> None:

@@ -170,9 +170,11 @@ async def test_mission_over_mqtt_survives_a_broker_restart_and_abort_holds(
             async with daemon_process(config, env) as proc:
                 await _mission_with_broker_restart(broker, sim, proc)
             lines = notify_listener.lines()
-            assert lines.count("WATCHDOG=1") >= 5  # ~2 Hz from the loop's tick
-            assert "STOPPING=1" in lines
-            assert lines.index("READY=1") < lines.index("STOPPING=1")
+            ready, stopping = lines.index("READY=1"), lines.index("STOPPING=1")
+            assert ready < stopping
+            # ~2 Hz (WATCHDOG_USEC / 4) from the control loop's tick while flying.
+            assert lines[ready:stopping].count("WATCHDOG=1") >= 10
+            assert any(line.startswith("STATUS=flying") for line in lines)
         finally:
             listen.cancel()
             with contextlib.suppress(asyncio.CancelledError):
