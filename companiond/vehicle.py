@@ -87,6 +87,10 @@ _MAV_CMD_DO_CHANGE_SPEED: Final = 178
 _SPEED_TYPE_GROUND: Final = 1
 
 
+# hold() ends these (ours); other modes belong to a pilot or a failsafe.
+_MODES_WE_HOLD_FROM: Final = frozenset({"OFFBOARD", "MISSION"})
+
+
 class VehicleError(RuntimeError):
     """The autopilot could not be reached or refused a command; the message says which."""
 
@@ -582,13 +586,17 @@ class Vehicle:
         log.info("offboard started")
 
     async def hold(self) -> None:
-        """Stop offboard (PX4 then holds) or command HOLD; idempotent; confirm from telemetry.
+        """Stop offboard (PX4 then holds) or pause our MISSION; idempotent; confirm it.
 
-        Raises VehicleError when the link is down or PX4 refuses; the watchdog then keeps
-        guarding, so a loop that stops kicking still ends offboard.
+        Modes the daemon did not put the boat in (MANUAL, POSCTL, RTL, ...: a pilot or a
+        failsafe) are left alone. Raises VehicleError when the link is down or PX4 refuses;
+        the watchdog then keeps guarding, so a loop that stops kicking still ends offboard.
         """
-        if not self._offboard_wanted and self._flight_mode == "HOLD":
+        mode = self._flight_mode
+        if not self._offboard_wanted and mode not in _MODES_WE_HOLD_FROM:
             self._watchdog.disarm()
+            if mode != "HOLD":
+                log.warning("not commanding HOLD: PX4 is in %s, which is not ours to end", mode)
             return
         self._require_link("hold")
         # The caller may be the control loop itself, which does not kick while it waits here.
@@ -688,7 +696,7 @@ class Vehicle:
         h = self._health
         if h is None:
             return ["no health report yet"]
-        missing = []
+        missing = [] if self.connected else ["the link is down"]
         if not h.is_global_position_ok:
             missing.append("no global position")
         if not h.is_home_position_ok:

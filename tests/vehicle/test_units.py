@@ -186,3 +186,18 @@ async def test_a_failing_stream_is_logged_and_restarted(caplog: pytest.LogCaptur
     assert got[:2] == [2, 3]
     assert "telemetry stream test failed" in caplog.text
     assert "telemetry stream test ended" in caplog.text
+
+
+@pytest.mark.parametrize("mode", ["MANUAL", "POSCTL", "RTL", "HOLD"])
+async def test_hold_leaves_pilot_and_failsafe_modes_alone(mode: str) -> None:
+    # Nothing is sent (there is no link at all here), and no error: not ours to end.
+    v = Vehicle(VehicleConfig())
+    v._flight_mode = mode
+    await v.hold()
+
+
+async def test_hold_of_our_modes_needs_the_link() -> None:
+    v = Vehicle(VehicleConfig())
+    v._flight_mode = "MISSION"
+    with pytest.raises(VehicleError, match="cannot hold"):
+        await v.hold()
