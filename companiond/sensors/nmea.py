@@ -32,7 +32,6 @@ splitting here is short and about 5x faster (100 000/s).
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Callable
 from typing import Final, Literal
 
@@ -54,10 +53,10 @@ MAX_SPEED_M_S: Final = 100.0
 MAX_DEPTH_M: Final = 12_000.0
 MAX_OFFSET_M: Final = 100.0
 
-# NMEA numbers are plain decimals. float() alone would also take "nan", "1e5" or "1_0".
-_NUMBER: Final = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)")
-_HEX2: Final = re.compile(r"[0-9A-Fa-f]{2}")
-_START: Final = b"$!"
+# Every two-digit checksum field, either case, to its value: one dict lookup per line.
+_HEX2: Final[dict[str, int]] = {
+    a + b: int(a + b, 16) for a in "0123456789ABCDEFabcdef" for b in "0123456789ABCDEFabcdef"
+}
 
 
 class NmeaError(ValueError):
@@ -177,11 +176,12 @@ def parse_sentence(line: bytes | str, t: float, port: str) -> Reading | None:
     if star < 0:
         raise NmeaError("checksum", "no checksum ('*hh' missing)")
     given = text[star + 1 :]
-    if not _HEX2.fullmatch(given):
+    got = _HEX2.get(given)
+    if got is None:
         raise NmeaError("checksum", f"checksum field {given!r} is not two hex digits")
     body = text[1:star]
     want = checksum(body)
-    if int(given, 16) != want:
+    if got != want:
         raise NmeaError("checksum", f"checksum {given.upper()} should be {want:02X}")
     fields = body.split(",")
     address = fields[0]
@@ -203,7 +203,10 @@ def _num(fields: list[str], i: int, name: str) -> float | None:
     s = fields[i]
     if not s:
         return None
-    if not _NUMBER.fullmatch(s):
+    # NMEA numbers are plain decimals; float() alone would also take "nan", "1e5" or "1_0".
+    # (Cheaper than a regex; the line is known to be ASCII, so isdigit() means 0-9.)
+    digits = s[1:] if s[0] in "+-" else s
+    if not digits.replace(".", "", 1).isdigit():
         raise NmeaError("malformed", f"{fields[0]}: {name} {s!r} is not a number")
     v = float(s)
     if not math.isfinite(v):

@@ -22,6 +22,7 @@ import contextlib
 import dataclasses
 import functools
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -309,15 +310,9 @@ class SerialLineSource:
         if _has_no_fd(self.config.port):
             await self._threaded_session()
             return
-        loop = asyncio.get_running_loop()
-        cfg = self.config
         protocol = _Protocol(self)
         opening: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]
-        opening = asyncio.ensure_future(
-            serial_asyncio_fast.create_serial_connection(
-                loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
-            )
-        )
+        opening = asyncio.ensure_future(self._open_transport(protocol))
         try:
             # The open runs in a worker thread and cannot be interrupted; shield it so a
             # stop during a slow open still gets the port back and closes it.
@@ -335,6 +330,25 @@ class SerialLineSource:
                 with contextlib.suppress(Exception, asyncio.CancelledError):
                     await asyncio.wait_for(asyncio.shield(protocol.lost), 2.0)
         raise ConnectionError(str(exc) if exc else "the device closed the connection")
+
+    async def _open_transport(
+        self, protocol: _Protocol
+    ) -> tuple[asyncio.BaseTransport, asyncio.Protocol]:
+        loop = asyncio.get_running_loop()
+        cfg = self.config
+        if "://" in cfg.port or os.name != "posix":
+            # socket:// becomes a native asyncio TCP connection inside serial_asyncio_fast.
+            return await serial_asyncio_fast.create_serial_connection(
+                loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
+            )
+        port = await loop.run_in_executor(
+            None, functools.partial(_LoopSerial, cfg.port, baudrate=cfg.baudrate)
+        )
+        try:
+            return await serial_asyncio_fast.connection_for_serial(loop, lambda: protocol, port)
+        except BaseException:
+            port.close()
+            raise
 
     async def _threaded_session(self) -> None:
         """One connection to a pyserial URL without a file descriptor (rfc2217://, ...).
@@ -387,6 +401,34 @@ class SerialLineSource:
             with contextlib.suppress(Exception, asyncio.CancelledError):
                 await asyncio.wait_for(asyncio.to_thread(port.close), 3.0)
         raise ConnectionError(str(exc) if exc else "the reader stopped")
+
+
+class _LoopSerial(serial.Serial):  # type: ignore[misc]
+    """pyserial's POSIX port, read the way an event loop reads: one os.read per readiness.
+
+    serial_asyncio_fast calls read() only after the loop has seen the fd readable, yet
+    pyserial's read() select()s again and builds Timeout objects: about a fifth of the
+    readers' CPU in bench/nmea.py. Opening, termios setup and closing stay pyserial's; the
+    errors are reported as pyserial reports them, including an unplugged adapter's
+    "readable but no data".
+    """
+
+    def read(self, size: int = 1) -> bytes:
+        """Up to `size` bytes that are already waiting; b"" when none are."""
+        if not self.is_open:
+            raise serial.PortNotOpenError()
+        try:
+            data = os.read(self.fd, size)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError as exc:
+            raise serial.SerialException(f"read failed: {exc}") from exc
+        if not data:
+            raise serial.SerialException(
+                "device reports readiness to read but returned no data "
+                "(device disconnected or multiple access on port?)"
+            )
+        return data
 
 
 def _close_when_open(fut: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]) -> None:
