@@ -198,21 +198,27 @@ class SensorHub:
         """Log each port's status changes, so a silent instrument is reported, once."""
         while True:
             await asyncio.sleep(WATCH_INTERVAL_S)
-            now = time.monotonic()
-            for name, status in self.port_status(now).items():
-                before = self._status.get(name)
-                if status == before:
-                    continue
-                # Give every port one max_age after start before calling it absent.
-                if before is None and status != "ok" and now - self._started < self.max_age(name):
-                    continue
-                self._status[name] = status
-                src = self._sources[name]
-                if status == "ok":
-                    log.info("%s: readings arriving", name)
-                else:
-                    c = src.counters()
-                    log.warning("%s (%s): %s; %s", name, src.config.port, status, _why(status, c))
+            try:
+                self._report_changes(time.monotonic())
+            except Exception:
+                # It shares the TaskGroup with the readers: a bug here must not stop them.
+                log.exception("sensor status watch failed; the readers carry on")
+
+    def _report_changes(self, now: float) -> None:
+        for name, status in self.port_status(now).items():
+            before = self._status.get(name)
+            if status == before:
+                continue
+            # Give every port one max_age after start before calling it absent.
+            if before is None and status != "ok" and now - self._started < self.max_age(name):
+                continue
+            self._status[name] = status
+            src = self._sources[name]
+            if status == "ok":
+                log.info("%s: readings arriving", name)
+            else:
+                c = src.counters()
+                log.warning("%s (%s): %s; %s", name, src.config.port, status, _why(status, c))
 
 
 def _why(status: PortStatus, c: PortCounters) -> str:
