@@ -113,7 +113,18 @@ async def test_offboard_reaches_a_point_then_holds(sim: SimProcess) -> None:
         assert "watchdog" not in events.kinds()
 
 
-async def test_stalled_event_loop_is_caught_by_the_watchdog_thread(sim: SimProcess) -> None:
+def busy(seconds: float) -> None:
+    """Hold the GIL as much as pure Python can: a loop that computes and never waits."""
+    end = time.monotonic() + seconds
+    x = 0.0
+    while time.monotonic() < end:
+        x = math.sin(x) + 1.0
+
+
+@pytest.mark.parametrize("stall", ["sleep", "busy"])
+async def test_stalled_event_loop_is_caught_by_the_watchdog_thread(
+    sim: SimProcess, stall: str
+) -> None:
     events = Events()
     async with Vehicle(vehicle_config(sim)) as v:
         v.on_event(events)
@@ -124,7 +135,10 @@ async def test_stalled_event_loop_is_caught_by_the_watchdog_thread(sim: SimProce
         v.kick()
         deadline = time.time() + v.watchdog_timeout_s
         # The control loop blocks the whole event loop: no asyncio task can run now.
-        time.sleep(3.0)  # noqa: ASYNC251 - the stall is the point of this test
+        if stall == "sleep":
+            time.sleep(3.0)  # noqa: ASYNC251 - the stall is the point of this test
+        else:
+            busy(3.0)
         truth = await truth_after(sim, deadline - 0.5)
         holds = [r for r in truth if r["mode"] == "HOLD"]
         assert holds, f"the sim never went HOLD: {[r['mode'] for r in truth]}"
