@@ -229,7 +229,11 @@ class Watchdog:
 
 
 class Vehicle:
-    """The PX4 link through MAVSDK: telemetry snapshot, offboard setpoints, HOLD, watchdog."""
+    """The PX4 link through MAVSDK: telemetry snapshot, offboard setpoints, HOLD, watchdog.
+
+    Enter it once (`async with`). Use it from the event loop's thread; only `kick()` is
+    also safe from other threads.
+    """
 
     def __init__(self, cfg: VehicleConfig, *, rate_hz: float = 10.0) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
@@ -430,6 +434,8 @@ class Vehicle:
         if self._system is None:
             return False
         fresh = time.monotonic() - self._last_rx < self._cfg.heartbeat_timeout_s
+        # The asyncio System wraps the native one; its own is_connected() is a coroutine,
+        # the native call is a cheap non-blocking read of MAVSDK's heartbeat state.
         return fresh and bool(self._system._system.is_connected())
 
     @property
