@@ -192,6 +192,8 @@ def fly_leg(
                     "water": instruments.water,
                     "setpoint": {"speed_m_s": target[2]},
                     "mission": f"{leg}",
+                    "leg_a": list(la),
+                    "leg_b": list(lb),
                 }
             )
         world.advance(DT)

@@ -56,7 +56,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from companiond import __version__
+from companiond import __version__, geo
 from companiond.control.forces import ForceEstimate
 
 log = logging.getLogger(__name__)
@@ -422,6 +422,13 @@ def load_effect_model(path: str | Path) -> LinearEffectModel:
     return model
 
 
+def _pair(v: Any) -> tuple[float, float] | None:
+    if not isinstance(v, list | tuple) or len(v) != 2:
+        return None
+    a, b = _num(v[0]), _num(v[1])
+    return None if a is None or b is None else (a, b)
+
+
 def _num(v: Any) -> float | None:
     if isinstance(v, bool) or not isinstance(v, int | float):
         return None
@@ -432,6 +439,9 @@ def _num(v: Any) -> float | None:
 TRAINING_MODES: frozenset[str] = frozenset({"OFFBOARD", "MISSION"})
 # A water-speed reading older than this does not describe the sample's motion (s).
 MAX_WATER_AGE_S = 2.0
+# A heading further than this from the leg's bearing is a turn, not a crab (rad): the drift
+# of a turning hull is its sway dynamics, not the forces.
+MAX_CRAB_RAD = math.radians(35.0)
 # `auto` picks the water reference when at least this share of usable samples has one.
 AUTO_WATER_SHARE = 0.9
 
@@ -464,6 +474,11 @@ def training_row(sample: Mapping[str, Any], *, min_sog_m_s: float = 0.5) -> Trai
         return "no_velocity_or_heading"
     if math.hypot(vn, ve) < min_sog_m_s:
         return "not_moving"
+    leg_a, leg_b = _pair(sample.get("leg_a")), _pair(sample.get("leg_b"))
+    if leg_a is not None and leg_b is not None:
+        dn, de = leg_b[0] - leg_a[0], leg_b[1] - leg_a[1]
+        if math.hypot(dn, de) > 0 and abs(geo.wrap_pi(h - math.atan2(de, dn))) > MAX_CRAB_RAD:
+            return "turning"
     wn, we = _num(force.get("wind_n")), _num(force.get("wind_e"))
     cn, ce = _num(force.get("current_n")), _num(force.get("current_e"))
     if not force.get("wind_valid") or wn is None or we is None:

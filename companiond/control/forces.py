@@ -26,7 +26,13 @@ run of ``reinit_after`` consecutive rejections means the world changed (or the f
 wrong), so the filter restarts from the new readings rather than rejecting them forever.
 The uncertainty is the robust spread of the innovations over the square root of the filter's
 effective sample count. An input silent (or rejected) for ``max_age_s`` makes that part of
-the estimate absent, with a reason: never a silent zero.
+the estimate absent, with a reason: never a silent zero. After such a silence the filter
+starts afresh, and a part counts as present only once ``min_samples`` readings have come in
+since its (re)start.
+
+The VHW (partial) current is filtered as the vector of its along-hull projections; while the
+hull turns, that average under-reads the current, which is one more reason reactive control
+treats a partial current as unknown across the track.
 """
 
 from __future__ import annotations
@@ -60,6 +66,8 @@ class ForceParams:
     current_sigma_floor_m_s: float = 0.1
     # Readings accepted unconditionally after a (re)start, while the spread is learnt.
     warmup_samples: int = 5
+    # Readings needed after a (re)start before that part of the estimate counts as present.
+    min_samples: int = 3
     # After this many consecutive rejections the filter restarts from the new readings.
     reinit_after: int = 5
     # Time constant of the robust spread estimate (s); longer than tau so gusts widen the gate.
@@ -83,8 +91,10 @@ class ForceParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ForceParams.{name} must be finite and positive, got {value}")
-        if self.reinit_after < 1 or self.warmup_samples < 1:
-            raise ValueError("ForceParams.reinit_after and warmup_samples must be at least 1")
+        if self.reinit_after < 1 or self.warmup_samples < 1 or self.min_samples < 1:
+            raise ValueError(
+                "ForceParams.reinit_after, warmup_samples and min_samples must be at least 1"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,6 +224,9 @@ class VectorFilter:
     sigma_floor: float
     warmup: int
     reinit_after: int
+    # A gap longer than this between accepted samples restarts the filter: after a silence
+    # the old estimate is not trusted, and the new one has to settle again.
+    max_gap_s: float = math.inf
     n: float = 0.0
     e: float = 0.0
     # Sums of weights and squared weights: their ratio is the effective sample count.
@@ -264,6 +277,8 @@ class VectorFilter:
         if self.t is not None and t < self.t:
             # Out-of-order readings (two ports, one late) are folded in as if simultaneous.
             t = self.t
+        if self.t is not None and t - self.t > self.max_gap_s:
+            self.reset()
         innovation = math.hypot(vn - self.n, ve - self.e) if self.accepted else 0.0
         gated = self.accepted >= self.warmup and innovation > self.gate_k * self.spread
         if gated:
@@ -321,6 +336,7 @@ class ForceEstimator:
             sigma_floor=floor,
             warmup=p.warmup_samples,
             reinit_after=p.reinit_after,
+            max_gap_s=p.max_age_s,
         )
 
     def _motion_ok(self, vel_n: float, vel_e: float, heading_rad: float) -> bool:
@@ -383,16 +399,30 @@ class ForceEstimator:
         self._water_problem = "water-speed readings rejected as outliers"
         return False
 
-    def _fresh(self, filt: VectorFilter, now: float) -> bool:
+    def _recent(self, filt: VectorFilter, now: float) -> bool:
         return filt.t is not None and now - filt.t <= self.params.max_age_s
 
+    def _fresh(self, filt: VectorFilter, now: float) -> bool:
+        return self._recent(filt, now) and filt.accepted >= self.params.min_samples
+
     def _absent_reason(
-        self, what: str, instrument: str, seen: float | None, problem: str | None, now: float
+        self,
+        what: str,
+        instrument: str,
+        now: float,
+        *,
+        seen: float | None,
+        problem: str | None,
+        filters: tuple[VectorFilter, ...],
     ) -> str:
         if seen is None:
             return f"no {what} reading yet"
         if now - seen > self.params.max_age_s:
             return f"{instrument} silent for {now - seen:.1f} s"
+        settling = [f for f in filters if self._recent(f, now)]
+        if problem is None and settling:
+            n = max(f.accepted for f in settling)
+            return f"{what} estimate settling ({n} of {self.params.min_samples} readings)"
         return problem or f"{what} readings not usable"
 
     def estimate(self, now: float) -> ForceEstimate:
@@ -402,7 +432,12 @@ class ForceEstimator:
         if not wind_ok:
             reasons.append(
                 self._absent_reason(
-                    "wind", "wind instrument", self._wind_seen, self._wind_problem, now
+                    "wind",
+                    "wind instrument",
+                    now,
+                    seen=self._wind_seen,
+                    problem=self._wind_problem,
+                    filters=(self._wind,),
                 )
             )
         full_ok = self._fresh(self._water_full, now)
@@ -414,9 +449,10 @@ class ForceEstimator:
                 self._absent_reason(
                     "water-speed",
                     "water-speed instrument",
-                    self._water_seen,
-                    self._water_problem,
                     now,
+                    seen=self._water_seen,
+                    problem=self._water_problem,
+                    filters=(self._water_full, self._water_along),
                 )
             )
         return ForceEstimate(

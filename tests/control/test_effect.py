@@ -347,11 +347,16 @@ def test_training_set_skips_unusable_samples_by_reason() -> None:
         {**sample(), "force": None},
         {**sample(), "vn": None},
         sample(mission="m2"),
+        # Heading east on a northbound leg: turning, not crabbing.
+        {**sample(heading=math.pi / 2), "leg_a": [0.0, 0.0], "leg_b": [100.0, 0.0]},
+        # A 20° crab on the same leg is fine.
+        {**sample(heading=math.radians(20)), "leg_a": [0.0, 0.0], "leg_b": [100.0, 0.0]},
     ]
     ts = training_set_from_samples(samples)
     assert ts.reference == "commanded"
-    assert ts.n_samples == 2
+    assert ts.n_samples == 3
     assert ts.skipped == {
+        "turning": 1,
         "not_offboard_or_mission": 1,
         "not_moving": 1,
         "no_commanded_speed": 1,
@@ -360,7 +365,7 @@ def test_training_set_skips_unusable_samples_by_reason() -> None:
         "no_force": 1,
         "no_velocity_or_heading": 1,
     }
-    assert ts.groups.tolist() == [0, 1]
+    assert ts.groups.tolist() == [0, 1, 0]
 
 
 def write_log(directory: Path, n: int, seed: int, mission: str) -> None:

@@ -233,9 +233,18 @@ def test_stale_wind_is_absent_with_reason_never_zero() -> None:
     assert f.wind_from_deg is None
     assert f.reason is not None
     assert "wind instrument silent" in f.reason
-    # Coming back, it is valid again.
-    feed_true_wind(est, 2.0, 1.0, 20.0)
-    assert est.estimate(20.0).wind_valid
+    # Coming back, it restarts and settles on min_samples readings before it counts.
+    feed_true_wind(est, 5.0, 1.0, 20.0)
+    f = est.estimate(20.0)
+    assert not f.wind_valid
+    assert f.reason is not None
+    assert "wind estimate settling (1 of 3 readings)" in f.reason
+    feed_true_wind(est, 5.0, 1.0, 20.5)
+    feed_true_wind(est, 5.0, 1.0, 21.0)
+    f = est.estimate(21.0)
+    assert f.wind_valid
+    # The restart forgot the old 2 m/s north entirely.
+    assert f.wind_n == pytest.approx(5.0)
 
 
 def test_non_finite_readings_are_refused_with_reason() -> None:
