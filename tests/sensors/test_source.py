@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import os
+import random
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -11,7 +13,7 @@ from typing import Any
 import pytest
 
 from companiond.config import SensorConfig
-from companiond.sensors.nmea import with_checksum
+from companiond.sensors.nmea import parse_sentence, with_checksum
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
 from companiond.sensors.source import SerialLineSource
 from tests.sensors.conftest import Pty, wait_for
@@ -266,3 +268,46 @@ async def test_a_failing_recorder_does_not_stop_the_readings(
             await asyncio.sleep(0.02)
         await wait_for(lambda: len(got) == 3, "3 readings despite the recorder")
     assert sum("recording a line failed" in r.message for r in caplog.records) == 1
+
+
+async def test_salt_water_bit_flips_are_never_accepted(ptys: Callable[[], Pty]) -> None:
+    """Single-bit errors anywhere in a sentence: every intact line arrives, no damaged one."""
+    rng = random.Random(20261214)
+    originals = [
+        with_checksum(f"WIMWV,{rng.uniform(0, 359):.1f},R,{rng.uniform(0, 30):.1f},N,A").encode()
+        if i % 3
+        else with_checksum(
+            f"VWVBW,{rng.uniform(-1, 5):.2f},{rng.uniform(-1, 1):.2f},A,,,V"
+        ).encode()
+        for i in range(600)
+    ]
+    damaged = set(rng.sample(range(len(originals)), 200))
+    stream = bytearray()
+    for i, original in enumerate(originals):
+        line = bytearray(original)
+        if i in damaged:
+            pos = rng.randrange(len(line))  # anywhere from '$' to the checksum's last digit
+            line[pos] ^= 1 << rng.randrange(8)
+        stream += line + b"\r\n"
+    want = [
+        parse_sentence(line, 0.0, "weathershield")
+        for i, line in enumerate(originals)
+        if i not in damaged
+    ]
+
+    pty = ptys()
+    got: list[Reading] = []
+    async with SerialLineSource(_cfg(pty.path), got.append) as src:
+        await wait_for(lambda: src.counters().connected, "the port to open")
+        for i in range(0, len(stream), 512):
+            pty.write(bytes(stream[i : i + 512]))
+            await asyncio.sleep(0.005)  # let the reader drain the pty's 4 KiB buffer
+        await wait_for(lambda: len(got) >= len(want), f"{len(want)} readings")
+        await asyncio.sleep(0.1)
+        c = src.counters()
+    assert [dataclasses.replace(r, t=0.0) for r in got] == want
+    assert c.parsed == len(want)
+    rejected = c.bad_checksum + c.non_ascii + c.malformed + c.unknown_sentence
+    assert rejected <= len(damaged)
+    # A flipped '$' turns a line into noise before any start delimiter: dropped, not a line.
+    assert rejected >= len(damaged) - 20
