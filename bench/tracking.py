@@ -140,7 +140,11 @@ async def _fly_offboard(
         control=control,
         mqtt={"enabled": False},
     )
-    flight = Flight(settings, guidance=guidance_params(settings, **job.get("guidance", {})))
+    flight = Flight(
+        settings,
+        guidance=guidance_params(settings, **job.get("guidance", {})),
+        **job.get("loop", {}),
+    )
     legs = len(wps) - 1
     flight.on_event(
         lambda kind, text: _say(progress=text, legs=legs) if kind == "mission" else None
@@ -222,6 +226,14 @@ async def run_worker(run: Run, job: dict[str, Any], sem: asyncio.Semaphore) -> N
             run.error = f"worker exited {proc.returncode}: {stderr[-1500:]}"
         el = time.monotonic() - started
         print(f"  ({run.key}) {run.name}: finished in {el:.0f} s", flush=True)
+
+
+def _overrides(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        out[k] = (v.lower() == "true") if v.lower() in ("true", "false") else float(v)
+    return out
 
 
 def _fmt(v: float | None, spec: str = ".2f") -> str:
@@ -307,19 +319,45 @@ def report(runs: dict[str, Run]) -> bool:
     return ok
 
 
+async def _phase2(
+    runs: dict[str, Run],
+    job: dict[str, Any],
+    base: Path,
+    sem: asyncio.Semaphore,
+    pts: list[tuple[float, float]],
+) -> None:
+    """Train the effect model on (b)'s log, then fly (d) with it."""
+    from companiond.control.effect import train_from_logs
+
+    print("phase 2: train on (b)'s log, then (d)", flush=True)
+    model_path = base / "effect.skops"
+    try:
+        _, fit, _ = await asyncio.to_thread(
+            train_from_logs,
+            [base / "b" / "logs"],
+            model_path,
+            progress=lambda m: print(f"  train: {m}"),
+        )
+    except Exception as exc:
+        runs["d"].error = f"training failed: {exc}"
+        return
+    print(f"  train: {json.dumps(fit.as_dict(), default=str)[:400]}")
+    await run_worker(runs["d"], {**job, "model": str(model_path)}, sem)
+    if runs["d"].result is not None:
+        runs["d"].evaluation = score(runs["d"].result or {}, pts)
+
+
 async def main(args: argparse.Namespace) -> int:
     """Run every mode, score them and print the table."""
     leg_m = 50.0 if args.quick else 120.0
     pts = plan(leg_m)
-    guidance = dict(kv.split("=", 1) for kv in args.guidance)
-    gparams: dict[str, Any] = {
-        k: (v.lower() == "true") if v.lower() in ("true", "false") else float(v)
-        for k, v in guidance.items()
-    }
+    gparams = _overrides(args.guidance)
+    lparams = _overrides(args.loop)
     base = Path(args.out or tempfile.mkdtemp(prefix="companiond-tracking-"))
     timeout_s = 8 * leg_m / SPEED_M_S * 2.5 + 60
-    sim_forces = {**WIND, **CURRENT, "seed": args.seed}
-    calm = {"seed": args.seed}
+    # Every boat starts pointing down the first leg.
+    sim_forces = {**WIND, **CURRENT, "seed": args.seed, "heading": FORCE_BEARING_DEG}
+    calm = {"seed": args.seed, "heading": FORCE_BEARING_DEG}
     jobs: dict[str, dict[str, Any]] = {
         "a": {"kind": "mission", "sim": sim_forces},
         "b": {"kind": "offboard", "control": "off", "sim": sim_forces},
@@ -327,7 +365,7 @@ async def main(args: argparse.Namespace) -> int:
         "f": {"kind": "mission", "sim": calm},
     }
     for k, job in jobs.items():
-        job.update(plan=pts, out=str(base / k), timeout_s=timeout_s, guidance=gparams)
+        job.update(plan=pts, out=str(base / k), timeout_s=timeout_s, guidance=gparams, loop=lparams)
     runs = {k: Run(k, MODES[k]) for k in ("a", "b", "c", "d", "f")}
     print(
         f"tracking benchmark: octagon of {leg_m:.0f} m legs at {SPEED_M_S} m/s, wind "
@@ -337,35 +375,27 @@ async def main(args: argparse.Namespace) -> int:
         flush=True,
     )
     started = time.monotonic()
+    wanted = set(args.modes.split(","))
+    jobs = {k: j for k, j in jobs.items() if k in wanted}
     sem = asyncio.Semaphore(args.jobs)
     await asyncio.gather(*(run_worker(runs[k], jobs[k], sem) for k in jobs))
     for k in jobs:
         if runs[k].result is not None:
             runs[k].evaluation = score(runs[k].result or {}, pts)
-    print("phase 2: train on (b)'s log, then (d)", flush=True)
-    model_path = base / "effect.skops"
-    try:
-        from companiond.control.effect import train_from_logs
-
-        _, fit, _ = train_from_logs(
-            [base / "b" / "logs"], model_path, progress=lambda m: print(f"  train: {m}")
-        )
-        print(f"  train: {json.dumps(fit.as_dict(), default=str)[:400]}")
+    if "d" in wanted and runs["b"].result is not None:
         job = {
             "kind": "offboard",
             "control": "reactive",
-            "model": str(model_path),
             "sim": sim_forces,
             "plan": pts,
             "out": str(base / "d"),
             "timeout_s": timeout_s,
             "guidance": gparams,
+            "loop": lparams,
         }
-        await run_worker(runs["d"], job, sem)
-        if runs["d"].result is not None:
-            runs["d"].evaluation = score(runs["d"].result or {}, pts)
-    except Exception as exc:
-        runs["d"].error = f"training failed: {exc}"
+        await _phase2(runs, job, base, sem, pts)
+    else:
+        runs["d"].error = "not run (it needs (b) in the same run)"
     runs = {k: runs[k] for k in ("a", "b", "c", "d", "f")}
     ok = report(runs)
     print(f"\n{time.monotonic() - started:.0f} s in all")
@@ -382,6 +412,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--guidance", action="append", default=[], help="GuidanceParams override, key=value"
     )
+    p.add_argument(
+        "--loop", action="append", default=[], help="ControlLoop option, e.g. turn_lag_s=1.0"
+    )
+    p.add_argument("--modes", default="a,b,c,d,f", help="which modes to fly (default all)")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 

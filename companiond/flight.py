@@ -37,7 +37,13 @@ from companiond.config import ControlMode, Settings
 from companiond.control.effect import DefaultEffectModel, EffectModel, EffectModelError
 from companiond.control.forces import ForceEstimate, ForceEstimator, ForceParams
 from companiond.control.guidance import GuidanceParams
-from companiond.control.loop import ControlLoop, LoopStats, SetpointInfo
+from companiond.control.loop import (
+    TURN_LAG_S,
+    TURN_RADIUS_M,
+    ControlLoop,
+    LoopStats,
+    SetpointInfo,
+)
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
 from companiond.control.reactive import ReactiveCorrector
 from companiond.evaluate import Evaluation
@@ -177,6 +183,8 @@ class Flight:
         guidance: GuidanceParams | None = None,
         vehicle: Vehicle | None = None,
         hub: SensorHub | None = None,
+        turn_radius_m: float = TURN_RADIUS_M,
+        turn_lag_s: float = TURN_LAG_S,
     ) -> None:
         self.settings = settings
         c = settings.control
@@ -215,6 +223,8 @@ class Flight:
             reactive=self.reactive,
             readings=self.hub,
             recorder=self.recorder,
+            turn_radius_m=turn_radius_m,
+            turn_lag_s=turn_lag_s,
         )
         self._lock = asyncio.Lock()
         self._stack: contextlib.AsyncExitStack | None = None

@@ -15,6 +15,8 @@ vehicle's watchdog, and queue a recorder sample. Modes:
   (point-to-point navigation, the paper's baseline);
 - ``reactive``: the guidance carrot on the leg, shifted against the drift the effect model
   predicts from the live force estimate, with the bounded slip integral of guidance;
+  it also anticipates turns: within the turn lead of a leg's end it already steers for the
+  next leg, as a helmsman would, rather than overshoot the corner;
 - ``predictive`` is not built yet: it flies ``reactive`` and says so.
 
 When reactive mode cannot fly (the estimate is absent or stale, the model fails) the tick
@@ -42,6 +44,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from companiond import geo
 from companiond.config import ControlMode
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.control.mission import Mission, MissionProgress, MissionState
@@ -55,6 +58,10 @@ log = logging.getLogger(__name__)
 CONTROL_MODES: tuple[str, ...] = ("off", "reactive", "predictive")
 # Samples kept for the jitter and latency percentiles: ten minutes at 10 Hz.
 STATS_WINDOW = 6000
+# Turn anticipation in reactive mode (see `ControlLoop._turning_early`): the boat's turning
+# radius at cruise (a jet-kayak at 3 m/s and ~0.5 rad/s: 6 m) and its helm lag. 0 disables.
+TURN_RADIUS_M = 6.0
+TURN_LAG_S = 1.0
 # How often a repeated problem is logged again (s).
 LOG_REPEAT_S = 10.0
 
@@ -276,6 +283,8 @@ class ControlLoop:
         reactive: ReactiveCorrector | None = None,
         readings: ReadingSource | None = None,
         recorder: SampleSink | None = None,
+        turn_radius_m: float = TURN_RADIUS_M,
+        turn_lag_s: float = TURN_LAG_S,
         clock: Callable[[], float] | None = None,
         sleep: Callable[[float], Awaitable[None]] | None = None,
     ) -> None:
@@ -287,6 +296,8 @@ class ControlLoop:
         self.period_s = 1.0 / rate_hz
         self.guidance = guidance or GuidanceParams()
         self.reactive = reactive
+        self.turn_radius_m = turn_radius_m
+        self.turn_lag_s = turn_lag_s
         self._readings = readings
         self._recorder = recorder
         self._clock = clock
@@ -583,28 +594,43 @@ class ControlLoop:
         if pred.drift is None:
             return pred.reason or "no drift prediction"
         slip = f.slip.update(p.xte_m, self._last_tick_dt)
-        g = carrot(
-            p.a, p.b, pos, pred.drift, cruise, self.guidance, final_leg=p.final_leg, slip_m=slip
-        )
+        a, b, final = p.a, p.b, p.final_leg
+        if self._turning_early(m, p):
+            # Steer for the next leg already; the integral belongs to the leg being left.
+            nxt = m.legs[p.leg + 1]
+            a, b, final, slip = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1, 0.0
+        g = carrot(a, b, pos, pred.drift, cruise, self.guidance, final_leg=final, slip_m=slip)
         # A trained model depends on the commanded speed: predict again at the speed flown.
         if abs(g.speed_m_s - cruise) > 0.05:
             again = self.reactive.predict(g.speed_m_s)
             if again.drift is not None:
                 pred = again
                 g = carrot(
-                    p.a,
-                    p.b,
-                    pos,
-                    again.drift,
-                    cruise,
-                    self.guidance,
-                    final_leg=p.final_leg,
-                    slip_m=slip,
+                    a, b, pos, again.drift, cruise, self.guidance, final_leg=final, slip_m=slip
                 )
         lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
         self._drift = pred.drift
         self._offset = math.hypot(g.offset_n, g.offset_e)
         return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
+
+    def _turning_early(self, m: Mission, p: MissionProgress) -> bool:
+        """True within the turn lead of a leg's end: time to steer for the next leg.
+
+        A boat turns on an arc of radius about U / r_max and answers the helm a little late,
+        so it starts the turn ``R·tan(Δψ/2) + U·lag`` before the corner (the arc's tangent
+        point plus the lag), and arrives on the new line instead of overshooting it.
+        """
+        if p.final_leg or self.turn_radius_m <= 0:
+            return False
+        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        h0 = math.atan2(leg.b_e - leg.a_e, leg.b_n - leg.a_n)
+        h1 = math.atan2(nxt.b_e - nxt.a_e, nxt.b_n - nxt.a_n)
+        turn = abs(geo.wrap_pi(h1 - h0))
+        # Past 120° the tangent runs away: a hairpin is taken at the corner.
+        lead = self.turn_radius_m * math.tan(min(turn, math.radians(120)) / 2)
+        lead += m.speed_m_s * self.turn_lag_s
+        lead = min(lead, 0.5 * nxt.length, 0.5 * leg.length)
+        return leg.length - p.along_m <= lead
 
     def _setpoint_for(
         self, f: _Flying, p: MissionProgress, pos: tuple[float, float]
