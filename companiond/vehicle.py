@@ -256,6 +256,7 @@ class Vehicle:
         self._link_up = False
         self._last_rx = -math.inf
         self._down_since: float | None = None
+        self._readd_at: float | None = None
         self._setpoint: Setpoint | None = None
         # When MAVSDK's setpoint stream began (the first setpoint since the last stop).
         self._stream_since: float | None = None
@@ -909,6 +910,7 @@ class Vehicle:
             self._link_up = up
             if not up:
                 self._down_since = now
+                self._readd_at = now + READD_AFTER_S
                 text = (
                     f"no telemetry from the autopilot for {self._cfg.heartbeat_timeout_s:.1f} s; "
                     "sending nothing until it returns"
@@ -934,9 +936,9 @@ class Vehicle:
         url = self._cfg.connection
         if not url.startswith("serial://"):
             return
-        if self._down_since is None or now - self._down_since < READD_AFTER_S:
+        if self._readd_at is None or now < self._readd_at:
             return
-        self._down_since = now  # next attempt after another READD_AFTER_S
+        self._readd_at = now + READD_AFTER_S
         log.warning("re-adding the autopilot connection %s", url)
         try:
             if self._conn_handle is not None:

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import math
+import shutil
 import time
+from pathlib import Path
 
 import pytest
 
+from companiond import vehicle as vehicle_module
 from companiond.config import VehicleConfig
 from companiond.geo import Origin
 from companiond.vehicle import Vehicle, VehicleError
@@ -28,6 +31,12 @@ def distance_m(origin: Origin, a: tuple[float, float], b: tuple[float, float]) -
     an, ae = origin.to_ned(*a)
     bn, be = origin.to_ned(*b)
     return math.hypot(an - bn, ae - be)
+
+
+def position_since(v: Vehicle, t: float) -> bool:
+    """True once the vehicle has a position sample newer than monotonic time `t`."""
+    s = v.snapshot()
+    return s is not None and s.position_t > t
 
 
 def boat_distance(v: Vehicle, target: tuple[float, float]) -> float:
@@ -71,9 +80,7 @@ async def test_connect_reports_origin_health_and_state() -> None:
         assert s.battery_remaining is not None
         assert 0.0 < s.battery_remaining <= 1.0
         t0 = s.position_t
-        await wait_until(
-            lambda: (v.snapshot() or s).position_t > t0, 2.0, "the position to keep coming"
-        )
+        await wait_until(lambda: position_since(v, t0), 2.0, "the position to keep coming")
 
 
 async def test_no_autopilot_is_a_clear_error() -> None:
@@ -179,9 +186,7 @@ async def test_link_cut_mid_offboard_then_restored(sim: SimProcess) -> None:
         assert "back after" in await events.wait_for("link_restored", 10.0)
         assert v.connected
         t_restored = time.monotonic()
-        await wait_until(
-            lambda: (v.snapshot() or s).position_t > t_restored, 3.0, "fresh positions"
-        )
+        await wait_until(lambda: position_since(v, t_restored), 3.0, "fresh positions")
         await wait_until(lambda: v.flight_mode == "HOLD", 3.0, "the vehicle to report HOLD")
         assert v.origin is not None
         await flyer.stop()
@@ -284,3 +289,60 @@ async def test_autopilot_restart_is_picked_up_with_its_new_origin() -> None:
                 s = v.snapshot()
                 assert s is not None
                 assert distance_m(v.origin, (s.lat, s.lon), (34.06, -81.20)) < 5.0
+
+
+class SerialCable:
+    """Two linked pseudo-terminals, `dir/ap` and `dir/gcs`, standing in for a USB-serial link."""
+
+    def __init__(self, directory: Path) -> None:
+        self.dir = directory
+        self.proc: asyncio.subprocess.Process | None = None
+
+    async def plug(self) -> None:
+        """Create the pair (socat), and wait for both ends to exist."""
+        self.proc = await asyncio.create_subprocess_exec(
+            "socat",
+            f"pty,raw,echo=0,link={self.dir / 'ap'}",
+            f"pty,raw,echo=0,link={self.dir / 'gcs'}",
+            stderr=asyncio.subprocess.DEVNULL,
+        )
+        await wait_until(
+            lambda: (self.dir / "ap").exists() and (self.dir / "gcs").exists(), 5.0, "the ptys"
+        )
+
+    async def unplug(self) -> None:
+        """Remove the pair: both devices go away, as when the adapter is pulled."""
+        proc, self.proc = self.proc, None
+        if proc is not None and proc.returncode is None:
+            proc.terminate()
+            await proc.wait()
+
+
+@pytest.mark.skipif(shutil.which("socat") is None, reason="needs socat for linked ptys")
+async def test_serial_adapter_unplugged_and_back_is_re_added(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # MAVSDK does not reopen a serial device that went away; the vehicle re-adds it.
+    monkeypatch.setattr(vehicle_module, "READD_AFTER_S", 1.0)
+    events = Events()
+    cable = SerialCable(tmp_path)
+    await cable.plug()
+    try:
+        async with (
+            sim_process(mavlink=str(tmp_path / "ap")),
+            Vehicle(VehicleConfig(connection=f"serial://{tmp_path / 'gcs'}:57600")) as v,
+        ):
+            v.on_event(events)
+            await v.wait_healthy(10.0)
+            await cable.unplug()
+            await events.wait_for("link_lost", 8.0)
+            await cable.plug()
+            await events.wait_for("link_restored", 15.0)
+            back = time.monotonic()
+            await wait_until(
+                lambda: position_since(v, back),
+                5.0,
+                "positions over the new port",
+            )
+    finally:
+        await cable.unplug()
