@@ -122,6 +122,7 @@ def fly_leg(
     params: GuidanceParams,
     model: EffectModel | None = None,
     calm: bool = False,
+    run_in_m: float = RUN_IN_M,
 ) -> LegResult:
     """Fly one leg in one mode and return its cross-track errors."""
     h = math.radians(heading_deg)
@@ -129,7 +130,7 @@ def fly_leg(
     # Legs start in different places so the current field varies between them.
     a = (200.0 * leg * un, 200.0 * leg * ue)
     b = (a[0] + LEG_M * un, a[1] + LEG_M * ue)
-    start = HullState(n=a[0] - RUN_IN_M * un, e=a[1] - RUN_IN_M * ue, psi=h, u=CRUISE)
+    start = HullState(n=a[0] - run_in_m * un, e=a[1] - run_in_m * ue, psi=h, u=CRUISE)
     world = make_world(seed * 100 + leg, calm, start)
     world.advance(DT)
     ap = world.autopilot
@@ -151,7 +152,7 @@ def fly_leg(
             nav = world.nav
             pos = (nav.n, nav.e)
             # The run-in is a leg of its own, flown the same way, so every mode enters alike.
-            la, lb = (run_start, a) if geo.cross_track(run_start, a, pos)[1] < RUN_IN_M else (a, b)
+            la, lb = (run_start, a) if geo.cross_track(run_start, a, pos)[1] < run_in_m else (a, b)
             x, along = geo.cross_track(la, lb, pos)
             if lb == b and (math.dist(pos, b) < ACCEPT_M or along > LEG_M):
                 break
@@ -227,16 +228,25 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--legs", type=int, default=8, help="legs at 45° increments")
-    parser.add_argument("--lookahead", type=float, default=GuidanceParams().lookahead_m)
+    defaults = GuidanceParams()
+    parser.add_argument("--lookahead", type=float, default=defaults.lookahead_m)
+    parser.add_argument("--slip-gain", type=float, default=defaults.slip_gain_per_s)
+    parser.add_argument("--slip-radius", type=float, default=defaults.slip_radius_m)
+    parser.add_argument("--run-in", type=float, default=RUN_IN_M, help="m before each leg")
     args = parser.parse_args()
-    params = GuidanceParams(lookahead_m=args.lookahead)
+    params = GuidanceParams(
+        lookahead_m=args.lookahead,
+        slip_gain_per_s=args.slip_gain,
+        slip_radius_m=args.slip_radius,
+    )
     headings = [CURRENT_TO_DEG + 45.0 * k for k in range(args.legs)]
     table: dict[str, dict[str, float]] = {}
     t_start = time.perf_counter()
 
     def run(mode: str, model: EffectModel | None = None, calm: bool = False) -> list[LegResult]:
         res = [
-            fly_leg(args.seed, i, hd, mode, params, model, calm) for i, hd in enumerate(headings)
+            fly_leg(args.seed, i, hd, mode, params, model, calm, args.run_in)
+            for i, hd in enumerate(headings)
         ]
         table[mode] = summarise(res)
         return res
@@ -254,7 +264,8 @@ def main() -> None:
     print(
         f"seed {args.seed}, {args.legs} legs of {LEG_M:g} m at {CRUISE:g} m/s, current "
         f"{CURRENT_M_S} m/s to {CURRENT_TO_DEG:g}°, wind {WIND_M_S} m/s from {WIND_FROM_DEG:g}°,"
-        f" lookahead {params.lookahead_m:g} m"
+        f" lookahead {params.lookahead_m:g} m, slip gain {params.slip_gain_per_s:g}/s within"
+        f" {params.slip_radius_m:g} m, run-in {args.run_in:g} m"
     )
     print(
         f"trained model: {ts.n_samples} samples, CV R² {report.cv_r2:.3f}, "

@@ -73,13 +73,15 @@ class GuidanceParams:
     brake_margin_m: float = 1.5
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
-    # Integral gain (1/s): slip grows by gain × xte per second. About U/(4L) or less keeps the
-    # lookahead loop plus integrator critically damped or slower (0.075/s at 3 m/s, 10 m).
-    slip_gain_per_s: float = 0.04
+    # Integral gain (1/s): slip grows by gain × xte per second. A point-mass analysis allows
+    # U/(4L) (0.075/s at 3 m/s, 10 m) before overshoot, but the hull's heading lag does not:
+    # on the simulated hull 0.04/s already rings after a start transient, 0.015/s does not.
+    slip_gain_per_s: float = 0.015
     # Largest integral shift (m); a deliberate, small authority.
     slip_max_m: float = 4.0
-    # The integrator only runs while |xte| is below this (m): no wind-up in turns or run-ins.
-    slip_radius_m: float = 5.0
+    # The integrator only runs while |xte| is below this (m): it is for the small steady
+    # residual of model error, not for turns, run-ins and their transients (no wind-up).
+    slip_radius_m: float = 2.0
 
     def __post_init__(self) -> None:
         for name in (

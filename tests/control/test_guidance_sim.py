@@ -29,14 +29,18 @@ A, B = (0.0, 0.0), (0.0, 120.0)  # a leg due east
 
 
 def fly(mode: str, *, current_m_s: float = 0.5, wind_m_s: float = 0.0) -> dict[str, float]:
-    """Fly A→B (after a 25 m run-in) with a steady current from the south; xte figures."""
+    """Fly A→B with a steady current from the south; xte figures.
+
+    The boat starts cold 50 m before A on the line's extension (no crab angle yet, no force
+    estimate yet): the run-in lets that start transient die out before the measured part.
+    """
     world = World(
         origin=geo.Origin(47.0, 8.0),
         current=CurrentField(current_m_s, 0.0, uniform=True),  # flowing north: to the left
         wind=WindField(wind_m_s, 180.0, gusts=False),  # from the south: also to the left
         bathymetry=Bathymetry(),
         gps=GpsNoise(seed=3),
-        state=HullState(n=0.0, e=-25.0, psi=math.pi / 2, u=CRUISE),
+        state=HullState(n=0.0, e=-50.0, psi=math.pi / 2, u=CRUISE),
     )
     world.advance(DT)
     ap = world.autopilot
@@ -50,7 +54,7 @@ def fly(mode: str, *, current_m_s: float = 0.5, wind_m_s: float = 0.0) -> dict[s
     rng = np.random.default_rng(1)
     xte: list[float] = []
     speeds: list[float] = []
-    for step in range(int(90 / DT)):
+    for step in range(int(100 / DT)):
         nav = world.nav
         if step % 12 == 0:  # MWV at ~4 Hz
             fwd, stbd = world.apparent_wind_body()
