@@ -139,6 +139,7 @@ class MqttStats:
     results_sent: int = 0
     results_dropped: int = 0
     state_sent: int = 0
+    provider_errors: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict."""
@@ -555,7 +556,12 @@ class MqttLink:
                 deadline += period
                 if deadline <= now:  # fell behind: skip the missed slots, do not burst
                     deadline = now + period
-            telemetry = self._provider.telemetry()
+            try:
+                telemetry = self._provider.telemetry()
+            except Exception:
+                # The provider's bug must not take the connection (and the commands) down.
+                self._provider_failed("telemetry")
+                continue
             if telemetry is None:
                 continue
             last = now
@@ -580,13 +586,24 @@ class MqttLink:
             await self._publish_state(client)
 
     async def _publish_state(self, client: aiomqtt.Client) -> None:
-        state = self._provider.state()
-        payload = state.to_json()
+        try:
+            payload = self._provider.state().to_json()
+        except Exception:
+            self._provider_failed("state")
+            return
         if payload == self._last_state:
             return
         await client.publish(self.topics.state, payload, qos=1, retain=True)
         self._last_state = payload
         self.stats.state_sent += 1
+
+    def _provider_failed(self, what: str) -> None:
+        self.stats.provider_errors += 1
+        # The first failure with its traceback, then one line per hundred.
+        if self.stats.provider_errors == 1:
+            log.exception("building the %s failed", what)
+        elif self.stats.provider_errors % 100 == 0:
+            log.error("building the %s keeps failing (%d times)", what, self.stats.provider_errors)
 
     async def _publish_discovery(self, client: aiomqtt.Client) -> None:
         for topic, config in homeassistant_configs(self.cfg).items():

@@ -27,6 +27,7 @@ class FakeFlight:
         self.mission_state = "idle"
         self.delay_s = 0.0
         self.hang_ids: set[str] = set()  # commands that never finish
+        self.broken = False  # telemetry() and state() raise, as a bug would
 
     async def handle(self, command: Command) -> Result:
         """Run (record) one command."""
@@ -46,6 +47,8 @@ class FakeFlight:
 
     def telemetry(self) -> Telemetry:
         """A plausible telemetry sample stamped now."""
+        if self.broken:
+            raise RuntimeError("a bug in the provider")
         return Telemetry(
             t=time.time(),
             lat=47.0,
@@ -62,6 +65,8 @@ class FakeFlight:
 
     def state(self) -> State:
         """The mission state as the handler left it."""
+        if self.broken:
+            raise RuntimeError("a bug in the provider")
         return State(
             mission=MissionInfo(state=self.mission_state),
             control=ControlInfo(requested="reactive", active="reactive"),

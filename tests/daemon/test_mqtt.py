@@ -321,3 +321,20 @@ async def test_a_command_that_hangs_gets_a_timeout_result(broker: Broker) -> Non
         assert results[0]["id"] == "slow"
         assert results[0]["error"]["code"] == "timeout"
         assert results[1] == {"id": "next", "ok": True, "command": "ping"}
+
+
+async def test_a_failing_provider_keeps_the_link_and_commands_alive(broker: Broker) -> None:
+    async with (
+        serve(broker.port, telemetry_hz=20.0) as served,
+        collector(broker.port, [f"{P}/cmd/result", f"{P}/telemetry"]) as sub,
+    ):
+        served.flight.broken = True
+        await asyncio.sleep(0.5)
+        await _command(sub.client, {"id": "still", "command": "ping"})
+        results = await sub.wait_for(f"{P}/cmd/result")
+        assert _json(results[0])["ok"] is True
+        assert served.link.stats.provider_errors > 0
+        assert served.link.stats.connects == 1  # never dropped the connection
+        served.flight.broken = False
+        before = len(sub.on(f"{P}/telemetry"))
+        await sub.wait_for(f"{P}/telemetry", count=before + 3)
