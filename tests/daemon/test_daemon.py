@@ -268,11 +268,24 @@ async def test_sigterm_mid_mission_holds_says_offline_and_exits_0(
             collector(broker.port, [f"{P}/#"]) as sub,
         ):
             await sub.wait_for(f"{P}/telemetry", within_s=40)
+            # As QGroundControl saves it: NAV_WAYPOINTs, a speed change, a final RTL.
+            items = [
+                {"type": "SimpleItem", "command": 16,
+                 "params": [0, 0, 0, None, p["lat"], p["lon"], 0]}
+                for p in (_point(0, 0), _point(60, 0))
+            ]  # fmt: skip
+            items.insert(
+                1, {"type": "SimpleItem", "command": 178, "params": [1, 3, -1, 0, 0, 0, 0]}
+            )
+            items.append({"type": "SimpleItem", "command": 20, "params": [0] * 7})
+            plan = {"fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+                    "mission": {"version": 2, "items": items}}  # fmt: skip
             ok = await _command(sub, {
-                "id": "m1", "command": "mission.start",
-                "mission": {"waypoints": [_point(0, 0), _point(60, 0)]},
+                "id": "m1", "command": "mission.start", "mission": {"plan": plan},
             })  # fmt: skip
             assert ok["ok"] is True, ok
+            assert ok["waypoints"] == 2
+            assert len(ok["notes"]) == 2
             await _until(lambda: (sim.last_truth() or {}).get("mode") == "OFFBOARD", 10, "OFF")
             health = _json(sub.on(f"{P}/state")[-1])["health"]
             assert health["sensors"]["gone"] == "disconnected"
@@ -325,3 +338,18 @@ async def test_without_an_autopilot_mqtt_still_answers_and_retries(
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+def test_run_with_a_bad_config_says_what_is_wrong(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companiond.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[mqtt]\nport = "eighty"\ntelemetry_hz = -1\n')
+    assert main(["run", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "mqtt.port" in err
+    assert "mqtt.telemetry_hz" in err
+    assert main(["run", "--config", str(tmp_path / "missing.toml")]) == 2
+    assert "no such file" in capsys.readouterr().err
