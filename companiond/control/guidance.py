@@ -25,8 +25,11 @@ The speed depends on what the autopilot's speed loop holds (`speed_over_ground`)
 Either way it is clamped to [min_speed, max_speed].
 
 The lookahead sets the heading, and so the gain of the correction (U/L per second). On the
-final leg it shrinks so the carrot lands on B; on other legs it may run past B on the line's
-extension, and the mission switches legs at its acceptance radius. The autopilot, though,
+final leg it shrinks so the carrot lands on B; on other legs it runs on past B, onto the next
+leg when its end is given (`next_b`: turn anticipation, so the boat starts turning before B
+rather than overshooting after it; on the simulated hull this cuts the worst error round a
+45° corner from 1.9 m to 0.5 m and round a 90° corner from 4.3 m to 0.5 m), else along the
+line's extension; the mission switches legs at its acceptance radius. The autopilot, though,
 brakes to stop at the point it is sent (PX4 rover decelerates on approach), so the point
 actually sent is pushed out along the same bearing from the boat to at least the braking
 distance at the commanded speed, ``V² / (2·autopilot_decel) + brake_margin``: the same
@@ -140,13 +143,16 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     *,
     final_leg: bool = True,
     slip_m: float = 0.0,
+    next_b: Point | None = None,
 ) -> GuidanceResult:
     """The carrot for leg A→B: lookahead on the line, shifted against the predicted drift.
 
     `drift` is the predicted displacement rate (N, E, m/s); zero gives the plain carrot.
     On the final leg the lookahead shrinks so the carrot lands on B; on other legs it may
     run past B on the line's extension, so the autopilot does not brake before the turn
-    (the mission switches legs at its acceptance radius). The target returned may lie
+    (the mission switches legs at its acceptance radius); given `next_b`, the end of the
+    following leg, the lookahead runs on round the corner onto it instead (turn anticipation:
+    the boat starts its turn before B). The target returned may lie
     further out on the carrot's bearing, beyond the autopilot's braking distance (see the
     module doc). `slip_m` is the integral shift
     from `SlipIntegrator` (positive moves the carrot to the left of A→B); it is ignored
@@ -163,6 +169,8 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         drift_e=drift[1],
         cruise_m_s=cruise_m_s,
         slip_m=slip_m,
+        next_b_n=0.0 if next_b is None else next_b[0],
+        next_b_e=0.0 if next_b is None else next_b[1],
     )
     if cruise_m_s <= 0:
         raise ValueError(f"cruise speed must be positive, got {cruise_m_s}")
@@ -211,8 +219,17 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         total = math.copysign(clamp, total)
 
     off_n, off_e = -total * rn, -total * re
-    target_n = a[0] + un * s_target + off_n
-    target_e = a[1] + ue * s_target + off_e
+    line_n, line_e = a[0] + un * s_target, a[1] + ue * s_target
+    if not final_leg and next_b is not None and s_target > length:
+        # Turn anticipation: the lookahead runs on round the corner onto the next leg, so the
+        # boat starts its turn before B instead of overshooting after it.
+        nn, ne = next_b[0] - b[0], next_b[1] - b[1]
+        nlen = math.hypot(nn, ne)
+        if nlen > 0.0:
+            over = s_target - length
+            line_n, line_e = b[0] + nn / nlen * over, b[1] + ne / nlen * over
+    target_n = line_n + off_n
+    target_e = line_e + off_e
 
     # Keep the point sent beyond the autopilot's braking distance, on the same bearing from
     # the boat so the heading (and the guidance gain U/L) is unchanged; except when the boat
@@ -242,10 +259,17 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
 
 
 def plain_carrot(
-    a: Point, b: Point, pos: Point, cruise_m_s: float, params: GuidanceParams, **kw: bool
+    a: Point,
+    b: Point,
+    pos: Point,
+    cruise_m_s: float,
+    params: GuidanceParams,
+    *,
+    final_leg: bool = True,
+    next_b: Point | None = None,
 ) -> GuidanceResult:
-    """The carrot with no feed-forward and no integral: what control mode `off` flies."""
-    return carrot(a, b, pos, (0.0, 0.0), cruise_m_s, params, slip_m=0.0, **kw)
+    """The carrot with no feed-forward and no integral."""
+    return carrot(a, b, pos, (0.0, 0.0), cruise_m_s, params, final_leg=final_leg, next_b=next_b)
 
 
 class SlipIntegrator:

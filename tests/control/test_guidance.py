@@ -345,3 +345,21 @@ def test_the_target_stays_beyond_the_braking_distance_on_the_same_bearing() -> N
     # On an intermediate leg it keeps going past B instead.
     r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, params, final_leg=False)
     assert r.target_n == pytest.approx(95.0 + 12.75)
+
+
+def test_turn_anticipation_runs_the_lookahead_round_the_corner() -> None:
+    # 5 m before B on a northbound leg that turns east: the 10 m lookahead goes 5 m past B
+    # along the next leg.
+    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=(100.0, 100.0))
+    assert (r.target_n, r.target_e) == pytest.approx((100.0, 5.0))
+    # Far from B nothing changes.
+    far = carrot(A, B, (50.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=(100.0, 100.0))
+    assert (far.target_n, far.target_e) == pytest.approx((60.0, 0.0))
+    # The final leg has no next leg: B it is.
+    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=True, next_b=(100.0, 100.0))
+    assert (r.target_n, r.target_e) == pytest.approx(B)
+    # A degenerate next leg falls back to the line's extension.
+    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=B)
+    assert (r.target_n, r.target_e) == pytest.approx((105.0, 0.0))
+    with pytest.raises(ValueError, match="next_b"):
+        carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=(math.nan, 0.0))

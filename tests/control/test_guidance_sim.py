@@ -106,3 +106,54 @@ def test_reactive_guidance_with_wind_and_current() -> None:
     off = fly("waypoint", wind_m_s=7.0)
     reactive = fly("reactive", wind_m_s=7.0)
     assert reactive["max"] <= 0.4 * off["max"], (off, reactive)
+
+
+def corner(turn_deg: float, anticipate: bool) -> float:
+    """Max |xte| round one corner in calm water: the end of leg 0, then leg 1 after 10 m."""
+    pts = [(0.0, -50.0), (0.0, 0.0)]
+    h = math.radians(90.0 + turn_deg)
+    pts.append((60.0 * math.cos(h), 60.0 * math.sin(h)))
+    world = World(
+        origin=geo.Origin(47.0, 8.0),
+        current=CurrentField(0.0, 0.0, uniform=True),
+        wind=WindField(0.0, 0.0, gusts=False),
+        bathymetry=Bathymetry(),
+        gps=GpsNoise(seed=1),
+        state=HullState(n=0.0, e=-50.0, psi=math.pi / 2, u=CRUISE),
+    )
+    world.advance(DT)
+    ap = world.autopilot
+    ap.arm(True)
+    ap.set_position_target(0.0, 0.0, CRUISE, world.t)
+    ap.set_mode(Mode.OFFBOARD, world.t)
+    params = GuidanceParams()
+    leg = 0
+    errors: list[float] = []
+    for step in range(int(60 / DT)):
+        nav = world.nav
+        pos = (nav.n, nav.e)
+        if step % 5 == 0:
+            a, b = pts[leg], pts[leg + 1]
+            _, along = geo.cross_track(a, b, pos)
+            if leg == 0 and (math.dist(pos, b) < 3.0 or along > 50.0):
+                leg = 1
+                a, b = pts[1], pts[2]
+            elif leg == 1 and along > 50.0:
+                break
+            next_b = pts[2] if anticipate and leg == 0 else None
+            g = carrot(a, b, pos, (0.0, 0.0), CRUISE, params, final_leg=leg == 1, next_b=next_b)
+            ap.set_position_target(g.target_n, g.target_e, g.speed_m_s, world.t)
+        world.advance(DT)
+        s = world.state
+        x, along = geo.cross_track(pts[leg], pts[leg + 1], (s.n, s.e))
+        if leg == 0 or along >= 10.0:
+            errors.append(abs(x))
+    return max(errors)
+
+
+@pytest.mark.parametrize("turn_deg", [45.0, 90.0])
+def test_turn_anticipation_takes_the_overshoot_out_of_corners(turn_deg: float) -> None:
+    plain = corner(turn_deg, anticipate=False)
+    anticipated = corner(turn_deg, anticipate=True)
+    assert plain > 1.0, "the premise: without anticipation the hull overshoots the corner"
+    assert anticipated < 0.5 * plain, (plain, anticipated)
