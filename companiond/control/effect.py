@@ -225,9 +225,14 @@ class LinearEffectModel(EffectModel):
         path = Path(path)
         payload = {"format": FORMAT, "model": self.pipeline, "metadata": json.dumps(self.metadata)}
         tmp = path.with_name(path.name + ".tmp")
-        sio.dump(payload, tmp)
-        # Atomic replace: a crash mid-write never leaves a half model where the daemon looks.
-        tmp.replace(path)
+        try:
+            sio.dump(payload, tmp)
+            # Atomic replace: a crash mid-write never leaves a half model where the daemon
+            # looks for it.
+            tmp.replace(path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise EffectModelError(f"{path}: cannot write the model file: {exc}") from exc
         return path
 
 

@@ -423,3 +423,7 @@ def test_train_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "effect", str(empty), "-o", str(tmp_path / "none.skops")]) == 2
     assert "no log files" in capsys.readouterr().err
     assert not (tmp_path / "none.skops").exists()
+    # An output nobody can write: a clear error, exit code 2.
+    bad_out = tmp_path / "no-such-dir" / "m.skops"
+    assert main(["train", "effect", str(tmp_path / "logs"), "-o", str(bad_out)]) == 2
+    assert "cannot write the model file" in capsys.readouterr().err
