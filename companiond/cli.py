@@ -106,6 +106,13 @@ def _cmd_train_effect(args: argparse.Namespace) -> int:
             f"{report.default_rmse_m_s:.3f} m/s), drift vs {model.metadata['target_reference']} "
             f"speed -> {args.output}"
         )
+    if not report.beats_default:
+        print(
+            f"train effect: warning: on held-out data the fit (RMSE {report.cv_rmse_m_s:.3f} "
+            f"m/s) does not beat the default model ({report.default_rmse_m_s:.3f} m/s); the "
+            "logs may not vary the forces enough. Consider flying the default model.",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -149,10 +149,16 @@ class FitReport:
     # The default model's RMSE on the same data: what training has to beat.
     default_rmse_m_s: float = math.nan
 
+    @property
+    def beats_default(self) -> bool:
+        """True when the fit's held-out RMSE is below the default model's on the same data."""
+        return self.cv_rmse_m_s < self.default_rmse_m_s
+
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
         d = asdict(self)
         d["cv_r2_folds"] = list(self.cv_r2_folds)
+        d["beats_default"] = self.beats_default
         return d
 
 

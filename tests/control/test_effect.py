@@ -23,6 +23,7 @@ from companiond.control.effect import (
     LinearEffectModel,
     fit_effect_model,
     load_effect_model,
+    prior_coefficients,
     train_from_logs,
     training_row,
     training_set_from_samples,
@@ -95,6 +96,8 @@ def test_fit_recovers_the_coefficients() -> None:
     assert report.n_splits == 5
     assert report.cv_r2 > 0.95
     assert report.cv_rmse_m_s == pytest.approx(0.02, rel=0.2)
+    assert report.beats_default
+    assert report.as_dict()["beats_default"] is True
     assert not report.grouped
     # And it predicts through the EffectModel interface.
     f = force((4.0, -2.0), (0.3, 0.1))
@@ -368,7 +371,15 @@ def test_training_set_skips_unusable_samples_by_reason() -> None:
     assert ts.groups.tolist() == [0, 1, 0]
 
 
-def write_log(directory: Path, n: int, seed: int, mission: str) -> None:
+def write_log(
+    directory: Path,
+    n: int,
+    seed: int,
+    mission: str,
+    coef: np.ndarray = C_TRUE,
+    intercept: np.ndarray = B_TRUE,
+    noise: float = 0.01,
+) -> None:
     rng = np.random.default_rng(seed)
     rec = Recorder(directory, name=f"run{seed}")
     for i in range(n):
@@ -377,7 +388,7 @@ def write_log(directory: Path, n: int, seed: int, mission: str) -> None:
         speed = float(rng.uniform(1.5, 3.5))
         heading = float(rng.uniform(-math.pi, math.pi))
         x = np.array([wn, we, cn, ce, speed])
-        dn, de = C_TRUE @ x + B_TRUE + rng.normal(0, 0.01, 2)
+        dn, de = coef @ x + intercept + rng.normal(0, noise, 2)
         vn, ve = speed * math.cos(heading) + dn, speed * math.sin(heading) + de
         s = sample(
             vn=vn,
@@ -427,3 +438,14 @@ def test_train_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad_out = tmp_path / "no-such-dir" / "m.skops"
     assert main(["train", "effect", str(tmp_path / "logs"), "-o", str(bad_out)]) == 2
     assert "cannot write the model file" in capsys.readouterr().err
+
+
+def test_train_cli_warns_when_the_fit_does_not_beat_the_default(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Logs whose drift IS the default model, plus noise: nothing to learn beyond it.
+    prior = prior_coefficients(0.03)
+    write_log(tmp_path / "logs", 60, 4, "a", coef=prior, intercept=np.zeros(2), noise=0.3)
+    out = tmp_path / "m.skops"
+    assert main(["train", "effect", str(tmp_path / "logs"), "-o", str(out)]) == 0
+    assert "does not beat the default model" in capsys.readouterr().err
