@@ -79,8 +79,9 @@ class AutopilotParams:
     lookahead_min: float = 1.0  # PP_LOOKAHD_MIN, m
     lookahead_max: float = 10.0  # PP_LOOKAHD_MAX, m
     offboard_accept_m: float = 1.0  # arrived at an offboard target
-    offboard_rearm_m: float = 2.5  # drive again when pushed this far from it
+    offboard_rearm_m: float = 3.0  # drive again when pushed this far from it
     nav_acc_rad: float = 2.0  # NAV_ACC_RAD, mission waypoint acceptance
+    acc_rad_max: float = 8.0  # the largest acceptance radius a sharp corner may get
     decel: float = 0.4  # m/s², planned deceleration to stop at a target
     min_corner_speed: float = 1.0  # m/s at a mission corner
     heading_gain: float = 1.5  # yaw-rate setpoint per rad of heading error
@@ -92,6 +93,8 @@ class AutopilotParams:
     speed_ki: float = 15.0
     speed_i_max: float = 60.0  # N
     steer_thrust_min: float = 60.0  # N, kept while driving so that the nozzle can steer
+    turn_thrust: float = 150.0  # N, the floor in a turn at 2 m/s or more
+    crawl_speed: float = 0.4  # m/s, while turning toward a target abeam or behind
     offboard_entry_s: float = 0.5  # a setpoint this recent is needed to enter OFFBOARD
     offboard_loss_s: float = 1.0  # COM_OF_LOSS_T
 
@@ -333,7 +336,15 @@ class Autopilot:
             # Pushed off the target: a fresh track from here.
             self._arrived = False
             track.start = (nav.n, nav.e)
-        if d < p.offboard_accept_m:
+        # Arrived: inside the radius, or level with the target and close (a boat that slides
+        # past a metre off would otherwise come round in a circle for it).
+        length = math.dist(track.start, track.target)
+        level = (
+            length > 1e-6
+            and d < p.offboard_rearm_m
+            and geo.cross_track(track.start, track.target, (nav.n, nav.e))[1] >= length
+        )
+        if d < p.offboard_accept_m or level:
             self._arrived = True
             return self._coast(nav, dt)
         cruise = p.cruise_speed if track.speed is None else track.speed
@@ -346,8 +357,10 @@ class Autopilot:
         end_speed: float,
         nav: Nav,
         dt: float,
+        *,
+        switch_at: float = 0.5,
     ) -> Actuation:
-        """Pure pursuit along leg A→B at `cruise`, slowing to `end_speed` at B."""
+        """Pure pursuit along leg A→B at `cruise`, down to `end_speed` `switch_at` m from B."""
         a, b = leg
         p = self.params
         sog = math.hypot(nav.vn, nav.ve)
@@ -355,21 +368,47 @@ class Autopilot:
         aim = pure_pursuit_aim(a, b, (nav.n, nav.e), lookahead)
         bearing = geo.bearing_of(aim[0] - nav.n, aim[1] - nav.e)
         d = math.dist((nav.n, nav.e), b)
-        speed = min(cruise, math.sqrt(end_speed**2 + 2.0 * p.decel * max(0.0, d - 0.5)))
-        return self._drive(nav, bearing, speed, dt)
+        braking = math.sqrt(end_speed**2 + 2.0 * p.decel * max(0.0, d - switch_at))
+        # On the braking curve the speed setpoint falls at `decel`: feed that forward.
+        accel = -p.decel if braking < cruise and braking > end_speed else 0.0
+        # Close to a stop target the bearing to it swings with every GPS wobble: no forced
+        # turning thrust there, or the noise itself would push the boat about.
+        gentle = end_speed == 0.0 and d < 3.0
+        return self._drive(nav, bearing, min(cruise, braking), dt, accel, gentle=gentle)
 
-    def _drive(self, nav: Nav, bearing: float, speed: float, dt: float) -> Actuation:
+    def _drive(
+        self,
+        nav: Nav,
+        bearing: float,
+        speed: float,
+        dt: float,
+        accel: float = 0.0,
+        *,
+        gentle: bool = False,
+    ) -> Actuation:
         """Heading and speed loops: nozzle from the yaw-rate loop, thrust from the speed loop."""
         p = self.params
         err = geo.wrap_pi(bearing - nav.psi)
-        # Slow down for big heading errors but keep steerage way: a jet steers with thrust.
-        speed = max(speed * clamp(1.5 * math.cos(err), 0.3, 1.0), min(speed, 0.8))
+        # Slow down for big heading errors, down to a crawl when the target is abeam or
+        # behind: a jet at full lock and little thrust turns nearly on the spot, while one
+        # at speed circles a turning radius away.
+        speed = max(speed * max(0.0, math.cos(err)), min(speed, p.crawl_speed))
         r_sp = clamp(p.heading_gain * err, -p.yaw_rate_max, p.yaw_rate_max)
         # Brake with the reverse bucket only when roughly on course: reversed, the jet steers
-        # the wrong way; off course, a floor of thrust keeps steerage (a jet turns only while
-        # it pushes water).
-        floor = -self.hull.thrust_reverse_max if abs(err) < 0.4 else p.steer_thrust_min
-        thrust = self._speed_loop(nav, speed, dt, floor)
+        # the wrong way. Off course, a floor of thrust keeps steerage (a jet turns only while
+        # it pushes water), more of it in a fast turn, none at all right at a stop target.
+        sog = math.hypot(nav.vn, nav.ve)
+        # Slow and facing away: pivot. A burst of thrust at full lock swings the stern
+        # round within about a hull length, as jet-boat drivers do.
+        pivot = abs(err) > 1.0 and sog < 1.0
+        if abs(err) < 0.4:
+            floor = -self.hull.thrust_reverse_max
+        elif gentle and not pivot:
+            floor = 0.0
+        else:
+            fast = 1.0 if pivot else clamp(sog - 1.0, 0.0, 1.0)
+            floor = p.steer_thrust_min + fast * (p.turn_thrust - p.steer_thrust_min)
+        thrust = self._speed_loop(nav, speed, dt, floor, accel)
         return Actuation(thrust, self._rate_loop(nav, r_sp, dt))
 
     def _coast(self, nav: Nav, dt: float) -> Actuation:
@@ -384,12 +423,23 @@ class Autopilot:
         self._i_speed = 0.0
         return Actuation()
 
-    def _speed_loop(self, nav: Nav, speed: float, dt: float, floor: float) -> float:
+    def _speed_loop(
+        self, nav: Nav, speed: float, dt: float, floor: float, accel: float = 0.0
+    ) -> float:
         p = self.params
         along = nav.vn * math.cos(nav.psi) + nav.ve * math.sin(nav.psi)
         err = speed - along
-        self._i_speed = clamp(self._i_speed + p.speed_ki * err * dt, -p.speed_i_max, p.speed_i_max)
-        thrust = steady_thrust(self.hull, speed) + p.speed_kp * err + self._i_speed
+        base = steady_thrust(self.hull, speed) + self.hull.m11 * accel + p.speed_kp * err
+        # Conditional integration (anti-windup): hold the integral while the thrust is
+        # pinned at a limit and the error would push it further into that limit.
+        unclamped = base + self._i_speed
+        pinned_hi = unclamped >= self.hull.thrust_max and err > 0.0
+        pinned_lo = unclamped <= floor and err < 0.0
+        if not (pinned_hi or pinned_lo):
+            self._i_speed = clamp(
+                self._i_speed + p.speed_ki * err * dt, -p.speed_i_max, p.speed_i_max
+            )
+        thrust = base + self._i_speed
         return clamp(thrust, floor, self.hull.thrust_max)
 
     def _rate_loop(self, nav: Nav, r_sp: float, dt: float) -> float:
@@ -421,18 +471,6 @@ class Autopilot:
             self._track = _Track(prev if prev is not None else (nav.n, nav.e), target, None)
         a, b = self._track.start, self._track.target
         acc = item.param2 if item.param2 > 0.0 else p.nav_acc_rad
-        d = math.dist((nav.n, nav.e), b)
-        leg = math.dist(a, b)
-        passed = leg > 0.0 and geo.cross_track(a, b, (nav.n, nav.e))[1] > leg
-        if d < acc or passed:
-            self.events.append(("reached", item.seq))
-            self._advance()
-            self._track = None
-            nxt = self._next_waypoint()
-            if nxt is None:
-                self._finish()
-                return self._coast(nav, dt)
-            return self._mission(nav, dt)
         cruise = self._mission_speed if self._mission_speed is not None else p.cruise_speed
         nxt_wp = self._next_waypoint(after=self.mission_current)
         if nxt_wp is None:
@@ -444,8 +482,32 @@ class Autopilot:
                     - geo.bearing_of(b[0] - a[0], b[1] - a[1])
                 )
             )
-            end_speed = max(p.min_corner_speed, cruise * (1.0 - turn / math.pi))
-        return self._follow((a, b), cruise, min(end_speed, cruise), nav, dt)
+            end_speed = min(cruise, max(p.min_corner_speed, cruise * (1.0 - turn / math.pi)))
+            # Start the turn where an arc at the corner speed and the yaw-rate limit meets
+            # the next leg (PX4's rover scales its acceptance radius with the corner the same
+            # way), so that it does not overshoot the corner by a turning radius.
+            radius = end_speed / p.yaw_rate_max
+            acc = clamp(radius * math.tan(min(turn, 2.6) / 2.0), acc, p.acc_rad_max)
+        d = math.dist((nav.n, nav.e), b)
+        leg = math.dist(a, b)
+        # Passing the end of a leg also switches (no orbiting a missed waypoint), except at
+        # the last one, where the boat is meant to stop: there it comes back to within acc.
+        along = geo.cross_track(a, b, (nav.n, nav.e))[1] if leg > 0.0 else 0.0
+        passed = nxt_wp is not None and leg > 0.0 and along > leg
+        # The last waypoint is where the boat stops: brake onto it, and call it reached inside
+        # the radius once level with it (PX4 then holds; here the engine stops).
+        final_reached = d < 0.5 or (d < acc and along >= leg - 0.3)
+        arrived = final_reached if nxt_wp is None else d < acc
+        if arrived or passed:
+            self.events.append(("reached", item.seq))
+            self._advance()
+            self._track = None
+            if self._next_waypoint() is None:
+                self._finish()
+                return self._coast(nav, dt)
+            return self._mission(nav, dt)
+        switch_at = acc if nxt_wp is not None else 0.5
+        return self._follow((a, b), cruise, end_speed, nav, dt, switch_at=switch_at)
 
     def _advance(self) -> None:
         self.mission_current += 1
