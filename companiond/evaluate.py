@@ -328,6 +328,30 @@ def truth_track(mission: LoggedMission, truth: Sequence[Mapping[str, Any]]) -> T
     return track
 
 
+# |u0 + u1| below this is a hairpin, whose bisector says nothing (2·cos(84°)).
+HAIRPIN_BISECTOR = 0.2
+
+
+def past_corner(a: Point, b: Point, c: Point, p: Point) -> bool:
+    """True once P has crossed the bisector of the corner at B between legs A→B and B→C.
+
+    The bisector splits the plane between the two legs: a boat that cuts the corner (turn
+    anticipation) crosses it without ever coming within an acceptance radius of B. For a
+    hairpin (a turn of more than about 168°) the bisector degenerates and this is False:
+    only the acceptance radius, or passing B, ends such a leg.
+    """
+    l0 = math.hypot(b[0] - a[0], b[1] - a[1])
+    l1 = math.hypot(c[0] - b[0], c[1] - b[1])
+    if l0 == 0.0 or l1 == 0.0:
+        return False
+    u0 = ((b[0] - a[0]) / l0, (b[1] - a[1]) / l0)
+    u1 = ((c[0] - b[0]) / l1, (c[1] - b[1]) / l1)
+    wn, we = u0[0] + u1[0], u0[1] + u1[1]
+    if math.hypot(wn, we) < HAIRPIN_BISECTOR:
+        return False
+    return (p[0] - b[0]) * wn + (p[1] - b[1]) * we > 0.0
+
+
 def sequential_track(
     legs: Sequence[tuple[Point, Point]],
     points: Iterable[tuple[float, float, float]],
@@ -337,8 +361,9 @@ def sequential_track(
 ) -> Track:
     """Assign (t, n, e) points to legs in order, as a mission would; for runs with no log.
 
-    Leg k is active until a point comes within the acceptance radius of its end or passes
-    it (along-track beyond its length), then k + 1; points after the last leg are dropped.
+    Leg k is active until a point comes within the acceptance radius of its end, passes it
+    (along-track beyond its length) or crosses the bisector of the corner into leg k + 1
+    (`past_corner`), then k + 1; points after the last leg are dropped.
     Used to score every mode of a benchmark alike, including the autopilot's own missions.
     """
     track = Track(legs=dict(enumerate(legs)), mission=mission)
@@ -348,7 +373,8 @@ def sequential_track(
             a, b = legs[k]
             _, along = cross_track(a, b, (n, e))
             length = math.hypot(b[0] - a[0], b[1] - a[1])
-            if math.hypot(b[0] - n, b[1] - e) <= acceptance_radius_m or along > length:
+            corner = k + 1 < len(legs) and past_corner(a, b, legs[k + 1][1], (n, e))
+            if math.hypot(b[0] - n, b[1] - e) <= acceptance_radius_m or along > length or corner:
                 k += 1
                 continue
             break

@@ -27,6 +27,7 @@ Sample (one per control-loop tick)::
      "vn": <m/s>, "ve": <m/s>,                # velocity over ground, NED
      "heading_rad": <rad, clockwise from north>,
      "flight_mode": <PX4 mode name>, "armed": <bool>,
+     "connected": <bool>, "position_age_s": <s since the position sample> | null,
      "control_mode": "off" | "reactive" | ...,  # the mode actually flying this tick
      "wind_app": {"angle_rad", "speed_m_s", "reference", "age_s"} | null,   # latest MWV
      "water": {"longitudinal_m_s", "transverse_m_s", "sentence", "age_s"} | null,

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import dataclasses
 import logging
 import math
 import time
@@ -49,7 +50,7 @@ from companiond.config import ControlMode
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.reactive import Prediction, ReactiveCorrector
-from companiond.evaluate import Track
+from companiond.evaluate import HAIRPIN_BISECTOR, Track, past_corner
 from companiond.sensors.readings import WaterSpeed, Wind
 from companiond.state import VehicleState
 
@@ -59,9 +60,10 @@ CONTROL_MODES: tuple[str, ...] = ("off", "reactive", "predictive")
 # Samples kept for the jitter and latency percentiles: ten minutes at 10 Hz.
 STATS_WINDOW = 6000
 # Turn anticipation in reactive mode (see `ControlLoop._turning_early`): the boat's turning
-# radius at cruise (a jet-kayak at 3 m/s and ~0.5 rad/s: 6 m) and its helm lag. 0 disables.
+# radius at cruise (a jet-kayak at 3 m/s and ~0.5 rad/s: 6 m) and its helm lag (tuned with
+# bench/tracking.py: 1.0 s overshot 45° turns by ~2 m, 1.5-2.0 s did not). 0 disables.
 TURN_RADIUS_M = 6.0
-TURN_LAG_S = 1.0
+TURN_LAG_S = 1.5
 # How often a repeated problem is logged again (s).
 LOG_REPEAT_S = 10.0
 
@@ -632,6 +634,34 @@ class ControlLoop:
         lead = min(lead, 0.5 * nxt.length, 0.5 * leg.length)
         return leg.length - p.along_m <= lead
 
+    def _round_corner(
+        self, m: Mission, p: MissionProgress, pos: tuple[float, float]
+    ) -> MissionProgress:
+        """Switch legs when an anticipated turn has crossed the corner's bisector.
+
+        A boat that starts its turn early cuts the corner and may never come within the
+        acceptance radius of B, nor pass B along the old leg (a turn of 90° or more): the
+        mission would wait on the old leg forever. So once reactive mode is steering for the
+        next leg and the boat is past the bisector (for a hairpin: within the turn lead), the
+        corner counts as reached: the mission is told the boat reached B (inside its
+        acceptance radius), then where it really is.
+        """
+        if (
+            m.state is not MissionState.RUNNING
+            or self._active != "reactive"
+            or not self._turning_early(m, p)
+        ):
+            return p
+        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        # A hairpin has no useful bisector: within the turn lead the corner counts as reached.
+        u0n, u0e = (leg.b_n - leg.a_n) / leg.length, (leg.b_e - leg.a_e) / leg.length
+        u1n, u1e = (nxt.b_n - nxt.a_n) / nxt.length, (nxt.b_e - nxt.a_e) / nxt.length
+        hairpin = math.hypot(u0n + u1n, u0e + u1e) < HAIRPIN_BISECTOR
+        if not (hairpin or past_corner(leg.a, leg.b, nxt.b, pos)):
+            return p
+        m.update(leg.b_n, leg.b_e)
+        return dataclasses.replace(m.update(*pos), leg_changed=True)
+
     def _setpoint_for(
         self, f: _Flying, p: MissionProgress, pos: tuple[float, float]
     ) -> SetpointInfo:
@@ -677,6 +707,7 @@ class ControlLoop:
             try:
                 n, e = m.origin.to_ned(snap.lat, snap.lon)
                 progress = m.update(n, e)
+                progress = self._round_corner(m, progress, (n, e))
             except ValueError as exc:
                 self._log_every("position", f"vehicle position unusable: {exc}")
             if progress is not None:

@@ -8,6 +8,7 @@ tracking error).
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -60,6 +61,8 @@ async def test_three_leg_mission_completes_and_its_log_replays_the_same(tmp_path
         async with Flight(_settings(sim, tmp_path / "logs", mode="off")) as flight:
             mission = flight.build_mission(_wps((0, 0), (25, 0), (25, 25), (0, 25)))
             await flight.start_mission(mission)
+            await asyncio.sleep(2.0)
+            running = json.loads(json.dumps(flight.snapshot().as_dict(), allow_nan=False))
             state = await flight.wait_mission_end(timeout_s=90)
             live = flight.mission_report()
             assert flight.recorder is not None
@@ -72,6 +75,16 @@ async def test_three_leg_mission_completes_and_its_log_replays_the_same(tmp_path
         await asyncio.sleep(1.2)  # the truth log flushes about once a second
         truth = sim.last_truth()
     assert state is MissionState.DONE
+    # The snapshot mid-mission carries the telemetry contract's fields.
+    for key in ("t", "lat", "lon", "heading_deg", "sog_m_s", "cog_deg", "armed", "flight_mode"):
+        assert running[key] is not None, key
+    assert running["control_mode"] == "off"
+    assert running["flight_mode"] == "OFFBOARD"
+    assert running["leg"] == 0
+    assert isinstance(running["xte_m"], float)
+    assert set(running["setpoint"]) >= {"lat", "lon"}
+    assert running["mission_state"] == "running"
+    assert running["loop"]["ticks"] > 10
     assert truth is not None
     assert truth["mode"] == "HOLD"
     end_n, end_e = SIM_ORIGIN.to_ned(truth["lat"], truth["lon"])

@@ -15,6 +15,7 @@ from companiond.evaluate import (
     _frac_over,
     evaluate_log,
     evaluate_truth,
+    past_corner,
     sequential_track,
 )
 from companiond.geo import Origin
@@ -194,3 +195,20 @@ def test_sequential_assignment_follows_the_mission_rule() -> None:
     assert len(tr) == 98 + 1 + 98
     ev = tr.evaluate(skip_m=10.0)
     assert ev.legs[1].max_abs_xte_m == pytest.approx(1.0)
+
+
+def test_past_corner_is_the_bisector_and_ignores_hairpins() -> None:
+    # A 90° left turn at B=(100, 0) from north to west... here north then east (right turn).
+    assert not past_corner(A, B, C, (95.0, 0.0))
+    assert not past_corner(A, B, C, (97.0, 2.0))  # inside the corner, before the bisector
+    assert past_corner(A, B, C, (99.0, 2.0))
+    assert past_corner(A, B, C, (101.0, 0.0))
+    # Straight on: the bisector is B's perpendicular.
+    assert past_corner(A, B, (200.0, 0.0), (100.5, 3.0))
+    # A hairpin never counts as passed by the bisector.
+    assert not past_corner(A, B, (0.0, 0.0), (50.0, 0.0))
+    # Cutting a 90° corner without coming within 3 m of B still ends the leg.
+    cut = [(float(k), float(k), 0.0) for k in range(90)]
+    cut += [(90.0 + k, 90.0 + k / 2, float(k)) for k in range(1, 60)]
+    tr = sequential_track([(A, B), (B, C)], cut, acceptance_radius_m=3.0)
+    assert 1 in tr.leg

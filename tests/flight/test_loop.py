@@ -282,3 +282,30 @@ async def test_predictive_flies_reactive_and_says_so() -> None:
         assert loop.status().fallback_reason is None
     with pytest.raises(ValueError, match="unknown control mode"):
         loop.set_mode("sideways")  # type: ignore[arg-type]
+
+
+async def test_reactive_anticipates_turns_and_off_does_not() -> None:
+    aimed_early: dict[str, int] = {}
+    for mode in ("off", "reactive"):
+        ft = FakeTime()
+        veh = FakeVehicle(ft)
+        reactive = ReactiveCorrector(ForceEstimator(), vehicle_state=veh.snapshot, clock=ft.clock)
+        loop = _loop(ft, veh, mode=mode, reactive=reactive)
+        loop.on_tick(_feed(ft, veh, reactive))
+        m = _mission((0, 0), (60, 0), (60, 60))
+        early = 0
+
+        def count(m: Mission = m, loop: ControlLoop = loop) -> None:
+            nonlocal early
+            sp = loop.status().setpoint
+            # Still on leg 0, but steering for a point along leg 1 (east of the corner).
+            if m.active_leg == 0 and sp is not None and sp.e > 3.0:
+                early += 1
+
+        loop.on_tick(count)
+        loop.attach(m, mode)
+        async with _running(loop):
+            await asyncio.wait_for(loop.wait_ended(), 60)
+        aimed_early[mode] = early
+    assert aimed_early["off"] == 0
+    assert aimed_early["reactive"] >= 5
