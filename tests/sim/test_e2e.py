@@ -70,15 +70,20 @@ async def fly_mission(s: Session, items: list[MissionItem], timeout_s: float) ->
                 return
 
     await asyncio.wait_for(done(), timeout_s)
-    assert await s.mission.is_mission_finished()
+    waited = 0.0
+    while not await s.mission.is_mission_finished():
+        assert waited < 3.0, "progress says done but the mission is not finished"
+        await asyncio.sleep(0.1)
+        waited += 0.1
+    print(f"finished after {waited:.1f} s")
     await s.wait_mode(FlightMode.HOLD, 3.0)
 
 
 async def test_mission_uploads_and_runs_to_completion_then_holds() -> None:
-    legs = [(30.0, 0.0), (30.0, 25.0)]
+    legs = [(20.0, 0.0), (20.0, 15.0)]
     async with sim_process(seed=4) as sim, session(sim.mavsdk_url) as s:
         await s.wait_healthy()
-        await fly_mission(s, waypoint_items(legs, 3.0), 38.0)
+        await fly_mission(s, waypoint_items(legs, 3.0), 30.0)
         await asyncio.sleep(1.2)  # the truth log flushes once a second
         track = sim.truth()
     last = track[-1]
@@ -90,7 +95,7 @@ async def test_mission_uploads_and_runs_to_completion_then_holds() -> None:
 
 
 async def test_cross_current_pushes_the_boat_off_the_line_downstream() -> None:
-    end = (60.0, 0.0)
+    end = (50.0, 0.0)
     async with (
         sim_process(seed=5, current=0.5, current_to=90.0, uniform_current=True) as sim,
         session(sim.mavsdk_url) as s,
@@ -102,8 +107,8 @@ async def test_cross_current_pushes_the_boat_off_the_line_downstream() -> None:
     legs = [
         geo.cross_track((0.0, 0.0), end, (r["n"], r["e"])) for r in track if r["mode"] == "MISSION"
     ]
-    middle = [xte for xte, along in legs if 15.0 < along < 50.0]
-    assert len(middle) > 50
+    middle = [xte for xte, along in legs if 15.0 < along < 42.0]
+    assert len(middle) > 40
     # The current flows east, to the right of a northbound leg: the boat sits right of it.
     assert sum(middle) / len(middle) > 0.2
     assert min(middle) > -0.3

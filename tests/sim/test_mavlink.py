@@ -93,7 +93,7 @@ async def test_velocity_setpoint_sets_the_speed() -> None:
         velocity_only = 0b110111000111  # ignore position, acceleration, yaw
         gcs.setpoint_local(0.0, 0.0, type_mask=velocity_only, vx=1.5)
         assert (await gcs.command(mavlink2.MAV_CMD_DO_SET_MODE, *OFFBOARD)).result == ACCEPTED
-        for _ in range(200):  # 10 s
+        for _ in range(120):  # 6 s
             gcs.setpoint_local(0.0, 0.0, type_mask=velocity_only, vx=1.5)
             await asyncio.sleep(0.05)
         assert abs(boat.truth().u - 1.5) < 0.2

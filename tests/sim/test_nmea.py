@@ -126,3 +126,17 @@ async def test_a_reader_that_never_reads_costs_nothing_and_gets_recent_data() ->
         assert boat.steps > steps
     # What was waiting is at most a UART's worth, not six seconds of backlog.
     assert sum(len(line) for _, line in lines) < MAX_PENDING + 600
+
+
+async def test_wind_and_current_change_live() -> None:
+    async with SimBoat(options(gusts=False, uniform_current=True)) as boat:
+        boat.set_current(0.4, 90.0)
+        boat.set_wind(6.0, 0.0)
+        await asyncio.sleep(0.3)
+        truth = boat.truth()
+        assert (truth.current_n, truth.current_e) == pytest.approx((0.0, 0.4), abs=1e-9)
+        assert (truth.wind_n, truth.wind_e) == pytest.approx((-6.0, 0.0), abs=1e-9)
+        with pytest.raises(ValueError, match="current"):
+            boat.set_current(float("nan"), 0.0)
+        await asyncio.sleep(1.0)
+        assert boat.truth().e > 0.2  # engine off: it drifts with the water
