@@ -274,6 +274,12 @@ class Flight:
         stack, self._stack = self._stack, None
         if stack is None:
             return None
+        if isinstance(exc, Exception):
+            # The body's own error (a refused mission, say) comes out as it is, not wrapped
+            # in the TaskGroup's ExceptionGroup: the tasks are stopped first, so a clean exit
+            # of the group is the truth about them.
+            await stack.__aexit__(None, None, None)
+            return None
         return await stack.__aexit__(exc_type, exc, tb)
 
     async def _stop_tasks(self) -> None:

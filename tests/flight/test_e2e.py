@@ -17,9 +17,9 @@ from typing import Any
 import pytest
 
 from companiond.config import Settings, load_settings
-from companiond.control.mission import MissionState
+from companiond.control.mission import MissionError, MissionState
 from companiond.evaluate import evaluate_log, evaluate_truth
-from companiond.flight import Flight
+from companiond.flight import Flight, fly
 from companiond.geo import Origin
 from tests.support.sim import SimProcess, sim_process
 
@@ -206,6 +206,18 @@ async def test_reactive_cuts_max_error_by_60_percent_in_a_cross_current(tmp_path
     print(f"max xte: off {off:.2f} m, reactive {reactive:.2f} m")
     assert off > 1.0, "the baseline should drift visibly in a 0.5 m/s cross current"
     assert reactive <= 0.4 * off, f"reactive {reactive:.2f} m vs off {off:.2f} m"
+
+
+async def test_a_refused_mission_comes_out_as_itself_and_nothing_moves(tmp_path: Path) -> None:
+    async with sim_process(seed=8) as sim:
+        settings = _settings(sim, tmp_path / "logs", mode="off")
+        with pytest.raises(MissionError) as info:
+            await fly(settings, _wps((0, 0)))
+        assert info.value.code == "too_few_waypoints"
+        with pytest.raises(MissionError, match="invalid_speed"):
+            await fly(settings, _wps((0, 0), (30, 0)), speed_m_s=float("nan"))
+        await asyncio.sleep(1.2)
+        assert {r["mode"] for r in sim.truth()} <= {"HOLD", "MANUAL"}
 
 
 @pytest.mark.parametrize("bad", ["nope.json", "bad.json"])
