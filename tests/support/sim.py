@@ -17,7 +17,10 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     gps_sigma                GPS random-walk error, m (default 0.3)
     serial_link              also symlink the NMEA pty at this path
     truth                    where the truth log goes (default: a temp file, see .truth_path)
-The MAVLink port is a fresh free UDP port on 127.0.0.1; the sim sends to it
+    mavlink                  any pymavlink address instead of the default below (a serial
+                             device, or `udpout:127.0.0.1:PORT` to reuse a port; `.port` is
+                             then that port, or 0 when the address is not UDP)
+By default the MAVLink port is a fresh free UDP port on 127.0.0.1; the sim sends to it
 (`udpout:`), so MAVSDK listens with `.mavsdk_url` = `udpin://127.0.0.1:PORT`.
 
 Simulated link loss: `await sim.set_link(False)` (SIGUSR1 to the process, which toggles the
@@ -98,6 +101,14 @@ class SimProcess:
             return ""
 
 
+def _udp_port(address: str) -> int:
+    """The port of a `udpout:HOST:PORT` / `udpin:HOST:PORT` address, else 0 (not UDP)."""
+    scheme, _, rest = address.partition(":")
+    if scheme in ("udpout", "udpin", "udp") and rest.rpartition(":")[2].isdigit():
+        return int(rest.rpartition(":")[2])
+    return 0
+
+
 def _argv(options: dict[str, Any]) -> list[str]:
     argv: list[str] = []
     for key, value in options.items():
@@ -119,7 +130,10 @@ async def sim_process(**options: Any) -> AsyncIterator[SimProcess]:
     """Start `python -m companiond sim` on a free UDP port; stop and reap it on exit."""
     with tempfile.TemporaryDirectory(prefix="companiond-sim-") as tmp:
         tmpdir = Path(tmp)
-        port = free_udp_port()
+        mavlink = options.pop("mavlink", None)
+        port = free_udp_port() if mavlink is None else _udp_port(str(mavlink))
+        if mavlink is None:
+            mavlink = f"udpout:127.0.0.1:{port}"
         truth = Path(options.pop("truth", tmpdir / "truth.jsonl"))
         stderr_path = tmpdir / "sim.stderr"
         argv = [
@@ -128,7 +142,7 @@ async def sim_process(**options: Any) -> AsyncIterator[SimProcess]:
             "companiond",
             "sim",
             "--mavlink",
-            f"udpout:127.0.0.1:{port}",
+            str(mavlink),
             "--truth",
             str(truth),
             *_argv(options),
