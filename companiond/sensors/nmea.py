@@ -171,7 +171,7 @@ def parse_sentence(line: bytes | str, t: float, port: str) -> Reading | None:
             raise NmeaError("overlong", f"line of {len(raw)} bytes exceeds {MAX_LINE_BYTES}")
         text = raw.decode("ascii")
     if not text or text[0] not in "$!":
-        raise NmeaError("malformed", "a sentence starts with '$' or '!'")
+        raise NmeaError("malformed", "not a sentence: it must start with '$' or '!'")
     star = text.rfind("*")
     if star < 0:
         raise NmeaError("checksum", "no checksum ('*hh' missing)")
