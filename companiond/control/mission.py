@@ -166,6 +166,7 @@ class Mission:
         self._state = MissionState.IDLE
         self._leg = 0
         self._last: MissionProgress | None = None
+        self._pending_change = False  # advance_leg() happened since the last update
 
     @classmethod
     def from_waypoints(
@@ -293,7 +294,8 @@ class Mission:
         """Track the boat at (n, e) NED; switch legs only while running."""
         if not (math.isfinite(n) and math.isfinite(e)):
             raise ValueError(f"mission update refuses a non-finite position ({n}, {e})")
-        changed = False
+        changed = self._pending_change
+        self._pending_change = False
         if self._state is MissionState.RUNNING:
             # A fast boat or a short leg may complete more than one leg in one tick.
             while self._leg_complete(self._leg, n, e):
@@ -304,6 +306,22 @@ class Mission:
                 self._leg += 1
         self._last = self._progress(self._leg, n, e, changed)
         return self._last
+
+    def advance_leg(self) -> None:
+        """End the active leg now, as if its end were reached (done after the last leg).
+
+        For a caller that knows better than the acceptance radius, e.g. a turn anticipated
+        so early that the boat cut the corner; the next `update` reports `leg_changed`.
+        """
+        if self._state is not MissionState.RUNNING:
+            raise MissionError(
+                "invalid_state", f"cannot advance the leg of a mission that is {self._state}"
+            )
+        self._pending_change = True
+        if self._leg == len(self.legs) - 1:
+            self._state = MissionState.DONE
+        else:
+            self._leg += 1
 
     @property
     def last_progress(self) -> MissionProgress | None:

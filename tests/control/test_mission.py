@@ -239,3 +239,21 @@ def test_any_polyline_is_either_refused_with_a_code_or_flyable(
     for n, e in points[1:]:
         m.update(n, e)
     assert m.state is MissionState.DONE
+
+
+def test_advance_leg_ends_the_active_leg_on_request() -> None:
+    m = build()
+    with pytest.raises(MissionError, match="invalid_state"):
+        m.advance_leg()
+    m.start()
+    m.update(90.0, 5.0)
+    m.advance_leg()  # e.g. the corner was cut by turn anticipation
+    assert m.active_leg == 1
+    p = m.update(99.0, 10.0)
+    assert p.leg == 1
+    assert p.leg_changed
+    assert not m.update(99.0, 12.0).leg_changed
+    m.advance_leg()
+    m.advance_leg()
+    assert m.state is MissionState.DONE
+    assert m.update(0.0, 100.0).leg_changed
