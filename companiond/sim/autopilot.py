@@ -132,12 +132,11 @@ class MissionItem:
 
 @dataclass(slots=True)
 class _Track:
-    """A straight track from a start to a target, with the speed to go at and stop speed."""
+    """A straight track from a start to a target, and the speed to go at."""
 
     start: tuple[float, float]
     target: tuple[float, float]
     speed: float | None  # None: cruise
-    end_speed: float = 0.0
 
 
 @dataclass(slots=True)
@@ -184,7 +183,7 @@ class Autopilot:
             )
             return Result.TEMPORARILY_REJECTED
         if mode is Mode.MISSION:
-            return self.start_mission(now, from_mode_switch=True)
+            return self.start_mission(now)
         self._enter(mode)
         return Result.ACCEPTED
 
@@ -256,7 +255,7 @@ class Autopilot:
         self.mission_finished = False
         self._mission_speed = None
         self._track = None
-        self.events.append(("current", 0))
+        self._event(("current", 0))
 
     def set_mission_current(self, seq: int) -> bool:
         """Jump to mission item `seq`."""
@@ -265,12 +264,12 @@ class Autopilot:
         self.mission_current = seq
         self.mission_finished = False
         self._track = None
-        self.events.append(("current", seq))
+        self._event(("current", seq))
         return True
 
-    def start_mission(self, now: float, *, from_mode_switch: bool = False) -> Result:
+    def start_mission(self, now: float) -> Result:
         """MISSION_START or a switch to MISSION: run from the current item (or 0 if done)."""
-        del now, from_mode_switch
+        self._now = now
         if not any(it.command in NAV_POSITION_COMMANDS for it in self.mission):
             log.warning("MISSION refused: no mission with waypoints")
             return Result.DENIED
@@ -278,10 +277,16 @@ class Autopilot:
             self.mission_current = 0
             self.mission_finished = False
             self._mission_speed = None
-            self.events.append(("current", 0))
+            self._event(("current", 0))
         self._enter(Mode.MISSION)
         self._track = None
         return Result.ACCEPTED
+
+    def _event(self, event: tuple[str, int]) -> None:
+        # Drained by the MAVLink side; a headless World (benches) keeps only the latest.
+        self.events.append(event)
+        if len(self.events) > 64:
+            del self.events[:-64]
 
     @property
     def setpoint_age(self) -> float:
@@ -499,7 +504,7 @@ class Autopilot:
         final_reached = d < 0.5 or (d < acc and along >= leg - 0.3)
         arrived = final_reached if nxt_wp is None else d < acc
         if arrived or passed:
-            self.events.append(("reached", item.seq))
+            self._event(("reached", item.seq))
             self._advance()
             self._track = None
             if self._next_waypoint() is None:
@@ -512,7 +517,7 @@ class Autopilot:
     def _advance(self) -> None:
         self.mission_current += 1
         if self.mission_current < len(self.mission):
-            self.events.append(("current", self.mission_current))
+            self._event(("current", self.mission_current))
 
     def _finish(self) -> None:
         log.info("mission complete: HOLD")

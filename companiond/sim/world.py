@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -147,8 +146,3 @@ class World:
         vn, ve = ground_velocity(self.state, self.current_here())
         wn, we = self.wind.vector()
         return geo.ned_to_body(wn - vn, we - ve, self.state.psi)
-
-
-def heading_rad(psi: float) -> float:
-    """A heading normalised to [0, 2π)."""
-    return psi % (2.0 * math.pi)
