@@ -32,6 +32,7 @@ warn = ThrottledLog(log)
 
 # Unread bytes beyond this are dropped, as a real serial line loses what nobody reads.
 MAX_PENDING = 512
+TRANSDUCER_DEPTH_M = 0.3
 
 
 def checksum(body: str) -> str:
@@ -183,8 +184,11 @@ class Instruments:
             )
             bodies.append(vhw(geo.heading_deg(s.psi), s.u + 0.05 * float(z[0])))
         if self._due("dpt", 1.0, t):
-            d = w.bathymetry.depth(w.state.n, w.state.e) + 0.05 * float(self._rng.standard_normal())
-            bodies.append(dpt(d, 0.3))
+            water = w.bathymetry.depth(w.state.n, w.state.e)
+            # The sounder sits TRANSDUCER_DEPTH_M below the waterline: it reports the depth
+            # below itself, and DPT's positive offset adds the draft back.
+            d = water - TRANSDUCER_DEPTH_M + 0.05 * float(self._rng.standard_normal())
+            bodies.append(dpt(d, TRANSDUCER_DEPTH_M))
             bodies.append(dbt(d))
         if not bodies or self.faults.silent(t):
             return

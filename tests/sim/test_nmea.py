@@ -8,6 +8,7 @@ import itertools
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pynmeagps import NMEAReader, exceptions
@@ -45,7 +46,7 @@ async def read_lines(path: str, seconds: float) -> list[tuple[float, bytes]]:
     return out
 
 
-def parse(line: bytes) -> object:
+def parse(line: bytes) -> Any:
     return NMEAReader.parse(line, validate=1)  # VALCKSUM
 
 
@@ -54,8 +55,8 @@ def test_checksum_is_the_xor_of_the_body() -> None:
     line = sentence(mwv(45.0, 7.0))
     assert line.endswith(b"\r\n")
     msg = parse(line)
-    assert msg.msgID == "MWV"  # type: ignore[attr-defined]
-    assert msg.speed == pytest.approx(geo.m_s_to_knots(7.0), abs=0.05)  # type: ignore[attr-defined]
+    assert msg.msgID == "MWV"
+    assert msg.speed == pytest.approx(geo.m_s_to_knots(7.0), abs=0.05)
 
 
 def test_corrupt_lines_do_not_pass_as_good_ones() -> None:
@@ -68,7 +69,7 @@ def test_corrupt_lines_do_not_pass_as_good_ones() -> None:
         assert bad != good
         with contextlib.suppress(exceptions.NMEAParseError, exceptions.NMEAMessageError):
             msg = parse(bad)
-            assert msg is None or msg.speed != "13.6"  # type: ignore[attr-defined]
+            assert msg is None or msg.speed != "13.6"
 
 
 async def test_pty_lines_parse_with_valid_checksums_and_match_the_truth(tmp_path: Path) -> None:
@@ -79,25 +80,26 @@ async def test_pty_lines_parse_with_valid_checksums_and_match_the_truth(tmp_path
         assert os.readlink(link) == boat.pty_path
         lines = await read_lines(str(link), 2.6)
     assert not link.exists()
-    kinds: dict[str, list[object]] = {}
+    kinds: dict[str, list[Any]] = {}
     for _, line in lines:
         msg = parse(line)
         assert msg is not None, line
-        kinds.setdefault(msg.msgID, []).append(msg)  # type: ignore[attr-defined]
+        kinds.setdefault(msg.msgID, []).append(msg)
     assert set(kinds) == {"MWV", "VBW", "VHW", "DPT", "DBT"}
     assert 8 <= len(kinds["MWV"]) <= 12  # 4 Hz
     assert 4 <= len(kinds["VBW"]) <= 6  # 2 Hz
     assert 2 <= len(kinds["DPT"]) <= 3  # 1 Hz
     # At rest, heading north, wind from the east: apparent wind from 90° off the bow.
-    angles = [float(m.angle) for m in kinds["MWV"]]  # type: ignore[attr-defined]
-    speeds = [float(m.speed) for m in kinds["MWV"]]  # type: ignore[attr-defined]
+    angles = [float(m.angle) for m in kinds["MWV"]]
+    speeds = [float(m.speed) for m in kinds["MWV"]]
     assert abs(sum(angles) / len(angles) - 90.0) < 5.0
     assert abs(sum(speeds) / len(speeds) - geo.m_s_to_knots(7.0)) < 0.8
-    assert all(m.reference == "R" for m in kinds["MWV"])  # type: ignore[attr-defined]
-    water = [float(m.longwaterspd) for m in kinds["VBW"]]  # type: ignore[attr-defined]
+    assert all(m.reference == "R" for m in kinds["MWV"])
+    water = [float(m.longwaterspd) for m in kinds["VBW"]]
     assert max(abs(w) for w in water) < 0.4  # knots; the hull barely moves
-    depth = float(kinds["DPT"][0].depth)  # type: ignore[attr-defined]
-    assert depth == pytest.approx(boat.truth().depth, abs=0.5)
+    dpt = kinds["DPT"][0]
+    water_depth = float(dpt.depth) + float(dpt.offset)
+    assert water_depth == pytest.approx(boat.truth().depth, abs=0.3)
 
 
 async def test_corrupt_lines_and_dropouts_are_injected_and_the_sim_keeps_going() -> None:
