@@ -11,6 +11,7 @@ from companiond import geo
 from companiond.sim.autopilot import (
     Autopilot,
     AutopilotParams,
+    MissionItem,
     Mode,
     Nav,
     Result,
@@ -26,6 +27,8 @@ from companiond.sim.physics import (
     step,
     wind_force,
 )
+from companiond.sim.runner import SimOptions, build_world
+from companiond.sim.world import World
 
 DT = 0.02
 HULL = HullParams()
@@ -253,3 +256,54 @@ def test_cruise_speed_and_velocity_setpoint_speed() -> None:
     assert states[-1].u == pytest.approx(2.0, abs=0.15)
     states = closed_loop(Autopilot(), 40.0, (500.0, 0.0))
     assert states[-1].u == pytest.approx(3.0, abs=0.15)
+
+
+def mission_world(current: float = 0.0, seed: int = 1) -> World:
+    w = build_world(SimOptions(current_m_s=current, current_to_deg=90.0, seed=seed))
+    w.advance(DT)
+    return w
+
+
+def item(seq: int, command: int, n: float = 0.0, e: float = 0.0, p2: float = 0.0) -> MissionItem:
+    return MissionItem(seq, 6, command, 0.0, p2, 0.0, 0.0, 0, 0, 0.0, n=n, e=e)
+
+
+def test_mission_honours_do_change_speed_reports_progress_and_holds_at_the_end() -> None:
+    w = mission_world()
+    ap = w.autopilot
+    ap.set_mission([item(0, 178, p2=2.0), item(1, 16, 80.0, 0.0), item(2, 16, 80.0, 40.0)])
+    ap.arm(True)
+    assert ap.start_mission(w.t) is Result.ACCEPTED
+    speeds, events = [], []
+    while ap.mode is Mode.MISSION and w.t < 150.0:
+        w.advance(DT)
+        events += ap.events
+        ap.events.clear()
+        if 30.0 < w.state.n < 60.0 and abs(w.state.e) < 1.0:
+            speeds.append(w.state.u)
+    assert ap.mode is Mode.HOLD
+    assert ap.mission_finished
+    assert sum(speeds) / len(speeds) == pytest.approx(2.0, abs=0.15)
+    assert [seq for kind, seq in events if kind == "reached"] == [1, 2]
+    # Inside the 2 m acceptance radius by its own (noisy, ~0.3 m) estimate.
+    assert math.dist((w.state.n, w.state.e), (80.0, 40.0)) < 3.0
+
+
+def test_mission_baseline_holds_the_lookahead_offset_in_a_cross_current() -> None:
+    # A lookahead follower with no current compensation settles about L·v_c/U off the line.
+    w = mission_world(current=0.5, seed=2)
+    ap = w.autopilot
+    ap.set_mission([item(0, 16, 150.0, 0.0)])
+    ap.arm(True)
+    ap.start_mission(w.t)
+    offsets = []
+    while ap.mode is Mode.MISSION and w.t < 100.0:
+        w.advance(DT)
+        xte, along = geo.cross_track((0.0, 0.0), (150.0, 0.0), (w.state.n, w.state.e))
+        if 40.0 < along < 130.0:
+            offsets.append(xte)
+    mean = sum(offsets) / len(offsets)
+    # L = 3 m at 3 m/s: 3 × 0.5 / 3 = 0.5 m, downstream (right); the GPS random walk the
+    # autopilot follows moves the mean by a few tenths.
+    assert 0.2 < mean < 1.0
+    assert max(abs(x) for x in offsets) < 1.5
