@@ -202,6 +202,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             dropout_every_s=args.dropout_every,
             dropout_s=args.dropout_s,
             gps_sigma_m=args.gps_sigma,
+            mwv_unit=args.mwv_unit,
         )
     except ValueError as exc:
         print(f"companiond sim: {exc}", file=sys.stderr)
@@ -242,6 +243,7 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--dropout-every", type=float, default=0.0, help="instrument silence period")
     p.add_argument("--dropout-s", type=float, default=0.0, help="length of each silence, s")
     p.add_argument("--gps-sigma", type=float, default=0.3, help="GPS error (random walk), m")
+    p.add_argument("--mwv-unit", choices=("N", "M"), default="N", help="MWV speed: knots or m/s")
     p.set_defaults(handler=_cmd_sim)
 
 

@@ -112,6 +112,7 @@ class Instruments:
     faults: Faults = field(default_factory=Faults)
     link_path: Path | None = None
     seed: int = 0
+    mwv_unit: str = "N"  # N knots, M m/s
     master: int = -1
     slave: int = -1
     path: str = ""
@@ -121,6 +122,8 @@ class Instruments:
     _next: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.mwv_unit not in ("N", "M"):
+            raise ValueError(f"MWV unit {self.mwv_unit!r}: expected N (knots) or M (m/s)")
         self._rng = np.random.default_rng([self.seed, 5])
 
     def open(self) -> str:
@@ -169,7 +172,7 @@ class Instruments:
             speed = max(0.0, math.hypot(af, as_) + 0.3 * float(self._rng.standard_normal()))
             # The wind comes FROM the opposite of where the air moves.
             angle = math.degrees(math.atan2(-as_, -af)) + 3.0 * float(self._rng.standard_normal())
-            bodies.append(mwv(angle, speed))
+            bodies.append(mwv(angle, speed, self.mwv_unit))
         if self._due("vbw", 0.5, t):
             s = w.state
             gf, gs = geo.ned_to_body(*ground_velocity(s, w.current_here()), s.psi)

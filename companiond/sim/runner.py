@@ -63,6 +63,7 @@ class SimOptions:
     dropout_every_s: float = 0.0
     dropout_s: float = 0.0
     gps_sigma_m: float = 0.3
+    mwv_unit: str = "N"  # the anemometer's speed unit: N knots, M m/s
 
     def __post_init__(self) -> None:
         lat, lon = self.origin
@@ -81,6 +82,8 @@ class SimOptions:
         for name, (value, lo, hi) in checks.items():
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise ValueError(f"{name} = {value!r}: expected a number in [{lo}, {hi}]")
+        if self.mwv_unit not in ("N", "M"):
+            raise ValueError(f"mwv_unit = {self.mwv_unit!r}: expected N (knots) or M (m/s)")
         for name in ("heading_deg", "wind_from_deg", "current_to_deg"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite angle in degrees")
@@ -138,6 +141,7 @@ class SimBoat:
             Faults(self.options.corrupt_rate, self.options.dropout_every_s, self.options.dropout_s),
             link_path=self.options.serial_link,
             seed=self.options.seed,
+            mwv_unit=self.options.mwv_unit,
         )
         self._truth_file: IO[str] | None = None
         self._task: asyncio.Task[None] | None = None

@@ -130,6 +130,15 @@ async def test_a_reader_that_never_reads_costs_nothing_and_gets_recent_data() ->
     assert sum(len(line) for _, line in lines) < MAX_PENDING + 600
 
 
+async def test_mwv_in_metres_per_second() -> None:
+    async with SimBoat(options(wind_m_s=7.0, wind_from_deg=90.0, gusts=False, mwv_unit="M")) as b:
+        lines = await read_lines(b.pty_path, 1.2)
+    mwvs = [m for m in (parse(line) for _, line in lines) if m.msgID == "MWV"]
+    assert mwvs
+    assert all(m.speedu == "M" for m in mwvs)
+    assert sum(float(m.speed) for m in mwvs) / len(mwvs) == pytest.approx(7.0, abs=0.5)
+
+
 async def test_wind_and_current_change_live() -> None:
     async with SimBoat(options(gusts=False, uniform_current=True)) as boat:
         boat.set_current(0.4, 90.0)

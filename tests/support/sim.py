@@ -15,6 +15,7 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     corrupt_rate             fraction of NMEA lines damaged (bad checksum, garbage, cut)
     dropout_every, dropout_s instrument silences: every S seconds, for D seconds
     gps_sigma                GPS random-walk error, m (default 0.3)
+    mwv_unit="M"             the anemometer's MWV speed in m/s instead of knots (N)
     serial_link              also symlink the NMEA pty at this path
     truth                    where the truth log goes (default: a temp file, see .truth_path)
     mavlink                  any pymavlink address instead of the default below (a serial
