@@ -46,16 +46,17 @@ import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Final, Literal, Self
+from typing import Any, Final, Literal, Self, TypeVar
 
 from companiond.config import VehicleConfig
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
 from companiond.state import VehicleState
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 EventKind = Literal["link_lost", "link_restored", "watchdog", "mode"]
 EventCallback = Callable[[str, str], None]
@@ -76,6 +77,8 @@ ORIGIN_RETRY_S: Final = 5.0
 # that was unplugged comes back as a new device).
 READD_AFTER_S: Final = 5.0
 LINK_POLL_S: Final = 0.1
+# How long teardown waits for blocking MAVSDK calls (commands time out in about 2 s).
+INFLIGHT_WAIT_S: Final = 8.0
 _STREAM_BACKOFF_MIN_S: Final = 0.5
 _STREAM_BACKOFF_MAX_S: Final = 5.0
 
@@ -251,6 +254,9 @@ class Vehicle:
         self._offboard_sync: Any = None
         self._mission: Any = None
         self._runner: asyncio.Task[None] | None = None
+        self._tg: asyncio.TaskGroup | None = None
+        # Blocking MAVSDK calls still running in executor threads (see `_mav`).
+        self._inflight: set[asyncio.Task[Any]] = set()
         self._watchdog = Watchdog(1.0 / rate_hz + cfg.watchdog_margin_s, self._watchdog_trip)
         self._origin: Origin | None = None
         self._link_up = False
@@ -289,8 +295,11 @@ class Vehicle:
         try:
             await self._connect()
         except BaseException:
-            self._mavsdk.destroy()
-            self._mavsdk = None
+            try:
+                await self._drain_inflight()
+            finally:
+                self._mavsdk.destroy()
+                self._mavsdk = None
             raise
         self._watchdog.start()
         self._runner = asyncio.create_task(self._run(), name="vehicle")
@@ -305,7 +314,7 @@ class Vehicle:
 
         url = self._cfg.connection
         try:
-            self._conn_handle = await self._mavsdk.add_any_connection(url)
+            self._conn_handle = await self._mav(self._mavsdk.add_any_connection(url))
         except MavsdkConnectionError as exc:
             raise VehicleError(f"cannot open the autopilot connection {url}: {exc}") from exc
         log.info("waiting up to %.1f s for an autopilot on %s", self._cfg.connect_timeout_s, url)
@@ -345,6 +354,7 @@ class Vehicle:
             self._watchdog.close()
             try:
                 await self._stop_runner()
+                await self._drain_inflight()
             finally:
                 if self._mavsdk is not None:
                     # Ends MAVSDK's own setpoint stream too: PX4's COM_OF_LOSS_T then
@@ -353,6 +363,31 @@ class Vehicle:
                     self._mavsdk = None
         if cancelled:
             raise asyncio.CancelledError
+
+    async def _mav(self, call: Awaitable[T]) -> T:
+        """Await one blocking MAVSDK call so that teardown can wait for it.
+
+        MAVSDK's asyncio calls run the C call in an executor thread; cancelling the await
+        does not stop that thread, and destroying MAVSDK under a call still waiting for its
+        answer leaves the thread stuck for good. So the call runs shielded in its own task,
+        tracked until the C call returns, and `__aexit__` waits for these before destroying.
+        """
+        task: asyncio.Task[T] = asyncio.ensure_future(call)
+        self._inflight.add(task)
+        task.add_done_callback(self._inflight.discard)
+        return await asyncio.shield(task)
+
+    async def _drain_inflight(self) -> None:
+        pending = {t for t in self._inflight if not t.done()}
+        if not pending:
+            return
+        log.debug("waiting for %d MAVSDK call(s) before teardown", len(pending))
+        _, still = await asyncio.wait(pending, timeout=INFLIGHT_WAIT_S)
+        if still:
+            log.error("%d MAVSDK call(s) still blocked at teardown", len(still))
+        for t in pending - still:
+            if not t.cancelled() and t.exception() is not None:
+                log.debug("MAVSDK call ended with %r after its caller left", t.exception())
 
     async def _stop_runner(self) -> None:
         runner, self._runner = self._runner, None
@@ -386,6 +421,7 @@ class Vehicle:
     async def _run(self) -> None:
         telemetry = self._telemetry
         async with asyncio.TaskGroup() as tg:
+            self._tg = tg
             streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
                 ("position", telemetry.subscribe_position, self._on_position),
                 ("velocity", telemetry.subscribe_velocity_ned, self._on_velocity),
@@ -489,7 +525,7 @@ class Vehicle:
 
         self._require_link("arm")
         try:
-            await self._action.arm()
+            await self._mav(self._action.arm())
         except MavsdkError as exc:
             raise VehicleError(f"arming refused: {exc}") from exc
         if not await self._wait_for(lambda: self._armed, CONFIRM_TIMEOUT_S):
@@ -526,22 +562,21 @@ class Vehicle:
             if north is not None and east is not None:
                 position = PositionNedYaw(north, east, 0.0, yaw_deg)
                 if speed_m_s is None:
-                    await self._offboard.set_position_ned(position)
+                    await self._mav(self._offboard.set_position_ned(position))
                 else:
                     vn, ve = vector_from_bearing(speed_m_s, bearing)
                     velocity = VelocityNedYaw(vn, ve, 0.0, yaw_deg)
-                    await self._offboard.set_position_velocity_ned(position, velocity)
+                    await self._mav(self._offboard.set_position_velocity_ned(position, velocity))
             else:
                 if speed_m_s is not None and not self._speed_warned:
                     self._speed_warned = True
                     log.warning(
                         "no PX4 origin yet: setpoints go as global positions, without speed"
                     )
-                await self._offboard.set_position_global(
-                    PositionGlobalYaw(
-                        lat, lon, 0.0, yaw_deg, PositionGlobalYaw.AltitudeType.REL_HOME
-                    )
+                position_global = PositionGlobalYaw(
+                    lat, lon, 0.0, yaw_deg, PositionGlobalYaw.AltitudeType.REL_HOME
                 )
+                await self._mav(self._offboard.set_position_global(position_global))
         except MavsdkError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc}") from exc
         self._setpoint = Setpoint(lat, lon, north, east, yaw_deg, speed_m_s, time.monotonic())
@@ -573,7 +608,7 @@ class Vehicle:
 
         await self._wait_for(streamed_enough, STREAM_BEFORE_OFFBOARD_S + 0.5)
         try:
-            await self._offboard.start()
+            await self._mav(self._offboard.start())
         except MavsdkError as exc:
             self._watchdog.disarm()
             self._offboard_wanted = False
@@ -662,8 +697,8 @@ class Vehicle:
             for i, (lat, lon) in enumerate(waypoints, start=1)
         ]
         try:
-            await self._mission.upload_mission(items)
-            await self._mission.start_mission()
+            await self._mav(self._mission.upload_mission(items))
+            await self._mav(self._mission.start_mission())
         except MavsdkError as exc:
             raise VehicleError(f"mission refused: {exc}") from exc
         if not await self._wait_mode(lambda m: m == "MISSION", CONFIRM_TIMEOUT_S):
@@ -678,7 +713,7 @@ class Vehicle:
         from mavsdk.exceptions import MavsdkError
 
         try:
-            return bool(await self._mission.is_mission_finished())
+            return bool(await self._mav(self._mission.is_mission_finished()))
         except MavsdkError as exc:
             raise VehicleError(f"mission progress unavailable: {exc}") from exc
 
@@ -717,13 +752,13 @@ class Vehicle:
         self._stream_since = None
         try:
             if self._offboard_wanted or self._flight_mode == "OFFBOARD":
-                await self._offboard.stop()
+                await self._mav(self._offboard.stop())
             else:
-                await self._action.hold()
+                await self._mav(self._action.hold())
         except MavsdkError as first:
             log.warning("offboard stop/hold failed (%s); sending HOLD", first)
             try:
-                await self._action.hold()
+                await self._mav(self._action.hold())
             except MavsdkError as exc:
                 raise VehicleError(f"PX4 refused HOLD: {exc}") from exc
         self._offboard_wanted = False
@@ -860,7 +895,7 @@ class Vehicle:
         ]
         for name, setter, hz in rates:
             try:
-                await setter(hz)
+                await self._mav(setter(hz))
             except MavsdkError as exc:
                 log.warning("PX4 refused %s telemetry at %.0f Hz: %s", name, hz, exc)
 
@@ -870,7 +905,7 @@ class Vehicle:
 
         try:
             o = await asyncio.wait_for(
-                self._telemetry.get_gps_global_origin(), timeout=ORIGIN_TIMEOUT_S
+                self._mav(self._telemetry.get_gps_global_origin()), timeout=ORIGIN_TIMEOUT_S
             )
             origin = Origin(float(o.latitude_deg), float(o.longitude_deg), _finite_or_zero(o))
         except (MavsdkError, TimeoutError, ValueError) as exc:
@@ -899,6 +934,7 @@ class Vehicle:
     async def _watch_link(self) -> None:
         """Turn heartbeat/telemetry silence into link_lost and its return into link_restored."""
         refetch: asyncio.Task[None] | None = None
+        assert self._tg is not None  # started by _run
         while True:
             await asyncio.sleep(LINK_POLL_S)
             up = self.connected
@@ -924,7 +960,7 @@ class Vehicle:
                 log.warning("link restored: %s", text)
                 self._emit("link_restored", text)
                 if refetch is None or refetch.done():
-                    refetch = asyncio.create_task(self._after_restore(), name="vehicle restore")
+                    refetch = self._tg.create_task(self._after_restore(), name="vehicle restore")
 
     async def _after_restore(self) -> None:
         await self._set_rates()
@@ -942,8 +978,8 @@ class Vehicle:
         log.warning("re-adding the autopilot connection %s", url)
         try:
             if self._conn_handle is not None:
-                await self._mavsdk.remove_connection(self._conn_handle)
-            self._conn_handle = await self._mavsdk.add_any_connection(url)
+                await self._mav(self._mavsdk.remove_connection(self._conn_handle))
+            self._conn_handle = await self._mav(self._mavsdk.add_any_connection(url))
         except Exception as exc:
             self._conn_handle = None
             log.warning("re-adding %s failed: %s; trying again later", url, exc)
