@@ -293,6 +293,11 @@ def report(runs: dict[str, Run]) -> bool:
                 f"{_fmt(1000 * (loop['latency_p99_s'] or 0), '.0f')} ms, model "
                 f"{loop.get('effect_model', {}).get('name')}"
             )
+    for k in ("b", "c", "d"):
+        loop = ((runs[k].result or {}).get("loop") or {}) if k in runs else {}
+        jit = loop.get("period_error_p99_frac")
+        if jit is not None:
+            print(f"({k}) loop p99 period error {100 * jit:.1f}% of the period (target <= 5%)")
     ok = True
     print("\ntargets (issue 6), same seed, same run:")
     for k in ("c", "d"):
