@@ -25,8 +25,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companiond.config import VehicleConfig
+from companiond.sim.process import SimProcess, sim_process
 from companiond.vehicle import Vehicle
-from tests.support.sim import SimProcess, sim_process
 
 
 def pct(values: list[float], q: float) -> float:
