@@ -1,0 +1,45 @@
+"""The one-command demo: broker, simulated boat and daemon, a survey over MQTT, a score."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from companiond import geo
+from companiond.demo import DEFAULT_ORIGIN, DemoOptions, find_mosquitto, run_demo, survey_lines
+
+
+def test_survey_lines_are_a_boustrophedon() -> None:
+    pts = survey_lines(DEFAULT_ORIGIN, 3, 100.0, 20.0)
+    o = geo.Origin(*DEFAULT_ORIGIN)
+    ned = [o.to_ned(lat, lon) for lat, lon in pts]
+    assert len(ned) == 6
+    # Lines alternate direction and step east by the spacing.
+    assert ned[0] == pytest.approx((10.0, 0.0), abs=1e-6)
+    assert ned[1] == pytest.approx((110.0, 0.0), abs=1e-6)
+    assert ned[2] == pytest.approx((110.0, 20.0), abs=1e-6)
+    assert ned[3] == pytest.approx((10.0, 20.0), abs=1e-6)
+    assert ned[5] == pytest.approx((110.0, 40.0), abs=1e-6)
+    with pytest.raises(ValueError, match="at least one line"):
+        survey_lines(DEFAULT_ORIGIN, 0, 100.0, 20.0)
+
+
+@pytest.mark.skipif(find_mosquitto() is None, reason="mosquitto is not installed")
+async def test_demo_flies_a_line_over_mqtt_and_scores_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    opts = DemoOptions(out=tmp_path, lines=1, line_m=40.0, timeout_s=90.0)
+    assert await run_demo(opts) == 0
+    out = capsys.readouterr().out
+    assert '"ok": true' in out  # the mission.start result came back over MQTT
+    assert "demo: mission done; daemon exited 0" in out
+    assert (tmp_path / "track.png").stat().st_size > 10_000
+    truth = [json.loads(x) for x in (tmp_path / "truth.jsonl").read_text().splitlines()]
+    assert truth[-1]["mode"] == "HOLD"  # the daemon left the boat holding
+    assert any(r["mode"] == "OFFBOARD" for r in truth)
+    assert list((tmp_path / "logs").iterdir())  # the recorder kept its log
+    # The score table's overall row: a 40 m line in wind and current, held within 2 m.
+    row = next(line.split() for line in out.splitlines() if line.strip().startswith("all"))
+    assert float(row[2]) < 2.0
