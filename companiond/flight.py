@@ -555,6 +555,25 @@ def read_waypoints(path: str | Any) -> tuple[list[tuple[float, float]], float | 
     return out, None if speed is None else float(speed)
 
 
+# How long `fly` waits for a current estimate before a reactive mission starts anyway.
+ESTIMATE_WAIT_S = 15.0
+
+
+async def _wait_for_estimate(flight: Flight, timeout_s: float) -> None:
+    """Give the instruments a moment, so a reactive mission does not start on `off`."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        force = flight.reactive.estimate()
+        if force.current_valid and not force.current_partial:
+            return
+        await asyncio.sleep(0.2)
+    log.warning(
+        "no current estimate after %.0f s (%s): starting; the loop flies `off` until there is",
+        timeout_s,
+        flight.reactive.estimate().reason,
+    )
+
+
 async def fly(
     settings: Settings,
     waypoints: Sequence[tuple[float, float]],
@@ -567,6 +586,9 @@ async def fly(
     """Fly one mission and leave the boat in HOLD; return its end state and figures."""
     async with Flight(settings) as flight:
         mission = flight.build_mission(waypoints, speed_m_s=speed_m_s)
+        mode = control_mode or settings.control.mode
+        if mode != "off" and settings.sensors:
+            await _wait_for_estimate(flight, ESTIMATE_WAIT_S)
         await flight.start_mission(mission, control_mode)
         try:
             state = await flight.wait_mission_end(or_interrupted=True, timeout_s=timeout_s)
