@@ -356,6 +356,8 @@ class Vehicle:
                 await self._stop_runner()
                 await self._drain_inflight()
             finally:
+                # From here on every command says "not connected" (a VehicleError).
+                self._system = None
                 if self._mavsdk is not None:
                     # Ends MAVSDK's own setpoint stream too: PX4's COM_OF_LOSS_T then
                     # applies should the HOLD above not have got through.

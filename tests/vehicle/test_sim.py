@@ -196,10 +196,14 @@ async def test_link_cut_mid_offboard_then_restored(sim: SimProcess) -> None:
 @pytest.mark.parametrize("how", ["normally", "by_exception", "by_cancellation"])
 async def test_leaving_in_offboard_leaves_the_boat_holding(sim: SimProcess, how: str) -> None:
     entered = asyncio.Event()
+    flyers: list[Flyer] = []
+    vehicles: list[Vehicle] = []
 
     async def fly() -> None:
         async with Vehicle(vehicle_config(sim)) as v:
-            await start_flying(v, 40.0, 0.0)
+            vehicles.append(v)
+            # The loop keeps ticking in its own task while the context is left.
+            flyers.append(await start_flying(v, 40.0, 0.0))
             await asyncio.sleep(0.5)
             assert v.flight_mode == "OFFBOARD"
             entered.set()
@@ -222,6 +226,11 @@ async def test_leaving_in_offboard_leaves_the_boat_holding(sim: SimProcess, how:
     else:
         await task
     assert await truth_mode_now(sim) == "HOLD"
+    # After the exit the loop's setpoints are refused with a VehicleError, nothing more.
+    refused = flyers[0].refused
+    await wait_until(lambda: flyers[0].refused > refused, 2.0, "a refused setpoint")
+    await flyers[0].stop()
+    assert not vehicles[0].connected
 
 
 async def test_nan_setpoint_refused_and_nothing_sent(sim: SimProcess) -> None:
