@@ -26,9 +26,10 @@ from collections.abc import Callable, Sequence
 from types import TracebackType
 from typing import Literal, Self, TypeVar
 
+from companiond.aio import stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
-from companiond.sensors.source import PortCounters, SerialLineSource, stop_task
+from companiond.sensors.source import PortCounters, SerialLineSource
 
 log = logging.getLogger(__name__)
 

@@ -33,6 +33,7 @@ from typing import Any, Self, get_args
 import serial
 import serial_asyncio_fast
 
+from companiond.aio import stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.nmea import ErrorKind, LineFramer, NmeaError, parse_sentence
 from companiond.sensors.readings import Reading
@@ -445,14 +446,3 @@ def _has_no_fd(port: str) -> bool:
     """True for pyserial URLs whose ports cannot be polled by the event loop."""
     scheme, sep, _ = port.partition("://")
     return bool(sep) and scheme.lower() not in ("socket",)
-
-
-async def stop_task(task: asyncio.Task[Any]) -> None:
-    """Cancel `task` and wait for it, without swallowing a cancellation of the caller."""
-    task.cancel()
-    try:
-        await task
-    except asyncio.CancelledError:
-        me = asyncio.current_task()
-        if me is not None and me.cancelling():
-            raise

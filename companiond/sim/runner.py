@@ -26,9 +26,10 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Self
+from typing import IO, Self
 
 from companiond import geo
+from companiond.aio import stop_task
 from companiond.sim.autopilot import Autopilot
 from companiond.sim.environment import Bathymetry, CurrentField, Wind
 from companiond.sim.mavlink import MavlinkEndpoint
@@ -213,7 +214,7 @@ class SimBoat:
     ) -> None:
         try:
             if self._task is not None:
-                await _cancel_and_wait(self._task)
+                await stop_task(self._task)
         finally:
             self._close()
 
@@ -267,17 +268,6 @@ class SimBoat:
         self.steps += 1
 
 
-async def _cancel_and_wait(task: asyncio.Task[Any]) -> None:
-    """Cancel a task and wait for it, without swallowing a cancellation of our own."""
-    task.cancel()
-    try:
-        await task
-    except asyncio.CancelledError:
-        current = asyncio.current_task()
-        if current is not None and current.cancelling():
-            raise
-
-
 async def _serve(options: SimOptions) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -291,11 +281,11 @@ async def _serve(options: SimOptions) -> int:
         stop_wait = asyncio.create_task(stop.wait())
         sim_task = asyncio.create_task(boat.wait())
         done, _ = await asyncio.wait({stop_wait, sim_task}, return_when=asyncio.FIRST_COMPLETED)
-        await _cancel_and_wait(stop_wait)
+        await stop_task(stop_wait)
         if sim_task in done:
             sim_task.result()  # re-raise the loop's error
         else:
-            await _cancel_and_wait(sim_task)
+            await stop_task(sim_task)
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
             loop.remove_signal_handler(sig)
     log.info("sim stopped")
