@@ -25,6 +25,7 @@ waypoints.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -327,6 +328,14 @@ class MissionRequest:
     notes: list[str] = field(default_factory=list)
 
 
+def _as_float(v: float) -> float:
+    # JSON integers are unbounded; one too large for a float is out of range anyway.
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf if v > 0 else -math.inf
+
+
 def plan_waypoints(plan: dict[str, Any]) -> tuple[list[tuple[float, float]], list[str]]:
     """The NAV_WAYPOINT (lat, lon) of a QGroundControl plan, and notes on skipped items."""
     mission = plan.get("mission")
@@ -367,13 +376,14 @@ def plan_waypoints(plan: dict[str, Any]) -> tuple[list[tuple[float, float]], lis
                     ErrorCode.INVALID_COORDINATE,
                     f"{where} (NAV_WAYPOINT) has no numeric latitude/longitude in params[4..5]",
                 )
-            if not valid_lat_lon(float(lat), float(lon)):
+            lat, lon = _as_float(lat), _as_float(lon)
+            if not valid_lat_lon(lat, lon):
                 raise CommandError(
                     ErrorCode.INVALID_COORDINATE,
                     f"{where} (NAV_WAYPOINT) has latitude {lat}, longitude {lon}: "
                     "expected -90..90 and -180..180",
                 )
-            waypoints.append((float(lat), float(lon)))
+            waypoints.append((lat, lon))
         elif command == MAV_CMD_NAV_RETURN_TO_LAUNCH or command >= _FIRST_NON_NAV_COMMAND:
             notes.append(f"{where}: MAV_CMD {command} skipped (the mission ends in HOLD)")
         else:

@@ -129,6 +129,7 @@ def test_qgc_plan_waypoints_are_extracted_and_other_items_noted() -> None:
         (_plan([{"type": "SimpleItem", "command": 22, "params": [0] * 7}]),
          "unsupported_plan_item"),
         (_plan([_wp(91.0, 8.0)]), "invalid_coordinate"),
+        (_plan([_wp(10**400, 8.0)]), "invalid_coordinate"),  # no float holds it
         (_plan([{"type": "SimpleItem", "command": 16, "params": [0, 0, 0, 0, None, 8, 0]}]),
          "invalid_coordinate"),
     ],
