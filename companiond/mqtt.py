@@ -33,7 +33,6 @@ import logging
 import random
 import re
 import ssl
-import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -723,8 +722,3 @@ def homeassistant_configs(cfg: MqttConfig) -> dict[str, dict[str, Any]]:
             **extra,
         }
     return out
-
-
-def now_unix() -> float:
-    """Wall-clock Unix seconds (telemetry's `t`)."""
-    return time.time()
