@@ -6,8 +6,9 @@ control loop, all inside `Flight`) and the MQTT link. They meet only here, throu
 and state. The daemon computes nothing itself.
 
 systemd (see `systemd/companiond.service`):
-- `READY=1` once the autopilot link and the instrument ports are up; MQTT may come later.
-  Until then the daemon retries the autopilot with backoff and says why in `STATUS=`.
+- `READY=1` once the autopilot link is up and the instrument readers are started (a port
+  that is missing or silent does not delay it); MQTT may come later. Until then the
+  daemon retries the autopilot with backoff and says why in `STATUS=`.
 - `WATCHDOG=1` from the control loop's tick, so a stalled loop stops the pings and systemd
   restarts the service (the vehicle's own watchdog has put the boat in HOLD long before).
 - `STOPPING=1` on SIGTERM/SIGINT, then: abort the mission and leave offboard for HOLD,
@@ -263,7 +264,7 @@ class Daemon:
         self._stop.set()
 
     async def wait_ready(self) -> None:
-        """Return once the vehicle and the instruments are up."""
+        """Return once the vehicle is up and the instrument readers are started."""
         await self._ready.wait()
 
     def _status(self, text: str) -> None:
