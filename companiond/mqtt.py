@@ -126,7 +126,7 @@ class Topics:
 
 @dataclass(slots=True)
 class MqttStats:
-    """Counters for the state's health section and for tests."""
+    """Counters of the link; not in the state, where each telemetry would count as a change."""
 
     connects: int = 0
     disconnects: int = 0
@@ -139,10 +139,6 @@ class MqttStats:
     results_dropped: int = 0
     state_sent: int = 0
     provider_errors: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        """The counters as a plain dict."""
-        return {k: getattr(self, k) for k in self.__slots__}
 
 
 @dataclass(slots=True)
