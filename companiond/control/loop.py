@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import dataclasses
 import logging
 import math
 import time
@@ -643,8 +642,8 @@ class ControlLoop:
         acceptance radius of B, nor pass B along the old leg (a turn of 90° or more): the
         mission would wait on the old leg forever. So once reactive mode is steering for the
         next leg and the boat is past the bisector (for a hairpin: within the turn lead), the
-        corner counts as reached: the mission is told the boat reached B (inside its
-        acceptance radius), then where it really is.
+        corner counts as reached: the mission advances the leg, then is told where the boat
+        really is.
         """
         if (
             m.state is not MissionState.RUNNING
@@ -659,8 +658,8 @@ class ControlLoop:
         hairpin = math.hypot(u0n + u1n, u0e + u1e) < HAIRPIN_BISECTOR
         if not (hairpin or past_corner(leg.a, leg.b, nxt.b, pos)):
             return p
-        m.update(leg.b_n, leg.b_e)
-        return dataclasses.replace(m.update(*pos), leg_changed=True)
+        m.advance_leg()  # the next update reports leg_changed
+        return m.update(*pos)
 
     def _setpoint_for(
         self, f: _Flying, p: MissionProgress, pos: tuple[float, float]
