@@ -481,6 +481,19 @@ class MqttLink:
                 )
             except CommandError as exc:
                 result = Result.failure(command.id, exc.code, exc.message, command.command)
+            except asyncio.CancelledError:
+                me = asyncio.current_task()
+                if me is not None and me.cancelling():
+                    raise
+                # Something the command awaited was cancelled (say, the flight torn down under
+                # it), not this worker: answer it and go on serving, or no command would be.
+                log.error("command %s %r was cancelled", command.command, command.id)  # noqa: TRY400
+                result = Result.failure(
+                    command.id,
+                    ErrorCode.INTERNAL_ERROR,
+                    "the command was interrupted; check the vehicle and the state topic",
+                    command.command,
+                )
             except Exception:
                 log.exception("command %s %r failed", command.command, command.id)
                 result = Result.failure(

@@ -27,6 +27,8 @@ class FakeFlight:
         self.mission_state = "idle"
         self.delay_s = 0.0
         self.hang_ids: set[str] = set()  # commands that never finish
+        # Commands whose handling meets a cancelled task (a flight torn down under them).
+        self.cancelled_ids: set[str] = set()
         self.broken = False  # telemetry() and state() raise, as a bug would
 
     async def handle(self, command: Command) -> Result:
@@ -34,6 +36,10 @@ class FakeFlight:
         self.calls.append(command)
         if command.id in self.hang_ids:
             await asyncio.Event().wait()
+        if command.id in self.cancelled_ids:
+            torn = asyncio.create_task(asyncio.Event().wait())
+            torn.cancel()
+            await torn
         if self.delay_s:
             await asyncio.sleep(self.delay_s)
         if isinstance(command, MissionStart):
