@@ -362,7 +362,7 @@ class ControlLoop:
     def attach(self, mission: Mission, mission_id: str) -> None:
         """Fly `mission` (already started, vehicle already in OFFBOARD) from the next tick."""
         if self._flying is not None and not self._flying.mission.finished:
-            raise RuntimeError("a mission is already attached; detach or finish it first")
+            raise RuntimeError("a mission is already attached; finish or abort it first")
         self._flying = _Flying(
             mission=mission,
             mission_id=mission_id,
@@ -372,13 +372,6 @@ class ControlLoop:
         self._last_flown = self._flying
         self._progress = None
         log.info("flying mission %s: %d legs", mission_id, len(mission.legs))
-
-    def detach(self) -> None:
-        """Stop flying the attached mission (it keeps its state)."""
-        if self._flying is not None:
-            self._flying.ended.set()
-        self._flying = None
-        self._active = None
 
     def notify_resumed(self) -> None:
         """The mission was resumed (vehicle back in OFFBOARD): clear the interruption."""
