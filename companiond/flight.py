@@ -242,7 +242,8 @@ class Flight:
         await stack.__aenter__()
         try:
             if self.recorder is not None:
-                # Registered first, so it closes last: the final samples include the HOLD.
+                # Registered first, so it closes last: every sample the loop queued, up to
+                # the loop's stop just before the vehicle's exit HOLD, is written.
                 stack.push_async_callback(self.recorder.close)
             await stack.enter_async_context(self.vehicle)
             tg = await stack.enter_async_context(asyncio.TaskGroup())
