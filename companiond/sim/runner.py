@@ -15,14 +15,12 @@ water motion at the boat), `wind_n`, `wind_e` (m/s, air motion), `depth` (m), `m
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import logging
 import math
 import signal
 import sys
 import time
-from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -299,10 +297,3 @@ def run_cli(options: SimOptions) -> int:
     except (OSError, ValueError) as exc:
         print(f"companiond sim: {exc}", file=sys.stderr)
         return 2
-
-
-@contextlib.asynccontextmanager
-async def sim_boat(**kwargs: object) -> AsyncIterator[SimBoat]:
-    """`async with sim_boat(wind_m_s=7.0) as boat:` — SimBoat with keyword options."""
-    async with SimBoat(SimOptions(**kwargs)) as boat:  # type: ignore[arg-type]
-        yield boat
