@@ -58,12 +58,11 @@ class Notifier:
 
     def ready(self, status: str | None = None) -> bool:
         """READY=1: startup is complete."""
-        lines = ["READY=1"] + ([f"STATUS={status}"] if status else [])
-        return self.notify(*lines)
+        return self.notify("READY=1", *([_status_line(status)] if status else []))
 
     def status(self, text: str) -> bool:
         """STATUS=...: one line for `systemctl status`."""
-        return self.notify(f"STATUS={text.splitlines()[0] if text else ''}")
+        return self.notify(_status_line(text))
 
     def watchdog(self) -> bool:
         """WATCHDOG=1: the service is alive."""
@@ -71,14 +70,18 @@ class Notifier:
 
     def stopping(self, status: str | None = None) -> bool:
         """STOPPING=1: an orderly stop has begun."""
-        lines = ["STOPPING=1"] + ([f"STATUS={status}"] if status else [])
-        return self.notify(*lines)
+        return self.notify("STOPPING=1", *([_status_line(status)] if status else []))
 
     def close(self) -> None:
         """Close the socket (later calls reopen it)."""
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+
+
+def _status_line(text: str) -> str:
+    # One line only: a newline in the text would start another KEY=value assignment.
+    return f"STATUS={text.splitlines()[0] if text else ''}"
 
 
 def _watchdog_interval(environ: dict[str, str] | os._Environ[str]) -> float | None:

@@ -37,6 +37,11 @@ def test_messages_arrive_on_a_path_socket(notify_socket: tuple[socket.socket, st
     assert sock.recv(4096) == b"STATUS=line one"
     assert n.stopping()
     assert sock.recv(4096) == b"STOPPING=1"
+    # A status never adds a line: the next one would be read as another assignment.
+    assert n.ready("up\nWATCHDOG=trigger")
+    assert sock.recv(4096) == b"READY=1\nSTATUS=up"
+    assert n.stopping("bye\nREADY=1")
+    assert sock.recv(4096) == b"STOPPING=1\nSTATUS=bye"
     n.close()
 
 
