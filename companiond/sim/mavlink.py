@@ -37,6 +37,12 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
+# Commands whose param1 is an integer (a sequence number or a message id).
+_INT_PARAM1_COMMANDS = (
+    MAV_CMD_DO_SET_MISSION_CURRENT,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_CMD_REQUEST_MESSAGE,
+)
 
 # SYS_STATUS sensor bits: what MAVSDK's health needs (GPS included for global position).
 _SENSORS = (
@@ -427,6 +433,8 @@ class MavlinkEndpoint:
             result = self._reposition(p, frame)
         elif command == MAV_CMD_DO_CHANGE_SPEED:
             result = ap.change_speed(p[1])
+        elif command in _INT_PARAM1_COMMANDS and not math.isfinite(p[0]):
+            result = Result.DENIED  # int(NaN) would raise, and the sender would get no ACK
         elif command == MAV_CMD_DO_SET_MISSION_CURRENT:
             result = Result.ACCEPTED if ap.set_mission_current(int(p[0])) else Result.DENIED
         elif command == MAV_CMD_SET_MESSAGE_INTERVAL:

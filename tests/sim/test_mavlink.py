@@ -49,6 +49,14 @@ async def test_unknown_command_gets_unsupported_and_arm_gets_accepted() -> None:
         # A mode PX4 has but the sim does not fly (RTL).
         ack = await gcs.command(mavlink2.MAV_CMD_DO_SET_MODE, 1.0, 4.0, 5.0)
         assert ack.result == mavlink2.MAV_RESULT_UNSUPPORTED
+        # An integer parameter that is NaN is refused, and still acknowledged.
+        for command in (
+            mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+            mavlink2.MAV_CMD_REQUEST_MESSAGE,
+            mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
+        ):
+            ack = await gcs.command(command, math.nan, 1e5)
+            assert ack.result == mavlink2.MAV_RESULT_DENIED
 
 
 async def test_offboard_refused_without_setpoints_and_nan_setpoints_never_move_it() -> None:
