@@ -332,6 +332,19 @@ def truth_track(mission: LoggedMission, truth: Sequence[Mapping[str, Any]]) -> T
 HAIRPIN_BISECTOR = 0.2
 
 
+def corner_bisector(a: Point, b: Point, c: Point) -> Point | None:
+    """The normal u0 + u1 of the bisector of the corner at B; None for a hairpin or a point."""
+    l0 = math.hypot(b[0] - a[0], b[1] - a[1])
+    l1 = math.hypot(c[0] - b[0], c[1] - b[1])
+    if l0 == 0.0 or l1 == 0.0:
+        return None
+    wn = (b[0] - a[0]) / l0 + (c[0] - b[0]) / l1
+    we = (b[1] - a[1]) / l0 + (c[1] - b[1]) / l1
+    if math.hypot(wn, we) < HAIRPIN_BISECTOR:
+        return None
+    return wn, we
+
+
 def past_corner(a: Point, b: Point, c: Point, p: Point) -> bool:
     """True once P has crossed the bisector of the corner at B between legs A→B and B→C.
 
@@ -340,16 +353,8 @@ def past_corner(a: Point, b: Point, c: Point, p: Point) -> bool:
     hairpin (a turn of more than about 168°) the bisector degenerates and this is False:
     only the acceptance radius, or passing B, ends such a leg.
     """
-    l0 = math.hypot(b[0] - a[0], b[1] - a[1])
-    l1 = math.hypot(c[0] - b[0], c[1] - b[1])
-    if l0 == 0.0 or l1 == 0.0:
-        return False
-    u0 = ((b[0] - a[0]) / l0, (b[1] - a[1]) / l0)
-    u1 = ((c[0] - b[0]) / l1, (c[1] - b[1]) / l1)
-    wn, we = u0[0] + u1[0], u0[1] + u1[1]
-    if math.hypot(wn, we) < HAIRPIN_BISECTOR:
-        return False
-    return (p[0] - b[0]) * wn + (p[1] - b[1]) * we > 0.0
+    w = corner_bisector(a, b, c)
+    return w is not None and (p[0] - b[0]) * w[0] + (p[1] - b[1]) * w[1] > 0.0
 
 
 def sequential_track(

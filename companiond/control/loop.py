@@ -49,7 +49,7 @@ from companiond.config import ControlMode
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.reactive import Prediction, ReactiveCorrector
-from companiond.evaluate import HAIRPIN_BISECTOR, Track, past_corner
+from companiond.evaluate import Track, corner_bisector, past_corner
 from companiond.sensors.readings import WaterSpeed, Wind
 from companiond.state import VehicleState
 
@@ -646,9 +646,7 @@ class ControlLoop:
             return p
         leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
         # A hairpin has no useful bisector: within the turn lead the corner counts as reached.
-        u0n, u0e = (leg.b_n - leg.a_n) / leg.length, (leg.b_e - leg.a_e) / leg.length
-        u1n, u1e = (nxt.b_n - nxt.a_n) / nxt.length, (nxt.b_e - nxt.a_e) / nxt.length
-        hairpin = math.hypot(u0n + u1n, u0e + u1e) < HAIRPIN_BISECTOR
+        hairpin = corner_bisector(leg.a, leg.b, nxt.b) is None
         if not (hairpin or past_corner(leg.a, leg.b, nxt.b, pos)):
             return p
         m.advance_leg()  # the next update reports leg_changed
