@@ -524,13 +524,13 @@ class ControlLoop:
             self._logged[key] = now
             log.log(level, "%s", text)
 
-    def _set_fallback(self, reason: str | None) -> None:
+    def _set_fallback(self, reason: str | None, flying: str = "off") -> None:
         if reason != self._fallback:
             if reason is not None:
-                log.warning("reactive mode falls back to off: %s", reason)
+                log.warning("%s mode requested, flying %s: %s", self._mode, flying, reason)
                 self._emit("fallback", reason)
             elif self._fallback is not None:
-                log.info("reactive mode flying again")
+                log.info("%s mode flying as requested again", self._mode)
                 self._emit("fallback", "reactive mode flying again")
             self._fallback = reason
 
@@ -668,7 +668,7 @@ class ControlLoop:
                     if (self._mode == "predictive")
                     else None
                 )
-                self._set_fallback(why)
+                self._set_fallback(why, "reactive")
                 return sp
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
             self._set_fallback(reason)
