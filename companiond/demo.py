@@ -17,12 +17,13 @@ import logging
 import shutil
 import socket
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from companiond import geo
+from companiond.aio import stop_task
 from companiond.config import ControlMode, SensorConfig, Settings, load_settings
 from companiond.sim.process import sim_process
 
@@ -31,6 +32,7 @@ log = logging.getLogger(__name__)
 DEFAULT_ORIGIN = (34.0500, -81.2100)  # the sim's default start, Lake Murray, SC
 BROKER_START_S = 10.0
 READY_TIMEOUT_S = 60.0
+T = TypeVar("T")
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,6 +217,29 @@ async def _operate_directly(daemon: Any, mission: dict[str, Any], opts: DemoOpti
                 return str(state)
 
 
+async def _wait_ready(daemon: Any) -> None:
+    """The daemon's vehicle is up and, with a broker, its command subscription too."""
+    async with asyncio.timeout(READY_TIMEOUT_S):
+        await daemon.wait_ready()
+        if daemon.link is not None:
+            await daemon.link.wait_connected()
+
+
+async def unless_daemon_ends(
+    run_task: asyncio.Task[int], work: Coroutine[Any, Any, T], when: str
+) -> T:
+    """Run `work`, but give up with a clear error if the daemon stops first."""
+    task = asyncio.ensure_future(work)
+    try:
+        await asyncio.wait({task, run_task}, return_when=asyncio.FIRST_COMPLETED)
+        if not task.done():
+            raise RuntimeError(f"the daemon stopped {when} (see its log above)")
+        return task.result()
+    finally:
+        if not task.done():
+            await stop_task(task)
+
+
 async def run_demo(opts: DemoOptions) -> int:
     """Fly one survey in the simulated boat through the whole daemon; 0 when it completes."""
     from companiond.daemon import Daemon
@@ -260,17 +285,13 @@ async def run_demo(opts: DemoOptions) -> int:
         daemon = Daemon(settings)
         run_task = asyncio.create_task(daemon.run(), name="daemon")
         try:
-            async with asyncio.timeout(READY_TIMEOUT_S):
-                ready = asyncio.create_task(daemon.wait_ready())
-                await asyncio.wait({ready, run_task}, return_when=asyncio.FIRST_COMPLETED)
-                if not ready.done():
-                    ready.cancel()
-                    raise RuntimeError("the daemon stopped before it was ready")
+            await unless_daemon_ends(run_task, _wait_ready(daemon), "before it was ready")
             print(f"demo: daemon ready; flying {legs} legs in control mode {opts.mode}", flush=True)
             if mqtt_port is not None:
-                end = await _operate_over_mqtt(mqtt_port, settings.mqtt.prefix, mission, opts, legs)
+                operate = _operate_over_mqtt(mqtt_port, settings.mqtt.prefix, mission, opts, legs)
             else:
-                end = await _operate_directly(daemon, mission, opts)
+                operate = _operate_directly(daemon, mission, opts)
+            end = await unless_daemon_ends(run_task, operate, "during the mission")
         finally:
             daemon.stop()
             code = await run_task

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from pathlib import Path
 
 import pytest
 
 from companiond import geo
-from companiond.demo import DEFAULT_ORIGIN, DemoOptions, find_mosquitto, run_demo, survey_lines
+from companiond.demo import (
+    DEFAULT_ORIGIN,
+    DemoOptions,
+    find_mosquitto,
+    run_demo,
+    survey_lines,
+    unless_daemon_ends,
+)
 
 
 def test_survey_lines_are_a_boustrophedon() -> None:
@@ -43,3 +51,19 @@ async def test_demo_flies_a_line_over_mqtt_and_scores_it(
     # The score table's overall row: a 40 m line in wind and current, held within 2 m.
     row = next(line.split() for line in out.splitlines() if line.strip().startswith("all"))
     assert float(row[2]) < 2.0
+
+
+async def test_demo_gives_up_when_the_daemon_stops_first() -> None:
+    async def daemon_that_exits() -> int:
+        return 1
+
+    run_task = asyncio.create_task(daemon_that_exits())
+    never = asyncio.Event()
+    with pytest.raises(RuntimeError, match="the daemon stopped during the mission"):
+        await unless_daemon_ends(run_task, never.wait(), "during the mission")
+    # And work that finishes first returns its result.
+    run_forever = asyncio.create_task(asyncio.Event().wait())
+    try:
+        assert await unless_daemon_ends(run_forever, asyncio.sleep(0, "done"), "x") == "done"
+    finally:
+        run_forever.cancel()
