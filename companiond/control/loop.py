@@ -65,6 +65,8 @@ TURN_RADIUS_M = 6.0
 TURN_LAG_S = 1.5
 # How often a repeated problem is logged again (s).
 LOG_REPEAT_S = 10.0
+HOLD_RETRY_MIN_S = 0.5  # a HOLD that failed (link down, PX4 busy) is retried, backing off
+HOLD_RETRY_MAX_S = 5.0
 
 EventCallback = Callable[[str, str], None]
 TickCallback = Callable[[], None]
@@ -303,6 +305,7 @@ class ControlLoop:
         self._recorder = recorder
         self._clock = clock
         self._sleep = sleep or asyncio.sleep
+        self._epoch = 0  # bumped by attach() and notify_resumed(): ends pending HOLD retries
         self._mode: str = mode
         self._active: str | None = None
         self._fallback: str | None = None
@@ -371,10 +374,12 @@ class ControlLoop:
         )
         self._last_flown = self._flying
         self._progress = None
+        self._epoch += 1
         log.info("flying mission %s: %d legs", mission_id, len(mission.legs))
 
     def notify_resumed(self) -> None:
         """The mission was resumed (vehicle back in OFFBOARD): clear the interruption."""
+        self._epoch += 1
         if self._flying is not None:
             self._flying.interrupted = None
             self._flying.interrupted_evt.clear()
@@ -500,6 +505,32 @@ class ControlLoop:
             for task in list(self._tasks):
                 task.cancel()
 
+    async def _hold_until_held(self, why: str, tell: asyncio.Event | None = None) -> None:
+        """Command HOLD and retry until it takes: a failed HOLD must not leave the boat
+        in OFFBOARD on its last setpoint, since this loop keeps kicking the watchdog.
+
+        `tell` is set after the first attempt, whatever its outcome, for whoever waits for
+        the end. The retries stop when a mission is attached or resumed: it owns the mode.
+        """
+        epoch = self._epoch
+        delay = HOLD_RETRY_MIN_S
+        while True:
+            try:
+                await self.vehicle.hold()
+            except Exception as exc:
+                # One line per retry: a traceback each time would flood the journal.
+                log.error("HOLD %s failed (%s); retrying in %.1f s", why, exc, delay)  # noqa: TRY400
+            else:
+                return
+            finally:
+                if tell is not None:
+                    tell.set()
+            await self._sleep(delay)
+            if self._epoch != epoch:
+                log.info("HOLD %s: no longer retried, a mission took over", why)
+                return
+            delay = min(2.0 * delay, HOLD_RETRY_MAX_S)
+
     def _spawn(self, coro: Awaitable[None], name: str) -> None:
         async def guarded() -> None:
             try:
@@ -549,14 +580,7 @@ class ControlLoop:
         log.info("mission %s %s; holding", f.mission_id, f.mission.state)
         self._emit("mission", f"mission {f.mission_id} {f.mission.state}")
 
-        async def hold_then_tell() -> None:
-            # Whoever waits for the end gets it once the boat holds (or the hold failed).
-            try:
-                await self.vehicle.hold()
-            finally:
-                f.ended.set()
-
-        self._spawn(hold_then_tell(), "hold at mission end")
+        self._spawn(self._hold_until_held("at mission end", f.ended), "hold at mission end")
         self._flying = None
         self._active = None
 
@@ -568,7 +592,9 @@ class ControlLoop:
             f.mission.pause()
         f.interrupted = f"setpoint refused: {why}"
         f.interrupted_evt.set()
-        self._spawn(self.vehicle.hold(), "hold after a refused setpoint")
+        self._spawn(
+            self._hold_until_held("after a refused setpoint"), "hold after a refused setpoint"
+        )
 
     def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
         wp = m.waypoints[p.leg + 1]

@@ -55,6 +55,7 @@ class FakeVehicle:
         self.send_cost_s = 0.0  # fake time a send takes
         self.cost_at: dict[int, float] = {}  # extra fake time taken by the n-th send
         self.refuse_next = False
+        self.hold_failures = 0  # how many hold() calls fail before one succeeds
 
     def snapshot(self) -> VehicleState:
         """The current state, as of now."""
@@ -94,8 +95,11 @@ class FakeVehicle:
         self.time.now += self.send_cost_s + self.cost_at.get(len(self.sent) - 1, 0.0)
 
     async def hold(self) -> None:
-        """Count it."""
+        """Count it; fail while `hold_failures` lasts, as over a lost link."""
         self.holds += 1
+        if self.hold_failures > 0:
+            self.hold_failures -= 1
+            raise RuntimeError("link down (fake)")
         self.flight_mode = "HOLD"
 
     def kick(self) -> None:

@@ -262,6 +262,42 @@ async def test_a_refused_setpoint_pauses_and_holds() -> None:
     assert (loop.status().interrupted or "").startswith("setpoint refused")
 
 
+async def test_a_failed_hold_at_the_end_is_retried_until_the_boat_holds() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    veh.hold_failures = 2
+    loop = _loop(ft, veh)
+    loop.attach(_mission((0, 0), (20, 0)), "m")
+    async with _running(loop):
+        end = await asyncio.wait_for(loop.wait_ended(), 5)
+        for _ in range(200):
+            if veh.flight_mode == "HOLD":
+                break
+            await asyncio.sleep(0)
+    assert end is MissionState.DONE
+    assert veh.holds == 3
+    assert veh.flight_mode == "HOLD"
+
+
+async def test_a_new_mission_ends_the_hold_retries() -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    veh.hold_failures = 10**6
+    loop = _loop(ft, veh)
+    loop.attach(_mission((0, 0), (20, 0)), "m1")
+    async with _running(loop):
+        await asyncio.wait_for(loop.wait_ended(), 5)
+        await _ticks(loop, 2)
+        veh.flight_mode = "OFFBOARD"
+        loop.attach(_mission((20, 0), (500, 0)), "m2")
+        await _ticks(loop, 30)  # several retry delays of fake time
+        holds = veh.holds
+        await _ticks(loop, 60)
+    assert holds > 1  # it was retrying
+    assert veh.holds == holds  # and stopped once m2 took over
+    assert veh.flight_mode == "OFFBOARD"
+
+
 async def test_predictive_flies_reactive_and_says_so() -> None:
     ft = FakeTime()
     veh = FakeVehicle(ft)
