@@ -141,11 +141,6 @@ class ForceEstimate:
             return None
         return geo.current_to_deg(self.current_n, self.current_e)
 
-    @property
-    def any_valid(self) -> bool:
-        """True when at least one of wind and current is known."""
-        return self.wind_valid or self.current_valid
-
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready dict for telemetry and the recorder (None stays null)."""
         return {

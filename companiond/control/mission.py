@@ -323,15 +323,6 @@ class Mission:
         else:
             self._leg += 1
 
-    @property
-    def last_progress(self) -> MissionProgress | None:
-        """The latest `update` result, or None before the first."""
-        return self._last
-
-    def leg_to_geodetic(self, i: int) -> tuple[Waypoint, Waypoint]:
-        """Leg i's ends as WGS84 waypoints."""
-        return self.waypoints[i], self.waypoints[i + 1]
-
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the MQTT state topic."""
         last = self._last

@@ -336,6 +336,3 @@ _HANDLERS: Final[dict[str, Callable[[list[str], float, str], Reading | None]]] =
     "DPT": _dpt,
     "DBT": _dbt,
 }
-
-SENTENCES: Final = frozenset(_HANDLERS)
-"""The sentence types companiond reads (formatter codes, without talker id)."""
