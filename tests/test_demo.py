@@ -67,3 +67,15 @@ async def test_demo_gives_up_when_the_daemon_stops_first() -> None:
         assert await unless_daemon_ends(run_forever, asyncio.sleep(0, "done"), "x") == "done"
     finally:
         run_forever.cancel()
+
+
+async def test_demo_without_a_broker_commands_the_daemon_directly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    opts = DemoOptions(out=tmp_path, lines=1, line_m=30.0, timeout_s=90.0, broker=False)
+    assert await run_demo(opts) == 0
+    out = capsys.readouterr().out
+    assert "MQTT broker" not in out
+    assert '"ok":true' in out.replace(" ", "")
+    assert "demo: mission done; daemon exited 0" in out
+    assert (tmp_path / "track.png").exists()
