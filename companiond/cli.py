@@ -203,6 +203,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             dropout_s=args.dropout_s,
             gps_sigma_m=args.gps_sigma,
             mwv_unit=args.mwv_unit,
+            control=args.control,
+            battery_drain_pct_per_min=args.battery_drain_pct_per_min,
+            shallow=tuple(args.shallow),
+            fence_action=args.fence_action,
         )
     except ValueError as exc:
         print(f"companiond sim: {exc}", file=sys.stderr)
@@ -216,6 +220,16 @@ def _lat_lon(text: str) -> tuple[float, float]:
         return float(lat_s), float(lon_s)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees, got {text!r}") from None
+
+
+def _shallow(text: str) -> tuple[float, float, float, float]:
+    try:
+        lat, lon, radius, depth = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected LAT,LON,RADIUS_M,DEPTH_M, got {text!r}"
+        ) from None
+    return lat, lon, radius, depth
 
 
 def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -244,6 +258,21 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--dropout-s", type=float, default=0.0, help="length of each silence, s")
     p.add_argument("--gps-sigma", type=float, default=0.3, help="GPS error (random walk), m")
     p.add_argument("--mwv-unit", choices=("N", "M"), default="N", help="MWV speed: knots or m/s")
+    p.add_argument("--control", type=Path, help="Unix socket for live fault requests (JSON)")
+    p.add_argument(
+        "--battery-drain-pct-per-min", type=float, default=0.0, help="battery drain, %%/min"
+    )
+    p.add_argument(
+        "--shallow",
+        type=_shallow,
+        action="append",
+        default=[],
+        metavar="LAT,LON,R,D",
+        help="a shallow patch: depth D m within R m of LAT,LON (repeatable)",
+    )
+    p.add_argument(
+        "--fence-action", choices=("warn", "hold"), default="warn", help="on a fence breach"
+    )
     p.set_defaults(handler=_cmd_sim)
 
 

@@ -46,6 +46,7 @@ class Mode(enum.Enum):
     """The PX4 modes the sim flies, valued by their PX4 custom_mode (main<<16 | sub<<24)."""
 
     MANUAL = 1 << 16
+    POSCTL = 3 << 16
     HOLD = 4 << 16 | 3 << 24
     MISSION = 4 << 16 | 4 << 24
     OFFBOARD = 6 << 16
@@ -53,7 +54,7 @@ class Mode(enum.Enum):
     @classmethod
     def from_px4(cls, main: int, sub: int) -> Mode | None:
         """The mode for a PX4 (main, sub) pair, or None if the sim does not fly it."""
-        if main in (1, 6):
+        if main in (1, 3, 6):
             return cls(main << 16)
         if main == 4 and sub in (3, 4):
             return cls(main << 16 | sub << 24)
@@ -187,6 +188,19 @@ class Autopilot:
         self._enter(mode)
         return Result.ACCEPTED
 
+    def pilot_switch(self, mode: Mode) -> bool:
+        """The RC pilot flips the mode switch; False if PX4 would not take the mode."""
+        if mode is Mode.OFFBOARD and self._now - self._sp_t > self.params.offboard_entry_s:
+            log.warning("pilot: OFFBOARD refused, no offboard setpoints streaming")
+            return False
+        if mode is Mode.MISSION:
+            if self.start_mission(self._now) is not Result.ACCEPTED:
+                return False
+        else:
+            self._enter(mode)
+        log.info("pilot switched to %s", mode.name)
+        return True
+
     def _enter(self, mode: Mode) -> None:
         if mode is not self.mode:
             log.info("mode %s -> %s", self.mode.name, mode.name)
@@ -313,7 +327,8 @@ class Autopilot:
             return self._mission(nav, dt)
         if self.mode is Mode.HOLD and self._reposition is not None:
             return self._goto(self._reposition, nav, dt)
-        # HOLD with no target and MANUAL with no sticks: the engine idles, the boat drifts.
+        # HOLD with no target, and MANUAL or POSCTL with the sticks centred (nobody on the
+        # RC): the engine idles and the boat drifts with the current and the wind.
         self._i_speed = self._i_rate = 0.0
         return Actuation()
 

@@ -5,7 +5,8 @@ The current varies over ~100 m and changes slowly in time: the mean vector scale
 directions, wavelengths of 80-300 m and periods of 5-20 minutes, so the field is smooth and
 its variation stays within the stated amplitude. Gusts are Ornstein-Uhlenbeck (first-order
 filtered white) noise on the wind speed and direction. The depth is a smooth surface of a
-few long-wavelength bumps over a mean.
+few long-wavelength bumps over a mean; shallow patches (circles of a fixed depth) and a live
+override (the sounder's fault injection) sit on top of it.
 """
 
 from __future__ import annotations
@@ -122,6 +123,24 @@ def ou_step(x: float, sigma: float, tau: float, dt: float, z: float) -> float:
     return a * x + sigma * math.sqrt(1.0 - a * a) * z
 
 
+@dataclass(frozen=True, slots=True)
+class Shoal:
+    """A shallow patch: inside `radius_m` of (n, e) the water is at most `depth_m` deep."""
+
+    n: float
+    e: float
+    radius_m: float
+    depth_m: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.n) and math.isfinite(self.e)):
+            raise ValueError("a shallow patch needs a finite centre")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0.0):
+            raise ValueError(f"shallow patch radius {self.radius_m!r}: expected a number > 0 m")
+        if not (math.isfinite(self.depth_m) and self.depth_m >= 0.0):
+            raise ValueError(f"shallow patch depth {self.depth_m!r}: expected a number >= 0 m")
+
+
 @dataclass(slots=True)
 class Bathymetry:
     """A smooth lake bed: depth (m) as a function of position."""
@@ -130,6 +149,8 @@ class Bathymetry:
     relief_m: float = 4.0
     min_m: float = 1.0
     seed: int = 0
+    shoals: list[Shoal] = field(default_factory=list)
+    override_m: float | None = None  # every position reads this depth (a fault), None: off
     _waves: _Waves = field(init=False)
 
     def __post_init__(self) -> None:
@@ -138,4 +159,10 @@ class Bathymetry:
 
     def depth(self, n: float, e: float) -> float:
         """Water depth at (n, e)."""
-        return max(self.min_m, self.mean_m + self.relief_m * self._waves(n, e, 0.0))
+        if self.override_m is not None:
+            return self.override_m
+        depth = max(self.min_m, self.mean_m + self.relief_m * self._waves(n, e, 0.0))
+        for shoal in self.shoals:
+            if math.hypot(n - shoal.n, e - shoal.e) <= shoal.radius_m:
+                depth = min(depth, shoal.depth_m)
+        return depth

@@ -2,6 +2,13 @@
 
 The link is polled from the sim's own loop (non-blocking), so it never needs a thread. All
 position and velocity telemetry comes from the noisy estimate, never from the truth.
+
+Faults (set live by the runner): each direction of the radio cut on its own, a frozen or
+unhealthy GPS in the telemetry (the autopilot itself keeps flying on the live estimate), DO_SET_MODE
+and arming refused on purpose, an EKF origin reset (LOCAL_POSITION_NED and local setpoints
+in the new frame; the world and its truth log keep theirs), the battery level. The fence
+(mission_type 1) is uploaded, downloaded and cleared with the mission protocol and watched
+here, as PX4's GF_ACTION: 1 warns, "hold" switches to HOLD.
 """
 
 from __future__ import annotations
@@ -19,6 +26,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from companiond import geo
 from companiond.sim.autopilot import NAV_POSITION_COMMANDS, MissionItem, Mode, Nav, Result
+from companiond.sim.faults import Battery, Radio, Refusals
+from companiond.sim.fence import FENCE_COMMANDS, Fence
 from companiond.sim.throttle import ThrottledLog
 from companiond.sim.world import World
 
@@ -88,6 +97,7 @@ class _Upload:
 
     count: int
     src: tuple[int, int]
+    mission_type: int = 0
     items: list[MissionItem] = field(default_factory=list)
     last_request_t: float = 0.0
     retries: int = 0
@@ -110,19 +120,41 @@ _DEFAULT_INTERVALS: dict[int, float] = {
 }
 
 
+FENCE_ACTIONS = ("warn", "hold")  # PX4's GF_ACTION 1 (warning) and 5 (hold... a boat's loiter)
+
+
 class MavlinkEndpoint:
     """Serves one MAVLink link for a World: call `poll(now)` often, `send_due(now)` each step."""
 
-    def __init__(self, address: str, world: World) -> None:
+    def __init__(
+        self,
+        address: str,
+        world: World,
+        *,
+        battery: Battery | None = None,
+        fence_action: str = "warn",
+    ) -> None:
+        if fence_action not in FENCE_ACTIONS:
+            raise ValueError(f"fence_action {fence_action!r}: expected one of {FENCE_ACTIONS}")
         self.address = address
         self.world = world
         self.conn: Any = open_link(address)
-        self.link_up = True
+        self.radio = Radio(self.conn)
+        self.conn.mav.file = self.radio  # every outgoing byte goes through the radio
+        self.battery = battery or Battery()
+        self.refusals = Refusals()
+        self.fence: Fence | None = None
+        self.fence_action = fence_action
+        self.fence_breached = False
+        self.fence_breaches = 0
+        self.gps_frozen: Nav | None = None  # the estimate the telemetry is stuck at
+        self.gps_healthy = True
+        self.ekf_origin = world.origin  # PX4's local frame; `reset_origin` moves it
         self.intervals = dict(_DEFAULT_INTERVALS)
         self._next_send: dict[int, float] = {}
         self._upload: _Upload | None = None
         self._boot = time.monotonic()
-        self._home = (0.0, 0.0)  # home in local NED: where the boat started
+        self._home = (world.origin.lat, world.origin.lon)  # home, lat/lon: where it started
         self._senders: dict[int, Callable[[], None]] = {
             mavlink2.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -141,6 +173,37 @@ class MavlinkEndpoint:
         self.rejected = 0  # malformed or refused inputs, for tests and logs
         self._ll_cache: tuple[Nav, tuple[int, int]] | None = None
 
+    @property
+    def link_up(self) -> bool:
+        """Whether the radio is up both ways."""
+        return self.radio.downlink and self.radio.uplink
+
+    @link_up.setter
+    def link_up(self, up: bool) -> None:
+        self.radio.downlink = self.radio.uplink = up
+
+    def freeze_gps(self, frozen: bool, healthy: bool = True) -> None:
+        """Hold the reported position and velocity where they are now (or let them go)."""
+        if not frozen:
+            self.gps_frozen = None
+        elif self.gps_frozen is None:
+            self.gps_frozen = self.world.nav
+        self.gps_healthy = healthy or not frozen
+
+    def reset_origin(self, lat: float, lon: float) -> None:
+        """An EKF origin reset: GPS_GLOBAL_ORIGIN and home move there; the boat does not."""
+        self.ekf_origin = geo.Origin(lat, lon, self.world.origin.alt)
+        self._home = (lat, lon)
+        log.warning("EKF origin reset to (%.7f, %.7f)", lat, lon)
+        if self.radio.downlink:
+            # PX4 publishes both as soon as they change.
+            self._gps_origin()
+            self._home_position()
+
+    def statustext(self, severity: int, text: str) -> None:
+        """A STATUSTEXT as PX4 sends its warnings (at most 50 characters)."""
+        self.conn.mav.statustext_send(severity, text.encode()[:50])
+
     def close(self) -> None:
         """Close the link."""
         with contextlib.suppress(OSError):
@@ -157,7 +220,8 @@ class MavlinkEndpoint:
         """Send every stream whose interval has elapsed, and the autopilot's mission events."""
         ap = self.world.autopilot
         events, ap.events = ap.events, []
-        if not self.link_up:
+        self._check_fence()
+        if not self.radio.downlink:
             return
         for kind, seq in events:
             if kind == "reached":
@@ -179,6 +243,8 @@ class MavlinkEndpoint:
             base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
         if ap.mode in (Mode.MISSION, Mode.OFFBOARD, Mode.HOLD):
             base |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        else:
+            base |= mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         base |= mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
         status = mavlink2.MAV_STATE_ACTIVE if ap.armed else mavlink2.MAV_STATE_STANDBY
         self.conn.mav.heartbeat_send(
@@ -186,41 +252,59 @@ class MavlinkEndpoint:
         )
 
     def _sys_status(self) -> None:
+        health = _SENSORS if self.gps_healthy else _SENSORS & ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
         self.conn.mav.sys_status_send(
-            _SENSORS, _SENSORS, _SENSORS, 150, 16000, 800, self._battery_pct(), 0, 0, 0, 0, 0, 0
+            _SENSORS, _SENSORS, health, 150, 16000, 800, self._battery_pct(), 0, 0, 0, 0, 0, 0
         )
 
     def _battery_pct(self) -> int:
-        # A long-endurance pack: 1 % per 5 minutes.
-        return max(5, 100 - int(self.world.t / 300.0))
+        return round(self.battery.percent(self.world.t))
+
+    def _nav(self) -> Nav:
+        """The estimate the telemetry reports: the live one, or the one the GPS froze at."""
+        return self.gps_frozen if self.gps_frozen is not None else self.world.nav
+
+    def _to_ekf(self, n: float, e: float) -> tuple[float, float]:
+        """World-local NED to PX4's local frame (they differ after an origin reset)."""
+        if self.ekf_origin is self.world.origin:
+            return n, e
+        return self.ekf_origin.to_ned(*self.world.origin.to_geodetic(n, e))
+
+    def _from_ekf(self, n: float, e: float) -> tuple[float, float]:
+        """PX4's local frame to world-local NED."""
+        if self.ekf_origin is self.world.origin or not (math.isfinite(n) and math.isfinite(e)):
+            return n, e
+        return self.world.origin.to_ned(*self.ekf_origin.to_geodetic(n, e))
 
     def _latlon_int(self) -> tuple[int, int]:
         # The geodetic conversion is the costliest thing the sim does: once per estimate.
-        nav = self.world.nav
+        nav = self._nav()
         if self._ll_cache is None or self._ll_cache[0] is not nav:
             lat, lon = self.world.origin.to_geodetic(nav.n, nav.e)
             self._ll_cache = (nav, (round(lat * 1e7), round(lon * 1e7)))
         return self._ll_cache[1]
 
     def _global_position(self) -> None:
-        nav = self.world.nav
+        nav = self._nav()
         lat, lon = self._latlon_int()
-        hdg = round(geo.heading_deg(nav.psi) * 100) % 36000
+        # The heading is the compass's: it does not freeze with the GPS.
+        hdg = round(geo.heading_deg(self.world.nav.psi) * 100) % 36000
         alt = round(self.world.origin.alt * 1000)
         self.conn.mav.global_position_int_send(
             self._ms(), lat, lon, alt, 0, round(nav.vn * 100), round(nav.ve * 100), 0, hdg
         )
 
     def _local_position(self) -> None:
-        nav = self.world.nav
-        self.conn.mav.local_position_ned_send(self._ms(), nav.n, nav.e, 0.0, nav.vn, nav.ve, 0.0)
+        nav = self._nav()
+        n, e = self._to_ekf(nav.n, nav.e)
+        self.conn.mav.local_position_ned_send(self._ms(), n, e, 0.0, nav.vn, nav.ve, 0.0)
 
     def _attitude(self) -> None:
         nav = self.world.nav
         self.conn.mav.attitude_send(self._ms(), 0.0, 0.0, geo.wrap_pi(nav.psi), 0.0, 0.0, nav.r)
 
     def _vfr_hud(self) -> None:
-        nav, s = self.world.nav, self.world.state
+        nav, s = self._nav(), self.world.state
         throttle = round(100 * max(0.0, s.thrust) / self.world.hull.thrust_max)
         self.conn.mav.vfr_hud_send(
             0.0,
@@ -232,7 +316,7 @@ class MavlinkEndpoint:
         )
 
     def _gps_raw(self) -> None:
-        nav = self.world.nav
+        nav = self._nav()
         lat, lon = self._latlon_int()
         sog = math.hypot(nav.vn, nav.ve)
         cog = (
@@ -242,7 +326,7 @@ class MavlinkEndpoint:
         )
         self.conn.mav.gps_raw_int_send(
             int(time.time() * 1e6),
-            3,  # 3D fix
+            3 if self.gps_healthy else 1,  # 3D fix, or none
             lat,
             lon,
             round(self.world.origin.alt * 1000),
@@ -257,14 +341,15 @@ class MavlinkEndpoint:
         )
 
     def _home_position(self) -> None:
-        lat, lon = self.world.origin.to_geodetic(*self._home)
+        lat, lon = self._home
+        n, e = self.ekf_origin.to_ned(lat, lon)
         alt = round(self.world.origin.alt * 1000)
         self.conn.mav.home_position_send(
             round(lat * 1e7),
             round(lon * 1e7),
             alt,
-            self._home[0],
-            self._home[1],
+            n,
+            e,
             0.0,
             [1.0, 0.0, 0.0, 0.0],
             0.0,
@@ -274,7 +359,7 @@ class MavlinkEndpoint:
         )
 
     def _gps_origin(self) -> None:
-        o = self.world.origin
+        o = self.ekf_origin
         self.conn.mav.gps_global_origin_send(
             round(o.lat * 1e7), round(o.lon * 1e7), round(o.alt * 1000), int(time.time() * 1e6)
         )
@@ -319,6 +404,7 @@ class MavlinkEndpoint:
     def _autopilot_version(self) -> None:
         caps = (
             mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
             | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
             | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
@@ -354,8 +440,9 @@ class MavlinkEndpoint:
             if msg is None:
                 break
             count += 1
-            if not self.link_up:
-                continue  # the simulated radio is down: nothing gets through
+            if not self.radio.uplink:
+                self.radio.dropped_in += 1
+                continue  # the simulated uplink is down: nothing gets through
             try:
                 self._handle(msg, now)
             except Exception:
@@ -422,13 +509,22 @@ class MavlinkEndpoint:
         now: float,
     ) -> None:
         ap = self.world.autopilot
-        result: int
+        result: int | None
         if command == MAV_CMD_COMPONENT_ARM_DISARM:
-            result = Result.DENIED if p[0] not in (0.0, 1.0) else ap.arm(p[0] == 1.0)
+            if p[0] not in (0.0, 1.0):
+                result = Result.DENIED
+            elif p[0] == 1.0 and self.refusals.arm:
+                log.warning("arming refused (fault injected): TEMPORARILY_REJECTED")
+                self.refusals.count("ARM")
+                result = Result.TEMPORARILY_REJECTED
+            else:
+                result = ap.arm(p[0] == 1.0)
         elif command == MAV_CMD_DO_SET_MODE:
             result = self._set_mode(p, now)
         elif command == MAV_CMD_MISSION_START:
-            result = ap.start_mission(now)
+            result = self._refused(Mode.MISSION)
+            if result is Result.ACCEPTED:
+                result = ap.start_mission(now)
         elif command == MAV_CMD_DO_REPOSITION:
             result = self._reposition(p, frame)
         elif command == MAV_CMD_DO_CHANGE_SPEED:
@@ -451,9 +547,18 @@ class MavlinkEndpoint:
             result = Result.UNSUPPORTED
         if result != Result.ACCEPTED:
             self.rejected += 1
-        self._ack(msg, command, int(result))
+        if result is not None:
+            self._ack(msg, command, int(result))
 
-    def _set_mode(self, p: tuple[float, ...], now: float) -> Result:
+    def _refused(self, mode: Mode) -> Result | None:
+        """The injected refusal of a switch to `mode` (None: no ack), or ACCEPTED."""
+        if mode not in self.refusals.modes:
+            return Result.ACCEPTED
+        self.refusals.count(mode.name)
+        log.warning("mode %s refused (fault injected): %s", mode.name, self.refusals.result_name)
+        return self.refusals.result
+
+    def _set_mode(self, p: tuple[float, ...], now: float) -> Result | None:
         base, main, sub = p[0], p[1], p[2]
         if not all(math.isfinite(x) for x in (base, main, sub)):
             return Result.DENIED
@@ -464,6 +569,9 @@ class MavlinkEndpoint:
         if mode is None:
             log.warning("PX4 mode main=%d sub=%d not flown by the sim: UNSUPPORTED", main, sub)
             return Result.UNSUPPORTED
+        refusal = self._refused(mode)
+        if refusal is not Result.ACCEPTED:
+            return refusal
         return self.world.autopilot.set_mode(mode, now)
 
     def _reposition(self, p: tuple[float, ...], frame: int | None) -> Result:
@@ -518,7 +626,7 @@ class MavlinkEndpoint:
             )
             self.rejected += 1
             return
-        self._setpoint(msg, msg.x, msg.y, now)
+        self._setpoint(msg, *self._from_ekf(msg.x, msg.y), now)
 
     def _sp_global(self, msg: Any, now: float) -> None:
         if msg.coordinate_frame not in _FRAMES_GLOBAL:
@@ -557,38 +665,99 @@ class MavlinkEndpoint:
         if not ok:
             self.rejected += 1
 
-    # -- mission protocol -----------------------------------------------------------------
+    # -- mission protocol (the mission, and the fence: mission_type 1) ----------------------
 
     def _mission_ack(self, dst: tuple[int, int], result: int, mission_type: int = 0) -> None:
         self.conn.mav.mission_ack_send(dst[0], dst[1], result, mission_type)
 
+    def _stored(self, mission_type: int) -> list[MissionItem] | None:
+        """The items kept for a mission type, or None for a type the sim does not keep."""
+        if mission_type == mavlink2.MAV_MISSION_TYPE_MISSION:
+            return self.world.autopilot.mission
+        if mission_type == mavlink2.MAV_MISSION_TYPE_FENCE:
+            return list(self.fence.items) if self.fence is not None else []
+        return None
+
     def _mission_count(self, msg: Any, now: float) -> None:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type != mavlink2.MAV_MISSION_TYPE_MISSION:
-            # Geofence and rally points are not simulated; an empty upload is harmless.
+        kind = msg.mission_type
+        if kind not in (mavlink2.MAV_MISSION_TYPE_MISSION, mavlink2.MAV_MISSION_TYPE_FENCE):
+            # Rally points are not simulated; an empty upload is harmless.
             code = (
                 mavlink2.MAV_MISSION_ACCEPTED
                 if msg.count == 0
                 else mavlink2.MAV_MISSION_UNSUPPORTED
             )
-            self._mission_ack(src, code, msg.mission_type)
+            self._mission_ack(src, code, kind)
             return
         if msg.count == 0:
-            self.world.autopilot.set_mission([])
-            self._mission_ack(src, mavlink2.MAV_MISSION_ACCEPTED)
+            self._store(kind, [], src)
             return
         if msg.count > 1000:
-            self._mission_ack(src, mavlink2.MAV_MISSION_NO_SPACE)
+            self._mission_ack(src, mavlink2.MAV_MISSION_NO_SPACE, kind)
             return
-        self._upload = _Upload(count=msg.count, src=src)
+        self._upload = _Upload(count=msg.count, src=src, mission_type=kind)
         self._request_item(now)
+
+    def _store(self, kind: int, items: list[MissionItem], src: tuple[int, int]) -> None:
+        """Keep a complete upload (or an empty one) and acknowledge it."""
+        if kind == mavlink2.MAV_MISSION_TYPE_MISSION:
+            self.world.autopilot.set_mission(items)
+            log.info("mission of %d items accepted", len(items))
+        else:
+            try:
+                self._set_fence(Fence.from_items(items, self.world.origin) if items else None)
+            except ValueError as exc:
+                log.warning("fence refused: %s", exc)
+                self.rejected += 1
+                self._mission_ack(src, mavlink2.MAV_MISSION_ERROR, kind)
+                return
+        self._mission_ack(src, mavlink2.MAV_MISSION_ACCEPTED, kind)
+
+    def _set_fence(self, fence: Fence | None) -> None:
+        self.fence = fence
+        self.fence_breached = False
+        if fence is None:
+            log.info("fence cleared")
+        else:
+            inc, exc = len(fence.inclusions), len(fence.exclusions)
+            log.info(
+                "fence of %d items accepted (%d inclusion, %d exclusion)", len(fence), inc, exc
+            )
+
+    def _check_fence(self) -> None:
+        """PX4's geofence on the live estimate: warn on a breach, or HOLD (fence_action)."""
+        if self.fence is None:
+            return
+        nav = self.world.nav
+        breached = not self.fence.inside(nav.n, nav.e)
+        if breached == self.fence_breached:
+            return
+        self.fence_breached = breached
+        if not breached:
+            log.info("geofence: back inside")
+            self._warn_text(mavlink2.MAV_SEVERITY_INFO, "Geofence: back inside")
+            return
+        self.fence_breaches += 1
+        ap = self.world.autopilot
+        if self.fence_action == "hold" and ap.armed and ap.mode is not Mode.HOLD:
+            ap.set_mode(Mode.HOLD, self.world.t)
+            log.warning("geofence violated: HOLD")
+            self._warn_text(mavlink2.MAV_SEVERITY_CRITICAL, "Geofence violated: Hold")
+        else:
+            log.warning("geofence violated (warning only)")
+            self._warn_text(mavlink2.MAV_SEVERITY_WARNING, "Geofence violated")
+
+    def _warn_text(self, severity: int, text: str) -> None:
+        if self.radio.downlink:
+            self.statustext(severity, text)
 
     def _request_item(self, now: float) -> None:
         up = self._upload
         if up is None:
             return
         up.last_request_t = now
-        self.conn.mav.mission_request_int_send(up.src[0], up.src[1], len(up.items), 0)
+        self.conn.mav.mission_request_int_send(up.src[0], up.src[1], len(up.items), up.mission_type)
 
     def _mission_upload_timeout(self, now: float) -> None:
         up = self._upload
@@ -596,7 +765,7 @@ class MavlinkEndpoint:
             return
         if up.retries >= 5:
             log.warning("mission upload timed out at item %d of %d", len(up.items), up.count)
-            self._mission_ack(up.src, mavlink2.MAV_MISSION_OPERATION_CANCELLED)
+            self._mission_ack(up.src, mavlink2.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
             self._upload = None
             return
         up.retries += 1
@@ -604,7 +773,7 @@ class MavlinkEndpoint:
 
     def _mission_item_int(self, msg: Any, now: float) -> None:
         up = self._upload
-        if up is None or msg.mission_type != mavlink2.MAV_MISSION_TYPE_MISSION:
+        if up is None or msg.mission_type != up.mission_type:
             return
         if msg.seq != len(up.items):
             # A duplicate or out-of-order item: ask again for the one we want.
@@ -613,7 +782,7 @@ class MavlinkEndpoint:
         item, error = self._to_item(msg)
         if item is None:
             log.warning("mission item %d refused: %s", msg.seq, error)
-            self._mission_ack(up.src, error_code(error))
+            self._mission_ack(up.src, error_code(error), up.mission_type)
             self._upload = None
             self.rejected += 1
             return
@@ -622,15 +791,16 @@ class MavlinkEndpoint:
         if len(up.items) < up.count:
             self._request_item(now)
             return
-        self.world.autopilot.set_mission(up.items)
-        log.info("mission of %d items accepted", up.count)
-        self._mission_ack(up.src, mavlink2.MAV_MISSION_ACCEPTED)
         self._upload = None
+        self._store(up.mission_type, up.items, up.src)
 
     def _to_item(self, msg: Any) -> tuple[MissionItem | None, str]:
         params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.z)
+        fence = msg.mission_type == mavlink2.MAV_MISSION_TYPE_FENCE
+        if fence and msg.command not in FENCE_COMMANDS:
+            return None, "command"
         n = e = 0.0
-        if msg.command in NAV_POSITION_COMMANDS:
+        if msg.command in NAV_POSITION_COMMANDS or fence:
             if msg.frame not in _FRAMES_GLOBAL:
                 return None, "frame"
             lat, lon = msg.x / 1e7, msg.y / 1e7
@@ -639,6 +809,8 @@ class MavlinkEndpoint:
             n, e = self.world.origin.to_ned(lat, lon)
             if math.hypot(n, e) > 50_000.0:
                 return None, "x"
+        if fence and not math.isfinite(msg.param1):
+            return None, "param1"
         if not all(math.isfinite(x) for x in params[1:2]):
             return None, "param2"
         item = MissionItem(
@@ -660,25 +832,27 @@ class MavlinkEndpoint:
 
     def _mission_request_list(self, msg: Any, now: float) -> None:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        count = len(self.world.autopilot.mission) if msg.mission_type == 0 else 0
+        items = self._stored(msg.mission_type)
+        count = len(items) if items is not None else 0
         self.conn.mav.mission_count_send(src[0], src[1], count, msg.mission_type)
 
     def _mission_request_int(self, msg: Any, now: float) -> None:
         if self._upload is not None:
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        mission = self.world.autopilot.mission
-        if msg.mission_type != 0 or not 0 <= msg.seq < len(mission):
+        items = self._stored(msg.mission_type)
+        if items is None or not 0 <= msg.seq < len(items):
             self._mission_ack(src, mavlink2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
             return
-        it = mission[msg.seq]
+        it = items[msg.seq]
+        current = msg.mission_type == 0 and it.seq == self.world.autopilot.mission_current
         self.conn.mav.mission_item_int_send(
             src[0],
             src[1],
             it.seq,
             it.frame,
             it.command,
-            int(it.seq == self.world.autopilot.mission_current),
+            int(current),
             it.autocontinue,
             it.param1,
             it.param2,
@@ -687,13 +861,15 @@ class MavlinkEndpoint:
             it.x,
             it.y,
             it.z,
-            0,
+            msg.mission_type,
         )
 
     def _mission_clear_all(self, msg: Any, now: float) -> None:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type == 0:
+        if msg.mission_type in (mavlink2.MAV_MISSION_TYPE_MISSION, mavlink2.MAV_MISSION_TYPE_ALL):
             self.world.autopilot.set_mission([])
+        if msg.mission_type in (mavlink2.MAV_MISSION_TYPE_FENCE, mavlink2.MAV_MISSION_TYPE_ALL):
+            self._set_fence(None)
         self._mission_ack(src, mavlink2.MAV_MISSION_ACCEPTED, msg.mission_type)
 
     def _mission_set_current(self, msg: Any, now: float) -> None:
@@ -707,6 +883,8 @@ def error_code(field_name: str) -> int:
     codes: dict[str, int] = {
         "frame": mavlink2.MAV_MISSION_UNSUPPORTED_FRAME,
         "x": mavlink2.MAV_MISSION_INVALID_PARAM5_X,
+        "param1": mavlink2.MAV_MISSION_INVALID_PARAM1,
         "param2": mavlink2.MAV_MISSION_INVALID_PARAM2,
+        "command": mavlink2.MAV_MISSION_UNSUPPORTED,
     }
     return codes.get(field_name, int(mavlink2.MAV_MISSION_ERROR))

@@ -2,6 +2,7 @@
 
     async with sim_process(wind=7.0, wind_from=45.0) as sim:
         await mavsdk.add_any_connection(sim.mavsdk_url)
+        await sim.freeze_gps(True)
         ...
 
 Options (keyword → command-line flag; see `companiond sim --help`):
@@ -16,6 +17,9 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     dropout_every, dropout_s instrument silences: every S seconds, for D seconds
     gps_sigma                GPS random-walk error, m (default 0.3)
     mwv_unit="M"             the anemometer's MWV speed in m/s instead of knots (N)
+    battery_drain_pct_per_min  the battery drains at this rate (default 0: it stays full)
+    shallow=(lat, lon, radius_m, depth_m)  a shallow patch in the lake bed (or a list of them)
+    fence_action="hold"      leaving the fence switches to HOLD (default "warn", GF_ACTION 1)
     serial_link              also symlink the NMEA pty at this path
     truth                    where the truth log goes (default: a temp file, see .truth_path)
     mavlink                  any pymavlink address instead of the default below (a serial
@@ -24,9 +28,51 @@ Options (keyword → command-line flag; see `companiond sim --help`):
 By default the MAVLink port is a fresh free UDP port on 127.0.0.1; the sim sends to it
 (`udpout:`), so MAVSDK listens with `.mavsdk_url` = `udpin://127.0.0.1:PORT`.
 
-Simulated link loss: `await sim.set_link(False)` (SIGUSR1 to the process, which toggles the
-MAVLink link both ways; `set_link` tracks the state so it is idempotent).
-The process gets SIGTERM on exit (then SIGKILL after 5 s), also when the test fails.
+Faults, switched live. Each call is a request on the sim's control socket (a Unix socket in
+the sim's temp dir, JSON lines, see `companiond.sim.control`) and returns once the sim has
+applied it; each is idempotent. A refused request (a bad value) raises `SimControlError` and
+leaves the sim running. The same methods, synchronous, are on the in-process `SimBoat`.
+    await sim.set_link(up)                  the radio, both directions
+    await sim.set_link_directions(downlink, uplink)
+        downlink False: everything the vehicle sends (heartbeats, telemetry, acks) is lost;
+        uplink False: everything the GCS sends (setpoints, commands) is lost.
+        set_link(x) is set_link_directions(x, x).
+    await sim.freeze_gps(frozen, healthy=True)
+        GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GPS_RAW_INT (and VFR_HUD's ground speed)
+        go on at their rates, time stamps advancing, with position and velocity held where
+        they were at the freeze; the heading (the compass) stays live. healthy=False also
+        clears SYS_STATUS's GPS health bit (MAVSDK: is_global_position_ok False) and
+        GPS_RAW_INT reports no fix. The autopilot flies on its live estimate: the boat moves.
+    await sim.pilot_mode(mode) -> bool      an RC pilot flips the mode switch
+        MANUAL, POSCTL, HOLD, OFFBOARD, MISSION. In MANUAL and POSCTL nobody is on the
+        sticks: no thrust, the boat drifts. OFFBOARD is taken only while offboard setpoints
+        stream (else False, mode unchanged), MISSION only with a mission (else False).
+    await sim.refuse_modes({"HOLD", ...}, result="TEMPORARILY_REJECTED")
+        DO_SET_MODE (MAVSDK's offboard.stop, action.hold, set mode; MISSION_START for
+        MISSION) to those modes is answered with result: TEMPORARILY_REJECTED, DENIED,
+        UNSUPPORTED, FAILED, or NONE (no COMMAND_ACK, MAVSDK times out). set() clears.
+    await sim.refuse_arm(refuse)            arming answered TEMPORARILY_REJECTED
+    await sim.reset_origin(lat, lon)
+        PX4's EKF origin reset: GPS_GLOBAL_ORIGIN and HOME_POSITION move there (and are sent
+        at once), LOCAL_POSITION_NED is relative to it, local (frame 1) offboard setpoints
+        are read in it. The boat does not move; the truth log keeps the start origin.
+    await sim.set_battery(percent)          SYS_STATUS and BATTERY_STATUS report it (it
+                                            drains on at battery_drain_pct_per_min)
+    await sim.set_depth(depth_m)            the sounder (DPT/DBT) and the truth's `depth`
+                                            read this everywhere; None: the lake bed again
+    await sim.set_wind(speed, from_deg), await sim.set_current(speed, to_deg)
+    await sim.status() -> dict              mode, armed, link, gps, refusals, origin,
+                                            battery, depth, fence, setpoint age, position
+Geofence: the sim takes a fence upload (MAVSDK's Geofence plugin: MISSION_COUNT with
+mission_type 1, polygon vertices 5001/5002, circles 5003/5004), gives it back
+(MISSION_REQUEST_LIST type 1) and clears it (MISSION_CLEAR_ALL type 1). Leaving it (outside
+every inclusion, or inside an exclusion; on the autopilot's estimate) sends the STATUSTEXT
+"Geofence violated" (PX4's GF_ACTION 1, a warning); with fence_action="hold" the boat goes
+to HOLD ("Geofence violated: Hold"). Coming back sends "Geofence: back inside".
+HOLD stops the jet: the boat drifts with the current and the wind.
+
+SIGUSR1 still toggles the link both ways (for humans at a shell). The process gets SIGTERM
+on exit (then SIGKILL after 5 s), also when the test fails.
 """
 
 from __future__ import annotations
@@ -45,6 +91,11 @@ from pathlib import Path
 from typing import Any
 
 STARTUP_TIMEOUT_S = 20.0
+CONTROL_TIMEOUT_S = 5.0
+
+
+class SimControlError(RuntimeError):
+    """The sim refused a control request (its reason), or the channel failed."""
 
 
 def free_udp_port() -> int:
@@ -63,8 +114,10 @@ class SimProcess:
     pty_path: str
     truth_path: Path
     stderr_path: Path
+    control_path: Path | None = None
     link_up: bool = True
     _lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    _stream: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = None
 
     @property
     def mavsdk_url(self) -> str:
@@ -76,14 +129,86 @@ class SimProcess:
         """The process id."""
         return self.process.pid
 
-    async def set_link(self, up: bool) -> None:
-        """Bring the simulated MAVLink radio down (False) or back up (True)."""
+    async def request(self, op: str, **args: Any) -> Any:
+        """Send one control request and wait for the sim's reply; its result."""
         async with self._lock:
-            if up != self.link_up:
-                self.process.send_signal(signal.SIGUSR1)
-                self.link_up = up
-                # Let the sim's loop (50 Hz) see the signal before the caller goes on.
-                await asyncio.sleep(0.05)
+            try:
+                if self._stream is None:
+                    if self.control_path is None:
+                        raise SimControlError("this sim has no control socket")
+                    self._stream = await asyncio.open_unix_connection(str(self.control_path))
+                reader, writer = self._stream
+                writer.write(json.dumps({"op": op, **args}).encode() + b"\n")
+                await writer.drain()
+                line = await asyncio.wait_for(reader.readline(), CONTROL_TIMEOUT_S)
+            except (OSError, TimeoutError) as exc:
+                self._drop_stream()
+                raise SimControlError(f"{op}: control channel failed: {exc!r}") from exc
+            if not line:
+                self._drop_stream()
+                raise SimControlError(f"{op}: the sim closed its control channel")
+        reply = json.loads(line)
+        if not reply.get("ok"):
+            raise SimControlError(str(reply.get("error")))
+        return reply.get("result")
+
+    def _drop_stream(self) -> None:
+        if self._stream is not None:
+            self._stream[1].close()
+            self._stream = None
+
+    async def set_link(self, up: bool) -> None:
+        """Bring the simulated MAVLink radio down (False) or back up (True), both ways."""
+        await self.set_link_directions(up, up)
+
+    async def set_link_directions(self, downlink: bool, uplink: bool) -> None:
+        """Cut (False) or restore each direction: downlink vehicle → GCS, uplink GCS → vehicle."""
+        await self.request("set_link_directions", downlink=downlink, uplink=uplink)
+        self.link_up = downlink and uplink
+
+    async def freeze_gps(self, frozen: bool, healthy: bool = True) -> None:
+        """Hold the reported position where it is now (frozen), and maybe its health bit."""
+        await self.request("freeze_gps", frozen=frozen, healthy=healthy)
+
+    async def pilot_mode(self, mode: str) -> bool:
+        """An RC pilot switches to `mode`; False if PX4 would not take it."""
+        return bool(await self.request("pilot_mode", mode=mode))
+
+    async def refuse_modes(
+        self, modes: set[str] | frozenset[str], result: str = "TEMPORARILY_REJECTED"
+    ) -> None:
+        """Refuse DO_SET_MODE to `modes` with `result` (NONE: no ack); an empty set clears."""
+        await self.request("refuse_modes", modes=sorted(modes), result=result)
+
+    async def refuse_arm(self, refuse: bool) -> None:
+        """Refuse arming (TEMPORARILY_REJECTED) or accept it again."""
+        await self.request("refuse_arm", refuse=refuse)
+
+    async def reset_origin(self, lat: float, lon: float) -> None:
+        """Reset PX4's EKF origin (and home) to (lat, lon); the boat does not move."""
+        await self.request("reset_origin", lat=lat, lon=lon)
+
+    async def set_battery(self, percent: float) -> None:
+        """The battery reports `percent` from now on (then drains at the configured rate)."""
+        await self.request("set_battery", percent=percent)
+
+    async def set_depth(self, depth_m: float | None) -> None:
+        """The sounder reads `depth_m` everywhere; None: the bathymetry again."""
+        await self.request("set_depth", depth_m=depth_m)
+
+    async def set_wind(self, speed_m_s: float, from_deg: float) -> None:
+        """Change the mean wind."""
+        await self.request("set_wind", speed_m_s=speed_m_s, from_deg=from_deg)
+
+    async def set_current(self, speed_m_s: float, to_deg: float) -> None:
+        """Change the mean current."""
+        await self.request("set_current", speed_m_s=speed_m_s, to_deg=to_deg)
+
+    async def status(self) -> dict[str, Any]:
+        """The sim's own view: mode, armed, link, gps, refusals, origin, battery, fence..."""
+        result = await self.request("status")
+        assert isinstance(result, dict)
+        return result
 
     def truth(self) -> list[dict[str, Any]]:
         """Every complete truth record written so far (flushed about once a second)."""
@@ -127,6 +252,10 @@ def _argv(options: dict[str, Any]) -> list[str]:
         elif key == "origin":
             lat, lon = value
             argv += [flag, f"{lat},{lon}"]
+        elif key == "shallow":
+            patches = [value] if value and not isinstance(value[0], tuple | list) else value
+            for patch in patches:
+                argv += [flag, ",".join(str(x) for x in patch)]
         else:
             argv += [flag, str(value)]
     return argv
@@ -143,6 +272,7 @@ async def sim_process(**options: Any) -> AsyncIterator[SimProcess]:
             mavlink = f"udpout:127.0.0.1:{port}"
         truth = Path(options.pop("truth", tmpdir / "truth.jsonl"))
         stderr_path = tmpdir / "sim.stderr"
+        control_path = tmpdir / "control.sock"
         argv = [
             sys.executable,
             "-m",
@@ -152,6 +282,8 @@ async def sim_process(**options: Any) -> AsyncIterator[SimProcess]:
             str(mavlink),
             "--truth",
             str(truth),
+            "--control",
+            str(control_path),
             *_argv(options),
         ]
         with stderr_path.open("wb") as err:
@@ -166,10 +298,11 @@ async def sim_process(**options: Any) -> AsyncIterator[SimProcess]:
             raise RuntimeError(
                 f"companiond sim did not start: {exc!r}\n{stderr_path.read_text(errors='replace')}"
             ) from exc
-        sim = SimProcess(proc, port, pty_path, truth, stderr_path)
+        sim = SimProcess(proc, port, pty_path, truth, stderr_path, control_path)
         try:
             yield sim
         finally:
+            sim._drop_stream()
             await _stop(proc)
 
 

@@ -10,6 +10,13 @@ Truth log (`--truth FILE`): one JSON object per line at 10 Hz with
 `lat`, `lon` (degrees), `heading` (degrees 0-360), `u`, `v` (m/s through the water, forward
 and starboard), `r` (deg/s), `vn`, `ve` (m/s over ground), `current_n`, `current_e` (m/s,
 water motion at the boat), `wind_n`, `wind_e` (m/s, air motion), `depth` (m), `mode`, `armed`.
+`n`, `e` stay around the start origin even after an EKF origin reset (`reset_origin`).
+
+Faults, switched live by the `SimBoat` methods below or, in `companiond sim --control PATH`,
+by JSON requests on a Unix socket (see `companiond.sim.control`): the radio, each direction;
+a frozen or unhealthy GPS; an RC pilot's mode switch; refused mode changes and arming; an EKF
+origin reset; the battery; the sounder's depth. Options add a battery drain, shallow
+patches and the fence action.
 """
 
 from __future__ import annotations
@@ -24,13 +31,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Self
+from typing import IO, Any, Self
 
 from companiond import geo
 from companiond.aio import stop_task
-from companiond.sim.autopilot import Autopilot
-from companiond.sim.environment import Bathymetry, CurrentField, Wind
-from companiond.sim.mavlink import MavlinkEndpoint
+from companiond.sim import control
+from companiond.sim.autopilot import Autopilot, Mode
+from companiond.sim.environment import Bathymetry, CurrentField, Shoal, Wind
+from companiond.sim.faults import Battery
+from companiond.sim.mavlink import FENCE_ACTIONS, MavlinkEndpoint
 from companiond.sim.nmea import Faults, Instruments
 from companiond.sim.physics import HullState
 from companiond.sim.world import GpsNoise, Truth, World
@@ -63,6 +72,10 @@ class SimOptions:
     dropout_s: float = 0.0
     gps_sigma_m: float = 0.3
     mwv_unit: str = "N"  # the anemometer's speed unit: N knots, M m/s
+    control: Path | None = None  # a Unix socket for live fault requests (companiond sim)
+    battery_drain_pct_per_min: float = 0.0
+    shallow: tuple[tuple[float, float, float, float], ...] = ()  # (lat, lon, radius m, depth m)
+    fence_action: str = "warn"  # on leaving the fence: "warn" (PX4 GF_ACTION 1) or "hold"
 
     def __post_init__(self) -> None:
         lat, lon = self.origin
@@ -77,12 +90,21 @@ class SimOptions:
             "dropout_every_s": (self.dropout_every_s, 0.0, 1e6),
             "dropout_s": (self.dropout_s, 0.0, 1e6),
             "gps_sigma_m": (self.gps_sigma_m, 0.0, 100.0),
+            "battery_drain_pct_per_min": (self.battery_drain_pct_per_min, 0.0, 100.0),
         }
         for name, (value, lo, hi) in checks.items():
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise ValueError(f"{name} = {value!r}: expected a number in [{lo}, {hi}]")
         if self.mwv_unit not in ("N", "M"):
             raise ValueError(f"mwv_unit = {self.mwv_unit!r}: expected N (knots) or M (m/s)")
+        if self.fence_action not in FENCE_ACTIONS:
+            raise ValueError(
+                f"fence_action = {self.fence_action!r}: expected one of {FENCE_ACTIONS}"
+            )
+        for lat, lon, radius, depth in self.shallow:
+            if not geo.valid_lat_lon(lat, lon):
+                raise ValueError(f"shallow patch at ({lat}, {lon}): not a valid lat/lon")
+            Shoal(0.0, 0.0, radius, depth)  # checks the radius and the depth
         for name in ("heading_deg", "wind_from_deg", "current_to_deg"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite angle in degrees")
@@ -90,13 +112,15 @@ class SimOptions:
 
 def build_world(o: SimOptions) -> World:
     """A fresh World for the options."""
+    origin = geo.Origin(*o.origin)
+    shoals = [Shoal(*origin.to_ned(lat, lon), r, d) for lat, lon, r, d in o.shallow]
     return World(
-        origin=geo.Origin(*o.origin),
+        origin=origin,
         current=CurrentField(
             o.current_m_s, o.current_to_deg, uniform=o.uniform_current, seed=o.seed
         ),
         wind=Wind(o.wind_m_s, o.wind_from_deg, gusts=o.gusts, seed=o.seed),
-        bathymetry=Bathymetry(seed=o.seed),
+        bathymetry=Bathymetry(seed=o.seed, shoals=shoals),
         gps=GpsNoise(sigma_m=o.gps_sigma_m, seed=o.seed),
         state=HullState(psi=math.radians(o.heading_deg) % (2.0 * math.pi)),
         autopilot=Autopilot(),
@@ -181,21 +205,121 @@ class SimBoat:
         self.world.current.speed = speed_m_s
         self.world.current.to_deg = to_deg
 
+    def _mav(self) -> MavlinkEndpoint:
+        if self.mavlink is None:
+            raise RuntimeError("the sim is not running (use `async with SimBoat(...)`)")
+        return self.mavlink
+
     def set_link(self, up: bool) -> None:
         """Simulate losing (False) or regaining (True) the MAVLink radio, both directions."""
-        if self.mavlink is not None and self.mavlink.link_up != up:
-            log.warning("MAVLink link %s", "restored" if up else "LOST (simulated)")
-            self.mavlink.link_up = up
+        self.set_link_directions(up, up)
+
+    def set_link_directions(self, downlink: bool, uplink: bool) -> None:
+        """Cut or restore each direction: downlink = vehicle → GCS, uplink = GCS → vehicle."""
+        radio = self._mav().radio
+        if (radio.downlink, radio.uplink) == (downlink, uplink):
+            return
+        if downlink and uplink:
+            log.warning("MAVLink link restored")
+        elif not downlink and not uplink:
+            log.warning("MAVLink link LOST (simulated)")
+        else:
+            cut = "downlink (vehicle -> GCS)" if not downlink else "uplink (GCS -> vehicle)"
+            log.warning("MAVLink %s LOST (simulated), the other direction up", cut)
+        radio.downlink, radio.uplink = downlink, uplink
 
     @property
     def link_up(self) -> bool:
-        """Whether the simulated radio is up."""
+        """Whether the simulated radio is up (both directions)."""
         return self.mavlink is not None and self.mavlink.link_up
+
+    def freeze_gps(self, frozen: bool, healthy: bool = True) -> None:
+        """Hold the reported position/velocity (the boat moves on); healthy=False also clears
+        SYS_STATUS's GPS health bit and reports no fix."""
+        mav = self._mav()
+        if mav.gps_frozen is None and frozen:
+            log.warning("GPS position FROZEN (simulated)%s", "" if healthy else ", unhealthy")
+        elif mav.gps_frozen is not None and not frozen:
+            log.warning("GPS position live again")
+        mav.freeze_gps(frozen, healthy)
+
+    def pilot_mode(self, mode: str) -> bool:
+        """An RC pilot flips the mode switch to `mode` (a PX4 mode name); False if refused."""
+        if mode not in Mode.__members__:
+            raise ValueError(f"mode {mode!r}: expected one of {list(Mode.__members__)}")
+        return self.world.autopilot.pilot_switch(Mode[mode])
+
+    def refuse_modes(self, modes: set[str], result: str = "TEMPORARILY_REJECTED") -> None:
+        """Answer DO_SET_MODE to these modes with `result` (NONE: no ack); empty set: clear."""
+        self._mav().refusals.set_modes(modes, result)
+        log.warning("refusing mode changes to %s with %s", sorted(modes) or "nothing", result)
+
+    def refuse_arm(self, refuse: bool) -> None:
+        """Refuse (True) arming requests with TEMPORARILY_REJECTED, or accept them again."""
+        self._mav().refusals.arm = refuse
+
+    def reset_origin(self, lat: float, lon: float) -> None:
+        """Reset the EKF origin (GPS_GLOBAL_ORIGIN, home, the local frame); the boat stays."""
+        if not geo.valid_lat_lon(lat, lon):
+            raise ValueError(f"origin ({lat!r}, {lon!r}) is not a valid lat/lon")
+        self._mav().reset_origin(lat, lon)
+
+    def set_battery(self, percent: float) -> None:
+        """The battery is at `percent` now (it drains on at battery_drain_pct_per_min)."""
+        self._mav().battery.set(percent, self.world.t)
+
+    def set_depth(self, depth_m: float | None) -> None:
+        """The sounder reads `depth_m` everywhere (the truth too); None: the lake bed again."""
+        if depth_m is not None and not (math.isfinite(depth_m) and 0.0 <= depth_m <= 1000.0):
+            raise ValueError(f"depth {depth_m!r}: expected a number in [0, 1000] m or None")
+        self.world.bathymetry.override_m = depth_m
+
+    def status(self) -> dict[str, Any]:
+        """The sim's own view of its state and of every fault, JSON-ready."""
+        mav = self._mav()
+        ap = self.world.autopilot
+        frozen = mav.gps_frozen
+        fence = mav.fence
+        tr = self.world.truth()
+        return {
+            "sim_t": round(self.world.t, 3),
+            "mode": ap.mode.name,
+            "armed": ap.armed,
+            "link": {"downlink": mav.radio.downlink, "uplink": mav.radio.uplink},
+            "gps": {
+                "frozen": frozen is not None,
+                "healthy": mav.gps_healthy,
+                "frozen_at": None if frozen is None else [round(frozen.n, 3), round(frozen.e, 3)],
+            },
+            "refused_modes": sorted(m.name for m in mav.refusals.modes),
+            "refusal_result": mav.refusals.result_name,
+            "refuse_arm": mav.refusals.arm,
+            "refused": dict(mav.refusals.refused),
+            "origin": [mav.ekf_origin.lat, mav.ekf_origin.lon],
+            "battery_pct": round(mav.battery.percent(self.world.t), 3),
+            "depth_m": round(tr.depth, 3),
+            "depth_override_m": self.world.bathymetry.override_m,
+            "fence": {
+                "items": 0 if fence is None else len(fence),
+                "action": mav.fence_action,
+                "breached": mav.fence_breached,
+                "breaches": mav.fence_breaches,
+            },
+            "setpoint_age_s": (
+                round(ap.setpoint_age, 3) if math.isfinite(ap.setpoint_age) else None
+            ),
+            "position": [round(tr.n, 3), round(tr.e, 3)],
+        }
 
     async def __aenter__(self) -> Self:
         self.instruments.open()
         try:
-            self.mavlink = MavlinkEndpoint(self.options.mavlink, self.world)
+            self.mavlink = MavlinkEndpoint(
+                self.options.mavlink,
+                self.world,
+                battery=Battery(self.options.battery_drain_pct_per_min),
+                fence_action=self.options.fence_action,
+            )
             if self.options.truth is not None:
                 self._truth_file = self.options.truth.open("a", encoding="utf-8")
         except BaseException:
@@ -273,8 +397,11 @@ async def _serve(options: SimOptions) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         loop.add_signal_handler(signal.SIGUSR1, lambda: boat.set_link(not boat.link_up))
+        server = None if options.control is None else await control.serve(options.control, boat)
         print(f"MAVLink: {boat.mavlink_address}", flush=True)
         print(f"NMEA serial: {boat.serial_path}", flush=True)
+        if options.control is not None:
+            print(f"control: {options.control}", flush=True)
         print("ready", flush=True)
         stop_wait = asyncio.create_task(stop.wait())
         sim_task = asyncio.create_task(boat.wait())
@@ -286,6 +413,10 @@ async def _serve(options: SimOptions) -> int:
             await stop_task(sim_task)
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
             loop.remove_signal_handler(sig)
+        if server is not None:
+            server.close()
+            assert options.control is not None
+            options.control.unlink(missing_ok=True)
     log.info("sim stopped")
     return 0
 
