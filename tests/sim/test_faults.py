@@ -10,7 +10,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companiond import geo
-from companiond.sim.runner import SimBoat, SimOptions
+from companiond.sim.autopilot import Mode, Result
+from companiond.sim.runner import SimBoat, SimOptions, build_world
 from tests.sim.gcs import Gcs, sim_and_gcs
 from tests.sim.test_nmea import parse, read_lines
 from tests.support.net import free_udp_port
@@ -246,3 +247,53 @@ def test_the_fault_methods_need_a_running_sim() -> None:
     boat = SimBoat(SimOptions(mavlink=f"udpout:127.0.0.1:{free_udp_port()}"))
     with pytest.raises(RuntimeError, match="not running"):
         boat.freeze_gps(True)
+
+
+def test_hold_stops_the_jet_and_the_current_carries_the_boat() -> None:
+    # Headless, faster than real time: 2 minutes of HOLD in a 0.5 m/s current (toward east).
+    world = build_world(
+        SimOptions(current_m_s=0.5, current_to_deg=90.0, uniform_current=True, gusts=False)
+    )
+    dt = 0.02
+    world.advance(dt)
+    ap = world.autopilot
+    assert ap.arm(True) == Result.ACCEPTED
+    assert ap.mode is Mode.HOLD
+    start = world.truth()
+    max_thrust = 0.0
+    for _ in range(round(120.0 / dt)):
+        world.advance(dt)
+        max_thrust = max(max_thrust, abs(world.state.thrust))
+    end = world.truth()
+    drift = math.dist((start.n, start.e), (end.n, end.e))
+    print(f"HOLD drift in 0.5 m/s current over 120 s: {drift:.1f} m (east {end.e - start.e:.1f})")
+    assert max_thrust == 0.0
+    assert 57.0 < drift < 61.0
+    assert end.e - start.e > 57.0
+
+
+def test_hold_after_offboard_spools_down_then_drifts() -> None:
+    world = build_world(
+        SimOptions(current_m_s=0.5, current_to_deg=90.0, uniform_current=True, gusts=False)
+    )
+    dt = 0.02
+    world.advance(dt)
+    ap = world.autopilot
+    ap.arm(True)
+    for _ in range(round(10.0 / dt)):  # offboard toward a point 40 m north, 10 s
+        ap.set_position_target(40.0, 0.0, None, world.t)
+        if ap.mode is not Mode.OFFBOARD:
+            assert ap.set_mode(Mode.OFFBOARD, world.t) == Result.ACCEPTED
+        world.advance(dt)
+    assert ap.set_mode(Mode.HOLD, world.t) == Result.ACCEPTED
+    for _ in range(round(10.0 / dt)):
+        world.advance(dt)
+    assert abs(world.state.thrust) < 1.0
+    a = world.truth()
+    for _ in range(round(20.0 / dt)):
+        world.advance(dt)
+    b = world.truth()
+    # The jet is off: the current sets the boat east at its speed, and its own way (north,
+    # through the water) only decays.
+    assert math.isclose(b.e - a.e, 10.0, abs_tol=1.0)
+    assert math.hypot(b.u, b.v) < math.hypot(a.u, a.v) < 1.0

@@ -10,8 +10,18 @@ import signal
 from typing import Any
 
 import pytest
-from mavsdk.asyncio.plugins.offboard import PositionNedYaw
+from mavsdk.asyncio.plugins.action import ActionError, ActionResult
+from mavsdk.asyncio.plugins.geofence import (
+    Circle,
+    FenceType,
+    GeofenceAsync,
+    GeofenceData,
+    Point,
+    Polygon,
+)
+from mavsdk.asyncio.plugins.offboard import OffboardError, OffboardResult, PositionNedYaw
 
+from companiond import geo
 from companiond.sim.process import SimControlError, SimProcess
 from tests.sim.mav import FlightMode, Session, session
 from tests.support.sim import sim_process
@@ -149,3 +159,121 @@ async def test_frozen_unhealthy_gps_reaches_mavsdk_health_and_position() -> None
         await sim.freeze_gps(False)
         await s.wait_healthy(3.0)
         assert (await s.position_ned())[0] > first[0] + 0.5
+
+
+async def test_refused_hold_is_an_error_for_mavsdk_offboard_stop_and_action_hold() -> None:
+    async with sim_process(seed=6) as sim, session(sim.mavsdk_url) as s:
+        await offboard_to(s, 30.0, 0.0)
+        await sim.refuse_modes({"HOLD"})
+        with pytest.raises(OffboardError) as stop:
+            await s.offboard.stop()
+        print("offboard.stop refused:", stop.value.result.name)
+        assert stop.value.result == OffboardResult.COMMAND_DENIED
+        with pytest.raises(ActionError) as hold:
+            await s.action.hold()
+        print("action.hold refused:", hold.value.result.name)
+        assert hold.value.result == ActionResult.COMMAND_DENIED
+        assert (await sim.status())["mode"] == "OFFBOARD"
+        await sim.refuse_modes({"HOLD"}, "NONE")  # no ack at all: MAVSDK times out
+        with pytest.raises(ActionError) as hold:
+            await s.action.hold()
+        assert hold.value.result == ActionResult.TIMEOUT
+        await sim.refuse_modes(set())
+        await s.action.hold()
+        await s.wait_mode(FlightMode.HOLD, 3.0)
+        await sim.refuse_arm(True)
+        await s.action.disarm()
+        with pytest.raises(ActionError):
+            await s.action.arm()
+        await sim.refuse_arm(False)
+        await s.action.arm()
+        refused = (await sim.status())["refused"]
+        assert refused["ARM"] == 1
+        assert refused["HOLD"] >= 4  # 2 answered, and MAVSDK re-sent the unanswered one
+
+
+async def test_origin_reset_is_seen_by_mavsdk_origin_home_and_local_position() -> None:
+    async with sim_process(seed=7, gps_sigma=0.0) as sim, session(sim.mavsdk_url) as s:
+        await s.wait_healthy()
+        before = await s.telemetry.get_gps_global_origin()
+        assert math.isclose(before.latitude_deg, 34.05, abs_tol=1e-7)
+        lat, lon = geo.Origin(34.05, -81.21).to_geodetic(0.0, 40.0)  # 40 m east
+        await sim.reset_origin(lat, lon)
+        after = await s.telemetry.get_gps_global_origin()
+        assert math.isclose(after.latitude_deg, lat, abs_tol=1e-7)
+        assert math.isclose(after.longitude_deg, lon, abs_tol=1e-7)
+        await asyncio.sleep(0.3)
+        n, e = await s.position_ned()
+        assert math.isclose(e, -40.0, abs_tol=0.3)  # the boat, 40 m west of the new origin
+        assert math.isclose(n, 0.0, abs_tol=0.3)
+
+        async def home() -> Any:
+            async for h in s.telemetry.subscribe_home():
+                if math.isclose(h.longitude_deg, lon, abs_tol=1e-7):
+                    return h
+            return None
+
+        assert await asyncio.wait_for(home(), 3.0) is not None
+        assert (await sim.status())["origin"] == [lat, lon]
+
+
+async def test_shallow_patch_option_shows_in_the_truth_log_depth() -> None:
+    lat, lon = geo.Origin(34.05, -81.21).to_geodetic(0.0, 0.0)
+    async with sim_process(seed=8, shallow=(lat, lon, 15.0, 1.1)) as sim:
+        await asyncio.sleep(1.3)
+        truth = sim.last_truth()
+        assert truth is not None
+        assert truth["depth"] == 1.1
+        await sim.set_depth(3.3)
+        assert (await sim.status())["depth_m"] == 3.3
+        await asyncio.sleep(1.2)
+        assert sim.truth()[-1]["depth"] == 3.3
+        await sim.set_depth(None)
+        assert (await sim.status())["depth_m"] == 1.1
+
+
+async def test_mavsdk_geofence_upload_download_breach_hold_and_clear() -> None:
+    o = geo.Origin(34.05, -81.21)
+
+    def point(n: float, e: float) -> Point:
+        lat, lon = o.to_geodetic(n, e)
+        return Point(lat, lon)
+
+    square = Polygon(
+        [point(-50, -50), point(-50, 50), point(50, 50), point(50, -50)], FenceType.INCLUSION
+    )
+    rock = Circle(point(0.0, 10.0), 3.0, FenceType.EXCLUSION)
+    async with (
+        sim_process(seed=9, gps_sigma=0.0, fence_action="hold") as sim,
+        session(sim.mavsdk_url) as s,
+    ):
+        fence = GeofenceAsync(s.system)
+        await fence.upload_geofence(GeofenceData([square], [rock]))
+        status = await sim.status()
+        assert status["fence"] == {"items": 5, "action": "hold", "breached": False, "breaches": 0}
+        back = await fence.download_geofence()
+        assert len(back.polygons) == 1
+        assert len(back.polygons[0].points) == 4
+        assert back.polygons[0].fence_type == FenceType.INCLUSION
+        assert len(back.circles) == 1
+        assert math.isclose(back.circles[0].radius, 3.0)
+        assert back.circles[0].fence_type == FenceType.EXCLUSION
+
+        async def hold_text() -> str:
+            async for t in s.telemetry.subscribe_status_text():
+                if t.text.startswith("Geofence"):
+                    return str(t.text)
+            return ""
+
+        text = asyncio.create_task(hold_text())
+        await offboard_to(s, 0.0, 25.0)  # straight through the rock
+        await s.wait_mode(FlightMode.HOLD, 12.0)
+        assert await asyncio.wait_for(text, 2.0) == "Geofence violated: Hold"
+        status = await sim.status()
+        assert status["fence"]["breached"]
+        assert status["fence"]["breaches"] == 1
+        assert 6.0 < status["position"][1] < 14.0  # stopped at the rock, not at 25 m
+        await fence.clear_geofence()
+        status = await sim.status()
+        assert status["fence"]["items"] == 0
+        assert not status["fence"]["breached"]
