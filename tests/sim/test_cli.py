@@ -6,6 +6,7 @@ import asyncio
 import os
 import signal
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -61,6 +62,16 @@ async def run_sim(*args: str, stop: signal.Signals | None = None) -> tuple[int, 
             await proc.wait()
 
 
+async def test_control_socket_is_announced_and_removed_on_stop(tmp_path: Path) -> None:
+    sock = tmp_path / "control.sock"
+    port = free_udp_port()
+    args = ("--mavlink", f"udpout:127.0.0.1:{port}", "--control", str(sock))
+    rc, out, err = await run_sim(*args, stop=signal.SIGTERM)
+    assert rc == 0, err
+    assert f"control: {sock}" in out.splitlines()
+    assert not sock.exists()
+
+
 async def test_banner_and_clean_stop_on_sigint() -> None:
     port = free_udp_port()
     rc, out, err = await run_sim("--mavlink", f"udpout:127.0.0.1:{port}", stop=signal.SIGINT)
@@ -79,6 +90,11 @@ async def test_banner_and_clean_stop_on_sigint() -> None:
         (["--wind", "nan"], "wind_m_s"),
         (["--rate", "10"], "rate_hz"),
         (["--corrupt-rate", "2"], "corrupt_rate"),
+        (["--shallow", "34.05,-81.21,10"], "LAT,LON,RADIUS_M,DEPTH_M"),
+        (["--shallow", "34.05,-81.21,-5,1"], "radius"),
+        (["--shallow", "34.05,-81.21,5,nan"], "depth"),
+        (["--fence-action", "rtl"], "fence-action"),
+        (["--battery-drain-pct-per-min", "-2"], "battery_drain"),
     ],
 )
 async def test_bad_options_are_refused_with_a_clear_message(args: list[str], needle: str) -> None:

@@ -12,6 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from companiond import geo
 from companiond.sim.autopilot import Mode, Result
 from companiond.sim.runner import SimBoat, SimOptions, build_world
+from companiond.sim.world import World
 from tests.sim.gcs import Gcs, sim_and_gcs
 from tests.sim.test_nmea import parse, read_lines
 from tests.support.net import free_udp_port
@@ -249,15 +250,20 @@ def test_the_fault_methods_need_a_running_sim() -> None:
         boat.freeze_gps(True)
 
 
-def test_hold_stops_the_jet_and_the_current_carries_the_boat() -> None:
-    # Headless, faster than real time: 2 minutes of HOLD in a 0.5 m/s current (toward east).
+def armed_in_current() -> World:
+    """A headless world (faster than real time), armed in HOLD, 0.5 m/s of current east."""
     world = build_world(
         SimOptions(current_m_s=0.5, current_to_deg=90.0, uniform_current=True, gusts=False)
     )
+    world.advance(0.02)
+    assert world.autopilot.arm(True) == Result.ACCEPTED
+    return world
+
+
+def test_hold_stops_the_jet_and_the_current_carries_the_boat() -> None:
+    world = armed_in_current()
     dt = 0.02
-    world.advance(dt)
     ap = world.autopilot
-    assert ap.arm(True) == Result.ACCEPTED
     assert ap.mode is Mode.HOLD
     start = world.truth()
     max_thrust = 0.0
@@ -273,13 +279,9 @@ def test_hold_stops_the_jet_and_the_current_carries_the_boat() -> None:
 
 
 def test_hold_after_offboard_spools_down_then_drifts() -> None:
-    world = build_world(
-        SimOptions(current_m_s=0.5, current_to_deg=90.0, uniform_current=True, gusts=False)
-    )
+    world = armed_in_current()
     dt = 0.02
-    world.advance(dt)
     ap = world.autopilot
-    ap.arm(True)
     for _ in range(round(10.0 / dt)):  # offboard toward a point 40 m north, 10 s
         ap.set_position_target(40.0, 0.0, None, world.t)
         if ap.mode is not Mode.OFFBOARD:

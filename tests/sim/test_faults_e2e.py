@@ -277,3 +277,28 @@ async def test_mavsdk_geofence_upload_download_breach_hold_and_clear() -> None:
         status = await sim.status()
         assert status["fence"]["items"] == 0
         assert not status["fence"]["breached"]
+
+
+async def test_rc_takeover_and_switch_back_seen_by_mavsdk_and_the_battery() -> None:
+    async with sim_process(seed=10) as sim, session(sim.mavsdk_url) as s:
+        await offboard_to(s, 30.0, 0.0)
+        assert await sim.pilot_mode("POSCTL")
+        await s.wait_mode(FlightMode.POSCTL, 2.0)
+        # MAVSDK still streams its last setpoint (for ~3 s): the switch back is taken.
+        assert await sim.pilot_mode("OFFBOARD")
+        await s.wait_mode(FlightMode.OFFBOARD, 2.0)
+        assert await sim.pilot_mode("MANUAL")
+        await s.wait_mode(FlightMode.MANUAL, 2.0)
+        await s.offboard.stop()  # ends MAVSDK's stream (the pilot is flying)
+        await asyncio.sleep(0.7)
+        assert not await sim.pilot_mode("OFFBOARD")  # nothing streams: PX4 says no
+        assert (await sim.status())["mode"] == "HOLD"  # offboard.stop asked for HOLD
+        await sim.set_battery(23.0)
+
+        async def battery() -> float:
+            async for b in s.telemetry.subscribe_battery():
+                if round(b.remaining_percent) == 23:
+                    return float(b.remaining_percent)
+            return math.nan
+
+        assert await asyncio.wait_for(battery(), 3.0) == 23.0

@@ -96,6 +96,16 @@ async def upload_fence(gcs: Gcs, items: list[MissionItem]) -> Any:
     return await gcs.recv("MISSION_ACK")
 
 
+async def text_while_driving(gcs: Gcs, n: float, e: float) -> Any:
+    """Stream a setpoint at 10 Hz until a STATUSTEXT comes (10 s at most); that text."""
+    for _ in range(100):
+        gcs.setpoint_local(n, e)
+        text = await gcs.recv("STATUSTEXT", timeout_s=0.1)
+        if text is not None:
+            return text
+    raise AssertionError("no STATUSTEXT in 10 s")
+
+
 async def test_fence_protocol_refuses_bad_uploads_downloads_and_warns_on_a_breach() -> None:
     async with sim_and_gcs(gps_sigma_m=0.0) as (boat, gcs):
         bad = [item(0, 16, 0.0, 1.0, 1.0)]  # a waypoint in a fence upload
@@ -127,25 +137,14 @@ async def test_fence_protocol_refuses_bad_uploads_downloads_and_warns_on_a_breac
         gcs.setpoint_local(10.0, 0.0)
         ack = await gcs.command(mavlink2.MAV_CMD_DO_SET_MODE, 129.0, 6.0, 0.0)
         assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
-        text = None
-        for _ in range(100):
-            gcs.setpoint_local(10.0, 0.0)
-            text = await gcs.recv("STATUSTEXT", timeout_s=0.1)
-            if text is not None:
-                break
-        assert text is not None
+        text = await text_while_driving(gcs, 10.0, 0.0)
         assert text.text == "Geofence violated"
         assert text.severity == mavlink2.MAV_SEVERITY_WARNING
         assert boat.truth().mode == "OFFBOARD"  # a warning only (GF_ACTION 1)
         assert boat.status()["fence"]["breached"]
         assert boat.truth().n > 3.0
         # Out of the rock on the far side: an INFO text, and the breach is over.
-        for _ in range(100):
-            gcs.setpoint_local(10.0, 0.0)
-            text = await gcs.recv("STATUSTEXT", timeout_s=0.1)
-            if text is not None:
-                break
-        assert text is not None
+        text = await text_while_driving(gcs, 10.0, 0.0)
         assert text.text == "Geofence: back inside"
         assert not boat.status()["fence"]["breached"]
         assert boat.status()["fence"]["breaches"] == 1
