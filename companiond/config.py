@@ -22,7 +22,10 @@ from pydantic_settings import (
     SettingsConfigDict,
 )
 
-ControlMode = Literal["off", "reactive", "predictive"]
+ControlMode = Literal["off", "reactive", "predictive", "shadow"]
+CONTROL_MODES: tuple[ControlMode, ...] = ("off", "reactive", "predictive", "shadow")
+# What the failsafe policy may do about a condition (see docs/failsafe.md).
+FailsafeAction = Literal["continue", "station_keep", "hold", "rtl"]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -141,6 +144,11 @@ class MissionConfig(_Section):
 
     max_waypoints: int = Field(default=500, ge=2)
     min_leg_m: PositiveFloat = 0.5
+    # Whether `mission.start` may arm a disarmed boat; off, a person arms it at the boat.
+    allow_remote_arm: bool = True
+    # Where a mission in progress is kept, so a restarted daemon can report and resume it.
+    # Empty: beside the recorder's logs (`<recorder.dir>/mission-state.json`).
+    state_file: Path | None = None
     # Polygon of [lat, lon] vertices; missions must stay inside. Empty means no fence.
     geofence: list[tuple[float, float]] = Field(default_factory=list)
 
@@ -154,7 +162,46 @@ class MissionConfig(_Section):
                 raise ValueError("geofence vertices must be finite")
             if not (-90 <= lat <= 90 and -180 <= lon <= 180):
                 raise ValueError(f"geofence vertex [{lat}, {lon}] is out of range")
+        if v:
+            from companiond.control.fence import Fence, FenceError
+
+            try:
+                Fence(v)
+            except FenceError as exc:
+                raise ValueError(str(exc)) from exc
         return v
+
+
+class FailsafeConfig(_Section):
+    """The failsafe policy's thresholds and actions (the table in docs/failsafe.md)."""
+
+    # A position older than this (or not changing while the boat moves) is stale: HOLD.
+    max_position_age_s: PositiveFloat = 1.5
+    # How long a condition must be gone before its action lifts (hysteresis).
+    clear_s: NonNegFloat = 2.0
+    # Station-keeping: after a pause, at the end of a mission, and on `hold`; then HOLD.
+    station_keep_s: NonNegFloat = 120.0
+    on_mission_end: Literal["station_keep", "hold"] = "station_keep"
+    station_keep_gain: PositiveFloat = 0.15  # 1/s: ground speed asked per metre off
+    station_keep_max_speed_m_s: PositiveFloat = 1.5
+    station_keep_lead_m: PositiveFloat = 8.0  # how far ahead the carrot is put
+    drift_alarm_m: PositiveFloat = 10.0  # drift since holding that raises an alarm
+    # The fence: setpoints are clipped this far inside; a boat outside triggers the action.
+    fence_margin_m: NonNegFloat = 2.0
+    fence_action: FailsafeAction = "hold"
+    upload_fence: bool = True  # also give the fence to PX4 (its own second line)
+    # The operator (MQTT commands, including ping) silent this long during a mission;
+    # 0 turns the check off.
+    operator_timeout_s: NonNegFloat = 0.0
+    operator_action: FailsafeAction = "station_keep"
+    # Battery below this fraction (0..1); 0 turns the check off.
+    battery_reserve: float = Field(default=0.15, ge=0.0, lt=1.0, allow_inf_nan=False)
+    battery_action: FailsafeAction = "rtl"
+    battery_delay_s: NonNegFloat = 5.0  # a voltage sag under load is not an empty battery
+    # Water shallower than this under the sonar; 0 turns the check off.
+    min_depth_m: NonNegFloat = 0.0
+    depth_action: FailsafeAction = "hold"
+    depth_delay_s: NonNegFloat = 1.0
 
 
 class RecorderConfig(_Section):
@@ -182,6 +229,14 @@ class Settings(BaseSettings):
     control: ControlConfig = Field(default_factory=ControlConfig)
     mission: MissionConfig = Field(default_factory=MissionConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    failsafe: FailsafeConfig = Field(default_factory=FailsafeConfig)
+
+    @property
+    def mission_state_file(self) -> Path:
+        """Where the mission in progress is kept across restarts."""
+        if self.mission.state_file is not None:
+            return self.mission.state_file
+        return self.recorder.dir / "mission-state.json"
 
     @field_validator("sensors")
     @classmethod

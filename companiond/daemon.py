@@ -26,10 +26,10 @@ import contextlib
 import logging
 import signal
 import time
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 from companiond import __version__
-from companiond.config import ControlMode, Settings
+from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.messages import (
     Command,
     CommandError,
@@ -37,6 +37,7 @@ from companiond.messages import (
     ControlModeCommand,
     CurrentOut,
     ErrorCode,
+    Hold,
     LatLon,
     MissionAbort,
     MissionInfo,
@@ -63,11 +64,10 @@ HOLD_BUDGET_S = 2.0
 RETRY_MIN_S = 1.0
 RETRY_MAX_S = 15.0
 SAMPLE_POLL_S = 0.02  # how often telemetry looks for a fresh vehicle sample
-_CONTROL_MODES = ("off", "reactive", "predictive")
 
 
 def _mode(value: str | None, default: ControlMode = "off") -> ControlMode:
-    return cast(ControlMode, value) if value in _CONTROL_MODES else default
+    return value if value in CONTROL_MODES else default
 
 
 class FlightAdapter:
@@ -119,6 +119,8 @@ class FlightAdapter:
             self.invalidate()
 
     async def _handle(self, command: Command) -> Result:
+        if self.flight is not None:
+            self.flight.note_operator()
         if isinstance(command, Ping):
             return Result.success(
                 command.id, command.command, pong=True, t=time.time(), version=__version__
@@ -127,7 +129,9 @@ class FlightAdapter:
             request = resolve_mission(command.mission, self.settings.control)
             flight = self._require_flight("start a mission")
             mission = flight.build_mission(request.waypoints, speed_m_s=request.speed_m_s)
-            mission_id = await flight.start_mission(mission, request.control_mode)
+            mission_id = await flight.start_mission(
+                mission, request.control_mode, force=command.force
+            )
             self._mission_commands[mission_id] = command.id
             return Result.success(
                 command.id,
@@ -145,6 +149,9 @@ class FlightAdapter:
             await self._require_flight("resume").resume()
         elif isinstance(command, MissionAbort):
             await self._require_flight("abort").abort()
+        elif isinstance(command, Hold):
+            done = await self._require_flight("hold").hold(force=command.force)
+            return Result.success(command.id, command.command, **done)
         elif isinstance(command, ControlModeCommand):
             self._require_flight("change the control mode").set_control_mode(command.mode)
             return Result.success(command.id, command.command, mode=command.mode)
@@ -197,6 +204,9 @@ class FlightAdapter:
             xte_m=d["xte_m"],
             mission_state=d["mission_state"],
             battery_pct=None if battery is None else 100.0 * battery,
+            failsafe=_failsafe_action(d["failsafe"]),
+            failsafe_reason=d["failsafe"]["reason"],
+            drift_since_hold_m=d["failsafe"]["drift_since_hold_m"],
         )
 
     def state(self) -> State:
@@ -234,7 +244,9 @@ class FlightAdapter:
                 leg=snap.leg,
                 speed_m_s=mission.get("speed_m_s"),
                 interrupted=snap.interrupted,
+                resumable=snap.resumable,
             ),
+            failsafe=_state_failsafe(snap.failsafe_dict()),
             control=ControlInfo(
                 requested=_mode(snap.control_mode),
                 active=_mode(snap.control_mode_active),
@@ -243,6 +255,27 @@ class FlightAdapter:
             health=health,
         )
         return self._last_state
+
+
+def _failsafe_action(fs: dict[str, Any]) -> str | None:
+    action = fs.get("action")
+    return None if action in (None, "continue") else str(action)
+
+
+def _state_failsafe(fs: dict[str, Any]) -> dict[str, Any]:
+    # The state is published on change: the live error of the keep and the drift move every
+    # tick, so the state carries them rounded to the metre (telemetry has them exactly).
+    out = dict(fs)
+    keeping = out.get("keeping")
+    if isinstance(keeping, dict):
+        keeping = {k: v for k, v in keeping.items() if k not in ("error_m", "remaining_s")}
+        out["keeping"] = keeping
+    drift = out.get("drift_since_hold_m")
+    out["drift_since_hold_m"] = None if drift is None else round(float(drift))
+    out["conditions"] = [
+        {k: v for k, v in c.items() if k != "for_s"} for c in out.get("conditions", [])
+    ]
+    return out
 
 
 class Daemon:
@@ -312,6 +345,8 @@ class Daemon:
         self.notifier.stopping("stopping: HOLD, offline, flush")
         deadline = asyncio.get_running_loop().time() + STOP_BUDGET_S
         flight = self.adapter.flight
+        if flight is not None:
+            flight.loop.set_stopping()
         if flight is not None and flight.snapshot().mission_state in ("running", "paused"):
             # Abort first so the state says so and no setpoint follows the HOLD. Without a
             # mission nothing is commanded: leaving Flight holds only if in OFFBOARD, so an

@@ -33,20 +33,24 @@ from types import TracebackType
 from typing import Any, Self
 
 from companiond import geo
-from companiond.config import ControlMode, Settings
+from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.control.effect import DefaultEffectModel, EffectModel, EffectModelError
+from companiond.control.failsafe import PILOT_MODES, Decision
+from companiond.control.fence import Fence, build_fence
 from companiond.control.forces import ForceEstimate, ForceEstimator, ForceParams
 from companiond.control.guidance import GuidanceParams
 from companiond.control.loop import (
     TURN_LAG_S,
     TURN_RADIUS_M,
     ControlLoop,
+    KeepInfo,
     LoopStats,
     SetpointInfo,
 )
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
 from companiond.control.reactive import ReactiveCorrector
 from companiond.evaluate import Evaluation
+from companiond.missionstate import MissionStore
 from companiond.recorder import Recorder, RecorderStats
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.source import PortCounters
@@ -98,6 +102,28 @@ class FlightSnapshot:
     sensor_status: dict[str, str]
     loop: LoopStats
     recorder: RecorderStats | None
+    failsafe: Decision | None = None
+    keeping: KeepInfo | None = None
+    holding: str | None = None
+    held_at: tuple[float, float] | None = None
+    drift_since_hold_m: float | None = None
+    drift_alarm: bool = False
+    resumable: dict[str, Any] | None = None  # a mission a restarted daemon may resume
+    shadow_setpoint: SetpointInfo | None = None
+
+    def failsafe_dict(self) -> dict[str, Any]:
+        """The safety part: the active failsafe, station-keeping, HOLD and the drift."""
+        d = self.failsafe
+        return {
+            "action": d.action.slug if d is not None else "continue",
+            "reason": d.reason if d is not None else None,
+            "conditions": [c.as_dict() for c in d.conditions] if d is not None else [],
+            "keeping": None if self.keeping is None else self.keeping.as_dict(),
+            "holding": self.holding,
+            "held_at": None if self.held_at is None else list(self.held_at),
+            "drift_since_hold_m": self.drift_since_hold_m,
+            "drift_alarm": self.drift_alarm,
+        }
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready dict; its top-level keys follow the MQTT telemetry contract."""
@@ -155,6 +181,13 @@ class FlightSnapshot:
             "sensor_status": self.sensor_status,
             "loop": self.loop.as_dict(),
             "recorder": None if self.recorder is None else self.recorder.as_dict(),
+            "failsafe": self.failsafe_dict(),
+            "resumable": self.resumable,
+            "shadow_setpoint": (
+                None
+                if self.shadow_setpoint is None
+                else {"lat": self.shadow_setpoint.lat, "lon": self.shadow_setpoint.lon}
+            ),
         }
 
 
@@ -215,6 +248,7 @@ class Flight:
             if r.enabled
             else None
         )
+        self.fence: Fence | None = build_fence(settings.mission.geofence)
         self.loop = ControlLoop(
             self.vehicle,
             rate_hz=c.rate_hz,
@@ -223,6 +257,8 @@ class Flight:
             reactive=self.reactive,
             readings=self.hub,
             recorder=self.recorder,
+            failsafe=settings.failsafe,
+            fence=self.fence,
             turn_radius_m=turn_radius_m,
             turn_lag_s=turn_lag_s,
         )
@@ -230,9 +266,24 @@ class Flight:
         self._stack: contextlib.AsyncExitStack | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._mission: Mission | None = None
+        self._mission_id: str | None = None
+        self._px4_flies = False  # the mission is flown by PX4 in MISSION mode (shadow)
+        self._starting: asyncio.Task[Any] | None = None  # a start in progress, to pre-empt
         self._event_cbs: list[EventCallback] = []
+        self.store = MissionStore(settings.mission_state_file)
+        # A mission a previous run left running or paused: reported, resumed only on command.
+        self.resumable: dict[str, Any] | None = self.store.load()
+        if self.resumable is not None:
+            log.warning(
+                "mission %s was %s on leg %d when the daemon stopped: send mission.resume to "
+                "fly on, or mission.abort to forget it",
+                self.resumable["id"],
+                self.resumable["state"],
+                self.resumable["leg"],
+            )
         self.vehicle.on_event(self._relay)
         self.loop.on_event(self._relay)
+        self.loop.on_event(self._persist_on)
 
     # -- life cycle -------------------------------------------------------------------------
 
@@ -252,6 +303,8 @@ class Flight:
             if self.recorder is not None:
                 self._tasks.append(tg.create_task(self.recorder.run(), name="flight recorder"))
             self._tasks.append(tg.create_task(self.loop.run(), name="flight loop"))
+            if self.fence is not None and self.settings.failsafe.upload_fence:
+                self._tasks.append(tg.create_task(self._upload_fence(), name="flight fence"))
         except BaseException:
             await stack.aclose()
             raise
@@ -283,6 +336,14 @@ class Flight:
             return None
         return await stack.__aexit__(exc_type, exc, tb)
 
+    async def _upload_fence(self) -> None:
+        """Give PX4 the fence as its own second line; the daemon's own fence works without."""
+        assert self.fence is not None
+        try:
+            await self.vehicle.upload_geofence(self.fence.vertices)
+        except VehicleError as exc:
+            log.warning("geofence not uploaded to PX4 (%s); the daemon's own fence holds", exc)
+
     async def _stop_tasks(self) -> None:
         # The loop goes first so no setpoint follows the HOLD that the vehicle's exit sends.
         for task in reversed(self._tasks):
@@ -305,6 +366,31 @@ class Flight:
                 cb(kind, text)
             except Exception:
                 log.exception("flight event callback %r failed", cb)
+
+    def _persist_on(self, kind: str, _text: str) -> None:
+        if kind in ("mission", "interrupted", "failsafe"):
+            self._persist()
+
+    def _persist(self) -> None:
+        """Keep the mission's state and leg on disk (or forget it once it ended)."""
+        m, mid = self._mission, self._mission_id
+        if m is None or mid is None:
+            return
+        if m.finished:
+            self.store.clear()
+            return
+        self.store.save(
+            {
+                "id": mid,
+                "state": str(m.state),
+                "leg": m.active_leg if m.active_leg is not None else 0,
+                "waypoints": [[w.lat, w.lon] for w in m.waypoints],
+                "speed_m_s": m.speed_m_s,
+                "control": self.loop.mode,
+                "interrupted": self.loop.status().interrupted,
+                "t": time.time(),
+            }
+        )
 
     # -- missions ---------------------------------------------------------------------------
 
@@ -345,16 +431,61 @@ class Flight:
         v = self.vehicle
         leg = mission.active_leg if mission.active_leg is not None else 0
         wp = mission.waypoints[leg + 1]
-        await v.send_setpoint(wp.lat, wp.lon, mission.speed_m_s)
-        await v.start_offboard()
+        async with self.loop.engaging():
+            await v.send_setpoint(wp.lat, wp.lon, mission.speed_m_s)
+            await v.start_offboard()
 
-    async def start_mission(self, mission: Mission, control_mode: ControlMode | None = None) -> str:
-        """Arm if needed, enter OFFBOARD and fly `mission`; return its id.
+    async def _preempt(self) -> None:
+        """Cancel a mission start still arming or engaging: abort, pause and hold go first."""
+        task = self._starting
+        if task is None or task.done() or task is asyncio.current_task():
+            return
+        log.warning("a mission start is in progress: pre-empting it")
+        task.cancel()
+        await asyncio.wait({task})
 
-        Raises MissionError("busy") when a mission is running or paused, VehicleError when
-        the vehicle is not ready or refuses; the mission is then aborted and the boat holds.
+    def _check_takeover(self, snap: VehicleState, force: bool, what: str) -> None:
+        """Refuse to take the boat from a pilot unless told to (`force`)."""
+        if snap.flight_mode in PILOT_MODES and not force:
+            raise MissionError(
+                "pilot_in_control",
+                f"PX4 is in {snap.flight_mode}: a pilot (or PX4 itself) has the boat; "
+                f'{what} with "force": true to take it',
+            )
+
+    def _check_run_in(self, snap: VehicleState, mission: Mission) -> None:
+        """The straight run from the boat to the first waypoint must stay in the fence."""
+        if self.fence is None:
+            return
+        wp0 = mission.waypoints[0]
+        if not self.fence.contains(snap.lat, snap.lon):
+            raise MissionError("outside_geofence", "the boat itself is outside the geofence")
+        if not self.fence.covers_segment((snap.lat, snap.lon), (wp0.lat, wp0.lon)):
+            raise MissionError(
+                "outside_geofence", "the run-in from the boat to waypoint 0 leaves the geofence"
+            )
+
+    async def start_mission(
+        self, mission: Mission, control_mode: ControlMode | None = None, *, force: bool = False
+    ) -> str:
+        """Arm if needed, enter OFFBOARD (or PX4 MISSION, in shadow) and fly `mission`.
+
+        Raises MissionError("busy") when a mission is running or paused, ("pilot_in_control")
+        when a pilot has the boat and `force` is not given, ("arming_disabled") when the boat
+        is disarmed and remote arming is off, ("outside_geofence") for a run-in that leaves
+        the fence; VehicleError when the vehicle is not ready or refuses: the mission is then
+        aborted and the boat holds. A pause, abort or hold pre-empts a start in progress.
         """
         self._require_started()
+        self._starting = asyncio.current_task()
+        try:
+            return await self._start_mission(mission, control_mode, force)
+        finally:
+            self._starting = None
+
+    async def _start_mission(
+        self, mission: Mission, control_mode: ControlMode | None, force: bool
+    ) -> str:
         async with self._lock:
             current = self._mission
             if current is not None and not current.finished:
@@ -370,35 +501,41 @@ class Flight:
             snap = v.snapshot()
             if snap is None:
                 raise VehicleError("cannot start a mission: no position from the vehicle yet")
+            self._check_takeover(snap, force, "send mission.start")
+            self._check_run_in(snap, mission)
+            if not snap.armed and not self.settings.mission.allow_remote_arm:
+                raise MissionError(
+                    "arming_disabled",
+                    "the boat is disarmed and remote arming is off (mission.allow_remote_arm): "
+                    "arm it at the boat",
+                )
+            mode = control_mode if control_mode is not None else self.loop.mode
+            # A HOLD still being retried from before must not land after this start.
+            await self.loop.settle()
+            await v.wait_idle()
             if control_mode is not None:
                 self.loop.set_mode(control_mode)
             mission_id = f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{next(_ids)}"
             mission.start()
-            self._mission = mission
+            self._mission, self._mission_id = mission, mission_id
+            self._px4_flies = mode == "shadow"
+            self.resumable = None
             try:
                 if not snap.armed:
                     await v.arm()
-                await self._engage(mission)
+                if self._px4_flies:
+                    await self._start_px4_mission(mission, 0)
+                else:
+                    await self._engage(mission)
             except BaseException:
                 mission.abort()
+                self.store.clear()
                 with contextlib.suppress(VehicleError):
                     await v.hold()
                 raise
-            if self.recorder is not None:
-                self.recorder.write(
-                    {
-                        "type": "mission",
-                        "mission": mission_id,
-                        "t": time.time(),
-                        "mono": time.monotonic(),
-                        "origin": [mission.origin.lat, mission.origin.lon],
-                        "legs": [[g.a_n, g.a_e, g.b_n, g.b_e] for g in mission.legs],
-                        "waypoints": [[w.lat, w.lon] for w in mission.waypoints],
-                        "speed_m_s": mission.speed_m_s,
-                        "control_mode": self.loop.mode,
-                    }
-                )
-            self.loop.attach(mission, mission_id)
+            self._record_mission(mission, mission_id)
+            self.loop.attach(mission, mission_id, px4_flies=self._px4_flies)
+            self._persist()
             log.info(
                 "mission %s started: %d legs at %.1f m/s, control %s",
                 mission_id,
@@ -409,6 +546,33 @@ class Flight:
             self._relay("mission", f"mission {mission_id} started")
             return mission_id
 
+    async def _start_px4_mission(self, mission: Mission, leg: int) -> None:
+        """Shadow: PX4 flies the waypoints from `leg` on in its own MISSION mode."""
+        wps = [(w.lat, w.lon) for w in mission.waypoints[leg:]]
+        async with self.loop.engaging():
+            await self.vehicle.start_mission_mode(
+                wps, mission.speed_m_s, acceptance_radius_m=mission.acceptance_radius_m
+            )
+
+    def _record_mission(self, mission: Mission, mission_id: str) -> None:
+        if self.recorder is None:
+            return
+        self.recorder.write(
+            {
+                "type": "mission",
+                "mission": mission_id,
+                "t": time.time(),
+                "mono": time.monotonic(),
+                "origin": [mission.origin.lat, mission.origin.lon],
+                "legs": [[g.a_n, g.a_e, g.b_n, g.b_e] for g in mission.legs],
+                "waypoints": [[w.lat, w.lon] for w in mission.waypoints],
+                "speed_m_s": mission.speed_m_s,
+                "control_mode": self.loop.mode,
+                "fence": None if self.fence is None else self.fence.as_latlon(),
+                "max_position_age_s": self.settings.failsafe.max_position_age_s,
+            }
+        )
+
     def _active(self, verb: str) -> Mission:
         m = self._mission
         if m is None or m.finished:
@@ -416,42 +580,143 @@ class Flight:
         return m
 
     async def pause(self) -> None:
-        """Pause the mission and hold; raises MissionError if it is not running."""
+        """Pause the mission and keep station (then HOLD); MissionError if it is not running."""
         self._require_started()
+        await self._preempt()
         async with self._lock:
             m = self._active("pause")
-            m.pause()
-            self.loop.notify_paused()
-            await self.vehicle.hold()
+            if m.state is not MissionState.RUNNING:
+                raise MissionError("invalid_state", f"cannot pause a mission that is {m.state}")
+            if self._px4_flies:
+                # Shadow mode sends nothing of its own: PX4 holds.
+                self.loop.pause_mission("paused by the operator", keep=False)
+                await self.vehicle.hold()
+            else:
+                self.loop.pause_mission("paused by the operator")
+            self._persist()
             self._relay("mission", "mission paused")
 
+    async def hold(self, *, force: bool = False) -> dict[str, Any]:
+        """Keep station where the boat is (pausing a mission), then HOLD; say what was done.
+
+        A disarmed boat, or one whose PX4 refuses OFFBOARD, gets a plain PX4 HOLD. A pilot's
+        mode is left alone unless `force`.
+        """
+        self._require_started()
+        await self._preempt()
+        async with self._lock:
+            v = self.vehicle
+            snap = v.snapshot()
+            if snap is None or not v.connected:
+                raise VehicleError("cannot hold: no position or no link to the autopilot")
+            m = self._mission
+            running = m is not None and m.state is MissionState.RUNNING and not self._px4_flies
+            if not running:
+                self._check_takeover(snap, force, "send hold")
+            duration = self.settings.failsafe.station_keep_s
+            if not snap.armed or duration <= 0 or self._px4_flies:
+                self.loop.stop_commanding("hold command")
+                await v.hold()
+                self._persist()
+                return {"station_keeping": False, "note": "PX4 HOLD (no station-keeping)"}
+            if running:
+                self.loop.pause_mission("hold command")
+            else:
+                self.loop.keep_station("hold command")
+                if snap.flight_mode != "OFFBOARD":
+                    await self.loop.settle()
+                    await v.wait_idle()
+                    try:
+                        async with self.loop.engaging():
+                            await v.send_setpoint(snap.lat, snap.lon, 0.0)
+                            await v.start_offboard()
+                    except VehicleError:
+                        self.loop.stop_commanding("OFFBOARD refused for station-keeping")
+                        await v.hold()
+                        raise
+            self._persist()
+            self._relay("mission", "holding: station-keeping")
+            return {"station_keeping": True, "for_s": duration}
+
     async def resume(self) -> None:
-        """Re-enter OFFBOARD and fly on from the active leg; raises MissionError if not paused."""
+        """Fly on from the active leg (or a mission a restart interrupted); needs `paused`."""
         self._require_started()
         async with self._lock:
+            if (self._mission is None or self._mission.finished) and self.resumable is not None:
+                self._adopt(self.resumable)
             m = self._active("resume")
             if m.state is not MissionState.PAUSED:
                 raise MissionError("invalid_state", f"cannot resume a mission that is {m.state}")
-            if not self.vehicle.connected:
+            v = self.vehicle
+            if not v.connected:
                 raise VehicleError("cannot resume: the autopilot link is down")
+            snap = v.snapshot()
+            if snap is None:
+                raise VehicleError("cannot resume: no position from the vehicle")
+            if snap.flight_mode not in ("OFFBOARD", "HOLD", "MISSION"):
+                self._check_takeover(snap, False, "take the boat back, then send mission.resume")
+            await self.loop.settle()
+            await v.wait_idle()
             # OFFBOARD first, RUNNING after: the loop pauses a running mission not in OFFBOARD.
-            await self._engage(m)
+            if self._px4_flies:
+                await self._start_px4_mission(m, m.active_leg or 0)
+            else:
+                await self._engage(m)
             m.resume()
             self.loop.notify_resumed()
+            self._persist()
             self._relay("mission", "mission resumed")
+
+    def _adopt(self, rec: dict[str, Any]) -> None:
+        """Take over the mission a previous run left: rebuilt, on its leg, paused."""
+        mission = self.build_mission(
+            [tuple(w) for w in rec["waypoints"]], speed_m_s=rec["speed_m_s"]
+        )
+        mission.start()
+        for _ in range(int(rec["leg"])):
+            mission.advance_leg()
+        mission.pause()
+        control = rec.get("control")
+        self._px4_flies = control == "shadow"
+        if isinstance(control, str) and control in CONTROL_MODES:
+            self.loop.set_mode(control)
+        self._mission, self._mission_id = mission, str(rec["id"])
+        self.resumable = None
+        self.loop.attach(mission, self._mission_id, px4_flies=self._px4_flies)
+        log.info("mission %s taken over from the previous run, on leg %d", rec["id"], rec["leg"])
 
     async def abort(self) -> None:
         """Abort the mission and hold; raises MissionError if there is none."""
         self._require_started()
+        await self._preempt()
         async with self._lock:
+            if (self._mission is None or self._mission.finished) and self.resumable is not None:
+                log.info("forgetting mission %s of the previous run", self.resumable["id"])
+                self.resumable = None
+                self.store.clear()
+                return
             m = self._active("abort")
             m.abort()
+            self.loop.stop_commanding("mission aborted")
+            self.store.clear()
             self._relay("mission", "mission aborted")
+            await self.loop.settle()
             await self.vehicle.hold()
 
     def set_control_mode(self, mode: ControlMode) -> None:
-        """Switch the control mode live (off, reactive, predictive)."""
+        """Switch the control mode live (off, reactive, predictive); not to or from shadow
+        while a mission flies, since PX4 and the daemon fly in different modes."""
+        m = self._mission
+        if m is not None and not m.finished and (mode == "shadow") != self._px4_flies:
+            raise MissionError(
+                "invalid_state",
+                "shadow mode cannot be switched on or off while a mission flies; abort it first",
+            )
         self.loop.set_mode(mode)
+
+    def note_operator(self) -> None:
+        """The operator was heard from (any command)."""
+        self.loop.note_operator()
 
     async def wait_mission_end(
         self, *, or_interrupted: bool = False, timeout_s: float | None = None
@@ -514,6 +779,14 @@ class Flight:
             sensor_status={k: str(v) for k, v in self.hub.port_status().items()},
             loop=st.stats,
             recorder=self.recorder.stats() if self.recorder is not None else None,
+            failsafe=st.failsafe,
+            keeping=st.keeping,
+            holding=st.holding,
+            held_at=st.held_at,
+            drift_since_hold_m=st.drift_since_hold_m,
+            drift_alarm=st.drift_alarm,
+            resumable=self.resumable,
+            shadow_setpoint=st.shadow_setpoint,
         )
 
 

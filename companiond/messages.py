@@ -6,8 +6,11 @@ The shapes follow `docs/interfaces.md` (the MQTT contract). A command is one JSO
 - `mission.start`: `mission` is `{"waypoints": [{"lat", "lon"}, ...], "speed_m_s"?,
   "control"?}` or `{"plan": <a QGroundControl .plan object>, "speed_m_s"?, "control"?}`;
   speed defaults to `control.cruise_speed_m_s`, control to `control.mode`.
+  `"force": true` takes the boat from a pilot's mode (MANUAL, POSCTL, ...), which is
+  refused without it.
+- `hold`: keep station where the boat is (pausing a mission), then HOLD; `force` as above.
 - `mission.pause`, `mission.resume`, `mission.abort`, `ping`: no other keys.
-- `control.mode`: `mode` is `off`, `reactive` or `predictive`.
+- `control.mode`: `mode` is `off`, `reactive`, `predictive` or `shadow`.
 
 Unknown keys are refused (a typo must not pass silently). Every command is answered with
 one `Result`: `{"id", "ok": true, "command", ...}` or `{"id", "ok": false, "error":
@@ -74,6 +77,10 @@ class ErrorCode(StrEnum):
     NO_MISSION = "no_mission"
     TIMEOUT = "timeout"
     VEHICLE_UNAVAILABLE = "vehicle_unavailable"
+    INVALID_GEOFENCE = "invalid_geofence"
+    PILOT_IN_CONTROL = "pilot_in_control"
+    ARMING_DISABLED = "arming_disabled"
+    PREEMPTED = "preempted"
 
 
 class CommandError(Exception):
@@ -145,6 +152,7 @@ class MissionStart(_Command):
 
     command: Literal["mission.start"]
     mission: MissionSpec
+    force: bool = False
 
 
 class MissionPause(_Command):
@@ -172,6 +180,13 @@ class ControlModeCommand(_Command):
     mode: ControlMode
 
 
+class Hold(_Command):
+    """Keep station where the boat is (a running mission is paused), then HOLD."""
+
+    command: Literal["hold"]
+    force: bool = False
+
+
 class Ping(_Command):
     """Answered with `pong`; checks the command path end to end."""
 
@@ -179,7 +194,7 @@ class Ping(_Command):
 
 
 Command = Annotated[
-    MissionStart | MissionPause | MissionResume | MissionAbort | ControlModeCommand | Ping,
+    MissionStart | MissionPause | MissionResume | MissionAbort | Hold | ControlModeCommand | Ping,
     Field(discriminator="command"),
 ]
 COMMAND_NAMES: tuple[str, ...] = (
@@ -187,9 +202,12 @@ COMMAND_NAMES: tuple[str, ...] = (
     "mission.pause",
     "mission.resume",
     "mission.abort",
+    "hold",
     "control.mode",
     "ping",
 )
+# Commands that make the boat safer: they have a lane of their own, never behind a start.
+SAFETY_COMMANDS = frozenset({"mission.abort", "mission.pause", "hold"})
 _COMMAND_ADAPTER: TypeAdapter[Command] = TypeAdapter(Command)
 
 
@@ -457,6 +475,9 @@ class Telemetry(_Model):
     xte_m: float | None = None
     mission_state: str | None = None
     battery_pct: float | None = None
+    failsafe: str | None = None  # the failsafe action in force (null: none)
+    failsafe_reason: str | None = None
+    drift_since_hold_m: float | None = None
 
     def to_json(self) -> bytes:
         """UTF-8 JSON; null stands for absent values (non-finite floats become null too)."""
@@ -474,6 +495,9 @@ class MissionInfo(_Model):
     leg: int | None = None
     speed_m_s: float | None = None
     interrupted: str | None = None  # why the mission paused by itself, if it did
+    # A mission a previous run of the daemon left running or paused: `mission.resume`
+    # flies it on, `mission.abort` forgets it.
+    resumable: dict[str, Any] | None = None
 
 
 class ControlInfo(_Model):
@@ -489,6 +513,8 @@ class State(_Model):
 
     mission: MissionInfo = Field(default_factory=MissionInfo)
     control: ControlInfo = Field(default_factory=ControlInfo)
+    # The active failsafe and its reason, station-keeping, HOLD, and the drift since holding.
+    failsafe: dict[str, Any] = Field(default_factory=dict)
     health: dict[str, Any] = Field(default_factory=dict)
 
     def to_json(self) -> bytes:

@@ -47,6 +47,7 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 from companiond import __version__
 from companiond.config import MqttConfig
 from companiond.messages import (
+    SAFETY_COMMANDS,
     Command,
     CommandError,
     ErrorCode,
@@ -178,6 +179,10 @@ class MqttLink:
         self._queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]] = asyncio.Queue(
             COMMAND_QUEUE_SIZE
         )
+        # abort, pause and hold: never behind a start still arming.
+        self._safety_queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]] = asyncio.Queue(
+            COMMAND_QUEUE_SIZE
+        )
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
         self._outbox: deque[_Reply] = deque()
         self._outbox_event = asyncio.Event()
@@ -212,13 +217,20 @@ class MqttLink:
 
     async def run(self) -> None:
         """Connect, reconnect with backoff, serve until `stop()`; cancellation-safe."""
-        worker = asyncio.create_task(self._command_worker(), name="mqtt-commands")
+        workers = [
+            asyncio.create_task(self._command_worker(self._queue), name="mqtt-commands"),
+            asyncio.create_task(
+                self._command_worker(self._safety_queue), name="mqtt-safety-commands"
+            ),
+        ]
         try:
             await self._connection_loop()
         finally:
-            worker.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await worker
+            for worker in workers:
+                worker.cancel()
+            for worker in workers:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await worker
             for seen in self._seen.values():
                 seen.future.cancel()
 
@@ -415,8 +427,9 @@ class MqttLink:
             self._answer_when_done(seen.future, reply_topic, correlation)
             return
         future: asyncio.Future[Result] = asyncio.get_running_loop().create_future()
+        queue = self._safety_queue if command.command in SAFETY_COMMANDS else self._queue
         try:
-            self._queue.put_nowait((command, future))
+            queue.put_nowait((command, future))
         except asyncio.QueueFull:
             self._reject(
                 command.id,
@@ -464,12 +477,19 @@ class MqttLink:
         self._outbox.append(_Reply(result, reply_topic, correlation))
         self._outbox_event.set()
 
-    async def _command_worker(self) -> None:
+    async def _command_worker(
+        self, queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]]
+    ) -> None:
         while True:
-            command, future = await self._queue.get()
+            command, future = await queue.get()
+            # Its own task, so that a safety command can pre-empt it (cancel it) without
+            # touching this worker.
+            work = asyncio.create_task(
+                self._handler.handle(command), name=f"mqtt {command.command} {command.id}"
+            )
             try:
                 async with asyncio.timeout(self.command_timeout_s):
-                    result = await self._handler.handle(command)
+                    result = await work
             except TimeoutError:
                 log.error("command %s %r timed out", command.command, command.id)  # noqa: TRY400
                 result = Result.failure(
@@ -484,14 +504,16 @@ class MqttLink:
             except asyncio.CancelledError:
                 me = asyncio.current_task()
                 if me is not None and me.cancelling():
+                    work.cancel()
                     raise
-                # Something the command awaited was cancelled (say, the flight torn down under
-                # it), not this worker: answer it and go on serving, or no command would be.
+                # The command was cancelled under it, not this worker: pre-empted by a safety
+                # command, or the flight torn down. Answer it and go on serving.
                 log.error("command %s %r was cancelled", command.command, command.id)  # noqa: TRY400
                 result = Result.failure(
                     command.id,
-                    ErrorCode.INTERNAL_ERROR,
-                    "the command was interrupted; check the vehicle and the state topic",
+                    ErrorCode.PREEMPTED,
+                    "the command was interrupted (pre-empted by mission.abort, mission.pause "
+                    "or hold, or the flight stopped); check the state topic",
                     command.command,
                 )
             except Exception:

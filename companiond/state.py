@@ -20,6 +20,9 @@ class VehicleState:
     battery_remaining: float | None = None  # 0..1, None when unknown
     connected: bool = True
     position_t: float = 0.0  # time.monotonic() of the position sample itself
+    # time.monotonic() when the position last changed value (a frozen fix keeps coming)
+    position_changed_t: float = 0.0
+    position_ok: bool | None = None  # PX4's global-position health; None before a report
 
     @property
     def sog_m_s(self) -> float:

@@ -58,7 +58,7 @@ from companiond.state import VehicleState
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-EventKind = Literal["link_lost", "link_restored", "watchdog", "mode"]
+EventKind = Literal["link_lost", "link_restored", "watchdog", "mode", "origin"]
 EventCallback = Callable[[str, str], None]
 
 # A setpoint further than this from PX4's origin is a bug, not a survey line: the local
@@ -76,6 +76,10 @@ ORIGIN_RETRY_S: Final = 5.0
 # After this long without a link, a serial connection is added again (a USB adapter
 # that was unplugged comes back as a new device).
 READD_AFTER_S: Final = 5.0
+# PX4's local position this far from ours (its global position through our origin), for
+# this long, means PX4 moved its origin (an EKF reset): fetch it again.
+ORIGIN_MISMATCH_M: Final = 5.0
+ORIGIN_MISMATCH_S: Final = 1.0
 LINK_POLL_S: Final = 0.1
 # How long teardown waits for blocking MAVSDK calls (commands time out in about 2 s).
 INFLIGHT_WAIT_S: Final = 8.0
@@ -253,6 +257,7 @@ class Vehicle:
         self._offboard: Any = None
         self._offboard_sync: Any = None
         self._mission: Any = None
+        self._geofence: Any = None
         self._runner: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
         # Blocking MAVSDK calls still running in executor threads (see `_mav`).
@@ -272,6 +277,10 @@ class Vehicle:
         self._lat = math.nan
         self._lon = math.nan
         self._position_t: float | None = None
+        self._position_changed_t = 0.0
+        # PX4's local position (LOCAL_POSITION_NED) against our origin: a PX4 that reset its
+        # EKF origin shows up as a mismatch, and local setpoints would go astray.
+        self._origin_mismatch_since: float | None = None
         self._v_north = 0.0
         self._v_east = 0.0
         self._heading: float | None = None
@@ -351,7 +360,9 @@ class Vehicle:
             if self._offboard_wanted or self._flight_mode == "OFFBOARD":
                 cancelled = await _finish_despite_cancel(self._exit_hold())
         finally:
-            self._watchdog.close()
+            # The join waits for a trip in progress: not on the event loop's thread.
+            if await _finish_despite_cancel(asyncio.to_thread(self._watchdog.close)):
+                cancelled = True
             try:
                 await self._stop_runner()
                 await self._drain_inflight()
@@ -377,6 +388,7 @@ class Vehicle:
         task: asyncio.Task[T] = asyncio.ensure_future(call)
         self._inflight.add(task)
         task.add_done_callback(self._inflight.discard)
+        task.add_done_callback(_settled)
         return await asyncio.shield(task)
 
     async def _drain_inflight(self) -> None:
@@ -427,6 +439,7 @@ class Vehicle:
             streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
                 ("position", telemetry.subscribe_position, self._on_position),
                 ("velocity", telemetry.subscribe_velocity_ned, self._on_velocity),
+                ("local position", telemetry.subscribe_position_velocity_ned, self._on_local),
                 ("heading", telemetry.subscribe_heading, self._on_heading),
                 ("flight mode", telemetry.subscribe_flight_mode, self._on_flight_mode),
                 ("armed", telemetry.subscribe_armed, self._on_armed),
@@ -465,6 +478,8 @@ class Vehicle:
             battery_remaining=self._battery,
             connected=self.connected,
             position_t=self._position_t,
+            position_changed_t=self._position_changed_t,
+            position_ok=None if self._health is None else bool(self._health.is_global_position_ok),
         )
 
     @property
@@ -653,6 +668,53 @@ class Vehicle:
                 f"(mode {self._flight_mode})"
             )
         log.info("holding")
+
+    async def return_to_launch(self) -> None:
+        """PX4's RTL; confirm it. Raises VehicleError when refused (the caller holds instead)."""
+        from mavsdk.exceptions import MavsdkError
+
+        self._require_link("return to launch")
+        self._watchdog.kick()
+        try:
+            await self._mav(self._action.return_to_launch())
+        except MavsdkError as exc:
+            raise VehicleError(f"PX4 refused RTL: {exc}") from exc
+        self._offboard_wanted = False
+        self._stream_since = None
+        self._watchdog.disarm()
+        if not await self._wait_mode(lambda m: m == "RTL", CONFIRM_TIMEOUT_S):
+            raise VehicleError(
+                f"PX4 did not report RTL within {CONFIRM_TIMEOUT_S:.0f} s "
+                f"(mode {self._flight_mode})"
+            )
+        log.info("returning to launch")
+
+    async def upload_geofence(self, vertices: Sequence[tuple[float, float]]) -> None:
+        """Give PX4 the inclusion fence (its own second line); raises VehicleError."""
+        from mavsdk.asyncio.plugins.geofence import (
+            FenceType,
+            GeofenceAsync,
+            GeofenceData,
+            Point,
+            Polygon,
+        )
+        from mavsdk.exceptions import MavsdkError
+
+        self._require_link("upload the geofence")
+        if self._geofence is None:
+            self._geofence = GeofenceAsync(self._system)
+        polygon = Polygon([Point(lat, lon) for lat, lon in vertices], FenceType.INCLUSION)
+        try:
+            await self._mav(self._geofence.upload_geofence(GeofenceData([polygon], [])))
+        except MavsdkError as exc:
+            raise VehicleError(f"PX4 refused the geofence: {exc}") from exc
+        log.info("geofence of %d vertices uploaded to PX4", len(vertices))
+
+    async def wait_idle(self, timeout_s: float = INFLIGHT_WAIT_S) -> None:
+        """Wait until no MAVSDK call is in flight (a HOLD still on its way, say)."""
+        pending = {t for t in self._inflight if not t.done()}
+        if pending:
+            await asyncio.wait(pending, timeout=timeout_s)
 
     async def start_mission_mode(
         self,
@@ -844,14 +906,45 @@ class Vehicle:
         if not valid_lat_lon(lat, lon):
             log.debug("ignoring position without a fix: (%s, %s)", lat, lon)
             return
+        now = time.monotonic()
+        if (lat, lon) != (self._lat, self._lon):
+            self._position_changed_t = now
         self._lat, self._lon = lat, lon
-        self._position_t = time.monotonic()
+        self._position_t = now
 
     def _on_velocity(self, v: Any) -> None:
         vn, ve = float(v.north_m_s), float(v.east_m_s)
         self._touch()
         if math.isfinite(vn) and math.isfinite(ve):
             self._v_north, self._v_east = vn, ve
+
+    def _on_local(self, pv: Any) -> None:
+        origin = self._origin
+        if origin is None or self._position_t is None:
+            return
+        pn, pe = float(pv.position.north_m), float(pv.position.east_m)
+        if not (math.isfinite(pn) and math.isfinite(pe)):
+            return
+        n, e = origin.to_ned(self._lat, self._lon)
+        now = time.monotonic()
+        if math.hypot(n - pn, e - pe) <= ORIGIN_MISMATCH_M:
+            self._origin_mismatch_since = None
+            return
+        if self._origin_mismatch_since is None:
+            self._origin_mismatch_since = now
+            return
+        if now - self._origin_mismatch_since < ORIGIN_MISMATCH_S or self._tg is None:
+            return
+        log.warning(
+            "PX4's local position is %.1f m from ours through origin %s: PX4 moved its origin; "
+            "sending global setpoints until the new one is known",
+            math.hypot(n - pn, e - pe),
+            origin,
+        )
+        self._emit("origin", "PX4 moved its local origin; fetching it again")
+        self._origin = None
+        self._origin_mismatch_since = None
+        self._tg.create_task(self._origin_until_known(), name="vehicle origin")
 
     def _on_heading(self, h: Any) -> None:
         deg = float(h.heading_deg)
@@ -985,6 +1078,12 @@ class Vehicle:
         except Exception as exc:
             self._conn_handle = None
             log.warning("re-adding %s failed: %s; trying again later", url, exc)
+
+
+def _settled(task: asyncio.Task[Any]) -> None:
+    """Forget a finished MAVSDK call; its error is its caller's, who may have left."""
+    if not task.cancelled() and task.exception() is not None:
+        log.debug("MAVSDK call ended with %r", task.exception())
 
 
 def _finite_or_zero(o: Any) -> float:

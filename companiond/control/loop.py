@@ -1,4 +1,4 @@
-"""The fixed-rate control loop: vehicle state → mission progress → setpoint → PX4, every tick.
+"""The fixed-rate control loop: vehicle state → progress → failsafe policy → setpoint → PX4.
 
 Scheduling is drift-free on absolute deadlines: tick k is due at ``start + k·period`` on the
 event loop's monotonic clock, however long the previous tick took. A tick that runs more
@@ -7,28 +7,30 @@ than a period late runs at once. The loop measures its period error (the interva
 consecutive ticks minus the period) and its sensor-to-setpoint latency (from the vehicle's
 position sample to the moment its setpoint has been handed to MAVSDK); `status()` shows both.
 
-Each tick: take the latest vehicle snapshot, convert it to mission NED, `mission.update`,
-compute the setpoint for the active control mode, check it is finite, send it, kick the
-vehicle's watchdog, and queue a recorder sample. Modes:
+Each tick: take the latest vehicle snapshot, track the mission's progress, ask the
+failsafe policy (`companiond.control.failsafe`) what the boat does next, carry that out,
+compute and send this tick's setpoint when the boat is being commanded, and queue a
+recorder sample. What the loop commands is one of:
 
-- ``off``: the plain waypoint, the active leg's end B at the mission's cruise speed
-  (point-to-point navigation, the paper's baseline);
-- ``reactive``: the guidance carrot on the leg, shifted against the drift the effect model
-  predicts from the live force estimate, with the bounded slip integral of guidance;
-  it also anticipates turns: within the turn lead of a leg's end it already steers for the
-  next leg, as a helmsman would, rather than overshoot the corner;
-- ``predictive`` is not built yet: it flies ``reactive`` and says so.
+- a mission, in control mode ``off`` (the plain waypoint: the leg's end B at the mission's
+  speed), ``reactive`` (the guidance carrot shifted against the drift the effect model
+  predicts from the live force estimate, with turn anticipation), ``predictive`` (not built
+  yet: flies reactive and says so) or ``shadow`` (PX4 flies the mission itself in MISSION
+  mode; the loop computes and records the reactive setpoints it would send, sends nothing);
+- station-keeping at a point (`companiond.control.stationkeep`) after a pause, at the end
+  of a mission or on a `hold`, for ``station_keep_s``, then HOLD;
+- nothing: PX4 holds, or a pilot or PX4's own failsafe has the boat.
 
-When reactive mode cannot fly (the estimate is absent or stale, the model fails) the tick
-falls back to ``off``; `status()` shows ``mode_requested``, ``mode_active`` and
-``fallback_reason``. Nothing non-finite reaches the vehicle: a setpoint that cannot be made
-finite pauses the mission and holds. When the mission finishes the boat is put in HOLD;
-when PX4 leaves OFFBOARD by itself (link loss failsafe, the vehicle's watchdog, an operator)
-the mission is paused with the reason, and nothing is commanded behind the operator's back.
+Commanding is what keeps the boat in OFFBOARD: the vehicle's watchdog is kicked only after a
+fresh setpoint has actually been sent, so every path that stops commanding ends in a HOLD,
+either the one the loop commands (retried until it takes) or the watchdog's, which also ends
+MAVSDK's own setpoint stream and so leaves PX4's ``COM_OF_LOSS_T`` as the last line.
+Nothing non-finite, stale or outside the fence reaches the vehicle: setpoints are checked
+and clipped to the fence, and the policy stops commanding on a stale position.
 
 The loop never blocks: the only await on a tick is the setpoint hand-off to MAVSDK; HOLD
-commands (which wait for PX4's confirmation) run as tasks beside the loop, and recorder
-writes are buffered and flushed by the recorder's own task.
+and RTL commands (which wait for PX4's confirmation) run as one task beside the loop, and
+recorder writes are buffered and flushed by the recorder's own task.
 """
 
 from __future__ import annotations
@@ -38,24 +40,27 @@ import collections
 import logging
 import math
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from companiond import geo
-from companiond.config import ControlMode
+from companiond.config import CONTROL_MODES, ControlMode, FailsafeConfig
+from companiond.control.failsafe import Action, Decision, FailsafePolicy, Inputs
+from companiond.control.fence import Fence
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.reactive import Prediction, ReactiveCorrector
+from companiond.control.stationkeep import KeepParams, StationKeeper
 from companiond.evaluate import Track, corner_bisector, past_corner
-from companiond.sensors.readings import WaterSpeed, Wind
+from companiond.sensors.readings import Depth, WaterSpeed, Wind
 from companiond.state import VehicleState
 
 log = logging.getLogger(__name__)
 
-CONTROL_MODES: tuple[str, ...] = ("off", "reactive", "predictive")
 # Samples kept for the jitter and latency percentiles: ten minutes at 10 Hz.
 STATS_WINDOW = 6000
 # Turn anticipation in reactive mode (see `ControlLoop._turning_early`): the boat's turning
@@ -92,6 +97,10 @@ class VehicleLink(Protocol):
         """Stop offboard; the boat holds."""
         ...
 
+    async def return_to_launch(self) -> None:
+        """PX4's RTL."""
+        ...
+
     def kick(self) -> None:
         """Tell the watchdog the loop is alive."""
         ...
@@ -106,6 +115,10 @@ class ReadingSource(Protocol):
 
     def latest_water(self, now: float | None = None) -> WaterSpeed | None:
         """The newest fresh water-speed reading."""
+        ...
+
+    def latest_depth(self, now: float | None = None) -> Depth | None:
+        """The newest fresh depth reading."""
         ...
 
 
@@ -182,6 +195,7 @@ class LoopStats:
     setpoints_sent: int
     send_errors: int
     refused_setpoints: int  # non-finite or invalid setpoints that never reached the vehicle
+    fence_clipped: int  # setpoints moved back inside the fence
     last_tick_mono: float | None
 
     @property
@@ -207,13 +221,35 @@ class LoopStats:
             "setpoints_sent": self.setpoints_sent,
             "send_errors": self.send_errors,
             "refused_setpoints": self.refused_setpoints,
+            "fence_clipped": self.fence_clipped,
             "last_tick_mono": self.last_tick_mono,
         }
 
 
 @dataclass(frozen=True, slots=True)
+class KeepInfo:
+    """The station-keeping in progress: where, why, how far off, how long still."""
+
+    lat: float
+    lon: float
+    reason: str
+    error_m: float | None
+    remaining_s: float | None  # None: until told otherwise
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict."""
+        return {
+            "lat": self.lat,
+            "lon": self.lon,
+            "reason": self.reason,
+            "error_m": self.error_m,
+            "remaining_s": self.remaining_s,
+        }
+
+
+@dataclass(frozen=True, slots=True)
 class LoopStatus:
-    """What the loop is doing now: modes, mission progress, setpoint, prediction, stats."""
+    """What the loop is doing now: modes, mission progress, setpoint, safety, stats."""
 
     mode_requested: str
     mode_active: str | None  # None while no mission is being flown
@@ -230,6 +266,13 @@ class LoopStatus:
     slip_m: float | None
     model: str | None
     stats: LoopStats
+    failsafe: Decision = field(default_factory=lambda: Decision(Action.CONTINUE, ()))
+    keeping: KeepInfo | None = None
+    holding: str | None = None  # the HOLD or RTL being commanded, and why
+    held_at: tuple[float, float] | None = None  # where the boat was when it stopped
+    drift_since_hold_m: float | None = None
+    drift_alarm: bool = False
+    shadow_setpoint: SetpointInfo | None = None  # what shadow mode would have sent
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready dict."""
@@ -249,6 +292,15 @@ class LoopStatus:
             "slip_m": self.slip_m,
             "model": self.model,
             "stats": self.stats.as_dict(),
+            "failsafe": self.failsafe.as_dict(),
+            "keeping": None if self.keeping is None else self.keeping.as_dict(),
+            "holding": self.holding,
+            "held_at": None if self.held_at is None else list(self.held_at),
+            "drift_since_hold_m": self.drift_since_hold_m,
+            "drift_alarm": self.drift_alarm,
+            "shadow_setpoint": (
+                None if self.shadow_setpoint is None else self.shadow_setpoint.as_dict()
+            ),
         }
 
 
@@ -266,11 +318,41 @@ class _Flying:
     mission_id: str
     track: Track
     slip: SlipIntegrator
+    expected_mode: str = "OFFBOARD"  # MISSION when PX4 flies it (shadow)
     interrupted: str | None = None
-    # Set once the mission is over and the hold was commanded; never cleared.
+    # Set once the mission is over (done or aborted); never cleared.
     ended: asyncio.Event = field(default_factory=asyncio.Event)
     # Set while the loop has paused the mission by itself; cleared on resume.
     interrupted_evt: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+@dataclass(slots=True)
+class _Keep:
+    """Station-keeping in progress, in a NED frame whose origin is where it began."""
+
+    origin: geo.Origin
+    reason: str
+    until: float | None  # monotonic; None: until told otherwise
+    keeper: StationKeeper
+
+    @property
+    def point(self) -> tuple[float, float]:
+        """The point kept (lat, lon): where the boat came to rest."""
+        return self.origin.to_geodetic(*self.keeper.point)
+
+
+@dataclass(slots=True)
+class _Held:
+    """Where the boat was when the daemon stopped it (for the drift since holding)."""
+
+    lat: float
+    lon: float
+    alarmed: bool = False
+
+
+# Below this speed over ground a position that does not change is not suspicious: a boat at
+# rest on a noiseless fix reports the same position.
+FROZEN_MIN_SOG_M_S = 0.3
 
 
 class ControlLoop:
@@ -286,6 +368,8 @@ class ControlLoop:
         reactive: ReactiveCorrector | None = None,
         readings: ReadingSource | None = None,
         recorder: SampleSink | None = None,
+        failsafe: FailsafeConfig | None = None,
+        fence: Fence | None = None,
         turn_radius_m: float = TURN_RADIUS_M,
         turn_lag_s: float = TURN_LAG_S,
         clock: Callable[[], float] | None = None,
@@ -301,18 +385,40 @@ class ControlLoop:
         self.reactive = reactive
         self.turn_radius_m = turn_radius_m
         self.turn_lag_s = turn_lag_s
+        self.fence = fence
+        self.failsafe_cfg = failsafe or FailsafeConfig()
+        self.policy = FailsafePolicy(self.failsafe_cfg)
+        c = self.failsafe_cfg
+        self.keep_params = KeepParams(
+            gain_per_s=c.station_keep_gain,
+            max_speed_m_s=c.station_keep_max_speed_m_s,
+            lead_m=c.station_keep_lead_m,
+        )
         self._readings = readings
         self._recorder = recorder
         self._clock = clock
         self._sleep = sleep or asyncio.sleep
-        self._epoch = 0  # bumped by attach() and notify_resumed(): ends pending HOLD retries
         self._mode: str = mode
         self._active: str | None = None
         self._fallback: str | None = None
+        self._instruments: str | None = None  # why the requested mode cannot fly, if it cannot
         self._note: str | None = None
         self._flying: _Flying | None = None
         self._last_flown: _Flying | None = None
+        self._keep: _Keep | None = None
+        self._held: _Held | None = None
+        self._drift_m: float | None = None
+        self._decision: Decision = self.policy.last
+        self._job: asyncio.Task[None] | None = None
+        self._job_kind: str | None = None
+        self._job_reason: str | None = None
+        self._engaging = 0
+        self.policy_action = Action.CONTINUE
+        self._last_reason: str | None = None
+        self._operator_t: float | None = None
+        self._stopping = False
         self._setpoint: SetpointInfo | None = None
+        self._shadow_sp: SetpointInfo | None = None
         self._drift: tuple[float, float] | None = None
         self._offset: float | None = None
         self._model: str | None = None
@@ -325,12 +431,12 @@ class ControlLoop:
         self._sent = 0
         self._send_errors = 0
         self._refused = 0
+        self._clipped = 0
         self._last_tick: float | None = None
         self._last_tick_dt = self.period_s
         self._event_cbs: list[EventCallback] = []
         self._tick_cbs: list[TickCallback] = []
         self._logged: dict[str, float] = {}
-        self._tasks: set[asyncio.Task[None]] = set()
 
     # -- configuration and commands ---------------------------------------------------------
 
@@ -355,15 +461,19 @@ class ControlLoop:
                 self._flying.slip.reset()
 
     def on_event(self, cb: EventCallback) -> None:
-        """Call ``cb(kind, text)`` for fallback/mode/mission/refused/interrupted events."""
+        """Call ``cb(kind, text)`` for fallback/mode/mission/refused/interrupted/failsafe/
+        keep/alarm events."""
         self._event_cbs.append(cb)
 
     def on_tick(self, cb: TickCallback) -> None:
         """Call ``cb()`` after every tick (a liveness signal, e.g. systemd's WATCHDOG=1)."""
         self._tick_cbs.append(cb)
 
-    def attach(self, mission: Mission, mission_id: str) -> None:
-        """Fly `mission` (already started, vehicle already in OFFBOARD) from the next tick."""
+    def attach(self, mission: Mission, mission_id: str, *, px4_flies: bool = False) -> None:
+        """Fly `mission` (already started, vehicle already in OFFBOARD) from the next tick.
+
+        With `px4_flies` PX4 flies it in MISSION mode (shadow): the loop only watches.
+        """
         if self._flying is not None and not self._flying.mission.finished:
             raise RuntimeError("a mission is already attached; finish or abort it first")
         self._flying = _Flying(
@@ -371,24 +481,79 @@ class ControlLoop:
             mission_id=mission_id,
             track=Track(mission=mission_id),
             slip=SlipIntegrator(self.guidance),
+            expected_mode="MISSION" if px4_flies else "OFFBOARD",
         )
         self._last_flown = self._flying
         self._progress = None
-        self._epoch += 1
+        self._took_over("mission attached")
+        self._operator_t = self._now()
         log.info("flying mission %s: %d legs", mission_id, len(mission.legs))
+
+    def _took_over(self, why: str) -> None:
+        """A mission (new or resumed) owns the boat now: no keeping, no HOLD job."""
+        if self._keep is not None:
+            log.info("station-keeping ends: %s", why)
+        self._keep = None
+        self._held = None
+        self._drift_m = None
+        self._cancel_job()
+        self.policy.reset()
 
     def notify_resumed(self) -> None:
         """The mission was resumed (vehicle back in OFFBOARD): clear the interruption."""
-        self._epoch += 1
+        self._took_over("mission resumed")
         if self._flying is not None:
             self._flying.interrupted = None
             self._flying.interrupted_evt.clear()
             self._flying.slip.reset()
 
-    def notify_paused(self) -> None:
-        """The mission was paused by a command: forget the integral."""
-        if self._flying is not None:
-            self._flying.slip.reset()
+    @asynccontextmanager
+    async def engaging(self) -> AsyncIterator[None]:
+        """While a start or resume enters OFFBOARD: the mode change is expected, not a pilot."""
+        self._engaging += 1
+        try:
+            yield
+        finally:
+            self._engaging -= 1
+
+    def note_operator(self) -> None:
+        """The operator was heard from (any command): resets the operator-silence timer."""
+        self._operator_t = self._now()
+
+    def set_stopping(self) -> None:
+        """The daemon is stopping: the policy holds."""
+        self._stopping = True
+
+    def pause_mission(self, reason: str, *, keep: bool = True) -> None:
+        """Pause the running mission (a command) and keep station, or only stop commanding."""
+        f = self._flying
+        if f is not None and f.mission.state is MissionState.RUNNING:
+            f.mission.pause()
+            f.slip.reset()
+        if keep:
+            self.keep_station(reason)
+
+    def keep_station(self, reason: str, *, duration_s: float | None = None) -> bool:
+        """Keep station where the boat is now, for `duration_s` (default: the config's).
+
+        False when there is no position to keep (nothing is commanded then).
+        """
+        snap = self.vehicle.snapshot()
+        if snap is None or not geo.valid_lat_lon(snap.lat, snap.lon):
+            return False
+        self._begin_keep(snap, reason, duration_s)
+        return True
+
+    def stop_commanding(self, reason: str) -> None:
+        """Send nothing more (the caller holds): pauses a running mission, ends keeping."""
+        self._stop_commanding(reason, interrupt=False)
+
+    async def settle(self) -> None:
+        """End a pending HOLD/RTL job and wait until it has let go (before a new start)."""
+        job = self._job
+        self._cancel_job()
+        if job is not None:
+            await asyncio.wait({job})
 
     @property
     def mission(self) -> Mission | None:
@@ -401,9 +566,16 @@ class ControlLoop:
         f = self._flying or self._last_flown
         return f.track if f is not None else None
 
+    @property
+    def commanding(self) -> bool:
+        """True while the loop flies a mission or keeps station (it sends, or watches PX4)."""
+        f = self._flying
+        running = f is not None and f.mission.state is MissionState.RUNNING
+        return running or self._keep is not None
+
     async def wait_ended(self, *, or_interrupted: bool = False) -> MissionState | None:
-        """Wait until the mission is done or aborted and the boat told to hold (or until the
-        loop paused it by itself, if asked); return its state. None with no mission."""
+        """Wait until the mission is done or aborted (or until the loop paused it by itself,
+        if asked); return its state. None with no mission."""
         f = self._flying or self._last_flown
         if f is None:
             return None
@@ -441,6 +613,7 @@ class ControlLoop:
             setpoints_sent=self._sent,
             send_errors=self._send_errors,
             refused_setpoints=self._refused,
+            fence_clipped=self._clipped,
             last_tick_mono=self._last_tick,
         )
 
@@ -450,11 +623,22 @@ class ControlLoop:
         self._lateness.clear()
         self._latency.clear()
 
+    def _keep_info(self) -> KeepInfo | None:
+        k = self._keep
+        if k is None:
+            return None
+        left = None if k.until is None else max(0.0, k.until - self._now())
+        last = k.keeper.last
+        lat, lon = k.point
+        return KeepInfo(lat, lon, k.reason, None if last is None else last.error_m, left)
+
     def status(self) -> LoopStatus:
         """The loop's state for telemetry, the state topic and the logs."""
         f = self._flying or self._last_flown
         p = self._progress
         running = f is not None and f.mission.active_leg is not None
+        held = self._held
+        job = self._job is not None and not self._job.done()
         return LoopStatus(
             mode_requested=self._mode,
             mode_active=self._active,
@@ -465,12 +649,19 @@ class ControlLoop:
             interrupted=f.interrupted if f is not None else None,
             leg=f.mission.active_leg if f is not None else None,
             xte_m=p.xte_m if (p is not None and running) else None,
-            setpoint=self._setpoint if running else None,
+            setpoint=self._setpoint if (running or self._keep is not None) else None,
             drift=self._drift,
             offset_m=self._offset,
             slip_m=f.slip.slip_m if (f is not None and self._active == "reactive") else None,
             model=self._model,
             stats=self.stats(),
+            failsafe=self._decision,
+            keeping=self._keep_info(),
+            holding=f"{self._job_kind}: {self._job_reason}" if job else None,
+            held_at=None if held is None else (held.lat, held.lon),
+            drift_since_hold_m=self._drift_m,
+            drift_alarm=held is not None and held.alarmed,
+            shadow_setpoint=self._shadow_sp if running else None,
         )
 
     # -- the loop ---------------------------------------------------------------------------
@@ -502,45 +693,166 @@ class ControlLoop:
                     prev_wake = None
                     self._log_every("missed", "control loop overran: ticks skipped")
         finally:
-            for task in list(self._tasks):
-                task.cancel()
+            self._cancel_job()
 
-    async def _hold_until_held(self, why: str, tell: asyncio.Event | None = None) -> None:
-        """Command HOLD and retry until it takes: a failed HOLD must not leave the boat
-        in OFFBOARD on its last setpoint, since this loop keeps kicking the watchdog.
+    # -- HOLD and RTL, commanded beside the loop ---------------------------------------------
 
-        `tell` is set after the first attempt, whatever its outcome, for whoever waits for
-        the end. The retries stop when a mission is attached or resumed: it owns the mode.
-        """
-        epoch = self._epoch
+    def _cancel_job(self) -> None:
+        job, self._job = self._job, None
+        if job is not None and not job.done():
+            log.info("%s no longer commanded: %s", self._job_kind, "a mission took over")
+            job.cancel()
+
+    def _start_job(self, kind: str, reason: str, snap: VehicleState | None = None) -> None:
+        """Command HOLD or RTL beside the loop, retried until it takes; HOLD overrides RTL."""
+        job = self._job
+        if job is not None and not job.done():
+            if kind in (self._job_kind, "rtl"):
+                return
+            job.cancel()
+        self._mark_held(snap)
+        self._job_kind, self._job_reason = kind, reason
+        self._job = asyncio.create_task(self._run_job(kind, reason), name=f"loop {kind}")
+
+    async def _run_job(self, kind: str, reason: str) -> None:
+        """Command HOLD (or RTL) and retry until it takes: a failed HOLD must not leave the
+        boat in OFFBOARD on its last setpoint. An RTL that PX4 refuses becomes a HOLD."""
         delay = HOLD_RETRY_MIN_S
+        log.warning("commanding %s: %s", kind.upper(), reason)
         while True:
             try:
-                await self.vehicle.hold()
+                if kind == "rtl":
+                    await self.vehicle.return_to_launch()
+                else:
+                    await self.vehicle.hold()
+            except asyncio.CancelledError:
+                raise
             except Exception as exc:
-                # One line per retry: a traceback each time would flood the journal.
-                log.error("HOLD %s failed (%s); retrying in %.1f s", why, exc, delay)  # noqa: TRY400
+                if kind == "rtl":
+                    log.error("RTL refused (%s): holding instead", exc)  # noqa: TRY400
+                    self._emit("failsafe", f"RTL refused ({exc}); holding instead")
+                    kind = self._job_kind = "hold"
+                    continue
+                # One line per retry at most every few seconds: a link loss must not flood.
+                self._log_every("hold", f"HOLD ({reason}) failed ({exc}); retrying", logging.ERROR)
             else:
+                log.info("%s taken (%s)", kind.upper(), reason)
                 return
-            finally:
-                if tell is not None:
-                    tell.set()
             await self._sleep(delay)
-            if self._epoch != epoch:
-                log.info("HOLD %s: no longer retried, a mission took over", why)
-                return
             delay = min(2.0 * delay, HOLD_RETRY_MAX_S)
 
-    def _spawn(self, coro: Awaitable[None], name: str) -> None:
-        async def guarded() -> None:
-            try:
-                await coro
-            except Exception:
-                log.exception("control loop: %s failed", name)
+    # -- the policy's decisions ---------------------------------------------------------------
 
-        task = asyncio.create_task(guarded(), name=f"loop {name}")
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+    def _mark_held(self, snap: VehicleState | None) -> None:
+        if self._held is None:
+            snap = snap or self.vehicle.snapshot()
+            if snap is not None and geo.valid_lat_lon(snap.lat, snap.lon):
+                self._held = _Held(snap.lat, snap.lon)
+
+    def _begin_keep(self, snap: VehicleState, reason: str, duration_s: float | None = None) -> None:
+        c = self.failsafe_cfg
+        duration = c.station_keep_s if duration_s is None else duration_s
+        if duration <= 0:
+            self._start_job("hold", reason, snap)
+            return
+        self._cancel_job()
+        self._mark_held(snap)
+        if self._keep is None:
+            log.warning("keeping station for %.0f s: %s", duration, reason)
+            self._emit("keep", f"keeping station for {duration:.0f} s: {reason}")
+        self._keep = _Keep(
+            origin=geo.Origin(snap.lat, snap.lon),
+            reason=reason,
+            until=self._now() + duration,
+            keeper=StationKeeper(self.keep_params),
+        )
+
+    def _stop_commanding(self, reason: str, *, interrupt: bool = True) -> None:
+        f = self._flying
+        if f is not None and f.mission.state is MissionState.RUNNING:
+            if interrupt:
+                self._interrupt(f, reason)
+            else:
+                f.mission.pause()
+                f.slip.reset()
+        if self._keep is not None:
+            log.warning("station-keeping ends: %s", reason)
+            self._keep = None
+
+    def _ours(self, mode: str | None) -> bool:
+        """True for a PX4 mode the daemon put the boat in, and may end."""
+        if mode == "OFFBOARD":
+            return True
+        f = self._flying
+        return mode == "MISSION" and f is not None and f.expected_mode == "MISSION"
+
+    def _apply(self, d: Decision, snap: VehicleState | None) -> None:
+        """Carry out the policy's decision for this tick."""
+        prev = self.policy_action
+        self.policy_action = d.action
+        if d.action != prev or (d.reason != self._last_reason and d.action >= Action.STATION_KEEP):
+            self._last_reason = d.reason
+            if d.action > Action.FALLBACK:
+                log.warning("failsafe %s: %s", d.action.slug, d.reason)
+                self._emit("failsafe", f"{d.action.slug}: {d.reason}")
+            elif prev > Action.FALLBACK:
+                log.info("failsafe clear")
+                self._emit("failsafe", "clear")
+        why = d.reason or ""
+        if d.action is Action.HANDS_OFF:
+            self._stop_commanding(why)
+        elif d.action is Action.HOLD:
+            if self.commanding:
+                self._stop_commanding(why)
+                self._start_job("hold", why, snap)
+            elif snap is not None and self._engaging == 0 and self._ours(snap.flight_mode):
+                self._start_job("hold", why, snap)
+        elif d.action is Action.RTL:
+            if self.commanding:
+                self._stop_commanding(why)
+                self._start_job("rtl", why, snap)
+        elif d.action is Action.STATION_KEEP:
+            f = self._flying
+            if f is not None and f.mission.state is MissionState.RUNNING and snap is not None:
+                self._interrupt(f, why)
+                if f.expected_mode == "MISSION":
+                    self._start_job("hold", why, snap)  # shadow: nothing of ours to keep with
+                else:
+                    self._begin_keep(snap, why)
+
+    def _position_age(self, snap: VehicleState, mono: float) -> float:
+        if not geo.valid_lat_lon(snap.lat, snap.lon):
+            return math.inf
+        age = mono - snap.position_t if snap.position_t else math.inf
+        # A fix whose value stops changing while the boat says it moves is stale too.
+        if snap.position_changed_t and snap.sog_m_s > FROZEN_MIN_SOG_M_S:
+            age = max(age, mono - snap.position_changed_t)
+        return age
+
+    def _inputs(self, snap: VehicleState | None, mono: float) -> Inputs:
+        f = self._flying
+        depth = self._readings.latest_depth(mono) if self._readings is not None else None
+        inside = None
+        if self.fence is not None and snap is not None:
+            inside = self.fence.contains(snap.lat, snap.lon)
+        return Inputs(
+            now=mono,
+            commanding=self.commanding,
+            engaging=self._engaging > 0,
+            expected_mode=(f.expected_mode if f is not None and self._keep is None else "OFFBOARD"),
+            connected=snap.connected if snap is not None else self.vehicle.connected,
+            flight_mode=snap.flight_mode if snap is not None else None,
+            position_age_s=self._position_age(snap, mono) if snap is not None else None,
+            position_ok=snap.position_ok if snap is not None else None,
+            boat_inside_fence=inside,
+            operator_silent_s=None if self._operator_t is None else mono - self._operator_t,
+            battery=snap.battery_remaining if snap is not None else None,
+            depth_m=None if depth is None else depth.depth_m,
+            instruments_reason=self._instruments,
+            stopping=self._stopping,
+        )
+
+    # -- helpers ----------------------------------------------------------------------------
 
     def _emit(self, kind: str, text: str) -> None:
         for cb in list(self._event_cbs):
@@ -562,11 +874,11 @@ class ControlLoop:
                 self._emit("fallback", reason)
             elif self._fallback is not None:
                 log.info("%s mode flying as requested again", self._mode)
-                self._emit("fallback", "reactive mode flying again")
+                self._emit("fallback", f"{self._mode} mode flying again")
             self._fallback = reason
 
     def _interrupt(self, f: _Flying, reason: str) -> None:
-        """Pause the mission because the vehicle stopped flying it; command nothing."""
+        """Pause the mission because it cannot go on; the policy says what the boat does."""
         if f.mission.state is MissionState.RUNNING:
             f.mission.pause()
         f.slip.reset()
@@ -576,25 +888,30 @@ class ControlLoop:
             self._emit("interrupted", reason)
         f.interrupted_evt.set()
 
-    def _finish(self, f: _Flying) -> None:
-        log.info("mission %s %s; holding", f.mission_id, f.mission.state)
-        self._emit("mission", f"mission {f.mission_id} {f.mission.state}")
-
-        self._spawn(self._hold_until_held("at mission end", f.ended), "hold at mission end")
+    def _finish(self, f: _Flying, snap: VehicleState | None) -> None:
+        state = f.mission.state
+        log.info("mission %s %s", f.mission_id, state)
+        self._emit("mission", f"mission {f.mission_id} {state}")
         self._flying = None
         self._active = None
+        c = self.failsafe_cfg
+        if state is MissionState.DONE and f.expected_mode == "OFFBOARD":
+            if c.on_mission_end == "station_keep" and snap is not None:
+                self._begin_keep(snap, f"mission {f.mission_id} done")
+            else:
+                self._start_job("hold", "at mission end", snap)
+        # An aborted mission is held by whoever aborted it; the policy backs that up
+        # (OFFBOARD with nothing commanded is HOLD).
+        f.ended.set()
 
-    def _refuse(self, f: _Flying, why: str) -> None:
+    def _refuse(self, f: _Flying | None, why: str) -> None:
         self._refused += 1
-        log.error("setpoint refused (%s): pausing the mission and holding", why)
+        log.error("setpoint refused (%s): holding", why)
         self._emit("refused", why)
-        if f.mission.state is MissionState.RUNNING:
-            f.mission.pause()
-        f.interrupted = f"setpoint refused: {why}"
-        f.interrupted_evt.set()
-        self._spawn(
-            self._hold_until_held("after a refused setpoint"), "hold after a refused setpoint"
-        )
+        if f is not None:
+            self._interrupt(f, f"setpoint refused: {why}")
+        self._keep = None
+        self._start_job("hold", f"after a refused setpoint: {why}")
 
     def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
         wp = m.waypoints[p.leg + 1]
@@ -666,7 +983,7 @@ class ControlLoop:
         """
         if (
             m.state is not MissionState.RUNNING
-            or self._active != "reactive"
+            or self._active not in ("reactive", "shadow")
             or not self._turning_early(m, p)
         ):
             return p
@@ -681,14 +998,15 @@ class ControlLoop:
     def _setpoint_for(
         self, f: _Flying, p: MissionProgress, pos: tuple[float, float]
     ) -> SetpointInfo:
-        mode = "reactive" if self._mode == "predictive" else self._mode
+        mode = "reactive" if self._mode in ("predictive", "shadow") else self._mode
         if mode == "reactive":
             try:
                 sp = self._reactive_setpoint(f, p, pos)
             except ValueError as exc:
                 sp = f"guidance refused its input: {exc}"
             if isinstance(sp, SetpointInfo) and _finite_setpoint(sp):
-                self._active = "reactive"
+                self._active = "shadow" if self._mode == "shadow" else "reactive"
+                self._instruments = None
                 why = (
                     "predictive mode is not built yet; flying reactive"
                     if (self._mode == "predictive")
@@ -697,9 +1015,11 @@ class ControlLoop:
                 self._set_fallback(why, "reactive")
                 return sp
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
+            self._instruments = reason
             self._set_fallback(reason)
             f.slip.reset()
         else:
+            self._instruments = None
             self._set_fallback(None)
             self._note = None
         self._active = "off"
@@ -707,47 +1027,161 @@ class ControlLoop:
         self._offset = None
         return self._off_setpoint(f.mission, p)
 
+    def _checked(self, sp: SetpointInfo, origin: geo.Origin) -> SetpointInfo:
+        """The setpoint moved inside the fence (by its margin) if it would leave it."""
+        if self.fence is None:
+            return sp
+        clip = self.fence.clip(sp.lat, sp.lon, self.failsafe_cfg.fence_margin_m)
+        if not clip.clipped:
+            return sp
+        self._clipped += 1
+        self._log_every(
+            "clip",
+            f"setpoint {clip.moved_m:.1f} m outside the fence's margin: moved inside",
+        )
+        n, e = origin.to_ned(clip.lat, clip.lon)
+        return SetpointInfo(n, e, clip.lat, clip.lon, sp.speed_m_s)
+
+    async def _send(self, sp: SetpointInfo, snap: VehicleState, f: _Flying | None) -> bool:
+        """Hand one setpoint to the vehicle; True when it went out."""
+        if not _finite_setpoint(sp):
+            self._refuse(f, f"non-finite setpoint {sp}")
+            return False
+        try:
+            await self.vehicle.send_setpoint(sp.lat, sp.lon, sp.speed_m_s)
+        except ValueError as exc:
+            self._refuse(f, str(exc))
+            return False
+        except Exception as exc:  # VehicleError and MAVSDK errors: the link's business
+            self._send_errors += 1
+            self._log_every("send", f"setpoint not sent: {exc}")
+            return False
+        self._sent += 1
+        if snap.position_t:
+            self._latency.append(self._now() - snap.position_t)
+        return True
+
+    async def _fly_tick(
+        self, f: _Flying, snap: VehicleState, p: MissionProgress, pos: tuple[float, float]
+    ) -> SetpointInfo | None:
+        """Compute and send this tick's mission setpoint; None when nothing was sent."""
+        if not self.vehicle.connected or not snap.connected:
+            self._log_every("link", "autopilot link down: no setpoints until it returns")
+            return None
+        sp = self._setpoint_for(f, p, pos)
+        if _finite_setpoint(sp):
+            sp = self._checked(sp, f.mission.origin)
+        return sp if await self._send(sp, snap, f) else None
+
+    async def _keep_tick(self, snap: VehicleState, mono: float) -> SetpointInfo | None:
+        """Compute and send this tick's station-keeping setpoint; None when nothing was sent."""
+        k = self._keep
+        assert k is not None
+        if k.until is not None and mono >= k.until:
+            self._keep = None
+            self._emit("keep", f"station-keeping over ({k.reason}): holding")
+            self._start_job("hold", f"station-keeping over ({k.reason})", snap)
+            return None
+        if not self.vehicle.connected or not snap.connected:
+            return None
+        drift = None
+        if self.reactive is not None:
+            pred = self.reactive.predict(0.0)
+            drift = pred.drift
+        try:
+            pos = k.origin.to_ned(snap.lat, snap.lon)
+            r = k.keeper.update(pos, snap.sog_m_s, drift, self._last_tick_dt)
+        except ValueError as exc:
+            self._refuse(None, f"station-keeping: {exc}")
+            return None
+        lat, lon = k.origin.to_geodetic(r.target_n, r.target_e)
+        sp = self._checked(SetpointInfo(r.target_n, r.target_e, lat, lon, r.speed_m_s), k.origin)
+        self._drift = drift
+        return sp if await self._send(sp, snap, None) else None
+
+    def _update_drift(self, snap: VehicleState | None) -> None:
+        held = self._held
+        if held is None or snap is None or not geo.valid_lat_lon(snap.lat, snap.lon):
+            return
+        n, e = geo.Origin(held.lat, held.lon).to_ned(snap.lat, snap.lon)
+        self._drift_m = math.hypot(n, e)
+        limit = self.failsafe_cfg.drift_alarm_m
+        if self._drift_m > limit and not held.alarmed:
+            held.alarmed = True
+            text = f"the boat drifted {self._drift_m:.1f} m since it stopped (alarm at {limit:g} m)"
+            log.error("drift alarm: %s", text)
+            self._emit("alarm", text)
+
     async def _tick(self, now: float) -> None:
         t_unix = time.time()
-        mono = time.monotonic()
+        mono = self._now()
         snap = self.vehicle.snapshot()
         f = self._flying
         sample: dict[str, Any] = {"t": t_unix, "mono": mono}
-        _vehicle_fields(sample, snap)
+        _vehicle_fields(sample, snap, mono)
         if self._readings is not None:
             _reading_fields(sample, self._readings, mono)
         progress: MissionProgress | None = None
-        setpoint: SetpointInfo | None = None
+        pos: tuple[float, float] | None = None
         if f is not None and snap is not None and f.mission.active_leg is not None:
             m = f.mission
             try:
-                n, e = m.origin.to_ned(snap.lat, snap.lon)
-                progress = m.update(n, e)
-                progress = self._round_corner(m, progress, (n, e))
+                pos = m.origin.to_ned(snap.lat, snap.lon)
+                progress = m.update(*pos)
+                progress = self._round_corner(m, progress, pos)
             except ValueError as exc:
                 self._log_every("position", f"vehicle position unusable: {exc}")
-            if progress is not None:
+            if progress is not None and pos is not None:
                 self._progress = progress
-                sample.update(n=n, e=e, origin=[m.origin.lat, m.origin.lon])
+                sample.update(n=pos[0], e=pos[1], origin=[m.origin.lat, m.origin.lon])
                 if progress.leg_changed:
                     f.slip.reset()
                     if m.state is MissionState.RUNNING:
                         log.info("mission %s: leg %d", f.mission_id, progress.leg)
                         self._emit("mission", f"leg {progress.leg}")
                 if m.state is MissionState.RUNNING:
-                    f.track.add(t_unix, n, e, leg=progress.leg, a=progress.a, b=progress.b)
-                    setpoint = await self._fly_tick(f, snap, progress, (n, e))
-                elif m.finished:
-                    self._finish(f)
-        elif f is not None and f.mission.finished:
-            self._finish(f)
+                    f.track.add(t_unix, *pos, leg=progress.leg, a=progress.a, b=progress.b)
+        if f is not None and f.mission.finished:
+            self._finish(f, snap)
+            f = None
+        decision = self._decision = self.policy.evaluate(self._inputs(snap, mono))
+        self._apply(decision, snap)
+        setpoint: SetpointInfo | None = None
+        self._shadow_sp = None
+        f = self._flying
+        if (
+            f is not None
+            and f.mission.state is MissionState.RUNNING
+            and snap is not None
+            and progress is not None
+            and pos is not None
+        ):
+            if f.expected_mode == "MISSION":
+                sp = self._setpoint_for(f, progress, pos)
+                self._shadow_sp = self._checked(sp, f.mission.origin)
+            else:
+                setpoint = await self._fly_tick(f, snap, progress, pos)
+        elif self._keep is not None and snap is not None:
+            setpoint = await self._keep_tick(snap, mono)
         if setpoint is not None:
             self._setpoint = setpoint
-        self.vehicle.kick()
+            # Only a setpoint that went out keeps the watchdog quiet: a loop that stops
+            # commanding, for whatever reason, ends in HOLD.
+            self.vehicle.kick()
+        self._update_drift(snap)
         fl = f or self._last_flown
-        sample["control_mode"] = self._active
+        sample["control_mode"] = self._active if f is not None else None
         sample["force"] = self._force_dict()
         sample["setpoint"] = setpoint.as_dict() if setpoint is not None else None
+        if self._shadow_sp is not None:
+            sample["shadow_setpoint"] = self._shadow_sp.as_dict()
+        if self._keep is not None:
+            lat, lon = self._keep.point
+            sample["keep"] = {"lat": lat, "lon": lon, "settled": self._keep.keeper.settled}
+        if decision.action is not Action.CONTINUE:
+            sample["failsafe"] = {"action": decision.action.slug, "reason": decision.reason}
+        if self._drift_m is not None:
+            sample["drift_since_hold_m"] = self._drift_m
         if progress is not None and fl is not None:
             sample.update(
                 leg=progress.leg,
@@ -769,34 +1203,6 @@ class ControlLoop:
             except Exception:
                 log.exception("tick callback %r failed", cb)
 
-    async def _fly_tick(
-        self, f: _Flying, snap: VehicleState, p: MissionProgress, pos: tuple[float, float]
-    ) -> SetpointInfo | None:
-        """Compute and send this tick's setpoint; None when nothing was sent."""
-        if not self.vehicle.connected or not snap.connected:
-            self._log_every("link", "autopilot link down: no setpoints until it returns")
-            return None
-        if snap.flight_mode != "OFFBOARD":
-            self._interrupt(f, f"the vehicle left OFFBOARD for {snap.flight_mode}")
-            return None
-        sp = self._setpoint_for(f, p, pos)
-        if not _finite_setpoint(sp):
-            self._refuse(f, f"non-finite setpoint {sp}")
-            return None
-        try:
-            await self.vehicle.send_setpoint(sp.lat, sp.lon, sp.speed_m_s)
-        except ValueError as exc:
-            self._refuse(f, str(exc))
-            return None
-        except Exception as exc:  # VehicleError and MAVSDK errors: the link's business
-            self._send_errors += 1
-            self._log_every("send", f"setpoint not sent: {exc}")
-            return None
-        self._sent += 1
-        if snap.position_t:
-            self._latency.append(time.monotonic() - snap.position_t)
-        return sp
-
     def _force_dict(self) -> dict[str, Any] | None:
         if self.reactive is None:
             return None
@@ -811,7 +1217,7 @@ def _finite_setpoint(sp: SetpointInfo) -> bool:
     return all(math.isfinite(v) for v in (sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s))
 
 
-def _vehicle_fields(sample: dict[str, Any], snap: VehicleState | None) -> None:
+def _vehicle_fields(sample: dict[str, Any], snap: VehicleState | None, mono: float) -> None:
     if snap is None:
         sample.update(
             lat=None,
@@ -839,7 +1245,8 @@ def _vehicle_fields(sample: dict[str, Any], snap: VehicleState | None) -> None:
         flight_mode=snap.flight_mode,
         armed=snap.armed,
         connected=snap.connected,
-        position_age_s=(time.monotonic() - snap.position_t) if snap.position_t else None,
+        position_age_s=(mono - snap.position_t) if snap.position_t else None,
+        battery=snap.battery_remaining,
     )
 
 
@@ -855,6 +1262,8 @@ def _reading_fields(sample: dict[str, Any], src: ReadingSource, mono: float) -> 
             "age_s": mono - w.t,
         }
     )
+    d = src.latest_depth(mono)
+    sample["depth_m"] = None if d is None else d.depth_m
     ws = src.latest_water(mono)
     sample["water"] = (
         None

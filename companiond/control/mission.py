@@ -121,29 +121,20 @@ def _as_waypoint(w: Any, i: int) -> Waypoint:
 
 
 def _check_fence(fence: Sequence[tuple[float, float]], waypoints: Sequence[Waypoint]) -> None:
-    from shapely.geometry import LineString, Point, Polygon
+    from companiond.control.fence import Fence, FenceError
 
-    if len(fence) < 3:
-        raise MissionError("invalid_geofence", "a geofence needs at least 3 vertices")
-    for i, (lat, lon) in enumerate(fence):
-        if not geo.valid_lat_lon(lat, lon):
-            raise MissionError("invalid_geofence", f"geofence vertex {i} ({lat}, {lon}) is invalid")
-    # shapely works in (x, y) = (lon, lat); small fences make the planar test exact enough.
-    poly = Polygon([(lon, lat) for lat, lon in fence])
-    if not poly.is_valid or poly.area == 0.0:
-        from shapely.validation import explain_validity
-
-        raise MissionError(
-            "invalid_geofence", f"the geofence is not a simple polygon: {explain_validity(poly)}"
-        )
+    try:
+        poly = Fence(fence)
+    except FenceError as exc:
+        raise MissionError("invalid_geofence", str(exc)) from exc
     for i, w in enumerate(waypoints):
-        if not poly.covers(Point(w.lon, w.lat)):
+        if not poly.contains(w.lat, w.lon):
             raise MissionError(
                 "outside_geofence", f"waypoint {i} ({w.lat}, {w.lon}) is outside the geofence"
             )
     for i in range(len(waypoints) - 1):
         a, b = waypoints[i], waypoints[i + 1]
-        if not poly.covers(LineString([(a.lon, a.lat), (b.lon, b.lat)])):
+        if not poly.covers_segment((a.lat, a.lon), (b.lat, b.lon)):
             raise MissionError("outside_geofence", f"leg {i} leaves the geofence")
 
 

@@ -315,7 +315,8 @@ async def test_a_command_that_hangs_gets_a_timeout_result(broker: Broker) -> Non
         collector(broker.port, [f"{P}/cmd/result"]) as sub,
     ):
         served.flight.hang_ids.add("slow")
-        await _command(sub.client, {"id": "slow", "command": "mission.pause"})
+        # Both in the same (ordinary) lane: the one behind the hung command still runs.
+        await _command(sub.client, {"id": "slow", "command": "control.mode", "mode": "off"})
         await _command(sub.client, {"id": "next", "command": "ping"})
         results = [_json(m) for m in await sub.wait_for(f"{P}/cmd/result", count=2)]
         assert results[0]["id"] == "slow"
@@ -333,10 +334,11 @@ async def test_a_command_whose_work_is_cancelled_is_answered_and_the_next_runs(
         served.flight.cancelled_ids.add("torn")
         await _command(sub.client, {"id": "torn", "command": "mission.abort"})
         await _command(sub.client, {"id": "next", "command": "ping"})
-        results = [_json(m) for m in await sub.wait_for(f"{P}/cmd/result", count=2)]
-        assert results[0]["id"] == "torn"
-        assert results[0]["error"]["code"] == "internal_error"
-        assert results[1] == {"id": "next", "ok": True, "command": "ping"}
+        results = {
+            r["id"]: r for r in (_json(m) for m in await sub.wait_for(f"{P}/cmd/result", count=2))
+        }
+        assert results["torn"]["error"]["code"] == "preempted"
+        assert results["next"] == {"id": "next", "ok": True, "command": "ping"}
 
 
 async def test_a_failing_provider_keeps_the_link_and_commands_alive(broker: Broker) -> None:

@@ -56,11 +56,26 @@ class FakeVehicle:
         self.cost_at: dict[int, float] = {}  # extra fake time taken by the n-th send
         self.refuse_next = False
         self.hold_failures = 0  # how many hold() calls fail before one succeeds
+        self.rtls = 0
+        self.refuse_rtl = False
+        self.frozen_at: float | None = None  # the position stops updating from this time
+        self.freeze_value = False  # frozen value, still "received" (else: no more samples)
+        self.position_ok: bool | None = True
+        self.battery: float | None = None
+        self._frozen: tuple[float, float, float] | None = None
 
     def snapshot(self) -> VehicleState:
-        """The current state, as of now."""
+        """The current state, as of now (or as of the freeze, when frozen)."""
         lat, lon = ORIGIN.to_geodetic(self.n, self.e)
         now = self.time.clock()
+        rx_t = changed_t = now
+        if self.frozen_at is not None and now >= self.frozen_at:
+            if self._frozen is None:
+                self._frozen = (lat, lon, now)
+            lat, lon, changed_t = self._frozen
+            rx_t = now if self.freeze_value else changed_t
+        else:
+            self._frozen = None
         return VehicleState(
             t=now,
             lat=lat,
@@ -70,8 +85,11 @@ class FakeVehicle:
             heading_rad=self.heading,
             flight_mode=self.flight_mode,
             armed=True,
+            battery_remaining=self.battery,
             connected=self.connected,
-            position_t=now,
+            position_t=rx_t,
+            position_changed_t=changed_t,
+            position_ok=self.position_ok,
         )
 
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
@@ -84,7 +102,7 @@ class FakeVehicle:
         tn, te = ORIGIN.to_ned(lat, lon)
         dn, de = tn - self.n, te - self.e
         dist = math.hypot(dn, de)
-        speed = speed_m_s or 3.0
+        speed = 3.0 if speed_m_s is None else speed_m_s
         step = min(dist, speed * self.period_s)
         self.heading = math.atan2(de, dn) if dist > 0 else self.heading
         wn = step * math.cos(self.heading) / self.period_s + self.drift[0]
@@ -95,12 +113,28 @@ class FakeVehicle:
         self.time.now += self.send_cost_s + self.cost_at.get(len(self.sent) - 1, 0.0)
 
     async def hold(self) -> None:
-        """Count it; fail while `hold_failures` lasts, as over a lost link."""
+        """Count it; fail while `hold_failures` lasts or the link is down."""
         self.holds += 1
+        if not self.connected:
+            raise RuntimeError("link down (fake)")
         if self.hold_failures > 0:
             self.hold_failures -= 1
-            raise RuntimeError("link down (fake)")
-        self.flight_mode = "HOLD"
+            raise RuntimeError("PX4 busy (fake)")
+        if self.flight_mode in ("OFFBOARD", "MISSION"):
+            self.flight_mode = "HOLD"
+
+    async def return_to_launch(self) -> None:
+        """Count it; refuse when told to."""
+        self.rtls += 1
+        if self.refuse_rtl:
+            raise RuntimeError("RTL refused (fake)")
+        self.flight_mode = "RTL"
+
+    def drift_tick(self) -> None:
+        """Let the drift carry the boat for one period (nothing commanded)."""
+        self.vn, self.ve = self.drift
+        self.n += self.drift[0] * self.period_s
+        self.e += self.drift[1] * self.period_s
 
     def kick(self) -> None:
         """Count it."""

@@ -67,11 +67,11 @@ async def test_three_leg_mission_completes_and_its_log_replays_the_same(tmp_path
             live = flight.mission_report()
             assert flight.recorder is not None
             paths = flight.recorder.paths
-            await _until(
-                lambda: (s := flight.vehicle.snapshot()) is not None and s.flight_mode == "HOLD",
-                5,
-                "HOLD after the mission",
-            )
+            # The end of a mission keeps station (in OFFBOARD) before any HOLD.
+            await _until(lambda: flight.snapshot().keeping is not None, 2, "station-keeping")
+            assert flight.vehicle.flight_mode == "OFFBOARD"
+            await asyncio.sleep(3.0)
+        # Leaving Flight holds.
         await asyncio.sleep(1.2)  # the truth log flushes about once a second
         truth = sim.last_truth()
     assert state is MissionState.DONE
@@ -129,7 +129,8 @@ async def test_a_stalled_loop_puts_the_boat_in_hold_within_1_5_s(tmp_path: Path)
     assert hold_at - stalled_at[0] <= 1.5
     assert snap.watchdog_tripped
     assert snap.mission_state == "paused"
-    assert "HOLD" in (snap.interrupted or "")
+    # The loop wakes to a 3 s old picture: telemetry silent, PX4 in HOLD. Either names it.
+    assert any(w in (snap.interrupted or "") for w in ("HOLD", "downlink_lost")), snap.interrupted
     assert any(kind == "watchdog" for kind, _ in events)
 
 
@@ -163,7 +164,10 @@ async def test_link_loss_holds_then_the_daemon_reconnects_and_resumes(tmp_path: 
     # PX4's rule: no setpoints for COM_OF_LOSS_T (1 s) → HOLD, while the link was down.
     assert hold_at is not None
     assert hold_at - cut_at < 2.5
-    assert snap.interrupted == "the vehicle left OFFBOARD for HOLD"
+    # The position goes stale (1.5 s) before the link counts as lost (3 s): either stops it.
+    assert (snap.interrupted or "").startswith(("position_stale", "downlink_lost")), (
+        snap.interrupted
+    )
     assert offboard_again is not None
     texts = [text for kind, text in events if kind == "link_restored"]
     assert texts

@@ -9,6 +9,7 @@ from collections.abc import AsyncIterator, Callable
 
 import pytest
 
+from companiond.config import FailsafeConfig
 from companiond.control.forces import ForceEstimator
 from companiond.control.loop import ControlLoop, Scheduler
 from companiond.control.mission import Mission, MissionState
@@ -72,13 +73,19 @@ async def _ticks(loop: ControlLoop, n: int) -> None:
 
 
 def _loop(
-    ft: FakeTime, veh: FakeVehicle, *, mode: str = "off", reactive: ReactiveCorrector | None = None
+    ft: FakeTime,
+    veh: FakeVehicle,
+    *,
+    mode: str = "off",
+    reactive: ReactiveCorrector | None = None,
+    **failsafe: object,
 ) -> ControlLoop:
     return ControlLoop(
         veh,
         rate_hz=10.0,
         mode=mode,  # type: ignore[arg-type]
         reactive=reactive,
+        failsafe=FailsafeConfig(**failsafe),
         clock=ft.clock,
         sleep=ft.sleep,
     )
@@ -102,14 +109,15 @@ async def test_ticks_land_on_absolute_deadlines_and_overruns_are_counted() -> No
     stats = loop.stats()
     assert stats.missed_ticks == 1
     assert stats.ticks >= 41
-    assert veh.kicks == stats.ticks
+    # Every setpoint that went out, and only those, kicked the watchdog.
+    assert veh.kicks == len(veh.sent) == stats.setpoints_sent
     assert stats.period_error_p50_s == pytest.approx(0.0, abs=1e-9)
 
 
 async def test_off_flies_to_the_leg_end_and_holds_when_done() -> None:
     ft = FakeTime()
     veh = FakeVehicle(ft)
-    loop = _loop(ft, veh)
+    loop = _loop(ft, veh, on_mission_end="hold")
     m = _mission((0, 0), (20, 0), (20, 20))
     loop.attach(m, "m")
     async with _running(loop):
@@ -223,11 +231,21 @@ async def test_leaving_offboard_pauses_the_mission_without_commanding() -> None:
     assert len(veh.sent) == sent
     assert veh.holds == 0
     st = loop.status()
-    assert st.interrupted == "the vehicle left OFFBOARD for MANUAL"
-    assert ("interrupted", "the vehicle left OFFBOARD for MANUAL") in events
+    assert st.interrupted == "pilot: PX4 left OFFBOARD for MANUAL: a pilot has the boat"
+    assert ("interrupted", st.interrupted) in events
+    assert st.failsafe.action.slug == "continue"  # not commanding: nothing left to decide
+    # The pilot flips the switch back to OFFBOARD while the mission shows `paused`: the
+    # daemon commands nothing, so that OFFBOARD is nobody's and ends in HOLD.
+    async with _running(loop):
+        veh.flight_mode = "OFFBOARD"
+        await _ticks(loop, 3)
+    assert veh.holds == 1
+    assert veh.flight_mode == "HOLD"
+    assert len(veh.sent) == sent
+    assert m.state is MissionState.PAUSED
 
 
-async def test_link_down_sends_nothing_and_keeps_the_mission() -> None:
+async def test_link_down_pauses_the_mission_and_holds_once_the_link_is_back() -> None:
     ft = FakeTime()
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh)
@@ -236,13 +254,18 @@ async def test_link_down_sends_nothing_and_keeps_the_mission() -> None:
     async with _running(loop):
         await _ticks(loop, 3)
         veh.connected = False
-        sent = len(veh.sent)
+        sent, kicks = len(veh.sent), veh.kicks
         await _ticks(loop, 10)
         assert len(veh.sent) == sent
-        assert m.state is MissionState.RUNNING
+        assert veh.kicks == kicks  # the vehicle's watchdog is left to trip
+        assert m.state is MissionState.PAUSED
+        assert "downlink_lost" in (loop.status().interrupted or "")
+        assert veh.flight_mode == "OFFBOARD"  # HOLD cannot get through yet
         veh.connected = True
-        await _ticks(loop, 3)
-    assert len(veh.sent) > sent
+        await _ticks(loop, 60)  # the HOLD retries back off up to a few seconds
+    assert veh.flight_mode == "HOLD"
+    assert len(veh.sent) == sent
+    assert m.state is MissionState.PAUSED  # never resumed by itself
 
 
 async def test_a_refused_setpoint_pauses_and_holds() -> None:
@@ -266,7 +289,7 @@ async def test_a_failed_hold_at_the_end_is_retried_until_the_boat_holds() -> Non
     ft = FakeTime()
     veh = FakeVehicle(ft)
     veh.hold_failures = 2
-    loop = _loop(ft, veh)
+    loop = _loop(ft, veh, on_mission_end="hold")
     loop.attach(_mission((0, 0), (20, 0)), "m")
     async with _running(loop):
         end = await asyncio.wait_for(loop.wait_ended(), 5)
@@ -283,7 +306,7 @@ async def test_a_new_mission_ends_the_hold_retries() -> None:
     ft = FakeTime()
     veh = FakeVehicle(ft)
     veh.hold_failures = 10**6
-    loop = _loop(ft, veh)
+    loop = _loop(ft, veh, on_mission_end="hold")
     loop.attach(_mission((0, 0), (20, 0)), "m1")
     async with _running(loop):
         await asyncio.wait_for(loop.wait_ended(), 5)

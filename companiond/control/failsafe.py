@@ -1,0 +1,312 @@
+"""The failsafe policy: one table of conditions → actions, with priorities and hysteresis.
+
+Every control tick the loop gathers what it knows into `Inputs` (position age and health,
+the link, PX4's mode, the fence, the operator, battery, depth, instruments, a stop in
+progress) and asks `FailsafePolicy.evaluate` what the boat does next. The answer is a
+`Decision`: the most severe action among the active conditions, and every active
+condition with its reason. The loop, the flight and the vehicle carry that out; none of
+them decides on its own. The table, with every default, is in docs/failsafe.md.
+
+Actions, least to most severe (the most severe active one wins):
+- ``continue``: report only;
+- ``fallback``: fly a simpler control mode (instruments stale);
+- ``station_keep``: stop the mission and keep the boat where it is against the drift,
+  for a configured time, then HOLD;
+- ``rtl``: PX4's return to launch (HOLD if PX4 refuses it);
+- ``hold``: stop commanding and put PX4 in HOLD, retried until it takes;
+- ``hands_off``: a pilot (or PX4's own failsafe) has the boat: command nothing at all.
+
+Hysteresis: a condition becomes active once its test has held for its trigger delay, and
+stays active until the test has been false for ``clear_s``: a flickering input neither
+chatters the boat between actions nor lets a real fault slip through a good sample.
+The policy is pure: state lives in the object, time comes in with the inputs.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from companiond.config import FailsafeAction, FailsafeConfig
+
+
+class Action(enum.IntEnum):
+    """What the boat does; a larger value is more severe and wins."""
+
+    CONTINUE = 0
+    FALLBACK = 1
+    STATION_KEEP = 2
+    RTL = 3
+    HOLD = 4
+    HANDS_OFF = 5
+
+    @property
+    def slug(self) -> str:
+        """The name used in the state, telemetry and docs."""
+        return self.name.lower()
+
+    @classmethod
+    def of(cls, action: FailsafeAction) -> Action:
+        """The Action for a configured action name."""
+        return cls[action.upper()]
+
+
+# PX4 modes a pilot (or PX4 itself) owns; the daemon never takes the boat from them
+# unless told to (`force`). HOLD, READY and OFFBOARD are not here: they are nobody's.
+PILOT_MODES = frozenset(
+    {
+        "MANUAL",
+        "POSCTL",
+        "ALTCTL",
+        "ACRO",
+        "STABILIZED",
+        "RATTITUDE",
+        "MISSION",
+        "RTL",
+        "LAND",
+        "TAKEOFF",
+        "FOLLOW_ME",
+        "PRECISION_LAND",
+    }
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    """What the loop knows at one tick, for the policy."""
+
+    now: float  # monotonic seconds
+    commanding: bool  # the loop is flying a mission or keeping station (sending setpoints)
+    engaging: bool = False  # a start or resume is entering OFFBOARD right now
+    expected_mode: str = "OFFBOARD"  # the PX4 mode the daemon's commanding needs
+    connected: bool = True  # telemetry arriving (the downlink)
+    flight_mode: str | None = None
+    position_age_s: float | None = None  # None: no position at all
+    position_ok: bool | None = None  # PX4's global-position health; None unknown
+    boat_inside_fence: bool | None = None  # None: no fence or no position
+    operator_silent_s: float | None = None  # since the last command; None: not watched
+    battery: float | None = None  # 0..1
+    depth_m: float | None = None
+    instruments_reason: str | None = None  # why the requested control mode cannot fly
+    stopping: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Condition:
+    """One active condition: what it is, what it asks for, why, and since when."""
+
+    name: str
+    action: Action
+    reason: str
+    since: float
+
+    def as_dict(self, now: float | None = None) -> dict[str, Any]:
+        """JSON-ready (with its age when `now` is given)."""
+        d: dict[str, Any] = {"name": self.name, "action": self.action.slug, "reason": self.reason}
+        if now is not None:
+            d["for_s"] = round(max(0.0, now - self.since), 2)
+        return d
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """The policy's answer for one tick."""
+
+    action: Action
+    conditions: tuple[Condition, ...]  # active ones, most severe first
+
+    @property
+    def primary(self) -> Condition | None:
+        """The condition that decided the action (None when nothing is wrong)."""
+        return self.conditions[0] if self.conditions else None
+
+    @property
+    def reason(self) -> str | None:
+        """`name: reason` of the deciding condition."""
+        p = self.primary
+        return None if p is None else f"{p.name}: {p.reason}"
+
+    def as_dict(self, now: float | None = None) -> dict[str, Any]:
+        """JSON-ready, for the state topic and the recorder."""
+        return {
+            "action": self.action.slug,
+            "reason": self.reason,
+            "conditions": [c.as_dict(now) for c in self.conditions],
+        }
+
+
+CONTINUE = Decision(Action.CONTINUE, ())
+
+Test = Callable[[Inputs, FailsafeConfig], str | None]
+
+
+@dataclass(frozen=True, slots=True)
+class Rule:
+    """One row of the table: a test that returns a reason when the condition holds."""
+
+    name: str
+    action: Callable[[FailsafeConfig], Action]
+    test: Test
+    trigger_s: Callable[[FailsafeConfig], float] = lambda _c: 0.0
+    # Latching rules lift at once when their test clears (they describe a fact, not a
+    # noisy measurement).
+    clear_immediately: bool = False
+
+
+def _stopping(i: Inputs, _c: FailsafeConfig) -> str | None:
+    return "the daemon is stopping" if i.stopping else None
+
+
+def _pilot(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if not i.commanding or i.engaging or not i.connected or i.flight_mode is None:
+        return None
+    if i.flight_mode == i.expected_mode:
+        return None
+    who = "a pilot" if i.flight_mode in PILOT_MODES else "PX4's own failsafe or a pilot"
+    return f"PX4 left {i.expected_mode} for {i.flight_mode}: {who} has the boat"
+
+
+def _offboard_not_ours(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if i.commanding or i.engaging or i.flight_mode != "OFFBOARD":
+        return None
+    return "PX4 is in OFFBOARD but the daemon is commanding nothing"
+
+
+def _downlink(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if i.connected:
+        return None
+    return "no telemetry from the autopilot (downlink lost): the boat cannot be seen"
+
+
+def _position_stale(i: Inputs, c: FailsafeConfig) -> str | None:
+    if not i.commanding or not i.connected:
+        return None
+    if i.position_age_s is None:
+        return "no position from the autopilot"
+    if not math.isfinite(i.position_age_s) or i.position_age_s > c.max_position_age_s:
+        return f"position {i.position_age_s:.1f} s old (limit {c.max_position_age_s:g} s)"
+    return None
+
+
+def _position_unhealthy(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if not i.commanding or not i.connected or i.position_ok is not False:
+        return None
+    return "PX4 reports its global position unhealthy"
+
+
+def _fence(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if i.boat_inside_fence is False:
+        return "the boat is outside the geofence"
+    return None
+
+
+def _operator(i: Inputs, c: FailsafeConfig) -> str | None:
+    if c.operator_timeout_s <= 0 or not i.commanding or i.operator_silent_s is None:
+        return None
+    if i.operator_silent_s > c.operator_timeout_s:
+        return (
+            f"no command from the operator for {i.operator_silent_s:.0f} s "
+            f"(limit {c.operator_timeout_s:g} s)"
+        )
+    return None
+
+
+def _battery(i: Inputs, c: FailsafeConfig) -> str | None:
+    if c.battery_reserve <= 0 or i.battery is None or not math.isfinite(i.battery):
+        return None
+    if i.battery < c.battery_reserve:
+        return f"battery {100 * i.battery:.0f}% is below the reserve {100 * c.battery_reserve:.0f}%"
+    return None
+
+
+def _depth(i: Inputs, c: FailsafeConfig) -> str | None:
+    if c.min_depth_m <= 0 or i.depth_m is None or not math.isfinite(i.depth_m):
+        return None
+    if i.depth_m < c.min_depth_m:
+        return f"water {i.depth_m:.1f} m deep, shallower than {c.min_depth_m:g} m"
+    return None
+
+
+def _instruments(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if not i.commanding or i.instruments_reason is None:
+        return None
+    return i.instruments_reason
+
+
+# The table. Order breaks ties between rules of equal action: the first listed is named.
+RULES: tuple[Rule, ...] = (
+    Rule("pilot", lambda _c: Action.HANDS_OFF, _pilot, clear_immediately=True),
+    Rule("stopping", lambda _c: Action.HOLD, _stopping, clear_immediately=True),
+    Rule("downlink_lost", lambda _c: Action.HOLD, _downlink),
+    Rule("position_stale", lambda _c: Action.HOLD, _position_stale),
+    Rule("position_unhealthy", lambda _c: Action.HOLD, _position_unhealthy),
+    Rule("offboard_not_ours", lambda _c: Action.HOLD, _offboard_not_ours, clear_immediately=True),
+    Rule("fence_breach", lambda c: Action.of(c.fence_action), _fence),
+    Rule("shallow_water", lambda c: Action.of(c.depth_action), _depth, lambda c: c.depth_delay_s),
+    Rule(
+        "battery_low",
+        lambda c: Action.of(c.battery_action),
+        _battery,
+        lambda c: c.battery_delay_s,
+    ),
+    Rule("operator_silent", lambda c: Action.of(c.operator_action), _operator),
+    Rule("instruments", lambda _c: Action.FALLBACK, _instruments, clear_immediately=True),
+)
+
+
+@dataclass(slots=True)
+class _Track:
+    raised_at: float | None = None  # the test has held since
+    cleared_at: float | None = None  # the test has been false since (while active)
+    active_since: float | None = None
+    reason: str = ""
+
+
+class FailsafePolicy:
+    """Evaluates the table every tick; keeps the hysteresis timers."""
+
+    def __init__(self, cfg: FailsafeConfig | None = None, rules: tuple[Rule, ...] = RULES) -> None:
+        self.cfg = cfg or FailsafeConfig()
+        self.rules = rules
+        self._tracks = {r.name: _Track() for r in rules}
+        self.last: Decision = CONTINUE
+
+    def reset(self, name: str | None = None) -> None:
+        """Forget the timers (of one condition, or all): e.g. after an operator's resume."""
+        for key in [name] if name is not None else list(self._tracks):
+            self._tracks[key] = _Track()
+
+    def evaluate(self, inputs: Inputs) -> Decision:
+        """The action for these inputs, and every active condition."""
+        cfg, now = self.cfg, inputs.now
+        active: list[tuple[int, Condition]] = []
+        for order, rule in enumerate(self.rules):
+            tr = self._tracks[rule.name]
+            reason = rule.test(inputs, cfg)
+            if reason is not None:
+                tr.cleared_at = None
+                tr.reason = reason
+                if tr.raised_at is None:
+                    tr.raised_at = now
+                if tr.active_since is None and now - tr.raised_at >= rule.trigger_s(cfg):
+                    tr.active_since = now
+            else:
+                tr.raised_at = None
+                if tr.active_since is not None:
+                    if tr.cleared_at is None:
+                        tr.cleared_at = now
+                    if rule.clear_immediately or now - tr.cleared_at >= cfg.clear_s:
+                        tr.active_since = tr.cleared_at = None
+            if tr.active_since is not None:
+                cond = Condition(rule.name, rule.action(cfg), tr.reason, tr.active_since)
+                active.append((order, cond))
+        if not active:
+            self.last = CONTINUE
+            return CONTINUE
+        active.sort(key=lambda oc: (-oc[1].action, oc[0]))
+        conds = tuple(c for _, c in active)
+        self.last = Decision(conds[0].action, conds)
+        return self.last

@@ -1,0 +1,131 @@
+"""Station-keeping: the pure carrot, then the simulated hull holding a point in a current.
+
+The hull test steps the simulated boat in-process (its physics and its PX4-like autopilot,
+no MAVLink) at 50 Hz with a 10 Hz station-keeping setpoint, as the control loop sends it,
+and the drift estimated from simulated paddle wheels by the real force estimator. Two boats
+in the same 0.5 m/s current for two minutes: one in PX4 HOLD, one keeping station.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companiond import geo
+from companiond.control.effect import DefaultEffectModel
+from companiond.control.forces import ForceEstimator
+from companiond.control.stationkeep import KeepParams, StationKeeper, keep_station
+from companiond.sensors.readings import WaterSpeed
+from companiond.sim.autopilot import Mode
+from companiond.sim.environment import Bathymetry, CurrentField
+from companiond.sim.environment import Wind as WindField
+from companiond.sim.physics import HullState
+from companiond.sim.world import GpsNoise, World
+
+DT = 0.02
+P = KeepParams()
+
+
+def test_on_the_point_in_a_current_the_bow_stems_it_at_zero_ground_speed() -> None:
+    # The current sets north at 0.5 m/s: the hull must face south (into it).
+    r = keep_station((0.0, 0.0), (0.5, 0.0), (0.0, 0.0), 0.1, P)
+    assert r.error_m == 0.0
+    assert r.speed_m_s == pytest.approx(0.0)
+    assert r.target_n == pytest.approx(-P.lead_m)
+    assert r.target_e == pytest.approx(0.0, abs=1e-9)
+
+
+def test_off_the_point_it_asks_for_ground_speed_back_toward_it() -> None:
+    # 10 m north of the point (downstream), current north: head south, make way south.
+    r = keep_station((10.0, 0.0), (0.5, 0.0), (0.0, 0.0), 0.1, P)
+    assert r.target_n < 10.0
+    assert r.speed_m_s == pytest.approx(P.gain_per_s * 10.0, rel=1e-6)
+    # Far away the pull is capped.
+    far = keep_station((500.0, 0.0), (0.5, 0.0), (0.0, 0.0), 0.1, P)
+    assert far.speed_m_s == pytest.approx(P.max_speed_m_s)
+
+
+def test_pushed_past_the_point_it_never_asks_for_negative_speed() -> None:
+    # Upstream of the point with no current: the boat turns round rather than back up.
+    r = keep_station((-10.0, 0.0), None, (0.0, 0.0), 0.1, P)
+    assert r.speed_m_s >= 0.0
+    assert r.target_n > -10.0  # it aims back north, toward the point
+
+
+def test_the_integral_is_bounded_and_learns_an_unknown_drift() -> None:
+    integral = (0.0, 0.0)
+    for _ in range(100_000):
+        integral = keep_station((50.0, 0.0), None, integral, 0.1, P).integral
+    assert math.hypot(*integral) <= P.i_max_m_s * math.sqrt(2) + 1e-9
+    assert integral[0] < 0.0  # it pushes south, back toward the point
+
+
+def test_non_finite_input_is_refused() -> None:
+    with pytest.raises(ValueError, match="non-finite"):
+        keep_station((math.nan, 0.0), None, (0.0, 0.0), 0.1, P)
+    with pytest.raises(ValueError, match="non-finite"):
+        keep_station((0.0, 0.0), (math.inf, 0.0), (0.0, 0.0), 0.1, P)
+    with pytest.raises(ValueError, match="positive"):
+        KeepParams(gain_per_s=0.0)
+
+
+def _drift_for(mode: str, seconds: float = 120.0) -> tuple[float, float, float]:
+    """In 0.5 m/s current: (max distance from the kept point once settled, the time it took
+    to settle, the final distance from where it began), over `seconds`."""
+    world = World(
+        origin=geo.Origin(47.0, 8.0),
+        current=CurrentField(0.5, 70.0, uniform=True),
+        wind=WindField(5.0, 200.0, gusts=True, seed=2),
+        bathymetry=Bathymetry(),
+        gps=GpsNoise(seed=4),
+        state=HullState(psi=0.3),
+    )
+    world.advance(DT)
+    ap = world.autopilot
+    ap.arm(True)
+    ap.set_position_target(0.0, 0.0, 0.0, world.t)
+    if mode == "keep":
+        assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
+    else:
+        ap.set_mode(Mode.HOLD, world.t)
+    est = ForceEstimator()
+    model = DefaultEffectModel()
+    rng = np.random.default_rng(5)
+    keeper = StationKeeper(P)
+    worst = 0.0
+    settled_at = math.nan
+    for step in range(int(seconds / DT)):
+        nav = world.nav
+        if step % 25 == 0:  # VBW at 2 Hz: the paddle wheels, with noise
+            s = world.state
+            reading = WaterSpeed(
+                s.u + rng.normal(0, 0.03), s.v + rng.normal(0, 0.03), world.t, "sim"
+            )
+            est.update_water(reading, nav.vn, nav.ve, nav.psi)
+        if mode == "keep" and step % 5 == 0:
+            force = est.estimate(world.t)
+            drift = model.predict(force, 0.0) if force.current_valid else None
+            r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), drift, 0.1)
+            ap.set_position_target(r.target_n, r.target_e, r.speed_m_s, world.t)
+            if keeper.settled and math.isnan(settled_at):
+                settled_at = world.t
+        world.advance(DT)
+        if mode != "keep" or keeper.settled:
+            s = world.state
+            worst = max(worst, math.dist((s.n, s.e), keeper.point))
+    return worst, settled_at, math.hypot(world.state.n, world.state.e)
+
+
+def test_keeping_station_holds_a_point_where_hold_drifts_away() -> None:
+    hold_max, _, hold_final = _drift_for("hold")
+    keep_max, settle_s, keep_final = _drift_for("keep", seconds=150.0)
+    # HOLD stops the jet: the current takes the boat (0.5 m/s for 2 min is 60 m).
+    assert hold_final > 50.0, hold_final
+    # Keeping station against the estimated drift: it comes to rest facing the current
+    # within seconds, then stays within 5 m of that point for the two minutes after.
+    assert settle_s < 30.0, settle_s
+    assert keep_max < 5.0, keep_max
+    assert keep_final < 10.0, keep_final  # and near where it began
+    assert keep_max < 0.1 * hold_max
