@@ -28,7 +28,7 @@ from typing import Literal, Self, TypeVar
 
 from companiond.aio import stop_task
 from companiond.config import SensorConfig
-from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
+from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind, WindReference
 from companiond.sensors.source import PortCounters, SerialLineSource
 
 log = logging.getLogger(__name__)
@@ -64,7 +64,7 @@ class SensorHub:
         for cfg in sensors:
             line_cb = None if on_line is None else _bind_port(on_line, cfg.name)
             self._sources[cfg.name] = SerialLineSource(cfg, self.ingest, line_cb)
-        self._wind: dict[str, Wind] = {}  # by reference, R and T
+        self._wind: dict[str, Wind] = {}  # by reference: R, T and N
         self._water: WaterSpeed | None = None
         self._depth: Depth | None = None
         self._listeners: list[Listener] = []
@@ -120,9 +120,9 @@ class SensorHub:
         return r if now - r.t <= self.max_age(r.port) else None
 
     def latest_wind(
-        self, now: float | None = None, reference: Literal["R", "T"] | None = None
+        self, now: float | None = None, reference: WindReference | None = None
     ) -> Wind | None:
-        """The newest fresh wind (of `reference` R or T, or either); None when stale or absent."""
+        """The newest fresh wind (of `reference` R, T or N, or any); None when stale or absent."""
         if reference is not None:
             return self._fresh(self._wind.get(reference), now)
         fresh = [w for w in (self._fresh(w, now) for w in self._wind.values()) if w is not None]

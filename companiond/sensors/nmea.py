@@ -4,16 +4,31 @@ Two pure pieces, no I/O:
 
 - `LineFramer` cuts a byte stream into candidate sentences. It copes with partial lines, bytes
   split across reads, any of `\\r\\n` / `\\n` / `\\r` as terminator, leading garbage (noise,
-  half a sentence from before an instrument rebooted) and caps a line at 256 bytes.
-- `parse_sentence` verifies the checksum and turns MWV, VBW, VHW, DPT and DBT (any talker id)
-  into `Wind`, `WaterSpeed` and `Depth`. The only exception it raises is `NmeaError`, whose
-  `kind` says what was wrong with the line so the source can count it.
+  half a sentence from before an instrument rebooted, an NMEA 4.10 tag block) and caps a line
+  at 256 bytes.
+- `parse_sentence` verifies the checksum and turns the wind, water-speed and depth sentences
+  (any talker id) into `Wind`, `WaterSpeed` and `Depth`. The only exception it raises is
+  `NmeaError`, whose `kind` says what was wrong with the line so the source can count it.
+
+Sentences read, with the dialects real instruments and gateways send:
+
+- MWV (wind, R apparent / T true, angle from the bow). The status field is optional: NMEA
+  before 2.0 and several gateways (canboat's n2kd, for one) end the sentence after the unit,
+  e.g. `$02MWV,327.6,R,1.89,N*62`. A negative angle (`-12.0`, port side) is read as 348.
+- VWR (apparent) and VWT (true) wind: angle 0-180 off the bow, L (port) or R (starboard);
+  speed in m/s, knots or km/h, whichever is filled (`$IIVWR,063,L,04.6,N,,,,*78`).
+- MWD (true wind direction from true north and speed); one with only the magnetic
+  direction carries no usable data (the variation is not known here).
+- VBW, VHW (water speed); DPT, DBT (below the transducer), DBS (below the surface), DBK
+  (below the keel), e.g. `$23DBS,01.9,f,0.58,M,00.3,F*21`.
 
 What counts as what:
 
 - wrong, missing or unreadable checksum -> `NmeaError("checksum")` (interfaces.md: a line with
-  a wrong or missing checksum is counted and dropped);
+  a wrong or missing checksum is counted and dropped); spaces or tabs after the checksum are
+  not part of it and are ignored;
 - a valid sentence of another type (GGA, RMC, proprietary `$P...`, AIS `!AIVDM`) -> "unknown";
+  `sentence_type` names it for the per-type counters;
 - longer than 256 bytes -> "overlong"; any byte outside 7-bit ASCII -> "non_ascii";
 - wrong field count, unreadable or non-finite numbers, out-of-range values, unknown units or
   references -> "malformed".
@@ -25,7 +40,7 @@ What counts as what:
 Why not pynmeagps: it parses these sentences correctly (the tests use it as an independent
 oracle on the corpus), but measured on the target class of machine it manages about
 18 000 sentences/s for the bare parse, before any unit conversion, under the 20 000/s goal
-(see `bench/nmea.py`). These five sentences have few fields, so checking the checksum and
+(see `bench/nmea.py`). These sentences have few fields, so checking the checksum and
 splitting here is short and about 5x faster (100 000/s).
 """
 
@@ -36,7 +51,7 @@ from collections.abc import Callable
 from typing import Final, Literal
 
 from companiond.geo import kmh_to_m_s, knots_to_m_s, wrap_2pi
-from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
+from companiond.sensors.readings import Depth, DepthDatum, Reading, WaterSpeed, Wind
 
 ErrorKind = Literal["checksum", "unknown", "overlong", "non_ascii", "malformed"]
 
@@ -57,6 +72,11 @@ MAX_OFFSET_M: Final = 100.0
 _HEX2: Final[dict[str, int]] = {
     a + b: int(a + b, 16) for a in "0123456789ABCDEFabcdef" for b in "0123456789ABCDEFabcdef"
 }
+
+
+# What may follow the checksum on the wire: the terminator, and (some gateways) a space.
+_TRAILING: Final = " \t\r\n"
+_TRAILING_B: Final = b" \t\r\n"
 
 
 class NmeaError(ValueError):
@@ -155,18 +175,27 @@ def with_checksum(body: str, start: str = "$") -> str:
     return f"{start}{body}*{checksum(body):02X}"
 
 
+def sentence_type(line: bytes) -> str:
+    """The type of a framed line for the per-type counters: `MWV`, `VDM`, or `PGRMZ` (whole)."""
+    end = line.find(b",")
+    address = line[1:end] if end > 0 else line[1:6]
+    if address[:1] == b"P" or len(address) != 5:
+        return address.decode("ascii", "replace")
+    return address[2:].decode("ascii", "replace")
+
+
 def parse_sentence(line: bytes | str, t: float, port: str) -> Reading | None:
     """Verify and parse one line into a reading; None when it is valid but carries no data."""
     if isinstance(line, str):
         if not line.isascii():
             raise NmeaError("non_ascii", "line contains non-ASCII characters")
-        text = line.rstrip("\r\n")
+        text = line.rstrip(_TRAILING)
         if len(text) > MAX_LINE_BYTES:
             raise NmeaError("overlong", f"line of {len(text)} bytes exceeds {MAX_LINE_BYTES}")
     else:
         if not line.isascii():
             raise NmeaError("non_ascii", "line contains non-ASCII bytes")
-        raw = bytes(line).rstrip(b"\r\n")
+        raw = bytes(line).rstrip(_TRAILING_B)
         if len(raw) > MAX_LINE_BYTES:
             raise NmeaError("overlong", f"line of {len(raw)} bytes exceeds {MAX_LINE_BYTES}")
         text = raw.decode("ascii")
@@ -225,30 +254,13 @@ def _speed_limit(v: float, what: str, fields: list[str]) -> float:
     return v
 
 
-def _mwv(fields: list[str], t: float, port: str) -> Wind | None:
-    # $--MWV,angle,R|T,speed,K|M|N|S,A|V
-    _need(fields, 5)
-    status = fields[5]
-    if status == "V":
+def _wind_speed(fields: list[str], i: int, unit: str) -> float | None:
+    """The speed at field i in the unit letter given, as m/s; None when the field is empty."""
+    speed = _num(fields, i, "speed")
+    if speed is None:
         return None
-    if status != "A":
-        raise NmeaError("malformed", f"{fields[0]}: status {status!r}, expected A or V")
-    ref: Literal["R", "T"]
-    if fields[2] == "R":
-        ref = "R"
-    elif fields[2] == "T":
-        ref = "T"
-    else:
-        raise NmeaError("malformed", f"{fields[0]}: reference {fields[2]!r}, expected R or T")
-    angle = _num(fields, 1, "angle")
-    speed = _num(fields, 3, "speed")
-    if angle is None or speed is None:
-        return None
-    if not 0.0 <= angle <= 360.0:
-        raise NmeaError("malformed", f"{fields[0]}: angle {angle} outside 0-360")
     if speed < 0.0:
         raise NmeaError("malformed", f"{fields[0]}: negative wind speed {speed}")
-    unit = fields[4]
     if unit == "N":
         v = knots_to_m_s(speed)
     elif unit == "M":
@@ -259,8 +271,79 @@ def _mwv(fields: list[str], t: float, port: str) -> Wind | None:
         v = kmh_to_m_s(speed * STATUTE_MILE_KM)
     else:
         raise NmeaError("malformed", f"{fields[0]}: speed unit {unit!r}, expected K, M, N or S")
-    _speed_limit(v, "wind speed", fields)
-    return Wind(wrap_2pi(math.radians(angle)), v, ref, t, port)
+    return _speed_limit(v, "wind speed", fields)
+
+
+def _mwv(fields: list[str], t: float, port: str) -> Wind | None:
+    # $--MWV,angle,R|T,speed,K|M|N|S[,A|V]; the status came with NMEA 2.0, some still omit it
+    _need(fields, 4)
+    status = fields[5] if len(fields) > 5 else ""
+    if status == "V":
+        return None
+    if status not in ("A", ""):
+        raise NmeaError("malformed", f"{fields[0]}: status {status!r}, expected A or V")
+    ref: Literal["R", "T"]
+    if fields[2] == "R":
+        ref = "R"
+    elif fields[2] == "T":
+        ref = "T"
+    else:
+        raise NmeaError("malformed", f"{fields[0]}: reference {fields[2]!r}, expected R or T")
+    angle = _num(fields, 1, "angle")
+    if angle is None:
+        return None
+    # Some gateways send port-side angles negative (-180..0); the sentence says 0-360.
+    if not -360.0 <= angle <= 360.0:
+        raise NmeaError("malformed", f"{fields[0]}: angle {angle} outside -360..360")
+    v = _wind_speed(fields, 3, fields[4])
+    if v is None:
+        return None
+    return Wind(wrap_2pi(math.radians(angle)), v, ref, t, port, "MWV")
+
+
+def _vwr_vwt(fields: list[str], t: float, port: str) -> Wind | None:
+    # $--VWR|VWT,angle,L|R,speed_kn,N,speed_m_s,M,speed_kmh,K (0-180 off the bow)
+    _need(fields, 4)
+    angle = _num(fields, 1, "angle")
+    if angle is None:
+        return None
+    side = fields[2]
+    if side not in ("L", "R"):
+        raise NmeaError("malformed", f"{fields[0]}: side {side!r}, expected L or R")
+    if not 0.0 <= angle <= 180.0:
+        raise NmeaError("malformed", f"{fields[0]}: angle {angle} outside 0-180")
+    v = None
+    # m/s first (no conversion), then knots, then km/h: whichever the instrument filled.
+    for i, unit in ((5, "M"), (3, "N"), (7, "K")):
+        if i < len(fields) and fields[i]:
+            v = _wind_speed(fields, i, unit)
+            break
+    if v is None:
+        return None
+    bow = math.radians(angle if side == "R" else 360.0 - angle)
+    sentence: Literal["VWR", "VWT"] = "VWR" if fields[0][2:] == "VWR" else "VWT"
+    return Wind(wrap_2pi(bow), v, "R" if sentence == "VWR" else "T", t, port, sentence)
+
+
+def _mwd(fields: list[str], t: float, port: str) -> Wind | None:
+    # $--MWD,dir_true,T,dir_mag,M,speed_kn,N,speed_m_s,M (where the true wind comes from)
+    _need(fields, 6)
+    direction = _num(fields, 1, "true direction")
+    if direction is None:
+        # Only the magnetic direction: without the variation it says nothing usable here.
+        return None
+    if fields[2] != "T":
+        raise NmeaError("malformed", f"{fields[0]}: direction reference {fields[2]!r}, expected T")
+    if not 0.0 <= direction <= 360.0:
+        raise NmeaError("malformed", f"{fields[0]}: direction {direction} outside 0-360")
+    v = None
+    for i, unit in ((7, "M"), (5, "N")):
+        if i < len(fields) and fields[i]:
+            v = _wind_speed(fields, i, unit)
+            break
+    if v is None:
+        return None
+    return Wind(wrap_2pi(math.radians(direction)), v, "N", t, port, "MWD")
 
 
 def _vbw(fields: list[str], t: float, port: str) -> WaterSpeed | None:
@@ -310,11 +393,11 @@ def _dpt(fields: list[str], t: float, port: str) -> Depth | None:
     off = _num(fields, 2, "offset")
     if off is not None and abs(off) > MAX_OFFSET_M:
         raise NmeaError("malformed", f"{fields[0]}: offset {off} m out of range")
-    return Depth(_depth_limit(d, fields), t, port, 0.0 if off is None else off)
+    return Depth(_depth_limit(d, fields), t, port, 0.0 if off is None else off, sentence="DPT")
 
 
-def _dbt(fields: list[str], t: float, port: str) -> Depth | None:
-    # $--DBT,feet,f,metres,M,fathoms,F; metres preferred, feet/fathoms for older sounders
+def _feet_metres_fathoms(fields: list[str]) -> float | None:
+    """Depth from a DBT/DBS/DBK body (feet,f,metres,M,fathoms,F); metres preferred."""
     _need(fields, 3)
     m = _num(fields, 3, "depth (m)")
     if m is None:
@@ -326,13 +409,30 @@ def _dbt(fields: list[str], t: float, port: str) -> Depth | None:
             if fa is None:
                 return None
             m = fa * FATHOM_M
-    return Depth(_depth_limit(m, fields), t, port)
+    return _depth_limit(m, fields)
 
 
-_HANDLERS: Final[dict[str, Callable[[list[str], float, str], Reading | None]]] = {
+def _depth_below(datum: DepthDatum, sentence: Literal["DBT", "DBS", "DBK"]) -> _Handler:
+    def parse(fields: list[str], t: float, port: str) -> Depth | None:
+        m = _feet_metres_fathoms(fields)
+        if m is None:
+            return None
+        return Depth(m, t, port, datum=datum, sentence=sentence)
+
+    return parse
+
+
+_Handler = Callable[[list[str], float, str], Reading | None]
+
+_HANDLERS: Final[dict[str, _Handler]] = {
     "MWV": _mwv,
+    "VWR": _vwr_vwt,
+    "VWT": _vwr_vwt,
+    "MWD": _mwd,
     "VBW": _vbw,
     "VHW": _vhw,
     "DPT": _dpt,
-    "DBT": _dbt,
+    "DBT": _depth_below("transducer", "DBT"),
+    "DBS": _depth_below("surface", "DBS"),
+    "DBK": _depth_below("keel", "DBK"),
 }

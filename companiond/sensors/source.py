@@ -35,7 +35,13 @@ import serial_asyncio_fast
 
 from companiond.aio import stop_task
 from companiond.config import SensorConfig
-from companiond.sensors.nmea import ErrorKind, LineFramer, NmeaError, parse_sentence
+from companiond.sensors.nmea import (
+    ErrorKind,
+    LineFramer,
+    NmeaError,
+    parse_sentence,
+    sentence_type,
+)
 from companiond.sensors.readings import Reading
 
 log = logging.getLogger(__name__)
@@ -68,6 +74,9 @@ class PortCounters:
     open_failures: int = 0
     last_error: str | None = None  # the latest open or read failure, for people
     last_reading: float | None = None  # last delivered reading
+    # Lines with a valid checksum by sentence type (`MWV`, `GGA`, `VDM`, `PGRMZ`), read or not.
+    sentences: dict[str, int] = dataclasses.field(default_factory=dict)
+    unknown_types: tuple[str, ...] = ()  # the types among them companiond does not read
 
     def as_dict(self) -> dict[str, Any]:
         """The counters as a JSON-ready dict."""
@@ -86,6 +95,8 @@ class LineCounter:
         self.errors: dict[ErrorKind, int] = dict.fromkeys(get_args(ErrorKind), 0)
         self.last_seen: float | None = None
         self.last_reading: float | None = None
+        self.sentences: dict[str, int] = {}
+        self.unknown_types: set[str] = set()
         self._warned: set[ErrorKind] = set()
         self._sink_failed = False
 
@@ -100,13 +111,23 @@ class LineCounter:
                 reading = parse_sentence(line, t, self.port)
             except NmeaError as exc:
                 self.count_error(exc.kind, str(exc), line)
+                if exc.kind in ("unknown", "malformed"):
+                    kind = self._count_type(line)
+                    if exc.kind == "unknown":
+                        self.unknown_types.add(kind)
                 continue
+            self._count_type(line)
             if reading is None:
                 self.no_data += 1
                 continue
             self.parsed += 1
             self.last_reading = t
             self._deliver(reading)
+
+    def _count_type(self, line: bytes) -> str:
+        kind = sentence_type(line)
+        self.sentences[kind] = self.sentences.get(kind, 0) + 1
+        return kind
 
     def count_error(self, kind: ErrorKind, message: str, line: bytes = b"") -> None:
         """Count one bad line; the first of each kind per port is logged as a warning."""
@@ -151,6 +172,8 @@ class LineCounter:
             open_failures=open_failures,
             last_error=last_error,
             last_reading=self.last_reading,
+            sentences=dict(self.sentences),
+            unknown_types=tuple(sorted(self.unknown_types)),
         )
 
     def _deliver(self, reading: Reading) -> None:
