@@ -122,6 +122,10 @@ class ControlConfig(_Section):
     forcemap: Path | None = None
     # Time constant of the force estimate's low-pass filter.
     force_tau_s: PositiveFloat = 5.0
+    # What the instruments' true wind (MWV T, VWT, MWD) is relative to: "water" (computed
+    # from a paddle wheel, most instruments) or "ground" (from GNSS). Used only where no
+    # apparent wind comes in; see companiond/control/forces.py.
+    true_wind_reference: Literal["water", "ground"] = "water"
     cruise_speed_m_s: PositiveFloat = 3.0
     min_speed_m_s: PositiveFloat = 0.5
     max_speed_m_s: PositiveFloat = 5.0

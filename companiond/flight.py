@@ -195,7 +195,9 @@ class Flight:
         self.vehicle = vehicle or Vehicle(settings.vehicle, rate_hz=c.rate_hz)
         self.hub = hub or SensorHub(settings.sensors)
         self.reactive = ReactiveCorrector(
-            ForceEstimator(ForceParams(tau_s=c.force_tau_s)),
+            ForceEstimator(
+                ForceParams(tau_s=c.force_tau_s, true_wind_reference=c.true_wind_reference)
+            ),
             self._model,
             vehicle_state=self.vehicle.snapshot,
         )

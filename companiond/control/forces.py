@@ -12,7 +12,17 @@ Vector triangles (all vectors are motion vectors in NED, m/s; see `companiond.ge
 
       true_air = body_to_ned(-S cos a, -S sin a, heading) + v_og
 
-  MWV ``T`` ("theoretical": true wind, angle still relative to the bow) skips the addition.
+  True wind (MWV ``T`` and VWT, angle from the bow; MWD, direction from true north) is used
+  only where no apparent wind is coming in (apparent wind plus the GNSS velocity needs no
+  assumption). Instruments compute true wind over the *water* (from the paddle wheel) or
+  over the *ground* (from GNSS); `ForceParams.true_wind_reference` (config
+  `control.true_wind_reference`) says which. Over ground it is the air motion already.
+  Over water it is referred to the ground with the boat's water velocity the instrument
+  used, from the latest VBW/VHW reading::
+
+      true_air = true_air_over_water + v_og - body_to_ned(forward, starboard, heading)
+
+  and without a recent water-speed reading it is refused with that reason.
 * Current. VBW gives the hull's velocity through the water (forward, starboard). The water
   moves at ``current = v_og - body_to_ned(forward, starboard, heading)``. VHW gives only the
   forward part, so only the along-hull component of the current is observable:
@@ -40,7 +50,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from companiond import geo
 from companiond.sensors.readings import WaterSpeed, Wind
@@ -77,6 +87,9 @@ class ForceParams:
     max_water_m_s: float = 15.0
     # A vehicle velocity over ground beyond this is a broken estimate, not a boat (m/s).
     max_ground_speed_m_s: float = 30.0
+    # What the instruments' true wind (MWV T, VWT, MWD) is relative to; config
+    # `control.true_wind_reference`. Only used where no apparent wind comes in.
+    true_wind_reference: Literal["water", "ground"] = "water"
 
     def __post_init__(self) -> None:
         for name in (
@@ -91,6 +104,11 @@ class ForceParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ForceParams.{name} must be finite and positive, got {value}")
+        if self.true_wind_reference not in ("water", "ground"):
+            raise ValueError(
+                "ForceParams.true_wind_reference must be 'water' or 'ground', "
+                f"got {self.true_wind_reference!r}"
+            )
         if self.reinit_after < 1 or self.warmup_samples < 1 or self.min_samples < 1:
             raise ValueError(
                 "ForceParams.reinit_after, warmup_samples and min_samples must be at least 1"
@@ -112,6 +130,8 @@ class ForceEstimate:
     wind_sigma_m_s: float | None  # 1-sigma per-axis uncertainty of the filtered vector
     current_sigma_m_s: float | None
     reason: str | None  # why something is absent, None when all is present
+    # Where the wind came from: "apparent", "true over water" or "true over ground".
+    wind_source: str | None = None
 
     @property
     def wind_speed_m_s(self) -> float | None:
@@ -155,6 +175,7 @@ class ForceEstimate:
             "wind_sigma_m_s": self.wind_sigma_m_s,
             "current_sigma_m_s": self.current_sigma_m_s,
             "reason": self.reason,
+            "wind_source": self.wind_source,
             "wind_speed_m_s": self.wind_speed_m_s,
             "wind_from_deg": self.wind_from_deg,
             "current_speed_m_s": self.current_speed_m_s,
@@ -181,17 +202,22 @@ class ForceEstimate:
             wind_sigma_m_s=opt("wind_sigma_m_s"),
             current_sigma_m_s=opt("current_sigma_m_s"),
             reason=d.get("reason"),
+            wind_source=d.get("wind_source"),
         )
 
 
 def true_wind(reading: Wind, vel_n: float, vel_e: float, heading_rad: float) -> tuple[float, float]:
-    """The true air-motion vector (N, E) of an MWV reading on a boat moving at (vel_n, vel_e)."""
-    # The angle is where the air comes FROM, so its motion relative to the hull points back.
-    rel_n, rel_e = geo.body_to_ned(
-        -reading.speed_m_s * math.cos(reading.angle_rad),
-        -reading.speed_m_s * math.sin(reading.angle_rad),
-        heading_rad,
-    )
+    """The air-motion vector (N, E) of a wind reading on a boat moving at (vel_n, vel_e).
+
+    Apparent (R) wind becomes the air motion over ground; true wind (T, N) is returned as the
+    instrument gives it, in NED, over whatever it was referred to (see the module doc).
+    """
+    # The angle is where the air comes FROM, so its motion points the other way.
+    back_n = -reading.speed_m_s * math.cos(reading.angle_rad)
+    back_e = -reading.speed_m_s * math.sin(reading.angle_rad)
+    if reading.reference == "N":
+        return back_n, back_e
+    rel_n, rel_e = geo.body_to_ned(back_n, back_e, heading_rad)
     if reading.reference == "T":
         return rel_n, rel_e
     return rel_n + vel_n, rel_e + vel_e
@@ -318,6 +344,9 @@ class ForceEstimator:
         self._water_full = self._new_filter(self.params.current_sigma_floor_m_s)
         self._water_along = self._new_filter(self.params.current_sigma_floor_m_s)
         self._wind_seen: float | None = None
+        self._apparent_seen: float | None = None  # last accepted apparent-wind reading
+        self._last_water: WaterSpeed | None = None  # for referring true wind to the ground
+        self._wind_source: str | None = None
         self._water_seen: float | None = None
         self._wind_problem: str | None = None
         self._water_problem: str | None = None
@@ -348,7 +377,14 @@ class ForceEstimator:
         }
 
     def update_wind(self, reading: Wind, vel_n: float, vel_e: float, heading_rad: float) -> bool:
-        """Fold in one MWV reading; return True when accepted."""
+        """Fold in one wind reading (apparent, or true where no apparent comes); True if used."""
+        true = reading.reference != "R"
+        recent_apparent = (
+            self._apparent_seen is not None
+            and reading.t - self._apparent_seen <= self.params.max_age_s
+        )
+        if true and recent_apparent:
+            return False  # apparent wind is coming in: it needs no reference assumption
         self._wind_seen = reading.t
         if not _finite(reading.angle_rad, reading.speed_m_s, reading.t):
             self._wind_problem = "wind reading not finite"
@@ -356,15 +392,37 @@ class ForceEstimator:
         if not 0.0 <= reading.speed_m_s <= self.params.max_wind_m_s:
             self._wind_problem = f"wind speed {reading.speed_m_s:.1f} m/s out of range"
             return False
-        if reading.reference == "R" and not self._motion_ok(vel_n, vel_e, heading_rad):
+        over_water = true and self.params.true_wind_reference == "water"
+        if (reading.reference == "R" or over_water) and not self._motion_ok(
+            vel_n, vel_e, heading_rad
+        ):
             self._wind_problem = "vehicle velocity or heading unknown"
             return False
         if reading.reference == "T" and not math.isfinite(heading_rad):
             self._wind_problem = "vehicle heading unknown"
             return False
         wn, we = true_wind(reading, vel_n, vel_e, heading_rad)
+        source = "apparent"
+        if true:
+            source = f"true over {self.params.true_wind_reference}"
+        if over_water:
+            water = self._last_water
+            if water is None or abs(reading.t - water.t) > self.params.max_age_s:
+                self._wind_problem = (
+                    f"true wind ({reading.sentence}) is over the water "
+                    "(control.true_wind_reference) but no recent VBW/VHW reading refers it "
+                    "to the ground"
+                )
+                return False
+            tw_n, tw_e = geo.body_to_ned(
+                water.longitudinal_m_s, water.transverse_m_s or 0.0, heading_rad
+            )
+            wn, we = wn + vel_n - tw_n, we + vel_e - tw_e
         if self._wind.update(reading.t, wn, we):
             self._wind_problem = None
+            self._wind_source = source
+            if not true:
+                self._apparent_seen = reading.t
             return True
         self._wind_problem = "wind readings rejected as outliers"
         return False
@@ -383,6 +441,7 @@ class ForceEstimator:
         if max(abs(v) for v in values[:1] + values[2:]) > self.params.max_water_m_s:
             self._water_problem = "water speed out of range"
             return False
+        self._last_water = reading
         if not self._motion_ok(vel_n, vel_e, heading_rad):
             self._water_problem = "vehicle velocity or heading unknown"
             return False
@@ -462,4 +521,5 @@ class ForceEstimator:
             wind_sigma_m_s=self._wind.sigma if wind_ok else None,
             current_sigma_m_s=current_filter.sigma if current_ok else None,
             reason="; ".join(reasons) if reasons else None,
+            wind_source=self._wind_source if wind_ok else None,
         )

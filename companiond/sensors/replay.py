@@ -7,12 +7,24 @@ Log format (text, ASCII, one sentence per line)::
     1734200000.375 weathershield $VWVBW,1.20,0.10,A,,,V*57
     $SDDPT,4.5,0.3*55
 
-- `<unix_time_s> <sentence>`: the receive time (seconds, any decimals) and the line as it came
-  off the wire, without its terminator;
-- `<unix_time_s> <port> <sentence>`: the same with the port name it came from (what
+- `<time> <sentence>`: the receive time and the line as it came off the wire, without its
+  terminator;
+- `<time> <port> <sentence>`: the same with the port name it came from (what
   `NmeaLogWriter` writes), so one file can hold several instruments;
 - a bare `<sentence>`: no time; such lines are spaced at `nominal_rate_hz` after the previous
-  line (handy for sentences pasted from a manual).
+  line (handy for sentences pasted from a manual, or a gateway's raw dump).
+
+The capture formats of the common loggers are read too, line by line, and `detected` says
+which were seen (`companiond nmea replay` prints it):
+
+- the time as Unix seconds (`1734200000.125`) or milliseconds (`1734200000125`: a value
+  past 1e11 cannot be seconds, that is the year 5138), or ISO-8601
+  (`2024-07-15T13:09:48.746+0000`, `...+00:00`, `...Z`, or no zone for UTC; a space between
+  date and time works too);
+- a TAB or spaces between time, port and sentence;
+- an NMEA 4.10 tag block before the sentence (`\\s:GPS1,c:1734200000*hh\\$GPGGA,...`): its
+  checksum is verified (a bad one drops the line, counted as `checksum`), and its `c:` time
+  is used when the line has no time of its own.
 
 `ReplaySource` plays such a file at real speed (`speed=1`), faster (`speed=10`) or as fast as
 possible (`speed=None`), through the same `parse_sentence` and counters as a live port, into
@@ -35,17 +47,71 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import re
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
 
+from companiond.sensors.nmea import checksum
 from companiond.sensors.source import LineCounter, PortCounters, ReadingSink
 
 log = logging.getLogger(__name__)
 
 # How many lines an unpaced replay handles before letting other tasks run.
 _BATCH = 256
+
+# A Unix time this large is in milliseconds: as seconds it would be past the year 5000.
+_MS_THRESHOLD = 1e11
+
+_ISO = re.compile(
+    rb"\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}:\d{2}(?:[.,]\d+)?(?:Z|[+-]\d{2}(?::?\d{2})?)?"
+)
+
+# What `detected` counts, and how `describe_formats` names it.
+FORMAT_NAMES = {
+    "bare": "sentences without a time",
+    "unix_s": "Unix times in seconds",
+    "unix_ms": "Unix times in milliseconds",
+    "iso8601": "ISO-8601 times",
+    "tag_block": "NMEA 4.10 tag blocks",
+    "tag_block_time": "times from tag blocks (c:)",
+    "tab": "TAB-separated",
+    "space": "space-separated",
+    "port": "port names",
+}
+
+
+def describe_formats(detected: dict[str, int]) -> str:
+    """A one-line, human account of the capture formats seen (`detected` of a replay)."""
+    parts = [
+        f"{FORMAT_NAMES[k]} ({n} line{'s' if n > 1 else ''})" for k, n in detected.items() if n
+    ]
+    return "; ".join(parts) if parts else "nothing recognisable"
+
+
+def _unix_time(token: bytes) -> tuple[float, str] | None:
+    """A Unix time in seconds or milliseconds, and which; None when it is not one."""
+    try:
+        v = float(token)
+    except ValueError:
+        return None
+    if not math.isfinite(v) or v < 0:
+        return None
+    if v >= _MS_THRESHOLD:
+        return v / 1000.0, "unix_ms"
+    return v, "unix_s"
+
+
+def _iso_time(text: bytes) -> float | None:
+    try:
+        dt = datetime.fromisoformat(text.decode("ascii"))
+    except ValueError:
+        return None
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=UTC)  # loggers that write no zone write UTC
+    return dt.timestamp()
 
 
 class ReplaySource:
@@ -76,6 +142,8 @@ class ReplaySource:
         self.repeat = repeat
         self._counters: dict[str, LineCounter] = {}
         self.replayed = 0  # lines handed to the parser
+        # Capture formats seen in the last pass, in lines (see FORMAT_NAMES).
+        self.detected: dict[str, int] = {}
 
     def counters(self) -> dict[str, PortCounters]:
         """Counters per port name seen in the log (same meaning as a live port's)."""
@@ -98,6 +166,7 @@ class ReplaySource:
                 return
 
     async def _play(self, lines: list[bytes]) -> None:
+        self.detected = {}
         start = time.monotonic()
         log_t0: float | None = None
         prev_ts: float | None = None
@@ -134,25 +203,93 @@ class ReplaySource:
         line = raw.strip()
         if not line or line.startswith(b"#"):
             return None
-        if line[:1] in (b"$", b"!"):
-            return None, self.port, line
-        head, _, rest = line.partition(b" ")
-        try:
-            ts = float(head)
-        except ValueError:
-            ts = math.nan
-        if not math.isfinite(ts):
+        where = f"{self.path}:{lineno}"
+        start = _sentence_start(line)
+        if start < 0:
             self._counter(self.port).count_error(
-                "malformed", f"{self.path}:{lineno}: {head[:30]!r} is not a Unix time", raw
+                "malformed", f"{where}: no sentence (nothing starts with '$', '!' or '\\')", raw
             )
             return None
-        rest = rest.lstrip()
+        head, body = line[:start], line[start:]
+        ts: float | None = None
         port = self.port
-        if rest[:1] not in (b"$", b"!"):
-            name, _, rest = rest.partition(b" ")
-            port = name.decode("ascii", "replace") or self.port
-            rest = rest.lstrip()
-        return ts, port, rest
+        if head.strip():
+            parsed = self._head(head, where, raw)
+            if parsed is None:
+                return None
+            ts, port = parsed
+        if body[:1] == b"\\":
+            tagged = self._tag_block(body, where, raw, port)
+            if tagged is None:
+                return None
+            tag_ts, body = tagged
+            if ts is None and tag_ts is not None:
+                ts = tag_ts
+                self._seen("tag_block_time")
+        if ts is None:
+            self._seen("bare")
+        return ts, port, body
+
+    def _seen(self, kind: str) -> None:
+        self.detected[kind] = self.detected.get(kind, 0) + 1
+
+    def _head(self, head: bytes, where: str, raw: bytes) -> tuple[float, str] | None:
+        """(Unix time, port) from what precedes the sentence; None (counted) when unreadable."""
+        iso = _ISO.match(head)
+        ts: float | None = None
+        if iso is not None:
+            ts = _iso_time(iso.group())
+            rest = head[iso.end() :]
+            kind = "iso8601"
+        else:
+            head = head.lstrip()
+            token = head.split(None, 1)[0]
+            rest = head[len(token) :]
+            unix = _unix_time(token)
+            if unix is not None:
+                ts, kind = unix
+        if ts is None:
+            self._counter(self.port).count_error(
+                "malformed", f"{where}: {head.strip()[:30]!r} is not a Unix or ISO-8601 time", raw
+            )
+            return None
+        self._seen(kind)
+        self._seen("tab" if rest[:1] == b"\t" else "space")
+        name = rest.strip()
+        if name:
+            self._seen("port")
+        return ts, name.decode("ascii", "replace") or self.port
+
+    def _tag_block(
+        self, body: bytes, where: str, raw: bytes, port: str
+    ) -> tuple[float | None, bytes] | None:
+        """(its c: time or None, the sentence after it); None (counted) when it is damaged."""
+        self._seen("tag_block")
+        end = body.find(b"\\", 1)
+        star = body.rfind(b"*", 1, end)
+        if end < 0 or star < 0:
+            self._counter(port).count_error("malformed", f"{where}: unterminated tag block", raw)
+            return None
+        content, given = body[1:star], body[star + 1 : end].decode("ascii", "replace")
+        want = checksum(content)
+        if given.upper() != f"{want:02X}":
+            self._counter(port).count_error(
+                "checksum", f"{where}: tag block checksum {given!r} should be {want:02X}", raw
+            )
+            return None
+        ts: float | None = None
+        for field in content.split(b","):
+            if field.startswith(b"c:"):
+                unix = _unix_time(field[2:])
+                if unix is not None:
+                    ts = unix[0]
+        return ts, body[end + 1 :]
+
+
+def _sentence_start(line: bytes) -> int:
+    """Index of the first `$`, `!` or tag-block `\\` of a log line, -1 when there is none."""
+    found = [i for i in (line.find(b"$"), line.find(b"!"), line.find(b"\\")) if i >= 0]
+    return min(found) if found else -1
 
 
 class NmeaLogWriter:

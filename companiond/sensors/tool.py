@@ -16,7 +16,7 @@ from typing import TextIO
 from companiond.config import ConfigError, SensorConfig, load_settings
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.readings import Reading
-from companiond.sensors.replay import NmeaLogWriter, ReplaySource
+from companiond.sensors.replay import NmeaLogWriter, ReplaySource, describe_formats
 from companiond.sensors.source import PortCounters
 
 log = logging.getLogger(__name__)
@@ -54,11 +54,11 @@ async def record(
 
 async def replay(
     path: Path, speed: float | None, out: TextIO, *, repeat: bool = False
-) -> dict[str, PortCounters]:
-    """Replay a log, printing each reading as a JSON line; returns the counters per port."""
+) -> tuple[dict[str, PortCounters], dict[str, int]]:
+    """Replay a log, printing each reading as a JSON line; the counters and formats seen."""
     src = ReplaySource(path, lambda r: print(reading_json(r), file=out), speed=speed, repeat=repeat)
     await src.run()
-    return src.counters()
+    return src.counters(), src.detected
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -91,11 +91,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """CLI handler of `nmea replay` (log, --speed or --fast, --repeat)."""
     speed = None if args.fast else args.speed
     try:
-        counters = asyncio.run(replay(args.log, speed, sys.stdout, repeat=args.repeat))
+        counters, detected = asyncio.run(replay(args.log, speed, sys.stdout, repeat=args.repeat))
     except KeyboardInterrupt:
         return 130
     except (OSError, ValueError) as exc:
         print(f"cannot replay {args.log}: {exc}", file=sys.stderr)
         return 1
+    print(f"{args.log}: detected {describe_formats(detected)}", file=sys.stderr)
     _summary(counters, sys.stderr)
     return 0

@@ -328,7 +328,7 @@ any_float = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([1e308, -1e308, 1e200])
 )
 reading_st = st.tuples(
-    st.sampled_from(["R", "T", "VBW", "VHW"]),
+    st.sampled_from(["R", "T", "N", "VBW", "VHW"]),
     any_float,
     any_float,
     st.floats(0.0, 2.0),
@@ -344,7 +344,7 @@ def test_any_input_gives_a_consistent_estimate_and_never_raises(
     t = 0.0
     for kind, x, y, dt, (vn, ve, h) in seq:
         t += dt
-        if kind in ("R", "T"):
+        if kind in ("R", "T", "N"):
             est.update_wind(Wind(x, y, kind, t, "p"), vn, ve, h)  # type: ignore[arg-type]
         else:
             est.update_water(WaterSpeed(x, y if kind == "VBW" else None, t, "p"), vn, ve, h)
@@ -356,3 +356,76 @@ def test_any_input_gives_a_consistent_estimate_and_never_raises(
         assert all((v is not None) == f.current_valid for v in cvalues)
         assert all(v is None or math.isfinite(v) for v in cvalues)
         assert (f.reason is None) == (f.wind_valid and f.current_valid)
+
+
+# -- true wind where only true wind is given --------------------------------------------
+
+
+def test_true_wind_over_ground_is_taken_as_given() -> None:
+    # VWT 90° off the port bow (270° relative), 5 m/s, heading north: air from the west.
+    est = ForceEstimator(ForceParams(true_wind_reference="ground"))
+    for t in (0.0, 0.5, 1.0):
+        assert est.update_wind(Wind(math.radians(270), 5.0, "T", t, "p", "VWT"), 3.0, 1.0, 0.0)
+    f = est.estimate(1.0)
+    assert f.wind_valid
+    assert f.wind_source == "true over ground"
+    assert (f.wind_n, f.wind_e) == pytest.approx((0.0, 5.0))
+
+
+def test_true_wind_over_water_is_referred_to_the_ground_with_the_water_speed() -> None:
+    # Heading north, 3 m/s through the water, a 1 m/s current to the east: over ground (3, 1).
+    # Air from the west at 5 m/s over ground is 4 m/s over the water, which is what a
+    # paddle-wheel instrument reports: VWT 90° L, 4 m/s. Referred back: (0, 5) again.
+    est = ForceEstimator()  # the default reference is the water
+    assert est.params.true_wind_reference == "water"
+    v = (3.0, 1.0, 0.0)
+    for t in (0.0, 0.5, 1.0):
+        est.update_water(vbw(3.0, 0.0, t), *v)
+        assert est.update_wind(Wind(math.radians(270), 4.0, "T", t, "p", "VWT"), *v)
+    f = est.estimate(1.0)
+    assert f.wind_source == "true over water"
+    assert (f.wind_n, f.wind_e) == pytest.approx((0.0, 5.0))
+
+
+def test_true_wind_over_water_without_a_water_speed_is_refused_with_the_reason() -> None:
+    est = ForceEstimator()
+    for t in (0.0, 0.5, 1.0):
+        assert not est.update_wind(Wind(1.0, 4.0, "T", t, "p", "MWV"), 3.0, 1.0, 0.0)
+    f = est.estimate(1.0)
+    assert not f.wind_valid
+    assert f.reason is not None
+    assert "true_wind_reference" in f.reason
+    assert "VBW/VHW" in f.reason
+
+
+def test_mwd_direction_from_north_needs_no_heading_over_ground() -> None:
+    est = ForceEstimator(ForceParams(true_wind_reference="ground"))
+    for t in (0.0, 0.5, 1.0):
+        # From 270° (west) at 5 m/s: the air moves east; heading and velocity unknown.
+        assert est.update_wind(
+            Wind(math.radians(270), 5.0, "N", t, "p", "MWD"), math.nan, math.nan, math.nan
+        )
+    f = est.estimate(1.0)
+    assert (f.wind_n, f.wind_e) == pytest.approx((0.0, 5.0))
+    assert f.wind_from_deg == pytest.approx(270.0)
+
+
+def test_apparent_wind_wins_over_true_wind_while_it_comes_in() -> None:
+    est = ForceEstimator(ForceParams(true_wind_reference="ground"))
+    v = (0.0, 0.0, 0.0)
+    for t in (0.0, 0.5, 1.0):
+        assert est.update_wind(wind(0, 4.0, t), *v)  # from the north, boat at rest
+        assert not est.update_wind(Wind(math.pi, 9.0, "T", t, "p", "MWV"), *v)
+    f = est.estimate(1.0)
+    assert f.wind_source == "apparent"
+    assert (f.wind_n, f.wind_e) == pytest.approx((-4.0, 0.0))
+    # Once the apparent wind has been silent past max_age_s, true wind is used.
+    later = [5.0 + 0.5 * i for i in range(4)]
+    for t in later:
+        assert est.update_wind(Wind(math.pi, 9.0, "T", t, "p", "MWV"), *v)
+    assert est.estimate(later[-1]).wind_source == "true over ground"
+
+
+def test_true_wind_reference_must_be_water_or_ground() -> None:
+    with pytest.raises(ValueError, match="water' or 'ground"):
+        ForceParams(true_wind_reference="air")  # type: ignore[arg-type]
