@@ -127,6 +127,8 @@ class FlightAdapter:
             request = resolve_mission(command.mission, self.settings.control)
             flight = self._require_flight("start a mission")
             mission = flight.build_mission(request.waypoints, speed_m_s=request.speed_m_s)
+            if request.leg_speeds is not None:
+                mission.set_leg_speeds(request.leg_speeds)
             mission_id = await flight.start_mission(mission, request.control_mode)
             self._mission_commands[mission_id] = command.id
             return Result.success(
@@ -138,6 +140,7 @@ class FlightAdapter:
                 speed_m_s=request.speed_m_s,
                 control=request.control_mode,
                 **({"notes": request.notes} if request.notes else {}),
+                **({"leg_speeds_m_s": request.leg_speeds} if request.leg_speeds else {}),
             )
         if isinstance(command, MissionPause):
             await self._require_flight("pause").pause()

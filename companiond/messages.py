@@ -13,19 +13,14 @@ Unknown keys are refused (a typo must not pass silently). Every command is answe
 one `Result`: `{"id", "ok": true, "command", ...}` or `{"id", "ok": false, "error":
 {"code", "message"}}`; the codes are the slugs in `ErrorCode`.
 
-Of a QGroundControl plan, the `SimpleItem`s with command 16 (NAV_WAYPOINT, `params[4]`
-latitude, `params[5]` longitude) become the waypoints. DO_/CONDITION_ items (command
->= 112) and NAV_RETURN_TO_LAUNCH (20) are skipped and listed in the result's `notes`
-(the daemon always ends a mission in HOLD). Complex items (surveys, corridor scans,
-structure scans) and other NAV_ commands are refused with `unsupported_plan_item`: export
-the plan with its survey converted to waypoints ("Convert to simple items"), or send
-waypoints.
+A QGroundControl plan is read by `companiond.plans` (waypoints, surveys and corridor scans
+from their stored items, the older item format, DO_CHANGE_SPEED by leg); what it skips is
+listed in the result's `notes`, and what it refuses says which item and why.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -42,12 +37,7 @@ from pydantic import (
 )
 
 from companiond.config import ControlConfig, ControlMode
-from companiond.geo import valid_lat_lon
-
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
-# MAVLink numbers NAV_ commands below 112 (MAV_CMD_NAV_LAST = 95); 112+ are CONDITION_/DO_.
-_FIRST_NON_NAV_COMMAND = 112
+from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan
 
 MAX_ID_LENGTH = 128
 
@@ -326,79 +316,30 @@ class MissionRequest:
     speed_m_s: float
     control_mode: ControlMode
     notes: list[str] = field(default_factory=list)
-
-
-def _as_float(v: float) -> float:
-    # JSON integers are unbounded; one too large for a float is out of range anyway.
-    try:
-        return float(v)
-    except OverflowError:
-        return math.inf if v > 0 else -math.inf
+    # Speed of each leg where the plan changes it (DO_CHANGE_SPEED); None: speed_m_s throughout.
+    leg_speeds: list[float] | None = None
 
 
 def plan_waypoints(plan: dict[str, Any]) -> tuple[list[tuple[float, float]], list[str]]:
-    """The NAV_WAYPOINT (lat, lon) of a QGroundControl plan, and notes on skipped items."""
-    mission = plan.get("mission")
-    if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
-        raise CommandError(
-            ErrorCode.INVALID_PLAN,
-            "a QGroundControl plan needs 'mission': {'items': [...]} (is this a .plan file?)",
-        )
-    if plan.get("fileType", "Plan") != "Plan":
-        raise CommandError(
-            ErrorCode.INVALID_PLAN, f"fileType is {plan.get('fileType')!r}, expected 'Plan'"
-        )
-    waypoints: list[tuple[float, float]] = []
-    notes: list[str] = []
-    for i, item in enumerate(mission["items"]):
-        where = f"plan item {i}"
-        if not isinstance(item, dict):
-            raise CommandError(ErrorCode.INVALID_PLAN, f"{where} is not an object")
-        kind = item.get("type")
-        if kind == "ComplexItem":
-            raise CommandError(
-                ErrorCode.UNSUPPORTED_PLAN_ITEM,
-                f"{where} is a complex item ({item.get('complexItemType', 'unknown')}); "
-                "convert it to simple items in QGroundControl or send waypoints",
-            )
-        if kind != "SimpleItem":
-            raise CommandError(ErrorCode.INVALID_PLAN, f"{where} has unknown type {kind!r}")
-        command = item.get("command")
-        if not isinstance(command, int) or isinstance(command, bool):
-            raise CommandError(ErrorCode.INVALID_PLAN, f"{where} has no integer 'command'")
-        if command == MAV_CMD_NAV_WAYPOINT:
-            params = item.get("params")
-            if not isinstance(params, list) or len(params) < 6:
-                raise CommandError(ErrorCode.INVALID_PLAN, f"{where} needs 7 params")
-            lat, lon = params[4], params[5]
-            if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (lat, lon)):
-                raise CommandError(
-                    ErrorCode.INVALID_COORDINATE,
-                    f"{where} (NAV_WAYPOINT) has no numeric latitude/longitude in params[4..5]",
-                )
-            lat, lon = _as_float(lat), _as_float(lon)
-            if not valid_lat_lon(lat, lon):
-                raise CommandError(
-                    ErrorCode.INVALID_COORDINATE,
-                    f"{where} (NAV_WAYPOINT) has latitude {lat}, longitude {lon}: "
-                    "expected -90..90 and -180..180",
-                )
-            waypoints.append((lat, lon))
-        elif command == MAV_CMD_NAV_RETURN_TO_LAUNCH or command >= _FIRST_NON_NAV_COMMAND:
-            notes.append(f"{where}: MAV_CMD {command} skipped (the mission ends in HOLD)")
-        else:
-            raise CommandError(
-                ErrorCode.UNSUPPORTED_PLAN_ITEM,
-                f"{where} is NAV command {command}; only NAV_WAYPOINT (16) is flown",
-            )
-    return waypoints, notes
+    """The waypoints of a QGroundControl plan and notes on skipped items (see plans.py)."""
+    route = _read_plan(plan)
+    return route.waypoints, route.notes
+
+
+def _read_plan(plan: dict[str, Any]) -> PlanRoute:
+    try:
+        return read_plan(plan)
+    except PlanError as exc:
+        raise CommandError(exc.code, exc.message) from None
 
 
 def resolve_mission(spec: WaypointMission | PlanMission, control: ControlConfig) -> MissionRequest:
     """Waypoints, speed and control mode of a mission request, checked against the config."""
     notes: list[str] = []
+    route: PlanRoute | None = None
     if isinstance(spec, PlanMission):
-        waypoints, notes = plan_waypoints(spec.plan)
+        route = _read_plan(spec.plan)
+        waypoints, notes = route.waypoints, list(route.notes)
     else:
         waypoints = [(w.lat, w.lon) for w in spec.waypoints]
     speed = spec.speed_m_s if spec.speed_m_s is not None else control.cruise_speed_m_s
@@ -408,8 +349,21 @@ def resolve_mission(spec: WaypointMission | PlanMission, control: ControlConfig)
             f"speed_m_s {speed} is outside the configured limits "
             f"[{control.min_speed_m_s}, {control.max_speed_m_s}]",
         )
+    speeds: list[float] | None = None
+    if route is not None and route.speed_changes:
+        if spec.speed_m_s is not None:
+            notes.append(
+                f"speed_m_s {speed} given: the plan's DO_CHANGE_SPEED items are not applied"
+            )
+        else:
+            speeds, speed_notes = leg_speeds(
+                route, speed, control.min_speed_m_s, control.max_speed_m_s
+            )
+            notes += speed_notes
     mode: ControlMode = spec.control if spec.control is not None else control.mode
-    return MissionRequest(waypoints=waypoints, speed_m_s=speed, control_mode=mode, notes=notes)
+    return MissionRequest(
+        waypoints=waypoints, speed_m_s=speed, control_mode=mode, notes=notes, leg_speeds=speeds
+    )
 
 
 # --- telemetry and state ----------------------------------------------------------------

@@ -161,7 +161,8 @@ class Mission:
         self.waypoints: tuple[Waypoint, ...] = tuple(waypoints)
         self.legs: list[Leg] = list(legs)
         self.origin = origin
-        self.speed_m_s = speed_m_s
+        self._speed_m_s = speed_m_s
+        self._leg_speeds: tuple[float, ...] | None = None
         self.acceptance_radius_m = acceptance_radius_m
         self._state = MissionState.IDLE
         self._leg = 0
@@ -216,6 +217,32 @@ class Mission:
                 )
             legs.append(Leg(an, ae, bn, be, length))
         return cls(wps, legs, org, float(speed_m_s), acceptance_radius_m)
+
+    @property
+    def speed_m_s(self) -> float:
+        """The speed to fly now: the active leg's (a plan's DO_CHANGE_SPEED), else the mission's."""
+        if self._leg_speeds is not None:
+            return self._leg_speeds[min(self._leg, len(self._leg_speeds) - 1)]
+        return self._speed_m_s
+
+    def set_leg_speeds(self, speeds: Sequence[float]) -> None:
+        """Give each leg its own speed (m/s) before the start; raise MissionError if unfit."""
+        if self._state is not MissionState.IDLE:
+            raise MissionError("invalid_state", f"leg speeds of a mission that is {self._state}")
+        if len(speeds) != len(self.legs):
+            raise MissionError(
+                "invalid_speed", f"{len(speeds)} leg speeds for {len(self.legs)} legs"
+            )
+        for i, v in enumerate(speeds):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not (math.isfinite(v) and v > 0)
+            ):
+                raise MissionError(
+                    "invalid_speed", f"leg {i} speed must be finite and positive: {v!r}"
+                )
+        self._leg_speeds = tuple(float(v) for v in speeds)
 
     # -- life cycle -------------------------------------------------------------------
 
@@ -331,6 +358,7 @@ class Mission:
             "leg": self.active_leg,
             "n_legs": len(self.legs),
             "speed_m_s": self.speed_m_s,
+            "leg_speeds_m_s": None if self._leg_speeds is None else list(self._leg_speeds),
             "acceptance_radius_m": self.acceptance_radius_m,
             "origin": {"lat": self.origin.lat, "lon": self.origin.lon},
             "waypoints": [{"lat": w.lat, "lon": w.lon} for w in self.waypoints],

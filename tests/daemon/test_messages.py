@@ -117,8 +117,17 @@ def test_qgc_plan_waypoints_are_extracted_and_other_items_noted() -> None:
     ]
     waypoints, notes = plan_waypoints(_plan(items))
     assert waypoints == [(47.0, 8.0), (47.001, 8.0)]
-    assert len(notes) == 2
-    assert "178" in notes[0]
+    assert len(notes) == 1
+    assert "NAV_RETURN_TO_LAUNCH (20) skipped" in notes[0]
+    # The DO_CHANGE_SPEED is not a note but the first leg's speed.
+    control = ControlConfig(min_speed_m_s=1.0, cruise_speed_m_s=3.0, max_speed_m_s=4.0)
+    req = resolve_mission(PlanMission.model_validate({"plan": _plan(items)}), control)
+    assert req.speed_m_s == 3.0
+    assert req.leg_speeds == [2.0]
+    fixed = PlanMission.model_validate({"plan": _plan(items), "speed_m_s": 3.5})
+    req = resolve_mission(fixed, control)
+    assert req.leg_speeds is None
+    assert "not applied" in req.notes[-1]
 
 
 @pytest.mark.parametrize(
@@ -126,7 +135,9 @@ def test_qgc_plan_waypoints_are_extracted_and_other_items_noted() -> None:
     [
         ({"nothing": 1}, "invalid_plan"),
         (_plan([{"type": "ComplexItem", "complexItemType": "survey"}]), "unsupported_plan_item"),
-        (_plan([{"type": "SimpleItem", "command": 22, "params": [0] * 7}]),
+        (_plan([{"type": "SimpleItem", "command": 92, "params": [0] * 7}]),
+         "unsupported_plan_item"),
+        (_plan([{"type": "SimpleItem", "command": 177, "params": [1, 3, 0, 0, 0, 0, 0]}]),
          "unsupported_plan_item"),
         (_plan([_wp(91.0, 8.0)]), "invalid_coordinate"),
         (_plan([_wp(10**400, 8.0)]), "invalid_coordinate"),  # no float holds it
