@@ -285,7 +285,8 @@ async def test_sigterm_mid_mission_holds_says_offline_and_exits_0(
             })  # fmt: skip
             assert ok["ok"] is True, ok
             assert ok["waypoints"] == 2
-            assert len(ok["notes"]) == 2
+            assert len(ok["notes"]) == 1  # the RTL; the DO_CHANGE_SPEED sets leg 0
+            assert ok["leg_speeds_m_s"] == [3.0]
             await _until(lambda: (sim.last_truth() or {}).get("mode") == "OFFBOARD", 10, "OFF")
             health = _json(sub.on(f"{P}/state")[-1])["health"]
             assert health["sensors"]["gone"] == "disconnected"
