@@ -45,6 +45,7 @@ from companiond.messages import (
     MissionStart,
     Ping,
     Result,
+    SensorCountsOut,
     State,
     Telemetry,
     WindOut,
@@ -200,6 +201,7 @@ class FlightAdapter:
             xte_m=d["xte_m"],
             mission_state=d["mission_state"],
             battery_pct=None if battery is None else 100.0 * battery,
+            sensors={n: SensorCountsOut.of(c) for n, c in snap.sensors.items()} or None,
         )
 
     def state(self) -> State:
@@ -222,6 +224,8 @@ class FlightAdapter:
             armed=snap.vehicle.armed if snap.vehicle is not None else None,
             watchdog_tripped=snap.watchdog_tripped,
             sensors=dict(snap.sensor_status),
+            # Sentence types each port receives but companiond does not read (rarely changes).
+            sensor_unknown_types={n: list(c.unknown_types) for n, c in snap.sensors.items()},
             recorder_error=snap.recorder.error if snap.recorder is not None else None,
             effect_model=snap.effect_model.get("name"),
         )

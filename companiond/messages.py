@@ -38,6 +38,7 @@ from pydantic import (
 
 from companiond.config import ControlConfig, ControlMode
 from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan
+from companiond.sensors.source import PortCounters
 
 MAX_ID_LENGTH = 128
 
@@ -376,6 +377,29 @@ class WindOut(_Model):
     from_deg: float
 
 
+class SensorCountsOut(_Model):
+    """One instrument port's line counters since the daemon started."""
+
+    lines: int
+    parsed: int
+    no_data: int
+    unknown_sentence: int
+    bad_checksum: int
+    malformed: int
+
+    @classmethod
+    def of(cls, c: PortCounters) -> SensorCountsOut:
+        """The telemetry view of a port's counters."""
+        return cls(
+            lines=c.lines,
+            parsed=c.parsed,
+            no_data=c.no_data,
+            unknown_sentence=c.unknown_sentence,
+            bad_checksum=c.bad_checksum,
+            malformed=c.malformed,
+        )
+
+
 class CurrentOut(_Model):
     """Water current: speed and where it flows to."""
 
@@ -411,6 +435,7 @@ class Telemetry(_Model):
     xte_m: float | None = None
     mission_state: str | None = None
     battery_pct: float | None = None
+    sensors: dict[str, SensorCountsOut] | None = None  # by port name
 
     def to_json(self) -> bytes:
         """UTF-8 JSON; null stands for absent values (non-finite floats become null too)."""

@@ -66,6 +66,13 @@ async def test_a_qgc_survey_plan_flies_its_lanes_end_to_end(broker: Broker, tmp_
             )
             state = _json(sub.on(f"{P}/state")[-1])
             assert state["mission"]["state"] == "done", state
+            # The instrument counters are visible: types not read by name in the state,
+            # the counts in the telemetry.
+            assert state["health"]["sensor_unknown_types"] == {"sim": []}
+            tel = _json(sub.on(f"{P}/telemetry")[-1])
+            counts = tel["sensors"]["sim"]
+            assert counts["parsed"] > 0
+            assert counts["lines"] >= counts["parsed"] + counts["unknown_sentence"]
             await _until(lambda: (sim.last_truth() or {}).get("mode") == "HOLD", 10, "HOLD")
         track = [(r["lat"], r["lon"]) for r in sim.truth()]
     # The boat went by every lane end QGroundControl computed (the acceptance radius is 3 m;
