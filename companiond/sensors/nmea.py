@@ -175,13 +175,22 @@ def with_checksum(body: str, start: str = "$") -> str:
     return f"{start}{body}*{checksum(body):02X}"
 
 
-def sentence_type(line: bytes) -> str:
-    """The type of a framed line for the per-type counters: `MWV`, `VDM`, or `PGRMZ` (whole)."""
-    end = line.find(b",")
-    address = line[1:end] if end > 0 else line[1:6]
+def line_address(line: bytes) -> bytes:
+    """The address field of a framed line (`IIMWV`, `AIVDM`, `PGRMZ`), cheaply, unchecked."""
+    end = line.find(b",", 1, 16)
+    return line[1:end] if end > 0 else line[1:6]
+
+
+def address_type(address: bytes) -> str:
+    """The sentence type of an address for the per-type counters: `MWV`, `VDM`, `PGRMZ`."""
     if address[:1] == b"P" or len(address) != 5:
         return address.decode("ascii", "replace")
     return address[2:].decode("ascii", "replace")
+
+
+def sentence_type(line: bytes) -> str:
+    """The type of a framed line for the per-type counters: `MWV`, `VDM`, or `PGRMZ` (whole)."""
+    return address_type(line_address(line))
 
 
 def parse_sentence(line: bytes | str, t: float, port: str) -> Reading | None:

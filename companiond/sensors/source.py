@@ -39,8 +39,9 @@ from companiond.sensors.nmea import (
     ErrorKind,
     LineFramer,
     NmeaError,
+    address_type,
+    line_address,
     parse_sentence,
-    sentence_type,
 )
 from companiond.sensors.readings import Reading
 
@@ -95,8 +96,9 @@ class LineCounter:
         self.errors: dict[ErrorKind, int] = dict.fromkeys(get_args(ErrorKind), 0)
         self.last_seen: float | None = None
         self.last_reading: float | None = None
-        self.sentences: dict[str, int] = {}
-        self.unknown_types: set[str] = set()
+        # By raw address (talker included): cheap per line, turned into types on snapshot.
+        self._addresses: dict[bytes, int] = {}
+        self._unknown: set[bytes] = set()
         self._warned: set[ErrorKind] = set()
         self._sink_failed = False
 
@@ -112,11 +114,11 @@ class LineCounter:
             except NmeaError as exc:
                 self.count_error(exc.kind, str(exc), line)
                 if exc.kind in ("unknown", "malformed"):
-                    kind = self._count_type(line)
+                    address = self._count_address(line)
                     if exc.kind == "unknown":
-                        self.unknown_types.add(kind)
+                        self._unknown.add(address)
                 continue
-            self._count_type(line)
+            self._count_address(line)
             if reading is None:
                 self.no_data += 1
                 continue
@@ -124,10 +126,18 @@ class LineCounter:
             self.last_reading = t
             self._deliver(reading)
 
-    def _count_type(self, line: bytes) -> str:
-        kind = sentence_type(line)
-        self.sentences[kind] = self.sentences.get(kind, 0) + 1
-        return kind
+    def _count_address(self, line: bytes) -> bytes:
+        address = line_address(line)
+        self._addresses[address] = self._addresses.get(address, 0) + 1
+        return address
+
+    def sentences(self) -> dict[str, int]:
+        """Lines with a valid checksum by sentence type (any talker), read or not."""
+        out: dict[str, int] = {}
+        for address, n in self._addresses.items():
+            kind = address_type(address)
+            out[kind] = out.get(kind, 0) + n
+        return out
 
     def count_error(self, kind: ErrorKind, message: str, line: bytes = b"") -> None:
         """Count one bad line; the first of each kind per port is logged as a warning."""
@@ -172,8 +182,8 @@ class LineCounter:
             open_failures=open_failures,
             last_error=last_error,
             last_reading=self.last_reading,
-            sentences=dict(self.sentences),
-            unknown_types=tuple(sorted(self.unknown_types)),
+            sentences=self.sentences(),
+            unknown_types=tuple(sorted({address_type(a) for a in self._unknown})),
         )
 
     def _deliver(self, reading: Reading) -> None:

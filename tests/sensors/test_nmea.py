@@ -332,3 +332,40 @@ def test_framer_returns_exactly_the_sentences_sent(
             break
     out += f.feed(stream[i:])
     assert out == sentences
+
+
+@pytest.mark.parametrize(
+    ("body", "angle_deg"),
+    [
+        ("WIMWV,-12.0,R,5.0,M,A", 348.0),  # port side sent negative by some gateways
+        ("02MWV,327.6,R,1.89,N", 327.6),  # no status field (NMEA < 2.0, n2kd)
+        ("WIMWV,45.0,R,5.0,M,", 45.0),  # an empty status
+    ],
+)
+def test_mwv_dialects_are_read(body: str, angle_deg: float) -> None:
+    w = parse_sentence(with_checksum(body) + " ", T, PORT)  # and a space after the checksum
+    assert isinstance(w, Wind)
+    assert math.degrees(w.angle_rad) == pytest.approx(angle_deg)
+    assert w.sentence == "MWV"
+
+
+def test_vwr_vwt_mwd_dbs_dbk_map_to_readings() -> None:
+    vwr = parse_sentence("$IIVWR,063,L,04.6,N,,,,*78", T, PORT)
+    assert isinstance(vwr, Wind)
+    assert (vwr.reference, vwr.sentence) == ("R", "VWR")
+    assert math.degrees(vwr.angle_rad) == pytest.approx(297.0)  # 63° off the port bow
+    assert vwr.speed_m_s == pytest.approx(4.6 * KNOT_M_S)
+    vwt = parse_sentence(with_checksum("IIVWT,030.,R,10.1,N,05.2,M,018.7,K"), T, PORT)
+    assert isinstance(vwt, Wind)
+    assert (vwt.reference, vwt.speed_m_s) == ("T", 5.2)  # m/s preferred: no conversion
+    mwd = parse_sentence("$WIMWD,125.3,T,124.6,M,5.6,N,2.9,M*56", T, PORT)
+    assert isinstance(mwd, Wind)
+    assert (mwd.reference, mwd.speed_m_s) == ("N", 2.9)
+    assert math.degrees(mwd.angle_rad) == pytest.approx(125.3)
+    dbs = parse_sentence("$23DBS,01.9,f,0.58,M,00.3,F*21", T, PORT)
+    assert isinstance(dbs, Depth)
+    assert (dbs.depth_m, dbs.datum, dbs.sentence) == (0.58, "surface", "DBS")
+    dbk = parse_sentence(with_checksum("IIDBK,035.53,f,,M,,F"), T, PORT)
+    assert isinstance(dbk, Depth)
+    assert dbk.datum == "keel"
+    assert dbk.depth_m == pytest.approx(35.53 * 0.3048)  # feet when metres are empty

@@ -12,7 +12,7 @@ from companiond.config import SensorConfig
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.nmea import with_checksum
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
-from companiond.sensors.replay import NmeaLogWriter, ReplaySource
+from companiond.sensors.replay import NmeaLogWriter, ReplaySource, describe_formats
 from tests.sensors.conftest import Pty, wait_for
 
 LOG = """\
@@ -105,3 +105,36 @@ async def test_record_a_live_port_then_replay_it_into_a_hub(
     depth = replay_hub.latest_depth(now=got[-1].t)
     assert depth is not None
     assert depth.depth_m == 7.5
+
+
+@pytest.mark.parametrize(
+    ("stamp", "unix"),
+    [
+        ("2024-07-15T13:09:48.746+0000", 1721048988.746),
+        ("2023-09-02T12:41:35.168370+00:00", 1693658495.16837),
+        ("2024-07-15T15:09:48Z", 1721056188.0),
+        ("2024-07-15 13:09:48.500", 1721048988.5),  # a space, no zone: UTC
+        ("2024-07-15T15:09:48+02:00", 1721048988.0),
+        ("1721048988746", 1721048988.746),  # milliseconds
+        ("1721048988.746", 1721048988.746),  # seconds
+    ],
+)
+async def test_capture_time_stamps_of_the_common_loggers(
+    stamp: str, unix: float, tmp_path: Path
+) -> None:
+    path = tmp_path / "stamps.log"
+    # The next line is stamped in Unix seconds, 1 s later: the interval shows the first
+    # stamp was read as the right instant.
+    path.write_text(
+        f"{stamp}\t$WIMWV,214.8,R,0.1,K,A*28\n{unix + 1.0:.6f}\t$WIMWV,214.8,R,0.1,K,A*28\n"
+    )
+    got: list[Reading] = []
+    src = ReplaySource(path, got.append, speed=None)
+    await src.run()
+    assert len(got) == 2
+    assert got[1].t - got[0].t == pytest.approx(1.0, abs=1e-6)
+    assert "TAB-separated (2 lines)" in describe_formats(src.detected)
+
+
+def test_describe_formats_of_nothing() -> None:
+    assert describe_formats({}) == "nothing recognisable"
