@@ -257,3 +257,36 @@ def test_advance_leg_ends_the_active_leg_on_request() -> None:
     m.advance_leg()
     assert m.state is MissionState.DONE
     assert m.update(0.0, 100.0).leg_changed
+
+
+def test_leg_speeds_follow_the_active_leg() -> None:
+    m = build()
+    m.set_leg_speeds([2.0, 4.0, 1.5])
+    assert m.as_dict()["leg_speeds_m_s"] == [2.0, 4.0, 1.5]
+    m.start()
+    assert m.speed_m_s == 2.0
+    m.update(*ORIGIN.to_ned(*wp(100, 0)))  # at the end of leg 0
+    assert m.active_leg == 1
+    assert m.speed_m_s == 4.0
+    m.advance_leg()
+    assert m.speed_m_s == 1.5
+    m.advance_leg()
+    assert m.state is MissionState.DONE
+    assert m.speed_m_s == 1.5  # the last leg's, once done
+    assert build().speed_m_s == 3.0  # without leg speeds: the mission's
+
+
+@pytest.mark.parametrize(
+    ("speeds", "code"),
+    [([2.0, 4.0], "invalid_speed"), ([2.0, 0.0, 1.0], "invalid_speed"),
+     ([2.0, math.nan, 1.0], "invalid_speed"), ([2.0, True, 1.0], "invalid_speed")],
+)  # fmt: skip
+def test_bad_leg_speeds_are_refused(speeds: list[float], code: str) -> None:
+    with pytest.raises(MissionError) as info:
+        build().set_leg_speeds(speeds)
+    assert info.value.code == code
+    started = build()
+    started.start()
+    with pytest.raises(MissionError) as late:
+        started.set_leg_speeds([1.0, 1.0, 1.0])
+    assert late.value.code == "invalid_state"
