@@ -46,6 +46,7 @@ from companiond.messages import (
     MissionStart,
     Ping,
     Result,
+    SensorCountsOut,
     State,
     Telemetry,
     WindOut,
@@ -129,6 +130,8 @@ class FlightAdapter:
             request = resolve_mission(command.mission, self.settings.control)
             flight = self._require_flight("start a mission")
             mission = flight.build_mission(request.waypoints, speed_m_s=request.speed_m_s)
+            if request.leg_speeds is not None:
+                mission.set_leg_speeds(request.leg_speeds)
             mission_id = await flight.start_mission(
                 mission, request.control_mode, force=command.force
             )
@@ -142,6 +145,7 @@ class FlightAdapter:
                 speed_m_s=request.speed_m_s,
                 control=request.control_mode,
                 **({"notes": request.notes} if request.notes else {}),
+                **({"leg_speeds_m_s": request.leg_speeds} if request.leg_speeds else {}),
             )
         if isinstance(command, MissionPause):
             await self._require_flight("pause").pause()
@@ -207,6 +211,7 @@ class FlightAdapter:
             failsafe=_failsafe_action(d["failsafe"]),
             failsafe_reason=d["failsafe"]["reason"],
             drift_since_hold_m=d["failsafe"]["drift_since_hold_m"],
+            sensors={n: SensorCountsOut.of(c) for n, c in snap.sensors.items()} or None,
         )
 
     def state(self) -> State:
@@ -229,6 +234,8 @@ class FlightAdapter:
             armed=snap.vehicle.armed if snap.vehicle is not None else None,
             watchdog_tripped=snap.watchdog_tripped,
             sensors=dict(snap.sensor_status),
+            # Sentence types each port receives but companiond does not read (rarely changes).
+            sensor_unknown_types={n: list(c.unknown_types) for n, c in snap.sensors.items()},
             recorder_error=snap.recorder.error if snap.recorder is not None else None,
             effect_model=snap.effect_model.get("name"),
         )
