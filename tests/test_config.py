@@ -79,7 +79,7 @@ def test_bad_values_name_their_path(tmp_path: Path) -> None:
         load_settings(write(tmp_path, bad))
     text = str(ei.value)
     assert "control.mode:" in text
-    assert "'off', 'reactive' or 'predictive'" in text
+    assert "'off', 'reactive', 'predictive' or 'shadow'" in text
     assert "mqtt.port:" in text
 
 
