@@ -121,29 +121,20 @@ def _as_waypoint(w: Any, i: int) -> Waypoint:
 
 
 def _check_fence(fence: Sequence[tuple[float, float]], waypoints: Sequence[Waypoint]) -> None:
-    from shapely.geometry import LineString, Point, Polygon
+    from companiond.control.fence import Fence, FenceError
 
-    if len(fence) < 3:
-        raise MissionError("invalid_geofence", "a geofence needs at least 3 vertices")
-    for i, (lat, lon) in enumerate(fence):
-        if not geo.valid_lat_lon(lat, lon):
-            raise MissionError("invalid_geofence", f"geofence vertex {i} ({lat}, {lon}) is invalid")
-    # shapely works in (x, y) = (lon, lat); small fences make the planar test exact enough.
-    poly = Polygon([(lon, lat) for lat, lon in fence])
-    if not poly.is_valid or poly.area == 0.0:
-        from shapely.validation import explain_validity
-
-        raise MissionError(
-            "invalid_geofence", f"the geofence is not a simple polygon: {explain_validity(poly)}"
-        )
+    try:
+        poly = Fence(fence)
+    except FenceError as exc:
+        raise MissionError("invalid_geofence", str(exc)) from exc
     for i, w in enumerate(waypoints):
-        if not poly.covers(Point(w.lon, w.lat)):
+        if not poly.contains(w.lat, w.lon):
             raise MissionError(
                 "outside_geofence", f"waypoint {i} ({w.lat}, {w.lon}) is outside the geofence"
             )
     for i in range(len(waypoints) - 1):
         a, b = waypoints[i], waypoints[i + 1]
-        if not poly.covers(LineString([(a.lon, a.lat), (b.lon, b.lat)])):
+        if not poly.covers_segment((a.lat, a.lon), (b.lat, b.lon)):
             raise MissionError("outside_geofence", f"leg {i} leaves the geofence")
 
 
@@ -161,7 +152,8 @@ class Mission:
         self.waypoints: tuple[Waypoint, ...] = tuple(waypoints)
         self.legs: list[Leg] = list(legs)
         self.origin = origin
-        self.speed_m_s = speed_m_s
+        self._speed_m_s = speed_m_s
+        self._leg_speeds: tuple[float, ...] | None = None
         self.acceptance_radius_m = acceptance_radius_m
         self._state = MissionState.IDLE
         self._leg = 0
@@ -216,6 +208,32 @@ class Mission:
                 )
             legs.append(Leg(an, ae, bn, be, length))
         return cls(wps, legs, org, float(speed_m_s), acceptance_radius_m)
+
+    @property
+    def speed_m_s(self) -> float:
+        """The speed to fly now: the active leg's (a plan's DO_CHANGE_SPEED), else the mission's."""
+        if self._leg_speeds is not None:
+            return self._leg_speeds[min(self._leg, len(self._leg_speeds) - 1)]
+        return self._speed_m_s
+
+    def set_leg_speeds(self, speeds: Sequence[float]) -> None:
+        """Give each leg its own speed (m/s) before the start; raise MissionError if unfit."""
+        if self._state is not MissionState.IDLE:
+            raise MissionError("invalid_state", f"leg speeds of a mission that is {self._state}")
+        if len(speeds) != len(self.legs):
+            raise MissionError(
+                "invalid_speed", f"{len(speeds)} leg speeds for {len(self.legs)} legs"
+            )
+        for i, v in enumerate(speeds):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not (math.isfinite(v) and v > 0)
+            ):
+                raise MissionError(
+                    "invalid_speed", f"leg {i} speed must be finite and positive: {v!r}"
+                )
+        self._leg_speeds = tuple(float(v) for v in speeds)
 
     # -- life cycle -------------------------------------------------------------------
 
@@ -331,6 +349,7 @@ class Mission:
             "leg": self.active_leg,
             "n_legs": len(self.legs),
             "speed_m_s": self.speed_m_s,
+            "leg_speeds_m_s": None if self._leg_speeds is None else list(self._leg_speeds),
             "acceptance_radius_m": self.acceptance_radius_m,
             "origin": {"lat": self.origin.lat, "lon": self.origin.lon},
             "waypoints": [{"lat": w.lat, "lon": w.lon} for w in self.waypoints],
