@@ -187,7 +187,7 @@ class FailsafeConfig(_Section):
     station_keep_s: NonNegFloat = 120.0
     on_mission_end: Literal["station_keep", "hold"] = "station_keep"
     station_keep_gain: PositiveFloat = 0.15  # 1/s: ground speed asked per metre off
-    station_keep_max_speed_m_s: PositiveFloat = 1.5
+    station_keep_max_speed_m_s: PositiveFloat = 1.0
     station_keep_lead_m: PositiveFloat = 8.0  # how far ahead the carrot is put
     drift_alarm_m: PositiveFloat = 10.0  # drift since holding that raises an alarm
     # The fence: setpoints are clipped this far inside; a boat outside triggers the action.

@@ -756,7 +756,6 @@ class ControlLoop:
             self._start_job("hold", reason, snap)
             return
         self._cancel_job()
-        self._mark_held(snap)
         if self._keep is None:
             log.warning("keeping station for %.0f s: %s", duration, reason)
             self._emit("keep", f"keeping station for {duration:.0f} s: {reason}")
@@ -1090,10 +1089,16 @@ class ControlLoop:
             drift = pred.drift
         try:
             pos = k.origin.to_ned(snap.lat, snap.lon)
-            r = k.keeper.update(pos, snap.sog_m_s, drift, self._last_tick_dt)
+            settled = k.keeper.settled
+            r = k.keeper.update(pos, snap.sog_m_s, snap.heading_rad, drift, self._last_tick_dt)
         except ValueError as exc:
             self._refuse(None, f"station-keeping: {exc}")
             return None
+        if k.keeper.settled and not settled:
+            # The drift since holding counts from where the boat came to rest.
+            lat0, lon0 = k.point
+            self._held = _Held(lat0, lon0)
+            log.info("station-keeping at %.7f, %.7f", lat0, lon0)
         lat, lon = k.origin.to_geodetic(r.target_n, r.target_e)
         sp = self._checked(SetpointInfo(r.target_n, r.target_e, lat, lon, r.speed_m_s), k.origin)
         self._drift = drift

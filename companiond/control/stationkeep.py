@@ -27,7 +27,7 @@ class KeepParams:
     """Station-keeping gains and limits (from `[failsafe]`)."""
 
     gain_per_s: float = 0.15
-    max_speed_m_s: float = 1.5
+    max_speed_m_s: float = 1.0
     lead_m: float = 8.0
     # The integral learns the drift the effect model misses (or all of it, without one).
     ki_per_s2: float = 0.004
@@ -92,10 +92,11 @@ def keep_station(
     )
 
 
-# A boat under way cannot stop on the spot: the point it keeps is where it has come to
-# rest against the drift (slow over ground for `SETTLE_S`), or where it is after
-# `SETTLE_MAX_S`, whichever comes first. The drift since holding is still measured from
-# where the keeping began.
+# A boat under way cannot stop on the spot, and one that chases the point it passed at speed
+# only circles it. So keeping begins by coming to rest: bow into the drift (or straight on,
+# without an estimate), zero speed over ground asked, until the boat has been slower than
+# `SETTLE_SOG_M_S` for `SETTLE_S` (or `SETTLE_MAX_S` has passed). Where it came to rest is
+# the point kept from then on.
 SETTLE_SOG_M_S = 0.3
 SETTLE_S = 2.0
 SETTLE_MAX_S = 30.0
@@ -117,18 +118,37 @@ class StationKeeper:
         self,
         pos: tuple[float, float],
         sog_m_s: float,
+        heading_rad: float,
         drift: tuple[float, float] | None,
         dt_s: float,
     ) -> KeepSetpoint:
         """The setpoint (in this frame) for the boat at `pos`, moving at `sog_m_s`."""
+        values = (*pos, sog_m_s, heading_rad, *(drift or (0.0, 0.0)))
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"station-keeping refuses non-finite input {values}")
         dt = min(max(dt_s, 0.0), 1.0) if math.isfinite(dt_s) else 0.0
         self.elapsed_s += dt
         if not self.settled:
             self._slow_s = self._slow_s + dt if sog_m_s < SETTLE_SOG_M_S else 0.0
             if self._slow_s >= SETTLE_S or self.elapsed_s >= SETTLE_MAX_S:
                 self.settled = True
-                if all(math.isfinite(v) for v in pos):
-                    self.point = pos
+                self.point = pos
+        if not self.settled:
+            # Coming to rest: stem the drift, ask for nothing over ground.
+            dn, de = drift or (0.0, 0.0)
+            if math.hypot(dn, de) > 0.05:
+                bearing = geo.bearing_of(-dn, -de)
+            else:
+                bearing = heading_rad
+            lead = self.params.lead_m
+            self.last = KeepSetpoint(
+                target_n=pos[0] + lead * math.cos(bearing),
+                target_e=pos[1] + lead * math.sin(bearing),
+                speed_m_s=0.0,
+                error_m=0.0,
+                integral=self.integral,
+            )
+            return self.last
         rel = (pos[0] - self.point[0], pos[1] - self.point[1])
         r = keep_station(rel, drift, self.integral, dt, self.params)
         self.integral = r.integral

@@ -38,10 +38,10 @@ def test_on_the_point_in_a_current_the_bow_stems_it_at_zero_ground_speed() -> No
 
 
 def test_off_the_point_it_asks_for_ground_speed_back_toward_it() -> None:
-    # 10 m north of the point (downstream), current north: head south, make way south.
-    r = keep_station((10.0, 0.0), (0.5, 0.0), (0.0, 0.0), 0.1, P)
-    assert r.target_n < 10.0
-    assert r.speed_m_s == pytest.approx(P.gain_per_s * 10.0, rel=1e-6)
+    # 5 m north of the point (downstream), current north: head south, make way south.
+    r = keep_station((5.0, 0.0), (0.5, 0.0), (0.0, 0.0), 0.1, P)
+    assert r.target_n < 5.0
+    assert r.speed_m_s == pytest.approx(P.gain_per_s * 5.0, rel=1e-6)
     # Far away the pull is capped.
     far = keep_station((500.0, 0.0), (0.5, 0.0), (0.0, 0.0), 0.1, P)
     assert far.speed_m_s == pytest.approx(P.max_speed_m_s)
@@ -62,6 +62,30 @@ def test_the_integral_is_bounded_and_learns_an_unknown_drift() -> None:
     assert integral[0] < 0.0  # it pushes south, back toward the point
 
 
+def test_a_keeper_under_way_comes_to_rest_first_then_holds_where_it_stopped() -> None:
+    k = StationKeeper(P)
+    # At 3 m/s heading north in a current setting east: stem the current, ask for nothing.
+    first = k.update((0.0, 0.0), 3.0, 0.0, (0.0, 0.5), 0.1)
+    assert not k.settled
+    assert first.speed_m_s == 0.0
+    assert first.target_e < 0.0  # the bow turns west, into the current
+    for i in range(25):  # slow for 2.5 s, 12 m further on
+        k.update((12.0, 0.1 * i), 0.1, math.pi, (0.0, 0.5), 0.1)
+    assert k.settled
+    assert k.point[0] == pytest.approx(12.0)
+    held = k.update((14.0, 0.0), 0.1, math.pi, (0.0, 0.5), 0.1)
+    assert held.error_m == pytest.approx(math.dist((14.0, 0.0), k.point))
+    assert held.target_n < 14.0  # back toward the point
+
+
+def test_a_keeper_that_never_slows_settles_after_its_time_limit() -> None:
+    k = StationKeeper(P)
+    for i in range(400):
+        k.update((0.0, 0.05 * i), 1.0, 0.0, None, 0.1)
+    assert k.settled
+    assert k.elapsed_s >= 30.0
+
+
 def test_non_finite_input_is_refused() -> None:
     with pytest.raises(ValueError, match="non-finite"):
         keep_station((math.nan, 0.0), None, (0.0, 0.0), 0.1, P)
@@ -69,6 +93,8 @@ def test_non_finite_input_is_refused() -> None:
         keep_station((0.0, 0.0), (math.inf, 0.0), (0.0, 0.0), 0.1, P)
     with pytest.raises(ValueError, match="positive"):
         KeepParams(gain_per_s=0.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        StationKeeper(P).update((0.0, 0.0), math.nan, 0.0, None, 0.1)
 
 
 def _drift_for(mode: str, seconds: float = 120.0) -> tuple[float, float, float]:
@@ -107,7 +133,7 @@ def _drift_for(mode: str, seconds: float = 120.0) -> tuple[float, float, float]:
         if mode == "keep" and step % 5 == 0:
             force = est.estimate(world.t)
             drift = model.predict(force, 0.0) if force.current_valid else None
-            r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), drift, 0.1)
+            r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), nav.psi, drift, 0.1)
             ap.set_position_target(r.target_n, r.target_e, r.speed_m_s, world.t)
             if keeper.settled and math.isnan(settled_at):
                 settled_at = world.t

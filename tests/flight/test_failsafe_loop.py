@@ -178,7 +178,8 @@ async def test_a_refused_hold_is_retried_and_the_watchdog_is_never_kicked_meanwh
 
 async def test_pause_keeps_station_against_the_drift_then_holds() -> None:
     ft = FakeTime()
-    veh = FakeVehicle(ft, drift=(0.0, 0.4))
+    # A drift the fake's kinematics lets it come to rest in (< 0.3 m/s over ground).
+    veh = FakeVehicle(ft, drift=(0.0, 0.2))
     loop = _loop(ft, veh, station_keep_s=20.0)
     events = _events(loop)
     m = _mission((0, 0), (500, 0))
