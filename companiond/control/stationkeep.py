@@ -136,10 +136,7 @@ class StationKeeper:
         if not self.settled:
             # Coming to rest: stem the drift, ask for nothing over ground.
             dn, de = drift or (0.0, 0.0)
-            if math.hypot(dn, de) > 0.05:
-                bearing = geo.bearing_of(-dn, -de)
-            else:
-                bearing = heading_rad
+            bearing = geo.bearing_of(-dn, -de) if math.hypot(dn, de) > 0.05 else heading_rad
             lead = self.params.lead_m
             self.last = KeepSetpoint(
                 target_n=pos[0] + lead * math.cos(bearing),
