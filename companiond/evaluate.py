@@ -57,14 +57,18 @@ class TrackStats:
     duration_s: float
 
     def as_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict."""
+        """A JSON-ready dict; a leg with no samples has null figures (JSON has no NaN)."""
+
+        def num(v: float) -> float | None:
+            return v if math.isfinite(v) else None
+
         return {
             "leg": self.leg,
             "samples": self.samples,
-            "max_abs_xte_m": self.max_abs_xte_m,
-            "mean_abs_xte_m": self.mean_abs_xte_m,
-            "p95_abs_xte_m": self.p95_abs_xte_m,
-            "frac_over": self.frac_over,
+            "max_abs_xte_m": num(self.max_abs_xte_m),
+            "mean_abs_xte_m": num(self.mean_abs_xte_m),
+            "p95_abs_xte_m": num(self.p95_abs_xte_m),
+            "frac_over": num(self.frac_over),
             "path_m": self.path_m,
             "duration_s": self.duration_s,
         }
@@ -494,3 +498,46 @@ def run_command(
             plot_track(tr, r, out, title=f"mission {r.mission or '-'}")
             print(f"plot: {out}", file=sys.stderr)
     return 0
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointAudit:
+    """What `audit_setpoints` found: setpoints checked, and each unsafe one, described."""
+
+    logs: int
+    setpoints: int
+    problems: tuple[str, ...]
+
+
+def audit_setpoints(paths: Sequence[Path | str]) -> SetpointAudit:
+    """Check every setpoint a recorder log says went out: finite, on a fresh position, and
+    inside the fence the log's header names (from the daemon's own failsafe settings)."""
+    from companiond.control.fence import Fence
+
+    problems: list[str] = []
+    logs = setpoints = 0
+    fence: Fence | None = None
+    max_age = math.inf
+    for rec in read_records(paths):
+        kind = rec.get("type", "sample")
+        if kind == "header":
+            logs += 1
+            vertices = rec.get("fence")
+            fence = Fence([tuple(v) for v in vertices]) if vertices else None
+            max_age = float(rec.get("max_position_age_s") or math.inf)
+            continue
+        sp = rec.get("setpoint") if kind == "sample" else None
+        if not isinstance(sp, dict):
+            continue
+        setpoints += 1
+        where = f"setpoint at t={rec.get('t')}"
+        values = [sp.get(k) for k in ("lat", "lon", "speed_m_s")]
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+            problems.append(f"{where}: not finite {values}")
+            continue
+        age = rec.get("position_age_s")
+        if not isinstance(age, int | float) or age > max_age + 1e-6:
+            problems.append(f"{where}: on a position {age} s old (limit {max_age:g} s)")
+        if fence is not None and not fence.contains(float(sp["lat"]), float(sp["lon"])):
+            problems.append(f"{where}: outside the fence at ({sp['lat']}, {sp['lon']})")
+    return SetpointAudit(logs, setpoints, tuple(problems))

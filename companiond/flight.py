@@ -245,6 +245,9 @@ class Flight:
                     "rate_hz": c.rate_hz,
                     "vehicle": settings.vehicle.connection,
                     "sensors": [s.name for s in settings.sensors],
+                    # What `evaluate.audit_setpoints` checks every setpoint against.
+                    "fence": [list(v) for v in settings.mission.geofence] or None,
+                    "max_position_age_s": settings.failsafe.max_position_age_s,
                 },
             )
             if r.enabled
@@ -437,14 +440,18 @@ class Flight:
             await v.send_setpoint(wp.lat, wp.lon, mission.speed_m_s)
             await v.start_offboard()
 
-    async def _preempt(self) -> None:
-        """Cancel a mission start still arming or engaging: abort, pause and hold go first."""
+    async def _preempt(self) -> bool:
+        """Cancel a mission start still arming or engaging: abort, pause and hold go first.
+
+        True when a start was cancelled (its mission is then aborted and the boat held).
+        """
         task = self._starting
         if task is None or task.done() or task is asyncio.current_task():
-            return
+            return False
         log.warning("a mission start is in progress: pre-empting it")
         task.cancel()
         await asyncio.wait({task})
+        return True
 
     def _check_takeover(self, snap: VehicleState, force: bool, what: str) -> None:
         """Refuse to take the boat from a pilot unless told to (`force`)."""
@@ -584,8 +591,10 @@ class Flight:
     async def pause(self) -> None:
         """Pause the mission and keep station (then HOLD); MissionError if it is not running."""
         self._require_started()
-        await self._preempt()
+        preempted = await self._preempt()
         async with self._lock:
+            if preempted and (self._mission is None or self._mission.finished):
+                return  # the start it pre-empted is abandoned, and the boat held
             m = self._active("pause")
             if m.state is not MissionState.RUNNING:
                 raise MissionError("invalid_state", f"cannot pause a mission that is {m.state}")
@@ -690,8 +699,10 @@ class Flight:
     async def abort(self) -> None:
         """Abort the mission and hold; raises MissionError if there is none."""
         self._require_started()
-        await self._preempt()
+        preempted = await self._preempt()
         async with self._lock:
+            if preempted and (self._mission is None or self._mission.finished):
+                return  # the start it pre-empted is abandoned, and the boat held
             if (self._mission is None or self._mission.finished) and self.resumable is not None:
                 log.info("forgetting mission %s of the previous run", self.resumable["id"])
                 self.resumable = None

@@ -34,6 +34,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    StrictBool,
     Tag,
     TypeAdapter,
     ValidationError,
@@ -143,7 +144,7 @@ class MissionStart(_Command):
 
     command: Literal["mission.start"]
     mission: MissionSpec
-    force: bool = False
+    force: StrictBool = False
 
 
 class MissionPause(_Command):
@@ -175,7 +176,7 @@ class Hold(_Command):
     """Keep station where the boat is (a running mission is paused), then HOLD."""
 
     command: Literal["hold"]
-    force: bool = False
+    force: StrictBool = False
 
 
 class Ping(_Command):

@@ -354,3 +354,72 @@ def test_run_with_a_bad_config_says_what_is_wrong(
     assert "mqtt.telemetry_hz" in err
     assert main(["run", "--config", str(tmp_path / "missing.toml")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+async def test_abort_preempts_a_start_and_hold_force_and_failsafe_state_over_mqtt(
+    broker: Broker, tmp_path: Path
+) -> None:
+    async with sim_process(no_gusts=True, seed=9) as sim:
+        config = _config(tmp_path / "c.toml", sim, broker.port, tmp_path / "logs")
+        async with (
+            daemon_process(config, {}) as proc,
+            collector(broker.port, [f"{P}/#"]) as sub,
+        ):
+            await sub.wait_for(f"{P}/telemetry", within_s=40)
+            line = {"waypoints": [_point(0, 0), _point(90, 0)], "speed_m_s": 3.0}
+
+            # PX4 never answers OFFBOARD: the start hangs in its confirmation; an abort sent
+            # behind it is not queued behind it, it pre-empts it.
+            await sim.refuse_modes({"OFFBOARD"}, result="NONE")
+            start = {"id": "slow", "command": "mission.start", "mission": line}
+            await sub.client.publish(f"{P}/cmd", json.dumps(start).encode(), qos=1)
+            await asyncio.sleep(1.5)
+            aborted = await _command(sub, {"id": "stop", "command": "mission.abort"})
+            assert aborted["ok"] is True, aborted
+            results = await sub.wait_for(f"{P}/cmd/result", count=2, within_s=10)
+            slow = next(_json(m) for m in results if _json(m)["id"] == "slow")
+            assert slow["error"]["code"] == "preempted", slow
+            await sim.refuse_modes(set())
+            await asyncio.sleep(1.0)
+            assert (await sim.status())["mode"] != "OFFBOARD"
+
+            # A pilot has the boat: a start needs `force`.
+            assert await sim.pilot_mode("MANUAL")
+            await asyncio.sleep(1.0)
+            refused = await _command(sub, {"id": "m1", "command": "mission.start", "mission": line})
+            assert refused["error"]["code"] == "pilot_in_control", refused
+            forced = await _command(
+                sub, {"id": "m2", "command": "mission.start", "mission": line, "force": True}
+            )
+            assert forced["ok"] is True, forced
+            await asyncio.sleep(3.0)
+
+            # `hold` keeps station where the boat is; the state says so.
+            held = await _command(sub, {"id": "h1", "command": "hold"})
+            assert held["ok"] is True, held
+            assert held["station_keeping"] is True
+            state = await sub.wait_for(
+                f"{P}/state",
+                within_s=5,
+                where=lambda m: (_json(m).get("failsafe") or {}).get("keeping") is not None,
+            )
+            last = _json(state[-1])
+            assert last["mission"]["state"] == "paused"
+            assert last["failsafe"]["keeping"]["reason"] == "hold command"
+            assert (await sim.status())["mode"] == "OFFBOARD"
+            busy = await _command(sub, {"id": "m3", "command": "mission.start", "mission": line})
+            assert busy["error"]["code"] == "busy"
+            resumed = await _command(sub, {"id": "r1", "command": "mission.resume"})
+            assert resumed["ok"] is True, resumed
+            tel = await sub.wait_for(
+                f"{P}/telemetry",
+                within_s=5,
+                where=lambda m: _json(m).get("mission_state") == "running",
+            )
+            assert _json(tel[-1])["failsafe"] is None
+            bad = await _command(sub, {"id": "h2", "command": "hold", "force": "yes"})
+            assert bad["error"]["code"] == "invalid_params"
+            proc.send_signal(signal.SIGTERM)
+            assert await asyncio.wait_for(proc.wait(), 10) == 0
+        await asyncio.sleep(1.2)
+        assert (sim.last_truth() or {}).get("mode") == "HOLD"

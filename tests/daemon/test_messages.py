@@ -173,3 +173,27 @@ def test_results_and_telemetry_serialise_to_the_contract() -> None:
     assert tel.keys() >= CONTRACT_FIELDS
     assert tel["xte_m"] is None  # NaN never reaches JSON
     assert tel["wind"] is None
+
+
+def test_hold_and_force_parse_strictly() -> None:
+    from companiond.messages import SAFETY_COMMANDS, Hold, MissionStart
+
+    hold = parse_command(b'{"id": "h", "command": "hold"}')
+    assert isinstance(hold, Hold)
+    assert hold.force is False
+    forced = parse_command(b'{"id": "h", "command": "hold", "force": true}')
+    assert isinstance(forced, Hold)
+    assert forced.force is True
+    start = parse_command(
+        b'{"id": "s", "command": "mission.start", "force": true,'
+        b' "mission": {"waypoints": [{"lat": 1, "lon": 2}], "control": "shadow"}}'
+    )
+    assert isinstance(start, MissionStart)
+    assert start.force is True
+    # No coercion: a string or a number is not a yes.
+    for bad in (b'"yes"', b"1", b'"true"'):
+        with pytest.raises(CommandError) as info:
+            parse_command(b'{"id": "h", "command": "hold", "force": ' + bad + b"}")
+        assert info.value.code == "invalid_params"
+        assert "force" in info.value.message
+    assert {"hold", "mission.abort", "mission.pause"} == SAFETY_COMMANDS

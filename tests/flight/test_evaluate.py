@@ -212,3 +212,50 @@ def test_past_corner_is_the_bisector_and_ignores_hairpins() -> None:
     cut += [(90.0 + k, 90.0 + k / 2, float(k)) for k in range(1, 60)]
     tr = sequential_track([(A, B), (B, C)], cut, acceptance_radius_m=3.0)
     assert 1 in tr.leg
+
+
+def test_a_leg_with_no_samples_after_the_skip_is_null_in_json() -> None:
+    import json
+
+    from companiond.evaluate import Track
+
+    tr = Track(mission="m")
+    a, b, c = (0.0, 0.0), (100.0, 0.0), (100.0, 5.0)  # leg 1 is shorter than the skip
+    for k in range(101):
+        tr.add(float(k), float(k), 0.5, leg=0, a=a, b=b)
+    for k in range(6):
+        tr.add(101.0 + k, 100.0, float(k), leg=1, a=b, b=c)
+    ev = tr.evaluate(skip_m=10.0)
+    text = json.dumps(ev.as_dict(), allow_nan=False)
+    short = json.loads(text)["legs"][1]
+    assert short["samples"] == 0
+    assert short["max_abs_xte_m"] is None
+    assert json.loads(text)["overall"]["max_abs_xte_m"] == 0.5
+
+
+def test_the_setpoint_audit_finds_stale_non_finite_and_fenced_out_setpoints(
+    tmp_path: Path,
+) -> None:
+    from companiond.evaluate import audit_setpoints
+
+    fence = [[34.0, -81.3], [34.0, -81.1], [34.1, -81.1], [34.1, -81.3]]
+    good = {"lat": 34.05, "lon": -81.2, "n": 0, "e": 0, "speed_m_s": 3.0}
+    lines = [
+        {"type": "header", "version": 1, "companiond": "x", "fence": fence,
+         "max_position_age_s": 1.5},
+        {"type": "sample", "t": 1, "position_age_s": 0.1, "setpoint": good},
+        {"type": "sample", "t": 2, "position_age_s": 0.1, "setpoint": None},
+        {"type": "sample", "t": 3, "position_age_s": 4.0, "setpoint": good},
+        {"type": "sample", "t": 4, "position_age_s": 0.1, "setpoint": {**good, "lat": None}},
+        {"type": "sample", "t": 5, "position_age_s": 0.1, "setpoint": {**good, "lat": 34.2}},
+    ]  # fmt: skip
+    (tmp_path / "run-000.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    audit = audit_setpoints([tmp_path])
+    assert audit.logs == 1
+    assert audit.setpoints == 4
+    assert len(audit.problems) == 3
+    assert "4.0 s old" in audit.problems[0]
+    assert "not finite" in audit.problems[1]
+    assert "outside the fence" in audit.problems[2]
+    # Removed, or the suite's own audit of tmp_path (tests/conftest.py) would rightly fail.
+    (tmp_path / "run-000.jsonl").unlink()
