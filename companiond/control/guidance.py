@@ -25,11 +25,11 @@ The speed depends on what the autopilot's speed loop holds (`speed_over_ground`)
 Either way it is clamped to [min_speed, max_speed].
 
 The lookahead sets the heading, and so the gain of the correction (U/L per second). On the
-final leg it shrinks so the carrot lands on B; on other legs it runs on past B, onto the next
-leg when its end is given (`next_b`: turn anticipation, so the boat starts turning before B
-rather than overshooting after it; on the simulated hull this cuts the worst error round a
-45° corner from 1.9 m to 0.5 m and round a 90° corner from 4.3 m to 0.5 m), else along the
-line's extension; the mission switches legs at its acceptance radius. The autopilot, though,
+final leg it shrinks so the carrot lands on B; on other legs it runs on past B along the
+line's extension; the mission switches legs at its acceptance radius. Turns are anticipated
+by switching to the next leg early (`turning_early`: within ``R·tan(Δψ/2) + U·lag`` of B the
+boat already steers for the next leg, as a helmsman would), the one mechanism the control
+loop, the tests and the benches share. The autopilot, though,
 brakes to stop at the point it is sent (PX4 rover decelerates on approach), so the point
 actually sent is pushed out along the same bearing from the boat to at least the braking
 distance at the commanded speed, ``V² / (2·autopilot_decel) + brake_margin``: the same
@@ -143,16 +143,13 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     *,
     final_leg: bool = True,
     slip_m: float = 0.0,
-    next_b: Point | None = None,
 ) -> GuidanceResult:
     """The carrot for leg A→B: lookahead on the line, shifted against the predicted drift.
 
     `drift` is the predicted displacement rate (N, E, m/s); zero gives the plain carrot.
     On the final leg the lookahead shrinks so the carrot lands on B; on other legs it may
     run past B on the line's extension, so the autopilot does not brake before the turn
-    (the mission switches legs at its acceptance radius); given `next_b`, the end of the
-    following leg, the lookahead runs on round the corner onto it instead (turn anticipation:
-    the boat starts its turn before B). The target returned may lie
+    (the mission switches legs at its acceptance radius). The target returned may lie
     further out on the carrot's bearing, beyond the autopilot's braking distance (see the
     module doc). `slip_m` is the integral shift
     from `SlipIntegrator` (positive moves the carrot to the left of A→B); it is ignored
@@ -169,8 +166,6 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         drift_e=drift[1],
         cruise_m_s=cruise_m_s,
         slip_m=slip_m,
-        next_b_n=0.0 if next_b is None else next_b[0],
-        next_b_e=0.0 if next_b is None else next_b[1],
     )
     if cruise_m_s <= 0:
         raise ValueError(f"cruise speed must be positive, got {cruise_m_s}")
@@ -220,14 +215,6 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
 
     off_n, off_e = -total * rn, -total * re
     line_n, line_e = a[0] + un * s_target, a[1] + ue * s_target
-    if not final_leg and next_b is not None and s_target > length:
-        # Turn anticipation: the lookahead runs on round the corner onto the next leg, so the
-        # boat starts its turn before B instead of overshooting after it.
-        nn, ne = next_b[0] - b[0], next_b[1] - b[1]
-        nlen = math.hypot(nn, ne)
-        if nlen > 0.0:
-            over = s_target - length
-            line_n, line_e = b[0] + nn / nlen * over, b[1] + ne / nlen * over
     target_n = line_n + off_n
     target_e = line_e + off_e
 
@@ -266,10 +253,48 @@ def plain_carrot(
     params: GuidanceParams,
     *,
     final_leg: bool = True,
-    next_b: Point | None = None,
 ) -> GuidanceResult:
     """The carrot with no feed-forward and no integral."""
-    return carrot(a, b, pos, (0.0, 0.0), cruise_m_s, params, final_leg=final_leg, next_b=next_b)
+    return carrot(a, b, pos, (0.0, 0.0), cruise_m_s, params, final_leg=final_leg)
+
+
+def turn_lead_m(
+    a: Point, b: Point, next_b: Point, *, speed_m_s: float, turn_radius_m: float, turn_lag_s: float
+) -> float:
+    """How far before B a boat starts its turn onto B→next_b.
+
+    A boat turns on an arc of radius about U / r_max and answers the helm a little late, so
+    it starts the turn ``R·tan(Δψ/2) + U·lag`` before the corner (the arc's tangent point
+    plus the lag) and arrives on the new line instead of overshooting it. Past 120° the
+    tangent runs away: a hairpin is taken at the corner. At most half of either leg.
+    """
+    h0 = math.atan2(b[1] - a[1], b[0] - a[0])
+    h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
+    turn = abs(geo.wrap_pi(h1 - h0))
+    lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + speed_m_s * turn_lag_s
+    return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def turning_early(
+    a: Point,
+    b: Point,
+    next_b: Point | None,
+    along_m: float,
+    *,
+    speed_m_s: float,
+    turn_radius_m: float,
+    turn_lag_s: float,
+) -> bool:
+    """True within the turn lead of B (see `turn_lead_m`): time to steer for the next leg.
+
+    False on the final leg (`next_b` None) or with anticipation off (radius <= 0).
+    """
+    if next_b is None or turn_radius_m <= 0:
+        return False
+    lead = turn_lead_m(
+        a, b, next_b, speed_m_s=speed_m_s, turn_radius_m=turn_radius_m, turn_lag_s=turn_lag_s
+    )
+    return math.dist(a, b) - along_m <= lead
 
 
 class SlipIntegrator:

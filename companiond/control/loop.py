@@ -51,7 +51,7 @@ from companiond import geo
 from companiond.config import CONTROL_MODES, ControlMode, FailsafeConfig
 from companiond.control.failsafe import Action, Decision, FailsafePolicy, Inputs
 from companiond.control.fence import Fence
-from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
+from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot, turning_early
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.reactive import Prediction, ReactiveCorrector
 from companiond.control.stationkeep import KeepParams, StationKeeper
@@ -950,23 +950,19 @@ class ControlLoop:
         return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
 
     def _turning_early(self, m: Mission, p: MissionProgress) -> bool:
-        """True within the turn lead of a leg's end: time to steer for the next leg.
-
-        A boat turns on an arc of radius about U / r_max and answers the helm a little late,
-        so it starts the turn ``R·tan(Δψ/2) + U·lag`` before the corner (the arc's tangent
-        point plus the lag), and arrives on the new line instead of overshooting it.
-        """
-        if p.final_leg or self.turn_radius_m <= 0:
+        """True within the turn lead of a leg's end (`guidance.turning_early`)."""
+        if p.final_leg:
             return False
         leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
-        h0 = math.atan2(leg.b_e - leg.a_e, leg.b_n - leg.a_n)
-        h1 = math.atan2(nxt.b_e - nxt.a_e, nxt.b_n - nxt.a_n)
-        turn = abs(geo.wrap_pi(h1 - h0))
-        # Past 120° the tangent runs away: a hairpin is taken at the corner.
-        lead = self.turn_radius_m * math.tan(min(turn, math.radians(120)) / 2)
-        lead += m.speed_m_s * self.turn_lag_s
-        lead = min(lead, 0.5 * nxt.length, 0.5 * leg.length)
-        return leg.length - p.along_m <= lead
+        return turning_early(
+            leg.a,
+            leg.b,
+            nxt.b,
+            p.along_m,
+            speed_m_s=m.speed_m_s,
+            turn_radius_m=self.turn_radius_m,
+            turn_lag_s=self.turn_lag_s,
+        )
 
     def _round_corner(
         self, m: Mission, p: MissionProgress, pos: tuple[float, float]

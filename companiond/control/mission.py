@@ -85,9 +85,6 @@ class MissionProgress:
     leg_changed: bool  # this update switched to a new leg (or finished the last)
     state: MissionState
     final_leg: bool
-    # The end (N, E) of the leg after this one, for guidance's turn anticipation; None on
-    # the final leg.
-    next_b: tuple[float, float] | None = None
 
     @property
     def a(self) -> tuple[float, float]:
@@ -298,7 +295,6 @@ class Mission:
             leg_changed=changed,
             state=self._state,
             final_leg=i == len(self.legs) - 1,
-            next_b=self.legs[i + 1].b if i + 1 < len(self.legs) else None,
         )
 
     def _leg_complete(self, i: int, n: float, e: float) -> bool:

@@ -347,19 +347,31 @@ def test_the_target_stays_beyond_the_braking_distance_on_the_same_bearing() -> N
     assert r.target_n == pytest.approx(95.0 + 12.75)
 
 
-def test_turn_anticipation_runs_the_lookahead_round_the_corner() -> None:
-    # 5 m before B on a northbound leg that turns east: the 10 m lookahead goes 5 m past B
-    # along the next leg.
-    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=(100.0, 100.0))
-    assert (r.target_n, r.target_e) == pytest.approx((100.0, 5.0))
-    # Far from B nothing changes.
-    far = carrot(A, B, (50.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=(100.0, 100.0))
-    assert (far.target_n, far.target_e) == pytest.approx((60.0, 0.0))
-    # The final leg has no next leg: B it is.
-    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=True, next_b=(100.0, 100.0))
-    assert (r.target_n, r.target_e) == pytest.approx(B)
-    # A degenerate next leg falls back to the line's extension.
-    r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=B)
-    assert (r.target_n, r.target_e) == pytest.approx((105.0, 0.0))
-    with pytest.raises(ValueError, match="next_b"):
-        carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False, next_b=(math.nan, 0.0))
+def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner() -> None:
+    from companiond.control.guidance import turn_lead_m, turning_early
+
+    # A 90° turn at 3 m/s, radius 6 m, lag 1.5 s: 6·tan(45°) + 3·1.5 = 10.5 m before B.
+    assert turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
+    ) == pytest.approx(10.5)
+    assert turning_early(
+        A, B, (100.0, 100.0), 90.0, speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
+    )
+    assert not turning_early(
+        A, B, (100.0, 100.0), 89.0, speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
+    )
+    # Straight on: only the lag.
+    assert turn_lead_m(
+        A, B, (200.0, 0.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
+    ) == pytest.approx(4.5)
+    # A hairpin is capped at the 120° tangent; short legs cap it at half their length.
+    hairpin = turn_lead_m(A, B, (0.0, 1.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5)
+    assert hairpin == pytest.approx(6.0 * math.tan(math.radians(60)) + 4.5)
+    assert turn_lead_m(
+        A, B, (100.0, 8.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
+    ) == pytest.approx(4.0)
+    # No next leg, or anticipation off: never early.
+    assert not turning_early(A, B, None, 99.0, speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5)
+    assert not turning_early(
+        A, B, (100.0, 100.0), 99.0, speed_m_s=3.0, turn_radius_m=0.0, turn_lag_s=1.5
+    )

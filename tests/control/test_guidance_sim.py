@@ -15,7 +15,8 @@ import pytest
 from companiond import geo
 from companiond.control.effect import DefaultEffectModel
 from companiond.control.forces import ForceEstimator
-from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
+from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot, turning_early
+from companiond.evaluate import past_corner
 from companiond.sensors.readings import WaterSpeed, Wind
 from companiond.sim.autopilot import Mode
 from companiond.sim.environment import Bathymetry, CurrentField
@@ -135,13 +136,22 @@ def corner(turn_deg: float, anticipate: bool) -> float:
         if step % 5 == 0:
             a, b = pts[leg], pts[leg + 1]
             _, along = geo.cross_track(a, b, pos)
-            if leg == 0 and (math.dist(pos, b) < 3.0 or along > 50.0):
+            cut = anticipate and past_corner(pts[0], pts[1], pts[2], pos)  # as the loop does
+            if leg == 0 and (math.dist(pos, b) < 3.0 or along > 50.0 or cut):
                 leg = 1
                 a, b = pts[1], pts[2]
             elif leg == 1 and along > 50.0:
                 break
-            next_b = pts[2] if anticipate and leg == 0 else None
-            g = carrot(a, b, pos, (0.0, 0.0), CRUISE, params, final_leg=leg == 1, next_b=next_b)
+            if (
+                anticipate
+                and leg == 0
+                and turning_early(
+                    a, b, pts[2], along, speed_m_s=CRUISE, turn_radius_m=6.0, turn_lag_s=1.5
+                )
+            ):
+                # The control loop's mechanism: within the turn lead, steer for the next leg.
+                a, b = pts[1], pts[2]
+            g = carrot(a, b, pos, (0.0, 0.0), CRUISE, params, final_leg=b == pts[2])
             ap.set_position_target(g.target_n, g.target_e, g.speed_m_s, world.t)
         world.advance(DT)
         s = world.state

@@ -127,7 +127,6 @@ def test_leg_switches_at_the_acceptance_radius() -> None:
     assert p.xte_m == pytest.approx(1.0, abs=1e-6)
     assert p.distance_to_end_m == pytest.approx(math.hypot(50, 1), abs=1e-6)
     assert not p.final_leg
-    assert p.next_b == pytest.approx((100.0, 100.0), abs=1e-6)
     p = m.update(97.5, 1.0)  # 2.7 m from B
     assert p.leg_changed
     assert p.leg == 1
@@ -152,7 +151,6 @@ def test_several_legs_in_one_update_and_done_at_the_end() -> None:
     p = m.update(101.0, 101.0)  # past the ends of legs 0 and 1 at once
     assert p.leg == 2
     assert p.final_leg
-    assert p.next_b is None
     p = m.update(1.0, 100.5)
     assert p.leg_changed
     assert m.state is MissionState.DONE
