@@ -13,6 +13,7 @@ import pytest
 
 from companiond.config import VehicleConfig
 from companiond.vehicle import Vehicle, VehicleError, Watchdog, validate_setpoint
+from companiond.vehicle.telemetry import run_stream
 
 
 class FakeClock:
@@ -157,7 +158,6 @@ def test_watchdog_kicked_never_fires() -> None:
 
 
 async def test_a_failing_stream_is_logged_and_restarted(caplog: pytest.LogCaptureFixture) -> None:
-    v = Vehicle(VehicleConfig())
     calls = 0
     got: list[int] = []
 
@@ -176,7 +176,7 @@ async def test_a_failing_stream_is_logged_and_restarted(caplog: pytest.LogCaptur
         if len(got) >= 2:
             two.set()
 
-    task = asyncio.create_task(v._stream("test", subscribe, handle))
+    task = asyncio.create_task(run_stream("test", subscribe, handle))
     try:
         await asyncio.wait_for(two.wait(), 10.0)
     finally:
@@ -192,12 +192,12 @@ async def test_a_failing_stream_is_logged_and_restarted(caplog: pytest.LogCaptur
 async def test_hold_leaves_pilot_and_failsafe_modes_alone(mode: str) -> None:
     # Nothing is sent (there is no link at all here), and no error: not ours to end.
     v = Vehicle(VehicleConfig())
-    v._flight_mode = mode
+    v.latest.flight_mode = mode
     await v.hold()
 
 
 async def test_hold_of_our_modes_needs_the_link() -> None:
     v = Vehicle(VehicleConfig())
-    v._flight_mode = "MISSION"
+    v.latest.flight_mode = "MISSION"
     with pytest.raises(VehicleError, match="cannot hold"):
         await v.hold()

@@ -44,7 +44,6 @@ import contextlib
 import itertools
 import logging
 import math
-import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass
@@ -54,6 +53,12 @@ from typing import Any, Final, Literal, Self, TypeVar
 from companiond.config import VehicleConfig
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
 from companiond.state import VehicleState
+from companiond.vehicle.errors import VehicleError
+from companiond.vehicle.mavsdk_logs import route_mavsdk_logs
+from companiond.vehicle.px4_mission import mission_items
+from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validate_setpoint
+from companiond.vehicle.telemetry import TelemetryCache, run_stream
+from companiond.vehicle.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -61,10 +66,6 @@ T = TypeVar("T")
 EventKind = Literal["link_lost", "link_restored", "watchdog", "mode", "origin"]
 EventCallback = Callable[[str, str], None]
 
-# A setpoint further than this from PX4's origin is a bug, not a survey line: the local
-# tangent plane is also no longer accurate out there.
-MAX_SETPOINT_RANGE_M: Final = 50_000.0
-MAX_SPEED_M_S: Final = 20.0
 # How long PX4 gets to show a mode or arming change in its heartbeat.
 STREAM_BEFORE_OFFBOARD_S: Final = 1.0  # PX4: setpoints streaming for a second before OFFBOARD
 CONFIRM_TIMEOUT_S: Final = 3.0
@@ -83,156 +84,10 @@ ORIGIN_MISMATCH_S: Final = 1.0
 LINK_POLL_S: Final = 0.1
 # How long teardown waits for blocking MAVSDK calls (commands time out in about 2 s).
 INFLIGHT_WAIT_S: Final = 8.0
-_STREAM_BACKOFF_MIN_S: Final = 0.5
-_STREAM_BACKOFF_MAX_S: Final = 5.0
-
-# MAVLink numbers used for the raw mission (the autopilot-alone baseline).
-_MAV_FRAME_MISSION: Final = 2
-_MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: Final = 6
-_MAV_CMD_NAV_WAYPOINT: Final = 16
-_MAV_CMD_DO_CHANGE_SPEED: Final = 178
-_SPEED_TYPE_GROUND: Final = 1
 
 
 # hold() ends these (ours); other modes belong to a pilot or a failsafe.
 _MODES_WE_HOLD_FROM: Final = frozenset({"OFFBOARD", "MISSION"})
-
-
-class VehicleError(RuntimeError):
-    """The autopilot could not be reached or refused a command; the message says which."""
-
-
-def _mode_name(mode: Any) -> str:
-    """A MAVSDK FlightMode enum as PX4's name for it."""
-    name = str(getattr(mode, "name", mode))
-    return "RTL" if name == "RETURN_TO_LAUNCH" else name
-
-
-def validate_setpoint(lat: float, lon: float, speed_m_s: float | None) -> None:
-    """Raise ValueError for a setpoint that must never reach the autopilot."""
-    if not valid_lat_lon(lat, lon):
-        raise ValueError(f"setpoint ({lat}, {lon}) is not a finite, in-range lat/lon")
-    if speed_m_s is not None and not (math.isfinite(speed_m_s) and speed_m_s >= 0.0):
-        raise ValueError(f"setpoint speed {speed_m_s} m/s is not a finite, non-negative number")
-    if speed_m_s is not None and speed_m_s > MAX_SPEED_M_S:
-        raise ValueError(f"setpoint speed {speed_m_s} m/s exceeds {MAX_SPEED_M_S} m/s")
-
-
-@dataclass(frozen=True, slots=True)
-class Setpoint:
-    """What was last sent to the autopilot, in both frames when the origin is known."""
-
-    lat: float
-    lon: float
-    north_m: float | None
-    east_m: float | None
-    yaw_deg: float
-    speed_m_s: float | None
-    t: float
-
-
-class Watchdog:
-    """Trips from its own thread when `kick()` stops arriving while it is armed.
-
-    `on_trip(late_s)` runs in the watchdog thread and returns True once the vehicle is
-    safe; on False it is called again every `retry_s` until it succeeds or `disarm()`.
-    """
-
-    def __init__(
-        self,
-        timeout_s: float,
-        on_trip: Callable[[float], bool],
-        *,
-        poll_s: float = 0.02,
-        retry_s: float = 0.5,
-        clock: Callable[[], float] = time.monotonic,
-        name: str = "companiond-watchdog",
-    ) -> None:
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise ValueError(f"watchdog timeout {timeout_s} s must be positive")
-        self.timeout_s = timeout_s
-        self._on_trip = on_trip
-        self._poll_s = poll_s
-        self._retry_s = retry_s
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._armed = False
-        self._last_kick = clock()
-        self._tripped = False
-        self._pending = False
-        self._next_retry = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-
-    def start(self) -> None:
-        """Start the checking thread."""
-        self._thread.start()
-
-    def close(self) -> None:
-        """Stop the checking thread and wait for it (a trip in progress finishes first)."""
-        self._stop.set()
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout=10.0)
-
-    def arm(self) -> None:
-        """Guard from now on; counts as a kick and clears an earlier trip."""
-        with self._lock:
-            self._armed = True
-            self._tripped = False
-            self._pending = False
-            self._last_kick = self._clock()
-
-    def disarm(self) -> None:
-        """Stop guarding (offboard ended by other means); also ends any retrying."""
-        with self._lock:
-            self._armed = False
-            self._pending = False
-
-    def kick(self) -> None:
-        """The control loop is alive."""
-        # A plain float store is atomic under the GIL; no lock on the hot path.
-        self._last_kick = self._clock()
-
-    @property
-    def armed(self) -> bool:
-        """True while guarding."""
-        return self._armed
-
-    @property
-    def tripped(self) -> bool:
-        """True after a trip, until the next `arm()`."""
-        return self._tripped
-
-    def due(self, now: float) -> float | None:
-        """How late the loop is if the trip action must run now, else None (the decision)."""
-        with self._lock:
-            late = now - self._last_kick
-            if self._armed and late > self.timeout_s:
-                self._armed = False
-                self._tripped = True
-                self._pending = True
-                self._next_retry = now
-            if self._pending and now >= self._next_retry:
-                self._next_retry = now + self._retry_s
-                return late
-            return None
-
-    def _settle(self, ok: bool) -> None:
-        with self._lock:
-            if ok:
-                self._pending = False
-
-    def _run(self) -> None:
-        while not self._stop.wait(self._poll_s):
-            late = self.due(self._clock())
-            if late is None:
-                continue
-            try:
-                ok = self._on_trip(late)
-            except Exception:
-                log.exception("watchdog trip action failed; retrying")
-                ok = False
-            self._settle(ok)
 
 
 class Vehicle:
@@ -265,7 +120,6 @@ class Vehicle:
         self._watchdog = Watchdog(1.0 / rate_hz + cfg.watchdog_margin_s, self._watchdog_trip)
         self._origin: Origin | None = None
         self._link_up = False
-        self._last_rx = -math.inf
         self._down_since: float | None = None
         self._readd_at: float | None = None
         self._setpoint: Setpoint | None = None
@@ -274,21 +128,7 @@ class Vehicle:
         self._offboard_wanted = False
         self._speed_warned = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.
-        self._lat = math.nan
-        self._lon = math.nan
-        self._position_t: float | None = None
-        self._position_changed_t = 0.0
-        # PX4's local position (LOCAL_POSITION_NED) against our origin: a PX4 that reset its
-        # EKF origin shows up as a mismatch, and local setpoints would go astray.
-        self._origin_mismatch_since: float | None = None
-        self._v_north = 0.0
-        self._v_east = 0.0
-        self._heading: float | None = None
-        self._flight_mode = "UNKNOWN"
-        self._armed = False
-        self._battery: float | None = None
-        self._health: Any = None
-        self._changed = asyncio.Event()
+        self.latest = TelemetryCache()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -297,7 +137,7 @@ class Vehicle:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
         self._loop = asyncio.get_running_loop()
-        _route_mavsdk_logs()
+        route_mavsdk_logs()
         self._mavsdk = Mavsdk(
             Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         )
@@ -342,7 +182,7 @@ class Vehicle:
         self._offboard_sync = self._offboard._plugin
         self._mission = MissionRawAsync(system)
         self._link_up = True
-        self._last_rx = time.monotonic()
+        self.latest.last_rx = time.monotonic()
         log.info("autopilot found on %s (system id %d)", url, await system.get_system_id())
         await self._set_rates()
         await self._fetch_origin()
@@ -357,7 +197,7 @@ class Vehicle:
         self._watchdog.disarm()
         cancelled = False
         try:
-            if self._offboard_wanted or self._flight_mode == "OFFBOARD":
+            if self._offboard_wanted or self.latest.flight_mode == "OFFBOARD":
                 cancelled = await _finish_despite_cancel(self._exit_hold())
         finally:
             # The join waits for a trip in progress: not on the event loop's thread.
@@ -434,20 +274,21 @@ class Vehicle:
 
     async def _run(self) -> None:
         telemetry = self._telemetry
+        cache = self.latest
         async with asyncio.TaskGroup() as tg:
             self._tg = tg
             streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
-                ("position", telemetry.subscribe_position, self._on_position),
-                ("velocity", telemetry.subscribe_velocity_ned, self._on_velocity),
+                ("position", telemetry.subscribe_position, cache.on_position),
+                ("velocity", telemetry.subscribe_velocity_ned, cache.on_velocity),
                 ("local position", telemetry.subscribe_position_velocity_ned, self._on_local),
-                ("heading", telemetry.subscribe_heading, self._on_heading),
+                ("heading", telemetry.subscribe_heading, cache.on_heading),
                 ("flight mode", telemetry.subscribe_flight_mode, self._on_flight_mode),
-                ("armed", telemetry.subscribe_armed, self._on_armed),
-                ("battery", telemetry.subscribe_battery, self._on_battery),
-                ("health", telemetry.subscribe_health, self._on_health),
+                ("armed", telemetry.subscribe_armed, cache.on_armed),
+                ("battery", telemetry.subscribe_battery, cache.on_battery),
+                ("health", telemetry.subscribe_health, cache.on_health),
             ]
             for name, subscribe, handle in streams:
-                tg.create_task(self._stream(name, subscribe, handle), name=f"vehicle {name}")
+                tg.create_task(run_stream(name, subscribe, handle), name=f"vehicle {name}")
             tg.create_task(self._watch_link(), name="vehicle link")
             if self._origin is None:
                 tg.create_task(self._origin_until_known(), name="vehicle origin")
@@ -460,34 +301,14 @@ class Vehicle:
 
     def snapshot(self) -> VehicleState | None:
         """The latest vehicle state; None before the first position arrives."""
-        if self._position_t is None:
-            return None
-        heading = self._heading
-        if heading is None:
-            # No heading yet: the course over ground is the best a boat has.
-            heading = bearing_of(self._v_north, self._v_east)
-        return VehicleState(
-            t=time.monotonic(),
-            lat=self._lat,
-            lon=self._lon,
-            v_north_m_s=self._v_north,
-            v_east_m_s=self._v_east,
-            heading_rad=heading,
-            flight_mode=self._flight_mode,
-            armed=self._armed,
-            battery_remaining=self._battery,
-            connected=self.connected,
-            position_t=self._position_t,
-            position_changed_t=self._position_changed_t,
-            position_ok=None if self._health is None else bool(self._health.is_global_position_ok),
-        )
+        return self.latest.snapshot(self.connected)
 
     @property
     def connected(self) -> bool:
         """True while MAVSDK sees the autopilot and telemetry arrived within the timeout."""
         if self._system is None:
             return False
-        fresh = time.monotonic() - self._last_rx < self._cfg.heartbeat_timeout_s
+        fresh = time.monotonic() - self.latest.last_rx < self._cfg.heartbeat_timeout_s
         # The asyncio System wraps the native one; its own is_connected() is a coroutine,
         # the native call is a cheap non-blocking read of MAVSDK's heartbeat state.
         return fresh and bool(self._system._system.is_connected())
@@ -500,7 +321,7 @@ class Vehicle:
     @property
     def flight_mode(self) -> str:
         """PX4's current flight mode name as last reported."""
-        return self._flight_mode
+        return self.latest.flight_mode
 
     @property
     def last_setpoint(self) -> Setpoint | None:
@@ -545,7 +366,7 @@ class Vehicle:
             await self._mav(self._action.arm())
         except MavsdkError as exc:
             raise VehicleError(f"arming refused: {exc}") from exc
-        if not await self._wait_for(lambda: self._armed, CONFIRM_TIMEOUT_S):
+        if not await self._wait_for(lambda: self.latest.armed, CONFIRM_TIMEOUT_S):
             raise VehicleError(f"PX4 accepted arming but is not armed after {CONFIRM_TIMEOUT_S} s")
         log.info("armed")
 
@@ -633,10 +454,10 @@ class Vehicle:
 
         def in_offboard() -> bool:
             self._watchdog.kick()
-            return self._flight_mode == "OFFBOARD"
+            return self.latest.flight_mode == "OFFBOARD"
 
         if not await self._wait_for(in_offboard, CONFIRM_TIMEOUT_S):
-            mode = self._flight_mode
+            mode = self.latest.flight_mode
             await self.hold()
             raise VehicleError(
                 f"PX4 did not enter OFFBOARD within {CONFIRM_TIMEOUT_S:.0f} s (mode {mode})"
@@ -651,7 +472,7 @@ class Vehicle:
         failsafe) are left alone. Raises VehicleError when the link is down or PX4 refuses;
         the watchdog then keeps guarding, so a loop that stops kicking still ends offboard.
         """
-        mode = self._flight_mode
+        mode = self.latest.flight_mode
         if not self._offboard_wanted and mode not in _MODES_WE_HOLD_FROM:
             self._watchdog.disarm()
             if mode != "HOLD":
@@ -665,7 +486,7 @@ class Vehicle:
         if not await self._wait_mode(lambda m: m == "HOLD", CONFIRM_TIMEOUT_S):
             raise VehicleError(
                 f"PX4 did not report HOLD within {CONFIRM_TIMEOUT_S:.0f} s "
-                f"(mode {self._flight_mode})"
+                f"(mode {self.latest.flight_mode})"
             )
         log.info("holding")
 
@@ -685,7 +506,7 @@ class Vehicle:
         if not await self._wait_mode(lambda m: m == "RTL", CONFIRM_TIMEOUT_S):
             raise VehicleError(
                 f"PX4 did not report RTL within {CONFIRM_TIMEOUT_S:.0f} s "
-                f"(mode {self._flight_mode})"
+                f"(mode {self.latest.flight_mode})"
             )
         log.info("returning to launch")
 
@@ -724,7 +545,6 @@ class Vehicle:
         acceptance_radius_m: float = 3.0,
     ) -> None:
         """Upload lat/lon waypoints with a speed as a PX4 mission and fly it in MISSION mode."""
-        from mavsdk.asyncio.plugins.mission_raw import MissionItem
         from mavsdk.exceptions import MavsdkError
 
         if len(waypoints) < 1:
@@ -734,32 +554,7 @@ class Vehicle:
         self._require_link("start a mission")
         if self._offboard_wanted:
             await self.hold()
-        # The speed goes first as DO_CHANGE_SPEED, then one NAV_WAYPOINT per point.
-        items = [
-            MissionItem(
-                seq=0,
-                frame=_MAV_FRAME_MISSION,
-                command=_MAV_CMD_DO_CHANGE_SPEED,
-                current=1,
-                autocontinue=1,
-                param1=float(_SPEED_TYPE_GROUND),
-                param2=float(speed_m_s),
-                param3=-1.0,
-            )
-        ]
-        items += [
-            MissionItem(
-                seq=i,
-                frame=_MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                command=_MAV_CMD_NAV_WAYPOINT,
-                autocontinue=1,
-                param2=float(acceptance_radius_m),
-                param4=math.nan,  # yaw: PX4 chooses
-                x=round(lat * 1e7),
-                y=round(lon * 1e7),
-            )
-            for i, (lat, lon) in enumerate(waypoints, start=1)
-        ]
+        items = mission_items(waypoints, speed_m_s, acceptance_radius_m)
         try:
             await self._mav(self._mission.upload_mission(items))
             await self._mav(self._mission.start_mission())
@@ -768,7 +563,7 @@ class Vehicle:
         if not await self._wait_mode(lambda m: m == "MISSION", CONFIRM_TIMEOUT_S):
             raise VehicleError(
                 f"PX4 did not enter MISSION within {CONFIRM_TIMEOUT_S:.0f} s "
-                f"(mode {self._flight_mode})"
+                f"(mode {self.latest.flight_mode})"
             )
         log.info("mission of %d waypoints started at %.1f m/s", len(waypoints), speed_m_s)
 
@@ -791,15 +586,15 @@ class Vehicle:
 
     def _bearing_to(self, lat: float, lon: float) -> float:
         """Bearing from the boat to the target (the current heading when on top of it)."""
-        if self._position_t is None or not valid_lat_lon(self._lat, self._lon):
-            return self._heading or 0.0
-        north, east = Origin(self._lat, self._lon).to_ned(lat, lon)
+        if self.latest.position_t is None or not valid_lat_lon(self.latest.lat, self.latest.lon):
+            return self.latest.heading_rad or 0.0
+        north, east = Origin(self.latest.lat, self.latest.lon).to_ned(lat, lon)
         if math.hypot(north, east) < 0.1:
-            return self._heading or 0.0
+            return self.latest.heading_rad or 0.0
         return bearing_of(north, east)
 
     def _health_missing(self) -> list[str]:
-        h = self._health
+        h = self.latest.health
         if h is None:
             return ["no health report yet"]
         missing = [] if self.connected else ["the link is down"]
@@ -815,7 +610,7 @@ class Vehicle:
         # MAVSDK ends its setpoint stream on stop; the next OFFBOARD needs a fresh one.
         self._stream_since = None
         try:
-            if self._offboard_wanted or self._flight_mode == "OFFBOARD":
+            if self._offboard_wanted or self.latest.flight_mode == "OFFBOARD":
                 await self._mav(self._offboard.stop())
             else:
                 await self._mav(self._action.hold())
@@ -859,14 +654,10 @@ class Vehicle:
             except Exception:
                 log.exception("vehicle event callback %r failed", cb)
 
-    def _touch(self) -> None:
-        self._last_rx = time.monotonic()
-        self._changed.set()
-
     async def _wait_change(self, timeout_s: float) -> None:
-        self._changed.clear()
+        self.latest.changed.clear()
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._changed.wait(), timeout=min(timeout_s, 0.5))
+            await asyncio.wait_for(self.latest.changed.wait(), timeout=min(timeout_s, 0.5))
 
     async def _wait_for(self, cond: Callable[[], bool], timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -878,57 +669,15 @@ class Vehicle:
         return True
 
     async def _wait_mode(self, cond: Callable[[str], bool], timeout_s: float) -> bool:
-        return await self._wait_for(lambda: cond(self._flight_mode), timeout_s)
-
-    async def _stream(
-        self,
-        name: str,
-        subscribe: Callable[[], AsyncIterator[Any]],
-        handle: Callable[[Any], None],
-    ) -> None:
-        """Run one telemetry stream forever; log and restart it when it fails or ends."""
-        backoff = _STREAM_BACKOFF_MIN_S
-        while True:
-            try:
-                async with contextlib.aclosing(subscribe()) as items:  # type: ignore[type-var]
-                    async for item in items:
-                        handle(item)
-                        backoff = _STREAM_BACKOFF_MIN_S
-                log.warning("telemetry stream %s ended; restarting it", name)
-            except Exception:
-                log.exception("telemetry stream %s failed; restarting in %.1f s", name, backoff)
-            await asyncio.sleep(backoff)
-            backoff = min(backoff * 2.0, _STREAM_BACKOFF_MAX_S)
-
-    def _on_position(self, p: Any) -> None:
-        lat, lon = float(p.latitude_deg), float(p.longitude_deg)
-        self._touch()
-        if not valid_lat_lon(lat, lon):
-            log.debug("ignoring position without a fix: (%s, %s)", lat, lon)
-            return
-        now = time.monotonic()
-        if (lat, lon) != (self._lat, self._lon):
-            self._position_changed_t = now
-        self._lat, self._lon = lat, lon
-        self._position_t = now
-
-    def _on_velocity(self, v: Any) -> None:
-        vn, ve = float(v.north_m_s), float(v.east_m_s)
-        self._touch()
-        if math.isfinite(vn) and math.isfinite(ve):
-            self._v_north, self._v_east = vn, ve
+        return await self._wait_for(lambda: cond(self.latest.flight_mode), timeout_s)
 
     def _on_local(self, pv: Any) -> None:
         origin = self._origin
-        if origin is None or self._position_t is None:
-            return
-        pn, pe = float(pv.position.north_m), float(pv.position.east_m)
-        if not (math.isfinite(pn) and math.isfinite(pe)):
-            return
-        n, e = origin.to_ned(self._lat, self._lon)
+        off = self.latest.local_mismatch_m(pv, origin)
         now = time.monotonic()
-        if math.hypot(n - pn, e - pe) <= ORIGIN_MISMATCH_M:
-            self._origin_mismatch_since = None
+        if off is None or off <= ORIGIN_MISMATCH_M:
+            if off is not None:
+                self._origin_mismatch_since = None
             return
         if self._origin_mismatch_since is None:
             self._origin_mismatch_since = now
@@ -938,7 +687,7 @@ class Vehicle:
         log.warning(
             "PX4's local position is %.1f m from ours through origin %s: PX4 moved its origin; "
             "sending global setpoints until the new one is known",
-            math.hypot(n - pn, e - pe),
+            off,
             origin,
         )
         self._emit("origin", "PX4 moved its local origin; fetching it again")
@@ -946,17 +695,10 @@ class Vehicle:
         self._origin_mismatch_since = None
         self._tg.create_task(self._origin_until_known(), name="vehicle origin")
 
-    def _on_heading(self, h: Any) -> None:
-        deg = float(h.heading_deg)
-        self._touch()
-        if math.isfinite(deg):
-            self._heading = math.radians(deg) % (2.0 * math.pi)
-
     def _on_flight_mode(self, mode: Any) -> None:
-        name = _mode_name(mode)
-        self._touch()
-        if name != self._flight_mode:
-            old, self._flight_mode = self._flight_mode, name
+        change = self.latest.on_flight_mode(mode)
+        if change is not None:
+            old, name = change
             log.info("flight mode %s -> %s", old, name)
             self._emit("mode", f"flight mode {old} -> {name}")
             if old == "OFFBOARD" and self._offboard_wanted and not self._watchdog.tripped:
@@ -964,19 +706,6 @@ class Vehicle:
                 log.warning("PX4 left OFFBOARD for %s without being asked", name)
                 self._offboard_wanted = False
                 self._watchdog.disarm()
-
-    def _on_armed(self, armed: Any) -> None:
-        self._touch()
-        self._armed = bool(armed)
-
-    def _on_battery(self, b: Any) -> None:
-        pct = float(b.remaining_percent)
-        self._touch()
-        self._battery = min(max(pct / 100.0, 0.0), 1.0) if math.isfinite(pct) else None
-
-    def _on_health(self, h: Any) -> None:
-        self._touch()
-        self._health = h
 
     async def _set_rates(self) -> None:
         """Ask PX4 for telemetry rates; a refusal is logged, the defaults still work."""
@@ -1051,7 +780,9 @@ class Vehicle:
             else:
                 down_for = now - (self._down_since or now)
                 self._down_since = None
-                text = f"autopilot link back after {down_for:.1f} s (mode {self._flight_mode})"
+                text = (
+                    f"autopilot link back after {down_for:.1f} s (mode {self.latest.flight_mode})"
+                )
                 log.warning("link restored: %s", text)
                 self._emit("link_restored", text)
                 if refetch is None or refetch.done():
@@ -1102,33 +833,6 @@ async def _finish_despite_cancel(coro: Any) -> bool:
             cancelled = True
     task.result()
     return cancelled
-
-
-_logs_routed = False
-
-
-def _route_mavsdk_logs() -> None:
-    """Send MAVSDK's own log lines to Python logging (once per process)."""
-    global _logs_routed  # noqa: PLW0603 - MAVSDK's log hook is process-wide itself
-    if _logs_routed:
-        return
-    from mavsdk import log_subscribe
-    from mavsdk.logging import LogLevel
-
-    mlog = logging.getLogger("mavsdk")
-    levels = {
-        LogLevel.DEBUG: logging.DEBUG,
-        LogLevel.INFO: logging.INFO,
-        LogLevel.WARN: logging.WARNING,
-        LogLevel.ERROR: logging.ERROR,
-    }
-
-    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
-        mlog.log(levels.get(level, logging.INFO), "%s", message)
-        return True
-
-    log_subscribe(handler)
-    _logs_routed = True
 
 
 @dataclass(frozen=True, slots=True)
