@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -17,7 +18,11 @@ def _recorder_dirs(root: Path) -> list[Path]:
     for path in root.rglob("*-000.jsonl"):
         with path.open("rb") as f:
             first = f.readline()
-        if b'"type": "header"' in first and b'"companiond"' in first:
+        try:
+            head = json.loads(first)
+        except ValueError:
+            continue
+        if isinstance(head, dict) and head.get("type") == "header" and "companiond" in head:
             dirs.add(path.parent)
     return sorted(dirs)
 

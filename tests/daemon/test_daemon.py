@@ -374,11 +374,12 @@ async def test_abort_preempts_a_start_and_hold_force_and_failsafe_state_over_mqt
             start = {"id": "slow", "command": "mission.start", "mission": line}
             await sub.client.publish(f"{P}/cmd", json.dumps(start).encode(), qos=1)
             await asyncio.sleep(1.5)
-            aborted = await _command(sub, {"id": "stop", "command": "mission.abort"})
-            assert aborted["ok"] is True, aborted
+            stop = {"id": "stop", "command": "mission.abort"}
+            await sub.client.publish(f"{P}/cmd", json.dumps(stop).encode(), qos=1)
             results = await sub.wait_for(f"{P}/cmd/result", count=2, within_s=10)
-            slow = next(_json(m) for m in results if _json(m)["id"] == "slow")
-            assert slow["error"]["code"] == "preempted", slow
+            by_id = {_json(m)["id"]: _json(m) for m in results}
+            assert by_id["stop"]["ok"] is True, by_id
+            assert by_id["slow"]["error"]["code"] == "preempted", by_id
             await sim.refuse_modes(set())
             await asyncio.sleep(1.0)
             assert (await sim.status())["mode"] != "OFFBOARD"
