@@ -73,7 +73,14 @@ async def test_a_qgc_survey_plan_flies_its_lanes_end_to_end(broker: Broker, tmp_
             counts = tel["sensors"]["sim"]
             assert counts["parsed"] > 0
             assert counts["lines"] >= counts["parsed"] + counts["unknown_sentence"]
-            await _until(lambda: (sim.last_truth() or {}).get("mode") == "HOLD", 10, "HOLD")
+            # The end of the mission keeps station there (in OFFBOARD) before any HOLD.
+            await sub.wait_for(
+                f"{P}/state",
+                within_s=5,
+                where=lambda m: (_json(m).get("failsafe") or {}).get("keeping") is not None,
+            )
+        # The daemon stopped: HOLD.
+        await _until(lambda: (sim.last_truth() or {}).get("mode") == "HOLD", 10, "HOLD")
         track = [(r["lat"], r["lon"]) for r in sim.truth()]
     # The boat went by every lane end QGroundControl computed (the acceptance radius is 3 m;
     # a turn may cut a corner by a little more).
