@@ -336,3 +336,21 @@ async def test_a_restarted_daemon_reports_the_interrupted_mission_and_resumes_it
     assert after.leg == 1
     assert after.resumable is None
     assert not (logs / "mission-state.json").exists()  # the abort forgot it
+
+
+async def test_a_silent_operator_makes_the_boat_keep_station_until_resumed(tmp_path: Path) -> None:
+    async with sim_process(seed=24) as sim:
+        cfg = _settings(sim, tmp_path / "logs", failsafe={"operator_timeout_s": 3.0})
+        async with Flight(cfg) as flight:
+            await _flying(flight, seconds=1.0)
+            await _until(lambda: flight.snapshot().keeping is not None, 6, "station-keeping")
+            snap = flight.snapshot()
+            assert flight.vehicle.flight_mode == "OFFBOARD"
+            flight.note_operator()  # shore is back: nothing resumes by itself
+            await asyncio.sleep(1.0)
+            assert flight.snapshot().mission_state == "paused"
+            await flight.resume()
+            await asyncio.sleep(1.0)
+            assert flight.snapshot().mission_state == "running"
+            await flight.abort()
+    assert (snap.interrupted or "").startswith("operator_silent"), snap.interrupted
