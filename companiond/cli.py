@@ -374,6 +374,109 @@ def _add_nmea(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rep.set_defaults(handler=_cmd_nmea_replay)
 
 
+def _cmd_plan_lake(args: argparse.Namespace) -> int:
+    from companiond.coverage.command import run_lake
+
+    return run_lake(
+        args.water,
+        out=args.output,
+        spacing=args.spacing,
+        margin=args.margin,
+        angle=args.angle,
+        turn_radius=args.turn_radius,
+        starts=args.start or [],
+        boats=args.boats,
+        split=args.split,
+        speed=args.speed,
+        swath=args.swath,
+        plot=args.plot,
+        as_json=args.json,
+    )
+
+
+def _cmd_plan_river(args: argparse.Namespace) -> int:
+    from companiond.coverage.command import run_river
+
+    return run_river(
+        args.water,
+        centreline=args.centreline,
+        pattern=args.pattern,
+        out=args.output,
+        spacing=args.spacing,
+        margin=args.margin,
+        zigzag_step=args.zigzag_step,
+        current_to=args.current_to,
+        current=args.current,
+        starts=args.start or [],
+        speed=args.speed,
+        swath=args.swath,
+        plot=args.plot,
+        as_json=args.json,
+    )
+
+
+def _cmd_plan_calibration(args: argparse.Namespace) -> int:
+    from companiond.coverage.command import run_calibration
+
+    return run_calibration(
+        at=args.at,
+        leg_m=args.leg,
+        force_from=args.force_from,
+        speed=args.speed,
+        out=args.output,
+        as_json=args.json,
+    )
+
+
+def _angle(text: str) -> float | None:
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees or 'auto', got {text!r}") from None
+
+
+def _plan_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("water", type=Path, help="GeoJSON (lon/lat) Polygon/MultiPolygon of the water")
+    p.add_argument("--spacing", type=float, required=True, help="lane spacing, m (swath - overlap)")
+    p.add_argument("--margin", type=float, default=0.0, help="keep this far from shore, m")
+    p.add_argument("--start", type=_lat_lon, action="append", help="LAT,LON (once, or per boat)")
+    p.add_argument("--speed", type=float, default=3.0, help="boat speed for the times, m/s")
+    p.add_argument("--swath", type=float, help="sensor swath for the coverage figure, m")
+    p.add_argument("-o", "--output", type=Path, required=True, help="OUT.plan|.geojson|.json")
+    p.add_argument("--plot", type=Path, help="draw the plan into a PNG")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("plan", help="plan coverage surveys (lake, river) and calibration legs")
+    psub = p.add_subparsers(dest="plan_cmd", required=True)
+    lake = psub.add_parser("lake", help="boustrophedon coverage of a lake with islands")
+    _plan_common(lake)
+    lake.add_argument("--angle", type=_angle, default=None, help="lane heading, deg, or auto")
+    lake.add_argument("--turn-radius", type=float, default=0.0, help="boat's turning radius, m")
+    lake.add_argument("--boats", type=int, default=1, help="split the survey across K boats")
+    lake.add_argument("--split", choices=("path", "area"), default="path", help="how to split")
+    lake.set_defaults(handler=_cmd_plan_lake)
+    river = psub.add_parser("river", help="river patterns: L (along), T (across), Z (zig-zag)")
+    _plan_common(river)
+    river.add_argument("--centreline", type=Path, required=True, help="GeoJSON LineString")
+    river.add_argument("--pattern", choices=("L", "T", "Z"), required=True)
+    river.add_argument("--zigzag-step", type=float, help="Z: distance between bank hits, m")
+    river.add_argument("--current-to", type=float, help="where the current flows, degrees")
+    river.add_argument("--current", type=float, default=0.0, help="current speed, m/s")
+    river.set_defaults(handler=_cmd_plan_river)
+    cal = psub.add_parser("calibration", help="legs at 45° steps to the force, for training")
+    cal.add_argument("--at", type=_lat_lon, required=True, help="LAT,LON of the centre")
+    cal.add_argument("--leg", type=float, required=True, help="length of each leg, m")
+    cal.add_argument("--force-from", type=float, required=True, help="force from, degrees")
+    cal.add_argument("--speed", type=float, default=3.0, help="boat speed, m/s")
+    cal.add_argument("-o", "--output", type=Path, required=True, help="OUT.plan|.geojson|.json")
+    cal.add_argument("--json", action="store_true", help="print the figures as JSON")
+    cal.set_defaults(handler=_cmd_plan_calibration)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -393,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_demo(sub)
     _add_nmea(sub)
+    _add_plan(sub)
     return parser
 
 

@@ -1,0 +1,172 @@
+"""`companiond plan lake|river|calibration`: read the inputs, plan, write, print the figures."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from shapely.geometry import Point
+
+from companiond.coverage.calibration import calibration_route
+from companiond.coverage.export import output_paths, plot_plan, write_plan
+from companiond.coverage.geometry import (
+    CoverageError,
+    LocalFrame,
+    line_from_geojson,
+    read_geojson,
+    water_from_geojson,
+)
+from companiond.coverage.plan import CoveragePlan, LatLon, finish, plan_lake
+from companiond.coverage.transit import Transits
+
+
+def _progress(msg: str) -> None:
+    print(f"plan: {msg}", file=sys.stderr, flush=True)
+
+
+def _emit(plan: CoveragePlan, out: Path, plot: Path | None, as_json: bool, t0: float) -> int:
+    paths = write_plan(plan, out)
+    if plot is not None:
+        plot_plan(plan, plot)
+    elapsed = time.perf_counter() - t0
+    if as_json:
+        summary = {**plan.summary(), "files": [str(p) for p in paths], "planning_s": elapsed}
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        print(plan.text())
+        print(f"wrote {', '.join(str(p) for p in paths)} ({elapsed:.2f} s)")
+    return 0
+
+
+def _fail(exc: Exception) -> int:
+    print(f"plan: {exc}", file=sys.stderr)
+    return 2
+
+
+def run_lake(
+    water: Path,
+    *,
+    out: Path,
+    spacing: float,
+    margin: float,
+    angle: float | None,
+    turn_radius: float,
+    starts: Sequence[LatLon],
+    boats: int,
+    split: str,
+    speed: float,
+    swath: float | None,
+    plot: Path | None,
+    as_json: bool,
+) -> int:
+    """`companiond plan lake`."""
+    t0 = time.perf_counter()
+    try:
+        output_paths(out, boats)  # a wrong extension fails before the planning
+        geom = water_from_geojson(read_geojson(water), str(water))
+        plan = plan_lake(
+            geom,
+            spacing=spacing,
+            margin=margin,
+            angle=angle,
+            turn_radius=turn_radius,
+            starts=starts,
+            boats=boats,
+            split="area" if split == "area" else "path",
+            speed=speed,
+            swath=swath,
+            progress=_progress,
+        )
+        return _emit(plan, out, plot, as_json, t0)
+    except CoverageError as exc:
+        return _fail(exc)
+
+
+def run_river(
+    water: Path,
+    *,
+    centreline: Path,
+    pattern: str,
+    out: Path,
+    spacing: float,
+    margin: float,
+    zigzag_step: float | None,
+    current_to: float | None,
+    current: float,
+    starts: Sequence[LatLon],
+    speed: float,
+    swath: float | None,
+    plot: Path | None,
+    as_json: bool,
+) -> int:
+    """`companiond plan river`."""
+    from companiond.coverage.river import plan_river
+
+    t0 = time.perf_counter()
+    try:
+        output_paths(out, 1)
+        geom = water_from_geojson(read_geojson(water), str(water))
+        line = line_from_geojson(read_geojson(centreline), str(centreline))
+        plan = plan_river(
+            geom,
+            line,
+            pattern=pattern,
+            spacing=spacing,
+            margin=margin,
+            zigzag_step=zigzag_step,
+            current_to_deg=current_to,
+            current_m_s=current,
+            starts=starts,
+            speed=speed,
+            swath=swath,
+            progress=_progress,
+        )
+        return _emit(plan, out, plot, as_json, t0)
+    except CoverageError as exc:
+        return _fail(exc)
+
+
+def calibration_plan(
+    at: LatLon, leg_m: float, force_from_deg: float, speed: float
+) -> tuple[CoveragePlan, list[float]]:
+    """The calibration star at a point, as a one-boat plan, and its legs' true headings."""
+    lat, lon = at
+    if not (abs(lat) <= 90 and abs(lon) <= 180):
+        raise CoverageError(f"--at ({lat}, {lon}) is not a latitude, longitude pair")
+    from companiond.geo import Origin
+
+    frame = LocalFrame(Origin(lat, lon))
+    route, headings = calibration_route(leg_m, force_from_deg)
+    disc = Point(0, 0).buffer(leg_m / 2 + 1.0)
+    plan = finish(
+        "calibration",
+        frame,
+        disc,
+        disc,
+        [route],
+        starts=[None],
+        spacing=leg_m,
+        swath=leg_m,
+        speed=speed,
+        transits=Transits(disc),
+    )
+    plan.coverage = float("nan")
+    plan.survey = False
+    return plan, headings
+
+
+def run_calibration(
+    *, at: LatLon, leg_m: float, force_from: float, speed: float, out: Path, as_json: bool
+) -> int:
+    """`companiond plan calibration`."""
+    t0 = time.perf_counter()
+    try:
+        output_paths(out, 1)
+        plan, headings = calibration_plan(at, leg_m, force_from, speed)
+        plan.extra["leg_headings_deg"] = [round(h, 1) for h in headings]
+        return _emit(plan, out, None, as_json, t0)
+    except CoverageError as exc:
+        return _fail(exc)

@@ -1,0 +1,451 @@
+"""Boustrophedon coverage of a lake with islands, in local metres.
+
+The design, in order:
+1. *Headland loops*: one or more passes round every shore and island at ``x``, ``x + d``, …
+   inside the safe water (``x = d/2``, or more where the turning radius needs it). They
+   sweep the band along the shore, where lanes end, and leave room for the turns.
+2. *Lanes*: the water less that band, cut by parallel lines ``d`` apart at the lane angle
+   (given, or searched at 5° then 1° steps for the fewest turns and least length).
+3. *Cells*: a boustrophedon decomposition on the lanes themselves: a lane joins the cell
+   of the lane below when each is the other's only overlapping neighbour, so that islands
+   and concave shores split the water into cells each flown as one back-and-forth.
+4. *Turns*: where lanes are at least ``2R`` apart, flat U turns; otherwise the lanes of a
+   cell are flown in a skip order (every ``s``-th lane, ``s·d >= 2R``) and the few hops
+   closer than ``2R`` become loop (Ω) turns beyond the lane ends.
+5. *Route*: from the entry nearest the start, the nearest unflown cell or loop next;
+   every transit between them is a shortest path on the water (`transit.Transits`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely import affinity
+from shapely.geometry import LineString, Point, box
+from shapely.geometry.base import BaseGeometry
+
+from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
+from companiond.coverage.route import Piece, Route
+from companiond.coverage.transit import Transits
+from companiond.coverage.turns import lane_turn, omega_reach, u_reach
+
+log = logging.getLogger(__name__)
+
+Point2 = tuple[float, float]
+
+# Seconds a turn costs beyond its length, in the angle search (a boat slows into it).
+TURN_PENALTY_S = 5.0
+MIN_LANE_M = 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class Lane:
+    """One lane of a cell, from x0 to x1 at height y (lane frame)."""
+
+    x0: float
+    x1: float
+    y: float
+    level: int
+    # How far the lane may run on so that its swath's flat end leaves no gap where the
+    # lane region widens within half a lane of the line (a slanted shore).
+    x0_ext: float
+    x1_ext: float
+
+    def ends(self, direction: int, extended: bool) -> tuple[Point2, Point2]:
+        """Start and end of the lane flown in a direction (+1: towards +x)."""
+        a, b = (self.x0_ext, self.x1_ext) if extended else (self.x0, self.x1)
+        return ((a, self.y), (b, self.y)) if direction > 0 else ((b, self.y), (a, self.y))
+
+
+@dataclass(slots=True)
+class Cell:
+    """Lanes flown as one back-and-forth, bottom to top."""
+
+    lanes: list[Lane] = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True)
+class LakePlan:
+    """A planned route and how it was made."""
+
+    route: Route
+    angle_deg: float  # lane heading, degrees clockwise from north, 0-180
+    cells: int
+    lanes: int
+    loops: int
+    skip: int  # lanes skipped per turn (1 = plain boustrophedon)
+    region: BaseGeometry  # what the route covers (local metres)
+
+
+def _rotation_deg(angle_deg: float) -> float:
+    # A lane heading θ (clockwise from north) points at (sin θ, cos θ) in (east, north):
+    # mathematically 90° - θ from the x axis; rotating the world by θ - 90° lays it on x.
+    return angle_deg - 90.0
+
+
+def skip_order(n: int, s: int) -> list[int]:
+    """Lane indices 0..n-1 so that most hops are s lanes: class 0 up, class 1 down, …"""
+    if s <= 1:
+        return list(range(n))
+    order: list[int] = []
+    for r in range(min(s, n)):
+        cls = list(range(r, n, s))
+        order += cls if r % 2 == 0 else cls[::-1]
+    return order
+
+
+def skip_for(spacing: float, radius: float) -> int:
+    """How many lanes apart consecutive lanes must be for a U turn of ``radius``."""
+    if radius <= 0 or spacing >= 2 * radius:
+        return 1
+    return math.ceil(2 * radius / spacing - 1e-9)
+
+
+def _levels(region: BaseGeometry, spacing: float) -> np.ndarray:
+    _, y0, _, y1 = region.bounds
+    h = y1 - y0
+    n = max(1, math.ceil(h / spacing - 1e-9))
+    return np.asarray(y0 + (h - (n - 1) * spacing) / 2 + spacing * np.arange(n), dtype=float)
+
+
+def _cut(region: BaseGeometry, ys: np.ndarray) -> list[list[tuple[float, float]]]:
+    x0, _, x1, _ = region.bounds
+    lines = shapely.linestrings(
+        np.stack(
+            [
+                np.column_stack([np.full_like(ys, x0 - 1), ys]),
+                np.column_stack([np.full_like(ys, x1 + 1), ys]),
+            ],
+            axis=1,
+        )
+    )
+    out: list[list[tuple[float, float]]] = []
+    for geom in shapely.intersection(lines, region):
+        segs: list[tuple[float, float]] = []
+        for part in shapely.get_parts(geom):
+            if isinstance(part, LineString) and part.length >= MIN_LANE_M:
+                xs = shapely.get_coordinates(part)[:, 0]
+                segs.append((float(xs.min()), float(xs.max())))
+        out.append(sorted(segs))
+    return out
+
+
+def lane_cost(lane_region: BaseGeometry, angle_deg: float, spacing: float, turn_m: float) -> float:
+    """Lane length plus a cost per lane end, for the lanes at one angle.
+
+    Each lane is counted as long as its strip (the lane ± d/2) reaches into the lane
+    region, which is how far `extend_lanes` runs it: lanes nearly parallel to a shore
+    run long and are charged for it.
+    """
+    rot = affinity.rotate(lane_region, _rotation_deg(angle_deg), origin=(0, 0))
+    ys = _levels(rot, spacing)
+    x0, _, x1, _ = rot.bounds
+    strips = shapely.box(x0 - 1, ys - spacing / 2, x1 + 1, ys + spacing / 2)
+    pieces = shapely.get_parts(shapely.intersection(strips, rot))
+    pieces = pieces[shapely.area(pieces) > 0]
+    b = shapely.bounds(pieces)
+    return float((b[:, 2] - b[:, 0]).sum()) + turn_m * len(pieces)
+
+
+def _edge_angles(region: BaseGeometry) -> list[float]:
+    # Headings (0-180) of the sides of the region's minimum rotated rectangle.
+    xy = np.asarray(region.minimum_rotated_rectangle.exterior.coords)
+    return [
+        math.degrees(math.atan2(x1 - x0, y1 - y0)) % 180.0
+        for (x0, y0), (x1, y1) in itertools.pairwise(xy[:3])
+    ]
+
+
+def search_angle(
+    lane_region: BaseGeometry,
+    spacing: float,
+    turn_m: float,
+    progress: Callable[[str], None] | None = None,
+) -> float:
+    """The lane heading (degrees, 0-180) of least lane-plus-turn cost: 5° steps, then 1°.
+
+    Costs within 0.2% of the least are a tie, broken towards the sides of the region's
+    minimum rotated rectangle (lanes square to a rectangular lake, not 1° off).
+    """
+    edges = _edge_angles(lane_region)
+    costs: dict[float, float] = {
+        float(a): lane_cost(lane_region, a, spacing, turn_m) for a in range(0, 180, 5)
+    }
+    costs.update({round(e, 1): lane_cost(lane_region, round(e, 1), spacing, turn_m) for e in edges})
+    best = min(costs, key=lambda a: costs[a])
+    for a in range(int(best) - 4, int(best) + 5):
+        if a % 180 not in costs:
+            costs[a % 180] = lane_cost(lane_region, a % 180, spacing, turn_m)
+    least = min(costs.values())
+
+    def off_edge(a: float) -> float:
+        return min(min(abs(a - e) % 180, 180 - abs(a - e) % 180) for e in edges)
+
+    ties = [a for a, c in costs.items() if c <= least * 1.002]
+    angle = float(min(ties, key=lambda a: (off_edge(a), costs[a])))
+    if progress:
+        progress(f"angle search: {len(costs)} angles, best {angle:g}°")
+    return angle
+
+
+def decompose(levels: list[list[tuple[float, float]]], ys: np.ndarray) -> list[Cell]:
+    """Cells of lanes: a lane continues the cell below when their overlap is one-to-one."""
+    cells: list[Cell] = []
+    prev: list[tuple[tuple[float, float], int]] = []  # (segment, cell index) one level down
+    for k, segs in enumerate(levels):
+        cur: list[tuple[tuple[float, float], int]] = []
+        for seg in segs:
+            below = [(s, c) for s, c in prev if s[0] < seg[1] and seg[0] < s[1]]
+            cell_id = -1
+            if len(below) == 1:
+                s_below = below[0][0]
+                above = [t for t in segs if t[0] < s_below[1] and s_below[0] < t[1]]
+                if len(above) == 1:
+                    cell_id = below[0][1]
+            if cell_id < 0:
+                cells.append(Cell())
+                cell_id = len(cells) - 1
+            cells[cell_id].lanes.append(Lane(seg[0], seg[1], float(ys[k]), k, seg[0], seg[1]))
+            cur.append((seg, cell_id))
+        prev = cur
+    return cells
+
+
+def extend_lanes(
+    cells: list[Cell], lane_region: BaseGeometry, water: BaseGeometry, d: float
+) -> None:
+    """Run each lane on to where the lane region ends within half a lane of it."""
+    x_lo, _, x_hi, _ = lane_region.bounds
+    for cell in cells:
+        for i, lane in enumerate(cell.lanes):
+            strip = box(x_lo - 1, lane.y - d / 2, x_hi + 1, lane.y + d / 2)
+            lo, hi = lane.x0, lane.x1
+            for part in parts(lane_region.intersection(strip)):
+                px0, _, px1, _ = part.bounds
+                if px0 < lane.x1 and lane.x0 < px1:
+                    lo, hi = min(lo, px0), max(hi, px1)
+            x0e, x1e = lane.x0, lane.x1
+            if lo < lane.x0 - 1e-6 and water.covers(LineString([(lo, lane.y), (lane.x0, lane.y)])):
+                x0e = lo
+            if hi > lane.x1 + 1e-6 and water.covers(LineString([(lane.x1, lane.y), (hi, lane.y)])):
+                x1e = hi
+            cell.lanes[i] = Lane(lane.x0, lane.x1, lane.y, lane.level, x0e, x1e)
+
+
+def _loop_rings(region: BaseGeometry, offset: float, radius: float) -> list[np.ndarray]:
+    if radius > 0:
+        inner = region.buffer(-(offset + radius), quad_segs=QUAD_SEGS).buffer(
+            radius, quad_segs=QUAD_SEGS
+        )
+    else:
+        inner = region.buffer(-offset, quad_segs=QUAD_SEGS, join_style="mitre")
+    return [
+        np.asarray(ring.coords)
+        for poly in parts(inner)
+        for ring in (poly.exterior, *poly.interiors)
+        if ring.length > 1.0
+    ]
+
+
+@dataclass(slots=True)
+class _Task:
+    kind: str  # "cell" or "loop"
+    cell: Cell | None = None
+    ring: np.ndarray | None = None
+
+
+def _cell_entries(cell: Cell, s: int) -> list[tuple[list[int], int, tuple[float, float]]]:
+    n = len(cell.lanes)
+    base = skip_order(n, s)
+    out = []
+    for order in (base, [n - 1 - i for i in base]):
+        for d0 in (1, -1):
+            lane = cell.lanes[order[0]]
+            out.append((order, d0, lane.ends(d0, True)[0]))
+    return out
+
+
+def _cell_exit(cell: Cell, order: list[int], d0: int) -> tuple[float, float]:
+    last = cell.lanes[order[-1]]
+    dl = d0 if (len(order) - 1) % 2 == 0 else -d0
+    return last.ends(dl, True)[1]
+
+
+def _ring_from(ring: np.ndarray, p: tuple[float, float]) -> np.ndarray:
+    # Start at the ring's vertex nearest p: a new vertex on a chord would kink the arc.
+    closed = ring[:-1] if np.allclose(ring[0], ring[-1]) else ring
+    i = int(np.argmin(np.hypot(*(closed - np.asarray(p)).T)))
+    rolled = np.roll(closed, -i, axis=0)
+    return np.concatenate([rolled, rolled[:1]])
+
+
+class _Builder:
+    def __init__(self, water: BaseGeometry, transits: Transits, radius: float) -> None:
+        self.water = water
+        self.transits = transits
+        self.radius = radius
+        self.route = Route()
+
+    def goto(self, p: tuple[float, float]) -> None:
+        if not self.route.pieces:
+            self.route.add("transit", [p])
+            return
+        here = self.route.end
+        if math.dist(here, p) > 1e-6:
+            self.route.add("transit", self.transits.path(here, p))
+
+    def cell(self, cell: Cell, order: list[int], d0: int) -> None:
+        direction = d0
+        a = cell.lanes[order[0]].ends(direction, True)[0]
+        self.goto(a)
+        for j, idx in enumerate(order):
+            lane = cell.lanes[idx]
+            if j + 1 == len(order):
+                self.route.add("lane", [a, lane.ends(direction, True)[1]])
+                break
+            nxt = cell.lanes[order[j + 1]]
+            a = self._lane_and_turn(a, lane, nxt, direction)
+            direction = -direction
+
+    def _lane_and_turn(self, a: Point2, lane: Lane, nxt: Lane, direction: int) -> Point2:
+        """Fly the lane from a and turn into the next; where the next lane starts."""
+        for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
+            b = lane.ends(direction, ext_end)[1]
+            c = nxt.ends(-direction, ext_next)[0]
+            xy = lane_turn(b, c, direction, self.radius)
+            if self.water.covers(LineString(xy)):
+                self.route.add("lane", [a, b])
+                self.route.add("turn", xy)
+                return c
+        b = lane.ends(direction, False)[1]
+        c = nxt.ends(-direction, False)[0]
+        log.debug("turn at (%.1f, %.1f) leaves the water; a transit instead", *b)
+        self.route.add("lane", [a, b])
+        self.route.add("transit", self.transits.path(b, c))
+        return c
+
+    def loop(self, ring: np.ndarray, near: Point2 | None) -> None:
+        here = self.route.end if self.route.pieces else near
+        xy = _ring_from(ring, here) if here is not None else ring
+        self.goto((float(xy[0][0]), float(xy[0][1])))
+        self.route.add("loop", xy)
+
+
+def plan_region(
+    region: BaseGeometry,
+    spacing: float,
+    *,
+    angle_deg: float | None = None,
+    turn_radius: float = 0.0,
+    margin: float = 0.0,
+    start: tuple[float, float] | None = None,
+    water: BaseGeometry | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> LakePlan:
+    """Cover ``region`` (local metres, already inside the shore margin) with one route.
+
+    ``water`` is where the boat may go (default: the region itself); ``margin`` is the
+    shore margin the region was cut with, whose rounding of concave corners the headland
+    loops count on for their turning radius.
+    """
+    check_spacing(spacing)
+    if not (math.isfinite(turn_radius) and turn_radius >= 0):
+        raise CoverageError(f"the turn radius must be finite and >= 0 m, got {turn_radius}")
+    if region.is_empty:
+        raise CoverageError("nothing to cover: the region is empty")
+    water = region if water is None else water
+    say = progress or (lambda _msg: None)
+    d, r = spacing, turn_radius
+    s = skip_for(d, r)
+    # Headland offset: half a lane, or more if the shore's concave corners (rounded by the
+    # margin) are tighter than the turning radius.
+    # Where the shore has a right-angled corner a loop rounded to R must run nearer the
+    # shore than d/2 to sweep the corner: (x + R)·√2 - R <= d/2.
+    x = max(1.02 * r - margin, min(d / 2, (d / 2 + r) * math.sqrt(0.5) - r), min(d / 2, 0.25))
+    reach = u_reach(s * d, r)
+    if s > 1:
+        reach = max(reach, omega_reach(d, r))
+    e = max(reach + 0.05, x + d / 2)
+    n_loops = max(1, math.ceil((e - x) / d + 0.5 - 1e-9))
+    lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
+    if lane_region.is_empty and not _loop_rings(region, x, r):
+        raise CoverageError(
+            f"the water is too narrow for a single lane: nothing is left {x:g} m inside "
+            f"the margin (spacing {d:g} m, turn radius {r:g} m)"
+        )
+    turn_m = math.pi * r + s * d + TURN_PENALTY_S * 2.0
+    if angle_deg is None:
+        angle = search_angle(lane_region, d, turn_m, say) if not lane_region.is_empty else 0.0
+    else:
+        if not math.isfinite(angle_deg):
+            raise CoverageError(f"the lane angle must be a number of degrees, got {angle_deg}")
+        angle = angle_deg % 180.0
+    rot = _rotation_deg(angle)
+    region_r = affinity.rotate(region, rot, origin=(0, 0))
+    water_r = affinity.rotate(water, rot, origin=(0, 0))
+    lane_r = affinity.rotate(lane_region, rot, origin=(0, 0))
+    shapely.prepare(water_r)
+
+    cells: list[Cell] = []
+    n_lanes = 0
+    if not lane_r.is_empty:
+        ys = _levels(lane_r, d)
+        levels = _cut(lane_r, ys)
+        cells = [c for c in decompose(levels, ys) if c.lanes]
+        extend_lanes(cells, lane_r, region_r, d)
+        n_lanes = sum(len(c.lanes) for c in cells)
+    rings = [ring for j in range(n_loops) for ring in _loop_rings(region_r, x + j * d, r)]
+    say(f"{n_lanes} lanes in {len(cells)} cells, {len(rings)} headland loops, skip {s}")
+
+    transits = Transits(water_r, radius=r, clearance=min(r, x))
+    tasks = [_Task("cell", cell=c) for c in cells] + [_Task("loop", ring=g) for g in rings]
+    here: Point2 | None = None
+    if start is not None:
+        hx, hy = affinity.rotate(Point(start), rot, origin=(0, 0)).coords[0]
+        here = (float(hx), float(hy))
+    builder = _Builder(water_r, transits, r)
+    done = 0
+    while tasks:
+        best: tuple[float, int, list[int], int, tuple[float, float]] | None = None
+        for i, t in enumerate(tasks):
+            if t.cell is not None:
+                for order, d0, p in _cell_entries(t.cell, s):
+                    dist = 0.0 if here is None else math.dist(here, p)
+                    if best is None or dist < best[0]:
+                        best = (dist, i, order, d0, p)
+            elif t.ring is not None:
+                q = tuple(_ring_from(t.ring, here)[0]) if here is not None else tuple(t.ring[0])
+                dist = 0.0 if here is None else math.dist(here, q)
+                if best is None or dist < best[0]:
+                    best = (dist, i, [], 0, (q[0], q[1]))
+        assert best is not None
+        _, i, order, d0, _ = best
+        task = tasks.pop(i)
+        if task.cell is not None:
+            builder.cell(task.cell, order, d0)
+        elif task.ring is not None:
+            builder.loop(task.ring, here)
+        here = builder.route.end
+        done += 1
+        if done % 10 == 0 or not tasks:
+            say(f"route: {done} of {done + len(tasks)} cells and loops")
+
+    back = Route()
+    for piece in builder.route.pieces:
+        geom = LineString(piece.xy) if len(piece.xy) > 1 else Point(piece.xy[0])
+        xy = shapely.get_coordinates(affinity.rotate(geom, -rot, origin=(0, 0)))
+        back.pieces.append(Piece(piece.kind, xy))
+    _stitch(back)
+    return LakePlan(back, angle, len(cells), n_lanes, len(rings), s, region)
+
+
+def _stitch(route: Route) -> None:
+    # Rotating back moves shared end points by rounding only; make them identical again.
+    for a, b in itertools.pairwise(route.pieces):
+        b.xy[0] = a.xy[-1]

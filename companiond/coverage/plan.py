@@ -1,0 +1,277 @@
+"""Coverage plans from lon/lat inputs: one route per boat, and the figures every run prints."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from shapely.geometry import LineString
+from shapely.geometry.base import BaseGeometry
+
+from companiond.coverage.geometry import (
+    CoverageError,
+    LocalFrame,
+    check_spacing,
+    parts,
+    safe_water,
+)
+from companiond.coverage.lake import plan_region
+from companiond.coverage.route import Route, RouteStats, raster_coverage, route_stats
+from companiond.coverage.split import split_area, split_route
+from companiond.coverage.transit import Transits
+
+log = logging.getLogger(__name__)
+
+LatLon = tuple[float, float]
+Point = tuple[float, float]
+Split = Literal["path", "area"]
+# The daemon's default `mission.max_waypoints`; a longer plan needs a higher limit there.
+DAEMON_MAX_WAYPOINTS = 500
+
+
+@dataclass(frozen=True, slots=True)
+class Boat:
+    """One boat's share: its route (local metres), figures and approach from its start."""
+
+    route: Route
+    stats: RouteStats
+    start: Point | None
+    approach_m: float
+    time_s: float  # approach plus route at the planned speed
+
+
+@dataclass(slots=True)
+class CoveragePlan:
+    """A planned survey: the boats' routes in one local frame, and what they achieve."""
+
+    kind: str
+    frame: LocalFrame
+    water: BaseGeometry  # the whole water body, local metres
+    region: BaseGeometry  # what the routes are meant to sweep (inside the margin)
+    boats: list[Boat]
+    spacing_m: float
+    swath_m: float
+    speed_m_s: float
+    angle_deg: float | None = None
+    coverage: float = math.nan
+    notes: list[str] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+    survey: bool = True  # False for a pattern that sweeps no area (calibration)
+
+    @property
+    def bound_m(self) -> float:
+        """Area / spacing: the least length that sweeps the region at that spacing."""
+        return float(self.region.area / self.spacing_m)
+
+    @property
+    def total_m(self) -> float:
+        """Length of every route together."""
+        return sum(b.stats.length_m for b in self.boats)
+
+    def summary(self) -> dict[str, Any]:
+        """The figures as a JSON-ready dict."""
+        lengths = [b.stats.length_m + b.approach_m for b in self.boats]
+        return {
+            "kind": self.kind,
+            "boats": [
+                {
+                    "boat": i + 1,
+                    **b.stats.as_dict(),
+                    "approach_m": round(b.approach_m, 1),
+                    "time_s": round(b.time_s, 1),
+                }
+                for i, b in enumerate(self.boats)
+            ],
+            "total_m": round(self.total_m, 1),
+            "longest_m": round(max(lengths), 1),
+            "shortest_m": round(min(lengths), 1),
+            "longest_time_s": round(max(b.time_s for b in self.boats), 1),
+            "area_m2": round(float(self.region.area), 1),
+            "spacing_m": self.spacing_m,
+            "swath_m": self.swath_m,
+            "bound_m": round(self.bound_m, 1),
+            "length_over_bound": round(self.total_m / self.bound_m, 4) if self.bound_m else None,
+            "coverage": round(self.coverage, 5) if math.isfinite(self.coverage) else None,
+            "angle_deg": self.angle_deg,
+            "speed_m_s": self.speed_m_s,
+            **self.extra,
+            "notes": self.notes,
+        }
+
+    def text(self) -> str:
+        """The figures for people."""
+        s = self.summary()
+        rows = [
+            f"boat {b['boat']}: {b['length_m'] / 1000:.2f} km, {b['turns']} turns, "
+            f"{b['transits']} transits ({b['transit_m']:.0f} m), {b['waypoints']} waypoints, "
+            f"approach {b['approach_m']:.0f} m, {b['time_s'] / 60:.1f} min"
+            for b in s["boats"]
+        ]
+        if not self.survey:
+            rows.append(f"{self.kind}: {s['total_m'] / 1000:.2f} km at {self.speed_m_s:g} m/s")
+            rows += [f"{k}: {v}" for k, v in self.extra.items()]
+            return "\n".join(rows)
+        angle = "" if self.angle_deg is None else f", lanes at {self.angle_deg:g}°"
+        cov = "n/a" if s["coverage"] is None else f"{100 * s['coverage']:.2f}%"
+        rows.append(
+            f"{self.kind}: total {s['total_m'] / 1000:.2f} km (longest {s['longest_m'] / 1000:.2f}"
+            f", shortest {s['shortest_m'] / 1000:.2f}), coverage {cov} at {self.swath_m:g} m "
+            f"swath{angle}; bound {s['area_m2'] / 1e4:.2f} ha / {self.spacing_m:g} m = "
+            f"{s['bound_m'] / 1000:.2f} km (×{s['length_over_bound'] or 0:.3f}); "
+            f"{s['longest_time_s'] / 60:.1f} min at {self.speed_m_s:g} m/s"
+        )
+        for key in ("coverage_note", "current_note"):
+            if key in self.extra:
+                rows.append(str(self.extra[key]))
+        rows += [f"note: {n}" for n in self.notes]
+        return "\n".join(rows)
+
+
+def check_speed(speed_m_s: float) -> None:
+    """Refuse a planning speed that is not positive."""
+    if not (math.isfinite(speed_m_s) and speed_m_s > 0):
+        raise CoverageError(f"the speed must be a positive number of m/s, got {speed_m_s}")
+
+
+def local_starts(frame: LocalFrame, starts: Sequence[LatLon], boats: int) -> list[Point | None]:
+    """One local start per boat: none, one for all, or one each."""
+    if boats < 1:
+        raise CoverageError(f"the number of boats must be at least 1, got {boats}")
+    pts: list[Point] = []
+    for lat, lon in starts:
+        if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90 and abs(lon) <= 180):
+            raise CoverageError(f"the start ({lat}, {lon}) is not a latitude, longitude pair")
+        pts.append(frame.point_to_local(lat, lon))
+    if not pts:
+        return [None] * boats
+    if len(pts) == 1:
+        return [pts[0]] * boats
+    if len(pts) != boats:
+        raise CoverageError(f"give --start once, or once per boat ({boats}); got {len(pts)}")
+    return list(pts)
+
+
+def approach(transits: Transits, start: Point | None, route: Route) -> float:
+    """Distance from a start to the route's first point, on the water where possible."""
+    if start is None or not route.pieces:
+        return 0.0
+    try:
+        xy = transits.path(start, route.start)
+        return float(LineString(xy).length) if len(xy) > 1 else 0.0
+    except CoverageError:
+        return math.dist(start, route.start)  # the start is on the shore (a launch ramp)
+
+
+def finish(
+    kind: str,
+    frame: LocalFrame,
+    water: BaseGeometry,
+    region: BaseGeometry,
+    routes: Sequence[Route],
+    *,
+    starts: Sequence[Point | None],
+    spacing: float,
+    swath: float,
+    speed: float,
+    transits: Transits,
+    angle: float | None = None,
+) -> CoveragePlan:
+    """Figures of the routes: stats, approach, coverage of the region, and notes."""
+    boats = []
+    for route, s in zip(routes, starts, strict=True):
+        st = route_stats(route, speed)
+        a = approach(transits, s, route)
+        boats.append(Boat(route, st, s, a, st.time_s + a / speed))
+    cov = raster_coverage([r.line() for r in routes if r.pieces], region, swath)
+    plan = CoveragePlan(kind, frame, water, region, boats, spacing, swath, speed, angle, cov)
+    for i, b in enumerate(boats):
+        if b.stats.waypoints > DAEMON_MAX_WAYPOINTS:
+            plan.notes.append(
+                f"boat {i + 1} has {b.stats.waypoints} waypoints, more than the daemon's default "
+                f"[mission] max_waypoints = {DAEMON_MAX_WAYPOINTS}: raise it, or use more boats"
+            )
+    return plan
+
+
+def plan_lake(
+    water_lon_lat: BaseGeometry,
+    *,
+    spacing: float,
+    margin: float = 0.0,
+    angle: float | None = None,
+    turn_radius: float = 0.0,
+    starts: Sequence[LatLon] = (),
+    boats: int = 1,
+    split: Split = "path",
+    speed: float = 3.0,
+    swath: float | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> CoveragePlan:
+    """Boustrophedon coverage of a lake (lon/lat polygon with islands) by one or more boats."""
+    check_spacing(spacing)
+    check_speed(speed)
+    sw = spacing if swath is None else swath
+    if not (math.isfinite(sw) and sw >= spacing):
+        raise CoverageError(f"the swath ({sw}) must be at least the spacing ({spacing})")
+    if split not in ("path", "area"):
+        raise CoverageError(f"--split is path or area, got {split!r}")
+    say = progress or (lambda msg: log.info("%s", msg))
+    frame = LocalFrame.around(water_lon_lat)
+    water = frame.to_local(water_lon_lat)
+    safe = safe_water(water, margin)
+    pieces = parts(safe)
+    if len(pieces) > 1:
+        areas = ", ".join(f"{p.area / 1e4:.2f} ha" for p in sorted(pieces, key=lambda p: -p.area))
+        raise CoverageError(
+            f"the water, less the {margin:g} m margin, is {len(pieces)} separate pieces "
+            f"({areas}): a boat cannot go between them; plan each on its own or narrow the margin"
+        )
+    pts = local_starts(frame, starts, boats)
+    say(f"water {water.area / 1e4:.2f} ha, {safe.area / 1e4:.2f} ha inside the {margin:g} m margin")
+    transits = Transits(safe, radius=turn_radius, clearance=min(turn_radius, spacing / 2))
+    if boats == 1 or split == "path":
+        lake = plan_region(
+            safe,
+            spacing,
+            angle_deg=angle,
+            turn_radius=turn_radius,
+            margin=margin,
+            start=pts[0],
+            progress=say,
+        )
+        routes = split_route(lake.route, pts) if boats > 1 else [lake.route]
+        plan_angle: float | None = lake.angle_deg
+    else:
+        regions = split_area(safe, pts, spacing)
+        routes = []
+        for i, (reg, s) in enumerate(zip(regions, pts, strict=True)):
+            say(f"boat {i + 1} of {boats}: {reg.area / 1e4:.2f} ha")
+            sub = plan_region(
+                reg,
+                spacing,
+                angle_deg=angle,
+                turn_radius=turn_radius,
+                margin=margin,
+                start=s,
+                water=safe,
+                progress=say,
+            )
+            routes.append(sub.route)
+        plan_angle = angle
+    kind = "lake" if boats == 1 else f"lake, {boats} boats ({split} split)"
+    return finish(
+        kind,
+        frame,
+        water,
+        safe,
+        routes,
+        starts=pts,
+        spacing=spacing,
+        swath=sw,
+        speed=speed,
+        transits=transits,
+        angle=plan_angle,
+    )
