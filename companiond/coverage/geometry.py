@@ -121,10 +121,10 @@ def water_from_geojson(data: dict[str, Any], where: str = "water") -> BaseGeomet
     for name, geom in _geometries(data, where):
         if isinstance(geom, Polygon | MultiPolygon):
             _check_lon_lat(geom, name)
-            if geom.is_empty or geom.area == 0.0:
-                raise CoverageError(f"{name}: the polygon is empty (no area)")
             if not geom.is_valid:
                 raise CoverageError(f"{name}: the polygon is not valid: {explain_validity(geom)}")
+            if geom.is_empty or geom.area == 0.0:
+                raise CoverageError(f"{name}: the polygon is empty (no area)")
             polys.append(geom)
     if not polys:
         raise CoverageError(f"{where}: no Polygon or MultiPolygon in it")

@@ -42,6 +42,7 @@ Point2 = tuple[float, float]
 # Seconds a turn costs beyond its length, in the angle search (a boat slows into it).
 TURN_PENALTY_S = 5.0
 MIN_LANE_M = 0.5
+LOOP_STRETCH_M = 100.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -334,7 +335,12 @@ class _Builder:
         here = self.route.end if self.route.pieces else near
         xy = _ring_from(ring, here) if here is not None else ring
         self.goto((float(xy[0][0]), float(xy[0][1])))
-        self.route.add("loop", xy)
+        # In stretches, so that a split between boats may fall inside a long shore loop.
+        run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+        cuts = np.searchsorted(run, np.arange(LOOP_STRETCH_M, run[-1], LOOP_STRETCH_M))
+        bounds = [0, *sorted({int(c) for c in cuts if 0 < c < len(xy) - 1}), len(xy) - 1]
+        for a, b in itertools.pairwise(bounds):
+            self.route.add("loop", xy[a : b + 1])
 
 
 def plan_region(

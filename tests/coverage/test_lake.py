@@ -68,7 +68,7 @@ def test_a_convex_lake_is_one_cell_with_a_turn_between_every_two_lanes() -> None
     plan, _ = _plan("convex", 10.0, 0.0, angle_deg=30.0)
     assert plan.cells == 1
     assert plan.route.count("turn") == plan.lanes - 1
-    assert plan.route.count("loop") == 1
+    assert plan.loops == 1
 
 
 def test_islands_split_the_lake_into_cells_and_each_island_gets_a_loop() -> None:
