@@ -142,16 +142,18 @@ def lane_cost(lane_region: BaseGeometry, angle_deg: float, spacing: float, turn_
 
     Each lane is counted as long as its strip (the lane ± d/2) reaches into the lane
     region, which is how far `extend_lanes` runs it: lanes nearly parallel to a shore
-    run long and are charged for it.
+    run long and are charged for it. Over 100 lanes, every k-th strip stands for k.
     """
     rot = affinity.rotate(lane_region, _rotation_deg(angle_deg), origin=(0, 0))
     ys = _levels(rot, spacing)
+    stride = max(1, len(ys) // 100)
+    ys = ys[::stride]
     x0, _, x1, _ = rot.bounds
     strips = shapely.box(x0 - 1, ys - spacing / 2, x1 + 1, ys + spacing / 2)
     pieces = shapely.get_parts(shapely.intersection(strips, rot))
     pieces = pieces[shapely.area(pieces) > 0]
     b = shapely.bounds(pieces)
-    return float((b[:, 2] - b[:, 0]).sum()) + turn_m * len(pieces)
+    return stride * (float((b[:, 2] - b[:, 0]).sum()) + turn_m * len(pieces))
 
 
 def _edge_angles(region: BaseGeometry) -> list[float]:
@@ -171,10 +173,11 @@ def search_angle(
 ) -> float:
     """The lane heading (degrees, 0-180) of least lane-plus-turn cost: 5° steps, then 1°.
 
-    Costs within 0.2% of the least are a tie, broken towards the sides of the region's
+    Costs within 1% of the least are a tie, broken towards the sides of the region's
     minimum rotated rectangle (lanes square to a rectangular lake, not 1° off).
     """
     edges = _edge_angles(lane_region)
+    lane_region = lane_region.simplify(spacing / 10)
     costs: dict[float, float] = {
         float(a): lane_cost(lane_region, a, spacing, turn_m) for a in range(0, 180, 5)
     }
@@ -188,7 +191,7 @@ def search_angle(
     def off_edge(a: float) -> float:
         return min(min(abs(a - e) % 180, 180 - abs(a - e) % 180) for e in edges)
 
-    ties = [a for a, c in costs.items() if c <= least * 1.002]
+    ties = [a for a, c in costs.items() if c <= least * 1.01]
     angle = float(min(ties, key=lambda a: (off_edge(a), costs[a])))
     if progress:
         progress(f"angle search: {len(costs)} angles, best {angle:g}°")

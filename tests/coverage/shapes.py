@@ -60,12 +60,6 @@ def islands() -> Polygon:
     )
 
 
-def bench_lake() -> Polygon:
-    """A 1 km² lake with two islands (the benchmark's)."""
-    outer = box(0, 0, 1000, 1000)
-    return outer.difference(Point(320, 380).buffer(90)).difference(Point(700, 680).buffer(110))
-
-
 def meander() -> tuple[Polygon, LineString]:
     """A river 40 m wide meandering over 400 m, and its centreline."""
     t = np.linspace(0, 400, 161)
