@@ -60,6 +60,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         as_json=args.json,
         skip_m=args.skip_m,
         threshold_m=args.threshold_m,
+        water=args.water,
+        swath_m=args.swath,
     )
 
 
@@ -71,6 +73,8 @@ def _add_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--skip-m", type=float, default=0.0, help="skip N m after each turn")
     p.add_argument("--threshold-m", type=float, default=1.0, help="the 'off the line' limit")
+    p.add_argument("--water", type=Path, help="GeoJSON water polygon: report swept coverage")
+    p.add_argument("--swath", type=float, help="sensor swath width for --water, m")
     p.set_defaults(handler=_cmd_evaluate)
 
 

@@ -451,14 +451,48 @@ def plot_track(track: Track, evaluation: Evaluation, out: Path | str, *, title: 
 # -- the command ------------------------------------------------------------------------
 
 
-def _tracks_for(logs: Sequence[Path], truth: Path | None) -> list[Track]:
+def _tracks_and_origins(
+    logs: Sequence[Path], truth: Path | None
+) -> tuple[list[Track], list[Origin | None]]:
     missions = missions_from_records(read_records(logs))
     if not missions:
         raise EvaluateError("no running mission samples in the log")
+    origins = [m.origin for m in missions]
     if truth is None:
-        return [m.track for m in missions]
+        return [m.track for m in missions], origins
     rows = read_truth(truth)
-    return [truth_track(m, rows) for m in missions]
+    return [truth_track(m, rows) for m in missions], origins
+
+
+# -- swept coverage ---------------------------------------------------------------------
+
+
+def swept_coverage(
+    tracks: Sequence[tuple[Track, Origin | None]], water_lon_lat: Any, swath_m: float
+) -> tuple[float, list[float]]:
+    """Share of the water's area the sensor swath swept: all tracks together, and each.
+
+    The swath is ``swath_m`` wide, centred on the track, over every running sample (turns
+    included); ``water_lon_lat`` is a shapely (Multi)Polygon in lon/lat.
+    """
+    from shapely.geometry import LineString, Point
+    from shapely.ops import unary_union
+
+    from companiond.coverage.geometry import LocalFrame
+
+    if not (math.isfinite(swath_m) and swath_m > 0):
+        raise EvaluateError(f"the swath must be a positive number of metres, got {swath_m}")
+    frame = LocalFrame.around(water_lon_lat)
+    water = frame.to_local(water_lon_lat)
+    swept = []
+    for track, origin in tracks:
+        if origin is None:
+            raise EvaluateError("the log has no mission origin to place the track on the water")
+        pts = [frame.point_to_local(*origin.to_geodetic(n, e)) for n, e in zip(track.n, track.e)]
+        path = LineString(pts) if len(pts) >= 2 else Point(pts[0]) if pts else None
+        swept.append(path.buffer(swath_m / 2) if path is not None else Point().buffer(0))
+    each = [float(g.intersection(water).area / water.area) for g in swept]
+    return float(unary_union(swept).intersection(water).area / water.area), each
 
 
 def run_command(
@@ -469,25 +503,42 @@ def run_command(
     as_json: bool = False,
     skip_m: float = 0.0,
     threshold_m: float = 1.0,
+    water: Path | None = None,
+    swath_m: float | None = None,
 ) -> int:
     """`companiond evaluate`: print the figures of each mission in the logs; 0 on success."""
     import sys
 
+    from companiond.coverage.geometry import CoverageError
     from companiond.recorder import RecorderError
 
+    swept: tuple[float, list[float]] | None = None
     try:
-        tracks = _tracks_for(logs, truth)
+        tracks, origins = _tracks_and_origins(logs, truth)
         results = [tr.evaluate(skip_m=skip_m, threshold_m=threshold_m) for tr in tracks]
-    except (EvaluateError, RecorderError, ValueError) as exc:
+        if water is not None:
+            from companiond.coverage.geometry import read_geojson, water_from_geojson
+
+            geom = water_from_geojson(read_geojson(water), str(water))
+            if swath_m is None:
+                raise EvaluateError("--water needs --swath (the sensor's swath width, m)")
+            swept = swept_coverage(list(zip(tracks, origins, strict=True)), geom, swath_m)
+    except (EvaluateError, RecorderError, CoverageError, ValueError) as exc:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 2
     if as_json:
-        print(json.dumps([r.as_dict() for r in results], indent=2, allow_nan=False, default=str))
+        rows = [r.as_dict() for r in results]
+        if swept is not None:
+            for row, share in zip(rows, swept[1], strict=True):
+                row["swept_coverage"] = share
+        print(json.dumps(rows, indent=2, allow_nan=False, default=str))
     else:
         for r in results:
             source = "truth" if truth is not None else "log"
             print(f"mission {r.mission or '-'} ({source}, skipping {skip_m:g} m after turns)")
             print(r.table())
+        if swept is not None:
+            print(f"swept coverage: {100 * swept[0]:.2f}% of the water ({swath_m:g} m swath)")
     if plot is not None:
         for i, (tr, r) in enumerate(zip(tracks, results, strict=True)):
             out = plot if len(results) == 1 else plot.with_stem(f"{plot.stem}-{i}")
