@@ -488,11 +488,25 @@ def swept_coverage(
     for track, origin in tracks:
         if origin is None:
             raise EvaluateError("the log has no mission origin to place the track on the water")
-        pts = [frame.point_to_local(*origin.to_geodetic(n, e)) for n, e in zip(track.n, track.e)]
+        pts = [
+            frame.point_to_local(*origin.to_geodetic(n, e))
+            for n, e in zip(track.n, track.e, strict=True)
+        ]
         path = LineString(pts) if len(pts) >= 2 else Point(pts[0]) if pts else None
         swept.append(path.buffer(swath_m / 2) if path is not None else Point().buffer(0))
     each = [float(g.intersection(water).area / water.area) for g in swept]
     return float(unary_union(swept).intersection(water).area / water.area), each
+
+
+def _swept_from_file(
+    tracks: Sequence[Track], origins: Sequence[Origin | None], water: Path, swath_m: float | None
+) -> tuple[float, list[float]]:
+    from companiond.coverage.geometry import read_geojson, water_from_geojson
+
+    geom = water_from_geojson(read_geojson(water), str(water))
+    if swath_m is None:
+        raise EvaluateError("--water needs --swath (the sensor's swath width, m)")
+    return swept_coverage(list(zip(tracks, origins, strict=True)), geom, swath_m)
 
 
 def run_command(
@@ -517,12 +531,7 @@ def run_command(
         tracks, origins = _tracks_and_origins(logs, truth)
         results = [tr.evaluate(skip_m=skip_m, threshold_m=threshold_m) for tr in tracks]
         if water is not None:
-            from companiond.coverage.geometry import read_geojson, water_from_geojson
-
-            geom = water_from_geojson(read_geojson(water), str(water))
-            if swath_m is None:
-                raise EvaluateError("--water needs --swath (the sensor's swath width, m)")
-            swept = swept_coverage(list(zip(tracks, origins, strict=True)), geom, swath_m)
+            swept = _swept_from_file(tracks, origins, water, swath_m)
     except (EvaluateError, RecorderError, CoverageError, ValueError) as exc:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 2
