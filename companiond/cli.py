@@ -404,6 +404,7 @@ def _cmd_plan_river(args: argparse.Namespace) -> int:
     return run_river(
         args.water,
         centreline=args.centreline,
+        banks=args.banks,
         pattern=args.pattern,
         out=args.output,
         spacing=args.spacing,
@@ -465,7 +466,9 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     lake.set_defaults(handler=_cmd_plan_lake)
     river = psub.add_parser("river", help="river patterns: L (along), T (across), Z (zig-zag)")
     _plan_common(river)
-    river.add_argument("--centreline", type=Path, required=True, help="GeoJSON LineString")
+    line = river.add_mutually_exclusive_group(required=True)
+    line.add_argument("--centreline", type=Path, help="GeoJSON LineString along the river")
+    line.add_argument("--banks", type=Path, help="GeoJSON with the two bank LineStrings")
     river.add_argument("--pattern", choices=("L", "T", "Z"), required=True)
     river.add_argument("--zigzag-step", type=float, help="Z: distance between bank hits, m")
     river.add_argument("--current-to", type=float, help="where the current flows, degrees")

@@ -8,7 +8,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from shapely.geometry import Point
+from shapely.geometry import LineString, Point
 
 from companiond.coverage.calibration import calibration_route
 from companiond.coverage.export import output_paths, plot_plan, write_plan
@@ -16,6 +16,7 @@ from companiond.coverage.geometry import (
     CoverageError,
     LocalFrame,
     line_from_geojson,
+    lines_from_geojson,
     read_geojson,
     water_from_geojson,
 )
@@ -85,10 +86,22 @@ def run_lake(
         return _fail(exc)
 
 
+def _river_line(centreline: Path | None, banks: Path | None) -> LineString:
+    from companiond.coverage.river import centreline_from_banks
+
+    if centreline is not None:
+        return line_from_geojson(read_geojson(centreline), str(centreline))
+    if banks is not None:
+        left, right = lines_from_geojson(read_geojson(banks), str(banks), 2)
+        return centreline_from_banks(left, right)
+    raise CoverageError("a river needs --centreline LINE or --banks TWO_LINES")
+
+
 def run_river(
     water: Path,
     *,
-    centreline: Path,
+    centreline: Path | None,
+    banks: Path | None = None,
     pattern: str,
     out: Path,
     spacing: float,
@@ -109,7 +122,7 @@ def run_river(
     try:
         output_paths(out, 1)
         geom = water_from_geojson(read_geojson(water), str(water))
-        line = line_from_geojson(read_geojson(centreline), str(centreline))
+        line = _river_line(centreline, banks)
         plan = plan_river(
             geom,
             line,

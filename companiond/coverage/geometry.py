@@ -133,14 +133,19 @@ def water_from_geojson(data: dict[str, Any], where: str = "water") -> BaseGeomet
 
 def line_from_geojson(data: dict[str, Any], where: str = "centreline") -> LineString:
     """The one LineString of a GeoJSON object, in lon/lat, checked."""
+    return lines_from_geojson(data, where, 1)[0]
+
+
+def lines_from_geojson(data: dict[str, Any], where: str, count: int) -> list[LineString]:
+    """Exactly ``count`` LineStrings of a GeoJSON object, in lon/lat, checked."""
     lines = [(n, g) for n, g in _geometries(data, where) if isinstance(g, LineString)]
-    if len(lines) != 1:
-        raise CoverageError(f"{where}: expected exactly one LineString, found {len(lines)}")
-    name, line = lines[0]
-    _check_lon_lat(line, name)
-    if line.length == 0.0:
-        raise CoverageError(f"{name}: the line has zero length")
-    return line
+    if len(lines) != count:
+        raise CoverageError(f"{where}: expected {count} LineString(s), found {len(lines)}")
+    for name, line in lines:
+        _check_lon_lat(line, name)
+        if line.length == 0.0:
+            raise CoverageError(f"{name}: the line has zero length")
+    return [line for _, line in lines]
 
 
 def safe_water(water: BaseGeometry, margin_m: float) -> BaseGeometry:

@@ -84,6 +84,27 @@ def check_centreline(line: LineString, water: BaseGeometry) -> None:
         )
 
 
+def centreline_from_banks(left: LineString, right: LineString, samples: int = 200) -> LineString:
+    """The line halfway between two bank lines (either may be drawn either way)."""
+    a0, a1 = left.coords[0], left.coords[-1]
+    if math.dist(a0, right.coords[0]) + math.dist(a1, right.coords[-1]) > math.dist(
+        a0, right.coords[-1]
+    ) + math.dist(a1, right.coords[0]):
+        right = LineString(list(right.coords)[::-1])
+    t = np.linspace(0.0, 1.0, samples)
+    pa = np.array([left.interpolate(x, normalized=True).coords[0] for x in t])
+    pb = np.array([right.interpolate(x, normalized=True).coords[0] for x in t])
+    mid = (pa + pb) / 2
+    # Banks of unequal length (a bend's inside and outside) pull the pairing off; move each
+    # point halfway between its nearest points on the two banks, twice.
+    for _ in range(2):
+        pts = shapely.points(mid)
+        na = shapely.get_coordinates(shapely.shortest_line(pts, left))[1::2]
+        nb = shapely.get_coordinates(shapely.shortest_line(pts, right))[1::2]
+        mid = (na + nb) / 2
+    return LineString(mid)
+
+
 def _tangent(line: LineString, s: float) -> np.ndarray:
     h = min(2.0, line.length / 100)
     a = np.asarray(line.interpolate(max(0.0, s - h)).coords[0])

@@ -151,3 +151,9 @@ def test_a_thin_channel_gets_a_loop_but_no_lanes() -> None:
     plan = plan_region(safe_water(channel, 1.0), 10.0, margin=1.0, angle_deg=0.0)
     assert plan.route.length() > 0
     assert raster_coverage([plan.route.line()], safe_water(channel, 1.0), 10.0) >= 0.99
+
+
+def test_water_narrower_than_a_lane_is_refused_with_the_figures() -> None:
+    sliver = box(0, 0, 200, 3)
+    with pytest.raises(CoverageError, match=r"too narrow for a single lane.*spacing 10"):
+        plan_region(sliver, 10.0, angle_deg=0.0)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,3 +127,26 @@ def test_bad_pattern_and_step_are_refused() -> None:
         _river("X")
     with pytest.raises(CoverageError, match="zigzag-step"):
         _river("Z", zigzag_step=-1.0)
+
+
+def test_two_bank_lines_give_the_centreline(tmp_path: Path) -> None:
+    from shapely.geometry import mapping
+
+    from companiond.cli import main
+    from companiond.coverage.river import centreline_from_banks
+    from tests.coverage.shapes import write_geojson
+
+    poly, line = meander()
+    left, right = line.parallel_offset(20, "left"), line.parallel_offset(20, "right")
+    mid = centreline_from_banks(left, LineString(list(right.coords)[::-1]))
+    assert mid.hausdorff_distance(line) < 2.0
+    water = write_geojson(tmp_path / "river.geojson", poly)
+    both = tmp_path / "banks.geojson"
+    feats = [
+        {"type": "Feature", "properties": {}, "geometry": mapping(to_lon_lat(bank))}
+        for bank in (left, right)
+    ]
+    both.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    argv = ["plan", "river", str(water), "--banks", str(both), "--pattern", "T",
+            "--spacing", "10", "--margin", "2", "-o", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(argv) == 0

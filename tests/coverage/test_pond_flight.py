@@ -1,0 +1,76 @@
+"""A planned pond survey flown by the simulated boat in a cross current, scored on the truth.
+
+Real time: the sim boat flies the same ~1 km plan twice at once, control off and reactive,
+for about five minutes of wall time. Marked ``sim_flight`` so it can be picked out
+(``pytest -m sim_flight``) or left out (``-m 'not sim_flight'``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+from shapely.geometry import box
+
+from companiond.config import Settings, load_settings
+from companiond.control.mission import MissionState
+from companiond.coverage.export import boat_lat_lon
+from companiond.coverage.plan import plan_lake
+from companiond.evaluate import missions_from_records, read_truth, swept_coverage, truth_track
+from companiond.flight import Flight
+from companiond.recorder import read_records
+from tests.coverage.shapes import ORIGIN, to_lon_lat
+from tests.support.sim import SimProcess, sim_process
+
+POND = box(-40, -10, 40, 110)  # 0.96 ha around the sim's start, local (east, north) m
+SPACING, SWATH, SPEED = 10.0, 12.0, 4.0  # a 12 m swath flown with 2 m overlap
+SIM = {"current": 0.5, "current_to": 90.0, "uniform_current": True, "no_gusts": True, "seed": 11}
+
+
+def _settings(sim: SimProcess, logs: Path, mode: str) -> Settings:
+    return load_settings(
+        None,
+        vehicle={"connection": sim.mavsdk_url, "connect_timeout_s": 15.0},
+        sensors=[{"name": "sim", "port": sim.pty_path, "baudrate": 38400}],
+        recorder={"dir": str(logs)},
+        control={"mode": mode},
+        mqtt={"enabled": False},
+    )
+
+
+async def _fly(mode: str, waypoints: list[tuple[float, float]], tmp: Path) -> float:
+    truth, logs = tmp / f"truth-{mode}.jsonl", tmp / f"logs-{mode}"
+    async with sim_process(truth=truth, **SIM) as sim:
+        async with Flight(_settings(sim, logs, mode)) as flight:
+            for _ in range(150):  # start once the instruments give a current estimate
+                force = flight.snapshot().force
+                if force is not None and force.current_valid:
+                    break
+                await asyncio.sleep(0.1)
+            await flight.start_mission(flight.build_mission(waypoints, speed_m_s=SPEED))
+            assert await flight.wait_mission_end(timeout_s=480) is MissionState.DONE
+        await asyncio.sleep(1.2)  # the truth log flushes about once a second
+    (mission,) = missions_from_records(read_records([logs]))
+    track = truth_track(mission, read_truth(truth))
+    swept, _ = swept_coverage([(track, mission.origin)], to_lon_lat(POND), SWATH)
+    return swept
+
+
+@pytest.mark.sim_flight
+@pytest.mark.timeout(600)
+async def test_reactive_sweeps_the_pond_in_a_cross_current_and_beats_control_off(
+    tmp_path: Path,
+) -> None:
+    plan = plan_lake(
+        to_lon_lat(POND), spacing=SPACING, margin=1.0, angle=0.0,
+        starts=[(ORIGIN.lat, ORIGIN.lon)], speed=SPEED, swath=SWATH,
+    )  # fmt: skip
+    assert plan.coverage >= 0.995  # the plan itself sweeps it all
+    waypoints = boat_lat_lon(plan, 0)
+    off, reactive = await asyncio.gather(
+        _fly("off", waypoints, tmp_path), _fly("reactive", waypoints, tmp_path)
+    )
+    print(f"swept: off {100 * off:.1f}%, reactive {100 * reactive:.1f}% of the pond")
+    assert reactive >= 0.97
+    assert reactive > off
