@@ -346,6 +346,24 @@ class _Builder:
             self.route.add("loop", xy[a : b + 1])
 
 
+def _nearest_task(tasks: list[_Task], here: Point2 | None, s: int) -> tuple[int, list[int], int]:
+    # The task whose entry is nearest: (index, lane order, first direction) for a cell.
+    best: tuple[float, int, list[int], int] | None = None
+    for i, t in enumerate(tasks):
+        if t.cell is not None:
+            for order, d0, p in _cell_entries(t.cell, s):
+                dist = 0.0 if here is None else math.dist(here, p)
+                if best is None or dist < best[0]:
+                    best = (dist, i, order, d0)
+        elif t.ring is not None:
+            q = _ring_from(t.ring, here)[0] if here is not None else t.ring[0]
+            dist = 0.0 if here is None else math.dist(here, (float(q[0]), float(q[1])))
+            if best is None or dist < best[0]:
+                best = (dist, i, [], 0)
+    assert best is not None
+    return best[1], best[2], best[3]
+
+
 def plan_region(
     region: BaseGeometry,
     spacing: float,
@@ -372,10 +390,9 @@ def plan_region(
     say = progress or (lambda _msg: None)
     d, r = spacing, turn_radius
     s = skip_for(d, r)
-    # Headland offset: half a lane, or more if the shore's concave corners (rounded by the
-    # margin) are tighter than the turning radius.
-    # Where the shore has a right-angled corner a loop rounded to R must run nearer the
-    # shore than d/2 to sweep the corner: (x + R)·√2 - R <= d/2.
+    # Headland offset: half a lane; less where a loop rounded to R must still sweep a
+    # right-angled shore corner ((x + R)·√2 - R <= d/2); more where the shore's concave
+    # corners (rounded by the margin) would be tighter than R.
     x = max(1.02 * r - margin, min(d / 2, (d / 2 + r) * math.sqrt(0.5) - r), min(d / 2, 0.25))
     reach = u_reach(s * d, r)
     if s > 1:
@@ -385,7 +402,7 @@ def plan_region(
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
     if lane_region.is_empty and not _loop_rings(region, x, r):
         raise CoverageError(
-            f"the water is too narrow for a single lane: nothing is left {x:g} m inside "
+            f"the water is too narrow for a single lane: nothing is left {x:.1f} m inside "
             f"the margin (spacing {d:g} m, turn radius {r:g} m)"
         )
     turn_m = math.pi * r + s * d + TURN_PENALTY_S * 2.0
@@ -421,20 +438,7 @@ def plan_region(
     builder = _Builder(water_r, transits, r)
     done = 0
     while tasks:
-        best: tuple[float, int, list[int], int, tuple[float, float]] | None = None
-        for i, t in enumerate(tasks):
-            if t.cell is not None:
-                for order, d0, p in _cell_entries(t.cell, s):
-                    dist = 0.0 if here is None else math.dist(here, p)
-                    if best is None or dist < best[0]:
-                        best = (dist, i, order, d0, p)
-            elif t.ring is not None:
-                q = tuple(_ring_from(t.ring, here)[0]) if here is not None else tuple(t.ring[0])
-                dist = 0.0 if here is None else math.dist(here, q)
-                if best is None or dist < best[0]:
-                    best = (dist, i, [], 0, (q[0], q[1]))
-        assert best is not None
-        _, i, order, d0, _ = best
+        i, order, d0 = _nearest_task(tasks, here, s)
         task = tasks.pop(i)
         if task.cell is not None:
             builder.cell(task.cell, order, d0)
