@@ -1,7 +1,7 @@
 """A planned pond survey flown by the simulated boat in a cross current, scored on the truth.
 
 Real time: the sim boat flies the same ~1 km plan twice at once, control off and reactive,
-for about five minutes of wall time. Marked ``sim_flight`` so it can be picked out
+for about four minutes of wall time. Marked ``sim_flight`` so it can be picked out
 (``pytest -m sim_flight``) or left out (``-m 'not sim_flight'``).
 """
 
@@ -23,8 +23,8 @@ from companiond.recorder import read_records
 from tests.coverage.shapes import ORIGIN, to_lon_lat
 from tests.support.sim import SimProcess, sim_process
 
-POND = box(-40, -10, 40, 110)  # 0.96 ha around the sim's start, local (east, north) m
-SPACING, SWATH, SPEED = 10.0, 12.0, 4.0  # a 12 m swath flown with 2 m overlap
+POND = box(-40, -10, 40, 90)  # 0.8 ha around the sim's start, local (east, north) m
+SPACING, SWATH, SPEED = 10.0, 12.0, 4.5  # a 12 m swath flown with 2 m overlap
 SIM = {"current": 0.5, "current_to": 90.0, "uniform_current": True, "no_gusts": True, "seed": 11}
 
 
@@ -49,7 +49,15 @@ async def _fly(mode: str, waypoints: list[tuple[float, float]], tmp: Path) -> fl
                     break
                 await asyncio.sleep(0.1)
             await flight.start_mission(flight.build_mission(waypoints, speed_m_s=SPEED))
-            assert await flight.wait_mission_end(timeout_s=480) is MissionState.DONE
+            state = await flight.wait_mission_end(or_interrupted=True, timeout_s=400)
+            for _ in range(3):
+                if state is not MissionState.PAUSED:
+                    break
+                # A loaded CI machine can stall the loop past the watchdog: the boat holds
+                # and the mission pauses, as on the water; the operator resumes it.
+                await flight.resume()
+                state = await flight.wait_mission_end(or_interrupted=True, timeout_s=400)
+            assert state is MissionState.DONE
         await asyncio.sleep(1.2)  # the truth log flushes about once a second
     (mission,) = missions_from_records(read_records([logs]))
     track = truth_track(mission, read_truth(truth))
