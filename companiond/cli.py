@@ -7,8 +7,12 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companiond import __version__
+
+if TYPE_CHECKING:
+    from companiond.coverage.command import SurveyRun
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -378,19 +382,15 @@ def _add_nmea(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rep.set_defaults(handler=_cmd_nmea_replay)
 
 
-def _cmd_plan_lake(args: argparse.Namespace) -> int:
-    from companiond.coverage.command import run_lake
+def _survey_run(args: argparse.Namespace) -> SurveyRun:
+    from companiond.coverage.command import SurveyRun
 
-    return run_lake(
-        args.water,
+    return SurveyRun(
+        water=args.water,
         out=args.output,
         spacing=args.spacing,
         margin=args.margin,
-        angle=args.angle,
-        turn_radius=args.turn_radius,
         starts=args.start or [],
-        boats=args.boats,
-        split=args.split,
         speed=args.speed,
         swath=args.swath,
         plot=args.plot,
@@ -398,25 +398,29 @@ def _cmd_plan_lake(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_plan_lake(args: argparse.Namespace) -> int:
+    from companiond.coverage.command import run_lake
+
+    return run_lake(
+        _survey_run(args),
+        angle=args.angle,
+        turn_radius=args.turn_radius,
+        boats=args.boats,
+        split=args.split,
+    )
+
+
 def _cmd_plan_river(args: argparse.Namespace) -> int:
     from companiond.coverage.command import run_river
 
     return run_river(
-        args.water,
+        _survey_run(args),
         centreline=args.centreline,
         banks=args.banks,
         pattern=args.pattern,
-        out=args.output,
-        spacing=args.spacing,
-        margin=args.margin,
         zigzag_step=args.zigzag_step,
         current_to=args.current_to,
         current=args.current,
-        starts=args.start or [],
-        speed=args.speed,
-        swath=args.swath,
-        plot=args.plot,
-        as_json=args.json,
     )
 
 

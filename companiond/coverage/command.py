@@ -6,6 +6,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from shapely.geometry import LineString, Point
@@ -47,41 +48,43 @@ def _fail(exc: Exception) -> int:
     return 2
 
 
+@dataclass(frozen=True, slots=True)
+class SurveyRun:
+    """What every `plan lake` and `plan river` run is given besides its own options."""
+
+    water: Path
+    out: Path
+    spacing: float
+    margin: float
+    starts: Sequence[LatLon]
+    speed: float
+    swath: float | None
+    plot: Path | None
+    as_json: bool
+
+
 def run_lake(
-    water: Path,
-    *,
-    out: Path,
-    spacing: float,
-    margin: float,
-    angle: float | None,
-    turn_radius: float,
-    starts: Sequence[LatLon],
-    boats: int,
-    split: str,
-    speed: float,
-    swath: float | None,
-    plot: Path | None,
-    as_json: bool,
+    run: SurveyRun, *, angle: float | None, turn_radius: float, boats: int, split: str
 ) -> int:
     """`companiond plan lake`."""
     t0 = time.perf_counter()
     try:
-        output_paths(out, boats)  # a wrong extension fails before the planning
-        geom = water_from_geojson(read_geojson(water), str(water))
+        output_paths(run.out, boats)  # a wrong extension fails before the planning
+        geom = water_from_geojson(read_geojson(run.water), str(run.water))
         plan = plan_lake(
             geom,
-            spacing=spacing,
-            margin=margin,
+            spacing=run.spacing,
+            margin=run.margin,
             angle=angle,
             turn_radius=turn_radius,
-            starts=starts,
+            starts=run.starts,
             boats=boats,
             split="area" if split == "area" else "path",
-            speed=speed,
-            swath=swath,
+            speed=run.speed,
+            swath=run.swath,
             progress=_progress,
         )
-        return _emit(plan, out, plot, as_json, t0)
+        return _emit(plan, run.out, run.plot, run.as_json, t0)
     except CoverageError as exc:
         return _fail(exc)
 
@@ -98,46 +101,37 @@ def _river_line(centreline: Path | None, banks: Path | None) -> LineString:
 
 
 def run_river(
-    water: Path,
+    run: SurveyRun,
     *,
     centreline: Path | None,
-    banks: Path | None = None,
+    banks: Path | None,
     pattern: str,
-    out: Path,
-    spacing: float,
-    margin: float,
     zigzag_step: float | None,
     current_to: float | None,
     current: float,
-    starts: Sequence[LatLon],
-    speed: float,
-    swath: float | None,
-    plot: Path | None,
-    as_json: bool,
 ) -> int:
     """`companiond plan river`."""
     from companiond.coverage.river import plan_river
 
     t0 = time.perf_counter()
     try:
-        output_paths(out, 1)
-        geom = water_from_geojson(read_geojson(water), str(water))
-        line = _river_line(centreline, banks)
+        output_paths(run.out, 1)
+        geom = water_from_geojson(read_geojson(run.water), str(run.water))
         plan = plan_river(
             geom,
-            line,
+            _river_line(centreline, banks),
             pattern=pattern,
-            spacing=spacing,
-            margin=margin,
+            spacing=run.spacing,
+            margin=run.margin,
             zigzag_step=zigzag_step,
             current_to_deg=current_to,
             current_m_s=current,
-            starts=starts,
-            speed=speed,
-            swath=swath,
+            starts=run.starts,
+            speed=run.speed,
+            swath=run.swath,
             progress=_progress,
         )
-        return _emit(plan, out, plot, as_json, t0)
+        return _emit(plan, run.out, run.plot, run.as_json, t0)
     except CoverageError as exc:
         return _fail(exc)
 

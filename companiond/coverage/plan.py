@@ -136,6 +136,14 @@ def check_speed(speed_m_s: float) -> None:
         raise CoverageError(f"the speed must be a positive number of m/s, got {speed_m_s}")
 
 
+def swath_for(spacing: float, swath: float | None) -> float:
+    """The swath the coverage is scored at: the spacing, or a wider one given."""
+    sw = spacing if swath is None else swath
+    if not (math.isfinite(sw) and sw >= spacing):
+        raise CoverageError(f"the swath ({sw}) must be at least the spacing ({spacing})")
+    return sw
+
+
 def local_starts(frame: LocalFrame, starts: Sequence[LatLon], boats: int) -> list[Point | None]:
     """One local start per boat: none, one for all, or one each."""
     if boats < 1:
@@ -213,9 +221,7 @@ def plan_lake(
     """Boustrophedon coverage of a lake (lon/lat polygon with islands) by one or more boats."""
     check_spacing(spacing)
     check_speed(speed)
-    sw = spacing if swath is None else swath
-    if not (math.isfinite(sw) and sw >= spacing):
-        raise CoverageError(f"the swath ({sw}) must be at least the spacing ({spacing})")
+    sw = swath_for(spacing, swath)
     if split not in ("path", "area"):
         raise CoverageError(f"--split is path or area, got {split!r}")
     say = progress or (lambda msg: log.info("%s", msg))

@@ -36,7 +36,14 @@ from shapely.geometry import LineString, Point
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import CoverageError, LocalFrame, check_spacing, safe_water
-from companiond.coverage.plan import CoveragePlan, LatLon, check_speed, finish, local_starts
+from companiond.coverage.plan import (
+    CoveragePlan,
+    LatLon,
+    check_speed,
+    finish,
+    local_starts,
+    swath_for,
+)
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
 from companiond.geo import current_vector
@@ -349,7 +356,7 @@ def plan_river(
     if pattern not in PATTERNS:
         raise CoverageError(f"the pattern is one of L, T, Z, got {pattern!r}")
     say = progress or (lambda msg: log.info("%s", msg))
-    sw = spacing if swath is None else swath
+    sw = swath_for(spacing, swath)
     frame = LocalFrame.around(water_lon_lat)
     water = frame.to_local(water_lon_lat)
     line = frame.to_local(centreline_lon_lat)
