@@ -42,12 +42,16 @@ def _item(seq: int, command: int, params: list[Any]) -> dict[str, Any]:
     }
 
 
-def qgc_plan(waypoints: list[tuple[float, float]], speed_m_s: float) -> dict[str, Any]:
-    """A QGroundControl plan (PX4, surface boat) of simple items."""
+def qgc_plan(
+    waypoints: list[tuple[float, float]],
+    speed_m_s: float,
+    home: tuple[float, float] | None = None,
+) -> dict[str, Any]:
+    """A QGroundControl plan (PX4, surface boat) of simple items; home: the launch point."""
     items = [_item(1, MAV_CMD_DO_CHANGE_SPEED, [1, speed_m_s, -1, 0, 0, 0, 0])]
     for i, (lat, lon) in enumerate(waypoints):
         items.append(_item(i + 2, MAV_CMD_NAV_WAYPOINT, [0, 0, 0, None, lat, lon, 0]))
-    home = waypoints[0]
+    home = home if home is not None else waypoints[0]
     return {
         "fileType": "Plan",
         "geoFence": {"circles": [], "polygons": [], "version": 2},
@@ -65,6 +69,11 @@ def qgc_plan(waypoints: list[tuple[float, float]], speed_m_s: float) -> dict[str
         "rallyPoints": {"points": [], "version": 2},
         "version": 1,
     }
+
+
+def _home(plan: CoveragePlan, boat: int) -> tuple[float, float] | None:
+    start = plan.boats[boat].start
+    return None if start is None else plan.frame.to_lat_lon([start])[0]
 
 
 def mission_json(waypoints: list[tuple[float, float]], speed_m_s: float) -> dict[str, Any]:
@@ -109,9 +118,13 @@ def write_plan(plan: CoveragePlan, out: Path) -> list[Path]:
     docs: list[dict[str, Any]]
     if suffix == ".geojson":
         docs = [feature_collection(plan)]
+    elif suffix == ".plan":
+        docs = [
+            qgc_plan(boat_lat_lon(plan, k), plan.speed_m_s, _home(plan, k))
+            for k in range(len(plan.boats))
+        ]
     else:
-        make = qgc_plan if suffix == ".plan" else mission_json
-        docs = [make(boat_lat_lon(plan, k), plan.speed_m_s) for k in range(len(plan.boats))]
+        docs = [mission_json(boat_lat_lon(plan, k), plan.speed_m_s) for k in range(len(plan.boats))]
     for path, doc in zip(paths, docs, strict=True):
         try:
             path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")

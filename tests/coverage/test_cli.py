@@ -32,8 +32,10 @@ def test_plan_lake_writes_a_plan_and_prints_its_figures(
     assert "bound" in printed.out
     assert "turns" in printed.out
     assert "angle search" in printed.err  # progress
-    waypoints, _ = plan_waypoints(json.loads(out.read_text()))
+    doc = json.loads(out.read_text())
+    waypoints, _ = plan_waypoints(doc)
     assert len(waypoints) > 20
+    assert doc["mission"]["plannedHomePosition"][:2] == pytest.approx([34.05, -81.21])
     assert (tmp_path / "pond.png").stat().st_size > 10_000
 
 
