@@ -115,7 +115,12 @@ def _levels(region: BaseGeometry, spacing: float) -> np.ndarray:
     return np.asarray(y0 + (h - (n - 1) * spacing) / 2 + spacing * np.arange(n), dtype=float)
 
 
-def _cut(region: BaseGeometry, ys: np.ndarray) -> list[list[tuple[float, float]]]:
+def _cut(
+    region: BaseGeometry, ys: np.ndarray, bridge: BaseGeometry | None = None
+) -> list[list[tuple[float, float]]]:
+    """The lane segments at each level; with ``bridge``, neighbours on one level are joined
+    where the line between them lies on that water (a gap made by the headland band
+    only, as in a corridor between an island and the shore: the loops there cannot reach)."""
     x0, _, x1, _ = region.bounds
     lines = shapely.linestrings(
         np.stack(
@@ -127,13 +132,22 @@ def _cut(region: BaseGeometry, ys: np.ndarray) -> list[list[tuple[float, float]]
         )
     )
     out: list[list[tuple[float, float]]] = []
-    for geom in shapely.intersection(lines, region):
+    for geom, y in zip(shapely.intersection(lines, region), ys, strict=True):
         segs: list[tuple[float, float]] = []
         for part in shapely.get_parts(geom):
             if isinstance(part, LineString) and part.length >= MIN_LANE_M:
                 xs = shapely.get_coordinates(part)[:, 0]
                 segs.append((float(xs.min()), float(xs.max())))
-        out.append(sorted(segs))
+        segs.sort()
+        if bridge is not None:
+            joined: list[tuple[float, float]] = []
+            for seg in segs:
+                if joined and bridge.covers(LineString([(joined[-1][1], y), (seg[0], y)])):
+                    joined[-1] = (joined[-1][0], seg[1])
+                else:
+                    joined.append(seg)
+            segs = joined
+        out.append(segs)
     return out
 
 
@@ -422,7 +436,7 @@ def plan_region(
     n_lanes = 0
     if not lane_r.is_empty:
         ys = _levels(lane_r, d)
-        levels = _cut(lane_r, ys)
+        levels = _cut(lane_r, ys, bridge=region_r)
         cells = [c for c in decompose(levels, ys) if c.lanes]
         extend_lanes(cells, lane_r, region_r, d)
         n_lanes = sum(len(c.lanes) for c in cells)
