@@ -31,7 +31,7 @@ from shapely.geometry import LineString, Point, box
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
-from companiond.coverage.route import Piece, Route
+from companiond.coverage.route import Piece, Route, turn_radii
 from companiond.coverage.transit import Transits
 from companiond.coverage.turns import lane_turn, omega_reach, u_reach
 
@@ -271,6 +271,31 @@ def _loop_rings(region: BaseGeometry, offset: float, radius: float) -> list[np.n
     ]
 
 
+def _ring_radius(ring: np.ndarray) -> float:
+    closed = np.concatenate([ring, ring[1:3]]) if np.allclose(ring[0], ring[-1]) else ring
+    radii = turn_radii(closed)
+    return float(radii.min()) if radii.size else math.inf
+
+
+def _headland(region: BaseGeometry, near: float, far: float, radius: float) -> list[np.ndarray]:
+    """Loops at ``near`` from the shore, or at ``far`` round a shore whose corners there
+    would be tighter than the turning radius (an island's corners rounded by the margin)."""
+    rings = _loop_rings(region, near, radius)
+    if far <= near + 1e-9 or radius <= 0:
+        return rings
+    good = [g for g in rings if _ring_radius(g) >= radius * 0.995]
+    if len(good) == len(rings):
+        return rings
+    bad = [LineString(g) for g in rings if _ring_radius(g) < radius * 0.995]
+    reach = far - near + 1e-6
+    out = list(good)
+    for g in _loop_rings(region, far, radius):
+        line = LineString(g)
+        if any(line.distance(b) <= reach for b in bad):
+            out.append(g)
+    return out
+
+
 @dataclass(slots=True)
 class _Task:
     kind: str  # "cell" or "loop"
@@ -360,6 +385,55 @@ class _Builder:
             self.route.add("loop", xy[a : b + 1])
 
 
+def _fly(
+    builder: _Builder,
+    tasks: list[_Task],
+    here: Point2 | None,
+    s: int,
+    say: Callable[[str], None],
+) -> Point2 | None:
+    # Nearest task next, until none is left; where the route ends.
+    done = 0
+    while tasks:
+        i, order, d0 = _nearest_task(tasks, here, s)
+        task = tasks.pop(i)
+        if task.cell is not None:
+            builder.cell(task.cell, order, d0)
+        elif task.ring is not None:
+            builder.loop(task.ring, here)
+        here = builder.route.end
+        done += 1
+        if done % 10 == 0 or not tasks:
+            say(f"route: {done} of {done + len(tasks)} cells and loops")
+    return here
+
+
+def fill_lanes(route: Route, region: BaseGeometry, base_y: float, d: float) -> list[Lane]:
+    """Lanes on the lane grid (``base_y`` + k·d) over what the route's swath misses."""
+    gaps = region.difference(route.line().buffer(d / 2, quad_segs=4))
+    if gaps.is_empty:
+        return []
+    x0, y0, x1, y1 = gaps.bounds
+    k0, k1 = math.floor((y0 - base_y) / d), math.ceil((y1 - base_y) / d)
+    out: list[Lane] = []
+    for k in range(k0, k1 + 1):
+        y = base_y + k * d
+        strip = box(x0 - 1, y - d / 2, x1 + 1, y + d / 2)
+        for part in parts(gaps.intersection(strip)):
+            if part.area < d * d / 8:
+                continue
+            px0, _, px1, _ = part.bounds
+            line = LineString([(px0 - d / 2, y), (px1 + d / 2, y)]).intersection(region)
+            for seg in shapely.get_parts(line):
+                if isinstance(seg, LineString) and seg.length >= MIN_LANE_M:
+                    xs = shapely.get_coordinates(seg)[:, 0]
+                    # A hair inside the shore, so that transits can reach the ends.
+                    a, b = float(xs.min()) + 0.01, float(xs.max()) - 0.01
+                    if a < px1 and px0 < b:
+                        out.append(Lane(a, b, y, k, a, b))
+    return out
+
+
 def _nearest_task(tasks: list[_Task], here: Point2 | None, s: int) -> tuple[int, list[int], int]:
     # The task whose entry is nearest: (index, lane order, first direction) for a cell.
     best: tuple[float, int, list[int], int] | None = None
@@ -407,12 +481,13 @@ def plan_region(
     # Headland offset: half a lane; less where a loop rounded to R must still sweep a
     # right-angled shore corner ((x + R)·√2 - R <= d/2); more where the shore's concave
     # corners (rounded by the margin) would be tighter than R.
-    x = max(1.02 * r - margin, min(d / 2, (d / 2 + r) * math.sqrt(0.5) - r), min(d / 2, 0.25))
+    x_near = max(min(d / 2, (d / 2 + r) * math.sqrt(0.5) - r), min(d / 2, 0.25))
+    x = max(1.02 * r - margin, x_near)
     reach = u_reach(s * d, r)
     if s > 1:
         reach = max(reach, omega_reach(d, r))
     e = max(reach + 0.05, x + d / 2)
-    n_loops = max(1, math.ceil((e - x) / d + 0.5 - 1e-9))
+    n_loops = max(1, math.ceil((e - x_near) / d + 0.5 - 1e-9))
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
     if lane_region.is_empty and not _loop_rings(region, x, r):
         raise CoverageError(
@@ -440,7 +515,9 @@ def plan_region(
         cells = [c for c in decompose(levels, ys) if c.lanes]
         extend_lanes(cells, lane_r, region_r, d)
         n_lanes = sum(len(c.lanes) for c in cells)
-    rings = [ring for j in range(n_loops) for ring in _loop_rings(region_r, x + j * d, r)]
+    rings = [
+        ring for j in range(n_loops) for ring in _headland(region_r, x_near + j * d, x + j * d, r)
+    ]
     say(f"{n_lanes} lanes in {len(cells)} cells, {len(rings)} headland loops, skip {s}")
 
     transits = Transits(water_r, radius=r, clearance=min(r, x))
@@ -450,18 +527,16 @@ def plan_region(
         hx, hy = affinity.rotate(Point(start), rot, origin=(0, 0)).coords[0]
         here = (float(hx), float(hy))
     builder = _Builder(water_r, transits, r)
-    done = 0
-    while tasks:
-        i, order, d0 = _nearest_task(tasks, here, s)
-        task = tasks.pop(i)
-        if task.cell is not None:
-            builder.cell(task.cell, order, d0)
-        elif task.ring is not None:
-            builder.loop(task.ring, here)
-        here = builder.route.end
-        done += 1
-        if done % 10 == 0 or not tasks:
-            say(f"route: {done} of {done + len(tasks)} cells and loops")
+    here = _fly(builder, tasks, here, s, say)
+    fills: list[Cell] = []
+    if n_loops > 1 or x > x_near + 1e-9:
+        # Loops far from the shore vanish where the water narrows, loops held off it by the
+        # turning radius leave a strip: sweep what is left with lanes of their own.
+        base = float(cells[0].lanes[0].y) if cells else region_r.bounds[1] + d / 2
+        fills = [Cell([lane]) for lane in fill_lanes(builder.route, region_r, base, d)]
+        if fills:
+            say(f"{len(fills)} lanes more for what the loops could not reach")
+            _fly(builder, [_Task("cell", cell=c) for c in fills], here, s, say)
 
     back = Route()
     for piece in builder.route.pieces:
@@ -469,7 +544,9 @@ def plan_region(
         xy = shapely.get_coordinates(affinity.rotate(geom, -rot, origin=(0, 0)))
         back.pieces.append(Piece(piece.kind, xy))
     _stitch(back)
-    return LakePlan(back, angle, len(cells), n_lanes, len(rings), s, region)
+    return LakePlan(
+        back, angle, len(cells) + len(fills), n_lanes + len(fills), len(rings), s, region
+    )
 
 
 def _stitch(route: Route) -> None:

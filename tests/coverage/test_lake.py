@@ -32,6 +32,7 @@ def _lane_offsets(plan: LakePlan) -> np.ndarray:
 
 
 CASES = [(s, d, r) for s in SHAPES for d, r in ((10.0, 0.0), (10.0, 4.0), (6.0, 4.0))]
+CASES.append(("islands", 5.0, 6.0))  # a radius above the spacing: skip 3, loop turns, fills
 
 
 @pytest.mark.parametrize(("shape", "spacing", "radius"), CASES)
