@@ -25,7 +25,9 @@ def _recorder_dirs(root: Path) -> list[Path]:
             head = json.loads(first)
         except ValueError:
             continue
-        if isinstance(head, dict) and head.get("type") == "header" and "companiond" in head:
+        # The daemon's own logs (Flight's header names its safety limits), not a test's
+        # hand-made records.
+        if isinstance(head, dict) and head.get("type") == "header" and "max_position_age_s" in head:
             dirs.add(path.parent)
     return sorted(dirs)
 

@@ -257,5 +257,6 @@ def test_the_setpoint_audit_finds_stale_non_finite_and_fenced_out_setpoints(
     assert "4.0 s old" in audit.problems[0]
     assert "not finite" in audit.problems[1]
     assert "outside the fence" in audit.problems[2]
-    # Removed, or the suite's own audit of tmp_path (tests/conftest.py) would rightly fail.
+    # Removed, or the suite's own audit of tmp_path (tests/conftest.py) would rightly fail:
+    # its header is the daemon's kind (it names max_position_age_s).
     (tmp_path / "run-000.jsonl").unlink()
