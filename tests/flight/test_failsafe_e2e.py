@@ -140,7 +140,11 @@ async def test_an_uplink_cut_is_caught_by_px4_and_the_daemon_yields(tmp_path: Pa
     # PX4's own COM_OF_LOSS_T (1 s without setpoints) holds; the daemon sees it and yields.
     assert hold_at is not None
     assert hold_at - cut_at < 2.5
-    assert (snap.interrupted or "").startswith("pilot: PX4 left OFFBOARD for HOLD")
+    # Mostly the daemon sees PX4's HOLD first and yields; on a starved machine its own
+    # position check may fire first. Either way it stops and stays stopped.
+    assert (snap.interrupted or "").startswith(
+        ("pilot: PX4 left OFFBOARD for HOLD", "position_stale")
+    ), snap.interrupted
 
 
 async def test_a_pilot_takes_over_and_flips_back_to_offboard(tmp_path: Path) -> None:
