@@ -137,6 +137,7 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     eff.add_argument("--json", action="store_true", help="machine-readable report")
     eff.set_defaults(handler=_cmd_train_effect)
+    _add_train_forcemap(tsub)
 
 
 def _cmd_vehicle(args: argparse.Namespace) -> int:
@@ -374,6 +375,124 @@ def _add_nmea(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     rep.set_defaults(handler=_cmd_nmea_replay)
 
 
+# -- force maps (train forcemap, plot forcemap, query forcemap) ---------------------------------
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _cmd_train_forcemap(args: argparse.Namespace) -> int:
+    import json
+
+    from companiond.control.forcemap import ForceMapError, MapParams, train_from_logs
+    from companiond.recorder import RecorderError
+
+    try:
+        params = MapParams(
+            max_inducing=args.max_inducing, reach_m=args.reach_m, hyper_subset=args.hyper_subset
+        )
+        _, report = train_from_logs(
+            args.logs, args.output, params=params, min_sog_m_s=args.min_sog, progress=_progress
+        )
+    except (ForceMapError, RecorderError, ValueError) as exc:
+        print(f"train forcemap: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report.as_dict()))
+        return 0
+    for name, f in report.fields.items():
+        if "absent" in f:
+            print(f"{name}: absent ({f['absent']})")
+            continue
+        rn, re_ = f["holdout_rmse_north_m_s"], f["holdout_rmse_east_m_s"]
+        held = "n/a" if rn is None else f"north {rn:.3f}, east {re_:.3f} m/s"
+        print(
+            f"{name}: {f['n_samples']} samples, length scale {f['length_scale_m']:.0f} m, "
+            f"held-out RMSE {held}"
+        )
+    print(f"{report.n_inducing} inducing points, {report.seconds:.1f} s -> {args.output}")
+    return 0
+
+
+def _add_train_forcemap(tsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    fm = tsub.add_parser("forcemap", help="fit a wind and current force map from recorded runs")
+    fm.add_argument("logs", nargs="+", type=Path, help="recorder log files or directories")
+    fm.add_argument("-o", "--output", type=Path, required=True, help="the .skops file to write")
+    fm.add_argument("--min-sog", type=float, default=0.5, help="skip samples slower (m/s)")
+    fm.add_argument("--reach-m", type=float, default=25.0, help="how far from data the map counts")
+    fm.add_argument("--max-inducing", type=int, default=400, help="cap on inducing points")
+    fm.add_argument("--hyper-subset", type=int, default=1000, help="samples the kernel is fit on")
+    fm.add_argument("--json", action="store_true", help="machine-readable report")
+    fm.set_defaults(handler=_cmd_train_forcemap)
+
+
+def _cmd_plot_forcemap(args: argparse.Namespace) -> int:
+    from companiond.control.forcemap import ForceMapError, load_forcemap, plot_forcemap
+    from companiond.control.mission import MissionError
+    from companiond.flight import read_waypoints
+
+    try:
+        fmap = load_forcemap(args.file)
+        plan = read_waypoints(args.plan)[0] if args.plan is not None else None
+        plot_forcemap(fmap, args.output, plan=plan, show_track=not args.no_track)
+    except (ForceMapError, MissionError, OSError) as exc:
+        print(f"plot forcemap: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _add_plot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("plot", help="draw models into images")
+    psub = p.add_subparsers(dest="plot_cmd", required=True)
+    fm = psub.add_parser("forcemap", help="speed, direction and std of a force map")
+    fm.add_argument("file", type=Path, help="the .skops force map")
+    fm.add_argument("-o", "--output", type=Path, required=True, help="the PNG to write")
+    fm.add_argument("--plan", type=Path, help="waypoints JSON (as for `fly`) drawn over it")
+    fm.add_argument("--no-track", action="store_true", help="do not draw the training track")
+    fm.set_defaults(handler=_cmd_plot_forcemap)
+
+
+def _cmd_query_forcemap(args: argparse.Namespace) -> int:
+    import json
+
+    from companiond.control.forcemap import ForceMapError, load_forcemap, query_points
+
+    try:
+        rows = query_points(load_forcemap(args.file), args.points)
+    except ForceMapError as exc:
+        print(f"query forcemap: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    print(
+        f"{'lat':>11} {'lon':>12} inside {'field':8} {'N m/s':>7} {'E m/s':>7} {'±N':>6} {'±E':>6}"
+    )
+    for r in rows:
+        for name in ("wind", "current"):
+            f = r[name]
+            if f is None:
+                continue
+            print(
+                f"{r['lat']:11.6f} {r['lon']:12.6f} {('yes' if r['inside'] else 'no'):6} "
+                f"{name:8} {f['north_m_s']:7.2f} {f['east_m_s']:7.2f} "
+                f"{f['north_std_m_s']:6.2f} {f['east_std_m_s']:6.2f}"
+            )
+    return 0
+
+
+def _add_query(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("query", help="ask a model for values")
+    qsub = p.add_subparsers(dest="query_cmd", required=True)
+    fm = qsub.add_parser("forcemap", help="wind and current (toward, m/s) and std at points")
+    fm.add_argument("file", type=Path, help="the .skops force map")
+    fm.add_argument("points", nargs="+", type=_lat_lon, metavar="LAT,LON")
+    fm.add_argument("--json", action="store_true", help="a JSON list, one object per point")
+    fm.set_defaults(handler=_cmd_query_forcemap)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -393,6 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_demo(sub)
     _add_nmea(sub)
+    _add_plot(sub)
+    _add_query(sub)
     return parser
 
 

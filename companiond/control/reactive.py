@@ -114,6 +114,11 @@ class ReactiveCorrector:
                 force,
                 name,
             )
+        return self.drift_for(force, speed_cmd)
+
+    def drift_for(self, force: ForceEstimate, speed_cmd: float) -> Prediction:
+        """The effect model's drift for a full force estimate, checked; or None and why."""
+        name = self.model.name
         if not math.isfinite(speed_cmd):
             return Prediction(None, "commanded speed is not finite", force, name)
         try:
