@@ -45,6 +45,7 @@ from companiond.control.loop import (
     SetpointInfo,
 )
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
+from companiond.control.predictive import PredictiveCorrector
 from companiond.control.reactive import ReactiveCorrector
 from companiond.evaluate import Evaluation
 from companiond.recorder import Recorder, RecorderStats
@@ -200,6 +201,8 @@ class Flight:
             vehicle_state=self.vehicle.snapshot,
         )
         self.hub.add_listener(self.reactive.on_reading)
+        # A bad map is logged here and flies reactive, saying why; it never stops the start.
+        self.predictive = PredictiveCorrector.from_file(self.reactive, c.forcemap)
         r = settings.recorder
         self.recorder: Recorder | None = (
             Recorder(
@@ -221,6 +224,7 @@ class Flight:
             mode=c.mode,
             guidance=guidance or guidance_params(settings),
             reactive=self.reactive,
+            predictive=self.predictive,
             readings=self.hub,
             recorder=self.recorder,
             turn_radius_m=turn_radius_m,

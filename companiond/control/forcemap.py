@@ -236,11 +236,11 @@ def fit_field(
     X: FloatArray,
     Y: FloatArray,
     U: FloatArray,
+    *,
     hyper: Hyper,
     mean: FloatArray,
     scale: FloatArray,
     params: MapParams,
-    *,
     holdout: bool = True,
 ) -> FieldModel:
     """The DTC sparse GP of one field over all its samples X (n×2 m), Y (n×2 m/s)."""
@@ -312,8 +312,8 @@ class Extent:
 
         pad = reach_m + cell_m
         n0, e0 = float(X[:, 0].min() - pad), float(X[:, 1].min() - pad)
-        rows = int(math.ceil((X[:, 0].max() + pad - n0) / cell_m)) + 1
-        cols = int(math.ceil((X[:, 1].max() + pad - e0) / cell_m)) + 1
+        rows = math.ceil((float(X[:, 0].max()) + pad - n0) / cell_m) + 1
+        cols = math.ceil((float(X[:, 1].max()) + pad - e0) / cell_m) + 1
         if rows * cols > 25_000_000:
             raise ForceMapError(
                 f"the samples span {rows * cell_m / 1000:.0f} × {cols * cell_m / 1000:.0f} km: "
@@ -321,7 +321,7 @@ class Extent:
             )
         mask = np.zeros((rows, cols), dtype=bool)
         mask[((X[:, 0] - n0) // cell_m).astype(int), ((X[:, 1] - e0) // cell_m).astype(int)] = True
-        rad = int(math.ceil(reach_m / cell_m))
+        rad = math.ceil(reach_m / cell_m)
         yy, xx = np.mgrid[-rad : rad + 1, -rad : rad + 1]
         disc = (yy * yy + xx * xx) * cell_m * cell_m <= reach_m * reach_m
         return cls(n0, e0, cell_m, np.asarray(binary_dilation(mask, structure=disc), dtype=bool))
@@ -653,6 +653,19 @@ class _Rows:
     run: list[int] = field(default_factory=list)
 
 
+@dataclass(frozen=True, slots=True)
+class _Motion:
+    """The vehicle at one sample: which run, where, its velocity over ground and heading."""
+
+    run: int
+    lat: float
+    lon: float
+    vn: float
+    ve: float
+    h: float
+    t: float
+
+
 @dataclass(slots=True)
 class _RunState:
     t: float | None = None
@@ -725,8 +738,9 @@ class ForceSampleBuilder:
         if math.hypot(vn, ve) < self.min_sog_m_s:
             self._skip("not_moving")
             return
-        self._add_wind(wind, st, rid, lat, lon, vn, ve, h, t)
-        self._add_water(water, st, rid, lat, lon, vn, ve, h, t)
+        motion = _Motion(rid, lat, lon, vn, ve, h, t)
+        self._add_wind(wind, st, motion)
+        self._add_water(water, st, motion)
 
     def _fresh(
         self, reading: Any, name: str, keys: tuple[str, ...], t: float
@@ -742,19 +756,8 @@ class ForceSampleBuilder:
             return None
         return (*(v if v is not None else math.nan for v in vals), round(t - age, 3), age)
 
-    def _add_wind(
-        self,
-        wind: Any,
-        st: _RunState,
-        rid: int,
-        lat: float,
-        lon: float,
-        vn: float,
-        ve: float,
-        h: float,
-        t: float,
-    ) -> None:  # noqa: PLR0917
-        got = self._fresh(wind, "wind", ("angle_rad", "speed_m_s"), t)
+    def _add_wind(self, wind: Any, st: _RunState, m: _Motion) -> None:
+        got = self._fresh(wind, "wind", ("angle_rad", "speed_m_s"), m.t)
         if got is None:
             return
         angle, speed, recv, age = got
@@ -769,26 +772,14 @@ class ForceSampleBuilder:
         if not 0 <= speed <= self.force_params.max_wind_m_s:
             self._skip("out_of_range", "wind")
             return
-        ref = "T" if wind.get("reference") == "T" else "R"
-        wn, we = true_wind(Wind(angle, speed, ref, recv, ""), vn, ve, h)
-        self._append("wind", rid, lat, lon, wn, we)
+        reading = Wind(angle, speed, "T" if wind.get("reference") == "T" else "R", recv, "")
+        self._append("wind", m, true_wind(reading, m.vn, m.ve, m.h))
 
-    def _add_water(
-        self,
-        water: Any,
-        st: _RunState,
-        rid: int,
-        lat: float,
-        lon: float,
-        vn: float,
-        ve: float,
-        h: float,
-        t: float,
-    ) -> None:  # noqa: PLR0917
+    def _add_water(self, water: Any, st: _RunState, m: _Motion) -> None:
         if isinstance(water, Mapping) and water.get("transverse_m_s") is None:
             self._skip("along_hull_only", "current")
             return
-        got = self._fresh(water, "current", ("longitudinal_m_s", "transverse_m_s"), t)
+        got = self._fresh(water, "current", ("longitudinal_m_s", "transverse_m_s"), m.t)
         if got is None:
             return
         along, across, recv, age = got
@@ -803,16 +794,16 @@ class ForceSampleBuilder:
         if max(abs(along), abs(across)) > self.force_params.max_water_m_s:
             self._skip("out_of_range", "current")
             return
-        (cn, ce), _ = water_current(WaterSpeed(along, across, recv, ""), vn, ve, h)
-        self._append("current", rid, lat, lon, cn, ce)
+        force, _ = water_current(WaterSpeed(along, across, recv, ""), m.vn, m.ve, m.h)
+        self._append("current", m, force)
 
-    def _append(self, name: str, rid: int, lat: float, lon: float, n: float, e: float) -> None:
+    def _append(self, name: str, m: _Motion, force: tuple[float, float]) -> None:
         r = self.rows[name]
-        r.lat.append(lat)
-        r.lon.append(lon)
-        r.north.append(n)
-        r.east.append(e)
-        r.run.append(rid)
+        r.lat.append(m.lat)
+        r.lon.append(m.lon)
+        r.north.append(force[0])
+        r.east.append(force[1])
+        r.run.append(m.run)
 
     def build(self, name: str) -> FieldData:
         """The samples of field `name`, outliers removed (counted as ``outlier``)."""
@@ -947,7 +938,15 @@ def fit_forcemap(
         say(f"{name}: sparse fit on {d.n} samples, {U.shape[0]} inducing points")
         Y = np.column_stack([d.north, d.east])
         fields[name] = fit_field(
-            name, pos[name], Y, U, hypers[name], *norm[name], p, holdout=holdout
+            name,
+            pos[name],
+            Y,
+            U,
+            hyper=hypers[name],
+            mean=norm[name][0],
+            scale=norm[name][1],
+            params=p,
+            holdout=holdout,
         )
         rm = fields[name].holdout_rmse_m_s
         if math.isfinite(rm[0]):

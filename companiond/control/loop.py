@@ -17,7 +17,9 @@ vehicle's watchdog, and queue a recorder sample. Modes:
   predicts from the live force estimate, with the bounded slip integral of guidance;
   it also anticipates turns: within the turn lead of a leg's end it already steers for the
   next leg, as a helmsman would, rather than overshoot the corner;
-- ``predictive`` is not built yet: it flies ``reactive`` and says so.
+- ``predictive``: reactive's carrot, with the drift the force map predicts between the boat
+  and the carrot, kept honest by the live estimate (`companiond.control.predictive`); where
+  the map cannot serve it flies ``reactive``, and says why.
 
 When reactive mode cannot fly (the estimate is absent or stale, the model fails) the tick
 falls back to ``off``; `status()` shows ``mode_requested``, ``mode_active`` and
@@ -48,6 +50,7 @@ from companiond import geo
 from companiond.config import ControlMode
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.control.mission import Mission, MissionProgress, MissionState
+from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
 from companiond.evaluate import Track, corner_bisector, past_corner
 from companiond.sensors.readings import WaterSpeed, Wind
@@ -284,6 +287,7 @@ class ControlLoop:
         mode: ControlMode = "reactive",
         guidance: GuidanceParams | None = None,
         reactive: ReactiveCorrector | None = None,
+        predictive: PredictiveCorrector | None = None,
         readings: ReadingSource | None = None,
         recorder: SampleSink | None = None,
         turn_radius_m: float = TURN_RADIUS_M,
@@ -299,6 +303,9 @@ class ControlLoop:
         self.period_s = 1.0 / rate_hz
         self.guidance = guidance or GuidanceParams()
         self.reactive = reactive
+        self.predictive = predictive
+        self._source: str | None = None  # predictive mode's source (map+live, map, ...)
+        self._source_reason: str | None = None
         self.turn_radius_m = turn_radius_m
         self.turn_lag_s = turn_lag_s
         self._readings = readings
@@ -468,7 +475,11 @@ class ControlLoop:
             setpoint=self._setpoint if running else None,
             drift=self._drift,
             offset_m=self._offset,
-            slip_m=f.slip.slip_m if (f is not None and self._active == "reactive") else None,
+            slip_m=(
+                f.slip.slip_m
+                if (f is not None and self._active in ("reactive", "predictive"))
+                else None
+            ),
             model=self._model,
             stats=self.stats(),
         )
@@ -562,7 +573,7 @@ class ControlLoop:
                 self._emit("fallback", reason)
             elif self._fallback is not None:
                 log.info("%s mode flying as requested again", self._mode)
-                self._emit("fallback", "reactive mode flying again")
+                self._emit("fallback", f"{self._mode} mode flying again")
             self._fallback = reason
 
     def _interrupt(self, f: _Flying, reason: str) -> None:
@@ -608,21 +619,25 @@ class ControlLoop:
             return "no force estimate is wired (no instruments)"
         m = f.mission
         cruise = m.speed_m_s
-        pred: Prediction = self.reactive.predict(cruise)
+        a, b, final = p.a, p.b, p.final_leg
+        turning = self._turning_early(m, p)
+        if turning:
+            # Steer for the next leg already; the integral belongs to the leg being left.
+            nxt = m.legs[p.leg + 1]
+            a, b, final = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1
+        route = Route(m.origin, a, b, pos, self.guidance.lookahead_m)
+        pred: Prediction = self._predict(self.reactive, cruise, route)
         self._model = pred.model
         self._note = pred.note
         if pred.drift is None:
             return pred.reason or "no drift prediction"
         slip = f.slip.update(p.xte_m, self._last_tick_dt)
-        a, b, final = p.a, p.b, p.final_leg
-        if self._turning_early(m, p):
-            # Steer for the next leg already; the integral belongs to the leg being left.
-            nxt = m.legs[p.leg + 1]
-            a, b, final, slip = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1, 0.0
+        if turning:
+            slip = 0.0
         g = carrot(a, b, pos, pred.drift, cruise, self.guidance, final_leg=final, slip_m=slip)
         # A trained model depends on the commanded speed: predict again at the speed flown.
         if abs(g.speed_m_s - cruise) > 0.05:
-            again = self.reactive.predict(g.speed_m_s)
+            again = self._predict(self.reactive, g.speed_m_s, route)
             if again.drift is not None:
                 pred = again
                 g = carrot(
@@ -632,6 +647,18 @@ class ControlLoop:
         self._drift = pred.drift
         self._offset = math.hypot(g.offset_n, g.offset_e)
         return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
+
+    def _predict(self, reactive: ReactiveCorrector, speed: float, route: Route) -> Prediction:
+        """Reactive's prediction, or predictive's along `route` when that is requested."""
+        if self._mode != "predictive" or self.predictive is None:
+            self._source = None
+            self._source_reason = (
+                "predictive mode has no force map wired" if self._mode == "predictive" else None
+            )
+            return reactive.predict(speed)
+        pred = self.predictive.predict(speed, route=route)
+        self._source, self._source_reason = pred.source, pred.source_reason
+        return pred
 
     def _turning_early(self, m: Mission, p: MissionProgress) -> bool:
         """True within the turn lead of a leg's end: time to steer for the next leg.
@@ -666,7 +693,7 @@ class ControlLoop:
         """
         if (
             m.state is not MissionState.RUNNING
-            or self._active != "reactive"
+            or self._active not in ("reactive", "predictive")
             or not self._turning_early(m, p)
         ):
             return p
@@ -688,15 +715,19 @@ class ControlLoop:
             except ValueError as exc:
                 sp = f"guidance refused its input: {exc}"
             if isinstance(sp, SetpointInfo) and _finite_setpoint(sp):
-                self._active = "reactive"
-                why = (
-                    "predictive mode is not built yet; flying reactive"
-                    if (self._mode == "predictive")
-                    else None
-                )
-                self._set_fallback(why, "reactive")
+                # Predictive flies when its source is the map; else it flies reactive, and why.
+                flying = "predictive" if self._source in PREDICTIVE_SOURCES else "reactive"
+                why = self._source_reason if flying == "reactive" else None
+                self._active = flying
+                self._set_fallback(why, flying)
+                if self._source in PREDICTIVE_SOURCES:
+                    self._note = "; ".join(
+                        x for x in (f"source {self._source}", self._source_reason, self._note) if x
+                    )
                 return sp
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
+            if self._mode == "predictive" and self._source_reason:
+                reason = self._source_reason
             self._set_fallback(reason)
             f.slip.reset()
         else:

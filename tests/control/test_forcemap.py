@@ -63,7 +63,8 @@ def test_the_map_recovers_a_known_field(fitted: ForceMap) -> None:
     n, e = rng.uniform(-130, 130, 500), rng.uniform(-130, 130, 500)
     q = fitted.predict(*to_lat_lon(n, e))
     assert q.inside.all()
-    assert q.current is not None and q.wind is not None
+    assert q.current is not None
+    assert q.wind is not None
     cn, ce = current_field(n, e)
     wn, we = wind_field(n, e)
     # Samples carry 0.05 m/s of noise (current) and 0.5 m/s (wind); the field varies by
@@ -102,7 +103,8 @@ def test_maps_round_trip_through_files(fitted: ForceMap, tmp_path: Path) -> None
     back = load_forcemap(path)
     pts = to_lat_lon(np.array([0.0, 50.0, 400.0]), np.array([0.0, -80.0, 0.0]))
     a, b = fitted.predict(*pts), back.predict(*pts)
-    assert a.current is not None and b.current is not None
+    assert a.current is not None
+    assert b.current is not None
     np.testing.assert_allclose(a.current.north, b.current.north, rtol=1e-12)
     np.testing.assert_allclose(a.current.east_std, b.current.east_std, rtol=1e-12)
     assert a.inside.tolist() == b.inside.tolist()
@@ -175,7 +177,8 @@ def test_files_that_are_not_maps_are_refused(fitted: ForceMap, tmp_path: Path) -
 
 
 def test_fitting_refuses_what_cannot_make_a_map() -> None:
-    empty = FieldData(*(np.zeros(0) for _ in range(4)), np.zeros(0, dtype=np.int64))
+    z = np.zeros(0)
+    empty = FieldData(z, z, z, z, np.zeros(0, dtype=np.int64))
     with pytest.raises(ForceMapError, match="no field has enough usable samples"):
         fit_forcemap({"current": empty})
     few = field_data(10)
@@ -198,7 +201,8 @@ def test_per_sample_forces_come_from_the_vector_triangles() -> None:
     for s in survey_samples(mission_origin=MAP_ORIGIN, east_range=(0.0, 0.0)):
         b.add(s, run="a")
     cur, wind = b.build("current"), b.build("wind")
-    assert cur.n > 50 and wind.n > 50
+    assert cur.n > 50
+    assert wind.n > 50
     n, e = MAP_ORIGIN.to_ned_many(cur.lat, cur.lon)
     cn, ce = current_field(n, e)
     # The instruments carry 0.03 m/s of noise: the triangle's answer is the field plus it.
@@ -219,19 +223,20 @@ def test_unusable_samples_are_skipped_and_counted_by_reason() -> None:
         b.add(s, run="a")
     bad: list[dict[str, Any]] = []
     t = good[40]["mono"]
-    for i, change in enumerate(
-        [
-            {"heading_rad": None},  # a NaN, written as null by the recorder
-            {"position_age_s": 5.0},
-            {"connected": False},
-            {"lat": None},
-            {"water": None, "wind_app": None},
-            {"vn": 0.1, "ve": 0.0},
-            {"water": {**good[40]["water"], "transverse_m_s": None}},
-            {"wind_app": {**good[40]["wind_app"], "age_s": 2.0}},
-            {"vn": 80.0},
-        ]
-    ):
+    water: dict[str, Any] = good[40]["water"]
+    wind: dict[str, Any] = good[40]["wind_app"]
+    changes: list[dict[str, Any]] = [
+        {"heading_rad": None},  # a NaN, written as null by the recorder
+        {"position_age_s": 5.0},
+        {"connected": False},
+        {"lat": None},
+        {"water": None, "wind_app": None},
+        {"vn": 0.1, "ve": 0.0},
+        {"water": {**water, "transverse_m_s": None}},
+        {"wind_app": {**wind, "age_s": 2.0}},
+        {"vn": 80.0},
+    ]
+    for i, change in enumerate(changes):
         bad.append({**good[40], "mono": t + 0.1 * i, **change})
     bad.append({**good[40], "mono": t + 10.0})  # a gap in the log
     for s in bad:
