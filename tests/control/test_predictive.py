@@ -310,3 +310,36 @@ async def test_the_loop_without_a_map_flies_reactive_and_says_why() -> None:
     st = loop.status()
     assert st.mode_active == "reactive"
     assert st.fallback_reason == "no force map is loaded (test)"
+
+
+def test_a_daemon_with_a_bad_map_still_builds_and_flies_reactive(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from companiond.config import load_settings
+    from companiond.flight import Flight
+
+    (tmp_path / "bad.skops").write_bytes(b"junk")
+    settings = load_settings(
+        None,
+        control={"mode": "predictive", "forcemap": str(tmp_path / "bad.skops")},
+        recorder={"enabled": False},
+    )
+    flight = Flight(settings)  # builds; nothing connects until it is entered
+    assert flight.loop.predictive is flight.predictive
+    assert flight.predictive.forcemap is None
+    assert flight.predictive.map_error is not None
+    assert flight.predictive.map_error.startswith("force map refused:")
+    assert "predictive mode will fly reactive" in caplog.text
+
+
+def test_a_daemon_loads_a_good_map(fmap: ForceMap, tmp_path: Path) -> None:
+    from companiond.config import load_settings
+    from companiond.flight import Flight
+
+    path = fmap.save(tmp_path / "map.skops")
+    settings = load_settings(
+        None, control={"mode": "predictive", "forcemap": str(path)}, recorder={"enabled": False}
+    )
+    flight = Flight(settings)
+    assert flight.predictive.forcemap is not None
+    assert flight.predictive.describe()["loaded"] is True
