@@ -19,11 +19,18 @@ Modes:
   (c) reactive   carrot + feed-forward from the live estimate, default effect model
   (d) trained    as (c), with an effect model trained on (b)'s recorder log
   (f) floor      the autopilot alone in calm water: the floor navigation noise sets
+  (e) predictive as (c), with a force map trained on (b)'s log (same forces, earlier run)
+Where the current changes along the legs (``~``: the sim's steady field, ±60 % of speed and
+±40° of set over 80-300 m, frozen in time, as a river's bends are):
+  (s) survey~    plain offboard waypoints, recorded: the earlier survey of that water
+  (g) reactive~  as (c), in that field
+  (h) predictive~ as (e), with a force map trained on (s)'s log
 
 Run:  .venv/bin/python bench/tracking.py [--quick] [--seed N] [--jobs N]
                  [--guidance lookahead_m=12 --guidance slip_gain_per_s=0.05 ...]
-Phase 1 runs (a), (b), (c), (f) concurrently (--jobs limits it); phase 2 trains on (b)'s
-log and runs (d). It prints progress, one table, the ratios and the issue-6 targets.
+Phase 1 runs (a), (b), (c), (f), (s), (g) concurrently (--jobs limits it); phase 2 trains
+on (b)'s log and runs (d) and (e), and trains a map on (s)'s log and runs (h). It prints
+progress, one table, the ratios and the issue-6 targets (and issue 11's for e, h).
 """
 
 from __future__ import annotations
@@ -63,7 +70,13 @@ MODES: dict[str, str] = {
     "c": "reactive",
     "d": "trained",
     "f": "floor",
+    "e": "predictive",
+    "s": "survey~",
+    "g": "reactive~",
+    "h": "predictive~",
 }
+# The along-leg varying current of (s), (g), (h): the sim's own field, made strong and steady.
+VARYING = {"current_variation": 0.6, "current_turn": 40.0, "steady_current": True}
 
 
 def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
@@ -132,6 +145,8 @@ async def _fly_offboard(
     control: dict[str, Any] = {"mode": job["control"]}
     if job.get("model"):
         control["effect_model"] = job["model"]
+    if job.get("forcemap"):
+        control["forcemap"] = job["forcemap"]
     settings = load_settings(
         None,
         vehicle={"connection": url, "connect_timeout_s": 20.0},
@@ -168,6 +183,7 @@ async def _fly_offboard(
     stats = snap.loop.as_dict()
     stats["fallback_reason"] = snap.fallback_reason
     stats["effect_model"] = snap.effect_model
+    stats["note"] = snap.note
     return t0, t1, state, stats
 
 
@@ -352,6 +368,83 @@ async def _phase2(
         runs["d"].evaluation = score(runs["d"].result or {}, pts)
 
 
+def modes_flown(logs: Path) -> dict[str, int]:
+    """Ticks flown in each control mode during the mission, from a run's recorder log."""
+    from companiond.recorder import read_samples
+
+    counts: dict[str, int] = {}
+    if logs.is_dir():
+        for rec in read_samples([logs]):
+            mode = rec.get("control_mode")
+            if rec.get("mission_state") == "running" and isinstance(mode, str):
+                counts[mode] = counts.get(mode, 0) + 1
+    return counts
+
+
+async def _phase2_map(
+    runs: dict[str, Run],
+    key: str,
+    survey: str,
+    job: dict[str, Any],
+    base: Path,
+    sem: asyncio.Semaphore,
+    pts: list[tuple[float, float]],
+) -> None:
+    """Train a force map on `survey`'s log, then fly `key` in predictive mode with it."""
+    from companiond.control.forcemap import train_from_logs as train_map
+
+    print(f"phase 2: train a force map on ({survey})'s log, then ({key})", flush=True)
+    path = base / f"{survey}.forcemap.skops"
+    try:
+        await asyncio.to_thread(
+            train_map,
+            [base / survey / "logs"],
+            path,
+            progress=lambda m: print(f"  map ({survey}): {m}", flush=True),
+        )
+    except Exception as exc:
+        runs[key].error = f"map training failed: {exc}"
+        return
+    await run_worker(runs[key], {**job, "forcemap": str(path)}, sem)
+    if runs[key].result is not None:
+        runs[key].evaluation = score(runs[key].result or {}, pts)
+
+
+def report_predictive(runs: dict[str, Run], base: Path) -> bool:
+    """The issue-11 targets: predictive against reactive, same seed, same run."""
+
+    def mx(k: str) -> float:
+        e = runs[k].evaluation if k in runs else None
+        return e.overall.max_abs_xte_m if e is not None else math.nan
+
+    ok = True
+    print("\ntargets (issue 11), same seed, same run:")
+    for k in ("e", "h"):
+        if k in runs:
+            flown = modes_flown(base / k / "logs")
+            total = sum(flown.values()) or 1
+            shares = ", ".join(f"{m} {100 * n / total:.0f}%" for m, n in sorted(flown.items()))
+            loop = (runs[k].result or {}).get("loop") or {}
+            why = loop.get("fallback_reason")
+            print(f"  ({k}) ticks flown: {shares or '-'}; last fallback: {why}")
+    checks = []
+    if "h" in runs and "g" in runs:
+        checks.append(("(h) max cut vs (g) >= 20%", _cut(mx("h"), mx("g")), 0.20, True))
+    if "e" in runs and "c" in runs:
+        ratio = mx("e") / mx("c") if mx("c") > 0 else None
+        checks.append(("(e) max / (c) max <= 1.05", ratio, 1.05, False))
+    for name, value, target, at_least in checks:
+        good = (
+            value is not None
+            and math.isfinite(value)
+            and (value >= target if at_least else value <= target)
+        )
+        ok &= good
+        shown = "-" if value is None else f"{100 * value:.1f}%" if "%" in name else f"{value:.2f}"
+        print(f"  {name:<34} {shown:>8}  {'PASS' if good else 'MISS'}")
+    return ok
+
+
 async def main(args: argparse.Namespace) -> int:
     """Run every mode, score them and print the table."""
     leg_m = 50.0 if args.quick else 120.0
@@ -363,15 +456,18 @@ async def main(args: argparse.Namespace) -> int:
     # Every boat starts pointing down the first leg.
     sim_forces = {**WIND, **CURRENT, "seed": args.seed, "heading": FORCE_BEARING_DEG}
     calm = {"seed": args.seed, "heading": FORCE_BEARING_DEG}
+    varying = {**sim_forces, **VARYING}
     jobs: dict[str, dict[str, Any]] = {
         "a": {"kind": "mission", "sim": sim_forces},
         "b": {"kind": "offboard", "control": "off", "sim": sim_forces},
         "c": {"kind": "offboard", "control": "reactive", "sim": sim_forces},
         "f": {"kind": "mission", "sim": calm},
+        "s": {"kind": "offboard", "control": "off", "sim": varying},
+        "g": {"kind": "offboard", "control": "reactive", "sim": varying},
     }
     for k, job in jobs.items():
         job.update(plan=pts, out=str(base / k), timeout_s=timeout_s, guidance=gparams, loop=lparams)
-    runs = {k: Run(k, MODES[k]) for k in ("a", "b", "c", "d", "f")}
+    runs = {k: Run(k, MODES[k]) for k in MODES}
     print(
         f"tracking benchmark: octagon of {leg_m:.0f} m legs at {SPEED_M_S} m/s, wind "
         f"{WIND['wind']} m/s from {WIND['wind_from']}°, current {CURRENT['current']} m/s to "
@@ -387,22 +483,39 @@ async def main(args: argparse.Namespace) -> int:
     for k in jobs:
         if runs[k].result is not None:
             runs[k].evaluation = score(runs[k].result or {}, pts)
-    if "d" in wanted and runs["b"].result is not None:
-        job = {
+
+    def later(key: str, control: str, forces: dict[str, Any]) -> dict[str, Any]:
+        return {
             "kind": "offboard",
-            "control": "reactive",
-            "sim": sim_forces,
+            "control": control,
+            "sim": forces,
             "plan": pts,
-            "out": str(base / "d"),
+            "out": str(base / key),
             "timeout_s": timeout_s,
             "guidance": gparams,
             "loop": lparams,
         }
-        await _phase2(runs, job, base, sem, pts)
-    else:
-        runs["d"].error = "not run (it needs (b) in the same run)"
-    runs = {k: runs[k] for k in ("a", "b", "c", "d", "f")}
+
+    phase2 = []
+    for key, needs in (("d", "b"), ("e", "b"), ("h", "s")):
+        if key not in wanted:
+            continue
+        if runs[needs].result is None:
+            runs[key].error = f"not run (it needs ({needs}) in the same run)"
+        elif key == "d":
+            phase2.append(_phase2(runs, later("d", "reactive", sim_forces), base, sem, pts))
+        else:
+            forces = sim_forces if key == "e" else varying
+            phase2.append(
+                _phase2_map(runs, key, needs, later(key, "predictive", forces), base, sem, pts)
+            )
+    await asyncio.gather(*phase2)
+    shown = [k for k in ("a", "b", "c", "d", "f") if k in wanted or k in ("a", "b", "c", "f")]
+    shown += [k for k in ("e", "s", "g", "h") if k in wanted]
+    runs = {k: runs[k] for k in shown}
     ok = report(runs)
+    if wanted & {"e", "h"}:
+        ok &= report_predictive(runs, base)
     print(f"\n{time.monotonic() - started:.0f} s in all")
     return 0 if ok else 1
 
@@ -420,7 +533,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--loop", action="append", default=[], help="ControlLoop option, e.g. turn_lag_s=1.0"
     )
-    p.add_argument("--modes", default="a,b,c,d,f", help="which modes to fly (default all)")
+    p.add_argument(
+        "--modes",
+        default="a,b,c,d,f",
+        help="which modes to fly (default a,b,c,d,f; add e,s,g,h for predictive mode)",
+    )
     p.add_argument("--worker", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 

@@ -195,6 +195,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             current_to_deg=args.current_to,
             gusts=not args.no_gusts,
             uniform_current=args.uniform_current,
+            current_variation=args.current_variation,
+            current_turn_deg=args.current_turn,
+            steady_current=args.steady_current,
             seed=args.seed,
             rate_hz=args.rate,
             serial_link=args.serial_link,
@@ -236,6 +239,11 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--current-to", type=float, default=0.0, help="current set (to), degrees")
     p.add_argument("--no-gusts", action="store_true", help="a steady wind")
     p.add_argument("--uniform-current", action="store_true", help="no spatial/time variation")
+    p.add_argument(
+        "--current-variation", type=float, default=0.15, help="current speed variation, ± share"
+    )
+    p.add_argument("--current-turn", type=float, default=10.0, help="current set variation, ± °")
+    p.add_argument("--steady-current", action="store_true", help="spatial variation only")
     p.add_argument("--seed", type=int, default=0, help="seed of every random process")
     p.add_argument("--rate", type=float, default=50.0, help="integration rate, Hz (>= 50)")
     p.add_argument("--serial-link", type=Path, help="also make a symlink to the NMEA pty here")

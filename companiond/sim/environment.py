@@ -63,6 +63,7 @@ class CurrentField:
     turn_deg: float = 10.0  # variation of the set, ± degrees
     uniform: bool = False
     seed: int = 0
+    steady: bool = False  # spatial variation only, frozen in time (a river, for force maps)
     _speed_waves: _Waves = field(init=False)
     _dir_waves: _Waves = field(init=False)
 
@@ -77,6 +78,8 @@ class CurrentField:
             return 0.0, 0.0
         if self.uniform:
             return geo.current_vector(self.speed, self.to_deg)
+        if self.steady:
+            t = 0.0
         speed = self.speed * (1.0 + self.amplitude * self._speed_waves(n, e, t))
         to_deg = self.to_deg + self.turn_deg * self._dir_waves(n, e, t)
         return geo.current_vector(speed, to_deg)

@@ -9,6 +9,9 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     current, current_to      mean current, m/s and where it flows to (degrees)
     no_gusts=True            a steady wind
     uniform_current=True     no spatial or temporal variation of the current
+    current_variation, current_turn
+                             the current's spatial variation: ± share of speed, ± degrees
+    steady_current=True      that variation frozen in time (a river)
     seed                     seed of every random process (default 0)
     origin=(lat, lon)        start position / local NED origin (default Lake Murray, SC)
     heading                  initial heading, degrees

@@ -53,6 +53,11 @@ class SimOptions:
     current_to_deg: float = 0.0
     gusts: bool = True
     uniform_current: bool = False
+    # The current's spatial variation: relative speed (±) and set (± degrees); frozen in
+    # time when steady (a river whose bends a force map can learn).
+    current_variation: float = 0.15
+    current_turn_deg: float = 10.0
+    steady_current: bool = False
     seed: int = 0
     rate_hz: float = 50.0
     serial_link: Path | None = None
@@ -71,6 +76,8 @@ class SimOptions:
         checks = {
             "wind_m_s": (self.wind_m_s, 0.0, 60.0),
             "current_m_s": (self.current_m_s, 0.0, 5.0),
+            "current_variation": (self.current_variation, 0.0, 0.95),
+            "current_turn_deg": (self.current_turn_deg, 0.0, 180.0),
             "rate_hz": (self.rate_hz, 50.0, 1000.0),
             "truth_rate_hz": (self.truth_rate_hz, 0.1, 1000.0),
             "corrupt_rate": (self.corrupt_rate, 0.0, 1.0),
@@ -93,7 +100,13 @@ def build_world(o: SimOptions) -> World:
     return World(
         origin=geo.Origin(*o.origin),
         current=CurrentField(
-            o.current_m_s, o.current_to_deg, uniform=o.uniform_current, seed=o.seed
+            o.current_m_s,
+            o.current_to_deg,
+            amplitude=o.current_variation,
+            turn_deg=o.current_turn_deg,
+            uniform=o.uniform_current,
+            seed=o.seed,
+            steady=o.steady_current,
         ),
         wind=Wind(o.wind_m_s, o.wind_from_deg, gusts=o.gusts, seed=o.seed),
         bathymetry=Bathymetry(seed=o.seed),
