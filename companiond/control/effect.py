@@ -226,20 +226,48 @@ class LinearEffectModel(EffectModel):
 
     def save(self, path: str | Path) -> Path:
         """Write the model and its metadata to a skops file; return the path."""
-        import skops.io as sio
-
-        path = Path(path)
         payload = {"format": FORMAT, "model": self.pipeline, "metadata": json.dumps(self.metadata)}
-        tmp = path.with_name(path.name + ".tmp")
-        try:
-            sio.dump(payload, tmp)
-            # Atomic replace: a crash mid-write never leaves a half model where the daemon
-            # looks for it.
-            tmp.replace(path)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise EffectModelError(f"{path}: cannot write the model file: {exc}") from exc
-        return path
+        return dump_skops(payload, path, what="model", error=EffectModelError)
+
+
+def dump_skops(payload: Any, path: str | Path, *, what: str, error: type[ValueError]) -> Path:
+    """Write `payload` to a skops file atomically; an OSError becomes `error` naming `what`."""
+    import skops.io as sio
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        sio.dump(payload, tmp)
+        # Atomic replace: a crash mid-write never leaves half a file where the daemon looks.
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise error(f"{path}: cannot write the {what} file: {exc}") from exc
+    return path
+
+
+def load_skops(
+    path: str | Path, *, what: str, trusted: frozenset[str], error: type[ValueError]
+) -> Any:
+    """Read a skops file, refusing any type skops does not trust and `trusted` does not name."""
+    import skops.io as sio
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} file: {exc}") from exc
+    try:
+        untrusted = sio.get_untrusted_types(data=data)
+    except Exception as exc:
+        # skops raises zipfile/JSON/key errors on garbage; all mean the same to the operator.
+        raise error(f"{path}: not a readable skops file ({exc})") from exc
+    refused = sorted(set(untrusted) - trusted)
+    if refused:
+        raise error(f"{path}: refusing a {what} file with untrusted types: {', '.join(refused)}")
+    try:
+        return sio.loads(data, trusted=sorted(trusted) or None)
+    except Exception as exc:
+        raise error(f"{path}: the {what} file is corrupt ({exc})") from exc
 
 
 def data_sha256(X: FloatArray, Y: FloatArray) -> str:
@@ -372,27 +400,8 @@ def _type_name(obj: Any) -> str:
 
 def load_effect_model(path: str | Path) -> LinearEffectModel:
     """Load a skops model file, refusing untrusted types, wrong features or corruption."""
-    import skops.io as sio
-
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise EffectModelError(f"{path}: cannot read the model file: {exc}") from exc
-    try:
-        untrusted = sio.get_untrusted_types(data=data)
-    except Exception as exc:
-        # skops raises zipfile/JSON/key errors on garbage; all mean the same to the operator.
-        raise EffectModelError(f"{path}: not a readable skops file ({exc})") from exc
-    refused = sorted(set(untrusted) - TRUSTED_EXTRA_TYPES)
-    if refused:
-        raise EffectModelError(
-            f"{path}: refusing a model file with untrusted types: {', '.join(refused)}"
-        )
-    try:
-        payload = sio.loads(data, trusted=sorted(TRUSTED_EXTRA_TYPES) or None)
-    except Exception as exc:
-        raise EffectModelError(f"{path}: the model file is corrupt ({exc})") from exc
+    payload = load_skops(path, what="model", trusted=TRUSTED_EXTRA_TYPES, error=EffectModelError)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise EffectModelError(f"{path}: not a companiond effect model ({FORMAT})")
     try:
@@ -573,7 +582,8 @@ def training_set_from_samples(
     return builder.build(reference)
 
 
-def _recording_name(path: Path) -> str:
+def recording_name(path: Path) -> str:
+    """The run a log file belongs to: its recording's name without the part number."""
     # The recorder names its files <name>-<part>.jsonl; the parts of one name are one run.
     head, sep, part = path.stem.rpartition("-")
     return head if sep and part.isdigit() else path.stem
@@ -600,7 +610,7 @@ def train_from_logs(
         kept = dropped = 0
         for sample in read_samples([path]):
             # Runs are kept apart across files even if two logs reuse a mission id.
-            if builder.add(sample, run=(str(path.parent), _recording_name(path))):
+            if builder.add(sample, run=(str(path.parent), recording_name(path))):
                 kept += 1
             else:
                 dropped += 1

@@ -65,6 +65,7 @@ import numpy as np
 import numpy.typing as npt
 
 from companiond import __version__, geo
+from companiond.control.effect import dump_skops, load_skops, recording_name
 from companiond.control.forces import ForceParams, true_wind, water_current
 from companiond.sensors.readings import WaterSpeed, Wind
 
@@ -461,9 +462,6 @@ class ForceMap:
 
     def save(self, path: str | Path) -> Path:
         """Write the map with its metadata to a skops file (atomically); return the path."""
-        import skops.io as sio
-
-        path = Path(path)
         arrays: dict[str, Any] = {
             "inducing": self.inducing,
             "extent_mask": self.extent.mask.astype(np.uint8),
@@ -480,15 +478,7 @@ class ForceMap:
             fields={k: v.describe() for k, v in self.fields.items()},
         )
         payload = {"format": FORMAT, "arrays": arrays, "metadata": json.dumps(meta)}
-        tmp = path.with_name(path.name + ".tmp")
-        try:
-            sio.dump(payload, tmp)
-            # Atomic replace: the daemon never finds half a map.
-            tmp.replace(path)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise ForceMapError(f"{path}: cannot write the map file: {exc}") from exc
-        return path
+        return dump_skops(payload, path, what="map", error=ForceMapError)
 
 
 def _array(arrays: Mapping[str, Any], key: str, shape: tuple[int | None, ...], where: str) -> Any:
@@ -541,27 +531,8 @@ def _field_from(
 
 def load_forcemap(path: str | Path) -> ForceMap:
     """Load a skops map file, refusing untrusted types, other versions, and malformed maps."""
-    import skops.io as sio
-
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ForceMapError(f"{path}: cannot read the map file: {exc.strerror or exc}") from exc
-    try:
-        untrusted = sio.get_untrusted_types(data=data)
-    except Exception as exc:
-        # skops raises zipfile/JSON/key errors on garbage; all mean the same to the operator.
-        raise ForceMapError(f"{path}: not a readable skops file ({exc})") from exc
-    refused = sorted(set(untrusted) - TRUSTED_EXTRA_TYPES)
-    if refused:
-        raise ForceMapError(
-            f"{path}: refusing a map file with untrusted types: {', '.join(refused)}"
-        )
-    try:
-        payload = sio.loads(data, trusted=sorted(TRUSTED_EXTRA_TYPES) or None)
-    except Exception as exc:
-        raise ForceMapError(f"{path}: the map file is corrupt ({exc})") from exc
+    payload = load_skops(path, what="map", trusted=TRUSTED_EXTRA_TYPES, error=ForceMapError)
     if not isinstance(payload, dict) or not isinstance(payload.get("format"), str):
         raise ForceMapError(f"{path}: not a companiond force map")
     fmt = payload["format"]
@@ -670,8 +641,8 @@ class _Motion:
 class _RunState:
     t: float | None = None
     heading: float | None = None
-    wind_key: tuple[float, ...] | None = None
-    water_key: tuple[float, ...] | None = None
+    # The last reading of each field (values and receipt time): its copies are repeats.
+    last_reading: dict[str, tuple[float, ...]] = field(default_factory=dict)
 
 
 class ForceSampleBuilder:
@@ -756,18 +727,24 @@ class ForceSampleBuilder:
             return None
         return (*(v if v is not None else math.nan for v in vals), round(t - age, 3), age)
 
+    def _new_and_fresh(self, name: str, got: tuple[float, ...], st: _RunState) -> bool:
+        """True for a reading not seen before in this run and fresh; else counted."""
+        key, age = got[:-1], got[-1]
+        if key == st.last_reading.get(name):
+            self._skip("repeated_reading", name)
+            return False
+        st.last_reading[name] = key
+        if age > MAX_READING_AGE_S:
+            self._skip("stale_reading", name)
+            return False
+        return True
+
     def _add_wind(self, wind: Any, st: _RunState, m: _Motion) -> None:
         got = self._fresh(wind, "wind", ("angle_rad", "speed_m_s"), m.t)
         if got is None:
             return
-        angle, speed, recv, age = got
-        key = (angle, speed, recv)
-        if key == st.wind_key:
-            self._skip("repeated_reading", "wind")
-            return
-        st.wind_key = key
-        if age > MAX_READING_AGE_S:
-            self._skip("stale_reading", "wind")
+        angle, speed, recv, _ = got
+        if not self._new_and_fresh("wind", got, st):
             return
         if not 0 <= speed <= self.force_params.max_wind_m_s:
             self._skip("out_of_range", "wind")
@@ -782,14 +759,8 @@ class ForceSampleBuilder:
         got = self._fresh(water, "current", ("longitudinal_m_s", "transverse_m_s"), m.t)
         if got is None:
             return
-        along, across, recv, age = got
-        key = (along, across, recv)
-        if key == st.water_key:
-            self._skip("repeated_reading", "current")
-            return
-        st.water_key = key
-        if age > MAX_READING_AGE_S:
-            self._skip("stale_reading", "current")
+        along, across, recv, _ = got
+        if not self._new_and_fresh("current", got, st):
             return
         if max(abs(along), abs(across)) > self.force_params.max_water_m_s:
             self._skip("out_of_range", "current")
@@ -974,12 +945,6 @@ def fit_forcemap(
     return fmap, report
 
 
-def _recording_name(path: Path) -> str:
-    # The recorder names its files <name>-<part>.jsonl; the parts of one name are one run.
-    head, sep, part = path.stem.rpartition("-")
-    return head if sep and part.isdigit() else path.stem
-
-
 def training_data_from_logs(
     paths: Sequence[str | Path],
     *,
@@ -998,7 +963,7 @@ def training_data_from_logs(
         before = {k: len(builder.rows[k].lat) for k in FIELDS}
         count = 0
         for sample in read_samples([path]):
-            builder.add(sample, run=(str(path.parent), _recording_name(path)))
+            builder.add(sample, run=(str(path.parent), recording_name(path)))
             count += 1
         got = ", ".join(f"{k} {len(builder.rows[k].lat) - before[k]}" for k in FIELDS)
         say(f"[{i}/{len(files)}] {path}: {count} samples; forces kept: {got}")
