@@ -22,7 +22,9 @@ Modes:
   (e) predictive as (c), with a force map trained on (b)'s log (same forces, earlier run)
 Where the current changes along the legs (``~``: the sim's steady field, ±60 % of speed and
 ±40° of set over 80-300 m, frozen in time, as a river's bends are):
-  (s) survey~    plain offboard waypoints, recorded: the earlier survey of that water
+  (s) survey~    reactive, recorded: the earlier survey of that water, along the same
+                 lines (as repeated monitoring surveys are; plain waypoints in that field
+                 yaw too much to train on: most samples are refused as turning)
   (g) reactive~  as (c), in that field
   (h) predictive~ as (e), with a force map trained on (s)'s log
 
@@ -462,7 +464,7 @@ async def main(args: argparse.Namespace) -> int:
         "b": {"kind": "offboard", "control": "off", "sim": sim_forces},
         "c": {"kind": "offboard", "control": "reactive", "sim": sim_forces},
         "f": {"kind": "mission", "sim": calm},
-        "s": {"kind": "offboard", "control": "off", "sim": varying},
+        "s": {"kind": "offboard", "control": "reactive", "sim": varying},
         "g": {"kind": "offboard", "control": "reactive", "sim": varying},
     }
     for k, job in jobs.items():
@@ -472,12 +474,13 @@ async def main(args: argparse.Namespace) -> int:
         f"tracking benchmark: octagon of {leg_m:.0f} m legs at {SPEED_M_S} m/s, wind "
         f"{WIND['wind']} m/s from {WIND['wind_from']}°, current {CURRENT['current']} m/s to "
         f"{CURRENT['current_to']}°, seed {args.seed}; skipping {SKIP_M:.0f} m after turns\n"
-        f"output in {base}\nphase 1: (a) (b) (c) (f)",
+        f"output in {base}",
         flush=True,
     )
     started = time.monotonic()
     wanted = set(args.modes.split(","))
     jobs = {k: j for k, j in jobs.items() if k in wanted}
+    print("phase 1: " + " ".join(f"({k})" for k in jobs), flush=True)
     sem = asyncio.Semaphore(args.jobs)
     await asyncio.gather(*(run_worker(runs[k], jobs[k], sem) for k in jobs))
     for k in jobs:

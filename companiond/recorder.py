@@ -31,6 +31,7 @@ Sample (one per control-loop tick)::
      "control_mode": "off" | "reactive" | ...,  # the mode actually flying this tick
      "wind_app": {"angle_rad", "speed_m_s", "reference", "age_s"} | null,   # latest MWV
      "water": {"longitudinal_m_s", "transverse_m_s", "sentence", "age_s"} | null,
+     "water_vbw": {same keys} | null,          # latest VBW (two axes), when VHW follows it
      "force": <ForceEstimate.as_dict()> | null,
      "setpoint": {"n", "e", "lat", "lon", "speed_m_s"} | null,
      "leg": <int> | null, "leg_a": [n, e] | null, "leg_b": [n, e] | null,

@@ -711,7 +711,9 @@ class ForceSampleBuilder:
             return
         motion = _Motion(rid, lat, lon, vn, ve, h, t)
         self._add_wind(wind, st, motion)
-        self._add_water(water, st, motion)
+        # A VHW sent after each VBW hides it in `water`; `water_vbw` keeps the two-axis one.
+        vbw = sample.get("water_vbw")
+        self._add_water(vbw if isinstance(vbw, Mapping) else water, st, motion)
 
     def _fresh(
         self, reading: Any, name: str, keys: tuple[str, ...], t: float

@@ -42,7 +42,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -107,8 +107,10 @@ class ReadingSource(Protocol):
         """The newest fresh wind reading."""
         ...
 
-    def latest_water(self, now: float | None = None) -> WaterSpeed | None:
-        """The newest fresh water-speed reading."""
+    def latest_water(
+        self, now: float | None = None, sentence: Literal["VBW", "VHW"] | None = None
+    ) -> WaterSpeed | None:
+        """The newest fresh water-speed reading (of `sentence`, or either)."""
         ...
 
 
@@ -886,14 +888,18 @@ def _reading_fields(sample: dict[str, Any], src: ReadingSource, mono: float) -> 
             "age_s": mono - w.t,
         }
     )
-    ws = src.latest_water(mono)
-    sample["water"] = (
-        None
-        if ws is None
-        else {
-            "longitudinal_m_s": ws.longitudinal_m_s,
-            "transverse_m_s": ws.transverse_m_s,
-            "sentence": ws.sentence,
-            "age_s": mono - ws.t,
-        }
-    )
+    # The latest reading, and the latest VBW: a VHW sent after each VBW would hide it.
+    for key, ws in (
+        ("water", src.latest_water(mono)),
+        ("water_vbw", src.latest_water(mono, "VBW")),
+    ):
+        sample[key] = (
+            None
+            if ws is None
+            else {
+                "longitudinal_m_s": ws.longitudinal_m_s,
+                "transverse_m_s": ws.transverse_m_s,
+                "sentence": ws.sentence,
+                "age_s": mono - ws.t,
+            }
+        )

@@ -66,6 +66,7 @@ class SensorHub:
             self._sources[cfg.name] = SerialLineSource(cfg, self.ingest, line_cb)
         self._wind: dict[str, Wind] = {}  # by reference, R and T
         self._water: WaterSpeed | None = None
+        self._water_by: dict[str, WaterSpeed] = {}  # by sentence, VBW and VHW
         self._depth: Depth | None = None
         self._listeners: list[Listener] = []
         self._failed_listeners: set[int] = set()
@@ -81,6 +82,7 @@ class SensorHub:
             self._wind[reading.reference] = reading
         elif isinstance(reading, WaterSpeed):
             self._water = reading
+            self._water_by[reading.sentence] = reading
         else:
             self._depth = reading
         for cb in tuple(self._listeners):
@@ -128,8 +130,12 @@ class SensorHub:
         fresh = [w for w in (self._fresh(w, now) for w in self._wind.values()) if w is not None]
         return max(fresh, key=lambda w: w.t, default=None)
 
-    def latest_water(self, now: float | None = None) -> WaterSpeed | None:
-        """The newest fresh water speed (VBW or VHW); None when stale or absent."""
+    def latest_water(
+        self, now: float | None = None, sentence: Literal["VBW", "VHW"] | None = None
+    ) -> WaterSpeed | None:
+        """The newest fresh water speed (of `sentence`, or either); None when stale or absent."""
+        if sentence is not None:
+            return self._fresh(self._water_by.get(sentence), now)
         return self._fresh(self._water, now)
 
     def latest_depth(self, now: float | None = None) -> Depth | None:

@@ -216,6 +216,26 @@ def test_per_sample_forces_come_from_the_vector_triangles() -> None:
     assert b.skipped["current"]["repeated_reading"] > 3 * cur.n
 
 
+def test_a_vbw_hidden_behind_a_vhw_is_found_in_water_vbw() -> None:
+    b = ForceSampleBuilder()
+    for s in survey_samples(mission_origin=MAP_ORIGIN, east_range=(0.0, 0.0)):
+        w = s["water"]
+        if w is not None:
+            s["water_vbw"] = w
+            s["water"] = {**w, "transverse_m_s": None, "sentence": "VHW"}
+        b.add(s, run="a")
+    assert b.build("current").n > 50
+    assert "along_hull_only" not in b.skipped["current"]
+    # Without water_vbw, the same log has no current at all.
+    only_vhw = ForceSampleBuilder()
+    for s in survey_samples(mission_origin=MAP_ORIGIN, east_range=(0.0, 0.0)):
+        if s["water"] is not None:
+            s["water"] = {**s["water"], "transverse_m_s": None, "sentence": "VHW"}
+        only_vhw.add(s, run="a")
+    assert only_vhw.build("current").n == 0
+    assert only_vhw.skipped["current"]["along_hull_only"] > 50
+
+
 def test_unusable_samples_are_skipped_and_counted_by_reason() -> None:
     good = survey_samples(mission_origin=MAP_ORIGIN, east_range=(0.0, 0.0))
     b = ForceSampleBuilder()

@@ -139,3 +139,17 @@ async def test_hub_reads_ports_and_reports_silent_and_missing_ones(
         # The wind goes stale after its max_age: it counts as absent.
         await wait_for(lambda: hub.latest_wind() is None, "the wind to go stale")
     assert len(got) == 1
+
+
+def test_the_latest_water_of_one_sentence_survives_the_other() -> None:
+    # A log with VBW then VHW in each burst must still show the two-axis VBW.
+    hub = SensorHub([_cfg("a", "/dev/a")])
+    hub.ingest(WaterSpeed(2.9, 0.2, t=10.0, port="a", sentence="VBW"))
+    hub.ingest(WaterSpeed(2.9, None, t=10.0, port="a", sentence="VHW"))
+    latest = hub.latest_water(now=10.5)
+    vbw = hub.latest_water(now=10.5, sentence="VBW")
+    assert latest is not None
+    assert latest.sentence == "VHW"
+    assert vbw is not None
+    assert vbw.transverse_m_s == 0.2
+    assert hub.latest_water(now=13.5, sentence="VBW") is None  # stale like any other
