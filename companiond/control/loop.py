@@ -717,15 +717,14 @@ class ControlLoop:
             except ValueError as exc:
                 sp = f"guidance refused its input: {exc}"
             if isinstance(sp, SetpointInfo) and _finite_setpoint(sp):
-                # Predictive flies when its source is the map; else it flies reactive, and why.
+                # Predictive flies when its source is the map; else it flies reactive. Either
+                # way short of map+live, the fallback reason says why.
                 flying = "predictive" if self._source in PREDICTIVE_SOURCES else "reactive"
-                why = self._source_reason if flying == "reactive" else None
+                why = self._source_reason
                 self._active = flying
                 self._set_fallback(why, flying)
                 if self._source in PREDICTIVE_SOURCES:
-                    self._note = "; ".join(
-                        x for x in (f"source {self._source}", self._source_reason, self._note) if x
-                    )
+                    self._note = "; ".join(x for x in (f"source {self._source}", self._note) if x)
                 return sp
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
             if self._mode == "predictive" and self._source_reason:

@@ -253,7 +253,7 @@ async def _fly(loop: ControlLoop, ticks: int) -> None:
 
 
 def _loop_with(
-    fmap: ForceMap | None, start: tuple[float, float]
+    fmap: ForceMap | None, start: tuple[float, float], *, instruments: bool = True
 ) -> tuple[ControlLoop, FakeVehicle]:
     ft = FakeTime()
     veh = FakeVehicle(ft, drift=(0.0, 0.2), start=start)
@@ -274,7 +274,8 @@ def _loop_with(
         clock=ft.clock,
         sleep=ft.sleep,
     )
-    loop.on_tick(feed)
+    if instruments:
+        loop.on_tick(feed)
     wps = [ORIGIN.to_geodetic(start[0] + d, start[1]) for d in (0.0, 3000.0)]
     m = Mission.from_waypoints(wps, speed_m_s=3.0, max_waypoints=10, origin=ORIGIN)
     m.start()
@@ -343,3 +344,14 @@ def test_a_daemon_loads_a_good_map(fmap: ForceMap, tmp_path: Path) -> None:
     flight = Flight(settings)
     assert flight.predictive.forcemap is not None
     assert flight.predictive.describe()["loaded"] is True
+
+
+async def test_the_loop_flies_the_map_alone_without_instruments_and_says_so(fmap: ForceMap) -> None:
+    loop, _ = _loop_with(fmap, (-120.0, 0.0), instruments=False)
+    await _fly(loop, 20)
+    st = loop.status()
+    assert st.mode_active == "predictive"
+    assert st.note is not None
+    assert st.note.startswith("source map")
+    assert st.fallback_reason is not None
+    assert "the map alone, its bias unchecked" in st.fallback_reason
