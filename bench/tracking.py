@@ -21,7 +21,7 @@ Modes:
   (f) floor      the autopilot alone in calm water: the floor navigation noise sets
   (e) predictive as (c), with a force map trained on (b)'s log (same forces, earlier run)
 Where the current changes along the legs (``~``: the sim's steady field, ±60 % of speed and
-±40° of set over 80-300 m, frozen in time, as a river's bends are):
+±45° of set over 32-120 m, frozen in time, as a river's bends are):
   (s) survey~    reactive, recorded: the earlier survey of that water, along the same
                  lines (as repeated monitoring surveys are; plain waypoints in that field
                  yaw too much to train on: most samples are refused as turning)
@@ -78,7 +78,12 @@ MODES: dict[str, str] = {
     "h": "predictive~",
 }
 # The along-leg varying current of (s), (g), (h): the sim's own field, made strong and steady.
-VARYING = {"current_variation": 0.6, "current_turn": 40.0, "steady_current": True}
+VARYING = {
+    "current_variation": 0.6,
+    "current_turn": 45.0,
+    "current_scale": 0.4,
+    "steady_current": True,
+}
 
 
 def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:

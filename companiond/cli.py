@@ -198,6 +198,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             current_variation=args.current_variation,
             current_turn_deg=args.current_turn,
             steady_current=args.steady_current,
+            current_scale=args.current_scale,
             seed=args.seed,
             rate_hz=args.rate,
             serial_link=args.serial_link,
@@ -244,6 +245,9 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--current-turn", type=float, default=10.0, help="current set variation, ± °")
     p.add_argument("--steady-current", action="store_true", help="spatial variation only")
+    p.add_argument(
+        "--current-scale", type=float, default=1.0, help="× its wavelengths (80-300 m at 1)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of every random process")
     p.add_argument("--rate", type=float, default=50.0, help="integration rate, Hz (>= 50)")
     p.add_argument("--serial-link", type=Path, help="also make a symlink to the NMEA pty here")

@@ -64,13 +64,15 @@ class CurrentField:
     uniform: bool = False
     seed: int = 0
     steady: bool = False  # spatial variation only, frozen in time (a river, for force maps)
+    scale: float = 1.0  # of the variation's wavelengths (80-300 m at 1)
     _speed_waves: _Waves = field(init=False)
     _dir_waves: _Waves = field(init=False)
 
     def __post_init__(self) -> None:
         rng = np.random.default_rng([self.seed, 1])
-        self._speed_waves = _Waves.random(rng, 4, (80.0, 300.0), (300.0, 1200.0))
-        self._dir_waves = _Waves.random(rng, 4, (80.0, 300.0), (300.0, 1200.0))
+        wl = (80.0 * self.scale, 300.0 * self.scale)
+        self._speed_waves = _Waves.random(rng, 4, wl, (300.0, 1200.0))
+        self._dir_waves = _Waves.random(rng, 4, wl, (300.0, 1200.0))
 
     def at(self, n: float, e: float, t: float) -> tuple[float, float]:
         """The current vector at (n, e) at sim time t."""

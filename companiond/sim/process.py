@@ -12,6 +12,7 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     current_variation, current_turn
                              the current's spatial variation: ± share of speed, ± degrees
     steady_current=True      that variation frozen in time (a river)
+    current_scale            × the variation's wavelengths (80-300 m at 1)
     seed                     seed of every random process (default 0)
     origin=(lat, lon)        start position / local NED origin (default Lake Murray, SC)
     heading                  initial heading, degrees

@@ -58,6 +58,7 @@ class SimOptions:
     current_variation: float = 0.15
     current_turn_deg: float = 10.0
     steady_current: bool = False
+    current_scale: float = 1.0  # of its wavelengths (80-300 m at 1)
     seed: int = 0
     rate_hz: float = 50.0
     serial_link: Path | None = None
@@ -78,6 +79,7 @@ class SimOptions:
             "current_m_s": (self.current_m_s, 0.0, 5.0),
             "current_variation": (self.current_variation, 0.0, 0.95),
             "current_turn_deg": (self.current_turn_deg, 0.0, 180.0),
+            "current_scale": (self.current_scale, 0.1, 10.0),
             "rate_hz": (self.rate_hz, 50.0, 1000.0),
             "truth_rate_hz": (self.truth_rate_hz, 0.1, 1000.0),
             "corrupt_rate": (self.corrupt_rate, 0.0, 1.0),
@@ -107,6 +109,7 @@ def build_world(o: SimOptions) -> World:
             uniform=o.uniform_current,
             seed=o.seed,
             steady=o.steady_current,
+            scale=o.current_scale,
         ),
         wind=Wind(o.wind_m_s, o.wind_from_deg, gusts=o.gusts, seed=o.seed),
         bathymetry=Bathymetry(seed=o.seed),

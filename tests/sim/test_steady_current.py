@@ -24,5 +24,20 @@ def test_sim_options_carry_the_current_variation() -> None:
         )
     )
     assert (w.current.amplitude, w.current.turn_deg, w.current.steady) == (0.6, 40.0, True)
+    assert w.current.scale == 1.0
     with pytest.raises(ValueError, match="current_variation"):
         SimOptions(current_variation=1.5)
+
+
+def test_the_scale_shortens_the_variation() -> None:
+    import numpy as np
+
+    def roughness(field: CurrentField) -> float:
+        vals = [field.at(float(n), 0.0, 0.0)[1] for n in np.linspace(0.0, 300.0, 301)]
+        return float(np.mean(np.abs(np.diff(vals))))
+
+    base = CurrentField(0.5, 90.0, amplitude=0.6, turn_deg=45.0, seed=7, steady=True)
+    short = CurrentField(0.5, 90.0, amplitude=0.6, turn_deg=45.0, seed=7, steady=True, scale=0.4)
+    assert roughness(short) > 1.8 * roughness(base)
+    with pytest.raises(ValueError, match="current_scale"):
+        SimOptions(current_scale=0.0)
