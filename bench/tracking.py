@@ -30,6 +30,8 @@ Where the current changes along the legs (``~``: the sim's steady field, ±60 % 
 
 Run:  .venv/bin/python bench/tracking.py [--quick] [--seed N] [--jobs N]
                  [--guidance lookahead_m=12 --guidance slip_gain_per_s=0.05 ...]
+                 [--modes b,c,e,s,g,h]   (predictive mode's runs; the default flies a-f
+                                          without (e))
 Phase 1 runs (a), (b), (c), (f), (s), (g) concurrently (--jobs limits it); phase 2 trains
 on (b)'s log and runs (d) and (e), and trains a map on (s)'s log and runs (h). It prints
 progress, one table, the ratios and the issue-6 targets (and issue 11's for e, h).
