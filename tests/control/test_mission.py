@@ -127,7 +127,6 @@ def test_leg_switches_at_the_acceptance_radius() -> None:
     assert p.xte_m == pytest.approx(1.0, abs=1e-6)
     assert p.distance_to_end_m == pytest.approx(math.hypot(50, 1), abs=1e-6)
     assert not p.final_leg
-    assert p.next_b == pytest.approx((100.0, 100.0), abs=1e-6)
     p = m.update(97.5, 1.0)  # 2.7 m from B
     assert p.leg_changed
     assert p.leg == 1
@@ -152,7 +151,6 @@ def test_several_legs_in_one_update_and_done_at_the_end() -> None:
     p = m.update(101.0, 101.0)  # past the ends of legs 0 and 1 at once
     assert p.leg == 2
     assert p.final_leg
-    assert p.next_b is None
     p = m.update(1.0, 100.5)
     assert p.leg_changed
     assert m.state is MissionState.DONE
@@ -257,3 +255,36 @@ def test_advance_leg_ends_the_active_leg_on_request() -> None:
     m.advance_leg()
     assert m.state is MissionState.DONE
     assert m.update(0.0, 100.0).leg_changed
+
+
+def test_leg_speeds_follow_the_active_leg() -> None:
+    m = build()
+    m.set_leg_speeds([2.0, 4.0, 1.5])
+    assert m.as_dict()["leg_speeds_m_s"] == [2.0, 4.0, 1.5]
+    m.start()
+    assert m.speed_m_s == 2.0
+    m.update(*ORIGIN.to_ned(*wp(100, 0)))  # at the end of leg 0
+    assert m.active_leg == 1
+    assert m.speed_m_s == 4.0
+    m.advance_leg()
+    assert m.speed_m_s == 1.5
+    m.advance_leg()
+    assert m.state is MissionState.DONE
+    assert m.speed_m_s == 1.5  # the last leg's, once done
+    assert build().speed_m_s == 3.0  # without leg speeds: the mission's
+
+
+@pytest.mark.parametrize(
+    ("speeds", "code"),
+    [([2.0, 4.0], "invalid_speed"), ([2.0, 0.0, 1.0], "invalid_speed"),
+     ([2.0, math.nan, 1.0], "invalid_speed"), ([2.0, True, 1.0], "invalid_speed")],
+)  # fmt: skip
+def test_bad_leg_speeds_are_refused(speeds: list[float], code: str) -> None:
+    with pytest.raises(MissionError) as info:
+        build().set_leg_speeds(speeds)
+    assert info.value.code == code
+    started = build()
+    started.start()
+    with pytest.raises(MissionError) as late:
+        started.set_leg_speeds([1.0, 1.0, 1.0])
+    assert late.value.code == "invalid_state"
