@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,7 +19,11 @@ def _recorder_dirs(root: Path) -> list[Path]:
         with path.open("rb") as f:
             # Bounded: a test may leave a symlink to /dev/full (endless zeros) here.
             first = f.readline(65536)
-        if b'"type": "header"' in first and b'"companiond"' in first:
+        try:
+            head = json.loads(first)
+        except ValueError:
+            continue
+        if isinstance(head, dict) and head.get("type") == "header" and "companiond" in head:
             dirs.add(path.parent)
     return sorted(dirs)
 
