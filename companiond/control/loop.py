@@ -14,9 +14,11 @@ recorder sample. What the loop commands is one of:
 
 - a mission, in control mode ``off`` (the plain waypoint: the leg's end B at the mission's
   speed), ``reactive`` (the guidance carrot shifted against the drift the effect model
-  predicts from the live force estimate, with turn anticipation), ``predictive`` (not built
-  yet: flies reactive and says so) or ``shadow`` (PX4 flies the mission itself in MISSION
-  mode; the loop computes and records the reactive setpoints it would send, sends nothing);
+  predicts from the live force estimate, with turn anticipation), ``predictive`` (the same
+  carrot with the drift a force map predicts between the boat and the carrot, kept honest
+  by the live estimate: `companiond.control.predictive`; where the map cannot serve, it
+  flies reactive and says why) or ``shadow`` (PX4 flies the mission itself in MISSION mode;
+  the loop computes and records the reactive setpoints it would send, sends nothing);
 - station-keeping at a point (`companiond.control.stationkeep`) after a pause, at the end
   of a mission or on a `hold`, for ``station_keep_s``, then HOLD;
 - nothing: PX4 holds, or a pilot or PX4's own failsafe has the boat.
@@ -43,7 +45,7 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -53,6 +55,7 @@ from companiond.control.failsafe import Action, Decision, FailsafePolicy, Inputs
 from companiond.control.fence import Fence
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot, turning_early
 from companiond.control.mission import Mission, MissionProgress, MissionState
+from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
 from companiond.control.stationkeep import KeepParams, StationKeeper
 from companiond.evaluate import Track, corner_bisector, past_corner
@@ -113,8 +116,10 @@ class ReadingSource(Protocol):
         """The newest fresh wind reading."""
         ...
 
-    def latest_water(self, now: float | None = None) -> WaterSpeed | None:
-        """The newest fresh water-speed reading."""
+    def latest_water(
+        self, now: float | None = None, sentence: Literal["VBW", "VHW"] | None = None
+    ) -> WaterSpeed | None:
+        """The newest fresh water-speed reading (of `sentence`, or either)."""
         ...
 
     def latest_depth(self, now: float | None = None) -> Depth | None:
@@ -366,6 +371,7 @@ class ControlLoop:
         mode: ControlMode = "reactive",
         guidance: GuidanceParams | None = None,
         reactive: ReactiveCorrector | None = None,
+        predictive: PredictiveCorrector | None = None,
         readings: ReadingSource | None = None,
         recorder: SampleSink | None = None,
         failsafe: FailsafeConfig | None = None,
@@ -383,6 +389,9 @@ class ControlLoop:
         self.period_s = 1.0 / rate_hz
         self.guidance = guidance or GuidanceParams()
         self.reactive = reactive
+        self.predictive = predictive
+        self._source: str | None = None  # predictive mode's source (map+live, map, ...)
+        self._source_reason: str | None = None
         self.turn_radius_m = turn_radius_m
         self.turn_lag_s = turn_lag_s
         self.fence = fence
@@ -652,7 +661,11 @@ class ControlLoop:
             setpoint=self._setpoint if (running or self._keep is not None) else None,
             drift=self._drift,
             offset_m=self._offset,
-            slip_m=f.slip.slip_m if (f is not None and self._active == "reactive") else None,
+            slip_m=(
+                f.slip.slip_m
+                if (f is not None and self._active in ("reactive", "predictive"))
+                else None
+            ),
             model=self._model,
             stats=self.stats(),
             failsafe=self._decision,
@@ -924,21 +937,25 @@ class ControlLoop:
             return "no force estimate is wired (no instruments)"
         m = f.mission
         cruise = m.speed_m_s
-        pred: Prediction = self.reactive.predict(cruise)
+        a, b, final = p.a, p.b, p.final_leg
+        turning = self._turning_early(m, p)
+        if turning:
+            # Steer for the next leg already; the integral belongs to the leg being left.
+            nxt = m.legs[p.leg + 1]
+            a, b, final = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1
+        route = Route(m.origin, a, b, pos, self.guidance.lookahead_m)
+        pred: Prediction = self._predict(self.reactive, cruise, route)
         self._model = pred.model
         self._note = pred.note
         if pred.drift is None:
             return pred.reason or "no drift prediction"
         slip = f.slip.update(p.xte_m, self._last_tick_dt)
-        a, b, final = p.a, p.b, p.final_leg
-        if self._turning_early(m, p):
-            # Steer for the next leg already; the integral belongs to the leg being left.
-            nxt = m.legs[p.leg + 1]
-            a, b, final, slip = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1, 0.0
+        if turning:
+            slip = 0.0
         g = carrot(a, b, pos, pred.drift, cruise, self.guidance, final_leg=final, slip_m=slip)
         # A trained model depends on the commanded speed: predict again at the speed flown.
         if abs(g.speed_m_s - cruise) > 0.05:
-            again = self.reactive.predict(g.speed_m_s)
+            again = self._predict(self.reactive, g.speed_m_s, route)
             if again.drift is not None:
                 pred = again
                 g = carrot(
@@ -948,6 +965,18 @@ class ControlLoop:
         self._drift = pred.drift
         self._offset = math.hypot(g.offset_n, g.offset_e)
         return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
+
+    def _predict(self, reactive: ReactiveCorrector, speed: float, route: Route) -> Prediction:
+        """Reactive's prediction, or predictive's along `route` when that is requested."""
+        if self._mode != "predictive" or self.predictive is None:
+            self._source = None
+            self._source_reason = (
+                "predictive mode has no force map wired" if self._mode == "predictive" else None
+            )
+            return reactive.predict(speed)
+        pred = self.predictive.predict(speed, route=route)
+        self._source, self._source_reason = pred.source, pred.source_reason
+        return pred
 
     def _turning_early(self, m: Mission, p: MissionProgress) -> bool:
         """True within the turn lead of a leg's end (`guidance.turning_early`)."""
@@ -978,7 +1007,7 @@ class ControlLoop:
         """
         if (
             m.state is not MissionState.RUNNING
-            or self._active not in ("reactive", "shadow")
+            or self._active not in ("reactive", "predictive", "shadow")
             or not self._turning_early(m, p)
         ):
             return p
@@ -1000,16 +1029,24 @@ class ControlLoop:
             except ValueError as exc:
                 sp = f"guidance refused its input: {exc}"
             if isinstance(sp, SetpointInfo) and _finite_setpoint(sp):
-                self._active = "shadow" if self._mode == "shadow" else "reactive"
+                if self._mode == "shadow":
+                    self._active, why = "shadow", None
+                else:
+                    # Predictive flies when its source is the map; else it flies reactive.
+                    # Either way short of map+live, the fallback reason says why.
+                    in_map = self._source in PREDICTIVE_SOURCES
+                    self._active = "predictive" if in_map else "reactive"
+                    why = self._source_reason
+                    if in_map:
+                        self._note = "; ".join(
+                            x for x in (f"source {self._source}", self._note) if x
+                        )
                 self._instruments = None
-                why = (
-                    "predictive mode is not built yet; flying reactive"
-                    if (self._mode == "predictive")
-                    else None
-                )
-                self._set_fallback(why, "reactive")
+                self._set_fallback(why, "reactive" if self._active == "shadow" else self._active)
                 return sp
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
+            if self._mode == "predictive" and self._source_reason:
+                reason = self._source_reason
             self._instruments = reason
             self._set_fallback(reason)
             f.slip.reset()
@@ -1265,14 +1302,18 @@ def _reading_fields(sample: dict[str, Any], src: ReadingSource, mono: float) -> 
     )
     d = src.latest_depth(mono)
     sample["depth_m"] = None if d is None else d.depth_m
-    ws = src.latest_water(mono)
-    sample["water"] = (
-        None
-        if ws is None
-        else {
-            "longitudinal_m_s": ws.longitudinal_m_s,
-            "transverse_m_s": ws.transverse_m_s,
-            "sentence": ws.sentence,
-            "age_s": mono - ws.t,
-        }
-    )
+    # The latest reading, and the latest VBW: a VHW sent after each VBW would hide it.
+    for key, ws in (
+        ("water", src.latest_water(mono)),
+        ("water_vbw", src.latest_water(mono, "VBW")),
+    ):
+        sample[key] = (
+            None
+            if ws is None
+            else {
+                "longitudinal_m_s": ws.longitudinal_m_s,
+                "transverse_m_s": ws.transverse_m_s,
+                "sentence": ws.sentence,
+                "age_s": mono - ws.t,
+            }
+        )

@@ -10,6 +10,10 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     current, current_to      mean current, m/s and where it flows to (degrees)
     no_gusts=True            a steady wind
     uniform_current=True     no spatial or temporal variation of the current
+    current_variation, current_turn
+                             the current's spatial variation: ± share of speed, ± degrees
+    steady_current=True      that variation frozen in time (a river)
+    current_scale            × the variation's wavelengths (80-300 m at 1)
     seed                     seed of every random process (default 0)
     origin=(lat, lon)        start position / local NED origin (default Lake Murray, SC)
     heading                  initial heading, degrees

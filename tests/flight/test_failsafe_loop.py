@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import math
 from collections.abc import AsyncIterator
+from typing import Literal
 
 from companiond.config import FailsafeConfig
 from companiond.control.fence import Fence
@@ -30,7 +31,9 @@ class FakeReadings:
     def latest_wind(self, now: float | None = None) -> Wind | None:
         return None
 
-    def latest_water(self, now: float | None = None) -> WaterSpeed | None:
+    def latest_water(
+        self, now: float | None = None, sentence: Literal["VBW", "VHW"] | None = None
+    ) -> WaterSpeed | None:
         return None
 
     def latest_depth(self, now: float | None = None) -> Depth | None:
