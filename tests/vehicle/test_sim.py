@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from companiond import vehicle as vehicle_module
 from companiond.config import VehicleConfig
 from companiond.geo import Origin
 from companiond.vehicle import Vehicle, VehicleError
+from companiond.vehicle import session as vehicle_module
 from tests.support.net import free_udp_port
 from tests.support.sim import SimProcess, sim_process
 from tests.vehicle.conftest import (
@@ -69,6 +69,12 @@ async def test_connect_reports_origin_health_and_state() -> None:
         assert (v.origin.lat, v.origin.lon) == pytest.approx((47.2, 8.3), abs=1e-6)
         await v.wait_healthy(10.0)
         await wait_until(lambda: v.snapshot() is not None, 5.0, "a first position")
+        # The battery comes at its own (slower) rate.
+        await wait_until(
+            lambda: (b := v.snapshot()) is not None and b.battery_remaining is not None,
+            5.0,
+            "a battery report",
+        )
         s = v.snapshot()
         assert s is not None
         assert v.connected
