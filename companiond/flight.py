@@ -45,11 +45,11 @@ from companiond.control.loop import (
     ControlLoop,
     KeepInfo,
     LoopStats,
-    SetpointInfo,
 )
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
 from companiond.control.predictive import PredictiveCorrector
 from companiond.control.reactive import ReactiveCorrector
+from companiond.control.steering import SetpointInfo
 from companiond.evaluate import Evaluation
 from companiond.missionstate import MissionStore
 from companiond.recorder import Recorder, RecorderStats

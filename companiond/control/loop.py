@@ -53,12 +53,13 @@ from companiond import geo
 from companiond.config import CONTROL_MODES, ControlMode, FailsafeConfig
 from companiond.control.failsafe import Action, Decision, FailsafePolicy, Inputs
 from companiond.control.fence import Fence
-from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot, turning_early
+from companiond.control.guidance import GuidanceParams, SlipIntegrator
 from companiond.control.mission import Mission, MissionProgress, MissionState
-from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
-from companiond.control.reactive import Prediction, ReactiveCorrector
+from companiond.control.predictive import PredictiveCorrector
+from companiond.control.reactive import ReactiveCorrector
 from companiond.control.stationkeep import KeepParams, StationKeeper
-from companiond.evaluate import Track, corner_bisector, past_corner
+from companiond.control.steering import SetpointInfo, Steering, finite_setpoint
+from companiond.evaluate import Track
 from companiond.sensors.readings import Depth, WaterSpeed, Wind
 from companiond.state import VehicleState
 
@@ -161,27 +162,6 @@ class Scheduler:
         self.index += skipped
         self.missed += skipped
         return skipped
-
-
-@dataclass(frozen=True, slots=True)
-class SetpointInfo:
-    """The setpoint of a tick, in mission NED and WGS84."""
-
-    n: float
-    e: float
-    lat: float
-    lon: float
-    speed_m_s: float
-
-    def as_dict(self) -> dict[str, float]:
-        """A JSON-ready dict (the recorder's `setpoint`)."""
-        return {
-            "n": self.n,
-            "e": self.e,
-            "lat": self.lat,
-            "lon": self.lon,
-            "speed_m_s": self.speed_m_s,
-        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -390,8 +370,6 @@ class ControlLoop:
         self.guidance = guidance or GuidanceParams()
         self.reactive = reactive
         self.predictive = predictive
-        self._source: str | None = None  # predictive mode's source (map+live, map, ...)
-        self._source_reason: str | None = None
         self.turn_radius_m = turn_radius_m
         self.turn_lag_s = turn_lag_s
         self.fence = fence
@@ -407,11 +385,16 @@ class ControlLoop:
         self._recorder = recorder
         self._clock = clock
         self._sleep = sleep or asyncio.sleep
-        self._mode: str = mode
-        self._active: str | None = None
-        self._fallback: str | None = None
-        self._instruments: str | None = None  # why the requested mode cannot fly, if it cannot
-        self._note: str | None = None
+        self._event_cbs: list[EventCallback] = []
+        self.steer = Steering(
+            mode=mode,
+            guidance=self.guidance,
+            reactive=reactive,
+            predictive=predictive,
+            turn_radius_m=turn_radius_m,
+            turn_lag_s=turn_lag_s,
+            emit=self._emit,
+        )
         self._flying: _Flying | None = None
         self._last_flown: _Flying | None = None
         self._keep: _Keep | None = None
@@ -428,9 +411,6 @@ class ControlLoop:
         self._stopping = False
         self._setpoint: SetpointInfo | None = None
         self._shadow_sp: SetpointInfo | None = None
-        self._drift: tuple[float, float] | None = None
-        self._offset: float | None = None
-        self._model: str | None = None
         self._progress: MissionProgress | None = None
         self._periods: collections.deque[float] = collections.deque(maxlen=STATS_WINDOW)
         self._lateness: collections.deque[float] = collections.deque(maxlen=STATS_WINDOW)
@@ -443,7 +423,6 @@ class ControlLoop:
         self._clipped = 0
         self._last_tick: float | None = None
         self._last_tick_dt = self.period_s
-        self._event_cbs: list[EventCallback] = []
         self._tick_cbs: list[TickCallback] = []
         self._logged: dict[str, float] = {}
 
@@ -457,15 +436,15 @@ class ControlLoop:
     @property
     def mode(self) -> str:
         """The requested control mode."""
-        return self._mode
+        return self.steer.mode
 
     def set_mode(self, mode: ControlMode) -> None:
         """Switch the control mode live; takes effect on the next tick."""
         self._check_mode(mode)
-        if mode != self._mode:
-            log.info("control mode %s -> %s", self._mode, mode)
-            self._emit("mode", f"control mode {self._mode} -> {mode}")
-            self._mode = mode
+        if mode != self.steer.mode:
+            log.info("control mode %s -> %s", self.steer.mode, mode)
+            self._emit("mode", f"control mode {self.steer.mode} -> {mode}")
+            self.steer.mode = mode
             if self._flying is not None:
                 self._flying.slip.reset()
 
@@ -649,24 +628,24 @@ class ControlLoop:
         held = self._held
         job = self._job is not None and not self._job.done()
         return LoopStatus(
-            mode_requested=self._mode,
-            mode_active=self._active,
-            fallback_reason=self._fallback,
-            note=self._note,
+            mode_requested=self.steer.mode,
+            mode_active=self.steer.active,
+            fallback_reason=self.steer.fallback,
+            note=self.steer.note,
             mission_id=f.mission_id if f is not None else None,
             mission_state=str(f.mission.state) if f is not None else None,
             interrupted=f.interrupted if f is not None else None,
             leg=f.mission.active_leg if f is not None else None,
             xte_m=p.xte_m if (p is not None and running) else None,
             setpoint=self._setpoint if (running or self._keep is not None) else None,
-            drift=self._drift,
-            offset_m=self._offset,
+            drift=self.steer.drift,
+            offset_m=self.steer.offset,
             slip_m=(
                 f.slip.slip_m
-                if (f is not None and self._active in ("reactive", "predictive"))
+                if (f is not None and self.steer.active in ("reactive", "predictive"))
                 else None
             ),
-            model=self._model,
+            model=self.steer.model,
             stats=self.stats(),
             failsafe=self._decision,
             keeping=self._keep_info(),
@@ -860,7 +839,7 @@ class ControlLoop:
             operator_silent_s=None if self._operator_t is None else mono - self._operator_t,
             battery=snap.battery_remaining if snap is not None else None,
             depth_m=None if depth is None else depth.depth_m,
-            instruments_reason=self._instruments,
+            instruments_reason=self.steer.instruments,
             stopping=self._stopping,
         )
 
@@ -879,16 +858,6 @@ class ControlLoop:
             self._logged[key] = now
             log.log(level, "%s", text)
 
-    def _set_fallback(self, reason: str | None, flying: str = "off") -> None:
-        if reason != self._fallback:
-            if reason is not None:
-                log.warning("%s mode requested, flying %s: %s", self._mode, flying, reason)
-                self._emit("fallback", reason)
-            elif self._fallback is not None:
-                log.info("%s mode flying as requested again", self._mode)
-                self._emit("fallback", f"{self._mode} mode flying again")
-            self._fallback = reason
-
     def _interrupt(self, f: _Flying, reason: str) -> None:
         """Pause the mission because it cannot go on; the policy says what the boat does."""
         if f.mission.state is MissionState.RUNNING:
@@ -905,7 +874,7 @@ class ControlLoop:
         log.info("mission %s %s", f.mission_id, state)
         self._emit("mission", f"mission {f.mission_id} {state}")
         self._flying = None
-        self._active = None
+        self.steer.reset()
         c = self.failsafe_cfg
         if state is MissionState.DONE and f.expected_mode == "OFFBOARD":
             if c.on_mission_end == "station_keep" and snap is not None:
@@ -925,140 +894,6 @@ class ControlLoop:
         self._keep = None
         self._start_job("hold", f"after a refused setpoint: {why}")
 
-    def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
-        wp = m.waypoints[p.leg + 1]
-        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, m.speed_m_s)
-
-    def _reactive_setpoint(
-        self, f: _Flying, p: MissionProgress, pos: tuple[float, float]
-    ) -> SetpointInfo | str:
-        """The reactive carrot, or the reason reactive mode cannot fly this tick."""
-        if self.reactive is None:
-            return "no force estimate is wired (no instruments)"
-        m = f.mission
-        cruise = m.speed_m_s
-        a, b, final = p.a, p.b, p.final_leg
-        turning = self._turning_early(m, p)
-        if turning:
-            # Steer for the next leg already; the integral belongs to the leg being left.
-            nxt = m.legs[p.leg + 1]
-            a, b, final = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1
-        route = Route(m.origin, a, b, pos, self.guidance.lookahead_m)
-        pred: Prediction = self._predict(self.reactive, cruise, route)
-        self._model = pred.model
-        self._note = pred.note
-        if pred.drift is None:
-            return pred.reason or "no drift prediction"
-        slip = f.slip.update(p.xte_m, self._last_tick_dt)
-        if turning:
-            slip = 0.0
-        g = carrot(a, b, pos, pred.drift, cruise, self.guidance, final_leg=final, slip_m=slip)
-        # A trained model depends on the commanded speed: predict again at the speed flown.
-        if abs(g.speed_m_s - cruise) > 0.05:
-            again = self._predict(self.reactive, g.speed_m_s, route)
-            if again.drift is not None:
-                pred = again
-                g = carrot(
-                    a, b, pos, again.drift, cruise, self.guidance, final_leg=final, slip_m=slip
-                )
-        lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
-        self._drift = pred.drift
-        self._offset = math.hypot(g.offset_n, g.offset_e)
-        return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
-
-    def _predict(self, reactive: ReactiveCorrector, speed: float, route: Route) -> Prediction:
-        """Reactive's prediction, or predictive's along `route` when that is requested."""
-        if self._mode != "predictive" or self.predictive is None:
-            self._source = None
-            self._source_reason = (
-                "predictive mode has no force map wired" if self._mode == "predictive" else None
-            )
-            return reactive.predict(speed)
-        pred = self.predictive.predict(speed, route=route)
-        self._source, self._source_reason = pred.source, pred.source_reason
-        return pred
-
-    def _turning_early(self, m: Mission, p: MissionProgress) -> bool:
-        """True within the turn lead of a leg's end (`guidance.turning_early`)."""
-        if p.final_leg:
-            return False
-        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
-        return turning_early(
-            leg.a,
-            leg.b,
-            nxt.b,
-            p.along_m,
-            speed_m_s=m.speed_m_s,
-            turn_radius_m=self.turn_radius_m,
-            turn_lag_s=self.turn_lag_s,
-        )
-
-    def _round_corner(
-        self, m: Mission, p: MissionProgress, pos: tuple[float, float]
-    ) -> MissionProgress:
-        """Switch legs when an anticipated turn has crossed the corner's bisector.
-
-        A boat that starts its turn early cuts the corner and may never come within the
-        acceptance radius of B, nor pass B along the old leg (a turn of 90° or more): the
-        mission would wait on the old leg forever. So once reactive mode is steering for the
-        next leg and the boat is past the bisector (for a hairpin: within the turn lead), the
-        corner counts as reached: the mission advances the leg, then is told where the boat
-        really is.
-        """
-        if (
-            m.state is not MissionState.RUNNING
-            or self._active not in ("reactive", "predictive", "shadow")
-            or not self._turning_early(m, p)
-        ):
-            return p
-        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
-        # A hairpin has no useful bisector: within the turn lead the corner counts as reached.
-        hairpin = corner_bisector(leg.a, leg.b, nxt.b) is None
-        if not (hairpin or past_corner(leg.a, leg.b, nxt.b, pos)):
-            return p
-        m.advance_leg()  # the next update reports leg_changed
-        return m.update(*pos)
-
-    def _setpoint_for(
-        self, f: _Flying, p: MissionProgress, pos: tuple[float, float]
-    ) -> SetpointInfo:
-        mode = "reactive" if self._mode in ("predictive", "shadow") else self._mode
-        if mode == "reactive":
-            try:
-                sp = self._reactive_setpoint(f, p, pos)
-            except ValueError as exc:
-                sp = f"guidance refused its input: {exc}"
-            if isinstance(sp, SetpointInfo) and _finite_setpoint(sp):
-                if self._mode == "shadow":
-                    self._active, why = "shadow", None
-                else:
-                    # Predictive flies when its source is the map; else it flies reactive.
-                    # Either way short of map+live, the fallback reason says why.
-                    in_map = self._source in PREDICTIVE_SOURCES
-                    self._active = "predictive" if in_map else "reactive"
-                    why = self._source_reason
-                    if in_map:
-                        self._note = "; ".join(
-                            x for x in (f"source {self._source}", self._note) if x
-                        )
-                self._instruments = None
-                self._set_fallback(why, "reactive" if self._active == "shadow" else self._active)
-                return sp
-            reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
-            if self._mode == "predictive" and self._source_reason:
-                reason = self._source_reason
-            self._instruments = reason
-            self._set_fallback(reason)
-            f.slip.reset()
-        else:
-            self._instruments = None
-            self._set_fallback(None)
-            self._note = None
-        self._active = "off"
-        self._drift = None
-        self._offset = None
-        return self._off_setpoint(f.mission, p)
-
     def _checked(self, sp: SetpointInfo, origin: geo.Origin) -> SetpointInfo:
         """The setpoint moved inside the fence (by its margin) if it would leave it."""
         if self.fence is None:
@@ -1076,7 +911,7 @@ class ControlLoop:
 
     async def _send(self, sp: SetpointInfo, snap: VehicleState, f: _Flying | None) -> bool:
         """Hand one setpoint to the vehicle; True when it went out."""
-        if not _finite_setpoint(sp):
+        if not finite_setpoint(sp):
             self._refuse(f, f"non-finite setpoint {sp}")
             return False
         try:
@@ -1100,8 +935,8 @@ class ControlLoop:
         if not self.vehicle.connected or not snap.connected:
             self._log_every("link", "autopilot link down: no setpoints until it returns")
             return None
-        sp = self._setpoint_for(f, p, pos)
-        if _finite_setpoint(sp):
+        sp = self.steer.setpoint(f.mission, f.slip, p, pos, self._last_tick_dt)
+        if finite_setpoint(sp):
             sp = self._checked(sp, f.mission.origin)
         return sp if await self._send(sp, snap, f) else None
 
@@ -1134,7 +969,7 @@ class ControlLoop:
             log.info("station-keeping at %.7f, %.7f", lat0, lon0)
         lat, lon = k.origin.to_geodetic(r.target_n, r.target_e)
         sp = self._checked(SetpointInfo(r.target_n, r.target_e, lat, lon, r.speed_m_s), k.origin)
-        self._drift = drift
+        self.steer.drift = drift
         return sp if await self._send(sp, snap, None) else None
 
     def _update_drift(self, snap: VehicleState | None) -> None:
@@ -1166,7 +1001,7 @@ class ControlLoop:
             try:
                 pos = m.origin.to_ned(snap.lat, snap.lon)
                 progress = m.update(*pos)
-                progress = self._round_corner(m, progress, pos)
+                progress = self.steer.round_corner(m, progress, pos)
             except ValueError as exc:
                 self._log_every("position", f"vehicle position unusable: {exc}")
             if progress is not None and pos is not None:
@@ -1195,7 +1030,7 @@ class ControlLoop:
             and pos is not None
         ):
             if f.expected_mode == "MISSION":
-                sp = self._setpoint_for(f, progress, pos)
+                sp = self.steer.setpoint(f.mission, f.slip, progress, pos, self._last_tick_dt)
                 self._shadow_sp = self._checked(sp, f.mission.origin)
             else:
                 setpoint = await self._fly_tick(f, snap, progress, pos)
@@ -1208,7 +1043,7 @@ class ControlLoop:
             self.vehicle.kick()
         self._update_drift(snap)
         fl = f or self._last_flown
-        sample["control_mode"] = self._active if f is not None else None
+        sample["control_mode"] = self.steer.active if f is not None else None
         sample["force"] = self._force_dict()
         sample["setpoint"] = setpoint.as_dict() if setpoint is not None else None
         if self._shadow_sp is not None:
@@ -1249,10 +1084,6 @@ class ControlLoop:
         except Exception:
             self._log_every("force", "force estimate unavailable", logging.ERROR)
             return None
-
-
-def _finite_setpoint(sp: SetpointInfo) -> bool:
-    return all(math.isfinite(v) for v in (sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s))
 
 
 def _vehicle_fields(sample: dict[str, Any], snap: VehicleState | None, mono: float) -> None:

@@ -1,0 +1,228 @@
+"""Steering a mission tick: the setpoint in the requested control mode, and what flew.
+
+The control loop asks `Steering.setpoint` for each tick's target on the active leg and gets
+the plain waypoint (``off``), the reactive carrot against the live drift, the predictive one
+against the drift a force map predicts along the route to the carrot, or, when the requested
+mode cannot fly this tick, ``off`` with the reason (`fallback`). `round_corner` and
+`turning_early` are the one turn-anticipation mechanism (`guidance.turning_early`). No I/O:
+the loop sends, records and decides safety.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from companiond.control.guidance import GuidanceParams, Point, SlipIntegrator, carrot, turning_early
+from companiond.control.mission import Mission, MissionProgress, MissionState
+from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
+from companiond.control.reactive import Prediction, ReactiveCorrector
+from companiond.evaluate import corner_bisector, past_corner
+
+log = logging.getLogger(__name__)
+
+EventCallback = Callable[[str, str], None]
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointInfo:
+    """The setpoint of a tick, in mission NED and WGS84."""
+
+    n: float
+    e: float
+    lat: float
+    lon: float
+    speed_m_s: float
+
+    def as_dict(self) -> dict[str, float]:
+        """A JSON-ready dict (the recorder's `setpoint`)."""
+        return {
+            "n": self.n,
+            "e": self.e,
+            "lat": self.lat,
+            "lon": self.lon,
+            "speed_m_s": self.speed_m_s,
+        }
+
+
+def finite_setpoint(sp: SetpointInfo) -> bool:
+    """True when every number of the setpoint is finite."""
+    return all(math.isfinite(v) for v in (sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s))
+
+
+class Steering:
+    """The mission setpoint of each tick and the state of the control mode flown."""
+
+    def __init__(
+        self,
+        *,
+        mode: str,
+        guidance: GuidanceParams,
+        reactive: ReactiveCorrector | None,
+        predictive: PredictiveCorrector | None,
+        turn_radius_m: float,
+        turn_lag_s: float,
+        emit: EventCallback,
+    ) -> None:
+        self.mode = mode  # requested
+        self.guidance = guidance
+        self.reactive = reactive
+        self.predictive = predictive
+        self.turn_radius_m = turn_radius_m
+        self.turn_lag_s = turn_lag_s
+        self._emit = emit
+        self.active: str | None = None  # what flew the last tick (None with no mission)
+        self.fallback: str | None = None  # why the requested mode did not fly, if it did not
+        self.instruments: str | None = None  # why reactive/predictive cannot fly, if so
+        self.note: str | None = None
+        self.drift: tuple[float, float] | None = None
+        self.offset: float | None = None
+        self.model: str | None = None
+        self.source: str | None = None  # predictive's source (map+live, map, ...)
+        self.source_reason: str | None = None
+
+    def reset(self) -> None:
+        """No mission is flown any more."""
+        self.active = None
+
+    def set_fallback(self, reason: str | None, flying: str = "off") -> None:
+        if reason != self.fallback:
+            if reason is not None:
+                log.warning("%s mode requested, flying %s: %s", self.mode, flying, reason)
+                self._emit("fallback", reason)
+            elif self.fallback is not None:
+                log.info("%s mode flying as requested again", self.mode)
+                self._emit("fallback", f"{self.mode} mode flying again")
+            self.fallback = reason
+
+    def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
+        wp = m.waypoints[p.leg + 1]
+        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, m.speed_m_s)
+
+    def _reactive_setpoint(
+        self, m: Mission, slip_i: SlipIntegrator, p: MissionProgress, pos: Point, dt: float
+    ) -> SetpointInfo | str:
+        """The reactive carrot, or the reason reactive mode cannot fly this tick."""
+        if self.reactive is None:
+            return "no force estimate is wired (no instruments)"
+        cruise = m.speed_m_s
+        a, b, final = p.a, p.b, p.final_leg
+        turning = self.turning_early(m, p)
+        if turning:
+            # Steer for the next leg already; the integral belongs to the leg being left.
+            nxt = m.legs[p.leg + 1]
+            a, b, final = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1
+        route = Route(m.origin, a, b, pos, self.guidance.lookahead_m)
+        pred: Prediction = self._predict(self.reactive, cruise, route)
+        self.model = pred.model
+        self.note = pred.note
+        if pred.drift is None:
+            return pred.reason or "no drift prediction"
+        slip = slip_i.update(p.xte_m, dt)
+        if turning:
+            slip = 0.0
+        g = carrot(a, b, pos, pred.drift, cruise, self.guidance, final_leg=final, slip_m=slip)
+        # A trained model depends on the commanded speed: predict again at the speed flown.
+        if abs(g.speed_m_s - cruise) > 0.05:
+            again = self._predict(self.reactive, g.speed_m_s, route)
+            if again.drift is not None:
+                pred = again
+                g = carrot(
+                    a, b, pos, again.drift, cruise, self.guidance, final_leg=final, slip_m=slip
+                )
+        lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
+        self.drift = pred.drift
+        self.offset = math.hypot(g.offset_n, g.offset_e)
+        return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
+
+    def _predict(self, reactive: ReactiveCorrector, speed: float, route: Route) -> Prediction:
+        """Reactive's prediction, or predictive's along `route` when that is requested."""
+        if self.mode != "predictive" or self.predictive is None:
+            self.source = None
+            self.source_reason = (
+                "predictive mode has no force map wired" if self.mode == "predictive" else None
+            )
+            return reactive.predict(speed)
+        pred = self.predictive.predict(speed, route=route)
+        self.source, self.source_reason = pred.source, pred.source_reason
+        return pred
+
+    def turning_early(self, m: Mission, p: MissionProgress) -> bool:
+        """True within the turn lead of a leg's end (`guidance.turning_early`)."""
+        if p.final_leg:
+            return False
+        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        return turning_early(
+            leg.a,
+            leg.b,
+            nxt.b,
+            p.along_m,
+            speed_m_s=m.speed_m_s,
+            turn_radius_m=self.turn_radius_m,
+            turn_lag_s=self.turn_lag_s,
+        )
+
+    def round_corner(self, m: Mission, p: MissionProgress, pos: Point) -> MissionProgress:
+        """Switch legs when an anticipated turn has crossed the corner's bisector.
+
+        A boat that starts its turn early cuts the corner and may never come within the
+        acceptance radius of B, nor pass B along the old leg (a turn of 90° or more): the
+        mission would wait on the old leg forever. So once reactive mode is steering for the
+        next leg and the boat is past the bisector (for a hairpin: within the turn lead), the
+        corner counts as reached: the mission advances the leg, then is told where the boat
+        really is.
+        """
+        if (
+            m.state is not MissionState.RUNNING
+            or self.active not in ("reactive", "predictive", "shadow")
+            or not self.turning_early(m, p)
+        ):
+            return p
+        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        # A hairpin has no useful bisector: within the turn lead the corner counts as reached.
+        hairpin = corner_bisector(leg.a, leg.b, nxt.b) is None
+        if not (hairpin or past_corner(leg.a, leg.b, nxt.b, pos)):
+            return p
+        m.advance_leg()  # the next update reports leg_changed
+        return m.update(*pos)
+
+    def setpoint(
+        self, m: Mission, slip: SlipIntegrator, p: MissionProgress, pos: Point, dt: float
+    ) -> SetpointInfo:
+        """This tick's setpoint for `m` in the requested mode (off when that cannot fly)."""
+        mode = "reactive" if self.mode in ("predictive", "shadow") else self.mode
+        if mode == "reactive":
+            try:
+                sp = self._reactive_setpoint(m, slip, p, pos, dt)
+            except ValueError as exc:
+                sp = f"guidance refused its input: {exc}"
+            if isinstance(sp, SetpointInfo) and finite_setpoint(sp):
+                if self.mode == "shadow":
+                    self.active, why = "shadow", None
+                else:
+                    # Predictive flies when its source is the map; else it flies reactive.
+                    # Either way short of map+live, the fallback reason says why.
+                    in_map = self.source in PREDICTIVE_SOURCES
+                    self.active = "predictive" if in_map else "reactive"
+                    why = self.source_reason
+                    if in_map:
+                        self.note = "; ".join(x for x in (f"source {self.source}", self.note) if x)
+                self.instruments = None
+                self.set_fallback(why, "reactive" if self.active == "shadow" else self.active)
+                return sp
+            reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
+            if self.mode == "predictive" and self.source_reason:
+                reason = self.source_reason
+            self.instruments = reason
+            self.set_fallback(reason)
+            slip.reset()
+        else:
+            self.instruments = None
+            self.set_fallback(None)
+            self.note = None
+        self.active = "off"
+        self.drift = None
+        self.offset = None
+        return self._off_setpoint(m, p)
