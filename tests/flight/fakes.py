@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+from collections.abc import AsyncIterator
 
+from companiond.control.loop import ControlLoop
 from companiond.geo import Origin
 from companiond.state import VehicleState
 
@@ -139,3 +142,28 @@ class FakeVehicle:
     def kick(self) -> None:
         """Count it."""
         self.kicks += 1
+
+
+@contextlib.asynccontextmanager
+async def running(loop: ControlLoop) -> AsyncIterator[asyncio.Task[None]]:
+    """Run the loop as a task for the block; cancel and reap it after."""
+    task = asyncio.create_task(loop.run())
+    try:
+        yield task
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+async def ticks(loop: ControlLoop, n: int) -> None:
+    """Wait until the loop has run `n` more ticks."""
+    done = asyncio.Event()
+    target = loop.ticks + n
+
+    def check() -> None:
+        if loop.ticks >= target:
+            done.set()
+
+    loop.on_tick(check)
+    await done.wait()

@@ -8,9 +8,7 @@ is commanded until it takes, station is kept, and nothing resumes by itself.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
-from collections.abc import AsyncIterator
 from typing import Literal
 
 from companiond.config import FailsafeConfig
@@ -18,7 +16,7 @@ from companiond.control.fence import Fence
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionState
 from companiond.sensors.readings import Depth, WaterSpeed, Wind
-from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle
+from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle, running, ticks
 
 
 class FakeReadings:
@@ -69,29 +67,6 @@ def _loop(
     )
 
 
-@contextlib.asynccontextmanager
-async def _running(loop: ControlLoop) -> AsyncIterator[None]:
-    task = asyncio.create_task(loop.run())
-    try:
-        yield
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-
-
-async def _ticks(loop: ControlLoop, n: int) -> None:
-    done = asyncio.Event()
-    target = loop.ticks + n
-
-    def check() -> None:
-        if loop.ticks >= target:
-            done.set()
-
-    loop.on_tick(check)
-    await done.wait()
-
-
 def _state(m: Mission) -> MissionState:
     return m.state
 
@@ -103,10 +78,10 @@ def _events(loop: ControlLoop) -> list[tuple[str, str]]:
 
 
 async def _fly_then(
-    loop: ControlLoop, veh: FakeVehicle, m: Mission, ticks: int = 5
+    loop: ControlLoop, veh: FakeVehicle, m: Mission, n: int = 5
 ) -> tuple[int, int]:
     loop.attach(m, "m")
-    await _ticks(loop, ticks)
+    await ticks(loop, n)
     assert _state(m) is MissionState.RUNNING
     return len(veh.sent), veh.kicks
 
@@ -116,12 +91,12 @@ async def test_a_stale_position_stops_commanding_and_holds() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh, max_position_age_s=1.0)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         frozen = veh.frozen_at = ft.clock()  # no more position samples; the link stays up
-        await _ticks(loop, 9)
+        await ticks(loop, 9)
         assert _state(m) is MissionState.RUNNING  # 0.9 s: still within the limit
-        await _ticks(loop, 5)
+        await ticks(loop, 5)
         assert _state(m) is MissionState.PAUSED
         assert "position_stale" in (loop.status().interrupted or "")
         assert veh.flight_mode == "HOLD"
@@ -129,7 +104,7 @@ async def test_a_stale_position_stops_commanding_and_holds() -> None:
         assert max(veh.send_times) - frozen <= 1.0 + 1e-9
         sent = len(veh.sent)
         veh.frozen_at = None  # the fix returns: the mission stays paused for a person
-        await _ticks(loop, 40)
+        await ticks(loop, 40)
     assert len(veh.sent) == sent
     assert _state(m) is MissionState.PAUSED
 
@@ -139,10 +114,10 @@ async def test_a_frozen_fix_that_keeps_arriving_is_stale_too() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh, max_position_age_s=1.0)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         veh.frozen_at, veh.freeze_value = ft.clock(), True  # same value, fresh timestamps
-        await _ticks(loop, 20)
+        await ticks(loop, 20)
     assert _state(m) is MissionState.PAUSED
     assert "position_stale" in (loop.status().interrupted or "")
 
@@ -152,10 +127,10 @@ async def test_an_unhealthy_position_holds() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         veh.position_ok = False
-        await _ticks(loop, 3)
+        await ticks(loop, 3)
     assert _state(m) is MissionState.PAUSED
     assert veh.flight_mode == "HOLD"
     assert "position_unhealthy" in (loop.status().interrupted or "")
@@ -166,14 +141,14 @@ async def test_a_refused_hold_is_retried_and_the_watchdog_is_never_kicked_meanwh
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh, max_position_age_s=1.0)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         veh.hold_failures = 3  # PX4 busy: three refusals
         veh.frozen_at = ft.clock()
-        await _ticks(loop, 15)
+        await ticks(loop, 15)
         kicks = veh.kicks
         assert veh.flight_mode == "OFFBOARD"  # not yet
-        await _ticks(loop, 80)
+        await ticks(loop, 80)
     assert veh.flight_mode == "HOLD"
     assert veh.holds >= 4
     assert veh.kicks == kicks  # commanding stopped: the vehicle's watchdog is free to trip
@@ -186,11 +161,11 @@ async def test_pause_keeps_station_against_the_drift_then_holds() -> None:
     loop = _loop(ft, veh, station_keep_s=20.0)
     events = _events(loop)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
-        await _fly_then(loop, veh, m, ticks=20)
+    async with running(loop):
+        await _fly_then(loop, veh, m, n=20)
         loop.pause_mission("paused by the operator")
         assert _state(m) is MissionState.PAUSED
-        await _ticks(loop, 150)
+        await ticks(loop, 150)
         st = loop.status()
         assert st.keeping is not None
         assert st.keeping.reason == "paused by the operator"
@@ -199,7 +174,7 @@ async def test_pause_keeps_station_against_the_drift_then_holds() -> None:
         assert st.drift_since_hold_m < 10.0
         assert not st.drift_alarm
         assert veh.kicks == len(veh.sent)
-        await _ticks(loop, 80)  # past station_keep_s
+        await ticks(loop, 80)  # past station_keep_s
     assert loop.status().keeping is None
     assert veh.flight_mode == "HOLD"
     assert any(k == "keep" and "over" in t for k, t in events)
@@ -212,10 +187,10 @@ async def test_a_holding_boat_that_drifts_raises_the_alarm() -> None:
     events = _events(loop)
     m = _mission((0, 0), (500, 0))
     loop.on_tick(lambda: veh.drift_tick() if veh.flight_mode == "HOLD" else None)
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         loop.pause_mission("paused by the operator")  # no keeping configured: HOLD
-        await _ticks(loop, 80)
+        await ticks(loop, 80)
     st = loop.status()
     assert veh.flight_mode == "HOLD"
     assert st.drift_since_hold_m is not None
@@ -233,14 +208,14 @@ async def test_setpoints_are_clipped_to_the_fence_and_a_breach_holds() -> None:
     events = _events(loop)
     # The plan was checked against no fence: its end lies 40 m outside this one.
     m = _mission((0, 0), (100, 0))
-    async with _running(loop):
-        await _fly_then(loop, veh, m, ticks=3)
+    async with running(loop):
+        await _fly_then(loop, veh, m, n=3)
         for lat, lon, _ in veh.sent:
             assert fence.depth_m(lat, lon) >= 2.0 - 1e-6
         assert loop.stats().fence_clipped >= 3
         # The boat itself is pushed out (a current the fake cannot fight).
         veh.n = 70.0
-        await _ticks(loop, 3)
+        await ticks(loop, 3)
     assert _state(m) is MissionState.PAUSED
     assert "fence_breach" in (loop.status().interrupted or "")
     assert veh.flight_mode == "HOLD"
@@ -254,12 +229,12 @@ async def test_low_battery_returns_to_launch_and_a_refused_rtl_holds() -> None:
         veh.refuse_rtl = refuse
         loop = _loop(ft, veh, battery_reserve=0.2, battery_delay_s=1.0)
         m = _mission((0, 0), (500, 0))
-        async with _running(loop):
+        async with running(loop):
             await _fly_then(loop, veh, m)
             veh.battery = 0.1
-            await _ticks(loop, 8)
+            await ticks(loop, 8)
             assert _state(m) is MissionState.RUNNING  # within the delay
-            await _ticks(loop, 10)
+            await ticks(loop, 10)
         assert _state(m) is MissionState.PAUSED
         assert veh.rtls == 1
         assert veh.flight_mode == mode
@@ -272,10 +247,10 @@ async def test_shallow_water_holds() -> None:
     readings = FakeReadings(ft)
     loop = _loop(ft, veh, readings=readings, min_depth_m=1.5, depth_delay_s=0.5)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         readings.depth = 0.9
-        await _ticks(loop, 10)
+        await ticks(loop, 10)
     assert _state(m) is MissionState.PAUSED
     assert veh.flight_mode == "HOLD"
     assert "shallow_water" in (loop.status().interrupted or "")
@@ -286,13 +261,13 @@ async def test_a_silent_operator_makes_the_boat_keep_station() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh, operator_timeout_s=3.0)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         for _ in range(5):  # an operator who pings keeps it flying
             loop.note_operator()
-            await _ticks(loop, 20)
+            await ticks(loop, 20)
         assert _state(m) is MissionState.RUNNING
-        await _ticks(loop, 40)
+        await ticks(loop, 40)
     assert _state(m) is MissionState.PAUSED
     st = loop.status()
     assert "operator_silent" in (st.interrupted or "")
@@ -304,10 +279,10 @@ async def test_stopping_holds() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         loop.set_stopping()
-        await _ticks(loop, 3)
+        await ticks(loop, 3)
     assert veh.flight_mode == "HOLD"
     assert _state(m) is MissionState.PAUSED
 
@@ -317,13 +292,13 @@ async def test_a_pilot_who_takes_over_during_station_keeping_is_left_alone() -> 
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         loop.pause_mission("paused by the operator")
-        await _ticks(loop, 5)
+        await ticks(loop, 5)
         veh.flight_mode = "POSCTL"
         sent = len(veh.sent)
-        await _ticks(loop, 20)
+        await ticks(loop, 20)
     assert len(veh.sent) == sent
     assert veh.holds == 0
     assert veh.flight_mode == "POSCTL"
@@ -335,17 +310,17 @@ async def test_a_new_mission_ends_station_keeping_and_its_hold() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh, station_keep_s=1.0)
     m = _mission((0, 0), (20, 0))
-    async with _running(loop):
+    async with running(loop):
         loop.attach(m, "m1")
         await asyncio.wait_for(loop.wait_ended(), 5)
         assert loop.status().keeping is not None  # the end of a mission keeps station
         veh.hold_failures = 10**6
-        await _ticks(loop, 30)  # keeping over: HOLD, refused again and again
+        await ticks(loop, 30)  # keeping over: HOLD, refused again and again
         assert loop.status().holding is not None
         holds = veh.holds
         m2 = _mission((20, 0), (500, 0))
         loop.attach(m2, "m2")
-        await _ticks(loop, 60)
+        await ticks(loop, 60)
     assert veh.holds == holds
     assert _state(m2) is MissionState.RUNNING
     assert loop.status().holding is None
@@ -356,11 +331,11 @@ async def test_a_non_finite_position_never_becomes_a_setpoint() -> None:
     veh = FakeVehicle(ft)
     loop = _loop(ft, veh)
     m = _mission((0, 0), (500, 0))
-    async with _running(loop):
+    async with running(loop):
         await _fly_then(loop, veh, m)
         sent = len(veh.sent)
         veh.n = math.nan
-        await _ticks(loop, 5)
+        await ticks(loop, 5)
     assert all(math.isfinite(v) for sp in veh.sent for v in sp[:2])
     assert len(veh.sent) == sent
     assert _state(m) is MissionState.PAUSED

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 
 import pytest
 
@@ -15,7 +14,7 @@ from companiond.control.loop import ControlLoop, Scheduler
 from companiond.control.mission import Mission, MissionState
 from companiond.control.reactive import ReactiveCorrector
 from companiond.sensors.readings import WaterSpeed, Wind
-from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle
+from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle, running, ticks
 
 
 def test_scheduler_deadlines_are_absolute_and_overruns_skip() -> None:
@@ -49,29 +48,6 @@ def _mission(*points_ne: tuple[float, float], speed: float = 3.0) -> Mission:
     return m
 
 
-@contextlib.asynccontextmanager
-async def _running(loop: ControlLoop) -> AsyncIterator[asyncio.Task[None]]:
-    task = asyncio.create_task(loop.run())
-    try:
-        yield task
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-
-
-async def _ticks(loop: ControlLoop, n: int) -> None:
-    done = asyncio.Event()
-    target = loop.ticks + n
-
-    def check() -> None:
-        if loop.ticks >= target:
-            done.set()
-
-    loop.on_tick(check)
-    await done.wait()
-
-
 def _loop(
     ft: FakeTime,
     veh: FakeVehicle,
@@ -97,8 +73,8 @@ async def test_ticks_land_on_absolute_deadlines_and_overruns_are_counted() -> No
     loop = _loop(ft, veh)
     loop.attach(_mission((0, 0), (2000, 0)), "m")
     veh.cost_at[20] = 0.25  # one slow tick
-    async with _running(loop):
-        await _ticks(loop, 41)
+    async with running(loop):
+        await ticks(loop, 41)
     times = veh.send_times
     # The first 21 ticks sit exactly on the 10 Hz grid from the start.
     assert times[:21] == pytest.approx([1000.0 + 0.1 * k for k in range(21)], abs=1e-9)
@@ -120,7 +96,7 @@ async def test_off_flies_to_the_leg_end_and_holds_when_done() -> None:
     loop = _loop(ft, veh, on_mission_end="hold")
     m = _mission((0, 0), (20, 0), (20, 20))
     loop.attach(m, "m")
-    async with _running(loop):
+    async with running(loop):
         end = await asyncio.wait_for(loop.wait_ended(), 5)
         await asyncio.sleep(0)
     assert end is MissionState.DONE
@@ -165,8 +141,8 @@ async def test_reactive_falls_back_to_off_without_an_estimate_and_back() -> None
     events: list[tuple[str, str]] = []
     loop.on_event(lambda k, t: events.append((k, t)))
     loop.attach(_mission((0, 0), (3000, 0)), "m")
-    async with _running(loop):
-        await _ticks(loop, 3)
+    async with running(loop):
+        await ticks(loop, 3)
         st = loop.status()
         assert st.mode_requested == "reactive"
         assert st.mode_active == "off"
@@ -176,7 +152,7 @@ async def test_reactive_falls_back_to_off_without_an_estimate_and_back() -> None
         assert veh.sent[-1][:2] == pytest.approx(ORIGIN.to_geodetic(3000, 0))
         feed = _feed(ft, veh, reactive)
         loop.on_tick(feed)
-        await _ticks(loop, 100)
+        await ticks(loop, 100)
         st = loop.status()
         assert st.mode_active == "reactive", st.fallback_reason
         assert st.fallback_reason is None
@@ -188,7 +164,7 @@ async def test_reactive_falls_back_to_off_without_an_estimate_and_back() -> None
         assert abs(st.xte_m or 0.0) < 1.0
         # The instruments fall silent: after max_age the estimate is absent again.
         feed.feeding[0] = False  # type: ignore[attr-defined]
-        await _ticks(loop, 40)
+        await ticks(loop, 40)
         st = loop.status()
         assert st.mode_active == "off"
         assert st.fallback_reason is not None
@@ -206,7 +182,7 @@ async def test_reactive_holds_the_line_better_than_off_in_a_cross_drift() -> Non
         loop = _loop(ft, veh, mode=mode, reactive=reactive)
         loop.on_tick(_feed(ft, veh, reactive))
         loop.attach(_mission((0, 0), (150, 0)), mode)
-        async with _running(loop):
+        async with running(loop):
             await asyncio.wait_for(loop.wait_ended(), 10)
         assert loop.track is not None
         results[mode] = loop.track.evaluate(skip_m=10.0).overall.max_abs_xte_m
@@ -221,12 +197,12 @@ async def test_leaving_offboard_pauses_the_mission_without_commanding() -> None:
     loop.on_event(lambda k, t: events.append((k, t)))
     m = _mission((0, 0), (500, 0))
     loop.attach(m, "m")
-    async with _running(loop):
-        await _ticks(loop, 5)
+    async with running(loop):
+        await ticks(loop, 5)
         veh.flight_mode = "MANUAL"  # an operator took over
         sent = len(veh.sent)
         state = await asyncio.wait_for(loop.wait_ended(or_interrupted=True), 5)
-        await _ticks(loop, 5)
+        await ticks(loop, 5)
     assert state is MissionState.PAUSED
     assert len(veh.sent) == sent
     assert veh.holds == 0
@@ -236,9 +212,9 @@ async def test_leaving_offboard_pauses_the_mission_without_commanding() -> None:
     assert st.failsafe.action.slug == "continue"  # not commanding: nothing left to decide
     # The pilot flips the switch back to OFFBOARD while the mission shows `paused`: the
     # daemon commands nothing, so that OFFBOARD is nobody's and ends in HOLD.
-    async with _running(loop):
+    async with running(loop):
         veh.flight_mode = "OFFBOARD"
-        await _ticks(loop, 3)
+        await ticks(loop, 3)
     assert veh.holds == 1
     assert veh.flight_mode == "HOLD"
     assert len(veh.sent) == sent
@@ -251,18 +227,18 @@ async def test_link_down_pauses_the_mission_and_holds_once_the_link_is_back() ->
     loop = _loop(ft, veh)
     m = _mission((0, 0), (500, 0))
     loop.attach(m, "m")
-    async with _running(loop):
-        await _ticks(loop, 3)
+    async with running(loop):
+        await ticks(loop, 3)
         veh.connected = False
         sent, kicks = len(veh.sent), veh.kicks
-        await _ticks(loop, 10)
+        await ticks(loop, 10)
         assert len(veh.sent) == sent
         assert veh.kicks == kicks  # the vehicle's watchdog is left to trip
         assert m.state is MissionState.PAUSED
         assert "downlink_lost" in (loop.status().interrupted or "")
         assert veh.flight_mode == "OFFBOARD"  # HOLD cannot get through yet
         veh.connected = True
-        await _ticks(loop, 60)  # the HOLD retries back off up to a few seconds
+        await ticks(loop, 60)  # the HOLD retries back off up to a few seconds
     assert veh.flight_mode == "HOLD"
     assert len(veh.sent) == sent
     assert m.state is MissionState.PAUSED  # never resumed by itself
@@ -274,11 +250,11 @@ async def test_a_refused_setpoint_pauses_and_holds() -> None:
     loop = _loop(ft, veh)
     m = _mission((0, 0), (500, 0))
     loop.attach(m, "m")
-    async with _running(loop):
-        await _ticks(loop, 3)
+    async with running(loop):
+        await ticks(loop, 3)
         veh.refuse_next = True
         await asyncio.wait_for(loop.wait_ended(or_interrupted=True), 5)
-        await _ticks(loop, 2)
+        await ticks(loop, 2)
     assert m.state is MissionState.PAUSED
     assert veh.holds == 1
     assert loop.stats().refused_setpoints == 1
@@ -291,7 +267,7 @@ async def test_a_failed_hold_at_the_end_is_retried_until_the_boat_holds() -> Non
     veh.hold_failures = 2
     loop = _loop(ft, veh, on_mission_end="hold")
     loop.attach(_mission((0, 0), (20, 0)), "m")
-    async with _running(loop):
+    async with running(loop):
         end = await asyncio.wait_for(loop.wait_ended(), 5)
         for _ in range(200):
             if veh.flight_mode == "HOLD":
@@ -308,14 +284,14 @@ async def test_a_new_mission_ends_the_hold_retries() -> None:
     veh.hold_failures = 10**6
     loop = _loop(ft, veh, on_mission_end="hold")
     loop.attach(_mission((0, 0), (20, 0)), "m1")
-    async with _running(loop):
+    async with running(loop):
         await asyncio.wait_for(loop.wait_ended(), 5)
-        await _ticks(loop, 2)
+        await ticks(loop, 2)
         veh.flight_mode = "OFFBOARD"
         loop.attach(_mission((20, 0), (500, 0)), "m2")
-        await _ticks(loop, 30)  # several retry delays of fake time
+        await ticks(loop, 30)  # several retry delays of fake time
         holds = veh.holds
-        await _ticks(loop, 60)
+        await ticks(loop, 60)
     assert holds > 1  # it was retrying
     assert veh.holds == holds  # and stopped once m2 took over
     assert veh.flight_mode == "OFFBOARD"
@@ -328,15 +304,15 @@ async def test_predictive_flies_reactive_and_says_so() -> None:
     loop = _loop(ft, veh, mode="reactive", reactive=reactive)
     loop.on_tick(_feed(ft, veh, reactive))
     loop.attach(_mission((0, 0), (3000, 0)), "m")
-    async with _running(loop):
-        await _ticks(loop, 60)
+    async with running(loop):
+        await ticks(loop, 60)
         loop.set_mode("predictive")
-        await _ticks(loop, 2)
+        await ticks(loop, 2)
         st = loop.status()
         assert st.mode_active == "reactive"
         assert "predictive" in (st.fallback_reason or "")
         loop.set_mode("off")
-        await _ticks(loop, 2)
+        await ticks(loop, 2)
         assert loop.status().mode_active == "off"
         assert loop.status().fallback_reason is None
     with pytest.raises(ValueError, match="unknown control mode"):
@@ -363,7 +339,7 @@ async def test_reactive_anticipates_turns_and_off_does_not() -> None:
 
         loop.on_tick(count)
         loop.attach(m, mode)
-        async with _running(loop):
+        async with running(loop):
             await asyncio.wait_for(loop.wait_ended(), 60)
         aimed_early[mode] = early
     assert aimed_early["off"] == 0
