@@ -77,9 +77,7 @@ def _events(loop: ControlLoop) -> list[tuple[str, str]]:
     return out
 
 
-async def _fly_then(
-    loop: ControlLoop, veh: FakeVehicle, m: Mission, n: int = 5
-) -> tuple[int, int]:
+async def _fly_then(loop: ControlLoop, veh: FakeVehicle, m: Mission, n: int = 5) -> tuple[int, int]:
     loop.attach(m, "m")
     await ticks(loop, n)
     assert _state(m) is MissionState.RUNNING
