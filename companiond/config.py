@@ -107,6 +107,11 @@ class MqttConfig(_Section):
     max_payload_bytes: int = Field(default=256 * 1024, gt=0)
     reconnect_min_s: PositiveFloat = 0.5
     reconnect_max_s: PositiveFloat = 30.0
+    # Admission of ordinary commands (all but abort, pause, hold): a token bucket refilled
+    # at this rate, holding at most `command_burst`; beyond it a command is answered
+    # `rate_limited` at once.
+    command_rate_hz: float = Field(default=20.0, gt=0, le=10_000, allow_inf_nan=False)
+    command_burst: int = Field(default=40, ge=1, le=10_000)
     homeassistant_discovery: bool = False
     homeassistant_prefix: str = "homeassistant"
 

@@ -56,6 +56,7 @@ class ErrorCode(StrEnum):
     PAYLOAD_TOO_LARGE = "payload_too_large"
     RETAINED_COMMAND = "retained_command"
     BUSY = "busy"
+    RATE_LIMITED = "rate_limited"
     INTERNAL_ERROR = "internal_error"
     INVALID_SPEED = "invalid_speed"
     INVALID_COORDINATE = "invalid_coordinate"

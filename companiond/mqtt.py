@@ -35,7 +35,7 @@ import re
 import ssl
 from collections import OrderedDict, deque
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import aiomqtt
 from aiomqtt import MqttCodeError, MqttError
@@ -62,15 +62,75 @@ log = logging.getLogger(__name__)
 
 ID_CACHE_SIZE = 1024
 COMMAND_QUEUE_SIZE = 32
-OUTBOX_SIZE = 256
+# Results waiting for the broker. Every result is one read message (commands only come in
+# while connected), so this fills only when results pile up faster than the broker takes
+# them; past it the oldest is dropped, counted and logged as an error.
+OUTBOX_SIZE = 8192
+# Ordinary commands waiting to be read past this many are answered `busy` unparsed (the
+# id read from the head); safety commands are read first whatever the backlog.
+INBOX_SHED = 1024
+# Results awaiting their PUBACK at once (paho keeps 20 in flight and queues the rest).
+RESULT_WINDOW = 64
 # paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
-MAX_QUEUED_OUTGOING = 100
-MAX_QUEUED_INCOMING = 256
+MAX_QUEUED_OUTGOING = 256
 STATE_POLL_S = 0.25
-STABLE_CONNECTION_S = 10.0
 # A command that takes longer is abandoned (Flight aborts and holds on cancellation).
 COMMAND_TIMEOUT_S = 60.0
 _ID_IN_HEAD = re.compile(rb'"id"\s*:\s*"([^"\\]{1,128})"')
+# A cheap look at a raw payload, only to put it at the head of the inbox: the command is
+# still parsed in full (and routed by its parsed name) when read.
+_SAFETY_HEAD = re.compile(rb'"command"\s*:\s*"(?:mission\.abort|mission\.pause|hold)"')
+
+
+class _Inbox(asyncio.Queue[aiomqtt.Message]):
+    """aiomqtt's incoming queue: unbounded (a full one discards), safety commands first."""
+
+    def _init(self, maxsize: int) -> None:
+        self._queue: deque[aiomqtt.Message] = deque()
+        self._urgent: deque[aiomqtt.Message] = deque()
+
+    def _put(self, item: aiomqtt.Message) -> None:
+        payload = item.payload
+        if isinstance(payload, bytes | bytearray) and _SAFETY_HEAD.search(payload[:4096]):
+            self._urgent.append(item)
+        else:
+            self._queue.append(item)
+
+    def _get(self) -> aiomqtt.Message:
+        return self._urgent.popleft() if self._urgent else self._queue.popleft()
+
+    def qsize(self) -> int:
+        """Messages waiting, both kinds."""
+        return len(self._queue) + len(self._urgent)
+
+    def empty(self) -> bool:
+        """True when nothing waits."""
+        return not self._queue and not self._urgent
+
+    @property
+    def ordinary_waiting(self) -> int:
+        """Ordinary messages waiting behind the safety ones."""
+        return len(self._queue)
+
+
+class _TokenBucket:
+    """Admission of ordinary commands: `rate_hz` sustained, `burst` at once."""
+
+    def __init__(self, rate_hz: float, burst: int) -> None:
+        self.rate_hz = rate_hz
+        self.burst = float(burst)
+        self._tokens = float(burst)
+        self._last: float | None = None
+
+    def take(self, now: float) -> bool:
+        """Take one token if there is one."""
+        if self._last is not None:
+            self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate_hz)
+        self._last = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
 
 
 class CommandHandler(Protocol):
@@ -136,6 +196,8 @@ class MqttStats:
     commands: int = 0
     duplicates: int = 0
     rejected: int = 0
+    rate_limited: int = 0
+    shed: int = 0
     results_sent: int = 0
     results_dropped: int = 0
     state_sent: int = 0
@@ -174,7 +236,7 @@ class MqttLink:
         self.stats = MqttStats()
         self._handler = handler
         self._provider = provider
-        self._client_id = client_id or f"companiond-{cfg.vehicle_id}"
+        self._client_id = client_id or default_client_id(cfg)
         self._v5 = cfg.protocol == "5"
         self._queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]] = asyncio.Queue(
             COMMAND_QUEUE_SIZE
@@ -184,7 +246,12 @@ class MqttLink:
             COMMAND_QUEUE_SIZE
         )
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
+        self._bucket = _TokenBucket(cfg.command_rate_hz, cfg.command_burst)
+        self._inbox: _Inbox | None = None
+        self._background: set[asyncio.Task[None]] = set()
         self._outbox: deque[_Reply] = deque()
+        self._inflight: dict[int, _Reply] = {}
+        self._seq = 0
         self._outbox_event = asyncio.Event()
         self._state_event = asyncio.Event()
         self._sample_event = asyncio.Event()
@@ -257,24 +324,30 @@ class MqttLink:
             clean_session=None if self._v5 else True,
             keepalive=cfg.keepalive_s,
             timeout=10.0,
-            max_queued_incoming_messages=MAX_QUEUED_INCOMING,
+            # aiomqtt builds its queue as queue_type(maxsize=...): a factory keeps a handle.
+            queue_type=cast("type[asyncio.Queue[aiomqtt.Message]]", self._new_inbox),
             max_queued_outgoing_messages=MAX_QUEUED_OUTGOING,
             tls_params=tls_params,
             tls_insecure=cfg.tls.insecure if cfg.tls is not None else None,
             logger=logging.getLogger(f"{__name__}.paho"),
         )
 
+    def _new_inbox(self, maxsize: int = 0) -> _Inbox:
+        self._inbox = _Inbox()
+        return self._inbox
+
     async def _connection_loop(self) -> None:
         delay = self.cfg.reconnect_min_s
         where = f"{self.cfg.host}:{self.cfg.port}"
         who = f" as {self.cfg.username!r}" if self.cfg.username else ""
         tls = " over TLS" if self.cfg.tls is not None else ""
-        loop = asyncio.get_running_loop()
         while not self._stop.is_set():
-            connected_at: float | None = None
             try:
                 async with self._client() as client:
-                    connected_at = loop.time()
+                    # A connection made resets the backoff at once: the next outage starts
+                    # again from the shortest delay. (A client id per account keeps two
+                    # daemons from taking the session over from each other in a loop.)
+                    delay = self.cfg.reconnect_min_s
                     self.stats.connects += 1
                     log.info(
                         "MQTT connected to %s%s%s (prefix %s)", where, who, tls, self.topics.prefix
@@ -296,10 +369,6 @@ class MqttLink:
                 self._connected.clear()
             if self._stop.is_set():
                 return
-            # Only a connection that lasted resets the backoff: one dropped at once (a
-            # session taken over by a second daemon with the same id) must not spin.
-            if connected_at is not None and loop.time() - connected_at > STABLE_CONNECTION_S:
-                delay = self.cfg.reconnect_min_s
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), delay * random.uniform(0.8, 1.0))
             delay = min(delay * 2.0, self.cfg.reconnect_max_s)
@@ -361,6 +430,9 @@ class MqttLink:
 
     async def _reader(self, client: aiomqtt.Client) -> None:
         ha_status = f"{self.cfg.homeassistant_prefix}/status"
+        # Never awaits between messages (except to publish discovery, in a task of its own):
+        # each command is classified and queued or answered at once, so the inbox drains
+        # as fast as messages come.
         async for msg in client.messages:
             payload = _as_bytes(msg.payload)
             if msg.topic.matches(self.topics.cmd):
@@ -370,14 +442,15 @@ class MqttLink:
                 and msg.topic.matches(ha_status)
                 and payload == b"online"
             ):
-                await self._publish_discovery(client)
+                task = asyncio.create_task(self._publish_discovery(client))
+                self._background.add(task)
+                task.add_done_callback(self._background.discard)
 
     def _on_command(self, payload: bytes, retain: bool, props: Properties | None) -> None:
         reply_topic, correlation = _reply_to(props)
         limit = self.cfg.max_payload_bytes
         if len(payload) > limit:
-            m = _ID_IN_HEAD.search(payload[:2048])
-            cmd_id = m.group(1).decode("utf-8", "replace") if m else None
+            cmd_id = _head_id(payload)
             log.warning("refused a %d-byte command (limit %d)", len(payload), limit)
             self._reject(
                 cmd_id,
@@ -404,6 +477,21 @@ class MqttLink:
                 correlation,
             )
             return
+        inbox = self._inbox
+        if (
+            inbox is not None
+            and inbox.ordinary_waiting > INBOX_SHED
+            and not _SAFETY_HEAD.search(payload[:4096])
+        ):
+            self.stats.shed += 1
+            self._reject(
+                _head_id(payload),
+                ErrorCode.BUSY,
+                f"more than {INBOX_SHED} commands are waiting to be read; try again shortly",
+                reply_topic,
+                correlation,
+            )
+            return
         try:
             command = parse_command(payload)
         except CommandError as exc:
@@ -426,8 +514,22 @@ class MqttLink:
                 log.info("duplicate command id %r: answering again, not running it", command.id)
             self._answer_when_done(seen.future, reply_topic, correlation)
             return
-        future: asyncio.Future[Result] = asyncio.get_running_loop().create_future()
-        queue = self._safety_queue if command.command in SAFETY_COMMANDS else self._queue
+        loop = asyncio.get_running_loop()
+        safety = command.command in SAFETY_COMMANDS
+        if not safety and not self._bucket.take(loop.time()):
+            self.stats.rate_limited += 1
+            self._reject(
+                command.id,
+                ErrorCode.RATE_LIMITED,
+                f"more than {self.cfg.command_rate_hz:g} commands a second "
+                f"(burst {self.cfg.command_burst}; mqtt.command_rate_hz, mqtt.command_burst); "
+                "try again shortly",
+                reply_topic,
+                correlation,
+            )
+            return
+        future: asyncio.Future[Result] = loop.create_future()
+        queue = self._safety_queue if safety else self._queue
         try:
             queue.put_nowait((command, future))
         except asyncio.QueueFull:
@@ -473,7 +575,7 @@ class MqttLink:
         if len(self._outbox) >= OUTBOX_SIZE:
             dropped = self._outbox.popleft()
             self.stats.results_dropped += 1
-            log.warning("result outbox full: dropped the result of %r", dropped.result.id)
+            log.error("result outbox full: dropped the result of %r", dropped.result.id)
         self._outbox.append(_Reply(result, reply_topic, correlation))
         self._outbox_event.set()
 
@@ -541,28 +643,47 @@ class MqttLink:
     # --- outgoing -------------------------------------------------------------------
 
     async def _result_sender(self, client: aiomqtt.Client) -> None:
-        while True:
-            await self._outbox_event.wait()
-            self._outbox_event.clear()
-            while self._outbox:
-                reply = self._outbox[0]
-                payload = reply.result.to_json()
-                props = None
-                if self._v5 and reply.correlation is not None:
-                    props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
-                    props.CorrelationData = reply.correlation
-                if not reply.sent_main:
-                    await client.publish(self.topics.result, payload, qos=1, properties=props)
-                    reply.sent_main = True
-                if reply.response_topic is not None:
-                    try:
-                        await client.publish(reply.response_topic, payload, qos=1, properties=props)
-                    except (ValueError, MqttCodeError) as exc:
-                        log.warning(
-                            "cannot answer on response topic %r: %s", reply.response_topic, exc
-                        )
-                self._outbox.popleft()
-                self.stats.results_sent += 1
+        # Results sent before a connection dropped without their PUBACK go out again first.
+        for seq in sorted(self._inflight, reverse=True):
+            self._outbox.appendleft(self._inflight.pop(seq))
+        # Up to RESULT_WINDOW results await their PUBACK at once: one at a time, a round
+        # trip each, falls behind a flood of commands answered at once.
+        window = asyncio.Semaphore(RESULT_WINDOW)
+        async with asyncio.TaskGroup() as tg:
+            while True:
+                await self._outbox_event.wait()
+                self._outbox_event.clear()
+                while self._outbox:
+                    await window.acquire()
+                    if not self._outbox:
+                        window.release()
+                        break
+                    reply = self._outbox.popleft()
+                    self._seq += 1
+                    self._inflight[self._seq] = reply
+                    tg.create_task(self._send_reply(client, self._seq, reply, window))
+
+    async def _send_reply(
+        self, client: aiomqtt.Client, seq: int, reply: _Reply, window: asyncio.Semaphore
+    ) -> None:
+        try:
+            payload = reply.result.to_json()
+            props = None
+            if self._v5 and reply.correlation is not None:
+                props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
+                props.CorrelationData = reply.correlation
+            if not reply.sent_main:
+                await client.publish(self.topics.result, payload, qos=1, properties=props)
+                reply.sent_main = True
+            if reply.response_topic is not None:
+                try:
+                    await client.publish(reply.response_topic, payload, qos=1, properties=props)
+                except (ValueError, MqttCodeError) as exc:
+                    log.warning("cannot answer on response topic %r: %s", reply.response_topic, exc)
+            del self._inflight[seq]
+            self.stats.results_sent += 1
+        finally:
+            window.release()
 
     async def _telemetry_loop(self, client: aiomqtt.Client) -> None:
         loop = asyncio.get_running_loop()
@@ -648,6 +769,17 @@ def _refused(granted: Any) -> bool:
         if isinstance(value, int) and value >= 0x80:
             return True
     return False
+
+
+def default_client_id(cfg: MqttConfig) -> str:
+    """`companiond-<vehicle_id>[-<username>]`: another account cannot take this session over."""
+    base = f"companiond-{cfg.vehicle_id}"
+    return f"{base}-{cfg.username}" if cfg.username else base
+
+
+def _head_id(payload: bytes) -> str | None:
+    m = _ID_IN_HEAD.search(payload[:2048])
+    return m.group(1).decode("utf-8", "replace") if m else None
 
 
 def _as_bytes(payload: Any) -> bytes:

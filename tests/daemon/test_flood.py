@@ -1,0 +1,126 @@
+"""Admission control against a real mosquitto: a flood loses no command and delays no abort."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import aiomqtt
+import pytest
+
+from companiond.mqtt import _Inbox, _TokenBucket
+from tests.daemon.broker import REPO, Broker, collector
+from tests.daemon.conftest import serve
+
+P = "companiond/t1"
+# The issue's flood: 1 000 commands a second for 10 s. COMPANIOND_FLOOD_S shortens it.
+FLOOD_RATE = 1000.0
+FLOOD_S = float(os.environ.get("COMPANIOND_FLOOD_S", "10"))
+
+
+def _json(msg: aiomqtt.Message) -> Any:
+    assert isinstance(msg.payload, bytes)
+    return json.loads(msg.payload)
+
+
+def test_token_bucket_admits_the_burst_then_the_rate() -> None:
+    bucket = _TokenBucket(rate_hz=10.0, burst=5)
+    assert [bucket.take(0.0) for _ in range(6)] == [True] * 5 + [False]
+    assert not bucket.take(0.05)  # half a token back
+    assert bucket.take(0.1)
+    assert [bucket.take(100.0) for _ in range(6)] == [True] * 5 + [False]  # capped at burst
+
+
+def _message(payload: bytes) -> aiomqtt.Message:
+    return aiomqtt.Message(f"{P}/cmd", payload, 0, False, 1, None)
+
+
+def test_inbox_serves_safety_commands_first_and_never_fills() -> None:
+    inbox = _Inbox()
+    for i in range(5000):
+        inbox.put_nowait(_message(b'{"id": "p%d", "command": "ping"}' % i))
+    inbox.put_nowait(_message(b'{"id": "a", "command": "mission.abort"}'))
+    inbox.put_nowait(_message(b'{"id":"h","command":"hold"}'))
+    assert inbox.qsize() == 5002
+    assert inbox.ordinary_waiting == 5000
+    assert [inbox.get_nowait().payload for _ in range(3)] == [
+        b'{"id": "a", "command": "mission.abort"}',
+        b'{"id":"h","command":"hold"}',
+        b'{"id": "p0", "command": "ping"}',
+    ]
+
+
+async def test_a_flood_loses_no_command_and_the_abort_goes_through(broker: Broker) -> None:
+    async with (
+        serve(broker.port, telemetry_hz=10.0) as served,
+        collector(broker.port, [f"{P}/cmd/result", f"{P}/telemetry"]) as sub,
+    ):
+        waypoints = [{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}]
+        start = {"id": "s1", "command": "mission.start", "mission": {"waypoints": waypoints}}
+        await sub.client.publish(f"{P}/cmd", json.dumps(start).encode(), qos=1)
+        await sub.wait_for(f"{P}/cmd/result", where=lambda m: _json(m)["id"] == "s1")
+        assert served.flight.mission_state == "running"
+        flood = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "tests.daemon.flooder", str(broker.port), P,
+            str(FLOOD_RATE), str(FLOOD_S), cwd=REPO, stdout=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        try:
+            # Into the thick of it: half way through the flood.
+            await asyncio.sleep(FLOOD_S / 2)
+            telemetry_before = len(sub.on(f"{P}/telemetry"))
+            t_before = time.monotonic()
+            abort = {"id": "abort-1", "command": "mission.abort"}
+            sent = time.monotonic()
+            await sub.client.publish(f"{P}/cmd", json.dumps(abort).encode(), qos=1)
+            async with asyncio.timeout(5):
+                # The fake records calls in a list: poll it (a 5 ms step on a 1 s bound).
+                while not any(c.id == "abort-1" for c in served.flight.calls):  # noqa: ASYNC110
+                    await asyncio.sleep(0.005)
+            took_s = time.monotonic() - sent
+            out, _ = await asyncio.wait_for(flood.communicate(), 60)
+        finally:
+            if flood.returncode is None:
+                flood.kill()
+                await flood.wait()
+        t_after = time.monotonic()
+        telemetry_during = len(sub.on(f"{P}/telemetry")) - telemetry_before
+        report = json.loads(out)
+        print("flood:", report, f"abort took {took_s * 1000:.0f} ms")
+        assert took_s < 1.0, f"the abort took {took_s:.2f} s to reach the handler"
+        assert served.flight.mission_state == "aborted"
+        await sub.wait_for(f"{P}/cmd/result", where=lambda m: _json(m)["id"] == "abort-1")
+        # Exactly one result for every command of the flood, most of them refused at once.
+        assert report["once"] == report["sent"] == int(FLOOD_RATE * FLOOD_S), report
+        assert report["twice_or_more"] == 0
+        assert report["none"] == 0
+        assert set(report["codes"]) <= {"ok", "rate_limited", "busy"}
+        assert report["codes"].get("rate_limited", 0) > 0
+        stats = served.link.stats
+        assert stats.results_dropped == 0
+        # The loop kept its rate: telemetry (10 Hz) went on through the flood.
+        rate = telemetry_during / (t_after - t_before)
+        assert rate >= 7.0, f"telemetry at {rate:.1f} Hz during the flood, configured 10"
+
+
+@pytest.mark.parametrize("n", [3])
+async def test_ordinary_commands_past_the_burst_are_rate_limited(broker: Broker, n: int) -> None:
+    async with (
+        serve(broker.port, command_rate_hz=0.01, command_burst=n) as served,
+        collector(broker.port, [f"{P}/cmd/result"]) as sub,
+    ):
+        for i in range(n + 2):
+            body = {"id": f"r{i}", "command": "ping"}
+            await sub.client.publish(f"{P}/cmd", json.dumps(body).encode(), qos=1)
+        abort = {"id": "a1", "command": "mission.abort"}
+        await sub.client.publish(f"{P}/cmd", json.dumps(abort).encode(), qos=1)
+        results = {(b := _json(m))["id"]: b for m in await sub.wait_for(f"{P}/cmd/result", n + 3)}
+        assert [results[f"r{i}"]["ok"] for i in range(n + 2)] == [True] * n + [False] * 2
+        refused = results[f"r{n}"]["error"]
+        assert refused["code"] == "rate_limited"
+        assert "mqtt.command_rate_hz" in refused["message"]
+        assert results["a1"]["ok"] is True  # safety commands are never rate limited
+        assert served.link.stats.rate_limited == 2
