@@ -34,6 +34,7 @@ import random
 import re
 import ssl
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, cast
 
@@ -42,6 +43,7 @@ from aiomqtt import MqttCodeError, MqttError
 from paho.mqtt import client as paho
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
+from paho.mqtt.reasoncodes import ReasonCode
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from companiond import __version__
@@ -111,6 +113,25 @@ class _Inbox(asyncio.Queue[aiomqtt.Message]):
     def ordinary_waiting(self) -> int:
         """Ordinary messages waiting behind the safety ones."""
         return len(self._queue)
+
+
+class _Client(aiomqtt.Client):
+    """aiomqtt's client, reporting what aiomqtt ignores: a PUBACK that refuses a publish."""
+
+    on_denied: Callable[[str], None] | None = None
+
+    def _on_publish(
+        self,
+        client: paho.Client,
+        userdata: Any,
+        mid: int,
+        reason_code: ReasonCode,
+        properties: Properties,
+    ) -> None:
+        # MQTT 5 only: a 3.1.1 broker acknowledges a denied publish like any other.
+        if getattr(reason_code, "is_failure", False) and self.on_denied is not None:
+            self.on_denied(str(reason_code))
+        super()._on_publish(client, userdata, mid, reason_code, properties)
 
 
 class _TokenBucket:
@@ -197,6 +218,7 @@ class MqttStats:
     duplicates: int = 0
     rejected: int = 0
     rate_limited: int = 0
+    publishes_denied: int = 0
     shed: int = 0
     results_sent: int = 0
     results_dropped: int = 0
@@ -247,6 +269,8 @@ class MqttLink:
         )
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
         self._bucket = _TokenBucket(cfg.command_rate_hz, cfg.command_burst)
+        self._denied_publish: str | None = None
+        self._denied_subscribe: str | None = None
         self._inbox: _Inbox | None = None
         self._background: set[asyncio.Task[None]] = set()
         self._outbox: deque[_Reply] = deque()
@@ -313,7 +337,7 @@ class MqttLink:
                 keyfile=str(cfg.tls.keyfile) if cfg.tls.keyfile else None,
                 cert_reqs=ssl.CERT_REQUIRED,
             )
-        return aiomqtt.Client(
+        client = _Client(
             cfg.host,
             cfg.port,
             username=cfg.username,
@@ -331,6 +355,32 @@ class MqttLink:
             tls_insecure=cfg.tls.insecure if cfg.tls is not None else None,
             logger=logging.getLogger(f"{__name__}.paho"),
         )
+        client.on_denied = self._publish_denied
+        return client
+
+    def _publish_denied(self, reason: str) -> None:
+        self.stats.publishes_denied += 1
+        first = self._denied_publish is None
+        self._denied_publish = reason
+        self._state_event.set()
+        # The first refusal loudly, then one line per hundred: results, state or status
+        # are not reaching anyone.
+        if first or self.stats.publishes_denied % 100 == 0:
+            log.error(
+                "the broker refused a publish (%s; %d so far): results or state are not "
+                "reaching anyone; check the broker's ACL for %s under %s/",
+                reason,
+                self.stats.publishes_denied,
+                repr(self.cfg.username) if self.cfg.username else "this (anonymous) client",
+                self.topics.prefix,
+            )
+
+    def health(self) -> dict[str, Any]:
+        """The link's part of the state's health: what the broker refused, if anything."""
+        return {
+            "publish_denied": self._denied_publish,
+            "subscribe_denied": self._denied_subscribe,
+        }
 
     def _new_inbox(self, maxsize: int = 0) -> _Inbox:
         self._inbox = _Inbox()
@@ -382,6 +432,7 @@ class MqttLink:
             granted = await client.subscribe(topics.cmd, options=options)
         else:
             granted = await client.subscribe(topics.cmd, qos=1)
+        self._denied_subscribe = f"{topics.cmd}: {granted}" if _refused(granted) else None
         if _refused(granted):
             # Telemetry still flows, so stay connected, but say loudly why commands cannot.
             log.error(
@@ -447,7 +498,7 @@ class MqttLink:
                 task.add_done_callback(self._background.discard)
 
     def _on_command(self, payload: bytes, retain: bool, props: Properties | None) -> None:
-        reply_topic, correlation = _reply_to(props)
+        reply_topic, correlation = _reply_to(props, self.topics.result)
         limit = self.cfg.max_payload_bytes
         if len(payload) > limit:
             cmd_id = _head_id(payload)
@@ -738,7 +789,9 @@ class MqttLink:
 
     async def _publish_state(self, client: aiomqtt.Client) -> None:
         try:
-            payload = self._provider.state().to_json()
+            state = self._provider.state()
+            health = {**state.health, "mqtt": self.health()}
+            payload = state.model_copy(update={"health": health}).to_json()
         except Exception:
             self._provider_failed("state")
             return
@@ -792,13 +845,19 @@ def _as_bytes(payload: Any) -> bytes:
     return str(payload).encode()
 
 
-def _reply_to(props: Properties | None) -> tuple[str | None, bytes | None]:
+def _reply_to(props: Properties | None, results: str) -> tuple[str | None, bytes | None]:
+    """The response topic (only under `results/`) and correlation data of an MQTT 5 command."""
     if props is None:
         return None, None
     topic = getattr(props, "ResponseTopic", None)
     correlation = getattr(props, "CorrelationData", None)
     if isinstance(topic, str) and (not topic or any(c in topic for c in "+#")):
         log.warning("ignored response topic %r: wildcards are not allowed", topic)
+        topic = None
+    elif isinstance(topic, str) and not topic.startswith(f"{results}/"):
+        # Anywhere else a result could overwrite the status, the state or another
+        # system's topics (a Home Assistant config): answered on `results` only.
+        log.warning("ignored response topic %r: it must lie under %s/", topic, results)
         topic = None
     return (
         topic if isinstance(topic, str) else None,

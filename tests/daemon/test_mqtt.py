@@ -356,3 +356,24 @@ async def test_a_failing_provider_keeps_the_link_and_commands_alive(broker: Brok
         served.flight.broken = False
         before = len(sub.on(f"{P}/telemetry"))
         await sub.wait_for(f"{P}/telemetry", count=before + 3)
+
+
+@pytest.mark.parametrize(
+    "topic", [f"{P}/status", f"{P}/cmd/result", f"{P}/cmd/resultx", "homeassistant/x/config"]
+)
+async def test_a_response_topic_outside_cmd_result_is_ignored(broker: Broker, topic: str) -> None:
+    async with (
+        serve(broker.port),
+        collector(broker.port, [f"{P}/#", "homeassistant/#"]) as sub,
+    ):
+        props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
+        props.ResponseTopic = topic
+        await _command(sub.client, {"id": "rt1", "command": "ping"}, properties=props)
+        await sub.wait_for(f"{P}/cmd/result")
+        await asyncio.sleep(0.3)  # a stray answer would have come by now
+        answers = [
+            m
+            for m in sub.messages
+            if isinstance(m.payload, bytes) and b'"ok"' in m.payload and b'"rt1"' in m.payload
+        ]
+        assert [str(m.topic) for m in answers] == [f"{P}/cmd/result"]
