@@ -18,8 +18,8 @@ from tests.daemon.broker import ACL, Broker, collector, running_broker
 from tests.daemon.conftest import USERS, serve
 
 P = "companiond/t1"
-DAEMON = {"username": "companiond", "password": USERS["companiond"]}
-OPERATOR = {"username": "operator", "password": USERS["operator"]}
+DAEMON: dict[str, Any] = {"username": "companiond", "password": USERS["companiond"]}
+OPERATOR: dict[str, Any] = {"username": "operator", "password": USERS["operator"]}
 
 
 def _json(msg: aiomqtt.Message) -> Any:
