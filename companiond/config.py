@@ -153,6 +153,14 @@ class MissionConfig(_Section):
 
     max_waypoints: int = Field(default=500, ge=2)
     min_leg_m: PositiveFloat = 0.5
+    # Sense checks before arming: the longest leg, the longest mission, and how far the
+    # first waypoint may be from the boat (a typo in a coordinate is kilometres off).
+    max_leg_m: float = Field(default=5_000.0, gt=0, allow_inf_nan=False)
+    max_total_m: float = Field(default=50_000.0, gt=0, allow_inf_nan=False)
+    max_start_distance_m: float = Field(default=1_000.0, gt=0, allow_inf_nan=False)
+    # A leg's end passed (not reached within the acceptance radius) completes the leg only
+    # this close to it; farther off, the boat turns back for it.
+    pass_distance_m: float = Field(default=10.0, gt=0, allow_inf_nan=False)
     # Whether `mission.start` may arm a disarmed boat; off, a person arms it at the boat.
     allow_remote_arm: bool = True
     # Where a mission in progress is kept, so a restarted daemon can report and resume it.

@@ -425,6 +425,9 @@ class Flight:
             min_leg_m=s.mission.min_leg_m,
             geofence=s.mission.geofence,
             acceptance_radius_m=s.control.acceptance_radius_m,
+            max_leg_m=s.mission.max_leg_m,
+            max_total_m=s.mission.max_total_m,
+            pass_distance_m=s.mission.pass_distance_m,
         )
 
     def _require_started(self) -> None:
@@ -463,7 +466,15 @@ class Flight:
             )
 
     def _check_run_in(self, snap: VehicleState, mission: Mission) -> None:
-        """The straight run from the boat to the first waypoint must stay in the fence."""
+        """The first waypoint must be near the boat, and the run to it stay in the fence."""
+        limit = self.settings.mission.max_start_distance_m
+        away = mission.start_distance_m(*mission.origin.to_ned(snap.lat, snap.lon))
+        if away > limit:
+            raise MissionError(
+                "start_too_far",
+                f"waypoint 0 is {away / 1000:.3f} km from the boat; the maximum is "
+                f"{limit / 1000:g} km (mission.max_start_distance_m)",
+            )
         if self.fence is None:
             return
         wp0 = mission.waypoints[0]

@@ -3,7 +3,8 @@
 States: ``idle → running → paused ↔ running → done | aborted``. A mission is built with
 `Mission.from_waypoints`, which refuses a bad one with a `MissionError` carrying a slug
 `code` and a message for a person. `update(n, e)` tracks the active leg and switches to
-the next one at the acceptance radius or when the boat has passed the leg's end.
+the next one at the acceptance radius, or once the boat has passed the leg's end within
+`pass_distance_m` of it (a leg passed farther off is not done: the boat turns back).
 """
 
 from __future__ import annotations
@@ -145,7 +146,10 @@ class Mission:
         origin: geo.Origin,
         speed_m_s: float,
         acceptance_radius_m: float,
+        *,
+        pass_distance_m: float = math.inf,
     ) -> None:
+        self.pass_distance_m = max(pass_distance_m, acceptance_radius_m)
         self.waypoints: tuple[Waypoint, ...] = tuple(waypoints)
         self.legs: list[Leg] = list(legs)
         self.origin = origin
@@ -168,6 +172,9 @@ class Mission:
         geofence: Sequence[tuple[float, float]] = (),
         acceptance_radius_m: float = 3.0,
         origin: geo.Origin | None = None,
+        max_leg_m: float = math.inf,
+        max_total_m: float = math.inf,
+        pass_distance_m: float = math.inf,
     ) -> Mission:
         """Validate waypoints and build the mission; raise MissionError with a reason."""
         if isinstance(speed_m_s, bool) or not isinstance(speed_m_s, int | float):
@@ -203,8 +210,28 @@ class Mission:
                     f"leg {i} (waypoint {i} to {i + 1}) is {length:.2f} m long; "
                     f"the minimum is {min_leg_m} m",
                 )
+            if length > max_leg_m:
+                raise MissionError(
+                    "leg_too_long",
+                    f"leg {i} (waypoint {i} to {i + 1}) is {length / 1000:.3f} km long; "
+                    f"the maximum is {max_leg_m / 1000:g} km (mission.max_leg_m)",
+                )
             legs.append(Leg(an, ae, bn, be, length))
-        return cls(wps, legs, org, float(speed_m_s), acceptance_radius_m)
+        total = sum(leg.length for leg in legs)
+        if total > max_total_m:
+            raise MissionError(
+                "mission_too_long",
+                f"the mission is {total / 1000:.3f} km long; the maximum is "
+                f"{max_total_m / 1000:g} km (mission.max_total_m)",
+            )
+        return cls(
+            wps, legs, org, float(speed_m_s), acceptance_radius_m, pass_distance_m=pass_distance_m
+        )
+
+    def start_distance_m(self, n: float, e: float) -> float:
+        """How far the boat at (n, e) NED is from the first waypoint."""
+        first = self.legs[0]
+        return math.hypot(first.a_n - n, first.a_e - e)
 
     @property
     def speed_m_s(self) -> float:
@@ -299,10 +326,13 @@ class Mission:
 
     def _leg_complete(self, i: int, n: float, e: float) -> bool:
         leg = self.legs[i]
-        if math.hypot(leg.b_n - n, leg.b_e - e) <= self.acceptance_radius_m:
+        to_end = math.hypot(leg.b_n - n, leg.b_e - e)
+        if to_end <= self.acceptance_radius_m:
             return True
+        # Passed the end close by (overshot, or a turn begun early): done. Passed far off
+        # (blown wide, or a leg behind the boat at the start): not done, fly to its end.
         _, along = geo.cross_track(leg.a, leg.b, (n, e))
-        return along > leg.length
+        return along > leg.length and to_end <= self.pass_distance_m
 
     def update(self, n: float, e: float) -> MissionProgress:
         """Track the boat at (n, e) NED; switch legs only while running."""

@@ -288,3 +288,68 @@ def test_bad_leg_speeds_are_refused(speeds: list[float], code: str) -> None:
     with pytest.raises(MissionError) as late:
         started.set_leg_speeds([1.0, 1.0, 1.0])
     assert late.value.code == "invalid_state"
+
+
+def test_a_leg_passed_far_off_is_not_done_but_one_passed_close_by_is() -> None:
+    m = build(acceptance_radius_m=3.0, pass_distance_m=10.0)
+    m.start()
+    # 52 m wide of B and past it along the leg: not reached, so still leg 0.
+    p = m.update(105.0, -52.0)
+    assert not p.leg_changed
+    assert p.leg == 0
+    # Passed 8 m from B: done.
+    p = m.update(101.0, -8.0)
+    assert p.leg_changed
+    assert p.leg == 1
+
+
+def test_a_leg_behind_the_boat_at_the_start_is_flown_not_skipped() -> None:
+    m = build(acceptance_radius_m=3.0, pass_distance_m=10.0)
+    m.start()
+    # The boat starts beyond leg 0's end, far east of it.
+    assert m.update(150.0, 60.0).leg == 0
+    assert m.state is MissionState.RUNNING
+
+
+def test_advance_leg_still_ends_a_leg_passed_far_off() -> None:
+    # The loop's corner rounding ends a leg itself, whatever the distance to its end.
+    m = build(acceptance_radius_m=3.0, pass_distance_m=10.0)
+    m.start()
+    m.update(80.0, -30.0)
+    m.advance_leg()
+    p = m.update(90.0, 20.0)
+    assert p.leg_changed
+    assert p.leg == 1
+
+
+def test_the_pass_distance_is_never_below_the_acceptance_radius() -> None:
+    assert build(acceptance_radius_m=5.0, pass_distance_m=1.0).pass_distance_m == 5.0
+
+
+@pytest.mark.parametrize(
+    ("waypoints", "limits", "code", "words"),
+    [
+        ([wp(0, 0), wp(6000, 0)], {"max_leg_m": 5000.0}, "leg_too_long", "leg 0"),
+        (
+            [wp(0, 0), wp(3000, 0), wp(0, 0), wp(3000, 0)],
+            {"max_leg_m": 5000.0, "max_total_m": 8000.0},
+            "mission_too_long",
+            "9.000 km",
+        ),
+        # 10 000 km: refused with a code, not an error after arming.
+        ([(0.0, 0.0), (89.0, 0.0)], {"max_leg_m": 5000.0}, "leg_too_long", "mission.max_leg_m"),
+    ],
+)
+def test_legs_and_missions_longer_than_configured_are_refused(
+    waypoints: list[tuple[float, float]], limits: dict[str, float], code: str, words: str
+) -> None:
+    with pytest.raises(MissionError) as info:
+        build(waypoints, **limits)
+    assert info.value.code == code
+    assert words in info.value.message
+
+
+def test_start_distance_is_from_the_boat_to_the_first_waypoint() -> None:
+    m = build()
+    assert m.start_distance_m(0.0, 0.0) == pytest.approx(0.0)
+    assert m.start_distance_m(-300.0, 400.0) == pytest.approx(500.0)
