@@ -24,6 +24,7 @@ listed in the result's `notes`, and what it refuses says which item and why.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -277,17 +278,33 @@ def _describe(err: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def peek_id(payload: bytes) -> str | None:
-    """Best-effort `id` of a payload that is not a valid command (None when unreadable)."""
+_ID_IN_TEXT = re.compile(rb'"id"\s*:\s*"([^"\\]+)"')
+
+
+def peek_id(payload: bytes) -> tuple[str | None, bool]:
+    """Best-effort `id` of a payload that is not a valid command, and whether it was cut.
+
+    A readable id longer than MAX_ID_LENGTH comes back cut to it (True); an id in a payload
+    that is not JSON is read from its first 2 KiB. (None, False) when there is none.
+    """
+    value: object = None
     try:
         data = json.loads(payload)
     except (ValueError, RecursionError):
-        return None
-    if isinstance(data, dict):
-        value = data.get("id")
-        if isinstance(value, str) and 0 < len(value) <= MAX_ID_LENGTH:
-            return value
-    return None
+        m = _ID_IN_TEXT.search(payload[:2048])
+        value = m.group(1).decode("utf-8", "replace") if m else None
+    else:
+        value = data.get("id") if isinstance(data, dict) else None
+    if not isinstance(value, str) or not value:
+        return None, False
+    if len(value) > MAX_ID_LENGTH:
+        return value[:MAX_ID_LENGTH], True
+    return value, False
+
+
+def truncated_note(cut: bool) -> str:
+    """What to add to an error message whose result carries a cut id."""
+    return f" (the id is longer than {MAX_ID_LENGTH} characters; shown cut to them)" if cut else ""
 
 
 def parse_command(payload: bytes) -> Command:

@@ -58,6 +58,7 @@ from companiond.messages import (
     Telemetry,
     parse_command,
     peek_id,
+    truncated_note,
 )
 
 log = logging.getLogger(__name__)
@@ -516,7 +517,7 @@ class MqttLink:
             if not payload:
                 log.debug("retained command cleared")
                 return
-            cmd_id = peek_id(payload)
+            cmd_id, _ = peek_id(payload)
             log.warning("ignored a retained command (id %r): commands are never retained", cmd_id)
             self._reject(
                 cmd_id,
@@ -546,9 +547,10 @@ class MqttLink:
         try:
             command = parse_command(payload)
         except CommandError as exc:
-            cmd_id = peek_id(payload)
+            cmd_id, cut = peek_id(payload)
             log.warning("refused command %r: %s", cmd_id, exc)
-            self._reject(cmd_id, exc.code, exc.message, reply_topic, correlation)
+            message = exc.message + truncated_note(cut)
+            self._reject(cmd_id, exc.code, message, reply_topic, correlation)
             return
         digest = hashlib.blake2b(payload, digest_size=16).digest()
         seen = self._seen.get(command.id)

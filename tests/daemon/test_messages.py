@@ -18,6 +18,7 @@ from companiond.messages import (
     WaypointMission,
     parse_command,
     peek_id,
+    truncated_note,
     plan_waypoints,
     resolve_mission,
 )
@@ -95,9 +96,21 @@ def test_good_commands_parse() -> None:
 
 
 def test_peek_id_reads_ids_of_bad_commands_only_when_present() -> None:
-    assert peek_id(b'{"id": "x7", "command": "nope"}') == "x7"
-    assert peek_id(b'{"id": 5}') is None
-    assert peek_id(b"garbage") is None
+    assert peek_id(b'{"id": "x7", "command": "nope"}') == ("x7", False)
+    assert peek_id(b'{"id": 5}') == (None, False)
+    assert peek_id(b'{"id": ""}') == (None, False)
+    assert peek_id(b"garbage") == (None, False)
+    assert peek_id(b"[1, 2]") == (None, False)
+
+
+def test_peek_id_reads_the_id_of_broken_json_and_cuts_an_over_long_one() -> None:
+    assert peek_id(b'{"id": "j1", "command": "ping"') == ("j1", False)
+    assert peek_id(b'{"id": "j2", "command": "ping", "x": [}') == ("j2", False)
+    long_id = "a" * 300
+    assert peek_id(json.dumps({"id": long_id}).encode()) == ("a" * 128, True)
+    assert peek_id(b'{"id": "' + b"b" * 300 + b'",') == ("b" * 128, True)
+    assert "128" in truncated_note(True)
+    assert truncated_note(False) == ""
 
 
 def _plan(items: list[dict[str, Any]]) -> dict[str, Any]:

@@ -112,7 +112,9 @@ async def test_commands_get_one_result_each_and_state_follows(broker: Broker) ->
 
 
 BAD = [
-    (b'{"id": "j1", "command": "ping"', "invalid_json", None),
+    (b'{"id": "j1", "command": "ping"', "invalid_json", "j1"),
+    (b"garbage", "invalid_json", None),
+    (b'{"id": "' + b"L" * 200 + b'", "command": "ping"}', "invalid_params", "L" * 128),
     (b'{"id": "u1", "command": "launch.rocket"}', "unknown_command", "u1"),
     (b'{"id": "m1", "command": "mission.start"}', "invalid_params", "m1"),
     (
@@ -144,7 +146,8 @@ async def test_bad_commands_are_answered_with_errors_and_nothing_runs(broker: Br
             assert result["id"] == cmd_id
             assert result["error"]["code"] == code
             assert result["error"]["message"]
-        assert "91" not in results[4]["error"]["message"] or "90" in results[4]["error"]["message"]
+        assert "91" not in results[6]["error"]["message"] or "90" in results[6]["error"]["message"]
+        assert "cut" in results[2]["error"]["message"]
         assert served.flight.calls == []
         assert served.link.stats.rejected == len(BAD)
 
