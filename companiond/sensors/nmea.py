@@ -384,6 +384,9 @@ def _vhw(fields: list[str], t: float, port: str) -> WaterSpeed | None:
         if kmh is None:
             return None
         v = kmh_to_m_s(kmh)
+    # VHW has no sign (VBW does, for astern): a negative speed is a broken instrument.
+    if v < 0.0:
+        raise NmeaError("malformed", f"{fields[0]}: negative water speed {v:.2f} m/s")
     return WaterSpeed(_speed_limit(v, "water speed", fields), None, t, port, "VHW")
 
 

@@ -175,6 +175,12 @@ BAD: list[tuple[bytes | str, str]] = [
     (with_checksum("VWVBW,1.0"), "malformed"),
     (with_checksum("VWVBW,abc,0.2,A"), "malformed"),
     (with_checksum("VWVHW,,T,,M"), "malformed"),
+    (with_checksum("VWVHW,,T,,M,-3.0,N,,K"), "malformed"),  # VHW has no sign
+    (with_checksum("VWVHW,,T,,M,,N,-5.4,K"), "malformed"),
+    # The longest number a 256-byte line holds is finite, and far past plausible.
+    (with_checksum("VWVHW,,T,,M,,N," + "9" * 200 + ",K"), "malformed"),
+    (with_checksum("WIVWR,063,L,,N,,M," + "9" * 200 + ",K"), "malformed"),
+    (with_checksum("WIVWR,063,L,,N,,M,inf,K"), "malformed"),
     (with_checksum("SDDPT,-3.0,0.0"), "malformed"),
     (with_checksum("SDDPT,3.0,500"), "malformed"),
     (with_checksum("SDDPT,99999,0"), "malformed"),
