@@ -103,7 +103,7 @@ class MqttConfig(_Section):
     tls: TlsConfig | None = None
     protocol: Literal["3.1.1", "5"] = "5"
     keepalive_s: int = Field(default=15, gt=0)
-    telemetry_hz: PositiveFloat = 5.0
+    telemetry_hz: float = Field(default=5.0, ge=0.1, le=50, allow_inf_nan=False)
     max_payload_bytes: int = Field(default=256 * 1024, gt=0)
     reconnect_min_s: PositiveFloat = 0.5
     reconnect_max_s: PositiveFloat = 30.0
@@ -125,7 +125,8 @@ class ControlConfig(_Section):
     """The fixed-rate loop and the feed-forward correction."""
 
     mode: ControlMode = "reactive"
-    rate_hz: float = Field(default=10.0, gt=0, le=50, allow_inf_nan=False)
+    # Below 1 Hz the loop could not correct anything in time (and 1e-9 would never tick).
+    rate_hz: float = Field(default=10.0, ge=1, le=50, allow_inf_nan=False)
     effect_model: Path | None = None
     forcemap: Path | None = None
     # Time constant of the force estimate's low-pass filter.
@@ -297,6 +298,14 @@ def load_settings(path: Path | None = None, **overrides: Any) -> Settings:
             data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
         except FileNotFoundError as exc:
             raise ConfigError(f"{path}: no such file") from exc
+        except IsADirectoryError as exc:
+            raise ConfigError(f"{path}: a directory, not a configuration file") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(
+                f"{path}: not UTF-8 text (byte {exc.start}); save the file as UTF-8"
+            ) from exc
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot be read: {exc.strerror or exc}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     data.update(overrides)

@@ -96,6 +96,21 @@ def test_invalid_toml_and_missing_file(tmp_path: Path) -> None:
         load_settings(tmp_path / "nope.toml")
 
 
+def test_a_directory_or_a_non_utf8_file_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="a directory, not a configuration file"):
+        load_settings(tmp_path)
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes(b'[vehicle]\nname = "K\xe4pt\xe4n"\n')
+    with pytest.raises(ConfigError, match=r"not UTF-8 text \(byte 19\)"):
+        load_settings(latin1)
+
+
+@pytest.mark.parametrize("rate", ["1e-9", "0.5", "51", "inf"])
+def test_a_control_rate_that_could_not_steer_is_refused(tmp_path: Path, rate: str) -> None:
+    with pytest.raises(ConfigError, match=r"control\.rate_hz"):
+        load_settings(write(tmp_path, GOOD.replace("rate_hz = 10", f"rate_hz = {rate}")))
+
+
 def test_semantic_checks(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="needs a host"):
         load_settings(write(tmp_path, '[vehicle]\nconnection = "udpin://:14540"\n'))
