@@ -426,6 +426,8 @@ class SensorCountsOut(_Model):
     unknown_sentence: int
     bad_checksum: int
     malformed: int
+    overlong: int = 0
+    non_ascii: int = 0
 
     @classmethod
     def of(cls, c: PortCounters) -> SensorCountsOut:
@@ -437,6 +439,8 @@ class SensorCountsOut(_Model):
             unknown_sentence=c.unknown_sentence,
             bad_checksum=c.bad_checksum,
             malformed=c.malformed,
+            overlong=c.overlong,
+            non_ascii=c.non_ascii,
         )
 
 

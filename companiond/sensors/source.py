@@ -84,6 +84,10 @@ class PortCounters:
         return dataclasses.asdict(self)
 
 
+# At most one summary line a minute about dropped lines, per port.
+DROP_SUMMARY_S = 60.0
+
+
 class LineCounter:
     """Parses framed lines for one port and keeps its counters; shared by live and replay."""
 
@@ -101,6 +105,10 @@ class LineCounter:
         self._unknown: set[bytes] = set()
         self._warned: set[ErrorKind] = set()
         self._sink_failed = False
+        # Lines dropped (other than unknown sentences) since the last summary line.
+        self._dropped_since = 0
+        self._summary_at: float | None = None
+        self.clock: Callable[[], float] = time.monotonic
 
     def handle(self, lines: list[bytes], t: float) -> None:
         """Parse lines received at monotonic time t; deliver readings, count the rest."""
@@ -156,6 +164,33 @@ class LineCounter:
             )
         else:
             log.debug("%s: dropped a line (%s): %s", self.port, kind, message)
+        if kind != "unknown":
+            self._summarise_drops()
+
+    def _summarise_drops(self) -> None:
+        """A WARNING once a minute at most while lines keep being dropped, with the totals."""
+        self._dropped_since += 1
+        now = self.clock()
+        if self._summary_at is None:
+            self._summary_at = now  # the first drop was just logged on its own
+            self._dropped_since = 0
+            return
+        if now - self._summary_at < DROP_SUMMARY_S:
+            return
+        e = self.errors
+        log.warning(
+            "%s: %d more lines dropped in the last %.0f s (in all: %d bad checksum, "
+            "%d malformed, %d overlong, %d non-ASCII)",
+            self.port,
+            self._dropped_since,
+            now - self._summary_at,
+            e["checksum"],
+            e["malformed"],
+            e["overlong"],
+            e["non_ascii"],
+        )
+        self._summary_at = now
+        self._dropped_since = 0
 
     def snapshot(
         self,
