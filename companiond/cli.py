@@ -24,6 +24,11 @@ def setup_logging(verbose: int) -> None:
     if not sys.stderr.isatty() and _under_journald():
         fmt = "%(levelname)s %(name)s: %(message)s"
     logging.basicConfig(level=level, format=fmt, stream=sys.stderr, force=True)
+    from companiond.logthrottle import RepeatFilter
+
+    # A retry loop during an outage must not flood the journal with the same line.
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(RepeatFilter())
 
 
 def _under_journald() -> bool:

@@ -18,9 +18,9 @@ from companiond.messages import (
     WaypointMission,
     parse_command,
     peek_id,
-    truncated_note,
     plan_waypoints,
     resolve_mission,
+    truncated_note,
 )
 
 CONTRACT_FIELDS = {
