@@ -96,7 +96,14 @@ def _geometries(data: dict[str, Any], where: str) -> list[tuple[str, BaseGeometr
         return _geometries(geom, where)
     try:
         return [(where, shape(data))]
-    except (ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
+    except (
+        ValueError,
+        TypeError,
+        AttributeError,
+        IndexError,
+        KeyError,
+        shapely.errors.ShapelyError,  # an unknown type, a GeometryCollection without members
+    ) as exc:
         raise CoverageError(f"{where}: not a valid GeoJSON geometry ({kind!r}: {exc})") from None
 
 
