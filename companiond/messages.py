@@ -278,7 +278,8 @@ def _describe(err: ValidationError) -> str:
     return "; ".join(parts)
 
 
-_ID_IN_TEXT = re.compile(rb'"id"\s*:\s*"([^"\\]+)"')
+# The id's JSON string literal, escapes and all.
+_ID_IN_TEXT = re.compile(rb'"id"\s*:\s*("(?:[^"\\]|\\.)*")')
 
 
 def peek_id(payload: bytes) -> tuple[str | None, bool]:
@@ -287,14 +288,26 @@ def peek_id(payload: bytes) -> tuple[str | None, bool]:
     A readable id longer than MAX_ID_LENGTH comes back cut to it (True); an id in a payload
     that is not JSON is read from its first 2 KiB. (None, False) when there is none.
     """
-    value: object = None
     try:
         data = json.loads(payload)
     except (ValueError, RecursionError):
-        m = _ID_IN_TEXT.search(payload[:2048])
-        value = m.group(1).decode("utf-8", "replace") if m else None
-    else:
-        value = data.get("id") if isinstance(data, dict) else None
+        return peek_head_id(payload)
+    return _cut_id(data.get("id") if isinstance(data, dict) else None)
+
+
+def peek_head_id(payload: bytes) -> tuple[str | None, bool]:
+    """The `id` read from the first 2 KiB of a payload too big (or broken) to parse."""
+    m = _ID_IN_TEXT.search(payload[:2048])
+    if m is None:
+        return None, False
+    try:
+        value = json.loads(m.group(1))
+    except ValueError:
+        return None, False  # a broken escape: not readable
+    return _cut_id(value)
+
+
+def _cut_id(value: object) -> tuple[str | None, bool]:
     if not isinstance(value, str) or not value:
         return None, False
     if len(value) > MAX_ID_LENGTH:

@@ -57,6 +57,7 @@ from companiond.messages import (
     State,
     Telemetry,
     parse_command,
+    peek_head_id,
     peek_id,
     truncated_note,
 )
@@ -79,7 +80,6 @@ MAX_QUEUED_OUTGOING = 256
 STATE_POLL_S = 0.25
 # A command that takes longer is abandoned (Flight aborts and holds on cancellation).
 COMMAND_TIMEOUT_S = 60.0
-_ID_IN_HEAD = re.compile(rb'"id"\s*:\s*"([^"\\]{1,128})"')
 # A cheap look at a raw payload, only to put it at the head of the inbox: the command is
 # still parsed in full (and routed by its parsed name) when read.
 _SAFETY_HEAD = re.compile(rb'"command"\s*:\s*"(?:mission\.abort|mission\.pause|hold)"')
@@ -502,13 +502,13 @@ class MqttLink:
         reply_topic, correlation = _reply_to(props, self.topics.result)
         limit = self.cfg.max_payload_bytes
         if len(payload) > limit:
-            cmd_id = _head_id(payload)
+            cmd_id, cut = peek_head_id(payload)
             log.warning("refused a %d-byte command (limit %d)", len(payload), limit)
             self._reject(
                 cmd_id,
                 ErrorCode.PAYLOAD_TOO_LARGE,
                 f"the command is {len(payload)} bytes; the limit is {limit} bytes "
-                "(mqtt.max_payload_bytes)",
+                "(mqtt.max_payload_bytes)" + truncated_note(cut),
                 reply_topic,
                 correlation,
             )
@@ -536,10 +536,12 @@ class MqttLink:
             and not _SAFETY_HEAD.search(payload[:4096])
         ):
             self.stats.shed += 1
+            cmd_id, cut = peek_head_id(payload)
             self._reject(
-                _head_id(payload),
+                cmd_id,
                 ErrorCode.BUSY,
-                f"more than {INBOX_SHED} commands are waiting to be read; try again shortly",
+                f"more than {INBOX_SHED} commands are waiting to be read; try again shortly"
+                + truncated_note(cut),
                 reply_topic,
                 correlation,
             )
@@ -830,11 +832,6 @@ def default_client_id(cfg: MqttConfig) -> str:
     """`companiond-<vehicle_id>[-<username>]`: another account cannot take this session over."""
     base = f"companiond-{cfg.vehicle_id}"
     return f"{base}-{cfg.username}" if cfg.username else base
-
-
-def _head_id(payload: bytes) -> str | None:
-    m = _ID_IN_HEAD.search(payload[:2048])
-    return m.group(1).decode("utf-8", "replace") if m else None
 
 
 def _as_bytes(payload: Any) -> bytes:

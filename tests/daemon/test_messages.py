@@ -17,6 +17,7 @@ from companiond.messages import (
     Telemetry,
     WaypointMission,
     parse_command,
+    peek_head_id,
     peek_id,
     plan_waypoints,
     resolve_mission,
@@ -109,6 +110,10 @@ def test_peek_id_reads_the_id_of_broken_json_and_cuts_an_over_long_one() -> None
     long_id = "a" * 300
     assert peek_id(json.dumps({"id": long_id}).encode()) == ("a" * 128, True)
     assert peek_id(b'{"id": "' + b"b" * 300 + b'",') == ("b" * 128, True)
+    # Found by fuzzing the link: an escaped or over-long id of a payload too big to parse.
+    assert peek_head_id(b'{"id": "a\\u0041\\"b", "x": "' + b"y" * 5000) == ('aA"b', False)
+    assert peek_head_id(b'{"id": "' + b"c" * 200 + b'", "x": 1') == ("c" * 128, True)
+    assert peek_head_id(b'{"id": "bad\\uZZ"}') == (None, False)
     assert "128" in truncated_note(True)
     assert truncated_note(False) == ""
 

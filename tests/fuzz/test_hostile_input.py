@@ -7,6 +7,7 @@ never another exception, and every command must yield one JSON result object wit
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
@@ -17,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from companiond.config import ControlConfig
+from companiond.config import ControlConfig, MqttConfig
 from companiond.coverage.geometry import (
     CoverageError,
     line_from_geojson,
@@ -34,7 +35,9 @@ from companiond.messages import (
     peek_id,
     resolve_mission,
 )
+from companiond.mqtt import MqttLink
 from companiond.plans import PlanError, read_plan
+from tests.daemon.fakes import FakeFlight
 
 FUZZ_CASES = int(os.environ.get("COMPANIOND_FUZZ_CASES", "300"))
 FUZZ = settings(
@@ -219,3 +222,61 @@ def test_findings_an_unknown_geometry_type_is_a_coverage_error() -> None:
         for read in (water_from_geojson, line_from_geojson):
             with pytest.raises(CoverageError, match="not a valid GeoJSON geometry"):
                 read(data)
+
+
+async def _through_the_link(payloads: list[bytes], retain: bool) -> list[dict[str, Any]]:
+    """Feed payloads to a link's command intake (no broker) and gather every result."""
+    flight = FakeFlight()
+    link = MqttLink(MqttConfig(vehicle_id="fz", max_payload_bytes=512), flight, flight)
+    workers = [
+        asyncio.create_task(link._command_worker(link._queue)),
+        asyncio.create_task(link._command_worker(link._safety_queue)),
+    ]
+    try:
+        for payload in payloads:
+            link._on_command(payload, retain, None)
+        # An empty retained payload is how a retained command is cleared: no answer due.
+        due = sum(1 for p in payloads if p or not retain)
+        async with asyncio.timeout(5):
+            while len(link._outbox) < due:  # noqa: ASYNC110 (a deque, no event)
+                await asyncio.sleep(0.001)
+        for _ in range(3):  # a second result would come now
+            await asyncio.sleep(0)
+        return [json.loads(r.result.to_json()) for r in link._outbox]
+    finally:
+        for w in workers:
+            w.cancel()
+        await asyncio.gather(*workers, return_exceptions=True)
+
+
+@settings(
+    max_examples=max(FUZZ_CASES // 6, 20),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+@given(
+    st.lists(
+        COMMAND.map(lambda b: json.dumps(b).encode()) | st.binary(max_size=600),
+        min_size=1,
+        max_size=8,
+    ),
+    st.booleans(),
+)
+def test_the_link_answers_each_hostile_payload_exactly_once(
+    payloads: list[bytes], retain: bool
+) -> None:
+    results = asyncio.run(_through_the_link(payloads, retain))
+    assert len(results) == sum(1 for p in payloads if p or not retain)
+    by_id: dict[object, int] = {}
+    for body in results:
+        assert isinstance(body, dict)
+        assert isinstance(body["ok"], bool)
+        by_id[body["id"]] = by_id.get(body["id"], 0) + 1
+    # Each distinct readable id is answered once per time it was sent.
+    sent: dict[object, int] = {}
+    for p in payloads:
+        readable, _ = peek_id(p)
+        if readable is not None:
+            sent[readable] = sent.get(readable, 0) + 1
+    for key, n in sent.items():
+        assert by_id.get(key, 0) == n, (key, results)
