@@ -93,9 +93,10 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False)]
-Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)]
-Speed = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+# Strict: a JSON number only (an integer is fine); `true` or `"3"` are refused, not read as 1 or 3.
+Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False, strict=True)]
+Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False, strict=True)]
+Speed = Annotated[float, Field(gt=0.0, allow_inf_nan=False, strict=True)]
 CommandId = Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
 
 

@@ -215,3 +215,32 @@ def test_hold_and_force_parse_strictly() -> None:
         assert info.value.code == "invalid_params"
         assert "force" in info.value.message
     assert {"hold", "mission.abort", "mission.pause"} == SAFETY_COMMANDS
+
+
+@pytest.mark.parametrize(
+    ("where", "value"),
+    [("speed", "true"), ("speed", '"3"'), ("lat", '"47"'), ("lat", "true"), ("lon", "false")],
+)
+def test_numbers_are_json_numbers_never_coerced(where: str, value: str) -> None:
+    lat = value if where == "lat" else "47"
+    lon = value if where == "lon" else "8"
+    speed = value if where == "speed" else "3"
+    payload = (
+        '{"id": "t1", "command": "mission.start", "mission": {"waypoints": '
+        f'[{{"lat": {lat}, "lon": {lon}}}, {{"lat": 47.001, "lon": 8}}], "speed_m_s": {speed}}}}}'
+    ).encode()
+    with pytest.raises(CommandError) as info:
+        parse_command(payload)
+    assert info.value.code == "invalid_params"
+    assert "valid number" in info.value.message
+
+
+def test_integers_still_count_as_numbers() -> None:
+    payload = (
+        b'{"id": "t2", "command": "mission.start", "mission": {"waypoints": '
+        b'[{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}], "speed_m_s": 3}}'
+    )
+    command = parse_command(payload)
+    assert isinstance(command, MissionStart)
+    assert isinstance(command.mission, WaypointMission)
+    assert command.mission.speed_m_s == 3.0
