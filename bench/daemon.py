@@ -6,16 +6,19 @@ Starts mosquitto on a free loopback port, the simulated boat (`companiond sim`),
 pseudo-terminal instruments (depth sounders at 10 Hz each, so three ports in all), and
 `companiond run` as a subprocess with a 10 Hz control loop and 5 Hz telemetry. Then:
 
-1. idle (the baseline): the same daemon process with everything live but no mission, for
-   `--seconds`; CPU seconds per wall second from /proc/PID/stat (all threads: MAVSDK's
-   native threads included).
+0. a bare MAVSDK client (the baseline): a process of its own that connects to the same
+   simulated boat as the daemon does (MAVSDK native, ground-station component) and
+   subscribes to position, velocity and heading, for `--seconds`; nothing else.
+1. idle: the daemon process with everything live but no mission, for `--seconds`; CPU
+   seconds per wall second from /proc/PID/stat (all threads: MAVSDK's native threads
+   included).
 2. flying: a long mission in `reactive` mode for `--seconds`; the same figure, and the
-   ratio against idle.
+   ratios against idle and against the bare client.
 3. telemetry latency while flying: from the vehicle sample the message describes (the
    moment MAVSDK handed the daemon that position, on the wall clock: telemetry's `t`) to
    its arrival at a subscriber on the same machine.
 
-Targets: flying CPU <= 5 % of one core; latency p99 <= 100 ms.
+Targets: flying CPU <= 5 % of one core and <= 4x the bare client; latency p99 <= 100 ms.
 """
 
 from __future__ import annotations
@@ -108,6 +111,52 @@ async def measure(pid: int, seconds: float) -> float:
     return (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
 
 
+BARE_CLIENT = """
+import asyncio, sys
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+async def main() -> None:
+    mav = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    await mav.add_any_connection(sys.argv[1])
+    system = await mav.first_autopilot(timeout_s=60)
+    assert system is not None, "no autopilot"
+    t = TelemetryAsync(system)
+    await t.set_rate_position(10.0)
+    await t.set_rate_velocity_ned(10.0)
+    print("connected", flush=True)
+    n = [0]
+
+    async def drain(stream) -> None:
+        async for _ in stream:
+            n[0] += 1
+
+    await asyncio.gather(
+        drain(t.subscribe_position()), drain(t.subscribe_velocity_ned()),
+        drain(t.subscribe_heading()),
+    )
+
+asyncio.run(main())
+"""
+
+
+async def bare_client(url: str, seconds: float) -> float:
+    """CPU share of a bare MAVSDK client on the same simulated boat, over `seconds`."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", BARE_CLIENT, url, stdout=asyncio.subprocess.PIPE
+    )
+    try:
+        assert proc.stdout is not None
+        line = await asyncio.wait_for(proc.stdout.readline(), 90)
+        if b"connected" not in line:
+            raise RuntimeError("the bare MAVSDK client did not connect")
+        await asyncio.sleep(2.0)  # let start-up work settle, as for the daemon
+        return await measure(proc.pid, seconds)
+    finally:
+        proc.terminate()
+        await proc.wait()
+
+
 def _pct(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
@@ -119,6 +168,8 @@ async def main(seconds: float) -> int:
     extra = [_pty(), _pty()]
     try:
         async with mosquitto(workdir) as port, sim_process(no_gusts=True, wind=5.0) as sim:
+            print(f"bare MAVSDK client for {seconds:.0f} s ...", flush=True)
+            bare = await bare_client(sim.mavsdk_url, seconds)
             sensors = [("sim", sim.pty_path), ("depth1", extra[0][1]), ("depth2", extra[1][1])]
             config = workdir / "bench.toml"
             config.write_text(
@@ -207,14 +258,17 @@ async def main(seconds: float) -> int:
     print()
     print("daemon at nominal load: 10 Hz loop, 5 Hz telemetry, 3 instrument ports")
     print(f"{'':32}{'value':>12}{'target':>12}")
-    print(f"{'CPU idle (baseline), % core':32}{idle * 100:12.2f}{'':>12}")
+    ratio = busy / bare if bare else float("nan")
+    print(f"{'CPU bare MAVSDK client, % core':32}{bare * 100:12.2f}{'(baseline)':>12}")
+    print(f"{'CPU idle, % core':32}{idle * 100:12.2f}{'':>12}")
     print(f"{'CPU flying, % core':32}{busy * 100:12.2f}{'<= 5.00':>12}")
     print(f"{'flying / idle':32}{busy / idle if idle else float('nan'):12.2f}{'':>12}")
+    print(f"{'flying / bare client':32}{ratio:12.2f}{'<= 4.00':>12}")
     print(f"{'telemetry rate, Hz':32}{rate:12.2f}{'5':>12}")
     print(f"{'latency p50, ms':32}{statistics.median(ms):12.1f}{'':>12}")
     print(f"{'latency p99, ms':32}{p99:12.1f}{'<= 100':>12}")
     print(f"{'latency max, ms':32}{max(ms):12.1f}{'':>12}")
-    ok = busy <= 0.05 and p99 <= 100.0
+    ok = busy <= 0.05 and ratio <= 4.0 and p99 <= 100.0
     print("targets met" if ok else "TARGETS MISSED")
     return 0 if ok else 1
 
