@@ -78,6 +78,7 @@ class ErrorCode(StrEnum):
     PILOT_IN_CONTROL = "pilot_in_control"
     ARMING_DISABLED = "arming_disabled"
     PREEMPTED = "preempted"
+    SHUTTING_DOWN = "shutting_down"
 
 
 class CommandError(Exception):

@@ -78,6 +78,8 @@ RESULT_WINDOW = 64
 # paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
 MAX_QUEUED_OUTGOING = 256
 STATE_POLL_S = 0.25
+# On an orderly stop, how long the last results may take to go out.
+STOP_FLUSH_S = 1.0
 # A command that takes longer is abandoned (Flight aborts and holds on cancellation).
 COMMAND_TIMEOUT_S = 60.0
 # A cheap look at a raw payload, only to put it at the head of the inbox: the command is
@@ -473,10 +475,45 @@ class MqttLink:
             self._connected.clear()
             for task in tasks:
                 task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            # Every command still waiting or running gets its one result before we go.
+            self._answer_pending_on_stop()
+            await asyncio.sleep(0)  # the futures' callbacks put their results in the outbox
+            await self._flush_results(client, STOP_FLUSH_S)
             try:
                 await client.publish(topics.status, b"offline", qos=1, retain=True, timeout=2.0)
             except MqttError as exc:
                 log.warning("could not publish offline: %s", exc)
+
+    def _answer_pending_on_stop(self) -> None:
+        for cmd_id, seen in self._seen.items():
+            if not seen.future.done():
+                log.warning("command %r unfinished at stop: answered shutting_down", cmd_id)
+                seen.future.set_result(
+                    Result.failure(
+                        cmd_id,
+                        ErrorCode.SHUTTING_DOWN,
+                        "the daemon stopped before the command finished (the boat is left "
+                        "in HOLD); check the state topic once it is back",
+                    )
+                )
+
+    async def _flush_results(self, client: aiomqtt.Client, budget_s: float) -> None:
+        """Send what the outbox holds, within `budget_s`; the rest is left (and logged)."""
+        for seq in sorted(self._inflight, reverse=True):
+            self._outbox.appendleft(self._inflight.pop(seq))
+        window = asyncio.Semaphore(1)
+        try:
+            async with asyncio.timeout(budget_s):
+                while self._outbox:
+                    await window.acquire()
+                    reply = self._outbox.popleft()
+                    self._seq += 1
+                    self._inflight[self._seq] = reply
+                    await self._send_reply(client, self._seq, reply, window)
+        except (TimeoutError, MqttError) as exc:
+            left = len(self._outbox) + len(self._inflight)
+            log.warning("could not send %d result(s) before stopping: %s", left, exc)
 
     # --- incoming -------------------------------------------------------------------
 

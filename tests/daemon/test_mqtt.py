@@ -380,3 +380,21 @@ async def test_a_response_topic_outside_cmd_result_is_ignored(broker: Broker, to
             if isinstance(m.payload, bytes) and b'"ok"' in m.payload and b'"rt1"' in m.payload
         ]
         assert [str(m.topic) for m in answers] == [f"{P}/cmd/result"]
+
+
+async def test_a_command_unfinished_at_stop_is_answered_before_offline(broker: Broker) -> None:
+    async with collector(broker.port, [f"{P}/cmd/result", f"{P}/status"]) as sub:
+        async with serve(broker.port) as served:
+            served.flight.hang_ids.add("arming")
+            await _command(sub.client, {"id": "arming", "command": "ping"})
+            await _command(sub.client, {"id": "waiting", "command": "ping"})
+            async with asyncio.timeout(5):
+                while not served.flight.calls:  # noqa: ASYNC110 (a list, no event)
+                    await asyncio.sleep(0.01)
+        offline = await sub.wait_for(f"{P}/status", where=lambda m: m.payload == b"offline")
+        results = sub.on(f"{P}/cmd/result")
+        bodies = {_json(m)["id"]: _json(m) for m in results}
+        assert len(results) == 2
+        assert bodies["arming"]["error"]["code"] == "shutting_down"
+        assert bodies["waiting"]["error"]["code"] == "shutting_down"
+        assert sub.messages.index(results[-1]) < sub.messages.index(offline[-1])
