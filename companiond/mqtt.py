@@ -359,6 +359,9 @@ class MqttLink:
             logger=logging.getLogger(f"{__name__}.paho"),
         )
         client.on_denied = self._publish_denied
+        # aiomqtt warns past 10 publishes awaiting their acknowledgement; the result window
+        # (and telemetry and state beside it) is more by design.
+        client.pending_calls_threshold = 2 * RESULT_WINDOW + 16
         return client
 
     def _publish_denied(self, reason: str) -> None:
