@@ -103,10 +103,15 @@ class MqttConfig(_Section):
     tls: TlsConfig | None = None
     protocol: Literal["3.1.1", "5"] = "5"
     keepalive_s: int = Field(default=15, gt=0)
-    telemetry_hz: PositiveFloat = 5.0
+    telemetry_hz: float = Field(default=5.0, ge=0.1, le=50, allow_inf_nan=False)
     max_payload_bytes: int = Field(default=256 * 1024, gt=0)
     reconnect_min_s: PositiveFloat = 0.5
     reconnect_max_s: PositiveFloat = 30.0
+    # Admission of ordinary commands (all but abort, pause, hold): a token bucket refilled
+    # at this rate, holding at most `command_burst`; beyond it a command is answered
+    # `rate_limited` at once.
+    command_rate_hz: float = Field(default=20.0, gt=0, le=10_000, allow_inf_nan=False)
+    command_burst: int = Field(default=40, ge=1, le=10_000)
     homeassistant_discovery: bool = False
     homeassistant_prefix: str = "homeassistant"
 
@@ -120,7 +125,8 @@ class ControlConfig(_Section):
     """The fixed-rate loop and the feed-forward correction."""
 
     mode: ControlMode = "reactive"
-    rate_hz: float = Field(default=10.0, gt=0, le=50, allow_inf_nan=False)
+    # Below 1 Hz the loop could not correct anything in time (and 1e-9 would never tick).
+    rate_hz: float = Field(default=10.0, ge=1, le=50, allow_inf_nan=False)
     effect_model: Path | None = None
     forcemap: Path | None = None
     # Time constant of the force estimate's low-pass filter.
@@ -148,6 +154,14 @@ class MissionConfig(_Section):
 
     max_waypoints: int = Field(default=500, ge=2)
     min_leg_m: PositiveFloat = 0.5
+    # Sense checks before arming: the longest leg, the longest mission, and how far the
+    # first waypoint may be from the boat (a typo in a coordinate is kilometres off).
+    max_leg_m: float = Field(default=5_000.0, gt=0, allow_inf_nan=False)
+    max_total_m: float = Field(default=50_000.0, gt=0, allow_inf_nan=False)
+    max_start_distance_m: float = Field(default=1_000.0, gt=0, allow_inf_nan=False)
+    # A leg's end passed (not reached within the acceptance radius) completes the leg only
+    # this close to it; farther off, the boat turns back for it.
+    pass_distance_m: float = Field(default=10.0, gt=0, allow_inf_nan=False)
     # Whether `mission.start` may arm a disarmed boat; off, a person arms it at the boat.
     allow_remote_arm: bool = True
     # Where a mission in progress is kept, so a restarted daemon can report and resume it.
@@ -284,6 +298,14 @@ def load_settings(path: Path | None = None, **overrides: Any) -> Settings:
             data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
         except FileNotFoundError as exc:
             raise ConfigError(f"{path}: no such file") from exc
+        except IsADirectoryError as exc:
+            raise ConfigError(f"{path}: a directory, not a configuration file") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(
+                f"{path}: not UTF-8 text (byte {exc.start}); save the file as UTF-8"
+            ) from exc
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot be read: {exc.strerror or exc}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     data.update(overrides)

@@ -24,6 +24,7 @@ listed in the result's `notes`, and what it refuses says which item and why.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -56,6 +57,7 @@ class ErrorCode(StrEnum):
     PAYLOAD_TOO_LARGE = "payload_too_large"
     RETAINED_COMMAND = "retained_command"
     BUSY = "busy"
+    RATE_LIMITED = "rate_limited"
     INTERNAL_ERROR = "internal_error"
     INVALID_SPEED = "invalid_speed"
     INVALID_COORDINATE = "invalid_coordinate"
@@ -65,6 +67,9 @@ class ErrorCode(StrEnum):
     TOO_MANY_WAYPOINTS = "too_many_waypoints"
     TOO_FEW_WAYPOINTS = "too_few_waypoints"
     ZERO_LENGTH_LEG = "zero_length_leg"
+    LEG_TOO_LONG = "leg_too_long"
+    MISSION_TOO_LONG = "mission_too_long"
+    START_TOO_FAR = "start_too_far"
     INVALID_STATE = "invalid_state"
     NO_MISSION = "no_mission"
     TIMEOUT = "timeout"
@@ -73,6 +78,7 @@ class ErrorCode(StrEnum):
     PILOT_IN_CONTROL = "pilot_in_control"
     ARMING_DISABLED = "arming_disabled"
     PREEMPTED = "preempted"
+    SHUTTING_DOWN = "shutting_down"
 
 
 class CommandError(Exception):
@@ -88,9 +94,10 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False)]
-Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)]
-Speed = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+# Strict: a JSON number only (an integer is fine); `true` or `"3"` are refused, not read as 1 or 3.
+Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False, strict=True)]
+Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False, strict=True)]
+Speed = Annotated[float, Field(gt=0.0, allow_inf_nan=False, strict=True)]
 CommandId = Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
 
 
@@ -273,17 +280,46 @@ def _describe(err: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def peek_id(payload: bytes) -> str | None:
-    """Best-effort `id` of a payload that is not a valid command (None when unreadable)."""
+# The id's JSON string literal, escapes and all.
+_ID_IN_TEXT = re.compile(rb'"id"\s*:\s*("(?:[^"\\]|\\.)*")')
+
+
+def peek_id(payload: bytes) -> tuple[str | None, bool]:
+    """Best-effort `id` of a payload that is not a valid command, and whether it was cut.
+
+    A readable id longer than MAX_ID_LENGTH comes back cut to it (True); an id in a payload
+    that is not JSON is read from its first 2 KiB. (None, False) when there is none.
+    """
     try:
         data = json.loads(payload)
     except (ValueError, RecursionError):
-        return None
-    if isinstance(data, dict):
-        value = data.get("id")
-        if isinstance(value, str) and 0 < len(value) <= MAX_ID_LENGTH:
-            return value
-    return None
+        return peek_head_id(payload)
+    return _cut_id(data.get("id") if isinstance(data, dict) else None)
+
+
+def peek_head_id(payload: bytes) -> tuple[str | None, bool]:
+    """The `id` read from the first 2 KiB of a payload too big (or broken) to parse."""
+    m = _ID_IN_TEXT.search(payload[:2048])
+    if m is None:
+        return None, False
+    try:
+        value = json.loads(m.group(1))
+    except ValueError:
+        return None, False  # a broken escape: not readable
+    return _cut_id(value)
+
+
+def _cut_id(value: object) -> tuple[str | None, bool]:
+    if not isinstance(value, str) or not value:
+        return None, False
+    if len(value) > MAX_ID_LENGTH:
+        return value[:MAX_ID_LENGTH], True
+    return value, False
+
+
+def truncated_note(cut: bool) -> str:
+    """What to add to an error message whose result carries a cut id."""
+    return f" (the id is longer than {MAX_ID_LENGTH} characters; shown cut to them)" if cut else ""
 
 
 def parse_command(payload: bytes) -> Command:
@@ -405,6 +441,8 @@ class SensorCountsOut(_Model):
     unknown_sentence: int
     bad_checksum: int
     malformed: int
+    overlong: int = 0
+    non_ascii: int = 0
 
     @classmethod
     def of(cls, c: PortCounters) -> SensorCountsOut:
@@ -416,6 +454,8 @@ class SensorCountsOut(_Model):
             unknown_sentence=c.unknown_sentence,
             bad_checksum=c.bad_checksum,
             malformed=c.malformed,
+            overlong=c.overlong,
+            non_ascii=c.non_ascii,
         )
 
 

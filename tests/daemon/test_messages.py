@@ -17,9 +17,11 @@ from companiond.messages import (
     Telemetry,
     WaypointMission,
     parse_command,
+    peek_head_id,
     peek_id,
     plan_waypoints,
     resolve_mission,
+    truncated_note,
 )
 
 CONTRACT_FIELDS = {
@@ -95,9 +97,25 @@ def test_good_commands_parse() -> None:
 
 
 def test_peek_id_reads_ids_of_bad_commands_only_when_present() -> None:
-    assert peek_id(b'{"id": "x7", "command": "nope"}') == "x7"
-    assert peek_id(b'{"id": 5}') is None
-    assert peek_id(b"garbage") is None
+    assert peek_id(b'{"id": "x7", "command": "nope"}') == ("x7", False)
+    assert peek_id(b'{"id": 5}') == (None, False)
+    assert peek_id(b'{"id": ""}') == (None, False)
+    assert peek_id(b"garbage") == (None, False)
+    assert peek_id(b"[1, 2]") == (None, False)
+
+
+def test_peek_id_reads_the_id_of_broken_json_and_cuts_an_over_long_one() -> None:
+    assert peek_id(b'{"id": "j1", "command": "ping"') == ("j1", False)
+    assert peek_id(b'{"id": "j2", "command": "ping", "x": [}') == ("j2", False)
+    long_id = "a" * 300
+    assert peek_id(json.dumps({"id": long_id}).encode()) == ("a" * 128, True)
+    assert peek_id(b'{"id": "' + b"b" * 300 + b'",') == ("b" * 128, True)
+    # Found by fuzzing the link: an escaped or over-long id of a payload too big to parse.
+    assert peek_head_id(b'{"id": "a\\u0041\\"b", "x": "' + b"y" * 5000) == ('aA"b', False)
+    assert peek_head_id(b'{"id": "' + b"c" * 200 + b'", "x": 1') == ("c" * 128, True)
+    assert peek_head_id(b'{"id": "bad\\uZZ"}') == (None, False)
+    assert "128" in truncated_note(True)
+    assert truncated_note(False) == ""
 
 
 def _plan(items: list[dict[str, Any]]) -> dict[str, Any]:
@@ -197,3 +215,32 @@ def test_hold_and_force_parse_strictly() -> None:
         assert info.value.code == "invalid_params"
         assert "force" in info.value.message
     assert {"hold", "mission.abort", "mission.pause"} == SAFETY_COMMANDS
+
+
+@pytest.mark.parametrize(
+    ("where", "value"),
+    [("speed", "true"), ("speed", '"3"'), ("lat", '"47"'), ("lat", "true"), ("lon", "false")],
+)
+def test_numbers_are_json_numbers_never_coerced(where: str, value: str) -> None:
+    lat = value if where == "lat" else "47"
+    lon = value if where == "lon" else "8"
+    speed = value if where == "speed" else "3"
+    payload = (
+        '{"id": "t1", "command": "mission.start", "mission": {"waypoints": '
+        f'[{{"lat": {lat}, "lon": {lon}}}, {{"lat": 47.001, "lon": 8}}], "speed_m_s": {speed}}}}}'
+    ).encode()
+    with pytest.raises(CommandError) as info:
+        parse_command(payload)
+    assert info.value.code == "invalid_params"
+    assert "valid number" in info.value.message
+
+
+def test_integers_still_count_as_numbers() -> None:
+    payload = (
+        b'{"id": "t2", "command": "mission.start", "mission": {"waypoints": '
+        b'[{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}], "speed_m_s": 3}}'
+    )
+    command = parse_command(payload)
+    assert isinstance(command, MissionStart)
+    assert isinstance(command.mission, WaypointMission)
+    assert command.mission.speed_m_s == 3.0

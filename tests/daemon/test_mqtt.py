@@ -112,7 +112,9 @@ async def test_commands_get_one_result_each_and_state_follows(broker: Broker) ->
 
 
 BAD = [
-    (b'{"id": "j1", "command": "ping"', "invalid_json", None),
+    (b'{"id": "j1", "command": "ping"', "invalid_json", "j1"),
+    (b"garbage", "invalid_json", None),
+    (b'{"id": "' + b"L" * 200 + b'", "command": "ping"}', "invalid_params", "L" * 128),
     (b'{"id": "u1", "command": "launch.rocket"}', "unknown_command", "u1"),
     (b'{"id": "m1", "command": "mission.start"}', "invalid_params", "m1"),
     (
@@ -144,7 +146,8 @@ async def test_bad_commands_are_answered_with_errors_and_nothing_runs(broker: Br
             assert result["id"] == cmd_id
             assert result["error"]["code"] == code
             assert result["error"]["message"]
-        assert "91" not in results[4]["error"]["message"] or "90" in results[4]["error"]["message"]
+        assert "91" not in results[6]["error"]["message"] or "90" in results[6]["error"]["message"]
+        assert "cut" in results[2]["error"]["message"]
         assert served.flight.calls == []
         assert served.link.stats.rejected == len(BAD)
 
@@ -356,3 +359,42 @@ async def test_a_failing_provider_keeps_the_link_and_commands_alive(broker: Brok
         served.flight.broken = False
         before = len(sub.on(f"{P}/telemetry"))
         await sub.wait_for(f"{P}/telemetry", count=before + 3)
+
+
+@pytest.mark.parametrize(
+    "topic", [f"{P}/status", f"{P}/cmd/result", f"{P}/cmd/resultx", "homeassistant/x/config"]
+)
+async def test_a_response_topic_outside_cmd_result_is_ignored(broker: Broker, topic: str) -> None:
+    async with (
+        serve(broker.port),
+        collector(broker.port, [f"{P}/#", "homeassistant/#"]) as sub,
+    ):
+        props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
+        props.ResponseTopic = topic
+        await _command(sub.client, {"id": "rt1", "command": "ping"}, properties=props)
+        await sub.wait_for(f"{P}/cmd/result")
+        await asyncio.sleep(0.3)  # a stray answer would have come by now
+        answers = [
+            m
+            for m in sub.messages
+            if isinstance(m.payload, bytes) and b'"ok"' in m.payload and b'"rt1"' in m.payload
+        ]
+        assert [str(m.topic) for m in answers] == [f"{P}/cmd/result"]
+
+
+async def test_a_command_unfinished_at_stop_is_answered_before_offline(broker: Broker) -> None:
+    async with collector(broker.port, [f"{P}/cmd/result", f"{P}/status"]) as sub:
+        async with serve(broker.port) as served:
+            served.flight.hang_ids.add("arming")
+            await _command(sub.client, {"id": "arming", "command": "ping"})
+            await _command(sub.client, {"id": "waiting", "command": "ping"})
+            async with asyncio.timeout(5):
+                while not served.flight.calls:  # noqa: ASYNC110 (a list, no event)
+                    await asyncio.sleep(0.01)
+        offline = await sub.wait_for(f"{P}/status", where=lambda m: m.payload == b"offline")
+        results = sub.on(f"{P}/cmd/result")
+        bodies = {_json(m)["id"]: _json(m) for m in results}
+        assert len(results) == 2
+        assert bodies["arming"]["error"]["code"] == "shutting_down"
+        assert bodies["waiting"]["error"]["code"] == "shutting_down"
+        assert sub.messages.index(results[-1]) < sub.messages.index(offline[-1])
