@@ -127,6 +127,14 @@ class Origin:
         lat, lon, _ = pymap3d.ned2geodetic(north, east, 0.0, self.lat, self.lon, self.alt)
         return float(lat), float(lon)
 
+    def to_geodetic_many(
+        self, north: np.ndarray, east: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised `to_geodetic` for arrays of local (north, east) metres."""
+        n, e = np.asarray(north, dtype=float), np.asarray(east, dtype=float)
+        lat, lon, _ = pymap3d.ned2geodetic(n, e, 0.0, self.lat, self.lon, self.alt)
+        return np.asarray(lat, dtype=float), np.asarray(lon, dtype=float)
+
     def to_ned_many(self, lats: np.ndarray, lons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised `to_ned` for arrays of lat/lon."""
         n, e, _ = pymap3d.geodetic2ned(lats, lons, self.alt, self.lat, self.lon, self.alt)

@@ -96,3 +96,18 @@ def test_cross_track_sign_and_along() -> None:
     assert xte == pytest.approx(-2.0)
     with pytest.raises(ValueError, match="zero length"):
         geo.cross_track(a, a, (1.0, 1.0))
+
+
+def test_to_geodetic_many_matches_the_scalar_conversion() -> None:
+    import numpy as np
+
+    from companiond.geo import Origin
+
+    o = Origin(34.05, -81.21)
+    n, e = np.array([0.0, 120.0, -35.5]), np.array([0.0, -80.0, 410.0])
+    lat, lon = o.to_geodetic_many(n, e)
+    for i in range(3):
+        assert (lat[i], lon[i]) == pytest.approx(o.to_geodetic(n[i], e[i]), abs=1e-12)
+    back_n, back_e = o.to_ned_many(lat, lon)
+    assert back_n == pytest.approx(n, abs=1e-6)
+    assert back_e == pytest.approx(e, abs=1e-6)

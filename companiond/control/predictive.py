@@ -186,12 +186,13 @@ class PredictiveCorrector:
             )
             for i in range(k)
         ]
-        lat, lon = zip(*(route.origin.to_geodetic(n, e) for n, e in pts), strict=True)
+        # One vectorised conversion: scalar ones cost a tick's budget on a Pi.
+        lat, lon = route.origin.to_geodetic_many(*np.asarray(pts).T)
         n, e = fmap.to_ned(lat, lon)
         why = None
         if not fmap.extent.inside(n, e).any():
             mid = len(pts) // 2
-            far = fmap.distance_to_m(lat[mid], lon[mid])
+            far = fmap.distance_to_m(float(lat[mid]), float(lon[mid]))
             why = f"the force map does not reach this leg (its nearest water is {far:.0f} m away)"
         if len(self._legs) > 1000:
             self._legs.clear()
@@ -243,12 +244,12 @@ class PredictiveCorrector:
         live = self.reactive.estimate(now)
         pts = [route.pos, *route.ahead(self.params.route_points)]
         try:
-            lat, lon = zip(*(route.origin.to_geodetic(n, e) for n, e in pts), strict=True)
+            lat, lon = route.origin.to_geodetic_many(*np.asarray(pts).T)
             q = fmap.predict(lat, lon)
         except (ForceMapError, ValueError) as exc:
             return self._fallback(speed_cmd, now, f"the force map cannot answer here ({exc})")
         if not q.inside[0]:
-            far = fmap.distance_to_m(lat[0], lon[0])
+            far = fmap.distance_to_m(float(lat[0]), float(lon[0]))
             return self._fallback(speed_cmd, now, f"the boat is {far:.0f} m outside the force map")
         cur = q.current
         if cur is None:
