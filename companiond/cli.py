@@ -314,38 +314,37 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     opts = DemoOptions(
         out=args.out or default_out_dir(),
+        quick=args.quick,
         mode=args.mode,
-        lines=args.lines,
-        line_m=args.line_m,
         wind=args.wind,
         wind_from=args.wind_from,
         current=args.current,
         current_to=args.current_to,
         seed=args.seed,
-        broker=not args.no_broker,
     )
-    return asyncio.run(run_demo(opts))
+    try:
+        return asyncio.run(run_demo(opts))
+    except KeyboardInterrupt:  # a second Ctrl-C while stopping
+        return 130
 
 
 def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "demo",
-        help="fly a survey in the simulated boat through the whole daemon, MQTT included",
-        description="Start a local mosquitto, the simulated boat and the daemon; send a survey "
-        "over MQTT, follow it, then score the ground truth and draw the track.",
+        help="fly one planned survey twice: the autopilot alone against companiond",
+        description="Plan a survey of a pond with an island, start an MQTT broker (mosquitto "
+        "if on the PATH, else an embedded one) and two simulated boats in the same weather: "
+        "one flies the survey as a PX4 mission, the other through the daemon, sent over MQTT. "
+        "Writes a report folder with index.html. Ctrl-C holds both boats and stops everything.",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/demo-…)")
+    p.add_argument("--quick", action="store_true", help="a small pond: about 1 minute (default 5)")
     p.add_argument("--mode", choices=["off", "reactive"], default="reactive")
-    p.add_argument("--lines", type=int, default=4, help="survey lines")
-    p.add_argument("--line-m", type=float, default=120.0, help="length of each line, m")
     p.add_argument("--wind", type=float, default=7.0, help="mean wind, m/s")
     p.add_argument("--wind-from", type=float, default=45.0, help="where the wind blows from, °")
     p.add_argument("--current", type=float, default=0.5, help="mean current, m/s")
     p.add_argument("--current-to", type=float, default=90.0, help="where the current flows, °")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument(
-        "--no-broker", action="store_true", help="skip MQTT; command the daemon directly"
-    )
     p.set_defaults(handler=_cmd_demo)
 
 

@@ -1,11 +1,13 @@
-"""`companiond demo`: the whole system on one laptop, with no water and no Pixhawk.
+"""`companiond demo`: one survey flown twice, the autopilot alone against companiond.
 
-It starts a mosquitto broker on a free loopback port (when mosquitto is installed), the
-simulated boat as its own process (wind 7 m/s from 45°, current 0.5 m/s, gusts), and the
-daemon with a configuration wired to both. Then it does what an operator on shore would:
-it sends `mission.start` over MQTT with a small survey, follows the telemetry, and when the
-mission ends it stops the daemon (HOLD, `offline`), scores the sim's ground truth against
-the plan and draws the track. Everything it wrote is in the output folder.
+It plans a boustrophedon survey of a built-in pond with an island (the coverage module),
+starts an MQTT broker (mosquitto when on the PATH, else the embedded amqtt one) and two
+simulated boats on the same seed, wind, gusts and current. Boat A flies the survey as a PX4
+mission (MISSION mode, the autopilot alone); boat B is flown by the daemon, to which the
+survey is sent with `mission.start` over MQTT, as an operator would. While they fly one
+display is redrawn in place; at the end both tracks are scored on the sims' ground truth
+and `companiond.report` writes `index.html`. Ctrl-C puts both boats in HOLD and stops
+every process it started.
 """
 
 from __future__ import annotations
@@ -14,25 +16,54 @@ import asyncio
 import contextlib
 import json
 import logging
-import shutil
-import socket
+import signal
+import sys
 import time
-from collections.abc import AsyncIterator, Coroutine
+from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 from companiond import geo
 from companiond.aio import stop_task
+from companiond.broker import BrokerInfo, local_broker
 from companiond.config import ControlMode, SensorConfig, Settings, load_settings
-from companiond.sim.process import sim_process
+from companiond.sim.process import SimProcess, sim_process
 
 log = logging.getLogger(__name__)
 
 DEFAULT_ORIGIN = (34.0500, -81.2100)  # the sim's default start, Lake Murray, SC
-BROKER_START_S = 10.0
 READY_TIMEOUT_S = 60.0
+HOLD_TIMEOUT_S = 10.0
+MARGIN_M = 3.0
 T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class Pond:
+    """A built-in pond: its shore and island (NED metres from the origin) and survey spacing."""
+
+    name: str
+    shore: tuple[tuple[float, float], ...]
+    island: tuple[tuple[float, float], ...]
+    spacing_m: float
+    turn_radius_m: float
+
+
+QUICK_POND = Pond(
+    "quick pond (90 m × 38 m, one island)",
+    shore=((-4.0, -4.0), (80.0, -4.0), (82.0, 13.0), (80.0, 30.0), (-4.0, 30.0), (-6.0, 13.0)),
+    island=((37.0, 11.5), (43.0, 11.5), (43.0, 14.5), (37.0, 14.5)),
+    spacing_m=12.0,
+    turn_radius_m=0.0,
+)
+FULL_POND = Pond(
+    "pond (130 m × 100 m, one island)",
+    shore=((-4.0, -4.0), (110.0, -4.0), (116.0, 45.0), (110.0, 90.0), (-4.0, 90.0), (-9.0, 45.0)),
+    island=((45.0, 38.0), (62.0, 35.0), (64.0, 52.0), (47.0, 55.0)),
+    spacing_m=15.0,
+    turn_radius_m=6.0,  # the sim's turning circle at cruise is about 12 m
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,189 +71,66 @@ class DemoOptions:
     """What the demo flies, and in which weather."""
 
     out: Path
+    quick: bool = False
     mode: ControlMode = "reactive"
-    lines: int = 4
-    line_m: float = 120.0
-    spacing_m: float = 20.0
     speed_m_s: float = 3.0
     wind: float = 7.0
     wind_from: float = 45.0
     current: float = 0.5
     current_to: float = 90.0
     seed: int = 1
-    broker: bool = True
-    timeout_s: float = 900.0
+    timeout_s: float | None = None  # default: three times the plan's duration, plus a minute
+
+    @property
+    def pond(self) -> Pond:
+        """The pond this run surveys."""
+        return QUICK_POND if self.quick else FULL_POND
 
 
-def survey_lines(
-    origin: tuple[float, float], lines: int, line_m: float, spacing_m: float
-) -> list[tuple[float, float]]:
-    """A boustrophedon of `lines` north-south lines, starting 10 m north of the origin."""
-    if lines < 1 or not (line_m > 0 and spacing_m > 0):
-        raise ValueError("a survey needs at least one line of positive length and spacing")
+def pond_water(pond: Pond, origin: tuple[float, float] = DEFAULT_ORIGIN) -> Any:
+    """The pond as a shapely Polygon in lon/lat, with its island as a hole."""
+    from shapely.geometry import Polygon
+
     o = geo.Origin(*origin)
-    points: list[tuple[float, float]] = []
-    for i in range(lines):
-        e = i * spacing_m
-        ends = [(10.0, e), (10.0 + line_m, e)]
-        if i % 2:
-            ends.reverse()
-        points += [o.to_geodetic(n, e_) for n, e_ in ends]
-    return points
+
+    def ring(pts: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+        return [(lon, lat) for lat, lon in (o.to_geodetic(n, e) for n, e in pts)]
+
+    return Polygon(ring(pond.shore), [ring(pond.island)])
 
 
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+@dataclass
+class Boat:
+    """One simulated boat of the demo: who flies it, its sim, and how far it got."""
+
+    name: str
+    sim: SimProcess | None = None
+    state: str = "starting"
+    started_t: float | None = None  # unix time the survey began
+    ended_t: float | None = None
+
+    @property
+    def truth_path(self) -> Path | None:
+        """The sim's ground-truth log."""
+        return None if self.sim is None else self.sim.truth_path
 
 
-def find_mosquitto() -> str | None:
-    """The mosquitto binary, on PATH or where Debian puts it."""
-    found = shutil.which("mosquitto")
-    if found:
-        return found
-    debian = Path("/usr/sbin/mosquitto")
-    return str(debian) if debian.exists() else None
-
-
-@contextlib.asynccontextmanager
-async def local_broker(workdir: Path) -> AsyncIterator[int | None]:
-    """A throw-away mosquitto on 127.0.0.1 (anonymous, no persistence); yields its port."""
-    binary = find_mosquitto()
-    if binary is None:
-        log.warning("mosquitto is not installed: the demo runs without MQTT")
-        yield None
-        return
-    port = _free_tcp_port()
-    conf = workdir / "mosquitto.conf"
-    conf.write_text(
-        f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
-        f"log_dest file {workdir / 'mosquitto.log'}\n",
-        encoding="utf-8",
-    )
-    proc = await asyncio.create_subprocess_exec(
-        binary, "-c", str(conf), stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE
-    )
-    try:
-        deadline = time.monotonic() + BROKER_START_S
-        while True:
-            if proc.returncode is not None:
-                err = b"" if proc.stderr is None else await proc.stderr.read()
-                raise RuntimeError(f"mosquitto exited at start: {err.decode(errors='replace')}")
-            try:
-                _, writer = await asyncio.open_connection("127.0.0.1", port)
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"mosquitto did not listen on 127.0.0.1:{port}") from None
-                await asyncio.sleep(0.05)
-                continue
-            writer.close()
-            await writer.wait_closed()
-            break
-        yield port
-    finally:
-        if proc.returncode is None:
-            proc.terminate()
-            try:
-                await asyncio.wait_for(proc.wait(), 5.0)
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
-
-
-def demo_settings(opts: DemoOptions, mavsdk_url: str, pty: str, mqtt_port: int | None) -> Settings:
-    """The daemon's configuration for the demo: the sim's link and instruments, the broker."""
+def demo_settings(opts: DemoOptions, sim: SimProcess, broker: BrokerInfo) -> Settings:
+    """The daemon's configuration for boat B: the sim's link and instruments, the broker."""
     return load_settings(
         None,
-        vehicle={"connection": mavsdk_url},
-        sensors=[SensorConfig(name="weathershield", port=pty, baudrate=4800).model_dump()],
+        vehicle={"connection": sim.mavsdk_url},
+        sensors=[SensorConfig(name="weathershield", port=sim.pty_path, baudrate=4800).model_dump()],
         mqtt={
-            "enabled": mqtt_port is not None,
-            "port": mqtt_port or 1883,
+            "enabled": True,
+            "port": broker.port,
+            "protocol": broker.protocol,
             "vehicle_id": "demo",
             "telemetry_hz": 2.0,
         },
         control={"mode": opts.mode, "cruise_speed_m_s": opts.speed_m_s},
-        recorder={"dir": str(opts.out / "logs")},
+        recorder={"dir": str(opts.out / "companiond" / "logs")},
     )
-
-
-def _fmt(v: Any, spec: str = ".1f") -> str:
-    return "-" if v is None else format(v, spec)
-
-
-def _progress_line(tel: dict[str, Any], legs: int) -> str:
-    leg = tel.get("leg")
-    wind = tel.get("wind") or {}
-    cur = tel.get("current") or {}
-    return (
-        f"leg {'-' if leg is None else leg + 1}/{legs}  xte {_fmt(tel.get('xte_m'), '+.2f')} m  "
-        f"sog {_fmt(tel.get('sog_m_s'))} m/s  mode {tel.get('flight_mode')}/"
-        f"{tel.get('control_mode')}  wind {_fmt(wind.get('speed_m_s'))} m/s from "
-        f"{_fmt(wind.get('from_deg'), '.0f')}°  current {_fmt(cur.get('speed_m_s'), '.2f')} m/s "
-        f"to {_fmt(cur.get('to_deg'), '.0f')}°"
-    )
-
-
-async def _operate_over_mqtt(
-    port: int, prefix: str, mission: dict[str, Any], opts: DemoOptions, legs: int
-) -> str:
-    """Start the mission as a shore operator would, print progress; return its end state."""
-    import aiomqtt
-
-    async with aiomqtt.Client("127.0.0.1", port, identifier="companiond-demo-operator") as c:
-        await c.subscribe(f"{prefix}/#", qos=1)
-        command = {"id": "demo-1", "command": "mission.start", "mission": mission}
-        await c.publish(f"{prefix}/cmd", json.dumps(command), qos=1)
-        print(f"operator: mission.start sent on {prefix}/cmd", flush=True)
-        last_print = 0.0
-        started = False
-        async with asyncio.timeout(opts.timeout_s):
-            async for msg in c.messages:
-                topic = str(msg.topic)
-                body = msg.payload if isinstance(msg.payload, bytes) else b""
-                if topic.endswith("/cmd/result"):
-                    result = json.loads(body)
-                    print(f"operator: result {json.dumps(result)}", flush=True)
-                    if result.get("id") == "demo-1" and not result.get("ok"):
-                        return "refused"
-                    started = started or bool(result.get("ok"))
-                elif topic.endswith("/telemetry") and time.monotonic() - last_print > 5.0:
-                    last_print = time.monotonic()
-                    print(_progress_line(json.loads(body), legs), flush=True)
-                elif topic.endswith("/state") and started:
-                    state = json.loads(body).get("mission", {}).get("state")
-                    if state in ("done", "aborted"):
-                        return str(state)
-    return "unknown"
-
-
-async def _operate_directly(daemon: Any, mission: dict[str, Any], opts: DemoOptions) -> str:
-    """Without a broker: hand the same command to the daemon's command handler."""
-    from companiond.messages import parse_command
-
-    cmd = parse_command(
-        json.dumps({"id": "demo-1", "command": "mission.start", "mission": mission}).encode()
-    )
-    result = await daemon.adapter.handle(cmd)
-    print(f"operator: result {result.model_dump_json()}", flush=True)
-    if not result.ok:
-        return "refused"
-    async with asyncio.timeout(opts.timeout_s):
-        while True:
-            await asyncio.sleep(1.0)
-            state = daemon.adapter.state().mission.state
-            if state in ("done", "aborted"):
-                return str(state)
-
-
-async def _wait_ready(daemon: Any) -> None:
-    """The daemon's vehicle is up and, with a broker, its command subscription too."""
-    async with asyncio.timeout(READY_TIMEOUT_S):
-        await daemon.wait_ready()
-        if daemon.link is not None:
-            await daemon.link.wait_connected()
 
 
 async def unless_daemon_ends(
@@ -240,65 +148,237 @@ async def unless_daemon_ends(
             await stop_task(task)
 
 
-async def run_demo(opts: DemoOptions) -> int:
-    """Fly one survey in the simulated boat through the whole daemon; 0 when it completes."""
+async def _operate_over_mqtt(
+    broker: BrokerInfo, prefix: str, mission: dict[str, Any], boat: Boat
+) -> str:
+    """Start the mission as a shore operator would; return its end state."""
+    import aiomqtt
+
+    protocol = (
+        aiomqtt.ProtocolVersion.V5 if broker.protocol == "5" else aiomqtt.ProtocolVersion.V311
+    )
+    async with aiomqtt.Client(
+        "127.0.0.1", broker.port, identifier="companiond-demo-operator", protocol=protocol
+    ) as c:
+        await c.subscribe(f"{prefix}/#", qos=1)
+        command = {"id": "demo-1", "command": "mission.start", "mission": mission}
+        await c.publish(f"{prefix}/cmd", json.dumps(command), qos=1)
+        log.info("operator: mission.start sent on %s/cmd", prefix)
+        started = False
+        async for msg in c.messages:
+            topic = str(msg.topic)
+            body = msg.payload if isinstance(msg.payload, bytes) else b""
+            if topic.endswith("/cmd/result"):
+                result = json.loads(body)
+                if result.get("id") == "demo-1":
+                    if not result.get("ok"):
+                        boat.state = f"refused: {result.get('error')}"
+                        return "refused"
+                    started = True
+                    boat.state = "flying"
+                    boat.started_t = time.time()
+            elif topic.endswith("/state") and started:
+                state = json.loads(body).get("mission", {}).get("state")
+                if state in ("done", "aborted"):
+                    return str(state)
+    return "unknown"
+
+
+async def fly_companiond(
+    opts: DemoOptions, sim: SimProcess, broker: BrokerInfo, mission: dict[str, Any], boat: Boat
+) -> str:
+    """Boat B: the daemon flies the survey it is sent over MQTT; HOLD and offline at the end."""
     from companiond.daemon import Daemon
-    from companiond.evaluate import run_command
+
+    settings = demo_settings(opts, sim, broker)
+    daemon = Daemon(settings)
+    run_task = asyncio.create_task(daemon.run(), name="daemon")
+    try:
+
+        async def ready() -> None:
+            async with asyncio.timeout(READY_TIMEOUT_S):
+                await daemon.wait_ready()
+                if daemon.link is not None:
+                    await daemon.link.wait_connected()
+
+        await unless_daemon_ends(run_task, ready(), "before it was ready")
+        boat.state = "ready"
+        operate = _operate_over_mqtt(broker, settings.mqtt.prefix, mission, boat)
+        end = await unless_daemon_ends(run_task, operate, "during the mission")
+    finally:
+        daemon.stop()  # HOLD, `offline`, recorder flushed
+        await asyncio.shield(run_task)
+    boat.ended_t = time.time()
+    boat.state = end
+    return end
+
+
+async def fly_autopilot(
+    sim: SimProcess, waypoints: Sequence[tuple[float, float]], speed_m_s: float, boat: Boat
+) -> str:
+    """Boat A: the survey uploaded as a PX4 mission, flown in MISSION mode; HOLD at the end."""
+    from companiond.config import VehicleConfig
+    from companiond.vehicle.session import Vehicle
+
+    async with Vehicle(VehicleConfig(connection=sim.mavsdk_url)) as v:
+        try:
+            await v.wait_healthy(READY_TIMEOUT_S)
+            boat.state = "ready"
+            await v.arm()
+            await v.start_mission_mode(waypoints, speed_m_s)
+            boat.started_t = time.time()
+            boat.state = "flying"
+            while v.flight_mode == "MISSION":  # noqa: ASYNC110 (the telemetry has no event)
+                await asyncio.sleep(0.5)
+            end = "done" if await v.mission_finished() else f"left MISSION for {v.flight_mode}"
+        finally:
+            with contextlib.suppress(Exception):
+                await asyncio.shield(asyncio.wait_for(v.hold(), HOLD_TIMEOUT_S))
+    boat.ended_t = time.time()
+    boat.state = end
+    return end
+
+
+def _install_interrupt(task: asyncio.Task[Any]) -> Callable[[], None]:
+    """SIGINT/SIGTERM cancel `task` (whose finally blocks HOLD and stop); returns the undo."""
+    loop = asyncio.get_running_loop()
+
+    def interrupt(name: str) -> None:
+        print(f"\ndemo: {name}: both boats to HOLD, stopping everything", flush=True)
+        task.cancel()
+
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, interrupt, sig.name)
+            installed.append(sig)
+
+    def undo() -> None:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+    return undo
+
+
+async def run_demo(opts: DemoOptions) -> int:
+    """Plan, fly both boats, score and report; 0 when both surveys completed."""
+    task = asyncio.current_task()
+    assert task is not None
+    undo = _install_interrupt(task)
+    try:
+        return await _run(opts)
+    except asyncio.CancelledError:
+        print("demo: interrupted; every process it started has stopped", flush=True)
+        return 130
+    finally:
+        undo()
+
+
+async def _run(opts: DemoOptions) -> int:
+    from companiond.coverage.export import boat_lat_lon, mission_json, write_plan
+    from companiond.coverage.plan import plan_lake
+    from companiond.demo_display import Display
+    from companiond.report import Flight, write_report
 
     opts.out.mkdir(parents=True, exist_ok=True)
-    truth = opts.out / "truth.jsonl"
-    waypoints = survey_lines(DEFAULT_ORIGIN, opts.lines, opts.line_m, opts.spacing_m)
-    legs = len(waypoints) - 1
-    mission = {
-        "waypoints": [{"lat": lat, "lon": lon} for lat, lon in waypoints],
-        "speed_m_s": opts.speed_m_s,
-        "control": opts.mode,
+    for sub in ("autopilot", "companiond"):
+        (opts.out / sub).mkdir(exist_ok=True)
+    pond = opts.pond
+    water = pond_water(pond)
+    plan = plan_lake(
+        water,
+        spacing=pond.spacing_m,
+        margin=MARGIN_M,
+        speed=opts.speed_m_s,
+        turn_radius=pond.turn_radius_m,
+        starts=[DEFAULT_ORIGIN],
+        progress=lambda msg: log.info("plan: %s", msg),
+    )
+    waypoints = boat_lat_lon(plan, 0)
+    plan_files = [
+        *write_plan(plan, opts.out / "survey.plan"),
+        *write_plan(plan, opts.out / "survey.geojson"),
+    ]
+    (opts.out / "water.geojson").write_text(
+        json.dumps(
+            {
+                "type": "Feature",
+                "properties": {"name": pond.name},
+                "geometry": water.__geo_interface__,
+            }
+        ),
+        encoding="utf-8",
+    )
+    mission = {**mission_json(waypoints, opts.speed_m_s), "control": opts.mode}
+    (opts.out / "mission.json").write_text(json.dumps(mission, indent=1), encoding="utf-8")
+    plan_s = plan.total_m / opts.speed_m_s
+    timeout_s = opts.timeout_s if opts.timeout_s is not None else 3 * plan_s + 60.0
+    print(
+        f"demo: {pond.name}: {len(waypoints)} waypoints, {plan.total_m:.0f} m, about "
+        f"{plan_s / 60:.1f} min at {opts.speed_m_s:g} m/s; wind {opts.wind:g} m/s from "
+        f"{opts.wind_from:g}°, current {opts.current:g} m/s to {opts.current_to:g}°, "
+        f"seed {opts.seed}",
+        flush=True,
+    )
+    weather: dict[str, Any] = {
+        "wind": opts.wind,
+        "wind_from": opts.wind_from,
+        "current": opts.current,
+        "current_to": opts.current_to,
+        "seed": opts.seed,
+        "origin": DEFAULT_ORIGIN,
     }
-    (opts.out / "mission.json").write_text(json.dumps(mission, indent=2), encoding="utf-8")
-    print(f"demo: output in {opts.out}", flush=True)
-    broker = local_broker(opts.out) if opts.broker else contextlib.nullcontext(None)
+    auto, comp = Boat("autopilot alone"), Boat("companiond")
     async with (
-        broker as mqtt_port,
-        sim_process(
-            wind=opts.wind,
-            wind_from=opts.wind_from,
-            current=opts.current,
-            current_to=opts.current_to,
-            seed=opts.seed,
-            origin=DEFAULT_ORIGIN,
-            truth=truth,
-        ) as sim,
+        local_broker(opts.out) as broker,
+        sim_process(**weather, truth=opts.out / "autopilot" / "truth.jsonl") as sim_a,
+        sim_process(**weather, truth=opts.out / "companiond" / "truth.jsonl") as sim_b,
     ):
+        auto.sim, comp.sim = sim_a, sim_b
         print(
-            f"demo: simulated boat on {sim.mavsdk_url}, instruments on {sim.pty_path}; "
-            f"wind {opts.wind:g} m/s from {opts.wind_from:g}°, current {opts.current:g} m/s "
-            f"to {opts.current_to:g}°",
+            f"demo: {broker.kind} MQTT broker on 127.0.0.1:{broker.port}; watch the stream with "
+            f"`mosquitto_sub -p {broker.port} -t 'companiond/demo/#' -v`",
             flush=True,
         )
-        if mqtt_port is not None:
-            print(
-                f"demo: MQTT broker on 127.0.0.1:{mqtt_port}; watch it with "
-                f"`mosquitto_sub -p {mqtt_port} -t 'companiond/demo/#' -v`",
-                flush=True,
-            )
-        settings = demo_settings(opts, sim.mavsdk_url, sim.pty_path, mqtt_port)
-        daemon = Daemon(settings)
-        run_task = asyncio.create_task(daemon.run(), name="daemon")
+        display = Display(waypoints, DEFAULT_ORIGIN, [auto, comp], opts.speed_m_s, sys.stdout)
+        shown = asyncio.create_task(display.run(), name="display")
+        flights = [
+            asyncio.create_task(fly_autopilot(sim_a, waypoints, opts.speed_m_s, auto)),
+            asyncio.create_task(fly_companiond(opts, sim_b, broker, mission, comp)),
+        ]
         try:
-            await unless_daemon_ends(run_task, _wait_ready(daemon), "before it was ready")
-            print(f"demo: daemon ready; flying {legs} legs in control mode {opts.mode}", flush=True)
-            if mqtt_port is not None:
-                operate = _operate_over_mqtt(mqtt_port, settings.mqtt.prefix, mission, opts, legs)
-            else:
-                operate = _operate_directly(daemon, mission, opts)
-            end = await unless_daemon_ends(run_task, operate, "during the mission")
+            async with asyncio.timeout(timeout_s):
+                ends = await asyncio.gather(*flights)
+        except TimeoutError:
+            ends = ["timed out" if not f.done() or f.cancelled() else f.result() for f in flights]
         finally:
-            daemon.stop()
-            code = await run_task
-        print(f"demo: mission {end}; daemon exited {code}", flush=True)
-    if end != "done":
-        return 1
-    return run_command([opts.out / "logs"], truth=truth, plot=opts.out / "track.png", skip_m=10.0)
+            for f in flights:  # HOLD first: each flight's finally commands it
+                if not f.done():
+                    f.cancel()
+            await asyncio.gather(*flights, return_exceptions=True)
+            await stop_task(shown)
+            display.final()
+    print(f"demo: autopilot alone {ends[0]}; companiond {ends[1]}", flush=True)
+    scored = {"plan": plan, "water": water, "origin": DEFAULT_ORIGIN, "waypoints": waypoints}
+    results = [
+        Flight.from_truth(
+            auto.name, opts.out / "autopilot" / "truth.jsonl", auto.started_t, **scored
+        ),
+        Flight.from_truth(
+            comp.name,
+            opts.out / "companiond" / "truth.jsonl",
+            comp.started_t,
+            logs=opts.out / "companiond" / "logs",
+            **scored,
+        ),
+    ]
+    index = write_report(
+        opts, plan, water, results, plan_files, origin=DEFAULT_ORIGIN, waypoints=waypoints
+    )
+    for r in results:
+        print(r.line(), flush=True)
+    print(index, flush=True)
+    return 0 if all(e == "done" for e in ends) else 1
 
 
 def default_out_dir() -> Path:

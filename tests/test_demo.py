@@ -1,81 +1,204 @@
-"""The one-command demo: broker, simulated boat and daemon, a survey over MQTT, a score."""
+"""The one-command demo: a planned survey flown by two simulated boats, and its report."""
 
 from __future__ import annotations
 
-import asyncio
 import json
+import math
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import numpy as np
+import psutil
 import pytest
+from shapely.geometry import LineString
 
 from companiond import geo
+from companiond.coverage.export import boat_lat_lon
+from companiond.coverage.plan import plan_lake
 from companiond.demo import (
     DEFAULT_ORIGIN,
-    DemoOptions,
-    find_mosquitto,
-    run_demo,
-    survey_lines,
+    FULL_POND,
+    MARGIN_M,
+    QUICK_POND,
+    pond_water,
     unless_daemon_ends,
 )
+from companiond.evaluate import Track
+from companiond.report import off_plan, survey_track
+
+DEMO_TIMEOUT_S = 420.0
 
 
-def test_survey_lines_are_a_boustrophedon() -> None:
-    pts = survey_lines(DEFAULT_ORIGIN, 3, 100.0, 20.0)
-    o = geo.Origin(*DEFAULT_ORIGIN)
-    ned = [o.to_ned(lat, lon) for lat, lon in pts]
-    assert len(ned) == 6
-    # Lines alternate direction and step east by the spacing.
-    assert ned[0] == pytest.approx((10.0, 0.0), abs=1e-6)
-    assert ned[1] == pytest.approx((110.0, 0.0), abs=1e-6)
-    assert ned[2] == pytest.approx((110.0, 20.0), abs=1e-6)
-    assert ned[3] == pytest.approx((10.0, 20.0), abs=1e-6)
-    assert ned[5] == pytest.approx((110.0, 40.0), abs=1e-6)
-    with pytest.raises(ValueError, match="at least one line"):
-        survey_lines(DEFAULT_ORIGIN, 0, 100.0, 20.0)
+def _path_without_mosquitto() -> str:
+    """PATH with the interpreter's folder and the basics, and no mosquitto on it."""
+    keep = [str(Path(sys.executable).parent), "/usr/bin", "/bin"]
+    path = os.pathsep.join(keep)
+    if shutil.which("mosquitto", path=path):
+        pytest.skip("mosquitto is in /usr/bin here: cannot hide it from the PATH")
+    return path
 
 
-@pytest.mark.skipif(find_mosquitto() is None, reason="mosquitto is not installed")
-async def test_demo_flies_a_line_over_mqtt_and_scores_it(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    opts = DemoOptions(out=tmp_path, lines=1, line_m=40.0, timeout_s=90.0)
-    assert await run_demo(opts) == 0
-    out = capsys.readouterr().out
-    assert '"ok": true' in out  # the mission.start result came back over MQTT
-    assert "demo: mission done; daemon exited 0" in out
-    assert (tmp_path / "track.png").stat().st_size > 10_000
-    truth = [json.loads(x) for x in (tmp_path / "truth.jsonl").read_text().splitlines()]
-    assert truth[-1]["mode"] == "HOLD"  # the daemon left the boat holding
-    assert any(r["mode"] == "OFFBOARD" for r in truth)
-    assert list((tmp_path / "logs").iterdir())  # the recorder kept its log
-    # The score table's overall row: a 40 m line in wind and current, held within 2 m.
-    row = next(line.split() for line in out.splitlines() if line.strip().startswith("all"))
-    assert float(row[2]) < 2.0
+def _demo(out: Path, *extra: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "PATH": _path_without_mosquitto(), "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "companiond", "demo", "--quick", "--out", str(out), *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+
+
+def _descendants(proc: subprocess.Popen[str]) -> dict[int, float]:
+    try:
+        return {c.pid: c.create_time() for c in psutil.Process(proc.pid).children(recursive=True)}
+    except psutil.Error:
+        return {}
+
+
+def _alive(seen: dict[int, float]) -> list[str]:
+    """The processes seen as children that still run (the same pid and start time)."""
+    out = []
+    for pid, created in seen.items():
+        try:
+            p = psutil.Process(pid)
+            if p.create_time() == created and p.status() != psutil.STATUS_ZOMBIE:
+                out.append(f"{pid}: {' '.join(p.cmdline())}")
+        except psutil.Error:
+            continue
+    return out
+
+
+def test_the_ponds_are_planned_around_their_island() -> None:
+    for pond in (QUICK_POND, FULL_POND):
+        water = pond_water(pond)
+        assert len(water.interiors) == 1
+        assert water.is_valid
+        plan = plan_lake(
+            water,
+            spacing=pond.spacing_m,
+            margin=MARGIN_M,
+            turn_radius=pond.turn_radius_m,
+            starts=[DEFAULT_ORIGIN],
+        )
+        o = geo.Origin(*DEFAULT_ORIGIN)
+        route = LineString([o.to_ned(lat, lon)[::-1] for lat, lon in boat_lat_lon(plan, 0)])
+        island = LineString([o.to_ned(lat, lon)[::-1] for lon, lat in water.interiors[0].coords])
+        assert route.distance(island) > MARGIN_M - 0.5  # it keeps its margin off the island
+        assert plan.coverage > 0.95
+
+
+def test_survey_track_leaves_out_the_approach_and_off_plan_counts_every_excursion() -> None:
+    legs = [((0.0, 0.0), (50.0, 0.0)), ((50.0, 0.0), (50.0, 20.0))]
+    # From a start 10 m west of the first waypoint, then up the first line 2 m off it,
+    # then a loop 8 m beyond the corner, then the second line.
+    pts = [(float(i), 0.0, -10.0 + i) for i in range(10)]
+    pts += [(10.0 + i, 5.0 * i, 2.0) for i in range(11)]
+    pts += [(30.0, 58.0, 0.0), (31.0, 50.0, 10.0), (32.0, 50.0, 19.0)]
+    track = survey_track(legs, (0.0, -10.0), pts)
+    assert track.t[0] == 7.0  # the approach is not scored: it ends 3 m from the first waypoint
+    assert set(track.leg) == {0, 1}
+    d = off_plan(legs, track)
+    assert d.max() == pytest.approx(8.0)  # the loop past the corner counts in full
+    assert np.median(d) == pytest.approx(2.0)
+    assert len(off_plan(legs, Track(legs=dict(enumerate(legs))))) == 0
+
+
+def test_a_bad_broker_port_is_refused_with_a_message() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "companiond.broker", "70000"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert r.returncode == 2
+    assert "port must be 1-65535" in r.stderr
 
 
 async def test_demo_gives_up_when_the_daemon_stops_first() -> None:
+    import asyncio
+
     async def daemon_that_exits() -> int:
         return 1
 
     run_task = asyncio.create_task(daemon_that_exits())
-    never = asyncio.Event()
     with pytest.raises(RuntimeError, match="the daemon stopped during the mission"):
-        await unless_daemon_ends(run_task, never.wait(), "during the mission")
-    # And work that finishes first returns its result.
-    run_forever = asyncio.create_task(asyncio.Event().wait())
+        await unless_daemon_ends(run_task, asyncio.Event().wait(), "during the mission")
+
+
+def _finite_figures(summary: dict[str, dict[str, float]]) -> None:
+    for boat, figures in summary.items():
+        for key, value in figures.items():
+            assert value is not None, f"{boat} {key}"
+            assert math.isfinite(value), f"{boat} {key} = {value}"
+
+
+def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    proc = _demo(out)
+    seen: dict[int, float] = {}
+    deadline = time.monotonic() + DEMO_TIMEOUT_S
+    while proc.poll() is None and time.monotonic() < deadline:
+        seen.update(_descendants(proc))
+        time.sleep(0.5)
+    if proc.poll() is None:
+        proc.kill()
+    text = proc.communicate()[0]
+    assert proc.returncode == 0, text[-3000:]
+    assert "embedded MQTT broker on 127.0.0.1:" in text  # not mosquitto: it is off the PATH
+    assert len(seen) >= 3, seen  # the broker and two sims, at least
+    assert _alive(seen) == []
+    index = out / "index.html"
+    assert text.strip().splitlines()[-1] == str(index.resolve())
+    page = index.read_text()
+    # Nothing to fetch: every image inline, no address off this folder.
+    assert len(re.findall(r'src="data:image/png;base64,', page)) == 3
+    assert not re.search(r'(src|href)="(https?:)?//', page)
+    for link in re.findall(r'href="([^"]+)"', page):
+        assert (out / link).exists(), link
+    summary = json.loads((out / "summary.json").read_text())
+    _finite_figures(summary)
+    auto, comp = summary["autopilot alone"], summary["companiond"]
+    assert comp["max_xte_m"] < auto["max_xte_m"]
+    # Both ended holding, on their own truth logs.
+    for sub in ("autopilot", "companiond"):
+        last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
+        assert last["mode"] == "HOLD"
+
+
+def test_ctrl_c_holds_both_boats_and_leaves_no_process(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    proc = _demo(out)
+    seen: dict[int, float] = {}
+    flying = dict.fromkeys(("autopilot", "companiond"), False)
+    deadline = time.monotonic() + 120.0
+    while not all(flying.values()) and proc.poll() is None and time.monotonic() < deadline:
+        seen.update(_descendants(proc))
+        for sub in flying:
+            truth = out / sub / "truth.jsonl"
+            if truth.exists():
+                flying[sub] = any(m in truth.read_text() for m in ('"MISSION"', '"OFFBOARD"'))
+        time.sleep(0.5)
+    assert all(flying.values()), flying
+    time.sleep(3.0)  # well under way
+    seen.update(_descendants(proc))
+    proc.send_signal(signal.SIGINT)
     try:
-        assert await unless_daemon_ends(run_forever, asyncio.sleep(0, "done"), "x") == "done"
-    finally:
-        run_forever.cancel()
-
-
-async def test_demo_without_a_broker_commands_the_daemon_directly(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    opts = DemoOptions(out=tmp_path, lines=1, line_m=30.0, timeout_s=90.0, broker=False)
-    assert await run_demo(opts) == 0
-    out = capsys.readouterr().out
-    assert "MQTT broker" not in out
-    assert '"ok":true' in out.replace(" ", "")
-    assert "demo: mission done; daemon exited 0" in out
-    assert (tmp_path / "track.png").exists()
+        text = proc.communicate(timeout=60)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 130, text[-3000:]
+    assert "both boats to HOLD" in text
+    assert "Traceback" not in text
+    assert _alive(seen) == []
+    for sub in flying:
+        last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
+        assert last["mode"] == "HOLD", sub

@@ -1,20 +1,35 @@
-"""A real mosquitto on a free 127.0.0.1 port, started and stopped per test."""
+"""A real broker on a free 127.0.0.1 port, started and stopped per test.
+
+mosquitto when installed; else (or with COMPANIOND_TEST_BROKER=embedded) the embedded amqtt
+broker of `companiond.broker`, which speaks MQTT 3.1.1 only and has no password file, ACL
+or TLS: a test needing those is skipped on it, with that reason (CI has mosquitto).
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import getpass
+import os
+import shutil
 import subprocess
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import aiomqtt
+import pytest
 
+from companiond.broker import embedded_argv
 from tests.support.net import free_tcp_port
 
-MOSQUITTO = "/usr/sbin/mosquitto"
+MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+EMBEDDED = os.environ.get("COMPANIOND_TEST_BROKER") == "embedded" or not Path(MOSQUITTO).exists()
+PROTOCOL = aiomqtt.ProtocolVersion.V311 if EMBEDDED else aiomqtt.ProtocolVersion.V5
+MQTT_PROTOCOL = "3.1.1" if EMBEDDED else "5"  # for MqttConfig
+needs_mosquitto = pytest.mark.skipif(
+    EMBEDDED, reason="needs mosquitto: the embedded broker (amqtt) speaks MQTT 3.1.1 only"
+)
 MOSQUITTO_PASSWD = "/usr/bin/mosquitto_passwd"
 REPO = Path(__file__).resolve().parents[2]
 ACL = REPO / "systemd" / "mosquitto" / "companiond.acl"
@@ -61,12 +76,15 @@ class Broker:
         return conf
 
     async def start(self) -> None:
-        """Start mosquitto and wait until it accepts connections."""
-        conf = self._write_config()
+        """Start the broker and wait until it accepts connections."""
+        if EMBEDDED:
+            if self.users or self.acl is not None or self.extra:
+                pytest.skip("needs mosquitto: the embedded broker has no passwords, ACL or TLS")
+            argv = embedded_argv(self.port)
+        else:
+            argv = [MOSQUITTO, "-c", str(self._write_config())]
         log = (self.workdir / "mosquitto.log").open("ab")
-        self.proc = await asyncio.create_subprocess_exec(
-            MOSQUITTO, "-c", str(conf), stdout=log, stderr=log
-        )
+        self.proc = await asyncio.create_subprocess_exec(*argv, stdout=log, stderr=log)
         log.close()
         for _ in range(250):
             if self.proc.returncode is not None:
@@ -163,13 +181,13 @@ class Collector:
 async def collector(
     port: int, topics: Sequence[str], *, username: str | None = None, password: str | None = None
 ) -> AsyncIterator[Collector]:
-    """A connected MQTT 5 subscriber on `topics`."""
+    """A connected subscriber on `topics` (MQTT 5 on mosquitto, 3.1.1 on the embedded one)."""
     async with aiomqtt.Client(
         "127.0.0.1",
         port,
         username=username,
         password=password,
-        protocol=aiomqtt.ProtocolVersion.V5,
+        protocol=PROTOCOL,
     ) as client:
         for t in topics:
             await client.subscribe(t, qos=1)

@@ -1,4 +1,4 @@
-"""Fixtures: a real mosquitto per test, and an MqttLink served by a fake Flight."""
+"""Fixtures: a real broker per test (tests/daemon/broker.py), an MqttLink served by a fake."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 
 from companiond.config import MqttConfig
 from companiond.mqtt import MqttLink
-from tests.daemon.broker import ACL, Broker, running_broker
+from tests.daemon.broker import ACL, MQTT_PROTOCOL, Broker, running_broker
 from tests.daemon.fakes import FakeFlight
 
 USERS = {
@@ -56,6 +56,7 @@ async def serve(
         "host": "127.0.0.1",
         "port": port,
         "vehicle_id": "t1",
+        "protocol": MQTT_PROTOCOL,
         "reconnect_min_s": 0.1,
         "reconnect_max_s": 0.5,
     }

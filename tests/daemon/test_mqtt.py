@@ -14,7 +14,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from companiond.mqtt import homeassistant_configs
-from tests.daemon.broker import REPO, Broker, collector
+from tests.daemon.broker import REPO, Broker, collector, needs_mosquitto
 from tests.daemon.conftest import USERS, serve
 
 P = "companiond/t1"
@@ -191,6 +191,7 @@ async def test_duplicate_id_is_answered_twice_and_run_once(broker: Broker) -> No
         assert served.link.stats.duplicates == 2
 
 
+@needs_mosquitto
 async def test_mqtt5_response_topic_and_correlation_data(broker: Broker) -> None:
     async with (
         serve(broker.port),
