@@ -19,7 +19,7 @@ import logging
 import signal
 import sys
 import time
-from collections.abc import Callable, Coroutine, Sequence
+from collections.abc import Coroutine, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -185,7 +185,13 @@ async def _operate_over_mqtt(
 
 
 async def fly_companiond(
-    opts: DemoOptions, sim: SimProcess, broker: BrokerInfo, mission: dict[str, Any], boat: Boat
+    opts: DemoOptions,
+    sim: SimProcess,
+    broker: BrokerInfo,
+    mission: dict[str, Any],
+    boat: Boat,
+    *,
+    interrupt: Interrupt,
 ) -> str:
     """Boat B: the daemon flies the survey it is sent over MQTT; HOLD and offline at the end."""
     from companiond.daemon import Daemon
@@ -193,6 +199,8 @@ async def fly_companiond(
     settings = demo_settings(opts, sim, broker)
     daemon = Daemon(settings)
     run_task = asyncio.create_task(daemon.run(), name="daemon")
+    await asyncio.sleep(0)  # the daemon takes the signals as it starts: take them back
+    interrupt.install()
     try:
 
         async def ready() -> None:
@@ -207,7 +215,10 @@ async def fly_companiond(
         end = await unless_daemon_ends(run_task, operate, "during the mission")
     finally:
         daemon.stop()  # HOLD, `offline`, recorder flushed
-        await asyncio.shield(run_task)
+        try:
+            await asyncio.shield(run_task)
+        finally:
+            interrupt.install()  # the daemon gave the signals back to their defaults
     boat.ended_t = time.time()
     boat.state = end
     return end
@@ -239,42 +250,57 @@ async def fly_autopilot(
     return end
 
 
-def _install_interrupt(task: asyncio.Task[Any]) -> Callable[[], None]:
-    """SIGINT/SIGTERM cancel `task` (whose finally blocks HOLD and stop); returns the undo."""
-    loop = asyncio.get_running_loop()
+@dataclass
+class Interrupt:
+    """SIGINT/SIGTERM cancel the demo's task, whose finally blocks HOLD both boats and stop.
 
-    def interrupt(name: str) -> None:
-        print(f"\ndemo: {name}: both boats to HOLD, stopping everything", flush=True)
-        task.cancel()
+    The daemon installs its own handlers when it starts and removes them when it stops:
+    `install()` again after each, so that Ctrl-C stops the whole demo, not the daemon alone.
+    """
 
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        with contextlib.suppress(NotImplementedError, RuntimeError):
-            loop.add_signal_handler(sig, interrupt, sig.name)
-            installed.append(sig)
+    task: asyncio.Task[Any]
+    fired: bool = False
 
-    def undo() -> None:
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+    def _interrupt(self, name: str) -> None:
+        if not self.fired:
+            self.fired = True
+            self.task.cancel()  # first: the message below may fail (a closed terminal or pipe)
+            with contextlib.suppress(OSError):
+                print(f"\ndemo: {name}: both boats to HOLD, stopping everything", flush=True)
 
-    return undo
+    def install(self) -> None:
+        """(Re)take SIGINT and SIGTERM."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self._interrupt, sig.name)
+
+    def remove(self) -> None:
+        """Give the signals back."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.remove_signal_handler(sig)
 
 
 async def run_demo(opts: DemoOptions) -> int:
     """Plan, fly both boats, score and report; 0 when both surveys completed."""
     task = asyncio.current_task()
     assert task is not None
-    undo = _install_interrupt(task)
+    interrupt = Interrupt(task)
+    interrupt.install()
     try:
-        return await _run(opts)
+        return await _run(opts, interrupt)
     except asyncio.CancelledError:
+        if not interrupt.fired:
+            raise
         print("demo: interrupted; every process it started has stopped", flush=True)
         return 130
     finally:
-        undo()
+        interrupt.remove()
 
 
-async def _run(opts: DemoOptions) -> int:
+async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
     from companiond.coverage.export import boat_lat_lon, mission_json, write_plan
     from companiond.coverage.plan import plan_lake
     from companiond.demo_display import Display
@@ -344,7 +370,9 @@ async def _run(opts: DemoOptions) -> int:
         shown = asyncio.create_task(display.run(), name="display")
         flights = [
             asyncio.create_task(fly_autopilot(sim_a, waypoints, opts.speed_m_s, auto)),
-            asyncio.create_task(fly_companiond(opts, sim_b, broker, mission, comp)),
+            asyncio.create_task(
+                fly_companiond(opts, sim_b, broker, mission, comp, interrupt=interrupt)
+            ),
         ]
         try:
             async with asyncio.timeout(timeout_s):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, TextIO
@@ -134,7 +135,13 @@ class Display:
 
     def draw(self) -> None:
         """Redraw in place on a terminal; print the lines otherwise."""
-        text = self.lines()
+        try:
+            self._write(self.lines())
+        except OSError:  # the terminal or pipe went away: the flight goes on regardless
+            self.stream = open(os.devnull, "w")  # noqa: SIM115 (kept for the demo's life)
+            self.tty = False
+
+    def _write(self, text: list[str]) -> None:
         if self.tty:
             if self._drawn:
                 self.stream.write(f"\x1b[{self._drawn}F")

@@ -94,7 +94,7 @@ def force_samples(logs: Path) -> list[dict[str, Any]]:
     for rec in read_records([logs]):
         force = rec.get("force")
         if rec.get("type") == "sample" and isinstance(force, dict):
-            out.append({"t": rec["t"], **force})
+            out.append({**force, "t": rec["t"]})  # the estimate's own t is monotonic
     return out
 
 

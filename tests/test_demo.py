@@ -55,6 +55,17 @@ def _demo(out: Path, *extra: str) -> subprocess.Popen[str]:
     )
 
 
+def _stop(proc: subprocess.Popen[str]) -> None:
+    """When a test fails early: Ctrl-C the demo, then kill it, so that nothing is left."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+
+
 def _descendants(proc: subprocess.Popen[str]) -> dict[int, float]:
     try:
         return {c.pid: c.create_time() for c in psutil.Process(proc.pid).children(recursive=True)}
@@ -140,16 +151,17 @@ def _finite_figures(summary: dict[str, dict[str, float]]) -> None:
             assert math.isfinite(value), f"{boat} {key} = {value}"
 
 
+@pytest.mark.timeout(DEMO_TIMEOUT_S + 60)
 def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None:
     out = tmp_path / "report"
     proc = _demo(out)
     seen: dict[int, float] = {}
-    deadline = time.monotonic() + DEMO_TIMEOUT_S
-    while proc.poll() is None and time.monotonic() < deadline:
-        seen.update(_descendants(proc))
-        time.sleep(0.5)
-    if proc.poll() is None:
-        proc.kill()
+    try:
+        while proc.poll() is None:
+            seen.update(_descendants(proc))
+            time.sleep(0.5)
+    finally:
+        _stop(proc)
     text = proc.communicate()[0]
     assert proc.returncode == 0, text[-3000:]
     assert "embedded MQTT broker on 127.0.0.1:" in text  # not mosquitto: it is off the PATH
@@ -166,13 +178,19 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     summary = json.loads((out / "summary.json").read_text())
     _finite_figures(summary)
     auto, comp = summary["autopilot alone"], summary["companiond"]
-    assert comp["max_xte_m"] < auto["max_xte_m"]
+    # companiond holds the plan closer than the autopilot alone. (It does not sweep more of the
+    # pond here: the autopilot's loops round missed waypoints sweep extra water, and it takes
+    # longer; swept_pct is reported, not compared.)
+    for key in ("max_xte_m", "mean_xte_m", "p95_xte_m"):
+        assert comp[key] < auto[key], key
+    assert comp["time_s"] < auto["time_s"]
     # Both ended holding, on their own truth logs.
     for sub in ("autopilot", "companiond"):
         last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
         assert last["mode"] == "HOLD"
 
 
+@pytest.mark.timeout(240)
 def test_ctrl_c_holds_both_boats_and_leaves_no_process(tmp_path: Path) -> None:
     out = tmp_path / "report"
     proc = _demo(out)
@@ -186,15 +204,14 @@ def test_ctrl_c_holds_both_boats_and_leaves_no_process(tmp_path: Path) -> None:
             if truth.exists():
                 flying[sub] = any(m in truth.read_text() for m in ('"MISSION"', '"OFFBOARD"'))
         time.sleep(0.5)
-    assert all(flying.values()), flying
-    time.sleep(3.0)  # well under way
-    seen.update(_descendants(proc))
-    proc.send_signal(signal.SIGINT)
     try:
+        assert all(flying.values()), flying
+        time.sleep(3.0)  # well under way
+        seen.update(_descendants(proc))
+        proc.send_signal(signal.SIGINT)
         text = proc.communicate(timeout=60)[0]
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
+    finally:
+        _stop(proc)
     assert proc.returncode == 130, text[-3000:]
     assert "both boats to HOLD" in text
     assert "Traceback" not in text
