@@ -30,6 +30,13 @@ MQTT_PROTOCOL = "3.1.1" if EMBEDDED else "5"  # for MqttConfig
 needs_mosquitto = pytest.mark.skipif(
     EMBEDDED, reason="needs mosquitto: the embedded broker (amqtt) speaks MQTT 3.1.1 only"
 )
+
+
+def embedded_differs(how: str) -> pytest.MarkDecorator:
+    """Skip on the embedded broker, where amqtt 0.12 behaves otherwise than mosquitto: `how`."""
+    return pytest.mark.skipif(EMBEDDED, reason=f"needs mosquitto: amqtt 0.12 {how}")
+
+
 MOSQUITTO_PASSWD = "/usr/bin/mosquitto_passwd"
 REPO = Path(__file__).resolve().parents[2]
 ACL = REPO / "systemd" / "mosquitto" / "companiond.acl"

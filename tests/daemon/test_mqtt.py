@@ -14,7 +14,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from companiond.mqtt import homeassistant_configs
-from tests.daemon.broker import REPO, Broker, collector, needs_mosquitto
+from tests.daemon.broker import REPO, Broker, collector, embedded_differs, needs_mosquitto
 from tests.daemon.conftest import USERS, serve
 
 P = "companiond/t1"
@@ -34,6 +34,7 @@ async def _command(client: aiomqtt.Client, body: dict[str, Any] | bytes, **kw: A
     await client.publish(f"{P}/cmd", payload, qos=1, **kw)
 
 
+@embedded_differs("delivers at the subscription's QoS, not the publication's")
 async def test_status_online_then_offline_on_stop_and_telemetry_at_rate(broker: Broker) -> None:
     async with collector(broker.port, [f"{P}/#"]) as sub:
         async with serve(broker.port, telemetry_hz=10.0) as served:
@@ -72,6 +73,7 @@ asyncio.run(main())
 """
 
 
+@embedded_differs("did not deliver the retained status this test waits for")
 async def test_last_will_says_offline_when_the_daemon_dies(broker: Broker) -> None:
     async with collector(broker.port, [f"{P}/status"]) as sub:
         child = await asyncio.create_subprocess_exec(
@@ -149,6 +151,7 @@ async def test_bad_commands_are_answered_with_errors_and_nothing_runs(broker: Br
         assert served.link.stats.rejected == len(BAD)
 
 
+@embedded_differs("does not flag retained commands as mosquitto does")
 async def test_retained_command_is_answered_and_never_run(broker: Broker) -> None:
     async with collector(broker.port, [f"{P}/cmd/result"]) as sub:
         # Left on the broker before the daemon starts: it arrives when the daemon subscribes.
