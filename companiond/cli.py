@@ -312,20 +312,27 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     from companiond.demo import DemoOptions, default_out_dir, run_demo
 
-    opts = DemoOptions(
-        out=args.out or default_out_dir(),
-        quick=args.quick,
-        mode=args.mode,
-        wind=args.wind,
-        wind_from=args.wind_from,
-        current=args.current,
-        current_to=args.current_to,
-        seed=args.seed,
-    )
+    try:
+        opts = DemoOptions(
+            out=args.out or default_out_dir(),
+            quick=args.quick,
+            mode=args.mode,
+            wind=args.wind,
+            wind_from=args.wind_from,
+            current=args.current,
+            current_to=args.current_to,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        print(f"demo: {exc}", file=sys.stderr)
+        return 2
     try:
         return asyncio.run(run_demo(opts))
     except KeyboardInterrupt:  # a second Ctrl-C while stopping
         return 130
+    except (RuntimeError, OSError) as exc:  # a process that would not start, a full disk
+        print(f"demo: {exc}", file=sys.stderr)
+        return 1
 
 
 def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

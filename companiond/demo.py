@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import signal
 import sys
 import time
@@ -80,6 +81,14 @@ class DemoOptions:
     current_to: float = 90.0
     seed: int = 1
     timeout_s: float | None = None  # default: three times the plan's duration, plus a minute
+
+    def __post_init__(self) -> None:
+        from companiond.sim.runner import SimOptions
+
+        SimOptions(wind_m_s=self.wind, current_m_s=self.current)  # the sim's own limits
+        for name, deg in (("--wind-from", self.wind_from), ("--current-to", self.current_to)):
+            if not math.isfinite(deg):
+                raise ValueError(f"{name} = {deg!r}: expected a direction in degrees")
 
     @property
     def pond(self) -> Pond:

@@ -133,6 +133,30 @@ def test_a_bad_broker_port_is_refused_with_a_message() -> None:
     assert "port must be 1-65535" in r.stderr
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--wind", "-5"], "wind_m_s = -5.0: expected a number in [0.0, 60.0]"),
+        (["--current", "9"], "current_m_s = 9.0: expected a number in [0.0, 5.0]"),
+        (["--wind-from", "nan"], "--wind-from = nan: expected a direction in degrees"),
+    ],
+)
+def test_bad_weather_is_refused_before_anything_starts(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "companiond", "demo", "--quick", "--out", str(tmp_path), *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert r.returncode == 2
+    assert f"demo: {message}" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "autopilot").exists()
+
+
 async def test_demo_gives_up_when_the_daemon_stops_first() -> None:
     import asyncio
 
