@@ -345,7 +345,11 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "Writes a report folder with index.html. Ctrl-C holds both boats and stops everything.",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/demo-…)")
-    p.add_argument("--quick", action="store_true", help="a small pond: about 1 minute (default 5)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small pond: about 3 minutes (the default pond: about 8)",
+    )
     p.add_argument("--mode", choices=["off", "reactive"], default="reactive")
     p.add_argument("--wind", type=float, default=7.0, help="mean wind, m/s")
     p.add_argument("--wind-from", type=float, default=45.0, help="where the wind blows from, °")
