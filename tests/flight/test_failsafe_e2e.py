@@ -358,3 +358,33 @@ async def test_a_silent_operator_makes_the_boat_keep_station_until_resumed(tmp_p
             assert flight.snapshot().mission_state == "running"
             await flight.abort()
     assert (snap.interrupted or "").startswith("operator_silent"), snap.interrupted
+
+
+async def test_shadow_mode_lets_px4_fly_and_records_what_it_would_send(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    options = {"current": 0.4, "current_to": 90.0, "uniform_current": True, "seed": 25}
+    async with (
+        sim_process(**options) as sim,
+        Flight(_settings(sim, logs, control={"mode": "reactive"})) as flight,
+    ):
+        await _until(
+            lambda: (f := flight.snapshot().force) is not None and f.current_valid,
+            15,
+            "a current estimate",
+        )
+        await flight.start_mission(flight.build_mission(_wps(*LINE)), "shadow")
+        await asyncio.sleep(4.0)
+        snap = flight.snapshot()
+        status = await sim.status()
+        with pytest.raises(MissionError, match="invalid_state"):
+            flight.set_control_mode("reactive")  # not while PX4 flies it
+        await flight.abort()
+        await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")
+    assert status["mode"] == "MISSION"
+    assert snap.mission_state == "running"
+    assert snap.control_mode_active == "shadow"
+    assert snap.shadow_setpoint is not None
+    assert flight.vehicle.last_setpoint is None  # nothing was ever sent
+    shadow = [r for r in _samples(logs) if r.get("shadow_setpoint") is not None]
+    assert len(shadow) > 20
+    assert all(r["setpoint"] is None for r in shadow)
