@@ -647,19 +647,22 @@ class Flight:
                 return {"station_keeping": False, "note": "PX4 HOLD (no station-keeping)"}
             if running:
                 self.loop.pause_mission("hold command")
-            else:
+            elif snap.flight_mode == "OFFBOARD":
                 self.loop.keep_station("hold command")
-                if snap.flight_mode != "OFFBOARD":
-                    await self.loop.settle()
-                    await v.wait_idle()
-                    try:
-                        async with self.loop.engaging():
-                            await v.send_setpoint(snap.lat, snap.lon, 0.0)
-                            await v.start_offboard()
-                    except VehicleError:
-                        self.loop.stop_commanding("OFFBOARD refused for station-keeping")
-                        await v.hold()
-                        raise
+            else:
+                await self.loop.settle()
+                await v.wait_idle()
+                try:
+                    # Keeping begins inside `engaging`: until PX4 shows OFFBOARD, its HOLD is
+                    # the expected one, not a pilot's.
+                    async with self.loop.engaging():
+                        self.loop.keep_station("hold command")
+                        await v.send_setpoint(snap.lat, snap.lon, 0.0)
+                        await v.start_offboard()
+                except VehicleError:
+                    self.loop.stop_commanding("OFFBOARD refused for station-keeping")
+                    await v.hold()
+                    raise
             self._persist()
             self._relay("mission", "holding: station-keeping")
             return {"station_keeping": True, "for_s": duration}

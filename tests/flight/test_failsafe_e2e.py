@@ -388,3 +388,25 @@ async def test_shadow_mode_lets_px4_fly_and_records_what_it_would_send(tmp_path:
     shadow = [r for r in _samples(logs) if r.get("shadow_setpoint") is not None]
     assert len(shadow) > 20
     assert all(r["setpoint"] is None for r in shadow)
+
+
+async def test_hold_on_an_idle_armed_boat_keeps_station_then_holds(tmp_path: Path) -> None:
+    options = {"current": 0.4, "current_to": 90.0, "uniform_current": True, "seed": 26}
+    async with (
+        sim_process(**options) as sim,
+        Flight(
+            _settings(sim, tmp_path / "logs", control={"mode": "reactive"},
+                      failsafe={"station_keep_s": 8.0})
+        ) as flight,
+    ):  # fmt: skip
+        await flight.vehicle.wait_healthy()
+        await flight.vehicle.arm()
+        done = await flight.hold()
+        assert done["station_keeping"] is True
+        await asyncio.sleep(4.0)
+        keeping = flight.snapshot().keeping
+        mode_keeping = (await sim.status())["mode"]
+        await _until(lambda: flight.vehicle.flight_mode == "HOLD", 15, "HOLD after keeping")
+    assert keeping is not None
+    assert keeping.reason == "hold command"
+    assert mode_keeping == "OFFBOARD"
