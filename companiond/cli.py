@@ -400,7 +400,9 @@ def _add_fly(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help='JSON: [[lat, lon], ...], [{"lat":…, "lon":…}, ...] or {"waypoints": […], '
         '"speed_m_s": 3}',
     )
-    p.add_argument("--mode", choices=["off", "reactive", "predictive", "shadow"], help="control mode")
+    p.add_argument(
+        "--mode", choices=["off", "reactive", "predictive", "shadow"], help="control mode"
+    )
     p.add_argument("--speed", type=float, help="cruise speed, m/s (default from config/file)")
     p.add_argument("--timeout", type=float, help="abort (and hold) after this many seconds")
     p.add_argument("--skip-m", type=float, default=0.0, help="skip N m after turns in the report")
