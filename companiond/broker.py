@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from companiond.aio import stop_process
+
 log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 15.0
@@ -85,19 +87,6 @@ async def wait_listening(proc: asyncio.subprocess.Process, port: int, what: str)
         with contextlib.suppress(OSError):
             await writer.wait_closed()
         return
-
-
-async def stop_process(proc: asyncio.subprocess.Process) -> None:
-    """SIGTERM, then SIGKILL after 5 s; reaped either way."""
-    if proc.returncode is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.terminate()
-        try:
-            await asyncio.wait_for(proc.wait(), 5.0)
-        except TimeoutError:
-            with contextlib.suppress(ProcessLookupError):
-                proc.kill()
-            await proc.wait()
 
 
 @contextlib.asynccontextmanager

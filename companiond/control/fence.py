@@ -62,11 +62,6 @@ class Fence:
     def _ll(self, x: float, y: float) -> tuple[float, float]:
         return self.origin.to_geodetic(y, x)
 
-    @property
-    def area_m2(self) -> float:
-        """The fenced area."""
-        return float(self._poly.area)
-
     def contains(self, lat: float, lon: float) -> bool:
         """True for a point inside or on the edge."""
         from shapely.geometry import Point

@@ -85,7 +85,6 @@ import asyncio
 import contextlib
 import json
 import os
-import signal
 import socket
 import sys
 import tempfile
@@ -93,6 +92,8 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from companiond.aio import stop_process
 
 STARTUP_TIMEOUT_S = 20.0
 CONTROL_TIMEOUT_S = 5.0
@@ -325,15 +326,7 @@ async def _read_banner(proc: asyncio.subprocess.Process) -> str:
 
 
 async def _stop(proc: asyncio.subprocess.Process) -> None:
-    if proc.returncode is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGTERM)
-        try:
-            await asyncio.wait_for(proc.wait(), 5.0)
-        except TimeoutError:
-            with contextlib.suppress(ProcessLookupError):
-                proc.kill()
-            await proc.wait()
+    await stop_process(proc)
     if proc.stdout is not None:
         with contextlib.suppress(Exception):
             await proc.stdout.read()
