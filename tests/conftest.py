@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -46,6 +47,20 @@ def _audit_setpoints(request: pytest.FixtureRequest) -> Iterator[None]:
         _totals["setpoints"] += audit.setpoints
         _totals["unsafe"] += len(audit.problems)
         assert not audit.problems, f"unsafe setpoints in {d}: " + "; ".join(audit.problems[:5])
+
+
+@pytest.fixture(autouse=True)
+def _drop_test_log_handlers() -> Iterator[None]:
+    """A CLI test's `logging.basicConfig(force=True)` binds the root logger to that test's
+    captured stderr, which pytest closes after it: later tests then print "Logging error"."""
+    root = logging.getLogger()
+    before = set(root.handlers)
+    level = root.level
+    yield
+    for h in list(root.handlers):
+        if h not in before and type(h) is logging.StreamHandler:
+            root.removeHandler(h)
+    root.setLevel(level)
 
 
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
