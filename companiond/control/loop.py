@@ -72,6 +72,9 @@ STATS_WINDOW = 6000
 # bench/tracking.py: 1.0 s overshot 45° turns by ~2 m, 1.5-2.0 s did not). 0 disables.
 TURN_RADIUS_M = 6.0
 TURN_LAG_S = 1.5
+# PX4 accepts its last waypoint at NAV_ACC_RAD and then brakes: in shadow mode a HOLD this
+# many of our acceptance radii from the end is PX4 finishing, not a pilot.
+SHADOW_END_FACTOR = 2.0
 # How often a repeated problem is logged again (s).
 LOG_REPEAT_S = 10.0
 HOLD_RETRY_MIN_S = 0.5  # a HOLD that failed (link down, PX4 busy) is retried, backing off
@@ -885,6 +888,24 @@ class ControlLoop:
         # (OFFBOARD with nothing commanded is HOLD).
         f.ended.set()
 
+    def _shadow_end(self, f: _Flying, progress: MissionProgress, mode: str | None) -> None:
+        """PX4 holds once it has flown its own mission: near the last waypoint that is the
+        end of the mission, not a pilot (shadow mode only)."""
+        m = f.mission
+        if (
+            f.expected_mode == "MISSION"
+            and mode == "HOLD"
+            and m.state is MissionState.RUNNING
+            and progress.final_leg
+            and progress.distance_to_end_m <= SHADOW_END_FACTOR * m.acceptance_radius_m
+        ):
+            log.info(
+                "mission %s: PX4 ended its mission %.1f m from the last waypoint",
+                f.mission_id,
+                progress.distance_to_end_m,
+            )
+            m.advance_leg()
+
     def _refuse(self, f: _Flying | None, why: str) -> None:
         self._refused += 1
         log.error("setpoint refused (%s): holding", why)
@@ -1014,6 +1035,8 @@ class ControlLoop:
                         self._emit("mission", f"leg {progress.leg}")
                 if m.state is MissionState.RUNNING:
                     f.track.add(t_unix, *pos, leg=progress.leg, a=progress.a, b=progress.b)
+        if f is not None and progress is not None and snap is not None:
+            self._shadow_end(f, progress, snap.flight_mode)
         if f is not None and f.mission.finished:
             self._finish(f, snap)
             f = None

@@ -338,3 +338,31 @@ async def test_a_non_finite_position_never_becomes_a_setpoint() -> None:
     assert len(veh.sent) == sent
     assert _state(m) is MissionState.PAUSED
     assert "position_stale" in (loop.status().interrupted or "")
+
+
+async def _shadow_until_hold(at_n: float) -> tuple[Mission, ControlLoop]:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    veh.flight_mode = "MISSION"
+    loop = _loop(ft, veh)
+    m = _mission((0, 0), (50, 0))
+    async with running(loop):
+        loop.attach(m, "m", px4_flies=True)
+        await ticks(loop, 3)
+        veh.n = at_n  # PX4 flew the line itself, then held
+        veh.flight_mode = "HOLD"
+        await ticks(loop, 3)
+    assert veh.sent == []  # shadow mode sends nothing, whatever happens
+    return m, loop
+
+
+async def test_shadow_px4_holding_at_the_last_waypoint_ends_the_mission_done() -> None:
+    m, loop = await _shadow_until_hold(46.0)  # 4 m short: outside our 3 m, PX4 stopped
+    assert _state(m) is MissionState.DONE
+    assert loop.status().interrupted is None
+
+
+async def test_shadow_px4_holding_mid_leg_is_a_pilot_not_the_end() -> None:
+    m, loop = await _shadow_until_hold(20.0)
+    assert _state(m) is MissionState.PAUSED
+    assert "HOLD" in (loop.status().interrupted or "")
