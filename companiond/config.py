@@ -149,6 +149,64 @@ class ControlConfig(_Section):
         return self
 
 
+class AdaptiveConfig(_Section):
+    """Online adaptation of the effect model (companiond/control/adaptive.py).
+
+    A bounded correction on top of the trained (or default) model, learnt from the drift
+    across the heading the boat shows on steady legs; it flies only while it predicts
+    better than the model it corrects.
+    """
+
+    enabled: bool = True
+    # Memory of the estimate, in accepted one-window observations.
+    memory_windows: float = Field(default=120.0, ge=2, le=100_000, allow_inf_nan=False)
+    window_s: float = Field(default=1.0, gt=0, le=30, allow_inf_nan=False)
+    # How many windows' worth of evidence the prior (no correction) weighs.
+    prior_windows: PositiveFloat = 5.0
+    # The trust region around the base model: a drift bias (m/s), a gain on the current,
+    # and a change of the leeway coefficient (× wind).
+    max_bias_m_s: float = Field(default=0.3, gt=0, le=2.0, allow_inf_nan=False)
+    max_current_gain: float = Field(default=0.3, gt=0, le=1.0, allow_inf_nan=False)
+    max_leeway: float = Field(default=0.03, gt=0, le=0.2, allow_inf_nan=False)
+    # Innovation gates: robust sigmas, an absolute ceiling (m/s), the sigma's floor.
+    gate_k: PositiveFloat = 4.0
+    max_innovation_m_s: PositiveFloat = 0.5
+    sigma_floor_m_s: PositiveFloat = 0.03
+    # Consecutive refused windows after which the correction is reset to none.
+    reset_after: int = Field(default=15, ge=1)
+    # A steady window: yaw rate below (rad/s), speed over ground above (m/s), and the
+    # current estimate moving less than this over the window (m/s).
+    max_yaw_rate_rad_s: PositiveFloat = 0.05
+    min_speed_m_s: PositiveFloat = 0.8
+    max_force_change_m_s: PositiveFloat = 0.05
+    # Accepted windows before the correction may fly, and by how much (a fraction) its
+    # running squared error over the last `compare_windows` must be below the base model's.
+    min_updates: int = Field(default=20, ge=0)
+    compare_windows: float = Field(default=10.0, ge=1, le=10_000, allow_inf_nan=False)
+    use_margin: float = Field(default=0.1, ge=0.0, lt=1.0, allow_inf_nan=False)
+
+
+class AutopilotConfig(_Section):
+    """What guidance assumes of the autopilot's own tuning (companiond/control/tuning.py).
+
+    Where PX4 has a parameter for it, the value is read from the vehicle on connect and
+    flies; these are the fallback when it does not answer, and a difference beyond
+    `mismatch_tolerance` is reported in the log and the state.
+    """
+
+    read_params: bool = True
+    param_timeout_s: float = Field(default=5.0, gt=0, le=60, allow_inf_nan=False)
+    # RO_DECEL_LIM: the deceleration PX4 plans towards a position target (m/s²).
+    decel_m_s2: PositiveFloat = 0.4
+    # RO_YAW_RATE_LIM (deg/s): the turn radius guidance anticipates is cruise speed over it.
+    yaw_rate_max_deg_s: float = Field(default=28.65, gt=0, le=720, allow_inf_nan=False)
+    # No PX4 parameter: added to the braking distance (m), and the helm's lag in a turn (s).
+    brake_margin_m: NonNegFloat = 1.5
+    turn_lag_s: NonNegFloat = 1.5
+    # A relative difference between this file and the vehicle above which it is reported.
+    mismatch_tolerance: float = Field(default=0.1, gt=0, le=10, allow_inf_nan=False)
+
+
 class MissionConfig(_Section):
     """What a mission may be."""
 
@@ -248,6 +306,8 @@ class Settings(BaseSettings):
     mission: MissionConfig = Field(default_factory=MissionConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
     failsafe: FailsafeConfig = Field(default_factory=FailsafeConfig)
+    adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
+    autopilot: AutopilotConfig = Field(default_factory=AutopilotConfig)
 
     @property
     def mission_state_file(self) -> Path:

@@ -34,22 +34,18 @@ from typing import Any, Self
 
 from companiond import geo
 from companiond.config import CONTROL_MODES, ControlMode, Settings
+from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel, EffectModelError
 from companiond.control.failsafe import PILOT_MODES, Decision
 from companiond.control.fence import Fence, build_fence
 from companiond.control.forces import ForceEstimate, ForceEstimator, ForceParams
 from companiond.control.guidance import GuidanceParams
-from companiond.control.loop import (
-    TURN_LAG_S,
-    TURN_RADIUS_M,
-    ControlLoop,
-    KeepInfo,
-    LoopStats,
-)
+from companiond.control.loop import ControlLoop, KeepInfo, LoopStats
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
 from companiond.control.predictive import PredictiveCorrector
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.steering import SetpointInfo
+from companiond.control.tuning import PX4_PARAMS, Tuning, resolve_tuning
 from companiond.evaluate import Evaluation
 from companiond.missionstate import MissionStore
 from companiond.recorder import Recorder, RecorderStats
@@ -65,13 +61,15 @@ _ids = itertools.count(1)
 
 
 def guidance_params(settings: Settings, **overrides: Any) -> GuidanceParams:
-    """Guidance parameters from the `[control]` section, with keyword overrides."""
+    """Guidance parameters from `[control]` and `[autopilot]`, with keyword overrides."""
     c = settings.control
     base: dict[str, Any] = {
         "lookahead_m": c.lookahead_m,
         "max_offset_m": c.max_offset_m,
         "min_speed_m_s": c.min_speed_m_s,
         "max_speed_m_s": c.max_speed_m_s,
+        "autopilot_decel_m_s2": settings.autopilot.decel_m_s2,
+        "brake_margin_m": settings.autopilot.brake_margin_m,
     }
     base.update(overrides)
     return GuidanceParams(**base)
@@ -111,6 +109,7 @@ class FlightSnapshot:
     drift_alarm: bool = False
     resumable: dict[str, Any] | None = None  # a mission a restarted daemon may resume
     shadow_setpoint: SetpointInfo | None = None
+    tuning: Tuning | None = None  # the autopilot constants guidance flies with
 
     def failsafe_dict(self) -> dict[str, Any]:
         """The safety part: the active failsafe, station-keeping, HOLD and the drift."""
@@ -189,10 +188,20 @@ class FlightSnapshot:
                 if self.shadow_setpoint is None
                 else {"lat": self.shadow_setpoint.lat, "lon": self.shadow_setpoint.lon}
             ),
+            "autopilot_tuning": None if self.tuning is None else self.tuning.as_dict(),
         }
 
 
 def _load_model(settings: Settings) -> tuple[EffectModel, str | None]:
+    """The configured model (or the default), wrapped in the online adaptation when on."""
+    base, error = _load_base_model(settings)
+    a = settings.adaptive
+    if not a.enabled:
+        return base, error
+    return AdaptiveEffectModel(base, AdaptiveParams(**a.model_dump())), error
+
+
+def _load_base_model(settings: Settings) -> tuple[EffectModel, str | None]:
     path = settings.control.effect_model
     if path is None:
         return DefaultEffectModel(), None
@@ -207,7 +216,13 @@ def _load_model(settings: Settings) -> tuple[EffectModel, str | None]:
 
 
 class Flight:
-    """Supervises Vehicle + SensorHub + force estimate + Recorder + ControlLoop."""
+    """Supervises Vehicle + SensorHub + force estimate + Recorder + ControlLoop.
+
+    `effect_model` given flies as it is (no adaptation wrapped around it); by default the
+    configured model flies inside the online adaptation (`[adaptive]`). The autopilot
+    constants come from `[autopilot]` until the vehicle's parameters are read (just after
+    connecting, beside the start); `turn_radius_m` / `turn_lag_s` given override both.
+    """
 
     def __init__(
         self,
@@ -217,11 +232,13 @@ class Flight:
         guidance: GuidanceParams | None = None,
         vehicle: Vehicle | None = None,
         hub: SensorHub | None = None,
-        turn_radius_m: float = TURN_RADIUS_M,
-        turn_lag_s: float = TURN_LAG_S,
+        turn_radius_m: float | None = None,
+        turn_lag_s: float | None = None,
     ) -> None:
         self.settings = settings
         c = settings.control
+        self.tuning = resolve_tuning(settings.autopilot, c.cruise_speed_m_s)
+        self._turn_override = (turn_radius_m, turn_lag_s)
         if effect_model is not None:
             self._model, self._model_error = effect_model, None
         else:
@@ -268,8 +285,8 @@ class Flight:
             recorder=self.recorder,
             failsafe=settings.failsafe,
             fence=self.fence,
-            turn_radius_m=turn_radius_m,
-            turn_lag_s=turn_lag_s,
+            turn_radius_m=self.tuning.turn_radius_m if turn_radius_m is None else turn_radius_m,
+            turn_lag_s=self.tuning.turn_lag_s if turn_lag_s is None else turn_lag_s,
         )
         self._lock = asyncio.Lock()
         self._stack: contextlib.AsyncExitStack | None = None
@@ -314,6 +331,8 @@ class Flight:
             self._tasks.append(tg.create_task(self.loop.run(), name="flight loop"))
             if self.fence is not None and self.settings.failsafe.upload_fence:
                 self._tasks.append(tg.create_task(self._upload_fence(), name="flight fence"))
+            if self.settings.autopilot.read_params:
+                self._tasks.append(tg.create_task(self._read_tuning(), name="flight tuning"))
         except BaseException:
             await stack.aclose()
             raise
@@ -344,6 +363,39 @@ class Flight:
             await stack.__aexit__(None, None, None)
             return None
         return await stack.__aexit__(exc_type, exc, tb)
+
+    async def _read_tuning(self) -> None:
+        """Read PX4's tuning parameters and fly with them; on silence, keep the config's."""
+        a = self.settings.autopilot
+        try:
+            reading = await self.vehicle.read_params(PX4_PARAMS, timeout_s=a.param_timeout_s)
+            self.tuning = resolve_tuning(
+                a, self.settings.control.cruise_speed_m_s, reading.values, reading.errors
+            )
+        except Exception:
+            # The config's constants fly already; a failure here must not stop the flight.
+            log.exception("reading the autopilot's parameters failed: flying the config's")
+            return
+        self.apply_tuning(self.tuning)
+        for m in self.tuning.mismatches:
+            self._relay("tuning", m)
+        log.info(
+            "autopilot tuning: decel %.2f m/s² (%s), turn radius %.1f m (%s)",
+            self.tuning.decel_m_s2,
+            self.tuning.sources["decel_m_s2"],
+            self.loop.turn_radius_m,
+            self.tuning.sources["turn_radius_m"],
+        )
+
+    def apply_tuning(self, tuning: Tuning) -> None:
+        """Fly with `tuning` from the next tick (the turn overrides given still win)."""
+        radius, lag = self._turn_override
+        self.loop.set_tuning(
+            decel_m_s2=tuning.decel_m_s2,
+            brake_margin_m=tuning.brake_margin_m,
+            turn_radius_m=tuning.turn_radius_m if radius is None else radius,
+            turn_lag_s=tuning.turn_lag_s if lag is None else lag,
+        )
 
     async def _upload_fence(self) -> None:
         """Give PX4 the fence as its own second line; the daemon's own fence works without."""
@@ -818,6 +870,7 @@ class Flight:
             drift_alarm=st.drift_alarm,
             resumable=self.resumable,
             shadow_setpoint=st.shadow_setpoint,
+            tuning=self.tuning,
         )
 
 

@@ -457,6 +457,11 @@ def _num(v: Any) -> float | None:
 
 
 TRAINING_MODES: frozenset[str] = frozenset({"OFFBOARD", "MISSION"})
+# The control modes whose samples show the forces' effect uncorrected: `off` (plain
+# waypoints) and `shadow` (PX4 flies its own mission; companiond sends nothing). A sample
+# flown with a correction (reactive, predictive) has the correction in its drift, and one
+# with no control mode recorded cannot be told apart: both are skipped.
+TRAINING_CONTROL_MODES: frozenset[str] = frozenset({"off", "shadow"})
 # A water-speed reading older than this does not describe the sample's motion (s).
 MAX_WATER_AGE_S = 2.0
 # A heading further than this from the leg's bearing is a turn, not a crab (rad): the drift
@@ -482,6 +487,8 @@ def training_row(sample: Mapping[str, Any], *, min_sog_m_s: float = 0.5) -> Trai
     mode = sample.get("flight_mode")
     if not isinstance(mode, str) or mode.upper() not in TRAINING_MODES:
         return "not_offboard_or_mission"
+    if sample.get("control_mode") not in TRAINING_CONTROL_MODES:
+        return "not_control_off"
     force = sample.get("force")
     if not isinstance(force, Mapping):
         return "no_force"

@@ -44,7 +44,7 @@ import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -72,6 +72,10 @@ STATS_WINDOW = 6000
 # bench/tracking.py: 1.0 s overshot 45° turns by ~2 m, 1.5-2.0 s did not). 0 disables.
 TURN_RADIUS_M = 6.0
 TURN_LAG_S = 1.5
+# The effect model's online adaptation learns only on steady legs: this far past a leg's
+# start (the turn and its transient), and this close to the line (m).
+STEADY_AFTER_M = 15.0
+STEADY_XTE_M = 3.0
 # How often a repeated problem is logged again (s).
 LOG_REPEAT_S = 10.0
 HOLD_RETRY_MIN_S = 0.5  # a HOLD that failed (link down, PX4 busy) is retried, backing off
@@ -447,6 +451,17 @@ class ControlLoop:
             self.steer.mode = mode
             if self._flying is not None:
                 self._flying.slip.reset()
+
+    def set_tuning(
+        self, *, decel_m_s2: float, brake_margin_m: float, turn_radius_m: float, turn_lag_s: float
+    ) -> None:
+        """The autopilot constants guidance shares with PX4 (`control.tuning`), live."""
+        self.guidance = replace(
+            self.guidance, autopilot_decel_m_s2=decel_m_s2, brake_margin_m=brake_margin_m
+        )
+        self.steer.guidance = self.guidance
+        self.turn_radius_m = self.steer.turn_radius_m = turn_radius_m
+        self.turn_lag_s = self.steer.turn_lag_s = turn_lag_s
 
     def on_event(self, cb: EventCallback) -> None:
         """Call ``cb(kind, text)`` for fallback/mode/mission/refused/interrupted/failsafe/
@@ -1014,6 +1029,8 @@ class ControlLoop:
                         self._emit("mission", f"leg {progress.leg}")
                 if m.state is MissionState.RUNNING:
                     f.track.add(t_unix, *pos, leg=progress.leg, a=progress.a, b=progress.b)
+        if f is not None and progress is not None and snap is not None:
+            self._observe(f, progress, snap, mono)
         if f is not None and f.mission.finished:
             self._finish(f, snap)
             f = None
@@ -1075,6 +1092,24 @@ class ControlLoop:
                 cb()
             except Exception:
                 log.exception("tick callback %r failed", cb)
+
+    def _observe(self, f: _Flying, p: MissionProgress, snap: VehicleState, mono: float) -> None:
+        """Show the effect model's online adaptation the drift of this tick."""
+        if self.reactive is None:
+            return
+        m = f.mission
+        steady = (
+            m.state is MissionState.RUNNING
+            and snap.flight_mode == f.expected_mode
+            and self._keep is None
+            and p.along_m >= STEADY_AFTER_M
+            and abs(p.xte_m) <= STEADY_XTE_M
+            and not self.steer.turning_early(m, p)
+        )
+        try:
+            self.reactive.observe(snap, m.speed_m_s, steady=steady, now=mono)
+        except Exception:
+            self._log_every("adapt", "effect model adaptation failed", logging.ERROR)
 
     def _force_dict(self) -> dict[str, Any] | None:
         if self.reactive is None:

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from companiond.control.adaptive import AdaptiveEffectModel
 from companiond.control.effect import DefaultEffectModel, EffectModel, EffectModelError
 from companiond.control.forces import ForceEstimate, ForceEstimator
 from companiond.sensors.readings import Reading, WaterSpeed, Wind
@@ -96,6 +97,23 @@ class ReactiveCorrector:
             self.accepted += 1
         else:
             self.refused += 1
+
+    def observe(
+        self, state: VehicleState, speed_cmd: float, *, steady: bool, now: float | None = None
+    ) -> bool:
+        """Show an adaptive effect model the boat's motion this tick; True when it learnt."""
+        if not isinstance(self.model, AdaptiveEffectModel):
+            return False
+        t = self._clock() if now is None else now
+        return self.model.observe(
+            t,
+            self.estimate(t),
+            speed_cmd=speed_cmd,
+            v_north=state.v_north_m_s,
+            v_east=state.v_east_m_s,
+            heading_rad=state.heading_rad,
+            steady=steady and state.connected,
+        )
 
     def estimate(self, now: float | None = None) -> ForceEstimate:
         """The force estimate at monotonic `now` (default: the clock)."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from companiond import geo
 from companiond.sim.physics import Actuation, HullParams, clamp, steady_thrust
@@ -98,6 +98,34 @@ class AutopilotParams:
     crawl_speed: float = 0.4  # m/s, while turning toward a target abeam or behind
     offboard_entry_s: float = 0.5  # a setpoint this recent is needed to enter OFFBOARD
     offboard_loss_s: float = 1.0  # COM_OF_LOSS_T
+
+
+# The PX4 parameters the sim answers over MAVLink's PARAM protocol (PX4 rover, v1.16+
+# names): name -> (AutopilotParams field, PX4 unit per sim unit). RO_YAW_RATE_LIM is in
+# deg/s on PX4, rad/s here.
+PX4_PARAMS: dict[str, tuple[str, float]] = {
+    "RO_DECEL_LIM": ("decel", 1.0),
+    "RO_YAW_RATE_LIM": ("yaw_rate_max", 180.0 / math.pi),
+    "NAV_ACC_RAD": ("nav_acc_rad", 1.0),
+    "PP_LOOKAHD_GAIN": ("lookahead_gain", 1.0),
+    "PP_LOOKAHD_MIN": ("lookahead_min", 1.0),
+    "PP_LOOKAHD_MAX": ("lookahead_max", 1.0),
+    "COM_OF_LOSS_T": ("offboard_loss_s", 1.0),
+}
+
+
+def px4_param_values(params: AutopilotParams) -> dict[str, float]:
+    """The sim's tuning under PX4's parameter names and units."""
+    return {name: getattr(params, f) * k for name, (f, k) in PX4_PARAMS.items()}
+
+
+def with_px4_param(params: AutopilotParams, name: str, value: float) -> AutopilotParams:
+    """`params` with one PX4 parameter set; KeyError for an unknown name, ValueError for a
+    value that is not a finite positive number."""
+    field_name, k = PX4_PARAMS[name]
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} = {value!r}: expected a finite positive number")
+    return replace(params, **{field_name: value / k})
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,7 +25,16 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from companiond import geo
-from companiond.sim.autopilot import NAV_POSITION_COMMANDS, MissionItem, Mode, Nav, Result
+from companiond.sim.autopilot import (
+    NAV_POSITION_COMMANDS,
+    PX4_PARAMS,
+    MissionItem,
+    Mode,
+    Nav,
+    Result,
+    px4_param_values,
+    with_px4_param,
+)
 from companiond.sim.faults import Battery, Radio, Refusals
 from companiond.sim.fence import FENCE_COMMANDS, Fence
 from companiond.sim.throttle import ThrottledLog
@@ -475,9 +484,63 @@ class MavlinkEndpoint:
             "MISSION_REQUEST": self._mission_request_int,
             "MISSION_CLEAR_ALL": self._mission_clear_all,
             "MISSION_SET_CURRENT": self._mission_set_current,
+            "PARAM_REQUEST_LIST": self._param_request_list,
+            "PARAM_REQUEST_READ": self._param_request_read,
+            "PARAM_SET": self._param_set,
         }.get(kind)
         if handler is not None:
             handler(msg, now)
+
+    # -- the parameter protocol (PARAM_REQUEST_LIST / _READ / PARAM_SET -> PARAM_VALUE) ---
+
+    def _param_value(self, name: str) -> None:
+        values = px4_param_values(self.world.autopilot.params)
+        names = list(PX4_PARAMS)
+        self.conn.mav.param_value_send(
+            name.encode(),
+            float(values[name]),
+            mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(names),
+            names.index(name),
+        )
+
+    def _param_request_list(self, msg: Any, now: float) -> None:
+        for name in PX4_PARAMS:
+            self._param_value(name)
+
+    def _param_name(self, msg: Any) -> str | None:
+        """The parameter a READ or SET names, by id or index; None (logged) when unknown."""
+        raw = msg.param_id
+        name = (raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)).rstrip("\0")
+        index = getattr(msg, "param_index", -1)
+        names = list(PX4_PARAMS)
+        if index >= 0 and not name:
+            name = names[index] if index < len(names) else ""
+        if name not in PX4_PARAMS:
+            # PX4 stays silent on a name it does not have; the client times out.
+            warn.warning("param", "parameter %r (index %d) unknown: not answered", name, index)
+            self.rejected += 1
+            return None
+        return name
+
+    def _param_request_read(self, msg: Any, now: float) -> None:
+        name = self._param_name(msg)
+        if name is not None:
+            self._param_value(name)
+
+    def _param_set(self, msg: Any, now: float) -> None:
+        name = self._param_name(msg)
+        if name is None:
+            return
+        ap = self.world.autopilot
+        try:
+            ap.params = with_px4_param(ap.params, name, float(msg.param_value))
+            log.info("parameter %s set to %g", name, msg.param_value)
+        except ValueError as exc:
+            warn.warning("param_set", "PARAM_SET refused: %s", exc)
+            self.rejected += 1
+        # PX4 answers a SET with the value it now holds, changed or not.
+        self._param_value(name)
 
     def _ack(self, msg: Any, command: int, result: int) -> None:
         self.conn.mav.command_ack_send(

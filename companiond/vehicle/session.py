@@ -55,6 +55,7 @@ from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vecto
 from companiond.state import VehicleState
 from companiond.vehicle.errors import VehicleError
 from companiond.vehicle.mavsdk_logs import route_mavsdk_logs
+from companiond.vehicle.params import ParamReading, read_float_params
 from companiond.vehicle.px4_mission import mission_items
 from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validate_setpoint
 from companiond.vehicle.telemetry import TelemetryCache, run_stream
@@ -530,6 +531,15 @@ class Vehicle:
         except MavsdkError as exc:
             raise VehicleError(f"PX4 refused the geofence: {exc}") from exc
         log.info("geofence of %d vertices uploaded to PX4", len(vertices))
+
+    async def read_params(self, names: Sequence[str], *, timeout_s: float = 5.0) -> ParamReading:
+        """PX4 float parameters by name, within `timeout_s`; what was not read says why."""
+        if self._system is None:
+            return ParamReading({}, dict.fromkeys(names, "not connected"))
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        plugin = ParamAsync(self._system)
+        return await read_float_params(plugin, names, timeout_s=timeout_s, run=self._mav)
 
     async def wait_idle(self, timeout_s: float = INFLIGHT_WAIT_S) -> None:
         """Wait until no MAVSDK call is in flight (a HOLD still on its way, say)."""
