@@ -186,6 +186,7 @@ def fly_leg(
             samples.append(
                 {
                     "flight_mode": "OFFBOARD",
+                    "control_mode": "off" if mode in ("waypoint", "floor") else "reactive",
                     "vn": nav.vn,
                     "ve": nav.ve,
                     "heading_rad": nav.psi,

@@ -19,7 +19,6 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True, slots=True)
 class ParamReading:
     """What the vehicle answered: values by name, and why each other name has none."""

@@ -449,3 +449,16 @@ def test_train_cli_warns_when_the_fit_does_not_beat_the_default(
     out = tmp_path / "m.skops"
     assert main(["train", "effect", str(tmp_path / "logs"), "-o", str(out)]) == 0
     assert "does not beat the default model" in capsys.readouterr().err
+
+
+def test_training_keeps_only_control_off_samples() -> None:
+    samples = [
+        sample(),
+        {**sample(), "control_mode": "shadow"},  # PX4 flies its own mission: uncorrected
+        {**sample(), "control_mode": "reactive"},
+        {**sample(), "control_mode": "predictive"},
+        {k: v for k, v in sample().items() if k != "control_mode"},  # cannot be told apart
+    ]
+    ts = training_set_from_samples(samples)
+    assert ts.n_samples == 2
+    assert ts.skipped == {"not_control_off": 3}
