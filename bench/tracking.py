@@ -27,6 +27,13 @@ Where the current changes along the legs (``~``: the sim's steady field, ±60 % 
                  yaw too much to train on: most samples are refused as turning)
   (g) reactive~  as (c), in that field
   (h) predictive~ as (e), with a force map trained on (s)'s log
+The hard-weather case (--hard, issue 12): a 1.0 m/s current that varies across the water
+(±30 % of speed, ±20° of set), 10 m/s wind with 50 % gusts, beside the paper's, in the
+same run, and a second calm-water floor flown by reactive itself:
+  (r) reactive-calm  reactive in calm water: the floor of the daemon's own guidance
+  (A) mission!   (B) off!   (C) reactive!   (D) trained! (on (B)'s log)   as (a)-(d)
+Ratios are printed against both floors, (f) and (r); the targets use (f), the autopilot
+alone in calm water, as issue 6's did.
 
 Run:  .venv/bin/python bench/tracking.py [--quick] [--seed N] [--jobs N]
                  [--guidance lookahead_m=12 --guidance slip_gain_per_s=0.05 ...]
@@ -78,6 +85,22 @@ MODES: dict[str, str] = {
     "s": "survey~",
     "g": "reactive~",
     "h": "predictive~",
+    "r": "reactive-calm",
+    "A": "mission!",
+    "B": "off!",
+    "C": "reactive!",
+    "D": "trained!",
+}
+HARD_MODES = ("r", "A", "B", "C", "D")
+# The hard weather: twice the paper's current, varying across the water, and a gusty gale.
+HARD = {
+    "wind": 10.0,
+    "wind_from": 45.0,
+    "gust": 0.5,
+    "current": 1.0,
+    "current_to": 225.0,
+    "current_variation": 0.3,
+    "current_turn": 20.0,
 }
 # The along-leg varying current of (s), (g), (h): the sim's own field, made strong and steady.
 VARYING = {
@@ -355,26 +378,77 @@ async def _phase2(
     base: Path,
     sem: asyncio.Semaphore,
     pts: list[tuple[float, float]],
+    *,
+    key: str = "d",
+    on: str = "b",
 ) -> None:
-    """Train the effect model on (b)'s log, then fly (d) with it."""
+    """Train the effect model on (on)'s log, then fly (key) with it."""
     from companiond.control.effect import train_from_logs
 
-    print("phase 2: train on (b)'s log, then (d)", flush=True)
-    model_path = base / "effect.skops"
+    print(f"phase 2: train on ({on})'s log, then ({key})", flush=True)
+    model_path = base / f"effect-{on}.skops"
     try:
         _, fit, _ = await asyncio.to_thread(
             train_from_logs,
-            [base / "b" / "logs"],
+            [base / on / "logs"],
             model_path,
-            progress=lambda m: print(f"  train: {m}"),
+            progress=lambda m: print(f"  train ({on}): {m}"),
         )
     except Exception as exc:
-        runs["d"].error = f"training failed: {exc}"
+        runs[key].error = f"training failed: {exc}"
         return
-    print(f"  train: {json.dumps(fit.as_dict(), default=str)[:400]}")
-    await run_worker(runs["d"], {**job, "model": str(model_path)}, sem)
-    if runs["d"].result is not None:
-        runs["d"].evaluation = score(runs["d"].result or {}, pts)
+    print(f"  train ({on}): {json.dumps(fit.as_dict(), default=str)[:400]}")
+    await run_worker(runs[key], {**job, "model": str(model_path)}, sem)
+    if runs[key].result is not None:
+        runs[key].evaluation = score(runs[key].result or {}, pts)
+
+
+def report_hard(runs: dict[str, Run]) -> bool:
+    """The issue-12 targets: both weathers against both calm floors, same seed, same run."""
+
+    def ev(k: str) -> Evaluation | None:
+        r = runs.get(k)
+        return r.evaluation if r is not None else None
+
+    def mx(k: str) -> float:
+        e = ev(k)
+        return e.overall.max_abs_xte_m if e is not None else math.nan
+
+    print("\nhard weather (issue 12): max / floor, (f) autopilot calm and (r) reactive calm")
+    print(f"{'mode':<16} {'max m':>7} {'>1 m':>6} {'max/f':>6} {'max/r':>6} {'max/A':>6}")
+    for k in ("a", "b", "c", "d", "A", "B", "C", "D"):
+        e = ev(k)
+        if e is None:
+            continue
+        o = e.overall
+        print(
+            f"({k}) {runs[k].name:<12} {_fmt(o.max_abs_xte_m):>7} "
+            f"{_fmt(100 * o.frac_over, '.1f'):>5}% {_fmt(o.max_abs_xte_m / mx('f')):>6} "
+            f"{_fmt(o.max_abs_xte_m / mx('r')):>6} {_fmt(o.max_abs_xte_m / mx('A')):>6}"
+        )
+    for k in ("c", "C", "r"):
+        loop = ((runs[k].result if k in runs else None) or {}).get("loop") or {}
+        adaptive = (loop.get("effect_model") or {}).get("adaptive")
+        if adaptive:
+            learnt = {n: round(v, 3) for n, v in adaptive["parameters"].items()}
+            print(
+                f"({k}) adaptive: in use {adaptive['in_use']}, updates {adaptive['updates']}, "
+                f"parameters {json.dumps(learnt)}"
+            )
+    ok = True
+    e_c = ev("C")
+    checks = [
+        ("(C) max <= 1.25 x floor (f)", mx("C") / mx("f"), 1.25),
+        ("(C) path > 1 m <= 2%", e_c.overall.frac_over if e_c is not None else None, 0.02),
+        ("(c) max <= 1.1 x floor (f)", mx("c") / mx("f"), 1.10),
+    ]
+    print("targets (issue 12), same seed, same run:")
+    for name, value, target in checks:
+        good = value is not None and math.isfinite(value) and value <= target
+        ok &= good
+        shown = "-" if value is None else f"{100 * value:.1f}%" if "%" in name else f"{value:.2f}"
+        print(f"  {name:<34} {shown:>8}  {'PASS' if good else 'MISS'}")
+    return ok
 
 
 def modes_flown(logs: Path) -> dict[str, int]:
@@ -474,6 +548,15 @@ async def main(args: argparse.Namespace) -> int:
         "s": {"kind": "offboard", "control": "reactive", "sim": varying},
         "g": {"kind": "offboard", "control": "reactive", "sim": varying},
     }
+    hard = {**HARD, "seed": args.seed, "heading": FORCE_BEARING_DEG}
+    jobs.update(
+        {
+            "r": {"kind": "offboard", "control": "reactive", "sim": calm},
+            "A": {"kind": "mission", "sim": hard},
+            "B": {"kind": "offboard", "control": "off", "sim": hard},
+            "C": {"kind": "offboard", "control": "reactive", "sim": hard},
+        }
+    )
     for k, job in jobs.items():
         job.update(plan=pts, out=str(base / k), timeout_s=timeout_s, guidance=gparams, loop=lparams)
     runs = {k: Run(k, MODES[k]) for k in MODES}
@@ -486,6 +569,8 @@ async def main(args: argparse.Namespace) -> int:
     )
     started = time.monotonic()
     wanted = set(args.modes.split(","))
+    if args.hard:
+        wanted |= set(HARD_MODES) | {"a", "b", "c", "f"}
     jobs = {k: j for k, j in jobs.items() if k in wanted}
     print("phase 1: " + " ".join(f"({k})" for k in jobs), flush=True)
     sem = asyncio.Semaphore(args.jobs)
@@ -507,13 +592,17 @@ async def main(args: argparse.Namespace) -> int:
         }
 
     phase2 = []
-    for key, needs in (("d", "b"), ("e", "b"), ("h", "s")):
+    for key, needs in (("d", "b"), ("e", "b"), ("h", "s"), ("D", "B")):
         if key not in wanted:
             continue
         if runs[needs].result is None:
             runs[key].error = f"not run (it needs ({needs}) in the same run)"
         elif key == "d":
             phase2.append(_phase2(runs, later("d", "reactive", sim_forces), base, sem, pts))
+        elif key == "D":
+            phase2.append(
+                _phase2(runs, later("D", "reactive", hard), base, sem, pts, key="D", on="B")
+            )
         else:
             forces = sim_forces if key == "e" else varying
             phase2.append(
@@ -521,9 +610,11 @@ async def main(args: argparse.Namespace) -> int:
             )
     await asyncio.gather(*phase2)
     shown = [k for k in ("a", "b", "c", "d", "f") if k in wanted or k in ("a", "b", "c", "f")]
-    shown += [k for k in ("e", "s", "g", "h") if k in wanted]
+    shown += [k for k in ("e", "s", "g", "h", *HARD_MODES) if k in wanted]
     runs = {k: runs[k] for k in shown}
     ok = report(runs)
+    if wanted & set(HARD_MODES):
+        ok &= report_hard(runs)
     if wanted & {"e", "h"}:
         ok &= report_predictive(runs, base)
     print(f"\n{time.monotonic() - started:.0f} s in all")
@@ -547,6 +638,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--modes",
         default="a,b,c,d,f",
         help="which modes to fly (default a,b,c,d,f; add e,s,g,h for predictive mode)",
+    )
+    p.add_argument(
+        "--hard",
+        action="store_true",
+        help="add the hard-weather case (r, A-D) and what it is compared with (a, b, c, f)",
     )
     p.add_argument("--worker", help=argparse.SUPPRESS)
     return p.parse_args(argv)

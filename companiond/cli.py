@@ -207,6 +207,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             current_m_s=args.current,
             current_to_deg=args.current_to,
             gusts=not args.no_gusts,
+            gust_rel=args.gust,
             uniform_current=args.uniform_current,
             current_variation=args.current_variation,
             current_turn_deg=args.current_turn,
@@ -266,6 +267,9 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--current", type=float, default=0.0, help="mean current speed, m/s")
     p.add_argument("--current-to", type=float, default=0.0, help="current set (to), degrees")
     p.add_argument("--no-gusts", action="store_true", help="a steady wind")
+    p.add_argument(
+        "--gust", type=float, default=0.15, help="gusts' std of the wind speed, share of mean"
+    )
     p.add_argument("--uniform-current", action="store_true", help="no spatial/time variation")
     p.add_argument(
         "--current-variation", type=float, default=0.15, help="current speed variation, ± share"

@@ -212,6 +212,7 @@ class FlightAdapter:
             failsafe_reason=d["failsafe"]["reason"],
             drift_since_hold_m=d["failsafe"]["drift_since_hold_m"],
             sensors={n: SensorCountsOut.of(c) for n, c in snap.sensors.items()} or None,
+            effect_model=d["effect_model"],
         )
 
     def state(self) -> State:
@@ -238,6 +239,15 @@ class FlightAdapter:
             sensor_unknown_types={n: list(c.unknown_types) for n, c in snap.sensors.items()},
             recorder_error=snap.recorder.error if snap.recorder is not None else None,
             effect_model=snap.effect_model.get("name"),
+            effect_adaptive=_state_adaptive(snap.effect_model),
+            autopilot_tuning=(
+                None
+                if snap.tuning is None
+                else {
+                    "sources": dict(snap.tuning.sources),
+                    "mismatches": list(snap.tuning.mismatches),
+                }
+            ),
         )
         legs = mission.get("n_legs")
         waypoints = mission.get("waypoints")
@@ -262,6 +272,18 @@ class FlightAdapter:
             health=health,
         )
         return self._last_state
+
+
+def _state_adaptive(info: dict[str, Any]) -> dict[str, Any] | None:
+    # Published on change: what the adaptation learnt, rounded so it changes slowly
+    # (telemetry's `effect_model` has every figure).
+    a = info.get("adaptive")
+    if not isinstance(a, dict):
+        return None
+    return {
+        "in_use": bool(a.get("in_use")),
+        "parameters": {k: round(float(v), 2) for k, v in (a.get("parameters") or {}).items()},
+    }
 
 
 def _failsafe_action(fs: dict[str, Any]) -> str | None:

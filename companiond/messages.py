@@ -498,6 +498,9 @@ class Telemetry(_Model):
     failsafe_reason: str | None = None
     drift_since_hold_m: float | None = None
     sensors: dict[str, SensorCountsOut] | None = None  # by port name
+    # Which effect model flies; with the online adaptation, what it learnt (parameters and
+    # their std), how much it saw and refused, and whether its correction is in use.
+    effect_model: dict[str, Any] | None = None
 
     def to_json(self) -> bytes:
         """UTF-8 JSON; null stands for absent values (non-finite floats become null too)."""

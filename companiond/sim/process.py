@@ -9,6 +9,7 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     wind, wind_from          mean wind, m/s and where it blows from (degrees)
     current, current_to      mean current, m/s and where it flows to (degrees)
     no_gusts=True            a steady wind
+    gust                     the gusts' std of the wind speed, share of the mean (0.15)
     uniform_current=True     no spatial or temporal variation of the current
     current_variation, current_turn
                              the current's spatial variation: ± share of speed, ± degrees

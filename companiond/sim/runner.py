@@ -61,6 +61,7 @@ class SimOptions:
     current_m_s: float = 0.0
     current_to_deg: float = 0.0
     gusts: bool = True
+    gust_rel: float = 0.15  # the gusts' standard deviation of the speed, share of the mean
     uniform_current: bool = False
     # The current's spatial variation: relative speed (±) and set (± degrees); frozen in
     # time when steady (a river whose bends a force map can learn).
@@ -90,6 +91,7 @@ class SimOptions:
         checks = {
             "wind_m_s": (self.wind_m_s, 0.0, 60.0),
             "current_m_s": (self.current_m_s, 0.0, 5.0),
+            "gust_rel": (self.gust_rel, 0.0, 1.0),
             "current_variation": (self.current_variation, 0.0, 0.95),
             "current_turn_deg": (self.current_turn_deg, 0.0, 180.0),
             "current_scale": (self.current_scale, 0.1, 10.0),
@@ -135,7 +137,7 @@ def build_world(o: SimOptions) -> World:
             steady=o.steady_current,
             scale=o.current_scale,
         ),
-        wind=Wind(o.wind_m_s, o.wind_from_deg, gusts=o.gusts, seed=o.seed),
+        wind=Wind(o.wind_m_s, o.wind_from_deg, gusts=o.gusts, gust_rel=o.gust_rel, seed=o.seed),
         bathymetry=Bathymetry(seed=o.seed, shoals=shoals),
         gps=GpsNoise(sigma_m=o.gps_sigma_m, seed=o.seed),
         state=HullState(psi=math.radians(o.heading_deg) % (2.0 * math.pi)),

@@ -54,7 +54,7 @@ class Feeder:
         rng = self.rng
         if heading is None:
             heading = float(rng.uniform(-math.pi, math.pi))
-        f = force(tuple(rng.normal(0, 5, 2)), tuple(rng.normal(0, 0.5, 2)))  # type: ignore[arg-type]
+        f = force(tuple(rng.normal(0, 5, 2)), tuple(rng.normal(0, 0.5, 2)))
         dn, de = DefaultEffectModel().predict(f, 3.0)
         cn, ce = correction(self.theta, f)
         vn = 3.0 * math.cos(heading) + dn + cn + rng.normal(0, noise)

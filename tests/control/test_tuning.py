@@ -36,7 +36,8 @@ def test_the_config_flies_when_the_vehicle_does_not_answer() -> None:
     assert t.turn_radius_m == pytest.approx(3.0 / math.radians(cfg.yaw_rate_max_deg_s))
     assert t.sources["decel_m_s2"] == f"config (RO_DECEL_LIM: {silent})"
     assert t.mismatches == ()
-    assert t.error is not None and silent in t.error
+    assert t.error is not None
+    assert silent in t.error
     # Not read at all (before connecting, or switched off): the config, said so.
     t = resolve_tuning(cfg, 3.0)
     assert t.sources["turn_radius_m"] == "config (parameters not read)"

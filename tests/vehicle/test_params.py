@@ -23,7 +23,7 @@ async def test_the_sims_tuning_reads_sets_and_lists_through_mavsdk() -> None:
         assert reading.values["RO_YAW_RATE_LIM"] == pytest.approx(math.degrees(0.5), rel=1e-6)
         assert reading.values["NAV_ACC_RAD"] == pytest.approx(2.0)
         assert reading.values["PP_LOOKAHD_MAX"] == pytest.approx(10.0)
-        plugin = ParamAsync(v._system)  # noqa: SLF001 (the set is a test's, not the daemon's)
+        plugin = ParamAsync(v._system)
         await plugin.set_param_float("RO_DECEL_LIM", 0.8)
         assert (await v.read_params(["RO_DECEL_LIM"])).values["RO_DECEL_LIM"] == pytest.approx(0.8)
         listed = {p.name: p.value for p in (await plugin.get_all_params()).float_params}
