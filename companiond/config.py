@@ -129,8 +129,13 @@ class ControlConfig(_Section):
     rate_hz: float = Field(default=10.0, ge=1, le=50, allow_inf_nan=False)
     effect_model: Path | None = None
     forcemap: Path | None = None
-    # Time constant of the force estimate's low-pass filter.
-    force_tau_s: PositiveFloat = 5.0
+    # Time constants of the force estimate's low-pass filters (s): the current's, and the
+    # wind's (gusts change the leeway within seconds). Tuned on bench/hull.py's hard weather
+    # (1 m/s current varying across the water, 10 m/s wind with 50 % gusts): 2 s and 1 s
+    # took its max cross-track error from 2.0 to 1.7 × the reactive calm floor (5 seeds)
+    # and the paper's weather's a little, against 5 s for both.
+    force_tau_s: PositiveFloat = 2.0
+    wind_tau_s: PositiveFloat = 1.0
     # What the instruments' true wind (MWV T, VWT, MWD) is relative to: "water" (computed
     # from a paddle wheel, most instruments) or "ground" (from GNSS). Used only where no
     # apparent wind comes in; see companiond/control/forces.py.
@@ -162,7 +167,7 @@ class AdaptiveConfig(_Section):
     memory_windows: float = Field(default=120.0, ge=2, le=100_000, allow_inf_nan=False)
     window_s: float = Field(default=1.0, gt=0, le=30, allow_inf_nan=False)
     # How many windows' worth of evidence the prior (no correction) weighs.
-    prior_windows: PositiveFloat = 5.0
+    prior_windows: PositiveFloat = 30.0
     # The trust region around the base model: a drift bias (m/s), a gain on the current,
     # and a change of the leeway coefficient (× wind).
     max_bias_m_s: float = Field(default=0.3, gt=0, le=2.0, allow_inf_nan=False)
@@ -179,11 +184,13 @@ class AdaptiveConfig(_Section):
     max_yaw_rate_rad_s: PositiveFloat = 0.05
     min_speed_m_s: PositiveFloat = 0.8
     max_force_change_m_s: PositiveFloat = 0.05
-    # Accepted windows before the correction may fly, and by how much (a fraction) its
-    # running squared error over the last `compare_windows` must be below the base model's.
-    min_updates: int = Field(default=20, ge=0)
-    compare_windows: float = Field(default=10.0, ge=1, le=10_000, allow_inf_nan=False)
-    use_margin: float = Field(default=0.1, ge=0.0, lt=1.0, allow_inf_nan=False)
+    # Accepted windows before the correction may fly; by how much (a fraction) its running
+    # squared error over the last `compare_windows` must be below the base model's for it
+    # to start flying; it stops when it is worse over the last `stop_windows`.
+    min_updates: int = Field(default=40, ge=0)
+    compare_windows: float = Field(default=30.0, ge=1, le=10_000, allow_inf_nan=False)
+    stop_windows: float = Field(default=5.0, ge=1, le=10_000, allow_inf_nan=False)
+    use_margin: float = Field(default=0.2, ge=0.0, lt=1.0, allow_inf_nan=False)
 
 
 class AutopilotConfig(_Section):

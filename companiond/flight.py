@@ -247,7 +247,11 @@ class Flight:
         self.hub = hub or SensorHub(settings.sensors)
         self.reactive = ReactiveCorrector(
             ForceEstimator(
-                ForceParams(tau_s=c.force_tau_s, true_wind_reference=c.true_wind_reference)
+                ForceParams(
+                    tau_s=c.force_tau_s,
+                    wind_tau_s=c.wind_tau_s,
+                    true_wind_reference=c.true_wind_reference,
+                )
             ),
             self._model,
             vehicle_state=self.vehicle.snapshot,

@@ -31,8 +31,9 @@ instead of winding its covariance up. Then:
 - **checked**: every steady window is first scored, before it updates anything (and
   whether or not the gate lets it in), against both the base model and the adapted one
   (prequential, i.e. held-out for the model that predicts it); the correction is *in use*
-  only while its running squared error over the last ``compare_windows`` is below the
-  base model's by ``use_margin``, else the base model flies as it is.
+  once its running squared error over the last ``compare_windows`` is below the base
+  model's by ``use_margin``, and stops the moment it is worse than the base model's over
+  the last ``stop_windows``; else the base model flies as it is.
 
 `describe()` says what it learnt (parameters and their standard deviations), how much it
 saw and refused, the two running errors, and whether the correction is in use.
@@ -71,7 +72,7 @@ class AdaptiveParams:
     # Observations are averaged over this long before one update (s).
     window_s: float = 1.0
     # How many windows' worth of evidence the prior (no correction) is worth.
-    prior_windows: float = 5.0
+    prior_windows: float = 30.0
     # The trust region around the base model.
     max_bias_m_s: float = 0.3
     max_current_gain: float = 0.3
@@ -87,11 +88,15 @@ class AdaptiveParams:
     min_speed_m_s: float = 0.8
     max_force_change_m_s: float = 0.05
     # Accepted windows before the correction may fly, and by how much its running squared
-    # error must be below the base model's (a fraction); that comparison's memory, in
-    # windows (short: a correction gone wrong stops flying within a few windows).
-    min_updates: int = 20
-    compare_windows: float = 10.0
-    use_margin: float = 0.1
+    # error over the last `compare_windows` must be below the base model's (a fraction) for
+    # it to start flying; it stops as soon as it is worse than the base model over the
+    # last `stop_windows` (a correction gone wrong stops flying within a few windows).
+    # Tuned on bench/hull.py: a correction learnt from less, or flown on a smaller gain,
+    # followed the estimate's lag and the gusts and flew worse than none.
+    min_updates: int = 40
+    compare_windows: float = 30.0
+    stop_windows: float = 5.0
+    use_margin: float = 0.2
 
     def __post_init__(self) -> None:
         positive = (
@@ -108,6 +113,7 @@ class AdaptiveParams:
             "min_speed_m_s",
             "max_force_change_m_s",
             "compare_windows",
+            "stop_windows",
         )
         for name in positive:
             v = getattr(self, name)
@@ -234,9 +240,9 @@ class AdaptiveEffectModel(EffectModel):
         self.rejected_run = 0
         self.resets = 0
         # Running (λ-weighted) squared errors, base vs adapted, and the innovation spread.
-        self._w = 0.0
-        self.mse_base = 0.0
-        self.mse_adapted = 0.0
+        self._w = self._ws = 0.0
+        self.mse_base = self.mse_adapted = 0.0
+        self._short_base = self._short_adapted = 0.0
         self._abs_dev = 0.0
         self._abs_w = 0.0
         self.in_use = False
@@ -290,7 +296,8 @@ class AdaptiveEffectModel(EffectModel):
         self.name = self.base.name
         self.rejected_run = 0
         self._fresh = 0
-        self._w = self.mse_base = self.mse_adapted = 0.0
+        self._w = self._ws = self.mse_base = self.mse_adapted = 0.0
+        self._short_base = self._short_adapted = 0.0
         self._abs_dev = self._abs_w = 0.0
 
     def _refuse(self, why: str) -> bool:
@@ -399,15 +406,19 @@ class AdaptiveEffectModel(EffectModel):
         return True
 
     def _score(self, y: float, nu: float) -> None:
-        n = self.params.compare_windows
-        self._w = min(self._w + 1.0, n)
+        p = self.params
+        self._w = min(self._w + 1.0, p.compare_windows)
         self.mse_base += (y * y - self.mse_base) / self._w
         self.mse_adapted += (nu * nu - self.mse_adapted) / self._w
+        self._ws = min(self._ws + 1.0, p.stop_windows)
+        self._short_base += (y * y - self._short_base) / self._ws
+        self._short_adapted += (nu * nu - self._short_adapted) / self._ws
 
     def _decide(self) -> None:
         p = self.params
         better = self.mse_adapted < (1.0 - p.use_margin) * self.mse_base
-        use = self._fresh >= p.min_updates and better
+        worse = self._short_adapted > self._short_base
+        use = self._fresh >= p.min_updates and (better or self.in_use) and not worse
         if use != self.in_use:
             log.info(
                 "adaptive effect model %s (rmse %.3f vs base %.3f m/s over recent windows)",

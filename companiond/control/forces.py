@@ -67,6 +67,9 @@ class ForceParams:
 
     # Time constant of the exponential low-pass filter (s); config `control.force_tau_s`.
     tau_s: float = 5.0
+    # The wind's own time constant (s), None: `tau_s`. Gusts change the leeway within
+    # seconds; config `control.wind_tau_s`.
+    wind_tau_s: float | None = None
     # An input with no accepted reading for this long is absent (s).
     max_age_s: float = 3.0
     # Innovation gate: reject a reading further than gate_k robust sigmas from the estimate.
@@ -104,6 +107,10 @@ class ForceParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ForceParams.{name} must be finite and positive, got {value}")
+        if self.wind_tau_s is not None and not (
+            math.isfinite(self.wind_tau_s) and self.wind_tau_s > 0
+        ):
+            raise ValueError(f"ForceParams.wind_tau_s must be positive, got {self.wind_tau_s}")
         if self.true_wind_reference not in ("water", "ground"):
             raise ValueError(
                 "ForceParams.true_wind_reference must be 'water' or 'ground', "
@@ -340,7 +347,7 @@ class ForceEstimator:
 
     def __init__(self, params: ForceParams | None = None) -> None:
         self.params = params or ForceParams()
-        self._wind = self._new_filter(self.params.wind_sigma_floor_m_s)
+        self._wind = self._new_filter(self.params.wind_sigma_floor_m_s, self.params.wind_tau_s)
         self._water_full = self._new_filter(self.params.current_sigma_floor_m_s)
         self._water_along = self._new_filter(self.params.current_sigma_floor_m_s)
         self._wind_seen: float | None = None
@@ -351,10 +358,10 @@ class ForceEstimator:
         self._wind_problem: str | None = None
         self._water_problem: str | None = None
 
-    def _new_filter(self, floor: float) -> VectorFilter:
+    def _new_filter(self, floor: float, tau_s: float | None = None) -> VectorFilter:
         p = self.params
         return VectorFilter(
-            tau_s=p.tau_s,
+            tau_s=p.tau_s if tau_s is None else tau_s,
             sigma_tau_s=p.sigma_tau_s,
             gate_k=p.gate_k,
             sigma_floor=floor,

@@ -259,20 +259,38 @@ def plain_carrot(
 
 
 def turn_lead_m(
-    a: Point, b: Point, next_b: Point, *, speed_m_s: float, turn_radius_m: float, turn_lag_s: float
+    a: Point,
+    b: Point,
+    next_b: Point,
+    *,
+    speed_m_s: float,
+    turn_radius_m: float,
+    turn_lag_s: float,
+    drift: Point | None = None,
 ) -> float:
     """How far before B a boat starts its turn onto B→next_b.
 
     A boat turns on an arc of radius about U / r_max and answers the helm a little late, so
     it starts the turn ``R·tan(Δψ/2) + U·lag`` before the corner (the arc's tangent point
-    plus the lag) and arrives on the new line instead of overshooting it. Past 120° the
-    tangent runs away: a hairpin is taken at the corner. At most half of either leg.
+    plus the lag) and arrives on the new line instead of overshooting it. In a cross drift
+    the heading turns by more or less than the track: each leg is flown crabbed into the
+    drift (``asin(d_x / U)``), so with `drift` (N, E, m/s) Δψ is the change of *heading*
+    from one crab to the other. Past 120° the tangent runs away: a hairpin is taken at the
+    corner. At most half of either leg.
     """
     h0 = math.atan2(b[1] - a[1], b[0] - a[0])
     h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
-    turn = abs(geo.wrap_pi(h1 - h0))
+    turn = abs(geo.wrap_pi((h1 - _crab(h1, drift, speed_m_s)) - (h0 - _crab(h0, drift, speed_m_s))))
     lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + speed_m_s * turn_lag_s
     return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def _crab(track_rad: float, drift: Point | None, speed_m_s: float) -> float:
+    """The crab angle (rad, + into a drift to the right) that holds a track in `drift`."""
+    if drift is None or speed_m_s <= 0 or not all(math.isfinite(v) for v in drift):
+        return 0.0
+    cross = -drift[0] * math.sin(track_rad) + drift[1] * math.cos(track_rad)
+    return math.asin(max(-0.9, min(0.9, cross / speed_m_s)))
 
 
 def turning_early(
@@ -284,6 +302,7 @@ def turning_early(
     speed_m_s: float,
     turn_radius_m: float,
     turn_lag_s: float,
+    drift: Point | None = None,
 ) -> bool:
     """True within the turn lead of B (see `turn_lead_m`): time to steer for the next leg.
 
@@ -292,7 +311,13 @@ def turning_early(
     if next_b is None or turn_radius_m <= 0:
         return False
     lead = turn_lead_m(
-        a, b, next_b, speed_m_s=speed_m_s, turn_radius_m=turn_radius_m, turn_lag_s=turn_lag_s
+        a,
+        b,
+        next_b,
+        speed_m_s=speed_m_s,
+        turn_radius_m=turn_radius_m,
+        turn_lag_s=turn_lag_s,
+        drift=drift,
     )
     return math.dist(a, b) - along_m <= lead
 

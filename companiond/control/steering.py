@@ -72,6 +72,8 @@ class Steering:
         self.predictive = predictive
         self.turn_radius_m = turn_radius_m
         self.turn_lag_s = turn_lag_s
+        # Turn leads from the change of crabbed heading, not of track (`guidance.turn_lead_m`).
+        self.crab_turns = True
         self._emit = emit
         self.active: str | None = None  # what flew the last tick (None with no mission)
         self.fallback: str | None = None  # why the requested mode did not fly, if it did not
@@ -162,6 +164,7 @@ class Steering:
             speed_m_s=m.speed_m_s,
             turn_radius_m=self.turn_radius_m,
             turn_lag_s=self.turn_lag_s,
+            drift=self.drift if self.crab_turns else None,
         )
 
     def round_corner(self, m: Mission, p: MissionProgress, pos: Point) -> MissionProgress:

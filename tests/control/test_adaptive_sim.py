@@ -11,11 +11,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from companiond import geo
 from companiond.control.adaptive import AdaptiveEffectModel
 from companiond.control.effect import DefaultEffectModel, EffectModel
-from companiond.control.forces import ForceEstimator
+from companiond.control.forces import ForceEstimate, ForceEstimator
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.sensors.readings import WaterSpeed, Wind
 from companiond.sim.autopilot import Mode
@@ -131,7 +132,7 @@ def fly(model: EffectModel, *, jump_at_s: float, jump_to: tuple[float, float]) -
             if jumped:
                 after.append(abs(tx))
     assert leg + 2 == len(pts), "the boat never finished the route"
-    return {"max": max(xte), "mean": float(np.mean(xte)), "max_after": max(after)}
+    return {"max": max(xte), "mean": float(np.mean(xte)), "max_after": max(after, default=0.0)}
 
 
 def test_the_adaptive_model_never_flies_worse_than_the_default_when_the_current_jumps() -> None:
@@ -147,3 +148,26 @@ def test_the_adaptive_model_never_flies_worse_than_the_default_when_the_current_
     assert adaptive["max"] <= 1.05 * fixed["max"] + 0.05, (fixed, adaptive, info)
     assert adaptive["max_after"] <= 1.05 * fixed["max_after"] + 0.05, (fixed, adaptive, info)
     assert adaptive["mean"] <= 1.05 * fixed["mean"] + 0.02, (fixed, adaptive, info)
+
+
+class _Biased(DefaultEffectModel):
+    """A trained model gone wrong: 0.25 m/s of drift that is not there."""
+
+    name = "biased"
+
+    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
+        dn, de = super().predict(force, speed_cmd)
+        return dn + 0.2, de - 0.15
+
+
+def test_the_adaptive_model_learns_what_a_wrong_model_gets_wrong() -> None:
+    fixed = fly(_Biased(), jump_at_s=math.inf, jump_to=(0.5, 0.0))
+    model = AdaptiveEffectModel(_Biased())
+    adaptive = fly(model, jump_at_s=math.inf, jump_to=(0.5, 0.0))
+    learnt = model.describe()["adaptive"]["parameters"]
+    assert model.in_use
+    # It finds the bias (the current gain and leeway take a little of it)...
+    assert learnt["bias_n_m_s"] == pytest.approx(-0.2, abs=0.06)
+    assert learnt["bias_e_m_s"] == pytest.approx(0.15, abs=0.06)
+    # ...and the boat holds the line better for it.
+    assert adaptive["mean"] < 0.75 * fixed["mean"], (fixed, adaptive)

@@ -1,0 +1,307 @@
+"""The tracking bench's pattern on the in-process hull, through the real control loop, fast.
+
+`bench/tracking.py` flies every mode in real time through MAVSDK and the sim's subprocess;
+this flies the same octagon (legs heading the predominant force + 45°·k) on the same
+simulated world (`companiond.sim.runner.build_world`, the same seeds and options), with the
+daemon's own `ControlLoop`, `Steering`, `ReactiveCorrector` and force estimator, the sim's
+NMEA instruments parsed by the daemon's parser, and no MAVLink: the loop's clock is the
+world's, and its sleep steps the world, so a run takes seconds. It is where guidance and
+the effect model are tuned; the real-time bench confirms at the end.
+
+Modes (every one on the same seed and world options):
+  mission    the autopilot alone (the sim's MISSION mode)        [baseline]
+  off        plain offboard waypoints                            [baseline]
+  reactive   the carrot against the live drift (adaptation off)
+  adaptive   as reactive, with the online adaptation of the effect model (the default)
+  floor      the autopilot alone in calm water
+  calm       reactive (adaptive) in calm water: the daemon's own floor
+Weathers: `paper` (7 m/s wind from 45°, 0.5 m/s current to 225°, as tracking.py) and
+`hard` (10 m/s with 50 % gusts, 1.0 m/s varying ±30 % and ±20° across the water).
+
+Run: .venv/bin/python bench/hull.py [--quick] [--seed N] [--weather paper,hard]
+         [--guidance KEY=V ...] [--loop turn_lag_s=1.0 ...] [--force tau_s=3 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import time
+from typing import Any
+
+from companiond import geo
+from companiond.config import ControlConfig, FailsafeConfig
+from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
+from companiond.control.effect import DefaultEffectModel, EffectModel
+from companiond.control.forces import ForceEstimator, ForceParams
+from companiond.control.guidance import GuidanceParams
+from companiond.control.loop import ControlLoop
+from companiond.control.mission import Mission
+from companiond.control.reactive import ReactiveCorrector
+from companiond.evaluate import Evaluation, sequential_track
+from companiond.sensors.nmea import NmeaError, parse_sentence
+from companiond.sim.autopilot import MissionItem, Mode
+from companiond.sim.nmea import Instruments
+from companiond.sim.runner import SimOptions, build_world
+from companiond.sim.world import World
+from companiond.state import VehicleState
+
+SPEED_M_S = 3.0
+ACCEPTANCE_M = 3.0
+SKIP_M = 10.0
+FORCE_BEARING_DEG = 225.0
+DT = 0.02
+WEATHERS: dict[str, dict[str, Any]] = {
+    "paper": {"wind_m_s": 7.0, "wind_from_deg": 45.0, "current_m_s": 0.5, "current_to_deg": 225.0},
+    "hard": {
+        "wind_m_s": 10.0,
+        "wind_from_deg": 45.0,
+        "gust_rel": 0.5,
+        "current_m_s": 1.0,
+        "current_to_deg": 225.0,
+        "current_variation": 0.3,
+        "current_turn_deg": 20.0,
+    },
+    "calm": {},
+}
+
+
+def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
+    """Octagon vertices (N, E); leg k heads FORCE + 45°·k (as bench/tracking.py)."""
+    pts = [(0.0, 0.0)]
+    for k in range(legs):
+        h = math.radians(FORCE_BEARING_DEG + 45.0 * k)
+        n, e = pts[-1]
+        pts.append((n + leg_m * math.cos(h), e + leg_m * math.sin(h)))
+    return pts
+
+
+class _Done(Exception):
+    """The flight is over: ends the loop's run()."""
+
+
+class HullVehicle:
+    """The `VehicleLink` the loop needs, on the in-process world (no MAVLink)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def snapshot(self) -> VehicleState | None:
+        """The autopilot's estimate as the telemetry would give it."""
+        w = self.world
+        nav = w.nav
+        lat, lon = w.origin.to_geodetic(nav.n, nav.e)
+        return VehicleState(
+            t=w.t,
+            lat=lat,
+            lon=lon,
+            v_north_m_s=nav.vn,
+            v_east_m_s=nav.ve,
+            heading_rad=nav.psi,
+            flight_mode=w.autopilot.mode.name,
+            armed=w.autopilot.armed,
+            position_t=w.t,
+            position_changed_t=w.t,
+            position_ok=True,
+        )
+
+    @property
+    def connected(self) -> bool:
+        """Always: there is no link to lose."""
+        return True
+
+    async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
+        """An offboard position target, straight to the autopilot."""
+        n, e = self.world.origin.to_ned(lat, lon)
+        self.world.autopilot.set_position_target(n, e, speed_m_s, self.world.t)
+
+    async def hold(self) -> None:
+        """PX4 HOLD."""
+        self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
+
+    async def return_to_launch(self) -> None:
+        """Not flown here: HOLD."""
+        await self.hold()
+
+    def kick(self) -> None:
+        """No watchdog in-process."""
+
+
+class _Readings(Instruments):
+    """The sim's NMEA instruments, parsed by the daemon's parser into the corrector."""
+
+    corrector: ReactiveCorrector | None = None
+
+    def _write(self, data: bytes) -> None:
+        try:
+            reading = parse_sentence(data, self.world.t, "sim")
+        except NmeaError:
+            return  # the daemon's source counts and drops these too
+        if reading is not None and self.corrector is not None:
+            self.corrector.on_reading(reading)
+
+
+def _world(seed: int, weather: str) -> World:
+    opts = SimOptions(seed=seed, heading_deg=FORCE_BEARING_DEG, **WEATHERS[weather])
+    return build_world(opts)
+
+
+def fly(
+    mode: str,
+    weather: str,
+    *,
+    seed: int,
+    leg_m: float,
+    guidance: GuidanceParams,
+    loop_kw: dict[str, Any],
+    force: ForceParams,
+    adaptive: AdaptiveParams,
+) -> tuple[Evaluation, dict[str, Any]]:
+    """Fly the octagon once; its cross-track figures (truth) and the model's description."""
+    world = _world(seed, weather)
+    world.advance(DT)
+    ap = world.autopilot
+    ap.arm(True)
+    pts = plan(leg_m)
+    wps = [world.origin.to_geodetic(n, e) for n, e in pts]
+    truth: list[tuple[float, float, float]] = []
+    info: dict[str, Any] = {}
+    if mode in ("mission", "floor"):
+        items = [
+            MissionItem(i, 6, 16, 0.0, ACCEPTANCE_M, 0.0, math.nan, 0, 0, 0.0, n=n, e=e)
+            for i, (n, e) in enumerate(pts[1:])
+        ]
+        ap.set_mission(items)
+        ap.change_speed(SPEED_M_S)
+        ap.set_mode(Mode.MISSION, world.t)
+        for step in range(int(60 * leg_m / DT)):
+            world.advance(DT)
+            if step % 5 == 0:
+                truth.append((world.t, world.state.n, world.state.e))
+            if ap.mission_finished:
+                break
+    else:
+        base: EffectModel = DefaultEffectModel()
+        model: EffectModel = base
+        if mode in ("adaptive", "calm"):
+            model = AdaptiveEffectModel(base, adaptive)
+        vehicle = HullVehicle(world)
+        corrector = ReactiveCorrector(
+            ForceEstimator(force), model, vehicle_state=vehicle.snapshot, clock=lambda: world.t
+        )
+        instruments = _Readings(world=world, seed=seed)
+        instruments.corrector = corrector
+        mission = Mission.from_waypoints(
+            wps, speed_m_s=SPEED_M_S, max_waypoints=50, acceptance_radius_m=ACCEPTANCE_M
+        )
+
+        async def advance(delay: float) -> None:
+            for _ in range(max(1, round(delay / DT))):
+                world.advance(DT)
+                instruments.tick(world)
+            truth.append((world.t, world.state.n, world.state.e))
+            if mission.finished or world.t > 60 * leg_m:
+                raise _Done
+
+        loop = ControlLoop(
+            vehicle,
+            mode="off" if mode == "off" else "reactive",
+            guidance=guidance,
+            reactive=corrector,
+            failsafe=FailsafeConfig(station_keep_s=0.0),
+            clock=lambda: world.t,
+            sleep=advance,
+            **{k: v for k, v in loop_kw.items() if k != "crab_turns"},
+        )
+        loop.steer.crab_turns = bool(loop_kw.get("crab_turns", True))
+
+        async def run() -> None:
+            # A settle like the real bench's, so the estimate is warm at the start.
+            for _ in range(int(6.0 / DT)):
+                world.advance(DT)
+                instruments.tick(world)
+            sp = mission.legs[0]
+            lat, lon = world.origin.to_geodetic(sp.b_n, sp.b_e)
+            await vehicle.send_setpoint(lat, lon, SPEED_M_S)
+            ap.set_mode(Mode.OFFBOARD, world.t)
+            mission.start()
+            loop.attach(mission, "hull")
+            try:
+                await loop.run()
+            except _Done:
+                pass
+
+        asyncio.run(run())
+        info = model.describe()
+    legs = [(pts[i], pts[i + 1]) for i in range(len(pts) - 1)]
+    track = sequential_track(legs, truth, acceptance_radius_m=ACCEPTANCE_M)
+    return track.evaluate(skip_m=SKIP_M, threshold_m=1.0), info
+
+
+def _overrides(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        out[k] = (v.lower() == "true") if v.lower() in ("true", "false") else float(v)
+    return out
+
+
+def main() -> None:
+    """Fly every mode in each weather and print the table with ratios against both floors."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="50 m legs instead of 120 m")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--weather", default="paper,hard")
+    p.add_argument("--modes", default="mission,off,reactive,adaptive")
+    p.add_argument("--guidance", action="append", default=[], help="GuidanceParams key=value")
+    p.add_argument("--loop", action="append", default=[], help="ControlLoop key=value")
+    p.add_argument("--force", action="append", default=[], help="ForceParams key=value")
+    p.add_argument("--adaptive", action="append", default=[], help="AdaptiveParams key=value")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.ERROR)  # the HOLD at each mission's end is expected
+    leg_m = 50.0 if args.quick else 120.0
+    kw: dict[str, Any] = {
+        "seed": args.seed,
+        "leg_m": leg_m,
+        "guidance": GuidanceParams(**_overrides(args.guidance)),
+        "loop_kw": _overrides(args.loop),
+        # The daemon's defaults (config [control]), then the overrides.
+        "force": ForceParams(
+            **{
+                "tau_s": ControlConfig().force_tau_s,
+                "wind_tau_s": ControlConfig().wind_tau_s,
+                **_overrides(args.force),
+            }
+        ),
+        "adaptive": AdaptiveParams(**_overrides(args.adaptive)),
+    }
+    started = time.perf_counter()
+    floor, _ = fly("floor", "calm", **kw)
+    calm, _ = fly("calm", "calm", **kw)
+    f_max, r_max = floor.overall.max_abs_xte_m, calm.overall.max_abs_xte_m
+    print(
+        f"seed {args.seed}, octagon of {leg_m:g} m legs at {SPEED_M_S:g} m/s; floors: "
+        f"(f) autopilot calm {f_max:.2f} m, (r) reactive calm {r_max:.2f} m"
+    )
+    print(f"{'weather':8} {'mode':9} {'max m':>6} {'mean m':>6} {'>1 m':>6} {'/f':>5} {'/r':>5}")
+    for weather in args.weather.split(","):
+        for mode in args.modes.split(","):
+            ev, info = fly(mode, weather, **kw)
+            o = ev.overall
+            extra = ""
+            a = info.get("adaptive")
+            if a:
+                extra = f"  in use {a['in_use']}, {a['updates']} updates"
+            print(
+                f"{weather:8} {mode:9} {o.max_abs_xte_m:6.2f} {o.mean_abs_xte_m:6.2f} "
+                f"{100 * o.frac_over:5.1f}% {o.max_abs_xte_m / f_max:5.2f} "
+                f"{o.max_abs_xte_m / r_max:5.2f}{extra}",
+                flush=True,
+            )
+    print(f"({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
