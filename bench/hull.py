@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import math
 import time
 from typing import Any
 
-from companiond import geo
 from companiond.config import ControlConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
@@ -78,7 +78,7 @@ def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
     return pts
 
 
-class _Done(Exception):
+class FlightOverError(Exception):
     """The flight is over: ends the loop's run()."""
 
 
@@ -203,7 +203,7 @@ def fly(
                 instruments.tick(world)
             truth.append((world.t, world.state.n, world.state.e))
             if mission.finished or world.t > 60 * leg_m:
-                raise _Done
+                raise FlightOverError
 
         loop = ControlLoop(
             vehicle,
@@ -228,10 +228,8 @@ def fly(
             ap.set_mode(Mode.OFFBOARD, world.t)
             mission.start()
             loop.attach(mission, "hull")
-            try:
+            with contextlib.suppress(FlightOverError):
                 await loop.run()
-            except _Done:
-                pass
 
         asyncio.run(run())
         info = model.describe()
