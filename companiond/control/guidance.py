@@ -71,6 +71,7 @@ class GuidanceParams:
     speed_over_ground: bool = True
     # The autopilot's planned deceleration towards a position target (m/s²); the point sent
     # is kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
+    # The daemon reads it from PX4's RO_DECEL_LIM (`control.tuning`).
     autopilot_decel_m_s2: float = 0.4
     # Added to the braking distance (m): the autopilot's arrival tolerance and a little more.
     brake_margin_m: float = 1.5

@@ -70,6 +70,8 @@ STATS_WINDOW = 6000
 # Turn anticipation in reactive mode (see `ControlLoop._turning_early`): the boat's turning
 # radius at cruise (a jet-kayak at 3 m/s and ~0.5 rad/s: 6 m) and its helm lag (tuned with
 # bench/tracking.py: 1.0 s overshot 45° turns by ~2 m, 1.5-2.0 s did not). 0 disables.
+# These are the defaults of a bare loop: the daemon's come from `control.tuning` (the
+# vehicle's RO_YAW_RATE_LIM, else the `[autopilot]` config) through `set_tuning`.
 TURN_RADIUS_M = 6.0
 TURN_LAG_S = 1.5
 # The effect model's online adaptation learns only on steady legs: this far past a leg's
