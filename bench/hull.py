@@ -32,6 +32,8 @@ import math
 import time
 from typing import Any
 
+from tracking import FORCE_BEARING_DEG, overrides, plan  # the same pattern, the same parsing
+
 from companiond.config import ControlConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
@@ -51,7 +53,6 @@ from companiond.state import VehicleState
 SPEED_M_S = 3.0
 ACCEPTANCE_M = 3.0
 SKIP_M = 10.0
-FORCE_BEARING_DEG = 225.0
 DT = 0.02
 WEATHERS: dict[str, dict[str, Any]] = {
     "paper": {"wind_m_s": 7.0, "wind_from_deg": 45.0, "current_m_s": 0.5, "current_to_deg": 225.0},
@@ -66,16 +67,6 @@ WEATHERS: dict[str, dict[str, Any]] = {
     },
     "calm": {},
 }
-
-
-def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
-    """Octagon vertices (N, E); leg k heads FORCE + 45°·k (as bench/tracking.py)."""
-    pts = [(0.0, 0.0)]
-    for k in range(legs):
-        h = math.radians(FORCE_BEARING_DEG + 45.0 * k)
-        n, e = pts[-1]
-        pts.append((n + leg_m * math.cos(h), e + leg_m * math.sin(h)))
-    return pts
 
 
 class FlightOverError(Exception):
@@ -238,14 +229,6 @@ def fly(
     return track.evaluate(skip_m=SKIP_M, threshold_m=1.0), info
 
 
-def _overrides(pairs: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for kv in pairs:
-        k, v = kv.split("=", 1)
-        out[k] = (v.lower() == "true") if v.lower() in ("true", "false") else float(v)
-    return out
-
-
 def main() -> None:
     """Fly every mode in each weather and print the table with ratios against both floors."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -263,17 +246,17 @@ def main() -> None:
     kw: dict[str, Any] = {
         "seed": args.seed,
         "leg_m": leg_m,
-        "guidance": GuidanceParams(**_overrides(args.guidance)),
-        "loop_kw": _overrides(args.loop),
+        "guidance": GuidanceParams(**overrides(args.guidance)),
+        "loop_kw": overrides(args.loop),
         # The daemon's defaults (config [control]), then the overrides.
         "force": ForceParams(
             **{
                 "tau_s": ControlConfig().force_tau_s,
                 "wind_tau_s": ControlConfig().wind_tau_s,
-                **_overrides(args.force),
+                **overrides(args.force),
             }
         ),
-        "adaptive": AdaptiveParams(**_overrides(args.adaptive)),
+        "adaptive": AdaptiveParams(**overrides(args.adaptive)),
     }
     started = time.perf_counter()
     floor, _ = fly("floor", "calm", **kw)

@@ -276,7 +276,7 @@ async def run_worker(run: Run, job: dict[str, Any], sem: asyncio.Semaphore) -> N
         print(f"  ({run.key}) {run.name}: finished in {el:.0f} s", flush=True)
 
 
-def _overrides(pairs: list[str]) -> dict[str, Any]:
+def overrides(pairs: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for kv in pairs:
         k, v = kv.split("=", 1)
@@ -532,8 +532,8 @@ async def main(args: argparse.Namespace) -> int:
     """Run every mode, score them and print the table."""
     leg_m = 50.0 if args.quick else 120.0
     pts = plan(leg_m)
-    gparams = _overrides(args.guidance)
-    lparams = _overrides(args.loop)
+    gparams = overrides(args.guidance)
+    lparams = overrides(args.loop)
     base = Path(args.out or tempfile.mkdtemp(prefix="companiond-tracking-"))
     timeout_s = 8 * leg_m / SPEED_M_S * 2.5 + 60
     # Every boat starts pointing down the first leg.

@@ -272,7 +272,7 @@ class AdaptiveEffectModel(EffectModel):
             "base": self.base.describe(),
             "adaptive": {
                 "enabled": self.params.enabled,
-                "in_use": self.in_use,
+                "in_use": bool(self.in_use),
                 "parameters": {k: float(v) for k, v in zip(PARAMETERS, theta, strict=True)},
                 "std": {k: float(v) for k, v in zip(PARAMETERS, std, strict=True)},
                 "at_bound": self.rls.clipped,
@@ -418,7 +418,8 @@ class AdaptiveEffectModel(EffectModel):
         p = self.params
         better = self.mse_adapted < (1.0 - p.use_margin) * self.mse_base
         worse = self._short_adapted > self._short_base
-        use = self._fresh >= p.min_updates and (better or self.in_use) and not worse
+        # Plain bools: numpy's would not serialise into the telemetry.
+        use = bool(self._fresh >= p.min_updates and (better or self.in_use) and not worse)
         if use != self.in_use:
             log.info(
                 "adaptive effect model %s (rmse %.3f vs base %.3f m/s over recent windows)",

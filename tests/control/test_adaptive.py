@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -84,8 +85,10 @@ def test_rls_converges_on_synthetic_data() -> None:
     assert learnt == pytest.approx(truth, abs=0.02)
     assert all(d["std"][k] < 0.02 for k in PARAMETERS)
     assert d["updates"] >= 190
-    assert d["in_use"]
+    assert d["in_use"] is True
     assert model.name == "adaptive"
+    # It goes into the telemetry as JSON.
+    assert json.loads(json.dumps(model.describe()))["adaptive"]["updates"] == d["updates"]
     assert d["rmse_adapted_m_s"] < 0.5 * d["rmse_base_m_s"]
     # The correction is what the prediction adds.
     f = force((3.0, -4.0), (0.2, 0.3))
