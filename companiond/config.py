@@ -129,8 +129,13 @@ class ControlConfig(_Section):
     rate_hz: float = Field(default=10.0, ge=1, le=50, allow_inf_nan=False)
     effect_model: Path | None = None
     forcemap: Path | None = None
-    # Time constant of the force estimate's low-pass filter.
-    force_tau_s: PositiveFloat = 5.0
+    # Time constants of the force estimate's low-pass filters (s): the current's, and the
+    # wind's (gusts change the leeway within seconds). Tuned on bench/hull.py's hard weather
+    # (1 m/s current varying across the water, 10 m/s wind with 50 % gusts): 2 s and 1 s
+    # took its max cross-track error from 2.0 to 1.7 × the reactive calm floor (5 seeds)
+    # and the paper's weather's a little, against 5 s for both.
+    force_tau_s: PositiveFloat = 2.0
+    wind_tau_s: PositiveFloat = 1.0
     # What the instruments' true wind (MWV T, VWT, MWD) is relative to: "water" (computed
     # from a paddle wheel, most instruments) or "ground" (from GNSS). Used only where no
     # apparent wind comes in; see companiond/control/forces.py.
@@ -147,6 +152,66 @@ class ControlConfig(_Section):
         if not self.min_speed_m_s <= self.cruise_speed_m_s <= self.max_speed_m_s:
             raise ValueError("expected min_speed_m_s <= cruise_speed_m_s <= max_speed_m_s")
         return self
+
+
+class AdaptiveConfig(_Section):
+    """Online adaptation of the effect model (companiond/control/adaptive.py).
+
+    A bounded correction on top of the trained (or default) model, learnt from the drift
+    across the heading the boat shows on steady legs; it flies only while it predicts
+    better than the model it corrects.
+    """
+
+    enabled: bool = True
+    # Memory of the estimate, in accepted one-window observations.
+    memory_windows: float = Field(default=120.0, ge=2, le=100_000, allow_inf_nan=False)
+    window_s: float = Field(default=1.0, gt=0, le=30, allow_inf_nan=False)
+    # How many windows' worth of evidence the prior (no correction) weighs.
+    prior_windows: PositiveFloat = 30.0
+    # The trust region around the base model: a drift bias (m/s), a gain on the current,
+    # and a change of the leeway coefficient (× wind).
+    max_bias_m_s: float = Field(default=0.3, gt=0, le=2.0, allow_inf_nan=False)
+    max_current_gain: float = Field(default=0.3, gt=0, le=1.0, allow_inf_nan=False)
+    max_leeway: float = Field(default=0.03, gt=0, le=0.2, allow_inf_nan=False)
+    # Innovation gates: robust sigmas, an absolute ceiling (m/s), the sigma's floor.
+    gate_k: PositiveFloat = 4.0
+    max_innovation_m_s: PositiveFloat = 0.5
+    sigma_floor_m_s: PositiveFloat = 0.03
+    # Consecutive refused windows after which the correction is reset to none.
+    reset_after: int = Field(default=15, ge=1)
+    # A steady window: yaw rate below (rad/s), speed over ground above (m/s), and the
+    # current estimate moving less than this over the window (m/s).
+    max_yaw_rate_rad_s: PositiveFloat = 0.05
+    min_speed_m_s: PositiveFloat = 0.8
+    max_force_change_m_s: PositiveFloat = 0.05
+    # Accepted windows before the correction may fly; by how much (a fraction) its running
+    # squared error over the last `compare_windows` must be below the base model's for it
+    # to start flying; it stops when it is worse over the last `stop_windows`.
+    min_updates: int = Field(default=40, ge=0)
+    compare_windows: float = Field(default=30.0, ge=1, le=10_000, allow_inf_nan=False)
+    stop_windows: float = Field(default=5.0, ge=1, le=10_000, allow_inf_nan=False)
+    use_margin: float = Field(default=0.2, ge=0.0, lt=1.0, allow_inf_nan=False)
+
+
+class AutopilotConfig(_Section):
+    """What guidance assumes of the autopilot's own tuning (companiond/control/tuning.py).
+
+    Where PX4 has a parameter for it, the value is read from the vehicle on connect and
+    flies; these are the fallback when it does not answer, and a difference beyond
+    `mismatch_tolerance` is reported in the log and the state.
+    """
+
+    read_params: bool = True
+    param_timeout_s: float = Field(default=5.0, gt=0, le=60, allow_inf_nan=False)
+    # RO_DECEL_LIM: the deceleration PX4 plans towards a position target (m/s²).
+    decel_m_s2: PositiveFloat = 0.4
+    # RO_YAW_RATE_LIM (deg/s): the turn radius guidance anticipates is cruise speed over it.
+    yaw_rate_max_deg_s: float = Field(default=28.65, gt=0, le=720, allow_inf_nan=False)
+    # No PX4 parameter: added to the braking distance (m), and the helm's lag in a turn (s).
+    brake_margin_m: NonNegFloat = 1.5
+    turn_lag_s: NonNegFloat = 1.5
+    # A relative difference between this file and the vehicle above which it is reported.
+    mismatch_tolerance: float = Field(default=0.1, gt=0, le=10, allow_inf_nan=False)
 
 
 class MissionConfig(_Section):
@@ -248,6 +313,8 @@ class Settings(BaseSettings):
     mission: MissionConfig = Field(default_factory=MissionConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
     failsafe: FailsafeConfig = Field(default_factory=FailsafeConfig)
+    adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
+    autopilot: AutopilotConfig = Field(default_factory=AutopilotConfig)
 
     @property
     def mission_state_file(self) -> Path:
