@@ -107,13 +107,32 @@ class MqttConfig(_Section):
     max_payload_bytes: int = Field(default=256 * 1024, gt=0)
     reconnect_min_s: PositiveFloat = 0.5
     reconnect_max_s: PositiveFloat = 30.0
-    # Admission of ordinary commands (all but abort, pause, hold): a token bucket refilled
+    # Admission of ordinary commands (all but abort, pause, hold): a token bucket per sender
+    # (the topic level after `cmd/by/`; one bucket for everything on `cmd` itself) refilled
     # at this rate, holding at most `command_burst`; beyond it a command is answered
-    # `rate_limited` at once.
+    # `rate_limited` at once. All senders together pass a ceiling bucket as well.
     command_rate_hz: float = Field(default=20.0, gt=0, le=10_000, allow_inf_nan=False)
     command_burst: int = Field(default=40, ge=1, le=10_000)
+    command_total_rate_hz: float = Field(default=60.0, gt=0, le=10_000, allow_inf_nan=False)
+    command_total_burst: int = Field(default=120, ge=1, le=10_000)
     homeassistant_discovery: bool = False
     homeassistant_prefix: str = "homeassistant"
+
+    @model_validator(mode="after")
+    def _ceiling_above_one_sender(self) -> MqttConfig:
+        # A ceiling one sender can reach would let that sender limit every other one.
+        if self.command_total_rate_hz <= self.command_rate_hz:
+            raise ValueError(
+                f"command_total_rate_hz ({self.command_total_rate_hz:g}) must be above "
+                f"command_rate_hz ({self.command_rate_hz:g}): one sender must not fill the "
+                "ceiling that all share"
+            )
+        if self.command_total_burst < self.command_burst:
+            raise ValueError(
+                f"command_total_burst ({self.command_total_burst}) must be at least "
+                f"command_burst ({self.command_burst})"
+            )
+        return self
 
     @property
     def prefix(self) -> str:

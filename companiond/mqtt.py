@@ -156,6 +156,43 @@ class _TokenBucket:
             return True
         return False
 
+    def give_back(self) -> None:
+        """Return the token just taken (another bucket refused the command)."""
+        self._tokens = min(self.burst, self._tokens + 1.0)
+
+
+# Senders remembered at once; a new sender past this replaces the longest idle one.
+SENDER_BUCKETS = 256
+
+
+class _Admission:
+    """One token bucket per sender, all under a ceiling bucket that no one sender can fill.
+
+    A sender is the topic level after `cmd/by/`: the example broker ACL lets each account
+    write only `cmd/by/<its username>` (mosquitto's `pattern ... %u`), so there the name is
+    the broker's, not the sender's word. Everything on plain `cmd` is one sender, "".
+    """
+
+    def __init__(self, cfg: MqttConfig) -> None:
+        self._rate, self._burst = cfg.command_rate_hz, cfg.command_burst
+        self.ceiling = _TokenBucket(cfg.command_total_rate_hz, cfg.command_total_burst)
+        self._senders: OrderedDict[str, _TokenBucket] = OrderedDict()
+
+    def take(self, sender: str, now: float) -> str | None:
+        """None when admitted; else which limit refused it ("sender" or "ceiling")."""
+        bucket = self._senders.get(sender)
+        if bucket is None:
+            bucket = self._senders[sender] = _TokenBucket(self._rate, self._burst)
+            while len(self._senders) > SENDER_BUCKETS:
+                self._senders.popitem(last=False)
+        self._senders.move_to_end(sender)
+        if not bucket.take(now):
+            return "sender"
+        if not self.ceiling.take(now):
+            bucket.give_back()
+            return "ceiling"
+        return None
+
 
 class CommandHandler(Protocol):
     """Carries out one validated command; raise CommandError for a refusal."""
@@ -207,6 +244,20 @@ class Topics:
     def result(self) -> str:
         """Command results."""
         return f"{self.prefix}/cmd/result"
+
+    @property
+    def cmd_by(self) -> str:
+        """Incoming commands of named senders: `cmd/by/<sender>` (a filter)."""
+        return f"{self.prefix}/cmd/by/+"
+
+    def sender(self, topic: str) -> str | None:
+        """The sender a command topic names ("" for plain `cmd`); None: not a command topic."""
+        if topic == self.cmd:
+            return ""
+        head = f"{self.prefix}/cmd/by/"
+        if topic.startswith(head) and "/" not in topic[len(head) :] and len(topic) > len(head):
+            return topic[len(head) :]
+        return None
 
 
 @dataclass(slots=True)
@@ -271,7 +322,7 @@ class MqttLink:
             COMMAND_QUEUE_SIZE
         )
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
-        self._bucket = _TokenBucket(cfg.command_rate_hz, cfg.command_burst)
+        self._admission = _Admission(cfg)
         self._denied_publish: str | None = None
         self._denied_subscribe: str | None = None
         self._inbox: _Inbox | None = None
@@ -432,21 +483,24 @@ class MqttLink:
     async def _serve(self, client: aiomqtt.Client) -> None:
         topics = self.topics
         await client.publish(topics.status, b"online", qos=1, retain=True)
-        if self._v5:
-            # retain-as-published lets a live retained publish be recognised and refused.
-            options = SubscribeOptions(qos=1, retainAsPublished=True)
-            granted = await client.subscribe(topics.cmd, options=options)
-        else:
-            granted = await client.subscribe(topics.cmd, qos=1)
-        self._denied_subscribe = f"{topics.cmd}: {granted}" if _refused(granted) else None
-        if _refused(granted):
-            # Telemetry still flows, so stay connected, but say loudly why commands cannot.
-            log.error(
-                "the broker refused the subscription to %s (%s): no command will arrive; "
-                "check the broker's ACL for this account",
-                topics.cmd,
-                granted,
-            )
+        denied: list[str] = []
+        for topic in (topics.cmd, topics.cmd_by):
+            if self._v5:
+                # retain-as-published lets a live retained publish be recognised and refused.
+                options = SubscribeOptions(qos=1, retainAsPublished=True)
+                granted = await client.subscribe(topic, options=options)
+            else:
+                granted = await client.subscribe(topic, qos=1)
+            if _refused(granted):
+                denied.append(f"{topic}: {granted}")
+                # Telemetry still flows, so stay connected, but say loudly why commands cannot.
+                log.error(
+                    "the broker refused the subscription to %s (%s): no command will arrive "
+                    "there; check the broker's ACL for this account",
+                    topic,
+                    granted,
+                )
+        self._denied_subscribe = "; ".join(denied) or None
         if self.cfg.homeassistant_discovery:
             await client.subscribe(f"{self.cfg.homeassistant_prefix}/status", qos=1)
             await self._publish_discovery(client)
@@ -527,8 +581,9 @@ class MqttLink:
         # as fast as messages come.
         async for msg in client.messages:
             payload = _as_bytes(msg.payload)
-            if msg.topic.matches(self.topics.cmd):
-                self._on_command(payload, msg.retain, msg.properties)
+            sender = self.topics.sender(msg.topic.value)
+            if sender is not None:
+                self._on_command(payload, msg.retain, msg.properties, sender)
             elif (
                 self.cfg.homeassistant_discovery
                 and msg.topic.matches(ha_status)
@@ -538,7 +593,9 @@ class MqttLink:
                 self._background.add(task)
                 task.add_done_callback(self._background.discard)
 
-    def _on_command(self, payload: bytes, retain: bool, props: Properties | None) -> None:
+    def _on_command(
+        self, payload: bytes, retain: bool, props: Properties | None, sender: str = ""
+    ) -> None:
         reply_topic, correlation = _reply_to(props, self.topics.result)
         limit = self.cfg.max_payload_bytes
         if len(payload) > limit:
@@ -611,14 +668,23 @@ class MqttLink:
             return
         loop = asyncio.get_running_loop()
         safety = command.command in SAFETY_COMMANDS
-        if not safety and not self._bucket.take(loop.time()):
+        refused = None if safety else self._admission.take(sender, loop.time())
+        if refused is not None:
             self.stats.rate_limited += 1
+            cfg = self.cfg
+            who = f"sender {sender!r}" if sender else f"senders on {self.topics.cmd}"
+            why = (
+                f"more than {cfg.command_rate_hz:g} commands a second from {who} "
+                f"(burst {cfg.command_burst}; mqtt.command_rate_hz, mqtt.command_burst)"
+                if refused == "sender"
+                else f"more than {cfg.command_total_rate_hz:g} commands a second from all "
+                f"senders (burst {cfg.command_total_burst}; mqtt.command_total_rate_hz, "
+                "mqtt.command_total_burst)"
+            )
             self._reject(
                 command.id,
                 ErrorCode.RATE_LIMITED,
-                f"more than {self.cfg.command_rate_hz:g} commands a second "
-                f"(burst {self.cfg.command_burst}; mqtt.command_rate_hz, mqtt.command_burst); "
-                "try again shortly",
+                why + "; try again shortly",
                 reply_topic,
                 correlation,
             )

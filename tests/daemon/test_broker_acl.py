@@ -74,6 +74,27 @@ async def test_state_health_says_the_link_is_clean_when_nothing_is_denied(
         assert served.link.stats.publishes_denied == 0
 
 
+async def test_only_the_named_account_may_command_on_its_sender_topic(
+    auth_broker: Broker,
+) -> None:
+    # The shipped ACL: cmd/by/operator is the operator's alone, so its rate limit is its own.
+    async with (
+        serve(auth_broker.port, **DAEMON) as served,
+        collector(auth_broker.port, [f"{P}/cmd/result"], **OPERATOR) as sub,
+        aiomqtt.Client(
+            "127.0.0.1", auth_broker.port, username="dashboard", password=USERS["dashboard"]
+        ) as dashboard,
+    ):
+        for i in range(3):
+            body = json.dumps({"id": f"d{i}", "command": "ping"}).encode()
+            await dashboard.publish(f"{P}/cmd/by/operator", body, qos=1)
+        await sub.client.publish(f"{P}/cmd/by/operator", b'{"id": "o1", "command": "ping"}', 1)
+        results = await sub.wait_for(f"{P}/cmd/result")
+        assert [_json(m)["id"] for m in results] == ["o1"]
+        assert served.link.stats.commands == 1
+        assert served.link._denied_subscribe is None  # the daemon may read cmd/by/+
+
+
 async def test_another_account_cannot_take_the_daemons_session_over(tmp_path: Path) -> None:
     # The example broker config sets use_username_as_clientid: an id is the account's name.
     async with (

@@ -12,7 +12,8 @@ from typing import Any
 import aiomqtt
 import pytest
 
-from companiond.mqtt import _Inbox, _TokenBucket
+from companiond.config import MqttConfig
+from companiond.mqtt import SENDER_BUCKETS, Topics, _Admission, _Inbox, _TokenBucket
 from tests.daemon.broker import REPO, Broker, collector
 from tests.daemon.conftest import serve
 
@@ -33,6 +34,68 @@ def test_token_bucket_admits_the_burst_then_the_rate() -> None:
     assert not bucket.take(0.05)  # half a token back
     assert bucket.take(0.1)
     assert [bucket.take(100.0) for _ in range(6)] == [True] * 5 + [False]  # capped at burst
+
+
+def test_each_sender_has_its_own_bucket_under_a_ceiling_no_sender_can_fill() -> None:
+    cfg = MqttConfig(
+        command_rate_hz=1.0, command_burst=3, command_total_rate_hz=2.0, command_total_burst=5
+    )
+    admit = _Admission(cfg)
+    assert [admit.take("flood", 0.0) for _ in range(5)] == [None] * 3 + ["sender"] * 2
+    # The flood's refusals took nothing from the ceiling: another sender still gets in.
+    assert [admit.take("operator", 0.0) for _ in range(3)] == [None, None, "ceiling"]
+    # A refusal by the ceiling gives the sender's token back.
+    assert admit.take("operator", 1.0) is None
+    # Senders rotating names fill the ceiling, never more.
+    admit = _Admission(cfg)
+    assert [admit.take(f"s{i}", 0.0) for i in range(7)] == [None] * 5 + ["ceiling"] * 2
+    for i in range(SENDER_BUCKETS + 10):
+        admit.take(f"x{i}", 0.0)
+    assert len(admit._senders) == SENDER_BUCKETS
+
+
+def test_the_ceiling_must_be_above_one_senders_rate() -> None:
+    with pytest.raises(ValueError, match="command_total_rate_hz"):
+        MqttConfig(command_rate_hz=50.0, command_total_rate_hz=50.0)
+    with pytest.raises(ValueError, match="command_total_burst"):
+        MqttConfig(command_burst=50, command_total_burst=10)
+
+
+def test_a_sender_is_the_topic_level_after_cmd_by() -> None:
+    t = Topics("companiond/v")
+    assert t.sender("companiond/v/cmd") == ""
+    assert t.sender("companiond/v/cmd/by/operator") == "operator"
+    assert t.sender("companiond/v/cmd/by/") is None
+    assert t.sender("companiond/v/cmd/by/a/b") is None
+    assert t.sender("companiond/v/cmd/result") is None
+    assert t.sender("companiond/v/state") is None
+
+
+async def test_one_senders_flood_does_not_rate_limit_another_sender(broker: Broker) -> None:
+    async with (
+        serve(broker.port, command_rate_hz=1.0, command_burst=3) as served,
+        collector(broker.port, [f"{P}/cmd/result"]) as sub,
+    ):
+        for i in range(30):
+            body = {"id": f"f{i}", "command": "ping"}
+            await sub.client.publish(f"{P}/cmd/by/flooder", json.dumps(body).encode(), qos=1)
+        waypoints = [{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}]
+        start = {"id": "s1", "command": "mission.start", "mission": {"waypoints": waypoints}}
+        await sub.client.publish(f"{P}/cmd/by/operator", json.dumps(start).encode(), qos=1)
+        abort = {"id": "a1", "command": "mission.abort"}
+        for i in range(5):  # abort is never limited, even past the sender's burst
+            body = {**abort, "id": f"a{i}"}
+            await sub.client.publish(f"{P}/cmd/by/flooder", json.dumps(body).encode(), qos=1)
+        results = {(b := _json(m))["id"]: b for m in await sub.wait_for(f"{P}/cmd/result", 36)}
+        assert results["s1"]["ok"] is True, results["s1"]
+        flood = [results[f"f{i}"] for i in range(30)]
+        assert sum(r["ok"] for r in flood) <= 4  # the burst and perhaps one refilled token
+        limited = [r for r in flood if not r["ok"]]
+        assert {r["error"]["code"] for r in limited} == {"rate_limited"}
+        assert "sender 'flooder'" in limited[0]["error"]["message"]
+        assert all(results[f"a{i}"]["ok"] or results[f"a{i}"]["error"]["code"] == "no_mission"
+                   for i in range(5))  # fmt: skip
+        assert served.flight.mission_state == "aborted"
 
 
 def _message(payload: bytes) -> aiomqtt.Message:
