@@ -354,10 +354,13 @@ class Daemon:
         flight = self.adapter.flight
         if flight is not None:
             flight.loop.set_stopping()
-        if flight is not None and flight.snapshot().mission_state in ("running", "paused"):
-            # Abort first so the state says so and no setpoint follows the HOLD. Without a
-            # mission nothing is commanded: leaving Flight holds only if in OFFBOARD, so an
-            # operator driving in MANUAL keeps the boat.
+        if flight is not None and (
+            flight.starting or flight.snapshot().mission_state in ("running", "paused")
+        ):
+            # Abort first so the state says so and no setpoint follows the HOLD; a start
+            # still arming is pre-empted (answered, held, disarmed) while the vehicle is up.
+            # Without a mission nothing is commanded: leaving Flight holds only if in
+            # OFFBOARD, so an operator driving in MANUAL keeps the boat.
             try:
                 async with asyncio.timeout(HOLD_BUDGET_S):
                     await flight.abort()

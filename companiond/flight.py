@@ -447,6 +447,11 @@ class Flight:
             await v.send_setpoint(wp.lat, wp.lon, mission.speed_m_s)
             await v.start_offboard()
 
+    @property
+    def starting(self) -> bool:
+        """True while a mission start is arming or entering OFFBOARD."""
+        return self._starting is not None and not self._starting.done()
+
     async def _preempt(self) -> bool:
         """Cancel a mission start still arming or engaging: abort, pause and hold go first.
 
@@ -556,6 +561,13 @@ class Flight:
                 self.store.clear()
                 with contextlib.suppress(VehicleError):
                     await v.hold()
+                if not snap.armed:
+                    # This start armed the boat and did not get it flying (refused, or cut
+                    # short by a pre-emption or a SIGTERM): leave it as it was, disarmed.
+                    try:
+                        await v.disarm()
+                    except VehicleError as exc:
+                        log.warning("could not disarm after the failed start: %s", exc)
                 raise
             self._record_mission(mission, mission_id)
             self.loop.attach(mission, mission_id, px4_flies=self._px4_flies)

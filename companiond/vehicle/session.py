@@ -370,6 +370,21 @@ class Vehicle:
             raise VehicleError(f"PX4 accepted arming but is not armed after {CONFIRM_TIMEOUT_S} s")
         log.info("armed")
 
+    async def disarm(self) -> None:
+        """Disarm; raise VehicleError if PX4 refuses or does not report disarmed."""
+        from mavsdk.exceptions import MavsdkError
+
+        self._require_link("disarm")
+        try:
+            await self._mav(self._action.disarm())
+        except MavsdkError as exc:
+            raise VehicleError(f"disarming refused: {exc}") from exc
+        if not await self._wait_for(lambda: not self.latest.armed, CONFIRM_TIMEOUT_S):
+            raise VehicleError(
+                f"PX4 accepted disarming but is still armed after {CONFIRM_TIMEOUT_S} s"
+            )
+        log.info("disarmed")
+
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
         """Send a position target (with its speed as a velocity feed-forward, when given).
 

@@ -1,0 +1,43 @@
+"""SIGTERM while `mission.start` is arming and entering OFFBOARD: answered, boat disarmed."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+from pathlib import Path
+
+from tests.faults.rig import P, laps, payload, rig
+
+
+async def test_sigterm_while_a_start_arms_answers_it_and_leaves_the_boat_disarmed(
+    tmp_path: Path,
+) -> None:
+    async with rig(tmp_path, seed=5) as r:
+        assert (await r.sim.status())["armed"] is False
+        # PX4 arms, then never answers the switch to OFFBOARD: the start hangs there.
+        await r.sim.refuse_modes({"OFFBOARD"}, result="NONE")
+        body = {
+            "id": "s1",
+            "command": "mission.start",
+            "mission": {"waypoints": laps(1), "speed_m_s": 2.0},
+        }
+        await r.sub.client.publish(f"{P}/cmd", json.dumps(body).encode(), qos=1)
+
+        async def armed() -> None:
+            while not (await r.sim.status())["armed"]:
+                await asyncio.sleep(0.05)
+
+        await asyncio.wait_for(armed(), 20)
+        assert r.proc is not None
+        r.proc.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(r.proc.wait(), 10) == 0
+        results = [payload(m) for m in r.sub.on(f"{P}/cmd/result")]
+        assert [x["id"] for x in results] == ["s1"], results  # one result, and only one
+        assert results[0]["ok"] is False
+        assert results[0]["error"]["code"] in ("shutting_down", "preempted"), results[0]
+        status = await r.sim.status()
+        assert status["armed"] is False, status
+        assert status["mode"] != "OFFBOARD"
+        statuses = [m.payload for m in r.sub.on(f"{P}/status")]
+        assert statuses[-1] == b"offline"
