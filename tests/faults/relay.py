@@ -111,6 +111,25 @@ class PtyRelay:
         self.dropped += len(data) - n
         return n
 
+    async def send(self, data: bytes, within_s: float = 5.0) -> None:
+        """Write all of `data`, waiting while the pty is full (the reader is behind)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + within_s
+        view = memoryview(data)
+        while view:
+            if self._master is None:
+                raise OSError("the relay is unplugged")
+            try:
+                n = os.write(self._master, view)
+            except BlockingIOError:
+                n = 0
+            view = view[n:]
+            if view:
+                if loop.time() > deadline:
+                    raise TimeoutError(f"{len(view)} bytes not taken by the reader")
+                await asyncio.sleep(0.001)
+        self.forwarded += len(data)
+
     def _on_source(self) -> None:
         assert self._src is not None
         try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import os
 import signal
@@ -252,7 +253,7 @@ def samples_lost(samples: list[dict[str, Any]], t0: float, t1: float) -> int:
         return round((t1 - t0) * RATE_HZ)
     edges = [t0, *monos, t1]
     lost = 0
-    for a, b in zip(edges, edges[1:], strict=False):
+    for a, b in itertools.pairwise(edges):
         missing = round((b - a) * RATE_HZ) - 1
         lost += max(0, missing)
     return lost

@@ -25,7 +25,8 @@ async def test_sigterm_while_a_start_arms_answers_it_and_leaves_the_boat_disarme
         await r.sub.client.publish(f"{P}/cmd", json.dumps(body).encode(), qos=1)
 
         async def armed() -> None:
-            while not (await r.sim.status())["armed"]:
+            # The sim's own view, asked over its control socket: nothing to wait on.
+            while not (await r.sim.status())["armed"]:  # noqa: ASYNC110
                 await asyncio.sleep(0.05)
 
         await asyncio.wait_for(armed(), 20)
