@@ -115,6 +115,7 @@ class Rig:
     proc: asyncio.subprocess.Process | None = None
     starts: int = 0
     _ids: int = 0
+    _sub_cm: contextlib.AbstractAsyncContextManager[Collector] | None = None
 
     # --- the daemon ---------------------------------------------------------------------
 
@@ -159,6 +160,18 @@ class Rig:
 
     # --- MQTT -----------------------------------------------------------------------------
 
+    async def subscribe(self, within_s: float = 30.0) -> None:
+        """A fresh subscriber to everything of the vehicle (after a broker restart)."""
+        await self.unsubscribe()
+        self._sub_cm, self.sub = await _open_collector(self.broker.port, within_s)
+
+    async def unsubscribe(self) -> None:
+        """Close the subscriber (its messages stay readable)."""
+        if self._sub_cm is not None:
+            cm, self._sub_cm = self._sub_cm, None
+            with contextlib.suppress(Exception):
+                await cm.__aexit__(None, None, None)
+
     def next_id(self, what: str) -> str:
         """A fresh command id."""
         self._ids += 1
@@ -194,6 +207,11 @@ class Rig:
         """The latest state ({} before any)."""
         msgs = self.sub.on(f"{P}/state")
         return payload(msgs[-1]) if msgs else {}
+
+    def port_status(self, name: str = "sim") -> str | None:
+        """An instrument port's status in the latest state (ok, silent, disconnected...)."""
+        found = ((self.state().get("health") or {}).get("sensors") or {}).get(name)
+        return None if found is None else str(found)
 
     async def start_mission(self, n_laps: int = 4, speed_m_s: float = 2.5) -> dict[str, Any]:
         """Start the lap mission; the result must be ok, and the boat in OFFBOARD."""
@@ -272,6 +290,20 @@ async def until(check: Callable[[], bool], within_s: float, what: str) -> float:
     return time.monotonic() - t0
 
 
+async def _open_collector(
+    port: int, within_s: float
+) -> tuple[contextlib.AbstractAsyncContextManager[Collector], Collector]:
+    deadline = time.monotonic() + within_s
+    while True:
+        cm = collector(port, [f"{P}/#"])
+        try:
+            return cm, await cm.__aenter__()
+        except (aiomqtt.MqttError, OSError):
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.1)
+
+
 @contextlib.asynccontextmanager
 async def rig(
     workdir: Path,
@@ -288,12 +320,12 @@ async def rig(
         running_broker(workdir) as broker,
         sim_process(**sim_options) as sim,
         PtyRelay(sim.pty_path, workdir / "nmea") as relay,
-        collector(broker.port, [f"{P}/#"]) as sub,
     ):
         config = write_config(
             workdir / "companiond.toml", sim, broker.port, logs, str(relay.link), extra_config
         )
-        r = Rig(broker, sim, relay, workdir, logs, config, sub, dict(env or {}))
+        cm, sub = await _open_collector(broker.port, 30.0)
+        r = Rig(broker, sim, relay, workdir, logs, config, sub, dict(env or {}), _sub_cm=cm)
         try:
             if start:
                 await r.start_daemon()
@@ -301,3 +333,4 @@ async def rig(
         finally:
             if r.proc is not None:
                 await r.stop_daemon()
+            await r.unsubscribe()
