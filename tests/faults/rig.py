@@ -272,8 +272,8 @@ def samples_lost(samples: list[dict[str, Any]], t0: float, t1: float) -> int:
     edges = [t0, *monos, t1]
     lost = 0
     for a, b in itertools.pairwise(edges):
-        missing = round((b - a) * RATE_HZ) - 1
-        lost += max(0, missing)
+        # A late tick is not a lost one: only a gap of two periods or more misses a tick.
+        lost += max(0, int((b - a) * RATE_HZ + 1e-6) - 1)
     return lost
 
 

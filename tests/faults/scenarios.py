@@ -428,12 +428,9 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
     try:
         await asyncio.sleep(seconds / 2)
         flying_during = r.truth_mode() == "OFFBOARD"
-        sent = time.monotonic()
-        await r.sub.client.publish(
-            f"{P}/cmd", json.dumps({"id": "flood-abort", "command": "mission.abort"}), qos=1
-        )
+        abort = {"id": r.next_id("flood-abort"), "command": "mission.abort"}
+        await r.sub.client.publish(f"{P}/cmd", json.dumps(abort), qos=1)
         took = await until(lambda: r.truth_mode() == "HOLD", 10, "HOLD after the abort")
-        del sent
         out, _ = await asyncio.wait_for(flood.communicate(), 90)
     finally:
         if flood.returncode is None:
