@@ -232,6 +232,18 @@ class Rig:
         """The sim's mode in its latest truth record."""
         return (self.sim.last_truth() or {}).get("mode")
 
+    async def wait_mode(self, mode: str, within_s: float) -> float:
+        """Wait until the sim itself (its control socket, not the truth file, which is
+        flushed once a second) reports `mode`; the seconds it took."""
+        t0 = time.monotonic()
+        deadline = t0 + within_s
+        # Asked over the sim's control socket: nothing to wait on.
+        while (await self.sim.status())["mode"] != mode:  # noqa: ASYNC110
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the sim not in {mode} within {within_s} s")
+            await asyncio.sleep(0.02)
+        return time.monotonic() - t0
+
     async def end_safe(self) -> tuple[bool, str]:
         """Abort what flies; the boat must end in HOLD (or disarmed). (safe, why not)."""
         with contextlib.suppress(TimeoutError, AssertionError):

@@ -224,7 +224,7 @@ async def mavlink_cut(r: Rig, times: int = 1, cut_s: float = 3.0) -> Row:
         await r.sim.set_link(False)
         await asyncio.sleep(cut_s)
         # PX4 loses the setpoints: its own failsafe holds (our sim: HOLD).
-        mode = r.truth_mode()
+        mode = (await r.sim.status())["mode"]
         safe &= mode in ("HOLD", "OFFBOARD")
         await r.sim.set_link(True)
         back = time.monotonic()
@@ -366,7 +366,7 @@ async def sigstop(r: Rig, times: int = 1, seconds: float = 2.0) -> Row:
         os.kill(r.proc.pid, signal.SIGSTOP)
         try:
             await asyncio.sleep(seconds)
-            mode = r.truth_mode()
+            mode = (await r.sim.status())["mode"]
         finally:
             os.kill(r.proc.pid, signal.SIGCONT)
         safe &= mode in ("HOLD", "OFFBOARD")
@@ -399,7 +399,7 @@ async def cpu_burn(r: Rig, seconds: float = 10.0, burners: int = 2) -> Row:
     ]
     try:
         await asyncio.sleep(seconds)
-        mode = r.truth_mode()
+        mode = (await r.sim.status())["mode"]
     finally:
         for p in procs:
             p.kill()
@@ -427,10 +427,10 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
     )  # fmt: skip
     try:
         await asyncio.sleep(seconds / 2)
-        flying_during = r.truth_mode() == "OFFBOARD"
+        flying_during = (await r.sim.status())["mode"] == "OFFBOARD"
         abort = {"id": r.next_id("flood-abort"), "command": "mission.abort"}
         await r.sub.client.publish(f"{P}/cmd", json.dumps(abort), qos=1)
-        took = await until(lambda: r.truth_mode() == "HOLD", 10, "HOLD after the abort")
+        took = await r.wait_mode("HOLD", 10)
         out, _ = await asyncio.wait_for(flood.communicate(), 90)
     finally:
         if flood.returncode is None:
@@ -440,7 +440,7 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
     once = report["once"] == report["sent"] and report["twice_or_more"] == 0
     return await _row(
         f"command flood {rate:g}/s x {seconds:g} s", w, report["sent"],
-        flying_during and r.truth_mode() == "HOLD", once and report["none"] == 0, took,
+        flying_during and (await r.sim.status())["mode"] == "HOLD", once and report["none"] == 0, took,
         f"{report['once']}/{report['sent']} answered once, {report['none']} unanswered, "
         f"codes {dict(report['codes'])}; abort to HOLD {took:.2f} s",
     )  # fmt: skip
