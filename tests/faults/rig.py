@@ -237,8 +237,7 @@ class Rig:
         flushed once a second) reports `mode`; the seconds it took."""
         t0 = time.monotonic()
         deadline = t0 + within_s
-        # Asked over the sim's control socket: nothing to wait on.
-        while (await self.sim.status())["mode"] != mode:  # noqa: ASYNC110
+        while (await self.sim.status())["mode"] != mode:
             if time.monotonic() > deadline:
                 raise AssertionError(f"the sim not in {mode} within {within_s} s")
             await asyncio.sleep(0.02)

@@ -438,9 +438,10 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
             await flood.wait()
     report = json.loads(out)
     once = report["once"] == report["sent"] and report["twice_or_more"] == 0
+    held = (await r.sim.status())["mode"] == "HOLD"
     return await _row(
         f"command flood {rate:g}/s x {seconds:g} s", w, report["sent"],
-        flying_during and (await r.sim.status())["mode"] == "HOLD", once and report["none"] == 0, took,
+        flying_during and held, once and report["none"] == 0, took,
         f"{report['once']}/{report['sent']} answered once, {report['none']} unanswered, "
         f"codes {dict(report['codes'])}; abort to HOLD {took:.2f} s",
     )  # fmt: skip
