@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import shutil
 import sys
 import tempfile
 from collections.abc import Awaitable, Callable
@@ -57,7 +58,12 @@ async def _run(
                         row = await fault(r)
                     except AssertionError as exc:
                         name_of = getattr(fault, "__name__", repr(fault))
-                        row = Row(name_of, 1, False, False, float("inf"), -1, f"FAILED: {exc}")
+                        status = await r.sim.status()
+                        why = (
+                            f"FAILED: {exc} (mission {scenarios.mission_state(r)}, sim "
+                            f"{status['mode']}, armed {status['armed']}; logs in {workdir})"
+                        )
+                        row = Row(name_of, 1, False, False, float("inf"), -1, why)
                     rows.append(row)
                     print(f"  {row.fault}: safe {row.safe}, recovered {row.recovered}, "
                           f"{row.recover_s:.2f} s, lost {row.lost}", flush=True)  # fmt: skip
@@ -85,8 +91,8 @@ async def main(quick: bool) -> int:
     """Every fault; print the table; 0 when every row is safe and recovered."""
     rows: list[Row] = []
     n = 1 if quick else 3
-    with tempfile.TemporaryDirectory(prefix="companiond-faults-") as d:
-        tmp = Path(d)
+    tmp = Path(tempfile.mkdtemp(prefix="companiond-faults-"))
+    try:
         await _run(
             "instruments",
             rows,
@@ -124,9 +130,16 @@ async def main(quick: bool) -> int:
             tmp / "restarts",
             tmpfs=True,
         )
+    finally:
+        ok = all(
+            r.safe and (r.recovered or "restarted" in r.note) and r.recover_s < 60 for r in rows
+        )
+        if ok:
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            print(f"the rigs' logs (daemon, sim, recorder) are kept in {tmp}")
     print()
     scenarios.print_table(rows)
-    ok = all(r.safe and (r.recovered or "restarted" in r.note) and r.recover_s < 60 for r in rows)
     print("every fault: boat safe, daemon recovered" if ok else "FAULTS NOT HANDLED")
     return 0 if ok else 1
 
@@ -135,4 +148,6 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the short form of tests/faults/")
     logging.basicConfig(level=logging.WARNING)
+    # The subscriber's own complaints when the broker is killed under it, on purpose.
+    logging.getLogger("mqtt").setLevel(logging.CRITICAL)
     sys.exit(asyncio.run(main(parser.parse_args().quick)))

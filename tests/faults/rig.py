@@ -223,7 +223,7 @@ class Rig:
             }
         )
         assert result["ok"] is True, result
-        await until(lambda: self.truth_mode() == "OFFBOARD", 15, "OFFBOARD")
+        await self.wait_mode("OFFBOARD", 15)
         return result
 
     # --- the boat -------------------------------------------------------------------------

@@ -54,17 +54,18 @@ def mission_state(r: Rig) -> str | None:
 
 async def ensure_flying(r: Rig) -> str:
     """Fly a mission: resume a paused one, start one if none runs. What was done."""
+    mode = (await r.sim.status())["mode"]
     state = mission_state(r)
-    if state == "running" and r.truth_mode() == "OFFBOARD":
+    if state == "running" and mode == "OFFBOARD":
         return "flying"
     if state == "paused" or (r.state().get("mission") or {}).get("resumable"):
         result = await r.command({"id": r.next_id("resume"), "command": "mission.resume"})
         if result["ok"]:
-            await until(lambda: r.truth_mode() == "OFFBOARD", 15, "OFFBOARD after resume")
+            await r.wait_mode("OFFBOARD", 15)
             return "resumed"
     if mission_state(r) == "running":
         with contextlib.suppress(AssertionError):
-            await until(lambda: r.truth_mode() == "OFFBOARD", 5, "OFFBOARD")
+            await r.wait_mode("OFFBOARD", 5)
             return "flying"
         await r.command({"id": r.next_id("abort"), "command": "mission.abort"})
     await r.start_mission()

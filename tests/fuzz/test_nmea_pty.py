@@ -4,7 +4,7 @@ Each case writes hypothesis-made bytes (garbage, NULs, non-UTF-8, truncated sent
 checksums, huge lines, valid sentences with hostile fields: inf, nan, negative, huge) into
 the pty, then one valid marker sentence. The reader must stay up, read the marker, deliver
 no reading that is non-finite or out of range, and count what it dropped. Cases:
-NMEA_PTY_CASES (default 300).
+COMPANIOND_NMEA_PTY_CASES (default 300).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
 from companiond.sensors.source import PortCounters
 from tests.faults.relay import PtyRelay
 
-CASES = int(os.environ.get("NMEA_PTY_CASES", "300"))
+CASES = int(os.environ.get("COMPANIOND_NMEA_PTY_CASES", "300"))
 HOSTILE = ["inf", "-inf", "nan", "NaN", "-1", "-0.5", "1e308", "9" * 400, "1" * 40, "0x1F",
            "1_0", " 5", "", "--1", "+", "."]  # fmt: skip
 TEMPLATES = [
