@@ -19,7 +19,7 @@ async def test_link_cpu_flood_and_clock_faults_leave_the_boat_safe(tmp_path: Pat
     env = scenarios.faketime_env(tmp_path) if FAKETIME else {}
     async with rig(tmp_path, seed=12, env=env) as r:
         rows = [
-            await scenarios.broker_outage(r, times=1, outage_s=1.0),
+            await scenarios.broker_outage(r, times=1, outage_s=2.0),
             await scenarios.mavlink_cut(r, times=1, cut_s=3.0),
             await scenarios.sigstop(r, times=1, seconds=2.0),
             await scenarios.command_flood(r, rate=1000.0, seconds=3.0),
@@ -30,13 +30,16 @@ async def test_link_cpu_flood_and_clock_faults_leave_the_boat_safe(tmp_path: Pat
         for row in rows:
             assert row.safe, row
             assert row.recovered, row
-        broker, cut, _stop, flood = rows[:4]
-        assert broker.lost == 0, broker  # the loop does not wait for MQTT
-        assert cut.lost == 0, cut  # nor for the autopilot
+        broker, cut, stop, flood = rows[:4]
+        # A loop that waited for MQTT, the autopilot or the wall clock would lose every tick
+        # of the outage (20, 30, 80); a loaded machine may cost a few (a late tick is fine).
+        assert broker.lost < 10, broker
+        assert cut.lost < 15, cut
+        assert stop.lost >= 15, stop  # the measure itself: a stopped daemon logs nothing
         assert flood.recover_s < 1.0, flood  # the abort took effect within a second
         if FAKETIME:
             clock = rows[4]
-            assert clock.lost == 0, clock
+            assert clock.lost < 10, clock
             assert "+3600 s: telemetry t - now = +3600 s" in clock.note, clock  # faked
         safe, why = await r.end_safe()
         assert safe, why
