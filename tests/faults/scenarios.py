@@ -181,10 +181,12 @@ async def garbage(r: Rig, times: int = 1, seconds: float = 5.0) -> Row:
         worst = max(worst, time.monotonic() - back)
     await asyncio.sleep(1.5)  # the counters reach telemetry
     dropped = _bad_lines(r) - bad0
+    warned = r.daemon_log().count("sim: dropped a line")
     safe &= mission_state(r) == "running"
     return await _row(
-        f"instrument garbage {seconds:g} s", w, times, safe, dropped > 0, worst,
-        f"{r.relay.injected} junk bytes, {dropped} lines dropped and counted",
+        f"instrument garbage {seconds:g} s", w, times, safe, dropped > 0 and warned > 0, worst,
+        f"{r.relay.injected} junk bytes; {dropped} lines dropped, counted in telemetry; "
+        f"{warned} WARNING line(s)",
     )  # fmt: skip
 
 
