@@ -286,6 +286,9 @@ class _Reply:
     response_topic: str | None = None
     correlation: bytes | None = None
     sent_main: bool = False
+    # The connection whose client took the main publish (paho sends and retries it there
+    # even when our wait for its PUBACK is cancelled): never published twice on one.
+    queued_on: object | None = None
 
 
 @dataclass(slots=True)
@@ -557,8 +560,13 @@ class MqttLink:
 
     async def _flush_results(self, client: aiomqtt.Client, budget_s: float) -> None:
         """Send what the outbox holds, within `budget_s`; the rest is left (and logged)."""
+        # Results whose PUBACK wait was cancelled by the stop are still with paho on this
+        # connection and go out before the DISCONNECT: sending them again would answer
+        # their commands twice.
         for seq in sorted(self._inflight, reverse=True):
-            self._outbox.appendleft(self._inflight.pop(seq))
+            reply = self._inflight.pop(seq)
+            if reply.queued_on is not client or reply.response_topic is not None:
+                self._outbox.appendleft(reply)
         window = asyncio.Semaphore(1)
         try:
             async with asyncio.timeout(budget_s):
@@ -833,7 +841,8 @@ class MqttLink:
             if self._v5 and reply.correlation is not None:
                 props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
                 props.CorrelationData = reply.correlation
-            if not reply.sent_main:
+            if not reply.sent_main and reply.queued_on is not client:
+                reply.queued_on = client
                 await client.publish(self.topics.result, payload, qos=1, properties=props)
                 reply.sent_main = True
             if reply.response_topic is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import sys
@@ -187,3 +188,39 @@ async def test_ordinary_commands_past_the_burst_are_rate_limited(broker: Broker,
         assert "mqtt.command_rate_hz" in refused["message"]
         assert results["a1"]["ok"] is True  # safety commands are never rate limited
         assert served.link.stats.rate_limited == 2
+
+
+class _SlowClient:
+    """Stands in for aiomqtt.Client: takes every publish, never acknowledges one."""
+
+    def __init__(self) -> None:
+        self.published: list[str] = []
+
+    async def publish(self, topic: str, payload: bytes, **_kw: Any) -> None:
+        self.published.append(topic)
+        await asyncio.Event().wait()
+
+
+async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> None:
+    # SIGTERM while a result waits for its PUBACK: the stop's flush must not send it twice
+    # on the same connection (paho still has it), but must on a new one.
+    from companiond.messages import Result
+    from companiond.mqtt import MqttLink, _Reply
+    from tests.daemon.fakes import FakeFlight
+
+    flight = FakeFlight()
+    link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
+    client = _SlowClient()
+    link._inflight[1] = reply = _Reply(Result.failure("c1", "preempted", "stopped"))
+    sending = asyncio.create_task(link._send_reply(client, 1, reply, asyncio.Semaphore(1)))  # type: ignore[arg-type]
+    await asyncio.sleep(0.01)
+    sending.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await sending
+    await link._flush_results(client, 0.1)  # type: ignore[arg-type]
+    assert client.published == ["companiond/t1/cmd/result"]
+    # A reconnect is a new connection: there the result is sent again (at least once).
+    link._inflight[2] = reply
+    other = _SlowClient()
+    await link._flush_results(other, 0.1)  # type: ignore[arg-type]
+    assert other.published == ["companiond/t1/cmd/result"]

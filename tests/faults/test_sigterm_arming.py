@@ -15,6 +15,18 @@ async def test_sigterm_while_a_start_arms_answers_it_and_leaves_the_boat_disarme
 ) -> None:
     async with rig(tmp_path, seed=5) as r:
         assert (await r.sim.status())["armed"] is False
+        # PX4 arms, then refuses OFFBOARD: the start fails, and leaves the boat disarmed.
+        await r.sim.refuse_modes({"OFFBOARD"}, result="DENIED")
+        refused = await r.command(
+            {
+                "id": "s0",
+                "command": "mission.start",
+                "mission": {"waypoints": laps(1), "speed_m_s": 2.0},
+            }
+        )
+        assert refused["ok"] is False, refused
+        status = await r.sim.status()
+        assert (status["armed"], status["refused"].get("OFFBOARD", 0) > 0) == (False, True)
         # PX4 arms, then never answers the switch to OFFBOARD: the start hangs there.
         await r.sim.refuse_modes({"OFFBOARD"}, result="NONE")
         body = {
@@ -34,9 +46,9 @@ async def test_sigterm_while_a_start_arms_answers_it_and_leaves_the_boat_disarme
         r.proc.send_signal(signal.SIGTERM)
         assert await asyncio.wait_for(r.proc.wait(), 10) == 0
         results = [payload(m) for m in r.sub.on(f"{P}/cmd/result")]
-        assert [x["id"] for x in results] == ["s1"], results  # one result, and only one
-        assert results[0]["ok"] is False
-        assert results[0]["error"]["code"] in ("shutting_down", "preempted"), results[0]
+        assert [x["id"] for x in results] == ["s0", "s1"], results  # one each, only one
+        assert results[1]["ok"] is False
+        assert results[1]["error"]["code"] in ("shutting_down", "preempted"), results[1]
         status = await r.sim.status()
         assert status["armed"] is False, status
         assert status["mode"] != "OFFBOARD"
