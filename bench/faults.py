@@ -11,7 +11,7 @@ out-of-fence setpoint logged, and after each injection the boat flies its missio
 holds); whether the daemon recovered without a restart; the slowest time from the end of a
 fault to the daemon whole again; control ticks (10 Hz) with no sample in the recorder log
 over the fault's window. `--quick` is the short form that `tests/faults/` runs (about 2 min);
-the full run takes about 8 min.
+the full run takes about 10 min.
 """
 
 from __future__ import annotations
