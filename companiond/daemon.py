@@ -12,8 +12,8 @@ systemd (see `systemd/companiond.service`):
 - `WATCHDOG=1` from the control loop's tick, so a stalled loop stops the pings and systemd
   restarts the service (the vehicle's own watchdog has put the boat in HOLD long before).
 - `STOPPING=1` on SIGTERM/SIGINT, then: abort the mission and leave offboard for HOLD (a
-  start still arming is pre-empted: answered, held, disarmed), stop the flight (the recorder is flushed last), publish `offline`, exit 0; all within
-  `STOP_BUDGET_S`.
+  start still arming is pre-empted: answered, held, disarmed), stop the flight (the
+  recorder is flushed last), publish `offline`, exit 0; all within `STOP_BUDGET_S`.
 
 A missing or silent instrument never stops the daemon: the sensors report it, control
 falls back to `off`, and the boat still flies.
