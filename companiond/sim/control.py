@@ -71,6 +71,10 @@ def _refuse_arm(b: SimBoat, a: dict[str, Any]) -> None:
     b.refuse_arm(_arg(a, "refuse", "bool"))
 
 
+def _slow_arm(b: SimBoat, a: dict[str, Any]) -> None:
+    b.slow_arm(_arg(a, "seconds", "number"))
+
+
 def _origin(b: SimBoat, a: dict[str, Any]) -> None:
     b.reset_origin(_arg(a, "lat", "number"), _arg(a, "lon", "number"))
 
@@ -102,6 +106,7 @@ OPS: dict[str, Callable[[SimBoat, dict[str, Any]], Any]] = {
     "pilot_mode": _pilot,
     "refuse_modes": _refuse_modes,
     "refuse_arm": _refuse_arm,
+    "slow_arm": _slow_arm,
     "reset_origin": _origin,
     "set_battery": _battery,
     "set_depth": _depth,

@@ -71,6 +71,17 @@ class Refusals:
     result: Result | None = Result.TEMPORARILY_REJECTED
     arm: bool = False
     refused: dict[str, int] = field(default_factory=dict)  # how many, by mode or "ARM"
+    # Arming takes this long (PX4's preflight checks): the ACK and the armed state come
+    # then; a disarm meanwhile cancels it. 0: at once.
+    arm_delay_s: float = 0.0
+    arm_due: float | None = None  # sim time the pending arm completes
+    arm_requester: tuple[int, int] | None = None  # (system, component) to acknowledge
+
+    def set_arm_delay(self, seconds: float) -> None:
+        """Arming completes `seconds` after it is asked for (0: at once)."""
+        if not (math.isfinite(seconds) and 0.0 <= seconds <= 60.0):
+            raise ValueError(f"arm delay {seconds!r}: expected seconds in [0, 60]")
+        self.arm_delay_s = seconds
 
     def set_modes(self, names: set[str] | frozenset[str], result: str) -> None:
         """Refuse DO_SET_MODE to these modes (by name) with `result`; an empty set clears."""

@@ -450,7 +450,20 @@ class MavlinkEndpoint:
                 log.exception("MAVLink message %s could not be handled", msg.get_type())
                 self.rejected += 1
         self._mission_upload_timeout(now)
+        self._arm_when_due(now)
         return count
+
+    def _arm_when_due(self, now: float) -> None:
+        r = self.refusals
+        if r.arm_due is None or now < r.arm_due:
+            return
+        r.arm_due = None
+        result = self.world.autopilot.arm(True)
+        if r.arm_requester is not None:
+            system, component = r.arm_requester
+            self.conn.mav.command_ack_send(
+                MAV_CMD_COMPONENT_ARM_DISARM, int(result), 0, 0, system, component
+            )
 
     def _for_us(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -517,7 +530,18 @@ class MavlinkEndpoint:
                 log.warning("arming refused (fault injected): TEMPORARILY_REJECTED")
                 self.refusals.count("ARM")
                 result = Result.TEMPORARILY_REJECTED
+            elif p[0] == 1.0 and self.refusals.arm_delay_s > 0.0 and not ap.armed:
+                # Slow preflight checks: acknowledged (and armed) when they are done; a
+                # repeat of the request (MAVSDK retries) does not restart them.
+                r = self.refusals
+                if r.arm_due is None:
+                    r.arm_due = now + r.arm_delay_s
+                r.arm_requester = (msg.get_srcSystem(), msg.get_srcComponent())
+                return
             else:
+                if p[0] == 0.0 and self.refusals.arm_due is not None:
+                    log.info("disarmed while arming: the pending arm is cancelled")
+                    self.refusals.arm_due = None
                 result = ap.arm(p[0] == 1.0)
         elif command == MAV_CMD_DO_SET_MODE:
             result = self._set_mode(p, now)

@@ -56,6 +56,8 @@ leaves the sim running. The same methods, synchronous, are on the in-process `Si
         MISSION) to those modes is answered with result: TEMPORARILY_REJECTED, DENIED,
         UNSUPPORTED, FAILED, or NONE (no COMMAND_ACK, MAVSDK times out). set() clears.
     await sim.refuse_arm(refuse)            arming answered TEMPORARILY_REJECTED
+    await sim.slow_arm(seconds)             arming (and its ACK) completes `seconds` after
+                                            the request; a disarm meanwhile cancels it
     await sim.reset_origin(lat, lon)
         PX4's EKF origin reset: GPS_GLOBAL_ORIGIN and HOME_POSITION move there (and are sent
         at once), LOCAL_POSITION_NED is relative to it, local (frame 1) offboard setpoints
@@ -188,6 +190,10 @@ class SimProcess:
     async def refuse_arm(self, refuse: bool) -> None:
         """Refuse arming (TEMPORARILY_REJECTED) or accept it again."""
         await self.request("refuse_arm", refuse=refuse)
+
+    async def slow_arm(self, seconds: float) -> None:
+        """Arming completes `seconds` after it is asked for (0: at once)."""
+        await self.request("slow_arm", seconds=seconds)
 
     async def reset_origin(self, lat: float, lon: float) -> None:
         """Reset PX4's EKF origin (and home) to (lat, lon); the boat does not move."""

@@ -274,6 +274,10 @@ class SimBoat:
         """Refuse (True) arming requests with TEMPORARILY_REJECTED, or accept them again."""
         self._mav().refusals.arm = refuse
 
+    def slow_arm(self, seconds: float) -> None:
+        """Arming completes `seconds` after the request (ACK then), as slow preflight checks."""
+        self._mav().refusals.set_arm_delay(seconds)
+
     def reset_origin(self, lat: float, lon: float) -> None:
         """Reset the EKF origin (GPS_GLOBAL_ORIGIN, home, the local frame); the boat stays."""
         if not geo.valid_lat_lon(lat, lon):
@@ -310,6 +314,8 @@ class SimBoat:
             "refused_modes": sorted(m.name for m in mav.refusals.modes),
             "refusal_result": mav.refusals.result_name,
             "refuse_arm": mav.refusals.arm,
+            "arm_delay_s": mav.refusals.arm_delay_s,
+            "arming": mav.refusals.arm_due is not None,  # a slow arm under way
             "refused": dict(mav.refusals.refused),
             "origin": [mav.ekf_origin.lat, mav.ekf_origin.lon],
             "battery_pct": round(mav.battery.percent(self.world.t), 3),

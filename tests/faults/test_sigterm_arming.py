@@ -54,3 +54,33 @@ async def test_sigterm_while_a_start_arms_answers_it_and_leaves_the_boat_disarme
         assert status["mode"] != "OFFBOARD"
         statuses = [m.payload for m in r.sub.on(f"{P}/status")]
         assert statuses[-1] == b"offline"
+
+
+async def test_sigterm_during_slow_preflight_checks_leaves_the_boat_disarmed(
+    tmp_path: Path,
+) -> None:
+    async with rig(tmp_path, seed=6) as r:
+        await r.sim.slow_arm(2.0)  # PX4 answers the arm request 2 s after it
+        body = {
+            "id": "s1",
+            "command": "mission.start",
+            "mission": {"waypoints": laps(1), "speed_m_s": 2.0},
+        }
+        await r.sub.client.publish(f"{P}/cmd", json.dumps(body).encode(), qos=1)
+
+        async def arming() -> None:
+            # The sim's own view, asked over its control socket: nothing to wait on.
+            while not (await r.sim.status())["arming"]:  # noqa: ASYNC110
+                await asyncio.sleep(0.02)
+
+        await asyncio.wait_for(arming(), 20)  # the arm request is out, its answer is not
+        assert (await r.sim.status())["armed"] is False
+        assert r.proc is not None
+        r.proc.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(r.proc.wait(), 10) == 0
+        results = [payload(m) for m in r.sub.on(f"{P}/cmd/result")]
+        assert [x["id"] for x in results] == ["s1"], results
+        assert results[0]["error"]["code"] in ("shutting_down", "preempted"), results[0]
+        await asyncio.sleep(2.5)  # past the time the arm would have completed
+        status = await r.sim.status()
+        assert status["armed"] is False, status

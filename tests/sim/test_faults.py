@@ -174,6 +174,26 @@ async def test_refused_modes_and_arming_are_answered_as_asked_until_cleared() ->
         assert (await gcs.command(ARM, 1.0)).result == mavlink2.MAV_RESULT_ACCEPTED
 
 
+async def test_a_slow_arm_is_acknowledged_late_and_a_disarm_meanwhile_cancels_it() -> None:
+    async with sim_and_gcs() as (boat, gcs):
+        boat.slow_arm(0.5)
+        t0 = asyncio.get_running_loop().time()
+        ack = await gcs.command(ARM, 1.0)
+        assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+        assert asyncio.get_running_loop().time() - t0 >= 0.4
+        assert boat.truth().armed
+        assert (await gcs.command(ARM, 0.0)).result == mavlink2.MAV_RESULT_ACCEPTED
+        gcs.command_long(ARM, 1.0)  # no answer yet: the checks are running
+        await asyncio.sleep(0.1)
+        assert boat.status()["arming"] is True
+        assert (await gcs.command(ARM, 0.0)).result == mavlink2.MAV_RESULT_ACCEPTED
+        await asyncio.sleep(0.7)
+        assert not boat.truth().armed
+        assert boat.status()["arming"] is False
+        with pytest.raises(ValueError, match="arm delay"):
+            boat.slow_arm(float("nan"))
+
+
 async def test_origin_reset_moves_origin_home_and_the_local_frame_not_the_boat() -> None:
     async with sim_and_gcs(gps_sigma_m=0.0) as (boat, gcs):
         lat, lon = ORIGIN.to_geodetic(30.0, 0.0)  # a new origin 30 m north of the boat
