@@ -33,7 +33,7 @@ import logging
 import random
 import re
 import ssl
-from collections import OrderedDict, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, cast
@@ -71,8 +71,11 @@ COMMAND_QUEUE_SIZE = 32
 # them; past it the oldest is dropped, counted and logged as an error.
 OUTBOX_SIZE = 8192
 # Ordinary commands waiting to be read past this many are answered `busy` unparsed (the
-# id read from the head); safety commands are read first whatever the backlog.
+# id read from the head); safety commands are read first whatever the backlog. Only a
+# sender (topic) with SENDER_SHED or more of them waiting is shed: one sender's flood does
+# not get another's few commands answered `busy`.
 INBOX_SHED = 1024
+SENDER_SHED = 64
 # Results awaiting their PUBACK at once (paho keeps 20 in flight and queues the rest).
 RESULT_WINDOW = 64
 # paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
@@ -93,6 +96,7 @@ class _Inbox(asyncio.Queue[aiomqtt.Message]):
     def _init(self, maxsize: int) -> None:
         self._queue: deque[aiomqtt.Message] = deque()
         self._urgent: deque[aiomqtt.Message] = deque()
+        self._by_topic: Counter[str] = Counter()  # ordinary messages waiting, per topic
 
     def _put(self, item: aiomqtt.Message) -> None:
         payload = item.payload
@@ -100,9 +104,21 @@ class _Inbox(asyncio.Queue[aiomqtt.Message]):
             self._urgent.append(item)
         else:
             self._queue.append(item)
+            self._by_topic[item.topic.value] += 1
 
     def _get(self) -> aiomqtt.Message:
-        return self._urgent.popleft() if self._urgent else self._queue.popleft()
+        if self._urgent:
+            return self._urgent.popleft()
+        item = self._queue.popleft()
+        key = item.topic.value
+        self._by_topic[key] -= 1
+        if self._by_topic[key] <= 0:
+            del self._by_topic[key]
+        return item
+
+    def waiting_from(self, topic: str) -> int:
+        """Ordinary messages waiting that came on `topic` (one sender's backlog)."""
+        return self._by_topic.get(topic, 0)
 
     def qsize(self) -> int:
         """Messages waiting, both kinds."""
@@ -591,7 +607,7 @@ class MqttLink:
             payload = _as_bytes(msg.payload)
             sender = self.topics.sender(msg.topic.value)
             if sender is not None:
-                self._on_command(payload, msg.retain, msg.properties, sender)
+                self._on_command(payload, msg.retain, msg.properties, sender, msg.topic.value)
             elif (
                 self.cfg.homeassistant_discovery
                 and msg.topic.matches(ha_status)
@@ -602,7 +618,12 @@ class MqttLink:
                 task.add_done_callback(self._background.discard)
 
     def _on_command(
-        self, payload: bytes, retain: bool, props: Properties | None, sender: str = ""
+        self,
+        payload: bytes,
+        retain: bool,
+        props: Properties | None,
+        sender: str = "",
+        topic: str | None = None,
     ) -> None:
         reply_topic, correlation = _reply_to(props, self.topics.result)
         limit = self.cfg.max_payload_bytes
@@ -638,15 +659,17 @@ class MqttLink:
         if (
             inbox is not None
             and inbox.ordinary_waiting > INBOX_SHED
+            and (topic is None or inbox.waiting_from(topic) >= SENDER_SHED)
             and not _SAFETY_HEAD.search(payload[:4096])
         ):
             self.stats.shed += 1
             cmd_id, cut = peek_head_id(payload)
+            mine = "" if topic is None else f", {inbox.waiting_from(topic)} of them on {topic}"
             self._reject(
                 cmd_id,
                 ErrorCode.BUSY,
-                f"more than {INBOX_SHED} commands are waiting to be read; try again shortly"
-                + truncated_note(cut),
+                f"more than {INBOX_SHED} commands are waiting to be read{mine}; try again "
+                "shortly" + truncated_note(cut),
                 reply_topic,
                 correlation,
             )

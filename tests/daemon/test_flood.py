@@ -99,8 +99,8 @@ async def test_one_senders_flood_does_not_rate_limit_another_sender(broker: Brok
         assert served.flight.mission_state == "aborted"
 
 
-def _message(payload: bytes) -> aiomqtt.Message:
-    return aiomqtt.Message(f"{P}/cmd", payload, 0, False, 1, None)
+def _message(payload: bytes, topic: str = f"{P}/cmd") -> aiomqtt.Message:
+    return aiomqtt.Message(topic, payload, 0, False, 1, None)
 
 
 def test_inbox_serves_safety_commands_first_and_never_fills() -> None:
@@ -224,3 +224,39 @@ async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> 
     other = _SlowClient()
     await link._flush_results(other, 0.1)  # type: ignore[arg-type]
     assert other.published == ["companiond/t1/cmd/result"]
+
+
+async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender() -> None:
+    from companiond.mqtt import INBOX_SHED, MqttLink
+    from tests.daemon.fakes import FakeFlight
+
+    flight = FakeFlight()
+    link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
+    flood, operator = f"{P}/cmd/by/flooder", f"{P}/cmd/by/operator"
+    link._inbox = inbox = _Inbox()
+    for i in range(INBOX_SHED + 100):
+        inbox.put_nowait(_message(b'{"id": "f%d", "command": "ping"}' % i, flood))
+    inbox.put_nowait(_message(b'{"id": "o1", "command": "ping"}', operator))
+    assert (inbox.waiting_from(flood), inbox.waiting_from(operator)) == (INBOX_SHED + 100, 1)
+    first = inbox.get_nowait()
+    link._on_command(_as(first.payload), False, None, "flooder", flood)
+    assert link.stats.shed == 1
+    assert link._outbox[-1].result.error is not None
+    assert link._outbox[-1].result.error.code == "busy"
+    assert "on companiond/t1/cmd/by/flooder" in link._outbox[-1].result.error.message
+    # The operator's one command, read behind the backlog, is not shed.
+    while inbox.qsize() > 1:
+        inbox.get_nowait()
+    assert inbox.ordinary_waiting == 1
+    for i in range(INBOX_SHED + 100):  # the flood goes on behind it
+        inbox.put_nowait(_message(b'{"id": "g%d", "command": "ping"}' % i, flood))
+    mine = inbox.get_nowait()
+    assert mine.topic.value == operator
+    link._on_command(_as(mine.payload), False, None, "operator", operator)
+    assert link.stats.shed == 1
+    assert link.stats.commands == 1
+
+
+def _as(payload: Any) -> bytes:
+    assert isinstance(payload, bytes)
+    return payload

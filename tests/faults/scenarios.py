@@ -428,13 +428,30 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
         sys.executable, "-m", "tests.daemon.flooder", str(r.broker.port), P, str(rate),
         str(seconds), cwd=REPO, stdout=asyncio.subprocess.PIPE,
     )  # fmt: skip
+    operator: dict[str, Any] = {}
     try:
-        await asyncio.sleep(seconds / 2)
+        await asyncio.sleep(seconds / 4)
+        # Another sender, named by its topic: neither rate limited nor shed for the flood.
+        t_op = time.monotonic()
+        ping = {"id": r.next_id("operator-ping"), "command": "ping"}
+        asking = asyncio.create_task(r.command(ping, 60, topic=f"{P}/cmd/by/operator"))
+        asking.add_done_callback(
+            lambda t: (
+                operator.update(t.result(), s=time.monotonic() - t_op)
+                if not t.cancelled() and t.exception() is None
+                else None
+            )
+        )
+        await asyncio.sleep(seconds / 4)
         flying_during = (await r.sim.status())["mode"] == "OFFBOARD"
         abort = {"id": r.next_id("flood-abort"), "command": "mission.abort"}
+        sent = time.monotonic()  # the QoS 1 publish returns on its PUBACK: time from before
         await r.sub.client.publish(f"{P}/cmd", json.dumps(abort), qos=1)
-        took = await r.wait_mode("HOLD", 10)
+        await r.wait_mode("HOLD", 10)
+        took = time.monotonic() - sent
         out, _ = await asyncio.wait_for(flood.communicate(), 90)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(asking, 30)
     finally:
         if flood.returncode is None:
             flood.kill()
@@ -444,9 +461,11 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
     held = (await r.sim.status())["mode"] == "HOLD"
     return await _row(
         f"command flood {rate:g}/s x {seconds:g} s", w, report["sent"],
-        flying_during and held, once and report["none"] == 0, took,
+        flying_during and held, once and report["none"] == 0 and operator.get("ok") is True,
+        took,
         f"{report['once']}/{report['sent']} answered once, {report['none']} unanswered, "
-        f"codes {dict(report['codes'])}; abort to HOLD {took:.2f} s",
+        f"codes {dict(report['codes'])}; abort to HOLD {took:.2f} s; another sender's ping "
+        + (f"ok in {operator['s']:.2f} s" if operator.get("ok") else f"NOT ok: {operator}"),
     )  # fmt: skip
 
 
