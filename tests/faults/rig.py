@@ -177,12 +177,25 @@ class Rig:
         self._ids += 1
         return f"{what}-{self._ids}"
 
+    async def publish_alone(self, topic: str, body: dict[str, Any]) -> None:
+        """Publish from a client of its own that subscribes to nothing (another operator)."""
+        async with aiomqtt.Client("127.0.0.1", self.broker.port) as client:
+            await client.publish(topic, json.dumps(body).encode(), qos=1, timeout=30)
+
     async def command(
-        self, body: dict[str, Any], within_s: float = 30.0, topic: str = f"{P}/cmd"
+        self,
+        body: dict[str, Any],
+        within_s: float = 30.0,
+        topic: str = f"{P}/cmd",
+        *,
+        alone: bool = False,
     ) -> dict[str, Any]:
-        """Publish a command and wait for its one result."""
+        """Publish a command (from its own client if `alone`) and wait for its one result."""
         cid = body["id"]
-        await self.sub.client.publish(topic, json.dumps(body).encode(), qos=1)
+        if alone:
+            await self.publish_alone(topic, body)
+        else:
+            await self.sub.client.publish(topic, json.dumps(body).encode(), qos=1)
         results = await self.sub.wait_for(
             f"{P}/cmd/result", within_s=within_s, where=lambda m: payload(m)["id"] == cid
         )
@@ -306,7 +319,8 @@ async def _open_collector(
 ) -> tuple[contextlib.AbstractAsyncContextManager[Collector], Collector]:
     deadline = time.monotonic() + within_s
     while True:
-        cm = collector(port, [f"{P}/#"])
+        # Not `cmd`: a flood of commands would swamp this subscriber (and its PUBACKs).
+        cm = collector(port, [f"{P}/{t}" for t in ("status", "telemetry", "state", "cmd/result")])
         try:
             return cm, await cm.__aenter__()
         except (aiomqtt.MqttError, OSError):

@@ -434,7 +434,7 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
         # Another sender, named by its topic: neither rate limited nor shed for the flood.
         t_op = time.monotonic()
         ping = {"id": r.next_id("operator-ping"), "command": "ping"}
-        asking = asyncio.create_task(r.command(ping, 60, topic=f"{P}/cmd/by/operator"))
+        asking = asyncio.create_task(r.command(ping, 60, topic=f"{P}/cmd/by/operator", alone=True))
         asking.add_done_callback(
             lambda t: (
                 operator.update(t.result(), s=time.monotonic() - t_op)
@@ -446,7 +446,7 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
         flying_during = (await r.sim.status())["mode"] == "OFFBOARD"
         abort = {"id": r.next_id("flood-abort"), "command": "mission.abort"}
         sent = time.monotonic()  # the QoS 1 publish returns on its PUBACK: time from before
-        await r.sub.client.publish(f"{P}/cmd", json.dumps(abort), qos=1)
+        await r.publish_alone(f"{P}/cmd", abort)
         await r.wait_mode("HOLD", 10)
         took = time.monotonic() - sent
         out, _ = await asyncio.wait_for(flood.communicate(), 90)
