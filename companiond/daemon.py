@@ -11,9 +11,9 @@ systemd (see `systemd/companiond.service`):
   daemon retries the autopilot with backoff and says why in `STATUS=`.
 - `WATCHDOG=1` from the control loop's tick, so a stalled loop stops the pings and systemd
   restarts the service (the vehicle's own watchdog has put the boat in HOLD long before).
-- `STOPPING=1` on SIGTERM/SIGINT, then: abort the mission and leave offboard for HOLD,
-  stop the flight (the recorder is flushed last), publish `offline`, exit 0; all within
-  `STOP_BUDGET_S`.
+- `STOPPING=1` on SIGTERM/SIGINT, then: abort the mission and leave offboard for HOLD (a
+  start still arming is pre-empted: answered, held, disarmed), stop the flight (the
+  recorder is flushed last), publish `offline`, exit 0; all within `STOP_BUDGET_S`.
 
 A missing or silent instrument never stops the daemon: the sensors report it, control
 falls back to `off`, and the boat still flies.
@@ -376,10 +376,13 @@ class Daemon:
         flight = self.adapter.flight
         if flight is not None:
             flight.loop.set_stopping()
-        if flight is not None and flight.snapshot().mission_state in ("running", "paused"):
-            # Abort first so the state says so and no setpoint follows the HOLD. Without a
-            # mission nothing is commanded: leaving Flight holds only if in OFFBOARD, so an
-            # operator driving in MANUAL keeps the boat.
+        if flight is not None and (
+            flight.starting or flight.snapshot().mission_state in ("running", "paused")
+        ):
+            # Abort first so the state says so and no setpoint follows the HOLD; a start
+            # still arming is pre-empted (answered, held, disarmed) while the vehicle is up.
+            # Without a mission nothing is commanded: leaving Flight holds only if in
+            # OFFBOARD, so an operator driving in MANUAL keeps the boat.
             try:
                 async with asyncio.timeout(HOLD_BUDGET_S):
                     await flight.abort()

@@ -33,7 +33,7 @@ import logging
 import random
 import re
 import ssl
-from collections import OrderedDict, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, cast
@@ -71,8 +71,11 @@ COMMAND_QUEUE_SIZE = 32
 # them; past it the oldest is dropped, counted and logged as an error.
 OUTBOX_SIZE = 8192
 # Ordinary commands waiting to be read past this many are answered `busy` unparsed (the
-# id read from the head); safety commands are read first whatever the backlog.
+# id read from the head); safety commands are read first whatever the backlog. Only a
+# sender (topic) with SENDER_SHED or more of them waiting is shed: one sender's flood does
+# not get another's few commands answered `busy`.
 INBOX_SHED = 1024
+SENDER_SHED = 64
 # Results awaiting their PUBACK at once (paho keeps 20 in flight and queues the rest).
 RESULT_WINDOW = 64
 # paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
@@ -93,6 +96,7 @@ class _Inbox(asyncio.Queue[aiomqtt.Message]):
     def _init(self, maxsize: int) -> None:
         self._queue: deque[aiomqtt.Message] = deque()
         self._urgent: deque[aiomqtt.Message] = deque()
+        self._by_topic: Counter[str] = Counter()  # ordinary messages waiting, per topic
 
     def _put(self, item: aiomqtt.Message) -> None:
         payload = item.payload
@@ -100,9 +104,21 @@ class _Inbox(asyncio.Queue[aiomqtt.Message]):
             self._urgent.append(item)
         else:
             self._queue.append(item)
+            self._by_topic[item.topic.value] += 1
 
     def _get(self) -> aiomqtt.Message:
-        return self._urgent.popleft() if self._urgent else self._queue.popleft()
+        if self._urgent:
+            return self._urgent.popleft()
+        item = self._queue.popleft()
+        key = item.topic.value
+        self._by_topic[key] -= 1
+        if self._by_topic[key] <= 0:
+            del self._by_topic[key]
+        return item
+
+    def waiting_from(self, topic: str) -> int:
+        """Ordinary messages waiting that came on `topic` (one sender's backlog)."""
+        return self._by_topic.get(topic, 0)
 
     def qsize(self) -> int:
         """Messages waiting, both kinds."""
@@ -156,6 +172,43 @@ class _TokenBucket:
             return True
         return False
 
+    def give_back(self) -> None:
+        """Return the token just taken (another bucket refused the command)."""
+        self._tokens = min(self.burst, self._tokens + 1.0)
+
+
+# Senders remembered at once; a new sender past this replaces the longest idle one.
+SENDER_BUCKETS = 256
+
+
+class _Admission:
+    """One token bucket per sender, all under a ceiling bucket that no one sender can fill.
+
+    A sender is the topic level after `cmd/by/`: the example broker ACL lets each account
+    write only `cmd/by/<its username>` (mosquitto's `pattern ... %u`), so there the name is
+    the broker's, not the sender's word. Everything on plain `cmd` is one sender, "".
+    """
+
+    def __init__(self, cfg: MqttConfig) -> None:
+        self._rate, self._burst = cfg.command_rate_hz, cfg.command_burst
+        self.ceiling = _TokenBucket(cfg.command_total_rate_hz, cfg.command_total_burst)
+        self._senders: OrderedDict[str, _TokenBucket] = OrderedDict()
+
+    def take(self, sender: str, now: float) -> str | None:
+        """None when admitted; else which limit refused it ("sender" or "ceiling")."""
+        bucket = self._senders.get(sender)
+        if bucket is None:
+            bucket = self._senders[sender] = _TokenBucket(self._rate, self._burst)
+            while len(self._senders) > SENDER_BUCKETS:
+                self._senders.popitem(last=False)
+        self._senders.move_to_end(sender)
+        if not bucket.take(now):
+            return "sender"
+        if not self.ceiling.take(now):
+            bucket.give_back()
+            return "ceiling"
+        return None
+
 
 class CommandHandler(Protocol):
     """Carries out one validated command; raise CommandError for a refusal."""
@@ -208,6 +261,20 @@ class Topics:
         """Command results."""
         return f"{self.prefix}/cmd/result"
 
+    @property
+    def cmd_by(self) -> str:
+        """Incoming commands of named senders: `cmd/by/<sender>` (a filter)."""
+        return f"{self.prefix}/cmd/by/+"
+
+    def sender(self, topic: str) -> str | None:
+        """The sender a command topic names ("" for plain `cmd`); None: not a command topic."""
+        if topic == self.cmd:
+            return ""
+        head = f"{self.prefix}/cmd/by/"
+        if topic.startswith(head) and "/" not in topic[len(head) :] and len(topic) > len(head):
+            return topic[len(head) :]
+        return None
+
 
 @dataclass(slots=True)
 class MqttStats:
@@ -235,6 +302,9 @@ class _Reply:
     response_topic: str | None = None
     correlation: bytes | None = None
     sent_main: bool = False
+    # The connection whose client took the main publish (paho sends and retries it there
+    # even when our wait for its PUBACK is cancelled): never published twice on one.
+    queued_on: object | None = None
 
 
 @dataclass(slots=True)
@@ -271,7 +341,7 @@ class MqttLink:
             COMMAND_QUEUE_SIZE
         )
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
-        self._bucket = _TokenBucket(cfg.command_rate_hz, cfg.command_burst)
+        self._admission = _Admission(cfg)
         self._denied_publish: str | None = None
         self._denied_subscribe: str | None = None
         self._inbox: _Inbox | None = None
@@ -432,21 +502,24 @@ class MqttLink:
     async def _serve(self, client: aiomqtt.Client) -> None:
         topics = self.topics
         await client.publish(topics.status, b"online", qos=1, retain=True)
-        if self._v5:
-            # retain-as-published lets a live retained publish be recognised and refused.
-            options = SubscribeOptions(qos=1, retainAsPublished=True)
-            granted = await client.subscribe(topics.cmd, options=options)
-        else:
-            granted = await client.subscribe(topics.cmd, qos=1)
-        self._denied_subscribe = f"{topics.cmd}: {granted}" if _refused(granted) else None
-        if _refused(granted):
-            # Telemetry still flows, so stay connected, but say loudly why commands cannot.
-            log.error(
-                "the broker refused the subscription to %s (%s): no command will arrive; "
-                "check the broker's ACL for this account",
-                topics.cmd,
-                granted,
-            )
+        denied: list[str] = []
+        for topic in (topics.cmd, topics.cmd_by):
+            if self._v5:
+                # retain-as-published lets a live retained publish be recognised and refused.
+                options = SubscribeOptions(qos=1, retainAsPublished=True)
+                granted = await client.subscribe(topic, options=options)
+            else:
+                granted = await client.subscribe(topic, qos=1)
+            if _refused(granted):
+                denied.append(f"{topic}: {granted}")
+                # Telemetry still flows, so stay connected, but say loudly why commands cannot.
+                log.error(
+                    "the broker refused the subscription to %s (%s): no command will arrive "
+                    "there; check the broker's ACL for this account",
+                    topic,
+                    granted,
+                )
+        self._denied_subscribe = "; ".join(denied) or None
         if self.cfg.homeassistant_discovery:
             await client.subscribe(f"{self.cfg.homeassistant_prefix}/status", qos=1)
             await self._publish_discovery(client)
@@ -503,8 +576,13 @@ class MqttLink:
 
     async def _flush_results(self, client: aiomqtt.Client, budget_s: float) -> None:
         """Send what the outbox holds, within `budget_s`; the rest is left (and logged)."""
+        # Results whose PUBACK wait was cancelled by the stop are still with paho on this
+        # connection and go out before the DISCONNECT: sending them again would answer
+        # their commands twice.
         for seq in sorted(self._inflight, reverse=True):
-            self._outbox.appendleft(self._inflight.pop(seq))
+            reply = self._inflight.pop(seq)
+            if reply.queued_on is not client or reply.response_topic is not None:
+                self._outbox.appendleft(reply)
         window = asyncio.Semaphore(1)
         try:
             async with asyncio.timeout(budget_s):
@@ -527,8 +605,9 @@ class MqttLink:
         # as fast as messages come.
         async for msg in client.messages:
             payload = _as_bytes(msg.payload)
-            if msg.topic.matches(self.topics.cmd):
-                self._on_command(payload, msg.retain, msg.properties)
+            sender = self.topics.sender(msg.topic.value)
+            if sender is not None:
+                self._on_command(payload, msg.retain, msg.properties, sender, msg.topic.value)
             elif (
                 self.cfg.homeassistant_discovery
                 and msg.topic.matches(ha_status)
@@ -538,7 +617,14 @@ class MqttLink:
                 self._background.add(task)
                 task.add_done_callback(self._background.discard)
 
-    def _on_command(self, payload: bytes, retain: bool, props: Properties | None) -> None:
+    def _on_command(
+        self,
+        payload: bytes,
+        retain: bool,
+        props: Properties | None,
+        sender: str = "",
+        topic: str | None = None,
+    ) -> None:
         reply_topic, correlation = _reply_to(props, self.topics.result)
         limit = self.cfg.max_payload_bytes
         if len(payload) > limit:
@@ -573,15 +659,17 @@ class MqttLink:
         if (
             inbox is not None
             and inbox.ordinary_waiting > INBOX_SHED
+            and (topic is None or inbox.waiting_from(topic) >= SENDER_SHED)
             and not _SAFETY_HEAD.search(payload[:4096])
         ):
             self.stats.shed += 1
             cmd_id, cut = peek_head_id(payload)
+            mine = "" if topic is None else f", {inbox.waiting_from(topic)} of them on {topic}"
             self._reject(
                 cmd_id,
                 ErrorCode.BUSY,
-                f"more than {INBOX_SHED} commands are waiting to be read; try again shortly"
-                + truncated_note(cut),
+                f"more than {INBOX_SHED} commands are waiting to be read{mine}; try again "
+                "shortly" + truncated_note(cut),
                 reply_topic,
                 correlation,
             )
@@ -611,14 +699,23 @@ class MqttLink:
             return
         loop = asyncio.get_running_loop()
         safety = command.command in SAFETY_COMMANDS
-        if not safety and not self._bucket.take(loop.time()):
+        refused = None if safety else self._admission.take(sender, loop.time())
+        if refused is not None:
             self.stats.rate_limited += 1
+            cfg = self.cfg
+            who = f"sender {sender!r}" if sender else f"senders on {self.topics.cmd}"
+            why = (
+                f"more than {cfg.command_rate_hz:g} commands a second from {who} "
+                f"(burst {cfg.command_burst}; mqtt.command_rate_hz, mqtt.command_burst)"
+                if refused == "sender"
+                else f"more than {cfg.command_total_rate_hz:g} commands a second from all "
+                f"senders (burst {cfg.command_total_burst}; mqtt.command_total_rate_hz, "
+                "mqtt.command_total_burst)"
+            )
             self._reject(
                 command.id,
                 ErrorCode.RATE_LIMITED,
-                f"more than {self.cfg.command_rate_hz:g} commands a second "
-                f"(burst {self.cfg.command_burst}; mqtt.command_rate_hz, mqtt.command_burst); "
-                "try again shortly",
+                why + "; try again shortly",
                 reply_topic,
                 correlation,
             )
@@ -767,7 +864,8 @@ class MqttLink:
             if self._v5 and reply.correlation is not None:
                 props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
                 props.CorrelationData = reply.correlation
-            if not reply.sent_main:
+            if not reply.sent_main and reply.queued_on is not client:
+                reply.queued_on = client
                 await client.publish(self.topics.result, payload, qos=1, properties=props)
                 reply.sent_main = True
             if reply.response_topic is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import sys
@@ -12,7 +13,8 @@ from typing import Any
 import aiomqtt
 import pytest
 
-from companiond.mqtt import _Inbox, _TokenBucket
+from companiond.config import MqttConfig
+from companiond.mqtt import SENDER_BUCKETS, Topics, _Admission, _Inbox, _TokenBucket
 from tests.daemon.broker import REPO, Broker, collector
 from tests.daemon.conftest import serve
 
@@ -35,8 +37,70 @@ def test_token_bucket_admits_the_burst_then_the_rate() -> None:
     assert [bucket.take(100.0) for _ in range(6)] == [True] * 5 + [False]  # capped at burst
 
 
-def _message(payload: bytes) -> aiomqtt.Message:
-    return aiomqtt.Message(f"{P}/cmd", payload, 0, False, 1, None)
+def test_each_sender_has_its_own_bucket_under_a_ceiling_no_sender_can_fill() -> None:
+    cfg = MqttConfig(
+        command_rate_hz=1.0, command_burst=3, command_total_rate_hz=2.0, command_total_burst=5
+    )
+    admit = _Admission(cfg)
+    assert [admit.take("flood", 0.0) for _ in range(5)] == [None] * 3 + ["sender"] * 2
+    # The flood's refusals took nothing from the ceiling: another sender still gets in.
+    assert [admit.take("operator", 0.0) for _ in range(3)] == [None, None, "ceiling"]
+    # A refusal by the ceiling gives the sender's token back.
+    assert admit.take("operator", 1.0) is None
+    # Senders rotating names fill the ceiling, never more.
+    admit = _Admission(cfg)
+    assert [admit.take(f"s{i}", 0.0) for i in range(7)] == [None] * 5 + ["ceiling"] * 2
+    for i in range(SENDER_BUCKETS + 10):
+        admit.take(f"x{i}", 0.0)
+    assert len(admit._senders) == SENDER_BUCKETS
+
+
+def test_the_ceiling_must_be_above_one_senders_rate() -> None:
+    with pytest.raises(ValueError, match="command_total_rate_hz"):
+        MqttConfig(command_rate_hz=50.0, command_total_rate_hz=50.0)
+    with pytest.raises(ValueError, match="command_total_burst"):
+        MqttConfig(command_burst=50, command_total_burst=10)
+
+
+def test_a_sender_is_the_topic_level_after_cmd_by() -> None:
+    t = Topics("companiond/v")
+    assert t.sender("companiond/v/cmd") == ""
+    assert t.sender("companiond/v/cmd/by/operator") == "operator"
+    assert t.sender("companiond/v/cmd/by/") is None
+    assert t.sender("companiond/v/cmd/by/a/b") is None
+    assert t.sender("companiond/v/cmd/result") is None
+    assert t.sender("companiond/v/state") is None
+
+
+async def test_one_senders_flood_does_not_rate_limit_another_sender(broker: Broker) -> None:
+    async with (
+        serve(broker.port, command_rate_hz=1.0, command_burst=3) as served,
+        collector(broker.port, [f"{P}/cmd/result"]) as sub,
+    ):
+        for i in range(30):
+            body = {"id": f"f{i}", "command": "ping"}
+            await sub.client.publish(f"{P}/cmd/by/flooder", json.dumps(body).encode(), qos=1)
+        waypoints = [{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}]
+        start = {"id": "s1", "command": "mission.start", "mission": {"waypoints": waypoints}}
+        await sub.client.publish(f"{P}/cmd/by/operator", json.dumps(start).encode(), qos=1)
+        abort = {"id": "a1", "command": "mission.abort"}
+        for i in range(5):  # abort is never limited, even past the sender's burst
+            body = {**abort, "id": f"a{i}"}
+            await sub.client.publish(f"{P}/cmd/by/flooder", json.dumps(body).encode(), qos=1)
+        results = {(b := _json(m))["id"]: b for m in await sub.wait_for(f"{P}/cmd/result", 36)}
+        assert results["s1"]["ok"] is True, results["s1"]
+        flood = [results[f"f{i}"] for i in range(30)]
+        assert sum(r["ok"] for r in flood) <= 4  # the burst and perhaps one refilled token
+        limited = [r for r in flood if not r["ok"]]
+        assert {r["error"]["code"] for r in limited} == {"rate_limited"}
+        assert "sender 'flooder'" in limited[0]["error"]["message"]
+        assert all(results[f"a{i}"]["ok"] or results[f"a{i}"]["error"]["code"] == "no_mission"
+                   for i in range(5))  # fmt: skip
+        assert served.flight.mission_state == "aborted"
+
+
+def _message(payload: bytes, topic: str = f"{P}/cmd") -> aiomqtt.Message:
+    return aiomqtt.Message(topic, payload, 0, False, 1, None)
 
 
 def test_inbox_serves_safety_commands_first_and_never_fills() -> None:
@@ -124,3 +188,75 @@ async def test_ordinary_commands_past_the_burst_are_rate_limited(broker: Broker,
         assert "mqtt.command_rate_hz" in refused["message"]
         assert results["a1"]["ok"] is True  # safety commands are never rate limited
         assert served.link.stats.rate_limited == 2
+
+
+class _SlowClient:
+    """Stands in for aiomqtt.Client: takes every publish, never acknowledges one."""
+
+    def __init__(self) -> None:
+        self.published: list[str] = []
+
+    async def publish(self, topic: str, payload: bytes, **_kw: Any) -> None:
+        self.published.append(topic)
+        await asyncio.Event().wait()
+
+
+async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> None:
+    # SIGTERM while a result waits for its PUBACK: the stop's flush must not send it twice
+    # on the same connection (paho still has it), but must on a new one.
+    from companiond.messages import Result
+    from companiond.mqtt import MqttLink, _Reply
+    from tests.daemon.fakes import FakeFlight
+
+    flight = FakeFlight()
+    link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
+    client = _SlowClient()
+    link._inflight[1] = reply = _Reply(Result.failure("c1", "preempted", "stopped"))
+    sending = asyncio.create_task(link._send_reply(client, 1, reply, asyncio.Semaphore(1)))  # type: ignore[arg-type]
+    await asyncio.sleep(0.01)
+    sending.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await sending
+    await link._flush_results(client, 0.1)  # type: ignore[arg-type]
+    assert client.published == ["companiond/t1/cmd/result"]
+    # A reconnect is a new connection: there the result is sent again (at least once).
+    link._inflight[2] = reply
+    other = _SlowClient()
+    await link._flush_results(other, 0.1)  # type: ignore[arg-type]
+    assert other.published == ["companiond/t1/cmd/result"]
+
+
+async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender() -> None:
+    from companiond.mqtt import INBOX_SHED, MqttLink
+    from tests.daemon.fakes import FakeFlight
+
+    flight = FakeFlight()
+    link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
+    flood, operator = f"{P}/cmd/by/flooder", f"{P}/cmd/by/operator"
+    link._inbox = inbox = _Inbox()
+    for i in range(INBOX_SHED + 100):
+        inbox.put_nowait(_message(b'{"id": "f%d", "command": "ping"}' % i, flood))
+    inbox.put_nowait(_message(b'{"id": "o1", "command": "ping"}', operator))
+    assert (inbox.waiting_from(flood), inbox.waiting_from(operator)) == (INBOX_SHED + 100, 1)
+    first = inbox.get_nowait()
+    link._on_command(_as(first.payload), False, None, "flooder", flood)
+    assert link.stats.shed == 1
+    assert link._outbox[-1].result.error is not None
+    assert link._outbox[-1].result.error.code == "busy"
+    assert "on companiond/t1/cmd/by/flooder" in link._outbox[-1].result.error.message
+    # The operator's one command, read behind the backlog, is not shed.
+    while inbox.qsize() > 1:
+        inbox.get_nowait()
+    assert inbox.ordinary_waiting == 1
+    for i in range(INBOX_SHED + 100):  # the flood goes on behind it
+        inbox.put_nowait(_message(b'{"id": "g%d", "command": "ping"}' % i, flood))
+    mine = inbox.get_nowait()
+    assert mine.topic.value == operator
+    link._on_command(_as(mine.payload), False, None, "operator", operator)
+    assert link.stats.shed == 1
+    assert link.stats.commands == 1
+
+
+def _as(payload: Any) -> bytes:
+    assert isinstance(payload, bytes)
+    return payload
