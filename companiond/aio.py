@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
+import ctypes.util
+import os
+import signal
+import sys
+from collections.abc import Callable
 from typing import Any
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 async def stop_task(task: asyncio.Task[Any]) -> None:
@@ -29,3 +37,23 @@ async def stop_process(proc: asyncio.subprocess.Process, grace_s: float = 5.0) -
             with contextlib.suppress(ProcessLookupError):
                 proc.kill()
             await proc.wait()
+
+
+def dies_with_parent() -> Callable[[], None] | None:
+    """A `preexec_fn` that has the child SIGKILLed when this process dies (Linux only).
+
+    prctl(PR_SET_PDEATHSIG) in the child between fork and exec, so that a parent killed
+    outright (SIGKILL, no cleanup) leaves no broker or sim behind. The signal comes when the
+    forking *thread* ends: spawn from the event loop's thread. None off Linux.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    parent = os.getpid()
+
+    def preexec() -> None:
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the prctl took effect
+            os._exit(1)
+
+    return preexec

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from companiond.aio import stop_process
+from companiond.aio import dies_with_parent, stop_process
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,11 @@ async def local_broker(workdir: Path, kind: BrokerKind | None = None) -> AsyncIt
         else:
             argv = embedded_argv(port)
         proc = await asyncio.create_subprocess_exec(
-            *argv, stdin=asyncio.subprocess.DEVNULL, stdout=logfile, stderr=logfile
+            *argv,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=logfile,
+            stderr=logfile,
+            preexec_fn=dies_with_parent(),
         )
     finally:
         logfile.close()

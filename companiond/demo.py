@@ -42,28 +42,35 @@ T = TypeVar("T")
 
 @dataclass(frozen=True, slots=True)
 class Pond:
-    """A built-in pond: its shore and island (NED metres from the origin) and survey spacing."""
+    """A built-in pond: its shore and island (NED metres from the origin) and survey settings.
+
+    The swath is a little wider than the lane spacing (the usual overlap of a sonar survey),
+    so that a boat a metre off its lane leaves no gap; the turn radius is the planner's.
+    """
 
     name: str
     shore: tuple[tuple[float, float], ...]
     island: tuple[tuple[float, float], ...]
     spacing_m: float
     turn_radius_m: float
+    swath_m: float
 
 
 QUICK_POND = Pond(
-    "quick pond (90 m × 38 m, one island)",
-    shore=((-4.0, -4.0), (80.0, -4.0), (82.0, 13.0), (80.0, 30.0), (-4.0, 30.0), (-6.0, 13.0)),
-    island=((37.0, 11.5), (43.0, 11.5), (43.0, 14.5), (37.0, 14.5)),
-    spacing_m=12.0,
-    turn_radius_m=0.0,
+    "quick pond (50 m × 28 m, one island)",
+    shore=((-4.0, -4.0), (40.0, -4.0), (43.0, 12.0), (40.0, 24.0), (-4.0, 24.0), (-7.0, 12.0)),
+    island=((17.0, 10.0), (23.0, 10.0), (23.0, 14.0), (17.0, 14.0)),
+    spacing_m=8.0,
+    turn_radius_m=4.0,
+    swath_m=10.0,
 )
 FULL_POND = Pond(
-    "pond (130 m × 100 m, one island)",
-    shore=((-4.0, -4.0), (110.0, -4.0), (116.0, 45.0), (110.0, 90.0), (-4.0, 90.0), (-9.0, 45.0)),
-    island=((45.0, 38.0), (62.0, 35.0), (64.0, 52.0), (47.0, 55.0)),
-    spacing_m=15.0,
-    turn_radius_m=6.0,  # the sim's turning circle at cruise is about 12 m
+    "pond (74 m × 44 m, one island)",
+    shore=((-4.0, -4.0), (64.0, -4.0), (67.0, 20.0), (64.0, 40.0), (-4.0, 40.0), (-7.0, 20.0)),
+    island=((26.0, 16.0), (38.0, 16.0), (38.0, 24.0), (26.0, 24.0)),
+    spacing_m=8.0,
+    turn_radius_m=4.0,
+    swath_m=10.0,
 )
 
 
@@ -326,6 +333,7 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
         margin=MARGIN_M,
         speed=opts.speed_m_s,
         turn_radius=pond.turn_radius_m,
+        swath=pond.swath_m,
         starts=[DEFAULT_ORIGIN],
         progress=lambda msg: log.info("plan: %s", msg),
     )

@@ -32,7 +32,7 @@ from companiond.demo import (
 from companiond.evaluate import Track
 from companiond.report import off_plan, survey_track
 
-DEMO_TIMEOUT_S = 420.0
+DEMO_TIMEOUT_S = 300.0
 
 
 def _path_without_mosquitto() -> str:
@@ -96,6 +96,7 @@ def test_the_ponds_are_planned_around_their_island() -> None:
             spacing=pond.spacing_m,
             margin=MARGIN_M,
             turn_radius=pond.turn_radius_m,
+            swath=pond.swath_m,
             starts=[DEFAULT_ORIGIN],
         )
         o = geo.Origin(*DEFAULT_ORIGIN)
@@ -202,12 +203,11 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     summary = json.loads((out / "summary.json").read_text())
     _finite_figures(summary)
     auto, comp = summary["autopilot alone"], summary["companiond"]
-    # companiond holds the plan closer than the autopilot alone. (It does not sweep more of the
-    # pond here: the autopilot's loops round missed waypoints sweep extra water, and it takes
-    # longer; swept_pct is reported, not compared.)
+    # The point: on the same plan and weather, companiond holds the plan closer than
+    # the autopilot alone, worst case included, and so sweeps more of the pond.
     for key in ("max_xte_m", "mean_xte_m", "p95_xte_m"):
         assert comp[key] < auto[key], key
-    assert comp["time_s"] < auto["time_s"]
+    assert comp["swept_pct"] > auto["swept_pct"]
     # Both ended holding, on their own truth logs.
     for sub in ("autopilot", "companiond"):
         last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
@@ -243,3 +243,26 @@ def test_ctrl_c_holds_both_boats_and_leaves_no_process(tmp_path: Path) -> None:
     for sub in flying:
         last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
         assert last["mode"] == "HOLD", sub
+
+
+@pytest.mark.timeout(120)
+def test_a_sigkilled_demo_leaves_no_child_behind(tmp_path: Path) -> None:
+    proc = _demo(tmp_path / "report")
+    seen: dict[int, float] = {}
+    deadline = time.monotonic() + 90.0
+    try:
+        # The broker and both sims up: kill the demo outright, with no chance to clean up.
+        while len(seen) < 3 and proc.poll() is None and time.monotonic() < deadline:
+            seen.update(_descendants(proc))
+            time.sleep(0.2)
+        assert len(seen) >= 3, seen
+        proc.kill()
+        proc.communicate(timeout=30)
+    finally:
+        _stop(proc)
+    assert proc.returncode == -signal.SIGKILL
+    # Each child was told by the kernel (PR_SET_PDEATHSIG) and is gone within moments.
+    end = time.monotonic() + 10.0
+    while _alive(seen) and time.monotonic() < end:
+        time.sleep(0.2)
+    assert _alive(seen) == []

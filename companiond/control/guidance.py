@@ -74,6 +74,10 @@ class GuidanceParams:
     autopilot_decel_m_s2: float = 0.4
     # Added to the braking distance (m): the autopilot's arrival tolerance and a little more.
     brake_margin_m: float = 1.5
+    # Deceleration planned toward a corner too sharp to take at cruise within its legs'
+    # room (see `corner_speed_m_s`), and the least speed a corner is taken at (m/s², m/s).
+    corner_decel_m_s2: float = 0.5
+    min_corner_speed_m_s: float = 1.0
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
     # Integral gain (1/s): slip grows by gain × xte per second. A point-mass analysis allows
@@ -94,6 +98,8 @@ class GuidanceParams:
             "max_speed_m_s",
             "autopilot_decel_m_s2",
             "brake_margin_m",
+            "corner_decel_m_s2",
+            "min_corner_speed_m_s",
             "slip_gain_per_s",
             "slip_max_m",
             "slip_radius_m",
@@ -273,6 +279,45 @@ def turn_lead_m(
     turn = abs(geo.wrap_pi(h1 - h0))
     lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + speed_m_s * turn_lag_s
     return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def corner_speed_m_s(
+    a: Point,
+    b: Point,
+    next_b: Point,
+    *,
+    speed_m_s: float,
+    turn_radius_m: float,
+    min_speed_m_s: float,
+) -> float:
+    """The speed at which the turn at B fits in the room its legs give.
+
+    The arc's part of the turn lead (`turn_lead_m`), ``R·tan(Δψ/2)``, grows with speed, the
+    radius scaling with it at the hull's yaw-rate limit (R at cruise U). It may use at most
+    half of either leg: a corner whose arc at cruise would not fit (a sharp corner between
+    short legs, as in a survey's transits) is taken at the speed whose arc just fits, no
+    lower than `min_speed_m_s`, as PX4 slows for a mission corner; a planned arc of short
+    legs at least R in radius is flown at cruise. Cruise when the anticipation is off.
+    """
+    if turn_radius_m <= 0:
+        return speed_m_s
+    h0 = math.atan2(b[1] - a[1], b[0] - a[0])
+    h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
+    turn = abs(geo.wrap_pi(h1 - h0))
+    per_m_s = turn_radius_m / speed_m_s * math.tan(min(turn, math.radians(120)) / 2)
+    room = min(0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+    if per_m_s <= 0:
+        return speed_m_s
+    return max(min(speed_m_s, room / per_m_s), min(min_speed_m_s, speed_m_s))
+
+
+def approach_speed_m_s(
+    to_turn_m: float, corner_m_s: float, cruise_m_s: float, decel_m_s2: float
+) -> float:
+    """The speed `to_turn_m` before a turn begins that brakes to `corner_m_s` by then."""
+    if decel_m_s2 <= 0:
+        return cruise_m_s
+    return min(cruise_m_s, math.sqrt(corner_m_s**2 + 2.0 * decel_m_s2 * max(0.0, to_turn_m)))
 
 
 def turning_early(

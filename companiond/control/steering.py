@@ -15,7 +15,16 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from companiond.control.guidance import GuidanceParams, Point, SlipIntegrator, carrot, turning_early
+from companiond.control.guidance import (
+    GuidanceParams,
+    Point,
+    SlipIntegrator,
+    approach_speed_m_s,
+    carrot,
+    corner_speed_m_s,
+    turn_lead_m,
+    turning_early,
+)
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
@@ -107,7 +116,7 @@ class Steering:
         """The reactive carrot, or the reason reactive mode cannot fly this tick."""
         if self.reactive is None:
             return "no force estimate is wired (no instruments)"
-        cruise = m.speed_m_s
+        cruise = self.speed_for(m, p)
         a, b, final = p.a, p.b, p.final_leg
         turning = self.turning_early(m, p)
         if turning:
@@ -149,18 +158,70 @@ class Steering:
         self.source, self.source_reason = pred.source, pred.source_reason
         return pred
 
+    def _corner_speed(self, m: Mission, leg: int) -> float:
+        """The speed the corner at the end of `leg` is taken at (`guidance.corner_speed_m_s`)."""
+        this, nxt = m.legs[leg], m.legs[leg + 1]
+        return corner_speed_m_s(
+            this.a,
+            this.b,
+            nxt.b,
+            speed_m_s=m.speed_m_s,
+            turn_radius_m=self.turn_radius_m,
+            min_speed_m_s=self.guidance.min_corner_speed_m_s,
+        )
+
+    def speed_for(self, m: Mission, p: MissionProgress) -> float:
+        """This tick's cruise: the mission's, braking for a corner too sharp for it.
+
+        Through the turn onto a leg (its start) the boat keeps the corner's speed until it
+        is halfway along; it may then speed up again.
+        """
+        cruise = m.speed_m_s
+        if self.turn_radius_m <= 0:
+            return cruise
+        speed = cruise
+        if p.leg > 0 and p.along_m < 0.5 * math.dist(p.a, p.b):
+            speed = self._corner_speed(m, p.leg - 1)
+            speed = approach_speed_m_s(p.along_m, speed, cruise, self.guidance.corner_decel_m_s2)
+        # Every corner ahead within braking distance from cruise: a run of short legs
+        # (a tight transit) needs the boat slowed before the first of them.
+        reach = cruise**2 / (2.0 * max(self.guidance.corner_decel_m_s2, 1e-3))
+        ahead = math.dist(p.a, p.b) - p.along_m  # to the end of leg k
+        k = p.leg
+        while k + 1 < len(m.legs) and ahead <= reach + self.turn_radius_m:
+            v = self._corner_speed(m, k)
+            if v < cruise:
+                leg, nxt = m.legs[k], m.legs[k + 1]
+                lead = turn_lead_m(
+                    leg.a,
+                    leg.b,
+                    nxt.b,
+                    speed_m_s=v,
+                    turn_radius_m=self.turn_radius_m * v / cruise,
+                    turn_lag_s=self.turn_lag_s,
+                )
+                speed = min(
+                    speed,
+                    approach_speed_m_s(ahead - lead, v, cruise, self.guidance.corner_decel_m_s2),
+                )
+            k += 1
+            ahead += math.dist(m.legs[k].a, m.legs[k].b)
+        return speed
+
     def turning_early(self, m: Mission, p: MissionProgress) -> bool:
-        """True within the turn lead of a leg's end (`guidance.turning_early`)."""
+        """True within the turn lead of a leg's end (`guidance.turning_early`), at the
+        corner's speed."""
         if p.final_leg:
             return False
         leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        v = self._corner_speed(m, p.leg)
         return turning_early(
             leg.a,
             leg.b,
             nxt.b,
             p.along_m,
-            speed_m_s=m.speed_m_s,
-            turn_radius_m=self.turn_radius_m,
+            speed_m_s=v,
+            turn_radius_m=self.turn_radius_m * v / m.speed_m_s,
             turn_lag_s=self.turn_lag_s,
         )
 

@@ -93,7 +93,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from companiond.aio import stop_process
+from companiond.aio import dies_with_parent, stop_process
 
 STARTUP_TIMEOUT_S = 20.0
 CONTROL_TIMEOUT_S = 5.0
@@ -294,7 +294,11 @@ async def sim_process(**options: Any) -> AsyncIterator[SimProcess]:
         with stderr_path.open("wb") as err:
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             proc = await asyncio.create_subprocess_exec(
-                *argv, stdout=asyncio.subprocess.PIPE, stderr=err, env=env
+                *argv,
+                stdout=asyncio.subprocess.PIPE,
+                stderr=err,
+                env=env,
+                preexec_fn=dies_with_parent(),
             )
         try:
             pty_path = await asyncio.wait_for(_read_banner(proc), STARTUP_TIMEOUT_S)

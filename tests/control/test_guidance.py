@@ -375,3 +375,72 @@ def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner
     assert not turning_early(
         A, B, (100.0, 100.0), 99.0, speed_m_s=3.0, turn_radius_m=0.0, turn_lag_s=1.5
     )
+
+
+def test_a_corner_too_sharp_for_its_legs_is_taken_slower_and_braked_for() -> None:
+    from companiond.control.guidance import approach_speed_m_s, corner_speed_m_s
+
+    def corner(next_b: tuple[float, float], radius: float = 6.0) -> float:
+        return corner_speed_m_s(
+            A, B, next_b, speed_m_s=3.0, turn_radius_m=radius, min_speed_m_s=1.0
+        )
+
+    assert corner((100.0, 100.0)) == pytest.approx(3.0)  # room enough: cruise
+    # 90° onto an 8 m leg: 4 m of room for an arc of 6·tan(45°) = 6 m at 3 m/s: 2 m/s.
+    assert corner((100.0, 8.0)) == pytest.approx(2.0)
+    # A hairpin onto 8 m: the 120° tangent, 4 / (2·tan 60°) m/s; onto 2 m: the floor.
+    assert corner((92.0, 0.0)) == pytest.approx(4.0 / (2.0 * math.tan(math.radians(60))))
+    assert corner((98.0, 2.0)) == pytest.approx(1.0)
+    assert corner((100.0, 8.0), radius=0.0) == 3.0  # anticipation off: cruise
+    # A planned arc of 10° steps at the hull's radius is flown at cruise (within the hair by
+    # which its chords fall short of its tangents).
+    chord = 2 * 6.0 * math.sin(math.radians(5))
+    step = (B[0] + chord * math.cos(math.radians(10)), B[1] + chord * math.sin(math.radians(10)))
+    assert corner_speed_m_s(
+        (B[0] - chord, B[1]), B, step, speed_m_s=3.0, turn_radius_m=6.0, min_speed_m_s=1.0
+    ) == pytest.approx(3.0, rel=0.01)
+    # Braking at 0.5 m/s² from 3 to 1 m/s takes 8 m: cruise before that, the corner at it.
+    assert approach_speed_m_s(20.0, 1.0, 3.0, 0.5) == 3.0
+    assert approach_speed_m_s(4.0, 1.0, 3.0, 0.5) == pytest.approx(math.sqrt(5.0))
+    assert approach_speed_m_s(-2.0, 1.0, 3.0, 0.5) == 1.0
+    assert approach_speed_m_s(0.0, 1.0, 3.0, 0.0) == 3.0  # no braking planned: cruise
+
+
+def test_steering_slows_before_a_run_of_short_sharp_legs_and_speeds_up_after() -> None:
+    from companiond import geo
+    from companiond.control.mission import Mission
+    from companiond.control.steering import Steering
+
+    o = geo.Origin(34.05, -81.21)
+    # 60 m north, then a hairpin through two 4 m legs (a survey's tight transit), 60 m back.
+    ned = [(0.0, 0.0), (60.0, 0.0), (62.0, 3.0), (60.0, 6.0), (0.0, 6.0)]
+    m = Mission.from_waypoints(
+        [o.to_geodetic(n, e) for n, e in ned], speed_m_s=3.0, max_waypoints=10, origin=o
+    )
+    m.start()
+    steer = Steering(
+        mode="reactive",
+        guidance=GuidanceParams(),
+        reactive=None,
+        predictive=None,
+        turn_radius_m=6.0,
+        turn_lag_s=1.5,
+        emit=lambda kind, text: None,
+    )
+
+    def speed_at(n: float, e: float) -> float:
+        return steer.speed_for(m, m.update(n, e))
+
+    assert speed_at(10.0, 0.0) == 3.0  # far from the turn: cruise
+    earlier = speed_at(53.0, 0.0)
+    near = speed_at(56.0, 0.0)
+    assert 1.0 <= near < 2.5  # braking for the corners ahead
+    assert near < earlier < 3.0
+    m.advance_leg()
+    m.advance_leg()
+    m.advance_leg()
+    assert speed_at(58.0, 6.0) < 2.5  # just out of the turn: still slow
+    assert speed_at(30.0, 6.0) == 3.0  # halfway down the lane: cruise again
+    # Anticipation off (radius 0): no corner is known, the mission's speed throughout.
+    steer.turn_radius_m = 0.0
+    assert speed_at(58.0, 6.0) == 3.0

@@ -1,0 +1,323 @@
+"""The demo's survey flown headless: where do the autopilot alone and companiond lose?
+
+Steps two `companiond.sim.world.World`s in-process at 50 Hz, as `companiond demo` flies them
+in real time, on the same seed and weather and the same plan (the demo's ponds and planner):
+(a) the sim's PX4-like MISSION mode on the survey's waypoints, with the demo's acceptance
+radius; (b) companiond's `Mission` + `Steering` at 10 Hz (reactive, the force estimator fed
+with simulated MWV/VBW), sending the offboard position target as the control loop does. No
+MAVSDK, no MQTT, no real time: a survey takes seconds. Both are scored as the demo's report
+scores them (`companiond.report.Flight` on the truth), and the errors are split per leg
+(lanes and the turns between them) with the unswept gaps listed by place.
+
+Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companiond import geo
+from companiond.control.forces import ForceEstimator
+from companiond.control.guidance import GuidanceParams, SlipIntegrator
+from companiond.control.loop import TURN_LAG_S, TURN_RADIUS_M
+from companiond.control.mission import Mission
+from companiond.control.reactive import ReactiveCorrector
+from companiond.control.steering import Steering
+from companiond.coverage.export import boat_lat_lon
+from companiond.demo import DEFAULT_ORIGIN, FULL_POND, MARGIN_M, QUICK_POND, Pond, pond_water
+from companiond.report import ACCEPTANCE_RADIUS_M, Flight
+from companiond.sim.autopilot import (
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_WAYPOINT,
+    MissionItem,
+    Mode,
+)
+from companiond.sim.runner import SimOptions, build_world, truth_record
+from companiond.sim.world import World
+from companiond.state import VehicleState
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # for bench.guidance's simulated instruments
+
+from bench.guidance import Instruments  # noqa: E402
+
+DT = 0.02
+TICK = 5  # 10 Hz
+SPEED = 3.0
+MAX_S = 1500.0
+
+
+@dataclass
+class Run:
+    """One boat's truth rows (10 Hz) and when its survey began."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    started_t: float = 0.0
+
+
+def sim_world(seed: int, wind: float, current: float) -> World:
+    return build_world(
+        SimOptions(
+            wind_m_s=wind,
+            wind_from_deg=45.0,
+            current_m_s=current,
+            current_to_deg=90.0,
+            seed=seed,
+            origin=DEFAULT_ORIGIN,
+        )
+    )
+
+
+def _record(world: World, run: Run, step: int) -> None:
+    if step % TICK == 0:
+        row = truth_record(world.truth())
+        row["t"] = world.t
+        run.rows.append(row)
+
+
+def settle(
+    world: World, seconds: float, est: ForceEstimator | None = None, inst: Instruments | None = None
+) -> None:
+    """Armed and idle before the start, as the demo's boats wait for their links."""
+    for _ in range(int(seconds / DT)):
+        if est is not None and inst is not None:
+            inst.feed(world, est)
+        world.advance(DT)
+
+
+def fly_mission(world: World, ned: list[tuple[float, float]], settle_s: float) -> Run:
+    """(a) The autopilot alone: the survey as a PX4 mission in MISSION mode."""
+    ap = world.autopilot
+    settle(world, settle_s)
+    assert ap.arm(True).name == "ACCEPTED"
+    items = [MissionItem(0, 0, MAV_CMD_DO_CHANGE_SPEED, 1.0, SPEED, -1.0, 0.0, 0, 0, 0.0)]
+    for i, (n, e) in enumerate(ned):
+        items.append(
+            MissionItem(
+                i + 1,
+                6,
+                MAV_CMD_NAV_WAYPOINT,
+                0.0,
+                ACCEPTANCE_RADIUS_M,
+                0.0,
+                math.nan,
+                0,
+                0,
+                0.0,
+                n=n,
+                e=e,
+            )
+        )
+    ap.set_mission(items)
+    assert ap.start_mission(world.t).name == "ACCEPTED"
+    run = Run(started_t=world.t)
+    for step in range(int(MAX_S / DT)):
+        world.advance(DT)
+        _record(world, run, step)
+        if ap.mode is not Mode.MISSION:
+            break
+    return run
+
+
+def fly_companiond(
+    world: World,
+    ned: list[tuple[float, float]],
+    settle_s: float,
+    *,
+    turn_radius_m: float = TURN_RADIUS_M,
+    turn_lag_s: float = TURN_LAG_S,
+    guidance: GuidanceParams | None = None,
+    seed: int = 1,
+) -> Run:
+    """(b) companiond: Mission + Steering (reactive) sending offboard position targets."""
+    o = world.origin
+    est = ForceEstimator()
+    inst = Instruments(seed)
+
+    def state() -> VehicleState:
+        nav = world.nav
+        lat, lon = o.to_geodetic(nav.n, nav.e)
+        return VehicleState(
+            t=world.t,
+            lat=lat,
+            lon=lon,
+            v_north_m_s=nav.vn,
+            v_east_m_s=nav.ve,
+            heading_rad=nav.psi,
+            flight_mode=world.autopilot.mode.name,
+            armed=True,
+            position_t=world.t,
+        )
+
+    reactive = ReactiveCorrector(est, vehicle_state=state, clock=lambda: world.t)
+    params = guidance or GuidanceParams()
+    steer = Steering(
+        mode="reactive",
+        guidance=params,
+        reactive=reactive,
+        predictive=None,
+        turn_radius_m=turn_radius_m,
+        turn_lag_s=turn_lag_s,
+        emit=lambda k, t: None,
+    )
+    wps = [o.to_geodetic(n, e) for n, e in ned]
+    m = Mission.from_waypoints(
+        wps,
+        speed_m_s=SPEED,
+        max_waypoints=500,
+        origin=o,
+        acceptance_radius_m=3.0,
+        pass_distance_m=10.0,
+    )
+    ap = world.autopilot
+    settle(world, settle_s, est, inst)
+    assert ap.arm(True).name == "ACCEPTED"
+    slip = SlipIntegrator(params)
+    m.start()
+    run = Run(started_t=world.t)
+    entered = False
+    for step in range(int(MAX_S / DT)):
+        inst.feed(world, est)
+        if step % TICK == 0:
+            pos = (world.nav.n, world.nav.e)
+            p = m.update(*pos)
+            p = steer.round_corner(m, p, pos)
+            if p.leg_changed:
+                slip.reset()
+            if m.finished:
+                ap.set_mode(Mode.HOLD, world.t)
+                break
+            sp = steer.setpoint(m, slip, p, pos, TICK * DT)
+            ap.set_position_target(sp.n, sp.e, sp.speed_m_s, world.t)
+            if not entered:
+                assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
+                entered = True
+        world.advance(DT)
+        _record(world, run, step)
+    return run
+
+
+def legs_report(fl: Flight, ned: list[tuple[float, float]]) -> list[tuple[int, float, float]]:
+    """(leg, length, max distance to plan) for each leg of the sequential assignment."""
+    out = []
+    for leg in sorted(set(fl.track.leg)):
+        sel = np.asarray(fl.track.leg) == leg
+        a, b = ned[leg], ned[leg + 1]
+        out.append((leg, math.dist(a, b), float(fl.off_plan_m[sel].max())))
+    return out
+
+
+def worst(fl: Flight, k: int = 6) -> list[tuple[float, float, float, int]]:
+    """The k worst samples at least 5 m apart: (distance to plan, n, e, leg)."""
+    order = np.argsort(-fl.off_plan_m)
+    out: list[tuple[float, float, float, int]] = []
+    for i in order:
+        n, e = fl.track.n[i], fl.track.e[i]
+        if all(math.dist((n, e), (a, b)) > 5.0 for _, a, b, _ in out):
+            out.append((float(fl.off_plan_m[i]), n, e, fl.track.leg[i]))
+        if len(out) == k:
+            break
+    return out
+
+
+def gaps(fl: Flight, water: Any, swath: float, o: geo.Origin) -> list[tuple[float, float, float]]:
+    """The unswept pieces: (area m², n, e of the centroid), biggest first."""
+    from shapely.geometry import LineString, Polygon
+
+    shore = Polygon(
+        [o.to_ned(lat, lon)[::-1] for lon, lat in water.exterior.coords],
+        [[o.to_ned(lat, lon)[::-1] for lon, lat in h.coords] for h in water.interiors],
+    )
+    path = LineString(list(zip(fl.track.e, fl.track.n, strict=True)))
+    left = shore.difference(path.buffer(swath / 2))
+    pieces = list(getattr(left, "geoms", [left]))
+    return sorted(
+        ((p.area, p.centroid.y, p.centroid.x) for p in pieces if p.area > 0.5), reverse=True
+    )
+
+
+def score(
+    name: str, run: Run, plan: Any, water: Any, wps: list[tuple[float, float]], tmp: Path
+) -> Flight:
+    path = tmp / f"{name}.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in run.rows), encoding="utf-8")
+    return Flight.from_truth(
+        name, path, run.started_t, plan, water, origin=DEFAULT_ORIGIN, waypoints=wps
+    )
+
+
+def plan_for(
+    pond: Pond, turn_radius: float | None, swath: float | None = None
+) -> tuple[Any, Any, list[tuple[float, float]]]:
+    from companiond.coverage.plan import plan_lake
+
+    water = pond_water(pond)
+    plan = plan_lake(
+        water,
+        spacing=pond.spacing_m,
+        margin=MARGIN_M,
+        speed=SPEED,
+        turn_radius=pond.turn_radius_m if turn_radius is None else turn_radius,
+        swath=pond.swath_m if swath is None else swath,
+        starts=[DEFAULT_ORIGIN],
+    )
+    return plan, water, boat_lat_lon(plan, 0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--wind", type=float, default=7.0)
+    ap.add_argument("--current", type=float, default=0.5)
+    ap.add_argument("--settle", type=float, default=10.0)
+    ap.add_argument("--turn-radius", type=float, default=None, help="the plan's (m)")
+    ap.add_argument("--swath", type=float, default=None, help="the plan's (m)")
+    ap.add_argument("--steer-radius", type=float, default=TURN_RADIUS_M)
+    ap.add_argument("--steer-lag", type=float, default=TURN_LAG_S)
+    ap.add_argument("--legs", action="store_true", help="print per-leg maxima")
+    args = ap.parse_args()
+    pond = QUICK_POND if args.quick else FULL_POND
+    plan, water, wps = plan_for(pond, args.turn_radius, args.swath)
+    o = geo.Origin(*DEFAULT_ORIGIN)
+    ned = [o.to_ned(lat, lon) for lat, lon in wps]
+    t0 = time.perf_counter()
+    runs = {
+        "autopilot": fly_mission(sim_world(args.seed, args.wind, args.current), ned, args.settle),
+        "companiond": fly_companiond(
+            sim_world(args.seed, args.wind, args.current),
+            ned,
+            args.settle,
+            turn_radius_m=args.steer_radius,
+            turn_lag_s=args.steer_lag,
+            seed=args.seed,
+        ),
+    }
+    print(
+        f"{pond.name}: {len(wps)} waypoints, {plan.total_m:.0f} m, swath {plan.swath_m:g} m "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+    with tempfile.TemporaryDirectory() as d:
+        for name, run in runs.items():
+            fl = score(name, run, plan, water, wps, Path(d))
+            print(fl.line())
+            if args.legs:
+                for off, n, e, leg in worst(fl):
+                    print(f"   off {off:5.2f} m at n {n:6.1f} e {e:6.1f} (leg {leg})")
+                for area, n, e in gaps(fl, water, plan.swath_m, o)[:8]:
+                    print(f"   gap {area:6.1f} m² at n {n:6.1f} e {e:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
