@@ -340,6 +340,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             current=args.current,
             current_to=args.current_to,
             seed=args.seed,
+            forcemap=args.forcemap,
         )
     except ValueError as exc:
         print(f"demo: {exc}", file=sys.stderr)
@@ -360,15 +361,24 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="Plan a survey of a pond with an island, start an MQTT broker (mosquitto "
         "if on the PATH, else an embedded one) and two simulated boats in the same weather: "
         "one flies the survey as a PX4 mission, the other through the daemon, sent over MQTT. "
-        "Writes a report folder with index.html. Ctrl-C holds both boats and stops everything.",
+        "Writes a report folder with index.html. With --forcemap a third boat flies predictive "
+        "mode. Ctrl-C holds every boat and stops everything.",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/demo-…)")
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a small pond: about 3 minutes (the default pond: about 8)",
+        help="a small pond: about 2 minutes (the default pond: about 5)",
     )
-    p.add_argument("--mode", choices=["off", "reactive"], default="reactive")
+    p.add_argument(
+        "--forcemap",
+        type=Path,
+        default=None,
+        help="a force map (`companiond train forcemap`): a third boat flies predictive mode",
+    )
+    p.add_argument(
+        "--mode", choices=["off", "reactive"], default="reactive", help="companiond's boat"
+    )
     p.add_argument("--wind", type=float, default=7.0, help="mean wind, m/s")
     p.add_argument("--wind-from", type=float, default=45.0, help="where the wind blows from, °")
     p.add_argument("--current", type=float, default=0.5, help="mean current, m/s")

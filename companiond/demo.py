@@ -4,9 +4,10 @@ It plans a boustrophedon survey of a built-in pond with an island (the coverage 
 starts an MQTT broker (mosquitto when on the PATH, else the embedded amqtt one) and two
 simulated boats on the same seed, wind, gusts and current. Boat A flies the survey as a PX4
 mission (MISSION mode, the autopilot alone); boat B is flown by the daemon, to which the
-survey is sent with `mission.start` over MQTT, as an operator would. While they fly one
+survey is sent with `mission.start` over MQTT, as an operator would; with `--forcemap` a
+third boat is flown by a second daemon in predictive mode on that map. While they fly one
 display is redrawn in place; at the end both tracks are scored on the sims' ground truth
-and `companiond.report` writes `index.html`. Ctrl-C puts both boats in HOLD and stops
+and `companiond.report` writes `index.html`. Ctrl-C puts every boat in HOLD and stops
 every process it started.
 """
 
@@ -88,6 +89,7 @@ class DemoOptions:
     current_to: float = 90.0
     seed: int = 1
     timeout_s: float | None = None  # default: three times the plan's duration, plus a minute
+    forcemap: Path | None = None  # a third boat flies predictive mode on this map
 
     def __post_init__(self) -> None:
         from companiond.sim.runner import SimOptions
@@ -96,6 +98,11 @@ class DemoOptions:
         for name, deg in (("--wind-from", self.wind_from), ("--current-to", self.current_to)):
             if not math.isfinite(deg):
                 raise ValueError(f"{name} = {deg!r}: expected a direction in degrees")
+        if self.forcemap is not None:
+            from companiond.control.forcemap import load_forcemap
+
+            # Refused here, before anything starts (the daemon would fly reactive instead).
+            load_forcemap(self.forcemap)  # ForceMapError is a ValueError naming the file
 
     @property
     def pond(self) -> Pond:
@@ -120,6 +127,8 @@ class Boat:
     """One simulated boat of the demo: who flies it, its sim, and how far it got."""
 
     name: str
+    sub: str = "autopilot"  # its folder in the report
+    mode: ControlMode = "reactive"  # the daemon's control mode (companiond's boats)
     sim: SimProcess | None = None
     state: str = "starting"
     started_t: float | None = None  # unix time the survey began
@@ -131,8 +140,16 @@ class Boat:
         return None if self.sim is None else self.sim.truth_path
 
 
-def demo_settings(opts: DemoOptions, sim: SimProcess, broker: BrokerInfo) -> Settings:
-    """The daemon's configuration for boat B: the sim's link and instruments, the broker."""
+def demo_settings(
+    opts: DemoOptions, sim: SimProcess, broker: BrokerInfo, boat: Boat | None = None
+) -> Settings:
+    """A daemon's configuration for a companiond boat: the sim's link and instruments, the
+    broker, its control mode (and force map), its own vehicle id and logs."""
+    boat = boat or Boat("companiond", "companiond", opts.mode)
+    control: dict[str, Any] = {"mode": boat.mode, "cruise_speed_m_s": opts.speed_m_s}
+    if boat.mode == "predictive" and opts.forcemap is not None:
+        control["forcemap"] = str(opts.forcemap)
+    vehicle_id = "demo" if boat.sub == "companiond" else f"demo-{boat.sub}"
     return load_settings(
         None,
         vehicle={"connection": sim.mavsdk_url},
@@ -141,11 +158,11 @@ def demo_settings(opts: DemoOptions, sim: SimProcess, broker: BrokerInfo) -> Set
             "enabled": True,
             "port": broker.port,
             "protocol": broker.protocol,
-            "vehicle_id": "demo",
+            "vehicle_id": vehicle_id,
             "telemetry_hz": 2.0,
         },
-        control={"mode": opts.mode, "cruise_speed_m_s": opts.speed_m_s},
-        recorder={"dir": str(opts.out / "companiond" / "logs")},
+        control=control,
+        recorder={"dir": str(opts.out / boat.sub / "logs")},
     )
 
 
@@ -174,10 +191,11 @@ async def _operate_over_mqtt(
         aiomqtt.ProtocolVersion.V5 if broker.protocol == "5" else aiomqtt.ProtocolVersion.V311
     )
     async with aiomqtt.Client(
-        "127.0.0.1", broker.port, identifier="companiond-demo-operator", protocol=protocol
+        "127.0.0.1", broker.port, identifier=f"companiond-operator-{boat.sub}", protocol=protocol
     ) as c:
         await c.subscribe(f"{prefix}/#", qos=1)
         command = {"id": "demo-1", "command": "mission.start", "mission": mission}
+        # One operator per boat: its own client id (a broker drops a duplicate's session).
         await c.publish(f"{prefix}/cmd", json.dumps(command), qos=1)
         log.info("operator: mission.start sent on %s/cmd", prefix)
         started = False
@@ -209,10 +227,12 @@ async def fly_companiond(
     *,
     interrupt: Interrupt,
 ) -> str:
-    """Boat B: the daemon flies the survey it is sent over MQTT; HOLD and offline at the end."""
+    """A companiond boat: the daemon flies the survey it is sent over MQTT; HOLD and offline
+    at the end."""
     from companiond.daemon import Daemon
 
-    settings = demo_settings(opts, sim, broker)
+    settings = demo_settings(opts, sim, broker, boat)
+    mission = {**mission, "control": boat.mode}
     daemon = Daemon(settings)
     run_task = asyncio.create_task(daemon.run(), name="daemon")
     await asyncio.sleep(0)  # the daemon takes the signals as it starts: take them back
@@ -268,7 +288,7 @@ async def fly_autopilot(
 
 @dataclass
 class Interrupt:
-    """SIGINT/SIGTERM cancel the demo's task, whose finally blocks HOLD both boats and stop.
+    """SIGINT/SIGTERM cancel the demo's task, whose finally blocks HOLD every boat and stop.
 
     The daemon installs its own handlers when it starts and removes them when it stops:
     `install()` again after each, so that Ctrl-C stops the whole demo, not the daemon alone.
@@ -282,7 +302,7 @@ class Interrupt:
             self.fired = True
             self.task.cancel()  # first: the message below may fail (a closed terminal or pipe)
             with contextlib.suppress(OSError):
-                print(f"\ndemo: {name}: both boats to HOLD, stopping everything", flush=True)
+                print(f"\ndemo: {name}: every boat to HOLD, stopping everything", flush=True)
 
     def install(self) -> None:
         """(Re)take SIGINT and SIGTERM."""
@@ -300,7 +320,7 @@ class Interrupt:
 
 
 async def run_demo(opts: DemoOptions) -> int:
-    """Plan, fly both boats, score and report; 0 when both surveys completed."""
+    """Plan, fly every boat, score and report; 0 when every survey completed."""
     task = asyncio.current_task()
     assert task is not None
     interrupt = Interrupt(task)
@@ -323,7 +343,7 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
     from companiond.report import Flight, write_report
 
     opts.out.mkdir(parents=True, exist_ok=True)
-    for sub in ("autopilot", "companiond"):
+    for sub in ("autopilot", "companiond", *(("predictive",) if opts.forcemap else ())):
         (opts.out / sub).mkdir(exist_ok=True)
     pond = opts.pond
     water = pond_water(pond)
@@ -352,7 +372,7 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
         ),
         encoding="utf-8",
     )
-    mission = {**mission_json(waypoints, opts.speed_m_s), "control": opts.mode}
+    mission = {**mission_json(waypoints, opts.speed_m_s), "control": opts.mode}  # per boat
     (opts.out / "mission.json").write_text(json.dumps(mission, indent=1), encoding="utf-8")
     plan_s = plan.total_m / opts.speed_m_s
     timeout_s = opts.timeout_s if opts.timeout_s is not None else 3 * plan_s + 60.0
@@ -371,26 +391,32 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
         "seed": opts.seed,
         "origin": DEFAULT_ORIGIN,
     }
-    auto, comp = Boat("autopilot alone"), Boat("companiond")
-    async with (
-        local_broker(opts.out) as broker,
-        sim_process(**weather, truth=opts.out / "autopilot" / "truth.jsonl") as sim_a,
-        sim_process(**weather, truth=opts.out / "companiond" / "truth.jsonl") as sim_b,
-    ):
-        auto.sim, comp.sim = sim_a, sim_b
+    auto = Boat("autopilot alone", "autopilot")
+    ours = [Boat("companiond", "companiond", opts.mode)]
+    if opts.forcemap is not None:
+        ours.append(Boat("companiond+map", "predictive", "predictive"))
+    boats = [auto, *ours]
+    async with contextlib.AsyncExitStack() as stack:
+        broker = await stack.enter_async_context(local_broker(opts.out))
+        for b in boats:
+            truth = opts.out / b.sub / "truth.jsonl"
+            b.sim = await stack.enter_async_context(sim_process(**weather, truth=truth))
         print(
             f"demo: {broker.kind} MQTT broker on 127.0.0.1:{broker.port}; watch the stream with "
             f"`mosquitto_sub -p {broker.port} -t 'companiond/demo/#' -v`",
             flush=True,
         )
-        display = Display(waypoints, DEFAULT_ORIGIN, [auto, comp], opts.speed_m_s, sys.stdout)
+        display = Display(waypoints, DEFAULT_ORIGIN, boats, opts.speed_m_s, sys.stdout)
         shown = asyncio.create_task(display.run(), name="display")
-        flights = [
-            asyncio.create_task(fly_autopilot(sim_a, waypoints, opts.speed_m_s, auto)),
-            asyncio.create_task(
-                fly_companiond(opts, sim_b, broker, mission, comp, interrupt=interrupt)
-            ),
-        ]
+        assert auto.sim is not None
+        flights = [asyncio.create_task(fly_autopilot(auto.sim, waypoints, opts.speed_m_s, auto))]
+        for b in ours:
+            assert b.sim is not None
+            flights.append(
+                asyncio.create_task(
+                    fly_companiond(opts, b.sim, broker, mission, b, interrupt=interrupt)
+                )
+            )
         try:
             async with asyncio.timeout(timeout_s):
                 ends = await asyncio.gather(*flights)
@@ -403,19 +429,20 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
             await asyncio.gather(*flights, return_exceptions=True)
             await stop_task(shown)
             display.final()
-    print(f"demo: autopilot alone {ends[0]}; companiond {ends[1]}", flush=True)
+    print(
+        "demo: " + "; ".join(f"{b.name} {e}" for b, e in zip(boats, ends, strict=True)),
+        flush=True,
+    )
     scored = {"plan": plan, "water": water, "origin": DEFAULT_ORIGIN, "waypoints": waypoints}
     results = [
         Flight.from_truth(
-            auto.name, opts.out / "autopilot" / "truth.jsonl", auto.started_t, **scored
-        ),
-        Flight.from_truth(
-            comp.name,
-            opts.out / "companiond" / "truth.jsonl",
-            comp.started_t,
-            logs=opts.out / "companiond" / "logs",
+            b.name,
+            opts.out / b.sub / "truth.jsonl",
+            b.started_t,
+            logs=None if b is auto else opts.out / b.sub / "logs",
             **scored,
-        ),
+        )
+        for b in boats
     ]
     index = write_report(
         opts, plan, water, results, plan_files, origin=DEFAULT_ORIGIN, waypoints=waypoints

@@ -1,4 +1,4 @@
-"""The demo's report: both boats scored on the sims' ground truth, and an offline index.html.
+"""The demo's report: every boat scored on the sims' ground truth, and an offline index.html.
 
 Every figure is a PNG inlined as base64 and every other file is linked relatively, so the
 page opens in any browser with nothing fetched from the network.
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 ACCEPTANCE_RADIUS_M = 3.0  # the PX4 mission's, and the one the legs are scored with
 THRESHOLD_M = 1.0
 SURVEY_MODES = frozenset({"MISSION", "OFFBOARD"})
-COLOURS = ("tab:orange", "tab:blue")
+COLOURS = ("tab:orange", "tab:blue", "tab:green")
 Point = tuple[float, float]
 
 
@@ -192,7 +192,7 @@ def map_figure(
     from matplotlib.figure import Figure
     from shapely.geometry import LineString
 
-    fig = Figure(figsize=(11, 5), layout="constrained")
+    fig = Figure(figsize=(11, 5 if len(flights) < 3 else 4), layout="constrained")
     axes = fig.subplots(1, len(flights), sharex=True, sharey=True)
     for ax, fl, colour in zip(np.atleast_1d(axes), flights, COLOURS, strict=False):
         ax.fill(*_ring_ned(water.exterior.coords, o), color="#cfe3f3", zorder=0)
@@ -217,7 +217,7 @@ def map_figure(
 
 
 def xte_figure(flights: Sequence[Flight]) -> Figure:
-    """Distance to the planned path over time, both boats."""
+    """Distance to the planned path over time, every boat."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(11, 3.6), layout="constrained")
@@ -343,8 +343,8 @@ def write_report(
     page = (
         '<!doctype html><html><head><meta charset="utf-8"><title>companiond demo</title>'
         f"<style>{STYLE}</style></head><body>"
-        "<h1>One survey, flown twice: the autopilot alone against companiond</h1>"
-        f"<p>{html.escape(opts.pond.name)}; {html.escape(weather)}. Both boats are scored on "
+        "<h1>One survey, flown by the autopilot alone and by companiond</h1>"
+        f"<p>{html.escape(opts.pond.name)}; {html.escape(weather)}. Every boat is scored on "
         "their simulator's ground truth from the first survey leg to the last: the cross-track "
         "error of a sample is its distance to the planned path.</p>"
         f"{_table(flights)}{images}<h2>files</h2>{_links(out, linked)}</body></html>"

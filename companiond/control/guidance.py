@@ -29,7 +29,10 @@ final leg it shrinks so the carrot lands on B; on other legs it runs on past B a
 line's extension; the mission switches legs at its acceptance radius. Turns are anticipated
 by switching to the next leg early (`turning_early`: within ``R·tan(Δψ/2) + U·lag`` of B the
 boat already steers for the next leg, as a helmsman would), the one mechanism the control
-loop, the tests and the benches share. The autopilot, though,
+loop, the tests and the benches share. That lead may take at most half of either leg: a
+corner whose arc at cruise does not fit (a survey's tight transits, runs of short legs) is
+braked for and taken slower (`corner_speed_m_s`, `approach_speed_m_s`), as PX4 slows for a
+mission corner; planned arcs at least the hull's radius are flown at cruise. The autopilot, though,
 brakes to stop at the point it is sent (PX4 rover decelerates on approach), so the point
 actually sent is pushed out along the same bearing from the boat to at least the braking
 distance at the commanded speed, ``V² / (2·autopilot_decel) + brake_margin``: the same
