@@ -9,7 +9,15 @@ MAVSDK, no MQTT, no real time: a survey takes seconds. Both are scored as the de
 scores them (`companiond.report.Flight` on the truth), and the errors are split per leg
 (lanes and the turns between them) with the unswept gaps listed by place.
 
-Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R]
+What it showed (issue 13): the worst errors of both boats are in the planner's tight
+transits and S-bends (runs of 1-3 m legs turning 100-180° within a few metres, tighter than
+the hull's 6 m turning circle at 3 m/s), not on the lanes; companiond kept cruise there (its
+turn lead is capped at half a leg), overshot by 9 m and more, and a jet that is already
+turning barely brakes. Its unswept gaps were thin strips between lanes where two lanes'
+residual biases differ by a fraction of a metre, with the swath equal to the spacing.
+
+Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R] [--swath W]
+                 [--legs]   (the worst places and the unswept gaps of each boat)
 """
 
 from __future__ import annotations

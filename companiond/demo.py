@@ -45,8 +45,9 @@ T = TypeVar("T")
 class Pond:
     """A built-in pond: its shore and island (NED metres from the origin) and survey settings.
 
-    The swath is a little wider than the lane spacing (the usual overlap of a sonar survey),
-    so that a boat a metre off its lane leaves no gap; the turn radius is the planner's.
+    The swath is wider than the lane spacing (11 m on 8 m lanes: the overlap sonar surveys
+    fly), so that a boat a metre or two off its lane leaves no gap; the turn radius is the
+    planner's.
     """
 
     name: str
@@ -63,7 +64,7 @@ QUICK_POND = Pond(
     island=((17.0, 10.0), (23.0, 10.0), (23.0, 14.0), (17.0, 14.0)),
     spacing_m=8.0,
     turn_radius_m=4.0,
-    swath_m=10.0,
+    swath_m=11.0,
 )
 FULL_POND = Pond(
     "pond (74 m × 44 m, one island)",
@@ -71,7 +72,7 @@ FULL_POND = Pond(
     island=((26.0, 16.0), (38.0, 16.0), (38.0, 24.0), (26.0, 24.0)),
     spacing_m=8.0,
     turn_radius_m=4.0,
-    swath_m=10.0,
+    swath_m=11.0,
 )
 
 
@@ -181,6 +182,23 @@ async def unless_daemon_ends(
             await stop_task(task)
 
 
+async def through_cancels(task: asyncio.Future[T]) -> T:
+    """Wait for `task` to end even when cancelled meanwhile (again and again: Ctrl-C cancels
+    the demo, which cancels each flight), then raise the cancellation. A boat's HOLD and its
+    daemon's stop must finish before its sim is stopped."""
+    cancelled = False
+    while not task.done():
+        try:
+            await asyncio.shield(task)
+        except asyncio.CancelledError:
+            if task.done():
+                break
+            cancelled = True
+    if cancelled:
+        raise asyncio.CancelledError
+    return task.result()
+
+
 async def _operate_over_mqtt(
     broker: BrokerInfo, prefix: str, mission: dict[str, Any], boat: Boat
 ) -> str:
@@ -252,7 +270,7 @@ async def fly_companiond(
     finally:
         daemon.stop()  # HOLD, `offline`, recorder flushed
         try:
-            await asyncio.shield(run_task)
+            await through_cancels(run_task)
         finally:
             interrupt.install()  # the daemon gave the signals back to their defaults
     boat.ended_t = time.time()
@@ -280,7 +298,9 @@ async def fly_autopilot(
             end = "done" if await v.mission_finished() else f"left MISSION for {v.flight_mode}"
         finally:
             with contextlib.suppress(Exception):
-                await asyncio.shield(asyncio.wait_for(v.hold(), HOLD_TIMEOUT_S))
+                await through_cancels(
+                    asyncio.ensure_future(asyncio.wait_for(v.hold(), HOLD_TIMEOUT_S))
+                )
     boat.ended_t = time.time()
     boat.state = end
     return end
@@ -424,7 +444,7 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
             ends = ["timed out" if not f.done() or f.cancelled() else f.result() for f in flights]
         finally:
             for f in flights:  # HOLD first: each flight's finally commands it
-                if not f.done():
+                if not f.done() and not f.cancelling():
                     f.cancel()
             await asyncio.gather(*flights, return_exceptions=True)
             await stop_task(shown)

@@ -31,13 +31,14 @@ by switching to the next leg early (`turning_early`: within ``R·tan(Δψ/2) + U
 boat already steers for the next leg, as a helmsman would), the one mechanism the control
 loop, the tests and the benches share. That lead may take at most half of either leg: a
 corner whose arc at cruise does not fit (a survey's tight transits, runs of short legs) is
-braked for and taken slower (`corner_speed_m_s`, `approach_speed_m_s`), as PX4 slows for a
-mission corner; planned arcs at least the hull's radius are flown at cruise. The autopilot, though,
-brakes to stop at the point it is sent (PX4 rover decelerates on approach), so the point
-actually sent is pushed out along the same bearing from the boat to at least the braking
-distance at the commanded speed, ``V² / (2·autopilot_decel) + brake_margin``: the same
-heading, no slowing down. Only within that distance of the end of the final leg is it left
-alone, so the boat stops at B.
+taken slower (`corner_speed_m_s`), braked for on the straight before it so that the boat is
+down to that speed `corner_settle_m` before its turn begins (`approach_speed_m_s`), as PX4
+slows for a mission corner; planned arcs at least the hull's radius are flown at cruise.
+The autopilot, though, brakes to stop at the point it is sent (PX4 rover decelerates on
+approach), so the point actually sent is pushed out along the same bearing from the boat
+to at least the braking distance at the commanded speed,
+``V² / (2·autopilot_decel) + brake_margin``: the same heading, no slowing down. Only within
+that distance of the end of the final leg is it left alone, so the boat stops at B.
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
@@ -81,6 +82,9 @@ class GuidanceParams:
     # room (see `corner_speed_m_s`), and the least speed a corner is taken at (m/s², m/s).
     corner_decel_m_s2: float = 0.5
     min_corner_speed_m_s: float = 1.0
+    # Down to a corner's speed this far before its turn begins (m): a hull brakes poorly
+    # once turning (a jet keeps thrust to steer), so the braking is done on the straight.
+    corner_settle_m: float = 3.0
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
     # Integral gain (1/s): slip grows by gain × xte per second. A point-mass analysis allows
@@ -103,6 +107,7 @@ class GuidanceParams:
             "brake_margin_m",
             "corner_decel_m_s2",
             "min_corner_speed_m_s",
+            "corner_settle_m",
             "slip_gain_per_s",
             "slip_max_m",
             "slip_radius_m",

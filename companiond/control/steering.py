@@ -56,6 +56,15 @@ class SetpointInfo:
         }
 
 
+@dataclass(frozen=True, slots=True)
+class _Corner:
+    """A corner too sharp for cruise: where it is along the path, its speed, its turn lead."""
+
+    s_m: float
+    speed_m_s: float
+    lead_m: float
+
+
 def finite_setpoint(sp: SetpointInfo) -> bool:
     """True when every number of the setpoint is finite."""
     return all(math.isfinite(v) for v in (sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s))
@@ -91,6 +100,8 @@ class Steering:
         self.model: str | None = None
         self.source: str | None = None  # predictive's source (map+live, map, ...)
         self.source_reason: str | None = None
+        self._corner_key: tuple[int, int, float, float] | None = None
+        self._corner_list: list[_Corner] = []
 
     def reset(self) -> None:
         """No mission is flown any more."""
@@ -170,28 +181,17 @@ class Steering:
             min_speed_m_s=self.guidance.min_corner_speed_m_s,
         )
 
-    def speed_for(self, m: Mission, p: MissionProgress) -> float:
-        """This tick's cruise: the mission's, braking for a corner too sharp for it.
-
-        Through the turn onto a leg (its start) the boat keeps the corner's speed until it
-        is halfway along; it may then speed up again.
-        """
-        cruise = m.speed_m_s
-        if self.turn_radius_m <= 0:
-            return cruise
-        speed = cruise
-        if p.leg > 0 and p.along_m < 0.5 * math.dist(p.a, p.b):
-            speed = self._corner_speed(m, p.leg - 1)
-            speed = approach_speed_m_s(p.along_m, speed, cruise, self.guidance.corner_decel_m_s2)
-        # Every corner ahead within braking distance from cruise: a run of short legs
-        # (a tight transit) needs the boat slowed before the first of them.
-        reach = cruise**2 / (2.0 * max(self.guidance.corner_decel_m_s2, 1e-3))
-        ahead = math.dist(p.a, p.b) - p.along_m  # to the end of leg k
-        k = p.leg
-        while k + 1 < len(m.legs) and ahead <= reach + self.turn_radius_m:
+    def _corners(self, m: Mission) -> list[_Corner]:
+        """The mission's corners too sharp for cruise, along the path (cached per mission)."""
+        key = (id(m), len(m.legs), m.speed_m_s, self.turn_radius_m)
+        if self._corner_key == key:
+            return self._corner_list
+        cruise, out, s = m.speed_m_s, [], 0.0
+        for k in range(len(m.legs) - 1):
+            leg, nxt = m.legs[k], m.legs[k + 1]
+            s += math.dist(leg.a, leg.b)
             v = self._corner_speed(m, k)
             if v < cruise:
-                leg, nxt = m.legs[k], m.legs[k + 1]
                 lead = turn_lead_m(
                     leg.a,
                     leg.b,
@@ -200,12 +200,41 @@ class Steering:
                     turn_radius_m=self.turn_radius_m * v / cruise,
                     turn_lag_s=self.turn_lag_s,
                 )
+                out.append(_Corner(s, v, lead))
+        self._corner_key, self._corner_list = key, out
+        return out
+
+    def speed_for(self, m: Mission, p: MissionProgress) -> float:
+        """This tick's cruise: the mission's, braking for the corners too sharp for it.
+
+        Every such corner ahead within braking distance is braked for, so that the boat is
+        down to its speed where its turn begins; a run of short legs (a tight transit) is
+        slowed for before the first of them. Past a corner the boat keeps its speed for a
+        turning radius, through the turn, whichever leg the mission has switched to (with
+        legs shorter than the acceptance radius it switches several at once).
+        """
+        cruise = m.speed_m_s
+        r = self.turn_radius_m
+        if r <= 0:
+            return cruise
+        decel, settle = self.guidance.corner_decel_m_s2, self.guidance.corner_settle_m
+        reach = cruise**2 / (2.0 * max(decel, 1e-3)) + r + settle
+        here = sum(math.dist(leg.a, leg.b) for leg in m.legs[: p.leg]) + max(0.0, p.along_m)
+        speed = cruise
+        for c in self._corners(m):
+            if c.s_m < here - r:
+                continue
+            if c.s_m > here + reach:
+                break
+            if c.s_m <= here:
+                speed = min(speed, c.speed_m_s)  # in or just out of its turn
+            else:
                 speed = min(
                     speed,
-                    approach_speed_m_s(ahead - lead, v, cruise, self.guidance.corner_decel_m_s2),
+                    approach_speed_m_s(
+                        c.s_m - here - c.lead_m - settle, c.speed_m_s, cruise, decel
+                    ),
                 )
-            k += 1
-            ahead += math.dist(m.legs[k].a, m.legs[k].b)
         return speed
 
     def turning_early(self, m: Mission, p: MissionProgress) -> bool:

@@ -157,6 +157,10 @@ def test_params_are_validated() -> None:
         GuidanceParams(min_speed_m_s=6.0, max_speed_m_s=5.0)
     with pytest.raises(ValueError, match="max_offset_m"):
         GuidanceParams(max_offset_m=math.nan)
+    with pytest.raises(ValueError, match="corner_settle_m"):
+        GuidanceParams(corner_settle_m=-1.0)
+    with pytest.raises(ValueError, match="corner_decel_m_s2"):
+        GuidanceParams(corner_decel_m_s2=math.inf)
 
 
 coord = st.floats(-500, 500, allow_nan=False)
