@@ -27,6 +27,7 @@ from companiond.demo import (
     MARGIN_M,
     QUICK_POND,
     pond_water,
+    through_cancels,
     unless_daemon_ends,
 )
 from companiond.evaluate import Track
@@ -168,6 +169,26 @@ async def test_demo_gives_up_when_the_daemon_stops_first() -> None:
     run_task = asyncio.create_task(daemon_that_exits())
     with pytest.raises(RuntimeError, match="the daemon stopped during the mission"):
         await unless_daemon_ends(run_task, asyncio.Event().wait(), "during the mission")
+
+
+async def test_a_boats_hold_finishes_however_often_the_demo_is_cancelled() -> None:
+    import asyncio
+
+    finished = asyncio.Event()
+
+    async def hold() -> str:
+        await asyncio.sleep(0.2)
+        finished.set()
+        return "held"
+
+    waiter = asyncio.create_task(through_cancels(asyncio.ensure_future(hold())))
+    for _ in range(3):  # Ctrl-C cancels the demo, the demo each flight, and so on
+        await asyncio.sleep(0.02)
+        waiter.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await waiter
+    assert finished.is_set()  # the hold ran to its end before the cancellation went on
+    assert await through_cancels(asyncio.ensure_future(hold())) == "held"
 
 
 def _finite_figures(summary: dict[str, dict[str, float]]) -> None:
