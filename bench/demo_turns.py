@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from guidance import Instruments  # bench/guidance.py: the simulated MWV and VBW readings
 
 from companiond import geo
 from companiond.control.forces import ForceEstimator
@@ -53,12 +53,6 @@ from companiond.sim.autopilot import (
 from companiond.sim.runner import SimOptions, build_world, truth_record
 from companiond.sim.world import World
 from companiond.state import VehicleState
-
-ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))  # for bench.guidance's simulated instruments
-
-from bench.guidance import Instruments  # noqa: E402
 
 DT = 0.02
 TICK = 5  # 10 Hz

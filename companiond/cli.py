@@ -368,7 +368,7 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a small pond: about 2 minutes (the default pond: about 5)",
+        help="a small pond: about 2 minutes (the default pond: about 6)",
     )
     p.add_argument(
         "--forcemap",
