@@ -18,6 +18,8 @@ from collections import Counter
 from paho.mqtt import client as paho
 from paho.mqtt.enums import CallbackAPIVersion
 
+from tests.daemon.broker import EMBEDDED
+
 
 def main() -> None:
     """Flood, wait for the results, report."""
@@ -38,7 +40,10 @@ def main() -> None:
             counts[str(body.get("id"))] += 1
             codes["ok" if body.get("ok") else body["error"]["code"]] += 1
 
-    client = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv5)
+    # The embedded broker (no mosquitto here) speaks MQTT 3.1.1 only: an MQTT 5 client is
+    # refused and the flood would never arrive.
+    protocol = paho.MQTTv311 if EMBEDDED else paho.MQTTv5
+    client = paho.Client(CallbackAPIVersion.VERSION2, protocol=protocol)
     client.on_message = on_message
     client.on_subscribe = lambda *_a: subscribed.set()
     client.max_queued_messages_set(0)
