@@ -23,7 +23,7 @@ from companiond import geo
 from companiond.config import load_settings
 from companiond.daemon import Daemon
 from companiond.notify import Notifier
-from tests.daemon.broker import REPO, Broker, Collector, collector
+from tests.daemon.broker import MQTT_PROTOCOL, REPO, Broker, Collector, collector
 from tests.support.sim import SimProcess, sim_process
 
 ORIGIN = (34.05, -81.21)  # the sim's default start
@@ -52,6 +52,7 @@ connection = "{connection}"
 {sensors}
 [mqtt]
 port = {broker_port}
+protocol = "{MQTT_PROTOCOL}"
 vehicle_id = "e2e"
 telemetry_hz = 5
 reconnect_min_s = 0.2

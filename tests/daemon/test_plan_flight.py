@@ -8,7 +8,7 @@ from pathlib import Path
 
 from companiond import geo
 from companiond.plans import read_plan
-from tests.daemon.broker import Broker, collector
+from tests.daemon.broker import MQTT_PROTOCOL, Broker, collector
 from tests.daemon.test_daemon import P, _command, _json, _until, daemon_process
 from tests.support.sim import sim_process
 
@@ -28,6 +28,7 @@ baudrate = 115200
 
 [mqtt]
 port = {broker_port}
+protocol = "{MQTT_PROTOCOL}"
 vehicle_id = "e2e"
 telemetry_hz = 5
 
