@@ -27,12 +27,13 @@ from companiond.demo import (
     MARGIN_M,
     QUICK_POND,
     pond_water,
+    through_cancels,
     unless_daemon_ends,
 )
 from companiond.evaluate import Track
 from companiond.report import off_plan, survey_track
 
-DEMO_TIMEOUT_S = 420.0
+DEMO_TIMEOUT_S = 300.0
 
 
 def _path_without_mosquitto() -> str:
@@ -96,6 +97,7 @@ def test_the_ponds_are_planned_around_their_island() -> None:
             spacing=pond.spacing_m,
             margin=MARGIN_M,
             turn_radius=pond.turn_radius_m,
+            swath=pond.swath_m,
             starts=[DEFAULT_ORIGIN],
         )
         o = geo.Origin(*DEFAULT_ORIGIN)
@@ -139,6 +141,7 @@ def test_a_bad_broker_port_is_refused_with_a_message() -> None:
         (["--wind", "-5"], "wind_m_s = -5.0: expected a number in [0.0, 60.0]"),
         (["--current", "9"], "current_m_s = 9.0: expected a number in [0.0, 5.0]"),
         (["--wind-from", "nan"], "--wind-from = nan: expected a direction in degrees"),
+        (["--forcemap", "/nonexistent/map.skops"], "/nonexistent/map.skops: cannot read the map"),
     ],
 )
 def test_bad_weather_is_refused_before_anything_starts(
@@ -166,6 +169,26 @@ async def test_demo_gives_up_when_the_daemon_stops_first() -> None:
     run_task = asyncio.create_task(daemon_that_exits())
     with pytest.raises(RuntimeError, match="the daemon stopped during the mission"):
         await unless_daemon_ends(run_task, asyncio.Event().wait(), "during the mission")
+
+
+async def test_a_boats_hold_finishes_however_often_the_demo_is_cancelled() -> None:
+    import asyncio
+
+    finished = asyncio.Event()
+
+    async def hold() -> str:
+        await asyncio.sleep(0.2)
+        finished.set()
+        return "held"
+
+    waiter = asyncio.create_task(through_cancels(asyncio.ensure_future(hold())))
+    for _ in range(3):  # Ctrl-C cancels the demo, the demo each flight, and so on
+        await asyncio.sleep(0.02)
+        waiter.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await waiter
+    assert finished.is_set()  # the hold ran to its end before the cancellation went on
+    assert await through_cancels(asyncio.ensure_future(hold())) == "held"
 
 
 def _finite_figures(summary: dict[str, dict[str, float]]) -> None:
@@ -202,12 +225,12 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     summary = json.loads((out / "summary.json").read_text())
     _finite_figures(summary)
     auto, comp = summary["autopilot alone"], summary["companiond"]
-    # companiond holds the plan closer than the autopilot alone. (It does not sweep more of the
-    # pond here: the autopilot's loops round missed waypoints sweep extra water, and it takes
-    # longer; swept_pct is reported, not compared.)
-    for key in ("max_xte_m", "mean_xte_m", "p95_xte_m"):
+    # The point: on the same plan and weather, companiond holds the plan closer than
+    # the autopilot alone, worst case included, and so sweeps more of the pond. (Not the mean:
+    # most of the quick pond's path is turns, where both boats are a few metres off.)
+    for key in ("max_xte_m", "p95_xte_m"):
         assert comp[key] < auto[key], key
-    assert comp["time_s"] < auto["time_s"]
+    assert comp["swept_pct"] > auto["swept_pct"]
     # Both ended holding, on their own truth logs.
     for sub in ("autopilot", "companiond"):
         last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
@@ -237,9 +260,32 @@ def test_ctrl_c_holds_both_boats_and_leaves_no_process(tmp_path: Path) -> None:
     finally:
         _stop(proc)
     assert proc.returncode == 130, text[-3000:]
-    assert "both boats to HOLD" in text
+    assert "every boat to HOLD" in text
     assert "Traceback" not in text
     assert _alive(seen) == []
     for sub in flying:
         last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])
         assert last["mode"] == "HOLD", sub
+
+
+@pytest.mark.timeout(120)
+def test_a_sigkilled_demo_leaves_no_child_behind(tmp_path: Path) -> None:
+    proc = _demo(tmp_path / "report")
+    seen: dict[int, float] = {}
+    deadline = time.monotonic() + 90.0
+    try:
+        # The broker and both sims up: kill the demo outright, with no chance to clean up.
+        while len(seen) < 3 and proc.poll() is None and time.monotonic() < deadline:
+            seen.update(_descendants(proc))
+            time.sleep(0.2)
+        assert len(seen) >= 3, seen
+        proc.kill()
+        proc.communicate(timeout=30)
+    finally:
+        _stop(proc)
+    assert proc.returncode == -signal.SIGKILL
+    # Each child was told by the kernel (PR_SET_PDEATHSIG) and is gone within moments.
+    end = time.monotonic() + 10.0
+    while _alive(seen) and time.monotonic() < end:
+        time.sleep(0.2)
+    assert _alive(seen) == []

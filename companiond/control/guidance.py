@@ -29,12 +29,16 @@ final leg it shrinks so the carrot lands on B; on other legs it runs on past B a
 line's extension; the mission switches legs at its acceptance radius. Turns are anticipated
 by switching to the next leg early (`turning_early`: within ``R·tan(Δψ/2) + U·lag`` of B the
 boat already steers for the next leg, as a helmsman would), the one mechanism the control
-loop, the tests and the benches share. The autopilot, though,
-brakes to stop at the point it is sent (PX4 rover decelerates on approach), so the point
-actually sent is pushed out along the same bearing from the boat to at least the braking
-distance at the commanded speed, ``V² / (2·autopilot_decel) + brake_margin``: the same
-heading, no slowing down. Only within that distance of the end of the final leg is it left
-alone, so the boat stops at B.
+loop, the tests and the benches share. That lead may take at most half of either leg: a
+corner whose arc at cruise does not fit (a survey's tight transits, runs of short legs) is
+taken slower (`corner_speed_m_s`), braked for on the straight before it so that the boat is
+down to that speed `corner_settle_m` before its turn begins (`approach_speed_m_s`), as PX4
+slows for a mission corner; planned arcs at least the hull's radius are flown at cruise.
+The autopilot, though, brakes to stop at the point it is sent (PX4 rover decelerates on
+approach), so the point actually sent is pushed out along the same bearing from the boat
+to at least the braking distance at the commanded speed,
+``V² / (2·autopilot_decel) + brake_margin``: the same heading, no slowing down. Only within
+that distance of the end of the final leg is it left alone, so the boat stops at B.
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
@@ -75,6 +79,13 @@ class GuidanceParams:
     autopilot_decel_m_s2: float = 0.4
     # Added to the braking distance (m): the autopilot's arrival tolerance and a little more.
     brake_margin_m: float = 1.5
+    # Deceleration planned toward a corner too sharp to take at cruise within its legs'
+    # room (see `corner_speed_m_s`), and the least speed a corner is taken at (m/s², m/s).
+    corner_decel_m_s2: float = 0.5
+    min_corner_speed_m_s: float = 1.0
+    # Down to a corner's speed this far before its turn begins (m): a hull brakes poorly
+    # once turning (a jet keeps thrust to steer), so the braking is done on the straight.
+    corner_settle_m: float = 3.0
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
     # Integral gain (1/s): slip grows by gain × xte per second. A point-mass analysis allows
@@ -95,6 +106,9 @@ class GuidanceParams:
             "max_speed_m_s",
             "autopilot_decel_m_s2",
             "brake_margin_m",
+            "corner_decel_m_s2",
+            "min_corner_speed_m_s",
+            "corner_settle_m",
             "slip_gain_per_s",
             "slip_max_m",
             "slip_radius_m",
@@ -292,6 +306,45 @@ def _crab(track_rad: float, drift: Point | None, speed_m_s: float) -> float:
         return 0.0
     cross = -drift[0] * math.sin(track_rad) + drift[1] * math.cos(track_rad)
     return math.asin(max(-0.9, min(0.9, cross / speed_m_s)))
+
+
+def corner_speed_m_s(
+    a: Point,
+    b: Point,
+    next_b: Point,
+    *,
+    speed_m_s: float,
+    turn_radius_m: float,
+    min_speed_m_s: float,
+) -> float:
+    """The speed at which the turn at B fits in the room its legs give.
+
+    The arc's part of the turn lead (`turn_lead_m`), ``R·tan(Δψ/2)``, grows with speed, the
+    radius scaling with it at the hull's yaw-rate limit (R at cruise U). It may use at most
+    half of either leg: a corner whose arc at cruise would not fit (a sharp corner between
+    short legs, as in a survey's transits) is taken at the speed whose arc just fits, no
+    lower than `min_speed_m_s`, as PX4 slows for a mission corner; a planned arc of short
+    legs at least R in radius is flown at cruise. Cruise when the anticipation is off.
+    """
+    if turn_radius_m <= 0:
+        return speed_m_s
+    h0 = math.atan2(b[1] - a[1], b[0] - a[0])
+    h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
+    turn = abs(geo.wrap_pi(h1 - h0))
+    per_m_s = turn_radius_m / speed_m_s * math.tan(min(turn, math.radians(120)) / 2)
+    room = min(0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+    if per_m_s <= 0:
+        return speed_m_s
+    return max(min(speed_m_s, room / per_m_s), min(min_speed_m_s, speed_m_s))
+
+
+def approach_speed_m_s(
+    to_turn_m: float, corner_m_s: float, cruise_m_s: float, decel_m_s2: float
+) -> float:
+    """The speed `to_turn_m` before a turn begins that brakes to `corner_m_s` by then."""
+    if decel_m_s2 <= 0:
+        return cruise_m_s
+    return min(cruise_m_s, math.sqrt(corner_m_s**2 + 2.0 * decel_m_s2 * max(0.0, to_turn_m)))
 
 
 def turning_early(

@@ -15,7 +15,16 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from companiond.control.guidance import GuidanceParams, Point, SlipIntegrator, carrot, turning_early
+from companiond.control.guidance import (
+    GuidanceParams,
+    Point,
+    SlipIntegrator,
+    approach_speed_m_s,
+    carrot,
+    corner_speed_m_s,
+    turn_lead_m,
+    turning_early,
+)
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
@@ -45,6 +54,15 @@ class SetpointInfo:
             "lon": self.lon,
             "speed_m_s": self.speed_m_s,
         }
+
+
+@dataclass(frozen=True, slots=True)
+class _Corner:
+    """A corner too sharp for cruise: where it is along the path, its speed, its turn lead."""
+
+    s_m: float
+    speed_m_s: float
+    lead_m: float
 
 
 def finite_setpoint(sp: SetpointInfo) -> bool:
@@ -84,6 +102,8 @@ class Steering:
         self.model: str | None = None
         self.source: str | None = None  # predictive's source (map+live, map, ...)
         self.source_reason: str | None = None
+        self._corner_key: tuple[int, int, float, float] | None = None
+        self._corner_list: list[_Corner] = []
 
     def reset(self) -> None:
         """No mission is flown any more."""
@@ -109,7 +129,7 @@ class Steering:
         """The reactive carrot, or the reason reactive mode cannot fly this tick."""
         if self.reactive is None:
             return "no force estimate is wired (no instruments)"
-        cruise = m.speed_m_s
+        cruise = self.speed_for(m, p)
         a, b, final = p.a, p.b, p.final_leg
         turning = self.turning_early(m, p)
         if turning:
@@ -151,18 +171,88 @@ class Steering:
         self.source, self.source_reason = pred.source, pred.source_reason
         return pred
 
+    def _corner_speed(self, m: Mission, leg: int) -> float:
+        """The speed the corner at the end of `leg` is taken at (`guidance.corner_speed_m_s`)."""
+        this, nxt = m.legs[leg], m.legs[leg + 1]
+        return corner_speed_m_s(
+            this.a,
+            this.b,
+            nxt.b,
+            speed_m_s=m.speed_m_s,
+            turn_radius_m=self.turn_radius_m,
+            min_speed_m_s=self.guidance.min_corner_speed_m_s,
+        )
+
+    def _corners(self, m: Mission) -> list[_Corner]:
+        """The mission's corners too sharp for cruise, along the path (cached per mission)."""
+        key = (id(m), len(m.legs), m.speed_m_s, self.turn_radius_m)
+        if self._corner_key == key:
+            return self._corner_list
+        cruise, out, s = m.speed_m_s, [], 0.0
+        for k in range(len(m.legs) - 1):
+            leg, nxt = m.legs[k], m.legs[k + 1]
+            s += math.dist(leg.a, leg.b)
+            v = self._corner_speed(m, k)
+            if v < cruise:
+                lead = turn_lead_m(
+                    leg.a,
+                    leg.b,
+                    nxt.b,
+                    speed_m_s=v,
+                    turn_radius_m=self.turn_radius_m * v / cruise,
+                    turn_lag_s=self.turn_lag_s,
+                )
+                out.append(_Corner(s, v, lead))
+        self._corner_key, self._corner_list = key, out
+        return out
+
+    def speed_for(self, m: Mission, p: MissionProgress) -> float:
+        """This tick's cruise: the mission's, braking for the corners too sharp for it.
+
+        Every such corner ahead within braking distance is braked for, so that the boat is
+        down to its speed where its turn begins; a run of short legs (a tight transit) is
+        slowed for before the first of them. Past a corner the boat keeps its speed for a
+        turning radius, through the turn, whichever leg the mission has switched to (with
+        legs shorter than the acceptance radius it switches several at once).
+        """
+        cruise = m.speed_m_s
+        r = self.turn_radius_m
+        if r <= 0:
+            return cruise
+        decel, settle = self.guidance.corner_decel_m_s2, self.guidance.corner_settle_m
+        reach = cruise**2 / (2.0 * max(decel, 1e-3)) + r + settle
+        here = sum(math.dist(leg.a, leg.b) for leg in m.legs[: p.leg]) + max(0.0, p.along_m)
+        speed = cruise
+        for c in self._corners(m):
+            if c.s_m < here - r:
+                continue
+            if c.s_m > here + reach:
+                break
+            if c.s_m <= here:
+                speed = min(speed, c.speed_m_s)  # in or just out of its turn
+            else:
+                speed = min(
+                    speed,
+                    approach_speed_m_s(
+                        c.s_m - here - c.lead_m - settle, c.speed_m_s, cruise, decel
+                    ),
+                )
+        return speed
+
     def turning_early(self, m: Mission, p: MissionProgress) -> bool:
-        """True within the turn lead of a leg's end (`guidance.turning_early`)."""
+        """True within the turn lead of a leg's end (`guidance.turning_early`), at the
+        corner's speed."""
         if p.final_leg:
             return False
         leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        v = self._corner_speed(m, p.leg)
         return turning_early(
             leg.a,
             leg.b,
             nxt.b,
             p.along_m,
-            speed_m_s=m.speed_m_s,
-            turn_radius_m=self.turn_radius_m,
+            speed_m_s=v,
+            turn_radius_m=self.turn_radius_m * v / m.speed_m_s,
             turn_lag_s=self.turn_lag_s,
             drift=self.drift if self.crab_turns else None,
         )
