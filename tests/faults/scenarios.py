@@ -53,20 +53,31 @@ def mission_state(r: Rig) -> str | None:
 
 
 async def ensure_flying(r: Rig) -> str:
-    """Fly a mission: resume a paused one, start one if none runs. What was done."""
-    mode = (await r.sim.status())["mode"]
-    state = mission_state(r)
-    if state == "running" and mode == "OFFBOARD":
-        return "flying"
-    if state == "paused" or (r.state().get("mission") or {}).get("resumable"):
-        result = await r.command({"id": r.next_id("resume"), "command": "mission.resume"})
-        if result["ok"]:
-            await r.wait_mode("OFFBOARD", 15)
-            return "resumed"
+    """Fly a mission: resume a paused one, start one if none runs. What was done.
+
+    Just after a fault clears, a resume may be refused (the link or the fix not yet back)
+    and telemetry may lag the mission's state: try a few times before starting afresh.
+    """
+    refused: list[str] = []
+    for _ in range(3):
+        mode = (await r.sim.status())["mode"]
+        state = mission_state(r)
+        if state == "running" and mode == "OFFBOARD":
+            return "flying"
+        if state == "paused" or (r.state().get("mission") or {}).get("resumable"):
+            result = await r.command({"id": r.next_id("resume"), "command": "mission.resume"})
+            if result["ok"]:
+                await r.wait_mode("OFFBOARD", 15)
+                return "resumed" + (f" (after refusals: {'; '.join(refused)})" if refused else "")
+            refused.append(str((result.get("error") or {}).get("code")))
+        elif state != "running":
+            break
+        await asyncio.sleep(1.0)
     if mission_state(r) == "running":
         with contextlib.suppress(AssertionError):
             await r.wait_mode("OFFBOARD", 5)
             return "flying"
+    if mission_state(r) in ("running", "paused"):
         await r.command({"id": r.next_id("abort"), "command": "mission.abort"})
     await r.start_mission()
     return "started"
