@@ -29,12 +29,14 @@ import contextlib
 import json
 import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import AsyncIterator
+from typing import Any
 from pathlib import Path
 
 import aiomqtt
@@ -104,11 +106,96 @@ def _pty() -> tuple[int, str]:
     return master, path
 
 
-async def measure(pid: int, seconds: float) -> float:
+def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
+    """CPU seconds of each thread of `pid`: tid -> (name, seconds)."""
+    out: dict[int, tuple[str, float]] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            name, rest = (task / "stat").read_text().split("(", 1)[1].rsplit(")", 1)
+            f = rest.split()
+            out[int(task.name)] = (name, (int(f[11]) + int(f[12])) / CLK_TCK)
+    return out
+
+
+PROFILE_DIR: Path | None = None
+PARTS_FILE: Path | None = None
+PARTS: dict[str, tuple[dict[str, Any], dict[str, Any], float]] = {}
+
+
+async def loop_parts(pid: int) -> dict[str, Any] | None:
+    """The daemon's cumulative loop accounting (bench/loop_parts.py), or None without it."""
+    if PARTS_FILE is None:
+        return None
+    PARTS_FILE.unlink(missing_ok=True)
+    os.kill(pid, signal.SIGUSR1)
+    for _ in range(100):
+        await asyncio.sleep(0.01)
+        with contextlib.suppress(OSError, ValueError):
+            data: dict[str, Any] = json.loads(PARTS_FILE.read_text())
+            return data
+    raise RuntimeError("the daemon did not write its loop accounting")
+
+
+def print_parts() -> None:
+    """The event loop's CPU by part, idle and flying, as % of one core and µs per call."""
+    rows: dict[str, dict[str, tuple[float, float]]] = {}
+    totals: dict[str, float] = {}
+    for label, (a, b, dt) in PARTS.items():
+        pa, pb = a["parts"], b["parts"]
+        inside = 0.0
+        for key, (cpu, calls) in pb.items():
+            c0, n0 = pa.get(key, (0.0, 0))
+            d_cpu, d_n = cpu - c0, calls - n0
+            if d_n:
+                inside += d_cpu
+                rows.setdefault(key, {})[label] = (d_cpu / dt * 100, d_cpu / d_n * 1e6, d_n / dt)
+        thread = b["main_thread_cpu_s"] - a["main_thread_cpu_s"]
+        rows.setdefault("event loop itself (epoll, timers)", {})[label] = (
+            (thread - inside) / dt * 100, float("nan"), float("nan"),
+        )  # fmt: skip
+        totals[label] = thread / dt * 100
+    print()
+    print("the daemon's event-loop thread by part (bench/loop_parts.py accounting)")
+    head = "".join(f"{lb + ' %':>10}{'µs/call':>9}{'/s':>7}" for lb in PARTS)
+    print(f"{'part':46}{head}")
+    order = sorted(rows, key=lambda k: -max(v[0] for v in rows[k].values()))
+    for key in order:
+        cells = ""
+        for lb in PARTS:
+            pct, us, rate = rows[key].get(lb, (0.0, float("nan"), 0.0))
+            cells += f"{pct:10.3f}{us:9.0f}{rate:7.1f}"
+        if max(v[0] for v in rows[key].values()) >= 0.01:
+            print(f"{key[:46]:46}{cells}")
+    print(f"{'main thread in all':46}" + "".join(f"{totals[lb]:10.3f}{'':16}" for lb in PARTS))
+
+
+async def measure(pid: int, seconds: float, label: str = "") -> float:
     """CPU seconds per wall second of `pid` over `seconds`."""
+    spy = None
+    if PROFILE_DIR is not None and label:
+        spy = await asyncio.create_subprocess_exec(
+            str(Path(sys.executable).with_name("py-spy")), "record", "--pid", str(pid),
+            "--duration", str(int(seconds)), "--rate", "100", "--nonblocking",
+            "--format", "raw", "-o", str(PROFILE_DIR / f"{label}.txt"),
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+    th0 = thread_cpu(pid)
+    parts0 = await loop_parts(pid) if label in ("idle", "flying") else None
     c0, t0 = cpu_seconds(pid), time.monotonic()
     await asyncio.sleep(seconds)
-    return (cpu_seconds(pid) - c0) / (time.monotonic() - t0)
+    dt = time.monotonic() - t0
+    if parts0 is not None:
+        PARTS[label] = (parts0, await loop_parts(pid), dt)
+    share = (cpu_seconds(pid) - c0) / dt
+    th1 = thread_cpu(pid)
+    if label:
+        for tid, (name, sec) in sorted(th1.items()):
+            d = sec - th0.get(tid, (name, 0.0))[1]
+            if d > 0:
+                print(f"  {label} thread {tid} {name:16} {d / dt * 100:6.2f} %", flush=True)
+    if spy is not None:
+        await spy.wait()
+    return share
 
 
 BARE_CLIENT = """
@@ -151,7 +238,7 @@ async def bare_client(url: str, seconds: float) -> float:
         if b"connected" not in line:
             raise RuntimeError("the bare MAVSDK client did not connect")
         await asyncio.sleep(2.0)  # let start-up work settle, as for the daemon
-        return await measure(proc.pid, seconds)
+        return await measure(proc.pid, seconds, "bare")
     finally:
         proc.terminate()
         await proc.wait()
@@ -186,9 +273,12 @@ async def main(seconds: float) -> int:
                 asyncio.create_task(depth_sounder(fd, t))
                 for (fd, _), t in zip(extra, ("SD", "YD"), strict=True)
             ]
+            profiler = (
+                [str(REPO / "bench" / "loop_parts.py"), str(PARTS_FILE)] if PARTS_FILE else []
+            )
             log = (workdir / "daemon.log").open("wb")
             daemon = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "companiond", "run", "--config", str(config),
+                sys.executable, *profiler, "-m", "companiond", "run", "--config", str(config),
                 cwd=REPO, stdout=log, stderr=log,
             )  # fmt: skip
             latencies: list[float] = []
@@ -217,7 +307,7 @@ async def main(seconds: float) -> int:
                     await asyncio.wait_for(started.wait(), 60)
                     await asyncio.sleep(2.0)  # let start-up work settle
                     print(f"idle for {seconds:.0f} s ...", flush=True)
-                    idle = await measure(daemon.pid, seconds)
+                    idle = await measure(daemon.pid, seconds, "idle")
 
                     origin = geo.Origin(first["lat"], first["lon"])
                     far = origin.to_geodetic(seconds * 3.0 + 200.0, 0.0)
@@ -233,7 +323,7 @@ async def main(seconds: float) -> int:
                     await asyncio.sleep(4.0)  # arm, OFFBOARD, up to speed
                     flying.set()
                     print(f"flying for {seconds:.0f} s ...", flush=True)
-                    busy = await measure(daemon.pid, seconds)
+                    busy = await measure(daemon.pid, seconds, "flying")
                     flying.clear()
                     reader.cancel()
                     with contextlib.suppress(asyncio.CancelledError):
@@ -268,6 +358,8 @@ async def main(seconds: float) -> int:
     print(f"{'latency p50, ms':32}{statistics.median(ms):12.1f}{'':>12}")
     print(f"{'latency p99, ms':32}{p99:12.1f}{'<= 100':>12}")
     print(f"{'latency max, ms':32}{max(ms):12.1f}{'':>12}")
+    if PARTS:
+        print_parts()
     ok = busy <= 0.05 and ratio <= 4.0 and p99 <= 100.0
     print("targets met" if ok else "TARGETS MISSED")
     return 0 if ok else 1
@@ -276,4 +368,14 @@ async def main(seconds: float) -> int:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
-    sys.exit(asyncio.run(main(parser.parse_args().seconds)))
+    parser.add_argument(
+        "--parts", action="store_true", help="account the daemon's event loop by part"
+    )
+    parser.add_argument("--py-spy", type=Path, help="record py-spy profiles into this directory")
+    args = parser.parse_args()
+    if args.parts:
+        PARTS_FILE = Path(tempfile.mkdtemp(prefix="companiond-parts-")) / "parts.json"
+    if args.py_spy is not None:
+        args.py_spy.mkdir(parents=True, exist_ok=True)
+        PROFILE_DIR = args.py_spy
+    sys.exit(asyncio.run(main(args.seconds)))

@@ -64,7 +64,6 @@ STOP_BUDGET_S = 4.5  # SIGTERM to exit; systemd's TimeoutStopSec is larger
 HOLD_BUDGET_S = 2.0
 RETRY_MIN_S = 1.0
 RETRY_MAX_S = 15.0
-SAMPLE_POLL_S = 0.02  # how often telemetry looks for a fresh vehicle sample
 
 
 def _mode(value: str | None, default: ControlMode = "off") -> ControlMode:
@@ -85,10 +84,11 @@ class FlightAdapter:
         self._snap_mono = 0.0
 
     def _snapshot(self, flight: Flight, max_age_s: float = 0.0) -> FlightSnapshot:
-        # A snapshot costs ~0.5 ms (loop statistics); the state reuses telemetry's.
+        # Neither telemetry nor the state carries the loop statistics (percentiles over a
+        # 10-minute window, ~1 ms): leave them out. The state reuses telemetry's snapshot.
         now = time.monotonic()
         if self._snap is None or max_age_s <= 0.0 or now - self._snap_mono > max_age_s:
-            self._snap, self._snap_mono = flight.snapshot(), now
+            self._snap, self._snap_mono = flight.snapshot(loop_stats=False), now
         return self._snap
 
     def invalidate(self) -> None:
@@ -163,13 +163,6 @@ class FlightAdapter:
 
     # -- telemetry and state ------------------------------------------------------------
 
-    def sample_time(self) -> float | None:
-        """Monotonic time of the latest vehicle position sample (None before the first)."""
-        if self.flight is None:
-            return None
-        v = self.flight.vehicle.snapshot()
-        return None if v is None else float(v.position_t)
-
     def telemetry(self) -> Telemetry | None:
         """The latest telemetry; None while there is no vehicle position."""
         if self.flight is None:
@@ -178,7 +171,7 @@ class FlightAdapter:
         v = snap.vehicle
         if v is None:
             return None
-        d = snap.as_dict()
+        d = snap.summary()
         # `t` is when the vehicle sampled its position, on the wall clock.
         t = time.time() - (time.monotonic() - v.position_t) if v.position_t else snap.t
         wind = d.get("wind")
@@ -320,19 +313,16 @@ class Daemon:
             loop.add_signal_handler(sig, self._on_signal, sig)
         try:
             async with asyncio.TaskGroup() as tg:
-                mqtt_task = watcher = None
+                mqtt_task = None
                 if self.settings.mqtt.enabled:
                     from companiond.mqtt import MqttLink
 
                     self.link = MqttLink(self.settings.mqtt, self.adapter, self.adapter)
                     mqtt_task = tg.create_task(self.link.run(), name="mqtt")
-                    watcher = tg.create_task(self._sample_watch(self.link), name="samples")
                 flight_task = tg.create_task(self._fly_guarded(), name="flight")
                 idle = tg.create_task(self._idle_watchdog(), name="idle watchdog")
                 await self._stop.wait()
                 idle.cancel()
-                if watcher is not None:
-                    watcher.cancel()
                 await self._shutdown(flight_task, mqtt_task)
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -406,16 +396,6 @@ class Daemon:
         if self.link is not None:
             self.link.state_changed()
 
-    async def _sample_watch(self, link: MqttLink) -> None:
-        # Telemetry leaves as soon as a fresh vehicle sample exists (rate-limited by the link).
-        last: float | None = None
-        while True:
-            await asyncio.sleep(SAMPLE_POLL_S)
-            t = self.adapter.sample_time()
-            if t is not None and t != last:
-                last = t
-                link.sample_ready()
-
     async def _fly_guarded(self) -> None:
         try:
             await self._fly()
@@ -438,6 +418,9 @@ class Daemon:
                 async with Flight(self.settings) as flight:
                     flight.on_tick(self._on_tick)
                     flight.on_event(self._on_event)
+                    if self.link is not None:
+                        # Telemetry leaves as soon as a fresh fix exists (the link rate-limits).
+                        flight.vehicle.on_fix(self.link.sample_ready)
                     self.adapter.flight = flight
                     delay = RETRY_MIN_S
                     text = (

@@ -101,7 +101,7 @@ class FlightSnapshot:
     effect_model: dict[str, Any]
     sensors: dict[str, PortCounters]
     sensor_status: dict[str, str]
-    loop: LoopStats
+    loop: LoopStats | None  # None when the snapshot was taken without loop statistics
     recorder: RecorderStats | None
     failsafe: Decision | None = None
     keeping: KeepInfo | None = None
@@ -128,6 +128,16 @@ class FlightSnapshot:
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready dict; its top-level keys follow the MQTT telemetry contract."""
+        return {
+            **self.summary(),
+            "sensors": {k: c.as_dict() for k, c in self.sensors.items()},
+            "loop": None if self.loop is None else self.loop.as_dict(),
+            "recorder": None if self.recorder is None else self.recorder.as_dict(),
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """`as_dict()` without the sensor counters and the loop and recorder statistics: what
+        telemetry reads, five times a second."""
         v = self.vehicle
         f = self.force
         wind = None
@@ -178,10 +188,7 @@ class FlightSnapshot:
             "interrupted": self.interrupted,
             "drift": None if self.drift is None else list(self.drift),
             "effect_model": self.effect_model,
-            "sensors": {k: c.as_dict() for k, c in self.sensors.items()},
             "sensor_status": self.sensor_status,
-            "loop": self.loop.as_dict(),
-            "recorder": None if self.recorder is None else self.recorder.as_dict(),
             "failsafe": self.failsafe_dict(),
             "resumable": self.resumable,
             "shadow_setpoint": (
@@ -396,7 +403,7 @@ class Flight:
                 "waypoints": [[w.lat, w.lon] for w in m.waypoints],
                 "speed_m_s": m.speed_m_s,
                 "control": self.loop.mode,
-                "interrupted": self.loop.status().interrupted,
+                "interrupted": self.loop.status(stats=False).interrupted,
                 "t": time.time(),
             }
         )
@@ -514,7 +521,8 @@ class Flight:
             current = self._mission
             if current is not None and not current.finished:
                 raise MissionError(
-                    "busy", f"mission {self.loop.status().mission_id} is {current.state}; abort it"
+                    "busy",
+                    f"mission {self.loop.status(stats=False).mission_id} is {current.state}; abort it",
                 )
             if mission.state is not MissionState.IDLE:
                 raise MissionError("invalid_state", f"the mission is {mission.state}, not idle")
@@ -778,9 +786,10 @@ class Flight:
             info["load_error"] = self._model_error
         return info
 
-    def snapshot(self) -> FlightSnapshot:
-        """A typed picture of the vehicle, the mission, the control and the instruments."""
-        st = self.loop.status()
+    def snapshot(self, *, loop_stats: bool = True) -> FlightSnapshot:
+        """A typed picture of the vehicle, the mission, the control and the instruments;
+        `loop_stats=False` leaves out the loop's jitter and latency statistics."""
+        st = self.loop.status(stats=loop_stats)
         m = self._mission
         force: ForceEstimate | None
         try:

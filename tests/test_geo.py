@@ -111,3 +111,23 @@ def test_to_geodetic_many_matches_the_scalar_conversion() -> None:
     back_n, back_e = o.to_ned_many(lat, lon)
     assert back_n == pytest.approx(n, abs=1e-6)
     assert back_e == pytest.approx(e, abs=1e-6)
+
+
+def test_scalar_conversions_match_pymap3d_everywhere_boats_go() -> None:
+    # The scalar paths are plain math (pymap3d's scalar call costs ~0.2 ms); they must give
+    # pymap3d's answer: origins from the tropics to the polar seas, offsets up to 50 km,
+    # altitudes of a mountain lake, longitudes across the antimeridian.
+    import pymap3d
+
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        o = geo.Origin(rng.uniform(-85, 85), rng.uniform(-180, 180), rng.uniform(-100, 3000))
+        n, e = rng.uniform(-50_000, 50_000, size=2)
+        lat, lon = o.to_geodetic(n, e)
+        ref_lat, ref_lon, _ = pymap3d.ned2geodetic(n, e, 0.0, o.lat, o.lon, o.alt)
+        assert lat == pytest.approx(ref_lat, abs=1e-11)
+        assert geo.wrap_360(lon - ref_lon + 180.0) - 180.0 == pytest.approx(0.0, abs=1e-11)
+        p_lat, p_lon = o.lat + rng.uniform(-0.5, 0.5), o.lon + rng.uniform(-0.5, 0.5)
+        north, east = o.to_ned(p_lat, p_lon, 12.0)
+        ref_n, ref_e, _ = pymap3d.geodetic2ned(p_lat, p_lon, 12.0, o.lat, o.lon, o.alt)
+        assert (north, east) == pytest.approx((ref_n, ref_e), abs=1e-6)

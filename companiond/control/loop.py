@@ -250,7 +250,7 @@ class LoopStatus:
     offset_m: float | None  # sideways shift of the carrot off the line (reactive)
     slip_m: float | None
     model: str | None
-    stats: LoopStats
+    stats: LoopStats | None  # None when not asked for (its percentiles cost ~1 ms)
     failsafe: Decision = field(default_factory=lambda: Decision(Action.CONTINUE, ()))
     keeping: KeepInfo | None = None
     holding: str | None = None  # the HOLD or RTL being commanded, and why
@@ -276,7 +276,7 @@ class LoopStatus:
             "offset_m": self.offset_m,
             "slip_m": self.slip_m,
             "model": self.model,
-            "stats": self.stats.as_dict(),
+            "stats": None if self.stats is None else self.stats.as_dict(),
             "failsafe": self.failsafe.as_dict(),
             "keeping": None if self.keeping is None else self.keeping.as_dict(),
             "holding": self.holding,
@@ -620,8 +620,9 @@ class ControlLoop:
         lat, lon = k.point
         return KeepInfo(lat, lon, k.reason, None if last is None else last.error_m, left)
 
-    def status(self) -> LoopStatus:
-        """The loop's state for telemetry, the state topic and the logs."""
+    def status(self, *, stats: bool = True) -> LoopStatus:
+        """The loop's state for telemetry, the state topic and the logs; `stats=False` leaves
+        out the jitter and latency statistics (percentiles over the whole window)."""
         f = self._flying or self._last_flown
         p = self._progress
         running = f is not None and f.mission.active_leg is not None
@@ -646,7 +647,7 @@ class ControlLoop:
                 else None
             ),
             model=self.steer.model,
-            stats=self.stats(),
+            stats=self.stats() if stats else None,
             failsafe=self._decision,
             keeping=self._keep_info(),
             holding=f"{self._job_kind}: {self._job_reason}" if job else None,

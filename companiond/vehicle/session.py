@@ -299,6 +299,10 @@ class Vehicle:
         """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode."""
         self._callbacks.append(cb)
 
+    def on_fix(self, cb: Callable[[], None]) -> None:
+        """Call `cb()` on the event loop after each new position fix."""
+        self.latest.fix_listeners.append(cb)
+
     def snapshot(self) -> VehicleState | None:
         """The latest vehicle state; None before the first position arrives."""
         return self.latest.snapshot(self.connected)

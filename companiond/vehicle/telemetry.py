@@ -47,6 +47,8 @@ class TelemetryCache:
         self.health: Any = None
         self.last_rx = -math.inf  # any telemetry at all: the downlink's pulse
         self.changed = asyncio.Event()
+        # Called after each new fix, on the event loop (telemetry goes out on fresh samples).
+        self.fix_listeners: list[Callable[[], None]] = []
 
     def touch(self) -> None:
         """Something arrived."""
@@ -65,6 +67,8 @@ class TelemetryCache:
             self.position_changed_t = now
         self.lat, self.lon = lat, lon
         self.position_t = now
+        for listener in self.fix_listeners:
+            listener()
 
     def on_velocity(self, v: Any) -> None:
         """A VelocityNed."""
