@@ -522,7 +522,8 @@ class Flight:
             if current is not None and not current.finished:
                 raise MissionError(
                     "busy",
-                    f"mission {self.loop.status(stats=False).mission_id} is {current.state}; abort it",
+                    f"mission {self.loop.status(stats=False).mission_id} is {current.state}; "
+                    "abort it",
                 )
             if mission.state is not MissionState.IDLE:
                 raise MissionError("invalid_state", f"the mission is {mission.state}, not idle")
