@@ -8,11 +8,14 @@ away (unplugged, rebooted, TCP peer closed, open failed) waits with exponential 
 between `reconnect_min_s` and `reconnect_max_s` and opens it again. Nothing it meets escapes
 the task: every failure is logged with the port's name and counted.
 
-Device paths and `socket://` are read by the event loop itself (`serial_asyncio_fast` polls
-their file descriptor). Other pyserial URLs (`rfc2217://`, ...) have no descriptor, so
-`serial_asyncio_fast` cannot read them at all; for those one small thread per port blocks
-on `read()` and hands the bytes to the loop. Both paths share framing, parsing, counters
-and reconnection.
+Device paths are read by the event loop in batches: every `READ_BATCH_S` each port reads
+whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes ten
+times a second for all instruments rather than once per line (a wakeup costs ten times the
+parsing of a line). `socket://` is read by the event loop on readiness (`serial_asyncio_fast`
+turns it into an asyncio TCP connection). Other pyserial URLs (`rfc2217://`, ...) have no
+descriptor, so `serial_asyncio_fast` cannot read them at all; for those one small thread per
+port blocks on `read()` and hands the bytes to the loop. All paths share framing, parsing,
+counters and reconnection.
 """
 
 from __future__ import annotations
@@ -23,12 +26,14 @@ import dataclasses
 import functools
 import logging
 import os
+import select
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self, get_args
+from typing import Any, ClassVar, Self, get_args
 
 import serial
 import serial_asyncio_fast
@@ -49,6 +54,12 @@ log = logging.getLogger(__name__)
 
 # How long the reader thread of an fd-less port blocks per read; bounds the time to stop.
 _THREAD_READ_S = 0.2
+# A device port is read on a shared tick this often: a line waits at most this long, well
+# inside the control loop's period (which reads the latest estimate, not each line).
+READ_BATCH_S = 0.1
+# Bytes asked per read of a device port, and reads per port per tick at most.
+_BATCH_READ = 65536
+_MAX_READS = 16
 
 ReadingSink = Callable[[Reading], None]
 """Receives each parsed reading, on the event loop, synchronously: it must not block."""
@@ -379,6 +390,9 @@ class SerialLineSource:
         if _has_no_fd(self.config.port):
             await self._threaded_session()
             return
+        if "://" not in self.config.port and os.name == "posix":
+            await self._batched_session()
+            return
         protocol = _Protocol(self)
         opening: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]
         opening = asyncio.ensure_future(self._open_transport(protocol))
@@ -405,19 +419,31 @@ class SerialLineSource:
     ) -> tuple[asyncio.BaseTransport, asyncio.Protocol]:
         loop = asyncio.get_running_loop()
         cfg = self.config
-        if "://" in cfg.port or os.name != "posix":
-            # socket:// becomes a native asyncio TCP connection inside serial_asyncio_fast.
-            return await serial_asyncio_fast.create_serial_connection(
-                loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
-            )
-        port = await loop.run_in_executor(
+        # socket:// becomes a native asyncio TCP connection inside serial_asyncio_fast.
+        return await serial_asyncio_fast.create_serial_connection(
+            loop, lambda: protocol, cfg.port, baudrate=cfg.baudrate
+        )
+
+    async def _batched_session(self) -> None:
+        """One connection to a device path, read in batches on the shared tick."""
+        loop = asyncio.get_running_loop()
+        cfg = self.config
+        opening = loop.run_in_executor(
             None, functools.partial(_LoopSerial, cfg.port, baudrate=cfg.baudrate)
         )
         try:
-            return await serial_asyncio_fast.connection_for_serial(loop, lambda: protocol, port)
-        except BaseException:
-            port.close()
+            port: _LoopSerial = await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            opening.add_done_callback(_close_serial_when_open)
             raise
+        self._opened()
+        reader = _BatchReader.of(loop)
+        try:
+            exc = await asyncio.shield(reader.add(port, self._on_data))
+        finally:
+            reader.remove(port)
+            port.close()
+        raise ConnectionError(str(exc))
 
     async def _threaded_session(self) -> None:
         """One connection to a pyserial URL without a file descriptor (rfc2217://, ...).
@@ -472,15 +498,97 @@ class SerialLineSource:
         raise ConnectionError(str(exc) if exc else "the reader stopped")
 
 
-class _LoopSerial(serial.Serial):  # type: ignore[misc]
-    """pyserial's POSIX port, read the way an event loop reads: one os.read per readiness.
+class _BatchReader:
+    """Reads every device port of one event loop on one tick: one wakeup, one poll() for all.
 
-    serial_asyncio_fast calls read() only after the loop has seen the fd readable, yet
-    pyserial's read() select()s again and builds Timeout objects: about a fifth of the
-    readers' CPU in bench/nmea.py. Opening, termios setup and closing stay pyserial's; the
-    errors are reported as pyserial reports them, including an unplugged adapter's
-    "readable but no data".
+    A task step costs ~0.1 ms of CPU here however little it does (a cold cache after the
+    sleep), ten times the parsing of a line: so one task serves all ports.
     """
+
+    _of_loop: ClassVar[weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _BatchReader]] = (
+        weakref.WeakKeyDictionary()
+    )
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._poller = select.poll()
+        self._ports: dict[int, tuple[_LoopSerial, Callable[[bytes], None], _Lost]] = {}
+        self._task: asyncio.Task[None] | None = None
+
+    @classmethod
+    def of(cls, loop: asyncio.AbstractEventLoop) -> _BatchReader:
+        """The reader of `loop`."""
+        reader = cls._of_loop.get(loop)
+        if reader is None:
+            reader = cls._of_loop[loop] = cls(loop)
+        return reader
+
+    def add(self, port: _LoopSerial, on_data: Callable[[bytes], None]) -> _Lost:
+        """Read `port` from the next tick on; the future says why it stopped being read."""
+        lost: _Lost = self._loop.create_future()
+        self._ports[port.fd] = (port, on_data, lost)
+        self._poller.register(port.fd, select.POLLIN)
+        if self._task is None or self._task.done():
+            self._task = self._loop.create_task(self._run(), name="nmea-batch-reader")
+        return lost
+
+    def remove(self, port: _LoopSerial) -> None:
+        """Stop reading `port` (before it is closed)."""
+        fd = port.fd
+        if fd is None or fd not in self._ports:
+            return
+        del self._ports[fd]
+        self._poller.unregister(fd)
+        if not self._ports and self._task is not None:
+            self._task.cancel()
+            self._task = None
+
+    async def _run(self) -> None:
+        loop = self._loop
+        while True:
+            await asyncio.sleep(READ_BATCH_S - loop.time() % READ_BATCH_S)
+            for fd, _events in self._poller.poll(0):
+                self._read(fd)
+
+    def _read(self, fd: int) -> None:
+        port, on_data, lost = self._ports[fd]
+        try:
+            # Readable and empty means hung up (pyserial raises): that ends the port.
+            data = port.read(_BATCH_READ)
+            # The kernel hands out one line-discipline buffer (4 KiB) a read: drain what
+            # waits, up to a bound so that a flood cannot hold the loop.
+            for _ in range(_MAX_READS):
+                on_data(data)
+                data = port.read_more(_BATCH_READ)
+                if not data:
+                    return
+        except Exception as exc:
+            # Unplugged, or a bug downstream: this port reconnects, the others read on.
+            del self._ports[fd]
+            self._poller.unregister(fd)
+            if not lost.done():
+                lost.set_result(exc)
+
+
+_Lost = asyncio.Future[Exception]
+
+
+class _LoopSerial(serial.Serial):  # type: ignore[misc]
+    """pyserial's POSIX port, read without waiting: one os.read of what is already there.
+
+    pyserial's read() select()s and builds Timeout objects: more than the read itself.
+    Opening, termios setup and closing stay pyserial's; the errors are reported as pyserial
+    reports them, including an unplugged adapter's "readable but no data".
+    """
+
+    def read_more(self, size: int) -> bytes:
+        """Up to `size` more bytes after a read; b"" when none wait (not a hang-up)."""
+        try:
+            return os.read(self.fd, size)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError as exc:
+            raise serial.SerialException(f"read failed: {exc}") from exc
 
     def read(self, size: int = 1) -> bytes:
         """Up to `size` bytes that are already waiting; b"" when none are."""

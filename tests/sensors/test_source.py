@@ -6,6 +6,7 @@ import asyncio
 import dataclasses
 import os
 import random
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ import pytest
 from companiond.config import SensorConfig
 from companiond.sensors.nmea import parse_sentence, with_checksum
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
-from companiond.sensors.source import SerialLineSource
+from companiond.sensors.source import READ_BATCH_S, SerialLineSource
 from tests.sensors.conftest import Pty, wait_for
 
 MWV = with_checksum("WIMWV,214.8,R,10.0,N,A") + "\r\n"
@@ -311,3 +312,55 @@ async def test_salt_water_bit_flips_are_never_accepted(ptys: Callable[[], Pty]) 
     assert rejected <= len(damaged)
     # A flipped '$' turns a line into noise before any start delimiter: dropped, not a line.
     assert rejected >= len(damaged) - 20
+
+
+async def test_ports_share_one_batched_reader_and_one_unplugged_spares_the_others(
+    ptys: Callable[[], Pty], loop_errors: list[dict[str, Any]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    a, b = ptys(), ptys()
+    got_a: list[Reading] = []
+    got_b: list[Reading] = []
+    chunks: list[int] = []
+    real = SerialLineSource._on_data
+
+    def counted(self: SerialLineSource, data: bytes) -> None:
+        if self.config.port == b.path:
+            chunks.append(len(data))
+        real(self, data)
+
+    monkeypatch.setattr(SerialLineSource, "_on_data", counted)
+    async with (
+        SerialLineSource(_cfg(a.path), got_a.append) as src_a,
+        SerialLineSource(_cfg(b.path), got_b.append) as src_b,
+    ):
+        await wait_for(lambda: src_a.counters().connected and src_b.counters().connected)
+        # 3000 lines in 2 KiB writes as fast as the pty takes them: all arrive, in reads of
+        # many lines each (one per line would be 3000 loop wakeups).
+        burst = (MWV * 3000).encode()
+        os.set_blocking(b.master, False)
+        sent = 0
+        while sent < len(burst):
+            try:
+                sent += os.write(b.master, burst[sent : sent + 2048])
+            except BlockingIOError:
+                await asyncio.sleep(0.01)  # the pty is full until the next batch
+        await wait_for(lambda: len(got_b) == 3000, "3000 readings from b")
+        assert sum(chunks) == len(burst)
+        # An instrument's pace, a line every 5 ms: read on the batch tick, not line by line.
+        chunks.clear()
+        t0 = time.monotonic()
+        for _ in range(50):
+            b.write(MWV)
+            await asyncio.sleep(0.005)
+        await wait_for(lambda: len(got_b) == 3050, "50 more readings from b")
+        ticks = (time.monotonic() - t0) / READ_BATCH_S + 2
+        assert len(chunks) <= ticks < 50
+        a.write(MWV)
+        await wait_for(lambda: len(got_a) == 1, "a reading from a")
+        a.close()
+        await wait_for(lambda: not src_a.counters().connected, "a's loss to be noticed")
+        for _ in range(5):
+            b.write(DPT)
+        await wait_for(lambda: len(got_b) == 3055, "b to read on after a was unplugged")
+        assert src_b.counters().reconnects == 0
+    assert loop_errors == []
