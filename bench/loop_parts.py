@@ -47,11 +47,11 @@ def _install() -> None:
     clock = time.thread_time
 
     def timed(self: asyncio.Handle) -> None:
+        key = part_of(self._callback)  # type: ignore[attr-defined]  # (a run may clear it)
         t0 = clock()
         try:
             original(self)
         finally:
-            key = part_of(self._callback)  # type: ignore[attr-defined]
             _cpu[key] += clock() - t0
             _calls[key] += 1
 

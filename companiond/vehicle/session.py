@@ -45,7 +45,7 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Final, Literal, Self, TypeVar
@@ -57,7 +57,7 @@ from companiond.vehicle.errors import VehicleError
 from companiond.vehicle.mavsdk_logs import route_mavsdk_logs
 from companiond.vehicle.px4_mission import mission_items
 from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validate_setpoint
-from companiond.vehicle.telemetry import TelemetryCache, run_stream
+from companiond.vehicle.telemetry import TelemetryCache, subscribe_stream
 from companiond.vehicle.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
@@ -273,25 +273,29 @@ class Vehicle:
                 log.error("the boat still reports OFFBOARD after the stop on exit")
 
     async def _run(self) -> None:
-        telemetry = self._telemetry
+        plugin = self._telemetry._plugin  # the synchronous one: see `subscribe_stream`
         cache = self.latest
-        async with asyncio.TaskGroup() as tg:
-            self._tg = tg
-            streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
-                ("position", telemetry.subscribe_position, cache.on_position),
-                ("velocity", telemetry.subscribe_velocity_ned, cache.on_velocity),
-                ("local position", telemetry.subscribe_position_velocity_ned, self._on_local),
-                ("heading", telemetry.subscribe_heading, cache.on_heading),
-                ("flight mode", telemetry.subscribe_flight_mode, self._on_flight_mode),
-                ("armed", telemetry.subscribe_armed, cache.on_armed),
-                ("battery", telemetry.subscribe_battery, cache.on_battery),
-                ("health", telemetry.subscribe_health, cache.on_health),
-            ]
-            for name, subscribe, handle in streams:
-                tg.create_task(run_stream(name, subscribe, handle), name=f"vehicle {name}")
-            tg.create_task(self._watch_link(), name="vehicle link")
-            if self._origin is None:
-                tg.create_task(self._origin_until_known(), name="vehicle origin")
+        streams: list[tuple[str, Callable[[Any], None]]] = [
+            ("position", cache.on_position),
+            ("velocity_ned", cache.on_velocity),
+            ("position_velocity_ned", self._on_local),
+            ("heading", cache.on_heading),
+            ("flight_mode", self._on_flight_mode),
+            ("armed", cache.on_armed),
+            ("battery", cache.on_battery),
+            ("health", cache.on_health),
+        ]
+        loop = asyncio.get_running_loop()
+        subscribed = [(name, subscribe_stream(loop, plugin, name, h)) for name, h in streams]
+        try:
+            async with asyncio.TaskGroup() as tg:
+                self._tg = tg
+                tg.create_task(self._watch_link(), name="vehicle link")
+                if self._origin is None:
+                    tg.create_task(self._origin_until_known(), name="vehicle origin")
+        finally:
+            for name, subscription in subscribed:
+                getattr(plugin, f"unsubscribe_{name}")(subscription)
 
     # ------------------------------------------------------------------ public API
 
@@ -400,15 +404,18 @@ class Vehicle:
         self._require_link("send a setpoint")
         bearing = self._bearing_to(lat, lon)
         yaw_deg = heading_deg(bearing)
+        # The synchronous plugin, on the loop's thread: a setpoint only updates what MAVSDK
+        # streams (~3 µs); the asyncio wrapper's executor round trip costs 50 times that.
+        offboard = self._offboard_sync
         try:
             if north is not None and east is not None:
                 position = PositionNedYaw(north, east, 0.0, yaw_deg)
                 if speed_m_s is None:
-                    await self._mav(self._offboard.set_position_ned(position))
+                    offboard.set_position_ned(position)
                 else:
                     vn, ve = vector_from_bearing(speed_m_s, bearing)
                     velocity = VelocityNedYaw(vn, ve, 0.0, yaw_deg)
-                    await self._mav(self._offboard.set_position_velocity_ned(position, velocity))
+                    offboard.set_position_velocity_ned(position, velocity)
             else:
                 if speed_m_s is not None and not self._speed_warned:
                     self._speed_warned = True
@@ -418,7 +425,7 @@ class Vehicle:
                 position_global = PositionGlobalYaw(
                     lat, lon, 0.0, yaw_deg, PositionGlobalYaw.AltitudeType.REL_HOME
                 )
-                await self._mav(self._offboard.set_position_global(position_global))
+                offboard.set_position_global(position_global)
         except MavsdkError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc}") from exc
         self._setpoint = Setpoint(lat, lon, north, east, yaw_deg, speed_m_s, time.monotonic())

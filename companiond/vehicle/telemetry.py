@@ -1,8 +1,8 @@
 """The vehicle's telemetry: the latest of each MAVSDK stream, folded into one VehicleState.
 
 `TelemetryCache` takes each stream's items (its methods are the stream handlers) and
-assembles a `VehicleState` on demand; `run_stream` keeps one MAVSDK subscription alive,
-restarting it with backoff when it fails or ends. Pure bookkeeping: no commands, no policy.
+assembles a `VehicleState` on demand; `subscribe_stream` feeds one MAVSDK stream to a
+handler on the event loop. Pure bookkeeping: no commands, no policy.
 """
 
 from __future__ import annotations
@@ -12,16 +12,13 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Callable
-from typing import Any, Final
+from collections.abc import Callable
+from typing import Any
 
 from companiond.geo import Origin, bearing_of, valid_lat_lon
 from companiond.state import VehicleState
 
 log = logging.getLogger(__name__)
-
-STREAM_BACKOFF_MIN_S: Final = 0.5
-STREAM_BACKOFF_MAX_S: Final = 5.0
 
 
 def mode_name(mode: Any) -> str:
@@ -145,21 +142,31 @@ class TelemetryCache:
         )
 
 
-async def run_stream(
-    name: str,
-    subscribe: Callable[[], AsyncIterator[Any]],
-    handle: Callable[[Any], None],
-) -> None:
-    """Run one telemetry stream forever; log and restart it when it fails or ends."""
-    backoff = STREAM_BACKOFF_MIN_S
-    while True:
+def subscribe_stream(
+    loop: asyncio.AbstractEventLoop, plugin: Any, name: str, handle: Callable[[Any], None]
+) -> Any:
+    """Subscribe `handle` to the stream `name` of a synchronous MAVSDK telemetry plugin;
+    each item reaches it on `loop`. Returns the subscription (for `unsubscribe_<name>`).
+
+    Not the asyncio plugin's `subscribe_*()` iterators: each of those hops MAVSDK's thread,
+    an asyncio.Queue and a task per item; here an item is one call on the loop. A handler
+    that fails is logged (the first time with its traceback) and gets the next item.
+    """
+    failures = 0
+
+    def on_loop(item: Any) -> None:
+        nonlocal failures
         try:
-            async with contextlib.aclosing(subscribe()) as items:  # type: ignore[type-var]
-                async for item in items:
-                    handle(item)
-                    backoff = STREAM_BACKOFF_MIN_S
-            log.warning("telemetry stream %s ended; restarting it", name)
+            handle(item)
         except Exception:
-            log.exception("telemetry stream %s failed; restarting in %.1f s", name, backoff)
-        await asyncio.sleep(backoff)
-        backoff = min(backoff * 2.0, STREAM_BACKOFF_MAX_S)
+            failures += 1
+            if failures == 1:
+                log.exception("telemetry stream %s: handling an item failed", name)
+            elif failures % 100 == 0:
+                log.error("telemetry stream %s: %d items failed to handle", name, failures)  # noqa: TRY400
+
+    def on_thread(item: Any, _user_data: Any) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop has closed: teardown
+            loop.call_soon_threadsafe(on_loop, item)
+
+    return getattr(plugin, f"subscribe_{name}")(on_thread)

@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
 from companiond.config import VehicleConfig
 from companiond.vehicle import Vehicle, VehicleError, Watchdog, validate_setpoint
-from companiond.vehicle.telemetry import run_stream
+from companiond.vehicle.telemetry import subscribe_stream
 
 
 class FakeClock:
@@ -157,35 +157,53 @@ def test_watchdog_kicked_never_fires() -> None:
         wd.close()
 
 
-async def test_a_failing_stream_is_logged_and_restarted(caplog: pytest.LogCaptureFixture) -> None:
-    calls = 0
-    got: list[int] = []
+class _Plugin:
+    """A synchronous MAVSDK telemetry plugin's subscribe/unsubscribe, items sent by hand."""
 
-    async def subscribe() -> AsyncIterator[int]:
-        nonlocal calls
-        calls += 1
-        if calls == 1:
-            raise RuntimeError("stream broke")
-        yield calls
-        # ...and then the stream simply ends, which is just as bad.
+    def __init__(self) -> None:
+        self.callbacks: dict[int, Callable[[Any, Any], None]] = {}
 
-    two = asyncio.Event()
+    def subscribe_position(self, callback: Callable[[Any, Any], None]) -> int:
+        self.callbacks[len(self.callbacks) + 1] = callback
+        return len(self.callbacks)
+
+    def unsubscribe_position(self, handle: int) -> None:
+        del self.callbacks[handle]
+
+
+async def test_stream_items_reach_the_handler_on_the_loop_and_failures_are_logged(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    plugin = _Plugin()
+    got: list[tuple[int, bool]] = []
+    four = asyncio.Event()
+    loop_thread = threading.get_ident()
 
     def handle(item: int) -> None:
-        got.append(item)
-        if len(got) >= 2:
-            two.set()
+        if item == 2:
+            raise RuntimeError("a bug in the handler")
+        got.append((item, threading.get_ident() == loop_thread))
+        if len(got) == 4:
+            four.set()
 
-    task = asyncio.create_task(run_stream("test", subscribe, handle))
-    try:
-        await asyncio.wait_for(two.wait(), 10.0)
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-    assert got[:2] == [2, 3]
-    assert "telemetry stream test failed" in caplog.text
-    assert "telemetry stream test ended" in caplog.text
+    sub = subscribe_stream(asyncio.get_running_loop(), plugin, "position", handle)
+    # MAVSDK calls back on its own threads.
+    sender = threading.Thread(target=lambda: [plugin.callbacks[sub](i, None) for i in range(1, 6)])
+    sender.start()
+    sender.join()
+    await asyncio.wait_for(four.wait(), 10.0)
+    assert got == [(1, True), (3, True), (4, True), (5, True)]  # the failure spared the rest
+    assert "telemetry stream position: handling an item failed" in caplog.text
+    assert "a bug in the handler" in caplog.text
+    plugin.unsubscribe_position(sub)
+
+
+async def test_a_stream_item_after_the_loop_closed_is_dropped_quietly() -> None:
+    plugin = _Plugin()
+    loop = asyncio.new_event_loop()
+    sub = subscribe_stream(loop, plugin, "position", lambda _item: None)
+    loop.close()
+    plugin.callbacks[sub](1, None)  # MAVSDK's last item during teardown: no error
 
 
 @pytest.mark.parametrize("mode", ["MANUAL", "POSCTL", "RTL", "HOLD"])
