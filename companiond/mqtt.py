@@ -30,9 +30,11 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import random
 import re
 import ssl
+import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -282,6 +284,7 @@ class MqttLink:
         self._outbox_event = asyncio.Event()
         self._state_event = asyncio.Event()
         self._sample_event = asyncio.Event()
+        self._sample_due = -math.inf  # monotonic time before which a fresh sample waits
         self._stop = asyncio.Event()
         self._connected = asyncio.Event()
         self._last_state: bytes | None = None
@@ -299,7 +302,9 @@ class MqttLink:
 
     def sample_ready(self) -> None:
         """Tell the link a fresh vehicle sample exists: telemetry goes out now if it is due."""
-        self._sample_event.set()
+        # Not due yet (fixes come faster than telemetry): no wakeup for a sample it would skip.
+        if time.monotonic() >= self._sample_due:
+            self._sample_event.set()
 
     def state_changed(self) -> None:
         """Ask for the state to be compared and, if changed, published now."""
@@ -789,7 +794,9 @@ class MqttLink:
             nudged = False
             timeout = max(0.0, deadline - loop.time())
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._sample_event.wait(), timeout)
+                # asyncio.timeout, not wait_for: no task per wait (five to fifteen a second).
+                async with asyncio.timeout(timeout):
+                    await self._sample_event.wait()
                 nudged = True
             self._sample_event.clear()
             now = loop.time()
@@ -811,6 +818,7 @@ class MqttLink:
             if telemetry is None:
                 continue
             last = now
+            self._sample_due = time.monotonic() + 0.9 * period
             try:
                 await client.publish(
                     self.topics.telemetry, telemetry.to_json(), qos=0, timeout=period
@@ -827,7 +835,8 @@ class MqttLink:
     async def _state_loop(self, client: aiomqtt.Client) -> None:
         while True:
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._state_event.wait(), STATE_POLL_S)
+                async with asyncio.timeout(STATE_POLL_S):
+                    await self._state_event.wait()
             self._state_event.clear()
             await self._publish_state(client)
 
