@@ -1,22 +1,31 @@
 """The daemon under nominal load: CPU share and telemetry latency, in one run.
 
-    python bench/daemon.py [--seconds 20]
+    python bench/daemon.py [--seconds 20] [--parts] [--py-spy DIR]
 
 Starts mosquitto on a free loopback port, the simulated boat (`companiond sim`), two more
 pseudo-terminal instruments (depth sounders at 10 Hz each, so three ports in all), and
 `companiond run` as a subprocess with a 10 Hz control loop and 5 Hz telemetry. Then:
 
 0. a bare MAVSDK client (the baseline): a process of its own that connects to the same
-   simulated boat as the daemon does (MAVSDK native, ground-station component) and
-   subscribes to position, velocity and heading, for `--seconds`; nothing else.
+   simulated boat as the daemon does (MAVSDK native, ground-station component), asks for
+   position and velocity at 10 Hz and receives position, velocity and heading (what the
+   control loop needs of the vehicle) through MAVSDK's asyncio iterators, for `--seconds`;
+   nothing else: no commands, no setpoints, no MQTT, no instruments.
 1. idle: the daemon process with everything live but no mission, for `--seconds`; CPU
    seconds per wall second from /proc/PID/stat (all threads: MAVSDK's native threads
-   included).
-2. flying: a long mission in `reactive` mode for `--seconds`; the same figure, and the
+   included), split into the event loop's thread and the others. MAVSDK 4.x is native:
+   there is no mavsdk_server process, its threads are the daemon's own.
+2. flying: a long mission in `reactive` mode for `--seconds`; the same figures, and the
    ratios against idle and against the bare client.
 3. telemetry latency while flying: from the vehicle sample the message describes (the
    moment MAVSDK handed the daemon that position, on the wall clock: telemetry's `t`) to
    its arrival at a subscriber on the same machine.
+
+`--parts` runs the daemon under `bench/loop_parts.py` and prints its event loop's CPU by
+part (task or callback: % of one core, µs per call, calls per second), idle and flying; it
+adds about 1 µs per callback. `--py-spy DIR` records py-spy samples of each phase (py-spy
+must be installed next to the interpreter). Shared machines differ run to run: compare the
+ratios, which are measured in the same run.
 
 Targets: flying CPU <= 5 % of one core and <= 4x the bare client; latency p99 <= 100 ms.
 """
@@ -36,6 +45,7 @@ import sys
 import tempfile
 import time
 from collections.abc import AsyncIterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -138,7 +148,7 @@ async def loop_parts(pid: int) -> dict[str, Any] | None:
 
 def print_parts() -> None:
     """The event loop's CPU by part, idle and flying, as % of one core and µs per call."""
-    rows: dict[str, dict[str, tuple[float, float]]] = {}
+    rows: dict[str, dict[str, tuple[float, float, float]]] = {}
     totals: dict[str, float] = {}
     for label, (a, b, dt) in PARTS.items():
         pa, pb = a["parts"], b["parts"]
@@ -147,7 +157,8 @@ def print_parts() -> None:
             c0, n0 = pa.get(key, (0.0, 0))
             d_cpu, d_n = cpu - c0, calls - n0
             if d_n:
-                inside += d_cpu
+                if not key.startswith("fn "):  # timed functions run inside the callbacks
+                    inside += d_cpu
                 rows.setdefault(key, {})[label] = (d_cpu / dt * 100, d_cpu / d_n * 1e6, d_n / dt)
         thread = b["main_thread_cpu_s"] - a["main_thread_cpu_s"]
         rows.setdefault("event loop itself (epoll, timers)", {})[label] = (
@@ -169,8 +180,17 @@ def print_parts() -> None:
     print(f"{'main thread in all':46}" + "".join(f"{totals[lb]:10.3f}{'':16}" for lb in PARTS))
 
 
-async def measure(pid: int, seconds: float, label: str = "") -> float:
-    """CPU seconds per wall second of `pid` over `seconds`."""
+@dataclass(frozen=True)
+class Share:
+    """CPU seconds per wall second of a process: in all, its main thread, the others."""
+
+    total: float
+    main: float  # the thread that runs the event loop (and Python's MAVSDK callbacks' hops)
+    others: float  # MAVSDK's native threads, executor threads, the vehicle watchdog
+
+
+async def measure(pid: int, seconds: float, label: str = "") -> Share:
+    """CPU shares of `pid` over `seconds` (with `--parts`, also its loop by part)."""
     spy = None
     if PROFILE_DIR is not None and label:
         spy = await asyncio.create_subprocess_exec(
@@ -185,17 +205,15 @@ async def measure(pid: int, seconds: float, label: str = "") -> float:
     await asyncio.sleep(seconds)
     dt = time.monotonic() - t0
     if parts0 is not None:
-        PARTS[label] = (parts0, await loop_parts(pid), dt)
-    share = (cpu_seconds(pid) - c0) / dt
+        parts1 = await loop_parts(pid)
+        assert parts1 is not None
+        PARTS[label] = (parts0, parts1, dt)
+    total = (cpu_seconds(pid) - c0) / dt
     th1 = thread_cpu(pid)
-    if label:
-        for tid, (name, sec) in sorted(th1.items()):
-            d = sec - th0.get(tid, (name, 0.0))[1]
-            if d > 0:
-                print(f"  {label} thread {tid} {name:16} {d / dt * 100:6.2f} %", flush=True)
+    main = (th1[pid][1] - th0[pid][1]) / dt if pid in th0 and pid in th1 else float("nan")
     if spy is not None:
         await spy.wait()
-    return share
+    return Share(total, main, total - main)
 
 
 BARE_CLIENT = """
@@ -227,7 +245,7 @@ asyncio.run(main())
 """
 
 
-async def bare_client(url: str, seconds: float) -> float:
+async def bare_client(url: str, seconds: float) -> Share:
     """CPU share of a bare MAVSDK client on the same simulated boat, over `seconds`."""
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-c", BARE_CLIENT, url, stdout=asyncio.subprocess.PIPE
@@ -345,22 +363,29 @@ async def main(seconds: float) -> int:
     ms = [x * 1000 for x in latencies]
     p99 = _pct(ms, 99)
     rate = len(ms) / seconds
+    nan = float("nan")
     print()
-    print("daemon at nominal load: 10 Hz loop, 5 Hz telemetry, 3 instrument ports")
-    print(f"{'':32}{'value':>12}{'target':>12}")
-    ratio = busy / bare if bare else float("nan")
-    print(f"{'CPU bare MAVSDK client, % core':32}{bare * 100:12.2f}{'(baseline)':>12}")
-    print(f"{'CPU idle, % core':32}{idle * 100:12.2f}{'':>12}")
-    print(f"{'CPU flying, % core':32}{busy * 100:12.2f}{'<= 5.00':>12}")
-    print(f"{'flying / idle':32}{busy / idle if idle else float('nan'):12.2f}{'':>12}")
-    print(f"{'flying / bare client':32}{ratio:12.2f}{'<= 4.00':>12}")
-    print(f"{'telemetry rate, Hz':32}{rate:12.2f}{'5':>12}")
-    print(f"{'latency p50, ms':32}{statistics.median(ms):12.1f}{'':>12}")
-    print(f"{'latency p99, ms':32}{p99:12.1f}{'<= 100':>12}")
-    print(f"{'latency max, ms':32}{max(ms):12.1f}{'':>12}")
+    print("daemon at nominal load: 10 Hz loop, 5 Hz telemetry, 3 instrument ports; CPU as")
+    print("process CPU seconds per wall second (/proc, all threads), % of one core")
+    print(f"{'':40}{'in all':>9}{'loop thr':>9}{'others':>9}{'target':>10}")
+    for name, sh, target in (
+        ("bare MAVSDK client (baseline)", bare, ""),
+        ("daemon idle", idle, ""),
+        ("daemon flying", busy, "<= 5.00"),
+    ):
+        cells = f"{sh.total * 100:9.2f}{sh.main * 100:9.2f}{sh.others * 100:9.2f}"
+        print(f"{'CPU ' + name + ', %':40}{cells}{target:>10}")
+    ratio = busy.total / bare.total if bare.total else nan
+    print(f"{'idle / bare client':40}{idle.total / bare.total if bare.total else nan:9.2f}")
+    print(f"{'flying / idle':40}{busy.total / idle.total if idle.total else nan:9.2f}")
+    print(f"{'flying / bare client':40}{ratio:9.2f}{'':18}{'<= 4.00':>10}")
+    print(f"{'telemetry rate, Hz':40}{rate:9.2f}{'':18}{'5':>10}")
+    print(f"{'latency p50, ms':40}{statistics.median(ms):9.1f}")
+    print(f"{'latency p99, ms':40}{p99:9.1f}{'':18}{'<= 100':>10}")
+    print(f"{'latency max, ms':40}{max(ms):9.1f}")
     if PARTS:
         print_parts()
-    ok = busy <= 0.05 and ratio <= 4.0 and p99 <= 100.0
+    ok = busy.total <= 0.05 and ratio <= 4.0 and p99 <= 100.0
     print("targets met" if ok else "TARGETS MISSED")
     return 0 if ok else 1
 

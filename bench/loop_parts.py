@@ -8,12 +8,18 @@ coroutine's name when the task has none) or the callback's qualified name. What 
 thread spends outside callbacks (epoll, timers, scheduling) is charged to "event loop". On
 SIGUSR1 the cumulative figures go to OUT.json, so a caller can take the difference between
 two moments (`bench/daemon.py --parts` does). Costs about 1 µs per callback.
+
+`LOOP_PARTS_FUNCS="companiond.daemon:FlightAdapter.telemetry,..."` also times those
+functions (inclusive CPU, on whatever thread calls them), as parts named `fn ...`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
+import importlib
 import json
+import os
 import re
 import runpy
 import signal
@@ -58,6 +64,29 @@ def _install() -> None:
     asyncio.events.Handle._run = timed  # type: ignore[method-assign]
 
 
+def _time_functions(spec: str) -> None:
+    """Wrap each `module:Qualified.name` in `spec` (comma-separated) with a CPU timer."""
+    clock = time.thread_time
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        module_name, _, qualname = item.partition(":")
+        owner: Any = importlib.import_module(module_name)
+        *path, attr = qualname.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        fn = getattr(owner, attr)
+        key = f"fn {qualname}"
+
+        def timed(*args: Any, _fn: Any = fn, _key: str = key, **kwargs: Any) -> Any:
+            t0 = clock()
+            try:
+                return _fn(*args, **kwargs)
+            finally:
+                _cpu[_key] += clock() - t0
+                _calls[_key] += 1
+
+        setattr(owner, attr, functools.wraps(fn)(timed))
+
+
 def _dump(out: Path) -> None:
     total = time.thread_time()  # the loop runs in the main thread
     data = {
@@ -78,6 +107,9 @@ def main() -> None:
 
     signal.signal(signal.SIGUSR1, on_usr1)
     _install()
+    if os.environ.get("LOOP_PARTS_FUNCS"):
+        sys.path.insert(0, os.getcwd())
+        _time_functions(os.environ["LOOP_PARTS_FUNCS"])
     if argv[:1] == ["-m"]:
         sys.argv = [argv[1], *argv[2:]]
         runpy.run_module(argv[1], run_name="__main__", alter_sys=True)

@@ -29,3 +29,13 @@ async def stop_process(proc: asyncio.subprocess.Process, grace_s: float = 5.0) -
             with contextlib.suppress(ProcessLookupError):
                 proc.kill()
             await proc.wait()
+
+
+async def sleep_on_grid(period_s: float) -> None:
+    """Sleep until the next multiple of `period_s` on the loop's clock.
+
+    Periodic tasks on the same grid wake together, in one pass of the event loop: on these
+    machines a wakeup costs more CPU than most of the work it wakes for.
+    """
+    loop = asyncio.get_running_loop()
+    await asyncio.sleep(period_s - loop.time() % period_s)

@@ -38,7 +38,7 @@ from typing import Any, ClassVar, Self, get_args
 import serial
 import serial_asyncio_fast
 
-from companiond.aio import stop_task
+from companiond.aio import sleep_on_grid, stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.nmea import (
     ErrorKind,
@@ -544,9 +544,8 @@ class _BatchReader:
             self._task = None
 
     async def _run(self) -> None:
-        loop = self._loop
         while True:
-            await asyncio.sleep(READ_BATCH_S - loop.time() % READ_BATCH_S)
+            await sleep_on_grid(READ_BATCH_S)
             for fd, _events in self._poller.poll(0):
                 self._read(fd)
 

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Final, Literal, Self, TypeVar
 
+from companiond.aio import sleep_on_grid
 from companiond.config import VehicleConfig
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
 from companiond.state import VehicleState
@@ -771,7 +772,7 @@ class Vehicle:
         refetch: asyncio.Task[None] | None = None
         assert self._tg is not None  # started by _run
         while True:
-            await asyncio.sleep(LINK_POLL_S)
+            await sleep_on_grid(LINK_POLL_S)  # wakes with the instrument reader
             up = self.connected
             now = time.monotonic()
             if up == self._link_up:
