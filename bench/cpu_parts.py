@@ -1,0 +1,108 @@
+"""What the daemon's periodic parts cost, in-process: µs per call, against the old way.
+
+    python bench/cpu_parts.py
+
+No simulator, no broker: each part timed on its own, hot (best of a few repeats), next to
+the way it was done before the CPU budget work, measured in the same run:
+
+- `Origin.to_geodetic` / `to_ned` (plain math) against pymap3d's scalar call (the control
+  loop converts a few times a tick, the vehicle link at 10 Hz);
+- `ControlLoop.status(stats=False)` (what telemetry and the state now take) against
+  `status()` with the percentiles over a full statistics window;
+- the instrument path per line: a 10-line batch (one read a tick) against a line per read,
+  for the part that is companiond's own (frame, parse, count, ingest).
+
+The event loop's share by part on the real daemon is `bench/daemon.py --parts`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pymap3d
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from companiond.config import SensorConfig
+from companiond.control.loop import STATS_WINDOW, ControlLoop
+from companiond.geo import Origin
+from companiond.sensors.hub import SensorHub
+from companiond.sensors.nmea import with_checksum
+from tests.flight.fakes import FakeTime, FakeVehicle
+
+
+def us_per_call(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
+    """Best µs per call over a few repeats (the least disturbed by the rest of the machine)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.thread_time()
+        for _ in range(n):
+            fn()
+        best = min(best, time.thread_time() - t0)
+    return best / n * 1e6
+
+
+def row(part: str, ours: float, old: float, per_s: float) -> None:
+    """One line: µs now and before, the ratio, and % of one core at the nominal rate."""
+    print(
+        f"{part:44}{ours:10.1f}{old:10.1f}{old / ours:9.1f}x"
+        f"{per_s:8.0f}{ours * per_s / 1e4:9.3f}{old * per_s / 1e4:9.3f}"
+    )
+
+
+def main() -> None:
+    """Print the table."""
+    print(
+        f"{'part':44}{'µs now':>10}{'µs old':>10}{'old/now':>10}{'/s':>8}{'% now':>9}{'% old':>9}"
+    )
+    o = Origin(47.3769, 8.5417, 408.0)
+    row(
+        "Origin.to_geodetic vs pymap3d.ned2geodetic",
+        us_per_call(lambda: o.to_geodetic(120.0, -40.0), 5000),
+        us_per_call(lambda: pymap3d.ned2geodetic(120.0, -40.0, 0.0, o.lat, o.lon, o.alt), 500),
+        20,
+    )
+    row(
+        "Origin.to_ned vs pymap3d.geodetic2ned",
+        us_per_call(lambda: o.to_ned(47.3779, 8.5427), 5000),
+        us_per_call(
+            lambda: pymap3d.geodetic2ned(47.3779, 8.5427, o.alt, o.lat, o.lon, o.alt), 2000
+        ),
+        40,
+    )
+
+    ft = FakeTime()
+    loop = ControlLoop(FakeVehicle(ft), rate_hz=10.0, clock=ft.clock, sleep=ft.sleep)
+    for i in range(STATS_WINDOW):  # a full window, as after ten minutes of flying
+        loop._periods.append(i * 1e-6)
+        loop._lateness.append(i * 1e-6)
+        loop._latency.append(i * 1e-6)
+    row(
+        "ControlLoop.status(stats=False) vs status()",
+        us_per_call(lambda: loop.status(stats=False), 2000),
+        us_per_call(loop.status, 100),
+        9,  # telemetry 5 Hz, the state's poll 4 Hz
+    )
+
+    hub = SensorHub([SensorConfig(name="p", port="/dev/null")])
+    hub.add_listener(lambda _r: None)
+    on_data = hub._sources["p"]._on_data
+    line = (with_checksum("WIMWV,214.8,R,10.1,N,A") + "\r\n").encode()
+    batch = line * 10
+    row(
+        "instrument line, 10 a read vs one a read",
+        us_per_call(lambda: on_data(batch), 2000) / 10,
+        us_per_call(lambda: on_data(line), 20000),
+        150,  # 3 ports at 50 lines/s, as bench/nmea.py
+    )
+    print(
+        "(µs of companiond's own code per call, hot; % of one core at the rate in /s. The\n"
+        " wakeup each read used to cost, the larger part, is in bench/nmea.py's per-line figure.)"
+    )
+
+
+if __name__ == "__main__":
+    main()
