@@ -794,9 +794,7 @@ class MqttLink:
             nudged = False
             timeout = max(0.0, deadline - loop.time())
             with contextlib.suppress(TimeoutError):
-                # asyncio.timeout, not wait_for: no task per wait (five to fifteen a second).
-                async with asyncio.timeout(timeout):
-                    await self._sample_event.wait()
+                await asyncio.wait_for(self._sample_event.wait(), timeout)
                 nudged = True
             self._sample_event.clear()
             now = loop.time()
@@ -835,8 +833,7 @@ class MqttLink:
     async def _state_loop(self, client: aiomqtt.Client) -> None:
         while True:
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(STATE_POLL_S):
-                    await self._state_event.wait()
+                await asyncio.wait_for(self._state_event.wait(), STATE_POLL_S)
             self._state_event.clear()
             await self._publish_state(client)
 
