@@ -107,8 +107,9 @@ def main() -> None:
 
     signal.signal(signal.SIGUSR1, on_usr1)
     _install()
+    if argv[:1] == ["-m"]:
+        sys.path[0] = os.getcwd()  # as `python -m` has it: the module from the working dir
     if os.environ.get("LOOP_PARTS_FUNCS"):
-        sys.path.insert(0, os.getcwd())
         _time_functions(os.environ["LOOP_PARTS_FUNCS"])
     if argv[:1] == ["-m"]:
         sys.argv = [argv[1], *argv[2:]]

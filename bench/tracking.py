@@ -189,6 +189,7 @@ async def _fly_offboard(
         snap = flight.snapshot()
         if not mission.finished:
             await flight.abort()
+    assert snap.loop is not None  # snapshot() takes the loop statistics by default
     stats = snap.loop.as_dict()
     stats["fallback_reason"] = snap.fallback_reason
     stats["effect_model"] = snap.effect_model
