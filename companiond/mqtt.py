@@ -30,9 +30,11 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import random
 import re
 import ssl
+import time
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -352,6 +354,7 @@ class MqttLink:
         self._outbox_event = asyncio.Event()
         self._state_event = asyncio.Event()
         self._sample_event = asyncio.Event()
+        self._sample_due = -math.inf  # monotonic time before which a fresh sample waits
         self._stop = asyncio.Event()
         self._connected = asyncio.Event()
         self._last_state: bytes | None = None
@@ -369,7 +372,9 @@ class MqttLink:
 
     def sample_ready(self) -> None:
         """Tell the link a fresh vehicle sample exists: telemetry goes out now if it is due."""
-        self._sample_event.set()
+        # Not due yet (fixes come faster than telemetry): no wakeup for a sample it would skip.
+        if time.monotonic() >= self._sample_due:
+            self._sample_event.set()
 
     def state_changed(self) -> None:
         """Ask for the state to be compared and, if changed, published now."""
@@ -909,6 +914,7 @@ class MqttLink:
             if telemetry is None:
                 continue
             last = now
+            self._sample_due = time.monotonic() + 0.9 * period
             try:
                 await client.publish(
                     self.topics.telemetry, telemetry.to_json(), qos=0, timeout=period

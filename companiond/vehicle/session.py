@@ -45,11 +45,12 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Final, Literal, Self, TypeVar
 
+from companiond.aio import sleep_on_grid
 from companiond.config import VehicleConfig
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
 from companiond.state import VehicleState
@@ -58,7 +59,7 @@ from companiond.vehicle.mavsdk_logs import route_mavsdk_logs
 from companiond.vehicle.params import ParamReading, read_float_params
 from companiond.vehicle.px4_mission import mission_items
 from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validate_setpoint
-from companiond.vehicle.telemetry import TelemetryCache, run_stream
+from companiond.vehicle.telemetry import TelemetryCache, subscribe_stream
 from companiond.vehicle.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
@@ -274,31 +275,39 @@ class Vehicle:
                 log.error("the boat still reports OFFBOARD after the stop on exit")
 
     async def _run(self) -> None:
-        telemetry = self._telemetry
+        plugin = self._telemetry._plugin  # the synchronous one: see `subscribe_stream`
         cache = self.latest
-        async with asyncio.TaskGroup() as tg:
-            self._tg = tg
-            streams: list[tuple[str, Callable[[], AsyncIterator[Any]], Callable[[Any], None]]] = [
-                ("position", telemetry.subscribe_position, cache.on_position),
-                ("velocity", telemetry.subscribe_velocity_ned, cache.on_velocity),
-                ("local position", telemetry.subscribe_position_velocity_ned, self._on_local),
-                ("heading", telemetry.subscribe_heading, cache.on_heading),
-                ("flight mode", telemetry.subscribe_flight_mode, self._on_flight_mode),
-                ("armed", telemetry.subscribe_armed, cache.on_armed),
-                ("battery", telemetry.subscribe_battery, cache.on_battery),
-                ("health", telemetry.subscribe_health, cache.on_health),
-            ]
-            for name, subscribe, handle in streams:
-                tg.create_task(run_stream(name, subscribe, handle), name=f"vehicle {name}")
-            tg.create_task(self._watch_link(), name="vehicle link")
-            if self._origin is None:
-                tg.create_task(self._origin_until_known(), name="vehicle origin")
+        streams: list[tuple[str, Callable[[Any], None]]] = [
+            ("position", cache.on_position),
+            ("velocity_ned", cache.on_velocity),
+            ("position_velocity_ned", self._on_local),
+            ("heading", cache.on_heading),
+            ("flight_mode", self._on_flight_mode),
+            ("armed", cache.on_armed),
+            ("battery", cache.on_battery),
+            ("health", cache.on_health),
+        ]
+        loop = asyncio.get_running_loop()
+        subscribed = [(name, subscribe_stream(loop, plugin, name, h)) for name, h in streams]
+        try:
+            async with asyncio.TaskGroup() as tg:
+                self._tg = tg
+                tg.create_task(self._watch_link(), name="vehicle link")
+                if self._origin is None:
+                    tg.create_task(self._origin_until_known(), name="vehicle origin")
+        finally:
+            for name, subscription in subscribed:
+                getattr(plugin, f"unsubscribe_{name}")(subscription)
 
     # ------------------------------------------------------------------ public API
 
     def on_event(self, cb: EventCallback) -> None:
         """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode."""
         self._callbacks.append(cb)
+
+    def on_fix(self, cb: Callable[[], None]) -> None:
+        """Call `cb()` on the event loop after each new position fix."""
+        self.latest.fix_listeners.append(cb)
 
     def snapshot(self) -> VehicleState | None:
         """The latest vehicle state; None before the first position arrives."""
@@ -412,15 +421,18 @@ class Vehicle:
         self._require_link("send a setpoint")
         bearing = self._bearing_to(lat, lon)
         yaw_deg = heading_deg(bearing)
+        # The synchronous plugin, on the loop's thread: a setpoint only updates what MAVSDK
+        # streams (~3 µs); the asyncio wrapper's executor round trip costs 50 times that.
+        offboard = self._offboard_sync
         try:
             if north is not None and east is not None:
                 position = PositionNedYaw(north, east, 0.0, yaw_deg)
                 if speed_m_s is None:
-                    await self._mav(self._offboard.set_position_ned(position))
+                    offboard.set_position_ned(position)
                 else:
                     vn, ve = vector_from_bearing(speed_m_s, bearing)
                     velocity = VelocityNedYaw(vn, ve, 0.0, yaw_deg)
-                    await self._mav(self._offboard.set_position_velocity_ned(position, velocity))
+                    offboard.set_position_velocity_ned(position, velocity)
             else:
                 if speed_m_s is not None and not self._speed_warned:
                     self._speed_warned = True
@@ -430,7 +442,7 @@ class Vehicle:
                 position_global = PositionGlobalYaw(
                     lat, lon, 0.0, yaw_deg, PositionGlobalYaw.AltitudeType.REL_HOME
                 )
-                await self._mav(self._offboard.set_position_global(position_global))
+                offboard.set_position_global(position_global)
         except MavsdkError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc}") from exc
         self._setpoint = Setpoint(lat, lon, north, east, yaw_deg, speed_m_s, time.monotonic())
@@ -785,7 +797,7 @@ class Vehicle:
         refetch: asyncio.Task[None] | None = None
         assert self._tg is not None  # started by _run
         while True:
-            await asyncio.sleep(LINK_POLL_S)
+            await sleep_on_grid(LINK_POLL_S)  # wakes with the instrument reader
             up = self.connected
             now = time.monotonic()
             if up == self._link_up:
