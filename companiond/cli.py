@@ -153,6 +153,43 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _add_train_forcemap(tsub)
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from companiond.calibrate import run
+
+    return run(
+        args.logs,
+        write=args.write,
+        wind_port=args.wind_port,
+        water_port=args.water_port,
+        current_window_s=args.current_window,
+        out=lambda text: print(text, end=""),
+        err=lambda text: print(text, file=sys.stderr, flush=True),
+    )
+
+
+def _add_calibrate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="the instruments' corrections from control-off runs (a calibration star)",
+        description="Estimate the anemometer's angle offset and speed factor and each paddle "
+        "wheel's scale and offset from recorded runs flown with control off (best: "
+        "`companiond plan calibration`). Prints [calibration.<port>] TOML lines with each "
+        "value's 1σ; what the logs cannot separate is held at identity, and said so.",
+    )
+    p.add_argument(
+        "logs", nargs="+", type=Path, help="recorder logs (files or directories), one run each"
+    )
+    p.add_argument("--write", type=Path, help="also write the lines to this new file")
+    p.add_argument("--wind-port", help="the anemometer's sensor name (default: from the log)")
+    p.add_argument("--water-port", help="the paddle wheels' sensor name (default: from the log)")
+    p.add_argument(
+        "--current-window",
+        type=float,
+        help="seconds per current and wind estimate (default: one per log)",
+    )
+    p.set_defaults(handler=_cmd_calibrate)
+
+
 def _cmd_vehicle(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -195,9 +232,19 @@ def _add_vehicle(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
+    from companiond.sim.instrument_faults import InstrumentFaults
     from companiond.sim.runner import SimOptions, run_cli
 
     try:
+        errors = InstrumentFaults(
+            wheel_long_scale=args.wheel_long_scale,
+            wheel_long_offset_m_s=args.wheel_long_offset,
+            wheel_trans_scale=args.wheel_trans_scale,
+            wheel_trans_offset_m_s=args.wheel_trans_offset,
+            wind_angle_offset_deg=args.wind_angle_offset,
+            wind_speed_factor=args.wind_speed_factor,
+            wheel_fouling_per_hour=args.wheel_fouling_per_hour,
+        )
         options = SimOptions(
             mavlink=args.mavlink,
             origin=args.origin,
@@ -225,6 +272,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             battery_drain_pct_per_min=args.battery_drain_pct_per_min,
             shallow=tuple(args.shallow),
             fence_action=args.fence_action,
+            instrument_faults=errors,
         )
     except ValueError as exc:
         print(f"companiond sim: {exc}", file=sys.stderr)
@@ -248,6 +296,24 @@ def _shallow(text: str) -> tuple[float, float, float, float]:
             f"expected LAT,LON,RADIUS_M,DEPTH_M, got {text!r}"
         ) from None
     return lat, lon, radius, depth
+
+
+def _add_instrument_faults(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "instrument errors", "what the wheels and the anemometer read, given the truth"
+    )
+    g.add_argument("--wheel-long-scale", type=float, default=1.0, help="longitudinal wheel ×")
+    g.add_argument("--wheel-long-offset", type=float, default=0.0, help="... + offset, m/s")
+    g.add_argument("--wheel-trans-scale", type=float, default=1.0, help="transverse wheel ×")
+    g.add_argument("--wheel-trans-offset", type=float, default=0.0, help="... + offset, m/s")
+    g.add_argument("--wind-angle-offset", type=float, default=0.0, help="MWV angle + this, deg")
+    g.add_argument("--wind-speed-factor", type=float, default=1.0, help="MWV speed × this")
+    g.add_argument(
+        "--wheel-fouling-per-hour",
+        type=float,
+        default=0.0,
+        help="share of both wheels' scale lost per hour (fouling)",
+    )
 
 
 def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -284,6 +350,7 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--dropout-s", type=float, default=0.0, help="length of each silence, s")
     p.add_argument("--gps-sigma", type=float, default=0.3, help="GPS error (random walk), m")
     p.add_argument("--mwv-unit", choices=("N", "M"), default="N", help="MWV speed: knots or m/s")
+    _add_instrument_faults(p)
     p.add_argument("--control", type=Path, help="Unix socket for live fault requests (JSON)")
     p.add_argument(
         "--battery-drain-pct-per-min", type=float, default=0.0, help="battery drain, %%/min"
@@ -680,6 +747,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fly(sub)
     _add_train(sub)
     _add_vehicle(sub)
+    _add_calibrate(sub)
     _add_sim(sub)
     _add_run(sub)
     _add_demo(sub)

@@ -80,6 +80,23 @@ class SensorConfig(_Section):
     reconnect_max_s: PositiveFloat = 10.0
 
 
+class CalibrationConfig(_Section):
+    """Known corrections of one port's instruments, applied to its raw readings.
+
+    corrected apparent wind angle = raw + wind_angle_offset_deg (clockwise, degrees)
+    corrected apparent wind speed = raw × wind_speed_factor
+    corrected water speed (each axis) = raw × scale + offset (m/s)
+    The defaults change nothing. `companiond calibrate LOG…` estimates them.
+    """
+
+    wind_angle_offset_deg: float = Field(default=0.0, ge=-180.0, le=180.0, allow_inf_nan=False)
+    wind_speed_factor: float = Field(default=1.0, ge=0.2, le=5.0, allow_inf_nan=False)
+    water_longitudinal_scale: float = Field(default=1.0, ge=0.2, le=5.0, allow_inf_nan=False)
+    water_longitudinal_offset_m_s: float = Field(default=0.0, ge=-2.0, le=2.0, allow_inf_nan=False)
+    water_transverse_scale: float = Field(default=1.0, ge=0.2, le=5.0, allow_inf_nan=False)
+    water_transverse_offset_m_s: float = Field(default=0.0, ge=-2.0, le=2.0, allow_inf_nan=False)
+
+
 class TlsConfig(_Section):
     """TLS for the broker connection."""
 
@@ -248,6 +265,8 @@ class Settings(BaseSettings):
     mission: MissionConfig = Field(default_factory=MissionConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
     failsafe: FailsafeConfig = Field(default_factory=FailsafeConfig)
+    # Instrument corrections by sensor port name: [calibration.<name>] (default: none).
+    calibration: dict[str, CalibrationConfig] = Field(default_factory=dict)
 
     @property
     def mission_state_file(self) -> Path:
@@ -264,6 +283,17 @@ class Settings(BaseSettings):
         if dupes:
             raise ValueError(f"sensor names must be unique; repeated: {', '.join(dupes)}")
         return v
+
+    @model_validator(mode="after")
+    def _calibrated_ports_exist(self) -> Settings:
+        names = {s.name for s in self.sensors}
+        stray = sorted(set(self.calibration) - names)
+        if stray:
+            raise ValueError(
+                f"calibration.{stray[0]}: no [[sensors]] entry is named {stray[0]!r} "
+                f"(sensor names: {', '.join(sorted(names)) or 'none'})"
+            )
+        return self
 
     @classmethod
     def settings_customise_sources(

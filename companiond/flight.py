@@ -230,7 +230,8 @@ class Flight:
         self.hub = hub or SensorHub(settings.sensors)
         self.reactive = ReactiveCorrector(
             ForceEstimator(
-                ForceParams(tau_s=c.force_tau_s, true_wind_reference=c.true_wind_reference)
+                ForceParams(tau_s=c.force_tau_s, true_wind_reference=c.true_wind_reference),
+                settings.calibration,
             ),
             self._model,
             vehicle_state=self.vehicle.snapshot,
@@ -248,6 +249,8 @@ class Flight:
                     "rate_hz": c.rate_hz,
                     "vehicle": settings.vehicle.connection,
                     "sensors": [s.name for s in settings.sensors],
+                    # The corrections the estimate applied; the samples' readings are raw.
+                    "calibration": {k: v.model_dump() for k, v in settings.calibration.items()},
                     # What `evaluate.audit_setpoints` checks every setpoint against.
                     "fence": [list(v) for v in settings.mission.geofence] or None,
                     "max_position_age_s": settings.failsafe.max_position_age_s,

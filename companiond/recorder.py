@@ -29,8 +29,8 @@ Sample (one per control-loop tick)::
      "flight_mode": <PX4 mode name>, "armed": <bool>,
      "connected": <bool>, "position_age_s": <s since the position sample> | null,
      "control_mode": "off" | "reactive" | ...,  # the mode actually flying this tick
-     "wind_app": {"angle_rad", "speed_m_s", "reference", "age_s"} | null,   # latest MWV
-     "water": {"longitudinal_m_s", "transverse_m_s", "sentence", "age_s"} | null,
+     "wind_app": {"angle_rad", "speed_m_s", "reference", "port", "age_s"} | null,  # latest MWV
+     "water": {"longitudinal_m_s", "transverse_m_s", "sentence", "port", "age_s"} | null,
      "water_vbw": {same keys} | null,          # latest VBW (two axes), when VHW follows it
      "force": <ForceEstimate.as_dict()> | null,
      "setpoint": {"n", "e", "lat", "lon", "speed_m_s"} | null,
@@ -342,12 +342,14 @@ def log_files(paths: Iterable[Path | str]) -> list[Path]:
     return out
 
 
-def read_records(paths: Iterable[Path | str]) -> Iterator[dict[str, Any]]:
-    """Every record (headers, missions, samples) of the given files or directories, in order.
+def read_located(
+    paths: Iterable[Path | str], *, strict: bool = False
+) -> Iterator[tuple[Path, int, dict[str, Any]]]:
+    """Every record of the given files or directories with its file and line number, in order.
 
     A torn last line (a crash mid-write) is skipped quietly at debug level; a bad line
-    elsewhere is skipped with a warning naming the file and line. A missing file raises
-    RecorderError.
+    elsewhere is skipped with a warning naming the file and line, or with `strict` raises
+    RecorderError naming them. A missing file raises RecorderError.
     """
     for path in log_files(paths):
         try:
@@ -363,13 +365,17 @@ def read_records(paths: Iterable[Path | str]) -> Iterator[dict[str, Any]]:
                 continue
             try:
                 rec = json.loads(raw)
-            except (json.JSONDecodeError, UnicodeDecodeError):
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 if i == last:
                     log.debug("%s: torn last line skipped", path)
-                else:
-                    log.warning("%s:%d: not a JSON record; skipped", path, i + 1)
+                    continue
+                if strict:
+                    raise RecorderError(f"{path}:{i + 1}: not a JSON record ({exc})") from exc
+                log.warning("%s:%d: not a JSON record; skipped", path, i + 1)
                 continue
             if not isinstance(rec, dict):
+                if strict:
+                    raise RecorderError(f"{path}:{i + 1}: not a JSON object")
                 log.warning("%s:%d: not a JSON object; skipped", path, i + 1)
                 continue
             if rec.get("type") == "header" and rec.get("version", 0) > FORMAT_VERSION:
@@ -377,7 +383,18 @@ def read_records(paths: Iterable[Path | str]) -> Iterator[dict[str, Any]]:
                     f"{path}: log format version {rec.get('version')} is newer than this "
                     f"companiond understands ({FORMAT_VERSION})"
                 )
-            yield rec
+            yield path, i + 1, rec
+
+
+def read_records(paths: Iterable[Path | str]) -> Iterator[dict[str, Any]]:
+    """Every record (headers, missions, samples) of the given files or directories, in order.
+
+    A torn last line (a crash mid-write) is skipped quietly at debug level; a bad line
+    elsewhere is skipped with a warning naming the file and line. A missing file raises
+    RecorderError.
+    """
+    for _, _, rec in read_located(paths):
+        yield rec
 
 
 def read_samples(paths: Iterable[Path | str]) -> Iterator[dict[str, Any]]:

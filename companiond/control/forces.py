@@ -2,6 +2,8 @@
 
 Pure: the caller hands in each reading together with the vehicle's velocity over ground and
 heading at that moment, and asks for the estimate at a given monotonic time. No I/O here.
+Each reading first gets its port's known corrections (config `[calibration.<port>]`,
+`companiond.sensors.calibration`): the one place they are applied.
 
 Vector triangles (all vectors are motion vectors in NED, m/s; see `companiond.geo`):
 
@@ -49,10 +51,13 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from companiond import geo
+from companiond.config import CalibrationConfig
+from companiond.sensors.calibration import corrected
 from companiond.sensors.readings import WaterSpeed, Wind
 
 log = logging.getLogger(__name__)
@@ -338,8 +343,14 @@ def _finite(*values: float) -> bool:
 class ForceEstimator:
     """Turns wind and water-speed readings into a filtered `ForceEstimate`."""
 
-    def __init__(self, params: ForceParams | None = None) -> None:
+    def __init__(
+        self,
+        params: ForceParams | None = None,
+        calibration: Mapping[str, CalibrationConfig] | None = None,
+    ) -> None:
         self.params = params or ForceParams()
+        # The instruments' known corrections by port (config `[calibration.<port>]`).
+        self.calibration: Mapping[str, CalibrationConfig] = dict(calibration or {})
         self._wind = self._new_filter(self.params.wind_sigma_floor_m_s)
         self._water_full = self._new_filter(self.params.current_sigma_floor_m_s)
         self._water_along = self._new_filter(self.params.current_sigma_floor_m_s)
@@ -378,6 +389,7 @@ class ForceEstimator:
 
     def update_wind(self, reading: Wind, vel_n: float, vel_e: float, heading_rad: float) -> bool:
         """Fold in one wind reading (apparent, or true where no apparent comes); True if used."""
+        reading = corrected(reading, self.calibration)
         true = reading.reference != "R"
         recent_apparent = (
             self._apparent_seen is not None
@@ -431,6 +443,7 @@ class ForceEstimator:
         self, reading: WaterSpeed, vel_n: float, vel_e: float, heading_rad: float
     ) -> bool:
         """Fold in one VBW/VHW reading; return True when accepted."""
+        reading = corrected(reading, self.calibration)
         self._water_seen = reading.t
         values = [reading.longitudinal_m_s, reading.t]
         if reading.transverse_m_s is not None:

@@ -1128,6 +1128,7 @@ def _reading_fields(sample: dict[str, Any], src: ReadingSource, mono: float) -> 
             "angle_rad": w.angle_rad,
             "speed_m_s": w.speed_m_s,
             "reference": w.reference,
+            "port": w.port,
             "age_s": mono - w.t,
         }
     )
@@ -1145,6 +1146,7 @@ def _reading_fields(sample: dict[str, Any], src: ReadingSource, mono: float) -> 
                 "longitudinal_m_s": ws.longitudinal_m_s,
                 "transverse_m_s": ws.transverse_m_s,
                 "sentence": ws.sentence,
+                "port": ws.port,
                 "age_s": mono - ws.t,
             }
         )

@@ -91,6 +91,10 @@ def _current(b: SimBoat, a: dict[str, Any]) -> None:
     b.set_current(_arg(a, "speed_m_s", "number"), _arg(a, "to_deg", "number"))
 
 
+def _instrument_faults(b: SimBoat, a: dict[str, Any]) -> dict[str, float]:
+    return b.set_instrument_faults(**{k: _arg(a, k, "number") for k in a})
+
+
 def _status(b: SimBoat, a: dict[str, Any]) -> dict[str, Any]:
     return b.status()
 
@@ -107,6 +111,7 @@ OPS: dict[str, Callable[[SimBoat, dict[str, Any]], Any]] = {
     "set_depth": _depth,
     "set_wind": _wind,
     "set_current": _current,
+    "set_instrument_faults": _instrument_faults,
     "status": _status,
 }
 

@@ -2,7 +2,9 @@
 
 Talkers: WI (anemometer, MWV 4 Hz), VW (paddle wheels, VBW and VHW 2 Hz), SD (sounder, DPT
 and DBT 1 Hz). Noise is white on top of the truth: ±0.3 m/s and a few degrees on the
-anemometer, ±0.05 m/s on the paddle wheels. A reader that never reads, or goes away, costs
+anemometer, ±0.05 m/s on the paddle wheels; by default the instruments are otherwise exact.
+`Instruments.errors` (`InstrumentFaults`) gives them a real instrument's scale, offset,
+mounting and fouling errors, under the noise. A reader that never reads, or goes away, costs
 nothing: writes never block, and unread data older than a UART's worth is discarded.
 """
 
@@ -23,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from companiond import geo
+from companiond.sim.instrument_faults import InstrumentFaults
 from companiond.sim.physics import ground_velocity
 from companiond.sim.throttle import ThrottledLog
 from companiond.sim.world import World
@@ -110,6 +113,8 @@ class Instruments:
 
     world: World
     faults: Faults = field(default_factory=Faults)
+    # Scale, offset and mounting errors of the wheels and the anemometer (default: none).
+    errors: InstrumentFaults = field(default_factory=InstrumentFaults)
     link_path: Path | None = None
     seed: int = 0
     mwv_unit: str = "N"  # N knots, M m/s
@@ -169,23 +174,28 @@ class Instruments:
         bodies: list[str] = []
         if self._due("mwv", 0.25, t):
             af, as_ = w.apparent_wind_body()
-            speed = max(0.0, math.hypot(af, as_) + 0.3 * float(self._rng.standard_normal()))
             # The wind comes FROM the opposite of where the air moves.
-            angle = math.degrees(math.atan2(-as_, -af)) + 3.0 * float(self._rng.standard_normal())
+            angle, speed = self.errors.anemometer(
+                math.degrees(math.atan2(-as_, -af)), math.hypot(af, as_)
+            )
+            speed = max(0.0, speed + 0.3 * float(self._rng.standard_normal()))
+            angle += 3.0 * float(self._rng.standard_normal())
             bodies.append(mwv(angle, speed, self.mwv_unit))
         if self._due("vbw", 0.5, t):
             s = w.state
             gf, gs = geo.ned_to_body(*ground_velocity(s, w.current_here()), s.psi)
             z = self._rng.standard_normal(4)
+            long_w, trans_w = self.errors.wheels(s.u, s.v, t)
+            long_w += 0.05 * float(z[0])
             bodies.append(
                 vbw(
-                    s.u + 0.05 * float(z[0]),
-                    s.v + 0.05 * float(z[1]),
+                    long_w,
+                    trans_w + 0.05 * float(z[1]),
                     gf + 0.05 * float(z[2]),
                     gs + 0.05 * float(z[3]),
                 )
             )
-            bodies.append(vhw(geo.heading_deg(s.psi), s.u + 0.05 * float(z[0])))
+            bodies.append(vhw(geo.heading_deg(s.psi), long_w))
         if self._due("dpt", 1.0, t):
             water = w.bathymetry.depth(w.state.n, w.state.e)
             # The sounder sits TRANSDUCER_DEPTH_M below the waterline: it reports the depth

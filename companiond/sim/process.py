@@ -22,6 +22,13 @@ Options (keyword → command-line flag; see `companiond sim --help`):
     gps_sigma                GPS random-walk error, m (default 0.3)
     mwv_unit="M"             the anemometer's MWV speed in m/s instead of knots (N)
     battery_drain_pct_per_min  the battery drains at this rate (default 0: it stays full)
+    wheel_long_scale, wheel_long_offset, wheel_trans_scale, wheel_trans_offset
+                             the paddle wheels read scale × true water speed + offset (m/s),
+                             per axis (default 1 and 0: exact)
+    wind_angle_offset, wind_speed_factor
+                             the anemometer's angle reads this many degrees clockwise of the
+                             truth, its speed this factor of it (default 0 and 1)
+    wheel_fouling_per_hour   both wheel scales drop by this share per hour (default 0)
     shallow=(lat, lon, radius_m, depth_m)  a shallow patch in the lake bed (or a list of them)
     fence_action="hold"      leaving the fence switches to HOLD (default "warn", GF_ACTION 1)
     serial_link              also symlink the NMEA pty at this path
@@ -65,6 +72,9 @@ leaves the sim running. The same methods, synchronous, are on the in-process `Si
     await sim.set_depth(depth_m)            the sounder (DPT/DBT) and the truth's `depth`
                                             read this everywhere; None: the lake bed again
     await sim.set_wind(speed, from_deg), await sim.set_current(speed, to_deg)
+    await sim.set_instrument_faults(wheel_long_scale=1.15, wind_angle_offset_deg=8.0, ...)
+                                            change some instrument errors (the fields of
+                                            `companiond.sim.instrument_faults.InstrumentFaults`)
     await sim.status() -> dict              mode, armed, link, gps, refusals, origin,
                                             battery, depth, fence, setpoint age, position
 Geofence: the sim takes a fence upload (MAVSDK's Geofence plugin: MISSION_COUNT with
@@ -208,6 +218,12 @@ class SimProcess:
     async def set_current(self, speed_m_s: float, to_deg: float) -> None:
         """Change the mean current."""
         await self.request("set_current", speed_m_s=speed_m_s, to_deg=to_deg)
+
+    async def set_instrument_faults(self, **changes: float) -> dict[str, float]:
+        """Change some of the instruments' errors (`InstrumentFaults` fields); the new set."""
+        result = await self.request("set_instrument_faults", **changes)
+        assert isinstance(result, dict)
+        return result
 
     async def status(self) -> dict[str, Any]:
         """The sim's own view: mode, armed, link, gps, refusals, origin, battery, fence..."""

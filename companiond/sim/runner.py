@@ -15,8 +15,9 @@ water motion at the boat), `wind_n`, `wind_e` (m/s, air motion), `depth` (m), `m
 Faults, switched live by the `SimBoat` methods below or, in `companiond sim --control PATH`,
 by JSON requests on a Unix socket (see `companiond.sim.control`): the radio, each direction;
 a frozen or unhealthy GPS; an RC pilot's mode switch; refused mode changes and arming; an EKF
-origin reset; the battery; the sounder's depth. Options add a battery drain, shallow
-patches and the fence action.
+origin reset; the battery; the sounder's depth; the instruments' scale, offset and mounting
+errors. Options add a battery drain, shallow patches, the fence action and those instrument
+errors from the start.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import math
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Self
@@ -39,6 +40,7 @@ from companiond.sim import control
 from companiond.sim.autopilot import Autopilot, Mode
 from companiond.sim.environment import Bathymetry, CurrentField, Shoal, Wind
 from companiond.sim.faults import Battery
+from companiond.sim.instrument_faults import InstrumentFaults
 from companiond.sim.mavlink import FENCE_ACTIONS, MavlinkEndpoint
 from companiond.sim.nmea import Faults, Instruments
 from companiond.sim.physics import HullState
@@ -82,6 +84,8 @@ class SimOptions:
     battery_drain_pct_per_min: float = 0.0
     shallow: tuple[tuple[float, float, float, float], ...] = ()  # (lat, lon, radius m, depth m)
     fence_action: str = "warn"  # on leaving the fence: "warn" (PX4 GF_ACTION 1) or "hold"
+    # The wheels' and the anemometer's scale, offset and mounting errors (default: exact).
+    instrument_faults: InstrumentFaults = field(default_factory=InstrumentFaults)
 
     def __post_init__(self) -> None:
         lat, lon = self.origin
@@ -181,6 +185,7 @@ class SimBoat:
             link_path=self.options.serial_link,
             seed=self.options.seed,
             mwv_unit=self.options.mwv_unit,
+            errors=self.options.instrument_faults,
         )
         self._truth_file: IO[str] | None = None
         self._task: asyncio.Task[None] | None = None
@@ -290,6 +295,17 @@ class SimBoat:
             raise ValueError(f"depth {depth_m!r}: expected a number in [0, 1000] m or None")
         self.world.bathymetry.override_m = depth_m
 
+    def set_instrument_faults(self, **changes: float) -> dict[str, float]:
+        """Change some instrument errors live (`InstrumentFaults` fields); the new set."""
+        current = self.instruments.errors.as_dict()
+        unknown = sorted(set(changes) - set(current))
+        if unknown:
+            raise ValueError(
+                f"unknown instrument fault(s) {unknown}: expected some of {list(current)}"
+            )
+        self.instruments.errors = InstrumentFaults(**{**current, **changes})
+        return self.instruments.errors.as_dict()
+
     def status(self) -> dict[str, Any]:
         """The sim's own view of its state and of every fault, JSON-ready."""
         mav = self._mav()
@@ -325,6 +341,7 @@ class SimBoat:
                 round(ap.setpoint_age, 3) if math.isfinite(ap.setpoint_age) else None
             ),
             "position": [round(tr.n, 3), round(tr.e, 3)],
+            "instrument_faults": self.instruments.errors.as_dict(),
         }
 
     async def __aenter__(self) -> Self:

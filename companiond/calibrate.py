@@ -1,0 +1,672 @@
+"""`companiond calibrate`: the instruments' corrections from control-off recorded runs.
+
+The current over ground is the same on every heading, and so is the true wind; the
+instruments are wrong by the same scale, offset and mounting angle on every heading. So,
+with GNSS as the reference (velocity over ground ``v``, heading ``ψ``, ``R(ψ)`` the hull to
+NED rotation), each paddle-wheel reading (``l`` along, ``t`` across) and each apparent-wind
+reading (``z``: the raw air motion relative to the hull, as a complex number north + i·east
+once rotated, ``u = e^{iψ} z``) gives two linear equations:
+
+    water:  v = c + R(ψ) · (s_l·l + o_l,  s_t·t + o_t)      c: the current
+    wind:   v = W − g·u,   g = k·e^{iδ}                       W: the true air motion
+
+unknowns ``s, o`` (the corrections `[calibration.<port>]` holds), ``k`` (speed factor),
+``δ`` (angle offset), and one ``c`` and one ``W`` per log given (or per `current_window_s`).
+Both are ordinary least squares (numpy); the covariance is the residual variance times
+``(XᵀX)⁻¹``, inflated by the residuals' integrated autocorrelation (gusts and the current's
+changes are not white), and its square roots are the 1σ printed.
+
+What the equations can and cannot see:
+* GNSS is the reference. A common scale of the wheels *and* the GNSS velocity (or of the
+  anemometer and the GNSS) scales ``c``, ``W``, ``s`` and ``k`` together and leaves every
+  residual the same: it is not observable, and calibrate assumes GNSS is right.
+* A wheel offset rotates with the hull, the current does not: they separate only when the
+  headings differ (the calibration star's 45° steps). On one heading they trade off exactly;
+  so do ``W`` and ``g``. Fewer than `MIN_SECTORS` 45° heading sectors is an error.
+* A wheel's scale and its offset separate only when that wheel's readings vary in speed:
+  legs flown at one speed fix ``s·l + o`` at that speed alone. The transverse wheel reads
+  leeway, a few tenths of a m/s at most, so its scale is seldom observable; nor does it
+  matter much, for the same reason. A parameter whose 1σ exceeds `SIGMA_LIMITS` is held at
+  its identity value (and said so) and the rest refitted: what is printed is what the
+  logs support, not a guess.
+* The angle offset is relative to the heading the autopilot reports: an anemometer
+  mounting error and a compass error are one and the same rotation to these equations.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from companiond import geo
+from companiond.config import CalibrationConfig
+from companiond.recorder import RecorderError, read_located
+
+Array = npt.NDArray[np.float64]
+
+# Control modes that leave the boat to the autopilot: the runs calibrate may use.
+CONTROL_OFF = ("off", "shadow")
+# A reading is paired with the first sample that saw it, if no older than this (s).
+MAX_READING_AGE_S = 0.25
+# Turning faster than this (deg/s) the reading and the heading are too far apart in time.
+MAX_TURN_RATE_DEG_S = 6.0
+# The heading diversity asked for: readings in at least this many 45° sectors, each with
+# at least MIN_SECTOR_SHARE of them.
+MIN_SECTORS = 3
+MIN_SECTOR_SHARE = 0.04
+MIN_READINGS = 40
+# A wheel's scale and offset separate only if its speed varies this much beyond the noise
+# (variance ratio); a fit closer to it leans on the noise correction alone.
+SIGNAL_TO_NOISE = 4.0
+# A correction whose 1σ would exceed this is not observable from the logs: held at identity.
+SIGMA_LIMITS: dict[str, float] = {
+    "water_longitudinal_scale": 0.03,
+    "water_longitudinal_offset_m_s": 0.05,
+    "water_transverse_scale": 0.1,
+    "water_transverse_offset_m_s": 0.05,
+    "wind_angle_offset_deg": 3.0,
+    "wind_speed_factor": 0.05,
+}
+IDENTITY: dict[str, float] = CalibrationConfig().model_dump()
+# When the logs cannot tell several apart at all, hold them in this order (last first).
+HOLD_FIRST = (
+    "water_longitudinal_scale",
+    "water_transverse_offset_m_s",
+    "water_longitudinal_offset_m_s",
+    "water_transverse_scale",
+)
+
+
+class CalibrationError(ValueError):
+    """Logs calibrate cannot use: the message says which file and line, and why."""
+
+
+@dataclass(frozen=True, slots=True)
+class WaterRow:
+    """One paddle-wheel reading with the GNSS velocity and heading it was taken at."""
+
+    run: int  # which current it sees (log argument, or time window)
+    t: float  # monotonic arrival time (s)
+    vn: float
+    ve: float
+    heading: float
+    longitudinal: float
+    transverse: float | None  # None: VHW, one wheel
+
+
+@dataclass(frozen=True, slots=True)
+class WindRow:
+    """One apparent-wind reading with the GNSS velocity and heading it was taken at."""
+
+    run: int
+    t: float
+    vn: float
+    ve: float
+    heading: float
+    angle: float  # raw, from the bow, where the air comes from (rad)
+    speed: float  # raw, m/s
+
+
+@dataclass
+class Observations:
+    """What the logs hold for calibration: rows by port, and what was skipped."""
+
+    water: dict[str, list[WaterRow]] = field(default_factory=dict)
+    wind: dict[str, list[WindRow]] = field(default_factory=dict)
+    samples: int = 0
+    skipped_turning: int = 0
+    skipped_stale: int = 0
+    runs: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """One correction: its value, its 1σ, and whether the logs could see it."""
+
+    name: str
+    value: float
+    sigma: float | None  # None when held
+    held: bool = False
+    why: str | None = None  # why it is held
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {"value": self.value, "sigma": self.sigma, "held": self.held, "why": self.why}
+
+
+@dataclass(frozen=True, slots=True)
+class Fit:
+    """The corrections of one port's instrument, with the nuisances found beside them."""
+
+    port: str
+    instrument: str  # "water" or "wind"
+    estimates: list[Estimate]
+    readings: int
+    residual_m_s: float  # RMS per axis
+    inflation: float  # the autocorrelation factor applied to the covariance
+    nuisance: list[tuple[float, float]]  # per run: current (water) or true air motion (wind)
+
+
+# -- reading the logs ------------------------------------------------------------------------
+
+
+def _num(rec: dict[str, Any], key: str, where: str) -> float | None:
+    v = rec.get(key)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise CalibrationError(f"{where}: {key} = {v!r} is not a number")
+    return float(v)
+
+
+def _reading(rec: dict[str, Any], key: str, where: str) -> dict[str, Any] | None:
+    v = rec.get(key)
+    if v is None:
+        return None
+    if not isinstance(v, dict):
+        raise CalibrationError(f"{where}: {key} = {v!r} is not an object")
+    return v
+
+
+def _port(reading: dict[str, Any], default: str | None, where: str, what: str) -> str:
+    port = reading.get("port", default)
+    if not isinstance(port, str) or not port:
+        raise CalibrationError(
+            f"{where}: the {what} reading names no port and the log's header names more or "
+            "fewer than one sensor; give --wind-port and --water-port"
+        )
+    return port
+
+
+def _sector_report(headings: Sequence[float]) -> tuple[int, str]:
+    counts = np.bincount(
+        (np.round(np.degrees(np.asarray(headings)) / 45.0).astype(int) % 8), minlength=8
+    )
+    need = max(1, int(MIN_SECTOR_SHARE * len(headings)))
+    good = int(np.sum(counts >= need))
+    seen = ", ".join(f"{45 * i}° {n}" for i, n in enumerate(counts) if n)
+    return good, seen or "none"
+
+
+def read_observations(
+    logs: Sequence[Path | str],
+    *,
+    wind_port: str | None = None,
+    water_port: str | None = None,
+    current_window_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Observations:
+    """Pair each raw reading of control-off runs with its GNSS velocity and heading."""
+    obs = Observations()
+    say = progress or (lambda _m: None)
+    last_say = time.monotonic()
+    lines = 0
+    for run_index, log in enumerate(logs):
+        default_port: str | None = None
+        seen: dict[tuple[str, str], tuple[Any, ...]] = {}
+        prev: tuple[float, float] | None = None  # (mono, heading) of the last sample
+        t0: float | None = None
+        try:
+            located = list(read_located([log], strict=True))
+        except RecorderError as exc:
+            raise CalibrationError(str(exc)) from exc
+        if not located:
+            raise CalibrationError(f"{log}: no records (an empty log?)")
+        windows: set[int] = set()
+        for path, line, rec in located:
+            lines += 1
+            if time.monotonic() - last_say > 1.0:
+                last_say = time.monotonic()
+                say(f"read {lines} lines ({path.name}); {obs.samples} samples so far")
+            where = f"{path}:{line}"
+            kind = rec.get("type")
+            if kind == "header":
+                sensors = rec.get("sensors")
+                if isinstance(sensors, list) and len(sensors) == 1:
+                    default_port = str(sensors[0])
+                continue
+            if kind != "sample":
+                continue
+            mode = rec.get("control_mode")
+            if mode is not None and mode not in CONTROL_OFF:
+                raise CalibrationError(
+                    f"{where}: control_mode {mode!r}: calibrate needs runs flown with control "
+                    f"off ({' or '.join(CONTROL_OFF)}); a run with control on is no use to it"
+                )
+            obs.samples += 1
+            mono = _num(rec, "mono", where)
+            vn, ve = _num(rec, "vn", where), _num(rec, "ve", where)
+            psi = _num(rec, "heading_rad", where)
+            if mono is None or vn is None or ve is None or psi is None:
+                prev = None
+                continue
+            if not all(math.isfinite(x) for x in (mono, vn, ve, psi)):
+                prev = None
+                continue
+            turning = False
+            if prev is not None and mono > prev[0]:
+                rate = abs(geo.wrap_pi(psi - prev[1])) / (mono - prev[0])
+                turning = math.degrees(rate) > MAX_TURN_RATE_DEG_S
+            prev = (mono, psi)
+            if t0 is None:
+                t0 = mono
+            window = 0 if current_window_s is None else int((mono - t0) // current_window_s)
+            run = run_index * 100_000 + window
+            windows.add(run)
+            for key, what in (("water_vbw", "water"), ("water", "water"), ("wind_app", "wind")):
+                r = _reading(rec, key, where)
+                if r is None:
+                    continue
+                if key == "water" and rec.get("water_vbw") is not None:
+                    continue  # the VBW it repeats, or a VHW that says less
+                if what == "wind" and r.get("reference") != "R":
+                    continue  # true wind is the instrument's own sum; see the module doc
+                values = tuple(
+                    r.get(k)
+                    for k in ("angle_rad", "speed_m_s", "longitudinal_m_s", "transverse_m_s")
+                )
+                age = _num(r, "age_s", where)
+                if age is None:
+                    continue
+                port = _port(r, default_port, where, what)
+                ident = (what, port)
+                arrived = mono - age
+                if ident in seen and seen[ident] == (*values, round(arrived, 2)):
+                    continue  # the same reading, seen by a later tick
+                seen[ident] = (*values, round(arrived, 2))
+                if age > MAX_READING_AGE_S:
+                    obs.skipped_stale += 1
+                    continue
+                if turning:
+                    obs.skipped_turning += 1
+                    continue
+                if what == "water":
+                    p = water_port or port
+                    lon = _num(r, "longitudinal_m_s", where)
+                    tr = _num(r, "transverse_m_s", where)
+                    if lon is None or not math.isfinite(lon):
+                        continue
+                    obs.water.setdefault(p, []).append(WaterRow(run, arrived, vn, ve, psi, lon, tr))
+                elif what == "wind":
+                    p = wind_port or port
+                    ang, spd = _num(r, "angle_rad", where), _num(r, "speed_m_s", where)
+                    if ang is None or spd is None or not (math.isfinite(ang + spd)):
+                        continue
+                    obs.wind.setdefault(p, []).append(WindRow(run, arrived, vn, ve, psi, ang, spd))
+        obs.runs += len(windows)
+    if obs.samples == 0:
+        raise CalibrationError(f"{', '.join(map(str, logs))}: no samples in the log(s)")
+    return obs
+
+
+# -- the least squares ----------------------------------------------------------------------
+
+
+def _autocorr_inflation(residuals: Array, max_lag: int = 400) -> float:
+    """1 + 2 Σ ρ_k over the lags until ρ falls below 0.05: how much less the data know."""
+    r = residuals - residuals.mean()
+    denom = float(r @ r)
+    if denom <= 0.0 or len(r) < 4:
+        return 1.0
+    total = 1.0
+    for k in range(1, min(max_lag, len(r) // 4)):
+        rho = float(r[:-k] @ r[k:]) / denom
+        if rho < 0.05:
+            break
+        total += 2.0 * rho
+    return total
+
+
+def noise_variance(t: Sequence[float], heading: Sequence[float], x: Sequence[float]) -> float:
+    """A reading's white-noise variance from successive differences on straight runs.
+
+    The signal changes little between readings a second apart on a straight leg; the
+    noise does not: var(Δx) ≈ 2 σ². Robust (median absolute deviation)."""
+    tt, hh, xx = np.asarray(t), np.asarray(heading), np.asarray(x, dtype=np.float64)
+    order = np.argsort(tt, kind="stable")
+    tt, hh, xx = tt[order], hh[order], xx[order]
+    dt = np.diff(tt)
+    dh = np.abs(np.angle(np.exp(1j * np.diff(hh))))
+    d = np.diff(xx)[(dt > 0) & (dt <= 1.0) & (dh < math.radians(2.0))]
+    if len(d) < 10:
+        return 0.0
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return (1.4826 * mad) ** 2 / 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class _Solved:
+    theta: Array
+    cov: Array
+    residual_rms: float
+    inflation: float
+
+
+def _solve(x: Array, y: Array, order: list[npt.NDArray[np.intp]], noise: Array) -> _Solved:
+    """Least squares corrected for noisy regressors, with the autocorrelation-inflated
+    covariance. `noise`: the regressors' noise in XᵀX (Σ over rows of their noise
+    covariance); subtracting it undoes the pull towards zero that a noisy reading gives
+    its own scale (errors in variables). `order`: the residuals' time series."""
+    p = x.shape[1]
+    info = x.T @ x - noise
+    if np.linalg.cond(info) > 1e12 or np.any(np.linalg.eigvalsh(info) <= 0):
+        theta = np.asarray(np.linalg.lstsq(x, y, rcond=None)[0], dtype=np.float64)
+        return _Solved(theta, np.full((p, p), np.inf), math.inf, 1.0)
+    inv = np.linalg.inv(info)
+    theta = np.asarray(inv @ (x.T @ y), dtype=np.float64)
+    resid = y - x @ theta
+    dof = max(1, len(y) - p)
+    s2 = float(resid @ resid) / dof
+    inflation = max(1.0, float(np.mean([_autocorr_inflation(resid[idx]) for idx in order])))
+    return _Solved(theta, inv * s2 * inflation, math.sqrt(s2), inflation)
+
+
+def _heading_check(port: str, what: str, headings: Sequence[float]) -> None:
+    if len(headings) < MIN_READINGS:
+        raise CalibrationError(
+            f"{what} ({port}): {len(headings)} usable readings; calibrate needs at least "
+            f"{MIN_READINGS} (fly the calibration star: companiond plan calibration)"
+        )
+    good, seen = _sector_report(headings)
+    if good < MIN_SECTORS:
+        raise CalibrationError(
+            f"{what} ({port}): too little heading diversity: readings by heading {seen}; "
+            f"calibrate needs at least {MIN_SECTORS} headings 45° apart, each with "
+            f"{100 * MIN_SECTOR_SHARE:.0f}% of the readings (fly `companiond plan "
+            "calibration`: the same current and wind seen on headings 45° apart is what "
+            "separates them from the instruments' errors)"
+        )
+
+
+def _run_columns(runs: Sequence[int]) -> tuple[dict[int, int], int]:
+    ids = sorted(set(runs))
+    return {r: i for i, r in enumerate(ids)}, len(ids)
+
+
+def _speed_diversity(axis: str, x: Array, var_n: float) -> dict[str, str]:
+    """What one wheel's readings cannot show: its scale and offset need speeds that vary
+    beyond the noise; a wheel reading nothing but noise shows only its offset."""
+    spread, level = float(np.var(x)) - var_n, float(np.mean(x * x)) - var_n
+    floor = SIGNAL_TO_NOISE * max(var_n, 1e-6)
+    if spread >= floor:
+        return {}
+    if level >= floor:
+        return {
+            f"water_{axis}_offset_m_s": f"the {axis} speed hardly varies ({math.sqrt(max(spread, 0)):.2f} "
+            "m/s beyond the noise): scale and offset trade off; the offset is held"
+        }
+    return {
+        f"water_{axis}_scale": f"the {axis} wheel reads little but noise: its scale is not seen"
+    }
+
+
+def fit_water(port: str, rows: Sequence[WaterRow]) -> Fit:
+    """The wheel's scale and offset per axis (and the current of each run)."""
+    _heading_check(port, "water speed", [r.heading for r in rows])
+    col, nruns = _run_columns([r.run for r in rows])
+    names = [
+        "water_longitudinal_scale",
+        "water_longitudinal_offset_m_s",
+        "water_transverse_scale",
+        "water_transverse_offset_m_s",
+    ]
+    eqs: list[list[float]] = []
+    ys: list[float] = []
+    axis: list[int] = []
+    for r in rows:
+        ch, sh = math.cos(r.heading), math.sin(r.heading)
+        base = [0.0] * (2 * nruns)
+        if r.transverse is None:
+            # VHW: only the along-hull projection: v·h = c·h + s_l·l + o_l.
+            b = list(base)
+            b[2 * col[r.run]], b[2 * col[r.run] + 1] = ch, sh
+            eqs.append([*b, r.longitudinal, 1.0, 0.0, 0.0])
+            ys.append(r.vn * ch + r.ve * sh)
+            axis.append(0)
+            continue
+        bn, be = list(base), list(base)
+        bn[2 * col[r.run]] = 1.0
+        be[2 * col[r.run] + 1] = 1.0
+        eqs.append([*bn, ch * r.longitudinal, ch, -sh * r.transverse, -sh])
+        eqs.append([*be, sh * r.longitudinal, sh, ch * r.transverse, ch])
+        ys += [r.vn, r.ve]
+        axis += [0, 1]
+    if all(r.transverse is None for r in rows):
+        # One wheel (VHW): nothing across the hull is seen.
+        held0 = dict.fromkeys(names[2:], "no transverse wheel (VHW only)")
+    else:
+        held0 = {}
+    p = 2 * nruns
+    noise = np.zeros((p + 4, p + 4))
+    axes = [("longitudinal", rows, [r.longitudinal for r in rows])]
+    across = [r for r in rows if r.transverse is not None]
+    if across:
+        axes.append(("transverse", across, [r.transverse or 0.0 for r in across]))
+    for k, (axis_name, axis_rows, x) in enumerate(axes):
+        var_n = noise_variance([r.t for r in axis_rows], [r.heading for r in axis_rows], x)
+        noise[p + 2 * k, p + 2 * k] = len(axis_rows) * var_n
+        held0.update(_speed_diversity(axis_name, np.asarray(x), var_n))
+    return _fit(port, "water", names, p, np.array(eqs), np.array(ys), axis, held0, noise)
+
+
+def fit_wind(port: str, rows: Sequence[WindRow]) -> Fit:
+    """The anemometer's speed factor and angle offset (and the true wind of each run)."""
+    _heading_check(port, "apparent wind", [r.heading for r in rows])
+    col, nruns = _run_columns([r.run for r in rows])
+    eqs: list[list[float]] = []
+    ys: list[float] = []
+    axis: list[int] = []
+    for r in rows:
+        # u: the raw air motion relative to the hull, rotated to NED (north + i east).
+        u = (
+            -r.speed
+            * complex(math.cos(r.angle), math.sin(r.angle))
+            * complex(math.cos(r.heading), math.sin(r.heading))
+        )
+        bn, be = [0.0] * (2 * nruns), [0.0] * (2 * nruns)
+        bn[2 * col[r.run]] = 1.0
+        be[2 * col[r.run] + 1] = 1.0
+        # v = W − g·u with g = gr + i·gi.
+        eqs.append([*bn, -u.real, u.imag])
+        eqs.append([*be, -u.imag, -u.real])
+        ys += [r.vn, r.ve]
+        axis += [0, 1]
+    x, y = np.array(eqs), np.array(ys)
+    order = [np.flatnonzero(np.array(axis) == a) for a in (0, 1)]
+    p = 2 * nruns
+    # The noise of u, per component, from its successive differences (both components).
+    un, ue = x[0::2, p], x[0::2, p + 1]
+    ts, hs = [r.t for r in rows], [r.heading for r in rows]
+    var_u = (noise_variance(ts, hs, list(un)) + noise_variance(ts, hs, list(ue))) / 2.0
+    noise = np.zeros((p + 2, p + 2))
+    noise[p, p] = noise[p + 1, p + 1] = 2.0 * len(rows) * var_u
+    solved = _solve(x, y, order, noise)
+    gr, gi = float(solved.theta[p]), float(solved.theta[p + 1])
+    k = math.hypot(gr, gi)
+    if not (k > 0 and np.all(np.isfinite(solved.cov))):
+        raise CalibrationError(
+            f"apparent wind ({port}): the anemometer's factor and offset are not observable "
+            "from these logs (the true wind and the instrument trade off exactly)"
+        )
+    jac = np.array([[gr / k, gi / k], [-gi / k**2, gr / k**2]])
+    cov = jac @ solved.cov[p:, p:] @ jac.T
+    sig_k, sig_d = math.sqrt(cov[0, 0]), math.degrees(math.sqrt(cov[1, 1]))
+    estimates = []
+    for name, value, sigma in (
+        ("wind_angle_offset_deg", math.degrees(math.atan2(gi, gr)), sig_d),
+        ("wind_speed_factor", k, sig_k),
+    ):
+        if sigma > SIGMA_LIMITS[name]:
+            estimates.append(
+                Estimate(name, IDENTITY[name], None, True, f"not observable (1σ {sigma:.3g})")
+            )
+        else:
+            estimates.append(Estimate(name, value, sigma))
+    nuisance = [(float(solved.theta[2 * i]), float(solved.theta[2 * i + 1])) for i in range(nruns)]
+    return Fit(port, "wind", estimates, len(rows), solved.residual_rms, solved.inflation, nuisance)
+
+
+def _fit(  # noqa: PLR0917
+    port: str,
+    instrument: str,
+    names: list[str],
+    nuisances: int,
+    x: Array,
+    y: Array,
+    axis: list[int],
+    held: dict[str, str],
+    noise: Array,
+) -> Fit:
+    """Linear fit of `names` (columns after the nuisances), holding the unobservable ones."""
+    order = [np.flatnonzero(np.array(axis) == a) for a in (0, 1)]
+    order = [o for o in order if len(o)]
+    held = dict(held)
+    while True:
+        free = [i for i, n in enumerate(names) if n not in held]
+        cols = list(range(nuisances)) + [nuisances + i for i in free]
+        fixed = np.array([IDENTITY[n] if n in held else 0.0 for n in names])
+        target = y - x[:, nuisances:] @ fixed
+        solved = _solve(x[:, cols], target, order, noise[np.ix_(cols, cols)])
+        sig = np.sqrt(np.abs(np.diag(solved.cov)))[nuisances:]
+        # The worst-determined first; a singular fit holds the usually smallest error first.
+        ratios = {
+            i: (r if math.isfinite(r := float(sig[j]) / SIGMA_LIMITS[names[i]]) else math.inf)
+            for j, i in enumerate(free)
+        }
+        bad = [i for i, r in ratios.items() if r > 1.0]
+        if not bad:
+            break
+        worst = max(bad, key=lambda i: (ratios[i], HOLD_FIRST.index(names[i])))
+        s = float(sig[free.index(worst)])
+        held[names[worst]] = "not observable from these logs" + (
+            "" if not math.isfinite(s) else f" (1σ would be {s:.3g})"
+        )
+    estimates = []
+    for i, n in enumerate(names):
+        if n in held:
+            estimates.append(Estimate(n, IDENTITY[n], None, True, held[n]))
+        else:
+            j = free.index(i)
+            estimates.append(Estimate(n, float(solved.theta[nuisances + j]), float(sig[j])))
+    nuis = [
+        (float(solved.theta[2 * i]), float(solved.theta[2 * i + 1])) for i in range(nuisances // 2)
+    ]
+    return Fit(port, instrument, estimates, len(x), solved.residual_rms, solved.inflation, nuis)
+
+
+def calibrate(obs: Observations) -> list[Fit]:
+    """Every port's fit; CalibrationError when there is nothing to fit."""
+    if not obs.water and not obs.wind:
+        raise CalibrationError(
+            f"no usable wind or water-speed readings in {obs.samples} samples "
+            f"({obs.skipped_turning} taken while turning, {obs.skipped_stale} too old)"
+        )
+    fits = [fit_water(p, rows) for p, rows in sorted(obs.water.items())]
+    fits += [fit_wind(p, rows) for p, rows in sorted(obs.wind.items())]
+    return fits
+
+
+# -- output ----------------------------------------------------------------------------------
+
+
+def _fmt_value(name: str, value: float) -> str:
+    return f"{value:.2f}" if name.endswith("_deg") else f"{value:.4f}"
+
+
+def toml_snippet(fits: Iterable[Fit]) -> str:
+    """The `[calibration.<port>]` lines, each value with its 1σ (or why held) as a comment."""
+    by_port: dict[str, list[Estimate]] = {}
+    for f in fits:
+        by_port.setdefault(f.port, []).extend(f.estimates)
+    out: list[str] = []
+    for port, estimates in by_port.items():
+        # Validate what is written: the same bounds `config check` applies.
+        CalibrationConfig(**{e.name: e.value for e in estimates})
+        out.append(f"[calibration.{port}]")
+        for e in estimates:
+            note = f"held: {e.why}" if e.held else f"± {_fmt_value(e.name, e.sigma or 0.0)} (1σ)"
+            out.append(f"{e.name} = {_fmt_value(e.name, e.value)}  # {note}")
+        out.append("")
+    return "\n".join(out)
+
+
+def report_lines(fits: Iterable[Fit], obs: Observations) -> list[str]:
+    """The human report, as TOML comment lines."""
+    lines = [
+        f"# companiond calibrate: {obs.samples} samples, {obs.runs} run(s)/window(s); "
+        f"skipped {obs.skipped_turning} readings while turning, {obs.skipped_stale} too old",
+    ]
+    for f in fits:
+        lines.append(
+            f"# {f.instrument} ({f.port}): {f.readings} equations, residual "
+            f"{f.residual_m_s:.3f} m/s, covariance × {f.inflation:.1f} for autocorrelation"
+        )
+        for i, (n, e) in enumerate(f.nuisance):
+            what = "current" if f.instrument == "water" else "true wind"
+            speed = math.hypot(n, e)
+            direction = (
+                f"to {geo.current_to_deg(n, e):.0f}°"
+                if f.instrument == "water"
+                else f"from {geo.wind_from_deg(n, e):.0f}°"
+            )
+            lines.append(f"#   run {i}: {what} {speed:.2f} m/s {direction}")
+    lines += [
+        "# Not observable here: a common scale of the instruments and the GNSS (GNSS is",
+        "# taken as right); the anemometer angle offset includes any compass error; a held",
+        "# value is one these logs cannot separate (see companiond/calibrate.py).",
+    ]
+    return lines
+
+
+def run(
+    logs: Sequence[Path],
+    *,
+    write: Path | None,
+    wind_port: str | None,
+    water_port: str | None,
+    current_window_s: float | None,
+    out: Callable[[str], None],
+    err: Callable[[str], None],
+) -> int:
+    """`companiond calibrate`: 0 on success, 2 on logs it cannot use (the reason on `err`)."""
+    if current_window_s is not None and not (
+        math.isfinite(current_window_s) and current_window_s > 0
+    ):
+        err(f"calibrate: --current-window {current_window_s}: expected a positive number of s")
+        return 2
+    if write is not None and write.exists():
+        err(
+            f"calibrate: {write} exists; --write makes a new snippet file, it never edits a "
+            "config (remove the file, or paste the lines printed without --write)"
+        )
+        return 2
+    try:
+        obs = read_observations(
+            logs,
+            wind_port=wind_port,
+            water_port=water_port,
+            current_window_s=current_window_s,
+            progress=lambda m: err(f"calibrate: {m}"),
+        )
+        fits = calibrate(obs)
+        snippet = toml_snippet(fits)
+    except CalibrationError as exc:
+        err(f"calibrate: {exc}")
+        return 2
+    text = "\n".join(report_lines(fits, obs)) + "\n" + snippet
+    out(text)
+    if write is not None:
+        try:
+            write.write_text(text, encoding="utf-8")
+        except OSError as exc:
+            err(f"calibrate: cannot write {write}: {exc.strerror or exc}")
+            return 2
+        err(f"calibrate: wrote {write}")
+    return 0
