@@ -398,9 +398,10 @@ def _speed_diversity(axis: str, x: Array, var_n: float) -> dict[str, str]:
     if spread >= floor:
         return {}
     if level >= floor:
+        varies = math.sqrt(max(spread, 0.0))
         return {
-            f"water_{axis}_offset_m_s": f"the {axis} speed hardly varies ({math.sqrt(max(spread, 0)):.2f} "
-            "m/s beyond the noise): scale and offset trade off; the offset is held"
+            f"water_{axis}_offset_m_s": f"the {axis} speed hardly varies ({varies:.2f} m/s "
+            "beyond the noise): scale and offset trade off; the offset is held"
         }
     return {
         f"water_{axis}_scale": f"the {axis} wheel reads little but noise: its scale is not seen"
@@ -453,7 +454,7 @@ def fit_water(port: str, rows: Sequence[WaterRow]) -> Fit:
         var_n = noise_variance([r.t for r in axis_rows], [r.heading for r in axis_rows], x)
         noise[p + 2 * k, p + 2 * k] = len(axis_rows) * var_n
         held0.update(_speed_diversity(axis_name, np.asarray(x), var_n))
-    return _fit(port, "water", names, p, np.array(eqs), np.array(ys), axis, held0, noise)
+    return _fit(port, "water", names, p, np.array(eqs), np.array(ys), axis, held0, noise, len(rows))
 
 
 def fit_wind(port: str, rows: Sequence[WindRow]) -> Fit:
@@ -523,6 +524,7 @@ def _fit(  # noqa: PLR0917
     axis: list[int],
     held: dict[str, str],
     noise: Array,
+    readings: int,
 ) -> Fit:
     """Linear fit of `names` (columns after the nuisances), holding the unobservable ones."""
     order = [np.flatnonzero(np.array(axis) == a) for a in (0, 1)]
@@ -558,7 +560,7 @@ def _fit(  # noqa: PLR0917
     nuis = [
         (float(solved.theta[2 * i]), float(solved.theta[2 * i + 1])) for i in range(nuisances // 2)
     ]
-    return Fit(port, instrument, estimates, len(x), solved.residual_rms, solved.inflation, nuis)
+    return Fit(port, instrument, estimates, readings, solved.residual_rms, solved.inflation, nuis)
 
 
 def calibrate(obs: Observations) -> list[Fit]:
@@ -605,7 +607,7 @@ def report_lines(fits: Iterable[Fit], obs: Observations) -> list[str]:
     ]
     for f in fits:
         lines.append(
-            f"# {f.instrument} ({f.port}): {f.readings} equations, residual "
+            f"# {f.instrument} ({f.port}): {f.readings} readings, residual "
             f"{f.residual_m_s:.3f} m/s, covariance × {f.inflation:.1f} for autocorrelation"
         )
         for i, (n, e) in enumerate(f.nuisance):

@@ -59,7 +59,9 @@ def samples(
             bn, be = geo.body_to_ned(u, v, psi)
             vn, ve = bn + cn, be + ce
             af, as_ = geo.ned_to_body(wn - vn, we - ve, psi)
-            ang_deg, spd = faults.anemometer(math.degrees(math.atan2(-as_, -af)), math.hypot(af, as_))
+            ang_deg, spd = faults.anemometer(
+                math.degrees(math.atan2(-as_, -af)), math.hypot(af, as_)
+            )
             lon, tr = faults.wheels(u, v, t - 1000.0)
             z = rng.standard_normal(4)
             out.append(

@@ -71,7 +71,9 @@ def test_one_speed_holds_the_offset_and_says_so(tmp_path: Path) -> None:
     faults = InstrumentFaults(wheel_long_scale=1.15, wheel_trans_scale=0.8)
     got = _values(_fit(tmp_path, star(), faults))
     v, sigma, held = got["water_longitudinal_offset_m_s"]
-    assert held and v == 0.0 and sigma is None
+    assert held
+    assert v == 0.0
+    assert sigma is None
     # ... and the scale alone is found (the offset was zero), within the tolerance.
     assert got["water_longitudinal_scale"][0] == pytest.approx(1 / 1.15, abs=SCALE_TOL)
     # No leeway: nothing varies across the hull, the transverse scale is not observable.
