@@ -62,19 +62,28 @@ MAX_TURN_RATE_DEG_S = 6.0
 MIN_SECTORS = 3
 MIN_SECTOR_SHARE = 0.04
 MIN_READINGS = 40
-# A wheel's scale and offset separate only if its speed varies this much beyond the noise
-# (variance ratio); a fit closer to it leans on the noise correction alone.
-SIGNAL_TO_NOISE = 4.0
 # A correction whose 1σ would exceed this is not observable from the logs: held at identity.
 SIGMA_LIMITS: dict[str, float] = {
     "water_longitudinal_scale": 0.03,
     "water_longitudinal_offset_m_s": 0.05,
     "water_transverse_scale": 0.1,
     "water_transverse_offset_m_s": 0.05,
-    "wind_angle_offset_deg": 3.0,
-    "wind_speed_factor": 0.05,
+    "wind_angle_offset_deg": 5.0,
+    "wind_speed_factor": 0.08,
 }
 IDENTITY: dict[str, float] = CalibrationConfig().model_dump()
+# Why each is not observable, when it is not.
+HOLD_WHY: dict[str, str] = {
+    "water_longitudinal_scale": "not observable from these logs",
+    "water_longitudinal_offset_m_s": "the wheel's speed hardly varies: scale and offset "
+    "trade off (legs at two speeds separate them); the offset is held",
+    "water_transverse_scale": "the transverse wheel reads leeway only: its scale is not seen",
+    "water_transverse_offset_m_s": "the headings do not separate it from the current",
+    "wind_angle_offset_deg": "not observable: the true wind changed too much for these "
+    "headings (fly a longer star)",
+    "wind_speed_factor": "not observable: the true wind changed too much for these headings "
+    "(fly a longer star)",
+}
 # When the logs cannot tell several apart at all, hold them in this order (last first).
 HOLD_FIRST = (
     "water_longitudinal_scale",
@@ -324,23 +333,6 @@ def _autocorr_inflation(residuals: Array, max_lag: int = 400) -> float:
     return total
 
 
-def noise_variance(t: Sequence[float], heading: Sequence[float], x: Sequence[float]) -> float:
-    """A reading's white-noise variance from successive differences on straight runs.
-
-    The signal changes little between readings a second apart on a straight leg; the
-    noise does not: var(Δx) ≈ 2 σ². Robust (median absolute deviation)."""
-    tt, hh, xx = np.asarray(t), np.asarray(heading), np.asarray(x, dtype=np.float64)
-    order = np.argsort(tt, kind="stable")
-    tt, hh, xx = tt[order], hh[order], xx[order]
-    dt = np.diff(tt)
-    dh = np.abs(np.angle(np.exp(1j * np.diff(hh))))
-    d = np.diff(xx)[(dt > 0) & (dt <= 1.0) & (dh < math.radians(2.0))]
-    if len(d) < 10:
-        return 0.0
-    mad = float(np.median(np.abs(d - np.median(d))))
-    return (1.4826 * mad) ** 2 / 2.0
-
-
 @dataclass(frozen=True, slots=True)
 class _Solved:
     theta: Array
@@ -349,23 +341,20 @@ class _Solved:
     inflation: float
 
 
-def _solve(x: Array, y: Array, order: list[npt.NDArray[np.intp]], noise: Array) -> _Solved:
-    """Least squares corrected for noisy regressors, with the autocorrelation-inflated
-    covariance. `noise`: the regressors' noise in XᵀX (Σ over rows of their noise
-    covariance); subtracting it undoes the pull towards zero that a noisy reading gives
-    its own scale (errors in variables). `order`: the residuals' time series."""
+def _solve(x: Array, y: Array, order: Sequence[npt.NDArray[np.intp]]) -> _Solved:
+    """OLS, its covariance inflated by the residuals' autocorrelation (`order`: their time
+    series); an infinite covariance when the columns are (nearly) dependent."""
     p = x.shape[1]
-    info = x.T @ x - noise
-    if np.linalg.cond(info) > 1e12 or np.any(np.linalg.eigvalsh(info) <= 0):
-        theta = np.asarray(np.linalg.lstsq(x, y, rcond=None)[0], dtype=np.float64)
-        return _Solved(theta, np.full((p, p), np.inf), math.inf, 1.0)
-    inv = np.linalg.inv(info)
-    theta = np.asarray(inv @ (x.T @ y), dtype=np.float64)
+    theta = np.asarray(np.linalg.lstsq(x, y, rcond=None)[0], dtype=np.float64)
     resid = y - x @ theta
-    dof = max(1, len(y) - p)
-    s2 = float(resid @ resid) / dof
-    inflation = max(1.0, float(np.mean([_autocorr_inflation(resid[idx]) for idx in order])))
-    return _Solved(theta, inv * s2 * inflation, math.sqrt(s2), inflation)
+    s2 = float(resid @ resid) / max(1, len(y) - p)
+    inflation = max(1.0, float(np.mean([_autocorr_inflation(resid[i]) for i in order])))
+    # Columns scaled to unit norm, so the test is of their dependence, not of their units.
+    norms = np.linalg.norm(x, axis=0)
+    xtx = x.T @ x
+    if np.any(norms == 0) or np.linalg.cond(xtx / np.outer(norms, norms)) > 1e8:
+        return _Solved(theta, np.full((p, p), np.inf), math.sqrt(s2), inflation)
+    return _Solved(theta, np.linalg.inv(xtx) * s2 * inflation, math.sqrt(s2), inflation)
 
 
 def _heading_check(port: str, what: str, headings: Sequence[float]) -> None:
@@ -390,177 +379,170 @@ def _run_columns(runs: Sequence[int]) -> tuple[dict[int, int], int]:
     return {r: i for i, r in enumerate(ids)}, len(ids)
 
 
-def _speed_diversity(axis: str, x: Array, var_n: float) -> dict[str, str]:
-    """What one wheel's readings cannot show: its scale and offset need speeds that vary
-    beyond the noise; a wheel reading nothing but noise shows only its offset."""
-    spread, level = float(np.var(x)) - var_n, float(np.mean(x * x)) - var_n
-    floor = SIGNAL_TO_NOISE * max(var_n, 1e-6)
-    if spread >= floor:
-        return {}
-    if level >= floor:
-        varies = math.sqrt(max(spread, 0.0))
-        return {
-            f"water_{axis}_offset_m_s": f"the {axis} speed hardly varies ({varies:.2f} m/s "
-            "beyond the noise): scale and offset trade off; the offset is held"
+def _time_order(rows: Sequence[WaterRow] | Sequence[WindRow]) -> list[npt.NDArray[np.intp]]:
+    """Row indices in time order within each run: the residuals' series."""
+    runs = np.array([r.run for r in rows])
+    t = np.array([r.t for r in rows])
+    return [np.flatnonzero(runs == k)[np.argsort(t[runs == k])] for k in sorted(set(runs))]
+
+
+@dataclass(frozen=True, slots=True)
+class _AxisResult:
+    estimates: list[Estimate]
+    currents: list[tuple[float, float]]
+    residual_m_s: float
+    inflation: float
+
+
+def _fit_axis(axis: str, rows: Sequence[WaterRow], held: dict[str, str]) -> _AxisResult:
+    """One wheel, as the reading it gives for the GNSS velocity along its axis.
+
+    The wheel's reading x is the noisy one, so it is the dependent variable (GNSS is not
+    noise-free, but far less noisy): with b the axis's unit vector in NED,
+        s·x + o = v·b − c·b   →   x = a·(v·b) − (a·c)·b + β,   a = 1/s, β = −o/s
+    linear in a, β and a·c (one c per run)."""
+    scale, offset = f"water_{axis}_scale", f"water_{axis}_offset_m_s"
+    col, nruns = _run_columns([r.run for r in rows])
+    held = dict(held)
+    x_read = np.array([r.longitudinal if axis == "longitudinal" else r.transverse for r in rows])
+    psi = np.array([r.heading for r in rows])
+    bn, be = (np.cos(psi), np.sin(psi)) if axis == "longitudinal" else (-np.sin(psi), np.cos(psi))
+    vb = np.array([r.vn for r in rows]) * bn + np.array([r.ve for r in rows]) * be
+    runs = np.zeros((len(rows), 2 * nruns))
+    for i, r in enumerate(rows):
+        runs[i, 2 * col[r.run]], runs[i, 2 * col[r.run] + 1] = -bn[i], -be[i]
+    order = _time_order(rows)
+    while True:
+        free_scale, free_offset = scale not in held, offset not in held
+        cols = [runs]
+        if free_scale:
+            cols.insert(0, vb[:, None])
+        if free_offset:
+            cols.append(np.ones((len(rows), 1)))
+        target = x_read - (0.0 if free_scale else vb)
+        solved = _solve(np.hstack(cols), target, order)
+        th, cov = solved.theta, solved.cov
+        a = float(th[0]) if free_scale else 1.0
+        values: dict[str, tuple[float, float]] = {}
+        if free_scale:
+            values[scale] = (1.0 / a, math.sqrt(cov[0, 0]) / a**2 if a else math.inf)
+            if not math.isfinite(values[scale][0]):
+                values[scale] = (1.0, math.inf)
+        if free_offset:
+            beta = float(th[-1])
+            if free_scale:
+                jac = np.array([beta / a**2, -1.0 / a])
+                sub = cov[np.ix_([0, -1], [0, -1])]
+                var = float(jac @ sub @ jac) if np.all(np.isfinite(sub)) else math.inf
+                values[offset] = (-beta / a, math.sqrt(max(0.0, var)))
+            else:
+                values[offset] = (-beta, math.sqrt(cov[-1, -1]))
+        ratios = {
+            n: (sig / SIGMA_LIMITS[n] if math.isfinite(sig) else math.inf)
+            for n, (_, sig) in values.items()
         }
-    return {
-        f"water_{axis}_scale": f"the {axis} wheel reads little but noise: its scale is not seen"
-    }
+        bad = [n for n, r in ratios.items() if r > 1.0]
+        if not bad:
+            break
+        worst = max(bad, key=lambda n: (ratios[n], HOLD_FIRST.index(n)))
+        sig = values[worst][1]
+        held[worst] = f"{HOLD_WHY[worst]}" + (
+            f" (1σ would be {sig:.3g})" if math.isfinite(sig) else " (the logs cannot separate it)"
+        )
+    estimates = [
+        Estimate(n, IDENTITY[n], None, True, held[n])
+        if n in held
+        else Estimate(n, values[n][0], values[n][1])
+        for n in (scale, offset)
+    ]
+    first = 1 if free_scale else 0
+    currents = [
+        (float(th[first + 2 * k]) / a, float(th[first + 2 * k + 1]) / a) for k in range(nruns)
+    ]
+    return _AxisResult(estimates, currents, solved.residual_rms, solved.inflation)
 
 
 def fit_water(port: str, rows: Sequence[WaterRow]) -> Fit:
-    """The wheel's scale and offset per axis (and the current of each run)."""
+    """Each wheel's scale and offset (and the current of each run), axis by axis."""
     _heading_check(port, "water speed", [r.heading for r in rows])
-    col, nruns = _run_columns([r.run for r in rows])
-    names = [
-        "water_longitudinal_scale",
-        "water_longitudinal_offset_m_s",
-        "water_transverse_scale",
-        "water_transverse_offset_m_s",
-    ]
-    eqs: list[list[float]] = []
-    ys: list[float] = []
-    axis: list[int] = []
-    for r in rows:
-        ch, sh = math.cos(r.heading), math.sin(r.heading)
-        base = [0.0] * (2 * nruns)
-        if r.transverse is None:
-            # VHW: only the along-hull projection: v·h = c·h + s_l·l + o_l.
-            b = list(base)
-            b[2 * col[r.run]], b[2 * col[r.run] + 1] = ch, sh
-            eqs.append([*b, r.longitudinal, 1.0, 0.0, 0.0])
-            ys.append(r.vn * ch + r.ve * sh)
-            axis.append(0)
-            continue
-        bn, be = list(base), list(base)
-        bn[2 * col[r.run]] = 1.0
-        be[2 * col[r.run] + 1] = 1.0
-        eqs.append([*bn, ch * r.longitudinal, ch, -sh * r.transverse, -sh])
-        eqs.append([*be, sh * r.longitudinal, sh, ch * r.transverse, ch])
-        ys += [r.vn, r.ve]
-        axis += [0, 1]
-    if all(r.transverse is None for r in rows):
-        # One wheel (VHW): nothing across the hull is seen.
-        held0 = dict.fromkeys(names[2:], "no transverse wheel (VHW only)")
-    else:
-        held0 = {}
-    p = 2 * nruns
-    noise = np.zeros((p + 4, p + 4))
-    axes = [("longitudinal", rows, [r.longitudinal for r in rows])]
+    long_ = _fit_axis("longitudinal", rows, {})
     across = [r for r in rows if r.transverse is not None]
     if across:
-        axes.append(("transverse", across, [r.transverse or 0.0 for r in across]))
-    for k, (axis_name, axis_rows, x) in enumerate(axes):
-        var_n = noise_variance([r.t for r in axis_rows], [r.heading for r in axis_rows], x)
-        noise[p + 2 * k, p + 2 * k] = len(axis_rows) * var_n
-        held0.update(_speed_diversity(axis_name, np.asarray(x), var_n))
-    return _fit(port, "water", names, p, np.array(eqs), np.array(ys), axis, held0, noise, len(rows))
+        trans = _fit_axis("transverse", across, {})
+        trans_estimates = trans.estimates
+    else:
+        why = "no transverse wheel (VHW only)"
+        trans_estimates = [
+            Estimate("water_transverse_scale", 1.0, None, True, why),
+            Estimate("water_transverse_offset_m_s", 0.0, None, True, why),
+        ]
+    return Fit(
+        port,
+        "water",
+        long_.estimates + trans_estimates,
+        len(rows),
+        long_.residual_m_s,
+        long_.inflation,
+        long_.currents,
+    )
 
 
 def fit_wind(port: str, rows: Sequence[WindRow]) -> Fit:
-    """The anemometer's speed factor and angle offset (and the true wind of each run)."""
+    """The anemometer's speed factor and angle offset (and the true wind of each run).
+
+    The raw air motion relative to the hull, rotated to NED, as a complex number u, is the
+    dependent variable (the anemometer is the noisy one, and the gusts are in it too):
+        g·u = W − v   →   u = h·W − h·v,   h = 1/g = e^{−iδ}/k
+    linear in h and h·W (one W per run)."""
     _heading_check(port, "apparent wind", [r.heading for r in rows])
     col, nruns = _run_columns([r.run for r in rows])
-    eqs: list[list[float]] = []
-    ys: list[float] = []
-    axis: list[int] = []
-    for r in rows:
-        # u: the raw air motion relative to the hull, rotated to NED (north + i east).
+    n = len(rows)
+    x = np.zeros((2 * n, 2 * nruns + 2))
+    y = np.zeros(2 * n)
+    for i, r in enumerate(rows):
         u = (
             -r.speed
             * complex(math.cos(r.angle), math.sin(r.angle))
             * complex(math.cos(r.heading), math.sin(r.heading))
         )
-        bn, be = [0.0] * (2 * nruns), [0.0] * (2 * nruns)
-        bn[2 * col[r.run]] = 1.0
-        be[2 * col[r.run] + 1] = 1.0
-        # v = W − g·u with g = gr + i·gi.
-        eqs.append([*bn, -u.real, u.imag])
-        eqs.append([*be, -u.imag, -u.real])
-        ys += [r.vn, r.ve]
-        axis += [0, 1]
-    x, y = np.array(eqs), np.array(ys)
-    order = [np.flatnonzero(np.array(axis) == a) for a in (0, 1)]
-    p = 2 * nruns
-    # The noise of u, per component, from its successive differences (both components).
-    un, ue = x[0::2, p], x[0::2, p + 1]
-    ts, hs = [r.t for r in rows], [r.heading for r in rows]
-    var_u = (noise_variance(ts, hs, list(un)) + noise_variance(ts, hs, list(ue))) / 2.0
-    noise = np.zeros((p + 2, p + 2))
-    noise[p, p] = noise[p + 1, p + 1] = 2.0 * len(rows) * var_u
-    solved = _solve(x, y, order, noise)
-    gr, gi = float(solved.theta[p]), float(solved.theta[p + 1])
-    k = math.hypot(gr, gi)
-    if not (k > 0 and np.all(np.isfinite(solved.cov))):
+        k = 2 * col[r.run]
+        # u_n = (hW)_n − (h_r v_n − h_i v_e);  u_e = (hW)_e − (h_r v_e + h_i v_n)
+        x[2 * i, k] = 1.0
+        x[2 * i + 1, k + 1] = 1.0
+        x[2 * i, -2:] = (-r.vn, r.ve)
+        x[2 * i + 1, -2:] = (-r.ve, -r.vn)
+        y[2 * i], y[2 * i + 1] = u.real, u.imag
+    order = [2 * o + j for o in _time_order(rows) for j in (0, 1)]
+    solved = _solve(x, y, order)
+    hr, hi = float(solved.theta[-2]), float(solved.theta[-1])
+    mag = math.hypot(hr, hi)
+    if not (mag > 0 and np.all(np.isfinite(solved.cov))):
         raise CalibrationError(
             f"apparent wind ({port}): the anemometer's factor and offset are not observable "
             "from these logs (the true wind and the instrument trade off exactly)"
         )
-    jac = np.array([[gr / k, gi / k], [-gi / k**2, gr / k**2]])
-    cov = jac @ solved.cov[p:, p:] @ jac.T
-    sig_k, sig_d = math.sqrt(cov[0, 0]), math.degrees(math.sqrt(cov[1, 1]))
+    jac = np.array([[-hr / mag**3, -hi / mag**3], [hi / mag**2, -hr / mag**2]])
+    cov = jac @ solved.cov[-2:, -2:] @ jac.T
     estimates = []
     for name, value, sigma in (
-        ("wind_angle_offset_deg", math.degrees(math.atan2(gi, gr)), sig_d),
-        ("wind_speed_factor", k, sig_k),
+        (
+            "wind_angle_offset_deg",
+            -math.degrees(math.atan2(hi, hr)),
+            math.degrees(math.sqrt(cov[1, 1])),
+        ),
+        ("wind_speed_factor", 1.0 / mag, math.sqrt(cov[0, 0])),
     ):
         if sigma > SIGMA_LIMITS[name]:
-            estimates.append(
-                Estimate(name, IDENTITY[name], None, True, f"not observable (1σ {sigma:.3g})")
-            )
+            why = f"{HOLD_WHY[name]} (1σ would be {sigma:.3g})"
+            estimates.append(Estimate(name, IDENTITY[name], None, True, why))
         else:
             estimates.append(Estimate(name, value, sigma))
-    nuisance = [(float(solved.theta[2 * i]), float(solved.theta[2 * i + 1])) for i in range(nruns)]
-    return Fit(port, "wind", estimates, len(rows), solved.residual_rms, solved.inflation, nuisance)
-
-
-def _fit(  # noqa: PLR0917
-    port: str,
-    instrument: str,
-    names: list[str],
-    nuisances: int,
-    x: Array,
-    y: Array,
-    axis: list[int],
-    held: dict[str, str],
-    noise: Array,
-    readings: int,
-) -> Fit:
-    """Linear fit of `names` (columns after the nuisances), holding the unobservable ones."""
-    order = [np.flatnonzero(np.array(axis) == a) for a in (0, 1)]
-    order = [o for o in order if len(o)]
-    held = dict(held)
-    while True:
-        free = [i for i, n in enumerate(names) if n not in held]
-        cols = list(range(nuisances)) + [nuisances + i for i in free]
-        fixed = np.array([IDENTITY[n] if n in held else 0.0 for n in names])
-        target = y - x[:, nuisances:] @ fixed
-        solved = _solve(x[:, cols], target, order, noise[np.ix_(cols, cols)])
-        sig = np.sqrt(np.abs(np.diag(solved.cov)))[nuisances:]
-        # The worst-determined first; a singular fit holds the usually smallest error first.
-        ratios = {
-            i: (r if math.isfinite(r := float(sig[j]) / SIGMA_LIMITS[names[i]]) else math.inf)
-            for j, i in enumerate(free)
-        }
-        bad = [i for i, r in ratios.items() if r > 1.0]
-        if not bad:
-            break
-        worst = max(bad, key=lambda i: (ratios[i], HOLD_FIRST.index(names[i])))
-        s = float(sig[free.index(worst)])
-        held[names[worst]] = "not observable from these logs" + (
-            "" if not math.isfinite(s) else f" (1σ would be {s:.3g})"
-        )
-    estimates = []
-    for i, n in enumerate(names):
-        if n in held:
-            estimates.append(Estimate(n, IDENTITY[n], None, True, held[n]))
-        else:
-            j = free.index(i)
-            estimates.append(Estimate(n, float(solved.theta[nuisances + j]), float(sig[j])))
-    nuis = [
-        (float(solved.theta[2 * i]), float(solved.theta[2 * i + 1])) for i in range(nuisances // 2)
-    ]
-    return Fit(port, instrument, estimates, readings, solved.residual_rms, solved.inflation, nuis)
+    h = complex(hr, hi)
+    winds = []
+    for k in range(nruns):
+        w = complex(float(solved.theta[2 * k]), float(solved.theta[2 * k + 1])) / h
+        winds.append((w.real, w.imag))
+    return Fit(port, "wind", estimates, n, solved.residual_rms, solved.inflation, winds)
 
 
 def calibrate(obs: Observations) -> list[Fit]:

@@ -72,7 +72,7 @@ def fly_star(
     lines: list[bytes] = []
     i, step = 0, 0
     try:
-        while i < len(targets) and world.t < 600.0:
+        while i < len(targets) and world.t < 1500.0:
             world.advance(DT)
             inst.tick()
             for r in _read(inst, framer, world.t):
