@@ -27,14 +27,22 @@ Where the current changes along the legs (``~``: the sim's steady field, ±60 % 
                  yaw too much to train on: most samples are refused as turning)
   (g) reactive~  as (c), in that field
   (h) predictive~ as (e), with a force map trained on (s)'s log
+With miscalibrated instruments (paddle wheels reading 15 % high on both axes, the
+anemometer mounted 8° off; `--case miscal` flies c,m,k,n):
+  (m) miscal     as (c), instruments miscalibrated, the config as shipped (no calibration)
+  (k) star       control off, the calibration star (`companiond plan calibration`'s legs,
+                 100 m; 160 m without --quick) in that same miscalibrated sim, recorded
+  (n) calibrated as (m), with the [calibration] that `companiond calibrate` found on (k)
 
 Run:  .venv/bin/python bench/tracking.py [--quick] [--seed N] [--jobs N]
                  [--guidance lookahead_m=12 --guidance slip_gain_per_s=0.05 ...]
                  [--modes b,c,e,s,g,h]   (predictive mode's runs; the default flies a-f
                                           without (e))
+                 [--case miscal]          (= --modes c,m,k,n: the instruments' case)
 Phase 1 runs (a), (b), (c), (f), (s), (g) concurrently (--jobs limits it); phase 2 trains
-on (b)'s log and runs (d) and (e), and trains a map on (s)'s log and runs (h). It prints
-progress, one table, the ratios and the issue-6 targets (and issue 11's for e, h).
+on (b)'s log and runs (d) and (e), trains a map on (s)'s log and runs (h), and calibrates
+on (k)'s log and runs (n). It prints progress, one table, the ratios and the issue-6
+targets (and issue 11's for e, h; issue 12's for m, n).
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import itertools
 import json
 import logging
 import math
@@ -78,7 +87,13 @@ MODES: dict[str, str] = {
     "s": "survey~",
     "g": "reactive~",
     "h": "predictive~",
+    "m": "miscal",
+    "k": "star",
+    "n": "calibrated",
 }
+# The miscalibrated instruments of (m), (k), (n): `companiond sim` options.
+MISCAL = {"wheel_long_scale": 1.15, "wheel_trans_scale": 1.15, "wind_angle_offset": 8.0}
+STAR_LEG_M = {True: 100.0, False: 160.0}  # by --quick
 # The along-leg varying current of (s), (g), (h): the sim's own field, made strong and steady.
 VARYING = {
     "current_variation": 0.6,
@@ -86,6 +101,14 @@ VARYING = {
     "current_scale": 0.4,
     "steady_current": True,
 }
+
+
+def star(leg_m: float) -> list[tuple[float, float]]:
+    """The calibration star's points (N, E) around the origin, as `plan calibration` draws it."""
+    from companiond.coverage.calibration import calibration_route
+
+    route, _ = calibration_route(leg_m, WIND["wind_from"])
+    return [(float(n), float(e)) for e, n in route.xy]
 
 
 def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
@@ -152,6 +175,9 @@ async def _fly_offboard(
     from companiond.flight import Flight, guidance_params
 
     control: dict[str, Any] = {"mode": job["control"]}
+    extra: dict[str, Any] = {}
+    if job.get("calibration"):
+        extra["calibration"] = job["calibration"]
     if job.get("model"):
         control["effect_model"] = job["model"]
     if job.get("forcemap"):
@@ -163,6 +189,7 @@ async def _fly_offboard(
         recorder={"dir": str(out / "logs")},
         control=control,
         mqtt={"enabled": False},
+        **extra,
     )
     flight = Flight(
         settings,
@@ -269,7 +296,7 @@ def _cut(x: float, base: float) -> float | None:
     return None if not (math.isfinite(x) and math.isfinite(base) and base > 0) else 1 - x / base
 
 
-def report(runs: dict[str, Run]) -> bool:
+def report(runs: dict[str, Run], issue6: bool = True) -> bool:
     """Print the table, the ratios and the targets; True when every target holds."""
     print()
     head = (
@@ -324,6 +351,8 @@ def report(runs: dict[str, Run]) -> bool:
         if jit is not None:
             print(f"({k}) loop p99 period error {100 * jit:.1f}% of the period (target <= 5%)")
     ok = True
+    if not issue6:
+        return ok
     print("\ntargets (issue 6), same seed, same run:")
     for k in ("c", "d"):
         e = ev.get(k)
@@ -375,6 +404,58 @@ async def _phase2(
     await run_worker(runs["d"], {**job, "model": str(model_path)}, sem)
     if runs["d"].result is not None:
         runs["d"].evaluation = score(runs["d"].result or {}, pts)
+
+
+async def _phase2_calibrate(
+    runs: dict[str, Run],
+    job: dict[str, Any],
+    base: Path,
+    sem: asyncio.Semaphore,
+    pts: list[tuple[float, float]],
+) -> None:
+    """`companiond calibrate` on (k)'s star, then fly (n) with what it found."""
+    from companiond.calibrate import CalibrationError, calibrate, read_observations, toml_snippet
+
+    print("phase 2: calibrate on (k)'s star, then (n)", flush=True)
+    try:
+        obs = await asyncio.to_thread(
+            read_observations,
+            [base / "k" / "logs"],
+            progress=lambda m: print(f"  calibrate: {m}", flush=True),
+        )
+        fits = calibrate(obs)
+    except CalibrationError as exc:
+        runs["n"].error = f"calibration failed: {exc}"
+        return
+    snippet = toml_snippet(fits)
+    print("  " + snippet.strip().replace("\n", "\n  "), flush=True)
+    calibration: dict[str, dict[str, float]] = {}
+    for f in fits:
+        calibration.setdefault(f.port, {}).update({e.name: e.value for e in f.estimates})
+    runs["n"].result = None
+    await run_worker(runs["n"], {**job, "calibration": calibration}, sem)
+    if runs["n"].result is not None:
+        runs["n"].evaluation = score(runs["n"].result or {}, pts)
+
+
+def report_miscal(runs: dict[str, Run]) -> bool:
+    """The issue-12 targets: miscalibrated instruments against the calibrated run (c)."""
+
+    def mx(k: str) -> float:
+        e = runs[k].evaluation if k in runs else None
+        return e.overall.max_abs_xte_m if e is not None else math.nan
+
+    ok = True
+    print("\ntargets (issue 12), same seed, same run (online adaptation: not on this branch):")
+    for key, target in (("m", 1.2), ("n", 1.1)):
+        if key not in runs:
+            continue
+        ratio = mx(key) / mx("c") if mx("c") > 0 else math.nan
+        good = math.isfinite(ratio) and ratio <= target
+        ok &= good
+        name = f"({key}) max / (c) max <= {target}"
+        print(f"  {name:<34} {_fmt(ratio):>8}  {'PASS' if good else 'MISS'}")
+    return ok
 
 
 def modes_flown(logs: Path) -> dict[str, int]:
@@ -466,6 +547,7 @@ async def main(args: argparse.Namespace) -> int:
     sim_forces = {**WIND, **CURRENT, "seed": args.seed, "heading": FORCE_BEARING_DEG}
     calm = {"seed": args.seed, "heading": FORCE_BEARING_DEG}
     varying = {**sim_forces, **VARYING}
+    miscal = {**sim_forces, **MISCAL}
     jobs: dict[str, dict[str, Any]] = {
         "a": {"kind": "mission", "sim": sim_forces},
         "b": {"kind": "offboard", "control": "off", "sim": sim_forces},
@@ -473,9 +555,14 @@ async def main(args: argparse.Namespace) -> int:
         "f": {"kind": "mission", "sim": calm},
         "s": {"kind": "offboard", "control": "reactive", "sim": varying},
         "g": {"kind": "offboard", "control": "reactive", "sim": varying},
+        "m": {"kind": "offboard", "control": "reactive", "sim": miscal},
+        "k": {"kind": "offboard", "control": "off", "sim": miscal},
     }
     for k, job in jobs.items():
         job.update(plan=pts, out=str(base / k), timeout_s=timeout_s, guidance=gparams, loop=lparams)
+    star_pts = star(STAR_LEG_M[args.quick])
+    star_len = sum(math.dist(p, q) for p, q in itertools.pairwise(star_pts))
+    jobs["k"].update(plan=star_pts, timeout_s=star_len / SPEED_M_S * 2.5 + 60)
     runs = {k: Run(k, MODES[k]) for k in MODES}
     print(
         f"tracking benchmark: octagon of {leg_m:.0f} m legs at {SPEED_M_S} m/s, wind "
@@ -485,13 +572,13 @@ async def main(args: argparse.Namespace) -> int:
         flush=True,
     )
     started = time.monotonic()
-    wanted = set(args.modes.split(","))
+    wanted = set(("c,m,k,n" if args.case == "miscal" else args.modes).split(","))
     jobs = {k: j for k, j in jobs.items() if k in wanted}
     print("phase 1: " + " ".join(f"({k})" for k in jobs), flush=True)
     sem = asyncio.Semaphore(args.jobs)
     await asyncio.gather(*(run_worker(runs[k], jobs[k], sem) for k in jobs))
     for k in jobs:
-        if runs[k].result is not None:
+        if runs[k].result is not None and k != "k":
             runs[k].evaluation = score(runs[k].result or {}, pts)
 
     def later(key: str, control: str, forces: dict[str, Any]) -> dict[str, Any]:
@@ -507,11 +594,13 @@ async def main(args: argparse.Namespace) -> int:
         }
 
     phase2 = []
-    for key, needs in (("d", "b"), ("e", "b"), ("h", "s")):
+    for key, needs in (("d", "b"), ("e", "b"), ("h", "s"), ("n", "k")):
         if key not in wanted:
             continue
         if runs[needs].result is None:
             runs[key].error = f"not run (it needs ({needs}) in the same run)"
+        elif key == "n":
+            phase2.append(_phase2_calibrate(runs, later("n", "reactive", miscal), base, sem, pts))
         elif key == "d":
             phase2.append(_phase2(runs, later("d", "reactive", sim_forces), base, sem, pts))
         else:
@@ -520,12 +609,15 @@ async def main(args: argparse.Namespace) -> int:
                 _phase2_map(runs, key, needs, later(key, "predictive", forces), base, sem, pts)
             )
     await asyncio.gather(*phase2)
-    shown = [k for k in ("a", "b", "c", "d", "f") if k in wanted or k in ("a", "b", "c", "f")]
-    shown += [k for k in ("e", "s", "g", "h") if k in wanted]
+    always = ("a", "b", "c", "f") if args.case is None else ()
+    shown = [k for k in ("a", "b", "c", "d", "f") if k in wanted or k in always]
+    shown += [k for k in ("e", "s", "g", "h", "m", "n") if k in wanted]
     runs = {k: runs[k] for k in shown}
-    ok = report(runs)
+    ok = report(runs, issue6=args.case is None)
     if wanted & {"e", "h"}:
         ok &= report_predictive(runs, base)
+    if wanted & {"m", "n"}:
+        ok &= report_miscal(runs)
     print(f"\n{time.monotonic() - started:.0f} s in all")
     return 0 if ok else 1
 
@@ -547,6 +639,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--modes",
         default="a,b,c,d,f",
         help="which modes to fly (default a,b,c,d,f; add e,s,g,h for predictive mode)",
+    )
+    p.add_argument(
+        "--case",
+        choices=("miscal",),
+        help="miscal: the miscalibrated-instruments case, c,m,k,n (overrides --modes)",
     )
     p.add_argument("--worker", help=argparse.SUPPRESS)
     return p.parse_args(argv)

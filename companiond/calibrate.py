@@ -1,20 +1,24 @@
 """`companiond calibrate`: the instruments' corrections from control-off recorded runs.
 
 The current over ground is the same on every heading, and so is the true wind; the
-instruments are wrong by the same scale, offset and mounting angle on every heading. So,
-with GNSS as the reference (velocity over ground ``v``, heading ``ψ``, ``R(ψ)`` the hull to
-NED rotation), each paddle-wheel reading (``l`` along, ``t`` across) and each apparent-wind
-reading (``z``: the raw air motion relative to the hull, as a complex number north + i·east
-once rotated, ``u = e^{iψ} z``) gives two linear equations:
+instruments are wrong by the same scale, offset and mounting angle on every heading. GNSS
+is the reference: velocity over ground ``v`` (NED), heading ``ψ``. The corrections are
+the ones `[calibration.<port>]` holds: true water speed along a wheel's axis ``= s·x + o``
+for its reading ``x``; true apparent air motion ``= g·u``, ``g = k·e^{iδ}`` (speed factor
+``k``, angle offset ``δ``), for the raw apparent wind ``u`` (the air's motion relative to
+the hull, rotated to NED, as the complex number north + i·east). With ``b`` a wheel axis's
+unit vector in NED (the bow, or starboard), ``c`` the current and ``W`` the true air motion:
 
-    water:  v = c + R(ψ) · (s_l·l + o_l,  s_t·t + o_t)      c: the current
-    wind:   v = W − g·u,   g = k·e^{iδ}                       W: the true air motion
+    wheel:       s·x + o = (v − c)·b     →  x = a·(v·b) − (a·c)·b + β,  a = 1/s, β = −o/s
+    anemometer:  g·u = W − v             →  u = h·W − h·v,              h = 1/g
 
-unknowns ``s, o`` (the corrections `[calibration.<port>]` holds), ``k`` (speed factor),
-``δ`` (angle offset), and one ``c`` and one ``W`` per log given (or per `current_window_s`).
-Both are ordinary least squares (numpy); the covariance is the residual variance times
-``(XᵀX)⁻¹``, inflated by the residuals' integrated autocorrelation (gusts and the current's
-changes are not white), and its square roots are the 1σ printed.
+Each is linear in its unknowns (``a``, ``β``, ``a·c`` per axis; ``h``, ``h·W``), with one
+``c`` and one ``W`` per log given (or per `current_window_s`). The noisy instrument is the
+dependent variable, GNSS the regressor, so neither reading noise nor gusts nor the
+current's changes bias the factors (a regression on a noisy regressor shrinks its
+slope). Ordinary least squares (numpy); the covariance is the residual variance times
+``(XᵀX)⁻¹``, inflated by the residuals' integrated autocorrelation (gusts and the current
+are not white noise); the 1σ printed come from it through the reciprocals.
 
 What the equations can and cannot see:
 * GNSS is the reference. A common scale of the wheels *and* the GNSS velocity (or of the
@@ -23,12 +27,14 @@ What the equations can and cannot see:
 * A wheel offset rotates with the hull, the current does not: they separate only when the
   headings differ (the calibration star's 45° steps). On one heading they trade off exactly;
   so do ``W`` and ``g``. Fewer than `MIN_SECTORS` 45° heading sectors is an error.
-* A wheel's scale and its offset separate only when that wheel's readings vary in speed:
-  legs flown at one speed fix ``s·l + o`` at that speed alone. The transverse wheel reads
-  leeway, a few tenths of a m/s at most, so its scale is seldom observable; nor does it
-  matter much, for the same reason. A parameter whose 1σ exceeds `SIGMA_LIMITS` is held at
-  its identity value (and said so) and the rest refitted: what is printed is what the
-  logs support, not a guess.
+* A wheel's scale and its offset separate only when that wheel's speed varies: legs flown
+  at one water speed fix ``s·x + o`` at that speed alone. The transverse wheel reads leeway,
+  a few tenths of a m/s, and ``v·b`` across the hull is then mostly the current, which the
+  current's own columns explain: its scale is seldom observable, nor matters much, for the
+  same reason. A correction whose 1σ exceeds `SIGMA_LIMITS` is held at identity (and said
+  so, with why) and the rest refitted: what is printed is what the logs support.
+* A veering, gusting wind is one more unknown the star cannot average away in a few
+  minutes: the anemometer's 1σ says how much; `current_window_s` lets W (and c) follow it.
 * The angle offset is relative to the heading the autopilot reports: an anemometer
   mounting error and a compass error are one and the same rotation to these equations.
 """
