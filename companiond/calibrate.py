@@ -31,8 +31,11 @@ What the equations can and cannot see:
   at one water speed fix ``s·x + o`` at that speed alone. The transverse wheel reads leeway,
   a few tenths of a m/s, and ``v·b`` across the hull is then mostly the current, which the
   current's own columns explain: its scale is seldom observable, nor matters much, for the
-  same reason. A correction whose 1σ exceeds `SIGMA_LIMITS` is held at identity (and said
-  so, with why) and the rest refitted: what is printed is what the logs support.
+  same reason. A current that changes along the track is, to that axis, noise in its
+  regressor: the transverse scale comes out pulled towards 1 (the sim: 0.96 for 0.87),
+  which its 1σ does not include. A correction whose 1σ exceeds `SIGMA_LIMITS` is held at
+  identity (and said so, with why) and the rest refitted: what is printed is what the logs
+  support.
 * A veering, gusting wind is one more unknown the star cannot average away in a few
   minutes: the anemometer's 1σ says how much; `current_window_s` lets W (and c) follow it.
 * The angle offset is relative to the heading the autopilot reports: an anemometer
@@ -85,10 +88,10 @@ HOLD_WHY: dict[str, str] = {
     "trade off (legs at two speeds separate them); the offset is held",
     "water_transverse_scale": "the transverse wheel reads leeway only: its scale is not seen",
     "water_transverse_offset_m_s": "the headings do not separate it from the current",
-    "wind_angle_offset_deg": "not observable: the true wind changed too much for these "
-    "headings (fly a longer star)",
-    "wind_speed_factor": "not observable: the true wind changed too much for these headings "
-    "(fly a longer star)",
+    "wind_angle_offset_deg": "not observable: the true wind's gusts and veer during the run "
+    "outweigh what its headings separate (a longer star, or a steadier day)",
+    "wind_speed_factor": "not observable: the true wind's gusts and veer during the run "
+    "outweigh what its headings separate (a longer star, or a steadier day)",
 }
 # When the logs cannot tell several apart at all, hold them in this order (last first).
 HOLD_FIRST = (
