@@ -447,6 +447,15 @@ def report_miscal(runs: dict[str, Run]) -> bool:
 
     ok = True
     print("\ntargets (issue 12), same seed, same run (online adaptation: not on this branch):")
+    # A run that did not finish its mission (a failsafe on a loaded machine) is no baseline.
+    unfinished = [
+        f"({k}) {(runs[k].result or {}).get('state')}"
+        for k in ("c", "m", "n")
+        if k in runs and (runs[k].result or {}).get("state") != "done"
+    ]
+    if unfinished:
+        print(f"  not comparable, mission not done: {', '.join(unfinished)}  MISS")
+        return False
     for key, target in (("m", 1.2), ("n", 1.1)):
         if key not in runs:
             continue
