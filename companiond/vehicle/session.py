@@ -74,6 +74,9 @@ CONFIRM_TIMEOUT_S: Final = 3.0
 # Telemetry rates asked of PX4.
 POSITION_RATE_HZ: Final = 10.0
 SLOW_RATE_HZ: Final = 2.0
+# PX4's local position only tells an origin reset (ORIGIN_MISMATCH_S of disagreement): its
+# 10 Hz default would cost a callback each 0.1 s for nothing.
+LOCAL_RATE_HZ: Final = 2.0
 ORIGIN_TIMEOUT_S: Final = 5.0
 ORIGIN_RETRY_S: Final = 5.0
 # After this long without a link, a serial connection is added again (a USB adapter
@@ -753,6 +756,7 @@ class Vehicle:
             ("position", t.set_rate_position, POSITION_RATE_HZ),
             ("velocity", t.set_rate_velocity_ned, POSITION_RATE_HZ),
             ("battery", t.set_rate_battery, SLOW_RATE_HZ),
+            ("local position", t.set_rate_position_velocity_ned, LOCAL_RATE_HZ),
         ]
         for name, setter, hz in rates:
             try:

@@ -59,7 +59,15 @@ async def start_flying(v: Vehicle, north: float, east: float, speed: float = 2.0
     return flyer
 
 
-async def test_connect_reports_origin_health_and_state() -> None:
+async def test_connect_reports_origin_health_and_state(monkeypatch: pytest.MonkeyPatch) -> None:
+    local_calls: list[float] = []
+    on_local = vehicle_module.Vehicle._on_local
+
+    def counting(self: Vehicle, pv: object) -> None:
+        local_calls.append(time.monotonic())
+        on_local(self, pv)
+
+    monkeypatch.setattr(vehicle_module.Vehicle, "_on_local", counting)
     async with (
         sim_process(origin=(47.2, 8.3), heading=90.0) as sim,
         Vehicle(vehicle_config(sim)) as v,
@@ -87,6 +95,11 @@ async def test_connect_reports_origin_health_and_state() -> None:
         assert 0.0 < s.battery_remaining <= 1.0
         t0 = s.position_t
         await wait_until(lambda: position_since(v, t0), 2.0, "the position to keep coming")
+        # PX4's local position (only an origin-reset check) is asked for at 2 Hz, not 10.
+        since = time.monotonic()
+        await asyncio.sleep(2.0)
+        n_local = sum(1 for t in local_calls if t >= since)
+        assert 2 <= n_local <= 2.0 * vehicle_module.LOCAL_RATE_HZ + 2, n_local
 
 
 async def test_no_autopilot_is_a_clear_error() -> None:
