@@ -84,7 +84,7 @@ def main() -> None:
         "ControlLoop.status(stats=False) vs status()",
         us_per_call(lambda: loop.status(stats=False), 2000),
         us_per_call(loop.status, 100),
-        9,  # telemetry 5 Hz, the state's poll 4 Hz
+        6,  # telemetry 5 Hz, the state's poll 1 Hz
     )
 
     hub = SensorHub([SensorConfig(name="p", port="/dev/null")])

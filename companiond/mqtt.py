@@ -82,7 +82,10 @@ SENDER_SHED = 64
 RESULT_WINDOW = 64
 # paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
 MAX_QUEUED_OUTGOING = 256
-STATE_POLL_S = 0.25
+# Flight events, commands and reconnects publish the state at once; the poll only catches
+# what changes without an event (armed by the pilot, a port's status, the recorder's error),
+# which telemetry carries at its own rate where it matters: once a second is enough.
+STATE_POLL_S = 1.0
 # On an orderly stop, how long the last results may take to go out.
 STOP_FLUSH_S = 1.0
 # A command that takes longer is abandoned (Flight aborts and holds on cancellation).
