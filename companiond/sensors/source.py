@@ -9,7 +9,7 @@ between `reconnect_min_s` and `reconnect_max_s` and opens it again. Nothing it m
 the task: every failure is logged with the port's name and counted.
 
 Device paths are read by the event loop in batches: every `READ_BATCH_S` each port reads
-whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes ten
+whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes five
 times a second for all instruments rather than once per line (a wakeup costs ten times the
 parsing of a line). `socket://` is read by the event loop on readiness (`serial_asyncio_fast`
 turns it into an asyncio TCP connection). Other pyserial URLs (`rfc2217://`, ...) have no
@@ -54,9 +54,11 @@ log = logging.getLogger(__name__)
 
 # How long the reader thread of an fd-less port blocks per read; bounds the time to stop.
 _THREAD_READ_S = 0.2
-# A device port is read on a shared tick this often: a line waits at most this long, well
-# inside the control loop's period (which reads the latest estimate, not each line).
-READ_BATCH_S = 0.1
+# A device port is read on a shared tick this often: a line waits at most this long. The
+# instruments read here (wind, water speed, depth) feed filtered estimates and failsafe
+# checks on seconds, not the 10 Hz steering, and each wakeup costs about as much as the
+# lines it reads: 0.2 s halves the readers' CPU (bench/nmea.py) for 0.1 s more latency.
+READ_BATCH_S = 0.2
 # Bytes asked per read of a device port, and reads per port per tick at most.
 _BATCH_READ = 65536
 _MAX_READS = 16
