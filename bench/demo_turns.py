@@ -16,13 +16,24 @@ turn lead is capped at half a leg), overshot by 9 m and more, and a jet that is 
 turning barely brakes. Its unswept gaps were thin strips between lanes where two lanes'
 residual biases differ by a fraction of a metre, with the swath equal to the spacing.
 
+Where `--quick`'s two minutes go (issue 13, measured on the real demo: start to both boats
+armed 3.5 s, report 1 s, the rest the flights): companiond's flight is the long pole, ~114 s
+on the 166 m route against the autopilot's ~100 s, of which 64 s at 1-2 m/s (it slows to
+the hull's turning circle in each loop; the autopilot keeps 2-3 m/s and overshoots: it flies
+236 m to companiond's 207). A faster cruise barely helps (5 m/s: 96 s). Smaller ponds were
+tried and dropped: below ~36 m × 24 m the planner refuses (too narrow) or covers half the
+water, and on the ones it covers (76-112 m routes, ~50-85 s) companiond keeps its lower max
+error but sweeps 1-5 % less than the autopilot, whose overshoots sweep the shore corners.
+
 Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R] [--swath W]
-                 [--legs]   (the worst places and the unswept gaps of each boat)
+                 [--speed V] [--legs]   (the worst places and the unswept gaps of each boat)
+Each boat's line is followed by its time at speed (crawling, slowed, cruising) and path.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import tempfile
@@ -98,12 +109,14 @@ def settle(
         world.advance(DT)
 
 
-def fly_mission(world: World, ned: list[tuple[float, float]], settle_s: float) -> Run:
+def fly_mission(
+    world: World, ned: list[tuple[float, float]], settle_s: float, speed: float = SPEED
+) -> Run:
     """(a) The autopilot alone: the survey as a PX4 mission in MISSION mode."""
     ap = world.autopilot
     settle(world, settle_s)
     assert ap.arm(True).name == "ACCEPTED"
-    items = [MissionItem(0, 0, MAV_CMD_DO_CHANGE_SPEED, 1.0, SPEED, -1.0, 0.0, 0, 0, 0.0)]
+    items = [MissionItem(0, 0, MAV_CMD_DO_CHANGE_SPEED, 1.0, speed, -1.0, 0.0, 0, 0, 0.0)]
     for i, (n, e) in enumerate(ned):
         items.append(
             MissionItem(
@@ -141,6 +154,7 @@ def fly_companiond(
     turn_lag_s: float = TURN_LAG_S,
     guidance: GuidanceParams | None = None,
     seed: int = 1,
+    speed: float = SPEED,
 ) -> Run:
     """(b) companiond: Mission + Steering (reactive) sending offboard position targets."""
     o = world.origin
@@ -176,7 +190,7 @@ def fly_companiond(
     wps = [o.to_geodetic(n, e) for n, e in ned]
     m = Mission.from_waypoints(
         wps,
-        speed_m_s=SPEED,
+        speed_m_s=speed,
         max_waypoints=500,
         origin=o,
         acceptance_radius_m=3.0,
@@ -249,6 +263,24 @@ def gaps(fl: Flight, water: Any, swath: float, o: geo.Origin) -> list[tuple[floa
     )
 
 
+SPEED_BANDS = (1.0, 2.0, 2.7)  # m/s: crawling, slowed for a turn, between, at cruise
+
+
+def time_at_speed(run: Run) -> str:
+    """Where a flight's time goes: seconds spent in each speed band, and the path flown."""
+    rows = run.rows[next((i for i, r in enumerate(run.rows) if r["t"] >= run.started_t), 0) :]
+    sp = np.array([math.hypot(r["u"], r["v"]) for r in rows])
+    n, e = np.array([r["n"] for r in rows]), np.array([r["e"] for r in rows])
+    edges = (0.0, *SPEED_BANDS, math.inf)
+    bands = [
+        f"{lo:g}{'+' if math.isinf(hi) else f'-{hi:g}'} m/s "
+        f"{np.sum((sp >= lo) & (sp < hi)) * TICK * DT:.0f} s"
+        for lo, hi in itertools.pairwise(edges)
+    ]
+    path = float(np.hypot(np.diff(n), np.diff(e)).sum()) if len(rows) > 1 else 0.0
+    return f"   time at speed: {', '.join(bands)}; flew {path:.0f} m"
+
+
 def score(
     name: str, run: Run, plan: Any, water: Any, wps: list[tuple[float, float]], tmp: Path
 ) -> Flight:
@@ -260,7 +292,7 @@ def score(
 
 
 def plan_for(
-    pond: Pond, turn_radius: float | None, swath: float | None = None
+    pond: Pond, turn_radius: float | None, swath: float | None = None, speed: float = SPEED
 ) -> tuple[Any, Any, list[tuple[float, float]]]:
     from companiond.coverage.plan import plan_lake
 
@@ -269,7 +301,7 @@ def plan_for(
         water,
         spacing=pond.spacing_m,
         margin=MARGIN_M,
-        speed=SPEED,
+        speed=speed,
         turn_radius=pond.turn_radius_m if turn_radius is None else turn_radius,
         swath=pond.swath_m if swath is None else swath,
         starts=[DEFAULT_ORIGIN],
@@ -284,6 +316,7 @@ def main() -> None:
     ap.add_argument("--wind", type=float, default=7.0)
     ap.add_argument("--current", type=float, default=0.5)
     ap.add_argument("--settle", type=float, default=10.0)
+    ap.add_argument("--speed", type=float, default=SPEED, help="cruise (m/s), for both boats")
     ap.add_argument("--turn-radius", type=float, default=None, help="the plan's (m)")
     ap.add_argument("--swath", type=float, default=None, help="the plan's (m)")
     ap.add_argument("--steer-radius", type=float, default=TURN_RADIUS_M)
@@ -291,12 +324,14 @@ def main() -> None:
     ap.add_argument("--legs", action="store_true", help="print per-leg maxima")
     args = ap.parse_args()
     pond = QUICK_POND if args.quick else FULL_POND
-    plan, water, wps = plan_for(pond, args.turn_radius, args.swath)
+    plan, water, wps = plan_for(pond, args.turn_radius, args.swath, args.speed)
     o = geo.Origin(*DEFAULT_ORIGIN)
     ned = [o.to_ned(lat, lon) for lat, lon in wps]
     t0 = time.perf_counter()
     runs = {
-        "autopilot": fly_mission(sim_world(args.seed, args.wind, args.current), ned, args.settle),
+        "autopilot": fly_mission(
+            sim_world(args.seed, args.wind, args.current), ned, args.settle, args.speed
+        ),
         "companiond": fly_companiond(
             sim_world(args.seed, args.wind, args.current),
             ned,
@@ -304,6 +339,7 @@ def main() -> None:
             turn_radius_m=args.steer_radius,
             turn_lag_s=args.steer_lag,
             seed=args.seed,
+            speed=args.speed,
         ),
     }
     print(
@@ -314,6 +350,7 @@ def main() -> None:
         for name, run in runs.items():
             fl = score(name, run, plan, water, wps, Path(d))
             print(fl.line())
+            print(time_at_speed(run))
             if args.legs:
                 for off, n, e, leg in worst(fl):
                     print(f"   off {off:5.2f} m at n {n:6.1f} e {e:6.1f} (leg {leg})")
