@@ -44,10 +44,12 @@ new keys may be added without a version change; a change of meaning bumps ``vers
 Durability: samples are buffered in memory and written, flushed and ``os.fsync``'d by a
 worker thread at least every ``flush_interval_s`` (≤ 1 s), so ``kill -9`` or a power cut
 loses at most that much. A write error (a full disk, a vanished USB stick) is logged and
-reported in ``stats()``; the samples of that batch are dropped and counted, and the next
-flush retries with a new file. The buffer is bounded: if the disk stalls, the oldest samples
-are dropped (and counted) rather than letting memory grow. ``read_samples`` tolerates a
-torn last line, which is what a crash mid-write leaves behind.
+reported in ``stats()``; the samples of that batch are kept and written again by the next
+flush, to a new file (the failed one may end in a torn line, and may already hold some of
+them: a reader can see a sample twice, never lose one it was given). The buffer is bounded
+(``max_buffer`` records waiting, and as many kept for a retry): if the disk stays full, the
+oldest samples are dropped (and counted) rather than letting memory grow. ``read_samples``
+tolerates a torn last line, which is what a crash mid-write leaves behind.
 """
 
 from __future__ import annotations
@@ -159,6 +161,7 @@ class Recorder:
         self._records = 0
         self._bytes = 0
         self._dropped = 0
+        self._retry: list[bytes] = []  # encoded lines a failed write left, oldest first
         self._error: str | None = None
         self._last_flush: float | None = None
         self._task: asyncio.Task[None] | None = None
@@ -185,7 +188,7 @@ class Recorder:
             records=self._records,
             bytes=self._bytes,
             dropped=self._dropped,
-            buffered=len(self._buffer),
+            buffered=len(self._buffer) + len(self._retry),
             error=self._error,
             last_flush_mono=self._last_flush,
         )
@@ -281,7 +284,7 @@ class Recorder:
 
     def _write_batch(self, batch: Iterable[Mapping[str, Any]], final: bool = False) -> None:
         with self._io_lock:
-            lines: list[bytes] = []
+            lines, self._retry = self._retry, []
             for record in batch:
                 try:
                     lines.append(encode_record(record))
@@ -305,7 +308,10 @@ class Recorder:
                         log.info("recorder: writing again to %s", self._path)
                     self._error = None
             except OSError as exc:
-                self._dropped += len(lines)
+                # Keep them for the next flush, the newest `max_buffer` of them.
+                over = max(0, len(lines) - self._max_buffer)
+                self._dropped += over + (len(lines) - over if final else 0)
+                self._retry = [] if final else lines[over:]
                 message = f"{self._path or self.directory}: {exc.strerror or exc}"
                 if message != self._error:
                     # A full disk is an operating condition, not a bug: no traceback.

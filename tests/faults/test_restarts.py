@@ -27,7 +27,8 @@ async def test_a_full_disk_and_a_sigkill_leave_the_boat_safe_and_the_mission_res
         assert full.safe, full
         assert full.recovered, full
         assert full.recover_s < 3.0, full  # the next flush after space came back
-        assert full.lost > 0, full  # the samples of the full seconds are gone, and counted
+        # The samples of the full seconds were kept in memory and written once space came back.
+        assert full.lost == 0, full
         assert killed.safe, killed
         assert "1/1 resumed" in killed.note, killed
         assert safe, why

@@ -132,13 +132,30 @@ async def test_full_disk_is_reported_and_never_raises(tmp_path: Path) -> None:
         stats = rec.stats()
         assert stats.error is not None
         assert "space" in stats.error.lower()
-        assert stats.dropped == 1
+        assert stats.dropped == 0  # kept for the next flush, not lost
+        assert stats.buffered == 1
         assert stats.records == 0
-        # The next flush moves to a fresh file and recovers.
+        # The next flush moves to a fresh file, recovers, and writes the kept sample too.
         rec.write(_sample(1))
         await rec.flush()
         assert rec.stats().error is None
-    assert [s["n"] for s in read_samples([tmp_path / "full-001.jsonl"])] == [1.0]
+        assert rec.stats().dropped == 0
+    assert [s["n"] for s in read_samples([tmp_path / "full-001.jsonl"])] == [0.0, 1.0]
+
+
+def test_a_disk_that_stays_full_keeps_only_the_newest_samples(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    rec = Recorder(blocker / "logs", name="x", max_buffer=10)
+    for i in range(25):  # a flush a sample, each failing (the directory cannot exist)
+        rec._write_batch([_sample(i)])
+    stats = rec.stats()
+    assert stats.error is not None
+    assert stats.buffered == 10  # kept for a retry, the newest
+    assert stats.dropped == 15  # the oldest, counted
+    rec.close_sync()  # the last try fails too: what was kept is lost, and counted
+    assert rec.stats().dropped == 25
+    assert rec.stats().buffered == 0
 
 
 async def test_unwritable_directory_is_reported(tmp_path: Path) -> None:
@@ -148,7 +165,8 @@ async def test_unwritable_directory_is_reported(tmp_path: Path) -> None:
         rec.write(_sample(0))
         await rec.flush()
         assert rec.stats().error is not None
-        assert rec.stats().dropped == 1
+        assert rec.stats().dropped == 0
+    assert rec.stats().dropped == 1  # the close's last try failed too
 
 
 def test_buffer_is_bounded(tmp_path: Path) -> None:
