@@ -26,6 +26,20 @@ async def stop_task(task: asyncio.Task[Any]) -> None:
             raise
 
 
+async def wait_event(event: asyncio.Event, timeout_s: float) -> bool:
+    """True once `event` is set, False after `timeout_s`; a cancellation is never lost.
+
+    Python 3.11's `asyncio.wait_for` returns normally when it is cancelled just as the event
+    is set, dropping the cancellation: a loop polling an event that way may never stop.
+    """
+    try:
+        async with asyncio.timeout(timeout_s):
+            await event.wait()
+    except TimeoutError:
+        return False
+    return True
+
+
 async def stop_process(proc: asyncio.subprocess.Process, grace_s: float = 5.0) -> None:
     """SIGTERM, then SIGKILL after `grace_s`; reaped either way."""
     if proc.returncode is None:

@@ -49,6 +49,7 @@ from paho.mqtt.reasoncodes import ReasonCode
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from companiond import __version__
+from companiond.aio import wait_event
 from companiond.config import MqttConfig
 from companiond.messages import (
     SAFETY_COMMANDS,
@@ -65,6 +66,9 @@ from companiond.messages import (
 )
 
 log = logging.getLogger(__name__)
+
+# On an orderly stop, the connection's tasks are cancelled again this often until they end.
+STOP_RECANCEL_S = 0.5
 
 ID_CACHE_SIZE = 1024
 COMMAND_QUEUE_SIZE = 32
@@ -503,8 +507,7 @@ class MqttLink:
                 self._connected.clear()
             if self._stop.is_set():
                 return
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), delay * random.uniform(0.8, 1.0))
+            await wait_event(self._stop, delay * random.uniform(0.8, 1.0))
             delay = min(delay * 2.0, self.cfg.reconnect_max_s)
 
     async def _serve(self, client: aiomqtt.Client) -> None:
@@ -557,9 +560,13 @@ class MqttLink:
             await self._stop.wait()
             # An orderly stop: say so, since a clean disconnect never fires the Last Will.
             self._connected.clear()
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            pending = set(tasks)
+            while pending:
+                for task in pending:
+                    task.cancel()
+                # Again until they end: Python 3.11 can drop a cancellation (a `wait_for`
+                # whose awaitable completes in the same pass, in aiomqtt's publish too).
+                _, pending = await asyncio.wait(pending, timeout=STOP_RECANCEL_S)
             # Every command still waiting or running gets its one result before we go.
             self._answer_pending_on_stop()
             await asyncio.sleep(0)  # the futures' callbacks put their results in the outbox
@@ -894,9 +901,7 @@ class MqttLink:
         while True:
             nudged = False
             timeout = max(0.0, deadline - loop.time())
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._sample_event.wait(), timeout)
-                nudged = True
+            nudged = await wait_event(self._sample_event, timeout)
             self._sample_event.clear()
             now = loop.time()
             if nudged:
@@ -933,8 +938,7 @@ class MqttLink:
 
     async def _state_loop(self, client: aiomqtt.Client) -> None:
         while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._state_event.wait(), STATE_POLL_S)
+            await wait_event(self._state_event, STATE_POLL_S)
             self._state_event.clear()
             await self._publish_state(client)
 

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Final, Literal, Self, TypeVar
 
-from companiond.aio import sleep_on_grid
+from companiond.aio import sleep_on_grid, wait_event
 from companiond.config import VehicleConfig
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
 from companiond.state import VehicleState
@@ -696,8 +696,7 @@ class Vehicle:
 
     async def _wait_change(self, timeout_s: float) -> None:
         self.latest.changed.clear()
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self.latest.changed.wait(), timeout=min(timeout_s, 0.5))
+        await wait_event(self.latest.changed, min(timeout_s, 0.5))
 
     async def _wait_for(self, cond: Callable[[], bool], timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s

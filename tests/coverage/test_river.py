@@ -76,8 +76,10 @@ def test_t_transects_never_cross_are_at_most_d_apart_and_cover_the_river() -> No
     for a, b in itertools.combinations(lanes, 2):
         assert not a.intersects(b)
     for a, b in itertools.pairwise(lanes):
-        ends = [Point(c) for c in b.coords]
-        assert max(a.distance(p) for p in ends) <= SPACING + 1e-6
+        # From the shorter of the two: a transect clipped by the river's end is a stub, and
+        # the far end of the full one beside it is farther than D from the stub's line.
+        short, full = sorted((a, b), key=lambda g: g.length)
+        assert max(full.distance(Point(c)) for c in short.coords) <= SPACING + 1e-6
     assert plan.boats[0].route.count("turn") == len(lanes) - 1
     assert plan.coverage >= 0.995
     _on_water(plan)
