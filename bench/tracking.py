@@ -457,15 +457,7 @@ def report_hard(runs: dict[str, Run]) -> bool:
             f"{_fmt(100 * o.frac_over, '.1f'):>5}% {_fmt(o.max_abs_xte_m / mx('f')):>6} "
             f"{_fmt(o.max_abs_xte_m / mx('r')):>6} {_fmt(o.max_abs_xte_m / mx('A')):>6}"
         )
-    for k in ("c", "C", "r"):
-        loop = ((runs[k].result if k in runs else None) or {}).get("loop") or {}
-        adaptive = (loop.get("effect_model") or {}).get("adaptive")
-        if adaptive:
-            learnt = {n: round(v, 3) for n, v in adaptive["parameters"].items()}
-            print(
-                f"({k}) adaptive: in use {adaptive['in_use']}, updates {adaptive['updates']}, "
-                f"parameters {json.dumps(learnt)}"
-            )
+    print_adaptive(runs, ("c", "C", "r"))
     ok = True
     e_c = ev("C")
     checks = [
@@ -514,6 +506,19 @@ async def _phase2_calibrate(
         runs["n"].evaluation = score(runs["n"].result or {}, pts)
 
 
+def print_adaptive(runs: dict[str, Run], keys: tuple[str, ...]) -> None:
+    """What the online adaptation learnt in each run, and whether it flew."""
+    for k in keys:
+        loop = ((runs[k].result if k in runs else None) or {}).get("loop") or {}
+        adaptive = (loop.get("effect_model") or {}).get("adaptive")
+        if adaptive:
+            learnt = {n: round(v, 3) for n, v in adaptive["parameters"].items()}
+            print(
+                f"({k}) adaptive: in use {adaptive['in_use']}, updates {adaptive['updates']}, "
+                f"parameters {json.dumps(learnt)}"
+            )
+
+
 def report_miscal(runs: dict[str, Run]) -> bool:
     """The issue-12 targets: miscalibrated instruments against the calibrated run (c)."""
 
@@ -522,7 +527,8 @@ def report_miscal(runs: dict[str, Run]) -> bool:
         return e.overall.max_abs_xte_m if e is not None else math.nan
 
     ok = True
-    print("\ntargets (issue 12), same seed, same run (online adaptation: not on this branch):")
+    print_adaptive(runs, ("c", "m", "n"))
+    print("\ntargets (issue 12), same seed, same run, the shipped config (online adaptation on):")
     # A run that did not finish its mission (a failsafe on a loaded machine) is no baseline.
     unfinished = [
         f"({k}) {(runs[k].result or {}).get('state')}"
