@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 from guidance import Instruments  # bench/guidance.py: the simulated MWV and VBW readings
+from hull import nav_state  # bench/hull.py: the sim as the telemetry gives it
 
 from companiond import geo
 from companiond.control.forces import ForceEstimator
@@ -63,7 +64,6 @@ from companiond.sim.autopilot import (
 )
 from companiond.sim.runner import SimOptions, build_world, truth_record
 from companiond.sim.world import World
-from companiond.state import VehicleState
 
 DT = 0.02
 TICK = 5  # 10 Hz
@@ -161,22 +161,7 @@ def fly_companiond(
     est = ForceEstimator()
     inst = Instruments(seed)
 
-    def state() -> VehicleState:
-        nav = world.nav
-        lat, lon = o.to_geodetic(nav.n, nav.e)
-        return VehicleState(
-            t=world.t,
-            lat=lat,
-            lon=lon,
-            v_north_m_s=nav.vn,
-            v_east_m_s=nav.ve,
-            heading_rad=nav.psi,
-            flight_mode=world.autopilot.mode.name,
-            armed=True,
-            position_t=world.t,
-        )
-
-    reactive = ReactiveCorrector(est, vehicle_state=state, clock=lambda: world.t)
+    reactive = ReactiveCorrector(est, vehicle_state=lambda: nav_state(world), clock=lambda: world.t)
     params = guidance or GuidanceParams()
     steer = Steering(
         mode="reactive",

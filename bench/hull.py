@@ -73,6 +73,25 @@ class FlightOverError(Exception):
     """The flight is over: ends the loop's run()."""
 
 
+def nav_state(w: World) -> VehicleState:
+    """The sim autopilot's estimate as the vehicle's telemetry would give it."""
+    nav = w.nav
+    lat, lon = w.origin.to_geodetic(nav.n, nav.e)
+    return VehicleState(
+        t=w.t,
+        lat=lat,
+        lon=lon,
+        v_north_m_s=nav.vn,
+        v_east_m_s=nav.ve,
+        heading_rad=nav.psi,
+        flight_mode=w.autopilot.mode.name,
+        armed=w.autopilot.armed,
+        position_t=w.t,
+        position_changed_t=w.t,
+        position_ok=True,
+    )
+
+
 class HullVehicle:
     """The `VehicleLink` the loop needs, on the in-process world (no MAVLink)."""
 
@@ -81,22 +100,7 @@ class HullVehicle:
 
     def snapshot(self) -> VehicleState | None:
         """The autopilot's estimate as the telemetry would give it."""
-        w = self.world
-        nav = w.nav
-        lat, lon = w.origin.to_geodetic(nav.n, nav.e)
-        return VehicleState(
-            t=w.t,
-            lat=lat,
-            lon=lon,
-            v_north_m_s=nav.vn,
-            v_east_m_s=nav.ve,
-            heading_rad=nav.psi,
-            flight_mode=w.autopilot.mode.name,
-            armed=w.autopilot.armed,
-            position_t=w.t,
-            position_changed_t=w.t,
-            position_ok=True,
-        )
+        return nav_state(self.world)
 
     @property
     def connected(self) -> bool:
