@@ -25,7 +25,7 @@ import aiomqtt
 from companiond import geo
 from companiond.evaluate import audit_setpoints
 from companiond.recorder import log_files, read_samples
-from tests.daemon.broker import REPO, Broker, Collector, collector, running_broker
+from tests.daemon.broker import MQTT_PROTOCOL, REPO, Broker, Collector, collector, running_broker
 from tests.faults.relay import PtyRelay
 from tests.support.sim import SimProcess, sim_process
 
@@ -73,6 +73,7 @@ reconnect_max_s = 1.0
 
 [mqtt]
 port = {broker_port}
+protocol = "{MQTT_PROTOCOL}"
 vehicle_id = "{VEHICLE}"
 telemetry_hz = 5
 reconnect_min_s = 0.2

@@ -32,6 +32,7 @@ from companiond.messages import (
     MissionStart,
     Result,
     parse_command,
+    peek_head_id,
     peek_id,
     resolve_mission,
 )
@@ -224,10 +225,13 @@ def test_findings_an_unknown_geometry_type_is_a_coverage_error() -> None:
                 read(data)
 
 
+LINK_LIMIT = 512  # bytes: small, so that the fuzzer reaches the too-large path
+
+
 async def _through_the_link(payloads: list[bytes], retain: bool) -> list[dict[str, Any]]:
     """Feed payloads to a link's command intake (no broker) and gather every result."""
     flight = FakeFlight()
-    link = MqttLink(MqttConfig(vehicle_id="fz", max_payload_bytes=512), flight, flight)
+    link = MqttLink(MqttConfig(vehicle_id="fz", max_payload_bytes=LINK_LIMIT), flight, flight)
     workers = [
         asyncio.create_task(link._command_worker(link._queue)),
         asyncio.create_task(link._command_worker(link._safety_queue)),
@@ -275,8 +279,19 @@ def test_the_link_answers_each_hostile_payload_exactly_once(
     # Each distinct readable id is answered once per time it was sent.
     sent: dict[object, int] = {}
     for p in payloads:
-        readable, _ = peek_id(p)
+        # A payload over the limit is never parsed: its id is read from its first 2 KiB.
+        readable, _ = peek_head_id(p) if len(p) > LINK_LIMIT else peek_id(p)
         if readable is not None:
             sent[readable] = sent.get(readable, 0) + 1
     for key, n in sent.items():
         assert by_id.get(key, 0) == n, (key, results)
+
+
+def test_findings_a_too_large_payload_is_answered_with_the_id_its_head_holds() -> None:
+    # Found by the fuzzing above: an id after the first 2 KiB of an oversized payload.
+    filler = "a" * 2100
+    head = json.dumps({"id": "early", "command": "ping", "x": filler}).encode()
+    tail = json.dumps({"command": "ping", "x": filler, "id": "late"}).encode()
+    results = asyncio.run(_through_the_link([head, tail], False))
+    assert [r["id"] for r in results] == ["early", None]
+    assert {r["error"]["code"] for r in results} == {"payload_too_large"}
