@@ -12,15 +12,18 @@ Topics under `<prefix>` = `<topic_root>/<vehicle_id>` (see `docs/interfaces.md`)
   an outage is still answered. An MQTT 5 command with a response topic gets its result
   there as well, with its correlation data.
 
-Commands run one at a time, in arrival order, through a `CommandHandler`; this module
-never touches the vehicle. A retained command is never acted on: it is answered with
-`retained_command` so that the sender learns why nothing happened (clear it by publishing
-an empty retained payload to `cmd`). With MQTT 5 the daemon subscribes with
-retain-as-published, which flags a retained publish even to a live subscriber; MQTT 3.1.1
-brokers clear that flag for live subscribers, so only the retained copy that arrives on
-(re)subscribing can be recognised. A repeated `id` (also a QoS 1 redelivery) is answered
-with the first result and executed once; the last `ID_CACHE_SIZE` ids are remembered.
-The session is clean: commands sent while the daemon was away are not run late.
+Commands run one at a time through a `CommandHandler`, in arrival order for each sender
+(`cmd/by/<sender>`; plain `cmd` is one sender) and taking turns between senders, as their
+results do: one sender's flood delays another's command or result by one of its own, not
+by its backlog. This module never touches the vehicle. A retained command is never acted
+on: it is answered with `retained_command` so that the sender learns why nothing happened
+(clear it by publishing an empty retained payload to `cmd`). With MQTT 5 the daemon
+subscribes with retain-as-published, which flags a retained publish even to a live
+subscriber; MQTT 3.1.1 brokers clear that flag for live subscribers, so only the retained
+copy that arrives on (re)subscribing can be recognised. A repeated `id` (also a QoS 1
+redelivery) is answered with the first result and executed once; the last `ID_CACHE_SIZE`
+ids are remembered. The session is clean: commands sent while the daemon was away are not
+run late.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import random
 import re
 import ssl
 import time
-from collections import Counter, OrderedDict, deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, cast
@@ -51,6 +54,7 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 from companiond import __version__
 from companiond.aio import wait_event
 from companiond.config import MqttConfig
+from companiond.fairqueue import FairQueue
 from companiond.messages import (
     SAFETY_COMMANDS,
     Command,
@@ -71,15 +75,20 @@ log = logging.getLogger(__name__)
 STOP_RECANCEL_S = 0.5
 
 ID_CACHE_SIZE = 1024
+# Commands waiting to run, taking turns by sender; one sender holds at most SENDER_RUN_SHARE
+# places, so a sender's slow commands (a start arming) leave room for another's.
 COMMAND_QUEUE_SIZE = 32
-# Results waiting for the broker. Every result is one read message (commands only come in
-# while connected), so this fills only when results pile up faster than the broker takes
-# them; past it the oldest is dropped, counted and logged as an error.
+SENDER_RUN_SHARE = 8
+# Results waiting for the broker, taking turns by sender. Every result is one read message
+# (commands only come in while connected), so this fills only when results pile up faster
+# than the broker takes them; past it the oldest of the sender with the most waiting is
+# dropped, counted and logged as an error.
 OUTBOX_SIZE = 8192
 # Ordinary commands waiting to be read past this many are answered `busy` unparsed (the
-# id read from the head); safety commands are read first whatever the backlog. Only a
-# sender (topic) with SENDER_SHED or more of them waiting is shed: one sender's flood does
-# not get another's few commands answered `busy`.
+# id read from the head); safety commands are read first whatever the backlog, the others
+# in turns by sender (topic). Only a sender with SENDER_SHED or more of them waiting is
+# shed: one sender's flood neither gets another's few commands answered `busy` nor delays
+# them by more than one of its messages.
 INBOX_SHED = 1024
 SENDER_SHED = 64
 # Results awaiting their PUBACK at once (paho keeps 20 in flight and queues the rest).
@@ -100,47 +109,73 @@ _SAFETY_HEAD = re.compile(rb'"command"\s*:\s*"(?:mission\.abort|mission\.pause|h
 
 
 class _Inbox(asyncio.Queue[aiomqtt.Message]):
-    """aiomqtt's incoming queue: unbounded (a full one discards), safety commands first."""
+    """aiomqtt's incoming queue: unbounded (a full one discards), safety commands first.
+
+    Ordinary messages take turns by topic (by sender): one sender's backlog delays another's
+    next command by one message of each sender waiting, not by the whole backlog.
+    """
 
     def _init(self, maxsize: int) -> None:
-        self._queue: deque[aiomqtt.Message] = deque()
+        self._fair: FairQueue[str, aiomqtt.Message] = FairQueue()
         self._urgent: deque[aiomqtt.Message] = deque()
-        self._by_topic: Counter[str] = Counter()  # ordinary messages waiting, per topic
 
     def _put(self, item: aiomqtt.Message) -> None:
         payload = item.payload
         if isinstance(payload, bytes | bytearray) and _SAFETY_HEAD.search(payload[:4096]):
             self._urgent.append(item)
         else:
-            self._queue.append(item)
-            self._by_topic[item.topic.value] += 1
+            self._fair.push(item.topic.value, item)
 
     def _get(self) -> aiomqtt.Message:
         if self._urgent:
             return self._urgent.popleft()
-        item = self._queue.popleft()
-        key = item.topic.value
-        self._by_topic[key] -= 1
-        if self._by_topic[key] <= 0:
-            del self._by_topic[key]
-        return item
+        return self._fair.pop()
 
     def waiting_from(self, topic: str) -> int:
         """Ordinary messages waiting that came on `topic` (one sender's backlog)."""
-        return self._by_topic.get(topic, 0)
+        return self._fair.waiting(topic)
 
     def qsize(self) -> int:
         """Messages waiting, both kinds."""
-        return len(self._queue) + len(self._urgent)
+        return len(self._fair) + len(self._urgent)
 
     def empty(self) -> bool:
         """True when nothing waits."""
-        return not self._queue and not self._urgent
+        return not self._fair and not self._urgent
 
     @property
     def ordinary_waiting(self) -> int:
         """Ordinary messages waiting behind the safety ones."""
-        return len(self._queue)
+        return len(self._fair)
+
+
+# A command waiting to run: the command, its future, its sender.
+_Work = tuple[Command, "asyncio.Future[Result]", str]
+
+
+class _RunQueue(asyncio.Queue[_Work]):
+    """Commands waiting to run (at most `maxsize`), taking turns by sender."""
+
+    def _init(self, maxsize: int) -> None:
+        self._fair: FairQueue[str, _Work] = FairQueue()
+
+    def _put(self, item: _Work) -> None:
+        self._fair.push(item[2], item)
+
+    def _get(self) -> _Work:
+        return self._fair.pop()
+
+    def qsize(self) -> int:
+        """Commands waiting."""
+        return len(self._fair)
+
+    def empty(self) -> bool:
+        """True when nothing waits."""
+        return not self._fair
+
+    def waiting_from(self, sender: str) -> int:
+        """Commands of `sender` waiting to run."""
+        return self._fair.waiting(sender)
 
 
 class _Client(aiomqtt.Client):
@@ -310,6 +345,7 @@ class _Reply:
     result: Result
     response_topic: str | None = None
     correlation: bytes | None = None
+    sender: str = ""  # whose command: results take turns by sender
     sent_main: bool = False
     # The connection whose client took the main publish (paho sends and retries it there
     # even when our wait for its PUBACK is cancelled): never published twice on one.
@@ -342,20 +378,17 @@ class MqttLink:
         self._provider = provider
         self._client_id = client_id or default_client_id(cfg)
         self._v5 = cfg.protocol == "5"
-        self._queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]] = asyncio.Queue(
-            COMMAND_QUEUE_SIZE
-        )
+        self._queue = _RunQueue(COMMAND_QUEUE_SIZE)
         # abort, pause and hold: never behind a start still arming.
-        self._safety_queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]] = asyncio.Queue(
-            COMMAND_QUEUE_SIZE
-        )
+        self._safety_queue: asyncio.Queue[_Work] = asyncio.Queue(COMMAND_QUEUE_SIZE)
         self._seen: OrderedDict[str, _Seen] = OrderedDict()
         self._admission = _Admission(cfg)
         self._denied_publish: str | None = None
         self._denied_subscribe: str | None = None
         self._inbox: _Inbox | None = None
         self._background: set[asyncio.Task[None]] = set()
-        self._outbox: deque[_Reply] = deque()
+        # Results waiting to be published, taking turns by sender like the commands.
+        self._outbox: FairQueue[str, _Reply] = FairQueue()
         self._inflight: dict[int, _Reply] = {}
         self._seq = 0
         self._outbox_event = asyncio.Event()
@@ -597,13 +630,13 @@ class MqttLink:
         for seq in sorted(self._inflight, reverse=True):
             reply = self._inflight.pop(seq)
             if reply.queued_on is not client or reply.response_topic is not None:
-                self._outbox.appendleft(reply)
+                self._outbox.push_front(reply.sender, reply)
         window = asyncio.Semaphore(1)
         try:
             async with asyncio.timeout(budget_s):
                 while self._outbox:
                     await window.acquire()
-                    reply = self._outbox.popleft()
+                    reply = self._outbox.pop()
                     self._seq += 1
                     self._inflight[self._seq] = reply
                     await self._send_reply(client, self._seq, reply, window)
@@ -652,6 +685,7 @@ class MqttLink:
                 "(mqtt.max_payload_bytes)" + truncated_note(cut),
                 reply_topic,
                 correlation,
+                sender=sender,
             )
             return
         if retain:
@@ -668,6 +702,7 @@ class MqttLink:
                 f"{self.topics.cmd}",
                 reply_topic,
                 correlation,
+                sender=sender,
             )
             return
         inbox = self._inbox
@@ -687,6 +722,7 @@ class MqttLink:
                 "shortly" + truncated_note(cut),
                 reply_topic,
                 correlation,
+                sender=sender,
             )
             return
         try:
@@ -695,7 +731,7 @@ class MqttLink:
             cmd_id, cut = peek_id(payload)
             log.warning("refused command %r: %s", cmd_id, exc)
             message = exc.message + truncated_note(cut)
-            self._reject(cmd_id, exc.code, message, reply_topic, correlation)
+            self._reject(cmd_id, exc.code, message, reply_topic, correlation, sender=sender)
             return
         digest = hashlib.blake2b(payload, digest_size=16).digest()
         seen = self._seen.get(command.id)
@@ -710,7 +746,7 @@ class MqttLink:
                 )
             else:
                 log.info("duplicate command id %r: answering again, not running it", command.id)
-            self._answer_when_done(seen.future, reply_topic, correlation)
+            self._answer_when_done(seen.future, reply_topic, correlation, sender)
             return
         loop = asyncio.get_running_loop()
         safety = command.command in SAFETY_COMMANDS
@@ -733,21 +769,28 @@ class MqttLink:
                 why + "; try again shortly",
                 reply_topic,
                 correlation,
+                sender=sender,
             )
             return
         future: asyncio.Future[Result] = loop.create_future()
         queue = self._safety_queue if safety else self._queue
-        try:
-            queue.put_nowait((command, future))
-        except asyncio.QueueFull:
+        queued = 0 if safety else self._queue.waiting_from(sender)
+        if queue.full() or queued >= SENDER_RUN_SHARE:
             self._reject(
                 command.id,
                 ErrorCode.BUSY,
-                f"{COMMAND_QUEUE_SIZE} commands are already waiting; try again shortly",
+                (
+                    f"{queued} commands of this sender are already waiting to run (at most "
+                    f"{SENDER_RUN_SHARE} of {COMMAND_QUEUE_SIZE}); try again shortly"
+                    if queued >= SENDER_RUN_SHARE
+                    else f"{COMMAND_QUEUE_SIZE} commands are already waiting; try again shortly"
+                ),
                 reply_topic,
                 correlation,
+                sender=sender,
             )
             return
+        queue.put_nowait((command, future, sender))
         self.stats.commands += 1
         self._seen[command.id] = _Seen(digest, future)
         while len(self._seen) > ID_CACHE_SIZE:
@@ -756,7 +799,7 @@ class MqttLink:
             if not oldest.future.done():  # pragma: no cover
                 oldest.future.cancel()
         log.info("command %s %r queued", command.command, command.id)
-        self._answer_when_done(future, reply_topic, correlation)
+        self._answer_when_done(future, reply_topic, correlation, sender)
 
     def _reject(
         self,
@@ -765,32 +808,49 @@ class MqttLink:
         message: str,
         reply_topic: str | None,
         correlation: bytes | None,
+        *,
+        sender: str = "",
     ) -> None:
         self.stats.rejected += 1
-        self._send(Result.failure(cmd_id, code, message), reply_topic, correlation)
+        self._send(Result.failure(cmd_id, code, message), reply_topic, correlation, sender)
 
     def _answer_when_done(
-        self, future: asyncio.Future[Result], reply_topic: str | None, correlation: bytes | None
+        self,
+        future: asyncio.Future[Result],
+        reply_topic: str | None,
+        correlation: bytes | None,
+        sender: str = "",
     ) -> None:
         def done(f: asyncio.Future[Result]) -> None:
             if not f.cancelled():
-                self._send(f.result(), reply_topic, correlation)
+                self._send(f.result(), reply_topic, correlation, sender)
 
         future.add_done_callback(done)
 
-    def _send(self, result: Result, reply_topic: str | None, correlation: bytes | None) -> None:
+    def _send(
+        self,
+        result: Result,
+        reply_topic: str | None,
+        correlation: bytes | None,
+        sender: str = "",
+    ) -> None:
         if len(self._outbox) >= OUTBOX_SIZE:
-            dropped = self._outbox.popleft()
+            # The sender with the most results waiting loses its oldest: it is the one
+            # over its share, and another sender's few results are never dropped for it.
+            hog = self._outbox.largest()
+            dropped = self._outbox.pop_from(hog) if hog is not None else None
             self.stats.results_dropped += 1
-            log.error("result outbox full: dropped the result of %r", dropped.result.id)
-        self._outbox.append(_Reply(result, reply_topic, correlation))
+            log.error(
+                "result outbox full: dropped the result of %r (sender %r)",
+                dropped.result.id if dropped is not None else None,
+                hog,
+            )
+        self._outbox.push(sender, _Reply(result, reply_topic, correlation, sender=sender))
         self._outbox_event.set()
 
-    async def _command_worker(
-        self, queue: asyncio.Queue[tuple[Command, asyncio.Future[Result]]]
-    ) -> None:
+    async def _command_worker(self, queue: asyncio.Queue[_Work]) -> None:
         while True:
-            command, future = await queue.get()
+            command, future, _ = await queue.get()
             # Its own task, so that a safety command can pre-empt it (cancel it) without
             # touching this worker.
             work = asyncio.create_task(
@@ -852,7 +912,8 @@ class MqttLink:
     async def _result_sender(self, client: aiomqtt.Client) -> None:
         # Results sent before a connection dropped without their PUBACK go out again first.
         for seq in sorted(self._inflight, reverse=True):
-            self._outbox.appendleft(self._inflight.pop(seq))
+            reply = self._inflight.pop(seq)
+            self._outbox.push_front(reply.sender, reply)
         # Up to RESULT_WINDOW results await their PUBACK at once: one at a time, a round
         # trip each, falls behind a flood of commands answered at once.
         window = asyncio.Semaphore(RESULT_WINDOW)
@@ -865,7 +926,7 @@ class MqttLink:
                     if not self._outbox:
                         window.release()
                         break
-                    reply = self._outbox.popleft()
+                    reply = self._outbox.pop()
                     self._seq += 1
                     self._inflight[self._seq] = reply
                     tg.create_task(self._send_reply(client, self._seq, reply, window))

@@ -1,10 +1,19 @@
-"""A command flood from a process of its own.
+"""A command flood, and another sender beside it, each from a process of its own.
 
 `python -m tests.daemon.flooder PORT PREFIX RATE SECONDS`
 
 Publishes `ping` commands at QoS 0 at RATE a second for SECONDS, collects the results on
 `<prefix>/cmd/result` and prints one JSON line: how many were sent, how many ids got one
 result, two or more, or none, and the error codes seen.
+
+`python -m tests.daemon.flooder operator PORT PREFIX COUNT EVERY_S`
+
+Another sender: COUNT `ping`s at QoS 1 on `<prefix>/cmd/by/operator`, one every EVERY_S
+seconds, each timed from before its publish to its result (taken on arrival, in paho's
+network thread: a process of its own, so a swamped event loop elsewhere adds nothing). With
+MQTT 5 it asks for its results on the response topic `<prefix>/cmd/result/operator` and
+subscribes to that alone, as an operator's client should during another's flood.
+Prints one JSON line: the latencies in seconds (null: no result within 30 s) and the codes.
 """
 
 from __future__ import annotations
@@ -14,15 +23,85 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 
 from paho.mqtt import client as paho
 from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 
 from tests.daemon.broker import EMBEDDED
 
 
+def _client(port: int, results: str, on_message: Callable[[paho.MQTTMessage], None]) -> paho.Client:
+    """A connected client subscribed to `results`, its network thread running."""
+    subscribed = threading.Event()
+    # The embedded broker (no mosquitto here) speaks MQTT 3.1.1 only: an MQTT 5 client is
+    # refused and the flood would never arrive.
+    protocol = paho.MQTTv311 if EMBEDDED else paho.MQTTv5
+    client = paho.Client(CallbackAPIVersion.VERSION2, protocol=protocol)
+    client.on_message = lambda _c, _u, msg: on_message(msg)
+    client.on_subscribe = lambda *_a: subscribed.set()
+    client.max_queued_messages_set(0)
+    client.connect("127.0.0.1", port)
+    client.loop_start()
+    client.subscribe(results, qos=1)
+    subscribed.wait(10)
+    return client
+
+
+def operator(port: int, prefix: str, count: int, every_s: float) -> None:
+    """A few pings from another sender, each timed to its result; report."""
+    sent: dict[str, float] = {}
+    took: dict[str, float] = {}
+    codes: Counter[str] = Counter()
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def on_message(msg: paho.MQTTMessage) -> None:
+        if b'"op-' not in msg.payload:  # the flood's results: not ours, skip them cheaply
+            return
+        now = time.monotonic()
+        body = json.loads(msg.payload)
+        with lock:
+            cid = str(body.get("id"))
+            if cid in sent and cid not in took:
+                took[cid] = now - sent[cid]
+                codes["ok" if body.get("ok") else body["error"]["code"]] += 1
+                if len(took) == count:
+                    done.set()
+
+    # With MQTT 5 the answer comes on a response topic of its own, which carries no one
+    # else's results; on MQTT 3.1.1 it is read out of everyone's on `cmd/result`.
+    results = f"{prefix}/cmd/result" if EMBEDDED else f"{prefix}/cmd/result/operator"
+    props = None
+    if not EMBEDDED:
+        props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
+        props.ResponseTopic = results
+    client = _client(port, results, on_message)
+    start = time.monotonic()
+    for i in range(count):
+        pause = start + i * every_s - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+        cid = f"op-{i}"
+        with lock:
+            sent[cid] = time.monotonic()
+        body = json.dumps({"id": cid, "command": "ping"})
+        client.publish(f"{prefix}/cmd/by/operator", body, qos=1, properties=props)
+    done.wait(30.0)
+    client.loop_stop()
+    client.disconnect()
+    with lock:
+        latencies = [took.get(f"op-{i}") for i in range(count)]
+    print(json.dumps({"latencies_s": latencies, "codes": dict(codes)}), flush=True)
+
+
 def main() -> None:
-    """Flood, wait for the results, report."""
+    """Flood, wait for the results, report (or, with `operator`, be the other sender)."""
+    if sys.argv[1] == "operator":
+        operator(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]), float(sys.argv[5]))
+        return
     port, prefix, rate, seconds = (
         int(sys.argv[1]),
         sys.argv[2],
@@ -32,25 +111,14 @@ def main() -> None:
     counts: Counter[str] = Counter()
     codes: Counter[str] = Counter()
     lock = threading.Lock()
-    subscribed = threading.Event()
 
-    def on_message(_c: paho.Client, _u: object, msg: paho.MQTTMessage) -> None:
+    def on_message(msg: paho.MQTTMessage) -> None:
         body = json.loads(msg.payload)
         with lock:
             counts[str(body.get("id"))] += 1
             codes["ok" if body.get("ok") else body["error"]["code"]] += 1
 
-    # The embedded broker (no mosquitto here) speaks MQTT 3.1.1 only: an MQTT 5 client is
-    # refused and the flood would never arrive.
-    protocol = paho.MQTTv311 if EMBEDDED else paho.MQTTv5
-    client = paho.Client(CallbackAPIVersion.VERSION2, protocol=protocol)
-    client.on_message = on_message
-    client.on_subscribe = lambda *_a: subscribed.set()
-    client.max_queued_messages_set(0)
-    client.connect("127.0.0.1", port)
-    client.loop_start()
-    client.subscribe(f"{prefix}/cmd/result", qos=1)
-    subscribed.wait(10)
+    client = _client(port, f"{prefix}/cmd/result", on_message)
     total = int(rate * seconds)
     start = time.monotonic()
     for i in range(total):

@@ -15,7 +15,7 @@ import pytest
 
 from companiond.config import MqttConfig
 from companiond.mqtt import SENDER_BUCKETS, Topics, _Admission, _Inbox, _TokenBucket
-from tests.daemon.broker import REPO, Broker, collector
+from tests.daemon.broker import EMBEDDED, REPO, Broker, collector
 from tests.daemon.conftest import serve
 
 P = "companiond/t1"
@@ -118,7 +118,95 @@ def test_inbox_serves_safety_commands_first_and_never_fills() -> None:
     ]
 
 
-async def test_a_flood_loses_no_command_and_the_abort_goes_through(broker: Broker) -> None:
+def test_inbox_takes_turns_between_senders_behind_the_safety_lane() -> None:
+    # main's inbox was one FIFO: the operator's ping came out after all 5 000 of the flood.
+    inbox = _Inbox()
+    flood, operator = f"{P}/cmd", f"{P}/cmd/by/operator"
+    for i in range(5000):
+        inbox.put_nowait(_message(b'{"id": "p%d", "command": "ping"}' % i, flood))
+    inbox.put_nowait(_message(b'{"id": "o1", "command": "ping"}', operator))
+    inbox.put_nowait(_message(b'{"id": "o2", "command": "ping"}', operator))
+    inbox.put_nowait(_message(b'{"id": "a", "command": "mission.abort"}', flood))
+    got = [inbox.get_nowait() for _ in range(5)]
+    assert [json.loads(_as(m.payload))["id"] for m in got] == ["a", "p0", "o1", "p1", "o2"]
+    assert (inbox.waiting_from(flood), inbox.waiting_from(operator)) == (4998, 0)
+
+
+def _link(**cfg: Any) -> Any:
+    from companiond.mqtt import MqttLink
+    from tests.daemon.fakes import FakeFlight
+
+    flight = FakeFlight()
+    return MqttLink(MqttConfig(vehicle_id="t1", **cfg), flight, flight)
+
+
+def _ids(replies: Any) -> list[str | None]:
+    return [r.result.id for r in replies]
+
+
+async def test_commands_wait_to_run_in_turns_and_one_sender_holds_a_share() -> None:
+    from companiond.mqtt import COMMAND_QUEUE_SIZE, SENDER_RUN_SHARE
+
+    link = _link(command_rate_hz=1000.0, command_burst=1000, command_total_rate_hz=2000.0,
+                 command_total_burst=2000)  # fmt: skip
+    for i in range(SENDER_RUN_SHARE + 2):  # no worker runs: they all wait
+        link._on_command(b'{"id": "f%d", "command": "ping"}' % i, False, None, "flood")
+    link._on_command(b'{"id": "o1", "command": "ping"}', False, None, "operator")
+    assert link._queue.qsize() == SENDER_RUN_SHARE + 1
+    refused = list(link._outbox)
+    assert _ids(refused) == [f"f{SENDER_RUN_SHARE}", f"f{SENDER_RUN_SHARE + 1}"]
+    error = refused[0].result.error
+    assert error is not None
+    assert error.code == "busy"
+    assert f"at most {SENDER_RUN_SHARE} of {COMMAND_QUEUE_SIZE}" in error.message
+    # The operator's command runs second, not behind the flood's share.
+    order = [link._queue.get_nowait()[0].id for _ in range(3)]
+    assert order == ["f0", "o1", "f1"]
+    # Senders together still fill the queue, and then everyone is told.
+    link = _link(command_rate_hz=1000.0, command_burst=1000, command_total_rate_hz=2000.0,
+                 command_total_burst=2000)  # fmt: skip
+    for i in range(COMMAND_QUEUE_SIZE + 1):
+        link._on_command(b'{"id": "s%d", "command": "ping"}' % i, False, None, f"s{i}")
+    full = list(link._outbox)[-1].result.error
+    assert full is not None
+    assert f"{COMMAND_QUEUE_SIZE} commands are already waiting" in full.message
+
+
+def test_results_go_out_in_turns_and_a_full_outbox_drops_the_largest_senders() -> None:
+    from companiond.messages import Result
+    from companiond.mqtt import OUTBOX_SIZE
+
+    link = _link()
+    for i in range(OUTBOX_SIZE - 1):
+        link._send(Result.failure(f"f{i}", "busy", "flood"), None, None, "flood")
+    link._send(Result.success("o1", "ping"), None, None, "operator")
+    assert link.stats.results_dropped == 0
+    # Full: the next result of anyone costs the flood its oldest, never the operator's.
+    link._send(Result.success("o2", "ping"), None, None, "operator")
+    link._send(Result.failure("f-last", "busy", "flood"), None, None, "flood")
+    assert link.stats.results_dropped == 2
+    assert len(link._outbox) == OUTBOX_SIZE
+    out = [link._outbox.pop().result.id for _ in range(5)]
+    assert out == ["f2", "o1", "f3", "o2", "f4"]
+
+
+# A flood faster than the link answers, so that a backlog builds (main's FIFO inbox made
+# another sender's ping wait 2.7-4.8 s behind it here, growing with the flood). The embedded
+# broker carries less: past about 2 000 a second it, not the link, is what falls behind.
+OVERLOAD_RATE = 2000.0 if EMBEDDED else 3000.0
+OVERLOAD_S = 4.0
+# Another sender's result, each, during the flood: measured 0.04-1.1 s here, loaded.
+OPERATOR_BOUND_S = 2.0
+
+
+@pytest.mark.parametrize(
+    ("rate", "seconds"),
+    [(FLOOD_RATE, FLOOD_S), (OVERLOAD_RATE, OVERLOAD_S)],
+    ids=["issue-1000-per-s", "overload"],
+)
+async def test_a_flood_loses_no_command_and_the_abort_goes_through(
+    broker: Broker, rate: float, seconds: float, caplog: pytest.LogCaptureFixture
+) -> None:
     async with (
         serve(broker.port, telemetry_hz=10.0) as served,
         collector(broker.port, [f"{P}/cmd/result", f"{P}/telemetry"]) as sub,
@@ -130,11 +218,19 @@ async def test_a_flood_loses_no_command_and_the_abort_goes_through(broker: Broke
         assert served.flight.mission_state == "running"
         flood = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "tests.daemon.flooder", str(broker.port), P,
-            str(FLOOD_RATE), str(FLOOD_S), cwd=REPO, stdout=asyncio.subprocess.PIPE,
+            str(rate), str(seconds), cwd=REPO, stdout=asyncio.subprocess.PIPE,
         )  # fmt: skip
+        operator = None
         try:
+            # Another sender (cmd/by/operator, a process of its own): 4 pings from a quarter
+            # of the way through the flood, one every eighth of it.
+            await asyncio.sleep(seconds / 4)
+            operator = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "tests.daemon.flooder", "operator", str(broker.port), P,
+                "4", str(seconds / 8), cwd=REPO, stdout=asyncio.subprocess.PIPE,
+            )  # fmt: skip
             # Into the thick of it: half way through the flood.
-            await asyncio.sleep(FLOOD_S / 2)
+            await asyncio.sleep(seconds / 4)
             telemetry_before = len(sub.on(f"{P}/telemetry"))
             t_before = time.monotonic()
             abort = {"id": "abort-1", "command": "mission.abort"}
@@ -146,28 +242,37 @@ async def test_a_flood_loses_no_command_and_the_abort_goes_through(broker: Broke
                     await asyncio.sleep(0.005)
             took_s = time.monotonic() - sent
             out, _ = await asyncio.wait_for(flood.communicate(), 60)
+            op_out, _ = await asyncio.wait_for(operator.communicate(), 60)
         finally:
-            if flood.returncode is None:
-                flood.kill()
-                await flood.wait()
+            for proc in (flood, operator):
+                if proc is not None and proc.returncode is None:
+                    proc.kill()
+                    await proc.wait()
         t_after = time.monotonic()
         telemetry_during = len(sub.on(f"{P}/telemetry")) - telemetry_before
         report = json.loads(out)
-        print("flood:", report, f"abort took {took_s * 1000:.0f} ms")
+        op_report = json.loads(op_out)
+        print("flood:", report, f"abort took {took_s * 1000:.0f} ms; operator:", op_report)
         assert took_s < 1.0, f"the abort took {took_s:.2f} s to reach the handler"
         assert served.flight.mission_state == "aborted"
         await sub.wait_for(f"{P}/cmd/result", where=lambda m: _json(m)["id"] == "abort-1")
         # Exactly one result for every command of the flood, most of them refused at once.
-        assert report["once"] == report["sent"] == int(FLOOD_RATE * FLOOD_S), report
+        assert report["once"] == report["sent"] == int(rate * seconds), report
         assert report["twice_or_more"] == 0
         assert report["none"] == 0
         assert set(report["codes"]) <= {"ok", "rate_limited", "busy"}
         assert report["codes"].get("rate_limited", 0) > 0
         stats = served.link.stats
         assert stats.results_dropped == 0
+        # The other sender was neither refused nor kept waiting behind the flood.
+        assert op_report["codes"] == {"ok": 4}, op_report
+        worst = max(op_report["latencies_s"])
+        assert worst < OPERATOR_BOUND_S, f"another sender's ping took {worst:.2f} s"
         # The loop kept its rate: telemetry (10 Hz) went on through the flood.
-        rate = telemetry_during / (t_after - t_before)
-        assert rate >= 7.0, f"telemetry at {rate:.1f} Hz during the flood, configured 10"
+        rate_hz = telemetry_during / (t_after - t_before)
+        assert rate_hz >= 7.0, f"telemetry at {rate_hz:.1f} Hz during the flood, configured 10"
+        # No message was discarded before the link saw it (aiomqtt's own queue, when bounded).
+        assert "Message queue is full" not in caplog.text
 
 
 @pytest.mark.parametrize("n", [3])
@@ -241,20 +346,17 @@ async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender()
     first = inbox.get_nowait()
     link._on_command(_as(first.payload), False, None, "flooder", flood)
     assert link.stats.shed == 1
-    assert link._outbox[-1].result.error is not None
-    assert link._outbox[-1].result.error.code == "busy"
-    assert "on companiond/t1/cmd/by/flooder" in link._outbox[-1].result.error.message
-    # The operator's one command, read behind the backlog, is not shed.
-    while inbox.qsize() > 1:
-        inbox.get_nowait()
-    assert inbox.ordinary_waiting == 1
-    for i in range(INBOX_SHED + 100):  # the flood goes on behind it
-        inbox.put_nowait(_message(b'{"id": "g%d", "command": "ping"}' % i, flood))
+    busy = list(link._outbox)[-1].result.error
+    assert busy is not None
+    assert busy.code == "busy"
+    assert "on companiond/t1/cmd/by/flooder" in busy.message
+    # The operator's one command is read next (not behind the backlog), and is not shed.
     mine = inbox.get_nowait()
     assert mine.topic.value == operator
     link._on_command(_as(mine.payload), False, None, "operator", operator)
     assert link.stats.shed == 1
     assert link.stats.commands == 1
+    assert inbox.waiting_from(flood) == INBOX_SHED + 99
 
 
 def _as(payload: Any) -> bytes:
