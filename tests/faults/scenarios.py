@@ -432,27 +432,25 @@ async def cpu_burn(r: Rig, seconds: float = 10.0, burners: int = 2) -> Row:
 
 
 async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> Row:
-    """`rate` pings a second for `seconds` from one client; an abort from another midway."""
+    """`rate` pings a second for `seconds` from one client; an abort from another midway.
+
+    A third sender (`cmd/by/operator`, a process of its own, its results on its own response
+    topic) pings 4 times from a quarter of the way through, one every eighth of the flood.
+    """
     await ensure_flying(r)
     w = Window(r)
     flood = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "tests.daemon.flooder", str(r.broker.port), P, str(rate),
         str(seconds), cwd=REPO, stdout=asyncio.subprocess.PIPE,
     )  # fmt: skip
-    operator: dict[str, Any] = {}
+    operator = None
     try:
         await asyncio.sleep(seconds / 4)
         # Another sender, named by its topic: neither rate limited nor shed for the flood.
-        t_op = time.monotonic()
-        ping = {"id": r.next_id("operator-ping"), "command": "ping"}
-        asking = asyncio.create_task(r.command(ping, 60, topic=f"{P}/cmd/by/operator", alone=True))
-        asking.add_done_callback(
-            lambda t: (
-                operator.update(t.result(), s=time.monotonic() - t_op)
-                if not t.cancelled() and t.exception() is None
-                else None
-            )
-        )
+        operator = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "tests.daemon.flooder", "operator", str(r.broker.port), P,
+            "4", str(seconds / 8), cwd=REPO, stdout=asyncio.subprocess.PIPE,
+        )  # fmt: skip
         await asyncio.sleep(seconds / 4)
         flying_during = (await r.sim.status())["mode"] == "OFFBOARD"
         abort = {"id": r.next_id("flood-abort"), "command": "mission.abort"}
@@ -461,22 +459,24 @@ async def command_flood(r: Rig, rate: float = 1000.0, seconds: float = 10.0) -> 
         await r.wait_mode("HOLD", 10)
         took = time.monotonic() - sent
         out, _ = await asyncio.wait_for(flood.communicate(), 90)
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(asking, 30)
+        op_out, _ = await asyncio.wait_for(operator.communicate(), 60)
     finally:
-        if flood.returncode is None:
-            flood.kill()
-            await flood.wait()
+        for proc in (flood, operator):
+            if proc is not None and proc.returncode is None:
+                proc.kill()
+                await proc.wait()
     report = json.loads(out)
+    op = json.loads(op_out)
     once = report["once"] == report["sent"] and report["twice_or_more"] == 0
+    answered = op["codes"] == {"ok": 4}
+    worst = max((x for x in op["latencies_s"] if x is not None), default=float("nan"))
     held = (await r.sim.status())["mode"] == "HOLD"
     return await _row(
         f"command flood {rate:g}/s x {seconds:g} s", w, report["sent"],
-        flying_during and held, once and report["none"] == 0 and operator.get("ok") is True,
-        took,
+        flying_during and held, once and report["none"] == 0 and answered, took,
         f"{report['once']}/{report['sent']} answered once, {report['none']} unanswered, "
-        f"codes {dict(report['codes'])}; abort to HOLD {took:.2f} s; another sender's ping "
-        + (f"ok in {operator['s']:.2f} s" if operator.get("ok") else f"NOT ok: {operator}"),
+        f"codes {dict(report['codes'])}; abort to HOLD {took:.2f} s; another sender's "
+        + (f"4 pings ok, worst in {worst:.2f} s" if answered else f"pings NOT ok: {op}"),
     )  # fmt: skip
 
 
