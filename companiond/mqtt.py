@@ -91,6 +91,12 @@ OUTBOX_SIZE = 8192
 # them by more than one of its messages.
 INBOX_SHED = 1024
 SENDER_SHED = 64
+# What the ordinary messages waiting to be read may hold (their payloads, and about
+# MESSAGE_OVERHEAD each for the rest): past it the oldest message of the sender with the
+# most waiting is answered `busy` unread, so that no flood (of large commands, or faster
+# than they are read) can take the memory; the safety lane is not counted.
+INBOX_MAX_BYTES = 16 * 1024 * 1024
+MESSAGE_OVERHEAD = 512
 # Results awaiting their PUBACK at once (paho keeps 20 in flight and queues the rest).
 RESULT_WINDOW = 64
 # paho's own outgoing queue; a bound here keeps a stalled socket from eating memory.
@@ -108,28 +114,55 @@ COMMAND_TIMEOUT_S = 60.0
 _SAFETY_HEAD = re.compile(rb'"command"\s*:\s*"(?:mission\.abort|mission\.pause|hold)"')
 
 
+def _size(msg: aiomqtt.Message) -> int:
+    payload = msg.payload
+    return MESSAGE_OVERHEAD + (len(payload) if isinstance(payload, bytes | bytearray) else 0)
+
+
 class _Inbox(asyncio.Queue[aiomqtt.Message]):
-    """aiomqtt's incoming queue: unbounded (a full one discards), safety commands first.
+    """aiomqtt's incoming queue: never full (a full one discards), safety commands first.
 
     Ordinary messages take turns by topic (by sender): one sender's backlog delays another's
-    next command by one message of each sender waiting, not by the whole backlog.
+    next command by one message of each sender waiting, not by the whole backlog. Past
+    `max_bytes` waiting, the oldest of the sender with the most waiting goes to `on_evict`
+    (which answers it `busy`) instead of being kept.
     """
+
+    max_bytes = INBOX_MAX_BYTES
+    on_evict: Callable[[aiomqtt.Message], None] | None = None
 
     def _init(self, maxsize: int) -> None:
         self._fair: FairQueue[str, aiomqtt.Message] = FairQueue()
         self._urgent: deque[aiomqtt.Message] = deque()
+        self._bytes = 0  # what the ordinary messages waiting hold
 
     def _put(self, item: aiomqtt.Message) -> None:
         payload = item.payload
         if isinstance(payload, bytes | bytearray) and _SAFETY_HEAD.search(payload[:4096]):
             self._urgent.append(item)
-        else:
-            self._fair.push(item.topic.value, item)
+            return
+        self._fair.push(item.topic.value, item)
+        self._bytes += _size(item)
+        while self._bytes > self.max_bytes:
+            hog = self._fair.largest()
+            if hog is None:  # pragma: no cover (the item just pushed is there)
+                break
+            victim = self._fair.pop_from(hog)
+            self._bytes -= _size(victim)
+            if self.on_evict is not None:
+                self.on_evict(victim)
 
     def _get(self) -> aiomqtt.Message:
         if self._urgent:
             return self._urgent.popleft()
-        return self._fair.pop()
+        item = self._fair.pop()
+        self._bytes -= _size(item)
+        return item
+
+    @property
+    def ordinary_bytes(self) -> int:
+        """What the ordinary messages waiting hold (payloads and MESSAGE_OVERHEAD each)."""
+        return self._bytes
 
     def waiting_from(self, topic: str) -> int:
         """Ordinary messages waiting that came on `topic` (one sender's backlog)."""
@@ -505,7 +538,27 @@ class MqttLink:
 
     def _new_inbox(self, maxsize: int = 0) -> _Inbox:
         self._inbox = _Inbox()
+        self._inbox.on_evict = self._evicted
         return self._inbox
+
+    def _evicted(self, msg: aiomqtt.Message) -> None:
+        """Answer `busy` a message the full inbox let go unread (the largest sender's oldest)."""
+        payload = _as_bytes(msg.payload)
+        sender = self.topics.sender(msg.topic.value)
+        if sender is None or not payload:  # not a command, or a retained one cleared
+            return
+        self.stats.shed += 1
+        cmd_id, cut = peek_head_id(payload)
+        reply_topic, correlation = _reply_to(msg.properties, self.topics.result)
+        self._reject(
+            cmd_id,
+            ErrorCode.BUSY,
+            f"more than {INBOX_MAX_BYTES // (1024 * 1024)} MiB of commands are waiting to be "
+            f"read, most of them on {msg.topic.value}; try again shortly" + truncated_note(cut),
+            reply_topic,
+            correlation,
+            sender=sender,
+        )
 
     async def _connection_loop(self) -> None:
         delay = self.cfg.reconnect_min_s

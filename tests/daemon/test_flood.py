@@ -132,6 +132,47 @@ def test_inbox_takes_turns_between_senders_behind_the_safety_lane() -> None:
     assert (inbox.waiting_from(flood), inbox.waiting_from(operator)) == (4998, 0)
 
 
+def test_a_full_inbox_lets_the_largest_senders_oldest_go_and_keeps_the_others() -> None:
+    from companiond.mqtt import MESSAGE_OVERHEAD
+
+    inbox = _Inbox()
+    inbox.max_bytes = 10 * (MESSAGE_OVERHEAD + 100)  # room for ten 100-byte messages
+    evicted: list[aiomqtt.Message] = []
+    inbox.on_evict = evicted.append
+    flood, operator = f"{P}/cmd", f"{P}/cmd/by/operator"
+    body = b'{"id": "%s", "command": "ping", "pad": "%s"}'
+
+    def msg(cid: str, topic: str) -> aiomqtt.Message:
+        head = body % (cid.encode(), b"")
+        return _message(body % (cid.encode(), b"x" * (100 - len(head))), topic)
+
+    inbox.put_nowait(msg("o1", operator))
+    for i in range(30):
+        inbox.put_nowait(msg(f"f{i}", flood))
+    inbox.put_nowait(_message(b'{"id": "a", "command": "mission.abort"}', flood))
+    assert inbox.ordinary_bytes <= inbox.max_bytes
+    assert (inbox.waiting_from(flood), inbox.waiting_from(operator)) == (9, 1)
+    assert [json.loads(_as(m.payload))["id"] for m in evicted] == [f"f{i}" for i in range(21)]
+    got = [json.loads(_as(inbox.get_nowait().payload))["id"] for _ in range(4)]
+    assert got == ["a", "o1", "f21", "f22"]  # the safety lane is neither counted nor let go
+
+
+async def test_a_message_the_full_inbox_lets_go_is_answered_busy() -> None:
+    link = _link()
+    inbox = link._new_inbox()
+    inbox.max_bytes = 1
+    inbox.put_nowait(_message(b'{"id": "big-1", "command": "ping"}', f"{P}/cmd/by/flooder"))
+    inbox.put_nowait(_message(b"", f"{P}/cmd"))  # an empty (cleared retained) one: no answer
+    inbox.put_nowait(_message(b"online", "homeassistant/status"))  # not a command: no answer
+    results = [r.result for r in link._outbox]
+    assert [r.id for r in results] == ["big-1"]
+    assert results[0].error is not None
+    assert results[0].error.code == "busy"
+    assert "MiB of commands are waiting to be read" in results[0].error.message
+    assert link.stats.shed == 1
+    assert inbox.qsize() == 0
+
+
 def _link(**cfg: Any) -> Any:
     from companiond.mqtt import MqttLink
     from tests.daemon.fakes import FakeFlight
