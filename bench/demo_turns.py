@@ -54,7 +54,15 @@ from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.steering import Steering
 from companiond.coverage.export import boat_lat_lon
-from companiond.demo import DEFAULT_ORIGIN, FULL_POND, MARGIN_M, QUICK_POND, Pond, pond_water
+from companiond.demo import (
+    DEFAULT_ORIGIN,
+    FULL_POND,
+    MARGIN_M,
+    QUICK_POND,
+    Pond,
+    pond_water,
+    sim_turn_radius_m,
+)
 from companiond.report import ACCEPTANCE_RADIUS_M, Flight
 from companiond.sim.autopilot import (
     MAV_CMD_DO_CHANGE_SPEED,
@@ -248,6 +256,21 @@ def gaps(fl: Flight, water: Any, swath: float, o: geo.Origin) -> list[tuple[floa
     )
 
 
+def ashore_m(run: Run, water: Any) -> float:
+    """How far the boat got outside the shore (the water polygon, islands as holes): the
+    most, in metres, over the survey (0 when it kept to the water)."""
+    import shapely
+
+    o = geo.Origin(*DEFAULT_ORIGIN)
+    rows = [r for r in run.rows if r["t"] >= run.started_t]
+    n, e = o.to_ned_many(np.array([r["lat"] for r in rows]), np.array([r["lon"] for r in rows]))
+    lon_lat = np.column_stack([e, n])
+    shore = shapely.transform(
+        water, lambda xy: np.column_stack(o.to_ned_many(xy[:, 1], xy[:, 0])[::-1])
+    )
+    return float(shapely.distance(shore, shapely.points(lon_lat)).max()) if rows else 0.0
+
+
 SPEED_BANDS = (1.0, 2.0, 2.7)  # m/s: crawling, slowed for a turn, between, at cruise
 
 
@@ -287,7 +310,7 @@ def plan_for(
         spacing=pond.spacing_m,
         margin=MARGIN_M,
         speed=speed,
-        turn_radius=pond.turn_radius_m if turn_radius is None else turn_radius,
+        turn_radius=sim_turn_radius_m(speed) if turn_radius is None else turn_radius,
         swath=pond.swath_m if swath is None else swath,
         starts=[DEFAULT_ORIGIN],
     )
@@ -335,7 +358,7 @@ def main() -> None:
         for name, run in runs.items():
             fl = score(name, run, plan, water, wps, Path(d))
             print(fl.line())
-            print(time_at_speed(run))
+            print(time_at_speed(run) + f"; farthest ashore {ashore_m(run, water):.2f} m")
             if args.legs:
                 for off, n, e, leg in worst(fl):
                     print(f"   off {off:5.2f} m at n {n:6.1f} e {e:6.1f} (leg {leg})")

@@ -46,24 +46,27 @@ class Pond:
     """A built-in pond: its shore and island (NED metres from the origin) and survey settings.
 
     The swath is wider than the lane spacing (11 m on 8 m lanes: the overlap sonar surveys
-    fly), so that a boat a metre or two off its lane leaves no gap; the turn radius is the
-    planner's.
+    fly), so that a boat a metre or two off its lane leaves no gap. The turn radius is the
+    simulated boat's own (`sim_turn_radius_m`): the plan turns nowhere tighter than it flies.
     """
 
     name: str
     shore: tuple[tuple[float, float], ...]
     island: tuple[tuple[float, float], ...]
     spacing_m: float
-    turn_radius_m: float
     swath_m: float
 
 
 QUICK_POND = Pond(
-    "quick pond (50 m × 28 m, one island)",
-    shore=((-4.0, -4.0), (40.0, -4.0), (43.0, 12.0), (40.0, 24.0), (-4.0, 24.0), (-7.0, 12.0)),
-    island=((17.0, 10.0), (23.0, 10.0), (23.0, 14.0), (17.0, 14.0)),
+    "quick pond (40 m × 36 m, one island)",
+    shore=((-4.0, -4.0), (36.0, -4.0), (39.0, 14.0), (36.0, 32.0), (-4.0, 32.0), (-7.0, 14.0)),
+    # A round island (a 12-gon of 3 m radius): its loop can keep close to it at the
+    # boat's turning radius, where a square one's would be held off by the corners.
+    island=tuple(
+        (16.0 + 3.0 * math.cos(math.radians(a)), 14.0 + 3.0 * math.sin(math.radians(a)))
+        for a in range(0, 360, 30)
+    ),
     spacing_m=8.0,
-    turn_radius_m=4.0,
     swath_m=11.0,
 )
 FULL_POND = Pond(
@@ -71,9 +74,16 @@ FULL_POND = Pond(
     shore=((-4.0, -4.0), (64.0, -4.0), (67.0, 20.0), (64.0, 40.0), (-4.0, 40.0), (-7.0, 20.0)),
     island=((26.0, 14.0), (38.0, 14.0), (38.0, 22.0), (26.0, 22.0)),
     spacing_m=8.0,
-    turn_radius_m=4.0,
     swath_m=11.0,
 )
+
+
+def sim_turn_radius_m(speed_m_s: float) -> float:
+    """The simulated boat's turning radius at a speed: speed over its yaw-rate limit (PX4's
+    RO_YAW_RATE_LIM), as `control/tuning.py` derives the daemon's: 6 m at 3 m/s."""
+    from companiond.sim.autopilot import AutopilotParams
+
+    return speed_m_s / AutopilotParams().yaw_rate_max
 
 
 @dataclass(frozen=True, slots=True)
@@ -372,11 +382,13 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
         spacing=pond.spacing_m,
         margin=MARGIN_M,
         speed=opts.speed_m_s,
-        turn_radius=pond.turn_radius_m,
+        turn_radius=sim_turn_radius_m(opts.speed_m_s),
         swath=pond.swath_m,
         starts=[DEFAULT_ORIGIN],
         progress=lambda msg: log.info("plan: %s", msg),
     )
+    for note in plan.notes:
+        print(f"demo: plan: {note}", flush=True)
     waypoints = boat_lat_lon(plan, 0)
     plan_files = [
         *write_plan(plan, opts.out / "survey.plan"),

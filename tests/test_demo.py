@@ -27,6 +27,7 @@ from companiond.demo import (
     MARGIN_M,
     QUICK_POND,
     pond_water,
+    sim_turn_radius_m,
     through_cancels,
     unless_daemon_ends,
 )
@@ -96,7 +97,7 @@ def test_the_ponds_are_planned_around_their_island() -> None:
             water,
             spacing=pond.spacing_m,
             margin=MARGIN_M,
-            turn_radius=pond.turn_radius_m,
+            turn_radius=sim_turn_radius_m(3.0),
             swath=pond.swath_m,
             starts=[DEFAULT_ORIGIN],
         )

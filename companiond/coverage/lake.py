@@ -27,13 +27,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 from shapely import affinity
-from shapely.geometry import LineString, Point, box
+from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
 from companiond.coverage.route import Piece, Route, turn_radii
 from companiond.coverage.transit import Transits
-from companiond.coverage.turns import lane_turn, omega_reach, u_reach
+from companiond.coverage.turns import MIN_CHORD_M, lane_turn, omega_reach, u_reach
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,8 @@ Point2 = tuple[float, float]
 TURN_PENALTY_S = 5.0
 MIN_LANE_M = 0.5
 LOOP_STRETCH_M = 100.0
+# Entry points tried on a headland loop for a transit of turns the boat can fly.
+ENTRY_CANDIDATES = 24
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,6 +84,9 @@ class LakePlan:
     loops: int
     skip: int  # lanes skipped per turn (1 = plain boustrophedon)
     region: BaseGeometry  # what the route covers (local metres)
+    # Where a transit had to turn tighter than the radius (local metres): the water left
+    # no room for a flyable one.
+    tight: tuple[Point2, ...] = ()
 
 
 def _rotation_deg(angle_deg: float) -> float:
@@ -257,18 +262,49 @@ def extend_lanes(
 
 
 def _loop_rings(region: BaseGeometry, offset: float, radius: float) -> list[np.ndarray]:
-    if radius > 0:
-        inner = region.buffer(-(offset + radius), quad_segs=QUAD_SEGS).buffer(
-            radius, quad_segs=QUAD_SEGS
-        )
-    else:
+    """The rings ``offset`` inside the region's shores, each rounded to ``radius``.
+
+    Ring by ring: the outer shore's ring opened by R (its corners rounded), each island's
+    closed by R (its notches filled). An opening of the whole water at once would also
+    close every passage narrower than 2·(offset + R), as between an island and the shore
+    of a small pond, and leave that island without a loop.
+    """
+    if radius <= 0:
         inner = region.buffer(-offset, quad_segs=QUAD_SEGS, join_style="mitre")
-    return [
-        np.asarray(ring.coords)
-        for poly in parts(inner)
-        for ring in (poly.exterior, *poly.interiors)
-        if ring.length > 1.0
-    ]
+        return [
+            np.asarray(ring.coords)
+            for poly in parts(inner)
+            for ring in (poly.exterior, *poly.interiors)
+            if ring.length > 1.0
+        ]
+    out: list[np.ndarray] = []
+    wet = region.buffer(1e-6)
+    for poly in parts(region.buffer(-offset, quad_segs=QUAD_SEGS)):
+        shore = Polygon(poly.exterior).buffer(-radius, quad_segs=QUAD_SEGS)
+        rings = [p.exterior for p in parts(shore.buffer(radius, quad_segs=QUAD_SEGS))]
+        for hole in poly.interiors:
+            # Closed (its notches filled) and opened (its corners rounded) by R: sides
+            # ``offset`` off the island, corners of R that stay off it where it is big
+            # enough (`wet` refuses a ring that cuts into it; the far ring stands in).
+            island = Polygon(hole).buffer(radius, quad_segs=QUAD_SEGS)
+            island = island.buffer(-2 * radius, quad_segs=QUAD_SEGS)
+            rings += [p.exterior for p in parts(island.buffer(radius, quad_segs=QUAD_SEGS))]
+        out += [np.asarray(r.coords) for r in rings if r.length > 1.0 and wet.covers(r)]
+    return out
+
+
+def _even(ring: np.ndarray) -> np.ndarray:
+    """A closed ring resampled at even steps of about MIN_CHORD_M: its arcs keep their
+    radius through the waypoints' 1 m gap, which would drop buffer vertices unevenly.
+    (Only once the rings are chosen: three points of a resampled arc of R lie on a circle
+    up to ~4 % smaller where it meets a straight, which `_ring_radius` would refuse.)"""
+    line = LineString(ring)
+    n = max(4, math.ceil(line.length / MIN_CHORD_M))
+    pts = shapely.get_coordinates(
+        shapely.line_interpolate_point(line, np.linspace(0.0, line.length, n + 1))
+    )
+    pts[-1] = pts[0]
+    return np.asarray(pts)
 
 
 def _ring_radius(ring: np.ndarray) -> float:
@@ -334,19 +370,54 @@ class _Builder:
         self.transits = transits
         self.radius = radius
         self.route = Route()
+        self.tight: list[Point2] = []  # where a transit had to turn tighter than the radius
 
-    def goto(self, p: tuple[float, float]) -> None:
+    def heading(self) -> float | None:
+        """Where the route heads at its end (radians from +x); None before it moves."""
+        xy = self.route.pieces[-1].xy if self.route.pieces else np.zeros((0, 2))
+        if len(xy) < 2:
+            return None
+        d = xy[-1] - xy[-2]
+        return math.atan2(float(d[1]), float(d[0]))
+
+    def goto(self, p: tuple[float, float], heading: float | None = None) -> None:
+        """A transit to p, arriving on ``heading``, that turns no tighter than the radius
+        where the water allows (else the taut path, its turn noted in `tight`)."""
         if not self.route.pieces:
             self.route.add("transit", [p])
             return
         here = self.route.end
-        if math.dist(here, p) > 1e-6:
-            self.route.add("transit", self.transits.path(here, p))
+        if math.dist(here, p) <= 1e-6:
+            return
+        xy = self.transits.flyable(here, self.heading(), p, heading)
+        if xy is None:
+            xy = self.transits.path(here, p)
+            if self.radius > 0:
+                self.tight.append(here)
+                log.debug("no transit from (%.1f, %.1f) turns within the radius", *here)
+        self.route.add("transit", xy)
 
-    def cell(self, cell: Cell, order: list[int], d0: int) -> None:
+    def cell(self, cell: Cell, order: list[int], d0: int, s: int = 1) -> None:
+        path = None
+        if self.route.pieces and self.radius > 0:
+            # Of the cell's four entries, the one the shortest flyable transit reaches.
+            best: tuple[float, list[int], int, np.ndarray] | None = None
+            for o, d, p in _cell_entries(cell, s):
+                xy = self.transits.flyable(
+                    self.route.end, self.heading(), p, 0.0 if d > 0 else math.pi
+                )
+                if xy is not None:
+                    length = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+                    if best is None or length < best[0]:
+                        best = (length, o, d, xy)
+            if best is not None:
+                _, order, d0, path = best
         direction = d0
         a = cell.lanes[order[0]].ends(direction, True)[0]
-        self.goto(a)
+        if path is not None:
+            self.route.add("transit", path)
+        else:
+            self.goto(a, 0.0 if direction > 0 else math.pi)
         for j, idx in enumerate(order):
             lane = cell.lanes[idx]
             if j + 1 == len(order):
@@ -370,19 +441,50 @@ class _Builder:
         c = nxt.ends(-direction, False)[0]
         log.debug("turn at (%.1f, %.1f) leaves the water; a transit instead", *b)
         self.route.add("lane", [a, b])
-        self.route.add("transit", self.transits.path(b, c))
+        self.goto(c, math.pi if direction > 0 else 0.0)
         return c
 
     def loop(self, ring: np.ndarray, near: Point2 | None) -> None:
         here = self.route.end if self.route.pieces else near
         xy = _ring_from(ring, here) if here is not None else ring
-        self.goto((float(xy[0][0]), float(xy[0][1])))
+        entry = self._loop_entry(xy) if self.route.pieces and self.radius > 0 else None
+        if entry is not None:
+            xy, path = entry
+            self.route.add("transit", path)
+        else:
+            d = xy[1] - xy[0]
+            self.goto((float(xy[0][0]), float(xy[0][1])), math.atan2(float(d[1]), float(d[0])))
+        xy = np.asarray(xy)
         # In stretches, so that a split between boats may fall inside a long shore loop.
         run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         cuts = np.searchsorted(run, np.arange(LOOP_STRETCH_M, run[-1], LOOP_STRETCH_M))
         bounds = [0, *sorted({int(c) for c in cuts if 0 < c < len(xy) - 1}), len(xy) - 1]
         for a, b in itertools.pairwise(bounds):
             self.route.add("loop", xy[a : b + 1])
+
+    def _loop_entry(self, ring: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ring (rolled, either way round) and the shortest flyable transit onto it,
+        among its points within a few turning radii of the nearest; None if none fits."""
+        here, h0 = self.route.end, self.heading()
+        closed = ring[:-1] if np.allclose(ring[0], ring[-1]) else ring
+        dist = np.hypot(*(closed - np.asarray(here)).T)
+        near = np.nonzero(dist <= dist.min() + 4 * self.radius)[0]
+        step = max(1, len(near) // ENTRY_CANDIDATES)
+        best: tuple[float, np.ndarray, np.ndarray] | None = None
+        for i in near[::step]:
+            for way in (1, -1):
+                rolled = np.roll(closed[::way], -(i if way > 0 else len(closed) - 1 - i), axis=0)
+                xy = np.concatenate([rolled, rolled[:1]])
+                d = xy[1] - xy[0]
+                path = self.transits.flyable(
+                    here, h0, (float(xy[0][0]), float(xy[0][1])), math.atan2(d[1], d[0])
+                )
+                if path is None:
+                    continue
+                length = float(np.hypot(*np.diff(path, axis=0).T).sum())
+                if best is None or length < best[0]:
+                    best = (length, xy, path)
+        return None if best is None else (best[1], best[2])
 
 
 def _fly(
@@ -398,7 +500,7 @@ def _fly(
         i, order, d0 = _nearest_task(tasks, here, s)
         task = tasks.pop(i)
         if task.cell is not None:
-            builder.cell(task.cell, order, d0)
+            builder.cell(task.cell, order, d0, s)
         elif task.ring is not None:
             builder.loop(task.ring, here)
         here = builder.route.end
@@ -483,10 +585,44 @@ def plan_region(
     # corners (rounded by the margin) would be tighter than R.
     x_near = max(min(d / 2, (d / 2 + r) * math.sqrt(0.5) - r), min(d / 2, 0.25))
     x = max(1.02 * r - margin, x_near)
-    reach = u_reach(s * d, r)
+    # The lane ends leave room for the skip order's loop (Ω) turns, which also gives its U
+    # turns room on a slanted shore; or for the U turns only, where a transit of turns of
+    # the radius (`Transits.flyable`) joins the lanes an Ω the water refuses would have
+    # (in a small pond the Ω's room eats every lane). Both are planned where they differ,
+    # and the plan with the fewer turns too tight for the boat, then the shorter, is kept.
+    e_u = max(u_reach(s * d, r) + 0.05, x + d / 2)
+    reaches = [e_u]
     if s > 1:
-        reach = max(reach, omega_reach(d, r))
-    e = max(reach + 0.05, x + d / 2)
+        e_omega = max(omega_reach(d, r) + 0.05, e_u)
+        if not region.buffer(-e_omega, quad_segs=QUAD_SEGS).is_empty:
+            reaches.insert(0, e_omega)
+    # Loops near the shore where their turns allow, else at the far offset; or every loop at
+    # the far offset (its strip then swept by fill lanes, which may need tighter transits).
+    nears = [x_near, x] if x > x_near + 1e-9 else [x_near]
+    plans: list[LakePlan] = []
+    cases = list(itertools.product(reaches, nears))
+    for i, (e, near) in enumerate(cases):
+        try:
+            plans.append(_plan_at(region, water, d, r, s, (near, x, e), angle_deg, start, say))
+        except CoverageError:
+            if i + 1 == len(cases) and not plans:
+                raise
+    return min(plans, key=lambda p: (len(p.tight), p.route.length()))
+
+
+def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
+    region: BaseGeometry,
+    water: BaseGeometry,
+    d: float,
+    r: float,
+    s: int,
+    offsets: tuple[float, float, float],
+    angle_deg: float | None,
+    start: tuple[float, float] | None,
+    say: Callable[[str], None],
+) -> LakePlan:
+    """The plan with headland loops at ``x_near``/``x`` and lanes ``e`` inside the region."""
+    x_near, x, e = offsets
     n_loops = max(1, math.ceil((e - x_near) / d + 0.5 - 1e-9))
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
     if lane_region.is_empty and not _loop_rings(region, x, r):
@@ -516,7 +652,9 @@ def plan_region(
         extend_lanes(cells, lane_r, region_r, d)
         n_lanes = sum(len(c.lanes) for c in cells)
     rings = [
-        ring for j in range(n_loops) for ring in _headland(region_r, x_near + j * d, x + j * d, r)
+        _even(ring)
+        for j in range(n_loops)
+        for ring in _headland(region_r, x_near + j * d, x + j * d, r)
     ]
     say(f"{n_lanes} lanes in {len(cells)} cells, {len(rings)} headland loops, skip {s}")
 
@@ -544,8 +682,18 @@ def plan_region(
         xy = shapely.get_coordinates(affinity.rotate(geom, -rot, origin=(0, 0)))
         back.pieces.append(Piece(piece.kind, xy))
     _stitch(back)
+    tight = (
+        tuple(
+            (float(p[0]), float(p[1]))
+            for p in shapely.get_coordinates(
+                affinity.rotate(shapely.multipoints(builder.tight), -rot, origin=(0, 0))
+            )
+        )
+        if builder.tight
+        else ()
+    )
     return LakePlan(
-        back, angle, len(cells) + len(fills), n_lanes + len(fills), len(rings), s, region
+        back, angle, len(cells) + len(fills), n_lanes + len(fills), len(rings), s, region, tight
     )
 
 

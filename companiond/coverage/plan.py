@@ -22,6 +22,7 @@ from companiond.coverage.lake import plan_region
 from companiond.coverage.route import Route, RouteStats, raster_coverage, route_stats
 from companiond.coverage.split import split_area, split_route
 from companiond.coverage.transit import Transits
+from companiond.coverage.turns import corner_radii
 
 log = logging.getLogger(__name__)
 
@@ -238,6 +239,7 @@ def plan_lake(
     pts = local_starts(frame, starts, boats)
     say(f"water {water.area / 1e4:.2f} ha, {safe.area / 1e4:.2f} ha inside the {margin:g} m margin")
     transits = Transits(safe, radius=turn_radius, clearance=min(turn_radius, spacing / 2))
+    tight: list[tuple[float, float]] = []
     if boats == 1 or split == "path":
         lake = plan_region(
             safe,
@@ -250,6 +252,7 @@ def plan_lake(
         )
         routes = split_route(lake.route, pts) if boats > 1 else [lake.route]
         plan_angle: float | None = lake.angle_deg
+        tight += lake.tight
     else:
         regions = split_area(safe, pts, spacing)
         routes = []
@@ -266,9 +269,10 @@ def plan_lake(
                 progress=say,
             )
             routes.append(sub.route)
+            tight += sub.tight
         plan_angle = angle
     kind = "lake" if boats == 1 else f"lake, {boats} boats ({split} split)"
-    return finish(
+    plan = finish(
         kind,
         frame,
         water,
@@ -281,3 +285,19 @@ def plan_lake(
         transits=transits,
         angle=plan_angle,
     )
+    if tight:
+        where = ", ".join(f"{lat:.6f},{lon:.6f}" for lat, lon in frame.to_lat_lon(tight[:5]))
+        plan.notes.append(
+            f"{len(tight)} transit(s) turn tighter than the {turn_radius:g} m radius (the "
+            f"water leaves no room for a wider one), at {where}" + (" …" if len(tight) > 5 else "")
+        )
+    tightest = tightest_turn_m(routes)
+    plan.extra["tightest_turn_m"] = round(tightest, 2) if math.isfinite(tightest) else None
+    return plan
+
+
+def tightest_turn_m(routes: Sequence[Route]) -> float:
+    """The tightest turn the boats' waypoints ask for (`turns.corner_radii`; inf: none)."""
+    radii = [corner_radii(r.waypoints()) for r in routes if r.pieces]
+    mins = [float(x.min()) for x in radii if x.size]
+    return min(mins, default=math.inf)

@@ -14,6 +14,10 @@ from shapely.geometry.base import BaseGeometry
 PieceKind = Literal["lane", "turn", "loop", "transit"]
 # Points closer than this are one waypoint (the daemon refuses legs under 0.5 m).
 MIN_WAYPOINT_GAP_M = 1.0
+# How far the waypoints may cut the planned path: small, so that a planned arc stays an arc
+# of its radius (a chord of a sampled arc of R asks R·cos(half its angle) of the boat;
+# 0.3 m merged a 6 m arc into 36° chords, 5 % tighter; merging unevenly is worse).
+WAYPOINT_TOLERANCE_M = 0.01
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,7 +91,7 @@ class Route:
         """The route as one LineString."""
         return LineString(self.xy)
 
-    def waypoints(self, tolerance_m: float = 0.3) -> np.ndarray:
+    def waypoints(self, tolerance_m: float = WAYPOINT_TOLERANCE_M) -> np.ndarray:
         """The corners a boat must pass: the path simplified, no two closer than 1 m."""
         xy = self.xy
         if len(xy) < 2:

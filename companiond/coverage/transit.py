@@ -20,9 +20,12 @@ from shapely.geometry.base import BaseGeometry
 from shapely.geometry.polygon import orient
 
 from companiond.coverage.geometry import CoverageError, parts
-from companiond.coverage.turns import fillet
+from companiond.coverage.turns import corner_radii, dubins_paths, fillet, turn_towards
 
 log = logging.getLogger(__name__)
+
+# Arcs are sampled polylines: a sampled arc of R asks R·cos(half its step) of the boat.
+RADIUS_SLACK = 0.97
 
 
 def _reflex_corners(domain: BaseGeometry) -> np.ndarray:
@@ -85,6 +88,77 @@ class Transits:
 
     def path(self, a: tuple[float, float], b: tuple[float, float]) -> np.ndarray:
         """The shortest on-water polyline from a to b; CoverageError if there is none."""
+        xy = self._taut(a, b)
+        return xy if len(xy) <= 2 else self.rounded(xy)
+
+    def flyable(
+        self,
+        a: tuple[float, float],
+        h0: float | None,
+        b: tuple[float, float],
+        h1: float | None,
+    ) -> np.ndarray | None:
+        """The shortest path found on the water from ``a`` heading ``h0`` to ``b`` heading
+        ``h1`` (radians from +x; None: any) that turns nowhere tighter than the radius
+        (`turns.corner_radii`); None when none is found (the caller flies `path`).
+
+        Candidates: Dubins' turn-straight-turn words, then the taut path round the shore
+        with a turn of the radius onto its first leg and off its last, its corners
+        filleted at the radius."""
+        r = self.radius
+        if r <= 0:
+            return self.path(a, b)
+        cands: list[np.ndarray] = []
+        if h0 is not None and h1 is not None:
+            cands += dubins_paths(a, h0, b, h1, r)
+        try:
+            taut = self._taut(a, b)
+        except CoverageError:
+            taut = np.array([a, b], dtype=float)
+        heads = turn_towards(a, h0, tuple(taut[1]), r) if h0 is not None else [taut[:2]]
+        inner = taut[1:-1]
+        for head in heads:
+            mid_a = head[-2] if len(head) > 2 else head[0]
+            last = tuple(inner[-1]) if len(inner) else tuple(mid_a)
+            tails = (
+                [t[::-1] for t in turn_towards(b, h1 + math.pi, last, r)]
+                if h1 is not None
+                else [np.array([last, b], dtype=float)]
+            )
+            for tail in tails:
+                mid_b = tail[1] if len(tail) > 2 else tail[-1]
+                if len(inner):
+                    mid = fillet(np.concatenate([[mid_a], inner, [mid_b]]), r)
+                else:
+                    mid = np.array([mid_a, mid_b])
+                xy = np.concatenate([head[:-2] if len(head) > 2 else head[:1], mid, tail[2:]])
+                keep = np.ones(len(xy), dtype=bool)
+                keep[1:] = np.hypot(*np.diff(xy, axis=0).T) > 1e-6
+                cands.append(xy[keep])
+        best: tuple[float, np.ndarray] | None = None
+        for xy in cands:
+            length = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+            if best is not None and length >= best[0]:
+                continue
+            if not self._fits(xy, h0, h1):
+                continue
+            best = (length, xy)
+        return None if best is None else best[1]
+
+    def _fits(self, xy: np.ndarray, h0: float | None, h1: float | None) -> bool:
+        """On the water, and every turn (the joins with the headings included) wide enough."""
+        if len(xy) < 2 or not self.water.covers(LineString(xy)):
+            return False
+        pts = xy
+        if h0 is not None:
+            pts = np.concatenate([[xy[0] - 1e3 * np.array([math.cos(h0), math.sin(h0)])], pts])
+        if h1 is not None:
+            pts = np.concatenate([pts, [xy[-1] + 1e3 * np.array([math.cos(h1), math.sin(h1)])]])
+        radii = corner_radii(pts)
+        return bool(radii.size == 0 or radii.min() >= self.radius * RADIUS_SLACK)
+
+    def _taut(self, a: tuple[float, float], b: tuple[float, float]) -> np.ndarray:
+        """The shortest on-water polyline from a to b, corners sharp; CoverageError if none."""
         pa, pb = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
         direct = LineString([a, b]) if math.dist(a, b) > 1e-9 else Point(a)
         if self.water.covers(direct):
@@ -101,8 +175,7 @@ class Transits:
                 f"no path on the water from ({a[0]:.1f}, {a[1]:.1f}) to ({b[0]:.1f}, "
                 f"{b[1]:.1f}) m: the water is in separate pieces"
             ) from None
-        xy = np.array([pa if n == "a" else pb if n == "b" else self.nodes[n] for n in names])
-        return self.rounded(xy)
+        return np.array([pa if n == "a" else pb if n == "b" else self.nodes[n] for n in names])
 
     def rounded(self, xy: np.ndarray) -> np.ndarray:
         """The polyline with its corners filleted, as far as the water allows."""

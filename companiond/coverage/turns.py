@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 ARC_STEP_RAD = math.radians(10.0)
+MIN_CHORD_M = 1.1
 
 
 def arc(center: tuple[float, float], radius: float, t0: float, t1: float, ccw: bool) -> np.ndarray:
@@ -26,7 +27,10 @@ def arc(center: tuple[float, float], radius: float, t0: float, t1: float, ccw: b
     else:
         while t1 >= t0:
             t1 -= 2 * math.pi
-    n = max(2, math.ceil(abs(t1 - t0) / ARC_STEP_RAD) + 1)
+    # Chords of at least MIN_CHORD_M: the waypoints drop points closer than 1 m, and an
+    # uneven chord beside a dropped one would ask a tighter turn than the arc.
+    step = max(ARC_STEP_RAD, 2 * math.asin(min(1.0, MIN_CHORD_M / (2 * radius))))
+    n = max(2, math.ceil(abs(t1 - t0) / step) + 1)
     t = np.linspace(t0, t1, n)
     return np.column_stack([center[0] + radius * np.cos(t), center[1] + radius * np.sin(t)])
 
@@ -142,3 +146,104 @@ def fillet(xy: np.ndarray, radius: float) -> np.ndarray:
         prev_cut = tangent
     out.append(xy[-1:])
     return np.concatenate(out)
+
+
+def corner_radii(xy: np.ndarray) -> np.ndarray:
+    """The tightest turn each interior vertex asks of a boat that rounds it (metres).
+
+    A corner turning by φ between legs l0 and l1 is flown as an arc of radius R tangent to
+    both legs; that arc begins R·tan(φ/2) before the corner and may use at most half of
+    either leg (the other half belongs to the neighbouring corner), so the largest radius
+    that fits is ``min(l0, l1) / 2 / tan(φ/2)``: the same room steering slows for
+    (`guidance.corner_speed_m_s`). A hairpin (φ = 180°) is 0; a straight vertex is inf.
+    """
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) < 3:
+        return np.full(0, math.inf)
+    u0, u1 = xy[1:-1] - xy[:-2], xy[2:] - xy[1:-1]
+    l0, l1 = np.hypot(*u0.T), np.hypot(*u1.T)
+    cross = u0[:, 0] * u1[:, 1] - u0[:, 1] * u1[:, 0]
+    phi = np.abs(np.arctan2(cross, (u0 * u1).sum(axis=1)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.minimum(l0, l1) / 2.0 / np.tan(phi / 2.0)
+    r[phi < 1e-6] = math.inf
+    r[(l0 < 1e-9) | (l1 < 1e-9)] = 0.0
+    return np.asarray(r)
+
+
+def _left(v: np.ndarray) -> np.ndarray:
+    return np.array([-v[1], v[0]])
+
+
+def _unit(h: float) -> np.ndarray:
+    return np.array([math.cos(h), math.sin(h)])
+
+
+def _sweep(center: np.ndarray, r: float, p: np.ndarray, q: np.ndarray, side: int) -> np.ndarray:
+    """The arc from p to q round ``center``, turning left (side +1) or right (-1)."""
+    t0 = math.atan2(p[1] - center[1], p[0] - center[0])
+    t1 = math.atan2(q[1] - center[1], q[0] - center[0])
+    if abs(math.remainder(t1 - t0, 2 * math.pi)) * r < 1e-6:
+        return np.array([p, q])
+    return arc((float(center[0]), float(center[1])), r, t0, t1, side > 0)
+
+
+def dubins_paths(
+    a: tuple[float, float], h0: float, b: tuple[float, float], h1: float, radius: float
+) -> list[np.ndarray]:
+    """The four turn-straight-turn paths (LSL, RSR, LSR, RSL) from ``a`` heading ``h0`` to
+    ``b`` heading ``h1`` (radians from +x), with turns of ``radius``: shortest first.
+
+    These are Dubins' CSC words; a pair of circles too close for an inner tangent gives
+    no path of that word.
+    """
+    pa, pb = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    out: list[tuple[float, np.ndarray]] = []
+    for s0, s1 in ((1, 1), (-1, -1), (1, -1), (-1, 1)):
+        c0 = pa + s0 * radius * _left(_unit(h0))
+        c1 = pb + s1 * radius * _left(_unit(h1))
+        d = c1 - c0
+        dist = float(np.hypot(*d))
+        if s0 == s1:
+            if dist < 1e-9:
+                continue
+            v = d / dist
+        else:
+            if dist < 2 * radius:
+                continue
+            straight = math.sqrt(dist * dist - 4 * radius * radius)
+            beta = math.atan2(2 * s0 * radius, straight)
+            u = d / dist
+            v = math.cos(beta) * u + math.sin(beta) * _left(u)
+        t0 = c0 - s0 * radius * _left(v)
+        t1 = c1 - s1 * radius * _left(v)
+        xy = np.concatenate([_sweep(c0, radius, pa, t0, s0), _sweep(c1, radius, t1, pb, s1)])
+        keep = np.ones(len(xy), dtype=bool)
+        keep[1:] = np.hypot(*np.diff(xy, axis=0).T) > 1e-9
+        xy = xy[keep]
+        out.append((float(np.hypot(*np.diff(xy, axis=0).T).sum()), xy))
+    return [xy for _, xy in sorted(out, key=lambda t: t[0])]
+
+
+def turn_towards(
+    a: tuple[float, float], h0: float, target: tuple[float, float], radius: float
+) -> list[np.ndarray]:
+    """From ``a`` heading ``h0``: a turn of ``radius`` (left, then right) until the boat
+    heads for ``target``, then straight to it; a side whose circle holds the target is
+    left out."""
+    pa, q = np.asarray(a, dtype=float), np.asarray(target, dtype=float)
+    out = []
+    for side in (1, -1):
+        c = pa + side * radius * _left(_unit(h0))
+        d = q - c
+        dist = float(np.hypot(*d))
+        if dist <= radius + 1e-9:
+            continue
+        straight = math.sqrt(dist * dist - radius * radius)
+        u = d / dist
+        beta = math.atan2(side * radius, straight)
+        v = math.cos(beta) * u + math.sin(beta) * _left(u)
+        t = c - side * radius * _left(v)
+        xy = np.concatenate([_sweep(c, radius, pa, t, side), [q]])
+        out.append(xy)
+    return out
