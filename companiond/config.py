@@ -260,6 +260,10 @@ class MissionConfig(_Section):
     max_leg_m: float = Field(default=5_000.0, gt=0, allow_inf_nan=False)
     max_total_m: float = Field(default=50_000.0, gt=0, allow_inf_nan=False)
     max_start_distance_m: float = Field(default=1_000.0, gt=0, allow_inf_nan=False)
+    # Refuse a mission whose corners ask for a tighter turn than this (m), before arming;
+    # 0: off (the daemon slows for sharp corners). A survey planned with `companiond plan
+    # --turn-radius R` passes at 0.9 R (its arcs are sampled).
+    min_turn_radius_m: NonNegFloat = 0.0
     # A leg's end passed (not reached within the acceptance radius) completes the leg only
     # this close to it; farther off, the boat turns back for it.
     pass_distance_m: float = Field(default=10.0, gt=0, allow_inf_nan=False)

@@ -58,12 +58,16 @@ class Pond:
 
 
 QUICK_POND = Pond(
-    "quick pond (40 m × 36 m, one island)",
-    shore=((-4.0, -4.0), (36.0, -4.0), (39.0, 14.0), (36.0, 32.0), (-4.0, 32.0), (-7.0, 14.0)),
-    # A round island (a 12-gon of 3 m radius): its loop can keep close to it at the
-    # boat's turning radius, where a square one's would be held off by the corners.
+    "quick pond (40 m × 34 m oval, one island)",
+    # An oval shore (a 24-gon) and a round island (a 12-gon of 4 m), the start 5 m inside
+    # the shore: its loops, rounded to the boat's turning radius, keep close to both, where
+    # a square shore's or island's corners would hold them off and leave the corners unswept.
+    shore=tuple(
+        (12.0 + 20.0 * math.cos(math.radians(a)), 10.0 + 17.0 * math.sin(math.radians(a)))
+        for a in range(0, 360, 15)
+    ),
     island=tuple(
-        (16.0 + 3.0 * math.cos(math.radians(a)), 14.0 + 3.0 * math.sin(math.radians(a)))
+        (12.0 + 4.0 * math.cos(math.radians(a)), 10.0 + 4.0 * math.sin(math.radians(a)))
         for a in range(0, 360, 30)
     ),
     spacing_m=8.0,

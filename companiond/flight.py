@@ -498,6 +498,7 @@ class Flight:
             max_leg_m=s.mission.max_leg_m,
             max_total_m=s.mission.max_total_m,
             pass_distance_m=s.mission.pass_distance_m,
+            min_turn_radius_m=s.mission.min_turn_radius_m,
         )
 
     def _require_started(self) -> None:

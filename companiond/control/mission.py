@@ -136,6 +136,23 @@ def _check_fence(fence: Sequence[tuple[float, float]], waypoints: Sequence[Waypo
             raise MissionError("outside_geofence", f"leg {i} leaves the geofence")
 
 
+def _check_turns(points: Sequence[tuple[float, float]], min_radius_m: float) -> None:
+    import numpy as np
+
+    from companiond.coverage.turns import corner_radii
+
+    # corner_radii takes (x, y); a turn's radius is the same in (n, e).
+    radii = corner_radii(np.asarray(points, dtype=float))
+    if radii.size and float(radii.min()) < min_radius_m:
+        i = int(np.argmin(radii))
+        raise MissionError(
+            "turn_too_tight",
+            f"the turn at waypoint {i + 1} asks for a radius of {float(radii[i]):.2f} m, "
+            f"tighter than the boat's {min_radius_m:g} m (mission.min_turn_radius_m); "
+            "plan with `companiond plan --turn-radius`",
+        )
+
+
 class Mission:
     """An ordered list of legs with its progress and life cycle; pure, no I/O."""
 
@@ -175,8 +192,14 @@ class Mission:
         max_leg_m: float = math.inf,
         max_total_m: float = math.inf,
         pass_distance_m: float = math.inf,
+        min_turn_radius_m: float = 0.0,
     ) -> Mission:
-        """Validate waypoints and build the mission; raise MissionError with a reason."""
+        """Validate waypoints and build the mission; raise MissionError with a reason.
+
+        ``min_turn_radius_m`` > 0 refuses a corner whose arc, tangent to both legs and
+        using at most half of each, is tighter than that (`coverage.turns.corner_radii`,
+        the room steering slows for): a boat that cannot slow enough would leave the
+        planned water there. 0 (the default) lets the daemon slow for sharp corners."""
         if isinstance(speed_m_s, bool) or not isinstance(speed_m_s, int | float):
             raise MissionError("invalid_speed", f"speed must be a number, got {speed_m_s!r}")
         if not (math.isfinite(speed_m_s) and speed_m_s > 0):
@@ -217,6 +240,8 @@ class Mission:
                     f"the maximum is {max_leg_m / 1000:g} km (mission.max_leg_m)",
                 )
             legs.append(Leg(an, ae, bn, be, length))
+        if min_turn_radius_m > 0:
+            _check_turns(points, min_turn_radius_m)
         total = sum(leg.length for leg in legs)
         if total > max_total_m:
             raise MissionError(

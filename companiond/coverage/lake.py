@@ -31,7 +31,7 @@ from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
-from companiond.coverage.route import Piece, Route, turn_radii
+from companiond.coverage.route import Piece, Route, raster_coverage, turn_radii
 from companiond.coverage.transit import Transits
 from companiond.coverage.turns import MIN_CHORD_M, lane_turn, omega_reach, u_reach
 
@@ -510,9 +510,13 @@ def _fly(
     return here
 
 
-def fill_lanes(route: Route, region: BaseGeometry, base_y: float, d: float) -> list[Lane]:
-    """Lanes on the lane grid (``base_y`` + k·d) over what the route's swath misses."""
-    gaps = region.difference(route.line().buffer(d / 2, quad_segs=4))
+def fill_lanes(
+    route: Route, region: BaseGeometry, base_y: float, d: float, swath: float | None = None
+) -> list[Lane]:
+    """Lanes on the lane grid (``base_y`` + k·d) over what the route's swath misses (the
+    swath given, default the spacing)."""
+    sweep = max(d, swath or d)
+    gaps = region.difference(route.line().buffer(sweep / 2, quad_segs=4))
     if gaps.is_empty:
         return []
     x0, y0, x1, y1 = gaps.bounds
@@ -563,13 +567,15 @@ def plan_region(
     margin: float = 0.0,
     start: tuple[float, float] | None = None,
     water: BaseGeometry | None = None,
+    swath: float | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> LakePlan:
     """Cover ``region`` (local metres, already inside the shore margin) with one route.
 
     ``water`` is where the boat may go (default: the region itself); ``margin`` is the
     shore margin the region was cut with, whose rounding of concave corners the headland
-    loops count on for their turning radius.
+    loops count on for their turning radius; ``swath`` the sensor's (default the spacing),
+    which the lanes that fill what the loops miss are laid for.
     """
     check_spacing(spacing)
     if not (math.isfinite(turn_radius) and turn_radius >= 0):
@@ -603,18 +609,30 @@ def plan_region(
     cases = list(itertools.product(reaches, nears))
     for i, (e, near) in enumerate(cases):
         try:
-            plans.append(_plan_at(region, water, d, r, s, (near, x, e), angle_deg, start, say))
+            plans.append(
+                _plan_at(region, water, (d, r, swath), s, (near, x, e), angle_deg, start, say)
+            )
         except CoverageError:
             if i + 1 == len(cases) and not plans:
                 raise
-    return min(plans, key=lambda p: (len(p.tight), p.route.length()))
+    if len(plans) == 1:
+        return plans[0]
+    # Scored on the water the swath should sweep, the margin included: a loop held off an
+    # island sweeps the safe water whole and leaves the island's shore.
+    shore = region.buffer(margin, quad_segs=QUAD_SEGS) if margin > 0 else region
+    sweep = max(spacing, swath or spacing)
+
+    def score(p: LakePlan) -> tuple[int, float, float]:
+        cov = raster_coverage([p.route.line()], shore, sweep)
+        return len(p.tight), -round(cov, 3), p.route.length()
+
+    return min(plans, key=score)
 
 
 def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     region: BaseGeometry,
     water: BaseGeometry,
-    d: float,
-    r: float,
+    sizes: tuple[float, float, float | None],
     s: int,
     offsets: tuple[float, float, float],
     angle_deg: float | None,
@@ -623,6 +641,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
 ) -> LakePlan:
     """The plan with headland loops at ``x_near``/``x`` and lanes ``e`` inside the region."""
     x_near, x, e = offsets
+    d, r, swath = sizes
     n_loops = max(1, math.ceil((e - x_near) / d + 0.5 - 1e-9))
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
     if lane_region.is_empty and not _loop_rings(region, x, r):
@@ -671,7 +690,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
         # Loops far from the shore vanish where the water narrows, loops held off it by the
         # turning radius leave a strip: sweep what is left with lanes of their own.
         base = float(cells[0].lanes[0].y) if cells else region_r.bounds[1] + d / 2
-        fills = [Cell([lane]) for lane in fill_lanes(builder.route, region_r, base, d)]
+        fills = [Cell([lane]) for lane in fill_lanes(builder.route, region_r, base, d, swath)]
         if fills:
             say(f"{len(fills)} lanes more for what the loops could not reach")
             _fly(builder, [_Task("cell", cell=c) for c in fills], here, s, say)

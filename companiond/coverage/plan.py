@@ -127,6 +127,11 @@ class CoveragePlan:
         for key in ("coverage_note", "current_note"):
             if key in self.extra:
                 rows.append(str(self.extra[key]))
+        if self.extra.get("tightest_turn_m") is not None:
+            rows.append(
+                f"tightest turn {self.extra['tightest_turn_m']:g} m (the radius an arc through "
+                "the waypoints' sharpest corner may have, using half of each leg)"
+            )
         rows += [f"note: {n}" for n in self.notes]
         return "\n".join(rows)
 
@@ -248,6 +253,7 @@ def plan_lake(
             turn_radius=turn_radius,
             margin=margin,
             start=pts[0],
+            swath=sw,
             progress=say,
         )
         routes = split_route(lake.route, pts) if boats > 1 else [lake.route]
@@ -266,6 +272,7 @@ def plan_lake(
                 margin=margin,
                 start=s,
                 water=safe,
+                swath=sw,
                 progress=say,
             )
             routes.append(sub.route)

@@ -353,3 +353,35 @@ def test_start_distance_is_from_the_boat_to_the_first_waypoint() -> None:
     m = build()
     assert m.start_distance_m(0.0, 0.0) == pytest.approx(0.0)
     assert m.start_distance_m(-300.0, 400.0) == pytest.approx(500.0)
+
+
+def test_a_turn_tighter_than_the_boat_is_refused_when_asked() -> None:
+    # A hairpin 10 m out and back, and a right angle between 4 m legs (an arc of 2 m).
+    hairpin = [wp(0, 0), wp(10, 0), wp(0, 0)]
+    square = [wp(0, 0), wp(4, 0), wp(4, 4)]
+    assert build(hairpin).legs  # off by default: the daemon slows for it
+    for pts, radius in ((hairpin, 0.0), (square, 2.0)):
+        with pytest.raises(MissionError) as info:
+            build(pts, min_turn_radius_m=6.0)
+        assert info.value.code == "turn_too_tight"
+        assert "waypoint 1" in info.value.message
+        assert f"radius of {radius:.2f} m" in info.value.message
+    assert build(square, min_turn_radius_m=1.95).legs  # 2 m, less the lat/lon round trip
+
+
+def test_a_survey_planned_at_the_radius_passes_the_turn_check() -> None:
+    from companiond.coverage.export import boat_lat_lon
+    from companiond.coverage.plan import plan_lake
+    from companiond.demo import DEFAULT_ORIGIN, MARGIN_M, QUICK_POND, pond_water
+
+    plan = plan_lake(
+        pond_water(QUICK_POND),
+        spacing=QUICK_POND.spacing_m,
+        margin=MARGIN_M,
+        turn_radius=6.0,
+        starts=[DEFAULT_ORIGIN],
+    )
+    wps = boat_lat_lon(plan, 0)
+    assert Mission.from_waypoints(wps, speed_m_s=3.0, max_waypoints=500, min_turn_radius_m=5.4)
+    with pytest.raises(MissionError, match="turn_too_tight"):
+        Mission.from_waypoints(wps, speed_m_s=3.0, max_waypoints=500, min_turn_radius_m=8.0)
