@@ -60,6 +60,7 @@ from companiond.demo import (
     MARGIN_M,
     QUICK_POND,
     Pond,
+    demo_lookahead_m,
     pond_water,
     sim_turn_radius_m,
 )
@@ -329,6 +330,9 @@ def main() -> None:
     ap.add_argument("--swath", type=float, default=None, help="the plan's (m)")
     ap.add_argument("--steer-radius", type=float, default=TURN_RADIUS_M)
     ap.add_argument("--steer-lag", type=float, default=TURN_LAG_S)
+    ap.add_argument(
+        "--lookahead", type=float, default=None, help="companiond's (m); default the demo's"
+    )
     ap.add_argument("--legs", action="store_true", help="print per-leg maxima")
     args = ap.parse_args()
     pond = QUICK_POND if args.quick else FULL_POND
@@ -346,6 +350,11 @@ def main() -> None:
             args.settle,
             turn_radius_m=args.steer_radius,
             turn_lag_s=args.steer_lag,
+            guidance=GuidanceParams(
+                lookahead_m=demo_lookahead_m(args.speed)
+                if args.lookahead is None
+                else args.lookahead
+            ),
             seed=args.seed,
             speed=args.speed,
         ),

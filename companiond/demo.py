@@ -125,6 +125,15 @@ class DemoOptions:
         return QUICK_POND if self.quick else FULL_POND
 
 
+def demo_lookahead_m(speed_m_s: float) -> float:
+    """The daemon's guidance lookahead in the demo: the boat's turning radius, not the 10 m
+    default. The carrot runs ahead on the active leg's line (`guidance.carrot`), past its
+    end; on the plan's arcs of the turning radius R, drawn as 20° chords, a lookahead L puts
+    it about L²/2R outside the arc, and the boat flew a median 2.4 m outside the quick
+    pond's island loop at 10 m (bench/demo_turns.py --lookahead)."""
+    return sim_turn_radius_m(speed_m_s)
+
+
 def pond_water(pond: Pond, origin: tuple[float, float] = DEFAULT_ORIGIN) -> Any:
     """The pond as a shapely Polygon in lon/lat, with its island as a hole."""
     from shapely.geometry import Polygon
@@ -161,7 +170,11 @@ def demo_settings(
     """A daemon's configuration for a companiond boat: the sim's link and instruments, the
     broker, its control mode (and force map), its own vehicle id and logs."""
     boat = boat or Boat("companiond", "companiond", opts.mode)
-    control: dict[str, Any] = {"mode": boat.mode, "cruise_speed_m_s": opts.speed_m_s}
+    control: dict[str, Any] = {
+        "mode": boat.mode,
+        "cruise_speed_m_s": opts.speed_m_s,
+        "lookahead_m": demo_lookahead_m(opts.speed_m_s),
+    }
     if boat.mode == "predictive" and opts.forcemap is not None:
         control["forcemap"] = str(opts.forcemap)
     vehicle_id = "demo" if boat.sub == "companiond" else f"demo-{boat.sub}"

@@ -33,7 +33,7 @@ from shapely.geometry.base import BaseGeometry
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
 from companiond.coverage.route import Piece, Route, raster_coverage, turn_radii
 from companiond.coverage.transit import Transits
-from companiond.coverage.turns import MIN_CHORD_M, lane_turn, omega_reach, u_reach
+from companiond.coverage.turns import chord_m, lane_turn, omega_reach, u_reach
 
 log = logging.getLogger(__name__)
 
@@ -293,13 +293,13 @@ def _loop_rings(region: BaseGeometry, offset: float, radius: float) -> list[np.n
     return out
 
 
-def _even(ring: np.ndarray) -> np.ndarray:
-    """A closed ring resampled at even steps of about MIN_CHORD_M: its arcs keep their
+def _even(ring: np.ndarray, step: float) -> np.ndarray:
+    """A closed ring resampled at even steps of about ``step``: its arcs keep their
     radius through the waypoints' 1 m gap, which would drop buffer vertices unevenly.
     (Only once the rings are chosen: three points of a resampled arc of R lie on a circle
     up to ~4 % smaller where it meets a straight, which `_ring_radius` would refuse.)"""
     line = LineString(ring)
-    n = max(4, math.ceil(line.length / MIN_CHORD_M))
+    n = max(4, math.ceil(line.length / step))
     pts = shapely.get_coordinates(
         shapely.line_interpolate_point(line, np.linspace(0.0, line.length, n + 1))
     )
@@ -644,7 +644,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     d, r, swath = sizes
     n_loops = max(1, math.ceil((e - x_near) / d + 0.5 - 1e-9))
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
-    if lane_region.is_empty and not _loop_rings(region, x, r):
+    if lane_region.is_empty and not _loop_rings(region, x_near, r):
         raise CoverageError(
             f"the water is too narrow for a single lane: nothing is left {x:.1f} m inside "
             f"the margin (spacing {d:g} m, turn radius {r:g} m)"
@@ -671,11 +671,16 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
         extend_lanes(cells, lane_r, region_r, d)
         n_lanes = sum(len(c.lanes) for c in cells)
     rings = [
-        _even(ring)
+        _even(ring, chord_m(r))
         for j in range(n_loops)
         for ring in _headland(region_r, x_near + j * d, x + j * d, r)
     ]
     say(f"{n_lanes} lanes in {len(cells)} cells, {len(rings)} headland loops, skip {s}")
+    if not cells and not rings:
+        raise CoverageError(
+            f"the water is too narrow for a loop of the {r:g} m turning radius: no lane and "
+            f"no loop {x_near:.1f} m inside the margin fits (spacing {d:g} m)"
+        )
 
     transits = Transits(water_r, radius=r, clearance=min(r, x))
     tasks = [_Task("cell", cell=c) for c in cells] + [_Task("loop", ring=g) for g in rings]

@@ -31,6 +31,8 @@ Point = tuple[float, float]
 Split = Literal["path", "area"]
 # The daemon's default `mission.max_waypoints`; a longer plan needs a higher limit there.
 DAEMON_MAX_WAYPOINTS = 500
+# Below this share of the water inside the margin, the plan says how little it sweeps.
+LOW_COVERAGE = 0.9
 
 
 @dataclass(frozen=True, slots=True)
@@ -292,6 +294,11 @@ def plan_lake(
         transits=transits,
         angle=plan_angle,
     )
+    if plan.coverage < LOW_COVERAGE:
+        plan.notes.append(
+            f"the route sweeps only {100 * plan.coverage:.1f} % of the water inside the margin: "
+            f"the {turn_radius:g} m turning radius leaves no room for loops or lanes elsewhere"
+        )
     if tight:
         where = ", ".join(f"{lat:.6f},{lon:.6f}" for lat, lon in frame.to_lat_lon(tight[:5]))
         plan.notes.append(

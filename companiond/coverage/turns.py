@@ -15,8 +15,16 @@ import math
 
 import numpy as np
 
-ARC_STEP_RAD = math.radians(10.0)
+# Arcs are sampled every 20°: a sampled arc of R asks R·cos(10°) = 0.985 R of the boat
+# (`corner_radii`) and strays 0.015 R from the arc; half the waypoints of 10° steps, which
+# the daemon's carrot (it runs on the active leg's line) flies more smoothly.
+ARC_STEP_RAD = math.radians(20.0)
 MIN_CHORD_M = 1.1
+
+
+def chord_m(radius: float) -> float:
+    """The chord a sampled arc of ``radius`` is drawn with: ARC_STEP_RAD, at least MIN_CHORD_M."""
+    return max(MIN_CHORD_M, 2 * radius * math.sin(ARC_STEP_RAD / 2))
 
 
 def arc(center: tuple[float, float], radius: float, t0: float, t1: float, ccw: bool) -> np.ndarray:
