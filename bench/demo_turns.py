@@ -9,25 +9,27 @@ MAVSDK, no MQTT, no real time: a survey takes seconds. Both are scored as the de
 scores them (`companiond.report.Flight` on the truth), and the errors are split per leg
 (lanes and the turns between them) with the unswept gaps listed by place.
 
-What it showed (issue 13): the worst errors of both boats are in the planner's tight
-transits and S-bends (runs of 1-3 m legs turning 100-180° within a few metres, tighter than
-the hull's 6 m turning circle at 3 m/s), not on the lanes; companiond kept cruise there (its
-turn lead is capped at half a leg), overshot by 9 m and more, and a jet that is already
-turning barely brakes. Its unswept gaps were thin strips between lanes where two lanes'
-residual biases differ by a fraction of a metre, with the swath equal to the spacing.
+What it showed (issue 13), on the plan before it turned at the hull's radius: the worst
+errors of both boats were in the planner's tight transits and S-bends (runs of 1-3 m legs
+turning 100-180° within a few metres, tighter than the hull's 6 m turning circle at 3 m/s);
+companiond slowed to the turning circle in every loop (64 s of the quick demo's 116 at
+1-2 m/s), the autopilot alone overshot by 10 m. With the planner's turns at the sim's
+radius (`demo.sim_turn_radius_m`, 6 m) neither brakes: companiond spends 1-2 s under 2 m/s.
 
-Where `--quick`'s two minutes go (issue 13, measured on the real demo: start to both boats
-armed 3.5 s, report 1 s, the rest the flights): companiond's flight is the long pole, ~114 s
-on the 166 m route against the autopilot's ~100 s, of which 64 s at 1-2 m/s (it slows to
-the hull's turning circle in each loop; the autopilot keeps 2-3 m/s and overshoots: it flies
-236 m to companiond's 207). A faster cruise barely helps (5 m/s: 96 s). Smaller ponds were
-tried and dropped: below ~36 m × 24 m the planner refuses (too narrow) or covers half the
-water, and on the ones it covers (76-112 m routes, ~50-85 s) companiond keeps its lower max
-error but sweeps 1-5 % less than the autopilot, whose overshoots sweep the shore corners.
+What it shows now (seeds 1-3, `--quick` then the default pond), companiond against the
+autopilot alone: max error 1.8-2.4 m against 3.5-4.8 m, and 4.1-4.7 m against 5.7-8.9 m;
+swept 99.6-99.9 % against 100 %, and 99.5-99.7 % against 99.4-99.6 %; survey time 57-59 s
+against 69-73 s, and 216 s against 307-321 s; farthest past the shore polygon 0 m against
+up to 1.0 m, and 0.7-1.3 m against 1.4-4.8 m (the U turns at R: a boat at its turning
+limit overshoots). The daemon flies with the lookahead at the turning radius
+(`demo.demo_lookahead_m`): at its 10 m default the carrot, which runs on the active leg's
+line past its end, sat outside the arcs and companiond flew outside them: mean error
+1.4-1.5 m, max 2.7-2.9 m, swept 98.3-98.7 % on the quick pond. `--lookahead 10` shows it.
 
 Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R] [--swath W]
-                 [--speed V] [--legs]   (the worst places and the unswept gaps of each boat)
-Each boat's line is followed by its time at speed (crawling, slowed, cruising) and path.
+                 [--speed V] [--lookahead L] [--legs]   (the worst places and the unswept gaps)
+Each boat's line is followed by its time at speed (crawling, slowed, cruising), the path
+flown and how far it got past the shore polygon.
 """
 
 from __future__ import annotations

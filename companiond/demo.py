@@ -129,8 +129,8 @@ def demo_lookahead_m(speed_m_s: float) -> float:
     """The daemon's guidance lookahead in the demo: the boat's turning radius, not the 10 m
     default. The carrot runs ahead on the active leg's line (`guidance.carrot`), past its
     end; on the plan's arcs of the turning radius R, drawn as 20° chords, a lookahead L puts
-    it about L²/2R outside the arc, and the boat flew a median 2.4 m outside the quick
-    pond's island loop at 10 m (bench/demo_turns.py --lookahead)."""
+    it about L²/2R outside the arc: at 10 m companiond swept 98.3-98.7 % of the quick pond,
+    at R 99.6-99.9 % (seeds 1-3, bench/demo_turns.py --quick --lookahead 10)."""
     return sim_turn_radius_m(speed_m_s)
 
 
