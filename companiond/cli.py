@@ -665,6 +665,7 @@ def _cmd_plan_lake(args: argparse.Namespace) -> int:
         turn_radius=args.turn_radius,
         boats=args.boats,
         split=args.split,
+        config=args.config,
     )
 
 
@@ -722,7 +723,14 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     lake = psub.add_parser("lake", help="boustrophedon coverage of a lake with islands")
     _plan_common(lake)
     lake.add_argument("--angle", type=_angle, default=None, help="lane heading, deg, or auto")
-    lake.add_argument("--turn-radius", type=float, default=0.0, help="boat's turning radius, m")
+    lake.add_argument(
+        "--turn-radius", type=float, default=None, help="boat's turning radius, m (default: 0)"
+    )
+    lake.add_argument(
+        "--config",
+        type=Path,
+        help="daemon config: the turn radius is --speed over its [autopilot] yaw rate limit",
+    )
     lake.add_argument("--boats", type=int, default=1, help="split the survey across K boats")
     lake.add_argument("--split", choices=("path", "area"), default="path", help="how to split")
     lake.set_defaults(handler=_cmd_plan_lake)

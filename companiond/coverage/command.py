@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -63,13 +64,40 @@ class SurveyRun:
     as_json: bool
 
 
+def config_turn_radius(config: Path, speed_m_s: float) -> float:
+    """The boat's turning radius at the survey speed from a daemon config: speed over
+    `[autopilot] yaw_rate_max_deg_s` (PX4's RO_YAW_RATE_LIM), as `control/tuning.py`
+    derives the one guidance flies with."""
+    from companiond.config import ConfigError, load_settings
+
+    try:
+        settings = load_settings(config)
+    except ConfigError as exc:
+        raise CoverageError(f"--config {config}: {exc}") from None
+    yaw = settings.autopilot.yaw_rate_max_deg_s
+    radius = speed_m_s / math.radians(yaw)
+    _progress(
+        f"turn radius {radius:.2f} m: {speed_m_s:g} m/s over [autopilot] yaw_rate_max_deg_s "
+        f"= {yaw:g} of {config}"
+    )
+    return radius
+
+
 def run_lake(
-    run: SurveyRun, *, angle: float | None, turn_radius: float, boats: int, split: str
+    run: SurveyRun,
+    *,
+    angle: float | None,
+    turn_radius: float | None,
+    boats: int,
+    split: str,
+    config: Path | None = None,
 ) -> int:
-    """`companiond plan lake`."""
+    """`companiond plan lake`; the turn radius given, or the config's, or none (0)."""
     t0 = time.perf_counter()
     try:
         output_paths(run.out, boats)  # a wrong extension fails before the planning
+        if turn_radius is None:
+            turn_radius = config_turn_radius(config, run.speed) if config is not None else 0.0
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
         plan = plan_lake(
             geom,

@@ -176,3 +176,28 @@ def test_a_centreline_that_is_not_a_line_is_refused(
     argv[4] = str(short)
     assert main(argv) == 2
     assert "plan: " in capsys.readouterr().err
+
+
+def test_plan_lake_takes_the_turn_radius_from_a_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    water = write_geojson(tmp_path / "pond.geojson", islands())
+    config = tmp_path / "boat.toml"
+    config.write_text("[autopilot]\nyaw_rate_max_deg_s = 28.6479\n")  # 0.5 rad/s: 6 m at 3 m/s
+    out = tmp_path / "pond.json"
+    code = main(
+        ["plan", "lake", str(water), "--spacing", "10", "--margin", "3", "--config", str(config),
+         "--json", "-o", str(out)]
+    )  # fmt: skip
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "turn radius 6.00 m: 3 m/s over [autopilot] yaw_rate_max_deg_s" in printed.err
+    assert json.loads(printed.out)["tightest_turn_m"] >= 6.0 * 0.94
+    # A bad config is refused with the key that is wrong, exit 2.
+    config.write_text("[autopilot]\nyaw_rate_max_deg_s = -1\n")
+    code = main(["plan", "lake", str(water), "--spacing", "10", "--config", str(config),
+                 "-o", str(out)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "yaw_rate_max_deg_s" in err
+    assert "Traceback" not in err
