@@ -254,10 +254,10 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     # the boat's turning radius, where companiond sits a metre or two outside the arc.)
     for key in ("max_xte_m", "p95_xte_m"):
         assert comp[key] < auto[key], key
-    # Swept coverage: with turns the hull can fly the autopilot alone no longer overshoots
-    # and misses; it wanders wider and sweeps a little more of the margin band. Measured
-    # headless on seeds 1-3 (bench/demo_turns.py --quick): companiond 99.0-99.1 %, the
-    # autopilot 99.8-100 %. This holds the claim that is true: within 2 points.
+    # Swept coverage: with turns the hull can fly, the autopilot alone no longer overshoots
+    # and misses; it sweeps the oval pond whole. Measured on seeds 1-3 headless
+    # (bench/demo_turns.py --quick): companiond 99.6-99.9 %, the autopilot 100 %; this run
+    # (seed 1, real time) 99.7 % and 100 %. The claim that holds: within 2 points.
     assert comp["swept_pct"] >= auto["swept_pct"] - 2.0
     # Both ended holding, on their own truth logs.
     for sub in ("autopilot", "companiond"):
