@@ -46,24 +46,31 @@ class Pond:
     """A built-in pond: its shore and island (NED metres from the origin) and survey settings.
 
     The swath is wider than the lane spacing (11 m on 8 m lanes: the overlap sonar surveys
-    fly), so that a boat a metre or two off its lane leaves no gap; the turn radius is the
-    planner's.
+    fly), so that a boat a metre or two off its lane leaves no gap. The turn radius is the
+    simulated boat's own (`sim_turn_radius_m`): the plan turns nowhere tighter than it flies.
     """
 
     name: str
     shore: tuple[tuple[float, float], ...]
     island: tuple[tuple[float, float], ...]
     spacing_m: float
-    turn_radius_m: float
     swath_m: float
 
 
 QUICK_POND = Pond(
-    "quick pond (50 m × 28 m, one island)",
-    shore=((-4.0, -4.0), (40.0, -4.0), (43.0, 12.0), (40.0, 24.0), (-4.0, 24.0), (-7.0, 12.0)),
-    island=((17.0, 10.0), (23.0, 10.0), (23.0, 14.0), (17.0, 14.0)),
+    "quick pond (40 m × 34 m oval, one island)",
+    # An oval shore (a 24-gon) and a round island (a 12-gon of 4 m), the start 5 m inside
+    # the shore: its loops, rounded to the boat's turning radius, keep close to both, where
+    # a square shore's or island's corners would hold them off and leave the corners unswept.
+    shore=tuple(
+        (12.0 + 20.0 * math.cos(math.radians(a)), 10.0 + 17.0 * math.sin(math.radians(a)))
+        for a in range(0, 360, 15)
+    ),
+    island=tuple(
+        (12.0 + 4.0 * math.cos(math.radians(a)), 10.0 + 4.0 * math.sin(math.radians(a)))
+        for a in range(0, 360, 30)
+    ),
     spacing_m=8.0,
-    turn_radius_m=4.0,
     swath_m=11.0,
 )
 FULL_POND = Pond(
@@ -71,9 +78,16 @@ FULL_POND = Pond(
     shore=((-4.0, -4.0), (64.0, -4.0), (67.0, 20.0), (64.0, 40.0), (-4.0, 40.0), (-7.0, 20.0)),
     island=((26.0, 14.0), (38.0, 14.0), (38.0, 22.0), (26.0, 22.0)),
     spacing_m=8.0,
-    turn_radius_m=4.0,
     swath_m=11.0,
 )
+
+
+def sim_turn_radius_m(speed_m_s: float) -> float:
+    """The simulated boat's turning radius at a speed: speed over its yaw-rate limit (PX4's
+    RO_YAW_RATE_LIM), as `control/tuning.py` derives the daemon's: 6 m at 3 m/s."""
+    from companiond.sim.autopilot import AutopilotParams
+
+    return speed_m_s / AutopilotParams().yaw_rate_max
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,6 +123,15 @@ class DemoOptions:
     def pond(self) -> Pond:
         """The pond this run surveys."""
         return QUICK_POND if self.quick else FULL_POND
+
+
+def demo_lookahead_m(speed_m_s: float) -> float:
+    """The daemon's guidance lookahead in the demo: the boat's turning radius, not the 10 m
+    default. The carrot runs ahead on the active leg's line (`guidance.carrot`), past its
+    end; on the plan's arcs of the turning radius R, drawn as 20° chords, a lookahead L puts
+    it about L²/2R outside the arc: at 10 m companiond swept 98.3-98.7 % of the quick pond,
+    at R 99.6-99.9 % (seeds 1-3, bench/demo_turns.py --quick --lookahead 10)."""
+    return sim_turn_radius_m(speed_m_s)
 
 
 def pond_water(pond: Pond, origin: tuple[float, float] = DEFAULT_ORIGIN) -> Any:
@@ -147,7 +170,11 @@ def demo_settings(
     """A daemon's configuration for a companiond boat: the sim's link and instruments, the
     broker, its control mode (and force map), its own vehicle id and logs."""
     boat = boat or Boat("companiond", "companiond", opts.mode)
-    control: dict[str, Any] = {"mode": boat.mode, "cruise_speed_m_s": opts.speed_m_s}
+    control: dict[str, Any] = {
+        "mode": boat.mode,
+        "cruise_speed_m_s": opts.speed_m_s,
+        "lookahead_m": demo_lookahead_m(opts.speed_m_s),
+    }
     if boat.mode == "predictive" and opts.forcemap is not None:
         control["forcemap"] = str(opts.forcemap)
     vehicle_id = "demo" if boat.sub == "companiond" else f"demo-{boat.sub}"
@@ -372,11 +399,13 @@ async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
         spacing=pond.spacing_m,
         margin=MARGIN_M,
         speed=opts.speed_m_s,
-        turn_radius=pond.turn_radius_m,
+        turn_radius=sim_turn_radius_m(opts.speed_m_s),
         swath=pond.swath_m,
         starts=[DEFAULT_ORIGIN],
         progress=lambda msg: log.info("plan: %s", msg),
     )
+    for note in plan.notes:
+        print(f"demo: plan: {note}", flush=True)
     waypoints = boat_lat_lon(plan, 0)
     plan_files = [
         *write_plan(plan, opts.out / "survey.plan"),

@@ -22,6 +22,7 @@ from companiond.coverage.lake import plan_region
 from companiond.coverage.route import Route, RouteStats, raster_coverage, route_stats
 from companiond.coverage.split import split_area, split_route
 from companiond.coverage.transit import Transits
+from companiond.coverage.turns import corner_radii
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +31,8 @@ Point = tuple[float, float]
 Split = Literal["path", "area"]
 # The daemon's default `mission.max_waypoints`; a longer plan needs a higher limit there.
 DAEMON_MAX_WAYPOINTS = 500
+# Below this share of the water inside the margin, the plan says how little it sweeps.
+LOW_COVERAGE = 0.9
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,6 +129,11 @@ class CoveragePlan:
         for key in ("coverage_note", "current_note"):
             if key in self.extra:
                 rows.append(str(self.extra[key]))
+        if self.extra.get("tightest_turn_m") is not None:
+            rows.append(
+                f"tightest turn {self.extra['tightest_turn_m']:g} m (the radius an arc through "
+                "the waypoints' sharpest corner may have, using half of each leg)"
+            )
         rows += [f"note: {n}" for n in self.notes]
         return "\n".join(rows)
 
@@ -238,6 +246,7 @@ def plan_lake(
     pts = local_starts(frame, starts, boats)
     say(f"water {water.area / 1e4:.2f} ha, {safe.area / 1e4:.2f} ha inside the {margin:g} m margin")
     transits = Transits(safe, radius=turn_radius, clearance=min(turn_radius, spacing / 2))
+    tight: list[tuple[float, float]] = []
     if boats == 1 or split == "path":
         lake = plan_region(
             safe,
@@ -246,10 +255,12 @@ def plan_lake(
             turn_radius=turn_radius,
             margin=margin,
             start=pts[0],
+            swath=sw,
             progress=say,
         )
         routes = split_route(lake.route, pts) if boats > 1 else [lake.route]
         plan_angle: float | None = lake.angle_deg
+        tight += lake.tight
     else:
         regions = split_area(safe, pts, spacing)
         routes = []
@@ -263,12 +274,14 @@ def plan_lake(
                 margin=margin,
                 start=s,
                 water=safe,
+                swath=sw,
                 progress=say,
             )
             routes.append(sub.route)
+            tight += sub.tight
         plan_angle = angle
     kind = "lake" if boats == 1 else f"lake, {boats} boats ({split} split)"
-    return finish(
+    plan = finish(
         kind,
         frame,
         water,
@@ -281,3 +294,24 @@ def plan_lake(
         transits=transits,
         angle=plan_angle,
     )
+    if plan.coverage < LOW_COVERAGE:
+        plan.notes.append(
+            f"the route sweeps only {100 * plan.coverage:.1f} % of the water inside the margin: "
+            f"the {turn_radius:g} m turning radius leaves no room for loops or lanes elsewhere"
+        )
+    if tight:
+        where = ", ".join(f"{lat:.6f},{lon:.6f}" for lat, lon in frame.to_lat_lon(tight[:5]))
+        plan.notes.append(
+            f"{len(tight)} transit(s) turn tighter than the {turn_radius:g} m radius (the "
+            f"water leaves no room for a wider one), at {where}" + (" …" if len(tight) > 5 else "")
+        )
+    tightest = tightest_turn_m(routes)
+    plan.extra["tightest_turn_m"] = round(tightest, 2) if math.isfinite(tightest) else None
+    return plan
+
+
+def tightest_turn_m(routes: Sequence[Route]) -> float:
+    """The tightest turn the boats' waypoints ask for (`turns.corner_radii`; inf: none)."""
+    radii = [corner_radii(r.waypoints()) for r in routes if r.pieces]
+    mins = [float(x.min()) for x in radii if x.size]
+    return min(mins, default=math.inf)
