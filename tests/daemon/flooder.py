@@ -50,6 +50,27 @@ def _client(port: int, results: str, on_message: Callable[[paho.MQTTMessage], No
     return client
 
 
+def _body(msg: paho.MQTTMessage) -> dict[str, object] | None:
+    """A result's JSON, or None for a payload that is not one (reported, never fatal: an
+    exception here would end paho's network thread and every result after it)."""
+    try:
+        body = json.loads(msg.payload)
+    except ValueError:
+        body = None
+    if not isinstance(body, dict):
+        print(f"flooder: not a result on {msg.topic}: {msg.payload[:80]!r}", file=sys.stderr)
+        return None
+    return body
+
+
+def _code(body: dict[str, object]) -> str:
+    """`ok`, or the result's error code."""
+    if body.get("ok"):
+        return "ok"
+    error = body.get("error")
+    return str(error.get("code")) if isinstance(error, dict) else "no_error_code"
+
+
 def operator(port: int, prefix: str, count: int, every_s: float) -> None:
     """A few pings from another sender, each timed to its result; report."""
     sent: dict[str, float] = {}
@@ -62,12 +83,14 @@ def operator(port: int, prefix: str, count: int, every_s: float) -> None:
         if b'"op-' not in msg.payload:  # the flood's results: not ours, skip them cheaply
             return
         now = time.monotonic()
-        body = json.loads(msg.payload)
+        body = _body(msg)
+        if body is None:
+            return
         with lock:
             cid = str(body.get("id"))
             if cid in sent and cid not in took:
                 took[cid] = now - sent[cid]
-                codes["ok" if body.get("ok") else body["error"]["code"]] += 1
+                codes[_code(body)] += 1
                 if len(took) == count:
                     done.set()
 
@@ -113,10 +136,13 @@ def main() -> None:
     lock = threading.Lock()
 
     def on_message(msg: paho.MQTTMessage) -> None:
-        body = json.loads(msg.payload)
+        body = _body(msg)
+        if body is None:
+            codes["not_a_result"] += 1
+            return
         with lock:
             counts[str(body.get("id"))] += 1
-            codes["ok" if body.get("ok") else body["error"]["code"]] += 1
+            codes[_code(body)] += 1
 
     client = _client(port, f"{prefix}/cmd/result", on_message)
     total = int(rate * seconds)
