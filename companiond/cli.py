@@ -417,12 +417,39 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(f"demo: {exc}", file=sys.stderr)
         return 2
     try:
+        log_path = demo_log_to_file(opts.out, verbose=args.verbose)
+    except OSError as exc:
+        print(f"demo: cannot write its log in {opts.out}: {exc}", file=sys.stderr)
+        return 1
+    print(f"demo: the whole log goes to {log_path}", flush=True)
+    try:
         return asyncio.run(run_demo(opts))
     except KeyboardInterrupt:  # a second Ctrl-C while stopping
         return 130
     except (RuntimeError, OSError) as exc:  # a process that would not start, a full disk
         print(f"demo: {exc}", file=sys.stderr)
         return 1
+
+
+def demo_log_to_file(out: Path, *, verbose: int) -> Path:
+    """Send the whole log to `out/demo.log`; keep only warnings on the terminal (unless -v).
+
+    The daemon and the sims log a line per leg: on the terminal they would break up the
+    display that is redrawn in place, and the report links the file instead.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "demo.log"
+    root = logging.getLogger()
+    file_handler = logging.FileHandler(path, encoding="utf-8")
+    file_handler.setFormatter(
+        logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    )
+    file_handler.setLevel(logging.DEBUG if verbose > 0 else logging.INFO)
+    if verbose == 0:
+        for handler in root.handlers:
+            handler.setLevel(logging.WARNING)
+    root.addHandler(file_handler)
+    return path
 
 
 def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -439,7 +466,7 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a small pond: about 2 minutes (the default pond: about 6)",
+        help="a small pond: about 1.5 minutes (the default pond: about 5.5)",
     )
     p.add_argument(
         "--forcemap",

@@ -240,6 +240,9 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     assert _alive(seen) == []
     index = out / "index.html"
     assert text.strip().splitlines()[-1] == str(index.resolve())
+    # The daemon's line per leg goes to the log file the report links, not the terminal.
+    assert " INFO " not in text
+    assert "companiond.flight: flight ready" in (out / "demo.log").read_text()
     page = index.read_text()
     # Nothing to fetch: every image inline, no address off this folder.
     assert len(re.findall(r'src="data:image/png;base64,', page)) == 3
