@@ -17,14 +17,17 @@ companiond slowed to the turning circle in every loop (64 s of the quick demo's 
 radius (`demo.sim_turn_radius_m`, 6 m) neither brakes: companiond spends 1-2 s under 2 m/s.
 
 What it shows now (seeds 1-3, `--quick` then the default pond), companiond against the
-autopilot alone: max error 1.8-2.4 m against 3.5-4.8 m, and 4.1-4.7 m against 5.7-8.9 m;
-swept 99.6-99.9 % against 100 %, and 99.5-99.7 % against 99.4-99.6 %; survey time 57-59 s
-against 69-73 s, and 216 s against 307-321 s; farthest past the shore polygon 0 m against
-up to 1.0 m, and 0.7-1.3 m against 1.4-4.8 m (the U turns at R: a boat at its turning
-limit overshoots). The daemon flies with the lookahead at the turning radius
-(`demo.demo_lookahead_m`): at its 10 m default the carrot, which runs on the active leg's
-line past its end, sat outside the arcs and companiond flew outside them: mean error
-1.4-1.5 m, max 2.7-2.9 m, swept 98.3-98.7 % on the quick pond. `--lookahead 10` shows it.
+autopilot alone: max error 0.70-1.07 m against 3.52-4.79 m, and 2.76-2.91 m against
+5.73-8.86 m; mean 0.31-0.44 m against 0.92-1.03 m, and 0.34-0.41 m against 1.54-1.76 m;
+swept 99.8-99.9 % against 98.6-99.3 % (the quick pond's 9 m swath), and 99.3-99.5 % against
+99.4-99.6 % (the default's 11 m); survey time 53-54 s against 69-73 s, and 195 s against
+307-321 s; farthest past the shore polygon 0 m against up to 1.0 m, and 0 m against
+1.4-4.8 m. The carrot follows the plan's arcs past the end of the active leg
+(`guidance.along_route`); before it ran on along the leg's line, about L²/2R outside the
+arc, and companiond flew a metre or two outside every loop (max 1.8-2.4 m, mean 1.0 m on
+the quick pond). The daemon flies with the lookahead at the turning radius
+(`demo.demo_lookahead_m`): at its 10 m default pure pursuit cuts inside the arcs (max
+2.1-2.7 m on the quick pond). `--lookahead 10` shows it.
 
 Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R] [--swath W]
                  [--speed V] [--lookahead L] [--legs]   (the worst places and the unswept gaps)

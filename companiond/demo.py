@@ -71,7 +71,9 @@ QUICK_POND = Pond(
         for a in range(0, 360, 30)
     ),
     spacing_m=8.0,
-    swath_m=11.0,
+    # A metre of overlap between lanes, as a survey would plan it. With 11 m (the full
+    # pond's) both boats sweep this small oval whole and no difference in tracking shows.
+    swath_m=9.0,
 )
 FULL_POND = Pond(
     "pond (74 m × 44 m, one island)",
@@ -127,10 +129,10 @@ class DemoOptions:
 
 def demo_lookahead_m(speed_m_s: float) -> float:
     """The daemon's guidance lookahead in the demo: the boat's turning radius, not the 10 m
-    default. The carrot runs ahead on the active leg's line (`guidance.carrot`), past its
-    end; on the plan's arcs of the turning radius R, drawn as 20° chords, a lookahead L puts
-    it about L²/2R outside the arc: at 10 m companiond swept 98.3-98.7 % of the quick pond,
-    at R 99.6-99.9 % (seeds 1-3, bench/demo_turns.py --quick --lookahead 10)."""
+    default. The carrot follows the plan's arcs (`guidance.along_route`), and a pure-pursuit
+    lookahead much longer than the arc's radius cuts inside it: at 10 m companiond's max
+    error on the quick pond was 2.1-2.7 m, at R 0.7-1.1 m (seeds 1-3,
+    bench/demo_turns.py --quick --lookahead 10)."""
     return sim_turn_radius_m(speed_m_s)
 
 

@@ -19,6 +19,7 @@ import pytest
 from shapely.geometry import LineString, Point
 
 from companiond import geo
+from companiond.control.guidance import GuidanceParams
 from companiond.coverage.export import boat_lat_lon
 from companiond.coverage.plan import plan_lake
 from companiond.demo import (
@@ -26,6 +27,7 @@ from companiond.demo import (
     FULL_POND,
     MARGIN_M,
     QUICK_POND,
+    demo_lookahead_m,
     pond_water,
     sim_turn_radius_m,
     through_cancels,
@@ -111,7 +113,9 @@ def test_the_ponds_are_planned_around_their_island() -> None:
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_the_quick_pond_flown_headless_keeps_both_boats_on_the_water(seed: int) -> None:
+def test_the_quick_pond_flown_headless_keeps_both_boats_on_the_water(
+    seed: int, tmp_path: Path
+) -> None:
     # bench/demo_turns.py: the demo's plan flown in-process (the sim's MISSION mode, and
     # companiond's Mission + Steering in reactive mode), scored as the report scores it.
     bench = str(Path(__file__).resolve().parents[1] / "bench")
@@ -125,10 +129,22 @@ def test_the_quick_pond_flown_headless_keeps_both_boats_on_the_water(seed: int) 
     o = geo.Origin(*DEFAULT_ORIGIN)
     ned = [o.to_ned(lat, lon) for lat, lon in wps]
     auto = demo_turns.fly_mission(demo_turns.sim_world(seed, 7.0, 0.5), ned, 10.0)
-    comp = demo_turns.fly_companiond(demo_turns.sim_world(seed, 7.0, 0.5), ned, 10.0, seed=seed)
-    # Measured: companiond never left the water; the autopilot alone by up to 1.02 m (seed 1).
+    comp = demo_turns.fly_companiond(
+        demo_turns.sim_world(seed, 7.0, 0.5),
+        ned,
+        10.0,
+        guidance=GuidanceParams(lookahead_m=demo_lookahead_m(demo_turns.SPEED)),  # the demo's
+        seed=seed,
+    )
+    # Measured: companiond never left the water; the autopilot alone by up to 0.97 m (seed 2).
     assert demo_turns.ashore_m(comp, water) == 0.0
     assert demo_turns.ashore_m(auto, water) < 1.5
+    # The claim of the demo, on every seed, scored as the report scores it. Measured: max
+    # 0.70-1.07 m against 3.52-4.79 m; swept 99.8-99.9 % against 98.6-99.3 %.
+    a = demo_turns.score("autopilot", auto, plan, water, wps, tmp_path).figures()
+    c = demo_turns.score("companiond", comp, plan, water, wps, tmp_path).figures()
+    assert c["max_xte_m"] < 0.5 * a["max_xte_m"]
+    assert c["swept_pct"] > a["swept_pct"]
 
 
 def test_survey_track_leaves_out_the_approach_and_off_plan_counts_every_excursion() -> None:
@@ -253,15 +269,11 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     _finite_figures(summary)
     auto, comp = summary["autopilot alone"], summary["companiond"]
     # The point: on the same plan and weather, companiond holds the plan closer than
-    # the autopilot alone, worst case included. (Not the mean: the quick pond is all loops at
-    # the boat's turning radius, where companiond sits a metre or two outside the arc.)
-    for key in ("max_xte_m", "p95_xte_m"):
+    # the autopilot alone, worst case included.
+    for key in ("max_xte_m", "p95_xte_m", "mean_xte_m"):
         assert comp[key] < auto[key], key
-    # Swept coverage: with turns the hull can fly, the autopilot alone no longer overshoots
-    # and misses; it sweeps the oval pond whole. Measured on seeds 1-3 headless
-    # (bench/demo_turns.py --quick): companiond 99.6-99.9 %, the autopilot 100 %; this run
-    # (seed 1, real time) 99.7 % and 100 %. The claim that holds: within 2 points.
-    assert comp["swept_pct"] >= auto["swept_pct"] - 2.0
+    # And it sweeps more of the pond with the same plan (a 9 m swath on 8 m lanes).
+    assert comp["swept_pct"] > auto["swept_pct"]
     # Both ended holding, on their own truth logs.
     for sub in ("autopilot", "companiond"):
         last = json.loads((out / sub / "truth.jsonl").read_text().splitlines()[-1])

@@ -51,6 +51,7 @@ Sign conventions: NED metres; cross-track error positive right of A→B (`geo.cr
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from companiond import geo
@@ -86,6 +87,11 @@ class GuidanceParams:
     # Down to a corner's speed this far before its turn begins (m): a hull brakes poorly
     # once turning (a jet keeps thrust to steer), so the braking is done on the straight.
     corner_settle_m: float = 3.0
+    # Past B the carrot follows the route on through each waypoint that turns it by at most
+    # this (°): a planned arc, drawn as short chords, is followed along the arc, not along a
+    # chord's extension, which lies about L²/2R outside it. At a sharper corner it runs on
+    # along the line's extension and the turn is anticipated (`turning_early`). 0: never.
+    path_max_turn_deg: float = 30.0
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
     # Integral gain (1/s): slip grows by gain × xte per second. A point-mass analysis allows
@@ -109,6 +115,7 @@ class GuidanceParams:
             "corner_decel_m_s2",
             "min_corner_speed_m_s",
             "corner_settle_m",
+            "path_max_turn_deg",
             "slip_gain_per_s",
             "slip_max_m",
             "slip_radius_m",
@@ -158,6 +165,7 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     *,
     final_leg: bool = True,
     slip_m: float = 0.0,
+    beyond: Iterable[Point] = (),
 ) -> GuidanceResult:
     """The carrot for leg A→B: lookahead on the line, shifted against the predicted drift.
 
@@ -168,7 +176,10 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     further out on the carrot's bearing, beyond the autopilot's braking distance (see the
     module doc). `slip_m` is the integral shift
     from `SlipIntegrator` (positive moves the carrot to the left of A→B); it is ignored
-    when `params.slip_enabled` is False. Raises ValueError for non-finite input.
+    when `params.slip_enabled` is False. `beyond` is the route's waypoints after B: a
+    carrot past B follows them through gentle turns (`params.path_max_turn_deg`), and the
+    shift is then taken across the chord from the boat's projection to it. Raises ValueError
+    for non-finite input.
     """
     _require_finite(
         a_n=a[0],
@@ -187,7 +198,21 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     xte, along = geo.cross_track(a, b, pos)  # raises on a zero-length leg
     length = math.hypot(b[0] - a[0], b[1] - a[1])
     un, ue = (b[0] - a[0]) / length, (b[1] - a[1]) / length
-    # Right of track, the leg's unit vector turned 90° clockwise.
+    s = min(max(along, 0.0), length)
+    s_target = min(s + params.lookahead_m, length) if final_leg else s + params.lookahead_m
+    ahead = s_target - s
+    line_n, line_e = a[0] + un * s_target, a[1] + ue * s_target
+    if s_target > length and params.path_max_turn_deg > 0:
+        line_n, line_e = along_route(
+            b, (un, ue), s_target - length, beyond, math.radians(params.path_max_turn_deg)
+        )
+        # The frame of the shift: the chord from the projection to the carrot on the route.
+        pn, pe = a[0] + un * s, a[1] + ue * s
+        chord = math.hypot(line_n - pn, line_e - pe)
+        if chord > 1e-6:
+            un, ue = (line_n - pn) / chord, (line_e - pe) / chord
+            ahead = chord
+    # Right of track, the unit vector turned 90° clockwise.
     rn, re = -ue, un
 
     d_along = drift[0] * un + drift[1] * ue
@@ -205,10 +230,6 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     wanted = cruise_m_s * w_along / w if params.speed_over_ground else w
     speed = min(max(wanted, params.min_speed_m_s), params.max_speed_m_s)
     speed_clamped = floored or abs(speed - wanted) > 1e-12
-
-    s = min(max(along, 0.0), length)
-    s_target = min(s + params.lookahead_m, length) if final_leg else s + params.lookahead_m
-    ahead = s_target - s
 
     # Shift to the left (against a rightward drift) by the crab angle's tangent × `ahead`.
     clamp = params.max_offset_m
@@ -229,7 +250,6 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         total = math.copysign(clamp, total)
 
     off_n, off_e = -total * rn, -total * re
-    line_n, line_e = a[0] + un * s_target, a[1] + ue * s_target
     target_n = line_n + off_n
     target_e = line_e + off_e
 
@@ -258,6 +278,32 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         speed_clamped=speed_clamped,
         slip_m=slip,
     )
+
+
+def along_route(
+    b: Point, direction: Point, distance_m: float, beyond: Iterable[Point], max_turn_rad: float
+) -> Point:
+    """The point `distance_m` on from B along the route's next waypoints, through turns of at
+    most `max_turn_rad`; past a sharper one (or the route's end), on the last line's extension.
+
+    `direction` is the unit vector of the leg that ends at B.
+    """
+    n, e = b
+    dn, de = direction
+    left = distance_m
+    cos_max = math.cos(max_turn_rad)
+    for wn, we in beyond:
+        seg = math.hypot(wn - n, we - e)
+        if seg < 1e-9:
+            continue
+        sn, se = (wn - n) / seg, (we - e) / seg
+        if sn * dn + se * de < cos_max:
+            break  # a corner: anticipated by `turning_early`, not followed
+        if left <= seg:
+            return n + sn * left, e + se * left
+        n, e, dn, de = wn, we, sn, se
+        left -= seg
+    return n + dn * left, e + de * left
 
 
 def plain_carrot(

@@ -34,6 +34,10 @@ log = logging.getLogger(__name__)
 
 EventCallback = Callable[[str, str], None]
 
+# The carrot follows at most this many waypoints past the active leg (`guidance.carrot`'s
+# `beyond`): a lookahead's worth of a planned arc's chords, and a bound on the work a tick.
+BEYOND_LEGS = 24
+
 
 @dataclass(frozen=True, slots=True)
 class SetpointInfo:
@@ -130,12 +134,13 @@ class Steering:
         if self.reactive is None:
             return "no force estimate is wired (no instruments)"
         cruise = self.speed_for(m, p)
-        a, b, final = p.a, p.b, p.final_leg
+        a, b, final, k = p.a, p.b, p.final_leg, p.leg
         turning = self.turning_early(m, p)
         if turning:
             # Steer for the next leg already; the integral belongs to the leg being left.
-            nxt = m.legs[p.leg + 1]
-            a, b, final = nxt.a, nxt.b, p.leg + 1 == len(m.legs) - 1
+            k = p.leg + 1
+            nxt = m.legs[k]
+            a, b, final = nxt.a, nxt.b, k == len(m.legs) - 1
         route = Route(m.origin, a, b, pos, self.guidance.lookahead_m)
         pred: Prediction = self._predict(self.reactive, cruise, route)
         self.model = pred.model
@@ -145,14 +150,34 @@ class Steering:
         slip = slip_i.update(p.xte_m, dt)
         if turning:
             slip = 0.0
-        g = carrot(a, b, pos, pred.drift, cruise, self.guidance, final_leg=final, slip_m=slip)
+        legs = m.legs
+        beyond = [legs[i].b for i in range(k + 1, min(k + 1 + BEYOND_LEGS, len(legs)))]
+        g = carrot(
+            a,
+            b,
+            pos,
+            pred.drift,
+            cruise,
+            self.guidance,
+            final_leg=final,
+            slip_m=slip,
+            beyond=beyond,
+        )
         # A trained model depends on the commanded speed: predict again at the speed flown.
         if abs(g.speed_m_s - cruise) > 0.05:
             again = self._predict(self.reactive, g.speed_m_s, route)
             if again.drift is not None:
                 pred = again
                 g = carrot(
-                    a, b, pos, again.drift, cruise, self.guidance, final_leg=final, slip_m=slip
+                    a,
+                    b,
+                    pos,
+                    again.drift,
+                    cruise,
+                    self.guidance,
+                    final_leg=final,
+                    slip_m=slip,
+                    beyond=beyond,
                 )
         lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
         self.drift = pred.drift

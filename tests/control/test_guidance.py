@@ -14,6 +14,7 @@ from companiond.control.guidance import (
     GuidanceParams,
     GuidanceResult,
     SlipIntegrator,
+    along_route,
     carrot,
     plain_carrot,
 )
@@ -112,6 +113,73 @@ def test_an_intermediate_leg_keeps_the_carrot_ahead() -> None:
     r = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, P, final_leg=False)
     assert (r.target_n, r.target_e) == pytest.approx((105.0, 0.0))
     assert r.lookahead_m == pytest.approx(10.0)
+
+
+def _arc(radius: float, step_deg: float, turn_deg: float) -> list[tuple[float, float]]:
+    """A left-hand arc drawn as chords, as the planner draws its turns, from (0, 0) heading
+    north, centred at (0, -radius)."""
+    n = round(turn_deg / step_deg)
+    return [
+        (
+            radius * math.sin(math.radians(k * step_deg)),
+            radius * (math.cos(math.radians(k * step_deg)) - 1.0),
+        )
+        for k in range(n + 1)
+    ]
+
+
+def test_past_b_the_carrot_follows_a_planned_arc_not_a_chords_extension() -> None:
+    # Found in the demo: on a 6 m arc drawn as 20° chords, a 6 m lookahead along a chord's
+    # extension lies about L²/2R = 3 m outside the arc, and the boat flew a metre or two out.
+    r = 6.0
+    arc = _arc(r, 20.0, 180.0)
+    centre = (0.0, -r)
+    a, b = arc[0], arc[1]
+    near_b = (a[0] + 0.9 * (b[0] - a[0]), a[1] + 0.9 * (b[1] - a[1]))
+    p = replace(P, lookahead_m=6.0)
+    old = carrot(a, b, near_b, (0.0, 0.0), 3.0, replace(p, path_max_turn_deg=0.0), final_leg=False)
+    new = carrot(a, b, near_b, (0.0, 0.0), 3.0, p, final_leg=False, beyond=arc[2:])
+
+    def off_arc(res: GuidanceResult) -> float:
+        return math.dist((res.target_n, res.target_e), centre) - r
+
+    assert off_arc(old) > 2.0  # outside the arc, as the demo flew
+    assert abs(off_arc(new)) < 0.1  # on the arc (within a chord's sagitta)
+    # A cross drift shifts it across the chord to it, not across the leg it left.
+    drifted = carrot(a, b, near_b, (0.5, 0.0), 3.0, p, final_leg=False, beyond=arc[2:])
+    chord_n, chord_e = new.target_n - near_b[0], new.target_e - near_b[1]
+    shift_n, shift_e = drifted.target_n - new.target_n, drifted.target_e - new.target_e
+    along = (shift_n * chord_n + shift_e * chord_e) / math.hypot(chord_n, chord_e)
+    assert abs(along) < 1e-6  # the shift is square to the chord
+    assert math.hypot(shift_n, shift_e) > 0.5
+
+
+def test_past_b_the_carrot_does_not_wrap_round_a_corner() -> None:
+    # A survey corner (90°) is anticipated by `turning_early`: the carrot runs on along the
+    # leg's extension as before, whatever comes after B.
+    r1 = carrot(A, B, (95.0, 0.0), (0.0, 0.5), 3.0, P, final_leg=False)
+    r2 = carrot(A, B, (95.0, 0.0), (0.0, 0.5), 3.0, P, final_leg=False, beyond=[(100.0, 50.0)])
+    assert (r2.target_n, r2.target_e) == pytest.approx((r1.target_n, r1.target_e))
+
+
+def test_along_route_walks_gentle_turns_and_stops_at_a_corner_or_the_end() -> None:
+    north = (1.0, 0.0)
+    limit = math.radians(30.0)
+    # Straight on: 3 m along the next leg, then 2 m further on a 10° bend.
+    bend = (3.0 + 4.0 * math.cos(math.radians(10)), 4.0 * math.sin(math.radians(10)))
+    pt = along_route((0.0, 0.0), north, 5.0, [(3.0, 0.0), bend], limit)
+    assert pt == pytest.approx(
+        (3.0 + 2.0 * math.cos(math.radians(10)), 2.0 * math.sin(math.radians(10)))
+    )
+    # A 90° corner after 1 m: on along the last line walked.
+    assert along_route((0.0, 0.0), north, 5.0, [(1.0, 0.0), (1.0, 9.0)], limit) == pytest.approx(
+        (5.0, 0.0)
+    )
+    # The route ends after 2 m: on along its last line; repeated points are skipped.
+    assert along_route((0.0, 0.0), north, 5.0, [(0.0, 0.0), (2.0, 0.0)], limit) == pytest.approx(
+        (5.0, 0.0)
+    )
+    assert along_route((0.0, 0.0), north, 5.0, [], limit) == pytest.approx((5.0, 0.0))
 
 
 def test_behind_a_aims_at_the_line_ahead_of_a() -> None:
