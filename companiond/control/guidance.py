@@ -25,8 +25,9 @@ The speed depends on what the autopilot's speed loop holds (`speed_over_ground`)
 Either way it is clamped to [min_speed, max_speed].
 
 The lookahead sets the heading, and so the gain of the correction (U/L per second). On the
-final leg it shrinks so the carrot lands on B; on other legs it runs on past B along the
-line's extension; the mission switches legs at its acceptance radius. Turns are anticipated
+final leg it shrinks so the carrot lands on B; on other legs it runs on past B, along the
+route's next legs through gentle turns (a planned arc drawn as chords, `along_route`) and
+along the line's extension at a corner; the mission switches legs at its acceptance radius. Turns are anticipated
 by switching to the next leg early (`turning_early`: within ``R·tan(Δψ/2) + U·lag`` of B the
 boat already steers for the next leg, as a helmsman would), the one mechanism the control
 loop, the tests and the benches share. That lead may take at most half of either leg: a
