@@ -116,15 +116,53 @@ def _pty() -> tuple[int, str]:
     return master, path
 
 
-def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
-    """CPU seconds of each thread of `pid`: tid -> (name, seconds)."""
-    out: dict[int, tuple[str, float]] = {}
+def thread_cpu(pid: int) -> dict[int, tuple[str, float, int]]:
+    """Each thread of `pid`: tid -> (name, CPU seconds, wakeups so far).
+
+    Wakeups are voluntary context switches (the thread slept and was woken): on these VMs
+    each costs about 0.1 ms of CPU whatever it wakes for, so they explain most of the CPU.
+    """
+    out: dict[int, tuple[str, float, int]] = {}
     for task in Path(f"/proc/{pid}/task").iterdir():
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, ValueError):
             name, rest = (task / "stat").read_text().split("(", 1)[1].rsplit(")", 1)
             f = rest.split()
-            out[int(task.name)] = (name, (int(f[11]) + int(f[12])) / CLK_TCK)
+            status = (task / "status").read_text()
+            woke = int(status.split("voluntary_ctxt_switches:", 1)[1].split()[0])
+            out[int(task.name)] = (name, (int(f[11]) + int(f[12])) / CLK_TCK, woke)
     return out
+
+
+THREADS: dict[str, list[tuple[str, float, float]]] = {}
+
+
+def thread_rows(
+    pid: int,
+    th0: dict[int, tuple[str, float, int]],
+    th1: dict[int, tuple[str, float, int]],
+    dt: float,
+) -> list[tuple[str, float, float]]:
+    """(thread name, % of one core, wakeups/s) over a phase, threads of one name summed."""
+    acc: dict[str, list[float]] = {}
+    for tid, (name, cpu, woke) in th1.items():
+        _, cpu0, woke0 = th0.get(tid, (name, 0.0, 0))
+        key = f"{name} (main)" if tid == pid else f"{name} {tid}"
+        a = acc.setdefault(key, [0.0, 0.0])
+        a[0] += (cpu - cpu0) / dt * 100
+        a[1] += (woke - woke0) / dt
+    return sorted(((k, c, w) for k, (c, w) in acc.items()), key=lambda r: -r[1])
+
+
+def print_threads() -> None:
+    """Each phase's threads: % of one core and wakeups per second."""
+    print()
+    print("threads by phase: % of one core / wakeups per second (voluntary context switches)")
+    for label, rows in THREADS.items():
+        total_w = sum(w for _, _, w in rows)
+        print(f"  {label}: {total_w:.0f} wakeups/s in all")
+        for name, cpu, woke in rows:
+            if cpu >= 0.01 or woke >= 0.5:
+                print(f"    {name[:30]:30}{cpu:8.2f} %{woke:8.1f} /s")
 
 
 PROFILE_DIR: Path | None = None
@@ -195,7 +233,7 @@ async def measure(pid: int, seconds: float, label: str = "") -> Share:
     if PROFILE_DIR is not None and label:
         spy = await asyncio.create_subprocess_exec(
             str(Path(sys.executable).with_name("py-spy")), "record", "--pid", str(pid),
-            "--duration", str(int(seconds)), "--rate", "100", "--nonblocking",
+            "--duration", str(int(seconds)), "--rate", "1000", "--nonblocking",
             "--format", "raw", "-o", str(PROFILE_DIR / f"{label}.txt"),
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
@@ -211,6 +249,8 @@ async def measure(pid: int, seconds: float, label: str = "") -> Share:
     total = (cpu_seconds(pid) - c0) / dt
     th1 = thread_cpu(pid)
     main = (th1[pid][1] - th0[pid][1]) / dt if pid in th0 and pid in th1 else float("nan")
+    if label:
+        THREADS[label] = thread_rows(pid, th0, th1, dt)
     if spy is not None:
         await spy.wait()
     return Share(total, main, total - main)
@@ -383,6 +423,7 @@ async def main(seconds: float) -> int:
     print(f"{'latency p50, ms':40}{statistics.median(ms):9.1f}")
     print(f"{'latency p99, ms':40}{p99:9.1f}{'':18}{'<= 100':>10}")
     print(f"{'latency max, ms':40}{max(ms):9.1f}")
+    print_threads()
     if PARTS:
         print_parts()
     ok = busy.total <= 0.05 and ratio <= 4.0 and p99 <= 100.0

@@ -75,6 +75,10 @@ def guidance_params(settings: Settings, **overrides: Any) -> GuidanceParams:
     return GuidanceParams(**base)
 
 
+# Snapshots (telemetry at 5 Hz, the state) describe the effect model at most this often.
+MODEL_INFO_S = 1.0
+
+
 @dataclass(frozen=True, slots=True)
 class FlightSnapshot:
     """Everything telemetry and the state topic need, at one moment."""
@@ -303,6 +307,9 @@ class Flight:
             turn_lag_s=self.tuning.turn_lag_s if turn_lag_s is None else turn_lag_s,
         )
         self._lock = asyncio.Lock()
+        # The effect model's description for snapshots, and when it was taken (monotonic).
+        self._model_info: dict[str, Any] | None = None
+        self._model_info_t = -math.inf
         self._stack: contextlib.AsyncExitStack | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._mission: Mission | None = None
@@ -858,6 +865,18 @@ class Flight:
             info["load_error"] = self._model_error
         return info
 
+    def _snapshot_model_info(self) -> dict[str, Any]:
+        """`effect_model_info()`, taken again at most every MODEL_INFO_S for snapshots.
+
+        The adaptive model's description inverts its information matrix (~0.1 ms hot, up to
+        a millisecond cold): five times a second, for numbers that change on a window of
+        seconds, it was the larger part of each telemetry message.
+        """
+        now = time.monotonic()
+        if self._model_info is None or now - self._model_info_t >= MODEL_INFO_S:
+            self._model_info, self._model_info_t = self.effect_model_info(), now
+        return self._model_info
+
     def snapshot(self, *, loop_stats: bool = True) -> FlightSnapshot:
         """A typed picture of the vehicle, the mission, the control and the instruments;
         `loop_stats=False` leaves out the loop's jitter and latency statistics."""
@@ -886,7 +905,7 @@ class Flight:
             setpoint=st.setpoint,
             force=force,
             drift=st.drift,
-            effect_model=self.effect_model_info(),
+            effect_model=self._snapshot_model_info(),
             sensors=self.hub.counters(),
             sensor_status={k: str(v) for k, v in self.hub.port_status().items()},
             loop=st.stats,

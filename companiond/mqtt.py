@@ -377,10 +377,14 @@ class MqttLink:
         """Return once the broker connection is up."""
         await self._connected.wait()
 
+    def sample_wanted(self) -> bool:
+        """True when a fresh vehicle sample would go out as telemetry now (any thread)."""
+        return time.monotonic() >= self._sample_due
+
     def sample_ready(self) -> None:
         """Tell the link a fresh vehicle sample exists: telemetry goes out now if it is due."""
         # Not due yet (fixes come faster than telemetry): no wakeup for a sample it would skip.
-        if time.monotonic() >= self._sample_due:
+        if self.sample_wanted():
             self._sample_event.set()
 
     def state_changed(self) -> None:

@@ -686,7 +686,13 @@ class ControlLoop:
 
     async def run(self) -> None:
         """Tick forever on absolute deadlines, until cancelled."""
-        sched = self._sched = Scheduler(self.period_s, self._now())
+        start = self._now()
+        if self._clock is None:
+            # On the event loop's clock: start on the grid of aio.sleep_on_grid, so that the
+            # ticks wake the loop together with the link watch and the instrument reader (a
+            # wakeup costs ~0.3 ms of CPU on these machines, the tick itself about as much).
+            start = math.ceil(start / self.period_s) * self.period_s
+        sched = self._sched = Scheduler(self.period_s, start)
         prev_wake: float | None = None
         log.info("control loop running at %.1f Hz", self.rate_hz)
         try:

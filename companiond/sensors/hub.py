@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 from types import TracebackType
 from typing import Literal, Self, TypeVar
 
-from companiond.aio import stop_task
+from companiond.aio import sleep_on_grid, stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind, WindReference
 from companiond.sensors.source import PortCounters, SerialLineSource
@@ -159,13 +159,13 @@ class SensorHub:
             now = time.monotonic()
         out: dict[str, PortStatus] = {}
         for name, src in self._sources.items():
-            c = src.counters()
+            connected, last_seen, last_reading = src.liveness()
             limit = self.max_age(name)
-            if not c.connected:
+            if not connected:
                 out[name] = "disconnected"
-            elif c.last_seen is None or now - c.last_seen > limit:
+            elif last_seen is None or now - last_seen > limit:
                 out[name] = "silent"
-            elif c.last_reading is None or now - c.last_reading > limit:
+            elif last_reading is None or now - last_reading > limit:
                 out[name] = "no_readings"
             else:
                 out[name] = "ok"
@@ -204,7 +204,7 @@ class SensorHub:
     async def _watch(self) -> None:
         """Log each port's status changes, so a silent instrument is reported, once."""
         while True:
-            await asyncio.sleep(WATCH_INTERVAL_S)
+            await sleep_on_grid(WATCH_INTERVAL_S)  # with the readers: no wakeup of its own
             try:
                 self._report_changes(time.monotonic())
             except Exception:

@@ -62,6 +62,9 @@ READ_BATCH_S = 0.2
 # Bytes asked per read of a device port, and reads per port per tick at most.
 _BATCH_READ = 65536
 _MAX_READS = 16
+# The tty layer hands out at most its line-discipline buffer (4 KiB, 4095 bytes from a pty)
+# a read: a read shorter than this took all there was, so no second read is tried for it.
+_FULL_READ = 4000
 
 ReadingSink = Callable[[Reading], None]
 """Receives each parsed reading, on the event loop, synchronously: it must not block."""
@@ -299,6 +302,12 @@ class SerialLineSource:
             last_error=self._last_error,
         )
 
+    def liveness(self) -> tuple[bool, float | None, float | None]:
+        """(connected, last line, last reading): what a port's status needs, without the
+        full counter snapshot (monotonic times)."""
+        c = self._counter
+        return self._connected, c.last_seen, c.last_reading
+
     def _overlong(self, n: int) -> None:
         self._counter.count_error("overlong", f"a line of more than {n} bytes without an end")
 
@@ -501,10 +510,13 @@ class SerialLineSource:
 
 
 class _BatchReader:
-    """Reads every device port of one event loop on one tick: one wakeup, one poll() for all.
+    """Reads every device port of one event loop on one tick: one wakeup for all.
 
     A task step costs ~0.1 ms of CPU here however little it does (a cold cache after the
-    sleep), ten times the parsing of a line: so one task serves all ports.
+    sleep), ten times the parsing of a line: so one task serves all ports. No poll() of every
+    port either: each tick reads each port once, non-blocking, and again only while reads
+    come back full; a tick costs one read per port with data (a poll() only for an empty
+    one, to tell silence from a hang-up).
     """
 
     _of_loop: ClassVar[weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _BatchReader]] = (
@@ -513,7 +525,6 @@ class _BatchReader:
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
-        self._poller = select.poll()
         self._ports: dict[int, tuple[_LoopSerial, Callable[[bytes], None], _Lost]] = {}
         self._task: asyncio.Task[None] | None = None
 
@@ -529,7 +540,6 @@ class _BatchReader:
         """Read `port` from the next tick on; the future says why it stopped being read."""
         lost: _Lost = self._loop.create_future()
         self._ports[port.fd] = (port, on_data, lost)
-        self._poller.register(port.fd, select.POLLIN)
         if self._task is None or self._task.done():
             self._task = self._loop.create_task(self._run(), name="nmea-batch-reader")
         return lost
@@ -540,7 +550,6 @@ class _BatchReader:
         if fd is None or fd not in self._ports:
             return
         del self._ports[fd]
-        self._poller.unregister(fd)
         if not self._ports and self._task is not None:
             self._task.cancel()
             self._task = None
@@ -548,25 +557,25 @@ class _BatchReader:
     async def _run(self) -> None:
         while True:
             await sleep_on_grid(READ_BATCH_S)
-            for fd, _events in self._poller.poll(0):
+            for fd in tuple(self._ports):
                 self._read(fd)
 
     def _read(self, fd: int) -> None:
         port, on_data, lost = self._ports[fd]
         try:
-            # Readable and empty means hung up (pyserial raises): that ends the port.
-            data = port.read(_BATCH_READ)
-            # The kernel hands out one line-discipline buffer (4 KiB) a read: drain what
-            # waits, up to a bound so that a flood cannot hold the loop.
+            # Nothing waiting is b""; a hang-up raises, as pyserial does: that ends the port.
+            data = port.read_now(_BATCH_READ)
+            # Drain what waits, up to a bound so that a flood cannot hold the loop.
             for _ in range(_MAX_READS):
-                on_data(data)
-                data = port.read_more(_BATCH_READ)
                 if not data:
                     return
+                on_data(data)
+                if len(data) < _FULL_READ:
+                    return
+                data = port.read_now(_BATCH_READ)
         except Exception as exc:
             # Unplugged, or a bug downstream: this port reconnects, the others read on.
             del self._ports[fd]
-            self._poller.unregister(fd)
             if not lost.done():
                 lost.set_result(exc)
 
@@ -578,35 +587,42 @@ class _LoopSerial(serial.Serial):  # type: ignore[misc]
     """pyserial's POSIX port, read without waiting: one os.read of what is already there.
 
     pyserial's read() select()s and builds Timeout objects: more than the read itself.
-    Opening, termios setup and closing stay pyserial's; the errors are reported as pyserial
-    reports them, including an unplugged adapter's "readable but no data".
+    Opening, termios setup and closing stay pyserial's (pyserial opens the port
+    non-blocking); the errors are reported as pyserial reports them, including an unplugged
+    adapter's "returned no data".
     """
 
-    def read_more(self, size: int) -> bytes:
-        """Up to `size` more bytes after a read; b"" when none wait (not a hang-up)."""
+    def read_now(self, size: int) -> bytes:
+        """Up to `size` bytes that are already waiting; b"" when none are. A hung-up device
+        raises SerialException, as pyserial's read does."""
+        fd = self.fd
         try:
-            return os.read(self.fd, size)
+            data = os.read(fd, size)
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError as exc:
             raise serial.SerialException(f"read failed: {exc}") from exc
-
-    def read(self, size: int = 1) -> bytes:
-        """Up to `size` bytes that are already waiting; b"" when none are."""
-        if not self.is_open:
-            raise serial.PortNotOpenError()
-        try:
-            data = os.read(self.fd, size)
-        except (BlockingIOError, InterruptedError):
-            return b""
-        except OSError as exc:
-            raise serial.SerialException(f"read failed: {exc}") from exc
-        if not data:
+        # pyserial's termios (VMIN 0) make an empty port read as b"", like a hang-up: only
+        # then ask poll() which it is (readable and empty is hung up).
+        if not data and _readable(fd):
             raise serial.SerialException(
                 "device reports readiness to read but returned no data "
                 "(device disconnected or multiple access on port?)"
             )
         return data
+
+    def read(self, size: int = 1) -> bytes:
+        """Up to `size` bytes that are already waiting; b"" when none are."""
+        if not self.is_open:
+            raise serial.PortNotOpenError()
+        return self.read_now(size)
+
+
+def _readable(fd: int) -> bool:
+    """True when `fd` polls readable, or hung up, now."""
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    return bool(poller.poll(0))
 
 
 def _close_when_open(fut: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]) -> None:

@@ -59,7 +59,7 @@ from companiond.vehicle.mavsdk_logs import route_mavsdk_logs
 from companiond.vehicle.params import ParamReading, read_float_params
 from companiond.vehicle.px4_mission import mission_items
 from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validate_setpoint
-from companiond.vehicle.telemetry import TelemetryCache, subscribe_stream
+from companiond.vehicle.telemetry import Handler, StreamInbox, TelemetryCache, subscribe_stream
 from companiond.vehicle.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
@@ -134,6 +134,11 @@ class Vehicle:
         self._speed_warned = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.
         self.latest = TelemetryCache()
+        # MAVSDK's stream items on their way to `latest` (set while the streams run).
+        self._inbox: StreamInbox | None = None
+        # Asked on MAVSDK's thread whether a fix should wake the loop (see `on_fix`).
+        self._fix_wanted: list[Callable[[], bool]] = []
+        self._fix_always = False
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -280,18 +285,24 @@ class Vehicle:
     async def _run(self) -> None:
         plugin = self._telemetry._plugin  # the synchronous one: see `subscribe_stream`
         cache = self.latest
-        streams: list[tuple[str, Callable[[Any], None]]] = [
-            ("position", cache.on_position),
-            ("velocity_ned", cache.on_velocity),
-            ("position_velocity_ned", self._on_local),
-            ("heading", cache.on_heading),
-            ("flight_mode", self._on_flight_mode),
-            ("armed", cache.on_armed),
-            ("battery", cache.on_battery),
-            ("health", cache.on_health),
+        # Mode and arming changes wake the loop at once (events, confirmations wait on
+        # them; they come with the 1 Hz heartbeat); a fix when somebody waits for one; the
+        # rest is taken by the next reader of the vehicle (the loop's tick, telemetry) or
+        # the link watch's tick, 0.1 s at most.
+        streams: list[tuple[str, Handler, Callable[[], bool] | bool]] = [
+            ("position", cache.on_position, self._wake_for_fix),
+            ("velocity_ned", cache.on_velocity, False),
+            ("position_velocity_ned", self._on_local, False),
+            ("heading", cache.on_heading, False),
+            ("flight_mode", self._on_flight_mode, True),
+            ("armed", cache.on_armed, True),
+            ("battery", cache.on_battery, False),
+            ("health", cache.on_health, False),
         ]
-        loop = asyncio.get_running_loop()
-        subscribed = [(name, subscribe_stream(loop, plugin, name, h)) for name, h in streams]
+        inbox = self._inbox = StreamInbox(asyncio.get_running_loop())
+        subscribed = [
+            (name, subscribe_stream(inbox, plugin, name, h, urgent)) for name, h, urgent in streams
+        ]
         try:
             async with asyncio.TaskGroup() as tg:
                 self._tg = tg
@@ -301,6 +312,8 @@ class Vehicle:
         finally:
             for name, subscription in subscribed:
                 getattr(plugin, f"unsubscribe_{name}")(subscription)
+            inbox.drain()
+            self._inbox = None
 
     # ------------------------------------------------------------------ public API
 
@@ -308,12 +321,37 @@ class Vehicle:
         """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode."""
         self._callbacks.append(cb)
 
-    def on_fix(self, cb: Callable[[], None]) -> None:
-        """Call `cb()` on the event loop after each new position fix."""
+    def on_fix(self, cb: Callable[[], None], *, wanted: Callable[[], bool] | None = None) -> None:
+        """Call `cb()` on the event loop after each new position fix.
+
+        A fix wakes the event loop for `cb` only while `wanted()` says so (asked on MAVSDK's
+        thread for each fix: a quick, thread-safe read); other fixes reach `cb` with the next
+        read of the vehicle, within 0.1 s. Without `wanted`, every fix wakes the loop.
+        """
         self.latest.fix_listeners.append(cb)
+        if wanted is None:
+            self._fix_always = True
+        else:
+            self._fix_wanted.append(wanted)
+
+    def _wake_for_fix(self) -> bool:
+        # On MAVSDK's thread.
+        if self._fix_always:
+            return True
+        try:
+            return any(w() for w in self._fix_wanted)
+        except Exception:
+            return True  # a listener's bug must not delay the fix it waits for
+
+    def drain(self) -> None:
+        """Take the stream items MAVSDK queued since the last read (on the event loop)."""
+        inbox = self._inbox
+        if inbox is not None:
+            inbox.drain()
 
     def snapshot(self) -> VehicleState | None:
         """The latest vehicle state; None before the first position arrives."""
+        self.drain()
         return self.latest.snapshot(self.connected)
 
     @property
@@ -710,10 +748,10 @@ class Vehicle:
     async def _wait_mode(self, cond: Callable[[str], bool], timeout_s: float) -> bool:
         return await self._wait_for(lambda: cond(self.latest.flight_mode), timeout_s)
 
-    def _on_local(self, pv: Any) -> None:
+    def _on_local(self, pv: Any, t: float | None = None) -> None:
         origin = self._origin
         off = self.latest.local_mismatch_m(pv, origin)
-        now = time.monotonic()
+        now = time.monotonic() if t is None else t
         if off is None or off <= ORIGIN_MISMATCH_M:
             if off is not None:
                 self._origin_mismatch_since = None
@@ -734,8 +772,8 @@ class Vehicle:
         self._origin_mismatch_since = None
         self._tg.create_task(self._origin_until_known(), name="vehicle origin")
 
-    def _on_flight_mode(self, mode: Any) -> None:
-        change = self.latest.on_flight_mode(mode)
+    def _on_flight_mode(self, mode: Any, t: float | None = None) -> None:
+        change = self.latest.on_flight_mode(mode, t)
         if change is not None:
             old, name = change
             log.info("flight mode %s -> %s", old, name)
@@ -801,6 +839,7 @@ class Vehicle:
         assert self._tg is not None  # started by _run
         while True:
             await sleep_on_grid(LINK_POLL_S)  # wakes with the instrument reader
+            self.drain()
             up = self.connected
             now = time.monotonic()
             if up == self._link_up:

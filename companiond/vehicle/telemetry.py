@@ -2,7 +2,16 @@
 
 `TelemetryCache` takes each stream's items (its methods are the stream handlers) and
 assembles a `VehicleState` on demand; `subscribe_stream` feeds one MAVSDK stream to a
-handler on the event loop. Pure bookkeeping: no commands, no policy.
+handler on the event loop, through a `StreamInbox` shared by all streams. Pure
+bookkeeping: no commands, no policy.
+
+Why an inbox: MAVSDK calls back on its own threads, and handing each item to the loop with
+`call_soon_threadsafe` wakes the loop once per item or nearly (position, velocity and heading
+come from one MAVLink message, three callbacks). A wakeup costs ~0.3 ms of CPU on these
+machines, far more than the item. So items are stamped with their receipt time on MAVSDK's
+thread and queued; the loop is woken only for an *urgent* one (a mode or arming change, a
+fix somebody waits for) and otherwise takes the queue when it next reads the vehicle
+(`drain`, called by every reader of the cache) or on its next grid tick.
 """
 
 from __future__ import annotations
@@ -12,6 +21,7 @@ import contextlib
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -47,19 +57,20 @@ class TelemetryCache:
         # Called after each new fix, on the event loop (telemetry goes out on fresh samples).
         self.fix_listeners: list[Callable[[], None]] = []
 
-    def touch(self) -> None:
-        """Something arrived."""
-        self.last_rx = time.monotonic()
+    def touch(self, t: float | None = None) -> None:
+        """Something arrived (at monotonic time `t`, by default now)."""
+        self.last_rx = time.monotonic() if t is None else max(t, self.last_rx)
         self.changed.set()
 
-    def on_position(self, p: Any) -> None:
-        """A Position (lat/lon); one without a fix is ignored."""
+    def on_position(self, p: Any, t: float | None = None) -> None:
+        """A Position (lat/lon) received at monotonic `t` (now by default); one without a
+        fix is ignored."""
         lat, lon = float(p.latitude_deg), float(p.longitude_deg)
-        self.touch()
+        self.touch(t)
         if not valid_lat_lon(lat, lon):
             log.debug("ignoring position without a fix: (%s, %s)", lat, lon)
             return
-        now = time.monotonic()
+        now = time.monotonic() if t is None else t
         if (lat, lon) != (self.lat, self.lon):
             self.position_changed_t = now
         self.lat, self.lon = lat, lon
@@ -67,43 +78,43 @@ class TelemetryCache:
         for listener in self.fix_listeners:
             listener()
 
-    def on_velocity(self, v: Any) -> None:
+    def on_velocity(self, v: Any, t: float | None = None) -> None:
         """A VelocityNed."""
         vn, ve = float(v.north_m_s), float(v.east_m_s)
-        self.touch()
+        self.touch(t)
         if math.isfinite(vn) and math.isfinite(ve):
             self.v_north, self.v_east = vn, ve
 
-    def on_heading(self, h: Any) -> None:
+    def on_heading(self, h: Any, t: float | None = None) -> None:
         """A Heading (degrees)."""
         deg = float(h.heading_deg)
-        self.touch()
+        self.touch(t)
         if math.isfinite(deg):
             self.heading_rad = math.radians(deg) % (2.0 * math.pi)
 
-    def on_flight_mode(self, mode: Any) -> tuple[str, str] | None:
+    def on_flight_mode(self, mode: Any, t: float | None = None) -> tuple[str, str] | None:
         """A FlightMode; returns (old, new) when it changed."""
         name = mode_name(mode)
-        self.touch()
+        self.touch(t)
         if name == self.flight_mode:
             return None
         old, self.flight_mode = self.flight_mode, name
         return old, name
 
-    def on_armed(self, armed: Any) -> None:
+    def on_armed(self, armed: Any, t: float | None = None) -> None:
         """The armed flag."""
-        self.touch()
+        self.touch(t)
         self.armed = bool(armed)
 
-    def on_battery(self, b: Any) -> None:
+    def on_battery(self, b: Any, t: float | None = None) -> None:
         """A Battery (remaining percent)."""
         pct = float(b.remaining_percent)
-        self.touch()
+        self.touch(t)
         self.battery = min(max(pct / 100.0, 0.0), 1.0) if math.isfinite(pct) else None
 
-    def on_health(self, h: Any) -> None:
+    def on_health(self, h: Any, t: float | None = None) -> None:
         """A Health report."""
-        self.touch()
+        self.touch(t)
         self.health = h
 
     def local_mismatch_m(self, pv: Any, origin: Origin | None) -> float | None:
@@ -142,22 +153,69 @@ class TelemetryCache:
         )
 
 
+Handler = Callable[[Any, float], None]
+"""Takes one stream item and its monotonic receipt time, on the event loop."""
+
+# Items queued before the loop is woken whatever their urgency (a loop that reads nothing).
+INBOX_WAKE_AT = 64
+
+
+class StreamInbox:
+    """Stream items from MAVSDK's threads, queued for the event loop; see the module doc."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._items: deque[tuple[Handler, Any, float]] = deque()
+        self._scheduled = False
+        self.wakeups = 0  # times an item woke the loop
+
+    def put(self, handle: Handler, item: Any, *, urgent: bool) -> None:
+        """Queue one item (any thread); wake the loop for it when `urgent`."""
+        items = self._items
+        items.append((handle, item, time.monotonic()))
+        # Append, then look at the flag (the loop clears it, then drains): no item is left
+        # behind by a drain that was already scheduled.
+        if (urgent or len(items) >= INBOX_WAKE_AT) and not self._scheduled:
+            self._scheduled = True
+            self.wakeups += 1
+            with contextlib.suppress(RuntimeError):  # the loop has closed: teardown
+                self._loop.call_soon_threadsafe(self._scheduled_drain)
+
+    def _scheduled_drain(self) -> None:
+        self._scheduled = False
+        self.drain()
+
+    def drain(self) -> None:
+        """Hand every queued item to its handler, in arrival order (on the event loop)."""
+        items = self._items
+        while items:
+            handle, item, t = items.popleft()
+            handle(item, t)
+
+
 def subscribe_stream(
-    loop: asyncio.AbstractEventLoop, plugin: Any, name: str, handle: Callable[[Any], None]
+    inbox: StreamInbox,
+    plugin: Any,
+    name: str,
+    handle: Handler,
+    urgent: Callable[[], bool] | bool = True,
 ) -> Any:
     """Subscribe `handle` to the stream `name` of a synchronous MAVSDK telemetry plugin;
-    each item reaches it on `loop`. Returns the subscription (for `unsubscribe_<name>`).
+    each item reaches it on the inbox's loop. Returns the subscription (for
+    `unsubscribe_<name>`).
 
-    Not the asyncio plugin's `subscribe_*()` iterators: each of those hops MAVSDK's thread,
-    an asyncio.Queue and a task per item; here an item is one call on the loop. A handler
-    that fails is logged (the first time with its traceback) and gets the next item.
+    `urgent` says whether an item wakes the loop at once (a predicate is asked on MAVSDK's
+    thread, per item: it must be a quick read); otherwise it waits for the next drain. Not
+    the asyncio plugin's `subscribe_*()` iterators: each of those hops MAVSDK's thread, an
+    asyncio.Queue and a task per item. A handler that fails is logged (the first time with
+    its traceback) and gets the next item.
     """
     failures = 0
 
-    def on_loop(item: Any) -> None:
+    def on_loop(item: Any, t: float) -> None:
         nonlocal failures
         try:
-            handle(item)
+            handle(item, t)
         except Exception:
             failures += 1
             if failures == 1:
@@ -165,8 +223,17 @@ def subscribe_stream(
             elif failures % 100 == 0:
                 log.error("telemetry stream %s: %d items failed to handle", name, failures)  # noqa: TRY400
 
-    def on_thread(item: Any, _user_data: Any) -> None:
-        with contextlib.suppress(RuntimeError):  # the loop has closed: teardown
-            loop.call_soon_threadsafe(on_loop, item)
+    put = inbox.put
+    if isinstance(urgent, bool):
+        flag = urgent
+
+        def on_thread(item: Any, _user_data: Any) -> None:
+            put(on_loop, item, urgent=flag)
+
+    else:
+        wanted = urgent
+
+        def on_thread(item: Any, _user_data: Any) -> None:
+            put(on_loop, item, urgent=wanted())
 
     return getattr(plugin, f"subscribe_{name}")(on_thread)

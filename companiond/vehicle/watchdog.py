@@ -5,6 +5,11 @@ failsafe (COM_OF_LOSS_T) never sees a daemon whose control loop has stalled or s
 commanding. The loop kicks this watchdog after every setpoint it actually sends; when no kick
 arrives for the timeout while armed, `on_trip` runs in the watchdog's own thread (a stall is
 most likely code that blocks the event loop itself, which would stall an asyncio task too).
+
+The thread sleeps until the moment the loop would be late (the last kick it saw plus the
+timeout) and checks again then, rather than polling: a kick never wakes it, so it wakes about
+once per timeout while armed and not at all while disarmed. On these machines each wakeup
+costs ~0.1 ms of CPU; a 50 Hz poll was half a percent of a core for nothing.
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ import time
 from collections.abc import Callable
 
 log = logging.getLogger(__name__)
+
+# How far past a deadline the thread looks again (clock and scheduling jitter).
+_PAST_DEADLINE_S = 0.005
 
 
 class Watchdog:
@@ -30,7 +38,6 @@ class Watchdog:
         timeout_s: float,
         on_trip: Callable[[float], bool],
         *,
-        poll_s: float = 0.02,
         retry_s: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
         name: str = "companiond-watchdog",
@@ -39,10 +46,11 @@ class Watchdog:
             raise ValueError(f"watchdog timeout {timeout_s} s must be positive")
         self.timeout_s = timeout_s
         self._on_trip = on_trip
-        self._poll_s = poll_s
         self._retry_s = retry_s
         self._clock = clock
         self._lock = threading.Lock()
+        # Wakes the thread for what changes its next deadline (arm, close); not for kicks.
+        self._wake = threading.Condition(self._lock)
         self._armed = False
         self._last_kick = clock()
         self._tripped = False
@@ -57,7 +65,9 @@ class Watchdog:
 
     def close(self) -> None:
         """Stop the checking thread and wait for it (a trip in progress finishes first)."""
-        self._stop.set()
+        with self._lock:
+            self._stop.set()
+            self._wake.notify()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=10.0)
 
@@ -68,6 +78,7 @@ class Watchdog:
             self._tripped = False
             self._pending = False
             self._last_kick = self._clock()
+            self._wake.notify()
 
     def disarm(self) -> None:
         """Stop guarding (offboard ended by other means); also ends any retrying."""
@@ -109,8 +120,29 @@ class Watchdog:
             if ok:
                 self._pending = False
 
+    def next_check(self, now: float) -> float | None:
+        """Seconds until `due` can next say something (None: not until armed)."""
+        with self._lock:
+            return self._next_check(now)
+
+    def _next_check(self, now: float) -> float | None:
+        if self._pending:
+            return max(0.0, self._next_retry - now)
+        if self._armed:
+            # Just past the deadline, so that a loop exactly on time is not late.
+            return max(0.0, self._last_kick + self.timeout_s - now) + _PAST_DEADLINE_S
+        return None
+
     def _run(self) -> None:
-        while not self._stop.wait(self._poll_s):
+        while True:
+            with self._lock:
+                if self._stop.is_set():
+                    return
+                # One lock hold from the deadline to the wait: an arm() cannot slip between.
+                # A kick moves the deadline on without a wakeup: recomputed after this one.
+                self._wake.wait(self._next_check(self._clock()))
+                if self._stop.is_set():
+                    return
             late = self.due(self._clock())
             if late is None:
                 continue

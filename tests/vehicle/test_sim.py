@@ -63,9 +63,9 @@ async def test_connect_reports_origin_health_and_state(monkeypatch: pytest.Monke
     local_calls: list[float] = []
     on_local = vehicle_module.Vehicle._on_local
 
-    def counting(self: Vehicle, pv: object) -> None:
+    def counting(self: Vehicle, pv: object, t: float | None = None) -> None:
         local_calls.append(time.monotonic())
-        on_local(self, pv)
+        on_local(self, pv, t)
 
     monkeypatch.setattr(vehicle_module.Vehicle, "_on_local", counting)
     async with (

@@ -13,7 +13,7 @@ import pytest
 
 from companiond.config import VehicleConfig
 from companiond.vehicle import Vehicle, VehicleError, Watchdog, validate_setpoint
-from companiond.vehicle.telemetry import subscribe_stream
+from companiond.vehicle.telemetry import INBOX_WAKE_AT, StreamInbox, subscribe_stream
 
 
 class FakeClock:
@@ -112,6 +112,34 @@ def test_watchdog_retries_a_failed_stop_until_disarmed() -> None:
     assert wd.due(clock.now + 5.0) is None
 
 
+def test_watchdog_sleeps_until_its_deadline_not_on_a_poll() -> None:
+    clock = FakeClock()
+    wd = Watchdog(0.6, lambda late: False, clock=clock, retry_s=0.5)
+    assert wd.next_check(clock.now) is None  # disarmed: nothing to wake for
+    wd.arm()
+    assert wd.next_check(clock.now) == pytest.approx(0.6, abs=0.01)
+    clock.now += 0.4
+    wd.kick()  # the deadline moves on with the kick
+    assert wd.next_check(clock.now) == pytest.approx(0.6, abs=0.01)
+    clock.now += 0.7
+    assert wd.next_check(clock.now) == pytest.approx(0.0, abs=0.01)  # late: check at once
+    assert wd.due(clock.now) is not None
+    wd._settle(False)
+    assert wd.next_check(clock.now) == pytest.approx(0.5)  # the retry of a failed stop
+    wd._settle(True)
+    assert wd.next_check(clock.now) is None
+
+
+def test_watchdog_close_ends_a_thread_waiting_disarmed() -> None:
+    wd = Watchdog(0.2, lambda late: True)
+    wd.start()
+    time.sleep(0.05)  # the thread is waiting with no deadline
+    t0 = time.monotonic()
+    wd.close()
+    assert time.monotonic() - t0 < 1.0
+    assert not wd._thread.is_alive()
+
+
 def test_watchdog_thread_fires_while_main_thread_blocks() -> None:
     fired: list[tuple[float, str]] = []
     done = threading.Event()
@@ -121,7 +149,7 @@ def test_watchdog_thread_fires_while_main_thread_blocks() -> None:
         done.set()
         return True
 
-    wd = Watchdog(0.2, on_trip, poll_s=0.01)
+    wd = Watchdog(0.2, on_trip)
     wd.start()
     try:
         wd.arm()
@@ -144,7 +172,7 @@ def test_watchdog_kicked_never_fires() -> None:
         fired.append(late)
         return True
 
-    wd = Watchdog(0.3, on_trip, poll_s=0.01)
+    wd = Watchdog(0.3, on_trip)
     wd.start()
     try:
         wd.arm()
@@ -175,33 +203,71 @@ async def test_stream_items_reach_the_handler_on_the_loop_and_failures_are_logge
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     plugin = _Plugin()
-    got: list[tuple[int, bool]] = []
+    got: list[tuple[int, bool, float]] = []
     four = asyncio.Event()
     loop_thread = threading.get_ident()
 
-    def handle(item: int) -> None:
+    def handle(item: int, t: float) -> None:
         if item == 2:
             raise RuntimeError("a bug in the handler")
-        got.append((item, threading.get_ident() == loop_thread))
+        got.append((item, threading.get_ident() == loop_thread, t))
         if len(got) == 4:
             four.set()
 
-    sub = subscribe_stream(asyncio.get_running_loop(), plugin, "position", handle)
+    inbox = StreamInbox(asyncio.get_running_loop())
+    sub = subscribe_stream(inbox, plugin, "position", handle)
     # MAVSDK calls back on its own threads.
+    before = time.monotonic()
     sender = threading.Thread(target=lambda: [plugin.callbacks[sub](i, None) for i in range(1, 6)])
     sender.start()
     sender.join()
+    after = time.monotonic()
     await asyncio.wait_for(four.wait(), 10.0)
-    assert got == [(1, True), (3, True), (4, True), (5, True)]  # the failure spared the rest
+    # The failure spared the rest; each item carries its receipt time on MAVSDK's thread.
+    assert [(i, on_loop) for i, on_loop, _ in got] == [(1, True), (3, True), (4, True), (5, True)]
+    assert all(before <= t <= after for _, _, t in got)
     assert "telemetry stream position: handling an item failed" in caplog.text
     assert "a bug in the handler" in caplog.text
     plugin.unsubscribe_position(sub)
 
 
+async def test_lazy_stream_items_wait_for_a_drain_and_urgent_ones_wake_the_loop() -> None:
+    plugin = _Plugin()
+    got: list[int] = []
+    inbox = StreamInbox(asyncio.get_running_loop())
+    urgent = [False]
+    sub = subscribe_stream(
+        inbox, plugin, "position", lambda i, _t: got.append(i), lambda: urgent[0]
+    )
+    send = plugin.callbacks[sub]
+    for i in (1, 2):
+        await asyncio.to_thread(send, i, None)
+    await asyncio.sleep(0.05)
+    assert got == []  # nobody asked: no wakeup
+    assert inbox.wakeups == 0
+    inbox.drain()  # a reader of the vehicle takes them, in order
+    assert got == [1, 2]
+    urgent[0] = True
+    await asyncio.to_thread(send, 3, None)
+    await asyncio.to_thread(send, 4, None)
+    for _ in range(100):
+        if got[-1:] == [4]:
+            break
+        await asyncio.sleep(0.01)
+    assert got == [1, 2, 3, 4]
+    assert 1 <= inbox.wakeups <= 2
+    # A loop that reads nothing still gets a pile of lazy items, in bounded batches.
+    urgent[0] = False
+    for i in range(INBOX_WAKE_AT):
+        send(100 + i, None)
+    await asyncio.sleep(0.05)
+    assert got[-1] == 100 + INBOX_WAKE_AT - 1
+
+
 async def test_a_stream_item_after_the_loop_closed_is_dropped_quietly() -> None:
     plugin = _Plugin()
     loop = asyncio.new_event_loop()
-    sub = subscribe_stream(loop, plugin, "position", lambda _item: None)
+    sub = subscribe_stream(StreamInbox(loop), plugin, "position", lambda _item, _t: None)
     loop.close()
     plugin.callbacks[sub](1, None)  # MAVSDK's last item during teardown: no error
 
