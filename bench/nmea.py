@@ -10,7 +10,8 @@
    separate writer process, for `--seconds` (best of 3 runs), as process CPU time over wall
    time, minus an idle asyncio loop of the same duration measured in the same run.
 
-Targets: >= 20 000 sentences/s; <= 1 % of one core for the readers.
+Targets: >= 20 000 sentences/s; <= 1 % of one core for the readers, <= 20 µs of CPU per line
+in all (the readers' whole process CPU over the lines read).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pynmeagps import NMEAReader
 from companiond.config import SensorConfig
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.nmea import LineFramer, parse_sentence, with_checksum
+from companiond.sensors.source import READ_BATCH_S
 
 LINES: list[bytes] = [
     with_checksum(b).encode()
@@ -184,9 +186,11 @@ def bench_cpu(seconds: float, ports: int = 3, rate_hz: float = 50.0, repeats: in
     print(f"readers minus idle        {share:8.3f} % of one core  ({ratio:.1f}× idle)")
     print(
         f"per line                  {per_line:8.1f} µs in all, of which {own:.1f} µs companiond's"
-        " own (frame, parse, count, ingest); the rest is asyncio + pyserial per read"
+        " own (frame, parse, count, ingest); the rest is the reader's wakeup each tick"
+        f" ({READ_BATCH_S:g} s: one for all ports) and the event loop around it"
     )
     print(f"target <= 1 % of one core: {'OK' if share <= 1.0 else 'ABOVE TARGET'}")
+    print(f"target <= 20 µs per line: {'OK' if per_line <= 20.0 else 'ABOVE TARGET'}")
 
 
 def main() -> None:

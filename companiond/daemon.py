@@ -445,7 +445,9 @@ class Daemon:
                     flight.on_event(self._on_event)
                     if self.link is not None:
                         # Telemetry leaves as soon as a fresh fix exists (the link rate-limits).
-                        flight.vehicle.on_fix(self.link.sample_ready, wanted=self.link.sample_wanted)
+                        flight.vehicle.on_fix(
+                            self.link.sample_ready, wanted=self.link.sample_wanted
+                        )
                     self.adapter.flight = flight
                     delay = RETRY_MIN_S
                     text = (

@@ -381,10 +381,12 @@ class MqttLink:
         """True when a fresh vehicle sample would go out as telemetry now (any thread)."""
         return time.monotonic() >= self._sample_due
 
-    def sample_ready(self) -> None:
-        """Tell the link a fresh vehicle sample exists: telemetry goes out now if it is due."""
+    def sample_ready(self, t: float | None = None) -> None:
+        """Tell the link a fresh vehicle sample exists, received at monotonic `t` (default
+        now): telemetry goes out now if it was due by then."""
         # Not due yet (fixes come faster than telemetry): no wakeup for a sample it would skip.
-        if self.sample_wanted():
+        # Judged by the receipt: a fix handed over late must not take the place of the next.
+        if (time.monotonic() if t is None else t) >= self._sample_due:
             self._sample_event.set()
 
     def state_changed(self) -> None:
@@ -941,8 +943,10 @@ class MqttLink:
                 self.stats.telemetry_dropped += 1
 
     async def _state_loop(self, client: aiomqtt.Client) -> None:
+        loop = asyncio.get_running_loop()
         while True:
-            await wait_event(self._state_event, STATE_POLL_S)
+            # The poll on the grid of aio.sleep_on_grid: it wakes with the other ticks.
+            await wait_event(self._state_event, STATE_POLL_S - loop.time() % STATE_POLL_S)
             self._state_event.clear()
             await self._publish_state(client)
 

@@ -86,7 +86,9 @@ READD_AFTER_S: Final = 5.0
 # this long, means PX4 moved its origin (an EKF reset): fetch it again.
 ORIGIN_MISMATCH_M: Final = 5.0
 ORIGIN_MISMATCH_S: Final = 1.0
-LINK_POLL_S: Final = 0.1
+# The link watch's tick (on the instruments' grid): events and re-adds only; the loop's
+# failsafe reads the link itself each tick. Small against the 3 s heartbeat timeout.
+LINK_POLL_S: Final = 0.2
 # How long teardown waits for blocking MAVSDK calls (commands time out in about 2 s).
 INFLIGHT_WAIT_S: Final = 8.0
 
@@ -286,9 +288,9 @@ class Vehicle:
         plugin = self._telemetry._plugin  # the synchronous one: see `subscribe_stream`
         cache = self.latest
         # Mode and arming changes wake the loop at once (events, confirmations wait on
-        # them; they come with the 1 Hz heartbeat); a fix when somebody waits for one; the
-        # rest is taken by the next reader of the vehicle (the loop's tick, telemetry) or
-        # the link watch's tick, 0.1 s at most.
+        # them; they come with the heartbeat); a fix when somebody waits for one; the rest
+        # is taken by the next reader of the vehicle (the control loop's tick, telemetry)
+        # or by the link watch's tick, whichever comes first.
         streams: list[tuple[str, Handler, Callable[[], bool] | bool]] = [
             ("position", cache.on_position, self._wake_for_fix),
             ("velocity_ned", cache.on_velocity, False),
@@ -321,12 +323,16 @@ class Vehicle:
         """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode."""
         self._callbacks.append(cb)
 
-    def on_fix(self, cb: Callable[[], None], *, wanted: Callable[[], bool] | None = None) -> None:
-        """Call `cb()` on the event loop after each new position fix.
+    def on_fix(
+        self, cb: Callable[[float], None], *, wanted: Callable[[], bool] | None = None
+    ) -> None:
+        """Call `cb(t)` on the event loop after each new position fix, received at monotonic
+        time `t`.
 
         A fix wakes the event loop for `cb` only while `wanted()` says so (asked on MAVSDK's
         thread for each fix: a quick, thread-safe read); other fixes reach `cb` with the next
-        read of the vehicle, within 0.1 s. Without `wanted`, every fix wakes the loop.
+        read of the vehicle (the control loop's tick at the latest), so judge a fix by its
+        `t`, not by the time of the call. Without `wanted`, every fix wakes the loop.
         """
         self.latest.fix_listeners.append(cb)
         if wanted is None:

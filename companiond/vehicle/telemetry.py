@@ -54,8 +54,9 @@ class TelemetryCache:
         self.health: Any = None
         self.last_rx = -math.inf  # any telemetry at all: the downlink's pulse
         self.changed = asyncio.Event()
-        # Called after each new fix, on the event loop (telemetry goes out on fresh samples).
-        self.fix_listeners: list[Callable[[], None]] = []
+        # Called after each new fix with its monotonic receipt time, on the event loop
+        # (telemetry goes out on fresh samples).
+        self.fix_listeners: list[Callable[[float], None]] = []
 
     def touch(self, t: float | None = None) -> None:
         """Something arrived (at monotonic time `t`, by default now)."""
@@ -76,7 +77,7 @@ class TelemetryCache:
         self.lat, self.lon = lat, lon
         self.position_t = now
         for listener in self.fix_listeners:
-            listener()
+            listener(now)
 
     def on_velocity(self, v: Any, t: float | None = None) -> None:
         """A VelocityNed."""
