@@ -73,6 +73,19 @@ def dies_with_parent() -> Callable[[], None] | None:
     return preexec
 
 
+def next_on_grid(loop: asyncio.AbstractEventLoop, period_s: float) -> float:
+    """The next multiple of `period_s` on the loop's clock (for `loop.call_at`).
+
+    A timer may fire a hair before its time (the loop's clock resolution): the grid point
+    it fired for is not "next" again.
+    """
+    now = loop.time()
+    delay = period_s - now % period_s
+    if delay < period_s * 1e-3:
+        delay += period_s
+    return now + delay
+
+
 async def sleep_on_grid(period_s: float) -> None:
     """Sleep until the next multiple of `period_s` on the loop's clock.
 
@@ -80,4 +93,4 @@ async def sleep_on_grid(period_s: float) -> None:
     machines a wakeup costs more CPU than most of the work it wakes for.
     """
     loop = asyncio.get_running_loop()
-    await asyncio.sleep(period_s - loop.time() % period_s)
+    await asyncio.sleep(next_on_grid(loop, period_s) - loop.time())

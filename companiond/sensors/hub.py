@@ -29,7 +29,7 @@ from typing import Literal, Self, TypeVar
 from companiond.aio import sleep_on_grid, stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind, WindReference
-from companiond.sensors.source import PortCounters, SerialLineSource
+from companiond.sensors.source import READ_BATCH_S, PortCounters, SerialLineSource
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +45,8 @@ arrives; disconnected: the port is not open (missing device, reconnecting)."""
 
 DEFAULT_MAX_AGE_S = 3.0
 _R = TypeVar("_R", Wind, WaterSpeed, Depth)
-WATCH_INTERVAL_S = 1.0
+# On the readers' grid (a multiple of READ_BATCH_S): the watch wakes with them.
+WATCH_INTERVAL_S = 4 * READ_BATCH_S
 
 
 class SensorHub:

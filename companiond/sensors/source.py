@@ -9,8 +9,8 @@ between `reconnect_min_s` and `reconnect_max_s` and opens it again. Nothing it m
 the task: every failure is logged with the port's name and counted.
 
 Device paths are read by the event loop in batches: every `READ_BATCH_S` each port reads
-whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes five
-times a second for all instruments rather than once per line (a wakeup costs ten times the
+whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes about
+three times a second for all instruments rather than once per line (a wakeup costs ten times the
 parsing of a line). `socket://` is read by the event loop on readiness (`serial_asyncio_fast`
 turns it into an asyncio TCP connection). Other pyserial URLs (`rfc2217://`, ...) have no
 descriptor, so `serial_asyncio_fast` cannot read them at all; for those one small thread per
@@ -38,7 +38,7 @@ from typing import Any, ClassVar, Self, get_args
 import serial
 import serial_asyncio_fast
 
-from companiond.aio import sleep_on_grid, stop_task
+from companiond.aio import next_on_grid, stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.nmea import (
     ErrorKind,
@@ -56,9 +56,12 @@ log = logging.getLogger(__name__)
 _THREAD_READ_S = 0.2
 # A device port is read on a shared tick this often: a line waits at most this long. The
 # instruments read here (wind, water speed, depth) feed filtered estimates and failsafe
-# checks on seconds, not the 10 Hz steering, and each wakeup costs about as much as the
-# lines it reads: 0.2 s halves the readers' CPU (bench/nmea.py) for 0.1 s more latency.
-READ_BATCH_S = 0.2
+# checks on seconds, not the 10 Hz steering (the shallow-water failsafe waits
+# `depth_delay_s`, 1 s, on top), and each wakeup costs about as much as the lines it reads.
+# bench/nmea.py on a quiet machine here: 0.1 s -> ~35 µs of CPU a line, 0.2 s -> ~21,
+# 0.3 s -> ~14. A multiple of the control loop's 0.1 s, so that in the daemon the reads
+# share the loop's wakeups.
+READ_BATCH_S = 0.3
 # Bytes asked per read of a device port, and reads per port per tick at most.
 _BATCH_READ = 65536
 _MAX_READS = 16
@@ -526,7 +529,9 @@ class _BatchReader:
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
         self._ports: dict[int, tuple[_LoopSerial, Callable[[bytes], None], _Lost]] = {}
-        self._task: asyncio.Task[None] | None = None
+        # A timer callback rather than a task: a task's sleep is a timer, a future and a
+        # task step each tick, a callback is the timer alone (~0.07 ms less a tick here).
+        self._timer: asyncio.TimerHandle | None = None
 
     @classmethod
     def of(cls, loop: asyncio.AbstractEventLoop) -> _BatchReader:
@@ -540,8 +545,8 @@ class _BatchReader:
         """Read `port` from the next tick on; the future says why it stopped being read."""
         lost: _Lost = self._loop.create_future()
         self._ports[port.fd] = (port, on_data, lost)
-        if self._task is None or self._task.done():
-            self._task = self._loop.create_task(self._run(), name="nmea-batch-reader")
+        if self._timer is None:
+            self._schedule()
         return lost
 
     def remove(self, port: _LoopSerial) -> None:
@@ -550,15 +555,18 @@ class _BatchReader:
         if fd is None or fd not in self._ports:
             return
         del self._ports[fd]
-        if not self._ports and self._task is not None:
-            self._task.cancel()
-            self._task = None
+        if not self._ports and self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
 
-    async def _run(self) -> None:
-        while True:
-            await sleep_on_grid(READ_BATCH_S)
-            for fd in tuple(self._ports):
-                self._read(fd)
+    def _schedule(self) -> None:
+        self._timer = self._loop.call_at(next_on_grid(self._loop, READ_BATCH_S), self._tick)
+
+    def _tick(self) -> None:
+        """Read every port once (more while reads come back full); then the next tick."""
+        self._schedule()  # first: nothing below can end the ticks (each port's errors are its own)
+        for fd in tuple(self._ports):
+            self._read(fd)
 
     def _read(self, fd: int) -> None:
         port, on_data, lost = self._ports[fd]
