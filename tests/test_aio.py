@@ -6,7 +6,7 @@ import asyncio
 
 import pytest
 
-from companiond.aio import wait_event
+from companiond.aio import next_on_grid, wait_event
 
 
 async def test_wait_event_says_whether_the_event_came() -> None:
@@ -36,3 +36,25 @@ async def test_a_cancel_that_comes_with_the_event_is_not_lost() -> None:
     with pytest.raises(asyncio.CancelledError):
         await asyncio.wait_for(task, 2.0)
     assert rounds == 0
+
+
+class _Clock:
+    """Just the event loop's clock."""
+
+    def __init__(self, now: float) -> None:
+        self.now = now
+
+    def time(self) -> float:
+        return self.now
+
+
+@pytest.mark.parametrize(
+    ("now", "expected"),
+    [
+        (100.05, 100.2),  # the next multiple of 0.3 (100.2 = 334 × 0.3)
+        (100.2 + 1e-6, 100.5),  # just past a grid point: the one after
+        (100.5 - 1e-9, 100.8),  # fired a hair early for 100.5: that point is not next again
+    ],
+)
+def test_next_on_grid_is_the_next_multiple_after_now(now: float, expected: float) -> None:
+    assert next_on_grid(_Clock(now), 0.3) == pytest.approx(expected, abs=1e-9)  # type: ignore[arg-type]
