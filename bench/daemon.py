@@ -444,4 +444,9 @@ if __name__ == "__main__":
     if args.py_spy is not None:
         args.py_spy.mkdir(parents=True, exist_ok=True)
         PROFILE_DIR = args.py_spy
-    sys.exit(asyncio.run(main(args.seconds)))
+    try:
+        code = asyncio.run(main(args.seconds))
+    finally:
+        if PARTS_FILE is not None:
+            shutil.rmtree(PARTS_FILE.parent, ignore_errors=True)
+    sys.exit(code)
