@@ -9,8 +9,8 @@ between `reconnect_min_s` and `reconnect_max_s` and opens it again. Nothing it m
 the task: every failure is logged with the port's name and counted.
 
 Device paths are read by the event loop in batches: every `READ_BATCH_S` each port reads
-whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes five
-times a second for all instruments rather than once per line (a wakeup costs ten times the
+whatever waits in the kernel's buffer, all ports on one shared tick, so the loop wakes about
+three times a second for all instruments rather than once per line (a wakeup costs ten times the
 parsing of a line). `socket://` is read by the event loop on readiness (`serial_asyncio_fast`
 turns it into an asyncio TCP connection). Other pyserial URLs (`rfc2217://`, ...) have no
 descriptor, so `serial_asyncio_fast` cannot read them at all; for those one small thread per
@@ -38,7 +38,7 @@ from typing import Any, ClassVar, Self, get_args
 import serial
 import serial_asyncio_fast
 
-from companiond.aio import sleep_on_grid, stop_task
+from companiond.aio import next_on_grid, stop_task
 from companiond.config import SensorConfig
 from companiond.sensors.nmea import (
     ErrorKind,
@@ -56,12 +56,18 @@ log = logging.getLogger(__name__)
 _THREAD_READ_S = 0.2
 # A device port is read on a shared tick this often: a line waits at most this long. The
 # instruments read here (wind, water speed, depth) feed filtered estimates and failsafe
-# checks on seconds, not the 10 Hz steering, and each wakeup costs about as much as the
-# lines it reads: 0.2 s halves the readers' CPU (bench/nmea.py) for 0.1 s more latency.
-READ_BATCH_S = 0.2
+# checks on seconds, not the 10 Hz steering (the shallow-water failsafe waits
+# `depth_delay_s`, 1 s, on top), and each wakeup costs about as much as the lines it reads.
+# bench/nmea.py on a quiet machine here: 0.1 s -> ~35 µs of CPU a line, 0.2 s -> ~21,
+# 0.3 s -> ~14. A multiple of the control loop's 0.1 s, so that in the daemon the reads
+# share the loop's wakeups.
+READ_BATCH_S = 0.3
 # Bytes asked per read of a device port, and reads per port per tick at most.
 _BATCH_READ = 65536
 _MAX_READS = 16
+# The tty layer hands out at most its line-discipline buffer (4 KiB, 4095 bytes from a pty)
+# a read: a read shorter than this took all there was, so no second read is tried for it.
+_FULL_READ = 4000
 
 ReadingSink = Callable[[Reading], None]
 """Receives each parsed reading, on the event loop, synchronously: it must not block."""
@@ -299,6 +305,12 @@ class SerialLineSource:
             last_error=self._last_error,
         )
 
+    def liveness(self) -> tuple[bool, float | None, float | None]:
+        """(connected, last line, last reading): what a port's status needs, without the
+        full counter snapshot (monotonic times)."""
+        c = self._counter
+        return self._connected, c.last_seen, c.last_reading
+
     def _overlong(self, n: int) -> None:
         self._counter.count_error("overlong", f"a line of more than {n} bytes without an end")
 
@@ -501,10 +513,13 @@ class SerialLineSource:
 
 
 class _BatchReader:
-    """Reads every device port of one event loop on one tick: one wakeup, one poll() for all.
+    """Reads every device port of one event loop on one tick: one wakeup for all.
 
     A task step costs ~0.1 ms of CPU here however little it does (a cold cache after the
-    sleep), ten times the parsing of a line: so one task serves all ports.
+    sleep), ten times the parsing of a line: so one task serves all ports. No poll() of every
+    port either: each tick reads each port once, non-blocking, and again only while reads
+    come back full; a tick costs one read per port with data (a poll() only for an empty
+    one, to tell silence from a hang-up).
     """
 
     _of_loop: ClassVar[weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _BatchReader]] = (
@@ -513,9 +528,10 @@ class _BatchReader:
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
-        self._poller = select.poll()
         self._ports: dict[int, tuple[_LoopSerial, Callable[[bytes], None], _Lost]] = {}
-        self._task: asyncio.Task[None] | None = None
+        # A timer callback rather than a task: a task's sleep is a timer, a future and a
+        # task step each tick, a callback is the timer alone (~0.07 ms less a tick here).
+        self._timer: asyncio.TimerHandle | None = None
 
     @classmethod
     def of(cls, loop: asyncio.AbstractEventLoop) -> _BatchReader:
@@ -529,9 +545,8 @@ class _BatchReader:
         """Read `port` from the next tick on; the future says why it stopped being read."""
         lost: _Lost = self._loop.create_future()
         self._ports[port.fd] = (port, on_data, lost)
-        self._poller.register(port.fd, select.POLLIN)
-        if self._task is None or self._task.done():
-            self._task = self._loop.create_task(self._run(), name="nmea-batch-reader")
+        if self._timer is None:
+            self._schedule()
         return lost
 
     def remove(self, port: _LoopSerial) -> None:
@@ -540,33 +555,35 @@ class _BatchReader:
         if fd is None or fd not in self._ports:
             return
         del self._ports[fd]
-        self._poller.unregister(fd)
-        if not self._ports and self._task is not None:
-            self._task.cancel()
-            self._task = None
+        if not self._ports and self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
 
-    async def _run(self) -> None:
-        while True:
-            await sleep_on_grid(READ_BATCH_S)
-            for fd, _events in self._poller.poll(0):
-                self._read(fd)
+    def _schedule(self) -> None:
+        self._timer = self._loop.call_at(next_on_grid(self._loop, READ_BATCH_S), self._tick)
+
+    def _tick(self) -> None:
+        """Read every port once (more while reads come back full); then the next tick."""
+        self._schedule()  # first: nothing below can end the ticks (each port's errors are its own)
+        for fd in tuple(self._ports):
+            self._read(fd)
 
     def _read(self, fd: int) -> None:
         port, on_data, lost = self._ports[fd]
         try:
-            # Readable and empty means hung up (pyserial raises): that ends the port.
-            data = port.read(_BATCH_READ)
-            # The kernel hands out one line-discipline buffer (4 KiB) a read: drain what
-            # waits, up to a bound so that a flood cannot hold the loop.
+            # Nothing waiting is b""; a hang-up raises, as pyserial does: that ends the port.
+            data = port.read_now(_BATCH_READ)
+            # Drain what waits, up to a bound so that a flood cannot hold the loop.
             for _ in range(_MAX_READS):
-                on_data(data)
-                data = port.read_more(_BATCH_READ)
                 if not data:
                     return
+                on_data(data)
+                if len(data) < _FULL_READ:
+                    return
+                data = port.read_now(_BATCH_READ)
         except Exception as exc:
             # Unplugged, or a bug downstream: this port reconnects, the others read on.
             del self._ports[fd]
-            self._poller.unregister(fd)
             if not lost.done():
                 lost.set_result(exc)
 
@@ -578,35 +595,42 @@ class _LoopSerial(serial.Serial):  # type: ignore[misc]
     """pyserial's POSIX port, read without waiting: one os.read of what is already there.
 
     pyserial's read() select()s and builds Timeout objects: more than the read itself.
-    Opening, termios setup and closing stay pyserial's; the errors are reported as pyserial
-    reports them, including an unplugged adapter's "readable but no data".
+    Opening, termios setup and closing stay pyserial's (pyserial opens the port
+    non-blocking); the errors are reported as pyserial reports them, including an unplugged
+    adapter's "returned no data".
     """
 
-    def read_more(self, size: int) -> bytes:
-        """Up to `size` more bytes after a read; b"" when none wait (not a hang-up)."""
+    def read_now(self, size: int) -> bytes:
+        """Up to `size` bytes that are already waiting; b"" when none are. A hung-up device
+        raises SerialException, as pyserial's read does."""
+        fd = self.fd
         try:
-            return os.read(self.fd, size)
+            data = os.read(fd, size)
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError as exc:
             raise serial.SerialException(f"read failed: {exc}") from exc
-
-    def read(self, size: int = 1) -> bytes:
-        """Up to `size` bytes that are already waiting; b"" when none are."""
-        if not self.is_open:
-            raise serial.PortNotOpenError()
-        try:
-            data = os.read(self.fd, size)
-        except (BlockingIOError, InterruptedError):
-            return b""
-        except OSError as exc:
-            raise serial.SerialException(f"read failed: {exc}") from exc
-        if not data:
+        # pyserial's termios (VMIN 0) make an empty port read as b"", like a hang-up: only
+        # then ask poll() which it is (readable and empty is hung up).
+        if not data and _readable(fd):
             raise serial.SerialException(
                 "device reports readiness to read but returned no data "
                 "(device disconnected or multiple access on port?)"
             )
         return data
+
+    def read(self, size: int = 1) -> bytes:
+        """Up to `size` bytes that are already waiting; b"" when none are."""
+        if not self.is_open:
+            raise serial.PortNotOpenError()
+        return self.read_now(size)
+
+
+def _readable(fd: int) -> bool:
+    """True when `fd` polls readable, or hung up, now."""
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    return bool(poller.poll(0))
 
 
 def _close_when_open(fut: asyncio.Future[tuple[asyncio.BaseTransport, asyncio.Protocol]]) -> None:
