@@ -27,19 +27,19 @@ Either way it is clamped to [min_speed, max_speed].
 The lookahead sets the heading, and so the gain of the correction (U/L per second). On the
 final leg it shrinks so the carrot lands on B; on other legs it runs on past B, along the
 route's next legs through gentle turns (a planned arc drawn as chords, `along_route`) and
-along the line's extension at a corner; the mission switches legs at its acceptance radius. Turns are anticipated
-by switching to the next leg early (`turning_early`: within ``R·tan(Δψ/2) + U·lag`` of B the
-boat already steers for the next leg, as a helmsman would), the one mechanism the control
-loop, the tests and the benches share. That lead may take at most half of either leg: a
-corner whose arc at cruise does not fit (a survey's tight transits, runs of short legs) is
-taken slower (`corner_speed_m_s`), braked for on the straight before it so that the boat is
-down to that speed `corner_settle_m` before its turn begins (`approach_speed_m_s`), as PX4
-slows for a mission corner; planned arcs at least the hull's radius are flown at cruise.
-The autopilot, though, brakes to stop at the point it is sent (PX4 rover decelerates on
-approach), so the point actually sent is pushed out along the same bearing from the boat
-to at least the braking distance at the commanded speed,
-``V² / (2·autopilot_decel) + brake_margin``: the same heading, no slowing down. Only within
-that distance of the end of the final leg is it left alone, so the boat stops at B.
+along the line's extension at a corner; the mission switches legs at its acceptance radius.
+Turns are anticipated by switching to the next leg early (`turning_early`: within
+``R·tan(Δψ/2) + U·lag`` of B the boat already steers for the next leg, as a helmsman would),
+the one mechanism the control loop, the tests and the benches share. That lead may take at
+most half of either leg: a corner whose arc at cruise does not fit (a survey's tight
+transits, runs of short legs) is taken slower (`corner_speed_m_s`), braked for on the
+straight before it so that the boat is down to that speed `corner_settle_m` before its turn
+begins (`approach_speed_m_s`), as PX4 slows for a mission corner; planned arcs at least the
+hull's radius are flown at cruise. The autopilot, though, brakes to stop at the point it is
+sent (PX4 rover decelerates on approach), so the point actually sent is pushed out along the
+same bearing from the boat to at least the braking distance at the commanded speed, ``V² /
+(2·autopilot_decel) + brake_margin``: the same heading, no slowing down. Only within that
+distance of the end of the final leg is it left alone, so the boat stops at B.
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
