@@ -34,7 +34,7 @@ from typing import Any
 
 from tracking import FORCE_BEARING_DEG, overrides, plan  # the same pattern, the same parsing
 
-from companiond.config import ControlConfig, FailsafeConfig
+from companiond.config import FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
 from companiond.control.forces import ForceEstimator, ForceParams
@@ -252,14 +252,8 @@ def main() -> None:
         "leg_m": leg_m,
         "guidance": GuidanceParams(**overrides(args.guidance)),
         "loop_kw": overrides(args.loop),
-        # The daemon's defaults (config [control]), then the overrides.
-        "force": ForceParams(
-            **{
-                "tau_s": ControlConfig().force_tau_s,
-                "wind_tau_s": ControlConfig().wind_tau_s,
-                **overrides(args.force),
-            }
-        ),
+        # The daemon's defaults (config [control], ForceParams' own), then the overrides.
+        "force": ForceParams(**overrides(args.force)),
         "adaptive": AdaptiveParams(**overrides(args.adaptive)),
     }
     started = time.perf_counter()

@@ -32,8 +32,10 @@ The hard-weather case (--hard, issue 12): a 1.0 m/s current that varies across t
 same run, and a second calm-water floor flown by reactive itself:
   (r) reactive-calm  reactive in calm water: the floor of the daemon's own guidance
   (A) mission!   (B) off!   (C) reactive!   (D) trained! (on (B)'s log)   as (a)-(d)
-Ratios are printed against both floors, (f) and (r); the targets use (f), the autopilot
-alone in calm water, as issue 6's did.
+Ratios are printed against both floors, (f) and (r); issue 12's targets use (r), reactive
+itself in calm water (its figures, 1.24-1.30x and 2.1x "the calm floor", read that way).
+That floor is mostly the GNSS estimate's own error (0.3 m, correlated over 20 s), which the
+boat flies on and the truth scores: a hard-weather error on top of it shows in the ratio.
 
 With miscalibrated instruments (paddle wheels reading 15 % high on both axes, the
 anemometer mounted 8° off; `--case miscal` flies c,m,k,n):
@@ -461,9 +463,9 @@ def report_hard(runs: dict[str, Run]) -> bool:
     ok = True
     e_c = ev("C")
     checks = [
-        ("(C) max <= 1.25 x floor (f)", mx("C") / mx("f"), 1.25),
+        ("(C) max <= 1.25 x floor (r)", mx("C") / mx("r"), 1.25),
         ("(C) path > 1 m <= 2%", e_c.overall.frac_over if e_c is not None else None, 0.02),
-        ("(c) max <= 1.1 x floor (f)", mx("c") / mx("f"), 1.10),
+        ("(c) max <= 1.1 x floor (r)", mx("c") / mx("r"), 1.10),
     ]
     print("targets (issue 12), same seed, same run:")
     for name, value, target in checks:

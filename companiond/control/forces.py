@@ -56,11 +56,14 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from companiond import geo
-from companiond.config import CalibrationConfig
+from companiond.config import CalibrationConfig, ControlConfig
 from companiond.sensors.calibration import corrected
 from companiond.sensors.readings import WaterSpeed, Wind
 
 log = logging.getLogger(__name__)
+
+# The filters' time constants have one home, config `[control]`; ForceParams() flies them too.
+_CONTROL_FIELDS = ControlConfig.model_fields
 
 # Mean of a Rayleigh variable over its per-axis sigma: turns mean |innovation| (2-D) into sigma.
 _RAYLEIGH_MEAN = math.sqrt(math.pi / 2.0)
@@ -70,11 +73,12 @@ _RAYLEIGH_MEAN = math.sqrt(math.pi / 2.0)
 class ForceParams:
     """Every knob of the force estimator, named, documented and defaulted in one place."""
 
-    # Time constant of the exponential low-pass filter (s); config `control.force_tau_s`.
-    tau_s: float = 5.0
+    # Time constant of the exponential low-pass filter (s); config `control.force_tau_s`,
+    # whose default (and the reason for it) is this one's.
+    tau_s: float = _CONTROL_FIELDS["force_tau_s"].default
     # The wind's own time constant (s), None: `tau_s`. Gusts change the leeway within
-    # seconds; config `control.wind_tau_s`.
-    wind_tau_s: float | None = None
+    # seconds; config `control.wind_tau_s`, whose default this is.
+    wind_tau_s: float | None = _CONTROL_FIELDS["wind_tau_s"].default
     # An input with no accepted reading for this long is absent (s).
     max_age_s: float = 3.0
     # Innovation gate: reject a reading further than gate_k robust sigmas from the estimate.

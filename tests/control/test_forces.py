@@ -167,7 +167,7 @@ def test_step_response_follows_the_time_constant(dts: tuple[float, float]) -> No
     # A 1 m/s step (inside the gate) after a long steady run: after one tau the estimate has
     # moved 1 - 1/e of the way, whatever the (irregular) sampling.
     rng = random.Random(1)
-    params = ForceParams(tau_s=4.0, wind_sigma_floor_m_s=1.0)
+    params = ForceParams(tau_s=4.0, wind_tau_s=4.0, wind_sigma_floor_m_s=1.0)
     est = ForceEstimator(params)
     t = 0.0
     while t < 60.0:
