@@ -290,14 +290,29 @@ def turn_lead_m(
     plus the lag) and arrives on the new line instead of overshooting it. In a cross drift
     the heading turns by more or less than the track: each leg is flown crabbed into the
     drift (``asin(d_x / U)``), so with `drift` (N, E, m/s) Δψ is the change of *heading*
-    from one crab to the other. Past 120° the tangent runs away: a hairpin is taken at the
-    corner. At most half of either leg.
+    from one crab to the other. A drift that follows the new leg (``d_a > 0`` along it)
+    lengthens the lag's part to ``(U + d_a)·lag``: a speed loop holding speed over ground
+    there asks for less water speed, so less thrust, and a jet steers with its thrust. That
+    term is measured, not derived: on bench/hull.py every corner into a following drift came
+    out about 0.5 m outside its line on every seed; with it the max error the dynamics add
+    (GNSS noise off) fell 9 % in the paper's weather and 10 % in the hard (12 seeds), and
+    calm water is unchanged.
+    Past 120° the tangent runs away: a hairpin is taken at the corner. At most half of
+    either leg.
     """
     h0 = math.atan2(b[1] - a[1], b[0] - a[0])
     h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
     turn = abs(geo.wrap_pi((h1 - _crab(h1, drift, speed_m_s)) - (h0 - _crab(h0, drift, speed_m_s))))
-    lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + speed_m_s * turn_lag_s
+    lag_m = (speed_m_s + _following(h1, drift)) * turn_lag_s
+    lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + lag_m
     return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def _following(track_rad: float, drift: Point | None) -> float:
+    """The part of `drift` (m/s) that follows `track_rad`; 0 for a head drift or none."""
+    if drift is None or not all(math.isfinite(v) for v in drift):
+        return 0.0
+    return max(0.0, drift[0] * math.cos(track_rad) + drift[1] * math.sin(track_rad))
 
 
 def _crab(track_rad: float, drift: Point | None, speed_m_s: float) -> float:

@@ -374,6 +374,28 @@ def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner
     assert turn_lead_m(
         A, B, (100.0, 8.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
     ) == pytest.approx(4.0)
+    # In a drift the heading turns from one crab to the other, and a drift that follows the
+    # new leg lengthens the lag's part. 1 m/s east onto an eastward leg: crabbed 19.47° into
+    # it on the northward leg, none after, so 109.47°; the lag flies at 3 + 1 m/s.
+    east = turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(0.0, 1.0)
+    )
+    assert east == pytest.approx(6.0 * math.tan(math.radians(109.47 / 2)) + 4.0 * 1.5, abs=1e-3)
+    # The same drift against the new leg: 70.53° of heading and the still-water lag.
+    west = turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(0.0, -1.0)
+    )
+    assert west == pytest.approx(6.0 * math.tan(math.radians(70.53 / 2)) + 3.0 * 1.5, abs=1e-3)
+    # A broken drift estimate is no drift.
+    assert turn_lead_m(
+        A,
+        B,
+        (100.0, 100.0),
+        speed_m_s=3.0,
+        turn_radius_m=6.0,
+        turn_lag_s=1.5,
+        drift=(math.nan, 1.0),
+    ) == pytest.approx(10.5)
     # No next leg, or anticipation off: never early.
     assert not turning_early(A, B, None, 99.0, speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5)
     assert not turning_early(
