@@ -249,9 +249,11 @@ class AdaptiveEffectModel(EffectModel):
 
     # -- prediction ----------------------------------------------------------------------
 
-    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
+    def predict(
+        self, force: ForceEstimate, speed_cmd: float, track_rad: float | None = None
+    ) -> tuple[float, float]:
         """The base model's drift, plus the correction while it is in use."""
-        dn, de = self.base.predict(force, speed_cmd)
+        dn, de = self.base.predict(force, speed_cmd, track_rad)
         if not (self.params.enabled and self.in_use):
             return dn, de
         cn, ce = correction(self.rls.theta, force)
@@ -336,7 +338,8 @@ class AdaptiveEffectModel(EffectModel):
         if phi is None:
             return self._refuse("no_force")
         try:
-            bn, be = self.base.predict(force, speed_cmd)
+            # The heading of the moment stands for the track the base is flown on.
+            bn, be = self.base.predict(force, speed_cmd, heading_rad)
         except ValueError:
             return self._refuse("base_failed")
         _, y_obs = geo.ned_to_body(v_north, v_east, heading_rad)

@@ -23,9 +23,21 @@ the default model's form). `training_set_from_samples(reference=...)` chooses
 ``"commanded"`` (the definition above), ``"water"``, or ``"auto"`` (water when at least 90 %
 of the usable samples have a fresh water-speed reading); the model's metadata records which.
 
-Until a model is trained, `DefaultEffectModel` flies: drift = current + leeway_coeff × wind,
-the textbook first guess for a small hull. `fit_effect_model` fits a scikit-learn ridge
-regression on logs recorded with control off, shrunk towards that default (so forces that
+Until a model is trained, `DefaultEffectModel` flies: drift = current + leeway. Told the
+leg's direction (`track_rad`, as reactive steering does) the leeway is the hull's, from the
+*apparent* wind across it: the air past a hull making the commanded speed along the track,
+``A = wind − speed·t̂``, pushes it sideways at ``apparent_leeway · |A| · A⊥`` (the wind's
+force grows with |A|², the hull's lateral resistance at speed with the sway speed), so a
+beam or head wind drifts it more than a following one of the same strength. On the
+simulated hull's straight legs (3 seeds of the paper's and the hard weather) its sway fits
+this form with 0.0034 s/m (residual 0.06 m/s, against 0.09 for 0.03 × the true wind); on
+bench/hull.py 0.002-0.003 flew alike, and 0.0025 took the max cross-track error the
+dynamics add (GNSS noise off, 12 seeds) from 0.48 to 0.33 m in the paper's weather and from
+1.33 to 1.19 m in the hard, calm water unchanged. Without a direction (station keeping, the
+training comparisons) it is the textbook first guess for a small hull, leeway_coeff × wind.
+
+`fit_effect_model` fits a scikit-learn ridge
+regression on logs recorded with control off, shrunk towards that linear guess (so forces that
 hardly varied keep their physical coefficients), reports cross-validated R² and RMSE next to
 the default model's RMSE on the same data, and the result
 is saved as a skops file (`skops.io`, no pickle) with its metadata inside. Loading refuses
@@ -92,8 +104,14 @@ class EffectModel(ABC):
     name: str
 
     @abstractmethod
-    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
-        """The predicted displacement rate (north, east) in m/s."""
+    def predict(
+        self, force: ForceEstimate, speed_cmd: float, track_rad: float | None = None
+    ) -> tuple[float, float]:
+        """The predicted displacement rate (north, east) in m/s.
+
+        `track_rad` is the direction (from north) the boat is made to go, when known; a model
+        that has no use for it ignores it.
+        """
 
     @abstractmethod
     def describe(self) -> dict[str, Any]:
@@ -116,23 +134,38 @@ def _checked(pred: tuple[float, float], model: str) -> tuple[float, float]:
 
 
 class DefaultEffectModel(EffectModel):
-    """drift = current + leeway_coeff × wind; absent parts count as nothing."""
+    """drift = current + leeway (see the module doc); absent parts count as nothing."""
 
     name = "default"
 
-    def __init__(self, leeway_coeff: float = 0.03) -> None:
+    def __init__(self, leeway_coeff: float = 0.03, apparent_leeway: float = 0.0025) -> None:
         if not (math.isfinite(leeway_coeff) and 0.0 <= leeway_coeff < 1.0):
             raise ValueError(f"leeway_coeff must be in [0, 1), got {leeway_coeff}")
+        if not (math.isfinite(apparent_leeway) and 0.0 <= apparent_leeway < 0.1):
+            raise ValueError(f"apparent_leeway must be in [0, 0.1) s/m, got {apparent_leeway}")
         self.leeway_coeff = leeway_coeff
+        self.apparent_leeway = apparent_leeway
 
-    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
-        """current + leeway × wind, using whichever of the two is present."""
+    def predict(
+        self, force: ForceEstimate, speed_cmd: float, track_rad: float | None = None
+    ) -> tuple[float, float]:
+        """current + leeway, using whichever of the two is present."""
         wn, we, cn, ce, _ = _force_features(force, speed_cmd)
-        return _checked((cn + self.leeway_coeff * wn, ce + self.leeway_coeff * we), self.name)
+        if track_rad is None or not (math.isfinite(track_rad) and math.isfinite(speed_cmd)):
+            return _checked((cn + self.leeway_coeff * wn, ce + self.leeway_coeff * we), self.name)
+        tn, te = math.cos(track_rad), math.sin(track_rad)
+        an, ae = wn - speed_cmd * tn, we - speed_cmd * te  # the air past the hull
+        sn, se = -te, tn  # starboard of the track
+        sway = self.apparent_leeway * math.hypot(an, ae) * (an * sn + ae * se)
+        return _checked((cn + sway * sn, ce + sway * se), self.name)
 
     def describe(self) -> dict[str, Any]:
-        """Name and leeway coefficient."""
-        return {"name": self.name, "leeway_coeff": self.leeway_coeff}
+        """Name and leeway coefficients."""
+        return {
+            "name": self.name,
+            "leeway_coeff": self.leeway_coeff,
+            "apparent_leeway": self.apparent_leeway,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,8 +220,13 @@ class LinearEffectModel(EffectModel):
         self.pipeline = pipeline
         self.metadata: dict[str, Any] = dict(metadata)
 
-    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
-        """The pipeline's prediction for one force estimate; absent parts enter as zero."""
+    def predict(
+        self, force: ForceEstimate, speed_cmd: float, track_rad: float | None = None
+    ) -> tuple[float, float]:
+        """The pipeline's prediction for one force estimate; absent parts enter as zero.
+
+        Trained on the features alone, it has no use for `track_rad`.
+        """
         x = np.asarray([_force_features(force, speed_cmd)], dtype=np.float64)
         y = np.asarray(self.pipeline.predict(x), dtype=np.float64).reshape(-1)
         return _checked((float(y[0]), float(y[1])), self.name)

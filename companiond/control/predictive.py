@@ -99,6 +99,11 @@ class Route:
     pos: Point
     ahead_m: float  # the carrot's distance ahead of the boat's projection (the lookahead)
 
+    @property
+    def track_rad(self) -> float:
+        """The leg's direction (rad from north)."""
+        return math.atan2(self.b[1] - self.a[1], self.b[0] - self.a[0])
+
     def ahead(self, k: int) -> list[Point]:
         """k points between the boat's projection on the leg and the carrot, clamped to B."""
         dn, de = self.b[0] - self.a[0], self.b[1] - self.a[1]
@@ -199,8 +204,10 @@ class PredictiveCorrector:
         self._legs[key] = why
         return why
 
-    def _fallback(self, speed_cmd: float, now: float | None, why: str) -> PredictivePrediction:
-        p = self.reactive.predict(speed_cmd, now)
+    def _fallback(
+        self, speed_cmd: float, now: float | None, why: str, track: float | None = None
+    ) -> PredictivePrediction:
+        p = self.reactive.predict(speed_cmd, now, track_rad=track)
         if p.drift is None:
             return PredictivePrediction(
                 None, p.reason, p.force, p.model, p.note, OFF, f"{why}; reactive: {p.reason}"
@@ -233,27 +240,32 @@ class PredictiveCorrector:
         self, speed_cmd: float, now: float | None = None, *, route: Route | None = None
     ) -> PredictivePrediction:
         """The drift to correct for at `speed_cmd` along `route`, and which source gave it."""
+        track = None if route is None else route.track_rad
         fmap = self.forcemap
         if fmap is None:
-            return self._fallback(speed_cmd, now, self.map_error or "no force map is loaded")
+            return self._fallback(speed_cmd, now, self.map_error or "no force map is loaded", track)
         if route is None:
-            return self._fallback(speed_cmd, now, "no route ahead was given")
+            return self._fallback(speed_cmd, now, "no route ahead was given", track)
         why = self._leg_problem(fmap, route)
         if why is not None:
-            return self._fallback(speed_cmd, now, why)
+            return self._fallback(speed_cmd, now, why, track)
         live = self.reactive.estimate(now)
         pts = [route.pos, *route.ahead(self.params.route_points)]
         try:
             lat, lon = route.origin.to_geodetic_many(*np.asarray(pts).T)
             q = fmap.predict(lat, lon)
         except (ForceMapError, ValueError) as exc:
-            return self._fallback(speed_cmd, now, f"the force map cannot answer here ({exc})")
+            return self._fallback(
+                speed_cmd, now, f"the force map cannot answer here ({exc})", track
+            )
         if not q.inside[0]:
             far = fmap.distance_to_m(float(lat[0]), float(lon[0]))
-            return self._fallback(speed_cmd, now, f"the boat is {far:.0f} m outside the force map")
+            return self._fallback(
+                speed_cmd, now, f"the boat is {far:.0f} m outside the force map", track
+            )
         cur = q.current
         if cur is None:
-            return self._fallback(speed_cmd, now, "the force map holds no current")
+            return self._fallback(speed_cmd, now, "the force map holds no current", track)
         idx = np.nonzero(q.inside[1:])[0] + 1
         if idx.size == 0:
             idx = np.asarray([0])
@@ -264,6 +276,7 @@ class PredictiveCorrector:
                 now,
                 f"the map's current is uncertain ahead (std {std:.2f} m/s > "
                 f"{self.params.current_std_max_m_s:g})",
+                track,
             )
         wind = q.wind
         wind_ok = (
@@ -290,7 +303,9 @@ class PredictiveCorrector:
             source, map_bias = MAP_ONLY, None
             reason = f"live current absent ({absent}): the map alone, its bias unchecked"
         else:
-            return self._fallback(speed_cmd, now, "live current absent and map-only is disabled")
+            return self._fallback(
+                speed_cmd, now, "live current absent and map-only is disabled", track
+            )
         wn, we, wind_valid = live.wind_n, live.wind_e, live.wind_valid
         if wind is not None and wind_ok:
             ahead_w = (float(wind.north[idx].mean()), float(wind.east[idx].mean()))
@@ -310,9 +325,11 @@ class PredictiveCorrector:
             wind_e=we,
             wind_valid=wind_valid,
         )
-        p = self.reactive.drift_for(force, speed_cmd)
+        p = self.reactive.drift_for(force, speed_cmd, track_rad=track)
         if p.drift is None:
-            return self._fallback(speed_cmd, now, f"the map's drift was refused ({p.reason})")
+            return self._fallback(
+                speed_cmd, now, f"the map's drift was refused ({p.reason})", track
+            )
         if p.note:
             notes.append(p.note)
         return PredictivePrediction(

@@ -119,8 +119,10 @@ class ReactiveCorrector:
         """The force estimate at monotonic `now` (default: the clock)."""
         return self.estimator.estimate(self._clock() if now is None else now)
 
-    def predict(self, speed_cmd: float, now: float | None = None) -> Prediction:
-        """The drift at commanded speed `speed_cmd`, or None with the reason."""
+    def predict(
+        self, speed_cmd: float, now: float | None = None, *, track_rad: float | None = None
+    ) -> Prediction:
+        """The drift at commanded speed `speed_cmd` on `track_rad`, or None with the reason."""
         force = self.estimate(now)
         name = self.model.name
         if not force.current_valid:
@@ -132,15 +134,21 @@ class ReactiveCorrector:
                 force,
                 name,
             )
-        return self.drift_for(force, speed_cmd)
+        return self.drift_for(force, speed_cmd, track_rad=track_rad)
 
-    def drift_for(self, force: ForceEstimate, speed_cmd: float) -> Prediction:
-        """The effect model's drift for a full force estimate, checked; or None and why."""
+    def drift_for(
+        self, force: ForceEstimate, speed_cmd: float, *, track_rad: float | None = None
+    ) -> Prediction:
+        """The effect model's drift for a full force estimate, checked; or None and why.
+
+        `track_rad` is the direction of the leg being steered for (the hull's leeway
+        depends on the wind across it, `DefaultEffectModel`); None where there is none.
+        """
         name = self.model.name
         if not math.isfinite(speed_cmd):
             return Prediction(None, "commanded speed is not finite", force, name)
         try:
-            dn, de = self.model.predict(force, speed_cmd)
+            dn, de = self.model.predict(force, speed_cmd, track_rad)
         except (EffectModelError, ValueError) as exc:
             return Prediction(None, f"effect model failed: {exc}", force, name)
         if not (math.isfinite(dn) and math.isfinite(de)):

@@ -166,7 +166,7 @@ class Steering:
             self.source_reason = (
                 "predictive mode has no force map wired" if self.mode == "predictive" else None
             )
-            return reactive.predict(speed)
+            return reactive.predict(speed, track_rad=route.track_rad)
         pred = self.predictive.predict(speed, route=route)
         self.source, self.source_reason = pred.source, pred.source_reason
         return pred

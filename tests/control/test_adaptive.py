@@ -56,7 +56,7 @@ class Feeder:
         if heading is None:
             heading = float(rng.uniform(-math.pi, math.pi))
         f = force(tuple(rng.normal(0, 5, 2)), tuple(rng.normal(0, 0.5, 2)))
-        dn, de = DefaultEffectModel().predict(f, 3.0)
+        dn, de = DefaultEffectModel().predict(f, 3.0, heading)
         cn, ce = correction(self.theta, f)
         vn = 3.0 * math.cos(heading) + dn + cn + rng.normal(0, noise)
         ve = 3.0 * math.sin(heading) + de + ce + rng.normal(0, noise)

@@ -112,7 +112,8 @@ def fly(model: EffectModel, *, jump_at_s: float, jump_to: tuple[float, float]) -
                     heading_rad=nav.psi,
                     steady=along >= 15.0 and abs(x) < 3.0,
                 )
-            drift = model.predict(force, CRUISE) if force.current_valid else (0.0, 0.0)
+            track = math.atan2(b[1] - a[1], b[0] - a[0])  # as steering predicts, on its leg
+            drift = model.predict(force, CRUISE, track) if force.current_valid else (0.0, 0.0)
             g = carrot(
                 a,
                 b,
@@ -155,8 +156,10 @@ class _Biased(DefaultEffectModel):
 
     name = "biased"
 
-    def predict(self, force: ForceEstimate, speed_cmd: float) -> tuple[float, float]:
-        dn, de = super().predict(force, speed_cmd)
+    def predict(
+        self, force: ForceEstimate, speed_cmd: float, track_rad: float | None = None
+    ) -> tuple[float, float]:
+        dn, de = super().predict(force, speed_cmd, track_rad)
         return dn + 0.2, de - 0.15
 
 
@@ -166,8 +169,14 @@ def test_the_adaptive_model_learns_what_a_wrong_model_gets_wrong() -> None:
     adaptive = fly(model, jump_at_s=math.inf, jump_to=(0.5, 0.0))
     learnt = model.describe()["adaptive"]["parameters"]
     assert model.in_use
-    # It finds the bias (the current gain and leeway take a little of it)...
-    assert learnt["bias_n_m_s"] == pytest.approx(-0.2, abs=0.06)
+    # It finds the bias. In this uniform northward current the north bias and the current
+    # gain move the drift alike (the leeway a little too), so the correction they add up to
+    # at the run's forces is what is observable, and what is checked.
+    wind = geo.wind_vector(6.0, 200.0)
+    cn = learnt["bias_n_m_s"] + learnt["current_gain"] * 0.5 + learnt["leeway"] * wind[0]
+    ce = learnt["bias_e_m_s"] + learnt["leeway"] * wind[1]
+    assert cn == pytest.approx(-0.2, abs=0.06), learnt
+    assert ce == pytest.approx(0.15, abs=0.06), learnt
     assert learnt["bias_e_m_s"] == pytest.approx(0.15, abs=0.06)
     # ...and the boat holds the line better for it.
     assert adaptive["mean"] < 0.75 * fixed["mean"], (fixed, adaptive)

@@ -81,9 +81,34 @@ def test_default_model_is_current_plus_leeway_times_wind() -> None:
     assert m.predict(force((10.0, -5.0), None), 3.0) == pytest.approx((0.3, -0.15))
     assert m.predict(force(None, (0.2, 0.4)), 3.0) == pytest.approx((0.2, 0.4))
     assert m.predict(force(None, None), 3.0) == (0.0, 0.0)
-    assert m.describe() == {"name": "default", "leeway_coeff": 0.03}
+    assert m.describe() == {"name": "default", "leeway_coeff": 0.03, "apparent_leeway": 0.0025}
     with pytest.raises(ValueError, match="leeway"):
         DefaultEffectModel(leeway_coeff=math.nan)
+
+
+def test_on_a_track_the_default_leeway_is_the_hulls_from_the_apparent_wind_across_it() -> None:
+    m = DefaultEffectModel()
+    cur = (0.2, -0.1)
+    # A beam wind (air moving east at 10 m/s) on a northward track at 3 m/s: the air past the
+    # hull is (-3, 10), |A| = 10.44, 10 of it across: 0.0025 × 10.44 × 10 = 0.261 m/s east.
+    got = m.predict(force((0.0, 10.0), cur), 3.0, 0.0)
+    assert got == pytest.approx((0.2, -0.1 + 0.0025 * math.hypot(3.0, 10.0) * 10.0))
+    # The same wind on the reverse track drifts the boat the same way, as much.
+    assert m.predict(force((0.0, 10.0), cur), 3.0, math.pi) == pytest.approx(got)
+    # Straight astern or ahead: nothing across the hull, no leeway.
+    assert m.predict(force((10.0, 0.0), cur), 3.0, 0.0) == pytest.approx(cur)
+    # A quartering head wind drifts it more than a quartering following one as strong.
+    head = m.predict(force((-7.0, 7.0), None), 3.0, 0.0)
+    follow = m.predict(force((7.0, 7.0), None), 3.0, 0.0)
+    assert head == pytest.approx((0.0, 0.0025 * math.hypot(10.0, 7.0) * 7.0))
+    assert follow == pytest.approx((0.0, 0.0025 * math.hypot(4.0, 7.0) * 7.0))
+    # No wind: the current alone; no direction (or a broken one): the linear first guess.
+    assert m.predict(force(None, cur), 3.0, 0.0) == pytest.approx(cur)
+    linear = (0.2 + 0.03 * -7.0, -0.1 + 0.03 * 7.0)
+    assert m.predict(force((-7.0, 7.0), cur), 3.0) == pytest.approx(linear)
+    assert m.predict(force((-7.0, 7.0), cur), 3.0, math.nan) == pytest.approx(linear)
+    with pytest.raises(ValueError, match="apparent_leeway"):
+        DefaultEffectModel(apparent_leeway=-0.01)
 
 
 def test_fit_recovers_the_coefficients() -> None:
