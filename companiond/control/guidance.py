@@ -38,7 +38,10 @@ The autopilot, though, brakes to stop at the point it is sent (PX4 rover deceler
 approach), so the point actually sent is pushed out along the same bearing from the boat
 to at least the braking distance at the commanded speed,
 ``V² / (2·autopilot_decel) + brake_margin``: the same heading, no slowing down. Only within
-that distance of the end of the final leg is it left alone, so the boat stops at B.
+that distance of the end of the final leg is it left alone, so the boat stops at B; there
+the crab is taken at the speed of the autopilot's braking curve, ``sqrt(2·decel·d)`` at d
+from B, instead of cruise: a slowing boat needs more of it (on bench/hull.py the last
+metres of the final leg were the hard weather's worst on several seeds, 0.9-1.1 m downwind).
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
@@ -215,6 +218,11 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     if params.speed_over_ground or abs(d_cross) < speed:
         # Through the water at a clamped speed V, the along part is sqrt(V² − d_x²).
         along_w = w_along if params.speed_over_ground else math.sqrt(speed**2 - d_cross**2)
+        if final_leg and params.speed_over_ground and params.autopilot_decel_m_s2 > 0:
+            # The autopilot brakes to stop at B: as the boat slows the crab must grow.
+            v_end = math.sqrt(2.0 * params.autopilot_decel_m_s2 * (length - s))
+            if v_end < cruise_m_s:
+                along_w = min(along_w, max(v_end - d_along, params.min_speed_m_s))
         shift = ahead * d_cross / along_w
     elif d_cross == 0.0:
         shift = 0.0  # only possible with a zero speed floor and nothing to cancel

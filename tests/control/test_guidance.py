@@ -351,6 +351,24 @@ def test_the_target_stays_beyond_the_braking_distance_on_the_same_bearing() -> N
     assert r.target_n == pytest.approx(95.0 + 12.75)
 
 
+def test_braking_to_the_end_of_the_final_leg_the_crab_is_taken_at_the_braking_speed() -> None:
+    params = GuidanceParams()  # the autopilot brakes at 0.4 m/s²
+    drift = (0.0, 0.5)  # across the leg, to the right
+    # Mid-leg, at cruise: 10 m ahead, 10 × 0.5 / 3 to the left.
+    mid = carrot(A, B, (50.0, 0.0), drift, 3.0, params)
+    assert mid.offset_e == pytest.approx(-10.0 * 0.5 / 3.0)
+    # 5 m from B the autopilot is down to sqrt(2 × 0.4 × 5) = 2 m/s: 5 × 0.5 / 2.
+    end = carrot(A, B, (95.0, 0.0), drift, 3.0, params)
+    assert end.offset_e == pytest.approx(-5.0 * 0.5 / 2.0)
+    # Not on a leg the boat runs through, nor with the braking not planned.
+    through = carrot(A, B, (95.0, 0.0), drift, 3.0, params, final_leg=False)
+    assert through.offset_e == pytest.approx(-10.0 * 0.5 / 3.0)
+    unplanned = carrot(A, B, (95.0, 0.0), drift, 3.0, replace(params, autopilot_decel_m_s2=0.0))
+    assert unplanned.offset_e == pytest.approx(-5.0 * 0.5 / 3.0)
+    # At B itself the speed floor holds the geometry finite.
+    assert math.isfinite(carrot(A, B, (100.0, 0.0), drift, 3.0, params).target_e)
+
+
 def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner() -> None:
     from companiond.control.guidance import turn_lead_m, turning_early
 
