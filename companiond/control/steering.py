@@ -10,6 +10,7 @@ the loop sends, records and decides safety.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -104,6 +105,7 @@ class Steering:
         self.source_reason: str | None = None
         self._corner_key: tuple[int, int, float, float] | None = None
         self._corner_list: list[_Corner] = []
+        self._leg_starts: list[float] = []  # path length at the start of each leg (cached)
 
     def reset(self) -> None:
         """No mission is flown any more."""
@@ -189,6 +191,9 @@ class Steering:
         if self._corner_key == key:
             return self._corner_list
         cruise, out, s = m.speed_m_s, [], 0.0
+        self._leg_starts = list(
+            itertools.accumulate((math.dist(leg.a, leg.b) for leg in m.legs[:-1]), initial=0.0)
+        )
         for k in range(len(m.legs) - 1):
             leg, nxt = m.legs[k], m.legs[k + 1]
             s += math.dist(leg.a, leg.b)
@@ -221,9 +226,10 @@ class Steering:
             return cruise
         decel, settle = self.guidance.corner_decel_m_s2, self.guidance.corner_settle_m
         reach = cruise**2 / (2.0 * max(decel, 1e-3)) + r + settle
-        here = sum(math.dist(leg.a, leg.b) for leg in m.legs[: p.leg]) + max(0.0, p.along_m)
+        corners = self._corners(m)  # also caches the legs' starts along the path
+        here = self._leg_starts[p.leg] + max(0.0, p.along_m)
         speed = cruise
-        for c in self._corners(m):
+        for c in corners:
             if c.s_m < here - r:
                 continue
             if c.s_m > here + reach:
