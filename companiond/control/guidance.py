@@ -39,7 +39,10 @@ hull's radius are flown at cruise. The autopilot, though, brakes to stop at the 
 sent (PX4 rover decelerates on approach), so the point actually sent is pushed out along the
 same bearing from the boat to at least the braking distance at the commanded speed, ``V² /
 (2·autopilot_decel) + brake_margin``: the same heading, no slowing down. Only within that
-distance of the end of the final leg is it left alone, so the boat stops at B.
+distance of the end of the final leg is it left alone, so the boat stops at B; there the
+crab is taken at the speed of the autopilot's braking curve, ``sqrt(2·decel·d)`` at d from
+B, instead of cruise: a slowing boat needs more of it (on bench/hull.py the last metres of
+the final leg were the hard weather's worst on several seeds, 0.9-1.1 m downwind).
 
 Optionally (`slip_enabled`) a small, bounded integral of the residual cross-track error,
 kept by `SlipIntegrator`, is added to the shift to take out what the effect model gets wrong.
@@ -237,6 +240,11 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     if params.speed_over_ground or abs(d_cross) < speed:
         # Through the water at a clamped speed V, the along part is sqrt(V² − d_x²).
         along_w = w_along if params.speed_over_ground else math.sqrt(speed**2 - d_cross**2)
+        if final_leg and params.speed_over_ground and params.autopilot_decel_m_s2 > 0:
+            # The autopilot brakes to stop at B: as the boat slows the crab must grow.
+            v_end = math.sqrt(2.0 * params.autopilot_decel_m_s2 * (length - s))
+            if v_end < cruise_m_s:
+                along_w = min(along_w, max(v_end - d_along, params.min_speed_m_s))
         shift = ahead * d_cross / along_w
     elif d_cross == 0.0:
         shift = 0.0  # only possible with a zero speed floor and nothing to cancel
@@ -337,14 +345,29 @@ def turn_lead_m(
     plus the lag) and arrives on the new line instead of overshooting it. In a cross drift
     the heading turns by more or less than the track: each leg is flown crabbed into the
     drift (``asin(d_x / U)``), so with `drift` (N, E, m/s) Δψ is the change of *heading*
-    from one crab to the other. Past 120° the tangent runs away: a hairpin is taken at the
-    corner. At most half of either leg.
+    from one crab to the other. A drift that follows the new leg (``d_a > 0`` along it)
+    lengthens the lag's part to ``(U + d_a)·lag``: a speed loop holding speed over ground
+    there asks for less water speed, so less thrust, and a jet steers with its thrust. That
+    term is measured, not derived: on bench/hull.py every corner into a following drift came
+    out about 0.5 m outside its line on every seed; with it the max error the dynamics add
+    (GNSS noise off) fell 9 % in the paper's weather and 10 % in the hard (12 seeds), and
+    calm water is unchanged.
+    Past 120° the tangent runs away: a hairpin is taken at the corner. At most half of
+    either leg.
     """
     h0 = math.atan2(b[1] - a[1], b[0] - a[0])
     h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
     turn = abs(geo.wrap_pi((h1 - _crab(h1, drift, speed_m_s)) - (h0 - _crab(h0, drift, speed_m_s))))
-    lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + speed_m_s * turn_lag_s
+    lag_m = (speed_m_s + _following(h1, drift)) * turn_lag_s
+    lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + lag_m
     return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def _following(track_rad: float, drift: Point | None) -> float:
+    """The part of `drift` (m/s) that follows `track_rad`; 0 for a head drift or none."""
+    if drift is None or not all(math.isfinite(v) for v in drift):
+        return 0.0
+    return max(0.0, drift[0] * math.cos(track_rad) + drift[1] * math.sin(track_rad))
 
 
 def _crab(track_rad: float, drift: Point | None, speed_m_s: float) -> float:

@@ -419,6 +419,24 @@ def test_the_target_stays_beyond_the_braking_distance_on_the_same_bearing() -> N
     assert r.target_n == pytest.approx(95.0 + 12.75)
 
 
+def test_braking_to_the_end_of_the_final_leg_the_crab_is_taken_at_the_braking_speed() -> None:
+    params = GuidanceParams()  # the autopilot brakes at 0.4 m/s²
+    drift = (0.0, 0.5)  # across the leg, to the right
+    # Mid-leg, at cruise: 10 m ahead, 10 × 0.5 / 3 to the left.
+    mid = carrot(A, B, (50.0, 0.0), drift, 3.0, params)
+    assert mid.offset_e == pytest.approx(-10.0 * 0.5 / 3.0)
+    # 5 m from B the autopilot is down to sqrt(2 × 0.4 × 5) = 2 m/s: 5 × 0.5 / 2.
+    end = carrot(A, B, (95.0, 0.0), drift, 3.0, params)
+    assert end.offset_e == pytest.approx(-5.0 * 0.5 / 2.0)
+    # Not on a leg the boat runs through, nor with the braking not planned.
+    through = carrot(A, B, (95.0, 0.0), drift, 3.0, params, final_leg=False)
+    assert through.offset_e == pytest.approx(-10.0 * 0.5 / 3.0)
+    unplanned = carrot(A, B, (95.0, 0.0), drift, 3.0, replace(params, autopilot_decel_m_s2=0.0))
+    assert unplanned.offset_e == pytest.approx(-5.0 * 0.5 / 3.0)
+    # At B itself the speed floor holds the geometry finite.
+    assert math.isfinite(carrot(A, B, (100.0, 0.0), drift, 3.0, params).target_e)
+
+
 def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner() -> None:
     from companiond.control.guidance import turn_lead_m, turning_early
 
@@ -442,6 +460,28 @@ def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner
     assert turn_lead_m(
         A, B, (100.0, 8.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5
     ) == pytest.approx(4.0)
+    # In a drift the heading turns from one crab to the other, and a drift that follows the
+    # new leg lengthens the lag's part. 1 m/s east onto an eastward leg: crabbed 19.47° into
+    # it on the northward leg, none after, so 109.47°; the lag flies at 3 + 1 m/s.
+    east = turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(0.0, 1.0)
+    )
+    assert east == pytest.approx(6.0 * math.tan(math.radians(109.47 / 2)) + 4.0 * 1.5, abs=1e-3)
+    # The same drift against the new leg: 70.53° of heading and the still-water lag.
+    west = turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(0.0, -1.0)
+    )
+    assert west == pytest.approx(6.0 * math.tan(math.radians(70.53 / 2)) + 3.0 * 1.5, abs=1e-3)
+    # A broken drift estimate is no drift.
+    assert turn_lead_m(
+        A,
+        B,
+        (100.0, 100.0),
+        speed_m_s=3.0,
+        turn_radius_m=6.0,
+        turn_lag_s=1.5,
+        drift=(math.nan, 1.0),
+    ) == pytest.approx(10.5)
     # No next leg, or anticipation off: never early.
     assert not turning_early(A, B, None, 99.0, speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5)
     assert not turning_early(
