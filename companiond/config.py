@@ -176,6 +176,13 @@ class ControlConfig(_Section):
     # from a paddle wheel, most instruments) or "ground" (from GNSS). Used only where no
     # apparent wind comes in; see companiond/control/forces.py.
     true_wind_reference: Literal["water", "ground"] = "water"
+    # The default effect model's leeway, used until a model is trained (`train effect`):
+    # drift per m/s of true wind without a leg direction, and per (m/s)² of apparent wind
+    # across the hull along a leg (s/m; see companiond/control/effect.py). 0.0025 was fitted
+    # to the simulated hull's sway: a real hull's differs with its windage and draft, and the
+    # online adaptation ([adaptive]) or a trained model takes over what it gets wrong.
+    leeway_coeff: float = Field(default=0.03, ge=0, lt=1, allow_inf_nan=False)
+    apparent_leeway_s_m: float = Field(default=0.0025, ge=0, lt=0.1, allow_inf_nan=False)
     cruise_speed_m_s: PositiveFloat = 3.0
     min_speed_m_s: PositiveFloat = 0.5
     max_speed_m_s: PositiveFloat = 5.0

@@ -212,10 +212,15 @@ def _load_model(settings: Settings) -> tuple[EffectModel, str | None]:
     return AdaptiveEffectModel(base, AdaptiveParams(**a.model_dump())), error
 
 
+def _default_model(settings: Settings) -> DefaultEffectModel:
+    c = settings.control
+    return DefaultEffectModel(c.leeway_coeff, c.apparent_leeway_s_m)
+
+
 def _load_base_model(settings: Settings) -> tuple[EffectModel, str | None]:
     path = settings.control.effect_model
     if path is None:
-        return DefaultEffectModel(), None
+        return _default_model(settings), None
     from companiond.control.effect import load_effect_model
 
     try:
@@ -223,7 +228,7 @@ def _load_base_model(settings: Settings) -> tuple[EffectModel, str | None]:
     except EffectModelError as exc:
         # A bad model file must not ground the boat: fly the physical default, say so loudly.
         log.error("effect model %s refused (%s); flying the default model", path, exc)  # noqa: TRY400
-        return DefaultEffectModel(), str(exc)
+        return _default_model(settings), str(exc)
 
 
 class Flight:

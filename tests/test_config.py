@@ -135,3 +135,24 @@ def test_config_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert "OK" in capsys.readouterr().out
     assert main(["config", "check", str(write(tmp_path, "[mqtt]\nprot = 1\n"))]) == 2
     assert "mqtt.prot: unknown key" in capsys.readouterr().err
+
+
+def test_the_default_models_leeway_is_the_configs(tmp_path: Path) -> None:
+    from companiond.control.effect import DefaultEffectModel
+    from companiond.flight import _load_model
+
+    s = load_settings(
+        write(
+            tmp_path,
+            "[control]\nleeway_coeff = 0.05\napparent_leeway_s_m = 0.004\n"
+            "[adaptive]\nenabled = false\n",
+        )
+    )
+    model, error = _load_model(s)
+    assert error is None
+    assert isinstance(model, DefaultEffectModel)
+    assert (model.leeway_coeff, model.apparent_leeway) == (0.05, 0.004)
+    assert (
+        main(["config", "check", str(write(tmp_path, "[control]\napparent_leeway_s_m = 0.5\n"))])
+        == 2
+    )
