@@ -73,6 +73,8 @@ log = logging.getLogger(__name__)
 
 # On an orderly stop, the connection's tasks are cancelled again this often until they end.
 STOP_RECANCEL_S = 0.5
+# On an orderly stop, the reader gets this long to read up to the stop's marker.
+STOP_READ_S = 1.0
 
 ID_CACHE_SIZE = 1024
 # Commands waiting to run, taking turns by sender; one sender holds at most SENDER_RUN_SHARE
@@ -419,6 +421,10 @@ class MqttLink:
         self._denied_publish: str | None = None
         self._denied_subscribe: str | None = None
         self._inbox: _Inbox | None = None
+        # Put in the inbox at a stop, behind every command read so far (`_end_reading`).
+        self._end_marker = aiomqtt.Message(
+            self.topics.status, b"", qos=0, retain=False, mid=0, properties=None
+        )
         self._background: set[asyncio.Task[None]] = set()
         # Results waiting to be published, taking turns by sender like the commands.
         self._outbox: FairQueue[str, _Reply] = FairQueue()
@@ -652,14 +658,17 @@ class MqttLink:
             await self._stop.wait()
             # An orderly stop: say so, since a clean disconnect never fires the Last Will.
             self._connected.clear()
-            pending = set(tasks)
+            await self._end_reading(client, tasks[0])
+            pending = {t for t in tasks if not t.done()}
             while pending:
                 for task in pending:
                     task.cancel()
                 # Again until they end: Python 3.11 can drop a cancellation (a `wait_for`
                 # whose awaitable completes in the same pass, in aiomqtt's publish too).
                 _, pending = await asyncio.wait(pending, timeout=STOP_RECANCEL_S)
-            # Every command still waiting or running gets its one result before we go.
+            # Every command still waiting or running gets its one result before we go, and
+            # so does each one paho took (and acknowledged) that the reader had not read.
+            self._refuse_unread_on_stop()
             self._answer_pending_on_stop()
             await asyncio.sleep(0)  # the futures' callbacks put their results in the outbox
             await self._flush_results(client, STOP_FLUSH_S)
@@ -667,6 +676,50 @@ class MqttLink:
                 await client.publish(topics.status, b"offline", qos=1, retain=True, timeout=2.0)
             except MqttError as exc:
                 log.warning("could not publish offline: %s", exc)
+
+    async def _end_reading(self, client: aiomqtt.Client, reader: asyncio.Task[None]) -> None:
+        """Stop taking commands without losing one: unsubscribe (what the broker had on its
+        way arrives before the UNSUBACK), then let the reader run to a marker put behind it.
+
+        The reader is not cancelled while it waits: aiomqtt's message iterator loses the
+        message its inner queue task has just taken when it is cancelled at that moment
+        (seen on the embedded broker: a command acknowledged by paho, never answered).
+        """
+        try:
+            await client.unsubscribe([self.topics.cmd, self.topics.cmd_by], timeout=1.0)
+        except MqttError as exc:
+            log.warning("could not unsubscribe from commands at stop: %s", exc)
+        if self._inbox is None or reader.done():
+            return
+        self._inbox.put_nowait(self._end_marker)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(STOP_READ_S):
+                await asyncio.shield(reader)
+
+    def _refuse_unread_on_stop(self) -> None:
+        """Answer `shutting_down` each command still in the inbox: the broker has delivered
+        it and paho has acknowledged it, so it is ours to answer (found on the embedded
+        broker, where a command right before a stop was lost without a result)."""
+        inbox = self._inbox
+        while inbox is not None and not inbox.empty():
+            msg = inbox.get_nowait()
+            sender = self.topics.sender(msg.topic.value)
+            payload = _as_bytes(msg.payload)
+            if sender is None or (msg.retain and not payload):
+                continue  # not a command, or a retained command cleared
+            too_big = len(payload) > self.cfg.max_payload_bytes
+            cmd_id, _ = peek_head_id(payload) if too_big else peek_id(payload)
+            reply_topic, correlation = _reply_to(msg.properties, self.topics.result)
+            log.warning("command %r unread at stop: answered shutting_down", cmd_id)
+            self._reject(
+                cmd_id,
+                ErrorCode.SHUTTING_DOWN,
+                "the daemon stopped before it read the command; send it again once it is "
+                "back (the boat is left in HOLD)",
+                reply_topic,
+                correlation,
+                sender=sender,
+            )
 
     def _answer_pending_on_stop(self) -> None:
         for cmd_id, seen in self._seen.items():
@@ -711,6 +764,8 @@ class MqttLink:
         # each command is classified and queued or answered at once, so the inbox drains
         # as fast as messages come.
         async for msg in client.messages:
+            if msg is self._end_marker:
+                return  # the stop's: what follows it stays in the inbox, answered there
             payload = _as_bytes(msg.payload)
             sender = self.topics.sender(msg.topic.value)
             if sender is not None:

@@ -157,6 +157,23 @@ def test_a_full_inbox_lets_the_largest_senders_oldest_go_and_keeps_the_others() 
     assert got == ["a", "o1", "f21", "f22"]  # the safety lane is neither counted nor let go
 
 
+async def test_commands_still_in_the_inbox_at_a_stop_are_answered_shutting_down() -> None:
+    # Found on the embedded broker: a command paho had acknowledged, not yet read at a stop,
+    # got no result. The stop answers what the inbox still holds, once each.
+    link = _link()
+    inbox = link._new_inbox()
+    inbox.put_nowait(_message(b'{"id": "w-1", "command": "ping"}', f"{P}/cmd/by/op"))
+    inbox.put_nowait(_message(b"not json", f"{P}/cmd"))
+    inbox.put_nowait(_message(b"online", "homeassistant/status"))  # not a command
+    link._refuse_unread_on_stop()
+    results = [r.result for r in link._outbox]
+    assert [r.id for r in results] == ["w-1", None]
+    assert {r.error.code for r in results if r.error is not None} == {"shutting_down"}
+    assert inbox.empty()
+    link._refuse_unread_on_stop()  # nothing left: nothing answered twice
+    assert len(link._outbox) == 2
+
+
 async def test_a_message_the_full_inbox_lets_go_is_answered_busy() -> None:
     link = _link()
     inbox = link._new_inbox()
