@@ -692,9 +692,9 @@ class MqttLink:
         if self._inbox is None or reader.done():
             return
         self._inbox.put_nowait(self._end_marker)
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(STOP_READ_S):
-                await asyncio.shield(reader)
+        # wait(), not await: a reader that fails now (the link lost) must not skip the
+        # answers and the flush that follow; the stop cancels it if it is still running.
+        await asyncio.wait({reader}, timeout=STOP_READ_S)
 
     def _refuse_unread_on_stop(self) -> None:
         """Answer `shutting_down` each command still in the inbox: the broker has delivered
