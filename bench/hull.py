@@ -16,10 +16,13 @@ Modes (every one on the same seed and world options):
   floor      the autopilot alone in calm water
   calm       reactive (adaptive) in calm water: the daemon's own floor
 Weathers: `paper` (7 m/s wind from 45°, 0.5 m/s current to 225°, as tracking.py) and
-`hard` (10 m/s with 50 % gusts, 1.0 m/s varying ±30 % and ±20° across the water).
+`hard` (10 m/s with 50 % gusts, 1.0 m/s varying ±30 % and ±20° across the water; the
+gusts as tracking.py's GUST_NOTE reads them) and `storm`, the hard weather with the gusts'
+standard deviation at 50 % of the mean (3-sigma gusts of 25 m/s: beyond the hull's steering).
 
 Run: .venv/bin/python bench/hull.py [--quick] [--seed N] [--weather paper,hard]
          [--guidance KEY=V ...] [--loop turn_lag_s=1.0 ...] [--force tau_s=3 ...]
+         [--sim gps_sigma_m=0 ...]   (SimOptions over the weather's)
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ import math
 import time
 from typing import Any
 
-from tracking import FORCE_BEARING_DEG, overrides, plan  # the same pattern, the same parsing
+# The same pattern, gusts, parsing and scoring as the real-time bench.
+from tracking import FORCE_BEARING_DEG, GUST_STD, overrides, plan, score_points
 
 from companiond.config import FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
@@ -42,7 +46,7 @@ from companiond.control.guidance import GuidanceParams
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
-from companiond.evaluate import Evaluation, sequential_track
+from companiond.evaluate import Evaluation
 from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import MissionItem, Mode
 from companiond.sim.nmea import Instruments
@@ -52,14 +56,13 @@ from companiond.state import VehicleState
 
 SPEED_M_S = 3.0
 ACCEPTANCE_M = 3.0
-SKIP_M = 10.0
 DT = 0.02
 WEATHERS: dict[str, dict[str, Any]] = {
     "paper": {"wind_m_s": 7.0, "wind_from_deg": 45.0, "current_m_s": 0.5, "current_to_deg": 225.0},
     "hard": {
         "wind_m_s": 10.0,
         "wind_from_deg": 45.0,
-        "gust_rel": 0.5,
+        "gust_rel": GUST_STD,
         "current_m_s": 1.0,
         "current_to_deg": 225.0,
         "current_variation": 0.3,
@@ -67,6 +70,7 @@ WEATHERS: dict[str, dict[str, Any]] = {
     },
     "calm": {},
 }
+WEATHERS["storm"] = {**WEATHERS["hard"], "gust_rel": 0.5}
 
 
 class FlightOverError(Exception):
@@ -138,8 +142,8 @@ class _Readings(Instruments):
             self.corrector.on_reading(reading)
 
 
-def _world(seed: int, weather: str) -> World:
-    opts = SimOptions(seed=seed, heading_deg=FORCE_BEARING_DEG, **WEATHERS[weather])
+def _world(seed: int, weather: str, sim: dict[str, Any]) -> World:
+    opts = SimOptions(seed=seed, heading_deg=FORCE_BEARING_DEG, **{**WEATHERS[weather], **sim})
     return build_world(opts)
 
 
@@ -153,9 +157,10 @@ def fly(
     loop_kw: dict[str, Any],
     force: ForceParams,
     adaptive: AdaptiveParams,
+    sim: dict[str, Any] | None = None,
 ) -> tuple[Evaluation, dict[str, Any]]:
     """Fly the octagon once; its cross-track figures (truth) and the model's description."""
-    world = _world(seed, weather)
+    world = _world(seed, weather, sim or {})
     world.advance(DT)
     ap = world.autopilot
     ap.arm(True)
@@ -228,9 +233,7 @@ def fly(
 
         asyncio.run(run())
         info = model.describe()
-    legs = [(pts[i], pts[i + 1]) for i in range(len(pts) - 1)]
-    track = sequential_track(legs, truth, acceptance_radius_m=ACCEPTANCE_M)
-    return track.evaluate(skip_m=SKIP_M, threshold_m=1.0), info
+    return score_points(pts, truth), info
 
 
 def main() -> None:
@@ -244,6 +247,7 @@ def main() -> None:
     p.add_argument("--loop", action="append", default=[], help="ControlLoop key=value")
     p.add_argument("--force", action="append", default=[], help="ForceParams key=value")
     p.add_argument("--adaptive", action="append", default=[], help="AdaptiveParams key=value")
+    p.add_argument("--sim", action="append", default=[], help="SimOptions key=value, gps_sigma_m=0")
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the HOLD at each mission's end is expected
     leg_m = 50.0 if args.quick else 120.0
@@ -255,6 +259,7 @@ def main() -> None:
         # The daemon's defaults (config [control], ForceParams' own), then the overrides.
         "force": ForceParams(**overrides(args.force)),
         "adaptive": AdaptiveParams(**overrides(args.adaptive)),
+        "sim": overrides(args.sim),
     }
     started = time.perf_counter()
     floor, _ = fly("floor", "calm", **kw)

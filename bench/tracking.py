@@ -11,7 +11,8 @@ The pattern: an octagon of straight legs (120 m; 50 m with --quick) whose headin
 and a 0.5 m/s current setting to 225° (downwind, so wind and current push the same way);
 the current varies in space and time as the sim makes it. Scores use the sim's ground truth
 (GPS noise is not tracking error), assign legs by the mission's own rule (acceptance radius
-or passing the end) for every mode alike, and skip the first 10 m after each turn.
+or passing the end) for every mode alike, and skip the first 10 m after each turn. Every
+mode flies a 20 m run-in along the first leg's line first, unscored (RUN_IN_M).
 
 Modes:
   (a) mission    the autopilot alone: PX4-like MISSION line following (baseline)
@@ -28,7 +29,7 @@ Where the current changes along the legs (``~``: the sim's steady field, ±60 % 
   (g) reactive~  as (c), in that field
   (h) predictive~ as (e), with a force map trained on (s)'s log
 The hard-weather case (--hard, issue 12): a 1.0 m/s current that varies across the water
-(±30 % of speed, ±20° of set), 10 m/s wind with 50 % gusts, beside the paper's, in the
+(±30 % of speed, ±20° of set), 10 m/s wind with 50 % gusts (GUST_NOTE), beside the paper's, in the
 same run, and a second calm-water floor flown by reactive itself:
   (r) reactive-calm  reactive in calm water: the floor of the daemon's own guidance
   (A) mission!   (B) off!   (C) reactive!   (D) trained! (on (B)'s log)   as (a)-(d)
@@ -75,7 +76,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # for tests.support.sim, the sim launcher the tests use
 
-from companiond.evaluate import Evaluation, read_truth, sequential_track  # noqa: E402
+from companiond.evaluate import Evaluation, Track, read_truth, sequential_track  # noqa: E402
 from companiond.geo import Origin  # noqa: E402
 
 SELF = str(Path(__file__).resolve())
@@ -87,6 +88,10 @@ WIND = {"wind": 7.0, "wind_from": 45.0}
 CURRENT = {"current": 0.5, "current_to": 225.0}
 FORCE_BEARING_DEG = 225.0  # where the predominant force pushes
 SETTLE_S = 6.0  # every mode waits as long after connecting, so the estimate is warm
+# A run-in line before the first scored leg, as surveys fly: during the settle the boat
+# idles and drifts (in hard weather ~7 m along and 1.5 m off), and without it the first
+# leg scored the recovery from that drift, not the line following.
+RUN_IN_M = 20.0
 MODES: dict[str, str] = {
     "a": "mission",
     "b": "off",
@@ -108,10 +113,17 @@ MODES: dict[str, str] = {
 }
 HARD_MODES = ("r", "A", "B", "C", "D")
 # The hard weather: twice the paper's current, varying across the water, and a gusty gale.
+# GUST_NOTE: "50 % gusts" read as a forecaster reads it, a gust factor of 1.5 (gusts to
+# 15 m/s on a 10 m/s mean), which with the usual peak factor of about 2.5 is a turbulence
+# intensity of 0.2: the sim's `gust`, a standard deviation, is 0.2. Until session 5 it was
+# 0.5, a standard deviation of 5 m/s, whose 3-sigma gusts reach 25 m/s (storm force 10):
+# on some seeds the simulated hull then lies at full nozzle lock and cannot hold heading,
+# which no setpoint fixes (bench/hull.py --weather storm still flies it).
+GUST_STD = 0.2
 HARD = {
     "wind": 10.0,
     "wind_from": 45.0,
-    "gust": 0.5,
+    "gust": GUST_STD,
     "current": 1.0,
     "current_to": 225.0,
     "current_variation": 0.3,
@@ -137,9 +149,10 @@ def star(leg_m: float) -> list[tuple[float, float]]:
     return [(float(n), float(e)) for e, n in route.xy]
 
 
-def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
-    """Octagon vertices (N, E) from the origin; leg k heads FORCE + 45°·k."""
-    pts = [(0.0, 0.0)]
+def plan(leg_m: float, legs: int = 8, run_in_m: float = RUN_IN_M) -> list[tuple[float, float]]:
+    """The origin, the run-in's end, then the octagon (N, E); leg k heads FORCE + 45°·k."""
+    h0 = math.radians(FORCE_BEARING_DEG)
+    pts = [(0.0, 0.0), (run_in_m * math.cos(h0), run_in_m * math.sin(h0))]
     for k in range(legs):
         h = math.radians(FORCE_BEARING_DEG + 45.0 * k)
         n, e = pts[-1]
@@ -264,13 +277,25 @@ class Run:
     error: str | None = None
 
 
+def score_points(
+    pts: list[tuple[float, float]], points: list[tuple[float, float, float]]
+) -> Evaluation:
+    """Cross-track figures of (t, n, e) truth points on `plan`'s legs; the run-in is not scored."""
+    legs = list(itertools.pairwise(pts))
+    track = sequential_track(legs, points, acceptance_radius_m=ACCEPTANCE_M)
+    scored = Track(legs={k: ab for k, ab in track.legs.items() if k > 0}, mission=track.mission)
+    for t, n, e, k in zip(track.t, track.n, track.e, track.leg, strict=True):
+        if k > 0:
+            a, b = track.legs[k]
+            scored.add(t, n, e, leg=k, a=a, b=b)
+    return scored.evaluate(skip_m=SKIP_M, threshold_m=1.0)
+
+
 def score(result: dict[str, Any], pts: list[tuple[float, float]]) -> Evaluation:
     """Cross-track figures of one run, from its truth, by the common rule."""
     rows = [r for r in read_truth(result["truth"]) if result["t0"] <= float(r["t"]) <= result["t1"]]
-    legs = [(pts[i], pts[i + 1]) for i in range(len(pts) - 1)]
     pos = [(float(r["t"]), *ORIGIN.to_ned(float(r["lat"]), float(r["lon"]))) for r in rows]
-    track = sequential_track(legs, pos, acceptance_radius_m=ACCEPTANCE_M)
-    return track.evaluate(skip_m=SKIP_M, threshold_m=1.0)
+    return score_points(pts, pos)
 
 
 async def run_worker(run: Run, job: dict[str, Any], sem: asyncio.Semaphore) -> None:
