@@ -95,9 +95,13 @@ def keep_station(
 # A boat under way cannot stop on the spot, and one that chases the point it passed at speed
 # only circles it. So keeping begins by coming to rest: bow into the drift (or straight on,
 # without an estimate), zero speed over ground asked, until the boat has been slower than
-# `SETTLE_SOG_M_S` for `SETTLE_S` (or `SETTLE_MAX_S` has passed). Where it came to rest is
-# the point kept from then on.
+# `SETTLE_SOG_M_S` with its bow within `SETTLE_BOW_RAD` of the drift's opposite for
+# `SETTLE_S` (or `SETTLE_MAX_S` has passed). Where it came to rest is the point kept from
+# then on. The bow matters: a boat swinging round into the current passes through a slow
+# moment mid-turn, and a point taken then is one it is still carried away from (3 m on, the
+# pull back flips the bow downstream and it circles: 6-7 m off, seen in 12 % of pauses).
 SETTLE_SOG_M_S = 0.3
+SETTLE_BOW_RAD = math.radians(20.0)
 SETTLE_S = 2.0
 SETTLE_MAX_S = 30.0
 
@@ -128,15 +132,20 @@ class StationKeeper:
             raise ValueError(f"station-keeping refuses non-finite input {values}")
         dt = min(max(dt_s, 0.0), 1.0) if math.isfinite(dt_s) else 0.0
         self.elapsed_s += dt
+        dn, de = drift or (0.0, 0.0)
+        stemming = math.hypot(dn, de) > 0.05
         if not self.settled:
-            self._slow_s = self._slow_s + dt if sog_m_s < SETTLE_SOG_M_S else 0.0
+            facing = not stemming or (
+                abs(geo.wrap_pi(heading_rad - geo.bearing_of(-dn, -de))) < SETTLE_BOW_RAD
+            )
+            at_rest = sog_m_s < SETTLE_SOG_M_S and facing
+            self._slow_s = self._slow_s + dt if at_rest else 0.0
             if self._slow_s >= SETTLE_S or self.elapsed_s >= SETTLE_MAX_S:
                 self.settled = True
                 self.point = pos
         if not self.settled:
             # Coming to rest: stem the drift, ask for nothing over ground.
-            dn, de = drift or (0.0, 0.0)
-            bearing = geo.bearing_of(-dn, -de) if math.hypot(dn, de) > 0.05 else heading_rad
+            bearing = geo.bearing_of(-dn, -de) if stemming else heading_rad
             lead = self.params.lead_m
             self.last = KeepSetpoint(
                 target_n=pos[0] + lead * math.cos(bearing),

@@ -69,13 +69,31 @@ def test_a_keeper_under_way_comes_to_rest_first_then_holds_where_it_stopped() ->
     assert not k.settled
     assert first.speed_m_s == 0.0
     assert first.target_e < 0.0  # the bow turns west, into the current
-    for i in range(25):  # slow for 2.5 s, 12 m further on
-        k.update((12.0, 0.1 * i), 0.1, math.pi, (0.0, 0.5), 0.1)
+    for i in range(25):  # slow for 2.5 s, 12 m further on, bow west into the current
+        k.update((12.0, 0.1 * i), 0.1, -math.pi / 2, (0.0, 0.5), 0.1)
     assert k.settled
     assert k.point[0] == pytest.approx(12.0)
-    held = k.update((14.0, 0.0), 0.1, math.pi, (0.0, 0.5), 0.1)
+    held = k.update((14.0, 0.0), 0.1, -math.pi / 2, (0.0, 0.5), 0.1)
     assert held.error_m == pytest.approx(math.dist((14.0, 0.0), k.point))
     assert held.target_n < 14.0  # back toward the point
+
+
+def test_a_boat_slow_mid_turn_is_not_at_rest_until_its_bow_stems_the_drift() -> None:
+    k = StationKeeper(P)
+    # Swinging round into a current setting east: slow for 3 s, the bow still 30° short of
+    # west (the moment the velocity reverses in the turn), then stemming it for 2 s.
+    for i in range(30):
+        k.update((0.0, -0.01 * i), 0.1, math.radians(240.0), (0.0, 0.5), 0.1)
+    assert not k.settled
+    for _ in range(21):
+        k.update((0.0, -1.0), 0.1, math.radians(265.0), (0.0, 0.5), 0.1)
+    assert k.settled
+    assert k.point == (0.0, -1.0)
+    # Without a drift estimate there is nothing to face: slow is at rest.
+    k = StationKeeper(P)
+    for _ in range(21):
+        k.update((0.0, 0.0), 0.1, math.radians(240.0), None, 0.1)
+    assert k.settled
 
 
 def test_a_keeper_that_never_slows_settles_after_its_time_limit() -> None:
@@ -155,3 +173,49 @@ def test_keeping_station_holds_a_point_where_hold_drifts_away() -> None:
     assert keep_max < 5.0, keep_max
     assert keep_final < 10.0, keep_final  # and near where it began
     assert keep_max < 0.1 * hold_max
+
+
+def _pause_under_way(run_steps: int) -> tuple[float, float]:
+    """A boat at 3 m/s north in 0.5 m/s setting east keeps station from `run_steps` into
+    its run: (when it settled, its worst distance from the point over the last 20 s of 41)."""
+    world = World(
+        origin=geo.Origin(47.0, 8.0),
+        current=CurrentField(0.5, 90.0, uniform=True),
+        wind=WindField(0.0, 0.0),
+        bathymetry=Bathymetry(),
+        gps=GpsNoise(seed=4),
+        state=HullState(psi=0.0),
+    )
+    world.advance(DT)
+    ap = world.autopilot
+    ap.arm(True)
+    ap.set_position_target(300.0, 0.0, 3.0, world.t)
+    assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
+    for step in range(run_steps):
+        if step % 5 == 0:
+            ap.set_position_target(300.0, 0.0, 3.0, world.t)
+        world.advance(DT)
+    keeper = StationKeeper(P)
+    settled_at = math.nan
+    worst = 0.0
+    for step in range(int(41.2 / DT)):
+        nav = world.nav
+        if step % 5 == 0:
+            r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), nav.psi, (0.0, 0.5), 0.1)
+            ap.set_position_target(r.target_n, r.target_e, r.speed_m_s, world.t)
+            if keeper.settled and math.isnan(settled_at):
+                settled_at = step * DT
+        world.advance(DT)
+        if step * DT >= 21.2:
+            worst = max(worst, math.dist((world.state.n, world.state.e), keeper.point))
+    return settled_at, worst
+
+
+def test_a_pause_under_way_never_takes_its_point_mid_turn() -> None:
+    # The e2e pause (tests/flight/test_failsafe_e2e.py), headless, at 21 moments 0.1 s apart:
+    # before the bow counted, 3 of them took the point as the boat swung through a slow
+    # moment (settled at 7.4 s), crept 3 m upstream of it and circled, 6.7 m off.
+    runs = [_pause_under_way(400 + 5 * i) for i in range(21)]
+    worst = max(w for _, w in runs)
+    assert worst < 5.0, runs
+    assert all(8.0 < s < 30.0 for s, _ in runs), runs
