@@ -115,21 +115,29 @@ def test_non_finite_input_is_refused() -> None:
         StationKeeper(P).update((0.0, 0.0), math.nan, 0.0, None, 0.1)
 
 
+def _armed(
+    current_to_deg: float, wind: WindField, psi: float, target: tuple[float, float, float]
+) -> World:
+    """The simulated boat in 0.5 m/s of uniform current, armed, with an offboard target."""
+    world = World(
+        origin=geo.Origin(47.0, 8.0),
+        current=CurrentField(0.5, current_to_deg, uniform=True),
+        wind=wind,
+        bathymetry=Bathymetry(),
+        gps=GpsNoise(seed=4),
+        state=HullState(psi=psi),
+    )
+    world.advance(DT)
+    world.autopilot.arm(True)
+    world.autopilot.set_position_target(*target, world.t)
+    return world
+
+
 def _drift_for(mode: str, seconds: float = 120.0) -> tuple[float, float, float]:
     """In 0.5 m/s current: (max distance from the kept point once settled, the time it took
     to settle, the final distance from where it began), over `seconds`."""
-    world = World(
-        origin=geo.Origin(47.0, 8.0),
-        current=CurrentField(0.5, 70.0, uniform=True),
-        wind=WindField(5.0, 200.0, gusts=True, seed=2),
-        bathymetry=Bathymetry(),
-        gps=GpsNoise(seed=4),
-        state=HullState(psi=0.3),
-    )
-    world.advance(DT)
+    world = _armed(70.0, WindField(5.0, 200.0, gusts=True, seed=2), 0.3, (0.0, 0.0, 0.0))
     ap = world.autopilot
-    ap.arm(True)
-    ap.set_position_target(0.0, 0.0, 0.0, world.t)
     if mode == "keep":
         assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
     else:
@@ -178,18 +186,8 @@ def test_keeping_station_holds_a_point_where_hold_drifts_away() -> None:
 def _pause_under_way(run_steps: int) -> tuple[float, float]:
     """A boat at 3 m/s north in 0.5 m/s setting east keeps station from `run_steps` into
     its run: (when it settled, its worst distance from the point over the last 20 s of 41)."""
-    world = World(
-        origin=geo.Origin(47.0, 8.0),
-        current=CurrentField(0.5, 90.0, uniform=True),
-        wind=WindField(0.0, 0.0),
-        bathymetry=Bathymetry(),
-        gps=GpsNoise(seed=4),
-        state=HullState(psi=0.0),
-    )
-    world.advance(DT)
+    world = _armed(90.0, WindField(0.0, 0.0), 0.0, (300.0, 0.0, 3.0))
     ap = world.autopilot
-    ap.arm(True)
-    ap.set_position_target(300.0, 0.0, 3.0, world.t)
     assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
     for step in range(run_steps):
         if step % 5 == 0:
