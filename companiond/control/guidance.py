@@ -328,6 +328,12 @@ def plain_carrot(
     return carrot(a, b, pos, (0.0, 0.0), cruise_m_s, params, final_leg=final_leg)
 
 
+# Share of the outward drift over a turn's duration added to its lead. bench/hull.py --quick,
+# hard weather, GNSS noise off, 16 seeds, mean of the max error: 0 gives 0.69 m, 0.3 0.58,
+# 0.5 0.59, 0.7 0.61 (and a worst seed 60 % worse); with noise on 1.5 made it 38 % worse.
+OUTWARD_LEAD_GAIN = 0.3
+
+
 def turn_lead_m(
     a: Point,
     b: Point,
@@ -351,7 +357,11 @@ def turn_lead_m(
     term is measured, not derived: on bench/hull.py every corner into a following drift came
     out about 0.5 m outside its line on every seed; with it the max error the dynamics add
     (GNSS noise off) fell 9 % in the paper's weather and 10 % in the hard (12 seeds), and
-    calm water is unchanged.
+    calm water is unchanged. A drift across the new leg toward the outside of the turn
+    carries the boat outward for the turn's Δψ·R/U seconds before its crab is set: the lead
+    grows by ``OUTWARD_LEAD_GAIN · d_out · Δψ·R/U`` (never shrinks for an inward one; also
+    measured: with GNSS noise off, as with RTK, hard weather's max error fell 16 % on 50 m
+    legs and 4 % on 120 m legs, 16 and 12 seeds, the paper's weather and calm unchanged).
     Past 120° the tangent runs away: a hairpin is taken at the corner. At most half of
     either leg.
     """
@@ -360,7 +370,21 @@ def turn_lead_m(
     turn = abs(geo.wrap_pi((h1 - _crab(h1, drift, speed_m_s)) - (h0 - _crab(h0, drift, speed_m_s))))
     lag_m = (speed_m_s + _following(h1, drift)) * turn_lag_s
     lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + lag_m
+    # The turn takes Δψ·R/U seconds, and until its crab is set the new leg's cross drift
+    # carries the boat: outward, it would come out downstream of the line.
+    out = _outward(h0, h1, drift)
+    if out > 0 and speed_m_s > 0:
+        lead += OUTWARD_LEAD_GAIN * out * turn * turn_radius_m / speed_m_s
     return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def _outward(h0: float, h1: float, drift: Point | None) -> float:
+    """The part of `drift` (m/s) across the new leg h1 toward the outside of the turn from h0."""
+    if drift is None or not all(math.isfinite(v) for v in drift):
+        return 0.0
+    right_turn = geo.wrap_pi(h1 - h0) > 0
+    cross = -drift[0] * math.sin(h1) + drift[1] * math.cos(h1)  # + to the right of h1
+    return -cross if right_turn else cross
 
 
 def _following(track_rad: float, drift: Point | None) -> float:

@@ -438,7 +438,7 @@ def test_braking_to_the_end_of_the_final_leg_the_crab_is_taken_at_the_braking_sp
 
 
 def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner() -> None:
-    from companiond.control.guidance import turn_lead_m, turning_early
+    from companiond.control.guidance import OUTWARD_LEAD_GAIN, turn_lead_m, turning_early
 
     # A 90° turn at 3 m/s, radius 6 m, lag 1.5 s: 6·tan(45°) + 3·1.5 = 10.5 m before B.
     assert turn_lead_m(
@@ -472,6 +472,22 @@ def test_turn_anticipation_starts_the_turn_a_tangent_and_a_lag_before_the_corner
         A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(0.0, -1.0)
     )
     assert west == pytest.approx(6.0 * math.tan(math.radians(70.53 / 2)) + 3.0 * 1.5, abs=1e-3)
+    # A drift across the new leg toward the outside of the turn (north, for this right turn
+    # onto an eastward leg) carries the boat outward for the turn's Δψ·R/U seconds, so the
+    # turn starts OUTWARD_LEAD_GAIN of that drift earlier; an inward one (south) does not
+    # shorten the lead. Both turn the heading by the crab on the new leg, 19.47°.
+    north = turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(1.0, 0.0)
+    )
+    turn = math.radians(109.47)
+    assert north == pytest.approx(
+        6.0 * math.tan(turn / 2) + 4.5 + OUTWARD_LEAD_GAIN * 1.0 * turn * 6.0 / 3.0, abs=1e-3
+    )
+    assert OUTWARD_LEAD_GAIN > 0
+    south = turn_lead_m(
+        A, B, (100.0, 100.0), speed_m_s=3.0, turn_radius_m=6.0, turn_lag_s=1.5, drift=(-1.0, 0.0)
+    )
+    assert south == pytest.approx(6.0 * math.tan(math.radians(70.53 / 2)) + 4.5, abs=1e-3)
     # A broken drift estimate is no drift.
     assert turn_lead_m(
         A,
