@@ -24,7 +24,10 @@ from companiond.broker import embedded_argv
 from tests.support.net import free_tcp_port
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
-EMBEDDED = os.environ.get("COMPANIOND_TEST_BROKER") == "embedded" or not Path(MOSQUITTO).exists()
+# Present means runnable by this user: a mosquitto file without execute permission is none.
+EMBEDDED = os.environ.get("COMPANIOND_TEST_BROKER") == "embedded" or not (
+    Path(MOSQUITTO).is_file() and os.access(MOSQUITTO, os.X_OK)
+)
 PROTOCOL = aiomqtt.ProtocolVersion.V311 if EMBEDDED else aiomqtt.ProtocolVersion.V5
 MQTT_PROTOCOL = "3.1.1" if EMBEDDED else "5"  # for MqttConfig
 needs_mosquitto = pytest.mark.skipif(
