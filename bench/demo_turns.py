@@ -26,8 +26,10 @@ swept 99.8-99.9 % against 98.6-99.3 % (the quick pond's 9 m swath), and 99.3-99.
 (`guidance.along_route`); before it ran on along the leg's line, about L²/2R outside the
 arc, and companiond flew a metre or two outside every loop (max 1.8-2.4 m, mean 1.0 m on
 the quick pond). The daemon flies with the lookahead at the turning radius
-(`demo.demo_lookahead_m`): at its 10 m default pure pursuit cuts inside the arcs (max
-2.1-2.7 m on the quick pond). `--lookahead 10` shows it.
+(`demo.demo_lookahead_m`): at its 10 m default pure pursuit cut inside the arcs (max
+2.1-2.7 m on the quick pond); since session 5 the lookahead shrinks on curves to 1.1 R
+(`steering.CURVE_LOOKAHEAD_RADII`, `GuidanceParams.path_sag_m`) and `--lookahead 10` flies
+0.7-1.3 m there, 2.0-2.4 m on the default pond. `--guidance KEY=V` sets GuidanceParams.
 
 Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R] [--swath W]
                  [--speed V] [--lookahead L] [--legs]   (the worst places and the unswept gaps)
@@ -50,6 +52,7 @@ from typing import Any
 import numpy as np
 from guidance import Instruments  # bench/guidance.py: the simulated MWV and VBW readings
 from hull import nav_state  # bench/hull.py: the sim as the telemetry gives it
+from tracking import overrides  # bench/tracking.py: KEY=V parsing
 
 from companiond import geo
 from companiond.control.forces import ForceEstimator
@@ -339,6 +342,7 @@ def main() -> None:
         "--lookahead", type=float, default=None, help="companiond's (m); default the demo's"
     )
     ap.add_argument("--legs", action="store_true", help="print per-leg maxima")
+    ap.add_argument("--guidance", action="append", default=[], help="GuidanceParams key=value")
     args = ap.parse_args()
     pond = QUICK_POND if args.quick else FULL_POND
     plan, water, wps = plan_for(pond, args.turn_radius, args.swath, args.speed)
@@ -358,7 +362,8 @@ def main() -> None:
             guidance=GuidanceParams(
                 lookahead_m=demo_lookahead_m(args.speed)
                 if args.lookahead is None
-                else args.lookahead
+                else args.lookahead,
+                **overrides(args.guidance),
             ),
             seed=args.seed,
             speed=args.speed,

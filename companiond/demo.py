@@ -132,7 +132,9 @@ def demo_lookahead_m(speed_m_s: float) -> float:
     default. The carrot follows the plan's arcs (`guidance.along_route`), and a pure-pursuit
     lookahead much longer than the arc's radius cuts inside it: at 10 m companiond's max
     error on the quick pond was 2.1-2.7 m, at R 0.7-1.1 m (seeds 1-3,
-    bench/demo_turns.py --quick --lookahead 10)."""
+    bench/demo_turns.py --quick --lookahead 10). The default now shrinks on curves to 1.1 R
+    (`steering.CURVE_LOOKAHEAD_RADII`): 0.7-1.3 m there, so R is still a little better on
+    the quick pond (the default pond: 2.0-2.4 m at 10 m, 2.5-2.8 m at R)."""
     return sim_turn_radius_m(speed_m_s)
 
 

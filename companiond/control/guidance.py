@@ -96,6 +96,12 @@ class GuidanceParams:
     # chord's extension, which lies about L²/2R outside it. At a sharper corner it runs on
     # along the line's extension and the turn is anticipated (`turning_early`). 0: never.
     path_max_turn_deg: float = 30.0
+    # Where the route ahead curves (a planned arc), the lookahead shrinks until the route
+    # between the boat's projection and the carrot bows off their chord by at most this (m):
+    # pure pursuit cuts inside an arc by about that sagitta, L²/8R, so a 10 m lookahead on a
+    # 6 m turn flew up to 2.2 m inside it. No shorter than `min_lookahead_m`. 0: never.
+    path_sag_m: float = 0.5
+    min_lookahead_m: float = 4.0
     # Integral ("slip") term on the residual cross-track error.
     slip_enabled: bool = True
     # Integral gain (1/s): slip grows by gain × xte per second. A point-mass analysis allows
@@ -120,6 +126,8 @@ class GuidanceParams:
             "min_corner_speed_m_s",
             "corner_settle_m",
             "path_max_turn_deg",
+            "path_sag_m",
+            "min_lookahead_m",
             "slip_gain_per_s",
             "slip_max_m",
             "slip_radius_m",
@@ -207,11 +215,29 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
     ahead = s_target - s
     line_n, line_e = a[0] + un * s_target, a[1] + ue * s_target
     if s_target > length and params.path_max_turn_deg > 0:
-        line_n, line_e = along_route(
-            b, (un, ue), s_target - length, beyond, math.radians(params.path_max_turn_deg)
-        )
-        # The frame of the shift: the chord from the projection to the carrot on the route.
+        max_turn = math.radians(params.path_max_turn_deg)
+        route = tuple(beyond)
         pn, pe = a[0] + un * s, a[1] + ue * s
+        walked = route_walk(b, (un, ue), s_target - length, route, max_turn)
+        sag = _sagitta((pn, pe), walked)
+        lookahead = params.lookahead_m
+        while (
+            params.path_sag_m > 0 and sag > params.path_sag_m and lookahead > params.min_lookahead_m
+        ):
+            # The sagitta grows as L²: one step lands close, a few more make sure.
+            lookahead = max(
+                params.min_lookahead_m, lookahead * math.sqrt(params.path_sag_m / sag) * 0.98
+            )
+            s_target = s + lookahead
+            if s_target <= length:
+                walked = [(a[0] + un * s_target, a[1] + ue * s_target)]
+                sag = 0.0
+            else:
+                walked = route_walk(b, (un, ue), s_target - length, route, max_turn)
+                sag = _sagitta((pn, pe), walked)
+        line_n, line_e = walked[-1]
+        ahead = s_target - s
+        # The frame of the shift: the chord from the projection to the carrot on the route.
         chord = math.hypot(line_n - pn, line_e - pe)
         if chord > 1e-6:
             un, ue = (line_n - pn) / chord, (line_e - pe) / chord
@@ -297,10 +323,18 @@ def along_route(
 
     `direction` is the unit vector of the leg that ends at B.
     """
+    return route_walk(b, direction, distance_m, beyond, max_turn_rad)[-1]
+
+
+def route_walk(
+    b: Point, direction: Point, distance_m: float, beyond: Iterable[Point], max_turn_rad: float
+) -> list[Point]:
+    """`along_route`'s walk: B, each waypoint passed, and the point reached (the last)."""
     n, e = b
     dn, de = direction
     left = distance_m
     cos_max = math.cos(max_turn_rad)
+    out = [b]
     for wn, we in beyond:
         seg = math.hypot(wn - n, we - e)
         if seg < 1e-9:
@@ -309,10 +343,23 @@ def along_route(
         if sn * dn + se * de < cos_max:
             break  # a corner: anticipated by `turning_early`, not followed
         if left <= seg:
-            return n + sn * left, e + se * left
+            out.append((n + sn * left, e + se * left))
+            return out
         n, e, dn, de = wn, we, sn, se
+        out.append((n, e))
         left -= seg
-    return n + dn * left, e + de * left
+    out.append((n + dn * left, e + de * left))
+    return out
+
+
+def _sagitta(start: Point, walked: list[Point]) -> float:
+    """How far the route start → walked bows off the chord from `start` to its last point."""
+    end = walked[-1]
+    cn, ce = end[0] - start[0], end[1] - start[1]
+    chord = math.hypot(cn, ce)
+    if chord < 1e-6:
+        return 0.0
+    return max(abs((p[0] - start[0]) * ce - (p[1] - start[1]) * cn) / chord for p in walked)
 
 
 def plain_carrot(

@@ -14,7 +14,7 @@ import itertools
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from companiond.control.guidance import (
     GuidanceParams,
@@ -32,6 +32,14 @@ from companiond.control.reactive import Prediction, ReactiveCorrector
 from companiond.evaluate import corner_bisector, past_corner
 
 log = logging.getLogger(__name__)
+
+# On a curving route the carrot's lookahead shrinks (`GuidanceParams.path_sag_m`) to no less
+# than this many turning radii. bench/demo_turns.py at the daemon's 10 m lookahead, seeds
+# 1-3, max and mean error: the plain 10 m flew 2.3-2.4 m and 0.65-0.71 m on the default
+# pond, 2.2 m, 1.15 m and 93 % swept on the quick one (seed 1). 1.1 R: 2.0-2.4 m, 0.39-0.43 m,
+# and 0.7-1.3 m, 0.28-0.40 m, 99.2-99.8 %. 1.0 R overshot the exits of arcs planned at R (up
+# to 3.2 m); 1.25 R cut inside them (quick pond 0.9-1.7 m, 0.44-0.51 m).
+CURVE_LOOKAHEAD_RADII = 1.1
 
 EventCallback = Callable[[str, str], None]
 
@@ -110,6 +118,8 @@ class Steering:
         self._corner_key: tuple[int, int, float, float] | None = None
         self._corner_list: list[_Corner] = []
         self._leg_starts: list[float] = []  # path length at the start of each leg (cached)
+        self._curve_key: tuple[GuidanceParams, float] | None = None
+        self._curve = guidance
 
     def reset(self) -> None:
         """No mission is flown any more."""
@@ -154,13 +164,14 @@ class Steering:
             slip = 0.0
         legs = m.legs
         beyond = [legs[i].b for i in range(k + 1, min(k + 1 + BEYOND_LEGS, len(legs)))]
+        params = self._curve_params()
         g = carrot(
             a,
             b,
             pos,
             pred.drift,
             cruise,
-            self.guidance,
+            params,
             final_leg=final,
             slip_m=slip,
             beyond=beyond,
@@ -176,7 +187,7 @@ class Steering:
                     pos,
                     again.drift,
                     cruise,
-                    self.guidance,
+                    params,
                     final_leg=final,
                     slip_m=slip,
                     beyond=beyond,
@@ -185,6 +196,15 @@ class Steering:
         self.drift = pred.drift
         self.offset = math.hypot(g.offset_n, g.offset_e)
         return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
+
+    def _curve_params(self) -> GuidanceParams:
+        """The guidance parameters with the lookahead on a curve floored near the turning
+        radius (`CURVE_LOOKAHEAD_RADII`): shorter, the boat would chase an arc it cannot turn."""
+        floor = max(self.guidance.min_lookahead_m, CURVE_LOOKAHEAD_RADII * self.turn_radius_m)
+        if self._curve_key != (self.guidance, floor):
+            self._curve_key = (self.guidance, floor)
+            self._curve = replace(self.guidance, min_lookahead_m=floor)
+        return self._curve
 
     def _predict(self, reactive: ReactiveCorrector, speed: float, route: Route) -> Prediction:
         """Reactive's prediction, or predictive's along `route` when that is requested."""

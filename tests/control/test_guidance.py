@@ -154,6 +154,67 @@ def test_past_b_the_carrot_follows_a_planned_arc_not_a_chords_extension() -> Non
     assert math.hypot(shift_n, shift_e) > 0.5
 
 
+def test_on_a_curve_the_lookahead_shrinks_to_the_sagitta_and_no_further() -> None:
+    # Found flying planned surveys at the daemon's 10 m lookahead: on 6 m arcs pure pursuit
+    # cut inside by about L²/8R (2.2 m max on the demo's quick pond). The lookahead now
+    # shrinks until the route bows off the chord to the carrot by at most path_sag_m.
+    r = 6.0
+    arc = _arc(r, 20.0, 180.0)
+    a, b = arc[0], arc[1]
+    near_a = (a[0] + 0.1 * (b[0] - a[0]), a[1] + 0.1 * (b[1] - a[1]))
+    p = replace(P, lookahead_m=10.0, path_sag_m=0.5, min_lookahead_m=2.0)
+
+    def sagitta(res: GuidanceResult) -> float:
+        chord = math.dist(near_a, (res.target_n, res.target_e))
+        # On a circle a chord of length c bows by R - sqrt(R² - c²/4).
+        return r - math.sqrt(r * r - chord * chord / 4.0)
+
+    plain = carrot(
+        a, b, near_a, (0.0, 0.0), 3.0, replace(p, path_sag_m=0.0), final_leg=False, beyond=arc[2:]
+    )
+    curved = carrot(a, b, near_a, (0.0, 0.0), 3.0, p, final_leg=False, beyond=arc[2:])
+
+    def chord(arc_m: float) -> float:  # the reported lookahead is the chord to the carrot
+        return 2.0 * r * math.sin(arc_m / (2.0 * r))
+
+    assert plain.lookahead_m == pytest.approx(chord(10.0), abs=0.1)  # the whole 10 m
+    assert sagitta(plain) > 1.5
+    assert curved.lookahead_m < plain.lookahead_m
+    assert 0.35 < sagitta(curved) <= 0.5 + 0.05  # just inside the bound, not far below it
+    # Never below the floor, however tight the curve.
+    floored = carrot(
+        a,
+        b,
+        near_a,
+        (0.0, 0.0),
+        3.0,
+        replace(p, min_lookahead_m=8.0),
+        final_leg=False,
+        beyond=arc[2:],
+    )
+    assert floored.lookahead_m == pytest.approx(chord(8.0), abs=0.1)
+    # A straight route past B keeps the whole lookahead.
+    straight = carrot(A, B, (95.0, 0.0), (0.0, 0.0), 3.0, p, final_leg=False, beyond=[(200.0, 0.0)])
+    assert straight.lookahead_m == pytest.approx(10.0)
+
+
+def test_the_steering_floors_the_curve_lookahead_at_the_turning_radius() -> None:
+    from companiond.control.steering import CURVE_LOOKAHEAD_RADII, Steering
+
+    steer = Steering(
+        mode="reactive",
+        guidance=replace(P, min_lookahead_m=4.0),
+        reactive=None,
+        predictive=None,
+        turn_radius_m=6.0,
+        turn_lag_s=1.5,
+        emit=lambda kind, text: None,
+    )
+    assert steer._curve_params().min_lookahead_m == pytest.approx(CURVE_LOOKAHEAD_RADII * 6.0)
+    steer.turn_radius_m = 2.0  # a tighter-turning hull: the configured floor holds
+    assert steer._curve_params().min_lookahead_m == pytest.approx(4.0)
+
+
 def test_past_b_the_carrot_does_not_wrap_round_a_corner() -> None:
     # A survey corner (90°) is anticipated by `turning_early`: the carrot runs on along the
     # leg's extension as before, whatever comes after B.
