@@ -23,6 +23,9 @@ standard deviation at 50 % of the mean (3-sigma gusts of 25 m/s: beyond the hull
 Run: .venv/bin/python bench/hull.py [--quick] [--seed N] [--weather paper,hard]
          [--guidance KEY=V ...] [--loop turn_lag_s=1.0 ...] [--force tau_s=3 ...]
          [--sim gps_sigma_m=0 ...]   (SimOptions over the weather's)
+         [--faults wheel_long_scale=1.15 ...] [--calibration water_longitudinal_scale=0.87 ...]
+The floors fly with perfect instruments and no calibration; --faults and --calibration
+apply to the other modes (tracking.py's miscal case: the faults of its MISCAL).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from typing import Any
 # The same pattern, gusts, parsing and scoring as the real-time bench.
 from tracking import FORCE_BEARING_DEG, GUST_STD, overrides, plan, score_points
 
-from companiond.config import FailsafeConfig
+from companiond.config import CalibrationConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
 from companiond.control.forces import ForceEstimator, ForceParams
@@ -49,6 +52,7 @@ from companiond.control.reactive import ReactiveCorrector
 from companiond.evaluate import Evaluation
 from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import MissionItem, Mode
+from companiond.sim.instrument_faults import InstrumentFaults
 from companiond.sim.nmea import Instruments
 from companiond.sim.runner import SimOptions, build_world
 from companiond.sim.world import World
@@ -158,6 +162,8 @@ def fly(
     force: ForceParams,
     adaptive: AdaptiveParams,
     sim: dict[str, Any] | None = None,
+    faults: dict[str, Any] | None = None,
+    calibration: dict[str, Any] | None = None,
 ) -> tuple[Evaluation, dict[str, Any]]:
     """Fly the octagon once; its cross-track figures (truth) and the model's description."""
     world = _world(seed, weather, sim or {})
@@ -188,10 +194,14 @@ def fly(
         if mode in ("adaptive", "calm"):
             model = AdaptiveEffectModel(base, adaptive)
         vehicle = HullVehicle(world)
+        cal = {"sim": CalibrationConfig(**calibration)} if calibration else None
         corrector = ReactiveCorrector(
-            ForceEstimator(force), model, vehicle_state=vehicle.snapshot, clock=lambda: world.t
+            ForceEstimator(force, calibration=cal),
+            model,
+            vehicle_state=vehicle.snapshot,
+            clock=lambda: world.t,
         )
-        instruments = _Readings(world=world, seed=seed)
+        instruments = _Readings(world=world, seed=seed, errors=InstrumentFaults(**(faults or {})))
         instruments.corrector = corrector
         mission = Mission.from_waypoints(
             wps, speed_m_s=SPEED_M_S, max_waypoints=50, acceptance_radius_m=ACCEPTANCE_M
@@ -248,6 +258,10 @@ def main() -> None:
     p.add_argument("--force", action="append", default=[], help="ForceParams key=value")
     p.add_argument("--adaptive", action="append", default=[], help="AdaptiveParams key=value")
     p.add_argument("--sim", action="append", default=[], help="SimOptions key=value, gps_sigma_m=0")
+    p.add_argument(
+        "--faults", action="append", default=[], help="the instruments' InstrumentFaults key=value"
+    )
+    p.add_argument("--calibration", action="append", default=[], help="[calibration.sim] key=value")
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the HOLD at each mission's end is expected
     leg_m = 50.0 if args.quick else 120.0
@@ -260,10 +274,13 @@ def main() -> None:
         "force": ForceParams(**overrides(args.force)),
         "adaptive": AdaptiveParams(**overrides(args.adaptive)),
         "sim": overrides(args.sim),
+        "faults": overrides(args.faults),
+        "calibration": overrides(args.calibration),
     }
     started = time.perf_counter()
-    floor, _ = fly("floor", "calm", **kw)
-    calm, _ = fly("calm", "calm", **kw)
+    perfect = {**kw, "faults": None, "calibration": None}
+    floor, _ = fly("floor", "calm", **perfect)
+    calm, _ = fly("calm", "calm", **perfect)
     f_max, r_max = floor.overall.max_abs_xte_m, calm.overall.max_abs_xte_m
     print(
         f"seed {args.seed}, octagon of {leg_m:g} m legs at {SPEED_M_S:g} m/s; floors: "
