@@ -123,7 +123,8 @@ def _cmd_train_effect(args: argparse.Namespace) -> int:
         print(
             f"train effect: warning: on held-out data the fit (RMSE {report.cv_rmse_m_s:.3f} "
             f"m/s) does not beat the default model ({report.default_rmse_m_s:.3f} m/s); the "
-            "logs may not vary the forces enough. Consider flying the default model.",
+            "logs may not vary the forces enough. The daemon refuses this file and flies the "
+            "default model.",
             file=sys.stderr,
         )
     return 0

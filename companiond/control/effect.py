@@ -456,6 +456,16 @@ def load_effect_model(path: str | Path) -> LinearEffectModel:
         raise EffectModelError(
             f"{path}: target names {metadata.get('targets')} do not match {list(TARGETS)}"
         )
+    # A fit that lost to the default model on its own held-out data would fly worse than
+    # no file at all (bench/tracking.py's (D): 1.89x the calm floor in hard weather, where
+    # the default flew 1.29x): refused, so the daemon flies the default and says why.
+    cv, default = _num(metadata.get("cv_rmse_m_s")), _num(metadata.get("default_rmse_m_s"))
+    if cv is not None and default is not None and cv >= default:
+        raise EffectModelError(
+            f"{path}: on held-out data the fit (RMSE {cv:.3f} m/s) does not beat the default "
+            f"model ({default:.3f} m/s); retrain on logs that vary the forces more (the "
+            "calibration star's headings), or leave [control] effect_model unset"
+        )
     pipeline = payload.get("model")
     steps = getattr(pipeline, "steps", None)
     if _type_name(pipeline) != "sklearn.pipeline.Pipeline" or not steps:

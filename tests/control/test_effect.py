@@ -291,6 +291,21 @@ def test_corrupt_and_missing_files_are_refused(tmp_path: Path) -> None:
         load_effect_model(tmp_path / "absent.skops")
 
 
+def test_a_fit_that_lost_to_the_default_model_is_refused(tmp_path: Path) -> None:
+    X, Y = synthetic(200)
+    model, report = fit_effect_model(X, Y)
+    assert report.beats_default  # the synthetic data are the default model's physics
+    assert load_effect_model(model.save(tmp_path / "good.skops")).metadata["cv_rmse_m_s"] > 0
+    # The same file as if its cross-validation had lost to the default model.
+    model.metadata["cv_rmse_m_s"] = model.metadata["default_rmse_m_s"] + 0.01
+    lost = model.save(tmp_path / "lost.skops")
+    with pytest.raises(EffectModelError, match="does not beat the default model"):
+        load_effect_model(lost)
+    # A file that does not say (an older one) is not refused for it.
+    del model.metadata["default_rmse_m_s"]
+    load_effect_model(model.save(tmp_path / "older.skops"))
+
+
 # -- training from recorder samples ------------------------------------------------------
 
 
