@@ -304,6 +304,19 @@ def test_a_fit_that_lost_to_the_default_model_is_refused(tmp_path: Path) -> None
     # A file that does not say (an older one) is not refused for it.
     del model.metadata["default_rmse_m_s"]
     load_effect_model(model.save(tmp_path / "older.skops"))
+    # The daemon configured with the refused file flies the default model and says why.
+    from companiond.config import load_settings
+    from companiond.flight import Flight
+
+    settings = load_settings(
+        None,
+        control={"effect_model": str(lost)},
+        mqtt={"enabled": False},
+        recorder={"dir": str(tmp_path / "logs")},
+    )
+    info = Flight(settings).effect_model_info()
+    assert info["name"] == "default"
+    assert "does not beat the default model" in info["load_error"]
 
 
 # -- training from recorder samples ------------------------------------------------------
