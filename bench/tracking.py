@@ -149,10 +149,10 @@ def star(leg_m: float) -> list[tuple[float, float]]:
     return [(float(n), float(e)) for e, n in route.xy]
 
 
-def plan(leg_m: float, legs: int = 8, run_in_m: float = RUN_IN_M) -> list[tuple[float, float]]:
+def plan(leg_m: float, legs: int = 8) -> list[tuple[float, float]]:
     """The origin, the run-in's end, then the octagon (N, E); leg k heads FORCE + 45°·k."""
     h0 = math.radians(FORCE_BEARING_DEG)
-    pts = [(0.0, 0.0), (run_in_m * math.cos(h0), run_in_m * math.sin(h0))]
+    pts = [(0.0, 0.0), (RUN_IN_M * math.cos(h0), RUN_IN_M * math.sin(h0))]
     for k in range(legs):
         h = math.radians(FORCE_BEARING_DEG + 45.0 * k)
         n, e = pts[-1]
