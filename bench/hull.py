@@ -49,6 +49,7 @@ from companiond.control.guidance import GuidanceParams
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
+from companiond.control.wheelscale import WheelScaleParams
 from companiond.evaluate import Evaluation
 from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import MissionItem, Mode
@@ -161,6 +162,7 @@ def fly(
     loop_kw: dict[str, Any],
     force: ForceParams,
     adaptive: AdaptiveParams,
+    wheel: WheelScaleParams | None = None,
     sim: dict[str, Any] | None = None,
     faults: dict[str, Any] | None = None,
     calibration: dict[str, Any] | None = None,
@@ -196,7 +198,7 @@ def fly(
         vehicle = HullVehicle(world)
         cal = {"sim": CalibrationConfig(**calibration)} if calibration else None
         corrector = ReactiveCorrector(
-            ForceEstimator(force, calibration=cal),
+            ForceEstimator(force, calibration=cal, wheel_scale=wheel),
             model,
             vehicle_state=vehicle.snapshot,
             clock=lambda: world.t,
@@ -243,6 +245,7 @@ def fly(
 
         asyncio.run(run())
         info = model.describe()
+        info["wheel_scale"] = corrector.estimator.describe_wheel_scale()
     return score_points(pts, truth), info
 
 
@@ -257,6 +260,7 @@ def main() -> None:
     p.add_argument("--loop", action="append", default=[], help="ControlLoop key=value")
     p.add_argument("--force", action="append", default=[], help="ForceParams key=value")
     p.add_argument("--adaptive", action="append", default=[], help="AdaptiveParams key=value")
+    p.add_argument("--wheel", action="append", default=[], help="WheelScaleParams key=value")
     p.add_argument("--sim", action="append", default=[], help="SimOptions key=value, gps_sigma_m=0")
     p.add_argument(
         "--faults", action="append", default=[], help="the instruments' InstrumentFaults key=value"
@@ -273,6 +277,7 @@ def main() -> None:
         # The daemon's defaults (config [control], ForceParams' own), then the overrides.
         "force": ForceParams(**overrides(args.force)),
         "adaptive": AdaptiveParams(**overrides(args.adaptive)),
+        "wheel": WheelScaleParams(**overrides(args.wheel)),
         "sim": overrides(args.sim),
         "faults": overrides(args.faults),
         "calibration": overrides(args.calibration),
@@ -295,6 +300,11 @@ def main() -> None:
             a = info.get("adaptive")
             if a:
                 extra = f"  in use {a['in_use']}, {a['updates']} updates"
+            for port, w in info.get("wheel_scale", {}).items():
+                extra += (
+                    f"  wheel {port} x{w['estimate']:.3f}±{w['std']:.3f}"
+                    f"{' in use' if w['in_use'] else ''}"
+                )
             print(
                 f"{weather:8} {mode:9} {o.max_abs_xte_m:6.2f} {o.mean_abs_xte_m:6.2f} "
                 f"{100 * o.frac_over:5.1f}% {o.max_abs_xte_m / f_max:5.2f} "

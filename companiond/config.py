@@ -236,6 +236,25 @@ class AdaptiveConfig(_Section):
     use_margin: float = Field(default=0.2, ge=0.0, lt=1.0, allow_inf_nan=False)
 
 
+class WheelScaleConfig(_Section):
+    """The paddle wheel's scale learnt on the water (companiond/control/wheelscale.py).
+
+    What `[calibration.<port>]` still leaves of the longitudinal wheel's scale, from the
+    current being the same on every heading; flown once one turn has made it sure enough,
+    within the bounds.
+    """
+
+    enabled: bool = True
+    # The prior 1σ of the factor around the configured correction.
+    prior_std: float = Field(default=0.1, gt=0, le=0.5, allow_inf_nan=False)
+    # How fast the current may change under the filter (m/s per √s).
+    current_walk_m_s: float = Field(default=0.02, gt=0, le=1.0, allow_inf_nan=False)
+    # The factor flies once its 1σ is below this, within [min_scale, max_scale].
+    max_std: float = Field(default=0.09, gt=0, le=0.5, allow_inf_nan=False)
+    min_scale: float = Field(default=0.8, gt=0.2, lt=1.0, allow_inf_nan=False)
+    max_scale: float = Field(default=1.25, gt=1.0, le=3.0, allow_inf_nan=False)
+
+
 class AutopilotConfig(_Section):
     """What guidance assumes of the autopilot's own tuning (companiond/control/tuning.py).
 
@@ -361,6 +380,7 @@ class Settings(BaseSettings):
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
     failsafe: FailsafeConfig = Field(default_factory=FailsafeConfig)
     adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
+    wheel_scale: WheelScaleConfig = Field(default_factory=WheelScaleConfig)
     autopilot: AutopilotConfig = Field(default_factory=AutopilotConfig)
     # Instrument corrections by sensor port name: [calibration.<name>] (default: none).
     calibration: dict[str, CalibrationConfig] = Field(default_factory=dict)

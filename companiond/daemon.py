@@ -233,6 +233,7 @@ class FlightAdapter:
             recorder_error=snap.recorder.error if snap.recorder is not None else None,
             effect_model=snap.effect_model.get("name"),
             effect_adaptive=_state_adaptive(snap.effect_model),
+            wheel_scale=_state_wheel_scale(snap.effect_model),
             autopilot_tuning=(
                 None
                 if snap.tuning is None
@@ -276,6 +277,18 @@ def _state_adaptive(info: dict[str, Any]) -> dict[str, Any] | None:
     return {
         "in_use": bool(a.get("in_use")),
         "parameters": {k: round(float(v), 2) for k, v in (a.get("parameters") or {}).items()},
+    }
+
+
+def _state_wheel_scale(info: dict[str, Any]) -> dict[str, Any] | None:
+    # Per water-speed port: whether the learnt factor flies, and the factor to 0.01.
+    ws = info.get("wheel_scale")
+    if not isinstance(ws, dict) or not ws:
+        return None
+    return {
+        port: {"in_use": bool(w.get("in_use")), "factor": round(float(w.get("factor", 1.0)), 2)}
+        for port, w in ws.items()
+        if isinstance(w, dict)
     }
 
 

@@ -46,6 +46,7 @@ from companiond.control.predictive import PredictiveCorrector
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.steering import SetpointInfo
 from companiond.control.tuning import PX4_PARAMS, Tuning, resolve_tuning
+from companiond.control.wheelscale import WheelScaleParams
 from companiond.evaluate import Evaluation
 from companiond.missionstate import MissionStore
 from companiond.recorder import Recorder, RecorderStats
@@ -269,6 +270,7 @@ class Flight:
                     true_wind_reference=c.true_wind_reference,
                 ),
                 settings.calibration,
+                WheelScaleParams(**settings.wheel_scale.model_dump()),
             ),
             self._model,
             vehicle_state=self.vehicle.snapshot,
@@ -867,6 +869,8 @@ class Flight:
     def effect_model_info(self) -> dict[str, Any]:
         """Which effect model flies, and why, for the state."""
         info = dict(self._model.describe())
+        # The wheel's learnt scale moves the current, so the drift, as the adaptation does.
+        info["wheel_scale"] = self.reactive.estimator.describe_wheel_scale()
         if self._model_error is not None:
             info["load_error"] = self._model_error
         return info

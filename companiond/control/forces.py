@@ -49,6 +49,7 @@ treats a partial current as unknown across the track.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping
@@ -57,6 +58,7 @@ from typing import Any, Literal
 
 from companiond import geo
 from companiond.config import CalibrationConfig, ControlConfig
+from companiond.control.wheelscale import WheelScaleFilter, WheelScaleParams
 from companiond.sensors.calibration import corrected
 from companiond.sensors.readings import WaterSpeed, Wind
 
@@ -358,10 +360,14 @@ class ForceEstimator:
         self,
         params: ForceParams | None = None,
         calibration: Mapping[str, CalibrationConfig] | None = None,
+        wheel_scale: WheelScaleParams | None = None,
     ) -> None:
         self.params = params or ForceParams()
         # The instruments' known corrections by port (config `[calibration.<port>]`).
         self.calibration: Mapping[str, CalibrationConfig] = dict(calibration or {})
+        # What the configured corrections still leave of each wheel's scale, learnt online.
+        self._wheel_params = wheel_scale or WheelScaleParams()
+        self.wheel_scale: dict[str, WheelScaleFilter] = {}
         self._wind = self._new_filter(self.params.wind_sigma_floor_m_s, self.params.wind_tau_s)
         self._water_full = self._new_filter(self.params.current_sigma_floor_m_s)
         self._water_along = self._new_filter(self.params.current_sigma_floor_m_s)
@@ -465,10 +471,12 @@ class ForceEstimator:
         if max(abs(v) for v in values[:1] + values[2:]) > self.params.max_water_m_s:
             self._water_problem = "water speed out of range"
             return False
-        self._last_water = reading
         if not self._motion_ok(vel_n, vel_e, heading_rad):
+            self._last_water = reading
             self._water_problem = "vehicle velocity or heading unknown"
             return False
+        reading = self._learnt_scale(reading, vel_n, vel_e, heading_rad)
+        self._last_water = reading
         (cn, ce), partial = water_current(reading, vel_n, vel_e, heading_rad)
         filt = self._water_along if partial else self._water_full
         if filt.update(reading.t, cn, ce):
@@ -476,6 +484,32 @@ class ForceEstimator:
             return True
         self._water_problem = "water-speed readings rejected as outliers"
         return False
+
+    def _learnt_scale(
+        self, reading: WaterSpeed, vel_n: float, vel_e: float, heading_rad: float
+    ) -> WaterSpeed:
+        """Show the port's wheel-scale filter this reading; the reading with its factor."""
+        if not self._wheel_params.enabled:
+            return reading
+        filt = self.wheel_scale.get(reading.port)
+        if filt is None:
+            filt = self.wheel_scale[reading.port] = WheelScaleFilter(self._wheel_params)
+        filt.update(
+            reading.t,
+            reading.longitudinal_m_s,
+            reading.transverse_m_s,
+            v_north=vel_n,
+            v_east=vel_e,
+            heading_rad=heading_rad,
+        )
+        factor = filt.factor
+        if factor == 1.0:
+            return reading
+        return dataclasses.replace(reading, longitudinal_m_s=reading.longitudinal_m_s * factor)
+
+    def describe_wheel_scale(self) -> dict[str, dict[str, Any]]:
+        """Each water-speed port's learnt wheel factor (see companiond.control.wheelscale)."""
+        return {port: f.describe() for port, f in self.wheel_scale.items()}
 
     def _recent(self, filt: VectorFilter, now: float) -> bool:
         return filt.t is not None and now - filt.t <= self.params.max_age_s
