@@ -71,6 +71,10 @@ MAX_TURN_RATE_DEG_S = 6.0
 MIN_SECTORS = 3
 MIN_SECTOR_SHARE = 0.04
 MIN_READINGS = 40
+# A correction within this many 1σ of identity is not shown by the logs: held at identity.
+# Flying it would add its own error (σ) to nothing: on the bench's star the anemometer
+# factor came out 1.09 ± 0.06 for a truth of 1.0, and flown it cost 8 % of max error.
+MIN_SIGNIFICANCE = 2.0
 # A correction whose 1σ would exceed this is not observable from the logs: held at identity.
 SIGMA_LIMITS: dict[str, float] = {
     "water_longitudinal_scale": 0.03,
@@ -153,10 +157,18 @@ class Estimate:
     sigma: float | None  # None when held
     held: bool = False
     why: str | None = None  # why it is held
+    # Held as not distinguishable from none: what the logs gave, value and 1σ.
+    found: tuple[float, float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
-        return {"value": self.value, "sigma": self.sigma, "held": self.held, "why": self.why}
+        return {
+            "value": self.value,
+            "sigma": self.sigma,
+            "held": self.held,
+            "why": self.why,
+            "found": None if self.found is None else list(self.found),
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +182,8 @@ class Fit:
     residual_m_s: float  # RMS per axis
     inflation: float  # the autocorrelation factor applied to the covariance
     nuisance: list[tuple[float, float]]  # per run: current (water) or true air motion (wind)
+    # The anemometer's fit: the true wind's random walk the logs made most likely (m/s/√s).
+    walk_m_s: float | None = None
 
 
 # -- reading the logs ------------------------------------------------------------------------
@@ -366,6 +380,20 @@ def _solve(x: Array, y: Array, order: Sequence[npt.NDArray[np.intp]]) -> _Solved
     return _Solved(theta, np.linalg.inv(xtx) * s2 * inflation, math.sqrt(s2), inflation)
 
 
+def _significance(name: str, value: float, sigma: float) -> float:
+    """How many 1σ the correction is from none."""
+    if not (math.isfinite(sigma) and sigma > 0):
+        return math.inf
+    return abs(value - IDENTITY[name]) / sigma
+
+
+def _insignificant_why(name: str, value: float, sigma: float) -> str:
+    return (
+        f"not distinguishable from none: {value:.4g} ± {sigma:.2g} (1σ) is within "
+        f"{MIN_SIGNIFICANCE:g}σ of {IDENTITY[name]:g}"
+    )
+
+
 def _heading_check(port: str, what: str, headings: Sequence[float]) -> None:
     if len(headings) < MIN_READINGS:
         raise CalibrationError(
@@ -413,6 +441,7 @@ def _fit_axis(axis: str, rows: Sequence[WaterRow], held: dict[str, str]) -> _Axi
     scale, offset = f"water_{axis}_scale", f"water_{axis}_offset_m_s"
     col, nruns = _run_columns([r.run for r in rows])
     held = dict(held)
+    found: dict[str, tuple[float, float]] = {}
     x_read = np.array([r.longitudinal if axis == "longitudinal" else r.transverse for r in rows])
     psi = np.array([r.heading for r in rows])
     bn, be = (np.cos(psi), np.sin(psi)) if axis == "longitudinal" else (-np.sin(psi), np.cos(psi))
@@ -451,15 +480,24 @@ def _fit_axis(axis: str, rows: Sequence[WaterRow], held: dict[str, str]) -> _Axi
             for n, (_, sig) in values.items()
         }
         bad = [n for n, r in ratios.items() if r > 1.0]
-        if not bad:
+        if bad:
+            worst = max(bad, key=lambda n: (ratios[n], HOLD_FIRST.index(n)))
+            sig = values[worst][1]
+            held[worst] = f"{HOLD_WHY[worst]}" + (
+                f" (1σ would be {sig:.3g})"
+                if math.isfinite(sig)
+                else " (the logs cannot separate it)"
+            )
+            continue
+        z = {n: _significance(n, *values[n]) for n in values}
+        weak = [n for n, zn in z.items() if zn < MIN_SIGNIFICANCE]
+        if not weak:
             break
-        worst = max(bad, key=lambda n: (ratios[n], HOLD_FIRST.index(n)))
-        sig = values[worst][1]
-        held[worst] = f"{HOLD_WHY[worst]}" + (
-            f" (1σ would be {sig:.3g})" if math.isfinite(sig) else " (the logs cannot separate it)"
-        )
+        least = min(weak, key=lambda n: z[n])
+        held[least] = _insignificant_why(least, *values[least])
+        found[least] = values[least]
     estimates = [
-        Estimate(n, IDENTITY[n], None, True, held[n])
+        Estimate(n, IDENTITY[n], None, True, held[n], found.get(n))
         if n in held
         else Estimate(n, values[n][0], values[n][1])
         for n in (scale, offset)
@@ -496,62 +534,147 @@ def fit_water(port: str, rows: Sequence[WaterRow]) -> Fit:
     )
 
 
+# The true wind's random walk (m/s per √s) and the reading noise (m/s) fit_wind tries: the
+# pair the logs make most likely flies. The sim's paper weather (gusts 15 % of 7 m/s over
+# 8 s, veer 8° over 30 s) comes out at 0.5 and 0.3; a steady wind at the smallest walk.
+WIND_WALKS_M_S = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.8, 1.2)
+WIND_NOISES_M_S = (0.1, 0.2, 0.3, 0.45, 0.7, 1.0)
+_WIND_PRIOR_VAR = 1.0e4  # the true wind's variance at the start of each run ((m/s)²)
+
+
+def _apparent_vector(r: WindRow) -> complex:
+    """The raw air motion relative to the hull, rotated to NED, as north + i·east."""
+    return (
+        -r.speed
+        * complex(math.cos(r.angle), math.sin(r.angle))
+        * complex(math.cos(r.heading), math.sin(r.heading))
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _WindKalman:
+    """Every (walk, noise) pair's filter run: the final states, covariances, likelihoods."""
+
+    x: Array  # (G, 4): h_r, h_i, (h·W)_n, (h·W)_e
+    cov: Array  # (G, 4, 4)
+    loglik: Array  # (G,)
+    innovation_rms: Array  # (G,) per axis
+    winds: list[Array]  # per run: (G, 2) the mean of the filtered h·W over it
+
+
+def _wind_kalman(rows: Sequence[WindRow], walks: Array, noises: Array) -> _WindKalman:
+    """One Kalman filter per (walk, noise) pair, run side by side over the readings.
+
+    State (h_r, h_i, P_n, P_e) with P = h·W: the readings ``u = P − h·v`` are linear in it.
+    h is constant (prior: no correction, 1σ 1), P a random walk of ``walk·|h|``≈``walk``
+    per √s, restarted at every run."""
+    g = len(walks)
+    x = np.zeros((g, 4))
+    x[:, 0] = 1.0
+    cov = np.tile(np.diag([1.0, 1.0, _WIND_PRIOR_VAR, _WIND_PRIOR_VAR]), (g, 1, 1))
+    q2 = walks**2
+    r2 = noises**2
+    eye2 = np.eye(2)
+    loglik = np.zeros(g)
+    sq = np.zeros(g)
+    winds: list[Array] = []
+    run: int | None = None
+    t_prev = 0.0
+    w_sum = np.zeros((g, 2))
+    w_n = 0
+    for r in rows:
+        if r.run != run:
+            if run is not None:
+                winds.append(w_sum / max(w_n, 1))
+            w_sum[:], w_n = 0.0, 0
+            run = r.run
+            x[:, 2:] = 0.0
+            cov[:, 2:, :] = 0.0
+            cov[:, :, 2:] = 0.0
+            cov[:, 2, 2] = cov[:, 3, 3] = _WIND_PRIOR_VAR
+        else:
+            dt = max(r.t - t_prev, 0.0)
+            cov[:, 2, 2] += q2 * dt
+            cov[:, 3, 3] += q2 * dt
+        t_prev = r.t
+        u = _apparent_vector(r)
+        h = np.array([[-r.vn, r.ve, 1.0, 0.0], [-r.ve, -r.vn, 0.0, 1.0]])
+        nu = np.array([u.real, u.imag])[None, :] - x @ h.T  # (G, 2)
+        ph = cov @ h.T  # (G, 4, 2)
+        s_cov = h @ ph + r2[:, None, None] * eye2  # (G, 2, 2)
+        s_inv = np.linalg.inv(s_cov)
+        loglik -= 0.5 * (np.einsum("gi,gij,gj->g", nu, s_inv, nu) + np.log(np.linalg.det(s_cov)))
+        sq += np.einsum("gi,gi->g", nu, nu)
+        gain = ph @ s_inv  # (G, 4, 2)
+        x = x + np.einsum("gij,gj->gi", gain, nu)
+        cov = cov - gain @ np.transpose(ph, (0, 2, 1))
+        cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+        w_sum += x[:, 2:]
+        w_n += 1
+    winds.append(w_sum / max(w_n, 1))
+    rms = np.sqrt(sq / max(1, 2 * len(rows)))
+    return _WindKalman(x, cov, loglik, rms, winds)
+
+
 def fit_wind(port: str, rows: Sequence[WindRow]) -> Fit:
     """The anemometer's speed factor and angle offset (and the true wind of each run).
 
     The raw air motion relative to the hull, rotated to NED, as a complex number u, is the
-    dependent variable (the anemometer is the noisy one, and the gusts are in it too):
+    reading (the anemometer is the noisy one, and the gusts are in it too):
         g·u = W − v   →   u = h·W − h·v,   h = 1/g = e^{−iδ}/k
-    linear in h and h·W (one W per run)."""
+    linear in h and h·W. The true wind is not one per run: it gusts and veers, and a star
+    of a few minutes cannot average that out. It is a random walk under a Kalman filter,
+    so what separates h from W is how the apparent wind changes as the boat's velocity
+    turns, against how much the wind itself changes meanwhile; the walk and the reading
+    noise are the pair (of `WIND_WALKS_M_S` × `WIND_NOISES_M_S`) the readings make most
+    likely. A steady wind picks the smallest walk: one W per run, least squares."""
     _heading_check(port, "apparent wind", [r.heading for r in rows])
-    col, nruns = _run_columns([r.run for r in rows])
-    n = len(rows)
-    x = np.zeros((2 * n, 2 * nruns + 2))
-    y = np.zeros(2 * n)
-    for i, r in enumerate(rows):
-        u = (
-            -r.speed
-            * complex(math.cos(r.angle), math.sin(r.angle))
-            * complex(math.cos(r.heading), math.sin(r.heading))
-        )
-        k = 2 * col[r.run]
-        # u_n = (hW)_n − (h_r v_n − h_i v_e);  u_e = (hW)_e − (h_r v_e + h_i v_n)
-        x[2 * i, k] = 1.0
-        x[2 * i + 1, k + 1] = 1.0
-        x[2 * i, -2:] = (-r.vn, r.ve)
-        x[2 * i + 1, -2:] = (-r.ve, -r.vn)
-        y[2 * i], y[2 * i + 1] = u.real, u.imag
-    order = [2 * o + j for o in _time_order(rows) for j in (0, 1)]
-    solved = _solve(x, y, order)
-    hr, hi = float(solved.theta[-2]), float(solved.theta[-1])
+    ordered = sorted(rows, key=lambda r: (r.run, r.t))
+    walks = np.repeat(np.array(WIND_WALKS_M_S), len(WIND_NOISES_M_S))
+    noises = np.tile(np.array(WIND_NOISES_M_S), len(WIND_WALKS_M_S))
+    kf = _wind_kalman(ordered, walks, noises)
+    best = int(np.argmax(kf.loglik))
+    hr, hi = float(kf.x[best, 0]), float(kf.x[best, 1])
     mag = math.hypot(hr, hi)
-    if not (mag > 0 and np.all(np.isfinite(solved.cov))):
+    if not (mag > 0 and np.all(np.isfinite(kf.cov[best]))):
         raise CalibrationError(
             f"apparent wind ({port}): the anemometer's factor and offset are not observable "
             "from these logs (the true wind and the instrument trade off exactly)"
         )
     jac = np.array([[-hr / mag**3, -hi / mag**3], [hi / mag**2, -hr / mag**2]])
-    cov = jac @ solved.cov[-2:, -2:] @ jac.T
+    cov = jac @ kf.cov[best, :2, :2] @ jac.T
     estimates = []
     for name, value, sigma in (
         (
             "wind_angle_offset_deg",
             -math.degrees(math.atan2(hi, hr)),
-            math.degrees(math.sqrt(cov[1, 1])),
+            math.degrees(math.sqrt(max(0.0, cov[1, 1]))),
         ),
-        ("wind_speed_factor", 1.0 / mag, math.sqrt(cov[0, 0])),
+        ("wind_speed_factor", 1.0 / mag, math.sqrt(max(0.0, cov[0, 0]))),
     ):
         if sigma > SIGMA_LIMITS[name]:
             why = f"{HOLD_WHY[name]} (1σ would be {sigma:.3g})"
             estimates.append(Estimate(name, IDENTITY[name], None, True, why))
+        elif _significance(name, value, sigma) < MIN_SIGNIFICANCE:
+            why = _insignificant_why(name, value, sigma)
+            estimates.append(Estimate(name, IDENTITY[name], None, True, why, (value, sigma)))
         else:
             estimates.append(Estimate(name, value, sigma))
     h = complex(hr, hi)
     winds = []
-    for k in range(nruns):
-        w = complex(float(solved.theta[2 * k]), float(solved.theta[2 * k + 1])) / h
+    for w_run in kf.winds:
+        w = complex(float(w_run[best, 0]), float(w_run[best, 1])) / h
         winds.append((w.real, w.imag))
-    return Fit(port, "wind", estimates, n, solved.residual_rms, solved.inflation, winds)
+    return Fit(
+        port,
+        "wind",
+        estimates,
+        len(rows),
+        float(kf.innovation_rms[best]),
+        1.0,
+        winds,
+        walk_m_s=float(walks[best]),
+    )
 
 
 def calibrate(obs: Observations) -> list[Fit]:
@@ -597,12 +720,19 @@ def report_lines(fits: Iterable[Fit], obs: Observations) -> list[str]:
         f"skipped {obs.skipped_turning} readings while turning, {obs.skipped_stale} too old",
     ]
     for f in fits:
-        lines.append(
-            f"# {f.instrument} ({f.port}): {f.readings} readings, residual "
-            f"{f.residual_m_s:.3f} m/s, covariance × {f.inflation:.1f} for autocorrelation"
-        )
+        if f.walk_m_s is not None:
+            lines.append(
+                f"# {f.instrument} ({f.port}): {f.readings} readings, innovations "
+                f"{f.residual_m_s:.3f} m/s, the true wind a random walk of "
+                f"{f.walk_m_s:g} m/s per √s (the likeliest)"
+            )
+        else:
+            lines.append(
+                f"# {f.instrument} ({f.port}): {f.readings} readings, residual "
+                f"{f.residual_m_s:.3f} m/s, covariance × {f.inflation:.1f} for autocorrelation"
+            )
         for i, (n, e) in enumerate(f.nuisance):
-            what = "current" if f.instrument == "water" else "true wind"
+            what = "current" if f.instrument == "water" else "true wind, mean"
             speed = math.hypot(n, e)
             direction = (
                 f"to {geo.current_to_deg(n, e):.0f}°"

@@ -76,8 +76,12 @@ class WheelScaleParams:
     # factor is learnt (the current is the same, the heading is not): 0.7 rad/s keeps the
     # sim hull's turns; the timing noise above weighs them down.
     max_yaw_rate_rad_s: float = 0.7
-    # Innovation gate (sigmas) and the run of refusals that restarts the current.
+    # Innovation gates: sigmas, and a ceiling per equation (m/s) above anything a scale
+    # error makes in one window (15 % at 3 m/s: ~0.3 m/s on a 45° turn's first window).
+    # A run of refusals means the water changed under the filter: the current restarts and
+    # the factor goes back to its prior (the configured correction), never to the new data.
     gate_k: float = 4.0
+    max_innovation_m_s: float = 0.6
     restart_after: int = 5
     # A silence longer than this restarts the current (s); the factor is kept.
     max_gap_s: float = 3.0
@@ -102,6 +106,7 @@ class WheelScaleParams:
             "window_s",
             "max_yaw_rate_rad_s",
             "gate_k",
+            "max_innovation_m_s",
             "max_gap_s",
             "min_speed_m_s",
             "max_std",
@@ -252,13 +257,16 @@ class WheelScaleFilter:
         s_cov = hm @ self.P @ hm.T + sigma2 * np.eye(hm.shape[0])
         nu = z - hm @ self.x
         nis = float(nu @ np.linalg.solve(s_cov, nu))
-        if nis > p.gate_k**2 * hm.shape[0]:
+        # The ceiling once the current is known (right after a restart it is not).
+        known = max(self.P[1, 1], self.P[2, 2]) < 1.0
+        too_far = known and float(np.max(np.abs(nu))) > p.max_innovation_m_s
+        if nis > p.gate_k**2 * hm.shape[0] or too_far:
             self.refused_run += 1
             self._refuse("innovation")
             if self.refused_run >= p.restart_after:
-                log.info(
-                    "wheel-scale filter: %d windows in a row refused: the current restarts "
-                    "(the factor %.3f ± %.3f is kept)",
+                log.warning(
+                    "wheel-scale filter: %d windows in a row refused: the water changed; "
+                    "the factor %.3f ± %.3f is forgotten until the headings show it again",
                     self.refused_run,
                     self.scale,
                     self.scale_std,
@@ -266,6 +274,9 @@ class WheelScaleFilter:
                 self.restarts += 1
                 self.refused_run = 0
                 self._restart_current()
+                self.x[0] = 1.0
+                self.P[0, 0] = p.prior_std**2
+                self._decide()
             return False
         self.refused_run = 0
         gain = self.P @ hm.T @ np.linalg.inv(s_cov)

@@ -45,16 +45,26 @@ def samples(
     dt: float = 0.5,
     wheel_noise: float = 0.05,
     wind_noise: float = 0.3,
+    gust_rel: float = 0.0,
+    veer_deg: float = 0.0,
 ) -> list[dict[str, Any]]:
-    """Sample records: GNSS velocity and heading exact, readings as `faults` make them."""
+    """Sample records: GNSS velocity and heading exact, readings as `faults` make them.
+
+    `gust_rel` and `veer_deg`: the true wind's speed (relative) and direction wander as the
+    sim's do (Ornstein-Uhlenbeck, 8 s and 30 s); 0 is a steady wind."""
     rng = np.random.default_rng(seed)
+    gust_rng = np.random.default_rng([seed, 1])
     cn, ce = geo.current_vector(*current)
-    wn, we = geo.wind_vector(*wind)
+    gust, veer = 0.0, 0.0
     out: list[dict[str, Any]] = []
     t = 1000.0
     for leg in legs:
         psi = math.radians(leg.heading_deg)
         for _ in range(int(leg.duration_s / dt)):
+            za, zb = gust_rng.standard_normal(2)
+            gust = _ou(gust, gust_rel * wind[0], 8.0, dt, float(za))
+            veer = _ou(veer, veer_deg, 30.0, dt, float(zb))
+            wn, we = geo.wind_vector(wind[0] + gust, wind[1] + veer)
             u, v = leg.speed_m_s, leg.leeway_m_s
             bn, be = geo.body_to_ned(u, v, psi)
             vn, ve = bn + cn, be + ce
@@ -91,6 +101,12 @@ def samples(
             )
             t += dt
     return out
+
+
+def _ou(x: float, sigma: float, tau: float, dt: float, z: float) -> float:
+    """One exact step of an Ornstein-Uhlenbeck process with stationary std `sigma`."""
+    a = math.exp(-dt / tau)
+    return a * x + sigma * math.sqrt(1.0 - a * a) * z
 
 
 def write_log(path: Path, records: Sequence[dict[str, Any]]) -> Path:

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from companiond.calibrate import (
+    IDENTITY,
     CalibrationError,
     Fit,
     calibrate,
@@ -144,3 +145,43 @@ def test_empty_log_is_refused(tmp_path: Path) -> None:
     write_log(log, [])
     with pytest.raises(CalibrationError, match="no samples"):
         read_observations([log])
+
+
+def test_a_veering_gusting_wind_still_shows_the_vane_offset(tmp_path: Path) -> None:
+    # The sim's paper weather over a 320 s star: veer 8° over 30 s, gusts 15 % over 8 s.
+    # One true wind per run (least squares, until session 6) found the 8° offset with a 1σ
+    # of 2.5-4.7° and an RMS error of 4.4° over these seeds, held (1σ > 5°) on one; the true
+    # wind as a random walk under a Kalman filter: 1σ 2.2-2.4°, RMS error 2.6°. An estimate
+    # within 2σ of none is held (MIN_SIGNIFICANCE), as the factor (truth 1) mostly is.
+    faults = InstrumentFaults(wind_angle_offset_deg=8.0, wheel_long_scale=1.15)
+    errors, shown = [], 0
+    for seed in range(8):
+        fits = _fit(tmp_path, star(), faults, seed=seed, gust_rel=0.15, veer_deg=8.0)
+        est = {e.name: e for f in fits for e in f.estimates}
+        for name, truth in (("wind_angle_offset_deg", -8.0), ("wind_speed_factor", 1.0)):
+            e = est[name]
+            value, sigma = e.found if e.held and e.found else (e.value, e.sigma)
+            assert sigma is not None
+            assert abs(value - truth) < 3.0 * sigma, (seed, name, value, sigma)
+            if e.held:
+                assert e.value == IDENTITY[name]
+                assert e.why is not None
+                assert "not distinguishable from none" in e.why
+        angle = est["wind_angle_offset_deg"]
+        value, sigma = angle.found or (angle.value, angle.sigma or 0.0)
+        assert sigma < 2.5
+        errors.append(value + 8.0)
+        shown += not angle.held
+        wind = next(f for f in fits if f.instrument == "wind")
+        assert wind.walk_m_s is not None
+        assert wind.walk_m_s > 0.05  # the wind was seen to wander
+    assert (sum(e * e for e in errors) / len(errors)) ** 0.5 < 3.0
+    assert shown >= 6
+
+
+def test_a_steady_wind_picks_the_smallest_walk(tmp_path: Path) -> None:
+    fits = _fit(tmp_path, star(), InstrumentFaults(wind_angle_offset_deg=8.0))
+    wind = next(f for f in fits if f.instrument == "wind")
+    assert wind.walk_m_s is not None
+    assert wind.walk_m_s <= 0.05
+    assert _values(fits)["wind_angle_offset_deg"][0] == pytest.approx(-8.0, abs=ANGLE_TOL_DEG)

@@ -71,6 +71,11 @@ async def test_a_qgc_survey_plan_flies_its_lanes_end_to_end(broker: Broker, tmp_
             # the counts in the telemetry.
             assert state["health"]["sensor_unknown_types"] == {"sim": []}
             tel = _json(sub.on(f"{P}/telemetry")[-1])
+            # The wheel's learnt scale: the sim's wheels are right, and the turns showed it.
+            wheel = tel["effect_model"]["wheel_scale"]["sim"]
+            assert wheel["updates"] > 0
+            assert abs(wheel["estimate"] - 1.0) < 0.05
+            assert state["health"]["wheel_scale"]["sim"]["factor"] == round(wheel["factor"], 2)
             counts = tel["sensors"]["sim"]
             assert counts["parsed"] > 0
             assert counts["lines"] >= counts["parsed"] + counts["unknown_sentence"]
