@@ -167,10 +167,13 @@ class ControlConfig(_Section):
     forcemap: Path | None = None
     # Time constants of the force estimate's low-pass filters (s): the current's, and the
     # wind's (gusts change the leeway within seconds). Tuned on bench/hull.py's hard weather
-    # (1 m/s current varying across the water, 10 m/s wind with 50 % gusts): 2 s and 1 s
-    # took its max cross-track error from 2.0 to 1.7 × the reactive calm floor (5 seeds)
-    # and the paper's weather's a little, against 5 s for both.
-    force_tau_s: PositiveFloat = 2.0
+    # (1 m/s current varying ±30 % across the water, 10 m/s wind, gust factor 1.5): 2 s and
+    # 1 s took its max cross-track error from 2.0 to 1.7 × the reactive calm floor (5 seeds)
+    # against 5 s for both; 1.5 s for the current (session 6, 16 seeds) took it from 1.28
+    # to 1.23 ×, halved the path over 1 m (1.1 → 0.6 %), and left the paper's weather and
+    # the miscalibrated case as they were (1.0 s: 1.24 ×). The sim's wheels have no wave
+    # noise: a 3 s swell's orbital velocity passes 30 % through 1.5 s, 23 % through 2 s.
+    force_tau_s: PositiveFloat = 1.5
     wind_tau_s: PositiveFloat = 1.0
     # What the instruments' true wind (MWV T, VWT, MWD) is relative to: "water" (computed
     # from a paddle wheel, most instruments) or "ground" (from GNSS). Used only where no
