@@ -52,6 +52,7 @@ import numpy.typing as npt
 from companiond import geo
 from companiond.control.effect import EffectModel
 from companiond.control.forces import ForceEstimate
+from companiond.control.params import require_positive
 
 log = logging.getLogger(__name__)
 
@@ -115,10 +116,7 @@ class AdaptiveParams:
             "compare_windows",
             "stop_windows",
         )
-        for name in positive:
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"AdaptiveParams.{name} must be finite and positive, got {v}")
+        require_positive(self, positive)
         if self.memory_windows < 2:
             raise ValueError("AdaptiveParams.memory_windows must be at least 2")
         if self.reset_after < 1 or self.min_updates < 0:

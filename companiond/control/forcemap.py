@@ -67,6 +67,7 @@ import numpy.typing as npt
 from companiond import __version__, geo
 from companiond.control.effect import dump_skops, load_skops, recording_name
 from companiond.control.forces import ForceParams, true_wind, water_current
+from companiond.control.params import require_positive
 from companiond.sensors.readings import WaterSpeed, Wind
 
 log = logging.getLogger(__name__)
@@ -115,10 +116,7 @@ class MapParams:
         lo, hi = self.length_bounds_m
         if not (0 < lo < hi and math.isfinite(hi)):
             raise ValueError(f"MapParams.length_bounds_m must be 0 < lo < hi, got {lo}, {hi}")
-        for name in ("inducing_spacing", "cell_m", "reach_m"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"MapParams.{name} must be finite and positive, got {v}")
+        require_positive(self, ("inducing_spacing", "cell_m", "reach_m"))
         for name in ("hyper_subset", "max_inducing", "block_samples", "min_samples", "chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"MapParams.{name} must be at least 1")

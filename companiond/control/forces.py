@@ -58,6 +58,7 @@ from typing import Any, Literal
 
 from companiond import geo
 from companiond.config import CalibrationConfig, ControlConfig
+from companiond.control.params import require_positive
 from companiond.control.wheelscale import WheelScaleFilter, WheelScaleParams
 from companiond.sensors.calibration import corrected
 from companiond.sensors.readings import WaterSpeed, Wind
@@ -106,18 +107,18 @@ class ForceParams:
     true_wind_reference: Literal["water", "ground"] = "water"
 
     def __post_init__(self) -> None:
-        for name in (
-            "tau_s",
-            "max_age_s",
-            "gate_k",
-            "sigma_tau_s",
-            "max_wind_m_s",
-            "max_water_m_s",
-            "max_ground_speed_m_s",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"ForceParams.{name} must be finite and positive, got {value}")
+        require_positive(
+            self,
+            (
+                "tau_s",
+                "max_age_s",
+                "gate_k",
+                "sigma_tau_s",
+                "max_wind_m_s",
+                "max_water_m_s",
+                "max_ground_speed_m_s",
+            ),
+        )
         if self.wind_tau_s is not None and not (
             math.isfinite(self.wind_tau_s) and self.wind_tau_s > 0
         ):

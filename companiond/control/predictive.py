@@ -47,6 +47,7 @@ import numpy as np
 from companiond import geo
 from companiond.control.forcemap import ForceMap, ForceMapError, load_forcemap
 from companiond.control.forces import ForceEstimate
+from companiond.control.params import require_positive
 from companiond.control.reactive import Prediction, ReactiveCorrector
 
 log = logging.getLogger(__name__)
@@ -81,10 +82,9 @@ class PredictiveParams:
     allow_map_only: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("current_std_max_m_s", "wind_std_max_m_s", "history_tau", "max_gap_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"PredictiveParams.{name} must be finite and positive, got {v}")
+        require_positive(
+            self, ("current_std_max_m_s", "wind_std_max_m_s", "history_tau", "max_gap_s")
+        )
         if self.route_points < 1 or self.leg_samples < 2:
             raise ValueError("PredictiveParams: route_points >= 1 and leg_samples >= 2")
 

@@ -42,6 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from companiond.config import WheelScaleConfig
+from companiond.control.params import require_positive
 
 log = logging.getLogger(__name__)
 # The knobs a user sets have one home, config `[wheel_scale]`; the params fly its defaults.
@@ -98,22 +99,22 @@ class WheelScaleParams:
     max_scale: float = _CONFIG["max_scale"].default
 
     def __post_init__(self) -> None:
-        for name in (
-            "prior_std",
-            "scale_walk",
-            "current_walk_m_s",
-            "noise_m_s",
-            "window_s",
-            "max_yaw_rate_rad_s",
-            "gate_k",
-            "max_innovation_m_s",
-            "max_gap_s",
-            "min_speed_m_s",
-            "max_std",
-        ):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"WheelScaleParams.{name} must be finite and positive, got {v}")
+        require_positive(
+            self,
+            (
+                "prior_std",
+                "scale_walk",
+                "current_walk_m_s",
+                "noise_m_s",
+                "window_s",
+                "max_yaw_rate_rad_s",
+                "gate_k",
+                "max_innovation_m_s",
+                "max_gap_s",
+                "min_speed_m_s",
+                "max_std",
+            ),
+        )
         if not (math.isfinite(self.timing_s) and self.timing_s >= 0):
             raise ValueError(f"WheelScaleParams.timing_s must be >= 0, got {self.timing_s}")
         if not 0 < self.min_scale < 1 < self.max_scale:
