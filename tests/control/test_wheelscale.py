@@ -201,6 +201,12 @@ def test_the_params_fly_the_configs_defaults_and_refuse_nonsense() -> None:
     assert Settings().wheel_scale == cfg
     with pytest.raises(ValueError, match="max_std"):
         WheelScaleParams(max_std=0.0)
+    # The config names the key it refuses.
+    from companiond.config import ConfigError, load_settings
+
+    for key, bad in (("max_std", -0.1), ("min_scale", 1.2), ("current_walk_m_s", math.nan)):
+        with pytest.raises(ConfigError, match=f"wheel_scale.{key}"):
+            load_settings(None, wheel_scale={key: bad})
     with pytest.raises(ValueError, match="min_scale"):
         WheelScaleParams(min_scale=1.1)
 
