@@ -21,11 +21,14 @@ over ground. Each VBW/VHW reading ``(x_l, x_t)`` with the GNSS velocity ``v`` an
 that drifts over hours (fouling). On one heading ``k`` and ``c·h`` trade off exactly: the
 filter's own covariance says so, and ``k`` is learnt only from what the headings separate.
 
-Applied only when it is sure, and bounded: the factor is used once its 1σ is below
-``max_std`` (never before ``min_updates`` readings), and clipped to ``[min_scale,
-max_scale]``; an innovation beyond ``gate_k`` sigmas is refused, and a run of them (the
-current jumped, the boat was lifted out) restarts the current, never the factor. Until
-then the wheel is read as configured. `describe()` says what it learnt and whether it flies.
+Readings are averaged over ``window_s`` before each update. Applied only when it has
+learnt something, and bounded: the factor (the posterior mean) is used once its 1σ is below
+``max_std`` (never before ``min_updates`` windows), and clipped to ``[min_scale,
+max_scale]``. A window beyond ``gate_k`` sigmas or ``max_innovation_m_s`` is refused; a run
+of them (the current jumped, the boat was lifted out) restarts the current and returns the
+factor to its prior, the configured correction, never to the new data. A silence restarts
+the current only. Until it flies the wheel is read as configured. `describe()` says what
+it learnt and whether it flies.
 What it cannot see: a scale common to the wheel and the GNSS (GNSS is the reference), the
 transverse wheel's scale (it reads leeway only), and an offset beside the scale when the
 speed through the water hardly varies (both show as one factor at that speed).
@@ -90,7 +93,8 @@ class WheelScaleParams:
     min_speed_m_s: float = 1.0
     # When the factor flies: its 1σ below max_std, after min_updates windows, clipped. The
     # estimate is the posterior mean, shrunk towards the configured correction by its prior:
-    # flown as soon as one turn has halved the prior's 1σ (bench/hull.py, paper weather,
+    # flown as soon as a turn has taught it anything (the prior's 1σ is 0.1; one 45° turn
+    # of the bench's octagon brings it to about 0.06) (bench/hull.py, paper weather,
     # wheels 15 % high, 16 seeds: max error 1.35 → 1.09 × the perfect instruments'; a gate at
     # 1σ < 0.03 or 0.05 waited past the first corner, where the error is made: 1.26, 1.28).
     max_std: float = _CONFIG["max_std"].default
@@ -294,7 +298,7 @@ class WheelScaleFilter:
         use = self.updates >= p.min_updates and self.scale_std < p.max_std
         if use != self.in_use:
             log.info(
-                "wheel scale %s: %.3f ± %.3f after %d readings",
+                "wheel scale %s: %.3f ± %.3f after %d windows",
                 "learnt, in use" if use else "not sure enough, not in use",
                 self.scale,
                 self.scale_std,
