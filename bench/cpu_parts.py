@@ -33,11 +33,11 @@ import pymap3d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from companiond.boat.flight import MODEL_INFO_S
 from companiond.config import SensorConfig
 from companiond.control.adaptive import AdaptiveEffectModel
 from companiond.control.effect import DefaultEffectModel
 from companiond.control.loop import STATS_WINDOW, ControlLoop
-from companiond.flight import MODEL_INFO_S
 from companiond.geo import Origin
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.nmea import with_checksum

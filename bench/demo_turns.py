@@ -6,7 +6,7 @@ in real time, on the same seed and weather and the same plan (the demo's ponds a
 radius; (b) companiond's `Mission` + `Steering` at 10 Hz (reactive, the force estimator fed
 with simulated MWV/VBW), sending the offboard position target as the control loop does. No
 MAVSDK, no MQTT, no real time: a survey takes seconds. Both are scored as the demo's report
-scores them (`companiond.report.Flight` on the truth), and the errors are split per leg
+scores them (`companiond.analysis.report.Flight` on the truth), and the errors are split per leg
 (lanes and the turns between them) with the unswept gaps listed by place.
 
 What it showed (issue 13), on the plan before it turned at the hull's radius: the worst
@@ -55,14 +55,7 @@ from hull import nav_state  # bench/hull.py: the sim as the telemetry gives it
 from tracking import overrides  # bench/tracking.py: KEY=V parsing
 
 from companiond import geo
-from companiond.control.forces import ForceEstimator
-from companiond.control.guidance import GuidanceParams, SlipIntegrator
-from companiond.control.loop import TURN_LAG_S, TURN_RADIUS_M
-from companiond.control.mission import Mission
-from companiond.control.reactive import ReactiveCorrector
-from companiond.control.steering import Steering
-from companiond.coverage.export import boat_lat_lon
-from companiond.demo import (
+from companiond.analysis.demo import (
     DEFAULT_ORIGIN,
     FULL_POND,
     MARGIN_M,
@@ -72,7 +65,14 @@ from companiond.demo import (
     pond_water,
     sim_turn_radius_m,
 )
-from companiond.report import ACCEPTANCE_RADIUS_M, Flight
+from companiond.analysis.report import ACCEPTANCE_RADIUS_M, Flight
+from companiond.control.forces import ForceEstimator
+from companiond.control.guidance import GuidanceParams, SlipIntegrator
+from companiond.control.loop import TURN_LAG_S, TURN_RADIUS_M
+from companiond.control.mission import Mission
+from companiond.control.reactive import ReactiveCorrector
+from companiond.control.steering import Steering
+from companiond.coverage.export import boat_lat_lon
 from companiond.sim.autopilot import (
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_WAYPOINT,

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from companiond.boat.flight import Flight
 from companiond.config import Settings, load_settings
-from companiond.flight import Flight
 from companiond.geo import Origin
 from companiond.sim.process import SimProcess, sim_process
 from companiond.vehicle import VehicleError

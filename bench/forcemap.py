@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from companiond import geo
-from companiond.control.forcemap import FieldData, ForceMap, MapParams, fit_forcemap
+from companiond.maps.forcemap import FieldData, ForceMap, MapParams, fit_forcemap
 
 ORIGIN = geo.Origin(34.05, -81.21)
 HALF_M = 300.0

@@ -41,6 +41,7 @@ from typing import Any
 # The same pattern, gusts, parsing and scoring as the real-time bench.
 from tracking import FORCE_BEARING_DEG, GUST_STD, overrides, plan, score_points
 
+from companiond.analysis.evaluate import Evaluation
 from companiond.config import CalibrationConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
@@ -50,7 +51,6 @@ from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.wheelscale import WheelScaleParams
-from companiond.evaluate import Evaluation
 from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import MissionItem, Mode
 from companiond.sim.instrument_faults import InstrumentFaults
@@ -283,7 +283,7 @@ def main() -> None:
         "calibration": overrides(args.calibration),
     }
     started = time.perf_counter()
-    perfect = {**kw, "faults": None, "calibration": None}
+    perfect: dict[str, Any] = {**kw, "faults": None, "calibration": None}
     floor, _ = fly("floor", "calm", **perfect)
     calm, _ = fly("calm", "calm", **perfect)
     f_max, r_max = floor.overall.max_abs_xte_m, calm.overall.max_abs_xte_m

@@ -9,7 +9,7 @@ thread spends outside callbacks (epoll, timers, scheduling) is charged to "event
 SIGUSR1 the cumulative figures go to OUT.json, so a caller can take the difference between
 two moments (`bench/daemon.py --parts` does). Costs about 1 µs per callback.
 
-`LOOP_PARTS_FUNCS="companiond.daemon:FlightAdapter.telemetry,..."` also times those
+`LOOP_PARTS_FUNCS="companiond.boat.daemon:FlightAdapter.telemetry,..."` also times those
 functions (inclusive CPU, on whatever thread calls them), as parts named `fn ...`.
 """
 

@@ -76,7 +76,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # for tests.support.sim, the sim launcher the tests use
 
-from companiond.evaluate import Evaluation, Track, read_truth, sequential_track  # noqa: E402
+from companiond.analysis.evaluate import Evaluation, Track, read_truth, sequential_track  # noqa: E402
 from companiond.geo import Origin  # noqa: E402
 
 SELF = str(Path(__file__).resolve())
@@ -210,8 +210,8 @@ async def _fly_mission(
 async def _fly_offboard(
     url: str, pty: str, wps: list[tuple[float, float]], out: Path, job: dict[str, Any]
 ) -> tuple[float, float, str, dict[str, Any] | None]:
+    from companiond.boat.flight import Flight, guidance_params
     from companiond.config import load_settings
-    from companiond.flight import Flight, guidance_params
 
     control: dict[str, Any] = {"mode": job["control"]}
     extra: dict[str, Any] = {}
@@ -509,7 +509,12 @@ async def _phase2_calibrate(
     pts: list[tuple[float, float]],
 ) -> None:
     """`companiond calibrate` on (k)'s star, then fly (n) with what it found."""
-    from companiond.calibrate import CalibrationError, calibrate, read_observations, toml_snippet
+    from companiond.maps.calibrate import (
+        CalibrationError,
+        calibrate,
+        read_observations,
+        toml_snippet,
+    )
 
     print("phase 2: calibrate on (k)'s star, then (n)", flush=True)
     try:
@@ -578,7 +583,7 @@ def report_miscal(runs: dict[str, Run]) -> bool:
 
 def modes_flown(logs: Path) -> dict[str, int]:
     """Ticks flown in each control mode during the mission, from a run's recorder log."""
-    from companiond.recorder import read_samples
+    from companiond.samplelog import read_samples
 
     counts: dict[str, int] = {}
     if logs.is_dir():
@@ -599,7 +604,7 @@ async def _phase2_map(
     pts: list[tuple[float, float]],
 ) -> None:
     """Train a force map on `survey`'s log, then fly `key` in predictive mode with it."""
-    from companiond.control.forcemap import train_from_logs as train_map
+    from companiond.maps.forcemap import train_from_logs as train_map
 
     print(f"phase 2: train a force map on ({survey})'s log, then ({key})", flush=True)
     path = base / f"{survey}.forcemap.skops"

@@ -60,7 +60,7 @@ def _add_config(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from companiond.evaluate import run_command
+    from companiond.analysis.evaluate import run_command
 
     return run_command(
         args.logs,
@@ -91,7 +91,7 @@ def _cmd_train_effect(args: argparse.Namespace) -> int:
     import json
 
     from companiond.control.effect import EffectModelError, train_from_logs
-    from companiond.recorder import RecorderError
+    from companiond.samplelog import RecorderError
 
     def progress(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
@@ -155,7 +155,7 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from companiond.calibrate import run
+    from companiond.maps.calibrate import run
 
     return run(
         args.logs,
@@ -375,8 +375,8 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from companiond.boat.daemon import run
     from companiond.config import ConfigError, load_settings
-    from companiond.daemon import run
 
     try:
         settings = load_settings(args.config)
@@ -400,7 +400,7 @@ def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import asyncio
 
-    from companiond.demo import DemoOptions, default_out_dir, run_demo
+    from companiond.analysis.demo import DemoOptions, default_out_dir, run_demo
 
     try:
         opts = DemoOptions(
@@ -487,7 +487,7 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from companiond.flight import run_fly_command
+    from companiond.boat.flight import run_fly_command
 
     return run_fly_command(
         args.config,
@@ -560,8 +560,8 @@ def _progress(msg: str) -> None:
 def _cmd_train_forcemap(args: argparse.Namespace) -> int:
     import json
 
-    from companiond.control.forcemap import ForceMapError, MapParams, train_from_logs
-    from companiond.recorder import RecorderError
+    from companiond.maps.forcemap import ForceMapError, MapParams, train_from_logs
+    from companiond.samplelog import RecorderError
 
     try:
         params = MapParams(
@@ -603,9 +603,9 @@ def _add_train_forcemap(tsub: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _cmd_plot_forcemap(args: argparse.Namespace) -> int:
-    from companiond.control.forcemap import ForceMapError, load_forcemap, plot_forcemap
+    from companiond.boat.flight import read_waypoints
     from companiond.control.mission import MissionError
-    from companiond.flight import read_waypoints
+    from companiond.maps.forcemap import ForceMapError, load_forcemap, plot_forcemap
 
     try:
         fmap = load_forcemap(args.file)
@@ -632,7 +632,7 @@ def _add_plot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _cmd_query_forcemap(args: argparse.Namespace) -> int:
     import json
 
-    from companiond.control.forcemap import ForceMapError, load_forcemap, query_points
+    from companiond.maps.forcemap import ForceMapError, load_forcemap, query_points
 
     try:
         rows = query_points(load_forcemap(args.file), args.points)

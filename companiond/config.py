@@ -315,7 +315,7 @@ class MissionConfig(_Section):
             if not (-90 <= lat <= 90 and -180 <= lon <= 180):
                 raise ValueError(f"geofence vertex [{lat}, {lon}] is out of range")
         if v:
-            from companiond.control.fence import Fence, FenceError
+            from companiond.fence import Fence, FenceError
 
             try:
                 Fence(v)

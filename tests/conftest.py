@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from companiond.evaluate import audit_setpoints
+from companiond.analysis.evaluate import audit_setpoints
 
 _totals = {"logs": 0, "setpoints": 0, "unsafe": 0}
 

@@ -138,8 +138,8 @@ def test_config_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 def test_the_default_models_leeway_is_the_configs(tmp_path: Path) -> None:
+    from companiond.boat.flight import _load_model
     from companiond.control.effect import DefaultEffectModel
-    from companiond.flight import _load_model
 
     s = load_settings(
         write(

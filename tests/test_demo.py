@@ -19,10 +19,7 @@ import pytest
 from shapely.geometry import LineString, Point
 
 from companiond import geo
-from companiond.control.guidance import GuidanceParams
-from companiond.coverage.export import boat_lat_lon
-from companiond.coverage.plan import plan_lake
-from companiond.demo import (
+from companiond.analysis.demo import (
     DEFAULT_ORIGIN,
     FULL_POND,
     MARGIN_M,
@@ -33,8 +30,11 @@ from companiond.demo import (
     through_cancels,
     unless_daemon_ends,
 )
-from companiond.evaluate import Track
-from companiond.report import off_plan, survey_track
+from companiond.analysis.evaluate import Track
+from companiond.analysis.report import off_plan, survey_track
+from companiond.control.guidance import GuidanceParams
+from companiond.coverage.export import boat_lat_lon
+from companiond.coverage.plan import plan_lake
 
 DEMO_TIMEOUT_S = 300.0
 
@@ -165,7 +165,7 @@ def test_survey_track_leaves_out_the_approach_and_off_plan_counts_every_excursio
 
 def test_a_bad_broker_port_is_refused_with_a_message() -> None:
     r = subprocess.run(
-        [sys.executable, "-m", "companiond.broker", "70000"],
+        [sys.executable, "-m", "companiond.mqtt.broker", "70000"],
         capture_output=True,
         text=True,
         timeout=30,
@@ -258,7 +258,7 @@ def test_quick_demo_without_mosquitto_reports_both_boats(tmp_path: Path) -> None
     assert text.strip().splitlines()[-1] == str(index.resolve())
     # The daemon's line per leg goes to the log file the report links, not the terminal.
     assert " INFO " not in text
-    assert "companiond.flight: flight ready" in (out / "demo.log").read_text()
+    assert "companiond.boat.flight: flight ready" in (out / "demo.log").read_text()
     page = index.read_text()
     # Nothing to fetch: every image inline, no address off this folder.
     assert len(re.findall(r'src="data:image/png;base64,', page)) == 3

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from companiond.fairqueue import FairQueue
+from companiond.mqtt.fairqueue import FairQueue
 
 
 def test_keys_take_turns_and_each_keeps_its_order() -> None:

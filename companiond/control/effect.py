@@ -654,7 +654,7 @@ def train_from_logs(
     progress: Callable[[str], None] | None = None,
 ) -> tuple[LinearEffectModel, FitReport, TrainingSet]:
     """Read recorder logs, fit the effect model, save it to `output`; report progress."""
-    from companiond.recorder import log_files, read_samples
+    from companiond.samplelog import log_files, read_samples
 
     say = progress or (lambda _msg: None)
     files = log_files(paths)

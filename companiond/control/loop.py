@@ -52,14 +52,14 @@ import numpy as np
 from companiond import geo
 from companiond.config import CONTROL_MODES, ControlMode, FailsafeConfig
 from companiond.control.failsafe import Action, Decision, FailsafePolicy, Inputs
-from companiond.control.fence import Fence
 from companiond.control.guidance import GuidanceParams, SlipIntegrator
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.predictive import PredictiveCorrector
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.stationkeep import KeepParams, StationKeeper
 from companiond.control.steering import SetpointInfo, Steering, finite_setpoint
-from companiond.evaluate import Track
+from companiond.control.xte import Track
+from companiond.fence import Fence
 from companiond.sensors.readings import Depth, WaterSpeed, Wind
 from companiond.state import VehicleState
 
@@ -138,7 +138,7 @@ class ReadingSource(Protocol):
 
 
 class SampleSink(Protocol):
-    """Where samples go (`companiond.recorder.Recorder`)."""
+    """Where samples go (`companiond.boat.recorder.Recorder`)."""
 
     def write(self, record: dict[str, Any]) -> None:
         """Queue one record; never blocks."""

@@ -119,7 +119,7 @@ def _as_waypoint(w: Any, i: int) -> Waypoint:
 
 
 def _check_fence(fence: Sequence[tuple[float, float]], waypoints: Sequence[Waypoint]) -> None:
-    from companiond.control.fence import Fence, FenceError
+    from companiond.fence import Fence, FenceError
 
     try:
         poly = Fence(fence)

@@ -3,7 +3,7 @@
 Reactive mode corrects for the force the boat felt over the last few seconds (the live
 estimate is an exponential average with time constant τ, 5 s by default). Where the
 current changes along the leg, that lags. `PredictiveCorrector` asks the force map
-(`companiond.control.forcemap`) for the force at the upcoming positions along the leg,
+(`companiond.maps.forcemap`) for the force at the upcoming positions along the leg,
 from the boat's projection to the carrot (``Route``), and averages them: the crab the boat
 sets now acts over the distance to the carrot, so that is the force it must cancel.
 
@@ -45,10 +45,10 @@ from pathlib import Path
 import numpy as np
 
 from companiond import geo
-from companiond.control.forcemap import ForceMap, ForceMapError, load_forcemap
 from companiond.control.forces import ForceEstimate
 from companiond.control.params import require_positive
 from companiond.control.reactive import Prediction, ReactiveCorrector
+from companiond.maps.forcemap import ForceMap, ForceMapError, load_forcemap
 
 log = logging.getLogger(__name__)
 

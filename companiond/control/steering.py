@@ -29,7 +29,7 @@ from companiond.control.guidance import (
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
-from companiond.evaluate import corner_bisector, past_corner
+from companiond.control.xte import corner_bisector, past_corner
 
 log = logging.getLogger(__name__)
 

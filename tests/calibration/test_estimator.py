@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from companiond.boat.flight import Flight
 from companiond.config import CalibrationConfig, ConfigError, load_settings
 from companiond.control.forces import ForceEstimator, ForceParams
-from companiond.flight import Flight
 from companiond.sensors.calibration import correct_water, correct_wind, corrected
 from companiond.sensors.readings import WaterSpeed, Wind
 

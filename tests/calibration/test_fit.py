@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from companiond.calibrate import (
+from companiond.maps.calibrate import (
     IDENTITY,
     CalibrationError,
     Fit,

@@ -12,8 +12,8 @@ from typing import Any
 
 import pytest
 
-from companiond.calibrate import Fit, calibrate, read_observations
 from companiond.coverage.calibration import calibration_route
+from companiond.maps.calibrate import Fit, calibrate, read_observations
 from companiond.sensors.nmea import LineFramer, parse_sentence
 from companiond.sensors.readings import WaterSpeed, Wind
 from companiond.sim.autopilot import Mode

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import skops.io as sio
 
+from companiond.boat.recorder import Recorder
 from companiond.cli import main
 from companiond.control.effect import (
     FEATURES,
@@ -29,7 +30,6 @@ from companiond.control.effect import (
     training_set_from_samples,
 )
 from companiond.control.forces import ForceEstimate
-from companiond.recorder import Recorder
 
 # drift = C @ [wind_n, wind_e, current_n, current_e, speed_cmd] + b
 C_TRUE = np.array(
@@ -305,8 +305,8 @@ def test_a_fit_that_lost_to_the_default_model_is_refused(tmp_path: Path) -> None
     del model.metadata["default_rmse_m_s"]
     load_effect_model(model.save(tmp_path / "older.skops"))
     # The daemon configured with the refused file flies the default model and says why.
+    from companiond.boat.flight import Flight
     from companiond.config import load_settings
-    from companiond.flight import Flight
 
     settings = load_settings(
         None,

@@ -16,8 +16,9 @@ import pytest
 import skops.io as sio
 
 from companiond import geo
+from companiond.boat.recorder import Recorder
 from companiond.cli import main
-from companiond.control.forcemap import (
+from companiond.maps.forcemap import (
     FORMAT,
     FieldData,
     ForceMap,
@@ -30,7 +31,6 @@ from companiond.control.forcemap import (
     query_points,
     train_from_logs,
 )
-from companiond.recorder import Recorder
 from tests.support.forcemap import (
     MAP_ORIGIN,
     current_field,

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from companiond import geo
+from companiond.analysis.evaluate import past_corner
 from companiond.control.effect import DefaultEffectModel
 from companiond.control.forces import ForceEstimator
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot, turning_early
-from companiond.evaluate import past_corner
 from companiond.sensors.readings import WaterSpeed, Wind
 from companiond.sim.autopilot import Mode
 from companiond.sim.environment import Bathymetry, CurrentField

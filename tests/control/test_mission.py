@@ -370,9 +370,9 @@ def test_a_turn_tighter_than_the_boat_is_refused_when_asked() -> None:
 
 
 def test_a_survey_planned_at_the_radius_passes_the_turn_check() -> None:
+    from companiond.analysis.demo import DEFAULT_ORIGIN, MARGIN_M, QUICK_POND, pond_water
     from companiond.coverage.export import boat_lat_lon
     from companiond.coverage.plan import plan_lake
-    from companiond.demo import DEFAULT_ORIGIN, MARGIN_M, QUICK_POND, pond_water
 
     plan = plan_lake(
         pond_water(QUICK_POND),

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from companiond import geo
-from companiond.control.forcemap import ForceMap, MapParams, fit_forcemap
 from companiond.control.forces import ForceEstimator
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
@@ -26,6 +25,7 @@ from companiond.control.predictive import (
     Route,
 )
 from companiond.control.reactive import ReactiveCorrector
+from companiond.maps.forcemap import ForceMap, MapParams, fit_forcemap
 from companiond.sensors.readings import WaterSpeed
 from companiond.state import VehicleState
 from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle
@@ -316,8 +316,8 @@ async def test_the_loop_without_a_map_flies_reactive_and_says_why() -> None:
 def test_a_daemon_with_a_bad_map_still_builds_and_flies_reactive(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
+    from companiond.boat.flight import Flight
     from companiond.config import load_settings
-    from companiond.flight import Flight
 
     (tmp_path / "bad.skops").write_bytes(b"junk")
     settings = load_settings(
@@ -334,8 +334,8 @@ def test_a_daemon_with_a_bad_map_still_builds_and_flies_reactive(
 
 
 def test_a_daemon_loads_a_good_map(fmap: ForceMap, tmp_path: Path) -> None:
+    from companiond.boat.flight import Flight
     from companiond.config import load_settings
-    from companiond.flight import Flight
 
     path = fmap.save(tmp_path / "map.skops")
     settings = load_settings(

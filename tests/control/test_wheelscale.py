@@ -243,9 +243,9 @@ def test_the_force_estimate_flies_the_learnt_scale() -> None:
 
 
 def test_the_daemon_shows_what_it_learnt(tmp_path: Path) -> None:
+    from companiond.boat.daemon import _state_wheel_scale
+    from companiond.boat.flight import Flight
     from companiond.config import load_settings
-    from companiond.daemon import _state_wheel_scale
-    from companiond.flight import Flight
 
     settings = load_settings(
         None,

@@ -16,13 +16,18 @@ from pathlib import Path
 import pytest
 from shapely.geometry import box
 
+from companiond.analysis.evaluate import (
+    missions_from_records,
+    read_truth,
+    swept_coverage,
+    truth_track,
+)
+from companiond.boat.flight import Flight
 from companiond.config import Settings, load_settings
 from companiond.control.mission import MissionState
 from companiond.coverage.export import boat_lat_lon
 from companiond.coverage.plan import plan_lake
-from companiond.evaluate import missions_from_records, read_truth, swept_coverage, truth_track
-from companiond.flight import Flight
-from companiond.recorder import read_records
+from companiond.samplelog import read_records
 from tests.coverage.shapes import ORIGIN, to_lon_lat
 from tests.support.sim import SimProcess, sim_process
 

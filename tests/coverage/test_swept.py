@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from shapely.geometry import box
 
+from companiond.analysis.evaluate import EvaluateError, Track, swept_coverage
+from companiond.boat.recorder import Recorder
 from companiond.cli import main
-from companiond.evaluate import EvaluateError, Track, swept_coverage
-from companiond.recorder import Recorder
 from tests.coverage.shapes import ORIGIN, to_lon_lat, write_geojson
 
 WATER = box(0, 0, 100, 40)  # local (east, north) metres around ORIGIN

@@ -8,13 +8,7 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString, Point, box
 
-from companiond.coverage.geometry import safe_water
-from companiond.coverage.lake import plan_region
-from companiond.coverage.plan import plan_lake, tightest_turn_m
-from companiond.coverage.route import raster_coverage
-from companiond.coverage.transit import RADIUS_SLACK, Transits
-from companiond.coverage.turns import arc, corner_radii, dubins_paths, turn_towards
-from companiond.demo import (
+from companiond.analysis.demo import (
     DEFAULT_ORIGIN,
     FULL_POND,
     MARGIN_M,
@@ -22,6 +16,12 @@ from companiond.demo import (
     pond_water,
     sim_turn_radius_m,
 )
+from companiond.coverage.geometry import safe_water
+from companiond.coverage.lake import plan_region
+from companiond.coverage.plan import plan_lake, tightest_turn_m
+from companiond.coverage.route import raster_coverage
+from companiond.coverage.transit import RADIUS_SLACK, Transits
+from companiond.coverage.turns import arc, corner_radii, dubins_paths, turn_towards
 
 
 def test_corner_radii_is_the_arc_that_fits_in_half_of_each_leg() -> None:

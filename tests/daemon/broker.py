@@ -1,7 +1,7 @@
 """A real broker on a free 127.0.0.1 port, started and stopped per test.
 
 mosquitto when installed; else (or with COMPANIOND_TEST_BROKER=embedded) the embedded amqtt
-broker of `companiond.broker`, which speaks MQTT 3.1.1 only and has no password file, ACL
+broker of `companiond.mqtt.broker`, which speaks MQTT 3.1.1 only and has no password file, ACL
 or TLS: a test needing those is skipped on it, with that reason (CI has mosquitto).
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 import aiomqtt
 import pytest
 
-from companiond.broker import embedded_argv
+from companiond.mqtt.broker import embedded_argv
 from tests.support.net import free_tcp_port
 
 MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"

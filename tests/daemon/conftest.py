@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from companiond.config import MqttConfig
-from companiond.mqtt import MqttLink
+from companiond.mqtt.client import MqttLink
 from tests.daemon.broker import ACL, MQTT_PROTOCOL, Broker, running_broker
 from tests.daemon.fakes import FakeFlight
 

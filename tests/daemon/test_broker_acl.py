@@ -13,7 +13,7 @@ import aiomqtt
 import pytest
 
 from companiond.config import MqttConfig
-from companiond.mqtt import default_client_id
+from companiond.mqtt.client import default_client_id
 from tests.daemon.broker import ACL, Broker, collector, running_broker
 from tests.daemon.conftest import USERS, serve
 
@@ -40,7 +40,7 @@ async def test_a_denied_result_publish_is_an_error_and_a_health_flag(
     acl.write_text(
         "\n".join(line for line in ACL.read_text().splitlines() if "cmd/result" not in line)
     )
-    caplog.set_level(logging.ERROR, "companiond.mqtt")
+    caplog.set_level(logging.ERROR, "companiond.mqtt.client")
     async with (
         running_broker(tmp_path, users=USERS, acl=acl) as broker,
         serve(broker.port, **DAEMON) as served,

@@ -20,9 +20,9 @@ import aiomqtt
 import pytest
 
 from companiond import geo
+from companiond.boat.daemon import Daemon
+from companiond.boat.notify import Notifier
 from companiond.config import load_settings
-from companiond.daemon import Daemon
-from companiond.notify import Notifier
 from tests.daemon.broker import MQTT_PROTOCOL, REPO, Broker, Collector, collector
 from tests.support.sim import SimProcess, sim_process
 

@@ -14,7 +14,7 @@ import aiomqtt
 import pytest
 
 from companiond.config import MqttConfig
-from companiond.mqtt import SENDER_BUCKETS, Topics, _Admission, _Inbox, _TokenBucket
+from companiond.mqtt.client import SENDER_BUCKETS, Topics, _Admission, _Inbox, _TokenBucket
 from tests.daemon.broker import EMBEDDED, REPO, Broker, collector
 from tests.daemon.conftest import serve
 
@@ -133,7 +133,7 @@ def test_inbox_takes_turns_between_senders_behind_the_safety_lane() -> None:
 
 
 def test_a_full_inbox_lets_the_largest_senders_oldest_go_and_keeps_the_others() -> None:
-    from companiond.mqtt import MESSAGE_OVERHEAD
+    from companiond.mqtt.client import MESSAGE_OVERHEAD
 
     inbox = _Inbox()
     inbox.max_bytes = 10 * (MESSAGE_OVERHEAD + 100)  # room for ten 100-byte messages
@@ -191,7 +191,7 @@ async def test_a_message_the_full_inbox_lets_go_is_answered_busy() -> None:
 
 
 def _link(**cfg: Any) -> Any:
-    from companiond.mqtt import MqttLink
+    from companiond.mqtt.client import MqttLink
     from tests.daemon.fakes import FakeFlight
 
     flight = FakeFlight()
@@ -203,7 +203,7 @@ def _ids(replies: Any) -> list[str | None]:
 
 
 async def test_commands_wait_to_run_in_turns_and_one_sender_holds_a_share() -> None:
-    from companiond.mqtt import COMMAND_QUEUE_SIZE, SENDER_RUN_SHARE
+    from companiond.mqtt.client import COMMAND_QUEUE_SIZE, SENDER_RUN_SHARE
 
     link = _link(command_rate_hz=1000.0, command_burst=1000, command_total_rate_hz=2000.0,
                  command_total_burst=2000)  # fmt: skip
@@ -232,7 +232,7 @@ async def test_commands_wait_to_run_in_turns_and_one_sender_holds_a_share() -> N
 
 def test_results_go_out_in_turns_and_a_full_outbox_drops_the_largest_senders() -> None:
     from companiond.messages import Result
-    from companiond.mqtt import OUTBOX_SIZE
+    from companiond.mqtt.client import OUTBOX_SIZE
 
     link = _link()
     for i in range(OUTBOX_SIZE - 1):
@@ -368,7 +368,7 @@ async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> 
     # SIGTERM while a result waits for its PUBACK: the stop's flush must not send it twice
     # on the same connection (paho still has it), but must on a new one.
     from companiond.messages import Result
-    from companiond.mqtt import MqttLink, _Reply
+    from companiond.mqtt.client import MqttLink, _Reply
     from tests.daemon.fakes import FakeFlight
 
     flight = FakeFlight()
@@ -390,7 +390,7 @@ async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> 
 
 
 async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender() -> None:
-    from companiond.mqtt import INBOX_SHED, MqttLink
+    from companiond.mqtt.client import INBOX_SHED, MqttLink
     from tests.daemon.fakes import FakeFlight
 
     flight = FakeFlight()

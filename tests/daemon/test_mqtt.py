@@ -13,7 +13,7 @@ import pytest
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
-from companiond.mqtt import homeassistant_configs
+from companiond.mqtt.client import homeassistant_configs
 from tests.daemon.broker import REPO, Broker, collector, embedded_differs, needs_mosquitto
 from tests.daemon.conftest import USERS, serve
 
@@ -61,7 +61,7 @@ async def test_status_online_then_offline_on_stop_and_telemetry_at_rate(broker: 
 CHILD = """
 import asyncio, sys
 from companiond.config import MqttConfig
-from companiond.mqtt import MqttLink
+from companiond.mqtt.client import MqttLink
 from tests.daemon.fakes import FakeFlight
 
 async def main() -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from companiond.notify import Notifier
+from companiond.boat.notify import Notifier
 
 
 @pytest.fixture

@@ -23,8 +23,8 @@ from typing import Any
 import aiomqtt
 
 from companiond import geo
-from companiond.evaluate import audit_setpoints
-from companiond.recorder import log_files, read_samples
+from companiond.analysis.evaluate import audit_setpoints
+from companiond.samplelog import log_files, read_samples
 from tests.daemon.broker import MQTT_PROTOCOL, REPO, Broker, Collector, collector, running_broker
 from tests.faults.relay import PtyRelay
 from tests.support.sim import SimProcess, sim_process

@@ -16,10 +16,10 @@ from typing import Any
 
 import pytest
 
+from companiond.analysis.evaluate import evaluate_log, evaluate_truth
+from companiond.boat.flight import Flight, fly
 from companiond.config import Settings, load_settings
 from companiond.control.mission import MissionError, MissionState
-from companiond.evaluate import evaluate_log, evaluate_truth
-from companiond.flight import Flight, fly
 from companiond.geo import Origin
 from tests.support.sim import SimProcess, sim_process
 

@@ -8,18 +8,18 @@ from pathlib import Path
 
 import pytest
 
-from companiond.cli import main
-from companiond.evaluate import (
+from companiond.analysis.evaluate import (
     EvaluateError,
     Track,
-    _frac_over,
     evaluate_log,
     evaluate_truth,
     past_corner,
     sequential_track,
 )
+from companiond.boat.recorder import Recorder
+from companiond.cli import main
+from companiond.control.xte import _frac_over
 from companiond.geo import Origin
-from companiond.recorder import Recorder
 
 A, B, C = (0.0, 0.0), (100.0, 0.0), (100.0, 100.0)
 ORIGIN = Origin(34.05, -81.21)
@@ -217,7 +217,7 @@ def test_past_corner_is_the_bisector_and_ignores_hairpins() -> None:
 def test_a_leg_with_no_samples_after_the_skip_is_null_in_json() -> None:
     import json
 
-    from companiond.evaluate import Track
+    from companiond.analysis.evaluate import Track
 
     tr = Track(mission="m")
     a, b, c = (0.0, 0.0), (100.0, 0.0), (100.0, 5.0)  # leg 1 is shorter than the skip
@@ -236,7 +236,7 @@ def test_a_leg_with_no_samples_after_the_skip_is_null_in_json() -> None:
 def test_the_setpoint_audit_finds_stale_non_finite_and_fenced_out_setpoints(
     tmp_path: Path,
 ) -> None:
-    from companiond.evaluate import audit_setpoints
+    from companiond.analysis.evaluate import audit_setpoints
 
     fence = [[34.0, -81.3], [34.0, -81.1], [34.1, -81.1], [34.1, -81.3]]
     good = {"lat": 34.05, "lon": -81.2, "n": 0, "e": 0, "speed_m_s": 3.0}

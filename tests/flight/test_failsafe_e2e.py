@@ -17,9 +17,9 @@ from typing import Any
 
 import pytest
 
+from companiond.boat.flight import Flight
 from companiond.config import Settings, load_settings
 from companiond.control.mission import MissionError
-from companiond.flight import Flight
 from companiond.vehicle import VehicleError
 from tests.flight.test_e2e import SIM_ORIGIN, _truth_mode_after, _until, _wps
 from tests.support.sim import SimProcess, sim_process

@@ -12,9 +12,9 @@ import math
 from typing import Literal
 
 from companiond.config import FailsafeConfig
-from companiond.control.fence import Fence
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionState
+from companiond.fence import Fence
 from companiond.sensors.readings import Depth, WaterSpeed, Wind
 from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle, running, ticks
 

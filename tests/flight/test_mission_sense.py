@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from companiond.boat.flight import Flight
 from companiond.config import Settings
 from companiond.control.mission import MissionError
-from companiond.flight import Flight
 from companiond.geo import Origin
 from companiond.state import VehicleState
 

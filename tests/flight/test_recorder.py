@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from companiond.recorder import Recorder, RecorderError, read_records, read_samples
+from companiond.boat.recorder import Recorder
+from companiond.samplelog import RecorderError, read_records, read_samples
 
 
 def _files(directory: Path, pattern: str = "*.jsonl") -> list[Path]:
@@ -85,7 +86,7 @@ def test_missing_file_and_newer_version_are_clear_errors(tmp_path: Path) -> None
 _CHILD = """
 import asyncio, sys, time
 from pathlib import Path
-from companiond.recorder import Recorder
+from companiond.boat.recorder import Recorder
 
 async def main() -> None:
     async with Recorder(Path(sys.argv[1]), name="crash", flush_interval_s=1.0) as rec:

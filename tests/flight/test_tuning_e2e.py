@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from companiond.boat.flight import Flight
 from companiond.config import load_settings
-from companiond.flight import Flight
 from tests.support.sim import sim_process
 
 

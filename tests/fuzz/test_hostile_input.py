@@ -36,7 +36,7 @@ from companiond.messages import (
     peek_id,
     resolve_mission,
 )
-from companiond.mqtt import MqttLink
+from companiond.mqtt.client import MqttLink
 from companiond.plans import PlanError, read_plan
 from tests.daemon.fakes import FakeFlight
 

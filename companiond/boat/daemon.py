@@ -29,6 +29,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from companiond import __version__
+from companiond.boat.notify import Notifier
 from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.messages import (
     Command,
@@ -52,11 +53,10 @@ from companiond.messages import (
     WindOut,
     resolve_mission,
 )
-from companiond.notify import Notifier
 
 if TYPE_CHECKING:
-    from companiond.flight import Flight, FlightSnapshot
-    from companiond.mqtt import MqttLink
+    from companiond.boat.flight import Flight, FlightSnapshot
+    from companiond.mqtt.client import MqttLink
 
 log = logging.getLogger(__name__)
 
@@ -350,7 +350,7 @@ class Daemon:
             async with asyncio.TaskGroup() as tg:
                 mqtt_task = None
                 if self.settings.mqtt.enabled:
-                    from companiond.mqtt import MqttLink
+                    from companiond.mqtt.client import MqttLink
 
                     self.link = MqttLink(self.settings.mqtt, self.adapter, self.adapter)
                     mqtt_task = tg.create_task(self.link.run(), name="mqtt")
@@ -446,7 +446,7 @@ class Daemon:
             self._stop.set()
 
     async def _fly(self) -> None:
-        from companiond.flight import Flight
+        from companiond.boat.flight import Flight
         from companiond.vehicle import VehicleError
 
         delay = RETRY_MIN_S

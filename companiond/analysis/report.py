@@ -20,14 +20,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from companiond import geo
-from companiond.evaluate import Track, read_truth, sequential_track, swept_coverage
-from companiond.recorder import read_records
+from companiond.analysis.evaluate import Track, read_truth, sequential_track, swept_coverage
+from companiond.samplelog import read_records
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from companiond.analysis.demo import DemoOptions
     from companiond.coverage.plan import CoveragePlan
-    from companiond.demo import DemoOptions
 
 ACCEPTANCE_RADIUS_M = 3.0  # the PX4 mission's, and the one the legs are scored with
 THRESHOLD_M = 1.0

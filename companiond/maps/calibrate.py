@@ -56,7 +56,7 @@ import numpy.typing as npt
 
 from companiond import geo
 from companiond.config import CalibrationConfig
-from companiond.recorder import RecorderError, read_located
+from companiond.samplelog import RecorderError, read_located
 
 Array = npt.NDArray[np.float64]
 
@@ -743,7 +743,7 @@ def report_lines(fits: Iterable[Fit], obs: Observations) -> list[str]:
     lines += [
         "# Not observable here: a common scale of the instruments and the GNSS (GNSS is",
         "# taken as right); the anemometer angle offset includes any compass error; a held",
-        "# value is one these logs cannot separate (see companiond/calibrate.py).",
+        "# value is one these logs cannot separate (see companiond/maps/calibrate.py).",
     ]
     return lines
 

@@ -33,11 +33,12 @@ from types import TracebackType
 from typing import Any, Self
 
 from companiond import geo
+from companiond.boat.missionstate import MissionStore
+from companiond.boat.recorder import Recorder, RecorderStats
 from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel, EffectModelError
 from companiond.control.failsafe import PILOT_MODES, Decision
-from companiond.control.fence import Fence, build_fence
 from companiond.control.forces import ForceEstimate, ForceEstimator, ForceParams
 from companiond.control.guidance import GuidanceParams
 from companiond.control.loop import ControlLoop, KeepInfo, LoopStats
@@ -47,9 +48,8 @@ from companiond.control.reactive import ReactiveCorrector
 from companiond.control.steering import SetpointInfo
 from companiond.control.tuning import PX4_PARAMS, Tuning, resolve_tuning
 from companiond.control.wheelscale import WheelScaleParams
-from companiond.evaluate import Evaluation
-from companiond.missionstate import MissionStore
-from companiond.recorder import Recorder, RecorderStats
+from companiond.control.xte import Evaluation
+from companiond.fence import Fence, build_fence
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.source import PortCounters
 from companiond.state import VehicleState

@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 
 from companiond import geo
-from companiond.report import survey_legs, survey_track
+from companiond.analysis.report import survey_legs, survey_track
 
 if TYPE_CHECKING:
-    from companiond.demo import Boat
+    from companiond.analysis.demo import Boat
 
 TTY_PERIOD_S = 1.0
 LINE_PERIOD_S = 5.0

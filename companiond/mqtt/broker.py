@@ -2,7 +2,7 @@
 
 amqtt (pure Python, asyncio) speaks MQTT 3.1.1 only: clients of the embedded broker must use
 protocol "3.1.1" (no response topics, no ACLs). It runs in its own process
-(`python -m companiond.broker PORT`) so that it is stopped, killed and restarted exactly
+(`python -m companiond.mqtt.broker PORT`) so that it is stopped, killed and restarted exactly
 like mosquitto, and so that a busy broker does not slow the daemon's event loop.
 """
 
@@ -56,7 +56,7 @@ def find_mosquitto() -> str | None:
 
 def embedded_argv(port: int) -> list[str]:
     """The command line of the embedded broker on `port`."""
-    return [sys.executable, "-m", "companiond.broker", str(port)]
+    return [sys.executable, "-m", "companiond.mqtt.broker", str(port)]
 
 
 def mosquitto_config(port: int, workdir: Path) -> Path:
@@ -146,8 +146,8 @@ async def serve_embedded(port: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m companiond.broker PORT`."""
-    parser = argparse.ArgumentParser(prog="python -m companiond.broker", description=__doc__)
+    """`python -m companiond.mqtt.broker PORT`."""
+    parser = argparse.ArgumentParser(prog="python -m companiond.mqtt.broker", description=__doc__)
     parser.add_argument("port", type=int, help="TCP port on 127.0.0.1")
     args = parser.parse_args(argv)
     if not 0 < args.port < 65536:

@@ -7,7 +7,7 @@ mission (MISSION mode, the autopilot alone); boat B is flown by the daemon, to w
 survey is sent with `mission.start` over MQTT, as an operator would; with `--forcemap` a
 third boat is flown by a second daemon in predictive mode on that map. While they fly one
 display is redrawn in place; at the end both tracks are scored on the sims' ground truth
-and `companiond.report` writes `index.html`. Ctrl-C puts every boat in HOLD and stops
+and `companiond.analysis.report` writes `index.html`. Ctrl-C puts every boat in HOLD and stops
 every process it started.
 """
 
@@ -28,8 +28,8 @@ from typing import Any, TypeVar
 
 from companiond import geo
 from companiond.aio import stop_task
-from companiond.broker import BrokerInfo, local_broker
 from companiond.config import ControlMode, SensorConfig, Settings, load_settings
+from companiond.mqtt.broker import BrokerInfo, local_broker
 from companiond.sim.process import SimProcess, sim_process
 
 log = logging.getLogger(__name__)
@@ -116,7 +116,7 @@ class DemoOptions:
             if not math.isfinite(deg):
                 raise ValueError(f"{name} = {deg!r}: expected a direction in degrees")
         if self.forcemap is not None:
-            from companiond.control.forcemap import load_forcemap
+            from companiond.maps.forcemap import load_forcemap
 
             # Refused here, before anything starts (the daemon would fly reactive instead).
             load_forcemap(self.forcemap)  # ForceMapError is a ValueError naming the file
@@ -278,7 +278,7 @@ async def fly_companiond(
 ) -> str:
     """A companiond boat: the daemon flies the survey it is sent over MQTT; HOLD and offline
     at the end."""
-    from companiond.daemon import Daemon
+    from companiond.boat.daemon import Daemon
 
     settings = demo_settings(opts, sim, broker, boat)
     mission = {**mission, "control": boat.mode}
@@ -388,10 +388,10 @@ async def run_demo(opts: DemoOptions) -> int:
 
 
 async def _run(opts: DemoOptions, interrupt: Interrupt) -> int:
+    from companiond.analysis.demo_display import Display
+    from companiond.analysis.report import Flight, write_report
     from companiond.coverage.export import boat_lat_lon, mission_json, write_plan
     from companiond.coverage.plan import plan_lake
-    from companiond.demo_display import Display
-    from companiond.report import Flight, write_report
 
     opts.out.mkdir(parents=True, exist_ok=True)
     for sub in ("autopilot", "companiond", *(("predictive",) if opts.forcemap else ())):

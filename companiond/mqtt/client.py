@@ -54,7 +54,6 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 from companiond import __version__
 from companiond.aio import wait_event
 from companiond.config import MqttConfig
-from companiond.fairqueue import FairQueue
 from companiond.messages import (
     SAFETY_COMMANDS,
     Command,
@@ -68,6 +67,7 @@ from companiond.messages import (
     peek_id,
     truncated_note,
 )
+from companiond.mqtt.fairqueue import FairQueue
 
 log = logging.getLogger(__name__)
 

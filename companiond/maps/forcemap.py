@@ -952,7 +952,7 @@ def training_data_from_logs(
     progress: Progress | None = None,
 ) -> tuple[dict[str, FieldData], dict[str, dict[str, int]], list[Path]]:
     """Per-field samples of recorder logs (files or directories), what was skipped, the files."""
-    from companiond.recorder import log_files, read_samples
+    from companiond.samplelog import log_files, read_samples
 
     say = progress or (lambda _msg: None)
     files = log_files(paths)

@@ -1,0 +1,1 @@
+"""Offline analysis: cross-track evaluation, the demo and its report."""

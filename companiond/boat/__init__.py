@@ -1,0 +1,1 @@
+"""The daemon on the boat: supervisor, flight, mission store, recorder, systemd notify."""

@@ -1,0 +1,1 @@
+"""The shore dashboard: a static page over MQTT on WebSockets and its server."""

@@ -1,0 +1,1 @@
+"""The shore supervisor: one survey split across several boats over MQTT."""

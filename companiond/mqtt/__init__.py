@@ -1,0 +1,1 @@
+"""The contract on the wire: MQTT transport, admission and lanes, publishers, broker."""

@@ -1,0 +1,1 @@
+"""The survey's product: soundings, bathymetric grids, holidays and re-fly plans."""
