@@ -83,6 +83,9 @@ async def test_one_senders_flood_does_not_rate_limit_another_sender(broker: Brok
         waypoints = [{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}]
         start = {"id": "s1", "command": "mission.start", "mission": {"waypoints": waypoints}}
         await sub.client.publish(f"{P}/cmd/by/operator", json.dumps(start).encode(), qos=1)
+        # The aborts are for the mission just started: the safety lane overtakes the
+        # ordinary one by design, so wait for the start's answer before sending them.
+        await sub.wait_for(f"{P}/cmd/result", where=lambda m: _json(m)["id"] == "s1")
         abort = {"id": "a1", "command": "mission.abort"}
         for i in range(5):  # abort is never limited, even past the sender's burst
             body = {**abort, "id": f"a{i}"}
