@@ -136,9 +136,9 @@ def main() -> None:
     ft = FakeTime()
     loop = ControlLoop(FakeVehicle(ft), rate_hz=10.0, clock=ft.clock, sleep=ft.sleep)
     for i in range(STATS_WINDOW):  # a full window, as after ten minutes of flying
-        loop._periods.append(i * 1e-6)
-        loop._lateness.append(i * 1e-6)
-        loop._latency.append(i * 1e-6)
+        loop._stats.periods.append(i * 1e-6)
+        loop._stats.lateness.append(i * 1e-6)
+        loop._stats.latency.append(i * 1e-6)
     row(
         "ControlLoop.status(stats=False) vs status()",
         us_per_call(lambda: loop.status(stats=False), 2000),
