@@ -487,7 +487,7 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from companiond.boat.flight import run_fly_command
+    from companiond.boat.flycmd import run_fly_command
 
     return run_fly_command(
         args.config,
@@ -603,7 +603,7 @@ def _add_train_forcemap(tsub: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _cmd_plot_forcemap(args: argparse.Namespace) -> int:
-    from companiond.boat.flight import read_waypoints
+    from companiond.boat.flycmd import read_waypoints
     from companiond.control.mission import MissionError
     from companiond.maps.forcemap import ForceMapError, load_forcemap, plot_forcemap
 

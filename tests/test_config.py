@@ -138,7 +138,7 @@ def test_config_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 def test_the_default_models_leeway_is_the_configs(tmp_path: Path) -> None:
-    from companiond.boat.flight import _load_model
+    from companiond.boat.compose import load_model
     from companiond.control.effect import DefaultEffectModel
 
     s = load_settings(
@@ -148,7 +148,7 @@ def test_the_default_models_leeway_is_the_configs(tmp_path: Path) -> None:
             "[adaptive]\nenabled = false\n",
         )
     )
-    model, error = _load_model(s)
+    model, error = load_model(s)
     assert error is None
     assert isinstance(model, DefaultEffectModel)
     assert (model.leeway_coeff, model.apparent_leeway) == (0.05, 0.004)

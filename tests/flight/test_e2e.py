@@ -17,7 +17,8 @@ from typing import Any
 import pytest
 
 from companiond.analysis.evaluate import evaluate_log, evaluate_truth
-from companiond.boat.flight import Flight, fly
+from companiond.boat.flight import Flight
+from companiond.boat.flycmd import fly
 from companiond.config import Settings, load_settings
 from companiond.control.mission import MissionError, MissionState
 from companiond.geo import Origin

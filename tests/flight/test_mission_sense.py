@@ -30,9 +30,9 @@ def _square(flight: Flight, size: float) -> list[tuple[float, float]]:
 def test_a_start_far_from_the_boat_is_refused_before_arming() -> None:
     flight = _flight(max_start_distance_m=500.0)
     mission = flight.build_mission(_square(flight, 100.0))
-    flight._check_run_in(_boat(-300.0, 0.0), mission)  # 300 m: fine
+    flight.commands.check_run_in(_boat(-300.0, 0.0), mission)  # 300 m: fine
     with pytest.raises(MissionError) as info:
-        flight._check_run_in(_boat(-20_000.0, 0.0), mission)
+        flight.commands.check_run_in(_boat(-20_000.0, 0.0), mission)
     assert info.value.code == "start_too_far"
     assert "20.000 km" in info.value.message
     assert "mission.max_start_distance_m" in info.value.message
