@@ -13,6 +13,7 @@ import pytest
 from companiond.config import VehicleConfig
 from companiond.geo import Origin
 from companiond.vehicle import Vehicle, VehicleError
+from companiond.vehicle import linkwatch as linkwatch_module
 from companiond.vehicle import session as vehicle_module
 from tests.support.net import free_udp_port
 from tests.support.sim import SimProcess, sim_process
@@ -351,7 +352,7 @@ async def test_serial_adapter_unplugged_and_back_is_re_added(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # MAVSDK does not reopen a serial device that went away; the vehicle re-adds it.
-    monkeypatch.setattr(vehicle_module, "READD_AFTER_S", 1.0)
+    monkeypatch.setattr(linkwatch_module, "READD_AFTER_S", 1.0)
     events = Events()
     cable = SerialCable(tmp_path)
     await cable.plug()
