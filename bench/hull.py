@@ -36,6 +36,7 @@ import contextlib
 import logging
 import math
 import time
+from collections.abc import Awaitable
 from typing import Any
 
 # The same pattern, gusts, parsing and scoring as the real-time bench.
@@ -123,7 +124,12 @@ class HullVehicle:
 
     async def hold(self) -> None:
         """PX4 HOLD."""
+        await self.hold_soon()
+
+    def hold_soon(self) -> Awaitable[None]:
+        """PX4 HOLD, at once."""
         self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
+        return asyncio.sleep(0)
 
     async def return_to_launch(self) -> None:
         """Not flown here: HOLD."""

@@ -16,14 +16,14 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from companiond.boat.missionstate import MissionStore
+from companiond.boat.missionstate import MissionStore, StoreWriter
 from companiond.boat.persistence import persist, rebuild
 from companiond.boat.recorder import Recorder
 from companiond.config import CONTROL_MODES, ControlMode, Settings
-from companiond.control.failsafe import PILOT_MODES
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
 from companiond.fence import Fence
+from companiond.modes import Owner, whose_mode
 from companiond.state import VehicleState
 from companiond.vehicle import Vehicle, VehicleError
 
@@ -52,6 +52,8 @@ class Commands:
         self.vehicle = vehicle
         self.loop = loop
         self.store = store
+        # Every write leaves the event loop's thread (see `StoreWriter`).
+        self.writer = StoreWriter(store)
         self.recorder = recorder
         self.fence = fence
         self._relay = relay
@@ -75,7 +77,7 @@ class Commands:
     def persist(self) -> None:
         """Keep the mission's state and leg on disk (or forget it once it ended)."""
         persist(
-            self.store,
+            self.writer,
             self.mission,
             self.mission_id,
             control=self.loop.mode,
@@ -152,7 +154,8 @@ class Commands:
 
     def _check_takeover(self, snap: VehicleState, force: bool, what: str) -> None:
         """Refuse to take the boat from a pilot unless told to (`force`)."""
-        if snap.flight_mode in PILOT_MODES and not force:
+        mission_ours = self.loop.executor.mission_ours()
+        if whose_mode(snap.flight_mode, mission_ours=mission_ours) is Owner.PILOT and not force:
             raise MissionError(
                 "pilot_in_control",
                 f"PX4 is in {snap.flight_mode}: a pilot (or PX4 itself) has the boat; "
@@ -245,9 +248,9 @@ class Commands:
                     await self._engage(mission)
             except BaseException:
                 mission.abort()
-                self.store.clear()
+                self.writer.clear()
                 with contextlib.suppress(VehicleError):
-                    await v.hold()
+                    await self.loop.hold_now("the start failed")
                 if not snap.armed:
                     # This start armed the boat and did not get it flying (refused, or cut
                     # short by a pre-emption or a SIGTERM): leave it as it was, disarmed.
@@ -314,8 +317,7 @@ class Commands:
                 raise MissionError("invalid_state", f"cannot pause a mission that is {m.state}")
             if self._px4_flies:
                 # Shadow mode sends nothing of its own: PX4 holds.
-                self.loop.pause_mission("paused by the operator", keep=False)
-                await self.vehicle.hold()
+                await self.loop.hold_now("paused by the operator")  # pauses, then HOLD
             else:
                 self.loop.pause_mission("paused by the operator")
             self.persist()
@@ -340,8 +342,7 @@ class Commands:
                 self._check_takeover(snap, force, "send hold")
             duration = self.settings.failsafe.station_keep_s
             if not snap.armed or duration <= 0 or self._px4_flies:
-                self.loop.stop_commanding("hold command")
-                await v.hold()
+                await self.loop.hold_now("hold command")
                 self.persist()
                 return {"station_keeping": False, "note": "PX4 HOLD (no station-keeping)"}
             if running:
@@ -359,8 +360,7 @@ class Commands:
                         await v.send_setpoint(snap.lat, snap.lon, 0.0)
                         await v.start_offboard()
                 except VehicleError:
-                    self.loop.stop_commanding("OFFBOARD refused for station-keeping")
-                    await v.hold()
+                    await self.loop.hold_now("OFFBOARD refused for station-keeping")
                     raise
             self.persist()
             self._relay("mission", "holding: station-keeping")
@@ -417,15 +417,16 @@ class Commands:
             if (self.mission is None or self.mission.finished) and self.resumable is not None:
                 log.info("forgetting mission %s of the previous run", self.resumable["id"])
                 self.resumable = None
-                self.store.clear()
+                self.writer.clear()
                 return
             m = self._active("abort")
+            # Act first: the HOLD (the executor's one job) leaves before the report; asked
+            # before the abort, so that a shadow mission PX4 still flies counts as ours.
+            hold = self.loop.hold_now("mission aborted")
             m.abort()
-            self.loop.stop_commanding("mission aborted")
-            self.store.clear()
+            self.writer.clear()
             self._relay("mission", "mission aborted")
-            await self.loop.settle()
-            await self.vehicle.hold()
+            await hold
 
     def set_control_mode(self, mode: ControlMode) -> None:
         """Switch the control mode live (off, reactive, predictive); not to or from shadow

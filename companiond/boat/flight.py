@@ -151,6 +151,8 @@ class Flight:
         stack = contextlib.AsyncExitStack()
         await stack.__aenter__()
         try:
+            # The mission store's last writes are finished before Flight is left.
+            stack.push_async_callback(asyncio.to_thread, self.commands.writer.close)
             if self.recorder is not None:
                 # Registered first, so it closes last: every sample the loop queued, up to
                 # the loop's stop just before the vehicle's exit HOLD, is written.

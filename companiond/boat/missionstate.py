@@ -13,6 +13,7 @@ import json
 import logging
 import math
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +77,35 @@ class MissionStore:
         if rec["state"] not in ("running", "paused"):
             return None
         return dict(rec)
+
+
+class StoreWriter:
+    """The store's writes on a thread of their own, in order: `save` and `clear` return at
+    once, so an fsync on a slow SD card (hundreds of milliseconds) never holds the event
+    loop, the control loop's tick or the HOLD it sends."""
+
+    def __init__(self, store: MissionStore) -> None:
+        self.store = store
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mission-store")
+        self._last: Future[None] | None = None
+
+    def save(self, record: dict[str, Any]) -> None:
+        """Queue `record` to replace the file."""
+        self._last = self._pool.submit(self.store.save, record)
+
+    def clear(self) -> None:
+        """Queue the file's removal (the mission ended)."""
+        self._last = self._pool.submit(self.store.clear)
+
+    def flush(self, timeout_s: float | None = None) -> None:
+        """Wait (on this thread) until every queued write is done."""
+        last = self._last
+        if last is not None:
+            last.result(timeout=timeout_s)
+
+    def close(self) -> None:
+        """Finish the queued writes and stop the thread."""
+        self._pool.shutdown(wait=True)
 
 
 def _problem(rec: Any) -> str | None:

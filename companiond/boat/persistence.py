@@ -6,19 +6,19 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from companiond.boat.missionstate import MissionStore
+from companiond.boat.missionstate import StoreWriter
 from companiond.control.mission import Mission
 
 
 def persist(
-    store: MissionStore,
+    store: StoreWriter,
     mission: Mission | None,
     mission_id: str | None,
     *,
     control: str,
     interrupted: str | None,
 ) -> None:
-    """Keep the mission's state and leg on disk (or forget it once it ended)."""
+    """Keep the mission's state and leg on disk (or forget it once it ended), off this thread."""
     if mission is None or mission_id is None:
         return
     if mission.finished:

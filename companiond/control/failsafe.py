@@ -32,6 +32,9 @@ from typing import Any
 
 from companiond.config import FailsafeAction, FailsafeConfig
 
+# PX4 modes a pilot (or PX4 itself) owns: `companiond.modes` answers whose a mode is.
+from companiond.modes import PILOT_MODES
+
 
 class Action(enum.IntEnum):
     """What the boat does; a larger value is more severe and wins."""
@@ -54,26 +57,6 @@ class Action(enum.IntEnum):
         return cls[action.upper()]
 
 
-# PX4 modes a pilot (or PX4 itself) owns; the daemon never takes the boat from them
-# unless told to (`force`). HOLD, READY and OFFBOARD are not here: they are nobody's.
-PILOT_MODES = frozenset(
-    {
-        "MANUAL",
-        "POSCTL",
-        "ALTCTL",
-        "ACRO",
-        "STABILIZED",
-        "RATTITUDE",
-        "MISSION",
-        "RTL",
-        "LAND",
-        "TAKEOFF",
-        "FOLLOW_ME",
-        "PRECISION_LAND",
-    }
-)
-
-
 @dataclass(frozen=True, slots=True)
 class Inputs:
     """What the loop knows at one tick, for the policy."""
@@ -92,6 +75,7 @@ class Inputs:
     depth_m: float | None = None
     instruments_reason: str | None = None  # why the requested control mode cannot fly
     stopping: bool = False
+    stop_pending: bool = False  # a HOLD or RTL we commanded is on its way (bounded)
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,7 +154,7 @@ def _pilot(i: Inputs, _c: FailsafeConfig) -> str | None:
 
 
 def _offboard_not_ours(i: Inputs, _c: FailsafeConfig) -> str | None:
-    if i.commanding or i.engaging or i.flight_mode != "OFFBOARD":
+    if i.commanding or i.engaging or i.stop_pending or i.flight_mode != "OFFBOARD":
         return None
     return "PX4 is in OFFBOARD but the daemon is commanding nothing"
 

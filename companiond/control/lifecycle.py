@@ -193,11 +193,11 @@ class Lifecycle:
 
     def _finish(self, f: Flying, snap: VehicleState | None) -> None:
         state = f.mission.state
-        log.info("mission %s %s", f.mission_id, state)
-        self.events.emit("mission", f"mission {f.mission_id} {state}")
         self.cmd.flying = None
         self.steer.reset()
-        self.executor.mission_ended(f, snap)
+        self.executor.mission_ended(f, snap)  # act first (HOLD or keep), then report
+        log.info("mission %s %s", f.mission_id, state)
+        self.events.emit("mission", f"mission {f.mission_id} {state}")
         f.ended.set()
 
     async def fly(self, snap: VehicleState, where: Where, dt: float) -> SetpointInfo | None:

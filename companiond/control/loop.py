@@ -312,6 +312,13 @@ class ControlLoop:
         """Send nothing more (the caller holds): pauses a running mission, ends keeping."""
         self.executor.stop_commanding(reason, interrupt=False)
 
+    def hold_now(self, reason: str) -> Awaitable[None]:
+        """Stop commanding and HOLD through the executor's one job, sent before this returns
+        (an operator's stop, SIGTERM); await it: it raises the first attempt's error."""
+        running = self.cmd.running
+        self.executor.stop_commanding(reason, interrupt=False)
+        return self.executor.hold_now(reason, was_running=running)
+
     async def settle(self) -> None:
         """End a pending HOLD/RTL job and wait until it has let go (before a new start)."""
         await self.executor.settle()
@@ -524,4 +531,5 @@ class ControlLoop:
             depth_m=None if depth is None else depth.depth_m,
             instruments_reason=self.steer.instruments,
             stopping=self._stopping,
+            stop_pending=self.executor.stop_pending(mono),
         )

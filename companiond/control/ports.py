@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any, Literal, Protocol
 
 from companiond.sensors.readings import Depth, WaterSpeed, Wind
@@ -39,6 +39,10 @@ class VehicleLink(Protocol):
 
     async def hold(self) -> None:
         """Stop offboard; the boat holds."""
+        ...
+
+    def hold_soon(self) -> Awaitable[None]:
+        """`hold()` with its command sent before this returns; await it for the result."""
         ...
 
     async def return_to_launch(self) -> None:

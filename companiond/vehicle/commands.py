@@ -6,10 +6,11 @@ import asyncio
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Sequence
 from typing import Final
 
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
+from companiond.modes import Owner, whose_mode
 from companiond.vehicle.core import CONFIRM_TIMEOUT_S, INFLIGHT_WAIT_S, VehicleCore
 from companiond.vehicle.errors import VehicleError
 from companiond.vehicle.params import ParamReading, read_float_params
@@ -19,8 +20,6 @@ from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validat
 log = logging.getLogger("companiond.vehicle.session")
 
 STREAM_BEFORE_OFFBOARD_S: Final = 1.0  # PX4: setpoints streaming for a second before OFFBOARD
-# hold() ends these (ours); other modes belong to a pilot or a failsafe.
-_MODES_WE_HOLD_FROM: Final = frozenset({"OFFBOARD", "MISSION"})
 
 
 class VehicleCommands(VehicleCore):
@@ -170,20 +169,31 @@ class VehicleCommands(VehicleCore):
     async def hold(self) -> None:
         """Stop offboard (PX4 then holds) or pause our MISSION; idempotent; confirm it.
 
-        Modes the daemon did not put the boat in (MANUAL, POSCTL, RTL, ...: a pilot or a
-        failsafe) are left alone. Raises VehicleError when the link is down or PX4 refuses;
-        the watchdog then keeps guarding, so a loop that stops kicking still ends offboard.
+        Modes the daemon did not put the boat in (MANUAL, POSCTL, RTL, a ground station's
+        MISSION, ...: a pilot or a failsafe; `companiond.modes`) are left alone. Raises
+        VehicleError when the link is down or PX4 refuses; the watchdog then keeps guarding,
+        so a loop that stops kicking still ends offboard.
         """
+        await self.hold_soon()
+
+    def hold_soon(self) -> Awaitable[None]:
+        """`hold()`, with its command handed to MAVSDK before this returns: await the result
+        for PX4's confirmation. Lets a caller act first and report after."""
         mode = self.latest.flight_mode
-        if not self._offboard_wanted and mode not in _MODES_WE_HOLD_FROM:
+        ours = whose_mode(mode, mission_ours=self._mission_wanted) is Owner.OURS
+        if not self._offboard_wanted and not ours:
             self._watchdog.disarm()
             if mode != "HOLD":
                 log.warning("not commanding HOLD: PX4 is in %s, which is not ours to end", mode)
-            return
+            return _nothing()
         self._require_link("hold")
         # The caller may be the control loop itself, which does not kick while it waits here.
         self._watchdog.kick()
-        await self._stop_offboard_or_hold()
+        sent = self._send_stop()
+        return self._confirm_hold(sent)
+
+    async def _confirm_hold(self, sent: asyncio.Future[None]) -> None:
+        await self._after_stop(sent)
         self._watchdog.disarm()
         if not await self._wait_mode(lambda m: m == "HOLD", CONFIRM_TIMEOUT_S):
             raise VehicleError(
@@ -203,6 +213,7 @@ class VehicleCommands(VehicleCore):
         except MavsdkError as exc:
             raise VehicleError(f"PX4 refused RTL: {exc}") from exc
         self._offboard_wanted = False
+        self._mission_wanted = False
         self._stream_since = None
         self._watchdog.disarm()
         if not await self._wait_mode(lambda m: m == "RTL", CONFIRM_TIMEOUT_S):
@@ -276,6 +287,7 @@ class VehicleCommands(VehicleCore):
                 f"PX4 did not enter MISSION within {CONFIRM_TIMEOUT_S:.0f} s "
                 f"(mode {self.latest.flight_mode})"
             )
+        self._mission_wanted = True
         log.info("mission of %d waypoints started at %.1f m/s", len(waypoints), speed_m_s)
 
     async def mission_finished(self) -> bool:
@@ -308,15 +320,28 @@ class VehicleCommands(VehicleCore):
         return missing
 
     async def _stop_offboard_or_hold(self) -> None:
-        from mavsdk.exceptions import MavsdkError
+        await self._after_stop(self._send_stop())
 
+    def _send_stop(self) -> asyncio.Future[None]:
+        """Hand MAVSDK the offboard stop (or PX4 HOLD) now; the future is its answer."""
         # MAVSDK ends its setpoint stream on stop; the next OFFBOARD needs a fresh one.
         self._stream_since = None
+        loop = asyncio.get_running_loop()
+        # The synchronous plugins in an executor thread, submitted here and now: the
+        # asyncio wrappers would only submit on the awaiting task's first step.
+        if self._offboard_wanted or self.latest.flight_mode == "OFFBOARD":
+            call = self._offboard_sync.stop
+        else:
+            call = self._action._plugin.hold
+        fut: asyncio.Future[None] = loop.run_in_executor(None, call)
+        self._track(fut)
+        return fut
+
+    async def _after_stop(self, sent: asyncio.Future[None]) -> None:
+        from mavsdk.exceptions import MavsdkError
+
         try:
-            if self._offboard_wanted or self.latest.flight_mode == "OFFBOARD":
-                await self._mav(self._offboard.stop())
-            else:
-                await self._mav(self._action.hold())
+            await asyncio.shield(sent)
         except MavsdkError as first:
             log.warning("offboard stop/hold failed (%s); sending HOLD", first)
             try:
@@ -324,3 +349,8 @@ class VehicleCommands(VehicleCore):
             except MavsdkError as exc:
                 raise VehicleError(f"PX4 refused HOLD: {exc}") from exc
         self._offboard_wanted = False
+        self._mission_wanted = False
+
+
+async def _nothing() -> None:
+    """An awaitable that has nothing to wait for."""

@@ -58,7 +58,7 @@ class VehicleCore:
         self._runner: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
         # Blocking MAVSDK calls still running in executor threads (see `_mav`).
-        self._inflight: set[asyncio.Task[Any]] = set()
+        self._inflight: set[asyncio.Future[Any]] = set()
         self._watchdog = Watchdog(1.0 / rate_hz + cfg.watchdog_margin_s, self._watchdog_trip)
         self._origin: Origin | None = None
         # Since when PX4's local position disagrees with ours (see `OriginTracking`).
@@ -70,6 +70,8 @@ class VehicleCore:
         # When MAVSDK's setpoint stream began (the first setpoint since the last stop).
         self._stream_since: float | None = None
         self._offboard_wanted = False
+        # PX4 flies a mission the daemon started (shadow), and has not left it since.
+        self._mission_wanted = False
         self._speed_warned = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.
         self.latest = TelemetryCache()
@@ -87,11 +89,15 @@ class VehicleCore:
         answer leaves the thread stuck for good. So the call runs shielded in its own task,
         tracked until the C call returns, and `__aexit__` waits for these before destroying.
         """
-        task: asyncio.Task[T] = asyncio.ensure_future(call)
-        self._inflight.add(task)
-        task.add_done_callback(self._inflight.discard)
-        task.add_done_callback(_settled)
+        task: asyncio.Future[T] = asyncio.ensure_future(call)
+        self._track(task)
         return await asyncio.shield(task)
+
+    def _track(self, fut: asyncio.Future[Any]) -> None:
+        """Keep a MAVSDK call in flight known until it returns (see `_mav`)."""
+        self._inflight.add(fut)
+        fut.add_done_callback(self._inflight.discard)
+        fut.add_done_callback(_settled)
 
     @property
     def connected(self) -> bool:
@@ -168,7 +174,7 @@ class VehicleCore:
         return await self._wait_for(lambda: cond(self.latest.flight_mode), timeout_s)
 
 
-def _settled(task: asyncio.Task[Any]) -> None:
+def _settled(task: asyncio.Future[Any]) -> None:
     """Forget a finished MAVSDK call; its error is its caller's, who may have left."""
     if not task.cancelled() and task.exception() is not None:
         log.debug("MAVSDK call ended with %r", task.exception())

@@ -307,6 +307,9 @@ class Vehicle(VehicleCommands, LinkWatch):
             old, name = change
             log.info("flight mode %s -> %s", old, name)
             self._emit("mode", f"flight mode {old} -> {name}")
+            if old == "MISSION" and self._mission_wanted:
+                # PX4 ended or left the mission we started: a MISSION after this is not ours.
+                self._mission_wanted = False
             if old == "OFFBOARD" and self._offboard_wanted and not self._watchdog.tripped:
                 # PX4 left OFFBOARD by itself (failsafe, RC, another client).
                 log.warning("PX4 left OFFBOARD for %s without being asked", name)

@@ -5,13 +5,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable
 
 from companiond.control.loop import ControlLoop
 from companiond.geo import Origin
 from companiond.state import VehicleState
 
 ORIGIN = Origin(34.05, -81.21)
+# PX4 shows a new mode with its next heartbeat (1 Hz on a telemetry link): half a beat on
+# average. The fake reports a commanded HOLD or RTL this late, as PX4 does.
+MODE_DELAY_S = 0.5
+MODE_TICKS = round(MODE_DELAY_S * 10) + 1  # ticks at 10 Hz until a commanded mode shows
 
 
 class FakeTime:
@@ -66,9 +70,34 @@ class FakeVehicle:
         self.position_ok: bool | None = True
         self.battery: float | None = None
         self._frozen: tuple[float, float, float] | None = None
+        self.mode_delay_s = MODE_DELAY_S
+        self._mode_due: tuple[str, float] | None = None  # a commanded mode not shown yet
+        self.hold_times: list[float] = []  # fake time of each HOLD command
+
+    def _show_mode(self) -> None:
+        due = self._mode_due
+        if due is not None and self.time.clock() >= due[1]:
+            self.flight_mode, self._mode_due = due[0], None
+
+    def _switch(self, mode: str) -> None:
+        """PX4 takes `mode` now and reports it with its next heartbeat."""
+        if self.mode_delay_s <= 0:
+            self.flight_mode = mode
+        else:
+            self._mode_due = (mode, self.time.clock() + self.mode_delay_s)
+
+    async def _confirmed(self) -> None:
+        """Wait, as the real Vehicle does, until the commanded mode is reported (the loop's
+        clock moves meanwhile; bounded, should nothing move it)."""
+        for _ in range(100_000):
+            self._show_mode()
+            if self._mode_due is None:
+                return
+            await asyncio.sleep(0)
 
     def snapshot(self) -> VehicleState:
         """The current state, as of now (or as of the freeze, when frozen)."""
+        self._show_mode()
         lat, lon = ORIGIN.to_geodetic(self.n, self.e)
         now = self.time.clock()
         rx_t = changed_t = now
@@ -117,21 +146,28 @@ class FakeVehicle:
 
     async def hold(self) -> None:
         """Count it; fail while `hold_failures` lasts or the link is down."""
+        await self.hold_soon()
+
+    def hold_soon(self) -> Awaitable[None]:
+        """The HOLD command, sent now; the awaitable waits for PX4 to report it."""
         self.holds += 1
+        self.hold_times.append(self.time.clock())
         if not self.connected:
             raise RuntimeError("link down (fake)")
         if self.hold_failures > 0:
             self.hold_failures -= 1
             raise RuntimeError("PX4 busy (fake)")
         if self.flight_mode in ("OFFBOARD", "MISSION"):
-            self.flight_mode = "HOLD"
+            self._switch("HOLD")
+        return self._confirmed()
 
     async def return_to_launch(self) -> None:
         """Count it; refuse when told to."""
         self.rtls += 1
         if self.refuse_rtl:
             raise RuntimeError("RTL refused (fake)")
-        self.flight_mode = "RTL"
+        self._switch("RTL")
+        await self._confirmed()
 
     def drift_tick(self) -> None:
         """Let the drift carry the boat for one period (nothing commanded)."""

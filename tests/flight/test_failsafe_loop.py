@@ -16,7 +16,7 @@ from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionState
 from companiond.fence import Fence
 from companiond.sensors.readings import Depth, WaterSpeed, Wind
-from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle, running, ticks
+from tests.flight.fakes import MODE_TICKS, ORIGIN, FakeTime, FakeVehicle, running, ticks
 
 
 class FakeReadings:
@@ -97,6 +97,7 @@ async def test_a_stale_position_stops_commanding_and_holds() -> None:
         await ticks(loop, 5)
         assert _state(m) is MissionState.PAUSED
         assert "position_stale" in (loop.status().interrupted or "")
+        await ticks(loop, MODE_TICKS)  # PX4 shows HOLD with its next heartbeat
         assert veh.flight_mode == "HOLD"
         # No setpoint went out on a position older than the limit.
         assert max(veh.send_times) - frozen <= 1.0 + 1e-9
@@ -128,7 +129,7 @@ async def test_an_unhealthy_position_holds() -> None:
     async with running(loop):
         await _fly_then(loop, veh, m)
         veh.position_ok = False
-        await ticks(loop, 3)
+        await ticks(loop, 3 + MODE_TICKS)
     assert _state(m) is MissionState.PAUSED
     assert veh.flight_mode == "HOLD"
     assert "position_unhealthy" in (loop.status().interrupted or "")
@@ -213,7 +214,7 @@ async def test_setpoints_are_clipped_to_the_fence_and_a_breach_holds() -> None:
         assert loop.stats().fence_clipped >= 3
         # The boat itself is pushed out (a current the fake cannot fight).
         veh.n = 70.0
-        await ticks(loop, 3)
+        await ticks(loop, 3 + MODE_TICKS)
     assert _state(m) is MissionState.PAUSED
     assert "fence_breach" in (loop.status().interrupted or "")
     assert veh.flight_mode == "HOLD"
@@ -280,7 +281,7 @@ async def test_stopping_holds() -> None:
     async with running(loop):
         await _fly_then(loop, veh, m)
         loop.set_stopping()
-        await ticks(loop, 3)
+        await ticks(loop, 3 + MODE_TICKS)
     assert veh.flight_mode == "HOLD"
     assert _state(m) is MissionState.PAUSED
 

@@ -214,7 +214,7 @@ async def test_leaving_offboard_pauses_the_mission_without_commanding() -> None:
     # daemon commands nothing, so that OFFBOARD is nobody's and ends in HOLD.
     async with running(loop):
         veh.flight_mode = "OFFBOARD"
-        await ticks(loop, 3)
+        await ticks(loop, 3 + round(veh.mode_delay_s * 10))  # PX4 shows HOLD a beat later
     assert veh.holds == 1
     assert veh.flight_mode == "HOLD"
     assert len(veh.sent) == sent
