@@ -23,6 +23,9 @@ class VehicleState:
     # time.monotonic() when the position last changed value (a frozen fix keeps coming)
     position_changed_t: float = 0.0
     position_ok: bool | None = None  # PX4's global-position health; None before a report
+    battery_t: float | None = None  # time.monotonic() of the last battery report
+    # The distance the reported velocity covered since the position last changed value.
+    moved_since_change_m: float = 0.0
 
     @property
     def sog_m_s(self) -> float:

@@ -13,8 +13,8 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, TypeVar
 
 from companiond.boat.missionstate import MissionStore, StoreWriter
 from companiond.boat.persistence import persist, rebuild
@@ -30,6 +30,7 @@ from companiond.vehicle import Vehicle, VehicleError
 log = logging.getLogger("companiond.boat.flight")
 
 _ids = itertools.count(1)
+T = TypeVar("T")
 EventCallback = Callable[[str, str], None]
 
 
@@ -62,7 +63,8 @@ class Commands:
         self.mission: Mission | None = None
         self.mission_id: str | None = None
         self._px4_flies = False  # the mission is flown by PX4 in MISSION mode (shadow)
-        self._starting: asyncio.Task[Any] | None = None  # a start in progress, to pre-empt
+        # Starts, resumes and holds in progress (arming, entering OFFBOARD), to pre-empt.
+        self._engagers: dict[asyncio.Task[Any], str] = {}
         # A mission a previous run left running or paused: reported, resumed only on command.
         self.resumable: dict[str, Any] | None = store.load()
         if self.resumable is not None:
@@ -137,20 +139,36 @@ class Commands:
     @property
     def starting(self) -> bool:
         """True while a mission start is arming or entering OFFBOARD."""
-        return self._starting is not None and not self._starting.done()
+        return any(w == "mission start" and not t.done() for t, w in self._engagers.items())
 
     async def _preempt(self) -> bool:
-        """Cancel a mission start still arming or engaging: abort, pause and hold go first.
+        """Cancel the starts, resumes and holds still arming or entering OFFBOARD: abort,
+        pause and hold go first (they do not wait for their lock), and the boat is held.
 
-        True when a start was cancelled (its mission is then aborted and the boat held).
+        True when one was cancelled (a start's mission is then aborted).
         """
-        task = self._starting
-        if task is None or task.done() or task is asyncio.current_task():
+        me = asyncio.current_task()
+        tasks = {t: w for t, w in self._engagers.items() if not t.done() and t is not me}
+        if not tasks:
             return False
-        log.warning("a mission start is in progress: pre-empting it")
-        task.cancel()
-        await asyncio.wait({task})
+        log.warning("pre-empting: %s", ", ".join(sorted(set(tasks.values()))))
+        for t in tasks:
+            t.cancel()
+        await asyncio.wait(tasks)
+        # A start holds on its way out; a resume or a hold leaves a boat entering OFFBOARD.
+        with contextlib.suppress(VehicleError):
+            await self.loop.hold_now("pre-empted by a safety command")
         return True
+
+    async def _engaging(self, what: str, work: Awaitable[T]) -> T:
+        """Run `work` as a command that a safety command may pre-empt."""
+        task = asyncio.current_task()
+        assert task is not None
+        self._engagers[task] = what
+        try:
+            return await work
+        finally:
+            self._engagers.pop(task, None)
 
     def _check_takeover(self, snap: VehicleState, force: bool, what: str) -> None:
         """Refuse to take the boat from a pilot unless told to (`force`)."""
@@ -161,6 +179,13 @@ class Commands:
                 f"PX4 is in {snap.flight_mode}: a pilot (or PX4 itself) has the boat; "
                 f'{what} with "force": true to take it',
             )
+
+    def _check_position(self, snap: VehicleState, what: str) -> None:
+        """Refuse to fly on a stale or unhealthy fix (the failsafe would stop it at once);
+        a VehicleError, so the wire says `vehicle_unavailable` (docs/interfaces.md)."""
+        problem = self.loop.position_problem(snap)
+        if problem is not None:
+            raise VehicleError(f"cannot {what}: {problem}")
 
     def check_run_in(self, snap: VehicleState, mission: Mission) -> None:
         """The first waypoint must be near the boat, and the run to it stay in the fence."""
@@ -194,11 +219,9 @@ class Commands:
         aborted and the boat holds. A pause, abort or hold pre-empts a start in progress.
         """
         self._require_started()
-        self._starting = asyncio.current_task()
-        try:
-            return await self._start_mission(mission, control_mode, force)
-        finally:
-            self._starting = None
+        return await self._engaging(
+            "mission start", self._start_mission(mission, control_mode, force)
+        )
 
     async def _start_mission(
         self, mission: Mission, control_mode: ControlMode | None, force: bool
@@ -221,6 +244,7 @@ class Commands:
             if snap is None:
                 raise VehicleError("cannot start a mission: no position from the vehicle yet")
             self._check_takeover(snap, force, "send mission.start")
+            self._check_position(snap, "start")
             self.check_run_in(snap, mission)
             if not snap.armed and not self.settings.mission.allow_remote_arm:
                 raise MissionError(
@@ -310,8 +334,12 @@ class Commands:
         self._require_started()
         preempted = await self._preempt()
         async with self._lock:
-            if preempted and (self.mission is None or self.mission.finished):
-                return  # the start it pre-empted is abandoned, and the boat held
+            if preempted and (
+                self.mission is None
+                or self.mission.finished
+                or self.mission.state is MissionState.PAUSED
+            ):
+                return  # what it pre-empted is abandoned, and the boat held
             m = self._active("pause")
             if m.state is not MissionState.RUNNING:
                 raise MissionError("invalid_state", f"cannot pause a mission that is {m.state}")
@@ -327,10 +355,14 @@ class Commands:
         """Keep station where the boat is (pausing a mission), then HOLD; say what was done.
 
         A disarmed boat, or one whose PX4 refuses OFFBOARD, gets a plain PX4 HOLD. A pilot's
-        mode is left alone unless `force`.
+        mode is left alone unless `force`. It pre-empts a start, a resume or a hold in
+        progress, and may itself be pre-empted while it enters OFFBOARD.
         """
         self._require_started()
         await self._preempt()
+        return await self._engaging("hold", self._hold(force))
+
+    async def _hold(self, force: bool) -> dict[str, Any]:
         async with self._lock:
             v = self.vehicle
             snap = v.snapshot()
@@ -341,10 +373,15 @@ class Commands:
             if not running:
                 self._check_takeover(snap, force, "send hold")
             duration = self.settings.failsafe.station_keep_s
-            if not snap.armed or duration <= 0 or self._px4_flies:
+            stale = self.loop.position_problem(snap)
+            if not snap.armed or duration <= 0 or self._px4_flies or stale is not None:
+                # Station keeping on a stale fix would steer towards where the boat was.
                 await self.loop.hold_now("hold command")
                 self.persist()
-                return {"station_keeping": False, "note": "PX4 HOLD (no station-keeping)"}
+                note = "PX4 HOLD (no station-keeping)"
+                if stale is not None:
+                    note = f"PX4 HOLD, no station-keeping: {stale}"
+                return {"station_keeping": False, "note": note}
             if running:
                 self.loop.pause_mission("hold command")
             elif snap.flight_mode == "OFFBOARD":
@@ -367,8 +404,12 @@ class Commands:
             return {"station_keeping": True, "for_s": duration}
 
     async def resume(self) -> None:
-        """Fly on from the active leg (or a mission a restart interrupted); needs `paused`."""
+        """Fly on from the active leg (or a mission a restart interrupted); needs `paused`.
+        Abort, pause and hold pre-empt it while it enters OFFBOARD."""
         self._require_started()
+        await self._engaging("resume", self._resume())
+
+    async def _resume(self) -> None:
         async with self._lock:
             if (self.mission is None or self.mission.finished) and self.resumable is not None:
                 self._adopt(self.resumable)
@@ -383,6 +424,7 @@ class Commands:
                 raise VehicleError("cannot resume: no position from the vehicle")
             if snap.flight_mode not in ("OFFBOARD", "HOLD", "MISSION"):
                 self._check_takeover(snap, False, "take the boat back, then send mission.resume")
+            self._check_position(snap, "resume")
             await self.loop.settle()
             await v.wait_idle()
             # OFFBOARD first, RUNNING after: the loop pauses a running mission not in OFFBOARD.

@@ -290,8 +290,10 @@ class Executor:
                 log.warning("failsafe %s: %s", d.action.slug, d.reason)
                 self.events.emit("failsafe", f"{d.action.slug}: {d.reason}")
             elif prev > Action.FALLBACK:
-                log.info("failsafe clear")
-                self.events.emit("failsafe", "clear")
+                held = ", ".join(c.name for c in d.latched)
+                text = f"clear (latched until resumed: {held})" if held else "clear"
+                log.info("failsafe %s", text)
+                self.events.emit("failsafe", text)
 
     def _act(self, d: Decision, snap: VehicleState | None) -> None:
         why = d.reason or ""

@@ -17,8 +17,14 @@ Actions, least to most severe (the most severe active one wins):
 - ``hands_off``: a pilot (or PX4's own failsafe) has the boat: command nothing at all.
 
 Hysteresis: a condition becomes active once its test has held for its trigger delay, and
-stays active until the test has been false for ``clear_s``: a flickering input neither
-chatters the boat between actions nor lets a real fault slip through a good sample.
+stays active until its cause has been gone for ``clear_s``: a flickering input neither
+chatters the boat between actions nor lets a real fault slip through a good sample. Each
+rule says how it clears. A rule that only raises while the daemon commands (a stale fix, a
+pilot) stops commanding by its own action; once active it is judged on its input alone
+(`Rule.persists`), so it does not report "clear" while the cause remains. Rules that
+``latch`` (a pilot took the boat, the fix went stale or unhealthy) stay listed, latched and
+acting no more, once their input is good again, until the operator resumes or starts a
+mission (`FailsafePolicy.reset`): the state shows why the mission waits.
 The policy is pure: state lives in the object, time comes in with the inputs.
 """
 
@@ -27,13 +33,13 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from companiond.config import FailsafeAction, FailsafeConfig
 
 # PX4 modes a pilot (or PX4 itself) owns: `companiond.modes` answers whose a mode is.
-from companiond.modes import PILOT_MODES
+from companiond.modes import PILOT_MODES, Owner, whose_mode
 
 
 class Action(enum.IntEnum):
@@ -72,6 +78,7 @@ class Inputs:
     boat_inside_fence: bool | None = None  # None: no fence or no position
     operator_silent_s: float | None = None  # since the last command; None: not watched
     battery: float | None = None  # 0..1
+    battery_age_s: float | None = None  # since the last battery report; None: never one
     depth_m: float | None = None
     instruments_reason: str | None = None  # why the requested control mode cannot fly
     stopping: bool = False
@@ -86,10 +93,13 @@ class Condition:
     action: Action
     reason: str
     since: float
+    latched: bool = False  # its input is good again; listed until the operator resumes
 
     def as_dict(self, now: float | None = None) -> dict[str, Any]:
         """JSON-ready (with its age when `now` is given)."""
         d: dict[str, Any] = {"name": self.name, "action": self.action.slug, "reason": self.reason}
+        if self.latched:
+            d["latched"] = True
         if now is not None:
             d["for_s"] = round(max(0.0, now - self.since), 2)
         return d
@@ -100,7 +110,12 @@ class Decision:
     """The policy's answer for one tick."""
 
     action: Action
-    conditions: tuple[Condition, ...]  # active ones, most severe first
+    conditions: tuple[Condition, ...]  # active ones, most severe first, then latched ones
+
+    @property
+    def latched(self) -> tuple[Condition, ...]:
+        """The latched conditions: causes gone, shown until the operator resumes."""
+        return tuple(c for c in self.conditions if c.latched)
 
     @property
     def primary(self) -> Condition | None:
@@ -135,9 +150,20 @@ class Rule:
     action: Callable[[FailsafeConfig], Action]
     test: Test
     trigger_s: Callable[[FailsafeConfig], float] = lambda _c: 0.0
-    # Latching rules lift at once when their test clears (they describe a fact, not a
-    # noisy measurement).
+    # Some rules lift at once when their cause is gone (they describe a fact, not a noisy
+    # measurement); the others after `clear_s` of good input.
     clear_immediately: bool = False
+    # Once active, whether the cause is still there (None: `test` says); for rules whose
+    # `test` only raises while the daemon commands, and whose action ends the commanding.
+    persists: Test | None = None
+    # Once clear, stay listed (latched, no action) until the operator resumes.
+    latch: bool = False
+
+    @property
+    def clears(self) -> str:
+        """How the rule clears, in the docs' words."""
+        how = "at once" if self.clear_immediately else "`clear_s`"
+        return f"{how}, then latched until resumed" if self.latch else how
 
 
 def _stopping(i: Inputs, _c: FailsafeConfig) -> str | None:
@@ -151,6 +177,14 @@ def _pilot(i: Inputs, _c: FailsafeConfig) -> str | None:
         return None
     who = "a pilot" if i.flight_mode in PILOT_MODES else "PX4's own failsafe or a pilot"
     return f"PX4 left {i.expected_mode} for {i.flight_mode}: {who} has the boat"
+
+
+def _pilot_still(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if i.engaging or not i.connected or i.flight_mode is None:
+        return None
+    if whose_mode(i.flight_mode, mission_ours=False) is not Owner.PILOT:
+        return None
+    return f"PX4 is in {i.flight_mode}: a pilot (or PX4 itself) has the boat"
 
 
 def _offboard_not_ours(i: Inputs, _c: FailsafeConfig) -> str | None:
@@ -175,8 +209,18 @@ def _position_stale(i: Inputs, c: FailsafeConfig) -> str | None:
     return None
 
 
+def _position_still_stale(i: Inputs, c: FailsafeConfig) -> str | None:
+    return _position_stale(replace(i, commanding=True, connected=True), c)
+
+
 def _position_unhealthy(i: Inputs, _c: FailsafeConfig) -> str | None:
     if not i.commanding or not i.connected or i.position_ok is not False:
+        return None
+    return "PX4 reports its global position unhealthy"
+
+
+def _position_still_unhealthy(i: Inputs, _c: FailsafeConfig) -> str | None:
+    if i.position_ok is not False:
         return None
     return "PX4 reports its global position unhealthy"
 
@@ -198,12 +242,37 @@ def _operator(i: Inputs, c: FailsafeConfig) -> str | None:
     return None
 
 
+def _operator_still(i: Inputs, c: FailsafeConfig) -> str | None:
+    return _operator(replace(i, commanding=True), c)
+
+
 def _battery(i: Inputs, c: FailsafeConfig) -> str | None:
     if c.battery_reserve <= 0 or i.battery is None or not math.isfinite(i.battery):
         return None
     if i.battery < c.battery_reserve:
         return f"battery {100 * i.battery:.0f}% is below the reserve {100 * c.battery_reserve:.0f}%"
     return None
+
+
+# A battery report older than this, once there was one, is a report that stopped (PX4
+# sends it at 2 Hz here: `vehicle.linkwatch.SLOW_RATE_HZ`).
+BATTERY_SILENT_S = 10.0
+
+
+def _battery_silent(i: Inputs, c: FailsafeConfig) -> str | None:
+    if c.battery_reserve <= 0 or i.battery_age_s is None or i.battery_age_s <= BATTERY_SILENT_S:
+        return None
+    return f"no battery report for {i.battery_age_s:.0f} s while battery_reserve is set"
+
+
+def _sounder_silent(i: Inputs, c: FailsafeConfig) -> str | None:
+    if c.min_depth_m <= 0 or not i.commanding or i.depth_m is not None:
+        return None
+    return f"no depth from the sounder while min_depth_m ({c.min_depth_m:g} m) is set"
+
+
+def _sounder_still_silent(i: Inputs, c: FailsafeConfig) -> str | None:
+    return _sounder_silent(replace(i, commanding=True), c)
 
 
 def _depth(i: Inputs, c: FailsafeConfig) -> str | None:
@@ -222,21 +291,58 @@ def _instruments(i: Inputs, _c: FailsafeConfig) -> str | None:
 
 # The table. Order breaks ties between rules of equal action: the first listed is named.
 RULES: tuple[Rule, ...] = (
-    Rule("pilot", lambda _c: Action.HANDS_OFF, _pilot, clear_immediately=True),
+    Rule(
+        "pilot",
+        lambda _c: Action.HANDS_OFF,
+        _pilot,
+        clear_immediately=True,
+        persists=_pilot_still,
+        latch=True,
+    ),
     Rule("stopping", lambda _c: Action.HOLD, _stopping, clear_immediately=True),
     Rule("downlink_lost", lambda _c: Action.HOLD, _downlink),
-    Rule("position_stale", lambda _c: Action.HOLD, _position_stale),
-    Rule("position_unhealthy", lambda _c: Action.HOLD, _position_unhealthy),
+    Rule(
+        "position_stale",
+        lambda _c: Action.HOLD,
+        _position_stale,
+        persists=_position_still_stale,
+        latch=True,
+    ),
+    Rule(
+        "position_unhealthy",
+        lambda _c: Action.HOLD,
+        _position_unhealthy,
+        persists=_position_still_unhealthy,
+        latch=True,
+    ),
     Rule("offboard_not_ours", lambda _c: Action.HOLD, _offboard_not_ours, clear_immediately=True),
     Rule("fence_breach", lambda c: Action.of(c.fence_action), _fence),
     Rule("shallow_water", lambda c: Action.of(c.depth_action), _depth, lambda c: c.depth_delay_s),
+    Rule(
+        "sounder_silent",
+        lambda c: Action.of(c.depth_action),
+        _sounder_silent,
+        lambda c: c.depth_delay_s,
+        persists=_sounder_still_silent,
+    ),
+    Rule(
+        "battery_silent",
+        lambda c: Action.of(c.battery_action),
+        _battery_silent,
+        lambda c: c.battery_delay_s,
+    ),
     Rule(
         "battery_low",
         lambda c: Action.of(c.battery_action),
         _battery,
         lambda c: c.battery_delay_s,
     ),
-    Rule("operator_silent", lambda c: Action.of(c.operator_action), _operator),
+    Rule(
+        "operator_silent",
+        lambda c: Action.of(c.operator_action),
+        _operator,
+        persists=_operator_still,
+    ),
     Rule("instruments", lambda _c: Action.FALLBACK, _instruments, clear_immediately=True),
 )
 
@@ -247,6 +353,7 @@ class _Track:
     cleared_at: float | None = None  # the test has been false since (while active)
     active_since: float | None = None
     reason: str = ""
+    latched_since: float | None = None  # cause gone, listed until the operator resumes
 
 
 class FailsafePolicy:
@@ -264,12 +371,15 @@ class FailsafePolicy:
             self._tracks[key] = _Track()
 
     def evaluate(self, inputs: Inputs) -> Decision:
-        """The action for these inputs, and every active condition."""
+        """The action for these inputs, and every active (then latched) condition."""
         cfg, now = self.cfg, inputs.now
         active: list[tuple[int, Condition]] = []
+        latched: list[Condition] = []
         for order, rule in enumerate(self.rules):
             tr = self._tracks[rule.name]
             reason = rule.test(inputs, cfg)
+            if reason is None and tr.active_since is not None and rule.persists is not None:
+                reason = rule.persists(inputs, cfg)
             if reason is not None:
                 tr.cleared_at = None
                 tr.reason = reason
@@ -277,20 +387,28 @@ class FailsafePolicy:
                     tr.raised_at = now
                 if tr.active_since is None and now - tr.raised_at >= rule.trigger_s(cfg):
                     tr.active_since = now
+                    tr.latched_since = None
             else:
                 tr.raised_at = None
                 if tr.active_since is not None:
                     if tr.cleared_at is None:
                         tr.cleared_at = now
                     if rule.clear_immediately or now - tr.cleared_at >= cfg.clear_s:
+                        if rule.latch:
+                            tr.latched_since = tr.active_since
                         tr.active_since = tr.cleared_at = None
             if tr.active_since is not None:
                 cond = Condition(rule.name, rule.action(cfg), tr.reason, tr.active_since)
                 active.append((order, cond))
-        if not active:
+            elif tr.latched_since is not None:
+                latched.append(
+                    Condition(rule.name, rule.action(cfg), tr.reason, tr.latched_since, True)
+                )
+        if not active and not latched:
             self.last = CONTINUE
             return CONTINUE
         active.sort(key=lambda oc: (-oc[1].action, oc[0]))
-        conds = tuple(c for _, c in active)
-        self.last = Decision(conds[0].action, conds)
+        conds = tuple(c for _, c in active) + tuple(latched)
+        action = active[0][1].action if active else Action.CONTINUE
+        self.last = Decision(action, conds)
         return self.last

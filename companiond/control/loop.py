@@ -103,6 +103,23 @@ TURN_LAG_S = 1.5
 # Below this speed over ground a position that does not change is not suspicious: a boat at
 # rest on a noiseless fix reports the same position.
 FROZEN_MIN_SOG_M_S = 0.3
+# At any speed: a fix that has not changed while the reported velocity covered this much
+# (station keeping creeps at 0.1 m/s: 5 s) is frozen. Small against a GNSS fix's noise
+# walk, large against the 1e-7° resolution of PX4's position.
+FROZEN_MOVED_M = 0.5
+
+
+def position_age(snap: VehicleState, mono: float) -> float:
+    """How old the fix is for the failsafe: inf when invalid; a fix whose value stops
+    changing while the boat says it moves is stale too."""
+    if not geo.valid_lat_lon(snap.lat, snap.lon):
+        return math.inf
+    age = mono - snap.position_t if snap.position_t else math.inf
+    if snap.position_changed_t and (
+        snap.sog_m_s > FROZEN_MIN_SOG_M_S or snap.moved_since_change_m > FROZEN_MOVED_M
+    ):
+        age = max(age, mono - snap.position_changed_t)
+    return age
 
 
 class ControlLoop:
@@ -500,13 +517,21 @@ class ControlLoop:
     # -- the policy's inputs ------------------------------------------------------------------
 
     def _position_age(self, snap: VehicleState, mono: float) -> float:
-        if not geo.valid_lat_lon(snap.lat, snap.lon):
-            return math.inf
-        age = mono - snap.position_t if snap.position_t else math.inf
-        # A fix whose value stops changing while the boat says it moves is stale too.
-        if snap.position_changed_t and snap.sog_m_s > FROZEN_MIN_SOG_M_S:
-            age = max(age, mono - snap.position_changed_t)
-        return age
+        return position_age(snap, mono)
+
+    def position_problem(self, snap: VehicleState | None) -> str | None:
+        """Why the vehicle's position cannot be flown on now (None when it can): the same
+        test the failsafe's position_stale and position_unhealthy make, for the operator's
+        commands (start, resume, hold) that would otherwise act on a stale fix."""
+        if snap is None:
+            return "no position from the vehicle"
+        age = position_age(snap, self._now())
+        limit = self.failsafe_cfg.max_position_age_s
+        if not math.isfinite(age) or age > limit:
+            return f"the position is {age:.1f} s old (limit {limit:g} s)"
+        if snap.position_ok is False:
+            return "PX4 reports its global position unhealthy"
+        return None
 
     def _inputs(self, snap: VehicleState | None, mono: float) -> Inputs:
         f = self.cmd.flying
@@ -528,6 +553,9 @@ class ControlLoop:
             boat_inside_fence=inside,
             operator_silent_s=None if self._operator_t is None else mono - self._operator_t,
             battery=snap.battery_remaining if snap is not None else None,
+            battery_age_s=(
+                None if snap is None or snap.battery_t is None else mono - snap.battery_t
+            ),
             depth_m=None if depth is None else depth.depth_m,
             instruments_reason=self.steer.instruments,
             stopping=self._stopping,

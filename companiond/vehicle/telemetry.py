@@ -45,12 +45,17 @@ class TelemetryCache:
         self.lon = math.nan
         self.position_t: float | None = None  # monotonic receipt of the last fix
         self.position_changed_t = 0.0  # monotonic time the fix last changed value
+        # How far the reported velocity says the boat went since the fix last changed: a
+        # fix that stays put while this grows is frozen, at any speed.
+        self.moved_since_change_m = 0.0
+        self._velocity_t: float | None = None
         self.v_north = 0.0
         self.v_east = 0.0
         self.heading_rad: float | None = None
         self.flight_mode = "UNKNOWN"
         self.armed = False
         self.battery: float | None = None
+        self.battery_t: float | None = None  # when the last battery report came
         self.health: Any = None
         self.last_rx = -math.inf  # any telemetry at all: the downlink's pulse
         self.changed = asyncio.Event()
@@ -74,6 +79,7 @@ class TelemetryCache:
         now = time.monotonic() if t is None else t
         if (lat, lon) != (self.lat, self.lon):
             self.position_changed_t = now
+            self.moved_since_change_m = 0.0
         self.lat, self.lon = lat, lon
         self.position_t = now
         for listener in self.fix_listeners:
@@ -83,6 +89,12 @@ class TelemetryCache:
         """A VelocityNed."""
         vn, ve = float(v.north_m_s), float(v.east_m_s)
         self.touch(t)
+        now = time.monotonic() if t is None else t
+        if self._velocity_t is not None:
+            # The speed held since the last sample (a stream at PX4's rate: ~0.1 s).
+            dt = min(max(now - self._velocity_t, 0.0), 1.0)
+            self.moved_since_change_m += math.hypot(self.v_north, self.v_east) * dt
+        self._velocity_t = now
         if math.isfinite(vn) and math.isfinite(ve):
             self.v_north, self.v_east = vn, ve
 
@@ -111,6 +123,7 @@ class TelemetryCache:
         """A Battery (remaining percent)."""
         pct = float(b.remaining_percent)
         self.touch(t)
+        self.battery_t = time.monotonic() if t is None else t
         self.battery = min(max(pct / 100.0, 0.0), 1.0) if math.isfinite(pct) else None
 
     def on_health(self, h: Any, t: float | None = None) -> None:
@@ -147,9 +160,11 @@ class TelemetryCache:
             flight_mode=self.flight_mode,
             armed=self.armed,
             battery_remaining=self.battery,
+            battery_t=self.battery_t,
             connected=connected,
             position_t=self.position_t,
             position_changed_t=self.position_changed_t,
+            moved_since_change_m=self.moved_since_change_m,
             position_ok=None if self.health is None else bool(self.health.is_global_position_ok),
         )
 

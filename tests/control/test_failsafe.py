@@ -29,8 +29,9 @@ def _at(base: Inputs, t: float, **changes: object) -> Inputs:
 
 
 def _decide(policy: FailsafePolicy, t: float, **changes: object) -> tuple[str, list[str]]:
+    """The action and the active conditions (latched ones left out)."""
     d = policy.evaluate(_at(FLYING, t, **changes))
-    return d.action.slug, [c.name for c in d.conditions]
+    return d.action.slug, [c.name for c in d.conditions if not c.latched]
 
 
 def test_all_well_continues() -> None:
@@ -71,6 +72,34 @@ def test_each_condition_raises_its_action_and_clears(
     assert (name in names) is not immediate
     _, names = _decide(p, 3.0, **({"flight_mode": "HOLD"} if base else {}))
     assert name not in names
+    # The latching ones stay listed, acting no more, until the operator resumes.
+    latching = name in ("pilot", "position_stale", "position_unhealthy")
+    assert [c.name for c in p.last.latched] == ([name] if latching else [])
+    p.reset()
+    assert p.evaluate(_at(FLYING, 3.1)).conditions == ()
+
+
+@pytest.mark.parametrize(
+    ("changes", "name"),
+    [
+        ({"position_age_s": 3.0}, "position_stale"),
+        ({"position_ok": False}, "position_unhealthy"),
+        ({"flight_mode": "MANUAL"}, "pilot"),
+        ({"operator_silent_s": 100.0}, "operator_silent"),
+    ],
+)
+def test_a_condition_whose_action_ends_the_commanding_stays_while_its_cause_does(
+    changes: dict[str, object], name: str
+) -> None:
+    # Fails on e5a0e61: these fired only while the loop commanded, so their own action
+    # (which ends the commanding) made the state say `continue` while the cause remained.
+    p = FailsafePolicy(FailsafeConfig(clear_s=2.0, operator_timeout_s=60.0))
+    first, _ = _decide(p, 0.0, **changes)
+    assert first != "continue"
+    after = {"commanding": False, "flight_mode": "HOLD", **changes}  # the boat holds now
+    for t in (0.1, 2.5, 10.0):
+        action, names = _decide(p, t, **after)
+        assert (action, names[:1]) == (first, [name])
 
 
 def test_battery_and_depth_wait_their_delay_and_a_sag_does_not_trigger() -> None:

@@ -69,6 +69,7 @@ class FakeVehicle:
         self.freeze_value = False  # frozen value, still "received" (else: no more samples)
         self.position_ok: bool | None = True
         self.battery: float | None = None
+        self.battery_t: float | None = None  # when the last battery report came
         self._frozen: tuple[float, float, float] | None = None
         self.mode_delay_s = MODE_DELAY_S
         self._mode_due: tuple[str, float] | None = None  # a commanded mode not shown yet
@@ -101,11 +102,13 @@ class FakeVehicle:
         lat, lon = ORIGIN.to_geodetic(self.n, self.e)
         now = self.time.clock()
         rx_t = changed_t = now
+        moved = 0.0
         if self.frozen_at is not None and now >= self.frozen_at:
             if self._frozen is None:
                 self._frozen = (lat, lon, now)
             lat, lon, changed_t = self._frozen
             rx_t = now if self.freeze_value else changed_t
+            moved = math.hypot(self.vn, self.ve) * (now - changed_t)
         else:
             self._frozen = None
         return VehicleState(
@@ -122,6 +125,8 @@ class FakeVehicle:
             position_t=rx_t,
             position_changed_t=changed_t,
             position_ok=self.position_ok,
+            battery_t=self.battery_t,
+            moved_since_change_m=moved,
         )
 
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:

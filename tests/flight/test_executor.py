@@ -16,6 +16,7 @@ from companiond.config import FailsafeConfig
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionState
 from companiond.modes import PX4_MODES, Owner, whose_mode
+from companiond.sensors.readings import Depth
 from tests.flight.fakes import MODE_TICKS, ORIGIN, FakeTime, FakeVehicle, running, ticks
 
 FSYNC_S = 0.3  # an fsync on a Pi's SD card
@@ -227,3 +228,144 @@ async def test_the_end_of_a_mission_and_of_station_keeping_raise_no_false_alarm(
     assert veh.flight_mode == "HOLD"
     assert veh.holds == 1
     assert not any("offboard_not_ours" in t for _, t in events)
+
+
+async def test_a_stale_fix_is_not_reported_clear_while_it_is_stale_and_latches() -> None:
+    # Fails on e5a0e61: 2 s after the HOLD, with the fix still stale, the state said
+    # `continue` and a "failsafe clear" event went out.
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh, max_position_age_s=1.0, clear_s=2.0)
+    events: list[tuple[str, str]] = []
+    loop.on_event(lambda k, t: events.append((k, t)))
+    m = _mission()
+    async with running(loop):
+        loop.attach(m, "m")
+        await ticks(loop, 5)
+        veh.frozen_at = ft.clock()
+        await ticks(loop, 15 + 40)  # stale, held, and 4 s later still stale
+        d = loop.status().failsafe
+        assert (d.action.slug, d.primary.name if d.primary else None) == (
+            "hold",
+            "position_stale",
+        )
+        assert ("failsafe", "clear") not in events
+        veh.frozen_at = None  # the fix is back
+        await ticks(loop, 25)  # good for clear_s
+        d = loop.status().failsafe
+        assert d.action.slug == "continue"
+        assert [c.name for c in d.latched] == ["position_stale"]
+        assert d.as_dict()["conditions"][0]["latched"] is True
+        assert ("failsafe", "clear (latched until resumed: position_stale)") in events
+        assert m.state is MissionState.PAUSED  # never resumed by itself
+        loop.notify_resumed()  # what Flight.resume does, after re-entering OFFBOARD
+        await ticks(loop, 1)
+        assert loop.status().failsafe.conditions == ()
+
+
+async def test_a_pilot_is_still_shown_once_the_loop_stopped_commanding() -> None:
+    # Fails on e5a0e61: 100 ms after a pilot took over, the state said `continue`.
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    async with running(loop):
+        loop.attach(_mission(), "m")
+        await ticks(loop, 5)
+        veh.flight_mode = "MANUAL"
+        await ticks(loop, 20)
+        d = loop.status().failsafe
+        assert d.action.slug == "hands_off"
+        veh.flight_mode = "HOLD"  # the pilot hands back
+        await ticks(loop, 2)
+        d = loop.status().failsafe
+    assert d.action.slug == "continue"
+    assert [c.name for c in d.latched] == ["pilot"]
+    assert veh.holds == 0
+
+
+# -- sensors that stop -------------------------------------------------------------------
+
+
+class _Sounder:
+    """Instruments with only a sonar, which the test can silence."""
+
+    def __init__(self, ft: FakeTime) -> None:
+        self.ft = ft
+        self.depth: float | None = 10.0
+
+    def latest_wind(self, now: float | None = None) -> None:
+        return None
+
+    def latest_water(self, now: float | None = None, sentence: Any = None) -> None:
+        return None
+
+    def latest_depth(self, now: float | None = None) -> Depth | None:
+        return None if self.depth is None else Depth(self.depth, self.ft.clock(), "fake")
+
+
+async def test_a_sounder_that_stops_while_min_depth_is_set_holds() -> None:
+    # Fails on e5a0e61: a dead sounder never fired.
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    sounder = _Sounder(ft)
+    loop = ControlLoop(
+        veh,
+        rate_hz=10.0,
+        mode="off",
+        readings=sounder,
+        failsafe=FailsafeConfig(min_depth_m=1.5, depth_delay_s=1.0),
+        clock=ft.clock,
+        sleep=ft.sleep,
+    )
+    m = _mission()
+    async with running(loop):
+        loop.attach(m, "m")
+        await ticks(loop, 5)
+        sounder.depth = None  # the sounder dies (the hub's max_age_s has passed)
+        await ticks(loop, 15)
+        d = loop.status().failsafe
+    assert m.state is MissionState.PAUSED
+    assert d.primary is not None
+    assert (d.action.slug, d.primary.name) == ("hold", "sounder_silent")
+    assert veh.holds >= 1
+
+
+async def test_a_battery_report_that_stops_while_the_reserve_is_set_returns() -> None:
+    # Fails on e5a0e61: a missing battery report never fired (the last value stayed).
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    veh.battery, veh.battery_t = 0.8, ft.clock()
+    loop = _loop(ft, veh, battery_reserve=0.15, battery_delay_s=1.0)
+    m = _mission()
+    async with running(loop):
+        loop.attach(m, "m")
+        await ticks(loop, 50)
+        assert m.state is MissionState.RUNNING  # 5 s without a report: not yet
+        await ticks(loop, 70)  # 10 s, then the delay
+        d = loop.status().failsafe
+    assert d.primary is not None
+    assert d.primary.name == "battery_silent"
+    assert veh.rtls >= 1
+
+
+async def test_a_frozen_fix_is_seen_at_a_station_keeping_creep() -> None:
+    # Fails on e5a0e61: below 0.3 m/s a fix that stopped changing was not stale.
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh, max_position_age_s=1.5)
+    m = _mission()
+    async with running(loop):
+        loop.attach(m, "m")
+        await ticks(loop, 5)
+        veh.frozen_at, veh.freeze_value = ft.clock(), True  # samples keep coming, unchanged
+        veh.vn, veh.ve = 0.1, 0.0  # the boat says it creeps at 0.1 m/s
+        loop.pause_mission("paused by the operator", keep=False)
+        loop.keep_station("test")
+        for _ in range(100):
+            await ticks(loop, 1)
+            veh.vn, veh.ve = 0.1, 0.0  # keep reporting the creep
+            if loop.status().failsafe.action.slug == "hold":
+                break
+        d = loop.status().failsafe
+    assert d.primary is not None
+    assert d.primary.name == "position_stale"

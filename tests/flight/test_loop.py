@@ -209,7 +209,10 @@ async def test_leaving_offboard_pauses_the_mission_without_commanding() -> None:
     st = loop.status()
     assert st.interrupted == "pilot: PX4 left OFFBOARD for MANUAL: a pilot has the boat"
     assert ("interrupted", st.interrupted) in events
-    assert st.failsafe.action.slug == "continue"  # not commanding: nothing left to decide
+    # The pilot still has the boat: the state says so (it does not "clear").
+    assert st.failsafe.action.slug == "hands_off"
+    assert st.failsafe.primary is not None
+    assert st.failsafe.primary.name == "pilot"
     # The pilot flips the switch back to OFFBOARD while the mission shows `paused`: the
     # daemon commands nothing, so that OFFBOARD is nobody's and ends in HOLD.
     async with running(loop):

@@ -283,5 +283,16 @@ async def test_hold_leaves_pilot_and_failsafe_modes_alone(mode: str) -> None:
 async def test_hold_of_our_modes_needs_the_link() -> None:
     v = Vehicle(VehicleConfig())
     v.latest.flight_mode = "MISSION"
+    v._mission_wanted = True  # a mission the daemon started (shadow)
     with pytest.raises(VehicleError, match="cannot hold"):
         await v.hold()
+    v.latest.flight_mode = "OFFBOARD"
+    with pytest.raises(VehicleError, match="cannot hold"):
+        await v.hold()
+
+
+async def test_hold_leaves_a_mission_the_daemon_did_not_start() -> None:
+    # Fails on e5a0e61: any MISSION was "ours", so a ground station's was held.
+    v = Vehicle(VehicleConfig())
+    v.latest.flight_mode = "MISSION"
+    await v.hold()  # no link needed: nothing is commanded
