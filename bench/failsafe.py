@@ -46,6 +46,7 @@ class Fault:
     inject: Callable[[SimProcess, Flight], Awaitable[Any]]
     safe: str  # "hold", "keep" or "quiet" (the daemon stops sending)
     settings: dict[str, Any]
+    setup: Callable[[Flight], None] | None = None  # before the mission starts
 
 
 async def _abort_refused(sim: SimProcess, flight: Flight) -> None:
@@ -63,6 +64,21 @@ async def _stall(_sim: SimProcess, flight: Flight) -> None:
     flight.on_tick(block)
 
 
+FSYNC_S = 0.3  # an fsync on a Pi's SD card
+
+
+def _slow_store(flight: Flight) -> None:
+    """Every write of the mission state takes FSYNC_S, wherever it runs."""
+    store = flight.store
+    save = store.save
+
+    def slow(record: dict[str, Any]) -> None:
+        time.sleep(FSYNC_S)
+        save(record)
+
+    store.save = slow  # type: ignore[method-assign]
+
+
 async def _silent_operator(_sim: SimProcess, flight: Flight) -> None:
     """The operator's last word is now; nothing follows (the limit is 3 s)."""
     flight.note_operator()
@@ -72,6 +88,8 @@ FAULTS = [
     Fault("uplink cut (baseline: PX4's own)", lambda s, f: s.set_link_directions(True, False),
           "hold", {}),
     Fault("GPS frozen", lambda s, f: s.freeze_gps(True), "hold", {}),
+    Fault("GPS frozen, 300 ms fsync", lambda s, f: s.freeze_gps(True), "hold", {},
+          _slow_store),
     Fault("GPS unhealthy", lambda s, f: s.freeze_gps(True, healthy=False), "hold", {}),
     Fault("downlink cut", lambda s, f: s.set_link_directions(False, True), "hold", {}),
     Fault("link cut both ways", lambda s, f: s.set_link(False), "hold", {}),
@@ -128,6 +146,8 @@ async def _run(fault: Fault, seed: int) -> tuple[float | None, float | None]:
                     acted.append(time.time()) if k in ("failsafe", "interrupted") else None
                 )
             )
+            if fault.setup is not None:
+                fault.setup(flight)
             wps = [ORIGIN.to_geodetic(n, 0.0) for n in (0.0, 400.0)]
             await flight.start_mission(flight.build_mission(wps))
             await asyncio.sleep(3.0)

@@ -102,6 +102,13 @@ class ForceParams:
     max_water_m_s: float = 15.0
     # A vehicle velocity over ground beyond this is a broken estimate, not a boat (m/s).
     max_ground_speed_m_s: float = 30.0
+    # Implausible water speed is refused, and the estimate flies on what it had: a wheel
+    # reading at most `stuck_water_m_s` while the boat makes `stuck_sog_m_s` over ground
+    # (fouled by weed: common), or a current it implies beyond `max_current_m_s` (no boat
+    # surveys in one).
+    stuck_water_m_s: float = 0.1
+    stuck_sog_m_s: float = 1.0
+    max_current_m_s: float = 2.5
     # What the instruments' true wind (MWV T, VWT, MWD) is relative to; config
     # `control.true_wind_reference`. Only used where no apparent wind comes in.
     true_wind_reference: Literal["water", "ground"] = "water"
@@ -117,6 +124,8 @@ class ForceParams:
                 "max_wind_m_s",
                 "max_water_m_s",
                 "max_ground_speed_m_s",
+                "stuck_sog_m_s",
+                "max_current_m_s",
             ),
         )
         if self.wind_tau_s is not None and not (
@@ -379,6 +388,7 @@ class ForceEstimator:
         self._water_seen: float | None = None
         self._wind_problem: str | None = None
         self._water_problem: str | None = None
+        self.water_refused = 0  # implausible water-speed readings refused (fouled wheel)
 
     def _new_filter(self, floor: float, tau_s: float | None = None) -> VectorFilter:
         p = self.params
@@ -476,6 +486,13 @@ class ForceEstimator:
             self._last_water = reading
             self._water_problem = "vehicle velocity or heading unknown"
             return False
+        # Before the wheel's scale learns from it: a stuck wheel must teach nothing.
+        (cn, ce), _ = water_current(reading, vel_n, vel_e, heading_rad)
+        implausible = self._implausible(reading, vel_n, vel_e, cn, ce)
+        if implausible is not None:
+            self._water_problem = implausible
+            self.water_refused += 1
+            return False
         reading = self._learnt_scale(reading, vel_n, vel_e, heading_rad)
         self._last_water = reading
         (cn, ce), partial = water_current(reading, vel_n, vel_e, heading_rad)
@@ -485,6 +502,27 @@ class ForceEstimator:
             return True
         self._water_problem = "water-speed readings rejected as outliers"
         return False
+
+    def _implausible(
+        self, reading: WaterSpeed, vel_n: float, vel_e: float, cn: float, ce: float
+    ) -> str | None:
+        """Why a water-speed reading cannot be right (None when it can)."""
+        p = self.params
+        where = f"water speed from {reading.port} ({reading.sentence})"
+        water = math.hypot(reading.longitudinal_m_s, reading.transverse_m_s or 0.0)
+        sog = math.hypot(vel_n, vel_e)
+        if water <= p.stuck_water_m_s and sog >= p.stuck_sog_m_s:
+            return (
+                f"{where} refused: {water:.2f} m/s while the boat makes {sog:.1f} m/s over "
+                "ground (a fouled or stuck wheel?)"
+            )
+        current = math.hypot(cn, ce)
+        if current > p.max_current_m_s:
+            return (
+                f"{where} refused: it implies a {current:.1f} m/s current "
+                f"(more than {p.max_current_m_s:g} m/s)"
+            )
+        return None
 
     def _learnt_scale(
         self, reading: WaterSpeed, vel_n: float, vel_e: float, heading_rad: float

@@ -26,6 +26,7 @@ from companiond.control.guidance import (
     turn_lead_m,
     turning_early,
 )
+from companiond.control.holdover import DriftHoldover
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
@@ -120,10 +121,12 @@ class Steering:
         self._leg_starts: list[float] = []  # path length at the start of each leg (cached)
         self._curve_key: tuple[GuidanceParams, float] | None = None
         self._curve = guidance
+        self.holdover = DriftHoldover()
 
     def reset(self) -> None:
         """No mission is flown any more."""
         self.active = None
+        self.holdover.reset()
 
     def set_fallback(self, reason: str | None, flying: str = "off") -> None:
         if reason != self.fallback:
@@ -157,7 +160,8 @@ class Steering:
         pred: Prediction = self._predict(self.reactive, cruise, route)
         self.model = pred.model
         self.note = pred.note
-        if pred.drift is None:
+        drift = self.holdover.update(pred.drift, pred.reason, dt)
+        if drift is None:
             return pred.reason or "no drift prediction"
         slip = slip_i.update(p.xte_m, dt)
         if turning:
@@ -169,7 +173,7 @@ class Steering:
             a,
             b,
             pos,
-            pred.drift,
+            drift,
             cruise,
             params,
             final_leg=final,
@@ -177,10 +181,10 @@ class Steering:
             beyond=beyond,
         )
         # A trained model depends on the commanded speed: predict again at the speed flown.
-        if abs(g.speed_m_s - cruise) > 0.05:
+        if not self.holdover.holding and abs(g.speed_m_s - cruise) > 0.05:
             again = self._predict(self.reactive, g.speed_m_s, route)
             if again.drift is not None:
-                pred = again
+                drift = self.holdover.used = again.drift
                 g = carrot(
                     a,
                     b,
@@ -193,7 +197,7 @@ class Steering:
                     beyond=beyond,
                 )
         lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
-        self.drift = pred.drift
+        self.drift = drift
         self.offset = math.hypot(g.offset_n, g.offset_e)
         return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
 
@@ -354,6 +358,11 @@ class Steering:
                     if in_map:
                         self.note = "; ".join(x for x in (f"source {self.source}", self.note) if x)
                 self.instruments = None
+                if self.holdover.holding:
+                    # Flying on, not stepping to the plain waypoint: the state says why.
+                    why = self.instruments = (
+                        f"{self.holdover.reason}: flying on the last good current estimate, fading"
+                    )
                 self.set_fallback(why, "reactive" if self.active == "shadow" else self.active)
                 return sp
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
@@ -366,6 +375,7 @@ class Steering:
             self.instruments = None
             self.set_fallback(None)
             self.note = None
+        self.holdover.reset()
         self.active = "off"
         self.drift = None
         self.offset = None
