@@ -21,6 +21,9 @@ which were seen (`companiond nmea replay` prints it):
   past 1e11 cannot be seconds, that is the year 5138), or ISO-8601
   (`2024-07-15T13:09:48.746+0000`, `...+00:00`, `...Z`, or no zone for UTC; a space between
   date and time works too);
+- a serial terminal's capture (CuteCom, CoolTerm, minicom's timestamps): a time of day
+  `HH:MM:SS.mmm:` and the direction, `<-` (received: read) or `->` (what the terminal sent:
+  dropped and counted); a time of day earlier than the line before is the next day;
 - a TAB or spaces between time, port and sentence;
 - an NMEA 4.10 tag block before the sentence (`\\s:GPS1,c:1734200000*hh\\$GPGGA,...`): its
   checksum is verified (a bad one drops the line, counted as `checksum`), and its `c:` time
@@ -65,6 +68,12 @@ _BATCH = 256
 # A Unix time this large is in milliseconds: as seconds it would be past the year 5000.
 _MS_THRESHOLD = 1e11
 
+# A serial terminal's capture: "12:34:56.789: <- $GPGGA,..." (the colon after the time and
+# the direction are optional).
+_TERMINAL = re.compile(rb"\s*(\d{1,2}):(\d{2}):(\d{2})(?:[.,](\d{1,6}))?:?\s*(<-|->)?\s*$")
+_TERMINAL_SENT = re.compile(rb"\s*\d{1,2}:\d{2}:\d{2}(?:[.,]\d+)?:?\s*->")
+DAY_S = 86400.0
+
 _ISO = re.compile(
     rb"\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}:\d{2}(?:[.,]\d+)?(?:Z|[+-]\d{2}(?::?\d{2})?)?"
 )
@@ -77,10 +86,38 @@ FORMAT_NAMES = {
     "iso8601": "ISO-8601 times",
     "tag_block": "NMEA 4.10 tag blocks",
     "tag_block_time": "times from tag blocks (c:)",
+    "terminal": "serial-terminal captures (HH:MM:SS.mmm: <-)",
     "tab": "TAB-separated",
     "space": "space-separated",
     "port": "port names",
 }
+
+
+# PortCounters' drop counters and what they mean, for `describe_drops`.
+DROP_NAMES = {
+    "bad_checksum": "a wrong, missing or unreadable checksum",
+    "unknown_sentence": "sentences companiond does not read",
+    "overlong": "overlong lines",
+    "non_ascii": "non-ASCII bytes",
+    "malformed": "malformed lines",
+    "no_data": "sentences the instrument marked void or left empty",
+}
+
+
+def describe_drops(counters: dict[str, PortCounters], skipped: dict[str, int]) -> str | None:
+    """Why lines were dropped, the commonest reason first, counted; None when none was."""
+    reasons: dict[str, int] = dict(skipped)
+    for c in counters.values():
+        for key, name in DROP_NAMES.items():
+            n = int(getattr(c, key))
+            if n:
+                reasons[name] = reasons.get(name, 0) + n
+    if not reasons:
+        return None
+    total = sum(reasons.values())
+    ranked = sorted(reasons.items(), key=lambda kv: -kv[1])
+    parts = [f"{n} {why}" for why, n in ranked]
+    return f"dropped {total} line{'s' if total > 1 else ''}: " + "; ".join(parts)
 
 
 def describe_formats(detected: dict[str, int]) -> str:
@@ -144,6 +181,10 @@ class ReplaySource:
         self.replayed = 0  # lines handed to the parser
         # Capture formats seen in the last pass, in lines (see FORMAT_NAMES).
         self.detected: dict[str, int] = {}
+        # Lines dropped before parsing, by reason (what a terminal sent, say).
+        self.skipped: dict[str, int] = {}
+        self._day = 0.0  # days a terminal capture's time of day has wrapped past midnight
+        self._last_tod: float | None = None
 
     def counters(self) -> dict[str, PortCounters]:
         """Counters per port name seen in the log (same meaning as a live port's)."""
@@ -167,6 +208,8 @@ class ReplaySource:
 
     async def _play(self, lines: list[bytes]) -> None:
         self.detected = {}
+        self.skipped = {}
+        self._day, self._last_tod = 0.0, None
         start = time.monotonic()
         log_t0: float | None = None
         prev_ts: float | None = None
@@ -204,6 +247,11 @@ class ReplaySource:
         if not line or line.startswith(b"#"):
             return None
         where = f"{self.path}:{lineno}"
+        if _TERMINAL_SENT.match(line):
+            self._seen("terminal")
+            why = "sent by the terminal (->), not received"
+            self.skipped[why] = self.skipped.get(why, 0) + 1
+            return None
         start = _sentence_start(line)
         if start < 0:
             self._counter(self.port).count_error(
@@ -233,8 +281,28 @@ class ReplaySource:
     def _seen(self, kind: str) -> None:
         self.detected[kind] = self.detected.get(kind, 0) + 1
 
+    def _terminal(self, m: re.Match[bytes]) -> float | None:
+        """The seconds of a terminal capture's time of day (days counted); None for a line
+        the terminal sent (counted as skipped)."""
+        self._seen("terminal")
+        if m.group(5) == b"->":
+            why = "sent by the terminal (->), not received"
+            self.skipped[why] = self.skipped.get(why, 0) + 1
+            return None
+        frac: bytes = m.group(4) or b"0"
+        tod = float(int(m.group(1)) * 3600 + int(m.group(2)) * 60 + int(m.group(3)))
+        tod += int(frac) / 10.0 ** len(frac)
+        if self._last_tod is not None and tod < self._last_tod - 1.0:
+            self._day += DAY_S  # past midnight
+        self._last_tod = tod
+        return self._day + tod
+
     def _head(self, head: bytes, where: str, raw: bytes) -> tuple[float, str] | None:
         """(Unix time, port) from what precedes the sentence; None (counted) when unreadable."""
+        term = _TERMINAL.match(head)
+        if term is not None:
+            tod = self._terminal(term)
+            return None if tod is None else (tod, self.port)
         iso = _ISO.match(head)
         ts: float | None = None
         if iso is not None:

@@ -16,7 +16,12 @@ from typing import TextIO
 from companiond.config import ConfigError, SensorConfig, load_settings
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.readings import Reading
-from companiond.sensors.replay import NmeaLogWriter, ReplaySource, describe_formats
+from companiond.sensors.replay import (
+    NmeaLogWriter,
+    ReplaySource,
+    describe_drops,
+    describe_formats,
+)
 from companiond.sensors.source import PortCounters
 
 log = logging.getLogger(__name__)
@@ -54,11 +59,13 @@ async def record(
 
 async def replay(
     path: Path, speed: float | None, out: TextIO, *, repeat: bool = False
-) -> tuple[dict[str, PortCounters], dict[str, int]]:
-    """Replay a log, printing each reading as a JSON line; the counters and formats seen."""
+) -> tuple[dict[str, PortCounters], dict[str, int], str | None]:
+    """Replay a log, printing each reading as a JSON line; the counters, the formats seen,
+    and why lines were dropped (None when none was)."""
     src = ReplaySource(path, lambda r: print(reading_json(r), file=out), speed=speed, repeat=repeat)
     await src.run()
-    return src.counters(), src.detected
+    counters = src.counters()
+    return counters, src.detected, describe_drops(counters, src.skipped)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -91,12 +98,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """CLI handler of `nmea replay` (log, --speed or --fast, --repeat)."""
     speed = None if args.fast else args.speed
     try:
-        counters, detected = asyncio.run(replay(args.log, speed, sys.stdout, repeat=args.repeat))
+        counters, detected, drops = asyncio.run(
+            replay(args.log, speed, sys.stdout, repeat=args.repeat)
+        )
     except KeyboardInterrupt:
         return 130
     except (OSError, ValueError) as exc:
         print(f"cannot replay {args.log}: {exc}", file=sys.stderr)
         return 1
     print(f"{args.log}: detected {describe_formats(detected)}", file=sys.stderr)
+    if drops is not None:
+        print(f"{args.log}: {drops}", file=sys.stderr)
     _summary(counters, sys.stderr)
     return 0

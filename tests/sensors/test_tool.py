@@ -79,3 +79,29 @@ def test_record_a_port_for_a_while(
 
 def test_record_needs_a_port(tmp_path: Path) -> None:
     assert main(["nmea", "record", "--out", str(tmp_path / "x.nmea"), "--seconds", "0"]) == 2
+
+
+def test_replay_reads_a_serial_terminal_capture_and_says_why_lines_were_dropped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Fails on e5a0e61: "HH:MM:SS.mmm: <- $..." was not a time, every line was malformed.
+    log = tmp_path / "cutecom.log"
+    log.write_text(
+        "23:59:59.500: <- $WIMWV,214.8,R,0.1,K,A*28\n"
+        "23:59:59.750: -> AT+RESET\n"
+        "23:59:59.900: -> $PSTOP*00\n"
+        "00:00:00.125: <- $SDDPT,4.5,0.3*55\n"
+        "00:00:00.250: <- $SDDPT,4.5,0.3*00\n",
+        encoding="ascii",
+    )
+    assert main(["nmea", "replay", str(log), "--fast"]) == 0
+    out, err = capsys.readouterr()
+    readings = [json.loads(line) for line in out.splitlines()]
+    assert [r["type"] for r in readings] == ["Wind", "Depth"]
+    # Past midnight: the second reading is 0.625 s after the first, not a day before.
+    assert readings[1]["t"] - readings[0]["t"] == pytest.approx(0.625, abs=1e-3)
+    assert "serial-terminal captures" in err
+    assert (
+        "dropped 3 lines: 2 sent by the terminal (->), not received; "
+        "1 a wrong, missing or unreadable checksum"
+    ) in err
