@@ -1,10 +1,17 @@
-"""The geofence: an inclusion polygon in lat/lon, tested and clipped in local metres.
+"""The geofence: an inclusion polygon in lat/lon, tested and clipped in local metres; with a
+plan's zones (QGroundControl inclusion and exclusion polygons and circles) on top.
 
 The fence is projected once onto a local tangent plane around its own centroid, so tests
 and distances are in metres and a fence that straddles a meridian or the equator behaves
 (the planar lon/lat test it replaces did not). `Fence` answers: is a point inside, is a
 segment inside, how far is a point from the edge, and where is the nearest point that is
 inside by a margin (to clip a setpoint that would leave it).
+
+With a plan's zones (`Fence.with_zones`) the region the boat may be in is the config's
+polygon, within the plan's inclusions (inside at least one, when it has any), outside every
+exclusion: the same questions are asked of that region, so a setpoint is never put inside
+an exclusion. PX4's own reading of several inclusions has not been checked here; this is
+the daemon's.
 """
 
 from __future__ import annotations
@@ -18,6 +25,23 @@ from companiond import geo
 
 class FenceError(ValueError):
     """A fence that is not a simple polygon of valid lat/lon vertices."""
+
+
+@dataclass(frozen=True, slots=True)
+class Zone:
+    """One of a plan's geofence shapes: a polygon, or a circle (center and radius)."""
+
+    inclusion: bool
+    polygon: tuple[tuple[float, float], ...] = ()
+    center: tuple[float, float] | None = None
+    radius_m: float = 0.0
+
+    def describe(self) -> str:
+        """A few words for notes and errors."""
+        kind = "inclusion" if self.inclusion else "exclusion"
+        if self.center is not None:
+            return f"{kind} circle of {self.radius_m:g} m"
+        return f"{kind} polygon of {len(self.polygon)} vertices"
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +78,41 @@ class Fence:
         if not poly.is_valid or poly.area <= 0.0:
             raise FenceError(f"the geofence is not a simple polygon: {explain_validity(poly)}")
         self._poly: Any = poly
+        self.zones: tuple[Zone, ...] = ()  # a plan's, applied on top (`with_zones`)
+
+    @classmethod
+    def with_zones(cls, base: Fence | None, zones: Sequence[Zone]) -> Fence | None:
+        """The region of `base` (None: anywhere) within `zones`' inclusions and outside their
+        exclusions; `base` itself without zones. FenceError when nothing is left."""
+        from shapely.geometry import Point, Polygon
+        from shapely.ops import unary_union
+
+        if not zones:
+            return base
+        pts = [p for z in zones for p in (z.polygon or ((z.center,) if z.center else ()))]
+        vertices = base.vertices if base is not None else _around(pts)
+        fence = cls(vertices)  # the same local plane and upload vertices as the base
+
+        def shape(z: Zone) -> Any:
+            if z.center is not None:
+                return Point(fence._xy(*z.center)).buffer(z.radius_m, 64)
+            poly = Polygon([fence._xy(lat, lon) for lat, lon in z.polygon])
+            if not poly.is_valid or poly.area <= 0.0:
+                raise FenceError(f"the plan's {z.describe()} is not a simple polygon")
+            return poly
+
+        region = fence._poly
+        inclusions = [shape(z) for z in zones if z.inclusion]
+        if inclusions:
+            region = region.intersection(unary_union(inclusions))
+        exclusions = [shape(z) for z in zones if not z.inclusion]
+        if exclusions:
+            region = region.difference(unary_union(exclusions))
+        if region.is_empty or region.area <= 0.0:
+            raise FenceError("the plan's geofence leaves no water to fly in")
+        fence._poly = region
+        fence.zones = tuple(zones)
+        return fence
 
     def _xy(self, lat: float, lon: float) -> tuple[float, float]:
         n, e = self.origin.to_ned(lat, lon)
@@ -83,7 +142,7 @@ class Fence:
         from shapely.geometry import Point
 
         p = Point(self._xy(lat, lon))
-        d = float(self._poly.exterior.distance(p))
+        d = float(self._poly.boundary.distance(p))
         return d if self._poly.covers(p) else -d
 
     def clip(self, lat: float, lon: float, margin_m: float = 0.0) -> Clip:
@@ -105,6 +164,20 @@ class Fence:
     def as_latlon(self) -> list[list[float]]:
         """The vertices as [[lat, lon], ...] (JSON-ready)."""
         return [[lat, lon] for lat, lon in self.vertices]
+
+
+# Without a fence of its own, a plan's exclusions are cut out of a square this far around
+# its zones (m): further than any boat surveys.
+UNBOUNDED_M = 50_000.0
+
+
+def _around(points: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """A square UNBOUNDED_M around the points' mean: the world, for a fence of zones only."""
+    lat0 = sum(p[0] for p in points) / len(points)
+    lon0 = sum(p[1] for p in points) / len(points)
+    o = geo.Origin(lat0, lon0)
+    r = UNBOUNDED_M
+    return [o.to_geodetic(n, e) for n, e in ((-r, -r), (-r, r), (r, r), (r, -r))]
 
 
 def build_fence(vertices: Sequence[tuple[float, float]]) -> Fence | None:

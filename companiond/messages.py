@@ -42,6 +42,7 @@ from pydantic import (
 )
 
 from companiond.config import ControlConfig, ControlMode
+from companiond.fence import Zone
 from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan
 from companiond.sensors.source import PortCounters
 
@@ -374,6 +375,8 @@ class MissionRequest:
     notes: list[str] = field(default_factory=list)
     # Speed of each leg where the plan changes it (DO_CHANGE_SPEED); None: speed_m_s throughout.
     leg_speeds: list[float] | None = None
+    zones: list[Zone] = field(default_factory=list)  # the plan's geofence, if any
+    rally_points: list[tuple[float, float]] = field(default_factory=list)
 
 
 def plan_waypoints(plan: dict[str, Any]) -> tuple[list[tuple[float, float]], list[str]]:
@@ -418,7 +421,13 @@ def resolve_mission(spec: WaypointMission | PlanMission, control: ControlConfig)
             notes += speed_notes
     mode: ControlMode = spec.control if spec.control is not None else control.mode
     return MissionRequest(
-        waypoints=waypoints, speed_m_s=speed, control_mode=mode, notes=notes, leg_speeds=speeds
+        waypoints=waypoints,
+        speed_m_s=speed,
+        control_mode=mode,
+        notes=notes,
+        leg_speeds=speeds,
+        zones=list(route.zones) if route is not None else [],
+        rally_points=list(route.rally_points) if route is not None else [],
     )
 
 

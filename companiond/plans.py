@@ -25,6 +25,11 @@ A plan's `mission.items` are read in order:
 - A waypoint on top of the previous one (closer than `DUPLICATE_M`) is dropped with a note:
   QGroundControl emits such pairs where a survey's turn-around distance is zero.
 
+The plan's `geoFence` is read too: `polygons` (`polygon`: [[lat, lon], ...]) and `circles`
+(`circle`: {`center`: [lat, lon], `radius`: metres}), each an inclusion or an exclusion
+(`inclusion`); the daemon applies them with `mission.geofence` (`companiond.fence`). Its
+`rallyPoints.points` ([lat, lon, alt]) are kept and reported; the boat does not fly them.
+
 Anything else is refused with a `PlanError` whose `code` is `invalid_plan`,
 `unsupported_plan_item` or `invalid_coordinate` and whose message names the item (its index
 in `mission.items`, and in the complex item's stored items) and what to do.
@@ -37,6 +42,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 from companiond import geo
+from companiond.fence import Zone
 
 MAV_CMD_NAV_WAYPOINT: Final = 16
 MAV_CMD_DO_CHANGE_SPEED: Final = 178
@@ -85,6 +91,8 @@ class PlanRoute:
     # (first leg it applies to, speed in m/s or None for "back to the mission speed").
     speed_changes: list[tuple[int, float | None]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    zones: list[Zone] = field(default_factory=list)  # the plan's geofence
+    rally_points: list[tuple[float, float]] = field(default_factory=list)
 
 
 def _number(v: Any) -> bool:
@@ -258,7 +266,64 @@ def read_plan(plan: dict[str, Any]) -> PlanRoute:
     reader = _Reader()
     for i, item in enumerate(mission["items"]):
         reader.item(item, f"plan item {i}")
-    return PlanRoute(reader.waypoints, reader.speed_changes, reader.notes)
+    zones = _geofence(plan.get("geoFence"))
+    rally = _rally(plan.get("rallyPoints"))
+    notes = list(reader.notes)
+    if zones:
+        notes.append(
+            "the plan's geofence is applied with mission.geofence: "
+            + ", ".join(z.describe() for z in zones)
+        )
+    if rally:
+        notes.append(f"{len(rally)} rally point(s) kept and reported, not flown")
+    return PlanRoute(reader.waypoints, reader.speed_changes, notes, zones, rally)
+
+
+def _latlon(v: Any, where: str) -> tuple[float, float]:
+    if not (isinstance(v, list) and len(v) >= 2 and _number(v[0]) and _number(v[1])):
+        raise PlanError("invalid_plan", f"{where} is not [lat, lon]")
+    lat, lon = _as_float(v[0]), _as_float(v[1])
+    if not geo.valid_lat_lon(lat, lon):
+        raise PlanError("invalid_coordinate", f"{where} ({lat}, {lon}) is not a valid lat/lon")
+    return lat, lon
+
+
+def _geofence(fence: Any) -> list[Zone]:
+    """The zones of a plan's `geoFence` (QGroundControl's Plan view); [] when it has none."""
+    if fence is None:
+        return []
+    if not isinstance(fence, dict):
+        raise PlanError("invalid_plan", "geoFence is not an object")
+    zones: list[Zone] = []
+    for i, item in enumerate(fence.get("polygons") or []):
+        where = f"geoFence polygon {i}"
+        if not isinstance(item, dict) or not isinstance(item.get("polygon"), list):
+            raise PlanError("invalid_plan", f"{where} has no 'polygon': [[lat, lon], ...]")
+        pts = tuple(_latlon(v, f"{where} vertex {k}") for k, v in enumerate(item["polygon"]))
+        if len(pts) < 3:
+            raise PlanError("invalid_plan", f"{where} has {len(pts)} vertices, at least 3 needed")
+        zones.append(Zone(bool(item.get("inclusion", True)), polygon=pts))
+    for i, item in enumerate(fence.get("circles") or []):
+        where = f"geoFence circle {i}"
+        circle = item.get("circle") if isinstance(item, dict) else None
+        if not isinstance(circle, dict):
+            raise PlanError("invalid_plan", f"{where} has no 'circle': {{center, radius}}")
+        center = _latlon(circle.get("center"), f"{where} center")
+        given: Any = circle.get("radius")
+        radius = _as_float(given) if _number(given) else math.nan
+        if not (math.isfinite(radius) and radius > 0):
+            raise PlanError("invalid_plan", f"{where} radius {given!r} is not a positive number")
+        zones.append(Zone(bool(item.get("inclusion", True)), center=center, radius_m=radius))
+    return zones
+
+
+def _rally(rally: Any) -> list[tuple[float, float]]:
+    if rally is None:
+        return []
+    points = rally.get("points") if isinstance(rally, dict) else None
+    if not isinstance(points, list):
+        raise PlanError("invalid_plan", "rallyPoints has no 'points': [[lat, lon, alt], ...]")
+    return [_latlon(v, f"rally point {i}") for i, v in enumerate(points)]
 
 
 def leg_speeds(

@@ -22,7 +22,7 @@ from companiond.boat.recorder import Recorder
 from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
-from companiond.fence import Fence
+from companiond.fence import Fence, FenceError, Zone
 from companiond.modes import Owner, whose_mode
 from companiond.state import VehicleState
 from companiond.vehicle import Vehicle, VehicleError
@@ -187,7 +187,27 @@ class Commands:
         if problem is not None:
             raise VehicleError(f"cannot {what}: {problem}")
 
-    def check_run_in(self, snap: VehicleState, mission: Mission) -> None:
+    def _mission_fence(self, mission: Mission, zones: Sequence[Zone]) -> Fence | None:
+        """The config's fence with the plan's zones; every leg checked against it."""
+        try:
+            fence = Fence.with_zones(self.fence, zones)
+        except FenceError as exc:
+            raise MissionError("invalid_geofence", str(exc)) from None
+        if fence is not None and zones:
+            wps = mission.waypoints
+            for i in range(len(wps) - 1):
+                a, b = (wps[i].lat, wps[i].lon), (wps[i + 1].lat, wps[i + 1].lon)
+                if not fence.covers_segment(a, b):
+                    raise MissionError(
+                        "outside_geofence",
+                        f"leg {i} (waypoint {i} to {i + 1}) leaves the plan's geofence or "
+                        "crosses one of its exclusions",
+                    )
+        return fence
+
+    def check_run_in(
+        self, snap: VehicleState, mission: Mission, fence: Fence | None = None
+    ) -> None:
         """The first waypoint must be near the boat, and the run to it stay in the fence."""
         limit = self.settings.mission.max_start_distance_m
         away = mission.start_distance_m(*mission.origin.to_ned(snap.lat, snap.lon))
@@ -197,18 +217,24 @@ class Commands:
                 f"waypoint 0 is {away / 1000:.3f} km from the boat; the maximum is "
                 f"{limit / 1000:g} km (mission.max_start_distance_m)",
             )
-        if self.fence is None:
+        fence = fence if fence is not None else self.fence
+        if fence is None:
             return
         wp0 = mission.waypoints[0]
-        if not self.fence.contains(snap.lat, snap.lon):
+        if not fence.contains(snap.lat, snap.lon):
             raise MissionError("outside_geofence", "the boat itself is outside the geofence")
-        if not self.fence.covers_segment((snap.lat, snap.lon), (wp0.lat, wp0.lon)):
+        if not fence.covers_segment((snap.lat, snap.lon), (wp0.lat, wp0.lon)):
             raise MissionError(
                 "outside_geofence", "the run-in from the boat to waypoint 0 leaves the geofence"
             )
 
     async def start_mission(
-        self, mission: Mission, control_mode: ControlMode | None = None, *, force: bool = False
+        self,
+        mission: Mission,
+        control_mode: ControlMode | None = None,
+        *,
+        force: bool = False,
+        zones: Sequence[Zone] = (),
     ) -> str:
         """Arm if needed, enter OFFBOARD (or PX4 MISSION, in shadow) and fly `mission`.
 
@@ -220,11 +246,15 @@ class Commands:
         """
         self._require_started()
         return await self._engaging(
-            "mission start", self._start_mission(mission, control_mode, force)
+            "mission start", self._start_mission(mission, control_mode, force, zones)
         )
 
     async def _start_mission(
-        self, mission: Mission, control_mode: ControlMode | None, force: bool
+        self,
+        mission: Mission,
+        control_mode: ControlMode | None,
+        force: bool,
+        zones: Sequence[Zone],
     ) -> str:
         async with self._lock:
             current = self.mission
@@ -245,7 +275,8 @@ class Commands:
                 raise VehicleError("cannot start a mission: no position from the vehicle yet")
             self._check_takeover(snap, force, "send mission.start")
             self._check_position(snap, "start")
-            self.check_run_in(snap, mission)
+            fence = self._mission_fence(mission, zones)
+            self.check_run_in(snap, mission, fence)
             if not snap.armed and not self.settings.mission.allow_remote_arm:
                 raise MissionError(
                     "arming_disabled",
@@ -284,6 +315,8 @@ class Commands:
                         log.warning("could not disarm after the failed start: %s", exc)
                 raise
             self._record_mission(mission, mission_id)
+            # The plan's zones apply from now on, to this mission and what follows it.
+            self.loop.fence = fence
             self.loop.attach(mission, mission_id, px4_flies=self._px4_flies)
             self.persist()
             log.info(

@@ -133,7 +133,7 @@ class FlightAdapter:
             if request.leg_speeds is not None:
                 mission.set_leg_speeds(request.leg_speeds)
             mission_id = await flight.start_mission(
-                mission, request.control_mode, force=command.force
+                mission, request.control_mode, force=command.force, zones=request.zones
             )
             self._mission_commands[mission_id] = command.id
             return Result.success(
@@ -146,6 +146,11 @@ class FlightAdapter:
                 control=request.control_mode,
                 **({"notes": request.notes} if request.notes else {}),
                 **({"leg_speeds_m_s": request.leg_speeds} if request.leg_speeds else {}),
+                **(
+                    {"rally_points": [list(p) for p in request.rally_points]}
+                    if request.rally_points
+                    else {}
+                ),
             )
         if isinstance(command, MissionPause):
             await self._require_flight("pause").pause()

@@ -46,7 +46,7 @@ from companiond.control.reactive import ReactiveCorrector
 from companiond.control.tuning import PX4_PARAMS, Tuning, resolve_tuning
 from companiond.control.wheelscale import WheelScaleParams
 from companiond.control.xte import Evaluation
-from companiond.fence import Fence, build_fence
+from companiond.fence import Fence, Zone, build_fence
 from companiond.sensors.hub import SensorHub
 from companiond.vehicle import Vehicle, VehicleError
 
@@ -285,10 +285,16 @@ class Flight:
         return self.commands.build_mission(waypoints, speed_m_s=speed_m_s)
 
     async def start_mission(
-        self, mission: Mission, control_mode: ControlMode | None = None, *, force: bool = False
+        self,
+        mission: Mission,
+        control_mode: ControlMode | None = None,
+        *,
+        force: bool = False,
+        zones: Sequence[Zone] = (),
     ) -> str:
-        """Arm if needed, enter OFFBOARD (or PX4 MISSION, in shadow) and fly `mission`."""
-        return await self.commands.start_mission(mission, control_mode, force=force)
+        """Arm if needed, enter OFFBOARD (or PX4 MISSION, in shadow) and fly `mission`, within
+        a plan's geofence `zones` too."""
+        return await self.commands.start_mission(mission, control_mode, force=force, zones=zones)
 
     async def pause(self) -> None:
         """Pause the mission and keep station (then HOLD); MissionError if it is not running."""
