@@ -162,13 +162,18 @@ async def test_reactive_falls_back_to_off_without_an_estimate_and_back() -> None
         assert st.setpoint is not None
         assert st.setpoint.e < -1.0
         assert abs(st.xte_m or 0.0) < 1.0
-        # The instruments fall silent: after max_age the estimate is absent again.
+        east = st.setpoint.e
+        # The instruments fall silent: after max_age the estimate is absent again, and the
+        # loop flies on the last good one, fading (issue 28), not stepping to the waypoint.
         feed.feeding[0] = False  # type: ignore[attr-defined]
         await ticks(loop, 40)
         st = loop.status()
-        assert st.mode_active == "off"
+        assert st.mode_active == "reactive"
         assert st.fallback_reason is not None
         assert "silent" in st.fallback_reason
+        assert "flying on the last good current estimate, fading" in st.fallback_reason
+        assert st.setpoint is not None
+        assert st.setpoint.e == pytest.approx(east, abs=0.5)
     kinds = [k for k, _ in events]
     assert kinds.count("fallback") >= 3
 
