@@ -13,7 +13,7 @@ import aiomqtt
 import pytest
 
 from companiond.config import MqttConfig
-from companiond.mqtt.client import default_client_id
+from companiond.mqtt.transport import default_client_id
 from tests.daemon.broker import ACL, Broker, collector, running_broker
 from tests.daemon.conftest import USERS, serve
 

@@ -14,7 +14,9 @@ import aiomqtt
 import pytest
 
 from companiond.config import MqttConfig
-from companiond.mqtt.client import SENDER_BUCKETS, Topics, _Admission, _Inbox, _TokenBucket
+from companiond.mqtt.admission import SENDER_BUCKETS, Admission, TokenBucket
+from companiond.mqtt.lanes import Inbox
+from companiond.mqtt.topics import Topics
 from tests.daemon.broker import EMBEDDED, REPO, Broker, collector
 from tests.daemon.conftest import serve
 
@@ -30,7 +32,7 @@ def _json(msg: aiomqtt.Message) -> Any:
 
 
 def test_token_bucket_admits_the_burst_then_the_rate() -> None:
-    bucket = _TokenBucket(rate_hz=10.0, burst=5)
+    bucket = TokenBucket(rate_hz=10.0, burst=5)
     assert [bucket.take(0.0) for _ in range(6)] == [True] * 5 + [False]
     assert not bucket.take(0.05)  # half a token back
     assert bucket.take(0.1)
@@ -41,14 +43,14 @@ def test_each_sender_has_its_own_bucket_under_a_ceiling_no_sender_can_fill() -> 
     cfg = MqttConfig(
         command_rate_hz=1.0, command_burst=3, command_total_rate_hz=2.0, command_total_burst=5
     )
-    admit = _Admission(cfg)
+    admit = Admission(cfg)
     assert [admit.take("flood", 0.0) for _ in range(5)] == [None] * 3 + ["sender"] * 2
     # The flood's refusals took nothing from the ceiling: another sender still gets in.
     assert [admit.take("operator", 0.0) for _ in range(3)] == [None, None, "ceiling"]
     # A refusal by the ceiling gives the sender's token back.
     assert admit.take("operator", 1.0) is None
     # Senders rotating names fill the ceiling, never more.
-    admit = _Admission(cfg)
+    admit = Admission(cfg)
     assert [admit.take(f"s{i}", 0.0) for i in range(7)] == [None] * 5 + ["ceiling"] * 2
     for i in range(SENDER_BUCKETS + 10):
         admit.take(f"x{i}", 0.0)
@@ -107,7 +109,7 @@ def _message(payload: bytes, topic: str = f"{P}/cmd") -> aiomqtt.Message:
 
 
 def test_inbox_serves_safety_commands_first_and_never_fills() -> None:
-    inbox = _Inbox()
+    inbox = Inbox()
     for i in range(5000):
         inbox.put_nowait(_message(b'{"id": "p%d", "command": "ping"}' % i))
     inbox.put_nowait(_message(b'{"id": "a", "command": "mission.abort"}'))
@@ -123,7 +125,7 @@ def test_inbox_serves_safety_commands_first_and_never_fills() -> None:
 
 def test_inbox_takes_turns_between_senders_behind_the_safety_lane() -> None:
     # main's inbox was one FIFO: the operator's ping came out after all 5 000 of the flood.
-    inbox = _Inbox()
+    inbox = Inbox()
     flood, operator = f"{P}/cmd", f"{P}/cmd/by/operator"
     for i in range(5000):
         inbox.put_nowait(_message(b'{"id": "p%d", "command": "ping"}' % i, flood))
@@ -136,9 +138,9 @@ def test_inbox_takes_turns_between_senders_behind_the_safety_lane() -> None:
 
 
 def test_a_full_inbox_lets_the_largest_senders_oldest_go_and_keeps_the_others() -> None:
-    from companiond.mqtt.client import MESSAGE_OVERHEAD
+    from companiond.mqtt.lanes import MESSAGE_OVERHEAD
 
-    inbox = _Inbox()
+    inbox = Inbox()
     inbox.max_bytes = 10 * (MESSAGE_OVERHEAD + 100)  # room for ten 100-byte messages
     evicted: list[aiomqtt.Message] = []
     inbox.on_evict = evicted.append
@@ -169,12 +171,12 @@ async def test_commands_still_in_the_inbox_at_a_stop_are_answered_shutting_down(
     inbox.put_nowait(_message(b"not json", f"{P}/cmd"))
     inbox.put_nowait(_message(b"online", "homeassistant/status"))  # not a command
     link._refuse_unread_on_stop()
-    results = [r.result for r in link._outbox]
+    results = [r.result for r in link.outbox.waiting]
     assert [r.id for r in results] == ["w-1", None]
     assert {r.error.code for r in results if r.error is not None} == {"shutting_down"}
     assert inbox.empty()
     link._refuse_unread_on_stop()  # nothing left: nothing answered twice
-    assert len(link._outbox) == 2
+    assert len(link.outbox.waiting) == 2
 
 
 async def test_a_message_the_full_inbox_lets_go_is_answered_busy() -> None:
@@ -184,7 +186,7 @@ async def test_a_message_the_full_inbox_lets_go_is_answered_busy() -> None:
     inbox.put_nowait(_message(b'{"id": "big-1", "command": "ping"}', f"{P}/cmd/by/flooder"))
     inbox.put_nowait(_message(b"", f"{P}/cmd"))  # an empty (cleared retained) one: no answer
     inbox.put_nowait(_message(b"online", "homeassistant/status"))  # not a command: no answer
-    results = [r.result for r in link._outbox]
+    results = [r.result for r in link.outbox.waiting]
     assert [r.id for r in results] == ["big-1"]
     assert results[0].error is not None
     assert results[0].error.code == "busy"
@@ -206,7 +208,7 @@ def _ids(replies: Any) -> list[str | None]:
 
 
 async def test_commands_wait_to_run_in_turns_and_one_sender_holds_a_share() -> None:
-    from companiond.mqtt.client import COMMAND_QUEUE_SIZE, SENDER_RUN_SHARE
+    from companiond.mqtt.lanes import COMMAND_QUEUE_SIZE, SENDER_RUN_SHARE
 
     link = _link(command_rate_hz=1000.0, command_burst=1000, command_total_rate_hz=2000.0,
                  command_total_burst=2000)  # fmt: skip
@@ -214,7 +216,7 @@ async def test_commands_wait_to_run_in_turns_and_one_sender_holds_a_share() -> N
         link._on_command(b'{"id": "f%d", "command": "ping"}' % i, False, None, "flood")
     link._on_command(b'{"id": "o1", "command": "ping"}', False, None, "operator")
     assert link._queue.qsize() == SENDER_RUN_SHARE + 1
-    refused = list(link._outbox)
+    refused = list(link.outbox.waiting)
     assert _ids(refused) == [f"f{SENDER_RUN_SHARE}", f"f{SENDER_RUN_SHARE + 1}"]
     error = refused[0].result.error
     assert error is not None
@@ -228,14 +230,14 @@ async def test_commands_wait_to_run_in_turns_and_one_sender_holds_a_share() -> N
                  command_total_burst=2000)  # fmt: skip
     for i in range(COMMAND_QUEUE_SIZE + 1):
         link._on_command(b'{"id": "s%d", "command": "ping"}' % i, False, None, f"s{i}")
-    full = list(link._outbox)[-1].result.error
+    full = list(link.outbox.waiting)[-1].result.error
     assert full is not None
     assert f"{COMMAND_QUEUE_SIZE} commands are already waiting" in full.message
 
 
 def test_results_go_out_in_turns_and_a_full_outbox_drops_the_largest_senders() -> None:
     from companiond.messages import Result
-    from companiond.mqtt.client import OUTBOX_SIZE
+    from companiond.mqtt.outbox import OUTBOX_SIZE
 
     link = _link()
     for i in range(OUTBOX_SIZE - 1):
@@ -246,8 +248,8 @@ def test_results_go_out_in_turns_and_a_full_outbox_drops_the_largest_senders() -
     link._send(Result.success("o2", "ping"), None, None, "operator")
     link._send(Result.failure("f-last", "busy", "flood"), None, None, "flood")
     assert link.stats.results_dropped == 2
-    assert len(link._outbox) == OUTBOX_SIZE
-    out = [link._outbox.pop().result.id for _ in range(5)]
+    assert len(link.outbox.waiting) == OUTBOX_SIZE
+    out = [link.outbox.waiting.pop().result.id for _ in range(5)]
     assert out == ["f2", "o1", "f3", "o2", "f4"]
 
 
@@ -371,35 +373,37 @@ async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> 
     # SIGTERM while a result waits for its PUBACK: the stop's flush must not send it twice
     # on the same connection (paho still has it), but must on a new one.
     from companiond.messages import Result
-    from companiond.mqtt.client import MqttLink, _Reply
+    from companiond.mqtt.client import MqttLink
+    from companiond.mqtt.outbox import Reply
     from tests.daemon.fakes import FakeFlight
 
     flight = FakeFlight()
     link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
     client = _SlowClient()
-    link._inflight[1] = reply = _Reply(Result.failure("c1", "preempted", "stopped"))
-    sending = asyncio.create_task(link._send_reply(client, 1, reply, asyncio.Semaphore(1)))  # type: ignore[arg-type]
+    link.outbox.inflight[1] = reply = Reply(Result.failure("c1", "preempted", "stopped"))
+    sending = asyncio.create_task(link.outbox.send_reply(client, 1, reply, asyncio.Semaphore(1)))  # type: ignore[arg-type]
     await asyncio.sleep(0.01)
     sending.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await sending
-    await link._flush_results(client, 0.1)  # type: ignore[arg-type]
+    await link.outbox.flush(client, 0.1)  # type: ignore[arg-type]
     assert client.published == ["companiond/t1/cmd/result"]
     # A reconnect is a new connection: there the result is sent again (at least once).
-    link._inflight[2] = reply
+    link.outbox.inflight[2] = reply
     other = _SlowClient()
-    await link._flush_results(other, 0.1)  # type: ignore[arg-type]
+    await link.outbox.flush(other, 0.1)  # type: ignore[arg-type]
     assert other.published == ["companiond/t1/cmd/result"]
 
 
 async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender() -> None:
-    from companiond.mqtt.client import INBOX_SHED, MqttLink
+    from companiond.mqtt.client import MqttLink
+    from companiond.mqtt.lanes import INBOX_SHED
     from tests.daemon.fakes import FakeFlight
 
     flight = FakeFlight()
     link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
     flood, operator = f"{P}/cmd/by/flooder", f"{P}/cmd/by/operator"
-    link._inbox = inbox = _Inbox()
+    link._inbox = inbox = Inbox()
     for i in range(INBOX_SHED + 100):
         inbox.put_nowait(_message(b'{"id": "f%d", "command": "ping"}' % i, flood))
     inbox.put_nowait(_message(b'{"id": "o1", "command": "ping"}', operator))
@@ -407,7 +411,7 @@ async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender()
     first = inbox.get_nowait()
     link._on_command(_as(first.payload), False, None, "flooder", flood)
     assert link.stats.shed == 1
-    busy = list(link._outbox)[-1].result.error
+    busy = list(link.outbox.waiting)[-1].result.error
     assert busy is not None
     assert busy.code == "busy"
     assert "on companiond/t1/cmd/by/flooder" in busy.message

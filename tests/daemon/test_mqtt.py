@@ -13,7 +13,7 @@ import pytest
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
-from companiond.mqtt.client import homeassistant_configs
+from companiond.mqtt.discovery import homeassistant_configs
 from tests.daemon.broker import REPO, Broker, collector, embedded_differs, needs_mosquitto
 from tests.daemon.conftest import USERS, serve
 

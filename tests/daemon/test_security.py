@@ -99,7 +99,7 @@ def test_refused_subscriptions_are_recognised() -> None:
     from paho.mqtt.packettypes import PacketTypes
     from paho.mqtt.reasoncodes import ReasonCode
 
-    from companiond.mqtt.client import _refused
+    from companiond.mqtt.transport import refused as _refused
 
     assert _refused((128,))
     assert not _refused((1,))

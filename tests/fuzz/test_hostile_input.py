@@ -242,11 +242,11 @@ async def _through_the_link(payloads: list[bytes], retain: bool) -> list[dict[st
         # An empty retained payload is how a retained command is cleared: no answer due.
         due = sum(1 for p in payloads if p or not retain)
         async with asyncio.timeout(5):
-            while len(link._outbox) < due:  # noqa: ASYNC110 (a deque, no event)
+            while len(link.outbox.waiting) < due:  # noqa: ASYNC110 (a deque, no event)
                 await asyncio.sleep(0.001)
         for _ in range(3):  # a second result would come now
             await asyncio.sleep(0)
-        return [json.loads(r.result.to_json()) for r in link._outbox]
+        return [json.loads(r.result.to_json()) for r in link.outbox.waiting]
     finally:
         for w in workers:
             w.cancel()
