@@ -122,6 +122,9 @@ class MqttConfig(_Section):
     keepalive_s: int = Field(default=15, gt=0)
     telemetry_hz: float = Field(default=5.0, ge=0.1, le=50, allow_inf_nan=False)
     max_payload_bytes: int = Field(default=256 * 1024, gt=0)
+    # A result's JSON at most (its long texts and lists are cut first, each cut marked);
+    # the broker's maximum packet size, when it says one, is kept as well.
+    max_result_bytes: int = Field(default=64 * 1024, ge=1024)
     reconnect_min_s: PositiveFloat = 0.5
     reconnect_max_s: PositiveFloat = 30.0
     # Admission of ordinary commands (all but abort, pause, hold): a token bucket per sender

@@ -42,7 +42,7 @@ from pydantic import (
 )
 
 from companiond.config import ControlConfig, ControlMode
-from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan
+from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan, shown
 from companiond.sensors.source import PortCounters
 
 MAX_ID_LENGTH = 128
@@ -79,6 +79,7 @@ class ErrorCode(StrEnum):
     ARMING_DISABLED = "arming_disabled"
     PREEMPTED = "preempted"
     SHUTTING_DOWN = "shutting_down"
+    DUPLICATE_ID = "duplicate_id"
 
 
 class CommandError(Exception):
@@ -247,6 +248,48 @@ class Result(BaseModel):
         return json.dumps({"id": self.id, **body}).encode()
 
 
+# What a result may hold: a text longer than RESULT_TEXT_CHARS is cut, a list longer than
+# RESULT_LIST_ITEMS too, each cut marked; a result still over its byte limit keeps only
+# id, ok, command and error, and says so in `truncated`.
+RESULT_TEXT_CHARS = 1024
+RESULT_LIST_ITEMS = 100
+
+
+def _cut(value: Any) -> Any:
+    if isinstance(value, str):
+        extra = len(value) - RESULT_TEXT_CHARS
+        return value if extra <= 0 else f"{value[:RESULT_TEXT_CHARS]}... ({extra} characters cut)"
+    if isinstance(value, list):
+        items = [_cut(v) for v in value[:RESULT_LIST_ITEMS]]
+        if len(value) > RESULT_LIST_ITEMS:
+            items.append(f"... ({len(value) - RESULT_LIST_ITEMS} more items cut)")
+        return items
+    if isinstance(value, dict):
+        return {_cut(str(k)): _cut(v) for k, v in value.items()}
+    return value
+
+
+def bounded_payload(result: Result, max_bytes: int) -> bytes:
+    """The result's JSON within `max_bytes`: long texts and lists cut, else the bare result."""
+    payload = result.to_json()
+    if len(payload) <= RESULT_TEXT_CHARS:
+        return payload  # no text in it can be over the limit, and it is small
+    body = _cut(json.loads(payload))
+    payload = json.dumps(body).encode()
+    if len(payload) <= max_bytes:
+        return payload
+    bare: dict[str, Any] = {k: body[k] for k in ("id", "ok", "command", "error") if k in body}
+    bare["truncated"] = (
+        f"the result was {len(payload)} bytes, over the {max_bytes} this link may send; "
+        "its other fields are left out"
+    )
+    payload = json.dumps(bare).encode()
+    if len(payload) > max_bytes and "error" in bare:
+        bare["error"] = {"code": body["error"]["code"], "message": "(cut: too long to send)"}
+        payload = json.dumps(bare).encode()
+    return payload
+
+
 def _format_loc(loc: Sequence[int | str]) -> str:
     out = ""
     for part in loc:
@@ -322,6 +365,47 @@ def truncated_note(cut: bool) -> str:
     return f" (the id is longer than {MAX_ID_LENGTH} characters; shown cut to them)" if cut else ""
 
 
+class DuplicateKeyError(ValueError):
+    """A JSON object with one key twice: which value was meant cannot be told."""
+
+    def __init__(self, key: str) -> None:
+        super().__init__(f"the key {key!r} appears twice in one object")
+        self.key = key
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise DuplicateKeyError(key)
+            seen.add(key)
+    return out
+
+
+def strict_loads(payload: bytes | str) -> Any:
+    """`json.loads` that refuses an object with a duplicate key, at any depth."""
+    return json.loads(payload, object_pairs_hook=_unique_keys)
+
+
+# A safety command is a few dozen bytes; a payload past this is read in its turn.
+SAFETY_MAX_BYTES = 4096
+
+
+def safety_command(payload: bytes | bytearray) -> str | None:
+    """The payload's top-level `command` when it is a safety command, as `parse_command`
+    reads it (strict JSON, UTF-8); None for anything else, a plan's inner `command` too."""
+    if len(payload) > SAFETY_MAX_BYTES:
+        return None
+    try:
+        data = strict_loads(bytes(payload).decode("utf-8"))
+    except (ValueError, RecursionError):
+        return None
+    name = data.get("command") if isinstance(data, dict) else None
+    return name if isinstance(name, str) and name in SAFETY_COMMANDS else None
+
+
 def parse_command(payload: bytes) -> Command:
     """Validate one command payload; raise CommandError with the code and what to fix."""
     try:
@@ -330,6 +414,17 @@ def parse_command(payload: bytes) -> Command:
         raise CommandError(
             ErrorCode.INVALID_JSON, f"the payload is not UTF-8 text (byte {exc.start})"
         ) from None
+    try:
+        strict_loads(payload)
+    except DuplicateKeyError as exc:
+        # Parsers differ on which value wins (the last here, the first elsewhere): refused.
+        raise CommandError(
+            ErrorCode.INVALID_JSON,
+            f"the payload is not valid JSON for a command: {exc} (which value is meant "
+            "cannot be told)",
+        ) from None
+    except (ValueError, RecursionError):
+        pass  # pydantic's parser says what is wrong, below
     try:
         return _COMMAND_ADAPTER.validate_json(payload)
     except ValidationError as exc:
@@ -356,7 +451,7 @@ def parse_command(payload: bytes) -> Command:
             name = data.get("command") if isinstance(data, dict) else None
             raise CommandError(
                 ErrorCode.UNKNOWN_COMMAND,
-                f"unknown command {name!r}; expected one of " + ", ".join(COMMAND_NAMES),
+                f"unknown command {shown(repr(name))}; expected one of " + ", ".join(COMMAND_NAMES),
             ) from None
         raise CommandError(ErrorCode.INVALID_PARAMS, _describe(exc)) from None
 

@@ -99,6 +99,19 @@ def _as_float(v: float) -> float:
         return math.inf if v > 0 else -math.inf
 
 
+# What a note or an error echoes of the plan's own text: enough to find the item, never the
+# item's whole field (a 120 kB complexItemType made every note, and the result, 1.2 MB).
+SHOWN_CHARS = 64
+
+
+def shown(value: Any) -> str:
+    """`value` as a note shows it (a string as it is, else its repr), cut to SHOWN_CHARS."""
+    text = value if isinstance(value, str) else repr(value)
+    if len(text) <= SHOWN_CHARS:
+        return text
+    return f"{text[:SHOWN_CHARS]}... ({len(text) - SHOWN_CHARS} more characters cut)"
+
+
 class _Reader:
     """Walks the items once, collecting waypoints, speed changes and notes."""
 
@@ -117,12 +130,13 @@ class _Reader:
             self._simple(item, where)
         else:
             raise PlanError(
-                "invalid_plan", f"{where} has type {kind!r}, expected SimpleItem or ComplexItem"
+                "invalid_plan",
+                f"{where} has type {shown(repr(kind))}, expected SimpleItem or ComplexItem",
             )
 
     def _complex(self, item: dict[str, Any], where: str) -> None:
         ctype = item.get("complexItemType")
-        where = f"{where} ({ctype})"
+        where = f"{where} ({shown(ctype)})"
         if ctype in _LANDING_TYPES:
             self.notes.append(f"{where}: landing pattern skipped (the mission ends in HOLD)")
             return
@@ -254,7 +268,8 @@ def read_plan(plan: dict[str, Any]) -> PlanRoute:
             "a QGroundControl plan needs 'mission': {'items': [...]} (is this a .plan file?)",
         )
     if plan.get("fileType", "Plan") != "Plan":
-        raise PlanError("invalid_plan", f"fileType is {plan.get('fileType')!r}, expected 'Plan'")
+        kind = shown(repr(plan.get("fileType")))
+        raise PlanError("invalid_plan", f"fileType is {kind}, expected 'Plan'")
     reader = _Reader()
     for i, item in enumerate(mission["items"]):
         reader.item(item, f"plan item {i}")

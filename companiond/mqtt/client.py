@@ -58,7 +58,7 @@ from companiond.messages import (
     truncated_note,
 )
 from companiond.mqtt.admission import Admission
-from companiond.mqtt.dedup import SeenCommands, digest
+from companiond.mqtt.dedup import SeenCommands, Verdict, digest
 from companiond.mqtt.discovery import publish_discovery
 from companiond.mqtt.lanes import (
     COMMAND_QUEUE_SIZE,
@@ -69,13 +69,19 @@ from companiond.mqtt.lanes import (
     Inbox,
     RunQueue,
     Work,
-    looks_safety,
+    is_safety,
 )
 from companiond.mqtt.outbox import RESULT_WINDOW, Outbox
 from companiond.mqtt.publishers import Provider, Publishers
 from companiond.mqtt.stats import MqttStats
 from companiond.mqtt.topics import Topics, as_bytes, reply_to
-from companiond.mqtt.transport import default_client_id, make_client, refused
+from companiond.mqtt.transport import (
+    PACKET_TOO_LARGE,
+    Client,
+    default_client_id,
+    make_client,
+    refused,
+)
 from companiond.mqtt.worker import COMMAND_TIMEOUT_S, CommandHandler, run_commands
 
 __all__ = ["CommandHandler", "MqttLink", "MqttStats", "Provider", "Topics"]
@@ -123,7 +129,9 @@ class MqttLink:
         )
         self._background: set[asyncio.Task[None]] = set()
         # Results waiting to be published, taking turns by sender like the commands.
-        self.outbox = Outbox(self.topics.result, self.stats, v5=self._v5)
+        self.outbox = Outbox(
+            self.topics.result, self.stats, v5=self._v5, max_bytes=cfg.max_result_bytes
+        )
         self.publishers = Publishers(cfg, provider, self.stats, self.health)
         self._stop = asyncio.Event()
         self._connected = asyncio.Event()
@@ -203,7 +211,11 @@ class MqttLink:
     def _new_inbox(self, maxsize: int = 0) -> Inbox:
         self._inbox = Inbox()
         self._inbox.on_evict = self._evicted
+        self._inbox.on_urgent = self._took_urgent
         return self._inbox
+
+    def _took_urgent(self) -> None:
+        self.stats.safety_lane += 1
 
     def _evicted(self, msg: aiomqtt.Message) -> None:
         """Answer `busy` a message the full inbox let go unread (the largest sender's oldest)."""
@@ -230,8 +242,10 @@ class MqttLink:
         who = f" as {self.cfg.username!r}" if self.cfg.username else ""
         tls = " over TLS" if self.cfg.tls is not None else ""
         while not self._stop.is_set():
+            client: Client | None = None
             try:
-                async with self._client() as client:
+                client = self._client()
+                async with client:
                     # A connection made resets the backoff at once: the next outage starts
                     # again from the shortest delay. (A client id per account keeps two
                     # daemons from taking the session over from each other in a loop.)
@@ -257,6 +271,9 @@ class MqttLink:
                 self._connected.clear()
             if self._stop.is_set():
                 return
+            # What was in flight goes out again on the next connection, except what broke it.
+            reason = client.disconnect_reason if client is not None else None
+            self.outbox.connection_lost(too_large=reason == PACKET_TOO_LARGE)
             await wait_event(self._stop, delay * random.uniform(0.8, 1.0))
             delay = min(delay * 2.0, self.cfg.reconnect_max_s)
 
@@ -374,7 +391,7 @@ class MqttLink:
             )
 
     def _answer_pending_on_stop(self) -> None:
-        for cmd_id, seen in self._seen.items():
+        for (_, cmd_id), seen in self._seen.items():
             if not seen.future.done():
                 log.warning("command %r unfinished at stop: answered shutting_down", cmd_id)
                 seen.future.set_result(
@@ -454,7 +471,7 @@ class MqttLink:
             inbox is not None
             and inbox.ordinary_waiting > INBOX_SHED
             and (topic is None or inbox.waiting_from(topic) >= SENDER_SHED)
-            and not looks_safety(payload)
+            and not is_safety(payload)
         ):
             self.stats.shed += 1
             cmd_id, cut = peek_head_id(payload)
@@ -478,19 +495,37 @@ class MqttLink:
             self._reject(cmd_id, exc.code, message, reply_topic, correlation, sender=sender)
             return
         fingerprint = digest(payload)
-        seen = self._seen.get(command.id)
-        if seen is not None:
+        verdict, seen = self._seen.judge(sender, command.id, command.command, fingerprint)
+        if verdict is Verdict.REPEAT and seen is not None:
             self.stats.duplicates += 1
-            if seen.digest != fingerprint:
-                log.warning(
-                    "command id %r reused with a different payload; answering with the "
-                    "first result, not running it",
-                    command.id,
-                )
-            else:
-                log.info("duplicate command id %r: answering again, not running it", command.id)
+            log.info("duplicate command id %r: answering again, not running it", command.id)
             self._answer_when_done(seen.future, reply_topic, correlation, sender)
             return
+        if verdict is Verdict.REUSED:
+            self.stats.duplicates += 1
+            log.warning(
+                "command id %r reused by sender %r with a different payload: refused",
+                command.id,
+                sender,
+            )
+            self._reject(
+                command.id,
+                ErrorCode.DUPLICATE_ID,
+                f"the id {command.id!r} was already used for another command by this sender "
+                "(an id names one command: the same payload again gets the first result); "
+                "send this one under a new id",
+                reply_topic,
+                correlation,
+                sender=sender,
+            )
+            return
+        if verdict is Verdict.RERUN:
+            log.warning(
+                "safety command %s under the used id %r (sender %r): running it again",
+                command.command,
+                command.id,
+                sender,
+            )
         loop = asyncio.get_running_loop()
         safety = command.command in SAFETY_COMMANDS
         limited = None if safety else self._admission.take(sender, loop.time())
@@ -525,7 +560,7 @@ class MqttLink:
             return
         queue.put_nowait((command, future, sender))
         self.stats.commands += 1
-        self._seen.remember(command.id, fingerprint, future)
+        self._seen.remember(sender, command.id, command.command, fingerprint, future)
         log.info("command %s %r queued", command.command, command.id)
         self._answer_when_done(future, reply_topic, correlation, sender)
 
@@ -567,7 +602,7 @@ class MqttLink:
     async def _command_worker(self, queue: asyncio.Queue[Work]) -> None:
         await run_commands(queue, self._handler, self.command_timeout_s, self.state_changed)
 
-    def _client(self) -> aiomqtt.Client:
+    def _client(self) -> Client:
         client = make_client(
             self.cfg, self._client_id, self._new_inbox, pending_calls=2 * RESULT_WINDOW + 16
         )

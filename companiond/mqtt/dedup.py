@@ -1,4 +1,14 @@
-"""De-duplication: a command id seen again is answered with the first result, not run again."""
+"""De-duplication by (sender, id, payload digest): a repeat is answered, never run twice.
+
+A sender is the topic level after `cmd/by/` (the broker's account name under the example
+ACL; "" for plain `cmd`), so two senders' ids never collide. Under one sender:
+
+- the same payload again (a QoS 1 redelivery, a retry) gets the first result, not a second
+  run; a safety command, though, only while no mission was started or resumed since it was
+  taken: after that the same abort is a new press of the button and runs again;
+- a different payload under a used id is refused `duplicate_id` (never a stale `ok`),
+  except a safety command, which is never swallowed: it runs, and the id is its now.
+"""
 
 from __future__ import annotations
 
@@ -7,10 +17,13 @@ import hashlib
 from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass
+from enum import Enum
 
-from companiond.messages import Result
+from companiond.messages import SAFETY_COMMANDS, Result
 
 ID_CACHE_SIZE = 1024
+# Commands after which a repeated safety command means something again.
+_REARMING = frozenset({"mission.start", "mission.resume"})
 
 
 def digest(payload: bytes) -> bytes:
@@ -20,40 +33,83 @@ def digest(payload: bytes) -> bytes:
 
 @dataclass(slots=True)
 class Seen:
-    """A command taken to run: its payload's digest and its (future) result."""
+    """A command taken to run: its payload's digest, its (future) result, the epoch then."""
 
     digest: bytes
     future: asyncio.Future[Result]
+    epoch: int = 0
+
+
+class Verdict(Enum):
+    """What to do with a command whose (sender, id) may have been seen."""
+
+    NEW = "new"  # run it
+    REPEAT = "repeat"  # answer with the first result
+    REUSED = "reused"  # refuse: duplicate_id
+    RERUN = "rerun"  # a safety command seen before: run it again
 
 
 class SeenCommands:
-    """The last `size` command ids taken to run, most recently seen last."""
+    """The last `size` (sender, id) pairs taken to run, most recently seen last."""
 
     def __init__(self, size: int = ID_CACHE_SIZE) -> None:
         self.size = size
-        self._seen: OrderedDict[str, Seen] = OrderedDict()
+        self._seen: OrderedDict[tuple[str, str], Seen] = OrderedDict()
+        # Missions started or resumed so far: a safety command's repeat is a new one past it.
+        self._epoch = 0
+        # Pending commands whose (sender, id) a safety command took over: still answered.
+        self._superseded: list[tuple[tuple[str, str], Seen]] = []
 
-    def get(self, cmd_id: str) -> Seen | None:
-        """The command seen under `cmd_id` (now the most recent), or None."""
-        seen = self._seen.get(cmd_id)
+    def get(self, sender: str, cmd_id: str) -> Seen | None:
+        """The command `sender` sent under `cmd_id` (now the most recent), or None."""
+        seen = self._seen.get((sender, cmd_id))
         if seen is not None:
-            self._seen.move_to_end(cmd_id)
+            self._seen.move_to_end((sender, cmd_id))
         return seen
 
-    def remember(self, cmd_id: str, payload_digest: bytes, future: asyncio.Future[Result]) -> None:
+    def judge(
+        self, sender: str, cmd_id: str, command: str, fingerprint: bytes
+    ) -> tuple[Verdict, Seen | None]:
+        """Whether a command is new, a repeat, an id reused, or a safety command to run
+        again; and the command seen before under its (sender, id), if any."""
+        seen = self.get(sender, cmd_id)
+        if seen is None:
+            return Verdict.NEW, None
+        if command in SAFETY_COMMANDS:
+            same = seen.digest == fingerprint and seen.epoch == self._epoch
+            return (Verdict.REPEAT if same else Verdict.RERUN), seen
+        return (Verdict.REPEAT if seen.digest == fingerprint else Verdict.REUSED), seen
+
+    def remember(
+        self,
+        sender: str,
+        cmd_id: str,
+        command: str,
+        fingerprint: bytes,
+        future: asyncio.Future[Result],
+    ) -> None:
         """Remember a command taken to run; the oldest past `size` is forgotten."""
-        self._seen[cmd_id] = Seen(payload_digest, future)
+        if command in _REARMING:
+            self._epoch += 1
+        key = (sender, cmd_id)
+        old = self._seen.get(key)
+        self._superseded = [(k, s) for k, s in self._superseded if not s.future.done()]
+        if old is not None and not old.future.done():
+            self._superseded.append((key, old))
+        self._seen[key] = Seen(fingerprint, future, self._epoch)
+        self._seen.move_to_end(key)
         while len(self._seen) > self.size:
             _, oldest = self._seen.popitem(last=False)
             # Still pending is impossible here (the queue is far shorter than the cache).
             if not oldest.future.done():  # pragma: no cover
                 oldest.future.cancel()
 
-    def items(self) -> Iterator[tuple[str, Seen]]:
-        """Every id remembered and its command, oldest first."""
-        return iter(list(self._seen.items()))
+    def items(self) -> Iterator[tuple[tuple[str, str], Seen]]:
+        """Every (sender, id) remembered and its command, oldest first (and those pending
+        that a safety command under the same id took over)."""
+        return iter([*self._superseded, *self._seen.items()])
 
     def cancel_all(self) -> None:
         """Cancel every result still pending (the link has stopped)."""
-        for seen in self._seen.values():
+        for _, seen in self.items():  # noqa: PERF102 (items() holds the superseded too)
             seen.future.cancel()

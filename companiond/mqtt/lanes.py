@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import aiomqtt
 
-from companiond.messages import Command, Result
+from companiond.messages import SAFETY_MAX_BYTES, Command, Result, safety_command
 from companiond.mqtt.fairqueue import FairQueue
 
 # Commands waiting to run, taking turns by sender; one sender holds at most SENDER_RUN_SHARE
@@ -34,14 +34,22 @@ SENDER_SHED = 64
 # than they are read) can take the memory; the safety lane is not counted.
 INBOX_MAX_BYTES = 16 * 1024 * 1024
 MESSAGE_OVERHEAD = 512
-# A cheap look at a raw payload, only to put it at the head of the inbox: the command is
-# still parsed in full (and routed by its parsed name) when read.
+# A cheap first look at a raw payload: only one that names a safety command somewhere is
+# parsed (strictly, like parse_command) to see whether its top-level command is one.
 _SAFETY_HEAD = re.compile(rb'"command"\s*:\s*"(?:mission\.abort|mission\.pause|hold)"')
 
 
-def looks_safety(payload: bytes | bytearray) -> bool:
-    """True when a raw payload looks like a safety command (read first, never shed)."""
-    return bool(_SAFETY_HEAD.search(payload[:4096]))
+def is_safety(payload: bytes | bytearray) -> bool:
+    """True when the payload's top-level command is a safety one (read first, never shed).
+
+    The same reading as the parser's: a mission.start whose plan holds `"command": "hold"`
+    is ordinary, and so is a payload with a duplicate key (which the parser refuses).
+    """
+    return (
+        len(payload) <= SAFETY_MAX_BYTES
+        and _SAFETY_HEAD.search(payload) is not None
+        and safety_command(payload) is not None
+    )
 
 
 def _size(msg: aiomqtt.Message) -> int:
@@ -60,6 +68,7 @@ class Inbox(asyncio.Queue[aiomqtt.Message]):
 
     max_bytes = INBOX_MAX_BYTES
     on_evict: Callable[[aiomqtt.Message], None] | None = None
+    on_urgent: Callable[[], None] | None = None  # a message taken into the safety lane
 
     def _init(self, maxsize: int) -> None:
         self._fair: FairQueue[str, aiomqtt.Message] = FairQueue()
@@ -68,8 +77,10 @@ class Inbox(asyncio.Queue[aiomqtt.Message]):
 
     def _put(self, item: aiomqtt.Message) -> None:
         payload = item.payload
-        if isinstance(payload, bytes | bytearray) and looks_safety(payload):
+        if isinstance(payload, bytes | bytearray) and is_safety(payload):
             self._urgent.append(item)
+            if self.on_urgent is not None:
+                self.on_urgent()
             return
         self._fair.push(item.topic.value, item)
         self._bytes += _size(item)

@@ -3,6 +3,12 @@
 Every result is one read message (commands only come in while connected), so the outbox
 fills only when results pile up faster than the broker takes them. Results sent on a
 connection that dropped before their PUBACK go out again first on the next one.
+
+Every result is bounded: its JSON within `mqtt.max_result_bytes` (long texts and lists
+cut, each cut marked) and within the connection's maximum packet size when the broker says
+one (MQTT 5). A result the broker refused as too large anyway (its DISCONNECT says so, or
+the connection was lost under it RESULT_LOSSES times) is dropped, logged and counted in
+`results_too_large`, never sent again and again: it would take every later result with it.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from aiomqtt import MqttCodeError, MqttError
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
-from companiond.messages import Result
+from companiond.messages import Result, bounded_payload
 from companiond.mqtt.fairqueue import FairQueue
 from companiond.mqtt.stats import MqttStats
 
@@ -27,6 +33,10 @@ log = logging.getLogger(__name__)
 OUTBOX_SIZE = 8192
 # Results awaiting their PUBACK at once (paho keeps 20 in flight and queues the rest).
 RESULT_WINDOW = 64
+# A result in flight at this many lost connections is taken for the cause, and dropped.
+RESULT_LOSSES = 3
+# A PUBLISH's bytes besides its payload, its topic and its correlation data, at most.
+PUBLISH_OVERHEAD = 16
 
 
 @dataclass(slots=True)
@@ -34,6 +44,7 @@ class Reply:
     """A result on its way: where it goes besides `cmd/result`, and for whom."""
 
     result: Result
+    payload: bytes  # the result's JSON, bounded
     response_topic: str | None = None
     correlation: bytes | None = None
     sender: str = ""  # whose command: results take turns by sender
@@ -41,15 +52,19 @@ class Reply:
     # The connection whose client took the main publish (paho sends and retries it there
     # even when our wait for its PUBACK is cancelled): never published twice on one.
     queued_on: object | None = None
+    losses: int = 0  # connections lost while it was in flight
 
 
 class Outbox:
     """Results waiting to be published and those awaiting their PUBACK."""
 
-    def __init__(self, result_topic: str, stats: MqttStats, *, v5: bool) -> None:
+    def __init__(
+        self, result_topic: str, stats: MqttStats, *, v5: bool, max_bytes: int = 64 * 1024
+    ) -> None:
         self.result_topic = result_topic
         self.stats = stats
         self.v5 = v5
+        self.max_bytes = max_bytes
         self.waiting: FairQueue[str, Reply] = FairQueue()
         self.inflight: dict[int, Reply] = {}
         self._seq = 0
@@ -74,8 +89,42 @@ class Outbox:
                 dropped.result.id if dropped is not None else None,
                 hog,
             )
-        self.waiting.push(sender, Reply(result, reply_topic, correlation, sender=sender))
+        payload = bounded_payload(result, self.max_bytes)
+        self.waiting.push(sender, Reply(result, payload, reply_topic, correlation, sender=sender))
         self._event.set()
+
+    def connection_lost(self, *, too_large: bool) -> None:
+        """The connection ended (`too_large`: the broker said a packet was too large): the
+        results in flight are sent again on the next one, but not a result that broke it."""
+        for reply in self.inflight.values():
+            reply.losses += 1
+        culprits = [seq for seq, r in self.inflight.items() if r.losses >= RESULT_LOSSES]
+        if too_large and self.inflight:
+            culprits.append(max(self.inflight, key=lambda seq: len(self.inflight[seq].payload)))
+        for seq in set(culprits):
+            reply = self.inflight.pop(seq)
+            self.stats.results_too_large += 1
+            log.error(
+                "dropped the result of %r (%d bytes): the broker refused it as too large "
+                "or the connection broke under it %d times; it is not sent again",
+                reply.result.id,
+                len(reply.payload),
+                reply.losses,
+            )
+
+    def _fit(self, client: aiomqtt.Client, reply: Reply) -> bytes | None:
+        """The reply's payload within the connection's maximum packet size; None: cannot."""
+        limit = getattr(client, "max_packet_size", None)
+        if not isinstance(limit, int):
+            return reply.payload
+        topics = [self.result_topic, reply.response_topic or ""]
+        extra = PUBLISH_OVERHEAD + max(len(t.encode()) for t in topics)
+        extra += 3 + len(reply.correlation) if reply.correlation is not None else 0
+        room = limit - extra
+        if len(reply.payload) <= room:
+            return reply.payload
+        payload = bounded_payload(reply.result, room)
+        return payload if len(payload) <= room else None
 
     async def run(self, client: aiomqtt.Client) -> None:
         """Publish results on `client` as they come, until cancelled."""
@@ -83,6 +132,8 @@ class Outbox:
         for seq in sorted(self.inflight, reverse=True):
             reply = self.inflight.pop(seq)
             self.waiting.push_front(reply.sender, reply)
+        if self.waiting:
+            self._event.set()  # what waits goes out now, not with the next result
         # Up to RESULT_WINDOW results await their PUBACK at once: one at a time, a round
         # trip each, falls behind a flood of commands answered at once.
         window = asyncio.Semaphore(RESULT_WINDOW)
@@ -105,7 +156,16 @@ class Outbox:
     ) -> None:
         """Publish one result (in flight as `seq`), then free its place in `window`."""
         try:
-            payload = reply.result.to_json()
+            payload = self._fit(client, reply)
+            if payload is None:
+                del self.inflight[seq]
+                self.stats.results_too_large += 1
+                log.error(
+                    "dropped the result of %r: even cut short it is over the broker's "
+                    "maximum packet size",
+                    reply.result.id,
+                )
+                return
             props = None
             if self.v5 and reply.correlation is not None:
                 props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]

@@ -19,7 +19,9 @@ class MqttStats:
     rate_limited: int = 0
     publishes_denied: int = 0
     shed: int = 0
+    safety_lane: int = 0  # messages read ahead of the others as safety commands
     results_sent: int = 0
     results_dropped: int = 0
+    results_too_large: int = 0
     state_sent: int = 0
     provider_errors: int = 0

@@ -24,10 +24,44 @@ from companiond.mqtt.topics import Topics
 MAX_QUEUED_OUTGOING = 256
 
 
+# MQTT 5's DISCONNECT reason "Packet too large": the broker refused what we sent.
+PACKET_TOO_LARGE = 0x95
+
+
 class Client(aiomqtt.Client):
-    """aiomqtt's client, reporting what aiomqtt ignores: a PUBACK that refuses a publish."""
+    """aiomqtt's client, keeping what aiomqtt ignores: a PUBACK that refuses a publish, the
+    broker's maximum packet size (MQTT 5 CONNACK) and why the broker disconnected us."""
 
     on_denied: Callable[[str], None] | None = None
+    # What the broker takes at most (None: it did not say; paho does not enforce it).
+    max_packet_size: int | None = None
+    # The reason code of the broker's DISCONNECT (MQTT 5), or None.
+    disconnect_reason: int | None = None
+
+    def _on_connect(
+        self,
+        client: paho.Client,
+        userdata: Any,
+        flags: paho.ConnectFlags,
+        reason_code: ReasonCode,
+        properties: Properties | None = None,
+    ) -> None:
+        size = getattr(properties, "MaximumPacketSize", None)
+        self.max_packet_size = size if isinstance(size, int) and size > 0 else None
+        super()._on_connect(client, userdata, flags, reason_code, properties)
+
+    def _on_disconnect(
+        self,
+        client: paho.Client,
+        userdata: Any,
+        flags: paho.DisconnectFlags,
+        reason_code: ReasonCode,
+        properties: Properties | None = None,
+    ) -> None:
+        value = getattr(reason_code, "value", None)
+        if isinstance(value, int) and value >= 0x80:
+            self.disconnect_reason = value
+        super()._on_disconnect(client, userdata, flags, reason_code, properties)
 
     def _on_publish(
         self,

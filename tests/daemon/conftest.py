@@ -15,12 +15,18 @@ from companiond.config import MqttConfig
 from companiond.mqtt.client import MqttLink
 from tests.daemon.broker import ACL, MQTT_PROTOCOL, Broker, running_broker
 from tests.daemon.fakes import FakeFlight
+from tests.daemon.shipped import ShippedBroker
 
+# The shipped ACL's accounts (systemd/mosquitto/companiond.acl): one boat, jetyak1.
+BOAT_USER = "boat-jetyak1"
 USERS = {
-    "companiond": "boat-secret",
+    BOAT_USER: "boat-secret",
     "operator": "op-secret",
     "dashboard": "dash-secret",
 }
+# serve(port, **BOAT): the daemon of jetyak1 on its own account.
+BOAT: dict[str, Any] = {"vehicle_id": "jetyak1", "username": BOAT_USER, "password": "boat-secret"}
+BOAT_PREFIX = "companiond/jetyak1"
 
 
 @pytest.fixture
@@ -35,6 +41,17 @@ async def auth_broker(tmp_path: Path) -> AsyncIterator[Broker]:
     """A mosquitto with a password file and the shipped ACL (anonymous may connect)."""
     async with running_broker(tmp_path, users=USERS, acl=ACL) as b:
         yield b
+
+
+@pytest.fixture
+async def shipped(tmp_path: Path) -> AsyncIterator[ShippedBroker]:
+    """mosquitto from the shipped companiond.conf and ACL, as Debian lays it out (shipped.py)."""
+    b = ShippedBroker(tmp_path, users=USERS)
+    await b.start()
+    try:
+        yield b
+    finally:
+        await b.stop()
 
 
 @dataclass

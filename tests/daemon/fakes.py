@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import time
+from typing import Any
 
+from companiond.config import ControlConfig
 from companiond.messages import (
     Command,
     CommandError,
@@ -16,6 +18,7 @@ from companiond.messages import (
     State,
     Telemetry,
     WindOut,
+    resolve_mission,
 )
 
 
@@ -30,6 +33,10 @@ class FakeFlight:
         # Commands whose handling meets a cancelled task (a flight torn down under them).
         self.cancelled_ids: set[str] = set()
         self.broken = False  # telemetry() and state() raise, as a bug would
+        # Read a mission.start's mission as the daemon does (its plan's notes in the result).
+        self.resolve = False
+        # More keys in the successful result of the command with that id.
+        self.result_extra: dict[str, dict[str, Any]] = {}
 
     async def handle(self, command: Command) -> Result:
         """Run (record) one command."""
@@ -45,11 +52,15 @@ class FakeFlight:
         if isinstance(command, MissionStart):
             if self.mission_state == "running":
                 raise CommandError(ErrorCode.INVALID_STATE, "a mission is running")
+            notes: dict[str, Any] = {}
+            if self.resolve:
+                request = resolve_mission(command.mission, ControlConfig())
+                notes = {"notes": request.notes} if request.notes else {}
             self.mission_state = "running"
-            return Result.success(command.id, command.command, legs=1)
+            return Result.success(command.id, command.command, legs=1, **notes, **self.result_extra)
         if command.command == "mission.abort":
             self.mission_state = "aborted"
-        return Result.success(command.id, command.command)
+        return Result.success(command.id, command.command, **self.result_extra.get(command.id, {}))
 
     def telemetry(self) -> Telemetry:
         """A plausible telemetry sample stamped now."""

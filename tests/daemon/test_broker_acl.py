@@ -15,10 +15,10 @@ import pytest
 from companiond.config import MqttConfig
 from companiond.mqtt.transport import default_client_id
 from tests.daemon.broker import ACL, Broker, collector, running_broker
-from tests.daemon.conftest import USERS, serve
+from tests.daemon.conftest import BOAT, BOAT_PREFIX, BOAT_USER, USERS, serve
 
-P = "companiond/t1"
-DAEMON: dict[str, Any] = {"username": "companiond", "password": USERS["companiond"]}
+P = BOAT_PREFIX
+DAEMON: dict[str, Any] = BOAT
 OPERATOR: dict[str, Any] = {"username": "operator", "password": USERS["operator"]}
 
 
@@ -55,7 +55,7 @@ async def test_a_denied_result_publish_is_an_error_and_a_health_flag(
         assert sub.on(f"{P}/cmd/result") == []
     errors = [r.getMessage() for r in caplog.records if "refused a publish" in r.getMessage()]
     assert errors
-    assert "'companiond'" in errors[0]
+    assert f"'{BOAT_USER}'" in errors[0]
     assert "ACL" in errors[0]
 
 
@@ -93,27 +93,6 @@ async def test_only_the_named_account_may_command_on_its_sender_topic(
         assert [_json(m)["id"] for m in results] == ["o1"]
         assert served.link.stats.commands == 1
         assert served.link._denied_subscribe is None  # the daemon may read cmd/by/+
-
-
-async def test_another_account_cannot_take_the_daemons_session_over(tmp_path: Path) -> None:
-    # The example broker config sets use_username_as_clientid: an id is the account's name.
-    async with (
-        running_broker(
-            tmp_path, users=USERS, acl=ACL, extra=["use_username_as_clientid true"]
-        ) as broker,
-        serve(broker.port, **DAEMON) as served,
-    ):
-        for client_id in ("companiond-t1-companiond", "companiond", "companiond-t1"):
-            async with aiomqtt.Client(
-                "127.0.0.1",
-                broker.port,
-                identifier=client_id,
-                username="dashboard",
-                password=USERS["dashboard"],
-            ):
-                await asyncio.sleep(0.3)
-        assert served.link.stats.disconnects == 0
-        assert served.link.connected
 
 
 async def test_the_backoff_starts_again_from_the_shortest_after_a_connection(

@@ -380,7 +380,8 @@ async def test_a_result_awaiting_its_puback_at_stop_is_not_published_again() -> 
     flight = FakeFlight()
     link = MqttLink(MqttConfig(vehicle_id="t1"), flight, flight)
     client = _SlowClient()
-    link.outbox.inflight[1] = reply = Reply(Result.failure("c1", "preempted", "stopped"))
+    result = Result.failure("c1", "preempted", "stopped")
+    link.outbox.inflight[1] = reply = Reply(result, result.to_json())
     sending = asyncio.create_task(link.outbox.send_reply(client, 1, reply, asyncio.Semaphore(1)))  # type: ignore[arg-type]
     await asyncio.sleep(0.01)
     sending.cancel()

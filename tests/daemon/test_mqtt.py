@@ -15,7 +15,7 @@ from paho.mqtt.properties import Properties
 
 from companiond.mqtt.discovery import homeassistant_configs
 from tests.daemon.broker import REPO, Broker, collector, embedded_differs, needs_mosquitto
-from tests.daemon.conftest import USERS, serve
+from tests.daemon.conftest import BOAT, BOAT_PREFIX, USERS, serve
 
 P = "companiond/t1"
 CONTRACT_FIELDS = {
@@ -29,9 +29,11 @@ def _json(msg: aiomqtt.Message) -> Any:
     return json.loads(msg.payload)
 
 
-async def _command(client: aiomqtt.Client, body: dict[str, Any] | bytes, **kw: Any) -> None:
+async def _command(
+    client: aiomqtt.Client, body: dict[str, Any] | bytes, *, prefix: str = P, **kw: Any
+) -> None:
     payload = body if isinstance(body, bytes) else json.dumps(body).encode()
-    await client.publish(f"{P}/cmd", payload, qos=1, **kw)
+    await client.publish(f"{prefix}/cmd", payload, qos=1, **kw)
 
 
 @embedded_differs("delivers at the subscription's QoS, not the publication's")
@@ -258,8 +260,9 @@ async def test_broker_restart_reconnects_republishes_and_drops_old_telemetry(
 
 async def test_acl_only_operator_may_command(auth_broker: Broker) -> None:
     port = auth_broker.port
+    P = BOAT_PREFIX  # noqa: N806 (the module's name for the prefix, this boat's here)
     async with (
-        serve(port, username="companiond", password=USERS["companiond"]) as served,
+        serve(port, **BOAT) as served,
         collector(port, [f"{P}/#"], username="operator", password=USERS["operator"]) as op,
     ):
         await op.wait_for(f"{P}/status")  # the daemon's account may publish its status
@@ -267,17 +270,27 @@ async def test_acl_only_operator_may_command(auth_broker: Broker) -> None:
         async with collector(
             port, [f"{P}/#"], username="dashboard", password=USERS["dashboard"]
         ) as dash:
-            await _command(dash.client, {"id": "dash", "command": "mission.abort"})
+            await dash.client.publish(
+                f"{P}/cmd", json.dumps({"id": "dash", "command": "mission.abort"}).encode(), qos=1
+            )
             await dash.wait_for(f"{P}/telemetry")  # but it can read
         async with aiomqtt.Client("127.0.0.1", port) as anon:
-            await _command(anon, {"id": "anon", "command": "mission.abort"})
+            await anon.publish(
+                f"{P}/cmd", json.dumps({"id": "anon", "command": "mission.abort"}).encode(), qos=1
+            )
         with pytest.raises(aiomqtt.MqttError):
             async with aiomqtt.Client(
                 "127.0.0.1", port, username="operator", password="wrong"
             ) as bad:
-                await _command(bad, {"id": "bad", "command": "mission.abort"})
+                await bad.publish(
+                    f"{P}/cmd",
+                    json.dumps({"id": "bad", "command": "mission.abort"}).encode(),
+                    qos=1,
+                )
         # The operator's command, sent last, is the only one that arrives.
-        await _command(op.client, {"id": "op", "command": "ping"})
+        await op.client.publish(
+            f"{P}/cmd", json.dumps({"id": "op", "command": "ping"}).encode(), qos=1
+        )
         results = await op.wait_for(f"{P}/cmd/result")
         assert [_json(m)["id"] for m in results] == ["op"]
         assert [c.id for c in served.flight.calls] == ["op"]

@@ -11,7 +11,7 @@ import pytest
 
 from companiond.config import TlsConfig
 from tests.daemon.broker import ACL, collector, running_broker
-from tests.daemon.conftest import USERS, Served, serve
+from tests.daemon.conftest import BOAT, BOAT_USER, USERS, Served, serve
 from tests.support.net import free_tcp_port
 
 P = "companiond/t1"
@@ -80,16 +80,16 @@ async def test_password_never_reaches_the_logs(
 ) -> None:
     caplog.set_level(logging.DEBUG)
     async with running_broker(tmp_path, users=USERS, acl=ACL) as broker:
-        async with serve(broker.port, username="companiond", password=USERS["companiond"]):
+        async with serve(broker.port, **BOAT):
             await asyncio.sleep(0.5)
         async with serve(
-            broker.port, wait=False, username="companiond", password="wrong-password-xyz"
+            broker.port, wait=False, **{**BOAT, "password": "wrong-password-xyz"}
         ) as refused:
             await _until_failed(refused)
     text = caplog.text
     assert "MQTT connected" in text
-    assert "companiond" in text  # the user name is fine to log
-    assert USERS["companiond"] not in text
+    assert BOAT_USER in text  # the user name is fine to log
+    assert USERS[BOAT_USER] not in text
     assert "wrong-password-xyz" not in text
 
 
