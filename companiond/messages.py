@@ -384,9 +384,13 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def strict_loads(payload: bytes | str) -> Any:
+# Built once: json.loads with a hook builds a decoder per call (+6 us on a ping).
+_STRICT = json.JSONDecoder(object_pairs_hook=_unique_keys)
+
+
+def strict_loads(text: str) -> Any:
     """`json.loads` that refuses an object with a duplicate key, at any depth."""
-    return json.loads(payload, object_pairs_hook=_unique_keys)
+    return _STRICT.decode(text)
 
 
 # A safety command is a few dozen bytes; a payload past this is read in its turn.
@@ -409,13 +413,13 @@ def safety_command(payload: bytes | bytearray) -> str | None:
 def parse_command(payload: bytes) -> Command:
     """Validate one command payload; raise CommandError with the code and what to fix."""
     try:
-        payload.decode("utf-8")
+        text = payload.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise CommandError(
             ErrorCode.INVALID_JSON, f"the payload is not UTF-8 text (byte {exc.start})"
         ) from None
     try:
-        strict_loads(payload)
+        strict_loads(text)  # ~2.5 us on a ping: the price of refusing a key given twice
     except DuplicateKeyError as exc:
         # Parsers differ on which value wins (the last here, the first elsewhere): refused.
         raise CommandError(
@@ -424,7 +428,7 @@ def parse_command(payload: bytes) -> Command:
             "cannot be told)",
         ) from None
     except (ValueError, RecursionError):
-        pass  # pydantic's parser says what is wrong, below
+        pass  # not JSON: pydantic's parser says what is wrong, below
     try:
         return _COMMAND_ADAPTER.validate_json(payload)
     except ValidationError as exc:
