@@ -20,9 +20,10 @@ on: it is answered with `retained_command` so that the sender learns why nothing
 (clear it by publishing an empty retained payload to `cmd`). With MQTT 5 the daemon
 subscribes with retain-as-published, which flags a retained publish even to a live
 subscriber; MQTT 3.1.1 brokers clear that flag for live subscribers, so only the retained
-copy that arrives on (re)subscribing can be recognised. A repeated `id` (also a QoS 1
-redelivery) is answered with the first result and executed once; the last `ID_CACHE_SIZE`
-ids are remembered (`dedup`). The session is clean: commands sent while the daemon was
+copy that arrives on (re)subscribing can be recognised. A command repeated under its `id`
+by its sender (also a QoS 1 redelivery) is answered with the first result and executed
+once; another payload under a used id is refused `duplicate_id`, except a safety command,
+which is never swallowed (`dedup`). The session is clean: commands sent while the daemon was
 away are not run late.
 
 This module is the link: the connection's life (connect, serve, reconnect, an orderly
