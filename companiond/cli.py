@@ -782,6 +782,37 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     cal.set_defaults(handler=_cmd_plan_calibration)
 
 
+def _cmd_dashboard(args: argparse.Namespace) -> int:
+    from companiond.dashboard.server import DashboardError, DashboardServer
+
+    try:
+        server = DashboardServer(args.host, args.port, args.broker, args.topic_root)
+    except DashboardError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    broker = args.broker or "ws://<this host>:9001"
+    print(f"dashboard: {server.url} (broker {broker}); Ctrl-C stops", flush=True)
+    try:
+        server.serve_forever()
+    finally:
+        server.close()
+    return 0
+
+
+def _add_dashboard(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("dashboard", help="serve the live shore page (MQTT over WebSockets)")
+    p.add_argument(
+        "--broker",
+        help="the broker's WebSocket URL, ws://HOST:PORT (default: the page's host, 9001)",
+    )
+    p.add_argument("--port", type=int, default=8080, help="HTTP port of the page (default 8080)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument(
+        "--topic-root", default="companiond", help="MQTT topic root (default companiond)"
+    )
+    p.set_defaults(handler=_cmd_dashboard)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -805,6 +836,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_plot(sub)
     _add_query(sub)
     _add_plan(sub)
+    _add_dashboard(sub)
     return parser
 
 

@@ -538,6 +538,7 @@ class WindOut(_Model):
 
     speed_m_s: float
     from_deg: float
+    sigma_m_s: float | None = None  # 1-sigma per axis of the filtered vector
 
 
 class SensorCountsOut(_Model):
@@ -572,6 +573,7 @@ class CurrentOut(_Model):
 
     speed_m_s: float
     to_deg: float
+    sigma_m_s: float | None = None  # 1-sigma per axis of the filtered vector
 
 
 class LatLon(_Model):

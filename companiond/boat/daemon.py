@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import signal
 import time
 from typing import TYPE_CHECKING, Any
@@ -56,6 +57,7 @@ from companiond.messages import (
 
 if TYPE_CHECKING:
     from companiond.boat.flight import Flight, FlightSnapshot
+    from companiond.control.forces import ForceEstimate
     from companiond.mqtt.client import MqttLink
 
 log = logging.getLogger(__name__)
@@ -183,6 +185,7 @@ class FlightAdapter:
         current = d.get("current")
         setpoint = d.get("setpoint")
         battery = d.get("battery")
+        force = snap.force
         return Telemetry(
             t=t,
             lat=d["lat"],
@@ -195,11 +198,15 @@ class FlightAdapter:
             connected=bool(d["connected"]),
             control_mode=_mode(d["control_mode"]),
             control_mode_requested=_mode(d["control_mode_requested"]),
-            wind=None if wind is None else WindOut(**wind),
+            wind=None if wind is None else WindOut(**wind, sigma_m_s=_sigma(force, "wind")),
             current=(
                 None
                 if current is None
-                else CurrentOut(speed_m_s=current["speed_m_s"], to_deg=current["to_deg"])
+                else CurrentOut(
+                    speed_m_s=current["speed_m_s"],
+                    to_deg=current["to_deg"],
+                    sigma_m_s=_sigma(force, "current"),
+                )
             ),
             setpoint=None if setpoint is None else LatLon(lat=setpoint["lat"], lon=setpoint["lon"]),
             leg=d["leg"],
@@ -295,6 +302,14 @@ def _state_wheel_scale(info: dict[str, Any]) -> dict[str, Any] | None:
         for port, w in ws.items()
         if isinstance(w, dict)
     }
+
+
+def _sigma(force: ForceEstimate | None, which: str) -> float | None:
+    # The filter's 1-sigma per axis, for the dashboard's uncertainty circles.
+    if force is None:
+        return None
+    sigma = force.wind_sigma_m_s if which == "wind" else force.current_sigma_m_s
+    return None if sigma is None or not math.isfinite(sigma) else float(sigma)
 
 
 def _failsafe_action(fs: dict[str, Any]) -> str | None:

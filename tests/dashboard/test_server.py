@@ -1,0 +1,73 @@
+"""The dashboard's HTTP side: the static page, its config.json, the options it refuses."""
+
+from __future__ import annotations
+
+import json
+import re
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from companiond.cli import main
+from companiond.dashboard.server import STATIC, DashboardError, DashboardServer, check_broker_url
+from tests.support.net import free_tcp_port
+
+
+def _get(url: str) -> tuple[int, bytes, str]:
+    with urllib.request.urlopen(url, timeout=5) as res:
+        return res.status, res.read(), res.headers.get("Content-Type", "")
+
+
+def test_serves_the_page_its_vendored_libraries_and_config() -> None:
+    with DashboardServer(port=free_tcp_port(), broker="ws://127.0.0.1:9001") as srv:
+        status, body, _ = _get(srv.url)
+        assert status == 200
+        assert b"app.js" in body
+        for path in ("app.js", "app.css", "vendor/mqtt.min.js", "vendor/uPlot.iife.min.js"):
+            assert _get(srv.url + path)[0] == 200
+        status, body, ctype = _get(srv.url + "config.json")
+        assert ctype == "application/json"
+        assert json.loads(body) == {"broker": "ws://127.0.0.1:9001", "topic_root": "companiond"}
+        with pytest.raises(urllib.error.HTTPError) as err:
+            _get(srv.url + "../../etc/passwd")
+        assert err.value.code == 404
+
+
+def test_the_page_names_no_host_but_its_own() -> None:
+    # Offline by construction: every script, style and image is a relative path, and the
+    # page's policy allows nothing but its origin and WebSockets (the broker).
+    html = (STATIC / "index.html").read_text(encoding="utf-8")
+    assert "default-src 'self'" in html
+    for ref in re.findall(r'(?:src|href)="([^"]+)"', html):
+        assert "//" not in ref, ref
+    for path in STATIC.rglob("*"):
+        if path.suffix in (".html", ".css") or path.name == "app.js":
+            text = path.read_text(encoding="utf-8")
+            assert not re.search(r"https?://", text), path
+
+
+@pytest.mark.parametrize(
+    "url", ["http://127.0.0.1:9001", "127.0.0.1:9001", "ws://", "ws://host:99999", "mqtt://h:1"]
+)
+def test_a_broker_url_that_is_not_a_websocket_is_refused(url: str) -> None:
+    with pytest.raises(DashboardError, match="--broker"):
+        check_broker_url(url)
+
+
+def test_the_command_says_what_is_wrong(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["dashboard", "--broker", "tcp://x:1"]) == 2
+    assert "expected a WebSocket URL" in capsys.readouterr().err
+    port = free_tcp_port()
+    with DashboardServer(port=port):
+        assert main(["dashboard", "--port", str(port)]) == 2
+    assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
+
+
+def test_vendored_files_are_listed_with_versions_and_licences() -> None:
+    listing = (STATIC / "vendor" / "README.md").read_text(encoding="utf-8")
+    for path in (STATIC / "vendor").iterdir():
+        if path.name != "README.md" and not path.name.startswith("LICENSE"):
+            assert path.name in listing, path
+    assert Path(STATIC / "vendor").is_dir()
