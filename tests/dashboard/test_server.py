@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import urllib.error
 import urllib.request
 from pathlib import Path
 
+import aiomqtt
 import pytest
 
 from companiond.cli import main
 from companiond.dashboard.server import STATIC, DashboardError, DashboardServer, check_broker_url
+from tests.daemon.broker import REPO, needs_mosquitto, running_broker
 from tests.support.net import free_tcp_port
 
 
@@ -71,3 +74,31 @@ def test_vendored_files_are_listed_with_versions_and_licences() -> None:
         if path.name != "README.md" and not path.name.startswith("LICENSE"):
             assert path.name in listing, path
     assert Path(STATIC / "vendor").is_dir()
+
+
+@needs_mosquitto
+async def test_the_shipped_websockets_listener_serves_mqtt_and_the_page(tmp_path: Path) -> None:
+    # systemd/mosquitto/companiond.websockets.conf as shipped, on a free loopback port and
+    # with its http_dir pointed at the page: an MQTT 5 client on WebSockets goes through,
+    # and mosquitto serves the same static files (the page's fallback is then its host).
+    ws_port = free_tcp_port()
+    shipped = (REPO / "systemd" / "mosquitto" / "companiond.websockets.conf").read_text()
+    assert "\nlistener 9001\n" in shipped
+    assert "\n# http_dir " in shipped
+    conf = shipped.replace("\nlistener 9001\n", f"\nlistener {ws_port} 127.0.0.1\n").replace(
+        "\n# http_dir ", "\nhttp_dir "
+    )
+    conf = re.sub(r"\nhttp_dir .*", f"\nhttp_dir {STATIC}", conf)
+    async with running_broker(tmp_path, extra=conf.splitlines()) as broker:
+        async with aiomqtt.Client(
+            "127.0.0.1", ws_port, transport="websockets", protocol=aiomqtt.ProtocolVersion.V5
+        ) as ws_client:
+            await ws_client.subscribe("companiond/+/telemetry")
+            async with aiomqtt.Client("127.0.0.1", broker.port) as tcp:
+                await tcp.publish("companiond/x/telemetry", b'{"t": 1}')
+            async with asyncio.timeout(5):
+                msg = await anext(aiter(ws_client.messages))
+            assert msg.payload == b'{"t": 1}'
+        status, body, _ = await asyncio.to_thread(_get, f"http://127.0.0.1:{ws_port}/index.html")
+        assert status == 200
+        assert b"app.js" in body

@@ -178,6 +178,8 @@
   }
 
   function onState(b, s) {
+    // The mode picker starts at the mode asked for, not at the list's first entry.
+    if (!b.state && s.control && s.control.requested) b.q(".ctlmode").value = s.control.requested;
     b.state = s;
     page.dirty = true;
   }

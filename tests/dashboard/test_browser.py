@@ -1,0 +1,537 @@
+"""The shore page in a real headless Chromium (Playwright), against the simulated boat,
+`companiond run` and a real mosquitto with a WebSockets listener and accounts.
+
+One rig for the module (broker, sim, daemon, page server, browser); the tests run in order
+and share it: the operator's page sees the boat, starts a mission from a dropped GeoJSON,
+aborts it to HOLD, sees a GPS loss in the failsafe panel; a view-only account sees no
+controls and the broker refuses its commands; every request went to the page's origin or
+the broker; the page's heap stays bounded under three boats at 10 Hz.
+
+Python Playwright (pip `playwright`: its wheel carries its own driver, and the browser is
+Debian's /usr/bin/chromium; nothing is downloaded). Skipped, with the reason, where
+chromium, the playwright package or mosquitto is missing; `.ci/run` installs them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+import pytest_asyncio
+
+from companiond import geo
+from companiond.dashboard.server import DashboardServer
+from tests.daemon.broker import EMBEDDED, REPO, Broker
+from tests.support.net import free_tcp_port
+from tests.support.sim import SimProcess, sim_process
+
+CHROMIUM = os.environ.get("COMPANIOND_CHROMIUM", "/usr/bin/chromium")
+# The flags the issue asks for; Playwright adds --headless and --no-sandbox itself (headless,
+# chromium_sandbox=False) and the fresh profile comes from launch_persistent_context.
+CHROMIUM_ARGS = [
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+VEHICLE = "dash1"
+P = f"companiond/{VEHICLE}"
+ORIGIN = (34.05, -81.21)  # the sim's default start
+USERS = {
+    "boat": "boat-secret",
+    "operator": "op-secret",
+    "dashboard": "view-secret",
+    "bench": "bench-secret",
+}
+SCREENSHOT = REPO / "docs" / "dashboard.png"
+SOAK = os.environ.get("COMPANIOND_DASHBOARD_SOAK") == "1"
+
+
+def _skip_reason() -> str | None:
+    if EMBEDDED:
+        return "needs mosquitto (WebSockets, accounts, ACL): the embedded broker has none"
+    if not (Path(CHROMIUM).is_file() and os.access(CHROMIUM, os.X_OK)):
+        return f"needs Debian's chromium at {CHROMIUM} (apt-get install chromium)"
+    try:
+        import playwright.async_api  # noqa: F401
+    except ImportError:
+        return "needs the playwright package (pip install playwright; no browser download)"
+    return None
+
+
+_REASON = _skip_reason()
+pytestmark = [
+    pytest.mark.skipif(_REASON is not None, reason=_REASON or ""),
+    pytest.mark.asyncio(loop_scope="module"),
+    pytest.mark.timeout(180),
+]
+
+# The test ACL: the shipped scheme's shape (systemd/mosquitto/companiond.acl, issue 26),
+# written here so the test does not follow that file's account names while they change.
+ACL = """
+user boat
+topic write companiond/+/status
+topic write companiond/+/telemetry
+topic write companiond/+/state
+topic read companiond/+/cmd
+topic read companiond/+/cmd/by/+
+topic write companiond/+/cmd/result/#
+
+user operator
+topic read companiond/#
+topic write companiond/+/cmd/by/operator
+
+user dashboard
+topic read companiond/#
+
+user bench
+topic write companiond/+/telemetry
+topic write companiond/+/state
+topic write companiond/+/status
+"""
+
+
+def point(north: float, east: float) -> list[float]:
+    """GeoJSON [lon, lat] of a point `north`, `east` metres from the sim's start."""
+    lat, lon = geo.Origin(*ORIGIN).to_geodetic(north, east)
+    return [lon, lat]
+
+
+@dataclass
+class Rig:
+    """Everything the module's tests share."""
+
+    workdir: Path
+    broker: Broker
+    ws_url: str
+    sim: SimProcess
+    daemon: asyncio.subprocess.Process
+    server: DashboardServer
+    context: Any  # playwright BrowserContext (persistent: a fresh --user-data-dir)
+    requests: list[str] = field(default_factory=list)
+    websockets: list[str] = field(default_factory=list)
+    operator: Any = None  # the operator's Page
+
+    def watch(self, page: Any) -> None:
+        """Record every request and WebSocket the page opens."""
+        page.on("request", lambda r: self.requests.append(r.url))
+        page.on("websocket", lambda ws: self.websockets.append(ws.url))
+
+    async def login(self, user: str) -> Any:
+        """A new page logged in as `user`."""
+        page = await self.context.new_page()
+        self.watch(page)
+        await page.goto(self.server.url)
+        await page.fill("#username", user)
+        await page.fill("#password", USERS[user])
+        await page.click("[data-testid=connect]")
+        await page.wait_for_selector("#main:not([hidden])", timeout=10_000)
+        return page
+
+    async def sim_mode(self) -> str:
+        """The sim's own flight mode (its control socket)."""
+        return str((await self.sim.status())["mode"])
+
+    async def wait_sim_mode(self, mode: str, within_s: float) -> None:
+        """Wait until the sim reports `mode`."""
+        deadline = time.monotonic() + within_s
+        while (now := await self.sim_mode()) != mode:
+            assert time.monotonic() < deadline, f"the sim in {now}, not {mode}, after {within_s} s"
+            await asyncio.sleep(0.1)
+
+
+def _broker_extra(ws_port: int) -> list[str]:
+    return [
+        "use_username_as_clientid true",
+        f"listener {ws_port} 127.0.0.1",
+        "protocol websockets",
+        "use_username_as_clientid true",
+    ]
+
+
+def _daemon_config(path: Path, sim: SimProcess, port: int, logs: Path) -> Path:
+    path.write_text(
+        f"""
+[vehicle]
+connection = "{sim.mavsdk_url}"
+
+[[sensors]]
+name = "sim"
+port = "{sim.pty_path}"
+baudrate = 115200
+max_age_s = 3.0
+
+[mqtt]
+port = {port}
+vehicle_id = "{VEHICLE}"
+username = "boat"
+password = "{USERS["boat"]}"
+telemetry_hz = 10
+reconnect_min_s = 0.2
+reconnect_max_s = 1.0
+
+[control]
+mode = "reactive"
+rate_hz = 10
+
+[recorder]
+dir = "{logs}"
+""",
+        encoding="utf-8",
+    )
+    return path
+
+
+async def _wait_telemetry(port: int, within_s: float) -> None:
+    async with aiomqtt.Client(
+        "127.0.0.1", port, username="dashboard", password=USERS["dashboard"]
+    ) as client:
+        await client.subscribe(f"{P}/telemetry")
+        async with asyncio.timeout(within_s):
+            async for _ in client.messages:
+                return
+
+
+@pytest_asyncio.fixture(scope="module", loop_scope="module")
+async def rig() -> AsyncIterator[Rig]:
+    """Broker (TCP + WebSockets, accounts, ACL), sim, daemon, page server and Chromium."""
+    from playwright.async_api import async_playwright
+
+    workdir = Path(tempfile.mkdtemp(prefix="companiond-dashboard-"))
+    acl = workdir / "acl"
+    acl.write_text(ACL, encoding="utf-8")
+    ws_port = free_tcp_port()
+    broker = Broker(
+        workdir, users=USERS, allow_anonymous=False, acl=acl, extra=_broker_extra(ws_port)
+    )
+    await broker.start()
+    daemon: asyncio.subprocess.Process | None = None
+    try:
+        async with sim_process(seed=5, no_gusts=True, wind=6, current=0.3) as sim:
+            config = _daemon_config(workdir / "companiond.toml", sim, broker.port, workdir / "logs")
+            log = (workdir / "daemon.log").open("wb")
+            daemon = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "companiond", "run", "--config", str(config),
+                cwd=REPO, stdout=log, stderr=log,
+            )  # fmt: skip
+            log.close()
+            await _wait_telemetry(broker.port, 60)
+            ws_url = f"ws://127.0.0.1:{ws_port}"
+            with DashboardServer(port=free_tcp_port(), broker=ws_url) as server:
+                async with async_playwright() as pw:
+                    context = await pw.chromium.launch_persistent_context(
+                        str(workdir / "chromium-profile"),  # fresh: --user-data-dir
+                        executable_path=CHROMIUM,
+                        headless=True,
+                        chromium_sandbox=False,
+                        args=CHROMIUM_ARGS,
+                        viewport={"width": 1400, "height": 900},
+                    )
+                    try:
+                        yield Rig(workdir, broker, ws_url, sim, daemon, server, context)
+                    finally:
+                        await context.close()
+    finally:
+        if daemon is not None and daemon.returncode is None:
+            daemon.terminate()
+            try:
+                await asyncio.wait_for(daemon.wait(), 15)
+            except TimeoutError:
+                daemon.kill()
+                await daemon.wait()
+        await broker.stop()
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+BOAT = f"[data-testid=boat][data-vid={VEHICLE}]"
+
+
+async def _until(page: Any, js: str, arg: Any = None, within_ms: int = 10_000) -> None:
+    """Poll a JS expression (or function of `arg`) until true. Not wait_for_function: it
+    evaluates its string with eval, which the page's own Content-Security-Policy refuses."""
+    deadline = time.monotonic() + within_ms / 1000
+    while not await page.evaluate(js, arg):
+        assert time.monotonic() < deadline, f"not true within {within_ms} ms: {js}"
+        await asyncio.sleep(0.1)
+
+
+async def _text(page: Any, testid: str) -> str:
+    return str(await page.locator(f"{BOAT} [data-testid={testid}]").inner_text())
+
+
+async def _track_points(page: Any) -> int:
+    return int(await page.locator(BOAT).get_attribute("data-track-points") or 0)
+
+
+async def _click(page: Any, testid: str, command: str, within_s: float = 30.0) -> str:
+    """Click a command button and wait for that command's new result; its text."""
+    sel = f"{BOAT} [data-testid=results] li[data-command='{command}']"
+    before = await page.locator(sel).count()
+    await page.click(f"{BOAT} [data-testid={testid}]")
+    deadline = time.monotonic() + within_s
+    while True:
+        items = page.locator(sel)
+        if await items.count() > before and await items.first.get_attribute("data-status") in (
+            "ok",
+            "fail",
+        ):
+            return str(await items.first.inner_text())
+        assert time.monotonic() < deadline, f"no result of {command} within {within_s} s"
+        await asyncio.sleep(0.1)
+
+
+async def _boat_moved_m(page: Any) -> float:
+    return float(
+        await page.evaluate(
+            """vid => { const tr = window.dashboard.boats.get(vid).track;
+                 if (tr.n < 2) return 0; const a = tr.idx(0);
+                 return Math.hypot(tr.last(1) - tr.cols[1][a], tr.last(2) - tr.cols[2][a]); }""",
+            VEHICLE,
+        )
+    )
+
+
+async def _start_from_dropped_route(rig: Rig, page: Any) -> None:
+    route = rig.workdir / "route.geojson"
+    square = [(0, 0), (35, 0), (35, 35), (0, 35), (0, 5)]
+    lane = [point(*p) for p in square]
+    water = [point(n, e) for n, e in [(-30, -30), (-30, 70), (70, 70), (70, -30), (-30, -30)]]
+    island = [point(n, e) for n, e in [(15, 15), (15, 20), (20, 20), (20, 15), (15, 15)]]
+    route.write_text(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "features": [
+                    {"type": "Feature", "properties": {"boat": 1},
+                     "geometry": {"type": "LineString", "coordinates": lane}},
+                    {"type": "Feature", "properties": {},
+                     "geometry": {"type": "Polygon", "coordinates": [water, island]}},
+                ],
+            }
+        ),
+        encoding="utf-8",
+    )  # fmt: skip
+    await page.set_input_files("[data-testid=file]", str(route))
+    await _until(
+        page, "document.querySelector('[data-testid=loaded]').textContent.includes('1 route')"
+    )
+    await page.fill(f"{BOAT} .speed", "2.5")
+    text = await _click(page, "start", "mission.start")
+    assert text.startswith("mission.start → ok"), text
+
+
+async def test_the_operator_sees_the_boat_and_its_track_grows(rig: Rig) -> None:
+    page = rig.operator = await rig.login("operator")
+    await page.wait_for_selector(BOAT, timeout=15_000)
+    await _until(
+        page, f"Number(document.querySelector('{BOAT}').dataset.trackPoints) > 0", within_ms=15_000
+    )
+    first = await _track_points(page)
+    await asyncio.sleep(2.5)  # a moored boat adds a point a second
+    assert await _track_points(page) > first
+    # The ping's PUBACK and result showed the controls: this account may command.
+    await page.wait_for_selector(f"{BOAT} [data-testid=controls]:not([hidden])", timeout=10_000)
+    assert await page.locator(f"{BOAT} [data-testid=abort]").is_visible()
+    assert await _text(page, "flight-mode") not in ("", "–")
+    assert "sim" in await _text(page, "sensors")
+
+
+async def test_a_mission_started_from_the_page_flies_the_boat(rig: Rig) -> None:
+    page = rig.operator
+    await _start_from_dropped_route(rig, page)
+    await rig.wait_sim_mode("OFFBOARD", 15)
+    before = await _track_points(page)
+    await _until(
+        page,
+        f"document.querySelector('{BOAT} [data-testid=flight-mode]').textContent === 'OFFBOARD'",
+        within_ms=10_000,
+    )
+    deadline = time.monotonic() + 20
+    while await _boat_moved_m(page) < 15:
+        assert time.monotonic() < deadline, "the boat on the page did not move 15 m in 20 s"
+        await asyncio.sleep(0.5)
+    assert await _track_points(page) > before + 20
+    assert "running" in await _text(page, "mission")
+    assert (await _text(page, "leg")).split()[0] in ("1", "2", "3")
+
+
+async def test_abort_from_the_page_gives_hold(rig: Rig) -> None:
+    page = rig.operator
+    text = await _click(page, "abort", "mission.abort")  # one click, no confirmation
+    assert text.startswith("mission.abort → ok"), text
+    await rig.wait_sim_mode("HOLD", 10)
+    await _until(
+        page,
+        f"document.querySelector('{BOAT} [data-testid=flight-mode]').textContent === 'HOLD'",
+        within_ms=10_000,
+    )
+
+
+async def test_a_gps_loss_shows_in_the_failsafe_panel(rig: Rig) -> None:
+    page = rig.operator
+    text = await _click(page, "start", "mission.start")  # the same route again
+    assert text.startswith("mission.start → ok"), text
+    await rig.wait_sim_mode("OFFBOARD", 15)
+    await asyncio.sleep(2.0)
+    await rig.sim.freeze_gps(True)
+    try:
+        await _until(
+            page,
+            f"document.querySelector('{BOAT} [data-testid=failsafe-conditions]')"
+            ".textContent.includes('position')",
+            within_ms=10_000,
+        )
+        conditions = await _text(page, "failsafe-conditions")
+        assert "position_stale" in conditions, conditions
+        assert await _text(page, "failsafe-action") != "none"
+        SCREENSHOT.parent.mkdir(exist_ok=True)
+        await page.screenshot(path=str(SCREENSHOT))
+    finally:
+        await rig.sim.freeze_gps(False)
+    assert (await _click(page, "abort", "mission.abort")).startswith("mission.abort → ok")
+    await rig.wait_sim_mode("HOLD", 10)
+
+
+async def test_a_view_only_account_has_no_controls_and_the_broker_refuses_it(rig: Rig) -> None:
+    page = await rig.login("dashboard")
+    await page.wait_for_selector(f"{BOAT}[data-allowed=false]", timeout=15_000)
+    assert await page.locator(f"{BOAT} [data-testid=controls]").is_hidden()
+    assert await page.locator("button[data-cmd], [data-testid=start]").evaluate_all(
+        "els => els.every(e => e.offsetParent === null)"
+    )
+    # The page's own probe (a ping) was refused by the broker's ACL, not by the page.
+    refused = await page.locator(f"{BOAT} [data-testid=results] li[data-status=fail]").inner_text()
+    assert "refused by the broker" in refused, refused
+    assert "authori" in refused.lower(), refused
+    # The track still appears for a viewer.
+    await _until(page, f"() => Number(document.querySelector('{BOAT}').dataset.trackPoints) > 0")
+    await page.close()
+
+
+async def test_a_wrong_password_is_said_on_the_login_form(rig: Rig) -> None:
+    page = await rig.context.new_page()
+    rig.watch(page)
+    await page.goto(rig.server.url)
+    await page.fill("#username", "operator")
+    await page.fill("#password", "wrong")
+    await page.click("[data-testid=connect]")
+    await _until(
+        page,
+        "document.querySelector('[data-testid=login-error]').textContent.length > 0",
+        within_ms=10_000,
+    )
+    said = await page.locator("[data-testid=login-error]").inner_text()
+    conn = await page.locator("[data-testid=connection]").inner_text()
+    assert await page.locator("#main").is_hidden(), (said, conn)
+    assert "not authori" in said.lower() or "bad user" in said.lower(), said
+    await page.close()
+
+
+# --- bounded memory: three synthetic boats at 10 Hz -------------------------------------
+
+
+def _synthetic(vid: str, k: int, i: int) -> dict[str, Any]:
+    # A lawnmower over 200 m at 2 m/s, 0.1 s of boat time a message.
+    t = 1.8e9 + i * 0.1
+    s = (i * 0.2) % 4000
+    lane, along = divmod(s, 200)
+    east = along if int(lane) % 2 == 0 else 200 - along
+    lat, lon = geo.Origin(*ORIGIN).to_geodetic(-300 - 60 * k - lane * 8 % 60, east)
+    return {
+        "t": t, "lat": lat, "lon": lon, "heading_deg": 90.0, "sog_m_s": 2.0, "cog_deg": 90.0,
+        "armed": True, "flight_mode": "OFFBOARD", "connected": True, "control_mode": "reactive",
+        "wind": {"speed_m_s": 6.0, "from_deg": 45.0, "sigma_m_s": 0.4},
+        "current": {"speed_m_s": 0.4, "to_deg": 90.0, "sigma_m_s": 0.05},
+        "setpoint": {"lat": lat, "lon": lon}, "leg": int(lane), "mission_state": "running",
+        "xte_m": math.sin(i / 30.0), "battery_pct": 80.0, "failsafe": None,
+        "sensors": {"sim": {"lines": i, "parsed": i, "no_data": 0, "unknown_sentence": 0,
+                            "bad_checksum": 0, "malformed": 0}},
+    }  # fmt: skip
+
+
+async def _publish_boats(port: int, start: int, stop: int, realtime: bool) -> None:
+    vids = [f"synth{k + 1}" for k in range(3)]
+    async with aiomqtt.Client(
+        "127.0.0.1", port, username="bench", password=USERS["bench"]
+    ) as client:
+        for vid in vids:
+            await client.publish(f"companiond/{vid}/status", b"online", qos=1, retain=False)
+        t0 = time.monotonic()
+        for i in range(start, stop):
+            for k, vid in enumerate(vids):
+                body = json.dumps(_synthetic(vid, k, i)).encode()
+                await client.publish(f"companiond/{vid}/telemetry", body, qos=0)
+            if realtime:
+                await asyncio.sleep(max(0.0, t0 + (i - start + 1) * 0.1 - time.monotonic()))
+            elif i % 50 == 0:
+                await asyncio.sleep(0.05)  # paced: a page that keeps up, not a socket flood
+
+
+async def _heap(page: Any) -> dict[str, float]:
+    cdp = await page.context.new_cdp_session(page)
+    try:
+        await cdp.send("HeapProfiler.collectGarbage")
+        usage = await cdp.send("Runtime.getHeapUsage")
+        dom = await cdp.send("Memory.getDOMCounters")
+    finally:
+        await cdp.detach()
+    return {"heap_used": float(usage["usedSize"]), "nodes": float(dom["nodes"])}
+
+
+async def _drained(page: Any, count: int) -> None:
+    await _until(
+        page,
+        "n => ['synth1','synth2','synth3'].every(v => { const b = window.dashboard.boats.get(v);"
+        " return b && b.telem && Math.round((b.telem.t - 1.8e9) * 10) >= n - 1; })",
+        arg=count,
+        within_ms=900_000 if SOAK else 120_000,
+    )
+
+
+async def test_memory_stays_bounded_under_three_boats_at_10_hz(rig: Rig) -> None:
+    # 1 minute of telemetry (600 messages a boat), then 10 minutes' worth: the heap after
+    # a forced GC must stay within 1.5x. CI plays the boat time fast (0.1 s a message);
+    # COMPANIOND_DASHBOARD_SOAK=1 plays it at 10 Hz in real time (10 minutes).
+    page = await rig.login("dashboard")
+    await _publish_boats(rig.broker.port, 0, 600, SOAK)
+    await _drained(page, 600)
+    await asyncio.sleep(1.5)  # a redraw of every panel and plot
+    one = await _heap(page)
+    await _publish_boats(rig.broker.port, 600, 6000, SOAK)
+    await _drained(page, 6000)
+    await asyncio.sleep(1.5)
+    ten = await _heap(page)
+    ratio = ten["heap_used"] / one["heap_used"]
+    print(
+        f"dashboard heap: 1 min {one['heap_used'] / 1e6:.2f} MB, 10 min "
+        f"{ten['heap_used'] / 1e6:.2f} MB ({ratio:.2f}x); DOM nodes {one['nodes']:.0f} -> "
+        f"{ten['nodes']:.0f}"
+    )
+    assert ratio <= 1.5, (one, ten)
+    assert ten["nodes"] <= one["nodes"] * 1.2 + 50
+    await page.close()
+
+
+async def test_every_request_went_to_the_page_or_the_broker(rig: Rig) -> None:
+    # Last: it checks what every test above made the browser fetch.
+    assert rig.requests, "no request recorded"
+    origin = rig.server.url
+    # blob: URLs of the page's own origin are memory, not network (mqtt.js's timer worker).
+    strays = [u for u in rig.requests if not u.startswith((origin, f"blob:{origin.rstrip('/')}/"))]
+    assert not strays, strays
+    assert rig.websockets
+    assert all(u.rstrip("/") == rig.ws_url for u in rig.websockets), rig.websockets
