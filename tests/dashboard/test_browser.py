@@ -158,6 +158,7 @@ def _broker_extra(ws_port: int) -> list[str]:
     return [
         "use_username_as_clientid true",
         f"listener {ws_port} 127.0.0.1",
+        "socket_domain ipv4",  # mosquitto 2.0's websockets listener binds every address otherwise
         "protocol websockets",
         "use_username_as_clientid true",
     ]

@@ -76,6 +76,20 @@ def test_vendored_files_are_listed_with_versions_and_licences() -> None:
     assert Path(STATIC / "vendor").is_dir()
 
 
+async def _listening(port: int) -> None:
+    # running_broker waits for its TCP listener; the websockets one opens after it.
+    async with asyncio.timeout(10):
+        while True:
+            try:
+                _, writer = await asyncio.open_connection("127.0.0.1", port)
+            except OSError:
+                await asyncio.sleep(0.05)
+                continue
+            writer.close()
+            await writer.wait_closed()
+            return
+
+
 @needs_mosquitto
 async def test_the_shipped_websockets_listener_serves_mqtt_and_the_page(tmp_path: Path) -> None:
     # systemd/mosquitto/companiond.websockets.conf as shipped, on a free loopback port and
@@ -85,16 +99,27 @@ async def test_the_shipped_websockets_listener_serves_mqtt_and_the_page(tmp_path
     shipped = (REPO / "systemd" / "mosquitto" / "companiond.websockets.conf").read_text()
     assert "\nlistener 9001\n" in shipped
     assert "\n# http_dir " in shipped
-    conf = shipped.replace("\nlistener 9001\n", f"\nlistener {ws_port} 127.0.0.1\n").replace(
-        "\n# http_dir ", "\nhttp_dir "
-    )
+    # socket_domain: mosquitto 2.0's websockets listener binds every address otherwise.
+    conf = shipped.replace(
+        "\nlistener 9001\n", f"\nlistener {ws_port} 127.0.0.1\nsocket_domain ipv4\n"
+    ).replace("\n# http_dir ", "\nhttp_dir ")
     conf = re.sub(r"\nhttp_dir .*", f"\nhttp_dir {STATIC}", conf)
-    async with running_broker(tmp_path, extra=conf.splitlines()) as broker:
+    # The forced client id needs an account: mosquitto refuses a client without one there.
+    users = {"viewer": "pw", "boat": "pw2"}
+    async with running_broker(tmp_path, users=users, extra=conf.splitlines()) as broker:
+        await _listening(ws_port)
         async with aiomqtt.Client(
-            "127.0.0.1", ws_port, transport="websockets", protocol=aiomqtt.ProtocolVersion.V5
+            "127.0.0.1",
+            ws_port,
+            transport="websockets",
+            protocol=aiomqtt.ProtocolVersion.V5,
+            username="viewer",
+            password="pw",
         ) as ws_client:
             await ws_client.subscribe("companiond/+/telemetry")
-            async with aiomqtt.Client("127.0.0.1", broker.port) as tcp:
+            async with aiomqtt.Client(
+                "127.0.0.1", broker.port, username="boat", password="pw2"
+            ) as tcp:
                 await tcp.publish("companiond/x/telemetry", b'{"t": 1}')
             async with asyncio.timeout(5):
                 msg = await anext(aiter(ws_client.messages))
