@@ -77,7 +77,7 @@ _REASON = _skip_reason()
 pytestmark = [
     pytest.mark.skipif(_REASON is not None, reason=_REASON or ""),
     pytest.mark.asyncio(loop_scope="module"),
-    pytest.mark.timeout(180),
+    pytest.mark.timeout(1200 if SOAK else 180),
 ]
 
 # The test ACL: the shipped scheme's shape (systemd/mosquitto/companiond.acl, issue 26),
@@ -99,6 +99,7 @@ user dashboard
 topic read companiond/#
 
 user bench
+topic write companiond/fleet/#
 topic write companiond/+/telemetry
 topic write companiond/+/state
 topic write companiond/+/status
@@ -349,6 +350,9 @@ async def test_the_operator_sees_the_boat_and_its_track_grows(rig: Rig) -> None:
     assert await page.locator(f"{BOAT} [data-testid=abort]").is_visible()
     assert await _text(page, "flight-mode") not in ("", "–")
     assert "sim" in await _text(page, "sensors")
+    await _until(
+        page, f"() => document.querySelector('{BOAT} [data-testid=wind]').textContent.includes('±')"
+    )  # the estimate's 1-sigma from telemetry
 
 
 async def test_a_mission_started_from_the_page_flies_the_boat(rig: Rig) -> None:
@@ -512,18 +516,43 @@ async def test_memory_stays_bounded_under_three_boats_at_10_hz(rig: Rig) -> None
     await _drained(page, 600)
     await asyncio.sleep(1.5)  # a redraw of every panel and plot
     one = await _heap(page)
+    stats0 = await page.evaluate("() => ({...window.dashboard.stats})")
     await _publish_boats(rig.broker.port, 600, 6000, SOAK)
     await _drained(page, 6000)
     await asyncio.sleep(1.5)
     ten = await _heap(page)
+    stats = await page.evaluate("() => ({...window.dashboard.stats})")
     ratio = ten["heap_used"] / one["heap_used"]
+    frames = stats["frames"] - stats0["frames"]
+    mean_ms = (stats["drawMsTotal"] - stats0["drawMsTotal"]) / max(frames, 1)
     print(
         f"dashboard heap: 1 min {one['heap_used'] / 1e6:.2f} MB, 10 min "
         f"{ten['heap_used'] / 1e6:.2f} MB ({ratio:.2f}x); DOM nodes {one['nodes']:.0f} -> "
-        f"{ten['nodes']:.0f}"
+        f"{ten['nodes']:.0f}; map redraws {frames} (mean {mean_ms:.1f} ms, max "
+        f"{stats['drawMsMax']:.1f} ms); {stats['messages']} messages"
     )
     assert ratio <= 1.5, (one, ten)
     assert ten["nodes"] <= one["nodes"] * 1.2 + 50
+    # Every boat is on the page, the real one too; three tracks of 1 h capacity each.
+    assert await page.locator("[data-testid=boat]").count() == 4
+    await page.screenshot(path=str(SCREENSHOT.with_name("dashboard-fleet.png")))
+    await page.close()
+
+
+async def test_the_fleet_assignment_draws_each_boats_part(rig: Rig) -> None:
+    page = await rig.login("dashboard")
+    part = [
+        {"lat": lat, "lon": lon} for lon, lat in (point(-40, 0), point(-40, 60), point(-48, 60))
+    ]
+    async with aiomqtt.Client(
+        "127.0.0.1", rig.broker.port, username="bench", password=USERS["bench"]
+    ) as client:
+        body = {"survey": "pond", "boats": {"synth2": {"waypoints": part}}}
+        await client.publish(
+            "companiond/fleet/pond/assignment", json.dumps(body).encode(), qos=1, retain=True
+        )
+    await _until(page, "() => (window.dashboard.boats.get('synth2')?.route || []).length === 3")
+    await _until(page, "() => window.dashboard.assignments.has('pond')")
     await page.close()
 
 

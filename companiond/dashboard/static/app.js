@@ -91,6 +91,7 @@
     view: { cn: 0, ce: 0, s: 2, follow: true },
     dirty: true,
     seq: 0,
+    stats: { messages: 0, frames: 0, drawMsTotal: 0, drawMsMax: 0 }, // how smooth it keeps
   };
   window.dashboard = page; // for the browser tests and for a curious operator's console
 
@@ -453,11 +454,13 @@
       if (tr.n) add(tr.last(1), tr.last(2));
     }
     if (!Number.isFinite(nMin)) return;
-    const pad = 20;
-    const span = Math.max(nMax - nMin, eMax - eMin, 40);
+    const pad = 60; // the tool bar, the legend and the boats' labels sit in it
     page.view.cn = (nMin + nMax) / 2;
     page.view.ce = (eMin + eMax) / 2;
-    page.view.s = Math.min((canvas.width - 2 * pad) / Math.max(eMax - eMin, 40), (canvas.height - 2 * pad) / Math.max(nMax - nMin, 40), canvas.width / span * 4);
+    page.view.s = Math.min(
+      (canvas.width - 2 * pad) / Math.max(eMax - eMin, 40),
+      (canvas.height - 2 * pad) / Math.max(nMax - nMin, 40),
+    );
   }
 
   function drawRaster() {
@@ -653,7 +656,17 @@
     drawing = true;
     requestAnimationFrame(() => {
       page.dirty = false;
-      try { drawMap(); } finally { drawing = false; }
+      const t0 = performance.now();
+      try {
+        drawMap();
+      } finally {
+        drawing = false;
+        const ms = performance.now() - t0;
+        const st = page.stats;
+        st.frames++;
+        st.drawMsTotal += ms;
+        if (ms > st.drawMsMax) st.drawMsMax = ms;
+      }
     });
   }, 100);
 
@@ -798,6 +811,7 @@
   }
 
   function onMessage(topic, payload) {
+    page.stats.messages++;
     const p = topicParts(topic);
     if (!p) return;
     if (p[0] === "fleet") {
