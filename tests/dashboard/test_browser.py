@@ -556,6 +556,82 @@ async def test_the_fleet_assignment_draws_each_boats_part(rig: Rig) -> None:
     await page.close()
 
 
+def _png(rgb: tuple[int, int, int], size: int = 256) -> bytes:
+    """A solid-colour PNG (stdlib only)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body))
+
+    row = b"\x00" + bytes(rgb) * size
+    ihdr = struct.pack(">IIBBBBB", size, size, 8, 2, 0, 0, 0)
+    idat = zlib.compress(row * size, 9)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def _write_pmtiles(path: Path, rgb: tuple[int, int, int]) -> None:
+    """A raster PMTiles of solid tiles, zoom 14-17, about 2 km around the sim's start."""
+    from pmtiles.tile import Compression, TileType, zxy_to_tileid
+    from pmtiles.writer import Writer
+
+    lat0, lon0 = ORIGIN
+    box = (lon0 - 0.012, lat0 - 0.01, lon0 + 0.012, lat0 + 0.01)
+
+    def xy(z: int, lon: float, lat: float) -> tuple[int, int]:
+        n = 2**z
+        x = int((lon + 180) / 360 * n)
+        r = math.radians(lat)
+        y = int((1 - math.log(math.tan(r) + 1 / math.cos(r)) / math.pi) / 2 * n)
+        return x, y
+
+    data = _png(rgb)
+    ids = []
+    for z in range(14, 18):
+        x0, y0 = xy(z, box[0], box[3])
+        x1, y1 = xy(z, box[2], box[1])
+        ids += [zxy_to_tileid(z, x, y) for x in range(x0, x1 + 1) for y in range(y0, y1 + 1)]
+    with path.open("wb") as f:
+        w = Writer(f)
+        for tid in sorted(ids):
+            w.write_tile(tid, data)
+        e7 = 10_000_000
+        w.finalize(
+            {
+                "tile_type": TileType.PNG,
+                "tile_compression": Compression.NONE,
+                "min_lon_e7": int(box[0] * e7),
+                "min_lat_e7": int(box[1] * e7),
+                "max_lon_e7": int(box[2] * e7),
+                "max_lat_e7": int(box[3] * e7),
+                "center_zoom": 16,
+                "center_lon_e7": int(lon0 * e7),
+                "center_lat_e7": int(lat0 * e7),
+            },
+            {"name": "test raster"},
+        )
+
+
+async def test_an_offline_pmtiles_raster_is_drawn_under_the_map(rig: Rig) -> None:
+    pytest.importorskip("pmtiles", reason="needs the pmtiles package to write a test raster")
+    raster = rig.workdir / "lake.pmtiles"
+    _write_pmtiles(raster, (255, 0, 255))
+    page = await rig.login("dashboard")
+    await page.wait_for_selector(BOAT, timeout=15_000)
+    await page.set_input_files("[data-testid=file]", str(raster))
+    await _until(page, "() => document.querySelector('[data-testid=loaded]').textContent"
+                 ".includes('raster z14-17')")  # fmt: skip
+    # Tiles read from the dropped file (no request: the test below sees none) and drawn.
+    magenta = """() => { const c = document.getElementById('map');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let k = 0;
+        for (let i = 0; i < d.length; i += 4)
+            if (d[i] > 200 && d[i + 1] < 60 && d[i + 2] > 200) k++;
+        return k / (c.width * c.height); }"""
+    await _until(page, f"() => ({magenta})() > 0.3", within_ms=15_000)
+    await page.close()
+
+
 async def test_every_request_went_to_the_page_or_the_broker(rig: Rig) -> None:
     # Last: it checks what every test above made the browser fetch.
     assert rig.requests, "no request recorded"
