@@ -592,8 +592,9 @@ def _write_pmtiles(path: Path, rgb: tuple[int, int, int]) -> None:
         x0, y0 = xy(z, box[0], box[3])
         x1, y1 = xy(z, box[2], box[1])
         ids += [zxy_to_tileid(z, x, y) for x in range(x0, x1 + 1) for y in range(y0, y1 + 1)]
+    new_writer: Any = Writer  # pmtiles' writer has no annotations
     with path.open("wb") as f:
-        w = Writer(f)
+        w = new_writer(f)
         for tid in sorted(ids):
             w.write_tile(tid, data)
         e7 = 10_000_000
