@@ -244,3 +244,28 @@ def test_integers_still_count_as_numbers() -> None:
     assert isinstance(command, MissionStart)
     assert isinstance(command.mission, WaypointMission)
     assert command.mission.speed_m_s == 3.0
+
+
+def test_telemetry_carries_the_estimates_sigma_and_null_when_unknown() -> None:
+    import math
+
+    from companiond.boat.daemon import _sigma
+    from companiond.control.forces import ForceEstimate
+    from companiond.messages import CurrentOut, Telemetry, WindOut
+
+    f = ForceEstimate(
+        t=0.0, wind_n=1.0, wind_e=0.0, current_n=None, current_e=None, wind_valid=True,
+        current_valid=False, current_partial=False, wind_sigma_m_s=0.3,
+        current_sigma_m_s=math.nan, reason=None,
+    )  # fmt: skip
+    assert _sigma(f, "wind") == 0.3
+    assert _sigma(f, "current") is None  # not finite: not a figure
+    assert _sigma(None, "wind") is None
+    t = Telemetry(
+        t=1.0,
+        wind=WindOut(speed_m_s=1.0, from_deg=0.0, sigma_m_s=0.3),
+        current=CurrentOut(speed_m_s=0.2, to_deg=90.0),
+    )
+    body = json.loads(t.to_json())
+    assert body["wind"]["sigma_m_s"] == 0.3
+    assert body["current"]["sigma_m_s"] is None

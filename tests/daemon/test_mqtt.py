@@ -52,7 +52,7 @@ async def test_status_online_then_offline_on_stop_and_telemetry_at_rate(broker: 
             assert 8.0 <= rate <= 12.0, f"telemetry at {rate:.1f} Hz, configured 10"
             body = _json(msgs[-1])
             assert body.keys() >= CONTRACT_FIELDS
-            assert body["wind"] == {"speed_m_s": 5.0, "from_deg": 45.0}
+            assert body["wind"] == {"speed_m_s": 5.0, "from_deg": 45.0, "sigma_m_s": None}
             assert body["current"] is None
             assert msgs[-1].qos == 0
             assert served.link.stats.telemetry_sent >= 21
