@@ -125,12 +125,14 @@ class Rig:
     context: Any  # playwright BrowserContext (persistent: a fresh --user-data-dir)
     requests: list[str] = field(default_factory=list)
     websockets: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)  # uncaught errors in the page
     operator: Any = None  # the operator's Page
 
     def watch(self, page: Any) -> None:
         """Record every request and WebSocket the page opens."""
         page.on("request", lambda r: self.requests.append(r.url))
         page.on("websocket", lambda ws: self.websockets.append(ws.url))
+        page.on("pageerror", lambda err: self.errors.append(str(err)))
 
     async def login(self, user: str) -> Any:
         """A new page logged in as `user`."""
@@ -336,6 +338,22 @@ async def _start_from_dropped_route(rig: Rig, page: Any) -> None:
     assert text.startswith("mission.start → ok"), text
 
 
+async def test_chromium_runs_with_the_flags_and_a_fresh_profile(rig: Rig) -> None:
+    import psutil
+
+    mains = [
+        p.cmdline()
+        for p in psutil.Process().children(recursive=True)
+        if p.name().startswith("chromium") and not any(a.startswith("--type=") for a in p.cmdline())
+    ]
+    assert mains, "no chromium browser process under this test"
+    argv = mains[0]
+    assert argv[0].startswith("/usr/lib/chromium/") or argv[0] == CHROMIUM, argv[0]
+    for flag in ["--headless", "--no-sandbox", *CHROMIUM_ARGS]:
+        assert any(a == flag or a.startswith(flag + "=") for a in argv), (flag, argv)
+    assert f"--user-data-dir={rig.workdir / 'chromium-profile'}" in argv
+
+
 async def test_the_operator_sees_the_boat_and_its_track_grows(rig: Rig) -> None:
     page = rig.operator = await rig.login("operator")
     await page.wait_for_selector(BOAT, timeout=15_000)
@@ -350,6 +368,14 @@ async def test_the_operator_sees_the_boat_and_its_track_grows(rig: Rig) -> None:
     assert await page.locator(f"{BOAT} [data-testid=abort]").is_visible()
     assert await _text(page, "flight-mode") not in ("", "–")
     assert "sim" in await _text(page, "sensors")
+    # The control mode, live: off and back (the picker starts at the mode asked for).
+    assert await page.locator(f"{BOAT} [data-testid=control-mode]").input_value() == "reactive"
+    await page.select_option(f"{BOAT} [data-testid=control-mode]", "off")
+    assert (await _click(page, "set-mode", "control.mode")).startswith("control.mode → ok")
+    await _until(page, f"() => document.querySelector('{BOAT} [data-testid=control]')"
+                 ".textContent.startsWith('off')")  # fmt: skip
+    await page.select_option(f"{BOAT} [data-testid=control-mode]", "reactive")
+    assert (await _click(page, "set-mode", "control.mode")).startswith("control.mode → ok")
     await _until(
         page, f"() => document.querySelector('{BOAT} [data-testid=wind]').textContent.includes('±')"
     )  # the estimate's 1-sigma from telemetry
@@ -371,11 +397,23 @@ async def test_a_mission_started_from_the_page_flies_the_boat(rig: Rig) -> None:
         await asyncio.sleep(0.5)
     assert await _track_points(page) > before + 20
     assert "running" in await _text(page, "mission")
+    # The holidays: the dropped water less what the swath swept (drawn and counted).
+    assert not rig.errors, rig.errors
+    await _until(page, "() => (window.dashboard.coverage?.swept_fraction || 0) > 0.01")
+    cov = await page.evaluate("() => window.dashboard.coverage")
+    assert 0.01 < cov["swept_fraction"] < 0.9, cov
+    assert 9000 < cov["water_m2"] < 11000, cov  # the 100 m square less the 25 m² island
+    assert "holidays" in await page.locator("[data-testid=coverage]").inner_text()
     assert (await _text(page, "leg")).split()[0] in ("1", "2", "3")
 
 
 async def test_abort_from_the_page_gives_hold(rig: Rig) -> None:
     page = rig.operator
+    assert (await _click(page, "pause", "mission.pause")).startswith("mission.pause → ok")
+    await _until(page, f"() => document.querySelector('{BOAT} [data-testid=mission]')"
+                 ".textContent.startsWith('paused')")  # fmt: skip
+    assert (await _click(page, "resume", "mission.resume")).startswith("mission.resume → ok")
+    await rig.wait_sim_mode("OFFBOARD", 10)
     text = await _click(page, "abort", "mission.abort")  # one click, no confirmation
     assert text.startswith("mission.abort → ok"), text
     await rig.wait_sim_mode("HOLD", 10)
@@ -388,7 +426,19 @@ async def test_abort_from_the_page_gives_hold(rig: Rig) -> None:
 
 async def test_a_gps_loss_shows_in_the_failsafe_panel(rig: Rig) -> None:
     page = rig.operator
-    text = await _click(page, "start", "mission.start")  # the same route again
+    # This time from a QGroundControl .plan (sent as {"plan": ...}: the daemon reads it).
+    from companiond.coverage.export import qgc_plan
+
+    square = [(0, 0), (35, 0), (35, 35), (0, 35), (0, 5)]
+    plan = rig.workdir / "square.plan"
+    lat_lon = [(lat, lon) for lon, lat in (point(*p) for p in square)]
+    plan.write_text(json.dumps(qgc_plan(lat_lon, 2.5)), encoding="utf-8")
+    await page.set_input_files("[data-testid=file]", str(plan))
+    await _until(page, "() => document.querySelector('[data-testid=loaded]').textContent"
+                 ".includes('square.plan: 5 waypoints')")  # fmt: skip
+    await page.select_option(f"{BOAT} [data-testid=route]", label="square.plan")
+    await page.fill(f"{BOAT} .speed", "")
+    text = await _click(page, "start", "mission.start")
     assert text.startswith("mission.start → ok"), text
     await rig.wait_sim_mode("OFFBOARD", 15)
     await asyncio.sleep(2.0)
@@ -634,7 +684,9 @@ async def test_an_offline_pmtiles_raster_is_drawn_under_the_map(rig: Rig) -> Non
 
 
 async def test_every_request_went_to_the_page_or_the_broker(rig: Rig) -> None:
-    # Last: it checks what every test above made the browser fetch.
+    # Last: it checks what every test above made the browser fetch (and that the page
+    # threw nothing meanwhile).
+    assert not rig.errors, rig.errors
     assert rig.requests, "no request recorded"
     origin = rig.server.url
     # blob: URLs of the page's own origin are memory, not network (mqtt.js's timer worker).

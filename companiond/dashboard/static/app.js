@@ -492,15 +492,15 @@
     }
   }
 
-  function ringPath(ring) {
-    ring.forEach(([n, e], i) => (i ? ctx.lineTo(toX(e), toY(n)) : ctx.moveTo(toX(e), toY(n))));
-    ctx.closePath();
+  function ringPath(ring, c = ctx, X = toX, Y = toY) {
+    ring.forEach(([n, e], i) => (i ? c.lineTo(X(e), Y(n)) : c.moveTo(X(e), Y(n))));
+    c.closePath();
   }
 
-  function trackPath(b, onlySurveying) {
+  function trackPath(b, onlySurveying, c = ctx, X = toX, Y = toY) {
     const tr = b.track;
     const [T, N, E, S] = tr.cols;
-    ctx.beginPath();
+    c.beginPath();
     let pen = false, lastT = 0;
     for (let i = 0; i < tr.n; i++) {
       const k = tr.idx(i);
@@ -508,9 +508,9 @@
       if (!ok || T[k] - lastT > 5) pen = false; // a gap in telemetry is not a line
       lastT = T[k];
       if (!ok) continue;
-      const x = toX(E[k]), y = toY(N[k]);
-      if (pen) ctx.lineTo(x, y);
-      else ctx.moveTo(x, y);
+      const x = X(E[k]), y = Y(N[k]);
+      if (pen) c.lineTo(x, y);
+      else c.moveTo(x, y);
       pen = true;
     }
   }
@@ -543,6 +543,76 @@
     ctx.fillText(label, x + dx + 4, y + dy - 4);
   }
 
+  // --- holidays: the water no swath has covered yet -----------------------------------
+  // A mask in the local frame (at most 600 px a side): the water, less every boat's swept
+  // band. Its pixels left are the holidays; drawn over the map in orange and counted. A
+  // shore-side figure of what the telemetry track swept (the survey's own coverage topic,
+  // when the boats publish one, is the sonar's word).
+  const mask = document.createElement("canvas");
+  const maskCtx = mask.getContext("2d", { willReadFrequently: true });
+  page.coverage = null;
+  let coverageDue = 0;
+  const stripes = (() => {
+    const t = document.createElement("canvas");
+    t.width = t.height = 4;
+    const c = t.getContext("2d");
+    c.strokeStyle = "#e8590c";
+    c.lineWidth = 1;
+    c.beginPath();
+    c.moveTo(0, 4); c.lineTo(4, 0);
+    c.stroke();
+    return maskCtx.createPattern(t, "repeat");
+  })();
+
+  function updateCoverage() {
+    const swath = parseFloat($("swath").value) || 0;
+    if (!page.water.length || swath <= 0) {
+      page.coverage = null;
+      return;
+    }
+    let nMin = Infinity, nMax = -Infinity, eMin = Infinity, eMax = -Infinity;
+    for (const poly of page.water) for (const [n, e] of poly[0]) {
+      nMin = Math.min(nMin, n); nMax = Math.max(nMax, n); eMin = Math.min(eMin, e); eMax = Math.max(eMax, e);
+    }
+    const res = Math.max((nMax - nMin) / 600, (eMax - eMin) / 600, 0.25); // metres a pixel
+    const w = Math.ceil((eMax - eMin) / res) + 2, h = Math.ceil((nMax - nMin) / res) + 2;
+    if (mask.width !== w || mask.height !== h) { mask.width = w; mask.height = h; }
+    const X = (e) => (e - eMin) / res + 1, Y = (n) => (nMax - n) / res + 1;
+    maskCtx.globalCompositeOperation = "source-over";
+    maskCtx.clearRect(0, 0, w, h);
+    maskCtx.beginPath();
+    for (const poly of page.water) for (const ring of poly) ringPath(ring, maskCtx, X, Y);
+    maskCtx.fillStyle = "#ff7f0e";
+    maskCtx.fill("evenodd");
+    const water = countOpaque();
+    maskCtx.globalCompositeOperation = "destination-out";
+    maskCtx.lineWidth = swath / res;
+    maskCtx.lineCap = "round";
+    maskCtx.lineJoin = "round";
+    for (const b of page.boats.values()) {
+      trackPath(b, true, maskCtx, X, Y);
+      maskCtx.stroke();
+    }
+    const left = countOpaque();
+    // Drawn as orange stripes, so the water's blue stays readable between them.
+    maskCtx.globalCompositeOperation = "source-in";
+    maskCtx.fillStyle = stripes;
+    maskCtx.setTransform(1 / res, 0, 0, 1 / res, 0, 0); // stripes a fixed width in metres
+    maskCtx.fillRect(0, 0, w * res, h * res);
+    maskCtx.setTransform(1, 0, 0, 1, 0, 0);
+    page.coverage = {
+      water_m2: water * res * res, holidays_m2: left * res * res,
+      swept_fraction: water ? 1 - left / water : 0, bbox: [nMin, nMax, eMin, eMax], res,
+    };
+  }
+
+  function countOpaque() {
+    const d = maskCtx.getImageData(0, 0, mask.width, mask.height).data;
+    let k = 0;
+    for (let i = 3; i < d.length; i += 4) if (d[i] > 127) k++;
+    return k;
+  }
+
   function drawMap() {
     const W = canvas.clientWidth, H = canvas.clientHeight;
     if (canvas.width !== W || canvas.height !== H) {
@@ -556,7 +626,7 @@
     // Water: the outer ring is the shore, the inner rings the islands (even-odd fill).
     for (const poly of page.water) {
       ctx.beginPath();
-      poly.forEach(ringPath);
+      for (const ring of poly) ringPath(ring);
       ctx.fillStyle = page.raster ? "rgba(120,180,230,0.35)" : "#b9d7ef";
       ctx.fill("evenodd");
       ctx.strokeStyle = "#6d8aa6";
@@ -576,6 +646,22 @@
       ctx.lineJoin = "round";
       ctx.stroke();
       ctx.globalAlpha = 1;
+    }
+    if (performance.now() > coverageDue) {
+      coverageDue = performance.now() + 2000;
+      updateCoverage();
+    }
+    const cov = page.coverage;
+    if (cov && $("holidays").checked) {
+      const [, nMax, eMin] = cov.bbox;
+      ctx.globalAlpha = 0.7;
+      ctx.drawImage(mask, toX(eMin - cov.res), toY(nMax + cov.res), mask.width * cov.res * page.view.s, mask.height * cov.res * page.view.s);
+      ctx.globalAlpha = 1;
+    }
+    if (cov) {
+      setText($("coverage"), `swept ${(100 * cov.swept_fraction).toFixed(1)} % of the water; holidays ${Math.round(cov.holidays_m2)} m²`);
+    } else {
+      setText($("coverage"), "");
     }
     // Lanes: every loaded route, and each boat's own.
     ctx.setLineDash([6, 4]);
@@ -695,7 +781,8 @@
     page.dirty = true;
   }, { passive: false });
   $("fit").addEventListener("click", () => { page.view.follow = true; page.dirty = true; });
-  $("swath").addEventListener("input", () => { page.dirty = true; });
+  $("swath").addEventListener("input", () => { coverageDue = 0; page.dirty = true; });
+  $("holidays").addEventListener("change", () => { page.dirty = true; });
 
   // --- panels --------------------------------------------------------------------------
   function percentAlong(b) {
