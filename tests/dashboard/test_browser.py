@@ -591,18 +591,35 @@ async def test_memory_stays_bounded_under_three_boats_at_10_hz(rig: Rig) -> None
 
 async def test_the_fleet_assignment_draws_each_boats_part(rig: Rig) -> None:
     page = await rig.login("dashboard")
-    part = [
-        {"lat": lat, "lon": lon} for lon, lat in (point(-40, 0), point(-40, 60), point(-48, 60))
-    ]
+    # The fleet supervisor's retained payload (companiond/fleet/model.py, Assignment.as_dict).
+    lane = [[lat, lon] for lon, lat in (point(-40, 0), point(-40, 60), point(-48, 60))]
+    piece = {
+        "id": "pond-r1-synth2-1",
+        "waypoints": lane,
+        "units": [0, -1],
+        "state": "running",
+        "leg": 1,
+        "leg_fraction": 0.5,
+        "note": None,
+    }
+    body = {
+        "survey": "pond", "run": "r1", "version": 3, "origin": list(ORIGIN), "speed_m_s": 2.5,
+        "units": 12, "units_done": 4, "finished": False,
+        "boats": {"synth2": {"status": "flying", "reason": None, "waiting_for": None,
+                             "pieces": [piece]}},
+        "left_m": {"synth2": 34.0}, "replans": [], "notes": [],
+    }  # fmt: skip
     async with aiomqtt.Client(
         "127.0.0.1", rig.broker.port, username="bench", password=USERS["bench"]
     ) as client:
-        body = {"survey": "pond", "boats": {"synth2": {"waypoints": part}}}
         await client.publish(
             "companiond/fleet/pond/assignment", json.dumps(body).encode(), qos=1, retain=True
         )
     await _until(page, "() => (window.dashboard.boats.get('synth2')?.route || []).length === 3")
-    await _until(page, "() => window.dashboard.assignments.has('pond')")
+    synth2 = "[data-testid=boat][data-vid=synth2] [data-testid=fleet]"
+    await _until(page, f"() => document.querySelector('{synth2}').textContent.includes('34 m')")
+    text = await page.locator(synth2).inner_text()
+    assert text == "pond: flying, piece 1 of 1 (running), 34 m left; units 4/12", text
     await page.close()
 
 

@@ -674,7 +674,17 @@
         ctx.stroke();
       };
       for (const r of page.routes) drawRoute(r.waypoints);
-      for (const b of page.boats.values()) if (b.route) { ctx.strokeStyle = b.color; drawRoute(b.route); }
+      for (const b of page.boats.values()) {
+        ctx.strokeStyle = b.color;
+        // The fleet's pieces: the ones left dashed in the boat's colour, the done ones faint.
+        for (const p of (b.fleet && b.fleet.pieces) || []) {
+          if (p.wps.length < 2) continue;
+          ctx.globalAlpha = p.state === "done" || p.state === "moved" ? 0.3 : 1;
+          drawRoute(p.wps);
+        }
+        ctx.globalAlpha = 1;
+        if (b.route) drawRoute(b.route);
+      }
     }
     ctx.setLineDash([]);
     for (const b of page.boats.values()) {
@@ -868,6 +878,16 @@
       const tr = (cells, tag) => { const r = document.createElement("tr"); for (const v of cells) { const c2 = document.createElement(tag); c2.textContent = v ?? "–"; r.append(c2); } return r; };
       q(".sensors").replaceChildren(...(rows.length ? [tr(head, "th"), ...rows.map((r) => tr(r, "td"))] : []));
     }
+    const fl = b.fleet;
+    let fleetText = "–";
+    if (fl) {
+      const k = fl.pieces.findIndex((p) => !["done", "moved"].includes(p.state));
+      const piece = k >= 0 ? `piece ${k + 1} of ${fl.pieces.length} (${fl.pieces[k].state})` : "all pieces done";
+      const left = typeof fl.left_m === "number" ? `, ${fl.left_m.toFixed(0)} m left` : "";
+      const why = fl.reason ? ` (${fl.reason})` : fl.waiting_for ? ` (waiting for ${fl.waiting_for})` : "";
+      fleetText = `${fl.survey}: ${fl.status || "?"}${why}, ${piece}${left}; units ${fl.units_done ?? "?"}/${fl.units ?? "?"}`;
+    }
+    setText(q(".fleet"), fleetText);
     b.el.dataset.trackPoints = String(b.track.n);
   }
 
@@ -923,27 +943,37 @@
   }
 
   function onAssignment(survey, payload) {
+    // The fleet supervisor's retained assignment (companiond/fleet/model.py, Assignment):
+    // {survey, origin: [lat, lon], units, units_done, boats: {vid: {status, reason,
+    // waiting_for, pieces: [{id, waypoints: [[lat, lon], ...], state, leg, ...}]}},
+    // left_m: {vid: m}}. Each boat's pieces are drawn in its colour.
     let a;
     try {
       a = JSON.parse(new TextDecoder().decode(payload));
     } catch {
       return;
     }
+    if (!a || typeof a !== "object" || !a.boats || typeof a.boats !== "object") return;
     page.assignments.set(survey, a);
-    // Tolerant of the shapes a supervisor may send: {boats: {vid: {waypoints}}} or
-    // {assignments: [{vehicle_id, waypoints}]}; each boat's part is drawn in its colour.
-    const parts = [];
-    if (a && a.boats && typeof a.boats === "object" && !Array.isArray(a.boats)) {
-      for (const [vid, x] of Object.entries(a.boats)) parts.push([vid, x]);
-    }
-    for (const x of (a && (a.assignments || (Array.isArray(a.boats) ? a.boats : []))) || []) {
-      parts.push([x.vehicle_id || x.vehicle || x.boat, x]);
-    }
-    for (const [vid, x] of parts) {
-      if (!vid || !x) continue;
-      const wps = Array.isArray(x.waypoints) ? x.waypoints.filter((w) => Number.isFinite(w.lat) && Number.isFinite(w.lon)) : [];
+    if (Array.isArray(a.origin)) ensureFrame(Number(a.origin[0]), Number(a.origin[1]));
+    for (const [vid, plan] of Object.entries(a.boats)) {
+      if (!plan || typeof plan !== "object") continue;
       const b = boat(String(vid));
-      if (wps.length > 1) { ensureFrame(wps[0].lat, wps[0].lon); b.route = wps; }
+      const pieces = (Array.isArray(plan.pieces) ? plan.pieces : []).map((p) => ({
+        id: p.id,
+        state: String(p.state || ""),
+        leg: p.leg,
+        wps: (Array.isArray(p.waypoints) ? p.waypoints : [])
+          .filter((w) => Array.isArray(w) && Number.isFinite(w[0]) && Number.isFinite(w[1]))
+          .map(([lat, lon]) => ({ lat, lon })),
+      }));
+      b.fleet = {
+        survey: String(a.survey || survey), status: plan.status, reason: plan.reason,
+        waiting_for: plan.waiting_for, pieces, left_m: (a.left_m || {})[vid],
+        units: a.units, units_done: a.units_done,
+      };
+      const current = pieces.find((p) => ["sent", "running"].includes(p.state));
+      if (current && current.wps.length > 1) b.route = current.wps;
     }
     page.dirty = true;
   }
