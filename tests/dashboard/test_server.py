@@ -127,3 +127,23 @@ async def test_the_shipped_websockets_listener_serves_mqtt_and_the_page(tmp_path
         status, body, _ = await asyncio.to_thread(_get, f"http://127.0.0.1:{ws_port}/index.html")
         assert status == 200
         assert b"app.js" in body
+
+
+async def test_companiond_dashboard_serves_until_stopped() -> None:
+    import sys
+
+    port = free_tcp_port()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companiond", "dashboard", "--port", str(port),
+        "--broker", "ws://127.0.0.1:9001",
+        cwd=REPO, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        line = await asyncio.wait_for(proc.stdout.readline(), 30)
+        assert f"http://127.0.0.1:{port}/" in line.decode(), line
+        _, body, _ = await asyncio.to_thread(_get, f"http://127.0.0.1:{port}/config.json")
+        assert json.loads(body)["broker"] == "ws://127.0.0.1:9001"
+    finally:
+        proc.terminate()
+        await proc.wait()
