@@ -59,6 +59,8 @@ USERS = {
 }
 SCREENSHOT = REPO / "docs" / "dashboard.png"
 SOAK = os.environ.get("COMPANIOND_DASHBOARD_SOAK") == "1"
+# An hour's worth instead of 10 minutes' (boat time fast): every ring buffer full.
+HOUR = os.environ.get("COMPANIOND_DASHBOARD_HOUR") == "1"
 
 
 def _skip_reason() -> str | None:
@@ -567,8 +569,9 @@ async def test_memory_stays_bounded_under_three_boats_at_10_hz(rig: Rig) -> None
     await asyncio.sleep(1.5)  # a redraw of every panel and plot
     one = await _heap(page)
     stats0 = await page.evaluate("() => ({...window.dashboard.stats})")
-    await _publish_boats(rig.broker.port, 600, 6000, SOAK)
-    await _drained(page, 6000)
+    last = 36_000 if HOUR else 6000
+    await _publish_boats(rig.broker.port, 600, last, SOAK)
+    await _drained(page, last)
     await asyncio.sleep(1.5)
     ten = await _heap(page)
     stats = await page.evaluate("() => ({...window.dashboard.stats})")
@@ -576,7 +579,7 @@ async def test_memory_stays_bounded_under_three_boats_at_10_hz(rig: Rig) -> None
     frames = stats["frames"] - stats0["frames"]
     mean_ms = (stats["drawMsTotal"] - stats0["drawMsTotal"]) / max(frames, 1)
     print(
-        f"dashboard heap: 1 min {one['heap_used'] / 1e6:.2f} MB, 10 min "
+        f"dashboard heap: 1 min {one['heap_used'] / 1e6:.2f} MB, {last // 600} min "
         f"{ten['heap_used'] / 1e6:.2f} MB ({ratio:.2f}x); DOM nodes {one['nodes']:.0f} -> "
         f"{ten['nodes']:.0f}; map redraws {frames} (mean {mean_ms:.1f} ms, max "
         f"{stats['drawMsMax']:.1f} ms); {stats['messages']} messages"

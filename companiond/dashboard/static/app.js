@@ -501,7 +501,8 @@
     const tr = b.track;
     const [T, N, E, S] = tr.cols;
     c.beginPath();
-    let pen = false, lastT = 0;
+    let pen = false, lastT = 0, px = 0, py = 0;
+    const last = tr.n - 1;
     for (let i = 0; i < tr.n; i++) {
       const k = tr.idx(i);
       const ok = !onlySurveying || S[k] === 1;
@@ -509,8 +510,16 @@
       lastT = T[k];
       if (!ok) continue;
       const x = X(E[k]), y = Y(N[k]);
-      if (pen) c.lineTo(x, y);
-      else c.moveTo(x, y);
+      if (pen) {
+        // Under a pixel from the last vertex drawn adds nothing but time: an hour's track
+        // zoomed out is a few thousand vertices, not 36 000.
+        if (Math.abs(x - px) + Math.abs(y - py) < 1 && i !== last) continue;
+        c.lineTo(x, y);
+      } else {
+        c.moveTo(x, y);
+      }
+      px = x;
+      py = y;
       pen = true;
     }
   }
