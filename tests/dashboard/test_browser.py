@@ -57,7 +57,9 @@ USERS = {
     "dashboard": "view-secret",
     "bench": "bench-secret",
 }
-SCREENSHOT = REPO / "docs" / "dashboard.png"
+# The pictures in docs/ (README, docs/dashboard.md) are these screenshots; a run writes them
+# into its own folder, and into docs/ only when asked (so `make test` leaves git clean).
+DOCS_SHOTS = os.environ.get("COMPANIOND_DASHBOARD_SCREENSHOTS") == "1"
 SOAK = os.environ.get("COMPANIOND_DASHBOARD_SOAK") == "1"
 # An hour's worth instead of 10 minutes' (boat time fast): every ring buffer full.
 HOUR = os.environ.get("COMPANIOND_DASHBOARD_HOUR") == "1"
@@ -275,6 +277,14 @@ async def _until(page: Any, js: str, arg: Any = None, within_ms: int = 10_000) -
         await asyncio.sleep(0.1)
 
 
+async def _screenshot(rig: Rig, page: Any, name: str) -> None:
+    shot = await page.screenshot(path=str(rig.workdir / name))
+    assert shot.startswith(b"\x89PNG")
+    assert len(shot) > 20_000  # a page, not a blank
+    if DOCS_SHOTS:
+        (REPO / "docs" / name).write_bytes(shot)
+
+
 async def _text(page: Any, testid: str) -> str:
     return str(await page.locator(f"{BOAT} [data-testid={testid}]").inner_text())
 
@@ -455,8 +465,7 @@ async def test_a_gps_loss_shows_in_the_failsafe_panel(rig: Rig) -> None:
         conditions = await _text(page, "failsafe-conditions")
         assert "position_stale" in conditions, conditions
         assert await _text(page, "failsafe-action") != "none"
-        SCREENSHOT.parent.mkdir(exist_ok=True)
-        await page.screenshot(path=str(SCREENSHOT))
+        await _screenshot(rig, page, "dashboard.png")
     finally:
         await rig.sim.freeze_gps(False)
     assert (await _click(page, "abort", "mission.abort")).startswith("mission.abort → ok")
@@ -588,7 +597,7 @@ async def test_memory_stays_bounded_under_three_boats_at_10_hz(rig: Rig) -> None
     assert ten["nodes"] <= one["nodes"] * 1.2 + 50
     # Every boat is on the page, the real one too; three tracks of 1 h capacity each.
     assert await page.locator("[data-testid=boat]").count() == 4
-    await page.screenshot(path=str(SCREENSHOT.with_name("dashboard-fleet.png")))
+    await _screenshot(rig, page, "dashboard-fleet.png")
     await page.close()
 
 
