@@ -786,7 +786,7 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
     from companiond.dashboard.server import DashboardError, DashboardServer
 
     try:
-        server = DashboardServer(args.host, args.port, args.broker, args.topic_root)
+        server = DashboardServer(args.host, args.port, args.broker, args.topic_root, args.forcemap)
     except DashboardError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -810,6 +810,7 @@ def _add_dashboard(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument(
         "--topic-root", default="companiond", help="MQTT topic root (default companiond)"
     )
+    p.add_argument("--forcemap", type=Path, help="a .skops force map to draw as a layer")
     p.set_defaults(handler=_cmd_dashboard)
 
 

@@ -41,13 +41,16 @@ def check_broker_url(url: str) -> str:
     return url
 
 
-def page_config(broker: str | None, topic_root: str = "companiond") -> dict[str, Any]:
-    """What the page reads from `config.json`: where the broker is, the topic root."""
-    return {"broker": broker, "topic_root": topic_root}
+def page_config(
+    broker: str | None, topic_root: str = "companiond", forcemap: bool = False
+) -> dict[str, Any]:
+    """What the page reads from `config.json`: the broker, the topic root, a force map."""
+    return {"broker": broker, "topic_root": topic_root, "forcemap": forcemap}
 
 
 class _Handler(SimpleHTTPRequestHandler):
     config_body: bytes = b"{}"
+    forcemap_body: bytes | None = None
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, directory=str(STATIC), **kwargs)
@@ -61,14 +64,24 @@ class _Handler(SimpleHTTPRequestHandler):
 
     def do_GET(self) -> None:
         """`config.json` from the options; everything else from `static/`."""
-        if urlsplit(self.path).path == "/config.json":
-            self.send_response(HTTPStatus.OK)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(self.config_body)))
-            self.end_headers()
-            self.wfile.write(self.config_body)
+        path = urlsplit(self.path).path
+        if path == "/config.json":
+            self._json(self.config_body)
+            return
+        if path == "/forcemap.json":
+            if self.forcemap_body is None:
+                self.send_error(HTTPStatus.NOT_FOUND, "no force map (--forcemap FILE)")
+            else:
+                self._json(self.forcemap_body)
             return
         super().do_GET()
+
+    def _json(self, body: bytes) -> None:
+        self.send_response(HTTPStatus.OK)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
 
     def log_message(self, format: str, *args: Any) -> None:
         log.debug("%s %s", self.address_string(), format % args)
@@ -83,11 +96,21 @@ class DashboardServer:
         port: int = DEFAULT_PORT,
         broker: str | None = None,
         topic_root: str = "companiond",
+        forcemap: Path | None = None,
     ) -> None:
         if broker is not None:
             check_broker_url(broker)
-        body = json.dumps(page_config(broker, topic_root)).encode()
-        handler = type("Handler", (_Handler,), {"config_body": body})
+        layer: bytes | None = None
+        if forcemap is not None:
+            from companiond.dashboard.forcemap import load_layer
+            from companiond.maps.forcemap import ForceMapError
+
+            try:
+                layer = json.dumps(load_layer(forcemap), allow_nan=False).encode()
+            except (ForceMapError, OSError) as exc:
+                raise DashboardError(f"--forcemap {forcemap}: {exc}") from None
+        body = json.dumps(page_config(broker, topic_root, layer is not None)).encode()
+        handler = type("Handler", (_Handler,), {"config_body": body, "forcemap_body": layer})
         try:
             self._httpd = ThreadingHTTPServer((host, port), handler)
         except OSError as exc:

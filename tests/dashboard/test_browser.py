@@ -712,6 +712,35 @@ async def test_an_offline_pmtiles_raster_is_drawn_under_the_map(rig: Rig) -> Non
     await page.close()
 
 
+async def test_a_force_map_is_drawn_as_a_layer(rig: Rig, forcemap_file: Path) -> None:
+    # A server of its own (`companiond dashboard --forcemap FILE`): the page fetches the
+    # map's grid from its origin and draws one arrow a cell.
+    requests: list[str] = []
+    with DashboardServer(port=free_tcp_port(), broker=rig.ws_url, forcemap=forcemap_file) as srv:
+        page = await rig.context.new_page()
+        page.on("request", lambda r: requests.append(r.url))
+        page.on("pageerror", lambda err: rig.errors.append(str(err)))
+        await page.goto(srv.url)
+        await _until(page, "() => (window.dashboard.forcemap?.points || []).length > 100")
+        assert await page.locator("#fmtools").get_attribute("hidden") is None
+        assert await page.locator("[data-testid=forcemap-field]").input_value() == "current"
+        # The map's origin is the page's frame: it came before any boat.
+        origin = await page.evaluate(
+            "() => [window.dashboard.frame.lat, window.dashboard.frame.lon]"
+        )
+        assert origin == pytest.approx([34.05, -81.21])
+        await page.fill("#username", "dashboard")
+        await page.fill("#password", USERS["dashboard"])
+        await page.click("[data-testid=connect]")
+        await page.wait_for_selector(BOAT, timeout=15_000)
+        await asyncio.sleep(0.5)
+        await _screenshot(rig, page, "dashboard-forcemap.png")
+        await page.close()
+    assert requests
+    assert all(u.startswith(srv.url) or u.startswith(f"blob:{srv.url[:-1]}") for u in requests)
+    assert any(u.endswith("/forcemap.json") for u in requests)
+
+
 async def test_every_request_went_to_the_page_or_the_broker(rig: Rig) -> None:
     # Last: it checks what every test above made the browser fetch (and that the page
     # threw nothing meanwhile).

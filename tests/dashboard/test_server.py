@@ -32,7 +32,11 @@ def test_serves_the_page_its_vendored_libraries_and_config() -> None:
             assert _get(srv.url + path)[0] == 200
         status, body, ctype = _get(srv.url + "config.json")
         assert ctype == "application/json"
-        assert json.loads(body) == {"broker": "ws://127.0.0.1:9001", "topic_root": "companiond"}
+        assert json.loads(body) == {
+            "broker": "ws://127.0.0.1:9001",
+            "topic_root": "companiond",
+            "forcemap": False,
+        }
         with pytest.raises(urllib.error.HTTPError) as err:
             _get(srv.url + "../../etc/passwd")
         assert err.value.code == 404
@@ -147,3 +151,46 @@ async def test_companiond_dashboard_serves_until_stopped() -> None:
     finally:
         proc.terminate()
         await proc.wait()
+
+
+def test_the_force_map_layer_is_the_maps_own_answer_on_a_grid(forcemap_file: Path) -> None:
+    import numpy as np
+
+    from companiond import geo
+    from companiond.dashboard.forcemap import MAX_CELLS, load_layer
+    from tests.support.forcemap import MAP_ORIGIN, current_field
+
+    layer = load_layer(forcemap_file)
+    assert layer["origin"] == [MAP_ORIGIN.lat, MAP_ORIGIN.lon]
+    assert layer["fields"] == ["current", "wind"]
+    pts = layer["points"]
+    assert 100 < len(pts) <= MAX_CELLS * MAX_CELLS
+    # Near the middle of the samples, the map's current is the field it was fitted on.
+    frame = geo.Origin(*layer["origin"])
+    middle = [p for p in pts if np.hypot(*frame.to_ned(p["lat"], p["lon"])) < 60]
+    assert middle
+    for p in middle:
+        cn, ce = current_field(*frame.to_ned(p["lat"], p["lon"]))
+        assert abs(p["current"]["n"] - float(cn)) < 0.15
+        assert abs(p["current"]["e"] - float(ce)) < 0.15
+        assert 0 <= p["current"]["std"] < 0.3
+    json.dumps(layer, allow_nan=False)  # what the server sends: no NaN
+
+
+def test_the_server_serves_the_force_map_and_refuses_a_bad_file(
+    forcemap_file: Path, tmp_path: Path
+) -> None:
+    with DashboardServer(port=free_tcp_port(), forcemap=forcemap_file) as srv:
+        assert json.loads(_get(srv.url + "config.json")[1])["forcemap"] is True
+        assert json.loads(_get(srv.url + "forcemap.json")[1])["points"]
+    with DashboardServer(port=free_tcp_port()) as srv:
+        assert json.loads(_get(srv.url + "config.json")[1])["forcemap"] is False
+        with pytest.raises(urllib.error.HTTPError) as err:
+            _get(srv.url + "forcemap.json")
+        assert err.value.code == 404
+    bad = tmp_path / "bad.skops"
+    bad.write_bytes(b"not a map")
+    with pytest.raises(DashboardError, match="--forcemap"):
+        DashboardServer(port=free_tcp_port(), forcemap=bad)
+    with pytest.raises(DashboardError, match="--forcemap"):
+        DashboardServer(port=free_tcp_port(), forcemap=tmp_path / "missing.skops")

@@ -88,6 +88,7 @@
     routes: [], // {name, waypoints: [{lat, lon}], plan?}
     assignments: new Map(), // survey → payload
     raster: null, // {pm, header, tiles: Map}
+    forcemap: null, // forcemap.json of `companiond dashboard --forcemap`
     view: { cn: 0, ce: 0, s: 2, follow: true },
     dirty: true,
     seq: 0,
@@ -448,6 +449,10 @@
     };
     for (const poly of page.water) for (const [n, e] of poly[0]) add(n, e);
     if (page.frame) for (const r of page.routes) for (const w of r.waypoints) add(...page.frame.toNE(w.lat, w.lon));
+    if (page.frame && page.forcemap && $("fmfield").value !== "off") {
+      const pts = page.forcemap.points;
+      for (let i = 0; i < pts.length; i += 7) add(...page.frame.toNE(pts[i].lat, pts[i].lon));
+    }
     for (const b of page.boats.values()) {
       const tr = b.track;
       for (let i = 0; i < tr.n; i += 10) { const k = tr.idx(i); add(tr.cols[1][k], tr.cols[2][k]); }
@@ -622,6 +627,39 @@
     return k;
   }
 
+  // The force map (companiond dashboard --forcemap): one arrow a grid cell, where the field
+  // moves to, scaled to the cell; faint where the map is unsure (std towards 0.3 m/s).
+  function drawForceMap() {
+    const fm = page.forcemap;
+    const which = $("fmfield").value;
+    if (!fm || !page.frame || which === "off") return;
+    const cellPx = fm.cell_m * page.view.s;
+    if (cellPx < 6) return; // zoomed out past reading: none rather than a smear
+    let vmax = 0;
+    for (const p of fm.points) if (p[which]) vmax = Math.max(vmax, Math.hypot(p[which].n, p[which].e));
+    if (vmax <= 0) return;
+    const k = (0.8 * cellPx) / vmax;
+    ctx.strokeStyle = which === "current" ? "#0e6655" : "#6c3483";
+    ctx.lineWidth = 1.2;
+    for (const p of fm.points) {
+      const f = p[which];
+      if (!f) continue;
+      const [n, e] = page.frame.toNE(p.lat, p.lon);
+      const x = toX(e) - (f.e * k) / 2, y = toY(n) + (f.n * k) / 2;
+      const dx = f.e * k, dy = -f.n * k;
+      ctx.globalAlpha = Math.max(0.15, Math.min(1, 1 - f.std / 0.3));
+      ctx.beginPath();
+      ctx.moveTo(x, y);
+      ctx.lineTo(x + dx, y + dy);
+      const a = Math.atan2(dy, dx);
+      ctx.lineTo(x + dx - 4 * Math.cos(a - 0.5), y + dy - 4 * Math.sin(a - 0.5));
+      ctx.moveTo(x + dx, y + dy);
+      ctx.lineTo(x + dx - 4 * Math.cos(a + 0.5), y + dy - 4 * Math.sin(a + 0.5));
+      ctx.stroke();
+    }
+    ctx.globalAlpha = 1;
+  }
+
   function drawMap() {
     const W = canvas.clientWidth, H = canvas.clientHeight;
     if (canvas.width !== W || canvas.height !== H) {
@@ -643,6 +681,7 @@
       ctx.stroke();
     }
     const fr = page.frame;
+    drawForceMap();
     // The swept footprint: the track while surveying, as wide as the swath.
     const swath = parseFloat($("swath").value) || 0;
     for (const b of page.boats.values()) {
@@ -802,6 +841,7 @@
   $("fit").addEventListener("click", () => { page.view.follow = true; page.dirty = true; });
   $("swath").addEventListener("input", () => { coverageDue = 0; page.dirty = true; });
   $("holidays").addEventListener("change", () => { page.dirty = true; });
+  $("fmfield").addEventListener("change", () => { page.dirty = true; });
 
   // --- panels --------------------------------------------------------------------------
   function percentAlong(b) {
@@ -1047,6 +1087,18 @@
       cfg = {}; // mosquitto's http_dir or a plain web server: no config.json, defaults
     }
     page.root = cfg.topic_root || "companiond";
+    if (cfg.forcemap) {
+      try {
+        const res = await fetch("forcemap.json", { cache: "no-store" });
+        if (!res.ok) throw new Error(`HTTP ${res.status}`);
+        page.forcemap = await res.json();
+        ensureFrame(page.forcemap.origin[0], page.forcemap.origin[1]);
+        $("fmtools").hidden = false;
+        $("fmfield").value = page.forcemap.fields.includes("current") ? "current" : "wind";
+      } catch (e) {
+        setText($("loaded"), `force map: not loaded (${e.message})`);
+      }
+    }
     const host = location.hostname || "127.0.0.1";
     $("broker").value = params.get("broker") || cfg.broker || `ws://${host}:9001`;
     $("username").value = params.get("user") || "";
