@@ -48,11 +48,11 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-VEHICLE = "dash1"
+VEHICLE = "jetyak1"  # the shipped ACL's boat
 P = f"companiond/{VEHICLE}"
 ORIGIN = (34.05, -81.21)  # the sim's default start
 USERS = {
-    "boat": "boat-secret",
+    "boat-jetyak1": "boat-secret",
     "operator": "op-secret",
     "dashboard": "view-secret",
     "bench": "bench-secret",
@@ -84,24 +84,10 @@ pytestmark = [
     pytest.mark.timeout(1200 if SOAK else 180),
 ]
 
-# The test ACL: the shipped scheme's shape (systemd/mosquitto/companiond.acl, issue 26),
-# written here so the test does not follow that file's account names while they change.
-ACL = """
-user boat
-topic write companiond/+/status
-topic write companiond/+/telemetry
-topic write companiond/+/state
-topic read companiond/+/cmd
-topic read companiond/+/cmd/by/+
-topic write companiond/+/cmd/result/#
-
-user operator
-topic read companiond/#
-topic write companiond/+/cmd/by/operator
-
-user dashboard
-topic read companiond/#
-
+# The shipped ACL (systemd/mosquitto/companiond.acl: boat-jetyak1, operator, dashboard) as
+# it is, and one account of the test's own after it: the synthetic boats and the fleet.
+SHIPPED_ACL = REPO / "systemd" / "mosquitto" / "companiond.acl"
+BENCH_ACL = """
 user bench
 topic write companiond/fleet/#
 topic write companiond/+/telemetry
@@ -186,8 +172,8 @@ max_age_s = 3.0
 [mqtt]
 port = {port}
 vehicle_id = "{VEHICLE}"
-username = "boat"
-password = "{USERS["boat"]}"
+username = "boat-jetyak1"
+password = "{USERS["boat-jetyak1"]}"
 telemetry_hz = 10
 reconnect_min_s = 0.2
 reconnect_max_s = 1.0
@@ -221,7 +207,7 @@ async def rig() -> AsyncIterator[Rig]:
 
     workdir = Path(tempfile.mkdtemp(prefix="companiond-dashboard-"))
     acl = workdir / "acl"
-    acl.write_text(ACL, encoding="utf-8")
+    acl.write_text(SHIPPED_ACL.read_text(encoding="utf-8") + BENCH_ACL, encoding="utf-8")
     ws_port = free_tcp_port()
     broker = Broker(
         workdir, users=USERS, allow_anonymous=False, acl=acl, extra=_broker_extra(ws_port)
