@@ -5,8 +5,10 @@ The current varies over ~100 m and changes slowly in time: the mean vector scale
 directions, wavelengths of 80-300 m and periods of 5-20 minutes, so the field is smooth and
 its variation stays within the stated amplitude. Gusts are Ornstein-Uhlenbeck (first-order
 filtered white) noise on the wind speed and direction. The depth is a smooth surface of a
-few long-wavelength bumps over a mean; shallow patches (circles of a fixed depth) and a live
-override (the sounder's fault injection) sit on top of it.
+few long-wavelength bumps over a mean, with two sharp features the survey tests must find
+(`SHOAL`, a 45° cone rising to 2 m; `DROP_OFF`, the bed 4 m deeper east of a line over a
+few metres); shallow patches (circles of a fixed depth) and a live override (the sounder's
+fault injection) sit on top of it.
 """
 
 from __future__ import annotations
@@ -146,6 +148,40 @@ class Shoal:
             raise ValueError(f"shallow patch depth {self.depth_m!r}: expected a number >= 0 m")
 
 
+@dataclass(frozen=True, slots=True)
+class Cone:
+    """A sharp shoal: flat-topped at `top_m` within `core_m` of (n, e), flanks of `slope`."""
+
+    n: float
+    e: float
+    top_m: float
+    core_m: float
+    slope: float  # depth gained per metre from the core's edge (1: 45°)
+
+    def depth(self, n: float, e: float) -> float:
+        """The cone's own depth at (n, e) (the bed is the shallower of it and the rest)."""
+        return self.top_m + self.slope * max(0.0, math.hypot(n - self.n, e - self.e) - self.core_m)
+
+
+@dataclass(frozen=True, slots=True)
+class DropOff:
+    """A drop-off: east of ``e = e_m`` the bed is `step_m` deeper, over about `width_m`."""
+
+    e_m: float
+    step_m: float
+    width_m: float
+
+    def extra(self, e: float) -> float:
+        """The depth added at east coordinate `e`."""
+        return self.step_m * 0.5 * (1.0 + math.tanh((e - self.e_m) / (self.width_m / 2.0)))
+
+
+# In the demo's pond (n -7..67, e -4..40): a shoal between the island and the north shore,
+# the drop-off along its eastern side. Away from e = 0, where the smooth bed is tested.
+SHOAL = Cone(n=50.0, e=12.0, top_m=2.0, core_m=2.0, slope=1.0)
+DROP_OFF = DropOff(e_m=30.0, step_m=4.0, width_m=3.0)
+
+
 @dataclass(slots=True)
 class Bathymetry:
     """A smooth lake bed: depth (m) as a function of position."""
@@ -156,6 +192,8 @@ class Bathymetry:
     seed: int = 0
     shoals: list[Shoal] = field(default_factory=list)
     override_m: float | None = None  # every position reads this depth (a fault), None: off
+    cones: tuple[Cone, ...] = (SHOAL,)
+    drop_offs: tuple[DropOff, ...] = (DROP_OFF,)
     _waves: _Waves = field(init=False)
 
     def __post_init__(self) -> None:
@@ -166,8 +204,32 @@ class Bathymetry:
         """Water depth at (n, e)."""
         if self.override_m is not None:
             return self.override_m
-        depth = max(self.min_m, self.mean_m + self.relief_m * self._waves(n, e, 0.0))
+        depth = self.mean_m + self.relief_m * self._waves(n, e, 0.0)
+        for drop in self.drop_offs:
+            depth += drop.extra(e)
+        for cone in self.cones:
+            depth = min(depth, cone.depth(n, e))
+        depth = max(self.min_m, depth)
         for shoal in self.shoals:
             if math.hypot(n - shoal.n, e - shoal.e) <= shoal.radius_m:
                 depth = min(depth, shoal.depth_m)
         return depth
+
+    def depth_many(self, n: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """`depth` at many points at once (the survey tests' truth)."""
+        n, e = np.asarray(n, dtype=float), np.asarray(e, dtype=float)
+        if self.override_m is not None:
+            return np.full(np.broadcast(n, e).shape, self.override_m)
+        w = self._waves
+        arg = np.multiply.outer(n, w.kn) + np.multiply.outer(e, w.ke) + w.phase
+        depth = self.mean_m + self.relief_m * (np.cos(arg) @ w.weight)
+        for drop in self.drop_offs:
+            depth = depth + drop.step_m * 0.5 * (1.0 + np.tanh((e - drop.e_m) / (drop.width_m / 2)))
+        for cone in self.cones:
+            r = np.hypot(n - cone.n, e - cone.e)
+            depth = np.minimum(depth, cone.top_m + cone.slope * np.maximum(0.0, r - cone.core_m))
+        depth = np.maximum(self.min_m, depth)
+        for shoal in self.shoals:
+            inside = np.hypot(n - shoal.n, e - shoal.e) <= shoal.radius_m
+            depth = np.where(inside, np.minimum(depth, shoal.depth_m), depth)
+        return np.asarray(depth, dtype=float)
