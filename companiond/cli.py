@@ -7,7 +7,7 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from companiond import __version__
 
@@ -685,8 +685,17 @@ def _survey_run(args: argparse.Namespace) -> SurveyRun:
 
 
 def _cmd_plan_lake(args: argparse.Namespace) -> int:
-    from companiond.coverage.command import run_lake
+    from companiond.coverage.command import BeamSpacing, run_lake
 
+    beam = None
+    if args.beam_deg is not None or args.depth is not None or args.depth_map is not None:
+        beam = BeamSpacing(
+            beam_deg=25.0 if args.beam_deg is None else args.beam_deg,
+            depth_m=args.depth,
+            depth_map=args.depth_map,
+            full_coverage=args.full_coverage,
+            overlap=args.overlap,
+        )
     return run_lake(
         _survey_run(args),
         angle=args.angle,
@@ -694,6 +703,7 @@ def _cmd_plan_lake(args: argparse.Namespace) -> int:
         boats=args.boats,
         split=args.split,
         config=args.config,
+        beam=beam,
     )
 
 
@@ -735,7 +745,7 @@ def _angle(text: str) -> float | None:
 
 def _plan_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("water", type=Path, help="GeoJSON (lon/lat) Polygon/MultiPolygon of the water")
-    p.add_argument("--spacing", type=float, required=True, help="lane spacing, m (swath - overlap)")
+    p.add_argument("--spacing", type=float, help="lane spacing, m (swath - overlap)")
     p.add_argument("--margin", type=float, default=0.0, help="keep this far from shore, m")
     p.add_argument("--start", type=_lat_lon, action="append", help="LAT,LON (once, or per boat)")
     p.add_argument("--speed", type=float, default=3.0, help="boat speed for the times, m/s")
@@ -761,6 +771,16 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     lake.add_argument("--boats", type=int, default=1, help="split the survey across K boats")
     lake.add_argument("--split", choices=("path", "area"), default="path", help="how to split")
+    lake.add_argument("--beam-deg", type=float, help="sonar beam width, deg (default 25)")
+    depth = lake.add_mutually_exclusive_group()
+    depth.add_argument("--depth", type=float, help="the depth the spacing is chosen for, m")
+    depth.add_argument("--depth-map", type=Path, help="a `survey grid` GeoTIFF of this water")
+    lake.add_argument(
+        "--full-coverage",
+        action="store_true",
+        help="lanes the footprint's width apart (default: IHO S-44's 3 x mean depth, <= 25 m)",
+    )
+    lake.add_argument("--overlap", type=float, default=0.1, help="full coverage: lane overlap")
     lake.set_defaults(handler=_cmd_plan_lake)
     river = psub.add_parser("river", help="river patterns: L (along), T (across), Z (zig-zag)")
     _plan_common(river)
@@ -814,6 +834,109 @@ def _add_dashboard(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.set_defaults(handler=_cmd_dashboard)
 
 
+def _survey_inputs(args: argparse.Namespace) -> Any:
+    from dataclasses import replace
+
+    from companiond.config import ConfigError, SurveyConfig, load_settings
+    from companiond.survey.soundings import params_from_config
+
+    cfg = SurveyConfig()
+    if args.config is not None:
+        try:
+            cfg = load_settings(args.config).survey
+        except ConfigError as exc:
+            raise SystemExit(f"survey: --config {args.config}: {exc}") from None
+    params = params_from_config(cfg)
+    changes = {
+        k: v
+        for k, v in (
+            ("draft_m", args.draft),
+            ("latency_s", args.latency),
+            ("water_level_m", args.water_level),
+            ("water_level_csv", args.water_level_csv),
+        )
+        if v is not None
+    }
+    from companiond.survey.command import Inputs
+
+    return Inputs(
+        logs=args.logs,
+        params=replace(params, **changes),
+        beam_deg=args.beam_deg if args.beam_deg is not None else cfg.beam_deg,
+        water=args.water,
+    )
+
+
+def _cmd_survey_grid(args: argparse.Namespace) -> int:
+    from companiond.survey.command import run_grid
+
+    return run_grid(
+        _survey_inputs(args),
+        cell=args.cell,
+        out=args.output,
+        contours=args.contours,
+        xyz=args.xyz,
+        png=args.png,
+        as_json=args.json,
+    )
+
+
+def _cmd_survey_gaps(args: argparse.Namespace) -> int:
+    from companiond.survey.command import run_gaps
+
+    return run_gaps(
+        _survey_inputs(args),
+        out=args.output,
+        holidays_out=args.holidays,
+        flown_plan=args.plan,
+        cell=args.cell,
+        min_area=args.min_area,
+        margin=args.margin,
+        turn_radius=args.turn_radius,
+        speed=args.speed,
+        start=args.start,
+        as_json=args.json,
+    )
+
+
+def _survey_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="sample log files or dirs")
+    p.add_argument("--config", type=Path, help="daemon config: its [survey] section")
+    p.add_argument("--beam-deg", type=float, help="sonar beam width, deg (default [survey] 25)")
+    p.add_argument("--draft", type=float, help="transducer draft where DPT gives none, m")
+    p.add_argument("--latency", type=float, help="sonar latency, s")
+    p.add_argument("--water-level", type=float, help="water surface above the datum, m")
+    p.add_argument("--water-level-csv", type=Path, help="gauge series: unix time, level m")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _add_survey(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("survey", help="the survey's product: bathymetric grid, holidays, re-fly")
+    ssub = p.add_subparsers(dest="survey_cmd", required=True)
+    g = ssub.add_parser("grid", help="a bathymetric GeoTIFF (depth, std, count, TVU)")
+    _survey_common(g)
+    g.add_argument("--cell", type=float, default=1.0, help="grid cell, m (default 1)")
+    g.add_argument("-o", "--output", type=Path, required=True, help="OUT.tif")
+    g.add_argument("--water", type=Path, help="GeoJSON of the water: coverage, shore on the map")
+    g.add_argument("--contours", type=float, help="isobaths every STEP m, to OUT.contours.geojson")
+    g.add_argument("--xyz", type=Path, help="the accepted soundings as CSV")
+    g.add_argument("--png", type=Path, help="a map of the grid")
+    g.set_defaults(handler=_cmd_survey_grid)
+    h = ssub.add_parser("gaps", help="holidays and a re-fly plan that covers them")
+    _survey_common(h)
+    h.add_argument("--water", type=Path, required=True, help="GeoJSON of the water")
+    h.add_argument("--plan", type=Path, help="the flown .plan (checked against the water)")
+    h.add_argument("-o", "--output", type=Path, required=True, help="REFLY.plan|.geojson|.json")
+    h.add_argument("--holidays", type=Path, help="the holidays as GeoJSON polygons")
+    h.add_argument("--cell", type=float, default=0.5, help="coverage raster cell, m")
+    h.add_argument("--min-area", type=float, default=10.0, help="smaller holidays: listed, m²")
+    h.add_argument("--margin", type=float, default=0.0, help="keep this far from shore, m")
+    h.add_argument("--turn-radius", type=float, default=0.0, help="boat's turning radius, m")
+    h.add_argument("--speed", type=float, default=3.0, help="re-fly speed, m/s")
+    h.add_argument("--start", type=_lat_lon, help="LAT,LON to start from (default: the last fix)")
+    h.set_defaults(handler=_cmd_survey_gaps)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -838,6 +961,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_query(sub)
     _add_plan(sub)
     _add_dashboard(sub)
+    _add_survey(sub)
     return parser
 
 

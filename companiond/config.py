@@ -359,6 +359,37 @@ class FailsafeConfig(_Section):
     depth_delay_s: NonNegFloat = 1.0
 
 
+class SurveyConfig(_Section):
+    """The survey's product: soundings, their flags and the footprint (docs/survey.md)."""
+
+    enabled: bool = True  # record every depth reading as a sounding, keep live coverage
+    beam_deg: float = Field(default=25.0, gt=0, lt=180, allow_inf_nan=False)
+    draft_m: NonNegFloat = 0.0  # transducer below the waterline where DPT gives no offset
+    latency_s: NonNegFloat = 0.0  # the sonar's reading is of this long before its receipt
+    max_fix_gap_s: PositiveFloat = 1.0
+    max_yaw_rate_deg_s: PositiveFloat = 15.0
+    max_xte_m: PositiveFloat = 3.0
+    min_speed_m_s: NonNegFloat = 0.3
+    max_speed_m_s: PositiveFloat = 5.0
+    min_range_m: NonNegFloat = 0.3
+    max_range_m: PositiveFloat = 100.0
+    water_level_m: float = Field(default=0.0, allow_inf_nan=False)
+    water_level_csv: Path | None = None
+    # Other sentences recorded with the soundings (three letters, any talker), e.g. MTW.
+    sentences: list[str] = Field(default_factory=list)
+    coverage_cell_m: PositiveFloat = 1.0  # the live coverage raster
+    publish_interval_s: PositiveFloat = 5.0  # the retained `soundings` summary
+    min_holiday_m2: NonNegFloat = 10.0
+
+    @field_validator("sentences")
+    @classmethod
+    def _three_letters(cls, v: list[str]) -> list[str]:
+        for name in v:
+            if len(name) != 3 or not name.isalpha() or not name.isupper():
+                raise ValueError(f"sentence {name!r}: expected three capital letters, e.g. MTW")
+        return v
+
+
 class RecorderConfig(_Section):
     """The sample log."""
 
@@ -384,6 +415,7 @@ class Settings(BaseSettings):
     control: ControlConfig = Field(default_factory=ControlConfig)
     mission: MissionConfig = Field(default_factory=MissionConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    survey: SurveyConfig = Field(default_factory=SurveyConfig)
     failsafe: FailsafeConfig = Field(default_factory=FailsafeConfig)
     adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
     wheel_scale: WheelScaleConfig = Field(default_factory=WheelScaleConfig)

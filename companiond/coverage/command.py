@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shapely.geometry import LineString, Point
+from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.calibration import calibration_route
 from companiond.coverage.export import output_paths, plot_plan, write_plan
@@ -55,7 +56,7 @@ class SurveyRun:
 
     water: Path
     out: Path
-    spacing: float
+    spacing: float | None
     margin: float
     starts: Sequence[LatLon]
     speed: float
@@ -83,6 +84,69 @@ def config_turn_radius(config: Path, speed_m_s: float) -> float:
     return radius
 
 
+@dataclass(frozen=True, slots=True)
+class BeamSpacing:
+    """`plan lake --beam-deg B --depth D | --depth-map GRID [--full-coverage]`."""
+
+    beam_deg: float
+    depth_m: float | None
+    depth_map: Path | None
+    full_coverage: bool
+    overlap: float
+
+
+def depth_map_depths(path: Path, water: BaseGeometry) -> tuple[float, float]:
+    """A survey grid's (10th percentile, mean) depth over the water (band 1, nodata skipped)."""
+    import numpy as np
+
+    try:
+        import rasterio
+        from pyproj import Transformer
+    except ImportError as exc:  # pragma: no cover - both are dependencies
+        raise CoverageError(f"--depth-map needs rasterio and pyproj: {exc}") from None
+    try:
+        with rasterio.open(path) as ds:
+            band = ds.read(1, masked=True)
+            crs, transform = ds.crs, ds.transform
+    except (OSError, rasterio.errors.RasterioError) as exc:
+        raise CoverageError(f"--depth-map {path}: cannot read the grid: {exc}") from None
+    rows, cols = np.nonzero(~np.ma.getmaskarray(band))
+    if rows.size == 0:
+        raise CoverageError(f"--depth-map {path}: no depth in the grid")
+    xs, ys = rasterio.transform.xy(transform, rows, cols)
+    lon, lat = Transformer.from_crs(crs, 4326, always_xy=True).transform(xs, ys)
+    import shapely
+
+    on = shapely.contains_xy(water, np.asarray(lon), np.asarray(lat))
+    d = np.asarray(band[rows, cols], dtype=float)[on]
+    if d.size == 0:
+        raise CoverageError(f"--depth-map {path}: the grid does not overlap the water")
+    return float(np.percentile(d, 10)), float(d.mean())
+
+
+def _beam_spacing(run: SurveyRun, beam: BeamSpacing, water: BaseGeometry) -> tuple[float, float]:
+    from companiond.coverage.plan import survey_spacing
+
+    if beam.depth_map is not None:
+        shallow, mean = depth_map_depths(beam.depth_map, water)
+        # Full coverage at the shallow end of the map: 90 % of the water is at least this deep.
+        sp = survey_spacing(
+            beam.beam_deg,
+            shallow if beam.full_coverage else mean,
+            full_coverage=beam.full_coverage,
+            overlap=beam.overlap,
+            mean_depth_m=mean,
+        )
+    elif beam.depth_m is not None:
+        sp = survey_spacing(
+            beam.beam_deg, beam.depth_m, full_coverage=beam.full_coverage, overlap=beam.overlap
+        )
+    else:
+        raise CoverageError("--beam-deg needs --depth D or --depth-map GRID")
+    _progress(sp.note)
+    return sp.spacing_m, sp.swath_m
+
+
 def run_lake(
     run: SurveyRun,
     *,
@@ -91,6 +155,7 @@ def run_lake(
     boats: int,
     split: str,
     config: Path | None = None,
+    beam: BeamSpacing | None = None,
 ) -> int:
     """`companiond plan lake`; the turn radius given, or the config's, or none (0)."""
     t0 = time.perf_counter()
@@ -99,9 +164,19 @@ def run_lake(
         if turn_radius is None:
             turn_radius = config_turn_radius(config, run.speed) if config is not None else 0.0
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
+        spacing, swath = run.spacing, run.swath
+        if beam is not None:
+            spacing, swath = _beam_spacing(run, beam, geom)
+            if run.spacing is not None:
+                spacing = run.spacing  # a spacing given outright wins; the swath is the beam's
+            # Below full coverage the footprint is narrower than the lanes: the plan's figure
+            # is then of the lanes' width (the note above says what the footprint sweeps).
+            swath = max(swath, spacing)
+        elif spacing is None:
+            raise CoverageError("give --spacing, or --beam-deg with --depth or --depth-map")
         plan = plan_lake(
             geom,
-            spacing=run.spacing,
+            spacing=spacing,
             margin=run.margin,
             angle=angle,
             turn_radius=turn_radius,
@@ -109,9 +184,12 @@ def run_lake(
             boats=boats,
             split="area" if split == "area" else "path",
             speed=run.speed,
-            swath=run.swath,
+            swath=swath,
             progress=_progress,
+            shore_pass=beam is not None,
         )
+        if beam is not None:
+            plan.extra["beam_deg"] = beam.beam_deg
         return _emit(plan, run.out, run.plot, run.as_json, t0)
     except CoverageError as exc:
         return _fail(exc)
@@ -144,6 +222,8 @@ def run_river(
     t0 = time.perf_counter()
     try:
         output_paths(run.out, 1)
+        if run.spacing is None:
+            raise CoverageError("a river plan needs --spacing")
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
         plan = plan_river(
             geom,

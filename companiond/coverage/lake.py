@@ -569,8 +569,12 @@ def plan_region(
     water: BaseGeometry | None = None,
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
+    outer_offset: float | None = None,
 ) -> LakePlan:
     """Cover ``region`` (local metres, already inside the shore margin) with one route.
+
+    ``outer_offset``: fly the outer headland loop this far inside the region (0: at the
+    margin itself, so its footprint reaches toward the shore) instead of half a lane.
 
     ``water`` is where the boat may go (default: the region itself); ``margin`` is the
     shore margin the region was cut with, whose rounding of concave corners the headland
@@ -590,6 +594,8 @@ def plan_region(
     # right-angled shore corner ((x + R)·√2 - R <= d/2); more where the shore's concave
     # corners (rounded by the margin) would be tighter than R.
     x_near = max(min(d / 2, (d / 2 + r) * math.sqrt(0.5) - r), min(d / 2, 0.25))
+    if outer_offset is not None:
+        x_near = max(0.02, min(outer_offset, x_near))
     x = max(1.02 * r - margin, x_near)
     # The lane ends leave room for the skip order's loop (Ω) turns, which also gives its U
     # turns room on a slanted shore; or for the U turns only, where a transit of turns of

@@ -138,6 +138,61 @@ class CoveragePlan:
         return "\n".join(rows)
 
 
+# IHO S-44 (6th ed.) for surveys below 100 % coverage: lines no farther apart than 3 × the
+# mean depth, and at most 25 m.
+IHO_LINE_FACTOR = 3.0
+IHO_MAX_SPACING_M = 25.0
+
+
+@dataclass(frozen=True, slots=True)
+class Spacing:
+    """Lane spacing and swath chosen from the sonar's beam and the depth, and why."""
+
+    spacing_m: float
+    swath_m: float
+    note: str
+
+
+def footprint_diameter_m(beam_deg: float, depth_m: float) -> float:
+    """The single beam's footprint on the bed: 2·d·tan(θ/2)."""
+    if not (math.isfinite(beam_deg) and 0 < beam_deg < 180):
+        raise CoverageError(f"--beam-deg must be in (0, 180), got {beam_deg}")
+    if not (math.isfinite(depth_m) and depth_m > 0):
+        raise CoverageError(f"the depth must be a positive number of metres, got {depth_m}")
+    return 2.0 * depth_m * math.tan(math.radians(beam_deg) / 2.0)
+
+
+def survey_spacing(
+    beam_deg: float,
+    depth_m: float,
+    *,
+    full_coverage: bool,
+    overlap: float = 0.1,
+    mean_depth_m: float | None = None,
+) -> Spacing:
+    """Full coverage: the footprint at `depth_m` less the overlap; otherwise IHO S-44's
+    3 × the mean depth (at most 25 m), scored at the footprint's width."""
+    if not (0.0 <= overlap < 1.0):
+        raise CoverageError(f"--overlap must be in [0, 1), got {overlap}")
+    swath = footprint_diameter_m(beam_deg, depth_m)
+    if full_coverage:
+        sp = max(0.25, swath * (1.0 - overlap))
+        return Spacing(
+            round(sp, 2),
+            round(swath, 2),
+            f"spacing {sp:.2f} m: the {beam_deg:g}° beam's footprint at {depth_m:.2f} m is "
+            f"{swath:.2f} m wide, less {100 * overlap:g} % overlap (full coverage)",
+        )
+    mean = depth_m if mean_depth_m is None else mean_depth_m
+    sp = min(IHO_LINE_FACTOR * mean, IHO_MAX_SPACING_M)
+    return Spacing(
+        round(sp, 2),
+        round(min(swath, sp), 2),
+        f"spacing {sp:.2f} m: IHO S-44's 3 × the mean depth {mean:.2f} m, at most 25 m "
+        f"(not full coverage: the {swath:.2f} m footprint sweeps part of the water)",
+    )
+
+
 def check_speed(speed_m_s: float) -> None:
     """Refuse a planning speed that is not positive."""
     if not (math.isfinite(speed_m_s) and speed_m_s > 0):
@@ -225,8 +280,14 @@ def plan_lake(
     speed: float = 3.0,
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
+    shore_pass: bool = False,
 ) -> CoveragePlan:
-    """Boustrophedon coverage of a lake (lon/lat polygon with islands) by one or more boats."""
+    """Boustrophedon coverage of a lake (lon/lat polygon with islands) by one or more boats.
+
+    ``shore_pass``: the outer loop flies at the margin (its footprint reaching toward the
+    shore), the coverage is of the whole water, and the water no swath can reach from a path
+    that keeps the margin is reported as unreachable.
+    """
     check_spacing(spacing)
     check_speed(speed)
     sw = swath_for(spacing, swath)
@@ -257,6 +318,7 @@ def plan_lake(
             start=pts[0],
             swath=sw,
             progress=say,
+            outer_offset=0.0 if shore_pass else None,
         )
         routes = split_route(lake.route, pts) if boats > 1 else [lake.route]
         plan_angle: float | None = lake.angle_deg
@@ -276,6 +338,7 @@ def plan_lake(
                 water=safe,
                 swath=sw,
                 progress=say,
+                outer_offset=0.0 if shore_pass else None,
             )
             routes.append(sub.route)
             tight += sub.tight
@@ -294,7 +357,23 @@ def plan_lake(
         transits=transits,
         angle=plan_angle,
     )
-    if plan.coverage < LOW_COVERAGE:
+    if shore_pass:
+        # The figure is of the whole water; what no swath reaches from inside the margin is
+        # named, not left out.
+        inside = plan.coverage
+        plan.coverage = raster_coverage([r.line() for r in routes if r.pieces], water, sw)
+        reach = safe.buffer(sw / 2.0) if margin > 0 else water
+        unreachable = float(water.difference(reach).area)
+        plan.extra["coverage_inside_margin"] = round(inside, 5)
+        plan.extra["unreachable_m2"] = round(unreachable, 1)
+        plan.extra["unreachable_share"] = round(unreachable / water.area, 5)
+        plan.extra["coverage_note"] = (
+            f"coverage of the whole water {100 * plan.coverage:.2f} % ({100 * inside:.2f} % "
+            f"inside the {margin:g} m margin); {unreachable:.0f} m² "
+            f"({100 * unreachable / water.area:.2f} %) no {sw:g} m swath reaches from a path "
+            "that keeps the margin"
+        )
+    if plan.coverage < LOW_COVERAGE and not shore_pass:
         plan.notes.append(
             f"the route sweeps only {100 * plan.coverage:.1f} % of the water inside the margin: "
             f"the {turn_radius:g} m turning radius leaves no room for loops or lanes elsewhere"

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from companiond.config import SurveyConfig
 from companiond.samplelog import RecorderError, read_records
 
 # One bit each; a sounding is accepted when none is set.
@@ -406,3 +407,20 @@ def georeference_sentences(
                 lon = float(tr.lon[i1 - 1] + w * (tr.lon[i1] - tr.lon[i1 - 1]))
         out.append({**rec, "t": t, "lat": lat, "lon": lon})
     return out
+
+
+def params_from_config(cfg: SurveyConfig) -> SoundingParams:
+    """The sounding parameters of a config's ``[survey]``."""
+    return SoundingParams(
+        latency_s=cfg.latency_s,
+        draft_m=cfg.draft_m,
+        max_fix_gap_s=cfg.max_fix_gap_s,
+        max_yaw_rate_deg_s=cfg.max_yaw_rate_deg_s,
+        max_xte_m=cfg.max_xte_m,
+        min_speed_m_s=cfg.min_speed_m_s,
+        max_speed_m_s=cfg.max_speed_m_s,
+        min_range_m=cfg.min_range_m,
+        max_range_m=cfg.max_range_m,
+        water_level_m=cfg.water_level_m,
+        water_level_csv=cfg.water_level_csv,
+    )
