@@ -367,7 +367,7 @@ class SurveyConfig(_Section):
     draft_m: NonNegFloat = 0.0  # transducer below the waterline where DPT gives no offset
     latency_s: NonNegFloat = 0.0  # the sonar's reading is of this long before its receipt
     max_fix_gap_s: PositiveFloat = 1.0
-    max_yaw_rate_deg_s: PositiveFloat = 15.0
+    max_yaw_rate_deg_s: PositiveFloat = 30.0
     max_xte_m: PositiveFloat = 3.0
     min_speed_m_s: NonNegFloat = 0.3
     max_speed_m_s: PositiveFloat = 5.0
@@ -379,7 +379,7 @@ class SurveyConfig(_Section):
     sentences: list[str] = Field(default_factory=list)
     coverage_cell_m: PositiveFloat = 1.0  # the live coverage raster
     publish_interval_s: PositiveFloat = 5.0  # the retained `soundings` summary
-    min_holiday_m2: NonNegFloat = 10.0
+    min_holiday_m2: NonNegFloat = 2.0
 
     @field_validator("sentences")
     @classmethod

@@ -83,13 +83,31 @@ class Grid:
         row = np.floor((self.y1 - np.asarray(y)) / self.cell).astype(np.int64)
         return row, col
 
-    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """The grid's depth at points (NaN outside or at nodata)."""
+    def sample(self, x: np.ndarray, y: np.ndarray, *, bilinear: bool = True) -> np.ndarray:
+        """The grid's depth at points: bilinear between the four nearest nodes (the node's
+        own value where one of them is nodata), NaN outside or at nodata."""
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
         row, col = self.node_of(x, y)
         h, w = self.shape
         ok = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        out = np.full(np.shape(x), math.nan)
+        out = np.full(x.shape, math.nan)
         out[ok] = self.depth[row[ok], col[ok]]
+        if not bilinear:
+            return out
+        fc = (x - self.x0) / self.cell - 0.5
+        fr = (self.y1 - y) / self.cell - 0.5
+        c0 = np.floor(fc).astype(np.int64)
+        r0 = np.floor(fr).astype(np.int64)
+        inside = ok & (c0 >= 0) & (c0 + 1 < w) & (r0 >= 0) & (r0 + 1 < h)
+        i = np.flatnonzero(inside)
+        a, b = fc[i] - c0[i], fr[i] - r0[i]
+        z00 = self.depth[r0[i], c0[i]]
+        z01 = self.depth[r0[i], c0[i] + 1]
+        z10 = self.depth[r0[i] + 1, c0[i]]
+        z11 = self.depth[r0[i] + 1, c0[i] + 1]
+        z = (1 - b) * ((1 - a) * z00 + a * z01) + b * ((1 - a) * z10 + a * z11)
+        good = np.isfinite(z)
+        out[i[good]] = z[good]
         return out
 
 
@@ -147,16 +165,25 @@ def make_grid(s: Soundings, params: GridParams | None = None, epsg: int | None =
     # Centred on the mean, so the sum of squares keeps its precision.
     mean_d = float(d.mean())
     dc = d - mean_d
+    wsum = np.zeros(h * w)
+    # A sounding weighs less the farther the node is from its centre (Gaussian, σ a third of
+    # the footprint's radius, at least a third of the cell): the footprint says which nodes
+    # a sounding may speak for, the weight keeps a slope or a shoal's flank from smearing.
+    sigma = np.maximum(r, c) / 3.0
     for ii, jj, k in stamp_offsets(x, y, r, x0, y0, c):
         ok = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
-        flat = ii[ok] * w + jj[ok]
-        v = dc[k[ok]]
-        total += np.bincount(flat, weights=v, minlength=h * w)
-        total2 += np.bincount(flat, weights=v * v, minlength=h * w)
+        ii, jj, k = ii[ok], jj[ok], k[ok]
+        flat = ii * w + jj
+        v = dc[k]
+        dist2 = (x0 + (jj + 0.5) * c - x[k]) ** 2 + (y0 + (ii + 0.5) * c - y[k]) ** 2
+        wt = np.exp(-0.5 * dist2 / sigma[k] ** 2)
+        wsum += np.bincount(flat, weights=wt, minlength=h * w)
+        total += np.bincount(flat, weights=wt * v, minlength=h * w)
+        total2 += np.bincount(flat, weights=wt * v * v, minlength=h * w)
         count += np.bincount(flat, minlength=h * w)
     with np.errstate(invalid="ignore", divide="ignore"):
-        m = total / count
-        var = np.maximum(total2 / count - m * m, 0.0) * count / np.maximum(count - 1, 1)
+        m = total / wsum
+        var = np.maximum(total2 / wsum - m * m, 0.0) * count / np.maximum(count - 1, 1)
     has = count > 0
     depth = np.where(has, m + mean_d, math.nan)
     std = np.where(count > 1, np.sqrt(var), np.where(has, 0.0, math.nan))
@@ -303,6 +330,18 @@ def summary(
     """The figures `survey grid --json` prints."""
     lo, hi = depth_range(grid)
     counts = s.flag_counts()
+    shoalest = None
+    if math.isfinite(lo):
+        row, col = np.unravel_index(int(np.nanargmin(grid.depth)), grid.shape)
+        x, y = grid.xy_of(np.array([row]), np.array([col]))
+        lat, lon = from_utm(x, y, grid.epsg)
+        shoalest = {
+            "lat": round(float(lat[0]), 8),
+            "lon": round(float(lon[0]), 8),
+            "x": float(x[0]),
+            "y": float(y[0]),
+            "depth_m": round(float(grid.depth[row, col]), 3),
+        }
     return {
         "soundings": len(s),
         "accepted": int(s.accepted.sum()),
@@ -315,6 +354,7 @@ def summary(
         "nodes_with_data": int(np.isfinite(grid.depth).sum()),
         "depth_min_m": round(lo, 3) if math.isfinite(lo) else None,
         "depth_max_m": round(hi, 3) if math.isfinite(hi) else None,
+        "shoalest": shoalest,
         "water_covered": None if coverage is None else round(coverage, 5),
         "iho_s44": iho_fractions(grid, water_nodes),
     }

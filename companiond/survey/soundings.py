@@ -48,7 +48,7 @@ class SoundingParams:
     latency_s: float = 0.0  # the sonar's reading is of this long before its receipt
     draft_m: float = 0.0  # transducer below the waterline, where the sentence gives none
     max_fix_gap_s: float = 1.0
-    max_yaw_rate_deg_s: float = 15.0
+    max_yaw_rate_deg_s: float = 30.0  # the sim boat turns at 28.6°/s flat out
     max_xte_m: float = 3.0
     min_speed_m_s: float = 0.3
     max_speed_m_s: float = 5.0
