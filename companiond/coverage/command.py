@@ -147,6 +147,22 @@ def _beam_spacing(run: SurveyRun, beam: BeamSpacing, water: BaseGeometry) -> tup
     return sp.spacing_m, sp.swath_m
 
 
+def _lake_spacing(
+    run: SurveyRun, beam: BeamSpacing | None, geom: BaseGeometry
+) -> tuple[float, float | None]:
+    """The spacing and swath: given, or from the beam and the depth."""
+    if beam is None:
+        if run.spacing is None:
+            raise CoverageError("give --spacing, or --beam-deg with --depth or --depth-map")
+        return run.spacing, run.swath
+    spacing, swath = _beam_spacing(run, beam, geom)
+    if run.spacing is not None:
+        spacing = run.spacing  # a spacing given outright wins; the swath is the beam's
+    # Below full coverage the footprint is narrower than the lanes: the plan's figure is then
+    # of the lanes' width (the note printed says what the footprint sweeps).
+    return spacing, max(swath, spacing)
+
+
 def run_lake(
     run: SurveyRun,
     *,
@@ -164,16 +180,7 @@ def run_lake(
         if turn_radius is None:
             turn_radius = config_turn_radius(config, run.speed) if config is not None else 0.0
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
-        spacing, swath = run.spacing, run.swath
-        if beam is not None:
-            spacing, swath = _beam_spacing(run, beam, geom)
-            if run.spacing is not None:
-                spacing = run.spacing  # a spacing given outright wins; the swath is the beam's
-            # Below full coverage the footprint is narrower than the lanes: the plan's figure
-            # is then of the lanes' width (the note above says what the footprint sweeps).
-            swath = max(swath, spacing)
-        elif spacing is None:
-            raise CoverageError("give --spacing, or --beam-deg with --depth or --depth-map")
+        spacing, swath = _lake_spacing(run, beam, geom)
         plan = plan_lake(
             geom,
             spacing=spacing,
@@ -220,10 +227,10 @@ def run_river(
     from companiond.coverage.river import plan_river
 
     t0 = time.perf_counter()
+    if run.spacing is None:
+        return _fail(CoverageError("a river plan needs --spacing"))
     try:
         output_paths(run.out, 1)
-        if run.spacing is None:
-            raise CoverageError("a river plan needs --spacing")
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
         plan = plan_river(
             geom,

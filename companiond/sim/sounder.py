@@ -75,6 +75,7 @@ def fly_route(
     dt = 1.0 / max(sonar_hz, sample_hz) / 2.0
     tt = np.arange(0.0, duration, dt)
     p, k, psi = _along(xy, tt * speed_m_s)
+
     # The sideways wander and the GNSS error: first-order, a few seconds' memory.
     def ou(sigma: float, tau: float) -> np.ndarray:
         a = math.exp(-dt / tau)
@@ -153,5 +154,10 @@ def fly_route(
                 )
     idx = np.asarray(pings, dtype=np.int64)
     return Flown(
-        true_n[idx], true_e[idx], depth[idx], t0 + tt[idx], out, t0 + float(tt[-1]) if tt.size else t0
+        true_n[idx],
+        true_e[idx],
+        depth[idx],
+        t0 + tt[idx],
+        out,
+        t0 + float(tt[-1]) if tt.size else t0,
     )

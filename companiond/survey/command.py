@@ -65,17 +65,17 @@ def run_grid(
     as_json: bool,
 ) -> int:
     """`companiond survey grid`."""
-    from companiond.survey import grid as G
+    from companiond.survey import grid as gr
 
     t0 = time.perf_counter()
+    if out.suffix.lower() not in (".tif", ".tiff"):
+        return _fail(SurveyError(f"{out}: the grid is a GeoTIFF: name it .tif"))
     try:
-        if out.suffix.lower() not in (".tif", ".tiff"):
-            raise SurveyError(f"{out}: the grid is a GeoTIFF: name it .tif")
         water = _water(inputs.water) if inputs.water is not None else None
         s = load(inputs.logs, inputs.params)
         _say(f"{len(s)} soundings, {int(s.accepted.sum())} accepted")
-        grid = G.make_grid(s, G.GridParams(cell_m=cell, beam_deg=inputs.beam_deg))
-        G.write_geotiff(grid, out)
+        grid = gr.make_grid(s, gr.GridParams(cell_m=cell, beam_deg=inputs.beam_deg))
+        gr.write_geotiff(grid, out)
         files = [str(out)]
         wn = cov = None
         holidays: list[BaseGeometry] = []
@@ -84,15 +84,15 @@ def run_grid(
 
             c = swept_coverage(s, water, GapParams(beam_deg=inputs.beam_deg, cell_m=cell))
             cov = c.fraction
-            wn = G.water_nodes(grid, _water_utm(water, grid.epsg))
+            wn = gr.water_nodes(grid, _water_utm(water, grid.epsg))
             holidays = [_to_utm_from_local(c, h, grid.epsg) for h in holiday_polygons(c)]
-        doc = G.summary(s, grid, wn, cov)
+        doc = gr.summary(s, grid, wn, cov)
         if contours is not None:
             cpath = out.with_suffix(".contours.geojson")
-            G.write_json(G.contours(grid, contours), cpath)
+            gr.write_json(gr.contours(grid, contours), cpath)
             files.append(str(cpath))
         if xyz is not None:
-            G.write_xyz(s, grid.epsg, xyz)
+            gr.write_xyz(s, grid.epsg, xyz)
             files.append(str(xyz))
         if png is not None:
             plot_map(s, grid, png, water, holidays, contours)
@@ -107,7 +107,7 @@ def run_grid(
         lo, hi = doc["depth_min_m"], doc["depth_max_m"]
         print(
             f"{doc['soundings']} soundings, {doc['accepted']} accepted; "
-            f"rejected: {', '.join(f'{k} {v}' for k, v in doc['rejected_by_flag'].items() if v) or 'none'}"
+            f"rejected: {_flags_text(doc['rejected_by_flag'])}"
         )
         print(
             f"grid {grid.shape[1]} x {grid.shape[0]} at {cell:g} m, EPSG:{grid.epsg}, "
@@ -118,6 +118,10 @@ def run_grid(
             print(f"IHO S-44 order {order}: {100 * v['fraction']:.1f} % of nodes")
         print(f"wrote {', '.join(files)} ({doc['seconds']:.1f} s)")
     return 0
+
+
+def _flags_text(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
 
 
 def _to_utm_from_local(cov: Any, geom: BaseGeometry, epsg: int) -> BaseGeometry:
@@ -131,7 +135,7 @@ def _to_utm_from_local(cov: Any, geom: BaseGeometry, epsg: int) -> BaseGeometry:
     return shapely.transform(geom, f)
 
 
-def plot_map(
+def plot_map(  # noqa: PLR0917 (one map, its layers in drawing order)
     s: Soundings,
     grid: Any,
     out: Path,
@@ -158,7 +162,9 @@ def plot_map(
         lo, hi = np.nanmin(grid.depth), np.nanmax(grid.depth)
         levels = np.arange(math.ceil(lo / step) * step, hi + 1e-9, step)
         if levels.size:
-            cs = ax.contour(xs, ys, np.ma.masked_invalid(grid.depth), levels, colors="k", linewidths=0.5)
+            cs = ax.contour(
+                xs, ys, np.ma.masked_invalid(grid.depth), levels, colors="k", linewidths=0.5
+            )
             ax.clabel(cs, fmt="%g", fontsize=7)
     ok = np.isfinite(s.lat)
     x, y = to_utm(s.lat[ok], s.lon[ok], grid.epsg)
@@ -226,10 +232,10 @@ def run_gaps(
     from companiond.survey.grid import write_json
 
     t0 = time.perf_counter()
+    if inputs.water is None:
+        return _fail(SurveyError("--water WATER.geojson is needed to know what the survey missed"))
     try:
         output_paths(out, 1)
-        if inputs.water is None:
-            raise SurveyError("--water WATER.geojson is needed to know what the survey missed")
         water = _water(inputs.water)
         if flown_plan is not None:
             _check_plan(flown_plan, water)

@@ -57,7 +57,7 @@ def densify(
     return np.concatenate([x, ix]), np.concatenate([y, iy]), np.concatenate([r, rr[seg]])
 
 
-def stamp_offsets(
+def stamp_offsets(  # noqa: PLR0917 (points, radii, then the raster's origin and cell)
     x: np.ndarray, y: np.ndarray, r: np.ndarray, x0: float, y0: float, cell: float
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Every (row, col, point) such that the cell's centre lies in the point's disc, in
@@ -96,7 +96,7 @@ def stamp_offsets(
             yield ii[sel], jj[sel], order[sel]
 
 
-def stamp(
+def stamp(  # noqa: PLR0917 (the raster, the points, then its origin and cell)
     mask: np.ndarray, x: np.ndarray, y: np.ndarray, r: np.ndarray, x0: float, y0: float, cell: float
 ) -> None:
     """Mark in a boolean raster (rows northwards from y0) every cell a disc covers."""

@@ -25,10 +25,10 @@ from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import CoverageError, LocalFrame, parts, safe_water
 from companiond.coverage.lake import decompose
-from companiond.coverage.turns import lane_turn
 from companiond.coverage.plan import CoveragePlan, finish
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
+from companiond.coverage.turns import lane_turn
 from companiond.survey.footprint import DEFAULT_BEAM_DEG, densify, radius_m, stamp
 from companiond.survey.soundings import Soundings, SurveyError
 
@@ -275,7 +275,9 @@ def _axis_deg(poly: BaseGeometry) -> float:
     return math.degrees(math.atan2(e[1], e[0]))
 
 
-def _spans(rot: BaseGeometry, safe_rot: BaseGeometry, y: float, r: float, ext: float) -> list[tuple[float, float]]:
+def _spans(
+    rot: BaseGeometry, safe_rot: BaseGeometry, y: float, r: float, ext: float
+) -> list[tuple[float, float]]:
     """A lane's stretches at height y: where it passes within r of the holiday, run on by
     `ext` on the water, merged where they meet."""
     x0, _, x1, _ = rot.bounds
@@ -299,7 +301,7 @@ def _spans(rot: BaseGeometry, safe_rot: BaseGeometry, y: float, r: float, ext: f
     return merged
 
 
-def _holiday_route(
+def _holiday_route(  # noqa: PLR0917 (one private step of plan_refly)
     hd: Holiday,
     safe: BaseGeometry,
     r: float,
@@ -321,9 +323,7 @@ def _holiday_route(
     safe_rot = affinity.rotate(safe, -ang, origin=(0.0, 0.0))
     _, y0, _, y1 = rot.bounds
     # The outer lanes 0.8 r inside the holiday's edge, but on the water the boat may use.
-    lanes_on = affinity.rotate(
-        target.buffer(0.8 * r).intersection(safe), -ang, origin=(0.0, 0.0)
-    )
+    lanes_on = affinity.rotate(target.buffer(0.8 * r).intersection(safe), -ang, origin=(0.0, 0.0))
     if lanes_on.is_empty:
         return None
     lo = max(y0 + 0.8 * r, lanes_on.bounds[1] + 0.01)
@@ -391,13 +391,13 @@ def _holiday_route(
         key=lambda g: 0.0 if here is None else g.distance(shapely.geometry.Point(here)),
     ):
         # Run on a footprint past each end, along the margin, so the strip's ends are swept.
-        line = _run_on(line, safe.buffer(-0.05).boundary, r)
-        xy = [(float(u), float(v)) for u, v in line.coords]
-        if here is not None and math.dist(here, xy[-1]) < math.dist(here, xy[0]):
-            xy.reverse()
+        run = _run_on(line, safe.buffer(-0.05).boundary, r)
+        exy = [(float(u), float(v)) for u, v in run.coords]
+        if here is not None and math.dist(here, exy[-1]) < math.dist(here, exy[0]):
+            exy.reverse()
         if route.pieces:
-            _join(route, xy[0], transits)
-        route.add("lane", xy)
+            _join(route, exy[0], transits)
+        route.add("lane", exy)
         here = route.end
     return route if route.pieces else None
 
@@ -465,8 +465,10 @@ def plan_refly(
     # along a shore gets lanes along the shore, not across it to end in turns there.
     pieces: list[tuple[Holiday, Holiday]] = []
     for hd in todo:
-        for tile in _tiles(hd.polygon, p.tile_m):
-            pieces.append((hd, Holiday(tile, float(tile.area), float(tile.area), hd.depth_m)))
+        pieces.extend(
+            (hd, Holiday(tile, float(tile.area), float(tile.area), hd.depth_m))
+            for tile in _tiles(hd.polygon, p.tile_m)
+        )
     if small:
         notes.append(
             f"{small} holidays under {p.min_area_m2:g} m² reachable are listed, not planned"

@@ -130,9 +130,7 @@ def accepted_xyz(s: Soundings, epsg: int | None = None) -> tuple[int, np.ndarray
     ok = s.accepted
     if not ok.any():
         counts = {k: v for k, v in s.flag_counts().items() if v}
-        raise SurveyError(
-            f"no accepted sounding among {len(s)} (flags: {counts}): nothing to grid"
-        )
+        raise SurveyError(f"no accepted sounding among {len(s)} (flags: {counts}): nothing to grid")
     if epsg is None:
         epsg = utm_epsg(float(np.median(s.lat[ok])), float(np.median(s.lon[ok])))
     x, y = to_utm(s.lat[ok], s.lon[ok], epsg)
@@ -170,9 +168,9 @@ def make_grid(s: Soundings, params: GridParams | None = None, epsg: int | None =
     # the footprint's radius, at least a third of the cell): the footprint says which nodes
     # a sounding may speak for, the weight keeps a slope or a shoal's flank from smearing.
     sigma = np.maximum(r, c) / 3.0
-    for ii, jj, k in stamp_offsets(x, y, r, x0, y0, c):
-        ok = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
-        ii, jj, k = ii[ok], jj[ok], k[ok]
+    for ii_all, jj_all, k_all in stamp_offsets(x, y, r, x0, y0, c):
+        ok = (ii_all >= 0) & (ii_all < h) & (jj_all >= 0) & (jj_all < w)
+        ii, jj, k = ii_all[ok], jj_all[ok], k_all[ok]
         flat = ii * w + jj
         v = dc[k]
         dist2 = (x0 + (jj + 0.5) * c - x[k]) ** 2 + (y0 + (ii + 0.5) * c - y[k]) ** 2
@@ -191,13 +189,12 @@ def make_grid(s: Soundings, params: GridParams | None = None, epsg: int | None =
     # 95 %: the sounder's and the reduction's noise, and the spread of the soundings in the
     # node's footprints (slope, heave, position error), each as a sounding's, not the mean's.
     tvu = np.where(has, 1.96 * np.sqrt(sonar**2 + p.draft_sigma_m**2 + std**2), math.nan)
+
     # Rows of the raster grow northwards from y0; GeoTIFF rows go southwards from y1.
     def north_up(a: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(a.reshape(h, w)[::-1])
 
-    return Grid(
-        epsg, x0, y1, c, north_up(depth), north_up(std), north_up(count), north_up(tvu)
-    )
+    return Grid(epsg, x0, y1, c, north_up(depth), north_up(std), north_up(count), north_up(tvu))
 
 
 def iho_fractions(grid: Grid, water_nodes: int | None = None) -> dict[str, dict[str, float]]:
@@ -229,7 +226,7 @@ def iho_fractions(grid: Grid, water_nodes: int | None = None) -> dict[str, dict[
 def write_geotiff(grid: Grid, out: Path) -> None:
     """The grid as a four-band float32 GeoTIFF (depth, std, count, TVU), nodata -9999."""
     import rasterio
-    from rasterio.transform import from_origin
+    from affine import Affine
 
     h, w = grid.shape
     bands = [grid.depth, grid.std, grid.count.astype(float), grid.tvu]
@@ -244,7 +241,7 @@ def write_geotiff(grid: Grid, out: Path) -> None:
             count=len(BANDS),
             dtype="float32",
             crs=f"EPSG:{grid.epsg}",
-            transform=from_origin(grid.x0, grid.y1, grid.cell, grid.cell),
+            transform=Affine(grid.cell, 0.0, grid.x0, 0.0, -grid.cell, grid.y1),
             nodata=NODATA,
             compress="deflate",
             tiled=w >= 256 and h >= 256,
@@ -279,13 +276,16 @@ def contours(grid: Grid, step: float) -> dict[str, Any]:
     lo = math.ceil(float(z.min()) / step) * step
     hi = float(z.max())
     for level in np.arange(lo, hi + 1e-9, step):
-        lines = gen.lines(float(level))[0]
+        lines: list[Any] = list(gen.lines(float(level))[0])
         coords = []
-        for seg in lines:
+        for raw in lines:
+            seg = np.asarray(raw, dtype=float)
             if len(seg) < 2:
                 continue
             lat, lon = from_utm(seg[:, 0], seg[:, 1], grid.epsg)
-            coords.append([[round(float(a), 8), round(float(b), 8)] for a, b in zip(lon, lat)])
+            coords.append(
+                [[round(float(a), 8), round(float(b), 8)] for a, b in zip(lon, lat, strict=True)]
+            )
         if coords:
             feats.append(
                 {

@@ -79,7 +79,9 @@ class SoundingParams:
             if not math.isfinite(v):
                 raise SurveyError(f"[survey] {name} must be a finite number, got {v}")
         if self.spike_window < 3 or self.spike_window % 2 == 0:
-            raise SurveyError(f"[survey] spike_window must be odd and >= 3, got {self.spike_window}")
+            raise SurveyError(
+                f"[survey] spike_window must be odd and >= 3, got {self.spike_window}"
+            )
         if self.min_range_m >= self.max_range_m:
             raise SurveyError("[survey] min_range_m must be below max_range_m")
 
@@ -118,7 +120,7 @@ class Soundings:
         """The rows of a mask."""
         idx = np.flatnonzero(mask)
         return Soundings(
-            *(getattr(self, k)[idx] for k in _COLUMNS),
+            **{k: getattr(self, k)[idx] for k in _COLUMNS},
             port=[self.port[i] for i in idx] if self.port else [],
             sentence=[self.sentence[i] for i in idx] if self.sentence else [],
         )
@@ -263,7 +265,7 @@ def water_level(params: SoundingParams, t: np.ndarray) -> np.ndarray:
             f"{path}: the gauge's series ({g[0, 0]:.0f}-{g[-1, 0]:.0f}) does not span the "
             f"survey ({t.min():.0f}-{t.max():.0f}) within an hour"
         )
-    return np.interp(t, g[:, 0], g[:, 1])
+    return np.asarray(np.interp(t, g[:, 0], g[:, 1]), dtype=float)
 
 
 def _running_median_test(d: np.ndarray, params: SoundingParams) -> np.ndarray:
@@ -349,7 +351,8 @@ def georeference(log: SurveyLog, params: SoundingParams | None = None) -> Soundi
     ports = [str(r.get("port")) for r in recs]
     for port in set(ports):
         idx = np.flatnonzero(np.array([q == port for q in ports], dtype=bool))
-        d = np.where(invalid[idx], math.nan, depth[idx])
+        # Out-of-range and invalid readings are already flagged: they must not skew the median.
+        d = np.where(invalid[idx] | (flags[idx] & FLAGS["range"] > 0), math.nan, depth[idx])
         flags[idx[_running_median_test(d, p)]] |= FLAGS["spike"]
     level = water_level(p, np.where(good_t, t, 0.0)) if n else np.zeros(0)
     return Soundings(

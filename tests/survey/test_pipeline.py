@@ -24,8 +24,8 @@ from companiond.cli import main
 from companiond.coverage.geometry import LocalFrame
 from companiond.sim.environment import SHOAL, Bathymetry
 from companiond.sim.sounder import Flown, fly_route
-from companiond.survey import gaps as G
-from companiond.survey import grid as GR
+from companiond.survey import gaps as gp
+from companiond.survey import grid as gr
 from companiond.survey.footprint import densify, radius_m, stamp
 from companiond.survey.soundings import load
 
@@ -61,7 +61,7 @@ def survey(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"dir": d, "water": water, "wpath": wpath, "plan": plan, "full": full, "half": half}
 
 
-def _truth_swept(cov: G.Coverage, flights: list[Flown]) -> np.ndarray:
+def _truth_swept(cov: gp.Coverage, flights: list[Flown]) -> np.ndarray:
     """The raster the pings truly swept: true positions, true depths (an independent judge)."""
     mask = np.zeros_like(cov.swept)
     for f in flights:
@@ -77,7 +77,7 @@ def test_grid_matches_the_bed_at_held_out_points_and_finds_the_shoal(
 ) -> None:
     s = load([survey["full"].path.parent])
     assert s.flag_counts()["spike"] >= 15  # the injected spikes are caught
-    grid = GR.make_grid(s, GR.GridParams(cell_m=1.0))
+    grid = gr.make_grid(s, gr.GridParams(cell_m=1.0))
     # Held out: random points inside nodes with data, not the soundings' own positions.
     rng = np.random.default_rng(0)
     rows, cols = np.nonzero(np.isfinite(grid.depth))
@@ -85,13 +85,13 @@ def test_grid_matches_the_bed_at_held_out_points_and_finds_the_shoal(
     x, y = grid.xy_of(rows[pick], cols[pick])
     x = x + rng.uniform(-0.5, 0.5, x.size) * grid.cell
     y = y + rng.uniform(-0.5, 0.5, y.size) * grid.cell
-    lat, lon = GR.from_utm(x, y, grid.epsg)
+    lat, lon = gr.from_utm(x, y, grid.epsg)
     n, e = ORIGIN.to_ned_many(lat, lon)
     err = grid.sample(x, y) - BED.depth_many(n, e)
     rms = float(np.sqrt(np.nanmean(err**2)))
     assert rms <= 0.15, rms
     # The shoal: the grid's shallowest node within 2 m of the cone's top.
-    doc = GR.summary(s, grid)
+    doc = gr.summary(s, grid)
     sn, se = ORIGIN.to_ned(doc["shoalest"]["lat"], doc["shoalest"]["lon"])
     assert math.hypot(sn - SHOAL.n, se - SHOAL.e) <= SHOAL.core_m + 2.0
     assert doc["shoalest"]["depth_m"] == pytest.approx(SHOAL.top_m, abs=0.3)
@@ -102,8 +102,8 @@ def test_cut_off_survey_holidays_hold_the_unswept_water_and_the_refly_covers_it(
 ) -> None:
     half: Flown = survey["half"]
     s = load([half.path.parent])
-    p = G.GapParams(margin_m=1.0, turn_radius_m=3.0)
-    res = G.plan_refly(s, survey["water"], p)
+    p = gp.GapParams(margin_m=1.0, turn_radius_m=3.0)
+    res = gp.plan_refly(s, survey["water"], p)
     cov = res.coverage
     truth = _truth_swept(cov, [half])
     unswept = cov.water_mask & ~truth
@@ -130,7 +130,7 @@ def test_cut_off_survey_holidays_hold_the_unswept_water_and_the_refly_covers_it(
     # The product's own judgement, from accepted soundings only (the turns' are rejected by
     # the turning flag, which the truth above does not know about), sees nearly as much.
     s2 = load([half.path.parent, refly.path.parent])
-    assert G.swept_coverage(s2, survey["water"], p).reachable_fraction >= 0.97
+    assert gp.swept_coverage(s2, survey["water"], p).reachable_fraction >= 0.97
 
 
 def test_geotiff_reads_back_with_its_crs_geotransform_and_depths(
@@ -147,25 +147,27 @@ def test_geotiff_reads_back_with_its_crs_geotransform_and_depths(
     )  # fmt: skip
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["epsg"] == GR.utm_epsg(*DEFAULT_ORIGIN) == 32617
+    assert doc["epsg"] == gr.utm_epsg(*DEFAULT_ORIGIN) == 32617
     with rasterio.open(out) as ds:
         assert ds.crs.to_epsg() == 32617
         assert list(ds.transform.to_gdal()) == pytest.approx(doc["geotransform"])
         assert ds.count == 4
-        assert ds.descriptions == GR.BANDS
-        assert ds.nodata == GR.NODATA
+        assert ds.descriptions == gr.BANDS
+        assert ds.nodata == gr.NODATA
         sh = doc["shoalest"]
         (value,) = next(ds.sample([(sh["x"], sh["y"])], indexes=1))
         assert value == pytest.approx(sh["depth_m"], abs=1e-3)
         band = ds.read(1, masked=True)
-        assert band.mask.any() and (~band.mask).sum() == doc["nodes_with_data"]
+        assert band.mask.any()
+        assert (~band.mask).sum() == doc["nodes_with_data"]
         count = ds.read(3, masked=True)
         assert float(count.min()) >= 1.0  # a node with data has at least one sounding
     assert doc["iho_s44"]["2"]["fraction"] > 0.9
     assert set(doc["iho_s44"]) == {"2", "1b", "1a", "special"}
     assert 0.8 < doc["water_covered"] <= 1.0
     iso = json.loads((d / "grid.contours.geojson").read_text())
-    assert iso["features"] and all(f["geometry"]["type"] == "MultiLineString" for f in iso["features"])
+    assert iso["features"]
+    assert all(f["geometry"]["type"] == "MultiLineString" for f in iso["features"])
     assert (d / "map.png").stat().st_size > 10_000
     assert (d / "s.csv").read_text().splitlines()[0].startswith("x_m,y_m,depth_m")
 
@@ -188,4 +190,5 @@ def test_gaps_command_writes_holidays_and_a_plan(
     assert any(f["properties"]["planned"] for f in hol["features"])
     assert doc["listed_only"] == [] or all(h["area_m2"] < 2.0 for h in doc["listed_only"])
     plan = json.loads((d / "refly.plan").read_text())
-    assert plan["fileType"] == "Plan" and len(plan["mission"]["items"]) > 2
+    assert plan["fileType"] == "Plan"
+    assert len(plan["mission"]["items"]) > 2
