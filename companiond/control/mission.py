@@ -9,13 +9,16 @@ the next one at the acceptance radius, or once the boat has passed the leg's end
 
 from __future__ import annotations
 
+import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
 from companiond import geo
+
+log = logging.getLogger(__name__)
 
 
 class MissionError(ValueError):
@@ -177,6 +180,10 @@ class Mission:
         self._leg = 0
         self._last: MissionProgress | None = None
         self._pending_change = False  # advance_leg() happened since the last update
+        # Asked once, at the end of the last leg, for more waypoints to fly on to before the
+        # mission is done (the survey's re-fly of its holidays); None or [] ends it there.
+        self.on_end: Callable[[], Sequence[tuple[float, float]] | None] | None = None
+        self.appended_legs = 0
 
     @classmethod
     def from_waypoints(
@@ -369,7 +376,7 @@ class Mission:
             # A fast boat or a short leg may complete more than one leg in one tick.
             while self._leg_complete(self._leg, n, e):
                 changed = True
-                if self._leg == len(self.legs) - 1:
+                if self._leg == len(self.legs) - 1 and not self._extend_at_end():
                     self._state = MissionState.DONE
                     break
                 self._leg += 1
@@ -387,10 +394,46 @@ class Mission:
                 "invalid_state", f"cannot advance the leg of a mission that is {self._state}"
             )
         self._pending_change = True
-        if self._leg == len(self.legs) - 1:
+        if self._leg == len(self.legs) - 1 and not self._extend_at_end():
             self._state = MissionState.DONE
         else:
             self._leg += 1
+
+    def _extend_at_end(self, min_leg_m: float = 0.5) -> bool:
+        """At the last leg's end: ask `on_end` (once) for more waypoints and fly on to them."""
+        cb, self.on_end = self.on_end, None
+        if cb is None:
+            return False
+        try:
+            more = list(cb() or ())
+        except Exception:
+            # A failed re-fly plan must not stop the mission from ending normally.
+            log.exception("mission end: the extension failed; the mission ends here")
+            return False
+        last = self.waypoints[-1]
+        an, ae = self.origin.to_ned(last.lat, last.lon)
+        added: list[Leg] = []
+        wps: list[Waypoint] = []
+        for lat, lon in more:
+            if not geo.valid_lat_lon(lat, lon):
+                log.error("mission end: the extension has a bad waypoint (%r, %r)", lat, lon)
+                return False
+            bn, be = self.origin.to_ned(lat, lon)
+            length = math.hypot(bn - an, be - ae)
+            if length < min_leg_m:
+                continue
+            added.append(Leg(an, ae, bn, be, length))
+            wps.append(Waypoint(lat, lon))
+            an, ae = bn, be
+        if not added:
+            return False
+        self.legs.extend(added)
+        self.waypoints = (*self.waypoints, *wps)
+        if self._leg_speeds is not None:
+            self._leg_speeds = (*self._leg_speeds, *([self._speed_m_s] * len(added)))
+        self.appended_legs += len(added)
+        log.info("mission end: %d more legs flown on (%.0f m)", len(added), sum(g.length for g in added))
+        return True
 
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready snapshot for the MQTT state topic."""
