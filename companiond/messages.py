@@ -154,6 +154,8 @@ class MissionStart(_Command):
     command: Literal["mission.start"]
     mission: MissionSpec
     force: StrictBool = False
+    # At the end of the survey, fly its holidays (the live coverage's) before station keeping.
+    refly: StrictBool = False
 
 
 class MissionPause(_Command):

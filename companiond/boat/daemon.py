@@ -97,6 +97,10 @@ class FlightAdapter:
         """Forget the cached snapshot (after a command or a flight event)."""
         self._snap = None
 
+    def soundings(self) -> dict[str, Any] | None:
+        """The survey's live summary for the retained `soundings` topic (None: no flight)."""
+        return None if self.flight is None else self.flight.survey.summary()
+
     # -- commands -----------------------------------------------------------------------
 
     def _require_flight(self, what: str) -> Flight:
@@ -135,7 +139,11 @@ class FlightAdapter:
             if request.leg_speeds is not None:
                 mission.set_leg_speeds(request.leg_speeds)
             mission_id = await flight.start_mission(
-                mission, request.control_mode, force=command.force, zones=request.zones
+                mission,
+                request.control_mode,
+                force=command.force,
+                zones=request.zones,
+                refly=command.refly,
             )
             self._mission_commands[mission_id] = command.id
             return Result.success(
@@ -373,6 +381,16 @@ class Daemon:
                     from companiond.mqtt.client import MqttLink
 
                     self.link = MqttLink(self.settings.mqtt, self.adapter, self.adapter)
+                    if self.settings.survey.enabled:
+                        from companiond.mqtt.periodic import Periodic
+
+                        self.link.periodic.append(
+                            Periodic(
+                                "soundings",
+                                self.adapter.soundings,
+                                self.settings.survey.publish_interval_s,
+                            )
+                        )
                     mqtt_task = tg.create_task(self.link.run(), name="mqtt")
                 flight_task = tg.create_task(self._fly_guarded(), name="flight")
                 idle = tg.create_task(self._idle_watchdog(), name="idle watchdog")

@@ -48,6 +48,7 @@ from companiond.control.wheelscale import WheelScaleParams
 from companiond.control.xte import Evaluation
 from companiond.fence import Fence, Zone, build_fence
 from companiond.sensors.hub import SensorHub
+from companiond.survey.live import LiveSurvey
 from companiond.vehicle import Vehicle, VehicleError
 
 __all__ = ["MODEL_INFO_S", "Flight", "FlightSnapshot", "guidance_params"]
@@ -90,7 +91,11 @@ class Flight:
         else:
             self._model, self._model_error = load_model(settings)
         self.vehicle = vehicle or Vehicle(settings.vehicle, rate_hz=c.rate_hz)
-        self.hub = hub or SensorHub(settings.sensors)
+        self.survey = LiveSurvey(
+            settings.survey, self.vehicle.snapshot, turn_radius_m=self.tuning.turn_radius_m
+        )
+        self.hub = hub or SensorHub(settings.sensors, on_line=self.survey.on_line)
+        self.hub.add_listener(self.survey.on_reading)
         self.reactive = ReactiveCorrector(
             ForceEstimator(
                 ForceParams(
@@ -108,6 +113,7 @@ class Flight:
         # A bad map is logged here and flies reactive, saying why; it never stops the start.
         self.predictive = PredictiveCorrector.from_file(self.reactive, c.forcemap)
         self.recorder = build_recorder(settings)
+        self.survey.recorder = self.recorder
         self.fence: Fence | None = build_fence(settings.mission.geofence)
         self.loop = ControlLoop(
             self.vehicle,
@@ -163,6 +169,8 @@ class Flight:
             self._tasks = [tg.create_task(self.hub.run(), name="flight sensors")]
             if self.recorder is not None:
                 self._tasks.append(tg.create_task(self.recorder.run(), name="flight recorder"))
+            if self.settings.survey.enabled:
+                self._tasks.append(tg.create_task(self.survey.run(), name="flight survey"))
             self._tasks.append(tg.create_task(self.loop.run(), name="flight loop"))
             if self.fence is not None and self.settings.failsafe.upload_fence:
                 self._tasks.append(tg.create_task(self._upload_fence(), name="flight fence"))
@@ -291,10 +299,17 @@ class Flight:
         *,
         force: bool = False,
         zones: Sequence[Zone] = (),
+        refly: bool = False,
     ) -> str:
         """Arm if needed, enter OFFBOARD (or PX4 MISSION, in shadow) and fly `mission`, within
-        a plan's geofence `zones` too."""
-        return await self.commands.start_mission(mission, control_mode, force=force, zones=zones)
+        a plan's geofence `zones` too; with `refly`, the survey's holidays are flown on at its
+        end (docs/survey.md)."""
+        mission_id = await self.commands.start_mission(
+            mission, control_mode, force=force, zones=zones
+        )
+        if self.settings.survey.enabled:
+            await self.survey.begin(mission, mission_id, refly=refly)
+        return mission_id
 
     async def pause(self) -> None:
         """Pause the mission and keep station (then HOLD); MissionError if it is not running."""

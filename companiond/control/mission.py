@@ -432,7 +432,8 @@ class Mission:
         if self._leg_speeds is not None:
             self._leg_speeds = (*self._leg_speeds, *([self._speed_m_s] * len(added)))
         self.appended_legs += len(added)
-        log.info("mission end: %d more legs flown on (%.0f m)", len(added), sum(g.length for g in added))
+        total = sum(g.length for g in added)
+        log.info("mission end: %d more legs flown on (%.0f m)", len(added), total)
         return True
 
     def as_dict(self) -> dict[str, Any]:

@@ -73,6 +73,7 @@ from companiond.mqtt.lanes import (
     is_safety,
 )
 from companiond.mqtt.outbox import RESULT_WINDOW, Outbox
+from companiond.mqtt.periodic import Periodic
 from companiond.mqtt.publishers import Provider, Publishers
 from companiond.mqtt.stats import MqttStats
 from companiond.mqtt.topics import Topics, as_bytes, reply_to
@@ -129,6 +130,8 @@ class MqttLink:
             self.topics.status, b"", qos=0, retain=False, mid=0, properties=None
         )
         self._background: set[asyncio.Task[None]] = set()
+        # Low-rate retained documents on their own topics (the survey's `soundings`).
+        self.periodic: list[Periodic] = []
         # Results waiting to be published, taking turns by sender like the commands.
         self.outbox = Outbox(
             self.topics.result, self.stats, v5=self._v5, max_bytes=cfg.max_result_bytes
@@ -324,6 +327,10 @@ class MqttLink:
                 tg.create_task(self.publishers.telemetry_loop(client), name="mqtt-telemetry"),
                 tg.create_task(self.publishers.state_loop(client), name="mqtt-state"),
                 tg.create_task(self.outbox.run(client), name="mqtt-results"),
+                *(
+                    tg.create_task(p.run(client, topics.prefix), name=f"mqtt-{p.suffix}")
+                    for p in self.periodic
+                ),
             ]
             await self._stop.wait()
             # An orderly stop: say so, since a clean disconnect never fires the Last Will.
