@@ -232,6 +232,7 @@ class LiveSurvey:
         self.turn_radius_m = turn_radius_m
         self.recorder: RecordSink | None = None
         self._sentences = {s.upper() for s in cfg.sentences}
+        self._tan_half = math.tan(math.radians(cfg.beam_deg) / 2.0)  # the footprint per metre
         self.coverage: LiveCoverage | None = None
         self.mission_id: str | None = None
         self._mission: Mission | None = None
@@ -326,7 +327,7 @@ class LiveSurvey:
         self.min_depth_m = min(self.min_depth_m, d)
         self.max_depth_m = max(self.max_depth_m, d)
         n, e = cov.origin.to_ned(snap.lat, snap.lon)
-        cov.add(n, e, float(radius_m(d, c.beam_deg)), now)
+        cov.add(n, e, d * self._tan_half, now)
 
     # -- the mission -----------------------------------------------------------------------
 
