@@ -89,11 +89,19 @@ def test_grid_matches_the_bed_at_held_out_points_and_finds_the_shoal(
     n, e = ORIGIN.to_ned_many(lat, lon)
     err = grid.sample(x, y) - BED.depth_many(n, e)
     rms = float(np.sqrt(np.nanmean(err**2)))
+    print(f"grid vs the bed at 2000 held-out points: RMS {rms:.3f} m")  # -s shows the figures
     assert rms <= 0.15, rms
-    # The shoal: the grid's shallowest node within 2 m of the cone's top.
+    # The shoal: where the grid is within 0.25 m of its shallowest (the cone's flat top),
+    # within 2 m of the true position.
     doc = gr.summary(s, grid)
-    sn, se = ORIGIN.to_ned(doc["shoalest"]["lat"], doc["shoalest"]["lon"])
-    assert math.hypot(sn - SHOAL.n, se - SHOAL.e) <= SHOAL.core_m + 2.0
+    top = np.isfinite(grid.depth) & (grid.depth <= doc["depth_min_m"] + 0.25)
+    rows, cols = np.nonzero(top)
+    tx, ty = grid.xy_of(rows, cols)
+    lat, lon = gr.from_utm(np.array([tx.mean()]), np.array([ty.mean()]), grid.epsg)
+    sn, se = ORIGIN.to_ned(float(lat[0]), float(lon[0]))
+    off = math.hypot(sn - SHOAL.n, se - SHOAL.e)
+    print(f"shoal top {doc['depth_min_m']} m, found {off:.2f} m from its true position")
+    assert off <= 2.0
     assert doc["shoalest"]["depth_m"] == pytest.approx(SHOAL.top_m, abs=0.3)
 
 
@@ -125,6 +133,10 @@ def test_cut_off_survey_holidays_hold_the_unswept_water_and_the_refly_covers_it(
     reach = cov.water_mask & cov.reach
     before = np.count_nonzero(truth & reach) / np.count_nonzero(reach)
     after = np.count_nonzero(both & reach) / np.count_nonzero(reach)
+    print(
+        f"holidays hold {100 * contained:.1f} % of the truly unswept water; swept (truth) "
+        f"{100 * before:.1f} % cut off, {100 * after:.2f} % after the re-fly"
+    )
     assert before < 0.9  # cut off: the headland loops flew first, the lanes half
     assert after >= 0.99, after
     # The product's own judgement, from accepted soundings only (the turns' are rejected by
