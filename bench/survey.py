@@ -15,6 +15,7 @@ Run: .venv/bin/python bench/survey.py [--quick]   (--quick: 100 000 soundings, 2
 from __future__ import annotations
 
 import argparse
+import asyncio
 import math
 import tempfile
 import time
@@ -139,7 +140,7 @@ def bench_live(updates: int) -> None:
     survey = LiveSurvey(SurveyConfig(), snapshot, clock=lambda: clock[0])
     survey.recorder = Sink()
     t0 = time.perf_counter()
-    survey.begin(mission, "bench")
+    asyncio.run(survey.begin(mission, "bench"))
     setup = time.perf_counter() - t0
     readings = [Depth(6.0, 0.1 * i, "sonar", 0.3, sentence="DPT") for i in range(updates)]
 

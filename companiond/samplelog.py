@@ -39,6 +39,14 @@ Sample (one per control-loop tick)::
      "xte_m": <signed m, + right of A→B> | null,
      "mission": <id str> | null, "mission_state": <str> | null}
 
+Sounding and sentence records (the survey's: every depth reading, and each configured other
+sentence, at its receipt; docs/recorder.md)::
+
+    {"type": "sounding", "t": <unix s>, "mono": <s>, "depth_m": <m>, "offset_m": <m>,
+     "datum": <str>, "sentence": <str>, "port": <str>}
+    {"type": "sentence", "t": <unix s>, "mono": <s>, "port": <str>, "sentence": <str>,
+     "line": <str>}
+
 Non-finite numbers are written as null (JSON has no NaN). Readers must ignore unknown keys:
 new keys may be added without a version change; a change of meaning bumps ``version``.
 

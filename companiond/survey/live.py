@@ -331,16 +331,23 @@ class LiveSurvey:
 
     # -- the mission -----------------------------------------------------------------------
 
-    def begin(self, mission: Mission, mission_id: str, *, refly: bool = False) -> None:
-        """A survey mission starts: the corridor of its route; with `refly`, its end re-flies."""
-        pts = np.array([mission.origin.to_ned(w.lat, w.lon) for w in mission.waypoints])
-        self.coverage = LiveCoverage.for_route(mission.origin, pts, self.cfg.coverage_cell_m)
+    async def begin(self, mission: Mission, mission_id: str, *, refly: bool = False) -> None:
+        """A survey mission starts: the corridor of its route (laid in a thread: a large
+        survey's takes a second); with `refly`, its end re-flies the holidays."""
+        self.coverage = None
         self.mission_id = mission_id
         self._mission = mission
         self._refly_wanted = refly
         self._refly = None
         if refly:
             mission.on_end = self.refly_waypoints
+        pts = np.array([mission.origin.to_ned(w.lat, w.lon) for w in mission.waypoints])
+        cov = await asyncio.to_thread(
+            LiveCoverage.for_route, mission.origin, pts, self.cfg.coverage_cell_m
+        )
+        if self._mission is not mission:
+            return  # another mission began meanwhile
+        self.coverage = cov
         log.info(
             "survey: live coverage of mission %s, lanes %.1f m apart, %s",
             mission_id,

@@ -101,7 +101,7 @@ def test_every_reading_is_recorded_and_sweeps_the_corridor() -> None:
     pts = lanes(6, 40.0, 2.0)
     m = mission_of(pts)
     m.start()
-    survey.begin(m, "m1")
+    asyncio.run(survey.begin(m, "m1"))
     fly(survey, boat, pts)
     rec = [r for r in sink.records if r["type"] == "sounding"]
     assert len(rec) == survey.soundings > 500
@@ -120,7 +120,7 @@ def test_a_gap_in_the_soundings_is_a_holiday_behind_the_boat() -> None:
     pts = lanes(6, 40.0, 2.0)
     m = mission_of(pts)
     m.start()
-    survey.begin(m, "m1")
+    asyncio.run(survey.begin(m, "m1"))
     # The sonar drops out for 10 m of the second lane (40 m + 15-25 m along the route).
     fly(survey, boat, pts, skip=(55.0, 65.0), upto=0.6, mission=m)
     cov = survey.coverage
@@ -145,7 +145,7 @@ def test_bad_readings_and_a_lost_fix_sweep_nothing() -> None:
     pts = lanes(2, 20.0, 2.0)
     m = mission_of(pts)
     m.start()
-    survey.begin(m, "m1")
+    asyncio.run(survey.begin(m, "m1"))
     for depth in (0.0, math.nan, 150.0):
         survey.on_reading(Depth(depth, boat.t, "sonar", 0.3, sentence="DPT"))
     boat.speed = 0.0
@@ -176,7 +176,7 @@ def test_the_refly_is_flown_on_at_the_missions_end() -> None:
     pts = lanes(6, 40.0, 2.0)
     m = mission_of(pts)
     m.start()
-    survey.begin(m, "m1", refly=True)
+    asyncio.run(survey.begin(m, "m1", refly=True))
     fly(survey, boat, pts, skip=(55.0, 65.0), upto=0.97, mission=m)
     assert m.active_leg == len(m.legs) - 1
 
@@ -211,7 +211,7 @@ def test_no_refly_plan_at_the_end_ends_the_mission() -> None:
     m = mission_of([(0.0, 0.0), (20.0, 0.0)])
     m.start()
     survey, _, _ = make()
-    survey.begin(m, "m1", refly=True)
+    asyncio.run(survey.begin(m, "m1", refly=True))
     m.advance_leg()
     assert m.state is MissionState.DONE
 
@@ -221,3 +221,21 @@ def test_live_coverage_grows_its_cell_for_a_huge_corridor() -> None:
     cov = LiveCoverage.for_route(ORIGIN, pts, 1.0)
     assert cov.cell > 1.0
     assert cov.target.size <= 4_000_000
+
+
+def test_mission_start_takes_refly() -> None:
+    from companiond.messages import CommandError, MissionStart, parse_command
+
+    wps = '{"waypoints": [{"lat": 34.05, "lon": -81.21}, {"lat": 34.051, "lon": -81.21}]}'
+    cmd = parse_command(
+        f'{{"id": "a", "command": "mission.start", "mission": {wps}, "refly": true}}'.encode()
+    )
+    assert isinstance(cmd, MissionStart)
+    assert cmd.refly
+    plain = parse_command(f'{{"id": "b", "command": "mission.start", "mission": {wps}}}'.encode())
+    assert isinstance(plain, MissionStart)
+    assert not plain.refly
+    with pytest.raises(CommandError, match="refly"):
+        parse_command(
+            f'{{"id": "c", "command": "mission.start", "mission": {wps}, "refly": "yes"}}'.encode()
+        )
