@@ -118,6 +118,7 @@ class Instruments:
     link_path: Path | None = None
     seed: int = 0
     mwv_unit: str = "N"  # N knots, M m/s
+    sonar_hz: float = 1.0  # the sounder's ping rate (a survey sonar pings at 10 Hz)
     master: int = -1
     slave: int = -1
     path: str = ""
@@ -196,7 +197,7 @@ class Instruments:
                 )
             )
             bodies.append(vhw(geo.heading_deg(s.psi), long_w))
-        if self._due("dpt", 1.0, t):
+        if self._due("dpt", 1.0 / self.sonar_hz, t):
             water = w.bathymetry.depth(w.state.n, w.state.e)
             # The sounder sits TRANSDUCER_DEPTH_M below the waterline: it reports the depth
             # below itself, and DPT's positive offset adds the draft back.

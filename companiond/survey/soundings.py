@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from companiond.config import SurveyConfig
-from companiond.samplelog import RecorderError, read_records
+from companiond.samplelog import RecorderError, read_located
 
 # One bit each; a sounding is accepted when none is set.
 FLAGS: dict[str, int] = {
@@ -174,43 +174,70 @@ def _num(v: Any) -> float:
 
 
 def read_log(paths: Iterable[Path | str]) -> SurveyLog:
-    """The track, soundings and other sentences of the given log files or directories."""
+    """The track, soundings and other sentences of the given log files or directories.
+
+    Within one recorder run (the files of one header name) records are put on one time axis
+    by their monotonic time, `mono` plus the run's median `t - mono`: a wall-clock step in
+    the middle of a survey (NTP, a GNSS time fix at boot) then moves nothing. Records with
+    no `mono` keep their `t`. A sounding's and a sentence's `t` is that key afterwards.
+    """
     paths = list(paths)
-    rows: list[tuple[float, ...]] = []
+    samples_raw: list[tuple[str, dict[str, Any]]] = []
     soundings: list[dict[str, Any]] = []
     sentences: list[dict[str, Any]] = []
-    samples = 0
+    others: list[tuple[str, dict[str, Any]]] = []
     files: set[str] = set()
+    run_of: dict[Path, str] = {}
     try:
-        for rec in read_records(paths):
+        for path, _, rec in read_located(paths):
             kind = rec.get("type", "sample")
-            if kind == "sample":
-                samples += 1
-                t, lat, lon = _num(rec.get("t")), _num(rec.get("lat")), _num(rec.get("lon"))
-                if not (math.isfinite(t) and math.isfinite(lat) and math.isfinite(lon)):
-                    continue
-                age = _num(rec.get("position_age_s"))
-                leg = rec.get("leg")
-                rows.append(
-                    (
-                        t - (age if math.isfinite(age) and age >= 0 else 0.0),
-                        lat,
-                        lon,
-                        _num(rec.get("vn")),
-                        _num(rec.get("ve")),
-                        _num(rec.get("heading_rad")),
-                        float(leg) if isinstance(leg, int) else -1.0,
-                        _num(rec.get("xte_m")),
-                    )
-                )
-            elif kind == "sounding":
-                soundings.append(rec)
-            elif kind == "sentence":
-                sentences.append(rec)
-            elif kind == "header":
+            if kind == "header":
                 files.add(f"{rec.get('name')}-{rec.get('part')}")
+                run_of[path] = str(rec.get("name"))
+                continue
+            run = run_of.get(path, str(path))
+            if kind == "sample":
+                samples_raw.append((run, rec))
+            elif kind in ("sounding", "sentence"):
+                others.append((run, rec))
     except RecorderError as exc:
         raise SurveyError(str(exc)) from None
+    # The run's offset from its monotonic clock to the wall clock.
+    diffs: dict[str, list[float]] = {}
+    for run, rec in samples_raw:
+        t, mono = _num(rec.get("t")), _num(rec.get("mono"))
+        if math.isfinite(t) and math.isfinite(mono):
+            diffs.setdefault(run, []).append(t - mono)
+    offset = {run: float(np.median(v)) for run, v in diffs.items() if v}
+
+    def key(run: str, rec: Mapping[str, Any]) -> float:
+        mono = _num(rec.get("mono"))
+        if run in offset and math.isfinite(mono):
+            return mono + offset[run]
+        return _num(rec.get("t"))
+
+    rows: list[tuple[float, ...]] = []
+    for run, rec in samples_raw:
+        t, lat, lon = key(run, rec), _num(rec.get("lat")), _num(rec.get("lon"))
+        if not (math.isfinite(t) and math.isfinite(lat) and math.isfinite(lon)):
+            continue
+        age = _num(rec.get("position_age_s"))
+        leg = rec.get("leg")
+        rows.append(
+            (
+                t - (age if math.isfinite(age) and age >= 0 else 0.0),
+                lat,
+                lon,
+                _num(rec.get("vn")),
+                _num(rec.get("ve")),
+                _num(rec.get("heading_rad")),
+                float(leg) if isinstance(leg, int) else -1.0,
+                _num(rec.get("xte_m")),
+            )
+        )
+    for run, rec in others:
+        out = {**rec, "t": key(run, rec)}
+        (soundings if rec.get("type") == "sounding" else sentences).append(out)
     a = np.asarray(rows, dtype=float).reshape(-1, 8)
     a = a[np.argsort(a[:, 0], kind="stable")]
     if a.size:
@@ -222,7 +249,7 @@ def read_log(paths: Iterable[Path | str]) -> SurveyLog:
     if good.any():
         heading[good] = np.unwrap(heading[good])
     track = Track(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], heading, a[:, 6], a[:, 7])
-    return SurveyLog(track, soundings, sentences, samples, len(files))
+    return SurveyLog(track, soundings, sentences, len(samples_raw), len(files))
 
 
 def _pick_sentences(recs: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:

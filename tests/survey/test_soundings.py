@@ -190,3 +190,18 @@ def test_a_straight_line_grids_under_its_footprint_only(tmp_path: Path) -> None:
     assert np.all(grid.count[has] >= 1)
     assert np.all(grid.count[~has] == 0)
     assert np.all(grid.tvu[has] > 0)
+
+
+def test_a_wall_clock_step_mid_survey_moves_nothing(tmp_path: Path) -> None:
+    recs = track()
+    for r in recs:
+        r["mono"] = r["t"] - T0 + 50.0
+        if r["mono"] > 60.0:
+            r["t"] += 3600.0  # the clock stepped an hour (NTP) ten seconds in
+    ping = sounding(15.0, 4.7, mono=65.0)  # its receipt after the step
+    ping["t"] += 3600.0
+    log = write_log(tmp_path / "a.jsonl", [*recs, ping])
+    s = georeference(read_log([log]))
+    n, _ = ORIGIN.to_ned(s.lat[0], s.lon[0])
+    assert n == pytest.approx(30.0, abs=0.01)
+    assert s.flags[0] == 0
