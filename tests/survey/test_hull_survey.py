@@ -1,0 +1,194 @@
+"""A survey flown by the daemon's own control loop on the in-process hull, re-fly included.
+
+The real `ControlLoop`, `ReactiveCorrector` and force estimator fly a `companiond plan lake`
+survey of the demo's pond on the simulated world (as `bench/hull.py` does: no MAVLink, the
+loop's clock is the world's), the sim's NMEA sounder (10 Hz) parsed by the daemon's parser
+into `LiveSurvey`, every sample and sounding into the daemon's `Recorder`. The survey is cut
+off (its second half dropped from the mission), `mission.start`'s `refly` flies the live
+coverage's holidays at the end, and the offline product judges the log. Opt-in: about a
+minute of CPU (`COMPANIOND_SIM_FLIGHT=1`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companiond.analysis.demo import DEFAULT_ORIGIN, FULL_POND, pond_water
+from companiond.boat.recorder import Recorder
+from companiond.config import FailsafeConfig, SurveyConfig
+from companiond.control.effect import DefaultEffectModel
+from companiond.control.forces import ForceEstimator, ForceParams
+from companiond.control.loop import ControlLoop
+from companiond.control.mission import Mission
+from companiond.control.reactive import ReactiveCorrector
+from companiond.coverage.plan import plan_lake, survey_spacing
+from companiond.sensors.nmea import NmeaError, parse_sentence
+from companiond.sim.autopilot import Mode
+from companiond.sim.environment import DROP_OFF, SHOAL
+from companiond.sim.nmea import Instruments
+from companiond.sim.runner import SimOptions, build_world
+from companiond.sim.world import World
+from companiond.state import VehicleState
+from companiond.survey import gaps as gp
+from companiond.survey import grid as gr
+from companiond.survey.live import LiveSurvey
+from companiond.survey.soundings import load
+
+DT = 0.05
+SPEED = 2.0
+T0 = 1_800_000_000.0
+
+pytestmark = [
+    pytest.mark.sim_flight,
+    pytest.mark.skipif(
+        os.environ.get("COMPANIOND_SIM_FLIGHT") != "1",
+        reason="a minute of CPU on the in-process hull: set COMPANIOND_SIM_FLIGHT=1 to fly it",
+    ),
+]
+
+
+class Hull:
+    """The `VehicleLink` the loop needs, on the in-process world."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def snapshot(self) -> VehicleState:
+        w = self.world
+        nav = w.nav
+        lat, lon = w.origin.to_geodetic(nav.n, nav.e)
+        return VehicleState(
+            t=w.t, lat=lat, lon=lon, v_north_m_s=nav.vn, v_east_m_s=nav.ve,
+            heading_rad=nav.psi, flight_mode=w.autopilot.mode.name, armed=w.autopilot.armed,
+            position_t=w.t, position_changed_t=w.t, position_ok=True,
+        )  # fmt: skip
+
+    @property
+    def connected(self) -> bool:
+        return True
+
+    async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
+        n, e = self.world.origin.to_ned(lat, lon)
+        self.world.autopilot.set_position_target(n, e, speed_m_s, self.world.t)
+
+    async def hold(self) -> None:
+        self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
+
+    async def return_to_launch(self) -> None:
+        await self.hold()
+
+    def kick(self) -> None:
+        """No watchdog in-process."""
+
+
+class FlightOverError(Exception):
+    """The flight is over."""
+
+
+def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> None:
+    water = pond_water(FULL_POND)
+    sp = survey_spacing(25.0, 5.0, full_coverage=True)
+    radius = SPEED / math.radians(30.0)
+    plan = plan_lake(
+        water, spacing=sp.spacing_m, margin=1.0, turn_radius=radius, swath=sp.swath_m,
+        speed=SPEED, shore_pass=True,
+    )  # fmt: skip
+    wps = plan.frame.to_lat_lon(plan.boats[0].route.waypoints())
+    wps = wps[: len(wps) // 2]  # cut off: the second half is never flown
+    world = build_world(SimOptions(seed=1, origin=DEFAULT_ORIGIN, gps_sigma_m=0.1))
+    world.advance(DT)
+    world.autopilot.arm(True)
+    hull = Hull(world)
+    corrector = ReactiveCorrector(
+        ForceEstimator(ForceParams()), DefaultEffectModel(), vehicle_state=hull.snapshot,
+        clock=lambda: world.t,
+    )  # fmt: skip
+    survey = LiveSurvey(
+        SurveyConfig(min_holiday_m2=2.0), hull.snapshot, turn_radius_m=radius,
+        clock=lambda: world.t, wall=lambda: T0 + world.t,
+    )  # fmt: skip
+    recorder = Recorder(tmp_path / "logs", max_buffer=10**7)
+    survey.recorder = recorder
+
+    class Sounder(Instruments):
+        def _write(self, data: bytes) -> None:
+            with contextlib.suppress(NmeaError):
+                r = parse_sentence(data, self.world.t, "sim")
+                if r is not None:
+                    corrector.on_reading(r)
+                    survey.on_reading(r)
+
+    sounder = Sounder(world=world, seed=1, sonar_hz=10.0)
+    mission = Mission.from_waypoints(
+        wps, speed_m_s=SPEED, max_waypoints=5000, acceptance_radius_m=2.0, origin=world.origin
+    )
+    next_update = [0.0]
+
+    async def advance(delay: float) -> None:
+        for _ in range(max(1, round(delay / DT))):
+            world.advance(DT)
+            sounder.tick(world)
+        if world.t >= next_update[0]:
+            next_update[0] = world.t + 5.0
+            await survey.update()
+            if survey._refly_task is not None:
+                await survey._refly_task  # sim time stands still while it plans
+        if mission.finished or world.t > 3000.0:
+            raise FlightOverError
+
+    loop = ControlLoop(
+        hull, mode="reactive", reactive=corrector, recorder=recorder,
+        failsafe=FailsafeConfig(station_keep_s=0.0), clock=lambda: world.t, sleep=advance,
+        turn_radius_m=radius,
+    )  # fmt: skip
+
+    async def run() -> None:
+        first = mission.legs[0]
+        lat, lon = world.origin.to_geodetic(first.a_n, first.a_e)
+        await hull.send_setpoint(lat, lon, SPEED)
+        world.autopilot.set_mode(Mode.OFFBOARD, world.t)
+        mission.start()
+        await survey.begin(mission, "hull", refly=True)
+        loop.attach(mission, "hull")
+        with contextlib.suppress(FlightOverError):
+            await loop.run()
+
+    asyncio.run(run())
+    recorder.close_sync()
+    assert mission.appended_legs > 0, "the re-fly was flown on at the end"
+    s = load([tmp_path / "logs"])
+    grid = gr.make_grid(s, gr.GridParams(cell_m=1.0))
+    # The grid against the bed at held-out points.
+    rng = np.random.default_rng(0)
+    rows, cols = np.nonzero(np.isfinite(grid.depth))
+    pick = rng.choice(rows.size, min(2000, rows.size), replace=False)
+    x, y = grid.xy_of(rows[pick], cols[pick])
+    x = x + rng.uniform(-0.5, 0.5, x.size)
+    y = y + rng.uniform(-0.5, 0.5, y.size)
+    lat, lon = gr.from_utm(x, y, grid.epsg)
+    n, e = world.origin.to_ned_many(lat, lon)
+    err = grid.sample(x, y) - world.bathymetry.depth_many(n, e)
+    rms = float(np.sqrt(np.nanmean(err**2)))
+    # Across the drop-off (4 m over 3 m) a node between two lanes 2 m apart is their
+    # average: the step's curvature costs ~0.3 m there, which the lanes cannot resolve.
+    away = np.abs(e - DROP_OFF.e_m) > 4.0
+    rms_away = float(np.sqrt(np.nanmean(err[away] ** 2)))
+    cov = gp.swept_coverage(s, water, gp.GapParams(margin_m=1.0))
+    print(
+        f"flown by the loop: {len(s)} soundings, grid RMS {rms:.3f} m ({rms_away:.3f} m off "
+        f"the drop-off, {100 * (~away).mean():.0f} % of the points on it), re-fly "
+        f"{mission.appended_legs} legs, swept {100 * cov.reachable_fraction:.1f} % of the "
+        f"reachable water of the cut-off survey"
+    )
+    assert rms_away <= 0.15
+    assert rms <= 0.2
+    doc = gr.summary(s, grid)
+    sn, se = world.origin.to_ned(doc["shoalest"]["lat"], doc["shoalest"]["lon"])
+    assert math.hypot(sn - SHOAL.n, se - SHOAL.e) <= SHOAL.core_m + 2.0
