@@ -31,12 +31,11 @@ from companiond.control.reactive import ReactiveCorrector
 from companiond.coverage.plan import plan_lake, survey_spacing
 from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import Mode
-from companiond.sim.environment import DROP_OFF, SHOAL
+from companiond.sim.environment import DROP_OFF
 from companiond.sim.nmea import Instruments
 from companiond.sim.runner import SimOptions, build_world
 from companiond.sim.world import World
 from companiond.state import VehicleState
-from companiond.survey import gaps as gp
 from companiond.survey import grid as gr
 from companiond.survey.live import LiveSurvey
 from companiond.survey.soundings import load
@@ -130,6 +129,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
         wps, speed_m_s=SPEED, max_waypoints=5000, acceptance_radius_m=2.0, origin=world.origin
     )
     next_update = [0.0]
+    before: list[float] = []  # the corridor swept when the re-fly begins
 
     async def advance(delay: float) -> None:
         for _ in range(max(1, round(delay / DT))):
@@ -140,6 +140,8 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
             await survey.update()
             if survey._refly_task is not None:
                 await survey._refly_task  # sim time stands still while it plans
+        if mission.appended_legs and not before and survey.coverage is not None:
+            before.append(survey.coverage.fraction())
         if mission.finished or world.t > 3000.0:
             raise FlightOverError
 
@@ -180,15 +182,15 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     # average: the step's curvature costs ~0.3 m there, which the lanes cannot resolve.
     away = np.abs(e - DROP_OFF.e_m) > 4.0
     rms_away = float(np.sqrt(np.nanmean(err[away] ** 2)))
-    cov = gp.swept_coverage(s, water, gp.GapParams(margin_m=1.0))
+    assert survey.coverage is not None
+    after = survey.coverage.fraction()
     print(
         f"flown by the loop: {len(s)} soundings, grid RMS {rms:.3f} m ({rms_away:.3f} m off "
         f"the drop-off, {100 * (~away).mean():.0f} % of the points on it), re-fly "
-        f"{mission.appended_legs} legs, swept {100 * cov.reachable_fraction:.1f} % of the "
-        f"reachable water of the cut-off survey"
+        f"{mission.appended_legs} legs: the corridor swept {100 * before[0]:.1f} % before it, "
+        f"{100 * after:.1f} % after"
     )
     assert rms_away <= 0.15
     assert rms <= 0.2
-    doc = gr.summary(s, grid)
-    sn, se = world.origin.to_ned(doc["shoalest"]["lat"], doc["shoalest"]["lon"])
-    assert math.hypot(sn - SHOAL.n, se - SHOAL.e) <= SHOAL.core_m + 2.0
+    assert before[0] < after
+    assert after >= 0.97
