@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import math
 import os
+from collections.abc import Awaitable
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +79,11 @@ class Hull:
         self.world.autopilot.set_position_target(n, e, speed_m_s, self.world.t)
 
     async def hold(self) -> None:
+        await self.hold_soon()
+
+    def hold_soon(self) -> Awaitable[None]:
         self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
+        return asyncio.sleep(0)
 
     async def return_to_launch(self) -> None:
         await self.hold()
