@@ -1,4 +1,4 @@
-"""`plan lake --beam-deg B --depth D | --depth-map GRID`: spacing from physics, the shore reached."""
+"""`plan lake --beam-deg B --depth D | --depth-map GRID`: spacing from physics, to the shore."""
 
 from __future__ import annotations
 
