@@ -891,6 +891,7 @@ def _cmd_survey_gaps(args: argparse.Namespace) -> int:
         flown_plan=args.plan,
         cell=args.cell,
         min_area=args.min_area,
+        min_count=args.min_count,
         margin=args.margin,
         turn_radius=args.turn_radius,
         speed=args.speed,
@@ -930,6 +931,9 @@ def _add_survey(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     h.add_argument("--holidays", type=Path, help="the holidays as GeoJSON polygons")
     h.add_argument("--cell", type=float, default=0.5, help="coverage raster cell, m")
     h.add_argument("--min-area", type=float, default=2.0, help="smaller holidays: listed, m²")
+    h.add_argument(
+        "--min-count", type=int, default=1, help="soundings a cell needs to count as swept"
+    )
     h.add_argument("--margin", type=float, default=0.0, help="keep this far from shore, m")
     h.add_argument("--turn-radius", type=float, default=0.0, help="boat's turning radius, m")
     h.add_argument("--speed", type=float, default=3.0, help="re-fly speed, m/s")

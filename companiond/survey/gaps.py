@@ -26,7 +26,13 @@ from companiond.coverage.geometry import LocalFrame, safe_water
 from companiond.coverage.plan import CoveragePlan, finish
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
-from companiond.survey.footprint import DEFAULT_BEAM_DEG, densify, radius_m, stamp
+from companiond.survey.footprint import (
+    DEFAULT_BEAM_DEG,
+    densify,
+    radius_m,
+    stamp,
+    stamp_offsets,
+)
 from companiond.survey.reflyplan import LaneParams, holiday_route, join, tiles
 from companiond.survey.soundings import Soundings, SurveyError
 
@@ -40,6 +46,7 @@ class GapParams:
     beam_deg: float = DEFAULT_BEAM_DEG
     cell_m: float = 0.5
     max_gap_s: float = 1.5  # consecutive pings further apart in time sweep nothing between
+    min_count: int = 1  # soundings a cell needs under their footprints to count as swept
     min_area_m2: float = 2.0  # smaller holidays are listed, not planned (a footprint or two)
     margin_m: float = 0.0  # the shore margin the boat keeps
     turn_radius_m: float = 0.0
@@ -195,6 +202,14 @@ def swept_coverage(
     swept = np.zeros((h, w), dtype=bool)
     dx, dy, dr = densify(e, n, r, s.t[ok], p.max_gap_s)
     stamp(swept, dx, dy, dr, x0, y0, c)
+    if p.min_count > 1:
+        # A density asked: a cell counts as swept only under that many soundings' footprints
+        # (the soundings themselves, not the track dragged between them).
+        count = np.zeros(h * w, dtype=np.int64)
+        for ii, jj, _ in stamp_offsets(e, n, r, x0, y0, c):
+            keep = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
+            count += np.bincount(ii[keep] * w + jj[keep], minlength=h * w)
+        swept &= count.reshape(h, w) >= p.min_count
     # Reachable: within a footprint of the water inside the margin (at the shallow end of
     # the soundings' depths: the shore is shallow), or all of it with no margin.
     if p.margin_m > 0:

@@ -205,3 +205,17 @@ def test_a_wall_clock_step_mid_survey_moves_nothing(tmp_path: Path) -> None:
     n, _ = ORIGIN.to_ned(s.lat[0], s.lon[0])
     assert n == pytest.approx(30.0, abs=0.01)
     assert s.flags[0] == 0
+
+
+def test_a_density_asked_turns_thin_coverage_into_holidays(tmp_path: Path) -> None:
+    pings = [sounding(t, 4.7) for t in np.arange(1, 19, 0.5)]  # a ping every metre
+    log = write_log(tmp_path / "a.jsonl", [*track(), *pings])
+    s = load([log])
+    ring = [ORIGIN.to_geodetic(n, e) for n, e in [(0, -3), (40, -3), (40, 3), (0, 3)]]
+    water = Polygon([(lon, lat) for lat, lon in ring])
+    one = gp.swept_coverage(s, water, gp.GapParams(cell_m=0.25))
+    # Footprints 2.2 m wide a metre apart: about two over each cell, three over none.
+    two = gp.swept_coverage(s, water, gp.GapParams(cell_m=0.25, min_count=2))
+    three = gp.swept_coverage(s, water, gp.GapParams(cell_m=0.25, min_count=3))
+    assert 0.1 < two.fraction < one.fraction
+    assert three.fraction < two.fraction
