@@ -307,6 +307,11 @@ class Flight:
         mission_id = await self.commands.start_mission(
             mission, control_mode, force=force, zones=zones
         )
+        if refly and self.loop.mode == "shadow":
+            # PX4 flies its own copy of the waypoints in shadow: legs added at the end would
+            # be the daemon's alone.
+            log.warning("mission %s: no re-fly in shadow mode (PX4 flies the mission)", mission_id)
+            refly = False
         if self.settings.survey.enabled:
             await self.survey.begin(mission, mission_id, refly=refly)
         return mission_id

@@ -83,7 +83,9 @@ class Hull:
 
     def hold_soon(self) -> Awaitable[None]:
         self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
-        return asyncio.sleep(0)
+        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        done.set_result(None)  # done at once; a caller need not await it
+        return done
 
     async def return_to_launch(self) -> None:
         await self.hold()
