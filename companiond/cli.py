@@ -845,7 +845,8 @@ def _survey_inputs(args: argparse.Namespace) -> Any:
         try:
             cfg = load_settings(args.config).survey
         except ConfigError as exc:
-            raise SystemExit(f"survey: --config {args.config}: {exc}") from None
+            print(f"survey: --config {args.config}: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
     params = params_from_config(cfg)
     changes = {
         k: v
@@ -858,13 +859,17 @@ def _survey_inputs(args: argparse.Namespace) -> Any:
         if v is not None
     }
     from companiond.survey.command import Inputs
+    from companiond.survey.footprint import check_beam
+    from companiond.survey.soundings import SurveyError
 
-    return Inputs(
-        logs=args.logs,
-        params=replace(params, **changes),
-        beam_deg=args.beam_deg if args.beam_deg is not None else cfg.beam_deg,
-        water=args.water,
-    )
+    beam = args.beam_deg if args.beam_deg is not None else cfg.beam_deg
+    try:
+        check_beam(beam)
+        params = replace(params, **changes)
+    except (SurveyError, ValueError) as exc:
+        print(f"survey: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return Inputs(logs=args.logs, params=params, beam_deg=beam, water=args.water)
 
 
 def _cmd_survey_grid(args: argparse.Namespace) -> int:

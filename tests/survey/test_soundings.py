@@ -219,3 +219,17 @@ def test_a_density_asked_turns_thin_coverage_into_holidays(tmp_path: Path) -> No
     three = gp.swept_coverage(s, water, gp.GapParams(cell_m=0.25, min_count=3))
     assert 0.1 < two.fraction < one.fraction
     assert three.fraction < two.fraction
+
+
+def test_bad_options_are_refused_by_name(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = write_log(tmp_path / "a.jsonl", [*track(), sounding(1.0, 4.0)])
+    out = str(tmp_path / "g.tif")
+    with pytest.raises(SystemExit) as exc:
+        main(["survey", "grid", str(log), "-o", out, "--draft", "nan"])
+    assert exc.value.code == 2
+    assert "draft_m" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["survey", "grid", str(log), "-o", out, "--beam-deg", "200"])
+    assert "beam width" in capsys.readouterr().err
