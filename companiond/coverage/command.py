@@ -23,7 +23,7 @@ from companiond.coverage.geometry import (
     read_geojson,
     water_from_geojson,
 )
-from companiond.coverage.plan import CoveragePlan, LatLon, finish, plan_lake
+from companiond.coverage.plan import CoveragePlan, LatLon, Zone, finish, plan_lake, plan_lake_zones
 from companiond.coverage.transit import Transits
 
 
@@ -124,6 +124,84 @@ def depth_map_depths(path: Path, water: BaseGeometry) -> tuple[float, float]:
     return float(np.percentile(d, 10)), float(d.mean())
 
 
+ZONE_STEP = 1.5  # the spacing grows by this factor from one depth zone to the next
+
+
+def depth_zones(path: Path, water: BaseGeometry, beam_deg: float, overlap: float) -> list[Zone]:
+    """Depth zones of a survey grid over the water, for full coverage: nodes binned by the
+    footprint's spacing in steps of ZONE_STEP from the shallowest, each zone flown at its
+    shallowest bin's spacing (so the footprint is at least as wide anywhere in it), the bins
+    smoothed (a 5-node median) and pieces under ten lanes square left to the shallowest zone,
+    which also takes the water the grid does not cover."""
+    import numpy as np
+    import shapely
+    from pyproj import Transformer
+    from scipy import ndimage
+
+    try:
+        import rasterio
+        from rasterio import features
+    except ImportError as exc:  # pragma: no cover - a dependency
+        raise CoverageError(f"--depth-map needs rasterio: {exc}") from None
+    from companiond.coverage.plan import Zone, footprint_diameter_m
+
+    try:
+        with rasterio.open(path) as ds:
+            band = ds.read(1, masked=True)
+            crs, transform = ds.crs, ds.transform
+    except (OSError, rasterio.errors.RasterioError) as exc:
+        raise CoverageError(f"--depth-map {path}: cannot read the grid: {exc}") from None
+    valid = ~np.ma.getmaskarray(band) & np.isfinite(band.filled(np.nan))
+    if not valid.any():
+        raise CoverageError(f"--depth-map {path}: no depth in the grid")
+    depth = np.where(valid, band.filled(np.nan), np.nan)
+    shallow = float(np.nanpercentile(depth, 2))
+    if not shallow > 0:
+        raise CoverageError(f"--depth-map {path}: depths must be positive, got {shallow:.2f} m")
+    ratio = np.where(valid, np.maximum(depth, shallow) / shallow, 1.0)
+    cls = np.floor(np.log(ratio) / np.log(ZONE_STEP) + 1e-9).astype(np.int32)
+    cls = ndimage.median_filter(np.where(valid, cls, 0), size=5).astype(np.int32)
+    to_ll = Transformer.from_crs(crs, 4326, always_xy=True)
+
+    def lon_lat(g: BaseGeometry) -> BaseGeometry:
+        def f(xy: np.ndarray) -> np.ndarray:
+            lon, lat = to_ll.transform(xy[:, 0], xy[:, 1])
+            return np.column_stack([lon, lat])
+
+        return shapely.transform(g, f)
+
+    zones: list[Zone] = []
+    taken: list[BaseGeometry] = []
+    for k in range(int(cls.max()), 0, -1):
+        d = shallow * ZONE_STEP**k
+        swath = footprint_diameter_m(beam_deg, d)
+        spacing = round(max(0.25, swath * (1.0 - overlap)), 2)
+        mask = (cls == k) & valid
+        if not mask.any():
+            continue
+        polys = [
+            shapely.geometry.shape(g)
+            for g, v in features.shapes(mask.astype(np.uint8), mask=mask, transform=transform)
+            if v
+        ]
+        big = [p.buffer(0) for p in polys if p.area >= (10.0 * spacing) ** 2]
+        if not big:
+            continue
+        area = lon_lat(shapely.union_all(big)).intersection(water)
+        for t in taken:
+            area = area.difference(t)
+        if area.is_empty:
+            continue
+        taken.append(area)
+        zones.append(Zone(area, round(d, 2), spacing, round(swath, 2)))
+    swath0 = footprint_diameter_m(beam_deg, shallow)
+    rest = water.difference(shapely.union_all(taken)) if taken else water
+    zones.append(
+        Zone(rest, round(shallow, 2), round(max(0.25, swath0 * (1 - overlap)), 2), round(swath0, 2))
+    )
+    return zones[::-1]
+
+
 def _beam_spacing(run: SurveyRun, beam: BeamSpacing, water: BaseGeometry) -> tuple[float, float]:
     from companiond.coverage.plan import survey_spacing
 
@@ -180,6 +258,24 @@ def run_lake(
         if turn_radius is None:
             turn_radius = config_turn_radius(config, run.speed) if config is not None else 0.0
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
+        if beam is not None and beam.depth_map is not None and beam.full_coverage and boats == 1:
+            # Full coverage from an earlier survey's grid: the spacing follows the depth.
+            zones = depth_zones(beam.depth_map, geom, beam.beam_deg, beam.overlap)
+            for z in zones:
+                _progress(
+                    f"zone {z.depth_m:g} m: lanes {z.spacing_m:g} m ({z.swath_m:g} m footprint)"
+                )
+            plan = plan_lake_zones(
+                geom,
+                zones,
+                margin=run.margin,
+                turn_radius=turn_radius,
+                starts=run.starts,
+                speed=run.speed,
+                progress=_progress,
+            )
+            plan.extra["beam_deg"] = beam.beam_deg
+            return _emit(plan, run.out, run.plot, run.as_json, t0)
         spacing, swath = _lake_spacing(run, beam, geom)
         plan = plan_lake(
             geom,

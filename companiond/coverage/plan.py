@@ -8,7 +8,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy as np
 from shapely.geometry import LineString
+from shapely.geometry import Point as ShapelyPoint
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import (
@@ -394,3 +396,117 @@ def tightest_turn_m(routes: Sequence[Route]) -> float:
     radii = [corner_radii(r.waypoints()) for r in routes if r.pieces]
     mins = [float(x.min()) for x in radii if x.size]
     return min(mins, default=math.inf)
+
+
+@dataclass(frozen=True, slots=True)
+class Zone:
+    """Water flown at one spacing (lon/lat polygon): the depth it is planned for, and why."""
+
+    area_lon_lat: BaseGeometry
+    depth_m: float
+    spacing_m: float
+    swath_m: float
+
+
+def plan_lake_zones(
+    water_lon_lat: BaseGeometry,
+    zones: Sequence[Zone],
+    *,
+    margin: float = 0.0,
+    turn_radius: float = 0.0,
+    starts: Sequence[LatLon] = (),
+    speed: float = 3.0,
+    progress: Callable[[str], None] | None = None,
+) -> CoveragePlan:
+    """One boat's survey whose spacing follows the depth: each zone flown at its own
+    spacing (the lake planner inside it, its outer pass at its edge), nearest zone next,
+    every transit on the water; the coverage is each zone's at its own swath."""
+    check_speed(speed)
+    if not zones:
+        raise CoverageError("no depth zone to plan")
+    say = progress or (lambda msg: log.info("%s", msg))
+    frame = LocalFrame.around(water_lon_lat)
+    water = frame.to_local(water_lon_lat)
+    safe = safe_water(water, margin)
+    if len(parts(safe)) > 1:
+        raise CoverageError(
+            f"the water, less the {margin:g} m margin, is several separate pieces: a boat "
+            "cannot go between them; plan each on its own or narrow the margin"
+        )
+    pts = local_starts(frame, starts, 1)
+    least = min(z.spacing_m for z in zones)
+    transits = Transits(safe, radius=turn_radius, clearance=min(turn_radius, least / 2))
+    tasks: list[tuple[BaseGeometry, Zone]] = []
+    for z in zones:
+        region = frame.to_local(z.area_lon_lat).intersection(safe)
+        tasks += [(p, z) for p in parts(region) if p.area >= 4.0 * z.spacing_m**2]
+    route = Route()
+    here = pts[0]
+    notes: list[str] = []
+    while tasks:
+        if here is not None:
+            hx, hy = here
+            tasks.sort(key=lambda t: t[0].distance(ShapelyPoint(hx, hy)))
+        region, z = tasks.pop(0)
+        try:
+            lp = plan_region(
+                region,
+                z.spacing_m,
+                turn_radius=turn_radius,
+                margin=max(margin, turn_radius),
+                start=here,
+                water=safe,
+                swath=z.swath_m,
+                outer_offset=0.0,
+            )
+        except CoverageError as exc:
+            notes.append(f"a {region.area:.0f} m² zone at {z.depth_m:.1f} m was not planned: {exc}")
+            continue
+        if not lp.route.pieces:
+            continue
+        if route.pieces:
+            try:
+                xy = transits.path(route.end, lp.route.start)
+            except CoverageError:
+                xy = np.array([route.end, lp.route.start])
+            if len(xy) > 1:
+                route.add("transit", xy)
+        route.extend(lp.route)
+        here = route.end
+        say(f"zone at {z.depth_m:.1f} m: {z.spacing_m:g} m lanes over {region.area / 1e4:.2f} ha")
+    if not route.pieces:
+        raise CoverageError("no depth zone leaves room for a lane")
+    plan = finish(
+        "lake, depth zones",
+        frame,
+        water,
+        safe,
+        [route],
+        starts=pts,
+        spacing=least,
+        swath=min(z.swath_m for z in zones),
+        speed=speed,
+        transits=transits,
+    )
+    line = [route.line()]
+    covered = total = 0.0
+    for z in zones:
+        area = frame.to_local(z.area_lon_lat).intersection(water)
+        if area.is_empty or area.area <= 0:
+            continue
+        covered += raster_coverage(line, area, z.swath_m) * area.area
+        total += area.area
+    plan.coverage = covered / total if total else math.nan
+    plan.extra["zones"] = [
+        {"depth_m": round(z.depth_m, 2), "spacing_m": z.spacing_m, "swath_m": z.swath_m,
+         "area_m2": round(float(frame.to_local(z.area_lon_lat).intersection(water).area), 1)}
+        for z in zones
+    ]  # fmt: skip
+    plan.extra["coverage_note"] = (
+        f"coverage of the whole water {100 * plan.coverage:.2f} %, each depth zone at its own "
+        f"swath ({len(zones)} zones, lanes {least:g}-{max(z.spacing_m for z in zones):g} m)"
+    )
+    plan.notes.extend(notes)
+    tightest = tightest_turn_m([route])
+    plan.extra["tightest_turn_m"] = round(tightest, 2) if math.isfinite(tightest) else None
+    return plan

@@ -88,8 +88,22 @@ def test_plan_lake_spacing_from_an_earlier_surveys_grid(
                "-o", str(out), "--json"])  # fmt: skip
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
-    # Full coverage at the shallow end of the map (4 m): 90 % of 1.77 m.
-    assert doc["spacing_m"] == pytest.approx(0.9 * 2 * 4 * math.tan(math.radians(12.5)), abs=0.02)
+    # The spacing follows the depth: 90 % of the footprint at 4 m in the west, and at
+    # 4 x 1.5 = 6 m (the next zone's shallowest) in the 8 m deep east.
+    foot = 2 * math.tan(math.radians(12.5))
+    assert doc["kind"] == "lake, depth zones"
+    by_depth = {z["depth_m"]: z for z in doc["zones"]}
+    assert set(by_depth) == {4.0, 6.0}
+    assert by_depth[4.0]["spacing_m"] == pytest.approx(0.9 * 4 * foot, abs=0.02)
+    assert by_depth[6.0]["spacing_m"] == pytest.approx(0.9 * 6 * foot, abs=0.02)
+    assert by_depth[4.0]["area_m2"] == pytest.approx(1800, rel=0.1)
+    assert by_depth[6.0]["area_m2"] == pytest.approx(1800, rel=0.1)
+    assert doc["coverage"] > 0.95
+    assert doc["spacing_m"] == pytest.approx(0.9 * 4 * foot, abs=0.02)
+    # Below full coverage: IHO's 3 x the map's mean depth (6 m), one spacing.
+    rc = main(["plan", "lake", str(water), "--depth-map", str(tif), "-o", str(out), "--json"])
+    assert rc == 0
+    assert json.loads(capsys.readouterr().out)["spacing_m"] == pytest.approx(18.0, abs=0.5)
     rc = main(["plan", "lake", str(water), "--depth-map", str(tmp_path / "none.tif"),
                "-o", str(out)])  # fmt: skip
     assert rc == 2
