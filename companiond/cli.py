@@ -883,6 +883,7 @@ def _cmd_survey_grid(args: argparse.Namespace) -> int:
         xyz=args.xyz,
         png=args.png,
         as_json=args.json,
+        sentences=args.sentences,
     )
 
 
@@ -927,6 +928,7 @@ def _add_survey(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     g.add_argument("--contours", type=float, help="isobaths every STEP m, to OUT.contours.geojson")
     g.add_argument("--xyz", type=Path, help="the accepted soundings as CSV")
     g.add_argument("--png", type=Path, help="a map of the grid")
+    g.add_argument("--sentences", type=Path, help="the other sentences (MTW …) as CSV")
     g.set_defaults(handler=_cmd_survey_grid)
     h = ssub.add_parser("gaps", help="holidays and a re-fly plan that covers them")
     _survey_common(h)

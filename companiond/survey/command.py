@@ -15,7 +15,13 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import CoverageError, read_geojson, water_from_geojson
-from companiond.survey.soundings import SoundingParams, Soundings, SurveyError, load
+from companiond.survey.soundings import (
+    SoundingParams,
+    Soundings,
+    SurveyError,
+    load,
+    write_sentences,
+)
 
 
 def _say(msg: str) -> None:
@@ -63,6 +69,7 @@ def run_grid(
     xyz: Path | None,
     png: Path | None,
     as_json: bool,
+    sentences: Path | None = None,
 ) -> int:
     """`companiond survey grid`."""
     from companiond.survey import grid as gr
@@ -97,6 +104,9 @@ def run_grid(
         if png is not None:
             plot_map(s, grid, png, water, holidays, contours)
             files.append(str(png))
+        if sentences is not None:
+            doc["sentences"] = write_sentences(inputs.logs, sentences, inputs.params)
+            files.append(str(sentences))
         doc["files"] = files
         doc["seconds"] = round(time.perf_counter() - t0, 2)
     except SurveyError as exc:

@@ -418,6 +418,32 @@ def load(paths: Sequence[Path | str], params: SoundingParams | None = None) -> S
     return s
 
 
+def write_sentences(
+    paths: Sequence[Path | str], out: Path, params: SoundingParams | None = None
+) -> int:
+    """The other recorded sentences, georeferenced, as CSV (t, lat, lon, port, sentence,
+    line; empty lat/lon with no fix); the rows written."""
+    rows = georeference_sentences(read_log(paths), params)
+    try:
+        with out.open("w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["t", "lat", "lon", "port", "sentence", "line"])
+            for r in rows:
+                w.writerow(
+                    [
+                        f"{r['t']:.3f}",
+                        "" if r["lat"] is None else f"{r['lat']:.8f}",
+                        "" if r["lon"] is None else f"{r['lon']:.8f}",
+                        r.get("port", ""),
+                        r.get("sentence", ""),
+                        r.get("line", ""),
+                    ]
+                )
+    except OSError as exc:
+        raise SurveyError(f"{out}: cannot write: {exc.strerror or exc}") from None
+    return len(rows)
+
+
 def georeference_sentences(
     log: SurveyLog, params: SoundingParams | None = None
 ) -> list[dict[str, Any]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -140,6 +141,15 @@ def test_other_sentences_are_georeferenced_the_same_way(tmp_path: Path) -> None:
     n, _ = ORIGIN.to_ned(rec["lat"], rec["lon"])
     assert n == pytest.approx(10.0, abs=0.01)
     assert rec["sentence"] == "MTW"
+    pings = [sounding(t, 4.7) for t in np.arange(1, 19, 0.5)]
+    log2 = write_log(tmp_path / "b" / "a.jsonl", [*track(), mtw, *pings])
+    out = tmp_path / "mtw.csv"
+    assert main(["survey", "grid", str(log2), "-o", str(tmp_path / "g.tif"),
+                 "--sentences", str(out)]) == 0  # fmt: skip
+    head, row = csv.reader(out.read_text().splitlines())
+    assert head == ["t", "lat", "lon", "port", "sentence", "line"]
+    assert row[4:] == ["MTW", "$YXMTW,17.5,C*hh"]
+    assert float(row[1]) == pytest.approx(rec["lat"])
 
 
 def test_bad_input_gives_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
