@@ -1,0 +1,529 @@
+"""The assignment: which boat flies which lanes, what is done, and the re-plan of a failed boat.
+
+Pure: no I/O, no clock. Positions are local (north, east) metres around the survey's origin;
+the waypoints a boat is sent are lat/lon (the JSON and the daemon's contract). A boat's work
+is a queue of pieces, each one `mission.start`; a piece is a polyline whose legs carry the
+work unit (lane or loop of the plan) they sweep, or -1 for a connector (turn, transit,
+approach). A unit is done when every leg of it flown by any boat is done.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from companiond import geo
+
+NE = tuple[float, float]
+LatLon = tuple[float, float]
+PieceState = Literal["pending", "sent", "running", "done", "failed", "refused", "moved"]
+BoatStatus = Literal["waiting", "flying", "idle", "failed", "refused", "unknown"]
+# Pieces that still hold work a boat will fly.
+OPEN = frozenset({"pending", "sent", "running"})
+CONNECTOR = -1
+
+
+class FleetError(ValueError):
+    """A survey or assignment that cannot be flown, said for a person."""
+
+
+@dataclass(slots=True)
+class Piece:
+    """One mission of one boat: waypoints, the unit each leg sweeps, and how far it got."""
+
+    id: str
+    waypoints: list[LatLon]
+    units: list[int]  # one per leg; CONNECTOR for a turn, transit or approach
+    state: PieceState = "pending"
+    leg: int = 0  # the leg being flown (the daemon's `mission.leg`)
+    leg_fraction: float = 0.0  # how far along it, 0..1 (from the telemetry's position)
+    note: str | None = None  # why it was refused or moved
+
+    def __post_init__(self) -> None:
+        if len(self.waypoints) < 2 or len(self.units) != len(self.waypoints) - 1:
+            raise FleetError(
+                f"piece {self.id}: {len(self.waypoints)} waypoints need "
+                f"{max(len(self.waypoints) - 1, 0)} leg units, got {len(self.units)}"
+            )
+
+    def lengths(self, origin: geo.Origin) -> list[float]:
+        """Each leg's length, m."""
+        pts = [origin.to_ned(*w) for w in self.waypoints]
+        return [math.dist(a, b) for a, b in itertools.pairwise(pts)]
+
+    def length_m(self, origin: geo.Origin) -> float:
+        """The whole piece, m."""
+        return sum(self.lengths(origin))
+
+    def done_m(self, origin: geo.Origin) -> float:
+        """How much of it is flown, m."""
+        lengths = self.lengths(origin)
+        if self.state == "done":
+            return sum(lengths)
+        if self.state in ("pending", "sent", "refused"):
+            return 0.0
+        k = min(self.leg, len(lengths))
+        part = lengths[k] * self.leg_fraction if k < len(lengths) else 0.0
+        return sum(lengths[:k]) + part
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "id": self.id,
+            "waypoints": [[round(a, 8), round(b, 8)] for a, b in self.waypoints],
+            "units": self.units,
+            "state": self.state,
+            "leg": self.leg,
+            "leg_fraction": round(self.leg_fraction, 4),
+            "note": self.note,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Piece:
+        """The inverse of `as_dict`."""
+        return cls(
+            id=str(d["id"]),
+            waypoints=[(float(a), float(b)) for a, b in d["waypoints"]],
+            units=[int(u) for u in d["units"]],
+            state=d.get("state", "pending"),
+            leg=int(d.get("leg", 0)),
+            leg_fraction=float(d.get("leg_fraction", 0.0)),
+            note=d.get("note"),
+        )
+
+
+@dataclass(slots=True)
+class BoatPlan:
+    """One boat's queue of pieces and what the supervisor knows of it."""
+
+    id: str
+    pieces: list[Piece] = field(default_factory=list)
+    status: BoatStatus = "waiting"
+    reason: str | None = None
+
+    @property
+    def current(self) -> Piece | None:
+        """The piece sent or flying, else the next pending one."""
+        for p in self.pieces:
+            if p.state in OPEN:
+                return p
+        return None
+
+    @property
+    def active(self) -> bool:
+        """Whether the boat still takes work."""
+        return self.status not in ("failed", "refused", "unknown")
+
+    def left_m(self, origin: geo.Origin) -> float:
+        """The length of the work it has not flown yet, m."""
+        return sum(p.length_m(origin) - p.done_m(origin) for p in self.pieces if p.state in OPEN)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "pieces": [p.as_dict() for p in self.pieces],
+        }
+
+
+@dataclass(slots=True)
+class Replan:
+    """One re-plan: whose work moved, why, and where it went (metres by boat)."""
+
+    t: float
+    boat: str
+    reason: str
+    moved_m: dict[str, float]
+    units: list[int]
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "t": round(self.t, 3),
+            "boat": self.boat,
+            "reason": self.reason,
+            "moved_m": {k: round(v, 1) for k, v in self.moved_m.items()},
+            "units": self.units,
+        }
+
+
+@dataclass(slots=True)
+class Assignment:
+    """The survey's whole assignment, as published retained on `fleet/<survey>/assignment`."""
+
+    survey: str
+    origin: LatLon
+    speed_m_s: float
+    boats: dict[str, BoatPlan]
+    units: int  # how many work units the survey has (lanes and loops)
+    version: int = 1
+    replans: list[Replan] = field(default_factory=list)
+    finished: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def frame(self) -> geo.Origin:
+        """The local frame of positions."""
+        return geo.Origin(*self.origin)
+
+    def piece(self, piece_id: str) -> tuple[BoatPlan, Piece] | None:
+        """The boat and piece of a piece id (a `mission.start`'s command id)."""
+        for b in self.boats.values():
+            for p in b.pieces:
+                if p.id == piece_id:
+                    return b, p
+        return None
+
+    def units_done(self) -> set[int]:
+        """The work units every leg of which is flown."""
+        done: set[int] = set()
+        pending: set[int] = set()
+        for b in self.boats.values():
+            for p in b.pieces:
+                if p.state == "moved":
+                    continue  # its rest went to other pieces; its flown part counts below
+                for k, u in enumerate(p.units):
+                    if u == CONNECTOR:
+                        continue
+                    flown = p.state == "done" or (p.state in ("running", "failed") and k < p.leg)
+                    (done if flown else pending).add(u)
+        for b in self.boats.values():
+            for p in b.pieces:
+                if p.state == "moved":
+                    for k, u in enumerate(p.units):
+                        if u != CONNECTOR and k < p.leg:
+                            done.add(u)
+        return {u for u in done if u not in pending}
+
+    def work_left(self) -> bool:
+        """Whether any boat that takes work still has some."""
+        return any(b.current is not None for b in self.boats.values() if b.active)
+
+    def orphaned(self) -> list[str]:
+        """Boats out of the survey whose open pieces nobody took yet."""
+        return [b.id for b in self.boats.values() if not b.active and b.current is not None]
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready (the retained payload)."""
+        f = self.frame
+        return {
+            "survey": self.survey,
+            "version": self.version,
+            "origin": list(self.origin),
+            "speed_m_s": self.speed_m_s,
+            "units": self.units,
+            "units_done": len(self.units_done()),
+            "finished": self.finished,
+            "boats": {k: b.as_dict() for k, b in self.boats.items()},
+            "left_m": {k: round(b.left_m(f), 1) for k, b in self.boats.items()},
+            "replans": [r.as_dict() for r in self.replans],
+            "notes": self.notes,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Assignment:
+        """The inverse of `as_dict`; raises FleetError on a payload that is not one."""
+        try:
+            boats = {
+                k: BoatPlan(
+                    k,
+                    [Piece.from_dict(p) for p in v["pieces"]],
+                    v.get("status", "waiting"),
+                    v.get("reason"),
+                )
+                for k, v in d["boats"].items()
+            }
+            return cls(
+                survey=str(d["survey"]),
+                origin=(float(d["origin"][0]), float(d["origin"][1])),
+                speed_m_s=float(d["speed_m_s"]),
+                boats=boats,
+                units=int(d["units"]),
+                version=int(d.get("version", 1)),
+                replans=[
+                    Replan(r["t"], r["boat"], r["reason"], r["moved_m"], r["units"])
+                    for r in d.get("replans", [])
+                ],
+                finished=bool(d.get("finished", False)),
+                notes=list(d.get("notes", [])),
+            )
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise FleetError(f"not an assignment: {exc!r}") from None
+
+
+# --- building an assignment ---------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PlannedPiece:
+    """One boat's piece from a plan: waypoints (lat/lon) and the unit of each leg."""
+
+    waypoints: list[LatLon]
+    units: list[int]
+
+
+def assign(
+    survey: str,
+    origin: LatLon,
+    speed_m_s: float,
+    boat_ids: Sequence[str],
+    pieces: Sequence[PlannedPiece],
+    *,
+    max_piece_m: float = math.inf,
+) -> Assignment:
+    """Boat k gets piece k; a piece longer than `max_piece_m` is refused, its boat idle."""
+    if len(boat_ids) != len(pieces):
+        raise FleetError(f"{len(boat_ids)} boats for {len(pieces)} pieces")
+    if len(set(boat_ids)) != len(boat_ids):
+        raise FleetError(f"a boat is named twice in {', '.join(boat_ids)}")
+    units = {u for p in pieces for u in p.units if u != CONNECTOR}
+    a = Assignment(survey, origin, speed_m_s, {}, len(units))
+    f = a.frame
+    for k, (bid, pp) in enumerate(zip(boat_ids, pieces, strict=True)):
+        piece = Piece(f"{survey}-{bid}-1", list(pp.waypoints), list(pp.units))
+        boat = BoatPlan(bid, [piece])
+        length = piece.length_m(f)
+        if length > max_piece_m:
+            piece.state = "refused"
+            piece.note = (
+                f"piece {k + 1} is {length:.0f} m, more than fleet.max_piece_m = "
+                f"{max_piece_m:g} m (the boat's fuel): split the survey across more boats"
+            )
+            boat.status, boat.reason = "refused", piece.note
+        a.boats[bid] = boat
+    return a
+
+
+# --- progress -------------------------------------------------------------------------------
+
+
+def leg_fraction(piece: Piece, leg: int, pos: NE, origin: geo.Origin) -> float:
+    """How far along leg `leg` of the piece a position lies, 0..1."""
+    if not 0 <= leg < len(piece.units):
+        return 0.0
+    a = origin.to_ned(*piece.waypoints[leg])
+    b = origin.to_ned(*piece.waypoints[leg + 1])
+    length = math.dist(a, b)
+    if length == 0.0:
+        return 1.0
+    _, along = geo.cross_track(a, b, pos)
+    return min(max(along / length, 0.0), 1.0)
+
+
+# --- re-plan --------------------------------------------------------------------------------
+
+TransitFn = Callable[[NE, NE], list[NE]]
+
+
+def straight(a: NE, b: NE) -> list[NE]:
+    """A transit as the straight line (no water to route around)."""
+    return [a, b]
+
+
+@dataclass(frozen=True, slots=True)
+class Chunk:
+    """Consecutive remaining legs: points (local) and the unit of each leg."""
+
+    pts: list[NE]
+    units: list[int]
+
+    @property
+    def length(self) -> float:
+        """Length, m."""
+        return sum(math.dist(a, b) for a, b in itertools.pairwise(self.pts))
+
+
+def remaining(boat: BoatPlan, origin: geo.Origin) -> list[Chunk]:
+    """What a boat has not flown: the rest of its current leg onward, piece by piece."""
+    out: list[Chunk] = []
+    for p in boat.pieces:
+        if p.state not in OPEN:
+            continue
+        pts = [origin.to_ned(*w) for w in p.waypoints]
+        k = min(p.leg, len(p.units) - 1) if p.state == "running" else 0
+        frac = p.leg_fraction if p.state == "running" else 0.0
+        a, b = pts[k], pts[k + 1]
+        cut = (a[0] + (b[0] - a[0]) * frac, a[1] + (b[1] - a[1]) * frac)
+        rest = [cut, *pts[k + 1 :]]
+        units = p.units[k:]
+        if math.dist(rest[0], rest[1]) < 1.0 and len(rest) > 2:
+            rest, units = rest[1:], units[1:]  # the leg is all but done
+        out.append(Chunk(rest, list(units)))
+    return out
+
+
+def _cut_points(units: Sequence[int]) -> list[int]:
+    """Leg indices where a new work unit starts: where the rest may be cut."""
+    return [0] + [i for i in range(1, len(units)) if units[i] not in (CONNECTOR, units[i - 1])]
+
+
+def _sub(chunk: Chunk, i: int, j: int) -> Chunk:
+    """Legs i..j-1 of a chunk, without leading connectors (the transit replaces them)."""
+    while i < j and chunk.units[i] == CONNECTOR:
+        i += 1
+    return Chunk(chunk.pts[i : j + 1], list(chunk.units[i:j]))
+
+
+def balance(
+    work: Chunk, takers: Sequence[tuple[str, float, NE]], transit: TransitFn = straight
+) -> dict[str, Chunk]:
+    """Cut `work` at unit boundaries into one contiguous part per taker, minimising the
+    longest finish (its work left + transit to the part + the part), in metres.
+
+    `takers` are (boat, metres left, where it will be when its work is done). The order in
+    which the parts go to the takers is searched too (all orders up to 6 takers).
+    """
+    if not takers:
+        return {}
+    cuts = [*_cut_points(work.units), len(work.units)]
+    n, best_cost, best = len(cuts), math.inf, None
+    orders: Iterable[Sequence[tuple[str, float, NE]]]
+    if len(takers) <= 6:
+        orders = itertools.permutations(takers)
+    else:
+        orders = [sorted(takers, key=lambda t: math.dist(t[2], work.pts[0]))]
+    sub_cost: dict[tuple[int, int, str], float] = {}
+
+    def cost(i: int, j: int, taker: tuple[str, float, NE]) -> float:
+        key = (i, j, taker[0])
+        if key not in sub_cost:
+            if i == j:
+                sub_cost[key] = taker[1]
+            else:
+                part = _sub(work, cuts[i], cuts[j])
+                if not part.units:
+                    sub_cost[key] = taker[1]
+                else:
+                    hop = transit(taker[2], part.pts[0])
+                    hop_m = sum(math.dist(a, b) for a, b in itertools.pairwise(hop))
+                    sub_cost[key] = taker[1] + hop_m + part.length
+        return sub_cost[key]
+
+    for order in orders:
+        k = len(order)
+        # dp[m][j]: least longest finish when the first m takers fly cut ranges 0..j.
+        dp = [[math.inf] * n for _ in range(k + 1)]
+        arg = [[0] * n for _ in range(k + 1)]
+        dp[0][0] = 0.0
+        for m in range(1, k + 1):
+            for j in range(n):
+                for i in range(j + 1):
+                    if dp[m - 1][i] == math.inf:
+                        continue
+                    c = max(dp[m - 1][i], cost(i, j, order[m - 1]))
+                    if c < dp[m][j]:
+                        dp[m][j], arg[m][j] = c, i
+        if dp[k][n - 1] < best_cost - 1e-9:
+            best_cost = dp[k][n - 1]
+            bounds, j = [0] * (k + 1), n - 1
+            bounds[k] = j
+            for m in range(k, 0, -1):
+                j = arg[m][j]
+                bounds[m - 1] = j
+            best = (order, bounds)
+    assert best is not None
+    order, bounds = best
+    out: dict[str, Chunk] = {}
+    for m, taker in enumerate(order):
+        i, j = bounds[m], bounds[m + 1]
+        if i < j:
+            part = _sub(work, cuts[i], cuts[j])
+            if part.units:
+                out[taker[0]] = part
+    return out
+
+
+def _end_of(boat: BoatPlan, origin: geo.Origin, here: NE | None) -> NE:
+    """Where a boat will be when its open work is done (or where it is, idle)."""
+    for p in reversed(boat.pieces):
+        if p.state in OPEN:
+            return origin.to_ned(*p.waypoints[-1])
+    if here is not None:
+        return here
+    for p in reversed(boat.pieces):
+        if p.state == "done":
+            return origin.to_ned(*p.waypoints[-1])
+    raise FleetError(f"boat {boat.id}: where it is is not known")
+
+
+def replan(
+    a: Assignment,
+    failed: str,
+    reason: str,
+    now: float,
+    *,
+    positions: dict[str, NE] | None = None,
+    transit: TransitFn = straight,
+    max_piece_m: float = math.inf,
+) -> Replan | None:
+    """Move a failed boat's open work to the others (in place); None when nothing moved.
+
+    The failed boat's remaining legs (from its last leg and progress) are joined into one
+    route, cut at unit boundaries and balanced over the boats still in the survey by the
+    time they need; each part becomes a new piece appended after that boat's queue, led by
+    a transit from where the boat will be. A part past `max_piece_m` is not given.
+    """
+    boat = a.boats[failed]
+    f = a.frame
+    if boat.status not in ("failed", "refused", "unknown"):
+        boat.status = "failed"
+    boat.reason = reason
+    chunks = remaining(boat, f)
+    for p in boat.pieces:
+        if p.state in OPEN:
+            p.state, p.note = "moved", reason
+    work_pts: list[NE] = []
+    work_units: list[int] = []
+    for c in chunks:
+        if not c.units:
+            continue
+        if not work_pts:
+            work_pts.append(c.pts[0])
+        elif math.dist(work_pts[-1], c.pts[0]) > 1e-6:
+            work_pts.append(c.pts[0])
+            work_units.append(CONNECTOR)  # the hop between two of its pieces
+        work_pts += c.pts[1:]
+        work_units += c.units
+    if len(work_pts) < 2 or all(u == CONNECTOR for u in work_units):
+        a.version += 1
+        return None
+    work = Chunk(work_pts, work_units)
+    pos = positions or {}
+    takers = [
+        (b.id, b.left_m(f), _end_of(b, f, pos.get(b.id)))
+        for b in a.boats.values()
+        if b.active and b.id != failed
+    ]
+    parts = balance(work, takers, transit)
+    moved: dict[str, float] = {}
+    units: list[int] = []
+    for bid, part in parts.items():
+        taker = a.boats[bid]
+        start = _end_of(taker, f, pos.get(bid))
+        hop = transit(start, part.pts[0])
+        pts = [*hop[:-1], *part.pts] if math.dist(start, part.pts[0]) >= 1.0 else part.pts
+        legs = [CONNECTOR] * (len(pts) - 1 - len(part.units)) + part.units
+        piece = Piece(
+            f"{a.survey}-{bid}-{len(taker.pieces) + 1}",
+            [f.to_geodetic(*p) for p in pts],
+            legs,
+            note=f"from {failed} ({reason})",
+        )
+        length = piece.length_m(f)
+        if taker.left_m(f) + length > max_piece_m:
+            a.notes.append(
+                f"{bid} cannot take {length:.0f} m of {failed}'s work: it would fly more than "
+                f"fleet.max_piece_m = {max_piece_m:g} m"
+            )
+            continue
+        taker.pieces.append(piece)
+        moved[bid] = length
+        units += sorted({u for u in part.units if u != CONNECTOR})
+    r = Replan(now, failed, reason, moved, sorted(set(units)))
+    a.replans.append(r)
+    a.version += 1
+    return r

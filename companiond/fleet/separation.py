@@ -1,0 +1,117 @@
+"""Keeping boats apart: who keeps station so that no two come within the separation.
+
+Pure. Each boat's next `horizon_s` is predicted along the route it has left (its position,
+then its remaining waypoints, transits included) at its speed; a boat that keeps station is
+predicted where it will stop (`brake_s` of its speed ahead). Boats are taken in order of
+the work they have left, most first: a boat whose prediction, moving, comes within the
+separation (plus a margin) of any boat before it, as that boat is predicted, keeps station
+until it no longer would (with a wider margin to resume, so it does not flap). The boat
+with the most work never waits; a stopped boat outside the survey is nobody's to wait for.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+NE = tuple[float, float]
+
+HORIZON_S = 25.0
+STEP_S = 0.5
+START_MARGIN_M = 4.0  # keep station when the prediction comes within separation + this
+RESUME_MARGIN_M = 8.0  # resume when it stays beyond separation + this
+BRAKE_S = 2.5  # a boat told to keep station comes to rest about this far ahead (its speed ×)
+
+
+@dataclass(frozen=True, slots=True)
+class Mover:
+    """One boat as the separation rule sees it."""
+
+    id: str
+    pos: NE
+    path: Sequence[NE]  # the route ahead: first point where it is heading now
+    speed_m_s: float
+    left_m: float  # work left: who has less gives way
+    moving: bool  # flying its mission (False: paused by us, holding, idle, failed)
+    yielding: bool = False  # keeping station on our word now
+
+
+def along(pos: NE, path: Sequence[NE], dist: float) -> NE:
+    """The point `dist` metres ahead of `pos` on pos → path[0] → path[1] → …"""
+    here = pos
+    for p in path:
+        seg = math.dist(here, p)
+        if seg >= dist and seg > 0:
+            f = dist / seg
+            return (here[0] + (p[0] - here[0]) * f, here[1] + (p[1] - here[1]) * f)
+        dist -= seg
+        here = p
+    return here
+
+
+def track(m: Mover, moving: bool, horizon_s: float = HORIZON_S, step_s: float = STEP_S) -> list[NE]:
+    """Where the boat will be at each step, moving along its path or stopping."""
+    n = int(horizon_s / step_s) + 1
+    if not moving:
+        # A boat flying now stops a little ahead; one already stopped stays.
+        rest = along(m.pos, m.path, m.speed_m_s * BRAKE_S) if m.moving else m.pos
+        return [rest] * n
+    return [along(m.pos, m.path, m.speed_m_s * step_s * i) for i in range(n)]
+
+
+def closest(a: Sequence[NE], b: Sequence[NE]) -> float:
+    """The least distance between two predictions at the same times."""
+    return min(math.dist(p, q) for p, q in zip(a, b, strict=True))
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """Who keeps station, and on whose account."""
+
+    wait: dict[str, str]  # boat → the boat it waits for
+    closest_m: dict[tuple[str, str], float]  # predicted least distance of each pair
+
+
+def decide(
+    boats: Sequence[Mover], min_separation_m: float, horizon_s: float = HORIZON_S
+) -> Decision:
+    """Which boats must keep station now (see the module doc)."""
+    order = sorted(boats, key=lambda m: (-m.left_m, m.id))
+    planned: dict[str, list[NE]] = {}
+    wait: dict[str, str] = {}
+    gaps: dict[tuple[str, str], float] = {}
+    for m in order:
+        if not (m.moving or m.yielding):
+            planned[m.id] = track(m, False, horizon_s)  # stopped for its own reasons
+            continue
+        mine = track(m, True, horizon_s)
+        stop = track(m, False, horizon_s)
+        limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
+        moves = True
+        for other in order:
+            if other.id == m.id:
+                break
+            theirs = planned[other.id]
+            gap = closest(mine, theirs)
+            gaps[(other.id, m.id)] = gap
+            if not (other.moving or other.yielding) or other.id in wait or gap >= limit:
+                continue  # a stopped boat is nobody's to wait for (it is re-planned)
+            if closest(stop, theirs) >= min_separation_m or not moves:
+                moves = False  # m waits for the other to pass
+                wait[m.id] = other.id
+                continue
+            # m, stopped, would be in the other's way: the other waits for m instead.
+            wait[other.id] = m.id
+            planned[other.id] = track(other, False, horizon_s)
+        planned[m.id] = mine if moves else stop
+    return Decision(wait, gaps)
+
+
+def min_pair_distance(tracks: dict[str, Sequence[NE]]) -> float:
+    """The least distance between any two of several equally sampled tracks."""
+    best = math.inf
+    for a, b in itertools.combinations(tracks, 2):
+        best = min(best, closest(tracks[a], tracks[b]))
+    return best

@@ -1,0 +1,169 @@
+"""The assignment model: progress, units done, the re-plan of a failed boat, JSON round trip."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from companiond import geo
+from companiond.fleet.model import (
+    CONNECTOR,
+    Assignment,
+    Chunk,
+    FleetError,
+    PlannedPiece,
+    assign,
+    balance,
+    leg_fraction,
+    remaining,
+    replan,
+)
+
+ORIGIN = (34.05, -81.21)
+F = geo.Origin(*ORIGIN)
+
+
+def _ll(n: float, e: float) -> tuple[float, float]:
+    return F.to_geodetic(n, e)
+
+
+def _lanes(norths: list[float], first_unit: int, east: float = 100.0) -> PlannedPiece:
+    """Lanes east-west at the given norths, joined by straight turns; one unit a lane."""
+    pts: list[tuple[float, float]] = []
+    units: list[int] = []
+    for i, n in enumerate(norths):
+        a, b = (0.0, east) if i % 2 == 0 else (east, 0.0)
+        if pts:
+            units.append(CONNECTOR)
+        pts += [(n, a), (n, b)]
+        units.append(first_unit + i)
+    return PlannedPiece([_ll(*p) for p in pts], units)
+
+
+def _survey(**kw: float) -> Assignment:
+    return assign(
+        "pond", ORIGIN, 3.0, ["b1", "b2", "b3"],
+        [_lanes([0, 10], 0), _lanes([20, 30], 2), _lanes([40, 50], 4)], **kw,
+    )  # fmt: skip
+
+
+def test_assign_gives_each_boat_its_piece_and_counts_units() -> None:
+    a = _survey()
+    assert a.units == 6
+    assert [b.pieces[0].id for b in a.boats.values()] == ["pond-b1-1", "pond-b2-1", "pond-b3-1"]
+    assert a.boats["b1"].left_m(F) == pytest.approx(210, abs=0.5)
+    assert a.units_done() == set()
+    assert a.work_left()
+    with pytest.raises(FleetError, match="named twice"):
+        assign("p", ORIGIN, 3.0, ["b1", "b1"], [_lanes([0], 0), _lanes([10], 1)])
+
+
+def test_a_piece_longer_than_the_fuel_is_refused_and_named() -> None:
+    a = assign("p", ORIGIN, 3.0, ["b1", "b2"], [_lanes([0, 10, 20], 0), _lanes([30], 3)],
+               max_piece_m=150)  # fmt: skip
+    b1 = a.boats["b1"]
+    assert b1.status == "refused"
+    assert b1.pieces[0].state == "refused"
+    assert "fleet.max_piece_m = 150" in (b1.reason or "")
+    assert a.boats["b2"].status == "waiting"
+    assert a.orphaned() == []  # nobody can fly it: the summary says so
+    assert not a.boats["b1"].left_m(F)
+
+
+def test_progress_and_units_done_follow_the_legs() -> None:
+    a = _survey()
+    p = a.boats["b1"].pieces[0]
+    p.state, p.leg = "running", 2  # lane 0 and the turn flown, on lane 1
+    p.leg_fraction = leg_fraction(p, 2, (10.0, 75.0), F)
+    assert p.leg_fraction == pytest.approx(0.25, abs=0.01)
+    assert p.done_m(F) == pytest.approx(100 + 10 + 25, abs=0.5)
+    assert a.units_done() == {0}
+    p.state = "done"
+    assert a.units_done() == {0, 1}
+
+
+def test_the_remaining_work_starts_where_the_boat_is_on_its_leg() -> None:
+    a = _survey()
+    p = a.boats["b2"].pieces[0]
+    p.state, p.leg, p.leg_fraction = "running", 0, 0.5
+    (rest,) = remaining(a.boats["b2"], F)
+    assert rest.pts[0] == pytest.approx((20.0, 50.0), abs=0.01)
+    assert rest.units == [2, CONNECTOR, 3]
+    assert rest.length == pytest.approx(50 + 10 + 100, abs=0.5)
+
+
+def test_balance_cuts_at_lanes_and_evens_the_finish() -> None:
+    # Four 100 m lanes; two takers with nothing left, at each end of the work.
+    pts = [(0.0, 0.0), (0.0, 100.0), (10.0, 100.0), (10.0, 0.0), (20.0, 0.0), (20.0, 100.0),
+           (30.0, 100.0), (30.0, 0.0)]  # fmt: skip
+    work = Chunk(pts, [0, CONNECTOR, 1, CONNECTOR, 2, CONNECTOR, 3])
+    parts = balance(work, [("x", 0.0, (-5.0, 0.0)), ("y", 0.0, (35.0, 0.0))])
+    assert sorted(parts) == ["x", "y"]
+    assert parts["x"].units[0] == 0
+    assert parts["y"].units[-1] == 3
+    assert {len([u for u in p.units if u != CONNECTOR]) for p in parts.values()} == {2}
+    # A taker with much work left gets none of it.
+    parts = balance(work, [("x", 0.0, (-5.0, 0.0)), ("busy", 5000.0, (35.0, 0.0))])
+    assert list(parts) == ["x"]
+    assert [u for u in parts["x"].units if u != CONNECTOR] == [0, 1, 2, 3]
+
+
+def test_replan_moves_a_failed_boats_rest_to_the_others_after_their_piece() -> None:
+    a = _survey()
+    for b in a.boats.values():
+        b.pieces[0].state = "running"
+    b2 = a.boats["b2"].pieces[0]
+    b2.leg, b2.leg_fraction = 0, 0.5  # half of lane 2 flown
+    r = replan(a, "b2", "offline (its last will)", 100.0)
+    assert r is not None
+    assert r.boat == "b2"
+    assert r.reason.startswith("offline")
+    assert r.units == [2, 3]
+    assert a.boats["b2"].status == "failed"
+    assert a.boats["b2"].pieces[0].state == "moved"
+    takers = {k: b.pieces[1] for k, b in a.boats.items() if len(b.pieces) > 1}
+    assert set(takers) <= {"b1", "b3"}
+    assert takers
+    # Each new piece starts with a transit from where its boat ends, then the lanes.
+    for bid, piece in takers.items():
+        end = a.boats[bid].pieces[0].waypoints[-1]
+        assert piece.waypoints[0] == pytest.approx(end)
+        assert piece.state == "pending"
+    moved_units = sorted(u for p in takers.values() for u in p.units if u != CONNECTOR)
+    assert moved_units == [2, 3]
+    total = sum(r.moved_m.values())
+    assert total > 150  # 50 m of lane 2 and lane 3, plus the transits
+    # Lane 2's first half is flown: not done until its rest is.
+    assert 2 not in a.units_done()
+    for p in takers.values():
+        p.state = "done"
+    for b in ("b1", "b3"):
+        a.boats[b].pieces[0].state = "done"
+    assert a.units_done() == {0, 1, 2, 3, 4, 5}
+    assert not a.work_left()
+    # The round trip through JSON keeps everything.
+    again = Assignment.from_dict(json.loads(json.dumps(a.as_dict())))
+    assert again.as_dict() == a.as_dict()
+
+
+def test_replan_of_a_boat_with_nothing_left_moves_nothing() -> None:
+    a = _survey()
+    a.boats["b1"].pieces[0].state = "done"
+    assert replan(a, "b1", "offline", 1.0) is None
+    assert all(len(b.pieces) == 1 for b in a.boats.values())
+
+
+def test_replan_respects_the_fuel_of_the_takers() -> None:
+    a = _survey(max_piece_m=250)
+    r = replan(a, "b2", "aborted", 1.0, max_piece_m=250)
+    assert r is not None
+    assert r.moved_m == {}
+    assert any("fleet.max_piece_m" in n for n in a.notes)
+
+
+def test_from_dict_refuses_what_is_not_an_assignment() -> None:
+    with pytest.raises(FleetError, match="not an assignment"):
+        Assignment.from_dict({"survey": "x"})
+    assert math.isfinite(_survey().boats["b3"].left_m(F))

@@ -1,0 +1,74 @@
+"""The separation rule: the boat with less work keeps station until the other has passed."""
+
+from __future__ import annotations
+
+import math
+
+from companiond.fleet.separation import Mover, along, decide
+
+SEP = 15.0
+
+
+def _ahead(path: list[tuple[float, float]], s: float) -> tuple[tuple[float, float], list]:
+    """Where a boat `s` metres along its path is, and the points still ahead of it."""
+    pos = along(path[0], path[1:], s)
+    done = 0.0
+    for i in range(1, len(path)):
+        done += math.dist(path[i - 1], path[i])
+        if done > s + 1e-9:
+            return pos, path[i:]
+    return pos, []
+
+
+def _fly(boats: dict[str, list[tuple[float, float]]], left: dict[str, float]) -> float:
+    """Fly kinematic boats at 3 m/s along their paths under the rule; the least distance."""
+    s = dict.fromkeys(boats, 0.0)
+    waiting: set[str] = set()
+    best = math.inf
+    dt = 0.2
+    for _ in range(3000):
+        now = {k: _ahead(p, s[k]) for k, p in boats.items()}
+        movers = [
+            Mover(k, now[k][0], now[k][1], 3.0, left[k] - s[k],
+                  moving=k not in waiting and bool(now[k][1]), yielding=k in waiting)
+            for k in boats
+        ]  # fmt: skip
+        waiting = set(decide(movers, SEP).wait)
+        for k in boats:
+            if k not in waiting and now[k][1]:
+                s[k] += 3.0 * dt
+        a, b = (_ahead(p, s[k])[0] for k, p in boats.items())
+        best = min(best, math.dist(a, b))
+        if not any(_ahead(p, s[k])[1] for k, p in boats.items()):
+            return best
+    raise AssertionError("a boat never finished")
+
+
+def test_crossing_boats_never_come_within_the_separation() -> None:
+    # A east-west through the origin, B south-north through it: they would meet there.
+    paths = {"a": [(0.0, -100.0), (0.0, 100.0)], "b": [(-100.0, 0.0), (100.0, 0.0)]}
+    assert _fly(paths, {"a": 200.0, "b": 150.0}) >= SEP
+
+
+def test_head_on_boats_on_one_line_keep_apart() -> None:
+    paths = {"a": [(0.0, -80.0), (0.0, 80.0), (40.0, 80.0)],
+             "b": [(0.0, 80.0), (20.0, 80.0), (20.0, -80.0)]}  # fmt: skip
+    assert _fly(paths, {"a": 300.0, "b": 100.0}) >= SEP
+
+
+def test_the_boat_with_less_work_waits_and_the_other_never_does() -> None:
+    a = Mover("a", (0.0, -30.0), [(0.0, 100.0)], 3.0, 500.0, moving=True)
+    b = Mover("b", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 100.0, moving=True)
+    d = decide([a, b], SEP)
+    assert d.wait == {"b": "a"}
+    d = decide([a, Mover("b", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 900.0, moving=True)], SEP)
+    assert d.wait == {"a": "b"}
+
+
+def test_far_apart_boats_do_not_wait_and_a_stopped_boat_holds_nobody() -> None:
+    a = Mover("a", (0.0, 0.0), [(0.0, 100.0)], 3.0, 500.0, moving=True)
+    b = Mover("b", (200.0, 0.0), [(200.0, 100.0)], 3.0, 100.0, moving=True)
+    assert decide([a, b], SEP).wait == {}
+    dead = Mover("a", (0.0, 10.0), [(0.0, 100.0)], 3.0, 900.0, moving=False)
+    b = Mover("b", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 100.0, moving=True)
+    assert decide([dead, b], SEP).wait == {}
