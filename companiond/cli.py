@@ -948,6 +948,64 @@ def _add_survey(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     h.set_defaults(handler=_cmd_survey_gaps)
 
 
+def _cmd_fleet_run(args: argparse.Namespace) -> int:
+    from companiond.fleet.command import FleetRun, run_command
+
+    return run_command(
+        FleetRun(
+            boats=args.boats.split(","),
+            water=args.water,
+            plan=args.plan,
+            config=args.config,
+            survey=args.survey,
+            split=args.split,
+            spacing=args.spacing,
+            margin=args.margin,
+            angle=args.angle,
+            turn_radius=args.turn_radius,
+            starts=args.start or (),
+            speed=args.speed,
+            swath=args.swath,
+            summary=args.summary,
+            view=not args.no_view,
+            forcemap_out=args.forcemap_out,
+            logs=args.logs or (),
+            send_forcemap=args.send_forcemap,
+        )
+    )
+
+
+def _add_fleet(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("fleet", help="the shore supervisor of several boats (docs/fleet.md)")
+    fsub = p.add_subparsers(dest="fleet_cmd", required=True)
+    run = fsub.add_parser(
+        "run",
+        help="split a survey across boats, dispatch, follow and re-plan it over MQTT",
+        description="Split the survey (as `plan lake` does) or read a split plan, send each "
+        "boat its piece with mission.start, follow them, move a failed boat's lanes to the "
+        "others, keep them apart, and end when every lane is done.",
+    )
+    run.add_argument("water", type=Path, nargs="?", help="GeoJSON (lon/lat) of the water")
+    run.add_argument("--boats", required=True, help="the boats' vehicle ids: ID,ID,...")
+    run.add_argument("--plan", type=Path, help="a split plan (plan lake -o OUT.geojson) instead")
+    run.add_argument("--config", type=Path, help="shore config: [mqtt] broker, [fleet] limits")
+    run.add_argument("--survey", help="the survey's name in its topics (default: the file's)")
+    run.add_argument("--split", choices=("path", "area"), default="path", help="how to split")
+    run.add_argument("--spacing", type=float, help="lane spacing, m")
+    run.add_argument("--margin", type=float, default=0.0, help="keep this far from shore, m")
+    run.add_argument("--angle", type=_angle, default=None, help="lane heading, deg, or auto")
+    run.add_argument("--turn-radius", type=float, default=0.0, help="the boats' turn radius, m")
+    run.add_argument("--start", type=_lat_lon, action="append", help="LAT,LON (once, or per boat)")
+    run.add_argument("--speed", type=float, default=3.0, help="survey speed, m/s")
+    run.add_argument("--swath", type=float, help="sensor swath for the coverage figure, m")
+    run.add_argument("--summary", type=Path, help="where the summary JSON goes")
+    run.add_argument("--no-view", action="store_true", help="no live view, only events")
+    run.add_argument("--forcemap-out", type=Path, help="at the end, train a shared force map")
+    run.add_argument("--logs", type=Path, action="append", help="the boats' recorder logs")
+    run.add_argument("--send-forcemap", action="store_true", help="send it (forcemap.set)")
+    run.set_defaults(handler=_cmd_fleet_run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -964,6 +1022,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_vehicle(sub)
     _add_calibrate(sub)
+    _add_fleet(sub)
     _add_sim(sub)
     _add_run(sub)
     _add_demo(sub)

@@ -399,6 +399,27 @@ class RecorderConfig(_Section):
     flush_interval_s: float = Field(default=1.0, gt=0, le=1.0)
 
 
+class FleetConfig(_Section):
+    """The shore supervisor of several boats (`companiond fleet run`; docs/fleet.md)."""
+
+    # Two boats closer than this (now, or on their predicted next 25 s): one keeps station.
+    min_separation_m: float = Field(default=15.0, ge=0, allow_inf_nan=False)
+    # The most one boat may be given to fly (its fuel), m; a longer piece is refused.
+    max_piece_m: float = Field(default=20_000.0, gt=0, allow_inf_nan=False)
+    # A boat held by its failsafe longer than this, or with no progress this long, has
+    # failed: its remaining lanes go to the others.
+    held_limit_s: PositiveFloat = 60.0
+    stuck_s: PositiveFloat = 90.0
+    # How long to wait for the boats' retained status and state at the start.
+    discover_s: PositiveFloat = 3.0
+    # MQTT 5 message expiry of every command (a command queued past it never runs), and
+    # how long a mission.start waits for its result before it is sent again (same id).
+    command_expiry_s: int = Field(default=20, ge=1)
+    answer_s: PositiveFloat = 30.0
+    # How often separation and the failure limits are checked, and the view redrawn.
+    tick_hz: float = Field(default=2.0, gt=0, le=20, allow_inf_nan=False)
+
+
 class Settings(BaseSettings):
     """Every section of the configuration."""
 
@@ -420,6 +441,7 @@ class Settings(BaseSettings):
     adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
     wheel_scale: WheelScaleConfig = Field(default_factory=WheelScaleConfig)
     autopilot: AutopilotConfig = Field(default_factory=AutopilotConfig)
+    fleet: FleetConfig = Field(default_factory=FleetConfig)
     # Instrument corrections by sensor port name: [calibration.<name>] (default: none).
     calibration: dict[str, CalibrationConfig] = Field(default_factory=dict)
 

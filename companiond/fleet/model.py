@@ -103,6 +103,7 @@ class BoatPlan:
     pieces: list[Piece] = field(default_factory=list)
     status: BoatStatus = "waiting"
     reason: str | None = None
+    waiting_for: str | None = None  # keeping station on our word until this boat passes
 
     @property
     def current(self) -> Piece | None:
@@ -126,6 +127,7 @@ class BoatPlan:
         return {
             "status": self.status,
             "reason": self.reason,
+            "waiting_for": self.waiting_for,
             "pieces": [p.as_dict() for p in self.pieces],
         }
 
@@ -155,7 +157,7 @@ class Replan:
 class Assignment:
     """The survey's whole assignment, as published retained on `fleet/<survey>/assignment`."""
 
-    survey: str
+    survey: str  # the survey's name: its topics
     origin: LatLon
     speed_m_s: float
     boats: dict[str, BoatPlan]
@@ -164,6 +166,7 @@ class Assignment:
     replans: list[Replan] = field(default_factory=list)
     finished: bool = False
     notes: list[str] = field(default_factory=list)
+    run: str = ""  # this run's token: in every piece id, so a new run's ids are new
 
     @property
     def frame(self) -> geo.Origin:
@@ -212,6 +215,7 @@ class Assignment:
         f = self.frame
         return {
             "survey": self.survey,
+            "run": self.run,
             "version": self.version,
             "origin": list(self.origin),
             "speed_m_s": self.speed_m_s,
@@ -234,6 +238,7 @@ class Assignment:
                     [Piece.from_dict(p) for p in v["pieces"]],
                     v.get("status", "waiting"),
                     v.get("reason"),
+                    v.get("waiting_for"),
                 )
                 for k, v in d["boats"].items()
             }
@@ -250,6 +255,7 @@ class Assignment:
                 ],
                 finished=bool(d.get("finished", False)),
                 notes=list(d.get("notes", [])),
+                run=str(d.get("run", "")),
             )
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise FleetError(f"not an assignment: {exc!r}") from None
@@ -274,6 +280,7 @@ def assign(
     pieces: Sequence[PlannedPiece],
     *,
     max_piece_m: float = math.inf,
+    run: str = "",
 ) -> Assignment:
     """Boat k gets piece k; a piece longer than `max_piece_m` is refused, its boat idle."""
     if len(boat_ids) != len(pieces):
@@ -281,10 +288,11 @@ def assign(
     if len(set(boat_ids)) != len(boat_ids):
         raise FleetError(f"a boat is named twice in {', '.join(boat_ids)}")
     units = {u for p in pieces for u in p.units if u != CONNECTOR}
-    a = Assignment(survey, origin, speed_m_s, {}, len(units))
+    a = Assignment(survey, origin, speed_m_s, {}, len(units), run=run)
+    tag = f"{survey}-{run}" if run else survey
     f = a.frame
     for k, (bid, pp) in enumerate(zip(boat_ids, pieces, strict=True)):
-        piece = Piece(f"{survey}-{bid}-1", list(pp.waypoints), list(pp.units))
+        piece = Piece(f"{tag}-{bid}-1", list(pp.waypoints), list(pp.units))
         boat = BoatPlan(bid, [piece])
         length = piece.length_m(f)
         if length > max_piece_m:
@@ -508,7 +516,9 @@ def replan(
         pts = [*hop[:-1], *part.pts] if math.dist(start, part.pts[0]) >= 1.0 else part.pts
         legs = [CONNECTOR] * (len(pts) - 1 - len(part.units)) + part.units
         piece = Piece(
-            f"{a.survey}-{bid}-{len(taker.pieces) + 1}",
+            f"{a.survey}-{a.run}-{bid}-{len(taker.pieces) + 1}"
+            if a.run
+            else f"{a.survey}-{bid}-{len(taker.pieces) + 1}",
             [f.to_geodetic(*p) for p in pts],
             legs,
             note=f"from {failed} ({reason})",

@@ -42,10 +42,10 @@ def _lanes(norths: list[float], first_unit: int, east: float = 100.0) -> Planned
     return PlannedPiece([_ll(*p) for p in pts], units)
 
 
-def _survey(**kw: float) -> Assignment:
+def _survey(max_piece_m: float = math.inf) -> Assignment:
     return assign(
         "pond", ORIGIN, 3.0, ["b1", "b2", "b3"],
-        [_lanes([0, 10], 0), _lanes([20, 30], 2), _lanes([40, 50], 4)], **kw,
+        [_lanes([0, 10], 0), _lanes([20, 30], 2), _lanes([40, 50], 4)], max_piece_m=max_piece_m,
     )  # fmt: skip
 
 
@@ -139,8 +139,8 @@ def test_replan_moves_a_failed_boats_rest_to_the_others_after_their_piece() -> N
     assert 2 not in a.units_done()
     for p in takers.values():
         p.state = "done"
-    for b in ("b1", "b3"):
-        a.boats[b].pieces[0].state = "done"
+    for bid in ("b1", "b3"):
+        a.boats[bid].pieces[0].state = "done"
     assert a.units_done() == {0, 1, 2, 3, 4, 5}
     assert not a.work_left()
     # The round trip through JSON keeps everything.

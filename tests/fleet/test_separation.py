@@ -9,7 +9,9 @@ from companiond.fleet.separation import Mover, along, decide
 SEP = 15.0
 
 
-def _ahead(path: list[tuple[float, float]], s: float) -> tuple[tuple[float, float], list]:
+def _ahead(
+    path: list[tuple[float, float]], s: float
+) -> tuple[tuple[float, float], list[tuple[float, float]]]:
     """Where a boat `s` metres along its path is, and the points still ahead of it."""
     pos = along(path[0], path[1:], s)
     done = 0.0

@@ -1,0 +1,762 @@
+"""The shore supervisor: dispatches the pieces, follows the boats, re-plans, keeps them apart.
+
+One MQTT 5 connection (any MQTT 5 broker: nothing here is mosquitto's own). It commands each
+boat on `<root>/<boat>/cmd/by/<account>` (plain `cmd` without an account), asks for the
+results on its own response topic `<root>/<boat>/cmd/result/<account>`, and every command
+carries an MQTT 5 message expiry, so one queued past it (a boat behind a cut LTE link) never
+runs. It owns `<root>/fleet/<survey>/...`: `supervisor` (the retained claim, cleared by its
+last will), `assignment` (retained), `events` (re-plans, refusals, waits) and `summary`.
+
+Failures, each moving the boat's remaining lanes to the others (`model.replan`): its status
+`offline` (the daemon's last will), its mission aborted, held by its failsafe longer than
+`fleet.held_limit_s`, no progress for `fleet.stuck_s`, a refused `mission.start`, a boat no
+status of which is on the broker (unknown id), a boat already flying another mission.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import socket
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import aiomqtt
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+
+from companiond import geo
+from companiond.config import FleetConfig, MqttConfig
+from companiond.fleet import separation
+from companiond.fleet.model import (
+    OPEN,
+    Assignment,
+    BoatPlan,
+    FleetError,
+    Piece,
+    TransitFn,
+    leg_fraction,
+    replan,
+    straight,
+)
+
+log = logging.getLogger(__name__)
+
+SESSION_TAKEN_OVER = 142  # MQTT 5 DISCONNECT reason: another connection took our client id
+
+
+class SupervisorRefusedError(FleetError):
+    """Another supervisor holds the survey, or took this connection over."""
+
+
+@dataclass
+class BoatLive:
+    """What the supervisor has heard from one boat."""
+
+    status: str | None = None  # online / offline, None: nothing retained
+    state: dict[str, Any] | None = None
+    pos: tuple[float, float] | None = None  # local (north, east)
+    sog: float = 0.0
+    tel_mono: float | None = None  # when the last telemetry arrived (monotonic)
+    tel_leg: int | None = None
+    failsafe: str | None = None
+    failsafe_reason: str | None = None
+    held_since: float | None = None
+    progress_m: float = 0.0
+    progress_mono: float | None = None
+    progress_piece: str | None = None  # the piece progress_m is of
+    sent_mono: float | None = None  # when the open mission.start went out
+    commands: int = 0
+    track: list[tuple[float, float]] = field(default_factory=list)  # local, 1 point a second
+    track_mono: float = 0.0
+    max_xte_m: float = 0.0
+    first_run_mono: float | None = None
+    last_done_mono: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Topics:
+    """The fleet's topics."""
+
+    root: str
+    survey: str
+    account: str | None
+
+    def boat(self, bid: str, leaf: str) -> str:
+        """One of a boat's topics."""
+        return f"{self.root}/{bid}/{leaf}"
+
+    def cmd(self, bid: str) -> str:
+        """Where the supervisor commands a boat (its own sender lane with an account)."""
+        return self.boat(bid, f"cmd/by/{self.account}" if self.account else "cmd")
+
+    def reply(self, bid: str) -> str:
+        """The supervisor's response topic for a boat's results."""
+        return self.boat(bid, f"cmd/result/{self.account or 'fleet-' + self.survey}")
+
+    def fleet(self, leaf: str) -> str:
+        """One of the survey's own topics."""
+        return f"{self.root}/fleet/{self.survey}/{leaf}"
+
+
+class Supervisor:
+    """Carries one assignment to its end over MQTT (see the module doc)."""
+
+    def __init__(
+        self,
+        assignment: Assignment,
+        mqtt: MqttConfig,
+        fleet: FleetConfig,
+        *,
+        transit: TransitFn = straight,
+        say: Callable[[str], None] | None = None,
+        view: Callable[[str], None] | None = None,
+    ) -> None:
+        for bid in assignment.boats:
+            if bid == "fleet" or any(c in bid for c in "/#+ "):
+                raise FleetError(f"boat id {bid!r} cannot be a topic level of its own")
+        self.a = assignment
+        self.mqtt = mqtt
+        self.cfg = fleet
+        self.transit = transit
+        self.topics = Topics(mqtt.topic_root, assignment.survey, mqtt.username)
+        self.live: dict[str, BoatLive] = {b: BoatLive() for b in assignment.boats}
+        self.token = uuid.uuid4().hex[:12]
+        self.since = time.time()
+        self.events: list[dict[str, Any]] = []
+        self._say = say or (lambda m: log.info("%s", m))
+        self._view = view
+        self._client: aiomqtt.Client | None = None
+        self._dirty = True
+        self._published_mono = -math.inf
+        self._done = asyncio.Event()
+        self._refused: SupervisorRefusedError | None = None
+        self._retained_assignment: dict[str, Any] | None = None
+        self._claim: dict[str, Any] | None = None
+        self._claimed = False
+
+    @property
+    def frame(self) -> geo.Origin:
+        """The survey's local frame."""
+        return self.a.frame
+
+    # -- the connection -----------------------------------------------------------------
+
+    def _make_client(self) -> aiomqtt.Client:
+        m = self.mqtt
+        tls = None
+        if m.tls is not None:
+            tls = aiomqtt.TLSParameters(
+                ca_certs=str(m.tls.ca_certs) if m.tls.ca_certs else None,
+                certfile=str(m.tls.certfile) if m.tls.certfile else None,
+                keyfile=str(m.tls.keyfile) if m.tls.keyfile else None,
+            )
+        if m.protocol != "5":
+            raise FleetError(
+                'the fleet supervisor needs MQTT 5 ([mqtt] protocol = "5"): response '
+                "topics and message expiry"
+            )
+        return aiomqtt.Client(
+            m.host,
+            m.port,
+            username=m.username,
+            password=m.password.get_secret_value() if m.password is not None else None,
+            # With an account the broker may force the client id to it (docs/fleet.md).
+            identifier=m.username or f"companiond-fleet-{self.a.survey}-{self.token}",
+            protocol=aiomqtt.ProtocolVersion.V5,
+            will=aiomqtt.Will(self.topics.fleet("supervisor"), b"", qos=1, retain=True),
+            keepalive=m.keepalive_s,
+            timeout=10.0,
+            tls_params=tls,
+            tls_insecure=m.tls.insecure if m.tls is not None else None,
+        )
+
+    async def run(self) -> Assignment:
+        """Supervise until every lane is done (or nothing is left that can be done)."""
+        delay = self.mqtt.reconnect_min_s
+        first = True
+        while not self._done.is_set():
+            try:
+                async with self._make_client() as client:
+                    self._client = client
+                    delay = self.mqtt.reconnect_min_s
+                    await self._session(client, first=first)
+                    first = False
+            except aiomqtt.MqttCodeError as exc:
+                if exc.rc == SESSION_TAKEN_OVER:
+                    raise SupervisorRefusedError(
+                        f"another connection with account {self.mqtt.username!r} took this "
+                        "session over (a second supervisor on this account?): stopping, the "
+                        "boats carry on with their missions"
+                    ) from None
+                if first:
+                    raise FleetError(f"cannot connect to the broker: {exc}") from None
+                log.warning("broker connection lost (%s); again in %.1f s", exc, delay)
+            except aiomqtt.MqttError as exc:
+                if first:
+                    raise FleetError(
+                        f"cannot connect to the broker {self.mqtt.host}:{self.mqtt.port}: {exc}"
+                    ) from None
+                log.warning("broker connection lost (%s); again in %.1f s", exc, delay)
+            finally:
+                self._client = None
+            if self._refused is not None:
+                raise self._refused
+            if not self._done.is_set():
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, self.mqtt.reconnect_max_s)
+        return self.a
+
+    async def _session(self, client: aiomqtt.Client, *, first: bool) -> None:
+        t = self.topics
+        await client.subscribe(t.fleet("supervisor"), qos=1)
+        await client.subscribe(t.fleet("assignment"), qos=1)
+        for bid in self.a.boats:
+            for leaf in ("status", "state"):
+                await client.subscribe(t.boat(bid, leaf), qos=1)
+            await client.subscribe(t.boat(bid, "telemetry"), qos=0)
+            await client.subscribe(t.reply(bid), qos=1)
+        claimed = False
+        reader = asyncio.create_task(self._reader(client))
+        try:
+            work = asyncio.create_task(self._start_and_loop(client, first=first))
+            await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
+            claimed = self._claimed
+            for task in (work, reader):
+                if not task.done():
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
+            for task in (work, reader):
+                if not task.cancelled() and task.exception() is not None:
+                    raise task.exception()  # type: ignore[misc]
+        finally:
+            if claimed and self._refused is None:
+                # Stopping (done, Ctrl-C): the claim is ours to clear; a clean DISCONNECT
+                # sends no last will. A killed supervisor's is cleared by its will.
+                with contextlib.suppress(aiomqtt.MqttError, asyncio.CancelledError):
+                    async with asyncio.timeout(2):
+                        await client.publish(
+                            self.topics.fleet("supervisor"), b"", qos=1, retain=True
+                        )
+
+    async def _start_and_loop(self, client: aiomqtt.Client, *, first: bool) -> None:
+        if first:
+            await self._start(client)
+        else:
+            await self._claim_survey(client)
+        self._claimed = True
+        await self._loop(client)
+
+    async def _reader(self, client: aiomqtt.Client) -> None:
+        async for msg in client.messages:
+            try:
+                self._on_message(msg)
+            except Exception:
+                log.exception("message on %s not handled", msg.topic.value)
+
+    # -- the start: claim the survey, adopt what is retained, look at the boats ----------
+
+    async def _start(self, client: aiomqtt.Client) -> None:
+        await asyncio.sleep(min(self.cfg.discover_s, 1.0))  # the retained messages arrive
+        claim = self._claim
+        if claim and claim.get("id") != self.token:
+            raise SupervisorRefusedError(
+                f"survey {self.a.survey!r} is supervised already (supervisor {claim.get('id')} "
+                f"of {claim.get('account') or 'no account'} on {claim.get('host')}, pid "
+                f"{claim.get('pid')}, since {_utc(claim.get('since'))}): stop it first; a "
+                "supervisor that died is cleared by its last will"
+            )
+        await self._claim_survey(client)
+        old = self._retained_assignment
+        if old is not None and old.get("survey") == self.a.survey and not old.get("finished"):
+            try:
+                prev = Assignment.from_dict(old)
+            except FleetError as exc:
+                self._say(f"the retained assignment is unreadable ({exc}); starting anew")
+            else:
+                if set(prev.boats) != set(self.a.boats):
+                    self._say(
+                        f"the retained assignment of {self.a.survey!r} has boats "
+                        f"{', '.join(prev.boats)}: carrying on with it, not with the ones given"
+                    )
+                self.a = prev
+                self.live = {b: self.live.get(b, BoatLive()) for b in prev.boats}
+                self._say(
+                    f"carrying on with the retained assignment of {prev.survey!r} (version "
+                    f"{prev.version}, {len(prev.units_done())} of {prev.units} lanes done)"
+                )
+                for bid in prev.boats:
+                    await client.subscribe(self.topics.boat(bid, "status"), qos=1)
+                    await client.subscribe(self.topics.boat(bid, "state"), qos=1)
+                    await client.subscribe(self.topics.boat(bid, "telemetry"), qos=0)
+                    await client.subscribe(self.topics.reply(bid), qos=1)
+                await asyncio.sleep(min(self.cfg.discover_s, 1.0))
+        deadline = time.monotonic() + self.cfg.discover_s
+        # Polling: the retained messages of several topics have no one event to wait on.
+        while time.monotonic() < deadline and any(  # noqa: ASYNC110
+            lv.status is None or lv.state is None for lv in self.live.values()
+        ):
+            await asyncio.sleep(0.1)
+        for bid, boat in self.a.boats.items():
+            self._check_boat(bid, boat)
+        self._dirty = True
+
+    def _check_boat(self, bid: str, boat: BoatPlan) -> None:
+        """At the start: refuse a boat that is unknown, offline or on another mission."""
+        if not boat.active or boat.current is None:
+            return
+        lv = self.live[bid]
+        ours = {p.id for p in boat.pieces}
+        mission = (lv.state or {}).get("mission") or {}
+        if lv.status is None:
+            self._fail(
+                bid,
+                f"unknown boat id: nothing on {self.topics.boat(bid, 'status')} (is its daemon "
+                "running, and is the id its [mqtt] vehicle_id?)",
+                status="unknown",
+            )
+        elif lv.status != "online":
+            self._fail(bid, f"offline ({self.topics.boat(bid, 'status')} says {lv.status})")
+        elif (
+            mission.get("state") in ("running", "paused") and mission.get("command_id") not in ours
+        ):
+            self._fail(
+                bid,
+                f"already on a mission ({mission.get('id')}, started by command "
+                f"{mission.get('command_id')!r}): abort it, or leave the boat out",
+                status="refused",
+            )
+
+    async def _claim_survey(self, client: aiomqtt.Client) -> None:
+        body = {
+            "id": self.token,
+            "since": self.since,
+            "account": self.mqtt.username,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+        }
+        await client.publish(
+            self.topics.fleet("supervisor"), json.dumps(body).encode(), qos=1, retain=True
+        )
+
+    # -- messages -------------------------------------------------------------------------
+
+    def _on_message(self, msg: aiomqtt.Message) -> None:
+        topic = msg.topic.value
+        payload = msg.payload if isinstance(msg.payload, bytes) else b""
+        t = self.topics
+        if topic == t.fleet("supervisor"):
+            self._on_claim(payload)
+            return
+        if topic == t.fleet("assignment"):
+            with contextlib.suppress(ValueError):
+                doc = json.loads(payload) if payload else None
+                if isinstance(doc, dict) and self._retained_assignment is None:
+                    self._retained_assignment = doc
+            return
+        parts = topic.split("/")
+        prefix = t.root.split("/")
+        if parts[: len(prefix)] != prefix or len(parts) < len(prefix) + 2:
+            return
+        bid, leaf = parts[len(prefix)], "/".join(parts[len(prefix) + 1 :])
+        if bid not in self.live:
+            return
+        if leaf == "telemetry":
+            self._on_telemetry(bid, payload)
+        elif leaf == "status":
+            self._on_status(bid, payload.decode(errors="replace"))
+        elif leaf == "state":
+            self._on_state(bid, payload)
+        elif topic == t.reply(bid):
+            self._on_result(bid, payload)
+
+    def _on_claim(self, payload: bytes) -> None:
+        try:
+            claim = json.loads(payload) if payload else None
+        except ValueError:
+            claim = None
+        self._claim = claim if isinstance(claim, dict) else None
+        if self._claim is None or self._claim.get("id") == self.token:
+            return
+        other = (float(self._claim.get("since") or 0), str(self._claim.get("id")))
+        if other < (self.since, self.token) and self._refused is None:
+            # Two started together: the older one keeps the survey.
+            self._refused = SupervisorRefusedError(
+                f"supervisor {self._claim.get('id')} claimed survey {self.a.survey!r} first: "
+                "stopping without commanding"
+            )
+            self._done.set()
+        elif self._client is not None:
+            client = self._client
+            asyncio.get_running_loop().create_task(self._claim_survey(client))
+
+    def _on_status(self, bid: str, text: str) -> None:
+        lv = self.live[bid]
+        before, lv.status = lv.status, text
+        boat = self.a.boats[bid]
+        if text == "offline" and before != "offline" and boat.active and boat.current:
+            self._fail(bid, "offline (its last will: the daemon or its link is gone)")
+
+    def _on_state(self, bid: str, payload: bytes) -> None:
+        try:
+            state = json.loads(payload)
+        except ValueError:
+            return
+        if not isinstance(state, dict):
+            return
+        lv = self.live[bid]
+        lv.state = state
+        boat = self.a.boats[bid]
+        mission = state.get("mission") or {}
+        found = self.a.piece(str(mission.get("command_id")))
+        if found is None or found[0].id != bid:
+            return
+        _, piece = found
+        leg = mission.get("leg")
+        st = mission.get("state")
+        if isinstance(leg, int) and leg != piece.leg:
+            piece.leg, piece.leg_fraction = leg, 0.0
+            self._dirty = True
+        if piece.state in ("pending", "sent") and st in ("running", "paused", "done"):
+            piece.state = "running"
+            lv.first_run_mono = lv.first_run_mono or time.monotonic()
+            self._dirty = True
+        if piece.state == "running" and st == "done":
+            piece.state, piece.leg, piece.leg_fraction = "done", len(piece.units), 0.0
+            lv.last_done_mono = time.monotonic()
+            self._event("piece_done", bid, f"{bid} finished {piece.id}")
+            boat.waiting_for = None
+            self._dirty = True
+        elif piece.state == "running" and st == "aborted" and boat.active:
+            self._fail(bid, f"its mission was aborted ({mission.get('interrupted') or 'abort'})")
+        fs = state.get("failsafe") or {}
+        lv.failsafe = fs.get("action")
+        lv.failsafe_reason = fs.get("reason")
+
+    def _on_telemetry(self, bid: str, payload: bytes) -> None:
+        try:
+            tel = json.loads(payload)
+        except ValueError:
+            return
+        if not isinstance(tel, dict):
+            return
+        lv = self.live[bid]
+        now = time.monotonic()
+        lv.tel_mono = now
+        lat, lon = tel.get("lat"), tel.get("lon")
+        if isinstance(lat, int | float) and isinstance(lon, int | float):
+            lv.pos = self.frame.to_ned(float(lat), float(lon))
+            if now - lv.track_mono >= 1.0:
+                lv.track.append(lv.pos)
+                lv.track_mono = now
+        sog = tel.get("sog_m_s")
+        lv.sog = float(sog) if isinstance(sog, int | float) else 0.0
+        leg = tel.get("leg")
+        lv.tel_leg = leg if isinstance(leg, int) else None
+        xte = tel.get("xte_m")
+        if isinstance(xte, int | float) and math.isfinite(xte):
+            lv.max_xte_m = max(lv.max_xte_m, abs(float(xte)))
+        lv.failsafe = tel.get("failsafe")
+        lv.failsafe_reason = tel.get("failsafe_reason")
+
+    def _on_result(self, bid: str, payload: bytes) -> None:
+        try:
+            res = json.loads(payload)
+        except ValueError:
+            return
+        if not isinstance(res, dict):
+            return
+        found = self.a.piece(str(res.get("id")))
+        if found is None:
+            return  # a pause, resume or hold: nothing to book
+        _, piece = found
+        if piece.state != "sent":
+            return
+        if res.get("ok"):
+            piece.state = "running"
+            self._say(f"{bid}: {piece.id} started ({res.get('legs')} legs)")
+        else:
+            err = res.get("error") or {}
+            why = f"{err.get('code')}: {err.get('message')}"
+            # The piece stays open until the re-plan moves it (and marks it so).
+            self._fail(bid, f"refused its piece ({why})", status="refused")
+        self._dirty = True
+
+    # -- failures and re-plans ----------------------------------------------------------
+
+    def _fail(self, bid: str, reason: str, *, status: str = "failed") -> None:
+        boat = self.a.boats[bid]
+        if not boat.active:
+            return
+        boat.status = status  # type: ignore[assignment]
+        positions = {b: lv.pos for b, lv in self.live.items() if lv.pos is not None}
+        for boat_b in self.a.boats.values():
+            if boat_b.waiting_for == bid:
+                boat_b.waiting_for = None  # nothing to wait for: resumed by the next tick
+        notes = len(self.a.notes)
+        r = replan(
+            self.a,
+            bid,
+            reason,
+            time.time(),
+            positions=positions,
+            transit=self.transit,
+            max_piece_m=self.cfg.max_piece_m,
+        )
+        if status == "failed" and self.live[bid].status == "online" and self._client is not None:
+            # Alive but failed (held, stuck, aborted): never left in OFFBOARD uncommanded.
+            client = self._client
+            body = {"id": f"fail-{uuid.uuid4().hex[:8]}", "command": "hold"}
+            asyncio.get_running_loop().create_task(_quiet(self._command(client, bid, body)))
+        for note in self.a.notes[notes:]:
+            self._event("note", bid, note)
+        if r is None:
+            self._event("failed", bid, f"{bid}: {reason}; nothing of its work was left")
+        else:
+            where = ", ".join(f"{k} {v:.0f} m" for k, v in r.moved_m.items()) or "nobody"
+            self._event(
+                "replan",
+                bid,
+                f"re-plan: {bid} {reason}; its lanes {r.units} go to {where}",
+                replan=r.as_dict(),
+            )
+        self._dirty = True
+
+    def _event(self, kind: str, bid: str, text: str, **extra: Any) -> None:
+        ev = {"t": round(time.time(), 3), "kind": kind, "boat": bid, "text": text, **extra}
+        self.events.append(ev)
+        self._say(text)
+        if self._client is not None:
+            client = self._client
+            body = json.dumps(ev).encode()
+            asyncio.get_running_loop().create_task(
+                _quiet(client.publish(self.topics.fleet("events"), body, qos=1))
+            )
+
+    # -- the loop: dispatch, progress, limits, separation, the view ----------------------
+
+    async def _loop(self, client: aiomqtt.Client) -> None:
+        period = 1.0 / self.cfg.tick_hz
+        while not self._done.is_set():
+            now = time.monotonic()
+            self._progress(now)
+            self._limits(now)
+            await self._dispatch(client, now)
+            await self._separate(client)
+            if not self.a.work_left():
+                self.a.finished = True
+                self._dirty = True
+            if self._dirty and (now - self._published_mono > 0.5 or self.a.finished):
+                await self._publish_assignment(client)
+            if self._view is not None:
+                self._view(self.render())
+            if self.a.finished:
+                self._done.set()
+                break
+            await asyncio.sleep(period)
+        await self._publish_assignment(client)
+
+    async def _publish_assignment(self, client: aiomqtt.Client) -> None:
+        body = json.dumps(self.a.as_dict(), allow_nan=False).encode()
+        await client.publish(self.topics.fleet("assignment"), body, qos=1, retain=True)
+        self._dirty = False
+        self._published_mono = time.monotonic()
+
+    def _progress(self, now: float) -> None:
+        for bid, boat in self.a.boats.items():
+            lv = self.live[bid]
+            piece = boat.current
+            if piece is None or piece.state != "running" or lv.pos is None:
+                continue
+            if lv.tel_leg is not None and lv.tel_leg > piece.leg:
+                piece.leg = lv.tel_leg
+            piece.leg_fraction = leg_fraction(piece, piece.leg, lv.pos, self.frame)
+            done = piece.done_m(self.frame)
+            if lv.progress_piece != piece.id:
+                lv.progress_piece, lv.progress_m, lv.progress_mono = piece.id, done, now
+            elif done > lv.progress_m + 1.0:
+                lv.progress_m, lv.progress_mono = done, now
+
+    def _limits(self, now: float) -> None:
+        for bid, boat in self.a.boats.items():
+            lv = self.live[bid]
+            piece = boat.current
+            if not boat.active or piece is None or piece.state != "running":
+                lv.held_since = None
+                continue
+            if boat.waiting_for is not None:
+                lv.progress_mono = now  # waiting on our word is not being stuck
+                lv.held_since = None
+                continue
+            if lv.failsafe not in (None, "fallback"):
+                lv.held_since = lv.held_since or now
+                if now - lv.held_since > self.cfg.held_limit_s:
+                    self._fail(
+                        bid,
+                        f"held by its failsafe ({lv.failsafe}: {lv.failsafe_reason}) for more "
+                        f"than fleet.held_limit_s = {self.cfg.held_limit_s:g} s",
+                    )
+                    continue
+            else:
+                lv.held_since = None
+            if lv.progress_mono is not None and now - lv.progress_mono > self.cfg.stuck_s:
+                self._fail(bid, f"stuck: no progress for fleet.stuck_s = {self.cfg.stuck_s:g} s")
+
+    async def _dispatch(self, client: aiomqtt.Client, now: float) -> None:
+        for bid, boat in self.a.boats.items():
+            if not boat.active:
+                continue
+            piece = boat.current
+            lv = self.live[bid]
+            if piece is None:
+                continue
+            if piece.state == "pending":
+                self._with_approach(piece, lv)
+                piece.state = "sent"
+                self._dirty = True
+            elif not (
+                piece.state == "sent"
+                and lv.sent_mono is not None
+                and now - lv.sent_mono > self.cfg.answer_s
+            ):
+                continue
+            lv.sent_mono = now
+            await self._send_start(client, bid, piece)
+
+    def _with_approach(self, piece: Piece, lv: BoatLive) -> None:
+        """Lead the piece with the way from where the boat is (a connector leg)."""
+        if lv.pos is None:
+            return
+        start = self.frame.to_ned(*piece.waypoints[0])
+        if math.dist(lv.pos, start) < 3.0:
+            return
+        hop = self.transit(lv.pos, start)
+        pts = [self.frame.to_geodetic(*p) for p in hop[:-1]]
+        piece.waypoints = [(round(a, 8), round(b, 8)) for a, b in pts] + piece.waypoints
+        piece.units = [-1] * len(pts) + piece.units
+
+    async def _send_start(self, client: aiomqtt.Client, bid: str, piece: Piece) -> None:
+        body = {
+            "id": piece.id,
+            "command": "mission.start",
+            "mission": {
+                "waypoints": [{"lat": round(a, 8), "lon": round(b, 8)} for a, b in piece.waypoints],
+                "speed_m_s": self.a.speed_m_s,
+            },
+        }
+        self._say(f"{bid}: sending {piece.id} ({len(piece.units)} legs)")
+        await self._command(client, bid, body)
+
+    async def _command(self, client: aiomqtt.Client, bid: str, body: dict[str, Any]) -> None:
+        props = Properties(PacketTypes.PUBLISH)  # type: ignore[no-untyped-call]
+        props.ResponseTopic = self.topics.reply(bid)
+        props.CorrelationData = str(body["id"]).encode()
+        props.MessageExpiryInterval = self.cfg.command_expiry_s
+        self.live[bid].commands += 1
+        await client.publish(
+            self.topics.cmd(bid), json.dumps(body).encode(), qos=1, properties=props
+        )
+
+    async def _separate(self, client: aiomqtt.Client) -> None:
+        if self.cfg.min_separation_m <= 0:
+            return
+        movers = []
+        for bid, boat in self.a.boats.items():
+            lv = self.live[bid]
+            if lv.pos is None:
+                continue
+            piece = boat.current
+            path: list[tuple[float, float]] = []
+            flying = piece is not None and piece.state == "running" and boat.active
+            if flying and piece is not None:
+                pts = [self.frame.to_ned(*w) for w in piece.waypoints]
+                path = pts[min(piece.leg + 1, len(pts) - 1) :]
+                for later in boat.pieces:
+                    if later is not piece and later.state in OPEN:
+                        path += [self.frame.to_ned(*w) for w in later.waypoints]
+            waiting = boat.waiting_for is not None
+            movers.append(
+                separation.Mover(
+                    bid,
+                    lv.pos,
+                    path,
+                    self.a.speed_m_s,
+                    boat.left_m(self.frame),
+                    moving=flying and not waiting and lv.failsafe is None,
+                    yielding=waiting and flying,
+                )
+            )
+        decision = separation.decide(movers, self.cfg.min_separation_m)
+        for bid, boat in self.a.boats.items():
+            other = decision.wait.get(bid)
+            if other is not None and boat.waiting_for is None:
+                boat.waiting_for = other
+                self._event("wait", bid, f"{bid} keeps station until {other} has passed")
+                await self._command(
+                    client, bid, {"id": f"wait-{uuid.uuid4().hex[:8]}", "command": "mission.pause"}
+                )
+                self._dirty = True
+            elif other is None and boat.waiting_for is not None:
+                was = boat.waiting_for
+                boat.waiting_for = None
+                self._event("go", bid, f"{bid} goes on ({was} has passed)")
+                await self._command(
+                    client, bid, {"id": f"go-{uuid.uuid4().hex[:8]}", "command": "mission.resume"}
+                )
+                self._dirty = True
+
+    # -- the view -------------------------------------------------------------------------
+
+    def render(self) -> str:
+        """The live view: a line per boat and the survey's total."""
+        f = self.frame
+        now = time.monotonic()
+        lines = [f"survey {self.a.survey} (assignment v{self.a.version})"]
+        total = done = 0.0
+        for bid, boat in self.a.boats.items():
+            lv = self.live[bid]
+            length = sum(p.length_m(f) for p in boat.pieces if p.state != "refused")
+            flown = sum(p.done_m(f) for p in boat.pieces if p.state != "refused")
+            total += length
+            done += flown
+            pct = 100.0 * flown / length if length else 100.0
+            piece = boat.current
+            leg = f"leg {piece.leg + 1}/{len(piece.units)}" if piece else "no work"
+            left_s = boat.left_m(f) / self.a.speed_m_s
+            age = "never" if lv.tel_mono is None else f"{now - lv.tel_mono:.1f} s"
+            fs = lv.failsafe or "-"
+            extra = f" waits for {boat.waiting_for}" if boat.waiting_for else ""
+            why = f" ({boat.reason})" if boat.reason and not boat.active else ""
+            lines.append(
+                f"  {bid:<10} {boat.status:<8} {leg:<12} {pct:5.1f} %  "
+                f"{left_s / 60:5.1f} min left  failsafe {fs:<12} link {age}{extra}{why}"
+            )
+        pct = 100.0 * done / total if total else 100.0
+        lines.append(
+            f"  total: {len(self.a.units_done())}/{self.a.units} lanes, {pct:.1f} % flown, "
+            f"{len(self.a.replans)} re-plan(s)"
+        )
+        return "\n".join(lines)
+
+    def tracks(self) -> dict[str, list[tuple[float, float]]]:
+        """Each boat's track as heard in its telemetry (local, about 1 point a second)."""
+        return {b: list(lv.track) for b, lv in self.live.items()}
+
+
+async def _quiet(aw: Any) -> None:
+    with contextlib.suppress(aiomqtt.MqttError):
+        await aw
+
+
+def _utc(t: object) -> str:
+    if not isinstance(t, int | float):
+        return "?"
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t))

@@ -1,0 +1,286 @@
+"""The supervisor on a real broker against fake boats (tests/fleet/fakeboat.py): dispatch,
+re-plan on each kind of failure, bad input, separation, two supervisors, a restart."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+
+from companiond.config import FleetConfig, MqttConfig
+from companiond.fleet.model import CONNECTOR, Assignment, PlannedPiece, assign
+from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
+from tests.daemon.broker import Broker, needs_mosquitto
+from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
+
+pytestmark = needs_mosquitto  # MQTT 5: response topics, message expiry
+
+
+def _ll(n: float, e: float) -> tuple[float, float]:
+    return ORIGIN.to_geodetic(n, e)
+
+
+def lanes(norths: list[float], first_unit: int, east: float = 60.0) -> PlannedPiece:
+    """East-west lanes at the given norths (one unit each), joined by straight turns."""
+    pts: list[tuple[float, float]] = []
+    units: list[int] = []
+    for i, n in enumerate(norths):
+        a, b = (0.0, east) if i % 2 == 0 else (east, 0.0)
+        if pts:
+            units.append(CONNECTOR)
+        pts += [(n, a), (n, b)]
+        units.append(first_unit + i)
+    return PlannedPiece([_ll(*p) for p in pts], units)
+
+
+def three_boat_survey(**kw: Any) -> Assignment:
+    """Six 60 m lanes, 20 m apart, two a boat."""
+    return assign(
+        "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2", "b3"],
+        [lanes([0, 20], 0), lanes([40, 60], 2), lanes([80, 100], 4)], run="t", **kw,
+    )  # fmt: skip
+
+
+def fleet_cfg(**kw: Any) -> FleetConfig:
+    """Short limits for tests."""
+    opts: dict[str, Any] = {"discover_s": 1.0, "tick_hz": 5.0, "held_limit_s": 3.0,
+                            "stuck_s": 3.0, "answer_s": 5.0}  # fmt: skip
+    opts.update(kw)
+    return FleetConfig(**opts)
+
+
+def mqtt_cfg(port: int) -> MqttConfig:
+    """The shore's broker."""
+    return MqttConfig(host="127.0.0.1", port=port, reconnect_min_s=0.1, reconnect_max_s=0.5)
+
+
+@contextlib.asynccontextmanager
+async def events(port: int, survey: str = "pond") -> AsyncIterator[list[dict[str, Any]]]:
+    """Collect the survey's events and its retained assignment."""
+    got: list[dict[str, Any]] = []
+    async with aiomqtt.Client("127.0.0.1", port, protocol=aiomqtt.ProtocolVersion.V5) as c:
+        await c.subscribe(f"companiond/fleet/{survey}/#", qos=1)
+
+        async def read() -> None:
+            async for m in c.messages:
+                if isinstance(m.payload, bytes) and m.payload:
+                    # One at a time: the test reads the list while the survey flies.
+                    got.append({"topic": m.topic.value, **json.loads(m.payload)})  # noqa: PERF401
+
+        task = asyncio.create_task(read())
+        try:
+            yield got
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+
+def _boats(port: int, **kw: dict[str, Any]) -> list[FakeBoat]:
+    starts = {"b1": (-10.0, 0.0), "b2": (30.0, 0.0), "b3": (70.0, 0.0)}
+    return [FakeBoat(b, port, pos=starts[b], speed_scale=5.0, **kw.get(b, {})) for b in starts]
+
+
+async def _supervise(sup: Supervisor, within_s: float = 60.0) -> Assignment:
+    async with asyncio.timeout(within_s):
+        return await sup.run()
+
+
+async def test_a_split_survey_completes_and_a_dead_boats_lanes_are_finished(
+    broker: Broker,
+) -> None:
+    boats = _boats(broker.port)
+    said: list[str] = []
+    async with fake_boats(boats), events(broker.port) as evs:
+        sup = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg(), say=said.append)
+        run = asyncio.create_task(_supervise(sup))
+        # b2 dies on its first lane.
+        while boats[1].leg < 1 or math.dist(boats[1].pos, (40.0, 0.0)) < 20:  # noqa: ASYNC110
+            await asyncio.sleep(0.05)
+        await boats[1].die()
+        a = await run
+    assert a.finished
+    assert a.units_done() == set(range(6))
+    assert a.boats["b2"].status == "failed"
+    assert "offline" in (a.boats["b2"].reason or "")
+    (r,) = a.replans
+    assert r.boat == "b2"
+    assert set(r.moved_m) <= {"b1", "b3"}
+    assert r.units == [2, 3]
+    # Every boat's commands went with a response topic of the supervisor's own; b2's lanes
+    # were flown by the others after their own piece.
+    starts = [c for b in boats for c in b.commands if c["command"] == "mission.start"]
+    assert len(starts) == 3 + len(r.moved_m)
+    assert any("re-plan: b2 offline" in s for s in said)
+    kinds = [e.get("kind") for e in evs if e["topic"].endswith("/events")]
+    assert "replan" in kinds
+    retained = [e for e in evs if e["topic"].endswith("/assignment")][-1]
+    assert retained["finished"] is True
+    assert retained["units_done"] == 6
+    assert sup.render().splitlines()[-1].startswith("  total: 6/6 lanes")
+
+
+async def test_bad_input_each_gets_a_clear_message_and_the_others_fly(broker: Broker) -> None:
+    # b1 is on someone else's mission, b2 refuses its piece, "ghost" has no daemon, b3's
+    # piece is over the fuel; one boat ("b4") is fine and flies what can be flown.
+    boats = [
+        FakeBoat("b1", broker.port, pos=(-10.0, 0.0), speed_scale=3.0,
+                 mission={"state": "running", "id": "theirs", "command_id": "operator-7",
+                          "leg": 0}),
+        FakeBoat("b2", broker.port, pos=(30.0, 0.0), speed_scale=3.0, refuse="outside_geofence"),
+        FakeBoat("b4", broker.port, pos=(290.0, 0.0), speed_scale=8.0),
+    ]  # fmt: skip
+    a = assign(
+        "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2", "ghost", "b3", "b4"],
+        [lanes([0], 0), lanes([20], 1), lanes([40], 2),
+         lanes([60, 80, 100, 120, 140, 160, 180, 200, 220, 240, 260, 280], 3),
+         lanes([300], 15)],
+        max_piece_m=800, run="t",
+    )  # fmt: skip
+    said: list[str] = []
+    async with fake_boats(boats):
+        sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(max_piece_m=800), say=said.append)
+        a = await _supervise(sup)
+    text = "\n".join(said)
+    assert "b1 already on a mission (theirs" in text
+    assert "unknown boat id: nothing on companiond/ghost/status" in text
+    assert "refused its piece (outside_geofence: refused)" in text
+    assert "fleet.max_piece_m = 800" in (a.boats["b3"].reason or "")
+    assert a.boats["b1"].status == "refused"
+    assert a.boats["ghost"].status == "unknown"
+    assert a.boats["b2"].status == "refused"
+    # b1's own mission was left alone: no command reached it.
+    assert not [c for c in boats[0].commands if c["command"] == "mission.start"]
+    # b4 flew its own lane and those of b1, b2 and ghost; b3's oversized piece is nobody's.
+    assert a.finished
+    assert a.units_done() == {0, 1, 2, 15}
+
+
+async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
+    boats = _boats(broker.port, b3={"frozen": True})
+    async with fake_boats(boats):
+        sup = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg())
+        a = await _supervise(sup)
+    assert a.boats["b3"].status == "failed"
+    assert "stuck" in (a.boats["b3"].reason or "")
+    assert a.units_done() == set(range(6))
+    # The stuck boat, still online, was told to hold.
+    assert any(c["command"] == "hold" for c in boats[2].commands)
+
+
+async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
+    # b1 flies east along n=0, b2 north along e=40: they would meet at (0, 40) together.
+    a = assign(
+        "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
+        [PlannedPiece([_ll(0, -40), _ll(0, 120)], [0]),
+         PlannedPiece([_ll(-80, 40), _ll(60, 40)], [1])], run="t",
+    )  # fmt: skip
+    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=2.0),
+             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=2.0)]  # fmt: skip
+    async with fake_boats(boats):
+        sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
+        a = await _supervise(sup)
+    assert a.units_done() == {0, 1}
+    n = min(len(boats[0].track), len(boats[1].track))
+    # The two tracks are sampled together (both at 5 Hz from the start, within a step).
+    least = min(
+        math.dist(p, q) for p, q in zip(boats[0].track[-n:], boats[1].track[-n:], strict=True)
+    )
+    assert least >= 15.0, least
+    assert any(c["command"] == "mission.pause" for c in boats[1].commands)
+    assert any(c["command"] == "mission.resume" for c in boats[1].commands)
+
+
+async def test_two_supervisors_on_one_survey_refuse_each_other(broker: Broker) -> None:
+    boats = _boats(broker.port)
+    async with fake_boats(boats):
+        first = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg())
+        run = asyncio.create_task(_supervise(first))
+        await asyncio.sleep(2.0)
+        second = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg())
+        with pytest.raises(SupervisorRefusedError, match="supervised already"):
+            await _supervise(second, 10)
+        a = await run
+    assert a.units_done() == set(range(6))
+    # The second never commanded: every start came from the first's pieces.
+    ids = {c["id"] for b in boats for c in b.commands if c["command"] == "mission.start"}
+    assert ids == {p.id for b in a.boats.values() for p in b.pieces}
+
+
+def _plan_file(path: Path) -> Path:
+    feats = []
+    for piece in (lanes([0, 20, 40], 0), lanes([60, 80, 100], 3)):
+        coords = [[lon, lat] for lat, lon in piece.waypoints]
+        feats.append({"type": "Feature", "geometry": {"type": "LineString",
+                      "coordinates": coords}, "properties": {}})  # fmt: skip
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    return path
+
+
+async def test_a_killed_supervisor_restarted_carries_on_with_the_same_assignment(
+    broker: Broker, tmp_path: Path
+) -> None:
+    import os
+    import sys
+
+    from tests.daemon.broker import REPO
+
+    plan = _plan_file(tmp_path / "pond.geojson")
+    shore = tmp_path / "shore.toml"
+    shore.write_text(f"[mqtt]\nport = {broker.port}\n\n[fleet]\ndiscover_s = 1.0\n")
+    boats = [FakeBoat("b1", broker.port, pos=(-10.0, 0.0), speed_scale=3.0),
+             FakeBoat("b2", broker.port, pos=(50.0, 0.0), speed_scale=3.0)]  # fmt: skip
+    argv = [sys.executable, "-m", "companiond", "fleet", "run", "--plan", str(plan),
+            "--boats", "b1,b2", "--config", str(shore), "--no-view",
+            "--summary", str(tmp_path / "summary.json")]  # fmt: skip
+
+    async def start(name: str) -> asyncio.subprocess.Process:
+        log = (tmp_path / f"{name}.log").open("wb")
+        try:
+            return await asyncio.create_subprocess_exec(
+                *argv, cwd=REPO, env=dict(os.environ), stdout=log, stderr=log
+            )
+        finally:
+            log.close()
+
+    async with fake_boats(boats), events(broker.port) as evs:
+        first = await start("first")
+        try:
+            while not any(b.mission.get("leg") == 1 for b in boats):  # noqa: ASYNC110
+                await asyncio.sleep(0.1)
+            retained = [e for e in evs if e["topic"].endswith("/assignment")]
+            first.kill()
+            await first.wait()
+            before = retained[-1]
+            second = await start("second")
+            try:
+                async with asyncio.timeout(90):
+                    rc = await second.wait()
+            finally:
+                if second.returncode is None:
+                    second.kill()
+                    await second.wait()
+        finally:
+            if first.returncode is None:
+                first.kill()
+                await first.wait()
+    log = (tmp_path / "second.log").read_text()
+    assert rc == 0, log
+    assert "carrying on with the retained assignment of 'pond'" in log
+    after = [e for e in evs if e["topic"].endswith("/assignment")][-1]
+    assert after["run"] == before["run"]
+    assert after["finished"] is True
+    assert after["units_done"] == after["units"] == 10  # a plan file: every leg a unit
+    # Each boat got its piece once: the restarted supervisor sent no new mission.
+    for b in boats:
+        starts = {c["id"] for c in b.commands if c["command"] == "mission.start"}
+        assert len(starts) == 1, b.commands
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] is True
