@@ -309,6 +309,23 @@ def assign(
 # --- progress -------------------------------------------------------------------------------
 
 
+MIN_LEG_M = 1.0  # the daemon refuses legs under `mission.min_leg_m` (0.5 m)
+
+
+def tidy(pts: Sequence[NE], units: Sequence[int]) -> tuple[list[NE], list[int]]:
+    """Drop points closer than MIN_LEG_M to the one before (the end point is kept)."""
+    out, legs = [pts[0]], []
+    for p, u in zip(pts[1:], units, strict=True):
+        if math.dist(out[-1], p) >= MIN_LEG_M:
+            out.append(p)
+            legs.append(u)
+        elif len(out) > 1 and p is pts[-1]:
+            out[-1] = p  # the end moves to the true end
+            if u != CONNECTOR:
+                legs[-1] = u
+    return out, legs
+
+
 def leg_fraction(piece: Piece, leg: int, pos: NE, origin: geo.Origin) -> float:
     """How far along leg `leg` of the piece a position lies, 0..1."""
     if not 0 <= leg < len(piece.units):
@@ -515,6 +532,9 @@ def replan(
         hop = transit(start, part.pts[0])
         pts = [*hop[:-1], *part.pts] if math.dist(start, part.pts[0]) >= 1.0 else part.pts
         legs = [CONNECTOR] * (len(pts) - 1 - len(part.units)) + part.units
+        pts, legs = tidy(pts, legs)
+        if len(pts) < 2:
+            continue
         piece = Piece(
             f"{a.survey}-{a.run}-{bid}-{len(taker.pieces) + 1}"
             if a.run

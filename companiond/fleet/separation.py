@@ -2,11 +2,12 @@
 
 Pure. Each boat's next `horizon_s` is predicted along the route it has left (its position,
 then its remaining waypoints, transits included) at its speed; a boat that keeps station is
-predicted where it will stop (`brake_s` of its speed ahead). Boats are taken in order of
-the work they have left, most first: a boat whose prediction, moving, comes within the
-separation (plus a margin) of any boat before it, as that boat is predicted, keeps station
-until it no longer would (with a wider margin to resume, so it does not flap). The boat
-with the most work never waits; a stopped boat outside the survey is nobody's to wait for.
+predicted where it will stop (`BRAKE_S` of its speed ahead). Boats are taken in order of
+the work they have left, most first (a boat already waiting last): a boat whose prediction,
+moving, comes within the separation (plus a margin) of any boat before it, as that boat is
+predicted, keeps station until it no longer would (with a wider margin to resume, so it
+does not flap). When the waiting boat would itself be in the other's way, the other waits
+instead. A stopped boat outside the survey is nobody's to wait for (it is re-planned).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ NE = tuple[float, float]
 
 HORIZON_S = 25.0
 STEP_S = 0.5
-START_MARGIN_M = 4.0  # keep station when the prediction comes within separation + this
+START_MARGIN_M = 5.0  # keep station when the prediction comes within separation + this
 RESUME_MARGIN_M = 8.0  # resume when it stays beyond separation + this
 BRAKE_S = 2.5  # a boat told to keep station comes to rest about this far ahead (its speed ×)
 
@@ -78,7 +79,9 @@ def decide(
     boats: Sequence[Mover], min_separation_m: float, horizon_s: float = HORIZON_S
 ) -> Decision:
     """Which boats must keep station now (see the module doc)."""
-    order = sorted(boats, key=lambda m: (-m.left_m, m.id))
+    # A boat waiting now stays behind those flying, though its work left is now the more:
+    # otherwise the two would swap at every tick.
+    order = sorted(boats, key=lambda m: (m.yielding, -m.left_m, m.id))
     planned: dict[str, list[NE]] = {}
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}

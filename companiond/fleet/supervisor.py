@@ -45,10 +45,12 @@ from companiond.fleet.model import (
     leg_fraction,
     replan,
     straight,
+    tidy,
 )
 
 log = logging.getLogger(__name__)
 
+READY_AGE_S = 5.0  # telemetry this recent: the boat's daemon has its autopilot
 SESSION_TAKEN_OVER = 142  # MQTT 5 DISCONNECT reason: another connection took our client id
 
 
@@ -301,13 +303,21 @@ class Supervisor:
                 await asyncio.sleep(min(self.cfg.discover_s, 1.0))
         deadline = time.monotonic() + self.cfg.discover_s
         # Polling: the retained messages of several topics have no one event to wait on.
+        # A boat is ready once its telemetry flows (the daemon has its autopilot).
         while time.monotonic() < deadline and any(  # noqa: ASYNC110
-            lv.status is None or lv.state is None for lv in self.live.values()
+            lv.status is None or lv.state is None or (lv.status == "online" and not self._ready(b))
+            for b, lv in self.live.items()
         ):
             await asyncio.sleep(0.1)
         for bid, boat in self.a.boats.items():
             self._check_boat(bid, boat)
         self._dirty = True
+
+    def _ready(self, bid: str) -> bool:
+        """Whether a boat can take a mission now: online, its telemetry fresh."""
+        lv = self.live[bid]
+        fresh = lv.tel_mono is not None and time.monotonic() - lv.tel_mono < READY_AGE_S
+        return lv.status == "online" and fresh
 
     def _check_boat(self, bid: str, boat: BoatPlan) -> None:
         """At the start: refuse a boat that is unknown, offline or on another mission."""
@@ -619,6 +629,8 @@ class Supervisor:
             if piece is None:
                 continue
             if piece.state == "pending":
+                if not self._ready(bid):
+                    continue  # its daemon has no autopilot yet, or its link is down
                 self._with_approach(piece, lv)
                 piece.state = "sent"
                 self._dirty = True
@@ -639,9 +651,12 @@ class Supervisor:
         if math.dist(lv.pos, start) < 3.0:
             return
         hop = self.transit(lv.pos, start)
-        pts = [self.frame.to_geodetic(*p) for p in hop[:-1]]
-        piece.waypoints = [(round(a, 8), round(b, 8)) for a, b in pts] + piece.waypoints
-        piece.units = [-1] * len(pts) + piece.units
+        body = [self.frame.to_ned(*w) for w in piece.waypoints]
+        pts, units = tidy([*hop[:-1], *body], [-1] * (len(hop) - 1) + piece.units)
+        piece.waypoints = [
+            (round(a, 8), round(b, 8)) for a, b in (self.frame.to_geodetic(*p) for p in pts)
+        ]
+        piece.units = units
 
     async def _send_start(self, client: aiomqtt.Client, bid: str, piece: Piece) -> None:
         body = {

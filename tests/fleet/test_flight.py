@@ -1,0 +1,269 @@
+"""Real daemons on simulated boats, one mosquitto, the supervisor: a split survey completes,
+a daemon SIGKILLed mid-survey has its lanes finished by the others, and the sims' ground
+truth sweeps the water (swept_coverage, the raster judge the coverage tests use).
+
+CI flies the quick pond with two boats; `COMPANIOND_FLEET_FLIGHT=1` adds the three-boat
+flight on the default pond (several real-time minutes on a loaded machine).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from companiond import geo
+from companiond.analysis.demo import (
+    DEFAULT_ORIGIN,
+    FULL_POND,
+    MARGIN_M,
+    QUICK_POND,
+    Pond,
+    pond_water,
+    sim_turn_radius_m,
+)
+from companiond.analysis.evaluate import swept_coverage
+from companiond.config import FleetConfig, MqttConfig
+from companiond.control.xte import Track
+from companiond.coverage.plan import plan_lake
+from companiond.fleet.command import Prepared, _water_transit
+from companiond.fleet.model import assign
+from companiond.fleet.supervisor import Supervisor
+from companiond.fleet.survey_plan import pieces_from_plan
+from companiond.sim.process import SimProcess, sim_process
+from tests.daemon.broker import Broker, needs_mosquitto
+from tests.daemon.test_daemon import daemon_process
+
+pytestmark = needs_mosquitto
+SPEED = 3.0
+SEPARATION_M = 10.0  # the quick pond is 40 m across: 15 m would leave one boat waiting
+ORIGIN = geo.Origin(*DEFAULT_ORIGIN)
+
+
+def _daemon_config(path: Path, sim: SimProcess, port: int, vid: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        f"""
+[vehicle]
+connection = "{sim.mavsdk_url}"
+
+[[sensors]]
+name = "sim"
+port = "{sim.pty_path}"
+baudrate = 115200
+
+[mqtt]
+port = {port}
+protocol = "5"
+vehicle_id = "{vid}"
+telemetry_hz = 5
+reconnect_min_s = 0.2
+reconnect_max_s = 1.0
+
+[control]
+mode = "reactive"
+cruise_speed_m_s = {SPEED}
+lookahead_m = {sim_turn_radius_m(SPEED)}
+
+[recorder]
+dir = "{path.parent / "logs"}"
+""",
+        encoding="utf-8",
+    )
+    return path
+
+
+def _heading(a: tuple[float, float], b: tuple[float, float]) -> float:
+    n0, e0 = ORIGIN.to_ned(*a)
+    n1, e1 = ORIGIN.to_ned(*b)
+    return math.degrees(math.atan2(e1 - e0, n1 - n0)) % 360.0
+
+
+@contextlib.asynccontextmanager
+async def _fleet(
+    tmp: Path, broker: Broker, pond: Pond, ids: list[str]
+) -> AsyncIterator[tuple[Prepared, dict[str, SimProcess], dict[str, Any]]]:
+    """The plan, a sim and a daemon per boat (each sim where its piece starts)."""
+    water = pond_water(pond)
+    plan = plan_lake(
+        water,
+        spacing=pond.spacing_m,
+        margin=MARGIN_M,
+        speed=SPEED,
+        turn_radius=sim_turn_radius_m(SPEED),
+        swath=pond.swath_m,
+        boats=len(ids),
+    )
+    pieces = pieces_from_plan(plan)
+    a = assign("pond", DEFAULT_ORIGIN, SPEED, ids, pieces, run="ci")
+    from companiond.coverage.transit import Transits
+
+    r = sim_turn_radius_m(SPEED)
+    transit = _water_transit(
+        a, plan.frame, Transits(plan.region, radius=r, clearance=min(r, pond.spacing_m / 2))
+    )
+    prep = Prepared(a, plan.region, plan.frame, pond.swath_m, transit)
+    async with contextlib.AsyncExitStack() as stack:
+        sims: dict[str, SimProcess] = {}
+        procs: dict[str, Any] = {}
+        for k, (vid, piece) in enumerate(zip(ids, pieces, strict=True)):
+            sims[vid] = await stack.enter_async_context(
+                sim_process(
+                    no_gusts=True,
+                    seed=k + 1,
+                    origin=piece.waypoints[0],
+                    heading=_heading(piece.waypoints[0], piece.waypoints[1]),
+                )
+            )
+            cfg = _daemon_config(tmp / vid / "c.toml", sims[vid], broker.port, vid)
+            procs[vid] = await stack.enter_async_context(daemon_process(cfg, {}))
+        yield prep, sims, procs
+
+
+def _truth_tracks(sims: dict[str, SimProcess]) -> list[tuple[Track, geo.Origin]]:
+    out = []
+    for sim in sims.values():
+        pts = [
+            ORIGIN.to_ned(r["lat"], r["lon"]) for r in sim.truth() if r.get("mode") == "OFFBOARD"
+        ]
+        out.append((Track(mission="fleet", n=[p[0] for p in pts], e=[p[1] for p in pts]), ORIGIN))
+    return out
+
+
+def _min_distance(sims: dict[str, SimProcess]) -> float:
+    """The least distance between two boats at the same time (truth, 0.2 s bins)."""
+    by_t: dict[str, dict[int, tuple[float, float]]] = {}
+    for vid, sim in sims.items():
+        by_t[vid] = {
+            round(r["t"] * 5): ORIGIN.to_ned(r["lat"], r["lon"])
+            for r in sim.truth()
+            if r.get("mode") == "OFFBOARD"
+        }
+    ids = list(by_t)
+    best = math.inf
+    for i in range(len(ids)):
+        for j in range(i + 1, len(ids)):
+            common = by_t[ids[i]].keys() & by_t[ids[j]].keys()
+            for t in common:
+                best = min(best, math.dist(by_t[ids[i]][t], by_t[ids[j]][t]))
+    return best
+
+
+async def _fly(
+    tmp: Path, broker: Broker, pond: Pond, ids: list[str], kill: str, kill_at: float, limit_s: float
+) -> tuple[Supervisor, float, float]:
+    def say(m: str) -> None:
+        print(f"fleet: {m}", flush=True)
+
+    async with _fleet(tmp, broker, pond, ids) as (prep, sims, procs):
+        sup = Supervisor(
+            prep.assignment,
+            MqttConfig(port=broker.port, reconnect_min_s=0.2, reconnect_max_s=1.0),
+            FleetConfig(discover_s=40.0, min_separation_m=SEPARATION_M, stuck_s=60.0),
+            transit=prep.transit,
+            say=say,
+        )
+        run = asyncio.create_task(sup.run())
+        try:
+            async with asyncio.timeout(limit_s):
+                # Killed once it has flown `kill_at` of its piece (SIGKILL: no goodbye; the
+                # broker sends its last will).
+                piece = sup.a.boats[kill].pieces[0]
+                while not (  # noqa: ASYNC110
+                    piece.state == "running"
+                    and piece.done_m(sup.frame) > kill_at * piece.length_m(sup.frame)
+                ):
+                    await asyncio.sleep(0.2)
+                procs[kill].kill()
+                await run
+        finally:
+            if not run.done():
+                run.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await run
+        cov, _ = swept_coverage(_truth_tracks(sims), pond_water(pond), pond.swath_m)
+        gap = _min_distance(sims)
+    print(sup.render())
+    print(f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart")
+    return sup, cov, gap
+
+
+@pytest.mark.timeout(420)
+async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
+    broker: Broker, tmp_path: Path
+) -> None:
+    sup, cov, gap = await _fly(tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.3, 300)
+    a = sup.a
+    assert a.finished
+    assert a.units_done() == set(range(a.units)), sup.render()
+    assert a.boats["b2"].status == "failed"
+    assert "offline" in (a.boats["b2"].reason or "")
+    (r,) = a.replans
+    assert list(r.moved_m) == ["b1"]
+    assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
+    assert gap >= SEPARATION_M, gap
+
+
+@pytest.mark.skipif(
+    os.environ.get("COMPANIOND_FLEET_FLIGHT") != "1",
+    reason="three real-time boats: COMPANIOND_FLEET_FLIGHT=1 (minutes on a loaded machine)",
+)
+@pytest.mark.timeout(1200)
+async def test_three_boats_one_killed_the_others_finish_the_pond(
+    broker: Broker, tmp_path: Path
+) -> None:
+    sup, cov, gap = await _fly(tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900)
+    a = sup.a
+    assert a.finished
+    assert a.units_done() == set(range(a.units)), sup.render()
+    assert a.boats["b2"].status == "failed"
+    assert set(a.replans[0].moved_m) <= {"b1", "b3"}
+    assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
+    assert gap >= SEPARATION_M, gap
+
+
+@pytest.mark.timeout(300)
+async def test_two_boats_whose_pieces_cross_never_come_within_the_separation(
+    broker: Broker, tmp_path: Path
+) -> None:
+    # An X: b1 south-west to north-east, b2 south-east to north-west, 100 m each, crossing
+    # at the middle; flown together they would meet there.
+    def ll(n: float, e: float) -> tuple[float, float]:
+        return ORIGIN.to_geodetic(n, e)
+
+    from companiond.fleet.model import PlannedPiece
+
+    pieces = [
+        PlannedPiece([ll(-35, -35), ll(35, 35)], [0]),
+        PlannedPiece([ll(-35, 35), ll(35, -35)], [1]),
+    ]
+    a = assign("x", DEFAULT_ORIGIN, SPEED, ["b1", "b2"], pieces, run="ci")
+    sep = 15.0
+    async with contextlib.AsyncExitStack() as stack:
+        sims: dict[str, SimProcess] = {}
+        for k, (vid, piece) in enumerate(zip(["b1", "b2"], pieces, strict=True)):
+            sims[vid] = await stack.enter_async_context(
+                sim_process(no_gusts=True, seed=k + 1, origin=piece.waypoints[0],
+                            heading=_heading(piece.waypoints[0], piece.waypoints[1]))
+            )  # fmt: skip
+            cfg = _daemon_config(tmp_path / vid / "c.toml", sims[vid], broker.port, vid)
+            await stack.enter_async_context(daemon_process(cfg, {}))
+        sup = Supervisor(
+            a,
+            MqttConfig(port=broker.port, reconnect_min_s=0.2, reconnect_max_s=1.0),
+            FleetConfig(discover_s=40.0, min_separation_m=sep),
+            say=lambda m: print(f"fleet: {m}", flush=True),
+        )
+        async with asyncio.timeout(240):
+            done = await sup.run()
+        gap = _min_distance(sims)
+    print(f"boats at least {gap:.1f} m apart")
+    assert done.units_done() == {0, 1}
+    assert any(e["kind"] == "wait" for e in sup.events)
+    assert gap >= sep, f"the boats came within {gap:.1f} m"
