@@ -11,6 +11,8 @@ The shapes follow `docs/interfaces.md` (the MQTT contract). A command is one JSO
 - `hold`: keep station where the boat is (pausing a mission), then HOLD; `force` as above.
 - `mission.pause`, `mission.resume`, `mission.abort`, `ping`: no other keys.
 - `control.mode`: `mode` is `off`, `reactive`, `predictive` or `shadow`.
+- `forcemap.set`: `map_b64` (a `.skops` force map's bytes, base64) and `sha256` (of those
+  bytes): predictive mode flies this map from now on (the shore's shared map, issue 24).
 
 Unknown keys are refused (a typo must not pass silently). Every command is answered with
 one `Result`: `{"id", "ok": true, "command", ...}` or `{"id", "ok": false, "error":
@@ -76,6 +78,7 @@ class ErrorCode(StrEnum):
     TIMEOUT = "timeout"
     VEHICLE_UNAVAILABLE = "vehicle_unavailable"
     INVALID_GEOFENCE = "invalid_geofence"
+    INVALID_FORCEMAP = "invalid_forcemap"
     PILOT_IN_CONTROL = "pilot_in_control"
     ARMING_DISABLED = "arming_disabled"
     PREEMPTED = "preempted"
@@ -190,6 +193,15 @@ class Hold(_Command):
     force: StrictBool = False
 
 
+class ForceMapSet(_Command):
+    """Fly predictive mode on this force map from now on (until the daemon restarts)."""
+
+    command: Literal["forcemap.set"]
+    # The .skops file's bytes, base64; and their SHA-256, so a cut payload is refused.
+    map_b64: str = Field(min_length=4)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
 class Ping(_Command):
     """Answered with `pong`; checks the command path end to end."""
 
@@ -197,7 +209,14 @@ class Ping(_Command):
 
 
 Command = Annotated[
-    MissionStart | MissionPause | MissionResume | MissionAbort | Hold | ControlModeCommand | Ping,
+    MissionStart
+    | MissionPause
+    | MissionResume
+    | MissionAbort
+    | Hold
+    | ControlModeCommand
+    | ForceMapSet
+    | Ping,
     Field(discriminator="command"),
 ]
 COMMAND_NAMES: tuple[str, ...] = (
@@ -207,6 +226,7 @@ COMMAND_NAMES: tuple[str, ...] = (
     "mission.abort",
     "hold",
     "control.mode",
+    "forcemap.set",
     "ping",
 )
 # Commands that make the boat safer: they have a lane of their own, never behind a start.

@@ -39,6 +39,7 @@ from companiond.messages import (
     ControlModeCommand,
     CurrentOut,
     ErrorCode,
+    ForceMapSet,
     Hold,
     LatLon,
     MissionAbort,
@@ -66,6 +67,34 @@ STOP_BUDGET_S = 4.5  # SIGTERM to exit; systemd's TimeoutStopSec is larger
 HOLD_BUDGET_S = 2.0
 RETRY_MIN_S = 1.0
 RETRY_MAX_S = 15.0
+
+
+def _load_map_payload(command: ForceMapSet) -> dict[str, Any]:
+    """The force map a `forcemap.set` carries, checked (digest, skops types, format)."""
+    import base64
+    import binascii
+    import hashlib
+    import tempfile
+    from pathlib import Path
+
+    from companiond.maps.forcemap import ForceMapError, load_forcemap
+
+    try:
+        data = base64.b64decode(command.map_b64, validate=True)
+    except (binascii.Error, ValueError):
+        raise CommandError(ErrorCode.INVALID_FORCEMAP, "map_b64 is not base64") from None
+    if hashlib.sha256(data).hexdigest() != command.sha256:
+        raise CommandError(
+            ErrorCode.INVALID_FORCEMAP, "the map's SHA-256 is not sha256: cut or changed on the way"
+        )
+    with tempfile.TemporaryDirectory(prefix="companiond-forcemap-") as tmp:
+        path = Path(tmp) / "shared.forcemap.skops"
+        path.write_bytes(data)
+        try:
+            fmap = load_forcemap(path)  # refuses untrusted types and other formats
+        except ForceMapError as exc:
+            raise CommandError(ErrorCode.INVALID_FORCEMAP, str(exc)) from None
+    return {"map": fmap, "bytes": len(data), "sha256": command.sha256}
 
 
 def _mode(value: str | None, default: ControlMode = "off") -> ControlMode:
@@ -171,6 +200,12 @@ class FlightAdapter:
         elif isinstance(command, Hold):
             done = await self._require_flight("hold").hold(force=command.force)
             return Result.success(command.id, command.command, **done)
+        elif isinstance(command, ForceMapSet):
+            flight = self._require_flight("set the force map")
+            info = await asyncio.to_thread(_load_map_payload, command)
+            flight.predictive.set_map(info.pop("map"))
+            log.info("force map set by %s: %s", command.id, info)
+            return Result.success(command.id, command.command, **info)
         elif isinstance(command, ControlModeCommand):
             self._require_flight("change the control mode").set_control_mode(command.mode)
             return Result.success(command.id, command.command, mode=command.mode)

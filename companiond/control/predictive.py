@@ -166,6 +166,12 @@ class PredictiveCorrector:
             log.error("force map refused (%s); predictive mode will fly reactive", exc)  # noqa: TRY400
             return cls(reactive, None, map_error=f"force map refused: {exc}", params=params)
 
+    def set_map(self, forcemap: ForceMap) -> None:
+        """Fly this map from now on (`forcemap.set`): what was learnt of the old one goes."""
+        self.forcemap, self.map_error = forcemap, None
+        self._hist.clear()
+        self._legs.clear()
+
     def estimate(self, now: float | None = None) -> ForceEstimate:
         """The live force estimate (the wrapped reactive corrector's)."""
         return self.reactive.estimate(now)

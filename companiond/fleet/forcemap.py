@@ -10,7 +10,7 @@ import json
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import aiomqtt
 from paho.mqtt.packettypes import PacketTypes
@@ -19,16 +19,23 @@ from paho.mqtt.properties import Properties
 from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet.model import FleetError
 
+if TYPE_CHECKING:
+    from companiond.maps.forcemap import MapParams
+
 
 def train_shared(
-    logs: Sequence[Path], out: Path, *, progress: Callable[[str], None] | None = None
+    logs: Sequence[Path],
+    out: Path,
+    *,
+    progress: Callable[[str], None] | None = None,
+    params: MapParams | None = None,
 ) -> dict[str, Any]:
     """Fit one map from all the boats' recorder logs (files or directories) into `out`."""
     from companiond.maps.forcemap import ForceMapError, train_from_logs
     from companiond.samplelog import RecorderError
 
     try:
-        fmap, report = train_from_logs(list(logs), out, progress=progress)
+        fmap, report = train_from_logs(list(logs), out, progress=progress, params=params)
     except (ForceMapError, RecorderError) as exc:
         raise FleetError(str(exc)) from None
     return {"file": str(out), "report": report.as_dict(), "describe": fmap.describe()}
