@@ -41,6 +41,10 @@ class Piece:
     leg: int = 0  # the leg being flown (the daemon's `mission.leg`)
     leg_fraction: float = 0.0  # how far along it, 0..1 (from the telemetry's position)
     note: str | None = None  # why it was refused or moved
+    # The waypoints in local metres and the legs' lengths, kept while the waypoints are.
+    _local: tuple[Any, list[NE], list[float]] | None = field(
+        default=None, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         if len(self.waypoints) < 2 or len(self.units) != len(self.waypoints) - 1:
@@ -49,10 +53,20 @@ class Piece:
                 f"{max(len(self.waypoints) - 1, 0)} leg units, got {len(self.units)}"
             )
 
+    def local(self, origin: geo.Origin) -> list[NE]:
+        """The waypoints in local (north, east) metres."""
+        return self._cached(origin)[1]
+
     def lengths(self, origin: geo.Origin) -> list[float]:
         """Each leg's length, m."""
-        pts = [origin.to_ned(*w) for w in self.waypoints]
-        return [math.dist(a, b) for a, b in itertools.pairwise(pts)]
+        return self._cached(origin)[2]
+
+    def _cached(self, origin: geo.Origin) -> tuple[Any, list[NE], list[float]]:
+        key = (origin, len(self.waypoints), self.waypoints[0], self.waypoints[-1])
+        if self._local is None or self._local[0] != key:
+            pts = [origin.to_ned(*w) for w in self.waypoints]
+            self._local = (key, pts, [math.dist(a, b) for a, b in itertools.pairwise(pts)])
+        return self._local
 
     def length_m(self, origin: geo.Origin) -> float:
         """The whole piece, m."""

@@ -17,6 +17,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 NE = tuple[float, float]
 
 HORIZON_S = 25.0
@@ -52,19 +54,24 @@ def along(pos: NE, path: Sequence[NE], dist: float) -> NE:
     return here
 
 
-def track(m: Mover, moving: bool, horizon_s: float = HORIZON_S, step_s: float = STEP_S) -> list[NE]:
-    """Where the boat will be at each step, moving along its path or stopping."""
+def track(
+    m: Mover, moving: bool, horizon_s: float = HORIZON_S, step_s: float = STEP_S
+) -> np.ndarray:
+    """Where the boat will be at each step, (steps, 2), moving along its path or stopping."""
     n = int(horizon_s / step_s) + 1
     if not moving:
         # A boat flying now stops a little ahead; one already stopped stays.
         rest = along(m.pos, m.path, m.speed_m_s * BRAKE_S) if m.moving else m.pos
-        return [rest] * n
-    return [along(m.pos, m.path, m.speed_m_s * step_s * i) for i in range(n)]
+        return np.tile(np.asarray(rest, dtype=float), (n, 1))
+    pts = np.asarray([m.pos, *m.path], dtype=float).reshape(-1, 2)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s = np.minimum(m.speed_m_s * step_s * np.arange(n), cum[-1])
+    return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
 
 
-def closest(a: Sequence[NE], b: Sequence[NE]) -> float:
+def closest(a: np.ndarray, b: np.ndarray) -> float:
     """The least distance between two predictions at the same times."""
-    return min(math.dist(p, q) for p, q in zip(a, b, strict=True))
+    return float(np.min(np.hypot(*(a - b).T)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,37 +89,43 @@ def decide(
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = sorted(boats, key=lambda m: (m.yielding, -m.left_m, m.id))
-    planned: dict[str, list[NE]] = {}
+    n = int(horizon_s / STEP_S) + 1
+    planned = np.zeros((len(order), n, 2))
+    live = np.zeros(len(order), dtype=bool)  # flying as planned: someone to wait for
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}
-    for m in order:
+    for k, m in enumerate(order):
         if not (m.moving or m.yielding):
-            planned[m.id] = track(m, False, horizon_s)  # stopped for its own reasons
+            planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
             continue
         mine = track(m, True, horizon_s)
-        stop = track(m, False, horizon_s)
         limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
+        # Every boat before it at once: the least distance over the horizon to each.
+        least = np.min(np.hypot(*(planned[:k] - mine).transpose(2, 0, 1)), axis=1)
+        near = np.flatnonzero(live[:k] & (least < limit))
         moves = True
-        for other in order:
-            if other.id == m.id:
-                break
-            theirs = planned[other.id]
-            gap = closest(mine, theirs)
-            gaps[(other.id, m.id)] = gap
-            if not (other.moving or other.yielding) or other.id in wait or gap >= limit:
-                continue  # a stopped boat is nobody's to wait for (it is re-planned)
-            if closest(stop, theirs) >= min_separation_m or not moves:
+        stop: np.ndarray | None = None
+        for j in near:
+            other = order[j]
+            gaps[(other.id, m.id)] = float(least[j])
+            if stop is None:
+                stop = track(m, False, horizon_s)
+            if closest(stop, planned[j]) >= min_separation_m or not moves:
                 moves = False  # m waits for the other to pass
-                wait[m.id] = other.id
+                wait.setdefault(m.id, other.id)
                 continue
             # m, stopped, would be in the other's way: the other waits for m instead.
             wait[other.id] = m.id
-            planned[other.id] = track(other, False, horizon_s)
-        planned[m.id] = mine if moves else stop
+            planned[j] = track(other, False, horizon_s)
+            live[j] = False
+        if moves:
+            planned[k], live[k] = mine, True
+        else:
+            planned[k] = stop if stop is not None else track(m, False, horizon_s)
     return Decision(wait, gaps)
 
 
-def min_pair_distance(tracks: dict[str, Sequence[NE]]) -> float:
+def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:
     """The least distance between any two of several equally sampled tracks."""
     best = math.inf
     for a, b in itertools.combinations(tracks, 2):

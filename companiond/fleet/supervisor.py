@@ -225,17 +225,18 @@ class Supervisor:
                 await client.subscribe(t.boat(bid, leaf), qos=1)
             await client.subscribe(t.boat(bid, "telemetry"), qos=0)
             await client.subscribe(t.reply(bid), qos=1)
-        claimed = False
         reader = asyncio.create_task(self._reader(client))
+        work = asyncio.create_task(self._start_and_loop(client, first=first))
         try:
-            work = asyncio.create_task(self._start_and_loop(client, first=first))
             await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
             claimed = self._claimed
             for task in (work, reader):
                 if not task.done():
                     task.cancel()
-                    with contextlib.suppress(asyncio.CancelledError):
+                    with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
                         await task
+        try:
             for task in (work, reader):
                 if not task.cancelled() and task.exception() is not None:
                     raise task.exception()  # type: ignore[misc]
@@ -692,11 +693,11 @@ class Supervisor:
             path: list[tuple[float, float]] = []
             flying = piece is not None and piece.state == "running" and boat.active
             if flying and piece is not None:
-                pts = [self.frame.to_ned(*w) for w in piece.waypoints]
+                pts = piece.local(self.frame)
                 path = pts[min(piece.leg + 1, len(pts) - 1) :]
                 for later in boat.pieces:
                     if later is not piece and later.state in OPEN:
-                        path += [self.frame.to_ned(*w) for w in later.waypoints]
+                        path += later.local(self.frame)
             waiting = boat.waiting_for is not None
             movers.append(
                 separation.Mover(

@@ -1,0 +1,298 @@
+"""The shore supervisor under a fleet's telemetry: loss, latency and CPU, in one run.
+
+    python bench/fleet.py [--boats 200] [--rate 5] [--seconds 30] [--quick]
+
+Starts mosquitto on a free loopback port and one process of synthetic boats: `--boats`
+MQTT connections, each publishing a retained `status` and `state` and then telemetry at
+`--rate` Hz (a telemetry-sized JSON with its send time and a sequence number). Then, each in
+a process of its own, for `--seconds`:
+
+0. the baseline: a bare aiomqtt subscriber to `companiond/+/telemetry` that parses each
+   message and takes its latency and sequence number, nothing else;
+1. the supervisor (`companiond.fleet.supervisor.Supervisor`) with an assignment of one
+   piece per boat: it follows every boat's status, state and telemetry, runs its 2 Hz tick
+   (progress, limits, separation of all pairs, the view) and sends each boat its
+   `mission.start` (which nobody answers: it is sent again after `fleet.answer_s`).
+
+For each: messages lost (by sequence number), latency p50/p99 (send to handling, on one
+clock), and CPU as a share of one core (the process's own, from /proc). The ratios are
+against the baseline measured in the same run. Targets: the supervisor <= 20 % of a core,
+loss 0, p99 <= 100 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+
+REPO = Path(__file__).resolve().parents[1]
+ORIGIN = (34.05, -81.21)
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.asynccontextmanager
+async def mosquitto(workdir: Path) -> AsyncIterator[int]:
+    """A throwaway broker on a free 127.0.0.1 port."""
+    port = free_port()
+    conf = workdir / "mosquitto.conf"
+    conf.write_text(
+        f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nmax_connections -1\n"
+    )
+    proc = await asyncio.create_subprocess_exec(
+        shutil.which("mosquitto") or "/usr/sbin/mosquitto",
+        "-c",
+        str(conf),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        for _ in range(250):
+            try:
+                _, w = await asyncio.open_connection("127.0.0.1", port)
+            except OSError:
+                await asyncio.sleep(0.02)
+                continue
+            w.close()
+            break
+        yield port
+    finally:
+        proc.terminate()
+        await proc.wait()
+
+
+def cpu_seconds() -> float:
+    """This process's CPU time (all threads), s."""
+    t = os.times()
+    return t.user + t.system
+
+
+def vid(i: int) -> str:
+    """The id of synthetic boat i."""
+    return f"sb{i:03d}"
+
+
+# -- the synthetic boats --------------------------------------------------------------------
+
+
+async def publish(port: int, boats: int, rate: float) -> None:
+    """Every boat: status and state (retained), then telemetry at `rate` Hz, forever."""
+    from companiond import geo
+
+    o = geo.Origin(*ORIGIN)
+
+    async def boat(i: int) -> None:
+        p = f"companiond/{vid(i)}"
+        will = aiomqtt.Will(f"{p}/status", b"offline", qos=1, retain=True)
+        async with aiomqtt.Client(
+            "127.0.0.1", port, identifier=f"bench-{vid(i)}", will=will,
+            protocol=aiomqtt.ProtocolVersion.V5, max_queued_outgoing_messages=1000,
+        ) as c:  # fmt: skip
+            await c.publish(f"{p}/status", b"online", qos=1, retain=True)
+            state = {"mission": {"state": "idle"}, "failsafe": {}, "health": {}}
+            await c.publish(f"{p}/state", json.dumps(state).encode(), qos=1, retain=True)
+            await asyncio.sleep((i % 50) / 50 / rate)  # spread the boats over the period
+            seq = 0
+            period = 1.0 / rate
+            nxt = time.monotonic()
+            while True:
+                lat, lon = o.to_geodetic(20.0 * (i // 20), 20.0 * (i % 20) + 0.1 * seq % 10)
+                tel = {"t": time.time(), "seq": seq, "lat": lat, "lon": lon, "heading_deg": 90.0,
+                       "sog_m_s": 0.0, "cog_deg": 90.0, "armed": False, "flight_mode": "HOLD",
+                       "control_mode": "reactive", "leg": None, "xte_m": None,
+                       "failsafe": None, "mission_state": "idle",
+                       "wind": {"speed_m_s": 4.1, "from_deg": 45.0},
+                       "current": {"speed_m_s": 0.4, "to_deg": 90.0}}  # fmt: skip
+                await c.publish(f"{p}/telemetry", json.dumps(tel).encode(), qos=0)
+                seq += 1
+                nxt += period
+                await asyncio.sleep(max(0.0, nxt - time.monotonic()))
+
+    await asyncio.gather(*(boat(i) for i in range(boats)))
+
+
+# -- the measured subscribers ---------------------------------------------------------------
+
+
+class Meter:
+    """Latency and sequence numbers of telemetry as it is handled."""
+
+    def __init__(self) -> None:
+        self.lat: list[float] = []
+        self.seqs: dict[str, list[int]] = {}
+        self.on = False
+
+    def take(self, boat: str, payload: bytes) -> None:
+        """One telemetry message, handled now."""
+        if not self.on:
+            return
+        d = json.loads(payload)
+        self.lat.append(time.time() - d["t"])
+        self.seqs.setdefault(boat, []).append(d["seq"])
+
+    def result(self, cpu_s: float, wall_s: float) -> dict[str, Any]:
+        """The figures."""
+        got = sum(len(s) for s in self.seqs.values())
+        # A boat's expected count: from its first to its last number seen in the window.
+        expected = sum(max(s) - min(s) + 1 for s in self.seqs.values() if s)
+        lat = sorted(self.lat)
+
+        def q(p: float) -> float:
+            return lat[min(len(lat) - 1, int(p * len(lat)))] * 1000 if lat else math.nan
+
+        return {"received": got, "lost": expected - got, "boats": len(self.seqs),
+                "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": q(1.0) if lat else math.nan,
+                "cpu_share": cpu_s / wall_s}  # fmt: skip
+
+
+async def baseline(port: int, seconds: float) -> dict[str, Any]:
+    """A bare aiomqtt subscriber."""
+    m = Meter()
+    async with aiomqtt.Client("127.0.0.1", port, protocol=aiomqtt.ProtocolVersion.V5) as c:
+        await c.subscribe("companiond/+/telemetry", qos=0)
+
+        async def read() -> None:
+            async for msg in c.messages:
+                assert isinstance(msg.payload, bytes)
+                m.take(msg.topic.value.split("/")[1], msg.payload)
+
+        task = asyncio.create_task(read())
+        await asyncio.sleep(2.0)  # settled
+        m.on = True
+        c0, t0 = cpu_seconds(), time.monotonic()
+        await asyncio.sleep(seconds)
+        m.on = False
+        c1, t1 = cpu_seconds(), time.monotonic()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    return m.result(c1 - c0, t1 - t0)
+
+
+async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
+    """The supervisor following every boat."""
+    from companiond import geo
+    from companiond.config import FleetConfig, MqttConfig
+    from companiond.fleet.model import PlannedPiece, assign
+    from companiond.fleet.supervisor import Supervisor
+
+    o = geo.Origin(*ORIGIN)
+    pieces = []
+    for i in range(boats):
+        n, e = 20.0 * (i // 20), 20.0 * (i % 20)
+        pieces.append(PlannedPiece([o.to_geodetic(n, e), o.to_geodetic(n + 15.0, e)], [i]))
+    a = assign("bench", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
+    m = Meter()
+
+    class Measured(Supervisor):
+        def _on_telemetry(self, bid: str, payload: bytes) -> None:
+            super()._on_telemetry(bid, payload)
+            m.take(bid, payload)
+
+    sup = Measured(
+        a, MqttConfig(port=port), FleetConfig(discover_s=3.0), say=lambda _m: None,
+        view=lambda _block: None,
+    )  # fmt: skip
+    task = asyncio.create_task(sup.run())
+    await asyncio.sleep(5.0)  # settled: connected, discovered, dispatched
+    m.on = True
+    c0, t0 = cpu_seconds(), time.monotonic()
+    await asyncio.sleep(seconds)
+    m.on = False
+    c1, t1 = cpu_seconds(), time.monotonic()
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+    out = m.result(c1 - c0, t1 - t0)
+    out["following"] = sum(1 for lv in sup.live.values() if lv.tel_mono is not None)
+    return out
+
+
+async def _role(args: argparse.Namespace) -> None:
+    if args.role == "publish":
+        await publish(args.port, args.boats, args.rate)
+    elif args.role == "baseline":
+        print(json.dumps(await baseline(args.port, args.seconds)))
+    else:
+        print(json.dumps(await supervise(args.port, args.boats, args.seconds)))
+
+
+async def _main(args: argparse.Namespace) -> int:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
+        async with mosquitto(Path(tmp)) as port:
+            common = ["--port", str(port), "--boats", str(args.boats), "--rate", str(args.rate),
+                      "--seconds", str(args.seconds)]  # fmt: skip
+            pub = await asyncio.create_subprocess_exec(
+                sys.executable, __file__, "--role", "publish", *common, env=env
+            )
+            try:
+                await asyncio.sleep(3.0 + args.boats / 100)
+                rows: dict[str, dict[str, Any]] = {}
+                for role in ("baseline", "supervisor"):
+                    proc = await asyncio.create_subprocess_exec(
+                        sys.executable, __file__, "--role", role, *common, env=env,
+                        stdout=subprocess.PIPE,
+                    )  # fmt: skip
+                    out, _ = await proc.communicate()
+                    rows[role] = json.loads(out.decode().strip().splitlines()[-1])
+            finally:
+                pub.terminate()
+                await pub.wait()
+    base, sup = rows["baseline"], rows["supervisor"]
+    print(f"{args.boats} boats x {args.rate:g} Hz through one mosquitto, {args.seconds:g} s each")
+    print(f"{'':<11}{'received':>9}{'lost':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'CPU':>8}")
+    for name, r in rows.items():
+        print(f"{name:<11}{r['received']:>9}{r['lost']:>6}{r['p50_ms']:>9.1f}{r['p99_ms']:>9.1f}"
+              f"{r['max_ms']:>9.1f}{100 * r['cpu_share']:>7.1f}%")  # fmt: skip
+    print(
+        f"supervisor / baseline: CPU x{sup['cpu_share'] / max(base['cpu_share'], 1e-9):.2f}, "
+        f"p99 x{sup['p99_ms'] / max(base['p99_ms'], 1e-9):.2f}; following {sup['following']} "
+        f"boats"
+    )
+    ok = sup["lost"] == 0 and sup["p99_ms"] <= 100 and sup["cpu_share"] <= 0.20
+    print(f"targets (CPU <= 20 % of a core, loss 0, p99 <= 100 ms): {'met' if ok else 'NOT met'}")
+    return 0
+
+
+def main() -> int:
+    """Parse the options and run."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    p.add_argument("--boats", type=int, default=200)
+    p.add_argument("--rate", type=float, default=5.0, help="telemetry per boat, Hz")
+    p.add_argument("--seconds", type=float, default=30.0, help="each measurement")
+    p.add_argument("--quick", action="store_true", help="50 boats, 10 s")
+    p.add_argument("--role", choices=("publish", "baseline", "supervisor"), help=argparse.SUPPRESS)
+    p.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.role is not None:
+        asyncio.run(_role(args))
+        return 0
+    if args.quick:
+        args.boats, args.seconds = 50, 10.0
+    return asyncio.run(_main(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
