@@ -975,6 +975,33 @@ def _cmd_fleet_run(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_fleet_forcemap(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+
+    from companiond.config import ConfigError, load_settings
+    from companiond.fleet.forcemap import send_forcemap, train_shared
+    from companiond.fleet.model import FleetError
+
+    def say(msg: str) -> None:
+        print(f"fleet forcemap: {msg}", file=sys.stderr, flush=True)
+
+    try:
+        settings = load_settings(args.config)
+        report = train_shared(args.logs, args.output, progress=say)
+        if args.send:
+            boats = [b for b in (args.send or "").split(",") if b]
+            report["sent"] = asyncio.run(
+                send_forcemap(args.output, boats, settings.mqtt, settings.fleet)
+            )
+    except (ConfigError, FleetError) as exc:
+        print(f"fleet forcemap: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report, default=str))
+    sent = report.get("sent", {})
+    return 0 if all(r.get("ok") for r in sent.values()) else 1
+
+
 def _add_fleet(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("fleet", help="the shore supervisor of several boats (docs/fleet.md)")
     fsub = p.add_subparsers(dest="fleet_cmd", required=True)
@@ -1004,6 +1031,14 @@ def _add_fleet(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     run.add_argument("--logs", type=Path, action="append", help="the boats' recorder logs")
     run.add_argument("--send-forcemap", action="store_true", help="send it (forcemap.set)")
     run.set_defaults(handler=_cmd_fleet_run)
+    fm = fsub.add_parser(
+        "forcemap", help="train one force map from every boat's logs; send it (forcemap.set)"
+    )
+    fm.add_argument("logs", nargs="+", type=Path, help="the boats' recorder logs (files or dirs)")
+    fm.add_argument("-o", "--output", type=Path, required=True, help="the .skops file to write")
+    fm.add_argument("--send", metavar="ID,ID,...", help="send it to these boats")
+    fm.add_argument("--config", type=Path, help="shore config: [mqtt] broker")
+    fm.set_defaults(handler=_cmd_fleet_forcemap)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -67,3 +67,11 @@ def test_no_broker_is_said(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     rc, err = _run(capsys, "--plan", str(plan), "--boats", "b1", "--config", str(shore))
     assert rc == 2
     assert "cannot connect to the broker" in err
+
+
+def test_fleet_forcemap_without_logs_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(["fleet", "forcemap", str(tmp_path / "none"), "-o", str(tmp_path / "m.skops")])
+    assert rc == 2
+    assert "fleet forcemap:" in capsys.readouterr().err
