@@ -215,7 +215,7 @@ async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
         view=lambda _block: None,
     )  # fmt: skip
     task = asyncio.create_task(sup.run())
-    await asyncio.sleep(5.0)  # settled: connected, discovered, dispatched
+    await asyncio.sleep(8.0)  # settled: connected, discovered, dispatched
     m.on = True
     c0, t0 = cpu_seconds(), time.monotonic()
     await asyncio.sleep(seconds)

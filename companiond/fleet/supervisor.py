@@ -217,14 +217,7 @@ class Supervisor:
         return self.a
 
     async def _session(self, client: aiomqtt.Client, *, first: bool) -> None:
-        t = self.topics
-        await client.subscribe(t.fleet("supervisor"), qos=1)
-        await client.subscribe(t.fleet("assignment"), qos=1)
-        for bid in self.a.boats:
-            for leaf in ("status", "state"):
-                await client.subscribe(t.boat(bid, leaf), qos=1)
-            await client.subscribe(t.boat(bid, "telemetry"), qos=0)
-            await client.subscribe(t.reply(bid), qos=1)
+        # Reading first: what the subscriptions bring is handled as it comes.
         reader = asyncio.create_task(self._reader(client))
         work = asyncio.create_task(self._start_and_loop(client, first=first))
         try:
@@ -250,7 +243,20 @@ class Supervisor:
                             self.topics.fleet("supervisor"), b"", qos=1, retain=True
                         )
 
+    async def _follow(self, client: aiomqtt.Client, boats: list[str]) -> None:
+        """Subscribe to the boats' topics, 50 boats a SUBSCRIBE (one round trip each)."""
+        t = self.topics
+        for i in range(0, len(boats), 50):
+            subs: list[tuple[str, int]] = []
+            for bid in boats[i : i + 50]:
+                subs += [(t.boat(bid, "status"), 1), (t.boat(bid, "state"), 1),
+                         (t.boat(bid, "telemetry"), 0), (t.reply(bid), 1)]  # fmt: skip
+            await client.subscribe(subs)
+
     async def _start_and_loop(self, client: aiomqtt.Client, *, first: bool) -> None:
+        t = self.topics
+        await client.subscribe([(t.fleet("supervisor"), 1), (t.fleet("assignment"), 1)])
+        await self._follow(client, list(self.a.boats))
         if first:
             await self._start(client)
         else:
@@ -296,11 +302,7 @@ class Supervisor:
                     f"carrying on with the retained assignment of {prev.survey!r} (version "
                     f"{prev.version}, {len(prev.units_done())} of {prev.units} lanes done)"
                 )
-                for bid in prev.boats:
-                    await client.subscribe(self.topics.boat(bid, "status"), qos=1)
-                    await client.subscribe(self.topics.boat(bid, "state"), qos=1)
-                    await client.subscribe(self.topics.boat(bid, "telemetry"), qos=0)
-                    await client.subscribe(self.topics.reply(bid), qos=1)
+                await self._follow(client, list(prev.boats))
                 await asyncio.sleep(min(self.cfg.discover_s, 1.0))
         deadline = time.monotonic() + self.cfg.discover_s
         # Polling: the retained messages of several topics have no one event to wait on.
