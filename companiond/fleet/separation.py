@@ -110,7 +110,8 @@ def decide(
             gaps[(other.id, m.id)] = float(least[j])
             if stop is None:
                 stop = track(m, False, horizon_s)
-            if closest(stop, planned[j]) >= min_separation_m or not moves:
+            # A boat already waiting stays so (the two would swap every tick otherwise).
+            if m.yielding or closest(stop, planned[j]) >= min_separation_m or not moves:
                 moves = False  # m waits for the other to pass
                 wait.setdefault(m.id, other.id)
                 continue

@@ -50,6 +50,9 @@ from companiond.fleet.model import (
 
 log = logging.getLogger(__name__)
 
+# Failsafe actions that hold a boat (`fallback` and `continue` fly on).
+HELD = frozenset({"station_keep", "hold", "rtl", "hands_off"})
+RESYNC_S = 5.0  # a boat we let go that still shows paused is sent its resume again
 READY_AGE_S = 5.0  # telemetry this recent: the boat's daemon has its autopilot
 SESSION_TAKEN_OVER = 142  # MQTT 5 DISCONNECT reason: another connection took our client id
 
@@ -81,6 +84,7 @@ class BoatLive:
     max_xte_m: float = 0.0
     first_run_mono: float | None = None
     last_done_mono: float | None = None
+    go_mono: float | None = None  # when we last told it to go on after a wait
 
 
 @dataclass(frozen=True, slots=True)
@@ -609,7 +613,7 @@ class Supervisor:
                 lv.progress_mono = now  # waiting on our word is not being stuck
                 lv.held_since = None
                 continue
-            if lv.failsafe not in (None, "fallback"):
+            if lv.failsafe in HELD:
                 lv.held_since = lv.held_since or now
                 if now - lv.held_since > self.cfg.held_limit_s:
                     self._fail(
@@ -708,13 +712,34 @@ class Supervisor:
                     path,
                     self.a.speed_m_s,
                     boat.left_m(self.frame),
-                    moving=flying and not waiting and lv.failsafe is None,
+                    moving=flying and not waiting and lv.failsafe not in HELD,
                     yielding=waiting and flying,
                 )
             )
         decision = separation.decide(movers, self.cfg.min_separation_m)
+        now = time.monotonic()
         for bid, boat in self.a.boats.items():
             other = decision.wait.get(bid)
+            lv = self.live[bid]
+            mission = (lv.state or {}).get("mission") or {}
+            piece = boat.current
+            if (
+                other is None
+                and boat.waiting_for is None
+                and boat.active
+                and piece is not None
+                and mission.get("command_id") == piece.id
+                and mission.get("state") == "paused"
+                and not mission.get("interrupted")
+                and lv.go_mono is not None
+                and now - lv.go_mono > RESYNC_S
+            ):
+                # Our pause overtook our resume (the daemon's safety lane reads a pause
+                # ahead of everything): say resume again.
+                lv.go_mono = now
+                await self._command(
+                    client, bid, {"id": f"go-{uuid.uuid4().hex[:8]}", "command": "mission.resume"}
+                )
             if other is not None and boat.waiting_for is None:
                 boat.waiting_for = other
                 self._event("wait", bid, f"{bid} keeps station until {other} has passed")
@@ -725,6 +750,7 @@ class Supervisor:
             elif other is None and boat.waiting_for is not None:
                 was = boat.waiting_for
                 boat.waiting_for = None
+                lv.go_mono = now
                 self._event("go", bid, f"{bid} goes on ({was} has passed)")
                 await self._command(
                     client, bid, {"id": f"go-{uuid.uuid4().hex[:8]}", "command": "mission.resume"}
