@@ -2,8 +2,9 @@
 a daemon SIGKILLed mid-survey has its lanes finished by the others, and the sims' ground
 truth sweeps the water (swept_coverage, the raster judge the coverage tests use).
 
-CI flies the quick pond with two boats; `COMPANIOND_FLEET_FLIGHT=1` adds the three-boat
-flight on the default pond (several real-time minutes on a loaded machine).
+CI flies the quick pond with two boats (about 90 s); `COMPANIOND_FLEET_FLIGHT=1` adds the
+three-boat flight on the default pond (several real-time minutes on a loaded machine) and
+the two boats on crossing legs (a minute).
 """
 
 from __future__ import annotations
@@ -228,6 +229,11 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     assert gap >= SEPARATION_M, gap
 
 
+@pytest.mark.skipif(
+    os.environ.get("COMPANIOND_FLEET_FLIGHT") != "1",
+    reason="a minute of real-time boats: COMPANIOND_FLEET_FLIGHT=1 (CI checks the rule on "
+    "fake boats: tests/fleet/test_supervisor.py)",
+)
 @pytest.mark.timeout(300)
 async def test_two_boats_whose_pieces_cross_never_come_within_the_separation(
     broker: Broker, tmp_path: Path

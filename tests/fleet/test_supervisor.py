@@ -85,7 +85,7 @@ async def events(port: int, survey: str = "pond") -> AsyncIterator[list[dict[str
 
 def _boats(port: int, **kw: dict[str, Any]) -> list[FakeBoat]:
     starts = {"b1": (-10.0, 0.0), "b2": (30.0, 0.0), "b3": (70.0, 0.0)}
-    return [FakeBoat(b, port, pos=starts[b], speed_scale=5.0, **kw.get(b, {})) for b in starts]
+    return [FakeBoat(b, port, pos=starts[b], speed_scale=10.0, **kw.get(b, {})) for b in starts]
 
 
 async def _supervise(sup: Supervisor, within_s: float = 60.0) -> Assignment:
@@ -135,7 +135,7 @@ async def test_bad_input_each_gets_a_clear_message_and_the_others_fly(broker: Br
                  mission={"state": "running", "id": "theirs", "command_id": "operator-7",
                           "leg": 0}),
         FakeBoat("b2", broker.port, pos=(30.0, 0.0), speed_scale=3.0, refuse="outside_geofence"),
-        FakeBoat("b4", broker.port, pos=(290.0, 0.0), speed_scale=8.0),
+        FakeBoat("b4", broker.port, pos=(290.0, 0.0), speed_scale=15.0),
     ]  # fmt: skip
     a = assign(
         "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2", "ghost", "b3", "b4"],
@@ -182,8 +182,8 @@ async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
         [PlannedPiece([_ll(0, -40), _ll(0, 120)], [0]),
          PlannedPiece([_ll(-80, 40), _ll(60, 40)], [1])], run="t",
     )  # fmt: skip
-    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=2.0),
-             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=2.0)]  # fmt: skip
+    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=3.0),
+             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=3.0)]  # fmt: skip
     async with fake_boats(boats):
         sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
         a = await _supervise(sup)
@@ -235,8 +235,8 @@ async def test_a_killed_supervisor_restarted_carries_on_with_the_same_assignment
     plan = _plan_file(tmp_path / "pond.geojson")
     shore = tmp_path / "shore.toml"
     shore.write_text(f"[mqtt]\nport = {broker.port}\n\n[fleet]\ndiscover_s = 1.0\n")
-    boats = [FakeBoat("b1", broker.port, pos=(-10.0, 0.0), speed_scale=3.0),
-             FakeBoat("b2", broker.port, pos=(50.0, 0.0), speed_scale=3.0)]  # fmt: skip
+    boats = [FakeBoat("b1", broker.port, pos=(-10.0, 0.0), speed_scale=5.0),
+             FakeBoat("b2", broker.port, pos=(50.0, 0.0), speed_scale=5.0)]  # fmt: skip
     argv = [sys.executable, "-m", "companiond", "fleet", "run", "--plan", str(plan),
             "--boats", "b1,b2", "--config", str(shore), "--no-view",
             "--summary", str(tmp_path / "summary.json")]  # fmt: skip
