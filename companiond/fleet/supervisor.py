@@ -698,7 +698,10 @@ class Supervisor:
             piece = boat.current
             path: list[tuple[float, float]] = []
             flying = piece is not None and piece.state == "running" and boat.active
-            if flying and piece is not None:
+            # A boat whose next piece is on its way will move soon: the others wait for it
+            # (it is never paused itself: a pause would pre-empt the start).
+            starting = piece is not None and piece.state == "sent" and boat.active
+            if (flying or starting) and piece is not None:
                 pts = piece.local(self.frame)
                 path = pts[min(piece.leg + 1, len(pts) - 1) :]
                 for later in boat.pieces:
@@ -712,7 +715,7 @@ class Supervisor:
                     path,
                     self.a.speed_m_s,
                     boat.left_m(self.frame),
-                    moving=flying and not waiting and lv.failsafe not in HELD,
+                    moving=starting or (flying and not waiting and lv.failsafe not in HELD),
                     yielding=waiting and flying,
                 )
             )
@@ -720,6 +723,8 @@ class Supervisor:
         now = time.monotonic()
         for bid, boat in self.a.boats.items():
             other = decision.wait.get(bid)
+            if boat.current is not None and boat.current.state != "running":
+                other = None  # only a running mission is paused
             lv = self.live[bid]
             mission = (lv.state or {}).get("mission") or {}
             piece = boat.current
