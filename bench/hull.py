@@ -37,13 +37,14 @@ import logging
 import math
 import time
 from collections.abc import Awaitable
+from dataclasses import replace
 from typing import Any
 
 # The same pattern, gusts, parsing and scoring as the real-time bench.
 from tracking import FORCE_BEARING_DEG, GUST_STD, overrides, plan, score_points
 
 from companiond.analysis.evaluate import Evaluation
-from companiond.config import CalibrationConfig, FailsafeConfig
+from companiond.config import AutopilotConfig, CalibrationConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
 from companiond.control.forces import ForceEstimator, ForceParams
@@ -51,14 +52,17 @@ from companiond.control.guidance import GuidanceParams
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
+from companiond.control.tuning import resolve_tuning
+from companiond.control.velocity import velocity_toward
 from companiond.control.wheelscale import WheelScaleParams
 from companiond.sensors.nmea import NmeaError, parse_sentence
-from companiond.sim.autopilot import MissionItem, Mode
+from companiond.sim.autopilot import MissionItem, Mode, px4_param_values
 from companiond.sim.instrument_faults import InstrumentFaults
 from companiond.sim.nmea import Instruments
 from companiond.sim.runner import SimOptions, build_world
 from companiond.sim.world import World
 from companiond.state import VehicleState
+from companiond.vehicle.setpoints import refuse_position_speed, validate_velocity
 
 SPEED_M_S = 3.0
 ACCEPTANCE_M = 3.0
@@ -118,9 +122,17 @@ class HullVehicle:
         return True
 
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
-        """An offboard position target, straight to the autopilot."""
+        """An offboard position target (no speed: PX4's rover would not fly it)."""
+        refuse_position_speed(speed_m_s)
         n, e = self.world.origin.to_ned(lat, lon)
-        self.world.autopilot.set_position_target(n, e, speed_m_s, self.world.t)
+        self.world.autopilot.set_position_target(n, e, None, self.world.t)
+
+    async def send_velocity(
+        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
+    ) -> None:
+        """An offboard velocity-only setpoint, straight to the autopilot."""
+        validate_velocity(v_north_m_s, v_east_m_s)
+        self.world.autopilot.set_velocity_target(v_north_m_s, v_east_m_s, self.world.t)
 
     async def hold(self) -> None:
         """PX4 HOLD."""
@@ -153,9 +165,21 @@ class _Readings(Instruments):
             self.corrector.on_reading(reading)
 
 
-def _world(seed: int, weather: str, sim: dict[str, Any]) -> World:
+def _world(
+    seed: int,
+    weather: str,
+    sim: dict[str, Any],
+    hull: dict[str, Any] | None = None,
+    autopilot: dict[str, Any] | None = None,
+) -> World:
     opts = SimOptions(seed=seed, heading_deg=FORCE_BEARING_DEG, **{**WEATHERS[weather], **sim})
-    return build_world(opts)
+    world = build_world(opts)
+    if hull:
+        # The boat itself changes; its autopilot keeps the tuning it had (a user's PX4).
+        world.hull = replace(world.hull, **hull)
+    if autopilot:
+        world.autopilot.params = replace(world.autopilot.params, **autopilot)
+    return world
 
 
 def fly(
@@ -172,9 +196,11 @@ def fly(
     sim: dict[str, Any] | None = None,
     faults: dict[str, Any] | None = None,
     calibration: dict[str, Any] | None = None,
+    hull: dict[str, Any] | None = None,
+    autopilot: dict[str, Any] | None = None,
 ) -> tuple[Evaluation, dict[str, Any]]:
     """Fly the octagon once; its cross-track figures (truth) and the model's description."""
-    world = _world(seed, weather, sim or {})
+    world = _world(seed, weather, sim or {}, hull, autopilot)
     world.advance(DT)
     ap = world.autopilot
     ap.arm(True)
@@ -234,6 +260,16 @@ def fly(
             **{k: v for k, v in loop_kw.items() if k != "crab_turns"},
         )
         loop.steer.crab_turns = bool(loop_kw.get("crab_turns", True))
+        # The turn dynamics the corners need, as the daemon gets them: PX4's parameters
+        # (RO_YAW_RATE_LIM, RO_DECEL_LIM) read from the vehicle, the rest from the config.
+        tuning = resolve_tuning(AutopilotConfig(), SPEED_M_S, px4_param_values(ap.params))
+        loop.set_tuning(
+            decel_m_s2=tuning.decel_m_s2,
+            brake_margin_m=tuning.brake_margin_m,
+            turn_radius_m=loop_kw.get("turn_radius_m", tuning.turn_radius_m),
+            turn_lag_s=loop_kw.get("turn_lag_s", tuning.turn_lag_s),
+        )
+        info["turn_radius_m"] = loop.turn_radius_m
 
         async def run() -> None:
             # A settle like the real bench's, so the estimate is warm at the start.
@@ -242,7 +278,10 @@ def fly(
                 instruments.tick(world)
             sp = mission.legs[0]
             lat, lon = world.origin.to_geodetic(sp.b_n, sp.b_e)
-            await vehicle.send_setpoint(lat, lon, SPEED_M_S)
+            # The stream before OFFBOARD, as the flight starts it: a velocity at rest.
+            nav = world.nav
+            v = velocity_toward((nav.n, nav.e), (sp.b_n, sp.b_e), 0.0, nav.psi)
+            await vehicle.send_velocity(*v, toward=(lat, lon))
             ap.set_mode(Mode.OFFBOARD, world.t)
             mission.start()
             loop.attach(mission, "hull")
@@ -250,7 +289,7 @@ def fly(
                 await loop.run()
 
         asyncio.run(run())
-        info = model.describe()
+        info.update(model.describe())
         info["wheel_scale"] = corrector.estimator.describe_wheel_scale()
     return score_points(pts, truth), info
 
@@ -272,6 +311,15 @@ def main() -> None:
         "--faults", action="append", default=[], help="the instruments' InstrumentFaults key=value"
     )
     p.add_argument("--calibration", action="append", default=[], help="[calibration.sim] key=value")
+    p.add_argument(
+        "--hull", action="append", default=[], help="the simulated hull's HullParams key=value"
+    )
+    p.add_argument(
+        "--autopilot",
+        action="append",
+        default=[],
+        help="the sim autopilot's AutopilotParams key=value (yaw_rate_max=0.3: a slower turn)",
+    )
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the HOLD at each mission's end is expected
     leg_m = 50.0 if args.quick else 120.0
@@ -287,6 +335,8 @@ def main() -> None:
         "sim": overrides(args.sim),
         "faults": overrides(args.faults),
         "calibration": overrides(args.calibration),
+        "hull": overrides(args.hull),
+        "autopilot": overrides(args.autopilot),
     }
     started = time.perf_counter()
     perfect: dict[str, Any] = {**kw, "faults": None, "calibration": None}
@@ -302,7 +352,7 @@ def main() -> None:
         for mode in args.modes.split(","):
             ev, info = fly(mode, weather, **kw)
             o = ev.overall
-            extra = ""
+            extra = f"  R {info['turn_radius_m']:.1f} m" if "turn_radius_m" in info else ""
             a = info.get("adaptive")
             if a:
                 extra = f"  in use {a['in_use']}, {a['updates']} updates"

@@ -336,7 +336,14 @@ def overrides(pairs: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for kv in pairs:
         k, v = kv.split("=", 1)
-        out[k] = (v.lower() == "true") if v.lower() in ("true", "false") else float(v)
+        if v.lower() in ("true", "false"):
+            out[k] = v.lower() == "true"
+        else:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v  # a name, e.g. offboard_contract=feed_forward
+
     return out
 
 

@@ -274,6 +274,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             battery_drain_pct_per_min=args.battery_drain_pct_per_min,
             shallow=tuple(args.shallow),
             fence_action=args.fence_action,
+            offboard_contract=args.offboard_contract,
+            drive=args.drive,
             instrument_faults=errors,
         )
     except ValueError as exc:
@@ -370,6 +372,19 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument(
         "--fence-action", choices=("warn", "hold"), default="warn", help="on a fence breach"
+    )
+    p.add_argument(
+        "--offboard-contract",
+        choices=("px4", "feed_forward"),
+        default="px4",
+        help="how OFFBOARD reads setpoints: as PX4 main's rover (a speed sent with a position "
+        "is ignored), or the old reading that flies it (for comparison only)",
+    )
+    p.add_argument(
+        "--drive",
+        choices=("ackermann", "differential"),
+        default="ackermann",
+        help="PX4's rover kind: a differential one also flies yaw and yaw-rate setpoints",
     )
     p.set_defaults(handler=_cmd_sim)
 

@@ -332,6 +332,9 @@ class FailsafeConfig(_Section):
 
     # A position older than this (or not changing while the boat moves) is stale: HOLD.
     max_position_age_s: PositiveFloat = 1.5
+    # GNSS horizontal accuracy (PX4's eph, GPS_RAW_INT h_acc) worse than this, or no 3D
+    # fix at all, is position_unhealthy at once: HOLD (PX4's own EKF2_REQ_EPH is 3 m).
+    max_eph_m: PositiveFloat = 3.0
     # How long a condition must be gone before its action lifts (hysteresis).
     clear_s: NonNegFloat = 2.0
     # Station-keeping: after a pause, at the end of a mission, and on `hold`; then HOLD.

@@ -26,6 +26,11 @@ class VehicleState:
     battery_t: float | None = None  # time.monotonic() of the last battery report
     # The distance the reported velocity covered since the position last changed value.
     moved_since_change_m: float = 0.0
+    # GNSS quality from GPS_RAW_INT (MAVSDK's GpsInfo and RawGps); None before a report.
+    # A position keeps coming while PX4 dead-reckons: only these say there is no fix.
+    gnss_fix_type: int | None = None  # MAVLink GPS_FIX_TYPE: 3 is a 3D fix
+    gnss_satellites: int | None = None
+    gnss_eph_m: float | None = None  # horizontal accuracy (PX4's eph); None unknown
 
     @property
     def sog_m_s(self) -> float:

@@ -44,6 +44,7 @@ from companiond.control.xte import (
 )
 from companiond.geo import Origin, cross_track
 from companiond.samplelog import read_records
+from companiond.vehicle.setpoints import MAX_SPEED_M_S
 
 __all__ = [
     "EvaluateError",
@@ -378,8 +379,9 @@ class SetpointAudit:
 
 
 def audit_setpoints(paths: Sequence[Path | str]) -> SetpointAudit:
-    """Check every setpoint a recorder log says went out: finite, on a fresh position, and
-    inside the fence the log's header names (from the daemon's own failsafe settings)."""
+    """Check every setpoint a recorder log says went out: finite (a velocity's vector too,
+    and no faster than the vehicle allows), on a fresh position, and inside the fence the
+    log's header names (from the daemon's own failsafe settings)."""
     from companiond.fence import Fence
 
     problems: list[str] = []
@@ -399,10 +401,17 @@ def audit_setpoints(paths: Sequence[Path | str]) -> SetpointAudit:
             continue
         setpoints += 1
         where = f"setpoint at t={rec.get('t')}"
-        values = [sp.get(k) for k in ("lat", "lon", "speed_m_s")]
+        keys = ["lat", "lon", "speed_m_s"]
+        if sp.get("kind") == "velocity":  # a velocity-only setpoint: its vector too
+            keys += ["v_north_m_s", "v_east_m_s"]
+        values = [sp.get(k) for k in keys]
         if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
             problems.append(f"{where}: not finite {values}")
             continue
+        if sp.get("kind") == "velocity":
+            speed = math.hypot(float(sp["v_north_m_s"]), float(sp["v_east_m_s"]))
+            if speed > MAX_SPEED_M_S:
+                problems.append(f"{where}: velocity {speed:.1f} m/s over {MAX_SPEED_M_S:g} m/s")
         age = rec.get("position_age_s")
         if not isinstance(age, int | float) or age > max_age + 1e-6:
             problems.append(f"{where}: on a position {age} s old (limit {max_age:g} s)")

@@ -22,6 +22,7 @@ from companiond.boat.recorder import Recorder
 from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionError, MissionState, Waypoint
+from companiond.control.velocity import velocity_from
 from companiond.fence import Fence, FenceError, Zone
 from companiond.modes import Owner, whose_mode
 from companiond.state import VehicleState
@@ -128,13 +129,21 @@ class Commands:
         )
 
     async def _engage(self, mission: Mission) -> None:
-        """Send the active leg's end as the first setpoint, then enter OFFBOARD."""
+        """Stream a first setpoint (at rest, bow toward the active leg's end: a velocity, as
+        every setpoint the loop sends), then enter OFFBOARD; the loop's first tick flies on."""
         v = self.vehicle
         leg = mission.active_leg if mission.active_leg is not None else 0
         wp = mission.waypoints[leg + 1]
         async with self.loop.engaging():
-            await v.send_setpoint(wp.lat, wp.lon, mission.speed_m_s)
+            await v.send_velocity(*self._at_rest((wp.lat, wp.lon)), toward=(wp.lat, wp.lon))
             await v.start_offboard()
+
+    def _at_rest(self, toward: tuple[float, float]) -> tuple[float, float]:
+        """A velocity of no speed over ground, bow toward (lat, lon) (or kept, on top of it)."""
+        snap = self.vehicle.snapshot()
+        if snap is None:
+            return 0.0, 0.0
+        return velocity_from(snap.lat, snap.lon, snap.heading_rad, toward, 0.0)
 
     @property
     def starting(self) -> bool:
@@ -427,7 +436,8 @@ class Commands:
                     # the expected one, not a pilot's.
                     async with self.loop.engaging():
                         self.loop.keep_station("hold command")
-                        await v.send_setpoint(snap.lat, snap.lon, 0.0)
+                        here = (snap.lat, snap.lon)
+                        await v.send_velocity(*self._at_rest(here), toward=here)
                         await v.start_offboard()
                 except VehicleError:
                     await self.loop.hold_now("OFFBOARD refused for station-keeping")

@@ -39,7 +39,7 @@ from typing import Any
 from companiond.config import FailsafeAction, FailsafeConfig
 
 # PX4 modes a pilot (or PX4 itself) owns: `companiond.modes` answers whose a mode is.
-from companiond.modes import PILOT_MODES, Owner, whose_mode
+from companiond.modes import NOBODYS_MODES, PILOT_MODES, Owner, whose_mode
 
 
 class Action(enum.IntEnum):
@@ -63,6 +63,9 @@ class Action(enum.IntEnum):
         return cls[action.upper()]
 
 
+GNSS_FIX_3D = 3  # MAVLink GPS_FIX_TYPE_3D_FIX
+
+
 @dataclass(frozen=True, slots=True)
 class Inputs:
     """What the loop knows at one tick, for the policy."""
@@ -75,6 +78,9 @@ class Inputs:
     flight_mode: str | None = None
     position_age_s: float | None = None  # None: no position at all
     position_ok: bool | None = None  # PX4's global-position health; None unknown
+    gnss_fix_type: int | None = None  # GPS_RAW_INT's fix type; None unknown
+    gnss_satellites: int | None = None
+    gnss_eph_m: float | None = None  # horizontal accuracy, m; None unknown
     boat_inside_fence: bool | None = None  # None: no fence or no position
     operator_silent_s: float | None = None  # since the last command; None: not watched
     battery: float | None = None  # 0..1
@@ -170,11 +176,51 @@ def _stopping(i: Inputs, _c: FailsafeConfig) -> str | None:
     return "the daemon is stopping" if i.stopping else None
 
 
-def _pilot(i: Inputs, _c: FailsafeConfig) -> str | None:
+def _gnss_fault(i: Inputs, c: FailsafeConfig) -> str | None:
+    """What is wrong with the GNSS (PX4 dead-reckoning is not a fix), or None."""
+    if i.gnss_fix_type is not None and i.gnss_fix_type < GNSS_FIX_3D:
+        sats = "" if i.gnss_satellites is None else f", {i.gnss_satellites} satellites"
+        return f"GNSS has no 3D fix (fix type {i.gnss_fix_type}{sats}): PX4 is dead-reckoning"
+    if i.gnss_eph_m is not None and i.gnss_eph_m > c.max_eph_m:
+        return f"GNSS horizontal accuracy {i.gnss_eph_m:.1f} m (limit {c.max_eph_m:g} m)"
+    return None
+
+
+def _position_fault(i: Inputs, c: FailsafeConfig) -> str | None:
+    """Why PX4 has no usable position (its GNSS or its own health), or None."""
+    gnss = _gnss_fault(i, c)
+    if gnss is not None:
+        return gnss
+    return "PX4 reports its global position unhealthy" if i.position_ok is False else None
+
+
+# Modes the daemon (or nobody) puts the boat in: not PX4's failsafe's doing.
+_NOT_A_FAILSAFE = NOBODYS_MODES | {"OFFBOARD"}
+
+
+def _px4_failsafe(i: Inputs, c: FailsafeConfig) -> str | None:
+    # PX4 leaves the position modes by itself when its position goes (GNSS lost: SITL's
+    # rover went to ALTCTL, or from HOLD to LAND): with the position bad, that is PX4's
+    # failsafe, not a pilot's hand.
+    if i.engaging or not i.connected or i.flight_mode is None:
+        return None
+    why = _position_fault(i, c)
+    if why is None:
+        return None
+    if i.commanding:
+        if i.flight_mode == i.expected_mode:
+            return None
+        return f"PX4 left {i.expected_mode} for {i.flight_mode}: PX4's own failsafe ({why})"
+    if i.flight_mode in _NOT_A_FAILSAFE:
+        return None
+    return f"PX4 is in {i.flight_mode}: PX4's own failsafe ({why})"
+
+
+def _pilot(i: Inputs, c: FailsafeConfig) -> str | None:
     if not i.commanding or i.engaging or not i.connected or i.flight_mode is None:
         return None
-    if i.flight_mode == i.expected_mode:
-        return None
+    if i.flight_mode == i.expected_mode or _position_fault(i, c) is not None:
+        return None  # the latter is PX4's failsafe (`_px4_failsafe`)
     who = "a pilot" if i.flight_mode in PILOT_MODES else "PX4's own failsafe or a pilot"
     return f"PX4 left {i.expected_mode} for {i.flight_mode}: {who} has the boat"
 
@@ -213,16 +259,14 @@ def _position_still_stale(i: Inputs, c: FailsafeConfig) -> str | None:
     return _position_stale(replace(i, commanding=True, connected=True), c)
 
 
-def _position_unhealthy(i: Inputs, _c: FailsafeConfig) -> str | None:
-    if not i.commanding or not i.connected or i.position_ok is not False:
+def _position_unhealthy(i: Inputs, c: FailsafeConfig) -> str | None:
+    if not i.commanding or not i.connected:
         return None
-    return "PX4 reports its global position unhealthy"
+    return _position_fault(i, c)
 
 
-def _position_still_unhealthy(i: Inputs, _c: FailsafeConfig) -> str | None:
-    if i.position_ok is not False:
-        return None
-    return "PX4 reports its global position unhealthy"
+def _position_still_unhealthy(i: Inputs, c: FailsafeConfig) -> str | None:
+    return _position_fault(i, c)
 
 
 def _fence(i: Inputs, _c: FailsafeConfig) -> str | None:
@@ -291,6 +335,13 @@ def _instruments(i: Inputs, _c: FailsafeConfig) -> str | None:
 
 # The table. Order breaks ties between rules of equal action: the first listed is named.
 RULES: tuple[Rule, ...] = (
+    Rule(
+        "px4_failsafe",
+        lambda _c: Action.HANDS_OFF,
+        _px4_failsafe,
+        clear_immediately=True,
+        latch=True,
+    ),
     Rule(
         "pilot",
         lambda _c: Action.HANDS_OFF,

@@ -16,9 +16,9 @@ carrot. The shift is clamped to `max_offset_m`.
 
 The speed depends on what the autopilot's speed loop holds (`speed_over_ground`):
 
-* over ground along the heading (PX4 rover's speed controller, and the simulated boat): the
-  speed loop already absorbs along-track drift, so the command is U·cos(crab) =
-  U·(U − d_a)/|w|, and the speed made good along the leg stays U;
+* over ground (PX4 rover's speed controller, and the simulated boat: the norm of the ground
+  velocity, signed by its part along the bow): the speed loop already absorbs the drift, so
+  the command is U itself, and on the line the speed made good along the leg is U;
 * through the water (an autopilot with a paddle-wheel speed loop): the command is |w| =
   hypot(U − d_a, d_x), more into a head current, less with a following one.
 
@@ -75,8 +75,8 @@ class GuidanceParams:
     # Limits of the commanded speed (m/s).
     min_speed_m_s: float = 0.5
     max_speed_m_s: float = 5.0
-    # True when the autopilot's speed loop holds speed over ground along the heading (PX4
-    # rover, the simulator); False when it holds speed through the water. See the module doc.
+    # True when the autopilot's speed loop holds the speed over ground (PX4's rover: the
+    # ground velocity's norm; the simulator); False when it holds speed through the water.
     speed_over_ground: bool = True
     # The autopilot's planned deceleration towards a position target (m/s²); the point sent
     # is kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
@@ -257,7 +257,7 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         w_along = params.min_speed_m_s
         floored = True
     w = math.hypot(w_along, d_cross)
-    wanted = cruise_m_s * w_along / w if params.speed_over_ground else w
+    wanted = cruise_m_s if params.speed_over_ground else w
     speed = min(max(wanted, params.min_speed_m_s), params.max_speed_m_s)
     speed_clamped = floored or abs(speed - wanted) > 1e-12
 

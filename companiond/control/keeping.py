@@ -65,7 +65,7 @@ class StationKeeping:
         sp = SetpointInfo(r.target_n, r.target_e, lat, lon, r.speed_m_s)
         sp = self.sender.checked(sp, k.origin)
         self.steer.drift = drift
-        return sp if await self.sender.send(sp, snap, None) else None
+        return await self.sender.send(sp, snap, None)
 
     def info(self, now: float) -> KeepInfo | None:
         """The station-keeping in progress, for the status."""

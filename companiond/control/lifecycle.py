@@ -215,4 +215,4 @@ class Lifecycle:
         sp = self.steer.setpoint(f.mission, f.slip, where.progress, where.pos, dt)
         if finite_setpoint(sp):
             sp = self.sender.checked(sp, f.mission.origin)
-        return sp if await self.sender.send(sp, snap, f) else None
+        return await self.sender.send(sp, snap, f)

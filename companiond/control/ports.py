@@ -34,7 +34,14 @@ class VehicleLink(Protocol):
         ...
 
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
-        """Send a position target."""
+        """Send a position target (PX4 drives it at its own cruise: a speed is refused)."""
+        ...
+
+    async def send_velocity(
+        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
+    ) -> None:
+        """Send a velocity-only setpoint (PX4 flies |v| over ground, bow along v), toward
+        the (lat, lon) carrot it was computed for."""
         ...
 
     async def hold(self) -> None:

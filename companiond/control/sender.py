@@ -1,8 +1,14 @@
-"""Sending setpoints: checked finite, moved inside the fence, handed to the vehicle, counted."""
+"""Sending setpoints: checked finite, moved inside the fence, handed to the vehicle, counted.
+
+Every setpoint goes to PX4 as a velocity (`control.velocity`): PX4's rover drives a
+position target at RO_SPEED_LIM whatever speed comes with it, so a carrot and its speed
+become the velocity from the boat toward the carrot at that speed, each tick.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 from companiond import geo
 from companiond.config import FailsafeConfig
@@ -10,6 +16,7 @@ from companiond.control.commanding import Flying
 from companiond.control.ports import Events, VehicleLink
 from companiond.control.schedule import TickStats
 from companiond.control.steering import SetpointInfo, finite_setpoint
+from companiond.control.velocity import SpeedTrim, velocity_from
 from companiond.fence import Fence
 from companiond.state import VehicleState
 
@@ -38,6 +45,9 @@ class SetpointSender:
         self.events = events
         self._now = now
         self._on_refuse = on_refuse
+        # A mission's speeds, trimmed for PX4's speed loop's steady error.
+        self.trim = SpeedTrim()
+        self._trim_t: float | None = None
 
     def checked(self, sp: SetpointInfo, origin: geo.Origin) -> SetpointInfo:
         """The setpoint moved inside the fence (by its margin) if it would leave it."""
@@ -54,26 +64,42 @@ class SetpointSender:
         n, e = origin.to_ned(clip.lat, clip.lon)
         return SetpointInfo(n, e, clip.lat, clip.lon, sp.speed_m_s)
 
+    def _trimmed(self, speed: float, snap: VehicleState, f: Flying | None) -> float:
+        """A mission's speed through the trim; station keeping's (a position loop) as is."""
+        if f is None:
+            self.trim.reset()
+            self._trim_t = None
+            return speed
+        now = self._now()
+        dt = 0.0 if self._trim_t is None else now - self._trim_t
+        self._trim_t = now
+        return self.trim.command(speed, snap.sog_m_s, now, dt)
+
     def refuse(self, f: Flying | None, why: str) -> None:
         """Count a setpoint that must not go out, and have the boat stopped."""
         self.stats.refused += 1
         self._on_refuse(f, why)
 
-    async def send(self, sp: SetpointInfo, snap: VehicleState, f: Flying | None) -> bool:
-        """Hand one setpoint to the vehicle; True when it went out."""
+    async def send(
+        self, sp: SetpointInfo, snap: VehicleState, f: Flying | None
+    ) -> SetpointInfo | None:
+        """Hand one setpoint to the vehicle as a velocity; what went out, or None."""
         if not finite_setpoint(sp):
             self.refuse(f, f"non-finite setpoint {sp}")
-            return False
+            return None
+        speed = self._trimmed(sp.speed_m_s, snap, f)
         try:
-            await self.vehicle.send_setpoint(sp.lat, sp.lon, sp.speed_m_s)
+            # The carrot's bearing from where the boat is now (the daemon closes the loop).
+            vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)
+            await self.vehicle.send_velocity(vn, ve, toward=(sp.lat, sp.lon))
         except ValueError as exc:
             self.refuse(f, str(exc))
-            return False
+            return None
         except Exception as exc:  # VehicleError and MAVSDK errors: the link's business
             self.stats.send_errors += 1
             self.events.log_every("send", f"setpoint not sent: {exc}")
-            return False
+            return None
         self.stats.sent += 1
         if snap.position_t:
             self.stats.latency.append(self._now() - snap.position_t)
-        return True
+        return replace(sp, v_north_m_s=vn, v_east_m_s=ve)

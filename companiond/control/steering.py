@@ -30,6 +30,7 @@ from companiond.control.holdover import DriftHoldover
 from companiond.control.mission import Mission, MissionProgress, MissionState
 from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
+from companiond.control.velocity import arrival_speed_m_s
 from companiond.control.xte import corner_bisector, past_corner
 
 log = logging.getLogger(__name__)
@@ -51,23 +52,32 @@ BEYOND_LEGS = 24
 
 @dataclass(frozen=True, slots=True)
 class SetpointInfo:
-    """The setpoint of a tick, in mission NED and WGS84."""
+    """The setpoint of a tick, in mission NED and WGS84: the carrot and the speed wanted,
+    and once sent the velocity that went to PX4 (`control.velocity`)."""
 
     n: float
     e: float
     lat: float
     lon: float
     speed_m_s: float
+    # The velocity-only setpoint sent for it (NED, m/s); None until it is sent.
+    v_north_m_s: float | None = None
+    v_east_m_s: float | None = None
 
-    def as_dict(self) -> dict[str, float]:
+    def as_dict(self) -> dict[str, float | str]:
         """A JSON-ready dict (the recorder's `setpoint`)."""
-        return {
+        d: dict[str, float | str] = {
             "n": self.n,
             "e": self.e,
             "lat": self.lat,
             "lon": self.lon,
             "speed_m_s": self.speed_m_s,
         }
+        if self.v_north_m_s is not None and self.v_east_m_s is not None:
+            d["kind"] = "velocity"
+            d["v_north_m_s"] = self.v_north_m_s
+            d["v_east_m_s"] = self.v_east_m_s
+        return d
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,7 +91,9 @@ class _Corner:
 
 def finite_setpoint(sp: SetpointInfo) -> bool:
     """True when every number of the setpoint is finite."""
-    return all(math.isfinite(v) for v in (sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s))
+    values = [sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s]
+    values += [v for v in (sp.v_north_m_s, sp.v_east_m_s) if v is not None]
+    return all(math.isfinite(v) for v in values)
 
 
 class Steering:
@@ -140,7 +152,18 @@ class Steering:
 
     def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
         wp = m.waypoints[p.leg + 1]
-        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, m.speed_m_s)
+        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, self.speed_for(m, p))
+
+    def _arriving(self, sp: SetpointInfo, p: MissionProgress) -> SetpointInfo:
+        """On the final leg, the speed braked onto its end (PX4 no longer does it: the
+        setpoint is a velocity, `control.velocity.arrival_speed_m_s`)."""
+        if not p.final_leg:
+            return sp
+        g = self.guidance
+        v = arrival_speed_m_s(
+            sp.speed_m_s, p.distance_to_end_m, g.autopilot_decel_m_s2, g.min_speed_m_s
+        )
+        return sp if v == sp.speed_m_s else replace(sp, speed_m_s=v)
 
     def _reactive_setpoint(
         self, m: Mission, slip_i: SlipIntegrator, p: MissionProgress, pos: Point, dt: float
@@ -364,7 +387,7 @@ class Steering:
                         f"{self.holdover.reason}: flying on the last good current estimate, fading"
                     )
                 self.set_fallback(why, "reactive" if self.active == "shadow" else self.active)
-                return sp
+                return self._arriving(sp, p)
             reason = sp if isinstance(sp, str) else "reactive setpoint not finite"
             if self.mode == "predictive" and self.source_reason:
                 reason = self.source_reason
@@ -379,4 +402,4 @@ class Steering:
         self.active = "off"
         self.drift = None
         self.offset = None
-        return self._off_setpoint(m, p)
+        return self._arriving(self._off_setpoint(m, p), p)

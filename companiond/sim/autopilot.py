@@ -6,6 +6,23 @@ loop that asks for a limited yaw rate, a yaw-rate loop on the nozzle, and a spee
 jet with a feed-forward from the hull's thrust/speed map. MISSION follows the legs between
 waypoints with no integral on the cross-track error and no current compensation: this is
 "the autopilot alone", the baseline the daemon's corrections are measured against.
+
+OFFBOARD reads setpoints as PX4 main's rover does (`offboard_contract="px4"`, the default;
+src/modules/rover_ackermann/AckermannDriveModes/AckermannOffboardMode and the same in
+rover_differential): one kind of setpoint, the first valid of position, velocity, attitude
+(yaw) and body rate (yaw rate).
+
+- position: driven to at the cruising speed (RO_SPEED_LIM), straight from where the boat is
+  (PX4 publishes the target with no start every cycle, so the track restarts each time),
+  slowing only to arrive; a velocity sent with it is ignored (and counted);
+- velocity only: the speed over ground |v| (PX4's rover speed loop: the ground speed's norm,
+  signed by its body-x part) with the bow held at atan2(v_e, v_n); a zero vector idles;
+- yaw (attitude) and yaw rate (body rate): only a differential rover (`drive`) flies them;
+  PX4's Ackermann offboard mode publishes nothing for them, so the boat idles;
+- DO_CHANGE_SPEED feeds the navigator: AUTO modes (MISSION, a HOLD reposition) only.
+
+`offboard_contract="feed_forward"` is the older reading, kept only to compare against: a
+speed sent with a position target is flown.
 """
 
 from __future__ import annotations
@@ -14,6 +31,7 @@ import enum
 import logging
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 from companiond import geo
 from companiond.sim.physics import Actuation, HullParams, clamp, steady_thrust
@@ -46,6 +64,7 @@ class Mode(enum.Enum):
     """The PX4 modes the sim flies, valued by their PX4 custom_mode (main<<16 | sub<<24)."""
 
     MANUAL = 1 << 16
+    ALTCTL = 2 << 16  # where PX4 main's rover failsafe put the boat on GNSS loss (SITL)
     POSCTL = 3 << 16
     HOLD = 4 << 16 | 3 << 24
     MISSION = 4 << 16 | 4 << 24
@@ -54,11 +73,15 @@ class Mode(enum.Enum):
     @classmethod
     def from_px4(cls, main: int, sub: int) -> Mode | None:
         """The mode for a PX4 (main, sub) pair, or None if the sim does not fly it."""
-        if main in (1, 3, 6):
+        if main in (1, 2, 3, 6):
             return cls(main << 16)
         if main == 4 and sub in (3, 4):
             return cls(main << 16 | sub << 24)
         return None
+
+
+OFFBOARD_CONTRACTS = ("px4", "feed_forward")
+DRIVES = ("ackermann", "differential")
 
 
 class Result(enum.IntEnum):
@@ -98,12 +121,30 @@ class AutopilotParams:
     crawl_speed: float = 0.4  # m/s, while turning toward a target abeam or behind
     offboard_entry_s: float = 0.5  # a setpoint this recent is needed to enter OFFBOARD
     offboard_loss_s: float = 1.0  # COM_OF_LOSS_T
+    # How OFFBOARD reads its setpoints: "px4" (PX4 main's rover) or "feed_forward" (the old
+    # reading, a speed sent with a position is flown: for comparison only).
+    offboard_contract: str = "px4"
+    drive: str = "ackermann"  # "differential" also flies yaw and yaw-rate setpoints
+    # The EKF dead-reckons this long after the GNSS fix goes; then PX4's failsafe takes the
+    # boat out of OFFBOARD (real PX4 SITL: no 3D fix 0.8 s after the driver stopped, the
+    # failsafe 5.9 s later).
+    dead_reckon_s: float = 5.9
+
+    def __post_init__(self) -> None:
+        if self.offboard_contract not in OFFBOARD_CONTRACTS:
+            raise ValueError(
+                f"offboard_contract = {self.offboard_contract!r}: expected one of "
+                f"{OFFBOARD_CONTRACTS}"
+            )
+        if self.drive not in DRIVES:
+            raise ValueError(f"drive = {self.drive!r}: expected one of {DRIVES}")
 
 
 # The PX4 parameters the sim answers over MAVLink's PARAM protocol (PX4 rover, v1.16+
 # names): name -> (AutopilotParams field, PX4 unit per sim unit). RO_YAW_RATE_LIM is in
 # deg/s on PX4, rad/s here.
 PX4_PARAMS: dict[str, tuple[str, float]] = {
+    "RO_SPEED_LIM": ("cruise_speed", 1.0),
     "RO_DECEL_LIM": ("decel", 1.0),
     "RO_YAW_RATE_LIM": ("yaw_rate_max", 180.0 / math.pi),
     "NAV_ACC_RAD": ("nav_acc_rad", 1.0),
@@ -125,7 +166,8 @@ def with_px4_param(params: AutopilotParams, name: str, value: float) -> Autopilo
     field_name, k = PX4_PARAMS[name]
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"{name} = {value!r}: expected a finite positive number")
-    return replace(params, **{field_name: value / k})
+    changes: dict[str, Any] = {field_name: value / k}
+    return replace(params, **changes)
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,6 +226,11 @@ class Autopilot:
     _sp_target: tuple[float, float] | None = None
     _sp_velocity: tuple[float, float] | None = None
     _sp_speed: float | None = None
+    _sp_yaw: float | None = None  # an attitude (yaw-only) setpoint, rad
+    _sp_yaw_rate: float | None = None  # a body-rate (yaw-rate) setpoint, rad/s
+    # Position targets that came with a speed PX4's rover does not fly (px4 contract).
+    speed_ignored: int = 0
+    position_lost: bool = False  # the EKF has no position: PX4's failsafe holds the boat
     _track: _Track | None = None
     _arrived: bool = False
     _mission_speed: float | None = None
@@ -211,6 +258,9 @@ class Autopilot:
                 "OFFBOARD refused: no setpoint in the last %.1f s", self.params.offboard_entry_s
             )
             return Result.TEMPORARILY_REJECTED
+        if self.position_lost and mode in (Mode.OFFBOARD, Mode.MISSION, Mode.HOLD, Mode.POSCTL):
+            log.warning("%s refused: no position estimate", mode.name)
+            return Result.DENIED
         if mode is Mode.MISSION:
             return self.start_mission(now)
         self._enter(mode)
@@ -251,6 +301,17 @@ class Autopilot:
             return False
         self._sp_t = now
         self._sp_velocity = None
+        self._sp_yaw = self._sp_yaw_rate = None
+        if speed is not None and self.params.offboard_contract == "px4":
+            # PX4's offboard mode publishes the position with cruising_speed NaN.
+            self.speed_ignored += 1
+            warn.warning(
+                "spd",
+                "a speed sent with a position target is ignored: PX4's rover drives a "
+                "position at RO_SPEED_LIM (%.1f m/s)",
+                self.params.cruise_speed,
+            )
+            speed = None
         self._sp_speed = speed
         if self._sp_target is None or math.dist(self._sp_target, (n, e)) > 0.05:
             # A new target restarts the track from where the boat is (PX4 rover offboard).
@@ -267,7 +328,28 @@ class Autopilot:
         self._sp_t = now
         self._sp_target = None
         self._track = None
+        self._sp_yaw = self._sp_yaw_rate = None
         self._sp_velocity = (vn, ve)
+        return True
+
+    def set_attitude_target(self, yaw: float | None, yaw_rate: float | None, now: float) -> bool:
+        """An offboard yaw (attitude) or yaw-rate (body rate) setpoint; refused if not finite.
+
+        It keeps the offboard stream alive; only a differential rover flies it."""
+        given = [x for x in (yaw, yaw_rate) if x is not None]
+        if not given or not all(math.isfinite(x) for x in given):
+            warn.warning("att", "offboard yaw setpoint refused (yaw=%r rate=%r)", yaw, yaw_rate)
+            return False
+        self._sp_t = now
+        self._sp_target = None
+        self._track = None
+        self._sp_velocity = None
+        self._sp_yaw = yaw
+        self._sp_yaw_rate = None if yaw is not None else yaw_rate
+        if self.params.drive != "differential":
+            warn.warning(
+                "att", "yaw and yaw-rate setpoints are not flown by an Ackermann rover: idling"
+            )
         return True
 
     def reposition(self, n: float, e: float, speed: float | None) -> Result:
@@ -282,11 +364,22 @@ class Autopilot:
         return Result.ACCEPTED
 
     def change_speed(self, speed: float) -> Result:
-        """DO_CHANGE_SPEED as a command: the cruise speed of the current mission/track."""
+        """DO_CHANGE_SPEED as a command: the cruise speed of the AUTO modes (the navigator's);
+        OFFBOARD does not read it."""
         if not math.isfinite(speed) or speed < 0.0:
             return Result.DENIED
         self._mission_speed = speed if speed > 0.0 else None
+        if self.mode is Mode.OFFBOARD:
+            warn.warning("chg", "DO_CHANGE_SPEED in OFFBOARD: kept for AUTO modes, not flown here")
         return Result.ACCEPTED
+
+    def lose_position(self, lost: bool) -> None:
+        """The EKF's position is gone (or back): PX4's failsafe leaves the position modes."""
+        positional = self.mode in (Mode.OFFBOARD, Mode.MISSION, Mode.HOLD, Mode.POSCTL)
+        if lost and not self.position_lost and self.armed and positional:
+            log.warning("failsafe: no position estimate: %s -> ALTCTL", self.mode.name)
+            self._enter(Mode.ALTCTL)
+        self.position_lost = lost
 
     def set_mission(self, items: list[MissionItem]) -> None:
         """Replace the mission; a mission in progress falls to HOLD."""
@@ -361,6 +454,48 @@ class Autopilot:
         return Actuation()
 
     def _offboard(self, nav: Nav, dt: float) -> Actuation:
+        if self.params.offboard_contract == "feed_forward":
+            return self._offboard_feed_forward(nav, dt)
+        # PX4 main's rover: the first valid of position, velocity, attitude, body rate.
+        if self._sp_target is not None:
+            # The target comes with no start every cycle: the track starts where the boat is.
+            if self._track is None:
+                self._track = _Track((nav.n, nav.e), self._sp_target, None)
+            elif not self._arrived:
+                self._track.start = (nav.n, nav.e)
+            return self._goto(self._track, nav, dt)
+        if self._sp_velocity is not None:
+            vn, ve = self._sp_velocity
+            speed = math.hypot(vn, ve)
+            if speed < 1e-3:
+                return self._coast(nav, dt)
+            return self._drive(nav, geo.bearing_of(vn, ve), speed, dt, velocity=True)
+        if self.params.drive == "differential":
+            if self._sp_yaw is not None:
+                return self._turn(nav, self._yaw_rate_for(nav, self._sp_yaw), dt)
+            if self._sp_yaw_rate is not None:
+                return self._turn(nav, self._sp_yaw_rate, dt)
+        return self._coast(nav, dt)
+
+    def _yaw_rate_for(self, nav: Nav, yaw: float) -> float:
+        p = self.params
+        return clamp(p.heading_gain * geo.wrap_pi(yaw - nav.psi), -p.yaw_rate_max, p.yaw_rate_max)
+
+    def _turn(self, nav: Nav, r_sp: float, dt: float) -> Actuation:
+        """Turn on the spot (a differential rover's yaw setpoint, no speed asked).
+
+        The sim's hull has one steerable jet, not two thrusters: it turns with the least
+        thrust that gives it steerage (simulator-only, an approximation)."""
+        p = self.params
+        r_sp = clamp(r_sp, -p.yaw_rate_max, p.yaw_rate_max)
+        self._i_speed = 0.0
+        along = nav.vn * math.cos(nav.psi) + nav.ve * math.sin(nav.psi)
+        # Pulses of steerage thrust, none once it makes way: a turn, not a drive.
+        thrust = p.steer_thrust_min if abs(r_sp) > 0.02 and along < 0.3 else 0.0
+        return Actuation(thrust, self._rate_loop(nav, r_sp, dt))
+
+    def _offboard_feed_forward(self, nav: Nav, dt: float) -> Actuation:
+        """The older reading (comparison only): a speed sent with a position is flown."""
         if self._sp_velocity is not None:
             vn, ve = self._sp_velocity
             speed = math.hypot(vn, ve)
@@ -433,14 +568,20 @@ class Autopilot:
         accel: float = 0.0,
         *,
         gentle: bool = False,
+        velocity: bool = False,
     ) -> Actuation:
-        """Heading and speed loops: nozzle from the yaw-rate loop, thrust from the speed loop."""
+        """Heading and speed loops: nozzle from the yaw-rate loop, thrust from the speed loop.
+
+        `velocity`: a velocity setpoint's speed, flown as PX4 flies it (no slowing for the
+        heading error: that is RO_SPEED_RED, in PX4's position control only; the speed
+        measured as the ground speed's norm signed by its body-x part)."""
         p = self.params
         err = geo.wrap_pi(bearing - nav.psi)
-        # Slow down for big heading errors, down to a crawl when the target is abeam or
-        # behind: a jet at full lock and little thrust turns nearly on the spot, while one
-        # at speed circles a turning radius away.
-        speed = max(speed * max(0.0, math.cos(err)), min(speed, p.crawl_speed))
+        if not velocity:
+            # Slow down for big heading errors, down to a crawl when the target is abeam or
+            # behind: a jet at full lock and little thrust turns nearly on the spot, while
+            # one at speed circles a turning radius away.
+            speed = max(speed * max(0.0, math.cos(err)), min(speed, p.crawl_speed))
         r_sp = clamp(p.heading_gain * err, -p.yaw_rate_max, p.yaw_rate_max)
         # Brake with the reverse bucket only when roughly on course: reversed, the jet steers
         # the wrong way. Off course, a floor of thrust keeps steerage (a jet turns only while
@@ -456,7 +597,9 @@ class Autopilot:
         else:
             fast = 1.0 if pivot else clamp(sog - 1.0, 0.0, 1.0)
             floor = p.steer_thrust_min + fast * (p.turn_thrust - p.steer_thrust_min)
-        thrust = self._speed_loop(nav, speed, dt, floor, accel)
+        # PX4's one rover speed controller measures the ground speed's norm in every mode.
+        ground = velocity or self.params.offboard_contract == "px4"
+        thrust = self._speed_loop(nav, speed, dt, floor, accel, ground=ground)
         return Actuation(thrust, self._rate_loop(nav, r_sp, dt))
 
     def _coast(self, nav: Nav, dt: float) -> Actuation:
@@ -472,10 +615,20 @@ class Autopilot:
         return Actuation()
 
     def _speed_loop(
-        self, nav: Nav, speed: float, dt: float, floor: float, accel: float = 0.0
+        self,
+        nav: Nav,
+        speed: float,
+        dt: float,
+        floor: float,
+        accel: float = 0.0,
+        *,
+        ground: bool = False,
     ) -> float:
         p = self.params
         along = nav.vn * math.cos(nav.psi) + nav.ve * math.sin(nav.psi)
+        if ground:
+            # PX4's rover speed loop: the ground speed's norm, signed by its body-x part.
+            along = math.copysign(math.hypot(nav.vn, nav.ve), along)
         err = speed - along
         base = steady_thrust(self.hull, speed) + self.hull.m11 * accel + p.speed_kp * err
         # Conditional integration (anti-windup): hold the integral while the thrust is

@@ -59,6 +59,17 @@ def _freeze(b: SimBoat, a: dict[str, Any]) -> None:
     b.freeze_gps(_arg(a, "frozen", "bool"), _arg(a, "healthy", "bool", True))
 
 
+def _gnss(b: SimBoat, a: dict[str, Any]) -> None:
+    fix, sats, eph = (
+        _arg(a, "fix_type", "number"),
+        _arg(a, "satellites", "number?", None),
+        _arg(a, "eph_m", "number?", None),
+    )
+    if fix != int(fix) or (sats is not None and sats != int(sats)):
+        raise ValueError("fix_type and satellites are whole numbers")
+    b.set_gnss(int(fix), None if sats is None else int(sats), eph)
+
+
 def _pilot(b: SimBoat, a: dict[str, Any]) -> bool:
     return b.pilot_mode(_arg(a, "mode", "str"))
 
@@ -107,6 +118,7 @@ OPS: dict[str, Callable[[SimBoat, dict[str, Any]], Any]] = {
     "set_link": _link,
     "set_link_directions": _directions,
     "freeze_gps": _freeze,
+    "set_gnss": _gnss,
     "pilot_mode": _pilot,
     "refuse_modes": _refuse_modes,
     "refuse_arm": _refuse_arm,

@@ -77,6 +77,8 @@ _SENSORS = (
 # Position bits of SET_POSITION_TARGET_*'s type_mask (set = ignore).
 _IGNORE_POS = 0b111
 _IGNORE_VEL = 0b111000
+_IGNORE_YAW = 1 << 10
+_IGNORE_YAW_RATE = 1 << 11
 
 _FRAMES_GLOBAL = (
     mavlink2.MAV_FRAME_GLOBAL,
@@ -158,6 +160,14 @@ class MavlinkEndpoint:
         self.fence_breaches = 0
         self.gps_frozen: Nav | None = None  # the estimate the telemetry is stuck at
         self.gps_healthy = True
+        # GNSS quality as GPS_RAW_INT reports it; `set_gnss` degrades it. Without a 3D fix
+        # the EKF dead-reckons (the reported position goes on, drifting) until PX4's
+        # failsafe takes the boat out of the position modes `dead_reckon_s` later.
+        self.gnss_fix_type = 3
+        self.gnss_satellites = 14
+        self.gnss_eph_m: float | None = None  # None: the GPS noise's sigma
+        self._gnss_lost_t: float | None = None
+        self._dr_from: Nav | None = None  # the estimate dead reckoning started from
         self.ekf_origin = world.origin  # PX4's local frame; `reset_origin` moves it
         self.intervals = dict(_DEFAULT_INTERVALS)
         self._next_send: dict[int, float] = {}
@@ -199,6 +209,45 @@ class MavlinkEndpoint:
             self.gps_frozen = self.world.nav
         self.gps_healthy = healthy or not frozen
 
+    def set_gnss(
+        self, fix_type: int, satellites: int | None = None, eph_m: float | None = None
+    ) -> None:
+        """What the GNSS receiver reports from now on (PX4's `sensor_gps_sim stop` is fix 0,
+        no satellites); a fix below 3D makes the EKF dead-reckon, then PX4 fail safe."""
+        if not (isinstance(fix_type, int) and 0 <= fix_type <= 8):
+            raise ValueError(f"fix_type {fix_type!r}: expected a GPS_FIX_TYPE 0..8")
+        if satellites is not None and not (isinstance(satellites, int) and 0 <= satellites < 255):
+            raise ValueError(f"satellites {satellites!r}: expected 0..254")
+        if eph_m is not None and not (math.isfinite(eph_m) and 0.0 < eph_m < 65.0):
+            raise ValueError(f"eph_m {eph_m!r}: expected metres in (0, 65)")
+        self.gnss_fix_type = fix_type
+        self.gnss_satellites = (14 if fix_type >= 3 else 0) if satellites is None else satellites
+        self.gnss_eph_m = eph_m
+        lost = fix_type < 3
+        if lost and self._gnss_lost_t is None:
+            log.warning("GNSS fix lost (simulated, fix type %d): the EKF dead-reckons", fix_type)
+            self._gnss_lost_t = self.world.t
+            self._dr_from = self.world.nav
+        elif not lost and self._gnss_lost_t is not None:
+            log.warning("GNSS fix back (fix type %d)", fix_type)
+            self._gnss_lost_t = self._dr_from = None
+            self.world.autopilot.lose_position(False)
+            self._ll_cache = None
+
+    @property
+    def dead_reckoning(self) -> bool:
+        """The EKF is flying on dead reckoning (no GNSS fix, not yet given up)."""
+        return self._gnss_lost_t is not None and not self.world.autopilot.position_lost
+
+    def _check_gnss(self) -> None:
+        if self._gnss_lost_t is None or self.world.autopilot.position_lost:
+            return
+        if self.world.t - self._gnss_lost_t >= self.world.autopilot.params.dead_reckon_s:
+            log.warning(
+                "EKF: no GNSS for %.1f s: global position invalid", self.world.t - self._gnss_lost_t
+            )
+            self.world.autopilot.lose_position(True)
+
     def reset_origin(self, lat: float, lon: float) -> None:
         """An EKF origin reset: GPS_GLOBAL_ORIGIN and home move there; the boat does not."""
         self.ekf_origin = geo.Origin(lat, lon, self.world.origin.alt)
@@ -230,6 +279,7 @@ class MavlinkEndpoint:
         ap = self.world.autopilot
         events, ap.events = ap.events, []
         self._check_fence()
+        self._check_gnss()
         if not self.radio.downlink:
             return
         for kind, seq in events:
@@ -261,7 +311,8 @@ class MavlinkEndpoint:
         )
 
     def _sys_status(self) -> None:
-        health = _SENSORS if self.gps_healthy else _SENSORS & ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+        healthy = self.gps_healthy and not self.world.autopilot.position_lost
+        health = _SENSORS if healthy else _SENSORS & ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
         self.conn.mav.sys_status_send(
             _SENSORS, _SENSORS, health, 150, 16000, 800, self._battery_pct(), 0, 0, 0, 0, 0, 0
         )
@@ -270,8 +321,16 @@ class MavlinkEndpoint:
         return round(self.battery.percent(self.world.t))
 
     def _nav(self) -> Nav:
-        """The estimate the telemetry reports: the live one, or the one the GPS froze at."""
-        return self.gps_frozen if self.gps_frozen is not None else self.world.nav
+        """The estimate the telemetry reports: the live one, the one the GPS froze at, or
+        the dead-reckoned one (the velocity at the loss carried on) without a fix."""
+        if self.gps_frozen is not None:
+            return self.gps_frozen
+        d = self._dr_from
+        if d is not None and self._gnss_lost_t is not None:
+            dt = self.world.t - self._gnss_lost_t
+            nav = self.world.nav
+            return Nav(d.n + d.vn * dt, d.e + d.ve * dt, d.vn, d.ve, nav.psi, nav.r)
+        return self.world.nav
 
     def _to_ekf(self, n: float, e: float) -> tuple[float, float]:
         """World-local NED to PX4's local frame (they differ after an origin reset)."""
@@ -327,6 +386,26 @@ class MavlinkEndpoint:
     def _gps_raw(self) -> None:
         nav = self._nav()
         lat, lon = self._latlon_int()
+        fix = self.gnss_fix_type if self.gps_healthy else 1
+        if fix < 3:
+            # No fix: the receiver's own position and accuracy are unknown.
+            self.conn.mav.gps_raw_int_send(
+                int(time.time() * 1e6),
+                fix,
+                0,
+                0,
+                0,
+                65535,
+                65535,
+                0,
+                65535,
+                self.gnss_satellites,
+                h_acc=0,
+                v_acc=0,
+                vel_acc=0,
+            )
+            return
+        eph = self.world.gps.sigma_m if self.gnss_eph_m is None else self.gnss_eph_m
         sog = math.hypot(nav.vn, nav.ve)
         cog = (
             round(math.degrees(geo.bearing_of(nav.vn, nav.ve)) * 100) % 36000
@@ -335,16 +414,16 @@ class MavlinkEndpoint:
         )
         self.conn.mav.gps_raw_int_send(
             int(time.time() * 1e6),
-            3 if self.gps_healthy else 1,  # 3D fix, or none
+            fix,
             lat,
             lon,
             round(self.world.origin.alt * 1000),
-            80,  # HDOP × 100
+            min(65534, round(80 * max(1.0, eph / 0.3))),  # HDOP × 100, with the accuracy
             120,
             round(sog * 100),
             cog,
-            14,
-            h_acc=round(self.world.gps.sigma_m * 1000),
+            self.gnss_satellites,
+            h_acc=round(eph * 1000),
             v_acc=500,
             vel_acc=50,
         )
@@ -742,6 +821,10 @@ class MavlinkEndpoint:
             ok = ap.set_position_target(n, e, speed, now)
         elif vel:
             ok = ap.set_velocity_target(msg.vx, msg.vy, now)
+        elif not msg.type_mask & _IGNORE_YAW or not msg.type_mask & _IGNORE_YAW_RATE:
+            yaw = None if msg.type_mask & _IGNORE_YAW else msg.yaw
+            rate = None if msg.type_mask & _IGNORE_YAW_RATE else msg.yaw_rate
+            ok = ap.set_attitude_target(yaw, rate, now)
         else:
             warn.warning(
                 "mask",

@@ -37,7 +37,7 @@ from typing import IO, Any, Self
 from companiond import geo
 from companiond.aio import stop_task
 from companiond.sim import control
-from companiond.sim.autopilot import Autopilot, Mode
+from companiond.sim.autopilot import DRIVES, OFFBOARD_CONTRACTS, Autopilot, AutopilotParams, Mode
 from companiond.sim.environment import Bathymetry, CurrentField, Shoal, Wind
 from companiond.sim.faults import Battery
 from companiond.sim.instrument_faults import InstrumentFaults
@@ -85,6 +85,9 @@ class SimOptions:
     battery_drain_pct_per_min: float = 0.0
     shallow: tuple[tuple[float, float, float, float], ...] = ()  # (lat, lon, radius m, depth m)
     fence_action: str = "warn"  # on leaving the fence: "warn" (PX4 GF_ACTION 1) or "hold"
+    # How OFFBOARD reads setpoints (sim/autopilot.py): PX4 main's rover, or the old reading.
+    offboard_contract: str = "px4"
+    drive: str = "ackermann"
     # The wheels' and the anemometer's scale, offset and mounting errors (default: exact).
     instrument_faults: InstrumentFaults = field(default_factory=InstrumentFaults)
 
@@ -116,6 +119,13 @@ class SimOptions:
             raise ValueError(
                 f"fence_action = {self.fence_action!r}: expected one of {FENCE_ACTIONS}"
             )
+        if self.offboard_contract not in OFFBOARD_CONTRACTS:
+            raise ValueError(
+                f"offboard_contract = {self.offboard_contract!r}: expected one of "
+                f"{OFFBOARD_CONTRACTS}"
+            )
+        if self.drive not in DRIVES:
+            raise ValueError(f"drive = {self.drive!r}: expected one of {DRIVES}")
         for lat, lon, radius, depth in self.shallow:
             if not geo.valid_lat_lon(lat, lon):
                 raise ValueError(f"shallow patch at ({lat}, {lon}): not a valid lat/lon")
@@ -145,7 +155,9 @@ def build_world(o: SimOptions) -> World:
         bathymetry=Bathymetry(seed=o.seed, shoals=shoals),
         gps=GpsNoise(sigma_m=o.gps_sigma_m, seed=o.seed),
         state=HullState(psi=math.radians(o.heading_deg) % (2.0 * math.pi)),
-        autopilot=Autopilot(),
+        autopilot=Autopilot(
+            params=AutopilotParams(offboard_contract=o.offboard_contract, drive=o.drive)
+        ),
     )
 
 
@@ -265,6 +277,12 @@ class SimBoat:
         elif mav.gps_frozen is not None and not frozen:
             log.warning("GPS position live again")
         mav.freeze_gps(frozen, healthy)
+
+    def set_gnss(
+        self, fix_type: int, satellites: int | None = None, eph_m: float | None = None
+    ) -> None:
+        """What the GNSS reports from now on (fix 0: PX4's `sensor_gps_sim stop`)."""
+        self._mav().set_gnss(fix_type, satellites, eph_m)
 
     def pilot_mode(self, mode: str) -> bool:
         """An RC pilot flips the mode switch to `mode` (a PX4 mode name); False if refused."""

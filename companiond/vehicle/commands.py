@@ -9,13 +9,19 @@ import time
 from collections.abc import Awaitable, Sequence
 from typing import Final
 
-from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon, vector_from_bearing
+from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon
 from companiond.modes import Owner, whose_mode
 from companiond.vehicle.core import CONFIRM_TIMEOUT_S, INFLIGHT_WAIT_S, VehicleCore
 from companiond.vehicle.errors import VehicleError
 from companiond.vehicle.params import ParamReading, read_float_params
 from companiond.vehicle.px4_mission import mission_items
-from companiond.vehicle.setpoints import MAX_SETPOINT_RANGE_M, Setpoint, validate_setpoint
+from companiond.vehicle.setpoints import (
+    MAX_SETPOINT_RANGE_M,
+    Setpoint,
+    refuse_position_speed,
+    validate_setpoint,
+    validate_velocity,
+)
 
 log = logging.getLogger("companiond.vehicle.session")
 
@@ -69,58 +75,94 @@ class VehicleCommands(VehicleCore):
         log.info("disarmed")
 
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
-        """Send a position target (with its speed as a velocity feed-forward, when given).
+        """Send a position target; PX4's rover drives it at RO_SPEED_LIM.
 
-        Raises ValueError for a bad target before anything is sent, VehicleError when the
-        link is down or MAVSDK refuses. Yaw points from the boat to the target.
+        A speed is refused (ValueError): PX4 main's rover ignores a velocity sent with a
+        position, so a caller that means a speed sends `send_velocity`. Raises ValueError
+        for a bad target before anything is sent, VehicleError when the link is down or
+        MAVSDK refuses. Yaw points from the boat to the target.
         """
-        from mavsdk.asyncio.plugins.offboard import (
-            PositionGlobalYaw,
-            PositionNedYaw,
-            VelocityNedYaw,
-        )
+        from mavsdk.asyncio.plugins.offboard import PositionGlobalYaw, PositionNedYaw
         from mavsdk.exceptions import MavsdkError
 
-        validate_setpoint(lat, lon, speed_m_s)
-        origin = self._origin
-        north = east = None
-        if origin is not None:
-            north, east = origin.to_ned(lat, lon)
-            if math.hypot(north, east) > MAX_SETPOINT_RANGE_M:
-                raise ValueError(
-                    f"setpoint ({lat}, {lon}) is {math.hypot(north, east) / 1000:.1f} km from "
-                    f"PX4's origin; the limit is {MAX_SETPOINT_RANGE_M / 1000:.0f} km"
-                )
+        refuse_position_speed(speed_m_s)
+        validate_setpoint(lat, lon, None)
+        north, east = self._local(lat, lon)
         self._require_link("send a setpoint")
-        bearing = self._bearing_to(lat, lon)
-        yaw_deg = heading_deg(bearing)
+        yaw_deg = heading_deg(self._bearing_to(lat, lon))
         # The synchronous plugin, on the loop's thread: a setpoint only updates what MAVSDK
         # streams (~3 µs); the asyncio wrapper's executor round trip costs 50 times that.
         offboard = self._offboard_sync
         try:
             if north is not None and east is not None:
-                position = PositionNedYaw(north, east, 0.0, yaw_deg)
-                if speed_m_s is None:
-                    offboard.set_position_ned(position)
-                else:
-                    vn, ve = vector_from_bearing(speed_m_s, bearing)
-                    velocity = VelocityNedYaw(vn, ve, 0.0, yaw_deg)
-                    offboard.set_position_velocity_ned(position, velocity)
+                offboard.set_position_ned(PositionNedYaw(north, east, 0.0, yaw_deg))
             else:
-                if speed_m_s is not None and not self._speed_warned:
-                    self._speed_warned = True
-                    log.warning(
-                        "no PX4 origin yet: setpoints go as global positions, without speed"
-                    )
                 position_global = PositionGlobalYaw(
                     lat, lon, 0.0, yaw_deg, PositionGlobalYaw.AltitudeType.REL_HOME
                 )
                 offboard.set_position_global(position_global)
         except MavsdkError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc}") from exc
-        self._setpoint = Setpoint(lat, lon, north, east, yaw_deg, speed_m_s, time.monotonic())
+        self._sent(Setpoint(lat, lon, north, east, yaw_deg, None, time.monotonic()))
+
+    async def send_velocity(
+        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
+    ) -> None:
+        """Send a velocity-only setpoint: PX4's rover flies |v| over ground, bow along v.
+
+        `toward` is the (lat, lon) carrot it was computed for (recorded, checked, never
+        sent). Raises ValueError for a bad velocity or carrot before anything is sent,
+        VehicleError when the link is down or MAVSDK refuses.
+        """
+        from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
+        from mavsdk.exceptions import MavsdkError
+
+        validate_velocity(v_north_m_s, v_east_m_s)
+        lat, lon = toward
+        speed = math.hypot(v_north_m_s, v_east_m_s)
+        validate_setpoint(lat, lon, speed)
+        north, east = self._local(lat, lon)
+        self._require_link("send a setpoint")
+        # PX4's rover reads the bow from the vector; the yaw sent says the same.
+        yaw_deg = heading_deg(bearing_of(v_north_m_s, v_east_m_s))
+        try:
+            self._offboard_sync.set_velocity_ned(
+                VelocityNedYaw(v_north_m_s, v_east_m_s, 0.0, yaw_deg)
+            )
+        except MavsdkError as exc:
+            raise VehicleError(f"velocity setpoint refused by MAVSDK: {exc}") from exc
+        sp = Setpoint(
+            lat,
+            lon,
+            north,
+            east,
+            yaw_deg,
+            speed,
+            time.monotonic(),
+            kind="velocity",
+            v_north_m_s=v_north_m_s,
+            v_east_m_s=v_east_m_s,
+        )
+        self._sent(sp)
+
+    def _local(self, lat: float, lon: float) -> tuple[float | None, float | None]:
+        """(lat, lon) in PX4's local frame, (None, None) without an origin; ValueError when
+        it is further from the origin than any survey."""
+        origin = self._origin
+        if origin is None:
+            return None, None
+        north, east = origin.to_ned(lat, lon)
+        if math.hypot(north, east) > MAX_SETPOINT_RANGE_M:
+            raise ValueError(
+                f"setpoint ({lat}, {lon}) is {math.hypot(north, east) / 1000:.1f} km from "
+                f"PX4's origin; the limit is {MAX_SETPOINT_RANGE_M / 1000:.0f} km"
+            )
+        return north, east
+
+    def _sent(self, sp: Setpoint) -> None:
+        self._setpoint = sp
         if self._stream_since is None:
-            self._stream_since = self._setpoint.t
+            self._stream_since = sp.t
 
     async def start_offboard(self) -> None:
         """Enter OFFBOARD (a setpoint must have been sent); confirm it from telemetry.

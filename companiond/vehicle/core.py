@@ -72,7 +72,6 @@ class VehicleCore:
         self._offboard_wanted = False
         # PX4 flies a mission the daemon started (shadow), and has not left it since.
         self._mission_wanted = False
-        self._speed_warned = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.
         self.latest = TelemetryCache()
         # MAVSDK's stream items on their way to `latest` (set while the streams run).

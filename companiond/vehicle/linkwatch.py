@@ -19,6 +19,8 @@ SLOW_RATE_HZ: Final = 2.0
 # PX4's local position only tells an origin reset (ORIGIN_MISMATCH_S of disagreement): its
 # 10 Hz default would cost a callback each 0.1 s for nothing.
 LOCAL_RATE_HZ: Final = 2.0
+# GPS_RAW_INT: a lost fix is seen within a fifth of a second.
+GNSS_RATE_HZ: Final = 5.0
 # After this long without a link, a serial connection is added again (a USB adapter
 # that was unplugged comes back as a new device).
 READD_AFTER_S: Final = 5.0
@@ -40,6 +42,7 @@ class LinkWatch(OriginTracking):
             ("velocity", t.set_rate_velocity_ned, POSITION_RATE_HZ),
             ("battery", t.set_rate_battery, SLOW_RATE_HZ),
             ("local position", t.set_rate_position_velocity_ned, LOCAL_RATE_HZ),
+            ("GNSS", t.set_rate_gps_info, GNSS_RATE_HZ),
         ]
         for name, setter, hz in rates:
             try:

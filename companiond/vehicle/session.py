@@ -33,11 +33,11 @@ Use (the control loop's side)::
     async with Vehicle(settings.vehicle, rate_hz=settings.control.rate_hz) as v:
         await v.wait_healthy()
         await v.arm()
-        await v.send_setpoint(lat, lon, 3.0)   # PX4 needs a setpoint stream first
+        await v.send_velocity(0.0, 0.0, toward=(lat, lon))  # a stream comes first
         await v.start_offboard()
         while flying:                          # every tick:
             v.kick()
-            await v.send_setpoint(lat, lon, speed)
+            await v.send_velocity(vn, ve, toward=(lat, lon))  # PX4 flies |v| over ground
     # leaving the block, however it happens, leaves the boat in HOLD
 """
 
@@ -224,6 +224,9 @@ class Vehicle(VehicleCommands, LinkWatch):
             ("armed", cache.on_armed, True),
             ("battery", cache.on_battery, False),
             ("health", cache.on_health, False),
+            # GNSS quality (GPS_RAW_INT): dead reckoning keeps the position coming.
+            ("gps_info", cache.on_gps_info, False),
+            ("raw_gps", cache.on_raw_gps, False),
         ]
         inbox = self._inbox = StreamInbox(asyncio.get_running_loop())
         subscribed = [

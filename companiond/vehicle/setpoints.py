@@ -24,9 +24,34 @@ def validate_setpoint(lat: float, lon: float, speed_m_s: float | None) -> None:
         raise ValueError(f"setpoint speed {speed_m_s} m/s exceeds {MAX_SPEED_M_S} m/s")
 
 
+def validate_velocity(v_north_m_s: float, v_east_m_s: float) -> None:
+    """Raise ValueError for a velocity setpoint that must never reach the autopilot."""
+    if not (math.isfinite(v_north_m_s) and math.isfinite(v_east_m_s)):
+        raise ValueError(f"velocity setpoint ({v_north_m_s}, {v_east_m_s}) m/s is not finite")
+    speed = math.hypot(v_north_m_s, v_east_m_s)
+    if speed > MAX_SPEED_M_S:
+        raise ValueError(f"velocity setpoint {speed:.1f} m/s exceeds {MAX_SPEED_M_S} m/s")
+
+
+def refuse_position_speed(speed_m_s: float | None) -> None:
+    """Raise ValueError for a speed sent with a position target.
+
+    PX4 main's rover drives a position target at RO_SPEED_LIM and ignores a velocity sent
+    with it (and DO_CHANGE_SPEED in OFFBOARD): a caller that means a speed must send a
+    velocity (`Vehicle.send_velocity`)."""
+    if speed_m_s is not None:
+        raise ValueError(
+            f"a position setpoint with a speed ({speed_m_s} m/s): PX4's rover ignores it and "
+            "drives at RO_SPEED_LIM; send a velocity where the speed matters"
+        )
+
+
 @dataclass(frozen=True, slots=True)
 class Setpoint:
-    """What was last sent to the autopilot, in both frames when the origin is known."""
+    """What was last sent to the autopilot, in both frames when the origin is known.
+
+    `kind` "position" is a position target (`speed_m_s` None: PX4 flies its own cruise);
+    "velocity" a velocity-only setpoint toward (lat, lon), `speed_m_s` its magnitude."""
 
     lat: float
     lon: float
@@ -35,3 +60,6 @@ class Setpoint:
     yaw_deg: float
     speed_m_s: float | None
     t: float
+    kind: str = "position"
+    v_north_m_s: float | None = None
+    v_east_m_s: float | None = None

@@ -57,6 +57,9 @@ class TelemetryCache:
         self.battery: float | None = None
         self.battery_t: float | None = None  # when the last battery report came
         self.health: Any = None
+        self.gnss_fix_type: int | None = None
+        self.gnss_satellites: int | None = None
+        self.gnss_eph_m: float | None = None
         self.last_rx = -math.inf  # any telemetry at all: the downlink's pulse
         self.changed = asyncio.Event()
         # Called after each new fix with its monotonic receipt time, on the event loop
@@ -131,6 +134,25 @@ class TelemetryCache:
         self.touch(t)
         self.health = h
 
+    def on_gps_info(self, g: Any, t: float | None = None) -> None:
+        """A GpsInfo (GPS_RAW_INT's fix type and satellites)."""
+        self.touch(t)
+        try:
+            self.gnss_fix_type = int(g.fix_type)
+            sats = int(g.num_satellites)
+            # GPS_RAW_INT's satellites_visible is UINT8_MAX when unknown (PX4 without GNSS).
+            self.gnss_satellites = None if sats >= 255 else sats
+        except (TypeError, ValueError):
+            log.debug("ignoring a malformed GpsInfo %r", g)
+
+    def on_raw_gps(self, r: Any, t: float | None = None) -> None:
+        """A RawGps: its horizontal uncertainty is PX4's eph (GPS_RAW_INT h_acc).
+
+        0 or NaN is "not reported" (a receiver without h_acc, or no fix at all)."""
+        self.touch(t)
+        eph = float(r.horizontal_uncertainty_m)
+        self.gnss_eph_m = eph if math.isfinite(eph) and eph > 0.0 else None
+
     def local_mismatch_m(self, pv: Any, origin: Origin | None) -> float | None:
         """How far PX4's local position (PositionVelocityNed) is from our fix through
         `origin`; None when either is unknown."""
@@ -166,6 +188,9 @@ class TelemetryCache:
             position_changed_t=self.position_changed_t,
             moved_since_change_m=self.moved_since_change_m,
             position_ok=None if self.health is None else bool(self.health.is_global_position_ok),
+            gnss_fix_type=self.gnss_fix_type,
+            gnss_satellites=self.gnss_satellites,
+            gnss_eph_m=self.gnss_eph_m,
         )
 
 

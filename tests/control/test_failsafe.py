@@ -17,6 +17,9 @@ FLYING = Inputs(
     flight_mode="OFFBOARD",
     position_age_s=0.1,
     position_ok=True,
+    gnss_fix_type=3,
+    gnss_satellites=14,
+    gnss_eph_m=0.5,
     boat_inside_fence=True,
     operator_silent_s=1.0,
     battery=0.9,
@@ -48,6 +51,9 @@ def test_all_well_continues() -> None:
         ({"position_age_s": math.inf}, "position_stale", "hold"),
         ({"position_age_s": None}, "position_stale", "hold"),
         ({"position_ok": False}, "position_unhealthy", "hold"),
+        ({"gnss_fix_type": 0, "gnss_satellites": 0}, "position_unhealthy", "hold"),
+        ({"gnss_fix_type": 2}, "position_unhealthy", "hold"),
+        ({"gnss_eph_m": 4.5}, "position_unhealthy", "hold"),
         ({"connected": False}, "downlink_lost", "hold"),
         ({"flight_mode": "MANUAL"}, "pilot", "hands_off"),
         ({"flight_mode": "HOLD"}, "pilot", "hands_off"),
@@ -100,6 +106,46 @@ def test_a_condition_whose_action_ends_the_commanding_stays_while_its_cause_does
     for t in (0.1, 2.5, 10.0):
         action, names = _decide(p, t, **after)
         assert (action, names[:1]) == (first, [name])
+
+
+def test_no_gnss_fix_is_unhealthy_at_once_while_px4_still_reports_a_position() -> None:
+    # PX4 dead-reckons: the position is fresh and PX4's health still says ok.
+    p = FailsafePolicy()
+    d = p.evaluate(_at(FLYING, 0.0, gnss_fix_type=1, gnss_satellites=3))
+    assert d.action is Action.HOLD
+    assert d.reason is not None
+    assert "no 3D fix" in d.reason
+    assert "dead-reckoning" in d.reason
+    eph = FailsafePolicy(FailsafeConfig(max_eph_m=5.0))
+    assert eph.evaluate(_at(FLYING, 0.0, gnss_eph_m=4.5)).action is Action.CONTINUE
+    assert eph.evaluate(_at(FLYING, 0.1, gnss_eph_m=5.5)).action is Action.HOLD
+    # Unknown accuracy (no h_acc) is not judged.
+    assert FailsafePolicy().evaluate(_at(FLYING, 0.0, gnss_eph_m=None)).action is Action.CONTINUE
+
+
+def test_px4_leaving_offboard_without_a_position_is_named_px4s_failsafe_not_a_pilot() -> None:
+    d = FailsafePolicy().evaluate(_at(FLYING, 0.0, flight_mode="ALTCTL", gnss_fix_type=0))
+    assert d.action is Action.HANDS_OFF
+    assert d.primary is not None
+    assert d.primary.name == "px4_failsafe"
+    assert "PX4's own failsafe" in d.primary.reason
+    assert "pilot" not in [c.name for c in d.conditions]
+    d = FailsafePolicy().evaluate(_at(FLYING, 0.0, flight_mode="ALTCTL", position_ok=False))
+    assert d.primary is not None
+    assert d.primary.name == "px4_failsafe"
+    # After the daemon's own HOLD, PX4 takes the boat on (SITL: HOLD -> LAND): still named.
+    d = FailsafePolicy().evaluate(
+        _at(FLYING, 0.0, commanding=False, flight_mode="LAND", gnss_fix_type=0)
+    )
+    assert d.primary is not None
+    assert d.primary.name == "px4_failsafe"
+    assert "PX4 is in LAND" in d.primary.reason
+    quiet = _at(FLYING, 0.0, commanding=False, flight_mode="HOLD", gnss_fix_type=0)
+    assert FailsafePolicy().evaluate(quiet).action is Action.CONTINUE
+    d = FailsafePolicy().evaluate(_at(FLYING, 0.0, flight_mode="MANUAL"))
+    assert d.reason is not None
+    assert d.reason.startswith("pilot: ")
+    assert "a pilot has the boat" in d.reason
 
 
 def test_battery_and_depth_wait_their_delay_and_a_sag_does_not_trigger() -> None:

@@ -322,8 +322,13 @@ def test_the_commanded_velocity_cancels_the_drift(
     dist = math.hypot(to_n, to_e)
     hn, he = to_n / dist, to_e / dist
     # Speed through the water along the heading: the command itself, or what makes the
-    # ground velocity's component along the heading equal the command.
-    w = r.speed_m_s - (dn * hn + de * he) if over_ground else r.speed_m_s
+    # ground velocity's norm equal the command (PX4's rover speed loop).
+    dh = dn * hn + de * he
+    w = (
+        -dh + math.sqrt(dh * dh - (dn * dn + de * de) + r.speed_m_s**2)
+        if over_ground
+        else (r.speed_m_s)
+    )
     vn = w * hn + dn
     ve = w * he + de
     un, ue = (bn - an) / length, (be - ae) / length
@@ -429,8 +434,8 @@ G = replace(P, speed_over_ground=True)
 
 
 def test_over_ground_speed_ignores_along_drift() -> None:
-    # PX4's rover speed loop holds ground speed along the heading, so it absorbs a head or
-    # following current itself: the command stays at cruise.
+    # PX4's rover speed loop holds the ground speed, so it absorbs a head or following
+    # current itself: the command stays at cruise.
     for d_along in (-1.0, 0.5):
         r = carrot(A, B, (30.0, 0.0), (d_along, 0.0), 3.0, G)
         assert r.speed_m_s == pytest.approx(3.0)
@@ -439,18 +444,20 @@ def test_over_ground_speed_ignores_along_drift() -> None:
 
 def test_over_ground_speed_and_shift_in_a_cross_and_head_drift() -> None:
     # Drift (-0.5 along, +0.6 across) on a 3 m/s leg: through the water (3.5 along, -0.6
-    # across); heading tangent 0.6/3.5; over ground along the heading 3·3.5/hypot(3.5, 0.6).
+    # across); heading tangent 0.6/3.5; PX4's rover holds the ground velocity's norm, and
+    # on the line that is the cruise itself.
     r = carrot(A, B, (30.0, 0.0), (-0.5, 0.6), 3.0, G)
     assert r.offset_e == pytest.approx(-10.0 * 0.6 / 3.5)
-    assert r.speed_m_s == pytest.approx(3.0 * 3.5 / math.hypot(3.5, 0.6))
-    # The ground velocity of a boat on that heading holding that speed along it, plus the
-    # drift... is the drift-free motion along the leg at cruise.
+    assert r.speed_m_s == pytest.approx(3.0)
+    # The ground velocity of a boat on that heading whose ground speed is the command,
+    # with the drift... is the drift-free motion along the leg at cruise.
     hn, he = 10.0, r.offset_e
     norm = math.hypot(hn, he)
     hn, he = hn / norm, he / norm
-    # Water velocity w along the heading with |w| such that (w + d)·h = speed.
+    # Water velocity w along the heading with |w·h + d| = speed.
     d = (-0.5, 0.6)
-    w_mag = r.speed_m_s - (d[0] * hn + d[1] * he)
+    dh = d[0] * hn + d[1] * he
+    w_mag = -dh + math.sqrt(dh * dh - (d[0] ** 2 + d[1] ** 2) + r.speed_m_s**2)
     vn, ve = w_mag * hn + d[0], w_mag * he + d[1]
     assert (vn, ve) == pytest.approx((3.0, 0.0), abs=1e-9)
 

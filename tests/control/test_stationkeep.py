@@ -17,6 +17,7 @@ from companiond import geo
 from companiond.control.effect import DefaultEffectModel
 from companiond.control.forces import ForceEstimator
 from companiond.control.stationkeep import KeepParams, StationKeeper, keep_station
+from companiond.control.velocity import velocity_toward
 from companiond.sensors.readings import WaterSpeed
 from companiond.sim.autopilot import Mode
 from companiond.sim.environment import Bathymetry, CurrentField
@@ -129,7 +130,7 @@ def _armed(
     )
     world.advance(DT)
     world.autopilot.arm(True)
-    world.autopilot.set_position_target(*target, world.t)
+    world.autopilot.set_position_target(target[0], target[1], None, world.t)
     return world
 
 
@@ -160,7 +161,9 @@ def _drift_for(mode: str, seconds: float = 120.0) -> tuple[float, float, float]:
             force = est.estimate(world.t)
             drift = model.predict(force, 0.0) if force.current_valid else None
             r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), nav.psi, drift, 0.1)
-            ap.set_position_target(r.target_n, r.target_e, r.speed_m_s, world.t)
+            # As the daemon sends it: a velocity (PX4 would drive a position at cruise).
+            v = velocity_toward((nav.n, nav.e), (r.target_n, r.target_e), r.speed_m_s, nav.psi)
+            ap.set_velocity_target(*v, world.t)
             if keeper.settled and math.isnan(settled_at):
                 settled_at = world.t
         world.advance(DT)
@@ -200,7 +203,9 @@ def _pause_under_way(run_steps: int) -> tuple[float, float]:
         nav = world.nav
         if step % 5 == 0:
             r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), nav.psi, (0.0, 0.5), 0.1)
-            ap.set_position_target(r.target_n, r.target_e, r.speed_m_s, world.t)
+            # As the daemon sends it: a velocity (PX4 would drive a position at cruise).
+            v = velocity_toward((nav.n, nav.e), (r.target_n, r.target_e), r.speed_m_s, nav.psi)
+            ap.set_velocity_target(*v, world.t)
             if keeper.settled and math.isnan(settled_at):
                 settled_at = step * DT
         world.advance(DT)

@@ -10,6 +10,7 @@ from collections.abc import AsyncIterator, Awaitable
 from companiond.control.loop import ControlLoop
 from companiond.geo import Origin
 from companiond.state import VehicleState
+from companiond.vehicle.setpoints import refuse_position_speed, validate_velocity
 
 ORIGIN = Origin(34.05, -81.21)
 # PX4 shows a new mode with its next heartbeat (1 Hz on a telemetry link): half a beat on
@@ -55,7 +56,9 @@ class FakeVehicle:
         self.heading = 0.0
         self.flight_mode = "OFFBOARD"
         self.connected = True
-        self.sent: list[tuple[float, float, float | None]] = []
+        self.sent: list[tuple[float, float, float | None]] = []  # carrot (lat, lon), speed
+        self.velocities: list[tuple[float, float]] = []  # the velocity setpoints sent
+        self.positions = 0  # position targets sent (none, where the speed matters)
         self.send_times: list[float] = []
         self.holds = 0
         self.kicks = 0
@@ -130,18 +133,39 @@ class FakeVehicle:
         )
 
     async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
-        """Record it and move one tick toward it."""
+        """Record it and move one tick toward it at PX4's cruise (a speed is refused, as
+        the real vehicle refuses it: PX4's rover would not fly it)."""
+        refuse_position_speed(speed_m_s)
+        self.positions += 1
+        self._move(lat, lon, 3.0, None)
+
+    async def send_velocity(
+        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
+    ) -> None:
+        """Record it (as its carrot and speed) and fly one tick of it, bow along it."""
+        validate_velocity(v_north_m_s, v_east_m_s)
+        self.velocities.append((v_north_m_s, v_east_m_s))
+        self._move(*toward, math.hypot(v_north_m_s, v_east_m_s), (v_north_m_s, v_east_m_s))
+
+    def _move(
+        self, lat: float, lon: float, speed: float, velocity: tuple[float, float] | None
+    ) -> None:
         if self.refuse_next:
             self.refuse_next = False
             raise ValueError("setpoint refused by the fake")
-        self.sent.append((lat, lon, speed_m_s))
+        self.sent.append((lat, lon, speed))
         self.send_times.append(self.time.clock())
         tn, te = ORIGIN.to_ned(lat, lon)
         dn, de = tn - self.n, te - self.e
         dist = math.hypot(dn, de)
-        speed = 3.0 if speed_m_s is None else speed_m_s
-        step = min(dist, speed * self.period_s)
-        self.heading = math.atan2(de, dn) if dist > 0 else self.heading
+        if velocity is not None:
+            # PX4 flies the vector; the fake stops on its carrot so a tick cannot pass it.
+            step = min(dist, speed * self.period_s) if dist > 0 else 0.0
+            if speed > 0:
+                self.heading = math.atan2(velocity[1], velocity[0])
+        else:
+            step = min(dist, speed * self.period_s)
+            self.heading = math.atan2(de, dn) if dist > 0 else self.heading
         wn = step * math.cos(self.heading) / self.period_s + self.drift[0]
         we = step * math.sin(self.heading) / self.period_s + self.drift[1]
         self.vn, self.ve = wn, we

@@ -240,6 +240,7 @@ def test_the_setpoint_audit_finds_stale_non_finite_and_fenced_out_setpoints(
 
     fence = [[34.0, -81.3], [34.0, -81.1], [34.1, -81.1], [34.1, -81.3]]
     good = {"lat": 34.05, "lon": -81.2, "n": 0, "e": 0, "speed_m_s": 3.0}
+    vel = {**good, "kind": "velocity", "v_north_m_s": 3.0, "v_east_m_s": 0.0}
     lines = [
         {"type": "header", "version": 1, "companiond": "x", "fence": fence,
          "max_position_age_s": 1.5},
@@ -248,15 +249,22 @@ def test_the_setpoint_audit_finds_stale_non_finite_and_fenced_out_setpoints(
         {"type": "sample", "t": 3, "position_age_s": 4.0, "setpoint": good},
         {"type": "sample", "t": 4, "position_age_s": 0.1, "setpoint": {**good, "lat": None}},
         {"type": "sample", "t": 5, "position_age_s": 0.1, "setpoint": {**good, "lat": 34.2}},
+        {"type": "sample", "t": 6, "position_age_s": 0.1, "setpoint": vel},
+        {"type": "sample", "t": 7, "position_age_s": 0.1,
+         "setpoint": {**vel, "v_east_m_s": None}},
+        {"type": "sample", "t": 8, "position_age_s": 0.1,
+         "setpoint": {**vel, "v_north_m_s": 30.0}},
     ]  # fmt: skip
     (tmp_path / "run-000.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     audit = audit_setpoints([tmp_path])
     assert audit.logs == 1
-    assert audit.setpoints == 4
-    assert len(audit.problems) == 3
+    assert audit.setpoints == 7
+    assert len(audit.problems) == 5
     assert "4.0 s old" in audit.problems[0]
     assert "not finite" in audit.problems[1]
     assert "outside the fence" in audit.problems[2]
+    assert "not finite" in audit.problems[3]  # a velocity setpoint's vector is checked too
+    assert "velocity 30.0 m/s" in audit.problems[4]
     # Removed, or the suite's own audit of tmp_path (tests/conftest.py) would rightly fail:
     # its header is the daemon's kind (it names max_position_age_s).
     (tmp_path / "run-000.jsonl").unlink()

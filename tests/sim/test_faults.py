@@ -315,7 +315,8 @@ def test_hold_after_offboard_spools_down_then_drifts() -> None:
     for _ in range(round(20.0 / dt)):
         world.advance(dt)
     b = world.truth()
-    # The jet is off: the current sets the boat east at its speed, and its own way (north,
-    # through the water) only decays.
-    assert math.isclose(b.e - a.e, 10.0, abs_tol=1.0)
+    # The jet is off: the current sets the boat east at its speed, and its own way (through
+    # the water, north-west: it drove at the point with its bow into the current) only
+    # decays, taking a little of the 10 m back.
+    assert 7.5 < b.e - a.e < 11.0
     assert math.hypot(b.u, b.v) < math.hypot(a.u, a.v) < 1.0

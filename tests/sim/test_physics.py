@@ -251,11 +251,19 @@ def test_offboard_position_control_arrives_and_stays_without_orbiting(
     assert max(s.u for s in states) < 3.3  # cruise 3 m/s
 
 
-def test_cruise_speed_and_velocity_setpoint_speed() -> None:
-    states = closed_loop(Autopilot(params=AutopilotParams()), 40.0, (500.0, 0.0), 2.0)
-    assert states[-1].u == pytest.approx(2.0, abs=0.15)
+def test_a_position_target_is_driven_at_cruise_whatever_speed_comes_with_it() -> None:
+    # PX4 main's rover: the speed sent with a position is ignored (and counted here).
+    ap = Autopilot(params=AutopilotParams())
+    states = closed_loop(ap, 40.0, (500.0, 0.0), 2.0)
+    assert states[-1].u == pytest.approx(3.0, abs=0.15)
+    assert ap.speed_ignored > 0
     states = closed_loop(Autopilot(), 40.0, (500.0, 0.0))
     assert states[-1].u == pytest.approx(3.0, abs=0.15)
+    # The old reading, for comparison only, flies it.
+    old = Autopilot(params=AutopilotParams(offboard_contract="feed_forward"))
+    states = closed_loop(old, 40.0, (500.0, 0.0), 2.0)
+    assert states[-1].u == pytest.approx(2.0, abs=0.15)
+    assert old.speed_ignored == 0
 
 
 def mission_world(current: float = 0.0, seed: int = 1) -> World:

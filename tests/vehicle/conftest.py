@@ -12,6 +12,7 @@ from typing import Any
 import pytest_asyncio
 
 from companiond.config import VehicleConfig
+from companiond.control.velocity import velocity_from
 from companiond.vehicle import Vehicle, VehicleError
 from tests.support.sim import SimProcess, sim_process
 
@@ -67,7 +68,7 @@ class Flyer:
         while True:
             self.vehicle.kick()
             try:
-                await self.vehicle.send_setpoint(*self.target, self.speed_m_s)
+                await send_toward(self.vehicle, self.target, self.speed_m_s)
             except VehicleError:
                 self.refused += 1
             self.ticks += 1
@@ -84,6 +85,17 @@ class Flyer:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
+
+
+async def send_toward(v: Vehicle, target: tuple[float, float], speed_m_s: float | None) -> None:
+    """A speed as PX4 flies it, a velocity toward `target` from where the boat is now (the
+    control loop's way); no speed: a position target (PX4 at its own cruise)."""
+    snap = v.snapshot()
+    if speed_m_s is None or snap is None:
+        await v.send_setpoint(*target)
+        return
+    vel = velocity_from(snap.lat, snap.lon, snap.heading_rad, target, speed_m_s)
+    await v.send_velocity(*vel, toward=target)
 
 
 async def wait_until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:

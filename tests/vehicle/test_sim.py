@@ -20,6 +20,7 @@ from tests.support.sim import SimProcess, sim_process
 from tests.vehicle.conftest import (
     Events,
     Flyer,
+    send_toward,
     truth_after,
     truth_mode_now,
     vehicle_config,
@@ -48,13 +49,13 @@ def boat_distance(v: Vehicle, target: tuple[float, float]) -> float:
     return distance_m(v.origin, target, (s.lat, s.lon))
 
 
-async def start_flying(v: Vehicle, north: float, east: float, speed: float = 2.0) -> Flyer:
+async def start_flying(v: Vehicle, north: float, east: float, speed: float | None = 2.0) -> Flyer:
     """Arm, stream a target `north`/`east` metres from PX4's origin, enter OFFBOARD."""
     assert v.origin is not None
     await v.wait_healthy(10.0)
     await v.arm()
     flyer = Flyer(v, v.origin.to_geodetic(north, east), speed)
-    await v.send_setpoint(*flyer.target, speed)
+    await send_toward(v, flyer.target, speed)
     await v.start_offboard()
     flyer.start()
     return flyer
@@ -114,7 +115,8 @@ async def test_offboard_reaches_a_point_then_holds(sim: SimProcess) -> None:
     events = Events()
     async with Vehicle(vehicle_config(sim)) as v:
         v.on_event(events)
-        flyer = await start_flying(v, 15.0, 10.0, speed=3.0)
+        # A position target: PX4 drives it at its cruise and brakes onto it.
+        flyer = await start_flying(v, 15.0, 10.0, speed=None)
         assert v.flight_mode == "OFFBOARD"
         assert v.origin is not None
         await wait_until(
@@ -125,9 +127,10 @@ async def test_offboard_reaches_a_point_then_holds(sim: SimProcess) -> None:
         truth = (await truth_after(sim, time.time() - 0.5))[-1]
         assert truth["mode"] == "OFFBOARD"
         assert distance_m(v.origin, flyer.target, (truth["lat"], truth["lon"])) < 4.0
-        # The setpoint was sent in PX4's local frame with the speed as a velocity.
+        # The setpoint was sent in PX4's local frame, with no speed (PX4 would not fly it).
         sp = v.last_setpoint
         assert sp is not None
+        assert (sp.kind, sp.speed_m_s) == ("position", None)
         assert sp.north_m == pytest.approx(15.0, abs=0.01)
         assert sp.east_m == pytest.approx(10.0, abs=0.01)
         await flyer.stop()
@@ -197,7 +200,7 @@ async def test_link_cut_mid_offboard_then_restored(sim: SimProcess) -> None:
         assert s is not None
         assert not s.connected
         with pytest.raises(VehicleError, match="link to the autopilot is down"):
-            await v.send_setpoint(*flyer.target, 2.0)
+            await send_toward(v, flyer.target, 2.0)
         await wait_until(lambda: flyer.refused > 0, 2.0, "the loop's setpoints to be refused")
         # PX4's rule: no setpoints for COM_OF_LOSS_T and the boat holds by itself.
         truth = await truth_after(sim, cut_at)
@@ -265,6 +268,14 @@ async def test_nan_setpoint_refused_and_nothing_sent(sim: SimProcess) -> None:
         ]:
             with pytest.raises(ValueError, match="setpoint"):
                 await v.send_setpoint(lat, lon, speed)
+        for vn, ve, toward in [
+            (math.nan, 0.0, (34.05, -81.21)),
+            (1.0, math.inf, (34.05, -81.21)),
+            (30.0, 0.0, (34.05, -81.21)),
+            (1.0, 0.0, (math.nan, -81.21)),
+        ]:
+            with pytest.raises(ValueError, match="setpoint"):
+                await v.send_velocity(vn, ve, toward=toward)
         assert v.last_setpoint is None
         with pytest.raises(VehicleError, match="send a setpoint before"):
             await v.start_offboard()

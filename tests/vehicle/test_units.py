@@ -296,3 +296,29 @@ async def test_hold_leaves_a_mission_the_daemon_did_not_start() -> None:
     v = Vehicle(VehicleConfig())
     v.latest.flight_mode = "MISSION"
     await v.hold()  # no link needed: nothing is commanded
+
+
+def test_gnss_quality_from_gps_info_and_raw_gps_reaches_the_snapshot() -> None:
+    from types import SimpleNamespace
+
+    from companiond.vehicle.telemetry import TelemetryCache
+
+    cache = TelemetryCache()
+    cache.on_position(SimpleNamespace(latitude_deg=34.0, longitude_deg=-81.0), 1.0)
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert (snap.gnss_fix_type, snap.gnss_satellites, snap.gnss_eph_m) == (None, None, None)
+    cache.on_gps_info(SimpleNamespace(fix_type=3, num_satellites=12), 1.1)
+    cache.on_raw_gps(SimpleNamespace(horizontal_uncertainty_m=0.8), 1.1)
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert (snap.gnss_fix_type, snap.gnss_satellites, snap.gnss_eph_m) == (3, 12, 0.8)
+    # The driver stopped: no fix, no accuracy; the dead-reckoned position still comes.
+    cache.on_gps_info(SimpleNamespace(fix_type=0, num_satellites=0), 1.2)
+    cache.on_raw_gps(SimpleNamespace(horizontal_uncertainty_m=math.nan), 1.2)
+    cache.on_position(SimpleNamespace(latitude_deg=34.00001, longitude_deg=-81.0), 1.3)
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert (snap.gnss_fix_type, snap.gnss_satellites, snap.gnss_eph_m) == (0, 0, None)
+    cache.on_raw_gps(SimpleNamespace(horizontal_uncertainty_m=0.0), 1.4)
+    assert cache.gnss_eph_m is None
