@@ -70,7 +70,9 @@ class _Vehicle:
     async def send_velocity(
         self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
     ) -> None:
-        """A velocity-only setpoint, as the loop sends every setpoint (issue 27)."""
+        """A velocity-only setpoint, as the loop sends every setpoint (issue 27); its
+        carrot is recorded as a position's was."""
+        self.sent.append((self.world.t, self.world.origin.to_ned(*toward)[1]))
         self.world.autopilot.set_velocity_target(v_north_m_s, v_east_m_s, self.world.t)
 
     async def hold(self) -> None:
@@ -160,7 +162,7 @@ def test_a_wheel_stuck_at_zero_for_20_s_keeps_the_boat_on_the_line() -> None:
             world.advance(DT)
             instruments.tick(world)
         leg = mission.legs[0]
-        await vehicle.send_setpoint(*world.origin.to_geodetic(leg.b_n, leg.b_e), SPEED_M_S)
+        await vehicle.send_setpoint(*world.origin.to_geodetic(leg.b_n, leg.b_e))
         ap.set_mode(Mode.OFFBOARD, world.t)
         mission.start()
         loop.attach(mission, "stuck")
