@@ -188,6 +188,12 @@ class SimProcess:
         """Hold the reported position where it is now (frozen), and maybe its health bit."""
         await self.request("freeze_gps", frozen=frozen, healthy=healthy)
 
+    async def set_gnss(
+        self, fix_type: int, satellites: int | None = None, eph_m: float | None = None
+    ) -> None:
+        """What the GNSS reports from now on (fix 0: PX4's `sensor_gps_sim stop`)."""
+        await self.request("set_gnss", fix_type=fix_type, satellites=satellites, eph_m=eph_m)
+
     async def pilot_mode(self, mode: str) -> bool:
         """An RC pilot switches to `mode`; False if PX4 would not take it."""
         return bool(await self.request("pilot_mode", mode=mode))

@@ -104,6 +104,31 @@ async def test_an_unhealthy_gps_holds(tmp_path: Path) -> None:
     assert reason.startswith(("position_stale", "position_unhealthy")), reason
 
 
+async def test_gnss_lost_holds_within_2_s_then_px4s_failsafe_is_named(tmp_path: Path) -> None:
+    # Real PX4 SITL (issue 27): the fix went 0.8 s after the GNSS driver stopped, the daemon
+    # drove on 5.9 s on PX4's dead reckoning, then called PX4's failsafe "a pilot".
+    async with sim_process(seed=14) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
+        await _flying(flight)
+        lost_at = time.time()
+        await sim.set_gnss(0)  # the position keeps coming, dead-reckoned
+        await _until(lambda: flight.snapshot().mission_state == "paused", 3, "the pause")
+        paused_in = time.time() - lost_at
+        reason = flight.snapshot().interrupted or ""
+        # PX4's own failsafe follows (the sim's EKF gives up after 5.9 s): ALTCTL.
+        await _until(lambda: flight.vehicle.flight_mode == "ALTCTL", 10, "PX4's failsafe")
+        await asyncio.sleep(0.5)
+        later = flight.snapshot().failsafe_dict()
+        hold_at = _truth_mode_after(sim, lost_at, "HOLD")
+        await sim.set_gnss(3)
+    assert paused_in < 2.0
+    assert reason.startswith("position_unhealthy: GNSS has no 3D fix"), reason
+    assert hold_at is not None
+    assert hold_at - lost_at < 2.0
+    names = [c["name"] for c in later["conditions"]]
+    assert "px4_failsafe" in names, later
+    assert "pilot" not in names
+
+
 async def test_a_downlink_cut_holds_blind_and_recovers(tmp_path: Path) -> None:
     async with sim_process(seed=13) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
         await _flying(flight)
