@@ -78,6 +78,12 @@ class Hull:
         n, e = self.world.origin.to_ned(lat, lon)
         self.world.autopilot.set_position_target(n, e, speed_m_s, self.world.t)
 
+    async def send_velocity(
+        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
+    ) -> None:
+        """A velocity-only setpoint, as the loop sends every setpoint (issue 27)."""
+        self.world.autopilot.set_velocity_target(v_north_m_s, v_east_m_s, self.world.t)
+
     async def hold(self) -> None:
         await self.hold_soon()
 
