@@ -162,9 +162,9 @@ async def test_mission_abort_gives_hold(px4: Px4, tmp_path: Path) -> None:
 
 
 @pytest.mark.xfail(
-    reason="not met on SITL (issue 27): with control off the daemon aims at the leg's end and "
-    "SIH's boat drifts 1.4-2.3 m off the line on the way (a steady heading offset; reactive "
-    "mode, which follows the line, needs instruments SIH has not)",
+    reason="not met on SITL (issue 27): PX4 flies the velocity's direction as a heading and "
+    "SIH's rover's course runs up to 17 deg off it; with control off (no instruments on SIH) "
+    "the daemon aims at the leg's end and ends 1.4-2.3 m off the line (docs/tracking.md)",
     strict=False,
 )
 async def test_an_80_m_leg_is_flown_on_its_line(px4: Px4, tmp_path: Path) -> None:
