@@ -65,6 +65,7 @@ from companiond.mqtt.lanes import (
     COMMAND_QUEUE_SIZE,
     INBOX_MAX_BYTES,
     INBOX_SHED,
+    SAFETY_QUEUE_SIZE,
     SENDER_RUN_SHARE,
     SENDER_SHED,
     Inbox,
@@ -119,7 +120,7 @@ class MqttLink:
         self._v5 = cfg.protocol == "5"
         self._queue = RunQueue(COMMAND_QUEUE_SIZE)
         # abort, pause and hold: never behind a start still arming.
-        self._safety_queue: asyncio.Queue[Work] = asyncio.Queue(COMMAND_QUEUE_SIZE)
+        self._safety_queue = RunQueue(SAFETY_QUEUE_SIZE)
         self._seen = SeenCommands()
         self._admission = Admission(cfg)
         self._denied_publish: str | None = None
@@ -550,16 +551,17 @@ class MqttLink:
             return
         future: asyncio.Future[Result] = loop.create_future()
         queue = self._safety_queue if safety else self._queue
-        queued = 0 if safety else self._queue.waiting_from(sender)
+        queued = queue.waiting_from(sender)
         if queue.full() or queued >= SENDER_RUN_SHARE:
+            size = queue.maxsize
             self._reject(
                 command.id,
                 ErrorCode.BUSY,
                 (
                     f"{queued} commands of this sender are already waiting to run (at most "
-                    f"{SENDER_RUN_SHARE} of {COMMAND_QUEUE_SIZE}); try again shortly"
+                    f"{SENDER_RUN_SHARE} of {size}); try again shortly"
                     if queued >= SENDER_RUN_SHARE
-                    else f"{COMMAND_QUEUE_SIZE} commands are already waiting; try again shortly"
+                    else f"{size} commands are already waiting; try again shortly"
                 ),
                 reply_topic,
                 correlation,

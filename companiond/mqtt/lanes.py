@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import re
-from collections import deque
 from collections.abc import Callable
 
 import aiomqtt
@@ -21,6 +20,10 @@ from companiond.mqtt.fairqueue import FairQueue
 # places, so a sender's slow commands (a start arming) leave room for another's.
 COMMAND_QUEUE_SIZE = 32
 SENDER_RUN_SHARE = 8
+# Safety commands wait in their own lane, also in turns by sender and also with a share per
+# sender, but with more room: one sender's burst of pauses must never get another sender's
+# abort answered `busy` (it takes SAFETY_QUEUE_SIZE / SENDER_RUN_SHARE senders to fill it).
+SAFETY_QUEUE_SIZE = 128
 # Ordinary commands waiting to be read past this many are answered `busy` unparsed (the
 # id read from the head); safety commands are read first whatever the backlog, the others
 # in turns by sender (topic). Only a sender with SENDER_SHED or more of them waiting is
@@ -60,7 +63,7 @@ def _size(msg: aiomqtt.Message) -> int:
 class Inbox(asyncio.Queue[aiomqtt.Message]):
     """aiomqtt's incoming queue: never full (a full one discards), safety commands first.
 
-    Ordinary messages take turns by topic (by sender): one sender's backlog delays another's
+    Both kinds take turns by topic (by sender): one sender's backlog delays another's
     next command by one message of each sender waiting, not by the whole backlog. Past
     `max_bytes` waiting, the oldest of the sender with the most waiting goes to `on_evict`
     (which answers it `busy`) instead of being kept.
@@ -72,13 +75,14 @@ class Inbox(asyncio.Queue[aiomqtt.Message]):
 
     def _init(self, maxsize: int) -> None:
         self._fair: FairQueue[str, aiomqtt.Message] = FairQueue()
-        self._urgent: deque[aiomqtt.Message] = deque()
+        # Safety messages, read first and in turns by topic (by sender) too.
+        self._urgent: FairQueue[str, aiomqtt.Message] = FairQueue()
         self._bytes = 0  # what the ordinary messages waiting hold
 
     def _put(self, item: aiomqtt.Message) -> None:
         payload = item.payload
         if isinstance(payload, bytes | bytearray) and is_safety(payload):
-            self._urgent.append(item)
+            self._urgent.push(item.topic.value, item)
             if self.on_urgent is not None:
                 self.on_urgent()
             return
@@ -95,7 +99,7 @@ class Inbox(asyncio.Queue[aiomqtt.Message]):
 
     def _get(self) -> aiomqtt.Message:
         if self._urgent:
-            return self._urgent.popleft()
+            return self._urgent.pop()
         item = self._fair.pop()
         self._bytes -= _size(item)
         return item

@@ -428,3 +428,34 @@ async def test_one_senders_backlog_gets_it_busy_answers_and_not_another_sender()
 def _as(payload: Any) -> bytes:
     assert isinstance(payload, bytes)
     return payload
+
+
+async def test_safety_messages_take_turns_by_sender_in_the_inbox() -> None:
+    # Issue 28 point 5: the safety lane was first come, first read, so a sender's burst of
+    # pauses put another sender's abort behind all of them.
+    link = _link()
+    inbox = link._new_inbox()
+    flood, operator = f"{P}/cmd/by/flooder", f"{P}/cmd/by/operator"
+    for i in range(50):
+        inbox.put_nowait(_message(b'{"id": "p%d", "command": "mission.pause"}' % i, flood))
+    inbox.put_nowait(_message(b'{"id": "a", "command": "mission.abort"}', operator))
+    got = [json.loads(_as(inbox.get_nowait().payload))["id"] for _ in range(3)]
+    assert got == ["p0", "a", "p1"]
+
+
+async def test_one_senders_safety_burst_never_gets_anothers_abort_answered_busy() -> None:
+    # Issue 28 point 5: the safety lane held 32 commands of anyone, so 32 pauses from one
+    # sender got another sender's abort answered `busy`, and it ran behind all of them.
+    from companiond.mqtt.lanes import SAFETY_QUEUE_SIZE, SENDER_RUN_SHARE
+
+    link = _link()
+    for i in range(40):  # no worker runs: they all wait
+        link._on_command(b'{"id": "p%d", "command": "mission.pause"}' % i, False, None, "flood")
+    link._on_command(b'{"id": "a1", "command": "mission.abort"}', False, None, "operator")
+    assert link._safety_queue.qsize() == SENDER_RUN_SHARE + 1
+    refused = [r.result for r in link.outbox.waiting]
+    assert {r.id for r in refused} == {f"p{i}" for i in range(SENDER_RUN_SHARE, 40)}
+    assert all(r.error is not None and r.error.code == "busy" for r in refused)
+    assert f"at most {SENDER_RUN_SHARE} of {SAFETY_QUEUE_SIZE}" in str(refused[0].error)
+    order = [link._safety_queue.get_nowait()[0].id for _ in range(3)]
+    assert order == ["p0", "a1", "p1"]  # the abort runs second, not behind the burst
