@@ -139,9 +139,11 @@ class HullVehicle:
         await self.hold_soon()
 
     def hold_soon(self) -> Awaitable[None]:
-        """PX4 HOLD, at once."""
+        """PX4 HOLD, at once (a future already done: nothing is left to await)."""
         self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
-        return asyncio.sleep(0)
+        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        done.set_result(None)
+        return done
 
     async def return_to_launch(self) -> None:
         """Not flown here: HOLD."""
