@@ -515,9 +515,8 @@ class Supervisor:
             return
         boat.status = status  # type: ignore[assignment]
         positions = {b: lv.pos for b, lv in self.live.items() if lv.pos is not None}
-        for boat_b in self.a.boats.values():
-            if boat_b.waiting_for == bid:
-                boat_b.waiting_for = None  # nothing to wait for: resumed by the next tick
+        # A boat waiting for this one keeps its waiting_for: the next separation tick finds
+        # nobody flying in its way and resumes it (clearing it here skipped that resume).
         notes = len(self.a.notes)
         r = replan(
             self.a,
@@ -756,7 +755,8 @@ class Supervisor:
                 was = boat.waiting_for
                 boat.waiting_for = None
                 lv.go_mono = now
-                self._event("go", bid, f"{bid} goes on ({was} has passed)")
+                why = "has passed" if self.a.boats[was].active else "is out of the survey"
+                self._event("go", bid, f"{bid} goes on ({was} {why})")
                 await self._command(
                     client, bid, {"id": f"go-{uuid.uuid4().hex[:8]}", "command": "mission.resume"}
                 )

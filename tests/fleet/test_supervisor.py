@@ -198,6 +198,41 @@ async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
     assert any(c["command"] == "mission.resume" for c in boats[1].commands)
 
 
+async def test_a_boat_waiting_for_one_that_dies_goes_on_and_finishes_its_lanes(
+    broker: Broker,
+) -> None:
+    # Found when the fleet flight ran on the velocity contract: b1 kept station for b2, b2
+    # was SIGKILLed, and b1 was never resumed (the failure cleared what it waited for, so
+    # no "go" was ever sent), sat paused until "stuck" and failed too.
+    a = assign(
+        "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
+        [PlannedPiece([_ll(0, -40), _ll(0, 120)], [0]),
+         PlannedPiece([_ll(-80, 40), _ll(60, 40)], [1])], run="t",
+    )  # fmt: skip
+    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=10.0),
+             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=10.0)]  # fmt: skip
+    async with fake_boats(boats):
+        sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
+        run = asyncio.create_task(_supervise(sup))
+        waiter = None
+        while waiter is None:
+            await asyncio.sleep(0.05)
+            waiter = next(
+                (b for b in boats if any(c["command"] == "mission.pause" for c in b.commands)),
+                None,
+            )
+        passer = boats[1] if waiter is boats[0] else boats[0]
+        await passer.die()
+        a = await run
+    assert a.boats[passer.vid].status == "failed"
+    assert a.boats[waiter.vid].status != "failed", sup.render()
+    assert a.units_done() == {0, 1}, sup.render()
+    paused = [i for i, c in enumerate(waiter.commands) if c["command"] == "mission.pause"]
+    resumed = [i for i, c in enumerate(waiter.commands) if c["command"] == "mission.resume"]
+    assert resumed
+    assert resumed[-1] > paused[0]
+
+
 async def test_two_supervisors_on_one_survey_refuse_each_other(broker: Broker) -> None:
     boats = _boats(broker.port)
     async with fake_boats(boats):
