@@ -884,7 +884,13 @@ def _survey_inputs(args: argparse.Namespace) -> Any:
     except (SurveyError, ValueError) as exc:
         print(f"survey: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
-    return Inputs(logs=args.logs, params=params, beam_deg=beam, water=args.water)
+    return Inputs(
+        logs=args.logs,
+        params=params,
+        beam_deg=beam,
+        water=args.water,
+        min_holiday_m2=cfg.min_holiday_m2,
+    )
 
 
 def _cmd_survey_grid(args: argparse.Namespace) -> int:
@@ -952,7 +958,9 @@ def _add_survey(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     h.add_argument("-o", "--output", type=Path, required=True, help="REFLY.plan|.geojson|.json")
     h.add_argument("--holidays", type=Path, help="the holidays as GeoJSON polygons")
     h.add_argument("--cell", type=float, default=0.5, help="coverage raster cell, m")
-    h.add_argument("--min-area", type=float, default=2.0, help="smaller holidays: listed, m²")
+    h.add_argument(
+        "--min-area", type=float, help="smaller holidays: listed, m² (default [survey] 2)"
+    )
     h.add_argument(
         "--min-count", type=int, default=1, help="soundings a cell needs to count as swept"
     )

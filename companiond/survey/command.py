@@ -41,6 +41,7 @@ class Inputs:
     params: SoundingParams
     beam_deg: float
     water: Path | None
+    min_holiday_m2: float = 2.0  # [survey] min_holiday_m2: smaller holidays are only listed
 
 
 def _water(path: Path) -> BaseGeometry:
@@ -229,7 +230,7 @@ def run_gaps(
     holidays_out: Path | None,
     flown_plan: Path | None,
     cell: float,
-    min_area: float,
+    min_area: float | None,
     min_count: int,
     margin: float,
     turn_radius: float,
@@ -254,7 +255,7 @@ def run_gaps(
         p = GapParams(
             beam_deg=inputs.beam_deg,
             cell_m=cell,
-            min_area_m2=min_area,
+            min_area_m2=inputs.min_holiday_m2 if min_area is None else min_area,
             min_count=min_count,
             margin_m=margin,
             turn_radius_m=turn_radius,

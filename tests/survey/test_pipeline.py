@@ -204,3 +204,21 @@ def test_gaps_command_writes_holidays_and_a_plan(
     plan = json.loads((d / "refly.plan").read_text())
     assert plan["fileType"] == "Plan"
     assert len(plan["mission"]["items"]) > 2
+
+
+def test_gaps_reads_the_configs_smallest_holiday_and_the_flag_wins(
+    survey: dict[str, Any], capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    cfg = tmp_path / "boat.toml"
+    cfg.write_text("[survey]\nmin_holiday_m2 = 1e9\n")
+    base = [
+        "survey", "gaps", str(survey["half"].path.parent), "--water", str(survey["wpath"]),
+        "--config", str(cfg), "-o", str(tmp_path / "refly.plan"), "--json",
+    ]  # fmt: skip
+    assert main(base) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["planned"] == 0  # every holiday is under 1e9 m²: listed, none re-flown
+    assert len(doc["listed_only"]) == doc["holidays"] > 0
+    assert main([*base, "--min-area", "2"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["planned"] > 0
