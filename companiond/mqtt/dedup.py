@@ -8,6 +8,9 @@ ACL; "" for plain `cmd`), so two senders' ids never collide. Under one sender:
   taken: after that the same abort is a new press of the button and runs again;
 - a different payload under a used id is refused `duplicate_id` (never a stale `ok`),
   except a safety command, which is never swallowed: it runs, and the id is its now.
+
+The cache is shared, but a full one forgets the oldest id of the sender that holds the most,
+so a flooding sender pushes out its own ids, never another's.
 """
 
 from __future__ import annotations
@@ -50,21 +53,26 @@ class Verdict(Enum):
 
 
 class SeenCommands:
-    """The last `size` (sender, id) pairs taken to run, most recently seen last."""
+    """The last `size` (sender, id) pairs taken to run, most recently seen last per sender."""
 
     def __init__(self, size: int = ID_CACHE_SIZE) -> None:
         self.size = size
-        self._seen: OrderedDict[tuple[str, str], Seen] = OrderedDict()
+        self._by_sender: dict[str, OrderedDict[str, Seen]] = {}
+        self._count = 0
         # Missions started or resumed so far: a safety command's repeat is a new one past it.
         self._epoch = 0
         # Pending commands whose (sender, id) a safety command took over: still answered.
         self._superseded: list[tuple[tuple[str, str], Seen]] = []
 
+    def __len__(self) -> int:
+        return self._count
+
     def get(self, sender: str, cmd_id: str) -> Seen | None:
         """The command `sender` sent under `cmd_id` (now the most recent), or None."""
-        seen = self._seen.get((sender, cmd_id))
-        if seen is not None:
-            self._seen.move_to_end((sender, cmd_id))
+        ids = self._by_sender.get(sender)
+        seen = None if ids is None else ids.get(cmd_id)
+        if seen is not None and ids is not None:
+            ids.move_to_end(cmd_id)
         return seen
 
     def judge(
@@ -91,23 +99,35 @@ class SeenCommands:
         """Remember a command taken to run; the oldest past `size` is forgotten."""
         if command in _REARMING:
             self._epoch += 1
-        key = (sender, cmd_id)
-        old = self._seen.get(key)
+        ids = self._by_sender.setdefault(sender, OrderedDict())
+        old = ids.get(cmd_id)
         self._superseded = [(k, s) for k, s in self._superseded if not s.future.done()]
-        if old is not None and not old.future.done():
-            self._superseded.append((key, old))
-        self._seen[key] = Seen(fingerprint, future, self._epoch)
-        self._seen.move_to_end(key)
-        while len(self._seen) > self.size:
-            _, oldest = self._seen.popitem(last=False)
-            # Still pending is impossible here (the queue is far shorter than the cache).
-            if not oldest.future.done():  # pragma: no cover
-                oldest.future.cancel()
+        if old is None:
+            self._count += 1
+        elif not old.future.done():
+            self._superseded.append(((sender, cmd_id), old))
+        ids[cmd_id] = Seen(fingerprint, future, self._epoch)
+        ids.move_to_end(cmd_id)
+        while self._count > self.size:
+            self._forget_one()
+
+    def _forget_one(self) -> None:
+        """Forget the oldest id of the sender holding the most (ties: the first seen)."""
+        sender = max(self._by_sender, key=lambda k: len(self._by_sender[k]))
+        ids = self._by_sender[sender]
+        _, oldest = ids.popitem(last=False)
+        self._count -= 1
+        if not ids:
+            del self._by_sender[sender]
+        # Still pending is impossible here (the queue is far shorter than the cache).
+        if not oldest.future.done():  # pragma: no cover
+            oldest.future.cancel()
 
     def items(self) -> Iterator[tuple[tuple[str, str], Seen]]:
-        """Every (sender, id) remembered and its command, oldest first (and those pending
-        that a safety command under the same id took over)."""
-        return iter([*self._superseded, *self._seen.items()])
+        """Every (sender, id) remembered and its command, oldest first per sender (and those
+        pending that a safety command under the same id took over)."""
+        kept = [((k, i), s) for k, ids in self._by_sender.items() for i, s in ids.items()]
+        return iter([*self._superseded, *kept])
 
     def cancel_all(self) -> None:
         """Cancel every result still pending (the link has stopped)."""
