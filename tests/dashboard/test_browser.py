@@ -93,6 +93,7 @@ topic write companiond/fleet/#
 topic write companiond/+/telemetry
 topic write companiond/+/state
 topic write companiond/+/status
+topic write companiond/+/soundings
 """
 
 
@@ -618,6 +619,36 @@ async def test_the_fleet_assignment_draws_each_boats_part(rig: Rig) -> None:
     await _until(page, f"() => document.querySelector('{synth2}').textContent.includes('34 m')")
     text = await page.locator(synth2).inner_text()
     assert text == "pond: flying, piece 1 of 1 (running), 34 m left; units 4/12", text
+    await page.close()
+
+
+async def test_a_boats_sonar_coverage_and_its_holidays_are_shown(rig: Rig) -> None:
+    page = await rig.login("dashboard")
+    # The boat's retained live coverage (companiond/survey/live.py, _make_summary).
+    lon, lat = point(-30, 20)
+    body = {
+        "t": time.time(), "mission": "m1", "soundings": 1200, "accepted": 1150,
+        "depth_m": 3.42, "min_depth_m": 1.1, "max_depth_m": 6.05, "beam_deg": 25.0,
+        "covered": 0.877, "lane_spacing_m": 2.0, "holidays_behind": 2, "holidays_m2": 31.4,
+        "holidays": [{"lat": lat, "lon": lon, "area_m2": 28.0},
+                     {"lat": None, "lon": lon, "area_m2": 3.4}],
+        "refly": True, "refly_waypoints": None,
+    }  # fmt: skip
+    async with aiomqtt.Client(
+        "127.0.0.1", rig.broker.port, username="bench", password=USERS["bench"]
+    ) as client:
+        await client.publish(
+            "companiond/synth3/soundings", json.dumps(body).encode(), qos=1, retain=True
+        )
+        # A payload that is not an object is ignored, the last good one kept.
+        await client.publish("companiond/synth3/soundings", b"[1, 2]", qos=1)
+    sonar = "[data-testid=boat][data-vid=synth3] [data-testid=sonar]"
+    await _until(page, f"() => document.querySelector('{sonar}')?.textContent.includes('87.7')")
+    text = await page.locator(sonar).inner_text()
+    assert text == (
+        "1200 soundings (1150 kept); depth 3.42 m (1.10–6.05); swept 87.7 % of the corridor; "
+        "2 holidays behind, 31 m²; re-fly at the end"
+    ), text
     await page.close()
 
 

@@ -186,6 +186,23 @@
     page.dirty = true;
   }
 
+  function onSoundings(b, s) {
+    // The boat's own live coverage (survey/live.py): the sonar's word on what was swept,
+    // beside the page's estimate from the telemetry track.
+    if (s && typeof s === "object" && !Array.isArray(s)) b.sonar = s;
+    page.dirty = true;
+  }
+
+  function sonarText(so) {
+    if (!so) return "–";
+    const parts = [`${so.soundings ?? 0} soundings (${so.accepted ?? 0} kept)`];
+    if (so.depth_m != null) parts.push(`depth ${fmt(so.depth_m, 2)} m (${fmt(so.min_depth_m, 2)}–${fmt(so.max_depth_m, 2)})`);
+    if (so.covered != null) parts.push(`swept ${fmt(100 * so.covered, 1)} % of the corridor`);
+    parts.push(`${so.holidays_behind ?? 0} holidays behind, ${fmt(so.holidays_m2 ?? 0, 0)} m²`);
+    if (so.refly) parts.push(so.refly_waypoints != null ? `re-fly ${so.refly_waypoints} waypoints` : "re-fly at the end");
+    return parts.join("; ");
+  }
+
   // --- commands and their results (MQTT 5 response topic per page) ---------------------
   function responseTopic(vid) {
     return `${page.root}/${vid}/cmd/result/${page.account || "anonymous"}/${pageId}`;
@@ -706,6 +723,22 @@
       ctx.drawImage(mask, toX(eMin - cov.res), toY(nMax + cov.res), mask.width * cov.res * page.view.s, mask.height * cov.res * page.view.s);
       ctx.globalAlpha = 1;
     }
+    // The holidays each boat's sonar reports behind it: a ring as large as the holiday.
+    if (fr && $("holidays").checked) {
+      for (const b of page.boats.values()) {
+        const hs = b.sonar && Array.isArray(b.sonar.holidays) ? b.sonar.holidays : [];
+        for (const hd of hs) {
+          if (!Number.isFinite(hd.lat) || !Number.isFinite(hd.lon)) continue;
+          const [hn, he] = fr.toNE(hd.lat, hd.lon);
+          const r = Math.max(4, Math.sqrt(Math.max(0, hd.area_m2 || 0) / Math.PI) * page.view.s);
+          ctx.strokeStyle = "#e8590c";
+          ctx.lineWidth = 2;
+          ctx.beginPath();
+          ctx.arc(toX(he), toY(hn), r, 0, 2 * Math.PI);
+          ctx.stroke();
+        }
+      }
+    }
     if (cov) {
       setText($("coverage"), `swept ${(100 * cov.swept_fraction).toFixed(1)} % of the water; holidays ${Math.round(cov.holidays_m2)} m²`);
     } else {
@@ -894,6 +927,7 @@
     setText(q(".wind"), w ? `${fmt(w.speed_m_s)}${w.sigma_m_s != null ? ` ± ${fmt(w.sigma_m_s)}` : ""} m/s from ${fmt(w.from_deg, 0)}°` : "–");
     setText(q(".current"), cu ? `${fmt(cu.speed_m_s, 2)}${cu.sigma_m_s != null ? ` ± ${fmt(cu.sigma_m_s, 2)}` : ""} m/s to ${fmt(cu.to_deg, 0)}°` : "–");
     setText(q(".xte"), fmt(t.xte_m, 2, " m"));
+    setText(q(".sonar"), sonarText(b.sonar));
     // Failsafe: telemetry has the action in force at its rate; the state every condition.
     const action = t.failsafe || (fs.action && fs.action !== "continue" ? fs.action : null);
     setText(q(".fs-action"), action || "none");
@@ -988,6 +1022,7 @@
     }
     if (kind === "telemetry") onTelemetry(boat(vid), body);
     else if (kind === "state") onState(boat(vid), body);
+    else if (kind === "soundings") onSoundings(boat(vid), body);
     else if (kind === "cmd" && p[2] === "result" && page.boats.has(vid)) onResult(page.boats.get(vid), body);
   }
 
@@ -1053,6 +1088,7 @@
           [`${r}/+/status`]: { qos: 1 },
           [`${r}/+/telemetry`]: { qos: 0 },
           [`${r}/+/state`]: { qos: 1 },
+          [`${r}/+/soundings`]: { qos: 1 },
           [`${r}/fleet/+/assignment`]: { qos: 1 },
           [`${r}/+/cmd/result/${username || "anonymous"}/${pageId}`]: { qos: 1 },
         },
