@@ -32,12 +32,8 @@ from typing import Any
 import numpy as np
 
 from companiond import geo
-from companiond.control.effect import (
-    DefaultEffectModel,
-    EffectModel,
-    fit_effect_model,
-    training_set_from_samples,
-)
+from companiond.control.effect import DefaultEffectModel, EffectModel, fit_effect_model
+from companiond.control.effecttraining import training_set_from_samples
 from companiond.control.forces import ForceEstimator
 from companiond.control.guidance import GuidanceParams, SlipIntegrator, carrot
 from companiond.sensors.readings import WaterSpeed, Wind

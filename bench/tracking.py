@@ -448,7 +448,7 @@ async def _phase2(
     on: str = "b",
 ) -> None:
     """Train the effect model on (on)'s log, then fly (key) with it."""
-    from companiond.control.effect import train_from_logs
+    from companiond.control.effecttraining import train_from_logs
 
     print(f"phase 2: train on ({on})'s log, then ({key})", flush=True)
     model_path = base / f"effect-{on}.skops"

@@ -90,7 +90,8 @@ def _add_evaluate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 def _cmd_train_effect(args: argparse.Namespace) -> int:
     import json
 
-    from companiond.control.effect import EffectModelError, train_from_logs
+    from companiond.control.effect import EffectModelError
+    from companiond.control.effecttraining import train_from_logs
     from companiond.samplelog import RecorderError
 
     def progress(msg: str) -> None:
@@ -147,7 +148,7 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--reference",
         choices=("auto", "commanded", "water"),
         default="auto",
-        help="the speed the drift target is taken against (see companiond.control.effect)",
+        help="the speed the drift target is taken against (see companiond.control.effecttraining)",
     )
     eff.add_argument("--json", action="store_true", help="machine-readable report")
     eff.set_defaults(handler=_cmd_train_effect)

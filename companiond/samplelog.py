@@ -101,6 +101,13 @@ def log_files(paths: Iterable[Path | str]) -> list[Path]:
     return out
 
 
+def recording_name(path: Path) -> str:
+    """The run a log file belongs to: its recording's name without the part number."""
+    # The recorder names its files <name>-<part>.jsonl; the parts of one name are one run.
+    head, sep, part = path.stem.rpartition("-")
+    return head if sep and part.isdigit() else path.stem
+
+
 def read_located(
     paths: Iterable[Path | str], *, strict: bool = False
 ) -> Iterator[tuple[Path, int, dict[str, Any]]]:

@@ -65,7 +65,7 @@ import numpy as np
 import numpy.typing as npt
 
 from companiond import __version__, geo
-from companiond.control.effect import dump_skops, load_skops, recording_name
+from companiond.control.effect import dump_skops, load_skops
 from companiond.control.forces import ForceParams, true_wind, water_current
 from companiond.control.params import require_positive
 from companiond.sensors.readings import WaterSpeed, Wind
@@ -952,7 +952,7 @@ def training_data_from_logs(
     progress: Progress | None = None,
 ) -> tuple[dict[str, FieldData], dict[str, dict[str, int]], list[Path]]:
     """Per-field samples of recorder logs (files or directories), what was skipped, the files."""
-    from companiond.samplelog import log_files, read_samples
+    from companiond.samplelog import log_files, read_samples, recording_name
 
     say = progress or (lambda _msg: None)
     files = log_files(paths)

@@ -25,6 +25,8 @@ from companiond.control.effect import (
     fit_effect_model,
     load_effect_model,
     prior_coefficients,
+)
+from companiond.control.effecttraining import (
     train_from_logs,
     training_row,
     training_set_from_samples,
