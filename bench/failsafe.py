@@ -155,7 +155,7 @@ async def _run(fault: Fault, seed: int) -> tuple[float | None, float | None]:
             await fault.inject(sim, flight)
             await asyncio.sleep(8.0)
             last_sp = flight.vehicle.last_setpoint
-            keep = flight.snapshot().keeping
+            keep = flight.snapshot().status.keeping
             await sim.set_link(True)
             await asyncio.sleep(1.2)
             action = (acted[0] - t0) if acted and acted[0] >= t0 else None

@@ -255,11 +255,11 @@ async def _fly_offboard(
         snap = flight.snapshot()
         if not mission.finished:
             await flight.abort()
-    assert snap.loop is not None  # snapshot() takes the loop statistics by default
-    stats = snap.loop.as_dict()
-    stats["fallback_reason"] = snap.fallback_reason
+    assert snap.status.stats is not None  # snapshot() takes the loop statistics by default
+    stats = snap.status.stats.as_dict()
+    stats["fallback_reason"] = snap.status.fallback_reason
     stats["effect_model"] = snap.effect_model
-    stats["note"] = snap.note
+    stats["note"] = snap.status.note
     return t0, t1, state, stats
 
 

@@ -221,46 +221,35 @@ class FlightAdapter:
         v = snap.vehicle
         if v is None:
             return None
-        d = snap.summary()
+        st = snap.status
         # `t` is when the vehicle sampled its position, on the wall clock.
         t = time.time() - (time.monotonic() - v.position_t) if v.position_t else snap.t
-        wind = d.get("wind")
-        current = d.get("current")
-        setpoint = d.get("setpoint")
-        battery = d.get("battery")
-        force = snap.force
+        sp = st.setpoint
+        action = st.failsafe.action.slug
         return Telemetry(
             t=t,
-            lat=d["lat"],
-            lon=d["lon"],
-            heading_deg=d["heading_deg"],
-            sog_m_s=d["sog_m_s"],
-            cog_deg=d["cog_deg"],
-            armed=d["armed"],
-            flight_mode=d["flight_mode"],
-            connected=bool(d["connected"]),
-            control_mode=_mode(d["control_mode"]),
-            control_mode_requested=_mode(d["control_mode_requested"]),
-            wind=None if wind is None else WindOut(**wind, sigma_m_s=_sigma(force, "wind")),
-            current=(
-                None
-                if current is None
-                else CurrentOut(
-                    speed_m_s=current["speed_m_s"],
-                    to_deg=current["to_deg"],
-                    sigma_m_s=_sigma(force, "current"),
-                )
-            ),
-            setpoint=None if setpoint is None else LatLon(lat=setpoint["lat"], lon=setpoint["lon"]),
-            leg=d["leg"],
-            xte_m=d["xte_m"],
-            mission_state=d["mission_state"],
-            battery_pct=None if battery is None else 100.0 * battery,
-            failsafe=_failsafe_action(d["failsafe"]),
-            failsafe_reason=d["failsafe"]["reason"],
-            drift_since_hold_m=d["failsafe"]["drift_since_hold_m"],
+            lat=v.lat,
+            lon=v.lon,
+            heading_deg=snap.heading_deg(),
+            sog_m_s=v.sog_m_s,
+            cog_deg=snap.cog_deg(),
+            armed=v.armed,
+            flight_mode=v.flight_mode,
+            connected=bool(snap.connected),
+            control_mode=_mode(st.mode_active or st.mode_requested),
+            control_mode_requested=_mode(st.mode_requested),
+            wind=_wind(snap.force),
+            current=_current(snap.force),
+            setpoint=None if sp is None else LatLon(lat=sp.lat, lon=sp.lon),
+            leg=st.leg,
+            xte_m=st.xte_m,
+            mission_state=st.mission_state,
+            battery_pct=None if v.battery_remaining is None else 100.0 * v.battery_remaining,
+            failsafe=None if action == "continue" else action,
+            failsafe_reason=st.failsafe.reason,
+            drift_since_hold_m=st.drift_since_hold_m,
             sensors={n: SensorCountsOut.of(c) for n, c in snap.sensors.items()} or None,
-            effect_model=d["effect_model"],
+            effect_model=snap.effect_model,
         )
 
     def state(self) -> State:
@@ -276,6 +265,7 @@ class FlightAdapter:
                 health=health,
             )
         snap = self._snapshot(self.flight, max_age_s=0.5)
+        st = snap.status
         mission = snap.mission or {}
         health.update(
             vehicle_connected=snap.connected,
@@ -302,21 +292,21 @@ class FlightAdapter:
         waypoints = mission.get("waypoints")
         self._last_state = State(
             mission=MissionInfo(
-                state=snap.mission_state or "idle",
-                id=snap.mission_id,
-                command_id=self._mission_commands.get(snap.mission_id or ""),
+                state=st.mission_state or "idle",
+                id=st.mission_id,
+                command_id=self._mission_commands.get(st.mission_id or ""),
                 waypoints=len(waypoints) if isinstance(waypoints, list) else None,
                 legs=legs if isinstance(legs, int) else None,
-                leg=snap.leg,
+                leg=st.leg,
                 speed_m_s=mission.get("speed_m_s"),
-                interrupted=snap.interrupted,
+                interrupted=st.interrupted,
                 resumable=snap.resumable,
             ),
             failsafe=_state_failsafe(snap.failsafe_dict()),
             control=ControlInfo(
-                requested=_mode(snap.control_mode),
-                active=_mode(snap.control_mode_active),
-                fallback_reason=snap.fallback_reason,
+                requested=_mode(st.mode_requested),
+                active=_mode(st.mode_active),
+                fallback_reason=st.fallback_reason,
             ),
             health=health,
         )
@@ -355,9 +345,23 @@ def _sigma(force: ForceEstimate | None, which: str) -> float | None:
     return None if sigma is None or not math.isfinite(sigma) else float(sigma)
 
 
-def _failsafe_action(fs: dict[str, Any]) -> str | None:
-    action = fs.get("action")
-    return None if action in (None, "continue") else str(action)
+def _wind(f: ForceEstimate | None) -> WindOut | None:
+    # Absent, never zero: only a valid wind goes out.
+    if f is None or not f.wind_valid:
+        return None
+    speed, from_deg = f.wind_speed_m_s, f.wind_from_deg
+    if speed is None or from_deg is None:
+        return None
+    return WindOut(speed_m_s=speed, from_deg=from_deg, sigma_m_s=_sigma(f, "wind"))
+
+
+def _current(f: ForceEstimate | None) -> CurrentOut | None:
+    if f is None or not f.current_valid:
+        return None
+    speed, to_deg = f.current_speed_m_s, f.current_to_deg
+    if speed is None or to_deg is None:
+        return None
+    return CurrentOut(speed_m_s=speed, to_deg=to_deg, sigma_m_s=_sigma(f, "current"))
 
 
 def _state_failsafe(fs: dict[str, Any]) -> dict[str, Any]:
@@ -453,7 +457,8 @@ class Daemon:
         if flight is not None:
             flight.loop.set_stopping()
         if flight is not None and (
-            flight.starting or flight.snapshot().mission_state in ("running", "paused")
+            flight.starting
+            or flight.snapshot(loop_stats=False).status.mission_state in ("running", "paused")
         ):
             # Abort first so the state says so and no setpoint follows the HOLD; a start
             # still arming is pre-empted (answered, held, disarmed) while the vehicle is up.

@@ -95,7 +95,7 @@ async def fly(
             await flight.abort()
             state = MissionState.ABORTED
         if state is MissionState.PAUSED:
-            log.error("mission interrupted: %s", flight.snapshot().interrupted)
+            log.error("mission interrupted: %s", flight.snapshot().status.interrupted)
         if state is not MissionState.DONE and not mission.finished:
             await flight.abort()
         report = flight.mission_report(skip_m=skip_m)

@@ -69,7 +69,7 @@ async def test_three_leg_mission_completes_and_its_log_replays_the_same(tmp_path
             assert flight.recorder is not None
             paths = flight.recorder.paths
             # The end of a mission keeps station (in OFFBOARD) before any HOLD.
-            await _until(lambda: flight.snapshot().keeping is not None, 2, "station-keeping")
+            await _until(lambda: flight.snapshot().status.keeping is not None, 2, "station-keeping")
             assert flight.vehicle.flight_mode == "OFFBOARD"
             await asyncio.sleep(3.0)
         # Leaving Flight holds.
@@ -118,7 +118,9 @@ async def test_a_stalled_loop_puts_the_boat_in_hold_within_1_5_s(tmp_path: Path)
 
         flight.on_tick(stall)
         await _until(lambda: bool(stalled_at), 2, "the stall")
-        await _until(lambda: flight.snapshot().interrupted is not None, 5, "the loop to notice")
+        await _until(
+            lambda: flight.snapshot().status.interrupted is not None, 5, "the loop to notice"
+        )
         snap = flight.snapshot()
         await asyncio.sleep(1.5)  # the truth log flushes about once a second
         hold_at = _truth_mode_after(sim, stalled_at[0], "HOLD")
@@ -129,9 +131,11 @@ async def test_a_stalled_loop_puts_the_boat_in_hold_within_1_5_s(tmp_path: Path)
     assert hold_at is not None, "the boat never went to HOLD"
     assert hold_at - stalled_at[0] <= 1.5
     assert snap.watchdog_tripped
-    assert snap.mission_state == "paused"
+    assert snap.status.mission_state == "paused"
     # The loop wakes to a 3 s old picture: telemetry silent, PX4 in HOLD. Either names it.
-    assert any(w in (snap.interrupted or "") for w in ("HOLD", "downlink_lost")), snap.interrupted
+    assert any(w in (snap.status.interrupted or "") for w in ("HOLD", "downlink_lost")), (
+        snap.status.interrupted
+    )
     assert any(kind == "watchdog" for kind, _ in events)
 
 
@@ -150,15 +154,19 @@ async def test_link_loss_holds_then_the_daemon_reconnects_and_resumes(tmp_path: 
         assert not flight.snapshot().connected
         await sim.set_link(True)
         await _until(lambda: any(k == "link_restored" for k, _ in events), 10, "restored")
-        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the mission to pause")
+        await _until(
+            lambda: flight.snapshot().status.mission_state == "paused", 5, "the mission to pause"
+        )
         snap = flight.snapshot()
         hold_at = _truth_mode_after(sim, cut_at, "HOLD")
         # The operator (here: the test) resumes; the boat flies offboard again.
         await flight.resume()
         resumed_at = time.time()
-        await _until(lambda: flight.snapshot().mission_state == "running", 5, "running again")
+        await _until(
+            lambda: flight.snapshot().status.mission_state == "running", 5, "running again"
+        )
         await asyncio.sleep(2.0)
-        assert flight.snapshot().setpoint is not None
+        assert flight.snapshot().status.setpoint is not None
         await flight.abort()
         await asyncio.sleep(1.2)
         offboard_again = _truth_mode_after(sim, resumed_at, "OFFBOARD")
@@ -166,8 +174,8 @@ async def test_link_loss_holds_then_the_daemon_reconnects_and_resumes(tmp_path: 
     assert hold_at is not None
     assert hold_at - cut_at < 2.5
     # The position goes stale (1.5 s) before the link counts as lost (3 s): either stops it.
-    assert (snap.interrupted or "").startswith(("position_stale", "downlink_lost")), (
-        snap.interrupted
+    assert (snap.status.interrupted or "").startswith(("position_stale", "downlink_lost")), (
+        snap.status.interrupted
     )
     assert offboard_again is not None
     texts = [text for kind, text in events if kind == "link_restored"]
@@ -191,7 +199,7 @@ async def _fly_leg(mode: str, tmp: Path, **sim_options: Any) -> float:
             state = await flight.wait_mission_end(timeout_s=60)
             assert state is MissionState.DONE
             if mode == "reactive":
-                assert flight.snapshot().fallback_reason is None
+                assert flight.snapshot().status.fallback_reason is None
         await asyncio.sleep(1.2)
     (ev,) = evaluate_truth(truth, [logs], skip_m=10.0)
     return ev.overall.max_abs_xte_m

@@ -54,7 +54,7 @@ def _mode_at(sim: SimProcess, t: float) -> str | None:
 async def _flying(flight: Flight, seconds: float = 2.0) -> None:
     await flight.start_mission(flight.build_mission(_wps(*LINE)))
     await asyncio.sleep(seconds)
-    assert flight.snapshot().mission_state == "running"
+    assert flight.snapshot().status.mission_state == "running"
 
 
 def _samples(logs: Path) -> list[dict[str, Any]]:
@@ -73,19 +73,19 @@ async def test_a_frozen_gps_holds_within_seconds_and_no_setpoint_uses_it(tmp_pat
         await _flying(flight)
         frozen_at = time.time()
         await sim.freeze_gps(True)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the pause")
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 5, "the pause")
         snap = flight.snapshot()
         await asyncio.sleep(3.0)
         hold_at = _truth_mode_after(sim, frozen_at, "HOLD")
         await sim.freeze_gps(False)
         await asyncio.sleep(2.0)
-        assert flight.snapshot().mission_state == "paused"  # never resumed by itself
+        assert flight.snapshot().status.mission_state == "paused"  # never resumed by itself
         await flight.resume()
         await asyncio.sleep(2.0)
-        assert flight.snapshot().mission_state == "running"
+        assert flight.snapshot().status.mission_state == "running"
         assert flight.vehicle.flight_mode == "OFFBOARD"
         await flight.abort()
-    assert (snap.interrupted or "").startswith("position_stale"), snap.interrupted
+    assert (snap.status.interrupted or "").startswith("position_stale"), snap.status.interrupted
     assert hold_at is not None
     assert hold_at - frozen_at < 3.0
     # No setpoint went out on a fix older than the limit (the recorder's own view).
@@ -98,9 +98,9 @@ async def test_an_unhealthy_gps_holds(tmp_path: Path) -> None:
     async with sim_process(seed=12) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
         await _flying(flight)
         await sim.freeze_gps(True, healthy=False)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 6, "the pause")
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 6, "the pause")
         await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")
-        reason = flight.snapshot().interrupted or ""
+        reason = flight.snapshot().status.interrupted or ""
     assert reason.startswith(("position_stale", "position_unhealthy")), reason
 
 
@@ -111,9 +111,9 @@ async def test_gnss_lost_holds_within_2_s_then_px4s_failsafe_is_named(tmp_path: 
         await _flying(flight)
         lost_at = time.time()
         await sim.set_gnss(0)  # the position keeps coming, dead-reckoned
-        await _until(lambda: flight.snapshot().mission_state == "paused", 3, "the pause")
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 3, "the pause")
         paused_in = time.time() - lost_at
-        reason = flight.snapshot().interrupted or ""
+        reason = flight.snapshot().status.interrupted or ""
         # PX4's own failsafe follows (the sim's EKF gives up after 5.9 s): ALTCTL.
         await _until(lambda: flight.vehicle.flight_mode == "ALTCTL", 10, "PX4's failsafe")
         await asyncio.sleep(0.5)
@@ -146,8 +146,8 @@ async def test_a_downlink_cut_holds_blind_and_recovers(tmp_path: Path) -> None:
     assert status["mode"] == "HOLD", status
     assert hold_at is not None
     assert hold_at - cut_at < 3.5
-    assert snap.mission_state == "paused"
-    assert (snap.interrupted or "").startswith(("position_stale", "downlink_lost"))
+    assert snap.status.mission_state == "paused"
+    assert (snap.status.interrupted or "").startswith(("position_stale", "downlink_lost"))
 
 
 async def test_an_uplink_cut_is_caught_by_px4_and_the_daemon_yields(tmp_path: Path) -> None:
@@ -155,11 +155,11 @@ async def test_an_uplink_cut_is_caught_by_px4_and_the_daemon_yields(tmp_path: Pa
         await _flying(flight)
         cut_at = time.time()
         await sim.set_link_directions(downlink=True, uplink=False)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the pause")
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 5, "the pause")
         snap = flight.snapshot()
         await sim.set_link_directions(downlink=True, uplink=True)
         await asyncio.sleep(2.0)
-        assert flight.snapshot().mission_state == "paused"
+        assert flight.snapshot().status.mission_state == "paused"
         await asyncio.sleep(1.2)
         hold_at = _truth_mode_after(sim, cut_at, "HOLD")
     # PX4's own COM_OF_LOSS_T (1 s without setpoints) holds; the daemon sees it and yields.
@@ -167,17 +167,17 @@ async def test_an_uplink_cut_is_caught_by_px4_and_the_daemon_yields(tmp_path: Pa
     assert hold_at - cut_at < 2.5
     # Mostly the daemon sees PX4's HOLD first and yields; on a starved machine its own
     # position check may fire first. Either way it stops and stays stopped.
-    assert (snap.interrupted or "").startswith(
+    assert (snap.status.interrupted or "").startswith(
         ("pilot: PX4 left OFFBOARD for HOLD", "position_stale")
-    ), snap.interrupted
+    ), snap.status.interrupted
 
 
 async def test_a_pilot_takes_over_and_flips_back_to_offboard(tmp_path: Path) -> None:
     async with sim_process(seed=15) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
         await _flying(flight)
         await sim.pilot_mode("MANUAL")
-        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the pause")
-        reason = flight.snapshot().interrupted or ""
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 5, "the pause")
+        reason = flight.snapshot().status.interrupted or ""
         await asyncio.sleep(2.0)
         assert (await sim.status())["mode"] == "MANUAL"  # nothing commanded over the pilot
         # A start over the pilot's head is refused without force...
@@ -189,7 +189,7 @@ async def test_a_pilot_takes_over_and_flips_back_to_offboard(tmp_path: Path) -> 
         if back:
             await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD after the flip")
         assert (await sim.status())["mode"] in ("HOLD", "MANUAL")
-        assert flight.snapshot().mission_state == "paused"
+        assert flight.snapshot().status.mission_state == "paused"
         await flight.abort()
     assert reason.startswith("pilot: PX4 left OFFBOARD for MANUAL"), reason
 
@@ -242,10 +242,10 @@ async def test_a_pause_keeps_station_in_the_current_where_hold_would_drift(
         await asyncio.sleep(8.0)
         await flight.pause()
         await asyncio.sleep(1.0)
-        keep = flight.snapshot().keeping
+        keep = flight.snapshot().status.keeping
         assert keep is not None
         await asyncio.sleep(40.0)
-        keep = flight.snapshot().keeping
+        keep = flight.snapshot().status.keeping
         assert keep is not None
         point = (keep.lat, keep.lon)
         await asyncio.sleep(1.2)
@@ -277,9 +277,9 @@ async def test_an_origin_reset_is_noticed_and_setpoints_stay_right(tmp_path: Pat
         await asyncio.sleep(4.0)
         snap = flight.snapshot()
     # Still flying the line (a stale origin would have sent it 250 m astray).
-    assert snap.mission_state == "running"
-    assert snap.xte_m is not None
-    assert abs(snap.xte_m) < 5.0
+    assert snap.status.mission_state == "running"
+    assert snap.status.xte_m is not None
+    assert abs(snap.status.xte_m) < 5.0
 
 
 async def test_shallow_water_holds(tmp_path: Path) -> None:
@@ -289,8 +289,8 @@ async def test_shallow_water_holds(tmp_path: Path) -> None:
     ):
         await _flying(flight)
         await sim.set_depth(0.8)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 8, "the pause")
-        reason = flight.snapshot().interrupted or ""
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 8, "the pause")
+        reason = flight.snapshot().status.interrupted or ""
         await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")
         await sim.set_depth(None)
     assert reason.startswith("shallow_water"), reason
@@ -300,8 +300,8 @@ async def test_low_battery_asks_for_rtl_and_holds_when_px4_refuses(tmp_path: Pat
     async with sim_process(seed=21) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
         await _flying(flight)
         await sim.set_battery(10.0)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 12, "the pause")
-        reason = flight.snapshot().interrupted or ""
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 12, "the pause")
+        reason = flight.snapshot().status.interrupted or ""
         # The simulated autopilot has no RTL: the refusal becomes a HOLD.
         await _until(lambda: flight.vehicle.flight_mode == "HOLD", 8, "HOLD")
     assert reason.startswith("battery_low"), reason
@@ -335,9 +335,9 @@ async def test_a_current_pushing_a_holding_boat_out_of_the_fence_raises_the_brea
             "the breach",
         )
         snap = flight.snapshot()
-    assert snap.drift_alarm
-    assert snap.failsafe is not None
-    assert any(c.name == "fence_breach" for c in snap.failsafe.conditions)
+    assert snap.status.drift_alarm
+    assert snap.status.failsafe is not None
+    assert any(c.name == "fence_breach" for c in snap.status.failsafe.conditions)
     assert any(k == "alarm" for k, _ in events)
 
 
@@ -349,7 +349,7 @@ async def test_a_restarted_daemon_reports_the_interrupted_mission_and_resumes_it
         settings = _settings(sim, logs)
         async with Flight(settings) as flight:
             await flight.start_mission(flight.build_mission(_wps((0, 0), (30, 0), (30, 300))))
-            await _until(lambda: flight.snapshot().leg == 1, 30, "leg 1")
+            await _until(lambda: flight.snapshot().status.leg == 1, 30, "leg 1")
         # The daemon died in the middle of leg 1 (leaving Flight held the boat).
         async with Flight(settings) as flight:
             snap = flight.snapshot()
@@ -361,8 +361,8 @@ async def test_a_restarted_daemon_reports_the_interrupted_mission_and_resumes_it
             await asyncio.sleep(2.0)
             after = flight.snapshot()
             await flight.abort()
-    assert after.mission_state == "running"
-    assert after.leg == 1
+    assert after.status.mission_state == "running"
+    assert after.status.leg == 1
     assert after.resumable is None
     assert not (logs / "mission-state.json").exists()  # the abort forgot it
 
@@ -372,17 +372,17 @@ async def test_a_silent_operator_makes_the_boat_keep_station_until_resumed(tmp_p
         cfg = _settings(sim, tmp_path / "logs", failsafe={"operator_timeout_s": 3.0})
         async with Flight(cfg) as flight:
             await _flying(flight, seconds=1.0)
-            await _until(lambda: flight.snapshot().keeping is not None, 6, "station-keeping")
+            await _until(lambda: flight.snapshot().status.keeping is not None, 6, "station-keeping")
             snap = flight.snapshot()
             assert flight.vehicle.flight_mode == "OFFBOARD"
             flight.note_operator()  # shore is back: nothing resumes by itself
             await asyncio.sleep(1.0)
-            assert flight.snapshot().mission_state == "paused"
+            assert flight.snapshot().status.mission_state == "paused"
             await flight.resume()
             await asyncio.sleep(1.0)
-            assert flight.snapshot().mission_state == "running"
+            assert flight.snapshot().status.mission_state == "running"
             await flight.abort()
-    assert (snap.interrupted or "").startswith("operator_silent"), snap.interrupted
+    assert (snap.status.interrupted or "").startswith("operator_silent"), snap.status.interrupted
 
 
 async def test_shadow_mode_lets_px4_fly_and_records_what_it_would_send(tmp_path: Path) -> None:
@@ -406,9 +406,9 @@ async def test_shadow_mode_lets_px4_fly_and_records_what_it_would_send(tmp_path:
         await flight.abort()
         await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")
     assert status["mode"] == "MISSION"
-    assert snap.mission_state == "running"
-    assert snap.control_mode_active == "shadow"
-    assert snap.shadow_setpoint is not None
+    assert snap.status.mission_state == "running"
+    assert snap.status.mode_active == "shadow"
+    assert snap.status.shadow_setpoint is not None
     assert flight.vehicle.last_setpoint is None  # nothing was ever sent
     shadow = [r for r in _samples(logs) if r.get("shadow_setpoint") is not None]
     assert len(shadow) > 20
@@ -429,7 +429,7 @@ async def test_hold_on_an_idle_armed_boat_keeps_station_then_holds(tmp_path: Pat
         done = await flight.hold()
         assert done["station_keeping"] is True
         await asyncio.sleep(4.0)
-        keeping = flight.snapshot().keeping
+        keeping = flight.snapshot().status.keeping
         mode_keeping = (await sim.status())["mode"]
         await _until(lambda: flight.vehicle.flight_mode == "HOLD", 15, "HOLD after keeping")
     assert keeping is not None

@@ -37,7 +37,7 @@ async def test_an_abort_pre_empts_a_resume_still_entering_offboard(tmp_path: Pat
         assert resume.cancelled()
         await sim.refuse_modes(set())
         await asyncio.sleep(1.0)
-        assert flight.snapshot().mission_state == "aborted"
+        assert flight.snapshot().status.mission_state == "aborted"
         assert (await sim.status())["mode"] != "OFFBOARD"
 
 
@@ -46,7 +46,7 @@ async def test_hold_on_a_stale_fix_holds_without_entering_offboard(tmp_path: Pat
     async with sim_process(seed=22) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
         await _flying(flight)
         await sim.freeze_gps(True)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the pause")
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 5, "the pause")
         await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")
         result = await flight.hold()
         assert result["station_keeping"] is False
@@ -59,7 +59,7 @@ async def test_hold_on_a_stale_fix_holds_without_entering_offboard(tmp_path: Pat
         await asyncio.sleep(1.0)
         await flight.resume()  # good again: it flies on
         await asyncio.sleep(1.0)
-        assert flight.snapshot().mission_state == "running"
+        assert flight.snapshot().status.mission_state == "running"
         await flight.abort()
 
 

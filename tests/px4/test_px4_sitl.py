@@ -134,7 +134,7 @@ async def test_the_end_of_a_mission_keeps_station_then_holds(px4: Px4, tmp_path:
     async with Flight(_settings(tmp_path, station_keep_s=15.0)) as flight:
         await _start(flight, [(0.0, 0.0), (0.0, 40.0)], 2.0)
         end = await _until(
-            lambda: flight.snapshot().mission_state == "done", 90.0, "the mission's end"
+            lambda: flight.snapshot().status.mission_state == "done", 90.0, "the mission's end"
         )
         end_point = _here(flight)
         keeping = flight.vehicle.flight_mode
@@ -157,7 +157,7 @@ async def test_mission_abort_gives_hold(px4: Px4, tmp_path: Path) -> None:
         t0 = time.monotonic()
         await flight.abort()
         held = await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5.0, "HOLD")
-        assert flight.snapshot().mission_state == "aborted"
+        assert flight.snapshot().status.mission_state == "aborted"
     print(f"PX4 SITL: mission.abort -> HOLD in {held - t0:.2f} s")
 
 
@@ -175,9 +175,9 @@ async def test_an_80_m_leg_is_flown_on_its_line(px4: Px4, tmp_path: Path) -> Non
         # onto the line is not scored), then the leg: 80 m east.
         a, b = (n0, e0 + 60.0), (n0, e0 + 140.0)
         await _start(flight, [(0.0, 0.0), (0.0, 60.0), (0.0, 140.0)], 2.0)
-        await _until(lambda: flight.snapshot().leg == 1, 60.0, "the 80 m leg")
+        await _until(lambda: flight.snapshot().status.leg == 1, 60.0, "the 80 m leg")
         rows = []
-        while flight.snapshot().mission_state == "running":
+        while flight.snapshot().status.mission_state == "running":
             rows.extend(await _sample(flight, 0.5))
     xte = [abs(cross_track(a, b, r[1:3])[0]) for r in rows]
     worst = max(range(len(xte)), key=xte.__getitem__)
@@ -204,7 +204,7 @@ async def test_gnss_lost_stops_the_daemon_within_2_s_and_says_so(px4: Px4, tmp_p
             await asyncio.sleep(0.25)
         later = flight.snapshot()
         px4.shell("sensor_gps_sim", "start")
-    reason = snap.interrupted or ""
+    reason = snap.status.interrupted or ""
     print(
         f"PX4 SITL: GNSS driver stopped; the daemon stopped commanding after "
         f"{stopped - t0:.2f} s: {reason!r}; fix type then {seen and seen.gnss_fix_type}; "
