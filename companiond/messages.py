@@ -46,7 +46,7 @@ from pydantic import (
 from companiond.config import ControlConfig, ControlMode
 from companiond.fence import Zone
 from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan, shown
-from companiond.sensors.source import PortCounters
+from companiond.sensors.counting import PortCounters
 
 MAX_ID_LENGTH = 128
 

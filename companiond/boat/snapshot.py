@@ -17,7 +17,7 @@ from companiond.boat.recorder import RecorderStats
 from companiond.control.forces import ForceEstimate
 from companiond.control.status import LoopStatus
 from companiond.control.tuning import Tuning
-from companiond.sensors.source import PortCounters
+from companiond.sensors.counting import PortCounters
 from companiond.state import VehicleState
 
 

@@ -1,9 +1,10 @@
 """Serial NMEA 0183 instruments: line sources, parsing into typed readings, replay."""
 
+from companiond.sensors.counting import PortCounters
 from companiond.sensors.hub import Listener, PortStatus, SensorHub
 from companiond.sensors.nmea import LineFramer, NmeaError, parse_sentence
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
-from companiond.sensors.source import PortCounters, SerialLineSource
+from companiond.sensors.source import SerialLineSource
 
 __all__ = [
     "Depth",

@@ -28,8 +28,9 @@ from typing import Literal, Self, TypeVar
 
 from companiond.aio import sleep_on_grid, stop_task
 from companiond.config import SensorConfig
+from companiond.sensors.counting import PortCounters
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind, WindReference
-from companiond.sensors.source import READ_BATCH_S, PortCounters, SerialLineSource
+from companiond.sensors.source import READ_BATCH_S, SerialLineSource
 
 log = logging.getLogger(__name__)
 

@@ -57,8 +57,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
 
+from companiond.sensors.counting import LineCounter, PortCounters, ReadingSink
 from companiond.sensors.nmea import checksum
-from companiond.sensors.source import LineCounter, PortCounters, ReadingSink
 
 log = logging.getLogger(__name__)
 

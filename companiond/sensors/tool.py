@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TextIO
 
 from companiond.config import ConfigError, SensorConfig, load_settings
+from companiond.sensors.counting import PortCounters
 from companiond.sensors.hub import SensorHub
 from companiond.sensors.readings import Reading
 from companiond.sensors.replay import (
@@ -22,7 +23,6 @@ from companiond.sensors.replay import (
     describe_drops,
     describe_formats,
 )
-from companiond.sensors.source import PortCounters
 
 log = logging.getLogger(__name__)
 

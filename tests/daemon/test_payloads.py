@@ -16,7 +16,7 @@ from companiond.control.forces import ForceEstimate
 from companiond.control.status import KeepInfo, LoopStatus
 from companiond.control.steering import SetpointInfo
 from companiond.control.tuning import Tuning
-from companiond.sensors.source import PortCounters
+from companiond.sensors.counting import PortCounters
 from companiond.state import VehicleState
 
 VEHICLE = VehicleState(

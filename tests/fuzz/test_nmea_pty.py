@@ -22,9 +22,9 @@ from hypothesis import strategies as st
 
 from companiond.config import SensorConfig
 from companiond.sensors import SensorHub
+from companiond.sensors.counting import PortCounters
 from companiond.sensors.nmea import with_checksum
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
-from companiond.sensors.source import PortCounters
 from tests.faults.relay import PtyRelay
 
 CASES = int(os.environ.get("COMPANIOND_NMEA_PTY_CASES", "300"))

@@ -7,15 +7,15 @@ import logging
 import pytest
 
 from companiond.messages import SensorCountsOut
+from companiond.sensors.counting import DROP_SUMMARY_S, LineCounter
 from companiond.sensors.nmea import with_checksum
-from companiond.sensors.source import DROP_SUMMARY_S, LineCounter
 
 
 def test_dropped_lines_are_summarised_once_a_minute(caplog: pytest.LogCaptureFixture) -> None:
     now = [100.0]
     counter = LineCounter("wind", None)
     counter.clock = lambda: now[0]
-    caplog.set_level(logging.INFO, "companiond.sensors.source")
+    caplog.set_level(logging.INFO, "companiond.sensors.counting")
     bad = b"$WIMWV,214.8,R,0.1,K,A*00"
     for _ in range(50):  # 50 bad checksums within the minute: one line, the first
         counter.handle([bad], now[0])

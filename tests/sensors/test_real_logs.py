@@ -19,10 +19,10 @@ import pytest
 from pynmeagps import NMEAReader
 
 from companiond.geo import KMH_M_S, KNOT_M_S
+from companiond.sensors.counting import LineCounter
 from companiond.sensors.nmea import LineFramer, NmeaError, checksum, parse_sentence
 from companiond.sensors.readings import Depth, Reading, WaterSpeed, Wind
 from companiond.sensors.replay import ReplaySource, describe_formats
-from companiond.sensors.source import LineCounter
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "nmea"
 
