@@ -345,23 +345,23 @@ def _sigma(force: ForceEstimate | None, which: str) -> float | None:
     return None if sigma is None or not math.isfinite(sigma) else float(sigma)
 
 
+def _present(valid: bool, speed: float | None, deg: float | None) -> tuple[float, float] | None:
+    # Absent, never zero: only a valid, whole vector goes out.
+    return (speed, deg) if valid and speed is not None and deg is not None else None
+
+
 def _wind(f: ForceEstimate | None) -> WindOut | None:
-    # Absent, never zero: only a valid wind goes out.
-    if f is None or not f.wind_valid:
-        return None
-    speed, from_deg = f.wind_speed_m_s, f.wind_from_deg
-    if speed is None or from_deg is None:
-        return None
-    return WindOut(speed_m_s=speed, from_deg=from_deg, sigma_m_s=_sigma(f, "wind"))
+    w = None if f is None else _present(f.wind_valid, f.wind_speed_m_s, f.wind_from_deg)
+    return (
+        None if w is None else WindOut(speed_m_s=w[0], from_deg=w[1], sigma_m_s=_sigma(f, "wind"))
+    )
 
 
 def _current(f: ForceEstimate | None) -> CurrentOut | None:
-    if f is None or not f.current_valid:
+    c = None if f is None else _present(f.current_valid, f.current_speed_m_s, f.current_to_deg)
+    if c is None:
         return None
-    speed, to_deg = f.current_speed_m_s, f.current_to_deg
-    if speed is None or to_deg is None:
-        return None
-    return CurrentOut(speed_m_s=speed, to_deg=to_deg, sigma_m_s=_sigma(f, "current"))
+    return CurrentOut(speed_m_s=c[0], to_deg=c[1], sigma_m_s=_sigma(f, "current"))
 
 
 def _state_failsafe(fs: dict[str, Any]) -> dict[str, Any]:

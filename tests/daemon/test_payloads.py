@@ -4,6 +4,7 @@ contract of docs/interfaces.md: a refactor of the state's shape must not move a 
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 from typing import Any, cast
 
 from companiond.boat.daemon import FlightAdapter
@@ -131,8 +132,10 @@ class _Flight:
 
     def __init__(self, snap: FlightSnapshot) -> None:
         self.snap = snap
+        self.taken = 0
 
     def snapshot(self, *, loop_stats: bool = True) -> FlightSnapshot:
+        self.taken += 1
         return self.snap
 
 
@@ -250,3 +253,22 @@ def test_the_snapshots_dict_carries_the_telemetry_contracts_top_level_keys() -> 
     assert d["failsafe"]["keeping"]["error_m"] == 2.5  # the dict keeps what the state rounds
     assert d["shadow_setpoint"] == {"lat": 34.06, "lon": -81.22}
     assert d["autopilot_tuning"] == TUNING.as_dict()
+
+
+def test_one_snapshot_serves_a_ticks_telemetry_and_state_and_a_command_takes_a_new_one() -> None:
+    adapter = _adapter()
+    flight = cast(_Flight, adapter.flight)
+    assert adapter.telemetry() is not None
+    adapter.state()
+    assert flight.taken == 1  # built once, serialised twice
+    assert adapter.telemetry() is not None
+    assert flight.taken == 2  # each telemetry tick takes the state afresh
+    adapter.invalidate()  # a command or an event
+    adapter.state()
+    assert flight.taken == 3
+
+
+def test_the_snapshot_composes_the_loops_status_rather_than_copying_it() -> None:
+    snap = snapshot()
+    assert snap.status is STATUS
+    assert not {f.name for f in fields(FlightSnapshot)} & {f.name for f in fields(LoopStatus)}
