@@ -376,8 +376,49 @@ class Chunk:
         return sum(math.dist(a, b) for a, b in itertools.pairwise(self.pts))
 
 
-def remaining(boat: BoatPlan, origin: geo.Origin) -> list[Chunk]:
-    """What a boat has not flown: the rest of its current leg onward, piece by piece."""
+# How far back along its piece a boat may be from the leg its daemon reports: the mission
+# switches legs at its acceptance radius (3 m), several at once on legs shorter than that,
+# and a turn counts as reached early; so the daemon's leg runs up to a few metres ahead.
+LEAD_M = 8.0
+
+
+def _flown_to(pts: Sequence[NE], k: int, frac: float, here: NE | None) -> tuple[int, NE]:
+    """Where a boat reported on leg k at `frac` really is on the path: (leg, point).
+
+    With its position, the nearest point of the path from LEAD_M before the reported point
+    up to it, if nearer than the reported point; the rest starts there, never ahead of the
+    boat (what lies between would be swept by nobody).
+    """
+    a, b = pts[k], pts[k + 1]
+    cut = (a[0] + (b[0] - a[0]) * frac, a[1] + (b[1] - a[1]) * frac)
+    if here is None:
+        return k, cut
+    best = (math.dist(here, cut), k, cut)
+    back, j, end = 0.0, k, cut
+    while j >= 0 and back < LEAD_M:
+        start = pts[j]
+        seg = math.dist(start, end)
+        if seg > 0:
+            t = (
+                (here[0] - start[0]) * (end[0] - start[0])
+                + (here[1] - start[1]) * (end[1] - start[1])
+            ) / (seg * seg)
+            t = min(max(t, 0.0), 1.0)
+            q = (start[0] + (end[0] - start[0]) * t, start[1] + (end[1] - start[1]) * t)
+            d = math.dist(here, q)
+            if d < best[0] - 1e-9:
+                best = (d, j, q)
+        back += seg
+        j, end = j - 1, start
+    return best[1], best[2]
+
+
+def remaining(boat: BoatPlan, origin: geo.Origin, here: NE | None = None) -> list[Chunk]:
+    """What a boat has not flown: the rest of its current leg onward, piece by piece.
+
+    `here` is where it was last seen (local): the rest of a running piece starts at the
+    nearest point of its path to it a little behind the reported leg (see `_flown_to`).
+    """
     out: list[Chunk] = []
     for p in boat.pieces:
         if p.state not in OPEN:
@@ -385,8 +426,10 @@ def remaining(boat: BoatPlan, origin: geo.Origin) -> list[Chunk]:
         pts = [origin.to_ned(*w) for w in p.waypoints]
         k = min(p.leg, len(p.units) - 1) if p.state == "running" else 0
         frac = p.leg_fraction if p.state == "running" else 0.0
-        a, b = pts[k], pts[k + 1]
-        cut = (a[0] + (b[0] - a[0]) * frac, a[1] + (b[1] - a[1]) * frac)
+        if p.state == "running":
+            k, cut = _flown_to(pts, k, frac, here)
+        else:
+            cut = pts[0]
         rest = [cut, *pts[k + 1 :]]
         units = p.units[k:]
         if math.dist(rest[0], rest[1]) < 1.0 and len(rest) > 2:
@@ -511,7 +554,7 @@ def replan(
     if boat.status not in ("failed", "refused", "unknown"):
         boat.status = "failed"
     boat.reason = reason
-    chunks = remaining(boat, f)
+    chunks = remaining(boat, f, (positions or {}).get(failed))
     for p in boat.pieces:
         if p.state in OPEN:
             p.state, p.note = "moved", reason

@@ -94,6 +94,37 @@ def test_the_remaining_work_starts_where_the_boat_is_on_its_leg() -> None:
     assert rest.length == pytest.approx(50 + 10 + 100, abs=0.5)
 
 
+def test_the_remaining_work_starts_where_the_boat_was_seen_not_ahead_of_it() -> None:
+    # A loop of 2 m legs: the daemon switches legs at its 3 m acceptance radius, several
+    # at once, so it reports leg 6 while the boat is still on leg 4. The rest starts where
+    # the boat was last seen; cut at leg 6, the 4 m between would be swept by nobody.
+    pts = [(0.0, 2.0 * i) for i in range(12)]
+    a = assign("p", ORIGIN, 3.0, ["b1"], [PlannedPiece([_ll(*q) for q in pts], [0] * 11)])
+    p = a.boats["b1"].pieces[0]
+    p.state, p.leg, p.leg_fraction = "running", 6, 0.0
+    (ahead,) = remaining(a.boats["b1"], F)
+    assert ahead.pts[0] == pytest.approx((0.0, 12.0), abs=0.01)
+    (rest,) = remaining(a.boats["b1"], F, (0.4, 8.5))
+    assert rest.pts[0] == pytest.approx((0.0, 8.5), abs=0.01)
+    assert rest.length == pytest.approx(22.0 - 8.5, abs=0.01)
+    assert rest.units == [0] * len(rest.units)
+    # Never ahead of the reported point, and never more than LEAD_M behind it.
+    (same,) = remaining(a.boats["b1"], F, (0.5, 16.0))
+    assert same.pts[0] == pytest.approx((0.0, 12.0), abs=0.01)
+    (far,) = remaining(a.boats["b1"], F, (0.0, 0.0))
+    assert far.pts[0][1] == pytest.approx(12.0 - 8.0, abs=0.01)
+    # The re-plan uses the failed boat's last position.
+    b = assign("p", ORIGIN, 3.0, ["b1", "b2"],
+               [PlannedPiece([_ll(*q) for q in pts], [0] * 11), _lanes([30], 1)])  # fmt: skip
+    q = b.boats["b1"].pieces[0]
+    q.state, q.leg = "running", 6
+    b.boats["b2"].pieces[0].state = "done"
+    replan(b, "b1", "offline", 1.0, positions={"b1": (0.4, 8.5), "b2": (30.0, 0.0)})
+    new = b.boats["b2"].pieces[-1]
+    first = new.units.index(0)
+    assert F.to_ned(*new.waypoints[first]) == pytest.approx((0.0, 8.5), abs=0.01)
+
+
 def test_balance_cuts_at_lanes_and_evens_the_finish() -> None:
     # Four 100 m lanes; two takers with nothing left, at each end of the work.
     pts = [(0.0, 0.0), (0.0, 100.0), (10.0, 100.0), (10.0, 0.0), (20.0, 0.0), (20.0, 100.0),
