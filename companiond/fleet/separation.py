@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,3 +132,85 @@ def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:
     for a, b in itertools.combinations(tracks, 2):
         best = min(best, closest(tracks[a], tracks[b]))
     return best
+
+
+# --- parking a boat that has finished --------------------------------------------------
+
+PARK_MARGIN_M = 5.0  # beyond the separation: its station keeping wanders, others' tracking too
+
+
+def route_distance(points: np.ndarray, routes: Sequence[Sequence[NE]]) -> np.ndarray:
+    """Each point's least distance to any leg of the routes, (n,); inf with no routes."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    best = np.full(pts.shape[0], np.inf)
+    for r in routes:
+        leg_pts = np.asarray(r, dtype=float).reshape(-1, 2)
+        if leg_pts.shape[0] == 0:
+            continue
+        if leg_pts.shape[0] == 1:
+            best = np.minimum(best, np.hypot(*(pts - leg_pts[0]).T))
+            continue
+        a, b = leg_pts[:-1], leg_pts[1:]
+        ab = b - a
+        ll = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+        t = np.clip(np.einsum("pij,ij->pi", pts[:, None, :] - a[None], ab) / ll, 0.0, 1.0)
+        q = a[None] + t[..., None] * ab[None]
+        best = np.minimum(best, np.min(np.hypot(*(pts[:, None, :] - q).transpose(2, 0, 1)), axis=1))
+    return best
+
+
+def _sampled(path: Sequence[NE], step_m: float = 1.0) -> np.ndarray:
+    """Points every `step_m` along a polyline (its ends included)."""
+    out: list[NE] = [path[0]]
+    for a, b in itertools.pairwise(path):
+        n = max(int(math.dist(a, b) / step_m), 1)
+        out += [
+            (a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)
+        ]
+    return np.asarray(out, dtype=float)
+
+
+def park_spot(
+    here: NE,
+    routes: Sequence[Sequence[NE]],
+    candidates: Sequence[NE],
+    clearance_m: float,
+    transit: Callable[[NE, NE], list[NE]],
+    *,
+    min_separation_m: float,
+) -> tuple[NE, list[NE]] | None:
+    """Where a boat with nothing left to fly waits out of the others' way, and the way there.
+
+    `routes` are what the other boats have left to fly (from where each is); `candidates`
+    are points known to be water (the pieces' waypoints, the tracks flown). None when where
+    it is is clear of every route by `clearance_m` already. Otherwise the nearest candidate
+    (by its transit) that is clear, preferring one whose way there keeps `min_separation_m`
+    from every route (crossing one, the separation rule makes someone wait); with no clear
+    candidate, the one farthest from the routes, if farther than where it is.
+    """
+    if not routes or route_distance(np.asarray([here]), routes)[0] >= clearance_m:
+        return None
+    if not candidates:
+        return None
+    cand = np.asarray(candidates, dtype=float).reshape(-1, 2)
+    clear = route_distance(cand, routes)
+    ok = np.flatnonzero(clear >= clearance_m)
+    if ok.size == 0:
+        k = int(np.argmax(clear))
+        if clear[k] <= route_distance(np.asarray([here]), routes)[0] + 1.0:
+            return None
+        spot = (float(cand[k, 0]), float(cand[k, 1]))
+        return spot, transit(here, spot)
+    # The nearest first as the crow flies; the transit (around islands) only for a few.
+    ok = ok[np.argsort(np.hypot(*(cand[ok] - np.asarray(here)).T))][:12]
+    best: tuple[tuple[bool, float], NE, list[NE]] | None = None
+    for j in ok:
+        spot = (float(cand[j, 0]), float(cand[j, 1]))
+        way = transit(here, spot)
+        length = sum(math.dist(a, b) for a, b in itertools.pairwise(way))
+        crosses = bool(np.min(route_distance(_sampled(way), routes)) < min_separation_m)
+        key = (crosses, length)
+        if best is None or key < best[0]:
+            best = (key, spot, way)
+    assert best is not None
+    return best[1], best[2]

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import aiomqtt
+import numpy as np
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
@@ -85,6 +86,13 @@ class BoatLive:
     first_run_mono: float | None = None
     last_done_mono: float | None = None
     go_mono: float | None = None  # when we last told it to go on after a wait
+    # Parking (a boat with nothing left, sent out of the others' way): its mission's id,
+    # the way there (local) and where it ends; when we last chose; an abort sent for it.
+    park_id: str | None = None
+    park_route: list[tuple[float, float]] = field(default_factory=list)
+    park_mono: float = -math.inf
+    park_aborted: bool = False
+    parks: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -566,6 +574,7 @@ class Supervisor:
             self._progress(now)
             self._limits(now)
             await self._dispatch(client, now)
+            await self._park(client, now)
             await self._separate(client)
             if not self.a.work_left():
                 self.a.finished = True
@@ -637,6 +646,17 @@ class Supervisor:
             if piece.state == "pending":
                 if not self._ready(bid):
                     continue  # its daemon has no autopilot yet, or its link is down
+                if lv.park_id is not None:
+                    if self._parking(bid) is not None or self._park_paused(bid):
+                        # Work for a boat on its way to park: the daemon takes no start
+                        # while a mission runs (busy), so the park is aborted first.
+                        if not lv.park_aborted:
+                            lv.park_aborted = True
+                            body = {"id": f"unpark-{uuid.uuid4().hex[:8]}",
+                                    "command": "mission.abort"}  # fmt: skip
+                            await self._command(client, bid, body)
+                        continue
+                    lv.park_id, lv.park_route, lv.park_aborted = None, [], False
                 self._with_approach(piece, lv)
                 piece.state = "sent"
                 self._dirty = True
@@ -686,6 +706,114 @@ class Supervisor:
             self.topics.cmd(bid), json.dumps(body).encode(), qos=1, properties=props
         )
 
+    # -- parking: a boat with nothing left waits out of the others' way -----------------
+
+    def _mission(self, bid: str) -> dict[str, Any]:
+        return (self.live[bid].state or {}).get("mission") or {}
+
+    def _parking(self, bid: str) -> list[tuple[float, float]] | None:
+        """The way a boat still has to its parking spot while it flies there, else None."""
+        lv = self.live[bid]
+        m = self._mission(bid)
+        if lv.park_id is None or m.get("command_id") != lv.park_id or m.get("state") != "running":
+            return None
+        leg = m.get("leg")
+        k = leg if isinstance(leg, int) else 0
+        return lv.park_route[min(k + 1, len(lv.park_route) - 1) :]
+
+    def _park_paused(self, bid: str) -> bool:
+        m = self._mission(bid)
+        return m.get("command_id") == self.live[bid].park_id and m.get("state") == "paused"
+
+    def _route_ahead(self, bid: str) -> list[tuple[float, float]]:
+        """What a boat has left to fly, from where it is (local)."""
+        boat, lv = self.a.boats[bid], self.live[bid]
+        out: list[tuple[float, float]] = [lv.pos] if lv.pos is not None else []
+        piece = boat.current
+        for p in boat.pieces:
+            if p.state not in OPEN:
+                continue
+            pts = p.local(self.frame)
+            if p is piece and p.state == "running":
+                pts = pts[min(p.leg + 1, len(pts) - 1) :]
+            out += pts
+        return out
+
+    async def _park(self, client: aiomqtt.Client, now: float) -> None:
+        sep = self.cfg.min_separation_m
+        if sep <= 0:
+            return
+        clearance = sep + separation.PARK_MARGIN_M
+        for bid, boat in self.a.boats.items():
+            lv = self.live[bid]
+            if (
+                not boat.active
+                or boat.current is not None
+                or lv.pos is None
+                or not self._ready(bid)
+                or now - lv.park_mono < RESYNC_S
+                or not any(p.state == "done" for p in boat.pieces)
+            ):
+                continue
+            routes = [
+                self._route_ahead(o)
+                for o, ob in self.a.boats.items()
+                if o != bid and ob.active and ob.current is not None
+            ]
+            # Another boat's parking spot is somewhere to keep clear of as well.
+            routes += [[olv.park_route[-1]] for o, olv in self.live.items()
+                       if o != bid and olv.park_route]  # fmt: skip
+            routes = [r for r in routes if r]
+            if not routes:
+                continue
+            here = lv.park_route[-1] if lv.park_id is not None else lv.pos
+            if float(separation.route_distance(np.asarray([here]), routes)[0]) >= clearance:
+                continue
+            if self._parking(bid) is not None or self._park_paused(bid):
+                if not lv.park_aborted:  # its spot is in a new route's way: choose again
+                    lv.park_aborted = True
+                    body: dict[str, Any] = {
+                        "id": f"unpark-{uuid.uuid4().hex[:8]}",
+                        "command": "mission.abort",
+                    }
+                    await self._command(client, bid, body)
+                continue
+            lv.park_mono = now
+            candidates = [w for b in self.a.boats.values() for p in b.pieces
+                          for w in p.local(self.frame)]  # fmt: skip
+            candidates += [q for olv in self.live.values() for q in olv.track]
+            found = separation.park_spot(
+                lv.pos, routes, candidates, clearance, self.transit, min_separation_m=sep
+            )
+            if found is None:
+                continue
+            spot, way = found
+            pts, _ = tidy(way, [-1] * (len(way) - 1))
+            if len(pts) < 2 or math.dist(lv.pos, spot) < 3.0:
+                continue
+            lv.parks += 1
+            lv.park_id = f"park-{self.a.survey}-{self.a.run or self.token}-{bid}-{lv.parks}"
+            lv.park_route, lv.park_aborted = pts, False
+            self._event(
+                "park",
+                bid,
+                f"{bid} has nothing left: parks {math.dist(lv.pos, spot):.0f} m away, clear of "
+                "the routes still to be flown",
+                spot=list(self.frame.to_geodetic(*spot)),
+            )
+            body = {
+                "id": lv.park_id,
+                "command": "mission.start",
+                "mission": {
+                    "waypoints": [
+                        {"lat": round(a, 8), "lon": round(b, 8)}
+                        for a, b in (self.frame.to_geodetic(*q) for q in pts)
+                    ],
+                    "speed_m_s": self.a.speed_m_s,
+                },
+            }
+            await self._command(client, bid, body)
+
     async def _separate(self, client: aiomqtt.Client) -> None:
         if self.cfg.min_separation_m <= 0:
             return
@@ -706,6 +834,12 @@ class Supervisor:
                 for later in boat.pieces:
                     if later is not piece and later.state in OPEN:
                         path += later.local(self.frame)
+            parking = self._parking(bid) if piece is None and boat.active else None
+            if parking is not None:
+                path, flying = parking, True  # on its way to park: others are its route
+            elif piece is None and boat.active and self._park_paused(bid):
+                flying = True  # paused on its way to park: waits as a flying boat does
+                path = lv.park_route[-1:]
             waiting = boat.waiting_for is not None
             movers.append(
                 separation.Mover(

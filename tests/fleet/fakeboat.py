@@ -2,10 +2,10 @@
 
 It speaks the daemon's topics on a real broker: `status` (retained, `offline` as its last
 will), `state` (retained, on change), `telemetry` at 5 Hz, and answers `mission.start`,
-`mission.pause`, `mission.resume`, `hold` and `ping` on `cmd` and `cmd/by/+` with results on
-`cmd/result` and on an MQTT 5 response topic under it. Its boat moves kinematically along
-the mission's waypoints at the mission's speed (no PX4, no hull): the supervisor's logic is
-what these tests are about; tests/fleet/test_flight.py flies real daemons.
+`mission.pause`, `mission.resume`, `mission.abort`, `hold` and `ping` on `cmd` and
+`cmd/by/+` with results on `cmd/result` and on an MQTT 5 response topic under it. Its boat
+moves kinematically along the mission's waypoints at the mission's speed (no PX4, no hull):
+the supervisor's logic is what these tests are about; tests/fleet/test_flight.py flies real daemons.
 """
 
 from __future__ import annotations
@@ -102,6 +102,12 @@ class FakeBoat:
             self.paused = True
             if self.mission["state"] == "running":
                 self.mission["state"] = "paused"
+            await self._answer(msg, {"id": cid, "ok": True, "command": name})
+            await self._publish_state()
+        elif name == "mission.abort":
+            self.paused = False
+            if self.mission["state"] in ("running", "paused"):
+                self.mission["state"] = "aborted"
             await self._answer(msg, {"id": cid, "ok": True, "command": name})
             await self._publish_state()
         elif name == "mission.resume":

@@ -198,6 +198,37 @@ async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
     assert any(c["command"] == "mission.resume" for c in boats[1].commands)
 
 
+async def test_a_boat_that_has_finished_parks_clear_of_the_routes_still_to_be_flown(
+    broker: Broker,
+) -> None:
+    # b1's short lane ends at (0, 30), on b2's long lane north along e = 30, which b2 flies
+    # past there after b1 is done. Left where it finished, b1 sits on b2's way (nobody
+    # waits for a boat that will not move); parked, it is 20 m off it.
+    a = assign(
+        "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
+        [PlannedPiece([_ll(0, 0), _ll(0, 30)], [0]),
+         PlannedPiece([_ll(-400, 30), _ll(60, 30)], [1])], run="t",
+    )  # fmt: skip
+    boats = [FakeBoat("b1", broker.port, pos=(0.0, 0.0), speed_scale=3.0),
+             FakeBoat("b2", broker.port, pos=(-400.0, 30.0), speed_scale=10.0)]  # fmt: skip
+    async with fake_boats(boats):
+        sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
+        a = await _supervise(sup)
+    assert a.units_done() == {0, 1}
+    park = [c for c in boats[0].commands if str(c.get("id", "")).startswith("park-")]
+    assert len(park) == 1, boats[0].commands
+    assert any(e["kind"] == "park" for e in sup.events)
+    end = park[0]["mission"]["waypoints"][-1]
+    spot = ORIGIN.to_ned(end["lat"], end["lon"])
+    assert abs(spot[1] - 30.0) >= 15.0 + 5.0 - 0.01, spot  # clear of b2's lane + margin
+    n = min(len(boats[0].track), len(boats[1].track))
+    least = min(
+        math.dist(p, q) for p, q in zip(boats[0].track[-n:], boats[1].track[-n:], strict=True)
+    )
+    assert least >= 15.0, least
+    assert boats[0].mission["state"] == "done"  # keeps station at its parking spot
+
+
 async def test_a_boat_waiting_for_one_that_dies_goes_on_and_finishes_its_lanes(
     broker: Broker,
 ) -> None:
