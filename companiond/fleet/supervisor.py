@@ -93,6 +93,7 @@ class BoatLive:
     park_mono: float = -math.inf
     park_aborted: bool = False
     parks: int = 0
+    start_held_for: str | None = None  # its next start waits until this boat has passed
 
 
 @dataclass(frozen=True, slots=True)
@@ -657,6 +658,14 @@ class Supervisor:
                             await self._command(client, bid, body)
                         continue
                     lv.park_id, lv.park_route, lv.park_aborted = None, [], False
+                held = self._start_held_for(bid, piece)
+                if held != lv.start_held_for:
+                    lv.start_held_for = held
+                    if held is not None:
+                        self._event("wait", bid, f"{bid} holds its start until {held} has passed")
+                    self._dirty = True
+                if held is not None:
+                    continue
                 self._with_approach(piece, lv)
                 piece.state = "sent"
                 self._dirty = True
@@ -814,9 +823,8 @@ class Supervisor:
             }
             await self._command(client, bid, body)
 
-    async def _separate(self, client: aiomqtt.Client) -> None:
-        if self.cfg.min_separation_m <= 0:
-            return
+    def _movers(self) -> list[separation.Mover]:
+        """Every boat whose position is known, as the separation rule sees it."""
         movers = []
         for bid, boat in self.a.boats.items():
             lv = self.live[bid]
@@ -852,7 +860,32 @@ class Supervisor:
                     yielding=waiting and flying,
                 )
             )
-        decision = separation.decide(movers, self.cfg.min_separation_m)
+        return movers
+
+    def _start_held_for(self, bid: str, piece: Piece) -> str | None:
+        """The boat a piece's start would wait for if sent now, else None.
+
+        A boat about to start yields to every boat flying (it is tried last): held before
+        its start it waits where it is, on its first waypoint; paused just after it, it
+        comes to rest off its path, and on a tight loop flies on inside it (measured on
+        the quick pond: the legs after a pause run ahead of the boat and an arc is lost).
+        """
+        lv = self.live[bid]
+        if self.cfg.min_separation_m <= 0 or lv.pos is None:
+            return None
+        movers = [m for m in self._movers() if m.id != bid]
+        path = piece.local(self.frame)
+        if math.dist(lv.pos, path[0]) >= 3.0:
+            path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
+        movers.append(
+            separation.Mover(bid, lv.pos, path, self.a.speed_m_s, 0.0, moving=True, yielding=True)
+        )
+        return separation.decide(movers, self.cfg.min_separation_m).wait.get(bid)
+
+    async def _separate(self, client: aiomqtt.Client) -> None:
+        if self.cfg.min_separation_m <= 0:
+            return
+        decision = separation.decide(self._movers(), self.cfg.min_separation_m)
         now = time.monotonic()
         for bid, boat in self.a.boats.items():
             other = decision.wait.get(bid)
@@ -917,6 +950,8 @@ class Supervisor:
             age = "never" if lv.tel_mono is None else f"{now - lv.tel_mono:.1f} s"
             fs = lv.failsafe or "-"
             extra = f" waits for {boat.waiting_for}" if boat.waiting_for else ""
+            if lv.start_held_for and boat.current is not None and boat.current.state == "pending":
+                extra = f" starts after {lv.start_held_for}"
             why = f" ({boat.reason})" if boat.reason and not boat.active else ""
             lines.append(
                 f"  {bid:<10} {boat.status:<8} {leg:<12} {pct:5.1f} %  "

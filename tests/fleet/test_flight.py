@@ -208,12 +208,11 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     (r,) = a.replans
     assert list(r.moved_m) == ["b1"]
     assert gap >= SEPARATION_M, gap
-    assert cov >= 0.90, f"the tracks swept {cov:.3f} of the water"
-    if cov < 0.97:
-        # Known, open (issues 24 and 27): on the velocity contract (every setpoint a velocity,
-        # session 7) this flight sweeps 0.92 (two runs), where it swept 0.992-0.997 on the
-        # old one; the survey completes and the re-plan is right, the water lost is not found.
-        pytest.xfail(f"the tracks swept {cov:.3f} of the water (0.97 asked)")
+    # On the velocity contract this swept 0.92-0.96 when b1 was paused for b2 just after
+    # its start: come to rest off its loop, b1 flew on inside it (the daemon's legs ran
+    # ahead of it) and an arc was never swept. A start is now held instead (b1 waits on
+    # its first waypoint), and the rest of a dead boat is cut where it was last seen.
+    assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
 
 
 @pytest.mark.skipif(

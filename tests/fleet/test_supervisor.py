@@ -117,7 +117,8 @@ async def test_a_split_survey_completes_and_a_dead_boats_lanes_are_finished(
     # Every boat's commands went with a response topic of the supervisor's own; b2's lanes
     # were flown by the others after their own piece.
     starts = [c for b in boats for c in b.commands if c["command"] == "mission.start"]
-    assert len(starts) == 3 + len(r.moved_m)
+    parks = [c for c in starts if c["id"].startswith("park-")]  # a finished boat moved aside
+    assert len(starts) - len(parks) == 3 + len(r.moved_m)
     assert any("re-plan: b2 offline" in s for s in said)
     kinds = [e.get("kind") for e in evs if e["topic"].endswith("/events")]
     assert "replan" in kinds
@@ -194,8 +195,13 @@ async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
         math.dist(p, q) for p, q in zip(boats[0].track[-n:], boats[1].track[-n:], strict=True)
     )
     assert least >= 15.0, least
-    assert any(c["command"] == "mission.pause" for c in boats[1].commands)
-    assert any(c["command"] == "mission.resume" for c in boats[1].commands)
+    # One gave way: held before its start (the two start together here), or paused and
+    # resumed.
+    held = [e for e in sup.events if e["kind"] == "wait" and "holds its start" in e["text"]]
+    paused = [b for b in boats if any(c["command"] == "mission.pause" for c in b.commands)]
+    assert held or paused, sup.events
+    for b in paused:
+        assert any(c["command"] == "mission.resume" for c in b.commands)
 
 
 async def test_a_boat_that_has_finished_parks_clear_of_the_routes_still_to_be_flown(
@@ -234,14 +240,16 @@ async def test_a_boat_waiting_for_one_that_dies_goes_on_and_finishes_its_lanes(
 ) -> None:
     # Found when the fleet flight ran on the velocity contract: b1 kept station for b2, b2
     # was SIGKILLed, and b1 was never resumed (the failure cleared what it waited for, so
-    # no "go" was ever sent), sat paused until "stuck" and failed too.
+    # no "go" was ever sent), sat paused until "stuck" and failed too. The two meet far
+    # from where they start (beyond the rule's 25 s horizon at 3 m/s), so both start and
+    # one is paused on its way.
     a = assign(
         "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
-        [PlannedPiece([_ll(0, -40), _ll(0, 120)], [0]),
-         PlannedPiece([_ll(-80, 40), _ll(60, 40)], [1])], run="t",
+        [PlannedPiece([_ll(0, -200), _ll(0, 120)], [0]),
+         PlannedPiece([_ll(-240, 40), _ll(60, 40)], [1])], run="t",
     )  # fmt: skip
-    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=10.0),
-             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=10.0)]  # fmt: skip
+    boats = [FakeBoat("b1", broker.port, pos=(0.0, -200.0), speed_scale=10.0),
+             FakeBoat("b2", broker.port, pos=(-240.0, 40.0), speed_scale=10.0)]  # fmt: skip
     async with fake_boats(boats):
         sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
         run = asyncio.create_task(_supervise(sup))
