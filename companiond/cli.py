@@ -995,6 +995,7 @@ def _cmd_fleet_run(args: argparse.Namespace) -> int:
             forcemap_out=args.forcemap_out,
             logs=args.logs or (),
             send_forcemap=args.send_forcemap,
+            forcemap=args.forcemap,
         )
     )
 
@@ -1054,6 +1055,9 @@ def _add_fleet(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     run.add_argument("--forcemap-out", type=Path, help="at the end, train a shared force map")
     run.add_argument("--logs", type=Path, action="append", help="the boats' recorder logs")
     run.add_argument("--send-forcemap", action="store_true", help="send it (forcemap.set)")
+    run.add_argument(
+        "--forcemap", type=Path, help="a force map: re-plans balance against its current"
+    )
     run.set_defaults(handler=_cmd_fleet_run)
     fm = fsub.add_parser(
         "forcemap", help="train one force map from every boat's logs; send it (forcemap.set)"

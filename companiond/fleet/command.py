@@ -45,6 +45,7 @@ class FleetRun:
     forcemap_out: Path | None = None
     logs: Sequence[Path] = ()
     send_forcemap: bool = False
+    forcemap: Path | None = None  # a force map whose current the re-plan balances against
 
 
 def _say(msg: str) -> None:
@@ -227,11 +228,21 @@ def run_command(run: FleetRun) -> int:
     except FleetError as exc:
         print(f"fleet: {exc}", file=sys.stderr)
         return 2
+    current = None
+    if run.forcemap is not None:
+        from companiond.fleet.forcemap import current_from_map
+
+        try:
+            current = current_from_map(run.forcemap, prep.assignment.frame)
+        except FleetError as exc:
+            print(f"fleet: {exc}", file=sys.stderr)
+            return 2
     sup = Supervisor(
         prep.assignment,
         settings.mqtt,
         settings.fleet,
         transit=prep.transit,
+        current=current,
         say=_say,
         view=_View() if run.view else None,
     )

@@ -16,8 +16,9 @@ import aiomqtt
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
+from companiond import geo
 from companiond.config import FleetConfig, MqttConfig
-from companiond.fleet.model import FleetError
+from companiond.fleet.model import CurrentFn, FleetError
 
 if TYPE_CHECKING:
     from companiond.maps.forcemap import MapParams
@@ -39,6 +40,27 @@ def train_shared(
     except (ForceMapError, RecorderError) as exc:
         raise FleetError(str(exc)) from None
     return {"file": str(out), "report": report.as_dict(), "describe": fmap.describe()}
+
+
+def current_from_map(path: Path, frame: geo.Origin) -> CurrentFn:
+    """The predicted current of a force map at local points of `frame` (zero outside it)."""
+    from companiond.maps.forcemap import ForceMapError, load_forcemap
+
+    try:
+        fmap = load_forcemap(path)
+    except (ForceMapError, OSError) as exc:
+        raise FleetError(f"{path}: cannot load the force map: {exc}") from None
+    if "current" not in fmap.fields:
+        raise FleetError(f"{path}: the force map has no current field")
+
+    def current(p: tuple[float, float]) -> tuple[float, float]:
+        q = fmap.predict(*frame.to_geodetic(*p))
+        c = q.current
+        if c is None or not bool(q.inside[0]):
+            return (0.0, 0.0)  # off the map: still water, as the plan assumes
+        return (float(c.north[0]), float(c.east[0]))
+
+    return current
 
 
 def forcemap_command(path: Path, cmd_id: str) -> dict[str, Any]:

@@ -356,6 +356,43 @@ def leg_fraction(piece: Piece, leg: int, pos: NE, origin: geo.Origin) -> float:
 # --- re-plan --------------------------------------------------------------------------------
 
 TransitFn = Callable[[NE, NE], list[NE]]
+# The predicted current (north, east) m/s at a local point (a force map's, issue 24).
+CurrentFn = Callable[[NE], NE]
+CostFn = Callable[[Sequence[NE]], float]
+MIN_HEADWAY = 0.2  # a leg against a current the boat cannot stem: at this share of its speed
+CURRENT_STEP_M = 10.0  # the current is read every this far along a leg
+
+
+def leg_time_s(a: NE, b: NE, speed_m_s: float, current: CurrentFn | None = None) -> float:
+    """How long a boat at `speed_m_s` through the water takes from a to b, s.
+
+    It holds the leg (crabbing across the current), so its speed over ground is the
+    current along the leg plus what is left of its own speed after the current across it.
+    """
+    length = math.dist(a, b)
+    if length == 0.0:
+        return 0.0
+    if current is None:
+        return length / speed_m_s
+    un, ue = (b[0] - a[0]) / length, (b[1] - a[1]) / length
+    n = max(int(length / CURRENT_STEP_M), 1)
+    t = 0.0
+    for k in range(n):
+        f = (k + 0.5) / n
+        cn, ce = current((a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f))
+        along, across = cn * un + ce * ue, -cn * ue + ce * un
+        sog = along + math.sqrt(max(speed_m_s**2 - across**2, 0.0))
+        t += (length / n) / max(sog, MIN_HEADWAY * speed_m_s)
+    return t
+
+
+def path_time_s(pts: Sequence[NE], speed_m_s: float, current: CurrentFn | None = None) -> float:
+    """How long a polyline takes, s (see `leg_time_s`)."""
+    return sum(leg_time_s(a, b, speed_m_s, current) for a, b in itertools.pairwise(pts))
+
+
+def _length(pts: Sequence[NE]) -> float:
+    return sum(math.dist(a, b) for a, b in itertools.pairwise(pts))
 
 
 def straight(a: NE, b: NE) -> list[NE]:
@@ -451,13 +488,18 @@ def _sub(chunk: Chunk, i: int, j: int) -> Chunk:
 
 
 def balance(
-    work: Chunk, takers: Sequence[tuple[str, float, NE]], transit: TransitFn = straight
+    work: Chunk,
+    takers: Sequence[tuple[str, float, NE]],
+    transit: TransitFn = straight,
+    *,
+    cost_of: CostFn = _length,
 ) -> dict[str, Chunk]:
     """Cut `work` at unit boundaries into one contiguous part per taker, minimising the
-    longest finish (its work left + transit to the part + the part), in metres.
+    longest finish (its work left + transit to the part + the part), in `cost_of`'s unit
+    (metres by default; seconds with a current, see `replan`).
 
-    `takers` are (boat, metres left, where it will be when its work is done). The order in
-    which the parts go to the takers is searched too (all orders up to 6 takers).
+    `takers` are (boat, work left in that unit, where it will be when its work is done).
+    The order in which the parts go to the takers is searched too (up to 6 takers).
     """
     if not takers:
         return {}
@@ -481,8 +523,7 @@ def balance(
                     sub_cost[key] = taker[1]
                 else:
                     hop = transit(taker[2], part.pts[0])
-                    hop_m = sum(math.dist(a, b) for a, b in itertools.pairwise(hop))
-                    sub_cost[key] = taker[1] + hop_m + part.length
+                    sub_cost[key] = taker[1] + cost_of(hop) + cost_of(part.pts)
         return sub_cost[key]
 
     for order in orders:
@@ -541,13 +582,15 @@ def replan(
     positions: dict[str, NE] | None = None,
     transit: TransitFn = straight,
     max_piece_m: float = math.inf,
+    current: CurrentFn | None = None,
 ) -> Replan | None:
     """Move a failed boat's open work to the others (in place); None when nothing moved.
 
     The failed boat's remaining legs (from its last leg and progress) are joined into one
     route, cut at unit boundaries and balanced over the boats still in the survey by the
-    time they need; each part becomes a new piece appended after that boat's queue, led by
-    a transit from where the boat will be. A part past `max_piece_m` is not given.
+    time they need (at the survey's speed; against the predicted `current` when given,
+    e.g. a force map's); each part becomes a new piece appended after that boat's queue,
+    led by a transit from where the boat will be. A part past `max_piece_m` is not given.
     """
     boat = a.boats[failed]
     f = a.frame
@@ -575,12 +618,20 @@ def replan(
         return None
     work = Chunk(work_pts, work_units)
     pos = positions or {}
+    speed = a.speed_m_s
+
+    def cost_of(pts: Sequence[NE]) -> float:
+        return path_time_s(pts, speed, current)
+
+    def left_s(b: BoatPlan) -> float:
+        return sum(cost_of(c.pts) for c in remaining(b, f, pos.get(b.id)))
+
     takers = [
-        (b.id, b.left_m(f), _end_of(b, f, pos.get(b.id)))
+        (b.id, left_s(b), _end_of(b, f, pos.get(b.id)))
         for b in a.boats.values()
         if b.active and b.id != failed
     ]
-    parts = balance(work, takers, transit)
+    parts = balance(work, takers, transit, cost_of=cost_of)
     moved: dict[str, float] = {}
     units: list[int] = []
     for bid, part in parts.items():

@@ -40,6 +40,7 @@ from companiond.fleet.model import (
     OPEN,
     Assignment,
     BoatPlan,
+    CurrentFn,
     FleetError,
     Piece,
     TransitFn,
@@ -131,6 +132,7 @@ class Supervisor:
         fleet: FleetConfig,
         *,
         transit: TransitFn = straight,
+        current: CurrentFn | None = None,
         say: Callable[[str], None] | None = None,
         view: Callable[[str], None] | None = None,
     ) -> None:
@@ -141,6 +143,7 @@ class Supervisor:
         self.mqtt = mqtt
         self.cfg = fleet
         self.transit = transit
+        self.current = current  # the predicted current the re-plan balances against
         self.topics = Topics(mqtt.topic_root, assignment.survey, mqtt.username)
         self.live: dict[str, BoatLive] = {b: BoatLive() for b in assignment.boats}
         self.token = uuid.uuid4().hex[:12]
@@ -535,6 +538,7 @@ class Supervisor:
             positions=positions,
             transit=self.transit,
             max_piece_m=self.cfg.max_piece_m,
+            current=self.current,
         )
         if status == "failed" and self.live[bid].status == "online" and self._client is not None:
             # Alive but failed (held, stuck, aborted): never left in OFFBOARD uncommanded.

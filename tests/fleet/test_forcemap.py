@@ -114,3 +114,25 @@ async def test_the_supervisor_sends_the_map_to_every_boat(
         (cmd,) = b.commands
         assert cmd["command"] == "forcemap.set"
         assert cmd["sha256"] == hashlib.sha256(out.read_bytes()).hexdigest()
+
+
+def test_the_replan_reads_the_maps_current_where_it_has_one(
+    shared_map: tuple[Path, list[str]], tmp_path: Path
+) -> None:
+    from companiond import geo
+    from companiond.fleet.forcemap import current_from_map
+    from companiond.fleet.model import FleetError
+
+    out, _ = shared_map
+    frame = geo.Origin(MAP_ORIGIN.lat, MAP_ORIGIN.lon)
+    current = current_from_map(out, frame)
+    q = load_forcemap(out).predict([MAP_ORIGIN.lat], [MAP_ORIGIN.lon])
+    assert q.current is not None
+    assert current((0.0, 0.0)) == pytest.approx(
+        (float(q.current.north[0]), float(q.current.east[0]))
+    )
+    assert current((50_000.0, 0.0)) == (0.0, 0.0)  # off the map: still water
+    bad = tmp_path / "not.skops"
+    bad.write_bytes(b"not a map")
+    with pytest.raises(FleetError, match="cannot load the force map"):
+        current_from_map(bad, frame)

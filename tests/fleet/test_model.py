@@ -17,6 +17,7 @@ from companiond.fleet.model import (
     assign,
     balance,
     leg_fraction,
+    leg_time_s,
     remaining,
     replan,
 )
@@ -139,6 +140,46 @@ def test_balance_cuts_at_lanes_and_evens_the_finish() -> None:
     parts = balance(work, [("x", 0.0, (-5.0, 0.0)), ("busy", 5000.0, (35.0, 0.0))])
     assert list(parts) == ["x"]
     assert [u for u in parts["x"].units if u != CONNECTOR] == [0, 1, 2, 3]
+
+
+def test_a_leg_takes_longer_across_or_against_a_current_and_less_with_it() -> None:
+    assert leg_time_s((0, 0), (0, 30), 3.0) == pytest.approx(10.0)
+    assert leg_time_s((0, 0), (0, 30), 3.0, lambda p: (0.0, 1.0)) == pytest.approx(7.5)
+    assert leg_time_s((0, 0), (0, 30), 3.0, lambda p: (0.0, -1.0)) == pytest.approx(15.0)
+    # Across: it crabs, sqrt(3² - 1.8²) = 2.4 m/s over ground.
+    assert leg_time_s((0, 0), (0, 30), 3.0, lambda p: (1.8, 0.0)) == pytest.approx(12.5)
+    # A current it cannot stem: a finite time, at a fifth of its speed.
+    assert leg_time_s((0, 0), (0, 30), 3.0, lambda p: (0.0, -4.0)) == pytest.approx(50.0)
+
+
+def test_the_replan_balance_changes_with_the_predicted_current() -> None:
+    # b3 dies before it starts its four 100 m lanes (n = 0, 10, 20, 30); b1 waits south of
+    # them, b2 north. In still water each takes two lanes; with a current across the
+    # northmost lane (2.9 m/s at 3 m/s: 0.77 m/s over ground, 130 s for it) b2 takes that
+    # lane alone and the other three go to b1.
+    def survey() -> Assignment:
+        a = assign("p", ORIGIN, 3.0, ["b1", "b2", "b3"],
+                   [_lanes([-60], 10), _lanes([90], 11), _lanes([0, 10, 20, 30], 0)])  # fmt: skip
+        for b in ("b1", "b2"):
+            a.boats[b].pieces[0].state = "done"
+        a.boats["b3"].pieces[0].state = "sent"
+        return a
+
+    here = {"b1": (-5.0, 0.0), "b2": (35.0, 100.0)}  # b2 by where lane 3 starts
+
+    def lanes_of(a: Assignment, bid: str) -> list[int]:
+        return sorted({u for u in a.boats[bid].pieces[-1].units if u >= 0})
+
+    still = survey()
+    replan(still, "b3", "offline", 1.0, positions=here)
+    assert (lanes_of(still, "b1"), lanes_of(still, "b2")) == ([0, 1], [2, 3])
+
+    def current(p: tuple[float, float]) -> tuple[float, float]:
+        return (2.9, 0.0) if 27.0 < p[0] < 33.0 else (0.0, 0.0)
+
+    flowing = survey()
+    replan(flowing, "b3", "offline", 1.0, positions=here, current=current)
+    assert (lanes_of(flowing, "b1"), lanes_of(flowing, "b2")) == ([0, 1, 2], [3])
 
 
 def test_replan_moves_a_failed_boats_rest_to_the_others_after_their_piece() -> None:
