@@ -95,6 +95,10 @@ class BoatLive:
     park_aborted: bool = False
     parks: int = 0
     start_held_for: str | None = None  # its next start waits until this boat has passed
+    # The boat's own broker's bridge to shore (its notification topic: 1 up, 0 down, the
+    # 0 being the bridge's last will on the shore broker), None: no bridge heard of.
+    bridge_up: bool | None = None
+    bridge_mono: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,7 +270,8 @@ class Supervisor:
             subs: list[tuple[str, int]] = []
             for bid in boats[i : i + 50]:
                 subs += [(t.boat(bid, "status"), 1), (t.boat(bid, "state"), 1),
-                         (t.boat(bid, "telemetry"), 0), (t.reply(bid), 1)]  # fmt: skip
+                         (t.boat(bid, "telemetry"), 0), (t.reply(bid), 1),
+                         (t.boat(bid, "bridge"), 1)]  # fmt: skip
             await client.subscribe(subs)
 
     async def _start_and_loop(self, client: aiomqtt.Client, *, first: bool) -> None:
@@ -404,6 +409,8 @@ class Supervisor:
             self._on_status(bid, payload.decode(errors="replace"))
         elif leaf == "state":
             self._on_state(bid, payload)
+        elif leaf == "bridge":
+            self._on_bridge(bid, payload)
         elif topic == t.reply(bid):
             self._on_result(bid, payload)
 
@@ -433,6 +440,28 @@ class Supervisor:
         boat = self.a.boats[bid]
         if text == "offline" and before != "offline" and boat.active and boat.current:
             self._fail(bid, "offline (its last will: the daemon or its link is gone)")
+
+    def _on_bridge(self, bid: str, payload: bytes) -> None:
+        """Its LTE bridge went up or down: shown at once (its last will cannot cross a cut
+        link: the boat's daemon is still connected to its own broker)."""
+        text = payload.decode(errors="replace").strip()
+        if text not in ("0", "1"):
+            return
+        up = text == "1"
+        lv = self.live[bid]
+        if lv.bridge_up is up:
+            return
+        was, lv.bridge_up, lv.bridge_mono = lv.bridge_up, up, time.monotonic()
+        self._dirty = True
+        if not up:
+            self._event(
+                "bridge",
+                bid,
+                f"{bid}: its bridge to the shore broker is down (the link, not the boat: it "
+                "flies on; what it publishes and our commands wait, expiring ones are dropped)",
+            )
+        elif was is False:
+            self._event("bridge", bid, f"{bid}: its bridge to the shore broker is up again")
 
     def _on_state(self, bid: str, payload: bytes) -> None:
         try:
@@ -952,6 +981,8 @@ class Supervisor:
             leg = f"leg {piece.leg + 1}/{len(piece.units)}" if piece else "no work"
             left_s = boat.left_m(f) / self.a.speed_m_s
             age = "never" if lv.tel_mono is None else f"{now - lv.tel_mono:.1f} s"
+            if lv.bridge_up is False and lv.bridge_mono is not None:
+                age = f"bridge down {now - lv.bridge_mono:.0f} s"
             fs = lv.failsafe or "-"
             extra = f" waits for {boat.waiting_for}" if boat.waiting_for else ""
             if lv.start_held_for and boat.current is not None and boat.current.state == "pending":

@@ -10,6 +10,7 @@ the 30 s of the issue (with a 20 s expiry, the supervisor's default).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -114,3 +115,56 @@ async def test_a_cut_link_loses_nothing_and_runs_no_stale_command(
     got = [json.loads(m.payload)["id"] for m in on_boat.on(f"{P}/cmd/by/fleet")]
     assert got == ["fresh"], got
     assert link.cuts == 1
+
+
+@pytest.mark.timeout(120)
+async def test_the_supervisor_shows_a_cut_bridge_at_once_and_the_boat_flies_on(
+    broker: Broker, tmp_path: Path
+) -> None:
+    # The shipped bridge between a boat's broker and the shore's, a fake daemon on the
+    # boat's broker flying a long lane, the supervisor on shore. The link is cut: the
+    # bridge's notification (its last will on shore) says so at once, while the boat's
+    # own last will never crosses; the boat is not failed, and shows up again on mending.
+    from companiond.fleet.model import PlannedPiece, assign
+    from companiond.fleet.supervisor import Supervisor
+    from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
+    from tests.fleet.test_supervisor import fleet_cfg, mqtt_cfg
+
+    piece = PlannedPiece([ORIGIN.to_geodetic(0, 0), ORIGIN.to_geodetic(0, 400)], [0])
+    a = assign("pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["jetyak1"], [piece], run="t")
+    async with TcpRelay(broker.port) as link:
+        boat_dir = tmp_path / "boat"
+        boat_dir.mkdir()
+        async with (
+            running_broker(boat_dir, extra=bridge_lines(link.port)) as boat,
+            collector(broker.port, [f"{P}/bridge"]) as on_shore,
+        ):
+            await on_shore.wait_for(f"{P}/bridge", where=lambda m: m.payload == b"1")
+            fake = FakeBoat("jetyak1", boat.port)
+            async with fake_boats([fake]):
+                sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(stuck_s=60.0))
+                run = asyncio.create_task(sup.run())
+                try:
+                    piece_ = sup.a.boats["jetyak1"].pieces[0]
+                    await _until(lambda: piece_.state == "running", 30, "running piece")
+                    link.cut()
+                    await _until(
+                        lambda: "bridge down" in sup.render(), 20, "bridge down in the view"
+                    )
+                    assert any(e["kind"] == "bridge" and "down" in e["text"] for e in sup.events)
+                    assert sup.a.boats["jetyak1"].status == "waiting"  # not failed
+                    assert not sup.a.replans
+                    link.mend()
+                    await _until(
+                        lambda: sup.live["jetyak1"].bridge_up is True, 40, "bridge up again"
+                    )
+                    await _until(
+                        lambda: "bridge down" not in sup.render(), 10, "the link in the view"
+                    )
+                    assert any(e["kind"] == "bridge" and "up again" in e["text"]
+                               for e in sup.events)  # fmt: skip
+                    assert sup.a.boats["jetyak1"].status == "waiting"
+                finally:
+                    run.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await run
