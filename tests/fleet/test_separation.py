@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from companiond.fleet.separation import Mover, along, decide
 
 SEP = 15.0
@@ -74,3 +76,35 @@ def test_far_apart_boats_do_not_wait_and_a_stopped_boat_holds_nobody() -> None:
     dead = Mover("a", (0.0, 10.0), [(0.0, 100.0)], 3.0, 900.0, moving=False)
     b = Mover("b", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 100.0, moving=True)
     assert decide([dead, b], SEP).wait == {}
+
+
+def test_a_finished_boat_parks_at_the_nearest_spot_clear_of_the_routes() -> None:
+    from companiond.fleet.separation import park_spot, route_distance
+
+    route = [[(-100.0, 30.0), (100.0, 30.0)]]  # another boat's lane north of here, e = 30
+
+    def line(a: tuple[float, float], b: tuple[float, float]) -> list[tuple[float, float]]:
+        return [a, b]
+
+    cands = [(0.0, float(e)) for e in range(0, 61, 5)]  # water known along n = 0
+    # Clear already: stays.
+    assert park_spot((0.0, 0.0), route, cands, 20.0, line, min_separation_m=15.0) is None
+    # On the route: the nearest candidate 20 m off it, on the near side.
+    spot, way = park_spot((0.0, 30.0), route, cands, 20.0, line, min_separation_m=15.0) or (
+        None,
+        [],
+    )
+    assert spot in ((0.0, 10.0), (0.0, 50.0))
+    assert way == [(0.0, 30.0), spot]
+    assert float(route_distance(np.asarray([spot]), route)[0]) >= 20.0
+    # From beside the route (e = 38): the nearer side (e = 50, not back across to e = 10).
+    spot, _ = park_spot((0.0, 38.0), route, cands, 20.0, line, min_separation_m=15.0) or (
+        None,
+        [],
+    )
+    assert spot == (0.0, 50.0)
+    # Nothing clear: the farthest candidate, if farther than where it is.
+    near = [(0.0, float(e)) for e in range(25, 36)]
+    spot, _ = park_spot((0.0, 30.0), route, near, 20.0, line, min_separation_m=15.0) or (None, [])
+    assert spot in ((0.0, 25.0), (0.0, 35.0))
+    assert park_spot((0.0, 26.0), route, near, 20.0, line, min_separation_m=15.0) is None
