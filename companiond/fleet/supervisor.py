@@ -906,7 +906,20 @@ class Supervisor:
         lv = self.live[bid]
         if self.cfg.min_separation_m <= 0 or lv.pos is None:
             return None
-        movers = [m for m in self._movers() if m.id != bid]
+        # Only a boat flying within reach over the horizon can hold it (a stopped one never
+        # does): with hundreds of boats, the rule runs on a handful.
+        reach = (
+            2 * self.a.speed_m_s * separation.HORIZON_S
+            + self.cfg.min_separation_m
+            + separation.RESUME_MARGIN_M
+        )
+        movers = [
+            m
+            for m in self._movers()
+            if m.id != bid and m.moving and math.dist(m.pos, lv.pos) <= reach
+        ]
+        if not movers:
+            return None
         path = piece.local(self.frame)
         if math.dist(lv.pos, path[0]) >= 3.0:
             path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
