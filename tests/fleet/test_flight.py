@@ -231,10 +231,11 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     assert set(a.replans[0].moved_m) <= {"b1", "b3"}
     assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
     if gap < SEPARATION_M:
-        # Known (docs/fleet.md, "Keeping boats apart"): a boat that has finished keeps
-        # station at its last waypoint, which nobody waits for (it never moves on), and a
-        # boat whose route passes there comes close. Measured: 1.1 m and 3.8 m.
-        pytest.xfail(f"two boats came within {gap:.1f} m (a finished boat is not parked)")
+        # Known, open (docs/fleet.md, "What is measured"): a finished boat now parks clear
+        # of the routes left (it came within 1.1 m and 3.8 m of another before), and two of
+        # three runs kept 12.1 m and 14.2 m; one came within 5.0 m, where is not found yet
+        # (a boat paused for one on its way to park, braking farther than predicted?).
+        pytest.xfail(f"two boats came within {gap:.1f} m")
 
 
 @pytest.mark.skipif(
