@@ -670,6 +670,7 @@ class Supervisor:
                 self._fail(bid, f"stuck: no progress for fleet.stuck_s = {self.cfg.stuck_s:g} s")
 
     async def _dispatch(self, client: aiomqtt.Client, now: float) -> None:
+        flying: dict[str, tuple[tuple[float, float], Any]] | None = None
         for bid, boat in self.a.boats.items():
             if not boat.active:
                 continue
@@ -691,7 +692,9 @@ class Supervisor:
                             await self._command(client, bid, body)
                         continue
                     lv.park_id, lv.park_route, lv.park_aborted = None, [], False
-                held = self._start_held_for(bid, piece)
+                if flying is None:
+                    flying = self._flying_tracks()
+                held = self._start_held_for(bid, piece, flying)
                 if held != lv.start_held_for:
                     lv.start_held_for = held
                     if held is not None:
@@ -702,6 +705,11 @@ class Supervisor:
                 self._with_approach(piece, lv)
                 piece.state = "sent"
                 self._dirty = True
+                if lv.pos is not None and self.cfg.min_separation_m > 0:
+                    # Starting now: the boats after it this tick yield to it too.
+                    me = separation.Mover(bid, lv.pos, piece.local(self.frame),
+                                          self.a.speed_m_s, 0.0, moving=True)  # fmt: skip
+                    flying[bid] = (lv.pos, separation.track(me, True))
             elif not (
                 piece.state == "sent"
                 and lv.sent_mono is not None
@@ -895,38 +903,52 @@ class Supervisor:
             )
         return movers
 
-    def _start_held_for(self, bid: str, piece: Piece) -> str | None:
+    def _flying_tracks(self) -> dict[str, tuple[tuple[float, float], Any]]:
+        """Every boat flying (or starting) now: where it is and its predicted track."""
+        return {m.id: (m.pos, separation.track(m, True)) for m in self._movers() if m.moving}
+
+    def _start_path(self, bid: str, piece: Piece) -> list[tuple[float, float]]:
+        lv = self.live[bid]
+        path = piece.local(self.frame)
+        if lv.pos is not None and math.dist(lv.pos, path[0]) >= 3.0:
+            path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
+        return path
+
+    def _start_held_for(
+        self, bid: str, piece: Piece, flying: dict[str, tuple[tuple[float, float], Any]]
+    ) -> str | None:
         """The boat a piece's start would wait for if sent now, else None.
 
-        A boat about to start yields to every boat flying (it is tried last): held before
-        its start it waits where it is, on its first waypoint; paused just after it, it
-        comes to rest off its path, and on a tight loop flies on inside it (measured on
-        the quick pond: the legs after a pause run ahead of the boat and an arc is lost).
+        A boat about to start yields to every boat flying (`flying`: their predicted tracks
+        this tick): held before its start it waits where it is, on its first waypoint;
+        paused just after it, it comes to rest off its path, and on a tight loop flies on
+        inside it (measured on the quick pond: the legs after a pause run ahead of the boat
+        and an arc is lost). Held, it starts once its track stays the resume margin clear.
         """
         lv = self.live[bid]
         if self.cfg.min_separation_m <= 0 or lv.pos is None:
             return None
-        # Only a boat flying within reach over the horizon can hold it (a stopped one never
-        # does): with hundreds of boats, the rule runs on a handful.
+        # Only a boat flying within reach over the horizon can hold it: with hundreds of
+        # boats, a handful of tracks are compared.
         reach = (
             2 * self.a.speed_m_s * separation.HORIZON_S
             + self.cfg.min_separation_m
             + separation.RESUME_MARGIN_M
         )
-        movers = [
-            m
-            for m in self._movers()
-            if m.id != bid and m.moving and math.dist(m.pos, lv.pos) <= reach
-        ]
-        if not movers:
+        near = [o for o, (pos, _) in flying.items() if o != bid and math.dist(pos, lv.pos) <= reach]
+        if not near:
             return None
-        path = piece.local(self.frame)
-        if math.dist(lv.pos, path[0]) >= 3.0:
-            path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
-        movers.append(
-            separation.Mover(bid, lv.pos, path, self.a.speed_m_s, 0.0, moving=True, yielding=True)
+        mine = separation.track(
+            separation.Mover(
+                bid, lv.pos, self._start_path(bid, piece), self.a.speed_m_s, 0.0, moving=True
+            ),
+            True,
         )
-        return separation.decide(movers, self.cfg.min_separation_m).wait.get(bid)
+        margin = separation.RESUME_MARGIN_M if lv.start_held_for else separation.START_MARGIN_M
+        for o in near:
+            if separation.closest(mine, flying[o][1]) < self.cfg.min_separation_m + margin:
+                return o
+        return None
 
     async def _separate(self, client: aiomqtt.Client) -> None:
         if self.cfg.min_separation_m <= 0:
