@@ -5,6 +5,8 @@ States: ``idle → running → paused ↔ running → done | aborted``. A missio
 `code` and a message for a person. `update(n, e)` tracks the active leg and switches to
 the next one at the acceptance radius, or once the boat has passed the leg's end within
 `pass_distance_m` of it (a leg passed farther off is not done: the boat turns back).
+After a resume the pass rule waits until the boat is back on its leg: a boat that braked
+round a turn while paused passed legs it never flew.
 """
 
 from __future__ import annotations
@@ -180,6 +182,9 @@ class Mission:
         self._leg = 0
         self._last: MissionProgress | None = None
         self._pending_change = False  # advance_leg() happened since the last update
+        # Resumed and not yet back within the acceptance radius of the active leg's line:
+        # legs passed now (braked or drifted past while paused) are not flown, so not done.
+        self._rejoining = False
         # Asked once, at the end of the last leg, for more waypoints to fly on to before the
         # mission is done (the survey's re-fly of its holidays); None or [] ends it there.
         self.on_end: Callable[[], Sequence[tuple[float, float]] | None] | None = None
@@ -325,8 +330,9 @@ class Mission:
         self._transition((MissionState.RUNNING,), MissionState.PAUSED, "pause")
 
     def resume(self) -> None:
-        """paused → running, on the same leg."""
+        """paused → running, on the same leg (rejoined before a leg passed counts)."""
         self._transition((MissionState.PAUSED,), MissionState.RUNNING, "resume")
+        self._rejoining = True
 
     def abort(self) -> None:
         """idle, running or paused → aborted."""
@@ -363,7 +369,13 @@ class Mission:
             return True
         # Passed the end close by (overshot, or a turn begun early): done. Passed far off
         # (blown wide, or a leg behind the boat at the start): not done, fly to its end.
-        _, along = geo.cross_track(leg.a, leg.b, (n, e))
+        xte, along = geo.cross_track(leg.a, leg.b, (n, e))
+        near_line = abs(xte) <= self.acceptance_radius_m
+        if self._rejoining:
+            if not (near_line and 0.0 <= along <= leg.length):
+                # Passed only if it went by on the line (a straight overshoot while braking).
+                return along > leg.length and near_line
+            self._rejoining = False  # back on the leg: the pass rule holds again
         return along > leg.length and to_end <= self.pass_distance_m
 
     def update(self, n: float, e: float) -> MissionProgress:

@@ -322,6 +322,53 @@ def test_advance_leg_still_ends_a_leg_passed_far_off() -> None:
     assert p.leg == 1
 
 
+def _loop(radius: float = 10.0, step_deg: float = 12.0) -> list[tuple[float, float]]:
+    """A circle of short legs (about 2 m), counter-clockwise from due east of its centre."""
+    angles = [math.radians(a) for a in range(0, 361, int(step_deg))]
+    return [wp(radius * math.sin(a), radius * math.cos(a)) for a in angles]
+
+
+def test_legs_passed_off_the_line_while_paused_are_flown_after_the_resume() -> None:
+    # A boat paused on a tight loop braked round it and came to rest 4 m inside it, past
+    # three legs' ends: after the resume those legs are not done (it never swept them).
+    m = build(_loop(), acceptance_radius_m=1.0, pass_distance_m=10.0, max_waypoints=40)
+
+    def at(radius: float, deg: float) -> tuple[float, float]:
+        r = math.radians(deg)
+        return m.origin.to_ned(*wp(radius * math.sin(r), radius * math.cos(r)))
+
+    m.start()
+    for a in (0.0, 6.0, 14.0):
+        m.update(*at(10.0, a))
+    leg = m.active_leg
+    assert leg == 1
+    m.pause()
+    rest = at(6.0, 12.0 * (leg + 3))
+    m.update(*rest)
+    m.resume()
+    p = m.update(*rest)
+    assert p.leg == leg
+    assert not p.leg_changed
+    # Back on the loop at its leg, the legs switch as before.
+    m.update(*at(10.0, 12.0 * leg + 6.0))
+    p = m.update(*at(10.0, 12.0 * leg + 14.0))
+    assert p.leg == leg + 1
+
+
+def test_legs_passed_on_the_line_while_paused_are_done_after_the_resume() -> None:
+    # On a straight line of short legs the boat braked 5 m on along it: those are flown.
+    line = [wp(2.0 * i, 0.0) for i in range(10)]
+    m = build(line, acceptance_radius_m=1.0, pass_distance_m=10.0, max_waypoints=20)
+    m.start()
+    m.update(0.5, 0.0)
+    m.pause()
+    m.update(5.0, 0.2)
+    m.resume()
+    p = m.update(5.0, 0.2)
+    assert p.leg_changed
+    assert p.leg == 2  # the leg from 4 to 6 m, the boat on it
+
+
 def test_the_pass_distance_is_never_below_the_acceptance_radius() -> None:
     assert build(acceptance_radius_m=5.0, pass_distance_m=1.0).pass_distance_m == 5.0
 
