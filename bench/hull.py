@@ -5,7 +5,8 @@ this flies the same octagon (legs heading the predominant force + 45°·k) on th
 simulated world (`companiond.sim.runner.build_world`, the same seeds and options), with the
 daemon's own `ControlLoop`, `Steering`, `ReactiveCorrector` and force estimator, the sim's
 NMEA instruments parsed by the daemon's parser, and no MAVLink: the loop's clock is the
-world's, and its sleep steps the world, so a run takes seconds. It is where guidance and
+world's, and its sleep steps the world, so a run takes seconds
+(`companiond.analysis.hullflight`, the in-process hull the tests fly too). It is where guidance and
 the effect model are tuned; the real-time bench confirms at the end.
 
 Modes (every one on the same seed and world options):
@@ -32,11 +33,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import logging
 import math
 import time
-from collections.abc import Awaitable
 from dataclasses import replace
 from typing import Any
 
@@ -44,29 +43,23 @@ from typing import Any
 from tracking import FORCE_BEARING_DEG, GUST_STD, overrides, plan, score_points
 
 from companiond.analysis.evaluate import Evaluation
+from companiond.analysis.hullflight import DT, HullRig, Readings
 from companiond.config import AutopilotConfig, CalibrationConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
 from companiond.control.effect import DefaultEffectModel, EffectModel
 from companiond.control.forces import ForceEstimator, ForceParams
 from companiond.control.guidance import GuidanceParams
-from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.tuning import resolve_tuning
-from companiond.control.velocity import velocity_toward
 from companiond.control.wheelscale import WheelScaleParams
-from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import MissionItem, Mode, px4_param_values
 from companiond.sim.instrument_faults import InstrumentFaults
-from companiond.sim.nmea import Instruments
 from companiond.sim.runner import SimOptions, build_world
 from companiond.sim.world import World
-from companiond.state import VehicleState
-from companiond.vehicle.setpoints import refuse_position_speed, validate_velocity
 
 SPEED_M_S = 3.0
 ACCEPTANCE_M = 3.0
-DT = 0.02
 WEATHERS: dict[str, dict[str, Any]] = {
     "paper": {"wind_m_s": 7.0, "wind_from_deg": 45.0, "current_m_s": 0.5, "current_to_deg": 225.0},
     "hard": {
@@ -81,90 +74,6 @@ WEATHERS: dict[str, dict[str, Any]] = {
     "calm": {},
 }
 WEATHERS["storm"] = {**WEATHERS["hard"], "gust_rel": 0.5}
-
-
-class FlightOverError(Exception):
-    """The flight is over: ends the loop's run()."""
-
-
-def nav_state(w: World) -> VehicleState:
-    """The sim autopilot's estimate as the vehicle's telemetry would give it."""
-    nav = w.nav
-    lat, lon = w.origin.to_geodetic(nav.n, nav.e)
-    return VehicleState(
-        t=w.t,
-        lat=lat,
-        lon=lon,
-        v_north_m_s=nav.vn,
-        v_east_m_s=nav.ve,
-        heading_rad=nav.psi,
-        flight_mode=w.autopilot.mode.name,
-        armed=w.autopilot.armed,
-        position_t=w.t,
-        position_changed_t=w.t,
-        position_ok=True,
-    )
-
-
-class HullVehicle:
-    """The `VehicleLink` the loop needs, on the in-process world (no MAVLink)."""
-
-    def __init__(self, world: World) -> None:
-        self.world = world
-
-    def snapshot(self) -> VehicleState | None:
-        """The autopilot's estimate as the telemetry would give it."""
-        return nav_state(self.world)
-
-    @property
-    def connected(self) -> bool:
-        """Always: there is no link to lose."""
-        return True
-
-    async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
-        """An offboard position target (no speed: PX4's rover would not fly it)."""
-        refuse_position_speed(speed_m_s)
-        n, e = self.world.origin.to_ned(lat, lon)
-        self.world.autopilot.set_position_target(n, e, None, self.world.t)
-
-    async def send_velocity(
-        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
-    ) -> None:
-        """An offboard velocity-only setpoint, straight to the autopilot."""
-        validate_velocity(v_north_m_s, v_east_m_s)
-        self.world.autopilot.set_velocity_target(v_north_m_s, v_east_m_s, self.world.t)
-
-    async def hold(self) -> None:
-        """PX4 HOLD."""
-        await self.hold_soon()
-
-    def hold_soon(self) -> Awaitable[None]:
-        """PX4 HOLD, at once (a future already done: nothing is left to await)."""
-        self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
-        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        done.set_result(None)
-        return done
-
-    async def return_to_launch(self) -> None:
-        """Not flown here: HOLD."""
-        await self.hold()
-
-    def kick(self) -> None:
-        """No watchdog in-process."""
-
-
-class _Readings(Instruments):
-    """The sim's NMEA instruments, parsed by the daemon's parser into the corrector."""
-
-    corrector: ReactiveCorrector | None = None
-
-    def _write(self, data: bytes) -> None:
-        try:
-            reading = parse_sentence(data, self.world.t, "sim")
-        except NmeaError:
-            return  # the daemon's source counts and drops these too
-        if reading is not None and self.corrector is not None:
-            self.corrector.on_reading(reading)
 
 
 def _world(
@@ -229,36 +138,25 @@ def fly(
         model: EffectModel = base
         if mode in ("adaptive", "calm"):
             model = AdaptiveEffectModel(base, adaptive)
-        vehicle = HullVehicle(world)
+        instruments = Readings(world=world, seed=seed, errors=InstrumentFaults(**(faults or {})))
+        mission = Mission.from_waypoints(
+            wps, speed_m_s=SPEED_M_S, max_waypoints=50, acceptance_radius_m=ACCEPTANCE_M
+        )
+        rig = HullRig(world, instruments, over=lambda: mission.finished or world.t > 60 * leg_m)
+        rig.on_tick.append(lambda: truth.append((world.t, world.state.n, world.state.e)))
         cal = {"sim": CalibrationConfig(**calibration)} if calibration else None
         corrector = ReactiveCorrector(
             ForceEstimator(force, calibration=cal, wheel_scale=wheel),
             model,
-            vehicle_state=vehicle.snapshot,
+            vehicle_state=rig.vehicle.snapshot,
             clock=lambda: world.t,
         )
-        instruments = _Readings(world=world, seed=seed, errors=InstrumentFaults(**(faults or {})))
         instruments.corrector = corrector
-        mission = Mission.from_waypoints(
-            wps, speed_m_s=SPEED_M_S, max_waypoints=50, acceptance_radius_m=ACCEPTANCE_M
-        )
-
-        async def advance(delay: float) -> None:
-            for _ in range(max(1, round(delay / DT))):
-                world.advance(DT)
-                instruments.tick(world)
-            truth.append((world.t, world.state.n, world.state.e))
-            if mission.finished or world.t > 60 * leg_m:
-                raise FlightOverError
-
-        loop = ControlLoop(
-            vehicle,
+        loop = rig.control_loop(
             mode="off" if mode == "off" else "reactive",
             guidance=guidance,
             reactive=corrector,
             failsafe=FailsafeConfig(station_keep_s=0.0),
-            clock=lambda: world.t,
-            sleep=advance,
             **{k: v for k, v in loop_kw.items() if k != "crab_turns"},
         )
         loop.steer.crab_turns = bool(loop_kw.get("crab_turns", True))
@@ -274,21 +172,9 @@ def fly(
         info["turn_radius_m"] = loop.turn_radius_m
 
         async def run() -> None:
-            # A settle like the real bench's, so the estimate is warm at the start.
-            for _ in range(int(6.0 / DT)):
-                world.advance(DT)
-                instruments.tick(world)
-            sp = mission.legs[0]
-            lat, lon = world.origin.to_geodetic(sp.b_n, sp.b_e)
-            # The stream before OFFBOARD, as the flight starts it: a velocity at rest.
-            nav = world.nav
-            v = velocity_toward((nav.n, nav.e), (sp.b_n, sp.b_e), 0.0, nav.psi)
-            await vehicle.send_velocity(*v, toward=(lat, lon))
-            ap.set_mode(Mode.OFFBOARD, world.t)
-            mission.start()
-            loop.attach(mission, "hull")
-            with contextlib.suppress(FlightOverError):
-                await loop.run()
+            rig.settle(6.0)  # a settle like the real bench's, so the estimate is warm
+            await rig.engage(loop, mission, "hull")
+            await rig.fly(loop)
 
         asyncio.run(run())
         info.update(model.describe())

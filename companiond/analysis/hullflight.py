@@ -180,15 +180,17 @@ class HullRig:
         """The daemon's loop on this world's clock and sleep."""
         return ControlLoop(self.vehicle, clock=lambda: self.world.t, sleep=self.sleep, **kw)
 
-    async def engage(self, loop: ControlLoop, mission: Mission, mission_id: str) -> None:
-        """Start as the flight does: a velocity at rest streams, then OFFBOARD, then the
-        mission is attached."""
+    async def engage(
+        self, loop: ControlLoop, mission: Mission, mission_id: str, *, speed_m_s: float = 0.0
+    ) -> None:
+        """Start as the flight does: a velocity streams (at rest, or `speed_m_s` for a boat
+        already under way), then OFFBOARD, then the mission is attached."""
         w = self.world
         nav = w.nav
-        first = mission.legs[0].b
+        toward = mission.origin.to_geodetic(*mission.legs[0].b)  # the mission's own frame
+        first = w.origin.to_ned(*toward)
         await self.vehicle.send_velocity(
-            *velocity_toward((nav.n, nav.e), first, 0.0, nav.psi),
-            toward=w.origin.to_geodetic(*first),
+            *velocity_toward((nav.n, nav.e), first, speed_m_s, nav.psi), toward=toward
         )
         w.autopilot.set_mode(Mode.OFFBOARD, w.t)
         mission.start()

@@ -33,6 +33,7 @@ PAPER_WEATHER: dict[str, Any] = {
     "current_to_deg": 225.0,
 }
 
+
 @dataclass
 class Run:
     """One flight: the world, the loop, the vehicle, and the truth every step."""
