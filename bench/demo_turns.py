@@ -40,8 +40,10 @@ flown and how far it got past the shore polygon.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import itertools
 import json
+import logging
 import math
 import tempfile
 import time
@@ -50,8 +52,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from guidance import Instruments  # bench/guidance.py: the simulated MWV and VBW readings
-from hull import nav_state  # bench/hull.py: the sim as the telemetry gives it
 from tracking import overrides  # bench/tracking.py: KEY=V parsing
 
 from companiond import geo
@@ -65,19 +65,22 @@ from companiond.analysis.demo import (
     pond_water,
     sim_turn_radius_m,
 )
+from companiond.analysis.hullflight import HullRig, Readings
 from companiond.analysis.report import ACCEPTANCE_RADIUS_M, Flight
+from companiond.config import AutopilotConfig, FailsafeConfig
+from companiond.control.effect import DefaultEffectModel
 from companiond.control.forces import ForceEstimator
-from companiond.control.guidance import GuidanceParams, SlipIntegrator
-from companiond.control.loop import TURN_LAG_S, TURN_RADIUS_M
+from companiond.control.guidance import GuidanceParams
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
-from companiond.control.steering import Steering
+from companiond.control.tuning import resolve_tuning
 from companiond.coverage.export import boat_lat_lon
 from companiond.sim.autopilot import (
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_WAYPOINT,
     MissionItem,
     Mode,
+    px4_param_values,
 )
 from companiond.sim.runner import SimOptions, build_world, truth_record
 from companiond.sim.world import World
@@ -116,13 +119,9 @@ def _record(world: World, run: Run, step: int) -> None:
         run.rows.append(row)
 
 
-def settle(
-    world: World, seconds: float, est: ForceEstimator | None = None, inst: Instruments | None = None
-) -> None:
+def settle(world: World, seconds: float) -> None:
     """Armed and idle before the start, as the demo's boats wait for their links."""
     for _ in range(int(seconds / DT)):
-        if est is not None and inst is not None:
-            inst.feed(world, est)
         world.advance(DT)
 
 
@@ -167,62 +166,62 @@ def fly_companiond(
     ned: list[tuple[float, float]],
     settle_s: float,
     *,
-    turn_radius_m: float = TURN_RADIUS_M,
-    turn_lag_s: float = TURN_LAG_S,
+    turn_radius_m: float | None = None,
+    turn_lag_s: float | None = None,
     guidance: GuidanceParams | None = None,
     seed: int = 1,
     speed: float = SPEED,
 ) -> Run:
-    """(b) companiond: Mission + Steering (reactive) sending offboard position targets."""
+    """(b) companiond: the daemon's ControlLoop (reactive) on the in-process hull, its
+    velocity setpoints to the sim's autopilot, the sim's NMEA parsed into its estimate."""
     o = world.origin
-    est = ForceEstimator()
-    inst = Instruments(seed)
-
-    reactive = ReactiveCorrector(est, vehicle_state=lambda: nav_state(world), clock=lambda: world.t)
-    params = guidance or GuidanceParams()
-    steer = Steering(
-        mode="reactive",
-        guidance=params,
-        reactive=reactive,
-        predictive=None,
-        turn_radius_m=turn_radius_m,
-        turn_lag_s=turn_lag_s,
-        emit=lambda k, t: None,
-    )
-    wps = [o.to_geodetic(n, e) for n, e in ned]
     m = Mission.from_waypoints(
-        wps,
+        [o.to_geodetic(n, e) for n, e in ned],
         speed_m_s=speed,
         max_waypoints=500,
         origin=o,
         acceptance_radius_m=3.0,
         pass_distance_m=10.0,
     )
+    run = Run()
+    instruments = Readings(world=world, seed=seed)
+    rig = HullRig(world, instruments, over=lambda: m.finished or world.t > run.started_t + MAX_S)
+    corrector = ReactiveCorrector(
+        ForceEstimator(), DefaultEffectModel(), vehicle_state=rig.vehicle.snapshot,
+        clock=lambda: world.t,
+    )  # fmt: skip
+    instruments.corrector = corrector
+    loop = rig.control_loop(
+        mode="reactive",
+        guidance=guidance or GuidanceParams(),
+        reactive=corrector,
+        failsafe=FailsafeConfig(station_keep_s=0.0),
+    )
+    # The turn dynamics as the daemon gets them: PX4's parameters read from the vehicle.
     ap = world.autopilot
-    settle(world, settle_s, est, inst)
-    assert ap.arm(True).name == "ACCEPTED"
-    slip = SlipIntegrator(params)
-    m.start()
-    run = Run(started_t=world.t)
-    entered = False
-    for step in range(int(MAX_S / DT)):
-        inst.feed(world, est)
-        if step % TICK == 0:
-            pos = (world.nav.n, world.nav.e)
-            p = m.update(*pos)
-            p = steer.round_corner(m, p, pos)
-            if p.leg_changed:
-                slip.reset()
-            if m.finished:
-                ap.set_mode(Mode.HOLD, world.t)
-                break
-            sp = steer.setpoint(m, slip, p, pos, TICK * DT)
-            ap.set_position_target(sp.n, sp.e, sp.speed_m_s, world.t)
-            if not entered:
-                assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
-                entered = True
-        world.advance(DT)
-        _record(world, run, step)
+    tuning = resolve_tuning(AutopilotConfig(), speed, px4_param_values(ap.params))
+    loop.set_tuning(
+        decel_m_s2=tuning.decel_m_s2,
+        brake_margin_m=tuning.brake_margin_m,
+        turn_radius_m=tuning.turn_radius_m if turn_radius_m is None else turn_radius_m,
+        turn_lag_s=tuning.turn_lag_s if turn_lag_s is None else turn_lag_s,
+    )
+    steps = [0]
+
+    def record() -> None:
+        _record(world, run, steps[0])
+        steps[0] += 1
+
+    rig.on_step.append(record)
+
+    async def fly() -> None:
+        rig.settle(settle_s)
+        assert ap.arm(True).name == "ACCEPTED"
+        run.started_t = world.t
+        await rig.engage(loop, m, "demo")
+        await rig.fly(loop)
+
+    asyncio.run(fly())
     return run
 
 
@@ -336,14 +335,15 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=SPEED, help="cruise (m/s), for both boats")
     ap.add_argument("--turn-radius", type=float, default=None, help="the plan's (m)")
     ap.add_argument("--swath", type=float, default=None, help="the plan's (m)")
-    ap.add_argument("--steer-radius", type=float, default=TURN_RADIUS_M)
-    ap.add_argument("--steer-lag", type=float, default=TURN_LAG_S)
+    ap.add_argument("--steer-radius", type=float, default=None, help="default PX4's, as flown")
+    ap.add_argument("--steer-lag", type=float, default=None, help="default PX4's, as flown")
     ap.add_argument(
         "--lookahead", type=float, default=None, help="companiond's (m); default the demo's"
     )
     ap.add_argument("--legs", action="store_true", help="print per-leg maxima")
     ap.add_argument("--guidance", action="append", default=[], help="GuidanceParams key=value")
     args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)  # the start's 'flying off' while it warms
     pond = QUICK_POND if args.quick else FULL_POND
     plan, water, wps = plan_for(pond, args.turn_radius, args.swath, args.speed)
     o = geo.Origin(*DEFAULT_ORIGIN)
