@@ -3,11 +3,22 @@
 Steps two `companiond.sim.world.World`s in-process at 50 Hz, as `companiond demo` flies them
 in real time, on the same seed and weather and the same plan (the demo's ponds and planner):
 (a) the sim's PX4-like MISSION mode on the survey's waypoints, with the demo's acceptance
-radius; (b) companiond's `Mission` + `Steering` at 10 Hz (reactive, the force estimator fed
-with simulated MWV/VBW), sending the offboard position target as the control loop does. No
-MAVSDK, no MQTT, no real time: a survey takes seconds. Both are scored as the demo's report
-scores them (`companiond.analysis.report.Flight` on the truth), and the errors are split per leg
-(lanes and the turns between them) with the unswept gaps listed by place.
+radius; (b) the daemon's own `ControlLoop` at 10 Hz in control mode `reactive`, on the
+in-process hull (`companiond.analysis.hullflight`, as bench/hull.py flies it): its velocity
+setpoints to the sim's autopilot read as PX4 main's rover reads them, the sim's NMEA
+instruments parsed by the daemon's parser into its force estimator, the turn dynamics from
+the vehicle's PX4 parameters. No MAVSDK, no MQTT, no real time: a survey takes seconds.
+Both are scored as the demo's report scores them (`companiond.analysis.report.Flight` on
+the truth), and the errors are split per leg (lanes and the turns between them) with the
+unswept gaps listed by place; the last line is companiond's figures over the autopilot's,
+flown in the same run.
+
+Before issue 22 (b) was `Mission` + `Steering` called by hand, sending position targets
+with a speed (which PX4's rover ignores) and an instrument model straight into the
+estimator. On the real loop (seeds 1-3, `--quick`), companiond max 0.65, 1.09, 1.03 m (was
+0.59, 0.98, 0.97), mean 0.30, 0.42, 0.33 m (was 0.28, 0.41, 0.32), 53-55 s (was 54-55 s);
+the autopilot's 3.52, 3.71, 3.87 m unchanged; the default pond, seed 1: max 2.58 m (was
+2.44), mean 0.34 m (0.34), 193 s (196). The figures below are from before that change.
 
 What it showed (issue 13), on the plan before it turned at the hull's radius: the worst
 errors of both boats were in the planner's tight transits and S-bends (runs of 1-3 m legs
@@ -32,7 +43,8 @@ the quick pond). The daemon flies with the lookahead at the turning radius
 0.7-1.3 m there, 2.0-2.4 m on the default pond. `--guidance KEY=V` sets GuidanceParams.
 
 Run: .venv/bin/python bench/demo_turns.py [--quick] [--seed N] [--turn-radius R] [--swath W]
-                 [--speed V] [--lookahead L] [--legs]   (the worst places and the unswept gaps)
+                 [--speed V] [--lookahead L] [--steer-radius R] [--steer-lag S]
+                 [--legs]   (the worst places and the unswept gaps)
 Each boat's line is followed by its time at speed (crawling, slowed, cruising), the path
 flown and how far it got past the shore polygon.
 """
@@ -374,8 +386,10 @@ def main() -> None:
         f"({time.perf_counter() - t0:.1f} s)"
     )
     with tempfile.TemporaryDirectory() as d:
+        figures = {}
         for name, run in runs.items():
             fl = score(name, run, plan, water, wps, Path(d))
+            figures[name] = fl.figures()
             print(fl.line())
             print(time_at_speed(run) + f"; farthest ashore {ashore_m(run, water):.2f} m")
             if args.legs:
@@ -383,6 +397,14 @@ def main() -> None:
                     print(f"   off {off:5.2f} m at n {n:6.1f} e {e:6.1f} (leg {leg})")
                 for area, n, e in gaps(fl, water, plan.swath_m, o)[:8]:
                     print(f"   gap {area:6.1f} m² at n {n:6.1f} e {e:6.1f}")
+    a, c = figures["autopilot"], figures["companiond"]
+    print(
+        "companiond / autopilot (same run): "
+        + ", ".join(
+            f"{k} {c[key] / a[key]:.2f}"
+            for k, key in (("max", "max_xte_m"), ("mean", "mean_xte_m"), ("time", "time_s"))
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """A survey flown by the daemon's own control loop on the in-process hull, re-fly included.
 
 The real `ControlLoop`, `ReactiveCorrector` and force estimator fly a `companiond plan lake`
-survey of the demo's pond on the simulated world (as `bench/hull.py` does: no MAVLink, the
-loop's clock is the world's), the sim's NMEA sounder (10 Hz) parsed by the daemon's parser
+survey of the demo's pond on the simulated world (`companiond.analysis.hullflight`'s
+vehicle and parsed instruments, as `bench/hull.py` flies them: no MAVLink, the loop's clock
+is the world's), the sim's NMEA sounder (10 Hz) parsed by the daemon's parser
 into `LiveSurvey`, every sample and sounding into the daemon's `Recorder`. The survey is cut
 off (its second half dropped from the mission), `mission.start`'s `refly` flies the live
 coverage's holidays at the end, and the offline product judges the log. Opt-in: about a
@@ -15,13 +16,13 @@ import asyncio
 import contextlib
 import math
 import os
-from collections.abc import Awaitable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from companiond.analysis.demo import DEFAULT_ORIGIN, FULL_POND, pond_water
+from companiond.analysis.hullflight import FlightOverError, HullVehicle, Readings
 from companiond.boat.recorder import Recorder
 from companiond.config import FailsafeConfig, SurveyConfig
 from companiond.control.effect import DefaultEffectModel
@@ -30,13 +31,9 @@ from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
 from companiond.coverage.plan import plan_lake, survey_spacing
-from companiond.sensors.nmea import NmeaError, parse_sentence
 from companiond.sim.autopilot import Mode
 from companiond.sim.environment import DROP_OFF
-from companiond.sim.nmea import Instruments
 from companiond.sim.runner import SimOptions, build_world
-from companiond.sim.world import World
-from companiond.state import VehicleState
 from companiond.survey import grid as gr
 from companiond.survey.live import LiveSurvey
 from companiond.survey.soundings import load
@@ -54,56 +51,6 @@ pytestmark = [
 ]
 
 
-class Hull:
-    """The `VehicleLink` the loop needs, on the in-process world."""
-
-    def __init__(self, world: World) -> None:
-        self.world = world
-
-    def snapshot(self) -> VehicleState:
-        w = self.world
-        nav = w.nav
-        lat, lon = w.origin.to_geodetic(nav.n, nav.e)
-        return VehicleState(
-            t=w.t, lat=lat, lon=lon, v_north_m_s=nav.vn, v_east_m_s=nav.ve,
-            heading_rad=nav.psi, flight_mode=w.autopilot.mode.name, armed=w.autopilot.armed,
-            position_t=w.t, position_changed_t=w.t, position_ok=True,
-        )  # fmt: skip
-
-    @property
-    def connected(self) -> bool:
-        return True
-
-    async def send_setpoint(self, lat: float, lon: float, speed_m_s: float | None = None) -> None:
-        n, e = self.world.origin.to_ned(lat, lon)
-        self.world.autopilot.set_position_target(n, e, speed_m_s, self.world.t)
-
-    async def send_velocity(
-        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
-    ) -> None:
-        """A velocity-only setpoint, as the loop sends every setpoint (issue 27)."""
-        self.world.autopilot.set_velocity_target(v_north_m_s, v_east_m_s, self.world.t)
-
-    async def hold(self) -> None:
-        await self.hold_soon()
-
-    def hold_soon(self) -> Awaitable[None]:
-        self.world.autopilot.set_mode(Mode.HOLD, self.world.t)
-        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        done.set_result(None)  # done at once; a caller need not await it
-        return done
-
-    async def return_to_launch(self) -> None:
-        await self.hold()
-
-    def kick(self) -> None:
-        """No watchdog in-process."""
-
-
-class FlightOverError(Exception):
-    """The flight is over."""
-
-
 def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> None:
     water = pond_water(FULL_POND)
     sp = survey_spacing(25.0, 5.0, full_coverage=True)
@@ -117,7 +64,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     world = build_world(SimOptions(seed=1, origin=DEFAULT_ORIGIN, gps_sigma_m=0.1))
     world.advance(DT)
     world.autopilot.arm(True)
-    hull = Hull(world)
+    hull = HullVehicle(world)
     corrector = ReactiveCorrector(
         ForceEstimator(ForceParams()), DefaultEffectModel(), vehicle_state=hull.snapshot,
         clock=lambda: world.t,
@@ -129,15 +76,9 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     recorder = Recorder(tmp_path / "logs", max_buffer=10**7)
     survey.recorder = recorder
 
-    class Sounder(Instruments):
-        def _write(self, data: bytes) -> None:
-            with contextlib.suppress(NmeaError):
-                r = parse_sentence(data, self.world.t, "sim")
-                if r is not None:
-                    corrector.on_reading(r)
-                    survey.on_reading(r)
-
-    sounder = Sounder(world=world, seed=1, sonar_hz=10.0)
+    sounder = Readings(world=world, seed=1, sonar_hz=10.0)
+    sounder.corrector = corrector
+    sounder.listeners = [survey.on_reading]
     mission = Mission.from_waypoints(
         wps, speed_m_s=SPEED, max_waypoints=5000, acceptance_radius_m=2.0, origin=world.origin
     )
@@ -167,7 +108,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     async def run() -> None:
         first = mission.legs[0]
         lat, lon = world.origin.to_geodetic(first.a_n, first.a_e)
-        await hull.send_setpoint(lat, lon, SPEED)
+        await hull.send_setpoint(lat, lon)  # PX4 drives a position at its own cruise
         world.autopilot.set_mode(Mode.OFFBOARD, world.t)
         mission.start()
         await survey.begin(mission, "hull", refly=True)
