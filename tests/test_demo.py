@@ -117,7 +117,8 @@ def test_the_quick_pond_flown_headless_keeps_both_boats_on_the_water(
     seed: int, tmp_path: Path
 ) -> None:
     # bench/demo_turns.py: the demo's plan flown in-process (the sim's MISSION mode, and
-    # companiond's Mission + Steering in reactive mode), scored as the report scores it.
+    # the daemon's ControlLoop in reactive mode on the in-process hull), scored as the
+    # report scores it.
     bench = str(Path(__file__).resolve().parents[1] / "bench")
     if bench not in sys.path:
         sys.path.insert(0, bench)
@@ -139,8 +140,8 @@ def test_the_quick_pond_flown_headless_keeps_both_boats_on_the_water(
     # Measured: companiond never left the water; the autopilot alone by up to 0.97 m (seed 2).
     assert demo_turns.ashore_m(comp, water) == 0.0
     assert demo_turns.ashore_m(auto, water) < 1.5
-    # The claim of the demo, on every seed, scored as the report scores it. Measured: max
-    # 0.70-1.07 m against 3.52-4.79 m; swept 99.8-99.9 % against 98.6-99.3 %.
+    # The claim of the demo, on every seed, scored as the report scores it. Measured on the
+    # real loop: max 0.65-1.09 m against 3.52-3.87 m; swept 99.8-100 % against 98.6-99.4 %.
     a = demo_turns.score("autopilot", auto, plan, water, wps, tmp_path).figures()
     c = demo_turns.score("companiond", comp, plan, water, wps, tmp_path).figures()
     assert c["max_xte_m"] < 0.5 * a["max_xte_m"]
