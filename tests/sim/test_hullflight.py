@@ -50,7 +50,8 @@ def test_hold_shows_at_once_and_needs_no_await() -> None:
     async def go() -> bool:
         await v.send_velocity(0.0, 0.0, toward=world.origin.to_geodetic(5.0, 0.0))
         world.autopilot.set_mode(Mode.OFFBOARD, world.t)
-        return v.hold_soon().done()
+        held = v.hold_soon()
+        return isinstance(held, asyncio.Future) and held.done()
 
     assert asyncio.run(go())
     snap = v.snapshot()
