@@ -509,6 +509,8 @@ class Commands:
             # before the abort, so that a shadow mission PX4 still flies counts as ours.
             hold = self.loop.hold_now("mission aborted")
             m.abort()
+            # What happened last: an earlier failsafe's pause is not why it ended.
+            self.loop.mark_aborted(m, "mission.abort")
             self.writer.clear()
             self._relay("mission", "mission aborted")
             await hold

@@ -336,6 +336,12 @@ class ControlLoop:
         self.executor.stop_commanding(reason, interrupt=False)
         return self.executor.hold_now(reason, was_running=running)
 
+    def mark_aborted(self, mission: Mission, how: str) -> None:
+        """`mission` was aborted by `how`: the state says that, not an older interruption."""
+        f = self.cmd.flying or self.cmd.last_flown
+        if f is not None and f.mission is mission:
+            f.interrupted = how
+
     async def settle(self) -> None:
         """End a pending HOLD/RTL job and wait until it has let go (before a new start)."""
         await self.executor.settle()

@@ -84,3 +84,17 @@ async def test_abort_and_stop_leave_a_pilots_mission_in_mission(
         await asyncio.sleep(1.5)
         assert flight.vehicle.flight_mode == "MISSION"
         assert (await sim.status())["mode"] == "MISSION"
+
+
+async def test_an_abort_after_a_failsafe_pause_says_it_was_aborted(tmp_path: Path) -> None:
+    # Fails before: the state kept `interrupted: position_stale ...`, so the dashboard read
+    # "aborted (position_stale ...)" for the operator's abort.
+    async with sim_process(seed=24) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
+        await _flying(flight)
+        await sim.freeze_gps(True)
+        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the pause")
+        assert "position" in (flight.snapshot().interrupted or "")
+        await sim.freeze_gps(False)
+        await flight.abort()
+        snap = flight.snapshot()
+        assert (snap.mission_state, snap.interrupted) == ("aborted", "mission.abort")
