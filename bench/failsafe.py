@@ -47,6 +47,7 @@ class Fault:
     safe: str  # "hold", "keep" or "quiet" (the daemon stops sending)
     settings: dict[str, Any]
     setup: Callable[[Flight], None] | None = None  # before the mission starts
+    watch_s: float = 8.0  # how long after the fault to look
 
 
 async def _abort_refused(sim: SimProcess, flight: Flight) -> None:
@@ -110,6 +111,11 @@ FAULTS = [
         {"failsafe": {"operator_timeout_s": 3.0}},
     ),
     Fault("control loop stalls 2.5 s", _stall, "hold", {}),
+    Fault("sounder stops", lambda s, f: s.silence(sounder=True), "hold",
+          {"failsafe": {"min_depth_m": 1.5}}),
+    # battery_silent: 10 s without a report, then battery_delay_s; RTL refused: HOLD.
+    Fault("battery report stops", lambda s, f: s.silence(battery=True), "hold",
+          {"failsafe": {"battery_delay_s": 1.0}}, watch_s=14.0),
 ]  # fmt: skip
 
 
@@ -153,7 +159,7 @@ async def _run(fault: Fault, seed: int) -> tuple[float | None, float | None]:
             await asyncio.sleep(3.0)
             t0 = time.time()
             await fault.inject(sim, flight)
-            await asyncio.sleep(8.0)
+            await asyncio.sleep(fault.watch_s)
             last_sp = flight.vehicle.last_setpoint
             keep = flight.snapshot().status.keeping
             await sim.set_link(True)

@@ -27,14 +27,16 @@ MAX_LINE = 64 * 1024
 
 
 def _arg(args: dict[str, Any], name: str, kind: str, default: Any = ...) -> Any:
-    """Argument `name` checked against `kind` (bool, number, str, number?, strings)."""
+    """Argument `name` checked against `kind` (bool, bool?, number, str, number?, strings)."""
     if name not in args:
         if default is ...:
             raise ValueError(f"missing argument {name!r}")
         return default
     value = args[name]
-    if kind == "bool" and isinstance(value, bool):
+    if kind in ("bool", "bool?") and isinstance(value, bool):
         return value
+    if kind == "bool?" and value is None:
+        return None
     if kind in ("number", "number?"):
         if value is None and kind == "number?":
             return None
@@ -98,6 +100,10 @@ def _depth(b: SimBoat, a: dict[str, Any]) -> None:
     b.set_depth(_arg(a, "depth_m", "number?"))
 
 
+def _silence(b: SimBoat, a: dict[str, Any]) -> None:
+    b.silence(sounder=_arg(a, "sounder", "bool?", None), battery=_arg(a, "battery", "bool?", None))
+
+
 def _wind(b: SimBoat, a: dict[str, Any]) -> None:
     b.set_wind(_arg(a, "speed_m_s", "number"), _arg(a, "from_deg", "number"))
 
@@ -126,6 +132,7 @@ OPS: dict[str, Callable[[SimBoat, dict[str, Any]], Any]] = {
     "reset_origin": _origin,
     "set_battery": _battery,
     "set_depth": _depth,
+    "silence": _silence,
     "set_wind": _wind,
     "set_current": _current,
     "set_instrument_faults": _instrument_faults,

@@ -153,6 +153,9 @@ class MavlinkEndpoint:
         self.radio = Radio(self.conn)
         self.conn.mav.file = self.radio  # every outgoing byte goes through the radio
         self.battery = battery or Battery()
+        # A battery report that stops: no BATTERY_STATUS, SYS_STATUS's remaining is -1
+        # (unknown), as from a power module that went away.
+        self.battery_silent = False
         self.refusals = Refusals()
         self.fence: Fence | None = None
         self.fence_action = fence_action
@@ -318,6 +321,8 @@ class MavlinkEndpoint:
         )
 
     def _battery_pct(self) -> int:
+        if self.battery_silent:
+            return -1
         return round(self.battery.percent(self.world.t))
 
     def _nav(self) -> Nav:
@@ -461,6 +466,8 @@ class MavlinkEndpoint:
         self.conn.mav.extended_sys_state_send(mavlink2.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def _battery(self) -> None:
+        if self.battery_silent:
+            return
         cells = [4000] * 4 + [65535] * 6
         self.conn.mav.battery_status_send(
             0,

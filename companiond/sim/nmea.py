@@ -1,8 +1,9 @@
 """The sim's instruments: NMEA 0183 sentences on a pseudo-terminal (raw mode, non-blocking).
 
 Talkers: WI (anemometer, MWV 4 Hz), VW (paddle wheels, VBW and VHW 2 Hz), SD (sounder, DPT
-and DBT 1 Hz). Noise is white on top of the truth: ±0.3 m/s and a few degrees on the
-anemometer, ±0.05 m/s on the paddle wheels; by default the instruments are otherwise exact.
+and DBT 1 Hz; `sounder_silent` stops it alone). Noise is white on top of the truth: ±0.3 m/s
+and a few degrees on the anemometer, ±0.05 m/s on the paddle wheels; by default the
+instruments are otherwise exact.
 `Instruments.errors` (`InstrumentFaults`) gives them a real instrument's scale, offset,
 mounting and fouling errors, under the noise. A reader that never reads, or goes away, costs
 nothing: writes never block, and unread data older than a UART's worth is discarded.
@@ -119,6 +120,7 @@ class Instruments:
     seed: int = 0
     mwv_unit: str = "N"  # N knots, M m/s
     sonar_hz: float = 1.0  # the sounder's ping rate (a survey sonar pings at 10 Hz)
+    sounder_silent: bool = False  # a dead sounder: no DPT/DBT, the others talk on
     master: int = -1
     slave: int = -1
     path: str = ""
@@ -197,7 +199,7 @@ class Instruments:
                 )
             )
             bodies.append(vhw(geo.heading_deg(s.psi), long_w))
-        if self._due("dpt", 1.0 / self.sonar_hz, t):
+        if self._due("dpt", 1.0 / self.sonar_hz, t) and not self.sounder_silent:
             water = w.bathymetry.depth(w.state.n, w.state.e)
             # The sounder sits TRANSDUCER_DEPTH_M below the waterline: it reports the depth
             # below itself, and DPT's positive offset adds the draft back.

@@ -74,6 +74,10 @@ leaves the sim running. The same methods, synchronous, are on the in-process `Si
                                             drains on at battery_drain_pct_per_min)
     await sim.set_depth(depth_m)            the sounder (DPT/DBT) and the truth's `depth`
                                             read this everywhere; None: the lake bed again
+    await sim.silence(sounder=True, battery=True)
+                                            a sensor that stops: no DPT/DBT (the other
+                                            instruments talk on), no BATTERY_STATUS and
+                                            SYS_STATUS's remaining -1; False: back again
     await sim.set_wind(speed, from_deg), await sim.set_current(speed, to_deg)
     await sim.set_instrument_faults(wheel_long_scale=1.15, wind_angle_offset_deg=8.0, ...)
                                             change some instrument errors (the fields of
@@ -223,6 +227,10 @@ class SimProcess:
     async def set_depth(self, depth_m: float | None) -> None:
         """The sounder reads `depth_m` everywhere; None: the bathymetry again."""
         await self.request("set_depth", depth_m=depth_m)
+
+    async def silence(self, *, sounder: bool | None = None, battery: bool | None = None) -> None:
+        """Stop (True) or restart (False) the sounder's DPT/DBT or the battery report."""
+        await self.request("silence", sounder=sounder, battery=battery)
 
     async def set_wind(self, speed_m_s: float, from_deg: float) -> None:
         """Change the mean wind."""

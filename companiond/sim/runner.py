@@ -15,9 +15,9 @@ water motion at the boat), `wind_n`, `wind_e` (m/s, air motion), `depth` (m), `m
 Faults, switched live by the `SimBoat` methods below or, in `companiond sim --control PATH`,
 by JSON requests on a Unix socket (see `companiond.sim.control`): the radio, each direction;
 a frozen or unhealthy GPS; an RC pilot's mode switch; refused mode changes and arming; an EKF
-origin reset; the battery; the sounder's depth; the instruments' scale, offset and mounting
-errors. Options add a battery drain, shallow patches, the fence action and those instrument
-errors from the start.
+origin reset; the battery; the sounder's depth; a sounder or a battery report that stops
+(`silence`); the instruments' scale, offset and mounting errors. Options add a battery
+drain, shallow patches, the fence action and those instrument errors from the start.
 """
 
 from __future__ import annotations
@@ -313,6 +313,14 @@ class SimBoat:
         """The battery is at `percent` now (it drains on at battery_drain_pct_per_min)."""
         self._mav().battery.set(percent, self.world.t)
 
+    def silence(self, *, sounder: bool | None = None, battery: bool | None = None) -> None:
+        """A sensor that stops: the sounder (no DPT/DBT), the battery report (no
+        BATTERY_STATUS); True silences it, False brings it back, None leaves it."""
+        if sounder is not None:
+            self.instruments.sounder_silent = sounder
+        if battery is not None:
+            self._mav().battery_silent = battery
+
     def set_depth(self, depth_m: float | None) -> None:
         """The sounder reads `depth_m` everywhere (the truth too); None: the lake bed again."""
         if depth_m is not None and not (math.isfinite(depth_m) and 0.0 <= depth_m <= 1000.0):
@@ -357,6 +365,7 @@ class SimBoat:
             "battery_pct": round(mav.battery.percent(self.world.t), 3),
             "depth_m": round(tr.depth, 3),
             "depth_override_m": self.world.bathymetry.override_m,
+            "silenced": {"sounder": self.instruments.sounder_silent, "battery": mav.battery_silent},
             "fence": {
                 "items": 0 if fence is None else len(fence),
                 "action": mav.fence_action,

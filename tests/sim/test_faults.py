@@ -264,6 +264,32 @@ async def test_depth_override_and_a_shallow_patch_reach_the_sounder_and_the_trut
         SimOptions(shallow=((95.0, lon, 10.0, 1.0),))
 
 
+async def test_a_silenced_battery_report_stops_and_comes_back() -> None:
+    async with sim_and_gcs() as (boat, gcs):
+        boat.set_battery(42.0)
+        boat.silence(battery=True)
+        await gcs.drain(0.05)
+        msgs = await gcs.drain(2.5)
+        assert "BATTERY_STATUS" not in kinds(msgs)
+        assert {"HEARTBEAT", "SYS_STATUS"} <= kinds(msgs)  # the rest goes on
+        assert all(m.battery_remaining == -1 for m in msgs if m.get_type() == "SYS_STATUS")
+        assert boat.status()["silenced"] == {"sounder": False, "battery": True}
+        boat.silence(battery=False)
+        assert (await gcs.recv("BATTERY_STATUS")).battery_remaining == 42
+
+
+async def test_a_silenced_sounder_stops_its_sentences_alone() -> None:
+    async with SimBoat(SimOptions(mavlink=f"udpout:127.0.0.1:{free_udp_port()}")) as boat:
+        boat.silence(sounder=True)
+        lines = await read_lines(boat.pty_path, 2.5)
+        talkers = {line[1:6] for _, line in lines}
+        assert not {b"SDDPT", b"SDDBT"} & talkers, talkers
+        assert {b"WIMWV", b"VWVBW"} <= talkers  # the other instruments talk on
+        boat.silence(sounder=False)
+        lines = await read_lines(boat.pty_path, 2.5)
+        assert any(b"DPT" in line for _, line in lines)
+
+
 def test_the_fault_methods_need_a_running_sim() -> None:
     boat = SimBoat(SimOptions(mavlink=f"udpout:127.0.0.1:{free_udp_port()}"))
     with pytest.raises(RuntimeError, match="not running"):

@@ -61,6 +61,7 @@ async def test_control_channel_refuses_bad_requests_and_the_sim_lives_on() -> No
             b'{"op": "freeze_gps", "frozen": "yes"}\n': "expected bool",
             b'{"op": "set_battery", "percent": NaN}\n': "expected number",
             b'{"op": "set_battery", "percent": 150}\n': "[0, 100]",
+            b'{"op": "silence", "sounder": 1}\n': "expected bool?",
             b'{"op": "refuse_modes", "modes": "HOLD"}\n': "expected strings",
             b'{"op": "pilot_mode", "mode": "ACRO"}\n': "ACRO",
             b'{"op": "reset_origin", "lat": 95, "lon": 0}\n': "lat/lon",
