@@ -76,6 +76,18 @@ def _pilot(b: SimBoat, a: dict[str, Any]) -> bool:
     return b.pilot_mode(_arg(a, "mode", "str"))
 
 
+def _gcs_mission(b: SimBoat, a: dict[str, Any]) -> int:
+    points = a.get("waypoints")
+    if not isinstance(points, list) or not all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(x, int | float) for x in p)
+        for p in points
+    ):
+        raise ValueError(f"argument 'waypoints' = {points!r}: expected [[lat, lon], ...]")
+    return b.gcs_mission(
+        [(float(p[0]), float(p[1])) for p in points], arm=_arg(a, "arm", "bool", False)
+    )
+
+
 def _refuse_modes(b: SimBoat, a: dict[str, Any]) -> None:
     b.refuse_modes(_arg(a, "modes", "strings"), _arg(a, "result", "str", "TEMPORARILY_REJECTED"))
 
@@ -126,6 +138,7 @@ OPS: dict[str, Callable[[SimBoat, dict[str, Any]], Any]] = {
     "freeze_gps": _freeze,
     "set_gnss": _gnss,
     "pilot_mode": _pilot,
+    "gcs_mission": _gcs_mission,
     "refuse_modes": _refuse_modes,
     "refuse_arm": _refuse_arm,
     "slow_arm": _slow_arm,

@@ -59,6 +59,9 @@ leaves the sim running. The same methods, synchronous, are on the in-process `Si
         MANUAL, POSCTL, HOLD, OFFBOARD, MISSION. In MANUAL and POSCTL nobody is on the
         sticks: no thrust, the boat drifts. OFFBOARD is taken only while offboard setpoints
         stream (else False, mode unchanged), MISSION only with a mission (else False).
+    await sim.gcs_mission([(lat, lon), ...], arm=True) -> int
+                                            a ground station on another link uploads a
+                                            mission of its own (and arms): a pilot's MISSION
     await sim.refuse_modes({"HOLD", ...}, result="TEMPORARILY_REJECTED")
         DO_SET_MODE (MAVSDK's offboard.stop, action.hold, set mode; MISSION_START for
         MISSION) to those modes is answered with result: TEMPORARILY_REJECTED, DENIED,
@@ -201,6 +204,11 @@ class SimProcess:
     async def pilot_mode(self, mode: str) -> bool:
         """An RC pilot switches to `mode`; False if PX4 would not take it."""
         return bool(await self.request("pilot_mode", mode=mode))
+
+    async def gcs_mission(self, waypoints: list[tuple[float, float]], *, arm: bool = False) -> int:
+        """A ground station on another link uploads a mission (and arms, with `arm`)."""
+        result = await self.request("gcs_mission", waypoints=[list(p) for p in waypoints], arm=arm)
+        return int(result)
 
     async def refuse_modes(
         self, modes: set[str] | frozenset[str], result: str = "TEMPORARILY_REJECTED"

@@ -37,7 +37,15 @@ from typing import IO, Any, Self
 from companiond import geo
 from companiond.aio import stop_task
 from companiond.sim import control
-from companiond.sim.autopilot import DRIVES, OFFBOARD_CONTRACTS, Autopilot, AutopilotParams, Mode
+from companiond.sim.autopilot import (
+    DRIVES,
+    MAV_CMD_NAV_WAYPOINT,
+    OFFBOARD_CONTRACTS,
+    Autopilot,
+    AutopilotParams,
+    MissionItem,
+    Mode,
+)
 from companiond.sim.environment import Bathymetry, CurrentField, Shoal, Wind
 from companiond.sim.faults import Battery
 from companiond.sim.instrument_faults import InstrumentFaults
@@ -289,6 +297,31 @@ class SimBoat:
         if mode not in Mode.__members__:
             raise ValueError(f"mode {mode!r}: expected one of {list(Mode.__members__)}")
         return self.world.autopilot.pilot_switch(Mode[mode])
+
+    def gcs_mission(self, waypoints: list[tuple[float, float]], *, arm: bool = False) -> int:
+        """A ground station on another link uploads a mission of these waypoints (NAV_WAYPOINT,
+        2 m acceptance) and, with `arm`, arms the boat; a pilot then flips to MISSION. The
+        number of items."""
+        if not waypoints:
+            raise ValueError("a ground station's mission needs at least one waypoint")
+        items = []
+        for i, (lat, lon) in enumerate(waypoints):
+            if not geo.valid_lat_lon(lat, lon):
+                raise ValueError(f"waypoint {i} ({lat!r}, {lon!r}) is not a valid lat/lon")
+            n, e = self.world.origin.to_ned(lat, lon)
+            items.append(
+                MissionItem(
+                    seq=i, frame=6, command=MAV_CMD_NAV_WAYPOINT, param1=0.0, param2=2.0,
+                    param3=0.0, param4=math.nan, x=round(lat * 1e7), y=round(lon * 1e7), z=0.0,
+                    n=n, e=e,
+                )
+            )  # fmt: skip
+        ap = self.world.autopilot
+        ap.set_mission(items)
+        if arm and not ap.armed:
+            ap.arm(True)
+        log.warning("a ground station uploaded a mission of %d waypoints", len(items))
+        return len(items)
 
     def refuse_modes(self, modes: set[str], result: str = "TEMPORARILY_REJECTED") -> None:
         """Answer DO_SET_MODE to these modes with `result` (NONE: no ack); empty set: clear."""
