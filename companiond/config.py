@@ -347,7 +347,7 @@ class FailsafeConfig(_Section):
     # The fence: setpoints are clipped this far inside; a boat outside triggers the action.
     fence_margin_m: NonNegFloat = 2.0
     fence_action: FailsafeAction = "hold"
-    upload_fence: bool = True  # also give the fence to PX4 (its own second line)
+    upload_fence: bool = True  # also give the fence (and a plan's zones) to PX4, its own line
     # The operator (MQTT commands, including ping) silent this long during a mission;
     # 0 turns the check off.
     operator_timeout_s: NonNegFloat = 0.0

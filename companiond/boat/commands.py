@@ -66,6 +66,9 @@ class Commands:
         self._px4_flies = False  # the mission is flown by PX4 in MISSION mode (shadow)
         # Starts, resumes and holds in progress (arming, entering OFFBOARD), to pre-empt.
         self._engagers: dict[asyncio.Task[Any], str] = {}
+        # The plan's zones PX4 has (or is being given) as its own fence, with the config's.
+        self._px4_zones: tuple[Zone, ...] = ()
+        self._px4_fence: asyncio.Task[None] | None = None
         # A mission a previous run left running or paused: reported, resumed only on command.
         self.resumable: dict[str, Any] | None = store.load()
         if self.resumable is not None:
@@ -326,6 +329,7 @@ class Commands:
             self._record_mission(mission, mission_id)
             # The plan's zones apply from now on, to this mission and what follows it.
             self.loop.fence = fence
+            self._give_px4_the_fence(tuple(zones))
             self.loop.attach(mission, mission_id, px4_flies=self._px4_flies)
             self.persist()
             log.info(
@@ -337,6 +341,34 @@ class Commands:
             )
             self._relay("mission", f"mission {mission_id} started")
             return mission_id
+
+    def _give_px4_the_fence(self, zones: tuple[Zone, ...]) -> None:
+        """Upload the config's fence with the plan's `zones` to PX4 when they changed, beside
+        the mission (not before it: a slow or refused upload must not hold the start up);
+        a refusal is logged, the daemon's own fence holds."""
+        if not self.settings.failsafe.upload_fence or zones == self._px4_zones:
+            return
+        self._px4_zones = zones
+        vertices = self.fence.vertices if self.fence is not None else ()
+        if self._px4_fence is not None:
+            self._px4_fence.cancel()  # superseded: the newest fence is what PX4 must have
+        self._px4_fence = asyncio.create_task(self._upload_px4_fence(vertices, zones))
+
+    async def _upload_px4_fence(
+        self, vertices: Sequence[tuple[float, float]], zones: tuple[Zone, ...]
+    ) -> None:
+        try:
+            await self.vehicle.upload_geofence(vertices, zones)
+        except VehicleError as exc:
+            log.warning("the plan's geofence not uploaded to PX4 (%s); the daemon's holds", exc)
+
+    async def stop_fence_upload(self) -> None:
+        """Cancel a fence upload still under way (the daemon is leaving)."""
+        task, self._px4_fence = self._px4_fence, None
+        if task is not None and not task.done():
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
 
     async def _start_px4_mission(self, mission: Mission, leg: int) -> None:
         """Shadow: PX4 flies the waypoints from `leg` on in its own MISSION mode."""

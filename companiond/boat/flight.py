@@ -164,6 +164,7 @@ class Flight:
                 # the loop's stop just before the vehicle's exit HOLD, is written.
                 stack.push_async_callback(self.recorder.close)
             await stack.enter_async_context(self.vehicle)
+            stack.push_async_callback(self.commands.stop_fence_upload)
             tg = await stack.enter_async_context(asyncio.TaskGroup())
             stack.push_async_callback(self._stop_tasks)
             self._tasks = [tg.create_task(self.hub.run(), name="flight sensors")]

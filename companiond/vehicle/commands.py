@@ -9,6 +9,7 @@ import time
 from collections.abc import Awaitable, Sequence
 from typing import Final
 
+from companiond.fence import Zone
 from companiond.geo import Origin, bearing_of, heading_deg, valid_lat_lon
 from companiond.modes import Owner, whose_mode
 from companiond.vehicle.core import CONFIRM_TIMEOUT_S, INFLIGHT_WAIT_S, VehicleCore
@@ -265,9 +266,14 @@ class VehicleCommands(VehicleCore):
             )
         log.info("returning to launch")
 
-    async def upload_geofence(self, vertices: Sequence[tuple[float, float]]) -> None:
-        """Give PX4 the inclusion fence (its own second line); raises VehicleError."""
+    async def upload_geofence(
+        self, vertices: Sequence[tuple[float, float]], zones: Sequence[Zone] = ()
+    ) -> None:
+        """Give PX4 the fence as its own second line: the config's inclusion polygon
+        (`vertices`, may be empty) and a plan's zones (polygons and circles, inclusion or
+        exclusion); nothing at all clears PX4's fence. Raises VehicleError."""
         from mavsdk.asyncio.plugins.geofence import (
+            Circle,
             FenceType,
             GeofenceAsync,
             GeofenceData,
@@ -279,12 +285,27 @@ class VehicleCommands(VehicleCore):
         self._require_link("upload the geofence")
         if self._geofence is None:
             self._geofence = GeofenceAsync(self._system)
-        polygon = Polygon([Point(lat, lon) for lat, lon in vertices], FenceType.INCLUSION)
+        polygons, circles = [], []
+        if vertices:
+            polygons.append(
+                Polygon([Point(lat, lon) for lat, lon in vertices], FenceType.INCLUSION)
+            )
+        for z in zones:
+            kind = FenceType.INCLUSION if z.inclusion else FenceType.EXCLUSION
+            if z.center is not None:
+                circles.append(Circle(Point(*z.center), z.radius_m, kind))
+            else:
+                polygons.append(Polygon([Point(lat, lon) for lat, lon in z.polygon], kind))
         try:
-            await self._mav(self._geofence.upload_geofence(GeofenceData([polygon], [])))
+            if polygons or circles:
+                await self._mav(self._geofence.upload_geofence(GeofenceData(polygons, circles)))
+            else:
+                await self._mav(self._geofence.clear_geofence())
         except MavsdkError as exc:
             raise VehicleError(f"PX4 refused the geofence: {exc}") from exc
-        log.info("geofence of %d vertices uploaded to PX4", len(vertices))
+        log.info(
+            "geofence uploaded to PX4: %d polygon(s), %d circle(s)", len(polygons), len(circles)
+        )
 
     async def read_params(self, names: Sequence[str], *, timeout_s: float = 5.0) -> ParamReading:
         """PX4 float parameters by name, within `timeout_s`; what was not read says why."""
