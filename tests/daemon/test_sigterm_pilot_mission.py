@@ -53,7 +53,8 @@ async def test_sigterm_leaves_a_pilots_mission_in_mission(
                     where=lambda m: _json(m)["mission"]["state"] == "paused",
                 )
             # The ground station's own mission, 80 m east; the pilot flips to MISSION.
-            assert await sim.gcs_mission([tuple(_point(0, 80).values())], arm=True) == 1
+            far = _point(0, 80)
+            assert await sim.gcs_mission([(far["lat"], far["lon"])], arm=True) == 1
             assert await sim.pilot_mode("MISSION")
             await _until(
                 lambda: (_latest(sub, f"{P}/telemetry") or {}).get("flight_mode") == "MISSION",
