@@ -161,3 +161,43 @@ def test_a_start_names_the_leg_that_crosses_an_exclusion(tmp_path: Path) -> None
     fence = cmds._mission_fence(m, [Zone(False, center=o.to_geodetic(30.0, 30.0), radius_m=5.0)])
     assert fence is not None
     assert not fence.contains(*o.to_geodetic(30.0, 30.0))
+
+
+async def test_a_failed_upload_of_the_plans_fence_is_tried_again_at_the_next_start(
+    tmp_path: Path,
+) -> None:
+    from companiond.boat.commands import Commands
+    from companiond.boat.missionstate import MissionStore
+    from companiond.config import Settings
+    from companiond.vehicle import VehicleError
+
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    uploads: list[tuple[Any, Any]] = []
+
+    async def upload(vertices: Any, zones: Any) -> None:  # the fake vehicle: a mock of PX4
+        uploads.append((tuple(vertices), tuple(zones)))
+        if len(uploads) == 1:
+            raise VehicleError("cannot upload the geofence: the autopilot link is down")
+
+    veh.upload_geofence = upload  # type: ignore[attr-defined]
+    cmds = Commands(
+        Settings(),
+        vehicle=veh,  # type: ignore[arg-type]
+        loop=ControlLoop(veh, clock=ft.clock, sleep=ft.sleep),
+        store=MissionStore(tmp_path / "s.json"),
+        recorder=None,
+        fence=None,
+        relay=lambda _k, _t: None,
+        started=lambda: True,
+    )
+    zones = (Zone(False, center=ORIGIN.to_geodetic(30.0, 30.0), radius_m=5.0),)
+    for _ in range(3):  # refused, then given; the third start has the same zones: no upload
+        cmds._give_px4_the_fence(zones)
+        assert cmds._px4_fence is not None
+        await cmds._px4_fence
+    assert uploads == [((), zones), ((), zones)]
+    cmds._give_px4_the_fence(())  # no zones: the config's fence alone (none: cleared)
+    assert cmds._px4_fence is not None
+    await cmds._px4_fence
+    assert uploads[-1] == ((), ())

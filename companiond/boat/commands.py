@@ -66,8 +66,9 @@ class Commands:
         self._px4_flies = False  # the mission is flown by PX4 in MISSION mode (shadow)
         # Starts, resumes and holds in progress (arming, entering OFFBOARD), to pre-empt.
         self._engagers: dict[asyncio.Task[Any], str] = {}
-        # The plan's zones PX4 has (or is being given) as its own fence, with the config's.
-        self._px4_zones: tuple[Zone, ...] = ()
+        # The plan's zones PX4 has (or is being given) as its own fence, with the config's;
+        # None after a failed upload: unknown, so the next start uploads again.
+        self._px4_zones: tuple[Zone, ...] | None = ()
         self._px4_fence: asyncio.Task[None] | None = None
         # A mission a previous run left running or paused: reported, resumed only on command.
         self.resumable: dict[str, Any] | None = store.load()
@@ -360,6 +361,8 @@ class Commands:
         try:
             await self.vehicle.upload_geofence(vertices, zones)
         except VehicleError as exc:
+            if self._px4_zones == zones:
+                self._px4_zones = None
             log.warning("the plan's geofence not uploaded to PX4 (%s); the daemon's holds", exc)
 
     async def stop_fence_upload(self) -> None:
