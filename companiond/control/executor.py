@@ -63,7 +63,9 @@ class Executor:
         self._job_t = -math.inf  # when the job began (the loop's clock)
         self._first: asyncio.Future[None] | None = None  # the job's first attempt
         self.policy_action = Action.CONTINUE
-        self._last_reason: str | None = None
+        # The condition last reported: a new event when another one decides, not when the
+        # same one's text changes (a stale fix's age grows every tick).
+        self._last_cause: str | None = None
 
     # -- HOLD and RTL, commanded beside the loop ---------------------------------------------
 
@@ -284,8 +286,10 @@ class Executor:
         prev = self.policy_action
         self.policy_action = d.action
         self._act(d, snap)
-        if d.action != prev or (d.reason != self._last_reason and d.action >= Action.STATION_KEEP):
-            self._last_reason = d.reason
+        p = d.primary
+        cause = None if p is None else p.name
+        if d.action != prev or (cause != self._last_cause and d.action >= Action.STATION_KEEP):
+            self._last_cause = cause
             if d.action > Action.FALLBACK:
                 log.warning("failsafe %s: %s", d.action.slug, d.reason)
                 self.events.emit("failsafe", f"{d.action.slug}: {d.reason}")

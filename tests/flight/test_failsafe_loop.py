@@ -367,3 +367,21 @@ async def test_shadow_px4_holding_mid_leg_is_a_pilot_not_the_end() -> None:
     m, loop = await _shadow_until_hold(20.0)
     assert _state(m) is MissionState.PAUSED
     assert "HOLD" in (loop.status().interrupted or "")
+
+
+async def test_a_lasting_stale_fix_is_reported_once_not_every_tick() -> None:
+    # Fails before: the reason's age ("1.6 s old", "1.7 s old", ...) changed every tick and
+    # each change went out as a new failsafe event and WARNING line, 10 a second.
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh, max_position_age_s=1.0)
+    events = _events(loop)
+    m = _mission((0, 0), (500, 0))
+    async with running(loop):
+        await _fly_then(loop, veh, m)
+        veh.frozen_at = ft.clock()
+        await ticks(loop, 40)  # stale for 3 s after the HOLD
+        assert loop.status().failsafe.reason.startswith("position_stale")  # type: ignore[union-attr]
+    failsafe = [t for k, t in events if k == "failsafe"]
+    assert len(failsafe) == 1, failsafe
+    assert failsafe[0].startswith("hold: position_stale")
