@@ -52,7 +52,7 @@ async def test_a_plans_zones_are_uploaded_to_px4_with_the_config_fence(tmp_path:
                 (FenceType.EXCLUSION, 4.0)
             ]
             await asyncio.sleep(1.0)
-            assert flight.snapshot().mission_state == "running"  # the upload held nothing up
+            assert flight.snapshot().status.mission_state == "running"  # the upload held nothing up
             await flight.abort()
             # The next mission without a plan's zones: PX4 has the config's fence alone again.
             await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")

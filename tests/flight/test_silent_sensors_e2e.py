@@ -27,8 +27,8 @@ async def test_a_sounder_that_stops_holds_while_min_depth_is_set(tmp_path: Path)
             assert flight.snapshot().failsafe_dict()["action"] == "continue"
             silenced_at = time.time()
             await sim.silence(sounder=True)
-            await _until(lambda: flight.snapshot().mission_state == "paused", 8, "the pause")
-            assert (flight.snapshot().interrupted or "").startswith("sounder_silent")
+            await _until(lambda: flight.snapshot().status.mission_state == "paused", 8, "the pause")
+            assert (flight.snapshot().status.interrupted or "").startswith("sounder_silent")
             await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5, "HOLD")
             await _until(
                 lambda: _truth_mode_after(sim, silenced_at, "HOLD") is not None, 3, "HOLD (truth)"
@@ -43,11 +43,11 @@ async def test_a_sounder_that_stops_holds_while_min_depth_is_set(tmp_path: Path)
                 lambda: flight.snapshot().failsafe_dict()["action"] == "continue", 8, "the clear"
             )
             await asyncio.sleep(1.0)
-            assert flight.snapshot().mission_state == "paused"  # a person resumes it
+            assert flight.snapshot().status.mission_state == "paused"  # a person resumes it
             assert flight.vehicle.flight_mode == "HOLD"
             await flight.resume()
             await asyncio.sleep(1.0)
-            assert flight.snapshot().mission_state == "running"
+            assert flight.snapshot().status.mission_state == "running"
             await flight.abort()
 
 
@@ -57,7 +57,8 @@ async def test_a_silent_sounder_is_no_condition_without_min_depth(tmp_path: Path
         await sim.silence(sounder=True)
         await asyncio.sleep(3.0)
         snap = flight.snapshot()
-        assert (snap.mission_state, snap.failsafe_dict()["action"]) == ("running", "continue")
+        assert snap.status.mission_state == "running"
+        assert snap.failsafe_dict()["action"] == "continue"
         await flight.abort()
 
 
@@ -70,9 +71,11 @@ async def test_a_battery_report_that_stops_asks_for_rtl_and_holds(tmp_path: Path
             silenced_at = time.time()
             await sim.silence(battery=True)
             # 10 s without a report, then battery_delay_s; the sim has no RTL: a HOLD.
-            await _until(lambda: flight.snapshot().mission_state == "paused", 16, "the pause")
+            await _until(
+                lambda: flight.snapshot().status.mission_state == "paused", 16, "the pause"
+            )
             assert time.time() - silenced_at > 10.0
-            assert (flight.snapshot().interrupted or "").startswith("battery_silent")
+            assert (flight.snapshot().status.interrupted or "").startswith("battery_silent")
             await _until(lambda: flight.vehicle.flight_mode == "HOLD", 8, "HOLD")
             await _until(
                 lambda: _truth_mode_after(sim, silenced_at, "HOLD") is not None, 3, "HOLD (truth)"

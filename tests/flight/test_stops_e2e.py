@@ -92,9 +92,9 @@ async def test_an_abort_after_a_failsafe_pause_says_it_was_aborted(tmp_path: Pat
     async with sim_process(seed=24) as sim, Flight(_settings(sim, tmp_path / "logs")) as flight:
         await _flying(flight)
         await sim.freeze_gps(True)
-        await _until(lambda: flight.snapshot().mission_state == "paused", 5, "the pause")
-        assert "position" in (flight.snapshot().interrupted or "")
+        await _until(lambda: flight.snapshot().status.mission_state == "paused", 5, "the pause")
+        assert "position" in (flight.snapshot().status.interrupted or "")
         await sim.freeze_gps(False)
         await flight.abort()
         snap = flight.snapshot()
-        assert (snap.mission_state, snap.interrupted) == ("aborted", "mission.abort")
+        assert (snap.status.mission_state, snap.status.interrupted) == ("aborted", "mission.abort")

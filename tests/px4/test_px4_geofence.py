@@ -92,7 +92,7 @@ async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path
         f"PX4 SITL: GF_ACTION={gf_action}; fence of 1 polygon + 1 circle accepted and given "
         f"back; breach of a 12 m square: modes {[(round(t, 2), m) for t, m in modes]}, "
         f"texts {fence_texts}, boat {e2 - e1:.1f} m east of where the fence was set, "
-        f"daemon: {snap.mission_state} ({snap.interrupted})"
+        f"daemon: {snap.status.mission_state} ({snap.status.interrupted})"
     )
     assert fence_texts, texts
     assert any(m not in ("OFFBOARD", None) for _, m in modes), modes  # PX4 acted on it
