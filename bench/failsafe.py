@@ -20,6 +20,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import random
 import statistics
 import sys
 import tempfile
@@ -36,6 +37,11 @@ from companiond.sim.process import SimProcess, sim_process
 from companiond.vehicle import VehicleError
 
 ORIGIN = Origin(34.05, -81.21)
+# The fault lands this much (at most, drawn from the seed) after 3 s of flight: the start
+# returns on the heartbeat that shows OFFBOARD, so without it every fault lands at the same
+# phase of the sim's 2 Hz heartbeat, and a mode change (a pilot's) shows ~0 s or ~0.5 s later
+# by a race of milliseconds.
+JITTER_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -156,7 +162,7 @@ async def _run(fault: Fault, seed: int) -> tuple[float | None, float | None]:
                 fault.setup(flight)
             wps = [ORIGIN.to_geodetic(n, 0.0) for n in (0.0, 400.0)]
             await flight.start_mission(flight.build_mission(wps))
-            await asyncio.sleep(3.0)
+            await asyncio.sleep(3.0 + random.Random(seed).uniform(0.0, JITTER_S))
             t0 = time.time()
             await fault.inject(sim, flight)
             await asyncio.sleep(fault.watch_s)

@@ -7,7 +7,9 @@ Each checkout needs its own .venv (`make venv`). Every run is one fault in a fre
 boat, in that checkout's own interpreter and code; the two checkouts take turns run by run
 (and which goes first alternates), so both see the same machine load. A row the old checkout
 does not have is run there only if it can be built from the old bench (the 300 ms fsync row:
-the same slow store put on the old Flight); otherwise it shows "—". Medians of --repeat runs.
+the same slow store put on the old Flight); otherwise it shows "—". An old bench without
+`JITTER_S` gets the same random phase of the sim's heartbeat as today's. Medians of
+--repeat runs.
 """
 
 from __future__ import annotations
@@ -25,6 +27,16 @@ import asyncio, json, sys, time
 sys.path.insert(0, "bench")
 import failsafe as b
 name, seed = sys.argv[1], int(sys.argv[2])
+if not hasattr(b, "JITTER_S"):  # an older bench: the same random phase as today's
+    import random, types
+    real = b.asyncio
+    def sleep(delay, *a):
+        if delay == 3.0:
+            delay += random.Random(seed).uniform(0.0, 0.5)
+        return real.sleep(delay, *a)
+    names = [k for k in dir(real) if not k.startswith("__")]
+    b.asyncio = types.SimpleNamespace(**{k: getattr(real, k) for k in names})
+    b.asyncio.sleep = sleep
 found = [f for f in b.FAULTS if f.name == name]
 if found:
     fault = found[0]
