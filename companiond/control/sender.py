@@ -2,7 +2,9 @@
 
 Every setpoint goes to PX4 as a velocity (`control.velocity`): PX4's rover drives a
 position target at RO_SPEED_LIM whatever speed comes with it, so a carrot and its speed
-become the velocity from the boat toward the carrot at that speed, each tick.
+become the velocity from the boat toward the carrot at that speed, each tick. PX4 flies
+that direction as a heading; where it is a course to make good (control off), the crab
+measured is taken off it (`control.velocity.CourseLoop`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from companiond.control.commanding import Flying
 from companiond.control.ports import Events, VehicleLink
 from companiond.control.schedule import TickStats
 from companiond.control.steering import SetpointInfo, finite_setpoint
-from companiond.control.velocity import SpeedTrim, velocity_from
+from companiond.control.velocity import CourseLoop, SpeedTrim, velocity_from
 from companiond.fence import Fence
 from companiond.state import VehicleState
 
@@ -48,6 +50,9 @@ class SetpointSender:
         # A mission's speeds, trimmed for PX4's speed loop's steady error.
         self.trim = SpeedTrim()
         self._trim_t: float | None = None
+        # A course to make good, less the crab measured (control off's bearing to the end).
+        self.course = CourseLoop()
+        self._course_t: float | None = None
 
     def checked(self, sp: SetpointInfo, origin: geo.Origin) -> SetpointInfo:
         """The setpoint moved inside the fence (by its margin) if it would leave it."""
@@ -62,7 +67,7 @@ class SetpointSender:
             f"setpoint {clip.moved_m:.1f} m outside the fence's margin: moved inside",
         )
         n, e = origin.to_ned(clip.lat, clip.lon)
-        return SetpointInfo(n, e, clip.lat, clip.lon, sp.speed_m_s)
+        return replace(sp, n=n, e=e, lat=clip.lat, lon=clip.lon)
 
     def _trimmed(self, speed: float, snap: VehicleState, f: Flying | None) -> float:
         """A mission's speed through the trim; station keeping's (a position loop) as is."""
@@ -74,6 +79,21 @@ class SetpointSender:
         dt = 0.0 if self._trim_t is None else now - self._trim_t
         self._trim_t = now
         return self.trim.command(speed, snap.sog_m_s, now, dt)
+
+    def _crab_closed(
+        self, vn: float, ve: float, sp: SetpointInfo, snap: VehicleState, f: Flying | None
+    ) -> tuple[float, float]:
+        """The velocity turned against the measured crab where `sp` is a course (a mission's
+        control off); elsewhere the crab fades out (`CourseLoop`)."""
+        if f is None:
+            self.course.reset()
+            self._course_t = None
+            return vn, ve
+        now = self._now()
+        dt = 0.0 if self._course_t is None else now - self._course_t
+        self._course_t = now
+        self.course.update(snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad, dt, on=sp.course)
+        return self.course.steer(vn, ve)
 
     def refuse(self, f: Flying | None, why: str) -> None:
         """Count a setpoint that must not go out, and have the boat stopped."""
@@ -91,6 +111,7 @@ class SetpointSender:
         try:
             # The carrot's bearing from where the boat is now (the daemon closes the loop).
             vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)
+            vn, ve = self._crab_closed(vn, ve, sp, snap, f)
             await self.vehicle.send_velocity(vn, ve, toward=(sp.lat, sp.lon))
         except ValueError as exc:
             self.refuse(f, str(exc))

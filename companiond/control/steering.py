@@ -63,6 +63,11 @@ class SetpointInfo:
     # The velocity-only setpoint sent for it (NED, m/s); None until it is sent.
     v_north_m_s: float | None = None
     v_east_m_s: float | None = None
+    # True when the bearing to the carrot is a course to make good (control off: the leg's
+    # end), so the sender closes the crab on it (`control.velocity.CourseLoop`); False when
+    # it is already the heading that makes the course good (reactive's carrot, station
+    # keeping's bow into the drift).
+    course: bool = False
 
     def as_dict(self) -> dict[str, float | str]:
         """A JSON-ready dict (the recorder's `setpoint`)."""
@@ -152,7 +157,7 @@ class Steering:
 
     def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
         wp = m.waypoints[p.leg + 1]
-        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, self.speed_for(m, p))
+        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, self.speed_for(m, p), course=True)
 
     def _arriving(self, sp: SetpointInfo, p: MissionProgress) -> SetpointInfo:
         """On the final leg, the speed braked onto its end (PX4 no longer does it: the

@@ -1,0 +1,108 @@
+"""The course loop: a velocity's direction, flown by PX4 as a heading, makes good its course.
+
+PX4's rover holds a velocity setpoint's direction as its heading; a current or the hull's
+slip makes the boat crab off it. With control off the daemon's bearing to the leg's end is
+a course to make good, so the sender takes the measured crab off it (`CourseLoop`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from companiond.control.velocity import CourseLoop
+from companiond.geo import bearing_of, cross_track
+from tests.support.hullworld import Run, fly, until
+
+# East across the paper's current (0.5 m/s setting to 225°): a 40 m run-in (the boat drifts
+# off its start while the estimate warms up at rest), then the 150 m leg scored.
+ROUTE = [(0.0, 0.0), (0.0, 40.0), (0.0, 190.0)]
+
+
+def _crabbing(crab_deg: float, speed: float = 2.0, heading_deg: float = 90.0) -> tuple:
+    """A boat's (vn, ve, heading) with its course `crab_deg` right of its heading."""
+    course = math.radians(heading_deg + crab_deg)
+    return speed * math.cos(course), speed * math.sin(course), math.radians(heading_deg)
+
+
+def test_the_crab_is_learnt_without_a_step_and_taken_off_the_course() -> None:
+    loop = CourseLoop(tau_s=2.0)
+    vn, ve, psi = _crabbing(-12.0)
+    # Engaging: the first tick moves the estimate only dt/tau of the way (no step).
+    first = loop.update(vn, ve, psi, 0.1, on=True)
+    assert first == pytest.approx(math.radians(-12.0) * 0.05)
+    for _ in range(200):  # 20 s at 10 Hz
+        loop.update(vn, ve, psi, 0.1, on=True)
+    assert math.degrees(loop.crab_rad) == pytest.approx(-12.0, abs=0.01)
+    # The course wanted is east: the heading sent is 12° right of it, so PX4's heading plus
+    # the crab makes good east.
+    sn, se = loop.steer(0.0, 2.0)
+    assert math.hypot(sn, se) == pytest.approx(2.0)
+    assert math.degrees(bearing_of(sn, se)) == pytest.approx(102.0, abs=0.01)
+
+
+def test_slow_not_a_course_or_bad_input_fades_or_holds_and_it_is_bounded() -> None:
+    loop = CourseLoop(tau_s=2.0, min_speed_m_s=0.5)
+    vn, ve, psi = _crabbing(-12.0)
+    for _ in range(200):
+        loop.update(vn, ve, psi, 0.1, on=True)
+    learnt = loop.crab_rad
+    # Below the least ground speed the course is noise: the correction fades, no step.
+    slow = _crabbing(80.0, speed=0.3)
+    after = loop.update(*slow, 0.1, on=True)
+    assert abs(after) < abs(learnt)
+    assert after == pytest.approx(learnt * 0.95)
+    # Where the direction is already a heading (reactive's carrot): it fades too.
+    for _ in range(200):
+        loop.update(vn, ve, psi, 0.1, on=False)
+    assert abs(loop.crab_rad) < 1e-3
+    # A non-finite sample moves nothing.
+    before = loop.crab_rad
+    assert loop.update(math.nan, ve, psi, 0.1, on=True) == before
+    # Bounded: a boat going sideways is not steered 90° off.
+    for _ in range(400):
+        loop.update(*_crabbing(-80.0), 0.1, on=True)
+    assert loop.crab_rad == pytest.approx(-loop.max_crab_rad)
+    loop.reset()
+    assert loop.crab_rad == 0.0
+
+
+def _max_xte(run: Run) -> float:
+    """The worst |cross-track error| of the truth on the scored leg."""
+    a, b = ROUTE[1], ROUTE[2]
+    worst = 0.0
+    for r in run.truth:
+        xte, along = cross_track(a, b, (r[1], r[2]))
+        if 0.0 <= along <= 150.0:
+            worst = max(worst, abs(xte))
+    return worst
+
+
+def _fly_off(course: bool) -> tuple[float, float]:
+    """Control off across the current, with or without the course loop; (max xte, crab°)."""
+    seen: dict[str, float] = {}
+
+    async def script(run: Run) -> None:
+        if not course:
+            run.loop.sender.course.tau_s = math.inf  # never learns: the loop left out
+        await until(run, lambda: run.world.truth().e > 115.0, 200.0)  # mid-leg
+        seen["crab"] = math.degrees(run.loop.sender.course.crab_rad)
+        await until(run, lambda: run.mission.finished, 200.0)
+
+    run = fly(ROUTE, speed_m_s=2.0, script=script, mode="off", max_s=300.0)
+    return _max_xte(run), seen.get("crab", 0.0)
+
+
+def test_control_off_tracks_its_line_across_a_current() -> None:
+    """In the paper's current the bearing to the leg's end alone crabs the boat off its
+    line (PX4 flies it as a heading); closing the crab keeps it on the line."""
+    without, _ = _fly_off(course=False)
+    with_loop, crab = _fly_off(course=True)
+    print(
+        f"control off, 150 m across the current: max xte {without:.2f} m without the "
+        f"course loop, {with_loop:.2f} m with it (crab mid-leg {crab:.1f}°)"
+    )
+    assert with_loop < 1.0
+    assert without > 5.0
+    assert crab > 5.0  # the current (to 225°) sets an eastbound boat right of its heading
