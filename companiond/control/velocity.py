@@ -129,47 +129,67 @@ class SpeedTrim:
 
 
 class CourseLoop:
-    """The daemon's loop on the course PX4 makes good of a velocity's direction.
+    """The daemon's slow loop on the course PX4 makes good of a velocity's direction.
 
     PX4's rover flies a velocity-only setpoint's direction as a heading (the yaw setpoint
     is atan2(v_e, v_n)); the boat's course over ground is that heading plus its crab, the
-    current's set and the hull's slip (SIH's Ackermann rover in PX4 SITL: 1-18° at 2 m/s in
-    still water). Where the direction sent is a course to make good (control off: the
-    bearing to the leg's end), the daemon sends it less the crab it measures: course over
-    ground minus heading, low-passed over `tau_s`, only while the ground speed is at least
-    `min_speed_m_s` (below it the course is noise), and bounded by `max_crab_rad`. The
-    estimate starts at zero and moves only through the filter, and it fades to zero (over
-    the same `tau_s`) wherever it is not flown, so engaging or leaving it makes no step.
+    current's set and the hull's slip. Where the direction sent is a course to make good
+    (control off: the bearing to the leg's end), the daemon sends it less the steady crab
+    it measures: course over ground minus heading, low-passed over `tau_s`, bounded by
+    `max_crab_rad`, learnt only while the ground speed is at least `min_speed_m_s` (below
+    it the course is noise) and the heading turns slower than `max_turn_rad_s`.
+
+    Slow on purpose: the course lags the heading through every swing of the bow (SIH's
+    rover in PX4 SITL: seconds at 2 m/s), so a fast estimate takes each swing for a crab
+    and turns the bow further the same way, a weave that grows (a 2 s filter flew an 80 m
+    leg 3.95 m off its line, worse than none). The estimate starts at zero and moves only
+    through the filter; where it is not flown it fades to zero over `tau_s`: no step.
     """
 
     def __init__(
         self,
         *,
-        tau_s: float = 2.0,
+        tau_s: float = 15.0,
         min_speed_m_s: float = 0.5,
+        max_turn_rad_s: float = math.radians(3.0),
         max_crab_rad: float = math.radians(35.0),
     ) -> None:
         self.tau_s = tau_s
         self.min_speed_m_s = min_speed_m_s
+        self.max_turn_rad_s = max_turn_rad_s
         self.max_crab_rad = max_crab_rad
         self.crab_rad = 0.0  # the correction flown now (course over ground minus heading)
+        self._heading: float | None = None
 
     def reset(self) -> None:
         """Forget the crab (a new mission, or none)."""
         self.crab_rad = 0.0
+        self._heading = None
 
     def update(
         self, v_north_m_s: float, v_east_m_s: float, heading_rad: float, dt_s: float, *, on: bool
     ) -> float:
-        """Filter one measurement (when `on` and fast enough; else fade); the crab (rad)."""
+        """Filter one measurement (when `on`, steady and fast enough; else fade); the crab."""
         values = (v_north_m_s, v_east_m_s, heading_rad, dt_s)
         if not all(math.isfinite(v) for v in values):
             return self.crab_rad  # a bad sample moves nothing
-        target = 0.0
-        if on and math.hypot(v_north_m_s, v_east_m_s) >= self.min_speed_m_s:
-            crab = geo.wrap_pi(math.atan2(v_east_m_s, v_north_m_s) - heading_rad)
-            target = min(max(crab, -self.max_crab_rad), self.max_crab_rad)
+        last, self._heading = self._heading, heading_rad
         k = min(1.0, max(dt_s, 0.0) / self.tau_s) if self.tau_s > 0 else 1.0
+        if not on:
+            self.crab_rad -= self.crab_rad * k
+            return self.crab_rad
+        if math.hypot(v_north_m_s, v_east_m_s) < self.min_speed_m_s:
+            self.crab_rad -= self.crab_rad * k
+            return self.crab_rad
+        turning = (
+            last is None
+            or dt_s <= 0.0
+            or abs(geo.wrap_pi(heading_rad - last)) > self.max_turn_rad_s * dt_s
+        )
+        if turning:
+            return self.crab_rad  # in a turn the course lags the bow: no crab to learn
+        crab = geo.wrap_pi(math.atan2(v_east_m_s, v_north_m_s) - heading_rad)
+        target = min(max(crab, -self.max_crab_rad), self.max_crab_rad)
         self.crab_rad += (target - self.crab_rad) * k
         return self.crab_rad
 

@@ -15,9 +15,10 @@ from companiond.control.velocity import CourseLoop
 from companiond.geo import bearing_of, cross_track
 from tests.support.hullworld import Run, fly, until
 
-# East across the paper's current (0.5 m/s setting to 225°): a 40 m run-in (the boat drifts
-# off its start while the estimate warms up at rest), then the 150 m leg scored.
-ROUTE = [(0.0, 0.0), (0.0, 40.0), (0.0, 190.0)]
+# East across the paper's current (0.5 m/s setting to 225°): a 60 m run-in (the boat drifts
+# off its start while the estimate warms up at rest, and the crab is learnt: 15 s), then
+# the 150 m leg scored, as the 80 m leg on real PX4 SITL (tests/px4).
+ROUTE = [(0.0, 0.0), (0.0, 60.0), (0.0, 210.0)]
 
 
 def _crabbing(crab_deg: float, speed: float = 2.0, heading_deg: float = 90.0) -> tuple:
@@ -29,7 +30,8 @@ def _crabbing(crab_deg: float, speed: float = 2.0, heading_deg: float = 90.0) ->
 def test_the_crab_is_learnt_without_a_step_and_taken_off_the_course() -> None:
     loop = CourseLoop(tau_s=2.0)
     vn, ve, psi = _crabbing(-12.0)
-    # Engaging: the first tick moves the estimate only dt/tau of the way (no step).
+    assert loop.update(vn, ve, psi, 0.1, on=True) == 0.0  # the first heading: no rate yet
+    # Engaging: the next tick moves the estimate only dt/tau of the way (no step).
     first = loop.update(vn, ve, psi, 0.1, on=True)
     assert first == pytest.approx(math.radians(-12.0) * 0.05)
     for _ in range(200):  # 20 s at 10 Hz
@@ -44,10 +46,16 @@ def test_the_crab_is_learnt_without_a_step_and_taken_off_the_course() -> None:
 
 def test_slow_not_a_course_or_bad_input_fades_or_holds_and_it_is_bounded() -> None:
     loop = CourseLoop(tau_s=2.0, min_speed_m_s=0.5)
+    loop.update(*_crabbing(0.0), 0.1, on=True)
     vn, ve, psi = _crabbing(-12.0)
     for _ in range(200):
         loop.update(vn, ve, psi, 0.1, on=True)
     learnt = loop.crab_rad
+    # While the bow swings the course lags it: nothing is learnt (the weave it would feed).
+    for i in range(50):
+        loop.update(*_crabbing(20.0, heading_deg=91.0 + 1.0 * i), 0.1, on=True)  # 10°/s
+    assert loop.crab_rad == learnt
+    loop.update(vn, ve, psi, 0.1, on=True)  # steady again (its first step is a turn)
     # Below the least ground speed the course is noise: the correction fades, no step.
     slow = _crabbing(80.0, speed=0.3)
     after = loop.update(*slow, 0.1, on=True)
@@ -86,7 +94,7 @@ def _fly_off(course: bool) -> tuple[float, float]:
     async def script(run: Run) -> None:
         if not course:
             run.loop.sender.course.tau_s = math.inf  # never learns: the loop left out
-        await until(run, lambda: run.world.truth().e > 115.0, 200.0)  # mid-leg
+        await until(run, lambda: run.world.truth().e > 135.0, 200.0)  # mid-leg
         seen["crab"] = math.degrees(run.loop.sender.course.crab_rad)
         await until(run, lambda: run.mission.finished, 200.0)
 
@@ -103,6 +111,6 @@ def test_control_off_tracks_its_line_across_a_current() -> None:
         f"control off, 150 m across the current: max xte {without:.2f} m without the "
         f"course loop, {with_loop:.2f} m with it (crab mid-leg {crab:.1f}°)"
     )
-    assert with_loop < 1.0
+    assert with_loop < 1.5  # issue 27's limit for a leg
     assert without > 5.0
     assert crab > 5.0  # the current (to 225°) sets an eastbound boat right of its heading
