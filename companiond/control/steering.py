@@ -1,7 +1,7 @@
 """Steering a mission tick: the setpoint in the requested control mode, and what flew.
 
 The control loop asks `Steering.setpoint` for each tick's target on the active leg and gets
-the plain waypoint (``off``), the reactive carrot against the live drift, the predictive one
+the plain carrot on the line (``off``), the reactive carrot against the live drift, the predictive one
 against the drift a force map predicts along the route to the carrot, or, when the requested
 mode cannot fly this tick, ``off`` with the reason (`fallback`). `round_corner` and
 `turning_early` are the one turn-anticipation mechanism (`guidance.turning_early`). No I/O:
@@ -23,6 +23,7 @@ from companiond.control.guidance import (
     approach_speed_m_s,
     carrot,
     corner_speed_m_s,
+    plain_carrot,
     turn_lead_m,
     turning_early,
 )
@@ -155,9 +156,22 @@ class Steering:
                 self._emit("fallback", f"{self.mode} mode flying again")
             self.fallback = reason
 
-    def _off_setpoint(self, m: Mission, p: MissionProgress) -> SetpointInfo:
-        wp = m.waypoints[p.leg + 1]
-        return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, self.speed_for(m, p), course=True)
+    def _off_setpoint(self, m: Mission, p: MissionProgress, pos: Point) -> SetpointInfo:
+        """Control off: the plain carrot on the leg's line (no drift allowed for), a course
+        the sender makes good against the crab it measures (`control.velocity.CourseLoop`).
+
+        PX4 flies a velocity's direction as a heading and the daemon closes the position
+        loop, so off follows the line as PX4's own pure pursuit would, rather than aiming
+        at the leg's end from wherever the boat is (an offset then never closed: on SITL
+        1.4-2.3 m off an 80 m leg)."""
+        speed = self.speed_for(m, p)
+        try:
+            g = plain_carrot(p.a, p.b, pos, speed, self.guidance, final_leg=p.final_leg)
+        except ValueError:  # a position not finite: the waypoint, the sender refuses it
+            wp = m.waypoints[p.leg + 1]
+            return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, speed, course=True)
+        lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
+        return SetpointInfo(g.target_n, g.target_e, lat, lon, speed, course=True)
 
     def _arriving(self, sp: SetpointInfo, p: MissionProgress) -> SetpointInfo:
         """On the final leg, the speed braked onto its end (PX4 no longer does it: the
@@ -407,4 +421,4 @@ class Steering:
         self.active = "off"
         self.drift = None
         self.offset = None
-        return self._arriving(self._off_setpoint(m, p), p)
+        return self._arriving(self._off_setpoint(m, p, pos), p)

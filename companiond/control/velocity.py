@@ -143,7 +143,8 @@ class CourseLoop:
     rover in PX4 SITL: seconds at 2 m/s), so a fast estimate takes each swing for a crab
     and turns the bow further the same way, a weave that grows (a 2 s filter flew an 80 m
     leg 3.95 m off its line, worse than none). The estimate starts at zero and moves only
-    through the filter; where it is not flown it fades to zero over `tau_s`: no step.
+    through the filter, and fades to zero over `tau_s` when the boat is too slow; where the
+    direction is already a heading (reactive) it is dropped at once.
     """
 
     def __init__(
@@ -176,7 +177,10 @@ class CourseLoop:
         last, self._heading = self._heading, heading_rad
         k = min(1.0, max(dt_s, 0.0) / self.tau_s) if self.tau_s > 0 else 1.0
         if not on:
-            self.crab_rad -= self.crab_rad * k
+            # The direction is a heading that allows for the drift itself (reactive's
+            # carrot): the crab would be taken off twice. Dropping it is no step in what
+            # the boat is meant to make good, only in who allows for the crab.
+            self.crab_rad = 0.0
             return self.crab_rad
         if math.hypot(v_north_m_s, v_east_m_s) < self.min_speed_m_s:
             self.crab_rad -= self.crab_rad * k

@@ -1,8 +1,9 @@
 """The course loop: a velocity's direction, flown by PX4 as a heading, makes good its course.
 
 PX4's rover holds a velocity setpoint's direction as its heading; a current or the hull's
-slip makes the boat crab off it. With control off the daemon's bearing to the leg's end is
-a course to make good, so the sender takes the measured crab off it (`CourseLoop`).
+slip makes the boat crab off it. With control off the daemon's bearing to its carrot is
+a course to make good (the plain carrot on the line), so the sender takes the measured
+crab off it (`CourseLoop`).
 """
 
 from __future__ import annotations
@@ -61,10 +62,9 @@ def test_slow_not_a_course_or_bad_input_fades_or_holds_and_it_is_bounded() -> No
     after = loop.update(*slow, 0.1, on=True)
     assert abs(after) < abs(learnt)
     assert after == pytest.approx(learnt * 0.95)
-    # Where the direction is already a heading (reactive's carrot): it fades too.
-    for _ in range(200):
-        loop.update(vn, ve, psi, 0.1, on=False)
-    assert abs(loop.crab_rad) < 1e-3
+    # Where the direction is already a heading (reactive's carrot allows for the drift):
+    # dropped at once, or the crab would be taken off twice.
+    assert loop.update(vn, ve, psi, 0.1, on=False) == 0.0
     # A non-finite sample moves nothing.
     before = loop.crab_rad
     assert loop.update(math.nan, ve, psi, 0.1, on=True) == before
@@ -103,8 +103,9 @@ def _fly_off(course: bool) -> tuple[float, float]:
 
 
 def test_control_off_tracks_its_line_across_a_current() -> None:
-    """In the paper's current the bearing to the leg's end alone crabs the boat off its
-    line (PX4 flies it as a heading); closing the crab keeps it on the line."""
+    """In the paper's current the plain carrot alone holds the boat a steady L·tan(crab)
+    off its line (PX4 flies its bearing as a heading); closing the crab keeps it on the
+    line."""
     without, _ = _fly_off(course=False)
     with_loop, crab = _fly_off(course=True)
     print(
@@ -112,5 +113,6 @@ def test_control_off_tracks_its_line_across_a_current() -> None:
         f"course loop, {with_loop:.2f} m with it (crab mid-leg {crab:.1f}°)"
     )
     assert with_loop < 1.5  # issue 27's limit for a leg
-    assert without > 5.0
+    assert without > 2.0
+    assert with_loop < 0.5 * without
     assert crab > 5.0  # the current (to 225°) sets an eastbound boat right of its heading
