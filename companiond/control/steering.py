@@ -1,11 +1,11 @@
 """Steering a mission tick: the setpoint in the requested control mode, and what flew.
 
 The control loop asks `Steering.setpoint` for each tick's target on the active leg and gets
-the plain carrot on the line (``off``), the reactive carrot against the live drift, the predictive one
-against the drift a force map predicts along the route to the carrot, or, when the requested
-mode cannot fly this tick, ``off`` with the reason (`fallback`). `round_corner` and
-`turning_early` are the one turn-anticipation mechanism (`guidance.turning_early`). No I/O:
-the loop sends, records and decides safety.
+the plain carrot on the line (``off``), the reactive carrot against the live drift, the
+predictive one against the drift a force map predicts along the route to the carrot, or,
+when the requested mode cannot fly this tick, ``off`` with the reason (`fallback`).
+`round_corner` and `turning_early` are the one turn-anticipation mechanism
+(`guidance.turning_early`). No I/O: the loop sends, records and decides safety.
 """
 
 from __future__ import annotations

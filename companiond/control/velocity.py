@@ -137,34 +137,39 @@ class CourseLoop:
     (control off: the bearing to the leg's end), the daemon sends it less the steady crab
     it measures: course over ground minus heading, low-passed over `tau_s`, bounded by
     `max_crab_rad`, learnt only while the ground speed is at least `min_speed_m_s` (below
-    it the course is noise) and the heading turns slower than `max_turn_rad_s`.
+    it the course is noise) and the bow turns slower than `max_turn_rad_s`.
 
     Slow on purpose: the course lags the heading through every swing of the bow (SIH's
     rover in PX4 SITL: seconds at 2 m/s), so a fast estimate takes each swing for a crab
     and turns the bow further the same way, a weave that grows (a 2 s filter flew an 80 m
-    leg 3.95 m off its line, worse than none). The estimate starts at zero and moves only
-    through the filter, and fades to zero over `tau_s` when the boat is too slow; where the
-    direction is already a heading (reactive) it is dropped at once.
+    leg 3.95 m off its line, worse than none). The rate of turn is low-passed over
+    `turn_tau_s`: a tick's jitter of the heading is not a turn. The estimate starts at zero
+    and moves only through the filter, and fades to zero over `tau_s` when the boat is too
+    slow; where the direction is already a heading (reactive) it is dropped at once.
     """
 
     def __init__(
         self,
         *,
-        tau_s: float = 15.0,
+        tau_s: float = 10.0,
         min_speed_m_s: float = 0.5,
         max_turn_rad_s: float = math.radians(3.0),
+        turn_tau_s: float = 1.0,
         max_crab_rad: float = math.radians(35.0),
     ) -> None:
         self.tau_s = tau_s
         self.min_speed_m_s = min_speed_m_s
         self.max_turn_rad_s = max_turn_rad_s
+        self.turn_tau_s = turn_tau_s
         self.max_crab_rad = max_crab_rad
+        self.turn_rad_s = 0.0  # the bow's rate of turn, low-passed over `turn_tau_s`
         self.crab_rad = 0.0  # the correction flown now (course over ground minus heading)
         self._heading: float | None = None
 
     def reset(self) -> None:
         """Forget the crab (a new mission, or none)."""
         self.crab_rad = 0.0
+        self.turn_rad_s = 0.0
         self._heading = None
 
     def update(
@@ -185,12 +190,12 @@ class CourseLoop:
         if math.hypot(v_north_m_s, v_east_m_s) < self.min_speed_m_s:
             self.crab_rad -= self.crab_rad * k
             return self.crab_rad
-        turning = (
-            last is None
-            or dt_s <= 0.0
-            or abs(geo.wrap_pi(heading_rad - last)) > self.max_turn_rad_s * dt_s
-        )
-        if turning:
+        if last is None or dt_s <= 0.0:
+            return self.crab_rad  # no rate of turn yet
+        # The rate over a second, not a tick: a heading's jitter is not a turn.
+        rate = geo.wrap_pi(heading_rad - last) / dt_s
+        self.turn_rad_s += (rate - self.turn_rad_s) * min(1.0, dt_s / self.turn_tau_s)
+        if abs(self.turn_rad_s) > self.max_turn_rad_s:
             return self.crab_rad  # in a turn the course lags the bow: no crab to learn
         crab = geo.wrap_pi(math.atan2(v_east_m_s, v_north_m_s) - heading_rad)
         target = min(max(crab, -self.max_crab_rad), self.max_crab_rad)

@@ -53,10 +53,20 @@ def test_slow_not_a_course_or_bad_input_fades_or_holds_and_it_is_bounded() -> No
         loop.update(vn, ve, psi, 0.1, on=True)
     learnt = loop.crab_rad
     # While the bow swings the course lags it: nothing is learnt (the weave it would feed).
+    for i in range(50):  # 10°/s: the first ticks of it still count (a rate over 1 s)
+        loop.update(*_crabbing(20.0, heading_deg=91.0 + 1.0 * i), 0.1, on=True)
+    turned = loop.crab_rad
     for i in range(50):
-        loop.update(*_crabbing(20.0, heading_deg=91.0 + 1.0 * i), 0.1, on=True)  # 10°/s
-    assert loop.crab_rad == learnt
-    loop.update(vn, ve, psi, 0.1, on=True)  # steady again (its first step is a turn)
+        loop.update(*_crabbing(20.0, heading_deg=141.0 + 1.0 * i), 0.1, on=True)
+    assert loop.crab_rad == turned
+    assert abs(turned - learnt) < math.radians(8.0)  # 4 ticks of a 2 s filter
+    # A heading that jitters by more than 3°/s tick to tick but holds is not a turn.
+    jitter = CourseLoop(tau_s=2.0)
+    for i in range(200):
+        jitter.update(*_crabbing(-12.0, heading_deg=90.0 + (0.5 if i % 2 else -0.5)), 0.1, on=True)
+    assert math.degrees(jitter.crab_rad) == pytest.approx(-12.0, abs=0.5)
+    loop.turn_rad_s = 0.0  # steady again
+    learnt = loop.crab_rad
     # Below the least ground speed the course is noise: the correction fades, no step.
     slow = _crabbing(80.0, speed=0.3)
     after = loop.update(*slow, 0.1, on=True)
