@@ -201,11 +201,12 @@ async def test_a_holding_boat_that_drifts_raises_the_alarm() -> None:
 async def test_setpoints_are_clipped_to_the_fence_and_a_breach_holds() -> None:
     ft = FakeTime()
     veh = FakeVehicle(ft)
-    corners = [(-50, -50), (-50, 50), (60, 50), (60, -50)]
+    corners = [(-50, -50), (-50, 50), (6, 50), (6, -50)]
     fence = Fence([ORIGIN.to_geodetic(n, e) for n, e in corners])
     loop = _loop(ft, veh, fence=fence, fence_margin_m=2.0)
     events = _events(loop)
-    # The plan was checked against no fence: its end lies 40 m outside this one.
+    # The plan was checked against no fence: its end lies 94 m outside this one, and the
+    # carrot control off flies (10 m ahead on the line) 4 m outside.
     m = _mission((0, 0), (100, 0))
     async with running(loop):
         await _fly_then(loop, veh, m, n=3)
