@@ -159,6 +159,9 @@ class GuidanceResult:
     lookahead_m: float = 0.0  # the guidance lookahead actually used (shrinks near B)
     speed_clamped: bool = False
     slip_m: float = 0.0  # the integral part of the shift included above (m, + = to the left)
+    # The crab the shift allows for: the course made good (the line) minus the heading to
+    # the carrot, rad (+ when the drift sets the boat to the right of its bow).
+    crab_rad: float = 0.0
 
 
 def _require_finite(**values: float) -> None:
@@ -272,12 +275,15 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
             if v_end < cruise_m_s:
                 along_w = min(along_w, max(v_end - d_along, params.min_speed_m_s))
         shift = ahead * d_cross / along_w
+        crab = math.atan2(d_cross, along_w)
     elif d_cross == 0.0:
         shift = 0.0  # only possible with a zero speed floor and nothing to cancel
+        crab = 0.0
     else:
         # The drift across is as fast as the boat can go: no crab angle cancels it, so
         # push as hard as allowed (the clamp below).
         shift = math.copysign(math.inf, d_cross)
+        crab = math.copysign(math.pi / 2.0, d_cross)
     slip = slip_m if params.slip_enabled else 0.0
     total = shift + slip
     clamped = abs(total) > clamp
@@ -312,6 +318,7 @@ def carrot(  # noqa: PLR0917 (the positional signature is the documented API)
         lookahead_m=ahead,
         speed_clamped=speed_clamped,
         slip_m=slip,
+        crab_rad=crab,
     )
 
 

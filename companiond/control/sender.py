@@ -18,7 +18,7 @@ from companiond.control.commanding import Flying
 from companiond.control.ports import Events, VehicleLink
 from companiond.control.schedule import TickStats
 from companiond.control.steering import SetpointInfo, finite_setpoint
-from companiond.control.velocity import CourseLoop, SpeedTrim, velocity_from
+from companiond.control.velocity import CourseLoop, SpeedTrim, bow_speed_factor, velocity_from
 from companiond.fence import Fence
 from companiond.state import VehicleState
 
@@ -53,6 +53,8 @@ class SetpointSender:
         # A course to make good, less the crab measured (control off's bearing to the end).
         self.course = CourseLoop()
         self._course_t: float | None = None
+        # A mission's speed asked along the bow (PX4's speed loop holds the ground norm).
+        self.bow_speed = True
 
     def checked(self, sp: SetpointInfo, origin: geo.Origin) -> SetpointInfo:
         """The setpoint moved inside the fence (by its margin) if it would leave it."""
@@ -108,6 +110,10 @@ class SetpointSender:
             self.refuse(f, f"non-finite setpoint {sp}")
             return None
         speed = self._trimmed(sp.speed_m_s, snap, f)
+        if f is not None and self.bow_speed:
+            # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`).
+            crab = self.course.crab_rad if sp.course else sp.crab_rad
+            speed *= bow_speed_factor(crab, snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad)
         try:
             # The carrot's bearing from where the boat is now (the daemon closes the loop).
             vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)

@@ -69,6 +69,9 @@ class SetpointInfo:
     # it is already the heading that makes the course good (reactive's carrot, station
     # keeping's bow into the drift).
     course: bool = False
+    # The crab the direction allows for (rad, course minus heading): the speed is asked
+    # along the bow (`control.velocity.bow_speed_factor`).
+    crab_rad: float = 0.0
 
     def as_dict(self) -> dict[str, float | str]:
         """A JSON-ready dict (the recorder's `setpoint`)."""
@@ -97,7 +100,7 @@ class _Corner:
 
 def finite_setpoint(sp: SetpointInfo) -> bool:
     """True when every number of the setpoint is finite."""
-    values = [sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s]
+    values = [sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s, sp.crab_rad]
     values += [v for v in (sp.v_north_m_s, sp.v_east_m_s) if v is not None]
     return all(math.isfinite(v) for v in values)
 
@@ -241,7 +244,7 @@ class Steering:
         lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
         self.drift = drift
         self.offset = math.hypot(g.offset_n, g.offset_e)
-        return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s)
+        return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s, crab_rad=g.crab_rad)
 
     def _curve_params(self) -> GuidanceParams:
         """The guidance parameters with the lookahead on a curve floored near the turning

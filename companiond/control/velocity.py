@@ -207,3 +207,38 @@ class CourseLoop:
         c, s = math.cos(-self.crab_rad), math.sin(-self.crab_rad)
         # Bearings run clockwise from north: turning by -crab rotates (n, e) as below.
         return v_north_m_s * c - v_east_m_s * s, v_north_m_s * s + v_east_m_s * c
+
+
+def bow_speed_factor(
+    crab_rad: float,
+    v_north_m_s: float,
+    v_east_m_s: float,
+    heading_rad: float,
+    *,
+    min_speed_m_s: float = 0.5,
+    limits: tuple[float, float] = (0.8, 1.25),
+) -> float:
+    """The factor on a mission's speed that makes PX4's speed loop hold it along the bow.
+
+    PX4's rover speed loop holds the ground velocity's norm (AckermannSpeedControl: the
+    norm, signed by its body-x part). A boat whose bow swings off its ground track (a
+    gust, the start of a turn, the crab of a new leg not yet taken up) then gets no more
+    thrust, so its ground velocity comes round slowly: bench/hull.py, hard weather, seeds
+    1-8, pooled max error 1.38 × the calm floor against 1.22 with a speed loop on the
+    ground velocity along the bow, the old simulator's. The daemon asks cos(crab
+    expected) / cos(crab now) times the speed: 1 when the boat crabs as the guidance
+    allowed for, so the speed made good is the one asked; more while the bow points
+    further off the track than that. Bounded by `limits`; 1 below `min_speed_m_s` or for
+    non-finite input.
+    """
+    values = (crab_rad, v_north_m_s, v_east_m_s, heading_rad)
+    if not all(math.isfinite(v) for v in values):
+        return 1.0
+    if math.hypot(v_north_m_s, v_east_m_s) < min_speed_m_s:
+        return 1.0
+    now = geo.wrap_pi(math.atan2(v_east_m_s, v_north_m_s) - heading_rad)
+    lo, hi = limits
+    c = math.cos(now)
+    if c <= 0.0:
+        return hi
+    return min(max(math.cos(crab_rad) / c, lo), hi)
