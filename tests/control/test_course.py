@@ -126,3 +126,24 @@ def test_control_off_tracks_its_line_across_a_current() -> None:
     assert without > 2.0
     assert with_loop < 0.5 * without
     assert crab > 5.0  # the current (to 225°) sets an eastbound boat right of its heading
+
+
+def test_the_speed_is_asked_along_the_bow_as_the_old_speed_loop_held_it() -> None:
+    """PX4 holds the ground speed's norm: where the bow points further off the track than
+    the guidance allowed for, more is asked, so the speed along the bow is the one wanted."""
+    from companiond.control.velocity import bow_speed_factor
+
+    # Crabbing 12° as allowed for: the speed asked is the speed sent.
+    vn, ve, psi = _crabbing(12.0)
+    assert bow_speed_factor(math.radians(12.0), vn, ve, psi) == pytest.approx(1.0)
+    # The bow 20° off the track with no crab allowed for (a turn's start, a gust).
+    vn, ve, psi = _crabbing(20.0)
+    assert bow_speed_factor(0.0, vn, ve, psi) == pytest.approx(1.0 / math.cos(math.radians(20.0)))
+    # Less crab than allowed for: less speed; bounded both ways, and at 90° or beyond.
+    vn, ve, psi = _crabbing(0.0)
+    assert bow_speed_factor(math.radians(40.0), vn, ve, psi) == pytest.approx(0.8)
+    assert bow_speed_factor(0.0, *_crabbing(60.0)) == pytest.approx(1.25)
+    assert bow_speed_factor(0.0, *_crabbing(120.0)) == pytest.approx(1.25)
+    # Too slow for a course, or a bad sample: as asked.
+    assert bow_speed_factor(0.0, *_crabbing(30.0, speed=0.3)) == 1.0
+    assert bow_speed_factor(math.nan, vn, ve, psi) == 1.0
