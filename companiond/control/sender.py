@@ -110,10 +110,13 @@ class SetpointSender:
             self.refuse(f, f"non-finite setpoint {sp}")
             return None
         speed = self._trimmed(sp.speed_m_s, snap, f)
-        if f is not None and self.bow_speed:
-            # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`).
-            crab = self.course.crab_rad if sp.course else sp.crab_rad
-            speed *= bow_speed_factor(crab, snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad)
+        if f is not None and self.bow_speed and not sp.course:
+            # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`)
+            # where the guidance allowed for a crab. Not on control off's course: its crab is
+            # the one measured, and on SITL the course's wander made the speed wander too.
+            speed *= bow_speed_factor(
+                sp.crab_rad, snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad
+            )
         try:
             # The carrot's bearing from where the boat is now (the daemon closes the loop).
             vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)
