@@ -22,7 +22,9 @@ from tests.support.hullworld import Run, fly, until
 ROUTE = [(0.0, 0.0), (0.0, 60.0), (0.0, 210.0)]
 
 
-def _crabbing(crab_deg: float, speed: float = 2.0, heading_deg: float = 90.0) -> tuple:
+def _crabbing(
+    crab_deg: float, speed: float = 2.0, heading_deg: float = 90.0
+) -> tuple[float, float, float]:
     """A boat's (vn, ve, heading) with its course `crab_deg` right of its heading."""
     course = math.radians(heading_deg + crab_deg)
     return speed * math.cos(course), speed * math.sin(course), math.radians(heading_deg)
