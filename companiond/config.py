@@ -195,6 +195,10 @@ class ControlConfig(_Section):
     max_offset_m: PositiveFloat = 15.0
     lookahead_m: PositiveFloat = 10.0
     acceptance_radius_m: PositiveFloat = 3.0
+    # Control off follows the leg's line (the plain carrot, less the crab measured between
+    # the GNSS course and the heading: docs/tracking.md, session 8). False: it aims at the
+    # leg's end with no loop, as PX4 flies a waypoint alone (the paper's baseline).
+    off_follows_line: bool = True
 
     @model_validator(mode="after")
     def _speeds_ordered(self) -> ControlConfig:

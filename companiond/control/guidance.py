@@ -78,6 +78,9 @@ class GuidanceParams:
     # True when the autopilot's speed loop holds the speed over ground (PX4's rover: the
     # ground velocity's norm; the simulator); False when it holds speed through the water.
     speed_over_ground: bool = True
+    # Control off: True flies the plain carrot on the line, a course the sender makes good
+    # against the crab it measures; False the leg's end as PX4 flies a waypoint alone.
+    off_follows_line: bool = True
     # The autopilot's planned deceleration towards a position target (m/s²); the point sent
     # is kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
     # The daemon reads it from PX4's RO_DECEL_LIM (`control.tuning`).

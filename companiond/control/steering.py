@@ -166,12 +166,15 @@ class Steering:
         PX4 flies a velocity's direction as a heading and the daemon closes the position
         loop, so off follows the line as PX4's own pure pursuit would, rather than aiming
         at the leg's end from wherever the boat is (an offset then never closed: on SITL
-        1.4-2.3 m off an 80 m leg)."""
+        1.4-2.3 m off an 80 m leg). `GuidanceParams.off_follows_line` False gives that
+        back: the leg's end, no loop, as PX4 flies a waypoint alone (the paper's baseline)."""
         speed = self.speed_for(m, p)
+        wp = m.waypoints[p.leg + 1]
+        if not self.guidance.off_follows_line:  # the leg's end, no loop: PX4's waypoint
+            return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, speed)
         try:
             g = plain_carrot(p.a, p.b, pos, speed, self.guidance, final_leg=p.final_leg)
         except ValueError:  # a position not finite: the waypoint, the sender refuses it
-            wp = m.waypoints[p.leg + 1]
             return SetpointInfo(p.b_n, p.b_e, wp.lat, wp.lon, speed, course=True)
         lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
         return SetpointInfo(g.target_n, g.target_e, lat, lon, speed, course=True)

@@ -188,7 +188,9 @@ async def _fly_leg(mode: str, tmp: Path, **sim_options: Any) -> float:
     truth = tmp / f"truth-{mode}.jsonl"
     logs = tmp / f"logs-{mode}"
     async with sim_process(truth=truth, **sim_options) as sim:
-        async with Flight(_settings(sim, logs, mode=mode)) as flight:
+        # Off is the paper's baseline: the leg's end with no loop, as PX4 flies a waypoint.
+        control: dict[str, Any] = {"off_follows_line": False} if mode == "off" else {}
+        async with Flight(_settings(sim, logs, mode=mode, **control)) as flight:
             # Start once the instruments have given a current estimate.
             await _until(
                 lambda: (f := flight.snapshot().force) is not None and f.current_valid,
