@@ -50,7 +50,7 @@ class SetpointSender:
         # A mission's speeds, trimmed for PX4's speed loop's steady error.
         self.trim = SpeedTrim()
         self._trim_t: float | None = None
-        # A course to make good, less the crab measured (control off's bearing to the end).
+        # A course to make good, less the crab measured (control off's carrot on the line).
         self.course = CourseLoop()
         self._course_t: float | None = None
         # A mission's speed asked along the bow (PX4's speed loop holds the ground norm).
@@ -86,7 +86,7 @@ class SetpointSender:
         self, vn: float, ve: float, sp: SetpointInfo, snap: VehicleState, f: Flying | None
     ) -> tuple[float, float]:
         """The velocity turned against the measured crab where `sp` is a course (a mission's
-        control off); elsewhere the crab fades out (`CourseLoop`)."""
+        control off); none where it is already a heading, or with no mission (`CourseLoop`)."""
         if f is None:
             self.course.reset()
             self._course_t = None

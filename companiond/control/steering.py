@@ -64,10 +64,10 @@ class SetpointInfo:
     # The velocity-only setpoint sent for it (NED, m/s); None until it is sent.
     v_north_m_s: float | None = None
     v_east_m_s: float | None = None
-    # True when the bearing to the carrot is a course to make good (control off: the leg's
-    # end), so the sender closes the crab on it (`control.velocity.CourseLoop`); False when
-    # it is already the heading that makes the course good (reactive's carrot, station
-    # keeping's bow into the drift).
+    # True when the bearing to the carrot is a course to make good (control off: the plain
+    # carrot on the line), so the sender closes the crab on it (`control.velocity.
+    # CourseLoop`); False when it is already the heading that makes the course good
+    # (reactive's carrot, station keeping's bow into the drift).
     course: bool = False
     # The crab the direction allows for (rad, course minus heading): the speed is asked
     # along the bow (`control.velocity.bow_speed_factor`).
