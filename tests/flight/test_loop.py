@@ -101,8 +101,10 @@ async def test_off_flies_to_the_leg_end_and_holds_when_done() -> None:
         await asyncio.sleep(0)
     assert end is MissionState.DONE
     assert veh.holds == 1
-    b0 = ORIGIN.to_geodetic(20, 0)
-    assert veh.sent[0][:2] == pytest.approx(b0)
+    # Off flies the plain carrot on the first leg's line (docs/tracking.md, session 8).
+    n0, e0 = ORIGIN.to_ned(*veh.sent[0][:2])
+    assert 0.0 < n0 <= 20.0 + 1e-6
+    assert e0 == pytest.approx(0.0, abs=0.01)
     assert veh.sent[0][2] == 3.0
     assert veh.sent[-1][:2] == pytest.approx(ORIGIN.to_geodetic(20, 20))
     ev = loop.track.evaluate() if loop.track is not None else None
@@ -148,8 +150,10 @@ async def test_reactive_falls_back_to_off_without_an_estimate_and_back() -> None
         assert st.mode_active == "off"
         assert st.fallback_reason is not None
         assert "current estimate absent" in st.fallback_reason
-        # Off flies the plain waypoint.
-        assert veh.sent[-1][:2] == pytest.approx(ORIGIN.to_geodetic(3000, 0))
+        # Off flies the plain carrot on the line: no drift allowed for.
+        n_off, e_off = ORIGIN.to_ned(*veh.sent[-1][:2])
+        assert 0.0 < n_off < 3000.0
+        assert e_off == pytest.approx(0.0, abs=0.5)  # pushed on past the braking distance
         feed = _feed(ft, veh, reactive)
         loop.on_tick(feed)
         await ticks(loop, 100)
