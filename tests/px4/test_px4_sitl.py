@@ -164,7 +164,7 @@ async def test_mission_abort_gives_hold(px4: Px4, tmp_path: Path) -> None:
 @pytest.mark.xfail(
     reason="not met on SITL (issue 27): SIH's course over ground wanders +/-15 deg about the "
     "heading PX4 holds (20-30 s swings in still water); control off's plain carrot less the "
-    "crab measured flew 0.79-2.52 m off over this session's runs (docs/tracking.md)",
+    "crab measured flew 0.79-2.52 m off over session 8's runs (docs/tracking.md)",
     strict=False,
 )
 async def test_an_80_m_leg_is_flown_on_its_line(px4: Px4, tmp_path: Path) -> None:
