@@ -110,17 +110,20 @@ class SetpointSender:
             self.refuse(f, f"non-finite setpoint {sp}")
             return None
         speed = self._trimmed(sp.speed_m_s, snap, f)
-        if f is not None and self.bow_speed and not sp.course:
-            # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`)
-            # where the guidance allowed for a crab. Not on control off's course: its crab is
-            # the one measured, and on SITL the course's wander made the speed wander too.
-            speed *= bow_speed_factor(
-                sp.crab_rad, snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad
-            )
         try:
             # The carrot's bearing from where the boat is now (the daemon closes the loop).
             vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)
             vn, ve = self._crab_closed(vn, ve, sp, snap, f)
+            if f is not None and self.bow_speed and not sp.course and not self.course.turning:
+                # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`)
+                # where the guidance allowed for a crab. Not on control off's course (its
+                # crab is the one measured; on SITL the course's wander made the speed
+                # wander), nor in a turn, where the course lags the bow: more speed there
+                # widens the turn (the fleet's quick pond of 6 m arcs swept 0.947, not 1.0).
+                k = bow_speed_factor(
+                    sp.crab_rad, snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad
+                )
+                vn, ve = vn * k, ve * k
             await self.vehicle.send_velocity(vn, ve, toward=(sp.lat, sp.lon))
         except ValueError as exc:
             self.refuse(f, str(exc))

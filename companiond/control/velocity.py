@@ -180,6 +180,10 @@ class CourseLoop:
         if not all(math.isfinite(v) for v in values):
             return self.crab_rad  # a bad sample moves nothing
         last, self._heading = self._heading, heading_rad
+        if last is not None and dt_s > 0.0:
+            # The rate over a second, not a tick: a heading's jitter is not a turn.
+            rate = geo.wrap_pi(heading_rad - last) / dt_s
+            self.turn_rad_s += (rate - self.turn_rad_s) * min(1.0, dt_s / self.turn_tau_s)
         k = min(1.0, max(dt_s, 0.0) / self.tau_s) if self.tau_s > 0 else 1.0
         if not on:
             # The direction is a heading that allows for the drift itself (reactive's
@@ -192,15 +196,17 @@ class CourseLoop:
             return self.crab_rad
         if last is None or dt_s <= 0.0:
             return self.crab_rad  # no rate of turn yet
-        # The rate over a second, not a tick: a heading's jitter is not a turn.
-        rate = geo.wrap_pi(heading_rad - last) / dt_s
-        self.turn_rad_s += (rate - self.turn_rad_s) * min(1.0, dt_s / self.turn_tau_s)
-        if abs(self.turn_rad_s) > self.max_turn_rad_s:
+        if self.turning:
             return self.crab_rad  # in a turn the course lags the bow: no crab to learn
         crab = geo.wrap_pi(math.atan2(v_east_m_s, v_north_m_s) - heading_rad)
         target = min(max(crab, -self.max_crab_rad), self.max_crab_rad)
         self.crab_rad += (target - self.crab_rad) * k
         return self.crab_rad
+
+    @property
+    def turning(self) -> bool:
+        """True while the bow turns faster than `max_turn_rad_s` (over `turn_tau_s`)."""
+        return abs(self.turn_rad_s) > self.max_turn_rad_s
 
     def steer(self, v_north_m_s: float, v_east_m_s: float) -> tuple[float, float]:
         """The velocity to send for the wanted one: its direction turned against the crab."""
