@@ -9,6 +9,7 @@ measured is taken off it (`control.velocity.CourseLoop`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -55,6 +56,10 @@ class SetpointSender:
         self._course_t: float | None = None
         # A mission's speed asked along the bow (PX4's speed loop holds the ground norm).
         self.bow_speed = True
+        # Not while the bow turns faster than this (rad/s): a planned arc, a corner. At 10°/s
+        # the fleet's quick pond of 6 m arcs swept 0.916 of its water (hard weather 1.23 ×
+        # the calm floor pooled); at 3°/s 1.000 (hard 1.31); ungated 0.947 (hard 1.19).
+        self.bow_max_turn_rad_s = math.radians(3.0)
 
     def checked(self, sp: SetpointInfo, origin: geo.Origin) -> SetpointInfo:
         """The setpoint moved inside the fence (by its margin) if it would leave it."""
@@ -114,12 +119,13 @@ class SetpointSender:
             # The carrot's bearing from where the boat is now (the daemon closes the loop).
             vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)
             vn, ve = self._crab_closed(vn, ve, sp, snap, f)
-            if f is not None and self.bow_speed and not sp.course and not self.course.turning:
+            turning = abs(self.course.turn_rad_s) > self.bow_max_turn_rad_s
+            if f is not None and self.bow_speed and not sp.course and not turning:
                 # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`)
                 # where the guidance allowed for a crab. Not on control off's course (its
                 # crab is the one measured; on SITL the course's wander made the speed
                 # wander), nor in a turn, where the course lags the bow: more speed there
-                # widens the turn (the fleet's quick pond of 6 m arcs swept 0.947, not 1.0).
+                # widens the turn.
                 k = bow_speed_factor(
                     sp.crab_rad, snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad
                 )
