@@ -21,6 +21,7 @@ def guidance_params(settings: Settings, **overrides: Any) -> GuidanceParams:
     base: dict[str, Any] = {
         "lookahead_m": c.lookahead_m,
         "off_follows_line": c.off_follows_line,
+        "speed_along_bow": c.speed_along_bow,
         "max_offset_m": c.max_offset_m,
         "min_speed_m_s": c.min_speed_m_s,
         "max_speed_m_s": c.max_speed_m_s,

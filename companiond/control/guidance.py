@@ -81,6 +81,10 @@ class GuidanceParams:
     # Control off: True flies the plain carrot on the line, a course the sender makes good
     # against the crab it measures; False the leg's end as PX4 flies a waypoint alone.
     off_follows_line: bool = True
+    # Ask PX4 for the speed along the bow (`control.velocity.bow_speed_factor`): hard
+    # weather 1.31 × the calm floor pooled, not 1.38, but the fleet's quick pond swept
+    # 0.94-1.00 of its water with it against 0.98-1.00 without: off until that is settled.
+    speed_along_bow: bool = False
     # The autopilot's planned deceleration towards a position target (m/s²); the point sent
     # is kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
     # The daemon reads it from PX4's RO_DECEL_LIM (`control.tuning`).

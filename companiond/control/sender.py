@@ -54,9 +54,8 @@ class SetpointSender:
         # A course to make good, less the crab measured (control off's carrot on the line).
         self.course = CourseLoop()
         self._course_t: float | None = None
-        # A mission's speed asked along the bow (PX4's speed loop holds the ground norm).
-        self.bow_speed = True
-        # Not while the bow turns faster than this (rad/s): a planned arc, a corner. At 10°/s
+        # The speed asked along the bow where the setpoint says so (`speed_along_bow`), not
+        # while the bow turns faster than this (rad/s): a planned arc, a corner. At 10°/s
         # the fleet's quick pond of 6 m arcs swept 0.916 of its water (hard weather 1.23 ×
         # the calm floor pooled); at 3°/s 1.000 (hard 1.31); ungated 0.947 (hard 1.19).
         self.bow_max_turn_rad_s = math.radians(3.0)
@@ -120,7 +119,7 @@ class SetpointSender:
             vn, ve = velocity_from(snap.lat, snap.lon, snap.heading_rad, (sp.lat, sp.lon), speed)
             vn, ve = self._crab_closed(vn, ve, sp, snap, f)
             turning = abs(self.course.turn_rad_s) > self.bow_max_turn_rad_s
-            if f is not None and self.bow_speed and not sp.course and not turning:
+            if f is not None and sp.crab_rad is not None and not sp.course and not turning:
                 # PX4 holds the ground speed's norm: asked along the bow (`bow_speed_factor`)
                 # where the guidance allowed for a crab. Not on control off's course (its
                 # crab is the one measured; on SITL the course's wander made the speed

@@ -69,9 +69,9 @@ class SetpointInfo:
     # CourseLoop`); False when it is already the heading that makes the course good
     # (reactive's carrot, station keeping's bow into the drift).
     course: bool = False
-    # The crab the direction allows for (rad, course minus heading): the speed is asked
-    # along the bow (`control.velocity.bow_speed_factor`).
-    crab_rad: float = 0.0
+    # The crab the direction allows for (rad, course minus heading) when the speed is to be
+    # asked along the bow (`control.velocity.bow_speed_factor`); None: as it is.
+    crab_rad: float | None = None
 
     def as_dict(self) -> dict[str, float | str]:
         """A JSON-ready dict (the recorder's `setpoint`)."""
@@ -100,8 +100,8 @@ class _Corner:
 
 def finite_setpoint(sp: SetpointInfo) -> bool:
     """True when every number of the setpoint is finite."""
-    values = [sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s, sp.crab_rad]
-    values += [v for v in (sp.v_north_m_s, sp.v_east_m_s) if v is not None]
+    values = [sp.n, sp.e, sp.lat, sp.lon, sp.speed_m_s]
+    values += [v for v in (sp.v_north_m_s, sp.v_east_m_s, sp.crab_rad) if v is not None]
     return all(math.isfinite(v) for v in values)
 
 
@@ -247,7 +247,8 @@ class Steering:
         lat, lon = m.origin.to_geodetic(g.target_n, g.target_e)
         self.drift = drift
         self.offset = math.hypot(g.offset_n, g.offset_e)
-        return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s, crab_rad=g.crab_rad)
+        crab = g.crab_rad if self.guidance.speed_along_bow else None
+        return SetpointInfo(g.target_n, g.target_e, lat, lon, g.speed_m_s, crab_rad=crab)
 
     def _curve_params(self) -> GuidanceParams:
         """The guidance parameters with the lookahead on a curve floored near the turning
