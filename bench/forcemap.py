@@ -42,7 +42,8 @@ from typing import Any
 import numpy as np
 
 from companiond import geo
-from companiond.maps.forcemap import FieldData, ForceMap, MapParams, fit_forcemap
+from companiond.maps.forcefit import FieldData, fit_forcemap
+from companiond.maps.forcemap import ForceMap, MapParams
 
 ORIGIN = geo.Origin(34.05, -81.21)
 HALF_M = 300.0

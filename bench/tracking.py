@@ -611,7 +611,7 @@ async def _phase2_map(
     pts: list[tuple[float, float]],
 ) -> None:
     """Train a force map on `survey`'s log, then fly `key` in predictive mode with it."""
-    from companiond.maps.forcemap import train_from_logs as train_map
+    from companiond.maps.forcefit import train_from_logs as train_map
 
     print(f"phase 2: train a force map on ({survey})'s log, then ({key})", flush=True)
     path = base / f"{survey}.forcemap.skops"

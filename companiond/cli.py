@@ -576,7 +576,8 @@ def _progress(msg: str) -> None:
 def _cmd_train_forcemap(args: argparse.Namespace) -> int:
     import json
 
-    from companiond.maps.forcemap import ForceMapError, MapParams, train_from_logs
+    from companiond.maps.forcefit import train_from_logs
+    from companiond.maps.forcemap import ForceMapError, MapParams
     from companiond.samplelog import RecorderError
 
     try:

@@ -32,7 +32,8 @@ def train_shared(
     params: MapParams | None = None,
 ) -> dict[str, Any]:
     """Fit one map from all the boats' recorder logs (files or directories) into `out`."""
-    from companiond.maps.forcemap import ForceMapError, train_from_logs
+    from companiond.maps.forcefit import train_from_logs
+    from companiond.maps.forcemap import ForceMapError
     from companiond.samplelog import RecorderError
 
     try:

@@ -18,18 +18,15 @@ import skops.io as sio
 from companiond import geo
 from companiond.boat.recorder import Recorder
 from companiond.cli import main
+from companiond.maps.forcefit import FieldData, ForceSampleBuilder, fit_forcemap, train_from_logs
 from companiond.maps.forcemap import (
     FORMAT,
-    FieldData,
     ForceMap,
     ForceMapError,
-    ForceSampleBuilder,
     MapParams,
-    fit_forcemap,
     load_forcemap,
     matern32,
     query_points,
-    train_from_logs,
 )
 from tests.support.forcemap import (
     MAP_ORIGIN,

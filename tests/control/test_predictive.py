@@ -25,7 +25,8 @@ from companiond.control.predictive import (
     Route,
 )
 from companiond.control.reactive import ReactiveCorrector
-from companiond.maps.forcemap import ForceMap, MapParams, fit_forcemap
+from companiond.maps.forcefit import fit_forcemap
+from companiond.maps.forcemap import ForceMap, MapParams
 from companiond.sensors.readings import WaterSpeed
 from companiond.state import VehicleState
 from tests.flight.fakes import ORIGIN, FakeTime, FakeVehicle

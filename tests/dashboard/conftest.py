@@ -10,7 +10,8 @@ import pytest
 @pytest.fixture(scope="session")
 def forcemap_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small force map of the synthetic fields (tests/support/forcemap.py), saved."""
-    from companiond.maps.forcemap import MapParams, fit_forcemap
+    from companiond.maps.forcefit import fit_forcemap
+    from companiond.maps.forcemap import MapParams
     from tests.support.forcemap import MAP_ORIGIN, field_data
 
     fmap, _ = fit_forcemap(

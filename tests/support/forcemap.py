@@ -9,7 +9,7 @@ import numpy as np
 import pymap3d
 
 from companiond import geo
-from companiond.maps.forcemap import FieldData
+from companiond.maps.forcefit import FieldData
 
 MAP_ORIGIN = geo.Origin(34.05, -81.21)
 
