@@ -1,4 +1,5 @@
-"""MQTT payloads: commands and their results, telemetry and state, as pydantic v2 models.
+"""MQTT payloads: commands and their results, as pydantic v2 models (telemetry and state:
+`companiond.published`).
 
 The shapes follow `docs/interfaces.md` (the MQTT contract). A command is one JSON object
 `{"id": "<client chosen>", "command": "<name>", ...}` whose other keys depend on the name:
@@ -46,7 +47,6 @@ from pydantic import (
 from companiond.config import ControlConfig, ControlMode
 from companiond.fence import Zone
 from companiond.plans import PlanError, PlanRoute, leg_speeds, read_plan, shown
-from companiond.sensors.counting import PortCounters
 
 MAX_ID_LENGTH = 128
 
@@ -95,7 +95,9 @@ class CommandError(Exception):
         self.message = message
 
 
-class _Model(BaseModel):
+class StrictModel(BaseModel):
+    """A payload model: unknown keys refused, frozen."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
@@ -106,14 +108,14 @@ Speed = Annotated[float, Field(gt=0.0, allow_inf_nan=False, strict=True)]
 CommandId = Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
 
 
-class WaypointIn(_Model):
+class WaypointIn(StrictModel):
     """One waypoint of a mission command."""
 
     lat: Latitude
     lon: Longitude
 
 
-class WaypointMission(_Model):
+class WaypointMission(StrictModel):
     """A mission given as a list of waypoints."""
 
     waypoints: list[WaypointIn] = Field(min_length=1)
@@ -121,7 +123,7 @@ class WaypointMission(_Model):
     control: ControlMode | None = None
 
 
-class PlanMission(_Model):
+class PlanMission(StrictModel):
     """A mission given as a QGroundControl `.plan` object."""
 
     plan: dict[str, Any]
@@ -147,7 +149,7 @@ MissionSpec = Annotated[
 ]
 
 
-class _Command(_Model):
+class _Command(StrictModel):
     id: CommandId
 
 
@@ -234,7 +236,7 @@ SAFETY_COMMANDS = frozenset({"mission.abort", "mission.pause", "hold"})
 _COMMAND_ADAPTER: TypeAdapter[Command] = TypeAdapter(Command)
 
 
-class ErrorInfo(_Model):
+class ErrorInfo(StrictModel):
     """Why a command failed."""
 
     code: str
@@ -550,128 +552,3 @@ def resolve_mission(spec: WaypointMission | PlanMission, control: ControlConfig)
         zones=list(route.zones) if route is not None else [],
         rally_points=list(route.rally_points) if route is not None else [],
     )
-
-
-# --- telemetry and state ----------------------------------------------------------------
-
-
-class WindOut(_Model):
-    """True wind: speed and where it blows from."""
-
-    speed_m_s: float
-    from_deg: float
-    sigma_m_s: float | None = None  # 1-sigma per axis of the filtered vector
-
-
-class SensorCountsOut(_Model):
-    """One instrument port's line counters since the daemon started."""
-
-    lines: int
-    parsed: int
-    no_data: int
-    unknown_sentence: int
-    bad_checksum: int
-    malformed: int
-    overlong: int = 0
-    non_ascii: int = 0
-
-    @classmethod
-    def of(cls, c: PortCounters) -> SensorCountsOut:
-        """The telemetry view of a port's counters."""
-        return cls(
-            lines=c.lines,
-            parsed=c.parsed,
-            no_data=c.no_data,
-            unknown_sentence=c.unknown_sentence,
-            bad_checksum=c.bad_checksum,
-            malformed=c.malformed,
-            overlong=c.overlong,
-            non_ascii=c.non_ascii,
-        )
-
-
-class CurrentOut(_Model):
-    """Water current: speed and where it flows to."""
-
-    speed_m_s: float
-    to_deg: float
-    sigma_m_s: float | None = None  # 1-sigma per axis of the filtered vector
-
-
-class LatLon(_Model):
-    """A geographic position."""
-
-    lat: float
-    lon: float
-
-
-class Telemetry(_Model):
-    """One telemetry message; fields are null where the value is absent."""
-
-    t: float  # Unix seconds of the vehicle sample this describes
-    lat: float | None = None
-    lon: float | None = None
-    heading_deg: float | None = None
-    sog_m_s: float | None = None
-    cog_deg: float | None = None
-    armed: bool | None = None
-    flight_mode: str | None = None
-    connected: bool = False
-    control_mode: ControlMode = "off"  # the mode in effect (a fallback shows here)
-    control_mode_requested: ControlMode | None = None
-    wind: WindOut | None = None
-    current: CurrentOut | None = None
-    setpoint: LatLon | None = None
-    leg: int | None = None
-    xte_m: float | None = None
-    mission_state: str | None = None
-    battery_pct: float | None = None
-    failsafe: str | None = None  # the failsafe action in force (null: none)
-    failsafe_reason: str | None = None
-    drift_since_hold_m: float | None = None
-    sensors: dict[str, SensorCountsOut] | None = None  # by port name
-    # Which effect model flies; with the online adaptation, what it learnt (parameters and
-    # their std), how much it saw and refused, and whether its correction is in use.
-    effect_model: dict[str, Any] | None = None
-
-    def to_json(self) -> bytes:
-        """UTF-8 JSON; null stands for absent values (non-finite floats become null too)."""
-        return self.model_dump_json().encode()
-
-
-class MissionInfo(_Model):
-    """The mission part of the state."""
-
-    state: str = "idle"  # idle, running, paused, done, aborted
-    id: str | None = None  # the daemon's mission id
-    command_id: str | None = None  # the id of the mission.start that began it
-    waypoints: int | None = None
-    legs: int | None = None
-    leg: int | None = None
-    speed_m_s: float | None = None
-    interrupted: str | None = None  # why the mission paused by itself, if it did
-    # A mission a previous run of the daemon left running or paused: `mission.resume`
-    # flies it on, `mission.abort` forgets it.
-    resumable: dict[str, Any] | None = None
-
-
-class ControlInfo(_Model):
-    """The control part of the state."""
-
-    requested: ControlMode = "off"
-    active: ControlMode = "off"
-    fallback_reason: str | None = None
-
-
-class State(_Model):
-    """The retained state: mission, control mode and health; published on change."""
-
-    mission: MissionInfo = Field(default_factory=MissionInfo)
-    control: ControlInfo = Field(default_factory=ControlInfo)
-    # The active failsafe and its reason, station-keeping, HOLD, and the drift since holding.
-    failsafe: dict[str, Any] = Field(default_factory=dict)
-    health: dict[str, Any] = Field(default_factory=dict)
-
-    def to_json(self) -> bytes:
-        """UTF-8 JSON with sorted keys, so equal states give equal bytes."""
-        return json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()

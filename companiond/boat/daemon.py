@@ -35,25 +35,27 @@ from companiond.config import CONTROL_MODES, ControlMode, Settings
 from companiond.messages import (
     Command,
     CommandError,
-    ControlInfo,
     ControlModeCommand,
-    CurrentOut,
     ErrorCode,
     ForceMapSet,
     Hold,
-    LatLon,
     MissionAbort,
-    MissionInfo,
     MissionPause,
     MissionResume,
     MissionStart,
     Ping,
     Result,
+    resolve_mission,
+)
+from companiond.published import (
+    ControlInfo,
+    CurrentOut,
+    LatLon,
+    MissionInfo,
     SensorCountsOut,
     State,
     Telemetry,
     WindOut,
-    resolve_mission,
 )
 
 if TYPE_CHECKING:

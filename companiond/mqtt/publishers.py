@@ -20,9 +20,9 @@ from paho.mqtt import client as paho
 
 from companiond.aio import wait_event
 from companiond.config import MqttConfig
-from companiond.messages import State, Telemetry
 from companiond.mqtt.stats import MqttStats
 from companiond.mqtt.topics import Topics
+from companiond.published import State, Telemetry
 
 log = logging.getLogger(__name__)
 

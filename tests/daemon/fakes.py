@@ -10,16 +10,12 @@ from companiond.config import ControlConfig
 from companiond.messages import (
     Command,
     CommandError,
-    ControlInfo,
     ErrorCode,
-    MissionInfo,
     MissionStart,
     Result,
-    State,
-    Telemetry,
-    WindOut,
     resolve_mission,
 )
+from companiond.published import ControlInfo, MissionInfo, State, Telemetry, WindOut
 
 
 class FakeFlight:

@@ -14,7 +14,6 @@ from companiond.messages import (
     MissionStart,
     PlanMission,
     Result,
-    Telemetry,
     WaypointMission,
     parse_command,
     peek_head_id,
@@ -23,6 +22,7 @@ from companiond.messages import (
     resolve_mission,
     truncated_note,
 )
+from companiond.published import Telemetry
 
 CONTRACT_FIELDS = {
     "t", "lat", "lon", "heading_deg", "sog_m_s", "cog_deg", "armed", "flight_mode",
@@ -251,7 +251,7 @@ def test_telemetry_carries_the_estimates_sigma_and_null_when_unknown() -> None:
 
     from companiond.boat.daemon import _sigma
     from companiond.control.forces import ForceEstimate
-    from companiond.messages import CurrentOut, Telemetry, WindOut
+    from companiond.published import CurrentOut, Telemetry, WindOut
 
     f = ForceEstimate(
         t=0.0, wind_n=1.0, wind_e=0.0, current_n=None, current_e=None, wind_valid=True,

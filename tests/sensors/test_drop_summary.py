@@ -6,7 +6,7 @@ import logging
 
 import pytest
 
-from companiond.messages import SensorCountsOut
+from companiond.published import SensorCountsOut
 from companiond.sensors.counting import DROP_SUMMARY_S, LineCounter
 from companiond.sensors.nmea import with_checksum
 
