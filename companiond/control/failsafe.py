@@ -82,6 +82,8 @@ class Inputs:
     gnss_satellites: int | None = None
     gnss_eph_m: float | None = None  # horizontal accuracy, m; None unknown
     boat_inside_fence: bool | None = None  # None: no fence or no position
+    # How far inside the fence's edge the boat is (negative: outside); None: no fence or fix.
+    fence_edge_m: float | None = None
     operator_silent_s: float | None = None  # since the last command; None: not watched
     battery: float | None = None  # 0..1
     battery_age_s: float | None = None  # since the last battery report; None: never one
@@ -196,6 +198,21 @@ def _position_fault(i: Inputs, c: FailsafeConfig) -> str | None:
 
 # Modes the daemon (or nobody) puts the boat in: not PX4's failsafe's doing.
 _NOT_A_FAILSAFE = NOBODYS_MODES | {"OFFBOARD"}
+# PX4's geofence acts before the edge (GF_PREDICT: where the boat would stop), with HOLD,
+# RTL or LOITER (GF_ACTION): leaving OFFBOARD for one of them this close to the edge of the
+# fence (the daemon uploads the same fence) is PX4's geofence, not a pilot (SITL: 3.6-4.1 s
+# after a setpoint past the edge, docs/failsafe.md).
+_FENCE_ACTIONS = frozenset({"HOLD", "RTL", "LOITER"})
+PX4_FENCE_NEAR_M = 10.0
+
+
+def _at_px4_fence(i: Inputs) -> str | None:
+    if i.flight_mode not in _FENCE_ACTIONS or i.fence_edge_m is None:
+        return None
+    if i.fence_edge_m > PX4_FENCE_NEAR_M:
+        return None
+    where = "outside it" if i.fence_edge_m < 0 else f"{i.fence_edge_m:.1f} m inside its edge"
+    return f"PX4's geofence (the boat is {where})"
 
 
 def _px4_failsafe(i: Inputs, c: FailsafeConfig) -> str | None:
@@ -206,7 +223,10 @@ def _px4_failsafe(i: Inputs, c: FailsafeConfig) -> str | None:
         return None
     why = _position_fault(i, c)
     if why is None:
-        return None
+        fence = _at_px4_fence(i) if i.commanding and i.flight_mode != i.expected_mode else None
+        if fence is None:
+            return None
+        return f"PX4 left {i.expected_mode} for {i.flight_mode}: PX4's own failsafe ({fence})"
     if i.commanding:
         if i.flight_mode == i.expected_mode:
             return None
@@ -221,6 +241,8 @@ def _pilot(i: Inputs, c: FailsafeConfig) -> str | None:
         return None
     if i.flight_mode == i.expected_mode or _position_fault(i, c) is not None:
         return None  # the latter is PX4's failsafe (`_px4_failsafe`)
+    if _at_px4_fence(i) is not None:
+        return None  # PX4's geofence (`_px4_failsafe`)
     who = "a pilot" if i.flight_mode in PILOT_MODES else "PX4's own failsafe or a pilot"
     return f"PX4 left {i.expected_mode} for {i.flight_mode}: {who} has the boat"
 

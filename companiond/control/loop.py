@@ -542,9 +542,11 @@ class ControlLoop:
     def _inputs(self, snap: VehicleState | None, mono: float) -> Inputs:
         f = self.cmd.flying
         depth = self._readings.latest_depth(mono) if self._readings is not None else None
-        inside = None
+        inside = edge = None
         if self.fence is not None and snap is not None:
             inside = self.fence.contains(snap.lat, snap.lon)
+            if geo.valid_lat_lon(snap.lat, snap.lon):
+                edge = self.fence.depth_m(snap.lat, snap.lon)
         return Inputs(
             now=mono,
             commanding=self.commanding,
@@ -560,6 +562,7 @@ class ControlLoop:
             gnss_satellites=snap.gnss_satellites if snap is not None else None,
             gnss_eph_m=snap.gnss_eph_m if snap is not None else None,
             boat_inside_fence=inside,
+            fence_edge_m=edge,
             operator_silent_s=None if self._operator_t is None else mono - self._operator_t,
             battery=snap.battery_remaining if snap is not None else None,
             battery_age_s=(

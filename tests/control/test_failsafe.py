@@ -228,3 +228,22 @@ def test_actions_and_limits_are_validated_in_the_config() -> None:
         load_settings(None, failsafe={"max_position_age_s": 0})
     s = load_settings(None, failsafe={"depth_action": "rtl", "min_depth_m": 1.0})
     assert Action.of(s.failsafe.depth_action) is Action.RTL
+
+
+def test_px4_leaving_offboard_for_hold_at_the_fence_is_named_its_geofence_not_a_pilot() -> None:
+    # PX4's geofence acts before the edge (GF_PREDICT) with its GF_ACTION (HOLD here).
+    for edge in (2.5, -1.0):
+        d = FailsafePolicy().evaluate(_at(FLYING, 0.0, flight_mode="HOLD", fence_edge_m=edge))
+        assert d.action is Action.HANDS_OFF
+        assert d.primary is not None
+        assert d.primary.name == "px4_failsafe"
+        assert "PX4's geofence" in d.primary.reason
+        assert "pilot" not in [c.name for c in d.conditions]
+    # Far from the edge a HOLD is PX4's failsafe or a pilot, as before; so is a pilot's
+    # MANUAL at the edge (a person took the boat).
+    far = FailsafePolicy().evaluate(_at(FLYING, 0.0, flight_mode="HOLD", fence_edge_m=40.0))
+    assert far.primary is not None
+    assert far.primary.name == "pilot"
+    hand = FailsafePolicy().evaluate(_at(FLYING, 0.0, flight_mode="MANUAL", fence_edge_m=1.0))
+    assert hand.primary is not None
+    assert hand.primary.name == "pilot"
