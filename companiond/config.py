@@ -200,8 +200,9 @@ class ControlConfig(_Section):
     # leg's end with no loop, as PX4 flies a waypoint alone (the paper's baseline).
     off_follows_line: bool = True
     # Ask PX4 for the speed along the bow where the bow swings off its track (PX4's speed
-    # loop holds the ground speed's norm): docs/tracking.md, session 8. Off by default.
-    speed_along_bow: bool = False
+    # loop holds the ground speed's norm): docs/tracking.md, session 8. False: the speed
+    # law's own, over ground.
+    speed_along_bow: bool = True
 
     @model_validator(mode="after")
     def _speeds_ordered(self) -> ControlConfig:

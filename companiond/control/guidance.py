@@ -82,9 +82,10 @@ class GuidanceParams:
     # against the crab it measures; False the leg's end as PX4 flies a waypoint alone.
     off_follows_line: bool = True
     # Ask PX4 for the speed along the bow (`control.velocity.bow_speed_factor`): hard
-    # weather 1.31 × the calm floor pooled, not 1.38, but the fleet's quick pond swept
-    # 0.94-1.00 of its water with it against 0.98-1.00 without: off until that is settled.
-    speed_along_bow: bool = False
+    # weather 1.31 × the calm floor pooled, not 1.38. The fleet's quick pond lost an arc
+    # with it (0.94) until a resumed mission stopped ending the legs a paused boat braked
+    # past off its line (control/mission.py): 0.9990 and 0.9995 swept with it since.
+    speed_along_bow: bool = True
     # The autopilot's planned deceleration towards a position target (m/s²); the point sent
     # is kept beyond the braking distance so the boat does not slow down mid-leg. 0 disables.
     # The daemon reads it from PX4's RO_DECEL_LIM (`control.tuning`).
