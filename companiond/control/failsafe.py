@@ -202,12 +202,12 @@ _NOT_A_FAILSAFE = NOBODYS_MODES | {"OFFBOARD"}
 # RTL or LOITER (GF_ACTION): leaving OFFBOARD for one of them this close to the edge of the
 # fence (the daemon uploads the same fence) is PX4's geofence, not a pilot (SITL: 3.6-4.1 s
 # after a setpoint past the edge, docs/failsafe.md).
-_FENCE_ACTIONS = frozenset({"HOLD", "RTL", "LOITER"})
+FENCE_ACTION_MODES = frozenset({"HOLD", "RTL", "LOITER"})
 PX4_FENCE_NEAR_M = 10.0
 
 
 def _at_px4_fence(i: Inputs) -> str | None:
-    if i.flight_mode not in _FENCE_ACTIONS or i.fence_edge_m is None:
+    if i.flight_mode not in FENCE_ACTION_MODES or i.fence_edge_m is None:
         return None
     if i.fence_edge_m > PX4_FENCE_NEAR_M:
         return None
@@ -226,7 +226,7 @@ def _px4_failsafe(i: Inputs, c: FailsafeConfig) -> str | None:
         fence = _at_px4_fence(i) if i.commanding and i.flight_mode != i.expected_mode else None
         if fence is None:
             return None
-        return f"PX4 left {i.expected_mode} for {i.flight_mode}: PX4's own failsafe ({fence})"
+        return f"PX4 left {i.expected_mode} for {i.flight_mode}: {fence}"
     if i.commanding:
         if i.flight_mode == i.expected_mode:
             return None

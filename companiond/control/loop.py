@@ -53,7 +53,13 @@ from companiond.config import CONTROL_MODES, ControlMode, FailsafeConfig
 from companiond.control import sample
 from companiond.control.commanding import Commanding
 from companiond.control.executor import Executor
-from companiond.control.failsafe import Action, Decision, FailsafePolicy, Inputs
+from companiond.control.failsafe import (
+    FENCE_ACTION_MODES,
+    Action,
+    Decision,
+    FailsafePolicy,
+    Inputs,
+)
 from companiond.control.guidance import GuidanceParams
 from companiond.control.keeping import StationKeeping
 from companiond.control.lifecycle import Lifecycle, Where
@@ -545,7 +551,9 @@ class ControlLoop:
         inside = edge = None
         if self.fence is not None and snap is not None:
             inside = self.fence.contains(snap.lat, snap.lon)
-            if geo.valid_lat_lon(snap.lat, snap.lon):
+            # Only read where PX4's geofence may have acted: not a distance every tick.
+            fence_mode = snap.flight_mode in FENCE_ACTION_MODES
+            if fence_mode and geo.valid_lat_lon(snap.lat, snap.lon):
                 edge = self.fence.depth_m(snap.lat, snap.lon)
         return Inputs(
             now=mono,

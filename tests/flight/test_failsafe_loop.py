@@ -11,6 +11,8 @@ import asyncio
 import math
 from typing import Literal
 
+import pytest
+
 from companiond.config import FailsafeConfig
 from companiond.control.loop import ControlLoop
 from companiond.control.mission import Mission, MissionState
@@ -220,6 +222,30 @@ async def test_setpoints_are_clipped_to_the_fence_and_a_breach_holds() -> None:
     assert "fence_breach" in (loop.status().interrupted or "")
     assert veh.flight_mode == "HOLD"
     assert any(k == "failsafe" and "fence_breach" in t for k, t in events)
+
+
+@pytest.mark.parametrize(("boat_n", "named"), [(3.0, "px4_failsafe"), (-22.0, "pilot")])
+async def test_px4_taking_hold_near_the_fences_edge_is_named_its_geofence(
+    boat_n: float, named: str
+) -> None:
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    corners = [(-50, -50), (-50, 50), (6, 50), (6, -50)]
+    fence = Fence([ORIGIN.to_geodetic(n, e) for n, e in corners])
+    loop = _loop(ft, veh, fence=fence, fence_margin_m=2.0)
+    m = _mission((-45, 0), (-45, 40))
+    async with running(loop):
+        await _fly_then(loop, veh, m, n=3)
+        veh.n = boat_n  # 3 m inside the fence's edge, or 28 m
+        await ticks(loop, 2)
+        veh.flight_mode = "HOLD"  # PX4 left OFFBOARD by itself (GF_ACTION: Hold)
+        sent = len(veh.sent)
+        await ticks(loop, 5)
+    assert _state(m) is MissionState.PAUSED
+    reason = loop.status().interrupted or ""
+    assert reason.startswith(named), reason
+    assert ("PX4's geofence" in reason) is (named == "px4_failsafe")
+    assert len(veh.sent) == sent  # hands off either way
 
 
 async def test_low_battery_returns_to_launch_and_a_refused_rtl_holds() -> None:
