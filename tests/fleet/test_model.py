@@ -21,26 +21,15 @@ from companiond.fleet.model import (
     remaining,
     replan,
 )
+from tests.fleet.lanes import lanes
+from tests.fleet.lanes import ll as _ll
 
 ORIGIN = (34.05, -81.21)
 F = geo.Origin(*ORIGIN)
 
 
-def _ll(n: float, e: float) -> tuple[float, float]:
-    return F.to_geodetic(n, e)
-
-
 def _lanes(norths: list[float], first_unit: int, east: float = 100.0) -> PlannedPiece:
-    """Lanes east-west at the given norths, joined by straight turns; one unit a lane."""
-    pts: list[tuple[float, float]] = []
-    units: list[int] = []
-    for i, n in enumerate(norths):
-        a, b = (0.0, east) if i % 2 == 0 else (east, 0.0)
-        if pts:
-            units.append(CONNECTOR)
-        pts += [(n, a), (n, b)]
-        units.append(first_unit + i)
-    return PlannedPiece([_ll(*p) for p in pts], units)
+    return lanes(norths, first_unit, east)
 
 
 def _survey(max_piece_m: float = math.inf) -> Assignment:

@@ -15,29 +15,14 @@ import aiomqtt
 import pytest
 
 from companiond.config import FleetConfig, MqttConfig
-from companiond.fleet.model import CONNECTOR, Assignment, PlannedPiece, assign
+from companiond.fleet.model import Assignment, PlannedPiece, assign
 from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
 from tests.daemon.broker import Broker, needs_mosquitto
 from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
+from tests.fleet.lanes import lanes
+from tests.fleet.lanes import ll as _ll
 
 pytestmark = needs_mosquitto  # MQTT 5: response topics, message expiry
-
-
-def _ll(n: float, e: float) -> tuple[float, float]:
-    return ORIGIN.to_geodetic(n, e)
-
-
-def lanes(norths: list[float], first_unit: int, east: float = 60.0) -> PlannedPiece:
-    """East-west lanes at the given norths (one unit each), joined by straight turns."""
-    pts: list[tuple[float, float]] = []
-    units: list[int] = []
-    for i, n in enumerate(norths):
-        a, b = (0.0, east) if i % 2 == 0 else (east, 0.0)
-        if pts:
-            units.append(CONNECTOR)
-        pts += [(n, a), (n, b)]
-        units.append(first_unit + i)
-    return PlannedPiece([_ll(*p) for p in pts], units)
 
 
 def three_boat_survey(**kw: Any) -> Assignment:
