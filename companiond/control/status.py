@@ -57,32 +57,3 @@ class LoopStatus:
     drift_since_hold_m: float | None = None
     drift_alarm: bool = False
     shadow_setpoint: SetpointInfo | None = None  # what shadow mode would have sent
-
-    def as_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict."""
-        return {
-            "mode_requested": self.mode_requested,
-            "mode_active": self.mode_active,
-            "fallback_reason": self.fallback_reason,
-            "note": self.note,
-            "mission_id": self.mission_id,
-            "mission_state": self.mission_state,
-            "interrupted": self.interrupted,
-            "leg": self.leg,
-            "xte_m": self.xte_m,
-            "setpoint": None if self.setpoint is None else self.setpoint.as_dict(),
-            "drift": None if self.drift is None else list(self.drift),
-            "offset_m": self.offset_m,
-            "slip_m": self.slip_m,
-            "model": self.model,
-            "stats": None if self.stats is None else self.stats.as_dict(),
-            "failsafe": self.failsafe.as_dict(),
-            "keeping": None if self.keeping is None else self.keeping.as_dict(),
-            "holding": self.holding,
-            "held_at": None if self.held_at is None else list(self.held_at),
-            "drift_since_hold_m": self.drift_since_hold_m,
-            "drift_alarm": self.drift_alarm,
-            "shadow_setpoint": (
-                None if self.shadow_setpoint is None else self.shadow_setpoint.as_dict()
-            ),
-        }
