@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import os
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,7 @@ from companiond.fleet.survey_plan import pieces_from_plan
 from companiond.sim.process import SimProcess, sim_process
 from tests.daemon.broker import Broker, needs_mosquitto
 from tests.daemon.test_daemon import daemon_process
+from tests.fleet.flightlog import FlightLog, closest_approach, explain
 
 pytestmark = needs_mosquitto
 SPEED = 3.0
@@ -137,23 +140,13 @@ def _truth_tracks(sims: dict[str, SimProcess]) -> list[tuple[Track, geo.Origin]]
     return out
 
 
+def _truth(sims: dict[str, SimProcess]) -> dict[str, list[dict[str, Any]]]:
+    return {vid: sim.truth() for vid, sim in sims.items()}
+
+
 def _min_distance(sims: dict[str, SimProcess]) -> float:
-    """The least distance between two boats at the same time (truth, 0.2 s bins)."""
-    by_t: dict[str, dict[int, tuple[float, float]]] = {}
-    for vid, sim in sims.items():
-        by_t[vid] = {
-            round(r["t"] * 5): ORIGIN.to_ned(r["lat"], r["lon"])
-            for r in sim.truth()
-            if r.get("mode") == "OFFBOARD"
-        }
-    ids = list(by_t)
-    best = math.inf
-    for i in range(len(ids)):
-        for j in range(i + 1, len(ids)):
-            common = by_t[ids[i]].keys() & by_t[ids[j]].keys()
-            for t in common:
-                best = min(best, math.dist(by_t[ids[i]][t], by_t[ids[j]][t]))
-    return best
+    """The least distance between two boats flying at the same time (truth, 0.2 s bins)."""
+    return float(closest_approach(_truth(sims), ORIGIN, modes={"OFFBOARD"})["gap_m"])
 
 
 async def _fly(
@@ -163,6 +156,7 @@ async def _fly(
         print(f"fleet: {m}", flush=True)
 
     async with _fleet(tmp, broker, pond, ids) as (prep, sims, procs):
+        since = time.time()
         sup = Supervisor(
             prep.assignment,
             MqttConfig(port=broker.port, reconnect_min_s=0.2, reconnect_max_s=1.0),
@@ -170,9 +164,10 @@ async def _fly(
             transit=prep.transit,
             say=say,
         )
+        flog = FlightLog(sup, tmp / "flight.json")
         run = asyncio.create_task(sup.run())
         try:
-            async with asyncio.timeout(limit_s):
+            async with flog.running(), asyncio.timeout(limit_s):
                 # Killed once it has flown `kill_at` of its piece (SIGKILL: no goodbye; the
                 # broker sends its last will).
                 piece = sup.a.boats[kill].pieces[0]
@@ -188,8 +183,12 @@ async def _fly(
                 run.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await run
+            # Kept whatever happened: the truth, the supervisor's view and decisions.
+            truth = _truth(sims)
+            flog.write(truth, {"since": since, "pond": pond.name, "killed": kill})
+            print(f"flight record: {flog.path}\n{explain(json.loads(flog.path.read_text()))}")
         cov, _ = swept_coverage(_truth_tracks(sims), pond_water(pond), pond.swath_m)
-        gap = _min_distance(sims)
+        gap = float(closest_approach(truth, ORIGIN, modes={"OFFBOARD"}, since=since)["gap_m"])
     print(sup.render())
     print(f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart")
     return sup, cov, gap
