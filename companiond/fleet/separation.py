@@ -26,6 +26,9 @@ STEP_S = 0.5
 START_MARGIN_M = 5.0  # keep station when the prediction comes within separation + this
 RESUME_MARGIN_M = 8.0  # resume when it stays beyond separation + this
 BRAKE_S = 2.5  # a boat told to keep station comes to rest about this far ahead (its speed ×)
+# Around where it stops, a jet boat keeping station wanders: it cannot hover, so it circles
+# its point (the three-boat flight: up to 4 m off it, at 0.85 m/s).
+KEEP_MARGIN_M = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,6 +42,7 @@ class Mover:
     left_m: float  # work left: who has less gives way
     moving: bool  # flying its mission (False: paused by us, holding, idle, failed)
     yielding: bool = False  # keeping station on our word now
+    waits_for: str | None = None  # the boat it keeps station for
 
 
 def along(pos: NE, path: Sequence[NE], dist: float) -> NE:
@@ -82,47 +86,77 @@ class Decision:
     closest_m: dict[tuple[str, str], float]  # predicted least distance of each pair
 
 
+def _order(boats: Sequence[Mover]) -> list[Mover]:
+    """Flying boats by work left (most first), then those waiting on our word; a boat that
+    waits for a waiting boat after that one (so it is checked against where it stands)."""
+    waiting = {m.id for m in boats if m.yielding}
+    return sorted(
+        boats,
+        key=lambda m: (m.yielding, m.yielding and m.waits_for in waiting, -m.left_m, m.id),
+    )
+
+
 def decide(
     boats: Sequence[Mover], min_separation_m: float, horizon_s: float = HORIZON_S
 ) -> Decision:
     """Which boats must keep station now (see the module doc)."""
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
-    order = sorted(boats, key=lambda m: (m.yielding, -m.left_m, m.id))
+    order = _order(boats)
     n = int(horizon_s / STEP_S) + 1
     planned = np.zeros((len(order), n, 2))
     live = np.zeros(len(order), dtype=bool)  # flying as planned: someone to wait for
+    # Keeping station on our word: still there, and to be kept clear of, until it goes on.
+    kept = np.zeros(len(order), dtype=bool)
+    in_way_m = min_separation_m + KEEP_MARGIN_M
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}
+
+    def stop_for(j: int, bid: str) -> None:
+        wait[order[j].id] = bid
+        planned[j] = track(order[j], False, horizon_s)
+        live[j], kept[j] = False, True
+
     for k, m in enumerate(order):
         if not (m.moving or m.yielding):
             planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
             continue
         mine = track(m, True, horizon_s)
+        stop = track(m, False, horizon_s)
         limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
-        # Every boat before it at once: the least distance over the horizon to each.
+        # Every boat before it at once: the least distance over the horizon to each, with
+        # m flying on, and with m keeping station where it would stop.
         least = np.min(np.hypot(*(planned[:k] - mine).transpose(2, 0, 1)), axis=1)
-        near = np.flatnonzero(live[:k] & (least < limit))
+        blocks = np.min(np.hypot(*(planned[:k] - stop).transpose(2, 0, 1)), axis=1)
         moves = True
-        stop: np.ndarray | None = None
-        for j in near:
+        # A boat keeping station on our word is passed by nobody: m waits for it.
+        for j in np.flatnonzero(kept[:k] & (least < limit)):
+            gaps[(order[j].id, m.id)] = float(least[j])
+            moves = False
+            wait.setdefault(m.id, order[j].id)
+        for j in np.flatnonzero(live[:k] & (least < limit)):
             other = order[j]
             gaps[(other.id, m.id)] = float(least[j])
-            if stop is None:
-                stop = track(m, False, horizon_s)
-            # A boat already waiting stays so (the two would swap every tick otherwise).
-            if m.yielding or closest(stop, planned[j]) >= min_separation_m or not moves:
-                moves = False  # m waits for the other to pass
+            # m waits for the other to pass where it stops; also when it is waiting for
+            # that very boat (the one waited for keeps the way: they would swap otherwise).
+            if blocks[j] >= min_separation_m or m.waits_for == other.id or not moves:
+                moves = False
                 wait.setdefault(m.id, other.id)
                 continue
             # m, stopped, would be in the other's way: the other waits for m instead.
-            wait[other.id] = m.id
-            planned[j] = track(other, False, horizon_s)
-            live[j] = False
+            stop_for(int(j), m.id)
         if moves:
             planned[k], live[k] = mine, True
-        else:
-            planned[k] = stop if stop is not None else track(m, False, horizon_s)
+            continue
+        planned[k], kept[k] = stop, True
+        # m keeps station: a boat flying by where it stops waits for it (it used to fly on
+        # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
+        # boat m waits for, which has the way.
+        for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
+            if order[j].id in (m.waits_for, wait.get(m.id)):
+                continue
+            gaps[(order[j].id, m.id)] = float(blocks[j])
+            stop_for(int(j), m.id)
     return Decision(wait, gaps)
 
 

@@ -899,13 +899,19 @@ class Supervisor:
                     boat.left_m(self.frame),
                     moving=starting or (flying and not waiting and lv.failsafe not in HELD),
                     yielding=waiting and flying,
+                    waits_for=boat.waiting_for,
                 )
             )
         return movers
 
     def _flying_tracks(self) -> dict[str, tuple[tuple[float, float], Any]]:
-        """Every boat flying (or starting) now: where it is and its predicted track."""
-        return {m.id: (m.pos, separation.track(m, True)) for m in self._movers() if m.moving}
+        """Every boat flying (or starting) now, and every boat keeping station on our word
+        (it is still there, and goes on later): where it is and its predicted track."""
+        return {
+            m.id: (m.pos, separation.track(m, m.moving))
+            for m in self._movers()
+            if m.moving or m.yielding
+        }
 
     def _start_path(self, bid: str, piece: Piece) -> list[tuple[float, float]]:
         lv = self.live[bid]
@@ -985,6 +991,9 @@ class Supervisor:
                 await self._command(
                     client, bid, {"id": f"wait-{uuid.uuid4().hex[:8]}", "command": "mission.pause"}
                 )
+                self._dirty = True
+            elif other is not None and other != boat.waiting_for:
+                boat.waiting_for = other  # still keeping station, now for another boat
                 self._dirty = True
             elif other is None and boat.waiting_for is not None:
                 was = boat.waiting_for

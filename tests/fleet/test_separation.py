@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -25,24 +26,26 @@ def _ahead(
 
 
 def _fly(boats: dict[str, list[tuple[float, float]]], left: dict[str, float]) -> float:
-    """Fly kinematic boats at 3 m/s along their paths under the rule; the least distance."""
+    """Fly kinematic boats at 3 m/s along their paths under the rule; the least distance
+    between any two (a boat told to wait stops at once: the rule's stop is farther)."""
     s = dict.fromkeys(boats, 0.0)
-    waiting: set[str] = set()
+    waiting: dict[str, str] = {}
     best = math.inf
     dt = 0.2
     for _ in range(3000):
         now = {k: _ahead(p, s[k]) for k, p in boats.items()}
         movers = [
             Mover(k, now[k][0], now[k][1], 3.0, left[k] - s[k],
-                  moving=k not in waiting and bool(now[k][1]), yielding=k in waiting)
+                  moving=k not in waiting and bool(now[k][1]), yielding=k in waiting,
+                  waits_for=waiting.get(k))
             for k in boats
         ]  # fmt: skip
-        waiting = set(decide(movers, SEP).wait)
+        waiting = dict(decide(movers, SEP).wait)
         for k in boats:
             if k not in waiting and now[k][1]:
                 s[k] += 3.0 * dt
-        a, b = (_ahead(p, s[k])[0] for k, p in boats.items())
-        best = min(best, math.dist(a, b))
+        pos = [_ahead(p, s[k])[0] for k, p in boats.items()]
+        best = min(best, *(math.dist(a, b) for a, b in itertools.combinations(pos, 2)))
         if not any(_ahead(p, s[k])[1] for k, p in boats.items()):
             return best
     raise AssertionError("a boat never finished")
@@ -67,6 +70,28 @@ def test_the_boat_with_less_work_waits_and_the_other_never_does() -> None:
     assert d.wait == {"b": "a"}
     d = decide([a, Mover("b", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 900.0, moving=True)], SEP)
     assert d.wait == {"a": "b"}
+
+
+def test_a_boat_keeping_station_is_not_run_down_by_a_third() -> None:
+    # The three-boat flight's 6.5 m (ground truth): b2 kept station for b1, and b3's route
+    # ran past where b2 waited. A waiting boat was nobody's to keep clear of (it only ever
+    # waited on, for b3 as well): b3 flew by it. Now b3 waits for b2 until b2 has gone.
+    paths = {
+        "b1": [(0.0, -60.0), (0.0, 150.0)],  # east along n = 0: b2 waits for it
+        "b2": [(-60.0, 0.0), (60.0, 0.0)],  # north along e = 0, across b1's lane
+        "b3": [(-60.0, 60.0), (-60.0, -100.0)],  # west along n = -60, through b2's spot
+    }
+    # The old rule: 0.0 m (b3 through b2); now 23 m.
+    assert _fly(paths, {"b1": 210.0, "b2": 200.0, "b3": 160.0}) >= SEP
+    # One tick of it: b2 waits for b1, and b3, coming its way, waits for b2.
+    b1 = Mover("b1", (0.0, -50.0), [(0.0, 150.0)], 3.0, 200.0, moving=True)
+    b2 = Mover("b2", (-60.0, 0.0), [(60.0, 0.0)], 3.0, 200.0, moving=False, yielding=True,
+               waits_for="b1")  # fmt: skip
+    b3 = Mover("b3", (-60.0, 60.0), [(-60.0, -100.0)], 3.0, 160.0, moving=True)
+    assert decide([b1, b2, b3], SEP).wait == {"b2": "b1", "b3": "b2"}
+    # Where b3 passes clear of b2's spot, it flies on.
+    b3 = Mover("b3", (-90.0, 60.0), [(-90.0, -100.0)], 3.0, 160.0, moving=True)
+    assert decide([b1, b2, b3], SEP).wait == {"b2": "b1"}
 
 
 def test_far_apart_boats_do_not_wait_and_a_stopped_boat_holds_nobody() -> None:
