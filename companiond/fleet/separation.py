@@ -137,23 +137,27 @@ def decide(
         for j in np.flatnonzero(live[:k] & (least < limit)):
             other = order[j]
             gaps[(other.id, m.id)] = float(least[j])
-            # m waits for the other to pass where it stops; also when it is waiting for
-            # that very boat (the one waited for keeps the way: they would swap otherwise).
-            if blocks[j] >= min_separation_m or m.waits_for == other.id or not moves:
-                moves = False
-                wait.setdefault(m.id, other.id)
-                continue
-            # m, stopped, would be in the other's way: the other waits for m instead.
-            stop_for(int(j), m.id)
+            # m waits for the other to pass where it stops, unless it would be in the
+            # other's way there and the other, stopped, would keep clearer of m flying on
+            # (each in the other's way: the one that keeps them farther apart waits). A
+            # boat waiting already stays so unless that is clearly better (no swapping).
+            if blocks[j] < min_separation_m and moves:
+                swap = closest(mine, track(other, False, horizon_s))
+                keep = KEEP_MARGIN_M if m.yielding else 0.0
+                if swap > blocks[j] + keep:
+                    stop_for(int(j), m.id)  # the other waits for m instead
+                    continue
+            moves = False
+            wait.setdefault(m.id, other.id)
         if moves:
             planned[k], live[k] = mine, True
             continue
         planned[k], kept[k] = stop, True
         # m keeps station: a boat flying by where it stops waits for it (it used to fly on
         # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
-        # boat m waits for, which has the way.
+        # boat m waits for (chosen above as the one that passes it clearest).
         for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
-            if order[j].id in (m.waits_for, wait.get(m.id)):
+            if order[j].id == wait.get(m.id):
                 continue
             gaps[(order[j].id, m.id)] = float(blocks[j])
             stop_for(int(j), m.id)

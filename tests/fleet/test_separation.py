@@ -94,6 +94,21 @@ def test_a_boat_keeping_station_is_not_run_down_by_a_third() -> None:
     assert decide([b1, b2, b3], SEP).wait == {"b2": "b1"}
 
 
+def test_a_boat_waiting_on_the_others_route_is_let_go_and_the_other_waits() -> None:
+    # The next flight's 0.3 m: b2 was stopped for b3 where b3's route would cross b2's lane,
+    # on that route; waiting for b3, b2 was passed by it (the one waited for had the way).
+    # Now the one whose stop keeps the two farther apart waits: b3; b2 goes on.
+    b2 = Mover("b2", (0.0, 0.0), [(-100.0, 0.0)], 3.0, 200.0, moving=False, yielding=True,
+               waits_for="b3")  # fmt: skip
+    b3 = Mover("b3", (0.0, 20.0), [(0.0, -100.0)], 3.0, 100.0, moving=True)
+    assert decide([b2, b3], SEP).wait == {"b3": "b2"}
+    # Waiting clear of the other's route, b2 waits on until b3 has crossed its lane.
+    b2 = Mover("b2", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 200.0, moving=False, yielding=True,
+               waits_for="b3")  # fmt: skip
+    b3 = Mover("b3", (0.0, 60.0), [(0.0, -100.0)], 3.0, 100.0, moving=True)
+    assert decide([b2, b3], SEP).wait == {"b2": "b3"}
+
+
 def test_far_apart_boats_do_not_wait_and_a_stopped_boat_holds_nobody() -> None:
     a = Mover("a", (0.0, 0.0), [(0.0, 100.0)], 3.0, 500.0, moving=True)
     b = Mover("b", (200.0, 0.0), [(200.0, 100.0)], 3.0, 100.0, moving=True)
