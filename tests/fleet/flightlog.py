@@ -170,7 +170,7 @@ class FlightLog:
         return self.path
 
 
-def explain(doc: dict[str, Any], window_s: float = 20.0) -> str:
+def explain(doc: dict[str, Any], window_s: float = 10.0) -> str:
     """The closest approach of a written flight, and the supervisor around it, for a person."""
     origin = geo.Origin(*doc["origin"])
     truth = doc["truth"]
@@ -188,9 +188,11 @@ def explain(doc: dict[str, Any], window_s: float = 20.0) -> str:
         for ev in doc["events"]
         if abs(ev["t"] - t0) <= 3 * window_s
     ]
-    lines.append("supervisor ticks around it:")
+    lines.append("supervisor ticks around it (every second):")
+    last = -math.inf
     for tick in doc["ticks"]:
-        if abs(tick["t"] - t0) <= window_s:
+        if abs(tick["t"] - t0) <= window_s and tick["t"] - last >= 0.95:
+            last = tick["t"]
             lines.append(f"  {tick['t'] - t0:+6.1f} s  decision {tick['decision']}")
             for bid, b in tick["boats"].items():
                 lines.append(f"      {bid}: {json.dumps(b)}")

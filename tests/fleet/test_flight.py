@@ -150,7 +150,14 @@ def _min_distance(sims: dict[str, SimProcess]) -> float:
 
 
 async def _fly(
-    tmp: Path, broker: Broker, pond: Pond, ids: list[str], kill: str, kill_at: float, limit_s: float
+    tmp: Path,
+    broker: Broker,
+    pond: Pond,
+    ids: list[str],
+    kill: str,
+    kill_at: float,
+    limit_s: float,
+    sep: float = SEPARATION_M,
 ) -> tuple[Supervisor, float, float]:
     def say(m: str) -> None:
         print(f"fleet: {m}", flush=True)
@@ -160,7 +167,7 @@ async def _fly(
         sup = Supervisor(
             prep.assignment,
             MqttConfig(port=broker.port, reconnect_min_s=0.2, reconnect_max_s=1.0),
-            FleetConfig(discover_s=40.0, min_separation_m=SEPARATION_M, stuck_s=60.0),
+            FleetConfig(discover_s=40.0, min_separation_m=sep, stuck_s=60.0),
             transit=prep.transit,
             say=say,
         )
@@ -222,14 +229,17 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
 async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
-    sup, cov, gap = await _fly(tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900)
+    sep = float(os.environ.get("COMPANIOND_FLEET_SEP", SEPARATION_M))
+    sup, cov, gap = await _fly(
+        tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
+    )
     a = sup.a
     assert a.finished
     assert a.units_done() == set(range(a.units)), sup.render()
     assert a.boats["b2"].status == "failed"
     assert set(a.replans[0].moved_m) <= {"b1", "b3"}
     assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
-    if gap < SEPARATION_M:
+    if gap < sep:
         # Known, open (docs/fleet.md, "What is measured"): a finished boat now parks clear
         # of the routes left (it came within 1.1 m and 3.8 m of another before), and two of
         # three runs kept 12.1 m and 14.2 m; one came within 5.0 m, where is not found yet
