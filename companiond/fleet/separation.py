@@ -129,8 +129,11 @@ def decide(
         least = np.min(np.hypot(*(planned[:k] - mine).transpose(2, 0, 1)), axis=1)
         blocks = np.min(np.hypot(*(planned[:k] - stop).transpose(2, 0, 1)), axis=1)
         moves = True
-        # A boat keeping station on our word is passed by nobody: m waits for it.
+        # A boat keeping station on our word is passed by nobody: m waits for it (unless
+        # it waits for m: then it is let go, or not, when its own turn comes, below).
         for j in np.flatnonzero(kept[:k] & (least < limit)):
+            if m.id in (order[j].waits_for, wait.get(order[j].id)):
+                continue
             gaps[(order[j].id, m.id)] = float(least[j])
             moves = False
             wait.setdefault(m.id, order[j].id)

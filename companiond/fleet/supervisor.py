@@ -890,6 +890,28 @@ class Supervisor:
                 flying = True  # paused on its way to park: waits as a flying boat does
                 path = lv.park_route[-1:]
             waiting = boat.waiting_for is not None
+            if (
+                piece is not None
+                and piece.state == "pending"
+                and boat.active
+                and lv.start_held_for is not None
+            ):
+                # Held before its start, it waits where it is, on its first waypoint: kept
+                # clear of as a boat keeping station on our word is (flown past at 4.5 m
+                # in the three-boat flight, 15 m separation, when it was not).
+                movers.append(
+                    separation.Mover(
+                        bid,
+                        lv.pos,
+                        self._start_path(bid, piece),
+                        self.a.speed_m_s,
+                        boat.left_m(self.frame),
+                        moving=False,
+                        yielding=True,
+                        waits_for=lv.start_held_for,
+                    )
+                )
+                continue
             movers.append(
                 separation.Mover(
                     bid,
@@ -941,7 +963,15 @@ class Supervisor:
             + self.cfg.min_separation_m
             + separation.RESUME_MARGIN_M
         )
-        near = [o for o, (pos, _) in flying.items() if o != bid and math.dist(pos, lv.pos) <= reach]
+        # A boat waiting for this one (paused, or held at its own start) does not hold it:
+        # it waits until this one has gone.
+        near = [
+            o
+            for o, (pos, _) in flying.items()
+            if o != bid
+            and bid not in (self.a.boats[o].waiting_for, self.live[o].start_held_for)
+            and math.dist(pos, lv.pos) <= reach
+        ]
         if not near:
             return None
         mine = separation.track(
