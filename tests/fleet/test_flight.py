@@ -163,7 +163,7 @@ async def _fly(
         print(f"fleet: {m}", flush=True)
 
     async with _fleet(tmp, broker, pond, ids) as (prep, sims, procs):
-        since = time.time()
+        since = killed_at = time.time()
         sup = Supervisor(
             prep.assignment,
             MqttConfig(port=broker.port, reconnect_min_s=0.2, reconnect_max_s=1.0),
@@ -184,6 +184,7 @@ async def _fly(
                 ):
                     await asyncio.sleep(0.2)
                 procs[kill].kill()
+                killed_at = time.time()
                 await run
         finally:
             if not run.done():
@@ -195,9 +196,23 @@ async def _fly(
             flog.write(truth, {"since": since, "pond": pond.name, "killed": kill})
             print(f"flight record: {flog.path}\n{explain(json.loads(flog.path.read_text()))}")
         cov, _ = swept_coverage(_truth_tracks(sims), pond_water(pond), pond.swath_m)
-        gap = float(closest_approach(truth, ORIGIN, modes={"OFFBOARD"}, since=since)["gap_m"])
+        # Every boat in the water whatever its mode (one held at its start sits in HOLD),
+        # the killed one until it was killed; its hull after that is reported apart.
+        alive = {b: [r for r in recs if b != kill or r["t"] < killed_at]
+                 for b, recs in truth.items()}  # fmt: skip
+        gap = float(closest_approach(alive, ORIGIN, since=since)["gap_m"])
+        flying = float(closest_approach(truth, ORIGIN, modes={"OFFBOARD"}, since=since)["gap_m"])
+        hull = [r for r in truth[kill] if r["t"] >= killed_at]
+        wreck = min(
+            float(closest_approach({kill: hull, b: truth[b]}, ORIGIN)["gap_m"])
+            for b in truth
+            if b != kill
+        )
     print(sup.render())
-    print(f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart")
+    print(
+        f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart ({flying:.1f} m both "
+        f"in OFFBOARD); the killed boat's hull, drifting in HOLD, {wreck:.1f} m off another"
+    )
     return sup, cov, gap
 
 
