@@ -189,6 +189,33 @@ async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
         assert any(c["command"] == "mission.resume" for c in b.commands)
 
 
+async def test_a_boat_waiting_for_one_is_not_run_down_by_a_third(broker: Broker) -> None:
+    # The three-boat flight's close passes (ground truth): a boat waiting for one (paused,
+    # or held at its start) was nobody's to keep clear of, and a third flew past it. Here
+    # b2 waits for b1 (they would meet at the origin) on b3's lane; b3 must wait for it.
+    a = assign(
+        "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2", "b3"],
+        [PlannedPiece([_ll(0, -60), _ll(0, 60)], [0]),
+         PlannedPiece([_ll(-40, 0), _ll(40, 0)], [1]),
+         PlannedPiece([_ll(-40, 50), _ll(-40, -50)], [2])], run="t",
+    )  # fmt: skip
+    starts = [(0.0, -60.0), (-40.0, 0.0), (-40.0, 50.0)]
+    boats = [FakeBoat(b, broker.port, pos=p, speed_scale=3.0)
+             for b, p in zip(["b1", "b2", "b3"], starts, strict=True)]  # fmt: skip
+    async with fake_boats(boats):
+        sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
+        a = await _supervise(sup)
+    assert a.units_done() == {0, 1, 2}, sup.render()
+    n = min(len(b.track) for b in boats)
+    least = min(
+        math.dist(p, q)
+        for x, y in ((0, 1), (0, 2), (1, 2))
+        for p, q in zip(boats[x].track[-n:], boats[y].track[-n:], strict=True)
+    )
+    assert least >= 15.0, (least, sup.events)
+    assert any(e["kind"] == "wait" and e["boat"] == "b3" for e in sup.events), sup.events
+
+
 async def test_a_boat_that_has_finished_parks_clear_of_the_routes_still_to_be_flown(
     broker: Broker,
 ) -> None:
