@@ -147,7 +147,8 @@ def decide(
             if blocks[j] < min_separation_m and moves:
                 swap = closest(mine, track(other, False, horizon_s))
                 keep = KEEP_MARGIN_M if m.yielding else 0.0
-                if swap > blocks[j] + keep:
+                # Swapping keeps the separation where staying would not: always better.
+                if swap >= min_separation_m or swap > blocks[j] + keep:
                     stop_for(int(j), m.id)  # the other waits for m instead
                     continue
             moves = False

@@ -102,6 +102,13 @@ def test_a_boat_waiting_on_the_others_route_is_let_go_and_the_other_waits() -> N
                waits_for="b3")  # fmt: skip
     b3 = Mover("b3", (0.0, 20.0), [(0.0, -100.0)], 3.0, 100.0, moving=True)
     assert decide([b2, b3], SEP).wait == {"b3": "b2"}
+    # The flight after: b2, waiting for b1 9 m off b1's way, was passed at 9 m (10 m
+    # separation) though b1 stopped would have kept 13 m clear of b2 flying on (short of
+    # the 5 m that a swap had to gain): b1 waits now.
+    b2 = Mover("b2", (0.0, 0.0), [(0.0, 100.0)], 3.0, 200.0, moving=False, yielding=True,
+               waits_for="b1")  # fmt: skip
+    b1 = Mover("b1", (20.5, 9.0), [(0.0, 9.0), (0.0, 100.0)], 3.0, 300.0, moving=True)
+    assert decide([b1, b2], 10.0).wait == {"b1": "b2"}
     # Waiting clear of the other's route, b2 waits on until b3 has crossed its lane.
     b2 = Mover("b2", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 200.0, moving=False, yielding=True,
                waits_for="b3")  # fmt: skip
