@@ -112,6 +112,19 @@ def decide(
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}
 
+    by_id = {m.id: m for m in order}
+
+    def waits_on(a: str, b: str) -> bool:
+        """Whether boat a waits, through others perhaps, for boat b (this tick's word first)."""
+        seen: set[str] = set()
+        x: str | None = a
+        while x is not None and x not in seen:
+            seen.add(x)
+            x = wait.get(x, by_id[x].waits_for if x in by_id else None)
+            if x == b:
+                return True
+        return False
+
     def stop_for(j: int, bid: str) -> None:
         wait[order[j].id] = bid
         planned[j] = track(order[j], False, horizon_s)
@@ -132,7 +145,7 @@ def decide(
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
         for j in np.flatnonzero(kept[:k] & (least < limit)):
-            if m.id in (order[j].waits_for, wait.get(order[j].id)):
+            if waits_on(order[j].id, m.id):
                 continue
             gaps[(order[j].id, m.id)] = float(least[j])
             moves = False
@@ -161,7 +174,9 @@ def decide(
         # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
         # boat m waits for (chosen above as the one that passes it clearest).
         for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
-            if order[j].id == wait.get(m.id):
+            # Not a boat m waits for, through others perhaps: three waiting in a ring
+            # stood for minutes in the three-boat flight (b1 for b3, b3 for b2, b2 for b1).
+            if waits_on(m.id, order[j].id):
                 continue
             gaps[(order[j].id, m.id)] = float(blocks[j])
             stop_for(int(j), m.id)
