@@ -33,7 +33,14 @@ from companiond.survey.footprint import (
     stamp,
     stamp_offsets,
 )
-from companiond.survey.reflyplan import LaneParams, holiday_route, join, tiles
+from companiond.survey.reflyplan import (
+    LaneParams,
+    heading_in,
+    heading_out,
+    holiday_route,
+    join,
+    tiles,
+)
 from companiond.survey.soundings import Soundings, SurveyError
 
 MAX_CELLS = 50_000_000
@@ -329,14 +336,17 @@ def plan_refly(
         whole, hd = pieces.pop(k)
         depth = hd.depth_m if math.isfinite(hd.depth_m) else fallback_depth
         r = float(radius_m(depth, p.beam_deg))
-        sub = holiday_route(hd.polygon, safe, max(r, p.cell_m), lanes, here, transits)
+        sub = holiday_route(
+            hd.polygon, safe, max(r, p.cell_m), lanes, here, transits,
+            heading_out(route) if route.pieces else None,
+        )  # fmt: skip
         if sub is None or not sub.pieces:
             if hd.area_m2 >= p.min_area_m2:
                 notes.append(f"a holiday of {hd.area_m2:.0f} m² leaves no room for a lane")
             continue
         whole.planned = True
         if route.pieces:
-            join(route, sub.start, transits)
+            join(route, sub.start, transits, heading_in(sub))
         route.extend(sub)
         here = route.end
     plan = None

@@ -35,7 +35,14 @@ from companiond.coverage.transit import Transits
 from companiond.sensors.readings import Depth, Reading
 from companiond.state import VehicleState
 from companiond.survey.footprint import radius_m
-from companiond.survey.reflyplan import LaneParams, holiday_route, join, tiles
+from companiond.survey.reflyplan import (
+    LaneParams,
+    heading_in,
+    heading_out,
+    holiday_route,
+    join,
+    tiles,
+)
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +91,7 @@ class LiveCoverage:
     swept: np.ndarray = field(init=False)
     spacing_m: float = 10.0
     corridor: Any = None  # shapely geometry: where the boat may fly the re-fly (local e, n)
+    legs_ne: np.ndarray | None = None  # the route's waypoints (N, 2), NED: leg k is k -> k+1
     _last: tuple[float, float, float, float] | None = None  # n, e, r, t of the last ping
 
     def __post_init__(self) -> None:
@@ -107,7 +115,10 @@ class LiveCoverage:
             leg_of[rows, cols] = k
         line = LineString(route_ne[:, ::-1]) if len(route_ne) > 1 else None
         corridor = line.buffer(half) if line is not None else None
-        return cls(origin, n0, e0, cell, target, leg_of, spacing_m=spacing, corridor=corridor)
+        return cls(
+            origin, n0, e0, cell, target, leg_of, spacing_m=spacing, corridor=corridor,
+            legs_ne=np.asarray(route_ne, dtype=float),
+        )  # fmt: skip
 
     def add(self, n: float, e: float, r: float, t: float) -> None:
         """Stamp one sounding's footprint, dragged from the previous one's when close in time."""
@@ -130,13 +141,48 @@ class LiveCoverage:
         total = int(self.target.sum())
         return float(np.count_nonzero(self.swept & self.target)) / total if total else 0.0
 
-    def holidays(self, behind_leg: int | None, min_area_m2: float) -> list[dict[str, Any]]:
-        """Unswept patches of the corridor of legs before `behind_leg` (None: every leg)."""
+    def behind(
+        self,
+        behind_leg: int | None,
+        here_ne: tuple[float, float] | None = None,
+        margin_m: float = 0.0,
+    ) -> np.ndarray:
+        """The corridor's cells behind the boat: of legs before `behind_leg` (None: every
+        leg) and, with the boat at `here_ne`, of `behind_leg` itself more than `margin_m`
+        back along it (the last long lane's holidays, which the re-fly planned while the boat
+        flew it would otherwise never see: the re-fly's last plan is made on that lane)."""
+        if behind_leg is None:
+            return self.target.copy()
+        mask: np.ndarray = self.target & (self.leg_of >= 0) & (self.leg_of < behind_leg)
+        legs = self.legs_ne
+        if here_ne is None or legs is None or not 0 <= behind_leg < len(legs) - 1:
+            return mask
+        a, b = legs[behind_leg], legs[behind_leg + 1]
+        d = b - a
+        length = float(np.hypot(*d))
+        if length <= 0:
+            return mask
+        u = d / length
+        ii, jj = np.nonzero(self.target & (self.leg_of == behind_leg))
+        cn = self.n0 + (ii + 0.5) * self.cell
+        ce = self.e0 + (jj + 0.5) * self.cell
+        along = (cn - a[0]) * u[0] + (ce - a[1]) * u[1]
+        boat = (here_ne[0] - a[0]) * u[0] + (here_ne[1] - a[1]) * u[1]
+        done = along < boat - margin_m
+        mask[ii[done], jj[done]] = True
+        return mask
+
+    def holidays(
+        self,
+        behind_leg: int | None,
+        min_area_m2: float,
+        here_ne: tuple[float, float] | None = None,
+        margin_m: float = 0.0,
+    ) -> list[dict[str, Any]]:
+        """Unswept patches of the corridor behind the boat (`behind`)."""
         from scipy import ndimage
 
-        mask = self.target & ~self.swept
-        if behind_leg is not None:
-            mask &= (self.leg_of >= 0) & (self.leg_of < behind_leg)
+        mask = self.behind(behind_leg, here_ne, margin_m) & ~self.swept
         labels, count = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
         if not count:
             return []
@@ -157,14 +203,18 @@ class LiveCoverage:
         out.sort(key=lambda h: -h["area_m2"])
         return out
 
-    def holiday_polygons(self, min_area_m2: float, behind_leg: int | None = None) -> list[Any]:
-        """The unswept patches of the corridor (of legs before `behind_leg`) as polygons in
+    def holiday_polygons(
+        self,
+        min_area_m2: float,
+        behind_leg: int | None = None,
+        here_ne: tuple[float, float] | None = None,
+        margin_m: float = 0.0,
+    ) -> list[Any]:
+        """The unswept patches of the corridor behind the boat (`behind`) as polygons in
         local (east, north)."""
         from scipy import ndimage
 
-        mask = self.target & ~self.swept
-        if behind_leg is not None:
-            mask &= (self.leg_of >= 0) & (self.leg_of < behind_leg)
+        mask = self.behind(behind_leg, here_ne, margin_m) & ~self.swept
         labels, _ = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
         polys = []
         for k, sl in enumerate(ndimage.find_objects(labels), start=1):
@@ -363,6 +413,10 @@ class LiveSurvey:
         log.info("survey: re-flying the holidays, %d waypoints", len(self._refly))
         return self._refly
 
+    def _footprint_now_m(self) -> float:
+        """The footprint's radius at the latest depth (what the boat is sweeping now)."""
+        return 0.0 if self.last_depth_m is None else self.last_depth_m * self._tan_half
+
     def plan_refly(self) -> list[tuple[float, float]]:
         """Waypoints that re-fly the corridor's holidays now (slow: run it in a thread)."""
         cov = self.coverage
@@ -370,7 +424,17 @@ class LiveSurvey:
             return []
         m = self._mission
         leg = m.active_leg if m is not None and not m.finished else None
-        polys = cov.holiday_polygons(self.cfg.min_holiday_m2, leg)
+        snap = self._snapshot()
+        here: tuple[float, float] | None = None
+        boat_heading: float | None = None  # radians from east, anticlockwise (local e, n)
+        if snap is not None and geo.valid_lat_lon(snap.lat, snap.lon):
+            n, e = cov.origin.to_ned(snap.lat, snap.lon)
+            here = (e, n)
+            boat_heading = math.pi / 2.0 - snap.heading_rad
+        polys = cov.holiday_polygons(
+            self.cfg.min_holiday_m2, leg, None if here is None else (here[1], here[0]),
+            self._footprint_now_m() + cov.cell,
+        )  # fmt: skip
         if not polys:
             return []
         depth = self.min_depth_m if math.isfinite(self.min_depth_m) else 1.0
@@ -378,11 +442,6 @@ class LiveSurvey:
         safe = cov.corridor
         transits = Transits(safe, radius=self.turn_radius_m)
         lanes = LaneParams(turn_radius_m=self.turn_radius_m)
-        snap = self._snapshot()
-        here: tuple[float, float] | None = None
-        if snap is not None:
-            n, e = cov.origin.to_ned(snap.lat, snap.lon)
-            here = (e, n)
         route = Route()
         pieces = [t for p in polys for t in tiles(p, lanes.tile_m)]
         while pieces:
@@ -390,11 +449,12 @@ class LiveSurvey:
                 hx, hy = here
                 pieces.sort(key=lambda g: g.distance(shapely.geometry.Point(hx, hy)))
             poly = pieces.pop(0)
-            sub = holiday_route(poly, safe, r, lanes, here, transits)
+            h0 = heading_out(route) if route.pieces else boat_heading
+            sub = holiday_route(poly, safe, r, lanes, here, transits, h0)
             if sub is None or not sub.pieces:
                 continue
             if route.pieces:
-                join(route, sub.start, transits)
+                join(route, sub.start, transits, heading_in(sub))
             route.extend(sub)
             here = route.end
         if not route.pieces:

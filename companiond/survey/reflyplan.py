@@ -90,6 +90,7 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
     p: LaneParams,
     start: tuple[float, float] | None,
     transits: Transits,
+    start_heading: float | None = None,
 ) -> Route | None:
     """Lanes across one holiday along its long axis, `2r(1 - overlap)` apart, each run on by
     the turning radius past the holiday (so the turns, whose soundings the turning flag may
@@ -127,14 +128,20 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
     here = start
     todo = list(cells)
     while todo:
-        # The nearest cell next, entered at its nearest corner.
+        # The cell next whose entry (a corner, along its lane) the shortest flyable transit
+        # reaches from here; one no transit can turn onto within the radius costs a loop
+        # more than its straight distance, as the boat will fly it.
+        h0 = heading_out(route) if route.pieces else start_heading
         best = None
         for ci, cell in enumerate(todo):
             first, last = cell.lanes[0], cell.lanes[-1]
             for flip, lane in ((False, first), (True, last)):
                 for direction, x in ((1, lane.x0), (-1, lane.x1)):
                     q = back([(x, lane.y), (x, lane.y)])[0]
-                    dist = 0.0 if here is None else math.dist(here, q)
+                    dist = 0.0 if here is None else _entry_cost(
+                        here, h0, q, math.radians(ang) + (0.0 if direction > 0 else math.pi),
+                        transits,
+                    )  # fmt: skip
                     if best is None or dist < best[0]:
                         best = (dist, ci, flip, direction)
         assert best is not None
@@ -146,6 +153,8 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
             seg = [(lane.x0, lane.y), (lane.x1, lane.y)]
             if direction < 0:
                 seg.reverse()
+            # The lane's heading on the water: the transit onto it arrives along it.
+            lane_heading = math.radians(ang) + (0.0 if direction > 0 else math.pi)
             if prev is not None:
                 turn: list[tuple[float, float]] | None = None
                 if p.turn_radius_m > 0 and abs(seg[0][1] - prev[1]) > 1e-6:
@@ -157,9 +166,9 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
                 if turn is not None:
                     route.add("turn", back(turn))
                 else:
-                    join(route, back([seg[0], seg[0]])[0], transits)
+                    join(route, back([seg[0], seg[0]])[0], transits, lane_heading)
             elif route.pieces:
-                join(route, back([seg[0], seg[0]])[0], transits)
+                join(route, back([seg[0], seg[0]])[0], transits, lane_heading)
             route.add("lane", back(seg))
             prev = seg[1]
             direction = -direction
@@ -178,10 +187,30 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
         if here is not None and math.dist(here, exy[-1]) < math.dist(here, exy[0]):
             exy.reverse()
         if route.pieces:
-            join(route, exy[0], transits)
+            d = np.subtract(exy[1], exy[0])
+            join(route, exy[0], transits, math.atan2(float(d[1]), float(d[0])))
         route.add("lane", exy)
         here = route.end
     return route if route.pieces else None
+
+
+def _entry_cost(
+    here: tuple[float, float],
+    h0: float | None,
+    q: tuple[float, float],
+    h1: float,
+    transits: Transits,
+) -> float:
+    """The length of the transit from `here` (heading `h0`) onto a lane at `q` heading `h1`:
+    the flyable one's, else the straight distance and the loop the boat flies to make the
+    turn (a lane entered off a sharp corner is flown off its line for that loop)."""
+    dist = math.dist(here, q)
+    if transits.radius <= 0 or dist < 1e-6:
+        return dist
+    xy = transits.flyable(here, h0, q, h1)
+    if xy is not None:
+        return float(np.hypot(*np.diff(xy, axis=0).T).sum())
+    return dist + 2.0 * math.pi * transits.radius
 
 
 def _run_on(line: LineString, ring: BaseGeometry, r: float) -> LineString:
@@ -199,11 +228,38 @@ def _run_on(line: LineString, ring: BaseGeometry, r: float) -> LineString:
     return sub if isinstance(sub, LineString) and sub.length > 0 else line
 
 
-def join(route: Route, to: tuple[float, float], transits: Transits) -> None:
-    """A transit on the water from the route's end (straight where no path is found)."""
-    try:
-        xy = transits.path(route.end, to)
-    except CoverageError:
-        xy = np.array([route.end, to])
+def heading_out(route: Route) -> float | None:
+    """Where the route heads at its end (radians from +x); None before it moves."""
+    xy = route.pieces[-1].xy if route.pieces else np.zeros((0, 2))
+    if len(xy) < 2:
+        return None
+    d = xy[-1] - xy[-2]
+    return math.atan2(float(d[1]), float(d[0]))
+
+
+def heading_in(route: Route) -> float | None:
+    """Where the route heads at its start (radians from +x); None for a point."""
+    xy = route.pieces[0].xy if route.pieces else np.zeros((0, 2))
+    if len(xy) < 2:
+        return None
+    d = xy[1] - xy[0]
+    return math.atan2(float(d[1]), float(d[0]))
+
+
+def join(
+    route: Route, to: tuple[float, float], transits: Transits, heading: float | None = None
+) -> None:
+    """A transit on the water from the route's end to `to`, arriving on `heading` (radians
+    from +x) and turning no tighter than the transits' radius where the water allows: a
+    re-fly lane entered from a sharp corner is flown off its line for the turn's length,
+    and its holiday with it (straight, then the taut path, where no such path is found)."""
+    xy: np.ndarray | None = None
+    if transits.radius > 0 and heading is not None and math.dist(route.end, to) > 1e-6:
+        xy = transits.flyable(route.end, heading_out(route), to, heading)
+    if xy is None:
+        try:
+            xy = transits.path(route.end, to)
+        except CoverageError:
+            xy = np.array([route.end, to])
     if len(xy) > 1:
         route.add("transit", xy)

@@ -147,4 +147,4 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     assert rms_away <= 0.15
     assert rms <= 0.2
     assert before[0] < after
-    assert after >= 0.97
+    assert after >= 0.99

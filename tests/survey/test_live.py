@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import shapely
 
 from companiond import geo
 from companiond.config import SurveyConfig
@@ -239,3 +240,31 @@ def test_mission_start_takes_refly() -> None:
         parse_command(
             f'{{"id": "c", "command": "mission.start", "mission": {wps}, "refly": "yes"}}'.encode()
         )
+
+
+def test_the_refly_plans_the_last_lanes_holidays_behind_the_boat() -> None:
+    """The re-fly is planned while the last lane flies: a holiday already behind the boat on
+    that lane is in the plan (it was not: only the legs before the active one were, and the
+    last plan is made on the last long lane, so its holidays were never re-flown)."""
+    survey, boat, _ = make(SurveyConfig(min_holiday_m2=2.0))
+    pts = lanes(6, 40.0, 2.0)  # 250 m: the last lane flies south at e 10 from 210 m on
+    m = mission_of(pts)
+    m.start()
+    asyncio.run(survey.begin(m, "m1", refly=True))
+    # The sonar drops out 10-20 m along the last lane (n 30-20); the boat flies on to n 10.
+    fly(survey, boat, pts, skip=(220.0, 230.0), upto=0.96, mission=m)
+    cov = survey.coverage
+    assert cov is not None
+    assert m.active_leg == len(m.legs) - 1
+    assert cov.holiday_polygons(2.0, m.active_leg) == []  # the legs before it: swept
+    here = (boat.n, boat.e)
+    (hole,) = cov.holiday_polygons(2.0, m.active_leg, here, 2.0)
+    assert hole.area > 10.0
+    assert 20.0 <= hole.centroid.y <= 30.0
+    # Ahead of the boat, or within the margin of it, is not behind it.
+    assert cov.holiday_polygons(2.0, m.active_leg, (31.0, 10.0), 2.0) == []
+    wps = survey.plan_refly()
+    assert wps
+    ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps])
+    line = shapely.LineString(ne[:, ::-1])
+    assert line.distance(shapely.Point(10.2, 25.0)) < 0.6  # a lane through the holiday

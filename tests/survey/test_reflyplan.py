@@ -1,0 +1,50 @@
+"""The re-fly's lanes: joins the boat can fly onto each lane."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+
+from companiond.coverage.route import Route
+from companiond.coverage.transit import Transits
+from companiond.coverage.turns import corner_radii
+from companiond.survey.reflyplan import LaneParams, heading_in, heading_out, holiday_route, join
+
+R = 3.8
+
+
+def test_a_join_arrives_along_the_lane_and_turns_no_tighter_than_the_radius() -> None:
+    transits = Transits(shapely.box(0, 0, 100, 100), radius=R)
+    route = Route()
+    route.add("lane", [(30.0, 50.0), (50.0, 50.0)])  # east
+    join(route, (50.0, 52.0), transits, math.pi)  # the next lane, 2 m over, flown west
+    # The sampled arc's last chord is half a sample's angle off the tangent.
+    h = heading_out(route)
+    assert h is not None
+    assert abs(math.remainder(h - math.pi, 2 * math.pi)) < 0.2
+    # The lane's end and heading, the transit, then on along the next lane.
+    xy = np.concatenate([[(0.0, 50.0)], route.pieces[-1].xy, [(0.0, 52.0)]])
+    assert corner_radii(xy).min() >= 0.97 * R
+    # Without a heading (or a radius) it is the straight line the boat cannot turn onto.
+    plain = Route()
+    plain.add("lane", [(30.0, 50.0), (50.0, 50.0)])
+    join(plain, (50.0, 52.0), transits)
+    assert len(plain.pieces[-1].xy) == 2
+
+
+def test_a_holidays_lane_is_entered_where_the_shortest_flyable_transit_reaches() -> None:
+    water = shapely.box(0, 0, 100, 100)
+    transits = Transits(water, radius=R)
+    hole = shapely.box(40, 40, 60, 41)  # a strip 20 m long: one lane along it
+    # South of its west end, heading east: the west end is nearer, but turning back onto it
+    # is a loop; the east end is a left turn onto the lane flown west (the nearest corner
+    # was taken, and the boat looped before it).
+    sub = holiday_route(hole, water, 1.0, LaneParams(turn_radius_m=R), (45.0, 30.0), transits,
+                        0.0)  # fmt: skip
+    assert sub is not None
+    h = heading_in(sub)
+    assert h is not None
+    assert abs(math.remainder(h - math.pi, 2 * math.pi)) < 0.05
+    assert sub.start[0] > 60.0
