@@ -155,18 +155,20 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
                 seg.reverse()
             # The lane's heading on the water: the transit onto it arrives along it.
             lane_heading = math.radians(ang) + (0.0 if direction > 0 else math.pi)
+            turn: list[tuple[float, float]] | None = None
             if prev is not None:
-                turn: list[tuple[float, float]] | None = None
                 if p.turn_radius_m > 0 and abs(seg[0][1] - prev[1]) > 1e-6:
                     xy = lane_turn(prev, seg[0], -direction, p.turn_radius_m)
                     if LineString(xy).within(safe_rot.buffer(0.05)):
                         turn = [(float(u), float(v)) for u, v in xy]
                 elif LineString([prev, seg[0]]).within(safe_rot.buffer(0.05)):
                     turn = [prev, seg[0]]
-                if turn is not None:
-                    route.add("turn", back(turn))
-                else:
-                    join(route, back([seg[0], seg[0]])[0], transits, lane_heading)
+            if turn is None:
+                # Entered by a transit, which may end in a corner sharper than the boat can
+                # turn: a turning radius more of run-in, so it is on the line at the holiday.
+                seg[0] = _run_in(seg, p.turn_radius_m, safe_rot)
+            if turn is not None:
+                route.add("turn", back(turn))
             elif route.pieces:
                 join(route, back([seg[0], seg[0]])[0], transits, lane_heading)
             route.add("lane", back(seg))
@@ -192,6 +194,18 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
         route.add("lane", exy)
         here = route.end
     return route if route.pieces else None
+
+
+def _run_in(seg: list[tuple[float, float]], by: float, water: BaseGeometry) -> tuple[float, float]:
+    """The lane's start moved back along it by up to `by`, as far as it stays on the water."""
+    (xs, y), (xe, _) = seg
+    if by <= 0 or xe == xs:
+        return seg[0]
+    back_x = xs - math.copysign(1.0, xe - xs) * np.linspace(0.0, by, max(2, math.ceil(by / 0.25)))
+    inside = shapely.contains_xy(water, back_x, np.full(back_x.shape, y))
+    inside[0] = True
+    k = int(np.argmin(inside)) - 1 if not inside.all() else len(inside) - 1
+    return (float(back_x[k]), y)
 
 
 def _entry_cost(
