@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import shapely
 
 from companiond.coverage.route import Route
@@ -47,4 +48,17 @@ def test_a_holidays_lane_is_entered_where_the_shortest_flyable_transit_reaches()
     h = heading_in(sub)
     assert h is not None
     assert abs(math.remainder(h - math.pi, 2 * math.pi)) < 0.05
-    assert sub.start[0] > 60.0
+    # Run on by the turning radius past the holiday, and entered off a transit, a turning
+    # radius more: the boat turned onto it is on its line at the holiday.
+    assert sub.start[0] == pytest.approx(60.0 + 2 * R, abs=0.3)
+    assert sub.end[0] == pytest.approx(40.0 - R, abs=0.3)
+
+
+def test_a_lanes_run_in_stays_on_the_water() -> None:
+    water = shapely.box(0, 0, 65, 100)  # the water ends 5 m past the holiday's east end
+    transits = Transits(water, radius=R)
+    hole = shapely.box(40, 40, 60, 41)
+    sub = holiday_route(hole, water, 1.0, LaneParams(turn_radius_m=R), (45.0, 30.0), transits,
+                        0.0)  # fmt: skip
+    assert sub is not None
+    assert max(x for x, _ in sub.line().coords) <= 65.0
