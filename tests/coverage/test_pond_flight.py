@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 from shapely.geometry import box
@@ -36,21 +37,22 @@ SPACING, SWATH, SPEED = 10.0, 12.0, 4.5  # a 12 m swath flown with 2 m overlap
 SIM = {"current": 0.5, "current_to": 90.0, "uniform_current": True, "no_gusts": True, "seed": 11}
 
 
-def _settings(sim: SimProcess, logs: Path, mode: str) -> Settings:
+def _settings(sim: SimProcess, logs: Path, mode: str, **control: Any) -> Settings:
     return load_settings(
         None,
         vehicle={"connection": sim.mavsdk_url, "connect_timeout_s": 15.0},
         sensors=[{"name": "sim", "port": sim.pty_path, "baudrate": 38400}],
         recorder={"dir": str(logs)},
-        control={"mode": mode},
+        control={"mode": mode, **control},
         mqtt={"enabled": False},
     )
 
 
-async def _fly(mode: str, waypoints: list[tuple[float, float]], tmp: Path) -> float:
-    truth, logs = tmp / f"truth-{mode}.jsonl", tmp / f"logs-{mode}"
+async def _fly(mode: str, waypoints: list[tuple[float, float]], tmp: Path, **control: Any) -> float:
+    name = mode + "".join(f"-{k}-{v}" for k, v in control.items())
+    truth, logs = tmp / f"truth-{name}.jsonl", tmp / f"logs-{name}"
     async with sim_process(truth=truth, **SIM) as sim:
-        async with Flight(_settings(sim, logs, mode)) as flight:
+        async with Flight(_settings(sim, logs, mode, **control)) as flight:
             for _ in range(150):  # start once the instruments give a current estimate
                 force = flight.snapshot().force
                 if force is not None and force.current_valid:
@@ -82,6 +84,11 @@ async def _fly(mode: str, waypoints: list[tuple[float, float]], tmp: Path) -> fl
 async def test_reactive_sweeps_the_pond_in_a_cross_current_and_beats_control_off(
     tmp_path: Path,
 ) -> None:
+    """Control off here is the paper's baseline, `[control] off_follows_line = false`: the
+    leg's end, no loop, as PX4 flies a waypoint alone. Since session 8 control off follows the
+    line by default (the plain carrot less the crab measured), which is most of what reactive
+    adds in a uniform current: in one run it swept 97.8 % against reactive's 98.9 %, too
+    thin a margin for one real-time run to judge. Against the baseline: 92.6 % and 99.0 %."""
     plan = plan_lake(
         to_lon_lat(POND), spacing=SPACING, margin=1.0, angle=0.0,
         starts=[(ORIGIN.lat, ORIGIN.lon)], speed=SPEED, swath=SWATH,
@@ -89,8 +96,11 @@ async def test_reactive_sweeps_the_pond_in_a_cross_current_and_beats_control_off
     assert plan.coverage >= 0.995  # the plan itself sweeps it all
     waypoints = boat_lat_lon(plan, 0)
     off, reactive = await asyncio.gather(
-        _fly("off", waypoints, tmp_path), _fly("reactive", waypoints, tmp_path)
+        _fly("off", waypoints, tmp_path, off_follows_line=False),
+        _fly("reactive", waypoints, tmp_path),
     )
-    print(f"swept: off {100 * off:.1f}%, reactive {100 * reactive:.1f}% of the pond")
+    print(
+        f"swept: off (the leg's end) {100 * off:.1f}%, reactive {100 * reactive:.1f}% of the pond"
+    )
     assert reactive >= 0.97
-    assert reactive > off
+    assert reactive >= off + 0.03
