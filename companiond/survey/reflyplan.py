@@ -132,18 +132,24 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
         # reaches from here; one no transit can turn onto within the radius costs a loop
         # more than its straight distance, as the boat will fly it.
         h0 = heading_out(route) if route.pieces else start_heading
-        best = None
+        entries = []
         for ci, cell in enumerate(todo):
             first, last = cell.lanes[0], cell.lanes[-1]
             for flip, lane in ((False, first), (True, last)):
                 for direction, x in ((1, lane.x0), (-1, lane.x1)):
                     q = back([(x, lane.y), (x, lane.y)])[0]
-                    dist = 0.0 if here is None else _entry_cost(
-                        here, h0, q, math.radians(ang) + (0.0 if direction > 0 else math.pi),
-                        transits,
-                    )  # fmt: skip
-                    if best is None or dist < best[0]:
-                        best = (dist, ci, flip, direction)
+                    straight = 0.0 if here is None else math.dist(here, q)
+                    entries.append((straight, ci, flip, direction, q))
+        entries.sort(key=lambda en: en[0])
+        best: tuple[float, int, bool, int] | None = None
+        for straight, ci, flip, direction, q in entries:
+            if best is not None and straight >= best[0]:
+                break  # no transit is shorter than the straight line: none further can win
+            cost = 0.0 if here is None else _entry_cost(
+                here, h0, q, math.radians(ang) + (0.0 if direction > 0 else math.pi), transits
+            )  # fmt: skip
+            if best is None or cost < best[0]:
+                best = (cost, ci, flip, direction)
         assert best is not None
         _, ci, flip, direction = best
         cell = todo.pop(ci)
