@@ -88,7 +88,8 @@ async def test_reactive_sweeps_the_pond_in_a_cross_current_and_beats_control_off
     leg's end, no loop, as PX4 flies a waypoint alone. Since session 8 control off follows the
     line by default (the plain carrot less the crab measured), which is most of what reactive
     adds in a uniform current: in one run it swept 97.8 % against reactive's 98.9 %, too
-    thin a margin for one real-time run to judge. Against the baseline: 92.6 % and 99.0 %."""
+    thin a margin for one real-time run to judge. Against the baseline: 92.6 % and 99.0 %, and
+    92.5 % and 98.9 % in a second run."""
     plan = plan_lake(
         to_lon_lat(POND), spacing=SPACING, margin=1.0, angle=0.0,
         starts=[(ORIGIN.lat, ORIGIN.lon)], speed=SPEED, swath=SWATH,
