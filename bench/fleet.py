@@ -136,32 +136,35 @@ async def publish(port: int, boats: int, rate: float) -> None:
 
 
 class Meter:
-    """Latency and sequence numbers of telemetry as it is handled."""
+    """Telemetry as it is handled: when, and the payload (read after the window, so that
+    measuring costs both subscribers one clock read and one append a message)."""
 
     def __init__(self) -> None:
-        self.lat: list[float] = []
-        self.seqs: dict[str, list[int]] = {}
+        self.got: list[tuple[float, str, bytes]] = []
         self.on = False
 
     def take(self, boat: str, payload: bytes) -> None:
         """One telemetry message, handled now."""
-        if not self.on:
-            return
-        d = json.loads(payload)
-        self.lat.append(time.time() - d["t"])
-        self.seqs.setdefault(boat, []).append(d["seq"])
+        if self.on:
+            self.got.append((time.time(), boat, payload))
 
     def result(self, cpu_s: float, wall_s: float) -> dict[str, Any]:
         """The figures."""
-        got = sum(len(s) for s in self.seqs.values())
+        lat: list[float] = []
+        seqs: dict[str, list[int]] = {}
+        for t, boat, payload in self.got:
+            d = json.loads(payload)
+            lat.append(t - d["t"])
+            seqs.setdefault(boat, []).append(d["seq"])
+        got = sum(len(s) for s in seqs.values())
         # A boat's expected count: from its first to its last number seen in the window.
-        expected = sum(max(s) - min(s) + 1 for s in self.seqs.values() if s)
-        lat = sorted(self.lat)
+        expected = sum(max(s) - min(s) + 1 for s in seqs.values() if s)
+        lat.sort()
 
         def q(p: float) -> float:
             return lat[min(len(lat) - 1, int(p * len(lat)))] * 1000 if lat else math.nan
 
-        return {"received": got, "lost": expected - got, "boats": len(self.seqs),
+        return {"received": got, "lost": expected - got, "boats": len(seqs),
                 "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": q(1.0) if lat else math.nan,
                 "cpu_share": cpu_s / wall_s}  # fmt: skip
 
@@ -175,7 +178,8 @@ async def baseline(port: int, seconds: float) -> dict[str, Any]:
         async def read() -> None:
             async for msg in c.messages:
                 assert isinstance(msg.payload, bytes)
-                m.take(msg.topic.value.split("/")[1], msg.payload)
+                json.loads(msg.payload)  # what a subscriber does with it, at the least
+                m.take(msg.topic.value, msg.payload)
 
         task = asyncio.create_task(read())
         await asyncio.sleep(2.0)  # settled
@@ -203,12 +207,19 @@ async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
         n, e = 20.0 * (i // 20), 20.0 * (i % 20)
         pieces.append(PlannedPiece([o.to_geodetic(n, e), o.to_geodetic(n + 15.0, e)], [i]))
     a = assign("bench", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
-    m = Meter()
+    m, folded = Meter(), Meter()
 
     class Measured(Supervisor):
+        def _take(self, msg: aiomqtt.Message) -> bool:
+            took = super()._take(msg)
+            if took:
+                assert isinstance(msg.payload, bytes)
+                m.take(msg.topic.value, msg.payload)
+            return took
+
         def _on_telemetry(self, bid: str, payload: bytes) -> None:
             super()._on_telemetry(bid, payload)
-            m.take(bid, payload)
+            folded.take(bid, payload)
 
     sup = Measured(
         a, MqttConfig(port=port), FleetConfig(discover_s=3.0), say=lambda _m: None,
@@ -216,15 +227,18 @@ async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
     )  # fmt: skip
     task = asyncio.create_task(sup.run())
     await asyncio.sleep(8.0)  # settled: connected, discovered, dispatched
-    m.on = True
+    m.on = folded.on = True
     c0, t0 = cpu_seconds(), time.monotonic()
     await asyncio.sleep(seconds)
-    m.on = False
+    m.on = folded.on = False
     c1, t1 = cpu_seconds(), time.monotonic()
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
     out = m.result(c1 - c0, t1 - t0)
+    # Read into the model at the tick: the latest of each boat's messages since the last.
+    f = folded.result(c1 - c0, t1 - t0)
+    out.update(read=f["received"], read_p50_ms=f["p50_ms"], read_p99_ms=f["p99_ms"])
     out["following"] = sum(1 for lv in sup.live.values() if lv.tel_mono is not None)
     return out
 

@@ -72,6 +72,8 @@ class BoatLive:
     pos: tuple[float, float] | None = None  # local (north, east)
     sog: float = 0.0
     tel_mono: float | None = None  # when the last telemetry arrived (monotonic)
+    # The latest telemetry payload not read into the model yet (see `_take_telemetry`).
+    tel_raw: bytes | None = None
     tel_leg: int | None = None
     failsafe: str | None = None
     failsafe_reason: str | None = None
@@ -163,11 +165,15 @@ class Supervisor:
         self._retained_assignment: dict[str, Any] | None = None
         self._claim: dict[str, Any] | None = None
         self._claimed = False
+        self._frame = (assignment.origin, assignment.frame)
+        self._tel_prefix = f"{self.topics.root}/"
 
     @property
     def frame(self) -> geo.Origin:
         """The survey's local frame."""
-        return self.a.frame
+        if self._frame[0] != self.a.origin:  # a retained assignment was adopted
+            self._frame = (self.a.origin, self.a.frame)
+        return self._frame[1]
 
     # -- the connection -----------------------------------------------------------------
 
@@ -198,6 +204,7 @@ class Supervisor:
             timeout=10.0,
             tls_params=tls,
             tls_insecure=m.tls.insecure if m.tls is not None else None,
+            queue_type=_inbox(self._take),
         )
 
     async def run(self) -> Assignment:
@@ -404,8 +411,11 @@ class Supervisor:
         if bid not in self.live:
             return
         if leaf == "telemetry":
-            self._on_telemetry(bid, payload)
-        elif leaf == "status":
+            self._take_telemetry(bid, payload)
+            return
+        # An event may re-plan from the boats' positions: the latest telemetry first.
+        self.fold_telemetry()
+        if leaf == "status":
             self._on_status(bid, payload.decode(errors="replace"))
         elif leaf == "state":
             self._on_state(bid, payload)
@@ -499,6 +509,34 @@ class Supervisor:
         lv.failsafe = fs.get("action")
         lv.failsafe_reason = fs.get("reason")
 
+    def _take(self, msg: aiomqtt.Message) -> bool:
+        """A boat's telemetry, taken as it arrives instead of queued (False: queue it).
+
+        Called by aiomqtt's incoming queue (`_inbox`) for every message: 1 000 a second
+        from 200 boats at 5 Hz, so no parsing here and no asyncio task per message.
+        """
+        topic = msg.topic.value
+        if not topic.endswith("/telemetry") or not topic.startswith(self._tel_prefix):
+            return False
+        lv = self.live.get(topic[len(self._tel_prefix) : -len("/telemetry")])
+        if lv is None or not isinstance(msg.payload, bytes):
+            return False  # not a boat of ours: `_on_message` decides, as for any topic
+        lv.tel_raw, lv.tel_mono = msg.payload, time.monotonic()
+        return True
+
+    def _take_telemetry(self, bid: str, payload: bytes) -> None:
+        """Keep a boat's latest telemetry; the model reads it at the tick or an event."""
+        lv = self.live[bid]
+        lv.tel_raw, lv.tel_mono = payload, time.monotonic()
+
+    def fold_telemetry(self) -> None:
+        """Read each boat's latest telemetry into the model (the ones before it are older
+        positions of the same boat: nothing reads them between two ticks)."""
+        for bid, lv in self.live.items():
+            if lv.tel_raw is not None:
+                payload, lv.tel_raw = lv.tel_raw, None
+                self._on_telemetry(bid, payload)
+
     def _on_telemetry(self, bid: str, payload: bytes) -> None:
         try:
             tel = json.loads(payload)
@@ -507,8 +545,7 @@ class Supervisor:
         if not isinstance(tel, dict):
             return
         lv = self.live[bid]
-        now = time.monotonic()
-        lv.tel_mono = now
+        now = lv.tel_mono if lv.tel_mono is not None else time.monotonic()
         lat, lon = tel.get("lat"), tel.get("lon")
         if isinstance(lat, int | float) and isinstance(lon, int | float):
             lv.pos = self.frame.to_ned(float(lat), float(lon))
@@ -605,6 +642,7 @@ class Supervisor:
         period = 1.0 / self.cfg.tick_hz
         while not self._done.is_set():
             now = time.monotonic()
+            self.fold_telemetry()
             self._progress(now)
             self._limits(now)
             await self._dispatch(client, now)
@@ -621,6 +659,7 @@ class Supervisor:
                 self._done.set()
                 break
             await asyncio.sleep(period)
+        self.fold_telemetry()
         await self._publish_assignment(client)
 
     async def _publish_assignment(self, client: aiomqtt.Client) -> None:
@@ -1037,6 +1076,18 @@ class Supervisor:
     def tracks(self) -> dict[str, list[tuple[float, float]]]:
         """Each boat's track as heard in its telemetry (local, about 1 point a second)."""
         return {b: list(lv.track) for b, lv in self.live.items()}
+
+
+def _inbox(take: Callable[[aiomqtt.Message], bool]) -> type[asyncio.Queue[aiomqtt.Message]]:
+    """aiomqtt's incoming queue (its `queue_type`) with `take` ahead of it: what `take`
+    keeps (the telemetry) is never queued, the rest (status, state, results) is, in order."""
+
+    class Inbox(asyncio.Queue[aiomqtt.Message]):
+        def put_nowait(self, item: aiomqtt.Message) -> None:
+            if not take(item):
+                super().put_nowait(item)
+
+    return Inbox
 
 
 async def _quiet(aw: Any) -> None:
