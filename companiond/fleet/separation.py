@@ -12,6 +12,7 @@ instead. A stopped boat outside the survey is nobody's to wait for (it is re-pla
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -63,15 +64,81 @@ def track(
         # A boat flying now stops a little ahead; one already stopped stays.
         rest = along(m.pos, m.path, m.speed_m_s * BRAKE_S) if m.moving else m.pos
         return np.tile(np.asarray(rest, dtype=float), (n, 1))
-    pts = np.asarray([m.pos, *m.path], dtype=float).reshape(-1, 2)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-    s = np.minimum(m.speed_m_s * step_s * np.arange(n), cum[-1])
-    return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
+    # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
+    pts = [m.pos, *m.path]
+    cum = [0.0]
+    for a, b in itertools.pairwise(pts):
+        cum.append(cum[-1] + math.dist(a, b))
+    s = np.minimum(_steps(n, step_s) * m.speed_m_s, cum[-1])
+    out = np.empty((n, 2))
+    out[:, 0] = np.interp(s, cum, [p[0] for p in pts])
+    out[:, 1] = np.interp(s, cum, [p[1] for p in pts])
+    return out
+
+
+@functools.cache
+def _steps(n: int, step_s: float) -> np.ndarray:
+    steps = step_s * np.arange(n)
+    steps.setflags(write=False)
+    return steps
 
 
 def closest(a: np.ndarray, b: np.ndarray) -> float:
     """The least distance between two predictions at the same times."""
     return float(np.min(np.hypot(*(a - b).T)))
+
+
+def least(many: np.ndarray, one: np.ndarray) -> np.ndarray:
+    """The least distance of each of several predictions (k, steps, 2) to one, (k,)."""
+    d = many - one
+    return np.sqrt(np.min(np.einsum("knj,knj->kn", d, d), axis=1))
+
+
+class Tracks:
+    """Predicted tracks by boat, asked many times in one tick: the comparisons vectorised."""
+
+    def __init__(self) -> None:
+        self.ids: list[str] = []
+        self._index: dict[str, int] = {}
+        self._pos: list[NE] = []
+        self._tracks: list[np.ndarray] = []
+        self._arrays: tuple[np.ndarray, np.ndarray] | None = None
+
+    def add(self, bid: str, pos: NE, predicted: np.ndarray) -> None:
+        """A boat's position and predicted track (replacing any before, in its place)."""
+        k = self._index.get(bid)
+        if k is None:
+            self._index[bid] = len(self.ids)
+            self.ids.append(bid)
+            self._pos.append(pos)
+            self._tracks.append(predicted)
+        else:
+            self._pos[k], self._tracks[k] = pos, predicted
+        self._arrays = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def near(self, pos: NE, reach_m: float, skip: str | None = None) -> np.ndarray:
+        """The indices of the boats within `reach_m` of `pos` (but `skip`), in their order."""
+        if not self.ids:
+            return np.zeros(0, dtype=np.intp)
+        if self._arrays is None:
+            self._arrays = (np.asarray(self._pos, dtype=float), np.stack(self._tracks))
+        d = np.hypot(*(self._arrays[0] - np.asarray(pos, dtype=float)).T)
+        k = self._index.get(skip) if skip is not None else None
+        if k is not None:
+            d[k] = math.inf
+        return np.flatnonzero(d <= reach_m)
+
+    def first_within(self, idx: np.ndarray, mine: np.ndarray, limit_m: float) -> str | None:
+        """The first of the boats `idx` whose track comes within `limit_m` of `mine`."""
+        if idx.size == 0:
+            return None
+        self.near((0.0, 0.0), 0.0)  # the arrays, if not made yet
+        assert self._arrays is not None
+        hit = np.flatnonzero(least(self._arrays[1][idx], mine) < limit_m)
+        return self.ids[int(idx[hit[0]])] if hit.size else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,9 +150,14 @@ class Decision:
 
 
 def decide(
-    boats: Sequence[Mover], min_separation_m: float, horizon_s: float = HORIZON_S
+    boats: Sequence[Mover],
+    min_separation_m: float,
+    horizon_s: float = HORIZON_S,
+    *,
+    moving: Callable[[Mover], np.ndarray] | None = None,
 ) -> Decision:
-    """Which boats must keep station now (see the module doc)."""
+    """Which boats must keep station now (see the module doc); `moving` gives a boat's
+    moving prediction if it is at hand already (`track(m, True, horizon_s)`)."""
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = sorted(boats, key=lambda m: (m.yielding, -m.left_m, m.id))
@@ -98,16 +170,18 @@ def decide(
         if not (m.moving or m.yielding):
             planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
             continue
-        mine = track(m, True, horizon_s)
+        mine = moving(m) if moving is not None else track(m, True, horizon_s)
         limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
-        # Every boat before it at once: the least distance over the horizon to each.
-        least = np.min(np.hypot(*(planned[:k] - mine).transpose(2, 0, 1)), axis=1)
-        near = np.flatnonzero(live[:k] & (least < limit))
+        # Every boat flying before it at once: the least distance over the horizon to each.
+        ahead = np.flatnonzero(live[:k])
+        gap = least(planned[ahead], mine)
+        near = ahead[gap < limit]
+        gap = gap[gap < limit]
         moves = True
         stop: np.ndarray | None = None
-        for j in near:
+        for j, g in zip(near, gap, strict=True):
             other = order[j]
-            gaps[(other.id, m.id)] = float(least[j])
+            gaps[(other.id, m.id)] = float(g)
             if stop is None:
                 stop = track(m, False, horizon_s)
             # A boat already waiting stays so (the two would swap every tick otherwise).

@@ -166,6 +166,8 @@ class Supervisor:
         self._claim: dict[str, Any] | None = None
         self._claimed = False
         self._frame = (assignment.origin, assignment.frame)
+        # This tick's moving predictions, by boat (dispatch and separation both need them).
+        self._predicted: dict[str, tuple[separation.Mover, np.ndarray]] = {}
         self._tel_prefix = f"{self.topics.root}/"
 
     @property
@@ -642,12 +644,18 @@ class Supervisor:
         period = 1.0 / self.cfg.tick_hz
         while not self._done.is_set():
             now = time.monotonic()
+            self._predicted.clear()
             self.fold_telemetry()
             self._progress(now)
             self._limits(now)
+            # The parts of a tick with hundreds of boats take tens of ms each: the messages
+            # that arrive meanwhile are read between them.
             await self._dispatch(client, now)
+            await asyncio.sleep(0)
             await self._park(client, now)
+            await asyncio.sleep(0)
             await self._separate(client)
+            await asyncio.sleep(0)
             if not self.a.work_left():
                 self.a.finished = True
                 self._dirty = True
@@ -709,7 +717,7 @@ class Supervisor:
                 self._fail(bid, f"stuck: no progress for fleet.stuck_s = {self.cfg.stuck_s:g} s")
 
     async def _dispatch(self, client: aiomqtt.Client, now: float) -> None:
-        flying: dict[str, tuple[tuple[float, float], Any]] | None = None
+        flying: separation.Tracks | None = None
         for bid, boat in self.a.boats.items():
             if not boat.active:
                 continue
@@ -748,7 +756,7 @@ class Supervisor:
                     # Starting now: the boats after it this tick yield to it too.
                     me = separation.Mover(bid, lv.pos, piece.local(self.frame),
                                           self.a.speed_m_s, 0.0, moving=True)  # fmt: skip
-                    flying[bid] = (lv.pos, separation.track(me, True))
+                    flying.add(bid, lv.pos, separation.track(me, True))
             elif not (
                 piece.state == "sent"
                 and lv.sent_mono is not None
@@ -942,9 +950,22 @@ class Supervisor:
             )
         return movers
 
-    def _flying_tracks(self) -> dict[str, tuple[tuple[float, float], Any]]:
+    def _flying_tracks(self) -> separation.Tracks:
         """Every boat flying (or starting) now: where it is and its predicted track."""
-        return {m.id: (m.pos, separation.track(m, True)) for m in self._movers() if m.moving}
+        out = separation.Tracks()
+        for m in self._movers():
+            if m.moving:
+                out.add(m.id, m.pos, self._predict(m))
+        return out
+
+    def _predict(self, m: separation.Mover) -> np.ndarray:
+        """A boat's moving prediction, made once a tick while the boat stays as it was."""
+        got = self._predicted.get(m.id)
+        if got is not None and got[0] == m:
+            return got[1]
+        predicted = separation.track(m, True)
+        self._predicted[m.id] = (m, predicted)
+        return predicted
 
     def _start_path(self, bid: str, piece: Piece) -> list[tuple[float, float]]:
         lv = self.live[bid]
@@ -954,7 +975,7 @@ class Supervisor:
         return path
 
     def _start_held_for(
-        self, bid: str, piece: Piece, flying: dict[str, tuple[tuple[float, float], Any]]
+        self, bid: str, piece: Piece, flying: separation.Tracks
     ) -> str | None:
         """The boat a piece's start would wait for if sent now, else None.
 
@@ -974,8 +995,8 @@ class Supervisor:
             + self.cfg.min_separation_m
             + separation.RESUME_MARGIN_M
         )
-        near = [o for o, (pos, _) in flying.items() if o != bid and math.dist(pos, lv.pos) <= reach]
-        if not near:
+        near = flying.near(lv.pos, reach, skip=bid)
+        if near.size == 0:
             return None
         mine = separation.track(
             separation.Mover(
@@ -984,15 +1005,14 @@ class Supervisor:
             True,
         )
         margin = separation.RESUME_MARGIN_M if lv.start_held_for else separation.START_MARGIN_M
-        for o in near:
-            if separation.closest(mine, flying[o][1]) < self.cfg.min_separation_m + margin:
-                return o
-        return None
+        return flying.first_within(near, mine, self.cfg.min_separation_m + margin)
 
     async def _separate(self, client: aiomqtt.Client) -> None:
         if self.cfg.min_separation_m <= 0:
             return
-        decision = separation.decide(self._movers(), self.cfg.min_separation_m)
+        decision = separation.decide(
+            self._movers(), self.cfg.min_separation_m, moving=self._predict
+        )
         now = time.monotonic()
         for bid, boat in self.a.boats.items():
             other = decision.wait.get(bid)
