@@ -1,6 +1,6 @@
 """The shore supervisor under a fleet's telemetry: loss, latency and CPU, in one run.
 
-    python bench/fleet.py [--boats 200] [--rate 5] [--seconds 30] [--quick]
+    python bench/fleet.py [--boats 200] [--rate 5] [--seconds 30] [--runs 1] [--quick]
 
 Starts mosquitto on a free loopback port and one process of synthetic boats: `--boats`
 MQTT connections, each publishing a retained `status` and `state` and then telemetry at
@@ -254,6 +254,7 @@ async def _role(args: argparse.Namespace) -> None:
 
 async def _main(args: argparse.Namespace) -> int:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
+    rows: list[tuple[int, str, float, dict[str, Any]]] = []  # run, role, load, figures
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
         async with mosquitto(Path(tmp)) as port:
             common = ["--port", str(port), "--boats", str(args.boats), "--rate", str(args.rate),
@@ -263,30 +264,47 @@ async def _main(args: argparse.Namespace) -> int:
             )
             try:
                 await asyncio.sleep(3.0 + args.boats / 100)
-                rows: dict[str, dict[str, Any]] = {}
-                for role in ("baseline", "supervisor"):
-                    proc = await asyncio.create_subprocess_exec(
-                        sys.executable, __file__, "--role", role, *common, env=env,
-                        stdout=subprocess.PIPE,
-                    )  # fmt: skip
-                    out, _ = await proc.communicate()
-                    rows[role] = json.loads(out.decode().strip().splitlines()[-1])
+                for run in range(1, args.runs + 1):
+                    for role in ("baseline", "supervisor"):
+                        load = os.getloadavg()[0]
+                        proc = await asyncio.create_subprocess_exec(
+                            sys.executable, __file__, "--role", role, *common, env=env,
+                            stdout=subprocess.PIPE,
+                        )  # fmt: skip
+                        out, _ = await proc.communicate()
+                        rows.append((run, role, load, json.loads(out.decode().splitlines()[-1])))
             finally:
                 pub.terminate()
                 await pub.wait()
-    base, sup = rows["baseline"], rows["supervisor"]
-    print(f"{args.boats} boats x {args.rate:g} Hz through one mosquitto, {args.seconds:g} s each")
-    print(f"{'':<11}{'received':>9}{'lost':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'CPU':>8}")
-    for name, r in rows.items():
-        print(f"{name:<11}{r['received']:>9}{r['lost']:>6}{r['p50_ms']:>9.1f}{r['p99_ms']:>9.1f}"
-              f"{r['max_ms']:>9.1f}{100 * r['cpu_share']:>7.1f}%")  # fmt: skip
+    print(f"{args.boats} boats x {args.rate:g} Hz through one mosquitto, {args.seconds:g} s each, "
+          f"{os.cpu_count()} cores")  # fmt: skip
+    print(f"{'run':<4}{'':<11}{'load':>5}{'received':>9}{'lost':>6}{'p50 ms':>8}{'p99 ms':>8}"
+          f"{'max ms':>8}{'CPU':>7}{'read':>7}{'age p50':>8}{'p99':>6}")  # fmt: skip
+    for run, name, load, r in rows:
+        read = (f"{r['read']:>7}{r['read_p50_ms']:>8.0f}{r['read_p99_ms']:>6.0f}"
+                if "read" in r else "")  # fmt: skip
+        cpu = 100 * r["cpu_share"]
+        print(f"{run:<4}{name:<11}{load:>5.1f}{r['received']:>9}{r['lost']:>6}{r['p50_ms']:>8.1f}"
+              f"{r['p99_ms']:>8.1f}{r['max_ms']:>8.1f}{cpu:>6.1f}%{read}")  # fmt: skip
     print(
-        f"supervisor / baseline: CPU x{sup['cpu_share'] / max(base['cpu_share'], 1e-9):.2f}, "
-        f"p99 x{sup['p99_ms'] / max(base['p99_ms'], 1e-9):.2f}; following {sup['following']} "
-        f"boats"
+        "received: handled as it arrives (the bare subscriber: parsed; the supervisor: kept as\n"
+        "the boat's latest); read: read into the supervisor's model at its tick (the latest of\n"
+        "each boat's since the tick before); latency and age: from the boat's send"
     )
-    ok = sup["lost"] == 0 and sup["p99_ms"] <= 100 and sup["cpu_share"] <= 0.20
-    print(f"targets (CPU <= 20 % of a core, loss 0, p99 <= 100 ms): {'met' if ok else 'NOT met'}")
+    met = 0
+    for run in range(1, args.runs + 1):
+        base = next(r for k, n, _, r in rows if k == run and n == "baseline")
+        sup = next(r for k, n, _, r in rows if k == run and n == "supervisor")
+        ok = sup["lost"] == 0 and sup["p99_ms"] <= 100 and sup["cpu_share"] <= 0.20
+        met += ok
+        cpu_x = sup["cpu_share"] / max(base["cpu_share"], 1e-9)
+        p99_x = sup["p99_ms"] / max(base["p99_ms"], 1e-9)
+        print(
+            f"run {run}: supervisor / baseline: CPU x{cpu_x:.2f}, p99 x{p99_x:.2f}; following "
+            f"{sup['following']} boats; targets (CPU <= 20 % of a core, loss 0, p99 <= 100 ms): "
+            f"{'met' if ok else 'NOT met'}"
+        )
+    print(f"targets met in {met} of {args.runs} run(s)")
     return 0
 
 
@@ -296,6 +314,7 @@ def main() -> int:
     p.add_argument("--boats", type=int, default=200)
     p.add_argument("--rate", type=float, default=5.0, help="telemetry per boat, Hz")
     p.add_argument("--seconds", type=float, default=30.0, help="each measurement")
+    p.add_argument("--runs", type=int, default=1, help="baseline and supervisor, this many times")
     p.add_argument("--quick", action="store_true", help="50 boats, 10 s")
     p.add_argument("--role", choices=("publish", "baseline", "supervisor"), help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)

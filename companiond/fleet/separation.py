@@ -91,7 +91,8 @@ def closest(a: np.ndarray, b: np.ndarray) -> float:
 def least(many: np.ndarray, one: np.ndarray) -> np.ndarray:
     """The least distance of each of several predictions (k, steps, 2) to one, (k,)."""
     d = many - one
-    return np.sqrt(np.min(np.einsum("knj,knj->kn", d, d), axis=1))
+    out: np.ndarray = np.sqrt(np.min(np.einsum("knj,knj->kn", d, d), axis=1))
+    return out
 
 
 class Tracks:

@@ -974,9 +974,7 @@ class Supervisor:
             path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
         return path
 
-    def _start_held_for(
-        self, bid: str, piece: Piece, flying: separation.Tracks
-    ) -> str | None:
+    def _start_held_for(self, bid: str, piece: Piece, flying: separation.Tracks) -> str | None:
         """The boat a piece's start would wait for if sent now, else None.
 
         A boat about to start yields to every boat flying (`flying`: their predicted tracks

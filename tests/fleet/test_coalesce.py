@@ -55,9 +55,7 @@ async def test_a_burst_of_telemetry_leaves_each_boats_latest_values_and_the_even
     # A slow tick: many messages of each boat arrive between two reads.
     cfg = FleetConfig(discover_s=1.0, tick_hz=1.0, min_separation_m=0.0, answer_s=60.0)
     mqtt = MqttConfig(host="127.0.0.1", port=broker.port, reconnect_min_s=0.1)
-    async with aiomqtt.Client(
-        "127.0.0.1", broker.port, protocol=aiomqtt.ProtocolVersion.V5
-    ) as pub:
+    async with aiomqtt.Client("127.0.0.1", broker.port, protocol=aiomqtt.ProtocolVersion.V5) as pub:
         for b in BOATS:
             await pub.publish(f"companiond/{b}/status", b"online", qos=1, retain=True)
             state = {"mission": {"state": "idle"}, "failsafe": {}, "health": {}}
@@ -80,9 +78,9 @@ async def test_a_burst_of_telemetry_leaves_each_boats_latest_values_and_the_even
                 if r == ROUNDS // 2:
                     await pub.publish("companiond/sb07/status", b"offline", qos=1, retain=True)
                     piece = sup.a.boats["sb03"].pieces[0].id
-                    state = {"mission": {"state": "running", "command_id": piece, "leg": 1},
-                             "failsafe": {}, "health": {}}  # fmt: skip
-                    await pub.publish("companiond/sb03/state", json.dumps(state).encode(),
+                    running = {"mission": {"state": "running", "command_id": piece, "leg": 1},
+                               "failsafe": {}, "health": {}}  # fmt: skip
+                    await pub.publish("companiond/sb03/state", json.dumps(running).encode(),
                                       qos=1, retain=True)  # fmt: skip
 
             def latest() -> bool:
