@@ -44,7 +44,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,7 +55,7 @@ sys.path.insert(0, str(REPO))
 
 from companiond import geo  # noqa: E402
 from companiond.sensors.nmea import with_checksum  # noqa: E402
-from tests.support.net import free_tcp_port  # noqa: E402
+from tests.daemon.broker import running_broker  # noqa: E402
 from tests.support.sim import sim_process  # noqa: E402
 
 PREFIX = "companiond/bench"
@@ -67,34 +66,6 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process (all its threads), in seconds."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
-
-
-@contextlib.asynccontextmanager
-async def mosquitto(workdir: Path) -> AsyncIterator[int]:
-    """A throwaway broker on a free 127.0.0.1 port."""
-    port = free_tcp_port()
-    conf = workdir / "mosquitto.conf"
-    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-    proc = await asyncio.create_subprocess_exec(
-        shutil.which("mosquitto") or "/usr/sbin/mosquitto",
-        "-c",
-        str(conf),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        for _ in range(250):
-            try:
-                _, w = await asyncio.open_connection("127.0.0.1", port)
-            except OSError:
-                await asyncio.sleep(0.02)
-                continue
-            w.close()
-            break
-        yield port
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 async def depth_sounder(fd: int, talker: str) -> None:
@@ -312,7 +283,8 @@ async def main(seconds: float) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="companiond-bench-"))
     extra = [_pty(), _pty()]
     try:
-        async with mosquitto(workdir) as port, sim_process(no_gusts=True, wind=5.0) as sim:
+        async with running_broker(workdir) as broker, sim_process(no_gusts=True, wind=5.0) as sim:
+            port = broker.port
             print(f"bare MAVSDK client for {seconds:.0f} s ...", flush=True)
             bare = await bare_client(sim.mavsdk_url, seconds)
             sensors = [("sim", sim.pty_path), ("depth1", extra[0][1]), ("depth2", extra[1][1])]

@@ -28,58 +28,21 @@ import contextlib
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 import aiomqtt
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from tests.daemon.broker import EMBEDDED, running_broker  # noqa: E402
+
 ORIGIN = (34.05, -81.21)
-
-
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.asynccontextmanager
-async def mosquitto(workdir: Path) -> AsyncIterator[int]:
-    """A throwaway broker on a free 127.0.0.1 port."""
-    port = free_port()
-    conf = workdir / "mosquitto.conf"
-    conf.write_text(
-        f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nmax_connections -1\n"
-    )
-    proc = await asyncio.create_subprocess_exec(
-        shutil.which("mosquitto") or "/usr/sbin/mosquitto",
-        "-c",
-        str(conf),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        for _ in range(250):
-            try:
-                _, w = await asyncio.open_connection("127.0.0.1", port)
-            except OSError:
-                await asyncio.sleep(0.02)
-                continue
-            w.close()
-            break
-        yield port
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 def cpu_seconds() -> float:
@@ -256,7 +219,8 @@ async def _main(args: argparse.Namespace) -> int:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     rows: list[tuple[int, str, float, dict[str, Any]]] = []  # run, role, load, figures
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
-        async with mosquitto(Path(tmp)) as port:
+        async with running_broker(Path(tmp)) as broker:
+            port = broker.port
             common = ["--port", str(port), "--boats", str(args.boats), "--rate", str(args.rate),
                       "--seconds", str(args.seconds)]  # fmt: skip
             pub = await asyncio.create_subprocess_exec(
@@ -310,6 +274,8 @@ async def _main(args: argparse.Namespace) -> int:
 
 def main() -> int:
     """Parse the options and run."""
+    if EMBEDDED:
+        sys.exit("bench/fleet.py needs mosquitto (the supervisor speaks MQTT 5)")
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--boats", type=int, default=200)
     p.add_argument("--rate", type=float, default=5.0, help="telemetry per boat, Hz")
