@@ -120,13 +120,17 @@ class Tracks:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """The positions (k, 2) and tracks (k, steps, 2) as arrays, made once per change."""
+        if self._arrays is None:
+            self._arrays = (np.asarray(self._pos, dtype=float), np.stack(self._tracks))
+        return self._arrays
+
     def near(self, pos: NE, reach_m: float, skip: str | None = None) -> np.ndarray:
         """The indices of the boats within `reach_m` of `pos` (but `skip`), in their order."""
         if not self.ids:
             return np.zeros(0, dtype=np.intp)
-        if self._arrays is None:
-            self._arrays = (np.asarray(self._pos, dtype=float), np.stack(self._tracks))
-        d = np.hypot(*(self._arrays[0] - np.asarray(pos, dtype=float)).T)
+        d = np.hypot(*(self._stacked()[0] - np.asarray(pos, dtype=float)).T)
         k = self._index.get(skip) if skip is not None else None
         if k is not None:
             d[k] = math.inf
@@ -136,9 +140,7 @@ class Tracks:
         """The first of the boats `idx` whose track comes within `limit_m` of `mine`."""
         if idx.size == 0:
             return None
-        self.near((0.0, 0.0), 0.0)  # the arrays, if not made yet
-        assert self._arrays is not None
-        hit = np.flatnonzero(least(self._arrays[1][idx], mine) < limit_m)
+        hit = np.flatnonzero(least(self._stacked()[1][idx], mine) < limit_m)
         return self.ids[int(idx[hit[0]])] if hit.size else None
 
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from companiond.fleet.separation import Mover, along, decide
+from companiond.fleet.separation import Mover, Tracks, along, closest, decide, least, track
 
 SEP = 15.0
 
@@ -108,3 +108,32 @@ def test_a_finished_boat_parks_at_the_nearest_spot_clear_of_the_routes() -> None
     spot, _ = park_spot((0.0, 30.0), route, near, 20.0, line, min_separation_m=15.0) or (None, [])
     assert spot in ((0.0, 25.0), (0.0, 35.0))
     assert park_spot((0.0, 26.0), route, near, 20.0, line, min_separation_m=15.0) is None
+
+
+def test_the_vectorised_comparisons_give_what_one_pair_at_a_time_gives() -> None:
+    # 60 boats on random routes: the tracks, the nearest-first pick of Tracks and the
+    # least distances of `least` against `track` and `closest` one pair at a time.
+    rng = np.random.default_rng(7)
+    movers = []
+    for k in range(60):
+        pos = (float(rng.uniform(0, 300)), float(rng.uniform(0, 300)))
+        path = [(float(x), float(y)) for x, y in rng.uniform(0, 300, (int(rng.integers(1, 6)), 2))]
+        movers.append(Mover(f"m{k}", pos, path, 3.0, 0.0, moving=True))
+    tracks = Tracks()
+    for m in movers:
+        t = track(m, True)
+        # The track: from where the boat is, along its path at its speed, then at its end.
+        assert np.allclose(t[0], m.pos)
+        assert math.dist(t[1], m.pos) <= 3.0 * 0.5 + 1e-9
+        tracks.add(m.id, m.pos, t)
+    limit, reach = 25.0, 120.0
+    for m in movers:
+        mine = track(m, True)
+        near = [o for o in movers if o.id != m.id and math.dist(o.pos, m.pos) <= reach]
+        want = next((o.id for o in near if closest(mine, track(o, True)) < limit), None)
+        idx = tracks.near(m.pos, reach, skip=m.id)
+        assert [tracks.ids[i] for i in idx] == [o.id for o in near]
+        assert tracks.first_within(idx, mine, limit) == want
+        if near:
+            gaps = least(np.stack([track(o, True) for o in near]), mine)
+            assert np.allclose(gaps, [closest(mine, track(o, True)) for o in near])
