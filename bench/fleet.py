@@ -157,7 +157,7 @@ async def baseline(port: int, seconds: float) -> dict[str, Any]:
     return m.result(c1 - c0, t1 - t0)
 
 
-async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
+async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str, Any]:
     """The supervisor following every boat."""
     from companiond import geo
     from companiond.config import FleetConfig, MqttConfig
@@ -169,7 +169,8 @@ async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
     for i in range(boats):
         n, e = 20.0 * (i // 20), 20.0 * (i % 20)
         pieces.append(PlannedPiece([o.to_geodetic(n, e), o.to_geodetic(n + 15.0, e)], [i]))
-    a = assign("bench", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
+    # A survey of its own each run: the run before left its claim and assignment retained.
+    a = assign(f"bench{run}", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
     m, folded = Meter(), Meter()
 
     class Measured(Supervisor):
@@ -212,7 +213,7 @@ async def _role(args: argparse.Namespace) -> None:
     elif args.role == "baseline":
         print(json.dumps(await baseline(args.port, args.seconds)))
     else:
-        print(json.dumps(await supervise(args.port, args.boats, args.seconds)))
+        print(json.dumps(await supervise(args.port, args.boats, args.seconds, args.run)))
 
 
 async def _main(args: argparse.Namespace) -> int:
@@ -232,7 +233,8 @@ async def _main(args: argparse.Namespace) -> int:
                     for role in ("baseline", "supervisor"):
                         load = os.getloadavg()[0]
                         proc = await asyncio.create_subprocess_exec(
-                            sys.executable, __file__, "--role", role, *common, env=env,
+                            sys.executable, __file__, "--role", role, "--run", str(run), *common,
+                            env=env,
                             stdout=subprocess.PIPE,
                         )  # fmt: skip
                         out, _ = await proc.communicate()
@@ -284,6 +286,7 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="50 boats, 10 s")
     p.add_argument("--role", choices=("publish", "baseline", "supervisor"), help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--run", type=int, default=1, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.role is not None:
         asyncio.run(_role(args))
