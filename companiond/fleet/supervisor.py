@@ -249,20 +249,22 @@ class Supervisor:
         # Reading first: what the subscriptions bring is handled as it comes.
         reader = asyncio.create_task(self._reader(client))
         work = asyncio.create_task(self._start_and_loop(client, first=first))
+        claimed = False
         try:
-            await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            claimed = self._claimed
-            for task in (work, reader):
-                if not task.done():
-                    task.cancel()
-                    with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
-                        await task
-        try:
+            try:
+                await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                claimed = self._claimed
+                for task in (work, reader):
+                    if not task.done():
+                        task.cancel()
+                        with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                            await task
             for task in (work, reader):
                 if not task.cancelled() and task.exception() is not None:
                     raise task.exception()  # type: ignore[misc]
         finally:
+            # Also when cancelled (Ctrl-C: asyncio.run cancels the run).
             if claimed and self._refused is None:
                 # Stopping (done, Ctrl-C): the claim is ours to clear; a clean DISCONNECT
                 # sends no last will. A killed supervisor's is cleared by its will.
