@@ -720,7 +720,9 @@ class Supervisor:
 
     async def _dispatch(self, client: aiomqtt.Client, now: float) -> None:
         flying: separation.Tracks | None = None
-        for bid, boat in self.a.boats.items():
+        for k, (bid, boat) in enumerate(list(self.a.boats.items())):
+            if k % 25 == 24:
+                await asyncio.sleep(0)  # hundreds of held starts: the reader gets a turn
             if not boat.active:
                 continue
             piece = boat.current
