@@ -514,11 +514,9 @@ class Supervisor:
         lv.failsafe_reason = fs.get("reason")
 
     def _take(self, msg: aiomqtt.Message) -> bool:
-        """A boat's telemetry, taken as it arrives instead of queued (False: queue it).
-
-        Called by aiomqtt's incoming queue (`_inbox`) for every message: 1 000 a second
-        from 200 boats at 5 Hz, so no parsing here and no asyncio task per message.
-        """
+        """Keep a boat's telemetry as its latest instead of queueing it (False: queue it)."""
+        # aiomqtt's incoming queue (`_inbox`) calls this for every message, 1 000 a second
+        # from 200 boats at 5 Hz: no parsing here, and no asyncio task per message.
         topic = msg.topic.value
         if not topic.endswith("/telemetry") or not topic.startswith(self._tel_prefix):
             return False
@@ -534,8 +532,9 @@ class Supervisor:
         lv.tel_raw, lv.tel_mono = payload, time.monotonic()
 
     def fold_telemetry(self) -> None:
-        """Read each boat's latest telemetry into the model (the ones before it are older
-        positions of the same boat: nothing reads them between two ticks)."""
+        """Read each boat's latest telemetry into the model."""
+        # The ones it replaced were older positions of the same boat: nothing reads the
+        # model between two ticks but the events, which call this first.
         for bid, lv in self.live.items():
             if lv.tel_raw is not None:
                 payload, lv.tel_raw = lv.tel_raw, None
@@ -1101,8 +1100,9 @@ class Supervisor:
 
 
 def _inbox(take: Callable[[aiomqtt.Message], bool]) -> type[asyncio.Queue[aiomqtt.Message]]:
-    """aiomqtt's incoming queue (its `queue_type`) with `take` ahead of it: what `take`
-    keeps (the telemetry) is never queued, the rest (status, state, results) is, in order."""
+    """aiomqtt's incoming queue (its `queue_type`) that queues only what `take` does not keep."""
+    # The telemetry is kept as each boat's latest; status, state and results are queued
+    # and read in order, one by one, as before.
 
     class Inbox(asyncio.Queue[aiomqtt.Message]):
         def put_nowait(self, item: aiomqtt.Message) -> None:
