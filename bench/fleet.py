@@ -1,6 +1,6 @@
 """The shore supervisor under a fleet's telemetry: loss, latency and CPU, in one run.
 
-    python bench/fleet.py [--boats 200] [--rate 5] [--seconds 30] [--quick]
+    python bench/fleet.py [--boats 200] [--rate 5] [--seconds 30] [--runs 1] [--quick]
 
 Starts mosquitto on a free loopback port and one process of synthetic boats: `--boats`
 MQTT connections, each publishing a retained `status` and `state` and then telemetry at
@@ -28,58 +28,21 @@ import contextlib
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 import aiomqtt
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from tests.daemon.broker import EMBEDDED, running_broker  # noqa: E402
+
 ORIGIN = (34.05, -81.21)
-
-
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.asynccontextmanager
-async def mosquitto(workdir: Path) -> AsyncIterator[int]:
-    """A throwaway broker on a free 127.0.0.1 port."""
-    port = free_port()
-    conf = workdir / "mosquitto.conf"
-    conf.write_text(
-        f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nmax_connections -1\n"
-    )
-    proc = await asyncio.create_subprocess_exec(
-        shutil.which("mosquitto") or "/usr/sbin/mosquitto",
-        "-c",
-        str(conf),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        for _ in range(250):
-            try:
-                _, w = await asyncio.open_connection("127.0.0.1", port)
-            except OSError:
-                await asyncio.sleep(0.02)
-                continue
-            w.close()
-            break
-        yield port
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 def cpu_seconds() -> float:
@@ -136,32 +99,35 @@ async def publish(port: int, boats: int, rate: float) -> None:
 
 
 class Meter:
-    """Latency and sequence numbers of telemetry as it is handled."""
+    """Telemetry as it is handled: when, and the payload (read after the window, so that
+    measuring costs both subscribers one clock read and one append a message)."""
 
     def __init__(self) -> None:
-        self.lat: list[float] = []
-        self.seqs: dict[str, list[int]] = {}
+        self.got: list[tuple[float, str, bytes]] = []
         self.on = False
 
     def take(self, boat: str, payload: bytes) -> None:
         """One telemetry message, handled now."""
-        if not self.on:
-            return
-        d = json.loads(payload)
-        self.lat.append(time.time() - d["t"])
-        self.seqs.setdefault(boat, []).append(d["seq"])
+        if self.on:
+            self.got.append((time.time(), boat, payload))
 
     def result(self, cpu_s: float, wall_s: float) -> dict[str, Any]:
         """The figures."""
-        got = sum(len(s) for s in self.seqs.values())
+        lat: list[float] = []
+        seqs: dict[str, list[int]] = {}
+        for t, boat, payload in self.got:
+            d = json.loads(payload)
+            lat.append(t - d["t"])
+            seqs.setdefault(boat, []).append(d["seq"])
+        got = sum(len(s) for s in seqs.values())
         # A boat's expected count: from its first to its last number seen in the window.
-        expected = sum(max(s) - min(s) + 1 for s in self.seqs.values() if s)
-        lat = sorted(self.lat)
+        expected = sum(max(s) - min(s) + 1 for s in seqs.values() if s)
+        lat.sort()
 
         def q(p: float) -> float:
             return lat[min(len(lat) - 1, int(p * len(lat)))] * 1000 if lat else math.nan
 
-        return {"received": got, "lost": expected - got, "boats": len(self.seqs),
+        return {"received": got, "lost": expected - got, "boats": len(seqs),
                 "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": q(1.0) if lat else math.nan,
                 "cpu_share": cpu_s / wall_s}  # fmt: skip
 
@@ -175,7 +141,8 @@ async def baseline(port: int, seconds: float) -> dict[str, Any]:
         async def read() -> None:
             async for msg in c.messages:
                 assert isinstance(msg.payload, bytes)
-                m.take(msg.topic.value.split("/")[1], msg.payload)
+                json.loads(msg.payload)  # what a subscriber does with it, at the least
+                m.take(msg.topic.value, msg.payload)
 
         task = asyncio.create_task(read())
         await asyncio.sleep(2.0)  # settled
@@ -190,7 +157,7 @@ async def baseline(port: int, seconds: float) -> dict[str, Any]:
     return m.result(c1 - c0, t1 - t0)
 
 
-async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
+async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str, Any]:
     """The supervisor following every boat."""
     from companiond import geo
     from companiond.config import FleetConfig, MqttConfig
@@ -202,13 +169,21 @@ async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
     for i in range(boats):
         n, e = 20.0 * (i // 20), 20.0 * (i % 20)
         pieces.append(PlannedPiece([o.to_geodetic(n, e), o.to_geodetic(n + 15.0, e)], [i]))
-    a = assign("bench", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
-    m = Meter()
+    # A survey of its own each run: the run before left its claim and assignment retained.
+    a = assign(f"bench{run}", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
+    m, folded = Meter(), Meter()
 
     class Measured(Supervisor):
+        def _take(self, msg: aiomqtt.Message) -> bool:
+            took = super()._take(msg)
+            if took:
+                assert isinstance(msg.payload, bytes)
+                m.take(msg.topic.value, msg.payload)
+            return took
+
         def _on_telemetry(self, bid: str, payload: bytes) -> None:
             super()._on_telemetry(bid, payload)
-            m.take(bid, payload)
+            folded.take(bid, payload)
 
     sup = Measured(
         a, MqttConfig(port=port), FleetConfig(discover_s=3.0), say=lambda _m: None,
@@ -216,15 +191,18 @@ async def supervise(port: int, boats: int, seconds: float) -> dict[str, Any]:
     )  # fmt: skip
     task = asyncio.create_task(sup.run())
     await asyncio.sleep(8.0)  # settled: connected, discovered, dispatched
-    m.on = True
+    m.on = folded.on = True
     c0, t0 = cpu_seconds(), time.monotonic()
     await asyncio.sleep(seconds)
-    m.on = False
+    m.on = folded.on = False
     c1, t1 = cpu_seconds(), time.monotonic()
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
     out = m.result(c1 - c0, t1 - t0)
+    # Read into the model at the tick: the latest of each boat's messages since the last.
+    f = folded.result(c1 - c0, t1 - t0)
+    out.update(read=f["received"], read_p50_ms=f["p50_ms"], read_p99_ms=f["p99_ms"])
     out["following"] = sum(1 for lv in sup.live.values() if lv.tel_mono is not None)
     return out
 
@@ -235,13 +213,15 @@ async def _role(args: argparse.Namespace) -> None:
     elif args.role == "baseline":
         print(json.dumps(await baseline(args.port, args.seconds)))
     else:
-        print(json.dumps(await supervise(args.port, args.boats, args.seconds)))
+        print(json.dumps(await supervise(args.port, args.boats, args.seconds, args.run)))
 
 
 async def _main(args: argparse.Namespace) -> int:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
+    rows: list[tuple[int, str, float, dict[str, Any]]] = []  # run, role, load, figures
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
-        async with mosquitto(Path(tmp)) as port:
+        async with running_broker(Path(tmp)) as broker:
+            port = broker.port
             common = ["--port", str(port), "--boats", str(args.boats), "--rate", str(args.rate),
                       "--seconds", str(args.seconds)]  # fmt: skip
             pub = await asyncio.create_subprocess_exec(
@@ -249,42 +229,64 @@ async def _main(args: argparse.Namespace) -> int:
             )
             try:
                 await asyncio.sleep(3.0 + args.boats / 100)
-                rows: dict[str, dict[str, Any]] = {}
-                for role in ("baseline", "supervisor"):
-                    proc = await asyncio.create_subprocess_exec(
-                        sys.executable, __file__, "--role", role, *common, env=env,
-                        stdout=subprocess.PIPE,
-                    )  # fmt: skip
-                    out, _ = await proc.communicate()
-                    rows[role] = json.loads(out.decode().strip().splitlines()[-1])
+                for run in range(1, args.runs + 1):
+                    for role in ("baseline", "supervisor"):
+                        load = os.getloadavg()[0]
+                        proc = await asyncio.create_subprocess_exec(
+                            sys.executable, __file__, "--role", role, "--run", str(run), *common,
+                            env=env,
+                            stdout=subprocess.PIPE,
+                        )  # fmt: skip
+                        out, _ = await proc.communicate()
+                        rows.append((run, role, load, json.loads(out.decode().splitlines()[-1])))
             finally:
                 pub.terminate()
                 await pub.wait()
-    base, sup = rows["baseline"], rows["supervisor"]
-    print(f"{args.boats} boats x {args.rate:g} Hz through one mosquitto, {args.seconds:g} s each")
-    print(f"{'':<11}{'received':>9}{'lost':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'CPU':>8}")
-    for name, r in rows.items():
-        print(f"{name:<11}{r['received']:>9}{r['lost']:>6}{r['p50_ms']:>9.1f}{r['p99_ms']:>9.1f}"
-              f"{r['max_ms']:>9.1f}{100 * r['cpu_share']:>7.1f}%")  # fmt: skip
+    print(f"{args.boats} boats x {args.rate:g} Hz through one mosquitto, {args.seconds:g} s each, "
+          f"{os.cpu_count()} cores")  # fmt: skip
+    print(f"{'run':<4}{'':<11}{'load':>5}{'received':>9}{'lost':>6}{'p50 ms':>8}{'p99 ms':>8}"
+          f"{'max ms':>8}{'CPU':>7}{'read':>7}{'age p50':>8}{'p99':>6}")  # fmt: skip
+    for run, name, load, r in rows:
+        read = (f"{r['read']:>7}{r['read_p50_ms']:>8.0f}{r['read_p99_ms']:>6.0f}"
+                if "read" in r else "")  # fmt: skip
+        cpu = 100 * r["cpu_share"]
+        print(f"{run:<4}{name:<11}{load:>5.1f}{r['received']:>9}{r['lost']:>6}{r['p50_ms']:>8.1f}"
+              f"{r['p99_ms']:>8.1f}{r['max_ms']:>8.1f}{cpu:>6.1f}%{read}")  # fmt: skip
     print(
-        f"supervisor / baseline: CPU x{sup['cpu_share'] / max(base['cpu_share'], 1e-9):.2f}, "
-        f"p99 x{sup['p99_ms'] / max(base['p99_ms'], 1e-9):.2f}; following {sup['following']} "
-        f"boats"
+        "received: handled as it arrives (the bare subscriber: parsed; the supervisor: kept as\n"
+        "the boat's latest); read: read into the supervisor's model at its tick (the latest of\n"
+        "each boat's since the tick before); latency and age: from the boat's send"
     )
-    ok = sup["lost"] == 0 and sup["p99_ms"] <= 100 and sup["cpu_share"] <= 0.20
-    print(f"targets (CPU <= 20 % of a core, loss 0, p99 <= 100 ms): {'met' if ok else 'NOT met'}")
+    met = 0
+    for run in range(1, args.runs + 1):
+        base = next(r for k, n, _, r in rows if k == run and n == "baseline")
+        sup = next(r for k, n, _, r in rows if k == run and n == "supervisor")
+        ok = sup["lost"] == 0 and sup["p99_ms"] <= 100 and sup["cpu_share"] <= 0.20
+        met += ok
+        cpu_x = sup["cpu_share"] / max(base["cpu_share"], 1e-9)
+        p99_x = sup["p99_ms"] / max(base["p99_ms"], 1e-9)
+        print(
+            f"run {run}: supervisor / baseline: CPU x{cpu_x:.2f}, p99 x{p99_x:.2f}; following "
+            f"{sup['following']} boats; targets (CPU <= 20 % of a core, loss 0, p99 <= 100 ms): "
+            f"{'met' if ok else 'NOT met'}"
+        )
+    print(f"targets met in {met} of {args.runs} run(s)")
     return 0
 
 
 def main() -> int:
     """Parse the options and run."""
+    if EMBEDDED:
+        sys.exit("bench/fleet.py needs mosquitto (the supervisor speaks MQTT 5)")
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--boats", type=int, default=200)
     p.add_argument("--rate", type=float, default=5.0, help="telemetry per boat, Hz")
     p.add_argument("--seconds", type=float, default=30.0, help="each measurement")
+    p.add_argument("--runs", type=int, default=1, help="baseline and supervisor, this many times")
     p.add_argument("--quick", action="store_true", help="50 boats, 10 s")
     p.add_argument("--role", choices=("publish", "baseline", "supervisor"), help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--run", type=int, default=1, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.role is not None:
         asyncio.run(_role(args))

@@ -12,6 +12,7 @@ instead. A stopped boat outside the survey is nobody's to wait for (it is re-pla
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -67,15 +68,84 @@ def track(
         # A boat flying now stops a little ahead; one already stopped stays.
         rest = along(m.pos, m.path, m.speed_m_s * BRAKE_S) if m.moving else m.pos
         return np.tile(np.asarray(rest, dtype=float), (n, 1))
-    pts = np.asarray([m.pos, *m.path], dtype=float).reshape(-1, 2)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-    s = np.minimum(m.speed_m_s * step_s * np.arange(n), cum[-1])
-    return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
+    # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
+    pts = [m.pos, *m.path]
+    cum = [0.0]
+    for a, b in itertools.pairwise(pts):
+        cum.append(cum[-1] + math.dist(a, b))
+    s = np.minimum(_steps(n, step_s) * m.speed_m_s, cum[-1])
+    out = np.empty((n, 2))
+    out[:, 0] = np.interp(s, cum, [p[0] for p in pts])
+    out[:, 1] = np.interp(s, cum, [p[1] for p in pts])
+    return out
+
+
+@functools.cache
+def _steps(n: int, step_s: float) -> np.ndarray:
+    steps = step_s * np.arange(n)
+    steps.setflags(write=False)
+    return steps
 
 
 def closest(a: np.ndarray, b: np.ndarray) -> float:
     """The least distance between two predictions at the same times."""
     return float(np.min(np.hypot(*(a - b).T)))
+
+
+def least(many: np.ndarray, one: np.ndarray) -> np.ndarray:
+    """The least distance of each of several predictions (k, steps, 2) to one, (k,)."""
+    d = many - one
+    out: np.ndarray = np.sqrt(np.min(np.einsum("knj,knj->kn", d, d), axis=1))
+    return out
+
+
+class Tracks:
+    """Predicted tracks by boat, asked many times in one tick: the comparisons vectorised."""
+
+    def __init__(self) -> None:
+        self.ids: list[str] = []
+        self._index: dict[str, int] = {}
+        self._pos: list[NE] = []
+        self._tracks: list[np.ndarray] = []
+        self._arrays: tuple[np.ndarray, np.ndarray] | None = None
+
+    def add(self, bid: str, pos: NE, predicted: np.ndarray) -> None:
+        """A boat's position and predicted track (replacing any before, in its place)."""
+        k = self._index.get(bid)
+        if k is None:
+            self._index[bid] = len(self.ids)
+            self.ids.append(bid)
+            self._pos.append(pos)
+            self._tracks.append(predicted)
+        else:
+            self._pos[k], self._tracks[k] = pos, predicted
+        self._arrays = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """The positions (k, 2) and tracks (k, steps, 2) as arrays, made once per change."""
+        if self._arrays is None:
+            self._arrays = (np.asarray(self._pos, dtype=float), np.stack(self._tracks))
+        return self._arrays
+
+    def near(self, pos: NE, reach_m: float, skip: str | None = None) -> np.ndarray:
+        """The indices of the boats within `reach_m` of `pos` (but `skip`), in their order."""
+        if not self.ids:
+            return np.zeros(0, dtype=np.intp)
+        d = np.hypot(*(self._stacked()[0] - np.asarray(pos, dtype=float)).T)
+        k = self._index.get(skip) if skip is not None else None
+        if k is not None:
+            d[k] = math.inf
+        return np.flatnonzero(d <= reach_m)
+
+    def first_within(self, idx: np.ndarray, mine: np.ndarray, limit_m: float) -> str | None:
+        """The first of the boats `idx` whose track comes within `limit_m` of `mine`."""
+        if idx.size == 0:
+            return None
+        hit = np.flatnonzero(least(self._stacked()[1][idx], mine) < limit_m)
+        return self.ids[int(idx[hit[0]])] if hit.size else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,9 +167,14 @@ def _order(boats: Sequence[Mover]) -> list[Mover]:
 
 
 def decide(
-    boats: Sequence[Mover], min_separation_m: float, horizon_s: float = HORIZON_S
+    boats: Sequence[Mover],
+    min_separation_m: float,
+    horizon_s: float = HORIZON_S,
+    *,
+    moving: Callable[[Mover], np.ndarray] | None = None,
 ) -> Decision:
-    """Which boats must keep station now (see the module doc)."""
+    """Which boats must keep station now (see the module doc); `moving` gives a boat's
+    moving prediction if it is at hand already (`track(m, True, horizon_s)`)."""
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = _order(boats)
@@ -134,25 +209,25 @@ def decide(
         if not (m.moving or m.yielding):
             planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
             continue
-        mine = track(m, True, horizon_s)
+        mine = moving(m) if moving is not None else track(m, True, horizon_s)
         stop = track(m, False, horizon_s)
         limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
         # Every boat before it at once: the least distance over the horizon to each, with
         # m flying on, and with m keeping station where it would stop.
-        least = np.min(np.hypot(*(planned[:k] - mine).transpose(2, 0, 1)), axis=1)
-        blocks = np.min(np.hypot(*(planned[:k] - stop).transpose(2, 0, 1)), axis=1)
+        gap = least(planned[:k], mine)
+        blocks = least(planned[:k], stop)
         moves = True
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
-        for j in np.flatnonzero(kept[:k] & (least < limit)):
+        for j in np.flatnonzero(kept[:k] & (gap < limit)):
             if waits_on(order[j].id, m.id):
                 continue
-            gaps[(order[j].id, m.id)] = float(least[j])
+            gaps[(order[j].id, m.id)] = float(gap[j])
             moves = False
             wait.setdefault(m.id, order[j].id)
-        for j in np.flatnonzero(live[:k] & (least < limit)):
+        for j in np.flatnonzero(live[:k] & (gap < limit)):
             other = order[j]
-            gaps[(other.id, m.id)] = float(least[j])
+            gaps[(other.id, m.id)] = float(gap[j])
             # m waits for the other to pass where it stops, unless it would be in the
             # other's way there and the other, stopped, would keep clearer of m flying on
             # (each in the other's way: the one that keeps them farther apart waits). A

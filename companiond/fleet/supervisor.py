@@ -72,6 +72,8 @@ class BoatLive:
     pos: tuple[float, float] | None = None  # local (north, east)
     sog: float = 0.0
     tel_mono: float | None = None  # when the last telemetry arrived (monotonic)
+    # The latest telemetry payload not read into the model yet (see `_take_telemetry`).
+    tel_raw: bytes | None = None
     tel_leg: int | None = None
     failsafe: str | None = None
     failsafe_reason: str | None = None
@@ -163,11 +165,17 @@ class Supervisor:
         self._retained_assignment: dict[str, Any] | None = None
         self._claim: dict[str, Any] | None = None
         self._claimed = False
+        self._frame = (assignment.origin, assignment.frame)
+        # This tick's moving predictions, by boat (dispatch and separation both need them).
+        self._predicted: dict[str, tuple[separation.Mover, np.ndarray]] = {}
+        self._tel_prefix = f"{self.topics.root}/"
 
     @property
     def frame(self) -> geo.Origin:
         """The survey's local frame."""
-        return self.a.frame
+        if self._frame[0] != self.a.origin:  # a retained assignment was adopted
+            self._frame = (self.a.origin, self.a.frame)
+        return self._frame[1]
 
     # -- the connection -----------------------------------------------------------------
 
@@ -198,6 +206,7 @@ class Supervisor:
             timeout=10.0,
             tls_params=tls,
             tls_insecure=m.tls.insecure if m.tls is not None else None,
+            queue_type=_inbox(self._take),
         )
 
     async def run(self) -> Assignment:
@@ -240,20 +249,22 @@ class Supervisor:
         # Reading first: what the subscriptions bring is handled as it comes.
         reader = asyncio.create_task(self._reader(client))
         work = asyncio.create_task(self._start_and_loop(client, first=first))
+        claimed = False
         try:
-            await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            claimed = self._claimed
-            for task in (work, reader):
-                if not task.done():
-                    task.cancel()
-                    with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
-                        await task
-        try:
+            try:
+                await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                claimed = self._claimed
+                for task in (work, reader):
+                    if not task.done():
+                        task.cancel()
+                        with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                            await task
             for task in (work, reader):
                 if not task.cancelled() and task.exception() is not None:
                     raise task.exception()  # type: ignore[misc]
         finally:
+            # Also when cancelled (Ctrl-C: asyncio.run cancels the run).
             if claimed and self._refused is None:
                 # Stopping (done, Ctrl-C): the claim is ours to clear; a clean DISCONNECT
                 # sends no last will. A killed supervisor's is cleared by its will.
@@ -404,8 +415,11 @@ class Supervisor:
         if bid not in self.live:
             return
         if leaf == "telemetry":
-            self._on_telemetry(bid, payload)
-        elif leaf == "status":
+            self._take_telemetry(bid, payload)
+            return
+        # An event may re-plan from the boats' positions: the latest telemetry first.
+        self.fold_telemetry()
+        if leaf == "status":
             self._on_status(bid, payload.decode(errors="replace"))
         elif leaf == "state":
             self._on_state(bid, payload)
@@ -499,6 +513,33 @@ class Supervisor:
         lv.failsafe = fs.get("action")
         lv.failsafe_reason = fs.get("reason")
 
+    def _take(self, msg: aiomqtt.Message) -> bool:
+        """Keep a boat's telemetry as its latest instead of queueing it (False: queue it)."""
+        # aiomqtt's incoming queue (`_inbox`) calls this for every message, 1 000 a second
+        # from 200 boats at 5 Hz: no parsing here, and no asyncio task per message.
+        topic = msg.topic.value
+        if not topic.endswith("/telemetry") or not topic.startswith(self._tel_prefix):
+            return False
+        lv = self.live.get(topic[len(self._tel_prefix) : -len("/telemetry")])
+        if lv is None or not isinstance(msg.payload, bytes):
+            return False  # not a boat of ours: `_on_message` decides, as for any topic
+        lv.tel_raw, lv.tel_mono = msg.payload, time.monotonic()
+        return True
+
+    def _take_telemetry(self, bid: str, payload: bytes) -> None:
+        """Keep a boat's latest telemetry; the model reads it at the tick or an event."""
+        lv = self.live[bid]
+        lv.tel_raw, lv.tel_mono = payload, time.monotonic()
+
+    def fold_telemetry(self) -> None:
+        """Read each boat's latest telemetry into the model."""
+        # The ones it replaced were older positions of the same boat: nothing reads the
+        # model between two ticks but the events, which call this first.
+        for bid, lv in self.live.items():
+            if lv.tel_raw is not None:
+                payload, lv.tel_raw = lv.tel_raw, None
+                self._on_telemetry(bid, payload)
+
     def _on_telemetry(self, bid: str, payload: bytes) -> None:
         try:
             tel = json.loads(payload)
@@ -507,8 +548,7 @@ class Supervisor:
         if not isinstance(tel, dict):
             return
         lv = self.live[bid]
-        now = time.monotonic()
-        lv.tel_mono = now
+        now = lv.tel_mono if lv.tel_mono is not None else time.monotonic()
         lat, lon = tel.get("lat"), tel.get("lon")
         if isinstance(lat, int | float) and isinstance(lon, int | float):
             lv.pos = self.frame.to_ned(float(lat), float(lon))
@@ -605,11 +645,18 @@ class Supervisor:
         period = 1.0 / self.cfg.tick_hz
         while not self._done.is_set():
             now = time.monotonic()
+            self._predicted.clear()
+            self.fold_telemetry()
             self._progress(now)
             self._limits(now)
+            # The parts of a tick with hundreds of boats take tens of ms each: the messages
+            # that arrive meanwhile are read between them.
             await self._dispatch(client, now)
+            await asyncio.sleep(0)
             await self._park(client, now)
+            await asyncio.sleep(0)
             await self._separate(client)
+            await asyncio.sleep(0)
             if not self.a.work_left():
                 self.a.finished = True
                 self._dirty = True
@@ -621,6 +668,7 @@ class Supervisor:
                 self._done.set()
                 break
             await asyncio.sleep(period)
+        self.fold_telemetry()
         await self._publish_assignment(client)
 
     async def _publish_assignment(self, client: aiomqtt.Client) -> None:
@@ -670,8 +718,10 @@ class Supervisor:
                 self._fail(bid, f"stuck: no progress for fleet.stuck_s = {self.cfg.stuck_s:g} s")
 
     async def _dispatch(self, client: aiomqtt.Client, now: float) -> None:
-        flying: dict[str, tuple[tuple[float, float], Any]] | None = None
-        for bid, boat in self.a.boats.items():
+        flying: separation.Tracks | None = None
+        for k, (bid, boat) in enumerate(list(self.a.boats.items())):
+            if k % 25 == 24:
+                await asyncio.sleep(0)  # hundreds of held starts: the reader gets a turn
             if not boat.active:
                 continue
             piece = boat.current
@@ -709,7 +759,7 @@ class Supervisor:
                     # Starting now: the boats after it this tick yield to it too.
                     me = separation.Mover(bid, lv.pos, piece.local(self.frame),
                                           self.a.speed_m_s, 0.0, moving=True)  # fmt: skip
-                    flying[bid] = (lv.pos, separation.track(me, True))
+                    flying.add(bid, lv.pos, separation.track(me, True))
             elif not (
                 piece.state == "sent"
                 and lv.sent_mono is not None
@@ -926,14 +976,25 @@ class Supervisor:
             )
         return movers
 
-    def _flying_tracks(self) -> dict[str, tuple[tuple[float, float], Any]]:
+    def _flying_tracks(self) -> separation.Tracks:
         """Every boat flying (or starting) now, and every boat keeping station on our word
         (it is still there, and goes on later): where it is and its predicted track."""
-        return {
-            m.id: (m.pos, separation.track(m, m.moving))
-            for m in self._movers()
-            if m.moving or m.yielding
-        }
+        out = separation.Tracks()
+        for m in self._movers():
+            if m.moving:
+                out.add(m.id, m.pos, self._predict(m))
+            elif m.yielding:
+                out.add(m.id, m.pos, separation.track(m, False))
+        return out
+
+    def _predict(self, m: separation.Mover) -> np.ndarray:
+        """A boat's moving prediction, made once a tick while the boat stays as it was."""
+        got = self._predicted.get(m.id)
+        if got is not None and got[0] == m:
+            return got[1]
+        predicted = separation.track(m, True)
+        self._predicted[m.id] = (m, predicted)
+        return predicted
 
     def _start_path(self, bid: str, piece: Piece) -> list[tuple[float, float]]:
         lv = self.live[bid]
@@ -942,9 +1003,7 @@ class Supervisor:
             path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
         return path
 
-    def _start_held_for(
-        self, bid: str, piece: Piece, flying: dict[str, tuple[tuple[float, float], Any]]
-    ) -> str | None:
+    def _start_held_for(self, bid: str, piece: Piece, flying: separation.Tracks) -> str | None:
         """The boat a piece's start would wait for if sent now, else None.
 
         A boat about to start yields to every boat flying (`flying`: their predicted tracks
@@ -963,16 +1022,22 @@ class Supervisor:
             + self.cfg.min_separation_m
             + separation.RESUME_MARGIN_M
         )
+        near = flying.near(lv.pos, reach, skip=bid)
         # A boat waiting for this one (paused, or held at its own start) does not hold it:
         # it waits until this one has gone.
-        near = [
-            o
-            for o, (pos, _) in flying.items()
-            if o != bid
-            and bid not in (self.a.boats[o].waiting_for, self.live[o].start_held_for)
-            and math.dist(pos, lv.pos) <= reach
-        ]
-        if not near:
+        near = np.asarray(
+            [
+                k
+                for k in near
+                if bid
+                not in (
+                    self.a.boats[flying.ids[k]].waiting_for,
+                    self.live[flying.ids[k]].start_held_for,
+                )
+            ],
+            dtype=np.intp,
+        )
+        if near.size == 0:
             return None
         mine = separation.track(
             separation.Mover(
@@ -981,15 +1046,14 @@ class Supervisor:
             True,
         )
         margin = separation.RESUME_MARGIN_M if lv.start_held_for else separation.START_MARGIN_M
-        for o in near:
-            if separation.closest(mine, flying[o][1]) < self.cfg.min_separation_m + margin:
-                return o
-        return None
+        return flying.first_within(near, mine, self.cfg.min_separation_m + margin)
 
     async def _separate(self, client: aiomqtt.Client) -> None:
         if self.cfg.min_separation_m <= 0:
             return
-        decision = separation.decide(self._movers(), self.cfg.min_separation_m)
+        decision = separation.decide(
+            self._movers(), self.cfg.min_separation_m, moving=self._predict
+        )
         now = time.monotonic()
         for bid, boat in self.a.boats.items():
             other = decision.wait.get(bid)
@@ -1076,6 +1140,19 @@ class Supervisor:
     def tracks(self) -> dict[str, list[tuple[float, float]]]:
         """Each boat's track as heard in its telemetry (local, about 1 point a second)."""
         return {b: list(lv.track) for b, lv in self.live.items()}
+
+
+def _inbox(take: Callable[[aiomqtt.Message], bool]) -> type[asyncio.Queue[aiomqtt.Message]]:
+    """aiomqtt's incoming queue (its `queue_type`) that queues only what `take` does not keep."""
+    # The telemetry is kept as each boat's latest; status, state and results are queued
+    # and read in order, one by one, as before.
+
+    class Inbox(asyncio.Queue[aiomqtt.Message]):
+        def put_nowait(self, item: aiomqtt.Message) -> None:
+            if not take(item):
+                super().put_nowait(item)
+
+    return Inbox
 
 
 async def _quiet(aw: Any) -> None:
