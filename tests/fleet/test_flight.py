@@ -145,8 +145,9 @@ def _truth(sims: dict[str, SimProcess]) -> dict[str, list[dict[str, Any]]]:
 
 
 def _min_distance(sims: dict[str, SimProcess]) -> float:
-    """The least distance between two boats flying at the same time (truth, 0.2 s bins)."""
-    return float(closest_approach(_truth(sims), ORIGIN, modes={"OFFBOARD"})["gap_m"])
+    """The least distance between two boats at the same time, whatever their mode (truth,
+    0.2 s bins: a boat held at its start sits in HOLD)."""
+    return float(closest_approach(_truth(sims), ORIGIN)["gap_m"])
 
 
 async def _fly(
@@ -254,12 +255,10 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     assert a.boats["b2"].status == "failed"
     assert set(a.replans[0].moved_m) <= {"b1", "b3"}
     assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
-    if gap < sep:
-        # Known, open (docs/fleet.md, "What is measured"): a finished boat now parks clear
-        # of the routes left (it came within 1.1 m and 3.8 m of another before), and two of
-        # three runs kept 12.1 m and 14.2 m; one came within 5.0 m, where is not found yet
-        # (a boat paused for one on its way to park, braking farther than predicted?).
-        pytest.xfail(f"two boats came within {gap:.1f} m")
+    # Every boat in the water, whatever its mode, the killed one until it was killed (its
+    # drifting hull is printed, not judged: docs/fleet.md, "What is measured"). Before a
+    # boat keeping station was kept clear of, 6.5 m, 0.3 m and 9.1 m (kept ground truth).
+    assert gap >= sep, f"two boats came within {gap:.1f} m (flight record: {tmp_path})"
 
 
 @pytest.mark.skipif(
