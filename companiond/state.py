@@ -31,6 +31,12 @@ class VehicleState:
     gnss_fix_type: int | None = None  # MAVLink GPS_FIX_TYPE: 3 is a 3D fix
     gnss_satellites: int | None = None
     gnss_eph_m: float | None = None  # horizontal accuracy (PX4's eph); None unknown
+    # The receiver's own course and speed over ground (GPS_RAW_INT cog, vel), fresh (within
+    # `telemetry.GNSS_COURSE_MAX_AGE_S`) and from a 3D fix; None otherwise. On PX4 SITL
+    # the estimator's velocity swung +-15 deg about the boat's true course where this one
+    # did not (docs/tracking.md, session 9): the course loop reads this one.
+    gnss_course_rad: float | None = None  # clockwise from true north
+    gnss_speed_m_s: float | None = None
 
     @property
     def sog_m_s(self) -> float:

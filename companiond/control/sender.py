@@ -27,6 +27,18 @@ from companiond.state import VehicleState
 RefuseCallback = Callable[[Flying | None, str], None]
 
 
+def course_velocity(snap: VehicleState) -> tuple[float, float]:
+    """The boat's velocity over ground for its course: the GNSS receiver's where fresh.
+
+    On PX4 SITL (SIH rover, still water) the estimator's velocity swung +-15 deg about the
+    boat's true course on a 20-30 s period, against its own GNSS velocity and SIH's ground
+    truth, which agreed within 2 deg (docs/tracking.md, session 9): a crab learnt from it was
+    a swing the boat did not make. The estimator's velocity without a fresh 3D-fix course."""
+    if snap.gnss_course_rad is None or snap.gnss_speed_m_s is None:
+        return snap.v_north_m_s, snap.v_east_m_s
+    return geo.vector_from_bearing(snap.gnss_speed_m_s, snap.gnss_course_rad)
+
+
 class SetpointSender:
     """The one way a setpoint reaches the vehicle: nothing non-finite or outside the fence."""
 
@@ -98,7 +110,8 @@ class SetpointSender:
         now = self._now()
         dt = 0.0 if self._course_t is None else now - self._course_t
         self._course_t = now
-        self.course.update(snap.v_north_m_s, snap.v_east_m_s, snap.heading_rad, dt, on=sp.course)
+        cn, ce = course_velocity(snap)
+        self.course.update(cn, ce, snap.heading_rad, dt, on=sp.course)
         return self.course.steer(vn, ve)
 
     def refuse(self, f: Flying | None, why: str) -> None:

@@ -30,6 +30,12 @@ from companiond.state import VehicleState
 
 log = logging.getLogger(__name__)
 
+# A GNSS course older than this is not reported in the snapshot (s): the receiver's rate is
+# 5-10 Hz, so it is a few missed reports, and the course loop then reads the estimator's.
+GNSS_COURSE_MAX_AGE_S = 1.0
+# GPS_RAW_INT's cog and vel are UINT16_MAX when unknown: MAVSDK hands them on as 655.35.
+_UNKNOWN_CDEG = 655.0
+
 
 def mode_name(mode: Any) -> str:
     """A MAVSDK FlightMode enum as PX4's name for it."""
@@ -60,6 +66,9 @@ class TelemetryCache:
         self.gnss_fix_type: int | None = None
         self.gnss_satellites: int | None = None
         self.gnss_eph_m: float | None = None
+        self.gnss_course_rad: float | None = None
+        self.gnss_speed_m_s: float | None = None
+        self.gnss_course_t = -math.inf  # monotonic receipt of the last known GNSS course
         self.last_rx = -math.inf  # any telemetry at all: the downlink's pulse
         self.changed = asyncio.Event()
         # Called after each new fix with its monotonic receipt time, on the event loop
@@ -152,6 +161,13 @@ class TelemetryCache:
         self.touch(t)
         eph = float(r.horizontal_uncertainty_m)
         self.gnss_eph_m = eph if math.isfinite(eph) and eph > 0.0 else None
+        cog, vel = float(r.cog_deg), float(r.velocity_m_s)
+        if all(math.isfinite(v) and 0.0 <= v < _UNKNOWN_CDEG for v in (cog, vel)):
+            self.gnss_course_rad = math.radians(cog) % (2.0 * math.pi)
+            self.gnss_speed_m_s = vel
+            self.gnss_course_t = time.monotonic() if t is None else t
+        else:  # the receiver does not know its course: none, not the last one
+            self.gnss_course_rad = self.gnss_speed_m_s = None
 
     def local_mismatch_m(self, pv: Any, origin: Origin | None) -> float | None:
         """How far PX4's local position (PositionVelocityNed) is from our fix through
@@ -172,8 +188,12 @@ class TelemetryCache:
         if heading is None:
             # No heading yet: the course over ground is the best a boat has.
             heading = bearing_of(self.v_north, self.v_east)
+        now = time.monotonic()
+        # A course from a 3D fix only (GpsInfo's fix type is the same GPS_RAW_INT's).
+        fix3d = self.gnss_fix_type is not None and self.gnss_fix_type >= 3
+        fresh = fix3d and now - self.gnss_course_t <= GNSS_COURSE_MAX_AGE_S
         return VehicleState(
-            t=time.monotonic(),
+            t=now,
             lat=self.lat,
             lon=self.lon,
             v_north_m_s=self.v_north,
@@ -191,6 +211,8 @@ class TelemetryCache:
             gnss_fix_type=self.gnss_fix_type,
             gnss_satellites=self.gnss_satellites,
             gnss_eph_m=self.gnss_eph_m,
+            gnss_course_rad=self.gnss_course_rad if fresh else None,
+            gnss_speed_m_s=self.gnss_speed_m_s if fresh else None,
         )
 
 

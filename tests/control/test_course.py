@@ -149,3 +149,78 @@ def test_the_speed_is_asked_along_the_bow_as_the_old_speed_loop_held_it() -> Non
     # Too slow for a course, or a bad sample: as asked.
     assert bow_speed_factor(0.0, *_crabbing(30.0, speed=0.3)) == 1.0
     assert bow_speed_factor(math.nan, vn, ve, psi) == 1.0
+
+
+class _RecordingLink:
+    """A fake VehicleLink (unit test): it keeps the velocities sent, nothing else."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[float, float]] = []
+
+    async def send_velocity(
+        self, v_north_m_s: float, v_east_m_s: float, *, toward: tuple[float, float]
+    ) -> None:
+        del toward
+        self.sent.append((v_north_m_s, v_east_m_s))
+
+
+async def test_the_crab_is_learnt_from_the_gnss_course_not_the_estimators_swings() -> None:
+    """On PX4 SITL the estimator's velocity swung up to 14° about the boat's true course on
+    a 20-30 s period while the boat held its heading within 0.6° of its course, and the
+    receiver's course (GPS_RAW_INT) had a white 2° error (docs/tracking.md, session 9).
+    The sender learns the crab from the receiver's course where the snapshot has one."""
+    import random
+    from dataclasses import replace
+    from types import SimpleNamespace
+    from typing import Any, cast
+
+    from companiond.config import FailsafeConfig
+    from companiond.control.ports import Events
+    from companiond.control.schedule import TickStats
+    from companiond.control.sender import SetpointSender, course_velocity
+    from companiond.control.steering import SetpointInfo
+    from companiond.state import VehicleState
+
+    rng = random.Random(7)
+    t = [0.0]
+
+    def sender() -> tuple[SetpointSender, _RecordingLink]:
+        link = _RecordingLink()
+        s = SetpointSender(
+            vehicle=cast(Any, link),
+            fence=None,
+            cfg=FailsafeConfig(),
+            stats=TickStats(10.0),
+            events=Events(),
+            now=lambda: t[0],
+            on_refuse=lambda f, why: None,
+        )
+        return s, link
+
+    flying = cast(Any, SimpleNamespace())  # the sender only asks whether a mission flies
+    psi, crab = math.radians(90.0), math.radians(-0.6)  # SIH's slip: the true crab
+    with_gnss, estimator_only = sender(), sender()
+    worst = {"gnss": 0.0, "estimator": 0.0}
+    for i in range(900):  # 90 s at 10 Hz
+        t[0] = i * 0.1
+        swing = math.radians(14.0) * math.sin(2 * math.pi * t[0] / 25.0)
+        vn, ve = 2.0 * math.cos(psi + crab + swing), 2.0 * math.sin(psi + crab + swing)
+        gnss = psi + crab + math.radians(rng.gauss(0.0, 2.2))
+        snap = VehicleState(
+            t=t[0], lat=34.0, lon=-81.0, v_north_m_s=vn, v_east_m_s=ve, heading_rad=psi,
+            flight_mode="OFFBOARD", armed=True, gnss_fix_type=3,
+            gnss_course_rad=gnss, gnss_speed_m_s=2.0,
+        )  # fmt: skip
+        assert course_velocity(snap) == pytest.approx((2.0 * math.cos(gnss), 2.0 * math.sin(gnss)))
+        sp = SetpointInfo(0.0, 92.3, 34.0, -80.999, 2.0, course=True)  # 92 m east
+        for (s, _), key, sn in (
+            (with_gnss, "gnss", snap),
+            (estimator_only, "estimator", replace(snap, gnss_course_rad=None)),
+        ):
+            await s.send(sp, sn, flying)
+            if t[0] > 30.0:  # three filter times in
+                worst[key] = max(worst[key], abs(math.degrees(s.course.crab_rad - crab)))
+    print(f"crab learnt, worst error after 30 s: {worst}")
+    assert worst["gnss"] < 1.5
+    assert worst["estimator"] > 4.0  # the swing, only partly filtered: what SITL flew
+    assert len(with_gnss[1].sent) == 900

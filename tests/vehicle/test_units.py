@@ -301,6 +301,8 @@ async def test_hold_leaves_a_mission_the_daemon_did_not_start() -> None:
 def test_gnss_quality_from_gps_info_and_raw_gps_reaches_the_snapshot() -> None:
     from types import SimpleNamespace
 
+    from mavsdk.plugins.telemetry.telemetry import RawGps
+
     from companiond.vehicle.telemetry import TelemetryCache
 
     cache = TelemetryCache()
@@ -309,16 +311,51 @@ def test_gnss_quality_from_gps_info_and_raw_gps_reaches_the_snapshot() -> None:
     assert snap is not None
     assert (snap.gnss_fix_type, snap.gnss_satellites, snap.gnss_eph_m) == (None, None, None)
     cache.on_gps_info(SimpleNamespace(fix_type=3, num_satellites=12), 1.1)
-    cache.on_raw_gps(SimpleNamespace(horizontal_uncertainty_m=0.8), 1.1)
+    cache.on_raw_gps(RawGps(horizontal_uncertainty_m=0.8), 1.1)
     snap = cache.snapshot(True)
     assert snap is not None
     assert (snap.gnss_fix_type, snap.gnss_satellites, snap.gnss_eph_m) == (3, 12, 0.8)
     # The driver stopped: no fix, no accuracy; the dead-reckoned position still comes.
     cache.on_gps_info(SimpleNamespace(fix_type=0, num_satellites=0), 1.2)
-    cache.on_raw_gps(SimpleNamespace(horizontal_uncertainty_m=math.nan), 1.2)
+    cache.on_raw_gps(RawGps(horizontal_uncertainty_m=math.nan), 1.2)
     cache.on_position(SimpleNamespace(latitude_deg=34.00001, longitude_deg=-81.0), 1.3)
     snap = cache.snapshot(True)
     assert snap is not None
     assert (snap.gnss_fix_type, snap.gnss_satellites, snap.gnss_eph_m) == (0, 0, None)
-    cache.on_raw_gps(SimpleNamespace(horizontal_uncertainty_m=0.0), 1.4)
+    cache.on_raw_gps(RawGps(horizontal_uncertainty_m=0.0), 1.4)
     assert cache.gnss_eph_m is None
+
+
+def test_the_gnss_course_reaches_the_snapshot_fresh_and_from_a_3d_fix_only() -> None:
+    import time
+    from types import SimpleNamespace
+
+    from mavsdk.plugins.telemetry.telemetry import RawGps
+
+    from companiond.vehicle.telemetry import GNSS_COURSE_MAX_AGE_S, TelemetryCache
+
+    cache = TelemetryCache()
+    now = time.monotonic()
+    cache.on_position(SimpleNamespace(latitude_deg=34.0, longitude_deg=-81.0), now)
+    cache.on_gps_info(SimpleNamespace(fix_type=3, num_satellites=12), now)
+    cache.on_raw_gps(RawGps(velocity_m_s=2.0, cog_deg=91.5, horizontal_uncertainty_m=0.8), now)
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert snap.gnss_course_rad is not None
+    assert math.degrees(snap.gnss_course_rad) == pytest.approx(91.5)
+    assert snap.gnss_speed_m_s == pytest.approx(2.0)
+    # GPS_RAW_INT's UINT16_MAX (unknown) as MAVSDK hands it on: no course, not the last.
+    cache.on_raw_gps(RawGps(velocity_m_s=2.0, cog_deg=655.35, horizontal_uncertainty_m=0.8), now)
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert (snap.gnss_course_rad, snap.gnss_speed_m_s) == (None, None)
+    # A stale course is none; so is one without a 3D fix.
+    cache.on_raw_gps(RawGps(velocity_m_s=2.0, cog_deg=10.0), now - GNSS_COURSE_MAX_AGE_S - 0.5)
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert snap.gnss_course_rad is None
+    cache.on_raw_gps(RawGps(velocity_m_s=2.0, cog_deg=10.0), time.monotonic())
+    cache.on_gps_info(SimpleNamespace(fix_type=2, num_satellites=5), time.monotonic())
+    snap = cache.snapshot(True)
+    assert snap is not None
+    assert snap.gnss_course_rad is None
