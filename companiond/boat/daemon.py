@@ -281,6 +281,7 @@ class FlightAdapter:
             effect_model=snap.effect_model.get("name"),
             effect_adaptive=_state_adaptive(snap.effect_model),
             wheel_scale=_state_wheel_scale(snap.effect_model),
+            autopilot_messages=list(snap.autopilot_messages),
             autopilot_tuning=(
                 None
                 if snap.tuning is None

@@ -408,4 +408,5 @@ class Flight:
             recorder=self.recorder.stats() if self.recorder is not None else None,
             resumable=self.commands.resumable,
             tuning=self.tuning,
+            autopilot_messages=tuple(self.vehicle.messages.as_list()),
         )

@@ -38,6 +38,8 @@ class FlightSnapshot:
     recorder: RecorderStats | None
     resumable: dict[str, Any] | None = None  # a mission a restarted daemon may resume
     tuning: Tuning | None = None  # the autopilot constants guidance flies with
+    # PX4's recent warnings and worse, de-duplicated (`vehicle.statustext`), oldest first.
+    autopilot_messages: tuple[dict[str, Any], ...] = ()
 
     def heading_deg(self) -> float | None:
         """The vehicle's heading (degrees from true north), None without a vehicle."""

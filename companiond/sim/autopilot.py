@@ -60,6 +60,11 @@ NAV_POSITION_COMMANDS = frozenset(
 )
 
 
+# What PX4 says of its failsafes (STATUSTEXT, severity critical; at most 50 characters).
+FAILSAFE_NO_OFFBOARD = "Failsafe activated: no offboard, Hold"
+FAILSAFE_NO_POSITION = "Failsafe activated: no global position"
+
+
 class Mode(enum.Enum):
     """The PX4 modes the sim flies, valued by their PX4 custom_mode (main<<16 | sub<<24)."""
 
@@ -222,6 +227,8 @@ class Autopilot:
     mission_current: int = 0
     mission_finished: bool = False
     events: list[tuple[str, int]] = field(default_factory=list)  # ("current"|"reached", seq)
+    # What PX4 says of its failsafes (STATUSTEXT: severity name, text), for the link to send.
+    texts: list[tuple[str, str]] = field(default_factory=list)
     _sp_t: float = -math.inf
     _sp_target: tuple[float, float] | None = None
     _sp_velocity: tuple[float, float] | None = None
@@ -378,6 +385,7 @@ class Autopilot:
         positional = self.mode in (Mode.OFFBOARD, Mode.MISSION, Mode.HOLD, Mode.POSCTL)
         if lost and not self.position_lost and self.armed and positional:
             log.warning("failsafe: no position estimate: %s -> ALTCTL", self.mode.name)
+            self.texts.append(("critical", FAILSAFE_NO_POSITION))
             self._enter(Mode.ALTCTL)
         self.position_lost = lost
 
@@ -438,6 +446,7 @@ class Autopilot:
             log.warning(
                 "offboard setpoints lost for %.1f s (COM_OF_LOSS_T): HOLD", now - self._sp_t
             )
+            self.texts.append(("critical", FAILSAFE_NO_OFFBOARD))
             self._enter(Mode.HOLD)
         if not self.armed:
             self._i_speed = self._i_rate = 0.0

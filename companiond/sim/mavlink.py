@@ -52,6 +52,12 @@ MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_MISSION_START = 300
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
+# The autopilot's failsafe texts (`Autopilot.texts`) by severity name, as MAV_SEVERITY.
+_SEVERITY = {
+    "critical": mavlink2.MAV_SEVERITY_CRITICAL,
+    "warning": mavlink2.MAV_SEVERITY_WARNING,
+    "info": mavlink2.MAV_SEVERITY_INFO,
+}
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
@@ -281,10 +287,13 @@ class MavlinkEndpoint:
         """Send every stream whose interval has elapsed, and the autopilot's mission events."""
         ap = self.world.autopilot
         events, ap.events = ap.events, []
+        texts, ap.texts = ap.texts, []
         self._check_fence()
         self._check_gnss()
         if not self.radio.downlink:
             return
+        for severity, text in texts:
+            self.statustext(_SEVERITY[severity], text)
         for kind, seq in events:
             if kind == "reached":
                 self.conn.mav.mission_item_reached_send(seq)

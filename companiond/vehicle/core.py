@@ -21,13 +21,14 @@ from companiond.config import VehicleConfig
 from companiond.geo import Origin
 from companiond.vehicle.errors import VehicleError
 from companiond.vehicle.setpoints import Setpoint
+from companiond.vehicle.statustext import AutopilotMessages
 from companiond.vehicle.telemetry import StreamInbox, TelemetryCache
 from companiond.vehicle.watchdog import Watchdog
 
 log = logging.getLogger("companiond.vehicle.session")
 T = TypeVar("T")
 
-EventKind = Literal["link_lost", "link_restored", "watchdog", "mode", "origin"]
+EventKind = Literal["link_lost", "link_restored", "watchdog", "mode", "origin", "autopilot_text"]
 EventCallback = Callable[[str, str], None]
 
 # How long PX4 gets to show a mode or arming change in its heartbeat.
@@ -74,6 +75,8 @@ class VehicleCore:
         self._mission_wanted = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.
         self.latest = TelemetryCache()
+        # PX4's status texts, de-duplicated and rate-limited (`vehicle.statustext`).
+        self.messages = AutopilotMessages()
         # MAVSDK's stream items on their way to `latest` (set while the streams run).
         self._inbox: StreamInbox | None = None
         # Asked on MAVSDK's thread whether a fix should wake the loop (see `on_fix`).

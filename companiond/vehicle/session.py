@@ -227,6 +227,8 @@ class Vehicle(VehicleCommands, LinkWatch):
             # GNSS quality (GPS_RAW_INT): dead reckoning keeps the position coming.
             ("gps_info", cache.on_gps_info, False),
             ("raw_gps", cache.on_raw_gps, False),
+            # PX4's own words (geofence, failsafes): rare, and the operator should see them.
+            ("status_text", self._on_status_text, True),
         ]
         inbox = self._inbox = StreamInbox(asyncio.get_running_loop())
         subscribed = [
@@ -245,7 +247,8 @@ class Vehicle(VehicleCommands, LinkWatch):
             self._inbox = None
 
     def on_event(self, cb: EventCallback) -> None:
-        """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode."""
+        """Call `cb(kind, text)` on the event loop for link_lost/link_restored/watchdog/mode/
+        origin/autopilot_text (PX4's status texts, `vehicle.statustext`)."""
         self._callbacks.append(cb)
 
     def on_fix(
@@ -303,6 +306,18 @@ class Vehicle(VehicleCommands, LinkWatch):
     def watchdog_timeout_s(self) -> float:
         """How long without a kick trips the watchdog."""
         return self._watchdog.timeout_s
+
+    def _on_status_text(self, st: Any, t: float | None = None) -> None:
+        """A StatusText: logged and emitted unless a repeat or over the rate limit."""
+        self.latest.touch(t)
+        try:
+            msg = self.messages.take(st.type, str(st.text), now=t)
+        except Exception:  # a malformed item must not stop the streams
+            log.debug("ignoring a malformed StatusText %r", st)
+            return
+        if msg is not None:
+            log.log(msg.level, "%s", msg.line())
+            self._emit("autopilot_text", msg.line())
 
     def _on_flight_mode(self, mode: Any, t: float | None = None) -> None:
         change = self.latest.on_flight_mode(mode, t)

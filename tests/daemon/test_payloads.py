@@ -106,6 +106,8 @@ TUNING = Tuning(
 MISSION = {"waypoints": [[34.05, -81.21], [34.06, -81.21], [34.06, -81.2]], "n_legs": 2,
            "speed_m_s": 2.5}  # fmt: skip
 RESUMABLE = {"mission_id": "m-6", "state": "paused"}
+AUTOPILOT_MESSAGE = {"t": 1_700_000_000.2, "severity": "critical", "text": "Geofence violation",
+                     "repeats": 3}  # fmt: skip
 
 
 def snapshot() -> FlightSnapshot:
@@ -124,6 +126,7 @@ def snapshot() -> FlightSnapshot:
         recorder=RECORDER,
         resumable=RESUMABLE,
         tuning=TUNING,
+        autopilot_messages=(AUTOPILOT_MESSAGE,),
     )
 
 
@@ -198,6 +201,7 @@ STATE: dict[str, Any] = {
     },
     "health": {
         "armed": True,
+        "autopilot_messages": [AUTOPILOT_MESSAGE],
         "autopilot_tuning": {
             "mismatches": ["RO_MAX_THR_SPEED differs"],
             "sources": {"decel_m_s2": "vehicle RO_DECEL_LIM", "turn_radius_m": "config"},

@@ -20,6 +20,7 @@ import pytest
 from companiond.boat.flight import Flight
 from companiond.config import Settings, load_settings
 from companiond.control.mission import MissionError
+from companiond.sim.autopilot import FAILSAFE_NO_OFFBOARD, FAILSAFE_NO_POSITION
 from companiond.vehicle import VehicleError
 from tests.flight.test_e2e import SIM_ORIGIN, _truth_mode_after, _until, _wps
 from tests.support.sim import SimProcess, sim_process
@@ -118,6 +119,7 @@ async def test_gnss_lost_holds_within_2_s_then_px4s_failsafe_is_named(tmp_path: 
         await _until(lambda: flight.vehicle.flight_mode == "ALTCTL", 10, "PX4's failsafe")
         await asyncio.sleep(0.5)
         later = flight.snapshot().failsafe_dict()
+        said = [m["text"] for m in flight.snapshot().autopilot_messages]
         hold_at = _truth_mode_after(sim, lost_at, "HOLD")
         await sim.set_gnss(3)
     assert paused_in < 2.0
@@ -127,6 +129,8 @@ async def test_gnss_lost_holds_within_2_s_then_px4s_failsafe_is_named(tmp_path: 
     names = [c["name"] for c in later["conditions"]]
     assert "px4_failsafe" in names, later
     assert "pilot" not in names
+    # PX4's own words for it (STATUSTEXT) reach the state's health.autopilot_messages.
+    assert FAILSAFE_NO_POSITION in said, said
 
 
 async def test_a_downlink_cut_holds_blind_and_recovers(tmp_path: Path) -> None:
@@ -160,6 +164,8 @@ async def test_an_uplink_cut_is_caught_by_px4_and_the_daemon_yields(tmp_path: Pa
         await sim.set_link_directions(downlink=True, uplink=True)
         await asyncio.sleep(2.0)
         assert flight.snapshot().status.mission_state == "paused"
+        said = [m["text"] for m in flight.snapshot().autopilot_messages]
+        assert FAILSAFE_NO_OFFBOARD in said, said  # PX4 says why it held
         await asyncio.sleep(1.2)
         hold_at = _truth_mode_after(sim, cut_at, "HOLD")
     # PX4's own COM_OF_LOSS_T (1 s without setpoints) holds; the daemon sees it and yields.

@@ -88,6 +88,9 @@ async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path
         _, e2 = _here(flight)
         await fence.clear_geofence()
     fence_texts = [t for t in texts if "fence" in t.lower()]
+    # The daemon's own: PX4's text reaches the state's health.autopilot_messages.
+    ours = [m for m in snap.autopilot_messages if "fence" in m["text"].lower()]
+    print(f"PX4 SITL: the daemon's autopilot_messages: {list(snap.autopilot_messages)}")
     print(
         f"PX4 SITL: GF_ACTION={gf_action}; fence of 1 polygon + 1 circle accepted and given "
         f"back; breach of a 12 m square: modes {[(round(t, 2), m) for t, m in modes]}, "
@@ -95,4 +98,5 @@ async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path
         f"daemon: {snap.status.mission_state} ({snap.status.interrupted})"
     )
     assert fence_texts, texts
+    assert ours, snap.autopilot_messages
     assert any(m not in ("OFFBOARD", None) for _, m in modes), modes  # PX4 acted on it
