@@ -161,15 +161,11 @@ async def test_mission_abort_gives_hold(px4: Px4, tmp_path: Path) -> None:
     print(f"PX4 SITL: mission.abort -> HOLD in {held - t0:.2f} s")
 
 
-@pytest.mark.xfail(
-    reason="not met on SITL (issue 27): SIH's course over ground wanders +/-15 deg about the "
-    "heading PX4 holds (20-30 s swings in still water); control off's plain carrot less the "
-    "crab measured flew 0.79-2.52 m off over session 8's runs (docs/tracking.md)",
-    strict=False,
-)
 async def test_an_80_m_leg_is_flown_on_its_line(px4: Px4, tmp_path: Path) -> None:
-    # Control off follows the plain carrot on the line, less the crab measured
-    # (control/velocity.py CourseLoop); SIH has no instruments for reactive mode.
+    # Control off follows the plain carrot on the line, less the crab measured from the
+    # receiver's course (control/velocity.py CourseLoop, control/sender.py course_velocity:
+    # PX4's estimator velocity swings up to 14 deg about the course on SIH); SIH has no
+    # instruments for reactive mode.
     async with Flight(_settings(tmp_path)) as flight:
         await flight.vehicle.wait_healthy(30.0)
         n0, e0 = _here(flight)
@@ -207,6 +203,7 @@ async def test_gnss_lost_stops_the_daemon_within_2_s_and_says_so(px4: Px4, tmp_p
         later = flight.snapshot()
         px4.shell("sensor_gps_sim", "start")
     reason = snap.status.interrupted or ""
+    print(f"PX4 SITL: the daemon's autopilot_messages: {list(later.autopilot_messages)}")
     print(
         f"PX4 SITL: GNSS driver stopped; the daemon stopped commanding after "
         f"{stopped - t0:.2f} s: {reason!r}; fix type then {seen and seen.gnss_fix_type}; "
