@@ -60,9 +60,9 @@ NAV_POSITION_COMMANDS = frozenset(
 )
 
 
-# What PX4 says of its failsafes (STATUSTEXT, severity critical; at most 50 characters).
-FAILSAFE_NO_OFFBOARD = "Failsafe activated: no offboard, Hold"
-FAILSAFE_NO_POSITION = "Failsafe activated: no global position"
+# What PX4 says of a failsafe as STATUSTEXT (critical; real PX4 SITL, the geofence's HOLD
+# and RTL): its reason goes only in an EVENT message, which MAVSDK does not hand on.
+FAILSAFE_TEXT = "Failsafe activated"
 
 
 class Mode(enum.Enum):
@@ -385,7 +385,7 @@ class Autopilot:
         positional = self.mode in (Mode.OFFBOARD, Mode.MISSION, Mode.HOLD, Mode.POSCTL)
         if lost and not self.position_lost and self.armed and positional:
             log.warning("failsafe: no position estimate: %s -> ALTCTL", self.mode.name)
-            self.texts.append(("critical", FAILSAFE_NO_POSITION))
+            self.texts.append(("critical", FAILSAFE_TEXT))
             self._enter(Mode.ALTCTL)
         self.position_lost = lost
 
@@ -446,7 +446,7 @@ class Autopilot:
             log.warning(
                 "offboard setpoints lost for %.1f s (COM_OF_LOSS_T): HOLD", now - self._sp_t
             )
-            self.texts.append(("critical", FAILSAFE_NO_OFFBOARD))
+            self.texts.append(("critical", FAILSAFE_TEXT))
             self._enter(Mode.HOLD)
         if not self.armed:
             self._i_speed = self._i_rate = 0.0

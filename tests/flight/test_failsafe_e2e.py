@@ -20,7 +20,7 @@ import pytest
 from companiond.boat.flight import Flight
 from companiond.config import Settings, load_settings
 from companiond.control.mission import MissionError
-from companiond.sim.autopilot import FAILSAFE_NO_OFFBOARD, FAILSAFE_NO_POSITION
+from companiond.sim.autopilot import FAILSAFE_TEXT
 from companiond.vehicle import VehicleError
 from tests.flight.test_e2e import SIM_ORIGIN, _truth_mode_after, _until, _wps
 from tests.support.sim import SimProcess, sim_process
@@ -130,7 +130,7 @@ async def test_gnss_lost_holds_within_2_s_then_px4s_failsafe_is_named(tmp_path: 
     assert "px4_failsafe" in names, later
     assert "pilot" not in names
     # PX4's own words for it (STATUSTEXT) reach the state's health.autopilot_messages.
-    assert FAILSAFE_NO_POSITION in said, said
+    assert FAILSAFE_TEXT in said, said
 
 
 async def test_a_downlink_cut_holds_blind_and_recovers(tmp_path: Path) -> None:
@@ -165,7 +165,7 @@ async def test_an_uplink_cut_is_caught_by_px4_and_the_daemon_yields(tmp_path: Pa
         await asyncio.sleep(2.0)
         assert flight.snapshot().status.mission_state == "paused"
         said = [m["text"] for m in flight.snapshot().autopilot_messages]
-        assert FAILSAFE_NO_OFFBOARD in said, said  # PX4 says why it held
+        assert FAILSAFE_TEXT in said, said  # PX4 says it held (as on SITL)
         await asyncio.sleep(1.2)
         hold_at = _truth_mode_after(sim, cut_at, "HOLD")
     # PX4's own COM_OF_LOSS_T (1 s without setpoints) holds; the daemon sees it and yields.
