@@ -30,10 +30,11 @@ RefuseCallback = Callable[[Flying | None, str], None]
 def course_velocity(snap: VehicleState) -> tuple[float, float]:
     """The boat's velocity over ground for its course: the GNSS receiver's where fresh.
 
-    On PX4 SITL (SIH rover, still water) the estimator's velocity swung +-15 deg about the
-    boat's true course on a 20-30 s period, against its own GNSS velocity and SIH's ground
-    truth, which agreed within 2 deg (docs/tracking.md, session 9): a crab learnt from it was
-    a swing the boat did not make. The estimator's velocity without a fresh 3D-fix course."""
+    On PX4 SITL (SIH rover, still water) PX4's velocity estimate swung about the boat's true
+    course (sd 5-8 deg, up to 14-24) on a 20-30 s period, where the receiver's course was
+    off SIH's ground truth by white noise of sd 2 deg (docs/tracking.md, session 9): a crab
+    learnt from the estimate was a swing the boat did not make. The estimator's velocity
+    where there is no fresh course from a 3D fix (`VehicleState.gnss_course_rad`)."""
     if snap.gnss_course_rad is None or snap.gnss_speed_m_s is None:
         return snap.v_north_m_s, snap.v_east_m_s
     return geo.vector_from_bearing(snap.gnss_speed_m_s, snap.gnss_course_rad)

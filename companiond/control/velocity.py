@@ -139,13 +139,15 @@ class CourseLoop:
     `max_crab_rad`, learnt only while the ground speed is at least `min_speed_m_s` (below
     it the course is noise) and the bow turns slower than `max_turn_rad_s`.
 
-    Slow on purpose: the course lags the heading through every swing of the bow (SIH's
-    rover in PX4 SITL: seconds at 2 m/s), so a fast estimate takes each swing for a crab
-    and turns the bow further the same way, a weave that grows (a 2 s filter flew an 80 m
-    leg 3.95 m off its line, worse than none). The rate of turn is low-passed over
-    `turn_tau_s`: a tick's jitter of the heading is not a turn. The estimate starts at zero
-    and moves only through the filter, and fades to zero over `tau_s` when the boat is too
-    slow; where the direction is already a heading (reactive) it is dropped at once.
+    Slow on purpose: the course lags the heading through every swing of the bow, so a fast
+    estimate takes each swing for a crab and turns the bow further the same way, a weave
+    that grows (on PX4 SITL, fed PX4's velocity estimate, whose course swung up to 14-24°
+    about the true one, a 2 s filter flew an 80 m leg 3.95 m off its line; the sender now
+    feeds it the receiver's course, `sender.course_velocity`, docs/tracking.md session 9).
+    The rate of turn is low-passed over `turn_tau_s`: a tick's jitter of the heading is not
+    a turn. The estimate starts at zero and moves only through the filter, and fades to zero
+    over `tau_s` when the boat is too slow; where the direction is already a heading
+    (reactive) it is dropped at once.
     """
 
     def __init__(

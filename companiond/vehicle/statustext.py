@@ -1,4 +1,4 @@
-"""PX4's status texts (MAVLink STATUSTEXT: "Geofence violation", "Failsafe: ...") for people.
+"""PX4's status texts (MAVLink STATUSTEXT: "Geofence: ...", "Failsafe activated") for people.
 
 PX4 says why it did something only in these texts: the geofence's warning before it acts,
 its failsafes, a refused arm. MAVSDK hands each one over (`subscribe_status_text`);
