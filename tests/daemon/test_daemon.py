@@ -421,6 +421,21 @@ async def test_abort_preempts_a_start_and_hold_force_and_failsafe_state_over_mqt
             assert _json(tel[-1])["failsafe"] is None
             bad = await _command(sub, {"id": "h2", "command": "hold", "force": "yes"})
             assert bad["error"]["code"] == "invalid_params"
+
+            # PX4's own failsafe (no setpoints reach it: COM_OF_LOSS_T, HOLD) says so in a
+            # STATUSTEXT, which reaches the retained state (health.autopilot_messages).
+            def said_failsafe(m: Any) -> bool:
+                health = _json(m).get("health") or {}
+                texts = [t["text"] for t in health.get("autopilot_messages") or []]
+                return "Failsafe activated" in texts
+
+            await sim.set_link_directions(downlink=True, uplink=False)
+            said = await sub.wait_for(f"{P}/state", within_s=8, where=said_failsafe)
+            await sim.set_link_directions(downlink=True, uplink=True)
+            texts = _json(said[-1])["health"]["autopilot_messages"]
+            assert [t["severity"] for t in texts if t["text"] == "Failsafe activated"] == [
+                "critical"
+            ], texts
             proc.send_signal(signal.SIGTERM)
             assert await asyncio.wait_for(proc.wait(), 10) == 0
         await asyncio.sleep(1.2)
