@@ -21,7 +21,8 @@ Weathers: `paper` (7 m/s wind from 45°, 0.5 m/s current to 225°, as tracking.p
 gusts as tracking.py's GUST_NOTE reads them) and `storm`, the hard weather with the gusts'
 standard deviation at 50 % of the mean (3-sigma gusts of 25 m/s: beyond the hull's steering).
 
-Run: .venv/bin/python bench/hull.py [--quick] [--seed N] [--weather paper,hard]
+Run: .venv/bin/python bench/hull.py [--quick] [--seed N|1-8] [--weather paper,hard] [--where]
+         [--try KEY=V ...]  (GuidanceParams flown beside the defaults, as mode+, same seeds)
          [--guidance KEY=V ...] [--loop turn_lag_s=1.0 ...] [--force tau_s=3 ...]
          [--sim gps_sigma_m=0 ...]   (SimOptions over the weather's)
          [--faults wheel_long_scale=1.15 ...] [--calibration water_longitudinal_scale=0.87 ...]
@@ -40,9 +41,9 @@ from dataclasses import replace
 from typing import Any
 
 # The same pattern, gusts, parsing and scoring as the real-time bench.
-from tracking import FORCE_BEARING_DEG, GUST_STD, overrides, plan, score_points
+from tracking import FORCE_BEARING_DEG, GUST_STD, SKIP_M, overrides, plan, score_points
 
-from companiond.analysis.evaluate import Evaluation
+from companiond.analysis.evaluate import Evaluation, sequential_track
 from companiond.analysis.hullflight import DT, HullRig, Readings
 from companiond.config import AutopilotConfig, CalibrationConfig, FailsafeConfig
 from companiond.control.adaptive import AdaptiveEffectModel, AdaptiveParams
@@ -53,6 +54,7 @@ from companiond.control.mission import Mission
 from companiond.control.reactive import ReactiveCorrector
 from companiond.control.tuning import resolve_tuning
 from companiond.control.wheelscale import WheelScaleParams
+from companiond.geo import cross_track
 from companiond.sim.autopilot import MissionItem, Mode, px4_param_values
 from companiond.sim.instrument_faults import InstrumentFaults
 from companiond.sim.runner import SimOptions, build_world
@@ -91,6 +93,38 @@ def _world(
     if autopilot:
         world.autopilot.params = replace(world.autopilot.params, **autopilot)
     return world
+
+
+def worst_point(
+    pts: list[tuple[float, float]], truth: list[tuple[float, float, float]]
+) -> dict[str, Any]:
+    """Where the scored maximum is: its leg, how far along, the phase, the side of the turn.
+
+    Phases: ``rest`` (the first scored leg's first 20 m, the boat still coming up to speed
+    and taking up its crab after the run-in from rest), ``exit`` (a leg's first 20 m after a
+    corner; the first `SKIP_M` are not scored), ``entry`` (its last 10 m, into the next
+    corner; ``end`` on the final leg), else ``mid``. Every corner of the octagon turns
+    right, so its outside is to the left (xte < 0)."""
+    legs = list(zip(pts, pts[1:], strict=False))
+    track = sequential_track(legs, truth, acceptance_radius_m=ACCEPTANCE_M)
+    best: dict[str, Any] = {"xte_m": 0.0}
+    for t, n, e, k in zip(track.t, track.n, track.e, track.leg, strict=True):
+        if k == 0:
+            continue
+        a, b = track.legs[k]
+        x, along = cross_track(a, b, (n, e))
+        if along < SKIP_M or abs(x) <= abs(best["xte_m"]):
+            continue
+        length = math.dist(a, b)
+        if along < 2 * SKIP_M:
+            phase = "rest" if k == 1 else "exit"
+        elif along > length - SKIP_M:
+            phase = "end" if k == len(legs) - 1 else "entry"
+        else:
+            phase = "mid"
+        side = "out" if x < 0 else "in"
+        best = {"leg": k, "along_m": along, "xte_m": x, "t": t, "phase": phase, "side": side}
+    return best
 
 
 def fly(
@@ -179,17 +213,45 @@ def fly(
         asyncio.run(run())
         info.update(model.describe())
         info["wheel_scale"] = corrector.estimator.describe_wheel_scale()
+    info["worst"] = worst_point(pts, truth)
     return score_points(pts, truth), info
 
 
-def main() -> None:
+def _seeds(text: str) -> list[int]:
+    """`7`, `1-8` or `1,3,5`: the seeds to fly."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def _where(w: dict[str, Any]) -> str:
+    if "leg" not in w:
+        return ""
+    return (
+        f"  worst: leg {w['leg']} at {w['along_m']:.0f} m, {w['phase']}, "
+        f"{w['xte_m']:+.2f} m ({w['side']}side), t {w['t']:.0f} s"
+    )
+
+
+def main() -> None:  # noqa: C901, PLR0914, PLR0915 (a bench's table; each flag adds a column)
     """Fly every mode in each weather and print the table with ratios against both floors."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="50 m legs instead of 120 m")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", default="7", help="a seed, or several: 1-8, 1,3,5 (pooled)")
     p.add_argument("--weather", default="paper,hard")
     p.add_argument("--modes", default="mission,off,reactive,adaptive")
     p.add_argument("--guidance", action="append", default=[], help="GuidanceParams key=value")
+    p.add_argument(
+        "--try",
+        dest="trial",
+        action="append",
+        default=[],
+        help="GuidanceParams key=value: every mode but the floors flown again with these, "
+        "as mode+ (before and after in the same run)",
+    )
+    p.add_argument("--where", action="store_true", help="print where each run's max error is")
     p.add_argument("--loop", action="append", default=[], help="ControlLoop key=value")
     p.add_argument("--force", action="append", default=[], help="ForceParams key=value")
     p.add_argument("--adaptive", action="append", default=[], help="AdaptiveParams key=value")
@@ -211,51 +273,99 @@ def main() -> None:
     args = p.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the HOLD at each mission's end is expected
     leg_m = 50.0 if args.quick else 120.0
-    kw: dict[str, Any] = {
-        "seed": args.seed,
-        "leg_m": leg_m,
-        "guidance": GuidanceParams(**overrides(args.guidance)),
-        "loop_kw": overrides(args.loop),
-        # The daemon's defaults (config [control], ForceParams' own), then the overrides.
-        "force": ForceParams(**overrides(args.force)),
-        "adaptive": AdaptiveParams(**overrides(args.adaptive)),
-        "wheel": WheelScaleParams(**overrides(args.wheel)),
-        "sim": overrides(args.sim),
-        "faults": overrides(args.faults),
-        "calibration": overrides(args.calibration),
-        "hull": overrides(args.hull),
-        "autopilot": overrides(args.autopilot),
-    }
+    guidance = GuidanceParams(**overrides(args.guidance))
+    variants = {"": guidance}
+    if args.trial:
+        variants["+"] = replace(guidance, **overrides(args.trial))
+    seeds = _seeds(args.seed)
     started = time.perf_counter()
-    perfect: dict[str, Any] = {**kw, "faults": None, "calibration": None}
-    floor, _ = fly("floor", "calm", **perfect)
-    calm, _ = fly("calm", "calm", **perfect)
-    f_max, r_max = floor.overall.max_abs_xte_m, calm.overall.max_abs_xte_m
-    print(
-        f"seed {args.seed}, octagon of {leg_m:g} m legs at {SPEED_M_S:g} m/s; floors: "
-        f"(f) autopilot calm {f_max:.2f} m, (r) reactive calm {r_max:.2f} m"
-    )
-    print(f"{'weather':8} {'mode':9} {'max m':>6} {'mean m':>6} {'>1 m':>6} {'/f':>5} {'/r':>5}")
-    for weather in args.weather.split(","):
-        for mode in args.modes.split(","):
-            ev, info = fly(mode, weather, **kw)
-            o = ev.overall
-            extra = f"  R {info['turn_radius_m']:.1f} m" if "turn_radius_m" in info else ""
-            a = info.get("adaptive")
-            if a:
-                extra = f"  in use {a['in_use']}, {a['updates']} updates"
-            for port, w in info.get("wheel_scale", {}).items():
-                extra += (
-                    f"  wheel {port} x{w['estimate']:.3f}±{w['std']:.3f}"
-                    f"{' in use' if w['in_use'] else ''}"
-                )
+    # (weather, mode) -> the max of each seed; the floors' per seed.
+    maxima: dict[tuple[str, str], list[float]] = {}
+    floors: dict[str, list[float]] = {"f": [], "r": []}
+    phases: dict[tuple[str, str], list[str]] = {}
+    for seed in seeds:
+        kw: dict[str, Any] = {
+            "seed": seed,
+            "leg_m": leg_m,
+            "guidance": guidance,
+            "loop_kw": overrides(args.loop),
+            # The daemon's defaults (config [control], ForceParams' own), then the overrides.
+            "force": ForceParams(**overrides(args.force)),
+            "adaptive": AdaptiveParams(**overrides(args.adaptive)),
+            "wheel": WheelScaleParams(**overrides(args.wheel)),
+            "sim": overrides(args.sim),
+            "faults": overrides(args.faults),
+            "calibration": overrides(args.calibration),
+            "hull": overrides(args.hull),
+            "autopilot": overrides(args.autopilot),
+        }
+        perfect: dict[str, Any] = {**kw, "faults": None, "calibration": None}
+        floor, _ = fly("floor", "calm", **perfect)
+        f_max = floor.overall.max_abs_xte_m
+        floors["f"].append(f_max)
+        r_of: dict[str, float] = {}
+        for tag, g in variants.items():
+            calm, cinfo = fly("calm", "calm", **{**perfect, "guidance": g})
+            r_of[tag] = calm.overall.max_abs_xte_m
+            maxima.setdefault(("calm", f"calm{tag}"), []).append(r_of[tag])
+            phases.setdefault(("calm", f"calm{tag}"), []).append(cinfo["worst"].get("phase", "-"))
+        r_max = r_of[""]
+        floors["r"].append(r_max)
+        trial = f", (r+) {r_of['+']:.2f} m" if "+" in r_of else ""
+        print(
+            f"seed {seed}, octagon of {leg_m:g} m legs at {SPEED_M_S:g} m/s; floors: "
+            f"(f) autopilot calm {f_max:.2f} m, (r) reactive calm {r_max:.2f} m{trial}"
+        )
+        print(f"{'weather':8} {'mode':10} {'max m':>6} {'mean m':>6} {'>1 m':>6} {'/f':>5} {'/r':>5}")
+        for weather in args.weather.split(","):
+            for mode in args.modes.split(","):
+                for tag, g in variants.items():
+                    if tag and mode == "mission":
+                        continue  # the autopilot alone flies no guidance
+                    ev, info = fly(mode, weather, **{**kw, "guidance": g})
+                    o = ev.overall
+                    maxima.setdefault((weather, mode + tag), []).append(o.max_abs_xte_m)
+                    phases.setdefault((weather, mode + tag), []).append(
+                        info["worst"].get("phase", "-")
+                    )
+                    extra = f"  R {info['turn_radius_m']:.1f} m" if "turn_radius_m" in info else ""
+                    a = info.get("adaptive")
+                    if a:
+                        extra = f"  in use {a['in_use']}, {a['updates']} updates"
+                    for port, w in info.get("wheel_scale", {}).items():
+                        extra += (
+                            f"  wheel {port} x{w['estimate']:.3f}±{w['std']:.3f}"
+                            f"{' in use' if w['in_use'] else ''}"
+                        )
+                    if args.where:
+                        extra += _where(info["worst"])
+                    print(
+                        f"{weather:8} {mode + tag:10} {o.max_abs_xte_m:6.2f} "
+                        f"{o.mean_abs_xte_m:6.2f} {100 * o.frac_over:5.1f}% "
+                        f"{o.max_abs_xte_m / f_max:5.2f} {o.max_abs_xte_m / r_max:5.2f}{extra}",
+                        flush=True,
+                    )
+    if len(seeds) > 1 or args.trial:
+        f_mean = sum(floors["f"]) / len(seeds)
+        r_mean = sum(floors["r"]) / len(seeds)
+        print(
+            f"pooled over seeds {args.seed}: mean of the max errors over the calm floor's mean, "
+            f"(r) {r_mean:.2f} m, (f) {f_mean:.2f} m"
+        )
+        for (weather, mode), xs in maxima.items():
+            m = sum(xs) / len(xs)
+            # A trial's ratio is over its own calm floor (calm+), as the default's over (r).
+            own = maxima["calm", "calm+" if mode.endswith("+") else "calm"]
+            r_mean = sum(own) / len(own)
+            where = ", ".join(f"{ph} {phases[weather, mode].count(ph)}" for ph in _PHASES)
             print(
-                f"{weather:8} {mode:9} {o.max_abs_xte_m:6.2f} {o.mean_abs_xte_m:6.2f} "
-                f"{100 * o.frac_over:5.1f}% {o.max_abs_xte_m / f_max:5.2f} "
-                f"{o.max_abs_xte_m / r_max:5.2f}{extra}",
-                flush=True,
+                f"  {weather:8} {mode:10} max {m:5.2f} m  /r {m / r_mean:5.2f}  "
+                f"worst seed {max(xs):5.2f} m  at: {where}"
             )
     print(f"({time.perf_counter() - started:.0f} s)")
+
+
+_PHASES = ("rest", "exit", "mid", "entry", "end")
 
 
 if __name__ == "__main__":
