@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import logging
 import math
 import time
@@ -105,7 +106,7 @@ def worst_point(
     corner; the first `SKIP_M` are not scored), ``entry`` (its last 10 m, into the next
     corner; ``end`` on the final leg), else ``mid``. Every corner of the octagon turns
     right, so its outside is to the left (xte < 0)."""
-    legs = list(zip(pts, pts[1:], strict=False))
+    legs = list(itertools.pairwise(pts))
     track = sequential_track(legs, truth, acceptance_radius_m=ACCEPTANCE_M)
     best: dict[str, Any] = {"xte_m": 0.0}
     for t, n, e, k in zip(track.t, track.n, track.e, track.leg, strict=True):
@@ -202,6 +203,7 @@ def fly(
             brake_margin_m=tuning.brake_margin_m,
             turn_radius_m=loop_kw.get("turn_radius_m", tuning.turn_radius_m),
             turn_lag_s=loop_kw.get("turn_lag_s", tuning.turn_lag_s),
+            yaw_rate_rad_s=tuning.yaw_rate_rad_s,
         )
         info["turn_radius_m"] = loop.turn_radius_m
 
@@ -235,7 +237,7 @@ def _where(w: dict[str, Any]) -> str:
     )
 
 
-def main() -> None:  # noqa: C901, PLR0914, PLR0915 (a bench's table; each flag adds a column)
+def main() -> None:
     """Fly every mode in each weather and print the table with ratios against both floors."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="50 m legs instead of 120 m")
@@ -316,7 +318,8 @@ def main() -> None:  # noqa: C901, PLR0914, PLR0915 (a bench's table; each flag 
             f"seed {seed}, octagon of {leg_m:g} m legs at {SPEED_M_S:g} m/s; floors: "
             f"(f) autopilot calm {f_max:.2f} m, (r) reactive calm {r_max:.2f} m{trial}"
         )
-        print(f"{'weather':8} {'mode':10} {'max m':>6} {'mean m':>6} {'>1 m':>6} {'/f':>5} {'/r':>5}")
+        head = f"{'max m':>6} {'mean m':>6} {'>1 m':>6} {'/f':>5} {'/r':>5}"
+        print(f"{'weather':8} {'mode':10} {head}")
         for weather in args.weather.split(","):
             for mode in args.modes.split(","):
                 for tag, g in variants.items():

@@ -99,6 +99,11 @@ class GuidanceParams:
     # Down to a corner's speed this far before its turn begins (m): a hull brakes poorly
     # once turning (a jet keeps thrust to steer), so the braking is done on the straight.
     corner_settle_m: float = 3.0
+    # Slow into a corner to the speed at which pure pursuit turns the bow onto the next leg
+    # within the hull's yaw-rate limit (`turn_speed_m_s`: the bow's turn, crab to crab, the
+    # lookahead and RO_YAW_RATE_LIM read from the vehicle), braked for on the straight as a
+    # corner too sharp for its legs' room is, and held through the turn.
+    turn_speed: bool = False
     # Past B the carrot follows the route on through each waypoint that turns it by at most
     # this (°): a planned arc, drawn as short chords, is followed along the arc, not along a
     # chord's extension, which lies about L²/2R outside it. At a sharper corner it runs on
@@ -429,7 +434,7 @@ def turn_lead_m(
     """
     h0 = math.atan2(b[1] - a[1], b[0] - a[0])
     h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
-    turn = abs(geo.wrap_pi((h1 - _crab(h1, drift, speed_m_s)) - (h0 - _crab(h0, drift, speed_m_s))))
+    turn = heading_turn_rad(a, b, next_b, speed_m_s=speed_m_s, drift=drift)
     lag_m = (speed_m_s + _following(h1, drift)) * turn_lag_s
     lead = turn_radius_m * math.tan(min(turn, math.radians(120)) / 2) + lag_m
     # The turn takes Δψ·R/U seconds, and until its crab is set the new leg's cross drift
@@ -438,6 +443,51 @@ def turn_lead_m(
     if out > 0 and speed_m_s > 0:
         lead += OUTWARD_LEAD_GAIN * out * turn * turn_radius_m / speed_m_s
     return min(lead, 0.5 * math.dist(a, b), 0.5 * math.dist(b, next_b))
+
+
+def heading_turn_rad(
+    a: Point, b: Point, next_b: Point, *, speed_m_s: float, drift: Point | None = None
+) -> float:
+    """How far the bow turns at B (rad, unsigned): from the crab that holds A→B in `drift`
+    to the one that holds B→next_b (the track's turn with no drift)."""
+    h0 = math.atan2(b[1] - a[1], b[0] - a[0])
+    h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
+    return abs(geo.wrap_pi((h1 - _crab(h1, drift, speed_m_s)) - (h0 - _crab(h0, drift, speed_m_s))))
+
+
+def turn_speed_m_s(
+    turn_rad: float,
+    *,
+    cruise_m_s: float,
+    lookahead_m: float,
+    yaw_rate_max_rad_s: float,
+    min_speed_m_s: float,
+) -> float:
+    """The speed at which pure pursuit takes a turn of the bow by `turn_rad` within the
+    hull's yaw-rate limit.
+
+    Pure pursuit of a carrot `lookahead_m` ahead at an angle η off the bow asks a rate of
+    turn 2·V·sin η / L; coming onto a new leg η starts near the bow's turn Δψ (to 90°), so
+    the turn is flown at the rate it asks, not overshot at the limit, up to
+    ``V = r_max · L / (2 sin Δψ)``. The limit and the lookahead are the vehicle's and the
+    config's (RO_YAW_RATE_LIM read on connect, `lookahead_m`); cruise where that is faster,
+    never below `min_speed_m_s`.
+    """
+    values = (turn_rad, cruise_m_s, lookahead_m, yaw_rate_max_rad_s)
+    if not all(math.isfinite(v) for v in values) or yaw_rate_max_rad_s <= 0:
+        return cruise_m_s
+    s = math.sin(min(abs(turn_rad), math.pi / 2))
+    if s <= 1e-9:
+        return cruise_m_s
+    v = yaw_rate_max_rad_s * lookahead_m / (2.0 * s)
+    return max(min(cruise_m_s, v), min(min_speed_m_s, cruise_m_s))
+
+
+def outward_drift_m_s(a: Point, b: Point, next_b: Point, drift: Point | None) -> float:
+    """The part of `drift` (m/s) across B→next_b toward the outside of the turn at B."""
+    h0 = math.atan2(b[1] - a[1], b[0] - a[0])
+    h1 = math.atan2(next_b[1] - b[1], next_b[0] - b[0])
+    return _outward(h0, h1, drift)
 
 
 def _outward(h0: float, h1: float, drift: Point | None) -> float:

@@ -265,9 +265,18 @@ class ControlLoop:
                 self.cmd.flying.slip.reset()
 
     def set_tuning(
-        self, *, decel_m_s2: float, brake_margin_m: float, turn_radius_m: float, turn_lag_s: float
+        self,
+        *,
+        decel_m_s2: float,
+        brake_margin_m: float,
+        turn_radius_m: float,
+        turn_lag_s: float,
+        yaw_rate_rad_s: float | None = None,
     ) -> None:
-        """The autopilot constants guidance shares with PX4 (`control.tuning`), live."""
+        """The autopilot constants guidance shares with PX4 (`control.tuning`), live; without
+        `yaw_rate_rad_s` the corners take it as the mission's cruise over the radius."""
+        ok = yaw_rate_rad_s is not None and math.isfinite(yaw_rate_rad_s) and yaw_rate_rad_s > 0
+        self.steer.yaw_rate_max_rad_s = yaw_rate_rad_s if ok else None
         self.guidance = replace(
             self.guidance, autopilot_decel_m_s2=decel_m_s2, brake_margin_m=brake_margin_m
         )

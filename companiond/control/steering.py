@@ -23,8 +23,11 @@ from companiond.control.guidance import (
     approach_speed_m_s,
     carrot,
     corner_speed_m_s,
+    heading_turn_rad,
+    outward_drift_m_s,
     plain_carrot,
     turn_lead_m,
+    turn_speed_m_s,
     turning_early,
 )
 from companiond.control.holdover import DriftHoldover
@@ -125,6 +128,9 @@ class Steering:
         self.predictive = predictive
         self.turn_radius_m = turn_radius_m
         self.turn_lag_s = turn_lag_s
+        # The hull's yaw-rate limit (rad/s, PX4's RO_YAW_RATE_LIM) where it was read; None:
+        # the mission's cruise over the turning radius (the radius is the limit's at cruise).
+        self.yaw_rate_max_rad_s: float | None = None
         # Turn leads from the change of crabbed heading, not of track (`guidance.turn_lead_m`).
         self.crab_turns = True
         self._emit = emit
@@ -309,6 +315,55 @@ class Steering:
         self._corner_key, self._corner_list = key, out
         return out
 
+    def _turn_speed(self, m: Mission, leg: int) -> float:
+        """The speed the corner at the end of `leg` is turned at by the yaw-rate limit
+        (`guidance.turn_speed_m_s`; cruise with `GuidanceParams.turn_speed` off)."""
+        g = self.guidance
+        if not g.turn_speed or self.turn_radius_m <= 0 or not 0 <= leg < len(m.legs) - 1:
+            return m.speed_m_s
+        this, nxt = m.legs[leg], m.legs[leg + 1]
+        drift = self.drift if self.crab_turns else None
+        if outward_drift_m_s(this.a, this.b, nxt.b, drift) > 0:
+            # The turn lasts Δψ/r_max whatever the speed, and slower it must turn further
+            # (a bigger crab): a drift across the new leg outward carries the boat further
+            # out in it (bench/hull.py, hard weather, seeds 1-8: 1.34 × the calm floor
+            # slowed into every corner, against 1.31 at cruise).
+            return m.speed_m_s
+        rate = self.yaw_rate_max_rad_s or m.speed_m_s / self.turn_radius_m
+        turn = heading_turn_rad(this.a, this.b, nxt.b, speed_m_s=m.speed_m_s, drift=drift)
+        return turn_speed_m_s(
+            turn,
+            cruise_m_s=m.speed_m_s,
+            lookahead_m=g.lookahead_m,
+            yaw_rate_max_rad_s=rate,
+            min_speed_m_s=g.min_corner_speed_m_s,
+        )
+
+    def _turn_limited(self, m: Mission, p: MissionProgress, speed: float) -> float:
+        """`speed` no faster than the yaw-rate limit lets the next corner be turned at,
+        braked for before its turn begins, and held for a turning radius past the last."""
+        cruise, g = m.speed_m_s, self.guidance
+        if not g.turn_speed or self.turn_radius_m <= 0:
+            return speed
+        if p.leg > 0 and p.along_m < self.turn_radius_m:
+            speed = min(speed, self._turn_speed(m, p.leg - 1))  # still coming out of it
+        if p.final_leg:
+            return speed
+        v = self._turn_speed(m, p.leg)
+        if v >= cruise:
+            return speed
+        leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
+        lead = turn_lead_m(
+            leg.a,
+            leg.b,
+            nxt.b,
+            speed_m_s=v,
+            turn_radius_m=self.turn_radius_m * v / cruise,
+            turn_lag_s=self.turn_lag_s,
+        )
+        to_turn = math.dist(leg.a, leg.b) - p.along_m - lead - g.corner_settle_m
+        return min(speed, approach_speed_m_s(to_turn, v, cruise, g.corner_decel_m_s2))
+
     def speed_for(self, m: Mission, p: MissionProgress) -> float:
         """This tick's cruise: the mission's, braking for the corners too sharp for it.
 
@@ -341,7 +396,7 @@ class Steering:
                         c.s_m - here - c.lead_m - settle, c.speed_m_s, cruise, decel
                     ),
                 )
-        return speed
+        return self._turn_limited(m, p, speed)
 
     def turning_early(self, m: Mission, p: MissionProgress) -> bool:
         """True within the turn lead of a leg's end (`guidance.turning_early`), at the
@@ -349,7 +404,7 @@ class Steering:
         if p.final_leg:
             return False
         leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
-        v = self._corner_speed(m, p.leg)
+        v = min(self._corner_speed(m, p.leg), self._turn_speed(m, p.leg))
         return turning_early(
             leg.a,
             leg.b,

@@ -59,6 +59,8 @@ class Tuning:
     vehicle: dict[str, float] = field(default_factory=dict)  # every parameter read
     mismatches: tuple[str, ...] = ()
     error: str | None = None  # why the vehicle's parameters were not (all) read
+    # The yaw-rate limit the turn radius was derived from (rad/s; the corners' turn speed).
+    yaw_rate_rad_s: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready, for the state."""
@@ -131,4 +133,5 @@ def resolve_tuning(
         vehicle=got,
         mismatches=tuple(mismatches),
         error=error,
+        yaw_rate_rad_s=math.radians(yaw_deg),
     )

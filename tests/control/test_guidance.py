@@ -640,3 +640,90 @@ def test_steering_slows_before_a_run_of_short_sharp_legs_and_speeds_up_after() -
     # Anticipation off (radius 0): no corner is known, the mission's speed throughout.
     steer.turn_radius_m = 0.0
     assert speed_at(58.0, 6.0) == 3.0
+
+
+def test_the_turn_speed_is_the_yaw_rate_limits_for_the_bows_turn_and_lookahead() -> None:
+    from companiond.control.guidance import heading_turn_rad, outward_drift_m_s, turn_speed_m_s
+
+    def v(turn_deg: float, rate: float = 0.5, lookahead: float = 10.0) -> float:
+        return turn_speed_m_s(
+            math.radians(turn_deg),
+            cruise_m_s=3.0,
+            lookahead_m=lookahead,
+            yaw_rate_max_rad_s=rate,
+            min_speed_m_s=1.0,
+        )
+
+    # r_max·L / (2 sin Δψ): a 45° turn at 0.5 rad/s and 10 m fits at 3.5 m/s: cruise.
+    assert v(45.0) == 3.0
+    assert v(45.0, rate=0.3) == pytest.approx(0.3 * 10.0 / (2 * math.sin(math.radians(45))))
+    assert v(90.0, rate=0.3) == pytest.approx(1.5)
+    assert v(150.0, rate=0.3) == pytest.approx(1.5)  # past 90° the pursuit angle is 90°
+    assert v(90.0, rate=0.3, lookahead=5.0) == 1.0  # the floor
+    assert v(0.0) == 3.0
+    assert v(90.0, rate=0.0) == 3.0  # no limit known: cruise
+    # The bow's turn is crab to crab: a 90° corner from a head current into a cross one.
+    east = (100.0, 100.0)
+    assert heading_turn_rad(A, B, east, speed_m_s=3.0) == pytest.approx(math.pi / 2)
+    crabbed = heading_turn_rad(A, B, east, speed_m_s=3.0, drift=(0.0, 0.0))
+    assert crabbed == pytest.approx(math.pi / 2)
+    # Current setting north along the new east leg's left side: outward for a right turn.
+    assert outward_drift_m_s(A, B, east, (1.0, 0.0)) == pytest.approx(1.0)
+    assert outward_drift_m_s(A, B, east, (-1.0, 0.0)) == pytest.approx(-1.0)
+    # Outward the bow turns further than the track (109.5°), inward less (70.5°).
+    crab = math.asin(1.0 / 3.0)
+    assert heading_turn_rad(A, B, east, speed_m_s=3.0, drift=(1.0, 0.0)) == pytest.approx(
+        math.pi / 2 + crab
+    )
+    assert heading_turn_rad(A, B, east, speed_m_s=3.0, drift=(-1.0, 0.0)) == pytest.approx(
+        math.pi / 2 - crab
+    )
+
+
+def test_steering_slows_into_a_corner_the_yaw_rate_limit_needs_unless_drift_sets_outward() -> None:
+    from companiond import geo
+    from companiond.control.mission import Mission
+    from companiond.control.steering import Steering
+
+    o = geo.Origin(34.05, -81.21)
+    ned = [(0.0, 0.0), (100.0, 0.0), (100.0, 100.0)]  # north, then a right turn of 90° east
+    m = Mission.from_waypoints(
+        [o.to_geodetic(n, e) for n, e in ned], speed_m_s=3.0, max_waypoints=10, origin=o
+    )
+    m.start()
+    steer = Steering(
+        mode="reactive",
+        guidance=GuidanceParams(turn_speed=True),
+        reactive=None,
+        predictive=None,
+        turn_radius_m=10.0,  # 0.3 rad/s at 3 m/s
+        turn_lag_s=1.5,
+        emit=lambda kind, text: None,
+    )
+
+    def speed_at(n: float, e: float) -> float:
+        return steer.speed_for(m, m.update(n, e))
+
+    assert speed_at(20.0, 0.0) == 3.0  # far from the corner
+    braking = speed_at(85.0, 0.0)
+    assert 1.5 < braking < 3.0  # braking on the straight
+    assert speed_at(90.0, 0.0) == pytest.approx(1.5)  # at the corner's speed before its turn
+    steer.yaw_rate_max_rad_s = 0.6  # the limit read from the vehicle wins over R's
+    assert speed_at(90.0, 0.0) == 3.0
+    steer.yaw_rate_max_rad_s = None
+    steer.drift = (1.0, 0.0)  # setting north: outward across the east leg
+    assert speed_at(90.0, 0.0) == 3.0
+    steer.drift = (-1.0, 0.0)  # inward: the bow turns 70.5° (crab to crab), so a little less
+    bow = math.radians(90.0 - math.degrees(math.asin(1.0 / 3.0)))
+    assert speed_at(90.0, 0.0) == pytest.approx(3.0 / (2 * math.sin(bow)))
+    steer.drift = None
+    m.advance_leg()
+    assert speed_at(100.0, 4.0) == pytest.approx(1.5)  # still coming out of its turn
+    assert speed_at(100.0, 30.0) == 3.0
+    # Off by default: the corner at cruise.
+    steer.guidance = GuidanceParams()
+    m2 = Mission.from_waypoints(
+        [o.to_geodetic(n, e) for n, e in ned], speed_m_s=3.0, max_waypoints=10, origin=o
+    )
+    m2.start()
+    assert steer.speed_for(m2, m2.update(90.0, 0.0)) == 3.0
