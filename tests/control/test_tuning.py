@@ -19,6 +19,7 @@ def test_the_vehicle_values_fly_and_a_mismatch_is_reported(
         t = resolve_tuning(cfg, 3.0, {"RO_DECEL_LIM": 0.8, "RO_YAW_RATE_LIM": 28.0})
     assert t.decel_m_s2 == 0.8
     assert t.turn_radius_m == pytest.approx(3.0 / math.radians(28.0))
+    assert t.yaw_rate_rad_s == pytest.approx(math.radians(28.0))  # the corners' turn speed
     assert t.sources["decel_m_s2"] == "vehicle RO_DECEL_LIM"
     # 0.8 vs 0.4 is a mismatch; 28.0 vs 28.65 is within the 10 % tolerance.
     assert len(t.mismatches) == 1
@@ -34,6 +35,7 @@ def test_the_config_flies_when_the_vehicle_does_not_answer() -> None:
     t = resolve_tuning(cfg, 3.0, {}, dict.fromkeys(PX4_PARAMS, silent))
     assert t.decel_m_s2 == cfg.decel_m_s2
     assert t.turn_radius_m == pytest.approx(3.0 / math.radians(cfg.yaw_rate_max_deg_s))
+    assert t.yaw_rate_rad_s == pytest.approx(math.radians(cfg.yaw_rate_max_deg_s))
     assert t.sources["decel_m_s2"] == f"config (RO_DECEL_LIM: {silent})"
     assert t.mismatches == ()
     assert t.error is not None

@@ -356,3 +356,15 @@ async def test_reactive_anticipates_turns_and_off_does_not() -> None:
         aimed_early[mode] = early
     assert aimed_early["off"] == 0
     assert aimed_early["reactive"] >= 5
+
+
+def test_set_tuning_hands_the_corners_the_yaw_rate_read_or_none() -> None:
+    ft = FakeTime(1000.0)
+    loop = _loop(ft, FakeVehicle(ft))
+    tuned = {"decel_m_s2": 0.5, "brake_margin_m": 1.5, "turn_radius_m": 10.0, "turn_lag_s": 1.5}
+    loop.set_tuning(**tuned, yaw_rate_rad_s=0.3)
+    assert loop.steer.yaw_rate_max_rad_s == 0.3
+    assert loop.steer.turn_radius_m == 10.0
+    for bad in (None, float("nan"), 0.0, -1.0):
+        loop.set_tuning(**tuned, yaw_rate_rad_s=bad)
+        assert loop.steer.yaw_rate_max_rad_s is None  # the cruise over the radius, then
