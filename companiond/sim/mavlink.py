@@ -55,6 +55,12 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
+# The autopilot's failsafe texts (`Autopilot.texts`) by severity name, as MAV_SEVERITY.
+_SEVERITY = {
+    "critical": mavlink2.MAV_SEVERITY_CRITICAL,
+    "warning": mavlink2.MAV_SEVERITY_WARNING,
+    "info": mavlink2.MAV_SEVERITY_INFO,
+}
 # Commands whose param1 is an integer (a sequence number or a message id).
 _INT_PARAM1_COMMANDS = (
     MAV_CMD_DO_SET_MISSION_CURRENT,
@@ -281,10 +287,13 @@ class MavlinkEndpoint:
         """Send every stream whose interval has elapsed, and the autopilot's mission events."""
         ap = self.world.autopilot
         events, ap.events = ap.events, []
+        texts, ap.texts = ap.texts, []
         self._check_fence()
         self._check_gnss()
         if not self.radio.downlink:
             return
+        for severity, text in texts:
+            self.statustext(_SEVERITY[severity], text)
         for kind, seq in events:
             if kind == "reached":
                 self.conn.mav.mission_item_reached_send(seq)
