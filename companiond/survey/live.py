@@ -41,6 +41,7 @@ from companiond.survey.reflyplan import (
     heading_out,
     holiday_route,
     join,
+    path_fits,
     tiles,
 )
 
@@ -273,6 +274,7 @@ class LiveSurvey:
         snapshot: Callable[[], VehicleState | None],
         *,
         turn_radius_m: float = 0.0,
+        shore_margin_m: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
     ) -> None:
@@ -280,6 +282,11 @@ class LiveSurvey:
         self._snapshot = snapshot
         self._clock, self._wall = clock, wall
         self.turn_radius_m = turn_radius_m
+        # How far inside the water the re-fly's legs and the arcs of its corners must keep
+        # (the boat's overshoot off its planned path: its cross-track wander, GNSS error).
+        self.shore_margin_m = shore_margin_m
+        self.water: Any = None  # shapely geometry, local (e, n): the water the boat may use
+        self.unreachable = 0  # holiday tiles of the last re-fly plan left out as unsafe
         self.recorder: RecordSink | None = None
         self._sentences = {s.upper() for s in cfg.sentences}
         self._tan_half = math.tan(math.radians(cfg.beam_deg) / 2.0)  # the footprint per metre
@@ -381,10 +388,14 @@ class LiveSurvey:
 
     # -- the mission -----------------------------------------------------------------------
 
-    async def begin(self, mission: Mission, mission_id: str, *, refly: bool = False) -> None:
+    async def begin(
+        self, mission: Mission, mission_id: str, *, refly: bool = False, water: Any = None
+    ) -> None:
         """A survey mission starts: the corridor of its route (laid in a thread: a large
-        survey's takes a second); with `refly`, its end re-flies the holidays."""
+        survey's takes a second); with `refly`, its end re-flies the holidays, on `water`
+        (shapely, local east/north metres around the mission's origin) where it is given."""
         self.coverage = None
+        self.water = water
         self.mission_id = mission_id
         self._mission = mission
         self._refly_wanted = refly
@@ -439,11 +450,24 @@ class LiveSurvey:
             return []
         depth = self.min_depth_m if math.isfinite(self.min_depth_m) else 1.0
         r = max(float(radius_m(depth, self.cfg.beam_deg)), cov.cell)
-        safe = cov.corridor
+        # Where the boat may go: the water less the margin, where the boat has it (else the
+        # corridor: the route's own lanes, which reach its margin from the shore).
+        keep = cov.corridor
+        if self.water is not None:
+            keep = shapely.make_valid(self.water.buffer(-self.shore_margin_m))
+        safe = shapely.make_valid(cov.corridor.intersection(keep))
         transits = Transits(safe, radius=self.turn_radius_m)
         lanes = LaneParams(turn_radius_m=self.turn_radius_m)
+        # The re-fly is flown on from the mission's last waypoint, along its last leg.
+        start, start_heading = here, boat_heading
+        if m is not None and cov.legs_ne is not None and len(cov.legs_ne) >= 2:
+            (pn, pe), (ln, le) = cov.legs_ne[-2], cov.legs_ne[-1]
+            start = (float(le), float(ln))
+            if math.hypot(ln - pn, le - pe) > 1e-6:
+                start_heading = math.atan2(ln - pn, le - pe)
         route = Route()
         pieces = [t for p in polys for t in tiles(p, lanes.tile_m)]
+        self.unreachable = 0
         while pieces:
             if here is not None:
                 hx, hy = here
@@ -453,13 +477,42 @@ class LiveSurvey:
             sub = holiday_route(poly, safe, r, lanes, here, transits, h0)
             if sub is None or not sub.pieces:
                 continue
-            if route.pieces:
-                join(route, sub.start, transits, heading_in(sub))
-            route.extend(sub)
+            trial = Route()
+            trial.extend(route)
+            if trial.pieces:
+                join(trial, sub.start, transits, heading_in(sub))
+            trial.extend(sub)
+            if not self._fits(trial, start, start_heading, keep):
+                # A tile whose lanes, joins or turns leave the water is not flown.
+                self.unreachable += 1
+                log.warning(
+                    "survey: a holiday of %.0f m² near (%.0f, %.0f) m cannot be re-flown on "
+                    "the water at a %.1f m margin: left unreachable",
+                    poly.area, poly.centroid.x, poly.centroid.y, self.shore_margin_m,
+                )  # fmt: skip
+                continue
+            route = trial
             here = route.end
         if not route.pieces:
             return []
         return [cov.origin.to_geodetic(float(y), float(x)) for x, y in route.waypoints()]
+
+    def _fits(
+        self,
+        route: Route,
+        start: tuple[float, float] | None,
+        start_heading: float | None,
+        keep: Any,
+    ) -> bool:
+        """Whether the re-fly's waypoints, flown on from `start`, keep on `keep` with the
+        arcs the boat swings through at its corners (`reflyplan.path_fits`)."""
+        xy = route.waypoints()
+        h = start_heading
+        if start is not None and len(xy) and math.dist(start, (xy[0][0], xy[0][1])) > 1e-6:
+            xy = np.vstack([[start], xy])
+        else:
+            h = heading_in(route) if start_heading is None else start_heading
+        return path_fits(xy, keep, self.turn_radius_m, h)
 
     # -- publication (every publish interval, from `run`) ----------------------------------
 

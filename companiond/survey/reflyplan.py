@@ -283,3 +283,51 @@ def join(
             xy = np.array([route.end, to])
     if len(xy) > 1:
         route.add("transit", xy)
+
+
+def turn_arc(
+    corner: tuple[float, float], h_in: float, deflection: float, radius: float, step_deg: float = 10
+) -> np.ndarray:
+    """The arc a boat arriving at `corner` on heading `h_in` (radians from +x) flies to turn
+    by `deflection` (radians, + anticlockwise) at `radius`: it turns only once it is there
+    (PX4 steers for the next waypoint after the acceptance), so it swings out past the corner."""
+    side = 1.0 if deflection >= 0 else -1.0
+    cx = corner[0] - side * radius * math.sin(h_in)
+    cy = corner[1] + side * radius * math.cos(h_in)
+    a0 = h_in - side * math.pi / 2.0  # the corner as seen from the circle's centre
+    n = max(2, math.ceil(math.degrees(abs(deflection)) / step_deg) + 1)
+    a = a0 + np.linspace(0.0, deflection, n)
+    return np.column_stack([cx + radius * np.cos(a), cy + radius * np.sin(a)])
+
+
+def path_fits(
+    xy: np.ndarray,
+    water: BaseGeometry,
+    radius: float,
+    start_heading: float | None = None,
+    sharp_deg: float = 20.0,
+) -> bool:
+    """Whether waypoints `xy` (local e, n) stay on `water`: every leg, and at every corner
+    sharper than `sharp_deg` (and at the start, from `start_heading`) the arc the boat swings
+    through at `radius` turning there."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) == 0:
+        return True
+    if len(xy) == 1:
+        return bool(water.covers(shapely.geometry.Point(xy[0])))
+    if not water.covers(LineString(xy)):
+        return False
+    if radius <= 0:
+        return True
+    d = np.diff(xy, axis=0)
+    heads = np.arctan2(d[:, 1], d[:, 0])
+    h_in = np.concatenate([[np.nan if start_heading is None else start_heading], heads[:-1]])
+    arcs = []
+    for i in range(len(heads)):
+        if not np.isfinite(h_in[i]):
+            continue
+        defl = (heads[i] - h_in[i] + math.pi) % (2.0 * math.pi) - math.pi
+        if abs(defl) > math.radians(sharp_deg):
+            c = (float(xy[i][0]), float(xy[i][1]))
+            arcs.append(LineString(turn_arc(c, float(h_in[i]), float(defl), radius)))
+    return bool(not arcs or shapely.covers(water, arcs).all())

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
+from shapely.geometry import Polygon
 
 from companiond.analysis.demo import DEFAULT_ORIGIN, FULL_POND, pond_water
 from companiond.analysis.hullflight import FlightOverError, HullVehicle, Readings
@@ -51,8 +53,23 @@ pytestmark = [
 ]
 
 
-def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> None:
+def off_water(track: np.ndarray, water: Polygon) -> tuple[float, float]:
+    """Seconds of a truth track (rows of n, e at DT) off the water, and how far at most."""
+    if not len(track):
+        return 0.0, 0.0
+    pts = shapely.points(track[:, 1], track[:, 0])
+    out = ~shapely.covers(water, pts)
+    far = shapely.distance(water.boundary, pts[out])
+    return float(out.sum() * DT), float(far.max()) if far.size else 0.0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: int) -> None:
     water = pond_water(FULL_POND)
+    # The pond in local (east, north) metres: what mission.start's plan would carry.
+    local = Polygon(
+        [(e, n) for n, e in FULL_POND.shore], [[(e, n) for n, e in FULL_POND.island]]
+    )
     sp = survey_spacing(25.0, 5.0, full_coverage=True)
     radius = SPEED / math.radians(30.0)
     plan = plan_lake(
@@ -61,7 +78,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     )  # fmt: skip
     wps = plan.frame.to_lat_lon(plan.boats[0].route.waypoints())
     wps = wps[: len(wps) // 2]  # cut off: the second half is never flown
-    world = build_world(SimOptions(seed=1, origin=DEFAULT_ORIGIN, gps_sigma_m=0.1))
+    world = build_world(SimOptions(seed=seed, origin=DEFAULT_ORIGIN, gps_sigma_m=0.1))
     world.advance(DT)
     world.autopilot.arm(True)
     hull = HullVehicle(world)
@@ -84,11 +101,13 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     )
     next_update = [0.0]
     before: list[float] = []  # the corridor swept when the re-fly begins
+    track: dict[bool, list[tuple[float, float]]] = {False: [], True: []}  # re-fly? -> n, e
 
     async def advance(delay: float) -> None:
         for _ in range(max(1, round(delay / DT))):
             world.advance(DT)
             sounder.tick(world)
+            track[mission.appended_legs > 0].append((world.state.n, world.state.e))
         if world.t >= next_update[0]:
             next_update[0] = world.t + 5.0
             await survey.update()
@@ -111,7 +130,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
         await hull.send_setpoint(lat, lon)  # PX4 drives a position at its own cruise
         world.autopilot.set_mode(Mode.OFFBOARD, world.t)
         mission.start()
-        await survey.begin(mission, "hull", refly=True)
+        await survey.begin(mission, "hull", refly=True, water=local)
         loop.attach(mission, "hull")
         with contextlib.suppress(FlightOverError):
             await loop.run()
@@ -143,6 +162,12 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
         f"the drop-off, {100 * (~away).mean():.0f} % of the points on it), re-fly "
         f"{mission.appended_legs} legs: the corridor swept {100 * before[0]:.1f} % before it, "
         f"{100 * after:.1f} % after"
+    )
+    off = {k: off_water(np.asarray(v), local) for k, v in track.items()}
+    print(
+        f"seed {seed}: off the water {off[False][0]:.1f} s in the survey (up to "
+        f"{off[False][1]:.2f} m), {off[True][0]:.1f} s in the re-fly (up to {off[True][1]:.2f} m); "
+        f"{survey.unreachable} re-fly tiles left unreachable"
     )
     assert rms_away <= 0.15
     assert rms <= 0.2
