@@ -456,6 +456,7 @@ class LiveSurvey:
         if self.water is not None:
             keep = shapely.make_valid(self.water.buffer(-self.shore_margin_m))
         safe = shapely.make_valid(cov.corridor.intersection(keep))
+        tight = shapely.make_valid(safe.buffer(-self.turn_radius_m))
         transits = Transits(safe, radius=self.turn_radius_m)
         lanes = LaneParams(turn_radius_m=self.turn_radius_m)
         # The re-fly is flown on from the mission's last waypoint, along its last leg.
@@ -474,15 +475,21 @@ class LiveSurvey:
                 pieces.sort(key=lambda g: g.distance(shapely.geometry.Point(hx, hy)))
             poly = pieces.pop(0)
             h0 = heading_out(route) if route.pieces else boat_heading
-            sub = holiday_route(poly, safe, r, lanes, here, transits, h0)
-            if sub is None or not sub.pieces:
-                continue
-            trial = Route()
-            trial.extend(route)
-            if trial.pieces:
-                join(trial, sub.start, transits, heading_in(sub))
-            trial.extend(sub)
-            if not self._fits(trial, start, start_heading, keep):
+            trial: Route | None = None
+            # Shortened where its turns do not fit: its lanes end a turning radius further in.
+            for water in (safe, tight):
+                sub = holiday_route(poly, water, r, lanes, here, transits, h0)
+                if sub is None or not sub.pieces:
+                    continue
+                cand = Route()
+                cand.extend(route)
+                if cand.pieces:
+                    join(cand, sub.start, transits, heading_in(sub))
+                cand.extend(sub)
+                if self._fits(cand, start, start_heading, keep):
+                    trial = cand
+                    break
+            if trial is None:
                 # A tile whose lanes, joins or turns leave the water is not flown.
                 self.unreachable += 1
                 log.warning(
@@ -507,12 +514,15 @@ class LiveSurvey:
         """Whether the re-fly's waypoints, flown on from `start`, keep on `keep` with the
         arcs the boat swings through at its corners (`reflyplan.path_fits`)."""
         xy = route.waypoints()
-        h = start_heading
         if start is not None and len(xy) and math.dist(start, (xy[0][0], xy[0][1])) > 1e-6:
             xy = np.vstack([[start], xy])
-        else:
-            h = heading_in(route) if start_heading is None else start_heading
-        return path_fits(xy, keep, self.turn_radius_m, h)
+        # The boat turns for the next waypoint once it has passed one (a leg is done abeam
+        # its end, `Mission`), so it is judged turning at each corner, not before it. The
+        # turn at `start` is the mission's own end, at its plan's margin: on the water.
+        return path_fits(
+            xy, keep, self.turn_radius_m, 0.0, start_heading,
+            start_water=self.water if self.water is not None else keep,
+        )  # fmt: skip
 
     # -- publication (every publish interval, from `run`) ----------------------------------
 

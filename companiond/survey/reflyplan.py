@@ -285,49 +285,68 @@ def join(
         route.add("transit", xy)
 
 
-def turn_arc(
-    corner: tuple[float, float], h_in: float, deflection: float, radius: float, step_deg: float = 10
-) -> np.ndarray:
-    """The arc a boat arriving at `corner` on heading `h_in` (radians from +x) flies to turn
-    by `deflection` (radians, + anticlockwise) at `radius`: it turns only once it is there
-    (PX4 steers for the next waypoint after the acceptance), so it swings out past the corner."""
-    side = 1.0 if deflection >= 0 else -1.0
-    cx = corner[0] - side * radius * math.sin(h_in)
-    cy = corner[1] + side * radius * math.cos(h_in)
-    a0 = h_in - side * math.pi / 2.0  # the corner as seen from the circle's centre
-    n = max(2, math.ceil(math.degrees(abs(deflection)) / step_deg) + 1)
-    a = a0 + np.linspace(0.0, deflection, n)
-    return np.column_stack([cx + radius * np.cos(a), cy + radius * np.sin(a)])
+def flown_track(
+    xy: np.ndarray,
+    radius: float,
+    accept: float,
+    start_heading: float | None = None,
+    step: float = 0.25,
+) -> tuple[np.ndarray, int] | None:
+    """Where a boat flying waypoints `xy` (local e, n) goes: it steers for each in turn at no
+    tighter than `radius`, on to the next within `accept` of it (the mission's acceptance),
+    so it swings out past a corner sharper than it can turn; and how many of its points are
+    its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
+    inside its turning circle and never gets there."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) < 2:
+        return xy, 0
+    d0 = xy[1] - xy[0]
+    h = math.atan2(float(d0[1]), float(d0[0])) if start_heading is None else start_heading
+    x, y = float(xy[0][0]), float(xy[0][1])
+    out = [(x, y)]
+    first = 0
+    dh = step / radius if radius > 0 else math.pi
+    budget = int((np.hypot(*np.diff(xy, axis=0).T).sum() + 4.0 * math.pi * max(radius, 1.0))
+                 * len(xy) / step) + 100  # fmt: skip
+    k = 1
+    while k < len(xy):
+        tx, ty = float(xy[k][0]), float(xy[k][1])
+        if math.hypot(tx - x, ty - y) <= max(accept, step):
+            k += 1
+            continue
+        err = (math.atan2(ty - y, tx - x) - h + math.pi) % (2.0 * math.pi) - math.pi
+        if k == 1 and first == len(out) - 1 and abs(err) > math.radians(20.0):
+            first = len(out)
+        h += max(-dh, min(dh, err))
+        x, y = x + step * math.cos(h), y + step * math.sin(h)
+        out.append((x, y))
+        budget -= 1
+        if budget <= 0:
+            return None
+    return np.asarray(out), first
 
 
-def path_fits(
+def path_fits(  # noqa: PLR0917 (the waypoints, the water, then how the boat flies them)
     xy: np.ndarray,
     water: BaseGeometry,
     radius: float,
+    accept: float,
     start_heading: float | None = None,
-    sharp_deg: float = 20.0,
+    start_water: BaseGeometry | None = None,
 ) -> bool:
-    """Whether waypoints `xy` (local e, n) stay on `water`: every leg, and at every corner
-    sharper than `sharp_deg` (and at the start, from `start_heading`) the arc the boat swings
-    through at `radius` turning there."""
+    """Whether waypoints `xy` (local e, n) keep on `water`: every leg, and the track the boat
+    flies them on (`flown_track`), its turns swinging out; the first turn, from
+    `start_heading` (the mission's own end, at its plan's margin), on `start_water`."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     if len(xy) == 0:
         return True
-    if len(xy) == 1:
-        return bool(water.covers(shapely.geometry.Point(xy[0])))
-    if not water.covers(LineString(xy)):
+    if len(xy) > 1 and not water.covers(LineString(xy)):
         return False
-    if radius <= 0:
-        return True
-    d = np.diff(xy, axis=0)
-    heads = np.arctan2(d[:, 1], d[:, 0])
-    h_in = np.concatenate([[np.nan if start_heading is None else start_heading], heads[:-1]])
-    arcs = []
-    for i in range(len(heads)):
-        if not np.isfinite(h_in[i]):
-            continue
-        defl = (heads[i] - h_in[i] + math.pi) % (2.0 * math.pi) - math.pi
-        if abs(defl) > math.radians(sharp_deg):
-            c = (float(xy[i][0]), float(xy[i][1]))
-            arcs.append(LineString(turn_arc(c, float(h_in[i]), float(defl), radius)))
-    return bool(not arcs or shapely.covers(water, arcs).all())
+    flown = flown_track(xy, radius, accept, start_heading)
+    if flown is None:
+        return False
+    track, first = flown
+    pts = shapely.points(track[:, 0], track[:, 1])
+    head = start_water if start_water is not None else water
+    on_head = shapely.covers(head, pts[:first]).all()
+    return bool(on_head and shapely.covers(water, pts[first:]).all())

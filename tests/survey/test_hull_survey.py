@@ -67,9 +67,7 @@ def off_water(track: np.ndarray, water: Polygon) -> tuple[float, float]:
 def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: int) -> None:
     water = pond_water(FULL_POND)
     # The pond in local (east, north) metres: what mission.start's plan would carry.
-    local = Polygon(
-        [(e, n) for n, e in FULL_POND.shore], [[(e, n) for n, e in FULL_POND.island]]
-    )
+    local = Polygon([(e, n) for n, e in FULL_POND.shore], [[(e, n) for n, e in FULL_POND.island]])
     sp = survey_spacing(25.0, 5.0, full_coverage=True)
     radius = SPEED / math.radians(30.0)
     plan = plan_lake(
@@ -164,6 +162,14 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
         f"{100 * after:.1f} % after"
     )
     off = {k: off_water(np.asarray(v), local) for k, v in track.items()}
+    if os.environ.get("DBG_OFF"):
+        tr = np.asarray(track[True])
+        pts = shapely.points(tr[:, 1], tr[:, 0])
+        bad = np.flatnonzero(~shapely.covers(local, pts))
+        print("DBG off idx", bad[:: max(1, len(bad) // 30)].tolist())
+        print("DBG off pts", tr[bad[:: max(1, len(bad) // 30)]][:, ::-1].round(1).tolist())
+        legs = mission.legs[len(mission.legs) - mission.appended_legs - 1 :]
+        print("DBG wps", [(round(g.a_e, 1), round(g.a_n, 1)) for g in legs])
     print(
         f"seed {seed}: off the water {off[False][0]:.1f} s in the survey (up to "
         f"{off[False][1]:.2f} m), {off[True][0]:.1f} s in the re-fly (up to {off[True][1]:.2f} m); "

@@ -11,7 +11,15 @@ import shapely
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
 from companiond.coverage.turns import corner_radii
-from companiond.survey.reflyplan import LaneParams, heading_in, heading_out, holiday_route, join
+from companiond.survey.reflyplan import (
+    LaneParams,
+    flown_track,
+    heading_in,
+    heading_out,
+    holiday_route,
+    join,
+    path_fits,
+)
 
 R = 3.8
 
@@ -62,3 +70,46 @@ def test_a_lanes_run_in_stays_on_the_water() -> None:
                         0.0)  # fmt: skip
     assert sub is not None
     assert max(x for x, _ in sub.line().coords) <= 65.0
+
+
+def test_the_flown_track_swings_out_past_a_corner_sharper_than_the_boat_turns() -> None:
+    # East along y = 50, then a right-angle corner north at x = 50: the boat turns at R,
+    # on to the next waypoint 2 m (its acceptance) before the corner, so it runs past x = 50.
+    xy = np.array([(0.0, 50.0), (50.0, 50.0), (50.0, 90.0)])
+    flown = flown_track(xy, R, 2.0)
+    assert flown is not None
+    track, first = flown
+    assert first == 0  # it starts along its first leg
+    over = track[:, 0].max() - 50.0
+    assert 0.5 < over < R  # past the corner, by less than a turning radius
+    water = shapely.box(0, 0, 100, 100)
+    assert path_fits(xy, water, R, 2.0)
+    # Water ending 0.3 m past the corner holds the legs, not the turn.
+    tight = shapely.box(0, 0, 50.3, 100)
+    assert tight.covers(shapely.LineString(xy))
+    assert not path_fits(xy, tight, R, 2.0)
+    # A boat that turns on the spot (no radius) stays on it.
+    assert path_fits(xy, tight, 0.0, 2.0)
+
+
+def test_a_leg_across_land_does_not_fit() -> None:
+    water = shapely.box(0, 0, 100, 100).difference(shapely.box(40, 40, 60, 60))
+    assert not path_fits(np.array([(10.0, 50.0), (90.0, 50.0)]), water, R, 2.0)
+    assert path_fits(np.array([(10.0, 20.0), (90.0, 20.0)]), water, R, 2.0)
+
+
+def test_a_waypoint_inside_the_turning_circle_is_never_reached() -> None:
+    # Heading east, a waypoint 1 m to the north: the boat circles it (acceptance 0.5 m).
+    assert flown_track(np.array([(0.0, 0.0), (0.0, 1.0)]), R, 0.5, start_heading=0.0) is None
+    assert not path_fits(np.array([(50.0, 50.0), (50.0, 51.0)]), shapely.box(0, 0, 100, 100),
+                         R, 0.5, start_heading=0.0)  # fmt: skip
+
+
+def test_the_first_turn_is_held_to_its_own_water() -> None:
+    # Arriving north at the mission's end 2 m short of a shore, turning back south: the
+    # swing is the mission's own turn, judged on the water itself, not the re-fly's margin.
+    water = shapely.box(0, 0, 100, 52)
+    keep = water.buffer(-3.0)
+    xy = np.array([(50.0, 47.0), (40.0, 20.0)])
+    assert not path_fits(xy, keep, R, 2.0, math.pi / 2)
+    assert path_fits(xy, keep, R, 2.0, math.pi / 2, start_water=shapely.box(0, 0, 100, 60))
