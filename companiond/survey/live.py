@@ -275,6 +275,7 @@ class LiveSurvey:
         *,
         turn_radius_m: float = 0.0,
         shore_margin_m: float = 1.0,
+        overshoot_m: float = 3.0,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
     ) -> None:
@@ -285,6 +286,9 @@ class LiveSurvey:
         # How far inside the water the re-fly's legs and the arcs of its corners must keep
         # (the boat's overshoot off its planned path: its cross-track wander, GNSS error).
         self.shore_margin_m = shore_margin_m
+        # How far past a corner the boat runs on before its turn bites (heading lag at
+        # survey speed: ~3 m at 2 m/s on the hull, measured in tests/survey/test_hull_survey).
+        self.overshoot_m = overshoot_m
         self.water: Any = None  # shapely geometry, local (e, n): the water the boat may use
         self.unreachable = 0  # holiday tiles of the last re-fly plan left out as unsafe
         self.recorder: RecordSink | None = None
@@ -517,11 +521,12 @@ class LiveSurvey:
         if start is not None and len(xy) and math.dist(start, (xy[0][0], xy[0][1])) > 1e-6:
             xy = np.vstack([[start], xy])
         # The boat turns for the next waypoint once it has passed one (a leg is done abeam
-        # its end, `Mission`), so it is judged turning at each corner, not before it. The
-        # turn at `start` is the mission's own end, at its plan's margin: on the water.
+        # its end, `Mission`), and only after its overshoot. The turn at `start` is the
+        # mission's own end (its plan's margin): the boat makes it with or without a re-fly,
+        # so it is not judged (the legs from it are).
         return path_fits(
             xy, keep, self.turn_radius_m, 0.0, start_heading,
-            start_water=self.water if self.water is not None else keep,
+            start_water=None, run_on=self.overshoot_m,
         )  # fmt: skip
 
     # -- publication (every publish interval, from `run`) ----------------------------------

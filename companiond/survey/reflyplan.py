@@ -285,18 +285,19 @@ def join(
         route.add("transit", xy)
 
 
-def flown_track(
+def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
     xy: np.ndarray,
     radius: float,
     accept: float,
     start_heading: float | None = None,
+    run_on: float = 0.0,
     step: float = 0.25,
 ) -> tuple[np.ndarray, int] | None:
-    """Where a boat flying waypoints `xy` (local e, n) goes: it steers for each in turn at no
-    tighter than `radius`, on to the next within `accept` of it (the mission's acceptance),
-    so it swings out past a corner sharper than it can turn; and how many of its points are
-    its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
-    inside its turning circle and never gets there."""
+    """Where a boat flying waypoints `xy` (local e, n) goes: done with each once within
+    `accept` of it or abeam it (as `Mission` passes a leg), it runs on `run_on` metres (its
+    heading's lag) and steers for the next at no tighter than `radius`, so it swings out past
+    a corner; and how many of its points are its first turn, from `start_heading` onto the
+    first leg. None: it circles a waypoint inside its turning circle and never gets there."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     if len(xy) < 2:
         return xy, 0
@@ -309,15 +310,22 @@ def flown_track(
     budget = int((np.hypot(*np.diff(xy, axis=0).T).sum() + 4.0 * math.pi * max(radius, 1.0))
                  * len(xy) / step) + 100  # fmt: skip
     k = 1
+    lag = run_on if start_heading is not None else 0.0
     while k < len(xy):
         tx, ty = float(xy[k][0]), float(xy[k][1])
-        if math.hypot(tx - x, ty - y) <= max(accept, step):
+        ux, uy = tx - float(xy[k - 1][0]), ty - float(xy[k - 1][1])
+        abeam = k > 1 and (x - tx) * ux + (y - ty) * uy >= 0.0
+        if math.hypot(tx - x, ty - y) <= max(accept, step) or abeam:
             k += 1
+            lag = run_on
             continue
         err = (math.atan2(ty - y, tx - x) - h + math.pi) % (2.0 * math.pi) - math.pi
-        if k == 1 and first == len(out) - 1 and abs(err) > math.radians(20.0):
+        if k == 1 and first == len(out) - 1 and (lag > 0 or abs(err) > math.radians(20.0)):
             first = len(out)
-        h += max(-dh, min(dh, err))
+        if lag > 0:
+            lag -= step
+        else:
+            h += max(-dh, min(dh, err))
         x, y = x + step * math.cos(h), y + step * math.sin(h)
         out.append((x, y))
         budget -= 1
@@ -333,20 +341,21 @@ def path_fits(  # noqa: PLR0917 (the waypoints, the water, then how the boat fli
     accept: float,
     start_heading: float | None = None,
     start_water: BaseGeometry | None = None,
+    run_on: float = 0.0,
 ) -> bool:
     """Whether waypoints `xy` (local e, n) keep on `water`: every leg, and the track the boat
-    flies them on (`flown_track`), its turns swinging out; the first turn, from
-    `start_heading` (the mission's own end, at its plan's margin), on `start_water`."""
+    flies them on (`flown_track`, running on `run_on` past each corner); the first turn, from
+    `start_heading` (the mission's own end, at its plan's margin), on `start_water` (None:
+    not judged, the boat makes it whatever follows)."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     if len(xy) == 0:
         return True
     if len(xy) > 1 and not water.covers(LineString(xy)):
         return False
-    flown = flown_track(xy, radius, accept, start_heading)
+    flown = flown_track(xy, radius, accept, start_heading, run_on)
     if flown is None:
         return False
     track, first = flown
     pts = shapely.points(track[:, 0], track[:, 1])
-    head = start_water if start_water is not None else water
-    on_head = shapely.covers(head, pts[:first]).all()
+    on_head = start_water is None or shapely.covers(start_water, pts[:first]).all()
     return bool(on_head and shapely.covers(water, pts[first:]).all())

@@ -113,3 +113,6 @@ def test_the_first_turn_is_held_to_its_own_water() -> None:
     xy = np.array([(50.0, 47.0), (40.0, 20.0)])
     assert not path_fits(xy, keep, R, 2.0, math.pi / 2)
     assert path_fits(xy, keep, R, 2.0, math.pi / 2, start_water=shapely.box(0, 0, 100, 60))
+    # Held to nothing (the boat makes that turn whatever follows), the rest is judged.
+    assert path_fits(xy, keep, R, 2.0, math.pi / 2, start_water=None)
+    assert not path_fits(np.vstack([xy, [(40.0, 60.0)]]), keep, R, 2.0, math.pi / 2)
