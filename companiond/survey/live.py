@@ -455,7 +455,8 @@ class LiveSurvey:
         depth = self.min_depth_m if math.isfinite(self.min_depth_m) else 1.0
         r = max(float(radius_m(depth, self.cfg.beam_deg)), cov.cell)
         # Where the boat may go: the water less the margin, where the boat has it (else the
-        # corridor: the route's own lanes, which reach its margin from the shore).
+        # corridor, the route's own lanes, which reach its margin from the shore: not the
+        # water, so the track is not judged on it).
         keep = cov.corridor
         if self.water is not None:
             keep = shapely.make_valid(self.water.buffer(-self.shore_margin_m))
@@ -471,6 +472,11 @@ class LiveSurvey:
             if math.hypot(ln - pn, le - pe) > 1e-6:
                 start_heading = math.atan2(ln - pn, le - pe)
         route = Route()
+        if start is not None:
+            # From there on the water (a transit around the island, not across it).
+            route.add("transit", [start])
+            here = start
+        flown = 0
         pieces = [t for p in polys for t in tiles(p, lanes.tile_m)]
         self.unreachable = 0
         while pieces:
@@ -478,7 +484,7 @@ class LiveSurvey:
                 hx, hy = here
                 pieces.sort(key=lambda g: g.distance(shapely.geometry.Point(hx, hy)))
             poly = pieces.pop(0)
-            h0 = heading_out(route) if route.pieces else boat_heading
+            h0 = heading_out(route) if flown else start_heading
             trial: Route | None = None
             # Shortened where its turns do not fit: its lanes end a turning radius further in.
             for water in (safe, tight):
@@ -487,10 +493,16 @@ class LiveSurvey:
                     continue
                 cand = Route()
                 cand.extend(route)
-                if cand.pieces:
+                xy = None
+                if not flown and start is not None and start_heading is not None:
+                    # Off the mission's end, heading along its last leg.
+                    xy = transits.flyable(start, start_heading, sub.start, heading_in(sub))
+                if xy is not None:
+                    cand.add("transit", xy)
+                elif cand.pieces:
                     join(cand, sub.start, transits, heading_in(sub))
                 cand.extend(sub)
-                if self._fits(cand, start, start_heading, keep):
+                if self.water is None or self._fits(cand, start, start_heading, keep):
                     trial = cand
                     break
             if trial is None:
@@ -504,7 +516,8 @@ class LiveSurvey:
                 continue
             route = trial
             here = route.end
-        if not route.pieces:
+            flown += 1
+        if not flown:
             return []
         return [cov.origin.to_geodetic(float(y), float(x)) for x, y in route.waypoints()]
 

@@ -106,13 +106,12 @@ def test_a_waypoint_inside_the_turning_circle_is_never_reached() -> None:
 
 
 def test_the_first_turn_is_held_to_its_own_water() -> None:
-    # Arriving north at the mission's end 2 m short of a shore, turning back south: the
-    # swing is the mission's own turn, judged on the water itself, not the re-fly's margin.
-    water = shapely.box(0, 0, 100, 52)
-    keep = water.buffer(-3.0)
+    # Arriving north at the mission's end 2 m short of the margin, turning back south: the
+    # swing is the mission's own turn (held to `start_water`, or not judged), the rest is
+    # held to the re-fly's water.
+    keep = shapely.box(0, 0, 100, 52).buffer(-3.0)
     xy = np.array([(50.0, 47.0), (40.0, 20.0)])
-    assert not path_fits(xy, keep, R, 2.0, math.pi / 2)
+    assert not path_fits(xy, keep, R, 2.0, math.pi / 2, start_water=keep)
     assert path_fits(xy, keep, R, 2.0, math.pi / 2, start_water=shapely.box(0, 0, 100, 60))
-    # Held to nothing (the boat makes that turn whatever follows), the rest is judged.
-    assert path_fits(xy, keep, R, 2.0, math.pi / 2, start_water=None)
+    assert path_fits(xy, keep, R, 2.0, math.pi / 2)
     assert not path_fits(np.vstack([xy, [(40.0, 60.0)]]), keep, R, 2.0, math.pi / 2)
