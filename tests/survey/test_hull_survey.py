@@ -99,13 +99,20 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     )
     next_update = [0.0]
     before: list[float] = []  # the corridor swept when the re-fly begins
-    track: dict[bool, list[tuple[float, float]]] = {False: [], True: []}  # re-fly? -> n, e
+    # The truth track (n, e) in the survey, the turn off its last waypoint onto the re-fly's
+    # first leg (the survey's own end: the boat makes it with or without a re-fly), the re-fly.
+    track: dict[str, list[tuple[float, float]]] = {"survey": [], "end turn": [], "refly": []}
+    n_legs = len(mission.legs)
 
     async def advance(delay: float) -> None:
         for _ in range(max(1, round(delay / DT))):
             world.advance(DT)
             sounder.tick(world)
-            track[mission.appended_legs > 0].append((world.state.n, world.state.e))
+            leg = mission.active_leg
+            phase = "survey" if not mission.appended_legs else "refly"
+            if phase == "refly" and leg is not None and leg <= n_legs:
+                phase = "end turn"
+            track[phase].append((world.state.n, world.state.e))
         if world.t >= next_update[0]:
             next_update[0] = world.t + 5.0
             await survey.update()
@@ -162,18 +169,10 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
         f"{100 * after:.1f} % after"
     )
     off = {k: off_water(np.asarray(v), local) for k, v in track.items()}
-    if os.environ.get("DBG_OFF"):
-        tr = np.asarray(track[True])
-        pts = shapely.points(tr[:, 1], tr[:, 0])
-        bad = np.flatnonzero(~shapely.covers(local, pts))
-        print("DBG off idx", bad[:: max(1, len(bad) // 30)].tolist())
-        print("DBG off pts", tr[bad[:: max(1, len(bad) // 30)]][:, ::-1].round(1).tolist())
-        legs = mission.legs[len(mission.legs) - mission.appended_legs - 1 :]
-        print("DBG wps", [(round(g.a_e, 1), round(g.a_n, 1)) for g in legs])
     print(
-        f"seed {seed}: off the water {off[False][0]:.1f} s in the survey (up to "
-        f"{off[False][1]:.2f} m), {off[True][0]:.1f} s in the re-fly (up to {off[True][1]:.2f} m); "
-        f"{survey.unreachable} re-fly tiles left unreachable"
+        f"seed {seed}: off the water "
+        + ", ".join(f"{k} {t:.1f} s (up to {d:.2f} m)" for k, (t, d) in off.items())
+        + f"; {survey.unreachable} re-fly tiles left unreachable"
     )
     assert rms_away <= 0.15
     assert rms <= 0.2
