@@ -292,12 +292,14 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
     start_heading: float | None = None,
     run_on: float = 0.0,
     step: float = 0.25,
+    sharp_deg: float = 20.0,
 ) -> tuple[np.ndarray, int] | None:
     """Where a boat flying waypoints `xy` (local e, n) goes: done with each once within
     `accept` of it or abeam it (as `Mission` passes a leg), it runs on `run_on` metres (its
-    heading's lag) and steers for the next at no tighter than `radius`, so it swings out past
-    a corner; and how many of its points are its first turn, from `start_heading` onto the
-    first leg. None: it circles a waypoint inside its turning circle and never gets there."""
+    heading's lag) past a corner sharper than `sharp_deg` and steers for the next at no
+    tighter than `radius`, so it swings out past the corner; and how many of its points are
+    its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
+    inside its turning circle and never gets there."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     if len(xy) < 2:
         return xy, 0
@@ -314,10 +316,14 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
     while k < len(xy):
         tx, ty = float(xy[k][0]), float(xy[k][1])
         ux, uy = tx - float(xy[k - 1][0]), ty - float(xy[k - 1][1])
-        abeam = k > 1 and (x - tx) * ux + (y - ty) * uy >= 0.0
+        abeam = (x - tx) * ux + (y - ty) * uy >= 0.0
         if math.hypot(tx - x, ty - y) <= max(accept, step) or abeam:
             k += 1
-            lag = run_on
+            # The lag bites at a corner, not along a turn drawn as short legs.
+            if k < len(xy):
+                vx, vy = float(xy[k][0]) - tx, float(xy[k][1]) - ty
+                turn = abs(math.atan2(ux * vy - uy * vx, ux * vx + uy * vy))
+                lag = run_on if turn > math.radians(sharp_deg) else 0.0
             continue
         err = (math.atan2(ty - y, tx - x) - h + math.pi) % (2.0 * math.pi) - math.pi
         if k == 1 and first == len(out) - 1 and (lag > 0 or abs(err) > math.radians(20.0)):

@@ -98,11 +98,15 @@ def test_a_leg_across_land_does_not_fit() -> None:
     assert path_fits(np.array([(10.0, 20.0), (90.0, 20.0)]), water, R, 2.0)
 
 
-def test_a_waypoint_inside_the_turning_circle_is_never_reached() -> None:
-    # Heading east, a waypoint 1 m to the north: the boat circles it (acceptance 0.5 m).
-    assert flown_track(np.array([(0.0, 0.0), (0.0, 1.0)]), R, 0.5, start_heading=0.0) is None
-    assert not path_fits(np.array([(50.0, 50.0), (50.0, 51.0)]), shapely.box(0, 0, 100, 100),
-                         R, 0.5, start_heading=0.0)  # fmt: skip
+def test_a_waypoint_inside_the_turning_circle_is_passed_abeam_not_circled() -> None:
+    # Heading east, a waypoint 1 m to the north: the boat cannot turn onto it, and passes it
+    # abeam (as `Mission` passes a leg) instead of circling it for ever.
+    flown = flown_track(np.array([(0.0, 0.0), (0.0, 1.0)]), R, 0.5, start_heading=0.0)
+    assert flown is not None
+    track, first = flown
+    assert track[-1][1] >= 1.0
+    assert math.dist(track[-1], (0.0, 1.0)) > 0.5
+    assert first >= len(track) - 1  # all of it is the turn off the start heading
 
 
 def test_the_first_turn_is_held_to_its_own_water() -> None:
