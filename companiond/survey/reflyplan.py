@@ -352,7 +352,8 @@ def path_fits(  # noqa: PLR0917 (the waypoints, the water, then how the boat fli
     """Whether waypoints `xy` (local e, n) keep on `water`: every leg, and the track the boat
     flies them on (`flown_track`, running on `run_on` past each corner); the first turn, from
     `start_heading` (the mission's own end, at its plan's margin), on `start_water` (None:
-    not judged, the boat makes it whatever follows)."""
+    not judged, nor its overshoot until the boat is back on `water`: it makes that turn
+    whatever follows)."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     if len(xy) == 0:
         return True
@@ -363,5 +364,9 @@ def path_fits(  # noqa: PLR0917 (the waypoints, the water, then how the boat fli
         return False
     track, first = flown
     pts = shapely.points(track[:, 0], track[:, 1])
-    on_head = start_water is None or shapely.covers(start_water, pts[:first]).all()
+    if start_water is None:
+        # Unjudged until the boat is back on the water off that turn's overshoot.
+        on = shapely.covers(water, pts[first:])
+        return bool(on[int(np.argmax(on)) :].all()) if on.any() else False
+    on_head = shapely.covers(start_water, pts[:first]).all()
     return bool(on_head and shapely.covers(water, pts[first:]).all())
