@@ -37,6 +37,7 @@ from companiond.state import VehicleState
 from companiond.survey.footprint import radius_m
 from companiond.survey.reflyplan import (
     LaneParams,
+    flown_track,
     heading_in,
     heading_out,
     holiday_route,
@@ -291,6 +292,7 @@ class LiveSurvey:
         self.overshoot_m = overshoot_m
         self.water: Any = None  # shapely geometry, local (e, n): the water the boat may use
         self.unreachable = 0  # holiday tiles of the last re-fly plan left out as unsafe
+        self._start_water: Any = None
         self.recorder: RecordSink | None = None
         self._sentences = {s.upper() for s in cfg.sentences}
         self._tan_half = math.tan(math.radians(cfg.beam_deg) / 2.0)  # the footprint per metre
@@ -471,6 +473,7 @@ class LiveSurvey:
             start = (float(le), float(ln))
             if math.hypot(ln - pn, le - pe) > 1e-6:
                 start_heading = math.atan2(ln - pn, le - pe)
+        self._start_water = self._end_turn_water(start, start_heading)
         route = Route()
         if start is not None:
             # From there on the water (a transit around the island, not across it).
@@ -521,6 +524,26 @@ class LiveSurvey:
             return []
         return [cov.origin.to_geodetic(float(y), float(x)) for x, y in route.waypoints()]
 
+    def _end_turn_water(self, start: tuple[float, float] | None, heading: float | None) -> Any:
+        """The water the turn off the mission's end may use: the water grown by as far as
+        the better way round (a left or a right turn back) leaves it, the boat overshooting."""
+        if self.water is None or start is None or heading is None:
+            return None
+        worst = []
+        for side in (1.0, -1.0):
+            h = heading + side * math.radians(150.0)
+            aim = (start[0] + 30.0 * math.cos(h), start[1] + 30.0 * math.sin(h))
+            flown = flown_track(
+                np.array([start, aim]), self.turn_radius_m, 0.0, heading, self.overshoot_m
+            )
+            if flown is None:
+                continue
+            pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
+            worst.append(float(shapely.distance(self.water, pts).max()))
+        if not worst or min(worst) <= 0.0:
+            return self.water
+        return self.water.buffer(min(worst) + 0.25)
+
     def _fits(
         self,
         route: Route,
@@ -536,10 +559,10 @@ class LiveSurvey:
         # The boat turns for the next waypoint once it has passed one (a leg is done abeam
         # its end, `Mission`), and only after its overshoot. The turn at `start` is the
         # mission's own end (its plan's margin): the boat makes it with or without a re-fly,
-        # so it is not judged (the legs from it are).
+        # so it is held only to the better way round (`_end_turn_water`).
         return path_fits(
             xy, keep, self.turn_radius_m, 0.0, start_heading,
-            start_water=None, run_on=self.overshoot_m,
+            start_water=self._start_water, run_on=self.overshoot_m,
         )  # fmt: skip
 
     # -- publication (every publish interval, from `run`) ----------------------------------

@@ -85,7 +85,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
         clock=lambda: world.t,
     )  # fmt: skip
     survey = LiveSurvey(
-        SurveyConfig(min_holiday_m2=2.0), hull.snapshot, turn_radius_m=radius,
+        SurveyConfig(min_holiday_m2=2.0), hull.snapshot, turn_radius_m=radius, overshoot_m=float(os.environ.get("OVS", "3")),
         clock=lambda: world.t, wall=lambda: T0 + world.t,
     )  # fmt: skip
     recorder = Recorder(tmp_path / "logs", max_buffer=10**7)
