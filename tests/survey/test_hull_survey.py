@@ -102,19 +102,22 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     # The truth track (n, e) in the survey, the turn off its last waypoint onto the re-fly's
     # first leg (the survey's own end: the boat makes it with or without a re-fly), the re-fly.
     track: dict[str, list[tuple[float, float]]] = {"survey": [], "end turn": [], "refly": []}
-    n_legs = len(mission.legs)
     turned: list[bool] = []
+    psi0: dict[str, float] = {}  # the heading when the re-fly began
 
     async def advance(delay: float) -> None:
         for _ in range(max(1, round(delay / DT))):
             world.advance(DT)
             sounder.tick(world)
-            leg = mission.active_leg
             n, e = world.state.n, world.state.e
             if not mission.appended_legs:
                 phase = "survey"
-            elif not turned and (leg is None or leg <= n_legs or not local.covers(Point(e, n))):
-                phase = "end turn"  # until past the re-fly's first leg and back on the water
+            elif not turned and (
+                abs(math.remainder(world.state.psi - psi0.setdefault("psi", world.state.psi),
+                                   2 * math.pi)) < math.pi / 2
+                or not local.covers(Point(e, n))
+            ):  # fmt: skip
+                phase = "end turn"  # until turned 90° off its heading there, on the water
             else:
                 turned.append(True)
                 phase = "refly"
