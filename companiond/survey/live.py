@@ -466,6 +466,7 @@ class LiveSurvey:
         tight = shapely.make_valid(safe.buffer(-self.turn_radius_m))
         transits = Transits(safe, radius=self.turn_radius_m)
         lanes = LaneParams(turn_radius_m=self.turn_radius_m)
+        bare = LaneParams(turn_radius_m=self.turn_radius_m, margin_pass=False)
         # The re-fly is flown on from the mission's last waypoint, along its last leg.
         start, start_heading = here, boat_heading
         if m is not None and cov.legs_ne is not None and len(cov.legs_ne) >= 2:
@@ -489,9 +490,10 @@ class LiveSurvey:
             poly = pieces.pop(0)
             h0 = heading_out(route) if flown else start_heading
             trial: Route | None = None
-            # Shortened where its turns do not fit: its lanes end a turning radius further in.
-            for water in (safe, tight):
-                sub = holiday_route(poly, water, r, lanes, here, transits, h0)
+            # Without its pass along the margin where that does not fit, then shortened: its
+            # lanes end a turning radius further in.
+            for water, how in ((safe, lanes), (safe, bare), (tight, bare)):
+                sub = holiday_route(poly, water, r, how, here, transits, h0)
                 if sub is None or not sub.pieces:
                     continue
                 cand = Route()

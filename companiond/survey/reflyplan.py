@@ -34,6 +34,7 @@ class LaneParams:
     turn_radius_m: float = 0.0
     overlap: float = 0.4  # of the footprint's diameter, between lanes (wander, shoaling)
     tile_m: float = 20.0  # larger holidays are flown in tiles of this size
+    margin_pass: bool = True  # a pass along the margin where the holiday meets it
 
 
 def tiles(poly: BaseGeometry, tile: float) -> list[BaseGeometry]:
@@ -184,6 +185,8 @@ def holiday_route(  # noqa: PLR0917 (the holiday, the water, then how to fly it)
     # Where the holiday reaches the margin (a shore, an island), lanes across it end in turns
     # there: a pass along the margin itself sweeps that strip, as the plan's headland loop.
     edge = safe.buffer(-0.05).boundary.intersection(target.buffer(0.5 * r))
+    if not p.margin_pass:
+        edge = shapely.geometry.LineString()
     here = route.end if route.pieces else start
     for line in sorted(
         (g for g in getattr(edge, "geoms", [edge]) if g.length >= 0.3),
