@@ -268,3 +268,33 @@ def test_the_refly_plans_the_last_lanes_holidays_behind_the_boat() -> None:
     ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps])
     line = shapely.LineString(ne[:, ::-1])
     assert line.distance(shapely.Point(10.2, 25.0)) < 0.6  # a lane through the holiday
+
+
+def test_a_holiday_against_the_shore_the_boat_cannot_turn_at_is_left_unreachable() -> None:
+    """With the water given, the re-fly's legs and the turns the boat overshoots must stay on
+    it less the margin: a holiday at a lane's end by the shore is not flown, and is counted."""
+    pts = lanes(6, 40.0, 2.0)
+
+    def plan(water: shapely.Polygon) -> tuple[LiveSurvey, list[tuple[float, float]]]:
+        survey, boat, _ = make(SurveyConfig(min_holiday_m2=2.0))
+        survey.turn_radius_m = 3.0
+        m = mission_of(pts)
+        m.start()
+        asyncio.run(survey.begin(m, "m1", refly=True, water=water))
+        # The sonar drops out at the north end of the first lane (n 34-40, e 0).
+        fly(survey, boat, pts, skip=(34.0, 40.0), upto=0.96, mission=m)
+        return survey, survey.plan_refly()
+
+    roomy = shapely.box(-60.0, -60.0, 70.0, 100.0)  # local (e, n)
+    survey, wps = plan(roomy)
+    assert wps
+    assert survey.unreachable == 0
+    ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps])
+    assert np.any((ne[:, 0] > 30.0) & (np.abs(ne[:, 1]) < 1.5))  # through the holiday
+    # The shore 1.5 m past the lanes' north end: no turn there fits at a 1 m margin.
+    shore = shapely.box(-60.0, -60.0, 70.0, 41.5)
+    survey, wps = plan(shore)
+    assert survey.unreachable >= 1
+    ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps]).reshape(-1, 2)
+    assert not np.any((ne[:, 0] > 30.0) & (np.abs(ne[:, 1]) < 1.5))
+    assert all(shore.buffer(-1.0).covers(shapely.Point(e, n)) for n, e in ne[1:])
