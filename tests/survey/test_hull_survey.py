@@ -6,8 +6,9 @@ vehicle and parsed instruments, as `bench/hull.py` flies them: no MAVLink, the l
 is the world's), the sim's NMEA sounder (10 Hz) parsed by the daemon's parser
 into `LiveSurvey`, every sample and sounding into the daemon's `Recorder`. The survey is cut
 off (its second half dropped from the mission), `mission.start`'s `refly` flies the live
-coverage's holidays at the end, and the offline product judges the log. Opt-in: about a
-minute of CPU (`COMPANIOND_SIM_FLIGHT=1`).
+coverage's holidays at the end, and the offline product judges the log; the sim's truth
+track is measured against the pond's polygon (the sim does not ground), seeds 1-3. Opt-in:
+about a minute of CPU (`COMPANIOND_SIM_FLIGHT=1`).
 """
 
 from __future__ import annotations
@@ -186,7 +187,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
         + f"; {survey.unreachable} re-fly tiles left unreachable"
     )
     assert rms_away <= 0.15
-    assert rms <= 0.25  # 0.18 with the re-fly's shore lanes, now unreachable (below)
+    assert rms <= 0.25  # 0.14-0.22 with the re-fly's shore lanes, now unreachable (below)
     # Safety costs coverage: the holidays left are against the shore and the island, where a
     # turn the boat overshoots does not fit (seed 1 was 99.6 % with the re-fly off the water).
     assert before0 <= after
