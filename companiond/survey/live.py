@@ -37,10 +37,12 @@ from companiond.state import VehicleState
 from companiond.survey.footprint import radius_m
 from companiond.survey.reflyplan import (
     LaneParams,
+    flown_track,
     heading_in,
     heading_out,
     holiday_route,
     join,
+    path_fits,
     tiles,
 )
 
@@ -273,6 +275,8 @@ class LiveSurvey:
         snapshot: Callable[[], VehicleState | None],
         *,
         turn_radius_m: float = 0.0,
+        shore_margin_m: float = 1.0,
+        overshoot_m: float = 3.0,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
     ) -> None:
@@ -280,6 +284,15 @@ class LiveSurvey:
         self._snapshot = snapshot
         self._clock, self._wall = clock, wall
         self.turn_radius_m = turn_radius_m
+        # How far inside the water the re-fly's legs and the arcs of its corners must keep
+        # (the boat's overshoot off its planned path: its cross-track wander, GNSS error).
+        self.shore_margin_m = shore_margin_m
+        # How far past a corner the boat runs on before its turn bites (heading lag at
+        # survey speed: ~3 m at 2 m/s on the hull, measured in tests/survey/test_hull_survey).
+        self.overshoot_m = overshoot_m
+        self.water: Any = None  # shapely geometry, local (e, n): the water the boat may use
+        self.unreachable = 0  # holiday tiles of the last re-fly plan left out as unsafe
+        self._start_water: Any = None
         self.recorder: RecordSink | None = None
         self._sentences = {s.upper() for s in cfg.sentences}
         self._tan_half = math.tan(math.radians(cfg.beam_deg) / 2.0)  # the footprint per metre
@@ -381,10 +394,14 @@ class LiveSurvey:
 
     # -- the mission -----------------------------------------------------------------------
 
-    async def begin(self, mission: Mission, mission_id: str, *, refly: bool = False) -> None:
+    async def begin(
+        self, mission: Mission, mission_id: str, *, refly: bool = False, water: Any = None
+    ) -> None:
         """A survey mission starts: the corridor of its route (laid in a thread: a large
-        survey's takes a second); with `refly`, its end re-flies the holidays."""
+        survey's takes a second); with `refly`, its end re-flies the holidays, on `water`
+        (shapely, local east/north metres around the mission's origin) where it is given."""
         self.coverage = None
+        self.water = water
         self.mission_id = mission_id
         self._mission = mission
         self._refly_wanted = refly
@@ -439,27 +456,116 @@ class LiveSurvey:
             return []
         depth = self.min_depth_m if math.isfinite(self.min_depth_m) else 1.0
         r = max(float(radius_m(depth, self.cfg.beam_deg)), cov.cell)
-        safe = cov.corridor
+        # Where the boat may go: the water less the margin, where the boat has it (else the
+        # corridor, the route's own lanes, which reach its margin from the shore: not the
+        # water, so the track is not judged on it).
+        keep = cov.corridor
+        if self.water is not None:
+            keep = shapely.make_valid(self.water.buffer(-self.shore_margin_m))
+        safe = shapely.make_valid(cov.corridor.intersection(keep))
+        tight = shapely.make_valid(safe.buffer(-self.turn_radius_m))
         transits = Transits(safe, radius=self.turn_radius_m)
         lanes = LaneParams(turn_radius_m=self.turn_radius_m)
+        bare = LaneParams(turn_radius_m=self.turn_radius_m, margin_pass=False)
+        # The re-fly is flown on from the mission's last waypoint, along its last leg.
+        start, start_heading = here, boat_heading
+        if m is not None and cov.legs_ne is not None and len(cov.legs_ne) >= 2:
+            (pn, pe), (ln, le) = cov.legs_ne[-2], cov.legs_ne[-1]
+            start = (float(le), float(ln))
+            if math.hypot(ln - pn, le - pe) > 1e-6:
+                start_heading = math.atan2(ln - pn, le - pe)
+        self._start_water = self._end_turn_water(start, start_heading)
         route = Route()
+        if start is not None:
+            # From there on the water (a transit around the island, not across it).
+            route.add("transit", [start])
+            here = start
+        flown = 0
         pieces = [t for p in polys for t in tiles(p, lanes.tile_m)]
+        self.unreachable = 0
         while pieces:
             if here is not None:
                 hx, hy = here
                 pieces.sort(key=lambda g: g.distance(shapely.geometry.Point(hx, hy)))
             poly = pieces.pop(0)
-            h0 = heading_out(route) if route.pieces else boat_heading
-            sub = holiday_route(poly, safe, r, lanes, here, transits, h0)
-            if sub is None or not sub.pieces:
+            h0 = heading_out(route) if flown else start_heading
+            trial: Route | None = None
+            # Without its pass along the margin where that does not fit, then shortened: its
+            # lanes end a turning radius further in.
+            for water, how in ((safe, lanes), (safe, bare), (tight, bare)):
+                sub = holiday_route(poly, water, r, how, here, transits, h0)
+                if sub is None or not sub.pieces:
+                    continue
+                cand = Route()
+                cand.extend(route)
+                xy = None
+                if not flown and start is not None and start_heading is not None:
+                    # Off the mission's end, heading along its last leg.
+                    xy = transits.flyable(start, start_heading, sub.start, heading_in(sub))
+                if xy is not None:
+                    cand.add("transit", xy)
+                elif cand.pieces:
+                    join(cand, sub.start, transits, heading_in(sub))
+                cand.extend(sub)
+                if self.water is None or self._fits(cand, start, start_heading, keep):
+                    trial = cand
+                    break
+            if trial is None:
+                # A tile whose lanes, joins or turns leave the water is not flown.
+                self.unreachable += 1
+                log.warning(
+                    "survey: a holiday of %.0f m² near (%.0f, %.0f) m cannot be re-flown on "
+                    "the water at a %.1f m margin: left unreachable",
+                    poly.area, poly.centroid.x, poly.centroid.y, self.shore_margin_m,
+                )  # fmt: skip
                 continue
-            if route.pieces:
-                join(route, sub.start, transits, heading_in(sub))
-            route.extend(sub)
+            route = trial
             here = route.end
-        if not route.pieces:
+            flown += 1
+        if not flown:
             return []
         return [cov.origin.to_geodetic(float(y), float(x)) for x, y in route.waypoints()]
+
+    def _end_turn_water(self, start: tuple[float, float] | None, heading: float | None) -> Any:
+        """The water the turn off the mission's end may use: the water grown by as far as
+        the better way round (a left or a right turn back) leaves it, the boat overshooting."""
+        if self.water is None or start is None or heading is None:
+            return None
+        worst = []
+        for side in (1.0, -1.0):
+            h = heading + side * math.radians(150.0)
+            aim = (start[0] + 30.0 * math.cos(h), start[1] + 30.0 * math.sin(h))
+            flown = flown_track(
+                np.array([start, aim]), self.turn_radius_m, 0.0, heading, self.overshoot_m
+            )
+            if flown is None:
+                continue
+            pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
+            worst.append(float(shapely.distance(self.water, pts).max()))
+        if not worst or min(worst) <= 0.0:
+            return self.water
+        return self.water.buffer(min(worst) + 0.25)
+
+    def _fits(
+        self,
+        route: Route,
+        start: tuple[float, float] | None,
+        start_heading: float | None,
+        keep: Any,
+    ) -> bool:
+        """Whether the re-fly's waypoints, flown on from `start`, keep on `keep` with the
+        arcs the boat swings through at its corners (`reflyplan.path_fits`)."""
+        xy = route.waypoints()
+        if start is not None and len(xy) and math.dist(start, (xy[0][0], xy[0][1])) > 1e-6:
+            xy = np.vstack([[start], xy])
+        # The boat turns for the next waypoint once it has passed one (a leg is done abeam
+        # its end, `Mission`), and only after its overshoot. The turn at `start` is the
+        # mission's own end (its plan's margin): the boat makes it with or without a re-fly,
+        # so it is held only to the better way round (`_end_turn_water`).
+        return path_fits(
+            xy, keep, self.turn_radius_m, 0.0, start_heading,
+            start_water=self._start_water, run_on=self.overshoot_m,
+        )  # fmt: skip
 
     # -- publication (every publish interval, from `run`) ----------------------------------
 

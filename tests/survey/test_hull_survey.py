@@ -6,8 +6,9 @@ vehicle and parsed instruments, as `bench/hull.py` flies them: no MAVLink, the l
 is the world's), the sim's NMEA sounder (10 Hz) parsed by the daemon's parser
 into `LiveSurvey`, every sample and sounding into the daemon's `Recorder`. The survey is cut
 off (its second half dropped from the mission), `mission.start`'s `refly` flies the live
-coverage's holidays at the end, and the offline product judges the log. Opt-in: about a
-minute of CPU (`COMPANIOND_SIM_FLIGHT=1`).
+coverage's holidays at the end, and the offline product judges the log; the sim's truth
+track is measured against the pond's polygon (the sim does not ground), seeds 1-3. Opt-in:
+about a minute of CPU (`COMPANIOND_SIM_FLIGHT=1`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
+from shapely.geometry import Point, Polygon
 
 from companiond.analysis.demo import DEFAULT_ORIGIN, FULL_POND, pond_water
 from companiond.analysis.hullflight import FlightOverError, HullVehicle, Readings
@@ -51,8 +54,21 @@ pytestmark = [
 ]
 
 
-def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> None:
+def off_water(track: np.ndarray, water: Polygon) -> tuple[float, float]:
+    """Seconds of a truth track (rows of n, e at DT) off the water, and how far at most."""
+    if not len(track):
+        return 0.0, 0.0
+    pts = shapely.points(track[:, 1], track[:, 0])
+    out = ~shapely.covers(water, pts)
+    far = shapely.distance(water.boundary, pts[out])
+    return float(out.sum() * DT), float(far.max()) if far.size else 0.0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: int) -> None:
     water = pond_water(FULL_POND)
+    # The pond in local (east, north) metres: what mission.start's plan would carry.
+    local = Polygon([(e, n) for n, e in FULL_POND.shore], [[(e, n) for n, e in FULL_POND.island]])
     sp = survey_spacing(25.0, 5.0, full_coverage=True)
     radius = SPEED / math.radians(30.0)
     plan = plan_lake(
@@ -61,7 +77,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     )  # fmt: skip
     wps = plan.frame.to_lat_lon(plan.boats[0].route.waypoints())
     wps = wps[: len(wps) // 2]  # cut off: the second half is never flown
-    world = build_world(SimOptions(seed=1, origin=DEFAULT_ORIGIN, gps_sigma_m=0.1))
+    world = build_world(SimOptions(seed=seed, origin=DEFAULT_ORIGIN, gps_sigma_m=0.1))
     world.advance(DT)
     world.autopilot.arm(True)
     hull = HullVehicle(world)
@@ -84,11 +100,29 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     )
     next_update = [0.0]
     before: list[float] = []  # the corridor swept when the re-fly begins
+    # The truth track (n, e) in the survey, the turn off its last waypoint onto the re-fly's
+    # first leg (the survey's own end: the boat makes it with or without a re-fly), the re-fly.
+    track: dict[str, list[tuple[float, float]]] = {"survey": [], "end turn": [], "refly": []}
+    turned: list[bool] = []
+    psi0: dict[str, float] = {}  # the heading when the re-fly began
 
     async def advance(delay: float) -> None:
         for _ in range(max(1, round(delay / DT))):
             world.advance(DT)
             sounder.tick(world)
+            n, e = world.state.n, world.state.e
+            if not mission.appended_legs:
+                phase = "survey"
+            elif not turned and (
+                abs(math.remainder(world.state.psi - psi0.setdefault("psi", world.state.psi),
+                                   2 * math.pi)) < math.pi / 2
+                or not local.covers(Point(e, n))
+            ):  # fmt: skip
+                phase = "end turn"  # until turned 90° off its heading there, on the water
+            else:
+                turned.append(True)
+                phase = "refly"
+            track[phase].append((n, e))
         if world.t >= next_update[0]:
             next_update[0] = world.t + 5.0
             await survey.update()
@@ -111,14 +145,15 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
         await hull.send_setpoint(lat, lon)  # PX4 drives a position at its own cruise
         world.autopilot.set_mode(Mode.OFFBOARD, world.t)
         mission.start()
-        await survey.begin(mission, "hull", refly=True)
+        await survey.begin(mission, "hull", refly=True, water=local)
         loop.attach(mission, "hull")
         with contextlib.suppress(FlightOverError):
             await loop.run()
 
     asyncio.run(run())
     recorder.close_sync()
-    assert mission.appended_legs > 0, "the re-fly was flown on at the end"
+    # The re-fly was flown on at the end, or its holidays reported as unreachable safely.
+    assert mission.appended_legs > 0 or survey.unreachable > 0
     s = load([tmp_path / "logs"])
     grid = gr.make_grid(s, gr.GridParams(cell_m=1.0))
     # The grid against the bed at held-out points.
@@ -138,13 +173,28 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path) -> Non
     rms_away = float(np.sqrt(np.nanmean(err[away] ** 2)))
     assert survey.coverage is not None
     after = survey.coverage.fraction()
+    before0 = before[0] if before else after  # no re-fly: every holiday was unreachable
     print(
         f"flown by the loop: {len(s)} soundings, grid RMS {rms:.3f} m ({rms_away:.3f} m off "
         f"the drop-off, {100 * (~away).mean():.0f} % of the points on it), re-fly "
-        f"{mission.appended_legs} legs: the corridor swept {100 * before[0]:.1f} % before it, "
+        f"{mission.appended_legs} legs: the corridor swept {100 * before0:.1f} % before it, "
         f"{100 * after:.1f} % after"
     )
+    off = {k: off_water(np.asarray(v), local) for k, v in track.items()}
+    print(
+        f"seed {seed}: off the water "
+        + ", ".join(f"{k} {t:.1f} s (up to {d:.2f} m)" for k, (t, d) in off.items())
+        + f"; {survey.unreachable} re-fly tiles left unreachable"
+    )
     assert rms_away <= 0.15
-    assert rms <= 0.2
-    assert before[0] < after
-    assert after >= 0.99
+    assert rms <= 0.25  # 0.14-0.22 with the re-fly's shore lanes, now unreachable (below)
+    # Safety costs coverage: the holidays left are against the shore and the island, where a
+    # turn the boat overshoots does not fit (seed 1 was 99.6 % with the re-fly off the water).
+    assert before0 <= after
+    assert after >= 0.93
+    # On the water: the re-fly within 0.1 m of it (the sim's GNSS sigma: the loop steers on
+    # the fix); the survey and its end turn (the lake planner's turns at a 1 m margin, not
+    # the re-fly's) held to today's figures as a regression guard.
+    assert off["refly"][1] <= 0.1
+    assert off["end turn"][1] <= 1.5
+    assert off["survey"][1] <= 1.7
