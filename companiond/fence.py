@@ -161,6 +161,18 @@ class Fence:
         nlat, nlon = self._ll(float(q.x), float(q.y))
         return Clip(nlat, nlon, True, float(p.distance(q)))
 
+    def region_en(self, origin: geo.Origin) -> Any:
+        """The region (zones applied) as a shapely shape in east/north metres around `origin`."""
+        import numpy as np
+        import shapely
+
+        def move(en: Any) -> Any:
+            lat, lon = self.origin.to_geodetic_many(en[:, 1], en[:, 0])
+            north, east = origin.to_ned_many(lat, lon)
+            return np.column_stack([east, north])
+
+        return shapely.transform(self._poly, move)
+
     def as_latlon(self) -> list[list[float]]:
         """The vertices as [[lat, lon], ...] (JSON-ready)."""
         return [[lat, lon] for lat, lon in self.vertices]

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import pytest
+from shapely.geometry import Point
 
 from companiond.config import ControlConfig, FailsafeConfig
 from companiond.control.loop import ControlLoop
@@ -201,3 +203,20 @@ async def test_a_failed_upload_of_the_plans_fence_is_tried_again_at_the_next_sta
     assert cmds._px4_fence is not None
     await cmds._px4_fence
     assert uploads[-1] == ((), ())
+
+
+def test_the_fence_region_in_a_missions_frame_keeps_its_island_and_its_shape() -> None:
+    # The re-fly plans in the mission's frame, not the fence's: same region, moved origin.
+    o = Origin(47.397, 8.545)
+    base = Fence(_square(o, 0.0, 0.0, 100.0))  # type: ignore[arg-type]
+    island = Zone(False, center=o.to_geodetic(30.0, -20.0), radius_m=10.0)
+    fence = Fence.with_zones(base, [island])
+    assert fence is not None
+    mission_origin = Origin(*o.to_geodetic(-80.0, 60.0))
+    region = fence.region_en(mission_origin)
+    assert region.area == pytest.approx(200.0 * 200.0 - math.pi * 100.0, rel=0.002)
+    for n, e, inside in ((0.0, 0.0, True), (30.0, -20.0, False), (95.0, 95.0, True)):
+        mn, me = mission_origin.to_ned(*o.to_geodetic(n, e))
+        assert region.contains(Point(me, mn)) is inside, (n, e)
+    bn, be = mission_origin.to_ned(*o.to_geodetic(105.0, 0.0))  # 5 m outside the square
+    assert not region.contains(Point(be, bn))

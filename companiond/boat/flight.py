@@ -314,7 +314,11 @@ class Flight:
             log.warning("mission %s: no re-fly in shadow mode (PX4 flies the mission)", mission_id)
             refly = False
         if self.settings.survey.enabled:
-            await self.survey.begin(mission, mission_id, refly=refly)
+            # The re-fly is planned and checked inside the mission's fence (the config's,
+            # with the plan's zones): the water the boat is allowed on, as far as it knows.
+            fence = self.loop.fence
+            water = None if fence is None else fence.region_en(mission.origin)
+            await self.survey.begin(mission, mission_id, refly=refly, water=water)
         return mission_id
 
     async def pause(self) -> None:

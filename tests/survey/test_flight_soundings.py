@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+from shapely.geometry import Point
+
 from companiond.boat.flight import Flight
 from companiond.config import load_settings
 from companiond.geo import Origin
@@ -44,3 +47,29 @@ async def test_a_flown_mission_logs_its_soundings_and_sweeps_its_corridor(tmp_pa
     s = load([tmp_path / "logs"])  # one per ping, georeferenced on the flown track
     assert len(s) == sum(r["sentence"] == "DPT" for r in sounding)
     assert s.accepted.sum() >= 5
+
+
+async def test_the_refly_is_planned_inside_the_missions_fence(tmp_path: Path) -> None:
+    # Without it the re-fly planned on a corridor that reached the shore (session 9).
+    fence = [SIM_ORIGIN.to_geodetic(n, e) for n, e in ((-20, -20), (-20, 40), (60, 40), (60, -20))]
+    async with sim_process(seed=3) as sim:
+        settings = load_settings(
+            None,
+            vehicle={"connection": sim.mavsdk_url, "connect_timeout_s": 15.0},
+            sensors=[{"name": "sim", "port": sim.pty_path, "baudrate": 38400}],
+            recorder={"dir": str(tmp_path / "logs")},
+            control={"mode": "off"},
+            mqtt={"enabled": False},
+            mission={"geofence": fence},
+        )
+        async with Flight(settings) as flight:
+            wps = [SIM_ORIGIN.to_geodetic(n, e) for n, e in ((0, 0), (30, 0), (30, 10))]
+            mission = flight.build_mission(wps)
+            await flight.start_mission(mission, refly=True)
+            water = flight.survey.water
+            await flight.abort()
+    assert water is not None
+    assert water.area == pytest.approx(80.0 * 60.0, rel=0.01)
+    for n, e, inside in ((0, 0, True), (55, 35, True), (65, 0, False), (0, -25, False)):
+        mn, me = mission.origin.to_ned(*SIM_ORIGIN.to_geodetic(n, e))
+        assert water.contains(Point(me, mn)) is inside, (n, e)
