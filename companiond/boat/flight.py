@@ -239,6 +239,7 @@ class Flight:
             brake_margin_m=tuning.brake_margin_m,
             turn_radius_m=tuning.turn_radius_m if radius is None else radius,
             turn_lag_s=tuning.turn_lag_s if lag is None else lag,
+            yaw_rate_rad_s=tuning.yaw_rate_rad_s,
         )
 
     async def _upload_fence(self) -> None:

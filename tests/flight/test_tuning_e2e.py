@@ -36,6 +36,9 @@ async def test_flight_flies_the_vehicles_tuning_and_reports_the_mismatch(tmp_pat
             snap = flight.snapshot()
     assert flight.loop.guidance.autopilot_decel_m_s2 == pytest.approx(0.4)
     assert flight.loop.turn_radius_m == pytest.approx(6.0, abs=0.01)
+    # The corners' yaw rate is the vehicle's too (RO_YAW_RATE_LIM), not cruise over radius.
+    assert flight.loop.steer.yaw_rate_max_rad_s == pytest.approx(flight.tuning.yaw_rate_rad_s)
+    assert flight.loop.steer.yaw_rate_max_rad_s == pytest.approx(0.5, abs=0.01)
     tuning = snap.as_dict()["autopilot_tuning"]
     assert tuning["vehicle"]["RO_DECEL_LIM"] == pytest.approx(0.4)
     assert tuning["mismatches"] == [
