@@ -31,7 +31,7 @@ from companiond.control.guidance import (
     turning_early,
 )
 from companiond.control.holdover import DriftHoldover
-from companiond.control.mission import Mission, MissionProgress, MissionState
+from companiond.control.mission import Leg, Mission, MissionProgress, MissionState
 from companiond.control.predictive import PREDICTIVE_SOURCES, PredictiveCorrector, Route
 from companiond.control.reactive import Prediction, ReactiveCorrector
 from companiond.control.velocity import arrival_speed_m_s
@@ -277,6 +277,17 @@ class Steering:
         self.source, self.source_reason = pred.source, pred.source_reason
         return pred
 
+    def _lead(self, leg: Leg, nxt: Leg, v: float, cruise: float) -> float:
+        """How far before `leg`'s end the turn onto `nxt` starts at `v` (radius scaled)."""
+        return turn_lead_m(
+            leg.a,
+            leg.b,
+            nxt.b,
+            speed_m_s=v,
+            turn_radius_m=self.turn_radius_m * v / cruise,
+            turn_lag_s=self.turn_lag_s,
+        )
+
     def _corner_speed(self, m: Mission, leg: int) -> float:
         """The speed the corner at the end of `leg` is taken at (`guidance.corner_speed_m_s`)."""
         this, nxt = m.legs[leg], m.legs[leg + 1]
@@ -303,15 +314,7 @@ class Steering:
             s += math.dist(leg.a, leg.b)
             v = self._corner_speed(m, k)
             if v < cruise:
-                lead = turn_lead_m(
-                    leg.a,
-                    leg.b,
-                    nxt.b,
-                    speed_m_s=v,
-                    turn_radius_m=self.turn_radius_m * v / cruise,
-                    turn_lag_s=self.turn_lag_s,
-                )
-                out.append(_Corner(s, v, lead))
+                out.append(_Corner(s, v, self._lead(leg, nxt, v, cruise)))
         self._corner_key, self._corner_list = key, out
         return out
 
@@ -353,14 +356,7 @@ class Steering:
         if v >= cruise:
             return speed
         leg, nxt = m.legs[p.leg], m.legs[p.leg + 1]
-        lead = turn_lead_m(
-            leg.a,
-            leg.b,
-            nxt.b,
-            speed_m_s=v,
-            turn_radius_m=self.turn_radius_m * v / cruise,
-            turn_lag_s=self.turn_lag_s,
-        )
+        lead = self._lead(leg, nxt, v, cruise)
         to_turn = math.dist(leg.a, leg.b) - p.along_m - lead - g.corner_settle_m
         return min(speed, approach_speed_m_s(to_turn, v, cruise, g.corner_decel_m_s2))
 

@@ -3,31 +3,37 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 from shapely.geometry import Point
 
 from companiond.boat.flight import Flight
-from companiond.config import load_settings
+from companiond.config import Settings, load_settings
 from companiond.geo import Origin
 from companiond.samplelog import read_records
 from companiond.survey.soundings import load
-from tests.support.sim import sim_process
+from tests.support.sim import SimProcess, sim_process
 
 SIM_ORIGIN = Origin(34.05, -81.21)
 
 
+def _settings(sim: SimProcess, tmp_path: Path, **extra: Any) -> Settings:
+    """The daemon on the sim, control off, no MQTT, logs under `tmp_path`."""
+    return load_settings(
+        None,
+        vehicle={"connection": sim.mavsdk_url, "connect_timeout_s": 15.0},
+        sensors=[{"name": "sim", "port": sim.pty_path, "baudrate": 38400}],
+        recorder={"dir": str(tmp_path / "logs")},
+        control={"mode": "off"},
+        mqtt={"enabled": False},
+        **extra,
+    )
+
+
 async def test_a_flown_mission_logs_its_soundings_and_sweeps_its_corridor(tmp_path: Path) -> None:
     async with sim_process(seed=3) as sim:
-        settings = load_settings(
-            None,
-            vehicle={"connection": sim.mavsdk_url, "connect_timeout_s": 15.0},
-            sensors=[{"name": "sim", "port": sim.pty_path, "baudrate": 38400}],
-            recorder={"dir": str(tmp_path / "logs")},
-            control={"mode": "off"},
-            mqtt={"enabled": False},
-            survey={"publish_interval_s": 1.0},
-        )
+        settings = _settings(sim, tmp_path, survey={"publish_interval_s": 1.0})
         async with Flight(settings) as flight:
             wps = [SIM_ORIGIN.to_geodetic(n, e) for n, e in ((0, 0), (30, 0), (30, 10))]
             await flight.start_mission(flight.build_mission(wps), refly=False)
@@ -53,15 +59,7 @@ async def test_the_refly_is_planned_inside_the_missions_fence(tmp_path: Path) ->
     # Without it the re-fly planned on a corridor that reached the shore (session 9).
     fence = [SIM_ORIGIN.to_geodetic(n, e) for n, e in ((-20, -20), (-20, 40), (60, 40), (60, -20))]
     async with sim_process(seed=3) as sim:
-        settings = load_settings(
-            None,
-            vehicle={"connection": sim.mavsdk_url, "connect_timeout_s": 15.0},
-            sensors=[{"name": "sim", "port": sim.pty_path, "baudrate": 38400}],
-            recorder={"dir": str(tmp_path / "logs")},
-            control={"mode": "off"},
-            mqtt={"enabled": False},
-            mission={"geofence": fence},
-        )
+        settings = _settings(sim, tmp_path, mission={"geofence": fence})
         async with Flight(settings) as flight:
             wps = [SIM_ORIGIN.to_geodetic(n, e) for n, e in ((0, 0), (30, 0), (30, 10))]
             mission = flight.build_mission(wps)
