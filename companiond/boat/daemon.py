@@ -282,14 +282,7 @@ class FlightAdapter:
             effect_adaptive=_state_adaptive(snap.effect_model),
             wheel_scale=_state_wheel_scale(snap.effect_model),
             autopilot_messages=list(snap.autopilot_messages),
-            autopilot_tuning=(
-                None
-                if snap.tuning is None
-                else {
-                    "sources": dict(snap.tuning.sources),
-                    "mismatches": list(snap.tuning.mismatches),
-                }
-            ),
+            autopilot_tuning=None if snap.tuning is None else snap.tuning.state_dict(),
         )
         legs = mission.get("n_legs")
         waypoints = mission.get("waypoints")

@@ -9,12 +9,14 @@ JSON-ready form.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 from companiond import geo
 from companiond.boat.recorder import RecorderStats
 from companiond.control.forces import ForceEstimate
+from companiond.control.sender import course_velocity
 from companiond.control.status import LoopStatus
 from companiond.control.tuning import Tuning
 from companiond.sensors.counting import PortCounters
@@ -49,9 +51,14 @@ class FlightSnapshot:
     def cog_deg(self) -> float | None:
         """The course over ground (degrees), None without a vehicle or when nearly still."""
         v = self.vehicle
-        if v is None or v.sog_m_s <= 0.05:
+        if v is None:
             return None
-        return geo.heading_deg(geo.bearing_of(v.v_north_m_s, v.v_east_m_s))
+        # The receiver's course where fresh and from a 3D fix, as the sender flies it (PX4's
+        # velocity estimate wanders ±15° on SITL where the receiver's course is right).
+        vn, ve = course_velocity(v)
+        if math.hypot(vn, ve) <= 0.05:
+            return None
+        return geo.heading_deg(geo.bearing_of(vn, ve))
 
     def failsafe_dict(self) -> dict[str, Any]:
         """The safety part: the active failsafe, station-keeping, HOLD and the drift."""

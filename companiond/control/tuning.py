@@ -75,6 +75,17 @@ class Tuning:
             "error": self.error,
         }
 
+    def state_dict(self) -> dict[str, Any]:
+        """The state's part: the braking and turning figures, their sources, the mismatches."""
+        # The fleet supervisor predicts a boat's stop from decel and margin (fleet/separation).
+        return {
+            "decel_m_s2": self.decel_m_s2,
+            "brake_margin_m": self.brake_margin_m,
+            "turn_radius_m": self.turn_radius_m,
+            "sources": dict(self.sources),
+            "mismatches": list(self.mismatches),
+        }
+
 
 def _usable(v: float | None) -> bool:
     return v is not None and math.isfinite(v) and v > 0

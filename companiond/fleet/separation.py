@@ -2,7 +2,8 @@
 
 Pure. Each boat's next `horizon_s` is predicted along the route it has left (its position,
 then its remaining waypoints, transits included) at its speed; a boat that keeps station is
-predicted where it will stop (`BRAKE_S` of its speed ahead). Boats are taken in order of
+predicted where it will stop (`stop_m`: v²/(2·decel) + margin from the boat's own published
+braking figures, `BRAKE_S` of its speed without them). Boats are taken in order of
 the work they have left, most first (a boat already waiting last): a boat whose prediction,
 moving, comes within the separation (plus a margin) of any boat before it, as that boat is
 predicted, keeps station until it no longer would (with a wider margin to resume, so it
@@ -26,7 +27,9 @@ HORIZON_S = 25.0
 STEP_S = 0.5
 START_MARGIN_M = 5.0  # keep station when the prediction comes within separation + this
 RESUME_MARGIN_M = 8.0  # resume when it stays beyond separation + this
-BRAKE_S = 2.5  # a boat told to keep station comes to rest about this far ahead (its speed ×)
+# A boat told to keep station, whose braking figures are not known, comes to rest about this
+# far ahead (its speed ×).
+BRAKE_S = 2.5
 # Around where it stops, a jet boat keeping station wanders: it cannot hover, so it circles
 # its point (the three-boat flight: up to 4 m off it, at 0.85 m/s).
 KEEP_MARGIN_M = 5.0
@@ -44,6 +47,17 @@ class Mover:
     moving: bool  # flying its mission (False: paused by us, holding, idle, failed)
     yielding: bool = False  # keeping station on our word now
     waits_for: str | None = None  # the boat it keeps station for
+    # Its autopilot's braking, (decel m/s², margin m), as its state publishes them; None:
+    # not published (an older daemon), `BRAKE_S` stands in.
+    brake: tuple[float, float] | None = None
+
+
+def stop_m(m: Mover) -> float:
+    """How far ahead a boat flying at its speed comes to rest when told to keep station."""
+    if m.brake is None:
+        return m.speed_m_s * BRAKE_S
+    decel, margin = m.brake
+    return m.speed_m_s**2 / (2.0 * decel) + margin
 
 
 def along(pos: NE, path: Sequence[NE], dist: float) -> NE:
@@ -66,7 +80,7 @@ def track(
     n = int(horizon_s / step_s) + 1
     if not moving:
         # A boat flying now stops a little ahead; one already stopped stays.
-        rest = along(m.pos, m.path, m.speed_m_s * BRAKE_S) if m.moving else m.pos
+        rest = along(m.pos, m.path, stop_m(m)) if m.moving else m.pos
         return np.tile(np.asarray(rest, dtype=float), (n, 1))
     # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
     pts = [m.pos, *m.path]

@@ -168,6 +168,7 @@ class Supervisor:
         self._frame = (assignment.origin, assignment.frame)
         # This tick's moving predictions, by boat (dispatch and separation both need them).
         self._predicted: dict[str, tuple[separation.Mover, np.ndarray]] = {}
+        self._brake_unknown: set[str] = set()  # boats said once to publish no braking figures
         self._tel_prefix = f"{self.topics.root}/"
 
     @property
@@ -914,6 +915,32 @@ class Supervisor:
             }
             await self._command(client, bid, body)
 
+    def _brake(self, bid: str) -> tuple[float, float] | None:
+        """The boat's braking (decel, margin) from its state's tuning; None (said once) if absent."""
+        health = (self.live[bid].state or {}).get("health")
+        tuning = health.get("autopilot_tuning") if isinstance(health, dict) else None
+        tuning = tuning if isinstance(tuning, dict) else {}
+        decel, margin = tuning.get("decel_m_s2"), tuning.get("brake_margin_m")
+        if (
+            isinstance(decel, int | float)
+            and isinstance(margin, int | float)
+            and math.isfinite(decel)
+            and decel > 0
+            and math.isfinite(margin)
+            and margin >= 0
+        ):
+            self._brake_unknown.discard(bid)
+            return float(decel), float(margin)
+        if bid not in self._brake_unknown:
+            self._brake_unknown.add(bid)
+            log.info(
+                "%s publishes no braking figures (autopilot_tuning decel_m_s2, "
+                "brake_margin_m): its stop is predicted as %g s of its speed",
+                bid,
+                separation.BRAKE_S,
+            )
+        return None
+
     def _movers(self) -> list[separation.Mover]:
         """Every boat whose position is known, as the separation rule sees it."""
         movers = []
@@ -959,6 +986,7 @@ class Supervisor:
                         moving=False,
                         yielding=True,
                         waits_for=lv.start_held_for,
+                        brake=self._brake(bid),
                     )
                 )
                 continue
@@ -972,6 +1000,7 @@ class Supervisor:
                     moving=starting or (flying and not waiting and lv.failsafe not in HELD),
                     yielding=waiting and flying,
                     waits_for=boat.waiting_for,
+                    brake=self._brake(bid),
                 )
             )
         return movers

@@ -203,8 +203,12 @@ STATE: dict[str, Any] = {
         "armed": True,
         "autopilot_messages": [AUTOPILOT_MESSAGE],
         "autopilot_tuning": {
+            # The figures themselves too: the fleet supervisor predicts each boat's stop.
+            "brake_margin_m": 0.5,
+            "decel_m_s2": 1.0,
             "mismatches": ["RO_MAX_THR_SPEED differs"],
             "sources": {"decel_m_s2": "vehicle RO_DECEL_LIM", "turn_radius_m": "config"},
+            "turn_radius_m": 4.0,
         },
         "effect_adaptive": {"in_use": True, "parameters": {"k_current": 0.99, "k_wind": 0.03}},
         "effect_model": "adaptive",

@@ -1,0 +1,85 @@
+"""A boat's predicted stop: from the braking figures its state publishes, else `BRAKE_S`."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+
+import pytest
+
+from companiond.config import MqttConfig
+from companiond.fleet.separation import BRAKE_S, Mover, stop_m, track
+from companiond.fleet.supervisor import Supervisor
+from tests.daemon.test_payloads import TUNING, _adapter
+from tests.fleet.test_supervisor import fleet_cfg, three_boat_survey
+
+PATH = [(100.0, 0.0)]  # due north, far enough to stop on
+
+
+def _mover(brake: tuple[float, float] | None, speed: float = 3.0) -> Mover:
+    return Mover("b1", (0.0, 0.0), PATH, speed, 50.0, moving=True, brake=brake)
+
+
+def test_the_stop_is_v2_over_2_decel_plus_the_margin_with_the_figures() -> None:
+    m = _mover((0.5, 2.0))
+    assert stop_m(m) == pytest.approx(3.0**2 / (2 * 0.5) + 2.0)  # 11 m, not 7.5 m
+    rest = track(m, False)
+    assert rest.shape[1] == 2
+    assert rest[0] == pytest.approx([11.0, 0.0]) and rest[-1] == pytest.approx([11.0, 0.0])
+    # A hard-braking boat stops short of what the constant says.
+    assert stop_m(_mover((2.0, 0.5))) == pytest.approx(9.0 / 4.0 + 0.5)
+
+
+def test_without_the_figures_the_stop_is_brake_s_of_the_speed() -> None:
+    m = _mover(None)
+    assert stop_m(m) == pytest.approx(3.0 * BRAKE_S)
+    assert track(m, False)[-1] == pytest.approx([3.0 * BRAKE_S, 0.0])
+    # A boat already stopped stays where it is, figures or not.
+    still = Mover("b1", (5.0, 5.0), PATH, 3.0, 50.0, moving=False, brake=(0.5, 2.0))
+    assert track(still, False)[-1] == pytest.approx([5.0, 5.0])
+
+
+def _supervisor() -> Supervisor:
+    mqtt = MqttConfig(host="127.0.0.1", port=1)  # never connected: only the state is read
+    return Supervisor(three_boat_survey(), mqtt, fleet_cfg())
+
+
+def test_the_supervisor_reads_the_figures_a_daemon_publishes(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    sup = _supervisor()
+    # The state payload as the daemon builds and serialises it (tests/daemon/test_payloads).
+    sup._on_state("b1", _adapter().state().to_json())
+    sup.live["b1"].pos = (0.0, 0.0)
+    with caplog.at_level(logging.INFO, logger="companiond.fleet.supervisor"):
+        movers = {m.id: m for m in sup._movers()}
+    assert movers["b1"].brake == (TUNING.decel_m_s2, TUNING.brake_margin_m)
+    assert "no braking figures" not in caplog.text
+
+
+@pytest.mark.parametrize(
+    "tuning",
+    [
+        None,  # an older daemon: no autopilot_tuning at all
+        {"sources": {}, "mismatches": []},  # an older daemon: only where they came from
+        {"decel_m_s2": 0.0, "brake_margin_m": 1.0},  # not a deceleration
+        {"decel_m_s2": "fast", "brake_margin_m": 1.0},
+        {"decel_m_s2": 1.0, "brake_margin_m": -1.0},
+    ],
+)
+def test_a_boat_without_usable_figures_falls_back_and_is_logged_once(
+    caplog: pytest.LogCaptureFixture, tuning: dict[str, object] | None
+) -> None:
+    sup = _supervisor()
+    state = {"mission": {}, "health": {"autopilot_tuning": tuning}}
+    sup._on_state("b2", json.dumps(state).encode())
+    sup.live["b2"].pos = (0.0, 0.0)
+    with caplog.at_level(logging.INFO, logger="companiond.fleet.supervisor"):
+        for _ in range(3):  # three ticks
+            movers = {m.id: m for m in sup._movers()}
+            assert movers["b2"].brake is None
+            assert stop_m(movers["b2"]) == pytest.approx(movers["b2"].speed_m_s * BRAKE_S)
+    said = [r for r in caplog.records if "no braking figures" in r.getMessage()]
+    assert len(said) == 1 and "b2" in said[0].getMessage()
+    assert math.isfinite(stop_m(movers["b2"]))
