@@ -916,7 +916,7 @@ class Supervisor:
             await self._command(client, bid, body)
 
     def _brake(self, bid: str) -> tuple[float, float] | None:
-        """The boat's braking (decel, margin) from its state's tuning; None (said once) if absent."""
+        """The boat's braking (decel, margin) from its state's tuning; None (said once) without."""
         health = (self.live[bid].state or {}).get("health")
         tuning = health.get("autopilot_tuning") if isinstance(health, dict) else None
         tuning = tuning if isinstance(tuning, dict) else {}

@@ -26,7 +26,8 @@ def test_the_stop_is_v2_over_2_decel_plus_the_margin_with_the_figures() -> None:
     assert stop_m(m) == pytest.approx(3.0**2 / (2 * 0.5) + 2.0)  # 11 m, not 7.5 m
     rest = track(m, False)
     assert rest.shape[1] == 2
-    assert rest[0] == pytest.approx([11.0, 0.0]) and rest[-1] == pytest.approx([11.0, 0.0])
+    assert rest[0] == pytest.approx([11.0, 0.0])
+    assert rest[-1] == pytest.approx([11.0, 0.0])
     # A hard-braking boat stops short of what the constant says.
     assert stop_m(_mover((2.0, 0.5))) == pytest.approx(9.0 / 4.0 + 0.5)
 
@@ -81,5 +82,6 @@ def test_a_boat_without_usable_figures_falls_back_and_is_logged_once(
             assert movers["b2"].brake is None
             assert stop_m(movers["b2"]) == pytest.approx(movers["b2"].speed_m_s * BRAKE_S)
     said = [r for r in caplog.records if "no braking figures" in r.getMessage()]
-    assert len(said) == 1 and "b2" in said[0].getMessage()
+    assert len(said) == 1
+    assert "b2" in said[0].getMessage()
     assert math.isfinite(stop_m(movers["b2"]))
