@@ -924,6 +924,8 @@ class Supervisor:
         if (
             isinstance(decel, int | float)
             and isinstance(margin, int | float)
+            and not isinstance(decel, bool)
+            and not isinstance(margin, bool)
             and math.isfinite(decel)
             and decel > 0
             and math.isfinite(margin)

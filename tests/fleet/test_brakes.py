@@ -66,6 +66,8 @@ def test_the_supervisor_reads_the_figures_a_daemon_publishes(
         {"sources": {}, "mismatches": []},  # an older daemon: only where they came from
         {"decel_m_s2": 0.0, "brake_margin_m": 1.0},  # not a deceleration
         {"decel_m_s2": "fast", "brake_margin_m": 1.0},
+        {"decel_m_s2": True, "brake_margin_m": 1.0},
+        {"decel_m_s2": 1.0},  # no margin
         {"decel_m_s2": 1.0, "brake_margin_m": -1.0},
     ],
 )
