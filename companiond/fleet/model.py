@@ -147,6 +147,45 @@ class BoatPlan:
 
 
 @dataclass(slots=True)
+class Obstacle:
+    """A failed boat still in the water: from where it was last seen to where it stops."""
+
+    boat: str
+    at: LatLon  # where it was last seen
+    to: LatLon  # where it comes to rest on its last course (its predicted stop)
+    reason: str
+    t: float
+    offline: bool = False  # it failed with its link gone: cleared when it is seen again
+
+    def segment(self, origin: geo.Origin) -> list[NE]:
+        """The obstacle as a line, local (north, east)."""
+        return [origin.to_ned(*self.at), origin.to_ned(*self.to)]
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "boat": self.boat,
+            "at": [round(self.at[0], 8), round(self.at[1], 8)],
+            "to": [round(self.to[0], 8), round(self.to[1], 8)],
+            "reason": self.reason,
+            "t": round(self.t, 3),
+            "offline": self.offline,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Obstacle:
+        """The inverse of `as_dict`."""
+        return cls(
+            str(d["boat"]),
+            (float(d["at"][0]), float(d["at"][1])),
+            (float(d["to"][0]), float(d["to"][1])),
+            str(d.get("reason", "")),
+            float(d.get("t", 0.0)),
+            bool(d.get("offline", False)),
+        )
+
+
+@dataclass(slots=True)
 class Replan:
     """One re-plan: whose work moved, why, and where it went (metres by boat)."""
 
@@ -155,6 +194,8 @@ class Replan:
     reason: str
     moved_m: dict[str, float]
     units: list[int]
+    # What was not handed out for passing within the separation of a failed boat.
+    left_near: list[dict[str, Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -164,6 +205,7 @@ class Replan:
             "reason": self.reason,
             "moved_m": {k: round(v, 1) for k, v in self.moved_m.items()},
             "units": self.units,
+            "left_near": self.left_near,
         }
 
 
@@ -181,6 +223,10 @@ class Assignment:
     finished: bool = False
     notes: list[str] = field(default_factory=list)
     run: str = ""  # this run's token: in every piece id, so a new run's ids are new
+    # Failed boats still in the water, by boat: kept clear of by the separation.
+    obstacles: dict[str, Obstacle] = field(default_factory=dict)
+    # Work left unflown for passing within the separation of a failed boat (see `replan`).
+    left_near: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def frame(self) -> geo.Origin:
@@ -240,6 +286,8 @@ class Assignment:
             "left_m": {k: round(b.left_m(f), 1) for k, b in self.boats.items()},
             "replans": [r.as_dict() for r in self.replans],
             "notes": self.notes,
+            "obstacles": [o.as_dict() for o in self.obstacles.values()],
+            "left_near": self.left_near,
         }
 
     @classmethod
@@ -264,12 +312,23 @@ class Assignment:
                 units=int(d["units"]),
                 version=int(d.get("version", 1)),
                 replans=[
-                    Replan(r["t"], r["boat"], r["reason"], r["moved_m"], r["units"])
+                    Replan(
+                        r["t"],
+                        r["boat"],
+                        r["reason"],
+                        r["moved_m"],
+                        r["units"],
+                        list(r.get("left_near", [])),
+                    )
                     for r in d.get("replans", [])
                 ],
                 finished=bool(d.get("finished", False)),
                 notes=list(d.get("notes", [])),
                 run=str(d.get("run", "")),
+                obstacles={
+                    o.boat: o for o in (Obstacle.from_dict(x) for x in d.get("obstacles", []))
+                },
+                left_near=list(d.get("left_near", [])),
             )
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise FleetError(f"not an assignment: {exc!r}") from None
@@ -560,6 +619,96 @@ def balance(
     return out
 
 
+def seg_distance(p: NE, a: NE, b: NE) -> float:
+    """The least distance from p to the segment a-b."""
+    ab = (b[0] - a[0], b[1] - a[1])
+    ll = ab[0] ** 2 + ab[1] ** 2
+    t = 0.0 if ll == 0.0 else ((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / ll
+    t = min(max(t, 0.0), 1.0)
+    return math.dist(p, (a[0] + ab[0] * t, a[1] + ab[1] * t))
+
+
+def near_obstacle(p: NE, obstacles: Sequence[Sequence[NE]], sep_m: float) -> bool:
+    """Whether p lies within `sep_m` of any obstacle (each a polyline, one point or more)."""
+    for o in obstacles:
+        if len(o) == 1 and math.dist(p, o[0]) < sep_m:
+            return True
+        if any(seg_distance(p, a, b) < sep_m for a, b in itertools.pairwise(o)):
+            return True
+    return False
+
+
+def path_near(
+    pts: Sequence[NE], obstacles: Sequence[Sequence[NE]], sep_m: float, step_m: float = 1.0
+) -> bool:
+    """Whether a polyline passes within `sep_m` of any obstacle (checked every `step_m`)."""
+    if not obstacles:
+        return False
+    for a, b in itertools.pairwise(pts):
+        n = max(math.ceil(math.dist(a, b) / step_m), 1)
+        for i in range(n + 1):
+            q = (a[0] + (b[0] - a[0]) * i / n, a[1] + (b[1] - a[1]) * i / n)
+            if near_obstacle(q, obstacles, sep_m):
+                return True
+    return len(pts) == 1 and near_obstacle(pts[0], obstacles, sep_m)
+
+
+def clear_of(
+    work: Chunk, obstacles: Sequence[Sequence[NE]], sep_m: float, step_m: float = 1.0
+) -> tuple[list[Chunk], list[Chunk]]:
+    """Split a route into the runs clear of every obstacle by `sep_m` and the parts near one.
+
+    Each leg is cut where it enters and leaves an obstacle's separation (to `step_m`); the
+    clear runs keep their order, the near parts are what no boat is to fly. A run of
+    connectors only, or shorter than MIN_LEG_M, sweeps nothing and is dropped.
+    """
+    if not obstacles or sep_m <= 0:
+        return [work], []
+    runs: list[Chunk] = []
+    near: list[Chunk] = []
+    cur_pts: list[NE] = []
+    cur_units: list[int] = []
+    cur_near = False
+    last_leg = -1  # the leg of work the current part's last point came from
+
+    def close() -> None:
+        nonlocal cur_pts, cur_units, last_leg
+        if len(cur_pts) >= 2:
+            (near if cur_near else runs).append(Chunk(cur_pts, cur_units))
+        cur_pts, cur_units, last_leg = [], [], -1
+
+    for k, (a, b) in enumerate(itertools.pairwise(work.pts)):
+        u = work.units[k]
+        n = max(math.ceil(math.dist(a, b) / step_m), 1)
+        q = [(a[0] + (b[0] - a[0]) * i / n, a[1] + (b[1] - a[1]) * i / n) for i in range(n + 1)]
+        bad = [near_obstacle(x, obstacles, sep_m) for x in q]
+        for i in range(n):
+            is_near = bad[i] or bad[i + 1]
+            if cur_pts and is_near != cur_near:
+                close()
+            if not cur_pts:
+                cur_pts, cur_near = [q[i]], is_near
+            if last_leg == k and len(cur_pts) >= 2:
+                cur_pts[-1] = q[i + 1]  # still the same leg: one straight leg, not many
+            else:
+                cur_pts.append(q[i + 1])
+                cur_units.append(u)
+            last_leg = k
+    close()
+    keep = [r for r in runs if r.length >= MIN_LEG_M and any(u != CONNECTOR for u in r.units)]
+    # Leading and trailing connectors fly nowhere useful; a part that begins with one
+    # would start its new piece with a turn.
+    out = []
+    for r in keep:
+        i, j = 0, len(r.units)
+        while r.units[i] == CONNECTOR:
+            i += 1
+        while r.units[j - 1] == CONNECTOR:
+            j -= 1
+        out.append(Chunk(r.pts[i : j + 1], r.units[i:j]))
+    return out, near
+
+
 def _end_of(boat: BoatPlan, origin: geo.Origin, here: NE | None) -> NE:
     """Where a boat will be when its open work is done (or where it is, idle)."""
     for p in reversed(boat.pieces):
@@ -583,6 +732,7 @@ def replan(
     transit: TransitFn = straight,
     max_piece_m: float = math.inf,
     current: CurrentFn | None = None,
+    min_separation_m: float = 0.0,
 ) -> Replan | None:
     """Move a failed boat's open work to the others (in place); None when nothing moved.
 
@@ -591,6 +741,10 @@ def replan(
     time they need (at the survey's speed; against the predicted `current` when given,
     e.g. a force map's); each part becomes a new piece appended after that boat's queue,
     led by a transit from where the boat will be. A part past `max_piece_m` is not given.
+
+    With `min_separation_m`, nothing within it of a failed boat in the water (`a.obstacles`,
+    this one's included) is given: those parts of lanes, and any part whose transit would
+    pass that near, are left and said in the re-plan's and the assignment's `left_near`.
     """
     boat = a.boats[failed]
     f = a.frame
@@ -616,52 +770,92 @@ def replan(
     if len(work_pts) < 2 or all(u == CONNECTOR for u in work_units):
         a.version += 1
         return None
-    work = Chunk(work_pts, work_units)
+    whole = Chunk(work_pts, work_units)
     pos = positions or {}
     speed = a.speed_m_s
+    obstacles = {o.boat: o.segment(f) for o in a.obstacles.values()}
+    sep = min_separation_m
+    works, near = clear_of(whole, list(obstacles.values()), sep)
+    left: list[dict[str, Any]] = []
+
+    def which(pts: Sequence[NE]) -> str:
+        """The failed boat nearest a part (the one it was left for)."""
+        return min(
+            obstacles,
+            key=lambda k: min(
+                seg_distance(p, *obstacles[k])
+                if len(obstacles[k]) > 1
+                else math.dist(p, obstacles[k][0])
+                for p in pts
+            ),
+        )
+
+    for c in near:
+        lanes = sorted({u for u in c.units if u != CONNECTOR})
+        if lanes:
+            left.append({"what": "lane", "units": lanes, "length_m": round(c.length, 1),
+                         "near": which(c.pts)})  # fmt: skip
+
+    def blocked(pts: Sequence[NE]) -> bool:
+        return sep > 0 and path_near(pts, list(obstacles.values()), sep)
 
     def cost_of(pts: Sequence[NE]) -> float:
-        return path_time_s(pts, speed, current)
+        # A transit through a failed boat's water is never chosen while another exists.
+        return path_time_s(pts, speed, current) + (1e9 if blocked(pts) else 0.0)
 
     def left_s(b: BoatPlan) -> float:
-        return sum(cost_of(c.pts) for c in remaining(b, f, pos.get(b.id)))
+        return sum(path_time_s(c.pts, speed, current) for c in remaining(b, f, pos.get(b.id)))
 
-    takers = [
-        (b.id, left_s(b), _end_of(b, f, pos.get(b.id)))
-        for b in a.boats.values()
-        if b.active and b.id != failed
-    ]
-    parts = balance(work, takers, transit, cost_of=cost_of)
     moved: dict[str, float] = {}
     units: list[int] = []
-    for bid, part in parts.items():
-        taker = a.boats[bid]
-        start = _end_of(taker, f, pos.get(bid))
-        hop = transit(start, part.pts[0])
-        pts = [*hop[:-1], *part.pts] if math.dist(start, part.pts[0]) >= 1.0 else part.pts
-        legs = [CONNECTOR] * (len(pts) - 1 - len(part.units)) + part.units
-        pts, legs = tidy(pts, legs)
-        if len(pts) < 2:
-            continue
-        piece = Piece(
-            f"{a.survey}-{a.run}-{bid}-{len(taker.pieces) + 1}"
-            if a.run
-            else f"{a.survey}-{bid}-{len(taker.pieces) + 1}",
-            [f.to_geodetic(*p) for p in pts],
-            legs,
-            note=f"from {failed} ({reason})",
-        )
-        length = piece.length_m(f)
-        if taker.left_m(f) + length > max_piece_m:
-            a.notes.append(
-                f"{bid} cannot take {length:.0f} m of {failed}'s work: it would fly more than "
-                f"fleet.max_piece_m = {max_piece_m:g} m"
+    for work in works:
+        takers = [
+            (b.id, left_s(b), _end_of(b, f, pos.get(b.id)))
+            for b in a.boats.values()
+            if b.active and b.id != failed
+        ]
+        parts = balance(work, takers, transit, cost_of=cost_of)
+        for bid, part in parts.items():
+            taker = a.boats[bid]
+            start = _end_of(taker, f, pos.get(bid))
+            hop = transit(start, part.pts[0])
+            part_units = sorted({u for u in part.units if u != CONNECTOR})
+            if math.dist(start, part.pts[0]) >= 1.0 and blocked(hop):
+                left.append({"what": "transit", "units": part_units,
+                             "length_m": round(part.length, 1), "near": which(hop),
+                             "for": bid})  # fmt: skip
+                continue
+            pts = [*hop[:-1], *part.pts] if math.dist(start, part.pts[0]) >= 1.0 else part.pts
+            legs = [CONNECTOR] * (len(pts) - 1 - len(part.units)) + part.units
+            pts, legs = tidy(pts, legs)
+            if len(pts) < 2:
+                continue
+            piece = Piece(
+                f"{a.survey}-{a.run}-{bid}-{len(taker.pieces) + 1}"
+                if a.run
+                else f"{a.survey}-{bid}-{len(taker.pieces) + 1}",
+                [f.to_geodetic(*p) for p in pts],
+                legs,
+                note=f"from {failed} ({reason})",
             )
-            continue
-        taker.pieces.append(piece)
-        moved[bid] = length
-        units += sorted({u for u in part.units if u != CONNECTOR})
-    r = Replan(now, failed, reason, moved, sorted(set(units)))
+            length = piece.length_m(f)
+            if taker.left_m(f) + length > max_piece_m:
+                a.notes.append(
+                    f"{bid} cannot take {length:.0f} m of {failed}'s work: it would fly more "
+                    f"than fleet.max_piece_m = {max_piece_m:g} m"
+                )
+                continue
+            taker.pieces.append(piece)
+            moved[bid] = moved.get(bid, 0.0) + length
+            units += part_units
+    for x in left:
+        x["boat"] = failed
+        a.notes.append(
+            f"{x['what']} {x['units']} of {failed}'s work ({x['length_m']:.0f} m) left: it "
+            f"passes within {sep:g} m of {x['near']}, failed in the water"
+        )
+    a.left_near += left
+    r = Replan(now, failed, reason, moved, sorted(set(units)), left)
     a.replans.append(r)
     a.version += 1
     return r

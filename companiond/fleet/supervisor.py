@@ -42,6 +42,7 @@ from companiond.fleet.model import (
     BoatPlan,
     CurrentFn,
     FleetError,
+    Obstacle,
     Piece,
     TransitFn,
     leg_fraction,
@@ -170,6 +171,8 @@ class Supervisor:
         self._predicted: dict[str, tuple[separation.Mover, np.ndarray]] = {}
         self._brake_unknown: set[str] = set()  # boats said once to publish no braking figures
         self._tel_prefix = f"{self.topics.root}/"
+        # When each obstacle's boat last sent telemetry before it failed (its return: newer).
+        self._obstacle_tel: dict[str, float | None] = {}
 
     @property
     def frame(self) -> geo.Origin:
@@ -550,6 +553,14 @@ class Supervisor:
             return
         lv = self.live[bid]
         now = lv.tel_mono if lv.tel_mono is not None else time.monotonic()
+        ob = self.a.obstacles.get(bid)
+        if (
+            ob is not None
+            and ob.offline
+            and lv.status == "online"
+            and lv.tel_mono != self._obstacle_tel.get(bid)
+        ):
+            self.clear_obstacle(bid, "its telemetry is back")
         lat, lon = tel.get("lat"), tel.get("lon")
         if isinstance(lat, int | float) and isinstance(lon, int | float):
             lv.pos = self.frame.to_ned(float(lat), float(lon))
@@ -595,6 +606,10 @@ class Supervisor:
         boat = self.a.boats[bid]
         if not boat.active:
             return
+        lv = self.live[bid]
+        if status == "failed" and lv.pos is not None:
+            # Its hull is still in the water: kept clear of until it is seen again.
+            self._add_obstacle(bid, reason, offline=lv.status == "offline")
         boat.status = status  # type: ignore[assignment]
         positions = {b: lv.pos for b, lv in self.live.items() if lv.pos is not None}
         # A boat waiting for this one keeps its waiting_for: the next separation tick finds
@@ -609,6 +624,7 @@ class Supervisor:
             transit=self.transit,
             max_piece_m=self.cfg.max_piece_m,
             current=self.current,
+            min_separation_m=self.cfg.min_separation_m,
         )
         if status == "failed" and self.live[bid].status == "online" and self._client is not None:
             # Alive but failed (held, stuck, aborted): never left in OFFBOARD uncommanded.
@@ -628,6 +644,36 @@ class Supervisor:
                 replan=r.as_dict(),
             )
         self._dirty = True
+
+    def _add_obstacle(self, bid: str, reason: str, *, offline: bool) -> None:
+        """A failed boat becomes an obstacle: where it was seen, on to where it would stop."""
+        lv = self.live[bid]
+        assert lv.pos is not None
+        # Its stop as the separation rule predicts a boat's (its speed × BRAKE_S along its
+        # route ahead): the autopilot of a boat whose companion died falls to HOLD and coasts.
+        speed = max(lv.sog, self.a.speed_m_s)
+        rest = separation.along(lv.pos, self._route_ahead(bid)[1:], speed * separation.BRAKE_S)
+        f = self.frame
+        self.a.obstacles[bid] = Obstacle(
+            bid, f.to_geodetic(*lv.pos), f.to_geodetic(*rest), reason, time.time(), offline
+        )
+        self._obstacle_tel[bid] = lv.tel_mono
+        self._event(
+            "obstacle",
+            bid,
+            f"{bid} is an obstacle in the water from where it was last seen to "
+            f"{math.dist(lv.pos, rest):.0f} m on; kept {self.cfg.min_separation_m:g} m clear of",
+            obstacle=self.a.obstacles[bid].as_dict(),
+        )
+
+    def clear_obstacle(self, bid: str, why: str = "cleared by the operator") -> bool:
+        """Forget a failed boat's obstacle (it was seen again, or an operator cleared it)."""
+        if self.a.obstacles.pop(bid, None) is None:
+            return False
+        self._obstacle_tel.pop(bid, None)
+        self._event("obstacle_cleared", bid, f"{bid} is no longer an obstacle: {why}")
+        self._dirty = True
+        return True
 
     def _event(self, kind: str, bid: str, text: str, **extra: Any) -> None:
         ev = {"t": round(time.time(), 3), "kind": kind, "boat": bid, "text": text, **extra}
