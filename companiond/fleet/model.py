@@ -260,7 +260,9 @@ class Assignment:
                     for k, u in enumerate(p.units):
                         if u != CONNECTOR and k < p.leg:
                             done.add(u)
-        return {u for u in done if u not in pending}
+        # A lane part of which was left near a failed boat is not swept whole.
+        left = {u for x in self.left_near for u in x.get("units", [])}
+        return {u for u in done if u not in pending and u not in left}
 
     def work_left(self) -> bool:
         """Whether any boat that takes work still has some."""
@@ -653,6 +655,75 @@ def path_near(
     return len(pts) == 1 and near_obstacle(pts[0], obstacles, sep_m)
 
 
+RING = 16  # points around an obstacle a transit may go round it by
+RING_MARGIN_M = 3.0  # beyond the separation: the ring's chords, and where cut lanes start
+
+
+def around(transit: TransitFn, obstacles: Sequence[Sequence[NE]], sep_m: float) -> TransitFn:
+    """`transit`, going round the obstacles when it would pass within `sep_m` of one.
+
+    A blocked transit is replaced by the shortest clear one through a ring of points
+    around each obstacle (each leg by `transit`, so around islands too); none found, the
+    blocked one is returned (its caller does not hand it out).
+    """
+    if not obstacles or sep_m <= 0:
+        return transit
+    nodes: list[NE] = []
+    for o in obstacles:
+        c = (sum(p[0] for p in o) / len(o), sum(p[1] for p in o) / len(o))
+        half = max(math.dist(c, p) for p in o)
+        r = (sep_m + RING_MARGIN_M + half) / math.cos(math.pi / RING)
+        nodes += [
+            (
+                c[0] + r * math.cos(2 * math.pi * k / RING),
+                c[1] + r * math.sin(2 * math.pi * k / RING),
+            )
+            for k in range(RING)
+        ]
+    cache: dict[tuple[NE, NE], list[NE]] = {}
+
+    def clear(a: NE, b: NE) -> list[NE] | None:
+        if (a, b) not in cache:
+            cache[(a, b)] = transit(a, b)
+        way = cache[(a, b)]
+        return None if path_near(way, obstacles, sep_m) else way
+
+    def go(p: NE, q: NE) -> list[NE]:
+        direct = transit(p, q)
+        if not path_near(direct, obstacles, sep_m):
+            return direct
+        # Dijkstra over p, the rings and q, the legs checked as they are reached.
+        pts = [p, *nodes, q]
+        dist = [math.inf] * len(pts)
+        prev: list[tuple[int, list[NE]] | None] = [None] * len(pts)
+        dist[0] = 0.0
+        done = [False] * len(pts)
+        while True:
+            i = min((k for k in range(len(pts)) if not done[k]), key=lambda k: dist[k])
+            if dist[i] == math.inf:
+                return direct
+            if i == len(pts) - 1:
+                break
+            done[i] = True
+            for j in range(len(pts)):
+                if done[j] or dist[i] + math.dist(pts[i], pts[j]) >= dist[j]:
+                    continue
+                way = clear(pts[i], pts[j])
+                if way is not None:
+                    d = dist[i] + _length(way)
+                    if d < dist[j]:
+                        dist[j], prev[j] = d, (i, way)
+        out: list[NE] = [q]
+        k = len(pts) - 1
+        while (step := prev[k]) is not None:
+            i, way = step
+            out = [*way[:-1], *out]
+            k = i
+        return out
+
+    return go
+
+
 def clear_of(
     work: Chunk, obstacles: Sequence[Sequence[NE]], sep_m: float, step_m: float = 1.0
 ) -> tuple[list[Chunk], list[Chunk]]:
@@ -775,7 +846,9 @@ def replan(
     speed = a.speed_m_s
     obstacles = {o.boat: o.segment(f) for o in a.obstacles.values()}
     sep = min_separation_m
-    works, near = clear_of(whole, list(obstacles.values()), sep)
+    # Lanes are cut a little beyond the separation, so a transit can reach the cut clear.
+    works, near = clear_of(whole, list(obstacles.values()), sep + RING_MARGIN_M if sep > 0 else 0)
+    transit = around(transit, list(obstacles.values()), sep)
     left: list[dict[str, Any]] = []
 
     def which(pts: Sequence[NE]) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any
 
 import pytest
 
@@ -13,13 +14,18 @@ from companiond.fleet.model import (
     Assignment,
     Chunk,
     FleetError,
+    Obstacle,
     PlannedPiece,
+    Replan,
     assign,
     balance,
+    clear_of,
     leg_fraction,
     leg_time_s,
+    path_near,
     remaining,
     replan,
+    seg_distance,
 )
 from tests.fleet.lanes import lanes
 from tests.fleet.lanes import ll as _ll
@@ -228,3 +234,123 @@ def test_from_dict_refuses_what_is_not_an_assignment() -> None:
     with pytest.raises(FleetError, match="not an assignment"):
         Assignment.from_dict({"survey": "x"})
     assert math.isfinite(_survey().boats["b3"].left_m(F))
+
+
+def _far(pts: list[tuple[float, float]], ob: list[tuple[float, float]]) -> float:
+    """The least distance of a polyline, sampled every 0.25 m, to an obstacle segment."""
+    best = math.inf
+    for (a0, a1), (b0, b1) in zip(pts, pts[1:], strict=False):
+        n = max(int(math.dist((a0, a1), (b0, b1)) / 0.25), 1)
+        for i in range(n + 1):
+            q = (a0 + (b0 - a0) * i / n, a1 + (b1 - a1) * i / n)
+            best = min(best, seg_distance(q, *ob))
+    return best
+
+
+def test_the_filter_cuts_lanes_where_they_pass_within_the_separation_of_an_obstacle() -> None:
+    # Two lanes 10 m apart and their turn; a failed boat stopped on the first, 40-45 m east.
+    work = Chunk([(0.0, 0.0), (0.0, 100.0), (10.0, 100.0), (10.0, 0.0)], [0, CONNECTOR, 1])
+    ob = [(0.0, 40.0), (0.0, 45.0)]
+    runs, near = clear_of(work, [ob], 15.0)
+    # Lane 0 up to 25 m east; lane 0 from 60 m, the turn, lane 1 back to ~56 m; lane 1 from
+    # ~29 m on: the three runs in their order, each at least the separation off.
+    assert len(runs) == 3
+    assert runs[0].units == [0]
+    assert runs[0].pts[-1][1] == pytest.approx(25.0, abs=1.0)
+    assert runs[1].units == [0, CONNECTOR, 1]
+    assert runs[1].pts[0][1] == pytest.approx(60.0, abs=1.0)
+    assert runs[1].pts[-1][1] == pytest.approx(45 + math.sqrt(125), abs=1.0)
+    assert runs[2].units == [1]
+    assert runs[2].pts[0][1] == pytest.approx(40 - math.sqrt(125), abs=1.0)
+    assert runs[2].pts[-1] == (10.0, 0.0)
+    for r in runs:
+        assert _far(r.pts, ob) >= 15.0 - 0.05
+        assert len(r.pts) == len(r.units) + 1  # one leg a leg, not one a metre
+    # What is left: the two parts near it, about 35 m of lane 0 and 27 m of lane 1.
+    assert [c.units for c in near] == [[0], [1]]
+    assert near[0].length == pytest.approx(35.0, abs=2.0)
+    assert near[1].length == pytest.approx(2 * math.sqrt(125) + 5, abs=2.0)
+    assert sum(r.length for r in runs) + sum(c.length for c in near) == pytest.approx(work.length)
+    # No obstacle, or no separation: the route whole.
+    assert clear_of(work, [], 15.0) == ([work], [])
+    assert clear_of(work, [ob], 0.0) == ([work], [])
+    # A transit is near when any of it passes within the separation.
+    assert path_near([(-20.0, 42.0), (20.0, 42.0)], [ob], 15.0)
+    assert not path_near([(-20.0, 70.0), (20.0, 70.0)], [ob], 15.0)
+
+
+def test_replan_gives_nothing_within_the_separation_of_the_failed_boat_and_says_so() -> None:
+    a = _survey()
+    for b in a.boats.values():
+        b.pieces[0].state = "running"
+    b2 = a.boats["b2"].pieces[0]
+    b2.leg, b2.leg_fraction = 0, 0.5  # on lane 2 (north 20), 50 m east
+    ob = [(20.0, 50.0), (20.0, 55.0)]
+    a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(*ob[0]), F.to_geodetic(*ob[1]), "off", 1.0)
+    r = replan(a, "b2", "offline", 100.0, positions={"b2": (20.0, 50.0)}, min_separation_m=15)
+    assert r is not None
+    new = [p for b in a.boats.values() for p in b.pieces[1:]]
+    assert new
+    for p in new:
+        assert _far(p.local(F), ob) >= 15.0 - 0.05, p
+    # The parts of lanes 2 and 3 near it are left, named, in the re-plan and the assignment.
+    assert {tuple(x["units"]) for x in r.left_near} == {(2,), (3,)}
+    assert all(x["near"] == "b2" and x["boat"] == "b2" for x in r.left_near)
+    assert all(x["what"] == "lane" for x in r.left_near)
+    assert a.left_near == r.left_near
+    assert any("within 15 m of b2" in n for n in a.notes)
+    # Lanes partly left are never done; the survey still ends (nothing left that can be).
+    for b in a.boats.values():
+        for p in b.pieces:
+            if p.state in ("running", "pending"):
+                p.state = "done"
+    assert not a.work_left()
+    assert {2, 3}.isdisjoint(a.units_done())
+    d = json.loads(json.dumps(a.as_dict()))
+    assert d["obstacles"][0]["boat"] == "b2"
+    assert d["left_near"] == r.left_near
+    assert Assignment.from_dict(d).as_dict() == d
+
+
+def _two_failed(**kw: Any) -> tuple[Assignment, Replan | None]:
+    a = assign(
+        "pond", ORIGIN, 3.0, ["b1", "b2", "b3"],
+        [_lanes([0], 0), _lanes([40], 1), _lanes([80], 2)],
+    )  # fmt: skip
+    for b in a.boats.values():
+        b.pieces[0].state = "running"
+    a.boats["b3"].status = "failed"  # failed before, stopped at 20 m north, 80 m east
+    a.obstacles["b3"] = Obstacle("b3", F.to_geodetic(20, 80), F.to_geodetic(20, 80), "x", 1.0)
+    a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(40, 0), F.to_geodetic(40, 5), "x", 1.0)
+    # b2's lane is clear from 23 m east; b1 (its queue ends at 0, 100) would cross b3 to it.
+    r = replan(a, "b2", "offline", 2.0, positions={"b2": (40.0, 0.0)}, min_separation_m=15, **kw)  # type: ignore[arg-type]
+    return a, r
+
+
+def test_replan_sends_a_transit_round_a_failed_boat() -> None:
+    a, r = _two_failed()
+    assert r is not None
+    (piece,) = a.boats["b1"].pieces[1:]
+    way = piece.local(F)
+    assert _far(way, [(20.0, 80.0), (20.0, 80.0)]) >= 15.0 - 0.05
+    assert _far(way, [(40.0, 0.0), (40.0, 5.0)]) >= 15.0 - 0.05
+    assert len(way) > 3  # round the ring, not straight
+    assert [x["what"] for x in r.left_near] == ["lane"]
+    assert r.left_near[0]["near"] == "b2"
+
+
+def test_replan_hands_out_no_transit_that_must_pass_a_failed_boat() -> None:
+    # Every way there passes next to b3 (a narrow channel, say): the part is left.
+    def channel(p: tuple[float, float], q: tuple[float, float]) -> list[tuple[float, float]]:
+        return [p, (20.0, 80.0), q] if p != (20.0, 80.0) and q != (20.0, 80.0) else [p, q]
+
+    a, r = _two_failed(transit=channel)
+    assert r is not None
+    assert r.moved_m == {}
+    assert len(a.boats["b1"].pieces) == 1
+    kinds = {(x["what"], x["near"]) for x in r.left_near}
+    assert kinds == {("lane", "b2"), ("transit", "b3")}
+    (t,) = [x for x in r.left_near if x["what"] == "transit"]
+    assert t["for"] == "b1"
+    assert t["units"] == [1]
+    assert any("transit [1] of b2's work" in n and "b3" in n for n in a.notes)
