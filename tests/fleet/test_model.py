@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from typing import Any
@@ -239,7 +240,7 @@ def test_from_dict_refuses_what_is_not_an_assignment() -> None:
 def _far(pts: list[tuple[float, float]], ob: list[tuple[float, float]]) -> float:
     """The least distance of a polyline, sampled every 0.25 m, to an obstacle segment."""
     best = math.inf
-    for (a0, a1), (b0, b1) in zip(pts, pts[1:], strict=False):
+    for (a0, a1), (b0, b1) in itertools.pairwise(pts):
         n = max(int(math.dist((a0, a1), (b0, b1)) / 0.25), 1)
         for i in range(n + 1):
             q = (a0 + (b0 - a0) * i / n, a1 + (b1 - a1) * i / n)
