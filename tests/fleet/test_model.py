@@ -324,7 +324,7 @@ def _two_failed(**kw: Any) -> tuple[Assignment, Replan | None]:
     a.obstacles["b3"] = Obstacle("b3", F.to_geodetic(20, 80), F.to_geodetic(20, 80), "x", 1.0)
     a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(40, 0), F.to_geodetic(40, 5), "x", 1.0)
     # b2's lane is clear from 23 m east; b1 (its queue ends at 0, 100) would cross b3 to it.
-    r = replan(a, "b2", "offline", 2.0, positions={"b2": (40.0, 0.0)}, min_separation_m=15, **kw)  # type: ignore[arg-type]
+    r = replan(a, "b2", "offline", 2.0, positions={"b2": (40.0, 0.0)}, min_separation_m=15, **kw)
     return a, r
 
 
