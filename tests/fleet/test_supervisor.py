@@ -84,7 +84,12 @@ async def test_a_split_survey_completes_and_a_dead_boats_lanes_are_finished(
     boats = _boats(broker.port)
     said: list[str] = []
     async with fake_boats(boats), events(broker.port) as evs:
-        sup = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg(), say=said.append)
+        # No separation: every lane of b2's goes on (with it, the parts near where b2
+        # stopped are left: test_a_boat_that_dies_mid_lane_is_kept_clear_of).
+        sup = Supervisor(
+            three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg(min_separation_m=0.0),
+            say=said.append,
+        )  # fmt: skip
         run = asyncio.create_task(_supervise(sup))
         # b2 dies on its first lane.
         while boats[1].leg < 1 or math.dist(boats[1].pos, (40.0, 0.0)) < 20:  # noqa: ASYNC110
@@ -156,7 +161,13 @@ async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
         a = await _supervise(sup)
     assert a.boats["b3"].status == "failed"
     assert "stuck" in (a.boats["b3"].reason or "")
-    assert a.units_done() == set(range(6))
+    # Stuck at its start (70, 0), it stays in the water: lane 4's west end, within the
+    # separation of it, is left and said so; the rest of its lanes are flown.
+    left = {u for x in a.left_near for u in x["units"]}
+    assert left == {4}
+    assert all(x["near"] == "b3" for x in a.left_near)
+    assert a.units_done() == set(range(6)) - left
+    assert "b3" in a.obstacles
     # The stuck boat, still online, was told to hold.
     assert any(c["command"] == "hold" for c in boats[2].commands)
 
@@ -277,7 +288,10 @@ async def test_a_boat_waiting_for_one_that_dies_goes_on_and_finishes_its_lanes(
         a = await run
     assert a.boats[passer.vid].status == "failed"
     assert a.boats[waiter.vid].status != "failed", sup.render()
-    assert a.units_done() == {0, 1}, sup.render()
+    # The dead boat's lane is finished by the waiter but for its part within the
+    # separation of where the dead boat stopped (left near it, said so).
+    assert a.units_done() == {0, 1} - {u for x in a.left_near for u in x["units"]}, sup.render()
+    assert [x["near"] for x in a.left_near] == [passer.vid]
     paused = [i for i, c in enumerate(waiter.commands) if c["command"] == "mission.pause"]
     resumed = [i for i, c in enumerate(waiter.commands) if c["command"] == "mission.resume"]
     assert resumed
