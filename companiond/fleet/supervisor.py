@@ -45,6 +45,7 @@ from companiond.fleet.model import (
     Obstacle,
     Piece,
     TransitFn,
+    around,
     leg_fraction,
     replan,
     straight,
@@ -823,13 +824,21 @@ class Supervisor:
         start = self.frame.to_ned(*piece.waypoints[0])
         if math.dist(lv.pos, start) < 3.0:
             return
-        hop = self.transit(lv.pos, start)
+        hop = self._transit_clear()(lv.pos, start)
         body = [self.frame.to_ned(*w) for w in piece.waypoints]
         pts, units = tidy([*hop[:-1], *body], [-1] * (len(hop) - 1) + piece.units)
         piece.waypoints = [
             (round(a, 8), round(b, 8)) for a, b in (self.frame.to_geodetic(*p) for p in pts)
         ]
         piece.units = units
+
+    def _obstacles(self) -> list[list[tuple[float, float]]]:
+        """The failed boats in the water, each as a line (local)."""
+        return [o.segment(self.frame) for o in self.a.obstacles.values()]
+
+    def _transit_clear(self) -> TransitFn:
+        """The transit, round any failed boat in the water by the separation."""
+        return around(self.transit, self._obstacles(), self.cfg.min_separation_m)
 
     async def _send_start(self, client: aiomqtt.Client, bid: str, piece: Piece) -> None:
         body = {
@@ -907,7 +916,9 @@ class Supervisor:
                 for o, ob in self.a.boats.items()
                 if o != bid and ob.active and ob.current is not None
             ]
-            # Another boat's parking spot is somewhere to keep clear of as well.
+            # A failed boat in the water, and another boat's parking spot, are somewhere to
+            # keep clear of as well.
+            routes += self._obstacles()
             routes += [[olv.park_route[-1]] for o, olv in self.live.items()
                        if o != bid and olv.park_route]  # fmt: skip
             routes = [r for r in routes if r]
@@ -930,7 +941,7 @@ class Supervisor:
                           for w in p.local(self.frame)]  # fmt: skip
             candidates += [q for olv in self.live.values() for q in olv.track]
             found = separation.park_spot(
-                lv.pos, routes, candidates, clearance, self.transit, min_separation_m=sep
+                lv.pos, routes, candidates, clearance, self._transit_clear(), min_separation_m=sep
             )
             if found is None:
                 continue

@@ -15,7 +15,7 @@ import aiomqtt
 import pytest
 
 from companiond.config import FleetConfig, MqttConfig
-from companiond.fleet.model import Assignment, PlannedPiece, assign
+from companiond.fleet.model import Assignment, PlannedPiece, assign, path_near
 from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
 from tests.daemon.broker import Broker, needs_mosquitto
 from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
@@ -152,6 +152,48 @@ async def test_bad_input_each_gets_a_clear_message_and_the_others_fly(broker: Br
     # b4 flew its own lane and those of b1, b2 and ghost; b3's oversized piece is nobody's.
     assert a.finished
     assert a.units_done() == {0, 1, 2, 15}
+
+
+async def test_a_boat_that_dies_mid_lane_is_kept_clear_of(broker: Broker) -> None:
+    # Found in the three-boat flight: a dead boat's hull stays in the water (its autopilot
+    # holds), and the boats given its lanes flew 0.1-12.3 m past it.
+    boats = _boats(broker.port)
+    async with fake_boats(boats), events(broker.port) as evs:
+        sup = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg())
+        run = asyncio.create_task(_supervise(sup))
+        while boats[1].leg < 1 or math.dist(boats[1].pos, (40.0, 0.0)) < 20:  # noqa: ASYNC110
+            await asyncio.sleep(0.05)
+        await boats[1].die()
+        died = {b.vid: len(b.track) for b in boats}
+        a = await run
+    wreck = boats[1].pos  # frozen where it died: the ground truth
+    assert a.finished
+    assert a.boats["b2"].status == "failed"
+    ob = a.obstacles["b2"]
+    seg = ob.segment(a.frame)
+    assert math.dist(seg[0], wreck) < 8.0  # last seen within a telemetry period of it
+    assert math.dist(seg[0], seg[1]) == pytest.approx(3.0 * 2.5, abs=0.5)  # its predicted stop
+    # No re-planned lane or transit within the separation of it...
+    given = [p for b in a.boats.values() for p in b.pieces if (p.note or "").startswith("from b2")]
+    assert given
+    for p in given:
+        assert not path_near(p.local(a.frame), [seg, [wreck]], 15.0), p.id
+    # ... nor any boat after it died (ground truth: the fake boats' own positions).
+    for b in (boats[0], boats[2]):
+        after = b.track[died[b.vid] :]
+        assert after
+        assert min(math.dist(q, wreck) for q in after) >= 15.0 - 0.5, b.vid
+    # The part left is reported: which lane, how long, near which boat; retained too.
+    assert a.left_near
+    assert {x["near"] for x in a.left_near} == {"b2"}
+    assert 2 in {u for x in a.left_near for u in x["units"]}
+    retained = [e for e in evs if e["topic"].endswith("/assignment")][-1]
+    assert [o["boat"] for o in retained["obstacles"]] == ["b2"]
+    assert retained["left_near"] == a.left_near
+    (r,) = retained["replans"]
+    assert r["left_near"] == a.left_near
+    kinds = [e.get("kind") for e in evs if e["topic"].endswith("/events")]
+    assert "obstacle" in kinds
 
 
 async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
