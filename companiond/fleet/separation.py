@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -186,9 +186,15 @@ def decide(
     horizon_s: float = HORIZON_S,
     *,
     moving: Callable[[Mover], np.ndarray] | None = None,
+    obstacles: Mapping[str, Sequence[NE]] | None = None,
 ) -> Decision:
     """Which boats must keep station now (see the module doc); `moving` gives a boat's
-    moving prediction if it is at hand already (`track(m, True, horizon_s)`)."""
+    moving prediction if it is at hand already (`track(m, True, horizon_s)`).
+
+    `obstacles` are failed boats still in the water (by boat: a line from where each was
+    last seen to its predicted stop): a boat whose prediction comes within the separation
+    (plus the margin) of one keeps station short of it, waiting for that boat.
+    """
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = _order(boats)
@@ -255,6 +261,14 @@ def decide(
                     continue
             moves = False
             wait.setdefault(m.id, other.id)
+        for oid, seg in (obstacles or {}).items():
+            if oid == m.id:
+                continue
+            d = float(np.min(route_distance(mine, [seg])))
+            if d < limit:
+                gaps[(oid, m.id)] = d
+                moves = False
+                wait.setdefault(m.id, oid)
         if moves:
             planned[k], live[k] = mine, True
             continue

@@ -705,7 +705,7 @@ class Supervisor:
             await asyncio.sleep(0)
             await self._separate(client)
             await asyncio.sleep(0)
-            if not self.a.work_left():
+            if not self.a.work_left() or self._blocked_out():
                 self.a.finished = True
                 self._dirty = True
             if self._dirty and (now - self._published_mono > 0.5 or self.a.finished):
@@ -718,6 +718,25 @@ class Supervisor:
             await asyncio.sleep(period)
         self.fold_telemetry()
         await self._publish_assignment(client)
+
+    def _blocked_out(self) -> bool:
+        """Whether every boat with work left keeps station short of a failed boat in the
+        water: nothing is left that can be done. Their rest is then said left near it."""
+        open_boats = [b for b in self.a.boats.values() if b.active and b.current is not None]
+        if not open_boats or any(b.waiting_for not in self.a.obstacles for b in open_boats):
+            return False
+        f = self.frame
+        for b in open_boats:
+            units = sorted({u for p in b.pieces if p.state in OPEN for u in p.units if u >= 0})
+            self.a.left_near.append({"what": "lane", "units": units, "near": b.waiting_for,
+                                     "length_m": round(b.left_m(f), 1), "boat": b.id})  # fmt: skip
+            self._event(
+                "left_near",
+                b.id,
+                f"{b.id} keeps station short of {b.waiting_for} (failed in the water): its "
+                f"lanes {units} are left",
+            )
+        return True
 
     async def _publish_assignment(self, client: aiomqtt.Client) -> None:
         body = json.dumps(self.a.as_dict(), allow_nan=False).encode()
@@ -1140,7 +1159,10 @@ class Supervisor:
         if self.cfg.min_separation_m <= 0:
             return
         decision = separation.decide(
-            self._movers(), self.cfg.min_separation_m, moving=self._predict
+            self._movers(),
+            self.cfg.min_separation_m,
+            moving=self._predict,
+            obstacles={k: o.segment(self.frame) for k, o in self.a.obstacles.items()},
         )
         now = time.monotonic()
         for bid, boat in self.a.boats.items():

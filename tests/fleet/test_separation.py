@@ -161,6 +161,21 @@ def test_far_apart_boats_do_not_wait_and_a_stopped_boat_holds_nobody() -> None:
     assert decide([dead, b], SEP).wait == {}
 
 
+def test_a_boat_flying_at_a_failed_boat_in_the_water_keeps_station_short_of_it() -> None:
+    # The dead boat holds nobody as a boat; as an obstacle (where it stopped) it does.
+    dead = Mover("a", (0.0, 10.0), [(0.0, 100.0)], 3.0, 900.0, moving=False)
+    b = Mover("b", (-30.0, 0.0), [(100.0, 0.0)], 3.0, 100.0, moving=True)
+    ob = {"a": [(0.0, 10.0), (0.0, 17.5)]}
+    d = decide([dead, b], SEP, obstacles=ob)
+    assert d.wait == {"b": "a"}
+    # Where it stops, keeping station, is short of the obstacle by the separation.
+    stop = track(b, False)[0]
+    assert math.dist(stop, (0.0, 10.0)) > SEP
+    # A boat whose route stays clear of it flies on; the obstacle's own boat is not held.
+    far = Mover("c", (60.0, 0.0), [(60.0, 100.0)], 3.0, 100.0, moving=True)
+    assert decide([dead, far], SEP, obstacles=ob).wait == {}
+
+
 def test_a_finished_boat_parks_at_the_nearest_spot_clear_of_the_routes() -> None:
     from companiond.fleet.separation import park_spot, route_distance
 
