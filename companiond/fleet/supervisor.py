@@ -292,7 +292,9 @@ class Supervisor:
 
     async def _start_and_loop(self, client: aiomqtt.Client, *, first: bool) -> None:
         t = self.topics
-        await client.subscribe([(t.fleet("supervisor"), 1), (t.fleet("assignment"), 1)])
+        await client.subscribe(
+            [(t.fleet("supervisor"), 1), (t.fleet("assignment"), 1), (t.fleet("clear"), 1)]
+        )
         await self._follow(client, list(self.a.boats))
         if first:
             await self._start(client)
@@ -405,6 +407,9 @@ class Supervisor:
         t = self.topics
         if topic == t.fleet("supervisor"):
             self._on_claim(payload)
+            return
+        if topic == t.fleet("clear"):
+            self._on_clear(payload)
             return
         if topic == t.fleet("assignment"):
             with contextlib.suppress(ValueError):
@@ -666,6 +671,12 @@ class Supervisor:
             f"{math.dist(lv.pos, rest):.0f} m on; kept {self.cfg.min_separation_m:g} m clear of",
             obstacle=self.a.obstacles[bid].as_dict(),
         )
+
+    def _on_clear(self, payload: bytes) -> None:
+        """An operator's word on `fleet/<survey>/clear`: the boat id whose hull is gone."""
+        bid = payload.decode(errors="replace").strip()
+        if not self.clear_obstacle(bid):
+            self._say(f"clear {bid!r}: no failed boat of that name is an obstacle")
 
     def clear_obstacle(self, bid: str, why: str = "cleared by the operator") -> bool:
         """Forget a failed boat's obstacle (it was seen again, or an operator cleared it)."""

@@ -196,6 +196,36 @@ async def test_a_boat_that_dies_mid_lane_is_kept_clear_of(broker: Broker) -> Non
     assert "obstacle" in kinds
 
 
+def test_an_obstacle_is_held_until_its_boat_is_seen_again_or_an_operator_clears_it() -> None:
+    said: list[str] = []
+    sup = Supervisor(three_boat_survey(), mqtt_cfg(1), fleet_cfg(), say=said.append)
+    tel = json.dumps({"lat": _ll(40, 20)[0], "lon": _ll(40, 20)[1], "sog_m_s": 3.0}).encode()
+    for bid in ("b2", "b3"):
+        sup._on_status(bid, "online")
+        sup._take_telemetry(bid, tel)
+    sup.fold_telemetry()
+    sup._on_status("b2", "offline")  # its last will: failed, an obstacle where it was
+    assert "b2" in sup.a.obstacles
+    assert sup.a.obstacles["b2"].offline
+    sup._on_status("b2", "online")
+    sup.fold_telemetry()  # no telemetry since: still not seen
+    assert "b2" in sup.a.obstacles
+    sup._take_telemetry("b2", tel)
+    sup.fold_telemetry()
+    assert "b2" not in sup.a.obstacles
+    assert any("b2 is no longer an obstacle: its telemetry is back" in s for s in said)
+    # A boat failed while online (stuck) is seen all along: only an operator clears it.
+    sup._fail("b3", "stuck")
+    assert not sup.a.obstacles["b3"].offline
+    sup._take_telemetry("b3", tel)
+    sup.fold_telemetry()
+    assert "b3" in sup.a.obstacles
+    sup._on_clear(b"nobody")
+    assert any("no failed boat of that name" in s for s in said)
+    sup._on_clear(b"b3")
+    assert sup.a.obstacles == {}
+
+
 async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
     boats = _boats(broker.port, b3={"frozen": True})
     async with fake_boats(boats):
