@@ -162,6 +162,9 @@ def summary(sup: Supervisor, prep: Prepared) -> dict[str, Any]:
         "boats": boats,
         "replans": [r.as_dict() for r in a.replans],
         "notes": a.notes,
+        # Failed boats in the water, and the work left unflown near them.
+        "obstacles": [o.as_dict() for o in a.obstacles.values()],
+        "left_near": a.left_near,
     }
     if prep.region is not None and prep.frame is not None and prep.swath_m is not None:
         from companiond.coverage.route import raster_coverage

@@ -741,12 +741,12 @@ class Supervisor:
             units = sorted({u for p in b.pieces if p.state in OPEN for u in p.units if u >= 0})
             self.a.left_near.append({"what": "lane", "units": units, "near": b.waiting_for,
                                      "length_m": round(b.left_m(f), 1), "boat": b.id})  # fmt: skip
-            self._event(
-                "left_near",
-                b.id,
+            why = (
                 f"{b.id} keeps station short of {b.waiting_for} (failed in the water): its "
-                f"lanes {units} are left",
+                f"lanes {units} are left"
             )
+            self.a.notes.append(why)
+            self._event("left_near", b.id, why)
         return True
 
     async def _publish_assignment(self, client: aiomqtt.Client) -> None:
