@@ -193,7 +193,7 @@ def decide(
 
     `obstacles` are failed boats still in the water (by boat: a line from where each was
     last seen to its predicted stop): a boat whose prediction comes within the separation
-    (plus the margin) of one keeps station short of it, waiting for that boat.
+    of one keeps station short of it, waiting for that boat.
     """
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
@@ -264,8 +264,10 @@ def decide(
         for oid, seg in (obstacles or {}).items():
             if oid == m.id:
                 continue
+            # The separation alone: the obstacle's line is its stop already, and the re-plan
+            # hands out lanes from a little beyond it (so a re-planned boat never waits).
             d = float(np.min(route_distance(mine, [seg])))
-            if d < limit:
+            if d < min_separation_m:
                 gaps[(oid, m.id)] = d
                 moves = False
                 wait.setdefault(m.id, oid)

@@ -166,6 +166,9 @@ async def test_a_boat_that_dies_mid_lane_is_kept_clear_of(broker: Broker) -> Non
         await boats[1].die()
         died = {b.vid: len(b.track) for b in boats}
         a = await run
+        async with asyncio.timeout(5):  # the last retained assignment, on its way to us
+            while not [e for e in evs if e["topic"].endswith("/assignment")][-1]["finished"]:  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
     wreck = boats[1].pos  # frozen where it died: the ground truth
     assert a.finished
     assert a.boats["b2"].status == "failed"
