@@ -237,9 +237,12 @@ async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
     assert a.boats["b3"].status == "failed"
     assert "stuck" in (a.boats["b3"].reason or "")
     # Stuck at its start (70, 0), it stays in the water: lane 4's west end, within the
-    # separation of it, is left and said so; the rest of its lanes are flown.
+    # separation of it, is left and said so; the rest of its lanes are flown. b2, if it
+    # is still to fly lane 3's west end (10 m from b3) when b3 is called stuck, keeps
+    # station short of b3, and its lanes are left too (how far b2 got is a race).
     left = {u for x in a.left_near for u in x["units"]}
-    assert left == {4}
+    assert 4 in left
+    assert left <= {2, 3, 4}
     assert all(x["near"] == "b3" for x in a.left_near)
     assert a.units_done() == set(range(6)) - left
     assert "b3" in a.obstacles
