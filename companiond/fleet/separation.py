@@ -33,6 +33,7 @@ BRAKE_S = 2.5
 # Around where it stops, a jet boat keeping station wanders: it cannot hover, so it circles
 # its point (the three-boat flight: up to 4 m off it, at 0.85 m/s).
 KEEP_MARGIN_M = 5.0
+OBSTACLE_RESUME_M = 2.0  # a boat waiting short of a failed boat goes on this beyond the separation
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,8 +267,10 @@ def decide(
                 continue
             # The separation alone: the obstacle's line is its stop already, and the re-plan
             # hands out lanes from a little beyond it (so a re-planned boat never waits).
+            # A boat waiting for it goes on only 2 m beyond (it wanders keeping station: a
+            # lane ~the separation off it flapped, wait, go, wait, in the three-boat flight).
             d = float(np.min(route_distance(mine, [seg])))
-            if d < min_separation_m:
+            if d < min_separation_m + (OBSTACLE_RESUME_M if m.yielding else 0.0):
                 gaps[(oid, m.id)] = d
                 moves = False
                 wait.setdefault(m.id, oid)

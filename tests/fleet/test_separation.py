@@ -174,6 +174,12 @@ def test_a_boat_flying_at_a_failed_boat_in_the_water_keeps_station_short_of_it()
     # A boat whose route stays clear of it flies on; the obstacle's own boat is not held.
     far = Mover("c", (60.0, 0.0), [(60.0, 100.0)], 3.0, 100.0, moving=True)
     assert decide([dead, far], SEP, obstacles=ob).wait == {}
+    # Waiting already, a boat goes on only once clear by more (it does not flap).
+    edge = Mover("d", (16.0, 0.0), [(16.0, 100.0)], 3.0, 100.0, moving=True)
+    assert decide([dead, edge], SEP, obstacles=ob).wait == {}
+    waits = Mover("d", (16.0, 0.0), [(16.0, 100.0)], 3.0, 100.0, moving=False, yielding=True,
+                  waits_for="a")  # fmt: skip
+    assert decide([dead, waits], SEP, obstacles=ob).wait == {"d": "a"}
 
 
 def test_a_finished_boat_parks_at_the_nearest_spot_clear_of_the_routes() -> None:
