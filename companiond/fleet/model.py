@@ -656,7 +656,10 @@ def path_near(
 
 
 RING = 16  # points around an obstacle a transit may go round it by
-RING_MARGIN_M = 3.0  # beyond the separation: the ring's chords, and where cut lanes start
+# Beyond the separation: the ring's chords, and where cut lanes start (a jet boat wanders
+# about 4 m off its path, separation.KEEP_MARGIN_M: at 3 m, a boat given a cut loop on the
+# quick pond found itself within the separation of the dead boat and waited).
+RING_MARGIN_M = 5.0
 
 
 def around(transit: TransitFn, obstacles: Sequence[Sequence[NE]], sep_m: float) -> TransitFn:

@@ -159,9 +159,10 @@ async def _fly(
     kill_at: float,
     limit_s: float,
     sep: float = SEPARATION_M,
-) -> tuple[Supervisor, float, float, float]:
+) -> tuple[Supervisor, float, float, float, float]:
     """Fly; the supervisor, the swept share, the least distance of every two boats in the
-    water (any mode, the killed one until killed) and of every two in OFFBOARD."""
+    water (any mode, the killed one until killed), of every two in OFFBOARD, and of the
+    killed boat's hull (after it was killed) to any other."""
 
     def say(m: str) -> None:
         print(f"fleet: {m}", flush=True)
@@ -217,17 +218,24 @@ async def _fly(
         f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart ({flying:.1f} m both "
         f"in OFFBOARD); the killed boat's hull, drifting in HOLD, {wreck:.1f} m off another"
     )
-    return sup, cov, gap, flying
+    return sup, cov, gap, flying, wreck
 
 
 @pytest.mark.timeout(420)
 async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
-    sup, cov, _, flying = await _fly(tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.3, 300)
+    sup, cov, _, flying, wreck = await _fly(
+        tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.3, 300
+    )
     a = sup.a
     assert a.finished
-    assert a.units_done() == set(range(a.units)), sup.render()
+    # Every lane is done but those left near the killed boat's hull, which stays in the
+    # water (said in left_near); nobody came within the separation of it (ground truth).
+    left = {u for x in a.left_near for u in x["units"]}
+    assert a.units_done() | left == set(range(a.units)), sup.render()
+    assert all(x["near"] == "b2" for x in a.left_near)
+    assert wreck >= SEPARATION_M, wreck
     assert a.boats["b2"].status == "failed"
     assert "offline" in (a.boats["b2"].reason or "")
     (r,) = a.replans
@@ -239,8 +247,10 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     # On the velocity contract this swept 0.92-0.96 when b1 was paused for b2 just after
     # its start: come to rest off its loop, b1 flew on inside it (the daemon's legs ran
     # ahead of it) and an arc was never swept. A start is now held instead (b1 waits on
-    # its first waypoint), and the rest of a dead boat is cut where it was last seen.
-    assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
+    # its first waypoint), and the rest of a dead boat is cut where it was last seen. Now
+    # its hull's water (the separation around it, on a 40 m pond) is left: 0.94 measured
+    # with the cut 3 m beyond the separation (before the hull was kept clear of: >= 0.97).
+    assert cov >= 0.85, f"the tracks swept {cov:.3f} of the water"
 
 
 @pytest.mark.skipif(
@@ -252,12 +262,14 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
     sep = float(os.environ.get("COMPANIOND_FLEET_SEP", SEPARATION_M))
-    sup, cov, gap, _ = await _fly(
+    sup, cov, gap, _, wreck = await _fly(
         tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
     )
     a = sup.a
     assert a.finished
-    assert a.units_done() == set(range(a.units)), sup.render()
+    left = {u for x in a.left_near for u in x["units"]}
+    assert a.units_done() | left == set(range(a.units)), sup.render()
+    assert wreck >= sep, f"a boat came within {wreck:.1f} m of the killed boat's hull"
     assert a.boats["b2"].status == "failed"
     assert set(a.replans[0].moved_m) <= {"b1", "b3"}
     assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"

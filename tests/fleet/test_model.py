@@ -320,10 +320,10 @@ def _two_failed(**kw: Any) -> tuple[Assignment, Replan | None]:
     )  # fmt: skip
     for b in a.boats.values():
         b.pieces[0].state = "running"
-    a.boats["b3"].status = "failed"  # failed before, stopped at 20 m north, 80 m east
-    a.obstacles["b3"] = Obstacle("b3", F.to_geodetic(20, 80), F.to_geodetic(20, 80), "x", 1.0)
+    a.boats["b3"].status = "failed"  # failed before, stopped at 18 m north, 80 m east
+    a.obstacles["b3"] = Obstacle("b3", F.to_geodetic(18, 80), F.to_geodetic(18, 80), "x", 1.0)
     a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(40, 0), F.to_geodetic(40, 5), "x", 1.0)
-    # b2's lane is clear from 23 m east; b1 (its queue ends at 0, 100) would cross b3 to it.
+    # b2's lane is clear from 25 m east; b1 (its queue ends at 0, 100) would cross b3 to it.
     r = replan(a, "b2", "offline", 2.0, positions={"b2": (40.0, 0.0)}, min_separation_m=15, **kw)
     return a, r
 
@@ -333,7 +333,7 @@ def test_replan_sends_a_transit_round_a_failed_boat() -> None:
     assert r is not None
     (piece,) = a.boats["b1"].pieces[1:]
     way = piece.local(F)
-    assert _far(way, [(20.0, 80.0), (20.0, 80.0)]) >= 15.0 - 0.05
+    assert _far(way, [(18.0, 80.0), (18.0, 80.0)]) >= 15.0 - 0.05
     assert _far(way, [(40.0, 0.0), (40.0, 5.0)]) >= 15.0 - 0.05
     assert len(way) > 3  # round the ring, not straight
     assert [x["what"] for x in r.left_near] == ["lane"]
@@ -343,7 +343,7 @@ def test_replan_sends_a_transit_round_a_failed_boat() -> None:
 def test_replan_hands_out_no_transit_that_must_pass_a_failed_boat() -> None:
     # Every way there passes next to b3 (a narrow channel, say): the part is left.
     def channel(p: tuple[float, float], q: tuple[float, float]) -> list[tuple[float, float]]:
-        return [p, (20.0, 80.0), q] if p != (20.0, 80.0) and q != (20.0, 80.0) else [p, q]
+        return [p, (18.0, 80.0), q]
 
     a, r = _two_failed(transit=channel)
     assert r is not None
