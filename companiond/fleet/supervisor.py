@@ -734,7 +734,21 @@ class Supervisor:
         """Whether every boat with work left keeps station short of a failed boat in the
         water: nothing is left that can be done. Their rest is then said left near it."""
         open_boats = [b for b in self.a.boats.values() if b.active and b.current is not None]
-        if not open_boats or any(b.waiting_for not in self.a.obstacles for b in open_boats):
+
+        def blocked(b: BoatPlan) -> bool:
+            # Waiting for a failed boat, or for a boat that waits (so on) for one: a boat
+            # waiting for a boat kept short of a failed one waited for ever in the flight.
+            seen: set[str] = set()
+            x: str | None = b.id
+            while x is not None and x not in seen:
+                seen.add(x)
+                w = self.a.boats[x].waiting_for if x in self.a.boats else None
+                if w in self.a.obstacles:
+                    return True
+                x = w
+            return False
+
+        if not open_boats or not all(blocked(b) for b in open_boats):
             return False
         f = self.frame
         for b in open_boats:
