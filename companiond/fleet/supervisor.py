@@ -735,7 +735,7 @@ class Supervisor:
         water: nothing is left that can be done. Their rest is then said left near it."""
         open_boats = [b for b in self.a.boats.values() if b.active and b.current is not None]
 
-        def blocked(b: BoatPlan) -> bool:
+        def blocked(b: BoatPlan) -> str | None:
             # Waiting for a failed boat, or for a boat that waits (so on) for one: a boat
             # waiting for a boat kept short of a failed one waited for ever in the flight.
             seen: set[str] = set()
@@ -744,19 +744,20 @@ class Supervisor:
                 seen.add(x)
                 w = self.a.boats[x].waiting_for if x in self.a.boats else None
                 if w in self.a.obstacles:
-                    return True
+                    return w
                 x = w
-            return False
+            return None
 
-        if not open_boats or not all(blocked(b) for b in open_boats):
+        near = {b.id: blocked(b) for b in open_boats}
+        if not open_boats or None in near.values():
             return False
         f = self.frame
         for b in open_boats:
             units = sorted({u for p in b.pieces if p.state in OPEN for u in p.units if u >= 0})
-            self.a.left_near.append({"what": "lane", "units": units, "near": b.waiting_for,
+            self.a.left_near.append({"what": "lane", "units": units, "near": near[b.id],
                                      "length_m": round(b.left_m(f), 1), "boat": b.id})  # fmt: skip
             why = (
-                f"{b.id} keeps station short of {b.waiting_for} (failed in the water): its "
+                f"{b.id} keeps station short of {near[b.id]} (failed in the water): its "
                 f"lanes {units} are left"
             )
             self.a.notes.append(why)

@@ -15,7 +15,7 @@ import aiomqtt
 import pytest
 
 from companiond.config import FleetConfig, MqttConfig
-from companiond.fleet.model import Assignment, PlannedPiece, assign, path_near
+from companiond.fleet.model import Assignment, Obstacle, PlannedPiece, assign, path_near
 from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
 from tests.daemon.broker import Broker, needs_mosquitto
 from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
@@ -227,6 +227,26 @@ def test_an_obstacle_is_held_until_its_boat_is_seen_again_or_an_operator_clears_
     assert any("no failed boat of that name" in s for s in said)
     sup._on_clear(b"b3")
     assert sup.a.obstacles == {}
+
+
+def test_the_survey_ends_when_every_boat_left_waits_on_a_failed_boat() -> None:
+    sup = Supervisor(three_boat_survey(), mqtt_cfg(1), fleet_cfg(), say=lambda m: None)
+    a = sup.a
+    a.boats["b2"].status = "failed"
+    a.obstacles["b2"] = Obstacle("b2", _ll(40, 20), _ll(40, 27), "offline", 1.0, True)
+    for p in a.boats["b2"].pieces:
+        p.state = "moved"
+    a.boats["b3"].waiting_for = "b2"  # kept short of the hull
+    a.boats["b1"].waiting_for = "b3"  # waiting for a boat kept short of it
+    assert sup._blocked_out()
+    assert {x["boat"] for x in a.left_near} == {"b1", "b3"}
+    assert {x["near"] for x in a.left_near} == {"b2"}
+    assert {u for x in a.left_near for u in x["units"]} == {0, 1, 4, 5}
+    # One boat still free to fly: not the end.
+    a.left_near.clear()
+    a.boats["b1"].waiting_for = None
+    assert not sup._blocked_out()
+    assert a.left_near == []
 
 
 async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
