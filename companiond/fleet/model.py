@@ -935,3 +935,66 @@ def replan(
     a.replans.append(r)
     a.version += 1
     return r
+
+
+def reroute(
+    a: Assignment,
+    bid: str,
+    *,
+    positions: dict[str, NE],
+    transit: TransitFn = straight,
+    min_separation_m: float,
+) -> bool:
+    """Cut a boat's own open work clear of the failed boats in the water (in place).
+
+    When what it has left passes within `min_separation_m` of an obstacle, its open pieces
+    are marked moved and the clear runs (cut as in `replan`) become new pieces of its own,
+    led by transits round the obstacles from where it is; the parts left are said in
+    `left_near`. True when it changed (a running mission of the boat is to be aborted).
+    """
+    boat = a.boats[bid]
+    f = a.frame
+    obstacles = {o.boat: o.segment(f) for o in a.obstacles.values() if o.boat != bid}
+    here = positions.get(bid)
+    chunks = [c for c in remaining(boat, f, here) if c.units]
+    segs = list(obstacles.values())
+    if (
+        min_separation_m <= 0
+        or not segs
+        or not any(path_near(c.pts, segs, min_separation_m) for c in chunks)
+    ):
+        return False
+    go = around(transit, segs, min_separation_m)
+    cut = min_separation_m + RING_MARGIN_M
+    for p in boat.pieces:
+        if p.state in OPEN:
+            p.state, p.note = "moved", "cut clear of a failed boat"
+    start = here if here is not None else chunks[0].pts[0]
+    n = len(boat.pieces)
+    for c in chunks:
+        runs, near = clear_of(c, segs, cut)
+        for x in near:
+            lanes = sorted({u for u in x.units if u != CONNECTOR})
+            if lanes:
+                nearest = min(
+                    obstacles, key=lambda k: min(seg_distance(q, *obstacles[k]) for q in x.pts)
+                )
+                a.left_near.append({"what": "lane", "units": lanes, "length_m": round(x.length, 1),
+                                    "near": nearest, "boat": bid})  # fmt: skip
+                a.notes.append(
+                    f"lane {lanes} of {bid}'s own work ({x.length:.0f} m) left: it passes "
+                    f"within {min_separation_m:g} m of {nearest}, failed in the water"
+                )
+        for r in runs:
+            hop = go(start, r.pts[0]) if math.dist(start, r.pts[0]) >= 1.0 else [start]
+            pts = [*hop[:-1], *r.pts]
+            legs = [CONNECTOR] * (len(pts) - 1 - len(r.units)) + r.units
+            pts, legs = tidy(pts, legs)
+            if len(pts) < 2:
+                continue
+            n += 1
+            pid = f"{a.survey}-{a.run}-{bid}-{n}" if a.run else f"{a.survey}-{bid}-{n}"
+            boat.pieces.append(Piece(pid, [f.to_geodetic(*q) for q in pts], legs, note="cut clear"))
+            start = r.pts[-1]
+    a.version += 1
+    return True

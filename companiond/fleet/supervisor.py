@@ -48,6 +48,7 @@ from companiond.fleet.model import (
     around,
     leg_fraction,
     replan,
+    reroute,
     straight,
     tidy,
 )
@@ -632,6 +633,8 @@ class Supervisor:
             current=self.current,
             min_separation_m=self.cfg.min_separation_m,
         )
+        if status == "failed" and bid in self.a.obstacles:
+            self._skip_on(bid, positions)
         if status == "failed" and self.live[bid].status == "online" and self._client is not None:
             # Alive but failed (held, stuck, aborted): never left in OFFBOARD uncommanded.
             client = self._client
@@ -650,6 +653,24 @@ class Supervisor:
                 replan=r.as_dict(),
             )
         self._dirty = True
+
+    def _skip_on(self, failed: str, positions: dict[str, tuple[float, float]]) -> None:
+        """Every other boat whose own work runs into the failed one skips that part: its
+        rest is cut clear (`reroute`), its running mission aborted, the rest sent anew."""
+        for oid, other in self.a.boats.items():
+            if oid == failed or not other.active or other.current is None:
+                continue
+            running = other.current.state in ("sent", "running")
+            if not reroute(
+                self.a, oid, positions=positions, transit=self.transit,
+                min_separation_m=self.cfg.min_separation_m,
+            ):  # fmt: skip
+                continue
+            self._event("skip", oid, f"{oid} skips the part of its lanes near {failed}")
+            if running and self._client is not None:
+                client = self._client
+                body = {"id": f"skip-{uuid.uuid4().hex[:8]}", "command": "mission.abort"}
+                asyncio.get_running_loop().create_task(_quiet(self._command(client, oid, body)))
 
     def _add_obstacle(self, bid: str, reason: str, *, offline: bool) -> None:
         """A failed boat becomes an obstacle: where it was seen, on to where it would stop."""
@@ -824,6 +845,14 @@ class Supervisor:
             if piece.state == "pending":
                 if not self._ready(bid):
                     continue  # its daemon has no autopilot yet, or its link is down
+                m = self._mission(bid)
+                was = self.a.piece(str(m.get("command_id")))
+                if (
+                    m.get("state") in ("running", "paused")
+                    and was is not None
+                    and was[1].state == "moved"
+                ):
+                    continue  # still flying what was cut (its abort is on its way)
                 if lv.park_id is not None:
                     if self._parking(bid) is not None or self._park_paused(bid):
                         # Work for a boat on its way to park: the daemon takes no start
