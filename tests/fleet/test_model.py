@@ -26,6 +26,7 @@ from companiond.fleet.model import (
     path_near,
     remaining,
     replan,
+    reroute,
     seg_distance,
 )
 from tests.fleet.lanes import lanes
@@ -355,3 +356,27 @@ def test_replan_hands_out_no_transit_that_must_pass_a_failed_boat() -> None:
     assert t["for"] == "b1"
     assert t["units"] == [1]
     assert any("transit [1] of b2's work" in n and "b3" in n for n in a.notes)
+
+
+def test_a_boat_whose_own_lanes_run_into_a_failed_boat_skips_that_part() -> None:
+    a = _survey()
+    for b in a.boats.values():
+        b.pieces[0].state = "running"
+    a.boats["b2"].status = "failed"
+    ob = [(20.0, 50.0), (20.0, 55.0)]
+    a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(*ob[0]), F.to_geodetic(*ob[1]), "off", 1.0)
+    # b1 at the start of lane 1 (north 10, flown west): 10 m from the hull at 50-55 m east.
+    b1 = a.boats["b1"].pieces[0]
+    b1.leg, b1.leg_fraction = 2, 0.0
+    assert reroute(a, "b1", positions={"b1": (10.0, 100.0)}, min_separation_m=15)
+    assert b1.state == "moved"
+    new = a.boats["b1"].pieces[1:]
+    assert len(new) == 2  # lane 1 east of the hull, then west of it, round it between
+    for p in new:
+        assert p.state == "pending"
+        assert _far(p.local(F), ob) >= 15.0 - 0.05, p
+    assert [x["boat"] for x in a.left_near] == ["b1"]
+    assert a.left_near[0]["units"] == [1] and a.left_near[0]["near"] == "b2"
+    # b3's lanes (north 40, 50) stay 20 m off it: left alone.
+    assert not reroute(a, "b3", positions={"b3": (40.0, 0.0)}, min_separation_m=15)
+    assert a.boats["b3"].pieces[0].state == "running"
