@@ -376,7 +376,8 @@ def test_a_boat_whose_own_lanes_run_into_a_failed_boat_skips_that_part() -> None
         assert p.state == "pending"
         assert _far(p.local(F), ob) >= 15.0 - 0.05, p
     assert [x["boat"] for x in a.left_near] == ["b1"]
-    assert a.left_near[0]["units"] == [1] and a.left_near[0]["near"] == "b2"
+    assert a.left_near[0]["units"] == [1]
+    assert a.left_near[0]["near"] == "b2"
     # b3's lanes (north 40, 50) stay 20 m off it: left alone.
     assert not reroute(a, "b3", positions={"b3": (40.0, 0.0)}, min_separation_m=15)
     assert a.boats["b3"].pieces[0].state == "running"
