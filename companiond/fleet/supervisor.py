@@ -676,10 +676,13 @@ class Supervisor:
         """A failed boat becomes an obstacle: where it was seen, on to where it would stop."""
         lv = self.live[bid]
         assert lv.pos is not None
-        # Its stop as the separation rule predicts a boat's (its speed × BRAKE_S along its
-        # route ahead): the autopilot of a boat whose companion died falls to HOLD and coasts.
+        # Its stop as the separation rule predicts a boat's (`stop_m`: its braking figures,
+        # BRAKE_S of its speed without them), along its route ahead: the autopilot of a boat
+        # whose companion died falls to HOLD and coasts.
         speed = max(lv.sog, self.a.speed_m_s)
-        rest = separation.along(lv.pos, self._route_ahead(bid)[1:], speed * separation.BRAKE_S)
+        ahead = self._route_ahead(bid)[1:]
+        me = separation.Mover(bid, lv.pos, ahead, speed, 0.0, moving=True, brake=self._brake(bid))
+        rest = separation.along(lv.pos, ahead, separation.stop_m(me))
         f = self.frame
         self.a.obstacles[bid] = Obstacle(
             bid, f.to_geodetic(*lv.pos), f.to_geodetic(*rest), reason, time.time(), offline
