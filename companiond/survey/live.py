@@ -30,6 +30,7 @@ from shapely.geometry import LineString
 from companiond import geo
 from companiond.config import SurveyConfig
 from companiond.control.mission import Mission
+from companiond.coverage.flown import flown_track, path_fits
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
 from companiond.sensors.readings import Depth, Reading
@@ -37,12 +38,10 @@ from companiond.state import VehicleState
 from companiond.survey.footprint import radius_m
 from companiond.survey.reflyplan import (
     LaneParams,
-    flown_track,
     heading_in,
     heading_out,
     holiday_route,
     join,
-    path_fits,
     tiles,
 )
 
@@ -554,7 +553,7 @@ class LiveSurvey:
         keep: Any,
     ) -> bool:
         """Whether the re-fly's waypoints, flown on from `start`, keep on `keep` with the
-        arcs the boat swings through at its corners (`reflyplan.path_fits`)."""
+        arcs the boat swings through at its corners (`coverage.flown.path_fits`)."""
         xy = route.waypoints()
         if start is not None and len(xy) and math.dist(start, (xy[0][0], xy[0][1])) > 1e-6:
             xy = np.vstack([[start], xy])

@@ -8,17 +8,16 @@ import numpy as np
 import pytest
 import shapely
 
+from companiond.coverage.flown import flown_track, path_fits
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
 from companiond.coverage.turns import corner_radii
 from companiond.survey.reflyplan import (
     LaneParams,
-    flown_track,
     heading_in,
     heading_out,
     holiday_route,
     join,
-    path_fits,
 )
 
 R = 3.8

@@ -1,0 +1,104 @@
+"""How a boat flies a polyline of waypoints: the track a kinematic boat swings through.
+
+The boat is done with a waypoint once within an acceptance radius of it or abeam it (as
+`Mission` passes a leg), runs on (its heading's lag) past a corner sharper than a few
+degrees, and turns for the next no tighter than its turning radius. The lake planner
+(`coverage.lake`) holds its own turns to the water with it, and the re-fly
+(`survey.reflyplan`, `survey.live`) its tiles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString
+from shapely.geometry.base import BaseGeometry
+
+
+def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
+    xy: np.ndarray,
+    radius: float,
+    accept: float,
+    start_heading: float | None = None,
+    run_on: float = 0.0,
+    step: float = 0.25,
+    sharp_deg: float = 20.0,
+) -> tuple[np.ndarray, int] | None:
+    """Where a boat flying waypoints `xy` (local e, n) goes: done with each once within
+    `accept` of it or abeam it (as `Mission` passes a leg), it runs on `run_on` metres (its
+    heading's lag) past a corner sharper than `sharp_deg` and steers for the next at no
+    tighter than `radius`, so it swings out past the corner; and how many of its points are
+    its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
+    inside its turning circle and never gets there."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) < 2:
+        return xy, 0
+    d0 = xy[1] - xy[0]
+    h = math.atan2(float(d0[1]), float(d0[0])) if start_heading is None else start_heading
+    x, y = float(xy[0][0]), float(xy[0][1])
+    out = [(x, y)]
+    first = 0
+    dh = step / radius if radius > 0 else math.pi
+    budget = int((np.hypot(*np.diff(xy, axis=0).T).sum() + 4.0 * math.pi * max(radius, 1.0))
+                 * len(xy) / step) + 100  # fmt: skip
+    k = 1
+    lag = run_on if start_heading is not None else 0.0
+    while k < len(xy):
+        tx, ty = float(xy[k][0]), float(xy[k][1])
+        ux, uy = tx - float(xy[k - 1][0]), ty - float(xy[k - 1][1])
+        abeam = (x - tx) * ux + (y - ty) * uy >= 0.0
+        if math.hypot(tx - x, ty - y) <= max(accept, step) or abeam:
+            k += 1
+            # The lag bites at a corner, not along a turn drawn as short legs.
+            if k < len(xy):
+                vx, vy = float(xy[k][0]) - tx, float(xy[k][1]) - ty
+                turn = abs(math.atan2(ux * vy - uy * vx, ux * vx + uy * vy))
+                lag = run_on if turn > math.radians(sharp_deg) else 0.0
+            continue
+        err = (math.atan2(ty - y, tx - x) - h + math.pi) % (2.0 * math.pi) - math.pi
+        if k == 1 and first == len(out) - 1 and (lag > 0 or abs(err) > math.radians(20.0)):
+            first = len(out)
+        if lag > 0:
+            lag -= step
+        else:
+            h += max(-dh, min(dh, err))
+        x, y = x + step * math.cos(h), y + step * math.sin(h)
+        out.append((x, y))
+        budget -= 1
+        if budget <= 0:
+            return None
+    return np.asarray(out), first
+
+
+def path_fits(  # noqa: PLR0917 (the waypoints, the water, then how the boat flies them)
+    xy: np.ndarray,
+    water: BaseGeometry,
+    radius: float,
+    accept: float,
+    start_heading: float | None = None,
+    start_water: BaseGeometry | None = None,
+    run_on: float = 0.0,
+) -> bool:
+    """Whether waypoints `xy` (local e, n) keep on `water`: every leg, and the track the boat
+    flies them on (`flown_track`, running on `run_on` past each corner); the first turn, from
+    `start_heading` (the mission's own end, at its plan's margin), on `start_water` (None:
+    not judged, nor its overshoot until the boat is back on `water`: it makes that turn
+    whatever follows)."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) == 0:
+        return True
+    if len(xy) > 1 and not water.covers(LineString(xy)):
+        return False
+    flown = flown_track(xy, radius, accept, start_heading, run_on)
+    if flown is None:
+        return False
+    track, first = flown
+    pts = shapely.points(track[:, 0], track[:, 1])
+    if start_water is None:
+        # Unjudged until the boat is back on the water off that turn's overshoot.
+        on = shapely.covers(water, pts[first:])
+        return bool(on[int(np.argmax(on)) :].all()) if on.any() else False
+    on_head = shapely.covers(start_water, pts[:first]).all()
+    return bool(on_head and shapely.covers(water, pts[first:]).all())
