@@ -1,7 +1,10 @@
 """Plan files: QGroundControl `.plan`, GeoJSON, the daemon's mission JSON, and a PNG.
 
 The `.plan` holds only simple items (one DO_CHANGE_SPEED, then NAV_WAYPOINTs), which
-QGroundControl opens and the daemon's `mission.start` flies; the mission JSON is
+QGroundControl opens and the daemon's `mission.start` flies, and the water as its
+`geoFence` (QGroundControl's version 2: each shore an inclusion polygon, each island an
+exclusion), which `plans.read_plan` reads back as the mission's zones and the daemon gives
+PX4 as its fence (`[failsafe] upload_fence`); the mission JSON is
 `{"waypoints": [{"lat", "lon"}, …], "speed_m_s"}` (docs/interfaces.md). With several boats
 `.plan` and `.json` write one file each, OUT-1 … OUT-K beside OUT; GeoJSON holds them all.
 """
@@ -12,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from companiond.coverage.geometry import CoverageError
+from companiond.coverage.geometry import CoverageError, parts
 from companiond.coverage.plan import CoveragePlan
 
 MAV_CMD_NAV_WAYPOINT = 16
@@ -42,19 +45,40 @@ def _item(seq: int, command: int, params: list[Any]) -> dict[str, Any]:
     }
 
 
+def water_fence(plan: CoveragePlan) -> dict[str, Any]:
+    """The plan's water as a QGroundControl `geoFence` (version 2): each polygon's shore an
+    inclusion, each of its islands an exclusion, vertices [lat, lon] without the closing one;
+    none for a pattern that sweeps no water (calibration)."""
+    polygons: list[dict[str, Any]] = []
+    if plan.survey:
+        for poly in parts(plan.water):
+            for inclusion, ring in ((True, poly.exterior), *((False, r) for r in poly.interiors)):
+                pts = plan.frame.to_lat_lon(list(ring.coords)[:-1])
+                polygons.append(
+                    {
+                        "inclusion": inclusion,
+                        "polygon": [[lat, lon] for lat, lon in pts],
+                        "version": 1,
+                    }
+                )
+    return {"circles": [], "polygons": polygons, "version": 2}
+
+
 def qgc_plan(
     waypoints: list[tuple[float, float]],
     speed_m_s: float,
     home: tuple[float, float] | None = None,
+    fence: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """A QGroundControl plan (PX4, surface boat) of simple items; home: the launch point."""
+    """A QGroundControl plan (PX4, surface boat) of simple items; home: the launch point;
+    fence: its `geoFence` (`water_fence`; none by default)."""
     items = [_item(1, MAV_CMD_DO_CHANGE_SPEED, [1, speed_m_s, -1, 0, 0, 0, 0])]
     for i, (lat, lon) in enumerate(waypoints):
         items.append(_item(i + 2, MAV_CMD_NAV_WAYPOINT, [0, 0, 0, None, lat, lon, 0]))
     home = home if home is not None else waypoints[0]
     return {
         "fileType": "Plan",
-        "geoFence": {"circles": [], "polygons": [], "version": 2},
+        "geoFence": fence or {"circles": [], "polygons": [], "version": 2},
         "groundStation": "QGroundControl",
         "mission": {
             "cruiseSpeed": speed_m_s,
@@ -119,8 +143,9 @@ def write_plan(plan: CoveragePlan, out: Path) -> list[Path]:
     if suffix == ".geojson":
         docs = [feature_collection(plan)]
     elif suffix == ".plan":
+        fence = water_fence(plan)
         docs = [
-            qgc_plan(boat_lat_lon(plan, k), plan.speed_m_s, _home(plan, k))
+            qgc_plan(boat_lat_lon(plan, k), plan.speed_m_s, _home(plan, k), fence)
             for k in range(len(plan.boats))
         ]
     else:
@@ -136,8 +161,6 @@ def write_plan(plan: CoveragePlan, out: Path) -> list[Path]:
 def plot_plan(plan: CoveragePlan, out: Path) -> None:
     """Draw the water, the swept region and each boat's route into a PNG."""
     from matplotlib.figure import Figure
-
-    from companiond.coverage.geometry import parts
 
     fig = Figure(figsize=(8, 8), layout="constrained")
     ax = fig.subplots()

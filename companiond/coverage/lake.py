@@ -30,6 +30,7 @@ from shapely import affinity
 from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
+from companiond.coverage.flown import flown_track
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
 from companiond.coverage.route import Piece, Route, raster_coverage, turn_radii
 from companiond.coverage.transit import Transits
@@ -45,6 +46,13 @@ MIN_LANE_M = 0.5
 LOOP_STRETCH_M = 100.0
 # Entry points tried on a headland loop for a transit of turns the boat can fly.
 ENTRY_CANDIDATES = 24
+# A lane's ends are pulled back in these steps, as far as FLOWN_CUT_RADII turning radii (and
+# the overshoot), until the turn between them, flown by a boat that overshoots, fits.
+FLOWN_CUT_STEP_M = 0.5
+FLOWN_CUT_RADII = 2.0
+# How far past the water a flown track may stray and still count as on it (the sampled
+# arcs and the kinematic boat's 0.25 m steps).
+FLOWN_SLACK_M = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +95,12 @@ class LakePlan:
     # Where a transit had to turn tighter than the radius (local metres): the water left
     # no room for a flyable one.
     tight: tuple[Point2, ...] = ()
+    # The route flown by a boat of the turning radius that overshoots its sharp corners
+    # (`flown.flown_track`): how far at most it leaves the water the plan keeps to (m), and
+    # how many metres of its track lie off it; how many lane ends were pulled back for it.
+    flown_off_m: float = 0.0
+    flown_off_len_m: float = 0.0
+    shortened: int = 0
 
 
 def _rotation_deg(angle_deg: float) -> float:
@@ -365,12 +379,47 @@ def _ring_from(ring: np.ndarray, p: tuple[float, float]) -> np.ndarray:
 
 
 class _Builder:
-    def __init__(self, water: BaseGeometry, transits: Transits, radius: float) -> None:
+    def __init__(
+        self, water: BaseGeometry, transits: Transits, radius: float, overshoot: float = 0.0
+    ) -> None:
         self.water = water
         self.transits = transits
         self.radius = radius
+        self.overshoot = overshoot
         self.route = Route()
         self.tight: list[Point2] = []  # where a transit had to turn tighter than the radius
+        self.shortened = 0  # lane ends pulled back so that the turn between them is flown
+        self._slack = water.buffer(FLOWN_SLACK_M)
+        shapely.prepare(self._slack)
+
+    def flies(self, xy: np.ndarray) -> bool:
+        """Whether a boat of the turning radius flying ``xy`` (a lane's end, its turn, the
+        next lane's start) keeps on the water, running on ``overshoot`` past its sharp
+        corners (`flown.flown_track`); always, for a boat that turns on the spot."""
+        if self.radius <= 0:
+            return True
+        # As the boat is given them: the waypoints, no two closer than 1 m (which can merge
+        # an arc's first chords into a corner sharp enough for the overshoot to bite).
+        wps = Route([Piece("lane", np.asarray(xy, dtype=float))]).waypoints()
+        flown = flown_track(wps, self.radius, 0.0, None, self.overshoot)
+        if flown is None:
+            return False
+        track = flown[0]
+        return bool(shapely.covers(self._slack, shapely.points(track[:, 0], track[:, 1])).all())
+
+    def _context(self) -> float:
+        # How much of a lane either side of a turn its flown check includes: the boat
+        # arrives on the lane and settles back on the next one.
+        return 2.0 * self.radius + self.overshoot + 2.0
+
+    def _behind(self, a: Point2, far: float) -> np.ndarray:
+        """The route's last ``far`` metres up to ``a`` (where it ends): how the boat arrives."""
+        xy = self.route.xy if self.route.pieces else np.zeros((0, 2))
+        if not len(xy) or math.dist((float(xy[-1][0]), float(xy[-1][1])), a) > 1e-6:
+            return np.asarray([a], dtype=float)
+        run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy[::-1], axis=0).T))])
+        k = int(np.searchsorted(run, far)) + 1
+        return np.asarray(xy[::-1][:k][::-1], dtype=float)
 
     def heading(self) -> float | None:
         """Where the route heads at its end (radians from +x); None before it moves."""
@@ -414,6 +463,10 @@ class _Builder:
                 _, order, d0, path = best
         direction = d0
         a = cell.lanes[order[0]].ends(direction, True)[0]
+        if path is None and self.route.pieces and self.radius > 0:
+            pulled = self._pulled_entry(cell, s)
+            if pulled is not None:
+                order, direction, path, a = pulled
         if path is not None:
             self.route.add("transit", path)
         else:
@@ -427,16 +480,95 @@ class _Builder:
             a = self._lane_and_turn(a, lane, nxt, direction)
             direction = -direction
 
+    def _pulled_entry(self, cell: Cell, s: int) -> tuple[list[int], int, np.ndarray, Point2] | None:
+        """Where no transit the boat can fly reaches the cell (a hop between lane ends too
+        close to the shore to turn in), the route's last lane and the cell's first pulled
+        back together until one does; the last lane is cut here (lane order, direction,
+        transit, where the first lane now starts), or None."""
+        last = self.route.pieces[-1]
+        if last.kind != "lane" or len(last.xy) != 2:
+            return None
+        (x0, y0), (x1, y1) = last.xy
+        length = math.hypot(x1 - x0, y1 - y0)
+        ux, uy = (x1 - x0) / length, (y1 - y0) / length
+        far = self._context()
+        top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
+        for cut in np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M):
+            end = (x1 - ux * cut, y1 - uy * cut)
+            behind = np.array([(x0, y0), end])
+            for o, d, p in _cell_entries(cell, s):
+                lane = cell.lanes[o[0]]
+                if lane.x1_ext - lane.x0_ext <= cut + MIN_LANE_M:
+                    continue
+                q = (p[0] + d * cut, p[1])
+                h1 = 0.0 if d > 0 else math.pi
+                xy = self.transits.flyable(end, math.atan2(uy, ux), q, h1)
+                if xy is None:
+                    continue
+                head = (q[0] + d * min(far, lane.x1_ext - lane.x0_ext - cut), q[1])
+                if self.flies(np.concatenate([behind, xy, [head]])):
+                    self.route.pieces[-1] = Piece("lane", np.array([(x0, y0), end]))
+                    self.shortened += 1
+                    return o, d, xy, q
+        return None
+
     def _lane_and_turn(self, a: Point2, lane: Lane, nxt: Lane, direction: int) -> Point2:
-        """Fly the lane from a and turn into the next; where the next lane starts."""
-        for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
-            b = lane.ends(direction, ext_end)[1]
-            c = nxt.ends(-direction, ext_next)[0]
-            xy = lane_turn(b, c, direction, self.radius)
-            if self.water.covers(LineString(xy)):
-                self.route.add("lane", [a, b])
-                self.route.add("turn", xy)
-                return c
+        """Fly the lane from a and turn into the next; where the next lane starts.
+
+        The turn (or the transit that stands in for it) must be flown on the water by a boat
+        that overshoots (`flies`): where it is not, both lane ends are pulled back together
+        (the turn keeps its shape) until it is; failing that, the old turn is flown."""
+        far = self._context()
+        behind = self._behind(a, far)
+        cut_max = 0.0
+        if self.radius > 0:
+            room = min(abs(lane.ends(direction, False)[1][0] - a[0]), nxt.x1 - nxt.x0) - MIN_LANE_M
+            cut_max = max(0.0, min(FLOWN_CUT_RADII * self.radius + self.overshoot, room))
+        cuts = [0.0, *np.arange(FLOWN_CUT_STEP_M, cut_max + 1e-9, FLOWN_CUT_STEP_M)]
+        fallback: tuple[Point2, Point2, np.ndarray] | None = None
+        for cut in cuts:
+            for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
+                b = lane.ends(direction, ext_end)[1]
+                c = nxt.ends(-direction, ext_next)[0]
+                if cut > 0:
+                    if not (ext_end or ext_next):
+                        b = (b[0] - direction * cut, b[1])
+                        c = (c[0] - direction * cut, c[1])
+                    else:
+                        continue  # cut from the unextended ends only
+                xy = lane_turn(b, c, direction, self.radius)
+                if not self.water.covers(LineString(xy)):
+                    continue
+                if fallback is None:
+                    fallback = (b, c, xy)
+                head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
+                if self.flies(np.concatenate([behind, xy, [head]])):
+                    if cut > 0:
+                        self.shortened += 1
+                    self.route.add("lane", [a, b])
+                    self.route.add("turn", xy)
+                    return c
+            if self.radius > 0:
+                # A transit of turns the boat can fly, between the lanes pulled back.
+                b = lane.ends(direction, False)[1]
+                c = nxt.ends(-direction, False)[0]
+                b = (b[0] - direction * cut, b[1])
+                c = (c[0] - direction * cut, c[1])
+                h_in = 0.0 if direction > 0 else math.pi
+                path = self.transits.flyable(b, h_in, c, math.pi - h_in)
+                if path is not None:
+                    head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
+                    if self.flies(np.concatenate([behind, path, [head]])):
+                        self.shortened += cut > 0
+                        self.route.add("lane", [a, b])
+                        self.route.add("transit", path)
+                        return c
+        if fallback is not None:
+            b, c, xy = fallback
+            log.debug("the turn at (%.1f, %.1f) is flown off the water", *b)
+            self.route.add("lane", [a, b])
+            self.route.add("turn", xy)
+            return c
         b = lane.ends(direction, False)[1]
         c = nxt.ends(-direction, False)[0]
         log.debug("turn at (%.1f, %.1f) leaves the water; a transit instead", *b)
@@ -570,8 +702,15 @@ def plan_region(
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
     outer_offset: float | None = None,
+    overshoot: float = 0.0,
 ) -> LakePlan:
     """Cover ``region`` (local metres, already inside the shore margin) with one route.
+
+    ``overshoot``: how far the boat runs on past a sharp corner before it turns (its
+    heading's lag at the survey speed); every turn between lanes, flown so by a boat of the
+    turning radius (`flown.flown_track`), keeps on ``water``, the lanes' ends pulled back
+    where it would not (`LakePlan.shortened`); what the whole route's flown track still
+    leaves of it is in `LakePlan.flown_off_m`.
 
     ``outer_offset``: fly the outer headland loop this far inside the region (0: at the
     margin itself, so its footprint reaches toward the shore) instead of half a lane.
@@ -584,6 +723,8 @@ def plan_region(
     check_spacing(spacing)
     if not (math.isfinite(turn_radius) and turn_radius >= 0):
         raise CoverageError(f"the turn radius must be finite and >= 0 m, got {turn_radius}")
+    if not (math.isfinite(overshoot) and overshoot >= 0):
+        raise CoverageError(f"the overshoot must be finite and >= 0 m, got {overshoot}")
     if region.is_empty:
         raise CoverageError("nothing to cover: the region is empty")
     water = region if water is None else water
@@ -616,7 +757,9 @@ def plan_region(
     for i, (e, near) in enumerate(cases):
         try:
             plans.append(
-                _plan_at(region, water, (d, r, swath), s, (near, x, e), angle_deg, start, say)
+                _plan_at(
+                    region, water, (d, r, swath, overshoot), s, (near, x, e), angle_deg, start, say
+                )
             )
         except CoverageError:
             if i + 1 == len(cases) and not plans:
@@ -628,17 +771,40 @@ def plan_region(
     shore = region.buffer(margin, quad_segs=QUAD_SEGS) if margin > 0 else region
     sweep = max(spacing, swath or spacing)
 
-    def score(p: LakePlan) -> tuple[int, float, float]:
+    def score(p: LakePlan) -> tuple[int, float, float, float]:
+        # Fewest tight transits, then the least flown off the water, then coverage, length.
         cov = raster_coverage([p.route.line()], shore, sweep)
-        return len(p.tight), -round(cov, 3), p.route.length()
+        return len(p.tight), round(p.flown_off_m, 1), -round(cov, 3), p.route.length()
 
     return min(plans, key=score)
+
+
+def flown_off(
+    route: Route, water: BaseGeometry, radius: float, overshoot: float
+) -> tuple[float, float]:
+    """How far at most (m) the route's waypoints, flown by a boat of ``radius`` that runs on
+    ``overshoot`` past its sharp corners (`flown.flown_track`), leave ``water``, and how many
+    metres of that track lie off it; (0, 0) for a boat that turns on the spot."""
+    xy = route.waypoints()
+    if radius <= 0 or len(xy) < 2:
+        return 0.0, 0.0
+    flown = flown_track(xy, radius, 0.0, None, overshoot)
+    if flown is None:
+        return math.inf, math.inf
+    track = flown[0]
+    pts = shapely.points(track[:, 0], track[:, 1])
+    off = ~shapely.covers(water.buffer(FLOWN_SLACK_M), pts)
+    if not off.any():
+        return 0.0, 0.0
+    far = shapely.distance(water.boundary, pts[off])
+    steps = np.hypot(*np.diff(track, axis=0).T)
+    return float(far.max()), float(steps[off[1:]].sum())
 
 
 def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     region: BaseGeometry,
     water: BaseGeometry,
-    sizes: tuple[float, float, float | None],
+    sizes: tuple[float, float, float | None, float],
     s: int,
     offsets: tuple[float, float, float],
     angle_deg: float | None,
@@ -647,7 +813,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
 ) -> LakePlan:
     """The plan with headland loops at ``x_near``/``x`` and lanes ``e`` inside the region."""
     x_near, x, e = offsets
-    d, r, swath = sizes
+    d, r, swath, overshoot = sizes
     n_loops = max(1, math.ceil((e - x_near) / d + 0.5 - 1e-9))
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
     if lane_region.is_empty and not _loop_rings(region, x_near, r):
@@ -694,7 +860,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     if start is not None:
         hx, hy = affinity.rotate(Point(start), rot, origin=(0, 0)).coords[0]
         here = (float(hx), float(hy))
-    builder = _Builder(water_r, transits, r)
+    builder = _Builder(water_r, transits, r, overshoot)
     here = _fly(builder, tasks, here, s, say)
     fills: list[Cell] = []
     if n_loops > 1 or x > x_near + 1e-9:
@@ -722,8 +888,21 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
         if builder.tight
         else ()
     )
+    off_m, off_len = flown_off(builder.route, water_r, r, overshoot)
+    if builder.shortened:
+        say(f"{builder.shortened} lane ends pulled back so that their turns keep on the water")
     return LakePlan(
-        back, angle, len(cells) + len(fills), n_lanes + len(fills), len(rings), s, region, tight
+        back,
+        angle,
+        len(cells) + len(fills),
+        n_lanes + len(fills),
+        len(rings),
+        s,
+        region,
+        tight,
+        off_m,
+        off_len,
+        builder.shortened,
     )
 
 

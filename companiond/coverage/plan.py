@@ -20,7 +20,7 @@ from companiond.coverage.geometry import (
     parts,
     safe_water,
 )
-from companiond.coverage.lake import plan_region
+from companiond.coverage.lake import LakePlan, plan_region
 from companiond.coverage.route import Route, RouteStats, raster_coverage, route_stats
 from companiond.coverage.split import split_area, split_route
 from companiond.coverage.transit import Transits
@@ -283,6 +283,7 @@ def plan_lake(
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
     shore_pass: bool = False,
+    overshoot: float = 0.0,
 ) -> CoveragePlan:
     """Boustrophedon coverage of a lake (lon/lat polygon with islands) by one or more boats.
 
@@ -310,6 +311,7 @@ def plan_lake(
     say(f"water {water.area / 1e4:.2f} ha, {safe.area / 1e4:.2f} ha inside the {margin:g} m margin")
     transits = Transits(safe, radius=turn_radius, clearance=min(turn_radius, spacing / 2))
     tight: list[tuple[float, float]] = []
+    lakes: list[LakePlan] = []
     if boats == 1 or split == "path":
         lake = plan_region(
             safe,
@@ -321,10 +323,12 @@ def plan_lake(
             swath=sw,
             progress=say,
             outer_offset=0.0 if shore_pass else None,
+            overshoot=overshoot,
         )
         routes = split_route(lake.route, pts) if boats > 1 else [lake.route]
         plan_angle: float | None = lake.angle_deg
         tight += lake.tight
+        lakes.append(lake)
     else:
         regions = split_area(safe, pts, spacing)
         routes = []
@@ -341,9 +345,11 @@ def plan_lake(
                 swath=sw,
                 progress=say,
                 outer_offset=0.0 if shore_pass else None,
+                overshoot=overshoot,
             )
             routes.append(sub.route)
             tight += sub.tight
+            lakes.append(sub)
         plan_angle = angle
     kind = "lake" if boats == 1 else f"lake, {boats} boats ({split} split)"
     plan = finish(
@@ -388,7 +394,33 @@ def plan_lake(
         )
     tightest = tightest_turn_m(routes)
     plan.extra["tightest_turn_m"] = round(tightest, 2) if math.isfinite(tightest) else None
+    flown_figures(plan, lakes, turn_radius, overshoot, margin)
     return plan
+
+
+def flown_figures(
+    plan: CoveragePlan,
+    lakes: Sequence[LakePlan],
+    turn_radius: float,
+    overshoot: float,
+    margin: float,
+) -> None:
+    """The plan's figures of its route flown by the boat (`lake.flown_off`), and a note
+    where that track leaves the water inside the margin."""
+    if turn_radius <= 0:
+        return
+    off = max((lp.flown_off_m for lp in lakes), default=0.0)
+    plan.extra["overshoot_m"] = overshoot
+    plan.extra["flown_off_margin_m"] = round(off, 2) if math.isfinite(off) else None
+    plan.extra["flown_off_length_m"] = round(sum(lp.flown_off_len_m for lp in lakes), 1)
+    plan.extra["lane_ends_shortened"] = sum(lp.shortened for lp in lakes)
+    if off > 0:
+        plan.notes.append(
+            f"flown at the {turn_radius:g} m radius, running on {overshoot:g} m past sharp "
+            f"corners, the route strays up to {off:.2f} m past the {margin:g} m margin "
+            f"({plan.extra['flown_off_length_m']:g} m of track): transits or loops the "
+            "water leaves no wider room for"
+        )
 
 
 def tightest_turn_m(routes: Sequence[Route]) -> float:

@@ -43,6 +43,9 @@ from companiond.survey.soundings import load
 
 DT = 0.05
 SPEED = 2.0
+# How far the hull runs on past a sharp corner before its turn bites: [autopilot] turn_lag_s
+# (1.5 s) at the survey speed, as `LiveSurvey.overshoot_m` holds the re-fly to.
+OVERSHOOT = 3.0
 T0 = 1_800_000_000.0
 
 pytestmark = [
@@ -73,7 +76,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     radius = SPEED / math.radians(30.0)
     plan = plan_lake(
         water, spacing=sp.spacing_m, margin=1.0, turn_radius=radius, swath=sp.swath_m,
-        speed=SPEED, shore_pass=True,
+        speed=SPEED, shore_pass=True, overshoot=OVERSHOOT,
     )  # fmt: skip
     wps = plan.frame.to_lat_lon(plan.boats[0].route.waypoints())
     wps = wps[: len(wps) // 2]  # cut off: the second half is never flown
