@@ -32,7 +32,7 @@ from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.flown import flown_track
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
-from companiond.coverage.route import Piece, Route, raster_coverage, turn_radii
+from companiond.coverage.route import Piece, PieceKind, Route, raster_coverage, turn_radii
 from companiond.coverage.transit import Transits
 from companiond.coverage.turns import chord_m, lane_turn, omega_reach, u_reach
 
@@ -50,6 +50,13 @@ ENTRY_CANDIDATES = 24
 # the overshoot), until the turn between them, flown by a boat that overshoots, fits.
 FLOWN_CUT_STEP_M = 0.5
 FLOWN_CUT_RADII = 2.0
+# The flown check turns this much wider than the planned radius: on the hull (tests/survey/
+# test_hull_survey, the sim's truth track) an arc of R begun off a straight is flown ~2.5 m
+# wide of the plan, the heading's lag, where the kinematic boat at R keeps to it.
+FLOWN_RADIUS_FACTOR = 1.3
+# Tried in turn: that wider turn, then the planned radius itself where the water leaves no
+# room for the wider one.
+FLOWN_FACTORS = (FLOWN_RADIUS_FACTOR, 1.0)
 # How far past the water a flown track may stray and still count as on it (the sampled
 # arcs and the kinematic boat's 0.25 m steps).
 FLOWN_SLACK_M = 0.05
@@ -392,20 +399,27 @@ class _Builder:
         self._slack = water.buffer(FLOWN_SLACK_M)
         shapely.prepare(self._slack)
 
-    def flies(self, xy: np.ndarray) -> bool:
-        """Whether a boat of the turning radius flying ``xy`` (a lane's end, its turn, the
-        next lane's start) keeps on the water, running on ``overshoot`` past its sharp
-        corners (`flown.flown_track`); always, for a boat that turns on the spot."""
+    def flies(self, xy: np.ndarray, factor: float = FLOWN_RADIUS_FACTOR) -> bool:
+        """Whether a boat flying ``xy`` (a lane's end, its turn, the next lane's start) keeps
+        on the water, running on ``overshoot`` past its sharp corners (`flown.flown_track`),
+        turning at the planned radius and at ``factor`` times it; always, for a boat that
+        turns on the spot."""
+        return all(self.strays(xy, f) == 0.0 for f in {1.0, factor})
+
+    def strays(self, xy: np.ndarray, factor: float = 1.0) -> float:
+        """How far (m) the boat flying ``xy`` at ``factor`` times the radius leaves the water
+        (`flies`): 0 on it, inf where it never reaches a waypoint."""
         if self.radius <= 0:
-            return True
+            return 0.0
         # As the boat is given them: the waypoints, no two closer than 1 m (which can merge
         # an arc's first chords into a corner sharp enough for the overshoot to bite).
         wps = Route([Piece("lane", np.asarray(xy, dtype=float))]).waypoints()
-        flown = flown_track(wps, self.radius, 0.0, None, self.overshoot)
+        flown = flown_track(wps, self.radius * factor, 0.0, None, self.overshoot)
         if flown is None:
-            return False
-        track = flown[0]
-        return bool(shapely.covers(self._slack, shapely.points(track[:, 0], track[:, 1])).all())
+            return math.inf
+        pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
+        off = ~shapely.covers(self._slack, pts)
+        return float(shapely.distance(self.water, pts[off]).max()) if off.any() else 0.0
 
     def _context(self) -> float:
         # How much of a lane either side of a turn its flown check includes: the boat
@@ -449,18 +463,31 @@ class _Builder:
     def cell(self, cell: Cell, order: list[int], d0: int, s: int = 1) -> None:
         path = None
         if self.route.pieces and self.radius > 0:
-            # Of the cell's four entries, the one the shortest flyable transit reaches.
-            best: tuple[float, list[int], int, np.ndarray] | None = None
+            # Of the cell's four entries, the one the shortest flyable transit reaches that
+            # the boat flies on the water (else the shortest flyable).
+            found: list[tuple[float, list[int], int, np.ndarray, Point2]] = []
             for o, d, p in _cell_entries(cell, s):
                 xy = self.transits.flyable(
                     self.route.end, self.heading(), p, 0.0 if d > 0 else math.pi
                 )
                 if xy is not None:
                     length = float(np.hypot(*np.diff(xy, axis=0).T).sum())
-                    if best is None or length < best[0]:
-                        best = (length, o, d, xy)
+                    lane = cell.lanes[o[0]]
+                    run = min(self._context(), lane.x1_ext - lane.x0_ext)
+                    found.append((length, o, d, xy, (p[0] + d * run, p[1])))
+            found.sort(key=lambda f: f[0])
+            behind = self._behind(self.route.end, self._context())
+            best = next(
+                (
+                    f
+                    for factor in FLOWN_FACTORS
+                    for f in found
+                    if self.flies(np.concatenate([behind, f[3], [f[4]]]), factor)
+                ),
+                found[0] if found else None,
+            )
             if best is not None:
-                _, order, d0, path = best
+                _, order, d0, path, _ = best
         direction = d0
         a = cell.lanes[order[0]].ends(direction, True)[0]
         if path is None and self.route.pieces and self.radius > 0:
@@ -493,7 +520,8 @@ class _Builder:
         ux, uy = (x1 - x0) / length, (y1 - y0) / length
         far = self._context()
         top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
-        for cut in np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M):
+        steps = np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M)
+        for factor, cut in itertools.product(FLOWN_FACTORS, steps):
             end = (x1 - ux * cut, y1 - uy * cut)
             behind = np.array([(x0, y0), end])
             for o, d, p in _cell_entries(cell, s):
@@ -506,7 +534,7 @@ class _Builder:
                 if xy is None:
                     continue
                 head = (q[0] + d * min(far, lane.x1_ext - lane.x0_ext - cut), q[1])
-                if self.flies(np.concatenate([behind, xy, [head]])):
+                if self.flies(np.concatenate([behind, xy, [head]]), factor):
                     self.route.pieces[-1] = Piece("lane", np.array([(x0, y0), end]))
                     self.shortened += 1
                     return o, d, xy, q
@@ -525,8 +553,16 @@ class _Builder:
             room = min(abs(lane.ends(direction, False)[1][0] - a[0]), nxt.x1 - nxt.x0) - MIN_LANE_M
             cut_max = max(0.0, min(FLOWN_CUT_RADII * self.radius + self.overshoot, room))
         cuts = [0.0, *np.arange(FLOWN_CUT_STEP_M, cut_max + 1e-9, FLOWN_CUT_STEP_M)]
-        fallback: tuple[Point2, Point2, np.ndarray] | None = None
-        for cut in cuts:
+        # Where nothing flies on the water: the turn or transit that strays least.
+        fallback: tuple[float, PieceKind, Point2, Point2, np.ndarray] | None = None
+
+        def keep(kind: PieceKind, b: Point2, c: Point2, xy: np.ndarray, flown: np.ndarray) -> None:
+            nonlocal fallback
+            off = self.strays(flown)
+            if fallback is None or off < fallback[0]:
+                fallback = (off, kind, b, c, xy)
+
+        for factor, cut in itertools.product(FLOWN_FACTORS, cuts):
             for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
                 b = lane.ends(direction, ext_end)[1]
                 c = nxt.ends(-direction, ext_next)[0]
@@ -539,15 +575,16 @@ class _Builder:
                 xy = lane_turn(b, c, direction, self.radius)
                 if not self.water.covers(LineString(xy)):
                     continue
-                if fallback is None:
-                    fallback = (b, c, xy)
                 head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
-                if self.flies(np.concatenate([behind, xy, [head]])):
+                flown = np.concatenate([behind, xy, [head]])
+                if self.flies(flown, factor):
                     if cut > 0:
                         self.shortened += 1
                     self.route.add("lane", [a, b])
                     self.route.add("turn", xy)
                     return c
+                if factor == 1.0:
+                    keep("turn", b, c, xy, flown)
             if self.radius > 0:
                 # A transit of turns the boat can fly, between the lanes pulled back.
                 b = lane.ends(direction, False)[1]
@@ -558,16 +595,19 @@ class _Builder:
                 path = self.transits.flyable(b, h_in, c, math.pi - h_in)
                 if path is not None:
                     head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
-                    if self.flies(np.concatenate([behind, path, [head]])):
+                    flown = np.concatenate([behind, path, [head]])
+                    if self.flies(flown, factor):
                         self.shortened += cut > 0
                         self.route.add("lane", [a, b])
                         self.route.add("transit", path)
                         return c
+                    if factor == 1.0:
+                        keep("transit", b, c, path, flown)
         if fallback is not None:
-            b, c, xy = fallback
-            log.debug("the turn at (%.1f, %.1f) is flown off the water", *b)
+            off, kind, b, c, xy = fallback
+            log.debug("the turn at (%.1f, %.1f) is flown %.2f m off the water", b[0], b[1], off)
             self.route.add("lane", [a, b])
-            self.route.add("turn", xy)
+            self.route.add(kind, xy)
             return c
         b = lane.ends(direction, False)[1]
         c = nxt.ends(-direction, False)[0]
@@ -602,7 +642,7 @@ class _Builder:
         dist = np.hypot(*(closed - np.asarray(here)).T)
         near = np.nonzero(dist <= dist.min() + 4 * self.radius)[0]
         step = max(1, len(near) // ENTRY_CANDIDATES)
-        best: tuple[float, np.ndarray, np.ndarray] | None = None
+        found: list[tuple[float, np.ndarray, np.ndarray]] = []
         for i in near[::step]:
             for way in (1, -1):
                 rolled = np.roll(closed[::way], -(i if way > 0 else len(closed) - 1 - i), axis=0)
@@ -613,10 +653,19 @@ class _Builder:
                 )
                 if path is None:
                     continue
-                length = float(np.hypot(*np.diff(path, axis=0).T).sum())
-                if best is None or length < best[0]:
-                    best = (length, xy, path)
-        return None if best is None else (best[1], best[2])
+                found.append((float(np.hypot(*np.diff(path, axis=0).T).sum()), xy, path))
+        if not found:
+            return None
+        # The shortest the boat flies on the water onto the ring's first stretch, else the
+        # shortest.
+        found.sort(key=lambda f: f[0])
+        behind = self._behind(here, self._context())
+        for factor, (_, xy, path) in itertools.product(FLOWN_FACTORS, found):
+            run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+            head = xy[1 : int(np.searchsorted(run, self._context())) + 1]
+            if self.flies(np.concatenate([behind, path, head]), factor):
+                return xy, path
+        return found[0][1], found[0][2]
 
 
 def _fly(

@@ -7,15 +7,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from shapely.geometry import shape
+from shapely.geometry import Polygon, shape
+from shapely.geometry.base import BaseGeometry
+from shapely.ops import unary_union
 
 from companiond.config import ControlConfig
 from companiond.control.mission import Mission
 from companiond.coverage.export import boat_lat_lon, write_plan
 from companiond.coverage.geometry import CoverageError
 from companiond.coverage.plan import CoveragePlan, plan_lake
+from companiond.coverage.river import plan_river
+from companiond.fence import Fence, Zone
 from companiond.messages import MissionStart, parse_command, plan_waypoints, resolve_mission
-from tests.coverage.shapes import islands, to_lon_lat
+from companiond.plans import read_plan
+from tests.coverage.shapes import islands, meander, to_lon_lat
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +53,8 @@ def test_a_plan_file_parses_back_to_the_same_waypoints_and_mission_start_takes_i
     waypoints, notes = plan_waypoints(doc)
     expected = boat_lat_lon(plan, 0)
     np.testing.assert_allclose(waypoints, expected, rtol=0, atol=1e-12)
-    # DO_CHANGE_SPEED is skipped with a note, or applied; nothing else is noted.
-    assert all("178" in n or "DO_CHANGE_SPEED" in n for n in notes)
+    # DO_CHANGE_SPEED is skipped with a note, or applied; the water's fence is noted.
+    assert all("178" in n or "DO_CHANGE_SPEED" in n or "geofence" in n for n in notes)
     request = resolve_mission(_start({"plan": doc}).mission, ControlConfig())
     assert request.waypoints == waypoints
     # The daemon builds legs from them (every leg longer than its 0.5 m minimum).
@@ -101,3 +106,79 @@ def test_an_unknown_extension_or_an_unwritable_place_is_an_error(
         write_plan(plan, tmp_path / "pond.kml")
     with pytest.raises(CoverageError, match="cannot write"):
         write_plan(plan, tmp_path / "missing" / "pond.plan")
+
+
+def _zones_local(zones: list[Zone], plan: CoveragePlan) -> tuple[BaseGeometry, list[Zone]]:
+    """The plan's fence (its inclusions less its exclusions) in the plan's local metres."""
+    inc = [z for z in zones if z.inclusion]
+    exc = [z for z in zones if not z.inclusion]
+
+    def local(z: Zone) -> Polygon:
+        return Polygon([plan.frame.point_to_local(lat, lon) for lat, lon in z.polygon])
+
+    region = unary_union([local(z) for z in inc]).difference(unary_union([local(z) for z in exc]))
+    return region, inc
+
+
+def test_a_plan_file_carries_the_water_as_its_geofence_and_reads_back_the_same_zones(
+    plan: CoveragePlan, tmp_path: Path
+) -> None:
+    (path,) = write_plan(plan, tmp_path / "pond.plan")
+    doc = json.loads(path.read_text())
+    fence = doc["geoFence"]
+    assert fence["version"] == 2
+    assert fence["circles"] == []
+    # QGroundControl's polygon items: the shore an inclusion, each of the two islands not.
+    assert [p["inclusion"] for p in fence["polygons"]] == [True, False, False]
+    assert all(p["version"] == 1 and len(p["polygon"]) >= 3 for p in fence["polygons"])
+    route = read_plan(doc)
+    assert [z.inclusion for z in route.zones] == [True, False, False]
+    # The same vertices as written, and together the water the plan was made on.
+    for z, item in zip(route.zones, fence["polygons"], strict=True):
+        assert [list(v) for v in z.polygon] == item["polygon"]
+    region, _ = _zones_local(route.zones, plan)
+    assert region.symmetric_difference(plan.water).area < 1e-3
+    assert any("geofence" in n for n in route.notes)
+
+
+def test_a_planned_survey_lies_inside_its_own_fence(tmp_path: Path) -> None:
+    # No margin: the headland loop runs at the shore itself, the tightest case for the fence.
+    for margin, radius in ((0.0, 0.0), (3.0, 4.0)):
+        p = plan_lake(to_lon_lat(islands()), spacing=10.0, margin=margin, turn_radius=radius)
+        (path,) = write_plan(p, tmp_path / f"m{margin:g}.plan")
+        doc = json.loads(path.read_text())
+        route = read_plan(doc)
+        fence = Fence.with_zones(None, route.zones)
+        assert fence is not None
+        wps = route.waypoints
+        outside = [i for i in range(len(wps) - 1) if not fence.covers_segment(wps[i], wps[i + 1])]
+        assert outside == [], f"margin {margin}: legs {outside[:5]} leave the plan's own fence"
+
+
+def test_the_fence_is_the_daemons_mission_fence_and_a_leg_outside_it_is_refused(
+    plan: CoveragePlan, tmp_path: Path
+) -> None:
+    (path,) = write_plan(plan, tmp_path / "pond.plan")
+    doc = json.loads(path.read_text())
+    route = read_plan(doc)
+    fence = Fence.with_zones(None, route.zones)
+    assert fence is not None
+    # A leg across an island is outside the water; the plan's first leg is not.
+    island = Polygon(plan.water.interiors[0]).centroid
+    a = plan.frame.to_lat_lon([(island.x - 40.0, island.y), (island.x + 40.0, island.y)])
+    assert not fence.covers_segment(a[0], a[1])
+    assert fence.covers_segment(route.waypoints[0], route.waypoints[1])
+
+
+def test_a_river_plan_carries_its_water_as_the_fence(tmp_path: Path) -> None:
+    poly, line = meander()
+    p = plan_river(to_lon_lat(poly), to_lon_lat(line), pattern="T", spacing=6.0, margin=1.0)
+    (path,) = write_plan(p, tmp_path / "river.plan")
+    route = read_plan(json.loads(path.read_text()))
+    assert [z.inclusion for z in route.zones] == [True]
+    region, _ = _zones_local(route.zones, p)
+    assert region.symmetric_difference(p.water).area < 1e-3
+    fence = Fence.with_zones(None, route.zones)
+    assert fence is not None
+    wps = route.waypoints
+    assert all(fence.covers_segment(wps[i], wps[i + 1]) for i in range(len(wps) - 1))
