@@ -721,6 +721,7 @@ def _cmd_plan_lake(args: argparse.Namespace) -> int:
         split=args.split,
         config=args.config,
         beam=beam,
+        overshoot=args.overshoot,
     )
 
 
@@ -785,6 +786,13 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--config",
         type=Path,
         help="daemon config: the turn radius is --speed over its [autopilot] yaw rate limit",
+    )
+    lake.add_argument(
+        "--overshoot",
+        type=float,
+        default=None,
+        help="how far the boat runs on past a sharp corner before it turns, m (default: "
+        "--speed times the config's [autopilot] turn_lag_s, 1.5 s without --config)",
     )
     lake.add_argument("--boats", type=int, default=1, help="split the survey across K boats")
     lake.add_argument("--split", choices=("path", "area"), default="path", help="how to split")

@@ -84,6 +84,21 @@ def config_turn_radius(config: Path, speed_m_s: float) -> float:
     return radius
 
 
+def config_overshoot(config: Path | None, speed_m_s: float) -> float:
+    """How far the boat runs on past a sharp corner: the speed times `[autopilot]
+    turn_lag_s` (the heading's lag the daemon's corners lead by), the config's or its
+    default."""
+    from companiond.config import AutopilotConfig, ConfigError, load_settings
+
+    lag = AutopilotConfig().turn_lag_s
+    if config is not None:
+        try:
+            lag = load_settings(config).autopilot.turn_lag_s
+        except ConfigError as exc:
+            raise CoverageError(f"--config {config}: {exc}") from None
+    return speed_m_s * lag
+
+
 @dataclass(frozen=True, slots=True)
 class BeamSpacing:
     """`plan lake --beam-deg B --depth D | --depth-map GRID [--full-coverage]`."""
@@ -250,13 +265,17 @@ def run_lake(
     split: str,
     config: Path | None = None,
     beam: BeamSpacing | None = None,
+    overshoot: float | None = None,
 ) -> int:
-    """`companiond plan lake`; the turn radius given, or the config's, or none (0)."""
+    """`companiond plan lake`; the turn radius given, or the config's, or none (0); the
+    overshoot given, or the speed times the config's turn lag (its default without one)."""
     t0 = time.perf_counter()
     try:
         output_paths(run.out, boats)  # a wrong extension fails before the planning
         if turn_radius is None:
             turn_radius = config_turn_radius(config, run.speed) if config is not None else 0.0
+        if overshoot is None:
+            overshoot = config_overshoot(config, run.speed)
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
         if beam is not None and beam.depth_map is not None and beam.full_coverage and boats == 1:
             # Full coverage from an earlier survey's grid: the spacing follows the depth.
@@ -290,6 +309,7 @@ def run_lake(
             swath=swath,
             progress=_progress,
             shore_pass=beam is not None,
+            overshoot=overshoot,
         )
         if beam is not None:
             plan.extra["beam_deg"] = beam.beam_deg

@@ -19,6 +19,7 @@ import asyncio
 import logging
 import math
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -51,6 +52,11 @@ MAX_CELLS = 4_000_000  # a 2 km × 2 km corridor box at 1 m: beyond, the cell gr
 PAD_M = 30.0
 MAX_GAP_S = 1.5  # pings further apart sweep nothing between them
 HOLIDAYS_LISTED = 20
+# The re-fly's lanes are laid for the footprint at this low quantile of the depths sounded
+# (as `survey gaps` lays its fallback): the shallowest single sounding is a spike as often
+# as the shore, and laid lanes closer than needed. Counted in bins of DEPTH_BIN_M.
+REFLY_DEPTH_QUANTILE = 0.1
+DEPTH_BIN_M = 0.01
 
 
 class RecordSink(Protocol):
@@ -303,6 +309,7 @@ class LiveSurvey:
         self.last_depth_m: float | None = None
         self.min_depth_m = math.inf
         self.max_depth_m = -math.inf
+        self._depth_bins: Counter[int] = Counter()  # accepted depths, DEPTH_BIN_M bins
         self._refly_wanted = False
         self._refly: list[tuple[float, float]] | None = None
         self._refly_task: asyncio.Task[None] | None = None
@@ -388,6 +395,7 @@ class LiveSurvey:
         self.last_depth_m = d
         self.min_depth_m = min(self.min_depth_m, d)
         self.max_depth_m = max(self.max_depth_m, d)
+        self._depth_bins[math.floor(d / DEPTH_BIN_M)] += 1
         n, e = cov.origin.to_ned(snap.lat, snap.lon)
         cov.add(n, e, d * self._tan_half, now)
 
@@ -453,7 +461,7 @@ class LiveSurvey:
         )  # fmt: skip
         if not polys:
             return []
-        depth = self.min_depth_m if math.isfinite(self.min_depth_m) else 1.0
+        depth = self.refly_depth_m()
         r = max(float(radius_m(depth, self.cfg.beam_deg)), cov.cell)
         # Where the boat may go: the water less the margin, where the boat has it (else the
         # corridor, the route's own lanes, which reach its margin from the shore: not the
@@ -524,6 +532,20 @@ class LiveSurvey:
         if not flown:
             return []
         return [cov.origin.to_geodetic(float(y), float(x)) for x, y in route.waypoints()]
+
+    def refly_depth_m(self) -> float:
+        """The depth the re-fly's lanes are laid for: REFLY_DEPTH_QUANTILE of the accepted
+        soundings (the lower edge of its bin), 1 m before any."""
+        total = sum(self._depth_bins.values())
+        if not total:
+            return 1.0
+        want = REFLY_DEPTH_QUANTILE * total
+        seen = 0
+        for b in sorted(self._depth_bins):
+            seen += self._depth_bins[b]
+            if seen >= want:
+                return max(b * DEPTH_BIN_M, DEPTH_BIN_M)
+        return self.max_depth_m  # not reached: the counts add up to the total
 
     def _end_turn_water(self, start: tuple[float, float] | None, heading: float | None) -> Any:
         """The water the turn off the mission's end may use: the water grown by as far as

@@ -196,8 +196,10 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     assert before0 <= after
     assert after >= 0.93
     # On the water: the re-fly within 0.1 m of it (the sim's GNSS sigma: the loop steers on
-    # the fix); the survey and its end turn (the lake planner's turns at a 1 m margin, not
-    # the re-fly's) held to today's figures as a regression guard.
+    # the fix). The survey's own turns are flown on the water less the 1 m margin by the
+    # planner's kinematic boat (`coverage.lake`, `overshoot`): the hull strayed 1.45-1.68 m
+    # onto the shore before (its end turn 1.41 m), 0.78-0.87 m since (0 m), on transits the
+    # kinematic boat keeps inside the margin; held to that as a regression guard.
     assert off["refly"][1] <= 0.1
-    assert off["end turn"][1] <= 1.5
-    assert off["survey"][1] <= 1.7
+    assert off["end turn"][1] <= 0.5
+    assert off["survey"][1] <= 1.0

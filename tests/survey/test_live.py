@@ -298,3 +298,48 @@ def test_a_holiday_against_the_shore_the_boat_cannot_turn_at_is_left_unreachable
     ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps]).reshape(-1, 2)
     assert not np.any((ne[:, 0] > 30.0) & (np.abs(ne[:, 1]) < 1.5))
     assert all(shore.buffer(-1.0).covers(shapely.Point(e, n)) for n, e in ne[1:])
+
+
+def test_the_refly_lanes_follow_the_depths_sounded_not_a_spike() -> None:
+    """The re-fly's lane spacing is the footprint at a low quantile of the depths sounded:
+    a few spurious shallow soundings (a fish, a weed bed's echo) do not pull its lanes
+    together (they did: it used the shallowest single sounding)."""
+
+    def plan(spikes: int) -> tuple[LiveSurvey, list[tuple[float, float]]]:
+        survey, boat, _ = make(SurveyConfig(min_holiday_m2=2.0))
+        pts = lanes(6, 40.0, 2.0)
+        m = mission_of(pts)
+        m.start()
+        asyncio.run(survey.begin(m, "m1", refly=True))
+        fly(survey, boat, pts, skip=(220.0, 230.0), upto=0.96, mission=m)
+        for _ in range(spikes):
+            survey.on_reading(Depth(0.4, boat.t, "sonar", 0.3, sentence="DPT"))
+        return survey, survey.plan_refly()
+
+    clean, wps = plan(0)
+    spiked, wps_spiked = plan(5)
+    assert spiked.min_depth_m == pytest.approx(0.7)  # 0.4 m below the 0.3 m transducer
+    assert spiked.refly_depth_m() == pytest.approx(5.0, abs=0.011)  # 4.7 m + 0.3 m
+    assert clean.refly_depth_m() == pytest.approx(spiked.refly_depth_m())
+    assert wps
+    assert wps_spiked == wps
+
+
+def test_the_refly_depth_is_a_low_quantile_of_the_soundings() -> None:
+    survey, boat, _ = make()
+    assert survey.refly_depth_m() == 1.0  # nothing sounded yet
+    pts = lanes(2, 40.0, 2.0)
+    m = mission_of(pts)
+    m.start()
+    asyncio.run(survey.begin(m, "m1"))
+    depths = iter(np.linspace(2.0, 12.0, 10_000))
+    xy = np.asarray(pts)
+    for k in range(400):
+        boat.n, boat.e = xy[0] + (xy[1] - xy[0]) * k / 400
+        boat.t += 0.1
+        for _ in range(3):
+            survey.on_reading(Depth(float(next(depths)), boat.t, "sonar", 0.0, sentence="DPT"))
+    # 1200 depths evenly from 2.0 m to ~3.2 m (and the draft): the 10 % one, not the least.
+    assert survey.accepted == 1200
+    lo, hi = survey.min_depth_m, survey.max_depth_m
+    assert survey.refly_depth_m() == pytest.approx(lo + 0.1 * (hi - lo), abs=0.011)
