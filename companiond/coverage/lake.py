@@ -48,7 +48,7 @@ LOOP_STRETCH_M = 100.0
 ENTRY_CANDIDATES = 24
 # A lane's ends are pulled back in these steps, as far as FLOWN_CUT_RADII turning radii (and
 # the overshoot), until the turn between them, flown by a boat that overshoots, fits.
-FLOWN_CUT_STEP_M = 0.5
+FLOWN_CUT_STEP_M = 1.0
 FLOWN_CUT_RADII = 2.0
 # The flown check turns this much wider than the planned radius: on the hull (tests/survey/
 # test_hull_survey, the sim's truth track) an arc of R begun off a straight is flown ~2.5 m
@@ -57,6 +57,8 @@ FLOWN_RADIUS_FACTOR = 1.3
 # Tried in turn: that wider turn, then the planned radius itself where the water leaves no
 # room for the wider one.
 FLOWN_FACTORS = (FLOWN_RADIUS_FACTOR, 1.0)
+# The kinematic boat's step in these checks (the plan's own figure flies at its 0.25 m).
+FLOWN_STEP_M = 0.5
 # How far past the water a flown track may stray and still count as on it (the sampled
 # arcs and the kinematic boat's 0.25 m steps).
 FLOWN_SLACK_M = 0.05
@@ -414,7 +416,7 @@ class _Builder:
         # As the boat is given them: the waypoints, no two closer than 1 m (which can merge
         # an arc's first chords into a corner sharp enough for the overshoot to bite).
         wps = Route([Piece("lane", np.asarray(xy, dtype=float))]).waypoints()
-        flown = flown_track(wps, self.radius * factor, 0.0, None, self.overshoot)
+        flown = flown_track(wps, self.radius * factor, 0.0, None, self.overshoot, step=FLOWN_STEP_M)
         if flown is None:
             return math.inf
         pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
@@ -521,16 +523,19 @@ class _Builder:
         far = self._context()
         top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
         steps = np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M)
+        paths: dict[tuple[float, int], np.ndarray | None] = {}  # the same for both factors
         for factor, cut in itertools.product(FLOWN_FACTORS, steps):
             end = (x1 - ux * cut, y1 - uy * cut)
             behind = np.array([(x0, y0), end])
-            for o, d, p in _cell_entries(cell, s):
+            for k, (o, d, p) in enumerate(_cell_entries(cell, s)):
                 lane = cell.lanes[o[0]]
                 if lane.x1_ext - lane.x0_ext <= cut + MIN_LANE_M:
                     continue
                 q = (p[0] + d * cut, p[1])
                 h1 = 0.0 if d > 0 else math.pi
-                xy = self.transits.flyable(end, math.atan2(uy, ux), q, h1)
+                if (cut, k) not in paths:
+                    paths[cut, k] = self.transits.flyable(end, math.atan2(uy, ux), q, h1)
+                xy = paths[cut, k]
                 if xy is None:
                     continue
                 head = (q[0] + d * min(far, lane.x1_ext - lane.x0_ext - cut), q[1])
@@ -562,6 +567,7 @@ class _Builder:
             if fallback is None or off < fallback[0]:
                 fallback = (off, kind, b, c, xy)
 
+        paths: dict[float, np.ndarray | None] = {}  # the transits, the same for both factors
         for factor, cut in itertools.product(FLOWN_FACTORS, cuts):
             for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
                 b = lane.ends(direction, ext_end)[1]
@@ -592,7 +598,9 @@ class _Builder:
                 b = (b[0] - direction * cut, b[1])
                 c = (c[0] - direction * cut, c[1])
                 h_in = 0.0 if direction > 0 else math.pi
-                path = self.transits.flyable(b, h_in, c, math.pi - h_in)
+                if cut not in paths:
+                    paths[cut] = self.transits.flyable(b, h_in, c, math.pi - h_in)
+                path = paths[cut]
                 if path is not None:
                     head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
                     flown = np.concatenate([behind, path, [head]])

@@ -201,3 +201,28 @@ def test_plan_lake_takes_the_turn_radius_from_a_config(
     assert code == 2
     assert "yaw_rate_max_deg_s" in err
     assert "Traceback" not in err
+
+
+def test_plan_lake_takes_the_overshoot_and_reports_the_route_flown(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    water = write_geojson(tmp_path / "pond.geojson", islands())
+    out = tmp_path / "pond.plan"
+    args = ["plan", "lake", str(water), "--spacing", "10", "--margin", "3", "--turn-radius",
+            "4", "--json", "-o", str(out)]  # fmt: skip
+    assert main([*args, "--overshoot", "2.5"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["overshoot_m"] == 2.5
+    assert figures["flown_off_margin_m"] <= 0.75
+    assert figures["lane_ends_shortened"] >= 0
+    # The default: --speed (3 m/s) times [autopilot] turn_lag_s (1.5 s without --config).
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["overshoot_m"] == pytest.approx(4.5)
+    # The plan file carries the water as its fence.
+    doc = json.loads(out.read_text())
+    assert [p["inclusion"] for p in doc["geoFence"]["polygons"]] == [True, False, False]
+    # A negative overshoot is refused in one line, exit 2.
+    assert main([*args, "--overshoot", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert "overshoot" in err
+    assert "Traceback" not in err

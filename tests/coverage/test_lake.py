@@ -6,10 +6,12 @@ import math
 
 import numpy as np
 import pytest
+import shapely
 from shapely import affinity
 from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
+from companiond.coverage.flown import flown_track
 from companiond.coverage.geometry import CoverageError, safe_water
 from companiond.coverage.lake import LakePlan, plan_region, skip_order
 from companiond.coverage.route import min_turn_radius, raster_coverage
@@ -161,3 +163,40 @@ def test_water_narrower_than_a_lane_is_refused_with_the_figures() -> None:
     sliver = box(0, 0, 200, 3)
     with pytest.raises(CoverageError, match=r"too narrow for a single lane.*spacing 10"):
         plan_region(sliver, 10.0, angle_deg=0.0)
+
+
+FLOWN_WATERS = {
+    "narrow": box(0, 0, 24, 70),  # 24 m across: lanes end in turns the boat swings out of
+    "island": box(0, 0, 40, 60).difference(box(14, 22, 26, 38)),  # lanes end at the island
+}
+
+
+@pytest.mark.parametrize("name", sorted(FLOWN_WATERS))
+def test_the_turns_flown_by_a_boat_that_overshoots_keep_inside_the_margin(name: str) -> None:
+    """Every turn, flown by the kinematic boat the re-fly is held to (radius R, running on
+    3 m past sharp corners), keeps on the water less the margin: the old planner's turns
+    between 2 m lanes at R 3.8 m swung 4.4 m past a 1 m margin here (3.4 m onto the shore)."""
+    radius, overshoot, margin = 3.8, 3.0, 1.0
+    water = FLOWN_WATERS[name]
+    safe = safe_water(water, margin)
+    plan = plan_region(
+        safe, 2.0, turn_radius=radius, margin=margin, overshoot=overshoot, outer_offset=0.0
+    )
+    flown = flown_track(plan.route.waypoints(), radius, 0.0, None, overshoot)
+    assert flown is not None
+    track = flown[0]
+    pts = shapely.points(track[:, 0], track[:, 1])
+    past = np.where(shapely.covers(safe, pts), 0.0, shapely.distance(safe.boundary, pts))
+    # What still strays (a loop or transit no pulling back helps: up to 0.67 m here) is
+    # counted by the plan itself, and it is inside the margin: never on the shore.
+    assert past.max() <= 0.75
+    assert plan.flown_off_m == pytest.approx(past.max(), abs=0.06)
+    assert plan.shortened > 0  # lanes were pulled back for it
+    # What it costs: lane ends pulled back up to 2 R + the overshoot, unswept (the turns are
+    # also flown at 1.3 R): 0.78 of the water inside the margin here, against 0.81-0.87.
+    assert raster_coverage([plan.route.line()], safe, 2.0) >= 0.75
+
+
+def test_a_negative_overshoot_is_refused() -> None:
+    with pytest.raises(CoverageError, match="overshoot"):
+        plan_region(box(0, 0, 40, 40), 4.0, turn_radius=2.0, overshoot=-1.0)

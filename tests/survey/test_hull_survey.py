@@ -50,6 +50,9 @@ T0 = 1_800_000_000.0
 
 pytestmark = [
     pytest.mark.sim_flight,
+    # The plan's turns are flown by the kinematic boat as they are planned (~10 s of CPU),
+    # then the flight (~25 s): the default 120 s is too short on a loaded machine.
+    pytest.mark.timeout(400),
     pytest.mark.skipif(
         os.environ.get("COMPANIOND_SIM_FLIGHT") != "1",
         reason="a minute of CPU on the in-process hull: set COMPANIOND_SIM_FLIGHT=1 to fly it",
