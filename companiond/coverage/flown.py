@@ -16,6 +16,12 @@ import shapely
 from shapely.geometry import LineString
 from shapely.geometry.base import BaseGeometry
 
+# A turn is also flown this much wider than the radius it is planned at: on the simulated hull
+# (tests/survey/test_hull_survey, the sim's truth track) an arc of R begun off a straight
+# was flown ~2.5 m wide of the plan, its heading's lag, where the kinematic boat at R keeps
+# to it; the lake planner's turns and the re-fly's tiles are held to both.
+WIDE_TURN_FACTOR = 1.3
+
 
 def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
     xy: np.ndarray,

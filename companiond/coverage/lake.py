@@ -30,7 +30,7 @@ from shapely import affinity
 from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
-from companiond.coverage.flown import flown_track
+from companiond.coverage.flown import WIDE_TURN_FACTOR, flown_track
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
 from companiond.coverage.route import Piece, PieceKind, Route, raster_coverage, turn_radii
 from companiond.coverage.transit import Transits
@@ -50,15 +50,13 @@ ENTRY_CANDIDATES = 24
 # the overshoot), until the turn between them, flown by a boat that overshoots, fits.
 FLOWN_CUT_STEP_M = 1.0
 FLOWN_CUT_RADII = 2.0
-# The flown check turns this much wider than the planned radius: on the hull (tests/survey/
-# test_hull_survey, the sim's truth track) an arc of R begun off a straight is flown ~2.5 m
-# wide of the plan, the heading's lag, where the kinematic boat at R keeps to it.
-FLOWN_RADIUS_FACTOR = 1.3
+# The flown checks turn this much wider than the planned radius too (`flown.WIDE_TURN_FACTOR`).
+FLOWN_RADIUS_FACTOR = WIDE_TURN_FACTOR
 # Tried in turn: that wider turn, then the planned radius itself where the water leaves no
 # room for the wider one.
 FLOWN_FACTORS = (FLOWN_RADIUS_FACTOR, 1.0)
-# The kinematic boat's step in these checks (the plan's own figure flies at its 0.25 m).
-FLOWN_STEP_M = 0.5
+# The kinematic boat's step in these checks (coarser passes its waypoints early, less wide).
+FLOWN_STEP_M = 0.25
 # How far past the water a flown track may stray and still count as on it (the sampled
 # arcs and the kinematic boat's 0.25 m steps).
 FLOWN_SLACK_M = 0.05
@@ -389,12 +387,18 @@ def _ring_from(ring: np.ndarray, p: tuple[float, float]) -> np.ndarray:
 
 class _Builder:
     def __init__(
-        self, water: BaseGeometry, transits: Transits, radius: float, overshoot: float = 0.0
+        self,
+        water: BaseGeometry,
+        transits: Transits,
+        radius: float,
+        overshoot: float | None = None,
     ) -> None:
         self.water = water
         self.transits = transits
         self.radius = radius
-        self.overshoot = overshoot
+        # None: the turns are not flown first (the planner as it was before the check).
+        self.checked = overshoot is not None and radius > 0
+        self.overshoot = overshoot or 0.0
         self.route = Route()
         self.tight: list[Point2] = []  # where a transit had to turn tighter than the radius
         self.shortened = 0  # lane ends pulled back so that the turn between them is flown
@@ -411,7 +415,7 @@ class _Builder:
     def strays(self, xy: np.ndarray, factor: float = 1.0) -> float:
         """How far (m) the boat flying ``xy`` at ``factor`` times the radius leaves the water
         (`flies`): 0 on it, inf where it never reaches a waypoint."""
-        if self.radius <= 0:
+        if not self.checked:
             return 0.0
         # As the boat is given them: the waypoints, no two closer than 1 m (which can merge
         # an arc's first chords into a corner sharp enough for the overshoot to bite).
@@ -492,7 +496,7 @@ class _Builder:
                 _, order, d0, path, _ = best
         direction = d0
         a = cell.lanes[order[0]].ends(direction, True)[0]
-        if path is None and self.route.pieces and self.radius > 0:
+        if path is None and self.route.pieces and self.checked:
             pulled = self._pulled_entry(cell, s)
             if pulled is not None:
                 order, direction, path, a = pulled
@@ -554,7 +558,7 @@ class _Builder:
         far = self._context()
         behind = self._behind(a, far)
         cut_max = 0.0
-        if self.radius > 0:
+        if self.checked:
             room = min(abs(lane.ends(direction, False)[1][0] - a[0]), nxt.x1 - nxt.x0) - MIN_LANE_M
             cut_max = max(0.0, min(FLOWN_CUT_RADII * self.radius + self.overshoot, room))
         cuts = [0.0, *np.arange(FLOWN_CUT_STEP_M, cut_max + 1e-9, FLOWN_CUT_STEP_M)]
@@ -759,7 +763,7 @@ def plan_region(
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
     outer_offset: float | None = None,
-    overshoot: float = 0.0,
+    overshoot: float | None = None,
 ) -> LakePlan:
     """Cover ``region`` (local metres, already inside the shore margin) with one route.
 
@@ -767,7 +771,7 @@ def plan_region(
     heading's lag at the survey speed); every turn between lanes, flown so by a boat of the
     turning radius (`flown.flown_track`), keeps on ``water``, the lanes' ends pulled back
     where it would not (`LakePlan.shortened`); what the whole route's flown track still
-    leaves of it is in `LakePlan.flown_off_m`.
+    leaves of it is in `LakePlan.flown_off_m`. None: no turn is flown first.
 
     ``outer_offset``: fly the outer headland loop this far inside the region (0: at the
     margin itself, so its footprint reaches toward the shore) instead of half a lane.
@@ -780,7 +784,7 @@ def plan_region(
     check_spacing(spacing)
     if not (math.isfinite(turn_radius) and turn_radius >= 0):
         raise CoverageError(f"the turn radius must be finite and >= 0 m, got {turn_radius}")
-    if not (math.isfinite(overshoot) and overshoot >= 0):
+    if overshoot is not None and not (math.isfinite(overshoot) and overshoot >= 0):
         raise CoverageError(f"the overshoot must be finite and >= 0 m, got {overshoot}")
     if region.is_empty:
         raise CoverageError("nothing to cover: the region is empty")
@@ -837,13 +841,14 @@ def plan_region(
 
 
 def flown_off(
-    route: Route, water: BaseGeometry, radius: float, overshoot: float
+    route: Route, water: BaseGeometry, radius: float, overshoot: float | None
 ) -> tuple[float, float]:
     """How far at most (m) the route's waypoints, flown by a boat of ``radius`` that runs on
     ``overshoot`` past its sharp corners (`flown.flown_track`), leave ``water``, and how many
-    metres of that track lie off it; (0, 0) for a boat that turns on the spot."""
+    metres of that track lie off it; (0, 0) for a boat that turns on the spot, or unchecked
+    (``overshoot`` None)."""
     xy = route.waypoints()
-    if radius <= 0 or len(xy) < 2:
+    if overshoot is None or radius <= 0 or len(xy) < 2:
         return 0.0, 0.0
     flown = flown_track(xy, radius, 0.0, None, overshoot)
     if flown is None:
@@ -861,7 +866,7 @@ def flown_off(
 def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     region: BaseGeometry,
     water: BaseGeometry,
-    sizes: tuple[float, float, float | None, float],
+    sizes: tuple[float, float, float | None, float | None],
     s: int,
     offsets: tuple[float, float, float],
     angle_deg: float | None,

@@ -283,13 +283,17 @@ def plan_lake(
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
     shore_pass: bool = False,
-    overshoot: float = 0.0,
+    overshoot: float | None = None,
 ) -> CoveragePlan:
     """Boustrophedon coverage of a lake (lon/lat polygon with islands) by one or more boats.
 
     ``shore_pass``: the outer loop flies at the margin (its footprint reaching toward the
     shore), the coverage is of the whole water, and the water no swath can reach from a path
     that keeps the margin is reported as unreachable.
+
+    ``overshoot``: the turns are flown first by a boat of the turning radius that runs on
+    this far past sharp corners, and kept on the water less the margin
+    (`lake.plan_region`); None, the default, plans as before that check.
     """
     check_spacing(spacing)
     check_speed(speed)
@@ -402,12 +406,12 @@ def flown_figures(
     plan: CoveragePlan,
     lakes: Sequence[LakePlan],
     turn_radius: float,
-    overshoot: float,
+    overshoot: float | None,
     margin: float,
 ) -> None:
     """The plan's figures of its route flown by the boat (`lake.flown_off`), and a note
     where that track leaves the water inside the margin."""
-    if turn_radius <= 0:
+    if turn_radius <= 0 or overshoot is None:
         return
     off = max((lp.flown_off_m for lp in lakes), default=0.0)
     plan.extra["overshoot_m"] = overshoot

@@ -31,7 +31,7 @@ from shapely.geometry import LineString
 from companiond import geo
 from companiond.config import SurveyConfig
 from companiond.control.mission import Mission
-from companiond.coverage.flown import flown_track, path_fits
+from companiond.coverage.flown import WIDE_TURN_FACTOR, flown_track, path_fits
 from companiond.coverage.route import Route
 from companiond.coverage.transit import Transits
 from companiond.sensors.readings import Depth, Reading
@@ -583,10 +583,19 @@ class LiveSurvey:
         # its end, `Mission`), and only after its overshoot. The turn at `start` is the
         # mission's own end (its plan's margin): the boat makes it with or without a re-fly,
         # so it is held only to the better way round (`_end_turn_water`).
-        return path_fits(
-            xy, keep, self.turn_radius_m, 0.0, start_heading,
-            start_water=self._start_water, run_on=self.overshoot_m,
-        )  # fmt: skip
+        # At the radius and wider (`flown.WIDE_TURN_FACTOR`): the hull flies an arc of R wide.
+        return all(
+            path_fits(
+                xy,
+                keep,
+                self.turn_radius_m * f,
+                0.0,
+                start_heading,
+                start_water=self._start_water,
+                run_on=self.overshoot_m,
+            )
+            for f in (1.0, WIDE_TURN_FACTOR)
+        )
 
     # -- publication (every publish interval, from `run`) ----------------------------------
 
