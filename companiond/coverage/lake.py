@@ -609,7 +609,7 @@ class _Builder:
                     head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
                     flown = np.concatenate([behind, path, [head]])
                     if self.flies(flown, factor):
-                        self.shortened += cut > 0
+                        self.shortened += int(cut > 0)
                         self.route.add("lane", [a, b])
                         self.route.add("transit", path)
                         return c

@@ -417,7 +417,7 @@ def flown_figures(
     plan.extra["overshoot_m"] = overshoot
     plan.extra["flown_off_margin_m"] = round(off, 2) if math.isfinite(off) else None
     plan.extra["flown_off_length_m"] = round(sum(lp.flown_off_len_m for lp in lakes), 1)
-    plan.extra["lane_ends_shortened"] = sum(lp.shortened for lp in lakes)
+    plan.extra["lane_ends_shortened"] = int(sum(lp.shortened for lp in lakes))
     if off > 0:
         plan.notes.append(
             f"flown at the {turn_radius:g} m radius, running on {overshoot:g} m past sharp "

@@ -192,6 +192,7 @@ def test_the_turns_flown_by_a_boat_that_overshoots_keep_inside_the_margin(name: 
     assert past.max() <= 0.75
     assert plan.flown_off_m == pytest.approx(past.max(), abs=0.06)
     assert plan.shortened > 0  # lanes were pulled back for it
+    assert type(plan.shortened) is int  # `plan lake --json` writes it (a numpy int it cannot)
     # What it costs: lane ends pulled back up to 2 R + the overshoot, unswept (the turns are
     # also flown at 1.3 R): 0.78 of the water inside the margin here, against 0.81-0.87.
     assert raster_coverage([plan.route.line()], safe, 2.0) >= 0.75
