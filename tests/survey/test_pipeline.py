@@ -48,10 +48,13 @@ def survey(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     wpath = d / "water.geojson"
     wpath.write_text(json.dumps({"type": "Feature", "properties": {}, "geometry": mapping(water)}))
     plan = d / "survey.plan"
+    # No overshoot: `sim.sounder` flies the waypoints as drawn (wander, no heading lag), so
+    # the plan's turns are held to the water at the radius only (`plan lake`'s default, the
+    # speed times the turn lag, pulls lane ends back for a boat that runs on past corners).
     rc = main(
         [
             "plan", "lake", str(wpath), "--beam-deg", "25", "--depth", "5", "--full-coverage",
-            "--margin", "1", "--turn-radius", "3", "-o", str(plan),
+            "--margin", "1", "--turn-radius", "3", "--overshoot", "0", "-o", str(plan),
         ]
     )  # fmt: skip
     assert rc == 0
