@@ -14,8 +14,9 @@ from shapely.geometry.base import BaseGeometry
 from companiond.coverage.flown import flown_track
 from companiond.coverage.geometry import CoverageError, safe_water
 from companiond.coverage.lake import LakePlan, plan_region, skip_order
+from companiond.coverage.plan import plan_lake
 from companiond.coverage.route import min_turn_radius, raster_coverage
-from tests.coverage.shapes import concave, convex, islands
+from tests.coverage.shapes import concave, convex, islands, to_lon_lat
 
 SHAPES = {"convex": convex, "concave": concave, "islands": islands}
 MARGIN = 3.0
@@ -175,27 +176,29 @@ FLOWN_WATERS = {
 def test_the_turns_flown_by_a_boat_that_overshoots_keep_inside_the_margin(name: str) -> None:
     """Every turn, flown by the kinematic boat the re-fly is held to (radius R, running on
     3 m past sharp corners), keeps on the water less the margin: the old planner's turns
-    between 2 m lanes at R 3.8 m swung 4.4 m past a 1 m margin here (3.4 m onto the shore)."""
+    between 2 m lanes at R 3.8 m swung 4.39 m (narrow) and 4.11 m (island) past a 1 m
+    margin here, 3.4 m and 3.1 m onto the shore."""
     radius, overshoot, margin = 3.8, 3.0, 1.0
-    water = FLOWN_WATERS[name]
-    safe = safe_water(water, margin)
-    plan = plan_region(
-        safe, 2.0, turn_radius=radius, margin=margin, overshoot=overshoot, outer_offset=0.0
-    )
-    flown = flown_track(plan.route.waypoints(), radius, 0.0, None, overshoot)
+    plan = plan_lake(
+        to_lon_lat(FLOWN_WATERS[name]), spacing=2.0, margin=margin, turn_radius=radius,
+        overshoot=overshoot,
+    )  # fmt: skip
+    safe = safe_water(plan.water, margin)
+    flown = flown_track(plan.boats[0].route.waypoints(), radius, 0.0, None, overshoot)
     assert flown is not None
     track = flown[0]
     pts = shapely.points(track[:, 0], track[:, 1])
     past = np.where(shapely.covers(safe, pts), 0.0, shapely.distance(safe.boundary, pts))
-    # What still strays (a loop or transit no pulling back helps: up to 0.67 m here) is
-    # counted by the plan itself, and it is inside the margin: never on the shore.
-    assert past.max() <= 0.75
-    assert plan.flown_off_m == pytest.approx(past.max(), abs=0.06)
-    assert plan.shortened > 0  # lanes were pulled back for it
-    assert type(plan.shortened) is int  # `plan lake --json` writes it (a numpy int it cannot)
+    # What still strays (a loop or transit no pulling back helps: 0.28 m and 0.32 m here)
+    # is counted by the plan itself, and it is well inside the margin.
+    assert past.max() <= 0.5
+    assert plan.extra["flown_off_margin_m"] == pytest.approx(past.max(), abs=0.06)
+    shortened = plan.extra["lane_ends_shortened"]
+    assert shortened > 0  # lanes were pulled back for it
+    assert type(shortened) is int  # `plan lake --json` writes it (a numpy int it cannot)
     # What it costs: lane ends pulled back up to 2 R + the overshoot, unswept (the turns are
-    # also flown at 1.3 R): 0.78 of the water inside the margin here, against 0.81-0.87.
-    assert raster_coverage([plan.route.line()], safe, 2.0) >= 0.75
+    # also flown at 1.3 R): 80 % of the water inside the margin here, against 81 % and 87 %.
+    assert plan.coverage >= 0.78
 
 
 def test_a_negative_overshoot_is_refused() -> None:
