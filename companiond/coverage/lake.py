@@ -30,8 +30,9 @@ from shapely import affinity
 from shapely.geometry import LineString, Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
+from companiond.coverage.flown import WIDE_TURN_FACTOR, flown_track
 from companiond.coverage.geometry import QUAD_SEGS, CoverageError, check_spacing, parts
-from companiond.coverage.route import Piece, Route, raster_coverage, turn_radii
+from companiond.coverage.route import Piece, PieceKind, Route, raster_coverage, turn_radii
 from companiond.coverage.transit import Transits
 from companiond.coverage.turns import chord_m, lane_turn, omega_reach, u_reach
 
@@ -45,6 +46,20 @@ MIN_LANE_M = 0.5
 LOOP_STRETCH_M = 100.0
 # Entry points tried on a headland loop for a transit of turns the boat can fly.
 ENTRY_CANDIDATES = 24
+# A lane's ends are pulled back in these steps, as far as FLOWN_CUT_RADII turning radii (and
+# the overshoot), until the turn between them, flown by a boat that overshoots, fits.
+FLOWN_CUT_STEP_M = 1.0
+FLOWN_CUT_RADII = 2.0
+# The flown checks turn this much wider than the planned radius too (`flown.WIDE_TURN_FACTOR`).
+FLOWN_RADIUS_FACTOR = WIDE_TURN_FACTOR
+# Tried in turn: that wider turn, then the planned radius itself where the water leaves no
+# room for the wider one.
+FLOWN_FACTORS = (FLOWN_RADIUS_FACTOR, 1.0)
+# The kinematic boat's step in these checks (coarser passes its waypoints early, less wide).
+FLOWN_STEP_M = 0.25
+# How far past the water a flown track may stray and still count as on it (the sampled
+# arcs and the kinematic boat's 0.25 m steps).
+FLOWN_SLACK_M = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +102,12 @@ class LakePlan:
     # Where a transit had to turn tighter than the radius (local metres): the water left
     # no room for a flyable one.
     tight: tuple[Point2, ...] = ()
+    # The route flown by a boat of the turning radius that overshoots its sharp corners
+    # (`flown.flown_track`): how far at most it leaves the water the plan keeps to (m), and
+    # how many metres of its track lie off it; how many lane ends were pulled back for it.
+    flown_off_m: float = 0.0
+    flown_off_len_m: float = 0.0
+    shortened: int = 0
 
 
 def _rotation_deg(angle_deg: float) -> float:
@@ -365,12 +386,60 @@ def _ring_from(ring: np.ndarray, p: tuple[float, float]) -> np.ndarray:
 
 
 class _Builder:
-    def __init__(self, water: BaseGeometry, transits: Transits, radius: float) -> None:
+    def __init__(
+        self,
+        water: BaseGeometry,
+        transits: Transits,
+        radius: float,
+        overshoot: float | None = None,
+    ) -> None:
         self.water = water
         self.transits = transits
         self.radius = radius
+        # None: the turns are not flown first (the planner as it was before the check).
+        self.checked = overshoot is not None and radius > 0
+        self.overshoot = overshoot or 0.0
         self.route = Route()
         self.tight: list[Point2] = []  # where a transit had to turn tighter than the radius
+        self.shortened = 0  # lane ends pulled back so that the turn between them is flown
+        self._slack = water.buffer(FLOWN_SLACK_M)
+        shapely.prepare(self._slack)
+
+    def flies(self, xy: np.ndarray, factor: float = FLOWN_RADIUS_FACTOR) -> bool:
+        """Whether a boat flying ``xy`` (a lane's end, its turn, the next lane's start) keeps
+        on the water, running on ``overshoot`` past its sharp corners (`flown.flown_track`),
+        turning at the planned radius and at ``factor`` times it; always, for a boat that
+        turns on the spot."""
+        return all(self.strays(xy, f) == 0.0 for f in {1.0, factor})
+
+    def strays(self, xy: np.ndarray, factor: float = 1.0) -> float:
+        """How far (m) the boat flying ``xy`` at ``factor`` times the radius leaves the water
+        (`flies`): 0 on it, inf where it never reaches a waypoint."""
+        if not self.checked:
+            return 0.0
+        # As the boat is given them: the waypoints, no two closer than 1 m (which can merge
+        # an arc's first chords into a corner sharp enough for the overshoot to bite).
+        wps = Route([Piece("lane", np.asarray(xy, dtype=float))]).waypoints()
+        flown = flown_track(wps, self.radius * factor, 0.0, None, self.overshoot, step=FLOWN_STEP_M)
+        if flown is None:
+            return math.inf
+        pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
+        off = ~shapely.covers(self._slack, pts)
+        return float(shapely.distance(self.water, pts[off]).max()) if off.any() else 0.0
+
+    def _context(self) -> float:
+        # How much of a lane either side of a turn its flown check includes: the boat
+        # arrives on the lane and settles back on the next one.
+        return 2.0 * self.radius + self.overshoot + 2.0
+
+    def _behind(self, a: Point2, far: float) -> np.ndarray:
+        """The route's last ``far`` metres up to ``a`` (where it ends): how the boat arrives."""
+        xy = self.route.xy if self.route.pieces else np.zeros((0, 2))
+        if not len(xy) or math.dist((float(xy[-1][0]), float(xy[-1][1])), a) > 1e-6:
+            return np.asarray([a], dtype=float)
+        run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy[::-1], axis=0).T))])
+        k = int(np.searchsorted(run, far)) + 1
+        return np.asarray(xy[::-1][:k][::-1], dtype=float)
 
     def heading(self) -> float | None:
         """Where the route heads at its end (radians from +x); None before it moves."""
@@ -400,20 +469,37 @@ class _Builder:
     def cell(self, cell: Cell, order: list[int], d0: int, s: int = 1) -> None:
         path = None
         if self.route.pieces and self.radius > 0:
-            # Of the cell's four entries, the one the shortest flyable transit reaches.
-            best: tuple[float, list[int], int, np.ndarray] | None = None
+            # Of the cell's four entries, the one the shortest flyable transit reaches that
+            # the boat flies on the water (else the shortest flyable).
+            found: list[tuple[float, list[int], int, np.ndarray, Point2]] = []
             for o, d, p in _cell_entries(cell, s):
                 xy = self.transits.flyable(
                     self.route.end, self.heading(), p, 0.0 if d > 0 else math.pi
                 )
                 if xy is not None:
                     length = float(np.hypot(*np.diff(xy, axis=0).T).sum())
-                    if best is None or length < best[0]:
-                        best = (length, o, d, xy)
+                    lane = cell.lanes[o[0]]
+                    run = min(self._context(), lane.x1_ext - lane.x0_ext)
+                    found.append((length, o, d, xy, (p[0] + d * run, p[1])))
+            found.sort(key=lambda f: f[0])
+            behind = self._behind(self.route.end, self._context())
+            best = next(
+                (
+                    f
+                    for factor in FLOWN_FACTORS
+                    for f in found
+                    if self.flies(np.concatenate([behind, f[3], [f[4]]]), factor)
+                ),
+                found[0] if found else None,
+            )
             if best is not None:
-                _, order, d0, path = best
+                _, order, d0, path, _ = best
         direction = d0
         a = cell.lanes[order[0]].ends(direction, True)[0]
+        if path is None and self.route.pieces and self.checked:
+            pulled = self._pulled_entry(cell, s)
+            if pulled is not None:
+                order, direction, path, a = pulled
         if path is not None:
             self.route.add("transit", path)
         else:
@@ -427,16 +513,114 @@ class _Builder:
             a = self._lane_and_turn(a, lane, nxt, direction)
             direction = -direction
 
+    def _pulled_entry(self, cell: Cell, s: int) -> tuple[list[int], int, np.ndarray, Point2] | None:
+        """Where no transit the boat can fly reaches the cell (a hop between lane ends too
+        close to the shore to turn in), the route's last lane and the cell's first pulled
+        back together until one does; the last lane is cut here (lane order, direction,
+        transit, where the first lane now starts), or None."""
+        last = self.route.pieces[-1]
+        if last.kind != "lane" or len(last.xy) != 2:
+            return None
+        (x0, y0), (x1, y1) = last.xy
+        length = math.hypot(x1 - x0, y1 - y0)
+        ux, uy = (x1 - x0) / length, (y1 - y0) / length
+        far = self._context()
+        top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
+        steps = np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M)
+        paths: dict[tuple[float, int], np.ndarray | None] = {}  # the same for both factors
+        for factor, cut in itertools.product(FLOWN_FACTORS, steps):
+            end = (x1 - ux * cut, y1 - uy * cut)
+            behind = np.array([(x0, y0), end])
+            for k, (o, d, p) in enumerate(_cell_entries(cell, s)):
+                lane = cell.lanes[o[0]]
+                if lane.x1_ext - lane.x0_ext <= cut + MIN_LANE_M:
+                    continue
+                q = (p[0] + d * cut, p[1])
+                h1 = 0.0 if d > 0 else math.pi
+                if (cut, k) not in paths:
+                    paths[cut, k] = self.transits.flyable(end, math.atan2(uy, ux), q, h1)
+                xy = paths[cut, k]
+                if xy is None:
+                    continue
+                head = (q[0] + d * min(far, lane.x1_ext - lane.x0_ext - cut), q[1])
+                if self.flies(np.concatenate([behind, xy, [head]]), factor):
+                    self.route.pieces[-1] = Piece("lane", np.array([(x0, y0), end]))
+                    self.shortened += 1
+                    return o, d, xy, q
+        return None
+
     def _lane_and_turn(self, a: Point2, lane: Lane, nxt: Lane, direction: int) -> Point2:
-        """Fly the lane from a and turn into the next; where the next lane starts."""
-        for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
-            b = lane.ends(direction, ext_end)[1]
-            c = nxt.ends(-direction, ext_next)[0]
-            xy = lane_turn(b, c, direction, self.radius)
-            if self.water.covers(LineString(xy)):
-                self.route.add("lane", [a, b])
-                self.route.add("turn", xy)
-                return c
+        """Fly the lane from a and turn into the next; where the next lane starts.
+
+        The turn (or the transit that stands in for it) must be flown on the water by a boat
+        that overshoots (`flies`): where it is not, both lane ends are pulled back together
+        (the turn keeps its shape) until it is; failing that, the old turn is flown."""
+        far = self._context()
+        behind = self._behind(a, far)
+        cut_max = 0.0
+        if self.checked:
+            room = min(abs(lane.ends(direction, False)[1][0] - a[0]), nxt.x1 - nxt.x0) - MIN_LANE_M
+            cut_max = max(0.0, min(FLOWN_CUT_RADII * self.radius + self.overshoot, room))
+        cuts = [0.0, *np.arange(FLOWN_CUT_STEP_M, cut_max + 1e-9, FLOWN_CUT_STEP_M)]
+        # Where nothing flies on the water: the turn or transit that strays least.
+        fallback: tuple[float, PieceKind, Point2, Point2, np.ndarray] | None = None
+
+        def keep(kind: PieceKind, b: Point2, c: Point2, xy: np.ndarray, flown: np.ndarray) -> None:
+            nonlocal fallback
+            off = self.strays(flown)
+            if fallback is None or off < fallback[0]:
+                fallback = (off, kind, b, c, xy)
+
+        paths: dict[float, np.ndarray | None] = {}  # the transits, the same for both factors
+        for factor, cut in itertools.product(FLOWN_FACTORS, cuts):
+            for ext_end, ext_next in ((True, True), (True, False), (False, True), (False, False)):
+                b = lane.ends(direction, ext_end)[1]
+                c = nxt.ends(-direction, ext_next)[0]
+                if cut > 0:
+                    if not (ext_end or ext_next):
+                        b = (b[0] - direction * cut, b[1])
+                        c = (c[0] - direction * cut, c[1])
+                    else:
+                        continue  # cut from the unextended ends only
+                xy = lane_turn(b, c, direction, self.radius)
+                if not self.water.covers(LineString(xy)):
+                    continue
+                head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
+                flown = np.concatenate([behind, xy, [head]])
+                if self.flies(flown, factor):
+                    if cut > 0:
+                        self.shortened += 1
+                    self.route.add("lane", [a, b])
+                    self.route.add("turn", xy)
+                    return c
+                if factor == 1.0:
+                    keep("turn", b, c, xy, flown)
+            if self.radius > 0:
+                # A transit of turns the boat can fly, between the lanes pulled back.
+                b = lane.ends(direction, False)[1]
+                c = nxt.ends(-direction, False)[0]
+                b = (b[0] - direction * cut, b[1])
+                c = (c[0] - direction * cut, c[1])
+                h_in = 0.0 if direction > 0 else math.pi
+                if cut not in paths:
+                    paths[cut] = self.transits.flyable(b, h_in, c, math.pi - h_in)
+                path = paths[cut]
+                if path is not None:
+                    head = (c[0] - direction * min(far, nxt.x1 - nxt.x0 - cut), c[1])
+                    flown = np.concatenate([behind, path, [head]])
+                    if self.flies(flown, factor):
+                        self.shortened += int(cut > 0)
+                        self.route.add("lane", [a, b])
+                        self.route.add("transit", path)
+                        return c
+                    if factor == 1.0:
+                        keep("transit", b, c, path, flown)
+        if fallback is not None:
+            off, kind, b, c, xy = fallback
+            log.debug("the turn at (%.1f, %.1f) is flown %.2f m off the water", b[0], b[1], off)
+            self.route.add("lane", [a, b])
+            self.route.add(kind, xy)
+            return c
         b = lane.ends(direction, False)[1]
         c = nxt.ends(-direction, False)[0]
         log.debug("turn at (%.1f, %.1f) leaves the water; a transit instead", *b)
@@ -470,7 +654,7 @@ class _Builder:
         dist = np.hypot(*(closed - np.asarray(here)).T)
         near = np.nonzero(dist <= dist.min() + 4 * self.radius)[0]
         step = max(1, len(near) // ENTRY_CANDIDATES)
-        best: tuple[float, np.ndarray, np.ndarray] | None = None
+        found: list[tuple[float, np.ndarray, np.ndarray]] = []
         for i in near[::step]:
             for way in (1, -1):
                 rolled = np.roll(closed[::way], -(i if way > 0 else len(closed) - 1 - i), axis=0)
@@ -481,10 +665,19 @@ class _Builder:
                 )
                 if path is None:
                     continue
-                length = float(np.hypot(*np.diff(path, axis=0).T).sum())
-                if best is None or length < best[0]:
-                    best = (length, xy, path)
-        return None if best is None else (best[1], best[2])
+                found.append((float(np.hypot(*np.diff(path, axis=0).T).sum()), xy, path))
+        if not found:
+            return None
+        # The shortest the boat flies on the water onto the ring's first stretch, else the
+        # shortest.
+        found.sort(key=lambda f: f[0])
+        behind = self._behind(here, self._context())
+        for factor, (_, xy, path) in itertools.product(FLOWN_FACTORS, found):
+            run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+            head = xy[1 : int(np.searchsorted(run, self._context())) + 1]
+            if self.flies(np.concatenate([behind, path, head]), factor):
+                return xy, path
+        return found[0][1], found[0][2]
 
 
 def _fly(
@@ -570,8 +763,15 @@ def plan_region(
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
     outer_offset: float | None = None,
+    overshoot: float | None = None,
 ) -> LakePlan:
     """Cover ``region`` (local metres, already inside the shore margin) with one route.
+
+    ``overshoot``: how far the boat runs on past a sharp corner before it turns (its
+    heading's lag at the survey speed); every turn between lanes, flown so by a boat of the
+    turning radius (`flown.flown_track`), keeps on ``water``, the lanes' ends pulled back
+    where it would not (`LakePlan.shortened`); what the whole route's flown track still
+    leaves of it is in `LakePlan.flown_off_m`. None: no turn is flown first.
 
     ``outer_offset``: fly the outer headland loop this far inside the region (0: at the
     margin itself, so its footprint reaches toward the shore) instead of half a lane.
@@ -584,6 +784,8 @@ def plan_region(
     check_spacing(spacing)
     if not (math.isfinite(turn_radius) and turn_radius >= 0):
         raise CoverageError(f"the turn radius must be finite and >= 0 m, got {turn_radius}")
+    if overshoot is not None and not (math.isfinite(overshoot) and overshoot >= 0):
+        raise CoverageError(f"the overshoot must be finite and >= 0 m, got {overshoot}")
     if region.is_empty:
         raise CoverageError("nothing to cover: the region is empty")
     water = region if water is None else water
@@ -616,7 +818,9 @@ def plan_region(
     for i, (e, near) in enumerate(cases):
         try:
             plans.append(
-                _plan_at(region, water, (d, r, swath), s, (near, x, e), angle_deg, start, say)
+                _plan_at(
+                    region, water, (d, r, swath, overshoot), s, (near, x, e), angle_deg, start, say
+                )
             )
         except CoverageError:
             if i + 1 == len(cases) and not plans:
@@ -628,17 +832,41 @@ def plan_region(
     shore = region.buffer(margin, quad_segs=QUAD_SEGS) if margin > 0 else region
     sweep = max(spacing, swath or spacing)
 
-    def score(p: LakePlan) -> tuple[int, float, float]:
+    def score(p: LakePlan) -> tuple[int, float, float, float]:
+        # Fewest tight transits, then the least flown off the water, then coverage, length.
         cov = raster_coverage([p.route.line()], shore, sweep)
-        return len(p.tight), -round(cov, 3), p.route.length()
+        return len(p.tight), round(p.flown_off_m, 1), -round(cov, 3), p.route.length()
 
     return min(plans, key=score)
+
+
+def flown_off(
+    route: Route, water: BaseGeometry, radius: float, overshoot: float | None
+) -> tuple[float, float]:
+    """How far at most (m) the route's waypoints, flown by a boat of ``radius`` that runs on
+    ``overshoot`` past its sharp corners (`flown.flown_track`), leave ``water``, and how many
+    metres of that track lie off it; (0, 0) for a boat that turns on the spot, or unchecked
+    (``overshoot`` None)."""
+    xy = route.waypoints()
+    if overshoot is None or radius <= 0 or len(xy) < 2:
+        return 0.0, 0.0
+    flown = flown_track(xy, radius, 0.0, None, overshoot)
+    if flown is None:
+        return math.inf, math.inf
+    track = flown[0]
+    pts = shapely.points(track[:, 0], track[:, 1])
+    off = ~shapely.covers(water.buffer(FLOWN_SLACK_M), pts)
+    if not off.any():
+        return 0.0, 0.0
+    far = shapely.distance(water.boundary, pts[off])
+    steps = np.hypot(*np.diff(track, axis=0).T)
+    return float(far.max()), float(steps[off[1:]].sum())
 
 
 def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     region: BaseGeometry,
     water: BaseGeometry,
-    sizes: tuple[float, float, float | None],
+    sizes: tuple[float, float, float | None, float | None],
     s: int,
     offsets: tuple[float, float, float],
     angle_deg: float | None,
@@ -647,7 +875,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
 ) -> LakePlan:
     """The plan with headland loops at ``x_near``/``x`` and lanes ``e`` inside the region."""
     x_near, x, e = offsets
-    d, r, swath = sizes
+    d, r, swath, overshoot = sizes
     n_loops = max(1, math.ceil((e - x_near) / d + 0.5 - 1e-9))
     lane_region = region.buffer(-e, quad_segs=QUAD_SEGS)
     if lane_region.is_empty and not _loop_rings(region, x_near, r):
@@ -694,7 +922,7 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
     if start is not None:
         hx, hy = affinity.rotate(Point(start), rot, origin=(0, 0)).coords[0]
         here = (float(hx), float(hy))
-    builder = _Builder(water_r, transits, r)
+    builder = _Builder(water_r, transits, r, overshoot)
     here = _fly(builder, tasks, here, s, say)
     fills: list[Cell] = []
     if n_loops > 1 or x > x_near + 1e-9:
@@ -722,8 +950,21 @@ def _plan_at(  # noqa: PLR0917 (one private step of plan_region, called once)
         if builder.tight
         else ()
     )
+    off_m, off_len = flown_off(builder.route, water_r, r, overshoot)
+    if builder.shortened:
+        say(f"{builder.shortened} lane ends pulled back so that their turns keep on the water")
     return LakePlan(
-        back, angle, len(cells) + len(fills), n_lanes + len(fills), len(rings), s, region, tight
+        back,
+        angle,
+        len(cells) + len(fills),
+        n_lanes + len(fills),
+        len(rings),
+        s,
+        region,
+        tight,
+        off_m,
+        off_len,
+        builder.shortened,
     )
 
 

@@ -43,10 +43,16 @@ from companiond.survey.soundings import load
 
 DT = 0.05
 SPEED = 2.0
+# How far the hull runs on past a sharp corner before its turn bites: [autopilot] turn_lag_s
+# (1.5 s) at the survey speed, as `LiveSurvey.overshoot_m` holds the re-fly to.
+OVERSHOOT = 3.0
 T0 = 1_800_000_000.0
 
 pytestmark = [
     pytest.mark.sim_flight,
+    # The plan's turns are flown by the kinematic boat as they are planned (~10 s of CPU),
+    # then the flight (~25 s): the default 120 s is too short on a loaded machine.
+    pytest.mark.timeout(400),
     pytest.mark.skipif(
         os.environ.get("COMPANIOND_SIM_FLIGHT") != "1",
         reason="a minute of CPU on the in-process hull: set COMPANIOND_SIM_FLIGHT=1 to fly it",
@@ -73,7 +79,7 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     radius = SPEED / math.radians(30.0)
     plan = plan_lake(
         water, spacing=sp.spacing_m, margin=1.0, turn_radius=radius, swath=sp.swath_m,
-        speed=SPEED, shore_pass=True,
+        speed=SPEED, shore_pass=True, overshoot=OVERSHOOT,
     )  # fmt: skip
     wps = plan.frame.to_lat_lon(plan.boats[0].route.waypoints())
     wps = wps[: len(wps) // 2]  # cut off: the second half is never flown
@@ -189,12 +195,15 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     assert rms_away <= 0.15
     assert rms <= 0.25  # 0.14-0.22 with the re-fly's shore lanes, now unreachable (below)
     # Safety costs coverage: the holidays left are against the shore and the island, where a
-    # turn the boat overshoots does not fit (seed 1 was 99.6 % with the re-fly off the water).
+    # turn the boat overshoots does not fit (seed 1 was 99.6 % with the re-fly off the water;
+    # 94.0-97.7 % now, the survey's lane ends pulled back for their turns).
     assert before0 <= after
     assert after >= 0.93
     # On the water: the re-fly within 0.1 m of it (the sim's GNSS sigma: the loop steers on
-    # the fix); the survey and its end turn (the lake planner's turns at a 1 m margin, not
-    # the re-fly's) held to today's figures as a regression guard.
+    # the fix). The survey's own turns are flown on the water less the 1 m margin by the
+    # planner's kinematic boat at R and 1.3 R (`coverage.lake`, `overshoot`): the hull strayed
+    # 1.45-1.68 m onto the shore before (its end turn 1.41-1.43 m), 0.60-0.72 m since (0 m),
+    # on transits the kinematic boat keeps inside the margin; held to that.
     assert off["refly"][1] <= 0.1
-    assert off["end turn"][1] <= 1.5
-    assert off["survey"][1] <= 1.7
+    assert off["end turn"][1] <= 0.1
+    assert off["survey"][1] <= 0.8
