@@ -92,6 +92,10 @@ class HullVehicle:
         self.sent.append((self.world.t, *self.world.origin.to_ned(*toward)))
         self.world.autopilot.set_velocity_target(v_north_m_s, v_east_m_s, self.world.t)
 
+    def set_engaging(self, on: bool) -> None:
+        """Nothing to guard here (the real Vehicle refuses setpoints in a pilot's mode)."""
+        del on
+
     async def hold(self) -> None:
         """PX4 HOLD."""
         await self.hold_soon()

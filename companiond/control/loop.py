@@ -310,10 +310,12 @@ class ControlLoop:
     async def engaging(self) -> AsyncIterator[None]:
         """While a start or resume enters OFFBOARD: the mode change is expected, not a pilot."""
         self.cmd.engaging += 1
+        self.vehicle.set_engaging(True)
         try:
             yield
         finally:
             self.cmd.engaging -= 1
+            self.vehicle.set_engaging(self.cmd.engaging > 0)
 
     def note_operator(self) -> None:
         """The operator was heard from (any command): resets the operator-silence timer."""

@@ -44,6 +44,11 @@ class VehicleLink(Protocol):
         the (lat, lon) carrot it was computed for."""
         ...
 
+    def set_engaging(self, on: bool) -> None:
+        """A start or resume is entering OFFBOARD (its setpoints may go out in a mode that
+        is not ours), or no longer."""
+        ...
+
     async def hold(self) -> None:
         """Stop offboard; the boat holds."""
         ...

@@ -90,6 +90,7 @@ class VehicleCommands(VehicleCore):
         validate_setpoint(lat, lon, None)
         north, east = self._local(lat, lon)
         self._require_link("send a setpoint")
+        self._refuse_hands_off()
         yaw_deg = heading_deg(self._bearing_to(lat, lon))
         # The synchronous plugin, on the loop's thread: a setpoint only updates what MAVSDK
         # streams (~3 µs); the asyncio wrapper's executor round trip costs 50 times that.
@@ -124,6 +125,7 @@ class VehicleCommands(VehicleCore):
         validate_setpoint(lat, lon, speed)
         north, east = self._local(lat, lon)
         self._require_link("send a setpoint")
+        self._refuse_hands_off()
         # PX4's rover reads the bow from the vector; the yaw sent says the same.
         yaw_deg = heading_deg(bearing_of(v_north_m_s, v_east_m_s))
         try:
@@ -145,6 +147,33 @@ class VehicleCommands(VehicleCore):
             v_east_m_s=v_east_m_s,
         )
         self._sent(sp)
+
+    def set_engaging(self, on: bool) -> None:
+        """A start or resume is entering OFFBOARD (True) or done (False): while on, a
+        setpoint may go out in a mode that is not ours (`_refuse_hands_off`)."""
+        self._engaging = on
+
+    def _refuse_hands_off(self) -> None:
+        """Raise VehicleError for a setpoint while PX4 flies a pilot's mode (or its own
+        failsafe's: RTL, LAND, POSCTL, ...) and the daemon neither flies OFFBOARD nor is
+        entering it.
+
+        PX4 keeps OFFBOARD as the user's intended mode through its own failsafes (RTL,
+        LAND, HOLD): an offboard-loss or position fallback ends when its cause clears, and
+        PX4 then goes back to OFFBOARD by itself if a setpoint stream is there
+        (commander/failsafe/framework.h, `ClearCondition::WhenConditionClears`). MAVSDK
+        restarts its 20 Hz stream on any setpoint, so one stray setpoint while hands-off
+        could hand the boat back to a daemon that commands nothing.
+        """
+        if self._offboard_wanted or self._engaging:
+            return
+        mode = self.latest.flight_mode
+        if whose_mode(mode, mission_ours=self._mission_wanted) is Owner.PILOT:
+            raise VehicleError(
+                f"cannot send a setpoint: PX4 is in {mode}, a pilot's or PX4's own "
+                "failsafe's mode; a setpoint stream would let PX4 slip back into OFFBOARD "
+                "when its failsafe clears (start or resume to take the boat)"
+            )
 
     def _local(self, lat: float, lon: float) -> tuple[float | None, float | None]:
         """(lat, lon) in PX4's local frame, (None, None) without an origin; ValueError when

@@ -71,6 +71,9 @@ class VehicleCore:
         # When MAVSDK's setpoint stream began (the first setpoint since the last stop).
         self._stream_since: float | None = None
         self._offboard_wanted = False
+        # A start or resume is entering OFFBOARD (`set_engaging`): its first setpoint may go
+        # out while PX4 is in a mode that is not ours.
+        self._engaging = False
         # PX4 flies a mission the daemon started (shadow), and has not left it since.
         self._mission_wanted = False
         # Latest telemetry parts; the snapshot is assembled from them on demand.

@@ -332,6 +332,8 @@ class Vehicle(VehicleCommands, LinkWatch):
                 # PX4 left OFFBOARD by itself (failsafe, RC, another client).
                 log.warning("PX4 left OFFBOARD for %s without being asked", name)
                 self._offboard_wanted = False
+                # MAVSDK ends its stream by itself (~1 s); a later start needs a new setpoint.
+                self._stream_since = None
                 self._watchdog.disarm()
 
 

@@ -56,6 +56,7 @@ class FakeVehicle:
         self.heading = 0.0
         self.flight_mode = "OFFBOARD"
         self.connected = True
+        self.engaging = False
         self.sent: list[tuple[float, float, float | None]] = []  # carrot (lat, lon), speed
         self.velocities: list[tuple[float, float]] = []  # the velocity setpoints sent
         self.positions = 0  # position targets sent (none, where the speed matters)
@@ -172,6 +173,10 @@ class FakeVehicle:
         self.n += wn * self.period_s
         self.e += we * self.period_s
         self.time.now += self.send_cost_s + self.cost_at.get(len(self.sent) - 1, 0.0)
+
+    def set_engaging(self, on: bool) -> None:
+        """Keep it (the real Vehicle lets a start's setpoints out in a pilot's mode)."""
+        self.engaging = on
 
     async def hold(self) -> None:
         """Count it; fail while `hold_failures` lasts or the link is down."""

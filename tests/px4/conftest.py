@@ -54,6 +54,7 @@ class Px4:
     rootfs: Path
     proc: subprocess.Popen[bytes]
     log: Path
+    started: float  # wall-clock time of the start (its ulog is newer)
 
     def shell(self, *args: str) -> str:
         """Run one PX4 shell command beside it (e.g. `sensor_gps_sim stop`)."""
@@ -64,6 +65,17 @@ class Px4:
     def output(self) -> str:
         """What PX4 printed so far."""
         return self.log.read_text(errors="replace")
+
+    def stop(self) -> None:
+        """Stop PX4 now (its ulog is then complete); the fixture's teardown is a no-op."""
+        _stop(self.proc)
+
+    def ulog(self) -> Path:
+        """The ulog this PX4 wrote (its logger writes one from boot, under rootfs/log/)."""
+        logs = [p for p in self.rootfs.glob("log/*/*.ulg") if p.stat().st_mtime >= self.started]
+        if not logs:
+            raise AssertionError(f"PX4 wrote no ulog under {self.rootfs / 'log'}")
+        return max(logs, key=lambda p: p.stat().st_mtime)
 
 
 @pytest.fixture
@@ -87,6 +99,7 @@ def px4(tmp_path: Path) -> Iterator[Px4]:
         "PX4_HOME_ALT": "100",
     }
     log = tmp_path / "px4.log"
+    started = time.time() - 1.0
     with log.open("wb") as out:
         proc = subprocess.Popen(
             [str(binary), "-d"],
@@ -96,7 +109,7 @@ def px4(tmp_path: Path) -> Iterator[Px4]:
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
-    p = Px4(rootfs, proc, log)
+    p = Px4(rootfs, proc, log, started)
     try:
         deadline = time.monotonic() + STARTUP_S
         while "Startup script returned successfully" not in p.output():
@@ -105,10 +118,14 @@ def px4(tmp_path: Path) -> Iterator[Px4]:
             time.sleep(0.2)
         yield p
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=10)
+        _stop(proc)
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -18,10 +19,15 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
 from companiond.boat.flight import Flight
 from companiond.fence import Zone
+from companiond.vehicle import VehicleError
 from tests.px4.conftest import Px4
 from tests.px4.test_px4_sitl import ORIGIN, _here, _settings
+from tests.px4.ulog_modes import hands_off
 
 pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(300)]
+
+# How long MAVSDK streams the last setpoint after PX4 left OFFBOARD (SITL: 0.8 s).
+MAVSDK_TAIL_S = 2.0
 
 
 def _square(n0: float, e0: float, half_m: float) -> tuple[tuple[float, float], ...]:
@@ -30,7 +36,6 @@ def _square(n0: float, e0: float, half_m: float) -> tuple[tuple[float, float], .
 
 
 async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path: Path) -> None:
-    del px4
     async with Flight(_settings(tmp_path)) as flight:
         await flight.vehicle.wait_healthy(30.0)
         n0, e0 = _here(flight)
@@ -77,12 +82,7 @@ async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path
         n1, e1 = _here(flight)
         t0 = time.monotonic()
         await flight.vehicle.upload_geofence((), [Zone(True, polygon=_square(n1, e1, 6.0))])
-        modes: list[tuple[float, str | None]] = []
-        while time.monotonic() - t0 < 15.0:
-            mode = flight.vehicle.flight_mode
-            if not modes or modes[-1][1] != mode:
-                modes.append((time.monotonic() - t0, mode))
-            await asyncio.sleep(0.1)
+        watch = await _watch_hands_off(flight, t0)
         reader.cancel()
         snap = flight.snapshot()
         _, e2 = _here(flight)
@@ -93,10 +93,78 @@ async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path
     print(f"PX4 SITL: the daemon's autopilot_messages: {list(snap.autopilot_messages)}")
     print(
         f"PX4 SITL: GF_ACTION={gf_action}; fence of 1 polygon + 1 circle accepted and given "
-        f"back; breach of a 12 m square: modes {[(round(t, 2), m) for t, m in modes]}, "
+        f"back; breach of a 12 m square: modes {watch.modes}, "
         f"texts {fence_texts}, boat {e2 - e1:.1f} m east of where the fence was set, "
         f"daemon: {snap.status.mission_state} ({snap.status.interrupted})"
     )
     assert fence_texts, texts
     assert ours, snap.autopilot_messages
-    assert any(m not in ("OFFBOARD", None) for _, m in modes), modes  # PX4 acted on it
+    assert any(m not in ("OFFBOARD", None) for _, m, _ in watch.modes), watch.modes  # PX4 acted
+    _assert_stays_out(px4, watch)
+
+
+@dataclass
+class _Watch:
+    """What the daemon saw from a moment on: (s, mode, armed) and a stray setpoint's fate."""
+
+    modes: list[tuple[float, str | None, bool]]
+    stray: str | None
+
+
+async def _watch_hands_off(flight: Flight, t0: float, limit_s: float = 75.0) -> _Watch:
+    """Watch PX4's modes from `t0` until its RTL has ended (PX4 lands the rover at home and
+    disarms it) and 4 s more. Once PX4 flies RTL with the daemon hands-off, one stray
+    setpoint is tried (a late tick, a station keeping that should not be running): the
+    vehicle must refuse it, as a stream would let PX4 slip back into OFFBOARD."""
+    modes: list[tuple[float, str | None, bool]] = []
+    stray: str | None = None
+    seen_rtl = False
+    disarmed_at: float | None = None
+    while (now := time.monotonic()) - t0 < limit_s:
+        mode = flight.vehicle.flight_mode
+        s = flight.vehicle.snapshot()
+        armed = bool(s is not None and s.armed)
+        if not modes or modes[-1][1:] != (mode, armed):
+            modes.append((round(now - t0, 2), mode, armed))
+        seen_rtl = seen_rtl or mode == "RTL"
+        if mode == "RTL" and stray is None and s is not None:
+            try:
+                await flight.vehicle.send_velocity(0.5, 0.0, toward=(s.lat, s.lon))
+            except VehicleError as exc:
+                stray = f"refused: {exc}"
+            else:
+                stray = "sent"
+        if seen_rtl and not armed and disarmed_at is None:
+            disarmed_at = now
+        if disarmed_at is not None and now - disarmed_at > 4.0:
+            break
+        await asyncio.sleep(0.1)
+    return _Watch(modes, stray)
+
+
+def _assert_stays_out(px4: Px4, watch: _Watch) -> None:
+    """After PX4 (its failsafe or a pilot) took the boat, it stays out of OFFBOARD while the
+    daemon is hands-off: PX4's own ulog says what it flew and what it was sent."""
+    assert any(m == "RTL" for _, m, _ in watch.modes), watch.modes
+    assert watch.stray is not None, watch.modes
+    assert watch.stray.startswith("refused"), watch.stray
+    px4.stop()
+    h = hands_off(str(px4.ulog()))
+    assert h.left_t is not None
+    rel = [(round(t - h.left_t, 2), m, a) for t, m, a in h.modes]
+    cmds = [(round(c[0] - h.left_t, 2), *c[1:]) for c in h.commands]
+    print(
+        f"PX4 SITL ulog after PX4 took the boat: modes {rel}; the daemon's commands {cmds}; "
+        f"offboard setpoints {len(h.setpoints)}, the last "
+        f"{(h.setpoints[-1] - h.left_t) if h.setpoints else 0.0:+.2f} s; "
+        f"disarmed OFFBOARD (PX4's own, back to the intended mode) {h.disarmed_offboard}"
+    )
+    assert not h.offboard_asked(), cmds  # the daemon never asked for OFFBOARD (or to arm)
+    assert h.armed_offboard_s == 0.0, rel  # and PX4 was never armed in OFFBOARD again
+    # MAVSDK streams the last setpoint on by itself until its heartbeat shows the mode
+    # (measured +0.8 s); nothing after that (the stray one was refused).
+    assert not [t for t in h.setpoints if t > h.left_t + MAVSDK_TAIL_S], h.setpoints
+    # PX4 shows its intended mode, OFFBOARD, once its RTL disarms the rover; the daemon
+    # puts it in HOLD (`offboard_not_ours`), so a later arming is not in OFFBOARD.
+    assert all(b - a < 2.0 for a, b in h.disarmed_offboard), h.disarmed_offboard
+    assert rel[-1][1] != "OFFBOARD", rel
