@@ -1,5 +1,7 @@
 """A plan's geofence on real PX4 SITL (PX4 main, SIH Ackermann rover): PX4 accepts the
-polygons and circles the daemon uploads, gives them back, and what it does at a breach.
+polygons and circles the daemon uploads, gives them back, and what it does at a breach; and
+once PX4 (its geofence, or a pilot's RTL) has the boat, it stays out of OFFBOARD while the
+daemon is hands-off, as PX4's own ulog shows (`tests/px4/ulog_modes.py`).
 
 Opt-in (`COMPANIOND_PX4_SITL`, see conftest.py); figures are printed (`pytest -s`) and
 docs/failsafe.md has the last run's.
@@ -21,7 +23,7 @@ from companiond.boat.flight import Flight
 from companiond.fence import Zone
 from companiond.vehicle import VehicleError
 from tests.px4.conftest import Px4
-from tests.px4.test_px4_sitl import ORIGIN, _here, _settings
+from tests.px4.test_px4_sitl import ORIGIN, _here, _settings, _start
 from tests.px4.ulog_modes import hands_off
 
 pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(300)]
@@ -100,6 +102,26 @@ async def test_px4_takes_the_plans_zones_and_acts_at_a_breach(px4: Px4, tmp_path
     assert fence_texts, texts
     assert ours, snap.autopilot_messages
     assert any(m not in ("OFFBOARD", None) for _, m, _ in watch.modes), watch.modes  # PX4 acted
+    _assert_stays_out(px4, watch)
+
+
+async def test_after_a_pilots_rtl_the_boat_stays_out_of_offboard(px4: Px4, tmp_path: Path) -> None:
+    """A pilot (PX4's own shell here: `commander mode auto:rtl`) sends the boat home mid-leg:
+    the daemon lets go, sends nothing that takes it back, and PX4 flies RTL to its end."""
+    async with Flight(_settings(tmp_path)) as flight:
+        await _start(flight, [(0.0, 0.0), (0.0, 200.0)], 2.0)
+        await asyncio.sleep(5.0)
+        assert flight.vehicle.flight_mode == "OFFBOARD"
+        t0 = time.monotonic()
+        said = px4.shell("commander", "mode", "auto:rtl")
+        watch = await _watch_hands_off(flight, t0)
+        snap = flight.snapshot()
+    print(
+        f"PX4 SITL: a pilot's RTL ({said.strip()!r}): modes {watch.modes}; daemon: "
+        f"{snap.status.mission_state} ({snap.status.interrupted}); stray setpoint {watch.stray}"
+    )
+    assert snap.status.mission_state == "paused", snap.status
+    assert "pilot" in (snap.status.interrupted or ""), snap.status
     _assert_stays_out(px4, watch)
 
 
