@@ -18,10 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mavsdk.asyncio.plugins.param import ParamAsync
 
 from companiond.boat.flight import Flight
 from companiond.config import Settings, load_settings
-from companiond.geo import Origin, cross_track
+from companiond.geo import Origin, bearing_of, cross_track, heading_deg, vector_from_bearing
 from tests.px4.conftest import HOME, Px4
 
 pytestmark = [pytest.mark.px4_sitl, pytest.mark.timeout(300)]
@@ -151,14 +152,91 @@ async def test_the_end_of_a_mission_keeps_station_then_holds(px4: Px4, tmp_path:
 
 
 async def test_mission_abort_gives_hold(px4: Px4, tmp_path: Path) -> None:
+    """An abort HOLDs; on the way, what the state publishes of PX4's tuning and the
+    telemetry's course (`cog_deg`) against what PX4 gives, and the stop against the braking
+    figures the fleet supervisor predicts from (v²/(2·decel) + margin)."""
+    del px4
     async with Flight(_settings(tmp_path)) as flight:
+        params = ParamAsync(flight.vehicle._system)
+        decel = await params.get_param_float("RO_DECEL_LIM")
+        yaw_rate = await params.get_param_float("RO_YAW_RATE_LIM")
         await _start(flight, [(0.0, 0.0), (0.0, 400.0)], 2.0)
-        await asyncio.sleep(8.0)
+        await asyncio.sleep(12.0)  # up to speed on the line, due east
+        courses = await _courses(flight, 6.0)
+        tuning = flight.snapshot().tuning
+        assert tuning is not None
+        state = tuning.state_dict()
+        v0 = flight.vehicle.snapshot()
+        assert v0 is not None
+        p0 = _here(flight)
         t0 = time.monotonic()
         await flight.abort()
         held = await _until(lambda: flight.vehicle.flight_mode == "HOLD", 5.0, "HOLD")
         assert flight.snapshot().status.mission_state == "aborted"
+        rest = await _until(lambda: _sog(flight) < 0.05, 30.0, "the boat at rest")
+        stop_m = math.dist(p0, _here(flight))
     print(f"PX4 SITL: mission.abort -> HOLD in {held - t0:.2f} s")
+    predicted = v0.sog_m_s**2 / (2 * state["decel_m_s2"]) + state["brake_margin_m"]
+    print(
+        f"PX4 SITL: RO_DECEL_LIM {decel:g} m/s², RO_YAW_RATE_LIM {yaw_rate:g} deg/s; the "
+        f"state's autopilot_tuning {state}; from {v0.sog_m_s:.2f} m/s the abort stopped the "
+        f"boat in {stop_m:.2f} m, {rest - t0:.1f} s (predicted stop {predicted:.2f} m)"
+    )
+    pub = [c[0] for c in courses if c[0] is not None]
+    rx = [c[1] for c in courses if c[1] is not None]
+    est = [c[2] for c in courses]
+    print(
+        "PX4 SITL: course on a due-east line (deg, mean ± sd, worst off 90): published "
+        f"cog_deg {_spread(pub)}, the receiver's (GPS_RAW_INT) {_spread(rx)}, PX4's "
+        f"velocity estimate {_spread(est)}; published = receiver in "
+        f"{sum(c[0] == c[3] for c in courses)}/{len(courses)} samples"
+    )
+    assert state["decel_m_s2"] == pytest.approx(decel)
+    assert state["sources"]["decel_m_s2"] == "vehicle RO_DECEL_LIM"
+    cruise = _settings(tmp_path).control.cruise_speed_m_s
+    assert state["turn_radius_m"] == pytest.approx(cruise / math.radians(yaw_rate))
+    assert state["sources"]["turn_radius_m"] == "vehicle RO_YAW_RATE_LIM"
+    # The telemetry's course is the receiver's when it has a fresh one from a 3D fix.
+    assert len(rx) > 0.9 * len(courses)
+    assert all(c[0] == c[3] for c in courses if c[1] is not None), courses
+    assert stop_m <= predicted  # the supervisor's prediction is not short of PX4's stop
+
+
+def _sog(flight: Flight) -> float:
+    s = flight.vehicle.snapshot()
+    assert s is not None
+    return s.sog_m_s
+
+
+async def _courses(
+    flight: Flight, seconds: float
+) -> list[tuple[float | None, float | None, float, float | None]]:
+    """(published cog_deg, the receiver's course, PX4's estimate's course, the published
+    value the receiver's course gives) in degrees, at 10 Hz."""
+    out = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        snap = flight.snapshot()
+        v = snap.vehicle
+        assert v is not None
+        rx = None if v.gnss_course_rad is None else math.degrees(v.gnss_course_rad)
+        fresh = None
+        if v.gnss_course_rad is not None and v.gnss_speed_m_s is not None:
+            n, e = vector_from_bearing(v.gnss_speed_m_s, v.gnss_course_rad)
+            fresh = heading_deg(bearing_of(n, e))
+        est = math.degrees(math.atan2(v.v_east_m_s, v.v_north_m_s)) % 360.0
+        out.append((snap.cog_deg(), rx, est, fresh if fresh is not None else snap.cog_deg()))
+        await asyncio.sleep(0.1)
+    return out
+
+
+def _spread(deg: list[float]) -> str:
+    off = [((d - 90.0 + 180.0) % 360.0) - 180.0 for d in deg]
+    if not off:
+        return "none"
+    mean = sum(off) / len(off)
+    sd = math.sqrt(sum((o - mean) ** 2 for o in off) / len(off))
+    return f"{90.0 + mean:.1f} ± {sd:.1f} (worst {max(off, key=abs):+.1f})"
 
 
 async def test_an_80_m_leg_is_flown_on_its_line(px4: Px4, tmp_path: Path) -> None:
