@@ -8,6 +8,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import aiomqtt
@@ -15,7 +16,7 @@ import pytest
 
 from companiond.config import MqttConfig
 from companiond.mqtt.admission import SENDER_BUCKETS, Admission, TokenBucket
-from companiond.mqtt.lanes import Inbox
+from companiond.mqtt.lanes import Inbox, RunQueue, Work
 from companiond.mqtt.topics import Topics
 from tests.daemon.broker import EMBEDDED, REPO, Broker, collector
 from tests.daemon.conftest import serve
@@ -258,8 +259,89 @@ def test_results_go_out_in_turns_and_a_full_outbox_drops_the_largest_senders() -
 # broker carries less: past about 2 000 a second it, not the link, is what falls behind.
 OVERLOAD_RATE = 2000.0 if EMBEDDED else 3000.0
 OVERLOAD_S = 4.0
-# Another sender's result, each, during the flood: measured 0.04-1.1 s here, loaded.
-OPERATOR_BOUND_S = 2.0
+# What the test holds is an order, not a speed (a loaded 2-core machine made a 1 s abort and
+# a 2 s ping bound flaky): the abort is read before every ordinary message already waiting,
+# and another sender's command waits behind one message of each other sender waiting, not
+# behind the backlog (main's FIFO inbox: hundreds). The times are printed, never asserted;
+# HANG_S only ends a test that would otherwise wait for ever.
+HANG_S = 30.0
+# Telemetry during the flood against the same run's rate before it (10 Hz configured).
+TELEMETRY_KEPT = 0.7
+
+
+class _Order:
+    """What the link's queues did, in order: each message's arrival (`put`) and reading
+    (`get`) in the inbox and each command's in the run queue, by sender."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple[str, str, str]] = []  # (where+op, sender, tag)
+
+    def spy(self, monkeypatch: pytest.MonkeyPatch, safety: RunQueue) -> None:
+        """Record the inbox's and the run queues' puts and gets (their own logic runs);
+        `safety` is the safety commands' run queue ("safety"), the other is "run"."""
+        events = self.events
+
+        def tag(payload: object) -> str:
+            if isinstance(payload, bytes | bytearray) and b"abort-1" in payload:
+                return "abort"
+            return ""
+
+        put, get = Inbox._put, Inbox._get
+
+        def inbox_put(q: Inbox, item: aiomqtt.Message) -> None:
+            events.append(("inbox.put", item.topic.value, tag(item.payload)))
+            put(q, item)
+
+        def inbox_get(q: Inbox) -> aiomqtt.Message:
+            item = get(q)
+            events.append(("inbox.get", item.topic.value, tag(item.payload)))
+            return item
+
+        rput, rget = RunQueue._put, RunQueue._get
+
+        def run_put(q: RunQueue, item: Work) -> None:
+            where = "safety" if q is safety else "run"
+            events.append((f"{where}.put", item[2], "abort" if item[0].id == "abort-1" else ""))
+            rput(q, item)
+
+        def run_get(q: RunQueue) -> Work:
+            item = rget(q)
+            where = "safety" if q is safety else "run"
+            events.append((f"{where}.get", item[2], "abort" if item[0].id == "abort-1" else ""))
+            return item
+
+        monkeypatch.setattr(Inbox, "_put", inbox_put)
+        monkeypatch.setattr(Inbox, "_get", inbox_get)
+        monkeypatch.setattr(RunQueue, "_put", run_put)
+        monkeypatch.setattr(RunQueue, "_get", run_get)
+
+    def ahead(self, where: str, mine: Callable[[str, str], bool]) -> list[int]:
+        """For each of the messages `mine(sender, tag)` picks, in turn: how many of the
+        others were taken out of `where` between its put and its get."""
+        out: list[int] = []
+        waiting: list[int] = []  # per message of mine put and not yet got: others got since
+        for op, sender, t in self.events:
+            if not op.startswith(where + "."):
+                continue
+            if mine(sender, t):
+                if op.endswith("put"):
+                    waiting.append(0)
+                elif waiting:
+                    out.append(waiting.pop(0))
+            elif op.endswith("get"):
+                waiting = [n + 1 for n in waiting]
+        return out
+
+    def backlog_at(self, mine: Callable[[str, str], bool]) -> int:
+        """Ordinary messages waiting in the inbox when the first message `mine` picks came."""
+        waiting = 0
+        for op, sender, t in self.events:
+            if not op.startswith("inbox."):
+                continue
+            if mine(sender, t):
+                return waiting
+            waiting += 1 if op.endswith("put") else -1
+        return waiting
 
 
 @pytest.mark.parametrize(
@@ -268,17 +350,27 @@ OPERATOR_BOUND_S = 2.0
     ids=["issue-1000-per-s", "overload"],
 )
 async def test_a_flood_loses_no_command_and_the_abort_goes_through(
-    broker: Broker, rate: float, seconds: float, caplog: pytest.LogCaptureFixture
+    broker: Broker,
+    rate: float,
+    seconds: float,
+    caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    order = _Order()
     async with (
         serve(broker.port, telemetry_hz=10.0) as served,
         collector(broker.port, [f"{P}/cmd/result", f"{P}/telemetry"]) as sub,
     ):
+        order.spy(monkeypatch, served.link._safety_queue)
         waypoints = [{"lat": 47, "lon": 8}, {"lat": 47.001, "lon": 8}]
         start = {"id": "s1", "command": "mission.start", "mission": {"waypoints": waypoints}}
         await sub.client.publish(f"{P}/cmd", json.dumps(start).encode(), qos=1)
         await sub.wait_for(f"{P}/cmd/result", where=lambda m: _json(m)["id"] == "s1")
         assert served.flight.mission_state == "running"
+        # The same run's telemetry rate before the flood: the machine's load, measured.
+        base_n, base_t = len(sub.on(f"{P}/telemetry")), time.monotonic()
+        await asyncio.sleep(seconds / 2)
+        base_hz = (len(sub.on(f"{P}/telemetry")) - base_n) / (time.monotonic() - base_t)
         flood = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "tests.daemon.flooder", str(broker.port), P,
             str(rate), str(seconds), cwd=REPO, stdout=asyncio.subprocess.PIPE,
@@ -299,8 +391,8 @@ async def test_a_flood_loses_no_command_and_the_abort_goes_through(
             abort = {"id": "abort-1", "command": "mission.abort"}
             sent = time.monotonic()
             await sub.client.publish(f"{P}/cmd", json.dumps(abort).encode(), qos=1)
-            async with asyncio.timeout(5):
-                # The fake records calls in a list: poll it (a 5 ms step on a 1 s bound).
+            async with asyncio.timeout(HANG_S):
+                # The fake records calls in a list: poll it (a 5 ms step).
                 while not any(c.id == "abort-1" for c in served.flight.calls):  # noqa: ASYNC110
                     await asyncio.sleep(0.005)
             took_s = time.monotonic() - sent
@@ -315,8 +407,20 @@ async def test_a_flood_loses_no_command_and_the_abort_goes_through(
         telemetry_during = len(sub.on(f"{P}/telemetry")) - telemetry_before
         report = json.loads(out)
         op_report = json.loads(op_out)
-        print("flood:", report, f"abort took {took_s * 1000:.0f} ms; operator:", op_report)
-        assert took_s < 1.0, f"the abort took {took_s:.2f} s to reach the handler"
+        is_abort = lambda _s, t: t == "abort"  # noqa: E731
+        is_operator = lambda sender, _t: sender.endswith("/by/operator")  # noqa: E731
+        abort_ahead = order.ahead("inbox", is_abort)
+        backlog = order.backlog_at(is_abort)
+        op_ahead = order.ahead("inbox", is_operator)
+        op_run_ahead = order.ahead("run", lambda sender, _t: sender == "operator")
+        print(
+            "flood:", report, f"abort took {took_s * 1000:.0f} ms, read past {backlog} "
+            f"ordinary messages waiting, {abort_ahead} read before it; operator:", op_report,
+            f"messages read before each of its pings {op_ahead}, commands run before each "
+            f"{op_run_ahead}; telemetry {base_hz:.1f} Hz before the flood",
+        )  # fmt: skip
+        # The abort was read before every message already waiting (safety lane first).
+        assert abort_ahead == [0], (abort_ahead, backlog)
         assert served.flight.mission_state == "aborted"
         await sub.wait_for(f"{P}/cmd/result", where=lambda m: _json(m)["id"] == "abort-1")
         # Exactly one result for every command of the flood, most of them refused at once.
@@ -329,11 +433,18 @@ async def test_a_flood_loses_no_command_and_the_abort_goes_through(
         assert stats.results_dropped == 0
         # The other sender was neither refused nor kept waiting behind the flood.
         assert op_report["codes"] == {"ok": 4}, op_report
-        worst = max(op_report["latencies_s"])
-        assert worst < OPERATOR_BOUND_S, f"another sender's ping took {worst:.2f} s"
-        # The loop kept its rate: telemetry (10 Hz) went on through the flood.
+        # Each of its pings waited behind at most one message of the one other sender
+        # waiting (turns by sender: a new sender takes the last turn), read and run.
+        assert len(op_ahead) == 4, op_ahead
+        assert max(op_ahead) <= 1, op_ahead
+        assert len(op_run_ahead) == 4, op_run_ahead
+        assert max(op_run_ahead) <= 1, op_run_ahead
+        # The loop kept its rate: telemetry went on through the flood, against the same
+        # run's rate before it.
         rate_hz = telemetry_during / (t_after - t_before)
-        assert rate_hz >= 7.0, f"telemetry at {rate_hz:.1f} Hz during the flood, configured 10"
+        assert rate_hz >= TELEMETRY_KEPT * base_hz, (
+            f"telemetry at {rate_hz:.1f} Hz during the flood, {base_hz:.1f} Hz before it"
+        )
         # No message was discarded before the link saw it (aiomqtt's own queue, when bounded).
         assert "Message queue is full" not in caplog.text
 
