@@ -89,8 +89,8 @@ class VehicleCommands(VehicleCore):
         refuse_position_speed(speed_m_s)
         validate_setpoint(lat, lon, None)
         north, east = self._local(lat, lon)
-        self._require_link("send a setpoint")
         self._refuse_hands_off()
+        self._require_link("send a setpoint")
         yaw_deg = heading_deg(self._bearing_to(lat, lon))
         # The synchronous plugin, on the loop's thread: a setpoint only updates what MAVSDK
         # streams (~3 µs); the asyncio wrapper's executor round trip costs 50 times that.
@@ -124,8 +124,8 @@ class VehicleCommands(VehicleCore):
         speed = math.hypot(v_north_m_s, v_east_m_s)
         validate_setpoint(lat, lon, speed)
         north, east = self._local(lat, lon)
-        self._require_link("send a setpoint")
         self._refuse_hands_off()
+        self._require_link("send a setpoint")
         # PX4's rover reads the bow from the vector; the yaw sent says the same.
         yaw_deg = heading_deg(bearing_of(v_north_m_s, v_east_m_s))
         try:

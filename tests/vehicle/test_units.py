@@ -280,6 +280,49 @@ async def test_hold_leaves_pilot_and_failsafe_modes_alone(mode: str) -> None:
     await v.hold()
 
 
+@pytest.mark.parametrize("mode", ["RTL", "LAND", "POSCTL", "MANUAL"])
+async def test_no_setpoint_in_a_pilots_or_px4s_failsafe_mode_unless_a_start_enters_offboard(
+    mode: str,
+) -> None:
+    # Fails on 338154b: the setpoint went out (MAVSDK restarts its stream, and PX4 goes back
+    # to OFFBOARD by itself once its fallback clears; SITL, docs/failsafe.md).
+    v = Vehicle(VehicleConfig())
+    v.latest.flight_mode = mode
+    with pytest.raises(VehicleError, match=f"PX4 is in {mode}"):
+        await v.send_velocity(0.5, 0.0, toward=(45.0, 10.0))
+    with pytest.raises(VehicleError, match=f"PX4 is in {mode}"):
+        await v.send_setpoint(45.0, 10.0)
+    v.set_engaging(True)  # a start or resume entering OFFBOARD ("force": true from a pilot)
+    with pytest.raises(VehicleError, match="not connected"):  # past the guard
+        await v.send_velocity(0.5, 0.0, toward=(45.0, 10.0))
+    v.set_engaging(False)
+    v._offboard_wanted = True  # flying OFFBOARD, PX4's mode not yet seen to change
+    with pytest.raises(VehicleError, match="not connected"):
+        await v.send_velocity(0.5, 0.0, toward=(45.0, 10.0))
+
+
+@pytest.mark.parametrize("mode", ["HOLD", "OFFBOARD", "UNKNOWN"])
+async def test_a_setpoint_from_nobodys_or_our_mode_is_not_refused(mode: str) -> None:
+    v = Vehicle(VehicleConfig())
+    v.latest.flight_mode = mode
+    with pytest.raises(VehicleError, match="not connected"):  # only the link stops it
+        await v.send_velocity(0.5, 0.0, toward=(45.0, 10.0))
+
+
+def test_px4_leaving_offboard_by_itself_ends_the_stream_the_next_start_needs() -> None:
+    from mavsdk.plugins.telemetry.telemetry import FlightMode
+
+    v = Vehicle(VehicleConfig())
+    v.latest.flight_mode = "OFFBOARD"
+    v._offboard_wanted = True
+    v._stream_since = 1.0
+    v._on_flight_mode(FlightMode.RETURN_TO_LAUNCH, 2.0)
+    assert v.flight_mode == "RTL"
+    assert not v._offboard_wanted
+    assert v._stream_since is None  # a start sends a new setpoint first (and is refused
+    # here unless it is entering OFFBOARD)
+
+
 async def test_hold_of_our_modes_needs_the_link() -> None:
     v = Vehicle(VehicleConfig())
     v.latest.flight_mode = "MISSION"
