@@ -369,3 +369,22 @@ async def test_a_frozen_fix_is_seen_at_a_station_keeping_creep() -> None:
         d = loop.status().failsafe
     assert d.primary is not None
     assert d.primary.name == "position_stale"
+
+
+async def test_the_vehicle_lets_setpoints_out_in_a_pilots_mode_only_while_a_start_engages() -> None:
+    # The vehicle refuses a setpoint in a pilot's mode (RTL, POSCTL, ...) unless a start,
+    # resume or station keeping is entering OFFBOARD: the loop tells it, nested or not.
+    ft = FakeTime()
+    veh = FakeVehicle(ft)
+    loop = _loop(ft, veh)
+    assert not veh.engaging
+    async with loop.engaging():
+        assert veh.engaging
+        async with loop.engaging():
+            assert veh.engaging
+        assert veh.engaging  # the outer one still enters OFFBOARD
+    assert not veh.engaging
+    with pytest.raises(RuntimeError):
+        async with loop.engaging():
+            raise RuntimeError("refused")
+    assert not veh.engaging  # a failed start leaves it closed
