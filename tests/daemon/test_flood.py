@@ -317,7 +317,8 @@ class _Order:
 
     def ahead(self, where: str, mine: Callable[[str, str], bool]) -> list[int]:
         """For each of the messages `mine(sender, tag)` picks, in turn: how many of the
-        others were taken out of `where` between its put and its get."""
+        others were taken out of `where` between its put and its get (the abort, read
+        first by design, not counted)."""
         out: list[int] = []
         waiting: list[int] = []  # per message of mine put and not yet got: others got since
         for op, sender, t in self.events:
@@ -328,7 +329,7 @@ class _Order:
                     waiting.append(0)
                 elif waiting:
                     out.append(waiting.pop(0))
-            elif op.endswith("get"):
+            elif op.endswith("get") and t != "abort":
                 waiting = [n + 1 for n in waiting]
         return out
 
