@@ -5,8 +5,9 @@ PX4 SITL logs SIH's ground truth beside its own estimate (`vehicle_attitude_grou
 heading estimate (its yaw against the truth), its velocity estimate (its course against
 the true course and the receiver's, `sensor_gps`), SIH's slip (true course minus true
 yaw), or PX4's heading loop (its yaw against the yaw setpoint the daemon's velocity gave,
-`trajectory_setpoint`). Not a test: a CLI on a run's log, needing pyulog (the dev extra). The leg is found as test_px4_sitl.py flies it: 60 to
-136 m east of where the boat first moved.
+`trajectory_setpoint`). Not a test: a CLI on a run's log, needing pyulog (the dev
+extra). The leg is found as test_px4_sitl.py flies it: 60 to 136 m east of where the
+boat first moved.
 
 Run: .venv/bin/python tests/px4/ulog_leg.py ROOTFS/log/DAY/HH_MM_SS.ulg [--rows]
 """
