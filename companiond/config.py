@@ -415,6 +415,19 @@ class FleetConfig(_Section):
 
     # Two boats closer than this (now, or on their predicted next 25 s): one keeps station.
     min_separation_m: float = Field(default=15.0, ge=0, allow_inf_nan=False)
+    # A failed boat's hull (stopped or drifting, not steered) is kept this clear of, beyond
+    # where it may be: the passing boat's own tracking error and turn overshoot (3 m) and
+    # both hulls' half lengths (2 × 1.75 m) and the GNSS error of both (2 × 1 m): 8.5 m,
+    # rounded to 9 (docs/fleet.md). 0: failed boats are not kept clear of.
+    hull_clearance_m: float = Field(default=9.0, ge=0, allow_inf_nan=False)
+    # How fast the water where a failed boat may be grows once it is no longer seen, m/s:
+    # its drift with the current and the wind (HOLD does not hold a boat's position). With
+    # a force map, its predicted current at the hull when that is faster.
+    hull_drift_m_s: float = Field(default=0.1, ge=0, allow_inf_nan=False)
+    # How far a boat whose companion died runs on, in seconds of its last speed: PX4 flies
+    # the last setpoint for COM_OF_LOSS_T (1 s), then HOLDs, and a jet hull with no thrust
+    # glides (150 kg kayak from 3 m/s: about 19 m). Its braking figures, if longer, win.
+    hull_coast_s: float = Field(default=8.0, ge=0, allow_inf_nan=False)
     # The most one boat may be given to fly (its fuel), m; a longer piece is refused.
     max_piece_m: float = Field(default=20_000.0, gt=0, allow_inf_nan=False)
     # A boat held by its failsafe longer than this, or with no progress this long, has

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from shapely.geometry import LineString
+from shapely.geometry import LineString, Point
 from shapely.geometry.base import BaseGeometry
 
 from companiond.config import ConfigError, Settings, load_settings
 from companiond.coverage.geometry import CoverageError, LocalFrame
-from companiond.fleet.model import Assignment, FleetError, TransitFn, assign, straight
+from companiond.fleet.model import Assignment, FleetError, TransitFn, WaterFn, assign, straight
 from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
 from companiond.fleet.survey_plan import pieces_from_file, pieces_from_plan
 
@@ -61,6 +61,7 @@ class Prepared:
     frame: LocalFrame | None
     swath_m: float | None
     transit: TransitFn
+    water: WaterFn | None = None  # whether a point (north, east) is on the transits' water
 
 
 def prepare(run: FleetRun, settings: Settings) -> Prepared:
@@ -111,7 +112,9 @@ def prepare(run: FleetRun, settings: Settings) -> Prepared:
         plan.region, radius=run.turn_radius, clearance=min(run.turn_radius, run.spacing / 2)
     )
     transit = _water_transit(a, plan.frame, transits)
-    return Prepared(a, plan.region, plan.frame, plan.swath_m, transit)
+    return Prepared(
+        a, plan.region, plan.frame, plan.swath_m, transit, _on_water(a, plan.frame, transits)
+    )
 
 
 def _water_transit(a: Assignment, frame: LocalFrame, transits: Any) -> TransitFn:
@@ -129,6 +132,18 @@ def _water_transit(a: Assignment, frame: LocalFrame, transits: Any) -> TransitFn
         return [p, *out[1:-1], q]
 
     return go
+
+
+def _on_water(a: Assignment, frame: LocalFrame, transits: Any) -> WaterFn:
+    """Whether a point (the assignment's north, east) lies where the transits go (the water
+    less their clearance from the shore)."""
+    ned = a.frame
+
+    def on(p: tuple[float, float]) -> bool:
+        x, y = frame.point_to_local(*ned.to_geodetic(*p))
+        return bool(transits.domain.covers(Point(x, y)))
+
+    return on
 
 
 def summary(sup: Supervisor, prep: Prepared) -> dict[str, Any]:
@@ -246,6 +261,7 @@ def run_command(run: FleetRun) -> int:
         settings.fleet,
         transit=prep.transit,
         current=current,
+        water=prep.water,
         say=_say,
         view=_View() if run.view else None,
     )

@@ -148,7 +148,8 @@ class BoatPlan:
 
 @dataclass(slots=True)
 class Obstacle:
-    """A failed boat still in the water: from where it was last seen to where it stops."""
+    """A failed boat still in the water: from where it was last seen to where it stops,
+    and, once it is no longer seen, as far round that as it may have drifted since."""
 
     boat: str
     at: LatLon  # where it was last seen
@@ -156,10 +157,17 @@ class Obstacle:
     reason: str
     t: float
     offline: bool = False  # it failed with its link gone: cleared when it is seen again
+    seen_t: float | None = None  # when it was last seen (Unix s); None: at `t`
+    drift_m_s: float = 0.0  # how fast the water it may be in grows while it is not seen
 
     def segment(self, origin: geo.Origin) -> list[NE]:
         """The obstacle as a line, local (north, east)."""
         return [origin.to_ned(*self.at), origin.to_ned(*self.to)]
+
+    def radius_m(self, now: float) -> float:
+        """How far round its line it may have drifted by `now` (Unix s), m."""
+        seen = self.t if self.seen_t is None else self.seen_t
+        return self.drift_m_s * max(now - seen, 0.0)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -170,11 +178,14 @@ class Obstacle:
             "reason": self.reason,
             "t": round(self.t, 3),
             "offline": self.offline,
+            "seen_t": None if self.seen_t is None else round(self.seen_t, 3),
+            "drift_m_s": round(self.drift_m_s, 3),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Obstacle:
         """The inverse of `as_dict`."""
+        seen = d.get("seen_t")
         return cls(
             str(d["boat"]),
             (float(d["at"][0]), float(d["at"][1])),
@@ -182,7 +193,24 @@ class Obstacle:
             str(d.get("reason", "")),
             float(d.get("t", 0.0)),
             bool(d.get("offline", False)),
+            None if seen is None else float(seen),
+            float(d.get("drift_m_s", 0.0)),
         )
+
+
+def hulls(
+    a: Assignment, clearance_m: float, now: float, *, skip: str | None = None
+) -> dict[str, tuple[list[NE], float]]:
+    """Each failed boat in the water (but `skip`): its line (local) and the reach to keep
+    from it at `now`, the clearance plus how far it may have drifted."""
+    if clearance_m <= 0:
+        return {}
+    f = a.frame
+    return {
+        k: (o.segment(f), clearance_m + o.radius_m(now))
+        for k, o in a.obstacles.items()
+        if k != skip
+    }
 
 
 @dataclass(slots=True)
@@ -630,18 +658,37 @@ def seg_distance(p: NE, a: NE, b: NE) -> float:
     return math.dist(p, (a[0] + ab[0] * t, a[1] + ab[1] * t))
 
 
-def near_obstacle(p: NE, obstacles: Sequence[Sequence[NE]], sep_m: float) -> bool:
-    """Whether p lies within `sep_m` of any obstacle (each a polyline, one point or more)."""
-    for o in obstacles:
-        if len(o) == 1 and math.dist(p, o[0]) < sep_m:
+Reach = float | Sequence[float]  # one distance for every obstacle, or one for each
+
+
+def _reaches(obstacles: Sequence[Sequence[NE]], sep_m: Reach) -> list[float]:
+    if isinstance(sep_m, int | float):
+        return [float(sep_m)] * len(obstacles)
+    if len(sep_m) != len(obstacles):
+        raise ValueError(f"{len(sep_m)} reaches for {len(obstacles)} obstacles")
+    return [float(x) for x in sep_m]
+
+
+def grown(sep_m: Reach, by: float) -> Reach:
+    """Each reach `by` metres more."""
+    if isinstance(sep_m, int | float):
+        return sep_m + by
+    return [x + by for x in sep_m]
+
+
+def near_obstacle(p: NE, obstacles: Sequence[Sequence[NE]], sep_m: Reach) -> bool:
+    """Whether p lies within `sep_m` of any obstacle (each a polyline, one point or more;
+    `sep_m` one for all, or one for each)."""
+    for o, reach in zip(obstacles, _reaches(obstacles, sep_m), strict=True):
+        if len(o) == 1 and math.dist(p, o[0]) < reach:
             return True
-        if any(seg_distance(p, a, b) < sep_m for a, b in itertools.pairwise(o)):
+        if any(seg_distance(p, a, b) < reach for a, b in itertools.pairwise(o)):
             return True
     return False
 
 
 def path_near(
-    pts: Sequence[NE], obstacles: Sequence[Sequence[NE]], sep_m: float, step_m: float = 1.0
+    pts: Sequence[NE], obstacles: Sequence[Sequence[NE]], sep_m: Reach, step_m: float = 1.0
 ) -> bool:
     """Whether a polyline passes within `sep_m` of any obstacle (checked every `step_m`)."""
     if not obstacles:
@@ -662,27 +709,41 @@ RING = 16  # points around an obstacle a transit may go round it by
 RING_MARGIN_M = 5.0
 
 
-def around(transit: TransitFn, obstacles: Sequence[Sequence[NE]], sep_m: float) -> TransitFn:
+WaterFn = Callable[[NE], bool]  # whether a local point is on the water (clear of the shore)
+
+
+def around(
+    transit: TransitFn,
+    obstacles: Sequence[Sequence[NE]],
+    sep_m: Reach,
+    *,
+    water: WaterFn | None = None,
+) -> TransitFn:
     """`transit`, going round the obstacles when it would pass within `sep_m` of one.
 
     A blocked transit is replaced by the shortest clear one through a ring of points
-    around each obstacle (each leg by `transit`, so around islands too); none found, the
-    blocked one is returned (its caller does not hand it out).
+    around each obstacle (each leg by `transit`, so around islands too; a ring point off
+    the `water` is none); none found, the blocked one is returned (its caller does not
+    hand it out).
     """
-    if not obstacles or sep_m <= 0:
+    reaches = _reaches(obstacles, sep_m)
+    if not obstacles or max(reaches) <= 0:
         return transit
     nodes: list[NE] = []
-    for o in obstacles:
+    for o, reach in zip(obstacles, reaches, strict=True):
         c = (sum(p[0] for p in o) / len(o), sum(p[1] for p in o) / len(o))
         half = max(math.dist(c, p) for p in o)
-        r = (sep_m + RING_MARGIN_M + half) / math.cos(math.pi / RING)
-        nodes += [
+        r = (reach + RING_MARGIN_M + half) / math.cos(math.pi / RING)
+        ring = [
             (
                 c[0] + r * math.cos(2 * math.pi * k / RING),
                 c[1] + r * math.sin(2 * math.pi * k / RING),
             )
             for k in range(RING)
         ]
+        # A ring point on land would be reached by a transit that cannot get there (the
+        # water transit then goes straight, over the shore).
+        nodes += [q for q in ring if water is None or water(q)]
     cache: dict[tuple[NE, NE], list[NE]] = {}
 
     def clear(a: NE, b: NE) -> list[NE] | None:
@@ -728,7 +789,7 @@ def around(transit: TransitFn, obstacles: Sequence[Sequence[NE]], sep_m: float) 
 
 
 def clear_of(
-    work: Chunk, obstacles: Sequence[Sequence[NE]], sep_m: float, step_m: float = 1.0
+    work: Chunk, obstacles: Sequence[Sequence[NE]], sep_m: Reach, step_m: float = 1.0
 ) -> tuple[list[Chunk], list[Chunk]]:
     """Split a route into the runs clear of every obstacle by `sep_m` and the parts near one.
 
@@ -736,7 +797,7 @@ def clear_of(
     clear runs keep their order, the near parts are what no boat is to fly. A run of
     connectors only, or shorter than MIN_LEG_M, sweeps nothing and is dropped.
     """
-    if not obstacles or sep_m <= 0:
+    if not obstacles or max(_reaches(obstacles, sep_m)) <= 0:
         return [work], []
     runs: list[Chunk] = []
     near: list[Chunk] = []
@@ -796,6 +857,27 @@ def _end_of(boat: BoatPlan, origin: geo.Origin, here: NE | None) -> NE:
     raise FleetError(f"boat {boat.id}: where it is is not known")
 
 
+# The water a failed boat may be in is planned round as it will be this long ahead (it
+# grows with its drift while it is not seen): work is cut round it again when it grows past
+# that (`reroute`, at most about once this often a boat).
+PLAN_AHEAD_S = 60.0
+
+
+def _runs_into(c: Chunk, segs: Sequence[Sequence[NE]], keep: Reach, cut: Reach) -> bool:
+    """Whether a route's work legs pass within `cut` of an obstacle, or its connectors
+    after its first work leg within `keep` (the leading transit was routed round them
+    when it was made; from a boat already inside `keep` none could be)."""
+    started = False
+    for k, (p, q) in enumerate(itertools.pairwise(c.pts)):
+        work = c.units[k] != CONNECTOR
+        started = started or work
+        if work and path_near([p, q], segs, cut):
+            return True
+        if not work and started and path_near([p, q], segs, keep):
+            return True
+    return False
+
+
 def replan(
     a: Assignment,
     failed: str,
@@ -807,6 +889,8 @@ def replan(
     max_piece_m: float = math.inf,
     current: CurrentFn | None = None,
     min_separation_m: float = 0.0,
+    hull_clearance_m: float | None = None,
+    water: WaterFn | None = None,
 ) -> Replan | None:
     """Move a failed boat's open work to the others (in place); None when nothing moved.
 
@@ -816,9 +900,11 @@ def replan(
     e.g. a force map's); each part becomes a new piece appended after that boat's queue,
     led by a transit from where the boat will be. A part past `max_piece_m` is not given.
 
-    With `min_separation_m`, nothing within it of a failed boat in the water (`a.obstacles`,
-    this one's included) is given: those parts of lanes, and any part whose transit would
-    pass that near, are left and said in the re-plan's and the assignment's `left_near`.
+    Nothing within `hull_clearance_m` (default `min_separation_m`) of a failed boat in the
+    water (`a.obstacles`, this one's included, each grown by its drift `PLAN_AHEAD_S`
+    ahead of `now`, Unix s) is given: those parts of lanes (cut `RING_MARGIN_M` beyond),
+    and any part whose transit would pass that near, are left and said in the re-plan's
+    and the assignment's `left_near`. Transits go round them on the `water`.
     """
     boat = a.boats[failed]
     f = a.frame
@@ -847,11 +933,15 @@ def replan(
     whole = Chunk(work_pts, work_units)
     pos = positions or {}
     speed = a.speed_m_s
-    obstacles = {o.boat: o.segment(f) for o in a.obstacles.values()}
-    sep = min_separation_m
-    # Lanes are cut a little beyond the separation, so a transit can reach the cut clear.
-    works, near = clear_of(whole, list(obstacles.values()), sep + RING_MARGIN_M if sep > 0 else 0)
-    transit = around(transit, list(obstacles.values()), sep)
+    clearance = min_separation_m if hull_clearance_m is None else hull_clearance_m
+    keep = hulls(a, clearance, now + PLAN_AHEAD_S)
+    obstacles = {k: v[0] for k, v in keep.items()}
+    segs = list(obstacles.values())
+    reach = [v[1] for v in keep.values()]
+    reach_of = {k: v[1] for k, v in keep.items()}
+    # Lanes are cut a little beyond the reach, so a transit can reach the cut clear.
+    works, near = clear_of(whole, segs, grown(reach, RING_MARGIN_M)) if segs else ([whole], [])
+    transit = around(transit, segs, reach, water=water) if segs else transit
     left: list[dict[str, Any]] = []
 
     def which(pts: Sequence[NE]) -> str:
@@ -873,7 +963,7 @@ def replan(
                          "near": which(c.pts)})  # fmt: skip
 
     def blocked(pts: Sequence[NE]) -> bool:
-        return sep > 0 and path_near(pts, list(obstacles.values()), sep)
+        return bool(segs) and path_near(pts, segs, reach)
 
     def cost_of(pts: Sequence[NE]) -> float:
         # A transit through a failed boat's water is never chosen while another exists.
@@ -928,7 +1018,7 @@ def replan(
         x["boat"] = failed
         a.notes.append(
             f"{x['what']} {x['units']} of {failed}'s work ({x['length_m']:.0f} m) left: it "
-            f"passes within {sep:g} m of {x['near']}, failed in the water"
+            f"passes within {reach_of[x['near']]:.0f} m of {x['near']}, failed in the water"
         )
     a.left_near += left
     r = Replan(now, failed, reason, moved, sorted(set(units)), left)
@@ -944,28 +1034,38 @@ def reroute(
     positions: dict[str, NE],
     transit: TransitFn = straight,
     min_separation_m: float,
+    now: float = 0.0,
+    hull_clearance_m: float | None = None,
+    water: WaterFn | None = None,
 ) -> bool:
     """Cut a boat's own open work clear of the failed boats in the water (in place).
 
-    When what it has left passes within `min_separation_m` of an obstacle, its open pieces
-    are marked moved and the clear runs (cut as in `replan`) become new pieces of its own,
-    led by transits round the obstacles from where it is; the parts left are said in
-    `left_near`. True when it changed (a running mission of the boat is to be aborted).
+    At the reach the re-plan cuts at (`hull_clearance_m`, default `min_separation_m`,
+    plus each hull's drift by `now`, + `RING_MARGIN_M`): when a lane it has left passes
+    that near an obstacle, or a transit between its lanes within the reach itself, its
+    open pieces are marked moved and the clear runs (cut round the hulls as they will be
+    `PLAN_AHEAD_S` on) become new pieces of its own, led by transits round the obstacles
+    from where it is; the parts left are said in `left_near`. True when it changed (a
+    running mission of the boat is to be aborted).
     """
     boat = a.boats[bid]
     f = a.frame
-    obstacles = {o.boat: o.segment(f) for o in a.obstacles.values() if o.boat != bid}
+    clearance = min_separation_m if hull_clearance_m is None else hull_clearance_m
+    keep_now = hulls(a, clearance, now, skip=bid)
+    if not keep_now:
+        return False
     here = positions.get(bid)
     chunks = [c for c in remaining(boat, f, here) if c.units]
-    segs = list(obstacles.values())
-    if (
-        min_separation_m <= 0
-        or not segs
-        or not any(path_near(c.pts, segs, min_separation_m) for c in chunks)
-    ):
+    segs = [v[0] for v in keep_now.values()]
+    reach_now = [v[1] for v in keep_now.values()]
+    if not any(_runs_into(c, segs, reach_now, grown(reach_now, RING_MARGIN_M)) for c in chunks):
         return False
-    go = around(transit, segs, min_separation_m)
-    cut = min_separation_m + RING_MARGIN_M
+    keep = hulls(a, clearance, now + PLAN_AHEAD_S, skip=bid)
+    obstacles = {k: v[0] for k, v in keep.items()}
+    reach = [v[1] for v in keep.values()]
+    reach_of = {k: v[1] for k, v in keep.items()}
+    go = around(transit, segs, reach, water=water)
+    cut = grown(reach, RING_MARGIN_M)
     for p in boat.pieces:
         if p.state in OPEN:
             p.state, p.note = "moved", "cut clear of a failed boat"
@@ -983,7 +1083,7 @@ def reroute(
                                     "near": nearest, "boat": bid})  # fmt: skip
                 a.notes.append(
                     f"lane {lanes} of {bid}'s own work ({x.length:.0f} m) left: it passes "
-                    f"within {min_separation_m:g} m of {nearest}, failed in the water"
+                    f"within {reach_of[nearest]:.0f} m of {nearest}, failed in the water"
                 )
         for r in runs:
             hop = go(start, r.pts[0]) if math.dist(start, r.pts[0]) >= 1.0 else [start]

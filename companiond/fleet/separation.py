@@ -188,13 +188,15 @@ def decide(
     *,
     moving: Callable[[Mover], np.ndarray] | None = None,
     obstacles: Mapping[str, Sequence[NE]] | None = None,
+    obstacle_reach_m: Mapping[str, float] | None = None,
 ) -> Decision:
     """Which boats must keep station now (see the module doc); `moving` gives a boat's
     moving prediction if it is at hand already (`track(m, True, horizon_s)`).
 
     `obstacles` are failed boats still in the water (by boat: a line from where each was
     last seen to its predicted stop): a boat whose prediction comes within the separation
-    of one keeps station short of it, waiting for that boat.
+    of one (or its `obstacle_reach_m`: the hull's clearance and drift) keeps station short
+    of it, waiting for that boat.
     """
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
@@ -270,7 +272,8 @@ def decide(
             # A boat waiting for it goes on only 2 m beyond (it wanders keeping station: a
             # lane ~the separation off it flapped, wait, go, wait, in the three-boat flight).
             d = float(np.min(route_distance(mine, [seg])))
-            if d < min_separation_m + (OBSTACLE_RESUME_M if m.yielding else 0.0):
+            reach = (obstacle_reach_m or {}).get(oid, min_separation_m)
+            if d < reach + (OBSTACLE_RESUME_M if m.yielding else 0.0):
                 gaps[(oid, m.id)] = d
                 moves = False
                 wait.setdefault(m.id, oid)

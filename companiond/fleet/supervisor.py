@@ -38,6 +38,7 @@ from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet import separation
 from companiond.fleet.model import (
     OPEN,
+    PLAN_AHEAD_S,
     Assignment,
     BoatPlan,
     CurrentFn,
@@ -45,7 +46,9 @@ from companiond.fleet.model import (
     Obstacle,
     Piece,
     TransitFn,
+    WaterFn,
     around,
+    hulls,
     leg_fraction,
     replan,
     reroute,
@@ -60,6 +63,11 @@ HELD = frozenset({"station_keep", "hold", "rtl", "hands_off"})
 RESYNC_S = 5.0  # a boat we let go that still shows paused is sent its resume again
 READY_AGE_S = 5.0  # telemetry this recent: the boat's daemon has its autopilot
 SESSION_TAKEN_OVER = 142  # MQTT 5 DISCONNECT reason: another connection took our client id
+# How often every boat's work is looked at against the failed boats' water as it grows, s.
+REROUTE_S = 2.0
+# A failed boat still online whose obstacle is moved to where it is now once it has gone this
+# far from where the obstacle has it, m.
+FOLLOW_M = 1.0
 
 
 class SupervisorRefusedError(FleetError):
@@ -74,6 +82,7 @@ class BoatLive:
     state: dict[str, Any] | None = None
     pos: tuple[float, float] | None = None  # local (north, east)
     sog: float = 0.0
+    cog: float | None = None  # its course over ground, rad (telemetry's cog_deg)
     tel_mono: float | None = None  # when the last telemetry arrived (monotonic)
     # The latest telemetry payload not read into the model yet (see `_take_telemetry`).
     tel_raw: bytes | None = None
@@ -142,6 +151,7 @@ class Supervisor:
         *,
         transit: TransitFn = straight,
         current: CurrentFn | None = None,
+        water: WaterFn | None = None,
         say: Callable[[str], None] | None = None,
         view: Callable[[str], None] | None = None,
     ) -> None:
@@ -153,6 +163,7 @@ class Supervisor:
         self.cfg = fleet
         self.transit = transit
         self.current = current  # the predicted current the re-plan balances against
+        self.water = water  # whether a local point is on the water (transits round hulls)
         self.topics = Topics(mqtt.topic_root, assignment.survey, mqtt.username)
         self.live: dict[str, BoatLive] = {b: BoatLive() for b in assignment.boats}
         self.token = uuid.uuid4().hex[:12]
@@ -175,6 +186,7 @@ class Supervisor:
         self._tel_prefix = f"{self.topics.root}/"
         # When each obstacle's boat last sent telemetry before it failed (its return: newer).
         self._obstacle_tel: dict[str, float | None] = {}
+        self._rerouted_mono = -math.inf  # when every boat's work was last looked at so
 
     @property
     def frame(self) -> geo.Origin:
@@ -410,6 +422,11 @@ class Supervisor:
             self._on_claim(payload)
             return
         if topic == t.fleet("clear"):
+            if msg.retain:
+                # Retained, it would clear a hull for every supervisor of the survey to come
+                # (a restarted one too), long after the operator saw it gone.
+                self._say(f"a retained message on {topic} is not acted on (publish it unretained)")
+                return
             self._on_clear(payload)
             return
         if topic == t.fleet("assignment"):
@@ -576,6 +593,10 @@ class Supervisor:
                 lv.track_mono = now
         sog = tel.get("sog_m_s")
         lv.sog = float(sog) if isinstance(sog, int | float) else 0.0
+        cog = tel.get("cog_deg")
+        lv.cog = math.radians(cog) if isinstance(cog, int | float) and math.isfinite(cog) else None
+        if ob is not None and not ob.offline and bid in self.a.obstacles:
+            self._follow_obstacle(bid)
         leg = tel.get("leg")
         lv.tel_leg = leg if isinstance(leg, int) else None
         xte = tel.get("xte_m")
@@ -632,6 +653,8 @@ class Supervisor:
             max_piece_m=self.cfg.max_piece_m,
             current=self.current,
             min_separation_m=self.cfg.min_separation_m,
+            hull_clearance_m=self.cfg.hull_clearance_m,
+            water=self.water,
         )
         if status == "failed" and bid in self.a.obstacles:
             self._skip_on(bid, positions)
@@ -654,47 +677,94 @@ class Supervisor:
             )
         self._dirty = True
 
-    def _skip_on(self, failed: str, positions: dict[str, tuple[float, float]]) -> None:
-        """Every other boat whose own work runs into the failed one skips that part: its
-        rest is cut clear (`reroute`), its running mission aborted, the rest sent anew."""
+    def _skip_on(self, failed: str | None, positions: dict[str, tuple[float, float]]) -> None:
+        """Every other boat whose own work runs into a failed one (`failed`, or any as the
+        water they may be in grows) skips that part: its rest is cut clear at the reach
+        the re-plan cuts at (`reroute`), its running mission aborted, the rest sent anew."""
+        self._rerouted_mono = time.monotonic()
         for oid, other in self.a.boats.items():
             if oid == failed or not other.active or other.current is None:
                 continue
             running = other.current.state in ("sent", "running")
             if not reroute(
                 self.a, oid, positions=positions, transit=self.transit,
-                min_separation_m=self.cfg.min_separation_m,
+                min_separation_m=self.cfg.min_separation_m, now=time.time(),
+                hull_clearance_m=self.cfg.hull_clearance_m, water=self.water,
             ):  # fmt: skip
                 continue
-            self._event("skip", oid, f"{oid} skips the part of its lanes near {failed}")
+            what = failed or ", ".join(self.a.obstacles)
+            self._event("skip", oid, f"{oid} skips the part of its lanes near {what}")
+            self._dirty = True
             if running and self._client is not None:
                 client = self._client
                 body = {"id": f"skip-{uuid.uuid4().hex[:8]}", "command": "mission.abort"}
                 asyncio.get_running_loop().create_task(_quiet(self._command(client, oid, body)))
 
     def _add_obstacle(self, bid: str, reason: str, *, offline: bool) -> None:
-        """A failed boat becomes an obstacle: where it was seen, on to where it would stop."""
+        """A failed boat becomes an obstacle: where it was seen, on to where it would stop,
+        growing by its drift while it is not seen (docs/fleet.md, "A failed boat")."""
         lv = self.live[bid]
         assert lv.pos is not None
-        # Its stop as the separation rule predicts a boat's (`stop_m`: its braking figures,
-        # BRAKE_S of its speed without them), along its route ahead: the autopilot of a boat
-        # whose companion died falls to HOLD and coasts.
-        speed = max(lv.sog, self.a.speed_m_s)
-        ahead = self._route_ahead(bid)[1:]
-        me = separation.Mover(bid, lv.pos, ahead, speed, 0.0, moving=True, brake=self._brake(bid))
-        rest = separation.along(lv.pos, ahead, separation.stop_m(me))
+        # Where it was seen is where its telemetry last came from.
+        age = 0.0 if lv.tel_mono is None else max(time.monotonic() - lv.tel_mono, 0.0)
+        now = time.time()
+        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s))
         f = self.frame
+        drift = self.cfg.hull_drift_m_s
+        if self.current is not None:
+            # The force map knows the water's current, not the wind's push on the hull: the
+            # configured drift stays the least.
+            cn, ce = self.current(at)
+            drift = max(drift, math.hypot(cn, ce))
         self.a.obstacles[bid] = Obstacle(
-            bid, f.to_geodetic(*lv.pos), f.to_geodetic(*rest), reason, time.time(), offline
-        )
+            bid, f.to_geodetic(*at), f.to_geodetic(*rest), reason, now, offline,
+            seen_t=now - age, drift_m_s=drift,
+        )  # fmt: skip
         self._obstacle_tel[bid] = lv.tel_mono
         self._event(
             "obstacle",
             bid,
             f"{bid} is an obstacle in the water from where it was last seen to "
-            f"{math.dist(lv.pos, rest):.0f} m on; kept {self.cfg.min_separation_m:g} m clear of",
+            f"{math.dist(at, rest):.0f} m on; kept {self.cfg.hull_clearance_m:g} m clear of, "
+            f"more by {drift:g} m/s while it is not seen",
             obstacle=self.a.obstacles[bid].as_dict(),
         )
+
+    def _hull_line(self, bid: str, speed: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Where a failed boat is (last seen) and where it comes to rest from `speed`.
+
+        Its autopilot left without setpoints flies on for COM_OF_LOSS_T and HOLDs, and a
+        hull without thrust glides: `hull_coast_s` of its speed, or its braking stop
+        (`stop_m`: its figures, BRAKE_S without) if longer; straight on along its course
+        over ground when it has one, else along the route it had ahead.
+        """
+        lv = self.live[bid]
+        assert lv.pos is not None
+        me = separation.Mover(bid, lv.pos, [], speed, 0.0, moving=True, brake=self._brake(bid))
+        length = max(separation.stop_m(me), self.cfg.hull_coast_s * speed)
+        if lv.cog is not None and lv.sog >= 0.3:
+            n, e = lv.pos
+            return lv.pos, (n + length * math.cos(lv.cog), e + length * math.sin(lv.cog))
+        return lv.pos, separation.along(lv.pos, self._route_ahead(bid)[1:], length)
+
+    def _follow_obstacle(self, bid: str) -> None:
+        """A failed boat still online is where its telemetry says, stopping from its speed
+        now (it was told to hold): its obstacle goes with it, never older than that."""
+        ob, lv = self.a.obstacles[bid], self.live[bid]
+        if lv.pos is None:
+            return
+        f = self.frame
+        at, rest = self._hull_line(bid, lv.sog)
+        now = time.time()
+        age = 0.0 if lv.tel_mono is None else max(time.monotonic() - lv.tel_mono, 0.0)
+        ob.seen_t = now - age
+        if (
+            math.dist(at, f.to_ned(*ob.at)) < FOLLOW_M
+            and math.dist(rest, f.to_ned(*ob.to)) < FOLLOW_M
+        ):
+            return
+        ob.at, ob.to = f.to_geodetic(*at), f.to_geodetic(*rest)
+        self._dirty = True
 
     def _on_clear(self, payload: bytes) -> None:
         """An operator's word on `fleet/<survey>/clear`: the boat id whose hull is gone."""
@@ -732,6 +802,10 @@ class Supervisor:
             self.fold_telemetry()
             self._progress(now)
             self._limits(now)
+            if self.a.obstacles and now - self._rerouted_mono >= REROUTE_S:
+                # The water a hull may be in grows while it is not seen, and a held one
+                # moves: work that comes to its reach is cut clear again.
+                self._skip_on(None, {b: v.pos for b, v in self.live.items() if v.pos is not None})
             # The parts of a tick with hundreds of boats take tens of ms each: the messages
             # that arrive meanwhile are read between them.
             await self._dispatch(client, now)
@@ -913,9 +987,22 @@ class Supervisor:
         """The failed boats in the water, each as a line (local)."""
         return [o.segment(self.frame) for o in self.a.obstacles.values()]
 
+    def _hulls(self, ahead_s: float = 0.0) -> dict[str, tuple[list[tuple[float, float]], float]]:
+        """Each failed boat in the water: its line and the reach to keep from it, `ahead_s`
+        from now (its clearance and its drift since it was last seen)."""
+        return hulls(self.a, self.cfg.hull_clearance_m, time.time() + ahead_s)
+
     def _transit_clear(self) -> TransitFn:
-        """The transit, round any failed boat in the water by the separation."""
-        return around(self.transit, self._obstacles(), self.cfg.min_separation_m)
+        """The transit, round any failed boat in the water by its reach."""
+        keep = self._hulls(PLAN_AHEAD_S)
+        if not keep:
+            return self.transit
+        return around(
+            self.transit,
+            [v[0] for v in keep.values()],
+            [v[1] for v in keep.values()],
+            water=self.water,
+        )
 
     async def _send_start(self, client: aiomqtt.Client, bid: str, piece: Piece) -> None:
         body = {
@@ -1216,11 +1303,13 @@ class Supervisor:
     async def _separate(self, client: aiomqtt.Client) -> None:
         if self.cfg.min_separation_m <= 0:
             return
+        keep = self._hulls()
         decision = separation.decide(
             self._movers(),
             self.cfg.min_separation_m,
             moving=self._predict,
-            obstacles={k: o.segment(self.frame) for k, o in self.a.obstacles.items()},
+            obstacles={k: v[0] for k, v in keep.items()},
+            obstacle_reach_m={k: v[1] for k, v in keep.items()},
         )
         now = time.monotonic()
         for bid, boat in self.a.boats.items():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 import json
 import math
@@ -18,6 +19,7 @@ from companiond.fleet.model import (
     Obstacle,
     PlannedPiece,
     Replan,
+    around,
     assign,
     balance,
     clear_of,
@@ -28,6 +30,7 @@ from companiond.fleet.model import (
     replan,
     reroute,
     seg_distance,
+    straight,
 )
 from tests.fleet.lanes import lanes
 from tests.fleet.lanes import ll as _ll
@@ -378,6 +381,118 @@ def test_a_boat_whose_own_lanes_run_into_a_failed_boat_skips_that_part() -> None
     assert [x["boat"] for x in a.left_near] == ["b1"]
     assert a.left_near[0]["units"] == [1]
     assert a.left_near[0]["near"] == "b2"
-    # b3's lanes (north 40, 50) stay 20 m off it: left alone.
-    assert not reroute(a, "b3", positions={"b3": (40.0, 0.0)}, min_separation_m=15)
+    # b3's lanes (north 40, 50) stay 20 m off it, beyond the cut's reach at a 12 m hull
+    # clearance (12 + 5): left alone.
+    assert not reroute(
+        a, "b3", positions={"b3": (40.0, 0.0)}, min_separation_m=15, hull_clearance_m=12
+    )
     assert a.boats["b3"].pieces[0].state == "running"
+
+
+def _lane_by_hull() -> Assignment:
+    """b1 flying lane 0 (north 0, east), lane 1 back 30 m south; b2 failed 17 m north of lane 0."""
+    a = assign("pond", ORIGIN, 3.0, ["b1", "b2"], [_lanes([0, -30], 0), _lanes([60], 2)])
+    a.boats["b1"].pieces[0].state = "running"
+    a.boats["b2"].status = "failed"
+    a.obstacles["b2"] = Obstacle("b2", _ll(17, 50), _ll(17, 50), "offline", 100.0, True)
+    return a
+
+
+def test_reroute_acts_at_the_reach_the_replan_cuts_at_and_only_once() -> None:
+    # The three-boat flight ended blocked (0.922): b1's own lane passed 10-15 m off the
+    # hull, which reroute (acting within the clearance) left, while the separation rule
+    # (the clearance + 2 m) kept b1 short of it for ever. Lane 0 passes 17 m off a hull
+    # kept 15 m clear of: within the cut's 20 m, so it is cut there.
+    a = _lane_by_hull()
+    assert reroute(a, "b1", positions={"b1": (0.0, 0.0)}, min_separation_m=15, now=100.0)
+    hull = [(17.0, 50.0), (17.0, 50.0)]
+    new = a.boats["b1"].pieces[1:]
+    assert new
+    for p in new:
+        pts, units = p.local(F), p.units
+        for k, u in enumerate(units):
+            if u != CONNECTOR:
+                assert _far(pts[k : k + 2], hull) >= 20.0 - 0.05, p
+        assert _far(pts, hull) >= 15.0 - 0.05, p
+    assert {tuple(x["units"]) for x in a.left_near} >= {(0,)}
+    # What it cut clear is clear: asked again (every tick), it leaves it alone. (Acting at
+    # the cut's reach on the transits too re-cut the re-plan's own pieces, their transits
+    # only the clearance off: the supervisor's dead-boat test lost its re-planned pieces.)
+    version = a.version
+    assert not reroute(a, "b1", positions={"b1": (0.0, 0.0)}, min_separation_m=15, now=100.0)
+    assert a.version == version
+
+
+def test_the_replans_own_pieces_are_not_cut_again() -> None:
+    a = _survey()
+    for b in a.boats.values():
+        b.pieces[0].state = "running"
+    b2 = a.boats["b2"].pieces[0]
+    b2.leg, b2.leg_fraction = 0, 0.5
+    ob = [(20.0, 50.0), (20.0, 57.0)]
+    a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(*ob[0]), F.to_geodetic(*ob[1]), "off", 1.0)
+    r = replan(a, "b2", "offline", 1.0, positions={"b2": (20.0, 50.0)}, min_separation_m=15)
+    assert r is not None
+    assert r.moved_m
+    # b1 and b3 are far off the hull, their queues now end with b2's clear runs.
+    for bid in r.moved_m:
+        b = a.boats[bid]
+        b.pieces[0].state = "done"
+        assert not reroute(a, bid, positions={}, min_separation_m=15, now=1.0), bid
+
+
+def test_a_hull_not_seen_is_kept_clear_of_as_far_as_it_may_have_drifted() -> None:
+    ob = Obstacle("b2", _ll(17, 50), _ll(17, 50), "offline", 100.0, True, seen_t=98.0,
+                  drift_m_s=0.1)  # fmt: skip
+    assert ob.radius_m(98.0) == 0.0
+    assert ob.radius_m(158.0) == pytest.approx(6.0)
+    back = Obstacle.from_dict(json.loads(json.dumps(ob.as_dict())))
+    assert (back.seen_t, back.drift_m_s) == (98.0, 0.1)
+    # Seen at 98 s: at 100 s lane 0, 17 m off, is beyond a 10 m clearance + 5 m (+ 0.2 m of
+    # drift); two minutes on the hull may be 12 m nearer: lane 0's middle is cut then.
+    a = _lane_by_hull()
+    a.obstacles["b2"] = ob
+    assert not reroute(
+        a, "b1", positions={"b1": (0.0, 0.0)}, min_separation_m=15, hull_clearance_m=10,
+        now=100.0,
+    )  # fmt: skip
+    assert reroute(
+        a, "b1", positions={"b1": (0.0, 0.0)}, min_separation_m=15, hull_clearance_m=10,
+        now=220.0,
+    )  # fmt: skip
+    # Cut round the hull as it may be a minute on (10 + 0.1 × 182 + 5 m).
+    reach = 10.0 + 0.1 * (220.0 + 60.0 - 98.0) + 5.0
+    for p in a.boats["b1"].pieces[1:]:
+        pts = p.local(F)
+        for k, u in enumerate(p.units):
+            if u != CONNECTOR:
+                assert _far(pts[k : k + 2], [(17.0, 50.0), (17.0, 50.0)]) >= reach - 0.05
+    # The re-plan's cut grows the same way.
+    b = _survey()
+    for bp in b.boats.values():
+        bp.pieces[0].state = "running"
+    b.obstacles["b2"] = Obstacle("b2", _ll(20, 50), _ll(20, 50), "off", 0.0, drift_m_s=0.1)
+    early = replan(copy.deepcopy(b), "b2", "offline", 0.0, positions={}, min_separation_m=15)
+    late = replan(b, "b2", "offline", 100.0, positions={}, min_separation_m=15)
+    assert early is not None
+    assert late is not None
+    left = [sum(x["length_m"] for x in r.left_near) for r in (early, late)]
+    assert left[1] > left[0] + 10.0, left
+
+
+def test_the_ring_round_a_hull_keeps_to_the_water() -> None:
+    # A hull 3 m north of lane 0, by the south shore (water: north of -12 m): the shorter
+    # way round, south, runs through ring points on land (the transit would cross it).
+    hull = [(3.0, 50.0), (3.0, 50.0)]
+
+    def water(p: tuple[float, float]) -> bool:
+        return p[0] > -12.0
+
+    go = around(straight, [hull], 15.0, water=water)
+    way = go((0.0, 0.0), (0.0, 100.0))
+    assert len(way) > 2
+    assert all(water(p) for p in way), way
+    assert _far(way, hull) >= 15.0 - 0.05
+    # Without the water, the shorter way round goes over the shore.
+    dry = around(straight, [hull], 15.0)((0.0, 0.0), (0.0, 100.0))
+    assert not all(water(p) for p in dry)
