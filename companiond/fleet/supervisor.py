@@ -708,7 +708,9 @@ class Supervisor:
         # Where it was seen is where its telemetry last came from.
         age = 0.0 if lv.tel_mono is None else max(time.monotonic() - lv.tel_mono, 0.0)
         now = time.time()
-        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s))
+        # Offline, it died at speed as far as we know (its last sog may be old); online, its
+        # telemetry says how fast it goes.
+        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if offline else lv.sog)
         f = self.frame
         drift = self.cfg.hull_drift_m_s
         if self.current is not None:

@@ -84,11 +84,11 @@ async def test_a_split_survey_completes_and_a_dead_boats_lanes_are_finished(
     boats = _boats(broker.port)
     said: list[str] = []
     async with fake_boats(boats), events(broker.port) as evs:
-        # No separation: every lane of b2's goes on (with it, the parts near where b2
-        # stopped are left: test_a_boat_that_dies_mid_lane_is_kept_clear_of).
+        # No separation, no hull clearance: every lane of b2's goes on (with it, the parts
+        # near where b2 stopped are left: test_a_boat_that_dies_mid_lane_is_kept_clear_of).
         sup = Supervisor(
-            three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg(min_separation_m=0.0),
-            say=said.append,
+            three_boat_survey(), mqtt_cfg(broker.port),
+            fleet_cfg(min_separation_m=0.0, hull_clearance_m=0.0), say=said.append,
         )  # fmt: skip
         run = asyncio.create_task(_supervise(sup))
         # b2 dies on its first lane.
@@ -159,7 +159,8 @@ async def test_a_boat_that_dies_mid_lane_is_kept_clear_of(broker: Broker) -> Non
     # holds), and the boats given its lanes flew 0.1-12.3 m past it.
     boats = _boats(broker.port)
     async with fake_boats(boats), events(broker.port) as evs:
-        sup = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg())
+        # The fake boats' time runs 10 times faster: their coast is 8 s of it.
+        sup = Supervisor(three_boat_survey(), mqtt_cfg(broker.port), fleet_cfg(hull_coast_s=0.8))
         run = asyncio.create_task(_supervise(sup))
         while boats[1].leg < 1 or math.dist(boats[1].pos, (40.0, 0.0)) < 20:  # noqa: ASYNC110
             await asyncio.sleep(0.05)
@@ -175,17 +176,23 @@ async def test_a_boat_that_dies_mid_lane_is_kept_clear_of(broker: Broker) -> Non
     ob = a.obstacles["b2"]
     seg = ob.segment(a.frame)
     assert math.dist(seg[0], wreck) < 8.0  # last seen within a telemetry period of it
-    assert math.dist(seg[0], seg[1]) == pytest.approx(3.0 * 2.5, abs=0.5)  # its predicted stop
-    # No re-planned lane or transit within the separation of it...
+    # Its coast along its route (no course given): its braking stop at least (2.5 s of
+    # 3 m/s without figures), 8 s of its own time at the most (0.8 s at 30 m/s).
+    assert 7.0 <= math.dist(seg[0], seg[1]) <= 24.5
+    assert ob.drift_m_s == 0.1
+    assert ob.seen_t is not None
+    assert ob.seen_t <= ob.t
+    clearance = sup.cfg.hull_clearance_m
+    # No re-planned lane or transit within the hull's clearance of it...
     given = [p for b in a.boats.values() for p in b.pieces if (p.note or "").startswith("from b2")]
     assert given
     for p in given:
-        assert not path_near(p.local(a.frame), [seg, [wreck]], 15.0), p.id
+        assert not path_near(p.local(a.frame), [seg, [wreck]], clearance), p.id
     # ... nor any boat after it died (ground truth: the fake boats' own positions).
     for b in (boats[0], boats[2]):
         after = b.track[died[b.vid] :]
         assert after
-        assert min(math.dist(q, wreck) for q in after) >= 15.0 - 0.5, b.vid
+        assert min(math.dist(q, wreck) for q in after) >= clearance - 0.5, b.vid
     # The part left is reported: which lane, how long, near which boat; retained too.
     assert a.left_near
     assert {x["near"] for x in a.left_near} == {"b2"}
@@ -229,6 +236,56 @@ def test_an_obstacle_is_held_until_its_boat_is_seen_again_or_an_operator_clears_
     assert sup.a.obstacles == {}
 
 
+def test_a_retained_clear_is_not_acted_on() -> None:
+    # Retained, an operator's clear would clear the hull again for every supervisor of the
+    # survey to come (a restarted one too), long after anyone saw it gone.
+    said: list[str] = []
+    sup = Supervisor(three_boat_survey(), mqtt_cfg(1), fleet_cfg(), say=said.append)
+    tel = json.dumps({"lat": _ll(40, 20)[0], "lon": _ll(40, 20)[1], "sog_m_s": 3.0}).encode()
+    sup._on_status("b2", "online")
+    sup._take_telemetry("b2", tel)
+    sup.fold_telemetry()
+    sup._on_status("b2", "offline")
+    assert "b2" in sup.a.obstacles
+    topic = "companiond/fleet/pond/clear"
+    sup._on_message(aiomqtt.Message(topic, b"b2", 1, True, 1, None))
+    assert "b2" in sup.a.obstacles
+    assert any("retained message on companiond/fleet/pond/clear is not acted on" in m
+               for m in said)  # fmt: skip
+    sup._on_message(aiomqtt.Message(topic, b"b2", 1, False, 2, None))
+    assert "b2" not in sup.a.obstacles
+
+
+def test_the_obstacle_of_a_boat_failed_online_follows_it() -> None:
+    # Held, stuck or aborted, its telemetry still comes: its hull is where that says (it
+    # was told to hold, and drifts or glides on), not where it failed.
+    sup = Supervisor(three_boat_survey(), mqtt_cfg(1), fleet_cfg(), say=lambda m: None)
+
+    def tel(n: float, e: float, sog: float, cog: float | None = None) -> bytes:
+        lat, lon = _ll(n, e)
+        return json.dumps({"lat": lat, "lon": lon, "sog_m_s": sog, "cog_deg": cog}).encode()
+
+    sup._on_status("b3", "online")
+    sup._take_telemetry("b3", tel(80, 20, 2.0, 90.0))
+    sup.fold_telemetry()
+    sup._fail("b3", "held by its failsafe")
+    ob = sup.a.obstacles["b3"]
+    at, to = ob.segment(sup.frame)
+    assert math.dist(at, (80, 20)) < 0.01
+    # Gliding on east along its course: 8 s of its 2 m/s.
+    assert math.dist(to, (80, 36)) < 0.01
+    sup._take_telemetry("b3", tel(83, 40, 0.0))
+    sup.fold_telemetry()
+    at, to = sup.a.obstacles["b3"].segment(sup.frame)
+    assert math.dist(at, (83, 40)) < 0.01
+    assert math.dist(to, (83, 40)) < 0.01  # at rest now
+    assert not sup.a.obstacles["b3"].offline
+    # Seen all along: it has not drifted out of sight.
+    seen = sup.a.obstacles["b3"].seen_t
+    assert seen is not None
+    assert sup.a.obstacles["b3"].radius_m(seen) == 0.0
+
+
 def test_the_survey_ends_when_every_boat_left_waits_on_a_failed_boat() -> None:
     sup = Supervisor(three_boat_survey(), mqtt_cfg(1), fleet_cfg(), say=lambda m: None)
     a = sup.a
@@ -259,10 +316,12 @@ async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
     # Stuck at its start (70, 0), it stays in the water: lane 4's west end, within the
     # separation of it, is left and said so; the rest of its lanes are flown. b2, if it
     # is still to fly lane 3's west end (10 m from b3) when b3 is called stuck, keeps
-    # station short of b3, and its lanes are left too (how far b2 got is a race).
+    # station short of b3, and its lanes are left too (how far b2 got is a race). Lane 5's
+    # west end too when the fake boat, stuck, still says it makes 3 m/s: its coast (8 s of
+    # that along its route) then reaches within the cut of it.
     left = {u for x in a.left_near for u in x["units"]}
     assert 4 in left
-    assert left <= {2, 3, 4}
+    assert left <= {2, 3, 4, 5}
     assert all(x["near"] == "b3" for x in a.left_near)
     assert a.units_done() == set(range(6)) - left
     assert "b3" in a.obstacles
