@@ -416,10 +416,11 @@ class FleetConfig(_Section):
     # Two boats closer than this (now, or on their predicted next 25 s): one keeps station.
     min_separation_m: float = Field(default=15.0, ge=0, allow_inf_nan=False)
     # A failed boat's hull (stopped or drifting, not steered) is kept this clear of, beyond
-    # where it may be: the passing boat's own tracking error and turn overshoot (3 m) and
-    # both hulls' half lengths (2 × 1.75 m) and the GNSS error of both (2 × 1 m): 8.5 m,
-    # rounded to 9 (docs/fleet.md). 0: failed boats are not kept clear of.
-    hull_clearance_m: float = Field(default=9.0, ge=0, allow_inf_nan=False)
+    # where it may be: the passing boat's tracking error (1.5 m), both hulls' half lengths
+    # (2 × 1.75 m) and the error of the hull's last fix (1 m). Lanes and transits round it
+    # start 5 m beyond (a turn's overshoot, a boat circling its station). docs/fleet.md.
+    # 0: failed boats are not kept clear of.
+    hull_clearance_m: float = Field(default=6.0, ge=0, allow_inf_nan=False)
     # How fast the water where a failed boat may be grows once it is no longer seen, m/s:
     # its drift with the current and the wind (HOLD does not hold a boat's position). With
     # a force map, its predicted current at the hull when that is faster.

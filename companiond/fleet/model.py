@@ -1055,7 +1055,11 @@ def reroute(
     if not keep_now:
         return False
     here = positions.get(bid)
-    chunks = [c for c in remaining(boat, f, here) if c.units]
+    # Each open piece's rest, and where its work came from (a re-plan's note), kept on.
+    whence = [p.note for p in boat.pieces if p.state in OPEN]
+    rests = list(zip(remaining(boat, f, here), whence, strict=True))
+    chunks = [c for c, _ in rests if c.units]
+    notes = [w for c, w in rests if c.units]
     segs = [v[0] for v in keep_now.values()]
     reach_now = [v[1] for v in keep_now.values()]
     if not any(_runs_into(c, segs, reach_now, grown(reach_now, RING_MARGIN_M)) for c in chunks):
@@ -1071,7 +1075,7 @@ def reroute(
             p.state, p.note = "moved", "cut clear of a failed boat"
     start = here if here is not None else chunks[0].pts[0]
     n = len(boat.pieces)
-    for c in chunks:
+    for c, whose in zip(chunks, notes, strict=True):
         runs, near = clear_of(c, segs, cut)
         for x in near:
             lanes = sorted({u for u in x.units if u != CONNECTOR})
@@ -1094,7 +1098,11 @@ def reroute(
                 continue
             n += 1
             pid = f"{a.survey}-{a.run}-{bid}-{n}" if a.run else f"{a.survey}-{bid}-{n}"
-            boat.pieces.append(Piece(pid, [f.to_geodetic(*q) for q in pts], legs, note="cut clear"))
+            # Cut again, said once.
+            note = whose if (whose or "").startswith("cut clear") else "cut clear"
+            if whose and note != whose:
+                note = f"cut clear ({whose})"
+            boat.pieces.append(Piece(pid, [f.to_geodetic(*q) for q in pts], legs, note=note))
             start = r.pts[-1]
     a.version += 1
     return True

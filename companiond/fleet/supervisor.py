@@ -68,6 +68,7 @@ REROUTE_S = 2.0
 # A failed boat still online whose obstacle is moved to where it is now once it has gone this
 # far from where the obstacle has it, m.
 FOLLOW_M = 1.0
+FRESH_S = 2.0  # a failed boat's telemetry this recent says how fast it went when it failed
 
 
 class SupervisorRefusedError(FleetError):
@@ -708,9 +709,10 @@ class Supervisor:
         # Where it was seen is where its telemetry last came from.
         age = 0.0 if lv.tel_mono is None else max(time.monotonic() - lv.tel_mono, 0.0)
         now = time.time()
-        # Offline, it died at speed as far as we know (its last sog may be old); online, its
-        # telemetry says how fast it goes.
-        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if offline else lv.sog)
+        # Its speed as its telemetry said it; offline with that telemetry old (a link lost,
+        # its last will late), it may have been at the survey's speed since.
+        stale = offline and age > FRESH_S
+        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if stale else lv.sog)
         f = self.frame
         drift = self.cfg.hull_drift_m_s
         if self.current is not None:

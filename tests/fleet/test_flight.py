@@ -35,7 +35,7 @@ from companiond.analysis.evaluate import swept_coverage
 from companiond.config import FleetConfig, MqttConfig
 from companiond.control.xte import Track
 from companiond.coverage.plan import plan_lake
-from companiond.fleet.command import Prepared, _water_transit
+from companiond.fleet.command import Prepared, _on_water, _water_transit
 from companiond.fleet.model import assign
 from companiond.fleet.supervisor import Supervisor
 from companiond.fleet.survey_plan import pieces_from_plan
@@ -109,10 +109,10 @@ async def _fleet(
     from companiond.coverage.transit import Transits
 
     r = sim_turn_radius_m(SPEED)
-    transit = _water_transit(
-        a, plan.frame, Transits(plan.region, radius=r, clearance=min(r, pond.spacing_m / 2))
-    )
-    prep = Prepared(a, plan.region, plan.frame, pond.swath_m, transit)
+    transits = Transits(plan.region, radius=r, clearance=min(r, pond.spacing_m / 2))
+    transit = _water_transit(a, plan.frame, transits)
+    water = _on_water(a, plan.frame, transits)
+    prep = Prepared(a, plan.region, plan.frame, pond.swath_m, transit, water)
     async with contextlib.AsyncExitStack() as stack:
         sims: dict[str, SimProcess] = {}
         procs: dict[str, Any] = {}
@@ -150,6 +150,14 @@ def _min_distance(sims: dict[str, SimProcess]) -> float:
     return float(closest_approach(_truth(sims), ORIGIN)["gap_m"])
 
 
+def _flown(sup: Supervisor, bid: str) -> float:
+    """The share of its first piece a boat has flown."""
+    piece = sup.a.boats[bid].pieces[0]
+    if piece.state == "done":
+        return 1.0
+    return piece.done_m(sup.frame) / piece.length_m(sup.frame) if piece.state == "running" else 0.0
+
+
 async def _fly(
     tmp: Path,
     broker: Broker,
@@ -159,10 +167,14 @@ async def _fly(
     kill_at: float,
     limit_s: float,
     sep: float = SEPARATION_M,
-) -> tuple[Supervisor, float, float, float, float]:
-    """Fly; the supervisor, the swept share, the least distance of every two boats in the
-    water (any mode, the killed one until killed), of every two in OFFBOARD, and of the
-    killed boat's hull (after it was killed) to any other."""
+    *,
+    when: str | None = None,
+    fleet: dict[str, Any] | None = None,
+) -> tuple[Supervisor, float, float, float, float, list[dict[str, Any]]]:
+    """Fly; kill `kill` once boat `when` (itself by default) has flown `kill_at` of its
+    piece. The supervisor, the swept share, the least distance of every two boats in the
+    water (any mode, the killed one until killed), of every two in OFFBOARD, of the killed
+    boat's hull (after it was killed) to any other, and the hull's truth after the kill."""
 
     def say(m: str) -> None:
         print(f"fleet: {m}", flush=True)
@@ -172,21 +184,18 @@ async def _fly(
         sup = Supervisor(
             prep.assignment,
             MqttConfig(port=broker.port, reconnect_min_s=0.2, reconnect_max_s=1.0),
-            FleetConfig(discover_s=40.0, min_separation_m=sep, stuck_s=60.0),
+            FleetConfig(discover_s=40.0, min_separation_m=sep, stuck_s=60.0, **(fleet or {})),
             transit=prep.transit,
+            water=prep.water,
             say=say,
         )
         flog = FlightLog(sup, tmp / "flight.json")
         run = asyncio.create_task(sup.run())
         try:
             async with flog.running(), asyncio.timeout(limit_s):
-                # Killed once it has flown `kill_at` of its piece (SIGKILL: no goodbye; the
-                # broker sends its last will).
-                piece = sup.a.boats[kill].pieces[0]
-                while not (  # noqa: ASYNC110
-                    piece.state == "running"
-                    and piece.done_m(sup.frame) > kill_at * piece.length_m(sup.frame)
-                ):
+                # Killed once `when` has flown `kill_at` of its piece (SIGKILL: no goodbye;
+                # the broker sends its last will).
+                while _flown(sup, when or kill) <= kill_at:  # noqa: ASYNC110
                     await asyncio.sleep(0.2)
                 procs[kill].kill()
                 killed_at = time.time()
@@ -218,41 +227,46 @@ async def _fly(
         f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart ({flying:.1f} m both "
         f"in OFFBOARD); the killed boat's hull, drifting in HOLD, {wreck:.1f} m off another"
     )
-    return sup, cov, gap, flying, wreck
+    return sup, cov, gap, flying, wreck, hull
 
 
 @pytest.mark.timeout(420)
 async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
-    sup, cov, _, flying, wreck = await _fly(
-        tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.3, 300
-    )
+    # b2 is killed while b1 still has work: once b1 has flown 40 % of its loop (b2 then
+    # holds its start, on b1's loop, until b1 has passed; killed at its own 30 % it was
+    # always after b1 had finished, and its rest was all left near its hull). The sim's
+    # water is still (no wind, no current): its hull drifts at 2 cm/s at the most.
+    sup, cov, _, flying, wreck, hull = await _fly(
+        tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.4, 300, when="b1",
+        fleet={"hull_drift_m_s": 0.02},
+    )  # fmt: skip
     a = sup.a
+    clearance = sup.cfg.hull_clearance_m
     assert a.finished
+    # The hull was in the water after the kill (ground truth), the whole flight on.
+    assert hull, "no truth record of the killed boat's hull after the kill"
+    assert hull[-1]["t"] - hull[0]["t"] >= 10.0
+    assert a.boats["b2"].status == "failed"
+    assert "offline" in (a.boats["b2"].reason or "")
     # Every lane is done but those left near the killed boat's hull, which stays in the
-    # water (said in left_near); nobody came within the separation of it (ground truth).
+    # water (said in left_near).
     left = {u for x in a.left_near for u in x["units"]}
     assert a.units_done() | left == set(range(a.units)), sup.render()
     assert all(x["near"] == "b2" for x in a.left_near)
-    assert wreck >= SEPARATION_M, wreck
-    assert a.boats["b2"].status == "failed"
-    assert "offline" in (a.boats["b2"].reason or "")
+    # b2's loop went to b1, beyond the reach of its hull (the far side of the island), and
+    # b1 flew it; nobody came within the hull clearance of the hull (ground truth).
     (r,) = a.replans
-    # On this 40 m pond most of what b2 had left lies within the separation (+ 5 m) of
-    # where it stopped: all of it, measured, so b1 may be given nothing.
-    assert set(r.moved_m) <= {"b1"}
-    # Judged on the two in OFFBOARD: b2, held at its start (in HOLD) until b1's loop is
-    # done, sits on that loop, and b1 passes it at 5 m (any mode, printed): the quick pond's
-    # split puts b2's start on b1's loop, and neither waiting nor going keeps 10 m. Open.
+    assert r.moved_m.get("b1", 0.0) > 0.0, r
+    given = [p for p in a.boats["b1"].pieces if "from b2" in (p.note or "")]
+    assert given
+    assert all(p.state == "done" for p in given), [(p.id, p.state) for p in given]
+    assert wreck >= clearance, wreck
+    # Judged on the two in OFFBOARD (b2, held at its start, sits in HOLD on b1's loop).
     assert flying >= SEPARATION_M, flying
-    # On the velocity contract this swept 0.92-0.96 when b1 was paused for b2 just after
-    # its start: come to rest off its loop, b1 flew on inside it (the daemon's legs ran
-    # ahead of it) and an arc was never swept. A start is now held instead (b1 waits on
-    # its first waypoint), and the rest of a dead boat is cut where it was last seen. Now
-    # its hull's water (the separation around it, on a 40 m pond) is left: 0.94 measured
-    # with the cut 3 m beyond the separation, 0.848 at 5 m (before the hull was kept clear
-    # of: >= 0.97, flown past at 0.1-12.3 m).
+    # Swept: the hull's reach (6 m + 5 m where lanes are cut) on a 40 m pond is left. It
+    # was >= 0.97 flying past the hull (0.1-12.3 m), 0.848 kept 15 m clear of it.
     assert cov >= 0.8, f"the tracks swept {cov:.3f} of the water"
 
 
@@ -265,14 +279,15 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
     sep = float(os.environ.get("COMPANIOND_FLEET_SEP", SEPARATION_M))
-    sup, cov, gap, _, wreck = await _fly(
+    sup, cov, gap, _, wreck, _ = await _fly(
         tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
     )
     a = sup.a
     assert a.finished
     left = {u for x in a.left_near for u in x["units"]}
     assert a.units_done() | left == set(range(a.units)), sup.render()
-    assert wreck >= sep, f"a boat came within {wreck:.1f} m of the killed boat's hull"
+    clearance = sup.cfg.hull_clearance_m
+    assert wreck >= clearance, f"a boat came within {wreck:.1f} m of the killed boat's hull"
     assert a.boats["b2"].status == "failed"
     assert set(a.replans[0].moved_m) <= {"b1", "b3"}
     assert cov >= 0.97, f"the tracks swept {cov:.3f} of the water"
