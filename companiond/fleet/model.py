@@ -703,6 +703,15 @@ def path_near(
 
 
 RING = 16  # points around an obstacle a transit may go round it by
+TRANSIT_CLOSER_M = 0.5  # a way out from within an obstacle's reach may come this much nearer
+
+
+def _distance(p: NE, o: Sequence[NE]) -> float:
+    if len(o) == 1:
+        return math.dist(p, o[0])
+    return min(seg_distance(p, a, b) for a, b in itertools.pairwise(o))
+
+
 # Beyond the separation: the ring's chords, and where cut lanes start (a jet boat wanders
 # about 4 m off its path, separation.KEEP_MARGIN_M: at 3 m, a boat given a cut loop on the
 # quick pond found itself within the separation of the dead boat and waited).
@@ -746,15 +755,21 @@ def around(
         nodes += [q for q in ring if water is None or water(q)]
     cache: dict[tuple[NE, NE], list[NE]] = {}
 
-    def clear(a: NE, b: NE) -> list[NE] | None:
+    def clear(a: NE, b: NE, reach: Sequence[float]) -> list[NE] | None:
         if (a, b) not in cache:
             cache[(a, b)] = transit(a, b)
         way = cache[(a, b)]
-        return None if path_near(way, obstacles, sep_m) else way
+        return None if path_near(way, obstacles, reach) else way
 
     def go(p: NE, q: NE) -> list[NE]:
+        # From a point within an obstacle's reach (a boat the hull came to rest by), a
+        # way out that comes no nearer than it is is clear.
+        here = []
+        for o, r in zip(obstacles, reaches, strict=True):
+            d = _distance(p, o)
+            here.append(r if d >= r else d - TRANSIT_CLOSER_M)
         direct = transit(p, q)
-        if not path_near(direct, obstacles, sep_m):
+        if not path_near(direct, obstacles, here):
             return direct
         # Dijkstra over p, the rings and q, the legs checked as they are reached.
         pts = [p, *nodes, q]
@@ -772,7 +787,7 @@ def around(
             for j in range(len(pts)):
                 if done[j] or dist[i] + math.dist(pts[i], pts[j]) >= dist[j]:
                     continue
-                way = clear(pts[i], pts[j])
+                way = clear(pts[i], pts[j], here if i == 0 else reaches)
                 if way is not None:
                     d = dist[i] + _length(way)
                     if d < dist[j]:

@@ -34,6 +34,7 @@ BRAKE_S = 2.5
 # its point (the three-boat flight: up to 4 m off it, at 0.85 m/s).
 KEEP_MARGIN_M = 5.0
 OBSTACLE_RESUME_M = 2.0  # a boat waiting short of a failed boat goes on this beyond the separation
+OBSTACLE_CLOSER_M = 1.0  # a boat within an obstacle's reach may go on unless it gets this nearer
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,9 +272,16 @@ def decide(
             # hands out lanes from a little beyond it (so a re-planned boat never waits).
             # A boat waiting for it goes on only 2 m beyond (it wanders keeping station: a
             # lane ~the separation off it flapped, wait, go, wait, in the three-boat flight).
-            d = float(np.min(route_distance(mine, [seg])))
+            ds = route_distance(mine, [seg])
+            d = float(np.min(ds))
             reach = (obstacle_reach_m or {}).get(oid, min_separation_m)
-            if d < reach + (OBSTACLE_RESUME_M if m.yielding else 0.0):
+            # A boat already within the reach (the hull came to rest, or drifted, near it)
+            # is kept short only of coming nearer: waiting there is no clearer than going
+            # away, and it waited for ever (the quick pond ended blocked at 0.45 swept).
+            limit = reach + (OBSTACLE_RESUME_M if m.yielding else 0.0)
+            if float(ds[0]) < reach:
+                limit = float(ds[0]) - OBSTACLE_CLOSER_M
+            if d < limit:
                 gaps[(oid, m.id)] = d
                 moves = False
                 wait.setdefault(m.id, oid)

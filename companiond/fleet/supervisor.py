@@ -640,6 +640,9 @@ class Supervisor:
             # Its hull is still in the water: kept clear of until it is seen again.
             self._add_obstacle(bid, reason, offline=lv.status == "offline")
         boat.status = status  # type: ignore[assignment]
+        # Out of the survey it waits for nobody: a "go on" would resume the mission of a
+        # boat told to hold (the quick pond's dead b2 was sent one).
+        boat.waiting_for = None
         positions = {b: lv.pos for b, lv in self.live.items() if lv.pos is not None}
         # A boat waiting for this one keeps its waiting_for: the next separation tick finds
         # nobody flying in its way and resumes it (clearing it here skipped that resume).

@@ -496,3 +496,14 @@ def test_the_ring_round_a_hull_keeps_to_the_water() -> None:
     # Without the water, the shorter way round goes over the shore.
     dry = around(straight, [hull], 15.0)((0.0, 0.0), (0.0, 100.0))
     assert not all(water(p) for p in dry)
+
+
+def test_a_way_out_from_within_a_hulls_reach_comes_no_nearer() -> None:
+    # The hull came to rest 4 m from a boat: a transit from there round it goes away.
+    hull = [(4.0, 0.0), (4.0, 0.0)]
+    go = around(straight, [hull], 10.0)
+    way = go((0.0, 0.0), (20.0, 0.0))  # beyond it: the straight way runs through it
+    assert len(way) > 2
+    assert _far(way, hull) >= 4.0 - 0.5
+    # Straight on past its side, away from it from the start, is clear as it is.
+    assert go((0.0, 0.0), (0.0, 60.0)) == [(0.0, 0.0), (0.0, 60.0)]

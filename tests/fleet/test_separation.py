@@ -182,6 +182,21 @@ def test_a_boat_flying_at_a_failed_boat_in_the_water_keeps_station_short_of_it()
     assert decide([dead, waits], SEP, obstacles=ob).wait == {"d": "a"}
 
 
+def test_a_boat_keeps_a_hulls_own_reach_and_inside_it_may_only_go_away() -> None:
+    dead = Mover("a", (0.0, 10.0), [(0.0, 100.0)], 3.0, 900.0, moving=False)
+    ob = {"a": [(0.0, 10.0), (0.0, 17.5)]}
+    # A lane 10 m off the hull: within the separation (15 m), beyond its reach (6 m).
+    b = Mover("b", (10.0, -30.0), [(10.0, 100.0)], 3.0, 100.0, moving=True)
+    assert decide([dead, b], SEP, obstacles=ob).wait == {"b": "a"}
+    assert decide([dead, b], SEP, obstacles=ob, obstacle_reach_m={"a": 6.0}).wait == {}
+    # The hull came to rest 4 m from a boat: it may go on away from it (waiting there is no
+    # clearer), not nearer.
+    away = Mover("c", (4.0, 10.0), [(30.0, 10.0)], 3.0, 100.0, moving=True)
+    assert decide([dead, away], SEP, obstacles=ob, obstacle_reach_m={"a": 6.0}).wait == {}
+    nearer = Mover("c", (4.0, 10.0), [(-30.0, 10.0)], 3.0, 100.0, moving=True)
+    assert decide([dead, nearer], SEP, obstacles=ob, obstacle_reach_m={"a": 6.0}).wait == {"c": "a"}
+
+
 def test_a_finished_boat_parks_at_the_nearest_spot_clear_of_the_routes() -> None:
     from companiond.fleet.separation import park_spot, route_distance
 
