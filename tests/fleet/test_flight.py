@@ -158,6 +158,13 @@ def _flown(sup: Supervisor, bid: str) -> float:
     return piece.done_m(sup.frame) / piece.length_m(sup.frame) if piece.state == "running" else 0.0
 
 
+def _nearest(sup: Supervisor, bid: str) -> float:
+    """How far the nearest other boat is from one, as the supervisor sees them."""
+    here = sup.live[bid].pos
+    others = [lv.pos for b, lv in sup.live.items() if b != bid and lv.pos is not None]
+    return min((math.dist(here, q) for q in others), default=math.inf) if here else 0.0
+
+
 async def _fly(
     tmp: Path,
     broker: Broker,
@@ -169,10 +176,12 @@ async def _fly(
     sep: float = SEPARATION_M,
     *,
     when: str | None = None,
+    apart_m: float = 0.0,
     fleet: dict[str, Any] | None = None,
 ) -> tuple[Supervisor, float, float, float, float, list[dict[str, Any]]]:
     """Fly; kill `kill` once boat `when` (itself by default) has flown `kill_at` of its
-    piece. The supervisor, the swept share, the least distance of every two boats in the
+    piece, and every other boat is `apart_m` from it (as the supervisor sees them). The
+    supervisor, the swept share, the least distance of every two boats in the
     water (any mode, the killed one until killed), of every two in OFFBOARD, of the killed
     boat's hull (after it was killed) to any other, and the hull's truth after the kill."""
 
@@ -195,7 +204,7 @@ async def _fly(
             async with flog.running(), asyncio.timeout(limit_s):
                 # Killed once `when` has flown `kill_at` of its piece (SIGKILL: no goodbye;
                 # the broker sends its last will).
-                while _flown(sup, when or kill) <= kill_at:  # noqa: ASYNC110
+                while _flown(sup, when or kill) <= kill_at or _nearest(sup, kill) < apart_m:  # noqa: ASYNC110
                     await asyncio.sleep(0.2)
                 procs[kill].kill()
                 killed_at = time.time()
@@ -236,10 +245,11 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
 ) -> None:
     # b2 is killed while b1 still has work: once b1 has flown 40 % of its loop (b2 then
     # holds its start, on b1's loop, until b1 has passed; killed at its own 30 % it was
-    # always after b1 had finished, and its rest was all left near its hull). The sim's
+    # always after b1 had finished, and its rest was all left near its hull), and not while
+    # b1 passes it (15 m apart: b1 would then be where b2's hull glides to). The sim's
     # water is still (no wind, no current): its hull drifts at 2 cm/s at the most.
     sup, cov, _, flying, wreck, hull = await _fly(
-        tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.4, 300, when="b1",
+        tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.4, 300, when="b1", apart_m=15.0,
         fleet={"hull_drift_m_s": 0.02},
     )  # fmt: skip
     a = sup.a
