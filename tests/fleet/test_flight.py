@@ -289,14 +289,17 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
     sep = float(os.environ.get("COMPANIOND_FLEET_SEP", SEPARATION_M))
-    sup, cov, gap, _, wreck, _ = await _fly(
-        tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
-    )
+    # The sim's water is still (no wind, no current): its hull drifts 2 cm/s at the most.
+    sup, cov, gap, _, wreck, hull = await _fly(
+        tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep,
+        fleet={"hull_drift_m_s": 0.02},
+    )  # fmt: skip
     a = sup.a
     assert a.finished
     left = {u for x in a.left_near for u in x["units"]}
     assert a.units_done() | left == set(range(a.units)), sup.render()
     clearance = sup.cfg.hull_clearance_m
+    assert hull, "no truth record of the killed boat's hull after the kill"
     assert wreck >= clearance, f"a boat came within {wreck:.1f} m of the killed boat's hull"
     assert a.boats["b2"].status == "failed"
     assert set(a.replans[0].moved_m) <= {"b1", "b3"}
