@@ -704,6 +704,10 @@ def path_near(
 
 RING = 16  # points around an obstacle a transit may go round it by
 TRANSIT_CLOSER_M = 0.5  # a way out from within an obstacle's reach may come this much nearer
+# How much more than the reach a transit round an obstacle keeps: a turn's overshoot past a
+# corner (3 m; the quick pond's b1, on a transit at the reach, passed the hull 0.4 m beyond
+# the clearance, ground truth).
+TRANSIT_MARGIN_M = 3.0
 
 
 def _distance(p: NE, o: Sequence[NE]) -> float:
@@ -728,7 +732,8 @@ def around(
     *,
     water: WaterFn | None = None,
 ) -> TransitFn:
-    """`transit`, going round the obstacles when it would pass within `sep_m` of one.
+    """`transit`, going round the obstacles when it would pass within `sep_m` of one
+    (+ `TRANSIT_MARGIN_M`).
 
     A blocked transit is replaced by the shortest clear one through a ring of points
     around each obstacle (each leg by `transit`, so around islands too; a ring point off
@@ -738,6 +743,9 @@ def around(
     reaches = _reaches(obstacles, sep_m)
     if not obstacles or max(reaches) <= 0:
         return transit
+    # A transit is flown with corners cut and overshot: it keeps this more (the ring's
+    # chords keep RING_MARGIN_M more).
+    checks = [r + TRANSIT_MARGIN_M for r in reaches]
     nodes: list[NE] = []
     for o, reach in zip(obstacles, reaches, strict=True):
         c = (sum(p[0] for p in o) / len(o), sum(p[1] for p in o) / len(o))
@@ -765,7 +773,7 @@ def around(
         # From a point within an obstacle's reach (a boat the hull came to rest by), a
         # way out that comes no nearer than it is is clear.
         here = []
-        for o, r in zip(obstacles, reaches, strict=True):
+        for o, r in zip(obstacles, checks, strict=True):
             d = _distance(p, o)
             here.append(r if d >= r else d - TRANSIT_CLOSER_M)
         direct = transit(p, q)
@@ -787,7 +795,7 @@ def around(
             for j in range(len(pts)):
                 if done[j] or dist[i] + math.dist(pts[i], pts[j]) >= dist[j]:
                     continue
-                way = clear(pts[i], pts[j], here if i == 0 else reaches)
+                way = clear(pts[i], pts[j], here if i == 0 else checks)
                 if way is not None:
                     d = dist[i] + _length(way)
                     if d < dist[j]:

@@ -1304,7 +1304,11 @@ class Supervisor:
             ),
             True,
         )
-        margin = separation.RESUME_MARGIN_M if lv.start_held_for else separation.START_MARGIN_M
+        # Held or not yet, a start goes out only once its track stays the resume margin
+        # clear: at the pause margin a start on the quick pond went out at 15.0 m and was
+        # paused a tick later at 14.8 m, and the boat, keeping station just after its
+        # start, wandered to 4.5-5 m of the other (both in OFFBOARD).
+        margin = separation.RESUME_MARGIN_M
         return flying.first_within(near, mine, self.cfg.min_separation_m + margin)
 
     async def _separate(self, client: aiomqtt.Client) -> None:
