@@ -425,10 +425,11 @@ class FleetConfig(_Section):
     # its drift with the current and the wind (HOLD does not hold a boat's position). With
     # a force map, its predicted current at the hull when that is faster.
     hull_drift_m_s: float = Field(default=0.1, ge=0, allow_inf_nan=False)
-    # How far a boat whose companion died runs on, in seconds of its last speed: PX4 flies
-    # the last setpoint for COM_OF_LOSS_T (1 s), then HOLDs, and a jet hull with no thrust
-    # glides (150 kg kayak from 3 m/s: about 19 m). Its braking figures, if longer, win.
-    hull_coast_s: float = Field(default=8.0, ge=0, allow_inf_nan=False)
+    # How far a boat whose companion died runs on, in seconds of its speed: PX4 flies the
+    # last setpoint for COM_OF_LOSS_T (1 s), then HOLDs, and a jet hull with no thrust
+    # glides (150 kg kayak from 3 m/s: 18.8 m; 24.6-24.7 m in all, measured). Its braking
+    # figures, if longer, win.
+    hull_coast_s: float = Field(default=9.0, ge=0, allow_inf_nan=False)
     # The most one boat may be given to fly (its fuel), m; a longer piece is refused.
     max_piece_m: float = Field(default=20_000.0, gt=0, allow_inf_nan=False)
     # A boat held by its failsafe longer than this, or with no progress this long, has

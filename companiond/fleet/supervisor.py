@@ -712,10 +712,13 @@ class Supervisor:
         # Where it was seen is where its telemetry last came from.
         age = 0.0 if lv.tel_mono is None else max(time.monotonic() - lv.tel_mono, 0.0)
         now = time.time()
-        # Its speed as its telemetry said it; offline with that telemetry old (a link lost,
-        # its last will late), it may have been at the survey's speed since.
-        stale = offline and age > FRESH_S
-        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if stale else lv.sog)
+        # Its speed as its telemetry said it; offline while on a mission (PX4 flies the last
+        # setpoint, the survey's speed, for COM_OF_LOSS_T: a boat killed as it sped up from
+        # a pause at 2.3 m/s glided 25 m, 18 m predicted from its sog), or with that
+        # telemetry old (a link lost, its last will late), the survey's speed at least.
+        driven = self._mission(bid).get("state") in ("running", "paused")
+        fast = offline and (driven or age > FRESH_S)
+        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if fast else lv.sog)
         f = self.frame
         drift = self.cfg.hull_drift_m_s
         if self.current is not None:

@@ -272,8 +272,8 @@ def test_the_obstacle_of_a_boat_failed_online_follows_it() -> None:
     ob = sup.a.obstacles["b3"]
     at, to = ob.segment(sup.frame)
     assert math.dist(at, (80, 20)) < 0.01
-    # Gliding on east along its course: 8 s of its 2 m/s.
-    assert math.dist(to, (80, 36)) < 0.01
+    # Gliding on east along its course: 9 s of its 2 m/s.
+    assert math.dist(to, (80, 38)) < 0.01
     sup._take_telemetry("b3", tel(83, 40, 0.0))
     sup.fold_telemetry()
     at, to = sup.a.obstacles["b3"].segment(sup.frame)
@@ -317,7 +317,7 @@ async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
     # separation of it, is left and said so; the rest of its lanes are flown. b2, if it
     # is still to fly lane 3's west end (10 m from b3) when b3 is called stuck, keeps
     # station short of b3, and its lanes are left too (how far b2 got is a race). Lane 5's
-    # west end too when the fake boat, stuck, still says it makes 3 m/s: its coast (8 s of
+    # west end too when the fake boat, stuck, still says it makes 3 m/s: its coast (9 s of
     # that along its route) then reaches within the cut of it.
     left = {u for x in a.left_near for u in x["units"]}
     assert 4 in left
