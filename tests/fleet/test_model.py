@@ -324,8 +324,8 @@ def _two_failed(**kw: Any) -> tuple[Assignment, Replan | None]:
     )  # fmt: skip
     for b in a.boats.values():
         b.pieces[0].state = "running"
-    a.boats["b3"].status = "failed"  # failed before, stopped at 18 m north, 80 m east
-    a.obstacles["b3"] = Obstacle("b3", F.to_geodetic(18, 80), F.to_geodetic(18, 80), "x", 1.0)
+    a.boats["b3"].status = "failed"  # failed before, stopped at 18 m north, 95 m east
+    a.obstacles["b3"] = Obstacle("b3", F.to_geodetic(18, 95), F.to_geodetic(18, 95), "x", 1.0)
     a.obstacles["b2"] = Obstacle("b2", F.to_geodetic(40, 0), F.to_geodetic(40, 5), "x", 1.0)
     # b2's lane is clear from 25 m east; b1 (its queue ends at 0, 100) would cross b3 to it.
     r = replan(a, "b2", "offline", 2.0, positions={"b2": (40.0, 0.0)}, min_separation_m=15, **kw)
@@ -337,9 +337,12 @@ def test_replan_sends_a_transit_round_a_failed_boat() -> None:
     assert r is not None
     (piece,) = a.boats["b1"].pieces[1:]
     way = piece.local(F)
-    assert _far(way, [(18.0, 80.0), (18.0, 80.0)]) >= 15.0 - 0.05
+    assert _far(way, [(18.0, 95.0), (18.0, 95.0)]) >= 15.0 - 0.05
     assert _far(way, [(40.0, 0.0), (40.0, 5.0)]) >= 15.0 - 0.05
     assert len(way) > 3  # round the ring, not straight
+    # b2's lane part is entered at its end nearer b1 (40, 100) and flown west to the cut
+    # (entered from its far end, the turn into it swings back toward where it came from).
+    assert math.dist(way[-1], (40.0, 25.0)) < 1.5, way
     assert [x["what"] for x in r.left_near] == ["lane"]
     assert r.left_near[0]["near"] == "b2"
 
@@ -347,7 +350,7 @@ def test_replan_sends_a_transit_round_a_failed_boat() -> None:
 def test_replan_hands_out_no_transit_that_must_pass_a_failed_boat() -> None:
     # Every way there passes next to b3 (a narrow channel, say): the part is left.
     def channel(p: tuple[float, float], q: tuple[float, float]) -> list[tuple[float, float]]:
-        return [p, (18.0, 80.0), q]
+        return [p, (18.0, 95.0), q]
 
     a, r = _two_failed(transit=channel)
     assert r is not None
