@@ -1004,14 +1004,15 @@ def replan(
             if b.active and b.id != failed
         ]
         parts = balance(work, takers, transit, cost_of=cost_of)
-        for bid, part in parts.items():
+        for bid, given in parts.items():
             taker = a.boats[bid]
             start = _end_of(taker, f, pos.get(bid))
-            if segs and math.dist(start, part.pts[-1]) < math.dist(start, part.pts[0]):
+            part = given
+            if segs and math.dist(start, given.pts[-1]) < math.dist(start, given.pts[0]):
                 # Cut round a hull, a part may start where its transit arrives against it:
                 # flown from its nearer end, it is entered along its way (the quick pond's b1
                 # turned back into the first lane of its part, toward the hull, to 6.5 m).
-                part = Chunk(part.pts[::-1], part.units[::-1])
+                part = Chunk(given.pts[::-1], given.units[::-1])
             hop = transit(start, part.pts[0])
             part_units = sorted({u for u in part.units if u != CONNECTOR})
             if math.dist(start, part.pts[0]) >= 1.0 and blocked(hop):
