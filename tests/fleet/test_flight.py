@@ -273,11 +273,16 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     assert given
     assert all(p.state == "done" for p in given), [(p.id, p.state) for p in given]
     assert wreck >= clearance, wreck
-    # Judged on the two in OFFBOARD (b2, held at its start, sits in HOLD on b1's loop).
+    # Judged on the two in OFFBOARD. b2's start is now held until b1 is clear by the resume
+    # margin, so b2, killed while it holds it, never flies (inf: nothing to judge); the
+    # separation of boats both moving is the three-boat and crossing flights'. (Started at
+    # the pause margin and paused a tick later, it wandered to 4.5-5.0 m of b1, on main too.)
     assert flying >= SEPARATION_M, flying
-    # Swept: the hull's reach (6 m + 5 m where lanes are cut) on a 40 m pond is left. It
-    # was >= 0.97 flying past the hull (0.1-12.3 m), 0.848 kept 15 m clear of it.
-    assert cov >= 0.8, f"the tracks swept {cov:.3f} of the water"
+    # Swept: the hull's reach (6 m, lanes cut 5 m beyond) on a 40 m pond is left. 0.919 and
+    # 0.930 measured (0.979-0.983 when b1 entered its part from the far end: the turn back
+    # swept water toward the hull, to 6.4 m of it); 0.848 kept 15 m clear of it; >= 0.97
+    # flying past it (0.1-12.3 m).
+    assert cov >= 0.9, f"the tracks swept {cov:.3f} of the water"
 
 
 @pytest.mark.skipif(
