@@ -159,10 +159,14 @@ class Obstacle:
     offline: bool = False  # it failed with its link gone: cleared when it is seen again
     seen_t: float | None = None  # when it was last seen (Unix s); None: at `t`
     drift_m_s: float = 0.0  # how fast the water it may be in grows while it is not seen
+    # Where it comes to rest along the route it had ahead, when that is not on its course
+    # (it may have been turning, or its course read wrong at low speed): a second arm.
+    via: LatLon | None = None
 
     def segment(self, origin: geo.Origin) -> list[NE]:
-        """The obstacle as a line, local (north, east)."""
-        return [origin.to_ned(*self.at), origin.to_ned(*self.to)]
+        """The obstacle as a line (two arms from where it was seen, with `via`), local."""
+        line = [origin.to_ned(*self.at), origin.to_ned(*self.to)]
+        return line if self.via is None else [origin.to_ned(*self.via), *line]
 
     def radius_m(self, now: float) -> float:
         """How far round its line it may have drifted by `now` (Unix s), m."""
@@ -180,12 +184,13 @@ class Obstacle:
             "offline": self.offline,
             "seen_t": None if self.seen_t is None else round(self.seen_t, 3),
             "drift_m_s": round(self.drift_m_s, 3),
+            "via": None if self.via is None else [round(self.via[0], 8), round(self.via[1], 8)],
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Obstacle:
         """The inverse of `as_dict`."""
-        seen = d.get("seen_t")
+        seen, via = d.get("seen_t"), d.get("via")
         return cls(
             str(d["boat"]),
             (float(d["at"][0]), float(d["at"][1])),
@@ -195,6 +200,7 @@ class Obstacle:
             bool(d.get("offline", False)),
             None if seen is None else float(seen),
             float(d.get("drift_m_s", 0.0)),
+            None if via is None else (float(via[0]), float(via[1])),
         )
 
 
@@ -971,12 +977,7 @@ def replan(
         """The failed boat nearest a part (the one it was left for)."""
         return min(
             obstacles,
-            key=lambda k: min(
-                seg_distance(p, *obstacles[k])
-                if len(obstacles[k]) > 1
-                else math.dist(p, obstacles[k][0])
-                for p in pts
-            ),
+            key=lambda k: min(_distance(p, obstacles[k]) for p in pts),
         )
 
     for c in near:
@@ -1110,7 +1111,7 @@ def reroute(
             lanes = sorted({u for u in x.units if u != CONNECTOR})
             if lanes:
                 nearest = min(
-                    obstacles, key=lambda k: min(seg_distance(q, *obstacles[k]) for q in x.pts)
+                    obstacles, key=lambda k: min(_distance(q, obstacles[k]) for q in x.pts)
                 )
                 a.left_near.append({"what": "lane", "units": lanes, "length_m": round(x.length, 1),
                                     "near": nearest, "boat": bid})  # fmt: skip

@@ -718,7 +718,7 @@ class Supervisor:
         # telemetry old (a link lost, its last will late), the survey's speed at least.
         driven = self._mission(bid).get("state") in ("running", "paused")
         fast = offline and (driven or age > FRESH_S)
-        at, rest = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if fast else lv.sog)
+        at, rest, via = self._hull_line(bid, max(lv.sog, self.a.speed_m_s) if fast else lv.sog)
         f = self.frame
         drift = self.cfg.hull_drift_m_s
         if self.current is not None:
@@ -729,6 +729,7 @@ class Supervisor:
         self.a.obstacles[bid] = Obstacle(
             bid, f.to_geodetic(*at), f.to_geodetic(*rest), reason, now, offline,
             seen_t=now - age, drift_m_s=drift,
+            via=None if via is None else f.to_geodetic(*via),
         )  # fmt: skip
         self._obstacle_tel[bid] = lv.tel_mono
         self._event(
@@ -740,22 +741,29 @@ class Supervisor:
             obstacle=self.a.obstacles[bid].as_dict(),
         )
 
-    def _hull_line(self, bid: str, speed: float) -> tuple[tuple[float, float], tuple[float, float]]:
-        """Where a failed boat is (last seen) and where it comes to rest from `speed`.
+    def _hull_line(
+        self, bid: str, speed: float
+    ) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float] | None]:
+        """Where a failed boat is (last seen), where it comes to rest from `speed`, and
+        where along the route it had ahead if that is elsewhere (None).
 
         Its autopilot left without setpoints flies on for COM_OF_LOSS_T and HOLDs, and a
         hull without thrust glides: `hull_coast_s` of its speed, or its braking stop
         (`stop_m`: its figures, BRAKE_S without) if longer; straight on along its course
-        over ground when it has one, else along the route it had ahead.
+        over ground when it has one, and along the route it had ahead: its course, read as
+        it sped up from a pause at 0.8 m/s, was 12° off where it glided (4.6 m to the side
+        of the line, 18.6 m on), which the route had.
         """
         lv = self.live[bid]
         assert lv.pos is not None
         me = separation.Mover(bid, lv.pos, [], speed, 0.0, moving=True, brake=self._brake(bid))
         length = max(separation.stop_m(me), self.cfg.hull_coast_s * speed)
-        if lv.cog is not None and lv.sog >= 0.3:
-            n, e = lv.pos
-            return lv.pos, (n + length * math.cos(lv.cog), e + length * math.sin(lv.cog))
-        return lv.pos, separation.along(lv.pos, self._route_ahead(bid)[1:], length)
+        routed = separation.along(lv.pos, self._route_ahead(bid)[1:], length)
+        if lv.cog is None or lv.sog < 0.3:
+            return lv.pos, routed, None
+        n, e = lv.pos
+        rest = (n + length * math.cos(lv.cog), e + length * math.sin(lv.cog))
+        return lv.pos, rest, (routed if math.dist(routed, rest) >= FOLLOW_M else None)
 
     def _follow_obstacle(self, bid: str) -> None:
         """A failed boat still online is where its telemetry says, stopping from its speed
@@ -764,16 +772,19 @@ class Supervisor:
         if lv.pos is None:
             return
         f = self.frame
-        at, rest = self._hull_line(bid, lv.sog)
+        at, rest, via = self._hull_line(bid, lv.sog)
         now = time.time()
         age = 0.0 if lv.tel_mono is None else max(time.monotonic() - lv.tel_mono, 0.0)
         ob.seen_t = now - age
         if (
             math.dist(at, f.to_ned(*ob.at)) < FOLLOW_M
             and math.dist(rest, f.to_ned(*ob.to)) < FOLLOW_M
+            and (via is None) == (ob.via is None)
+            and (via is None or ob.via is None or math.dist(via, f.to_ned(*ob.via)) < FOLLOW_M)
         ):
             return
         ob.at, ob.to = f.to_geodetic(*at), f.to_geodetic(*rest)
+        ob.via = None if via is None else f.to_geodetic(*via)
         self._dirty = True
 
     def _on_clear(self, payload: bytes) -> None:

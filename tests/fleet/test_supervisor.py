@@ -270,15 +270,20 @@ def test_the_obstacle_of_a_boat_failed_online_follows_it() -> None:
     sup.fold_telemetry()
     sup._fail("b3", "held by its failsafe")
     ob = sup.a.obstacles["b3"]
-    at, to = ob.segment(sup.frame)
-    assert math.dist(at, (80, 20)) < 0.01
-    # Gliding on east along its course: 9 s of its 2 m/s.
-    assert math.dist(to, (80, 38)) < 0.01
+    f = sup.frame
+    assert math.dist(f.to_ned(*ob.at), (80, 20)) < 0.01
+    # Gliding on east along its course, 9 s of its 2 m/s; or along the route it had ahead
+    # (its piece, not started, begins at (80, 0)): a second arm.
+    assert math.dist(f.to_ned(*ob.to), (80, 38)) < 0.01
+    assert ob.via is not None
+    assert math.dist(f.to_ned(*ob.via), (80, 2)) < 0.01
+    assert len(ob.segment(f)) == 3
     sup._take_telemetry("b3", tel(83, 40, 0.0))
     sup.fold_telemetry()
-    at, to = sup.a.obstacles["b3"].segment(sup.frame)
-    assert math.dist(at, (83, 40)) < 0.01
-    assert math.dist(to, (83, 40)) < 0.01  # at rest now
+    ob = sup.a.obstacles["b3"]
+    assert math.dist(f.to_ned(*ob.at), (83, 40)) < 0.01
+    assert math.dist(f.to_ned(*ob.to), (83, 40)) < 0.01  # at rest now
+    assert ob.via is None
     assert not sup.a.obstacles["b3"].offline
     # Seen all along: it has not drifted out of sight.
     seen = sup.a.obstacles["b3"].seen_t
