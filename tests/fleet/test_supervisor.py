@@ -291,6 +291,28 @@ def test_the_obstacle_of_a_boat_failed_online_follows_it() -> None:
     assert sup.a.obstacles["b3"].radius_m(seen) == 0.0
 
 
+def test_a_hull_drifts_with_the_force_maps_current_when_faster_than_the_configured() -> None:
+    tel = json.dumps({"lat": _ll(40, 20)[0], "lon": _ll(40, 20)[1], "sog_m_s": 0.0}).encode()
+    for speed, drift in ((0.3, 0.3), (0.05, 0.1)):
+
+        def current(p: tuple[float, float], v: float = speed) -> tuple[float, float]:
+            return (0.0, v)  # the map's predicted current there, flowing east
+
+        sup = Supervisor(
+            three_boat_survey(), mqtt_cfg(1), fleet_cfg(hull_drift_m_s=0.1), current=current,
+            say=lambda m: None,
+        )  # fmt: skip
+        sup._on_status("b2", "online")
+        sup._take_telemetry("b2", tel)
+        sup.fold_telemetry()
+        sup._on_status("b2", "offline")
+        ob = sup.a.obstacles["b2"]
+        assert ob.drift_m_s == pytest.approx(drift)
+        seen = ob.seen_t
+        assert seen is not None
+        assert ob.radius_m(seen + 100.0) == pytest.approx(100.0 * drift)
+
+
 def test_the_survey_ends_when_every_boat_left_waits_on_a_failed_boat() -> None:
     sup = Supervisor(three_boat_survey(), mqtt_cfg(1), fleet_cfg(), say=lambda m: None)
     a = sup.a
