@@ -1,14 +1,15 @@
 """Keeping boats apart: who keeps station so that no two come within the separation.
 
 Pure. Each boat's next `horizon_s` is predicted along the route it has left (its position,
-then its remaining waypoints, transits included) at its speed; a boat that keeps station is
-predicted where it will stop (`stop_m`: v²/(2·decel) + margin from the boat's own published
-braking figures, `BRAKE_S` of its speed without them). Boats are taken in order of
-the work they have left, most first (a boat already waiting last): a boat whose prediction,
-moving, comes within the separation (plus a margin) of any boat before it, as that boat is
-predicted, keeps station until it no longer would (with a wider margin to resume, so it
-does not flap). When the waiting boat would itself be in the other's way, the other waits
-instead. A stopped boat outside the survey is nobody's to wait for (it is re-planned).
+then its remaining waypoints, transits included) at its speed (the survey's); a boat that
+keeps station is predicted where it will stop (`stop_m`: from its own speed now, its
+telemetry's, v²/(2·decel) + margin with the boat's own published braking figures, `BRAKE_S`
+of that speed without them). Boats are taken in order of the work they have left, most
+first (a boat already waiting last): a boat whose prediction, moving, comes within the
+separation (plus a margin) of any boat before it, as that boat is predicted, keeps station
+until it no longer would (with a wider margin to resume, so it does not flap). When the
+waiting boat would itself be in the other's way, the other waits instead. A stopped boat
+outside the survey is nobody's to wait for (it is re-planned).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ class Mover:
     id: str
     pos: NE
     path: Sequence[NE]  # the route ahead: first point where it is heading now
-    speed_m_s: float
+    speed_m_s: float  # the speed it flies its route at (the moving prediction)
     left_m: float  # work left: who has less gives way
     moving: bool  # flying its mission (False: paused by us, holding, idle, failed)
     yielding: bool = False  # keeping station on our word now
@@ -51,14 +52,17 @@ class Mover:
     # Its autopilot's braking, (decel m/s², margin m), as its state publishes them; None:
     # not published (an older daemon), `BRAKE_S` stands in.
     brake: tuple[float, float] | None = None
+    # Its speed over ground now (telemetry), which it brakes from; None: `speed_m_s`.
+    sog_m_s: float | None = None
 
 
 def stop_m(m: Mover) -> float:
-    """How far ahead a boat flying at its speed comes to rest when told to keep station."""
+    """How far ahead a boat flying at its speed now comes to rest when told to keep station."""
+    v = m.speed_m_s if m.sog_m_s is None else m.sog_m_s
     if m.brake is None:
-        return m.speed_m_s * BRAKE_S
+        return v * BRAKE_S
     decel, margin = m.brake
-    return m.speed_m_s**2 / (2.0 * decel) + margin
+    return v**2 / (2.0 * decel) + margin
 
 
 def along(pos: NE, path: Sequence[NE], dist: float) -> NE:

@@ -1077,13 +1077,23 @@ class Supervisor:
             )
         return None
 
+    def _sog(self, bid: str) -> float | None:
+        """The boat's own speed over ground (its telemetry), None when not recent."""
+        lv = self.live[bid]
+        if lv.tel_mono is None or time.monotonic() - lv.tel_mono > READY_AGE_S:
+            return None
+        return lv.sog if math.isfinite(lv.sog) and lv.sog >= 0 else None
+
     def _movers(self) -> list[separation.Mover]:
-        """Every boat whose position is known, as the separation rule sees it."""
+        """Every boat whose position is known, as the separation rule sees it: flying its
+        route at the survey's speed, braking from its own speed now (its telemetry)."""
         movers = []
         for bid, boat in self.a.boats.items():
             lv = self.live[bid]
             if lv.pos is None:
                 continue
+            sog = self._sog(bid)
+            speed = self.a.speed_m_s
             piece = boat.current
             path: list[tuple[float, float]] = []
             flying = piece is not None and piece.state == "running" and boat.active
@@ -1117,12 +1127,13 @@ class Supervisor:
                         bid,
                         lv.pos,
                         self._start_path(bid, piece),
-                        self.a.speed_m_s,
+                        speed,
                         boat.left_m(self.frame),
                         moving=False,
                         yielding=True,
                         waits_for=lv.start_held_for,
                         brake=self._brake(bid),
+                        sog_m_s=sog,
                     )
                 )
                 continue
@@ -1131,12 +1142,13 @@ class Supervisor:
                     bid,
                     lv.pos,
                     path,
-                    self.a.speed_m_s,
+                    speed,
                     boat.left_m(self.frame),
                     moving=starting or (flying and not waiting and lv.failsafe not in HELD),
                     yielding=waiting and flying,
                     waits_for=boat.waiting_for,
                     brake=self._brake(bid),
+                    sog_m_s=sog,
                 )
             )
         return movers

@@ -6,6 +6,14 @@ will), `state` (retained, on change), `telemetry` at 5 Hz, and answers `mission.
 `cmd/by/+` with results on `cmd/result` and on an MQTT 5 response topic under it. Its boat
 moves kinematically along the mission's waypoints at the mission's speed (no PX4, no hull):
 the supervisor's logic is what these tests are about; tests/fleet/test_flight.py flies real daemons.
+
+Told to keep station (`mission.pause`, `hold`) it brakes along its route at the deceleration
+its state publishes in `health.autopilot_tuning` (a real daemon's figures at the config's
+defaults, built by the daemon's own `resolve_tuning`), so the supervisor's predicted stop is
+tested against a boat that really coasts. A boat `speed_scale` times faster is a boat whose
+time runs that much faster: its deceleration is scaled by `speed_scale`², so it stops in
+the same distance as the real boat would. `brake=None`: an older daemon that publishes no
+figures (and stops at once).
 """
 
 from __future__ import annotations
@@ -23,8 +31,12 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from companiond import geo
+from companiond.config import AutopilotConfig
+from companiond.control.tuning import resolve_tuning
 
 ORIGIN = geo.Origin(34.05, -81.21)
+# A real daemon's braking figures at the config's defaults (parameters not read).
+TUNING = resolve_tuning(AutopilotConfig(), 3.0)
 
 
 @dataclass
@@ -45,6 +57,9 @@ class FakeBoat:
     track: list[tuple[float, float]] = field(default_factory=list)
     commands: list[dict[str, Any]] = field(default_factory=list)
     frozen: bool = False  # stops moving (a fouled jet): the supervisor must call it stuck
+    # Its autopilot's braking at real time, (decel m/s², margin m); None: publishes none.
+    brake: tuple[float, float] | None = (TUNING.decel_m_s2, TUNING.brake_margin_m)
+    v: float = 0.0  # its speed over ground now (m/s)
     _client: aiomqtt.Client | None = None
 
     @property
@@ -52,10 +67,20 @@ class FakeBoat:
         """Its topic prefix."""
         return f"companiond/{self.vid}"
 
+    @property
+    def decel_m_s2(self) -> float | None:
+        """The deceleration it brakes at (its time runs `speed_scale` times faster)."""
+        return None if self.brake is None else self.brake[0] * self.speed_scale**2
+
     def state(self) -> dict[str, Any]:
         """The retained state payload."""
+        health: dict[str, Any] = {}
+        if self.brake is not None:
+            tuning = TUNING.state_dict()
+            tuning["decel_m_s2"], tuning["brake_margin_m"] = self.decel_m_s2, self.brake[1]
+            health["autopilot_tuning"] = tuning
         return {"mission": dict(self.mission), "control": {}, "failsafe": self.failsafe,
-                "health": {}}  # fmt: skip
+                "health": health}  # fmt: skip
 
     async def _publish_state(self) -> None:
         assert self._client is not None
@@ -120,10 +145,22 @@ class FakeBoat:
             await self._answer(msg, {"id": cid, "ok": True, "command": name})
 
     def _step(self, dt: float) -> bool:
-        """Move along the route; whether the state changed."""
-        if self.mission["state"] != "running" or self.paused or self.frozen or not self.route:
+        """Move along the route (braking when told to keep station); whether the state changed."""
+        if self.frozen or not self.route or self.mission["state"] not in ("running", "paused"):
+            self.v = 0.0
             return False
-        go = self.speed * self.speed_scale * dt
+        if self.paused or self.mission["state"] != "running":
+            decel = self.decel_m_s2
+            if decel is None or self.v <= 0.0:
+                self.v = 0.0
+                return False
+            # Braking on along its route, as PX4 coasts to its hold point.
+            slow = max(self.v - decel * dt, 0.0)
+            go = (self.v + slow) / 2.0 * dt
+            self.v = slow
+        else:
+            self.v = self.speed * self.speed_scale
+            go = self.v * dt
         changed = False
         while go > 0 and self.leg < len(self.route) - 1:
             target = self.route[self.leg + 1]
@@ -138,12 +175,15 @@ class FakeBoat:
                 self.pos = (self.pos[0] + (target[0] - self.pos[0]) * f,
                             self.pos[1] + (target[1] - self.pos[1]) * f)  # fmt: skip
                 go = 0
+        if changed:
+            self.mission["leg"] = self.leg
         if self.leg >= len(self.route) - 1:
+            self.v = 0.0
+            if self.mission["state"] != "running":
+                return changed  # braked to its last waypoint: still paused there
             self.mission["state"] = "done"
             self.mission["leg"] = None
             return True
-        if changed:
-            self.mission["leg"] = self.leg
         return changed
 
     async def die(self) -> None:
@@ -181,8 +221,7 @@ class FakeBoat:
                         await self._publish_state()
                     self.track.append(self.pos)
                     lat, lon = ORIGIN.to_geodetic(*self.pos)
-                    moving = self.mission["state"] == "running" and not self.paused
-                    tel = {"t": 0, "lat": lat, "lon": lon, "sog_m_s": self.speed if moving else 0,
+                    tel = {"t": 0, "lat": lat, "lon": lon, "sog_m_s": self.v,
                            "leg": self.mission.get("leg"),
                            "mission_state": self.mission["state"],
                            "failsafe": self.failsafe.get("action"), "xte_m": 0.1}  # fmt: skip

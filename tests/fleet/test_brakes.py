@@ -87,3 +87,43 @@ def test_a_boat_without_usable_figures_falls_back_and_is_logged_once(
     assert len(said) == 1
     assert "b2" in said[0].getMessage()
     assert math.isfinite(stop_m(movers["b2"]))
+
+
+def test_the_stop_is_from_the_boats_own_speed_not_the_surveys() -> None:
+    # Slowed to 1.5 m/s (a turn, a head current), a boat flying a 3 m/s survey stops in
+    # 1.5²/0.8 + 1.5 = 4.3 m, not the 12.75 m of the survey's speed; pushed to 4 m/s, 21.5 m.
+    slow = Mover("b1", (0.0, 0.0), PATH, 3.0, 50.0, moving=True, brake=(0.4, 1.5), sog_m_s=1.5)
+    assert stop_m(slow) == pytest.approx(1.5**2 / 0.8 + 1.5)
+    assert track(slow, False)[0] == pytest.approx([1.5**2 / 0.8 + 1.5, 0.0])
+    fast = Mover("b1", (0.0, 0.0), PATH, 3.0, 50.0, moving=True, brake=(0.4, 1.5), sog_m_s=4.0)
+    assert stop_m(fast) == pytest.approx(4.0**2 / 0.8 + 1.5)
+    # Without figures, BRAKE_S of its own speed; without its speed, the survey's.
+    assert stop_m(Mover("b1", (0.0, 0.0), PATH, 3.0, 50.0, moving=True, sog_m_s=1.5)) == (
+        pytest.approx(1.5 * BRAKE_S)
+    )
+    assert stop_m(_mover((0.4, 1.5))) == pytest.approx(3.0**2 / 0.8 + 1.5)
+    # The moving prediction still flies the route at the survey's speed.
+    assert track(slow, True)[2] == pytest.approx([3.0, 0.0])
+
+
+def test_the_supervisor_brakes_each_boat_from_its_own_telemetry_speed() -> None:
+    sup = _supervisor()
+    sup._on_state("b1", _adapter().state().to_json())
+    sup._on_state("b2", _adapter().state().to_json())
+    for bid, sog in (("b1", 1.5), ("b2", 4.0)):
+        tel = {"lat": 34.05, "lon": -81.21, "sog_m_s": sog}
+        sup._take_telemetry(bid, json.dumps(tel).encode())
+    sup.fold_telemetry()
+    movers = {m.id: m for m in sup._movers()}
+    decel, margin = TUNING.decel_m_s2, TUNING.brake_margin_m
+    assert movers["b1"].sog_m_s == 1.5
+    assert stop_m(movers["b1"]) == pytest.approx(1.5**2 / (2 * decel) + margin)
+    assert stop_m(movers["b2"]) == pytest.approx(4.0**2 / (2 * decel) + margin)
+    assert movers["b1"].speed_m_s == movers["b2"].speed_m_s == sup.a.speed_m_s
+    # Its telemetry gone quiet: its speed then is not its speed now; the survey's stands in.
+    tel_mono = sup.live["b1"].tel_mono
+    assert tel_mono is not None
+    sup.live["b1"].tel_mono = tel_mono - 60.0
+    quiet = {m.id: m for m in sup._movers()}["b1"]
+    assert quiet.sog_m_s is None
+    assert stop_m(quiet) == pytest.approx(sup.a.speed_m_s**2 / (2 * decel) + margin)

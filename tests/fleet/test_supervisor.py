@@ -18,7 +18,7 @@ from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet.model import Assignment, Obstacle, PlannedPiece, assign, path_near
 from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
 from tests.daemon.broker import Broker, needs_mosquitto
-from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
+from tests.fleet.fakeboat import ORIGIN, TUNING, FakeBoat, fake_boats
 from tests.fleet.lanes import lanes
 from tests.fleet.lanes import ll as _ll
 
@@ -175,7 +175,15 @@ async def test_a_boat_that_dies_mid_lane_is_kept_clear_of(broker: Broker) -> Non
     ob = a.obstacles["b2"]
     seg = ob.segment(a.frame)
     assert math.dist(seg[0], wreck) < 8.0  # last seen within a telemetry period of it
-    assert math.dist(seg[0], seg[1]) == pytest.approx(3.0 * 2.5, abs=0.5)  # its predicted stop
+    # Its predicted stop, from the braking figures its state published, at the speed it
+    # was last seen at (a boat 10x faster brakes 100x harder: the real boat's 12.75 m).
+    b2 = boats[1]
+    assert b2.brake is not None
+    assert b2.decel_m_s2 is not None
+    v = 3.0 * b2.speed_scale
+    stop = v**2 / (2 * b2.decel_m_s2) + b2.brake[1]
+    assert stop == pytest.approx(3.0**2 / (2 * b2.brake[0]) + b2.brake[1])
+    assert math.dist(seg[0], seg[1]) == pytest.approx(stop, abs=0.5)
     # No re-planned lane or transit within the separation of it...
     given = [p for b in a.boats.values() for p in b.pieces if (p.note or "").startswith("from b2")]
     assert given
@@ -270,19 +278,26 @@ async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
     assert any(c["command"] == "hold" for c in boats[2].commands)
 
 
-async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
+@pytest.mark.parametrize("figures", [True, False], ids=["braking-figures", "brake-s-fallback"])
+async def test_crossing_pieces_keep_the_separation(broker: Broker, figures: bool) -> None:
     # b1 flies east along n=0, b2 north along e=40: they would meet at (0, 40) together.
+    # The fake boats coast to rest on the braking figures they publish (a real daemon's);
+    # without figures (an older daemon) they stop at once and BRAKE_S stands in.
     a = assign(
         "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
         [PlannedPiece([_ll(0, -40), _ll(0, 120)], [0]),
          PlannedPiece([_ll(-80, 40), _ll(60, 40)], [1])], run="t",
     )  # fmt: skip
-    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=3.0),
-             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=3.0)]  # fmt: skip
+    brake = (TUNING.decel_m_s2, TUNING.brake_margin_m) if figures else None
+    boats = [
+        FakeBoat(b, broker.port, pos=p, speed_scale=3.0, brake=brake)
+        for b, p in (("b1", (0.0, -40.0)), ("b2", (-80.0, 40.0)))
+    ]
     async with fake_boats(boats):
         sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
         a = await _supervise(sup)
     assert a.units_done() == {0, 1}
+    assert all((sup._brake(b) is not None) is figures for b in ("b1", "b2"))
     n = min(len(boats[0].track), len(boats[1].track))
     # The two tracks are sampled together (both at 5 Hz from the start, within a step).
     least = min(
