@@ -104,6 +104,20 @@ SETTLE_SOG_M_S = 0.3
 SETTLE_BOW_RAD = math.radians(20.0)
 SETTLE_S = 2.0
 SETTLE_MAX_S = 30.0
+# A drift estimate below this is the paddle wheels' noise (the sim's NMEA wheels, ±0.3 m/s:
+# 0.03-0.11 m/s of "current" on still water), not a current to stem: a bow turned to face
+# it swings a boat still under way off its line (a boat paused 1 s after its start went on
+# 8-14 m, curving 90°), and one swung after it on its point circles. Left to the pull and
+# the integral, 0.15 m/s holds the boat within a metre of its point (0.15 / `gain_per_s`).
+STEM_MIN_M_S = 0.15
+# With nothing to stem, a point this near is kept with the bow where it is, asking for
+# nothing: a jet turns only while it pushes water, so each swing of the bow towards a point
+# a metre behind it (where the boat slid to rest, or the fix's noise) is a burst of thrust
+# that carries it past, and it circled its point at ~1 m/s, 4-10 m off (the quick pond's
+# boat paused right after its start; tests/control/test_stationkeep.py). Beyond
+# `REST_OUT_M` the pull brings it back to within `REST_IN_M`.
+REST_IN_M = 1.0
+REST_OUT_M = 2.5
 
 
 class StationKeeper:
@@ -116,6 +130,7 @@ class StationKeeper:
         self.settled = False
         self.elapsed_s = 0.0
         self._slow_s = 0.0
+        self._resting = True  # on its point with nothing to stem: the bow left as it is
         self.last: KeepSetpoint | None = None
 
     def update(
@@ -133,7 +148,7 @@ class StationKeeper:
         dt = min(max(dt_s, 0.0), 1.0) if math.isfinite(dt_s) else 0.0
         self.elapsed_s += dt
         dn, de = drift or (0.0, 0.0)
-        stemming = math.hypot(dn, de) > 0.05
+        stemming = math.hypot(dn, de) > STEM_MIN_M_S
         if not self.settled:
             facing = not stemming or (
                 abs(geo.wrap_pi(heading_rad - geo.bearing_of(-dn, -de))) < SETTLE_BOW_RAD
@@ -156,7 +171,23 @@ class StationKeeper:
             )
             return self.last
         rel = (pos[0] - self.point[0], pos[1] - self.point[1])
-        r = keep_station(rel, drift, self.integral, dt, self.params)
+        err = math.hypot(*rel)
+        if stemming or err > REST_OUT_M:
+            self._resting = False
+        elif err < REST_IN_M:
+            self._resting = True
+        if self._resting:
+            # Near the point, nothing to stem: bow as it is, no speed over ground asked.
+            lead = self.params.lead_m
+            self.last = KeepSetpoint(
+                target_n=pos[0] + lead * math.cos(heading_rad),
+                target_e=pos[1] + lead * math.sin(heading_rad),
+                speed_m_s=0.0,
+                error_m=err,
+                integral=self.integral,
+            )
+            return self.last
+        r = keep_station(rel, drift if stemming else None, self.integral, dt, self.params)
         self.integral = r.integral
         self.last = KeepSetpoint(
             target_n=r.target_n + self.point[0],

@@ -9,15 +9,25 @@ in the same 0.5 m/s current for two minutes: one in PX4 HOLD, one keeping statio
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
 
 from companiond import geo
+from companiond.config import AutopilotConfig
 from companiond.control.effect import DefaultEffectModel
 from companiond.control.forces import ForceEstimator
-from companiond.control.stationkeep import KeepParams, StationKeeper, keep_station
+from companiond.control.stationkeep import (
+    REST_IN_M,
+    REST_OUT_M,
+    STEM_MIN_M_S,
+    KeepParams,
+    StationKeeper,
+    keep_station,
+)
 from companiond.control.velocity import velocity_toward
+from companiond.fleet.separation import KEEP_MARGIN_M
 from companiond.sensors.readings import WaterSpeed
 from companiond.sim.autopilot import Mode
 from companiond.sim.environment import Bathymetry, CurrentField
@@ -95,6 +105,35 @@ def test_a_boat_slow_mid_turn_is_not_at_rest_until_its_bow_stems_the_drift() -> 
     for _ in range(21):
         k.update((0.0, 0.0), 0.1, math.radians(240.0), None, 0.1)
     assert k.settled
+
+
+def test_on_its_point_a_noise_level_drift_is_not_stemmed_and_the_bow_is_left_alone() -> None:
+    k = StationKeeper(P)
+    noise = (0.08, -0.06)  # 0.1 m/s of "current" on still water: the wheels' noise
+    # Coming to rest: the bow stays straight on (north), not turned into the noise.
+    first = k.update((0.0, 0.0), 1.2, 0.0, noise, 0.1)
+    assert first.target_n == pytest.approx(P.lead_m)
+    assert first.target_e == pytest.approx(0.0)
+    for _ in range(21):
+        k.update((2.0, 0.0), 0.1, 0.0, noise, 0.1)
+    assert k.settled
+    assert k.point == (2.0, 0.0)
+    # Slid a metre and a half past it, bow north: no swing round, nothing asked.
+    near = k.update((3.5, 0.0), 0.0, 0.0, noise, 0.1)
+    assert near.speed_m_s == 0.0
+    assert (near.target_n, near.target_e) == pytest.approx((3.5 + P.lead_m, 0.0))
+    assert near.error_m == pytest.approx(1.5)
+    # Beyond REST_OUT_M it is pulled back, until within REST_IN_M.
+    out = k.update((2.0 + REST_OUT_M + 0.5, 0.0), 0.0, 0.0, noise, 0.1)
+    assert out.target_n < 2.0 + REST_OUT_M + 0.5  # back south, toward the point
+    assert out.speed_m_s > 0.0
+    back = k.update((2.0 + REST_IN_M + 0.2, 0.0), 0.0, math.pi, noise, 0.1)
+    assert back.speed_m_s > 0.0  # still pulled (hysteresis)
+    held = k.update((2.0 + REST_IN_M - 0.2, 0.0), 0.0, math.pi, noise, 0.1)
+    assert held.speed_m_s == 0.0
+    # A real current (above STEM_MIN_M_S) is stemmed on the point as before.
+    stem = k.update((2.0, 0.0), 0.0, math.pi, (0.0, 2 * STEM_MIN_M_S), 0.1)
+    assert stem.target_e < 0.0  # the bow west, into a current setting east
 
 
 def test_a_keeper_that_never_slows_settles_after_its_time_limit() -> None:
@@ -222,3 +261,80 @@ def test_a_pause_under_way_never_takes_its_point_mid_turn() -> None:
     worst = max(w for _, w in runs)
     assert worst < 5.0, runs
     assert all(8.0 < s < 30.0 for s, _ in runs), runs
+
+
+def _paused_after_its_start(seed: int, run_s: float = 1.2) -> tuple[float, float, float]:
+    """Still water, no wind, the sim's paddle-wheel noise (0.05 m/s): a boat starts from
+    rest at 3 m/s and is paused `run_s` later, under way at ~1.2 m/s, accelerating. (Its
+    speed then, how far it came to rest from where it was paused, its worst distance from
+    its point once settled.)"""
+    world = World(
+        origin=geo.Origin(47.0, 8.0),
+        current=CurrentField(0.0, 0.0, uniform=True),
+        wind=WindField(0.0, 0.0),
+        bathymetry=Bathymetry(),
+        gps=GpsNoise(seed=seed),
+        state=HullState(psi=0.0),
+    )
+    world.advance(DT)
+    ap = world.autopilot
+    ap.arm(True)
+    ap.set_velocity_target(0.02, 0.0, world.t)
+    assert ap.set_mode(Mode.OFFBOARD, world.t).name == "ACCEPTED"
+    est = ForceEstimator()
+    model = DefaultEffectModel()
+    rng = np.random.default_rng(seed)
+
+    def steps(seconds: float, send: Callable[[], object]) -> Iterator[None]:
+        for step in range(int(seconds / DT)):
+            if step % 25 == 0:  # VBW at 2 Hz, with the sim's noise
+                s, nav = world.state, world.nav
+                reading = WaterSpeed(
+                    s.u + rng.normal(0, 0.05), s.v + rng.normal(0, 0.05), world.t, "sim"
+                )
+                est.update_water(reading, nav.vn, nav.ve, nav.psi)
+            if step % 5 == 0:
+                send()
+            world.advance(DT)
+            yield
+
+    # At rest for 20 s (the estimate settles on noise), then the start.
+    for _ in steps(20.0, lambda: ap.set_velocity_target(0.02, 0.0, world.t)):
+        pass
+    for _ in steps(run_s, lambda: ap.set_velocity_target(3.0, 0.0, world.t)):
+        pass
+    paused = (world.state.n, world.state.e)
+    v0 = math.hypot(world.nav.vn, world.nav.ve)
+    keeper = StationKeeper(P)
+
+    def keep() -> None:
+        nav = world.nav
+        force = est.estimate(world.t)
+        drift = model.predict(force, 0.0) if force.current_valid else None
+        r = keeper.update((nav.n, nav.e), math.hypot(nav.vn, nav.ve), nav.psi, drift, 0.1)
+        v = velocity_toward((nav.n, nav.e), (r.target_n, r.target_e), r.speed_m_s, nav.psi)
+        ap.set_velocity_target(*v, world.t)
+
+    worst = 0.0
+    for _ in steps(60.0, keep):
+        if keeper.settled:
+            worst = max(worst, math.dist((world.state.n, world.state.e), keeper.point))
+    assert keeper.settled
+    return v0, math.dist(paused, keeper.point), worst
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_boat_paused_right_after_its_start_holds_within_the_separation_rules_margin(
+    seed: int,
+) -> None:
+    # The quick pond (tests/fleet/test_flight.py): a boat paused just after its start
+    # wandered ~1 m/s, 4 m onto the other boat's loop. Its noise-level drift estimate was
+    # stemmed (the bow swung off its line while under way: 8-14 m on, curving) and, on its
+    # point, each swing of the bow towards a point a metre behind it was a burst of thrust:
+    # it circled, 5.7-7.1 m off its point here, 6.4-9.9 m with the daemon on the sim.
+    v0, rest, worst = _paused_after_its_start(seed)
+    assert 1.0 < v0 < 1.5, v0
+    # It comes to rest straight on, within the stop the fleet's rule predicts for it...
+    assert rest < v0**2 / (2 * AutopilotConfig().decel_m_s2) + AutopilotConfig().brake_margin_m
+    # ... and stays within the margin that rule allows a boat keeping station (0.8-0.9 m).
+    assert worst < KEEP_MARGIN_M / 2, worst
