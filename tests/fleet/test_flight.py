@@ -264,7 +264,8 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
 async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
-    sep = float(os.environ.get("COMPANIOND_FLEET_SEP", SEPARATION_M))
+    # The config's default separation (15 m), as a real fleet flies it.
+    sep = float(os.environ.get("COMPANIOND_FLEET_SEP", FleetConfig().min_separation_m))
     sup, cov, gap, _, wreck = await _fly(
         tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
     )
