@@ -104,11 +104,11 @@ SETTLE_SOG_M_S = 0.3
 SETTLE_BOW_RAD = math.radians(20.0)
 SETTLE_S = 2.0
 SETTLE_MAX_S = 30.0
-# A drift estimate below this is the paddle wheels' noise (the sim's NMEA wheels, ±0.3 m/s:
-# 0.03-0.11 m/s of "current" on still water), not a current to stem: a bow turned to face
-# it swings a boat still under way off its line (a boat paused 1 s after its start went on
-# 8-14 m, curving 90°), and one swung after it on its point circles. Left to the pull and
-# the integral, 0.15 m/s holds the boat within a metre of its point (0.15 / `gain_per_s`).
+# A drift estimate below this is the paddle wheels' noise (the daemon on the sim, still
+# water: 0.03-0.11 m/s of "current"), not a current to stem: a bow turned to face it swings
+# a boat still under way off its line (paused just after its start, at 1.3 m/s, a boat went
+# on 8-14 m, curving 90°), and one swung after it on its point circles. Left to the pull
+# and the integral, 0.15 m/s holds the boat within a metre of its point (0.15 / `gain_per_s`).
 STEM_MIN_M_S = 0.15
 # With nothing to stem, a point this near is kept with the bow where it is, asking for
 # nothing: a jet turns only while it pushes water, so each swing of the bow towards a point

@@ -1093,7 +1093,6 @@ class Supervisor:
             if lv.pos is None:
                 continue
             sog = self._sog(bid)
-            speed = self.a.speed_m_s
             piece = boat.current
             path: list[tuple[float, float]] = []
             flying = piece is not None and piece.state == "running" and boat.active
@@ -1127,7 +1126,7 @@ class Supervisor:
                         bid,
                         lv.pos,
                         self._start_path(bid, piece),
-                        speed,
+                        self.a.speed_m_s,
                         boat.left_m(self.frame),
                         moving=False,
                         yielding=True,
@@ -1142,7 +1141,7 @@ class Supervisor:
                     bid,
                     lv.pos,
                     path,
-                    speed,
+                    self.a.speed_m_s,
                     boat.left_m(self.frame),
                     moving=starting or (flying and not waiting and lv.failsafe not in HELD),
                     yielding=waiting and flying,
