@@ -8,7 +8,9 @@ of that speed without them). Boats are taken in order of the work they have left
 first (a boat already waiting last): a boat whose prediction, moving, comes within the
 separation (plus a margin) of any boat before it, as that boat is predicted, keeps station
 until it no longer would (with a wider margin to resume, so it does not flap). When the
-waiting boat would itself be in the other's way, the other waits instead. A stopped boat
+waiting boat would itself be in the other's way, the other waits instead. A boat stopped
+for its own reasons that still makes way (`coasting`: its park or mission aborted, its
+failsafe) is predicted at its stop and kept clear of until it is at rest. A stopped boat
 outside the survey is nobody's to wait for (it is re-planned).
 """
 
@@ -35,6 +37,11 @@ BRAKE_S = 2.5
 # its point (the three-boat flight: up to 4 m off it, at 0.85 m/s).
 KEEP_MARGIN_M = 5.0
 OBSTACLE_RESUME_M = 2.0  # a boat waiting short of a failed boat goes on this beyond the separation
+# A boat stopped for its own reasons (its park aborted, a mission ended, its failsafe) that
+# still makes this much way coasts on to its stop: it is not where it is (the three-boat
+# flight, 15 m separation: a boat re-parked, its park aborted at 2.5 m/s, was taken as
+# standing, and the boat waiting for it let go passed it at 8.3 m).
+COAST_M_S = 0.3
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,8 +91,9 @@ def track(
     """Where the boat will be at each step, (steps, 2), moving along its path or stopping."""
     n = int(horizon_s / step_s) + 1
     if not moving:
-        # A boat flying now stops a little ahead; one already stopped stays.
-        rest = along(m.pos, m.path, stop_m(m)) if m.moving else m.pos
+        # A boat flying now stops a little ahead, as does one still coasting; one stopped
+        # stays.
+        rest = along(m.pos, m.path, stop_m(m)) if m.moving or coasting(m) else m.pos
         return np.tile(np.asarray(rest, dtype=float), (n, 1))
     # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
     pts = [m.pos, *m.path]
@@ -175,13 +183,25 @@ class Decision:
     closest_m: dict[tuple[str, str], float]  # predicted least distance of each pair
 
 
+def coasting(m: Mover) -> bool:
+    """Stopped for its own reasons (not on our word) but still making way (`COAST_M_S`)."""
+    return not (m.moving or m.yielding) and m.sog_m_s is not None and m.sog_m_s > COAST_M_S
+
+
 def _order(boats: Sequence[Mover]) -> list[Mover]:
-    """Flying boats by work left (most first), then those waiting on our word; a boat that
+    """Boats coasting to a stop of their own first (nobody can tell them to give way), then
+    flying boats by work left (most first), then those waiting on our word; a boat that
     waits for a waiting boat after that one (so it is checked against where it stands)."""
     waiting = {m.id for m in boats if m.yielding}
     return sorted(
         boats,
-        key=lambda m: (m.yielding, m.yielding and m.waits_for in waiting, -m.left_m, m.id),
+        key=lambda m: (
+            not coasting(m),
+            m.yielding,
+            m.yielding and m.waits_for in waiting,
+            -m.left_m,
+            m.id,
+        ),
     )
 
 
@@ -233,6 +253,8 @@ def decide(
     for k, m in enumerate(order):
         if not (m.moving or m.yielding):
             planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
+            # Still coasting to that stop: kept clear of, as a boat keeping station is.
+            kept[k] = coasting(m)
             continue
         mine = moving(m) if moving is not None else track(m, True, horizon_s)
         stop = track(m, False, horizon_s)

@@ -1111,6 +1111,10 @@ class Supervisor:
             elif piece is None and boat.active and self._park_paused(bid):
                 flying = True  # paused on its way to park: waits as a flying boat does
                 path = lv.park_route[-1:]
+            if not path and sog is not None and sog > separation.COAST_M_S:
+                # Stopped for its own reasons but still under way: it coasts on along where
+                # it was going (its last second's track).
+                path = self._coast_path(bid)
             waiting = boat.waiting_for is not None
             if (
                 piece is not None
@@ -1152,14 +1156,29 @@ class Supervisor:
             )
         return movers
 
+    def _coast_path(self, bid: str) -> list[tuple[float, float]]:
+        """A point well ahead of a boat along its way over the last second or two (the
+        direction it coasts in), or nothing when that is not known."""
+        lv = self.live[bid]
+        if lv.pos is None:
+            return []
+        for back in reversed(lv.track[-3:]):
+            dn, de = lv.pos[0] - back[0], lv.pos[1] - back[1]
+            d = math.hypot(dn, de)
+            if d >= 0.5:
+                k = 100.0 / d
+                return [(lv.pos[0] + dn * k, lv.pos[1] + de * k)]
+        return []
+
     def _flying_tracks(self) -> separation.Tracks:
-        """Every boat flying (or starting) now, and every boat keeping station on our word
-        (it is still there, and goes on later): where it is and its predicted track."""
+        """Every boat flying (or starting) now, every boat keeping station on our word (it is
+        still there, and goes on later) and every boat coasting to a stop of its own: where
+        it is and its predicted track."""
         out = separation.Tracks()
         for m in self._movers():
             if m.moving:
                 out.add(m.id, m.pos, self._predict(m))
-            elif m.yielding:
+            elif m.yielding or separation.coasting(m):
                 out.add(m.id, m.pos, separation.track(m, False))
         return out
 

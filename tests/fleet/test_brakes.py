@@ -9,7 +9,7 @@ import math
 import pytest
 
 from companiond.config import MqttConfig
-from companiond.fleet.separation import BRAKE_S, Mover, stop_m, track
+from companiond.fleet.separation import BRAKE_S, Mover, decide, stop_m, track
 from companiond.fleet.supervisor import Supervisor
 from tests.daemon.test_payloads import TUNING, _adapter
 from tests.fleet.test_supervisor import fleet_cfg, three_boat_survey
@@ -127,3 +127,38 @@ def test_the_supervisor_brakes_each_boat_from_its_own_telemetry_speed() -> None:
     quiet = {m.id: m for m in sup._movers()}["b1"]
     assert quiet.sog_m_s is None
     assert stop_m(quiet) == pytest.approx(sup.a.speed_m_s**2 / (2 * decel) + margin)
+
+
+def test_a_boat_stopped_for_its_own_reasons_but_still_coasting_is_not_where_it_is() -> None:
+    # The three-boat flight, 15 m separation: b1's park aborted (to send it another) at
+    # 2.5 m/s was taken as standing where it was; b3, waiting for it, was let go and the two
+    # passed at 8.3 m.
+    coasting = Mover("b1", (0.0, 0.0), PATH, 3.0, 0.0, moving=False, brake=(0.4, 1.5), sog_m_s=2.5)
+    assert track(coasting, False)[0] == pytest.approx([2.5**2 / 0.8 + 1.5, 0.0])
+    still = Mover("b1", (0.0, 0.0), PATH, 3.0, 0.0, moving=False, brake=(0.4, 1.5), sog_m_s=0.2)
+    assert track(still, False)[0] == pytest.approx([0.0, 0.0])
+    # b3 a little way past where b1 would stop, about to fly across its bow: it waits.
+    b3 = Mover("b3", (20.0, -20.0), [(20.0, 40.0)], 3.0, 100.0, moving=True)
+    assert decide([coasting, b3], 15.0).wait == {"b3": "b1"}
+    assert decide([still, b3], 15.0).wait == {}
+
+
+def test_the_supervisor_gives_a_coasting_boat_without_a_route_its_way_on() -> None:
+    sup = _supervisor()
+    sup._on_state("b1", _adapter().state().to_json())
+    lv = sup.live["b1"]
+    sup.a.boats["b1"].pieces.clear()  # nothing left to fly (say, its park just aborted)
+    for n in (0.0, 2.5):  # a second apart, northward
+        lv.track.append((n, 0.0))
+    lat, lon = sup.frame.to_geodetic(5.0, 0.0)
+    tel = {"sog_m_s": 2.5, "lat": lat, "lon": lon}
+    sup._take_telemetry("b1", json.dumps(tel).encode())
+    sup.fold_telemetry()
+    m = {m.id: m for m in sup._movers()}["b1"]
+    assert not m.moving
+    assert m.path
+    assert m.path[0][0] > 50.0  # on northward
+    assert m.path[0][1] == pytest.approx(0.0, abs=0.5)
+    rest = track(m, False)[0]
+    assert rest == pytest.approx([5.0 + 2.5**2 / (2 * TUNING.decel_m_s2) + TUNING.brake_margin_m,
+                                  0.0], abs=0.5)  # fmt: skip
