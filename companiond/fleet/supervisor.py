@@ -1092,7 +1092,9 @@ class Supervisor:
             lv = self.live[bid]
             if lv.pos is None:
                 continue
-            sog = self._sog(bid)
+            # Its own speed, which it brakes and coasts from; a failed boat is an obstacle
+            # instead (`_add_obstacle`: its stop along its route).
+            sog = self._sog(bid) if boat.active else None
             piece = boat.current
             path: list[tuple[float, float]] = []
             flying = piece is not None and piece.state == "running" and boat.active
