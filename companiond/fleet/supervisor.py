@@ -1017,8 +1017,20 @@ class Supervisor:
             candidates = [w for b in self.a.boats.values() for p in b.pieces
                           for w in p.local(self.frame)]  # fmt: skip
             candidates += [q for olv in self.live.values() for q in olv.track]
+            # Its way there goes round the boats keeping station (on our word, or held at
+            # their start) as round a failed one: the boat waiting for it lets it pass, and
+            # a straight way across the pond passed one at 11.8 m (three-boat flight, 15 m).
+            keeping = [
+                [olv.pos]
+                for o, olv in self.live.items()
+                if o != bid
+                and olv.pos is not None
+                and self.a.boats[o].active
+                and (self.a.boats[o].waiting_for is not None or olv.start_held_for is not None)
+            ]
+            transit = around(self.transit, self._obstacles() + keeping, sep)
             found = separation.park_spot(
-                lv.pos, routes, candidates, clearance, self._transit_clear(), min_separation_m=sep
+                lv.pos, routes, candidates, clearance, transit, min_separation_m=sep
             )
             if found is None:
                 continue
