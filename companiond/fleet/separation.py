@@ -310,7 +310,13 @@ def decide(
         for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
             # Not a boat m waits for, through others perhaps: three waiting in a ring
             # stood for minutes in the three-boat flight (b1 for b3, b3 for b2, b2 for b1).
-            if waits_on(m.id, order[j].id):
+            # But one m waits for only through others (m for b2, b2 for it) is not the one
+            # chosen to pass m: it waits too if, stopped, it keeps the separation from m
+            # (the three-boat flight at 15 m: b1 passed b3, waiting for b2, at 9.0 m).
+            if waits_on(m.id, order[j].id) and (
+                wait.get(m.id, m.waits_for) == order[j].id
+                or closest(track(order[j], False, horizon_s), planned[k]) < min_separation_m
+            ):
                 continue
             gaps[(order[j].id, m.id)] = float(blocks[j])
             stop_for(int(j), m.id)

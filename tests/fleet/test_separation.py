@@ -241,3 +241,22 @@ def test_the_vectorised_comparisons_give_what_one_pair_at_a_time_gives() -> None
         if near:
             gaps = least(np.stack([track(o, True) for o in near]), mine)
             assert np.allclose(gaps, [closest(mine, track(o, True)) for o in near])
+
+
+def test_a_boat_waiting_through_another_is_not_passed_by_the_last_of_the_chain() -> None:
+    # The three-boat flight at 15 m: b3 kept station for b2, b2 for b1, and b1's lane ran
+    # 9 m past b3; b1 was let pass (b3 waited for it, through b2): 9.0 m apart. Here b1's
+    # lane passes b3 at 18 m (within the 20 m kept clear of a boat keeping station);
+    # stopped now, b1 keeps 15 m from b3: it waits for b3.
+    b1 = Mover("b1", (15.2, 36.2), [(24.4, 35.9), (53.4, 35.9), (55.5, 35.9), (57.5, 35.5)],
+               3.0, 51.8, moving=True, brake=(0.4, 1.5), sog_m_s=3.07)  # fmt: skip
+    b2 = Mover("b2", (30.0, 14.0), [(30.0, 30.0), (30.0, 45.0)], 3.0, 114.3,
+               moving=False, yielding=True, waits_for="b1")  # fmt: skip
+    b3 = Mover("b3", (43.1, 26.7), [(35.0, 20.0), (20.0, 10.0)], 3.0, 124.4,
+               moving=False, yielding=True, waits_for="b2")  # fmt: skip
+    d = decide([b1, b2, b3], 15.0)
+    assert d.wait == {"b2": "b1", "b3": "b2", "b1": "b3"}, d
+    # Too close already to stop clear of b3, b1 is let pass (stopping would be no better).
+    late = Mover("b1", (27.6, 35.9), [(53.4, 35.9), (55.5, 35.9), (57.5, 35.5), (59.3, 34.4)],
+                 3.0, 42.4, moving=True, brake=(0.4, 1.5), sog_m_s=3.1)  # fmt: skip
+    assert "b1" not in decide([late, b2, b3], 15.0).wait
