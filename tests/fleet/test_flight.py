@@ -3,7 +3,8 @@ a daemon SIGKILLed mid-survey has its lanes finished by the others, and the sims
 truth sweeps the water (swept_coverage, the raster judge the coverage tests use).
 
 CI flies the quick pond with two boats (about 90 s); `COMPANIOND_FLEET_FLIGHT=1` adds the
-three-boat flight on the default pond (several real-time minutes on a loaded machine) and
+three-boat flight on the default pond at the config's 15 m separation (about 3 real-time
+minutes on a loaded machine; `COMPANIOND_FLEET_SEP` overrides the separation) and
 the two boats on crossing legs (a minute).
 """
 
@@ -264,7 +265,8 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
 async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
-    # The config's default separation (15 m), as a real fleet flies it.
+    # The config's default separation (15 m), as a real fleet flies it, on the default pond
+    # (74 m x 44 m): 15.2 m closest, swept 0.978 (docs/fleet.md, "What is measured").
     sep = float(os.environ.get("COMPANIOND_FLEET_SEP", FleetConfig().min_separation_m))
     sup, cov, gap, _, wreck = await _fly(
         tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
