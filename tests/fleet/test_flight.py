@@ -266,7 +266,8 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     broker: Broker, tmp_path: Path
 ) -> None:
     # The config's default separation (15 m), as a real fleet flies it, on the default pond
-    # (74 m x 44 m): 15.2 m closest, swept 0.978 (docs/fleet.md, "What is measured").
+    # (74 m x 44 m): 15.2 m closest, swept 0.978, then 14.6 m (two boats keeping station)
+    # in two runs of the same code (docs/fleet.md, "What is measured").
     sep = float(os.environ.get("COMPANIOND_FLEET_SEP", FleetConfig().min_separation_m))
     sup, cov, gap, _, wreck = await _fly(
         tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep
