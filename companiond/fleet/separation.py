@@ -1,14 +1,17 @@
 """Keeping boats apart: who keeps station so that no two come within the separation.
 
 Pure. Each boat's next `horizon_s` is predicted along the route it has left (its position,
-then its remaining waypoints, transits included) at its speed; a boat that keeps station is
-predicted where it will stop (`stop_m`: v²/(2·decel) + margin from the boat's own published
-braking figures, `BRAKE_S` of its speed without them). Boats are taken in order of
-the work they have left, most first (a boat already waiting last): a boat whose prediction,
-moving, comes within the separation (plus a margin) of any boat before it, as that boat is
-predicted, keeps station until it no longer would (with a wider margin to resume, so it
-does not flap). When the waiting boat would itself be in the other's way, the other waits
-instead. A stopped boat outside the survey is nobody's to wait for (it is re-planned).
+then its remaining waypoints, transits included) at its speed (the survey's); a boat that
+keeps station is predicted where it will stop (`stop_m`: from its own speed now, its
+telemetry's, v²/(2·decel) + margin with the boat's own published braking figures, `BRAKE_S`
+of that speed without them). Boats are taken in order of the work they have left, most
+first (a boat already waiting last): a boat whose prediction, moving, comes within the
+separation (plus a margin) of any boat before it, as that boat is predicted, keeps station
+until it no longer would (with a wider margin to resume, so it does not flap). When the
+waiting boat would itself be in the other's way, the other waits instead. A boat stopped
+for its own reasons that still makes way (`coasting`: its park or mission aborted, its
+failsafe) is predicted at its stop and kept clear of until it is at rest. A stopped boat
+outside the survey is nobody's to wait for (it is re-planned).
 """
 
 from __future__ import annotations
@@ -35,6 +38,11 @@ BRAKE_S = 2.5
 KEEP_MARGIN_M = 5.0
 OBSTACLE_RESUME_M = 2.0  # a boat waiting short of a failed boat goes on this beyond the separation
 OBSTACLE_CLOSER_M = 1.0  # a boat within an obstacle's reach may go on unless it gets this nearer
+# A boat stopped for its own reasons (its park aborted, a mission ended, its failsafe) that
+# still makes this much way coasts on to its stop: it is not where it is (the three-boat
+# flight, 15 m separation: a boat re-parked, its park aborted at 2.5 m/s, was taken as
+# standing, and the boat waiting for it let go passed it at 8.3 m).
+COAST_M_S = 0.3
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,7 +52,7 @@ class Mover:
     id: str
     pos: NE
     path: Sequence[NE]  # the route ahead: first point where it is heading now
-    speed_m_s: float
+    speed_m_s: float  # the speed it flies its route at (the moving prediction)
     left_m: float  # work left: who has less gives way
     moving: bool  # flying its mission (False: paused by us, holding, idle, failed)
     yielding: bool = False  # keeping station on our word now
@@ -52,14 +60,17 @@ class Mover:
     # Its autopilot's braking, (decel m/s², margin m), as its state publishes them; None:
     # not published (an older daemon), `BRAKE_S` stands in.
     brake: tuple[float, float] | None = None
+    # Its speed over ground now (telemetry), which it brakes from; None: `speed_m_s`.
+    sog_m_s: float | None = None
 
 
 def stop_m(m: Mover) -> float:
-    """How far ahead a boat flying at its speed comes to rest when told to keep station."""
+    """How far ahead a boat flying at its speed now comes to rest when told to keep station."""
+    v = m.speed_m_s if m.sog_m_s is None else m.sog_m_s
     if m.brake is None:
-        return m.speed_m_s * BRAKE_S
+        return v * BRAKE_S
     decel, margin = m.brake
-    return m.speed_m_s**2 / (2.0 * decel) + margin
+    return v**2 / (2.0 * decel) + margin
 
 
 def along(pos: NE, path: Sequence[NE], dist: float) -> NE:
@@ -81,8 +92,9 @@ def track(
     """Where the boat will be at each step, (steps, 2), moving along its path or stopping."""
     n = int(horizon_s / step_s) + 1
     if not moving:
-        # A boat flying now stops a little ahead; one already stopped stays.
-        rest = along(m.pos, m.path, stop_m(m)) if m.moving else m.pos
+        # A boat flying now stops a little ahead, as does one still coasting; one stopped
+        # stays.
+        rest = along(m.pos, m.path, stop_m(m)) if m.moving or coasting(m) else m.pos
         return np.tile(np.asarray(rest, dtype=float), (n, 1))
     # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
     pts = [m.pos, *m.path]
@@ -172,13 +184,25 @@ class Decision:
     closest_m: dict[tuple[str, str], float]  # predicted least distance of each pair
 
 
+def coasting(m: Mover) -> bool:
+    """Stopped for its own reasons (not on our word) but still making way (`COAST_M_S`)."""
+    return not (m.moving or m.yielding) and m.sog_m_s is not None and m.sog_m_s > COAST_M_S
+
+
 def _order(boats: Sequence[Mover]) -> list[Mover]:
-    """Flying boats by work left (most first), then those waiting on our word; a boat that
+    """Boats coasting to a stop of their own first (nobody can tell them to give way), then
+    flying boats by work left (most first), then those waiting on our word; a boat that
     waits for a waiting boat after that one (so it is checked against where it stands)."""
     waiting = {m.id for m in boats if m.yielding}
     return sorted(
         boats,
-        key=lambda m: (m.yielding, m.yielding and m.waits_for in waiting, -m.left_m, m.id),
+        key=lambda m: (
+            not coasting(m),
+            m.yielding,
+            m.yielding and m.waits_for in waiting,
+            -m.left_m,
+            m.id,
+        ),
     )
 
 
@@ -232,6 +256,8 @@ def decide(
     for k, m in enumerate(order):
         if not (m.moving or m.yielding):
             planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
+            # Still coasting to that stop: kept clear of, as a boat keeping station is.
+            kept[k] = coasting(m)
             continue
         mine = moving(m) if moving is not None else track(m, True, horizon_s)
         stop = track(m, False, horizon_s)
@@ -295,7 +321,13 @@ def decide(
         for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
             # Not a boat m waits for, through others perhaps: three waiting in a ring
             # stood for minutes in the three-boat flight (b1 for b3, b3 for b2, b2 for b1).
-            if waits_on(m.id, order[j].id):
+            # But one m waits for only through others (m for b2, b2 for it) is not the one
+            # chosen to pass m: it waits too if, stopped, it keeps the separation from m
+            # (the three-boat flight at 15 m: b1 passed b3, waiting for b2, at 9.0 m).
+            if waits_on(m.id, order[j].id) and (
+                wait.get(m.id, m.waits_for) == order[j].id
+                or closest(track(order[j], False, horizon_s), planned[k]) < min_separation_m
+            ):
                 continue
             gaps[(order[j].id, m.id)] = float(blocks[j])
             stop_for(int(j), m.id)

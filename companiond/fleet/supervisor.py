@@ -1125,8 +1125,20 @@ class Supervisor:
             candidates = [w for b in self.a.boats.values() for p in b.pieces
                           for w in p.local(self.frame)]  # fmt: skip
             candidates += [q for olv in self.live.values() for q in olv.track]
+            # Its way there goes round the boats keeping station (on our word, or held at
+            # their start) as round a failed one: the boat waiting for it lets it pass, and
+            # a straight way across the pond passed one at 11.8 m (three-boat flight, 15 m).
+            keeping = [
+                [olv.pos]
+                for o, olv in self.live.items()
+                if o != bid
+                and olv.pos is not None
+                and self.a.boats[o].active
+                and (self.a.boats[o].waiting_for is not None or olv.start_held_for is not None)
+            ]
+            transit = around(self.transit, self._obstacles() + keeping, sep)
             found = separation.park_spot(
-                lv.pos, routes, candidates, clearance, self._transit_clear(), min_separation_m=sep
+                lv.pos, routes, candidates, clearance, transit, min_separation_m=sep
             )
             if found is None:
                 continue
@@ -1185,13 +1197,24 @@ class Supervisor:
             )
         return None
 
+    def _sog(self, bid: str) -> float | None:
+        """The boat's own speed over ground (its telemetry), None when not recent."""
+        lv = self.live[bid]
+        if lv.tel_mono is None or time.monotonic() - lv.tel_mono > READY_AGE_S:
+            return None
+        return lv.sog if math.isfinite(lv.sog) and lv.sog >= 0 else None
+
     def _movers(self) -> list[separation.Mover]:
-        """Every boat whose position is known, as the separation rule sees it."""
+        """Every boat whose position is known, as the separation rule sees it: flying its
+        route at the survey's speed, braking from its own speed now (its telemetry)."""
         movers = []
         for bid, boat in self.a.boats.items():
             lv = self.live[bid]
             if lv.pos is None:
                 continue
+            # Its own speed, which it brakes and coasts from; a failed boat is an obstacle
+            # instead (`_add_obstacle`: its stop along its route).
+            sog = self._sog(bid) if boat.active else None
             piece = boat.current
             path: list[tuple[float, float]] = []
             flying = piece is not None and piece.state == "running" and boat.active
@@ -1210,6 +1233,10 @@ class Supervisor:
             elif piece is None and boat.active and self._park_paused(bid):
                 flying = True  # paused on its way to park: waits as a flying boat does
                 path = lv.park_route[-1:]
+            if not path and sog is not None and sog > separation.COAST_M_S:
+                # Stopped for its own reasons but still under way: it coasts on along where
+                # it was going (its last second's track).
+                path = self._coast_path(bid)
             waiting = boat.waiting_for is not None
             if (
                 piece is not None
@@ -1231,6 +1258,7 @@ class Supervisor:
                         yielding=True,
                         waits_for=lv.start_held_for,
                         brake=self._brake(bid),
+                        sog_m_s=sog,
                     )
                 )
                 continue
@@ -1245,18 +1273,34 @@ class Supervisor:
                     yielding=waiting and flying,
                     waits_for=boat.waiting_for,
                     brake=self._brake(bid),
+                    sog_m_s=sog,
                 )
             )
         return movers
 
+    def _coast_path(self, bid: str) -> list[tuple[float, float]]:
+        """A point well ahead of a boat along its way over the last second or two (the
+        direction it coasts in), or nothing when that is not known."""
+        lv = self.live[bid]
+        if lv.pos is None:
+            return []
+        for back in reversed(lv.track[-3:]):
+            dn, de = lv.pos[0] - back[0], lv.pos[1] - back[1]
+            d = math.hypot(dn, de)
+            if d >= 0.5:
+                k = 100.0 / d
+                return [(lv.pos[0] + dn * k, lv.pos[1] + de * k)]
+        return []
+
     def _flying_tracks(self) -> separation.Tracks:
-        """Every boat flying (or starting) now, and every boat keeping station on our word
-        (it is still there, and goes on later): where it is and its predicted track."""
+        """Every boat flying (or starting) now, every boat keeping station on our word (it is
+        still there, and goes on later) and every boat coasting to a stop of its own: where
+        it is and its predicted track."""
         out = separation.Tracks()
         for m in self._movers():
             if m.moving:
                 out.add(m.id, m.pos, self._predict(m))
-            elif m.yielding:
+            elif m.yielding or separation.coasting(m):
                 out.add(m.id, m.pos, separation.track(m, False))
         return out
 

@@ -18,7 +18,7 @@ from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet.model import Assignment, Obstacle, PlannedPiece, assign, path_near
 from companiond.fleet.supervisor import Supervisor, SupervisorRefusedError
 from tests.daemon.broker import Broker, needs_mosquitto
-from tests.fleet.fakeboat import ORIGIN, FakeBoat, fake_boats
+from tests.fleet.fakeboat import ORIGIN, TUNING, FakeBoat, fake_boats
 from tests.fleet.lanes import lanes
 from tests.fleet.lanes import ll as _ll
 
@@ -356,19 +356,26 @@ async def test_a_stuck_boat_is_held_and_its_lanes_move(broker: Broker) -> None:
     assert any(c["command"] == "hold" for c in boats[2].commands)
 
 
-async def test_crossing_pieces_keep_the_separation(broker: Broker) -> None:
+@pytest.mark.parametrize("figures", [True, False], ids=["braking-figures", "brake-s-fallback"])
+async def test_crossing_pieces_keep_the_separation(broker: Broker, figures: bool) -> None:
     # b1 flies east along n=0, b2 north along e=40: they would meet at (0, 40) together.
+    # The fake boats coast to rest on the braking figures they publish (a real daemon's);
+    # without figures (an older daemon) they stop at once and BRAKE_S stands in.
     a = assign(
         "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
         [PlannedPiece([_ll(0, -40), _ll(0, 120)], [0]),
          PlannedPiece([_ll(-80, 40), _ll(60, 40)], [1])], run="t",
     )  # fmt: skip
-    boats = [FakeBoat("b1", broker.port, pos=(0.0, -40.0), speed_scale=3.0),
-             FakeBoat("b2", broker.port, pos=(-80.0, 40.0), speed_scale=3.0)]  # fmt: skip
+    brake = (TUNING.decel_m_s2, TUNING.brake_margin_m) if figures else None
+    boats = [
+        FakeBoat(b, broker.port, pos=p, speed_scale=3.0, brake=brake)
+        for b, p in (("b1", (0.0, -40.0)), ("b2", (-80.0, 40.0)))
+    ]
     async with fake_boats(boats):
         sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
         a = await _supervise(sup)
     assert a.units_done() == {0, 1}
+    assert all((sup._brake(b) is not None) is figures for b in ("b1", "b2"))
     n = min(len(boats[0].track), len(boats[1].track))
     # The two tracks are sampled together (both at 5 Hz from the start, within a step).
     least = min(
@@ -458,7 +465,9 @@ async def test_a_boat_waiting_for_one_that_dies_goes_on_and_finishes_its_lanes(
     boats = [FakeBoat("b1", broker.port, pos=(0.0, -200.0), speed_scale=10.0),
              FakeBoat("b2", broker.port, pos=(-240.0, 40.0), speed_scale=10.0)]  # fmt: skip
     async with fake_boats(boats):
-        sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
+        # The fake boats live 10x faster: a hull's 9 s coast is 0.9 s of theirs.
+        cfg = fleet_cfg(min_separation_m=15.0, hull_coast_s=0.9)
+        sup = Supervisor(a, mqtt_cfg(broker.port), cfg)
         run = asyncio.create_task(_supervise(sup))
         waiter = None
         while waiter is None:
@@ -475,7 +484,7 @@ async def test_a_boat_waiting_for_one_that_dies_goes_on_and_finishes_its_lanes(
     # The dead boat's lane is finished by the waiter but for its part within the
     # separation of where the dead boat stopped (left near it, said so).
     assert a.units_done() == {0, 1} - {u for x in a.left_near for u in x["units"]}, sup.render()
-    assert [x["near"] for x in a.left_near] == [passer.vid]
+    assert [x["near"] for x in a.left_near] == [passer.vid], a.left_near
     paused = [i for i, c in enumerate(waiter.commands) if c["command"] == "mission.pause"]
     resumed = [i for i, c in enumerate(waiter.commands) if c["command"] == "mission.resume"]
     assert resumed
