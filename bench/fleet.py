@@ -174,12 +174,9 @@ async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str
     m, folded = Meter(), Meter()
 
     class Measured(Supervisor):
-        def _take(self, msg: aiomqtt.Message) -> bool:
-            took = super()._take(msg)
-            if took:
-                assert isinstance(msg.payload, bytes)
-                m.take(msg.topic.value, msg.payload)
-            return took
+        def _take_telemetry(self, bid: str, payload: bytes) -> None:
+            super()._take_telemetry(bid, payload)
+            m.take(bid, payload)
 
         def _on_telemetry(self, bid: str, payload: bytes) -> None:
             super()._on_telemetry(bid, payload)

@@ -1,6 +1,8 @@
 """The shore supervisor: dispatches the pieces, follows the boats, re-plans, keeps them apart.
 
-One MQTT 5 connection (any MQTT 5 broker: nothing here is mosquitto's own). It commands each
+One MQTT 5 connection (any MQTT 5 broker: nothing here is mosquitto's own), and the boats'
+telemetry on an MQTT 3.1.1 connection of its own (`companiond.fleet.telemetry`; with an
+account, only when `fleet.telemetry_username` gives it one). It commands each
 boat on `<root>/<boat>/cmd/by/<account>` (plain `cmd` without an account), asks for the
 results on its own response topic `<root>/<boat>/cmd/result/<account>`, and every command
 carries an MQTT 5 message expiry, so one queued past it (a boat behind a cut LTE link) never
@@ -22,6 +24,7 @@ import logging
 import math
 import os
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -55,6 +58,7 @@ from companiond.fleet.model import (
     straight,
     tidy,
 )
+from companiond.fleet.telemetry import TelemetryLink, TelemetryRefusedError
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +189,9 @@ class Supervisor:
         self._predicted: dict[str, tuple[separation.Mover, np.ndarray]] = {}
         self._brake_unknown: set[str] = set()  # boats said once to publish no braking figures
         self._tel_prefix = f"{self.topics.root}/"
+        # The telemetry link's thread keeps payloads (`_take_telemetry`); the tick takes them.
+        self._tel_lock = threading.Lock()
+        self._link: TelemetryLink | None = None
         # When each obstacle's boat last sent telemetry before it failed (its return: newer).
         self._obstacle_tel: dict[str, float | None] = {}
         self._rerouted_mono = -math.inf  # when every boat's work was last looked at so
@@ -228,8 +235,7 @@ class Supervisor:
             queue_type=_inbox(self._take),
         )
 
-    async def run(self) -> Assignment:
-        """Supervise until every lane is done (or nothing is left that can be done)."""
+    async def _run(self) -> Assignment:
         delay = self.mqtt.reconnect_min_s
         first = True
         while not self._done.is_set():
@@ -264,6 +270,54 @@ class Supervisor:
                 delay = min(delay * 2, self.mqtt.reconnect_max_s)
         return self.a
 
+    async def run(self) -> Assignment:
+        """Supervise until every lane is done (or nothing is left that can be done)."""
+        try:
+            return await self._run()
+        finally:
+            link, self._link = self._link, None
+            if link is not None:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await link.stop()
+
+    def _own_telemetry(self) -> bool:
+        """Whether the telemetry comes on a connection of its own (see `FleetConfig`)."""
+        cfg = self.cfg
+        return cfg.telemetry_connection and (
+            self.mqtt.username is None or cfg.telemetry_username is not None
+        )
+
+    async def _open_telemetry(self) -> None:
+        """The telemetry connection, before the survey is claimed (a refusal claims nothing)."""
+        if self._link is not None:
+            return
+        if not self._own_telemetry():
+            if self.cfg.telemetry_connection:
+                log.info(
+                    "telemetry on the supervisor's MQTT 5 connection: [mqtt] has an account "
+                    "and [fleet] no telemetry_username (docs/fleet.md, the ACL)"
+                )
+            return
+        cfg = self.cfg
+        link = TelemetryLink(
+            self.mqtt,
+            client_id=cfg.telemetry_username
+            or f"companiond-fleet-{self.a.survey}-{self.token}-telemetry",
+            username=cfg.telemetry_username,
+            password=(
+                cfg.telemetry_password.get_secret_value()
+                if cfg.telemetry_password is not None
+                else None
+            ),
+            take=self._take_link,
+        )
+        link.follow(self._telemetry_topics(list(self.a.boats)))
+        try:
+            await link.start()
+        except (OSError, TelemetryRefusedError) as exc:
+            raise FleetError(str(exc)) from None
+        self._link = link
+
     async def _session(self, client: aiomqtt.Client, *, first: bool) -> None:
         # Reading first: what the subscriptions bring is handled as it comes.
         reader = asyncio.create_task(self._reader(client))
@@ -293,15 +347,22 @@ class Supervisor:
                             self.topics.fleet("supervisor"), b"", qos=1, retain=True
                         )
 
+    def _telemetry_topics(self, boats: list[str]) -> list[str]:
+        return [self.topics.boat(bid, "telemetry") for bid in boats]
+
     async def _follow(self, client: aiomqtt.Client, boats: list[str]) -> None:
         """Subscribe to the boats' topics, 50 boats a SUBSCRIBE (one round trip each)."""
         t = self.topics
+        own = self._own_telemetry()
+        if own and self._link is not None:
+            self._link.follow(self._telemetry_topics(boats))
         for i in range(0, len(boats), 50):
             subs: list[tuple[str, int]] = []
             for bid in boats[i : i + 50]:
                 subs += [(t.boat(bid, "status"), 1), (t.boat(bid, "state"), 1),
-                         (t.boat(bid, "telemetry"), 0), (t.reply(bid), 1),
-                         (t.boat(bid, "bridge"), 1)]  # fmt: skip
+                         (t.reply(bid), 1), (t.boat(bid, "bridge"), 1)]  # fmt: skip
+                if not own:
+                    subs.append((t.boat(bid, "telemetry"), 0))
             await client.subscribe(subs)
 
     async def _start_and_loop(self, client: aiomqtt.Client, *, first: bool) -> None:
@@ -313,6 +374,7 @@ class Supervisor:
         if first:
             await self._start(client)
         else:
+            await self._open_telemetry()
             await self._claim_survey(client)
         self._claimed = True
         await self._loop(client)
@@ -336,6 +398,7 @@ class Supervisor:
                 f"{claim.get('pid')}, since {_utc(claim.get('since'))}): stop it first; a "
                 "supervisor that died is cleared by its last will"
             )
+        await self._open_telemetry()
         await self._claim_survey(client)
         old = self._retained_assignment
         if old is not None and old.get("survey") == self.a.survey and not old.get("finished"):
@@ -549,24 +612,34 @@ class Supervisor:
         topic = msg.topic.value
         if not topic.endswith("/telemetry") or not topic.startswith(self._tel_prefix):
             return False
-        lv = self.live.get(topic[len(self._tel_prefix) : -len("/telemetry")])
-        if lv is None or not isinstance(msg.payload, bytes):
+        bid = topic[len(self._tel_prefix) : -len("/telemetry")]
+        if bid not in self.live or not isinstance(msg.payload, bytes):
             return False  # not a boat of ours: `_on_message` decides, as for any topic
-        lv.tel_raw, lv.tel_mono = msg.payload, time.monotonic()
+        self._take_telemetry(bid, msg.payload)
         return True
+
+    def _take_link(self, topic: str, payload: bytes) -> None:
+        """A telemetry message from the link (on its thread: kept, nothing else)."""
+        if topic.startswith(self._tel_prefix) and topic.endswith("/telemetry"):
+            self._take_telemetry(topic[len(self._tel_prefix) : -len("/telemetry")], payload)
 
     def _take_telemetry(self, bid: str, payload: bytes) -> None:
         """Keep a boat's latest telemetry; the model reads it at the tick or an event."""
-        lv = self.live[bid]
-        lv.tel_raw, lv.tel_mono = payload, time.monotonic()
+        lv = self.live.get(bid)
+        if lv is not None:
+            with self._tel_lock:
+                lv.tel_raw, lv.tel_mono = payload, time.monotonic()
 
     def fold_telemetry(self) -> None:
         """Read each boat's latest telemetry into the model."""
         # The ones it replaced were older positions of the same boat: nothing reads the
         # model between two ticks but the events, which call this first.
-        for bid, lv in self.live.items():
-            if lv.tel_raw is not None:
-                payload, lv.tel_raw = lv.tel_raw, None
+        with self._tel_lock:
+            fresh = [(bid, lv.tel_raw) for bid, lv in self.live.items() if lv.tel_raw is not None]
+            for bid, _ in fresh:
+                self.live[bid].tel_raw = None
+        for bid, payload in fresh:
+            if payload is not None:
                 self._on_telemetry(bid, payload)
 
     def _on_telemetry(self, bid: str, payload: bytes) -> None:
