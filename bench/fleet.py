@@ -1,23 +1,36 @@
 """The shore supervisor under a fleet's telemetry: loss, latency and CPU, in one run.
 
     python bench/fleet.py [--boats 200] [--rate 5] [--seconds 30] [--runs 1] [--quick]
+                          [--layers] [--shared]
 
 Starts mosquitto on a free loopback port and one process of synthetic boats: `--boats`
 MQTT connections, each publishing a retained `status` and `state` and then telemetry at
 `--rate` Hz (a telemetry-sized JSON with its send time and a sequence number). Then, each in
 a process of its own, for `--seconds`:
 
-0. the baseline: a bare aiomqtt subscriber to `companiond/+/telemetry` that parses each
-   message and takes its latency and sequence number, nothing else;
-1. the supervisor (`companiond.fleet.supervisor.Supervisor`) with an assignment of one
-   piece per boat: it follows every boat's status, state and telemetry, runs its 2 Hz tick
-   (progress, limits, separation of all pairs, the view) and sends each boat its
-   `mission.start` (which nobody answers: it is sent again after `fleet.answer_s`).
+0. `baseline`: a bare aiomqtt subscriber to `companiond/+/telemetry` (MQTT 5) that parses
+   each message and takes its latency and sequence number, nothing else;
+1. `link`: the same on the supervisor's telemetry connection alone
+   (`companiond.fleet.telemetry.TelemetryLink`: paho, MQTT 3.1.1, read in batches on a
+   thread);
+2. `supervisor` (`companiond.fleet.supervisor.Supervisor`) with an assignment of one
+   piece per boat: it follows every boat's status, state and telemetry (on its telemetry
+   connection), runs its 2 Hz tick (progress, limits, separation of all pairs, the view)
+   and sends each boat its `mission.start` (which nobody answers: it is sent again after
+   `fleet.answer_s`);
+3. with `--shared`, `sup-shared`: the supervisor with its telemetry on its MQTT 5
+   connection (`fleet.telemetry_connection = false`, as with an account and no telemetry
+   account; the supervisor before session 10);
+4. with `--layers`, what each layer of the receive path costs: `paho5` and `paho311`, bare
+   paho subscribers on MQTT 5 and 3.1.1 read as aiomqtt reads (one packet an asyncio
+   wake-up, `loop.add_reader`). baseline - paho5: aiomqtt's `Message`, queue and task a
+   message; paho5 - paho311: MQTT 5 `Properties` a PUBLISH; paho311 - link: one wake-up a
+   packet; supervisor - link: the supervisor's own work.
 
 For each: messages lost (by sequence number), latency p50/p99 (send to handling, on one
-clock), and CPU as a share of one core (the process's own, from /proc). The ratios are
-against the baseline measured in the same run. Targets: the supervisor <= 20 % of a core,
-loss 0, p99 <= 100 ms.
+clock), and CPU as a share of one core (the process's own, all its threads, from /proc).
+The ratios are against the baseline and the link measured in the same run. Targets: the
+supervisor <= 20 % of a core, loss 0, p99 <= 100 ms.
 """
 
 from __future__ import annotations
@@ -157,7 +170,91 @@ async def baseline(port: int, seconds: float) -> dict[str, Any]:
     return m.result(c1 - c0, t1 - t0)
 
 
-async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str, Any]:
+async def _window(m: Meter, seconds: float) -> tuple[float, float]:
+    """Settle, then measure for `seconds`: CPU and wall time of the window."""
+    await asyncio.sleep(2.0)
+    m.on = True
+    c0, t0 = cpu_seconds(), time.monotonic()
+    await asyncio.sleep(seconds)
+    m.on = False
+    return cpu_seconds() - c0, time.monotonic() - t0
+
+
+async def bare_link(port: int, seconds: float) -> dict[str, Any]:
+    """A bare subscriber on the supervisor's telemetry connection (`TelemetryLink`)."""
+    from companiond.config import MqttConfig
+    from companiond.fleet.telemetry import TelemetryLink
+
+    m = Meter()
+
+    def take(topic: str, payload: bytes) -> None:
+        json.loads(payload)
+        m.take(topic, payload)
+
+    link = TelemetryLink(
+        MqttConfig(port=port), client_id="bench-link", username=None, password=None, take=take
+    )
+    link.follow(["companiond/+/telemetry"])
+    await link.start()
+    try:
+        return m.result(*await _window(m, seconds))
+    finally:
+        await link.stop()
+
+
+async def bare_paho(port: int, seconds: float, *, v5: bool) -> dict[str, Any]:
+    """A bare paho subscriber read as aiomqtt reads it: one packet an asyncio wake-up."""
+    from paho.mqtt import client as paho
+    from paho.mqtt.enums import CallbackAPIVersion
+
+    m = Meter()
+    loop = asyncio.get_running_loop()
+    proto = paho.MQTTv5 if v5 else paho.MQTTv311
+    c = paho.Client(CallbackAPIVersion.VERSION2, client_id=f"bench-paho{proto}", protocol=proto)
+
+    def on_message(_c: paho.Client, _u: Any, msg: paho.MQTTMessage) -> None:
+        json.loads(msg.payload)
+        m.take(msg.topic, bytes(msg.payload))
+
+    def on_open(cl: paho.Client, _u: Any, sock: Any) -> None:
+        loop.add_reader(sock, cl.loop_read)
+
+    def on_close(_cl: paho.Client, _u: Any, sock: Any) -> None:
+        loop.remove_reader(sock)
+
+    def on_write(cl: paho.Client, _u: Any, sock: Any) -> None:
+        loop.add_writer(sock, cl.loop_write)
+
+    def on_unwrite(_cl: paho.Client, _u: Any, sock: Any) -> None:
+        loop.remove_writer(sock)
+
+    up = asyncio.Event()
+    c.on_message = on_message
+    c.on_connect = lambda *_a: up.set()
+    c.on_socket_open, c.on_socket_close = on_open, on_close
+    c.on_socket_register_write, c.on_socket_unregister_write = on_write, on_unwrite
+    c.connect("127.0.0.1", port)
+
+    async def misc() -> None:
+        # paho's keepalive wants a call about once a second: nothing to wait on.
+        while c.loop_misc() == paho.MQTT_ERR_SUCCESS:  # noqa: ASYNC110
+            await asyncio.sleep(1.0)
+
+    task = asyncio.create_task(misc())
+    await up.wait()
+    c.subscribe("companiond/+/telemetry", 0)
+    try:
+        return m.result(*await _window(m, seconds))
+    finally:
+        c.disconnect()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+async def supervise(
+    port: int, boats: int, seconds: float, run: int, *, shared: bool = False
+) -> dict[str, Any]:
     """The supervisor following every boat."""
     from companiond import geo
     from companiond.config import FleetConfig, MqttConfig
@@ -170,7 +267,14 @@ async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str
         n, e = 20.0 * (i // 20), 20.0 * (i % 20)
         pieces.append(PlannedPiece([o.to_geodetic(n, e), o.to_geodetic(n + 15.0, e)], [i]))
     # A survey of its own each run: the run before left its claim and assignment retained.
-    a = assign(f"bench{run}", ORIGIN, 3.0, [vid(i) for i in range(boats)], pieces, run="b")
+    a = assign(
+        f"bench{run}{'s' * shared}",
+        ORIGIN,
+        3.0,
+        [vid(i) for i in range(boats)],
+        pieces,
+        run="b",
+    )
     m, folded = Meter(), Meter()
 
     class Measured(Supervisor):
@@ -183,8 +287,8 @@ async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str
             folded.take(bid, payload)
 
     sup = Measured(
-        a, MqttConfig(port=port), FleetConfig(discover_s=3.0), say=lambda _m: None,
-        view=lambda _block: None,
+        a, MqttConfig(port=port), FleetConfig(discover_s=3.0, telemetry_connection=not shared),
+        say=lambda _m: None, view=lambda _block: None,
     )  # fmt: skip
     task = asyncio.create_task(sup.run())
     await asyncio.sleep(8.0)  # settled: connected, discovered, dispatched
@@ -204,13 +308,25 @@ async def supervise(port: int, boats: int, seconds: float, run: int) -> dict[str
     return out
 
 
+ROLES = ("baseline", "paho5", "paho311", "link", "supervisor", "sup-shared")
+
+
 async def _role(args: argparse.Namespace) -> None:
-    if args.role == "publish":
+    r = args.role
+    if r == "publish":
         await publish(args.port, args.boats, args.rate)
-    elif args.role == "baseline":
-        print(json.dumps(await baseline(args.port, args.seconds)))
+        return
+    if r == "baseline":
+        out = await baseline(args.port, args.seconds)
+    elif r in ("paho5", "paho311"):
+        out = await bare_paho(args.port, args.seconds, v5=r == "paho5")
+    elif r == "link":
+        out = await bare_link(args.port, args.seconds)
     else:
-        print(json.dumps(await supervise(args.port, args.boats, args.seconds, args.run)))
+        out = await supervise(
+            args.port, args.boats, args.seconds, args.run, shared=r != "supervisor"
+        )
+    print(json.dumps(out))
 
 
 async def _main(args: argparse.Namespace) -> int:
@@ -226,8 +342,11 @@ async def _main(args: argparse.Namespace) -> int:
             )
             try:
                 await asyncio.sleep(3.0 + args.boats / 100)
+                roles = [r for r in ROLES if r in ("baseline", "link", "supervisor")
+                         or (args.layers and r.startswith("paho"))
+                         or (args.shared and r == "sup-shared")]  # fmt: skip
                 for run in range(1, args.runs + 1):
-                    for role in ("baseline", "supervisor"):
+                    for role in roles:
                         load = os.getloadavg()[0]
                         proc = await asyncio.create_subprocess_exec(
                             sys.executable, __file__, "--role", role, "--run", str(run), *common,
@@ -250,24 +369,35 @@ async def _main(args: argparse.Namespace) -> int:
         print(f"{run:<4}{name:<11}{load:>5.1f}{r['received']:>9}{r['lost']:>6}{r['p50_ms']:>8.1f}"
               f"{r['p99_ms']:>8.1f}{r['max_ms']:>8.1f}{cpu:>6.1f}%{read}")  # fmt: skip
     print(
-        "received: handled as it arrives (the bare subscriber: parsed; the supervisor: kept as\n"
+        "received: handled as it arrives (the bare subscribers: parsed; the supervisor: kept as\n"
         "the boat's latest); read: read into the supervisor's model at its tick (the latest of\n"
-        "each boat's since the tick before); latency and age: from the boat's send"
+        "each boat's since the tick before); latency and age: from the boat's send.\n"
+        "baseline: aiomqtt, MQTT 5; link: the supervisor's telemetry connection alone (paho,\n"
+        "MQTT 3.1.1, batches on a thread); paho5, paho311: bare paho, one packet a wake-up;\n"
+        "sup-shared: the supervisor with its telemetry on its MQTT 5 connection"
     )
+
+    def ok(r: dict[str, Any]) -> bool:
+        return bool(r["lost"] == 0 and r["p99_ms"] <= 100 and r["cpu_share"] <= 0.20)
+
     met = 0
     for run in range(1, args.runs + 1):
-        base = next(r for k, n, _, r in rows if k == run and n == "baseline")
-        sup = next(r for k, n, _, r in rows if k == run and n == "supervisor")
-        ok = sup["lost"] == 0 and sup["p99_ms"] <= 100 and sup["cpu_share"] <= 0.20
-        met += ok
-        cpu_x = sup["cpu_share"] / max(base["cpu_share"], 1e-9)
-        p99_x = sup["p99_ms"] / max(base["p99_ms"], 1e-9)
-        print(
-            f"run {run}: supervisor / baseline: CPU x{cpu_x:.2f}, p99 x{p99_x:.2f}; following "
-            f"{sup['following']} boats; targets (CPU <= 20 % of a core, loss 0, p99 <= 100 ms): "
-            f"{'met' if ok else 'NOT met'}"
-        )
-    print(f"targets met in {met} of {args.runs} run(s)")
+        got = {n: r for k, n, _, r in rows if k == run}
+        base, link = got["baseline"], got["link"]
+        for name in ("paho5", "paho311", "link", "supervisor", "sup-shared"):
+            if name not in got:
+                continue
+            r = got[name]
+            cpu_x = r["cpu_share"] / max(base["cpu_share"], 1e-9)
+            p99_x = r["p99_ms"] / max(base["p99_ms"], 1e-9)
+            line = f"run {run}: {name:<10} / baseline: CPU x{cpu_x:.2f}, p99 x{p99_x:.2f}"
+            if name.startswith("sup"):
+                line += (f"; / link: CPU x{r['cpu_share'] / max(link['cpu_share'], 1e-9):.2f}; "
+                         f"following {r['following']} boats; targets (CPU <= 20 % of a core, "
+                         f"loss 0, p99 <= 100 ms): {'met' if ok(r) else 'NOT met'}")  # fmt: skip
+            print(line)
+        met += ok(got["supervisor"])
+    print(f"targets met by the supervisor in {met} of {args.runs} run(s)")
     return 0
 
 
@@ -281,7 +411,9 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=30.0, help="each measurement")
     p.add_argument("--runs", type=int, default=1, help="baseline and supervisor, this many times")
     p.add_argument("--quick", action="store_true", help="50 boats, 10 s")
-    p.add_argument("--role", choices=("publish", "baseline", "supervisor"), help=argparse.SUPPRESS)
+    p.add_argument("--layers", action="store_true", help="also bare paho on MQTT 5 and 3.1.1")
+    p.add_argument("--shared", action="store_true", help="also the supervisor, telemetry shared")
+    p.add_argument("--role", choices=("publish", *ROLES), help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
     p.add_argument("--run", type=int, default=1, help=argparse.SUPPRESS)
     args = p.parse_args()
