@@ -11,6 +11,7 @@ import math
 from collections.abc import Callable
 
 import aiomqtt
+import pytest
 
 from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet.model import PlannedPiece, assign
@@ -43,9 +44,11 @@ async def _until(ok: Callable[[], bool], within_s: float, what: str) -> None:
     assert ok(), f"not within {within_s:g} s: {what}"
 
 
+@pytest.mark.parametrize("own", [True, False], ids=["own-connection", "shared-connection"])
 async def test_a_burst_of_telemetry_leaves_each_boats_latest_values_and_the_events(
-    broker: Broker,
+    broker: Broker, own: bool
 ) -> None:
+    # own: the telemetry link (MQTT 3.1.1, its thread); shared: aiomqtt's queue_type.
     a = assign(
         "burst", (ORIGIN.lat, ORIGIN.lon), 3.0, BOATS,
         [PlannedPiece([ll(0, 30 * i), ll(40, 30 * i)], [i]) for i in range(len(BOATS))],
@@ -53,7 +56,8 @@ async def test_a_burst_of_telemetry_leaves_each_boats_latest_values_and_the_even
     )  # fmt: skip
     said: list[str] = []
     # A slow tick: many messages of each boat arrive between two reads.
-    cfg = FleetConfig(discover_s=1.0, tick_hz=1.0, min_separation_m=0.0, answer_s=60.0)
+    cfg = FleetConfig(discover_s=1.0, tick_hz=1.0, min_separation_m=0.0, answer_s=60.0,
+                      telemetry_connection=own)  # fmt: skip
     mqtt = MqttConfig(host="127.0.0.1", port=broker.port, reconnect_min_s=0.1)
     async with aiomqtt.Client("127.0.0.1", broker.port, protocol=aiomqtt.ProtocolVersion.V5) as pub:
         for b in BOATS:
@@ -91,6 +95,7 @@ async def test_a_burst_of_telemetry_leaves_each_boats_latest_values_and_the_even
                 )
 
             await _until(latest, 10.0, "every boat's last position in the model")
+            assert (sup._link is not None) is own  # the path this case is about
         finally:
             run.cancel()
             with contextlib.suppress(asyncio.CancelledError):

@@ -1,0 +1,185 @@
+"""The supervisor's telemetry connection (companiond/fleet/telemetry.py) on a real mosquitto:
+it reads, it comes back when its session is taken, and on the shipped broker (client id =
+account) it needs an account of its own; a refused one stops the supervisor before it claims."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import aiomqtt
+import pytest
+from pydantic import SecretStr
+
+from companiond.config import FleetConfig, MqttConfig
+from companiond.fleet.model import FleetError, PlannedPiece, assign
+from companiond.fleet.supervisor import Supervisor
+from companiond.fleet.telemetry import TelemetryLink
+from tests.daemon.broker import ACL, Broker, needs_mosquitto
+from tests.daemon.conftest import BOAT_USER, USERS
+from tests.daemon.shipped import ShippedBroker
+from tests.fleet.fakeboat import ORIGIN
+from tests.fleet.lanes import ll
+
+pytestmark = needs_mosquitto
+
+V5 = aiomqtt.ProtocolVersion.V5
+
+
+async def _until(ok: Callable[[], bool], within_s: float, what: str) -> None:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + within_s
+    # Polling: the link's thread and the supervisor's model have no event to wait on.
+    while not ok() and loop.time() < end:  # noqa: ASYNC110
+        await asyncio.sleep(0.05)
+    assert ok(), f"not within {within_s:g} s: {what}"
+
+
+async def test_the_link_reads_and_comes_back_when_another_client_takes_its_session(
+    broker: Broker,
+) -> None:
+    got: list[tuple[str, bytes]] = []
+    mqtt = MqttConfig(host="127.0.0.1", port=broker.port, reconnect_min_s=0.1)
+    link = TelemetryLink(
+        mqtt,
+        client_id="sup-telemetry",
+        username=None,
+        password=None,
+        take=lambda t, p: got.append((t, p)),
+    )
+    link.follow(["companiond/b1/telemetry"])
+    await link.start()
+    try:
+        async with aiomqtt.Client("127.0.0.1", broker.port, protocol=V5) as pub:
+            await _until(lambda: link.connected, 5.0, "connected")
+            await asyncio.sleep(0.2)  # its SUBSCRIBE went out on its thread
+            await pub.publish("companiond/b1/telemetry", b"one")
+            await pub.publish("companiond/b2/telemetry", b"not followed")
+            await _until(lambda: len(got) == 1, 5.0, "the message")
+            assert got == [("companiond/b1/telemetry", b"one")]
+            # Another client with its id: the broker closes the link's connection.
+            with contextlib.suppress(aiomqtt.MqttError):
+                async with aiomqtt.Client("127.0.0.1", broker.port, identifier="sup-telemetry"):
+                    await _until(lambda: link.connects >= 2, 10.0, "the link back")
+            link.follow(["companiond/b2/telemetry"])  # more boats: the live connection
+            await _until(lambda: link.connected, 5.0, "connected again")
+            await asyncio.sleep(0.3)
+
+            async def sent() -> None:
+                await pub.publish("companiond/b1/telemetry", b"two")
+                await pub.publish("companiond/b2/telemetry", b"three")
+
+            await sent()
+            await _until(lambda: len(got) >= 3, 5.0, "the messages after the reconnect")
+        assert got[-2:] == [
+            ("companiond/b1/telemetry", b"two"),
+            ("companiond/b2/telemetry", b"three"),
+        ]
+    finally:
+        await link.stop()
+    assert not link.connected
+
+
+async def test_a_link_to_no_broker_is_a_clear_error() -> None:
+    broker_down = MqttConfig(host="127.0.0.1", port=1, reconnect_min_s=0.1)
+    link = TelemetryLink(broker_down, client_id="x", username=None, password=None, take=print)
+    with pytest.raises(ConnectionError, match=r"the telemetry connection to 127\.0\.0\.1:1 failed"):
+        await link.start()
+
+
+FLEET, FLEET_TEL = "fleet", "fleet-telemetry"
+# The shipped ACL with a supervisor account and its telemetry account (docs/fleet.md).
+ACCOUNTS = f"""
+user {FLEET}
+topic write companiond/jetyak1/cmd/by/{FLEET}
+topic read companiond/jetyak1/status
+topic read companiond/jetyak1/state
+topic read companiond/jetyak1/cmd/result/{FLEET}
+topic read companiond/jetyak1/bridge
+topic readwrite companiond/fleet/#
+
+user {FLEET_TEL}
+topic read companiond/jetyak1/telemetry
+"""
+
+
+def _shipped(tmp_path: Path) -> ShippedBroker:
+    users = {**USERS, FLEET: "fleet-secret", FLEET_TEL: "tel-secret"}
+    return ShippedBroker(tmp_path, users=users, acl_text=ACL.read_text() + ACCOUNTS)
+
+
+def _supervisor(port: int, tel_password: str, said: list[str]) -> Supervisor:
+    a = assign("tel", (ORIGIN.lat, ORIGIN.lon), 3.0, ["jetyak1"],
+               [PlannedPiece([ll(0, 0), ll(40, 0)], [0])], run="t")  # fmt: skip
+    mqtt = MqttConfig(host="127.0.0.1", port=port, username=FLEET,
+                      password=SecretStr("fleet-secret"), reconnect_min_s=0.1)  # fmt: skip
+    cfg = FleetConfig(discover_s=1.0, answer_s=60.0, telemetry_username=FLEET_TEL,
+                      telemetry_password=SecretStr(tel_password))  # fmt: skip
+    return Supervisor(a, mqtt, cfg, say=said.append)
+
+
+async def test_with_an_account_the_telemetry_comes_on_an_account_of_its_own(
+    tmp_path: Path,
+) -> None:
+    broker = _shipped(tmp_path)
+    await broker.start()
+    said: list[str] = []
+    try:
+        async with aiomqtt.Client("127.0.0.1", broker.port, username=BOAT_USER,
+                                  password=USERS[BOAT_USER], protocol=V5) as boat:  # fmt: skip
+            p = "companiond/jetyak1"
+            await boat.publish(f"{p}/status", b"online", qos=1, retain=True)
+            state = {"mission": {"state": "idle"}, "failsafe": {}, "health": {}}
+            await boat.publish(f"{p}/state", json.dumps(state).encode(), qos=1, retain=True)
+            sup = _supervisor(broker.port, "tel-secret", said)
+            run = asyncio.create_task(sup.run())
+            try:
+                lat, lon = ll(3.0, 4.0)
+                tel = json.dumps({"lat": lat, "lon": lon, "sog_m_s": 0.5}).encode()
+
+                def seen() -> bool:
+                    pos = sup.live["jetyak1"].pos
+                    return pos is not None and abs(pos[0] - 3.0) < 1e-3
+
+                for _ in range(60):
+                    await boat.publish(f"{p}/telemetry", tel)
+                    if seen() and sup.a.boats["jetyak1"].pieces[0].state == "sent":
+                        break
+                    await asyncio.sleep(0.1)
+                assert seen(), "the telemetry read into the model"
+                assert sup.a.boats["jetyak1"].pieces[0].state == "sent"  # the boat was ready
+                assert not run.done()
+            finally:
+                run.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await run
+        # Two connections, two accounts: neither took the other's session over.
+        assert "already connected" not in broker.log
+    finally:
+        await broker.stop()
+
+
+async def test_a_refused_telemetry_account_stops_the_supervisor_before_it_claims(
+    tmp_path: Path,
+) -> None:
+    broker = _shipped(tmp_path)
+    await broker.start()
+    said: list[str] = []
+    try:
+        sup = _supervisor(broker.port, "wrong", said)
+        with pytest.raises(FleetError, match=rf"refused the telemetry connection of account "
+                           rf"'{FLEET_TEL}'"):  # fmt: skip
+            await asyncio.wait_for(sup.run(), 20)
+        # Nothing claimed: the next supervisor of this survey is not refused.
+        async with aiomqtt.Client("127.0.0.1", broker.port, username="operator",
+                                  password=USERS["operator"], protocol=V5) as op:  # fmt: skip
+            await op.subscribe("companiond/fleet/tel/supervisor", qos=1)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1.0):
+                    async for msg in op.messages:
+                        assert not msg.payload, f"a claim was left: {msg.payload!r}"
+    finally:
+        await broker.stop()
