@@ -288,7 +288,7 @@ async def supervise(
 
     sup = Measured(
         a, MqttConfig(port=port), FleetConfig(discover_s=3.0, telemetry_connection=not shared),
-        say=lambda _m: None, view=lambda _block: None,
+        say=lambda _m: None, view=lambda _block: None, freeze_gc=True,  # as `fleet run`
     )  # fmt: skip
     task = asyncio.create_task(sup.run())
     await asyncio.sleep(8.0)  # settled: connected, discovered, dispatched

@@ -264,6 +264,7 @@ def run_command(run: FleetRun) -> int:
         water=prep.water,
         say=_say,
         view=_View() if run.view else None,
+        freeze_gc=True,
     )
     try:
         asyncio.run(sup.run())

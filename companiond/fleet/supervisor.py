@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import math
@@ -159,6 +160,7 @@ class Supervisor:
         water: WaterFn | None = None,
         say: Callable[[str], None] | None = None,
         view: Callable[[str], None] | None = None,
+        freeze_gc: bool = False,
     ) -> None:
         for bid in assignment.boats:
             if bid == "fleet" or any(c in bid for c in "/#+ "):
@@ -192,6 +194,8 @@ class Supervisor:
         # The telemetry link's thread keeps payloads (`_take_telemetry`); the tick takes them.
         self._tel_lock = threading.Lock()
         self._link: TelemetryLink | None = None
+        # The process is the supervisor's (`fleet run`): after the start, gc.freeze().
+        self._freeze_gc = freeze_gc
         # When each obstacle's boat last sent telemetry before it failed (its return: newer).
         self._obstacle_tel: dict[str, float | None] = {}
         self._rerouted_mono = -math.inf  # when every boat's work was last looked at so
@@ -431,6 +435,11 @@ class Supervisor:
         for bid, boat in self.a.boats.items():
             self._check_boat(bid, boat)
         self._dirty = True
+        if self._freeze_gc:
+            # What start-up made (modules, the plan, the boats' state) lives to the end: out
+            # of the collector's reach, a full collection takes ~1 ms instead of 40-140 ms
+            # (bench/fleet.py, 200 boats), which held the GIL and the telemetry thread.
+            gc.freeze()
 
     def _ready(self, bid: str) -> bool:
         """Whether a boat can take a mission now: online, its telemetry fresh."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -111,14 +112,14 @@ def _shipped(tmp_path: Path) -> ShippedBroker:
     return ShippedBroker(tmp_path, users=users, acl_text=ACL.read_text() + ACCOUNTS)
 
 
-def _supervisor(port: int, tel_password: str, said: list[str]) -> Supervisor:
+def _supervisor(port: int, tel_password: str, said: list[str], **kw: bool) -> Supervisor:
     a = assign("tel", (ORIGIN.lat, ORIGIN.lon), 3.0, ["jetyak1"],
                [PlannedPiece([ll(0, 0), ll(40, 0)], [0])], run="t")  # fmt: skip
     mqtt = MqttConfig(host="127.0.0.1", port=port, username=FLEET,
                       password=SecretStr("fleet-secret"), reconnect_min_s=0.1)  # fmt: skip
     cfg = FleetConfig(discover_s=1.0, answer_s=60.0, telemetry_username=FLEET_TEL,
                       telemetry_password=SecretStr(tel_password))  # fmt: skip
-    return Supervisor(a, mqtt, cfg, say=said.append)
+    return Supervisor(a, mqtt, cfg, say=said.append, **kw)
 
 
 async def test_with_an_account_the_telemetry_comes_on_an_account_of_its_own(
@@ -134,7 +135,9 @@ async def test_with_an_account_the_telemetry_comes_on_an_account_of_its_own(
             await boat.publish(f"{p}/status", b"online", qos=1, retain=True)
             state = {"mission": {"state": "idle"}, "failsafe": {}, "health": {}}
             await boat.publish(f"{p}/state", json.dumps(state).encode(), qos=1, retain=True)
-            sup = _supervisor(broker.port, "tel-secret", said)
+            # As `fleet run` makes it: the start-up's objects frozen out of the collector.
+            assert gc.get_freeze_count() == 0
+            sup = _supervisor(broker.port, "tel-secret", said, freeze_gc=True)
             run = asyncio.create_task(sup.run())
             try:
                 lat, lon = ll(3.0, 4.0)
@@ -152,7 +155,9 @@ async def test_with_an_account_the_telemetry_comes_on_an_account_of_its_own(
                 assert seen(), "the telemetry read into the model"
                 assert sup.a.boats["jetyak1"].pieces[0].state == "sent"  # the boat was ready
                 assert not run.done()
+                assert gc.get_freeze_count() > 0
             finally:
+                gc.unfreeze()
                 run.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await run
