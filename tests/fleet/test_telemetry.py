@@ -15,15 +15,17 @@ import aiomqtt
 import pytest
 from pydantic import SecretStr
 
-from companiond.config import FleetConfig, MqttConfig
+from companiond.config import FleetConfig, MqttConfig, TlsConfig
 from companiond.fleet.model import FleetError, PlannedPiece, assign
 from companiond.fleet.supervisor import Supervisor
 from companiond.fleet.telemetry import TelemetryLink
-from tests.daemon.broker import ACL, Broker, needs_mosquitto
+from tests.daemon.broker import ACL, Broker, needs_mosquitto, running_broker
 from tests.daemon.conftest import BOAT_USER, USERS
 from tests.daemon.shipped import ShippedBroker
+from tests.daemon.test_security import _make_pki
 from tests.fleet.fakeboat import ORIGIN
 from tests.fleet.lanes import ll
+from tests.support.net import free_tcp_port
 
 pytestmark = needs_mosquitto
 
@@ -84,6 +86,36 @@ async def test_the_link_reads_and_comes_back_when_another_client_takes_its_sessi
     assert not link.connected
 
 
+async def test_the_link_over_tls_with_a_client_certificate(tmp_path: Path) -> None:
+    pki = tmp_path / "pki"
+    pki.mkdir()
+    _make_pki(pki)
+    tls_port = free_tcp_port()
+    extra = [f"listener {tls_port} 127.0.0.1", f"cafile {pki / 'ca.crt'}",
+             f"certfile {pki / 'server.crt'}", f"keyfile {pki / 'server.key'}",
+             "require_certificate true"]  # fmt: skip
+    got: list[bytes] = []
+    async with running_broker(tmp_path, extra=extra) as broker:
+        tls = TlsConfig(
+            ca_certs=pki / "ca.crt", certfile=pki / "client.crt", keyfile=pki / "client.key"
+        )
+        mqtt = MqttConfig(host="127.0.0.1", port=tls_port, tls=tls)
+        link = TelemetryLink(
+            mqtt, client_id="tls", username=None, password=None, take=lambda _t, p: got.append(p)
+        )
+        link.follow(["companiond/b1/telemetry"])
+        await link.start()
+        try:
+            await asyncio.sleep(0.3)  # subscribed
+            async with aiomqtt.Client("127.0.0.1", broker.port, protocol=V5) as pub:
+                for i in range(50):  # a burst: TLS records hold several packets
+                    await pub.publish("companiond/b1/telemetry", str(i).encode())
+                await _until(lambda: len(got) == 50, 5.0, "the burst over TLS")
+            assert got == [str(i).encode() for i in range(50)]
+        finally:
+            await link.stop()
+
+
 async def test_a_link_to_no_broker_is_a_clear_error() -> None:
     broker_down = MqttConfig(host="127.0.0.1", port=1, reconnect_min_s=0.1)
     link = TelemetryLink(broker_down, client_id="x", username=None, password=None, take=print)
@@ -112,14 +144,16 @@ def _shipped(tmp_path: Path) -> ShippedBroker:
     return ShippedBroker(tmp_path, users=users, acl_text=ACL.read_text() + ACCOUNTS)
 
 
-def _supervisor(port: int, tel_password: str, said: list[str], **kw: bool) -> Supervisor:
+def _supervisor(
+    port: int, tel_password: str, said: list[str], *, freeze_gc: bool = False
+) -> Supervisor:
     a = assign("tel", (ORIGIN.lat, ORIGIN.lon), 3.0, ["jetyak1"],
                [PlannedPiece([ll(0, 0), ll(40, 0)], [0])], run="t")  # fmt: skip
     mqtt = MqttConfig(host="127.0.0.1", port=port, username=FLEET,
                       password=SecretStr("fleet-secret"), reconnect_min_s=0.1)  # fmt: skip
     cfg = FleetConfig(discover_s=1.0, answer_s=60.0, telemetry_username=FLEET_TEL,
                       telemetry_password=SecretStr(tel_password))  # fmt: skip
-    return Supervisor(a, mqtt, cfg, say=said.append, **kw)
+    return Supervisor(a, mqtt, cfg, say=said.append, freeze_gc=freeze_gc)
 
 
 async def test_with_an_account_the_telemetry_comes_on_an_account_of_its_own(
