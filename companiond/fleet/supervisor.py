@@ -303,6 +303,13 @@ class Supervisor:
                 )
             return
         cfg = self.cfg
+        if cfg.telemetry_username is not None and cfg.telemetry_username == self.mqtt.username:
+            raise FleetError(
+                f"[fleet] telemetry_username {cfg.telemetry_username!r} is the supervisor's own "
+                "account: the telemetry connection needs an account of its own (a broker that "
+                "makes the client id the account's would let each connection take the other's "
+                "session over; docs/fleet.md, the ACL)"
+            )
         link = TelemetryLink(
             self.mqtt,
             client_id=cfg.telemetry_username

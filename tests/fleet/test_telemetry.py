@@ -222,3 +222,12 @@ async def test_a_refused_telemetry_account_stops_the_supervisor_before_it_claims
                         assert not msg.payload, f"a claim was left: {msg.payload!r}"
     finally:
         await broker.stop()
+
+
+async def test_a_telemetry_account_that_is_the_supervisors_own_is_refused(broker: Broker) -> None:
+    a = assign("same", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1"],
+               [PlannedPiece([ll(0, 0), ll(40, 0)], [0])], run="t")  # fmt: skip
+    mqtt = MqttConfig(host="127.0.0.1", port=broker.port, username=FLEET)
+    sup = Supervisor(a, mqtt, FleetConfig(discover_s=1.0, telemetry_username=FLEET))
+    with pytest.raises(FleetError, match="needs an account of its own"):
+        await asyncio.wait_for(sup.run(), 20)
