@@ -445,10 +445,10 @@ class FleetConfig(_Section):
     # How often separation and the failure limits are checked, and the view redrawn.
     tick_hz: float = Field(default=2.0, gt=0, le=20, allow_inf_nan=False)
     # The boats' telemetry on an MQTT 3.1.1 connection of its own, read in batches on a
-    # thread (companiond/fleet/telemetry.py; a fifth of the CPU at 200 boats). With an
+    # thread (companiond/fleet/telemetry.py: a third of the CPU aiomqtt takes). With an
     # [mqtt] username it needs an account of its own (the broker makes a client id its
     # account's name: a second connection of one account takes the first one's over);
-    # without one, telemetry comes on the supervisor's MQTT 5 connection.
+    # with a username and no telemetry_username, telemetry comes on the MQTT 5 connection.
     telemetry_connection: bool = True
     telemetry_username: str | None = None
     telemetry_password: SecretStr | None = None
