@@ -36,7 +36,10 @@ async def test_link_cpu_flood_and_clock_faults_leave_the_boat_safe(tmp_path: Pat
         assert broker.lost < 10, broker
         assert cut.lost < 15, cut
         assert stop.lost >= 15, stop  # the measure itself: a stopped daemon logs nothing
-        assert flood.recover_s < 1.0, flood  # the abort took effect within a second
+        # The abort goes out halfway through the 3 s flood and must act before the flood
+        # ends: not queued behind it (tests/daemon/test_flood.py holds the order itself; a
+        # loaded machine took 1.12 s here against the old 1.0 s bound, old code and new).
+        assert flood.recover_s < 1.5, flood
         if FAKETIME:
             clock = rows[4]
             assert clock.lost < 10, clock
