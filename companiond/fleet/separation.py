@@ -127,6 +127,27 @@ def least(many: np.ndarray, one: np.ndarray) -> np.ndarray:
     return out
 
 
+def boxes(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each prediction's bounding box, (k, 2) corners low and high, of tracks (k, steps, 2)."""
+    return tracks.min(axis=1), tracks.max(axis=1)
+
+
+def may_come_within(
+    lo: np.ndarray, hi: np.ndarray, mine_lo: np.ndarray, mine_hi: np.ndarray, limit_m: float
+) -> np.ndarray:
+    """Whether each box (lo, hi: (k, 2)) comes within `limit_m` of one box, (k,) bool.
+
+    A prefilter, never a decision: boxes farther apart than the limit on either axis hold
+    no two points nearer than it, so only the others need the exact comparison.
+    """
+    # The slack keeps a rounding in the exact distance (sqrt of a sum of squares) from
+    # ever putting a pair the box test dropped below the limit.
+    reach = limit_m + 1e-6
+    gap = np.maximum(lo - mine_hi, mine_lo - hi)
+    out: np.ndarray = np.all(gap < reach, axis=1)
+    return out
+
+
 class Tracks:
     """Predicted tracks by boat, asked many times in one tick: the comparisons vectorised."""
 
@@ -136,6 +157,7 @@ class Tracks:
         self._pos: list[NE] = []
         self._tracks: list[np.ndarray] = []
         self._arrays: tuple[np.ndarray, np.ndarray] | None = None
+        self._boxes: tuple[np.ndarray, np.ndarray] | None = None
 
     def add(self, bid: str, pos: NE, predicted: np.ndarray) -> None:
         """A boat's position and predicted track (replacing any before, in its place)."""
@@ -147,7 +169,7 @@ class Tracks:
             self._tracks.append(predicted)
         else:
             self._pos[k], self._tracks[k] = pos, predicted
-        self._arrays = None
+        self._arrays = self._boxes = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -167,6 +189,18 @@ class Tracks:
         if k is not None:
             d[k] = math.inf
         return np.flatnonzero(d <= reach_m)
+
+    def may_come_within(self, idx: np.ndarray, mine: np.ndarray, limit_m: float) -> np.ndarray:
+        """Those of the boats `idx` (in their order) whose track's bounding box comes within
+        `limit_m` of `mine`'s: the only ones `first_within` can find (a prefilter)."""
+        if idx.size == 0:
+            return idx
+        if self._boxes is None:
+            self._boxes = boxes(self._stacked()[1])
+        lo, hi = self._boxes
+        keep = may_come_within(lo[idx], hi[idx], mine.min(axis=0), mine.max(axis=0), limit_m)
+        out: np.ndarray = idx[keep]
+        return out
 
     def first_within(self, idx: np.ndarray, mine: np.ndarray, limit_m: float) -> str | None:
         """The first of the boats `idx` whose track comes within `limit_m` of `mine`."""
@@ -214,6 +248,7 @@ def decide(
     moving: Callable[[Mover], np.ndarray] | None = None,
     obstacles: Mapping[str, Sequence[NE]] | None = None,
     obstacle_reach_m: Mapping[str, float] | None = None,
+    prefilter: bool = True,
 ) -> Decision:
     """Which boats must keep station now (see the module doc); `moving` gives a boat's
     moving prediction if it is at hand already (`track(m, True, horizon_s)`).
@@ -221,13 +256,18 @@ def decide(
     `obstacles` are failed boats still in the water (by boat: a line from where each was
     last seen to its predicted stop): a boat whose prediction comes within the separation
     of one (or its `obstacle_reach_m`: the hull's clearance and drift) keeps station short
-    of it, waiting for that boat.
+    of it, waiting for that boat. `prefilter=False` compares every pair exactly (the
+    reference the bounding-box prefilter is tested against: the same decisions).
     """
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = _order(boats)
     n = int(horizon_s / STEP_S) + 1
     planned = np.zeros((len(order), n, 2))
+    # Each planned track's bounding box, kept with it: the prefilter before the exact
+    # comparisons (which decide).
+    lo = np.zeros((len(order), 2))
+    hi = np.zeros((len(order), 2))
     live = np.zeros(len(order), dtype=bool)  # flying as planned: someone to wait for
     # Keeping station on our word: still there, and to be kept clear of, until it goes on.
     kept = np.zeros(len(order), dtype=bool)
@@ -248,14 +288,18 @@ def decide(
                 return True
         return False
 
+    def plan(j: int, predicted: np.ndarray) -> None:
+        planned[j] = predicted
+        lo[j], hi[j] = predicted.min(axis=0), predicted.max(axis=0)
+
     def stop_for(j: int, bid: str) -> None:
         wait[order[j].id] = bid
-        planned[j] = track(order[j], False, horizon_s)
+        plan(j, track(order[j], False, horizon_s))
         live[j], kept[j] = False, True
 
     for k, m in enumerate(order):
         if not (m.moving or m.yielding):
-            planned[k] = track(m, False, horizon_s)  # stopped for its own reasons
+            plan(k, track(m, False, horizon_s))  # stopped for its own reasons
             # Still coasting to that stop: kept clear of, as a boat keeping station is.
             kept[k] = coasting(m)
             continue
@@ -264,8 +308,26 @@ def decide(
         limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
         # Every boat before it at once: the least distance over the horizon to each, with
         # m flying on, and with m keeping station where it would stop.
-        gap = least(planned[:k], mine)
-        blocks = least(planned[:k], stop)
+        # Only the boats whose box comes within what either is compared with: the others
+        # are farther, so left at inf they decide nothing, as exactly compared they would not.
+        near = (
+            np.arange(k)
+            if not prefilter
+            else np.flatnonzero(
+                may_come_within(
+                    lo[:k],
+                    hi[:k],
+                    np.minimum(mine.min(axis=0), stop.min(axis=0)),
+                    np.maximum(mine.max(axis=0), stop.max(axis=0)),
+                    max(limit, in_way_m),
+                )
+            )
+        )
+        gap = np.full(k, np.inf)
+        blocks = np.full(k, np.inf)
+        if near.size:
+            gap[near] = least(planned[near], mine)
+            blocks[near] = least(planned[near], stop)
         moves = True
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
@@ -312,9 +374,11 @@ def decide(
                 moves = False
                 wait.setdefault(m.id, oid)
         if moves:
-            planned[k], live[k] = mine, True
+            plan(k, mine)
+            live[k] = True
             continue
-        planned[k], kept[k] = stop, True
+        plan(k, stop)
+        kept[k] = True
         # m keeps station: a boat flying by where it stops waits for it (it used to fly on
         # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
         # boat m waits for (chosen above as the one that passes it clearest).

@@ -1429,6 +1429,22 @@ class Supervisor:
             + separation.RESUME_MARGIN_M
         )
         near = flying.near(lv.pos, reach, skip=bid)
+        if near.size == 0:
+            return None
+        mine = separation.track(
+            separation.Mover(
+                bid, lv.pos, self._start_path(bid, piece), self.a.speed_m_s, 0.0, moving=True
+            ),
+            True,
+        )
+        # Held or not yet, a start goes out only once its track stays the resume margin
+        # clear: at the pause margin a start on the quick pond went out at 15.0 m and was
+        # paused a tick later at 14.8 m, and the boat, keeping station just after its
+        # start, wandered to 4.5-5 m of the other (both in OFFBOARD).
+        limit = self.cfg.min_separation_m + separation.RESUME_MARGIN_M
+        # Only a track whose box comes that near can: hundreds of held starts, a few exact
+        # comparisons each (the order kept, so the same boat is found).
+        near = flying.may_come_within(near, mine, limit)
         # A boat waiting for this one (paused, or held at its own start) does not hold it:
         # it waits until this one has gone.
         near = np.asarray(
@@ -1443,20 +1459,7 @@ class Supervisor:
             ],
             dtype=np.intp,
         )
-        if near.size == 0:
-            return None
-        mine = separation.track(
-            separation.Mover(
-                bid, lv.pos, self._start_path(bid, piece), self.a.speed_m_s, 0.0, moving=True
-            ),
-            True,
-        )
-        # Held or not yet, a start goes out only once its track stays the resume margin
-        # clear: at the pause margin a start on the quick pond went out at 15.0 m and was
-        # paused a tick later at 14.8 m, and the boat, keeping station just after its
-        # start, wandered to 4.5-5 m of the other (both in OFFBOARD).
-        margin = separation.RESUME_MARGIN_M
-        return flying.first_within(near, mine, self.cfg.min_separation_m + margin)
+        return flying.first_within(near, mine, limit)
 
     async def _separate(self, client: aiomqtt.Client) -> None:
         if self.cfg.min_separation_m <= 0:

@@ -275,3 +275,76 @@ def test_a_boat_waiting_through_another_is_not_passed_by_the_last_of_the_chain()
     late = Mover("b1", (27.6, 35.9), [(53.4, 35.9), (55.5, 35.9), (57.5, 35.5), (59.3, 34.4)],
                  3.0, 42.4, moving=True, brake=(0.4, 1.5), sog_m_s=3.1)  # fmt: skip
     assert "b1" not in decide([late, b2, b3], 15.0).wait
+
+
+def _random_fleet(rng: np.random.Generator, n: int, side_m: float) -> list[Mover]:
+    """n boats in a square: flying, keeping station for another, held, coasting, stopped."""
+    ids = [f"r{k}" for k in range(n)]
+    boats = []
+    for k, bid in enumerate(ids):
+        pos = (float(rng.uniform(0, side_m)), float(rng.uniform(0, side_m)))
+        legs = rng.uniform(-40, 40, (int(rng.integers(0, 5)), 2)).cumsum(axis=0) + pos
+        path = [(float(a), float(b)) for a, b in legs]
+        kind = int(rng.integers(0, 5))  # 0-1 flying, 2 keeping station, 3 coasting, 4 stopped
+        boats.append(
+            Mover(
+                bid,
+                pos,
+                path,
+                float(rng.uniform(1.0, 3.5)),
+                float(rng.uniform(0, 500)),
+                moving=kind <= 1,
+                yielding=kind == 2,
+                waits_for=ids[int(rng.integers(0, n))] if kind == 2 else None,
+                brake=(float(rng.uniform(0.3, 1.5)), 2.0) if rng.random() < 0.5 else None,
+                sog_m_s=float(rng.uniform(0, 3.0)) if kind != 4 or rng.random() < 0.5 else None,
+            )
+        )
+        del k
+    return boats
+
+
+def test_the_box_prefilter_decides_what_every_pair_compared_exactly_decides() -> None:
+    # 50 seeded random fleets, dense to sparse: who waits, for whom, and every recorded
+    # gap are the same with the prefilter as with every pair compared; and the fleets do
+    # both wait and leave pairs to the prefilter (the comparison is not empty).
+    rng = np.random.default_rng(24)
+    waits = dropped = 0
+    for case in range(50):
+        n = int(rng.integers(2, 60))
+        side = float(rng.uniform(30, 600))
+        boats = _random_fleet(rng, n, side)
+        hulls = {"hull": [(side / 2, side / 2), (side / 2 + 10, side / 2)]} if case % 3 else {}
+        exact = decide(boats, SEP, obstacles=hulls, prefilter=False)
+        fast = decide(boats, SEP, obstacles=hulls)
+        assert fast.wait == exact.wait, case
+        assert fast.closest_m == exact.closest_m, case
+        waits += len(exact.wait)
+        tracks = Tracks()
+        for m in boats:
+            tracks.add(m.id, m.pos, track(m, m.moving))
+        for m in boats:
+            mine = track(m, True)
+            idx = tracks.near(m.pos, math.inf, skip=m.id)
+            kept = tracks.may_come_within(idx, mine, SEP + 8.0)
+            assert tracks.first_within(kept, mine, SEP + 8.0) == tracks.first_within(
+                idx, mine, SEP + 8.0
+            ), case
+            dropped += idx.size - kept.size
+    assert waits > 50 and dropped > 1000
+
+
+def test_the_box_prefilter_keeps_a_pair_whose_boxes_only_just_reach() -> None:
+    # Two boats crossing: their boxes, and their tracks, come within the limit only at one
+    # corner; the prefilter keeps the pair (boxes exactly the limit apart hold no nearer
+    # points, so they may be dropped).
+    a = Mover("a", (0.0, 0.0), [(0.0, 100.0)], 3.0, 10.0, moving=True)
+    b = Mover("b", (20.0, 90.0), [(100.0, 90.0)], 3.0, 5.0, moving=True)
+    tracks = Tracks()
+    tracks.add("a", a.pos, track(a, True))
+    mine = track(b, True)
+    idx = tracks.near(b.pos, math.inf, skip="b")
+    gap = closest(track(a, True), mine)
+    assert list(tracks.may_come_within(idx, mine, gap + 0.01)) == [0]
+    assert tracks.first_within(tracks.may_come_within(idx, mine, gap + 0.01), mine, gap + 0.01)
+    assert decide([a, b], gap - 5.5).wait == decide([a, b], gap - 5.5, prefilter=False).wait
