@@ -291,12 +291,12 @@ def _random_fleet(rng: np.random.Generator, n: int, side_m: float) -> list[Mover
                 bid,
                 pos,
                 path,
-                float(rng.uniform(1.0, 3.5)),
+                float(rng.uniform(0.1, 3.5)),  # slower than it brakes from, at times
                 float(rng.uniform(0, 500)),
                 moving=kind <= 1,
                 yielding=kind == 2,
                 waits_for=ids[int(rng.integers(0, n))] if kind == 2 else None,
-                brake=(float(rng.uniform(0.3, 1.5)), 2.0) if rng.random() < 0.5 else None,
+                brake=(float(rng.uniform(0.05, 1.5)), 2.0) if rng.random() < 0.5 else None,
                 sog_m_s=float(rng.uniform(0, 3.0)) if kind != 4 or rng.random() < 0.5 else None,
             )
         )
@@ -334,17 +334,16 @@ def test_the_box_prefilter_decides_what_every_pair_compared_exactly_decides() ->
     assert waits > 50 and dropped > 1000
 
 
-def test_the_box_prefilter_keeps_a_pair_whose_boxes_only_just_reach() -> None:
-    # Two boats crossing: their boxes, and their tracks, come within the limit only at one
-    # corner; the prefilter keeps the pair (boxes exactly the limit apart hold no nearer
-    # points, so they may be dropped).
-    a = Mover("a", (0.0, 0.0), [(0.0, 100.0)], 3.0, 10.0, moving=True)
-    b = Mover("b", (20.0, 90.0), [(100.0, 90.0)], 3.0, 5.0, moving=True)
-    tracks = Tracks()
-    tracks.add("a", a.pos, track(a, True))
-    mine = track(b, True)
-    idx = tracks.near(b.pos, math.inf, skip="b")
-    gap = closest(track(a, True), mine)
-    assert list(tracks.may_come_within(idx, mine, gap + 0.01)) == [0]
-    assert tracks.first_within(tracks.may_come_within(idx, mine, gap + 0.01), mine, gap + 0.01)
-    assert decide([a, b], gap - 5.5).wait == decide([a, b], gap - 5.5, prefilter=False).wait
+def test_the_box_prefilter_keeps_a_boat_near_where_the_other_stops_not_where_it_flies() -> None:
+    # m flies slowly (0.1 m/s: its track stays within 2.5 m) but makes 3 m/s now and brakes
+    # gently: it stops 45 m on, beside A, which flies there. m keeps station short of a
+    # hull, so A, flying by where m stops, waits for it: found only if the prefilter boxes
+    # m's stop as well as its track.
+    a = Mover("A", (0.0, 45.0), [(0.0, 46.0)], 0.1, 1000.0, moving=True)
+    m = Mover(
+        "m", (0.0, 0.0), [(0.0, 100.0)], 0.1, 10.0, moving=True, brake=(0.1, 0.0), sog_m_s=3.0
+    )
+    hull = {"hull": [(0.0, 3.0), (1.0, 3.0)]}
+    want = {"m": "hull", "A": "m"}
+    assert decide([a, m], SEP, obstacles=hull, prefilter=False).wait == want
+    assert decide([a, m], SEP, obstacles=hull).wait == want
