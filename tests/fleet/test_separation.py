@@ -281,7 +281,7 @@ def _random_fleet(rng: np.random.Generator, n: int, side_m: float) -> list[Mover
     """n boats in a square: flying, keeping station for another, held, coasting, stopped."""
     ids = [f"r{k}" for k in range(n)]
     boats = []
-    for k, bid in enumerate(ids):
+    for bid in ids:
         pos = (float(rng.uniform(0, side_m)), float(rng.uniform(0, side_m)))
         legs = rng.uniform(-40, 40, (int(rng.integers(0, 5)), 2)).cumsum(axis=0) + pos
         path = [(float(a), float(b)) for a, b in legs]
@@ -300,7 +300,6 @@ def _random_fleet(rng: np.random.Generator, n: int, side_m: float) -> list[Mover
                 sog_m_s=float(rng.uniform(0, 3.0)) if kind != 4 or rng.random() < 0.5 else None,
             )
         )
-        del k
     return boats
 
 
@@ -331,7 +330,8 @@ def test_the_box_prefilter_decides_what_every_pair_compared_exactly_decides() ->
                 idx, mine, SEP + 8.0
             ), case
             dropped += idx.size - kept.size
-    assert waits > 50 and dropped > 1000
+    assert waits > 50
+    assert dropped > 1000
 
 
 def test_the_box_prefilter_keeps_a_boat_near_where_the_other_stops_not_where_it_flies() -> None:
