@@ -95,7 +95,9 @@ def track(
         # A boat flying now stops a little ahead, as does one still coasting; one stopped
         # stays.
         rest = along(m.pos, m.path, stop_m(m)) if m.moving or coasting(m) else m.pos
-        return np.tile(np.asarray(rest, dtype=float), (n, 1))
+        out = np.empty((n, 2))
+        out[:] = rest  # np.tile's price, hundreds of boats a tick, for the same array
+        return out
     # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
     pts = [m.pos, *m.path]
     cum = [0.0]
