@@ -275,3 +275,75 @@ def test_a_boat_waiting_through_another_is_not_passed_by_the_last_of_the_chain()
     late = Mover("b1", (27.6, 35.9), [(53.4, 35.9), (55.5, 35.9), (57.5, 35.5), (59.3, 34.4)],
                  3.0, 42.4, moving=True, brake=(0.4, 1.5), sog_m_s=3.1)  # fmt: skip
     assert "b1" not in decide([late, b2, b3], 15.0).wait
+
+
+def _random_fleet(rng: np.random.Generator, n: int, side_m: float) -> list[Mover]:
+    """n boats in a square: flying, keeping station for another, held, coasting, stopped."""
+    ids = [f"r{k}" for k in range(n)]
+    boats = []
+    for bid in ids:
+        pos = (float(rng.uniform(0, side_m)), float(rng.uniform(0, side_m)))
+        legs = rng.uniform(-40, 40, (int(rng.integers(0, 5)), 2)).cumsum(axis=0) + pos
+        path = [(float(a), float(b)) for a, b in legs]
+        kind = int(rng.integers(0, 5))  # 0-1 flying, 2 keeping station, 3 coasting, 4 stopped
+        boats.append(
+            Mover(
+                bid,
+                pos,
+                path,
+                float(rng.uniform(0.1, 3.5)),  # slower than it brakes from, at times
+                float(rng.uniform(0, 500)),
+                moving=kind <= 1,
+                yielding=kind == 2,
+                waits_for=ids[int(rng.integers(0, n))] if kind == 2 else None,
+                brake=(float(rng.uniform(0.05, 1.5)), 2.0) if rng.random() < 0.5 else None,
+                sog_m_s=float(rng.uniform(0, 3.0)) if kind != 4 or rng.random() < 0.5 else None,
+            )
+        )
+    return boats
+
+
+def test_the_box_prefilter_decides_what_every_pair_compared_exactly_decides() -> None:
+    # 50 seeded random fleets, dense to sparse: who waits, for whom, and every recorded
+    # gap are the same with the prefilter as with every pair compared; and the fleets do
+    # both wait and leave pairs to the prefilter (the comparison is not empty).
+    rng = np.random.default_rng(24)
+    waits = dropped = 0
+    for case in range(50):
+        n = int(rng.integers(2, 60))
+        side = float(rng.uniform(30, 600))
+        boats = _random_fleet(rng, n, side)
+        hulls = {"hull": [(side / 2, side / 2), (side / 2 + 10, side / 2)]} if case % 3 else {}
+        exact = decide(boats, SEP, obstacles=hulls, prefilter=False)
+        fast = decide(boats, SEP, obstacles=hulls)
+        assert fast.wait == exact.wait, case
+        assert fast.closest_m == exact.closest_m, case
+        waits += len(exact.wait)
+        tracks = Tracks()
+        for m in boats:
+            tracks.add(m.id, m.pos, track(m, m.moving))
+        for m in boats:
+            mine = track(m, True)
+            idx = tracks.near(m.pos, math.inf, skip=m.id)
+            kept = tracks.may_come_within(idx, mine, SEP + 8.0)
+            assert tracks.first_within(kept, mine, SEP + 8.0) == tracks.first_within(
+                idx, mine, SEP + 8.0
+            ), case
+            dropped += idx.size - kept.size
+    assert waits > 50
+    assert dropped > 1000
+
+
+def test_the_box_prefilter_keeps_a_boat_near_where_the_other_stops_not_where_it_flies() -> None:
+    # m flies slowly (0.1 m/s: its track stays within 2.5 m) but makes 3 m/s now and brakes
+    # gently: it stops 45 m on, beside A, which flies there. m keeps station short of a
+    # hull, so A, flying by where m stops, waits for it: found only if the prefilter boxes
+    # m's stop as well as its track.
+    a = Mover("A", (0.0, 45.0), [(0.0, 46.0)], 0.1, 1000.0, moving=True)
+    m = Mover(
+        "m", (0.0, 0.0), [(0.0, 100.0)], 0.1, 10.0, moving=True, brake=(0.1, 0.0), sog_m_s=3.0
+    )
+    hull = {"hull": [(0.0, 3.0), (1.0, 3.0)]}
+    want = {"m": "hull", "A": "m"}
+    assert decide([a, m], SEP, obstacles=hull, prefilter=False).wait == want
+    assert decide([a, m], SEP, obstacles=hull).wait == want
