@@ -411,6 +411,7 @@ def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:
 # --- parking a boat that has finished --------------------------------------------------
 
 PARK_MARGIN_M = 5.0  # beyond the separation: its station keeping wanders, others' tracking too
+PARK_KEEP_M = 2.0  # a parking spot is chosen again only once a route comes this much nearer
 
 
 def route_distance(points: np.ndarray, routes: Sequence[Sequence[NE]]) -> np.ndarray:
@@ -442,6 +443,14 @@ def _sampled(path: Sequence[NE], step_m: float = 1.0) -> np.ndarray:
             (a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)
         ]
     return np.asarray(out, dtype=float)
+
+
+def park_kept(clear_m: float, chosen_clear_m: float | None, clearance_m: float) -> bool:
+    """Whether a boat stays where it is or parks: `clear_m` from the routes now, its spot
+    `chosen_clear_m` clear when chosen (the farthest when nothing was clear; None: no spot)."""
+    if chosen_clear_m is None:
+        return clear_m >= clearance_m
+    return clear_m >= min(clearance_m, chosen_clear_m) - PARK_KEEP_M
 
 
 def park_spot(

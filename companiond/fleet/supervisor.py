@@ -113,6 +113,7 @@ class BoatLive:
     park_route: list[tuple[float, float]] = field(default_factory=list)
     park_mono: float = -math.inf
     park_aborted: bool = False
+    park_clear_m: float = math.inf  # how clear of the routes its spot was when chosen
     parks: int = 0
     start_held_for: str | None = None  # its next start waits until this boat has passed
     # The boat's own broker's bridge to shore (its notification topic: 1 up, 0 down, the
@@ -1199,7 +1200,13 @@ class Supervisor:
             if not routes:
                 continue
             here = lv.park_route[-1] if lv.park_id is not None else lv.pos
-            if float(separation.route_distance(np.asarray([here]), routes)[0]) >= clearance:
+            clear = float(separation.route_distance(np.asarray([here]), routes)[0])
+            # A spot is kept while it is as clear as when it was chosen (with nothing fully
+            # clear, the farthest): choosing again each time re-parked a boat every 5 s, an
+            # abort and a new start each, and on one turn-out it passed a waiting boat at
+            # 11.5 m (three-boat flight, 15 m).
+            chosen = lv.park_clear_m if lv.park_id is not None else None
+            if separation.park_kept(clear, chosen, clearance):
                 continue
             if self._parking(bid) is not None or self._park_paused(bid):
                 if not lv.park_aborted:  # its spot is in a new route's way: choose again
@@ -1238,6 +1245,7 @@ class Supervisor:
             lv.parks += 1
             lv.park_id = f"park-{self.a.survey}-{self.a.run or self.token}-{bid}-{lv.parks}"
             lv.park_route, lv.park_aborted = pts, False
+            lv.park_clear_m = float(separation.route_distance(np.asarray([spot]), routes)[0])
             self._event(
                 "park",
                 bid,

@@ -347,3 +347,20 @@ def test_the_box_prefilter_keeps_a_boat_near_where_the_other_stops_not_where_it_
     want = {"m": "hull", "A": "m"}
     assert decide([a, m], SEP, obstacles=hull, prefilter=False).wait == want
     assert decide([a, m], SEP, obstacles=hull).wait == want
+
+
+def test_a_parking_spot_is_kept_while_it_is_as_clear_as_when_chosen() -> None:
+    from companiond.fleet.separation import PARK_KEEP_M, park_kept
+
+    # No spot yet: it parks once where it is is not clear by the clearance.
+    assert park_kept(20.0, None, 20.0)
+    assert not park_kept(19.9, None, 20.0)
+    # A spot chosen fully clear: kept until a route comes PARK_KEEP_M inside the clearance.
+    assert park_kept(25.0, 24.0, 20.0)
+    assert park_kept(20.0 - PARK_KEEP_M, 24.0, 20.0)
+    assert not park_kept(20.0 - PARK_KEEP_M - 0.1, 24.0, 20.0)
+    # The farthest when nothing was clear (18 m): kept at 18 m and a little less, not
+    # chosen again every RESYNC_S (the re-park every 5 s of the three-boat flight).
+    assert park_kept(18.0, 18.0, 20.0)
+    assert park_kept(18.0 - PARK_KEEP_M, 18.0, 20.0)
+    assert not park_kept(18.0 - PARK_KEEP_M - 0.1, 18.0, 20.0)
