@@ -31,7 +31,7 @@ What counts as what:
   `sentence_type` names it for the per-type counters;
 - longer than 256 bytes -> "overlong"; any byte outside 7-bit ASCII -> "non_ascii";
 - wrong field count, unreadable or non-finite numbers, out-of-range values, unknown units or
-  references -> "malformed".
+  references -> "malformed"; so is a sentence cut off by the next one's start (the framer).
 - A well-formed sentence that carries no data returns **None** rather than raising: the
   instrument's status field says `V` (void: MWV, VBW water status), or the data fields are
   empty (instruments send `$IIMWV,,R,,N,V*..` while they warm up). That is the instrument
@@ -46,6 +46,7 @@ splitting here is short and about 5x faster (100 000/s).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from typing import Final, Literal
@@ -87,19 +88,34 @@ class NmeaError(ValueError):
         self.kind: ErrorKind = kind
 
 
+_STARTS = frozenset(b"$!")
+
+
 class LineFramer:
     """Cuts a byte stream into lines that start at `$` or `!`, at most `max_len` bytes long."""
 
-    __slots__ = ("_buf", "_discarding", "garbage_bytes", "max_len", "on_overlong", "overlong")
+    __slots__ = (
+        "_buf",
+        "_discarding",
+        "cut_short",
+        "garbage_bytes",
+        "max_len",
+        "on_cut_short",
+        "on_overlong",
+        "overlong",
+    )
 
     def __init__(
         self,
         max_len: int = MAX_LINE_BYTES,
         on_overlong: Callable[[int], None] | None = None,
+        on_cut_short: Callable[[int], None] | None = None,
     ) -> None:
         self.max_len = max_len
         self.on_overlong = on_overlong
+        self.on_cut_short = on_cut_short
         self.overlong = 0  # lines dropped for length
+        self.cut_short = 0  # sentences cut off by the next one's start, dropped
         self.garbage_bytes = 0  # bytes dropped before a start delimiter
         self._buf = b""
         # True while skipping the rest of an overlong line whose end has not arrived yet.
@@ -152,6 +168,13 @@ class LineFramer:
             return None
         if i:
             self.garbage_bytes += i
+            # A sentence begun and cut off by another's start (a reboot, a lost line end)
+            # is a sentence lost, not noise: it is counted as one.
+            starts = [k for k in range(i) if part[k] in _STARTS] + [i]
+            for a, z in itertools.pairwise(starts):
+                self.cut_short += 1
+                if self.on_cut_short is not None:
+                    self.on_cut_short(z - a)
             return part[i:]
         return part
 

@@ -95,7 +95,7 @@ class SerialLineSource:
         self.config = config
         self._on_line = on_line
         self._counter = LineCounter(config.name, sink)
-        self._framer = LineFramer(on_overlong=self._overlong)
+        self._framer = LineFramer(on_overlong=self._overlong, on_cut_short=self._cut_short)
         self._connected = False
         self._opens = 0
         self._open_failures = 0
@@ -126,6 +126,11 @@ class SerialLineSource:
 
     def _overlong(self, n: int) -> None:
         self._counter.count_error("overlong", f"a line of more than {n} bytes without an end")
+
+    def _cut_short(self, n: int) -> None:
+        self._counter.count_error(
+            "malformed", f"a sentence cut short by the next one's start ({n} bytes)"
+        )
 
     async def __aenter__(self) -> Self:
         self._task = asyncio.create_task(self.run(), name=f"nmea-{self.name}")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from companiond.config import SensorConfig
@@ -169,6 +169,8 @@ async def _marker_read(live: _Live, speed: float, within_s: float = 5.0) -> bool
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 @given(chunks=st.lists(_chunk, min_size=1, max_size=6))
+# Found by the full suite: a sentence begun, then cut off by the next one's `$` (not counted).
+@example(chunks=[(True, b"$WIMWV," + b"9" * 120), (False, _valid(0.0))])
 def test_hostile_bytes_on_a_live_pty_never_kill_the_reader(
     live: _Live, chunks: list[tuple[bool, bytes]]
 ) -> None:

@@ -226,6 +226,14 @@ def test_framer_drops_leading_garbage_and_reboot_halves() -> None:
     # An instrument rebooted mid-sentence: the half before the fresh '$' is noise.
     out = f.feed(b"$WIMWV,21" + S1 + b"\r\n" + b"junk only\r\n")
     assert out == [S1]
+    assert f.cut_short == 1  # that half was a sentence lost, counted; the noise was not
+    # Cut across two reads (the fuzzer's `$WIMWV,999…` then a whole sentence), and twice.
+    cut: list[int] = []
+    f = LineFramer(on_cut_short=cut.append)
+    assert f.feed(b"$WIMWV," + b"9" * 120) == []
+    assert f.feed(b"$IIDPT,4.1" + S2 + b"\r\n") == [S2]
+    assert f.cut_short == 2
+    assert cut == [127, 10]
 
 
 def test_framer_caps_lines_and_recovers() -> None:
