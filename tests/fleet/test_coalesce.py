@@ -8,7 +8,6 @@ import asyncio
 import contextlib
 import json
 import math
-from collections.abc import Callable
 
 import aiomqtt
 import pytest
@@ -19,6 +18,7 @@ from companiond.fleet.supervisor import Supervisor
 from tests.daemon.broker import Broker, needs_mosquitto
 from tests.fleet.fakeboat import ORIGIN
 from tests.fleet.lanes import ll
+from tests.support.poll import until
 
 pytestmark = needs_mosquitto
 
@@ -33,15 +33,6 @@ def _tel(i: int, r: int) -> bytes:
         "t": 0.0, "lat": lat, "lon": lon, "sog_m_s": 0.1 * r, "leg": 0, "xte_m": 0.01 * r,
         "failsafe": "station_keep" if i == 5 and r == ROUNDS - 1 else None,
     }).encode()  # fmt: skip
-
-
-async def _until(ok: Callable[[], bool], within_s: float, what: str) -> None:
-    loop = asyncio.get_running_loop()
-    end = loop.time() + within_s
-    # Polling: the supervisor's model has no event to wait on.
-    while not ok() and loop.time() < end:  # noqa: ASYNC110
-        await asyncio.sleep(0.05)
-    assert ok(), f"not within {within_s:g} s: {what}"
 
 
 @pytest.mark.parametrize("own", [True, False], ids=["own-connection", "shared-connection"])
@@ -94,7 +85,7 @@ async def test_a_burst_of_telemetry_leaves_each_boats_latest_values_and_the_even
                     for i, b in enumerate(BOATS)
                 )
 
-            await _until(latest, 10.0, "every boat's last position in the model")
+            await until(latest, 10.0, "every boat's last position in the model")
             assert (sup._link is not None) is own  # the path this case is about
         finally:
             run.cancel()

@@ -8,7 +8,6 @@ import asyncio
 import contextlib
 import gc
 import json
-from collections.abc import Callable
 from pathlib import Path
 
 import aiomqtt
@@ -26,19 +25,11 @@ from tests.daemon.test_security import _make_pki
 from tests.fleet.fakeboat import ORIGIN
 from tests.fleet.lanes import ll
 from tests.support.net import free_tcp_port
+from tests.support.poll import until
 
 pytestmark = needs_mosquitto
 
 V5 = aiomqtt.ProtocolVersion.V5
-
-
-async def _until(ok: Callable[[], bool], within_s: float, what: str) -> None:
-    loop = asyncio.get_running_loop()
-    end = loop.time() + within_s
-    # Polling: the link's thread and the supervisor's model have no event to wait on.
-    while not ok() and loop.time() < end:  # noqa: ASYNC110
-        await asyncio.sleep(0.05)
-    assert ok(), f"not within {within_s:g} s: {what}"
 
 
 async def test_the_link_reads_and_comes_back_when_another_client_takes_its_session(
@@ -57,18 +48,18 @@ async def test_the_link_reads_and_comes_back_when_another_client_takes_its_sessi
     await link.start()
     try:
         async with aiomqtt.Client("127.0.0.1", broker.port, protocol=V5) as pub:
-            await _until(lambda: link.connected, 5.0, "connected")
+            await until(lambda: link.connected, 5.0, "connected")
             await asyncio.sleep(0.2)  # its SUBSCRIBE went out on its thread
             await pub.publish("companiond/b1/telemetry", b"one")
             await pub.publish("companiond/b2/telemetry", b"not followed")
-            await _until(lambda: len(got) == 1, 5.0, "the message")
+            await until(lambda: len(got) == 1, 5.0, "the message")
             assert got == [("companiond/b1/telemetry", b"one")]
             # Another client with its id: the broker closes the link's connection.
             with contextlib.suppress(aiomqtt.MqttError):
                 async with aiomqtt.Client("127.0.0.1", broker.port, identifier="sup-telemetry"):
-                    await _until(lambda: link.connects >= 2, 10.0, "the link back")
+                    await until(lambda: link.connects >= 2, 10.0, "the link back")
             link.follow(["companiond/b2/telemetry"])  # more boats: the live connection
-            await _until(lambda: link.connected, 5.0, "connected again")
+            await until(lambda: link.connected, 5.0, "connected again")
             await asyncio.sleep(0.3)
 
             async def sent() -> None:
@@ -76,7 +67,7 @@ async def test_the_link_reads_and_comes_back_when_another_client_takes_its_sessi
                 await pub.publish("companiond/b2/telemetry", b"three")
 
             await sent()
-            await _until(lambda: len(got) >= 3, 5.0, "the messages after the reconnect")
+            await until(lambda: len(got) >= 3, 5.0, "the messages after the reconnect")
         assert got[-2:] == [
             ("companiond/b1/telemetry", b"two"),
             ("companiond/b2/telemetry", b"three"),
@@ -110,7 +101,7 @@ async def test_the_link_over_tls_with_a_client_certificate(tmp_path: Path) -> No
             async with aiomqtt.Client("127.0.0.1", broker.port, protocol=V5) as pub:
                 for i in range(50):  # a burst: TLS records hold several packets
                     await pub.publish("companiond/b1/telemetry", str(i).encode())
-                await _until(lambda: len(got) == 50, 5.0, "the burst over TLS")
+                await until(lambda: len(got) == 50, 5.0, "the burst over TLS")
             assert got == [str(i).encode() for i in range(50)]
         finally:
             await link.stop()
