@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import ctypes
 import ctypes.util
+import logging
 import os
 import signal
 import sys
@@ -13,17 +14,37 @@ from collections.abc import Callable
 from typing import Any
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+# A task that has not ended this long after its cancellation is cancelled again.
+RECANCEL_S = 5.0
+
+log = logging.getLogger(__name__)
 
 
-async def stop_task(task: asyncio.Task[Any]) -> None:
-    """Cancel `task` and wait for it, without swallowing a cancellation of the caller."""
-    task.cancel()
-    try:
-        await task
-    except asyncio.CancelledError:
-        me = asyncio.current_task()
-        if me is not None and me.cancelling():
-            raise
+async def stop_task(task: asyncio.Task[Any], recancel_s: float = RECANCEL_S) -> None:
+    """Cancel `task` and wait for it to end, without swallowing a cancellation of the caller.
+
+    A task still running `recancel_s` after its cancellation is cancelled again: Python
+    3.11's `asyncio.wait_for` (inside aiomqtt's publish, for one) drops a cancellation that
+    comes in the same pass as what it waited for, and the task would run on for ever.
+    """
+    interrupted = False
+    while not task.done():
+        task.cancel()
+        try:
+            done, _ = await asyncio.wait({task}, timeout=recancel_s)
+        except asyncio.CancelledError:
+            interrupted = True  # the caller's own: the task still ends first
+            continue
+        if not done:
+            log.warning(
+                "task %s still runs %.1f s after its cancellation: cancelling it again",
+                task.get_name(), recancel_s,
+            )  # fmt: skip
+    me = asyncio.current_task()
+    if interrupted or (me is not None and me.cancelling()):
+        raise asyncio.CancelledError
+    if not task.cancelled() and (exc := task.exception()) is not None:
+        raise exc
 
 
 async def wait_event(event: asyncio.Event, timeout_s: float) -> bool:

@@ -38,6 +38,7 @@ from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from companiond import geo
+from companiond.aio import stop_task
 from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet import separation
 from companiond.fleet.model import (
@@ -70,6 +71,8 @@ READY_AGE_S = 5.0  # telemetry this recent: the boat's daemon has its autopilot
 SESSION_TAKEN_OVER = 142  # MQTT 5 DISCONNECT reason: another connection took our client id
 # How often every boat's work is looked at against the failed boats' water as it grows, s.
 REROUTE_S = 2.0
+# On a stop, the session's tasks are cancelled again this often until they end.
+STOP_RECANCEL_S = 1.0
 # A failed boat still online whose obstacle is moved to where it is now once it has gone this
 # far from where the obstacle has it, m.
 FOLLOW_M = 1.0
@@ -341,10 +344,10 @@ class Supervisor:
             finally:
                 claimed = self._claimed
                 for task in (work, reader):
-                    if not task.done():
-                        task.cancel()
-                        with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
-                            await task
+                    # Cancelled again if it runs on (a cancellation lost in aiomqtt's
+                    # publish): an awaited task that ran on hung a Ctrl-C in CI.
+                    with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
+                        await stop_task(task, recancel_s=STOP_RECANCEL_S)
             for task in (work, reader):
                 if not task.cancelled() and task.exception() is not None:
                     raise task.exception()  # type: ignore[misc]

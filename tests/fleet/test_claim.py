@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 
 import aiomqtt
+import pytest
 
 from companiond.config import FleetConfig, MqttConfig
 from companiond.fleet.model import PlannedPiece, assign
@@ -59,3 +60,40 @@ async def test_a_cancelled_supervisor_clears_its_claim(broker: Broker) -> None:
             again.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await again
+
+
+async def test_a_cancelled_supervisor_ends_when_its_loop_loses_the_cancellation(
+    broker: Broker, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # CI hung here for 120 s: the session's work task lost its cancellation (Python 3.11's
+    # wait_for inside aiomqtt's publish returns when its PUBACK comes in the same pass) and
+    # the session waited for it for ever. The loss is made by hand so that it always happens.
+    lost: list[str] = []
+
+    async def loop_losing_a_cancel(self: Supervisor, client: aiomqtt.Client) -> None:
+        try:
+            await asyncio.sleep(3600)
+        except asyncio.CancelledError:
+            lost.append("cancel")
+        await asyncio.sleep(3600)
+
+    monkeypatch.setattr(Supervisor, "_loop", loop_losing_a_cancel)
+    a = assign("lost", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1"],
+               [PlannedPiece([ll(0, 0), ll(0, 400)], [0])], run="t")  # fmt: skip
+    said: list[str] = []
+    sup = Supervisor(
+        a, MqttConfig(host="127.0.0.1", port=broker.port, reconnect_min_s=0.1),
+        FleetConfig(discover_s=1.0, tick_hz=5.0), say=said.append,
+    )  # fmt: skip
+    async with fake_boats([FakeBoat("b1", broker.port, speed_scale=0.2)]):
+        run = asyncio.create_task(sup.run())
+        async with asyncio.timeout(20):
+            while not sup._claimed:  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
+        await asyncio.sleep(0.2)  # into the loop
+        run.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            async with asyncio.timeout(10):  # the old session: for ever
+                await run
+        assert lost == ["cancel"]
+        assert run.done()
