@@ -16,6 +16,7 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
 
+from companiond.aio import stop_task
 from companiond.boat.missionstate import MissionStore, StoreWriter
 from companiond.boat.persistence import persist, rebuild
 from companiond.boat.recorder import Recorder
@@ -369,9 +370,8 @@ class Commands:
         """Cancel a fence upload still under way (the daemon is leaving)."""
         task, self._px4_fence = self._px4_fence, None
         if task is not None and not task.done():
-            task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
-                await task
+                await stop_task(task)
 
     async def _start_px4_mission(self, mission: Mission, leg: int) -> None:
         """Shadow: PX4 flies the waypoints from `leg` on in its own MISSION mode."""

@@ -46,7 +46,7 @@ from aiomqtt import MqttError
 from paho.mqtt.properties import Properties
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
-from companiond.aio import wait_event
+from companiond.aio import stop_task, wait_event
 from companiond.config import MqttConfig
 from companiond.messages import (
     SAFETY_COMMANDS,
@@ -184,7 +184,7 @@ class MqttLink:
                 worker.cancel()
             for worker in workers:
                 with contextlib.suppress(asyncio.CancelledError):
-                    await worker
+                    await stop_task(worker, recancel_s=STOP_RECANCEL_S)
             self._seen.cancel_all()
 
     # --- connection -----------------------------------------------------------------
