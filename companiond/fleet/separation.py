@@ -92,11 +92,8 @@ def track(
     """Where the boat will be at each step, (steps, 2), moving along its path or stopping."""
     n = int(horizon_s / step_s) + 1
     if not moving:
-        # A boat flying now stops a little ahead, as does one still coasting; one stopped
-        # stays.
-        rest = along(m.pos, m.path, stop_m(m)) if m.moving or coasting(m) else m.pos
         out = np.empty((n, 2))
-        out[:] = rest  # np.tile's price, hundreds of boats a tick, for the same array
+        out[:] = rest_point(m)  # np.tile's price, hundreds of boats a tick, for the same array
         return out
     # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
     pts = [m.pos, *m.path]
@@ -107,6 +104,81 @@ def track(
     out = np.empty((n, 2))
     out[:, 0] = np.interp(s, cum, [p[0] for p in pts])
     out[:, 1] = np.interp(s, cum, [p[1] for p in pts])
+    return out
+
+
+def rest_point(m: Mover) -> NE:
+    """Where a boat told to keep station now comes to rest (`track(m, False)`'s point)."""
+    # A boat flying now stops a little ahead, as does one still coasting; one stopped stays.
+    return along(m.pos, m.path, stop_m(m)) if m.moving or coasting(m) else m.pos
+
+
+def tracks(
+    boats: Sequence[Mover],
+    moving: bool | Sequence[bool],
+    horizon_s: float = HORIZON_S,
+    step_s: float = STEP_S,
+) -> np.ndarray:
+    """`track` of every boat at once, (boats, steps, 2): the same numbers, bit for bit.
+
+    Hundreds of boats a tick: a handful of array operations for all of them, not a
+    handful each. `np.interp`'s own arithmetic (the segment a time falls in, its slope,
+    the end held) across all boats' routes padded to one length; a boat whose figures are
+    not all finite is left to `track` itself (its own corner cases).
+    """
+    n = int(horizon_s / step_s) + 1
+    flags = [moving] * len(boats) if isinstance(moving, bool) else list(moving)
+    out = np.empty((len(boats), n, 2))
+    if not boats:
+        return out
+    fly = [k for k, f in enumerate(flags) if f]
+    for k, f in enumerate(flags):
+        if not f:
+            out[k] = rest_point(boats[k])
+    if not fly:
+        return out
+    width = max(len(boats[k].path) for k in fly) + 1
+    # Each route padded with its end (at +inf along it: never a segment found).
+    cum = np.full((len(fly), width), np.inf)
+    xs = np.empty((len(fly), width))
+    ys = np.empty((len(fly), width))
+    total = np.empty(len(fly))
+    speed = np.empty(len(fly))
+    count = np.empty(len(fly), dtype=np.intp)
+    for r, k in enumerate(fly):
+        m = boats[k]
+        pts = [m.pos, *m.path]
+        c = [0.0]
+        for a, b in itertools.pairwise(pts):
+            c.append(c[-1] + math.dist(a, b))  # `track`'s sums, in its order
+        p = len(pts)
+        cum[r, :p] = c
+        xs[r, :p] = [q[0] for q in pts]
+        ys[r, :p] = [q[1] for q in pts]
+        xs[r, p:], ys[r, p:] = pts[-1]
+        total[r], speed[r], count[r] = c[-1], m.speed_m_s, p
+    finite = np.isfinite(xs).all() and np.isfinite(ys).all() and np.isfinite(speed).all()
+    if not finite or (speed < 0).any():
+        for k in fly:
+            out[k] = track(boats[k], True, horizon_s, step_s)
+        return out
+    s = np.minimum(_steps(n, step_s)[None, :] * speed[:, None], total[:, None])
+    # The segment each time falls in: the last point at or before it (np.interp's pick).
+    j = np.sum(cum[:, None, :] <= s[:, :, None], axis=2) - 1
+    j = np.minimum(j, np.maximum(count - 2, 0)[:, None])
+    j1 = np.minimum(j + 1, (count - 1)[:, None])
+    x0 = np.take_along_axis(cum, j, axis=1)
+    x1 = np.take_along_axis(cum, j1, axis=1)
+    at_end = s >= total[:, None]
+    on_point = s == x0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dx = x1 - x0
+        for col, f in ((0, xs), (1, ys)):
+            y0 = np.take_along_axis(f, j, axis=1)
+            y1 = np.take_along_axis(f, j1, axis=1)
+            v = (y1 - y0) / dx * (s - x0) + y0
+            v = np.where(on_point, y0, v)
+            out[fly, :, col] = np.where(at_end, f[np.arange(len(fly)), count - 1][:, None], v)
     return out
 
 
@@ -129,6 +201,16 @@ def least(many: np.ndarray, one: np.ndarray) -> np.ndarray:
     return out
 
 
+def least_pairs(many: np.ndarray, *ones: np.ndarray) -> np.ndarray:
+    """`least(many, one)` for each of several `ones` (each (1, steps, 2)), (k, len(ones)):
+    the same numbers, in one pass."""
+    d = many[:, None, :, :] - np.concatenate(ones)[None]
+    k, w = d.shape[0], d.shape[1]
+    flat = d.reshape(k * w, d.shape[2], 2)
+    out: np.ndarray = np.sqrt(np.min(np.einsum("knj,knj->kn", flat, flat), axis=1))
+    return out.reshape(k, w)
+
+
 def boxes(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each prediction's bounding box, (k, 2) corners low and high, of tracks (k, steps, 2)."""
     return tracks.min(axis=1), tracks.max(axis=1)
@@ -146,7 +228,7 @@ def may_come_within(
     # ever putting a pair the box test dropped below the limit.
     reach = limit_m + 1e-6
     gap = np.maximum(lo - mine_hi, mine_lo - hi)
-    out: np.ndarray = np.all(gap < reach, axis=1)
+    out: np.ndarray = (gap < reach).all(axis=1)
     return out
 
 
@@ -251,6 +333,7 @@ def decide(
     obstacles: Mapping[str, Sequence[NE]] | None = None,
     obstacle_reach_m: Mapping[str, float] | None = None,
     prefilter: bool = True,
+    batched: bool = True,
 ) -> Decision:
     """Which boats must keep station now (see the module doc); `moving` gives a boat's
     moving prediction if it is at hand already (`track(m, True, horizon_s)`).
@@ -259,25 +342,54 @@ def decide(
     last seen to its predicted stop): a boat whose prediction comes within the separation
     of one (or its `obstacle_reach_m`: the hull's clearance and drift) keeps station short
     of it, waiting for that boat. `prefilter=False` compares every pair exactly (the
-    reference the bounding-box prefilter is tested against: the same decisions).
+    reference the bounding-box prefilter is tested against: the same decisions);
+    `batched=False` predicts each boat by itself with `track` (the reference `tracks`,
+    every boat's predictions at once, is tested against: the same numbers).
     """
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = _order(boats)
     n = int(horizon_s / STEP_S) + 1
-    planned = np.zeros((len(order), n, 2))
+    count = len(order)
+    # Each boat's two predictions, flying on and keeping station where it would stop, and
+    # their bounding boxes: made once, all boats at once (hundreds a tick).
+    flies = [m.moving or m.yielding for m in order]
+    if batched:
+        stops = tracks(order, False, horizon_s)
+        if moving is None:
+            mines = tracks(order, flies, horizon_s)
+        else:
+            mines = np.zeros((count, n, 2))
+            for k, m in enumerate(order):
+                if flies[k]:
+                    mines[k] = moving(m)
+    else:
+        stops = np.stack([track(m, False, horizon_s) for m in order]) if order else None
+        mines = np.zeros((count, n, 2))
+        for k, m in enumerate(order):
+            if flies[k]:
+                mines[k] = moving(m) if moving is not None else track(m, True, horizon_s)
+    if count == 0:
+        return Decision({}, {})
+    assert stops is not None
+    stop_lo, stop_hi = boxes(stops)
+    mine_lo, mine_hi = boxes(mines)
+    # What either of a boat's predictions spans: what the prefilter compares it by.
+    both_lo, both_hi = np.minimum(mine_lo, stop_lo), np.maximum(mine_hi, stop_hi)
+    planned = np.zeros((count, n, 2))
     # Each planned track's bounding box, kept with it: the prefilter before the exact
     # comparisons (which decide).
-    lo = np.zeros((len(order), 2))
-    hi = np.zeros((len(order), 2))
-    live = np.zeros(len(order), dtype=bool)  # flying as planned: someone to wait for
+    lo = np.zeros((count, 2))
+    hi = np.zeros((count, 2))
+    live = np.zeros(count, dtype=bool)  # flying as planned: someone to wait for
     # Keeping station on our word: still there, and to be kept clear of, until it goes on.
-    kept = np.zeros(len(order), dtype=bool)
+    kept = np.zeros(count, dtype=bool)
     in_way_m = min_separation_m + KEEP_MARGIN_M
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}
 
-    by_id = {m.id: m for m in order}
+    # Whom each boat waits for on our word so far (a boat not in the fleet: nobody).
+    before = {m.id: m.waits_for for m in order}
 
     def waits_on(a: str, b: str) -> bool:
         """Whether boat a waits, through others perhaps, for boat b (this tick's word first)."""
@@ -285,73 +397,73 @@ def decide(
         x: str | None = a
         while x is not None and x not in seen:
             seen.add(x)
-            x = wait.get(x, by_id[x].waits_for if x in by_id else None)
+            x = wait[x] if x in wait else before.get(x)
             if x == b:
                 return True
         return False
 
-    def plan(j: int, predicted: np.ndarray) -> None:
-        planned[j] = predicted
-        lo[j], hi[j] = predicted.min(axis=0), predicted.max(axis=0)
+    def plan(j: int, flying: bool) -> None:
+        if flying:
+            planned[j], lo[j], hi[j] = mines[j], mine_lo[j], mine_hi[j]
+        else:
+            planned[j], lo[j], hi[j] = stops[j], stop_lo[j], stop_hi[j]
 
     def stop_for(j: int, bid: str) -> None:
         wait[order[j].id] = bid
-        plan(j, track(order[j], False, horizon_s))
+        plan(j, False)
         live[j], kept[j] = False, True
 
     for k, m in enumerate(order):
-        if not (m.moving or m.yielding):
-            plan(k, track(m, False, horizon_s))  # stopped for its own reasons
+        if not flies[k]:
+            plan(k, False)  # stopped for its own reasons
             # Still coasting to that stop: kept clear of, as a boat keeping station is.
             kept[k] = coasting(m)
             continue
-        mine = moving(m) if moving is not None else track(m, True, horizon_s)
-        stop = track(m, False, horizon_s)
+        mine, stop = mines[k], stops[k]
         limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
         # Every boat before it at once: the least distance over the horizon to each, with
         # m flying on, and with m keeping station where it would stop.
         # Only the boats whose box comes within what either is compared with: the others
-        # are farther, so left at inf they decide nothing, as exactly compared they would not.
+        # are farther, so (left out) they decide nothing, as exactly compared they would not.
         near = (
             np.arange(k)
             if not prefilter
-            else np.flatnonzero(
-                may_come_within(
-                    lo[:k],
-                    hi[:k],
-                    np.minimum(mine.min(axis=0), stop.min(axis=0)),
-                    np.maximum(mine.max(axis=0), stop.max(axis=0)),
-                    max(limit, in_way_m),
-                )
-            )
+            else may_come_within(
+                lo[:k], hi[:k], both_lo[k], both_hi[k], max(limit, in_way_m)
+            ).nonzero()[0]
         )
-        gap = np.full(k, np.inf)
-        blocks = np.full(k, np.inf)
-        if near.size:
-            gap[near] = least(planned[near], mine)
-            blocks[near] = least(planned[near], stop)
+        # The two predictions against the near boats' plans in one go: (near, 2).
+        if not near.size:
+            gap = blocks = np.zeros(0)
+        elif batched:
+            both = least_pairs(planned[near], mines[k : k + 1], stops[k : k + 1])
+            gap, blocks = both[:, 0], both[:, 1]
+        else:
+            gap, blocks = least(planned[near], mine), least(planned[near], stop)
         moves = True
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
-        for j in np.flatnonzero(kept[:k] & (gap < limit)):
+        for i in (kept[near] & (gap < limit)).nonzero()[0]:
+            j = int(near[i])
             if waits_on(order[j].id, m.id):
                 continue
-            gaps[(order[j].id, m.id)] = float(gap[j])
+            gaps[(order[j].id, m.id)] = float(gap[i])
             moves = False
             wait.setdefault(m.id, order[j].id)
-        for j in np.flatnonzero(live[:k] & (gap < limit)):
+        for i in (live[near] & (gap < limit)).nonzero()[0]:
+            j = int(near[i])
             other = order[j]
-            gaps[(other.id, m.id)] = float(gap[j])
+            gaps[(other.id, m.id)] = float(gap[i])
             # m waits for the other to pass where it stops, unless it would be in the
             # other's way there and the other, stopped, would keep clearer of m flying on
             # (each in the other's way: the one that keeps them farther apart waits). A
             # boat waiting already stays so unless that is clearly better (no swapping).
-            if blocks[j] < min_separation_m and moves:
-                swap = closest(mine, track(other, False, horizon_s))
+            if blocks[i] < min_separation_m and moves:
+                swap = closest(mine, stops[j])
                 keep = KEEP_MARGIN_M if m.yielding else 0.0
                 # Swapping keeps the separation where staying would not: always better.
-                if swap >= min_separation_m or swap > blocks[j] + keep:
-                    stop_for(int(j), m.id)  # the other waits for m instead
+                if swap >= min_separation_m or swap > blocks[i] + keep:
+                    stop_for(j, m.id)  # the other waits for m instead
                     continue
             moves = False
             wait.setdefault(m.id, other.id)
@@ -376,15 +488,16 @@ def decide(
                 moves = False
                 wait.setdefault(m.id, oid)
         if moves:
-            plan(k, mine)
+            plan(k, True)
             live[k] = True
             continue
-        plan(k, stop)
+        plan(k, False)
         kept[k] = True
         # m keeps station: a boat flying by where it stops waits for it (it used to fly on
         # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
         # boat m waits for (chosen above as the one that passes it clearest).
-        for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
+        for i in (live[near] & (blocks < in_way_m)).nonzero()[0]:
+            j = int(near[i])
             # Not a boat m waits for, through others perhaps: three waiting in a ring
             # stood for minutes in the three-boat flight (b1 for b3, b3 for b2, b2 for b1).
             # But one m waits for only through others (m for b2, b2 for it) is not the one
@@ -392,11 +505,11 @@ def decide(
             # (the three-boat flight at 15 m: b1 passed b3, waiting for b2, at 9.0 m).
             if waits_on(m.id, order[j].id) and (
                 wait.get(m.id, m.waits_for) == order[j].id
-                or closest(track(order[j], False, horizon_s), planned[k]) < min_separation_m
+                or closest(stops[j], planned[k]) < min_separation_m
             ):
                 continue
-            gaps[(order[j].id, m.id)] = float(blocks[j])
-            stop_for(int(j), m.id)
+            gaps[(order[j].id, m.id)] = float(blocks[i])
+            stop_for(j, m.id)
     return Decision(wait, gaps)
 
 

@@ -7,7 +7,17 @@ import math
 
 import numpy as np
 
-from companiond.fleet.separation import Mover, Tracks, along, closest, decide, least, track
+from companiond.fleet.separation import (
+    Mover,
+    Tracks,
+    along,
+    closest,
+    decide,
+    least,
+    least_pairs,
+    track,
+    tracks,
+)
 
 SEP = 15.0
 
@@ -318,6 +328,9 @@ def test_the_box_prefilter_decides_what_every_pair_compared_exactly_decides() ->
         fast = decide(boats, SEP, obstacles=hulls)
         assert fast.wait == exact.wait, case
         assert fast.closest_m == exact.closest_m, case
+        # Each boat predicted by itself, every pair compared: the reference of both.
+        ref = decide(boats, SEP, obstacles=hulls, prefilter=False, batched=False)
+        assert (ref.wait, ref.closest_m) == (exact.wait, exact.closest_m), case
         waits += len(exact.wait)
         tracks = Tracks()
         for m in boats:
@@ -364,3 +377,38 @@ def test_a_parking_spot_is_kept_while_it_is_as_clear_as_when_chosen() -> None:
     assert park_kept(18.0, 18.0, 20.0)
     assert park_kept(18.0 - PARK_KEEP_M, 18.0, 20.0)
     assert not park_kept(18.0 - PARK_KEEP_M - 0.1, 18.0, 20.0)
+
+
+def test_every_boats_tracks_at_once_are_each_boats_track_bit_for_bit() -> None:
+    # 300 seeded fleets: routes with repeated points, a first point where the boat is, no
+    # route at all, speed 0; flying or stopping (braking figures or not, coasting or not).
+    rng = np.random.default_rng(5)
+    for case in range(300):
+        boats = []
+        for k in range(int(rng.integers(1, 40))):
+            pos = (float(rng.uniform(-300, 300)), float(rng.uniform(-300, 300)))
+            legs = rng.uniform(-40, 40, (int(rng.integers(0, 7)), 2)).cumsum(axis=0) + pos
+            path = [(float(a), float(b)) for a, b in legs]
+            if path and rng.random() < 0.3:
+                path.insert(int(rng.integers(0, len(path))), path[int(rng.integers(0, len(path)))])
+            if path and rng.random() < 0.1:
+                path[0] = pos
+            kind = int(rng.integers(0, 4))
+            boats.append(
+                Mover(f"b{k}", pos, path, float(rng.choice([0.0, 3.0, rng.uniform(0.05, 4)])),
+                      0.0, moving=kind <= 1, yielding=kind == 2,
+                      brake=(float(rng.uniform(0.05, 1.5)), 2.0) if rng.random() < 0.5 else None,
+                      sog_m_s=float(rng.uniform(0, 3)) if rng.random() < 0.7 else None)
+            )  # fmt: skip
+        flags = [bool(rng.random() < 0.7) for _ in boats]
+        want = np.stack([track(m, f) for m, f in zip(boats, flags, strict=True)])
+        assert np.array_equal(tracks(boats, flags), want), case
+    # A route not all finite is left to `track` (the same numbers, NaN where it has them).
+    odd = [Mover("n", (0.0, 0.0), [(math.nan, 1.0)], 3.0, 0.0, moving=True)]
+    assert np.array_equal(tracks(odd, True), track(odd[0], True)[None], equal_nan=True)
+    # Both predictions of a boat against many plans at once: `least` of each.
+    plans = np.stack([track(m, True) for m in boats])
+    one, two = track(boats[0], True)[None], track(boats[0], False)[None]
+    got = least_pairs(plans, one, two)
+    assert np.array_equal(got[:, 0], least(plans, one[0]))
+    assert np.array_equal(got[:, 1], least(plans, two[0]))
