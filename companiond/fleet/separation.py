@@ -173,12 +173,13 @@ def tracks(
     on_point = s == x0
     with np.errstate(divide="ignore", invalid="ignore"):
         dx = x1 - x0
-        for col, f in ((0, xs), (1, ys)):
-            y0 = np.take_along_axis(f, j, axis=1)
-            y1 = np.take_along_axis(f, j1, axis=1)
+        for col, coord in ((0, xs), (1, ys)):
+            y0 = np.take_along_axis(coord, j, axis=1)
+            y1 = np.take_along_axis(coord, j1, axis=1)
             v = (y1 - y0) / dx * (s - x0) + y0
             v = np.where(on_point, y0, v)
-            out[fly, :, col] = np.where(at_end, f[np.arange(len(fly)), count - 1][:, None], v)
+            end = coord[np.arange(len(fly)), count - 1][:, None]
+            out[fly, :, col] = np.where(at_end, end, v)
     return out
 
 
@@ -364,14 +365,13 @@ def decide(
                 if flies[k]:
                     mines[k] = moving(m)
     else:
-        stops = np.stack([track(m, False, horizon_s) for m in order]) if order else None
+        stops = np.stack([track(m, False, horizon_s) for m in order]) if order else np.zeros(0)
         mines = np.zeros((count, n, 2))
         for k, m in enumerate(order):
             if flies[k]:
                 mines[k] = moving(m) if moving is not None else track(m, True, horizon_s)
     if count == 0:
         return Decision({}, {})
-    assert stops is not None
     stop_lo, stop_hi = boxes(stops)
     mine_lo, mine_hi = boxes(mines)
     # What either of a boat's predictions spans: what the prefilter compares it by.
