@@ -153,6 +153,13 @@ class Topics:
 class Supervisor:
     """Carries one assignment to its end over MQTT (see the module doc)."""
 
+    # Check each tick's movers, made once, against the model now (`_movers_now`): the
+    # fleet's tests turn it on.
+    check_movers = False
+    # The tick as it was before it was made cheaper (every boat's mover made for each use,
+    # each prediction by itself, no transit kept): the reference the tests compare with.
+    reference_tick = False
+
     def __init__(
         self,
         assignment: Assignment,
@@ -191,8 +198,23 @@ class Supervisor:
         self._claim: dict[str, Any] | None = None
         self._claimed = False
         self._frame = (assignment.origin, assignment.frame)
-        # This tick's moving predictions, by boat (dispatch and separation both need them).
-        self._predicted: dict[str, tuple[separation.Mover, np.ndarray]] = {}
+        # This tick's movers, by boat, made once (the held starts, then the rule): a boat
+        # the tick changed since is made again (`_stale`), and every boat after anything
+        # else may have changed the model (a message, an operator: `_generation`).
+        self._tick_movers: dict[str, separation.Mover | None] | None = None
+        self._tick_movers_gen = 0
+        self._generation = 0
+        self._stale: set[str] = set()
+        self._tick_boats: dict[str, BoatPlan] | None = None  # the boats they were made of
+        self._hops_of: TransitFn | None = None  # the transit `_hops` are of
+        # This tick's transits from where a pending boat is to its piece's start.
+        self._hops: dict[
+            tuple[tuple[float, float], tuple[float, float]], list[tuple[float, float]]
+        ] = {}
+        # The held starts' tracks of this tick, by boat, made at once with the flying
+        # boats' (from where and along what each was made: used only while still so).
+        self._start_tracks: dict[str, tuple[tuple[float, float], list[tuple[float, float]],
+                                            np.ndarray]] = {}  # fmt: skip
         self._brake_unknown: set[str] = set()  # boats said once to publish no braking figures
         self._tel_prefix = f"{self.topics.root}/"
         # The telemetry link's thread keeps payloads (`_take_telemetry`); the tick takes them.
@@ -502,6 +524,10 @@ class Supervisor:
         topic = msg.topic.value
         payload = msg.payload if isinstance(msg.payload, bytes) else b""
         t = self.topics
+        if not topic.endswith("/telemetry"):
+            # Anything but telemetry (kept, read at the tick) may change the model: what the
+            # tick made of it (`_tick_movers`) is made again.
+            self._generation += 1
         if topic == t.fleet("supervisor"):
             self._on_claim(payload)
             return
@@ -658,6 +684,8 @@ class Supervisor:
             fresh = [(bid, lv.tel_raw) for bid, lv in self.live.items() if lv.tel_raw is not None]
             for bid, _ in fresh:
                 self.live[bid].tel_raw = None
+        if fresh:
+            self._generation += 1
         for bid, payload in fresh:
             if payload is not None:
                 self._on_telemetry(bid, payload)
@@ -890,6 +918,7 @@ class Supervisor:
         """Forget a failed boat's obstacle (it was seen again, or an operator cleared it)."""
         if self.a.obstacles.pop(bid, None) is None:
             return False
+        self._generation += 1
         self._obstacle_tel.pop(bid, None)
         self._event("obstacle_cleared", bid, f"{bid} is no longer an obstacle: {why}")
         self._dirty = True
@@ -912,7 +941,7 @@ class Supervisor:
         period = 1.0 / self.cfg.tick_hz
         while not self._done.is_set():
             now = time.monotonic()
-            self._predicted.clear()
+            self._new_tick()
             self.fold_telemetry()
             self._progress(now)
             self._limits(now)
@@ -941,6 +970,13 @@ class Supervisor:
             await asyncio.sleep(period)
         self.fold_telemetry()
         await self._publish_assignment(client)
+
+    def _new_tick(self) -> None:
+        """Forget what the tick before made of the model (its movers, tracks, transits)."""
+        self._tick_movers = None
+        self._stale.clear()
+        self._start_tracks.clear()
+        self._hops.clear()
 
     def _blocked_out(self) -> bool:
         """Whether every boat with work left keeps station short of a failed boat in the
@@ -1037,13 +1073,12 @@ class Supervisor:
                 if not self._ready(bid):
                     continue  # its daemon has no autopilot yet, or its link is down
                 m = self._mission(bid)
-                was = self.a.piece(str(m.get("command_id")))
-                if (
-                    m.get("state") in ("running", "paused")
-                    and was is not None
-                    and was[1].state == "moved"
-                ):
-                    continue  # still flying what was cut (its abort is on its way)
+                # The piece looked up only for a mission flying (hundreds of pending boats a
+                # tick, idle: a scan of every piece each, for nothing).
+                if m.get("state") in ("running", "paused"):
+                    was = self.a.piece(str(m.get("command_id")))
+                    if was is not None and was[1].state == "moved":
+                        continue  # still flying what was cut (its abort is on its way)
                 if lv.park_id is not None:
                     if self._parking(bid) is not None or self._park_paused(bid):
                         # Work for a boat on its way to park: the daemon takes no start
@@ -1055,11 +1090,13 @@ class Supervisor:
                             await self._command(client, bid, body)
                         continue
                     lv.park_id, lv.park_route, lv.park_aborted = None, [], False
+                    self._stale.add(bid)
                 if flying is None:
                     flying = self._flying_tracks()
                 held = self._start_held_for(bid, piece, flying)
                 if held != lv.start_held_for:
                     lv.start_held_for = held
+                    self._stale.add(bid)
                     if held is not None:
                         self._event("wait", bid, f"{bid} holds its start until {held} has passed")
                     self._dirty = True
@@ -1067,6 +1104,7 @@ class Supervisor:
                     continue
                 self._with_approach(piece, lv)
                 piece.state = "sent"
+                self._stale.add(bid)
                 self._dirty = True
                 if lv.pos is not None and self.cfg.min_separation_m > 0:
                     # Starting now: the boats after it this tick yield to it too.
@@ -1248,6 +1286,7 @@ class Supervisor:
             lv.parks += 1
             lv.park_id = f"park-{self.a.survey}-{self.a.run or self.token}-{bid}-{lv.parks}"
             lv.park_route, lv.park_aborted = pts, False
+            self._stale.add(bid)  # its mover is made again for the rule (`_movers_now`)
             lv.park_clear_m = float(separation.route_distance(np.asarray([spot]), routes)[0])
             self._event(
                 "park",
@@ -1307,76 +1346,101 @@ class Supervisor:
     def _movers(self) -> list[separation.Mover]:
         """Every boat whose position is known, as the separation rule sees it: flying its
         route at the survey's speed, braking from its own speed now (its telemetry)."""
-        movers = []
-        for bid, boat in self.a.boats.items():
-            lv = self.live[bid]
-            if lv.pos is None:
-                continue
-            # Its own speed, which it brakes and coasts from; a failed boat is an obstacle
-            # instead (`_add_obstacle`: its stop along its route).
-            sog = self._sog(bid) if boat.active else None
-            piece = boat.current
-            path: list[tuple[float, float]] = []
-            flying = piece is not None and piece.state == "running" and boat.active
-            # A boat whose next piece is on its way will move soon: the others wait for it
-            # (it is never paused itself: a pause would pre-empt the start).
-            starting = piece is not None and piece.state == "sent" and boat.active
-            if (flying or starting) and piece is not None:
-                pts = piece.local(self.frame)
-                path = pts[min(piece.leg + 1, len(pts) - 1) :]
-                for later in boat.pieces:
-                    if later is not piece and later.state in OPEN:
-                        path += later.local(self.frame)
-            parking = self._parking(bid) if piece is None and boat.active else None
-            if parking is not None:
-                path, flying = parking, True  # on its way to park: others are its route
-            elif piece is None and boat.active and self._park_paused(bid):
-                flying = True  # paused on its way to park: waits as a flying boat does
-                path = lv.park_route[-1:]
-            if not path and sog is not None and sog > separation.COAST_M_S:
-                # Stopped for its own reasons but still under way: it coasts on along where
-                # it was going (its last second's track).
-                path = self._coast_path(bid)
-            waiting = boat.waiting_for is not None
-            if (
-                piece is not None
-                and piece.state == "pending"
-                and boat.active
-                and lv.start_held_for is not None
-            ):
-                # Held before its start, it waits where it is, on its first waypoint: kept
-                # clear of as a boat keeping station on our word is (flown past at 4.5 m
-                # in the three-boat flight, 15 m separation, when it was not).
-                movers.append(
-                    separation.Mover(
-                        bid,
-                        lv.pos,
-                        self._start_path(bid, piece),
-                        self.a.speed_m_s,
-                        boat.left_m(self.frame),
-                        moving=False,
-                        yielding=True,
-                        waits_for=lv.start_held_for,
-                        brake=self._brake(bid),
-                        sog_m_s=sog,
-                    )
-                )
-                continue
-            movers.append(
-                separation.Mover(
-                    bid,
-                    lv.pos,
-                    path,
-                    self.a.speed_m_s,
-                    boat.left_m(self.frame),
-                    moving=starting or (flying and not waiting and lv.failsafe not in HELD),
-                    yielding=waiting and flying,
-                    waits_for=boat.waiting_for,
-                    brake=self._brake(bid),
-                    sog_m_s=sog,
-                )
+        return [m for m in (self._mover(bid, boat) for bid, boat in self.a.boats.items()) if m]
+
+    def _movers_now(self) -> list[separation.Mover]:
+        """`_movers()`, made once a tick: again only for the boats the tick changed since
+        (`_stale`), whose speed over ground is no longer as it was (it ages), or all of
+        them after anything else may have changed the model (`_generation`)."""
+        if self.reference_tick:
+            return self._movers()
+        got = self._tick_movers
+        if (
+            got is None
+            or self._tick_movers_gen != self._generation
+            or self._tick_boats is not self.a.boats
+            or list(got) != list(self.a.boats)
+        ):
+            got = {bid: self._mover(bid, boat) for bid, boat in self.a.boats.items()}
+        else:
+            for bid, boat in self.a.boats.items():
+                m = got[bid]
+                if bid in self._stale or (
+                    m is not None and m.sog_m_s != (self._sog(bid) if boat.active else None)
+                ):
+                    got[bid] = self._mover(bid, boat)
+        self._tick_movers, self._tick_movers_gen = got, self._generation
+        self._tick_boats = self.a.boats
+        self._stale.clear()
+        out = [m for m in got.values() if m is not None]
+        if self.check_movers:
+            assert out == self._movers(), "the tick's movers are not what the model says now"
+        return out
+
+    def _mover(self, bid: str, boat: BoatPlan) -> separation.Mover | None:
+        """One boat as the separation rule sees it now, None when its position is not known."""
+        lv = self.live[bid]
+        if lv.pos is None:
+            return None
+        # Its own speed, which it brakes and coasts from; a failed boat is an obstacle
+        # instead (`_add_obstacle`: its stop along its route).
+        sog = self._sog(bid) if boat.active else None
+        piece = boat.current
+        path: list[tuple[float, float]] = []
+        flying = piece is not None and piece.state == "running" and boat.active
+        # A boat whose next piece is on its way will move soon: the others wait for it
+        # (it is never paused itself: a pause would pre-empt the start).
+        starting = piece is not None and piece.state == "sent" and boat.active
+        if (flying or starting) and piece is not None:
+            pts = piece.local(self.frame)
+            path = pts[min(piece.leg + 1, len(pts) - 1) :]
+            for later in boat.pieces:
+                if later is not piece and later.state in OPEN:
+                    path += later.local(self.frame)
+        parking = self._parking(bid) if piece is None and boat.active else None
+        if parking is not None:
+            path, flying = parking, True  # on its way to park: others are its route
+        elif piece is None and boat.active and self._park_paused(bid):
+            flying = True  # paused on its way to park: waits as a flying boat does
+            path = lv.park_route[-1:]
+        if not path and sog is not None and sog > separation.COAST_M_S:
+            # Stopped for its own reasons but still under way: it coasts on along where
+            # it was going (its last second's track).
+            path = self._coast_path(bid)
+        waiting = boat.waiting_for is not None
+        if (
+            piece is not None
+            and piece.state == "pending"
+            and boat.active
+            and lv.start_held_for is not None
+        ):
+            # Held before its start, it waits where it is, on its first waypoint: kept
+            # clear of as a boat keeping station on our word is (flown past at 4.5 m
+            # in the three-boat flight, 15 m separation, when it was not).
+            return separation.Mover(
+                bid,
+                lv.pos,
+                self._start_path(bid, piece),
+                self.a.speed_m_s,
+                boat.left_m(self.frame),
+                moving=False,
+                yielding=True,
+                waits_for=lv.start_held_for,
+                brake=self._brake(bid),
+                sog_m_s=sog,
             )
-        return movers
+        return separation.Mover(
+            bid,
+            lv.pos,
+            path,
+            self.a.speed_m_s,
+            boat.left_m(self.frame),
+            moving=starting or (flying and not waiting and lv.failsafe not in HELD),
+            yielding=waiting and flying,
+            waits_for=boat.waiting_for,
+            brake=self._brake(bid),
+            sog_m_s=sog,
+        )
 
     def _coast_path(self, bid: str) -> list[tuple[float, float]]:
         """A point well ahead of a boat along its way over the last second or two (the
@@ -1395,29 +1459,65 @@ class Supervisor:
     def _flying_tracks(self) -> separation.Tracks:
         """Every boat flying (or starting) now, every boat keeping station on our word (it is
         still there, and goes on later) and every boat coasting to a stop of its own: where
-        it is and its predicted track."""
+        it is and its predicted track. With them, at once, the held starts' tracks of the
+        boats whose piece is pending (`_start_track`)."""
+        if self.reference_tick:
+            out = separation.Tracks()
+            for m in self._movers():
+                if m.moving or m.yielding or separation.coasting(m):
+                    out.add(m.id, m.pos, separation.track(m, m.moving))
+            return out
+        movers = [m for m in self._movers_now() if m.moving or m.yielding or separation.coasting(m)]
+        starts: list[tuple[str, tuple[float, float], list[tuple[float, float]]]] = []
+        if self.cfg.min_separation_m > 0:
+            for bid, boat in self.a.boats.items():
+                lv, piece = self.live[bid], boat.current
+                if (
+                    boat.active
+                    and piece is not None
+                    and piece.state == "pending"
+                    and lv.pos is not None
+                    and lv.park_id is None
+                    and self._ready(bid)
+                ):
+                    starts.append((bid, lv.pos, self._start_path(bid, piece)))
+        ms = [*movers, *(separation.Mover(b, p, w, self.a.speed_m_s, 0.0, moving=True)
+                         for b, p, w in starts)]  # fmt: skip
+        predicted = separation.tracks(ms, [m.moving for m in movers] + [True] * len(starts))
         out = separation.Tracks()
-        for m in self._movers():
-            if m.moving:
-                out.add(m.id, m.pos, self._predict(m))
-            elif m.yielding or separation.coasting(m):
-                out.add(m.id, m.pos, separation.track(m, False))
+        for k, m in enumerate(movers):
+            out.add(m.id, m.pos, predicted[k])
+        for k, (b, p, w) in enumerate(starts, start=len(movers)):
+            self._start_tracks[b] = (p, w, predicted[k])
         return out
 
-    def _predict(self, m: separation.Mover) -> np.ndarray:
-        """A boat's moving prediction, made once a tick while the boat stays as it was."""
-        got = self._predicted.get(m.id)
-        if got is not None and got[0] == m:
-            return got[1]
-        predicted = separation.track(m, True)
-        self._predicted[m.id] = (m, predicted)
-        return predicted
+    def _start_track(
+        self, bid: str, pos: tuple[float, float], path: list[tuple[float, float]]
+    ) -> np.ndarray:
+        """A start's moving prediction from `pos` along `path`: the one made with the flying
+        boats' if it was made from there along that, else made now."""
+        got = self._start_tracks.get(bid)
+        if got is not None and got[0] == pos and got[1] == path:
+            return got[2]
+        return separation.track(
+            separation.Mover(bid, pos, path, self.a.speed_m_s, 0.0, moving=True), True
+        )
 
     def _start_path(self, bid: str, piece: Piece) -> list[tuple[float, float]]:
         lv = self.live[bid]
         path = piece.local(self.frame)
+        if lv.pos is not None and math.dist(lv.pos, path[0]) >= 3.0 and self.reference_tick:
+            return [*self.transit(lv.pos, path[0])[1:], *path[1:]]
         if lv.pos is not None and math.dist(lv.pos, path[0]) >= 3.0:
-            path = [*self.transit(lv.pos, path[0])[1:], *path[1:]]
+            # The same way this tick (the transit is a function of its two ends): asked for
+            # its mover and its held start, each tick, for every pending boat.
+            key = (lv.pos, path[0])
+            if self._hops_of is not self.transit:
+                self._hops, self._hops_of = {}, self.transit
+            hop = self._hops.get(key)
+            if hop is None:
+                hop = self._hops[key] = self.transit(lv.pos, path[0])
+            path = [*hop[1:], *path[1:]]
         return path
 
     def _start_held_for(self, bid: str, piece: Piece, flying: separation.Tracks) -> str | None:
@@ -1442,12 +1542,7 @@ class Supervisor:
         near = flying.near(lv.pos, reach, skip=bid)
         if near.size == 0:
             return None
-        mine = separation.track(
-            separation.Mover(
-                bid, lv.pos, self._start_path(bid, piece), self.a.speed_m_s, 0.0, moving=True
-            ),
-            True,
-        )
+        mine = self._start_track(bid, lv.pos, self._start_path(bid, piece))
         # Held or not yet, a start goes out only once its track stays the resume margin
         # clear: at the pause margin a start on the quick pond went out at 15.0 m and was
         # paused a tick later at 14.8 m, and the boat, keeping station just after its
@@ -1477,9 +1572,9 @@ class Supervisor:
             return
         keep = self._hulls()
         decision = separation.decide(
-            self._movers(),
+            self._movers_now(),
             self.cfg.min_separation_m,
-            moving=self._predict,
+            batched=not self.reference_tick,
             obstacles={k: v[0] for k, v in keep.items()},
             obstacle_reach_m={k: v[1] for k, v in keep.items()},
         )
