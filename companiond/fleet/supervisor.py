@@ -940,36 +940,40 @@ class Supervisor:
     async def _loop(self, client: aiomqtt.Client) -> None:
         period = 1.0 / self.cfg.tick_hz
         while not self._done.is_set():
-            now = time.monotonic()
-            self._new_tick()
-            self.fold_telemetry()
-            self._progress(now)
-            self._limits(now)
-            if self.a.obstacles and now - self._rerouted_mono >= REROUTE_S:
-                # The water a hull may be in grows while it is not seen, and a held one
-                # moves: work that comes to its reach is cut clear again.
-                self._skip_on(None, {b: v.pos for b, v in self.live.items() if v.pos is not None})
-            # The parts of a tick with hundreds of boats take tens of ms each: the messages
-            # that arrive meanwhile are read between them.
-            await self._dispatch(client, now)
-            await asyncio.sleep(0)
-            await self._park(client, now)
-            await asyncio.sleep(0)
-            await self._separate(client)
-            await asyncio.sleep(0)
-            if not self.a.work_left() or self._blocked_out():
-                self.a.finished = True
-                self._dirty = True
-            if self._dirty and (now - self._published_mono > 0.5 or self.a.finished):
-                await self._publish_assignment(client)
-            if self._view is not None:
-                self._view(self.render())
-            if self.a.finished:
+            if await self._tick(client):
                 self._done.set()
                 break
             await asyncio.sleep(period)
         self.fold_telemetry()
         await self._publish_assignment(client)
+
+    async def _tick(self, client: aiomqtt.Client) -> bool:
+        """One tick: dispatch, progress, limits, separation, the view; True when finished."""
+        now = time.monotonic()
+        self._new_tick()
+        self.fold_telemetry()
+        self._progress(now)
+        self._limits(now)
+        if self.a.obstacles and now - self._rerouted_mono >= REROUTE_S:
+            # The water a hull may be in grows while it is not seen, and a held one
+            # moves: work that comes to its reach is cut clear again.
+            self._skip_on(None, {b: v.pos for b, v in self.live.items() if v.pos is not None})
+        # The parts of a tick with hundreds of boats take tens of ms each: the messages
+        # that arrive meanwhile are read between them.
+        await self._dispatch(client, now)
+        await asyncio.sleep(0)
+        await self._park(client, now)
+        await asyncio.sleep(0)
+        await self._separate(client)
+        await asyncio.sleep(0)
+        if not self.a.work_left() or self._blocked_out():
+            self.a.finished = True
+            self._dirty = True
+        if self._dirty and (now - self._published_mono > 0.5 or self.a.finished):
+            await self._publish_assignment(client)
+        if self._view is not None:
+            self._view(self.render())
+        return self.a.finished
 
     def _new_tick(self) -> None:
         """Forget what the tick before made of the model (its movers, tracks, transits)."""
