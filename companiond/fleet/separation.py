@@ -376,15 +376,21 @@ def decide(
     mine_lo, mine_hi = boxes(mines)
     # What either of a boat's predictions spans: what the prefilter compares it by.
     both_lo, both_hi = np.minimum(mine_lo, stop_lo), np.maximum(mine_hi, stop_hi)
-    planned = np.zeros((count, n, 2))
-    # Each planned track's bounding box, kept with it: the prefilter before the exact
-    # comparisons (which decide).
+    in_way_m = min_separation_m + KEEP_MARGIN_M
+    limits = [min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M) for m in order]
+    # Which prediction each boat is planned by (flying on, or where it stops), and its box:
+    # the prefilter before the exact comparisons (which decide).
+    plan_mine = [False] * count
+    planned = np.zeros((count, n, 2)) if not batched else None
     lo = np.zeros((count, 2))
     hi = np.zeros((count, 2))
-    live = np.zeros(count, dtype=bool)  # flying as planned: someone to wait for
+    table: _Pairs | None = None
+    if batched:
+        table = _Pairs(order, flies, mines, stops, both_lo=both_lo, both_hi=both_hi,
+                       limits=limits, in_way_m=in_way_m, prefilter=prefilter)  # fmt: skip
+    live = [False] * count  # flying as planned: someone to wait for
     # Keeping station on our word: still there, and to be kept clear of, until it goes on.
-    kept = np.zeros(count, dtype=bool)
-    in_way_m = min_separation_m + KEEP_MARGIN_M
+    kept = [False] * count
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}
 
@@ -402,16 +408,43 @@ def decide(
                 return True
         return False
 
+    def planned_of(j: int) -> np.ndarray:
+        out: np.ndarray = mines[j] if plan_mine[j] else stops[j]
+        return out
+
     def plan(j: int, flying: bool) -> None:
-        if flying:
-            planned[j], lo[j], hi[j] = mines[j], mine_lo[j], mine_hi[j]
-        else:
-            planned[j], lo[j], hi[j] = stops[j], stop_lo[j], stop_hi[j]
+        plan_mine[j] = flying
+        if planned is not None:
+            planned[j] = mines[j] if flying else stops[j]
+            lo[j], hi[j] = (mine_lo[j], mine_hi[j]) if flying else (stop_lo[j], stop_hi[j])
 
     def stop_for(j: int, bid: str) -> None:
         wait[order[j].id] = bid
         plan(j, False)
         live[j], kept[j] = False, True
+
+    def compared(k: int) -> tuple[list[int], list[float], list[float]]:
+        """The boats before k that may come near it, and the least distance of each, as
+        planned now, to k flying on (gap) and to k stopped (blocks)."""
+        if table is not None:
+            return table.of(k, plan_mine)
+        assert planned is not None
+        # Only the boats whose box comes within what either is compared with: the others
+        # are farther, so (left out) they decide nothing, as exactly compared they would not.
+        near = (
+            np.arange(k)
+            if not prefilter
+            else may_come_within(
+                lo[:k], hi[:k], both_lo[k], both_hi[k], max(limits[k], in_way_m)
+            ).nonzero()[0]
+        )
+        if not near.size:
+            return [], [], []
+        return (
+            near.tolist(),
+            least(planned[near], mines[k]).tolist(),
+            least(planned[near], stops[k]).tolist(),
+        )
 
     for k, m in enumerate(order):
         if not flies[k]:
@@ -419,50 +452,35 @@ def decide(
             # Still coasting to that stop: kept clear of, as a boat keeping station is.
             kept[k] = coasting(m)
             continue
-        mine, stop = mines[k], stops[k]
-        limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
+        mine = mines[k]
+        limit = limits[k]
         # Every boat before it at once: the least distance over the horizon to each, with
         # m flying on, and with m keeping station where it would stop.
-        # Only the boats whose box comes within what either is compared with: the others
-        # are farther, so (left out) they decide nothing, as exactly compared they would not.
-        near = (
-            np.arange(k)
-            if not prefilter
-            else may_come_within(
-                lo[:k], hi[:k], both_lo[k], both_hi[k], max(limit, in_way_m)
-            ).nonzero()[0]
-        )
-        # The two predictions against the near boats' plans in one go: (near, 2).
-        if not near.size:
-            gap = blocks = np.zeros(0)
-        elif batched:
-            both = least_pairs(planned[near], mines[k : k + 1], stops[k : k + 1])
-            gap, blocks = both[:, 0], both[:, 1]
-        else:
-            gap, blocks = least(planned[near], mine), least(planned[near], stop)
+        near, gap, blocks = compared(k)
         moves = True
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
-        for i in (kept[near] & (gap < limit)).nonzero()[0]:
-            j = int(near[i])
-            if waits_on(order[j].id, m.id):
+        for j, g in zip(near, gap, strict=True):
+            if not (kept[j] and g < limit) or waits_on(order[j].id, m.id):
                 continue
-            gaps[(order[j].id, m.id)] = float(gap[i])
+            gaps[(order[j].id, m.id)] = g
             moves = False
             wait.setdefault(m.id, order[j].id)
-        for i in (live[near] & (gap < limit)).nonzero()[0]:
-            j = int(near[i])
+        # Those flying as planned now (a boat let go below is no longer, the others stay).
+        for j, g, b in [
+            x for x in zip(near, gap, blocks, strict=True) if live[x[0]] and x[1] < limit
+        ]:
             other = order[j]
-            gaps[(other.id, m.id)] = float(gap[i])
+            gaps[(other.id, m.id)] = g
             # m waits for the other to pass where it stops, unless it would be in the
             # other's way there and the other, stopped, would keep clearer of m flying on
             # (each in the other's way: the one that keeps them farther apart waits). A
             # boat waiting already stays so unless that is clearly better (no swapping).
-            if blocks[i] < min_separation_m and moves:
+            if b < min_separation_m and moves:
                 swap = closest(mine, stops[j])
                 keep = KEEP_MARGIN_M if m.yielding else 0.0
                 # Swapping keeps the separation where staying would not: always better.
-                if swap >= min_separation_m or swap > blocks[i] + keep:
+                if swap >= min_separation_m or swap > b + keep:
                     stop_for(j, m.id)  # the other waits for m instead
                     continue
             moves = False
@@ -496,8 +514,7 @@ def decide(
         # m keeps station: a boat flying by where it stops waits for it (it used to fly on
         # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
         # boat m waits for (chosen above as the one that passes it clearest).
-        for i in (live[near] & (blocks < in_way_m)).nonzero()[0]:
-            j = int(near[i])
+        for j, b in [x for x in zip(near, blocks, strict=True) if live[x[0]] and x[1] < in_way_m]:
             # Not a boat m waits for, through others perhaps: three waiting in a ring
             # stood for minutes in the three-boat flight (b1 for b3, b3 for b2, b2 for b1).
             # But one m waits for only through others (m for b2, b2 for it) is not the one
@@ -505,12 +522,77 @@ def decide(
             # (the three-boat flight at 15 m: b1 passed b3, waiting for b2, at 9.0 m).
             if waits_on(m.id, order[j].id) and (
                 wait.get(m.id, m.waits_for) == order[j].id
-                or closest(stops[j], planned[k]) < min_separation_m
+                or closest(stops[j], planned_of(k)) < min_separation_m
             ):
                 continue
-            gaps[(order[j].id, m.id)] = float(blocks[i])
+            gaps[(order[j].id, m.id)] = b
             stop_for(j, m.id)
     return Decision(wait, gaps)
+
+
+# Pairs of boats compared at once, at most this many a pass (the memory: 4 distances of
+# 51 steps each, about 3 kB a pair).
+PAIRS_CHUNK = 4096
+
+
+class _Pairs:
+    """Every pair of boats that may come near (the box prefilter, once for all), with the
+    least distance of each of the earlier boat's two predictions to each of the later's:
+    what `decide` compares, all at once instead of boat by boat (the same numbers)."""
+
+    def __init__(
+        self,
+        order: Sequence[Mover],
+        flies: Sequence[bool],
+        mines: np.ndarray,
+        stops: np.ndarray,
+        *,
+        both_lo: np.ndarray,
+        both_hi: np.ndarray,
+        limits: Sequence[float],
+        in_way_m: float,
+        prefilter: bool,
+    ) -> None:
+        count = len(order)
+        # Boat k against each boat j before it: only a boat k that flies compares; each
+        # within its reach of where either of j's predictions goes (a box holding the one
+        # j is planned by, whichever it is: more pairs than the planned box, never fewer).
+        near = np.tril(np.ones((count, count), dtype=bool), -1)
+        near &= np.asarray(flies, dtype=bool)[:, None]
+        if prefilter:
+            reach = np.maximum(np.asarray(limits, dtype=float), in_way_m) + 1e-6
+            # [k, j]: the boxes' gap on each axis (as `may_come_within`, k the one compared).
+            for ax in (0, 1):
+                lo, hi = both_lo[:, ax], both_hi[:, ax]
+                near &= (
+                    np.maximum(lo[None, :] - hi[:, None], lo[:, None] - hi[None, :])
+                    < reach[:, None]
+                )
+        later, earlier = near.nonzero()
+        self.start = np.searchsorted(later, np.arange(count + 1)).tolist()
+        self.earlier: list[int] = earlier.tolist()
+        pairs = np.stack([mines, stops], axis=1)  # (boats, 2, steps, 2)
+        out = np.empty((later.size, 2, 2))
+        for c in range(0, later.size, PAIRS_CHUNK):
+            e, lt = earlier[c : c + PAIRS_CHUNK], later[c : c + PAIRS_CHUNK]
+            d = pairs[e][:, :, None] - pairs[lt][:, None, :]  # j's minus k's, as `least`
+            # `least`'s sum of two squares (its einsum's, the same number: two terms).
+            sq = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+            out[c : c + PAIRS_CHUNK] = np.sqrt(np.min(sq, axis=3))
+        # By pair: [j flying, j stopped] x [k flying, k stopped].
+        self.d: list[list[list[float]]] = out.tolist()
+
+    def of(self, k: int, plan_mine: Sequence[bool]) -> tuple[list[int], list[float], list[float]]:
+        """The boats before k that may come near it, and the least distance of each, as
+        planned now, to k flying on and to k stopped."""
+        a, b = self.start[k], self.start[k + 1]
+        near = self.earlier[a:b]
+        gap, blocks = [], []
+        for j, d in zip(near, self.d[a:b], strict=True):
+            row = d[0] if plan_mine[j] else d[1]
+            gap.append(row[0])
+            blocks.append(row[1])
+        return near, gap, blocks
 
 
 def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:
