@@ -294,6 +294,50 @@ class Tracks:
         hit = np.flatnonzero(least(self._stacked()[1][idx], mine) < limit_m)
         return self.ids[int(idx[hit[0]])] if hit.size else None
 
+    def first_within_each(
+        self,
+        pos: Sequence[NE],
+        mines: np.ndarray,
+        reach_m: float,
+        limit_m: float,
+        *,
+        skip: Sequence[str],
+        exclude: np.ndarray,
+    ) -> list[str | None]:
+        """For each of several tracks `mines` (k, steps, 2) from `pos`, what `near` (within
+        `reach_m`, but `skip`), `may_come_within`, dropping `exclude` (k, boats) and
+        `first_within` (`limit_m`) give one by one: all at once (the same boats)."""
+        out: list[str | None] = [None] * len(pos)
+        if not self.ids or not len(pos):
+            return out
+        fpos, ftracks = self._stacked()
+        here = np.asarray(pos, dtype=float)
+        d = np.hypot(fpos[None, :, 0] - here[:, None, 0], fpos[None, :, 1] - here[:, None, 1])
+        for r, bid in enumerate(skip):
+            k = self._index.get(bid)
+            if k is not None:
+                d[r, k] = math.inf
+        if self._boxes is None:
+            self._boxes = boxes(ftracks)
+        lo, hi = self._boxes
+        mine_lo, mine_hi = boxes(mines)
+        keep = (d <= reach_m) & ~exclude
+        for ax in (0, 1):
+            gap = np.maximum(
+                lo[None, :, ax] - mine_hi[:, None, ax], mine_lo[:, None, ax] - hi[None, :, ax]
+            )
+            keep &= gap < limit_m + 1e-6  # `may_come_within`'s slack
+        rows, cols = keep.nonzero()  # by track, then in the boats' order
+        for c in range(0, rows.size, PAIRS_CHUNK):
+            r, f = rows[c : c + PAIRS_CHUNK], cols[c : c + PAIRS_CHUNK]
+            dd = ftracks[f] - mines[r]  # as `least`: each boat's track minus the one
+            sq = dd[..., 0] * dd[..., 0] + dd[..., 1] * dd[..., 1]
+            hit = np.sqrt(np.min(sq, axis=1)) < limit_m
+            for row, col in zip(r[hit].tolist(), f[hit].tolist(), strict=True):
+                if out[row] is None:
+                    out[row] = self.ids[col]
+        return out
+
 
 @dataclass(frozen=True, slots=True)
 class Decision:

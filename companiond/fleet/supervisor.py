@@ -207,6 +207,13 @@ class Supervisor:
         self._stale: set[str] = set()
         self._tick_boats: dict[str, BoatPlan] | None = None  # the boats they were made of
         self._hops_of: TransitFn | None = None  # the transit `_hops` are of
+        # This tick's held starts made at once (`_held_starts`): by boat, from where, along
+        # what, and the boat it waits for; good while `_held_token` is still so.
+        self._held_pre: dict[
+            str, tuple[tuple[float, float], list[tuple[float, float]], str | None]
+        ] = {}
+        self._held_version = 0
+        self._held_token: tuple[int, int] | None = None
         # This tick's transits from where a pending boat is to its piece's start.
         self._hops: dict[
             tuple[tuple[float, float], tuple[float, float]], list[tuple[float, float]]
@@ -981,6 +988,7 @@ class Supervisor:
         self._stale.clear()
         self._start_tracks.clear()
         self._hops.clear()
+        self._held_pre.clear()
 
     def _blocked_out(self) -> bool:
         """Whether every boat with work left keeps station short of a failed boat in the
@@ -1101,6 +1109,7 @@ class Supervisor:
                 if held != lv.start_held_for:
                     lv.start_held_for = held
                     self._stale.add(bid)
+                    self._held_version += 1  # a start it held, or not, may be held otherwise
                     if held is not None:
                         self._event("wait", bid, f"{bid} holds its start until {held} has passed")
                     self._dirty = True
@@ -1115,6 +1124,7 @@ class Supervisor:
                     me = separation.Mover(bid, lv.pos, piece.local(self.frame),
                                           self.a.speed_m_s, 0.0, moving=True)  # fmt: skip
                     flying.add(bid, lv.pos, separation.track(me, True))
+                    self._held_version += 1  # the starts after it yield to it too
             elif not (
                 piece.state == "sent"
                 and lv.sent_mono is not None
@@ -1493,7 +1503,44 @@ class Supervisor:
             out.add(m.id, m.pos, predicted[k])
         for k, (b, p, w) in enumerate(starts, start=len(movers)):
             self._start_tracks[b] = (p, w, predicted[k])
+        self._held_pre = {}  # of these flying boats only
+        if starts:
+            self._held_starts(out, starts, predicted[len(movers) :])
         return out
+
+    def _held_starts(
+        self,
+        flying: separation.Tracks,
+        starts: list[tuple[str, tuple[float, float], list[tuple[float, float]]]],
+        mines: np.ndarray,
+    ) -> None:
+        """What `_start_held_for` gives each pending boat against `flying` as it is now, all
+        at once (`_held_pre`): used while nothing it depends on has changed."""
+        at = {b: r for r, (b, _p, _w) in enumerate(starts)}
+        exclude = np.zeros((len(starts), len(flying)), dtype=bool)
+        for col, fid in enumerate(flying.ids):
+            # A boat waiting for this one does not hold it (`_start_held_for`).
+            for w in (self.a.boats[fid].waiting_for, self.live[fid].start_held_for):
+                if w in at:
+                    exclude[at[w], col] = True
+        held = flying.first_within_each(
+            [p for _b, p, _w in starts],
+            mines,
+            self._start_reach(),
+            self.cfg.min_separation_m + separation.RESUME_MARGIN_M,
+            skip=[b for b, _p, _w in starts],
+            exclude=exclude,
+        )
+        self._held_pre = {b: (p, w, h) for (b, p, w), h in zip(starts, held, strict=True)}
+        self._held_token = (self._generation, self._held_version)
+
+    def _start_reach(self) -> float:
+        """How near a boat flying must be to hold a start: within reach over the horizon."""
+        return (
+            2 * self.a.speed_m_s * separation.HORIZON_S
+            + self.cfg.min_separation_m
+            + separation.RESUME_MARGIN_M
+        )
 
     def _start_track(
         self, bid: str, pos: tuple[float, float], path: list[tuple[float, float]]
@@ -1536,14 +1583,21 @@ class Supervisor:
         lv = self.live[bid]
         if self.cfg.min_separation_m <= 0 or lv.pos is None:
             return None
+        # Made with the flying boats' at the tick's first held start, all at once, while
+        # nothing it depends on has changed (no boat started, no held start changed, no
+        # message read) and the boat is where and goes where it was then.
+        pre = self._held_pre.get(bid)
+        if (
+            pre is not None
+            and not self.reference_tick
+            and self._held_token == (self._generation, self._held_version)
+            and pre[0] == lv.pos
+            and pre[1] == self._start_path(bid, piece)
+        ):
+            return pre[2]
         # Only a boat flying within reach over the horizon can hold it: with hundreds of
         # boats, a handful of tracks are compared.
-        reach = (
-            2 * self.a.speed_m_s * separation.HORIZON_S
-            + self.cfg.min_separation_m
-            + separation.RESUME_MARGIN_M
-        )
-        near = flying.near(lv.pos, reach, skip=bid)
+        near = flying.near(lv.pos, self._start_reach(), skip=bid)
         if near.size == 0:
             return None
         mine = self._start_track(bid, lv.pos, self._start_path(bid, piece))

@@ -412,3 +412,36 @@ def test_every_boats_tracks_at_once_are_each_boats_track_bit_for_bit() -> None:
     got = least_pairs(plans, one, two)
     assert np.array_equal(got[:, 0], least(plans, one[0]))
     assert np.array_equal(got[:, 1], least(plans, two[0]))
+
+
+def test_the_held_starts_at_once_are_the_held_starts_one_by_one() -> None:
+    # 40 seeded fleets: the boat each start waits for, of those within reach but itself,
+    # their boxes near, and not excluded (a boat waiting for it), found for all at once
+    # is the one `near`, `may_come_within` and `first_within` find for each in turn.
+    rng = np.random.default_rng(11)
+    found = 0
+    for case in range(40):
+        side = float(rng.uniform(50, 500))
+        boats = _random_fleet(rng, int(rng.integers(1, 50)), side)
+        flying = Tracks()
+        for m in boats:
+            flying.add(m.id, m.pos, track(m, m.moving))
+        starts = _random_fleet(rng, int(rng.integers(1, 30)), side)
+        starts = [
+            Mover(f"s{k}", m.pos, m.path, 3.0, 0.0, moving=True) for k, m in enumerate(starts)
+        ]
+        starts.append(Mover(boats[0].id, boats[0].pos, boats[0].path, 3.0, 0.0, moving=True))
+        mines = tracks(starts, True)
+        exclude = rng.random((len(starts), len(flying))) < 0.2
+        reach, limit = float(rng.uniform(20, 200)), SEP + 8.0
+        got = flying.first_within_each(
+            [m.pos for m in starts], mines, reach, limit,
+            skip=[m.id for m in starts], exclude=exclude,
+        )  # fmt: skip
+        for r, m in enumerate(starts):
+            near = flying.near(m.pos, reach, skip=m.id)
+            near = flying.may_come_within(near, mines[r], limit)
+            near = np.asarray([k for k in near if not exclude[r, k]], dtype=np.intp)
+            assert got[r] == flying.first_within(near, mines[r], limit), (case, r)
+            found += got[r] is not None
+    assert found > 50
