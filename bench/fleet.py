@@ -29,6 +29,9 @@ a process of its own, for `--seconds`:
 
 For each: messages lost (by sequence number), latency p50/p99 (send to handling, on one
 clock), and CPU as a share of one core (the process's own, all its threads, from /proc).
+For the supervisor also its tick's parts, ms of the main thread's CPU a tick
+(`time.thread_time` round each: reading the telemetry into the model, dispatch with the
+held starts, parking, separation, the view), which other processes' load disturbs less.
 The ratios are against the baseline and the link measured in the same run. Targets: the
 supervisor <= 20 % of a core, loss 0, p99 <= 100 ms.
 """
@@ -276,6 +279,14 @@ async def supervise(
         run="b",
     )
     m, folded = Meter(), Meter()
+    # The tick's parts on the main thread (`time.thread_time`, in the window): what ran
+    # while a part awaited is counted in it too (the reader's few messages).
+    parts: dict[str, float] = dict.fromkeys(PARTS, 0.0)
+    ticks = [0]
+
+    def part(name: str, t0: float) -> None:
+        if m.on:
+            parts[name] += time.thread_time() - t0
 
     class Measured(Supervisor):
         def _take_telemetry(self, bid: str, payload: bytes) -> None:
@@ -286,6 +297,33 @@ async def supervise(
             super()._on_telemetry(bid, payload)
             folded.take(bid, payload)
 
+        def fold_telemetry(self) -> None:
+            t0 = time.thread_time()
+            super().fold_telemetry()
+            part("fold", t0)
+
+        async def _dispatch(self, client: aiomqtt.Client, now: float) -> None:
+            t0 = time.thread_time()
+            await super()._dispatch(client, now)
+            part("dispatch", t0)
+
+        async def _park(self, client: aiomqtt.Client, now: float) -> None:
+            t0 = time.thread_time()
+            await super()._park(client, now)
+            part("park", t0)
+
+        async def _separate(self, client: aiomqtt.Client) -> None:
+            t0 = time.thread_time()
+            await super()._separate(client)
+            part("separate", t0)
+
+        def render(self) -> str:
+            t0 = time.thread_time()
+            out = super().render()
+            part("render", t0)
+            ticks[0] += m.on  # the view is drawn once a tick
+            return out
+
     sup = Measured(
         a, MqttConfig(port=port), FleetConfig(discover_s=3.0, telemetry_connection=not shared),
         say=lambda _m: None, view=lambda _block: None, freeze_gc=True,  # as `fleet run`
@@ -294,9 +332,11 @@ async def supervise(
     await asyncio.sleep(8.0)  # settled: connected, discovered, dispatched
     m.on = folded.on = True
     c0, t0 = cpu_seconds(), time.monotonic()
+    main0 = time.thread_time()
     await asyncio.sleep(seconds)
     m.on = folded.on = False
     c1, t1 = cpu_seconds(), time.monotonic()
+    main1 = time.thread_time()
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
@@ -305,10 +345,15 @@ async def supervise(
     f = folded.result(c1 - c0, t1 - t0)
     out.update(read=f["received"], read_p50_ms=f["p50_ms"], read_p99_ms=f["p99_ms"])
     out["following"] = sum(1 for lv in sup.live.values() if lv.tel_mono is not None)
+    n = max(ticks[0], 1)
+    out["ticks"] = ticks[0]
+    out["tick_ms"] = {k: 1000 * v / n for k, v in parts.items()}
+    out["main_share"] = (main1 - main0) / (t1 - t0)  # the main thread's (the tick, reading)
     return out
 
 
 ROLES = ("baseline", "paho5", "paho311", "link", "supervisor", "sup-shared")
+PARTS = ("fold", "dispatch", "park", "separate", "render")
 
 
 async def _role(args: argparse.Namespace) -> None:
@@ -396,6 +441,11 @@ async def _main(args: argparse.Namespace) -> int:
                          f"following {r['following']} boats; targets (CPU <= 20 % of a core, "
                          f"loss 0, p99 <= 100 ms): {'met' if ok(r) else 'NOT met'}")  # fmt: skip
             print(line)
+            if "tick_ms" in r:
+                split = ", ".join(f"{k} {v:.1f}" for k, v in r["tick_ms"].items())
+                print(f"run {run}: {name:<10} per tick (ms of the main thread's CPU, "
+                      f"{r['ticks']} ticks): {sum(r['tick_ms'].values()):.1f} = {split}; "
+                      f"main thread {100 * r['main_share']:.1f} % of a core")  # fmt: skip
         met += ok(got["supervisor"])
     print(f"targets met by the supervisor in {met} of {args.runs} run(s)")
     return 0
