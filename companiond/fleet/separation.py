@@ -202,16 +202,6 @@ def least(many: np.ndarray, one: np.ndarray) -> np.ndarray:
     return out
 
 
-def least_pairs(many: np.ndarray, *ones: np.ndarray) -> np.ndarray:
-    """`least(many, one)` for each of several `ones` (each (1, steps, 2)), (k, len(ones)):
-    the same numbers, in one pass."""
-    d = many[:, None, :, :] - np.concatenate(ones)[None]
-    k, w = d.shape[0], d.shape[1]
-    flat = d.reshape(k * w, d.shape[2], 2)
-    out: np.ndarray = np.sqrt(np.min(np.einsum("knj,knj->kn", flat, flat), axis=1))
-    return out.reshape(k, w)
-
-
 def boxes(tracks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each prediction's bounding box, (k, 2) corners low and high, of tracks (k, steps, 2)."""
     return tracks.min(axis=1), tracks.max(axis=1)

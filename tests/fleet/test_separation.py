@@ -14,7 +14,6 @@ from companiond.fleet.separation import (
     closest,
     decide,
     least,
-    least_pairs,
     track,
     tracks,
 )
@@ -406,12 +405,6 @@ def test_every_boats_tracks_at_once_are_each_boats_track_bit_for_bit() -> None:
     # A route not all finite is left to `track` (the same numbers, NaN where it has them).
     odd = [Mover("n", (0.0, 0.0), [(math.nan, 1.0)], 3.0, 0.0, moving=True)]
     assert np.array_equal(tracks(odd, True), track(odd[0], True)[None], equal_nan=True)
-    # Both predictions of a boat against many plans at once: `least` of each.
-    plans = np.stack([track(m, True) for m in boats])
-    one, two = track(boats[0], True)[None], track(boats[0], False)[None]
-    got = least_pairs(plans, one, two)
-    assert np.array_equal(got[:, 0], least(plans, one[0]))
-    assert np.array_equal(got[:, 1], least(plans, two[0]))
 
 
 def test_the_held_starts_at_once_are_the_held_starts_one_by_one() -> None:
