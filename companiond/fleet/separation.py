@@ -10,8 +10,11 @@ separation (plus a margin) of any boat before it, as that boat is predicted, kee
 until it no longer would (with a wider margin to resume, so it does not flap). When the
 waiting boat would itself be in the other's way, the other waits instead. A boat stopped
 for its own reasons that still makes way (`coasting`: its park or mission aborted, its
-failsafe) is predicted at its stop and kept clear of until it is at rest. A stopped boat
-outside the survey is nobody's to wait for (it is re-planned).
+failsafe) is predicted at its stop and kept clear of until it is at rest, as is a boat keeping station
+on our word while it still brakes. A stopped boat outside the survey is nobody's to wait for
+(it is re-planned); one still in it (`parked`) is nobody's to wait for either, but no boat
+comes to rest within the separation of it or of a boat keeping station: a boat whose stop
+would end there, when only the margin (not the separation) says it must stop, flies on past.
 """
 
 from __future__ import annotations
@@ -62,6 +65,10 @@ class Mover:
     brake: tuple[float, float] | None = None
     # Its speed over ground now (telemetry), which it brakes from; None: `speed_m_s`.
     sog_m_s: float | None = None
+    # At rest on its own and still in the survey (finished and parked, held, not started):
+    # nobody waits for it, but no boat told to keep station comes to rest within the
+    # separation of it.
+    parked: bool = False
 
 
 def stop_m(m: Mover) -> float:
@@ -92,9 +99,9 @@ def track(
     """Where the boat will be at each step, (steps, 2), moving along its path or stopping."""
     n = int(horizon_s / step_s) + 1
     if not moving:
-        # A boat flying now stops a little ahead, as does one still coasting; one stopped
-        # stays.
-        rest = along(m.pos, m.path, stop_m(m)) if m.moving or coasting(m) else m.pos
+        # A boat flying now stops a little ahead, as does one still coasting or still
+        # braking on our word; one stopped stays.
+        rest = along(m.pos, m.path, stop_m(m)) if m.moving or making_way(m) else m.pos
         out = np.empty((n, 2))
         out[:] = rest  # np.tile's price, hundreds of boats a tick, for the same array
         return out
@@ -220,9 +227,14 @@ class Decision:
     closest_m: dict[tuple[str, str], float]  # predicted least distance of each pair
 
 
+def making_way(m: Mover) -> bool:
+    """Not flying its mission but still under way (`COAST_M_S`): it comes to rest ahead."""
+    return not m.moving and m.sog_m_s is not None and m.sog_m_s > COAST_M_S
+
+
 def coasting(m: Mover) -> bool:
     """Stopped for its own reasons (not on our word) but still making way (`COAST_M_S`)."""
-    return not (m.moving or m.yielding) and m.sog_m_s is not None and m.sog_m_s > COAST_M_S
+    return making_way(m) and not m.yielding
 
 
 def _order(boats: Sequence[Mover]) -> list[Mover]:
@@ -278,6 +290,12 @@ def decide(
     gaps: dict[tuple[str, str], float] = {}
 
     by_id = {m.id: m for m in order}
+    # Where each boat standing comes to rest (parked, or keeping station on our word: a
+    # boat still braking, at its stop): no stop is to end within the separation of one.
+    # A boat keeping station is planned only after those flying, so it is looked up here.
+    standing = [
+        (o.id, track(o, False, 0.0)[0]) for o in order if o.yielding or (o.parked and not o.moving)
+    ]
 
     def waits_on(a: str, b: str) -> bool:
         """Whether boat a waits, through others perhaps, for boat b (this tick's word first)."""
@@ -331,6 +349,7 @@ def decide(
             gap[near] = least(planned[near], mine)
             blocks[near] = least(planned[near], stop)
         moves = True
+        hard = False  # a reason to stop that is the separation itself, not its margin
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
         for j in np.flatnonzero(kept[:k] & (gap < limit)):
@@ -338,6 +357,7 @@ def decide(
                 continue
             gaps[(order[j].id, m.id)] = float(gap[j])
             moves = False
+            hard |= bool(gap[j] < min_separation_m)
             wait.setdefault(m.id, order[j].id)
         for j in np.flatnonzero(live[:k] & (gap < limit)):
             other = order[j]
@@ -354,6 +374,7 @@ def decide(
                     stop_for(int(j), m.id)  # the other waits for m instead
                     continue
             moves = False
+            hard |= bool(gap[j] < min_separation_m)
             wait.setdefault(m.id, other.id)
         for oid, seg in (obstacles or {}).items():
             if oid == m.id:
@@ -374,7 +395,15 @@ def decide(
             if d < limit:
                 gaps[(oid, m.id)] = d
                 moves = False
+                hard |= d < reach
                 wait.setdefault(m.id, oid)
+        if not moves and not hard and _stops_near(m.id, stop[0], standing, min_separation_m):
+            # Stopping here would leave it within the separation of a boat standing, for
+            # a margin only (it flies on clear of every boat it would wait for): it flies
+            # on past, and keeps station once its stop is clear (the three-boat flight,
+            # 15 m: two boats keeping station 14.9 m apart, settling to 14.6 m).
+            moves = True
+            wait.pop(m.id, None)
         if moves:
             plan(k, mine)
             live[k] = True
@@ -398,6 +427,18 @@ def decide(
             gaps[(order[j].id, m.id)] = float(blocks[j])
             stop_for(int(j), m.id)
     return Decision(wait, gaps)
+
+
+def _stops_near(
+    bid: str, stop: np.ndarray, standing: Sequence[tuple[str, np.ndarray]], min_separation_m: float
+) -> bool:
+    """Whether a boat coming to rest at `stop` is within the separation of one standing."""
+    return any(
+        oid != bid
+        and math.dist((float(stop[0]), float(stop[1])), (float(p[0]), float(p[1])))
+        < min_separation_m
+        for oid, p in standing
+    )
 
 
 def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:

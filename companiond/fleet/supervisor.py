@@ -1362,6 +1362,8 @@ class Supervisor:
                     )
                 )
                 continue
+            moving = starting or (flying and not waiting and lv.failsafe not in HELD)
+            yielding = waiting and flying
             movers.append(
                 separation.Mover(
                     bid,
@@ -1369,11 +1371,14 @@ class Supervisor:
                     path,
                     self.a.speed_m_s,
                     boat.left_m(self.frame),
-                    moving=starting or (flying and not waiting and lv.failsafe not in HELD),
-                    yielding=waiting and flying,
+                    moving=moving,
+                    yielding=yielding,
                     waits_for=boat.waiting_for,
                     brake=self._brake(bid),
                     sog_m_s=sog,
+                    # Parked, held or not started, still in the survey: a boat told to keep
+                    # station does not come to rest within the separation of it.
+                    parked=boat.active and not (moving or yielding),
                 )
             )
         return movers

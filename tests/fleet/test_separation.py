@@ -364,3 +364,67 @@ def test_a_parking_spot_is_kept_while_it_is_as_clear_as_when_chosen() -> None:
     assert park_kept(18.0, 18.0, 20.0)
     assert park_kept(18.0 - PARK_KEEP_M, 18.0, 20.0)
     assert not park_kept(18.0 - PARK_KEEP_M - 0.1, 18.0, 20.0)
+
+
+BRAKE = (0.4, 1.5)  # a real daemon's braking figures: 12.75 m from 3 m/s
+
+
+def test_a_boat_keeping_station_while_it_still_brakes_is_kept_clear_of_where_it_stops() -> None:
+    # S was told to keep station (for a failed boat ahead) and still brakes at 3 m/s: it
+    # comes to rest 12.75 m on. j's lane passes that stop 11.25 m off, its position 24 m off.
+    # Taken as standing where it is (the old rule), S held nobody and j passed it at
+    # 11.25 m; at its stop, j waits for it.
+    s = Mover("S", (0.0, 0.0), [(100.0, 0.0)], 3.0, 50.0, moving=False, yielding=True,
+              waits_for="h", brake=BRAKE, sog_m_s=3.0)  # fmt: skip
+    j = Mover("j", (24.0, -60.0), [(24.0, 100.0)], 3.0, 300.0, moving=True, brake=BRAKE,
+              sog_m_s=3.0)  # fmt: skip
+    hull = {"h": [(45.0, 0.0), (46.0, 0.0)]}
+    assert np.allclose(track(s, False), (12.75, 0.0))
+    assert decide([s, j], SEP, obstacles=hull).wait == {"S": "h", "j": "S"}
+    # At rest (under COAST_M_S), it is where it is.
+    still = Mover("S", (0.0, 0.0), [(100.0, 0.0)], 3.0, 50.0, moving=False, yielding=True,
+                  waits_for="h", brake=BRAKE, sog_m_s=0.2)  # fmt: skip
+    assert np.allclose(track(still, False), (0.0, 0.0))
+    assert decide([still, j], SEP, obstacles=hull).wait == {"S": "h"}
+
+
+def test_a_boat_does_not_stop_within_the_separation_of_a_parked_one_for_a_margin() -> None:
+    # m flies north along e = 0, x south along e = 17: they pass 17 m apart, within the
+    # 20 m (separation + margin) at which the one with less work keeps station. m would
+    # come to rest at (4.75, 0), 12 m from p, parked at (4.75, -12) (a boat nobody waits
+    # for: its spot is chosen clear of the routes, or the clearest there was). The old rule
+    # stopped m there, for minutes beside p; m flies on past p (passing it as it would
+    # with no x) and keeps station once its stop is clear, if it still must.
+    m = Mover("m", (-8.0, 0.0), [(100.0, 0.0)], 3.0, 100.0, moving=True, brake=BRAKE,
+              sog_m_s=3.0)  # fmt: skip
+    x = Mover("x", (60.0, 17.0), [(-100.0, 17.0)], 3.0, 300.0, moving=True, brake=BRAKE,
+              sog_m_s=3.0)  # fmt: skip
+    p = Mover("p", (4.75, -12.0), [], 3.0, 0.0, moving=False, parked=True, sog_m_s=0.0)
+    assert decide([m, x], SEP).wait == {"m": "x"}  # without p: it keeps station
+    d = decide([m, x, p], SEP)
+    assert d.wait == {}
+    assert SEP <= d.closest_m[("x", "m")] < SEP + 5.0
+    # Its stop clear of p (p 16 m off): it keeps station.
+    far = Mover("p", (4.75, -16.0), [], 3.0, 0.0, moving=False, parked=True, sog_m_s=0.0)
+    assert decide([m, x, far], SEP).wait == {"m": "x"}
+    # A failed boat (not parked: its own clearance as an obstacle) holds nobody's stop.
+    dead = Mover("p", (4.75, -12.0), [], 3.0, 0.0, moving=False)
+    assert decide([m, x, dead], SEP).wait == {"m": "x"}
+    # x 13 m off: flying on would break the separation itself, so m stops (no better).
+    x13 = Mover("x", (60.0, 13.0), [(-100.0, 13.0)], 3.0, 300.0, moving=True, brake=BRAKE,
+                sog_m_s=3.0)  # fmt: skip
+    assert decide([m, x13, p], SEP).wait == {"m": "x"}
+
+
+def test_a_boat_let_pass_one_keeping_station_does_not_stop_beside_it_for_a_margin() -> None:
+    # s keeps station for m, 12 m off m's lane: m has been let pass it (stopped, s would
+    # be in m's way no less). While m passes, x comes by 17 m off: the old rule stopped m
+    # beside s, and the two kept station 12 m apart (the three-boat flight's two boats
+    # keeping station 14.9 m apart, settling to 14.6 m). m flies on past.
+    m = Mover("m", (-8.0, 0.0), [(100.0, 0.0)], 3.0, 100.0, moving=True, brake=BRAKE,
+              sog_m_s=3.0)  # fmt: skip
+    x = Mover("x", (60.0, 17.0), [(-100.0, 17.0)], 3.0, 300.0, moving=True, brake=BRAKE,
+              sog_m_s=3.0)  # fmt: skip
+    s = Mover("s", (4.75, -12.0), [(4.75, -100.0)], 3.0, 400.0, moving=False, yielding=True,
+              waits_for="m", brake=BRAKE, sog_m_s=0.0)  # fmt: skip
+    assert decide([m, x, s], SEP).wait == {"s": "m"}
