@@ -70,6 +70,31 @@ def closest_approach(
     return best
 
 
+def within(
+    truth: dict[str, list[dict[str, Any]]],
+    origin: geo.Origin,
+    limit_m: float,
+    *,
+    since: float = -math.inf,
+) -> list[dict[str, Any]]:
+    """Every time two boats were nearer than `limit_m` (truth, any mode, `BIN_S` bins): when,
+    which pair, how far, each one's flight mode and position."""
+    by = {b: _bins((r for r in recs if r["t"] >= since), origin, None) for b, recs in truth.items()}
+    out: list[dict[str, Any]] = []
+    ids = sorted(by)
+    for i, a in enumerate(ids):
+        for b in ids[i + 1 :]:
+            for k in sorted(by[a].keys() & by[b].keys()):
+                pa, pb = by[a][k], by[b][k]
+                d = math.dist(pa[:2], pb[:2])
+                if d < limit_m:
+                    out.append(
+                        {"t": k * BIN_S, "pair": [a, b], "gap_m": d,
+                         "pos": {a: pa[:2], b: pb[:2]}, "mode": {a: pa[2], b: pb[2]}}
+                    )  # fmt: skip
+    return out
+
+
 class FlightLog:
     """Samples the supervisor's view and decisions while a flight runs; writes it all."""
 

@@ -43,7 +43,7 @@ from companiond.fleet.survey_plan import pieces_from_plan
 from companiond.sim.process import SimProcess, sim_process
 from tests.daemon.broker import Broker, needs_mosquitto
 from tests.daemon.test_daemon import daemon_process
-from tests.fleet.flightlog import FlightLog, closest_approach, explain
+from tests.fleet.flightlog import FlightLog, closest_approach, explain, within
 
 pytestmark = needs_mosquitto
 SPEED = 3.0
@@ -179,12 +179,22 @@ async def _fly(
     when: str | None = None,
     apart_m: float = 0.0,
     fleet: dict[str, Any] | None = None,
-) -> tuple[Supervisor, float, float, float, float, list[dict[str, Any]]]:
+) -> tuple[
+    Supervisor,
+    float,
+    float,
+    float,
+    float,
+    list[dict[str, Any]],
+    dict[str, list[dict[str, Any]]],
+    float,
+]:
     """Fly; kill `kill` once boat `when` (itself by default) has flown `kill_at` of its
     piece, and every other boat is `apart_m` from it (as the supervisor sees them). The
     supervisor, the swept share, the least distance of every two boats in the
     water (any mode, the killed one until killed), of every two in OFFBOARD, of the killed
-    boat's hull (after it was killed) to any other, and the hull's truth after the kill."""
+    boat's hull (after it was killed) to any other, the hull's truth after the kill, every
+    boat's truth and when the kill was (Unix time)."""
 
     def say(m: str) -> None:
         print(f"fleet: {m}", flush=True)
@@ -237,7 +247,7 @@ async def _fly(
         f"swept {cov:.4f} of the water; boats at least {gap:.1f} m apart ({flying:.1f} m both "
         f"in OFFBOARD); the killed boat's hull, drifting in HOLD, {wreck:.1f} m off another"
     )
-    return sup, cov, gap, flying, wreck, hull
+    return sup, cov, gap, flying, wreck, hull, truth, killed_at
 
 
 @pytest.mark.timeout(420)
@@ -249,7 +259,7 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     # always after b1 had finished, and its rest was all left near its hull), and not while
     # b1 passes it (15 m apart: b1 would then be where b2's hull glides to). The sim's
     # water is still (no wind, no current): its hull drifts at 2 cm/s at the most.
-    sup, cov, _, flying, wreck, hull = await _fly(
+    sup, cov, _, flying, wreck, hull, sup_truth, killed = await _fly(
         tmp_path, broker, QUICK_POND, ["b1", "b2"], "b2", 0.4, 300, when="b1", apart_m=15.0,
         fleet={"hull_drift_m_s": 0.02},
     )  # fmt: skip
@@ -274,11 +284,24 @@ async def test_two_boats_one_killed_the_other_finishes_the_quick_pond(
     assert given
     assert all(p.state == "done" for p in given), [(p.id, p.state) for p in given]
     assert wreck >= clearance, wreck
-    # Judged on the two in OFFBOARD. b2's start is now held until b1 is clear by the resume
-    # margin, so b2, killed while it holds it, never flies (inf: nothing to judge); the
-    # separation of boats both moving is the three-boat and crossing flights'. (Started at
-    # the pause margin and paused a tick later, it wandered to 4.5-5.0 m of b1, on main too.)
-    assert flying >= SEPARATION_M, flying
+    # The separation, on the ground truth. On this 40 m pond (loops 8 m apart) the two
+    # never fly together: b2's start is held until b1 is clear by the resume margin, and b2
+    # is killed while it holds it. Every time they were within the separation, b2 stood in
+    # HOLD where it started (b1 flying past a boat that waits for it: 5.0 m, the geometry,
+    # b2's start on b1's loop); a b2 that started, or moved, that near b1 fails here (started
+    # at the pause margin and paused a tick later, it wandered to 4.5-5.0 m of b1, in
+    # OFFBOARD). Killed in flight on this pond, b2's coast (27 m) leaves all its loop near
+    # its hull, nothing to hand on (swept 0.80). Boats both flying: the three-boat and
+    # crossing flights, and tests/fleet/test_supervisor.py.
+    alive = {b: [r for r in recs if r["t"] < killed] for b, recs in sup_truth.items()}
+    assert alive["b2"], "no truth record of b2 before the kill"
+    held = ORIGIN.to_ned(alive["b2"][0]["lat"], alive["b2"][0]["lon"])
+    close = within(alive, ORIGIN, SEPARATION_M)
+    assert close  # b1 passed it (else this judges nothing)
+    for c in close:
+        assert c["mode"]["b2"] == "HOLD", c
+        assert math.dist(c["pos"]["b2"], held) < 1.0, (c, held)
+    assert flying == math.inf or flying >= SEPARATION_M, flying
     # Swept: the hull's reach (6 m, lanes cut 5 m beyond) on a 40 m pond is left. 0.919 and
     # 0.930 measured (0.979-0.983 when b1 entered its part from the far end: the turn back
     # swept water toward the hull, to 6.4 m of it); 0.848 kept 15 m clear of it; >= 0.97
@@ -299,7 +322,7 @@ async def test_three_boats_one_killed_the_others_finish_the_pond(
     # in two runs of the same code (docs/fleet.md, "What is measured").
     sep = float(os.environ.get("COMPANIOND_FLEET_SEP", FleetConfig().min_separation_m))
     # The sim's water is still (no wind, no current): its hull drifts 2 cm/s at the most.
-    sup, cov, gap, _, wreck, hull = await _fly(
+    sup, cov, gap, _, wreck, hull, _, _ = await _fly(
         tmp_path, broker, FULL_POND, ["b1", "b2", "b3"], "b2", 0.4, 900, sep=sep,
         fleet={"hull_drift_m_s": 0.02},
     )  # fmt: skip
