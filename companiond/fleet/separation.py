@@ -10,11 +10,12 @@ separation (plus a margin) of any boat before it, as that boat is predicted, kee
 until it no longer would (with a wider margin to resume, so it does not flap). When the
 waiting boat would itself be in the other's way, the other waits instead. A boat stopped
 for its own reasons that still makes way (`coasting`: its park or mission aborted, its
-failsafe) is predicted at its stop and kept clear of until it is at rest, as is a boat keeping station
-on our word while it still brakes. A stopped boat outside the survey is nobody's to wait for
-(it is re-planned); one still in it (`parked`) is nobody's to wait for either, but no boat
-comes to rest within the separation of it or of a boat keeping station: a boat whose stop
-would end there, when only the margin (not the separation) says it must stop, flies on past.
+failsafe) is predicted at its stop and kept clear of until it is at rest, as is a boat
+keeping station on our word while it still brakes. A stopped boat outside the survey is
+nobody's to wait for (it is re-planned); one still in it (`parked`) is nobody's to wait for
+either, but no boat comes to rest within the separation of it or of a boat keeping
+station: a boat whose stop would end there, when only the margin (not the separation) says
+it must stop, flies on past.
 """
 
 from __future__ import annotations
