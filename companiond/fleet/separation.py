@@ -294,9 +294,17 @@ def decide(
     # Where each boat standing comes to rest (parked, or keeping station on our word: a
     # boat still braking, at its stop): no stop is to end within the separation of one.
     # A boat keeping station is planned only after those flying, so it is looked up here.
-    standing = [
-        (o.id, track(o, False, 0.0)[0]) for o in order if o.yielding or (o.parked and not o.moving)
-    ]
+    standing = [o for o in order if o.yielding or (o.parked and not o.moving)]
+    rests = np.asarray([track(o, False, 0.0)[0] for o in standing], dtype=float).reshape(-1, 2)
+    standing_at = {o.id: i for i, o in enumerate(standing)}
+
+    def stops_near(bid: str, at: np.ndarray) -> bool:
+        """Whether a boat coming to rest at `at` is within the separation of one standing."""
+        d = np.hypot(*(rests - at).T)
+        own = standing_at.get(bid)
+        if own is not None:
+            d[own] = np.inf
+        return bool(np.any(d < min_separation_m))
 
     def waits_on(a: str, b: str) -> bool:
         """Whether boat a waits, through others perhaps, for boat b (this tick's word first)."""
@@ -398,7 +406,7 @@ def decide(
                 moves = False
                 hard |= d < reach
                 wait.setdefault(m.id, oid)
-        if not moves and not hard and _stops_near(m.id, stop[0], standing, min_separation_m):
+        if not moves and not hard and stops_near(m.id, stop[0]):
             # Stopping here would leave it within the separation of a boat standing, for
             # a margin only (it flies on clear of every boat it would wait for): it flies
             # on past, and keeps station once its stop is clear (the three-boat flight,
@@ -428,18 +436,6 @@ def decide(
             gaps[(order[j].id, m.id)] = float(blocks[j])
             stop_for(int(j), m.id)
     return Decision(wait, gaps)
-
-
-def _stops_near(
-    bid: str, stop: np.ndarray, standing: Sequence[tuple[str, np.ndarray]], min_separation_m: float
-) -> bool:
-    """Whether a boat coming to rest at `stop` is within the separation of one standing."""
-    return any(
-        oid != bid
-        and math.dist((float(stop[0]), float(stop[1])), (float(p[0]), float(p[1])))
-        < min_separation_m
-        for oid, p in standing
-    )
 
 
 def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:
