@@ -452,25 +452,25 @@ async def test_a_boat_that_has_finished_parks_clear_of_the_routes_still_to_be_fl
 async def test_a_finished_boat_with_no_clear_water_parks_at_the_clearest_and_stays(
     broker: Broker,
 ) -> None:
-    # b1's lane runs south along e = 31 and west along n = -30 to e = 20, 8 m off b2's
+    # b1's lane runs south along e = 31 and west along n = -50 to e = 20, 8 m off b2's
     # long lane, north along e = 12 and back along e = 13, which b2 flies past there after
     # b1 is done. No water known to the supervisor (the pieces' waypoints, the tracks flown:
     # b2 flies back over its own) is 20 m (separation + margin) off b2's route: b1 parks at
-    # the clearest, its lane's start 18.5 m off it (the fallback), ~11 s away. It keeps
+    # the clearest, its lane's start 18.5 m off it (the fallback), ~9 s away. It keeps
     # that spot while it is as clear as when chosen (`park_kept`): chosen again every 5 s,
     # its park was aborted on the way and sent anew (the three-boat flight's re-park every
     # 5 s, which on one turn-out passed a waiting boat at 11.5 m).
     a = assign(
         "pond", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1", "b2"],
-        [PlannedPiece([_ll(0, 31.5), _ll(-30, 31), _ll(-30, 20)], [0, 0]),
+        [PlannedPiece([_ll(0, 31.5), _ll(-50, 31), _ll(-50, 20)], [0, 0]),
          PlannedPiece([_ll(-60, 12), _ll(300, 12), _ll(300, 13), _ll(-60, 13)], [1, -1, 2])],
         run="t",
     )  # fmt: skip
-    boats = [FakeBoat("b1", broker.port, pos=(0.0, 31.5)),
+    boats = [FakeBoat("b1", broker.port, pos=(0.0, 31.5), speed_scale=2.0),
              FakeBoat("b2", broker.port, pos=(-60.0, 12.0), speed_scale=10.0)]  # fmt: skip
     async with fake_boats(boats):
         sup = Supervisor(a, mqtt_cfg(broker.port), fleet_cfg(min_separation_m=15.0))
-        a = await _supervise(sup, 120.0)  # ~50 s: b1 flies at the survey's speed
+        a = await _supervise(sup)
     assert a.units_done() == {0, 1, 2}
     park = [c for c in boats[0].commands if str(c.get("id", "")).startswith("park-")]
     # Parked once (never chosen again, never aborted) at the clearest water it knew.
