@@ -21,6 +21,14 @@ from shapely.geometry.base import BaseGeometry
 # was flown ~2.5 m wide of the plan, its heading's lag, where the kinematic boat at R keeps
 # to it; the lake planner's turns and the re-fly's tiles are held to both.
 WIDE_TURN_FACTOR = 1.3
+# A corner that carries on the turn of the corner before it (the same way, by more than
+# CARRY_ON_DEG, a leg no longer than the radius or CARRY_ON_LEG_M between them) is a turn
+# drawn as short legs: the boat is turning already and its heading's lag bit at the turn's
+# first corner, not at each chord again. Arcs are drawn as 20° chords, and resampled or
+# merged through the 1 m waypoint gap they come out at 20-21°: read as sharp corners, every
+# chord of a headland loop ran the boat on its overshoot (4.5 m at 3 m/s) straight off it.
+CARRY_ON_DEG = 5.0
+CARRY_ON_LEG_M = 2.5
 
 
 def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
@@ -34,7 +42,8 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
 ) -> tuple[np.ndarray, int] | None:
     """Where a boat flying waypoints `xy` (local e, n) goes: done with each once within
     `accept` of it or abeam it (as `Mission` passes a leg), it runs on `run_on` metres (its
-    heading's lag) past a corner sharper than `sharp_deg` and steers for the next at no
+    heading's lag) past a corner sharper than `sharp_deg` (once a turn: not at a corner that
+    carries on the one before it, `CARRY_ON_DEG`) and steers for the next at no
     tighter than `radius`, so it swings out past the corner; and how many of its points are
     its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
     inside its turning circle and never gets there."""
@@ -51,17 +60,25 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
                  * len(xy) / step) + 100  # fmt: skip
     k = 1
     lag = run_on if start_heading is not None else 0.0
+    before = 0.0  # the signed turn at the waypoint passed last
+    short = max(radius, CARRY_ON_LEG_M)
     while k < len(xy):
         tx, ty = float(xy[k][0]), float(xy[k][1])
         ux, uy = tx - float(xy[k - 1][0]), ty - float(xy[k - 1][1])
-        abeam = (x - tx) * ux + (y - ty) * uy >= 0.0
-        if math.hypot(tx - x, ty - y) <= max(accept, step) or abeam:
+        along = (x - tx) * ux + (y - ty) * uy
+        if math.hypot(tx - x, ty - y) <= max(accept, 1e-9) or along >= -1e-9:
             k += 1
             # The lag bites at a corner, not along a turn drawn as short legs.
             if k < len(xy):
                 vx, vy = float(xy[k][0]) - tx, float(xy[k][1]) - ty
-                turn = abs(math.atan2(ux * vy - uy * vx, ux * vx + uy * vy))
-                lag = run_on if turn > math.radians(sharp_deg) else 0.0
+                turn = math.atan2(ux * vy - uy * vx, ux * vx + uy * vy)
+                carry = (
+                    turn * before > 0.0
+                    and abs(before) > math.radians(CARRY_ON_DEG)
+                    and math.hypot(ux, uy) <= short
+                )
+                lag = run_on if abs(turn) > math.radians(sharp_deg) and not carry else 0.0
+                before = turn
             continue
         err = (math.atan2(ty - y, tx - x) - h + math.pi) % (2.0 * math.pi) - math.pi
         if k == 1 and first == len(out) - 1 and (lag > 0 or abs(err) > math.radians(20.0)):
@@ -70,7 +87,13 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
             lag -= step
         else:
             h += max(-dh, min(dh, err))
-        x, y = x + step * math.cos(h), y + step * math.sin(h)
+        dx, dy = step * math.cos(h), step * math.sin(h)
+        ahead = along + dx * ux + dy * uy
+        if ahead > 0.0:
+            # The step that comes abeam ends there: the track past a waypoint is then the
+            # same however far the boat came to it (not shifted by where its steps fell).
+            dx, dy = dx * -along / (ahead - along), dy * -along / (ahead - along)
+        x, y = x + dx, y + dy
         out.append((x, y))
         budget -= 1
         if budget <= 0:

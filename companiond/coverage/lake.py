@@ -57,6 +57,8 @@ FLOWN_RADIUS_FACTOR = WIDE_TURN_FACTOR
 FLOWN_FACTORS = (FLOWN_RADIUS_FACTOR, 1.0)
 # The kinematic boat's step in these checks (coarser passes its waypoints early, less wide).
 FLOWN_STEP_M = 0.25
+# A flown check begins this many contexts back at most (`_Builder._behind`).
+BEHIND_CONTEXTS = 3.0
 # How far past the water a flown track may stray and still count as on it (the sampled
 # arcs and the kinematic boat's 0.25 m steps).
 FLOWN_SLACK_M = 0.05
@@ -433,10 +435,21 @@ class _Builder:
         return 2.0 * self.radius + self.overshoot + 2.0
 
     def _behind(self, a: Point2, far: float) -> np.ndarray:
-        """The route's last ``far`` metres up to ``a`` (where it ends): how the boat arrives."""
+        """The route's last ``far`` metres up to ``a`` (where it ends), and the turns,
+        transits or loops before them back onto a lane (up to BEHIND_CONTEXTS times
+        ``far``): how the boat arrives. Begun inside the turn before a short lane, the boat
+        would fly that turn's end as drawn, not as it overshoots, and judge the next turn
+        from a place it is not in (a 19 m lane's turn passed here, strayed 0.06 m flown
+        with the whole route)."""
         xy = self.route.xy if self.route.pieces else np.zeros((0, 2))
         if not len(xy) or math.dist((float(xy[-1][0]), float(xy[-1][1])), a) > 1e-6:
             return np.asarray([a], dtype=float)
+        bends = 0.0
+        for piece in reversed(self.route.pieces):
+            if piece.kind == "lane" or bends > (BEHIND_CONTEXTS - 1) * far:
+                break
+            bends += float(np.hypot(*np.diff(piece.xy, axis=0).T).sum())
+        far += min(bends, (BEHIND_CONTEXTS - 1) * far)
         run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy[::-1], axis=0).T))])
         k = int(np.searchsorted(run, far)) + 1
         return np.asarray(xy[::-1][:k][::-1], dtype=float)
