@@ -14,7 +14,7 @@ from shapely.geometry.base import BaseGeometry
 from companiond.coverage.flown import flown_track
 from companiond.coverage.geometry import CoverageError, safe_water
 from companiond.coverage.lake import LakePlan, plan_region, skip_order
-from companiond.coverage.plan import plan_lake
+from companiond.coverage.plan import plan_lake, survey_spacing
 from companiond.coverage.route import min_turn_radius, raster_coverage
 from tests.coverage.shapes import concave, convex, islands, to_lon_lat
 
@@ -189,16 +189,46 @@ def test_the_turns_flown_by_a_boat_that_overshoots_keep_inside_the_margin(name: 
     track = flown[0]
     pts = shapely.points(track[:, 0], track[:, 1])
     past = np.where(shapely.covers(safe, pts), 0.0, shapely.distance(safe.boundary, pts))
-    # What still strays (a loop or transit no pulling back helps: 0.28 m and 0.32 m here)
-    # is counted by the plan itself, and it is well inside the margin.
-    assert past.max() <= 0.5
+    # What still strays (a loop entry or transit whose check passed on its own stretch:
+    # 0 m and 0.12 m here; 0.28 m and 0.32 m before the checks began on a lane) is counted
+    # by the plan itself, and it is well inside the margin.
+    assert past.max() <= 0.15
     assert plan.extra["flown_off_margin_m"] == pytest.approx(past.max(), abs=0.06)
     shortened = plan.extra["lane_ends_shortened"]
     assert shortened > 0  # lanes were pulled back for it
     assert type(shortened) is int  # `plan lake --json` writes it (a numpy int it cannot)
     # What it costs: lane ends pulled back up to 2 R + the overshoot, unswept (the turns are
-    # also flown at 1.3 R): 80 % of the water inside the margin here, against 81 % and 87 %.
-    assert plan.coverage >= 0.78
+    # also flown at 1.3 R): 78 % (narrow) and 82 % of the water inside the margin here,
+    # against 81 % and 87 % unchecked.
+    assert plan.coverage >= 0.77
+
+
+def test_the_docs_pond_at_the_default_overshoot_keeps_its_coverage_and_the_water() -> None:
+    """docs/survey.md's example (`plan lake --beam-deg 25 --depth 5 --full-coverage --margin 1
+    --turn-radius 3`: 3 m/s, so the default overshoot 4.5 m) sweeps within 2 % of the plan
+    for a boat with no overshoot, and its route flown at R keeps inside the margin. Before:
+    81.4 % against 85.0 % and 4.76 m past the margin (every chord of its headland loops was
+    read as a corner and run on 4.5 m)."""
+    from companiond.analysis.demo import FULL_POND, pond_water
+
+    water = pond_water(FULL_POND)
+    sp = survey_spacing(25.0, 5.0, full_coverage=True)
+    plans = {
+        ov: plan_lake(
+            water, spacing=sp.spacing_m, margin=1.0, turn_radius=3.0, swath=sp.swath_m,
+            speed=3.0, shore_pass=True, overshoot=ov,
+        )  # fmt: skip
+        for ov in (4.5, 0.0)
+    }
+    default, still = plans[4.5], plans[0.0]
+    assert default.coverage >= still.coverage - 0.02
+    assert default.coverage >= 0.85
+    assert default.extra["flown_off_margin_m"] == 0.0
+    # The whole route, flown at R running on 4.5 m, judged here on its own.
+    safe = safe_water(default.water, 1.0).buffer(0.05)
+    flown = flown_track(default.boats[0].route.waypoints(), 3.0, 0.0, None, 4.5)
+    assert flown is not None
+    assert shapely.covers(safe, shapely.points(flown[0][:, 0], flown[0][:, 1])).all()
 
 
 def test_a_negative_overshoot_is_refused() -> None:
