@@ -297,6 +297,7 @@ class LiveSurvey:
         self.overshoot_m = overshoot_m
         self.water: Any = None  # shapely geometry, local (e, n): the water the boat may use
         self.unreachable = 0  # holiday tiles of the last re-fly plan left out as unsafe
+        self.unreachable_m2 = 0.0  # and their area
         self._start_water: Any = None
         self.recorder: RecordSink | None = None
         self._sentences = {s.upper() for s in cfg.sentences}
@@ -445,6 +446,7 @@ class LiveSurvey:
         """Waypoints that re-fly the corridor's holidays now (slow: run it in a thread)."""
         cov = self.coverage
         if cov is None or cov.corridor is None:
+            self.unreachable, self.unreachable_m2 = 0, 0.0  # this plan's: none left out
             return []
         m = self._mission
         leg = m.active_leg if m is not None and not m.finished else None
@@ -460,6 +462,7 @@ class LiveSurvey:
             self._footprint_now_m() + cov.cell,
         )  # fmt: skip
         if not polys:
+            self.unreachable, self.unreachable_m2 = 0, 0.0
             return []
         depth = self.refly_depth_m()
         r = max(float(radius_m(depth, self.cfg.beam_deg)), cov.cell)
@@ -489,7 +492,7 @@ class LiveSurvey:
             here = start
         flown = 0
         pieces = [t for p in polys for t in tiles(p, lanes.tile_m)]
-        self.unreachable = 0
+        left, left_m2 = 0, 0.0  # published once the plan is whole, not tile by tile
         while pieces:
             if here is not None:
                 hx, hy = here
@@ -519,7 +522,8 @@ class LiveSurvey:
                     break
             if trial is None:
                 # A tile whose lanes, joins or turns leave the water is not flown.
-                self.unreachable += 1
+                left += 1
+                left_m2 += float(poly.area)
                 log.warning(
                     "survey: a holiday of %.0f m² near (%.0f, %.0f) m cannot be re-flown on "
                     "the water at a %.1f m margin: left unreachable",
@@ -529,6 +533,7 @@ class LiveSurvey:
             route = trial
             here = route.end
             flown += 1
+        self.unreachable, self.unreachable_m2 = left, left_m2
         if not flown:
             return []
         return [cov.origin.to_geodetic(float(y), float(x)) for x, y in route.waypoints()]
@@ -619,6 +624,9 @@ class LiveSurvey:
             ],
             "refly": self._refly_wanted,
             "refly_waypoints": None if self._refly is None else len(self._refly),
+            # Holiday tiles the last re-fly plan left out: no route to them keeps the water.
+            "refly_unreachable": self.unreachable,
+            "refly_unreachable_m2": round(self.unreachable_m2, 1),
         }
 
     def summary(self) -> dict[str, Any]:

@@ -289,12 +289,19 @@ def test_a_holiday_against_the_shore_the_boat_cannot_turn_at_is_left_unreachable
     survey, wps = plan(roomy)
     assert wps
     assert survey.unreachable == 0
+    summary = asyncio.run(survey.update())
+    assert (summary["refly_unreachable"], summary["refly_unreachable_m2"]) == (0, 0.0)
     ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps])
     assert np.any((ne[:, 0] > 30.0) & (np.abs(ne[:, 1]) < 1.5))  # through the holiday
     # The shore 1.5 m past the lanes' north end: no turn there fits at a 1 m margin.
     shore = shapely.box(-60.0, -60.0, 70.0, 41.5)
     survey, wps = plan(shore)
     assert survey.unreachable >= 1
+    # The `soundings` summary says so: how many tiles, and their area.
+    summary = asyncio.run(survey.update())
+    assert summary["refly_unreachable"] == survey.unreachable
+    assert summary["refly_unreachable_m2"] == pytest.approx(survey.unreachable_m2, abs=0.05)
+    assert summary["refly_unreachable_m2"] > 0.0
     ne = np.array([ORIGIN.to_ned(lat, lon) for lat, lon in wps]).reshape(-1, 2)
     assert not np.any((ne[:, 0] > 30.0) & (np.abs(ne[:, 1]) < 1.5))
     assert all(shore.buffer(-1.0).covers(shapely.Point(e, n)) for n, e in ne[1:])
