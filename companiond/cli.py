@@ -736,6 +736,9 @@ def _cmd_plan_river(args: argparse.Namespace) -> int:
         zigzag_step=args.zigzag_step,
         current_to=args.current_to,
         current=args.current,
+        turn_radius=args.turn_radius,
+        config=args.config,
+        overshoot=args.overshoot,
     )
 
 
@@ -773,27 +776,31 @@ def _plan_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
-def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("plan", help="plan coverage surveys (lake, river) and calibration legs")
-    psub = p.add_subparsers(dest="plan_cmd", required=True)
-    lake = psub.add_parser("lake", help="boustrophedon coverage of a lake with islands")
-    _plan_common(lake)
-    lake.add_argument("--angle", type=_angle, default=None, help="lane heading, deg, or auto")
-    lake.add_argument(
+def _plan_turns(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
         "--turn-radius", type=float, default=None, help="boat's turning radius, m (default: 0)"
     )
-    lake.add_argument(
+    p.add_argument(
         "--config",
         type=Path,
         help="daemon config: the turn radius is --speed over its [autopilot] yaw rate limit",
     )
-    lake.add_argument(
+    p.add_argument(
         "--overshoot",
         type=float,
         default=None,
         help="how far the boat runs on past a sharp corner before it turns, m (default: "
         "--speed times the config's [autopilot] turn_lag_s, 1.5 s without --config)",
     )
+
+
+def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("plan", help="plan coverage surveys (lake, river) and calibration legs")
+    psub = p.add_subparsers(dest="plan_cmd", required=True)
+    lake = psub.add_parser("lake", help="boustrophedon coverage of a lake with islands")
+    _plan_common(lake)
+    lake.add_argument("--angle", type=_angle, default=None, help="lane heading, deg, or auto")
+    _plan_turns(lake)
     lake.add_argument("--boats", type=int, default=1, help="split the survey across K boats")
     lake.add_argument("--split", choices=("path", "area"), default="path", help="how to split")
     lake.add_argument("--beam-deg", type=float, help="sonar beam width, deg (default 25)")
@@ -809,6 +816,7 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     lake.set_defaults(handler=_cmd_plan_lake)
     river = psub.add_parser("river", help="river patterns: L (along), T (across), Z (zig-zag)")
     _plan_common(river)
+    _plan_turns(river)  # a turn radius flies the route for its figures (the route is as without)
     line = river.add_mutually_exclusive_group(required=True)
     line.add_argument("--centreline", type=Path, help="GeoJSON LineString along the river")
     line.add_argument("--banks", type=Path, help="GeoJSON with the two bank LineStrings")

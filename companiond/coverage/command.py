@@ -292,6 +292,7 @@ def run_lake(
                 starts=run.starts,
                 speed=run.speed,
                 progress=_progress,
+                overshoot=overshoot,
             )
             plan.extra["beam_deg"] = beam.beam_deg
             return _emit(plan, run.out, run.plot, run.as_json, t0)
@@ -338,8 +339,12 @@ def run_river(
     zigzag_step: float | None,
     current_to: float | None,
     current: float,
+    turn_radius: float | None = None,
+    config: Path | None = None,
+    overshoot: float | None = None,
 ) -> int:
-    """`companiond plan river`."""
+    """`companiond plan river`; with a turn radius (given, or the config's) its route is
+    flown at it, running on the overshoot given or the speed times the turn lag."""
     from companiond.coverage.river import plan_river
 
     t0 = time.perf_counter()
@@ -347,6 +352,10 @@ def run_river(
         return _fail(CoverageError("a river plan needs --spacing"))
     try:
         output_paths(run.out, 1)
+        if turn_radius is None:
+            turn_radius = config_turn_radius(config, run.speed) if config is not None else 0.0
+        if overshoot is None:
+            overshoot = config_overshoot(config, run.speed)
         geom = water_from_geojson(read_geojson(run.water), str(run.water))
         plan = plan_river(
             geom,
@@ -361,6 +370,8 @@ def run_river(
             speed=run.speed,
             swath=run.swath,
             progress=_progress,
+            turn_radius=turn_radius,
+            overshoot=overshoot,
         )
         return _emit(plan, run.out, run.plot, run.as_json, t0)
     except CoverageError as exc:

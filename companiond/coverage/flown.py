@@ -21,12 +21,14 @@ from shapely.geometry.base import BaseGeometry
 # was flown ~2.5 m wide of the plan, its heading's lag, where the kinematic boat at R keeps
 # to it; the lake planner's turns and the re-fly's tiles are held to both.
 WIDE_TURN_FACTOR = 1.3
-# A corner that carries on the turn of the corner before it (the same way, by more than
-# CARRY_ON_DEG, a leg no longer than the radius or CARRY_ON_LEG_M between them) is a turn
-# drawn as short legs: the boat is turning already and its heading's lag bit at the turn's
-# first corner, not at each chord again. Arcs are drawn as 20° chords, and resampled or
-# merged through the 1 m waypoint gap they come out at 20-21°: read as sharp corners, every
-# chord of a headland loop ran the boat on its overshoot (4.5 m at 3 m/s) straight off it.
+# A corner that carries on the turn of the corner before or after it (the same way, by more
+# than CARRY_ON_DEG, a leg no longer than the radius or CARRY_ON_LEG_M between them) is part
+# of a turn drawn as short legs, an arc, where the lag does not bite (its wide flight is
+# WIDE_TURN_FACTOR's): an arc drawn from its tangent point begins with a corner of half a
+# chord, 10°. Resampled evenly (a headland loop) or merged through the 1 m waypoint gap, its
+# chords came out at 20-21° and its first corner anywhere up to that: read as sharp corners,
+# every chord of a loop ran the boat on 4.5 m (3 m/s) straight off it, and a loop at a depth
+# zone's edge swung 7 m off at its first.
 CARRY_ON_DEG = 5.0
 CARRY_ON_LEG_M = 2.5
 
@@ -42,8 +44,8 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
 ) -> tuple[np.ndarray, int] | None:
     """Where a boat flying waypoints `xy` (local e, n) goes: done with each once within
     `accept` of it or abeam it (as `Mission` passes a leg), it runs on `run_on` metres (its
-    heading's lag) past a corner sharper than `sharp_deg` (once a turn: not at a corner that
-    carries on the one before it, `CARRY_ON_DEG`) and steers for the next at no
+    heading's lag) past a corner sharper than `sharp_deg` (not at the corners of a turn drawn
+    as short legs, `CARRY_ON_DEG`) and steers for the next at no
     tighter than `radius`, so it swings out past the corner; and how many of its points are
     its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
     inside its turning circle and never gets there."""
@@ -72,10 +74,15 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
             if k < len(xy):
                 vx, vy = float(xy[k][0]) - tx, float(xy[k][1]) - ty
                 turn = math.atan2(ux * vy - uy * vx, ux * vx + uy * vy)
-                carry = (
-                    turn * before > 0.0
-                    and abs(before) > math.radians(CARRY_ON_DEG)
-                    and math.hypot(ux, uy) <= short
+                after = 0.0  # the signed turn at the waypoint after it
+                if k + 1 < len(xy):
+                    wx, wy = (
+                        float(xy[k + 1][0]) - float(xy[k][0]),
+                        float(xy[k + 1][1]) - float(xy[k][1]),
+                    )
+                    after = math.atan2(vx * wy - vy * wx, vx * wx + vy * wy)
+                carry = _carries(turn, before, math.hypot(ux, uy), short) or _carries(
+                    turn, after, math.hypot(vx, vy), short
                 )
                 lag = run_on if abs(turn) > math.radians(sharp_deg) and not carry else 0.0
                 before = turn
@@ -99,6 +106,12 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
         if budget <= 0:
             return None
     return np.asarray(out), first
+
+
+def _carries(turn: float, other: float, leg: float, short: float) -> bool:
+    """Whether a corner turning ``turn`` and its neighbour turning ``other``, ``leg`` apart,
+    are one turn drawn as short legs (`CARRY_ON_DEG`)."""
+    return turn * other > 0.0 and abs(other) > math.radians(CARRY_ON_DEG) and leg <= short
 
 
 def path_fits(  # noqa: PLR0917 (the waypoints, the water, then how the boat flies them)

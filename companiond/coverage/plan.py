@@ -20,7 +20,7 @@ from companiond.coverage.geometry import (
     parts,
     safe_water,
 )
-from companiond.coverage.lake import LakePlan, plan_region
+from companiond.coverage.lake import LakePlan, flown_off, plan_region
 from companiond.coverage.route import Route, RouteStats, raster_coverage, route_stats
 from companiond.coverage.split import split_area, split_route
 from companiond.coverage.transit import Transits
@@ -398,33 +398,48 @@ def plan_lake(
         )
     tightest = tightest_turn_m(routes)
     plan.extra["tightest_turn_m"] = round(tightest, 2) if math.isfinite(tightest) else None
-    flown_figures(plan, lakes, turn_radius, overshoot, margin)
+    off = max((lp.flown_off_m for lp in lakes), default=0.0)
+    off_len = sum(lp.flown_off_len_m for lp in lakes)
+    shortened = int(sum(lp.shortened for lp in lakes))
+    flown_figures(plan, (off, off_len, shortened), turn_radius, overshoot, margin)
     return plan
 
 
 def flown_figures(
     plan: CoveragePlan,
-    lakes: Sequence[LakePlan],
+    figures: tuple[float, float, int],
     turn_radius: float,
     overshoot: float | None,
     margin: float,
+    *,
+    why: str = "transits or loops the water leaves no wider room for",
 ) -> None:
-    """The plan's figures of its route flown by the boat (`lake.flown_off`), and a note
-    where that track leaves the water inside the margin."""
+    """The plan's figures of its route flown by the boat (`lake.flown_off`: how far past the
+    margin at most, metres of track there; lane ends pulled back for it), and a note where
+    that track leaves the water inside the margin."""
     if turn_radius <= 0 or overshoot is None:
         return
-    off = max((lp.flown_off_m for lp in lakes), default=0.0)
+    off, off_len, shortened = figures
     plan.extra["overshoot_m"] = overshoot
     plan.extra["flown_off_margin_m"] = round(off, 2) if math.isfinite(off) else None
-    plan.extra["flown_off_length_m"] = round(sum(lp.flown_off_len_m for lp in lakes), 1)
-    plan.extra["lane_ends_shortened"] = int(sum(lp.shortened for lp in lakes))
+    plan.extra["flown_off_length_m"] = round(off_len, 1) if math.isfinite(off_len) else None
+    plan.extra["lane_ends_shortened"] = shortened
     if off > 0:
         plan.notes.append(
             f"flown at the {turn_radius:g} m radius, running on {overshoot:g} m past sharp "
             f"corners, the route strays up to {off:.2f} m past the {margin:g} m margin "
-            f"({plan.extra['flown_off_length_m']:g} m of track): transits or loops the "
-            "water leaves no wider room for"
+            f"({plan.extra['flown_off_length_m']} m of track): {why}"
         )
+
+
+def _heading(route: Route, *, end: bool) -> float | None:
+    """Where the route heads at its end (or start), radians from +x; None: it never moves."""
+    pieces = route.pieces[::-1] if end else route.pieces
+    for piece in pieces:
+        if len(piece.xy) >= 2:
+            d = piece.xy[-1] - piece.xy[-2] if end else piece.xy[1] - piece.xy[0]
+            return math.atan2(float(d[1]), float(d[0]))
+    return None
 
 
 def tightest_turn_m(routes: Sequence[Route]) -> float:
@@ -453,10 +468,15 @@ def plan_lake_zones(
     starts: Sequence[LatLon] = (),
     speed: float = 3.0,
     progress: Callable[[str], None] | None = None,
+    overshoot: float | None = None,
 ) -> CoveragePlan:
     """One boat's survey whose spacing follows the depth: each zone flown at its own
     spacing (the lake planner inside it, its outer pass at its edge), nearest zone next,
-    every transit on the water; the coverage is each zone's at its own swath."""
+    every transit on the water; the coverage is each zone's at its own swath.
+
+    ``overshoot``: each zone's turns are flown first on the water less the margin (as
+    `plan_lake`'s), and the whole route, the transits between zones too, is flown for the
+    plan's figures (`flown_off_margin_m`); None, the default, plans as before that check."""
     check_speed(speed)
     if not zones:
         raise CoverageError("no depth zone to plan")
@@ -479,6 +499,7 @@ def plan_lake_zones(
     route = Route()
     here = pts[0]
     notes: list[str] = []
+    shortened = 0
     while tasks:
         if here is not None:
             hx, hy = here
@@ -494,15 +515,30 @@ def plan_lake_zones(
                 water=safe,
                 swath=z.swath_m,
                 outer_offset=0.0,
+                overshoot=overshoot,
             )
+            shortened += lp.shortened
         except CoverageError as exc:
             notes.append(f"a {region.area:.0f} m² zone at {z.depth_m:.1f} m was not planned: {exc}")
             continue
         if not lp.route.pieces:
             continue
         if route.pieces:
+            # Off the last zone's heading onto the next one's, turning no tighter than the
+            # radius where the water allows; else the taut path (its corners are in the
+            # plan's flown figures: a hop from a lane's end at the shore turned 95° there).
+            xy = (
+                transits.flyable(
+                    route.end,
+                    _heading(route, end=True),
+                    lp.route.start,
+                    _heading(lp.route, end=False),
+                )
+                if turn_radius > 0
+                else None
+            )
             try:
-                xy = transits.path(route.end, lp.route.start)
+                xy = transits.path(route.end, lp.route.start) if xy is None else xy
             except CoverageError:
                 xy = np.array([route.end, lp.route.start])
             if len(xy) > 1:
@@ -545,4 +581,9 @@ def plan_lake_zones(
     plan.notes.extend(notes)
     tightest = tightest_turn_m([route])
     plan.extra["tightest_turn_m"] = round(tightest, 2) if math.isfinite(tightest) else None
+    off, off_len = flown_off(route, safe, turn_radius, overshoot)
+    flown_figures(
+        plan, (off, off_len, shortened), turn_radius, overshoot, margin,
+        why="transits between zones or loops the water leaves no wider room for",
+    )  # fmt: skip
     return plan

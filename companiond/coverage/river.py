@@ -36,11 +36,13 @@ from shapely.geometry import LineString, Point
 from shapely.geometry.base import BaseGeometry
 
 from companiond.coverage.geometry import CoverageError, LocalFrame, check_spacing, safe_water
+from companiond.coverage.lake import flown_off
 from companiond.coverage.plan import (
     CoveragePlan,
     LatLon,
     check_speed,
     finish,
+    flown_figures,
     local_starts,
     swath_for,
 )
@@ -349,10 +351,21 @@ def plan_river(
     speed: float = 3.0,
     swath: float | None = None,
     progress: Callable[[str], None] | None = None,
+    turn_radius: float = 0.0,
+    overshoot: float | None = None,
 ) -> CoveragePlan:
-    """One boat's river survey in pattern L, T or Z."""
+    """One boat's river survey in pattern L, T or Z.
+
+    ``turn_radius`` and ``overshoot``: the route is flown by the kinematic boat of that
+    radius running on that far past sharp corners (`lake.flown_off`), and how far it leaves
+    the water less the margin is the plan's `flown_off_margin_m` (noted when it does); the
+    route itself is as without them. None (the default): not flown."""
     check_spacing(spacing)
     check_speed(speed)
+    if not (math.isfinite(turn_radius) and turn_radius >= 0):
+        raise CoverageError(f"the turn radius must be finite and >= 0 m, got {turn_radius}")
+    if overshoot is not None and not (math.isfinite(overshoot) and overshoot >= 0):
+        raise CoverageError(f"the overshoot must be finite and >= 0 m, got {overshoot}")
     if pattern not in PATTERNS:
         raise CoverageError(f"the pattern is one of L, T, Z, got {pattern!r}")
     say = progress or (lambda msg: log.info("%s", msg))
@@ -427,4 +440,10 @@ def plan_river(
             f"zig-zag: a partial survey sweeping {100 * plan.coverage:.1f}% of the water"
         )
     plan.extra.update(extra)
+    off, off_len = flown_off(route, safe, turn_radius, overshoot)
+    flown_figures(
+        plan, (off, off_len, 0), turn_radius, overshoot, margin,
+        why="the river's turns and corners are drawn without the turning radius (a wider "
+        "margin gives the boat the room)",
+    )  # fmt: skip
     return plan

@@ -72,6 +72,29 @@ def test_plan_river_writes_geojson(tmp_path: Path, capsys: pytest.CaptureFixture
     assert json.loads(out.read_text())["features"][0]["properties"]["boat"] == 1
 
 
+def test_plan_river_with_a_turn_radius_reports_the_route_flown(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    poly, line = meander()
+    water = write_geojson(tmp_path / "river.geojson", poly)
+    centre = write_geojson(tmp_path / "centre.geojson", line)
+    out = tmp_path / "r.json"
+    args = ["plan", "river", str(water), "--centreline", str(centre), "--pattern", "T",
+            "--spacing", "10", "--margin", "2", "--json", "-o", str(out)]  # fmt: skip
+    assert main(args) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert "flown_off_margin_m" not in plain  # no turn radius: not flown, as before
+    # T transects end at the banks in corners no boat of R 4 m flies inside a 2 m margin.
+    assert main([*args, "--turn-radius", "4"]) == 0
+    flown = json.loads(capsys.readouterr().out)
+    assert flown["overshoot_m"] == pytest.approx(4.5)  # 3 m/s x 1.5 s, as plan lake's
+    assert flown["flown_off_margin_m"] > 1.0
+    assert any("strays" in n for n in flown["notes"])
+    assert flown["total_m"] == plain["total_m"]  # the route is the same, only flown
+    assert main([*args, "--turn-radius", "4", "--overshoot", "-1"]) == 2
+    assert "overshoot" in capsys.readouterr().err
+
+
 def test_plan_calibration_flies_legs_at_45_degree_steps(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 from shapely.geometry import LineString, Point
 
-from companiond.coverage.geometry import CoverageError
+from companiond.coverage.flown import flown_track
+from companiond.coverage.geometry import CoverageError, safe_water
 from companiond.coverage.plan import CoveragePlan
 from companiond.coverage.river import plan_river
 from companiond.coverage.route import raster_coverage
@@ -94,6 +96,32 @@ def test_t_transects_never_cross_in_a_tight_bend() -> None:
         assert not a.intersects(b)
     assert plan.coverage >= 0.99
     _on_water(plan)
+
+
+@pytest.mark.parametrize("pattern", ["L", "T"])
+def test_a_river_plan_is_flown_at_the_turn_radius_and_says_how_far_it_strays(
+    pattern: str,
+) -> None:
+    """With a turn radius and an overshoot the route is flown by the kinematic boat
+    (`lake.flown_off`): how far past the margin it goes is the plan's, the same as the
+    boat's own track says, and noted; the route is the one planned without them."""
+    radius, overshoot = 4.0, 3.0
+    plain = _river(pattern)
+    plan = _river(pattern, turn_radius=radius, overshoot=overshoot)
+    assert "flown_off_margin_m" not in plain.extra
+    wps = plan.boats[0].route.waypoints()
+    assert np.array_equal(wps, plain.boats[0].route.waypoints())
+    flown = flown_track(wps, radius, 0.0, None, overshoot)
+    assert flown is not None
+    pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
+    safe = safe_water(plan.water, 2.0)
+    past = np.where(shapely.covers(safe.buffer(0.05), pts), 0.0, shapely.distance(safe, pts))
+    assert past.max() > 1.0  # its turns at the ends (L) and banks (T) leave the water
+    assert plan.extra["flown_off_margin_m"] == pytest.approx(past.max(), abs=0.01)
+    assert plan.extra["overshoot_m"] == overshoot
+    assert any("strays" in n for n in plan.notes)
+    with pytest.raises(CoverageError, match="overshoot"):
+        _river(pattern, turn_radius=radius, overshoot=-1.0)
 
 
 def test_z_is_a_partial_survey_and_says_how_much_it_covers() -> None:

@@ -5,14 +5,23 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import shapely
 from shapely.geometry import Polygon, mapping
 
 from companiond.cli import main
-from companiond.coverage.geometry import CoverageError
-from companiond.coverage.plan import footprint_diameter_m, survey_spacing
+from companiond.coverage.command import depth_zones
+from companiond.coverage.flown import flown_track
+from companiond.coverage.geometry import (
+    CoverageError,
+    read_geojson,
+    safe_water,
+    water_from_geojson,
+)
+from companiond.coverage.plan import footprint_diameter_m, plan_lake_zones, survey_spacing
 from companiond.geo import Origin
 from companiond.survey import grid as gr
 
@@ -67,11 +76,8 @@ def test_plan_lake_by_beam_covers_the_whole_water_and_reports_the_unreachable(
     assert "--spacing" in capsys.readouterr().err
 
 
-def test_plan_lake_spacing_from_an_earlier_surveys_grid(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    water = _square(tmp_path)
-    # A grid of the square: 4 m deep in the west half, 8 m in the east.
+def _grid(tmp_path: Path) -> Path:
+    """A grid of the square: 4 m deep in the west half, 8 m in the east."""
     epsg = gr.utm_epsg(ORIGIN.lat, ORIGIN.lon)
     lat0, lon0 = ORIGIN.to_geodetic(-5, -5)
     x0, y0 = gr.to_utm(np.array([lat0]), np.array([lon0]), epsg)
@@ -83,6 +89,14 @@ def test_plan_lake_spacing_from_an_earlier_surveys_grid(
     grid = gr.Grid(epsg, float(x0[0]), float(y1[0]), 1.0, depth, z, z.astype(int) + 1, z + 0.1)
     tif = tmp_path / "earlier.tif"
     gr.write_geotiff(grid, tif)
+    return tif
+
+
+def test_plan_lake_spacing_from_an_earlier_surveys_grid(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    water = _square(tmp_path)
+    tif = _grid(tmp_path)
     out = tmp_path / "p.plan"
     rc = main(["plan", "lake", str(water), "--depth-map", str(tif), "--full-coverage",
                "-o", str(out), "--json"])  # fmt: skip
@@ -108,3 +122,26 @@ def test_plan_lake_spacing_from_an_earlier_surveys_grid(
                "-o", str(out)])  # fmt: skip
     assert rc == 2
     assert "cannot read the grid" in capsys.readouterr().err
+
+
+def test_a_depth_zone_plan_is_flown_and_says_how_far_it_strays(tmp_path: Path) -> None:
+    """With a turn radius and an overshoot, each zone's turns are flown first (as a lake's)
+    and the whole route, its hops between zones too, is flown for the plan's figures: here
+    a hop from a lane's end at the shore (no room to turn) still strays, and says so."""
+    water = _square(tmp_path)
+    geom = water_from_geojson(read_geojson(water), str(water))
+    zones = depth_zones(_grid(tmp_path), geom, 25.0, 0.1)
+    kw: dict[str, Any] = {"margin": 1.0, "turn_radius": 3.0}
+    plain = plan_lake_zones(geom, zones, **kw)
+    assert "flown_off_margin_m" not in plain.extra  # the library's default: not flown
+    plan = plan_lake_zones(geom, zones, **kw, overshoot=4.5)
+    flown = flown_track(plan.boats[0].route.waypoints(), 3.0, 0.0, None, 4.5)
+    assert flown is not None
+    pts = shapely.points(flown[0][:, 0], flown[0][:, 1])
+    safe = safe_water(plan.water, 1.0)
+    past = np.where(shapely.covers(safe.buffer(0.05), pts), 0.0, shapely.distance(safe, pts))
+    assert past.max() > 1.0
+    assert plan.extra["flown_off_margin_m"] == pytest.approx(past.max(), abs=0.01)
+    assert plan.extra["lane_ends_shortened"] > 0  # the zones' own turns were held to it
+    assert any("strays" in n for n in plan.notes)
+    assert plan.coverage > 0.95
