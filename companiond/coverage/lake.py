@@ -661,25 +661,11 @@ class _Builder:
 
     def _loop_entry(self, ring: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The ring (rolled, either way round) and the shortest flyable transit onto it,
-        among its points within a few turning radii of the nearest; None if none fits.
-        Where none of those the boat flies on the water (`flies`), the same round the whole
-        ring (a loop entered at a corner of a depth zone swung 7 m off the water)."""
-        here = self.route.end
+        among its points within a few turning radii of the nearest; None if none fits."""
+        here, h0 = self.route.end, self.heading()
         closed = ring[:-1] if np.allclose(ring[0], ring[-1]) else ring
         dist = np.hypot(*(closed - np.asarray(here)).T)
         near = np.nonzero(dist <= dist.min() + 4 * self.radius)[0]
-        entry = self._entry_among(closed, near)
-        if entry is None or not entry[2] or len(near) == len(closed):
-            return None if entry is None else entry[:2]
-        whole = self._entry_among(closed, np.setdiff1d(np.arange(len(closed)), near))
-        return (whole if whole is not None and whole[2] else entry)[:2]
-
-    def _entry_among(
-        self, closed: np.ndarray, near: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, bool] | None:
-        """`_loop_entry` among the ring's points ``near``: the ring rolled, the transit, and
-        whether that strays (none among them flown on the water); None if none fits."""
-        here, h0 = self.route.end, self.heading()
         step = max(1, len(near) // ENTRY_CANDIDATES)
         found: list[tuple[float, np.ndarray, np.ndarray]] = []
         for i in near[::step]:
@@ -703,8 +689,8 @@ class _Builder:
             run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
             head = xy[1 : int(np.searchsorted(run, self._context())) + 1]
             if self.flies(np.concatenate([behind, path, head]), factor):
-                return xy, path, False
-        return found[0][1], found[0][2], self.checked
+                return xy, path
+        return found[0][1], found[0][2]
 
 
 def _fly(
