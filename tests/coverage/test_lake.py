@@ -213,9 +213,11 @@ def test_the_docs_pond_at_the_default_overshoot_keeps_its_coverage_and_the_water
 
     water = pond_water(FULL_POND)
     sp = survey_spacing(25.0, 5.0, full_coverage=True)
-    kw = {"spacing": sp.spacing_m, "margin": 1.0, "turn_radius": 3.0, "swath": sp.swath_m}
-    default = plan_lake(water, **kw, speed=3.0, shore_pass=True, overshoot=4.5)
-    still = plan_lake(water, **kw, speed=3.0, shore_pass=True, overshoot=0.0)
+    default, still = (
+        plan_lake(water, spacing=sp.spacing_m, margin=1.0, turn_radius=3.0, swath=sp.swath_m,
+                  speed=3.0, shore_pass=True, overshoot=ov)
+        for ov in (4.5, 0.0)
+    )  # fmt: skip
     assert default.coverage >= still.coverage - 0.02
     assert default.coverage >= 0.85
     assert default.extra["flown_off_margin_m"] == 0.0
