@@ -74,17 +74,16 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
             if k < len(xy):
                 vx, vy = float(xy[k][0]) - tx, float(xy[k][1]) - ty
                 turn = math.atan2(ux * vy - uy * vx, ux * vx + uy * vy)
-                after = 0.0  # the signed turn at the waypoint after it
+                carry = _carries(turn, before, math.hypot(ux, uy), short)
+                after = 0.0
                 if k + 1 < len(xy):
-                    wx, wy = (
-                        float(xy[k + 1][0]) - float(xy[k][0]),
-                        float(xy[k + 1][1]) - float(xy[k][1]),
-                    )
+                    wx = float(xy[k + 1][0]) - float(xy[k][0])
+                    wy = float(xy[k + 1][1]) - float(xy[k][1])
                     after = math.atan2(vx * wy - vy * wx, vx * wx + vy * wy)
-                carry = _carries(turn, before, math.hypot(ux, uy), short) or _carries(
-                    turn, after, math.hypot(vx, vy), short
+                starts = abs(turn) > math.radians(sharp_deg) or _carries(
+                    after, turn, math.hypot(vx, vy), short
                 )
-                lag = run_on if abs(turn) > math.radians(sharp_deg) and not carry else 0.0
+                lag = run_on if starts and not carry else 0.0
                 before = turn
             continue
         err = (math.atan2(ty - y, tx - x) - h + math.pi) % (2.0 * math.pi) - math.pi
