@@ -503,13 +503,18 @@ class _Builder:
                     for f in found
                     if self.flies(np.concatenate([behind, f[3], [f[4]]]), factor)
                 ),
-                found[0] if found else None,
+                None,
             )
+            strays = best is None
+            best = best or (found[0] if found else None)
             if best is not None:
                 _, order, d0, path, _ = best
+        else:
+            strays = False
         direction = d0
         a = cell.lanes[order[0]].ends(direction, True)[0]
-        if path is None and self.route.pieces and self.checked:
+        if (path is None or strays) and self.route.pieces and self.checked:
+            # No transit the boat flies on the water (or none at all): the lanes pulled back.
             pulled = self._pulled_entry(cell, s)
             if pulled is not None:
                 order, direction, path, a = pulled
@@ -686,11 +691,44 @@ class _Builder:
         found.sort(key=lambda f: f[0])
         behind = self._behind(here, self._context())
         for factor, (_, xy, path) in itertools.product(FLOWN_FACTORS, found):
-            run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-            head = xy[1 : int(np.searchsorted(run, self._context())) + 1]
-            if self.flies(np.concatenate([behind, path, head]), factor):
+            if self.flies(np.concatenate([behind, path, self._ring_head(xy)]), factor):
                 return xy, path
-        return found[0][1], found[0][2]
+        pulled = self._pulled_loop_entry([f[1] for f in found]) if self.checked else None
+        return pulled or (found[0][1], found[0][2])
+
+    def _ring_head(self, xy: np.ndarray) -> np.ndarray:
+        # The ring's first stretch after its entry, as far as a flown check looks ahead.
+        run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+        return np.asarray(xy[1 : int(np.searchsorted(run, self._context())) + 1])
+
+    def _pulled_loop_entry(self, rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where no transit onto the loop that the boat can fly keeps on the water (a lane
+        ending at the shore leaves no room to turn), the route's last lane pulled back in
+        1 m steps (up to FLOWN_CUT_RADII radii and the overshoot) until one does, the lane
+        cut there: the ring rolled to its entry and the transit; or None."""
+        last = self.route.pieces[-1]
+        if last.kind != "lane" or len(last.xy) != 2:
+            return None
+        (x0, y0), (x1, y1) = last.xy
+        length = math.hypot(x1 - x0, y1 - y0)
+        ux, uy = (x1 - x0) / length, (y1 - y0) / length
+        top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
+        for factor, cut in itertools.product(
+            FLOWN_FACTORS, np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M)
+        ):
+            end = (x1 - ux * cut, y1 - uy * cut)
+            for xy in rings:
+                d = xy[1] - xy[0]
+                start = (float(xy[0][0]), float(xy[0][1]))
+                path = self.transits.flyable(end, math.atan2(uy, ux), start, math.atan2(d[1], d[0]))
+                if path is None:
+                    continue
+                flown = np.concatenate([[(x0, y0), end], path, self._ring_head(xy)])
+                if self.flies(flown, factor):
+                    self.route.pieces[-1] = Piece("lane", np.array([(x0, y0), end]))
+                    self.shortened += 1
+                    return xy, path
+        return None
 
 
 def _fly(
