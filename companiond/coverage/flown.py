@@ -21,14 +21,14 @@ from shapely.geometry.base import BaseGeometry
 # was flown ~2.5 m wide of the plan, its heading's lag, where the kinematic boat at R keeps
 # to it; the lake planner's turns and the re-fly's tiles are held to both.
 WIDE_TURN_FACTOR = 1.3
-# A corner that carries on the turn of the corner before or after it (the same way, by more
-# than CARRY_ON_DEG, a leg no longer than the radius or CARRY_ON_LEG_M between them) is part
-# of a turn drawn as short legs, an arc, where the lag does not bite (its wide flight is
-# WIDE_TURN_FACTOR's): an arc drawn from its tangent point begins with a corner of half a
-# chord, 10°. Resampled evenly (a headland loop) or merged through the 1 m waypoint gap, its
-# chords came out at 20-21° and its first corner anywhere up to that: read as sharp corners,
-# every chord of a loop ran the boat on 4.5 m (3 m/s) straight off it, and a loop at a depth
-# zone's edge swung 7 m off at its first.
+# The heading's lag bites at the corner that starts a turn: one sharper than `sharp_deg`, or
+# the first of a turn drawn as short legs (an arc: corners turning the same way, by more than
+# CARRY_ON_DEG, no more than the radius or CARRY_ON_LEG_M apart), where it runs until the
+# boat passes the arc's next waypoint; not at the corners that carry a turn on. Arcs are
+# drawn as 20° chords, and resampled or merged through the 1 m waypoint gap they come out at
+# 20-21°: read as sharp corners, every chord of a headland loop ran the boat on 4.5 m (3 m/s)
+# straight off it; with no lag at an arc's start, the simulated hull flew the U turns so
+# passed up to 1.05 m past the margin (tests/survey/test_hull_survey, seed 1; 0.61 m so).
 CARRY_ON_DEG = 5.0
 CARRY_ON_LEG_M = 2.5
 
@@ -44,8 +44,8 @@ def flown_track(  # noqa: PLR0917 (the waypoints, then how the boat flies them)
 ) -> tuple[np.ndarray, int] | None:
     """Where a boat flying waypoints `xy` (local e, n) goes: done with each once within
     `accept` of it or abeam it (as `Mission` passes a leg), it runs on `run_on` metres (its
-    heading's lag) past a corner sharper than `sharp_deg` (not at the corners of a turn drawn
-    as short legs, `CARRY_ON_DEG`) and steers for the next at no
+    heading's lag) past a corner sharper than `sharp_deg` or the start of a turn drawn as
+    short legs, not along it (`CARRY_ON_DEG`), and steers for the next at no
     tighter than `radius`, so it swings out past the corner; and how many of its points are
     its first turn, from `start_heading` onto the first leg. None: it circles a waypoint
     inside its turning circle and never gets there."""

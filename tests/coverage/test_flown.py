@@ -29,14 +29,19 @@ def _off_path(track: np.ndarray, xy: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("chord_deg", [20.0, 180.0 / 8.5])  # 20°, and 21.2° as resampled
-def test_a_turn_drawn_as_chords_is_not_run_on_at_every_chord(chord_deg: float) -> None:
-    # A turn of R drawn at R is flown along it: the lag is the turn's, not each chord's. The
-    # old boat ran on 4.5 m at every chord just over 20° (a resampled headland loop's) and
-    # swung metres off: every loop of the docs' pond "strayed" 4.8 m that way.
+def test_a_turn_drawn_as_chords_is_run_on_once_not_at_every_chord(chord_deg: float) -> None:
+    # A U turn of R drawn as chords: the lag bites at its start (until the arc's next
+    # waypoint: 0.86-0.97 m off the arc here) and not again along it. The old boat ran on
+    # 4.5 m at every chord over 20° (3.1 m and 13.8 m off here): every resampled headland
+    # loop of the docs' pond "strayed" 4.8 m that way.
     xy = _u_turn(chord_deg)
     flown = flown_track(xy, R, 0.0, None, RUN_ON)
     assert flown is not None
-    assert _off_path(flown[0], xy) < 0.5
+    assert 0.5 < _off_path(flown[0], xy) < 1.5
+    # No run-on, no lag: flown along the arc.
+    flown = flown_track(xy, R, 0.0, None, 0.0)
+    assert flown is not None
+    assert _off_path(flown[0], xy) < 0.3
 
 
 def test_a_sharp_corner_after_a_straight_is_still_run_on() -> None:
