@@ -196,14 +196,15 @@ def test_a_cut_off_survey_refly_flown_by_the_control_loop(tmp_path: Path, seed: 
     assert rms <= 0.25  # 0.14-0.22 with the re-fly's shore lanes, now unreachable (below)
     # Safety costs coverage: the holidays left are against the shore and the island, where a
     # turn the boat overshoots does not fit (seed 1 was 99.6 % with the re-fly off the water;
-    # 94.0-97.7 % now, the survey's lane ends pulled back for their turns).
+    # 97.1-99.2 % now, the survey's lane ends pulled back for their turns).
     assert before0 <= after
     assert after >= 0.93
     # On the water: the re-fly within 0.1 m of it (the sim's GNSS sigma: the loop steers on
     # the fix). The survey's own turns are flown on the water less the 1 m margin by the
     # planner's kinematic boat at R and 1.3 R (`coverage.lake`, `overshoot`): the hull strayed
-    # 1.45-1.68 m onto the shore before (its end turn 1.41-1.43 m), 0.60-0.72 m since (0 m),
-    # on transits the kinematic boat keeps inside the margin; held to that.
+    # 1.45-1.68 m onto the shore before (its end turn 1.41-1.43 m), 0.60-0.72 m in session
+    # 10 (0 m), 0.07-0.31 m since its lag bites at every turn's start, arcs too, and entries
+    # no transit flies on the water pull the last lane back (session 11); held to that.
     assert off["refly"][1] <= 0.1
     assert off["end turn"][1] <= 0.1
-    assert off["survey"][1] <= 0.8
+    assert off["survey"][1] <= 0.5
