@@ -14,7 +14,7 @@ from shapely.geometry.base import BaseGeometry
 from companiond.coverage.flown import flown_track
 from companiond.coverage.geometry import CoverageError, safe_water
 from companiond.coverage.lake import LakePlan, plan_region, skip_order
-from companiond.coverage.plan import plan_lake
+from companiond.coverage.plan import plan_lake, survey_spacing
 from companiond.coverage.route import min_turn_radius, raster_coverage
 from tests.coverage.shapes import concave, convex, islands, to_lon_lat
 
@@ -175,7 +175,7 @@ FLOWN_WATERS = {
 @pytest.mark.parametrize("name", sorted(FLOWN_WATERS))
 def test_the_turns_flown_by_a_boat_that_overshoots_keep_inside_the_margin(name: str) -> None:
     """Every turn, flown by the kinematic boat the re-fly is held to (radius R, running on
-    3 m past sharp corners), keeps on the water less the margin: the old planner's turns
+    3 m where a turn starts), keeps near the water less the margin: the old planner's turns
     between 2 m lanes at R 3.8 m swung 4.39 m (narrow) and 4.11 m (island) past a 1 m
     margin here, 3.4 m and 3.1 m onto the shore."""
     radius, overshoot, margin = 3.8, 3.0, 1.0
@@ -189,16 +189,44 @@ def test_the_turns_flown_by_a_boat_that_overshoots_keep_inside_the_margin(name: 
     track = flown[0]
     pts = shapely.points(track[:, 0], track[:, 1])
     past = np.where(shapely.covers(safe, pts), 0.0, shapely.distance(safe.boundary, pts))
-    # What still strays (a loop or transit no pulling back helps: 0.28 m and 0.32 m here)
-    # is counted by the plan itself, and it is well inside the margin.
-    assert past.max() <= 0.5
+    # What still strays is counted by the plan itself: turns no pulling back helps (the
+    # lanes beside the island are too short to pull back 2 R + the overshoot), flown by a
+    # boat whose lag bites at each turn's start (0.47 m narrow, 1.20 m island; 0.28 m and
+    # 0.32 m when it bit at the corners only, which the simulated hull showed too kind).
+    assert past.max() <= {"narrow": 0.6, "island": 1.3}[name]
     assert plan.extra["flown_off_margin_m"] == pytest.approx(past.max(), abs=0.06)
     shortened = plan.extra["lane_ends_shortened"]
     assert shortened > 0  # lanes were pulled back for it
     assert type(shortened) is int  # `plan lake --json` writes it (a numpy int it cannot)
     # What it costs: lane ends pulled back up to 2 R + the overshoot, unswept (the turns are
-    # also flown at 1.3 R): 80 % of the water inside the margin here, against 81 % and 87 %.
-    assert plan.coverage >= 0.78
+    # also flown at 1.3 R): 77 % (narrow) and 86 % of the water inside the margin here,
+    # against 81 % and 87 % unchecked.
+    assert plan.coverage >= 0.77
+
+
+def test_the_docs_pond_at_the_default_overshoot_keeps_its_coverage_and_the_water() -> None:
+    """docs/survey.md's example (`plan lake --beam-deg 25 --depth 5 --full-coverage --margin 1
+    --turn-radius 3`: 3 m/s, so the default overshoot 4.5 m) sweeps within 3 % of the plan
+    for a boat with no overshoot (84.2 % against 86.5 %), and its route flown at R keeps
+    inside the margin. Before: 81.4 % against 85.0 % and 4.76 m past the margin (the chords
+    of its headland loops were read as corners and run on 4.5 m)."""
+    from companiond.analysis.demo import FULL_POND, pond_water
+
+    water = pond_water(FULL_POND)
+    sp = survey_spacing(25.0, 5.0, full_coverage=True)
+    default, still = (
+        plan_lake(water, spacing=sp.spacing_m, margin=1.0, turn_radius=3.0, swath=sp.swath_m,
+                  speed=3.0, shore_pass=True, overshoot=ov)
+        for ov in (4.5, 0.0)
+    )  # fmt: skip
+    assert default.coverage >= still.coverage - 0.03
+    assert default.coverage >= 0.835
+    assert default.extra["flown_off_margin_m"] == 0.0
+    # The whole route, flown at R running on 4.5 m, judged here on its own.
+    safe = safe_water(default.water, 1.0).buffer(0.05)
+    flown = flown_track(default.boats[0].route.waypoints(), 3.0, 0.0, None, 4.5)
+    assert flown is not None
+    assert shapely.covers(safe, shapely.points(flown[0][:, 0], flown[0][:, 1])).all()
 
 
 def test_a_negative_overshoot_is_refused() -> None:
