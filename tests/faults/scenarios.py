@@ -270,6 +270,8 @@ async def daemon_sigkill(r: Rig, times: int = 1) -> Row:
         safe &= r.truth_mode() == "HOLD"  # nothing resumed by itself
         result = await r.command({"id": r.next_id("resume"), "command": "mission.resume"})
         resumed += bool(result["ok"])
+        # A refused resume says why here, not as a missing OFFBOARD 15 s later.
+        assert result["ok"], f"mission.resume after the restart refused: {result}"
         await until(lambda: r.truth_mode() == "OFFBOARD", 15, "OFFBOARD after resume")
         worst = max(worst, time.monotonic() - t0)
     return await _row(
