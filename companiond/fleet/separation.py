@@ -100,11 +100,8 @@ def track(
     """Where the boat will be at each step, (steps, 2), moving along its path or stopping."""
     n = int(horizon_s / step_s) + 1
     if not moving:
-        # A boat flying now stops a little ahead, as does one still coasting or still
-        # braking on our word; one stopped stays.
-        rest = along(m.pos, m.path, stop_m(m)) if m.moving or making_way(m) else m.pos
         out = np.empty((n, 2))
-        out[:] = rest  # np.tile's price, hundreds of boats a tick, for the same array
+        out[:] = rest_point(m)  # np.tile's price, hundreds of boats a tick, for the same array
         return out
     # A few waypoints a boat, hundreds of boats a tick: lists, not small arrays.
     pts = [m.pos, *m.path]
@@ -115,6 +112,83 @@ def track(
     out = np.empty((n, 2))
     out[:, 0] = np.interp(s, cum, [p[0] for p in pts])
     out[:, 1] = np.interp(s, cum, [p[1] for p in pts])
+    return out
+
+
+def rest_point(m: Mover) -> NE:
+    """Where a boat told to keep station now comes to rest (`track(m, False)`'s point)."""
+    # A boat flying now stops a little ahead, as does one still coasting or still braking
+    # on our word; one stopped stays.
+    return along(m.pos, m.path, stop_m(m)) if m.moving or making_way(m) else m.pos
+
+
+def tracks(
+    boats: Sequence[Mover],
+    moving: bool | Sequence[bool],
+    horizon_s: float = HORIZON_S,
+    step_s: float = STEP_S,
+) -> np.ndarray:
+    """`track` of every boat at once, (boats, steps, 2): the same numbers, bit for bit.
+
+    Hundreds of boats a tick: a handful of array operations for all of them, not a
+    handful each. `np.interp`'s own arithmetic (the segment a time falls in, its slope,
+    the end held) across all boats' routes padded to one length; a boat whose figures are
+    not all finite is left to `track` itself (its own corner cases).
+    """
+    n = int(horizon_s / step_s) + 1
+    flags = [moving] * len(boats) if isinstance(moving, bool) else list(moving)
+    out = np.empty((len(boats), n, 2))
+    if not boats:
+        return out
+    fly = [k for k, f in enumerate(flags) if f]
+    for k, f in enumerate(flags):
+        if not f:
+            out[k] = rest_point(boats[k])
+    if not fly:
+        return out
+    width = max(len(boats[k].path) for k in fly) + 1
+    # Each route padded with its end (at +inf along it: never a segment found).
+    cum = np.full((len(fly), width), np.inf)
+    xs = np.empty((len(fly), width))
+    ys = np.empty((len(fly), width))
+    total = np.empty(len(fly))
+    speed = np.empty(len(fly))
+    count = np.empty(len(fly), dtype=np.intp)
+    for r, k in enumerate(fly):
+        m = boats[k]
+        pts = [m.pos, *m.path]
+        c = [0.0]
+        for a, b in itertools.pairwise(pts):
+            c.append(c[-1] + math.dist(a, b))  # `track`'s sums, in its order
+        p = len(pts)
+        cum[r, :p] = c
+        xs[r, :p] = [q[0] for q in pts]
+        ys[r, :p] = [q[1] for q in pts]
+        xs[r, p:], ys[r, p:] = pts[-1]
+        total[r], speed[r], count[r] = c[-1], m.speed_m_s, p
+    finite = np.isfinite(xs).all() and np.isfinite(ys).all() and np.isfinite(speed).all()
+    if not finite or (speed < 0).any():
+        for k in fly:
+            out[k] = track(boats[k], True, horizon_s, step_s)
+        return out
+    s = np.minimum(_steps(n, step_s)[None, :] * speed[:, None], total[:, None])
+    # The segment each time falls in: the last point at or before it (np.interp's pick).
+    j = np.sum(cum[:, None, :] <= s[:, :, None], axis=2) - 1
+    j = np.minimum(j, np.maximum(count - 2, 0)[:, None])
+    j1 = np.minimum(j + 1, (count - 1)[:, None])
+    x0 = np.take_along_axis(cum, j, axis=1)
+    x1 = np.take_along_axis(cum, j1, axis=1)
+    at_end = s >= total[:, None]
+    on_point = s == x0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dx = x1 - x0
+        for col, coord in ((0, xs), (1, ys)):
+            y0 = np.take_along_axis(coord, j, axis=1)
+            y1 = np.take_along_axis(coord, j1, axis=1)
+            v = (y1 - y0) / dx * (s - x0) + y0
+            v = np.where(on_point, y0, v)
+            end = coord[np.arange(len(fly)), count - 1][:, None]
+            out[fly, :, col] = np.where(at_end, end, v)
     return out
 
 
@@ -154,7 +228,7 @@ def may_come_within(
     # ever putting a pair the box test dropped below the limit.
     reach = limit_m + 1e-6
     gap = np.maximum(lo - mine_hi, mine_lo - hi)
-    out: np.ndarray = np.all(gap < reach, axis=1)
+    out: np.ndarray = (gap < reach).all(axis=1)
     return out
 
 
@@ -219,6 +293,50 @@ class Tracks:
         hit = np.flatnonzero(least(self._stacked()[1][idx], mine) < limit_m)
         return self.ids[int(idx[hit[0]])] if hit.size else None
 
+    def first_within_each(
+        self,
+        pos: Sequence[NE],
+        mines: np.ndarray,
+        reach_m: float,
+        limit_m: float,
+        *,
+        skip: Sequence[str],
+        exclude: np.ndarray,
+    ) -> list[str | None]:
+        """For each of several tracks `mines` (k, steps, 2) from `pos`, what `near` (within
+        `reach_m`, but `skip`), `may_come_within`, dropping `exclude` (k, boats) and
+        `first_within` (`limit_m`) give one by one: all at once (the same boats)."""
+        out: list[str | None] = [None] * len(pos)
+        if not self.ids or not len(pos):
+            return out
+        fpos, ftracks = self._stacked()
+        here = np.asarray(pos, dtype=float)
+        d = np.hypot(fpos[None, :, 0] - here[:, None, 0], fpos[None, :, 1] - here[:, None, 1])
+        for r, bid in enumerate(skip):
+            k = self._index.get(bid)
+            if k is not None:
+                d[r, k] = math.inf
+        if self._boxes is None:
+            self._boxes = boxes(ftracks)
+        lo, hi = self._boxes
+        mine_lo, mine_hi = boxes(mines)
+        keep = (d <= reach_m) & ~exclude
+        for ax in (0, 1):
+            gap = np.maximum(
+                lo[None, :, ax] - mine_hi[:, None, ax], mine_lo[:, None, ax] - hi[None, :, ax]
+            )
+            keep &= gap < limit_m + 1e-6  # `may_come_within`'s slack
+        rows, cols = keep.nonzero()  # by track, then in the boats' order
+        for c in range(0, rows.size, PAIRS_CHUNK):
+            r, f = rows[c : c + PAIRS_CHUNK], cols[c : c + PAIRS_CHUNK]
+            dd = ftracks[f] - mines[r]  # as `least`: each boat's track minus the one
+            sq = dd[..., 0] * dd[..., 0] + dd[..., 1] * dd[..., 1]
+            hit = np.sqrt(np.min(sq, axis=1)) < limit_m
+            for row, col in zip(r[hit].tolist(), f[hit].tolist(), strict=True):
+                if out[row] is None:
+                    out[row] = self.ids[col]
+        return out
+
 
 @dataclass(frozen=True, slots=True)
 class Decision:
@@ -264,6 +382,7 @@ def decide(
     obstacles: Mapping[str, Sequence[NE]] | None = None,
     obstacle_reach_m: Mapping[str, float] | None = None,
     prefilter: bool = True,
+    batched: bool = True,
 ) -> Decision:
     """Which boats must keep station now (see the module doc); `moving` gives a boat's
     moving prediction if it is at hand already (`track(m, True, horizon_s)`).
@@ -272,30 +391,64 @@ def decide(
     last seen to its predicted stop): a boat whose prediction comes within the separation
     of one (or its `obstacle_reach_m`: the hull's clearance and drift) keeps station short
     of it, waiting for that boat. `prefilter=False` compares every pair exactly (the
-    reference the bounding-box prefilter is tested against: the same decisions).
+    reference the bounding-box prefilter is tested against: the same decisions);
+    `batched=False` predicts each boat by itself with `track` (the reference `tracks`,
+    every boat's predictions at once, is tested against: the same numbers).
     """
     # A boat waiting now stays behind those flying, though its work left is now the more:
     # otherwise the two would swap at every tick.
     order = _order(boats)
     n = int(horizon_s / STEP_S) + 1
-    planned = np.zeros((len(order), n, 2))
-    # Each planned track's bounding box, kept with it: the prefilter before the exact
-    # comparisons (which decide).
-    lo = np.zeros((len(order), 2))
-    hi = np.zeros((len(order), 2))
-    live = np.zeros(len(order), dtype=bool)  # flying as planned: someone to wait for
-    # Keeping station on our word: still there, and to be kept clear of, until it goes on.
-    kept = np.zeros(len(order), dtype=bool)
+    count = len(order)
+    # Each boat's two predictions, flying on and keeping station where it would stop, and
+    # their bounding boxes: made once, all boats at once (hundreds a tick).
+    flies = [m.moving or m.yielding for m in order]
+    if batched:
+        stops = tracks(order, False, horizon_s)
+        if moving is None:
+            mines = tracks(order, flies, horizon_s)
+        else:
+            mines = np.zeros((count, n, 2))
+            for k, m in enumerate(order):
+                if flies[k]:
+                    mines[k] = moving(m)
+    else:
+        stops = np.stack([track(m, False, horizon_s) for m in order]) if order else np.zeros(0)
+        mines = np.zeros((count, n, 2))
+        for k, m in enumerate(order):
+            if flies[k]:
+                mines[k] = moving(m) if moving is not None else track(m, True, horizon_s)
+    if count == 0:
+        return Decision({}, {})
+    stop_lo, stop_hi = boxes(stops)
+    mine_lo, mine_hi = boxes(mines)
+    # What either of a boat's predictions spans: what the prefilter compares it by.
+    both_lo, both_hi = np.minimum(mine_lo, stop_lo), np.maximum(mine_hi, stop_hi)
     in_way_m = min_separation_m + KEEP_MARGIN_M
+    limits = [min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M) for m in order]
+    # Which prediction each boat is planned by (flying on, or where it stops), and its box:
+    # the prefilter before the exact comparisons (which decide).
+    plan_mine = [False] * count
+    planned = np.zeros((count, n, 2)) if not batched else None
+    lo = np.zeros((count, 2))
+    hi = np.zeros((count, 2))
+    table: _Pairs | None = None
+    if batched:
+        table = _Pairs(order, flies, mines, stops, both_lo=both_lo, both_hi=both_hi,
+                       limits=limits, in_way_m=in_way_m, prefilter=prefilter)  # fmt: skip
+    live = [False] * count  # flying as planned: someone to wait for
+    # Keeping station on our word: still there, and to be kept clear of, until it goes on.
+    kept = [False] * count
     wait: dict[str, str] = {}
     gaps: dict[tuple[str, str], float] = {}
 
-    by_id = {m.id: m for m in order}
+    # Whom each boat waits for on our word so far (a boat not in the fleet: nobody).
+    before = {m.id: m.waits_for for m in order}
     # Where each boat standing comes to rest (parked, or keeping station on our word: a
     # boat still braking, at its stop): no stop is to end within the separation of one.
     # A boat keeping station is planned only after those flying, so it is looked up here.
     standing = [o for o in order if o.yielding or (o.parked and not o.moving)]
-    rests = np.asarray([track(o, False, 0.0)[0] for o in standing], dtype=float).reshape(-1, 2)
+    rests = np.asarray([rest_point(o) for o in standing], dtype=float).reshape(-1, 2)
     standing_at = {o.id: i for i, o in enumerate(standing)}
 
     def stops_near(bid: str, at: np.ndarray) -> bool:
@@ -312,78 +465,90 @@ def decide(
         x: str | None = a
         while x is not None and x not in seen:
             seen.add(x)
-            x = wait.get(x, by_id[x].waits_for if x in by_id else None)
+            x = wait[x] if x in wait else before.get(x)
             if x == b:
                 return True
         return False
 
-    def plan(j: int, predicted: np.ndarray) -> None:
-        planned[j] = predicted
-        lo[j], hi[j] = predicted.min(axis=0), predicted.max(axis=0)
+    def planned_of(j: int) -> np.ndarray:
+        out: np.ndarray = mines[j] if plan_mine[j] else stops[j]
+        return out
+
+    def plan(j: int, flying: bool) -> None:
+        plan_mine[j] = flying
+        if planned is not None:
+            planned[j] = mines[j] if flying else stops[j]
+            lo[j], hi[j] = (mine_lo[j], mine_hi[j]) if flying else (stop_lo[j], stop_hi[j])
 
     def stop_for(j: int, bid: str) -> None:
         wait[order[j].id] = bid
-        plan(j, track(order[j], False, horizon_s))
+        plan(j, False)
         live[j], kept[j] = False, True
 
-    for k, m in enumerate(order):
-        if not (m.moving or m.yielding):
-            plan(k, track(m, False, horizon_s))  # stopped for its own reasons
-            # Still coasting to that stop: kept clear of, as a boat keeping station is.
-            kept[k] = coasting(m)
-            continue
-        mine = moving(m) if moving is not None else track(m, True, horizon_s)
-        stop = track(m, False, horizon_s)
-        limit = min_separation_m + (RESUME_MARGIN_M if m.yielding else START_MARGIN_M)
-        # Every boat before it at once: the least distance over the horizon to each, with
-        # m flying on, and with m keeping station where it would stop.
+    def compared(k: int) -> tuple[list[int], list[float], list[float]]:
+        """The boats before k that may come near it, and the least distance of each, as
+        planned now, to k flying on (gap) and to k stopped (blocks)."""
+        if table is not None:
+            return table.of(k, plan_mine)
+        assert planned is not None
         # Only the boats whose box comes within what either is compared with: the others
-        # are farther, so left at inf they decide nothing, as exactly compared they would not.
+        # are farther, so (left out) they decide nothing, as exactly compared they would not.
         near = (
             np.arange(k)
             if not prefilter
-            else np.flatnonzero(
-                may_come_within(
-                    lo[:k],
-                    hi[:k],
-                    np.minimum(mine.min(axis=0), stop.min(axis=0)),
-                    np.maximum(mine.max(axis=0), stop.max(axis=0)),
-                    max(limit, in_way_m),
-                )
-            )
+            else may_come_within(
+                lo[:k], hi[:k], both_lo[k], both_hi[k], max(limits[k], in_way_m)
+            ).nonzero()[0]
         )
-        gap = np.full(k, np.inf)
-        blocks = np.full(k, np.inf)
-        if near.size:
-            gap[near] = least(planned[near], mine)
-            blocks[near] = least(planned[near], stop)
+        if not near.size:
+            return [], [], []
+        return (
+            near.tolist(),
+            least(planned[near], mines[k]).tolist(),
+            least(planned[near], stops[k]).tolist(),
+        )
+
+    for k, m in enumerate(order):
+        if not flies[k]:
+            plan(k, False)  # stopped for its own reasons
+            # Still coasting to that stop: kept clear of, as a boat keeping station is.
+            kept[k] = coasting(m)
+            continue
+        mine = mines[k]
+        limit = limits[k]
+        # Every boat before it at once: the least distance over the horizon to each, with
+        # m flying on, and with m keeping station where it would stop.
+        near, gap, blocks = compared(k)
         moves = True
         hard = False  # a reason to stop that is the separation itself, not its margin
         # A boat keeping station on our word is passed by nobody: m waits for it (unless
         # it waits for m: then it is let go, or not, when its own turn comes, below).
-        for j in np.flatnonzero(kept[:k] & (gap < limit)):
-            if waits_on(order[j].id, m.id):
+        for j, g in zip(near, gap, strict=True):
+            if not (kept[j] and g < limit) or waits_on(order[j].id, m.id):
                 continue
-            gaps[(order[j].id, m.id)] = float(gap[j])
+            gaps[(order[j].id, m.id)] = g
             moves = False
-            hard |= bool(gap[j] < min_separation_m)
+            hard |= g < min_separation_m
             wait.setdefault(m.id, order[j].id)
-        for j in np.flatnonzero(live[:k] & (gap < limit)):
+        # Those flying as planned now (a boat let go below is no longer, the others stay).
+        for j, g, b in [
+            x for x in zip(near, gap, blocks, strict=True) if live[x[0]] and x[1] < limit
+        ]:
             other = order[j]
-            gaps[(other.id, m.id)] = float(gap[j])
+            gaps[(other.id, m.id)] = g
             # m waits for the other to pass where it stops, unless it would be in the
             # other's way there and the other, stopped, would keep clearer of m flying on
             # (each in the other's way: the one that keeps them farther apart waits). A
             # boat waiting already stays so unless that is clearly better (no swapping).
-            if blocks[j] < min_separation_m and moves:
-                swap = closest(mine, track(other, False, horizon_s))
+            if b < min_separation_m and moves:
+                swap = closest(mine, stops[j])
                 keep = KEEP_MARGIN_M if m.yielding else 0.0
                 # Swapping keeps the separation where staying would not: always better.
-                if swap >= min_separation_m or swap > blocks[j] + keep:
-                    stop_for(int(j), m.id)  # the other waits for m instead
+                if swap >= min_separation_m or swap > b + keep:
+                    stop_for(j, m.id)  # the other waits for m instead
                     continue
             moves = False
-            hard |= bool(gap[j] < min_separation_m)
+            hard |= g < min_separation_m
             wait.setdefault(m.id, other.id)
         for oid, seg in (obstacles or {}).items():
             if oid == m.id:
@@ -406,7 +571,7 @@ def decide(
                 moves = False
                 hard |= d < reach
                 wait.setdefault(m.id, oid)
-        if not moves and not hard and stops_near(m.id, stop[0]):
+        if not moves and not hard and stops_near(m.id, stops[k][0]):
             # Stopping here would leave it within the separation of a boat standing, for
             # a margin only (it flies on clear of every boat it would wait for): it flies
             # on past, and keeps station once its stop is clear (the three-boat flight,
@@ -414,15 +579,15 @@ def decide(
             moves = True
             wait.pop(m.id, None)
         if moves:
-            plan(k, mine)
+            plan(k, True)
             live[k] = True
             continue
-        plan(k, stop)
+        plan(k, False)
         kept[k] = True
         # m keeps station: a boat flying by where it stops waits for it (it used to fly on
         # past a waiting boat, measured 6.5 m off one in the three-boat flight), except the
         # boat m waits for (chosen above as the one that passes it clearest).
-        for j in np.flatnonzero(live[:k] & (blocks < in_way_m)):
+        for j, b in [x for x in zip(near, blocks, strict=True) if live[x[0]] and x[1] < in_way_m]:
             # Not a boat m waits for, through others perhaps: three waiting in a ring
             # stood for minutes in the three-boat flight (b1 for b3, b3 for b2, b2 for b1).
             # But one m waits for only through others (m for b2, b2 for it) is not the one
@@ -430,12 +595,77 @@ def decide(
             # (the three-boat flight at 15 m: b1 passed b3, waiting for b2, at 9.0 m).
             if waits_on(m.id, order[j].id) and (
                 wait.get(m.id, m.waits_for) == order[j].id
-                or closest(track(order[j], False, horizon_s), planned[k]) < min_separation_m
+                or closest(stops[j], planned_of(k)) < min_separation_m
             ):
                 continue
-            gaps[(order[j].id, m.id)] = float(blocks[j])
-            stop_for(int(j), m.id)
+            gaps[(order[j].id, m.id)] = b
+            stop_for(j, m.id)
     return Decision(wait, gaps)
+
+
+# Pairs of boats compared at once, at most this many a pass (the memory: 4 distances of
+# 51 steps each, about 3 kB a pair).
+PAIRS_CHUNK = 4096
+
+
+class _Pairs:
+    """Every pair of boats that may come near (the box prefilter, once for all), with the
+    least distance of each of the earlier boat's two predictions to each of the later's:
+    what `decide` compares, all at once instead of boat by boat (the same numbers)."""
+
+    def __init__(
+        self,
+        order: Sequence[Mover],
+        flies: Sequence[bool],
+        mines: np.ndarray,
+        stops: np.ndarray,
+        *,
+        both_lo: np.ndarray,
+        both_hi: np.ndarray,
+        limits: Sequence[float],
+        in_way_m: float,
+        prefilter: bool,
+    ) -> None:
+        count = len(order)
+        # Boat k against each boat j before it: only a boat k that flies compares; each
+        # within its reach of where either of j's predictions goes (a box holding the one
+        # j is planned by, whichever it is: more pairs than the planned box, never fewer).
+        near = np.tril(np.ones((count, count), dtype=bool), -1)
+        near &= np.asarray(flies, dtype=bool)[:, None]
+        if prefilter:
+            reach = np.maximum(np.asarray(limits, dtype=float), in_way_m) + 1e-6
+            # [k, j]: the boxes' gap on each axis (as `may_come_within`, k the one compared).
+            for ax in (0, 1):
+                lo, hi = both_lo[:, ax], both_hi[:, ax]
+                near &= (
+                    np.maximum(lo[None, :] - hi[:, None], lo[:, None] - hi[None, :])
+                    < reach[:, None]
+                )
+        later, earlier = near.nonzero()
+        self.start = np.searchsorted(later, np.arange(count + 1)).tolist()
+        self.earlier: list[int] = earlier.tolist()
+        pairs = np.stack([mines, stops], axis=1)  # (boats, 2, steps, 2)
+        out = np.empty((later.size, 2, 2))
+        for c in range(0, later.size, PAIRS_CHUNK):
+            e, lt = earlier[c : c + PAIRS_CHUNK], later[c : c + PAIRS_CHUNK]
+            d = pairs[e][:, :, None] - pairs[lt][:, None, :]  # j's minus k's, as `least`
+            # `least`'s sum of two squares (its einsum's, the same number: two terms).
+            sq = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+            out[c : c + PAIRS_CHUNK] = np.sqrt(np.min(sq, axis=3))
+        # By pair: [j flying, j stopped] x [k flying, k stopped].
+        self.d: list[list[list[float]]] = out.tolist()
+
+    def of(self, k: int, plan_mine: Sequence[bool]) -> tuple[list[int], list[float], list[float]]:
+        """The boats before k that may come near it, and the least distance of each, as
+        planned now, to k flying on and to k stopped."""
+        a, b = self.start[k], self.start[k + 1]
+        near = self.earlier[a:b]
+        gap, blocks = [], []
+        for j, d in zip(near, self.d[a:b], strict=True):
+            row = d[0] if plan_mine[j] else d[1]
+            gap.append(row[0])
+            blocks.append(row[1])
+        return near, gap, blocks
 
 
 def min_pair_distance(tracks: dict[str, np.ndarray]) -> float:

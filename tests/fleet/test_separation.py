@@ -7,7 +7,16 @@ import math
 
 import numpy as np
 
-from companiond.fleet.separation import Mover, Tracks, along, closest, decide, least, track
+from companiond.fleet.separation import (
+    Mover,
+    Tracks,
+    along,
+    closest,
+    decide,
+    least,
+    track,
+    tracks,
+)
 
 SEP = 15.0
 
@@ -318,6 +327,9 @@ def test_the_box_prefilter_decides_what_every_pair_compared_exactly_decides() ->
         fast = decide(boats, SEP, obstacles=hulls)
         assert fast.wait == exact.wait, case
         assert fast.closest_m == exact.closest_m, case
+        # Each boat predicted by itself, every pair compared: the reference of both.
+        ref = decide(boats, SEP, obstacles=hulls, prefilter=False, batched=False)
+        assert (ref.wait, ref.closest_m) == (exact.wait, exact.closest_m), case
         waits += len(exact.wait)
         tracks = Tracks()
         for m in boats:
@@ -364,6 +376,68 @@ def test_a_parking_spot_is_kept_while_it_is_as_clear_as_when_chosen() -> None:
     assert park_kept(18.0, 18.0, 20.0)
     assert park_kept(18.0 - PARK_KEEP_M, 18.0, 20.0)
     assert not park_kept(18.0 - PARK_KEEP_M - 0.1, 18.0, 20.0)
+
+
+def test_every_boats_tracks_at_once_are_each_boats_track_bit_for_bit() -> None:
+    # 300 seeded fleets: routes with repeated points, a first point where the boat is, no
+    # route at all, speed 0; flying or stopping (braking figures or not, coasting or not).
+    rng = np.random.default_rng(5)
+    for case in range(300):
+        boats = []
+        for k in range(int(rng.integers(1, 40))):
+            pos = (float(rng.uniform(-300, 300)), float(rng.uniform(-300, 300)))
+            legs = rng.uniform(-40, 40, (int(rng.integers(0, 7)), 2)).cumsum(axis=0) + pos
+            path = [(float(a), float(b)) for a, b in legs]
+            if path and rng.random() < 0.3:
+                path.insert(int(rng.integers(0, len(path))), path[int(rng.integers(0, len(path)))])
+            if path and rng.random() < 0.1:
+                path[0] = pos
+            kind = int(rng.integers(0, 4))
+            boats.append(
+                Mover(f"b{k}", pos, path, float(rng.choice([0.0, 3.0, rng.uniform(0.05, 4)])),
+                      0.0, moving=kind <= 1, yielding=kind == 2,
+                      brake=(float(rng.uniform(0.05, 1.5)), 2.0) if rng.random() < 0.5 else None,
+                      sog_m_s=float(rng.uniform(0, 3)) if rng.random() < 0.7 else None)
+            )  # fmt: skip
+        flags = [bool(rng.random() < 0.7) for _ in boats]
+        want = np.stack([track(m, f) for m, f in zip(boats, flags, strict=True)])
+        assert np.array_equal(tracks(boats, flags), want), case
+    # A route not all finite is left to `track` (the same numbers, NaN where it has them).
+    odd = [Mover("n", (0.0, 0.0), [(math.nan, 1.0)], 3.0, 0.0, moving=True)]
+    assert np.array_equal(tracks(odd, True), track(odd[0], True)[None], equal_nan=True)
+
+
+def test_the_held_starts_at_once_are_the_held_starts_one_by_one() -> None:
+    # 40 seeded fleets: the boat each start waits for, of those within reach but itself,
+    # their boxes near, and not excluded (a boat waiting for it), found for all at once
+    # is the one `near`, `may_come_within` and `first_within` find for each in turn.
+    rng = np.random.default_rng(11)
+    found = 0
+    for case in range(40):
+        side = float(rng.uniform(50, 500))
+        boats = _random_fleet(rng, int(rng.integers(1, 50)), side)
+        flying = Tracks()
+        for m in boats:
+            flying.add(m.id, m.pos, track(m, m.moving))
+        starts = _random_fleet(rng, int(rng.integers(1, 30)), side)
+        starts = [
+            Mover(f"s{k}", m.pos, m.path, 3.0, 0.0, moving=True) for k, m in enumerate(starts)
+        ]
+        starts.append(Mover(boats[0].id, boats[0].pos, boats[0].path, 3.0, 0.0, moving=True))
+        mines = tracks(starts, True)
+        exclude = rng.random((len(starts), len(flying))) < 0.2
+        reach, limit = float(rng.uniform(20, 200)), SEP + 8.0
+        got = flying.first_within_each(
+            [m.pos for m in starts], mines, reach, limit,
+            skip=[m.id for m in starts], exclude=exclude,
+        )  # fmt: skip
+        for r, m in enumerate(starts):
+            near = flying.near(m.pos, reach, skip=m.id)
+            near = flying.may_come_within(near, mines[r], limit)
+            near = np.asarray([k for k in near if not exclude[r, k]], dtype=np.intp)
+            assert got[r] == flying.first_within(near, mines[r], limit), (case, r)
+            found += got[r] is not None
+    assert found > 50
 
 
 BRAKE = (0.4, 1.5)  # a real daemon's braking figures: 12.75 m from 3 m/s
