@@ -531,20 +531,30 @@ class _Builder:
             a = self._lane_and_turn(a, lane, nxt, direction)
             direction = -direction
 
-    def _pulled_entry(self, cell: Cell, s: int) -> tuple[list[int], int, np.ndarray, Point2] | None:
-        """Where no transit the boat can fly reaches the cell (a hop between lane ends too
-        close to the shore to turn in), the route's last lane and the cell's first pulled
-        back together until one does; the last lane is cut here (lane order, direction,
-        transit, where the first lane now starts), or None."""
+    def _last_lane(self) -> tuple[Point2, Point2, Point2, np.ndarray] | None:
+        """The route's last lane (start, end, unit direction) and how far its end may be
+        pulled back (1 m steps, up to FLOWN_CUT_RADII radii and the overshoot); None when the
+        route does not end on a plain lane."""
         last = self.route.pieces[-1]
         if last.kind != "lane" or len(last.xy) != 2:
             return None
         (x0, y0), (x1, y1) = last.xy
         length = math.hypot(x1 - x0, y1 - y0)
-        ux, uy = (x1 - x0) / length, (y1 - y0) / length
-        far = self._context()
         top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
         steps = np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M)
+        unit = ((x1 - x0) / length, (y1 - y0) / length)
+        return (float(x0), float(y0)), (float(x1), float(y1)), unit, steps
+
+    def _pulled_entry(self, cell: Cell, s: int) -> tuple[list[int], int, np.ndarray, Point2] | None:
+        """Where no transit the boat can fly reaches the cell (a hop between lane ends too
+        close to the shore to turn in), the route's last lane and the cell's first pulled
+        back together until one does; the last lane is cut here (lane order, direction,
+        transit, where the first lane now starts), or None."""
+        last = self._last_lane()
+        if last is None:
+            return None
+        (x0, y0), (x1, y1), (ux, uy), steps = last
+        far = self._context()
         paths: dict[tuple[float, int], np.ndarray | None] = {}  # the same for both factors
         for factor, cut in itertools.product(FLOWN_FACTORS, steps):
             end = (x1 - ux * cut, y1 - uy * cut)
@@ -706,16 +716,11 @@ class _Builder:
         ending at the shore leaves no room to turn), the route's last lane pulled back in
         1 m steps (up to FLOWN_CUT_RADII radii and the overshoot) until one does, the lane
         cut there: the ring rolled to its entry and the transit; or None."""
-        last = self.route.pieces[-1]
-        if last.kind != "lane" or len(last.xy) != 2:
+        last = self._last_lane()
+        if last is None:
             return None
-        (x0, y0), (x1, y1) = last.xy
-        length = math.hypot(x1 - x0, y1 - y0)
-        ux, uy = (x1 - x0) / length, (y1 - y0) / length
-        top = min(FLOWN_CUT_RADII * self.radius + self.overshoot, length - MIN_LANE_M)
-        for factor, cut in itertools.product(
-            FLOWN_FACTORS, np.arange(FLOWN_CUT_STEP_M, top + 1e-9, FLOWN_CUT_STEP_M)
-        ):
+        (x0, y0), (x1, y1), (ux, uy), steps = last
+        for factor, cut in itertools.product(FLOWN_FACTORS, steps):
             end = (x1 - ux * cut, y1 - uy * cut)
             for xy in rings:
                 d = xy[1] - xy[0]
