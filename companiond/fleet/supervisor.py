@@ -372,11 +372,7 @@ class Supervisor:
                 await asyncio.wait({reader, work}, return_when=asyncio.FIRST_COMPLETED)
             finally:
                 claimed = self._claimed
-                for task in (work, reader):
-                    # Cancelled again if it runs on (a cancellation lost in aiomqtt's
-                    # publish): an awaited task that ran on hung a Ctrl-C in CI.
-                    with contextlib.suppress(asyncio.CancelledError, aiomqtt.MqttError):
-                        await stop_task(task, recancel_s=STOP_RECANCEL_S)
+                await self._stop_session_tasks(work, reader)
             for task in (work, reader):
                 if not task.cancelled() and task.exception() is not None:
                     raise task.exception()  # type: ignore[misc]
@@ -390,6 +386,29 @@ class Supervisor:
                         await client.publish(
                             self.topics.fleet("supervisor"), b"", qos=1, retain=True
                         )
+
+    async def _stop_session_tasks(self, *tasks: asyncio.Task[None]) -> None:
+        """Stop the session's tasks still running, each to its end, and retrieve what each
+        ended with (raised by the session after); a cancellation of ours comes after."""
+        cancelled = False
+        for task in tasks:
+            if task.done():
+                continue
+            # Cancelled again if it runs on (a cancellation lost in aiomqtt's publish): an
+            # awaited task that ran on hung a Ctrl-C in CI.
+            try:
+                await stop_task(task, recancel_s=STOP_RECANCEL_S)
+            except asyncio.CancelledError:
+                cancelled = True
+            except Exception:  # the session raises it, from the task
+                pass
+        for task in tasks:
+            if not task.cancelled():
+                # Retrieved, so that a task the session does not raise for (the reader,
+                # when the work failed first) is not logged as never retrieved.
+                task.exception()
+        if cancelled:
+            raise asyncio.CancelledError
 
     def _telemetry_topics(self, boats: list[str]) -> list[str]:
         return [self.topics.boat(bid, "telemetry") for bid in boats]

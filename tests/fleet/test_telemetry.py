@@ -222,3 +222,24 @@ async def test_a_telemetry_account_that_is_the_supervisors_own_is_refused(broker
     sup = Supervisor(a, mqtt, FleetConfig(discover_s=1.0, telemetry_username=FLEET))
     with pytest.raises(FleetError, match="needs an account of its own"):
         await asyncio.wait_for(sup.run(), 20)
+
+
+async def test_a_supervisor_that_stops_on_an_error_leaves_no_task_behind(
+    broker: Broker, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Its session's reader was left reading when the start failed: its end (the connection
+    # closed) was an exception nobody retrieved, logged when collected (under CPython 3.11.7
+    # that log's traceback, parsed inside pytest's own parse, broke the run at its end).
+    a = assign("left", (ORIGIN.lat, ORIGIN.lon), 3.0, ["b1"],
+               [PlannedPiece([ll(0, 0), ll(40, 0)], [0])], run="t")  # fmt: skip
+    mqtt = MqttConfig(host="127.0.0.1", port=broker.port, username=FLEET)
+    sup = Supervisor(a, mqtt, FleetConfig(discover_s=1.0, telemetry_username=FLEET))
+    before = asyncio.all_tasks()
+    with pytest.raises(FleetError, match="needs an account of its own"):
+        await asyncio.wait_for(sup.run(), 20)
+    await asyncio.sleep(0.2)
+    left = [t for t in asyncio.all_tasks() - before if t is not asyncio.current_task()]
+    assert not left, left
+    del sup
+    gc.collect()
+    assert "never retrieved" not in caplog.text
